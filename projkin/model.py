@@ -1,0 +1,65 @@
+"""The projective kinematic model (`projkin-model/1`): operators at zero, markers and cameras."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FORMAT_MODEL = "projkin-model/1"
+
+
+@dataclass
+class JointReport:
+    """Fit quality of one joint's trial motion (the paper's Table 1 row)."""
+
+    joint: int
+    n_positions: int
+    rms_fixed_px: float  # step 1: markers fixed at their triangulated first position
+    rms_free_px: float  # final model (step 3), over this joint's trial samples
+    rank_deficient: bool = False
+
+
+@dataclass
+class ProjectiveModel:
+    """A projective kinematic model of an arm seen by a stereo pair.
+
+    Attributes:
+        operators: (n_joints, 4, 4) projective rotation operators at q = 0 (eq 14, 16).
+        markers: (n_markers, 4) homogeneous marker points at q = 0, in the projective frame.
+        P_left, P_right: (3, 4) projection matrices of the two cameras in the same frame.
+        image_size: (width, height) in pixels.
+        residual_rms_px: RMS of the Euclidean pixel distance over all used observations.
+        per_joint_rms_px: (n_joints,) final RMS over each joint's trial samples.
+        n_outliers: observations rejected by the robust fit.
+        outliers: list of [sample, marker, camera] rejected (camera 0 = left, 1 = right).
+        joints: per-joint fit report.
+        warnings: human-readable warnings (degeneracy, rank deficiency, ...).
+    """
+
+    operators: np.ndarray
+    markers: np.ndarray
+    P_left: np.ndarray
+    P_right: np.ndarray
+    image_size: tuple[int, int] = (1024, 768)
+    residual_rms_px: float = float("nan")
+    per_joint_rms_px: list[float] = field(default_factory=list)
+    n_outliers: int = 0
+    outliers: list[list[int]] = field(default_factory=list)
+    joints: list[JointReport] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    reference_q: np.ndarray | None = None
+    n_observations: int = 0
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.operators.shape[0])
+
+    @property
+    def n_markers(self) -> int:
+        return int(self.markers.shape[0])
+
+    @property
+    def cameras(self) -> np.ndarray:
+        """(2, 3, 4) stacked projection matrices, left then right."""
+        return np.stack([self.P_left, self.P_right])
