@@ -1,0 +1,133 @@
+"""Inverse kinematics in image space: the joint configuration whose predicted marker images match
+given image points, on a projective kinematic model.
+
+A trust-region Levenberg–Marquardt from a start configuration: the step cap keeps it on the
+branch of solutions nearest the start (an arm usually has several configurations that put the
+marker plate at the same pose).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .jacobian import image_jacobian
+from .model import ProjectiveModel
+
+
+@dataclass
+class ImageIKResult:
+    """q (n,), RMS pixel error of the used markers, iterations, success flag."""
+
+    q: np.ndarray
+    error_px: float
+    iterations: int
+    success: bool
+
+
+def _residual(model, q, s_goal, used):
+    J, s = image_jacobian(model, q)
+    return (s - s_goal)[used].ravel(), J[used].reshape(-1, model.n_joints)
+
+
+def solve_image_ik(
+    model: ProjectiveModel,
+    s_goal: np.ndarray,
+    q_start: np.ndarray,
+    used: np.ndarray | None = None,
+    *,
+    max_step: float = 0.2,
+    max_iter: int = 50,
+    tol_px: float = 1e-9,
+) -> ImageIKResult:
+    """Configuration nearest q_start whose model images are s_goal.
+
+    Args:
+        model: projective kinematic model.
+        s_goal: (2, M, 2) goal pixels (left, right), NaN where no goal.
+        q_start: (n,) start configuration.
+        used: (2, M) bool, marker images to match; default: all finite goals.
+        max_step: joint-space step cap per iteration (rad, Euclidean norm).
+        max_iter: iteration limit.
+        tol_px: stop when the RMS error falls below this.
+    """
+    s_goal = np.asarray(s_goal, dtype=float)
+    M = model.n_markers
+    if s_goal.shape != (2, M, 2):
+        raise ValueError(f"s_goal: expected shape (2, {M}, 2), got {s_goal.shape}")
+    q = np.asarray(q_start, dtype=float).copy()
+    if q.shape != (model.n_joints,) or not np.isfinite(q).all():
+        raise ValueError(f"q_start: expected {model.n_joints} finite numbers, got shape {q.shape}")
+    used = np.isfinite(s_goal).all(-1) if used is None else np.asarray(used, bool) & np.isfinite(s_goal).all(-1)
+    n_used = int(used.sum())
+    if n_used == 0:
+        raise ValueError("s_goal: no marker image to match")
+    r, J = _residual(model, q, s_goal, used)
+    cost = r @ r
+    mu = None
+    it = 0
+    for it in range(1, max_iter + 1):
+        if np.sqrt(cost / n_used) < tol_px:
+            break
+        A = J.T @ J
+        g = J.T @ r
+        D = np.diag(np.maximum(np.diag(A), 1e-12))
+        if mu is None:
+            mu = 1e-3
+        improved = False
+        while mu < 1e12:
+            dq = -np.linalg.solve(A + mu * D, g)
+            norm = np.linalg.norm(dq)
+            if norm > max_step:
+                dq *= max_step / norm
+            r_new, J_new = _residual(model, q + dq, s_goal, used)
+            if np.isfinite(r_new).all() and r_new @ r_new < cost:
+                q, r, J, cost = q + dq, r_new, J_new, r_new @ r_new
+                mu = max(mu / 3.0, 1e-12)
+                improved = True
+                break
+            mu *= 4.0
+        if not improved or np.linalg.norm(dq) < 1e-12:
+            break
+    err = float(np.sqrt(cost / n_used))
+    return ImageIKResult(q=q, error_px=err, iterations=it, success=bool(np.isfinite(err)))
+
+
+def solve_image_ik_multistart(
+    model: ProjectiveModel,
+    s_goal: np.ndarray,
+    q_start: np.ndarray,
+    used: np.ndarray | None = None,
+    *,
+    rng: np.random.Generator | None = None,
+    n_starts: int = 24,
+    spread: float = 0.5,
+    accept_px: float = 0.5,
+    max_iter: int = 120,
+) -> ImageIKResult:
+    """`solve_image_ik` from q_start, then from random starts around it if that ends in a local
+    minimum (error above accept_px). Of the solutions below accept_px, the one nearest q_start
+    wins; if there is none, the one with the smallest error.
+
+    Args:
+        rng: generator of the random starts (uniform within ±spread rad of q_start).
+    """
+    best = solve_image_ik(model, s_goal, q_start, used, max_iter=max_iter)
+    if best.error_px <= accept_px:
+        return best
+    rng = np.random.default_rng(0) if rng is None else rng
+    q_start = np.asarray(q_start, dtype=float)
+    found: list[ImageIKResult] = []
+    for _ in range(n_starts):
+        start = q_start + rng.uniform(-spread, spread, size=q_start.shape)
+        res = solve_image_ik(model, s_goal, start, used, max_iter=max_iter)
+        if res.error_px <= accept_px:
+            found.append(res)
+            if len(found) >= 3:
+                break
+        elif res.error_px < best.error_px:
+            best = res
+    if found:
+        return min(found, key=lambda r: np.linalg.norm(r.q - q_start))
+    return best

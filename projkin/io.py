@@ -1,0 +1,636 @@
+"""Reading and writing the files of ``interface.md``: trial data and projective models.
+
+Every reader validates strictly and raises a ``ValueError`` whose message names the file and the
+place in it, e.g. ``trials.json: samples[12].left[3]: expected [u, v] or null, got "abc"``: these
+files come from other programs (a robot's logger, a tracker), and a clear message at load time is
+worth more than a NaN deep inside a fit. Every writer is atomic (temporary file in the same
+directory, then ``os.replace``), so an interrupted run never leaves a half-written file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from projkin.model import FORMAT_MODEL, JointReport, ProjectiveModel
+from projkin.trials import FORMAT_TRIALS, TrialData
+
+__all__ = [
+    "FORMAT_MODEL",
+    "FORMAT_TRIALS",
+    "MAX_ABS_ANGLE",
+    "MAX_ABS_PIXEL",
+    "MIN_MARKERS",
+    "MIN_SAMPLES_PER_JOINT",
+    "dumps",
+    "load_json",
+    "load_model",
+    "load_trials",
+    "loads",
+    "model_from_json",
+    "model_to_json",
+    "parse_joints",
+    "parse_points",
+    "save_model",
+    "save_trials",
+    "trials_from_json",
+    "trials_to_json",
+    "write_atomic",
+]
+
+MAX_ABS_PIXEL = 1e7  # beyond this a "pixel" is a unit or parsing bug, not an image point
+MAX_ABS_ANGLE = 1e3  # radians; ~160 turns, far past any joint's range
+MAX_IMAGE_SIDE = 100_000
+MIN_SAMPLES_PER_JOINT = 3  # a rotation operator needs at least three positions of its joint
+MIN_MARKERS = 3  # fewer markers than this do not pin down a rigid motion
+
+
+# --------------------------------------------------------------------------------------------
+# Locations and checks of single values
+
+
+class _Where:
+    """A place in a JSON document, for error messages: ``file: samples[3].left[1]``."""
+
+    def __init__(self, file: str | os.PathLike | None, path: str = "") -> None:
+        self.file = "" if file is None else str(file)
+        self.path = path
+
+    def key(self, name: str) -> _Where:
+        return _Where(self.file, f"{self.path}.{name}" if self.path else name)
+
+    def index(self, i: int) -> _Where:
+        return _Where(self.file, f"{self.path}[{i}]")
+
+    def error(self, message: str) -> ValueError:
+        parts = [p for p in (self.file, self.path) if p]
+        return ValueError(": ".join([*parts, message]))
+
+
+def _show(x: Any, limit: int = 40) -> str:
+    """Short JSON-like text of a value for messages (``"abc"``, ``NaN``, ``true``)."""
+    try:
+        text = json.dumps(x, allow_nan=True)
+    except (TypeError, ValueError):
+        text = repr(x)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_number(x: Any) -> bool:
+    # bool is an int in Python, but `true` is never a number in these files.
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+def _number(x: Any, where: _Where, *, limit: float | None = None, what: str = "a number") -> float:
+    if not _is_number(x):
+        raise where.error(f"expected {what}, got {_show(x)}")
+    try:
+        v = float(x)
+    except OverflowError:  # an integer with hundreds of digits
+        raise where.error(f"expected {what}, got a huge integer") from None
+    if not math.isfinite(v):
+        raise where.error(f"expected a finite number, got {_show(x)}")
+    if limit is not None and abs(v) > limit:
+        raise where.error(f"implausible value {v!r} (|x| > {limit:g})")
+    return v
+
+
+def _number_or_null(x: Any, where: _Where, *, nonnegative: bool = False) -> float:
+    """A finite number, or ``null`` read as NaN (a statistic that was not computed)."""
+    if x is None:
+        return float("nan")
+    v = _number(x, where)
+    if nonnegative and v < 0:
+        raise where.error(f"expected a number >= 0, got {_show(x)}")
+    return v
+
+
+def _integer(x: Any, where: _Where, lo: int | None = None, hi: int | None = None, what: str = "an integer") -> int:
+    """An integer in [lo, hi]; integral floats such as ``2.0`` are accepted (MATLAB, numpy writers)."""
+    if not _is_number(x):
+        raise where.error(f"expected {what}, got {_show(x)}")
+    try:
+        v = float(x)
+    except OverflowError:
+        raise where.error(f"expected {what}, got a huge integer") from None
+    if not math.isfinite(v) or v != int(v):
+        raise where.error(f"expected {what}, got {_show(x)}")
+    i = int(x)
+    if (lo is not None and i < lo) or (hi is not None and i > hi):
+        rng = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise where.error(f"{i} out of range, expected {what} in {rng}")
+    return i
+
+
+def _list(x: Any, where: _Where, what: str, n: int | None = None) -> list:
+    if not isinstance(x, list):
+        raise where.error(f"expected {what}, got {_show(x)}")
+    if n is not None and len(x) != n:
+        raise where.error(f"expected {what}, got a list of {len(x)}")
+    return x
+
+
+def _object(x: Any, where: _Where, what: str = "an object") -> dict:
+    if not isinstance(x, dict):
+        raise where.error(f"expected {what}, got {_show(x)}")
+    return x
+
+
+def _require(obj: dict, name: str, where: _Where, what: str) -> Any:
+    if name not in obj:
+        raise where.key(name).error(f"missing (expected {what})")
+    return obj[name]
+
+
+def _vector(x: Any, where: _Where, n: int, what: str, limit: float | None = None) -> np.ndarray:
+    items = _list(x, where, what, n)
+    return np.array([_number(v, where.index(i), limit=limit) for i, v in enumerate(items)], dtype=float)
+
+
+def _matrix(x: Any, where: _Where, rows: int, cols: int) -> np.ndarray:
+    what = f"a {rows}x{cols} matrix (list of {rows} rows of {cols} numbers)"
+    items = _list(x, where, what, rows)
+    out = np.empty((rows, cols))
+    for r, row in enumerate(items):
+        if not isinstance(row, list) or len(row) != cols:
+            raise where.index(r).error(f"expected a row of {cols} numbers, got {_show(row)}")
+        out[r] = [_number(v, where.index(r).index(c)) for c, v in enumerate(row)]
+    return out
+
+
+def _check_format(obj: Any, where: _Where, expected: str) -> dict:
+    obj = _object(obj, where, f'a JSON object with "format": "{expected}"')
+    if "format" not in obj:
+        raise where.key("format").error(f'missing (expected "{expected}")')
+    tag = obj["format"]
+    if tag != expected:
+        hint = ""
+        if tag == FORMAT_TRIALS:
+            hint = " (this is a trial data file)"
+        elif tag == FORMAT_MODEL:
+            hint = " (this is a model file)"
+        raise where.key("format").error(f'expected "{expected}", got {_show(tag)}{hint}')
+    return obj
+
+
+def _image_size(x: Any, where: _Where) -> tuple[int, int]:
+    items = _list(x, where, "[width, height] in pixels", 2)
+    w, h = (_integer(v, where.index(i), 1, MAX_IMAGE_SIDE, "a positive integer") for i, v in enumerate(items))
+    return (w, h)
+
+
+# --------------------------------------------------------------------------------------------
+# Shared pieces: image points and joint vectors (also used for q-files, targets, servo lines)
+
+
+def parse_points(x: Any, where: _Where | str | None, n_markers: int) -> np.ndarray:
+    """(n_markers, 2) pixels from a JSON list of ``[u, v]`` or ``null`` (NaN) per marker.
+
+    Args:
+        x: the decoded JSON value.
+        where: a location for messages (a string is taken as the prefix, e.g. ``"line 3: left"``).
+        n_markers: expected number of markers.
+    """
+    where = where if isinstance(where, _Where) else _Where(None, where or "")
+    items = _list(x, where, f"a list of {n_markers} markers ([u, v] or null)")
+    if len(items) != n_markers:
+        raise where.error(f"expected {n_markers} markers (n_markers), got {len(items)}")
+    out = np.full((n_markers, 2), np.nan)
+    for m, p in enumerate(items):
+        if p is None:
+            continue
+        if not isinstance(p, list) or len(p) != 2:
+            raise where.index(m).error(f"expected [u, v] or null, got {_show(p)}")
+        out[m] = [_number(v, where.index(m).index(k), limit=MAX_ABS_PIXEL) for k, v in enumerate(p)]
+    return out
+
+
+def parse_joints(x: Any, where: _Where | str | None, n_joints: int) -> np.ndarray:
+    """(n_joints,) joint angles in radians from a JSON list of numbers."""
+    where = where if isinstance(where, _Where) else _Where(None, where or "")
+    items = _list(x, where, f"a list of {n_joints} joint angles")
+    if len(items) != n_joints:
+        raise where.error(f"expected {n_joints} joint angles, got {len(items)}")
+    return np.array([_number(v, where.index(i), limit=MAX_ABS_ANGLE) for i, v in enumerate(items)])
+
+
+# --------------------------------------------------------------------------------------------
+# JSON files
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict:
+    # Python keeps the last of duplicated keys silently; a file with two "q" is ambiguous.
+    out: dict = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f'duplicated key "{k}" in a JSON object')
+        out[k] = v
+    return out
+
+
+def _decode(text: str) -> Any:
+    return json.loads(text, object_pairs_hook=_no_duplicate_keys)
+
+
+def loads(text: str, where: str | None = None) -> Any:
+    """Decode one JSON text strictly (no duplicated keys); errors are ``ValueError("where: ...")``."""
+    w = _Where(where)
+    try:
+        return _decode(text)
+    except json.JSONDecodeError as e:
+        raise w.error(f"not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except RecursionError:
+        raise w.error("not valid JSON: nested too deeply") from None
+    except ValueError as e:  # duplicated keys, integers beyond Python's digit limit
+        raise w.error(f"not valid JSON: {e}") from None
+
+
+def load_json(path: str | os.PathLike, what: str = "JSON") -> Any:
+    """Read a JSON file; every failure is a ``ValueError("<path>: ...")``.
+
+    Args:
+        path: the file.
+        what: what the file should be, for messages (``"trials"``, ``"model"``, ``"target"``).
+    """
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file (expected a {what} file)") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a directory (expected a {what} file)") from None
+    except PermissionError:
+        raise ValueError(f"{path}: permission denied") from None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read: {e.strerror or e}") from None
+    if not data.strip():
+        raise ValueError(f"{path}: empty file (expected a JSON {what} file)")
+    try:
+        text = data.decode("utf-8-sig")  # tolerate a BOM from Windows editors
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not a JSON {what} file: not UTF-8 text (byte {e.start})") from None
+    try:
+        return _decode(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not a JSON {what} file: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not a JSON {what} file: nested too deeply") from None
+    except ValueError as e:
+        raise ValueError(f"{path}: not a valid JSON {what} file: {e}") from None
+
+
+def _plain(x: Any) -> Any:
+    """JSON-ready copy: numpy arrays and scalars to lists and Python numbers, NaN/inf to null."""
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if is_dataclass(x) and not isinstance(x, type):
+        return _plain(asdict(x))
+    if x is None or isinstance(x, str):
+        return x
+    raise TypeError(f"cannot write a {type(x).__name__} to JSON")
+
+
+def dumps(obj: Any) -> str:
+    """JSON text, one top-level field per line and one row per line for lists of rows.
+
+    Floats are written with ``repr`` precision (round trip exact); NaN and inf become ``null``.
+    """
+    obj = _plain(obj)
+
+    def compact(v: Any) -> str:
+        return json.dumps(v, allow_nan=False, ensure_ascii=False)
+
+    if not isinstance(obj, dict):
+        return compact(obj) + "\n"
+    lines = []
+    for k, v in obj.items():
+        if isinstance(v, list) and v and all(isinstance(e, (list, dict)) for e in v):
+            rows = ",\n".join("    " + compact(e) for e in v)
+            lines.append(f"  {compact(k)}: [\n{rows}\n  ]")
+        else:
+            lines.append(f"  {compact(k)}: {compact(v)}")
+    return "{\n" + ",\n".join(lines) + "\n}\n"
+
+
+def write_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically: a temporary file in the same directory, then rename.
+
+    Readers never see a partial file, and on any error (or Ctrl-C) the old file is untouched.
+    """
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"{path}: cannot write: directory {str(parent)!r} does not exist")
+    if p.is_dir():
+        raise ValueError(f"{path}: cannot write: is a directory")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{p.name}.", suffix=".tmp")
+    except OSError as e:
+        raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        # mkstemp makes the file 0600; give it the mode a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, p)
+    except BaseException as e:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(e, OSError):
+            raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
+        raise
+
+
+# --------------------------------------------------------------------------------------------
+# Trial data: projkin-trials/1
+
+_TRIALS_KEYS = ("format", "image_size", "n_markers", "reference_q", "samples")
+
+
+def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> TrialData:
+    """Validate a decoded ``projkin-trials/1`` document and build a ``TrialData``.
+
+    Args:
+        obj: the decoded JSON.
+        where: the file name (prefix of every error message).
+
+    Returns:
+        TrialData with ``q (S, n)``, ``joint (S,)`` (-1 for ``null``), ``left, right (S, M, 2)``
+        (NaN for ``null``). Unknown top-level fields are kept in ``meta``.
+    """
+    w = _Where(where)
+    obj = _check_format(obj, w, FORMAT_TRIALS)
+    image_size = _image_size(_require(obj, "image_size", w, "[width, height]"), w.key("image_size"))
+    n_markers = _integer(_require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
+                         "a positive integer")
+    samples = _list(_require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
+    if not samples:
+        raise w.key("samples").error("empty, expected at least one sample")
+
+    S = len(samples)
+    n_joints = None
+    q = left = right = None
+    joint = np.full(S, -1, dtype=int)
+    for s, sample in enumerate(samples):
+        ws = w.key("samples").index(s)
+        sample = _object(sample, ws, 'a sample {"q": [...], "joint": i, "left": [...], "right": [...]}')
+        raw_q = _list(_require(sample, "q", ws, "joint readings"), ws.key("q"), "a list of joint angles")
+        if n_joints is None:
+            n_joints = len(raw_q)
+            if n_joints == 0:
+                raise ws.key("q").error("empty, expected at least one joint angle")
+            q = np.empty((S, n_joints))
+            left = np.empty((S, n_markers, 2))
+            right = np.empty((S, n_markers, 2))
+        elif len(raw_q) != n_joints:
+            raise ws.key("q").error(f"expected {n_joints} joint angles (as in samples[0].q), got {len(raw_q)}")
+        q[s] = parse_joints(raw_q, ws.key("q"), n_joints)
+        # Required even when null: a misspelt key must not silently drop a trial sample.
+        j = _require(sample, "joint", ws, "a joint index or null")
+        if j is not None:
+            joint[s] = _integer(j, ws.key("joint"), 0, n_joints - 1, "a joint index or null")
+        for cam, arr in (("left", left), ("right", right)):
+            arr[s] = parse_points(_require(sample, cam, ws, "marker images"), ws.key(cam), n_markers)
+
+    reference_q = None
+    if obj.get("reference_q") is not None:
+        reference_q = parse_joints(obj["reference_q"], w.key("reference_q"), n_joints)
+
+    t = TrialData(image_size=image_size, q=q, joint=joint, left=left, right=right, reference_q=reference_q,
+                  meta={k: v for k, v in obj.items() if k not in _TRIALS_KEYS})
+    _check_trials_usable(t, w)
+    return t
+
+
+def _check_trials_usable(t: TrialData, w: _Where) -> None:
+    """Data-level checks: enough markers seen, enough samples for every moved joint."""
+    vis = t.visible()
+    if not (np.isfinite(t.left).any() or np.isfinite(t.right).any()):
+        raise w.key("samples").error("all markers lost (every left and right entry is null)")
+    seen = vis.any(axis=0)
+    if seen.sum() < MIN_MARKERS:
+        ids = [int(i) for i in np.flatnonzero(seen)]
+        raise w.key("samples").error(
+            f"only {int(seen.sum())} of {t.n_markers} markers are ever seen in both images {ids}, "
+            f"need at least {MIN_MARKERS}")
+    useful = vis.any(axis=1)  # samples with at least one stereo observation
+    for j in np.unique(t.joint[t.joint >= 0]):
+        rows = t.joint == j
+        n_all, n_use = int(rows.sum()), int((rows & useful).sum())
+        if n_use < MIN_SAMPLES_PER_JOINT:
+            extra = "" if n_use == n_all else f" ({n_all - n_use} of its {n_all} have no marker seen in both images)"
+            raise w.key("samples").error(
+                f"joint {int(j)} has {n_use} usable trial samples{extra}, need at least {MIN_SAMPLES_PER_JOINT}")
+
+
+def load_trials(path: str | os.PathLike) -> TrialData:
+    """Load and validate a ``projkin-trials/1`` file."""
+    return trials_from_json(load_json(path, "trials"), str(path))
+
+
+def _point_list(points: np.ndarray) -> list:
+    return [None if not np.isfinite(p).all() else [float(p[0]), float(p[1])] for p in points]
+
+
+def _trials_shapes(t: TrialData) -> None:
+    q = np.asarray(t.q)
+    S = q.shape[0] if q.ndim == 2 else -1
+    left, right, joint = np.asarray(t.left), np.asarray(t.right), np.asarray(t.joint)
+    if q.ndim != 2 or left.ndim != 3 or left.shape[0] != S or left.shape[2] != 2 or right.shape != left.shape \
+            or joint.shape != (S,):
+        raise ValueError(
+            f"TrialData: inconsistent shapes q {q.shape}, joint {joint.shape}, left {left.shape}, right {right.shape}; "
+            "expected (S, n), (S,), (S, M, 2), (S, M, 2)")
+
+
+def trials_to_json(t: TrialData) -> dict:
+    """The ``projkin-trials/1`` document of ``t`` (plain Python types, NaN markers as ``None``)."""
+    _trials_shapes(t)
+    out: dict[str, Any] = {
+        "format": FORMAT_TRIALS,
+        "image_size": [int(t.image_size[0]), int(t.image_size[1])],
+        "n_markers": t.n_markers,
+    }
+    if t.reference_q is not None:
+        out["reference_q"] = [float(v) for v in np.asarray(t.reference_q, dtype=float)]
+    out["samples"] = [
+        {
+            "q": [float(v) for v in t.q[s]],
+            "joint": int(t.joint[s]) if t.joint[s] >= 0 else None,
+            "left": _point_list(t.left[s]),
+            "right": _point_list(t.right[s]),
+        }
+        for s in range(t.n_samples)
+    ]
+    # meta is free-form (e.g. the simulator's ground truth): keep what JSON can hold, without
+    # letting it shadow a format field.
+    for k, v in (t.meta or {}).items():
+        if str(k) in out or str(k) in _TRIALS_KEYS:
+            continue
+        try:
+            out[str(k)] = _plain(v)
+        except TypeError:
+            pass
+    return out
+
+
+def save_trials(t: TrialData, path: str | os.PathLike) -> None:
+    """Write ``t`` as ``projkin-trials/1`` atomically; refuses data that would not load back."""
+    obj = trials_to_json(t)
+    trials_from_json(obj, f"{path} (not written)")
+    write_atomic(path, dumps(obj))
+
+
+# --------------------------------------------------------------------------------------------
+# Model: projkin-model/1
+
+
+def model_to_json(m: ProjectiveModel) -> dict:
+    """The ``projkin-model/1`` document of ``m``: the fields of interface.md, then the reports."""
+    n, M = m.n_joints, m.n_markers
+    per_joint = list(m.per_joint_rms_px) if len(m.per_joint_rms_px) else [None] * n
+    # The geometry keeps NaN (so saving names it as an error); statistics turn NaN into null.
+    geometry = {name: np.asarray(getattr(m, name), dtype=float).tolist()
+                for name in ("operators", "markers", "P_left", "P_right")}
+    return {"format": FORMAT_MODEL, "n_joints": n, "n_markers": M, **geometry} | _plain({
+        "residual_rms_px": m.residual_rms_px,
+        "per_joint_rms_px": per_joint,
+        "n_outliers": int(m.n_outliers),
+        "n_observations": int(m.n_observations),
+        "image_size": [int(m.image_size[0]), int(m.image_size[1])],
+        "reference_q": None if m.reference_q is None else np.asarray(m.reference_q, dtype=float),
+        "outliers": [[int(v) for v in o] for o in m.outliers],
+        "joints": [asdict(r) if is_dataclass(r) else dict(r) for r in m.joints],
+        "warnings": [str(s) for s in m.warnings],
+    })
+
+
+def _camera(x: Any, where: _Where) -> np.ndarray:
+    P = _matrix(x, where, 3, 4)
+    if np.linalg.matrix_rank(P) < 3:
+        raise where.error("camera matrix of rank < 3")
+    return P
+
+
+def _joint_report(x: Any, where: _Where, n_joints: int) -> JointReport:
+    x = _object(x, where, "a joint report object")
+    rd = x.get("rank_deficient", False)
+    if not isinstance(rd, bool):
+        raise where.key("rank_deficient").error(f"expected true or false, got {_show(rd)}")
+    return JointReport(
+        joint=_integer(_require(x, "joint", where, "a joint index"), where.key("joint"), 0, n_joints - 1,
+                       "a joint index"),
+        n_positions=_integer(x.get("n_positions", 0), where.key("n_positions"), 0, None, "a count"),
+        rms_fixed_px=_number_or_null(x.get("rms_fixed_px"), where.key("rms_fixed_px"), nonnegative=True),
+        rms_free_px=_number_or_null(x.get("rms_free_px"), where.key("rms_free_px"), nonnegative=True),
+        rank_deficient=rd,
+    )
+
+
+def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> ProjectiveModel:
+    """Validate a decoded ``projkin-model/1`` document and build a ``ProjectiveModel``.
+
+    Required: the fields of interface.md. Optional (defaults of ``ProjectiveModel``):
+    ``outliers, joints, warnings, image_size, reference_q, n_observations``.
+    """
+    w = _Where(where)
+    obj = _check_format(obj, w, FORMAT_MODEL)
+    n = _integer(_require(obj, "n_joints", w, "the number of joints"), w.key("n_joints"), 1, None,
+                 "a positive integer")
+    M = _integer(_require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
+                 "a positive integer")
+
+    wo = w.key("operators")
+    ops = _list(_require(obj, "operators", w, f"{n} 4x4 operators"), wo, f"a list of {n} 4x4 operators")
+    if len(ops) != n:
+        raise wo.error(f"expected {n} operators (n_joints), got {len(ops)}")
+    operators = np.stack([_matrix(H, wo.index(i), 4, 4) for i, H in enumerate(ops)])
+
+    wm = w.key("markers")
+    mk = _list(_require(obj, "markers", w, f"{M} homogeneous 4-vectors"), wm, f"a list of {M} 4-vectors")
+    if len(mk) != M:
+        raise wm.error(f"expected {M} markers (n_markers), got {len(mk)}")
+    markers = np.stack([_vector(X, wm.index(i), 4, "a homogeneous point [x, y, z, w]") for i, X in enumerate(mk)])
+    zero = np.flatnonzero(~np.abs(markers).any(axis=1))
+    if zero.size:
+        raise wm.index(int(zero[0])).error("the zero vector is not a homogeneous point")
+
+    P_left = _camera(_require(obj, "P_left", w, "a 3x4 camera matrix"), w.key("P_left"))
+    P_right = _camera(_require(obj, "P_right", w, "a 3x4 camera matrix"), w.key("P_right"))
+
+    rms = _number_or_null(_require(obj, "residual_rms_px", w, "the residual RMS in pixels"),
+                          w.key("residual_rms_px"), nonnegative=True)
+    wp = w.key("per_joint_rms_px")
+    pj = _list(_require(obj, "per_joint_rms_px", w, f"{n} RMS values"), wp, f"a list of {n} RMS values")
+    if len(pj) != n:
+        raise wp.error(f"expected {n} values (n_joints), got {len(pj)}")
+    per_joint = [_number_or_null(v, wp.index(i), nonnegative=True) for i, v in enumerate(pj)]
+    n_outliers = _integer(_require(obj, "n_outliers", w, "the number of outliers"), w.key("n_outliers"), 0, None,
+                          "a count")
+
+    kwargs: dict[str, Any] = {}
+    if obj.get("image_size") is not None:
+        kwargs["image_size"] = _image_size(obj["image_size"], w.key("image_size"))
+    if obj.get("reference_q") is not None:
+        kwargs["reference_q"] = parse_joints(obj["reference_q"], w.key("reference_q"), n)
+    if obj.get("n_observations") is not None:
+        kwargs["n_observations"] = _integer(obj["n_observations"], w.key("n_observations"), 0, None, "a count")
+    outliers = []
+    wl = w.key("outliers")
+    for i, o in enumerate(_list(obj.get("outliers", []), wl, "a list of [sample, marker, camera]")):
+        if not isinstance(o, list) or len(o) != 3:
+            raise wl.index(i).error(f"expected [sample, marker, camera], got {_show(o)}")
+        outliers.append([
+            _integer(o[0], wl.index(i).index(0), 0, None, "a sample index"),
+            _integer(o[1], wl.index(i).index(1), 0, M - 1, "a marker index"),
+            _integer(o[2], wl.index(i).index(2), 0, 1, "a camera index (0 left, 1 right)"),
+        ])
+    wj = w.key("joints")
+    joints = [_joint_report(r, wj.index(i), n) for i, r in enumerate(_list(obj.get("joints", []), wj,
+                                                                             "a list of joint reports"))]
+    ww = w.key("warnings")
+    warnings = _list(obj.get("warnings", []), ww, "a list of strings")
+    for i, s in enumerate(warnings):
+        if not isinstance(s, str):
+            raise ww.index(i).error(f"expected a string, got {_show(s)}")
+
+    return ProjectiveModel(
+        operators=operators, markers=markers, P_left=P_left, P_right=P_right, residual_rms_px=rms,
+        per_joint_rms_px=per_joint, n_outliers=n_outliers, outliers=outliers, joints=joints,
+        warnings=list(warnings), **kwargs)
+
+
+def load_model(path: str | os.PathLike) -> ProjectiveModel:
+    """Load and validate a ``projkin-model/1`` file."""
+    return model_from_json(load_json(path, "model"), str(path))
+
+
+def save_model(m: ProjectiveModel, path: str | os.PathLike) -> None:
+    """Write ``m`` as ``projkin-model/1`` atomically; refuses a model that would not load back."""
+    obj = model_to_json(m)
+    model_from_json(obj, f"{path} (not written)")
+    write_atomic(path, dumps(obj))

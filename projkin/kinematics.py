@@ -1,0 +1,124 @@
+"""Projective forward kinematics: H(q) = exp(q₁Ĥ₁)…exp(qₙĤₙ) (eq 10), operators at Q (eq 16).
+
+Markers rigid with the flange move as M(q) = H(q) M₀ and are seen at m ≃ P M(q).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .model import ProjectiveModel
+from .projective_rotation import expm_operator
+
+
+def _check_operators(operators: np.ndarray) -> np.ndarray:
+    operators = np.asarray(operators, dtype=float)
+    if operators.ndim != 3 or operators.shape[1:] != (4, 4):
+        raise ValueError(f"operators: expected shape (n_joints, 4, 4), got {operators.shape}")
+    return operators
+
+
+def _check_q(q: np.ndarray, n_joints: int) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    if q.shape[-1:] != (n_joints,):
+        raise ValueError(f"q: expected last dimension {n_joints}, got shape {q.shape}")
+    if not np.isfinite(q).all():
+        raise ValueError("q: contains NaN or inf")
+    return q
+
+
+def joint_exponentials(operators: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(..., n, 4, 4) exp(q_i Ĥ_i) for operators (n, 4, 4) and q (..., n)."""
+    operators = _check_operators(operators)
+    q = _check_q(q, len(operators))
+    return expm_operator(operators, q)
+
+
+def chain(E: np.ndarray) -> np.ndarray:
+    """Ordered product E₁ E₂ … Eₙ of (..., n, 4, 4) → (..., 4, 4)."""
+    H = E[..., 0, :, :]
+    for i in range(1, E.shape[-3]):
+        H = H @ E[..., i, :, :]
+    return H
+
+
+def forward(operators: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """H(q) (eq 10): operators (n, 4, 4), q (..., n) → (..., 4, 4)."""
+    return chain(joint_exponentials(operators, q))
+
+
+def operators_at(operators: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Operators at configuration Q (eq 16): Ĥ_i(Q) = H_{<i}(Q) Ĥ_i H_{<i}(Q)⁻¹.
+
+    Args:
+        operators: (n, 4, 4) operators at zero.
+        Q: (n,) configuration.
+
+    Returns:
+        (n, 4, 4).
+    """
+    operators = _check_operators(operators)
+    Q = _check_q(Q, len(operators))
+    if Q.ndim != 1:
+        raise ValueError(f"Q: expected shape ({len(operators)},), got {Q.shape}")
+    out = np.empty_like(operators)
+    E = joint_exponentials(operators, Q)
+    L = np.eye(4)
+    L_inv = np.eye(4)
+    for i in range(len(operators)):
+        out[i] = L @ operators[i] @ L_inv
+        L = L @ E[i]
+        # exp(θĤ)⁻¹ = exp(-θĤ): exact and cheaper than a general inverse.
+        L_inv = expm_operator(operators[i], -Q[i]) @ L_inv
+    return out
+
+
+def operators_at_zero(operators_Q: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Inverse of `operators_at`: from operators at Q (n, 4, 4) back to operators at zero.
+
+    Joint by joint: Ĥ_i = H_{<i}(Q)⁻¹ Ĥ_i(Q) H_{<i}(Q), where H_{<i}(Q) only involves the operators
+    at zero of the joints before i, which are already known.
+    """
+    operators_Q = _check_operators(operators_Q)
+    Q = _check_q(Q, len(operators_Q))
+    out = np.empty_like(operators_Q)
+    L = np.eye(4)
+    L_inv = np.eye(4)
+    for i in range(len(operators_Q)):
+        out[i] = L_inv @ operators_Q[i] @ L
+        L = L @ expm_operator(out[i], Q[i])
+        L_inv = expm_operator(out[i], -Q[i]) @ L_inv
+    return out
+
+
+def markers_at(operators: np.ndarray, markers: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Marker points M(q) = H(q) M₀: markers (M, 4), q (..., n) → (..., M, 4)."""
+    markers = np.asarray(markers, dtype=float)
+    if markers.ndim != 2 or markers.shape[1] != 4:
+        raise ValueError(f"markers: expected shape (n_markers, 4), got {markers.shape}")
+    H = forward(operators, q)
+    return np.einsum("...ij,mj->...mi", H, markers)
+
+
+def predict(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted marker images of a model at configurations q.
+
+    Args:
+        model: projective kinematic model.
+        q: (K, n) or (n,) joint configurations.
+
+    Returns:
+        left, right: (K, M, 2) (or (M, 2) for a single q) pixels; NaN where a marker would be
+        behind a camera (non-positive projective depth in the model's oriented frame).
+    """
+    q = _check_q(q, model.n_joints)
+    X = markers_at(model.operators, model.markers, q)  # (..., M, 4)
+    out = []
+    for P in (model.P_left, model.P_right):
+        m = X @ P.T
+        uv = m[..., :2] / m[..., 2:]
+        sign = np.sign(model.markers @ P[2]).reshape((1,) * (m.ndim - 2) + (-1,))
+        behind = (m[..., 2] * sign) <= 0
+        uv[behind] = np.nan
+        out.append(uv)
+    return out[0], out[1]

@@ -1,0 +1,232 @@
+"""Projective rotations: 4×4 operators conjugate to a rotation about an axis (eq 11–15).
+
+An operator Ĥ = H_J Ĵ H_J⁻¹ satisfies Ĥ³ = -Ĥ and has eigenvalues {+i, -i, 0, 0}; its
+exponential is closed form (eq 13). This module holds that exponential, a 10-dof local chart on
+the manifold of such operators, the projection of an approximate matrix onto it, the linear
+initialiser from all positions of one trial motion, and the axis line (kernel).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+J_HAT = np.array(
+    [[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]
+)
+
+
+def _check_operator(H_hat: np.ndarray, name: str = "H_hat") -> np.ndarray:
+    H_hat = np.asarray(H_hat, dtype=float)
+    if H_hat.shape[-2:] != (4, 4):
+        raise ValueError(f"{name}: expected shape (..., 4, 4), got {H_hat.shape}")
+    if not np.isfinite(H_hat).all():
+        raise ValueError(f"{name}: contains NaN or inf")
+    return H_hat
+
+
+def expm_operator(H_hat: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
+    """exp(θĤ) = I + sin θ Ĥ + (1 - cos θ) Ĥ² (eq 13), exact for a projective rotation.
+
+    Args:
+        H_hat: (4, 4) operator, or (..., 4, 4) broadcast against theta.
+        theta: scalar or (...) angles in radians.
+
+    Returns:
+        (..., 4, 4) homographies.
+    """
+    H_hat = _check_operator(H_hat)
+    theta = np.asarray(theta, dtype=float)
+    s = np.sin(theta)[..., None, None]
+    c = (1.0 - np.cos(theta))[..., None, None]
+    return np.eye(4) + s * H_hat + c * (H_hat @ H_hat)
+
+
+def from_frame(H_J: np.ndarray) -> np.ndarray:
+    """Ĥ = H_J Ĵ H_J⁻¹ (eq 14) for an invertible (4, 4) H_J."""
+    H_J = np.asarray(H_J, dtype=float)
+    if H_J.shape != (4, 4):
+        raise ValueError(f"H_J: expected shape (4, 4), got {H_J.shape}")
+    return H_J @ J_HAT @ np.linalg.inv(H_J)
+
+
+def from_twist(axis_direction: np.ndarray, axis_point: np.ndarray) -> np.ndarray:
+    """Metric twist T̂ = [[ [w]×, -[w]× c ], [0, 0]] of a unit axis w through point c (§3)."""
+    w = np.asarray(axis_direction, dtype=float)
+    c = np.asarray(axis_point, dtype=float)
+    if w.shape != (3,) or c.shape != (3,):
+        raise ValueError("axis_direction and axis_point must both have shape (3,)")
+    n = np.linalg.norm(w)
+    if n < 1e-12:
+        raise ValueError("axis_direction must be non-zero")
+    w = w / n
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    T = np.zeros((4, 4))
+    T[:3, :3] = W
+    T[:3, 3] = -W @ c
+    return T
+
+
+def manifold_error(H_hat: np.ndarray) -> float:
+    """‖Ĥ³ + Ĥ‖ / ‖Ĥ‖: zero exactly for a projective rotation."""
+    H_hat = _check_operator(H_hat)
+    return float(np.linalg.norm(H_hat @ H_hat @ H_hat + H_hat) / max(np.linalg.norm(H_hat), 1e-300))
+
+
+def is_projective_rotation(H_hat: np.ndarray, tol: float = 1e-8) -> bool:
+    """True if Ĥ³ = -Ĥ and rank Ĥ = 2 to tolerance."""
+    H_hat = _check_operator(H_hat)
+    s = np.linalg.svd(H_hat, compute_uv=False)
+    return manifold_error(H_hat) < tol and s[2] < tol * s[0] and s[1] > tol * s[0]
+
+
+def frame_of(H_hat: np.ndarray) -> np.ndarray:
+    """(4, 4) H_J with Ĥ ≈ H_J Ĵ H_J⁻¹: columns Re v, -Im v (v the +i eigenvector), kernel."""
+    H_hat = _check_operator(H_hat)
+    w, V = np.linalg.eig(H_hat)
+    k = int(np.argmax(w.imag))
+    if w[k].imag <= 0:
+        raise ValueError("operator has no complex eigenvalue pair: not a rotation")
+    v = V[:, k]
+    # Fix the free complex phase so the two real columns are as orthogonal as possible.
+    a, b = v.real, v.imag
+    phi = 0.5 * np.arctan2(2 * a @ b, a @ a - b @ b)
+    v = v * np.exp(-1j * phi)
+    kernel = np.linalg.svd(H_hat)[2][2:].T  # (4, 2) two smallest right singular vectors
+    return np.c_[v.real, -v.imag, kernel]
+
+
+def project_to_manifold(A: np.ndarray) -> np.ndarray:
+    """Nearest-in-spirit projective rotation to an approximate operator A (4, 4).
+
+    Keeps A's dominant complex eigenvector (the rotation plane, unit angular rate) and its
+    two-dimensional near-kernel (the axis), and rebuilds Ĥ = H_J Ĵ H_J⁻¹.
+    """
+    H_J = frame_of(A)
+    if abs(np.linalg.det(H_J)) < 1e-14 * np.prod(np.linalg.norm(H_J, axis=0)):
+        raise ValueError("operator is degenerate: its rotation plane meets its kernel")
+    return from_frame(H_J)
+
+
+def axis_line(H_hat: np.ndarray) -> np.ndarray:
+    """(2, 4) two homogeneous points spanning ker Ĥ: the joint axis as a projective line."""
+    H_hat = _check_operator(H_hat)
+    return np.linalg.svd(H_hat)[2][2:]
+
+
+def chart_basis(H_hat0: np.ndarray) -> np.ndarray:
+    """(10, 4, 4) basis E_k of a complement of the centraliser of Ĥ₀ (design.md §3).
+
+    Ĥ(δ) = S Ĥ₀ S⁻¹ with S = I + Σ δ_k E_k is a minimal local chart of the manifold at Ĥ₀.
+    """
+    H0 = _check_operator(H_hat0, "H_hat0")
+    # vec(X Ĥ - Ĥ X) = (Ĥᵀ ⊗ I - I ⊗ Ĥ) vec(X) in row-major vec: X Ĥ → kron(I, Ĥᵀ), Ĥ X → kron(Ĥ, I)
+    L = np.kron(np.eye(4), H0.T) - np.kron(H0, np.eye(4))
+    _, s, Vt = np.linalg.svd(L)
+    return Vt[:10].reshape(10, 4, 4)
+
+
+def chart_apply(H_hat0: np.ndarray, basis: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Ĥ(δ) = S Ĥ₀ S⁻¹, S = I + Σ δ_k E_k; basis (10, 4, 4), delta (10,) → (4, 4)."""
+    S = np.eye(4) + np.tensordot(delta, basis, axes=1)
+    return S @ H_hat0 @ np.linalg.inv(S)
+
+
+def chart_derivatives(
+    H_hat0: np.ndarray, basis: np.ndarray, delta: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Generators X_k = E_k S⁻¹ at δ: dĤ/dδ_k = [X_k, Ĥ] and d exp(θĤ)/dδ_k = [X_k, exp(θĤ)].
+
+    Both follow from Ĥ(δ) = S Ĥ₀ S⁻¹. Returns (Ĥ(δ) (4, 4), X (10, 4, 4)).
+    """
+    S = np.eye(4) + np.tensordot(delta, basis, axes=1)
+    S_inv = np.linalg.inv(S)
+    return S @ H_hat0 @ S_inv, basis @ S_inv
+
+
+def _motion_system(points: np.ndarray, angles: np.ndarray, min_delta: float):
+    """Stack the linear constraints of all position pairs: SA vec(A) + SB vec(B) = b."""
+    X = points / np.linalg.norm(points, axis=2, keepdims=True)
+    ok = np.isfinite(X).all(axis=2)
+    K = len(angles)
+    k_idx, l_idx = np.triu_indices(K, 1)
+    pairs = [(p, q) for p in range(4) for q in range(p + 1, 4)]
+    SA, SB, rhs = [], [], []
+    for k, l in zip(k_idx, l_idx):
+        d = angles[l] - angles[k]
+        if abs(d) < max(min_delta, 1e-9):
+            continue
+        m = ok[k] & ok[l]
+        if not m.any():
+            continue
+        Mk, Ml = X[k, m], X[l, m]  # (n, 4)
+        for p, q in pairs:
+            # Ml[p] N[q] - Ml[q] N[p] = 0 with N = Mk + s A Mk + c B Mk; the coefficient of
+            # A[r, j] is s (Ml[p] δ_rq - Ml[q] δ_rp) Mk[j], the same for B with c.
+            coef = np.zeros((len(Mk), 4, 4))
+            coef[:, q, :] += Ml[:, p, None] * Mk
+            coef[:, p, :] -= Ml[:, q, None] * Mk
+            coef = coef.reshape(len(Mk), 16)
+            SA.append(np.sin(d) * coef)
+            SB.append((1 - np.cos(d)) * coef)
+            rhs.append(-(Ml[:, p] * Mk[:, q] - Ml[:, q] * Mk[:, p]))
+    if not SA:
+        raise ValueError("trial motion: no pair of positions shares a visible marker")
+    return np.vstack(SA), np.vstack(SB), np.concatenate(rhs)
+
+
+def _check_motion(points: np.ndarray, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    points = np.asarray(points, dtype=float)
+    angles = np.asarray(angles, dtype=float)
+    if points.ndim != 3 or points.shape[2] != 4:
+        raise ValueError(f"points: expected shape (K, M, 4), got {points.shape}")
+    if angles.shape != (points.shape[0],):
+        raise ValueError(f"angles: expected shape ({points.shape[0]},), got {angles.shape}")
+    if len(np.unique(np.round(angles, 9))) < 3:
+        raise ValueError("a trial motion needs at least 3 distinct joint positions")
+    return points, angles
+
+
+def operator_candidates(points: np.ndarray, angles: np.ndarray) -> list[np.ndarray]:
+    """Linear estimates of one joint's operator from all positions of its trial motion (§7.4).
+
+    For every pair of positions (k, l) with Δ = θ_l - θ_k, M_l ≃ (I + sin Δ A + (1 - cos Δ) B) M_k
+    is linear in (A, B) = (Ĥ, Ĥ²) through the cross-product (Plücker) constraints M_l ∧ (…) = 0.
+    Variants: all pairs or only wide ones, B free or iterated as B = A²; each least-squares A is
+    projected onto the manifold. Noise can spoil any one variant, so callers refine all of them
+    in image space and keep the best.
+
+    Args:
+        points: (K, M, 4) homogeneous marker points at the K positions (NaN rows = missing),
+            best in a conditioned frame (see `stereo.conditioning_transform`).
+        angles: (K,) joint readings of the positions.
+
+    Returns:
+        list of (4, 4) projective rotations, the plain linear estimate first.
+    """
+    points, angles = _check_motion(points, angles)
+    span = np.ptp(angles)
+    out: list[np.ndarray] = []
+    for min_delta in (0.0, 0.4 * span):
+        try:
+            SA, SB, b = _motion_system(points, angles, min_delta)
+            sol = np.linalg.lstsq(np.c_[SA, SB], b, rcond=None)[0]
+            A = project_to_manifold(sol[:16].reshape(4, 4))
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        out.append(A)
+        for _ in range(4):  # enforce B = A² by alternation
+            try:
+                a = np.linalg.lstsq(SA, b - SB @ (A @ A).ravel(), rcond=None)[0]
+                A = project_to_manifold(a.reshape(4, 4))
+            except (ValueError, np.linalg.LinAlgError):
+                break
+        else:
+            out.append(A)
+    if not out:
+        raise ValueError("trial motion: the linear initialisation is degenerate")
+    return out
+
+
+def operator_from_motion(points: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(4, 4) plain linear estimate of `operator_candidates` (points (K, M, 4), angles (K,))."""
+    return operator_candidates(points, angles)[0]

@@ -1,0 +1,262 @@
+"""Image-based visual servo on the projective motor–image Jacobian (eq 25).
+
+q̇ = -λ J⁺ (s - s*), with J from the model at the current joint reading, a constant or
+error-dependent gain, a damped pseudo-inverse near singularities, a joint-velocity limit and a
+safe stop when too few markers are visible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .jacobian import image_jacobian
+from .image_ik import solve_image_ik, solve_image_ik_multistart
+from .kinematics import predict
+from .model import ProjectiveModel
+
+GAIN_MODES = ("adaptive", "constant")
+LAWS = ("model", "jacobian")
+
+
+@dataclass
+class ServoConfig:
+    """Control-law settings.
+
+    Attributes:
+        gain: "adaptive" — λ(x) = (λ₀ - λ∞) exp(-λ'₀ x / (λ₀ - λ∞)) + λ∞ with x the RMS pixel error
+            (large gain near the target, gentler far away); "constant" — λ = lam.
+        lam: constant gain (1/s).
+        lam_0, lam_inf, lam_slope: adaptive gain at zero error (1/s), at large error (1/s), and
+            its slope at zero (1/s per px).
+        dt: control period (s); lam·dt near 1 is deadbeat, above 2 unstable.
+        max_qdot: joint-speed limit (rad/s), enforced by scaling the whole command.
+        tol_px: convergence threshold on the RMS pixel error.
+        damping_threshold: relative singular value below which damping starts.
+        min_markers: fewest markers that must be seen in each camera to move.
+        jump_px: the servo stops if the error grows by more than this in one step.
+        q_lower, q_upper: optional (n,) joint limits; the command never leaves them in one step.
+        line_search: shrink a step that the model predicts would increase the image error.
+        law: "model" — each period, move towards the configuration that the projective model
+            predicts for the measured error (image-space inverse kinematics, warm-started);
+            "jacobian" — the paper's linear law q̇ = -λ J⁺ (s - s*) (eq 25). Both close the loop
+            on the measured images; "model" falls back to "jacobian" when its solve fails.
+        ik_iterations: iteration cap of the inverse-kinematics solve of the "model" law.
+        ik_accept_px: a cold solve ending above this error is retried from random starts.
+        seed: seed of those random starts (the servo is deterministic for given inputs).
+    """
+
+    gain: str = "adaptive"
+    lam: float = 1.0
+    lam_0: float = 8.0
+    lam_inf: float = 2.5
+    lam_slope: float = 0.5
+    dt: float = 0.1
+    max_qdot: float = 1.0
+    tol_px: float = 0.25
+    damping_threshold: float = 1e-3
+    min_markers: int = 3
+    jump_px: float = 80.0
+    q_lower: np.ndarray | None = None
+    q_upper: np.ndarray | None = None
+    line_search: bool = True
+    law: str = "model"
+    ik_iterations: int = 30
+    ik_accept_px: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.law not in LAWS:
+            raise ValueError(f"law: expected one of {LAWS}, got {self.law!r}")
+        if self.gain not in GAIN_MODES:
+            raise ValueError(f"gain: expected one of {GAIN_MODES}, got {self.gain!r}")
+        for name in ("lam", "lam_0", "lam_inf", "dt", "max_qdot", "tol_px"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be a positive number, got {v}")
+        if self.lam_slope < 0 or self.lam_0 < self.lam_inf:
+            raise ValueError("adaptive gain needs lam_0 ≥ lam_inf and lam_slope ≥ 0")
+
+    def gain_at(self, error_px: float) -> float:
+        """λ for an RMS image error in pixels."""
+        if self.gain == "constant":
+            return self.lam
+        span = self.lam_0 - self.lam_inf
+        if span <= 0:
+            return self.lam_inf
+        return span * float(np.exp(-self.lam_slope * error_px / span)) + self.lam_inf
+
+
+@dataclass
+class ServoCommand:
+    """One servo step's output: joint velocity (n,), RMS pixel error, status."""
+
+    qdot: np.ndarray
+    error_px: float
+    converged: bool
+    cond: float = float("nan")
+    reason: str = ""
+    gain: float = 0.0
+    n_visible: tuple[int, int] = (0, 0)
+
+
+def damped_pinv(J: np.ndarray, threshold: float = 1e-3) -> tuple[np.ndarray, float]:
+    """Damped least-squares pseudo-inverse of J (r, n) and its condition number.
+
+    Damping μ² = (1 - (σ_min / ε)²) (ε)² rises smoothly once σ_min falls below ε = threshold·σ_max,
+    so the command stays bounded through singularities and equals J⁺ away from them.
+    """
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    if s.size == 0 or s[0] <= 0:
+        return np.zeros(J.shape[::-1]), float("inf")
+    eps = threshold * s[0]
+    mu2 = 0.0 if s[-1] >= eps else (1.0 - (s[-1] / eps) ** 2) * eps**2
+    inv = s / (s**2 + mu2)
+    return (Vt.T * inv) @ U.T, float(s[0] / max(s[-1], 1e-300))
+
+
+def image_error(
+    left: np.ndarray, right: np.ndarray, target_left: np.ndarray, target_right: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Error vector of the markers seen in both the measurement and the target.
+
+    Returns:
+        e: (2, M, 2) s - s*, NaN rows where unusable.
+        used: (2, M) bool.
+        rms: RMS Euclidean pixel error over the used marker images.
+    """
+    s = np.stack([left, right])
+    s_star = np.stack([target_left, target_right])
+    e = s - s_star
+    used = np.isfinite(e).all(-1)
+    rms = float(np.sqrt(np.mean(np.sum(e[used] ** 2, axis=-1)))) if used.any() else float("nan")
+    return e, used, rms
+
+
+@dataclass
+class Servo:
+    """A visual servo towards image targets, on a projective kinematic model.
+
+    Args:
+        model: the fitted model.
+        target_left, target_right: (M, 2) target pixels (NaN for markers without a target).
+        config: control-law settings.
+    """
+
+    model: ProjectiveModel
+    target_left: np.ndarray
+    target_right: np.ndarray
+    config: ServoConfig = field(default_factory=ServoConfig)
+    iteration: int = 0
+    last_error_px: float = float("nan")
+    _q_goal: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        M = self.model.n_markers
+        self.target_left = np.asarray(self.target_left, dtype=float)
+        self.target_right = np.asarray(self.target_right, dtype=float)
+        for name, t in (("target_left", self.target_left), ("target_right", self.target_right)):
+            if t.shape != (M, 2):
+                raise ValueError(f"{name}: expected shape ({M}, 2), got {t.shape}")
+            if np.isinf(t).any():
+                raise ValueError(f"{name}: contains inf")
+        if (np.isfinite(self.target_left).all(-1) & np.isfinite(self.target_right).all(-1)).sum() < 1:
+            raise ValueError("targets: no marker has a target in either image")
+
+    def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray) -> ServoCommand:
+        """One control step from the joint reading q (n,) and measured images (M, 2) each."""
+        n, M = self.model.n_joints, self.model.n_markers
+        q = np.asarray(q, dtype=float)
+        left = np.asarray(left, dtype=float)
+        right = np.asarray(right, dtype=float)
+        if q.shape != (n,) or not np.isfinite(q).all():
+            raise ValueError(f"q: expected {n} finite joint readings, got shape {q.shape}")
+        for name, x in (("left", left), ("right", right)):
+            if x.shape != (M, 2):
+                raise ValueError(f"{name}: expected shape ({M}, 2), got {x.shape}")
+            if np.isinf(x).any():
+                raise ValueError(f"{name}: contains inf")
+        cfg = self.config
+        self.iteration += 1
+        zero = np.zeros(n)
+        e, used, rms = image_error(left, right, self.target_left, self.target_right)
+        n_vis = (int(used[0].sum()), int(used[1].sum()))
+        if min(n_vis) < cfg.min_markers:
+            return ServoCommand(zero, rms, False, reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible", n_visible=n_vis)
+        jumped = np.isfinite(self.last_error_px) and rms - self.last_error_px > cfg.jump_px
+        if jumped:
+            # Keep the old reference so a marker mismatch does not become the new normal.
+            return ServoCommand(zero, rms, False, reason=f"error jumped {self.last_error_px:.1f} → {rms:.1f} px", n_visible=n_vis)
+        self.last_error_px = rms
+        if rms < cfg.tol_px:
+            return ServoCommand(zero, rms, True, reason="converged", n_visible=n_vis)
+        J, s_model = image_jacobian(self.model, q)  # (2, M, 2, n), (2, M, 2)
+        Jv = J[used].reshape(-1, n)
+        ev = e[used].reshape(-1)
+        J_pinv, cond = damped_pinv(Jv, cfg.damping_threshold)
+        lam = cfg.gain_at(rms)
+        qdot = None
+        if cfg.law == "model":
+            qdot = self._model_step(q, e, used, s_model, rms, lam)
+        if qdot is None:
+            qdot = -lam * (J_pinv @ ev)
+        peak = np.max(np.abs(qdot))
+        if peak > cfg.max_qdot:
+            qdot *= cfg.max_qdot / peak
+        qdot = self._respect_limits(q, qdot)
+        if cfg.line_search:
+            qdot = self._line_search(q, qdot, e, used, s_model)
+        return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)
+
+    def _model_step(self, q, e, used, s_model, rms, lam) -> np.ndarray | None:
+        """Joint velocity towards the model's configuration for the measured error, or None.
+
+        The measured error moves the model's own prediction: the goal for the model is
+        ŝ(q) - (s - s*), so the loop closes on the images and model errors cancel at
+        convergence. Inverse kinematics in image space (warm-started from the last goal) gives
+        the configuration; the arm moves a fraction λ·dt of the way there each period, along a
+        straight joint-space line instead of the linearisation's curve.
+        """
+        s_goal = np.where(used[..., None], s_model - e, np.nan)
+        if self._q_goal is not None:
+            # Warm: the goal only moves with the measurement noise and the model error.
+            ik = solve_image_ik(self.model, s_goal, self._q_goal, used, max_iter=self.config.ik_iterations)
+        else:
+            # Cold: the whole way to the goal, past local minima of the image error.
+            ik = solve_image_ik_multistart(
+                self.model, s_goal, q, used, rng=np.random.default_rng(self.config.seed),
+                accept_px=max(self.config.ik_accept_px, 0.5 * self.config.tol_px),
+            )
+        if not ik.success or ik.error_px > 0.5 * rms:
+            self._q_goal = None
+            return None
+        self._q_goal = ik.q
+        return min(lam, 1.0 / self.config.dt) * (ik.q - q)
+
+    def _line_search(self, q, qdot, e, used, s_model) -> np.ndarray:
+        """Shrink the step until the model predicts a smaller image error.
+
+        The linearised law overshoots where J is nearly singular or the step is long; the full
+        projective model predicts the next image (s + ŝ(q + Δq) - ŝ(q)) at almost no cost, so
+        the step is halved until that prediction improves on the current error.
+        """
+        dt = self.config.dt
+        e0 = np.sum(e[used] ** 2)
+        step = qdot.copy()
+        for _ in range(8):
+            s_next = np.stack(predict(self.model, q + dt * step))
+            e_pred = e + (s_next - s_model)
+            if np.sum(e_pred[used] ** 2) < e0:
+                return step
+            step *= 0.5
+        return step
+
+    def _respect_limits(self, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        if cfg.q_lower is None and cfg.q_upper is None:
+            return qdot
+        lo = np.full_like(q, -np.inf) if cfg.q_lower is None else np.asarray(cfg.q_lower, float)
+        hi = np.full_like(q, np.inf) if cfg.q_upper is None else np.asarray(cfg.q_upper, float)
+        q_next = np.clip(q + cfg.dt * qdot, lo, hi)
+        return (q_next - q) / cfg.dt
