@@ -70,13 +70,18 @@ def solve_image_ik(
     for it in range(1, max_iter + 1):
         if np.sqrt(cost / n_used) < tol_px:
             break
+        cost_before = cost
         A = J.T @ J
         g = J.T @ r
+        # First-order optimality: the residual is (nearly) orthogonal to the range of J, so
+        # the rest of the misfit cannot be reached (noise, model error or a local minimum).
+        if np.linalg.norm(g) <= 1e-6 * np.linalg.norm(J) * np.sqrt(cost):
+            break
         D = np.diag(np.maximum(np.diag(A), 1e-12))
         if mu is None:
             mu = 1e-3
         improved = False
-        while mu < 1e12:
+        for _ in range(8):  # past that, no step of any length helps: a (local) minimum
             dq = -np.linalg.solve(A + mu * D, g)
             norm = np.linalg.norm(dq)
             if norm > max_step:
@@ -89,6 +94,8 @@ def solve_image_ik(
                 break
             mu *= 4.0
         if not improved or np.linalg.norm(dq) < 1e-12:
+            break
+        if cost_before - cost < 1e-9 * cost_before:
             break
     err = float(np.sqrt(cost / n_used))
     return ImageIKResult(q=q, error_px=err, iterations=it, success=bool(np.isfinite(err)))

@@ -221,14 +221,15 @@ class Servo:
         s_goal = np.where(used[..., None], s_model - e, np.nan)
         if self._q_goal is not None:
             # Warm: the goal only moves with the measurement noise and the model error.
-            ik = solve_image_ik(self.model, s_goal, self._q_goal, used, max_iter=self.config.ik_iterations)
+            ik = solve_image_ik(self.model, s_goal, self._q_goal, used, max_iter=self.config.ik_iterations,
+                                tol_px=1e-3 * rms)
         else:
             # Cold: the whole way to the goal, past local minima of the image error.
             ik = solve_image_ik_multistart(
                 self.model, s_goal, q, used, rng=np.random.default_rng(self.config.seed),
                 accept_px=max(self.config.ik_accept_px, 0.5 * self.config.tol_px),
             )
-        if not ik.success or ik.error_px > 0.5 * rms:
+        if not ik.success or ik.error_px > max(self.config.ik_accept_px, 0.5 * rms):
             self._q_goal = None
             return None
         self._q_goal = ik.q

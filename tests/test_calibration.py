@@ -1,0 +1,97 @@
+"""Calibration against the simulator's ground truth: exactness, noise floor, held-out error."""
+
+import numpy as np
+import pytest
+
+from projkin.calibration import calibrate
+from projkin.projective_rotation import is_projective_rotation
+from projkin.sim.markers import MarkerPlate
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import make_trials
+from projkin.trials import TrialData
+from sim_cases import CASES, fitted, held_out_errors
+
+
+@pytest.mark.parametrize("robot, seed, random_rig", CASES)
+def test_noise_free_model_predicts_held_out_images_exactly(robot, seed, random_rig):
+    case = fitted(robot, seed, random_rig, 0.0)
+    assert case.model.residual_rms_px < 1e-8
+    assert all(is_projective_rotation(H, tol=1e-7) for H in case.model.operators)
+    e = held_out_errors(case)
+    assert e.size > 300 and e.max() < 1e-6
+
+
+@pytest.mark.parametrize("robot, seed, random_rig", CASES)
+def test_noisy_fit_reaches_noise_floor_and_predicts_held_out(robot, seed, random_rig):
+    sigma = 0.1
+    case = fitted(robot, seed, random_rig, sigma)
+    floor = sigma * np.sqrt(2)  # RMS Euclidean distance of 2-D Gaussian noise
+    assert abs(case.model.residual_rms_px - floor) < 0.15 * floor
+    assert case.model.n_outliers <= 2
+    assert np.median(held_out_errors(case)) <= 0.3
+    report = case.model.joints
+    assert len(report) == 6 and all(j.rms_free_px <= j.rms_fixed_px + 1e-9 for j in report)
+
+
+def test_missing_markers_are_tolerated():
+    rng = np.random.default_rng(11)
+    scene = make_scene("rx90")
+    t = make_trials(scene, sigma=0.1, rng=rng)
+    drop = rng.random(t.left.shape[:2]) < 0.05
+    t.left[drop] = np.nan
+    model = calibrate(t)
+    assert model.residual_rms_px < 0.16
+    # A marker lost in one image still counts in the other: the chain constrains it.
+    assert model.n_observations == int((~drop).sum() + np.isfinite(t.right[..., 0]).sum())
+
+
+def test_progress_is_reported_in_order():
+    seen = []
+    case_trials = make_trials(make_scene("ur5"), sigma=0.1, rng=np.random.default_rng(0))
+    calibrate(case_trials, progress=lambda stage, f: seen.append((stage, f)))
+    stages = [s for s, _ in seen]
+    assert stages[0] == "stereo frame" and stages[-1] == "done"
+    assert any(s.startswith("joint 6/6") for s in stages) and any(s.startswith("step 3") for s in stages)
+    assert all(0.0 <= f <= 1.0 for _, f in seen)
+
+
+def test_centred_perpendicular_plate_warns_about_joint_6():
+    # Markers on a plate perpendicular to the last axis and centred on it: joint 6 only spins
+    # the plate in its own plane, which leaves its operator partly undetermined (design.md §7).
+    s = 0.05
+    plate = MarkerPlate(points_flange=np.array([[s, 0, 0.08], [0, s, 0.08], [-s, 0, 0.08], [0, -s, 0.08]]))
+    scene = make_scene("rx90", plate=plate)
+    model = calibrate(make_trials(scene, sigma=0.0, rng=np.random.default_rng(0)))
+    assert any("joint 5" in w for w in model.warnings)
+    assert model.joints[5].rank_deficient
+
+
+def _trials(n_samples=54, n_markers=4):
+    rng = np.random.default_rng(0)
+    q = np.zeros((n_samples, 6))
+    joint = np.repeat(np.arange(6), n_samples // 6)
+    for i in range(6):
+        q[joint == i, i] = np.linspace(-0.5, 0.5, n_samples // 6)
+    pts = rng.uniform(0, 500, size=(n_samples, n_markers, 2))
+    return TrialData(image_size=(640, 480), q=q, joint=joint, left=pts, right=pts + 1)
+
+
+def test_rejects_a_joint_without_trial_motion():
+    t = _trials()
+    t.q[t.joint == 2, 2] = 0.0
+    with pytest.raises(ValueError, match="joint 2 has 1 distinct positions"):
+        calibrate(t)
+
+
+def test_rejects_data_with_every_marker_lost():
+    t = _trials()
+    t.left[:] = np.nan
+    with pytest.raises(ValueError, match="no marker is visible"):
+        calibrate(t)
+
+
+def test_rejects_too_few_markers():
+    t = _trials()
+    t.right[:, 2:] = np.nan
+    with pytest.raises(ValueError, match="fewer than 3 markers"):
+        calibrate(t)
