@@ -6,6 +6,14 @@ Viser (the lab in ``app/`` does). Submodules are imported on demand: ``import pr
 
 from __future__ import annotations
 
+import os
+
+# projkin's matrices are small (tens of columns): multi-threaded BLAS only adds overhead, and
+# with a fit running beside a server or render loop its spinning threads slowed fits tenfold
+# here. Set before numpy loads; an explicit setting in the environment wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 from projkin.model import FORMAT_MODEL, JointReport, ProjectiveModel
 from projkin.trials import FORMAT_TRIALS, TrialData
 

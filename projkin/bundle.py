@@ -14,7 +14,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .jacobian import prefix_suffix, projection_jacobian
-from .projective_rotation import chart_basis, chart_derivatives, expm_operator
+from .projective_rotation import chart_basis, chart_derivatives, expm_operator, frame_of
 
 
 @dataclass
@@ -131,12 +131,21 @@ def solve(
     max_nfev: int = 100,
     rounds: int = 3,
     on_eval: Callable[[], None] | None = None,
+    chart_bound: float = 0.5,
 ) -> ChainProblem:
     """Minimise the pixel residuals of a chain problem in place (LM / TRF with robust loss).
 
     The chart is re-centred after each round, so the minimal parameterisation stays valid for
-    large corrections.
+    large corrections. Each round bounds the chart coordinates (|δ| ≤ chart_bound), and a round
+    that makes an operator's frame H_J degenerate is undone: a projective rotation's H_J is a
+    rigid frame seen through the one fixed H_PE, so its conditioning cannot explode, while
+    degenerate operators can still mimic short arcs of a trial motion.
     """
+    n_op = 10 * len(problem.free_joints)
+    lower = np.full(problem.n_params, -np.inf)
+    upper = np.full(problem.n_params, np.inf)
+    lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
+    cond0 = _frame_conditioning(problem)
     for _ in range(rounds):
         cache: dict = {}
 
@@ -154,17 +163,32 @@ def solve(
             return cache[x.tobytes()][1]
 
         x0 = problem.x0()
-        method = "lm" if loss == "linear" else "trf"
-        kw = {} if method == "lm" else {"loss": loss, "f_scale": f_scale}
         sol = least_squares(
-            fun, x0, jac=jac, method=method, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-            max_nfev=max_nfev, **kw,
+            fun, x0, jac=jac, method="trf", loss=loss, f_scale=f_scale, bounds=(lower, upper),
+            x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev,
         )
+        saved = (problem.operators.copy(), problem.markers.copy())
         problem.commit(sol.x)
+        cond = _frame_conditioning(problem)
+        if np.any(cond > np.maximum(1e3, 30.0 * cond0)):
+            problem.operators, problem.markers = saved
+            problem._recentre()
+            break
         step = np.abs(sol.x - x0)
-        if np.max(step[: 10 * len(problem.free_joints)], initial=0.0) < 1e-6:
+        if np.max(step[:n_op], initial=0.0) < 1e-6:
             break
     return problem
+
+
+def _frame_conditioning(problem: ChainProblem) -> np.ndarray:
+    """(len(free_joints),) condition numbers of the free operators' frames H_J."""
+    out = []
+    for i in problem.free_joints:
+        try:
+            out.append(np.linalg.cond(frame_of(problem.operators[i])))
+        except (ValueError, np.linalg.LinAlgError):
+            out.append(np.inf)
+    return np.array(out)
 
 
 def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[int]]:

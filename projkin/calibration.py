@@ -10,6 +10,9 @@
 
 from __future__ import annotations
 
+import copy
+import warnings
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -18,13 +21,14 @@ from . import stereo
 from .bundle import ChainProblem, rank_report, solve
 from .kinematics import forward, operators_at_zero
 from .model import JointReport, ProjectiveModel
-from .projective_rotation import expm_operator, operator_candidates
+from .projective_rotation import expm_operator, operator_candidates, operator_from_images
 from .trials import TrialData
 
 ProgressFn = Callable[[str, float], None]
 
 MIN_POSITIONS = 3
 MIN_MARKERS = 3
+LOSSES = ("huber", "soft_l1", "cauchy", "arctan", "linear")
 
 
 def _dehomogenise(X: np.ndarray) -> np.ndarray:
@@ -79,19 +83,19 @@ def _frame(trials: TrialData, threshold_px: float):
 
 
 
-def _joint_step1(H0, pts, theta, Q_i, obs, cameras, refine=True):
-    """Step 1 (eq 26) for one joint from one initial operator: markers fixed at the reference.
+def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i: float) -> np.ndarray:
+    """(M, 4) markers at the reference angle: every position's triangulation carried there by
+    exp((Q_i - θ_k) Ĥ), then the per-coordinate median (robust to a bad position)."""
+    E = expm_operator(H, Q_i - theta)  # (K, 4, 4)
+    moved = _dehomogenise(np.einsum("kij,kmj->kmi", E, pts))  # (K, M, 4), NaN where unseen
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN markers stay NaN
+        return np.nanmedian(moved, axis=0)
 
-    Each marker is transported to the reference angle from its visible position nearest it.
-    Returns the solved problem and the markers (M, 4) it used (NaN rows for unseen markers).
-    """
-    n_markers = pts.shape[1]
-    M_ref = np.full((n_markers, 4), np.nan)
-    for m in range(n_markers):
-        seen = np.flatnonzero(np.isfinite(pts[:, m, 0]))
-        if len(seen):
-            b = seen[np.argmin(np.abs(theta[seen] - Q_i))]
-            M_ref[m] = _dehomogenise(expm_operator(H0, Q_i - theta[b]) @ pts[b, m])
+
+def _joint_problem(H0, pts, theta, Q_i, obs, cameras) -> tuple[ChainProblem, np.ndarray]:
+    """Step 1 (eq 26) set-up for one joint: its operator free, markers fixed at the reference."""
+    M_ref = _transported_markers(H0, pts, theta, Q_i)
     known = np.isfinite(M_ref[:, 0])
     prob = ChainProblem(
         t=(theta - Q_i)[:, None],
@@ -102,14 +106,140 @@ def _joint_step1(H0, pts, theta, Q_i, obs, cameras, refine=True):
         free_joints=[0],
         free_markers=False,
     )
-    if refine:
-        solve(prob, loss="soft_l1", f_scale=1.0, max_nfev=50)
     return prob, M_ref
+
+
+def _trimmed_cost(err: np.ndarray, keep: float = 0.75) -> float:
+    """Mean squared error of the best `keep` fraction of observations (ignores outliers)."""
+    e = np.sort(err[np.isfinite(err)])
+    if e.size == 0:
+        return float("inf")
+    return float(np.mean(e[: max(1, int(keep * e.size))] ** 2))
+
+
+def _joint_init(pts, theta, Q_i, obs, cameras, rng, n_subsets: int = 8, n_refine: int = 3):
+    """Initial operator of one joint and its step-1 fit (robust to bad positions and markers).
+
+    Candidates: the linear estimates from the images (`operator_from_images`) and from the
+    triangulated points (`operator_candidates`), from all positions and from random subsets of
+    positions (RANSAC over positions: a subset free of outliers gives a clean estimate). Each is scored by
+    the trimmed image error it explains; the two best are refined (step 1), the better kept.
+    """
+    def linear(sub):
+        found = []
+        try:
+            found.append(operator_from_images(obs[sub], theta[sub] - Q_i, cameras)[0])
+        except (ValueError, np.linalg.LinAlgError):
+            pass
+        try:
+            found.extend(operator_candidates(pts[sub], theta[sub]))
+        except (ValueError, np.linalg.LinAlgError):
+            pass
+        return found
+
+    K = len(theta)
+    candidates = linear(np.arange(K))
+    size = max(4, (K + 1) // 2)
+    if K > size:
+        for _ in range(n_subsets):
+            candidates.extend(linear(np.sort(rng.choice(K, size=size, replace=False)))[:2])
+    if not candidates:
+        raise ValueError("the linear initialisation is degenerate for every subset of positions")
+    scored = []
+    for H0 in candidates:
+        prob, M_ref = _joint_problem(H0, pts, theta, Q_i, obs, cameras)
+        scored.append((_trimmed_cost(prob.observation_errors()), H0))
+    scored.sort(key=lambda c: c[0])
+    best = None
+    for _, H0 in scored[:n_refine]:
+        prob, M_ref = _joint_problem(H0, pts, theta, Q_i, obs, cameras)
+        solve(prob, loss="soft_l1", f_scale=1.0, max_nfev=50)
+        err = prob.observation_errors()
+        cost = _trimmed_cost(err)
+        if best is None or cost < best[0]:
+            best = (cost, prob, M_ref, err)
+    return best[1], best[2], best[3]
+
 
 
 def _obs(trials: TrialData) -> np.ndarray:
     """(S, 2, M, 2) observations in the bundle's layout."""
     return np.stack([trials.left, trials.right], axis=1)
+
+
+@dataclass
+class _Fit:
+    """One pass of the three steps: the final chain problem and what the report needs."""
+
+    chain: ChainProblem
+    cameras: np.ndarray
+    joints: list[JointReport]
+    rejected: np.ndarray  # (S, 2, M) bool
+    threshold_px: float
+
+
+def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas) -> _Fit:
+    """Stereo frame, step 1 per joint, step 2, step 3 with outlier rejection (one pass)."""
+    n = trials.n_joints
+    lo, hi = span
+
+    def at(f):  # this pass's share of the overall progress
+        return lo + (hi - lo) * f
+
+    report("stereo frame", at(0.0))
+    cameras, points, stereo_out = _frame(trials, threshold_px)
+    points[stereo_out] = np.nan  # inconsistent with F: not used to initialise
+
+    # --- Per joint: linear initialisation and step 1 (markers fixed) -------------------------
+    ops_Q = np.zeros((n, 4, 4))
+    markers_per_joint = []
+    joints = []
+    for i in range(n):
+        report(f"step 1: joint {i} ({i + 1} of {n})", at(0.05 + 0.35 * i / n))
+        rows = np.flatnonzero(trials.joint == i)
+        theta = trials.q[rows, i]
+        try:
+            prob, M_ref, err = _joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
+        ops_Q[i] = prob.operators[0]
+        used = np.isfinite(err)
+        rms_fixed = _rms(err, used & (err < max(10 * np.nanmedian(err), 1e-9)))
+        markers_per_joint.append(M_ref)
+        joints.append(JointReport(joint=i, n_positions=len(np.unique(theta)), rms_fixed_px=rms_fixed,
+                                  rms_free_px=float("nan")))
+
+    # Markers at the reference: median of the per-joint transports (refined in step 3), so one
+    # poorly fitted joint cannot drag them off.
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        M_Q = np.nanmedian(np.stack(markers_per_joint), axis=0)
+    if not np.isfinite(M_Q).all():
+        missing = np.flatnonzero(~np.isfinite(M_Q[:, 0]))
+        raise ValueError(f"trials: markers {missing.tolist()} are never seen in a trial motion")
+
+    # --- Step 2 (eq 27): whole chain, markers fixed -------------------------------------------
+    report("step 2: chain, markers fixed", at(0.4))
+    t_all = trials.q - Q
+    chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=ops_Q, markers=M_Q,
+                         free_joints=list(range(n)), free_markers=False)
+    solve(chain, loss="soft_l1", f_scale=1.0, max_nfev=50)
+
+    # --- Step 3 (eq 28): markers free, robust, then outliers out and a least-squares pass ----
+    report("step 3: chain and markers free", at(0.6))
+    chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=chain.operators,
+                         markers=chain.markers, free_joints=list(range(n)), free_markers=True)
+    if loss != "linear":
+        solve(chain, loss=loss, f_scale=1.0, max_nfev=100)
+    err = chain.observation_errors()
+    seen = np.isfinite(err)
+    sigma = float(np.median(err[seen]) / np.sqrt(2 * np.log(2)))  # Rayleigh median → σ
+    threshold = max(outlier_sigmas * sigma, 1e-3)
+    rejected = seen & (err > threshold)
+    chain.weights = (seen & ~rejected).astype(float)
+    report("step 3: final least-squares pass", at(0.85))
+    solve(chain, loss="linear", max_nfev=100)
+    return _Fit(chain, cameras, joints, rejected, threshold)
 
 
 def calibrate(
@@ -119,110 +249,64 @@ def calibrate(
     loss: str = "huber",
     threshold_px: float = 3.0,
     outlier_sigmas: float = 5.0,
+    rng: np.random.Generator | None = None,
 ) -> ProjectiveModel:
     """Fit a projective kinematic model to trial motions seen by an uncalibrated stereo pair.
+
+    When the first pass rejects outliers, the whole fit runs again without them: a gross error
+    spoils the linear initialisation, and a chain started there can settle in a wrong basin
+    that fits the trial samples yet predicts other configurations badly.
 
     Args:
         trials: joint readings and marker images; every joint needs a trial motion with ≥ 3
             distinct positions, the other joints at the reference configuration.
-        progress: called as progress(stage, fraction in [0, 1]).
+        progress: called as progress(stage, fraction) with the overall fraction done in [0, 1].
         loss: robust loss of step 3 ("huber", "soft_l1", "cauchy" or "linear").
         threshold_px: inlier threshold of the robust fundamental matrix.
         outlier_sigmas: observations whose error exceeds this many estimated σ are rejected.
+        rng: generator for the random position subsets of the initialisation (default: seed 0,
+            so a fit is repeatable).
 
     Returns:
         The fitted model, operators and markers at q = 0, with per-joint report and warnings.
     """
     check_trials(trials)
+    if loss not in LOSSES:
+        raise ValueError(f"loss: expected one of {LOSSES}, got {loss!r}")
+    rng = np.random.default_rng(0) if rng is None else rng
     report = progress or (lambda stage, fraction: None)
-    n = trials.n_joints
     Q = trials.infer_reference_q()
     obs = _obs(trials)
-    warnings: list[str] = []
-
-    report("stereo frame", 0.0)
-    cameras, points, stereo_out = _frame(trials, threshold_px)
-
-    # --- Per joint: linear initialisation and step 1 (markers fixed) -------------------------
-    ops_Q = np.zeros((n, 4, 4))
-    markers_per_joint = []
-    joint_reports = []
-    for i in range(n):
-        report(f"joint {i + 1}/{n}", i / n)
-        rows = np.flatnonzero(trials.joint == i)
-        theta = trials.q[rows, i]
-        pts = points[rows]
-        try:
-            candidates = operator_candidates(pts, theta)
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
-        # Refine the two candidates that start best (by median image error); keep the winner.
-        start = [_joint_step1(H0, pts, theta, Q[i], obs[rows], cameras, refine=False) for H0 in candidates]
-        order = np.argsort([np.nanmedian(p.observation_errors()) for p, _ in start])
-        best = None
-        for k in order[:2]:
-            prob, M_ref = _joint_step1(candidates[k], pts, theta, Q[i], obs[rows], cameras)
-            err = prob.observation_errors()
-            cost = np.nanmedian(err)
-            if best is None or cost < best[0]:
-                best = (cost, prob, M_ref, err)
-        _, prob, M_ref, err = best
-        ops_Q[i] = prob.operators[0]
-        used = np.isfinite(err)
-        rms_fixed = _rms(err, used & (err < max(10 * np.nanmedian(err), 1e-9)))
-        markers_per_joint.append(M_ref)
-        joint_reports.append(JointReport(joint=i, n_positions=len(np.unique(theta)), rms_fixed_px=rms_fixed, rms_free_px=float("nan")))
-
-    # Markers at the reference: average of the per-joint transports (refined in step 3).
-    with np.errstate(invalid="ignore"):
-        M_Q = np.nanmean(np.stack(markers_per_joint), axis=0)
-    if not np.isfinite(M_Q).all():
-        missing = np.flatnonzero(~np.isfinite(M_Q[:, 0]))
-        raise ValueError(f"trials: markers {missing.tolist()} are never seen in a trial motion")
-
-    # --- Step 2: whole chain, markers fixed ---------------------------------------------------
-    report("step 2: chain, markers fixed", 0.0)
-    t_all = trials.q - Q
-    chain = ChainProblem(
-        t=t_all, obs=obs, cameras=cameras, operators=ops_Q, markers=M_Q,
-        free_joints=list(range(n)), free_markers=False,
-    )
-    solve(chain, loss="soft_l1", f_scale=1.0, max_nfev=50)
-
-    # --- Step 3: markers free, robust, then outliers out and a last least-squares pass -------
-    report("step 3: chain and markers", 0.0)
-    chain = ChainProblem(
-        t=t_all, obs=obs, cameras=cameras, operators=chain.operators, markers=chain.markers,
-        free_joints=list(range(n)), free_markers=True,
-    )
-    if loss != "linear":
-        solve(chain, loss=loss, f_scale=1.0, max_nfev=100)
-    err = chain.observation_errors()
-    seen = np.isfinite(err)
-    sigma = float(np.median(err[seen]) / np.sqrt(2 * np.log(2)))  # Rayleigh median → σ
-    threshold = max(outlier_sigmas * sigma, 1e-3)
-    rejected = seen & (err > threshold)
-    chain.weights = (seen & ~rejected).astype(float)
-    report("step 3: final pass", 0.5)
-    solve(chain, loss="linear", max_nfev=100)
+    args = (loss, threshold_px, outlier_sigmas)
+    fit = _fit(trials, obs, Q, rng, report, (0.0, 0.5), *args)
+    rejected = fit.rejected
+    if rejected.any():
+        clean = copy.copy(trials)
+        clean_obs = obs.copy()
+        clean_obs[rejected] = np.nan
+        clean.left, clean.right = clean_obs[:, 0], clean_obs[:, 1]
+        check_trials(clean)
+        fit = _fit(clean, clean_obs, Q, rng, report, (0.5, 1.0), *args)
+        rejected = rejected | fit.rejected
+    chain = fit.chain
     err = chain.observation_errors()
     used = chain.weights > 0
-    report("step 3: final pass", 1.0)
+    used &= ~rejected
 
+    notes: list[str] = []
     cond, weak = rank_report(chain)
     for i in weak:
-        joint_reports[i].rank_deficient = True
-        warnings.append(
+        fit.joints[i].rank_deficient = True
+        notes.append(
             f"joint {i}: the data do not determine its operator (normal matrix is rank-deficient, "
             f"cond {cond:.2g}); move it over a wider span or tilt the marker plate"
         )
     if rejected.any():
-        warnings.append(f"{int(rejected.sum())} observations rejected as outliers (> {threshold:.3g} px)")
+        notes.append(f"{int(rejected.sum())} observations rejected as outliers (> {fit.threshold_px:.3g} px)")
 
     per_joint = []
-    for i in range(n):
+    for i, jr in enumerate(fit.joints):
         rows = trials.joint == i
-        jr = joint_reports[i]
         jr.rms_free_px = _rms(err[rows], used[rows])
         per_joint.append(jr.rms_free_px)
 
@@ -235,15 +319,15 @@ def calibrate(
     return ProjectiveModel(
         operators=ops_zero,
         markers=markers_zero,
-        P_left=cameras[0],
-        P_right=cameras[1],
+        P_left=fit.cameras[0],
+        P_right=fit.cameras[1],
         image_size=tuple(trials.image_size),
         residual_rms_px=_rms(err, used),
         per_joint_rms_px=per_joint,
         n_outliers=int(rejected.sum()),
         outliers=outliers,
-        joints=joint_reports,
-        warnings=warnings,
+        joints=fit.joints,
+        warnings=notes,
         reference_q=Q,
         n_observations=int(used.sum()),
     )

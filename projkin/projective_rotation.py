@@ -230,3 +230,90 @@ def operator_candidates(points: np.ndarray, angles: np.ndarray) -> list[np.ndarr
 def operator_from_motion(points: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """(4, 4) plain linear estimate of `operator_candidates` (points (K, M, 4), angles (K,))."""
     return operator_candidates(points, angles)[0]
+
+
+def _normalising_transforms(images: np.ndarray) -> np.ndarray:
+    """(C, 3, 3) Hartley similarities of each camera's finite image points (..., C, M, 2)."""
+    out = []
+    for c in range(images.shape[1]):
+        x = images[:, c].reshape(-1, 2)
+        x = x[np.isfinite(x).all(-1)]
+        if len(x) < 2:
+            out.append(np.eye(3))
+            continue
+        ctr = x.mean(0)
+        d = np.linalg.norm(x - ctr, axis=1).mean()
+        s = np.sqrt(2.0) / max(d, 1e-12)
+        out.append(np.array([[s, 0, -s * ctr[0]], [0, s, -s * ctr[1]], [0, 0, 1.0]]))
+    return np.stack(out)
+
+
+def marker_trajectories(images: np.ndarray, angles: np.ndarray, cameras: np.ndarray) -> np.ndarray:
+    """Per-marker trajectory vectors of one trial motion, linearly from the images.
+
+    A marker moved by a joint follows M(θ) = a + sin θ b + (1 - cos θ) c with a = M(0),
+    b = Ĥ a, c = Ĥ² a (eq 13), so m_k ≃ P (a + sin θ_k b + (1 - cos θ_k) c) in each camera:
+    linear in (a, b, c) through [m_k]× P (…) = 0, solved in normalised image coordinates.
+
+    Args:
+        images: (K, C, M, 2) pixels of the K positions (NaN where missing).
+        angles: (K,) joint angles relative to the point where a = M(0).
+        cameras: (C, 3, 4).
+
+    Returns:
+        (M, 3, 4): rows a, b, c of each marker (unit norm overall), NaN for markers seen in
+        fewer than 6 images.
+    """
+    T = _normalising_transforms(images)
+    P = np.einsum("cij,cjk->cik", T, cameras)
+    P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+    K, C, M, _ = images.shape
+    s, c1 = np.sin(angles), 1.0 - np.cos(angles)
+    out = np.full((M, 3, 4), np.nan)
+    for m in range(M):
+        rows = []
+        for k in range(K):
+            for c in range(C):
+                x = images[k, c, m]
+                if not np.isfinite(x).all():
+                    continue
+                u = T[c] @ np.r_[x, 1.0]
+                A = np.array([u[1] * P[c, 2] - P[c, 1], P[c, 0] - u[0] * P[c, 2]])  # two rows of [u]× P
+                rows.append(np.c_[A, s[k] * A, c1[k] * A])
+        if len(rows) < 6:
+            continue
+        A = np.vstack(rows)
+        out[m] = np.linalg.svd(A)[2][-1].reshape(3, 4)
+    return out
+
+
+def operator_from_images(
+    images: np.ndarray, angles: np.ndarray, cameras: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Linear estimate of a joint's operator straight from its trial motion's images.
+
+    From each marker's trajectory vectors (a, b, c) (`marker_trajectories`), Ĥ a = b, Ĥ b = c and
+    Ĥ c = -b (since Ĥ³ = -Ĥ) are linear in Ĥ; the least-squares Ĥ is projected onto the manifold.
+    Errors stay in the images, where the noise is, instead of in triangulated depth.
+
+    Args:
+        images: (K, C, M, 2) pixels; angles: (K,) relative to the reference; cameras: (C, 3, 4).
+
+    Returns:
+        H_hat: (4, 4); markers: (M, 4) estimates of the markers at angle 0 (NaN if unseen).
+    """
+    traj = marker_trajectories(images, angles, cameras)
+    ok = np.isfinite(traj).all(axis=(1, 2))
+    if not ok.any():
+        raise ValueError("trial motion: no marker is seen in enough images")
+    rows, rhs = [], []
+    eye = np.eye(4)
+    for a, b, c in traj[ok]:
+        for x, y in ((a, b), (b, c), (c, -b)):
+            rows.append(np.kron(eye, x[None, :]))  # (4, 16): (Ĥ x)_r = Σ_j Ĥ[r, j] x_j
+            rhs.append(y)
+    sol = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    H = project_to_manifold(sol.reshape(4, 4))
+    markers = np.full((images.shape[2], 4), np.nan)
+    markers[ok] = traj[ok, 0]
+    return H, markers

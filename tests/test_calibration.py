@@ -51,8 +51,9 @@ def test_progress_is_reported_in_order():
     calibrate(case_trials, progress=lambda stage, f: seen.append((stage, f)))
     stages = [s for s, _ in seen]
     assert stages[0] == "stereo frame" and stages[-1] == "done"
-    assert any(s.startswith("joint 6/6") for s in stages) and any(s.startswith("step 3") for s in stages)
-    assert all(0.0 <= f <= 1.0 for _, f in seen)
+    assert any("6 of 6" in s for s in stages) and any(s.startswith("step 3") for s in stages)
+    fractions = [f for _, f in seen]
+    assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
 
 
 def test_centred_perpendicular_plate_warns_about_joint_6():

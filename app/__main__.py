@@ -1,0 +1,74 @@
+"""projkin lab: visual servoing with projective kinematics and two uncalibrated cameras.
+
+``python -m app`` serves the lab at http://127.0.0.1:8080; ``python -m app --headless --out DIR``
+runs trial motions → fit → servo without a browser and writes a report.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+
+@dataclass
+class Args:
+    """Command-line options of the lab."""
+
+    host: str = "127.0.0.1"
+    """Address to listen on (0.0.0.0 shares the lab on the network)."""
+    port: int = 8080
+    """Port to listen on."""
+    robot: Literal["rx90", "ur5"] = "rx90"
+    """Simulated arm."""
+    headless: bool = False
+    """Run trial motions, fit and servo without a browser, then exit (needs --out)."""
+    out: Optional[Path] = None
+    """Directory for the headless report (report.json, left.png, right.png, convergence.png)."""
+    seed: int = 0
+    """Seed of the rig, marker plate, noise and targets."""
+    sigma: float = 0.1
+    """Marker position noise in the images, pixels."""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """Typed arguments (tyro reads the field docstrings as help)."""
+    import tyro
+
+    return tyro.cli(Args, args=argv, description=__doc__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    from app.lab_state import LabSettings
+
+    settings = LabSettings(robot=args.robot, seed=args.seed, sigma_px=args.sigma)
+    if args.headless:
+        if args.out is None:
+            print("--headless needs --out DIR", file=sys.stderr)
+            return 2
+        from app.headless import run_headless
+
+        report = run_headless(settings, args.out)
+        servo = report["servo"]
+        cal = report["calibration"] or {}
+        print(f"{args.robot}: residual {cal.get('residual_rms_px', float('nan')):.3f} px, "
+              f"held-out {cal.get('held_out_median_px', float('nan')):.3f} px, "
+              f"servo {'converged' if servo['converged'] else 'NOT converged'} in "
+              f"{servo['iterations']} iterations ({report['seconds']:.1f} s) -> {args.out}")
+        return 0 if servo["converged"] else 1
+
+    from app.server import LabServer
+
+    lab = LabServer(args.host, args.port, settings)
+    print(f"projkin lab at {lab.url}  (Ctrl-C to stop)")
+    try:
+        lab.run()
+    finally:
+        lab.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""Headless scripted lab: trial motions → fit → servo to a random reachable target, no browser.
+
+It presses the same buttons as a user (commands into the lab's queue) and runs the same loop
+step (:meth:`app.lab.Lab.tick`) as the server, then writes ``DIR/report.json``,
+``DIR/left.png`` and ``DIR/right.png`` (final images with targets) and ``DIR/convergence.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from app.lab import Lab
+from app.lab_state import CommandKind, LabSettings, Phase
+from app.overlays import OverlayBuilder, ViewOptions
+from app.render import plot_convergence
+
+
+def _run_until(lab: Lab, busy: set[Phase], timeout_s: float, what: str) -> None:
+    t0 = time.perf_counter()
+    lab.tick()
+    while lab.state.phase in busy:
+        if time.perf_counter() - t0 > timeout_s:
+            raise TimeoutError(f"{what} did not finish in {timeout_s:.0f} s ({lab.state.status})")
+        if lab.state.phase == Phase.FITTING:
+            time.sleep(0.02)  # the fit runs in its worker thread; just poll
+        lab.tick()
+
+
+def run_lab_script(lab: Lab, *, timeout_s: float = 120.0) -> None:
+    """Trial motions, fit, random target, servo: the four buttons, in order."""
+    lab.push(CommandKind.RUN_TRIALS)
+    _run_until(lab, {Phase.TRIALS}, timeout_s, "trial motions")
+    if lab.state.trials is None:
+        raise RuntimeError(f"trial motions failed: {lab.state.status}")
+    lab.push(CommandKind.FIT)
+    _run_until(lab, {Phase.FITTING}, timeout_s, "fit")
+    if lab.state.model is None:
+        raise RuntimeError(f"fit failed: {lab.state.status}")
+    lab.push(CommandKind.RANDOM_TARGET)
+    lab.tick()
+    if lab.state.targets is None:
+        raise RuntimeError(f"no target: {lab.state.status}")
+    lab.push(CommandKind.START_SERVO)
+    _run_until(lab, {Phase.SERVOING}, timeout_s, "servo")
+
+
+def run_headless(settings: LabSettings, out: Path | str) -> dict:
+    """Run the scripted lab and write the report files; returns the report."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    lab = Lab(settings, animate=0)
+    try:
+        error = None
+        try:
+            run_lab_script(lab)
+        except (RuntimeError, TimeoutError, ValueError) as e:
+            error = str(e)
+        report = lab.report()
+        report["seconds"] = time.perf_counter() - t0
+        if error:
+            report["error"] = error
+        if report["calibration"] is None:
+            report["calibration"] = {"residual_rms_px": None, "held_out_median_px": None}
+        (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+        images = OverlayBuilder(lab).display_images(ViewOptions(zoom=True, scale=0.75, trails=False,
+                                                                epipolar_marker=None))
+        for name, img in zip(("left", "right"), images):
+            cv2.imwrite(str(out / f"{name}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        conv = plot_convergence(np.asarray(lab.state.log.error_px),
+                                title=f"{settings.robot}: servo image error, {settings.gain} gain")
+        cv2.imwrite(str(out / "convergence.png"), cv2.cvtColor(conv, cv2.COLOR_RGB2BGR))
+        return report
+    finally:
+        lab.close()

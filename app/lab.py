@@ -1,0 +1,652 @@
+"""The lab's engine: a simulated arm and stereo rig, the camera pipeline (render → detect), and
+the state machine that runs trial motions, fits the projective model and servos.
+
+It has no GUI: ``app.server`` draws it with Viser and ``app.headless`` scripts it, both by
+pushing commands into :attr:`Lab.state` and calling :meth:`Lab.tick` in a loop, so a scripted
+run and a browser session share every line of the pipeline.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from app.align import align_projective_to_world
+from app.lab_state import (
+    Command,
+    CommandKind,
+    FitSummary,
+    Frame,
+    LabSettings,
+    LabState,
+    Phase,
+    ServoLog,
+    TrialPlan,
+)
+from app.planner import fixed_plan, plan_trials
+from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
+from projkin import io as pio
+from projkin.calibration import calibrate
+from projkin.detection import DetectorConfig, detect_markers
+from projkin.kinematics import markers_at
+from projkin.kinematics import predict as predict_images
+from projkin.servo import Servo, ServoConfig
+from projkin.sim.scene import make_scene
+from projkin.stereo import fundamental_from_points
+from projkin.trials import TrialData
+
+#: Pixels every marker keeps from the image border in planned and target configurations.
+VISIBILITY_MARGIN_PX = 30.0
+#: Markers closer than this in an image would merge into one blob.
+MIN_MARKER_SEPARATION_PX = 14.0
+
+
+class Lab:
+    """Simulated rig + pipeline + state machine.
+
+    Args:
+        settings: initial settings (robot, seed, noise, trial plan, servo gain).
+        animate: frames drawn between two trial positions (0 for headless: no animation).
+    """
+
+    def __init__(self, settings: LabSettings | None = None, *, animate: int = 0) -> None:
+        self.animate = int(animate)
+        self.render_config = RenderConfig()
+        self.detector = DetectorConfig()
+        self.state = LabState(settings=(settings or LabSettings()).check())
+        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fit")
+        self._fit_future: concurrent.futures.Future | None = None
+        self._fit_progress: tuple[str, float] = ("", 0.0)
+        self._fit_started = 0.0
+        self._servo = None
+        self._downloads: list[tuple[int | None, str, bytes]] = []
+        self._notices: list[tuple[int | None, str, str]] = []
+        self._build()
+
+    # --- World -------------------------------------------------------------------------------
+
+    def _build(self) -> None:
+        """(Re)load robot, plate and rig for the current settings; back to idle."""
+        s = self.state.settings
+        self.rng = np.random.default_rng(s.seed)
+        # A random but sensible rig per seed: "two uncalibrated cameras" means any two.
+        self.scene = make_scene(s.robot, np.random.default_rng(s.seed), random_rig=True)
+        self.robot = self.scene.robot
+        rig = self.scene.rig
+        self.views = (
+            CameraView(rig.K_left, rig.T_world_left, rig.image_size),
+            CameraView(rig.K_right, rig.T_world_right, rig.image_size),
+        )
+        st = self.state
+        st.phase = Phase.IDLE
+        st.q = self.robot.q_reference.copy()
+        st.plan = None
+        st.trial_index = 0
+        st.trail = []
+        st.trail_history = []
+        st.model = None
+        st.fit = None
+        st.T_world_proj = None
+        st.goal_q = None
+        st.targets = None
+        st.log = ServoLog()
+        st.trials = None
+        st.held_out = None
+        st.F = None
+        st.data_source = "simulated"
+        st.progress = 0.0
+        st.status = f"Ready ({s.robot}, seed {s.seed}): press Run trial motions"
+        self._servo = None
+        self._trial_rows: list[tuple[int, np.ndarray, np.ndarray]] = []
+        st.frame = self.capture(st.q)
+        self._changed()
+
+    @property
+    def n_joints(self) -> int:
+        return self.robot.n_joints
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return tuple(self.scene.rig.image_size)
+
+    def arm_polyline(self, q: np.ndarray) -> np.ndarray:
+        """(n + 2, 3) base, joint origins and flange: the silhouette's skeleton."""
+        T = self.robot.joint_placements(q)
+        return np.vstack([[0.0, 0.0, 0.0], T[:, :3, 3], self.robot.T_world_flange(q)[:3, 3]])
+
+    def feasible(self, q: np.ndarray) -> bool:
+        """All markers well inside both images and apart from each other, q within limits."""
+        if not self.robot.within_limits(q):
+            return False
+        uv = self.scene.rig.project(self.scene.markers_world(q), margin=VISIBILITY_MARGIN_PX)
+        if not np.isfinite(uv).all():
+            return False
+        for c in range(2):
+            d = np.linalg.norm(uv[c][:, None] - uv[c][None], axis=-1)
+            d[np.diag_indices_from(d)] = np.inf
+            if d.min() < MIN_MARKER_SEPARATION_PX:
+                return False
+        return True
+
+    # --- Camera pipeline -----------------------------------------------------------------------
+
+    def predict(self, q: np.ndarray) -> np.ndarray:
+        """(2, M, 2) the model's predicted marker images at q (NaN without a model)."""
+        M = self.scene.n_markers
+        if self.state.model is None or self.state.data_source != "simulated":
+            return np.full((2, M, 2), np.nan)
+        left, right = predict_images(self.state.model, np.asarray(q, float))
+        return np.stack([left, right])
+
+    def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None) -> Frame:
+        """Render both cameras at q and detect the markers.
+
+        Search windows are centred on ``windows`` when given, else on the model's prediction
+        once a model exists (design §7.8), else on the simulator's projection. The last stands in
+        for the operator (or the blob tracker) that labels the markers on a real rig before any
+        model exists; the measurement itself is always the centroid detected in the image.
+        """
+        q = np.asarray(q, dtype=float)
+        X = self.scene.markers_world(q)
+        arm = self.arm_polyline(q)
+        images = np.stack([
+            render_view(v, X, arm_points_world=arm, config=self.render_config,
+                        jitter_px=self.state.settings.sigma_px, rng=self.rng)
+            for v in self.views
+        ])
+        predictions = self.predict(q)
+        if windows is None:
+            windows = predictions
+            if not np.isfinite(windows).all():
+                windows = np.where(np.isfinite(windows), windows, self.scene.rig.project(X))
+        detections = np.stack([detect_markers(images[c], windows[c], self.detector) for c in range(2)])
+        return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions,
+                     markers_world=X)
+
+    # --- Commands ----------------------------------------------------------------------------
+
+    def tick(self) -> None:
+        """Carry out pending commands, then advance the current phase by one step."""
+        for cmd in self.state.pop_all():
+            try:
+                self._handle(cmd)
+            except Exception as e:  # a bad upload or a failed fit must not kill the loop
+                self.state.status = f"Error: {e}"
+                self.notify(cmd.client_id, "Error", str(e))
+                self._changed()
+        st = self.state
+        if st.phase == Phase.TRIALS:
+            self._trial_step()
+        elif st.phase == Phase.FITTING:
+            self._poll_fit()
+        elif st.phase == Phase.SERVOING:
+            self._servo_step()
+
+    def push(self, kind: CommandKind, payload=None, client_id: int | None = None) -> None:
+        self.state.push(kind, payload, client_id)
+
+    def _handle(self, cmd: Command) -> None:
+        st = self.state
+        k = cmd.kind
+        if k == CommandKind.RESET:
+            if cmd.payload is not None:
+                st.settings = replace(cmd.payload).check()
+            self._cancel_fit()
+            self._build()
+        elif k == CommandKind.RUN_TRIALS:
+            if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
+                raise ValueError(f"cannot run trial motions while {st.phase.value}")
+            self._start_trials()
+        elif k == CommandKind.FIT:
+            if st.trials is None:
+                raise ValueError("no trial data: press Run trial motions (or upload a trials file)")
+            if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
+                raise ValueError(f"cannot fit while {st.phase.value}")
+            self._start_fit()
+        elif k in (CommandKind.RANDOM_TARGET, CommandKind.TARGET_FROM_GOAL):
+            self._require_model_for_servo()
+            if st.phase == Phase.SERVOING:
+                raise ValueError("stop the servo before changing the target")
+            goal = self.random_goal() if k == CommandKind.RANDOM_TARGET else np.asarray(cmd.payload, float)
+            self.set_target(goal)
+        elif k == CommandKind.START_SERVO:
+            self._require_model_for_servo()
+            if st.targets is None:
+                raise ValueError("no target: press Random target (or set a goal configuration)")
+            if st.phase != Phase.SERVOING:
+                self._start_servo()
+        elif k == CommandKind.STOP_SERVO:
+            if st.phase == Phase.SERVOING:
+                st.phase = Phase.FITTED
+                st.status = f"Servo stopped by the user after {st.log.iterations} iterations"
+                self._changed()
+        elif k == CommandKind.LOAD_TRIALS:
+            name, content = cmd.payload
+            self._load_trials(name, content)
+        elif k == CommandKind.DOWNLOAD:
+            name, content = {
+                "model": ("projkin-model.json", self.model_json),
+                "trials": ("projkin-trials.json", self.trials_json),
+                "log": ("servo-log.csv", self.servo_log_csv),
+                "report": ("report.json", self.report_json),
+            }[cmd.payload]
+            self._downloads.append((cmd.client_id, name, content()))
+
+    def _require_model_for_servo(self) -> None:
+        st = self.state
+        if st.model is None:
+            raise ValueError("no model: press Fit model first")
+        if st.data_source != "simulated":
+            raise ValueError("the model was fitted to uploaded data from another rig: it cannot "
+                             "drive the simulated arm (download it instead)")
+
+    # --- Trial motions -----------------------------------------------------------------------
+
+    def make_plan(self) -> TrialPlan:
+        s = self.state.settings
+        r = self.robot
+        if s.auto_plan:
+            return plan_trials(r.q_reference, r.q_lower, r.q_upper, self.feasible,
+                               max_span=s.span, n_steps=s.n_steps)
+        return fixed_plan(r.q_reference, r.q_lower, r.q_upper, s.span, s.n_steps)
+
+    def _start_trials(self) -> None:
+        st = self.state
+        st.plan = self.make_plan()
+        st.trial_index = 0
+        st.trail = []
+        st.trail_history = []
+        st.model = None
+        st.fit = None
+        st.T_world_proj = None
+        st.targets = None
+        st.goal_q = None
+        st.trials = None
+        st.held_out = None
+        st.F = None
+        st.data_source = "simulated"
+        st.log = ServoLog()
+        self._trial_rows = []
+        self._samples = st.plan.samples()
+        # The path: every trial position, with `animate` in-between frames before each.
+        self._path: list[tuple[int, np.ndarray, bool]] = []
+        q_prev, j_prev = st.q.copy(), -1
+        for j, q in self._samples:
+            # In-between frames belong to the motion only within it; the moves from one motion
+            # to the next (joint -1) are not part of any arc.
+            j_mid = j if j == j_prev else -1
+            for a in range(1, self.animate + 1):
+                self._path.append((j_mid, q_prev + (q - q_prev) * a / (self.animate + 1), False))
+            self._path.append((j, q, True))
+            q_prev, j_prev = q, j
+        for a in range(1, self.animate + 1):  # and back to the reference
+            self._path.append((-1, q_prev + (st.plan.reference_q - q_prev) * a / (self.animate + 1), False))
+        self._path_index = 0
+        self._track_joint = None
+        st.phase = Phase.TRIALS
+        spans = ", ".join(f"{np.degrees(v):.0f}°" for v in st.plan.spans)
+        st.status = f"Trial motions: joint 1 of {self.n_joints} (spans {spans})"
+        self._changed()
+
+    def _trial_step(self) -> None:
+        st = self.state
+        if self._path_index >= len(self._path):
+            self._finish_trials()
+            return
+        j, q, record = self._path[self._path_index]
+        self._path_index += 1
+        if j != self._track_joint:
+            self._track_joint = j
+            if st.trail:
+                st.trail_history.append(np.array(st.trail))
+            st.trail = []
+        frame = self.capture(q)
+        st.q = q.copy()
+        st.frame = frame
+        if record:
+            self._trial_rows.append((j, q.copy(), frame.detections.copy()))
+        if j >= 0:  # every frame of a motion, in-between ones too: the trail is the arc
+            st.trail.append(frame.detections.copy())
+        done = len(self._trial_rows)
+        st.trial_index = done
+        st.progress = 100.0 * self._path_index / max(len(self._path), 1)
+        if j >= 0:
+            st.status = f"Trial motions: joint {j + 1} of {self.n_joints}, position {done} of {len(self._samples)}"
+        self._changed()
+
+    def _finish_trials(self) -> None:
+        st = self.state
+        if st.trail:
+            st.trail_history.append(np.array(st.trail))
+        st.trail = []
+        rows = self._trial_rows
+        q = np.stack([r[1] for r in rows])
+        det = np.stack([r[2] for r in rows])  # (S, 2, M, 2)
+        st.trials = TrialData(
+            image_size=self.image_size, q=q, joint=np.array([r[0] for r in rows], dtype=int),
+            left=det[:, 0], right=det[:, 1], reference_q=st.plan.reference_q.copy(),
+            meta={"source": "projkin lab", "robot": self.robot.name,
+                  "seed": st.settings.seed, "sigma_px": st.settings.sigma_px})
+        st.held_out = self._record_held_out()
+        st.q = st.plan.reference_q.copy()
+        st.frame = self.capture(st.q)
+        st.F = self._fundamental_from_trials()
+        st.phase = Phase.TRIALS_DONE
+        st.progress = 100.0
+        lost = int((~st.trials.visible()).sum())
+        st.status = (f"Trial motions done: {st.trials.n_samples} samples, {lost} markers lost; "
+                     f"{len(st.held_out[0])} held-out views. Press Fit model")
+        self._changed()
+
+    def _record_held_out(self) -> tuple[np.ndarray, np.ndarray]:
+        """Random configurations inside the planned box, to judge the model on data it never saw."""
+        st = self.state
+        n = st.settings.n_held_out
+        lo = st.plan.reference_q + st.plan.intervals[:, 0]
+        hi = st.plan.reference_q + st.plan.intervals[:, 1]
+        qs, dets = [], []
+        for _ in range(200 * max(n, 1)):
+            if len(qs) >= n:
+                break
+            q = self.rng.uniform(lo, hi)
+            if not self.feasible(q):
+                continue
+            f = self.capture(q)
+            qs.append(q)
+            dets.append(f.detections)
+        M = self.scene.n_markers
+        if not qs:
+            return np.zeros((0, self.n_joints)), np.zeros((0, 2, M, 2))
+        return np.stack(qs), np.stack(dets)
+
+    def _fundamental_from_trials(self) -> np.ndarray | None:
+        t = self.state.trials
+        vis = t.visible()
+        try:
+            F, _ = fundamental_from_points(t.left[vis], t.right[vis])
+        except ValueError:
+            return None
+        return F
+
+    def _load_trials(self, name: str, content: bytes) -> None:
+        st = self.state
+        if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
+            raise ValueError(f"cannot load trial data while {st.phase.value}")
+        text = content.decode("utf-8") if isinstance(content, (bytes, bytearray)) else str(content)
+        trials = pio.trials_from_json(pio.loads(text, name), name)
+        st.trials = trials
+        st.held_out = None
+        st.model = None
+        st.fit = None
+        st.T_world_proj = None
+        st.targets = None
+        st.plan = None
+        st.trail_history = []
+        st.data_source = name
+        st.phase = Phase.TRIALS_DONE
+        st.F = self._fundamental_from_trials()
+        st.status = (f"Loaded {name}: {trials.n_samples} samples, {trials.n_joints} joints, "
+                     f"{trials.n_markers} markers. Press Fit model")
+        self._changed()
+
+    # --- Fit ---------------------------------------------------------------------------------
+
+    def _start_fit(self) -> None:
+        st = self.state
+        st.phase = Phase.FITTING
+        st.progress = 0.0
+        st.status = "Fitting the projective model…"
+        self._fit_progress = ("start", 0.0)
+        self._fit_started = time.perf_counter()
+        trials = st.trials
+
+        def progress(stage: str, fraction: float) -> None:
+            # Called from the worker thread: a tuple assignment is atomic, the loop reads it.
+            self._fit_progress = (str(stage), float(fraction))
+
+        self._fit_future = self._executor.submit(calibrate, trials, progress=progress)
+        self._changed()
+
+    def _cancel_fit(self) -> None:
+        if self._fit_future is not None:
+            self._fit_future.cancel()  # a running fit finishes in the background; its result is dropped
+            self._fit_future = None
+
+    def _poll_fit(self) -> None:
+        st = self.state
+        fut = self._fit_future
+        if fut is None:
+            st.phase = Phase.TRIALS_DONE
+            return
+        stage, frac = self._fit_progress
+        if not fut.done():
+            new = 100.0 * min(max(frac, 0.0), 1.0)
+            if new != st.progress or stage not in st.status:
+                st.progress = new
+                st.status = f"Fitting the projective model: {stage} ({new:.0f}%)"
+                self._changed()
+            return
+        self._fit_future = None
+        try:
+            model = fut.result()
+        except Exception as e:
+            st.phase = Phase.TRIALS_DONE
+            st.status = f"Fit failed: {e}"
+            self._changed()
+            return
+        self._accept_model(model, time.perf_counter() - self._fit_started)
+
+    def _accept_model(self, model, seconds: float) -> None:
+        st = self.state
+        st.model = model
+        held = self.held_out_errors()
+        st.T_world_proj = self._alignment() if st.data_source == "simulated" else None
+        st.fit = FitSummary(
+            residual_rms_px=float(model.residual_rms_px),
+            held_out_median_px=float(np.median(held)) if held.size else float("nan"),
+            per_joint=[(r.joint, r.n_positions, r.rms_fixed_px, r.rms_free_px) for r in model.joints],
+            n_outliers=int(model.n_outliers),
+            warnings=list(model.warnings),
+            seconds=seconds,
+            aligned=st.T_world_proj is not None,
+        )
+        st.F = fundamental_from_cameras(model.P_left, model.P_right)
+        st.progress = 100.0
+        st.frame = self.capture(st.q)
+        held_txt = "n/a" if not held.size else f"{st.fit.held_out_median_px:.2f} px"
+        st.status = (f"Model fitted in {seconds:.1f} s: residual {st.fit.residual_rms_px:.3f} px RMS, "
+                     f"held-out median {held_txt}. Press Random target")
+        st.phase = Phase.FITTED  # last: other threads polling the phase see a complete state
+        self._changed()
+
+    def held_out_errors(self) -> np.ndarray:
+        """Pixel distances between model predictions and detections on the held-out views."""
+        st = self.state
+        if st.held_out is None or len(st.held_out[0]) == 0 or st.model is None:
+            return np.zeros(0)
+        q, det = st.held_out
+        left, right = predict_images(st.model, q)
+        err = np.linalg.norm(np.stack([left, right], axis=1) - det, axis=-1)
+        return err[np.isfinite(err)]
+
+    def _alignment(self) -> np.ndarray | None:
+        """4×4 from the projective frame to the world, fitted on the trial configurations.
+
+        Only for drawing: the model's marker points H(q) M₀ against the simulator's true marker
+        positions. A real rig has no such ground truth; the method never uses it.
+        """
+        st = self.state
+        q = st.trials.q
+        X_proj = markers_at(st.model.operators, st.model.markers, q).reshape(-1, 4)
+        X_world = np.stack([self.scene.markers_world(qk) for qk in q]).reshape(-1, 3)
+        try:
+            return align_projective_to_world(X_proj, X_world)
+        except ValueError:
+            return None
+
+    # --- Targets and servo -------------------------------------------------------------------
+
+    def random_goal(self, max_tries: int = 500) -> np.ndarray:
+        """A reachable goal: inside the region the trial motions covered, all markers visible,
+        and far enough (in the images) from where the markers are now to be worth servoing."""
+        st = self.state
+        r = self.robot
+        if st.plan is not None:
+            lo = st.plan.reference_q + 0.6 * st.plan.intervals[:, 0]
+            hi = st.plan.reference_q + 0.6 * st.plan.intervals[:, 1]
+        else:
+            lo, hi = r.q_reference - 0.3, r.q_reference + 0.3
+        now = self.scene.rig.project(self.scene.markers_world(st.q))
+        for _ in range(max_tries):
+            q = self.rng.uniform(lo, hi)
+            if not self.feasible(q):
+                continue
+            uv = self.scene.rig.project(self.scene.markers_world(q))
+            if np.nanmean(np.linalg.norm(uv - now, axis=-1)) < 25.0:
+                continue
+            return q
+        raise ValueError("found no reachable goal with all markers visible; try Reset")
+
+    def set_target(self, goal_q: np.ndarray) -> None:
+        """Image targets = the markers detected in views of the arm at ``goal_q`` (teach by
+        showing: the arm visits the goal once, the cameras record where the markers are)."""
+        st = self.state
+        goal_q = self.robot.check_q(goal_q)
+        if not self.robot.within_limits(goal_q):
+            raise ValueError("goal configuration is outside the joint limits")
+        frame = self.capture(goal_q)
+        if not np.isfinite(frame.detections).all():
+            lost = int((~np.isfinite(frame.detections).all(-1)).sum())
+            raise ValueError(f"{lost} target markers are not visible at that goal configuration")
+        st.goal_q = goal_q.copy()
+        st.targets = frame.detections.copy()
+        st.log = ServoLog()
+        st.phase = Phase.FITTED
+        err = np.linalg.norm(st.frame.detections - st.targets, axis=-1)
+        st.status = f"Target set: image error {np.nanmean(err):.1f} px. Press Start servo"
+        self._changed()
+
+    def _start_servo(self) -> None:
+        st = self.state
+        s = st.settings
+        cfg = _servo_config(s, self.robot.q_lower, self.robot.q_upper)
+        self._servo = Servo(st.model, st.targets[0], st.targets[1], cfg)
+        st.log = ServoLog()
+        st.phase = Phase.SERVOING
+        st.status = "Servoing…"
+        self._changed()
+
+    def _servo_step(self) -> None:
+        st = self.state
+        s = st.settings
+        frame = self.capture(st.q)
+        st.frame = frame
+        cmd = self._servo.step(st.q, frame.detections[0], frame.detections[1])
+        qdot = np.asarray(cmd.qdot, float)
+        st.log.error_px.append(float(cmd.error_px))
+        st.log.cond.append(float(cmd.cond))
+        st.log.q.append(st.q.copy())
+        st.log.qdot.append(qdot.copy())
+        st.log.reason.append(str(cmd.reason))
+        it = st.log.iterations
+        if cmd.converged:
+            st.phase = Phase.CONVERGED
+            st.status = f"Servo: {cmd.error_px:.2f} px after {it} iterations. Converged"
+            self._changed()
+            return
+        if not np.any(qdot):  # the servo's safe stop: markers lost, error jumped, ...
+            st.phase = Phase.FITTED
+            st.status = f"Servo stopped after {it} iterations: {cmd.reason}"
+            self._changed()
+            return
+        if it >= s.max_iterations:
+            st.phase = Phase.FITTED
+            st.status = f"Servo gave up after {it} iterations at {cmd.error_px:.2f} px ({cmd.reason})"
+            self._changed()
+            return
+        # Integrate the velocity command over one servo period (the robot's joint controller).
+        st.q = np.clip(st.q + qdot * s.dt, self.robot.q_lower, self.robot.q_upper)
+        st.status = f"Servoing: iteration {it}, image error {cmd.error_px:.2f} px, cond(J) {cmd.cond:.0f}"
+        self._changed()
+
+    # --- Results out -------------------------------------------------------------------------
+
+    def model_json(self) -> bytes:
+        if self.state.model is None:
+            raise ValueError("no model yet: press Fit model first")
+        return (pio.dumps(pio.model_to_json(self.state.model)) + "\n").encode()
+
+    def trials_json(self) -> bytes:
+        if self.state.trials is None:
+            raise ValueError("no trial data yet: press Run trial motions first")
+        return (pio.dumps(pio.trials_to_json(self.state.trials)) + "\n").encode()
+
+    def servo_log_csv(self) -> bytes:
+        if not self.state.log.iterations:
+            raise ValueError("no servo log yet: press Start servo first")
+        return self.state.log.to_csv().encode()
+
+    def report(self) -> dict:
+        """The headless report (also downloadable from the GUI)."""
+        st = self.state
+        fit = st.fit
+        return {
+            "robot": st.settings.robot,
+            "seed": st.settings.seed,
+            "sigma_px": st.settings.sigma_px,
+            "calibration": None if fit is None else {
+                "residual_rms_px": fit.residual_rms_px,
+                "held_out_median_px": fit.held_out_median_px,
+                "n_outliers": fit.n_outliers,
+                "seconds": fit.seconds,
+                "spans_rad": None if st.plan is None else [float(v) for v in st.plan.spans],
+                "per_joint": [
+                    {"joint": j, "positions": n, "rms_fixed_px": f, "rms_free_px": r}
+                    for j, n, f, r in fit.per_joint
+                ],
+                "warnings": fit.warnings,
+            },
+            "servo": {
+                "converged": st.phase == Phase.CONVERGED,
+                "iterations": st.log.iterations,
+                "final_error_px": st.log.error_px[-1] if st.log.error_px else None,
+                "gain": st.settings.gain,
+                "lam": st.settings.lam,
+                "goal_q": None if st.goal_q is None else [float(v) for v in st.goal_q],
+                "final_q": [float(v) for v in st.q],
+            },
+            "status": st.status,
+        }
+
+    def report_json(self) -> bytes:
+        return (json.dumps(self.report(), indent=2, default=float) + "\n").encode()
+
+    # --- Helpers for the GUI -----------------------------------------------------------------
+
+    def notify(self, client_id: int | None, title: str, body: str) -> None:
+        self._notices.append((client_id, title, body))
+
+    def pop_downloads(self) -> list[tuple[int | None, str, bytes]]:
+        out, self._downloads = self._downloads, []
+        return out
+
+    def pop_notices(self) -> list[tuple[int | None, str, str]]:
+        out, self._notices = self._notices, []
+        return out
+
+    def _changed(self) -> None:
+        self.state.version += 1
+
+    def close(self) -> None:
+        self._cancel_fit()
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+
+def _servo_config(s: LabSettings, q_lower: np.ndarray, q_upper: np.ndarray) -> ServoConfig:
+    """ServoConfig from the lab's settings and the arm's joint limits."""
+    return ServoConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=min(2.5, s.lam_0), dt=s.dt,
+                       q_lower=q_lower, q_upper=q_upper)

@@ -1,0 +1,129 @@
+"""What the camera images show, derived from the lab's state: detections, the model's
+predictions, the servo targets, the trial-motion trails and predicted circles (the paper's
+Fig 2), and the epipolar line of a selected marker.
+
+Shared by the browser lab and the headless report, so both draw the same pictures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.lab import Lab
+from app.lab_state import Phase
+from app.render import Overlay, compose, epipolar_lines, roi_around
+from projkin.kinematics import predict
+
+
+@dataclass
+class ViewOptions:
+    """The viewer's choices for the images (GUI "View" folder)."""
+
+    zoom: bool = True
+    circles_joint: int | None = None  # draw this joint's predicted trial-motion circles
+    epipolar_marker: int | None = 0  # marker whose epipolar lines are drawn, or None
+    trails: bool = True
+    scale: float = 0.5  # display width / image width
+
+
+class OverlayBuilder:
+    """Builds :class:`~app.render.Overlay` objects and display images for both cameras."""
+
+    def __init__(self, lab: Lab) -> None:
+        self.lab = lab
+        self._circle_key = None
+        self._circle_model = None  # held, not its id(): ids of freed objects get reused
+        self._roi_state: dict = {}
+        self._circles: list[list[np.ndarray]] = [[], []]
+
+    def circles(self, joint: int | None) -> list[list[np.ndarray]]:
+        """Per camera, each marker's predicted image path when ``joint`` turns a full circle
+        from the current configuration (an ellipse: the image of a circle)."""
+        st = self.lab.state
+        if joint is None or st.model is None or st.data_source != "simulated" or joint >= self.lab.n_joints:
+            return [[], []]
+        key = (joint, st.q.tobytes())
+        if key != self._circle_key or self._circle_model is not st.model:
+            theta = np.linspace(-np.pi, np.pi, 97)
+            q = np.repeat(st.q[None], len(theta), axis=0)
+            q[:, joint] = st.q[joint] + theta
+            left, right = predict(st.model, q)  # (K, M, 2)
+            self._circles = [[uv[:, m] for m in range(uv.shape[1])] for uv in (left, right)]
+            self._circle_key, self._circle_model = key, st.model
+        return self._circles
+
+    def overlays(self, options: ViewOptions) -> list[Overlay]:
+        lab = self.lab
+        st = lab.state
+        frame = st.frame
+        det = frame.detections if frame is not None else None
+        pred = frame.predictions if frame is not None else None
+        trails: list[np.ndarray] = []  # per motion (K, 2, M, 2)
+        if options.trails and st.phase in (Phase.TRIALS, Phase.TRIALS_DONE, Phase.FITTING, Phase.FITTED):
+            trails = [t for t in st.trail_history if len(t)]
+            if st.trail:
+                trails.append(np.array(st.trail))
+            if st.targets is not None:
+                trails = []  # once a target is set, the images are about the servo
+        circles = self.circles(options.circles_joint)
+        epi = [None, None]
+        m = options.epipolar_marker
+        if (st.F is not None and st.data_source == "simulated" and m is not None and det is not None
+                and m < det.shape[1]):
+            # The line of the right detection in the left image, and vice versa.
+            in_right, in_left = epipolar_lines(st.F, det[0, m], det[1, m])
+            epi = [in_left, in_right]
+        out = []
+        for c, name in enumerate(("left", "right")):
+            caption = f"{name}  |  {st.phase.value}"
+            if st.phase in (Phase.SERVOING, Phase.CONVERGED) and st.log.error_px:
+                caption += f"  |  error {st.log.error_px[-1]:.2f} px"
+            out.append(Overlay(
+                detections=None if det is None else det[c],
+                predictions=None if pred is None or not np.isfinite(pred).any() else pred[c],
+                targets=None if st.targets is None else st.targets[c],
+                trails=[t[:, c] for t in trails],
+                circles=circles[c],
+                epipolar=epi[c],
+                selected=m,
+                caption=caption,
+            ))
+        return out
+
+    def roi(self, c: int) -> tuple[float, float, float]:
+        """Zoom window of camera c: around everything the lab might draw there."""
+        st = self.lab.state
+        pts = []
+        if st.frame is not None:
+            pts.append(st.frame.detections[c])
+        if st.targets is not None:
+            pts.append(st.targets[c])
+        if st.targets is None and st.phase in (Phase.TRIALS, Phase.TRIALS_DONE, Phase.FITTING, Phase.FITTED):
+            for t in st.trail_history:  # the arcs drawn in these phases
+                pts.append(t[:, c].reshape(-1, 2))
+        # Keep the window steady over a phase: grow it, never shrink it, until the phase changes.
+        key = (self.lab.scene, st.phase, st.targets)
+        box = np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in pts]) if pts else np.zeros((0, 2))
+        box = box[np.isfinite(box).all(axis=1)]
+        prev = self._roi_state.get(c)
+        same = prev is not None and all(a is b for a, b in zip(prev[0], key))
+        if same and len(box):
+            box = np.vstack([box, prev[1]])
+        if len(box):
+            self._roi_state[c] = (key, np.array([box.min(axis=0), box.max(axis=0)]))
+            box = self._roi_state[c][1]
+        return roi_around(box, self.lab.image_size, pad=70.0)
+
+    def display_images(self, options: ViewOptions) -> list[np.ndarray]:
+        """(h, w, 3) RGB display images, left then right."""
+        st = self.lab.state
+        if st.frame is None:
+            W, H = self.lab.image_size
+            return [np.zeros((int(H * options.scale), int(W * options.scale), 3), np.uint8)] * 2
+        out = []
+        for c, ov in enumerate(self.overlays(options)):
+            roi = self.roi(c) if options.zoom else None
+            out.append(compose(st.frame.images[c], ov, scale=options.scale, roi=roi))
+        return out

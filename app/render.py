@@ -1,0 +1,383 @@
+"""Virtual stereo images drawn with OpenCV, and the teaching overlays drawn on top of them.
+
+Two stages, kept apart on purpose:
+
+1. :func:`render_view` makes the *measurement* image a detector sees: dark background, white
+   markers whose radius follows the perspective (``f R / depth``), an optional dim silhouette of
+   the arm, sensor noise. Markers are anti-aliased discs with analytic pixel coverage, so their
+   intensity centroid is the projected centre (up to noise): detection error then comes from the
+   noise we add, not from rendering artefacts.
+2. :func:`compose` makes the *display* image: the measurement image in colour, at display scale,
+   with detections, model predictions, targets, trails, trial circles and an epipolar line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class CameraView:
+    """A pinhole camera as the renderer needs it.
+
+    Attributes:
+        K: (3, 3) intrinsics.
+        T_world_camera: (4, 4) pose of the camera in the world (OpenCV axes: z forward, y down).
+        image_size: (width, height) in pixels.
+    """
+
+    K: np.ndarray
+    T_world_camera: np.ndarray
+    image_size: tuple[int, int]
+
+    def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (N, 2) and depths (N,) of world points (N, 3); NaN pixels behind the camera."""
+        points_world = np.asarray(points_world, dtype=float).reshape(-1, 3)
+        T_camera_world = np.linalg.inv(self.T_world_camera)
+        X = points_world @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]
+        z = X[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (X @ self.K.T)[:, :2] / z[:, None]
+        uv[z <= 1e-6] = np.nan
+        return uv, z
+
+
+@dataclass
+class RenderConfig:
+    """Look of the virtual images (gray levels 0–255)."""
+
+    background: float = 16.0
+    marker_level: float = 245.0
+    arm_level: float = 58.0  # below the detector's threshold: the arm is context, not a marker
+    sensor_noise: float = 3.0  # σ of additive Gaussian noise per pixel, gray levels
+    marker_radius_m: float = 0.012
+    arm_radius_m: float = 0.035
+    draw_arm: bool = True
+
+
+def _draw_disc(img: np.ndarray, u: float, v: float, r: float, level: float) -> None:
+    """Anti-aliased disc: pixel coverage ≈ clip(r + ½ − distance, 0, 1), composited by max."""
+    H, W = img.shape
+    x0, x1 = max(int(np.floor(u - r - 2)), 0), min(int(np.ceil(u + r + 2)) + 1, W)
+    y0, y1 = max(int(np.floor(v - r - 2)), 0), min(int(np.ceil(v + r + 2)) + 1, H)
+    if x0 >= x1 or y0 >= y1:
+        return
+    ys, xs = np.mgrid[y0:y1, x0:x1]
+    d = np.hypot(xs - u, ys - v)
+    cover = np.clip(r + 0.5 - d, 0.0, 1.0)
+    patch = img[y0:y1, x0:x1]
+    np.maximum(patch, cover * level, out=patch)
+
+
+def render_view(
+    view: CameraView,
+    markers_world: np.ndarray,
+    *,
+    arm_points_world: np.ndarray | None = None,
+    config: RenderConfig | None = None,
+    jitter_px: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """The measurement image of one camera.
+
+    Args:
+        view: the camera.
+        markers_world: (M, 3) marker centres in the world.
+        arm_points_world: (L, 3) polyline through the arm's joint origins, drawn as a dim
+            silhouette (consecutive points joined by thick lines), or None.
+        config: look of the image.
+        jitter_px: σ (pixels) of a random displacement of each marker's drawn centre, the
+            simulated measurement noise (e.g. marker printing, blur, lens effects).
+        rng: random generator for jitter and sensor noise.
+
+    Returns:
+        (H, W) uint8 image.
+    """
+    config = config or RenderConfig()
+    rng = rng or np.random.default_rng()
+    W, H = view.image_size
+    img = np.full((H, W), config.background, dtype=np.float32)
+    f = 0.5 * (view.K[0, 0] + view.K[1, 1])
+
+    if config.draw_arm and arm_points_world is not None and len(arm_points_world) > 1:
+        uv, z = view.project(arm_points_world)
+        arm = np.zeros((H, W), dtype=np.uint8)
+        for a in range(len(uv) - 1):
+            if not (np.isfinite(uv[a]).all() and np.isfinite(uv[a + 1]).all()):
+                continue
+            depth = max(0.5 * (z[a] + z[a + 1]), 1e-3)
+            thick = int(np.clip(2 * f * config.arm_radius_m / depth, 1, 200))
+            p0 = tuple(int(round(c * 16)) for c in uv[a])
+            p1 = tuple(int(round(c * 16)) for c in uv[a + 1])
+            cv2.line(arm, p0, p1, 255, thick, cv2.LINE_AA, shift=4)
+        img = np.maximum(img, arm.astype(np.float32) * (config.arm_level / 255.0))
+
+    uv, z = view.project(markers_world)
+    if jitter_px > 0:
+        uv = uv + rng.normal(0.0, jitter_px, uv.shape)
+    # Far markers first so that near ones are drawn over them (a crude z-buffer).
+    for m in np.argsort(-np.nan_to_num(z, nan=-np.inf)):
+        if not np.isfinite(uv[m]).all() or z[m] <= 0:
+            continue
+        r = max(f * config.marker_radius_m / z[m], 0.8)
+        _draw_disc(img, uv[m, 0], uv[m, 1], r, config.marker_level)
+
+    if config.sensor_noise > 0:
+        img += _sensor_noise(img.shape, rng) * np.float32(config.sensor_noise)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+_NOISE_BANK: dict[tuple[int, int], np.ndarray] = {}
+_NOISE_PAD = 64
+
+
+def _sensor_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """Unit Gaussian noise of ``shape``: a random window of a few pre-drawn frames.
+
+    Drawing 800k normals per image per camera costs ~20 ms, more than the rest of a frame; a
+    random crop of a pre-drawn bank is free and, for a detector, just as random.
+    """
+    H, W = shape
+    bank = _NOISE_BANK.get(shape)
+    if bank is None:
+        bank = np.random.default_rng(0).standard_normal((4, H + _NOISE_PAD, W + _NOISE_PAD)).astype(np.float32)
+        _NOISE_BANK[shape] = bank
+    k, dy, dx = rng.integers(0, 4), rng.integers(0, _NOISE_PAD), rng.integers(0, _NOISE_PAD)
+    return bank[k, dy : dy + H, dx : dx + W]
+
+
+# --- Display -----------------------------------------------------------------------------------
+
+# RGB colours, chosen to read on a projector as well as on a screen.
+COLOR_DETECTION = (80, 255, 80)
+COLOR_PREDICTION = (60, 200, 255)
+COLOR_TARGET = (255, 70, 200)
+COLOR_TRAIL = (255, 210, 60)
+COLOR_CIRCLE = (150, 150, 255)
+COLOR_EPIPOLAR = (255, 140, 0)
+
+
+@dataclass
+class Overlay:
+    """What to draw on one camera's display image (all in full-resolution pixels).
+
+    Attributes:
+        detections: (M, 2) detected centroids, NaN where lost.
+        predictions: (M, 2) the model's predictions, or None.
+        targets: (M, 2) servo targets, or None.
+        trails: list of (K, M, 2) detections along each trial motion (the arcs of the paper's
+            Fig 2), drawn as one polyline per marker and motion.
+        circles: list of (K, 2) polylines: predicted trial-motion circles, or empty.
+        epipolar: (3,) line (a, b, c) with a·u + b·v + c = 0, or None.
+        selected: index of the marker whose epipolar line is drawn in the other image.
+        caption: text drawn in the top-left corner.
+    """
+
+    detections: np.ndarray | None = None
+    predictions: np.ndarray | None = None
+    targets: np.ndarray | None = None
+    trails: list[np.ndarray] = field(default_factory=list)
+    circles: list[np.ndarray] = field(default_factory=list)
+    epipolar: np.ndarray | None = None
+    selected: int | None = None
+    caption: str = ""
+
+
+def _pt(p: np.ndarray, s: float) -> tuple[int, int]:
+    # cv2 draws with 4 fractional bits (shift=4): sub-pixel placement at display scale.
+    return int(round(p[0] * s * 16)), int(round(p[1] * s * 16))
+
+
+def roi_around(points: np.ndarray, image_size: tuple[int, int], *, pad: float = 60.0,
+               min_width: float = 256.0) -> tuple[float, float, float]:
+    """A zoom window ``(u0, v0, width)`` with the image's aspect ratio around ``points (..., 2)``.
+
+    Markers fill a small part of a 1024-pixel image seen from 2 m; a projector shows the
+    interesting part better zoomed. The window is kept inside the image.
+    """
+    W, H = image_size
+    p = np.asarray(points, float).reshape(-1, 2)
+    p = p[np.isfinite(p).all(axis=1)]
+    if len(p) == 0:
+        return 0.0, 0.0, float(W)
+    lo, hi = p.min(axis=0) - pad, p.max(axis=0) + pad
+    width = max(hi[0] - lo[0], (hi[1] - lo[1]) * W / H, min_width)
+    width = min(width, float(W))
+    height = width * H / W
+    c = 0.5 * (lo + hi)
+    u0 = float(np.clip(c[0] - width / 2, 0, W - width))
+    v0 = float(np.clip(c[1] - height / 2, 0, H - height))
+    return u0, v0, float(width)
+
+
+def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
+            roi: tuple[float, float, float] | None = None) -> np.ndarray:
+    """Display image: the measurement image in colour, with overlays.
+
+    Args:
+        image: (H, W) uint8 measurement image.
+        overlay: what to draw (full-resolution pixel coordinates).
+        scale: display width relative to the measurement image's width.
+        roi: ``(u0, v0, width)`` zoom window (see :func:`roi_around`), or None for all of it.
+
+    Returns:
+        (round(H·scale), round(W·scale), 3) uint8 RGB.
+    """
+    H, W = image.shape
+    w, h = max(int(round(W * scale)), 1), max(int(round(H * scale)), 1)
+    if roi is not None:
+        u0, v0, rw = roi
+        rh = rw * H / W
+        s = w / rw
+        # Affine crop-and-scale in one resampling step (sub-pixel window origin).
+        A = np.array([[s, 0.0, -u0 * s], [0.0, s, -v0 * s]])
+        small = cv2.warpAffine(image, A, (w, h), flags=cv2.INTER_LINEAR if s > 1 else cv2.INTER_AREA)
+        off = np.array([u0, v0])
+    else:
+        small = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        s = w / W
+        off = np.zeros(2)
+        rh = H
+    out = cv2.cvtColor(small, cv2.COLOR_GRAY2RGB)
+    aa = cv2.LINE_AA
+
+    def shift(p):
+        return None if p is None else np.asarray(p, float) - off
+
+    overlay = Overlay(
+        detections=shift(overlay.detections), predictions=shift(overlay.predictions),
+        targets=shift(overlay.targets), trails=[shift(t) for t in overlay.trails],
+        circles=[np.asarray(c, float) - off for c in overlay.circles],
+        epipolar=None if overlay.epipolar is None else np.array(
+            [overlay.epipolar[0], overlay.epipolar[1],
+             overlay.epipolar[2] + overlay.epipolar[0] * off[0] + overlay.epipolar[1] * off[1]]),
+        selected=overlay.selected, caption=overlay.caption)
+    W, H = w / s, h / s
+
+    if overlay.epipolar is not None and np.isfinite(overlay.epipolar).all():
+        a, b, c = overlay.epipolar
+        pts = []
+        # Intersect the line with the image borders (full-res coordinates).
+        for u in (0.0, W - 1.0):
+            if abs(b) > 1e-12:
+                pts.append((u, -(a * u + c) / b))
+        for v in (0.0, H - 1.0):
+            if abs(a) > 1e-12:
+                pts.append((-(b * v + c) / a, v))
+        pts = [p for p in pts if -1 <= p[0] <= W and -1 <= p[1] <= H]
+        if len(pts) >= 2:
+            cv2.line(out, _pt(np.array(pts[0]), s), _pt(np.array(pts[1]), s), COLOR_EPIPOLAR, 1, aa, 4)
+
+    for poly in overlay.circles:
+        poly = np.asarray(poly)
+        ok = np.isfinite(poly).all(axis=1)
+        if ok.sum() >= 2:
+            pts = np.array([_pt(p, s) for p in poly[ok]], dtype=np.int32)
+            cv2.polylines(out, [pts], False, COLOR_CIRCLE, 1, aa, 4)
+
+    for trail in overlay.trails or []:
+        trail = np.asarray(trail)  # (K, M, 2): one trial motion
+        for m in range(trail.shape[1]):
+            ok = np.isfinite(trail[:, m]).all(axis=1)
+            if ok.sum() >= 2:
+                pts = np.array([_pt(p, s) for p in trail[ok, m]], dtype=np.int32)
+                cv2.polylines(out, [pts], False, COLOR_TRAIL, 1, aa, 4)
+
+    r = int(np.clip(round(6 * s), 5, 12))
+    if overlay.targets is not None:
+        for p in overlay.targets:
+            if np.isfinite(p).all():
+                x, y = _pt(p, s)
+                cv2.rectangle(out, (x - r * 16, y - r * 16), (x + r * 16, y + r * 16), COLOR_TARGET, 1, aa, 4)
+    if overlay.predictions is not None:
+        for p in overlay.predictions:
+            if np.isfinite(p).all():
+                cv2.circle(out, _pt(p, s), (r + 3) * 16, COLOR_PREDICTION, 1, aa, 4)
+    if overlay.detections is not None:
+        for m, p in enumerate(overlay.detections):
+            if np.isfinite(p).all():
+                x, y = _pt(p, s)
+                k = r * 16
+                cv2.line(out, (x - k, y), (x + k, y), COLOR_DETECTION, 1, aa, 4)
+                cv2.line(out, (x, y - k), (x, y + k), COLOR_DETECTION, 1, aa, 4)
+                label = f"{m}" if overlay.selected != m else f"[{m}]"
+                cv2.putText(out, label, (x // 16 + r + 2, y // 16 - r), cv2.FONT_HERSHEY_SIMPLEX,
+                            0.4, COLOR_DETECTION, 1, aa)
+    if overlay.caption:
+        cv2.putText(out, overlay.caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (230, 230, 230), 1, aa)
+    return out
+
+
+def fundamental_from_cameras(P_left: np.ndarray, P_right: np.ndarray) -> np.ndarray:
+    """F (3, 3) with x_rightᵀ F x_left = 0, from two cameras: F = [e']× P' P⁺ (HZ 9.1)."""
+    C = np.linalg.svd(P_left)[2][-1]  # left camera centre, P C = 0
+    e = P_right @ C
+    ex = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
+    F = ex @ P_right @ np.linalg.pinv(P_left)
+    return F / np.linalg.norm(F)
+
+
+def epipolar_lines(F: np.ndarray, x_left: np.ndarray | None, x_right: np.ndarray | None):
+    """Epipolar lines of one left point in the right image (F x) and of one right point in the
+    left image (Fᵀ x'); either is None when its point is missing."""
+
+    def line(M, x):
+        if x is None or not np.isfinite(x).all():
+            return None
+        ell = M @ np.array([x[0], x[1], 1.0])
+        return ell / max(np.hypot(ell[0], ell[1]), 1e-300)
+
+    return line(F, x_left), line(F.T, x_right)
+
+
+def plot_convergence(errors: np.ndarray, size: tuple[int, int] = (640, 400), title: str = "") -> np.ndarray:
+    """Log-scale error-vs-iteration plot drawn with OpenCV (no plotting dependency).
+
+    Args:
+        errors: (K,) image error in pixels per servo iteration.
+        size: (width, height) of the plot.
+        title: caption.
+
+    Returns:
+        (H, W, 3) uint8 RGB.
+    """
+    W, H = size
+    img = np.full((H, W, 3), 255, np.uint8)
+    left, right, top, bottom = 64, 16, 28, 40
+    pw, ph = W - left - right, H - top - bottom
+    e = np.asarray(errors, float)
+    e = e[np.isfinite(e) & (e > 0)]
+    cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
+    if title:
+        cv2.putText(img, title, (left, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "iteration", (left + pw // 2 - 30, H - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    if len(e) == 0:
+        return img
+    lo = np.floor(np.log10(e.min()))
+    hi = np.ceil(np.log10(e.max()))
+    if hi <= lo:
+        hi = lo + 1
+    n = len(e)
+
+    def xy(i, val):
+        x = left + (i / max(n - 1, 1)) * pw
+        y = top + (hi - np.log10(val)) / (hi - lo) * ph
+        return int(round(x)), int(round(y))
+
+    for dec in range(int(lo), int(hi) + 1):
+        _, y = xy(0, 10.0**dec)
+        cv2.line(img, (left, y), (left + pw, y), (220, 220, 220), 1)
+        cv2.putText(img, f"1e{dec}", (8, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for i in np.linspace(0, n - 1, min(n, 6)).astype(int):
+        x, _ = xy(i, 10.0**lo)
+        cv2.putText(img, str(i), (x - 6, top + ph + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    pts = np.array([xy(i, v) for i, v in enumerate(e)], np.int32)
+    cv2.polylines(img, [pts], False, (200, 40, 40), 2, cv2.LINE_AA)
+    cv2.putText(img, "image error [px] (log)", (left + 6, top + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                (200, 40, 40), 1, cv2.LINE_AA)
+    return img

@@ -1,0 +1,325 @@
+"""The lab's 3D scene in Viser: the arm (posed by Pinocchio), its marker plate, the two camera
+frustums with their live images, and the reconstructed projective frame.
+
+One source of truth: every link is placed with ``SimRobot.geometry_placements(q)`` — Pinocchio's
+placements of the URDF's visual geometry — and the cameras with the rig's ``T_world_camera``.
+
+The projective frame (triangulated markers, the joint axes as kernel lines ``ker Ĥᵢ(q)``, the
+model's predicted markers ``H(q) M₀``) is drawn through one 4×4 ``T_draw_proj``: the fitted
+alignment to the world (so it sits on the real arm when the model is good) or, with the "raw"
+toggle, a mere similarity that shows the frame as reconstructed, beside the arm.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+import viser
+import viser.transforms as vtf
+
+from app.align import apply_h, line_segment
+from app.lab import Lab
+from projkin.kinematics import markers_at, operators_at
+from projkin.projective_rotation import axis_line
+from projkin.stereo import triangulate
+
+# RGB colours shared with the image overlays (app.render) where they mean the same thing.
+COLOR_TRIANGULATED = (80, 255, 80)
+COLOR_PREDICTED = (60, 200, 255)
+COLOR_TARGET = (255, 70, 200)
+COLOR_AXIS = (255, 140, 0)
+COLOR_TRUE_AXIS = (120, 120, 120)
+COLOR_TRIAL = (255, 210, 60)
+
+#: Where the raw projective frame is drawn (world metres), when shown raw.
+RAW_FRAME_SIZE = 0.35
+
+
+def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(wxyz, position) of a 4×4 pose, as Viser scene nodes take them."""
+    return vtf.SO3.from_matrix(T[:3, :3]).wxyz, T[:3, 3].copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _load_mesh(path: str) -> trimesh.Trimesh | None:
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception:  # a missing or unreadable mesh: draw the link without it
+        return None
+    return mesh if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) else None
+
+
+def geometry_mesh(geometry_object) -> trimesh.Trimesh | None:
+    """A trimesh for one Pinocchio visual GeometryObject (mesh file or primitive shape)."""
+    shape = geometry_object.geometry
+    kind = type(shape).__name__
+    if kind == "Cylinder":
+        return trimesh.creation.cylinder(radius=shape.radius, height=2 * shape.halfLength, sections=24)
+    if kind == "Box":
+        return trimesh.creation.box(extents=2 * np.asarray(shape.halfSide))
+    if kind == "Sphere":
+        return trimesh.creation.icosphere(subdivisions=2, radius=shape.radius)
+    if kind == "Capsule":
+        return trimesh.creation.capsule(radius=shape.radius, height=2 * shape.halfLength)
+    path = str(getattr(geometry_object, "meshPath", "") or "")
+    if path and path.upper() not in ("BOX", "CYLINDER", "SPHERE", "CAPSULE"):
+        mesh = _load_mesh(path)
+        if mesh is not None:
+            mesh = mesh.copy()
+            mesh.apply_scale(np.asarray(geometry_object.meshScale, float))
+            return mesh
+    return None
+
+
+@dataclass
+class _RobotNodes:
+    name: str
+    meshes: dict  # geometry name -> MeshHandle
+
+
+class LabScene:
+    """Creates and updates the Viser scene of a :class:`~app.lab.Lab`."""
+
+    def __init__(self, server: viser.ViserServer, lab: Lab) -> None:
+        self.server = server
+        self.lab = lab
+        self.show_projective = True
+        self.raw_frame = False
+        self.show_true_axes = True
+        self.show_trial_points = True
+        s = server.scene
+        s.set_up_direction("+z")
+        s.add_grid("/ground", width=4.0, height=4.0, cell_size=0.25, plane="xy",
+                   cell_color=(200, 200, 200), section_color=(150, 150, 150))
+        self._robot: _RobotNodes | None = None
+        self._frustums: list = []
+        self._world = None  # the SimScene drawn (held, not its id(): ids get reused)
+        self._build_world()
+        # The projective frame: all under one node so the toggle hides it at once.
+        self.proj_root = s.add_frame("/projective", show_axes=False)
+        empty = np.zeros((0, 3), np.float32)
+        self.pc_triangulated = s.add_point_cloud("/projective/triangulated", empty, colors=COLOR_TRIANGULATED,
+                                                 point_size=0.018, point_shape="circle", precision="float32")
+        self.pc_predicted = s.add_point_cloud("/projective/predicted", empty, colors=COLOR_PREDICTED,
+                                              point_size=0.03, point_shape="diamond", precision="float32")
+        self.pc_targets = s.add_point_cloud("/projective/targets", empty, colors=COLOR_TARGET,
+                                            point_size=0.03, point_shape="square", precision="float32")
+        self.pc_trials = s.add_point_cloud("/projective/trial_points", empty, colors=COLOR_TRIAL,
+                                           point_size=0.008, point_shape="circle", precision="float32")
+        self.frame_label = s.add_label("/projective/label", "projective frame", anchor="bottom-center")
+        self.axes_nodes = None
+        self.true_axes_nodes = None
+        self._model = None  # the model whose cached drawings we hold
+        self._raw_T = None
+        self._trial_points_proj = None
+
+    # --- World (rebuilt on Reset when robot or rig change) -----------------------------------
+
+    def _build_world(self) -> None:
+        lab, s = self.lab, self.server.scene
+        robot = lab.robot
+        if self._robot is not None:
+            for h in self._robot.meshes.values():
+                h.remove()
+        meshes = {}
+        palette = [(230, 230, 235), (255, 150, 40)]
+        if robot.visual_model is not None:
+            for k, g in enumerate(robot.visual_model.geometryObjects):
+                mesh = geometry_mesh(g)
+                if mesh is None:
+                    continue
+                rgba = np.asarray(g.meshColor, float)
+                default_color = np.allclose(rgba[:3], 0.9) or rgba[3] <= 0
+                color = palette[k % 2] if default_color else tuple(int(255 * c) for c in rgba[:3])
+                meshes[str(g.name)] = s.add_mesh_simple(
+                    f"/robot/{g.name}", mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32),
+                    color=color, opacity=None, flat_shading=False)
+        self._robot = _RobotNodes(robot.name, meshes)
+        plate = lab.scene.plate
+        w = max(float(plate.width), 0.05)
+        self.plate_node = s.add_box("/plate", dimensions=(w, w, 0.004), color=(60, 60, 70))
+        r = lab.render_config.marker_radius_m
+        self.marker_nodes = [
+            s.add_icosphere(f"/markers/{m}", radius=r, color=(250, 250, 250), subdivisions=2)
+            for m in range(lab.scene.n_markers)
+        ]
+        for f in self._frustums:
+            f.remove()
+        W, H = lab.image_size
+        self._frustums = []
+        for c, (view, name) in enumerate(zip(lab.views, ("left", "right"))):
+            fy = view.K[1, 1]
+            wxyz, pos = _pose(view.T_world_camera)
+            self._frustums.append(s.add_camera_frustum(
+                f"/cameras/{name}", fov=float(2 * np.arctan2(H / 2, fy)), aspect=W / H, scale=0.18,
+                color=(40, 120, 255) if c == 0 else (255, 80, 80), wxyz=wxyz, position=pos,
+                thickness=0.004))
+            s.add_label(f"/cameras/{name}/label", f"{name} camera", position=(0.0, -0.12, 0.0))
+        self._world = lab.scene
+
+    # --- Per-frame update --------------------------------------------------------------------
+
+    def T_draw_proj(self) -> np.ndarray | None:
+        """The 4×4 that draws projective points: aligned to the world, or raw beside the arm."""
+        st = self.lab.state
+        if st.model is None:
+            return None
+        if not self.raw_frame and st.T_world_proj is not None:
+            return st.T_world_proj
+        return self._raw_similarity()
+
+    def _raw_similarity(self) -> np.ndarray:
+        """Scale and shift only: the model's own frame as reconstructed (projectively distorted,
+        as the fit left it), sized to fit and put beside the arm."""
+        st = self.lab.state
+        if self._model is not st.model or self._raw_T is None:
+            q = st.trials.q if st.trials is not None else st.q[None]
+            X = markers_at(st.model.operators, st.model.markers, q).reshape(-1, 4)
+            x = X[:, :3] / X[:, 3:]
+            c = np.nanmean(x, axis=0)
+            spread = np.sqrt(np.nanmean(np.sum((x - c) ** 2, axis=1)))
+            s = RAW_FRAME_SIZE / max(spread, 1e-12)
+            # Beside the arm, as seen from the default viewpoint (which looks from the side).
+            plate = self.lab.scene.markers_world(self.lab.robot.q_reference).mean(axis=0)
+            view_pos, _ = default_camera_pose(self.lab)
+            side = np.cross(view_pos - plate, [0.0, 0.0, 1.0])
+            side[2] = 0.0
+            side /= max(np.linalg.norm(side), 1e-9)
+            anchor = plate + 0.9 * side + np.array([0.0, 0.0, 0.3])
+            T = np.eye(4)
+            T[:3, :3] *= s
+            T[:3, 3] = anchor - s * c
+            self._raw_T = T
+        return self._raw_T
+
+    def update(self, frame_images: list[np.ndarray] | None = None) -> None:
+        """Pose everything for the lab's current state; ``frame_images`` go on the frustums."""
+        lab = self.lab
+        st = lab.state
+        if self._world is not lab.scene:
+            self._model = None
+            self._build_world()
+        q = st.q
+        for name, T in lab.robot.geometry_placements(q).items():
+            h = self._robot.meshes.get(name)
+            if h is not None:
+                h.wxyz, h.position = _pose(T)
+        T_flange = lab.robot.T_world_flange(q)
+        self.plate_node.wxyz, self.plate_node.position = _pose(T_flange @ lab.scene.plate.T_flange_plate)
+        for node, p in zip(self.marker_nodes, st.frame.markers_world if st.frame is not None else []):
+            node.position = p
+        if frame_images is not None:
+            for f, img in zip(self._frustums, frame_images):
+                f.image = img
+        self._update_true_axes(q)
+        self._update_projective(q)
+
+    def _update_true_axes(self, q: np.ndarray) -> None:
+        show = self.show_true_axes and not self.raw_frame
+        if not show:
+            if self.true_axes_nodes is not None:
+                self.true_axes_nodes.visible = False
+            return
+        p, d = self.lab.robot.joint_axes(q)
+        segs = np.stack([p - 0.15 * d, p + 0.15 * d], axis=1).astype(np.float32)
+        if self.true_axes_nodes is None or len(self.true_axes_nodes.points) != len(segs):
+            if self.true_axes_nodes is not None:
+                self.true_axes_nodes.remove()
+            self.true_axes_nodes = self.server.scene.add_line_segments(
+                "/truth/axes", segs, colors=COLOR_TRUE_AXIS, thickness=0.005)
+        else:
+            self.true_axes_nodes.points = segs
+        self.true_axes_nodes.visible = True
+
+    def _update_projective(self, q: np.ndarray) -> None:
+        st = self.lab.state
+        T = self.T_draw_proj() if self.show_projective else None
+        self.proj_root.visible = T is not None
+        if T is None:
+            return
+        model = st.model
+        sim = st.data_source == "simulated"
+        if not sim:
+            # A model of another rig (uploaded trials): draw it at its own reference
+            # configuration; the simulated arm's joints and images say nothing about it.
+            q = model.reference_q if model.reference_q is not None else np.zeros(model.n_joints)
+        if self._model is not model:
+            self._model = model
+            self._raw_T = None
+            self._trial_points_proj = None
+            T = self.T_draw_proj()
+            if st.trials is not None:
+                vis = st.trials.visible()
+                if vis.any():
+                    self._trial_points_proj = triangulate(model.P_left, model.P_right,
+                                                          st.trials.left[vis], st.trials.right[vis])
+
+        def tri(uv: np.ndarray | None) -> np.ndarray:
+            if uv is None:
+                return np.zeros((0, 3), np.float32)
+            ok = np.isfinite(uv[0]).all(-1) & np.isfinite(uv[1]).all(-1)
+            if not ok.any():
+                return np.zeros((0, 3), np.float32)
+            X = triangulate(model.P_left, model.P_right, uv[0][ok], uv[1][ok])
+            return _finite(apply_h(T, X))
+
+        self.pc_triangulated.points = tri(st.frame.detections if st.frame is not None and sim else None)
+        self.pc_targets.points = tri(st.targets if sim else None)
+        self.pc_predicted.points = _finite(apply_h(T, markers_at(model.operators, model.markers, q)))
+        if len(self.pc_predicted.points):
+            self.frame_label.position = self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15])
+        raw = self.raw_frame or st.T_world_proj is None
+        self.frame_label.text = ("projective frame, raw (as reconstructed)" if raw
+                                 else "projective frame, aligned to the world by a fitted 4×4")
+        if self.show_trial_points and self._trial_points_proj is not None:
+            self.pc_trials.points = _finite(apply_h(T, self._trial_points_proj))
+            self.pc_trials.visible = True
+        else:
+            self.pc_trials.visible = False
+
+        # Joint axes: the kernel of each operator at q, a projective line; draw 0.3 m of it near
+        # the matching true joint (aligned) or near the raw frame's marker centroid (raw).
+        ops = operators_at(model.operators, q)
+        if self.raw_frame or st.T_world_proj is None or not sim:
+            pts = self.pc_predicted.points
+            near = np.repeat(pts.mean(axis=0, keepdims=True) if len(pts) else np.zeros((1, 3)), len(ops), 0)
+        else:
+            near = self.lab.robot.joint_axes(q)[0]
+        segs = []
+        for i, H in enumerate(ops):
+            seg = line_segment(T, axis_line(H), near[i], 0.3 if not self.raw_frame else RAW_FRAME_SIZE)
+            if seg is not None and np.isfinite(seg).all():
+                segs.append(seg)
+        segs = np.asarray(segs, np.float32).reshape(-1, 2, 3)
+        if self.axes_nodes is None or len(self.axes_nodes.points) != len(segs):
+            if self.axes_nodes is not None:
+                self.axes_nodes.remove()
+            self.axes_nodes = self.server.scene.add_line_segments(
+                "/projective/axes", segs, colors=COLOR_AXIS, thickness=0.010)
+        else:
+            self.axes_nodes.points = segs
+
+
+def _finite(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float32).reshape(-1, 3)
+    return x[np.isfinite(x).all(axis=1)]
+
+
+def default_camera_pose(lab: Lab) -> tuple[np.ndarray, np.ndarray]:
+    """(position, look_at) for a browser's initial view: from the side, so that the arm, the
+    rig and the space between them (the cameras' lines of sight) are all in view."""
+    plate = lab.scene.markers_world(lab.robot.q_reference).mean(axis=0)
+    c = lab.scene.rig.centers.mean(axis=0)
+    look = 0.5 * (0.6 * plate + 0.4 * c) + 0.5 * np.array([0.0, 0.0, 0.5 * plate[2]])
+    d = c - plate
+    d[2] = 0.0
+    d = d / max(np.linalg.norm(d), 1e-9)
+    side = np.cross([0.0, 0.0, 1.0], d)
+    position = look + 2.5 * side + 0.3 * d + np.array([0.0, 0.0, 1.2])
+    return position, look
+
+
+__all__ = ["LabScene", "default_camera_pose", "geometry_mesh"]

@@ -1,0 +1,61 @@
+"""Headless scripted mode: ``python -m app --headless --out DIR`` converges for every robot the
+lab offers, at the default noise, in under 60 s, and writes its report and pictures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import pytest
+
+from app.lab_state import ROBOTS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_headless_converges(robot: str, tmp_path: Path):
+    out = tmp_path / robot
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", "--headless", "--out", str(out), "--robot", robot, "--seed", "1"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120)
+    seconds = time.perf_counter() - t0
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
+    assert seconds < 60, f"{robot}: headless run took {seconds:.1f} s"
+
+    report = json.loads((out / "report.json").read_text())
+    cal, servo = report["calibration"], report["servo"]
+    assert cal["residual_rms_px"] < 0.5
+    assert cal["held_out_median_px"] < 1.0
+    assert servo["converged"] is True
+    assert 1 <= servo["iterations"] <= 300
+    assert servo["final_error_px"] < 0.5
+    for name in ("left.png", "right.png", "convergence.png"):
+        img = cv2.imread(str(out / name))
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 100, name
+
+
+def test_headless_exits_non_zero_when_the_servo_does_not_converge(tmp_path: Path):
+    from app.headless import run_headless
+    from app.lab_state import LabSettings
+
+    # Three iterations are not enough to converge: the report says so and main() returns 1.
+    report = run_headless(LabSettings(robot="rx90", max_iterations=3), tmp_path)
+    assert report["servo"]["converged"] is False
+    assert report["servo"]["iterations"] == 3
+    assert json.loads((tmp_path / "report.json").read_text())["servo"]["converged"] is False
+
+
+def test_cli_arguments(tmp_path: Path):
+    from app.__main__ import main, parse_args
+
+    args = parse_args(["--robot", "ur5", "--port", "9001", "--seed", "4", "--headless", "--out", str(tmp_path)])
+    assert (args.robot, args.port, args.seed, args.headless, args.host) == ("ur5", 9001, 4, True, "127.0.0.1")
+    assert main(["--headless"]) == 2  # --out is required
+    with pytest.raises(SystemExit):
+        parse_args(["--robot", "puma"])

@@ -1,0 +1,137 @@
+"""The lab's parts without a server: renderer, detector on rendered images, trial planner,
+projective-to-world alignment, overlays."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.align import align_projective_to_world, apply_h, line_segment
+from app.lab_state import LabSettings
+from app.planner import fixed_plan, plan_trials
+from app.render import (
+    CameraView,
+    Overlay,
+    RenderConfig,
+    compose,
+    epipolar_lines,
+    fundamental_from_cameras,
+    plot_convergence,
+    render_view,
+    roi_around,
+)
+from projkin.detection import detect_markers
+
+
+def camera(f=1000.0, size=(640, 480)):
+    K = np.array([[f, 0, (size[0] - 1) / 2], [0, f, (size[1] - 1) / 2], [0, 0, 1.0]])
+    return CameraView(K, np.eye(4), size)
+
+
+def test_markers_render_with_perspective_size_and_are_detected_sub_pixel():
+    view = camera()
+    X = np.array([[0.01, 0.02, 1.0], [-0.1, 0.05, 2.0], [0.2, -0.1, 1.5]])
+    img = render_view(view, X, config=RenderConfig(sensor_noise=0.0), rng=np.random.default_rng(0))
+    uv, z = view.project(X)
+    found = detect_markers(img, uv + 1.0)
+    assert np.abs(found - uv).max() < 0.05
+    # Radius f R / z: the marker twice as far has a quarter of the bright pixels.
+    def area(p):
+        u, v = np.round(p).astype(int)
+        return (img[v - 20 : v + 21, u - 20 : u + 21] > 128).sum()
+    assert area(uv[1]) < 0.4 * area(uv[0])
+
+
+def test_noise_jitter_is_the_measurement_noise():
+    view = camera()
+    X = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.1, 1.0]])
+    uv, _ = view.project(X)
+    rng = np.random.default_rng(1)
+    errs = [detect_markers(render_view(view, X, jitter_px=0.5, rng=rng), uv) - uv for _ in range(30)]
+    sd = np.std(np.concatenate(errs))
+    assert 0.35 < sd < 0.7
+
+
+def test_arm_silhouette_stays_below_the_detector_threshold():
+    view = camera()
+    arm = np.array([[-0.3, 0.2, 1.2], [0.3, 0.2, 1.2]])
+    img = render_view(view, np.array([[0.0, 0.0, 1.0]]), arm_points_world=arm, rng=np.random.default_rng(0))
+    assert img.max() > 200
+    u, v = view.project(arm)[0].mean(axis=0).round().astype(int)
+    assert 30 < img[v, u] < 110
+
+
+def test_planner_widens_within_limits_and_visibility():
+    ref = np.zeros(3)
+    lo, hi = np.array([-1.0, -0.2, -3.0]), np.array([1.0, 3.0, 3.0])
+    feasible = lambda q: abs(q[2]) < 0.3  # joint 3 loses a marker beyond ±0.3 rad  # noqa: E731
+    plan = plan_trials(ref, lo, hi, feasible, max_span=1.0, n_steps=5, limit_margin=0.05)
+    assert plan.intervals[0] == pytest.approx([-0.5, 0.5], abs=0.021)
+    assert plan.intervals[1, 0] >= -0.15 - 1e-9 and plan.spans[1] == pytest.approx(1.0, abs=0.021)
+    assert plan.spans[2] < 0.61 and plan.limited_by[2] == "visibility"
+    assert all(feasible(q) for _, q in plan.samples())
+    assert len(plan.samples()) == 15
+    with pytest.raises(ValueError, match="reference"):
+        plan_trials(ref, lo, hi, lambda q: False)
+
+
+def test_fixed_plan_is_shifted_not_shrunk_at_a_limit():
+    plan = fixed_plan(np.array([0.9]), np.array([-1.0]), np.array([1.0]), span=0.6, n_steps=4)
+    assert plan.spans[0] == pytest.approx(0.6)
+    assert 0.9 + plan.intervals[0, 1] <= 0.95 + 1e-12
+
+
+def test_alignment_recovers_a_projective_frame():
+    rng = np.random.default_rng(2)
+    X_world = rng.uniform(-0.5, 0.5, (60, 3)) + [0.5, 0.0, 0.8]
+    G = rng.normal(size=(4, 4))
+    X_proj = np.c_[X_world, np.ones(60)] @ np.linalg.inv(G).T * rng.uniform(0.3, 3, (60, 1))
+    H = align_projective_to_world(X_proj, X_world)
+    assert np.abs(apply_h(H, X_proj) - X_world).max() < 1e-8
+    # A line through two world points, handed over as projective points, comes back on them.
+    a, b = X_world[0], X_world[1]
+    line = np.c_[np.stack([a, b]), np.ones(2)] @ np.linalg.inv(G).T
+    seg = line_segment(H, line, near=a, half_length=0.1)
+    d = (b - a) / np.linalg.norm(b - a)
+    assert np.allclose(seg.mean(axis=0), a, atol=1e-8)
+    assert abs(abs(np.dot((seg[1] - seg[0]) / 0.2, d)) - 1) < 1e-8
+    with pytest.raises(ValueError):
+        align_projective_to_world(X_proj[:3], X_world[:3])
+
+
+def test_epipolar_line_passes_through_the_correspondence():
+    rng = np.random.default_rng(3)
+    K = np.array([[900.0, 0, 320], [0, 900, 240], [0, 0, 1]])
+    R = np.array([[np.cos(0.2), 0, np.sin(0.2)], [0, 1, 0], [-np.sin(0.2), 0, np.cos(0.2)]])
+    P_left = K @ np.c_[np.eye(3), np.zeros(3)]
+    P_right = K @ np.c_[R, [-0.3, 0.0, 0.05]]
+    F = fundamental_from_cameras(P_left, P_right)
+    X = np.r_[rng.uniform(-0.3, 0.3, 2), 2.0, 1.0]
+    xl, xr = P_left @ X, P_right @ X
+    xl, xr = xl[:2] / xl[2], xr[:2] / xr[2]
+    in_right, in_left = epipolar_lines(F, xl, xr)
+    assert abs(in_right @ np.r_[xr, 1]) < 1e-6 and abs(in_left @ np.r_[xl, 1]) < 1e-6
+    assert epipolar_lines(F, np.array([np.nan, 1.0]), None) == (None, None)
+
+
+def test_compose_and_plot_sizes():
+    img = np.zeros((480, 640), np.uint8)
+    pts = np.array([[100.0, 100.0], [300.0, 200.0]])
+    ov = Overlay(detections=pts, predictions=pts + 1, targets=pts + 5, trails=[np.stack([pts, pts + 3])],
+                 circles=[pts], epipolar=np.array([0.0, 1.0, -150.0]), selected=0, caption="left")
+    out = compose(img, ov, scale=0.5)
+    assert out.shape == (240, 320, 3) and out.max() > 0
+    roi = roi_around(pts, (640, 480))
+    zoomed = compose(img, ov, scale=0.5, roi=roi)
+    assert zoomed.shape == (240, 320, 3)
+    assert plot_convergence(np.geomspace(100, 0.1, 20)).shape == (400, 640, 3)
+    assert plot_convergence(np.array([])).shape == (400, 640, 3)
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError, match="robot"):
+        LabSettings(robot="puma").check()
+    with pytest.raises(ValueError, match="gain"):
+        LabSettings(gain="fast").check()
+    with pytest.raises(ValueError, match="span"):
+        LabSettings(span=10.0).check()
