@@ -35,7 +35,10 @@ class ServoConfig:
         tol_px: convergence threshold on the RMS pixel error.
         damping_threshold: relative singular value below which damping starts.
         min_markers: fewest markers that must be seen in each camera to move.
-        jump_px: the servo stops if the error grows by more than this in one step.
+        jump_px: the servo stops if the measured image motion since the last step differs from
+            the motion the model predicts for the joint readings by more than this (RMS px): a
+            mislabelled or swapped marker, not a move of the arm. It stays stopped until the
+            images agree with the model again (or `Servo.accept_images()` is called).
         q_lower, q_upper: optional (n,) joint limits; the command never leaves them in one step.
         line_search: shrink a step that the model predicts would increase the image error.
         law: "model" — each period, move towards the configuration that the projective model
@@ -57,7 +60,7 @@ class ServoConfig:
     tol_px: float = 0.25
     damping_threshold: float = 1e-3
     min_markers: int = 3
-    jump_px: float = 80.0
+    jump_px: float = 20.0
     q_lower: np.ndarray | None = None
     q_upper: np.ndarray | None = None
     line_search: bool = True
@@ -151,6 +154,7 @@ class Servo:
     iteration: int = 0
     last_error_px: float = float("nan")
     _q_goal: np.ndarray | None = field(default=None, repr=False)
+    _last: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     def __post_init__(self):
         M = self.model.n_markers
@@ -184,10 +188,12 @@ class Servo:
         n_vis = (int(used[0].sum()), int(used[1].sum()))
         if min(n_vis) < cfg.min_markers:
             return ServoCommand(zero, rms, False, reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible", n_visible=n_vis)
-        jumped = np.isfinite(self.last_error_px) and rms - self.last_error_px > cfg.jump_px
-        if jumped:
-            # Keep the old reference so a marker mismatch does not become the new normal.
-            return ServoCommand(zero, rms, False, reason=f"error jumped {self.last_error_px:.1f} → {rms:.1f} px", n_visible=n_vis)
+        s_now = np.stack([left, right])
+        innovation = self._innovation(q, s_now)
+        if innovation > cfg.jump_px:
+            return ServoCommand(zero, rms, False, n_visible=n_vis,
+                                reason=f"image jump: markers moved {innovation:.1f} px off the model's prediction")
+        self._last = (q.copy(), s_now)
         self.last_error_px = rms
         if rms < cfg.tol_px:
             return ServoCommand(zero, rms, True, reason="converged", n_visible=n_vis)
@@ -208,6 +214,21 @@ class Servo:
         if cfg.line_search:
             qdot = self._line_search(q, qdot, e, used, s_model)
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)
+
+    def _innovation(self, q: np.ndarray, s_now: np.ndarray) -> float:
+        """RMS px between the measured image motion since the last accepted step and the motion
+        the model predicts from the joint readings (0 when there is no previous step)."""
+        if self._last is None:
+            return 0.0
+        q_prev, s_prev = self._last
+        predicted = np.stack(predict(self.model, q)) - np.stack(predict(self.model, q_prev))
+        d = (s_now - s_prev) - predicted
+        ok = np.isfinite(d).all(-1)
+        return float(np.sqrt(np.mean(np.sum(d[ok] ** 2, -1)))) if ok.any() else 0.0
+
+    def accept_images(self) -> None:
+        """Take the next measurement as the new reference even if it jumped (operator override)."""
+        self._last = None
 
     def _model_step(self, q, e, used, s_model, rms, lam) -> np.ndarray | None:
         """Joint velocity towards the model's configuration for the measured error, or None.
@@ -261,3 +282,33 @@ class Servo:
         hi = np.full_like(q, np.inf) if cfg.q_upper is None else np.asarray(cfg.q_upper, float)
         q_next = np.clip(q + cfg.dt * qdot, lo, hi)
         return (q_next - q) / cfg.dt
+
+
+@dataclass
+class Watchdog:
+    """The command a robot may apply now: the last one, while it is younger than one period.
+
+    A late or lost answer must never keep the arm moving on an old velocity, so a command older
+    than `period` seconds reads as zero.
+    """
+
+    period: float
+    qdot: np.ndarray | None = None
+    stamp: float = float("-inf")
+
+    def __post_init__(self):
+        if not (np.isfinite(self.period) and self.period > 0):
+            raise ValueError(f"period: must be a positive number of seconds, got {self.period}")
+
+    def command(self, qdot: np.ndarray, t: float) -> None:
+        """Record a new command (n,) issued at time t (s)."""
+        self.qdot = np.array(qdot, dtype=float)
+        self.stamp = float(t)
+
+    def applied(self, t: float, n_joints: int | None = None) -> np.ndarray:
+        """(n,) joint velocity to apply at time t: the last command, or zero if it is stale."""
+        if self.qdot is None:
+            return np.zeros(0 if n_joints is None else n_joints)
+        if t - self.stamp > self.period + 1e-9 or t < self.stamp:
+            return np.zeros_like(self.qdot)
+        return self.qdot
