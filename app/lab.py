@@ -85,19 +85,7 @@ class Lab:
         st.phase = Phase.IDLE
         st.q = self.robot.q_reference.copy()
         st.plan = None
-        st.trial_index = 0
-        st.trail = []
-        st.trail_history = []
-        st.model = None
-        st.fit = None
-        st.T_world_proj = None
-        st.goal_q = None
-        st.targets = None
-        st.log = ServoLog()
-        st.trials = None
-        st.held_out = None
-        st.F = None
-        st.data_source = "simulated"
+        st.clear_results()
         st.progress = 0.0
         st.status = f"Ready ({s.robot}, seed {s.seed}): press Run trial motions"
         self._servo = None
@@ -257,19 +245,7 @@ class Lab:
     def _start_trials(self) -> None:
         st = self.state
         st.plan = self.make_plan()
-        st.trial_index = 0
-        st.trail = []
-        st.trail_history = []
-        st.model = None
-        st.fit = None
-        st.T_world_proj = None
-        st.targets = None
-        st.goal_q = None
-        st.trials = None
-        st.held_out = None
-        st.F = None
-        st.data_source = "simulated"
-        st.log = ServoLog()
+        st.clear_results()
         self._trial_rows = []
         self._samples = st.plan.samples()
         # The path: every trial position, with `animate` in-between frames before each.

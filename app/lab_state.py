@@ -218,6 +218,22 @@ class LabState:
     commands: collections.deque = field(default_factory=collections.deque)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
+    def clear_results(self) -> None:
+        """Forget the trial data, the model, targets and servo log (a new experiment starts)."""
+        self.trial_index = 0
+        self.trail = []
+        self.trail_history = []
+        self.trials = None
+        self.held_out = None
+        self.F = None
+        self.model = None
+        self.fit = None
+        self.T_world_proj = None
+        self.goal_q = None
+        self.targets = None
+        self.log = ServoLog()
+        self.data_source = "simulated"
+
     def push(self, kind: CommandKind, payload: Any = None, client_id: int | None = None) -> None:
         with self.lock:
             self.commands.append(Command(kind, payload, client_id))
