@@ -46,7 +46,9 @@ class ServoConfig:
             "jacobian" — the paper's linear law q̇ = -λ J⁺ (s - s*) (eq 25). Both close the loop
             on the measured images; "model" falls back to "jacobian" when its solve fails.
         ik_iterations: iteration cap of the inverse-kinematics solve of the "model" law.
-        ik_accept_px: a cold solve ending above this error is retried from random starts.
+        ik_accept_px: a solve ending above this error, or above 3× the part of the measured
+            error that no joint motion can remove to first order (noise, model error), counts as
+            a local minimum: a cold solve is retried from random starts, a warm one falls back.
         seed: seed of those random starts (the servo is deterministic for given inputs).
     """
 
@@ -66,7 +68,7 @@ class ServoConfig:
     line_search: bool = True
     law: str = "model"
     ik_iterations: int = 30
-    ik_accept_px: float = 0.5
+    ik_accept_px: float = 2.0
     seed: int = 0
 
     def __post_init__(self):
@@ -204,7 +206,10 @@ class Servo:
         lam = cfg.gain_at(rms)
         qdot = None
         if cfg.law == "model":
-            qdot = self._model_step(q, e, used, s_model, rms, lam)
+            # The part of the error no motion removes to first order sets the IK's floor.
+            r_lin = ev - Jv @ (J_pinv @ ev)
+            floor_px = float(np.sqrt(np.sum(r_lin**2) / max(used.sum(), 1)))
+            qdot = self._model_step(q, e, used, s_model, rms, lam, max(cfg.ik_accept_px, 3.0 * floor_px))
         if qdot is None:
             qdot = -lam * (J_pinv @ ev)
         peak = np.max(np.abs(qdot))
@@ -230,7 +235,7 @@ class Servo:
         """Take the next measurement as the new reference even if it jumped (operator override)."""
         self._last = None
 
-    def _model_step(self, q, e, used, s_model, rms, lam) -> np.ndarray | None:
+    def _model_step(self, q, e, used, s_model, rms, lam, accept_px) -> np.ndarray | None:
         """Joint velocity towards the model's configuration for the measured error, or None.
 
         The measured error moves the model's own prediction: the goal for the model is
@@ -248,9 +253,9 @@ class Servo:
             # Cold: the whole way to the goal, past local minima of the image error.
             ik = solve_image_ik_multistart(
                 self.model, s_goal, q, used, rng=np.random.default_rng(self.config.seed),
-                accept_px=max(self.config.ik_accept_px, 0.5 * self.config.tol_px),
+                accept_px=accept_px,
             )
-        if not ik.success or ik.error_px > max(self.config.ik_accept_px, 0.5 * rms):
+        if not ik.success or ik.error_px > max(accept_px, 0.5 * rms):
             self._q_goal = None
             return None
         self._q_goal = ik.q
