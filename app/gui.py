@@ -16,7 +16,7 @@ import viser
 import viser.uplot
 
 from app.lab import Lab
-from app.lab_state import GAIN_MODES, ROBOTS, CommandKind, LabSettings, Phase
+from app.lab_state import GAIN_MODES, ROBOTS, SERVO_METHODS, CommandKind, LabSettings, Phase
 from app.overlays import OverlayBuilder, ViewOptions
 from app.scene import LabScene
 
@@ -38,9 +38,16 @@ HELP_TARGET = (
     "(teach by showing); the servo never sees the goal angles."
 )
 HELP_SERVO = (
-    "q̇ = −λ J⁺ (s − s*) (eq 25) with J = J_G(PM) P [Ĥ₁(q)M … Ĥₙ(q)M] (eq 21–24): the "
-    "motor–image Jacobian of the projective model. Adaptive gain "
-    "λ(x) = (λ₀ − λ∞) exp(−λ'₀ x / (λ₀ − λ∞)) + λ∞; damped J⁺ near singularities."
+    "Eq 25: q̇ = −λ J⁺ (s − s*) with J = J_G(PM) P [Ĥ₁(q)M … Ĥₙ(q)M] (eq 21–24), the "
+    "motor–image Jacobian of the projective model; damped J⁺ near singularities. The model law "
+    "moves towards the configuration whose predicted images ŝ(q*) equal ŝ(q) − (s − s*) (image-"
+    "space inverse kinematics on H(q)M₀), a fraction λ·dt of the way per period. Adaptive gain "
+    "λ(x) = (λ₀ − λ∞) exp(−λ'₀ x / (λ₀ − λ∞)) + λ∞."
+)
+HELP_METHOD = (
+    "Switch methods on the same target: projkin's laws use only the fitted projective model; "
+    "calibrated IBVS is given the true intrinsics, camera poses and kinematics; Broyden probes "
+    "each joint, then updates its Jacobian from the motion it sees."
 )
 HELP_FRAME = (
     "Green: markers triangulated from the detections; cyan: the model's H(q)M₀; orange: joint "
@@ -114,6 +121,8 @@ class LabGui:
                 self._build_goal_sliders()
                 self.set_goal = gui.add_button("Set target from goal", disabled=True)
             gui.add_markdown(HELP_TARGET)
+            self.method = gui.add_dropdown("Servo method", SERVO_METHODS, initial_value=s.method)
+            gui.add_markdown(HELP_METHOD)
             self.gain = gui.add_dropdown("Gain mode", GAIN_MODES, initial_value=s.gain)
             self.lam = gui.add_slider("λ (constant gain, 1/s)", 0.1, 15.0, 0.1, s.lam)
             self.lam_0 = gui.add_slider("λ₀ (adaptive gain at zero error, 1/s)", 2.5, 15.0, 0.1, s.lam_0)
@@ -240,11 +249,12 @@ class LabGui:
             st.auto_plan = bool(self.auto_plan.value)
             st.span = float(self.span.value)
             st.n_steps = int(self.steps.value)
+            st.method = str(self.method.value)
             st.gain = str(self.gain.value)
             st.lam = float(self.lam.value)
             st.lam_0 = float(self.lam_0.value)
 
-        for h in (self.sigma, self.auto_plan, self.span, self.steps, self.gain, self.lam, self.lam_0):
+        for h in (self.sigma, self.auto_plan, self.span, self.steps, self.method, self.gain, self.lam, self.lam_0):
             h.on_update(live_settings)
 
         def view_options(_event) -> None:
@@ -269,7 +279,8 @@ class LabGui:
         return LabSettings(
             robot=str(self.robot.value), seed=int(self.seed.value), sigma_px=float(self.sigma.value),
             auto_plan=bool(self.auto_plan.value), span=float(self.span.value),
-            n_steps=int(self.steps.value), gain=str(self.gain.value), lam=float(self.lam.value),
+            n_steps=int(self.steps.value), method=str(self.method.value), gain=str(self.gain.value),
+            lam=float(self.lam.value),
             lam_0=float(self.lam_0.value), dt=s.dt, max_iterations=s.max_iterations,
             n_held_out=s.n_held_out)
 

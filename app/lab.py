@@ -30,6 +30,7 @@ from app.lab_state import (
 from app.planner import fixed_plan, plan_trials
 from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
 from projkin import io as pio
+from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.calibration import calibrate
 from projkin.detection import DetectorConfig, detect_markers
 from projkin.kinematics import markers_at
@@ -509,12 +510,24 @@ class Lab:
     def _start_servo(self) -> None:
         st = self.state
         s = st.settings
-        cfg = _servo_config(s, self.robot.q_lower, self.robot.q_upper)
-        self._servo = Servo(st.model, st.targets[0], st.targets[1], cfg)
+        self._servo = self._make_controller(s, st.targets[0], st.targets[1])
         st.log = ServoLog()
         st.phase = Phase.SERVOING
-        st.status = "Servoing…"
+        st.status = f"Servoing ({s.method})…"
         self._changed()
+
+    def _make_controller(self, s: LabSettings, target_left: np.ndarray, target_right: np.ndarray):
+        """The chosen servo method; every one answers step(q, left, right) -> ServoCommand."""
+        cfg = _servo_config(s, self.robot.q_lower, self.robot.q_upper)
+        if s.method == "projkin (model)":
+            return Servo(self.state.model, target_left, target_right, cfg)
+        if s.method == "projkin (eq 25)":
+            return Servo(self.state.model, target_left, target_right, replace(cfg, law="jacobian"))
+        common = dict(dt=s.dt, max_qdot=cfg.max_qdot, tol_px=cfg.tol_px, q_lower=cfg.q_lower, q_upper=cfg.q_upper)
+        if s.method == "calibrated IBVS":
+            return CalibratedIBVS.from_scene(self.scene, target_left, target_right, IBVSConfig(**common))
+        return BroydenUVS(self.robot.n_joints, target_left, target_right,
+                          BroydenConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=cfg.lam_inf, **common))
 
     def _servo_step(self) -> None:
         st = self.state
@@ -534,7 +547,7 @@ class Lab:
             st.status = f"Servo: {cmd.error_px:.2f} px after {it} iterations. Converged"
             self._changed()
             return
-        if not np.any(qdot):  # the servo's safe stop: markers lost, error jumped, ...
+        if not np.any(qdot) and "probing" not in str(cmd.reason):  # a safe stop: markers lost, jump, ...
             st.phase = Phase.FITTED
             st.status = f"Servo stopped after {it} iterations: {cmd.reason}"
             self._changed()
@@ -590,6 +603,7 @@ class Lab:
                 "converged": st.phase == Phase.CONVERGED,
                 "iterations": st.log.iterations,
                 "final_error_px": st.log.error_px[-1] if st.log.error_px else None,
+                "method": st.settings.method,
                 "gain": st.settings.gain,
                 "lam": st.settings.lam,
                 "goal_q": None if st.goal_q is None else [float(v) for v in st.goal_q],

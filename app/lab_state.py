@@ -18,6 +18,8 @@ import numpy as np
 
 ROBOTS = ("rx90", "ur5")
 GAIN_MODES = ("adaptive", "constant")
+# Servo methods the lab can switch between on the same target (issue: side by side).
+SERVO_METHODS = ("projkin (model)", "projkin (eq 25)", "calibrated IBVS", "Broyden UVS")
 
 
 class Phase(str, enum.Enum):
@@ -60,6 +62,9 @@ class LabSettings:
         auto_plan: let the planner choose each joint's trial span (else ``span`` for all).
         span: trial-motion span in radians (upper bound for the planner when ``auto_plan``).
         n_steps: positions per trial motion.
+        method: servo method: projkin's model law or eq 25 (both on the projective model), or
+            the baselines: calibrated stereo IBVS (knows the true cameras and kinematics) and
+            Broyden uncalibrated servoing (probes each joint, then rank-one updates).
         gain: servo gain mode.
         lam: constant servo gain λ (1/s).
         lam_0: adaptive gain at zero error λ₀ (1/s); λ∞ = min(2.5, λ₀) far from the target.
@@ -74,6 +79,7 @@ class LabSettings:
     auto_plan: bool = True
     span: float = 1.0
     n_steps: int = 9
+    method: str = SERVO_METHODS[0]
     gain: str = "adaptive"
     lam: float = 1.0
     lam_0: float = 8.0
@@ -84,6 +90,8 @@ class LabSettings:
     def check(self) -> "LabSettings":
         if self.robot not in ROBOTS:
             raise ValueError(f"robot: {self.robot!r} is not one of {', '.join(ROBOTS)}")
+        if self.method not in SERVO_METHODS:
+            raise ValueError(f"method: {self.method!r} is not one of {', '.join(SERVO_METHODS)}")
         if self.gain not in GAIN_MODES:
             raise ValueError(f"gain: {self.gain!r} is not one of {', '.join(GAIN_MODES)}")
         if not (self.sigma_px >= 0):

@@ -1,4 +1,4 @@
-"""The ``projkin`` command (interface.md): ``calibrate``, ``predict``, ``servo``, ``metric``.
+"""The ``projkin`` command (interface.md): ``calibrate``, ``predict``, ``servo``, ``metric``, ``report``.
 
 Every command exits 0 on success and 2 on bad input or failure, printing exactly one line
 ``error: <what and where>`` on stderr and never a traceback; Ctrl-C exits 130. Output files are
@@ -395,26 +395,90 @@ def cmd_servo(args: argparse.Namespace) -> int:
 # metric
 
 
+def _self_calibrate(metric, model: ProjectiveModel, where: str, trials: TrialData | None = None,
+                    refine: bool = True):
+    """``metric.self_calibrate`` with its failures turned into one-line command errors."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numerical chatter is not the user's business here
+        try:
+            return metric.self_calibrate(model, trials, refine=refine)
+        except np.linalg.LinAlgError as e:  # before ValueError: it is a subclass
+            raise CommandError(f"metric: {where}: numerical failure: {e}") from None
+        except ValueError as e:
+            raise CommandError(f"metric: {where}: {e}") from None
+
+
+def _load_matching_trials(path: str, model: ProjectiveModel) -> TrialData:
+    trials = pio.load_trials(path)
+    if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
+        raise CommandError(f"{path}: {trials.n_joints} joints and {trials.n_markers} markers, but the model "
+                           f"has {model.n_joints} joints and {model.n_markers} markers")
+    return trials
+
+
 def cmd_metric(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
+    trials = _load_matching_trials(args.trials, model) if args.trials else None
+    metric = _module("projkin.metric")
+    result = _self_calibrate(metric, model, args.model, trials, refine=not args.no_refine)
+    if args.table:
+        truth = trials.meta.get("truth") if trials is not None else None
+        sys.stdout.write(metric.format_table(result, truth) + "\n")
+        sys.stdout.flush()
+    else:
+        _write_line(sys.stdout, result.to_json())
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
+# report
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    trials = pio.load_trials(args.trials)
+    if args.output is not None:
+        for given in (args.trials, args.model):
+            if given is not None and _same_file(given, args.output):
+                raise CommandError(f"{args.output}: is an input file; refusing to overwrite it")
+        out_dir = Path(args.output).parent
+        if not out_dir.is_dir():
+            raise CommandError(f"{args.output}: cannot write: directory {str(out_dir)!r} does not exist")
+        if Path(args.output).is_dir():
+            raise CommandError(f"{args.output}: cannot write: is a directory")
+    if args.model is not None:
+        model = pio.load_model(args.model)
+        if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
+            raise CommandError(f"{args.trials}: {trials.n_joints} joints and {trials.n_markers} markers, but "
+                               f"{args.model} has {model.n_joints} joints and {model.n_markers} markers")
+    else:
+        _check_calibratable(trials, args.trials)
+        calibration = _module("projkin.calibration")
+        progress = _Progress(sys.stderr, enabled=not args.quiet)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                model = calibration.calibrate(trials, progress=progress)
+            except np.linalg.LinAlgError as e:
+                raise CommandError(f"calibrate: {args.trials}: numerical failure: {e}") from None
+            except ValueError as e:
+                raise CommandError(f"calibrate: {args.trials}: {e}") from None
+            finally:
+                progress.close()
+    metric = _module("projkin.metric")
+    result, failure = None, None
     try:
-        metric = importlib.import_module("projkin.metric")
-    except ModuleNotFoundError as e:
-        if e.name == "projkin.metric":
-            raise CommandError("metric: not implemented yet") from None
-        raise
-    fn = next((getattr(metric, n) for n in ("self_calibrate", "metric_upgrade", "metric_from_model")
-               if callable(getattr(metric, n, None))), None)
-    if fn is None:
-        raise CommandError("metric: not implemented yet")
-    try:
-        result = fn(model)
-    except ValueError as e:
-        raise CommandError(f"metric: {args.model}: {e}") from None
-    keys = ("axis_angles_deg", "link_lengths", "K_left", "K_right")
-    if not isinstance(result, dict):
-        result = result.to_json() if hasattr(result, "to_json") else {k: getattr(result, k) for k in keys}
-    _write_line(sys.stdout, result)
+        result = _self_calibrate(metric, model, args.model or args.trials, trials)
+    except CommandError as e:  # a report without the metric part is still a report
+        failure = str(e)
+    truth = (trials.meta or {}).get("truth")
+    text = metric.report_markdown(model, result, trials=trials, truth=truth,
+                                  source=Path(args.trials).name, metric_error=failure)
+    if args.output is None:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    else:
+        pio.write_atomic(args.output, text)
+        print(f"report written to {args.output}")
     return EXIT_OK
 
 
@@ -454,9 +518,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
     s.set_defaults(func=cmd_servo)
 
-    m = sub.add_parser("metric", help="self-calibration: axis angles, link lengths, intrinsics")
+    m = sub.add_parser("metric", help="self-calibration: axis angles, link lengths, intrinsics",
+                       description='Recover the metric robot and both cameras from a projective model and print '
+                                   '{"axis_angles_deg": [...], "link_lengths": [...], "K_left": 3x3, "K_right": 3x3, '
+                                   '...} (one JSON line), or tables with --table.')
     m.add_argument("model", metavar="MODEL.json")
+    m.add_argument("--trials", metavar="TRIALS.json", default=None,
+                   help="refine on these observations (the model's trial data) instead of the model's predictions")
+    m.add_argument("--table", action="store_true", help="human-readable tables instead of JSON")
+    m.add_argument("--no-refine", action="store_true", help="linear upgrade only (no metric bundle adjustment)")
     m.set_defaults(func=cmd_metric)
+
+    r = sub.add_parser("report", help="markdown report like the paper's Table 1 (residuals, axes, intrinsics)",
+                       description="Per-joint residuals with fixed and free markers, axis angles, link lengths, DH "
+                                   "parameters and intrinsics from metric self-calibration, with the simulator's "
+                                   "true values beside them when the trial file holds them. Calibrates TRIALS.json "
+                                   "unless --model is given.")
+    r.add_argument("trials", metavar="TRIALS.json", help="trial data (projkin-trials/1)")
+    r.add_argument("--model", metavar="MODEL.json", default=None, help="use this model instead of calibrating")
+    r.add_argument("-o", "--output", metavar="REPORT.md", default=None, help="write here instead of stdout")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    r.set_defaults(func=cmd_report)
     return p
 
 
@@ -483,7 +565,7 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         if args.command is None:
-            raise CommandError("missing command (calibrate, predict, servo or metric); see projkin --help")
+            raise CommandError("missing command (calibrate, predict, servo, metric or report); see projkin --help")
         return args.func(args)
     except SystemExit as e:  # --help / --version
         return e.code if isinstance(e.code, int) else EXIT_OK

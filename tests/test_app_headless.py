@@ -59,3 +59,20 @@ def test_cli_arguments(tmp_path: Path):
     assert main(["--headless"]) == 2  # --out is required
     with pytest.raises(SystemExit):
         parse_args(["--robot", "puma"])
+
+
+@pytest.mark.parametrize("method", ["projkin (eq 25)", "calibrated IBVS", "Broyden UVS"])
+def test_every_servo_method_converges_on_the_lab_target(method: str, tmp_path: Path):
+    from app.headless import run_headless
+    from app.lab_state import LabSettings
+
+    report = run_headless(LabSettings(robot="rx90", seed=1, method=method), tmp_path)
+    assert report["servo"]["converged"] is True, report["servo"]
+    assert report["servo"]["final_error_px"] < 0.5
+
+
+def test_an_unknown_servo_method_is_refused():
+    from app.lab_state import LabSettings
+
+    with pytest.raises(ValueError, match="method"):
+        LabSettings(method="magic").check()

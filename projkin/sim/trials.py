@@ -69,7 +69,7 @@ def observe_many(scene: SimScene, q, sigma: float = 0.0,
 
 def make_trials(scene: SimScene, reference_q=None, span=0.6, n_positions: int = 9,
                 sigma: float = 0.1, rng: np.random.Generator | None = None,
-                joints=None) -> TrialData:
+                joints=None, truth: bool = True) -> TrialData:
     """Simulate the trial motions of a calibration (one joint at a time about a reference).
 
     Args:
@@ -80,18 +80,37 @@ def make_trials(scene: SimScene, reference_q=None, span=0.6, n_positions: int = 
         sigma: image noise in pixels (per coordinate).
         rng: generator for the noise (a fresh one when None and ``sigma > 0``).
         joints: joints to move (default all).
+        truth: add the optional ground-truth block ``meta["truth"]`` (see `ground_truth`).
 
     Returns:
         TrialData with ``q (S, n)``, ``joint (S,)`` (the moving joint), ``left/right (S, M, 2)``
-        (NaN for markers not seen) and ``reference_q``.
+        (NaN for markers not seen), ``reference_q`` and ``meta`` (source, robot, sigma and,
+        with ``truth``, the metric ground truth).
     """
     robot = scene.robot
     ref = robot.q_reference if reference_q is None else robot.check_q(reference_q)
     q, joint = trial_angles(ref, robot.q_lower, robot.q_upper, span, n_positions, joints)
     left, right = observe_many(scene, q, sigma=sigma, rng=rng)
+    meta = {"source": "projkin.sim", "robot": robot.name, "sigma": float(sigma)}
+    if truth:
+        meta["truth"] = ground_truth(scene)
     return TrialData(image_size=tuple(scene.rig.image_size), q=q, joint=joint, left=left,
-                     right=right, reference_q=np.array(ref, dtype=float),
-                     meta={"source": "projkin.sim", "robot": robot.name, "sigma": float(sigma)})
+                     right=right, reference_q=np.array(ref, dtype=float), meta=meta)
+
+
+def ground_truth(scene: SimScene) -> dict:
+    """The simulator's metric truth in the layout of ``projkin.metric.truth_summary``.
+
+    Axis angles and common-normal distances of consecutive axes (largest 1), DH rows, both
+    intrinsics and the camera poses in the robot-base frame of the axes at q = 0: what
+    ``projkin metric`` recovers, for ``projkin report`` to show beside it. Small (~70 numbers).
+    """
+    from projkin.metric import truth_summary
+
+    points, dirs = scene.robot.joint_axes(np.zeros(scene.robot.n_joints))
+    rig = scene.rig
+    return truth_summary(points, dirs, rig.K_left, rig.K_right, rig.T_world_left,
+                         rig.T_world_right)
 
 
 def random_configurations(scene: SimScene, n: int, max_offset: float = 0.5,
