@@ -280,31 +280,39 @@ def read_target(path: str, n_markers: int) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
-def servo_config(servo_module, args: argparse.Namespace):
-    """A ``ServoConfig`` from the command-line options, passing only the fields it has."""
-    cls = servo_module.ServoConfig
+def read_joint_limits(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
+    """(lower (n,), upper (n,)) from ``{"lower": [n], "upper": [n]}`` (radians)."""
+    obj = pio.load_json(path, "joint limits")
+    w = pio._Where(path)
+    if not isinstance(obj, dict):
+        raise w.error(f'expected {{"lower": [...], "upper": [...]}}, got {pio._show(obj)}')
+    out = []
+    for key in ("lower", "upper"):
+        if key not in obj:
+            raise w.key(key).error("missing")
+        out.append(pio.parse_joints(obj[key], w.key(key), n_joints))
+    if np.any(out[0] >= out[1]):
+        raise w.error("every lower limit must be below its upper limit")
+    return out[0], out[1]
+
+
+def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
+    """A ``ServoConfig`` from the command-line options (defaults for those not given)."""
+    kwargs = {k: v for k, v in {"law": args.law, "gain": args.gain, "lam": args.lam, "lam_0": args.lam_0,
+                                 "lam_inf": args.lam_inf, "max_qdot": args.max_qdot, "tol_px": args.tol_px,
+                                 "dt": args.dt}.items() if v is not None}
+    kwargs.setdefault("dt", DEFAULT_DT)
+    if args.joint_limits is not None:
+        kwargs["q_lower"], kwargs["q_upper"] = read_joint_limits(args.joint_limits, n_joints)
     try:
-        names = {f.name for f in dataclasses.fields(cls)}
-    except TypeError:  # not a dataclass: trust the constructor
-        names = None
-    wanted = {"gain": args.gain, "lam": args.lam, "max_qdot": args.max_qdot, "tol_px": args.tol_px, "dt": args.dt}
-    kwargs = {}
-    for name, value in wanted.items():
-        if value is None:
-            continue
-        if names is not None and name not in names:
-            raise CommandError(f"servo: --{name.replace('_', '-')} is not supported by projkin.servo.ServoConfig")
-        kwargs[name] = value
-    if names is not None and "dt" in names and "dt" not in kwargs:
-        kwargs["dt"] = DEFAULT_DT
-    try:
-        return cls(**kwargs)
+        return servo_module.ServoConfig(**kwargs)
     except (TypeError, ValueError) as e:
         raise CommandError(f"servo: bad option: {e}") from None
 
 
 def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
-    """(q (n,), left (M, 2), right (M, 2)) from one JSON line ``{"q": [...], "left": [...], "right": [...]}``."""
+    """(q (n,), left (M, 2), right (M, 2), t or None) from one JSON line
+    ``{"q": [...], "left": [...], "right": [...], "t": seconds (optional)}``."""
     if not text.strip():
         raise ValueError(f"{where}: empty line")
     obj = pio.loads(text, where)
@@ -317,7 +325,10 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
             raise w.key(key).error("missing")
         parse = pio.parse_joints if key == "q" else pio.parse_points
         out.append(parse(obj[key], w.key(key), n_joints if key == "q" else n_markers))
-    return tuple(out)
+    t = obj.get("t")
+    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t)):
+        raise w.key("t").error(f"expected a time in seconds, got {pio._show(t)}")
+    return (*out, t)
 
 
 def _finite_or_none(v: Any) -> float | None:
@@ -329,10 +340,14 @@ def _finite_or_none(v: Any) -> float | None:
 
 
 def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int) -> dict:
-    """The answer to one stdin line: a command, or zero ``qdot`` with an ``"error"`` field."""
+    """The answer to one stdin line: a command, or zero ``qdot`` with an ``"error"`` field.
+
+    A line with a time ``"t"`` gets ``"t"`` and ``"valid_until"`` = t + dt back: the robot's
+    watchdog must not apply the command after that (see ``projkin.servo.Watchdog``).
+    """
     zero = [0.0] * n_joints
     try:
-        q, left, right = parse_servo_line(text, where, n_joints, n_markers)
+        q, left, right, t = parse_servo_line(text, where, n_joints, n_markers)
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": _one_line(e)}
     try:
@@ -358,6 +373,9 @@ def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int) ->
         out["cond"] = cond
     if getattr(cmd, "reason", None):
         out["reason"] = str(cmd.reason)
+    if t is not None:
+        out["t"] = float(t)
+        out["valid_until"] = float(t) + float(servo.config.dt)
     return out
 
 
@@ -365,7 +383,7 @@ def cmd_servo(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
     target_left, target_right = read_target(args.target, model.n_markers)
     servo_module = _module("projkin.servo")
-    config = servo_config(servo_module, args)
+    config = servo_config(servo_module, args, model.n_joints)
     try:
         servo = servo_module.Servo(model, target_left, target_right, config)
     except ValueError as e:
@@ -512,8 +530,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--target", metavar="TARGET.json", required=True, help='{"left": [[u, v], ...], "right": [...]}')
     s.add_argument("--dt", type=_positive("--dt"), default=None,
                    help=f"control period in seconds (default {DEFAULT_DT})")
-    s.add_argument("--gain", choices=("adaptive", "constant"), default=None, help="gain schedule")
-    s.add_argument("--lam", type=_positive("--lam"), default=None, help="gain λ")
+    s.add_argument("--law", choices=("model", "jacobian"), default=None,
+                   help="model: move towards the model's configuration for the measured error (default); "
+                        "jacobian: the paper's q̇ = -λ J⁺ (s - s*) (eq 25)")
+    s.add_argument("--gain", choices=("adaptive", "constant"), default=None, help="gain schedule (default adaptive)")
+    s.add_argument("--lam", type=_positive("--lam"), default=None, help="constant gain λ [1/s]")
+    s.add_argument("--lam-0", type=_positive("--lam-0"), default=None, help="adaptive gain at zero error [1/s]")
+    s.add_argument("--lam-inf", type=_positive("--lam-inf"), default=None, help="adaptive gain at large error [1/s]")
+    s.add_argument("--joint-limits", metavar="LIMITS.json", default=None,
+                   help='{"lower": [n], "upper": [n]} radians: no command leaves them within one period')
     s.add_argument("--max-qdot", type=_positive("--max-qdot"), default=None, help="joint speed limit [rad/s]")
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
     s.set_defaults(func=cmd_servo)

@@ -547,3 +547,31 @@ def test_metric_command(calibrated):
     out = json.loads(res.stdout)
     assert len(out["axis_angles_deg"]) == 5 and len(out["link_lengths"]) == 5
     assert np.asarray(out["K_left"]).shape == (3, 3) and np.asarray(out["K_right"]).shape == (3, 3)
+
+
+@needs_recorded
+def test_servo_options_time_stamps_and_joint_limits(calibrated, tmp_path):
+    r, model = calibrated
+    assert r.returncode == 0, r.stderr
+    t = pio.load_trials(RECORDED)
+    at_ref = [s for s in range(t.n_samples) if np.allclose(t.q[s], t.reference_q)]
+    target = dump(tmp_path / "target.json", {"left": pio._plain(t.left[at_ref[0]]),
+                                             "right": pio._plain(t.right[at_ref[0]])})
+    far = int(np.flatnonzero(t.joint == 0)[0])  # joint 0 at reference - 0.6 rad
+    q = t.q[far]
+    limits = dump(tmp_path / "limits.json", {"lower": (q - 0.01).tolist(), "upper": (q + 0.01).tolist()})
+    line = json.dumps({"q": q.tolist(), "left": pio._plain(t.left[far]), "right": pio._plain(t.right[far]),
+                       "t": 12.5})
+    for law in ("model", "jacobian"):
+        res = run("servo", model, "--target", target, "--law", law, "--lam-0", "6", "--lam-inf", "2",
+                  "--joint-limits", limits, "--dt", "0.05", stdin=line + "\n")
+        assert res.returncode == 0 and res.stderr == "", res.stderr
+        a = json.loads(res.stdout)
+        assert a["t"] == 12.5 and a["valid_until"] == pytest.approx(12.55)
+        # One period may not leave the limits: |qdot| · dt ≤ 0.01 rad.
+        assert np.all(np.abs(np.array(a["qdot"])) * 0.05 <= 0.01 + 1e-9) and any(a["qdot"])
+    bad = dump(tmp_path / "bad_limits.json", {"lower": [0.0] * 6, "upper": [0.0] * 6})
+    res = run("servo", model, "--target", target, "--joint-limits", bad, stdin="")
+    assert res.returncode == 2 and res.stderr.startswith("error: ") and "lower limit" in res.stderr
+    res = run("servo", model, "--target", target, stdin=line.replace("12.5", '"soon"') + "\n")
+    assert "error" in json.loads(res.stdout) and "t" in json.loads(res.stdout)["error"]
