@@ -44,6 +44,12 @@ HELP_SERVO = (
     "space inverse kinematics on H(q)M₀), a fraction λ·dt of the way per period. Adaptive gain "
     "λ(x) = (λ₀ − λ∞) exp(−λ'₀ x / (λ₀ − λ∞)) + λ∞."
 )
+HELP_METRIC = (
+    "All operators share one projective-to-metric map: their ±i eigenvectors lie on the plane "
+    "at infinity and on the absolute conic (design.md §6). Fixing both upgrades the model to "
+    "metric up to scale: axis angles, link lengths (largest = 1), DH rows and both cameras' K, "
+    "refined by a metric bundle adjustment — shown beside the simulator's truth."
+)
 HELP_METHOD = (
     "Switch methods on the same target: projkin's laws use only the fitted projective model; "
     "calibrated IBVS is given the true intrinsics, camera poses and kinematics; Broyden probes "
@@ -106,6 +112,10 @@ class LabGui:
                                                 mime_type="application/json")
             self.table = gui.add_markdown("")
             gui.add_markdown(HELP_FIT)
+            with gui.add_folder("Metric upgrade", expand_by_default=False):
+                self.metric = gui.add_button("Metric upgrade", icon=viser.Icon.RULER_MEASURE, disabled=True)
+                gui.add_markdown(HELP_METRIC)
+                self.metric_md = gui.add_markdown("")
             with gui.add_folder("Download", expand_by_default=False):
                 self.dl_model = gui.add_button("Download model (JSON)", icon=viser.Icon.DOWNLOAD)
                 self.dl_trials = gui.add_button("Download trials (JSON)", icon=viser.Icon.DOWNLOAD)
@@ -218,6 +228,7 @@ class LabGui:
 
         self.run_trials.on_click(command(CommandKind.RUN_TRIALS))
         self.fit.on_click(command(CommandKind.FIT))
+        self.metric.on_click(command(CommandKind.METRIC))
         self.random_target.on_click(command(CommandKind.RANDOM_TARGET))
         self.start.on_click(command(CommandKind.START_SERVO))
         self.stop.on_click(command(CommandKind.STOP_SERVO))
@@ -331,6 +342,8 @@ class LabGui:
                 h.value = float(np.clip(v, h.min, h.max))
 
         self._set("table", self.table, "content", self._table_md())
+        self._set("metric_md", self.metric_md, "content", st.metric_md)
+        self._set("d_metric", self.metric, "disabled", st.model is None)
         self._update_plots()
         if images is not None:
             self.img_left.image = images[0]

@@ -32,11 +32,13 @@ from app.render import CameraView, RenderConfig, fundamental_from_cameras, rende
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.calibration import calibrate
+from projkin.metric import report_markdown, self_calibrate
 from projkin.detection import DetectorConfig, detect_markers
 from projkin.kinematics import markers_at
 from projkin.kinematics import predict as predict_images
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.scene import make_scene
+from projkin.sim.trials import ground_truth
 from projkin.stereo import fundamental_from_points
 from projkin.trials import TrialData
 
@@ -61,6 +63,7 @@ class Lab:
         self.state = LabState(settings=(settings or LabSettings()).check())
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fit")
         self._fit_future: concurrent.futures.Future | None = None
+        self._metric_future: concurrent.futures.Future | None = None
         self._fit_progress: tuple[str, float] = ("", 0.0)
         self._fit_started = 0.0
         self._servo = None
@@ -174,6 +177,8 @@ class Lab:
             self._poll_fit()
         elif st.phase == Phase.SERVOING:
             self._servo_step()
+        if self._metric_future is not None and self._metric_future.done():
+            self._finish_metric()
 
     def push(self, kind: CommandKind, payload=None, client_id: int | None = None) -> None:
         self.state.push(kind, payload, client_id)
@@ -216,6 +221,11 @@ class Lab:
         elif k == CommandKind.LOAD_TRIALS:
             name, content = cmd.payload
             self._load_trials(name, content)
+        elif k == CommandKind.METRIC:
+            if st.model is None:
+                raise ValueError("no model yet: press Fit model first")
+            if self._metric_future is None:
+                self._start_metric()
         elif k == CommandKind.DOWNLOAD:
             name, content = {
                 "model": ("projkin-model.json", self.model_json),
@@ -392,6 +402,25 @@ class Lab:
         if self._fit_future is not None:
             self._fit_future.cancel()  # a running fit finishes in the background; its result is dropped
             self._fit_future = None
+
+    def _start_metric(self) -> None:
+        """Self-calibration (design.md §6) in the worker thread: the loop keeps running."""
+        model, trials = self.state.model, self.state.trials
+        self.state.metric_md = "*Metric upgrade running…*"
+        self._metric_future = self._executor.submit(self_calibrate, model, trials)
+        self._changed()
+
+    def _finish_metric(self) -> None:
+        st = self.state
+        fut, self._metric_future = self._metric_future, None
+        try:
+            result = fut.result()
+        except Exception as e:
+            st.metric_md = f"Metric upgrade failed: {e}"
+        else:
+            truth = ground_truth(self.scene) if st.data_source == "simulated" else None
+            st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source)
+        self._changed()
 
     def _poll_fit(self) -> None:
         st = self.state

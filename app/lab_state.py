@@ -42,6 +42,7 @@ class CommandKind(str, enum.Enum):
     RESET = "reset"  # payload: LabSettings or None (keep)
     LOAD_TRIALS = "load trials"  # payload: (file name, bytes)
     DOWNLOAD = "download"  # payload: "model" | "trials" | "log" | "report"
+    METRIC = "metric upgrade"
 
 
 @dataclass
@@ -221,6 +222,7 @@ class LabState:
     goal_q: np.ndarray | None = None
     targets: np.ndarray | None = None  # (2, M, 2)
     log: ServoLog = field(default_factory=ServoLog)
+    metric_md: str = ""  # the metric upgrade's report (recovered vs true), markdown
     data_source: str = "simulated"  # or the name of an uploaded trials file
     version: int = 0  # bumped whenever something the GUI shows changed
     commands: collections.deque = field(default_factory=collections.deque)
@@ -240,6 +242,7 @@ class LabState:
         self.goal_q = None
         self.targets = None
         self.log = ServoLog()
+        self.metric_md = ""
         self.data_source = "simulated"
 
     def push(self, kind: CommandKind, payload: Any = None, client_id: int | None = None) -> None:

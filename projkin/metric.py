@@ -1398,7 +1398,7 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
     lines += _md_table(["joint", "positions", "RMS fixed markers [px]", "RMS free markers [px]",
                         "rank deficient"], rows)
     lines.append("")
-    lines.append("Fixed: each joint alone with its markers fixed at their triangulated first position "
+    lines.append("Fixed: each joint alone with its markers fixed where its triangulations put them at the reference "
                  "(eq 26); free: the final model with the markers free too (eq 28).")
     lines.append("")
 

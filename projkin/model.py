@@ -15,7 +15,7 @@ class JointReport:
 
     joint: int
     n_positions: int
-    rms_fixed_px: float  # step 1: markers fixed at their triangulated first position
+    rms_fixed_px: float  # step 1: markers fixed (triangulations carried to the reference, median)
     rms_free_px: float  # final model (step 3), over this joint's trial samples
     rank_deficient: bool = False
 

@@ -108,6 +108,13 @@ def test_buttons_drive_the_state_machine_to_converged(server: LabServer):
     assert st.phase == Phase.CONVERGED, st.status
     wait_for(lambda: gui.status.content.endswith("Converged"), 5, "status line", srv)
     assert st.log.iterations > 1 and st.log.error_px[-1] < st.log.error_px[0]
+
+    # Metric upgrade: runs beside the loop, then shows the recovered geometry beside the truth.
+    wait_for(lambda: not gui.metric.disabled, 5, "Metric upgrade to be enabled", srv)
+    gui.metric.value = True
+    wait_for(lambda: "Metric self-calibration" in gui.metric_md.content or "failed" in gui.metric_md.content, 60,
+             "the metric report", srv)
+    assert "failed" not in gui.metric_md.content and "true" in gui.metric_md.content.lower()
     assert srv.loop_error is None
     a.close(), b.close()
 
