@@ -46,9 +46,10 @@ class ServoConfig:
             "jacobian" — the paper's linear law q̇ = -λ J⁺ (s - s*) (eq 25). Both close the loop
             on the measured images; "model" falls back to "jacobian" when its solve fails.
         ik_iterations: iteration cap of the inverse-kinematics solve of the "model" law.
-        ik_accept_px: a solve ending above this error, or above 3× the part of the measured
-            error that no joint motion can remove to first order (noise, model error), counts as
-            a local minimum: a cold solve is retried from random starts, a warm one falls back.
+        ik_accept_px: a cold solve ending above this error counts as a local minimum and is
+            retried from random starts; a warm solve falls back to the linear law when it ends
+            above this, 3× the part of the measured error no motion removes to first order
+            (noise, model error) and half the current error.
         seed: seed of those random starts (the servo is deterministic for given inputs).
     """
 
@@ -68,7 +69,7 @@ class ServoConfig:
     line_search: bool = True
     law: str = "model"
     ik_iterations: int = 30
-    ik_accept_px: float = 2.0
+    ik_accept_px: float = 0.5
     seed: int = 0
 
     def __post_init__(self):
@@ -251,9 +252,11 @@ class Servo:
                                 tol_px=1e-3 * rms)
         else:
             # Cold: the whole way to the goal, past local minima of the image error.
+            # Its acceptance ignores the noise floor: far from the target the linearisation's
+            # residual is no noise estimate, and accepting it would accept local minima.
             ik = solve_image_ik_multistart(
                 self.model, s_goal, q, used, rng=np.random.default_rng(self.config.seed),
-                accept_px=accept_px,
+                accept_px=self.config.ik_accept_px,
             )
         if not ik.success or ik.error_px > max(accept_px, 0.5 * rms):
             self._q_goal = None
