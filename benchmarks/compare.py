@@ -47,8 +47,8 @@ RESULTS = Path(__file__).parent / "results"
 METHODS = ("projkin", "IBVS", "Broyden")
 # Gain ablation on the main plant only: how much of the speed is the gain at the target?
 ABLATION = ("projkin λ₀=4", "projkin λ∞=8", "IBVS λ₀=8")
-# Noise sweep only: projkin with a looser acceptance of the image-space IK (not the default).
-NOISE_VARIANTS = ("projkin ik_accept_px=2",)
+# Noise sweep only: projkin with a stricter acceptance of the image-space IK (not the default).
+NOISE_VARIANTS = ("projkin ik_accept_px=0.5",)
 ALL_METHODS = METHODS + ABLATION + NOISE_VARIANTS
 COLORS = {"projkin": (40, 110, 230), "IBVS": (60, 160, 40), "Broyden": (200, 90, 150)}  # BGR
 THRESHOLDS = (0.5, 0.2, 0.1)
@@ -121,8 +121,8 @@ def make_controller(method: str, scene, model, tl, tr, miscal: Miscalibration):
         return Servo(model, tl, tr, ServoConfig(tol_px=TOL_PX, lam_0=4.0))
     if method == "projkin λ∞=8":  # flat gain 8: 0.8 of the way per period at every error
         return Servo(model, tl, tr, ServoConfig(tol_px=TOL_PX, lam_inf=8.0))
-    if method == "projkin ik_accept_px=2":
-        return Servo(model, tl, tr, ServoConfig(tol_px=TOL_PX, ik_accept_px=2.0))
+    if method == "projkin ik_accept_px=0.5":
+        return Servo(model, tl, tr, ServoConfig(tol_px=TOL_PX, ik_accept_px=0.5))
     if method == "IBVS":
         return CalibratedIBVS.from_scene(scene, tl, tr, IBVSConfig(tol_px=TOL_PX), miscalibration=miscal)
     if method == "IBVS λ₀=8":
@@ -551,11 +551,11 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
             for m in ("projkin", "Broyden"):
                 lines.append(_row(f"(no calibration) | {m}", res["main"][m], n))
         if name == "noise":
-            lines += ["", "*projkin ik_accept_px=2* is not the default: the same servo with `ServoConfig(ik_accept_px=2.0)`. "
-                      "With the default 0.5 px, once the noise makes the measured goal inconsistent by more than "
-                      "that, the model law's image-space IK is rejected every period, the servo solves a cold "
-                      "multistart each period and falls back to the linear law (slow steps, and some runs stall far "
-                      "from the target).",
+            lines += ["", "*projkin ik_accept_px=0.5* is not the default: the same servo with "
+                      "`ServoConfig(ik_accept_px=0.5)` (the default is 2 px). A cold image-space IK solve that "
+                      "ends above this error is taken for a local minimum and retried from random starts; at "
+                      "0.5 px noise and more the measured goal is inconsistent by about that much, so the strict "
+                      "setting rejects good solutions and a few runs stall.",
                       "", "![error envelopes vs noise](compare.noise.png)"]
         if name == "miscalibration":
             lines += ["", "![IBVS miscalibration](compare.miscal.png)"]

@@ -69,7 +69,7 @@ class ServoConfig:
     line_search: bool = True
     law: str = "model"
     ik_iterations: int = 30
-    ik_accept_px: float = 0.5
+    ik_accept_px: float = 2.0
     seed: int = 0
 
     def __post_init__(self):
