@@ -5,24 +5,10 @@ import pytest
 
 from projkin.calibration import calibrate
 from projkin.servo import Servo, ServoConfig, Watchdog
+from projkin.sim.faults import corrupt
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
 from sim_cases import Case, fitted, held_out_errors
-
-
-def corrupt(trials, rng, outliers=0.05, missing=0.05):
-    """Gross outliers (15–50 px) and missing markers, per image; returns the injected outliers."""
-    S, M = trials.left.shape[:2]
-    injected = np.zeros((S, 2, M), dtype=bool)
-    for c, images in enumerate((trials.left, trials.right)):
-        out = rng.random((S, M)) < outliers
-        d = rng.normal(size=(S, M, 2))
-        d /= np.linalg.norm(d, axis=-1, keepdims=True)
-        images[out] += d[out] * rng.uniform(15, 50, size=(out.sum(), 1))
-        lost = rng.random((S, M)) < missing
-        images[lost] = np.nan
-        injected[:, c] = out & ~lost
-    return injected
 
 
 @pytest.mark.parametrize("robot, seed, random_rig", [("rx90", 0, False), ("ur5", 0, False), ("random6r", 3, True)])
