@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from charts import Progress  # noqa: E402  (benchmarks/ is the script's folder)
 from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig, Miscalibration,
                                ScenePlant, run_loop)
 from projkin.calibration import calibrate
@@ -281,28 +282,6 @@ def plot_envelopes(path: Path, panels: list[tuple[str, dict]], steps: int, ncols
         cv2.putText(img, "median, 10-90%", (x1 + 10, y1 - 4), font, 0.38, (90, 90, 90), 1, cv2.LINE_AA)
     cv2.imwrite(str(path), img)
 
-
-# ----------------------------------------------------------------------------- progress
-
-class Progress:
-    """A one-line progress bar on stderr."""
-
-    def __init__(self, total: int, what: str):
-        self.total, self.what, self.done, self.t0 = total, what, 0, time.perf_counter()
-
-    def update(self, k: int = 1) -> None:
-        self.done += k
-        f = self.done / max(self.total, 1)
-        el = time.perf_counter() - self.t0
-        if self.done < self.total and el - getattr(self, "_shown", -1.0) < 0.25:
-            return
-        self._shown = el
-        eta = el / f - el if f > 0 else 0.0
-        bar = "#" * int(30 * f) + "-" * (30 - int(30 * f))
-        sys.stderr.write(f"\r{self.what} [{bar}] {self.done}/{self.total} {el:5.0f} s, eta {eta:4.0f} s")
-        sys.stderr.flush()
-        if self.done >= self.total:
-            sys.stderr.write("\n")
 
 
 # ----------------------------------------------------------------------------- main
