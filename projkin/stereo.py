@@ -85,6 +85,9 @@ def fundamental_from_points(
     xr = x_right @ Tr[:2, :2].T + Tr[:2, 2]
     scale = 0.5 * (Tl[0, 0] + Tr[0, 0])
     method = getattr(cv2, "USAC_MAGSAC", cv2.FM_RANSAC)
+    # OpenCV's robust estimators draw from its global RNG, which carries over between calls:
+    # seed it so that the same data give the same F (and the same fit) in any process.
+    cv2.setRNGSeed(0)
     Fn, mask = cv2.findFundamentalMat(
         xl, xr, method, ransacReprojThreshold=threshold_px * scale, confidence=0.99999, maxIters=5000
     )
