@@ -270,6 +270,20 @@ def stack_images(images: list[np.ndarray], ncols: int = 2) -> np.ndarray:
     return out
 
 
+def rounded(x):
+    """JSON-ready copy of nested dicts/lists: floats to 5 significant digits, NaN/inf → None,
+    numpy scalars → Python (keeps benchmark reports small and valid JSON)."""
+    if isinstance(x, dict):
+        return {k: rounded(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [rounded(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return None if not np.isfinite(x) else float(f"{float(x):.5g}")
+    if isinstance(x, (np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
 class Progress:
     """A one-line progress bar on stderr: ``Progress(total, what)``, then ``.update(k=1)``.
 

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from charts import Progress  # noqa: E402  (benchmarks/ is the script's folder)
+from charts import Progress, rounded  # noqa: E402  (benchmarks/ is the script's folder)
 from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig, Miscalibration,
                                ScenePlant, run_loop)
 from projkin.calibration import calibrate
@@ -380,27 +380,16 @@ def write_json(results: dict, path: Path) -> None:
     body = dict(results)
     runs = body.pop("runs")
     cols = list(runs[0]) if runs else []
-    text = json.dumps(_rounded(body), indent=1, ensure_ascii=False)
+    text = json.dumps(rounded(body), indent=1, ensure_ascii=False)
     # Lists of numbers (the envelopes) on one line each.
     text = re.sub(r"\[\s+([-0-9.eE,\s]+?)\s+\]", lambda m: "[" + re.sub(r"\s+", "", m.group(1)) + "]", text)
-    rows = ",\n  ".join(json.dumps(_rounded([r[c] for c in cols]), separators=(",", ":"), ensure_ascii=False)
+    rows = ",\n  ".join(json.dumps(rounded([r[c] for c in cols]), separators=(",", ":"), ensure_ascii=False)
                         for r in runs)
     text = (text[:-2] + ',\n "runs": {"columns": ' + json.dumps(cols) + ', "rows": [\n  ' + rows + "\n ]}\n}\n")
     json.loads(text)  # well-formed
     path.write_text(text, encoding="utf-8")
 
 
-def _rounded(x):
-    """JSON-ready copy with floats to 5 significant digits (keeps the file small)."""
-    if isinstance(x, dict):
-        return {k: _rounded(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_rounded(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return None if not np.isfinite(x) else float(f"{float(x):.5g}")
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
 
 
 def plots(results: dict, out: Path, steps: int) -> None:

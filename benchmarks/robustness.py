@@ -42,7 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # charts.py beside this file
 
-from charts import Progress, line_chart, stack_images  # noqa: E402
+from charts import Progress, line_chart, rounded, stack_images  # noqa: E402
 
 from projkin.calibration import calibrate  # noqa: E402
 from projkin.kinematics import predict  # noqa: E402
@@ -454,8 +454,8 @@ def main(quick: bool = False, workers: int = 2, out: Path = RESULTS) -> dict:
 
 def write_json(results: dict, path: Path) -> None:
     """The results, indented, with one compact line per fit (its servo runs included)."""
-    head = _rounded({k: v for k, v in results.items() if k != "fits"})
-    fits = [json.dumps(_rounded(f), ensure_ascii=False, separators=(",", ":")) for f in results["fits"]]
+    head = rounded({k: v for k, v in results.items() if k != "fits"})
+    fits = [json.dumps(rounded(f), ensure_ascii=False, separators=(",", ":")) for f in results["fits"]]
     text = json.dumps(head, indent=1, ensure_ascii=False)[:-2]
     text += ',\n "fits": [\n  ' + ",\n  ".join(fits) + "\n ]\n}\n"
     json.loads(text)  # well-formed
@@ -464,17 +464,6 @@ def write_json(results: dict, path: Path) -> None:
     tmp.replace(path)
 
 
-def _rounded(x):
-    """JSON-ready copy with floats to 5 significant digits."""
-    if isinstance(x, dict):
-        return {k: _rounded(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_rounded(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return None if not np.isfinite(x) else float(f"{float(x):.5g}")
-    if isinstance(x, (np.integer, np.bool_)):
-        return x.item()
-    return x
 
 
 # ----------------------------------------------------------------------------- plots
