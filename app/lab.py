@@ -32,7 +32,7 @@ from app.render import CameraView, RenderConfig, fundamental_from_cameras, rende
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.calibration import calibrate
-from projkin.metric import report_markdown, self_calibrate
+from projkin.metric import align_similarity, report_markdown, self_calibrate
 from projkin.detection import DetectorConfig, detect_markers
 from projkin.kinematics import markers_at
 from projkin.kinematics import predict as predict_images
@@ -420,6 +420,15 @@ class Lab:
         else:
             truth = ground_truth(self.scene) if st.data_source == "simulated" else None
             st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source)
+            st.metric = result
+            if st.data_source == "simulated":
+                # Only to draw the recovered robot over the real one: markers at q = 0 and the two
+                # camera centres fix the similarity the metric frame is defined up to.
+                n = self.robot.n_joints
+                src = np.r_[result.markers_at(np.zeros(n)), result.T_world_left[None, :3, 3],
+                            result.T_world_right[None, :3, 3]]
+                dst = np.r_[self.scene.markers_world(np.zeros(n)), self.scene.rig.centers]
+                st.T_world_metric = align_similarity(src, dst)
         self._changed()
 
     def _poll_fit(self) -> None:

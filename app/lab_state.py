@@ -223,6 +223,8 @@ class LabState:
     targets: np.ndarray | None = None  # (2, M, 2)
     log: ServoLog = field(default_factory=ServoLog)
     metric_md: str = ""  # the metric upgrade's report (recovered vs true), markdown
+    metric: Any = None  # projkin.metric.MetricResult
+    T_world_metric: tuple | None = None  # (s, R (3, 3), t (3,)): similarity onto the world, drawing only
     data_source: str = "simulated"  # or the name of an uploaded trials file
     version: int = 0  # bumped whenever something the GUI shows changed
     commands: collections.deque = field(default_factory=collections.deque)
@@ -243,6 +245,8 @@ class LabState:
         self.targets = None
         self.log = ServoLog()
         self.metric_md = ""
+        self.metric = None
+        self.T_world_metric = None
         self.data_source = "simulated"
 
     def push(self, kind: CommandKind, payload: Any = None, client_id: int | None = None) -> None:

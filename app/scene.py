@@ -32,6 +32,7 @@ COLOR_PREDICTED = (60, 200, 255)
 COLOR_TARGET = (255, 70, 200)
 COLOR_AXIS = (255, 140, 0)
 COLOR_TRUE_AXIS = (120, 120, 120)
+COLOR_METRIC_AXIS = (200, 40, 200)  # the metric upgrade's recovered axes
 COLOR_TRIAL = (255, 210, 60)
 
 #: Where the raw projective frame is drawn (world metres), when shown raw.
@@ -112,6 +113,7 @@ class LabScene:
         self.frame_label = s.add_label("/projective/label", "projective frame", anchor="bottom-center")
         self.axes_nodes = None
         self.true_axes_nodes = None
+        self.metric_axes_nodes = None
         self._model = None  # the model whose cached drawings we hold
         self._raw_T = None
         self._trial_points_proj = None
@@ -215,6 +217,7 @@ class LabScene:
             for f, img in zip(self._frustums, frame_images):
                 f.image = img
         self._update_true_axes(q)
+        self._update_metric_axes(q)
         self._update_projective(q)
 
     def _update_true_axes(self, q: np.ndarray) -> None:
@@ -233,6 +236,26 @@ class LabScene:
         else:
             self.true_axes_nodes.points = segs
         self.true_axes_nodes.visible = True
+
+    def _update_metric_axes(self, q: np.ndarray) -> None:
+        """The robot recovered by the metric upgrade (its joint axes), drawn over the real one."""
+        st = self.lab.state
+        if st.metric is None or st.T_world_metric is None:
+            if self.metric_axes_nodes is not None:
+                self.metric_axes_nodes.visible = False
+            return
+        scale, R, t = st.T_world_metric
+        p, d = st.metric.axes_at(q)
+        p, d = scale * p @ R.T + t, d @ R.T
+        segs = np.stack([p - 0.2 * d, p + 0.2 * d], axis=1).astype(np.float32)
+        if self.metric_axes_nodes is None or len(self.metric_axes_nodes.points) != len(segs):
+            if self.metric_axes_nodes is not None:
+                self.metric_axes_nodes.remove()
+            self.metric_axes_nodes = self.server.scene.add_line_segments(
+                "/metric/axes", segs, colors=COLOR_METRIC_AXIS, thickness=0.008)
+        else:
+            self.metric_axes_nodes.points = segs
+        self.metric_axes_nodes.visible = True
 
     def _update_projective(self, q: np.ndarray) -> None:
         st = self.lab.state

@@ -115,6 +115,13 @@ def test_buttons_drive_the_state_machine_to_converged(server: LabServer):
     wait_for(lambda: "Metric self-calibration" in gui.metric_md.content or "failed" in gui.metric_md.content, 60,
              "the metric report", srv)
     assert "failed" not in gui.metric_md.content and "true" in gui.metric_md.content.lower()
+    # The recovered axes are drawn over the real ones, through the fitted similarity.
+    wait_for(lambda: srv.scene.metric_axes_nodes is not None, 10, "the recovered axes", srv)
+    scale, R, t = st.T_world_metric
+    p_true, d_true = srv.lab.robot.joint_axes(st.q)
+    p_rec, d_rec = st.metric.axes_at(st.q)
+    d_rec = d_rec @ R.T
+    assert np.all(np.abs(np.sum(d_rec * d_true, axis=1)) > np.cos(np.deg2rad(2.0)))
     assert srv.loop_error is None
     a.close(), b.close()
 
