@@ -35,10 +35,11 @@ class ServoConfig:
         tol_px: convergence threshold on the RMS pixel error.
         damping_threshold: relative singular value below which damping starts.
         min_markers: fewest markers that must be seen in each camera to move.
-        jump_px: the servo stops if the measured image motion since the last step differs from
-            the motion the model predicts for the joint readings by more than this (RMS px): a
-            mislabelled or swapped marker, not a move of the arm. It stays stopped until the
-            images agree with the model again (or `Servo.accept_images()` is called).
+        jump_px: the servo stops if a marker's measured image motion since the last step differs
+            from the motion the model predicts for the joint readings by more than this (px; on
+            the first step, its image against the model's prediction): a mislabelled, swapped or
+            gross-outlier marker, not a move of the arm. It stays stopped until the images agree
+            with the model again (or `Servo.accept_images()` is called).
         q_lower, q_upper: optional (n,) joint limits; the command never leaves them in one step.
         line_search: shrink a step that the model predicts would increase the image error.
         law: "model" — each period, move towards the configuration that the projective model
@@ -158,6 +159,7 @@ class Servo:
     last_error_px: float = float("nan")
     _q_goal: np.ndarray | None = field(default=None, repr=False)
     _last: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    _accept_next: bool = field(default=False, repr=False)
 
     def __post_init__(self):
         M = self.model.n_markers
@@ -195,7 +197,7 @@ class Servo:
         innovation = self._innovation(q, s_now)
         if innovation > cfg.jump_px:
             return ServoCommand(zero, rms, False, n_visible=n_vis,
-                                reason=f"image jump: markers moved {innovation:.1f} px off the model's prediction")
+                                reason=f"image jump: a marker is {innovation:.1f} px off the model's prediction")
         self._last = (q.copy(), s_now)
         self.last_error_px = rms
         if rms < cfg.tol_px:
@@ -222,19 +224,29 @@ class Servo:
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)
 
     def _innovation(self, q: np.ndarray, s_now: np.ndarray) -> float:
-        """RMS px between the measured image motion since the last accepted step and the motion
-        the model predicts from the joint readings (0 when there is no previous step)."""
-        if self._last is None:
+        """Largest px deviation of a marker image from what the model expects.
+
+        After an accepted step: measured image motion since then against the motion the model
+        predicts from the joint readings. Before the first one: the images against the model's
+        prediction at q (a mislabelled first image must not become the reference). 0 right after
+        `accept_images()`.
+        """
+        if self._accept_next:
+            self._accept_next = False
             return 0.0
-        q_prev, s_prev = self._last
-        predicted = np.stack(predict(self.model, q)) - np.stack(predict(self.model, q_prev))
-        d = (s_now - s_prev) - predicted
+        if self._last is None:
+            d = s_now - np.stack(predict(self.model, q))
+        else:
+            q_prev, s_prev = self._last
+            predicted = np.stack(predict(self.model, q)) - np.stack(predict(self.model, q_prev))
+            d = (s_now - s_prev) - predicted
         ok = np.isfinite(d).all(-1)
-        return float(np.sqrt(np.mean(np.sum(d[ok] ** 2, -1)))) if ok.any() else 0.0
+        return float(np.sqrt(np.max(np.sum(d[ok] ** 2, -1)))) if ok.any() else 0.0
 
     def accept_images(self) -> None:
         """Take the next measurement as the new reference even if it jumped (operator override)."""
         self._last = None
+        self._accept_next = True
 
     def _model_step(self, q, e, used, s_model, rms, lam, accept_px) -> np.ndarray | None:
         """Joint velocity towards the model's configuration for the measured error, or None.

@@ -94,3 +94,23 @@ def test_watchdog_never_applies_a_stale_command():
     assert np.all(dog.applied(0.99) == 0.0)  # a clock going backwards is not trusted either
     with pytest.raises(ValueError):
         Watchdog(period=0.0)
+
+
+def test_servo_checks_the_first_image_and_single_outliers():
+    case = fitted("rx90", 0, False, 0.0)
+    scene = case.scene
+    q = scene.robot.q_reference.copy()
+    servo = Servo(case.model, *scene.observe(q + 0.1), ServoConfig())
+    left, right = scene.observe(q)
+    swapped = left[[1, 0, 2, 3]]  # mislabelled from the very first image
+    cmd = servo.step(q, swapped, right)
+    assert np.all(cmd.qdot == 0) and "jump" in cmd.reason
+    servo.accept_images()  # the operator overrides: the next image is taken as it is
+    assert np.any(servo.step(q, swapped, right).qdot != 0)
+    # A single gross outlier mid-run stops one period, then the servo goes on.
+    servo = Servo(case.model, *scene.observe(q + 0.1), ServoConfig())
+    assert np.any(servo.step(q, left, right).qdot != 0)
+    bad = left.copy()
+    bad[2] += 30.0
+    assert np.all(servo.step(q, bad, right).qdot == 0)
+    assert np.any(servo.step(q, left, right).qdot != 0)
