@@ -24,7 +24,7 @@ import numpy as np
 
 from projkin.servo import ServoCommand, ServoConfig, damped_pinv, image_error
 
-from .common import (adaptive_gain, check_gains, check_limits, check_measurement, check_targets,
+from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
                      respect_limits, saturate)
 
 _DEFAULT = ServoConfig()
@@ -201,11 +201,9 @@ class BroydenUVS:
         known = np.isfinite(self.jacobian).all(axis=(-1, -2))  # (2, M)
         used = seen & known
         n_vis = (int(used[0].sum()), int(used[1].sum()))
-        if min(n_vis) < cfg.min_markers:
-            return ServoCommand(zero, rms, False, reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right usable",
-                                n_visible=n_vis)
-        if rms < cfg.tol_px:
-            return ServoCommand(zero, rms, True, reason="converged", n_visible=n_vis)
+        done = stop_or_converged(n_vis, rms, n, cfg.min_markers, cfg.tol_px)
+        if done is not None:
+            return done
         J = self.jacobian[used].reshape(-1, n)
         J_pinv, cond = damped_pinv(J, cfg.damping_threshold)
         lam = cfg.gain_at(rms)

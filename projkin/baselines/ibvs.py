@@ -27,7 +27,7 @@ import numpy as np
 from projkin.servo import ServoCommand, damped_pinv, image_error
 from projkin.stereo import triangulate
 
-from .common import (adaptive_gain, check_gains, check_limits, check_measurement, check_targets,
+from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
                      respect_limits, saturate)
 from .kinematics import MetricKinematics, random_unit, rotation_about, skew
 
@@ -328,11 +328,9 @@ class CalibratedIBVS:
             Z = np.where(np.isfinite(Z), Z, self._Z_star)
         used = seen & np.isfinite(Z)
         n_vis = (int(used[0].sum()), int(used[1].sum()))
-        if min(n_vis) < cfg.min_markers:
-            return ServoCommand(zero, rms, False, reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right usable",
-                                n_visible=n_vis)
-        if rms < cfg.tol_px:
-            return ServoCommand(zero, rms, True, reason="converged", n_visible=n_vis)
+        done = stop_or_converged(n_vis, rms, n, cfg.min_markers, cfg.tol_px)
+        if done is not None:
+            return done
         x = self._normalise(np.stack([left, right]))
         e = (x - self._x_star)[used].reshape(-1)
         J = self.feature_jacobian(q, x, Z, used)[used].reshape(-1, n)
