@@ -185,7 +185,6 @@ class BroydenUVS:
         cfg, n = self.config, self.n_joints
         q, left, right = check_measurement(q, left, right, n, self.n_markers)
         self.iteration += 1
-        zero = np.zeros(n)
         s = np.stack([left, right])
         e, seen, rms = image_error(left, right, self.target_left, self.target_right)
         if self.probing:

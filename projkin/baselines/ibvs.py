@@ -321,7 +321,6 @@ class CalibratedIBVS:
         n, M = self.kinematics.n_joints, self.n_markers
         q, left, right = check_measurement(q, left, right, n, M)
         self.iteration += 1
-        zero = np.zeros(n)
         _, seen, rms = image_error(left, right, self.target_left, self.target_right)
         Z = self._depths(left, right) if cfg.depth == "current" else self._Z_star.copy()
         if cfg.depth == "current":  # a marker seen in one camera only: fall back to Z*
