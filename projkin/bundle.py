@@ -3,6 +3,13 @@
 The chain is parameterised about a reference configuration Q: M(q) = ∏ exp((q_i - Q_i) Ĥ_i) M_Q,
 each operator on its 10-dof chart Ĥ_i(δ) = S Ĥ_i⁰ S⁻¹ (design.md §3), each marker as a finite
 point (x, y, z, 1) of the conditioned frame. Cameras are fixed (they fix the projective gauge).
+
+Optionally (``rigidity > 0``) a soft *rigidity prior* ties the operators together: every joint of
+a rigid arm is one metric twist seen through the same H_PE, so all operators annihilate one dual
+absolute quadric, Ĥ_i Q* + Q* Ĥ_iᵀ = 0 (design.md §6). Q* (4×4 symmetric, unit norm) is estimated
+with the chain. The truth satisfies the prior exactly, so it adds information without bias; it
+pins the directions a short trial motion leaves undetermined (a weak wrist joint that could
+otherwise drift to a degenerate operator that fits its own trial arc and nothing else).
 """
 
 from __future__ import annotations
@@ -30,6 +37,9 @@ class ChainProblem:
         free_joints: joints whose operators are optimised.
         free_markers: optimise the markers too.
         weights: (S, 2, M) 1 for used observations, 0 for missing or rejected ones.
+        rigidity: weight of the rigidity prior (0: off), in pixels per unit of
+            ‖Ĥ_i Q* + Q* Ĥ_iᵀ‖ / ‖Ĥ_i‖ with ‖Q*‖ = 1.
+        quadric: (4, 4) current Q* (estimated from the operators when None and rigidity > 0).
     """
 
     t: np.ndarray
@@ -40,19 +50,35 @@ class ChainProblem:
     free_joints: list[int]
     free_markers: bool
     weights: np.ndarray = field(default=None)  # type: ignore[assignment]
+    rigidity: float = 0.0
+    quadric: np.ndarray | None = None
 
     def __post_init__(self):
         if self.weights is None:
             self.weights = np.isfinite(self.obs).all(-1).astype(float)
         self.obs_filled = np.where(np.isfinite(self.obs), self.obs, 0.0)
+        if self.rigidity > 0 and self.quadric is None:
+            self.quadric = common_quadric(self.operators)[0]
         self._recentre()
 
     def _recentre(self) -> None:
         self.bases = {i: chart_basis(self.operators[i]) for i in self.free_joints}
+        if self.rigidity > 0:
+            q = _sym_coords(self.quadric)
+            q /= np.linalg.norm(q)
+            self.quadric = _sym_matrix(q)
+            # Tangent of the unit sphere at Q*: the quadric's scale is a gauge, not a parameter.
+            self.quadric_basis = _sym_matrix(np.linalg.svd(q[None])[2][1:])  # (9, 4, 4)
+            self.op_scale = 1.0 / np.linalg.norm(self.operators, axis=(1, 2))
+
+    @property
+    def n_quadric(self) -> int:
+        return 9 if self.rigidity > 0 else 0
 
     @property
     def n_params(self) -> int:
-        return 10 * len(self.free_joints) + (3 * len(self.markers) if self.free_markers else 0)
+        return (10 * len(self.free_joints) + (3 * len(self.markers) if self.free_markers else 0)
+                + self.n_quadric)
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
         """Operators (n, 4, 4), markers (M, 4) and chart generators {joint: (10, 4, 4)} at x."""
@@ -63,8 +89,29 @@ class ChainProblem:
         markers = self.markers
         if self.free_markers:
             off = 10 * len(self.free_joints)
-            markers = np.c_[x[off:].reshape(-1, 3), np.ones(len(self.markers))]
+            markers = np.c_[x[off : off + 3 * len(self.markers)].reshape(-1, 3), np.ones(len(self.markers))]
         return ops, markers, gens
+
+    def quadric_at(self, x: np.ndarray) -> np.ndarray:
+        """(4, 4) Q* at x (the chart origin plus the tangent step)."""
+        return self.quadric + np.tensordot(x[len(x) - 9 :], self.quadric_basis, axes=1)
+
+    def _prior(self, x: np.ndarray, ops: np.ndarray, gens: dict, with_jac: bool):
+        """Rigidity residuals (10 n,) and their Jacobian (10 n, n_params)."""
+        Qs = self.quadric_at(x)
+        n = len(ops)
+        w = self.rigidity * self.op_scale  # (n,)
+        r = np.stack([_sym_coords(H @ Qs + Qs @ H.T) for H in ops]) * w[:, None]  # (n, 10)
+        if not with_jac:
+            return r.ravel(), None
+        J = np.zeros((n, 10, self.n_params))
+        for k, i in enumerate(self.free_joints):
+            G = gens[i] @ ops[i] - ops[i] @ gens[i]  # (10, 4, 4) dĤ_i/dδ
+            J[i, :, 10 * k : 10 * k + 10] = _sym_coords(G @ Qs + Qs @ G.transpose(0, 2, 1)).T * w[i]
+        B = self.quadric_basis
+        for i in range(n):
+            J[i, :, -9:] = _sym_coords(ops[i] @ B + B @ ops[i].T).T * w[i]
+        return r.ravel(), J.reshape(10 * n, -1)
 
     def evaluate(self, x: np.ndarray, with_jac: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Weighted residuals (S·2·M·2,) and their Jacobian (S·2·M·2, n_params)."""
@@ -77,8 +124,10 @@ class ChainProblem:
         uv = m[..., :2] / m[..., 2:]
         w = self.weights[..., None]
         r = (uv - self.obs_filled) * w
+        if self.rigidity > 0:
+            r_p, J_p = self._prior(x, ops, gens, with_jac)
         if not with_jac:
-            return r.ravel(), None
+            return (np.r_[r.ravel(), r_p] if self.rigidity > 0 else r.ravel()), None
         JGP = np.einsum("scmab,cbd->scmad", projection_jacobian(m), self.cameras)  # (S,2,M,2,4)
         cols = []
         for i in self.free_joints:
@@ -95,12 +144,19 @@ class ChainProblem:
             idx = np.arange(Mn)
             Dm[:, :, idx, :, idx, :] = D.transpose(2, 0, 1, 3, 4)
             cols.append(Dm.reshape(D.shape[:-1] + (3 * Mn,)))
+        if self.rigidity > 0:
+            cols.append(np.zeros(JGP.shape[:-1] + (9,)))
         J = np.concatenate(cols, axis=-1) * w[..., None]
-        return r.ravel(), J.reshape(-1, J.shape[-1])
+        J = J.reshape(-1, J.shape[-1])
+        if self.rigidity > 0:
+            return np.r_[r.ravel(), r_p], np.vstack([J, J_p])
+        return r.ravel(), J
 
     def commit(self, x: np.ndarray) -> None:
         """Move the chart origins to x (so the next solve starts at δ = 0)."""
         ops, markers, _ = self.unpack(x)
+        if self.rigidity > 0:
+            self.quadric = self.quadric_at(x)
         self.operators = ops
         self.markers = markers
         self._recentre()
@@ -108,7 +164,8 @@ class ChainProblem:
     def x0(self) -> np.ndarray:
         x = np.zeros(self.n_params)
         if self.free_markers:
-            x[10 * len(self.free_joints) :] = self.markers[:, :3].ravel()
+            off = 10 * len(self.free_joints)
+            x[off : off + 3 * len(self.markers)] = self.markers[:, :3].ravel()
         return x
 
     def observation_errors(self) -> np.ndarray:
@@ -119,9 +176,74 @@ class ChainProblem:
             r, _ = self.evaluate(self.x0(), with_jac=False)
         finally:
             self.weights = saved
-        err = np.linalg.norm(r.reshape(self.obs.shape), axis=-1)
+        err = np.linalg.norm(r[: self.obs.size].reshape(self.obs.shape), axis=-1)
         err[~np.isfinite(self.obs).all(-1)] = np.nan
         return err
+
+
+_IU4 = np.triu_indices(4)
+_SYM_W4 = np.where(_IU4[0] == _IU4[1], 1.0, np.sqrt(2.0))
+
+
+def _sym_coords(X: np.ndarray) -> np.ndarray:
+    """(..., 10) coordinates of symmetric (..., 4, 4) matrices in an orthonormal basis (‖·‖ = ‖X‖_F)."""
+    return X[..., _IU4[0], _IU4[1]] * _SYM_W4
+
+
+def _sym_matrix(c: np.ndarray) -> np.ndarray:
+    """Inverse of `_sym_coords`: (..., 10) → symmetric (..., 4, 4)."""
+    X = np.zeros(c.shape[:-1] + (4, 4))
+    X[..., _IU4[0], _IU4[1]] = c / _SYM_W4
+    X[..., _IU4[1], _IU4[0]] = c / _SYM_W4
+    return X
+
+
+def common_quadric(operators: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Dual absolute quadric Q* (4, 4), unit norm, shared by operators (n, 4, 4) in least squares.
+
+    Minimises Σ_i w_i ‖Ĥ_i Q + Q Ĥ_iᵀ‖² / ‖Ĥ_i‖² over symmetric unit Q (smallest singular vector
+    of the stacked 10n × 10 linear system). Returns ``(Q*, per-operator residuals (n,))``.
+    """
+    ops = np.asarray(operators, dtype=float)
+    basis = _sym_matrix(np.eye(10))  # (10, 4, 4)
+    w = np.ones(len(ops)) if weights is None else np.asarray(weights, dtype=float)
+    blocks = []
+    for H, wi in zip(ops, w):
+        Hn = H / np.linalg.norm(H)
+        blocks.append(np.sqrt(wi) * _sym_coords(Hn @ basis + basis @ Hn.T).T)  # (10 eq, 10 unknowns)
+    _, _, Vt = np.linalg.svd(np.vstack(blocks))
+    Q = _sym_matrix(Vt[-1])
+    res = np.array([np.linalg.norm(_sym_coords(H @ Q + Q @ H.T)) / np.linalg.norm(H) for H in ops])
+    return Q, res
+
+
+def _rho(loss: str, z: np.ndarray) -> np.ndarray:
+    """(3, m) value, first and second derivative of scipy's robust losses at z = (r / f_scale)²."""
+    if loss == "linear":
+        return np.stack([z, np.ones_like(z), np.zeros_like(z)])
+    if loss == "huber":
+        big = z > 1.0
+        sz = np.sqrt(np.where(big, z, 1.0))
+        return np.stack([np.where(big, 2.0 * sz - 1.0, z), np.where(big, 1.0 / sz, 1.0),
+                         np.where(big, -0.5 / sz**3, 0.0)])
+    if loss == "soft_l1":
+        t = 1.0 + z
+        return np.stack([2.0 * (np.sqrt(t) - 1.0), 1.0 / np.sqrt(t), -0.5 / t**1.5])
+    if loss == "cauchy":
+        t = 1.0 + z
+        return np.stack([np.log1p(z), 1.0 / t, -1.0 / t**2])
+    if loss == "arctan":
+        t = 1.0 + z**2
+        return np.stack([np.arctan(z), 1.0 / t, -2.0 * z / t**2])
+    raise ValueError(f"loss: unknown robust loss {loss!r}")
+
+
+def _data_only_loss(loss: str, n_data: int) -> Callable[[np.ndarray], np.ndarray]:
+    """The robust loss on the first n_data residuals (pixels), plain squares on the rest (the
+    rigidity prior: it is not an observation that can be an outlier)."""
+    def rho(z):
+        return np.concatenate([_rho(loss, z[:n_data]), _rho("linear", z[n_data:])], axis=1)
+    return rho
 
 
 def solve(
@@ -146,6 +268,7 @@ def solve(
     upper = np.full(problem.n_params, np.inf)
     lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
     cond0 = _frame_conditioning(problem)
+    rho = _data_only_loss(loss, problem.obs.size) if problem.n_quadric and loss != "linear" else loss
     for _ in range(rounds):
         cache: dict = {}
 
@@ -164,7 +287,7 @@ def solve(
 
         x0 = problem.x0()
         sol = least_squares(
-            fun, x0, jac=jac, method="trf", loss=loss, f_scale=f_scale, bounds=(lower, upper),
+            fun, x0, jac=jac, method="trf", loss=rho, f_scale=f_scale, bounds=(lower, upper),
             x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev,
         )
         saved = (problem.operators.copy(), problem.markers.copy())
@@ -194,6 +317,8 @@ def _frame_conditioning(problem: ChainProblem) -> np.ndarray:
 def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[int]]:
     """Conditioning of the normal matrix: (condition number, joints in its near-null space)."""
     _, J = problem.evaluate(problem.x0())
+    # The data alone: the rigidity prior's rows and the quadric's columns are left out.
+    J = J[: problem.obs.size, : problem.n_params - problem.n_quadric]
     norms = np.linalg.norm(J, axis=0)
     Js = J / np.maximum(norms, 1e-300)
     _, s, Vt = np.linalg.svd(Js, full_matrices=False)

@@ -18,10 +18,11 @@ from typing import Callable
 import numpy as np
 
 from . import stereo
-from .bundle import ChainProblem, rank_report, solve
+from .bundle import ChainProblem, common_quadric, rank_report, solve
 from .kinematics import forward, operators_at_zero
 from .model import JointReport, ProjectiveModel
-from .projective_rotation import expm_operator, operator_candidates, operator_from_images
+from .projective_rotation import (circle_inliers, expm_operator, operator_candidates,
+                                  operator_from_images)
 from .trials import TrialData
 
 ProgressFn = Callable[[str, float], None]
@@ -29,6 +30,8 @@ ProgressFn = Callable[[str, float], None]
 MIN_POSITIONS = 3
 MIN_MARKERS = 3
 LOSSES = ("huber", "soft_l1", "cauchy", "arctan", "linear")
+MAX_REJECTED_FRACTION = 0.3  # of one joint's trial images: beyond, the fit failed (not outliers)
+RIGIDITY = 1000.0  # weight of the rigidity prior in steps 2 and 3 (see bundle.ChainProblem)
 
 
 def _dehomogenise(X: np.ndarray) -> np.ndarray:
@@ -117,22 +120,29 @@ def _trimmed_cost(err: np.ndarray, keep: float = 0.75) -> float:
     return float(np.mean(e[: max(1, int(keep * e.size))] ** 2))
 
 
-def _joint_init(pts, theta, Q_i, obs, cameras, rng, n_subsets: int = 8, n_refine: int = 3):
+def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subsets: int = 8,
+                n_refine: int = 3):
     """Initial operator of one joint and its step-1 fit (robust to bad positions and markers).
 
-    Candidates: the linear estimates from the images (`operator_from_images`) and from the
-    triangulated points (`operator_candidates`), from all positions and from random subsets of
-    positions (RANSAC over positions: a subset free of outliers gives a clean estimate). Each is scored by
-    the trimmed image error it explains; the two best are refined (step 1), the better kept.
+    Images off their marker's circle (`circle_inliers`: RANSAC per marker and camera) are left
+    out first. Candidates: the linear estimates from the images (`operator_from_images`) and from
+    the triangulated points (`operator_candidates`), from all positions and from random subsets
+    of positions (RANSAC over positions: a subset free of outliers gives a clean estimate). Each
+    is scored by the trimmed image error it explains; the best few are refined (step 1, robust
+    loss), the best kept. Returns the step-1 problem, its markers and the errors of all images.
     """
+    keep = circle_inliers(obs, theta, threshold_px)  # (K, 2, M)
+    obs_in = np.where(keep[..., None], obs, np.nan)
+    pts_in = np.where(keep.all(axis=1)[..., None], pts, np.nan)
+
     def linear(sub):
         found = []
         try:
-            found.append(operator_from_images(obs[sub], theta[sub] - Q_i, cameras)[0])
+            found.append(operator_from_images(obs_in[sub], theta[sub] - Q_i, cameras)[0])
         except (ValueError, np.linalg.LinAlgError):
             pass
         try:
-            found.extend(operator_candidates(pts[sub], theta[sub]))
+            found.extend(operator_candidates(pts_in[sub], theta[sub]))
         except (ValueError, np.linalg.LinAlgError):
             pass
         return found
@@ -147,19 +157,32 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, n_subsets: int = 8, n_refine
         raise ValueError("the linear initialisation is degenerate for every subset of positions")
     scored = []
     for H0 in candidates:
-        prob, M_ref = _joint_problem(H0, pts, theta, Q_i, obs, cameras)
+        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras)
         scored.append((_trimmed_cost(prob.observation_errors()), H0))
     scored.sort(key=lambda c: c[0])
     best = None
     for _, H0 in scored[:n_refine]:
-        prob, M_ref = _joint_problem(H0, pts, theta, Q_i, obs, cameras)
+        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras)
         solve(prob, loss="soft_l1", f_scale=1.0, max_nfev=50)
-        err = prob.observation_errors()
-        cost = _trimmed_cost(err)
+        cost = _trimmed_cost(prob.observation_errors())
         if best is None or cost < best[0]:
-            best = (cost, prob, M_ref, err)
-    return best[1], best[2], best[3]
+            best = (cost, prob, M_ref)
+    _, prob, M_ref = best
+    known = np.where(np.isfinite(M_ref[:, 0]), 1.0, np.nan)[None, None, :, None]
+    full = ChainProblem(t=prob.t, obs=obs * known, cameras=cameras, operators=prob.operators, markers=prob.markers,
+                        free_joints=[0], free_markers=False)
+    return prob, M_ref, full.observation_errors()
 
+
+def _robust_quadric(ops: np.ndarray, iterations: int = 5) -> np.ndarray:
+    """Q* shared by the operators, by iteratively reweighted least squares: a joint whose linear
+    initialisation went astray gets little say in the quadric it will be pulled towards."""
+    w = np.ones(len(ops))
+    for _ in range(iterations):
+        Qs, res = common_quadric(ops, w)
+        scale = max(float(np.median(res)), 1e-12)
+        w = 1.0 / np.maximum(res, scale) ** 2
+    return Qs
 
 
 def _obs(trials: TrialData) -> np.ndarray:
@@ -178,7 +201,8 @@ class _Fit:
     threshold_px: float
 
 
-def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas) -> _Fit:
+def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, rigidity,
+         thorough=frozenset()) -> _Fit:
     """Stereo frame, step 1 per joint, step 2, step 3 with outlier rejection (one pass)."""
     n = trials.n_joints
     lo, hi = span
@@ -199,7 +223,9 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas) 
         rows = np.flatnonzero(trials.joint == i)
         theta = trials.q[rows, i]
         try:
-            prob, M_ref, err = _joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng)
+            effort = dict(n_subsets=32, n_refine=8) if i in thorough else {}
+            prob, M_ref, err = _joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng,
+                                           threshold_px, **effort)
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
         ops_Q[i] = prob.operators[0]
@@ -222,24 +248,59 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas) 
     report("step 2: chain, markers fixed", at(0.4))
     t_all = trials.q - Q
     chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=ops_Q, markers=M_Q,
-                         free_joints=list(range(n)), free_markers=False)
+                         free_joints=list(range(n)), free_markers=False, rigidity=rigidity,
+                         quadric=_robust_quadric(ops_Q) if rigidity > 0 else None)
     solve(chain, loss="soft_l1", f_scale=1.0, max_nfev=50)
 
     # --- Step 3 (eq 28): markers free, robust, then outliers out and a least-squares pass ----
     report("step 3: chain and markers free", at(0.6))
     chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=chain.operators,
-                         markers=chain.markers, free_joints=list(range(n)), free_markers=True)
+                         markers=chain.markers, free_joints=list(range(n)), free_markers=True,
+                         rigidity=rigidity, quadric=chain.quadric)
     if loss != "linear":
         solve(chain, loss=loss, f_scale=1.0, max_nfev=100)
+    report("step 3: final least-squares pass", at(0.85))
+    rejected, threshold = _reject_and_polish(chain, outlier_sigmas)
+    return _Fit(chain, cameras, joints, rejected, threshold)
+
+
+def _reject_and_polish(chain: ChainProblem, outlier_sigmas: float) -> tuple[np.ndarray, float]:
+    """Reject observations beyond outlier_sigmas σ̂ (σ̂ from the median error, Rayleigh), then a
+    least-squares pass on the rest. Returns (rejected (S, 2, M), threshold px)."""
     err = chain.observation_errors()
     seen = np.isfinite(err)
     sigma = float(np.median(err[seen]) / np.sqrt(2 * np.log(2)))  # Rayleigh median → σ
     threshold = max(outlier_sigmas * sigma, 1e-3)
     rejected = seen & (err > threshold)
     chain.weights = (seen & ~rejected).astype(float)
-    report("step 3: final least-squares pass", at(0.85))
     solve(chain, loss="linear", max_nfev=100)
-    return _Fit(chain, cameras, joints, rejected, threshold)
+    return rejected, threshold
+
+
+def _failed_joints(trials: TrialData, rejected: np.ndarray) -> list[int]:
+    """Joints with more than MAX_REJECTED_FRACTION of their trial images rejected."""
+    seen = np.isfinite(_obs(trials)).all(-1)
+    out = []
+    for i in range(trials.n_joints):
+        rows = trials.joint == i
+        n_seen = int(seen[rows].sum())
+        if n_seen and rejected[rows].sum() > MAX_REJECTED_FRACTION * n_seen:
+            out.append(i)
+    return out
+
+
+def _on_observations(chain: ChainProblem, obs: np.ndarray) -> ChainProblem:
+    """The same chain (cameras, operators, markers, quadric) against other observations."""
+    return ChainProblem(t=chain.t, obs=obs, cameras=chain.cameras, operators=chain.operators,
+                        markers=chain.markers, free_joints=list(chain.free_joints),
+                        free_markers=chain.free_markers, rigidity=chain.rigidity,
+                        quadric=chain.quadric)
+
+
+def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
+    """Σ min(e², threshold²) over the observations obs (NaN: not counted): an MSAC score."""
+    err = _on_observations(chain, obs).observation_errors()
+    return float(np.sum(np.minimum(err[np.isfinite(err)], threshold) ** 2))
 
 
 def calibrate(
@@ -249,6 +310,7 @@ def calibrate(
     loss: str = "huber",
     threshold_px: float = 3.0,
     outlier_sigmas: float = 5.0,
+    rigidity: float = RIGIDITY,
     rng: np.random.Generator | None = None,
 ) -> ProjectiveModel:
     """Fit a projective kinematic model to trial motions seen by an uncalibrated stereo pair.
@@ -277,21 +339,38 @@ def calibrate(
     report = progress or (lambda stage, fraction: None)
     Q = trials.infer_reference_q()
     obs = _obs(trials)
-    args = (loss, threshold_px, outlier_sigmas)
+    args = (loss, threshold_px, outlier_sigmas, rigidity)
     fit = _fit(trials, obs, Q, rng, report, (0.0, 0.5), *args)
-    rejected = fit.rejected
-    if rejected.any():
-        clean = copy.copy(trials)
+    # Gross errors are sparse: a joint whose trial images are rejected wholesale was fitted in
+    # a wrong basin. Its images are kept, and the second pass initialises it more thoroughly.
+    failed = _failed_joints(trials, fit.rejected)
+    if fit.rejected.any():
+        # A fresh fit without the rejected observations, kept if it explains the remaining
+        # ones better (MSAC score): gross errors can spoil the first pass's initialisation.
         clean_obs = obs.copy()
-        clean_obs[rejected] = np.nan
+        suspect = fit.rejected & ~np.isin(trials.joint, failed)[:, None, None]
+        clean_obs[suspect] = np.nan
+        clean = copy.copy(trials)
         clean.left, clean.right = clean_obs[:, 0], clean_obs[:, 1]
-        check_trials(clean)
-        fit = _fit(clean, clean_obs, Q, rng, report, (0.5, 1.0), *args)
-        rejected = rejected | fit.rejected
+        try:
+            check_trials(clean)
+            second = _fit(clean, clean_obs, Q, rng, report, (0.5, 0.9), *args,
+                          thorough=frozenset(failed))
+        except ValueError:
+            second = None
+        if second is not None and _truncated_cost(second.chain, clean_obs, fit.threshold_px) \
+                < _truncated_cost(fit.chain, clean_obs, fit.threshold_px):
+            fit = second
+        # Every observation is judged again by the chosen chain: a good observation that a poor
+        # intermediate model rejected comes back.
+        report("outliers: final check of every observation", 0.9)
+        chain = _on_observations(fit.chain, obs)
+        rejected, threshold = _reject_and_polish(chain, outlier_sigmas)
+        fit = _Fit(chain, fit.cameras, fit.joints, rejected, threshold)
     chain = fit.chain
+    rejected = fit.rejected
     err = chain.observation_errors()
-    used = chain.weights > 0
-    used &= ~rejected
+    used = (chain.weights > 0) & ~rejected
 
     notes: list[str] = []
     cond, weak = rank_report(chain)
@@ -303,6 +382,10 @@ def calibrate(
         )
     if rejected.any():
         notes.append(f"{int(rejected.sum())} observations rejected as outliers (> {fit.threshold_px:.3g} px)")
+    for i in _failed_joints(trials, rejected):
+        notes.append(f"joint {i}: the model explains too few of its trial images (over "
+                     f"{MAX_REJECTED_FRACTION:.0%} rejected): its operator is not to be trusted; "
+                     "check its trial data")
 
     per_joint = []
     for i, jr in enumerate(fit.joints):

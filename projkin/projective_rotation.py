@@ -8,6 +8,7 @@ initialiser from all positions of one trial motion, and the axis line (kernel).
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 J_HAT = np.array(
@@ -285,6 +286,43 @@ def marker_trajectories(images: np.ndarray, angles: np.ndarray, cameras: np.ndar
         A = np.vstack(rows)
         out[m] = np.linalg.svd(A)[2][-1].reshape(3, 4)
     return out
+
+
+def circle_inliers(images: np.ndarray, angles: np.ndarray, threshold_px: float) -> np.ndarray:
+    """Which images of one trial motion fit their marker's circle (per marker and camera).
+
+    A marker turned by one joint moves on a circle, M(θ) = (a + c) - cos θ c + sin θ b (eq 13),
+    so its image in one camera is x_k ≃ A (cos θ_k, sin θ_k, 1) for a 3×3 homography A of the
+    circle's plane: with known angles, four images fix A. RANSAC over each marker's images in
+    each camera (OpenCV's findHomography) flags the images off the circle — mislabelled blobs —
+    before any linear estimate uses them.
+
+    Args:
+        images: (K, C, M, 2) pixels of the K positions (NaN where missing).
+        angles: (K,) joint angles.
+        threshold_px: distance from the fitted circle's image beyond which an image is an outlier.
+
+    Returns:
+        (K, C, M) bool: True for an image that is seen and consistent with its circle. Images of a
+        marker seen at fewer than 6 positions in a camera are all kept (nothing to vote with).
+    """
+    images = np.asarray(images, dtype=float)
+    angles = np.asarray(angles, dtype=float)
+    if images.ndim != 4 or images.shape[-1] != 2 or angles.shape != images.shape[:1]:
+        raise ValueError(f"images (K, C, M, 2) and angles (K,) expected, got {images.shape}, {angles.shape}")
+    seen = np.isfinite(images).all(-1)
+    keep = seen.copy()
+    circle = np.c_[np.cos(angles), np.sin(angles)].astype(np.float64)
+    for c in range(images.shape[1]):
+        for m in range(images.shape[2]):
+            k = np.flatnonzero(seen[:, c, m])
+            if len(k) < 6:
+                continue
+            _, mask = cv2.findHomography(circle[k], images[k, c, m], cv2.RANSAC, threshold_px,
+                                         maxIters=500, confidence=0.999)
+            if mask is not None and mask.sum() >= 4:
+                keep[k, c, m] = mask.ravel().astype(bool)
+    return keep
 
 
 def operator_from_images(

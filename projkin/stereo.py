@@ -60,8 +60,10 @@ def fundamental_from_points(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fundamental matrix from all stereo correspondences.
 
-    Normalised 8-point inside OpenCV's robust estimator (USAC MAGSAC), then a Sampson-distance
-    refinement on the inliers over a rank-2 parameterisation F = [e']× M.
+    Normalised 8-point inside two of OpenCV's robust estimators (USAC MAGSAC and LMedS), each
+    refined by a Cauchy-robust Sampson-distance fit on all points over a rank-2
+    parameterisation F = [e']× M; the lower robust cost wins, and a last least-squares pass
+    runs on the inliers.
 
     Args:
         x_left, x_right: (N, 2) pixel coordinates, N ≥ 8, row i seen in both images.
@@ -84,26 +86,40 @@ def fundamental_from_points(
     xl = x_left @ Tl[:2, :2].T + Tl[:2, 2]
     xr = x_right @ Tr[:2, :2].T + Tr[:2, 2]
     scale = 0.5 * (Tl[0, 0] + Tr[0, 0])
-    method = getattr(cv2, "USAC_MAGSAC", cv2.FM_RANSAC)
-    # OpenCV's robust estimators draw from its global RNG, which carries over between calls:
-    # seed it so that the same data give the same F (and the same fit) in any process.
-    cv2.setRNGSeed(0)
-    Fn, mask = cv2.findFundamentalMat(
-        xl, xr, method, ransacReprojThreshold=threshold_px * scale, confidence=0.99999, maxIters=5000
-    )
-    if Fn is None or Fn.shape != (3, 3):
+    # Two robust starts, each refined with a Cauchy loss on all points; the lower robust cost
+    # wins. MAGSAC alone was measured to leave clean points 2-5 px off their epipolar lines on
+    # trial-motion data (markers in a small volume, 5-10 % gross outliers); LMedS does not.
+    starts = []
+    for method in (getattr(cv2, "USAC_MAGSAC", cv2.FM_RANSAC), cv2.FM_LMEDS):
+        # OpenCV's robust estimators draw from its global RNG, which carries over between
+        # calls: seed it so that the same data give the same F (and the same fit) anywhere.
+        cv2.setRNGSeed(0)
+        try:
+            Fn, _ = cv2.findFundamentalMat(xl, xr, method, ransacReprojThreshold=threshold_px * scale,
+                                           confidence=0.99999, maxIters=5000)
+        except cv2.error:
+            Fn = None
+        if Fn is not None and Fn.shape[1:] == (3,) and len(Fn) >= 3:
+            starts.extend(Fn.reshape(-1, 3, 3)[:3])
+    if not starts:
         # Robust estimation can fail on tiny or exact data: fall back to the plain 8-point.
-        Fn, mask = cv2.findFundamentalMat(xl, xr, cv2.FM_8POINT)
+        Fn, _ = cv2.findFundamentalMat(xl, xr, cv2.FM_8POINT)
         if Fn is None or Fn.shape[0] < 3:
             raise ValueError("fundamental matrix: the correspondences are degenerate")
-        mask = np.ones(len(xl), dtype=np.uint8)
-    Fn = Fn[:3]
-    # OpenCV's MAGSAC mask is conservative: decide inliers ourselves, by Sampson distance in
-    # pixels, and refine on them (twice, as the inlier set settles).
-    inliers = mask.ravel().astype(bool)
+        starts = [Fn[:3]]
+    f_scale = threshold_px * scale / 3.0
+    best = None
+    for F0 in starts:
+        F1 = _refine_fundamental(F0, xl, xr, f_scale) if refine else F0 / np.linalg.norm(F0)
+        cost = float(np.sum(np.log1p((sampson_distances(F1, xl, xr) / f_scale) ** 2)))
+        if best is None or cost < best[0]:
+            best = (cost, F1)
+    Fn = best[1]
+    d = np.abs(sampson_distances(Tr.T @ Fn @ Tl, x_left, x_right))
+    inliers = d < threshold_px
     if inliers.sum() < 8:
-        inliers[:] = True
-    for _ in range(2 if refine else 0):
+        inliers = d <= np.sort(d)[7]
+    if refine:  # a last least-squares pass on the inliers
         Fn = _refine_fundamental(Fn, xl[inliers], xr[inliers])
         d = np.abs(sampson_distances(Tr.T @ Fn @ Tl, x_left, x_right))
         inliers = d < threshold_px
@@ -114,8 +130,10 @@ def fundamental_from_points(
     return F, inliers
 
 
-def _refine_fundamental(F0: np.ndarray, xl: np.ndarray, xr: np.ndarray) -> np.ndarray:
-    """Minimise Sampson distances over F = [e']× M (rank 2 by construction)."""
+def _refine_fundamental(F0: np.ndarray, xl: np.ndarray, xr: np.ndarray,
+                        f_scale: float | None = None) -> np.ndarray:
+    """Minimise Sampson distances over F = [e']× M (rank 2 by construction); with f_scale, a
+    Cauchy loss of that scale (robust to outliers) instead of plain squares."""
     e = epipole_right(F0)
     M0 = -skew(e) @ F0  # [e]×[e]× F = -F for unit e with eᵀF = 0 ⇒ F = [e]×(-[e]× F)
     x0 = np.r_[M0.ravel(), e]
@@ -124,7 +142,11 @@ def _refine_fundamental(F0: np.ndarray, xl: np.ndarray, xr: np.ndarray) -> np.nd
         F = skew(x[9:]) @ x[:9].reshape(3, 3)
         return sampson_distances(F / np.linalg.norm(F), xl, xr)
 
-    sol = least_squares(fun, x0, method="lm", xtol=1e-14, ftol=1e-14, max_nfev=200)
+    if f_scale is None:
+        sol = least_squares(fun, x0, method="lm", xtol=1e-14, ftol=1e-14, max_nfev=200)
+    else:
+        sol = least_squares(fun, x0, method="trf", loss="cauchy", f_scale=f_scale, xtol=1e-12,
+                            ftol=1e-12, max_nfev=200)
     F = skew(sol.x[9:]) @ sol.x[:9].reshape(3, 3)
     return F / np.linalg.norm(F)
 

@@ -115,3 +115,23 @@ def test_bad_shapes_raise():
         pr.from_twist(np.zeros(3), np.zeros(3))
     with pytest.raises(ValueError):
         pr.expm_operator(np.full((4, 4), np.nan), 0.1)
+
+
+def test_circle_inliers_flag_images_off_their_markers_circle():
+    from projkin.sim.faults import corrupt_images
+    from projkin.sim.scene import make_scene
+    from projkin.sim.trials import make_trials
+
+    rng = np.random.default_rng(4)
+    trials = make_trials(make_scene("ur5"), sigma=0.3, rng=rng, joints=[1], truth=False)
+    images = np.stack([trials.left, trials.right], axis=1)  # (K, 2, M, 2)
+    bad, outlier, lost = corrupt_images(images, rng, outliers=0.1, missing=0.05)
+    keep = pr.circle_inliers(bad, trials.q[:, 1], threshold_px=3.0)
+    assert keep.shape == bad.shape[:3] and outlier.sum() >= 3
+    assert not keep[outlier].any()  # every displaced image is flagged
+    assert not keep[lost].any()  # and a missing one is not "kept"
+    assert keep[~outlier & ~lost].mean() > 0.95
+    # Clean images all fit.
+    assert pr.circle_inliers(images, trials.q[:, 1], threshold_px=3.0).all()
+    with pytest.raises(ValueError, match="angles"):
+        pr.circle_inliers(bad, trials.q[:3, 1], threshold_px=3.0)

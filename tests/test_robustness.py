@@ -11,25 +11,51 @@ from projkin.sim.trials import make_trials, random_configurations
 from sim_cases import Case, fitted, held_out_errors
 
 
-@pytest.mark.parametrize("robot, seed, random_rig", [("rx90", 0, False), ("ur5", 0, False), ("random6r", 3, True)])
-def test_outliers_and_missing_markers_at_half_a_pixel(robot, seed, random_rig):
+# Scenes and seeds as benchmarks/robustness.py (scene index i, draw d: trial noise from seed
+# [i, d, 1], faults from [i, d, 2]). Before the rigidity prior, the LMedS-started F and the
+# circle RANSAC, the draws marked * ended 1.6-1.8x the clean held-out error with 6-30 good
+# observations rejected; all are now within 1.25x with none rejected.
+SCENES = [("rx90", 0, False), ("ur5", 0, False), ("random6r", 3, True)]
+HALF_PIXEL_CASES = [(0, 0), (0, 5), (1, 0), (2, 0), (2, 1), (2, 2), (2, 5)]  # * (0,5) (2,1) (2,2) (2,5)
+
+
+def scene_and_trials(i: int, draw: int, sigma: float):
+    robot, seed, random_rig = SCENES[i]
+    scene = make_scene(robot, rng=np.random.default_rng(seed), random_rig=random_rig)
+    return scene, make_trials(scene, sigma=sigma, rng=np.random.default_rng([i, draw, 1]), truth=False)
+
+
+@pytest.mark.parametrize("i, draw", HALF_PIXEL_CASES)
+def test_outliers_and_missing_markers_at_half_a_pixel(i, draw):
     sigma = 0.5
-    rng = np.random.default_rng(seed)
-    scene = make_scene(robot, rng=rng, random_rig=random_rig)
-    trials = make_trials(scene, sigma=sigma, rng=rng)
+    scene, trials = scene_and_trials(i, draw, sigma)
     clean = calibrate(trials)
-    corrupt_trials = make_trials(scene, sigma=sigma, rng=np.random.default_rng(seed))
-    corrupt_trials.left, corrupt_trials.right = trials.left.copy(), trials.right.copy()
-    injected = corrupt(corrupt_trials, rng)
-    model = calibrate(corrupt_trials)
+    injected = corrupt(trials, np.random.default_rng([i, draw, 2]), outliers=0.05, missing=0.05)
+    model = calibrate(trials)
     found = {tuple(o) for o in model.outliers}
     truth = {(s, m, c) for s, c, m in zip(*np.nonzero(injected))}
     assert len(found & truth) >= 0.9 * len(truth)
     assert len(found - truth) <= 0.02 * injected.size
     assert model.n_outliers == len(model.outliers)
+    rng = np.random.default_rng(0)
     e_clean = np.median(held_out_errors(Case(scene, clean, sigma, rng)))
     e_corrupt = np.median(held_out_errors(Case(scene, model, sigma, rng)))
     assert e_corrupt <= 1.5 * e_clean
+    assert e_clean < 0.8  # and the clean fit itself is sound (noise floor σ√2 = 0.71 px)
+
+
+def test_wrist_joint_stays_determined_with_outliers():
+    # benchmarks/robustness.py's rx90 draw 0 at 5 % outliers: the forearm-roll operator slid
+    # to a degenerate one (cond H_J 9e4) that fitted its trial arc and predicted held-out
+    # configurations 4000 px off; the rigidity prior keeps it a rigid twist.
+    scene, trials = scene_and_trials(0, 0, 0.5)
+    corrupt(trials, np.random.default_rng([0, 0, 2]), outliers=0.05, missing=0.0)
+    model = calibrate(trials)
+    assert np.median(held_out_errors(Case(scene, model, 0.5, np.random.default_rng(0)))) < 1.0
+    assert not any("rank-deficient" in w for w in model.warnings)
+    from projkin.projective_rotation import frame_of
+    conds = [np.linalg.cond(frame_of(H)) for H in model.operators]
+    assert max(conds) < 10 * min(conds)
 
 
 def test_servo_stops_when_markers_are_lost_mid_run_and_resumes():

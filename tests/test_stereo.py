@@ -88,3 +88,25 @@ def test_bad_input_raises(x1, x2, match):
 def test_camera_shape_checked():
     with pytest.raises(ValueError, match="camera"):
         stereo.triangulate(np.eye(3), np.eye(3, 4), np.zeros((2, 2)), np.zeros((2, 2)))
+
+
+def test_fundamental_on_a_small_volume_with_ten_percent_outliers():
+    # Trial-motion geometry: markers in a small volume, 10 % gross outliers (15-50 px) in one
+    # image. A robust start alone (MAGSAC) was measured to leave clean points pixels off their
+    # epipolar lines here; the clean points must stay at the noise level.
+    from projkin.sim.faults import corrupt_images
+    from projkin.sim.scene import make_scene
+    from projkin.sim.trials import make_trials
+
+    rng = np.random.default_rng(5)
+    t = make_trials(make_scene("rx90", rng=np.random.default_rng(1), random_rig=True), sigma=0.5,
+                    rng=rng, truth=False)
+    xl, xr = t.left.reshape(-1, 2), t.right.reshape(-1, 2)
+    bad, outlier, _ = corrupt_images(xr, rng, outliers=0.1, missing=0.0)
+    F, inliers = stereo.fundamental_from_points(xl, bad, threshold_px=3.0)
+    d = np.abs(stereo.sampson_distances(F, xl[~outlier], xr[~outlier]))
+    assert np.percentile(d, 90) < 1.5 and d.max() < 3.0
+    assert inliers[~outlier].mean() > 0.97
+    F_clean, _ = stereo.fundamental_from_points(xl, xr, threshold_px=3.0)
+    d_clean = np.abs(stereo.sampson_distances(F_clean, xl, xr))
+    assert np.percentile(d, 90) < 1.3 * np.percentile(d_clean, 90)

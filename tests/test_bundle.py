@@ -1,0 +1,82 @@
+"""Bundle adjustment of a chain: analytic Jacobians, the rigidity prior and its quadric."""
+
+import numpy as np
+import pytest
+
+from projkin import projective_rotation as pr
+from projkin.bundle import ChainProblem, common_quadric, solve
+
+
+def chain(rng, n=3, S=12, M=4, rigidity=0.0, still=()):
+    """A random projective chain seen by two random cameras, operators H_PE T_i H_PE⁻¹; the
+    joints in `still` never move."""
+    H_PE = np.eye(4) + 0.2 * rng.normal(size=(4, 4))
+    ops = np.stack([H_PE @ pr.from_twist(rng.normal(size=3), 0.5 * rng.normal(size=3))
+                    @ np.linalg.inv(H_PE) for _ in range(n)])
+    markers = np.c_[rng.normal(scale=0.3, size=(M, 3)), np.ones(M)]
+    cameras = np.stack([np.c_[np.eye(3), [0.0, 0.0, 4.0]], np.c_[np.eye(3), [0.5, 0.0, 4.0]]])
+    cameras = cameras + 0.02 * rng.normal(size=cameras.shape)
+    t = rng.uniform(-0.5, 0.5, size=(S, n))
+    t[:, list(still)] = 0.0
+    prob = ChainProblem(t=t, obs=np.zeros((S, 2, M, 2)), cameras=cameras, operators=ops,
+                        markers=markers, free_joints=list(range(n)), free_markers=True,
+                        rigidity=rigidity)
+    r, _ = prob.evaluate(prob.x0(), with_jac=False)
+    prob.obs = r[: prob.obs.size].reshape(prob.obs.shape)  # exact images of the true chain
+    prob.obs_filled = prob.obs.copy()
+    return prob, H_PE
+
+
+@pytest.mark.parametrize("rigidity", [0.0, 50.0])
+def test_analytic_jacobian_matches_finite_differences(rigidity):
+    rng = np.random.default_rng(0)
+    prob, _ = chain(rng, rigidity=rigidity)
+    x = prob.x0() + 1e-3 * rng.normal(size=prob.n_params)
+    _, J = prob.evaluate(x)
+    h = 1e-6
+    Jn = np.stack([(prob.evaluate(x + h * e, False)[0] - prob.evaluate(x - h * e, False)[0]) / (2 * h)
+                   for e in np.eye(len(x))], axis=1)
+    assert J.shape == Jn.shape == (prob.obs.size + (10 * 3 if rigidity else 0), prob.n_params)
+    assert np.abs(J - Jn).max() < 1e-6 * max(1.0, np.abs(J).max())
+
+
+def test_common_quadric_of_a_rigid_chain_is_the_dual_absolute_quadric():
+    rng = np.random.default_rng(1)
+    prob, H_PE = chain(rng, n=4)
+    Q, res = common_quadric(prob.operators)
+    truth = H_PE @ np.diag([1.0, 1.0, 1.0, 0.0]) @ H_PE.T
+    truth /= np.linalg.norm(truth)
+    assert res.shape == (4,) and res.max() < 1e-10
+    assert min(np.abs(Q - truth).max(), np.abs(Q + truth).max()) < 1e-8
+
+
+def test_rigidity_prior_leaves_an_exact_chain_exact_and_is_zero_on_it():
+    rng = np.random.default_rng(2)
+    prob, _ = chain(rng, rigidity=100.0)
+    r, _ = prob.evaluate(prob.x0(), with_jac=False)
+    assert np.abs(r).max() < 1e-9
+    ops = prob.operators.copy()
+    prob.operators = ops + 1e-3 * rng.normal(size=ops.shape)  # off the manifold: re-project
+    prob.operators = np.stack([pr.project_to_manifold(H) for H in prob.operators])
+    prob._recentre()
+    solve(prob, loss="huber")
+    assert prob.observation_errors().max() < 1e-7
+    assert common_quadric(prob.operators)[1].max() < 1e-7
+
+
+def test_rigidity_prior_pins_a_joint_its_data_leave_free():
+    # Joint 2 never moves in the data: the images say nothing about its operator, but the prior
+    # makes it annihilate the quadric the other joints share (it becomes a rigid twist again).
+    rng = np.random.default_rng(3)
+    prob, H_PE = chain(rng, n=3, rigidity=100.0, still=(2,))
+    truth = H_PE @ np.diag([1.0, 1.0, 1.0, 0.0]) @ H_PE.T
+    truth /= np.linalg.norm(truth)
+    prob.operators[2] = pr.project_to_manifold(prob.operators[2] + 0.05 * rng.normal(size=(4, 4)))
+    prob._recentre()
+    H = prob.operators[2]
+    assert np.linalg.norm(H @ truth + truth @ H.T) / np.linalg.norm(H) > 1e-2
+    solve(prob, loss="linear")
+    assert prob.observation_errors().max() < 1e-7
+    Q, H = prob.quadric, prob.operators[2]
+    assert min(np.abs(Q - truth).max(), np.abs(Q + truth).max()) < 1e-6
+    assert np.linalg.norm(H @ Q + Q @ H.T) / np.linalg.norm(H) < 1e-6
