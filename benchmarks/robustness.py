@@ -13,7 +13,7 @@ Scenes: rx90 and ur5 with their default rigs, two random 6R arms with random rig
 data draw, the trial motions (9 positions per joint) are simulated with noise σ, corrupted, and
 calibrated with `projkin.calibration.calibrate`; the model is scored on 100 random configurations
 within ±0.5 rad of the reference against the noise-free simulator (the held-out definition of
-``tests/sim_cases.held_out_errors``), then servos to random targets within ±0.4 rad from the
+``projkin.sim.trials.held_out_errors``), then servos to random targets within ±0.4 rad from the
 reference configuration with the default ``ServoConfig`` except ``tol_px = max(0.3, 3σ)``, on
 measurements with the same noise σ and the same missing fraction (and, in a second run of the
 outlier sweep, the same outlier fraction). Writes ``benchmarks/results/robustness.md``,
@@ -45,11 +45,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # charts.py beside thi
 from charts import Progress, line_chart, rounded, stack_images  # noqa: E402
 
 from projkin.calibration import calibrate  # noqa: E402
-from projkin.kinematics import predict  # noqa: E402
 from projkin.servo import Servo, ServoConfig  # noqa: E402
 from projkin.sim.faults import corrupt, corrupt_images  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402
-from projkin.sim.trials import make_trials, observe_many, random_configurations  # noqa: E402
+from projkin.sim.trials import held_out_errors as sim_held_out_errors  # noqa: E402
+from projkin.sim.trials import make_trials, random_configurations  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -63,7 +63,7 @@ OUTLIER_FRACTIONS = (0.0, 0.02, 0.05, 0.10)
 MISSING_FRACTIONS = (0.0, 0.05, 0.10, 0.20)
 SIGMAS = (0.0, 0.1, 0.3, 0.5, 1.0)
 
-HELD_OUT_N, HELD_OUT_OFFSET, HELD_OUT_SEED = 100, 0.5, 123  # as tests/sim_cases.held_out_errors
+HELD_OUT_N, HELD_OUT_OFFSET, HELD_OUT_SEED = 100, 0.5, 123  # projkin.sim.trials.held_out_errors' defaults
 TARGET_OFFSET = 0.4  # rad, servo targets around the reference (the start)
 SERVO_STEPS = 100  # control periods (10 s at the default 10 Hz)
 MIN_TOL_PX = 0.3
@@ -116,15 +116,6 @@ def scene_of(key):
 
 
 @lru_cache(maxsize=None)
-def held_out_set(key):
-    """(configurations (N, n), noise-free images (2, N, M, 2)) of a scene's held-out set."""
-    scene = scene_of(key)
-    q = random_configurations(scene, HELD_OUT_N, max_offset=HELD_OUT_OFFSET,
-                              rng=np.random.default_rng(HELD_OUT_SEED))
-    return q, np.stack(observe_many(scene, q))
-
-
-@lru_cache(maxsize=None)
 def targets_of(key, draw: int, n: int) -> np.ndarray:
     idx = SCENES.index(key)
     return random_configurations(scene_of(key), n, max_offset=TARGET_OFFSET,
@@ -134,9 +125,7 @@ def targets_of(key, draw: int, n: int) -> np.ndarray:
 def held_out_errors(model, key) -> np.ndarray:
     """Per marker image pixel errors (N, 2, M) of the model vs the noise-free simulator (NaN
     where the model puts a marker behind a camera)."""
-    q, truth = held_out_set(key)
-    pred = np.stack(predict(model, q))  # (2, N, M, 2)
-    return np.linalg.norm(pred - truth, axis=-1).transpose(1, 0, 2)
+    return sim_held_out_errors(scene_of(key), model, HELD_OUT_N, HELD_OUT_OFFSET, HELD_OUT_SEED)
 
 
 # ----------------------------------------------------------------------------- one servo run
@@ -663,7 +652,7 @@ def write_report(res: dict, out: Path) -> None:
         "in a random direction) or missing (NaN) with the given probability. `calibrate(trials)` with its defaults. "
         f"*Held-out error*: Euclidean pixel error of every marker image predicted at {res['held_out']['n']} random "
         f"configurations within ±{res['held_out']['max_offset_rad']} rad of the reference (seed "
-        f"{res['held_out']['seed']}, as `tests/sim_cases.held_out_errors`) against the noise-free simulator; "
+        f"{res['held_out']['seed']}, as `projkin.sim.trials.held_out_errors`) against the noise-free simulator; "
         "median and 90th percentile pooled over all fits of the setting, and the worst single fit's. "
         "*Outliers found / injected*: rejected observations `model.outliers` that match an injected outlier "
         "(still seen) / injected; false positives are rejected observations that were not injected.",

@@ -8,11 +8,11 @@ from functools import lru_cache
 import numpy as np
 
 from projkin.calibration import calibrate
-from projkin.kinematics import predict
 from projkin.model import ProjectiveModel
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.scene import SimScene, make_scene
-from projkin.sim.trials import make_trials, observe_many, random_configurations
+from projkin.sim.trials import held_out_errors as trials_held_out_errors
+from projkin.sim.trials import make_trials
 
 # (robot, seed, random rig): the project's arms with their default rigs, and random arms and rigs.
 CASES = [("rx90", 0, False), ("ur5", 0, False), ("rx90", 1, True), ("ur5", 2, True),
@@ -36,12 +36,8 @@ def fitted(robot: str, seed: int, random_rig: bool, sigma: float) -> Case:
 
 
 def held_out_errors(case: Case, n: int = 100, max_offset: float = 0.5) -> np.ndarray:
-    """Pixel errors of the model's predictions at random configurations vs the simulator."""
-    rng = np.random.default_rng(123)
-    q = random_configurations(case.scene, n, max_offset=max_offset, rng=rng)
-    truth = np.stack(observe_many(case.scene, q))
-    pred = np.stack(predict(case.model, q))
-    e = np.linalg.norm(pred - truth, axis=-1)
+    """Finite pixel errors of the model's predictions at random configurations vs the simulator."""
+    e = trials_held_out_errors(case.scene, case.model, n, max_offset)
     return e[np.isfinite(e)]
 
 

@@ -158,3 +158,27 @@ def random_configurations(scene: SimScene, n: int, max_offset: float = 0.5,
         raise RuntimeError(f"random_configurations: found {len(found)} of {n} configurations "
                            f"with all markers visible in {max_tries} draws")
     return np.array(found).reshape(n, ref.size)
+
+
+def held_out_errors(scene: SimScene, model, n: int = 100, max_offset: float = 0.5,
+                    seed: int = 123) -> np.ndarray:
+    """How well a model predicts configurations it was not fitted on (the held-out test).
+
+    ``n`` random configurations within ``reference ± max_offset`` with every marker in view
+    (`random_configurations`, generator seeded with ``seed``: the same set for every model of a
+    scene), predicted by the model and compared with the noise-free simulator.
+
+    Args:
+        scene: the simulated robot, plate and rig the model's trials came from.
+        model: a `projkin.model.ProjectiveModel`.
+
+    Returns:
+        (n, 2, M) pixel distances per configuration, camera and marker; NaN where the model
+        puts a marker behind a camera.
+    """
+    from projkin.kinematics import predict
+
+    q = random_configurations(scene, n, max_offset=max_offset, rng=np.random.default_rng(seed))
+    truth = np.stack(observe_many(scene, q))  # (2, n, M, 2)
+    pred = np.stack(predict(model, q))
+    return np.linalg.norm(pred - truth, axis=-1).transpose(1, 0, 2)
