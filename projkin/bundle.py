@@ -36,6 +36,9 @@ class ChainProblem:
         markers: (M, 4) current markers at the reference (last coordinate 1).
         free_joints: joints whose operators are optimised.
         free_markers: optimise the markers too.
+        free_camera: optimise the right camera's 7 epipolar degrees of freedom too (the left
+            camera and the rest of the right one fix the projective gauge): the stereo frame is
+            then refined with the kinematic chain instead of from stereo correspondences alone.
         weights: (S, 2, M) 1 for used observations, 0 for missing or rejected ones.
         rigidity: weight of the rigidity prior (0: off), in pixels per unit of
             ‖Ĥ_i Q* + Q* Ĥ_iᵀ‖ / ‖Ĥ_i‖ with ‖Q*‖ = 1.
@@ -52,6 +55,7 @@ class ChainProblem:
     weights: np.ndarray = field(default=None)  # type: ignore[assignment]
     rigidity: float = 0.0
     quadric: np.ndarray | None = None
+    free_camera: bool = False
 
     def __post_init__(self):
         if self.weights is None:
@@ -63,6 +67,10 @@ class ChainProblem:
 
     def _recentre(self) -> None:
         self.bases = {i: chart_basis(self.operators[i]) for i in self.free_joints}
+        if self.free_camera:
+            self.cameras = self.cameras.copy()
+            self.cameras[1] /= np.linalg.norm(self.cameras[1])
+            self.camera_basis = epipolar_basis(self.cameras[0], self.cameras[1])
         if self.rigidity > 0:
             q = _sym_coords(self.quadric)
             q /= np.linalg.norm(q)
@@ -76,9 +84,22 @@ class ChainProblem:
         return 9 if self.rigidity > 0 else 0
 
     @property
+    def n_camera(self) -> int:
+        return 7 if self.free_camera else 0
+
+    @property
     def n_params(self) -> int:
         return (10 * len(self.free_joints) + (3 * len(self.markers) if self.free_markers else 0)
-                + self.n_quadric)
+                + self.n_camera + self.n_quadric)
+
+    def cameras_at(self, x: np.ndarray) -> np.ndarray:
+        """(2, 3, 4) cameras at x."""
+        if not self.free_camera:
+            return self.cameras
+        off = 10 * len(self.free_joints) + (3 * len(self.markers) if self.free_markers else 0)
+        cams = self.cameras.copy()
+        cams[1] = cams[1] + np.tensordot(x[off : off + 7], self.camera_basis, axes=1)
+        return cams
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
         """Operators (n, 4, 4), markers (M, 4) and chart generators {joint: (10, 4, 4)} at x."""
@@ -116,11 +137,12 @@ class ChainProblem:
     def evaluate(self, x: np.ndarray, with_jac: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Weighted residuals (S·2·M·2,) and their Jacobian (S·2·M·2, n_params)."""
         ops, markers, gens = self.unpack(x)
+        cameras = self.cameras_at(x)
         S, n = self.t.shape
         E = expm_operator(ops, self.t)  # (S, n, 4, 4)
         L, R = prefix_suffix(E)
         X = np.einsum("sij,mj->smi", R[:, 0], markers)  # (S, M, 4)
-        m = np.einsum("cij,smj->scmi", self.cameras, X)  # (S, 2, M, 3)
+        m = np.einsum("cij,smj->scmi", cameras, X)  # (S, 2, M, 3)
         uv = m[..., :2] / m[..., 2:]
         w = self.weights[..., None]
         r = (uv - self.obs_filled) * w
@@ -128,7 +150,8 @@ class ChainProblem:
             r_p, J_p = self._prior(x, ops, gens, with_jac)
         if not with_jac:
             return (np.r_[r.ravel(), r_p] if self.rigidity > 0 else r.ravel()), None
-        JGP = np.einsum("scmab,cbd->scmad", projection_jacobian(m), self.cameras)  # (S,2,M,2,4)
+        PJ = projection_jacobian(m)  # (S, 2, M, 2, 3)
+        JGP = np.einsum("scmab,cbd->scmad", PJ, cameras)  # (S,2,M,2,4)
         cols = []
         for i in self.free_joints:
             a = np.einsum("sij,mj->smi", R[:, i], markers)  # E_i R_{i+1} M
@@ -144,6 +167,10 @@ class ChainProblem:
             idx = np.arange(Mn)
             Dm[:, :, idx, :, idx, :] = D.transpose(2, 0, 1, 3, 4)
             cols.append(Dm.reshape(D.shape[:-1] + (3 * Mn,)))
+        if self.free_camera:
+            C = np.zeros(JGP.shape[:-1] + (7,))
+            C[:, 1] = np.einsum("smab,lbd,smd->smal", PJ[:, 1], self.camera_basis, X)
+            cols.append(C)
         if self.rigidity > 0:
             cols.append(np.zeros(JGP.shape[:-1] + (9,)))
         J = np.concatenate(cols, axis=-1) * w[..., None]
@@ -155,6 +182,7 @@ class ChainProblem:
     def commit(self, x: np.ndarray) -> None:
         """Move the chart origins to x (so the next solve starts at δ = 0)."""
         ops, markers, _ = self.unpack(x)
+        self.cameras = self.cameras_at(x)
         if self.rigidity > 0:
             self.quadric = self.quadric_at(x)
         self.operators = ops
@@ -179,6 +207,22 @@ class ChainProblem:
         err = np.linalg.norm(r[: self.obs.size].reshape(self.obs.shape), axis=-1)
         err[~np.isfinite(self.obs).all(-1)] = np.nan
         return err
+
+
+def epipolar_basis(P_left: np.ndarray, P_right: np.ndarray) -> np.ndarray:
+    """(7, 3, 4) orthonormal directions of P_right that change the epipolar geometry.
+
+    With P_left fixed, a 4×4 change of frame X keeps it iff P_left X ∝ P_left (5 dimensions:
+    the projective ambiguity of the right camera given F, and its scale); the right camera then
+    moves along P_right X. The orthogonal complement of those 5 directions in the 12 entries
+    of P_right is F's 7 degrees of freedom.
+    """
+    # Unknowns (vec X (16), μ): P_left X - μ P_left = 0, 12 equations.
+    A = np.c_[np.kron(P_left, np.eye(4)), -P_left.ravel()]
+    null = np.linalg.svd(A)[2][-5:]  # (5, 17)
+    gauge = np.stack([(P_right @ v[:16].reshape(4, 4)).ravel() for v in null])  # (5, 12)
+    U = np.linalg.svd(gauge)[2]  # rows: the gauge span first, then its complement
+    return U[5:].reshape(7, 3, 4)
 
 
 _IU4 = np.triu_indices(4)

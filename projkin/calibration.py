@@ -31,6 +31,7 @@ MIN_POSITIONS = 3
 MIN_MARKERS = 3
 LOSSES = ("huber", "soft_l1", "cauchy", "arctan", "linear")
 MAX_REJECTED_FRACTION = 0.3  # of one joint's trial images: beyond, the fit failed (not outliers)
+FREE_CAMERA = True
 RIGIDITY = 1000.0  # weight of the rigidity prior in steps 2 and 3 (see bundle.ChainProblem)
 
 
@@ -195,7 +196,6 @@ class _Fit:
     """One pass of the three steps: the final chain problem and what the report needs."""
 
     chain: ChainProblem
-    cameras: np.ndarray
     joints: list[JointReport]
     rejected: np.ndarray  # (S, 2, M) bool
     threshold_px: float
@@ -256,12 +256,12 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
     report("step 3: chain and markers free", at(0.6))
     chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=chain.operators,
                          markers=chain.markers, free_joints=list(range(n)), free_markers=True,
-                         rigidity=rigidity, quadric=chain.quadric)
+                         rigidity=rigidity, quadric=chain.quadric, free_camera=FREE_CAMERA)
     if loss != "linear":
         solve(chain, loss=loss, f_scale=1.0, max_nfev=100)
     report("step 3: final least-squares pass", at(0.85))
     rejected, threshold = _reject_and_polish(chain, outlier_sigmas)
-    return _Fit(chain, cameras, joints, rejected, threshold)
+    return _Fit(chain, joints, rejected, threshold)
 
 
 def _reject_and_polish(chain: ChainProblem, outlier_sigmas: float) -> tuple[np.ndarray, float]:
@@ -294,7 +294,7 @@ def _on_observations(chain: ChainProblem, obs: np.ndarray) -> ChainProblem:
     return ChainProblem(t=chain.t, obs=obs, cameras=chain.cameras, operators=chain.operators,
                         markers=chain.markers, free_joints=list(chain.free_joints),
                         free_markers=chain.free_markers, rigidity=chain.rigidity,
-                        quadric=chain.quadric)
+                        quadric=chain.quadric, free_camera=chain.free_camera)
 
 
 def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
@@ -366,7 +366,7 @@ def calibrate(
         report("outliers: final check of every observation", 0.9)
         chain = _on_observations(fit.chain, obs)
         rejected, threshold = _reject_and_polish(chain, outlier_sigmas)
-        fit = _Fit(chain, fit.cameras, fit.joints, rejected, threshold)
+        fit = _Fit(chain, fit.joints, rejected, threshold)
     chain = fit.chain
     rejected = fit.rejected
     err = chain.observation_errors()
@@ -402,8 +402,8 @@ def calibrate(
     return ProjectiveModel(
         operators=ops_zero,
         markers=markers_zero,
-        P_left=fit.cameras[0],
-        P_right=fit.cameras[1],
+        P_left=chain.cameras[0],
+        P_right=chain.cameras[1],
         image_size=tuple(trials.image_size),
         residual_rms_px=_rms(err, used),
         per_joint_rms_px=per_joint,

@@ -35,11 +35,17 @@ class ServoConfig:
         tol_px: convergence threshold on the RMS pixel error.
         damping_threshold: relative singular value below which damping starts.
         min_markers: fewest markers that must be seen in each camera to move.
-        jump_px: the servo stops if a marker's measured image motion since the last step differs
-            from the motion the model predicts for the joint readings by more than this (px; on
-            the first step, its image against the model's prediction): a mislabelled, swapped or
-            gross-outlier marker, not a move of the arm. It stays stopped until the images agree
-            with the model again (or `Servo.accept_images()` is called).
+        jump_px: a marker image *jumps* when it is more than this (px) off what the model
+            expects both ways: its measured motion since the last accepted step against the
+            motion the model predicts for the joint readings, and its position against the
+            model's prediction at q (before the first step, the latter alone): a mislabelled,
+            swapped or gross-outlier blob, not a move of the arm. A clean image after a
+            corrupted one agrees with the absolute prediction, so a bad reference cannot latch
+            the servo. Jumping images are left out of that period.
+        max_ignored: at most this many jumping images per camera are left out while the servo
+            goes on with the rest (if ≥ min_markers remain); with more, or too few left, it
+            stops with zero velocity and says why, until the images agree with the model again
+            (or `Servo.accept_images()` is called). 0: stop on any jump.
         q_lower, q_upper: optional (n,) joint limits; the command never leaves them in one step.
         line_search: shrink a step that the model predicts would increase the image error.
         law: "model" — each period, move towards the configuration that the projective model
@@ -65,6 +71,7 @@ class ServoConfig:
     damping_threshold: float = 1e-3
     min_markers: int = 3
     jump_px: float = 20.0
+    max_ignored: int = 1
     q_lower: np.ndarray | None = None
     q_upper: np.ndarray | None = None
     line_search: bool = True
@@ -84,6 +91,10 @@ class ServoConfig:
                 raise ValueError(f"{name}: must be a positive number, got {v}")
         if self.lam_slope < 0 or self.lam_0 < self.lam_inf:
             raise ValueError("adaptive gain needs lam_0 ≥ lam_inf and lam_slope ≥ 0")
+        if not (np.isfinite(self.jump_px) and self.jump_px > 0):
+            raise ValueError(f"jump_px: must be a positive number, got {self.jump_px}")
+        if int(self.max_ignored) != self.max_ignored or self.max_ignored < 0:
+            raise ValueError(f"max_ignored: must be a non-negative integer, got {self.max_ignored}")
 
     def gain_at(self, error_px: float) -> float:
         """λ for an RMS image error in pixels."""
@@ -194,10 +205,20 @@ class Servo:
         if min(n_vis) < cfg.min_markers:
             return ServoCommand(zero, rms, False, reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible", n_visible=n_vis)
         s_now = np.stack([left, right])
-        innovation = self._innovation(q, s_now)
-        if innovation > cfg.jump_px:
-            return ServoCommand(zero, rms, False, n_visible=n_vis,
-                                reason=f"image jump: a marker is {innovation:.1f} px off the model's prediction")
+        dev = self._innovation(q, s_now)  # (2, M), NaN where unseen
+        jumped = np.nan_to_num(dev, nan=0.0) > cfg.jump_px
+        if jumped.any():
+            n_jump = jumped.sum(axis=1)
+            left_after = (np.array(n_vis) - (jumped & used).sum(axis=1))
+            worst = float(np.nanmax(dev))
+            if n_jump.max() > cfg.max_ignored or left_after.min() < cfg.min_markers:
+                return ServoCommand(zero, rms, False, n_visible=n_vis,
+                                    reason=f"image jump: {int(n_jump.sum())} marker image(s) up to "
+                                           f"{worst:.1f} px off the model's prediction")
+            s_now = np.where(jumped[..., None], np.nan, s_now)  # this period without them
+            left, right = s_now
+            e, used, rms = image_error(left, right, self.target_left, self.target_right)
+            n_vis = (int(used[0].sum()), int(used[1].sum()))
         self._last = (q.copy(), s_now)
         self.last_error_px = rms
         if rms < cfg.tol_px:
@@ -221,27 +242,34 @@ class Servo:
         qdot = self._respect_limits(q, qdot)
         if cfg.line_search:
             qdot = self._line_search(q, qdot, e, used, s_model)
-        return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)
+        reason = "servoing"
+        if jumped.any():
+            cams = ("left", "right")
+            reason = "servoing without " + ", ".join(
+                f"marker {m} {cams[c]} ({dev[c, m]:.0f} px jump)" for c, m in zip(*np.nonzero(jumped)))
+        return ServoCommand(qdot, rms, False, cond=cond, reason=reason, gain=lam, n_visible=n_vis)
 
-    def _innovation(self, q: np.ndarray, s_now: np.ndarray) -> float:
-        """Largest px deviation of a marker image from what the model expects.
+    def _innovation(self, q: np.ndarray, s_now: np.ndarray) -> np.ndarray:
+        """(2, M) px deviation of each marker image from what the model expects (NaN: unseen).
 
-        After an accepted step: measured image motion since then against the motion the model
-        predicts from the joint readings. Before the first one: the images against the model's
-        prediction at q (a mislabelled first image must not become the reference). 0 right after
-        `accept_images()`.
+        The smaller of: the measured image motion since the last accepted step against the
+        motion the model predicts from the joint readings (robust to a model's absolute error),
+        and the image against the model's prediction at q (robust to a corrupted reference).
+        Before the first accepted step only the latter (a mislabelled first image must not
+        become the reference). 0 right after `accept_images()`.
         """
+        seen = np.isfinite(s_now).all(-1)
         if self._accept_next:
             self._accept_next = False
-            return 0.0
-        if self._last is None:
-            d = s_now - np.stack(predict(self.model, q))
-        else:
+            return np.where(seen, 0.0, np.nan)
+        s_model = np.stack(predict(self.model, q))
+        dev = np.linalg.norm(s_now - s_model, axis=-1)
+        if self._last is not None:
             q_prev, s_prev = self._last
-            predicted = np.stack(predict(self.model, q)) - np.stack(predict(self.model, q_prev))
-            d = (s_now - s_prev) - predicted
-        ok = np.isfinite(d).all(-1)
-        return float(np.sqrt(np.max(np.sum(d[ok] ** 2, -1)))) if ok.any() else 0.0
+            moved = (s_now - s_prev) - (s_model - np.stack(predict(self.model, q_prev)))
+            rel = np.linalg.norm(moved, axis=-1)
+            dev = np.where(np.isfinite(rel), np.fmin(rel, dev), dev)
+        return np.where(seen, dev, np.nan)
 
     def accept_images(self) -> None:
         """Take the next measurement as the new reference even if it jumped (operator override)."""

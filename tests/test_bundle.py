@@ -7,7 +7,7 @@ from projkin import projective_rotation as pr
 from projkin.bundle import ChainProblem, common_quadric, solve
 
 
-def chain(rng, n=3, S=12, M=4, rigidity=0.0, still=()):
+def chain(rng, n=3, S=12, M=4, rigidity=0.0, still=(), free_camera=False):
     """A random projective chain seen by two random cameras, operators H_PE T_i H_PE⁻¹; the
     joints in `still` never move."""
     H_PE = np.eye(4) + 0.2 * rng.normal(size=(4, 4))
@@ -20,17 +20,17 @@ def chain(rng, n=3, S=12, M=4, rigidity=0.0, still=()):
     t[:, list(still)] = 0.0
     prob = ChainProblem(t=t, obs=np.zeros((S, 2, M, 2)), cameras=cameras, operators=ops,
                         markers=markers, free_joints=list(range(n)), free_markers=True,
-                        rigidity=rigidity)
+                        rigidity=rigidity, free_camera=free_camera)
     r, _ = prob.evaluate(prob.x0(), with_jac=False)
     prob.obs = r[: prob.obs.size].reshape(prob.obs.shape)  # exact images of the true chain
     prob.obs_filled = prob.obs.copy()
     return prob, H_PE
 
 
-@pytest.mark.parametrize("rigidity", [0.0, 50.0])
-def test_analytic_jacobian_matches_finite_differences(rigidity):
+@pytest.mark.parametrize("rigidity, free_camera", [(0.0, False), (50.0, False), (50.0, True)])
+def test_analytic_jacobian_matches_finite_differences(rigidity, free_camera):
     rng = np.random.default_rng(0)
-    prob, _ = chain(rng, rigidity=rigidity)
+    prob, _ = chain(rng, rigidity=rigidity, free_camera=free_camera)
     x = prob.x0() + 1e-3 * rng.normal(size=prob.n_params)
     _, J = prob.evaluate(x)
     h = 1e-6
@@ -80,3 +80,31 @@ def test_rigidity_prior_pins_a_joint_its_data_leave_free():
     Q, H = prob.quadric, prob.operators[2]
     assert min(np.abs(Q - truth).max(), np.abs(Q + truth).max()) < 1e-6
     assert np.linalg.norm(H @ Q + Q @ H.T) / np.linalg.norm(H) < 1e-6
+
+
+def test_epipolar_basis_spans_exactly_what_changes_the_fundamental_matrix():
+    from projkin.bundle import epipolar_basis
+    from projkin.stereo import project, triangulate
+
+    rng = np.random.default_rng(4)
+    P_left, P_right = rng.normal(size=(2, 3, 4))
+    B = epipolar_basis(P_left, P_right)
+    assert B.shape == (7, 3, 4)
+    assert np.allclose(np.einsum("kij,lij->kl", B, B), np.eye(7), atol=1e-10)
+    X = np.c_[rng.normal(size=(20, 3)), np.ones(20)]
+    x_left = project(P_left, X)
+
+    def epipolar_distance(P2):  # how far the right images move off the first pair's geometry
+        x_right = project(P2, X)
+        Y = triangulate(P_left, P_right, x_left, x_right)
+        return np.abs(project(P_right, Y) - x_right).max()
+
+    # A change of frame that keeps P_left (up to scale) keeps the epipolar geometry ...
+    G = np.linalg.svd(np.c_[np.kron(P_left, np.eye(4)), -P_left.ravel()])[2][-5:]
+    Xg = G[1, :16].reshape(4, 4)
+    gauge = P_right @ (np.eye(4) + 1e-3 * Xg)
+    assert epipolar_distance(gauge) < 1e-8
+    assert np.abs(np.einsum("kij,ij->k", B, P_right @ Xg)).max() < 1e-10
+    # ... and every basis direction changes it.
+    for D in B:
+        assert epipolar_distance(P_right + 1e-3 * D) > 1e-6

@@ -133,10 +133,37 @@ def test_servo_checks_the_first_image_and_single_outliers():
     assert np.all(cmd.qdot == 0) and "jump" in cmd.reason
     servo.accept_images()  # the operator overrides: the next image is taken as it is
     assert np.any(servo.step(q, swapped, right).qdot != 0)
-    # A single gross outlier mid-run stops one period, then the servo goes on.
+    # A single gross outlier mid-run is left out of that period, and said so; the servo goes on.
     servo = Servo(case.model, *scene.observe(q + 0.1), ServoConfig())
     assert np.any(servo.step(q, left, right).qdot != 0)
     bad = left.copy()
     bad[2] += 30.0
+    cmd = servo.step(q, bad, right)
+    assert np.any(cmd.qdot != 0) and "without marker 2 left" in cmd.reason and cmd.n_visible == (3, 4)
+    # Two in one camera: stop. With max_ignored=0, any jump stops.
+    bad[0] -= 25.0
     assert np.all(servo.step(q, bad, right).qdot == 0)
-    assert np.any(servo.step(q, left, right).qdot != 0)
+    strict = Servo(case.model, *scene.observe(q + 0.1), ServoConfig(max_ignored=0))
+    strict.step(q, left, right)
+    assert np.all(strict.step(q, left + np.r_[0, 0, 30.0, 0][:, None] * [1, 0], right).qdot == 0)
+    # The clean image after a corrupted one is accepted again (a bad reference cannot latch).
+    assert np.any(servo.step(q, left, right).qdot != 0) and servo.step(q, left, right).reason == "servoing"
+
+
+def test_servo_does_not_latch_on_an_outlier_below_the_jump_threshold():
+    # An outlier just under jump_px becomes the reference; a later image 5 px the other way is
+    # 23 px off that reference. Against the reference alone every following period would stop
+    # (the reference never renews: latched); it agrees with the model's absolute prediction.
+    case = fitted("rx90", 0, False, 0.0)
+    scene = case.scene
+    q = scene.robot.q_reference.copy()
+    servo = Servo(case.model, *scene.observe(q + 0.1), ServoConfig(max_ignored=0))
+    left, right = scene.observe(q)
+    sneaky = left.copy()
+    sneaky[1] += [18.0, 0.0]
+    assert np.any(servo.step(q, sneaky, right).qdot != 0)
+    other_way = left.copy()
+    other_way[1] -= [5.0, 0.0]
+    for _ in range(3):
+        cmd = servo.step(q, other_way, right)
+        assert np.any(cmd.qdot != 0) and cmd.reason == "servoing"
