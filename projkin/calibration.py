@@ -256,10 +256,13 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
     report("step 3: chain and markers free", at(0.6))
     chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=chain.operators,
                          markers=chain.markers, free_joints=list(range(n)), free_markers=True,
-                         rigidity=rigidity, quadric=chain.quadric, free_camera=FREE_CAMERA)
+                         rigidity=rigidity, quadric=chain.quadric)
     if loss != "linear":
         solve(chain, loss=loss, f_scale=1.0, max_nfev=100)
     report("step 3: final least-squares pass", at(0.85))
+    # The right camera's epipolar parameters join only the last pass, from a converged chain:
+    # freed earlier, they let a poorly initialised joint drag the frame into a wrong basin.
+    chain = _on_observations(chain, obs, free_camera=FREE_CAMERA)
     rejected, threshold = _reject_and_polish(chain, outlier_sigmas)
     return _Fit(chain, joints, rejected, threshold)
 
@@ -289,12 +292,14 @@ def _failed_joints(trials: TrialData, rejected: np.ndarray) -> list[int]:
     return out
 
 
-def _on_observations(chain: ChainProblem, obs: np.ndarray) -> ChainProblem:
+def _on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | None = None
+                     ) -> ChainProblem:
     """The same chain (cameras, operators, markers, quadric) against other observations."""
     return ChainProblem(t=chain.t, obs=obs, cameras=chain.cameras, operators=chain.operators,
                         markers=chain.markers, free_joints=list(chain.free_joints),
                         free_markers=chain.free_markers, rigidity=chain.rigidity,
-                        quadric=chain.quadric, free_camera=chain.free_camera)
+                        quadric=chain.quadric,
+                        free_camera=chain.free_camera if free_camera is None else free_camera)
 
 
 def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
@@ -326,6 +331,9 @@ def calibrate(
         loss: robust loss of step 3 ("huber", "soft_l1", "cauchy" or "linear").
         threshold_px: inlier threshold of the robust fundamental matrix.
         outlier_sigmas: observations whose error exceeds this many estimated σ are rejected.
+        rigidity: weight of the rigidity prior of steps 2 and 3 (all operators annihilate one
+            dual absolute quadric, as those of a rigid arm do); 0 turns it off, leaving the
+            paper's plain projective model.
         rng: generator for the random position subsets of the initialisation (default: seed 0,
             so a fit is repeatable).
 
@@ -335,6 +343,11 @@ def calibrate(
     check_trials(trials)
     if loss not in LOSSES:
         raise ValueError(f"loss: expected one of {LOSSES}, got {loss!r}")
+    for name, v in (("threshold_px", threshold_px), ("outlier_sigmas", outlier_sigmas)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: must be a positive number, got {v!r}")
+    if not (np.isfinite(rigidity) and rigidity >= 0):
+        raise ValueError(f"rigidity: must be a non-negative number, got {rigidity!r}")
     rng = np.random.default_rng(0) if rng is None else rng
     report = progress or (lambda stage, fraction: None)
     Q = trials.infer_reference_q()
@@ -378,7 +391,8 @@ def calibrate(
         fit.joints[i].rank_deficient = True
         notes.append(
             f"joint {i}: the data do not determine its operator (normal matrix is rank-deficient, "
-            f"cond {cond:.2g}); move it over a wider span or tilt the marker plate"
+            f"cond {cond:.2g}){'; the rigidity prior pins it from the other joints' if rigidity > 0 else ''}"
+            "; move it over a wider span or tilt the marker plate"
         )
     if rejected.any():
         notes.append(f"{int(rejected.sum())} observations rejected as outliers (> {fit.threshold_px:.3g} px)")

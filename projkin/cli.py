@@ -65,6 +65,19 @@ def _positive(name: str) -> Callable[[str], float]:
     return parse
 
 
+def _non_negative(name: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or v < 0:
+            raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+        return v
+
+    return parse
+
+
 def _module(name: str):
     """Import a maths module when a command needs it (``sys.modules`` first, so tests can stub it)."""
     try:
@@ -194,7 +207,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            model = calibration.calibrate(trials, progress=progress)
+            model = calibration.calibrate(trials, progress=progress, rigidity=args.rigidity)
         except np.linalg.LinAlgError as e:  # before ValueError: it is a subclass
             raise CommandError(f"calibrate: {args.trials}: numerical failure: {e}") from None
         except ValueError as e:
@@ -515,6 +528,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("trials", metavar="TRIALS.json", help="trial data (projkin-trials/1)")
     c.add_argument("-o", "--output", metavar="MODEL.json", required=True, help="model file to write (projkin-model/1)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    c.add_argument("--rigidity", type=_non_negative("--rigidity"), default=1000.0,
+                   help="weight of the rigidity prior (all joints one rigid arm; 0: the plain "
+                        "projective model of the paper; default 1000)")
     c.set_defaults(func=cmd_calibrate)
 
     pr = sub.add_parser("predict", help="predicted marker images at given configurations",

@@ -96,3 +96,25 @@ def test_rejects_too_few_markers():
     t.right[:, 2:] = np.nan
     with pytest.raises(ValueError, match="fewer than 3 markers"):
         calibrate(t)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"rigidity": -1.0}, "rigidity"), ({"rigidity": np.nan}, "rigidity"),
+                                           ({"threshold_px": 0.0}, "threshold_px"),
+                                           ({"outlier_sigmas": np.inf}, "outlier_sigmas")])
+def test_rejects_bad_settings(kwargs, match):
+    trials = make_trials(make_scene("rx90"), sigma=0.1, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match=match):
+        calibrate(trials, **kwargs)
+
+
+def test_rigidity_prior_pins_a_weak_wrist_and_can_be_turned_off():
+    # A plate centred on and perpendicular to the last axis leaves joint 6 weakly observed: the
+    # plain projective fit (rigidity=0) predicts held-out configurations ~4x worse at 0.1 px.
+    s = 0.05
+    plate = MarkerPlate(points_flange=np.array([[s, 0, 0.08], [0, s, 0.08], [-s, 0, 0.08], [0, -s, 0.08]]))
+    scene = make_scene("rx90", plate=plate)
+    trials = make_trials(scene, sigma=0.1, rng=np.random.default_rng(0))
+    from projkin.sim.trials import held_out_errors as errors
+    plain = np.nanmedian(errors(scene, calibrate(trials, rigidity=0.0)))
+    rigid = np.nanmedian(errors(scene, calibrate(trials)))
+    assert rigid < 0.12 and plain > 2 * rigid

@@ -211,6 +211,7 @@ class FakeCalibration:
         self.behaviour = behaviour
 
     def calibrate(self, trials, progress=None, **kwargs):
+        self.kwargs = kwargs
         for k in range(5):
             progress("step 2/3 chain", k / 4)
         return self.behaviour(trials)
@@ -242,6 +243,20 @@ def test_calibrate_report_and_progress(tmp_path, sentinel, monkeypatch, capsys):
         assert fragment in out, out
     back = pio.load_model(sentinel)
     np.testing.assert_array_equal(back.operators, model.operators)
+
+
+def test_calibrate_rigidity_option(tmp_path, sentinel, monkeypatch, capsys):
+    trials = dump(tmp_path / "trials.json", trials_doc())
+    fake = FakeCalibration(lambda t: projective_model())
+    monkeypatch.setitem(sys.modules, "projkin.calibration", fake)
+    assert cli.main(["calibrate", str(trials), "-o", str(sentinel), "--rigidity", "0"]) == 0
+    assert fake.kwargs["rigidity"] == 0.0
+    assert cli.main(["calibrate", str(trials), "-o", str(sentinel)]) == 0
+    assert fake.kwargs["rigidity"] == 1000.0
+    capsys.readouterr()
+    for bad in ("-1", "nan", "stiff"):
+        assert cli.main(["calibrate", str(trials), "-o", str(sentinel), "--rigidity", bad]) == 2
+        assert "error: projkin calibrate: argument --rigidity" in capsys.readouterr().err
 
 
 def test_progress_on_a_terminal_rewrites_one_line():
