@@ -167,3 +167,23 @@ def test_servo_does_not_latch_on_an_outlier_below_the_jump_threshold():
     for _ in range(3):
         cmd = servo.step(q, other_way, right)
         assert np.any(cmd.qdot != 0) and cmd.reason == "servoing"
+
+
+def test_servo_does_not_settle_on_a_look_alike_configuration():
+    # benchmarks/robustness.py, random6r/3 draw 1, target 4, σ = 0.5 px: a configuration 1 rad
+    # away puts the markers within 2.1 px of the target images. The cold IK accepted it (below
+    # ik_accept_px = 2 px with the noise) and the servo wandered there for 100 periods.
+    sigma = 0.5
+    scene, trials = scene_and_trials(2, 1, sigma)
+    model = calibrate(trials)
+    goal = random_configurations(scene, 8, max_offset=0.4, rng=np.random.default_rng([2, 1, 4]))[4]
+    tl, tr = scene.observe(goal)
+    servo = Servo(model, tl, tr, ServoConfig(tol_px=3 * sigma))
+    rng = np.random.default_rng([2, 1, 4, 5])
+    q = scene.robot.q_reference.copy()
+    for _ in range(40):
+        cmd = servo.step(q, *scene.observe(q, sigma, rng))
+        if cmd.converged:
+            break
+        q = q + servo.config.dt * cmd.qdot
+    assert cmd.converged and np.abs(q - goal).max() < 0.05
