@@ -28,7 +28,8 @@ def test_noisy_fit_reaches_noise_floor_and_predicts_held_out(robot, seed, random
     floor = sigma * np.sqrt(2)  # RMS Euclidean distance of 2-D Gaussian noise
     assert abs(case.model.residual_rms_px - floor) < 0.15 * floor
     assert case.model.n_outliers <= 2
-    assert np.median(held_out_errors(case)) <= 0.3
+    # 0.04-0.08 px measured; the plain projective model (rigidity=0) gave 0.10-0.16 px.
+    assert np.median(held_out_errors(case)) <= 0.12
     report = case.model.joints
     assert len(report) == 6 and all(j.rms_free_px <= j.rms_fixed_px + 1e-9 for j in report)
 
