@@ -112,29 +112,38 @@ def solve_image_ik_multistart(
     spread: float = 0.5,
     accept_px: float = 0.5,
     max_iter: int = 120,
+    explore: bool = False,
 ) -> ImageIKResult:
     """`solve_image_ik` from q_start, then from random starts around it if that ends in a local
-    minimum (error above accept_px). Of the solutions below accept_px, the one nearest q_start
-    wins; if there is none, the one with the smallest error.
+    minimum (error above accept_px) — or always, with ``explore``, until three solutions below
+    accept_px are found. Of the solutions below accept_px, those within 0.1 px (or 25 %) of the
+    smallest error compete and the one nearest q_start wins; if there is none, the one with the
+    smallest error.
+
+    ``explore`` guards against look-alikes: another configuration can put the markers within a
+    pixel or two of the goal images, below any acceptance threshold that tolerates noise; it
+    loses to the true solution on error.
 
     Args:
         rng: generator of the random starts (uniform within ±spread rad of q_start).
     """
     best = solve_image_ik(model, s_goal, q_start, used, max_iter=max_iter)
-    if best.error_px <= accept_px:
+    if best.error_px <= accept_px and not explore:
         return best
     rng = np.random.default_rng(0) if rng is None else rng
     q_start = np.asarray(q_start, dtype=float)
-    found: list[ImageIKResult] = []
+    found: list[ImageIKResult] = [best] if best.error_px <= accept_px else []
     for _ in range(n_starts):
+        if len(found) >= 3:
+            break
         start = q_start + rng.uniform(-spread, spread, size=q_start.shape)
         res = solve_image_ik(model, s_goal, start, used, max_iter=max_iter)
         if res.error_px <= accept_px:
             found.append(res)
-            if len(found) >= 3:
-                break
         elif res.error_px < best.error_px:
             best = res
     if found:
-        return min(found, key=lambda r: np.linalg.norm(r.q - q_start))
+        low = min(r.error_px for r in found)
+        close = [r for r in found if r.error_px <= low + max(0.1, 0.25 * low)]
+        return min(close, key=lambda r: np.linalg.norm(r.q - q_start))
     return best

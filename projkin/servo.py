@@ -53,9 +53,10 @@ class ServoConfig:
             "jacobian" — the paper's linear law q̇ = -λ J⁺ (s - s*) (eq 25). Both close the loop
             on the measured images; "model" falls back to "jacobian" when its solve fails.
         ik_iterations: iteration cap of the inverse-kinematics solve of the "model" law.
-        ik_accept_px: a cold solve ending above this error (or above 2.5× the model's fit
-            residual, if smaller — but at least tol_px) counts as a local minimum and is
-            retried from random starts; a warm solve falls back to the linear law when it ends
+        ik_accept_px: a cold solve ending above this error counts as a local minimum and is
+            retried from random starts (a cold solve also explores a few random starts when it
+            is below, and keeps the lowest-error solution: a look-alike configuration can sit
+            below this threshold); a warm solve falls back to the linear law when it ends
             above this, 3× the part of the measured error no motion removes to first order
             (noise, model error) and half the current error.
         seed: seed of those random starts (the servo is deterministic for given inputs).
@@ -297,23 +298,13 @@ class Servo:
             # residual is no noise estimate, and accepting it would accept local minima.
             ik = solve_image_ik_multistart(
                 self.model, s_goal, q, used, rng=np.random.default_rng(self.config.seed),
-                accept_px=self._cold_accept_px(),
+                accept_px=self.config.ik_accept_px, explore=True,
             )
         if not ik.success or ik.error_px > max(accept_px, 0.5 * rms):
             self._q_goal = None
             return None
         self._q_goal = ik.q
         return min(lam, 1.0 / self.config.dt) * (ik.q - q)
-
-    def _cold_accept_px(self) -> float:
-        """Largest IK error a cold solve accepts: ik_accept_px, tightened to 2.5× the model's
-        fit residual (the image noise it saw; at least tol_px). Another configuration can put the
-        markers within 2 px of the target images; at low noise only the right one is that close."""
-        cfg = self.config
-        noise = float(self.model.residual_rms_px)
-        if not np.isfinite(noise) or noise <= 0:
-            return cfg.ik_accept_px
-        return min(cfg.ik_accept_px, max(cfg.tol_px, 2.5 * noise))
 
     def _line_search(self, q, qdot, e, used, s_model) -> np.ndarray:
         """Shrink the step until the model predicts a smaller image error.
