@@ -236,14 +236,20 @@ class Servo:
             r_lin = ev - Jv @ (J_pinv @ ev)
             floor_px = float(np.sqrt(np.sum(r_lin**2) / max(used.sum(), 1)))
             qdot = self._model_step(q, e, used, s_model, rms, lam, max(cfg.ik_accept_px, 3.0 * floor_px))
+        model_step = qdot is not None
         if qdot is None:
             qdot = -lam * (J_pinv @ ev)
-        peak = np.max(np.abs(qdot))
-        if peak > cfg.max_qdot:
-            qdot *= cfg.max_qdot / peak
-        qdot = self._respect_limits(q, qdot)
+        qdot = self._bounded(q, qdot)
         if cfg.line_search:
-            qdot = self._line_search(q, qdot, e, used, s_model)
+            qdot, descends = self._line_search(q, qdot, e, used, s_model)
+            if not descends and model_step:
+                # The warm IK goal no longer lowers the predicted error (it can creep along a
+                # direction the images barely see): drop it, so the next period solves cold,
+                # and take the linear law's step this period.
+                self._q_goal = None
+                qdot, descends = self._line_search(q, self._bounded(q, -lam * (J_pinv @ ev)), e, used, s_model)
+            if not descends:
+                qdot = np.zeros(n)  # no step lowers the predicted error: hold still this period
         reason = "servoing"
         if jumped.any():
             cams = ("left", "right")
@@ -306,8 +312,15 @@ class Servo:
         self._q_goal = ik.q
         return min(lam, 1.0 / self.config.dt) * (ik.q - q)
 
-    def _line_search(self, q, qdot, e, used, s_model) -> np.ndarray:
-        """Shrink the step until the model predicts a smaller image error.
+    def _bounded(self, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
+        """The speed cap (whole vector scaled) and the joint limits applied to a command."""
+        peak = np.max(np.abs(qdot))
+        if peak > self.config.max_qdot:
+            qdot = qdot * (self.config.max_qdot / peak)
+        return self._respect_limits(q, qdot)
+
+    def _line_search(self, q, qdot, e, used, s_model) -> tuple[np.ndarray, bool]:
+        """Shrink the step until the model predicts a smaller image error; (step, found one).
 
         The linearised law overshoots where J is nearly singular or the step is long; the full
         projective model predicts the next image (s + ŝ(q + Δq) - ŝ(q)) at almost no cost, so
@@ -320,9 +333,9 @@ class Servo:
             s_next = np.stack(predict(self.model, q + dt * step))
             e_pred = e + (s_next - s_model)
             if np.sum(e_pred[used] ** 2) < e0:
-                return step
+                return step, True
             step *= 0.5
-        return step
+        return step, False
 
     def _respect_limits(self, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
         cfg = self.config

@@ -187,3 +187,19 @@ def test_servo_does_not_settle_on_a_look_alike_configuration():
             break
         q = q + servo.config.dt * cmd.qdot
     assert cmd.converged and np.abs(q - goal).max() < 0.05
+
+
+def test_servo_does_not_creep_away_when_no_step_lowers_the_error():
+    # benchmarks/compare.py, random6r/4/random rig, target 5, σ = 1 px: once at the target, the
+    # warm IK goal stopped lowering the predicted error, the line search shrank every step to
+    # 1/256 and the arm crept away for 70 periods (true error 0.4 -> 3.8 px).
+    from projkin.baselines.plant import ScenePlant, run_loop
+
+    scene = make_scene("random6r", rng=np.random.default_rng(4), random_rig=True)
+    model = calibrate(make_trials(scene, sigma=0.1, rng=np.random.default_rng(1004)))
+    goal = random_configurations(scene, 6, max_offset=0.4, rng=np.random.default_rng(5000 + 97 * 5 + 40))[5]
+    tl, tr = scene.observe(goal)
+    plant = ScenePlant(scene, scene.robot.q_reference.copy(), dt=0.1, sigma=1.0, max_joint_speed=1.0,
+                       rng=np.random.default_rng([5, 5, 1000, 40]))
+    log = run_loop(Servo(model, tl, tr, ServoConfig(tol_px=0.01)), plant, 100)
+    assert np.sqrt(np.mean(log.error_px[-10:] ** 2)) < 1.0
