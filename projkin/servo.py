@@ -249,6 +249,13 @@ class Servo:
                 self._q_goal = None
                 qdot, descends = self._line_search(q, self._bounded(q, -lam * (J_pinv @ ev)), e, used, s_model)
             if not descends:
+                # Clipped by joint limits a step can stop being a descent direction; the
+                # steepest-descent direction -Jᵀe stays one under clipping (same signs).
+                lin = lam * (J_pinv @ ev)
+                g = Jv.T @ ev
+                scale = np.max(np.abs(lin)) / max(np.max(np.abs(g)), 1e-300)
+                qdot, descends = self._line_search(q, self._bounded(q, -scale * g), e, used, s_model)
+            if not descends:
                 qdot = np.zeros(n)  # no step lowers the predicted error: hold still this period
         reason = "servoing"
         if jumped.any():
