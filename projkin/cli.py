@@ -52,30 +52,26 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split()) or "unknown error"
 
 
-def _positive(name: str) -> Callable[[str], float]:
+def _number(name: str, zero_ok: bool = False) -> Callable[[str], float]:
+    """argparse type: a finite number > 0 (or ≥ 0 with zero_ok)."""
     def parse(text: str) -> float:
         try:
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not math.isfinite(v) or v <= 0:
-            raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+        if not math.isfinite(v) or v < 0 or (v == 0 and not zero_ok):
+            raise argparse.ArgumentTypeError(f"expected a finite number {'>=' if zero_ok else '>'} 0, got {text!r}")
         return v
 
     return parse
+
+
+def _positive(name: str) -> Callable[[str], float]:
+    return _number(name)
 
 
 def _non_negative(name: str) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not math.isfinite(v) or v < 0:
-            raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-        return v
-
-    return parse
+    return _number(name, zero_ok=True)
 
 
 def _module(name: str):
