@@ -170,9 +170,7 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
             best = (cost, prob, M_ref)
     _, prob, M_ref = best
     known = np.where(np.isfinite(M_ref[:, 0]), 1.0, np.nan)[None, None, :, None]
-    full = ChainProblem(t=prob.t, obs=obs * known, cameras=cameras, operators=prob.operators, markers=prob.markers,
-                        free_joints=[0], free_markers=False)
-    return prob, M_ref, full.observation_errors()
+    return prob, M_ref, _on_observations(prob, obs * known).observation_errors()
 
 
 def _robust_quadric(ops: np.ndarray, iterations: int = 5) -> np.ndarray:

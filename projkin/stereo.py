@@ -115,16 +115,16 @@ def fundamental_from_points(
         if best is None or cost < best[0]:
             best = (cost, F1)
     Fn = best[1]
-    d = np.abs(sampson_distances(Tr.T @ Fn @ Tl, x_left, x_right))
-    inliers = d < threshold_px
-    if inliers.sum() < 8:
-        inliers = d <= np.sort(d)[7]
+
+    def inliers_of(Fn):  # by Sampson distance in pixels; the 8 best if fewer pass
+        d = np.abs(sampson_distances(Tr.T @ Fn @ Tl, x_left, x_right))
+        inl = d < threshold_px
+        return inl if inl.sum() >= 8 else d <= np.sort(d)[7]
+
+    inliers = inliers_of(Fn)
     if refine:  # a last least-squares pass on the inliers
         Fn = _refine_fundamental(Fn, xl[inliers], xr[inliers])
-        d = np.abs(sampson_distances(Tr.T @ Fn @ Tl, x_left, x_right))
-        inliers = d < threshold_px
-        if inliers.sum() < 8:
-            inliers = d <= np.sort(d)[7]
+        inliers = inliers_of(Fn)
     F = Tr.T @ Fn @ Tl
     F /= np.linalg.norm(F)
     return F, inliers
