@@ -1,4 +1,4 @@
-"""Monte Carlo comparison: projkin's servo vs calibrated stereo IBVS vs Broyden UVS.
+"""Monte Carlo comparison: projkin's servo vs calibrated IK vs calibrated stereo IBVS vs Broyden UVS.
 
 Every method servos the same random scenes (robots × rigs × targets, fixed seeds) on the same
 plant: 10 Hz, the robot clips each joint at 1 rad/s (independently of each controller's own
@@ -7,17 +7,23 @@ configuration, start at the reference. Methods:
 
 - **projkin** — ``Servo(model, ...)`` with the default ``ServoConfig`` after ``calibrate`` on
   simulated trial motions (σ = 0.1 px, once per scene);
-- **IBVS** — ``CalibratedIBVS`` with the exact (or a miscalibrated) calibration and ViSP's
-  default adaptive gain (λ₀ = 4, λ∞ = 0.4, λ'₀ = 30 on ‖e‖∞ in normalised units);
+- **calibrated IK** — ``CalibratedIK``: the same ``Servo`` law and ``ServoConfig`` as projkin, on
+  the metric model a calibrated system knows (exact or miscalibrated cameras and kinematics), so
+  projkin vs calibrated IK measures the cost of not calibrating alone;
+- **IBVS** — ``CalibratedIBVS`` with the exact (or a miscalibrated) calibration and the adaptive
+  gain of ViSP's IBVS tutorials (λ₀ = 4, λ∞ = 0.4, λ'₀ = 30), evaluated on ‖e‖∞ of the
+  normalised feature error (this project's variant);
+- **IBVS x=‖J⁺e‖∞** — the same with the gain evaluated on ‖J⁺e‖∞, as ViSP's vpServo does;
 - **Broyden** — ``BroydenUVS``: probe motions of each joint (n periods, counted), then rank-one
   updates, projkin's default gains.
 
 No method stops at its own tolerance (tol_px = 0.01 for all): each runs the whole horizon and is
 scored on the *true* (noise-free) RMS image error against the target. Sweeps: pixel noise σ,
-target distance, IBVS miscalibration. Writes benchmarks/results/compare.md, compare.json and
+target distance, miscalibration of the calibrated methods, and a race where every method runs
+the same constant gain. Writes benchmarks/results/compare.md, compare.json and
 PNG error envelopes; a progress bar on stderr.
 
-    python benchmarks/compare.py [--quick] [--workers 2]
+    python benchmarks/compare.py [--quick] [--jobs 2] [--dask ADDRESS]
 """
 
 from __future__ import annotations
@@ -36,7 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from charts import Progress, rounded  # noqa: E402  (benchmarks/ is the script's folder)
-from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig, Miscalibration,
+from parallel import add_arguments, run_cases  # noqa: E402
+from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, CalibratedIK, IBVSConfig, Miscalibration,
                                ScenePlant, run_loop)
 from projkin.calibration import calibrate
 from projkin.kinematics import predict
@@ -45,13 +52,19 @@ from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
 
 RESULTS = Path(__file__).parent / "results"
-METHODS = ("projkin", "IBVS", "Broyden")
+VISP_IBVS = "IBVS x=‖J⁺e‖∞"
+METHODS = ("projkin", "calibrated IK", "IBVS", VISP_IBVS, "Broyden")
+CALIBRATED = ("calibrated IK", "IBVS", VISP_IBVS)  # the methods a miscalibration changes
+# Every method with the same constant gain λ = SAME_GAIN (1/s): λ·dt = 0.5 of the way per period.
+SAME_GAIN = 5.0
+SAME_GAIN_METHODS = tuple(f"{m} λ={SAME_GAIN:g}" for m in ("projkin", "calibrated IK", "IBVS", "Broyden"))
 # Gain ablation on the main plant only: how much of the speed is the gain at the target?
 ABLATION = ("projkin λ₀=4", "projkin λ∞=8", "IBVS λ₀=8")
 # Noise sweep only: projkin with a stricter acceptance of the image-space IK (not the default).
 NOISE_VARIANTS = ("projkin ik_accept_px=0.5",)
-ALL_METHODS = METHODS + ABLATION + NOISE_VARIANTS
-COLORS = {"projkin": (40, 110, 230), "IBVS": (60, 160, 40), "Broyden": (200, 90, 150)}  # BGR
+ALL_METHODS = METHODS + ABLATION + NOISE_VARIANTS + SAME_GAIN_METHODS
+COLORS = {"projkin": (40, 110, 230), "calibrated IK": (30, 30, 30), "IBVS": (60, 160, 40),
+          VISP_IBVS: (20, 200, 200), "Broyden": (200, 90, 150)}  # BGR
 THRESHOLDS = (0.5, 0.2, 0.1)
 TOL_PX = 0.01  # nobody stops early: every method servos the whole horizon
 SUCCESS_PX = 1.0  # final true error (mean of the last 10 periods) below this
@@ -116,6 +129,21 @@ def goals(scene_key, offset: float, n: int) -> np.ndarray:
 
 
 def make_controller(method: str, scene, model, tl, tr, miscal: Miscalibration):
+    same = ServoConfig(tol_px=TOL_PX, gain="constant", lam=SAME_GAIN)
+    if method == f"projkin λ={SAME_GAIN:g}":
+        return Servo(model, tl, tr, same)
+    if method == f"calibrated IK λ={SAME_GAIN:g}":
+        return CalibratedIK.from_scene(scene, tl, tr, same, miscalibration=miscal)
+    if method == f"IBVS λ={SAME_GAIN:g}":
+        return CalibratedIBVS.from_scene(scene, tl, tr, IBVSConfig(tol_px=TOL_PX, gain="constant", lam=SAME_GAIN),
+                                         miscalibration=miscal)
+    if method == f"Broyden λ={SAME_GAIN:g}":
+        return BroydenUVS(scene.robot.n_joints, tl, tr, BroydenConfig(tol_px=TOL_PX, gain="constant", lam=SAME_GAIN))
+    if method == "calibrated IK":
+        return CalibratedIK.from_scene(scene, tl, tr, ServoConfig(tol_px=TOL_PX), miscalibration=miscal)
+    if method == VISP_IBVS:
+        return CalibratedIBVS.from_scene(scene, tl, tr, IBVSConfig(tol_px=TOL_PX, gain_input="visp"),
+                                         miscalibration=miscal)
     if method == "projkin":
         return Servo(model, tl, tr, ServoConfig(tol_px=TOL_PX))
     if method == "projkin λ₀=4":
@@ -294,7 +322,8 @@ def _pool_run(task):
     return run_one(task)
 
 
-def main(quick: bool = False, workers: int = 1, steps: int | None = None, out: Path = RESULTS) -> dict:
+def main(quick: bool = False, jobs: int = 1, steps: int | None = None, out: Path = RESULTS,
+         dask: str | None = None) -> dict:
     scenes = QUICK_SCENES if quick else SCENES
     n_targets = 2 if quick else 8
     steps = (60 if quick else 100) if steps is None else steps
@@ -307,21 +336,16 @@ def main(quick: bool = False, workers: int = 1, steps: int | None = None, out: P
         "distance": [Setting(offset=o) for o in offsets],
         "miscalibration": [Setting(miscal=m) for m in miscal],
     }
-    # The unique (setting, method) pairs to run: miscalibration only changes IBVS.
+    # The unique (setting, method) pairs to run: miscalibration only changes the calibrated methods.
     jobs = {(main_setting, m) for m in ALL_METHODS}
     for name, settings in sweeps.items():
         for s in settings:
             for m in METHODS + (NOISE_VARIANTS if name == "noise" else ()):
-                jobs.add((s if (name != "miscalibration" or m == "IBVS") else main_setting, m))
+                jobs.add((s if (name != "miscalibration" or m in CALIBRATED) else main_setting, m))
     jobs = sorted(jobs, key=lambda j: (j[0].sigma, j[0].offset, j[0].miscal, j[1]))
 
-    pool = None
-    if workers > 1:
-        import multiprocessing as mp
-        pool = mp.get_context("fork").Pool(workers)
-
     def imap(fn, items):
-        return pool.imap_unordered(fn, items, chunksize=2) if pool else map(fn, items)
+        return run_cases(fn, items, jobs=jobs, dask=dask)
 
     t_start = time.perf_counter()
     load_start = os.getloadavg()[0]
@@ -337,15 +361,12 @@ def main(quick: bool = False, workers: int = 1, steps: int | None = None, out: P
     for r in imap(_pool_run, tasks):
         runs.append(r)
         prog.update()
-    if pool:
-        pool.close()
-        pool.join()
     wall = time.perf_counter() - t_start
 
     def select(s: Setting):
         # projkin and Broyden use no calibration: they only ran with miscal "exact".
         return [r for r in runs if r["sigma"] == s.sigma and r["offset"] == s.offset
-                and r["miscal"] == (s.miscal if r["method"] == "IBVS" else "exact")]
+                and r["miscal"] == (s.miscal if r["method"] in CALIBRATED else "exact")]
 
     results = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, Python "
@@ -356,14 +377,18 @@ def main(quick: bool = False, workers: int = 1, steps: int | None = None, out: P
         "fits": {f"{k[0]}/{k[1]}/{'random' if k[2] else 'default'} rig":
                  {kk: v for kk, v in f.items() if kk != "model"} for k, f in fits.items()},
         "ibvs_gain": {"lam_0": IBVSConfig.lam_0, "lam_inf": IBVSConfig.lam_inf, "lam_slope": IBVSConfig.lam_slope},
+        "same_gain": SAME_GAIN,
         "projkin_config": {k: getattr(ServoConfig(), k) for k in ("law", "gain", "lam_0", "lam_inf", "lam_slope", "max_qdot")},
         "main": summarise(select(main_setting)),
         "paired_main": {f"{a} vs {b} @{x:g}px": paired(select(main_setting), a, b, x)
-                        for a, b in (("projkin", "IBVS"), ("projkin", "Broyden"), ("IBVS", "Broyden"))
+                        for a, b in (("projkin", "calibrated IK"), ("projkin", "IBVS"), ("projkin", VISP_IBVS),
+                                     ("projkin", "Broyden"), ("calibrated IK", "IBVS"), ("IBVS", "Broyden"))
                         for x in THRESHOLDS},
         "paired_ablation": {f"{a} vs {b} @0.2px": paired(select(main_setting), a, b, 0.2)
                             for a, b in (("projkin", "IBVS λ₀=8"), ("projkin λ₀=4", "IBVS"),
                                          ("projkin λ∞=8", "IBVS λ₀=8"), ("projkin λ∞=8", "IBVS"))},
+        "paired_same_gain": {f"{a} vs {b} @0.2px": paired(select(main_setting), a, b, 0.2)
+                             for a, b in zip(SAME_GAIN_METHODS[:1] * 3, SAME_GAIN_METHODS[1:])},
         "sweeps": {name: [{"setting": s.__dict__, "summary": summarise(select(s))} for s in settings]
                    for name, settings in sweeps.items()},
         "runs": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
@@ -393,7 +418,7 @@ def write_json(results: dict, path: Path) -> None:
 
 
 def plots(results: dict, out: Path, steps: int) -> None:
-    main_panel = ("main plant: sigma 0.1 px, +-0.4 rad targets, exact IBVS calibration",
+    main_panel = ("main plant: sigma 0.1 px, +-0.4 rad targets, exact calibration",
                   {m: (results["main"][m], COLORS[m]) for m in METHODS})
     plot_envelopes(out / "compare.main.png", [main_panel], steps)
     panels = []
@@ -403,10 +428,13 @@ def plots(results: dict, out: Path, steps: int) -> None:
     plot_envelopes(out / "compare.noise.png", panels, steps, ncols=2)
     shades = [(60, 160, 40), (200, 160, 0), (0, 170, 200), (40, 40, 210), (160, 60, 160), (40, 80, 140),
               (120, 120, 120), (200, 80, 40)]
-    series = {"projkin": (results["main"]["projkin"], COLORS["projkin"])}
-    for item, colour in zip(results["sweeps"]["miscalibration"], shades):
-        series[f"IBVS {item['setting']['miscal']}"[:22]] = (item["summary"]["IBVS"], colour)
-    plot_envelopes(out / "compare.miscal.png", [("IBVS with miscalibrated cameras and kinematics", series)], steps)
+    panels = []
+    for method in ("calibrated IK", "IBVS"):
+        series = {"projkin": (results["main"]["projkin"], COLORS["projkin"])}
+        for item, colour in zip(results["sweeps"]["miscalibration"], shades):
+            series[f"{method.split()[-1]} {item['setting']['miscal']}"[:22]] = (item["summary"][method], colour)
+        panels.append((f"{method} with miscalibrated cameras and kinematics", series))
+    plot_envelopes(out / "compare.miscal.png", panels, steps)
 
 
 def _fmt(v, f="{:.0f}"):
@@ -427,7 +455,7 @@ HEADER = ("| method | success | it → 0.5 px | it → 0.2 px | it → 0.1 px | 
 def write_report(res: dict, out: Path, quick: bool) -> None:
     n = res["main"]["projkin"]["runs"]
     lines = [
-        "# projkin vs calibrated IBVS vs Broyden UVS",
+        "# projkin vs calibrated IK vs calibrated IBVS vs Broyden UVS",
         "",
         f"Generated by `benchmarks/compare.py{' --quick' if quick else ''}` on {res['machine']} "
         f"({res['wall_s']:.0f} s wall; 1-min load average {res['load_average'][0]:.1f} at start, "
@@ -443,10 +471,15 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
         f"(law `{res['projkin_config']['law']}`, gain `{res['projkin_config']['gain']}`, "
         f"λ₀ = {res['projkin_config']['lam_0']:g}, λ∞ = {res['projkin_config']['lam_inf']:g}, "
         f"λ'₀ = {res['projkin_config']['lam_slope']:g} /px) after `calibrate` on simulated trial motions "
-        "(9 positions per joint, σ = 0.1 px, once per scene). *IBVS*: `CalibratedIBVS` — known K, camera poses "
+        "(9 positions per joint, σ = 0.1 px, once per scene). *calibrated IK*: `CalibratedIK` — the same `Servo` "
+        "law and `ServoConfig` as projkin on the metric model a calibrated system knows (true K, camera poses, "
+        "kinematics and the plate on the flange): projkin vs calibrated IK is the cost of not calibrating, "
+        "nothing else. *IBVS*: `CalibratedIBVS` — known K, camera poses "
         "and metric kinematics, point features in normalised coordinates, depth from stereo triangulation, "
-        f"ViSP's adaptive gain (λ₀ = {res['ibvs_gain']['lam_0']:g}, λ∞ = {res['ibvs_gain']['lam_inf']:g}, "
-        f"λ'₀ = {res['ibvs_gain']['lam_slope']:g}, on ‖e‖∞ in normalised units). *Broyden*: `BroydenUVS` — "
+        f"the adaptive gain of ViSP's IBVS tutorials (λ₀ = {res['ibvs_gain']['lam_0']:g}, λ∞ = {res['ibvs_gain']['lam_inf']:g}, "
+        f"λ'₀ = {res['ibvs_gain']['lam_slope']:g}; `vpAdaptiveGain`'s own defaults are 1.666, 0.1666, 1.666) on "
+        f"‖e‖∞ in normalised units (this project's variant); *{VISP_IBVS}*: the same gain on ‖J⁺e‖∞, as ViSP's "
+        "`vpServo` evaluates it. *Broyden*: `BroydenUVS` — "
         "6 probe periods (0.05 rad per joint, **counted** in its iterations), then rank-one updates, "
         "projkin's default gains on the RMS pixel error.",
         "",
@@ -461,7 +494,7 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
         "Jacobian each method inverts (its own units). *Step*: controller wall time per period, median of "
         "per-run medians / worst single step (projkin's first step solves the goal configuration cold).",
         "",
-        "## Main plant: σ = 0.1 px, targets within ±0.4 rad, exact IBVS calibration",
+        "## Main plant: σ = 0.1 px, targets within ±0.4 rad, exact calibration",
         "",
         HEADER,
     ]
@@ -487,7 +520,7 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
     lines += ["", "![error envelopes, main plant](compare.main.png)", ""]
     lines += ["", "## Gain ablation (main plant): how much of the speed is the gain at the target?", "",
               "λ₀ is the gain at zero error: each period the servo moves λ₀·dt of the remaining way, so λ₀ = 8 is "
-              "0.8 per period (projkin's default), λ₀ = 4 is 0.4 (ViSP's default); λ∞ is the gain far from the target "
+              "0.8 per period (projkin's default), λ₀ = 4 is 0.4 (ViSP's tutorial value); λ∞ is the gain far from the target "
               "(projkin's default 2.5: 0.25 of the way per period). Same runs, only the named gain changed; these "
               "variants are not defaults.", "",
               HEADER]
@@ -498,9 +531,20 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
     for key, p in res["paired_ablation"].items():
         lines.append(f"| {key.split(' @')[0]} | {p['pairs']} | {_fmt(p['a_mean'], '{:.1f}')} / {_fmt(p['b_mean'], '{:.1f}')} | "
                      f"{p['a_not_more']} | {p['only_a_reached']} / {p['only_b_reached']} |")
-    titles = {"noise": "## Pixel noise sweep (targets ±0.4 rad, exact IBVS calibration)",
-              "distance": "## Target distance sweep (σ = 0.1 px, exact IBVS calibration)",
-              "miscalibration": "## IBVS miscalibration sweep (σ = 0.1 px, targets ±0.4 rad)"}
+    lines += ["", f"## Same gain for all: constant λ = {res['same_gain']:g} /s (main plant)", "",
+              f"Every method with `gain=\"constant\"`, λ = {res['same_gain']:g} /s (λ·dt = "
+              f"{res['same_gain'] * res['plant']['dt']:g} of the remaining way per period); nothing else changed.", "",
+              HEADER]
+    for m in SAME_GAIN_METHODS:
+        lines.append(_row(m, res["main"][m], n))
+    lines += ["", "| comparison | pairs | mean it → 0.2 px (first / second) | first ≤ second | only first / only second reached |",
+              "|---|---|---|---|---|"]
+    for key, p in res["paired_same_gain"].items():
+        lines.append(f"| {key.split(' @')[0]} | {p['pairs']} | {_fmt(p['a_mean'], '{:.1f}')} / {_fmt(p['b_mean'], '{:.1f}')} | "
+                     f"{p['a_not_more']} | {p['only_a_reached']} / {p['only_b_reached']} |")
+    titles = {"noise": "## Pixel noise sweep (targets ±0.4 rad, exact calibration)",
+              "distance": "## Target distance sweep (σ = 0.1 px, exact calibration)",
+              "miscalibration": "## Miscalibration sweep of the calibrated methods (σ = 0.1 px, targets ±0.4 rad)"}
     for name, items in res["sweeps"].items():
         lines += ["", titles[name], ""]
         if name == "miscalibration":
@@ -512,7 +556,7 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
             s = item["setting"]
             tag = {"noise": f"σ = {s['sigma']:g} px", "distance": f"±{s['offset']:g} rad",
                    "miscalibration": s["miscal"]}[name]
-            methods = {"miscalibration": ("IBVS",), "noise": METHODS + NOISE_VARIANTS}.get(name, METHODS)
+            methods = {"miscalibration": CALIBRATED, "noise": METHODS + NOISE_VARIANTS}.get(name, METHODS)
             for m in methods:
                 lines.append(_row(f"{tag} | {m}", item["summary"][m], item["summary"][m]["runs"]))
         if name == "miscalibration":
@@ -526,7 +570,7 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
                       "setting rejects good solutions and a few runs stall.",
                       "", "![error envelopes vs noise](compare.noise.png)"]
         if name == "miscalibration":
-            lines += ["", "![IBVS miscalibration](compare.miscal.png)"]
+            lines += ["", "![miscalibration](compare.miscal.png)"]
     lines += ["", "## projkin's calibrations", "", "| scene | fit time [s] | residual RMS [px] | held-out RMS [px] |",
               "|---|---|---|---|"]
     for k, f in res["fits"].items():
@@ -545,9 +589,9 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true",
                    help="3 scenes × 2 targets, 60 periods, 3 miscalibration levels (< 2 min)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="processes")
+    add_arguments(p, default_jobs=min(2, os.cpu_count() or 1))
     p.add_argument("--steps", type=int, default=None, help="control periods per run (100; 60 with --quick)")
     p.add_argument("--out", type=Path, default=RESULTS, help="output directory")
     a = p.parse_args()
-    res = main(a.quick, a.workers, a.steps, a.out)
+    res = main(a.quick, a.jobs, a.steps, a.out, a.dask)
     print((a.out / "compare.md").read_text())

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from parallel import add_arguments, run_cases  # noqa: E402  (benchmarks/ is the script's folder)
 from projkin.calibration import calibrate
 from projkin.metric import self_calibrate, truth_summary
 from projkin.sim.scene import make_scene
@@ -78,13 +79,17 @@ def run_case(robot: str, seed: int, random_rig: bool, sigma: float, draw: int, s
             "warnings": r.warnings, "warnings_trials": r_t.warnings}
 
 
-def try_case(*args, **kw) -> dict | None:
+def try_case(*args, **kw) -> dict:
+    """``run_case``, or ``{"failure": ...}`` when it raised (counted as a failure)."""
     try:
         return run_case(*args, **kw)
-    except (ValueError, RuntimeError, np.linalg.LinAlgError) as e:  # counted as a failure
-        print(f"failed: {args} {kw}: {e}", flush=True)
-        FAILURES.append({"case": [str(a) for a in args], **{k: str(v) for k, v in kw.items()}, "error": str(e)})
-        return None
+    except (ValueError, RuntimeError, np.linalg.LinAlgError) as e:
+        return {"failure": {"case": [str(a) for a in args], **{k: str(v) for k, v in kw.items()}, "error": str(e)}}
+
+
+def _case(task: tuple) -> dict:
+    args, kw = task
+    return try_case(*args, **kw)
 
 
 FAILURES: list[dict] = []
@@ -129,30 +134,24 @@ def table(groups: dict, label: str) -> list[str]:
     return lines
 
 
-def main(draws: int = 3, quick: bool = False) -> dict:
+def main(draws: int = 3, quick: bool = False, jobs: int = 1, dask: str | None = None) -> dict:
     arms = ARMS[:3] if quick else ARMS
     sigmas = SIGMAS
-    records = []
     t_start = time.perf_counter()
-    for sigma in sigmas:
-        for arm in arms:
-            for k in range(draws):
-                rec = try_case(*arm, sigma, k)
-                if rec is None:
-                    continue
-                records.append(rec)
-                e = rec["refined"]
-                print(f"σ={sigma:<5} {arm[0]:>8}#{arm[1]} draw {k}: angle {e['angle_deg']:.3f}° "
-                      f"length {e['length']:.4f} focal {100 * e['focal']:.2f} %", flush=True)
-    span_records = []
-    for span in SPANS:
-        for arm in arms:
-            for k in range(max(1, draws - 1)):
-                if span == 0.6:
-                    continue  # the main table's σ = 0.1 rows
-                rec = try_case(*arm, 0.1, k, span=span)
-                if rec is not None:
-                    span_records.append(rec)
+    sigma_tasks = [((*arm, sigma, k), {}) for sigma in sigmas for arm in arms for k in range(draws)]
+    span_tasks = [((*arm, 0.1, k), {"span": span}) for span in SPANS if span != 0.6  # 0.6: the σ rows
+                  for arm in arms for k in range(max(1, draws - 1))]
+    records, span_records = [], []
+    for i, rec in enumerate(run_cases(_case, sigma_tasks + span_tasks, jobs=jobs, dask=dask)):
+        args, kw = (sigma_tasks + span_tasks)[i]
+        if "failure" in rec:
+            print(f"failed: {args} {kw}: {rec['failure']['error']}", flush=True)
+            FAILURES.append(rec["failure"])
+            continue
+        (records if i < len(sigma_tasks) else span_records).append(rec)
+        e = rec["refined"]
+        print(f"σ={args[3]:<5} {args[0]:>8}#{args[1]} draw {args[4]}{' span ' + str(kw['span']) if kw else ''}: "
+              f"angle {e['angle_deg']:.3f}° length {e['length']:.4f} focal {100 * e['focal']:.2f} %", flush=True)
     span_records += [r for r in records if r["sigma"] == 0.1 and r["draw"] < max(1, draws - 1)]
 
     by_sigma = {}
@@ -204,5 +203,6 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=3, help="noise draws per arm and σ")
     ap.add_argument("--quick", action="store_true", help="three arms only")
+    add_arguments(ap)
     a = ap.parse_args()
-    main(a.draws, a.quick)
+    main(a.draws, a.quick, a.jobs, a.dask)

@@ -19,7 +19,7 @@ measurements with the same noise σ and the same missing fraction (and, in a sec
 outlier sweep, the same outlier fraction). Writes ``benchmarks/results/robustness.md``,
 ``robustness.json`` and ``robustness_*.png``; a progress bar on stderr.
 
-    python benchmarks/robustness.py [--quick] [--workers 2]
+    python benchmarks/robustness.py [--quick] [--jobs 2] [--dask ADDRESS]
 
 ``--quick`` (rx90 only, 1 draw, 6 targets: 12 calibrations) runs in 1–2 minutes on 2 cores;
 the full mode (4 scenes, 3 draws, 8 targets: 144 calibrations) in about 10–20.
@@ -43,6 +43,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # charts.py beside this file
 
 from charts import Progress, line_chart, rounded, stack_images  # noqa: E402
+from parallel import add_arguments, run_cases  # noqa: E402
 
 from projkin.calibration import calibrate  # noqa: E402
 from projkin.servo import Servo, ServoConfig  # noqa: E402
@@ -377,7 +378,7 @@ def library_version() -> dict:
             "sources_sha256": digest.hexdigest()[:16]}
 
 
-def main(quick: bool = False, workers: int = 2, out: Path = RESULTS) -> dict:
+def main(quick: bool = False, jobs: int = 2, out: Path = RESULTS, dask: str | None = None) -> dict:
     scenes = QUICK_SCENES if quick else SCENES
     draws = 1 if quick else 3
     n_targets = 6 if quick else 8
@@ -389,19 +390,12 @@ def main(quick: bool = False, workers: int = 2, out: Path = RESULTS) -> dict:
     version = library_version()
     t_start = time.perf_counter()
     load_start = os.getloadavg()[0]
-    pool = None
-    if workers > 1:
-        import multiprocessing as mp
-        pool = mp.get_context("fork").Pool(workers)
-    it = pool.imap_unordered(_pool_run, tasks) if pool else map(_pool_run, tasks)
+    it = run_cases(_pool_run, tasks, jobs=jobs, dask=dask)
     prog = Progress(len(tasks), "robustness: fits + servo runs")
     recs = []
     for r in it:
         recs.append(r)
         prog.update()
-    if pool:
-        pool.close()
-        pool.join()
     prog.close()
     wall = time.perf_counter() - t_start
 
@@ -418,7 +412,7 @@ def main(quick: bool = False, workers: int = 2, out: Path = RESULTS) -> dict:
     results = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, Python "
                    f"{platform.python_version()}, numpy {np.__version__}",
-        "load_average": [load_start, os.getloadavg()[0]], "workers": workers, "library": version,
+        "load_average": [load_start, os.getloadavg()[0]], "workers": "dask" if dask else jobs, "library": version,
         "quick": quick, "wall_s": wall, "scenes": [list(k) for k in scenes], "draws": draws,
         "targets_per_fit": n_targets, "servo_steps": SERVO_STEPS, "target_offset_rad": TARGET_OFFSET,
         "held_out": {"n": HELD_OUT_N, "max_offset_rad": HELD_OUT_OFFSET, "seed": HELD_OUT_SEED},
@@ -731,7 +725,7 @@ def write_report(res: dict, out: Path) -> None:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="rx90 only, 1 draw, 6 targets (< 3 min on 2 cores)")
-    ap.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    add_arguments(ap, default_jobs=2)
     ap.add_argument("--out", type=Path, default=RESULTS, help="output directory (default benchmarks/results)")
     ap.add_argument("--from-json", type=Path, default=None, metavar="FILE",
                     help="only rebuild the report and plots in --out from a robustness.json")
@@ -742,4 +736,4 @@ if __name__ == "__main__":
         plots(res, a.out)
         write_report(res, a.out)
     else:
-        main(quick=a.quick, workers=a.workers, out=a.out)
+        main(quick=a.quick, jobs=a.jobs, out=a.out, dask=a.dask)

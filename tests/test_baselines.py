@@ -216,3 +216,60 @@ def test_bad_input_raises():
         plant.command(np.zeros(5))
     with pytest.raises(ValueError, match="sigma"):
         ScenePlant(sc, q, sigma=-1.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Calibrated IK (projkin's law on the metric model) and the ViSP-faithful gain input
+
+@pytest.mark.parametrize("name, seed, random_rig", EASY)
+def test_metric_projective_model_reproduces_the_simulator(name, seed, random_rig):
+    from projkin.baselines import metric_projective_model
+    from projkin.kinematics import predict
+    from projkin.sim.trials import observe_many
+
+    sc = scene(name, seed, random_rig)
+    model = metric_projective_model(StereoCalibration.from_rig(sc.rig), MetricKinematics.from_robot(sc.robot),
+                                    sc.plate.points_flange, sc.rig.image_size)
+    q = targets(sc, 8, 0.5, 0)
+    np.testing.assert_allclose(np.stack(predict(model, q)), np.stack(observe_many(sc, q)), atol=1e-8)
+    # With joint-zero offsets and moved axes, the model still equals the believed metric kinematics.
+    cal, kin = Miscalibration(dh_mm=2, dh_deg=0.5, focal_pct=1, seed=4).apply(
+        StereoCalibration.from_rig(sc.rig), MetricKinematics.from_robot(sc.robot))
+    bad = metric_projective_model(cal, kin, sc.plate.points_flange, sc.rig.image_size)
+    X = np.einsum("kij,mj->kmi", np.stack([kin.forward(qk) for qk in q]), np.c_[sc.plate.points_flange, np.ones(4)])
+    x = np.einsum("ij,kmj->kmi", cal.P[0], X)
+    np.testing.assert_allclose(predict(bad, q)[0], x[..., :2] / x[..., 2:], atol=1e-8)
+    assert np.abs(predict(bad, q)[0] - observe_many(sc, q)[0]).max() > 1.0  # the error is real
+
+
+def test_calibrated_ik_reaches_the_target_with_projkins_gains():
+    from projkin.baselines import CalibratedIK
+
+    sc = scene("ur5", 2, True)
+    goal = targets(sc, 1, 0.4, 7)[0]
+    tl, tr = sc.observe(goal)
+    ctrl = CalibratedIK.from_scene(sc, tl, tr, ServoConfig(tol_px=0.01))
+    assert isinstance(ctrl, Servo) and ctrl.config.lam_0 == ServoConfig().lam_0
+    e = run(ctrl, sc, steps=40).error_px
+    assert first_below(e, 0.2) is not None and e[-1] < 0.05
+    with pytest.raises(ValueError, match="miscalibration"):
+        CalibratedIK.from_scene(sc, tl, tr, miscalibration="large")
+
+
+def test_ibvs_visp_gain_input_is_the_joint_velocity_norm():
+    sc = scene("rx90", 0, False)
+    goal = targets(sc, 1, 0.3, 3)[0]
+    tl, tr = sc.observe(goal)
+    q0 = sc.robot.q_reference
+    left, right = sc.observe(q0)
+    a = CalibratedIBVS.from_scene(sc, tl, tr, IBVSConfig(gain_input="error", max_qdot=1e9)).step(q0, left, right)
+    b = CalibratedIBVS.from_scene(sc, tl, tr, IBVSConfig(gain_input="visp", max_qdot=1e9)).step(q0, left, right)
+    # Same direction (J⁺e), gains from different inputs: b's input is ‖qdot / λ‖∞.
+    assert np.allclose(a.qdot / a.gain, b.qdot / b.gain, atol=1e-12)
+    cfg = IBVSConfig()
+    assert b.gain == pytest.approx(cfg.gain_at(float(np.abs(b.qdot / b.gain).max())))
+    assert a.gain != pytest.approx(b.gain)
+    e = run(CalibratedIBVS.from_scene(sc, tl, tr, IBVSConfig(gain_input="visp", tol_px=0.01)), sc, steps=120).error_px
+    assert e[-1] < 0.2
+    with pytest.raises(ValueError, match="gain_input"):
+        IBVSConfig(gain_input="norm")

@@ -11,8 +11,12 @@ maps the camera's twist to ẋ. The camera is fixed and the markers ride on the 
 so the camera's motion relative to the markers is minus the flange twist taken to the camera:
 ẋ = -L · W_c · J_robot(q) q̇, with W_c the twist transform from the flange (base-aligned, from the
 metric forward kinematics) to the camera frame. Both cameras' rows are stacked and the control
-law is ViSP's q̇ = -λ (L̂ J)⁺ e with the adaptive gain of ``vpAdaptiveGain`` evaluated on the
-infinity norm of e in normalised units (defaults λ₀ = 4, λ∞ = 0.4, λ'₀ = 30).
+law is ViSP's q̇ = -λ (L̂ J)⁺ e with the adaptive gain of ``vpAdaptiveGain``. Two variants of
+the gain's input x are offered, labelled for what they are: ``gain_input="error"`` takes
+x = ‖e‖∞ of the feature error in normalised units (this module's original variant), and
+``gain_input="visp"`` takes x = ‖(L̂ J)⁺ e‖∞, as ``vpServo::computeControlLaw`` does
+(``e = -lambda(e1) * e1`` with ``e1 = J⁺ e``). The gains λ₀ = 4, λ∞ = 0.4, λ'₀ = 30 are the values
+of ViSP's IBVS tutorials, not ``vpAdaptiveGain``'s own defaults (1.666, 0.1666, 1.666).
 
 ``Miscalibration`` perturbs the calibration the controller believes in (focal lengths, camera
 poses, joint axes), since real calibrations are never exact; the plant stays exact.
@@ -32,6 +36,7 @@ from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits
 from .kinematics import MetricKinematics, random_unit, rotation_about, skew
 
 DEPTH_MODES = ("current", "desired")
+GAIN_INPUTS = ("error", "visp")
 
 
 @dataclass
@@ -150,10 +155,12 @@ class Miscalibration:
 
 @dataclass
 class IBVSConfig:
-    """Control-law settings of the calibrated IBVS (ViSP defaults).
+    """Control-law settings of the calibrated IBVS (gains of ViSP's IBVS tutorials).
 
     Attributes:
-        gain: "adaptive" (vpAdaptiveGain on ‖e‖∞ in normalised units) or "constant" (λ = lam).
+        gain: "adaptive" (vpAdaptiveGain) or "constant" (λ = lam).
+        gain_input: what the adaptive gain is evaluated on: "error" — ‖e‖∞ of the normalised
+            feature error; "visp" — ‖J⁺e‖∞ (rad/s per unit gain), as ViSP's vpServo does.
         lam: constant gain (1/s).
         lam_0, lam_inf, lam_slope: adaptive gain at zero error, at infinity, slope at zero
             (per normalised image unit).
@@ -178,6 +185,7 @@ class IBVSConfig:
     damping_threshold: float = 1e-3
     min_markers: int = 3
     depth: str = "current"
+    gain_input: str = "error"
     q_lower: np.ndarray | None = None
     q_upper: np.ndarray | None = None
 
@@ -185,10 +193,12 @@ class IBVSConfig:
         check_gains(self)
         if self.depth not in DEPTH_MODES:
             raise ValueError(f"depth: expected one of {DEPTH_MODES}, got {self.depth!r}")
+        if self.gain_input not in GAIN_INPUTS:
+            raise ValueError(f"gain_input: expected one of {GAIN_INPUTS}, got {self.gain_input!r}")
         self.q_lower, self.q_upper = check_limits(self.q_lower, self.q_upper)
 
     def gain_at(self, x: float) -> float:
-        """λ for an error ‖e‖∞ in normalised image units."""
+        """λ for the gain's input x (see ``gain_input``)."""
         if self.gain == "constant":
             return self.lam
         return adaptive_gain(x, self.lam_0, self.lam_inf, self.lam_slope)
@@ -334,7 +344,8 @@ class CalibratedIBVS:
         e = (x - self._x_star)[used].reshape(-1)
         J = self.feature_jacobian(q, x, Z, used)[used].reshape(-1, n)
         J_pinv, cond = damped_pinv(J, cfg.damping_threshold)
-        lam = cfg.gain_at(float(np.max(np.abs(e))))
-        qdot = saturate(-lam * (J_pinv @ e), cfg.max_qdot)
+        e1 = J_pinv @ e
+        lam = cfg.gain_at(float(np.max(np.abs(e1 if cfg.gain_input == "visp" else e))))
+        qdot = saturate(-lam * e1, cfg.max_qdot)
         qdot = respect_limits(q, qdot, cfg.dt, cfg.q_lower, cfg.q_upper)
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)
