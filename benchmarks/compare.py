@@ -48,6 +48,7 @@ from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, Calibr
 from projkin.calibration import calibrate
 from projkin.kinematics import predict
 from projkin.servo import Servo, ServoConfig
+from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
 
@@ -90,15 +91,22 @@ QUICK_MISCAL = ("exact", "typical", "large")
 
 @dataclass(frozen=True)
 class Setting:
-    """One point of a sweep: plant noise, target distance, IBVS miscalibration."""
+    """One point of a sweep: plant noise, target distance, miscalibration, plant dynamics.
+
+    ``latency`` None is the kinematic plant; an integer N is ``DynamicPlant`` (rigid-body
+    dynamics under 20 Hz PI velocity loops, torque limits, encoder steps) with N periods of
+    command latency.
+    """
 
     sigma: float = PLANT["sigma"]
     offset: float = PLANT["offset"]
     miscal: str = "exact"
+    latency: int | None = None
 
     @property
     def label(self) -> str:
-        return f"σ={self.sigma:g} px, ±{self.offset:g} rad, IBVS calibration {self.miscal}"
+        plant = "kinematic plant" if self.latency is None else f"dynamic plant, latency {self.latency}"
+        return f"σ={self.sigma:g} px, ±{self.offset:g} rad, calibration {self.miscal}, {plant}"
 
 
 # ----------------------------------------------------------------------------- scenes and runs
@@ -161,6 +169,16 @@ def make_controller(method: str, scene, model, tl, tr, miscal: Miscalibration):
     raise ValueError(f"unknown method {method!r}")
 
 
+def overshoot(e: np.ndarray) -> float:
+    """Largest rise of the error after it first fell below 10 % of its start, relative to that
+    start error (0: it never came back up) — the image-error overshoot of a run."""
+    low = np.flatnonzero(e < 0.1 * e[0])
+    if not low.size:
+        return 0.0
+    after = e[low[0]:]
+    return float(max(0.0, (after.max() - e[low[0]]) / e[0]))
+
+
 def first_below(e: np.ndarray, x: float) -> int | None:
     hit = np.flatnonzero(e < x)
     return int(hit[0]) if hit.size else None
@@ -180,8 +198,12 @@ def run_one(task) -> dict:
     q0 = scene.robot.q_reference.copy()
     # Common random numbers: every method sees the same noise sequence on a given run.
     rng = np.random.default_rng([idx, target, int(round(1000 * setting.sigma)), int(round(100 * setting.offset))])
-    plant = ScenePlant(scene, q0, dt=PLANT["dt"], sigma=setting.sigma,
-                       max_joint_speed=PLANT["max_joint_speed"], rng=rng)
+    if setting.latency is None:
+        plant = ScenePlant(scene, q0, dt=PLANT["dt"], sigma=setting.sigma,
+                           max_joint_speed=PLANT["max_joint_speed"], rng=rng)
+    else:
+        plant = DynamicPlant(scene, q0, dt=PLANT["dt"], sigma=setting.sigma,
+                             max_joint_speed=PLANT["max_joint_speed"], latency_periods=setting.latency, rng=rng)
     log = run_loop(ctrl, plant, steps)
     e = log.error_px
     conds = [c.cond for c in log.commands if np.isfinite(c.cond)]
@@ -194,7 +216,8 @@ def run_one(task) -> dict:
     return {
         "scene": f"{scene_key[0]}/{scene_key[1]}/{'random' if scene_key[2] else 'default'} rig",
         "target": target, "method": method, "sigma": setting.sigma, "offset": setting.offset,
-        "miscal": setting.miscal, "start_px": float(e[0]),
+        "miscal": setting.miscal, "latency": setting.latency, "start_px": float(e[0]),
+        "overshoot": overshoot(e),
         **{f"it_{x:g}": first_below(e, x) for x in THRESHOLDS},
         "final_px": final, "success": bool(final < SUCCESS_PX),
         "path_rad": float(np.sum(steps_rad[:reach])),
@@ -224,6 +247,8 @@ def summarise(runs: list[dict]) -> dict:
             s[f"median_it_{x:g}"] = float(np.median(its)) if its else None
             s[f"mean_it_{x:g}"] = float(np.mean(its)) if its else None
         s["median_final_px"] = float(np.median([r["final_px"] for r in rs]))
+        s["median_overshoot"] = float(np.median([r["overshoot"] for r in rs]))
+        s["max_overshoot"] = float(np.max([r["overshoot"] for r in rs]))
         s["median_path_rad"] = float(np.median([r["path_rad"] for r in rs]))
         s["median_travel_rad"] = float(np.median([r["travel_rad"] for r in rs]))
         s["median_path_ratio"] = float(np.median([r["path_rad"] / max(r["straight_rad"], 1e-9) for r in rs]))
@@ -335,14 +360,15 @@ def main(quick: bool = False, jobs: int = 1, steps: int | None = None, out: Path
         "noise": [Setting(sigma=s) for s in noise],
         "distance": [Setting(offset=o) for o in offsets],
         "miscalibration": [Setting(miscal=m) for m in miscal],
+        "dynamics": [Setting(latency=n) for n in (0, 1, 2)],
     }
     # The unique (setting, method) pairs to run: miscalibration only changes the calibrated methods.
-    jobs = {(main_setting, m) for m in ALL_METHODS}
+    pairs = {(main_setting, m) for m in ALL_METHODS}
     for name, settings in sweeps.items():
         for s in settings:
             for m in METHODS + (NOISE_VARIANTS if name == "noise" else ()):
-                jobs.add((s if (name != "miscalibration" or m in CALIBRATED) else main_setting, m))
-    jobs = sorted(jobs, key=lambda j: (j[0].sigma, j[0].offset, j[0].miscal, j[1]))
+                pairs.add((s if (name != "miscalibration" or m in CALIBRATED) else main_setting, m))
+    pairs = sorted(pairs, key=lambda j: (j[0].sigma, j[0].offset, j[0].miscal, -1 if j[0].latency is None else j[0].latency, j[1]))
 
     def imap(fn, items):
         return run_cases(fn, items, jobs=jobs, dask=dask)
@@ -355,7 +381,7 @@ def main(quick: bool = False, jobs: int = 1, steps: int | None = None, out: Path
         fits[key] = f
         prog.update()
 
-    tasks = [(key, t, m, s, steps, fits[key]["model"]) for (s, m) in jobs for key in scenes for t in range(n_targets)]
+    tasks = [(key, t, m, s, steps, fits[key]["model"]) for (s, m) in pairs for key in scenes for t in range(n_targets)]
     prog = Progress(len(tasks), "servoing  ")
     runs = []
     for r in imap(_pool_run, tasks):
@@ -365,7 +391,7 @@ def main(quick: bool = False, jobs: int = 1, steps: int | None = None, out: Path
 
     def select(s: Setting):
         # projkin and Broyden use no calibration: they only ran with miscal "exact".
-        return [r for r in runs if r["sigma"] == s.sigma and r["offset"] == s.offset
+        return [r for r in runs if r["sigma"] == s.sigma and r["offset"] == s.offset and r["latency"] == s.latency
                 and r["miscal"] == (s.miscal if r["method"] in CALIBRATED else "exact")]
 
     results = {
@@ -544,7 +570,8 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
                      f"{p['a_not_more']} | {p['only_a_reached']} / {p['only_b_reached']} |")
     titles = {"noise": "## Pixel noise sweep (targets ±0.4 rad, exact calibration)",
               "distance": "## Target distance sweep (σ = 0.1 px, exact calibration)",
-              "miscalibration": "## Miscalibration sweep of the calibrated methods (σ = 0.1 px, targets ±0.4 rad)"}
+              "miscalibration": "## Miscalibration sweep of the calibrated methods (σ = 0.1 px, targets ±0.4 rad)",
+              "dynamics": "## Plant with dynamics and command latency (σ = 0.1 px, targets ±0.4 rad, exact calibration)"}
     for name, items in res["sweeps"].items():
         lines += ["", titles[name], ""]
         if name == "miscalibration":
@@ -555,13 +582,23 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
         for item in items:
             s = item["setting"]
             tag = {"noise": f"σ = {s['sigma']:g} px", "distance": f"±{s['offset']:g} rad",
-                   "miscalibration": s["miscal"]}[name]
+                   "miscalibration": s["miscal"], "dynamics": f"latency {s['latency']}"}[name]
             methods = {"miscalibration": CALIBRATED, "noise": METHODS + NOISE_VARIANTS}.get(name, METHODS)
             for m in methods:
                 lines.append(_row(f"{tag} | {m}", item["summary"][m], item["summary"][m]["runs"]))
         if name == "miscalibration":
             for m in ("projkin", "Broyden"):
                 lines.append(_row(f"(no calibration) | {m}", res["main"][m], n))
+        if name == "dynamics":
+            lines += ["", "The dynamic plant (`projkin.sim.dynamics.DynamicPlant`): Pinocchio forward dynamics (ABA) of "
+                      "the arm (links without inertial data get rod inertias) under per-joint PI velocity loops on "
+                      "torque at 1 kHz (20 Hz bandwidth, gravity feed-forward, effort limits), encoders quantised to "
+                      "2π/2¹⁷ rad, each command applied *latency* periods after it was sent. No controller is told "
+                      "the latency. Image-error overshoot (rise after the error first fell below 10 % of its start, "
+                      "relative to the start; median / max over runs): "
+                      + "; ".join(f"latency {item['setting']['latency']}: " + ", ".join(
+                          f"{m} {item['summary'][m]['median_overshoot']:.2f}/{item['summary'][m]['max_overshoot']:.2f}"
+                          for m in METHODS) for item in items) + "."]
         if name == "noise":
             lines += ["", "*projkin ik_accept_px=0.5* is not the default: the same servo with "
                       "`ServoConfig(ik_accept_px=0.5)` (the default is 2 px). A cold image-space IK solve that "
@@ -585,7 +622,7 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
     (out / "compare.md").write_text("\n".join(lines) + "\n")
 
 
-if __name__ == "__main__":
+def cli() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true",
                    help="3 scenes × 2 targets, 60 periods, 3 miscalibration levels (< 2 min)")
@@ -595,3 +632,11 @@ if __name__ == "__main__":
     a = p.parse_args()
     res = main(a.quick, a.jobs, a.steps, a.out, a.dask)
     print((a.out / "compare.md").read_text())
+
+
+if __name__ == "__main__":
+    # Run as the module 'compare', not as __main__, so the worker processes of --jobs/--dask import
+    # its functions by name instead of unpickling copies of them.
+    import compare
+
+    compare.cli()

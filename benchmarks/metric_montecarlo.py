@@ -199,10 +199,18 @@ def main(draws: int = 3, quick: bool = False, jobs: int = 1, dask: str | None = 
     return out
 
 
-if __name__ == "__main__":
+def cli() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=3, help="noise draws per arm and σ")
     ap.add_argument("--quick", action="store_true", help="three arms only")
     add_arguments(ap)
     a = ap.parse_args()
     main(a.draws, a.quick, a.jobs, a.dask)
+
+
+if __name__ == "__main__":
+    # Run as the module 'metric_montecarlo', not as __main__, so the worker processes of --jobs/--dask import
+    # its functions by name instead of unpickling copies of them.
+    import metric_montecarlo
+
+    metric_montecarlo.cli()

@@ -722,7 +722,7 @@ def write_report(res: dict, out: Path) -> None:
     tmp.replace(out / "robustness.md")
 
 
-if __name__ == "__main__":
+def cli() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="rx90 only, 1 draw, 6 targets (< 3 min on 2 cores)")
     add_arguments(ap, default_jobs=2)
@@ -737,3 +737,11 @@ if __name__ == "__main__":
         write_report(res, a.out)
     else:
         main(quick=a.quick, jobs=a.jobs, out=a.out, dask=a.dask)
+
+
+if __name__ == "__main__":
+    # Run as the module 'robustness', not as __main__, so the worker processes of --jobs/--dask import
+    # its functions by name instead of unpickling copies of them.
+    import robustness
+
+    robustness.cli()

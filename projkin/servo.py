@@ -13,6 +13,7 @@ import numpy as np
 
 from .jacobian import image_jacobian
 from .image_ik import solve_image_ik, solve_image_ik_multistart
+from .latency import MotionResponse
 from .kinematics import predict
 from .model import ProjectiveModel
 
@@ -60,6 +61,10 @@ class ServoConfig:
             above this, 3× the part of the measured error no motion removes to first order
             (noise, model error) and half the current error.
         seed: seed of those random starts (the servo is deterministic for given inputs).
+        latency_periods: the robot's command latency in periods when known; None (default)
+            measures how the arm responds to the commands from the joint readings
+            (`projkin.latency.MotionResponse`). Either way each step is planned from where the
+            arm will be once the commands already sent have acted.
     """
 
     gain: str = "adaptive"
@@ -81,8 +86,12 @@ class ServoConfig:
     ik_iterations: int = 30
     ik_accept_px: float = 2.0
     seed: int = 0
+    latency_periods: int | None = None
 
     def __post_init__(self):
+        if self.latency_periods is not None and (
+                int(self.latency_periods) != self.latency_periods or not 0 <= self.latency_periods <= 10):
+            raise ValueError(f"latency_periods: must be an integer from 0 to 10, got {self.latency_periods!r}")
         if self.law not in LAWS:
             raise ValueError(f"law: expected one of {LAWS}, got {self.law!r}")
         if self.gain not in GAIN_MODES:
@@ -173,8 +182,10 @@ class Servo:
     _q_goal: np.ndarray | None = field(default=None, repr=False)
     _last: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _accept_next: bool = field(default=False, repr=False)
+    _response: MotionResponse | None = field(default=None, repr=False)
 
     def __post_init__(self):
+        self._response = MotionResponse(self.config.dt, fixed_lag=self.config.latency_periods)
         M = self.model.n_markers
         self.target_left = np.asarray(self.target_left, dtype=float)
         self.target_right = np.asarray(self.target_right, dtype=float)
@@ -188,6 +199,16 @@ class Servo:
 
     def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray) -> ServoCommand:
         """One control step from the joint reading q (n,) and measured images (M, 2) each."""
+        cmd = self._step(q, left, right)
+        self._response.record(q, cmd.qdot)  # how the arm follows its commands (latency)
+        return cmd
+
+    def _ahead(self, q: np.ndarray) -> np.ndarray:
+        """Where the arm will be when the next command acts: q plus the motion still in flight."""
+        flight = self._response.in_flight()
+        return q + flight if flight.shape == q.shape else q
+
+    def _step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray) -> ServoCommand:
         n, M = self.model.n_joints, self.model.n_markers
         q = np.asarray(q, dtype=float)
         left = np.asarray(left, dtype=float)
@@ -230,31 +251,37 @@ class Servo:
         ev = e[used].reshape(-1)
         J_pinv, cond = damped_pinv(Jv, cfg.damping_threshold)
         lam = cfg.gain_at(rms)
+        # Plan from where the commands already sent will have put the arm (latency).
+        q_ahead = self._ahead(q)
+        ev_ahead = ev + Jv @ (q_ahead - q)
         qdot = None
         if cfg.law == "model":
             # The part of the error no motion removes to first order sets the IK's floor.
             r_lin = ev - Jv @ (J_pinv @ ev)
             floor_px = float(np.sqrt(np.sum(r_lin**2) / max(used.sum(), 1)))
-            qdot = self._model_step(q, e, used, s_model, rms, lam, max(cfg.ik_accept_px, 3.0 * floor_px))
+            qdot = self._model_step(q, e, used, s_model, rms, lam, max(cfg.ik_accept_px, 3.0 * floor_px), q_ahead)
         model_step = qdot is not None
         if qdot is None:
-            qdot = -lam * (J_pinv @ ev)
+            qdot = -lam * (J_pinv @ ev_ahead)
+        q_now = q
+        q = q_ahead  # the step, its limits and its line search start there
         qdot = self._bounded(q, qdot)
         if cfg.line_search:
-            qdot, descends = self._line_search(q, qdot, e, used, s_model)
+            qdot, descends = self._line_search(q, qdot, e, used, s_model, q_now)
             if not descends and model_step:
                 # The warm IK goal no longer lowers the predicted error (it can creep along a
                 # direction the images barely see): drop it, so the next period solves cold,
                 # and take the linear law's step this period.
                 self._q_goal = None
-                qdot, descends = self._line_search(q, self._bounded(q, -lam * (J_pinv @ ev)), e, used, s_model)
+                qdot, descends = self._line_search(q, self._bounded(q, -lam * (J_pinv @ ev_ahead)), e, used, s_model,
+                                                   q_now)
             if not descends:
                 # Clipped by joint limits a step can stop being a descent direction; the
                 # steepest-descent direction -Jᵀe stays one under clipping (same signs).
-                lin = lam * (J_pinv @ ev)
-                g = Jv.T @ ev
+                lin = lam * (J_pinv @ ev_ahead)
+                g = Jv.T @ ev_ahead
                 scale = np.max(np.abs(lin)) / max(np.max(np.abs(g)), 1e-300)
-                qdot, descends = self._line_search(q, self._bounded(q, -scale * g), e, used, s_model)
+                qdot, descends = self._line_search(q, self._bounded(q, -scale * g), e, used, s_model, q_now)
             if not descends:
                 qdot = np.zeros(n)  # no step lowers the predicted error: hold still this period
         reason = "servoing"
@@ -291,7 +318,7 @@ class Servo:
         self._last = None
         self._accept_next = True
 
-    def _model_step(self, q, e, used, s_model, rms, lam, accept_px) -> np.ndarray | None:
+    def _model_step(self, q, e, used, s_model, rms, lam, accept_px, q_ahead=None) -> np.ndarray | None:
         """Joint velocity towards the model's configuration for the measured error, or None.
 
         The measured error moves the model's own prediction: the goal for the model is
@@ -317,7 +344,7 @@ class Servo:
             self._q_goal = None
             return None
         self._q_goal = ik.q
-        return min(lam, 1.0 / self.config.dt) * (ik.q - q)
+        return min(lam, 1.0 / self.config.dt) * (ik.q - (q if q_ahead is None else q_ahead))
 
     def _bounded(self, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
         """The speed cap (whole vector scaled) and the joint limits applied to a command."""
@@ -326,15 +353,20 @@ class Servo:
             qdot = qdot * (self.config.max_qdot / peak)
         return self._respect_limits(q, qdot)
 
-    def _line_search(self, q, qdot, e, used, s_model) -> tuple[np.ndarray, bool]:
+    def _line_search(self, q, qdot, e, used, s_model, q_measured=None) -> tuple[np.ndarray, bool]:
         """Shrink the step until the model predicts a smaller image error; (step, found one).
 
         The linearised law overshoots where J is nearly singular or the step is long; the full
         projective model predicts the next image (s + ŝ(q + Δq) - ŝ(q)) at almost no cost, so
-        the step is halved until that prediction improves on the current error.
+        the step is halved until that prediction improves on the error without it. ``q`` is
+        where the step starts (the reading plus the motion in flight), ``q_measured`` the
+        reading the images ``s_model`` belong to (default ``q``).
         """
         dt = self.config.dt
-        e0 = np.sum(e[used] ** 2)
+        if q_measured is None or np.array_equal(q_measured, q):
+            e0 = np.sum(e[used] ** 2)
+        else:
+            e0 = np.sum((e + np.stack(predict(self.model, q)) - s_model)[used] ** 2)
         step = qdot.copy()
         for _ in range(8):
             s_next = np.stack(predict(self.model, q + dt * step))

@@ -79,7 +79,7 @@ class DynamicPlant:
         max_joint_speed: velocity reference limit of each drive (rad/s).
         latency_periods: control periods between a command and its application (0, 1, 2, ...).
         physics_rate_hz: rate of the drive loops and of the integration.
-        bandwidth_hz: velocity-loop bandwidth; the PI gains per joint are scaled by that joint's
+        bandwidth_hz: velocity-loop bandwidth (default 20 Hz); the PI gains per joint are scaled by that joint's
             inertia at the start configuration (kp = I ω, ki = kp ω / 4).
         armature: rotor inertia of every joint seen through its gears (kg m²).
         gravity_feedforward: drives add the gravity torque g(q), as industrial drives do.
@@ -95,7 +95,7 @@ class DynamicPlant:
     max_joint_speed: float = 1.0
     latency_periods: int = 1
     physics_rate_hz: float = 1000.0
-    bandwidth_hz: float = 8.0
+    bandwidth_hz: float = 20.0
     armature: float = 0.05
     gravity_feedforward: bool = True
     encoder_step: float = 2 * np.pi / 2**17
