@@ -263,6 +263,21 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_check_target(args: argparse.Namespace) -> int:
+    model = pio.load_model(args.model)
+    target_left, target_right = read_target(args.target, model.n_markers)
+    lower = upper = None
+    if args.joint_limits:
+        lower, upper = read_joint_limits(args.joint_limits, model.n_joints)
+    targets = _module("projkin.targets")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check = targets.check_target(model, target_left, target_right, q_lower=lower, q_upper=upper,
+                                     accept_px=args.accept_px)
+    _write_line(sys.stdout, check.to_json())
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------------------------
 # servo
 
@@ -554,6 +569,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-qdot", type=_positive("--max-qdot"), default=None, help="joint speed limit [rad/s]")
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
     s.set_defaults(func=cmd_servo)
+
+    ct = sub.add_parser("check-target", help="whether an image target can be reached (the model's best configuration)",
+                        description='Print {"reachable": bool, "error_px": e, "q": [n], "inside_images": bool, ...}: '
+                                    "the best configuration the model finds for the target, its image error, whether "
+                                    "every target point lies inside both images; exit 0 either way.")
+    ct.add_argument("model", metavar="MODEL.json")
+    ct.add_argument("target", metavar="TARGET.json", help='{"left": [[u, v], ...], "right": [...]}')
+    ct.add_argument("--joint-limits", metavar="LIMITS.json", default=None,
+                    help='{"lower": [n], "upper": [n]}: the configuration must lie within them')
+    ct.add_argument("--accept-px", type=_positive("--accept-px"), default=None,
+                    help="largest RMS image error that counts as reached (default max(1, 3 × the model's residual))")
+    ct.set_defaults(func=cmd_check_target)
 
     m = sub.add_parser("metric", help="self-calibration: axis angles, link lengths, intrinsics",
                        description='Recover the metric robot and both cameras from a projective model and print '

@@ -270,3 +270,13 @@ def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
         m = np.einsum("cij,...j->c...i", P, X)
         return m[..., :2] / m[..., 2:]
     raise ValueError(f"P: expected shape (3, 4) or (C, 3, 4), got {P.shape}")
+
+
+def fundamental_from_cameras(P_left: np.ndarray, P_right: np.ndarray) -> np.ndarray:
+    """(3, 3) F of two cameras (3, 4) with x_rightᵀ F x_left = 0: F = [e']× P' P⁺."""
+    P_left, P_right = np.asarray(P_left, float), np.asarray(P_right, float)
+    if P_left.shape != (3, 4) or P_right.shape != (3, 4):
+        raise ValueError(f"cameras must be (3, 4), got {P_left.shape} and {P_right.shape}")
+    C = np.linalg.svd(P_left)[2][-1]  # left camera centre (null vector)
+    e_right = P_right @ C
+    return skew(e_right) @ P_right @ np.linalg.pinv(P_left)

@@ -1,0 +1,152 @@
+"""Whether a pair of image targets can be reached: the model's best configuration for them.
+
+A target is a pair of images (left, right) of the markers. It can be reached when some joint
+configuration of the model puts every marker there (image-space inverse kinematics on
+``P H(q) M₀``, docs/method.md §4–5), within the joint limits, with every target point inside both
+images. Before any robot moves, that says whether a hand-set or CAD-computed target is
+consistent, and how far off it is. A stereo-inconsistent pair (a point in the right image far
+from the epipolar line of its left partner) can never be reached; its epipolar distance tells
+which marker is wrong.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .image_ik import solve_image_ik_multistart
+from .kinematics import predict
+from .model import ProjectiveModel
+from .stereo import fundamental_from_cameras, sampson_distances
+
+
+def epipolar_distances(model: ProjectiveModel, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """(M,) first-order distance in pixels of each stereo pair to the model's epipolar geometry
+    (NaN where a point is missing). A consistent target has them at the noise level."""
+    F = fundamental_from_cameras(model.P_left, model.P_right)
+    F = F / np.linalg.norm(F)
+    both = np.isfinite(left).all(-1) & np.isfinite(right).all(-1)
+    out = np.full(left.shape[0], np.nan)
+    if both.any():
+        out[both] = np.abs(sampson_distances(F, left[both], right[both]))
+    return out
+
+
+@dataclass
+class TargetCheck:
+    """The answer of `check_target`.
+
+    Attributes:
+        reachable: the best configuration reproduces the target within ``accept_px``, within the
+            joint limits, and every target point lies inside both images.
+        error_px: RMS image error (px) of the best configuration found.
+        q: (n,) that configuration.
+        inside_images: every given target point lies inside its image.
+        within_limits: q lies within the joint limits (True when none are given).
+        epipolar_px: (M,) distance of each marker's pair to the model's epipolar geometry.
+        marker_error_px: (2, M) image error of each marker at q (NaN where no target).
+        reasons: why not reachable, in words (empty when reachable).
+    """
+
+    reachable: bool
+    error_px: float
+    q: np.ndarray
+    inside_images: bool
+    within_limits: bool
+    epipolar_px: np.ndarray
+    marker_error_px: np.ndarray
+    accept_px: float
+    reasons: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        """The ``projkin check-target`` answer (interface keys first, then the details)."""
+        def nums(a):
+            return [None if not np.isfinite(v) else round(float(v), 4) for v in np.ravel(a)]
+
+        return {"reachable": self.reachable, "error_px": round(float(self.error_px), 4),
+                "q": [round(float(v), 6) for v in self.q], "inside_images": self.inside_images,
+                "within_limits": self.within_limits, "accept_px": self.accept_px,
+                "epipolar_px": nums(self.epipolar_px),
+                "marker_error_px": {"left": nums(self.marker_error_px[0]), "right": nums(self.marker_error_px[1])},
+                "reasons": self.reasons}
+
+
+def inside_image(points: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """(M,) bool: finite point (M, 2) within [-0.5, w - 0.5] × [-0.5, h - 0.5] (pixel centres at
+    integers). Missing points count as inside (they ask for nothing)."""
+    w, h = image_size
+    p = np.asarray(points, dtype=float)
+    ok = (p[:, 0] >= -0.5) & (p[:, 0] <= w - 0.5) & (p[:, 1] >= -0.5) & (p[:, 1] <= h - 0.5)
+    return ~np.isfinite(p).all(-1) | ok
+
+
+def check_target(model: ProjectiveModel, target_left: np.ndarray, target_right: np.ndarray, *,
+                 q_start: np.ndarray | None = None, q_lower: np.ndarray | None = None,
+                 q_upper: np.ndarray | None = None, accept_px: float | None = None,
+                 rng: np.random.Generator | None = None) -> TargetCheck:
+    """The model's best configuration for an image target, and whether it reaches it.
+
+    Args:
+        model: the fitted projective model.
+        target_left, target_right: (M, 2) target pixels, NaN for markers without a target.
+        q_start: (n,) where the search starts (default the model's reference configuration,
+            else zeros); random restarts explore around it.
+        q_lower, q_upper: optional (n,) joint limits.
+        accept_px: largest RMS image error that counts as reached (default: 1 px or 3× the
+            model's residual, whichever is larger).
+        rng: generator of the random restarts (default seeded: the answer is repeatable).
+
+    Raises:
+        ValueError: on shapes that do not match the model, or fewer than 3 markers with a
+            target in both images.
+    """
+    n, M = model.n_joints, model.n_markers
+    tl, tr = np.asarray(target_left, float), np.asarray(target_right, float)
+    for name, t in (("target_left", tl), ("target_right", tr)):
+        if t.shape != (M, 2):
+            raise ValueError(f"{name}: expected shape ({M}, 2), got {t.shape}")
+        if np.isinf(t).any():
+            raise ValueError(f"{name}: contains inf")
+    both = np.isfinite(tl).all(-1) & np.isfinite(tr).all(-1)
+    if both.sum() < 3:
+        raise ValueError(f"target: only {int(both.sum())} markers have a target in both images, need at least 3")
+    if q_start is None:
+        q_start = model.reference_q if model.reference_q is not None else np.zeros(n)
+    q_start = np.asarray(q_start, float)
+    if q_start.shape != (n,) or not np.isfinite(q_start).all():
+        raise ValueError(f"q_start: expected {n} finite numbers, got shape {q_start.shape}")
+    if accept_px is None:
+        res = model.residual_rms_px if np.isfinite(model.residual_rms_px) else 0.0
+        accept_px = max(1.0, 3.0 * float(res))
+    if not (np.isfinite(accept_px) and accept_px > 0):
+        raise ValueError(f"accept_px: must be a positive number, got {accept_px!r}")
+    s_goal = np.stack([tl, tr])
+    used = np.isfinite(s_goal).all(-1)
+    ik = solve_image_ik_multistart(model, s_goal, q_start, used, accept_px=accept_px, explore=True,
+                                   rng=np.random.default_rng(0) if rng is None else rng)
+    pred = np.stack(predict(model, ik.q[None]))[:, 0]
+    marker_err = np.where(used, np.linalg.norm(pred - s_goal, axis=-1), np.nan)
+    inside = bool(inside_image(tl, model.image_size).all() and inside_image(tr, model.image_size).all())
+    within = True
+    if q_lower is not None or q_upper is not None:
+        lo = np.full(n, -np.inf) if q_lower is None else np.asarray(q_lower, float)
+        hi = np.full(n, np.inf) if q_upper is None else np.asarray(q_upper, float)
+        within = bool(np.all(ik.q >= lo - 1e-9) and np.all(ik.q <= hi + 1e-9))
+    epi = epipolar_distances(model, tl, tr)
+    reasons = []
+    if not inside:
+        reasons.append("a target point lies outside an image")
+    if not within:
+        reasons.append("the configuration found is outside the joint limits")
+    if not (np.isfinite(ik.error_px) and ik.error_px <= accept_px):
+        worst = int(np.nanargmax(np.nanmax(marker_err, axis=0))) if np.isfinite(marker_err).any() else -1
+        why = f"no configuration reproduces the target: best {ik.error_px:.2f} px RMS (accepting {accept_px:.2f})"
+        if worst >= 0:
+            why += f", marker {worst + 1} worst ({np.nanmax(marker_err[:, worst]):.1f} px)"
+        if np.nanmax(epi) > max(2.0, accept_px):
+            bad = int(np.nanargmax(epi))
+            why += f"; marker {bad + 1}'s pair is {epi[bad]:.1f} px off the epipolar geometry"
+        reasons.append(why)
+    return TargetCheck(not reasons, float(ik.error_px), ik.q, inside, within, epi, marker_err,
+                       float(accept_px), reasons)
