@@ -324,7 +324,8 @@ def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
     """A ``ServoConfig`` from the command-line options (defaults for those not given)."""
     kwargs = {k: v for k, v in {"law": args.law, "gain": args.gain, "lam": args.lam, "lam_0": args.lam_0,
                                  "lam_inf": args.lam_inf, "max_qdot": args.max_qdot, "tol_px": args.tol_px,
-                                 "dt": args.dt}.items() if v is not None}
+                                 "dt": args.dt, "max_qddot": args.max_qddot,
+                                 "latency_periods": args.latency_periods}.items() if v is not None}
     kwargs.setdefault("dt", DEFAULT_DT)
     if args.joint_limits is not None:
         kwargs["q_lower"], kwargs["q_upper"] = read_joint_limits(args.joint_limits, n_joints)
@@ -560,13 +561,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--law", choices=("model", "jacobian"), default=None,
                    help="model: move towards the model's configuration for the measured error (default); "
                         "jacobian: the paper's q̇ = -λ J⁺ (s - s*) (eq 25)")
-    s.add_argument("--gain", choices=("adaptive", "constant"), default=None, help="gain schedule (default adaptive)")
+    s.add_argument("--gain", choices=("planned", "adaptive", "constant"), default=None,
+                   help="planned: straight to the verified goal at the speed/acceleration limits (default); "
+                        "adaptive: λ from λ₀ near to λ∞ far from the target; constant: λ = --lam")
     s.add_argument("--lam", type=_positive("--lam"), default=None, help="constant gain λ [1/s]")
     s.add_argument("--lam-0", type=_positive("--lam-0"), default=None, help="adaptive gain at zero error [1/s]")
     s.add_argument("--lam-inf", type=_positive("--lam-inf"), default=None, help="adaptive gain at large error [1/s]")
     s.add_argument("--joint-limits", metavar="LIMITS.json", default=None,
                    help='{"lower": [n], "upper": [n]} radians: no command leaves them within one period')
     s.add_argument("--max-qdot", type=_positive("--max-qdot"), default=None, help="joint speed limit [rad/s]")
+    s.add_argument("--max-qddot", type=_positive("--max-qddot"), default=None,
+                   help="joint acceleration limit of the planned motion [rad/s²] (default none)")
+    s.add_argument("--latency-periods", type=int, default=None, metavar="N",
+                   help="the robot's command latency in periods, when known (default: measured from the readings)")
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
     s.set_defaults(func=cmd_servo)
 

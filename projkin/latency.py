@@ -83,13 +83,32 @@ class MotionResponse:
         self._u.clear()
         self._w = None
 
-    def in_flight(self) -> np.ndarray:
-        """(n,) joint displacement still to come from the commands already sent."""
+    def last_command(self) -> np.ndarray | None:
+        """(n,) the last command recorded, or None."""
+        return self._u[-1].copy() if self._u else None
+
+    def in_flight(self, q: np.ndarray | None = None) -> np.ndarray:
+        """(n,) joint displacement still to come from the commands already sent.
+
+        Args:
+            q: (n,) the new reading. Until the response is measured, it gives the prior: of all
+                the commands sent so far, whatever the readings do not show yet is still to come
+                (so a late arm is not commanded twice while the estimate builds).
+        """
         if not self._u:
             return np.zeros(0)
+        u = list(self._u)
+        if self._w is None and self.fixed_lag is None and q is not None and np.shape(q) == u[-1].shape:
+            sent = self.dt * np.sum(u, axis=0)
+            moved = np.asarray(q, dtype=float) - self._q[0]
+            # Per joint, the part of what was sent that has not shown up, never beyond it, and
+            # never more than the last max_lag + 1 commands: an older one has acted or never will.
+            rest = np.where(np.sign(sent) * (sent - moved) > 0, sent - moved, 0.0)
+            recent = self.dt * np.sum(u[-(self.max_lag + 1):], axis=0)
+            return np.where(np.abs(rest) > np.abs(recent), np.where(np.sign(rest) == np.sign(recent), recent, 0.0),
+                            rest)
         w = self.weights
         tail = np.r_[np.cumsum(w[::-1])[::-1], 0.0]  # tail[j] = Σ_{l≥j} w_l
-        u = list(self._u)
         out = np.zeros_like(u[-1])
         # u[-1] was sent one reading ago: of it, only the share w_0 is in the new reading; of
         # u[-j], the shares w_0 … w_{j-1}. What remains is tail[j].

@@ -18,6 +18,11 @@ from .kinematics import predict
 from .model import ProjectiveModel
 
 GAIN_MODES = ("adaptive", "constant")
+# "planned": the model law goes straight to its verified goal at the robot's limits (below).
+SERVO_GAIN_MODES = ("planned",) + GAIN_MODES
+# Near the target — below this RMS image error, or 3× the error no motion removes (the noise) —
+# the planned gain is λ₀ again and steps are line-searched: the goal there is mostly noise.
+PLANNED_NEAR_PX = 1.0
 LAWS = ("model", "jacobian")
 
 
@@ -26,13 +31,22 @@ class ServoConfig:
     """Control-law settings.
 
     Attributes:
-        gain: "adaptive" — λ(x) = (λ₀ - λ∞) exp(-λ'₀ x / (λ₀ - λ∞)) + λ∞ with x the RMS pixel error
-            (large gain near the target, gentler far away); "constant" — λ = lam.
+        gain: "planned" (default) — the model law moves straight (in joint space) to the
+            configuration its image-space IK verified for the measured error, as fast as
+            ``max_qdot`` and ``max_qddot`` allow: the dominant joint at the speed limit, every
+            joint arriving together, the last period landing on the goal (λ = 1/dt within the
+            limits), no line search that could drop a verified goal; eq 25 and fallback steps
+            use the adaptive gain. "adaptive" — λ(x) = (λ₀ - λ∞) exp(-λ'₀ x / (λ₀ - λ∞)) + λ∞
+            with x the RMS pixel error (large gain near the target, gentler far away; the
+            paper's Fig 6); "constant" — λ = lam.
         lam: constant gain (1/s).
         lam_0, lam_inf, lam_slope: adaptive gain at zero error (1/s), at large error (1/s), and
             its slope at zero (1/s per px).
         dt: control period (s); lam·dt near 1 is deadbeat, above 2 unstable.
         max_qdot: joint-speed limit (rad/s), enforced by scaling the whole command.
+        max_qddot: joint-acceleration limit (rad/s²) of the planned motion, or None: the
+            command changes by at most ``max_qddot · dt`` per joint and period, and slows down
+            in time to stop on the goal.
         tol_px: convergence threshold on the RMS pixel error.
         damping_threshold: relative singular value below which damping starts.
         min_markers: fewest markers that must be seen in each camera to move.
@@ -67,13 +81,14 @@ class ServoConfig:
             arm will be once the commands already sent have acted.
     """
 
-    gain: str = "adaptive"
+    gain: str = "planned"
     lam: float = 1.0
     lam_0: float = 8.0
     lam_inf: float = 2.5
     lam_slope: float = 0.5
     dt: float = 0.1
     max_qdot: float = 1.0
+    max_qddot: float | None = None
     tol_px: float = 0.25
     damping_threshold: float = 1e-3
     min_markers: int = 3
@@ -94,8 +109,10 @@ class ServoConfig:
             raise ValueError(f"latency_periods: must be an integer from 0 to 10, got {self.latency_periods!r}")
         if self.law not in LAWS:
             raise ValueError(f"law: expected one of {LAWS}, got {self.law!r}")
-        if self.gain not in GAIN_MODES:
-            raise ValueError(f"gain: expected one of {GAIN_MODES}, got {self.gain!r}")
+        if self.gain not in SERVO_GAIN_MODES:
+            raise ValueError(f"gain: expected one of {SERVO_GAIN_MODES}, got {self.gain!r}")
+        if self.max_qddot is not None and not (np.isfinite(self.max_qddot) and self.max_qddot > 0):
+            raise ValueError(f"max_qddot: must be a positive number or None, got {self.max_qddot!r}")
         for name in ("lam", "lam_0", "lam_inf", "dt", "max_qdot", "tol_px"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
@@ -205,7 +222,7 @@ class Servo:
 
     def _ahead(self, q: np.ndarray) -> np.ndarray:
         """Where the arm will be when the next command acts: q plus the motion still in flight."""
-        flight = self._response.in_flight()
+        flight = self._response.in_flight(q)
         return q + flight if flight.shape == q.shape else q
 
     def _step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray) -> ServoCommand:
@@ -255,18 +272,24 @@ class Servo:
         q_ahead = self._ahead(q)
         ev_ahead = ev + Jv @ (q_ahead - q)
         qdot = None
+        near = rms <= PLANNED_NEAR_PX
         if cfg.law == "model":
             # The part of the error no motion removes to first order sets the IK's floor.
             r_lin = ev - Jv @ (J_pinv @ ev)
             floor_px = float(np.sqrt(np.sum(r_lin**2) / max(used.sum(), 1)))
-            qdot = self._model_step(q, e, used, s_model, rms, lam, max(cfg.ik_accept_px, 3.0 * floor_px), q_ahead)
+            near = rms <= max(PLANNED_NEAR_PX, 3.0 * floor_px)
+            qdot = self._model_step(q, e, used, s_model, rms, lam, max(cfg.ik_accept_px, 3.0 * floor_px), q_ahead,
+                                    deadbeat=cfg.gain == "planned" and not near)
         model_step = qdot is not None
         if qdot is None:
             qdot = -lam * (J_pinv @ ev_ahead)
         q_now = q
         q = q_ahead  # the step, its limits and its line search start there
+        planned = model_step and cfg.gain == "planned" and not near
+        if planned:
+            qdot = self._accelerate(qdot, self._q_goal - q)
         qdot = self._bounded(q, qdot)
-        if cfg.line_search:
+        if cfg.line_search and not planned:
             qdot, descends = self._line_search(q, qdot, e, used, s_model, q_now)
             if not descends and model_step:
                 # The warm IK goal no longer lowers the predicted error (it can creep along a
@@ -318,7 +341,8 @@ class Servo:
         self._last = None
         self._accept_next = True
 
-    def _model_step(self, q, e, used, s_model, rms, lam, accept_px, q_ahead=None) -> np.ndarray | None:
+    def _model_step(self, q, e, used, s_model, rms, lam, accept_px, q_ahead=None,
+                    deadbeat: bool = False) -> np.ndarray | None:
         """Joint velocity towards the model's configuration for the measured error, or None.
 
         The measured error moves the model's own prediction: the goal for the model is
@@ -344,7 +368,30 @@ class Servo:
             self._q_goal = None
             return None
         self._q_goal = ik.q
+        if deadbeat:
+            # Land on the goal; the limits shape the way there. Once near, λ₀ again: a
+            # fraction of the way each period filters the goal's noise.
+            lam = 1.0 / self.config.dt
         return min(lam, 1.0 / self.config.dt) * (ik.q - (q if q_ahead is None else q_ahead))
+
+    def _accelerate(self, qdot: np.ndarray, remaining: np.ndarray) -> np.ndarray:
+        """The planned command under the acceleration limit: slow enough to stop on the goal
+        (|q̇| ≤ √(2 a |r|) per joint, the whole vector scaled so joints still arrive together),
+        and within ``a·dt`` of the previous command per joint."""
+        a = self.config.max_qddot
+        if a is None:
+            return qdot
+        dt = self.config.dt
+        with np.errstate(divide="ignore", invalid="ignore"):
+            room = np.sqrt(2.0 * a * np.abs(remaining)) + a * dt  # reachable and still stoppable
+            scale = np.nanmin(np.where(np.abs(qdot) > 0, room / np.abs(qdot), np.inf))
+        if np.isfinite(scale) and scale < 1.0:
+            qdot = qdot * scale
+        prev = self._response.last_command()
+        if prev is None or prev.shape != qdot.shape:
+            prev = np.zeros_like(qdot)  # the first command starts the arm from rest
+        qdot = prev + np.clip(qdot - prev, -a * dt, a * dt)
+        return qdot
 
     def _bounded(self, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
         """The speed cap (whole vector scaled) and the joint limits applied to a command."""

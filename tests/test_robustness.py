@@ -157,7 +157,9 @@ def test_servo_does_not_latch_on_an_outlier_below_the_jump_threshold():
     case = fitted("rx90", 0, False, 0.0)
     scene = case.scene
     q = scene.robot.q_reference.copy()
-    servo = Servo(case.model, *scene.observe(q + 0.1), ServoConfig(max_ignored=0))
+    # The arm is held at q while the servo runs: told it follows at once (no latency), the servo
+    # does not wait for its earlier commands to act, so every period that is not stopped moves.
+    servo = Servo(case.model, *scene.observe(q + 0.1), ServoConfig(max_ignored=0, latency_periods=0))
     left, right = scene.observe(q)
     sneaky = left.copy()
     sneaky[1] += [18.0, 0.0]

@@ -36,7 +36,8 @@ class BroydenConfig:
 
     Attributes:
         gain, lam, lam_0, lam_inf, lam_slope: gain schedule, as ``projkin.servo.ServoConfig``
-            (adaptive on the RMS pixel error; defaults are projkin's defaults).
+            (adaptive on the RMS pixel error with projkin's λ₀, λ∞, λ'₀; projkin's own
+            default "planned" needs its model's IK goal, which Broyden has not).
         dt: control period (s).
         max_qdot: joint-speed limit (rad/s), by scaling the whole command.
         tol_px: convergence threshold on the RMS pixel error.
@@ -48,7 +49,7 @@ class BroydenConfig:
         q_lower, q_upper: optional (n,) joint limits the command never leaves in one period.
     """
 
-    gain: str = _DEFAULT.gain
+    gain: str = "adaptive"
     lam: float = _DEFAULT.lam
     lam_0: float = _DEFAULT.lam_0
     lam_inf: float = _DEFAULT.lam_inf
