@@ -510,6 +510,109 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# detect, trials-from-images (docs/interface.md, projkin-images/1)
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def _float_list(text: str) -> list[float]:
+    try:
+        out = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in out):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
+    return out
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    images = _module("projkin.images")
+    detection = _module("projkin.detection")
+    n = args.n_markers
+    if n < 1:
+        raise CommandError(f"--n-markers: expected a positive integer, got {n}")
+    if args.aruco is not None:
+        if args.ids is None or len(args.ids) != n:
+            raise CommandError(f"--ids: expected {n} tag ids (one per marker, --n-markers {n}), "
+                               f"got {0 if args.ids is None else len(args.ids)}")
+        detection.aruco_dictionary(args.aruco)  # unknown name: error before reading images
+        spec = images.MarkerSpec("aruco", dictionary=args.aruco, ids=args.ids)
+        predicted = {"left": None, "right": None}
+    else:
+        if args.model is None or args.q is None:
+            raise CommandError("blobs need --model MODEL.json and --q q1,q2,... (markers are ordered by the "
+                               "model's prediction), or give --aruco DICT --ids ...")
+        model = pio.load_model(args.model)
+        if model.n_markers != n:
+            raise CommandError(f"{args.model}: has {model.n_markers} markers, but --n-markers is {n}")
+        if len(args.q) != model.n_joints:
+            raise CommandError(f"--q: expected {model.n_joints} joint values for {args.model}, got {len(args.q)}")
+        kinematics = _module("projkin.kinematics")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pl, pr_ = kinematics.predict(model, np.asarray(args.q, float)[None])
+        predicted = {"left": np.asarray(pl, float)[0], "right": np.asarray(pr_, float)[0]}
+        spec = images.MarkerSpec("blobs", seeds=predicted)
+    out = {}
+    for cam, file in (("left", args.left), ("right", args.right)):
+        img = images.read_image(file)
+        out[cam] = images.MarkerFinder(spec, n, cam).find(img, predicted[cam])
+    _write_line(sys.stdout, {"left": _points_json(out["left"][None])[0], "right": _points_json(out["right"][None])[0]})
+    return EXIT_OK
+
+
+def cmd_trials_from_images(args: argparse.Namespace) -> int:
+    images = _module("projkin.images")
+    index = images.load_index(args.index)
+    if args.output != "-":
+        if _same_file(args.index, args.output):
+            raise CommandError(f"{args.output}: is the input index file; refusing to overwrite it")
+        for s in index.samples:
+            for file in (s.left, s.right):
+                if _same_file(str(file), args.output):
+                    raise CommandError(f"{args.output}: is an input image; refusing to overwrite it")
+        out_dir = Path(args.output).parent
+        if not out_dir.is_dir():
+            raise CommandError(f"{args.output}: cannot write: directory {str(out_dir)!r} does not exist")
+    tty = sys.stderr.isatty()
+
+    def progress(done: int, total: int) -> None:
+        if args.quiet:
+            return
+        if tty:
+            sys.stderr.write(f"\r[trials-from-images] {done}/{total} pairs\033[K" + ("\n" if done == total else ""))
+        elif done == total or done % max(total // 10, 1) == 0:
+            sys.stderr.write(f"[trials-from-images] {done}/{total} pairs\n")
+        sys.stderr.flush()
+
+    trials = images.trials_from_images(index, progress=progress)
+    obj = pio.trials_to_json(trials)
+    pio.trials_from_json(obj, f"{args.output} (not written: the markers found are not enough)")
+    text = pio.dumps(obj)
+    if args.output == "-":
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    else:
+        pio.write_atomic(args.output, text)
+    found_l, found_r = np.isfinite(trials.left).all(-1), np.isfinite(trials.right).all(-1)
+    total = found_l.size
+    msg = (f"{index.n_markers} markers in {trials.n_samples} stereo pairs: found {int(found_l.sum())}/{total} left, "
+           f"{int(found_r.sum())}/{total} right")
+    lost = [f"{m}: {int((~found_l[:, m]).sum())}+{int((~found_r[:, m]).sum())}" for m in range(index.n_markers)
+            if (~found_l[:, m]).any() or (~found_r[:, m]).any()]
+    msg += "; lost (left+right) " + ", ".join(lost) if lost else "; none lost"
+    print(msg, file=sys.stderr if args.output == "-" else sys.stdout)
+    if args.output != "-":
+        print(f"trial data written to {args.output}")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
 # main
 
 
@@ -576,6 +679,27 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", metavar="REPORT.md", default=None, help="write here instead of stdout")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     r.set_defaults(func=cmd_report)
+
+    d = sub.add_parser("detect", help="find the markers in one stereo pair of images",
+                       description='Print {"left": [[u, v] | null, ...], "right": [...]}. With --aruco, marker i is '
+                                   'tag ids[i] (its point the intersection of its diagonals); without it, bright '
+                                   'discs ordered by the model\'s prediction at --q.')
+    d.add_argument("left", metavar="LEFT_IMAGE")
+    d.add_argument("right", metavar="RIGHT_IMAGE")
+    d.add_argument("--n-markers", type=int, required=True, help="number of markers M")
+    d.add_argument("--aruco", metavar="DICT", default=None, help="OpenCV ArUco dictionary, e.g. DICT_4X4_50")
+    d.add_argument("--ids", type=_int_list, default=None, metavar="I0,I1,...", help="tag id of each marker")
+    d.add_argument("--model", metavar="MODEL.json", default=None, help="model predicting the discs (blobs)")
+    d.add_argument("--q", type=_float_list, default=None, metavar="q1,q2,...", help="joint readings (blobs)")
+    d.set_defaults(func=cmd_detect)
+
+    ti = sub.add_parser("trials-from-images", help="detect markers in a projkin-images/1 folder, write trial data",
+                        description="Detect the markers in every image pair of INDEX.json and write the trial data "
+                                    "(projkin-trials/1); lost markers are null.")
+    ti.add_argument("index", metavar="INDEX.json", help="image index (projkin-images/1)")
+    ti.add_argument("-o", "--output", metavar="TRIALS.json", required=True, help="trial data to write, - for stdout")
+    ti.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    ti.set_defaults(func=cmd_trials_from_images)
     return p
 
 
@@ -602,7 +726,7 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         if args.command is None:
-            raise CommandError("missing command (calibrate, predict, servo, metric or report); see projkin --help")
+            raise CommandError("missing command (calibrate, predict, servo, metric, report, detect or trials-from-images); see projkin --help")
         return args.func(args)
     except SystemExit as e:  # --help / --version
         return e.code if isinstance(e.code, int) else EXIT_OK

@@ -1,0 +1,251 @@
+"""Recorded stereo images (``projkin-images/1``, docs/interface.md) → trial data (``projkin-trials/1``).
+
+An image folder holds one index file and the image pairs it names (paths relative to the index).
+The index says how each marker is found: an ArUco tag by id, or a bright disc on a dark plate
+seeded by its position in the first sample and followed from sample to sample. Every image is
+read, the markers are detected in it, and lost markers become NaN (``null`` in the trial file).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+from projkin import detection
+from projkin import io as pio
+from projkin.trials import TrialData
+
+FORMAT_IMAGES = "projkin-images/1"
+
+__all__ = ["FORMAT_IMAGES", "MarkerSpec", "ImageIndex", "ImageSample", "load_index", "read_image",
+           "MarkerFinder", "trials_from_images"]
+
+
+@dataclass
+class MarkerSpec:
+    """How to find the markers.
+
+    Attributes:
+        kind: ``"aruco"`` or ``"blobs"``.
+        dictionary: ArUco dictionary name (aruco).
+        ids: (M,) tag ids, marker i is tag ``ids[i]`` (aruco).
+        seeds: ``{"left": (M, 2), "right": (M, 2)}`` marker positions in the first sample, NaN for
+            a marker not seen there (blobs).
+    """
+
+    kind: str
+    dictionary: str = ""
+    ids: list[int] = field(default_factory=list)
+    seeds: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass
+class ImageSample:
+    q: np.ndarray
+    joint: int  # -1 for null
+    left: Path
+    right: Path
+
+
+@dataclass
+class ImageIndex:
+    path: Path
+    n_markers: int
+    markers: MarkerSpec
+    samples: list[ImageSample]
+    reference_q: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)  # other top-level fields (e.g. joint_types), kept
+
+
+_INDEX_KEYS = ("format", "n_markers", "markers", "reference_q", "samples")
+
+
+def _marker_spec(x: Any, w, n_markers: int) -> MarkerSpec:
+    obj = pio._object(x, w, 'an object {"aruco": DICT, "ids": [...]} or {"blobs": {"left": ..., "right": ...}}')
+    if "aruco" in obj:
+        name = obj["aruco"]
+        if not isinstance(name, str):
+            raise w.key("aruco").error(f"expected a dictionary name such as \"DICT_4X4_50\", got {pio._show(name)}")
+        try:
+            detection.aruco_dictionary(name)
+        except ValueError as e:
+            raise w.key("aruco").error(str(e)) from None
+        ids = pio._list(pio._require(obj, "ids", w, "the tag id of each marker"), w.key("ids"), "a list of tag ids",
+                        n_markers)
+        ids = [pio._integer(v, w.key("ids").index(i), 0, None, "a tag id") for i, v in enumerate(ids)]
+        if len(set(ids)) != len(ids):
+            raise w.key("ids").error(f"repeated tag id in {ids}")
+        return MarkerSpec("aruco", dictionary=name, ids=ids)
+    if "blobs" in obj:
+        b = pio._object(obj["blobs"], w.key("blobs"), 'an object {"left": [[u, v], ...], "right": [...]}')
+        seeds = {cam: pio.parse_points(pio._require(b, cam, w.key("blobs"), "marker positions in the first sample"),
+                                       w.key("blobs").key(cam), n_markers) for cam in ("left", "right")}
+        return MarkerSpec("blobs", seeds=seeds)
+    raise w.error('expected "aruco" (with "ids") or "blobs"')
+
+
+def load_index(path: str | os.PathLike) -> ImageIndex:
+    """Load and validate a ``projkin-images/1`` index; image paths are resolved, not yet read."""
+    path = Path(path)
+    obj = pio.load_json(path, "image index")
+    w = pio._Where(str(path))
+    obj = pio._check_format(obj, w, FORMAT_IMAGES)
+    n_markers = pio._integer(pio._require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
+                             "a positive integer")
+    markers = _marker_spec(pio._require(obj, "markers", w, "how to find the markers"), w.key("markers"), n_markers)
+    raw = pio._list(pio._require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
+    if not raw:
+        raise w.key("samples").error("empty, expected at least one sample")
+    samples: list[ImageSample] = []
+    n_joints = None
+    for s, sample in enumerate(raw):
+        ws = w.key("samples").index(s)
+        sample = pio._object(sample, ws, 'a sample {"q": [...], "joint": i, "left": "...", "right": "..."}')
+        raw_q = pio._list(pio._require(sample, "q", ws, "joint readings"), ws.key("q"), "a list of joint angles")
+        if n_joints is None:
+            n_joints = len(raw_q)
+            if n_joints == 0:
+                raise ws.key("q").error("empty, expected at least one joint angle")
+        q = pio.parse_joints(raw_q, ws.key("q"), n_joints)
+        j = pio._require(sample, "joint", ws, "a joint index or null")
+        joint = -1 if j is None else pio._integer(j, ws.key("joint"), 0, n_joints - 1, "a joint index or null")
+        files = []
+        for cam in ("left", "right"):
+            name = pio._require(sample, cam, ws, "an image path")
+            if not isinstance(name, str) or not name:
+                raise ws.key(cam).error(f"expected an image path relative to the index, got {pio._show(name)}")
+            files.append(path.parent / name)
+        samples.append(ImageSample(q=q, joint=joint, left=files[0], right=files[1]))
+    reference_q = None
+    if obj.get("reference_q") is not None:
+        reference_q = pio.parse_joints(obj["reference_q"], w.key("reference_q"), n_joints)
+    return ImageIndex(path=path, n_markers=n_markers, markers=markers, samples=samples, reference_q=reference_q,
+                      meta={k: v for k, v in obj.items() if k not in _INDEX_KEYS})
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """(H, W) uint8 grayscale image; ValueError naming the file when missing or unreadable."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: image file not found" if not p.exists() else f"{p}: not a file")
+    data = np.fromfile(str(p), dtype=np.uint8)  # imread gives no reason for a failure
+    img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
+    if img is None:
+        raise ValueError(f"{p}: cannot read the image (not an image file OpenCV can decode, or truncated)")
+    return img
+
+
+class MarkerFinder:
+    """Finds the ordered markers of one camera, frame after frame.
+
+    ArUco tags are found by id in every frame. Discs are matched to a prediction — the model's
+    when given, else the previous frame's positions moved by the plate's median shift — and
+    their centroids corrected for perspective (all discs on one plate, :func:`detect_discs`).
+
+    Args:
+        spec: the markers.
+        n_markers: M.
+        camera: ``"left"`` or ``"right"`` (which seeds to start from).
+        config: blob detector parameters; the threshold is chosen per image (Otsu) when None.
+    """
+
+    def __init__(self, spec: MarkerSpec, n_markers: int, camera: str,
+                 config: detection.DetectorConfig | None = None) -> None:
+        self.spec = spec
+        self.n_markers = n_markers
+        self.config = config
+        self.last = spec.seeds[camera].copy() if spec.kind == "blobs" else np.full((n_markers, 2), np.nan)
+
+    def _config(self, gray: np.ndarray) -> detection.DetectorConfig:
+        if self.config is not None:
+            return self.config
+        t, _ = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        return detection.DetectorConfig(threshold=float(max(t, 40.0)))
+
+    def find(self, image: np.ndarray, predicted: np.ndarray | None = None) -> np.ndarray:
+        """(M, 2) marker positions in ``image``, NaN where lost."""
+        if self.spec.kind == "aruco":
+            return detection.detect_tags(image, self.spec.dictionary, self.spec.ids)
+        gray = detection._as_gray(image)
+        config = self._config(gray)
+        guess = self.last.copy()
+        if predicted is not None:
+            predicted = np.asarray(predicted, float)
+            ok = np.isfinite(predicted).all(axis=1)
+            guess[ok] = predicted[ok]
+        blobs = detection.find_blobs(gray, config)
+        # Spacing between markers bounds how far a match may be from its guess.
+        g = guess[np.isfinite(guess).all(axis=1)]
+        spacing = np.min([np.hypot(*(a - b)) for i, a in enumerate(g) for b in g[i + 1:]]) if len(g) > 1 else 50.0
+        reach = max(0.45 * spacing, 4.0)
+        matched = detection.assign_blobs(blobs, guess, max(3 * reach, 2.0 * config.window_px))
+        for _ in range(2):  # move the guesses by the plate's common shift, then match tightly
+            ok = np.isfinite(matched).all(axis=1)
+            if not ok.any():
+                break
+            shift = np.median(matched[ok] - guess[ok], axis=0)
+            matched = detection.assign_blobs(blobs, guess + shift, reach)
+        found = detection.detect_discs(gray, matched, config)
+        ok = np.isfinite(found).all(axis=1)
+        self.last[ok] = found[ok]
+        return found
+
+
+def _visit_order(q: np.ndarray) -> list[int]:
+    """Samples in an order of small steps (greedy nearest neighbour in joint space from the
+    first sample), so that tracking discs never has to jump from one trial motion's end to the
+    next one's start."""
+    todo = list(range(1, len(q)))
+    order = [0]
+    while todo:
+        d = [np.abs(q[i] - q[order[-1]]).sum() for i in todo]
+        order.append(todo.pop(int(np.argmin(d))))
+    return order
+
+
+def trials_from_images(index: ImageIndex, progress: Callable[[int, int], None] | None = None) -> TrialData:
+    """Detect the markers in every image of ``index``.
+
+    Args:
+        index: from :func:`load_index`.
+        progress: called as ``progress(done, total)`` after each stereo pair.
+
+    Returns:
+        TrialData (image size of the left images; NaN for lost markers).
+    """
+    S, M = len(index.samples), index.n_markers
+    q = np.array([s.q for s in index.samples])
+    left = np.full((S, M, 2), np.nan)
+    right = np.full((S, M, 2), np.nan)
+    finders = {cam: MarkerFinder(index.markers, M, cam) for cam in ("left", "right")}
+    sizes: dict[str, tuple[int, int]] = {}
+    order = _visit_order(q) if index.markers.kind == "blobs" else list(range(S))
+    # Discs are followed from the nearest sample already seen, not from the last one read.
+    memory: dict[str, dict[int, np.ndarray]] = {"left": {}, "right": {}}
+    for done, s in enumerate(order):
+        sample = index.samples[s]
+        for cam, out in (("left", left), ("right", right)):
+            file = getattr(sample, cam)
+            img = read_image(file)
+            size = (img.shape[1], img.shape[0])
+            if sizes.setdefault(cam, size) != size:
+                raise ValueError(f"{file}: image size {size[0]}x{size[1]}, but the first {cam} image is "
+                                 f"{sizes[cam][0]}x{sizes[cam][1]}")
+            finder = finders[cam]
+            if memory[cam]:
+                seen = list(memory[cam])
+                near = seen[int(np.argmin([np.abs(q[k] - q[s]).sum() for k in seen]))]
+                finder.last = np.where(np.isfinite(memory[cam][near]), memory[cam][near], finder.last)
+            out[s] = finder.find(img)
+            memory[cam][s] = out[s].copy()
+        if progress is not None:
+            progress(done + 1, S)
+    meta = dict(index.meta)
+    meta["source_images"] = str(index.path.name)
+    return TrialData(image_size=sizes["left"], q=q, joint=np.array([s.joint for s in index.samples]), left=left,
+                     right=right, reference_q=index.reference_q, meta=meta)

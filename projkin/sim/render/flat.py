@@ -1,0 +1,144 @@
+"""The flat renderer: the *measurement* image a detector sees, drawn with OpenCV.
+
+Dark background, white markers whose radius follows the perspective (``f R / depth``), an
+optional dim silhouette of the arm, sensor noise. Markers are anti-aliased discs with analytic
+pixel coverage, so their intensity centroid is the projected centre (up to noise): detection error
+then comes from the noise we add, not from rendering artefacts. No shading, no occlusion by the
+arm: the fast fallback of the realistic renderer (:mod:`projkin.sim.render.realistic`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+@dataclass
+class CameraView:
+    """A pinhole camera as the renderer needs it.
+
+    Attributes:
+        K: (3, 3) intrinsics.
+        T_world_camera: (4, 4) pose of the camera in the world (OpenCV axes: z forward, y down).
+        image_size: (width, height) in pixels.
+    """
+
+    K: np.ndarray
+    T_world_camera: np.ndarray
+    image_size: tuple[int, int]
+
+    def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (N, 2) and depths (N,) of world points (N, 3); NaN pixels behind the camera."""
+        points_world = np.asarray(points_world, dtype=float).reshape(-1, 3)
+        T_camera_world = np.linalg.inv(self.T_world_camera)
+        X = points_world @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]
+        z = X[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (X @ self.K.T)[:, :2] / z[:, None]
+        uv[z <= 1e-6] = np.nan
+        return uv, z
+
+
+@dataclass
+class RenderConfig:
+    """Look of the virtual images (gray levels 0–255)."""
+
+    background: float = 16.0
+    marker_level: float = 245.0
+    arm_level: float = 58.0  # below the detector's threshold: the arm is context, not a marker
+    sensor_noise: float = 3.0  # σ of additive Gaussian noise per pixel, gray levels
+    marker_radius_m: float = 0.012
+    arm_radius_m: float = 0.035
+    draw_arm: bool = True
+
+
+def _draw_disc(img: np.ndarray, u: float, v: float, r: float, level: float) -> None:
+    """Anti-aliased disc: pixel coverage ≈ clip(r + ½ − distance, 0, 1), composited by max."""
+    H, W = img.shape
+    x0, x1 = max(int(np.floor(u - r - 2)), 0), min(int(np.ceil(u + r + 2)) + 1, W)
+    y0, y1 = max(int(np.floor(v - r - 2)), 0), min(int(np.ceil(v + r + 2)) + 1, H)
+    if x0 >= x1 or y0 >= y1:
+        return
+    ys, xs = np.mgrid[y0:y1, x0:x1]
+    d = np.hypot(xs - u, ys - v)
+    cover = np.clip(r + 0.5 - d, 0.0, 1.0)
+    patch = img[y0:y1, x0:x1]
+    np.maximum(patch, cover * level, out=patch)
+
+
+def render_view(
+    view: CameraView,
+    markers_world: np.ndarray,
+    *,
+    arm_points_world: np.ndarray | None = None,
+    config: RenderConfig | None = None,
+    jitter_px: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """The measurement image of one camera.
+
+    Args:
+        view: the camera.
+        markers_world: (M, 3) marker centres in the world.
+        arm_points_world: (L, 3) polyline through the arm's joint origins, drawn as a dim
+            silhouette (consecutive points joined by thick lines), or None.
+        config: look of the image.
+        jitter_px: σ (pixels) of a random displacement of each marker's drawn centre, the
+            simulated measurement noise (e.g. marker printing, blur, lens effects).
+        rng: random generator for jitter and sensor noise.
+
+    Returns:
+        (H, W) uint8 image.
+    """
+    config = config or RenderConfig()
+    rng = rng or np.random.default_rng()
+    W, H = view.image_size
+    img = np.full((H, W), config.background, dtype=np.float32)
+    f = 0.5 * (view.K[0, 0] + view.K[1, 1])
+
+    if config.draw_arm and arm_points_world is not None and len(arm_points_world) > 1:
+        uv, z = view.project(arm_points_world)
+        arm = np.zeros((H, W), dtype=np.uint8)
+        for a in range(len(uv) - 1):
+            if not (np.isfinite(uv[a]).all() and np.isfinite(uv[a + 1]).all()):
+                continue
+            depth = max(0.5 * (z[a] + z[a + 1]), 1e-3)
+            thick = int(np.clip(2 * f * config.arm_radius_m / depth, 1, 200))
+            p0 = tuple(int(round(c * 16)) for c in uv[a])
+            p1 = tuple(int(round(c * 16)) for c in uv[a + 1])
+            cv2.line(arm, p0, p1, 255, thick, cv2.LINE_AA, shift=4)
+        img = np.maximum(img, arm.astype(np.float32) * (config.arm_level / 255.0))
+
+    uv, z = view.project(markers_world)
+    if jitter_px > 0:
+        uv = uv + rng.normal(0.0, jitter_px, uv.shape)
+    # Far markers first so that near ones are drawn over them (a crude z-buffer).
+    for m in np.argsort(-np.nan_to_num(z, nan=-np.inf)):
+        if not np.isfinite(uv[m]).all() or z[m] <= 0:
+            continue
+        r = max(f * config.marker_radius_m / z[m], 0.8)
+        _draw_disc(img, uv[m, 0], uv[m, 1], r, config.marker_level)
+
+    if config.sensor_noise > 0:
+        img += _sensor_noise(img.shape, rng) * np.float32(config.sensor_noise)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+_NOISE_BANK: dict[tuple[int, int], np.ndarray] = {}
+_NOISE_PAD = 64
+
+
+def _sensor_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """Unit Gaussian noise of ``shape``: a random window of a few pre-drawn frames.
+
+    Drawing 800k normals per image per camera costs ~20 ms, more than the rest of a frame; a
+    random crop of a pre-drawn bank is free and, for a detector, just as random.
+    """
+    H, W = shape
+    bank = _NOISE_BANK.get(shape)
+    if bank is None:
+        bank = np.random.default_rng(0).standard_normal((4, H + _NOISE_PAD, W + _NOISE_PAD)).astype(np.float32)
+        _NOISE_BANK[shape] = bank
+    k, dy, dx = rng.integers(0, 4), rng.integers(0, _NOISE_PAD), rng.integers(0, _NOISE_PAD)
+    return bank[k, dy : dy + H, dx : dx + W]

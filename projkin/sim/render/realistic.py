@@ -1,0 +1,416 @@
+"""The realistic renderer: MuJoCo offscreen (EGL, or OSMesa) as a renderer only.
+
+Pinocchio stays the kinematics: every visual geometry of the arm is a MuJoCo mocap body placed at
+Pinocchio's placement of that geometry, as is the marker plate. The scene has a floor, two lights,
+the arm's meshes (``.dae`` converted once to ``.obj`` with trimesh and cached, as MuJoCo cannot
+read COLLADA) or its shaded primitives, and the plate: white discs on black, or ArUco tags (black
+modules on white). MuJoCo renders an ideal pinhole image and its depth; the camera's own
+intrinsics, lens distortion, blur, exposure and noise are an OpenCV post-process
+(:mod:`projkin.sim.render.effects`). A marker hidden by the arm, or seen from the plate's back, is
+reported invisible by the depth buffer.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from projkin.sim.render.effects import CameraEffects, LensMap, apply_effects, lens_map
+from projkin.sim.render.flat import CameraView
+
+CACHE_DIR = Path(os.environ.get("PROJKIN_CACHE", Path.home() / ".cache" / "projkin")) / "meshes"
+
+#: Half-thickness of the discs and tag modules standing proud of the plate (no z-fighting with it).
+MARKER_LIFT_M = 0.00003  # 30 µm: thicker discs show a lit wall that shifts their centroid by ~0.08 px
+
+_GL_ERROR: str | None = None
+_GL_CONTEXT_CLS = None
+
+
+def _gl_context_class():
+    """MuJoCo's GLContext for EGL (the default), else OSMesa; RuntimeError when neither works.
+
+    ``MUJOCO_GL`` set by the user is honoured. PyOpenGL fixes its platform at first import, so
+    the OSMesa fallback re-imports it after a failed EGL attempt.
+    """
+    global _GL_CONTEXT_CLS, _GL_ERROR
+    if _GL_CONTEXT_CLS is not None:
+        return _GL_CONTEXT_CLS
+    if _GL_ERROR is not None:
+        raise RuntimeError(_GL_ERROR)
+    wanted = os.environ.get("MUJOCO_GL", "").lower().strip()
+    backends = [wanted] if wanted in ("egl", "osmesa", "glfw") else ["egl", "osmesa"]
+    errors = []
+    for backend in backends:
+        for name in [m for m in sys.modules if m == "OpenGL" or m.startswith("OpenGL.")]:
+            del sys.modules[name]
+        os.environ["PYOPENGL_PLATFORM"] = backend if backend != "glfw" else ""
+        os.environ["MUJOCO_GL"] = backend
+        try:
+            if backend == "egl":
+                from mujoco.egl import GLContext
+            elif backend == "osmesa":
+                from mujoco.osmesa import GLContext
+            else:
+                from mujoco.glfw import GLContext
+            ctx = GLContext(16, 16)  # proves that a context can be made
+            ctx.make_current()
+            ctx.free()
+            _GL_CONTEXT_CLS = GLContext
+            return GLContext
+        except Exception as e:  # missing libraries or no display: try the next backend
+            errors.append(f"{backend}: {type(e).__name__}: {' '.join(str(e).split())[:160]}")
+    _GL_ERROR = "no OpenGL context for MuJoCo (" + "; ".join(errors) + ")"
+    raise RuntimeError(_GL_ERROR)
+
+
+def gl_available() -> tuple[bool, str]:
+    """Whether an offscreen GL context can be made, and a one-line reason if not."""
+    try:
+        _gl_context_class()
+        return True, ""
+    except RuntimeError as e:
+        return False, str(e)
+
+
+@dataclass
+class Look:
+    """Materials of the realistic scene (RGBA in 0–1)."""
+
+    floor: tuple = (0.42, 0.42, 0.40, 1.0)
+    plate_black: tuple = (0.03, 0.03, 0.03, 1.0)
+    disc_white: tuple = (0.97, 0.97, 0.97, 1.0)
+    tag_white: tuple = (0.95, 0.95, 0.95, 1.0)
+    tag_black: tuple = (0.03, 0.03, 0.03, 1.0)
+
+
+@dataclass
+class PlateLook:
+    """The marker plate as drawn.
+
+    Attributes:
+        kind: ``"discs"`` (white discs on a black plate) or ``"aruco"`` (tags on a white plate).
+        disc_radius_m: disc radius.
+        tag_size_m: outer edge of a tag (black border included); ≥ 50 mm keeps ≥ 5 px per module.
+        aruco_dictionary, aruco_ids: the tags' dictionary and ids (marker i is tag ids[i]).
+        margin_m: plate border around the outermost marker.
+    """
+
+    kind: str = "discs"
+    disc_radius_m: float = 0.012
+    tag_size_m: float = 0.05
+    aruco_dictionary: str = "DICT_4X4_50"
+    aruco_ids: tuple = (3, 7, 21, 42)
+    margin_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("discs", "aruco"):
+            raise ValueError(f"PlateLook.kind: expected 'discs' or 'aruco', got {self.kind!r}")
+
+
+def _mesh_obj(path: str) -> str:
+    """An ``.obj``/``.stl`` MuJoCo can read for mesh ``path`` (converted once and cached)."""
+    if path.lower().endswith((".stl", ".obj")):
+        return path
+    import trimesh
+
+    key = hashlib.sha1(f"{os.path.abspath(path)}:{os.path.getmtime(path)}".encode()).hexdigest()[:12]
+    out = CACHE_DIR / f"{Path(path).stem}-{key}.obj"
+    if not out.is_file():
+        CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        mesh = trimesh.load(path, force="mesh")
+        tmp = out.with_suffix(f".{os.getpid()}.tmp.obj")
+        mesh.export(tmp, include_texture=False)
+        os.replace(tmp, out)
+    return str(out)
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
+
+
+def _geom_xml(g, index: int, assets: list[str]) -> str | None:
+    """MJCF geom for one Pinocchio geometry object (its placement is its mocap body's)."""
+    kind = type(g.geometry).__name__
+    rgba = np.asarray(g.meshColor, float)
+    if not np.all(rgba >= 0) or rgba[3] <= 0:
+        rgba = np.array([0.7, 0.7, 0.72, 1.0])
+    common = f'rgba="{_fmt(rgba)}" material="arm"'
+    if g.meshPath and kind.startswith("BVH"):
+        name = f"mesh{index}"
+        assets.append(f'<mesh name="{name}" file="{_mesh_obj(g.meshPath)}" scale="{_fmt(g.meshScale)}"/>')
+        return f'<geom type="mesh" mesh="{name}" {common}/>'
+    if kind == "Cylinder":
+        return f'<geom type="cylinder" size="{g.geometry.radius:.9g} {g.geometry.halfLength:.9g}" {common}/>'
+    if kind == "Capsule":
+        return f'<geom type="capsule" size="{g.geometry.radius:.9g} {g.geometry.halfLength:.9g}" {common}/>'
+    if kind == "Sphere":
+        return f'<geom type="sphere" size="{g.geometry.radius:.9g}" {common}/>'
+    if kind == "Box":
+        return f'<geom type="box" size="{_fmt(np.asarray(g.geometry.halfSide))}" {common}/>'
+    return None
+
+
+def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
+    """Geoms of the plate in its own frame (z = normal, markers on the +z face at z = 0)."""
+    xy = points_plate[:, :2]
+    if look.kind == "discs":
+        reach = look.disc_radius_m
+    else:
+        reach = 0.5 * look.tag_size_m * (1 + 2 / 6)  # a white quiet zone of one module
+    lo, hi = xy.min(axis=0) - reach - look.margin_m, xy.max(axis=0) + reach + look.margin_m
+    c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    t = 0.004  # plate thickness
+    base = colors.plate_black if look.kind == "discs" else colors.tag_white
+    out = [f'<geom type="box" pos="{c[0]:.9g} {c[1]:.9g} {-t / 2:.9g}" size="{half[0]:.9g} {half[1]:.9g} {t / 2:.9g}" '
+           f'rgba="{_fmt(base)}" material="matte"/>']
+    lift = MARKER_LIFT_M
+    if look.kind == "discs":
+        for p in points_plate:
+            out.append(f'<geom type="cylinder" pos="{p[0]:.9g} {p[1]:.9g} {p[2] + lift:.9g}" '
+                       f'size="{look.disc_radius_m:.9g} {lift:.9g}" rgba="{_fmt(colors.disc_white)}" material="matte"/>')
+        return "\n".join(out)
+    from projkin.detection import aruco_dictionary
+
+    dictionary = aruco_dictionary(look.aruco_dictionary)
+    n = dictionary.markerSize + 2
+    cell = look.tag_size_m / n
+    if len(look.aruco_ids) < len(points_plate):
+        raise ValueError(f"PlateLook.aruco_ids: {len(look.aruco_ids)} ids for {len(points_plate)} markers")
+    for p, tag in zip(points_plate, look.aruco_ids):
+        bits = cv2.aruco.generateImageMarker(dictionary, int(tag), n) < 128  # (n, n) True = black
+        for r in range(n):
+            for k in range(n):
+                if bits[r, k]:
+                    # image row r runs down = plate -y, column k runs right = plate +x
+                    x = p[0] + (k + 0.5 - n / 2) * cell
+                    y = p[1] - (r + 0.5 - n / 2) * cell
+                    out.append(f'<geom type="box" pos="{x:.9g} {y:.9g} {p[2] + lift:.9g}" '
+                               f'size="{cell / 2:.9g} {cell / 2:.9g} {lift:.9g}" rgba="{_fmt(colors.tag_black)}" '
+                               'material="matte"/>')
+    return "\n".join(out)
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion (w, x, y, z) of a rotation matrix."""
+    import mujoco
+
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).ravel())
+    return q
+
+
+@dataclass
+class RealisticRenderer:
+    """Renders a :class:`projkin.sim.scene.SimScene` with MuJoCo.
+
+    Args:
+        scene: robot (Pinocchio model with visuals), marker plate, rig.
+        plate: how the plate looks (discs or ArUco).
+        effects: camera effects (the same for both cameras).
+        rng: noise generator.
+
+    Raises:
+        RuntimeError: when no GL context can be made (see :func:`gl_available`).
+    """
+
+    scene: object
+    plate: PlateLook = field(default_factory=PlateLook)
+    effects: CameraEffects = field(default_factory=CameraEffects)
+    rng: np.random.Generator = field(default_factory=np.random.default_rng)
+    colors: Look = field(default_factory=Look)
+    name: str = "realistic"
+
+    def __post_init__(self) -> None:
+        import mujoco
+
+        self._ctx_cls = _gl_context_class()
+        self._mujoco = mujoco
+        robot, plate = self.scene.robot, self.scene.plate
+        T = plate.T_flange_plate
+        # Markers in the plate's frame (z along the plate normal).
+        self._points_plate = (plate.points_flange - T[:3, 3]) @ T[:3, :3]
+        assets: list[str] = []
+        bodies: list[str] = []
+        self._geom_names: list[str] = []
+        vm = robot.visual_model
+        for i, g in enumerate([] if vm is None else vm.geometryObjects):
+            xml = _geom_xml(g, i, assets)
+            if xml is None:
+                continue
+            self._geom_names.append(str(g.name))
+            bodies.append(f'<body name="g{i}" mocap="true">{xml}</body>')
+        bodies.append(f'<body name="plate" mocap="true">{_plate_xml(self._points_plate, self.plate, self.colors)}</body>')
+        self._lens: dict[tuple, LensMap] = {}
+        self._size = (16, 16)
+        self._xml_parts = (assets, bodies)
+        self._build((16, 16))
+
+    def _build(self, size: tuple[int, int]) -> None:
+        mujoco = self._mujoco
+        assets, bodies = self._xml_parts
+        W0, H0 = size
+        xml = f"""<mujoco model="projkin">
+  <compiler angle="radian"/>
+  <visual>
+    <global offwidth="{W0}" offheight="{H0}"/>
+    <quality shadowsize="0" offsamples="4"/>
+    <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
+    <map znear="0.01" zfar="50"/>
+  </visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" width="256" height="256"
+             rgb1="{_fmt(self.colors.floor[:3])}" rgb2="{_fmt(np.array(self.colors.floor[:3]) * 0.8)}"/>
+    <material name="floor" texture="grid" texrepeat="8 8" reflectance="0"/>
+    <material name="arm" specular="0.3" shininess="0.4"/>
+    <material name="matte" specular="0" shininess="0"/>
+    {chr(10).join(assets)}
+  </asset>
+  <worldbody>
+    <light directional="true" pos="1 1 4" dir="-0.3 -0.3 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
+    <light directional="true" pos="-2 1 3" dir="0.5 -0.2 -0.6" diffuse="0.3 0.3 0.3" castshadow="false"/>
+    <geom name="floor" type="plane" size="6 6 0.1" material="floor"/>
+    <camera name="cam" pos="0 0 1" quat="1 0 0 0" fovy="45"/>
+    {chr(10).join(bodies)}
+  </worldbody>
+</mujoco>"""
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self._size = (W0, H0)
+        if getattr(self, "_gl", None) is not None:
+            self._free_gl()
+        self._gl = self._ctx_cls(W0, H0)
+        self._gl.make_current()
+        self._mjr = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_100.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr)
+        self._mjr.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._mjv = mujoco.MjvScene(self.model, maxgeom=2000)
+        self._opt = mujoco.MjvOption()
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = 0
+
+    def _free_gl(self) -> None:
+        try:
+            self._mjr.free()
+            self._gl.free()
+        except Exception:
+            pass
+        self._gl = None
+
+    def close(self) -> None:
+        if getattr(self, "_gl", None) is not None:
+            self._free_gl()
+
+    def _place(self, q: np.ndarray) -> None:
+        robot, plate = self.scene.robot, self.scene.plate
+        placements = robot.geometry_placements(q)
+        d = self.data
+        for k, name in enumerate(self._geom_names):
+            T = placements[name]
+            d.mocap_pos[k] = T[:3, 3]
+            d.mocap_quat[k] = _quat(T[:3, :3])
+        T = robot.T_world_flange(q) @ plate.T_flange_plate
+        d.mocap_pos[len(self._geom_names)] = T[:3, 3]
+        d.mocap_quat[len(self._geom_names)] = _quat(T[:3, :3])
+
+    def lens(self, camera: CameraView) -> LensMap:
+        key = (camera.K.tobytes(), tuple(camera.image_size), self.effects.k1, self.effects.k2)
+        if key not in self._lens:
+            self._lens[key] = lens_map(camera.K, camera.image_size, self.effects)
+        return self._lens[key]
+
+    def render(self, q: np.ndarray, camera: CameraView) -> tuple[np.ndarray, np.ndarray]:
+        """The camera's image at configuration ``q (n,)``.
+
+        Returns:
+            ``(image (H, W) uint8 gray, depth (H, W) float32 metres along the optical axis)``.
+        """
+        mujoco = self._mujoco
+        lens = self.lens(camera)
+        W0, H0 = lens.render_size
+        if self._size[0] < W0 or self._size[1] < H0:
+            self._build((max(W0, self._size[0]), max(H0, self._size[1])))
+        self._place(np.asarray(q, float))
+        m, d = self.model, self.data
+        # MuJoCo's camera looks along its -z with y up; OpenCV's along +z with y down.
+        T = np.asarray(camera.T_world_camera, float)
+        m.cam_pos[0] = T[:3, 3]
+        m.cam_quat[0] = _quat(T[:3, :3] @ np.diag([1.0, -1.0, -1.0]))
+        m.cam_fovy[0] = np.rad2deg(2 * np.arctan((H0 / 2) / lens.K0[1, 1]))
+        # Mocap bodies move with mj_kinematics; the camera and lights follow with mj_camlight.
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        self._gl.make_current()
+        mujoco.mjv_updateScene(m, d, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._mjv)
+        rect = mujoco.MjrRect(0, 0, W0, H0)
+        mujoco.mjr_render(rect, self._mjv, self._mjr)
+        rgb = np.empty((H0, W0, 3), np.uint8)
+        zbuf = np.empty((H0, W0), np.float32)
+        mujoco.mjr_readPixels(rgb, zbuf, rect, self._mjr)
+        rgb, zbuf = rgb[::-1], zbuf[::-1]  # GL rows run bottom-up
+        gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        depth = self._linear_depth(zbuf)
+        return apply_effects(gray, depth, lens, self.effects, self.rng)
+
+    def _linear_depth(self, zbuf: np.ndarray) -> np.ndarray:
+        # Reversed-Z buffer (mjDEPTH_ZEROFAR) back to metres, as mujoco.Renderer does.
+        extent = self.model.stat.extent
+        near = np.float32(self.model.vis.map.znear * extent)
+        far = np.float32(self.model.vis.map.zfar * extent)
+        c = -(far + near) / (far - near)
+        dd = -(np.float32(2) * far * near) / (far - near)
+        c = np.float32(-0.5) * c - np.float32(0.5)
+        dd = np.float32(-0.5) * dd
+        return (dd / (zbuf.astype(np.float64) + c)).astype(np.float32)
+
+    def visible(self, q: np.ndarray, camera: CameraView, depth: np.ndarray) -> np.ndarray:
+        """(M,) bool: each marker's centre and rim in front of everything else in ``depth``
+        (so a marker hidden by the arm, or on the plate's far side, is not visible)."""
+        plate = self.scene.plate
+        T = self.scene.robot.T_world_flange(q) @ plate.T_flange_plate
+        r = self.plate.disc_radius_m if self.plate.kind == "discs" else 0.5 * self.plate.tag_size_m
+        offsets = np.array([[0, 0], [r, 0], [-r, 0], [0, r], [0, -r]], float) * 0.9
+        normal = T[:3, 2]
+        W, H = camera.image_size
+        out = np.zeros(len(self._points_plate), bool)
+        centre_cam = camera.T_world_camera[:3, 3]
+        for m, p in enumerate(self._points_plate):
+            pts = np.c_[p[None, :2] + offsets, np.full(len(offsets), p[2] + 0.0006)]
+            world = pts @ T[:3, :3].T + T[:3, 3]
+            if normal @ (centre_cam - world[0]) <= 0:  # the plate's back
+                continue
+            uv, z = camera.project(world)
+            uv = self._distort(uv, camera)
+            ok = True
+            for (u, v), zz in zip(uv, z):
+                iu, iv = int(round(u)), int(round(v))
+                if not (np.isfinite(u) and 0 <= iu < W and 0 <= iv < H):
+                    ok = False
+                    break
+                if depth[iv, iu] < zz - max(0.004, 0.002 * zz):
+                    ok = False
+                    break
+            out[m] = ok
+        return out
+
+    def _distort(self, uv: np.ndarray, camera: CameraView) -> np.ndarray:
+        if self.effects.k1 == 0.0 and self.effects.k2 == 0.0:
+            return uv
+        return distort_pixels(uv, camera.K, self.effects.distortion)
+
+
+def distort_pixels(uv: np.ndarray, K: np.ndarray, distortion: np.ndarray) -> np.ndarray:
+    """(N, 2) pinhole pixels → the pixels a lens with OpenCV ``distortion`` puts them at."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    x = np.linalg.solve(K, np.vstack([uv.T, np.ones(len(uv))]))
+    x = (x / x[2]).T
+    out, _ = cv2.projectPoints(x.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.asarray(K, float),
+                               np.asarray(distortion, float))
+    return out.reshape(-1, 2)
