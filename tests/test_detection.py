@@ -103,3 +103,139 @@ def test_bad_shapes_raise():
         detect_markers(np.zeros((10, 10), np.uint8), np.zeros(3))
     with pytest.raises(ValueError, match="image"):
         detect_markers(np.zeros((10,), np.uint8), np.zeros((1, 2)))
+
+
+# --- perspective bias of disc centroids, ArUco tags ----------------------------------------------
+
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+
+from projkin.detection import (  # noqa: E402
+    conic_centre,
+    detect_discs,
+    detect_tags,
+    pole,
+    vanishing_line_from_discs,
+    vanishing_line_from_plane,
+)
+
+
+def _plate_view(distance: float, tilt_deg: float = 50.0):
+    """A camera (f = 1200 px, 1024×768) looking at a plate tilted by ``tilt_deg``, ``distance`` away."""
+    K = np.array([[1200.0, 0, 511.5], [0, 1200.0, 383.5], [0, 0, 1]])
+    t = np.deg2rad(tilt_deg)
+    R = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])  # plate → camera
+    P = K @ np.c_[np.eye(3), np.zeros(3)]
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = [0.02, -0.01, distance]
+    return P, T
+
+
+def _draw_plate(P, T, centres, radius, size=(1024, 768), ss=8):
+    """Discs of ``radius`` at plate points ``centres (M, 2)``, exactly projected and anti-aliased
+    by supersampling; returns the image and the true images of the centres."""
+    W, H = size
+    big = np.zeros((H * ss, W * ss), np.uint8)
+    H3 = P @ T[:, [0, 1, 3]]
+    truth = []
+    for c in centres:
+        a = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+        rim = np.c_[c[0] + radius * np.cos(a), c[1] + radius * np.sin(a), np.ones_like(a)] @ H3.T
+        rim = rim[:, :2] / rim[:, 2:]
+        # supersampled pixel centres: full-res (u, v) ↔ ss·(u + 0.5) − 0.5
+        pts = np.round(((rim + 0.5) * ss - 0.5) * 16).astype(np.int32)
+        cv2.fillPoly(big, [pts], 255, cv2.LINE_8, shift=4)
+        t = H3 @ [c[0], c[1], 1.0]
+        truth.append(t[:2] / t[2])
+    img = cv2.resize(big.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
+    return 10.0 + img * (235.0 / 255.0), np.array(truth)
+
+
+PLATE = np.array([[-0.05, -0.05], [0.05, -0.05], [0.05, 0.05], [-0.05, 0.05]])
+
+
+def test_vanishing_line_and_pole_on_exact_conics():
+    P, T = _plate_view(0.5)
+    H3 = P @ T[:, [0, 1, 3]]
+    Hi = np.linalg.inv(H3)
+    conics, truth = [], []
+    for c in PLATE:
+        Cp = np.array([[1, 0, -c[0]], [0, 1, -c[1]], [-c[0], -c[1], c @ c - 0.012 ** 2]])
+        conics.append(Hi.T @ Cp @ Hi)
+        t = H3 @ [c[0], c[1], 1.0]
+        truth.append(t[:2] / t[2])
+    truth = np.array(truth)
+    bias = np.array([conic_centre(C) for C in conics]) - truth
+    assert np.hypot(*bias.T).min() > 0.2  # the ellipse centre is not the disc's centre
+    l_pose = vanishing_line_from_plane(P, T[:3, 2])
+    l_auto = vanishing_line_from_discs(conics)
+    for line in (l_pose, l_auto):
+        assert np.allclose([pole(C, line) for C in conics], truth, atol=1e-6)
+    assert vanishing_line_from_discs(conics[:1]) is None
+    with pytest.raises(ValueError, match="P"):
+        vanishing_line_from_plane(np.eye(3), [0, 0, 1])
+
+
+@pytest.mark.parametrize("distance", [0.5, 1.5])
+def test_disc_bias_correction_on_images(distance):
+    """Discs of 12 mm on a plate tilted 50°: the plain centroid is biased (0.3+ px at 0.5 m); the
+    corrected centre is within 0.05 px, with the vanishing line estimated from the discs."""
+    P, T = _plate_view(distance)
+    img, truth = _draw_plate(P, T, PLATE, 0.012)
+    img = img + np.random.default_rng(0).normal(0, 2.0, img.shape)
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    cfg = DetectorConfig(threshold=120.0, window_px=60)
+    raw = detect_discs(img, truth, cfg, vanishing_line=None)
+    auto = detect_discs(img, truth, cfg)
+    pose = detect_discs(img, truth, cfg, vanishing_line=vanishing_line_from_plane(P, T[:3, 2]))
+    e_raw, e_auto, e_pose = (np.hypot(*(p - truth).T) for p in (raw, auto, pose))
+    if distance == 0.5:
+        assert np.median(e_raw) > 0.2, e_raw
+    assert np.median(e_auto) < 0.05, e_auto
+    assert np.median(e_pose) < 0.05, e_pose
+    with pytest.raises(ValueError, match="vanishing_line"):
+        detect_discs(img, truth, cfg, vanishing_line="guess")
+
+
+def _tag_image(ids, centres, size_px=60, shape=(240, 320)):
+    img = np.full(shape, 255, np.uint8)
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    for tag, (u, v) in zip(ids, centres):
+        m = cv2.aruco.generateImageMarker(d, tag, size_px)
+        img[v - size_px // 2:v + size_px // 2, u - size_px // 2:u + size_px // 2] = m
+    return img
+
+
+def test_tags_by_id_with_missing_and_duplicate_ids():
+    img = _tag_image([3, 7, 7], [(60, 60), (200, 60), (200, 170)])
+    found = detect_tags(img, "DICT_4X4_50", [3, 7, 21])
+    # tag 3 centre: a 60 px tag at rows/cols 30..89 has its centre at 59.5
+    assert np.allclose(found[0], [59.5, 59.5], atol=0.2)
+    assert np.isnan(found[1]).all()  # two tags with id 7: neither is trusted
+    assert np.isnan(found[2]).all()  # not in the image
+    with pytest.raises(ValueError, match="unknown ArUco dictionary"):
+        detect_tags(img, "DICT_9X9_1", [3])
+
+
+SHARED = [p / "shared" / "data" for p in Path(__file__).resolve().parents[1:4]]
+ARUCO = next((p / "rx90_aruco" for p in SHARED if (p / "rx90_aruco" / "index.json").exists()), None)
+
+
+@pytest.mark.skipif(ARUCO is None, reason="recorded ArUco images not found beside the repository")
+def test_tags_on_recorded_images_against_truth():
+    """The recorded ArUco folder (rendered outside the project): median error ≤ 0.2 px, ≥ 95 % found."""
+    import json
+
+    index = json.loads((ARUCO / "index.json").read_text())
+    truth = json.loads((ARUCO / "truth.json").read_text())
+    errs = []
+    for s, t in list(zip(index["samples"], truth["samples"]))[::3]:
+        for cam in ("left", "right"):
+            img = cv2.imread(str(ARUCO / s[cam]), cv2.IMREAD_GRAYSCALE)
+            found = detect_tags(img, index["markers"]["aruco"], index["markers"]["ids"])
+            errs.append(np.hypot(*(found - np.array(t[cam], float)).T))
+    e = np.concatenate(errs)
+    assert np.isfinite(e).mean() >= 0.95
+    assert np.nanmedian(e) <= 0.2

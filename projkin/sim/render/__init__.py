@@ -74,7 +74,7 @@ class FlatRenderer:
 
 
 def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: CameraEffects | None = None,
-                  rng: np.random.Generator | None = None, notice=None):
+                  rng: np.random.Generator | None = None, notice=None, samples: int = 4):
     """A renderer for ``scene``.
 
     Args:
@@ -84,6 +84,7 @@ def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: Camera
         effects: camera effects (realistic only).
         rng: noise generator.
         notice: called with a one-line message when falling back; default: a ``RuntimeWarning``.
+        samples: multisampling of the realistic renderer (4 accurate, 0 about twice as fast).
 
     Returns:
         An object with ``render(q, camera)``, ``visible(q, camera, depth)``, ``name``.
@@ -95,7 +96,8 @@ def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: Camera
         try:
             from projkin.sim.render.realistic import PlateLook, RealisticRenderer
 
-            return RealisticRenderer(scene, plate=plate or PlateLook(), effects=effects or CameraEffects(), rng=rng)
+            return RealisticRenderer(scene, plate=plate or PlateLook(), effects=effects or CameraEffects(), rng=rng,
+                                     samples=samples)
         except (RuntimeError, ImportError, OSError) as e:
             message = f"realistic renderer unavailable, using the flat renderer: {' '.join(str(e).split())[:300]}"
             if notice is not None:

@@ -215,6 +215,8 @@ class RealisticRenderer:
         plate: how the plate looks (discs or ArUco).
         effects: camera effects (the same for both cameras).
         rng: noise generator.
+        samples: multisampling of the offscreen buffer. 4 keeps disc centroids within ~0.03 px
+            at 2 m; 0 (aliased edges, ~0.07 px) renders about twice as fast on a CPU rasteriser.
 
     Raises:
         RuntimeError: when no GL context can be made (see :func:`gl_available`).
@@ -225,6 +227,7 @@ class RealisticRenderer:
     effects: CameraEffects = field(default_factory=CameraEffects)
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
     colors: Look = field(default_factory=Look)
+    samples: int = 4
     name: str = "realistic"
 
     def __post_init__(self) -> None:
@@ -260,7 +263,7 @@ class RealisticRenderer:
   <compiler angle="radian"/>
   <visual>
     <global offwidth="{W0}" offheight="{H0}"/>
-    <quality shadowsize="0" offsamples="4"/>
+    <quality shadowsize="0" offsamples="{self.samples}"/>
     <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
     <map znear="0.01" zfar="50"/>
   </visual>
