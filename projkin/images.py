@@ -23,7 +23,7 @@ from projkin.trials import TrialData
 FORMAT_IMAGES = "projkin-images/1"
 
 __all__ = ["FORMAT_IMAGES", "MarkerSpec", "ImageIndex", "ImageSample", "load_index", "read_image",
-           "MarkerFinder", "trials_from_images"]
+           "MarkerFinder", "check_images", "trials_from_images"]
 
 
 @dataclass
@@ -183,17 +183,35 @@ class MarkerFinder:
         g = guess[np.isfinite(guess).all(axis=1)]
         spacing = np.min([np.hypot(*(a - b)) for i, a in enumerate(g) for b in g[i + 1:]]) if len(g) > 1 else 50.0
         reach = max(0.45 * spacing, 4.0)
-        matched = detection.assign_blobs(blobs, guess, max(3 * reach, 2.0 * config.window_px))
-        for _ in range(2):  # move the guesses by the plate's common shift, then match tightly
-            ok = np.isfinite(matched).all(axis=1)
-            if not ok.any():
-                break
-            shift = np.median(matched[ok] - guess[ok], axis=0)
-            matched = detection.assign_blobs(blobs, guess + shift, reach)
+        shift = _common_shift(blobs, guess, reach)
+        matched = detection.assign_blobs(blobs, guess + shift, reach)
+        ok = np.isfinite(matched).all(axis=1)
+        if ok.any():  # refine the shift on the matches, then match again
+            matched = detection.assign_blobs(blobs, guess + np.median(matched[ok] - guess[ok], axis=0), reach)
         found = detection.detect_discs(gray, matched, config)
         ok = np.isfinite(found).all(axis=1)
         self.last[ok] = found[ok]
         return found
+
+
+def _common_shift(blobs: np.ndarray, guess: np.ndarray, reach: float) -> np.ndarray:
+    """(2,) the plate's image motion since the guess: of all shifts taking one guessed marker onto
+    one blob, the one that brings the most guesses within ``reach`` of a blob (least total
+    distance among ties). Markers move together, so this survives moves larger than their spacing,
+    where matching each marker to its nearest blob would swap them."""
+    g = guess[np.isfinite(guess).all(axis=1)]
+    if len(g) == 0 or len(blobs) == 0:
+        return np.zeros(2)
+    cands = (blobs[None, :, :] - g[:, None, :]).reshape(-1, 2)
+    cands = np.vstack([np.zeros((1, 2)), cands])
+    best, best_key = np.zeros(2), (-1, 0.0)
+    for c in cands:
+        d = np.linalg.norm(g[:, None, :] + c - blobs[None, :, :], axis=-1).min(axis=1)
+        hit = d <= reach
+        key = (int(hit.sum()), -float(d[hit].sum()) - 0.01 * float(np.hypot(*c)))
+        if key > best_key:
+            best, best_key = c, key
+    return best
 
 
 def _visit_order(q: np.ndarray) -> list[int]:
@@ -208,6 +226,37 @@ def _visit_order(q: np.ndarray) -> list[int]:
     return order
 
 
+def _guess(memory: dict[int, np.ndarray], q: np.ndarray, s: int, last: np.ndarray) -> np.ndarray:
+    """Where the markers of sample ``s`` should be: their positions in the nearest sample already
+    seen (in joint space); a marker lost there comes from the nearest sample where it was found,
+    moved by the other markers' median displacement between the two samples."""
+    seen = sorted(memory, key=lambda k: np.abs(q[k] - q[s]).sum())
+    near = memory[seen[0]]
+    guess = near.copy()
+    for m in np.flatnonzero(~np.isfinite(near).all(axis=1)):
+        for k in seen[1:]:
+            old = memory[k]
+            if not np.isfinite(old[m]).all():
+                continue
+            both = np.isfinite(old).all(axis=1) & np.isfinite(near).all(axis=1)
+            guess[m] = old[m] + (np.median(near[both] - old[both], axis=0) if both.any() else 0.0)
+            break
+        else:
+            guess[m] = last[m]
+    return guess
+
+
+def check_images(index: ImageIndex) -> None:
+    """Before any detection: every image file exists and starts like an image OpenCV reads
+    (ValueError naming the first one that does not), so a bad folder fails at once."""
+    for sample in index.samples:
+        for p in (sample.left, sample.right):
+            if not p.is_file():
+                raise ValueError(f"{p}: image file not found" if not p.exists() else f"{p}: not a file")
+            if not cv2.haveImageReader(str(p)):
+                raise ValueError(f"{p}: cannot read the image (not an image file OpenCV can decode)")
+
+
 def trials_from_images(index: ImageIndex, progress: Callable[[int, int], None] | None = None) -> TrialData:
     """Detect the markers in every image of ``index``.
 
@@ -218,6 +267,7 @@ def trials_from_images(index: ImageIndex, progress: Callable[[int, int], None] |
     Returns:
         TrialData (image size of the left images; NaN for lost markers).
     """
+    check_images(index)
     S, M = len(index.samples), index.n_markers
     q = np.array([s.q for s in index.samples])
     left = np.full((S, M, 2), np.nan)
@@ -238,9 +288,7 @@ def trials_from_images(index: ImageIndex, progress: Callable[[int, int], None] |
                                  f"{sizes[cam][0]}x{sizes[cam][1]}")
             finder = finders[cam]
             if memory[cam]:
-                seen = list(memory[cam])
-                near = seen[int(np.argmin([np.abs(q[k] - q[s]).sum() for k in seen]))]
-                finder.last = np.where(np.isfinite(memory[cam][near]), memory[cam][near], finder.last)
+                finder.last = _guess(memory[cam], q, s, finder.last)
             out[s] = finder.find(img)
             memory[cam][s] = out[s].copy()
         if progress is not None:

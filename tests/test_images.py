@@ -1,0 +1,228 @@
+"""projkin.images and the ``detect`` / ``trials-from-images`` commands, on image folders the
+simulator renders (discs and ArUco tags) and on the recorded ArUco folder; bad input of every kind
+gives exit 2 with one ``error:`` line naming the file, and nothing is overwritten."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from projkin import images
+from projkin import io as pio
+from projkin.model import ProjectiveModel
+from projkin.sim.render import camera_views, make_renderer
+from projkin.sim.scene import make_scene
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = [p / "shared" / "data" for p in REPO.parents[:3]]
+ARUCO = next((p / "rx90_aruco" for p in SHARED if (p / "rx90_aruco" / "index.json").exists()), None)
+needs_aruco = pytest.mark.skipif(ARUCO is None, reason="recorded ArUco images not found beside the repository")
+
+
+def run(*args, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return subprocess.run([sys.executable, "-m", "projkin", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+
+
+def assert_error(r, *fragments):
+    assert "Traceback" not in r.stderr, r.stderr
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+def true_model(scene) -> ProjectiveModel:
+    """The simulator's metric truth as a projective model (the frame is the world): joint twists
+    at q = 0 (eq 11) and the markers at q = 0, so the model's predictions are the true images."""
+    n = scene.robot.n_joints
+    points, dirs = scene.robot.joint_axes(np.zeros(n))
+    ops = []
+    for c, w in zip(points, dirs):
+        W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        T = np.zeros((4, 4))
+        T[:3, :3], T[:3, 3] = W, -W @ c
+        ops.append(T)
+    X = scene.markers_world(np.zeros(n))
+    return ProjectiveModel(np.array(ops), np.c_[X, np.ones(len(X))], scene.rig.P_left, scene.rig.P_right,
+                           image_size=scene.rig.image_size, residual_rms_px=0.0, per_joint_rms_px=[0.0] * n)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene("rx90")
+
+
+def write_folder(folder: Path, scene, kind: str, qs, joints) -> tuple[Path, np.ndarray]:
+    """A projkin-images/1 folder rendered by the simulator; returns the index and the true images."""
+    from projkin.sim.render.realistic import PlateLook
+
+    r = make_renderer(scene, plate=PlateLook(kind=kind), rng=np.random.default_rng(0), notice=lambda m: None)
+    if kind == "aruco" and r.name == "flat":
+        pytest.skip("ArUco plates need the realistic renderer (no GL context here)")
+    (folder / "img").mkdir(parents=True)
+    views = camera_views(scene.rig)
+    samples, truth = [], []
+    for k, (q, j) in enumerate(zip(qs, joints)):
+        entry = {"q": [float(v) for v in q], "joint": j}
+        for c, cam in enumerate(("left", "right")):
+            img, depth = r.render(q, views[c])
+            cv2.imwrite(str(folder / "img" / f"{cam}_{k:03d}.png"), img)
+            entry[cam] = f"img/{cam}_{k:03d}.png"
+        samples.append(entry)
+        truth.append(scene.rig.project(scene.markers_world(q)))
+    r.close()
+    truth = np.array(truth)  # (S, 2, M, 2)
+    markers = ({"aruco": "DICT_4X4_50", "ids": [3, 7, 21, 42]} if kind == "aruco" else
+               {"blobs": {"left": truth[0, 0].tolist(), "right": truth[0, 1].tolist()}})
+    index = {"format": "projkin-images/1", "n_markers": scene.n_markers, "markers": markers,
+             "reference_q": [float(v) for v in scene.robot.q_reference], "samples": samples}
+    path = folder / "index.json"
+    path.write_text(json.dumps(index))
+    return path, truth
+
+
+def trial_qs(scene, joints=(0, 2), offsets=(-0.3, 0.0, 0.3)):
+    qs, js = [], []
+    for j in joints:
+        for d in offsets:
+            q = scene.robot.q_reference.copy()
+            q[j] += d
+            qs.append(q)
+            js.append(j)
+    return qs, js
+
+
+@pytest.mark.parametrize("kind", ["discs", "aruco"])
+def test_trials_from_images_keeps_identity(tmp_path, scene, kind):
+    qs, js = trial_qs(scene)
+    index, truth = write_folder(tmp_path / "rec", scene, kind, qs, js)
+    out = tmp_path / "trials.json"
+    r = run("trials-from-images", index, "-o", out, "-q")
+    assert r.returncode == 0, r.stderr
+    assert "found" in r.stdout and f"written to {out}" in r.stdout
+    t = pio.load_trials(out)
+    assert t.n_samples == len(qs) and t.image_size == tuple(scene.rig.image_size)
+    assert np.allclose(t.q, np.array(qs)) and list(t.joint) == js
+    err = np.hypot(*(np.stack([t.left, t.right], axis=1) - truth).reshape(-1, 2).T)
+    assert np.isfinite(err).mean() >= 0.95
+    assert np.nanmax(err) < (0.5 if kind == "discs" else 1.0), err  # markers never swapped
+    assert np.nanmedian(err) < (0.1 if kind == "discs" else 0.3)
+
+
+def test_lost_marker_is_null(tmp_path, scene):
+    qs, js = trial_qs(scene, joints=(0,), offsets=(-0.2, 0.0, 0.2))
+    index, truth = write_folder(tmp_path / "rec", scene, "discs", qs, js)
+    # paint marker 2 out of the second left image
+    img_path = index.parent / "img" / "left_001.png"
+    img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
+    u, v = np.round(truth[1, 0, 2]).astype(int)
+    img[v - 25:v + 26, u - 25:u + 26] = 20
+    cv2.imwrite(str(img_path), img)
+    t = images.trials_from_images(images.load_index(index))
+    assert np.isnan(t.left[1, 2]).all()
+    assert np.isfinite(t.left[2, 2]).all() and np.hypot(*(t.left[2, 2] - truth[2, 0, 2])) < 0.5
+    doc = pio.trials_to_json(t)
+    assert doc["samples"][1]["left"][2] is None
+
+
+@needs_aruco
+def test_recorded_aruco_folder(tmp_path):
+    out = tmp_path / "trials.json"
+    r = run("trials-from-images", ARUCO / "index.json", "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert "[trials-from-images] 42/42 pairs" in r.stderr
+    t = pio.load_trials(out)
+    truth = json.loads((ARUCO / "truth.json").read_text())["samples"]
+    ref = np.array([[s["left"], s["right"]] for s in truth], float)
+    err = np.hypot(*(np.stack([t.left, t.right], axis=1) - ref).reshape(-1, 2).T)
+    assert np.isfinite(err).mean() >= 0.95 and np.nanmedian(err) <= 0.2
+
+
+@pytest.fixture
+def sentinel(tmp_path) -> Path:
+    out = tmp_path / "out" / "trials.json"
+    out.parent.mkdir()
+    out.write_text("sentinel\n")
+    return out
+
+
+def index_doc(tmp_path: Path, n_images: int = 1, **changes) -> Path:
+    (tmp_path / "img").mkdir(exist_ok=True)
+    img = np.zeros((60, 80), np.uint8)
+    samples = []
+    for k in range(n_images):
+        for cam in ("left", "right"):
+            cv2.imwrite(str(tmp_path / "img" / f"{cam}{k}.png"), img)
+        samples.append({"q": [0.0, 0.1 * k], "joint": 0, "left": f"img/left{k}.png", "right": f"img/right{k}.png"})
+    doc = {"format": "projkin-images/1", "n_markers": 3, "markers": {"aruco": "DICT_4X4_50", "ids": [1, 2, 3]},
+           "samples": samples}
+    doc.update(changes)
+    path = tmp_path / "index.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_missing_and_unreadable_images_are_named(tmp_path, sentinel):
+    index = index_doc(tmp_path, 2)
+    (tmp_path / "img" / "right1.png").unlink()
+    assert_error(run("trials-from-images", index, "-o", sentinel), "right1.png", "not found")
+    assert sentinel.read_text() == "sentinel\n"
+    (tmp_path / "img" / "right1.png").write_bytes(b"\x89PNG garbage")
+    assert_error(run("trials-from-images", index, "-o", sentinel), "right1.png", "cannot read the image")
+    assert sentinel.read_text() == "sentinel\n" and os.listdir(sentinel.parent) == [sentinel.name]
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ({"format": "projkin-trials/1"}, "format"),
+    ({"markers": {"aruco": "DICT_NOPE", "ids": [1, 2, 3]}}, "unknown ArUco dictionary"),
+    ({"markers": {"aruco": "DICT_4X4_50", "ids": [1, 2]}}, "ids"),
+    ({"markers": {"aruco": "DICT_4X4_50", "ids": [1, 1, 2]}}, "repeated tag id"),
+    ({"markers": {"circles": {}}}, "markers"),
+    ({"markers": {"blobs": {"left": [[1, 2], [3, 4], [5, 6]]}}}, "right"),
+    ({"samples": []}, "samples"),
+])
+def test_bad_index(tmp_path, sentinel, change, fragment):
+    index = index_doc(tmp_path, **change)
+    assert_error(run("trials-from-images", index, "-o", sentinel), str(index), fragment)
+    assert sentinel.read_text() == "sentinel\n"
+
+
+def test_all_markers_lost_is_an_error_and_writes_nothing(tmp_path, sentinel):
+    index = index_doc(tmp_path, 2)
+    # -q: an error found after detection follows the progress lines
+    assert_error(run("trials-from-images", index, "-o", sentinel, "-q"), "not written")
+    assert sentinel.read_text() == "sentinel\n"
+    assert_error(run("trials-from-images", index, "-o", tmp_path / "nodir" / "t.json"), "does not exist")
+
+
+def test_detect_blobs_with_the_model_and_tags(tmp_path, scene):
+    qs, js = trial_qs(scene, joints=(1,), offsets=(0.2,))
+    index, truth = write_folder(tmp_path / "rec", scene, "discs", qs, js)
+    model = tmp_path / "model.json"
+    pio.save_model(true_model(scene), model)
+    left, right = index.parent / "img" / "left_000.png", index.parent / "img" / "right_000.png"
+    q = ",".join(f"{v:.12g}" for v in qs[0])
+    r = run("detect", left, right, "--n-markers", 4, "--model", model, "--q", q)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    found = np.array([out["left"], out["right"]], float)
+    assert np.hypot(*(found - truth[0]).reshape(-1, 2).T).max() < 0.5
+    assert_error(run("detect", left, right, "--n-markers", 4), "--model")
+    assert_error(run("detect", left, right, "--n-markers", 3, "--model", model, "--q", q), "markers")
+    assert_error(run("detect", left, right, "--n-markers", 4, "--model", model, "--q", "1,2"), "--q")
+    assert_error(run("detect", left, right, "--n-markers", 2, "--aruco", "DICT_4X4_50", "--ids", "3"), "--ids")
+    assert_error(run("detect", left, tmp_path / "none.png", "--n-markers", 1, "--aruco", "DICT_4X4_50", "--ids", "3"),
+                 "none.png", "not found")
+    r = run("detect", left, right, "--n-markers", 2, "--aruco", "DICT_4X4_50", "--ids", "3,7")
+    assert r.returncode == 0 and json.loads(r.stdout) == {"left": [None, None], "right": [None, None]}
