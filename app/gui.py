@@ -77,6 +77,7 @@ class LabGui:
     def __init__(self, server: viser.ViserServer, lab: Lab, scene: LabScene) -> None:
         self.server = server
         self.lab = lab
+        lab.render_budget_s = 0.5  # a live lab falls back to flat images rather than lag
         self.scene = scene
         self.options = ViewOptions()
         self.overlays = OverlayBuilder(lab)
@@ -148,6 +149,10 @@ class LabGui:
             self.trial_points = gui.add_checkbox("Show triangulated trial points", True)
             self.zoom = gui.add_checkbox("Zoom images to markers", True)
             self.silhouette = gui.add_checkbox("Arm silhouette in images", True)
+            self.renderer = gui.add_dropdown("Camera images", ("realistic", "flat"),
+                                             initial_value=lab.renderer_kind,
+                                             hint="realistic: shaded arm, occlusion, blur and noise (MuJoCo); "
+                                                  "flat: white discs on black, fast")
             self.circles = gui.add_dropdown("Predicted trial circles", ("off",) + self._joint_options(),
                                             initial_value="off")
             self.epipolar = gui.add_dropdown("Epipolar line of marker", self._marker_options(),
@@ -279,10 +284,11 @@ class LabGui:
             self.scene.show_true_axes = bool(self.true_axes.value)
             self.scene.show_trial_points = bool(self.trial_points.value)
             lab.render_config.draw_arm = bool(self.silhouette.value)
+            lab.renderer_kind = str(self.renderer.value)  # the loop's next capture switches renderer
             lab.state.version += 1  # redraw
 
         for h in (self.zoom, self.circles, self.epipolar, self.show_frame, self.raw, self.true_axes,
-                  self.trial_points, self.silhouette):
+                  self.trial_points, self.silhouette, self.renderer):
             h.on_update(view_options)
 
     def settings_from_widgets(self) -> LabSettings:

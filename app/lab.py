@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import json
+import os
 import time
 from dataclasses import replace
 
@@ -33,10 +34,11 @@ from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.calibration import calibrate
 from projkin.metric import align_similarity, report_markdown, self_calibrate
-from projkin.detection import DetectorConfig, detect_markers
+from projkin.detection import DetectorConfig, detect_discs, detect_markers
 from projkin.kinematics import markers_at
 from projkin.kinematics import predict as predict_images
 from projkin.servo import Servo, ServoConfig
+from projkin.sim.render import make_renderer
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import ground_truth
 from projkin.stereo import fundamental_from_points
@@ -94,6 +96,7 @@ class Lab:
         st.status = f"Ready ({s.robot}, seed {s.seed}): press Run trial motions"
         self._servo = None
         self._trial_rows: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._make_renderer()
         st.frame = self.capture(st.q)
         self._changed()
 
@@ -134,6 +137,24 @@ class Lab:
         left, right = predict_images(self.state.model, np.asarray(q, float))
         return np.stack([left, right])
 
+    #: Renderer for the camera images: "realistic" (MuJoCo, the default; flat when no GL context
+    #: can be made) or "flat". The PROJKIN_RENDERER environment variable sets the default.
+    renderer_kind: str = os.environ.get("PROJKIN_RENDERER", "realistic")
+    #: A stereo pair slower than this (s, running median) in the realistic renderer switches the lab
+    #: to the flat renderer with a notice, so a crowded server stays responsive (the GUI sets it;
+    #: None, for scripted runs, never switches).
+    render_budget_s: float | None = None
+
+    def _make_renderer(self) -> None:
+        old = getattr(self, "renderer", None)
+        if old is not None:
+            old.close()
+        # Its own noise generator: targets and plans (self.rng) stay those of the flat renderer.
+        self.renderer = make_renderer(self.scene, self.renderer_kind, rng=np.random.default_rng([self.state.settings.seed, 7]),
+                                      notice=lambda m: self.notify(None, "Renderer", m))
+        self._renderer_kind_built = self.renderer_kind
+        self._render_times: list[float] = []
+
     def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None) -> Frame:
         """Render both cameras at q and detect the markers.
 
@@ -144,18 +165,35 @@ class Lab:
         """
         q = np.asarray(q, dtype=float)
         X = self.scene.markers_world(q)
-        arm = self.arm_polyline(q)
-        images = np.stack([
-            render_view(v, X, arm_points_world=arm, config=self.render_config,
-                        jitter_px=self.state.settings.sigma_px, rng=self.rng)
-            for v in self.views
-        ])
+        if self.renderer_kind != self._renderer_kind_built:  # the View option changed
+            self._make_renderer()
+        realistic = self.renderer.name == "realistic"
+        if realistic:
+            t0 = time.perf_counter()
+            images = np.stack([self.renderer.render(q, v)[0] for v in self.views])
+            self._render_times = (self._render_times + [time.perf_counter() - t0])[-5:]
+            budget = self.render_budget_s
+            if budget is not None and len(self._render_times) == 5 and np.median(self._render_times) > budget:
+                self.notify(None, "Renderer", f"realistic images take {np.median(self._render_times):.2f} s "
+                                              "per stereo pair here: switched to the flat renderer")
+                self.renderer_kind = "flat"
+        else:
+            arm = self.arm_polyline(q)
+            images = np.stack([
+                render_view(v, X, arm_points_world=arm, config=self.render_config,
+                            jitter_px=self.state.settings.sigma_px, rng=self.rng)
+                for v in self.views
+            ])
         predictions = self.predict(q)
         if windows is None:
             windows = predictions
             if not np.isfinite(windows).all():
                 windows = np.where(np.isfinite(windows), windows, self.scene.rig.project(X))
-        detections = np.stack([detect_markers(images[c], windows[c], self.detector) for c in range(2)])
+        if realistic:  # shaded discs: perspective-corrected centres (one plate, docs/method.md §7)
+            cfg = replace(self.detector, threshold=max(self.detector.threshold, 150.0))
+            detections = np.stack([detect_discs(images[c], windows[c], cfg) for c in range(2)])
+        else:
+            detections = np.stack([detect_markers(images[c], windows[c], self.detector) for c in range(2)])
         return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions,
                      markers_world=X)
 
@@ -670,6 +708,8 @@ class Lab:
         self.state.version += 1
 
     def close(self) -> None:
+        if getattr(self, "renderer", None) is not None:
+            self.renderer.close()
         self._cancel_fit()
         self._executor.shutdown(wait=False, cancel_futures=True)
 
