@@ -13,10 +13,12 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 run: $(VENV)/.installed
+	bash scripts/install_gl.sh
 	$(PY) -m app
 
 test: $(VENV)/.installed
 	bash scripts/install_chromium.sh
+	bash scripts/install_gl.sh
 	$(PY) -m pytest -q
 
 bench: $(VENV)/.installed

@@ -30,6 +30,8 @@ class Args:
     """Seed of the rig, marker plate, noise and targets."""
     sigma: float = 0.1
     """Marker position noise in the images, pixels."""
+    renderer: Literal["realistic", "flat"] = "realistic"
+    """Camera images: realistic (MuJoCo: shaded arm, occlusion, blur, noise) or flat (discs on black)."""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -44,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     from app.lab_state import LabSettings
 
     settings = LabSettings(robot=args.robot, seed=args.seed, sigma_px=args.sigma)
+    from app.lab import Lab
+
+    Lab.renderer_kind = args.renderer
     if args.headless:
         if args.out is None:
             print("--headless needs --out DIR", file=sys.stderr)
