@@ -170,7 +170,7 @@ class Lab:
         realistic = self.renderer.name == "realistic"
         if realistic:
             t0 = time.perf_counter()
-            images = np.stack([self.renderer.render(q, v)[0] for v in self.views])
+            images = np.stack([self.renderer.render(q, v, with_depth=False)[0] for v in self.views])
             self._render_times = (self._render_times + [time.perf_counter() - t0])[-5:]
             budget = self.render_budget_s
             if budget is not None and len(self._render_times) == 5 and np.median(self._render_times) > budget:

@@ -1,6 +1,7 @@
 """Renderers of the simulated cameras: one interface, two implementations.
 
-``renderer.render(q, camera) → (image (H, W) uint8, depth (H, W) float32)`` and
+``renderer.render(q, camera) → (image (H, W) uint8, depth (H, W) float32)`` (``with_depth=False``:
+depth None, faster) and
 ``renderer.visible(q, camera, depth) → (M,) bool``, for
 
 - :class:`~projkin.sim.render.realistic.RealisticRenderer` — MuJoCo offscreen: meshes, floor,
@@ -56,11 +57,12 @@ class FlatRenderer:
         T = robot.joint_placements(q)
         return np.vstack([[0.0, 0.0, 0.0], T[:, :3, 3], robot.T_world_flange(q)[:3, 3]])
 
-    def render(self, q: np.ndarray, camera: CameraView) -> tuple[np.ndarray, np.ndarray]:
+    def render(self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
+               ) -> tuple[np.ndarray, np.ndarray | None]:
         X = self.scene.markers_world(q)
         img = render_view(camera, X, arm_points_world=self.arm_polyline(q), config=self.config,
                           jitter_px=self.jitter_px, rng=self.rng)
-        depth = np.full(img.shape, np.inf, np.float32)  # nothing hides anything
+        depth = np.full(img.shape, np.inf, np.float32) if with_depth else None  # nothing hides anything
         return img, depth
 
     def visible(self, q: np.ndarray, camera: CameraView, depth: np.ndarray | None = None) -> np.ndarray:

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from projkin.sim.render.flat import _sensor_noise  # a random crop of pre-drawn noise: ~free
+
 
 @dataclass
 class CameraEffects:
@@ -102,20 +104,21 @@ def apply_effects(gray: np.ndarray, depth: np.ndarray, lens: LensMap, effects: C
 
     Args:
         gray: (H0, W0) float32 ideal render, gray levels.
-        depth: (H0, W0) float32 depth along the optical axis, metres.
+        depth: (H0, W0) float32 depth along the optical axis, metres, or None.
         lens: from :func:`lens_map`.
         effects: blur, noise, exposure.
         rng: noise generator.
 
     Returns:
-        ``(image (H, W) uint8, depth (H, W) float32)``.
+        ``(image (H, W) uint8, depth (H, W) float32 or None)``.
     """
     img = cv2.remap(gray, lens.map_u, lens.map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    z = cv2.remap(depth, lens.map_u, lens.map_v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+    z = None if depth is None else cv2.remap(depth, lens.map_u, lens.map_v, cv2.INTER_NEAREST,
+                                             borderMode=cv2.BORDER_REPLICATE)
     if effects.exposure != 1.0:
         img *= np.float32(effects.exposure)
     if effects.blur_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), effects.blur_px)
     if effects.noise > 0:
-        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(effects.noise)
+        img += _sensor_noise(img.shape, rng) * np.float32(effects.noise)
     return np.clip(img, 0, 255).astype(np.uint8), z

@@ -329,8 +329,13 @@ class RealisticRenderer:
             self._lens[key] = lens_map(camera.K, camera.image_size, self.effects)
         return self._lens[key]
 
-    def render(self, q: np.ndarray, camera: CameraView) -> tuple[np.ndarray, np.ndarray]:
+    def render(self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
+               ) -> tuple[np.ndarray, np.ndarray | None]:
         """The camera's image at configuration ``q (n,)``.
+
+        Args:
+            with_depth: also read back the depth buffer (~25% of the time on a CPU rasteriser);
+                without it the depth returned is None.
 
         Returns:
             ``(image (H, W) uint8 gray, depth (H, W) float32 metres along the optical axis)``.
@@ -355,11 +360,11 @@ class RealisticRenderer:
         rect = mujoco.MjrRect(0, 0, W0, H0)
         mujoco.mjr_render(rect, self._mjv, self._mjr)
         rgb = np.empty((H0, W0, 3), np.uint8)
-        zbuf = np.empty((H0, W0), np.float32)
+        zbuf = np.empty((H0, W0), np.float32) if with_depth else None
         mujoco.mjr_readPixels(rgb, zbuf, rect, self._mjr)
-        rgb, zbuf = rgb[::-1], zbuf[::-1]  # GL rows run bottom-up
-        gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32)
-        depth = self._linear_depth(zbuf)
+        # GL rows run bottom-up: flip once, in the gray conversion's output
+        gray = cv2.flip(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), 0).astype(np.float32)
+        depth = None if zbuf is None else self._linear_depth(zbuf[::-1])
         return apply_effects(gray, depth, lens, self.effects, self.rng)
 
     def _linear_depth(self, zbuf: np.ndarray) -> np.ndarray:
