@@ -161,9 +161,25 @@ class MarkerFinder:
         self.config = config
         self.last = spec.seeds[camera].copy() if spec.kind == "blobs" else np.full((n_markers, 2), np.nan)
 
-    def _config(self, gray: np.ndarray) -> detection.DetectorConfig:
+    def _config(self, gray: np.ndarray, guess: np.ndarray) -> detection.DetectorConfig:
+        """The given config, else one whose threshold sits halfway between the discs' peak and
+        the plate around them near the guesses (a lit floor or arm elsewhere in the image must not
+        set it); Otsu's threshold of the whole image without guesses."""
         if self.config is not None:
             return self.config
+        base = detection.DetectorConfig()
+        r = base.window_px
+        H, W = gray.shape
+        levels = []
+        for u, v in guess[np.isfinite(guess).all(axis=1)]:
+            x0, y0 = int(max(round(u) - r, 0)), int(max(round(v) - r, 0))
+            patch = gray[y0:int(min(round(v) + r + 1, H)), x0:int(min(round(u) + r + 1, W))]
+            if patch.size >= 9:
+                lo, hi = np.percentile(patch, [10, 99.5])
+                if hi - lo > 30:
+                    levels.append(0.5 * (lo + hi))
+        if levels:
+            return detection.DetectorConfig(threshold=float(np.median(levels)))
         t, _ = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         return detection.DetectorConfig(threshold=float(max(t, 40.0)))
 
@@ -172,46 +188,87 @@ class MarkerFinder:
         if self.spec.kind == "aruco":
             return detection.detect_tags(image, self.spec.dictionary, self.spec.ids)
         gray = detection._as_gray(image)
-        config = self._config(gray)
         guess = self.last.copy()
         if predicted is not None:
             predicted = np.asarray(predicted, float)
             ok = np.isfinite(predicted).all(axis=1)
             guess[ok] = predicted[ok]
-        blobs = detection.find_blobs(gray, config)
+        config = self._config(gray, guess)
+        blobs = _on_dark(gray, detection.find_blobs(gray, config), config.threshold)
         # Spacing between markers bounds how far a match may be from its guess.
         g = guess[np.isfinite(guess).all(axis=1)]
         spacing = np.min([np.hypot(*(a - b)) for i, a in enumerate(g) for b in g[i + 1:]]) if len(g) > 1 else 50.0
         reach = max(0.45 * spacing, 4.0)
-        shift = _common_shift(blobs, guess, reach)
-        matched = detection.assign_blobs(blobs, guess + shift, reach)
-        ok = np.isfinite(matched).all(axis=1)
-        if ok.any():  # refine the shift on the matches, then match again
-            matched = detection.assign_blobs(blobs, guess + np.median(matched[ok] - guess[ok], axis=0), reach)
+        moved = _plate_motion(blobs, guess, reach)
+        matched = detection.assign_blobs(blobs, moved, reach)
         found = detection.detect_discs(gray, matched, config)
         ok = np.isfinite(found).all(axis=1)
         self.last[ok] = found[ok]
         return found
 
 
-def _common_shift(blobs: np.ndarray, guess: np.ndarray, reach: float) -> np.ndarray:
-    """(2,) the plate's image motion since the guess: of all shifts taking one guessed marker onto
-    one blob, the one that brings the most guesses within ``reach`` of a blob (least total
-    distance among ties). Markers move together, so this survives moves larger than their spacing,
-    where matching each marker to its nearest blob would swap them."""
-    g = guess[np.isfinite(guess).all(axis=1)]
+def _on_dark(gray: np.ndarray, blobs: np.ndarray, threshold: float) -> np.ndarray:
+    """The blobs that sit on a dark surround, as discs on a black plate do (highlights on a lit
+    arm or floor do not): most of a ring just outside the blob is below half the threshold."""
+    if len(blobs) == 0:
+        return blobs
+    binary = (gray > threshold).astype(np.uint8)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    H, W = gray.shape
+    keep = []
+    a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    for u, v in blobs:
+        k = labels[int(np.clip(round(v), 0, H - 1)), int(np.clip(round(u), 0, W - 1))]
+        r = np.sqrt(stats[k, cv2.CC_STAT_AREA] / np.pi) if k > 0 else 2.0
+        ring_r = 1.6 * r + 2.5
+        us = np.clip(np.round(u + ring_r * np.cos(a)).astype(int), 0, W - 1)
+        vs = np.clip(np.round(v + ring_r * np.sin(a)).astype(int), 0, H - 1)
+        keep.append(np.mean(gray[vs, us] < 0.5 * threshold) >= 0.75)
+    return blobs[np.array(keep, bool)]
+
+
+def _plate_motion(blobs: np.ndarray, guess: np.ndarray, reach: float) -> np.ndarray:
+    """The guesses moved as the plate moved since: of all 2D similarities (rotation, scale,
+    shift) taking two guessed markers onto two blobs, and all shifts taking one onto one, the one
+    that brings the most guesses within ``reach`` of a blob (least total distance among ties).
+    Markers move together, so this survives moves larger than their spacing, where matching each
+    marker to its nearest blob would swap them.
+
+    Returns:
+        (M, 2) moved guesses (NaN rows stay NaN).
+    """
+    ok = np.isfinite(guess).all(axis=1)
+    g = guess[ok]
     if len(g) == 0 or len(blobs) == 0:
-        return np.zeros(2)
-    cands = (blobs[None, :, :] - g[:, None, :]).reshape(-1, 2)
-    cands = np.vstack([np.zeros((1, 2)), cands])
-    best, best_key = np.zeros(2), (-1, 0.0)
-    for c in cands:
-        d = np.linalg.norm(g[:, None, :] + c - blobs[None, :, :], axis=-1).min(axis=1)
+        return guess.copy()
+    gc = g[:, 0] + 1j * g[:, 1]
+    bc = blobs[:, 0] + 1j * blobs[:, 1]
+    cands = [(1.0 + 0j, 0j)]  # z -> a z + t
+    cands += [(1.0 + 0j, b - z) for z in gc for b in bc]
+    for i in range(len(gc)):
+        for j in range(len(gc)):
+            if i == j:
+                continue
+            for a_ in range(len(bc)):
+                for b_ in range(len(bc)):
+                    if a_ == b_:
+                        continue
+                    a = (bc[b_] - bc[a_]) / (gc[j] - gc[i])
+                    if 0.6 < abs(a) < 1.6 and abs(np.angle(a)) < 0.8:  # a plate turns and scales little per step
+                        cands.append((a, bc[a_] - a * gc[i]))
+    best, best_key = cands[0], (-1, 0.0)
+    for a, t in cands:
+        moved = a * gc + t
+        d = np.abs(moved[:, None] - bc[None, :]).min(axis=1)
         hit = d <= reach
-        key = (int(hit.sum()), -float(d[hit].sum()) - 0.01 * float(np.hypot(*c)))
+        key = (int(hit.sum()), -float(d[hit].sum()) - 0.01 * abs(t + (a - 1) * gc.mean()))
         if key > best_key:
-            best, best_key = c, key
-    return best
+            best, best_key = (a, t), key
+    a, t = best
+    out = guess.copy()
+    moved = a * gc + t
+    out[ok] = np.c_[moved.real, moved.imag]
+    return out
 
 
 def _visit_order(q: np.ndarray) -> list[int]:
