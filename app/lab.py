@@ -34,7 +34,7 @@ from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.calibration import calibrate
 from projkin.metric import align_similarity, report_markdown, self_calibrate
-from projkin.detection import DetectorConfig, detect_discs, detect_markers
+from projkin.detection import DetectorConfig, detect_discs, detect_markers, local_threshold
 from projkin.kinematics import markers_at
 from projkin.kinematics import predict as predict_images
 from projkin.servo import Servo, ServoConfig
@@ -190,8 +190,10 @@ class Lab:
             if not np.isfinite(windows).all():
                 windows = np.where(np.isfinite(windows), windows, self.scene.rig.project(X))
         if realistic:  # shaded discs: perspective-corrected centres (one plate, docs/method.md §7)
-            cfg = replace(self.detector, threshold=max(self.detector.threshold, 150.0))
-            detections = np.stack([detect_discs(images[c], windows[c], cfg) for c in range(2)])
+            detections = np.stack([
+                detect_discs(images[c], windows[c], replace(self.detector, threshold=local_threshold(
+                    images[c], windows[c], self.detector.window_px) or self.detector.threshold))
+                for c in range(2)])
         else:
             detections = np.stack([detect_markers(images[c], windows[c], self.detector) for c in range(2)])
         return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions,

@@ -66,15 +66,22 @@ def accuracy(quick: bool) -> list[dict]:
             r = make_renderer(scene, plate=PlateLook(kind=kind), effects=EFFECTS, rng=np.random.default_rng(1))
             views = camera_views(scene.rig)
             qs = random_configurations(scene, n_q, max_offset=0.6, rng=np.random.default_rng(seed + 1))
+            # and the plate turned away by the last joint: its markers are hidden behind it
+            flipped = qs[: max(n_q // 3, 1)].copy()
+            flipped[:, -1] += np.pi
+            qs = np.vstack([qs, flipped])
             f = scene.rig.K_left[1, 1]
             window = int(max(24, 2.5 * f * 0.012 / distance))
             stats = {"raw": [], "corrected": [], "tags": []}
-            n_vis = n_found = n_hidden = n_hidden_reported = 0
+            n_vis = n_found = n_hidden = n_hidden_reported = n_vis70 = n_found70 = 0
             for q in qs:
                 truth_lr = scene.rig.project(scene.markers_world(q))
+                T_plate = scene.robot.T_world_flange(q) @ scene.plate.T_flange_plate
                 for c, view in enumerate(views):
                     img, depth = r.render(q, view)
                     vis = r.visible(q, view, depth)
+                    to_cam = view.T_world_camera[:3, 3] - T_plate[:3, 3]
+                    facing = T_plate[:3, 2] @ to_cam / np.linalg.norm(to_cam) >= np.cos(np.deg2rad(70.0))
                     truth = truth_lr[c]
                     if kind == "discs":
                         cfg = DetectorConfig(threshold=_otsu(img), window_px=window)
@@ -89,6 +96,8 @@ def accuracy(quick: bool) -> list[dict]:
                     inside = np.isfinite(truth).all(axis=1)
                     n_vis += int(vis.sum())
                     n_found += int((ok & vis).sum())
+                    n_vis70 += int((vis & facing).sum())
+                    n_found70 += int((ok & vis & facing).sum())
                     hidden = inside & ~vis
                     n_hidden += int(hidden.sum())
                     # a hidden marker "reported": found within a few pixels of where it would be
@@ -98,7 +107,8 @@ def accuracy(quick: bool) -> list[dict]:
             med = {k: float(np.nanmedian(v)) if len(v) else None for k, v in stats.items()}
             rows.append({"robot": robot, "distance_m": distance, "markers": kind, "renderer": r.name,
                          "median_raw_px": med["raw"], "median_px": med["corrected"] if kind == "discs" else med["tags"],
-                         "found_pct": 100.0 * n_found / max(n_vis, 1), "visible": n_vis, "hidden": n_hidden,
+                         "found_pct": 100.0 * n_found / max(n_vis, 1), "visible": n_vis,
+                         "found_70_pct": 100.0 * n_found70 / max(n_vis70, 1), "hidden": n_hidden,
                          "hidden_reported": n_hidden_reported})
             print(rows[-1], flush=True)
     return rows
@@ -312,11 +322,13 @@ def main() -> int:
         md += ["\n## Detection accuracy on realistic renders\n",
                "Median distance to the true projection of the marker centre, over the markers visible in the "
                "depth buffer; discs before (raw centroid) and after the perspective-bias correction "
-               "(vanishing line estimated from the discs). *hidden reported*: markers hidden (arm, plate back) "
-               "that the detector reported within 5 px of their projection.\n\n",
+               "(vanishing line estimated from the discs). *hidden reported*: markers hidden (arm, plate back; a third "
+               "of the configurations have the plate turned away by the last joint) that the detector reported within 5 px of their projection. Random configurations within ±0.6 rad "
+               "of the reference include grazing views of the plate (tags need ≥ ~3 px per module).\n\n",
                _table(res["accuracy"], [("robot", "robot"), ("distance_m", "distance [m]"), ("markers", "markers"),
                                         ("median_raw_px", "raw centroid [px]"), ("median_px", "median [px]"),
-                                        ("found_pct", "found [% of visible]"), ("visible", "visible"),
+                                        ("found_pct", "found [% of visible]"),
+                                        ("found_70_pct", "found, plate ≤ 70° from the view [%]"), ("visible", "visible"),
                                         ("hidden", "hidden"), ("hidden_reported", "hidden reported")])]
     if "model" in res:
         md += ["\n## Images → trials-from-images → calibrate → held-out\n",

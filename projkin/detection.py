@@ -21,6 +21,7 @@ __all__ = [
     "DetectorConfig",
     "find_blobs",
     "detect_markers",
+    "local_threshold",
     "assign_blobs",
     "MarkerTracker",
     "blob_conic",
@@ -90,6 +91,26 @@ def _components(patch: np.ndarray, threshold: float):
 def _background(patch: np.ndarray, threshold: float) -> float:
     dark = patch[patch <= threshold]
     return float(np.median(dark)) if dark.size else 0.0
+
+
+def local_threshold(image: np.ndarray, points: np.ndarray, window_px: int = 24) -> float | None:
+    """A threshold halfway between the markers' peak and their dark surround, measured in windows
+    around ``points (M, 2)`` (NaN rows skipped), so that a lit floor or arm elsewhere in the image
+    does not set it; None when no window shows a marker (contrast under 30 gray levels)."""
+    gray = _as_gray(image)
+    H, W = gray.shape
+    r = int(window_px)
+    levels = []
+    for u, v in np.asarray(points, float).reshape(-1, 2):
+        if not (np.isfinite(u) and np.isfinite(v)):
+            continue
+        x0, y0 = int(max(round(u) - r, 0)), int(max(round(v) - r, 0))
+        patch = gray[y0:int(min(round(v) + r + 1, H)), x0:int(min(round(u) + r + 1, W))]
+        if patch.size >= 9:
+            lo, hi = np.percentile(patch, [10, 99.5])
+            if hi - lo > 30:
+                levels.append(0.5 * (lo + hi))
+    return float(np.median(levels)) if levels else None
 
 
 def find_blobs(image: np.ndarray, config: DetectorConfig | None = None) -> np.ndarray:

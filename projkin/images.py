@@ -167,19 +167,9 @@ class MarkerFinder:
         set it); Otsu's threshold of the whole image without guesses."""
         if self.config is not None:
             return self.config
-        base = detection.DetectorConfig()
-        r = base.window_px
-        H, W = gray.shape
-        levels = []
-        for u, v in guess[np.isfinite(guess).all(axis=1)]:
-            x0, y0 = int(max(round(u) - r, 0)), int(max(round(v) - r, 0))
-            patch = gray[y0:int(min(round(v) + r + 1, H)), x0:int(min(round(u) + r + 1, W))]
-            if patch.size >= 9:
-                lo, hi = np.percentile(patch, [10, 99.5])
-                if hi - lo > 30:
-                    levels.append(0.5 * (lo + hi))
-        if levels:
-            return detection.DetectorConfig(threshold=float(np.median(levels)))
+        level = detection.local_threshold(gray, guess)
+        if level is not None:
+            return detection.DetectorConfig(threshold=level)
         t, _ = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         return detection.DetectorConfig(threshold=float(max(t, 40.0)))
 
