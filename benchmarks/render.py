@@ -17,7 +17,8 @@ fitted from image folders, and the lab's servo on realistic images.
 
     python benchmarks/render.py [--quick] [--only accuracy,model,servo,timing]
 
-Prints tables and writes benchmarks/results/render.md and render.json.
+Prints tables and writes benchmarks/results/render.md and render.json (a partial, quick or
+``MUJOCO_GL=osmesa`` run writes ``render_<parts>[_quick][_<backend>].md`` instead).
 """
 
 from __future__ import annotations
@@ -358,7 +359,9 @@ def main() -> int:
                                       ("render_pair_ms", "render [ms]"), ("detect_pair_ms", "detect [ms]"),
                                       ("total_pair_ms", "total [ms]")])]
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = "render_quick" if args.quick else "render"
+    # A partial or quick run, or another GL backend, never overwrites the full report.
+    name = "render" + ("" if parts >= {"accuracy", "model", "servo", "timing"} else "_" + "_".join(sorted(parts)))
+    name += ("_quick" if args.quick else "") + (f"_{os.environ['MUJOCO_GL']}" if os.environ.get("MUJOCO_GL") else "")
     (RESULTS / f"{name}.md").write_text("".join(md))
     (RESULTS / f"{name}.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
     print("".join(md))

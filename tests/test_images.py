@@ -103,10 +103,24 @@ def trial_qs(scene, joints=(0, 2), offsets=(-0.3, 0.0, 0.3)):
     return qs, js
 
 
-@pytest.mark.parametrize("kind", ["discs", "aruco"])
-def test_trials_from_images_keeps_identity(tmp_path, scene, kind):
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory, scene):
+    """One rendered folder per marker kind, shared by the tests (rendering is the slow part)."""
     qs, js = trial_qs(scene)
-    index, truth = write_folder(tmp_path / "rec", scene, kind, qs, js)
+    out = {}
+    for kind in ("discs", "aruco"):
+        try:
+            out[kind] = (*write_folder(tmp_path_factory.mktemp(kind), scene, kind, qs, js), qs, js)
+        except pytest.skip.Exception:
+            out[kind] = None
+    return out
+
+
+@pytest.mark.parametrize("kind", ["discs", "aruco"])
+def test_trials_from_images_keeps_identity(tmp_path, folders, scene, kind):
+    if folders[kind] is None:
+        pytest.skip("ArUco plates need the realistic renderer (no GL context here)")
+    index, truth, qs, js = folders[kind]
     out = tmp_path / "trials.json"
     r = run("trials-from-images", index, "-o", out, "-q")
     assert r.returncode == 0, r.stderr
@@ -120,9 +134,12 @@ def test_trials_from_images_keeps_identity(tmp_path, scene, kind):
     assert np.nanmedian(err) < (0.1 if kind == "discs" else 0.3)
 
 
-def test_lost_marker_is_null(tmp_path, scene):
-    qs, js = trial_qs(scene, joints=(0,), offsets=(-0.2, 0.0, 0.2))
-    index, truth = write_folder(tmp_path / "rec", scene, "discs", qs, js)
+def test_lost_marker_is_null(tmp_path, folders):
+    import shutil
+
+    src, truth, _, _ = folders["discs"]
+    shutil.copytree(src.parent, tmp_path / "rec")
+    index = tmp_path / "rec" / "index.json"
     # paint marker 2 out of the second left image
     img_path = index.parent / "img" / "left_001.png"
     img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
@@ -206,9 +223,8 @@ def test_all_markers_lost_is_an_error_and_writes_nothing(tmp_path, sentinel):
     assert_error(run("trials-from-images", index, "-o", tmp_path / "nodir" / "t.json"), "does not exist")
 
 
-def test_detect_blobs_with_the_model_and_tags(tmp_path, scene):
-    qs, js = trial_qs(scene, joints=(1,), offsets=(0.2,))
-    index, truth = write_folder(tmp_path / "rec", scene, "discs", qs, js)
+def test_detect_blobs_with_the_model_and_tags(tmp_path, scene, folders):
+    index, truth, qs, _ = folders["discs"]
     model = tmp_path / "model.json"
     pio.save_model(true_model(scene), model)
     left, right = index.parent / "img" / "left_000.png", index.parent / "img" / "right_000.png"
