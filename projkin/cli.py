@@ -690,7 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--aruco", metavar="DICT", default=None, help="OpenCV ArUco dictionary, e.g. DICT_4X4_50")
     d.add_argument("--ids", type=_int_list, default=None, metavar="I0,I1,...", help="tag id of each marker")
     d.add_argument("--model", metavar="MODEL.json", default=None, help="model predicting the discs (blobs)")
-    d.add_argument("--q", type=_float_list, default=None, metavar="q1,q2,...", help="joint readings (blobs)")
+    d.add_argument("--q", type=_float_list, default=None, metavar="q1,q2,...", help="joint readings (blobs); write --q=-0.1,... when the first one is negative")
     d.set_defaults(func=cmd_detect)
 
     ti = sub.add_parser("trials-from-images", help="detect markers in a projkin-images/1 folder, write trial data",

@@ -229,13 +229,14 @@ def test_detect_blobs_with_the_model_and_tags(tmp_path, scene, folders):
     pio.save_model(true_model(scene), model)
     left, right = index.parent / "img" / "left_000.png", index.parent / "img" / "right_000.png"
     q = ",".join(f"{v:.12g}" for v in qs[0])
-    r = run("detect", left, right, "--n-markers", 4, "--model", model, "--q", q)
+    assert q.startswith("-")  # a negative first reading needs --q=...
+    r = run("detect", left, right, "--n-markers", 4, "--model", model, f"--q={q}")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     found = np.array([out["left"], out["right"]], float)
     assert np.hypot(*(found - truth[0]).reshape(-1, 2).T).max() < 0.5
     assert_error(run("detect", left, right, "--n-markers", 4), "--model")
-    assert_error(run("detect", left, right, "--n-markers", 3, "--model", model, "--q", q), "markers")
+    assert_error(run("detect", left, right, "--n-markers", 3, "--model", model, f"--q={q}"), "markers")
     assert_error(run("detect", left, right, "--n-markers", 4, "--model", model, "--q", "1,2"), "--q")
     assert_error(run("detect", left, right, "--n-markers", 2, "--aruco", "DICT_4X4_50", "--ids", "3"), "--ids")
     assert_error(run("detect", left, tmp_path / "none.png", "--n-markers", 1, "--aruco", "DICT_4X4_50", "--ids", "3"),

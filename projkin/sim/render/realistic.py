@@ -392,17 +392,23 @@ class RealisticRenderer:
         for m, p in enumerate(self._points_plate):
             pts = np.c_[p[None, :2] + offsets, np.full(len(offsets), p[2] + 0.0006)]
             world = pts @ T[:3, :3].T + T[:3, 3]
-            if normal @ (centre_cam - world[0]) <= 0:  # the plate's back
+            to_cam = centre_cam - world[0]
+            cos = normal @ to_cam / np.linalg.norm(to_cam)
+            if cos <= 0:  # the plate's back
                 continue
             uv, z = camera.project(world)
             uv = self._distort(uv, camera)
+            f = float(camera.K[1, 1])
+            # Seen at a grazing angle the plate's depth changes by (z/f)·tan(angle) per pixel: the
+            # nearest pixel's depth may lie that much in front of the point itself.
+            slope = min(np.sqrt(max(1.0 - cos * cos, 0.0)) / max(cos, 1e-6), 30.0)
             ok = True
             for (u, v), zz in zip(uv, z):
                 iu, iv = int(round(u)), int(round(v))
                 if not (np.isfinite(u) and 0 <= iu < W and 0 <= iv < H):
                     ok = False
                     break
-                if depth[iv, iu] < zz - max(0.004, 0.002 * zz):
+                if depth[iv, iu] < zz - max(0.004, 0.002 * zz) - 1.5 * zz / f * slope:
                     ok = False
                     break
             out[m] = ok
