@@ -100,7 +100,7 @@ def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: Camera
 
             return RealisticRenderer(scene, plate=plate or PlateLook(), effects=effects or CameraEffects(), rng=rng,
                                      samples=samples)
-        except (RuntimeError, ImportError, OSError) as e:
+        except (RuntimeError, ImportError, OSError, AttributeError) as e:  # AttributeError: an old MuJoCo
             message = f"realistic renderer unavailable, using the flat renderer: {' '.join(str(e).split())[:300]}"
             if notice is not None:
                 notice(message)
