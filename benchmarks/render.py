@@ -296,6 +296,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="fewer configurations and cases (a smoke run)")
     ap.add_argument("--only", default="accuracy,model,servo,timing", help="comma-separated parts to run")
     args = ap.parse_args()
+    backend = os.environ.get("MUJOCO_GL", "")  # before the renderer sets it
     ok, why = gl_available()
     if not ok:
         print(f"no GL context ({why}): the realistic renderer is unavailable", file=sys.stderr)
@@ -361,7 +362,7 @@ def main() -> int:
     RESULTS.mkdir(parents=True, exist_ok=True)
     # A partial or quick run, or another GL backend, never overwrites the full report.
     name = "render" + ("" if parts >= {"accuracy", "model", "servo", "timing"} else "_" + "_".join(sorted(parts)))
-    name += ("_quick" if args.quick else "") + (f"_{os.environ['MUJOCO_GL']}" if os.environ.get("MUJOCO_GL") else "")
+    name += ("_quick" if args.quick else "") + (f"_{backend}" if backend else "")
     (RESULTS / f"{name}.md").write_text("".join(md))
     (RESULTS / f"{name}.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
     print("".join(md))
