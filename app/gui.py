@@ -78,6 +78,7 @@ class LabGui:
         self.server = server
         self.lab = lab
         lab.render_budget_s = 0.5  # a live lab falls back to flat images rather than lag
+        lab.render_samples = 0  # live: ~2x faster realistic images, centroids ~0.07 px instead of ~0.03
         self.scene = scene
         self.options = ViewOptions()
         self.overlays = OverlayBuilder(lab)

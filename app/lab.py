@@ -144,6 +144,9 @@ class Lab:
     #: to the flat renderer with a notice, so a crowded server stays responsive (the GUI sets it;
     #: None, for scripted runs, never switches).
     render_budget_s: float | None = None
+    #: Multisampling of the realistic renderer: 4 for accurate disc centroids (scripted runs), 0
+    #: renders a pair about twice as fast (the live GUI sets it).
+    render_samples: int = 4
 
     def _make_renderer(self) -> None:
         old = getattr(self, "renderer", None)
@@ -151,8 +154,9 @@ class Lab:
             old.close()
         # Its own noise generator: targets and plans (self.rng) stay those of the flat renderer.
         self.renderer = make_renderer(self.scene, self.renderer_kind, rng=np.random.default_rng([self.state.settings.seed, 7]),
-                                      notice=lambda m: self.notify(None, "Renderer", m))
-        self._renderer_kind_built = self.renderer_kind
+                                      notice=lambda m: self.notify(None, "Renderer", m),
+                                      samples=self.render_samples)
+        self._renderer_built = (self.renderer_kind, self.render_samples)
         self._render_times: list[float] = []
 
     def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None) -> Frame:
@@ -165,7 +169,7 @@ class Lab:
         """
         q = np.asarray(q, dtype=float)
         X = self.scene.markers_world(q)
-        if self.renderer_kind != self._renderer_kind_built:  # the View option changed
+        if (self.renderer_kind, self.render_samples) != self._renderer_built:  # the View option changed
             self._make_renderer()
         realistic = self.renderer.name == "realistic"
         if realistic:
