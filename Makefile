@@ -13,15 +13,18 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 run: $(VENV)/.installed
+	bash scripts/install_gl.sh
 	$(PY) -m app
 
 test: $(VENV)/.installed
 	bash scripts/install_chromium.sh
+	bash scripts/install_gl.sh
 	$(PY) -m pytest -q
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/bench_core.py
 	$(PY) benchmarks/bench_app.py
+	$(PY) benchmarks/render.py --quick
 
 clean:
 	rm -rf $(VENV) build *.egg-info
