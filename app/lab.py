@@ -16,12 +16,15 @@ from dataclasses import replace
 import numpy as np
 
 from app.align import align_projective_to_world
+from app.fit_pool import FitPool
 from app.lab_state import (
     Command,
     CommandKind,
     FitSummary,
     Frame,
     LabSettings,
+    PLAYBACK,
+    SERVO_METHODS,
     LabState,
     Phase,
     ServoLog,
@@ -46,6 +49,24 @@ from projkin.trials import TrialData
 VISIBILITY_MARGIN_PX = 30.0
 #: Markers closer than this in an image would merge into one blob.
 MIN_MARKER_SEPARATION_PX = 14.0
+#: Largest trials file a lab accepts (a projkin-trials/1 file of thousands of samples is < 5 MB).
+MAX_UPLOAD_BYTES = 20 * 2**20
+#: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
+_UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="upload")
+#: Servo periods one tick may run at most (fast playback on a slow loop), to keep it responsive.
+MAX_SERVO_STEPS_PER_TICK = 10
+#: Image error (px) at which the race table and plots mark "converged enough" (besides the
+#: servo's own tolerance).
+RACE_THRESHOLDS_PX = (0.5, 0.2)
+
+
+def playback_factor(playback: str) -> float | None:
+    """Simulated seconds per wall-clock second for a :data:`PLAYBACK` option; None = no pacing."""
+    if playback not in PLAYBACK:
+        raise ValueError(f"playback: {playback!r} is not one of {', '.join(PLAYBACK)}")
+    if playback == "as fast as possible":
+        return None
+    return float(playback.split("×")[0])
 
 
 class Lab:
@@ -54,14 +75,24 @@ class Lab:
     Args:
         settings: initial settings (robot, seed, noise, trial plan, servo gain).
         animate: frames drawn between two trial positions (0 for headless: no animation).
+        pool: worker pool for fits and metric upgrades, shared by the labs of one server (by
+            default the lab makes its own, one worker).
+        paced: run the servo at the plant's rate times the playback speed (the browser lab);
+            False runs one period per tick (headless, tests).
     """
 
-    def __init__(self, settings: LabSettings | None = None, *, animate: int = 0) -> None:
+    def __init__(self, settings: LabSettings | None = None, *, animate: int = 0,
+                 pool: FitPool | None = None, paced: bool = False) -> None:
         self.animate = int(animate)
+        self.paced = bool(paced)
         self.render_config = RenderConfig()
         self.detector = DetectorConfig()
         self.state = LabState(settings=(settings or LabSettings()).check())
-        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fit")
+        self._own_pool = pool is None
+        self._pool = pool if pool is not None else FitPool(1)
+        self._load_future: concurrent.futures.Future | None = None
+        self._next_servo_t = 0.0
+        self._race_queue: list[str] = []
         self._fit_future: concurrent.futures.Future | None = None
         self._metric_future: concurrent.futures.Future | None = None
         self._fit_progress: tuple[str, float] = ("", 0.0)
@@ -161,8 +192,16 @@ class Lab:
 
     # --- Commands ----------------------------------------------------------------------------
 
-    def tick(self) -> None:
-        """Carry out pending commands, then advance the current phase by one step."""
+    def tick(self, now: float | None = None) -> None:
+        """Carry out pending commands, then advance the current phase by one step.
+
+        Args:
+            now: wall-clock time (``time.perf_counter()``) for the paced servo.
+        """
+        if self._load_future is not None:
+            if not self._load_future.done():
+                return  # an upload is being parsed: commands wait (they stay queued)
+            self._finish_load()
         for cmd in self.state.pop_all():
             try:
                 self._handle(cmd)
@@ -176,7 +215,7 @@ class Lab:
         elif st.phase == Phase.FITTING:
             self._poll_fit()
         elif st.phase == Phase.SERVOING:
-            self._servo_step()
+            self._paced_servo(time.perf_counter() if now is None else now)
         if self._metric_future is not None and self._metric_future.done():
             self._finish_metric()
 
@@ -215,12 +254,25 @@ class Lab:
                 self._start_servo()
         elif k == CommandKind.STOP_SERVO:
             if st.phase == Phase.SERVOING:
+                self._race_queue = []  # Stop ends a race too
                 st.phase = Phase.FITTED
                 st.status = f"Servo stopped by the user after {st.log.iterations} iterations"
                 self._changed()
         elif k == CommandKind.LOAD_TRIALS:
             name, content = cmd.payload
-            self._load_trials(name, content)
+            if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
+                raise ValueError(f"cannot load trial data while {st.phase.value}")
+            check_upload_size(name, len(content))
+            st.status = f"Reading {name} ({len(content) / 2**20:.1f} MB)…"
+            self._load_name = name
+            self._load_future = _UPLOADS.submit(self._load_named, name, content)
+            self._changed()
+        elif k == CommandKind.BACK_TO_START:
+            self._back_to_start()
+        elif k == CommandKind.RACE:
+            self._start_race()
+        elif k == CommandKind.SCRUB:
+            self._scrub(cmd.payload)
         elif k == CommandKind.METRIC:
             if st.model is None:
                 raise ValueError("no model yet: press Fit model first")
@@ -234,6 +286,23 @@ class Lab:
                 "report": ("report.json", self.report_json),
             }[cmd.payload]
             self._downloads.append((cmd.client_id, name, content()))
+
+    def _load_named(self, name: str, content: bytes) -> None:
+        """:meth:`_load_trials` in the upload worker; every error names the file."""
+        try:
+            self._load_trials(name, content)
+        except Exception as e:
+            msg = str(e)
+            raise ValueError(msg if name in msg else f"{name}: {msg}") from e
+
+    def _finish_load(self) -> None:
+        fut, self._load_future = self._load_future, None
+        try:
+            fut.result()
+        except Exception as e:
+            self.state.status = f"Error: {e}"
+            self.notify(None, "Upload refused", str(e))
+            self._changed()
 
     def _require_model_for_servo(self) -> None:
         st = self.state
@@ -395,7 +464,7 @@ class Lab:
             # Called from the worker thread: a tuple assignment is atomic, the loop reads it.
             self._fit_progress = (str(stage), float(fraction))
 
-        self._fit_future = self._executor.submit(calibrate, trials, progress=progress)
+        self._fit_future = self._pool.submit(calibrate, trials, progress=progress)
         self._changed()
 
     def _cancel_fit(self) -> None:
@@ -407,7 +476,7 @@ class Lab:
         """Self-calibration (design.md §6) in the worker thread: the loop keeps running."""
         model, trials = self.state.model, self.state.trials
         self.state.metric_md = "*Metric upgrade running…*"
-        self._metric_future = self._executor.submit(self_calibrate, model, trials)
+        self._metric_future = self._pool.submit(self_calibrate, model, trials)
         self._changed()
 
     def _finish_metric(self) -> None:
@@ -438,6 +507,14 @@ class Lab:
             st.phase = Phase.TRIALS_DONE
             return
         stage, frac = self._fit_progress
+        ahead = self._pool.ahead(fut)
+        if ahead is not None:
+            status = f"Fit queued, {ahead} fit{'s' if ahead != 1 else ''} ahead (one shared worker pool)"
+            if status != st.status:
+                st.status = status
+                self._fit_started = time.perf_counter()  # the fit's own time starts when it runs
+                self._changed()
+            return
         if not fut.done():
             new = 100.0 * min(max(frac, 0.0), 1.0)
             if new != st.progress or stage not in st.status:
@@ -540,19 +617,115 @@ class Lab:
         st.goal_q = goal_q.copy()
         st.targets = frame.detections.copy()
         st.log = ServoLog()
+        st.race = {}
+        st.view_index = None
         st.phase = Phase.FITTED
         err = np.linalg.norm(st.frame.detections - st.targets, axis=-1)
         st.status = f"Target set: image error {np.nanmean(err):.1f} px. Press Start servo"
         self._changed()
 
-    def _start_servo(self) -> None:
+    def _start_servo(self, method: str | None = None) -> None:
         st = self.state
-        s = st.settings
+        s = st.settings if method is None else replace(st.settings, method=method)
+        if method is None:
+            self._race_queue = []  # a single run ends any race
         self._servo = self._make_controller(s, st.targets[0], st.targets[1])
-        st.log = ServoLog()
+        if st.start_q is None or method is None or method == SERVO_METHODS[0]:
+            st.start_q = st.q.copy()
+        st.log = ServoLog(method=s.method)
+        st.view_index = None
         st.phase = Phase.SERVOING
         st.status = f"Servoing ({s.method})…"
+        self._next_servo_t = 0.0  # the first period at once
         self._changed()
+
+    def _paced_servo(self, now: float) -> None:
+        """Servo periods due by ``now``: one per ``dt / speed`` of wall-clock time when paced."""
+        factor = playback_factor(self.state.settings.playback) if self.paced else None
+        if factor is None:
+            self._servo_step()
+            return
+        period = self.state.settings.dt / factor
+        if self._next_servo_t == 0.0 or now - self._next_servo_t > 1.0:
+            self._next_servo_t = now  # first period, or the loop fell far behind: no catch-up burst
+        steps = 0
+        while (self.state.phase == Phase.SERVOING and now >= self._next_servo_t
+               and steps < MAX_SERVO_STEPS_PER_TICK):
+            self._servo_step()
+            self._next_servo_t += period
+            steps += 1
+
+    def _servo_ended(self) -> None:
+        """After a run stopped (converged, gave up, safe stop): the race's next method, if any."""
+        st = self.state
+        if not self._race_queue:
+            return
+        st.race[st.log.method] = st.log
+        if len(self._race_queue) == 1:
+            self._race_queue = []
+            st.status = race_summary(st.race) + " Race done"
+            st.phase = Phase.CONVERGED if all(_converged(l) for l in st.race.values()) else Phase.FITTED
+            self._changed()
+            return
+        self._race_queue.pop(0)
+        st.q = st.start_q.copy()
+        st.frame = self.capture(st.q)
+        self._start_servo(self._race_queue[0])
+        n_done = len(st.race)
+        st.status = (f"Race: method {n_done + 1} of {n_done + len(self._race_queue)} "
+                     f"({self._race_queue[0]}) from the same start…")
+
+    def _start_race(self) -> None:
+        st = self.state
+        self._require_model_for_servo()
+        if st.targets is None:
+            raise ValueError("no target: press Random target (or set a goal configuration)")
+        if st.phase == Phase.SERVOING:
+            raise ValueError("stop the servo before starting a race")
+        if st.start_q is not None and st.log.iterations:
+            st.q = st.start_q.copy()  # the race starts where the last run started
+        st.start_q = st.q.copy()
+        st.race = {}
+        self._race_queue = list(SERVO_METHODS)
+        self._start_servo(self._race_queue[0])
+        st.status = f"Race: method 1 of {len(SERVO_METHODS)} ({SERVO_METHODS[0]}) from the same start…"
+
+    def _back_to_start(self) -> None:
+        st = self.state
+        if st.phase == Phase.SERVOING:
+            raise ValueError("stop the servo first: Back to start moves the arm")
+        if st.start_q is None:
+            raise ValueError("no servo run yet: Back to start returns to where the last run started")
+        st.q = st.start_q.copy()
+        st.frame = self.capture(st.q)
+        st.view_index = None
+        st.phase = Phase.FITTED
+        err = np.linalg.norm(st.frame.detections - st.targets, axis=-1) if st.targets is not None else None
+        err_txt = "" if err is None else f", image error {np.nanmean(err):.1f} px"
+        st.status = f"Back at the start of the last run{err_txt}. Press Start servo or Race all methods"
+        self._changed()
+
+    def _scrub(self, index) -> None:
+        """Show servo period ``index`` of the last run (arm, images, trails, plots), or live."""
+        st = self.state
+        if st.phase == Phase.SERVOING:
+            raise ValueError("the timeline replays a finished run: stop the servo first")
+        n = st.log.iterations
+        if index is None or n == 0:
+            st.view_index = None
+        else:
+            k = int(index)
+            if not 0 <= k < n:
+                raise ValueError(f"timeline: period {k} is outside 0..{n - 1}")
+            st.view_index = k
+        self._changed()
+
+    def shown_q(self) -> np.ndarray:
+        """The configuration on screen: the scrubbed period's, else the live one."""
+        st = self.state
+        if st.view_index is not None and st.view_index < st.log.iterations:
+            return st.log.q[st.view_index]
+        return st.q
 
     def _make_controller(self, s: LabSettings, target_left: np.ndarray, target_right: np.ndarray):
         """The chosen servo method; every one answers step(q, left, right) -> ServoCommand."""
@@ -579,21 +752,26 @@ class Lab:
         st.log.q.append(st.q.copy())
         st.log.qdot.append(qdot.copy())
         st.log.reason.append(str(cmd.reason))
+        st.log.detections.append(frame.detections.copy())
         it = st.log.iterations
         if cmd.converged:
+            st.log.converged = True
             st.phase = Phase.CONVERGED
             st.status = f"Servo: {cmd.error_px:.2f} px after {it} iterations. Converged"
             self._changed()
+            self._servo_ended()
             return
         if not np.any(qdot) and "probing" not in str(cmd.reason):  # a safe stop: markers lost, jump, ...
             st.phase = Phase.FITTED
             st.status = f"Servo stopped after {it} iterations: {cmd.reason}"
             self._changed()
+            self._servo_ended()
             return
         if it >= s.max_iterations:
             st.phase = Phase.FITTED
             st.status = f"Servo gave up after {it} iterations at {cmd.error_px:.2f} px ({cmd.reason})"
             self._changed()
+            self._servo_ended()
             return
         # Integrate the velocity command over one servo period (the robot's joint controller).
         st.q = np.clip(st.q + qdot * s.dt, self.robot.q_lower, self.robot.q_upper)
@@ -671,10 +849,65 @@ class Lab:
 
     def close(self) -> None:
         self._cancel_fit()
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        if self._metric_future is not None:
+            self._metric_future.cancel()
+        if self._own_pool:
+            self._pool.shutdown()
 
 
 def _servo_config(s: LabSettings, q_lower: np.ndarray, q_upper: np.ndarray) -> ServoConfig:
     """ServoConfig from the lab's settings and the arm's joint limits."""
     return ServoConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=min(2.5, s.lam_0), dt=s.dt,
                        q_lower=q_lower, q_upper=q_upper)
+
+
+def check_upload_size(name: str, n_bytes: int) -> None:
+    """Raise ValueError naming the file when it is over :data:`MAX_UPLOAD_BYTES`."""
+    if n_bytes > MAX_UPLOAD_BYTES:
+        raise ValueError(f"{name}: {n_bytes / 2**20:.1f} MB is over the lab's upload limit of "
+                         f"{MAX_UPLOAD_BYTES / 2**20:.0f} MB")
+
+
+def _converged(log: ServoLog) -> bool:
+    return log.converged
+
+
+def periods_to(log: ServoLog, threshold_px: float) -> int | None:
+    """First servo period (1-based count) whose image error is at or below the threshold."""
+    for k, e in enumerate(log.error_px):
+        if e <= threshold_px:
+            return k + 1
+    return None
+
+
+def joint_path_length(log: ServoLog) -> float:
+    """Σ‖q(k+1) − q(k)‖ over the run (rad; metres count as they are for prismatic joints)."""
+    if len(log.q) < 2:
+        return 0.0
+    Q = np.stack(log.q)
+    return float(np.linalg.norm(np.diff(Q, axis=0), axis=1).sum())
+
+
+def race_rows(race: dict) -> list[dict]:
+    """One row per method: periods to each threshold, final error, joint path length."""
+    rows = []
+    for method, log in race.items():
+        rows.append({
+            "method": method,
+            "periods_to_px": {f"{t:g}": periods_to(log, t) for t in RACE_THRESHOLDS_PX},
+            "final_error_px": log.error_px[-1] if log.error_px else None,
+            "joint_path": joint_path_length(log),
+            "periods": log.iterations,
+            "converged": log.converged,
+            "end": log.reason[-1] if log.reason else "",
+        })
+    return rows
+
+
+def race_summary(race: dict) -> str:
+    """One sentence for the status line."""
+    parts = []
+    for r in race_rows(race):
+        p = r["periods_to_px"][f"{RACE_THRESHOLDS_PX[0]:g}"]
+        parts.append(f"{r['method']} {'–' if p is None else p}")
+    return f"Race from one start, periods to {RACE_THRESHOLDS_PX[0]:g} px: " + ", ".join(parts) + "."

@@ -18,6 +18,9 @@ import numpy as np
 
 ROBOTS = ("rx90", "ur5")
 GAIN_MODES = ("adaptive", "constant")
+#: Servo playback: how fast simulated time runs against the wall clock ("1×" = the plant's own
+#: rate, one period of ``dt`` per ``dt`` seconds).
+PLAYBACK = ("0.1×", "0.25×", "0.5×", "1× (real time)", "2×", "5×", "10×", "as fast as possible")
 # Servo methods the lab can switch between on the same target (issue: side by side).
 SERVO_METHODS = ("projkin (model)", "projkin (eq 25)", "calibrated IBVS", "Broyden UVS")
 
@@ -43,6 +46,9 @@ class CommandKind(str, enum.Enum):
     LOAD_TRIALS = "load trials"  # payload: (file name, bytes)
     DOWNLOAD = "download"  # payload: "model" | "trials" | "log" | "report"
     METRIC = "metric upgrade"
+    BACK_TO_START = "back to start"  # the arm back to where the last servo run started
+    RACE = "race"  # every servo method from the same start on the same target
+    SCRUB = "scrub"  # payload: servo period to show (int), or None for the live state
 
 
 @dataclass
@@ -87,23 +93,53 @@ class LabSettings:
     dt: float = 0.1
     max_iterations: int = 300
     n_held_out: int = 8
+    playback: str = PLAYBACK[3]
 
     def check(self) -> "LabSettings":
-        if self.robot not in ROBOTS:
-            raise ValueError(f"robot: {self.robot!r} is not one of {', '.join(ROBOTS)}")
-        if self.method not in SERVO_METHODS:
-            raise ValueError(f"method: {self.method!r} is not one of {', '.join(SERVO_METHODS)}")
-        if self.gain not in GAIN_MODES:
-            raise ValueError(f"gain: {self.gain!r} is not one of {', '.join(GAIN_MODES)}")
-        if not (self.sigma_px >= 0):
-            raise ValueError(f"sigma_px must be >= 0, got {self.sigma_px}")
-        if not (0.05 <= self.span <= 3.0):
-            raise ValueError(f"span must be within [0.05, 3.0] rad, got {self.span}")
-        if not (3 <= int(self.n_steps) <= 50):
-            raise ValueError(f"n_steps must be within [3, 50], got {self.n_steps}")
-        if not (self.lam > 0) or not (self.lam_0 > 0):
-            raise ValueError(f"lam and lam_0 must be > 0, got {self.lam}, {self.lam_0}")
+        """Raise ValueError naming the field unless every value is within :data:`LIMITS`.
+
+        The GUI's widgets show the same limits, and the server checks every value a browser
+        sends against them (a client can send anything, not only what its widgets allow).
+        """
+        for name, options in (("robot", ROBOTS), ("method", SERVO_METHODS), ("gain", GAIN_MODES),
+                              ("playback", PLAYBACK)):
+            if getattr(self, name) not in options:
+                raise ValueError(f"{name}: {getattr(self, name)!r} is not one of {', '.join(options)}")
+        for name, (lo, hi) in LIMITS.items():
+            v = getattr(self, name)
+            label = LABELS.get(name, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{label}: expected a number, got {v!r}")
+            if not np.isfinite(v):
+                raise ValueError(f"{label}: must be a finite number, got {v}")
+            if name in INTEGER_FIELDS and float(v) != int(v):
+                raise ValueError(f"{label}: must be a whole number, got {v}")
+            if not (lo <= v <= hi):
+                raise ValueError(f"{label}: {v:g} is outside [{lo:g}, {hi:g}]")
+        if not isinstance(self.auto_plan, (bool, np.bool_)):
+            raise ValueError(f"auto_plan: expected true or false, got {self.auto_plan!r}")
         return self
+
+
+#: Allowed range of every numeric setting (inclusive); the widgets use the same numbers.
+LIMITS: dict[str, tuple[float, float]] = {
+    "seed": (0, 10**6),
+    "sigma_px": (0.0, 2.0),
+    "span": (0.2, 2.0),
+    "n_steps": (3, 25),
+    "lam": (0.1, 15.0),
+    "lam_0": (2.5, 15.0),
+    "dt": (0.01, 1.0),
+    "max_iterations": (1, 2000),
+    "n_held_out": (0, 50),
+}
+INTEGER_FIELDS = {"seed", "n_steps", "max_iterations", "n_held_out"}
+#: What the GUI calls each setting (messages name the widget a user sees).
+LABELS = {
+    "seed": "Seed", "sigma_px": "Noise σ (px)", "span": "Trial span (rad)",
+    "n_steps": "Positions per motion", "lam": "λ (constant gain)", "lam_0": "λ₀ (adaptive gain)",
+    "dt": "Servo period dt (s)", "max_iterations": "Max servo periods", "n_held_out": "Held-out views",
+}
 
 
 @dataclass
@@ -165,6 +201,9 @@ class ServoLog:
     q: list[np.ndarray] = field(default_factory=list)
     qdot: list[np.ndarray] = field(default_factory=list)
     reason: list[str] = field(default_factory=list)
+    detections: list[np.ndarray] = field(default_factory=list)  # (2, M, 2) per period, for replay
+    method: str = ""
+    converged: bool = False
 
     @property
     def iterations(self) -> int:
@@ -226,6 +265,9 @@ class LabState:
     metric: Any = None  # projkin.metric.MetricResult
     T_world_metric: tuple | None = None  # (s, R (3, 3), t (3,)): similarity onto the world, drawing only
     data_source: str = "simulated"  # or the name of an uploaded trials file
+    start_q: np.ndarray | None = None  # (n,) where the last servo run started (Back to start)
+    race: dict = field(default_factory=dict)  # method -> ServoLog, in the order they ran
+    view_index: int | None = None  # timeline: the servo period shown, None = live
     version: int = 0  # bumped whenever something the GUI shows changed
     commands: collections.deque = field(default_factory=collections.deque)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -248,6 +290,9 @@ class LabState:
         self.metric = None
         self.T_world_metric = None
         self.data_source = "simulated"
+        self.start_q = None
+        self.race = {}
+        self.view_index = None
 
     def push(self, kind: CommandKind, payload: Any = None, client_id: int | None = None) -> None:
         with self.lock:
