@@ -2,21 +2,40 @@
 
 Callbacks only record what the user asked for (a command in the lab's queue, or a setting);
 the loop in ``app.server`` does the work and then calls :meth:`LabGui.update`, which copies the
-lab's state into the widgets. Every widget is created on the server's GUI, so all connected
-browsers share one lab and a reconnecting browser finds it as it was.
+lab's state into the widgets. The widgets are created on one browser's GUI (``client.gui``: a
+lab per browser) or, in presenter mode, on the server's (one lab everyone sees, one driver).
+
+Every value a browser sends is checked here against :data:`app.lab_state.LIMITS` — the limits
+the widgets show — whatever the widget would allow: a refused value is reported and the widget
+goes back to the value in use.
 
 Button labels are part of the lab's interface (tests and lecture notes use them): "Run trial
-motions", "Fit model", "Random target", "Start servo", "Stop servo", "Reset".
+motions", "Fit model", "Random target", "Start servo", "Stop servo", "Reset", "Back to start",
+"Race all methods".
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
+from typing import Callable
 
 import numpy as np
 import viser
 import viser.uplot
 
-from app.lab import Lab
-from app.lab_state import GAIN_MODES, ROBOTS, SERVO_METHODS, CommandKind, LabSettings, Phase
+from app.lab import MAX_UPLOAD_BYTES, RACE_THRESHOLDS_PX, Lab, check_upload_size, race_rows
+from app.lab_state import (
+    GAIN_MODES,
+    LIMITS,
+    PLAYBACK,
+    ROBOTS,
+    SERVO_METHODS,
+    CommandKind,
+    LabSettings,
+    Phase,
+)
+from app.render import compose
+from projkin.servo import ServoConfig
 from app.overlays import OverlayBuilder, ViewOptions
 from app.scene import LabScene
 
@@ -46,70 +65,85 @@ HELP_SERVO = (
 )
 HELP_METRIC = (
     "All operators share one projective-to-metric map: their ±i eigenvectors lie on the plane "
-    "at infinity and on the absolute conic (design.md §6). Fixing both upgrades the model to "
+    "at infinity and on the absolute conic (docs/method.md §6). Fixing both upgrades the model to "
     "metric up to scale: axis angles, link lengths (largest = 1), DH rows and both cameras' K, "
     "refined by a metric bundle adjustment — shown beside the simulator's truth."
 )
 HELP_METHOD = (
     "Switch methods on the same target: projkin's laws use only the fitted projective model; "
     "calibrated IBVS is given the true intrinsics, camera poses and kinematics; Broyden probes "
-    "each joint, then updates its Jacobian from the motion it sees."
+    "each joint, then updates its Jacobian from the motion it sees. **Race all methods** runs "
+    "all four from the same start on the same target, one after the other, with the same gains "
+    "(the paper's Fig 6 compares gains the same way)."
 )
+HELP_PLAYBACK = (
+    "The servo runs at the plant's rate (one period of dt = 0.1 s, 10 Hz, as the paper's rig) "
+    "times the playback speed. After a run, drag the **Timeline** to replay it: the arm, both "
+    "images, the trail and the plots follow."
+)
+RACE_COLORS = ("#c83232", "#e08a00", "#3050c0", "#2a9d4b")
 HELP_FRAME = (
     "Green: markers triangulated from the detections; cyan: the model's H(q)M₀; orange: joint "
     "axes, the kernels of Ĥᵢ(q); grey: the true axes. The projective frame differs from the "
     "world by an unknown 4×4 (eq 5): one is fitted here *only to draw it* on the arm."
 )
 
-# Buttons allowed per phase (the lab rejects the others anyway; this shows it).
-_ENABLED = {
-    "trials": {Phase.IDLE, Phase.TRIALS_DONE, Phase.FITTED, Phase.CONVERGED},
-    "fit": {Phase.TRIALS_DONE, Phase.FITTED, Phase.CONVERGED},
-    "target": {Phase.FITTED, Phase.CONVERGED},
-    "start": {Phase.FITTED, Phase.CONVERGED},
-    "stop": {Phase.SERVOING},
-}
-
 
 class LabGui:
-    """Builds the GUI for a lab and keeps it in sync with the lab's state."""
+    """Builds the GUI for a lab and keeps it in sync with the lab's state.
 
-    def __init__(self, server: viser.ViserServer, lab: Lab, scene: LabScene) -> None:
-        self.server = server
+    Args:
+        api: where the widgets go: a ``viser.ClientHandle`` (this browser only) or the
+            ``viser.ViserServer`` (every browser).
+        lab, scene: the lab shown and its 3-D scene.
+        may_drive: ``may_drive(client_id)`` says whether that browser may change anything
+            (presenter mode: only the presenter); refused browsers get a message.
+    """
+
+    def __init__(self, api, lab: Lab, scene: LabScene,
+                 may_drive: Callable[[int | None], bool] | None = None) -> None:
+        self.server = api  # a ClientHandle or the ViserServer: both have .gui and .scene
         self.lab = lab
         self.scene = scene
+        self.may_drive = may_drive or (lambda _client_id: True)
         self.options = ViewOptions()
         self.overlays = OverlayBuilder(lab)
         self._last = {}
-        gui = server.gui
+        self.refused = ""  # the last refused value's message, shown under the status
+        gui = api.gui
         s = lab.state.settings
         gui.configure_theme(dark_mode=False, control_width="large", show_logo=False)
 
         self.status = gui.add_markdown(self._status_md())
         self.progress = gui.add_progress_bar(0.0, animated=False)
+        self.why = gui.add_markdown("")  # why buttons are disabled, refused values
 
         with gui.add_folder("Setup"):
             self.robot = gui.add_dropdown("Robot", ROBOTS, initial_value=s.robot,
                                           hint="Applied by Reset")
-            self.seed = gui.add_number("Seed", s.seed, min=0, max=10**6, step=1,
+            self.seed = gui.add_number("Seed", s.seed, min=LIMITS["seed"][0], max=LIMITS["seed"][1], step=1,
                                        hint="Rig, marker plate, noise and targets; applied by Reset")
-            self.sigma = gui.add_slider("Noise σ (px)", 0.0, 2.0, 0.05, s.sigma_px,
-                                        hint="Marker position noise in the rendered images")
+            self.sigma = gui.add_slider("Noise σ (px)", *LIMITS["sigma_px"], 0.05, s.sigma_px,
+                                        hint="Marker position noise in the rendered images; "
+                                             "applies to the next images")
             self.reset = gui.add_button("Reset", color="gray", icon=viser.Icon.REFRESH)
 
         with gui.add_folder("Trial motions"):
             self.auto_plan = gui.add_checkbox("Plan spans automatically", s.auto_plan,
                                               hint="Widest motion up to the span, within limits and "
                                                    "with every marker visible")
-            self.span = gui.add_slider("Trial span (rad)", 0.2, 2.0, 0.05, s.span)
-            self.steps = gui.add_slider("Positions per motion", 3, 25, 1, s.n_steps)
+            self.span = gui.add_slider("Trial span (rad)", *LIMITS["span"], 0.05, s.span,
+                                       hint="Applies to the next Run trial motions")
+            self.steps = gui.add_slider("Positions per motion", *LIMITS["n_steps"], 1, s.n_steps,
+                                        hint="Applies to the next Run trial motions")
             self.run_trials = gui.add_button("Run trial motions", icon=viser.Icon.PLAYER_PLAY)
             gui.add_markdown(HELP_TRIALS)
 
         with gui.add_folder("Model"):
             self.fit = gui.add_button("Fit model", icon=viser.Icon.MATH_FUNCTION, disabled=True)
-            self.upload = gui.add_upload_button("Upload trials (projkin-trials/1)", icon=viser.Icon.UPLOAD,
-                                                mime_type="application/json")
+            self.upload = gui.add_upload_button(
+                "Upload trials (projkin-trials/1)", icon=viser.Icon.UPLOAD, mime_type="application/json",
+                hint=f"A projkin-trials/1 JSON file, at most {MAX_UPLOAD_BYTES // 2**20} MB (docs/interface.md)")
             self.table = gui.add_markdown("")
             gui.add_markdown(HELP_FIT)
             with gui.add_folder("Metric upgrade", expand_by_default=False):
@@ -134,11 +168,21 @@ class LabGui:
             self.method = gui.add_dropdown("Servo method", SERVO_METHODS, initial_value=s.method)
             gui.add_markdown(HELP_METHOD)
             self.gain = gui.add_dropdown("Gain mode", GAIN_MODES, initial_value=s.gain)
-            self.lam = gui.add_slider("λ (constant gain, 1/s)", 0.1, 15.0, 0.1, s.lam)
-            self.lam_0 = gui.add_slider("λ₀ (adaptive gain at zero error, 1/s)", 2.5, 15.0, 0.1, s.lam_0)
+            self.lam = gui.add_slider("λ (constant gain, 1/s)", *LIMITS["lam"], 0.1, s.lam)
+            self.lam_0 = gui.add_slider("λ₀ (adaptive gain at zero error, 1/s)", *LIMITS["lam_0"], 0.1, s.lam_0)
+            self.playback = gui.add_dropdown("Playback speed", PLAYBACK, initial_value=s.playback,
+                                             hint="Servo periods of dt = 0.1 s shown at this speed")
             self.start = gui.add_button("Start servo", color="green", icon=viser.Icon.PLAYER_PLAY,
                                         disabled=True)
             self.stop = gui.add_button("Stop servo", color="red", icon=viser.Icon.PLAYER_STOP, disabled=True)
+            self.back = gui.add_button("Back to start", icon=viser.Icon.ARROW_BACK_UP, disabled=True,
+                                       hint="The arm back to where the last servo run started")
+            self.race = gui.add_button("Race all methods", icon=viser.Icon.FLAG, disabled=True,
+                                       hint="All four servo methods from the same start on the same target")
+            self.timeline = gui.add_slider("Timeline (servo period)", 0, 1, 1, 0, disabled=True,
+                                           hint="Replay the last run: drag to a period")
+            self.servo_why = gui.add_markdown("")
+            gui.add_markdown(HELP_PLAYBACK)
             gui.add_markdown(HELP_SERVO)
 
         with gui.add_folder("View", expand_by_default=False):
@@ -169,21 +213,34 @@ class LabGui:
                              "of the selected marker · blue: predicted trial circle (View folder)")
         with self.panel.add_tab("Plots", viser.Icon.CHART_LINE):
             self.plot_error = gui.add_uplot(
-                (np.zeros(1), np.ones(1)),
-                (viser.uplot.Series(label="iteration"),
-                 viser.uplot.Series(label="error (px)", stroke="#c83232", width=2)),
-                title="Image error (log)", scales={"x": {"time": False, "auto": True},
-                                                   "y": {"distr": 3, "log": 10}},
-                aspect=1.6)
+                (np.zeros(1), np.ones(1), np.full(1, TOL_PX)),
+                (viser.uplot.Series(label="period"),
+                 viser.uplot.Series(label="error (px)", stroke="#c83232", width=2),
+                 viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1,
+                                    dash=(6.0, 4.0))),
+                title="Image error (log scale)", scales=_LOG_Y, axes=_axes("image error (px)"),
+                aspect=1.6, padding=_PADDING)
             n = lab.n_joints
             self._plot_joints_n = n
             self.plot_joints = self._make_joint_plot(n)
             self.plot_cond = gui.add_uplot(
                 (np.zeros(1), np.ones(1)),
-                (viser.uplot.Series(label="iteration"),
+                (viser.uplot.Series(label="period"),
                  viser.uplot.Series(label="cond(J)", stroke="#3050c0", width=2)),
-                title="cond(J)", scales={"x": {"time": False, "auto": True}, "y": {"distr": 3, "log": 10}},
-                aspect=1.6)
+                title="Condition number of the image Jacobian", scales=_LOG_Y, axes=_axes("cond(J)"),
+                aspect=1.6, padding=_PADDING)
+        with self.panel.add_tab("Race", viser.Icon.FLAG):
+            self.race_md = gui.add_markdown("Press **Race all methods** (Servo folder) once a "
+                                            "target is set.")
+            self.plot_race = gui.add_uplot(
+                (np.zeros(1),) + tuple(np.ones(1) for _ in SERVO_METHODS) + (np.full(1, TOL_PX),),
+                (viser.uplot.Series(label="period"),)
+                + tuple(viser.uplot.Series(label=m, stroke=c, width=2, spanGaps=False)
+                        for m, c in zip(SERVO_METHODS, RACE_COLORS))
+                + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1,
+                                      dash=(6.0, 4.0)),),
+                title="Race: image error per method, same start and target", scales=_LOG_Y,
+                axes=_axes("image error (px)"), aspect=1.3, padding=_PADDING)
         self.panel.dock_left()
         self.panel.set_width(440)
 
@@ -216,14 +273,28 @@ class LabGui:
             (viser.uplot.Series(label="iteration"),)
             + tuple(viser.uplot.Series(label=f"q{i + 1}", stroke=colors[i % len(colors)], width=1.5)
                     for i in range(n)),
-            title="Joint angles (rad)", scales={"x": {"time": False, "auto": True}}, aspect=1.6)
+            title="Joint angles", scales={"x": {"time": False, "auto": True}},
+            axes=_axes("joint angle (rad)"), aspect=1.6, padding=_PADDING)
+
+    def _refuse(self, event, message: str) -> None:
+        self.refused = message
+        self.lab.notify(_client_id(event), "Refused", message)
+        self.lab.state.version += 1  # show it
+
+    def _allowed(self, event) -> bool:
+        cid = _client_id(event)
+        if cid is None or self.may_drive(cid):
+            return True
+        self.lab.notify(cid, "Read-only", "Presenter mode: the presenter drives this lab; you watch.")
+        return False
 
     def _wire(self) -> None:
         lab = self.lab
 
         def command(kind):
             def cb(event) -> None:
-                lab.push(kind, client_id=_client_id(event))
+                if self._allowed(event):
+                    lab.push(kind, client_id=_client_id(event))
             return cb
 
         self.run_trials.on_click(command(CommandKind.RUN_TRIALS))
@@ -232,43 +303,98 @@ class LabGui:
         self.random_target.on_click(command(CommandKind.RANDOM_TARGET))
         self.start.on_click(command(CommandKind.START_SERVO))
         self.stop.on_click(command(CommandKind.STOP_SERVO))
+        self.back.on_click(command(CommandKind.BACK_TO_START))
+        self.race.on_click(command(CommandKind.RACE))
 
         @self.reset.on_click
         def _(event) -> None:
-            lab.push(CommandKind.RESET, self.settings_from_widgets(), client_id=_client_id(event))
+            if not self._allowed(event):
+                return
+            try:
+                settings = self.settings_from_widgets().check()
+            except ValueError as e:
+                self._refuse(event, f"Reset refused: {e}")
+                return
+            lab.push(CommandKind.RESET, settings, client_id=_client_id(event))
 
         @self.set_goal.on_click
         def _(event) -> None:
-            goal = np.array([h.value for h in self.goal_sliders], float)
-            lab.push(CommandKind.TARGET_FROM_GOAL, goal, client_id=_client_id(event))
+            if self._allowed(event):
+                goal = np.array([h.value for h in self.goal_sliders], float)
+                if not np.isfinite(goal).all():
+                    self._refuse(event, "goal configuration: every joint needs a finite value")
+                    return
+                lab.push(CommandKind.TARGET_FROM_GOAL, goal, client_id=_client_id(event))
 
         @self.upload.on_upload
         def _(event) -> None:
             f = self.upload.value
-            lab.push(CommandKind.LOAD_TRIALS, (f.name or "upload.json", f.content),
-                     client_id=_client_id(event))
+            name = f.name or "upload.json"
+            if not self._allowed(event):
+                return
+            try:
+                check_upload_size(name, len(f.content))
+            except ValueError as e:
+                self._refuse(event, str(e))
+                return
+            lab.push(CommandKind.LOAD_TRIALS, (name, f.content), client_id=_client_id(event))
+            # Drop the handle's copy: the lab holds the bytes until they are parsed.
+            self.upload._impl.value = type(f)("", b"")
 
         for button, kind in ((self.dl_model, "model"), (self.dl_trials, "trials"),
                              (self.dl_log, "log"), (self.dl_report, "report")):
             button.on_click(lambda event, kind=kind: lab.push(CommandKind.DOWNLOAD, kind,
                                                               client_id=_client_id(event)))
 
-        # Settings that take effect at once (read by the loop at the next trial/servo start).
-        def live_settings(_event) -> None:
-            st = lab.state.settings
-            st.sigma_px = float(self.sigma.value)
-            st.auto_plan = bool(self.auto_plan.value)
-            st.span = float(self.span.value)
-            st.n_steps = int(self.steps.value)
-            st.method = str(self.method.value)
-            st.gain = str(self.gain.value)
-            st.lam = float(self.lam.value)
-            st.lam_0 = float(self.lam_0.value)
+        @self.timeline.on_update
+        def _(event) -> None:
+            if self._allowed(event) and event.client_id is not None:  # a person dragged it
+                lab.push(CommandKind.SCRUB, int(self.timeline.value), client_id=_client_id(event))
 
-        for h in (self.sigma, self.auto_plan, self.span, self.steps, self.method, self.gain, self.lam, self.lam_0):
-            h.on_update(live_settings)
+        # Settings: each value a browser sends is checked against LIMITS (LabSettings.check)
+        # before it is used; a refused value is reported and the widget set back.
+        fields = [(self.robot, "robot", str), (self.seed, "seed", None), (self.sigma, "sigma_px", float),
+                  (self.auto_plan, "auto_plan", bool), (self.span, "span", float),
+                  (self.steps, "n_steps", None), (self.method, "method", str), (self.gain, "gain", str),
+                  (self.lam, "lam", float), (self.lam_0, "lam_0", float),
+                  (self.playback, "playback", str)]
+        # Robot and seed only apply on Reset: their checked values wait here till then.
+        self._pending = {"robot": lab.state.settings.robot, "seed": lab.state.settings.seed}
 
-        def view_options(_event) -> None:
+        def on_setting(event, handle, name: str, conv) -> None:
+            current = self._pending[name] if name in self._pending else getattr(lab.state.settings, name)
+            value = handle.value
+            try:
+                if not self._allowed(event):
+                    raise PermissionError
+                if conv is None:  # whole numbers: check the number as sent, then store an int
+                    replace(lab.state.settings, **{name: float(value)}).check()
+                    value = int(value)
+                else:
+                    value = conv(value)
+                replace(lab.state.settings, **{name: value}).check()
+            except (ValueError, TypeError, OverflowError, PermissionError) as e:
+                if not isinstance(e, PermissionError):
+                    self._refuse(event, f"{handle.label}: refused ({e}); kept {current}")
+                if handle.value != current:
+                    handle.value = current  # back to the value in use (its callback accepts it)
+                return
+            if value == current:
+                return  # nothing changed (e.g. the widget set back after a refusal)
+            if name in self._pending:
+                self._pending[name] = value
+            else:
+                setattr(lab.state.settings, name, value)
+            if self.refused and self.refused.startswith(handle.label):
+                self.refused = ""
+                lab.state.version += 1
+
+        for handle, name, conv in fields:
+            handle.on_update(lambda event, h=handle, n=name, c=conv: on_setting(event, h, n, c))
+
+        def view_options(event) -> None:
+            if not self._allowed(event):
+                return
             self.options.zoom = bool(self.zoom.value)
             v = self.circles.value
             self.options.circles_joint = None if v == "off" else int(v.split()[-1]) - 1
@@ -286,14 +412,8 @@ class LabGui:
             h.on_update(view_options)
 
     def settings_from_widgets(self) -> LabSettings:
-        s = self.lab.state.settings
-        return LabSettings(
-            robot=str(self.robot.value), seed=int(self.seed.value), sigma_px=float(self.sigma.value),
-            auto_plan=bool(self.auto_plan.value), span=float(self.span.value),
-            n_steps=int(self.steps.value), method=str(self.method.value), gain=str(self.gain.value),
-            lam=float(self.lam.value),
-            lam_0=float(self.lam_0.value), dt=s.dt, max_iterations=s.max_iterations,
-            n_held_out=s.n_held_out)
+        """The settings Reset applies: the checked values (never a widget's raw value)."""
+        return replace(self.lab.state.settings, robot=self._pending["robot"], seed=self._pending["seed"])
 
     # --- Update from state -------------------------------------------------------------------
 
@@ -309,7 +429,55 @@ class LabGui:
             setattr(handle, attr, value)
 
     def render_images(self) -> list[np.ndarray]:
-        return self.overlays.display_images(self.options)
+        """Display images with overlays, and the servo run's trail up to the period shown."""
+        st = self.lab.state
+        log = st.log
+        if st.frame is None or not log.detections or st.phase == Phase.TRIALS:
+            return self.overlays.display_images(self.options)
+        k = len(log.detections) if st.view_index is None else st.view_index + 1
+        trail = np.stack(log.detections[:k])  # (K, 2, M, 2)
+        out = []
+        for c, ov in enumerate(self.overlays.overlays(self.options)):
+            ov.trails = list(ov.trails) + [trail[:, c]]
+            if st.view_index is not None:
+                ov.caption = f"{ov.caption}  |  replay: period {st.view_index + 1} of {log.iterations}"
+            roi = self.overlays.roi(c) if self.options.zoom else None
+            out.append(compose(st.frame.images[c], ov, scale=self.options.scale, roi=roi))
+        return out
+
+    def disabled_reasons(self) -> dict[str, str]:
+        """Why each disabled button is disabled (empty for an enabled one), in words."""
+        st = self.lab.state
+        ph = st.phase
+        sim = st.data_source == "simulated"
+        busy = {Phase.TRIALS: "wait: trial motions are running", Phase.FITTING: "wait: the fit is running",
+                Phase.SERVOING: "the servo is running (Stop servo first)"}.get(ph)
+        if self.lab.uploading:
+            busy = "wait: the uploaded file is being read"
+        no_model = ("needs a model of this rig: press Fit model" if sim or st.model is None
+                    else self.lab.upload_mismatch or "the model is of another rig")
+        out = {}
+        out["Run trial motions"] = busy or ""
+        out["Fit model"] = busy or ("" if st.trials is not None else "needs trial data: press Run trial "
+                                    "motions or upload a trials file")
+        can_target = st.model is not None and self.lab.model_drives_arm
+        out["Random target"] = busy or ("" if can_target else no_model)
+        out["Set target from goal"] = out["Random target"]
+        no_target = "needs a target: press Random target"
+        if busy:
+            out["Start servo"] = busy
+        elif not can_target:
+            out["Start servo"] = no_model
+        else:
+            out["Start servo"] = "" if st.targets is not None else no_target
+        out["Stop servo"] = "" if ph == Phase.SERVOING else "the servo is not running"
+        out["Race all methods"] = out["Start servo"]
+        out["Back to start"] = busy or ("" if st.start_q is not None else "no servo run yet")
+        out["Metric upgrade"] = busy if ph in (Phase.TRIALS, Phase.FITTING) else (
+            "" if st.model is not None else "needs a model: press Fit model")
+        out["Timeline"] = (busy if ph == Phase.SERVOING else
+                           ("" if st.log.iterations > 1 else "replays a servo run: none yet"))
+        return out
 
     def update(self, images: list[np.ndarray] | None = None) -> None:
         lab = self.lab
@@ -318,15 +486,33 @@ class LabGui:
         self._set("status_cameras", self.status_cameras, "content", self._status_md())
         self._set("progress", self.progress, "value", float(round(st.progress, 1)))
         ph = st.phase
-        sim = st.data_source == "simulated"
-        self._set("d_trials", self.run_trials, "disabled", ph not in _ENABLED["trials"])
-        self._set("d_fit", self.fit, "disabled", st.trials is None or ph not in _ENABLED["fit"])
-        can_target = st.model is not None and sim and ph in _ENABLED["target"]
-        self._set("d_target", self.random_target, "disabled", not can_target)
-        self._set("d_goal", self.set_goal, "disabled", not can_target)
-        self._set("d_start", self.start, "disabled", not (can_target and st.targets is not None))
-        self._set("d_stop", self.stop, "disabled", ph not in _ENABLED["stop"])
-        self._set("d_upload", self.upload, "disabled", ph in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING))
+        why = self.disabled_reasons()
+        buttons = {"Run trial motions": self.run_trials, "Fit model": self.fit,
+                   "Random target": self.random_target, "Set target from goal": self.set_goal,
+                   "Start servo": self.start, "Stop servo": self.stop, "Back to start": self.back,
+                   "Race all methods": self.race, "Metric upgrade": self.metric, "Timeline": self.timeline}
+        for label, handle in buttons.items():
+            reason = why[label]
+            self._set("d_" + label, handle, "disabled", bool(reason))
+            # The tooltip says why while disabled (the hint line below lists them too).
+            self._set("h_" + label, handle, "hint", f"Disabled: {reason}" if reason else None)
+        self._set("d_upload", self.upload, "disabled",
+                  ph in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING) or self.lab.uploading)
+        lines = [f"⚠ {self.refused}"] if self.refused else []
+        for label in ("Fit model", "Random target", "Start servo"):
+            if why[label] and not why["Run trial motions"]:
+                lines.append(f"*{label}* — {why[label]}")
+                break  # the next step only: the others follow from it
+        self._set("why", self.why, "content", "\n\n".join(lines))
+        servo_lines = [f"*{label}* — {why[label]}" for label in ("Start servo", "Back to start", "Timeline")
+                       if why[label]]
+        self._set("servo_why", self.servo_why, "content", "Disabled: " + "; ".join(servo_lines)
+                  if servo_lines else "")
+        n_log = st.log.iterations
+        self._set("tl_max", self.timeline, "max", max(1, n_log - 1))
+        shown = (n_log - 1 if st.view_index is None else st.view_index) if n_log else 0
+        # Follows the run live; the value set here reaches the callback with no client (ignored).
+        self._set("tl_value", self.timeline, "value", max(0, shown))
 
         if self._goal_folder_robot is not lab.robot:
             self._build_goal_sliders()
@@ -343,8 +529,8 @@ class LabGui:
 
         self._set("table", self.table, "content", self._table_md())
         self._set("metric_md", self.metric_md, "content", st.metric_md)
-        self._set("d_metric", self.metric, "disabled", st.model is None)
         self._update_plots()
+        self._update_race()
         if images is not None:
             self.img_left.image = images[0]
             self.img_right.image = images[1]
@@ -369,30 +555,75 @@ class LabGui:
             lines.append(f"\n⚠ {w}")
         return "\n".join(lines)
 
+    def _update_race(self) -> None:
+        race = self.lab.state.race
+        key = tuple((m, log.iterations) for m, log in race.items())
+        if self._last.get("race") == key:
+            return
+        self._last["race"] = key
+        if not race:
+            self.race_md.content = ("Press **Race all methods** (Servo folder) once a target is set: "
+                                    "every method from the same start, one after the other.")
+            self.plot_race.data = (np.zeros(1),) + tuple(np.ones(1) for _ in SERVO_METHODS) + (np.full(1, TOL_PX),)
+            return
+        n = max(log.iterations for log in race.values())
+        x = np.arange(1, n + 1, dtype=float)
+        ys = []
+        for m in SERVO_METHODS:
+            y = np.full(n, np.nan)  # NaN after a method stopped: its curve ends there
+            if m in race and race[m].iterations:
+                e = np.maximum(np.asarray(race[m].error_px, float), 1e-3)
+                y[: len(e)] = e
+            ys.append(y)
+        self.plot_race.data = (x,) + tuple(ys) + (np.full(n, TOL_PX),)
+        t1, t2 = RACE_THRESHOLDS_PX
+        rows = [f"| method | periods to {t1:g} px | to {t2:g} px | final error (px) | joint path (rad) |",
+                "|:---|---:|---:|---:|---:|"]
+        for r in race_rows(race):
+            p1, p2 = (r["periods_to_px"][f"{t:g}"] for t in RACE_THRESHOLDS_PX)
+            end = "" if r["converged"] else " (did not converge)"
+            rows.append(f"| {r['method']}{end} | {'–' if p1 is None else p1} | {'–' if p2 is None else p2} | "
+                        f"{r['final_error_px']:.2f} | {r['joint_path']:.2f} |")
+        self.race_md.content = ("\n".join(rows) + "\n\nSame start, same target, same gains "
+                                f"({self.lab.state.settings.gain}). – = never reached.")
+
     def _update_plots(self) -> None:
-        log = self.lab.state.log
-        n = log.iterations
+        st = self.lab.state
+        log = st.log
+        n = log.iterations if st.view_index is None else min(st.view_index + 1, log.iterations)
         if self._last.get("plot_n") == n and self._last.get("plot_log") is log:
             return
         self._last["plot_n"], self._last["plot_log"] = n, log
         if n == 0:
             x = np.zeros(1)
-            self.plot_error.data = (x, np.ones(1))
+            self.plot_error.data = (x, np.ones(1), np.full(1, TOL_PX))
             self.plot_cond.data = (x, np.ones(1))
             self.plot_joints.data = (x,) + tuple(np.zeros(1) for _ in range(self._plot_joints_n))
             return
-        x = np.arange(n, dtype=float)
-        err = np.maximum(np.asarray(log.error_px, float), 1e-3)  # log scale: no zeros
-        cond = np.asarray(log.cond, float)
+        x = np.arange(1, n + 1, dtype=float)
+        err = np.maximum(np.asarray(log.error_px[:n], float), 1e-3)  # log scale: no zeros
+        cond = np.asarray(log.cond[:n], float)
         cond = np.where(np.isfinite(cond) & (cond > 0), cond, np.nan)
         if np.isnan(cond).all():
             cond = np.ones(n)
         else:
             cond = np.where(np.isnan(cond), np.nanmax(cond), cond)
-        self.plot_error.data = (x, err)
+        self.plot_error.data = (x, err, np.full(n, TOL_PX))
         self.plot_cond.data = (x, cond)
-        Q = np.stack(log.q)
+        Q = np.stack(log.q[:n])
         self.plot_joints.data = (x,) + tuple(Q[:, i] for i in range(Q.shape[1]))
+
+
+#: The servo's convergence threshold (RMS image error), drawn as a line on the error plots.
+TOL_PX = ServoConfig().tol_px
+_LOG_Y = {"x": {"time": False, "auto": True}, "y": {"distr": 3, "log": 10}}
+_PADDING = (14, 10, 0, 4)  # top, right, bottom, left (px): room for the top tick label
+
+
+def _axes(y_label: str) -> tuple:
+    """An x axis titled "servo period" and a y axis with the given title, room for the ticks."""
+    return (viser.uplot.Axis(label="servo period (dt = 0.1 s)", labelSize=18, size=36),
+            viser.uplot.Axis(label=y_label, labelSize=18, size=56))
 
 
 def _client_id(event) -> int | None:

@@ -304,6 +304,24 @@ class Lab:
             self.notify(None, "Upload refused", str(e))
             self._changed()
 
+    @property
+    def uploading(self) -> bool:
+        """An uploaded file is being read (commands wait)."""
+        return self._load_future is not None
+
+    @property
+    def model_drives_arm(self) -> bool:
+        """The model describes this simulated rig, so it can servo the arm."""
+        return self.state.model is not None and self.state.data_source == "simulated"
+
+    @property
+    def upload_mismatch(self) -> str:
+        """Why the model of uploaded trials cannot drive this arm ("" when it can)."""
+        if self.state.data_source == "simulated":
+            return ""
+        return (f"the model was fitted to {self.state.data_source}, recorded on another rig: it "
+                "cannot drive this simulated arm (download it instead)")
+
     def _require_model_for_servo(self) -> None:
         st = self.state
         if st.model is None:
@@ -718,6 +736,8 @@ class Lab:
             if not 0 <= k < n:
                 raise ValueError(f"timeline: period {k} is outside 0..{n - 1}")
             st.view_index = k
+        q = st.q if st.view_index is None else st.log.q[st.view_index]
+        st.frame = self.capture(q)  # re-rendered at that period's configuration
         self._changed()
 
     def shown_q(self) -> np.ndarray:

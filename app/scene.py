@@ -204,7 +204,7 @@ class LabScene:
         if self._world is not lab.scene:
             self._model = None
             self._build_world()
-        q = st.q
+        q = lab.shown_q()  # the timeline's period when scrubbing, else the live configuration
         for name, T in lab.robot.geometry_placements(q).items():
             h = self._robot.meshes.get(name)
             if h is not None:

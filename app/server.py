@@ -1,27 +1,67 @@
-"""The browser lab: a Viser server, the lab's GUI and scene, and the loop that runs it all.
+"""The browser lab: a Viser server giving every browser its own lab, and the loop that runs them.
 
-One loop thread owns the lab: it carries out the commands the GUI callbacks queued, advances
-the current phase by one step (a trial position, a poll of the fit running in its worker
-thread, or one servo iteration), renders the camera images and sends one batched scene + GUI
-update (``server.atomic()``). Viser's event loop only ever relays messages, so neither a fit
-nor a slow browser can stall it.
+Each connected browser gets a :class:`LabSession`: its own :class:`~app.lab.Lab` (robot, rig,
+trials, model, servo), 3-D scene and GUI, built on ``client.scene`` / ``client.gui`` so nothing
+one browser does shows in another. A browser that reloads or drops finds its lab again within
+the reconnect grace period (a token in the browser's localStorage says which lab is its own);
+after that the lab is freed. Fits of all labs share one worker pool, so a class pressing Fit at
+once queues ("Fit queued, 3 fits ahead") instead of thrashing the cores.
+
+In presenter mode (``--presenter``) there is one lab on the server's shared GUI: the first
+browser drives it, every other browser watches the same lab read-only (for a lecture).
+
+One loop thread owns the labs: for each it carries out the commands the GUI callbacks queued,
+advances the current phase (a trial position, a poll of the fit, servo periods due at the
+plant's rate), and, only when something changed, renders the camera images and sends one
+batched scene + GUI update (``atomic()``). An idle lab costs nothing but a version check.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+import traceback
+import uuid
+from dataclasses import dataclass, replace
 
 import viser
 
+from app.fit_pool import FitPool
 from app.gui import LabGui
 from app.lab import Lab
 from app.lab_state import LabSettings, Phase
 from app.scene import LabScene, default_camera_pose
 
-#: Phases that change the picture at every step, even when no command arrived. (Not FITTING:
-#: the fit's progress bumps the state's version, and rendering meanwhile would only slow it.)
-_ACTIVE = {Phase.TRIALS, Phase.SERVOING}
+#: localStorage key of the browser's lab token (which lab is this browser's on reconnect).
+TOKEN_KEY = "projkin-lab-token"
+#: Phases in which a lab whose browser left keeps running (so a fit or a servo run finishes).
+_BUSY = {Phase.TRIALS, Phase.FITTING, Phase.SERVOING}
+
+
+@dataclass
+class LabSession:
+    """One lab and the browser that shows it.
+
+    Attributes:
+        lab: the lab (state machine, simulator, pipeline).
+        scene, gui: its 3-D scene and GUI on ``api`` (None while no browser shows it).
+        api: the browser's ``ClientHandle``, or the ``ViserServer`` in presenter mode.
+        client_id: the browser's Viser client id (None in presenter mode).
+        token: the lab's id, kept in the browser's localStorage for reconnects.
+        left_at: ``time.monotonic()`` when its browser left, None while connected.
+        version: the lab state version last sent.
+        updates: scene + image updates sent.
+    """
+
+    lab: Lab
+    scene: LabScene | None
+    gui: LabGui | None
+    api: object
+    client_id: int | None
+    token: str
+    left_at: float | None = None
+    version: int = -1
+    updates: int = 0
 
 
 class LabServer:
@@ -29,26 +69,52 @@ class LabServer:
 
     Args:
         host, port: where to listen (127.0.0.1 by default: pass ``--host 0.0.0.0`` to share).
-        settings: initial lab settings.
+        settings: initial settings of every new lab.
         animate: in-between frames drawn between trial positions.
-        rate_hz: loop rate; each servo iteration is one loop step (dt of simulated time).
+        rate_hz: loop rate (display updates per second at most, per lab).
         verbose: let Viser print its banner.
+        max_labs: labs at most (connected and in their reconnect grace period); a browser beyond
+            that is told the lab is full.
+        presenter: one lab for everyone: the first browser drives, the others watch.
+        grace_s: how long a lab whose browser left is kept for a reconnect.
+        fit_workers: fits running at the same time (the shared pool; the rest queue).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, settings: LabSettings | None = None,
-                 *, animate: int = 3, rate_hz: float = 25.0, verbose: bool = True) -> None:
-        self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
-        self.lab = Lab(settings, animate=animate)
-        self.scene = LabScene(self.server, self.lab)
-        self.gui = LabGui(self.server, self.lab, self.scene)
+                 *, animate: int = 3, rate_hz: float = 25.0, verbose: bool = True, max_labs: int = 32,
+                 presenter: bool = False, grace_s: float = 120.0, fit_workers: int = 1) -> None:
+        if int(max_labs) < 1:
+            raise ValueError(f"max_labs must be >= 1, got {max_labs}")
+        if not grace_s >= 0:
+            raise ValueError(f"grace_s must be >= 0, got {grace_s}")
+        self.settings = (settings or LabSettings()).check()
+        self.animate = int(animate)
         self.rate_hz = float(rate_hz)
-        self.updates = 0  # scene + image updates sent (for the benchmark)
-        self._version = -1
+        self.max_labs = int(max_labs)
+        self.presenter = bool(presenter)
+        self.grace_s = float(grace_s)
+        self.pool = FitPool(fit_workers)
+        self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
+        self._lock = threading.RLock()
+        self._sessions: dict[str, LabSession] = {}
+        self._by_client: dict[int, LabSession] = {}
+        self.presenter_id: int | None = None
+        self._presenter_token: str | None = None
+        self._presenter_left: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
+        self.refused_clients = 0  # browsers turned away because the lab was full
+        if self.presenter:
+            self.server.gui.configure_theme(dark_mode=False, control_width="large", show_logo=False)
+            lab = self._new_lab()
+            scene = LabScene(self.server, lab)
+            gui = LabGui(self.server, lab, scene, may_drive=lambda cid: cid == self.presenter_id)
+            self._shared = LabSession(lab, scene, gui, self.server, None, "presenter")
+            self._sessions["presenter"] = self._shared
+            self._send_update(self._shared)
         self.server.on_client_connect(self._on_connect)
-        self._send_update()
+        self.server.on_client_disconnect(self._on_disconnect)
 
     @property
     def port(self) -> int:
@@ -60,45 +126,250 @@ class LabServer:
         host = "127.0.0.1" if host in ("0.0.0.0", "") else host
         return f"http://{host}:{self.port}"
 
+    # --- Sessions ----------------------------------------------------------------------------
+
+    def sessions(self) -> list[LabSession]:
+        """All labs (connected ones and those in their reconnect grace period)."""
+        with self._lock:
+            return list(self._sessions.values())
+
+    def session_of(self, client_id: int) -> LabSession | None:
+        """The lab a browser sees (in presenter mode: the one lab)."""
+        with self._lock:
+            if self.presenter:
+                return self._shared
+            return self._by_client.get(int(client_id))
+
+    @property
+    def lab(self) -> Lab:
+        """The lab, when there is exactly one (presenter mode, or one browser): tests, benchmarks."""
+        return self._only().lab
+
+    @property
+    def gui(self) -> LabGui:
+        return self._only().gui
+
+    @property
+    def scene(self) -> LabScene:
+        return self._only().scene
+
+    def _only(self) -> LabSession:
+        with self._lock:
+            live = [s for s in self._sessions.values() if s.gui is not None]
+        if len(live) != 1:
+            raise RuntimeError(f"{len(live)} labs are shown: ask session_of(client_id)")
+        return live[0]
+
+    def _new_lab(self) -> Lab:
+        return Lab(replace(self.settings), animate=self.animate, pool=self.pool, paced=True)
+
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        # Per-client view only; the lab itself is shared by every browser.
-        position, look_at = default_camera_pose(self.lab)
-        client.camera.up_direction = (0.0, 0.0, 1.0)
-        client.camera.position = position
-        client.camera.look_at = look_at
+        # Runs on Viser's thread pool: building a lab's scene and GUI never stalls the loop.
+        token = self._read_token(client)
+        if self.presenter:
+            self._connect_presenter(client, token)
+            _aim_camera(client, self._shared.lab)
+            return
+        with self._lock:
+            old = self._sessions.get(token) if token else None
+            if old is not None and old.left_at is None:
+                old = None  # the same token open in a second tab: that tab gets a lab of its own
+            if old is None:
+                self._free_expired(time.monotonic())
+                if len(self._sessions) >= self.max_labs:
+                    self._evict_oldest_detached()
+                if len(self._sessions) >= self.max_labs:
+                    self.refused_clients += 1
+                    full = True
+                else:
+                    full = False
+                    token = uuid.uuid4().hex
+                    # Reserve the place now: other browsers connecting meanwhile count it.
+                    self._sessions[token] = LabSession(None, None, None, client, client.client_id, token)  # type: ignore[arg-type]
+            else:
+                old.left_at = None  # not freed while we rebuild its GUI
+        if full:
+            client.gui.configure_theme(dark_mode=False, show_logo=False)
+            msg = (f"**The lab is full**: {self.max_labs} labs are in use on this server "
+                   f"(`--max-labs {self.max_labs}`). Try again in a few minutes, or ask for a larger limit.")
+            client.gui.add_markdown(msg)
+            client.add_notification("Lab full", msg.replace("**", "").replace("`", ""), color="red",
+                                    auto_close_seconds=None)
+            return
+        try:
+            client.gui.configure_theme(dark_mode=False, control_width="large", show_logo=False)
+            lab = old.lab if old is not None else self._new_lab()
+            _aim_camera(client, lab)
+            with lab.state.lock:  # the loop does not tick a lab without GUI; commands wait meanwhile
+                scene = LabScene(client, lab)
+                gui = LabGui(client, lab, scene)
+        except Exception:
+            with self._lock:  # give the place back
+                if old is None:
+                    self._sessions.pop(token, None)
+                else:
+                    old.left_at = time.monotonic()
+            raise
+        session = LabSession(lab, scene, gui, client, client.client_id, token)
+        with self._lock:
+            if client.client_id not in self.server.get_clients():  # left while we built it
+                session.left_at = time.monotonic()
+                session.scene = session.gui = None
+                session.api = None
+            else:
+                self._by_client[client.client_id] = session
+            self._sessions[token] = session
+        try:
+            client.local_storage.set_item(TOKEN_KEY, token)
+        except Exception:  # a browser without localStorage: no reconnect, the lab still works
+            pass
+        if old is not None:
+            client.add_notification("Welcome back", "Your lab is as you left it.", auto_close_seconds=4.0)
+
+    def _read_token(self, client: viser.ClientHandle) -> str | None:
+        try:
+            return client.local_storage.get_item(TOKEN_KEY, timeout=1.0)
+        except Exception:  # no answer (a scripted client), storage blocked, or it left
+            return None
+
+    def _connect_presenter(self, client: viser.ClientHandle, token: str | None) -> None:
+        with self._lock:
+            if self.presenter_id is None and (self._presenter_token is None or token == self._presenter_token):
+                self.presenter_id = client.client_id
+                self._presenter_left = None
+                if self._presenter_token is None:
+                    self._presenter_token = uuid.uuid4().hex
+                mine = True
+            else:
+                mine = False
+        if mine:
+            client.local_storage.set_item(TOKEN_KEY, self._presenter_token)
+            client.add_notification("Presenter", "You drive this lab; everyone else watches it.",
+                                    auto_close_seconds=6.0)
+        else:
+            client.add_notification("Watching", "Presenter mode: you watch the presenter's lab "
+                                    "(read-only).", auto_close_seconds=6.0)
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if self.presenter:
+                if client.client_id == self.presenter_id:
+                    self.presenter_id = None
+                    self._presenter_left = now
+                return
+            session = self._by_client.pop(client.client_id, None)
+            if session is not None:
+                session.left_at = now
+                session.api = None
+                session.gui = None  # its widgets died with the connection
+                session.scene = None
+
+    def _free_expired(self, now: float) -> None:
+        """Free labs whose browser left more than the grace period ago (lock held)."""
+        for token, s in list(self._sessions.items()):
+            if s.lab is not None and s.left_at is not None and now - s.left_at > self.grace_s:
+                del self._sessions[token]
+                s.lab.close()
+
+    def _evict_oldest_detached(self) -> None:
+        """Make room for a new browser: free the lab that has waited longest for its own."""
+        detached = [s for s in self._sessions.values() if s.lab is not None and s.left_at is not None]
+        if detached:
+            s = min(detached, key=lambda s: s.left_at)
+            del self._sessions[s.token]
+            s.lab.close()
+
+    def _presenter_handover(self, now: float) -> None:
+        """The presenter left and did not return within the grace period: the longest-connected
+        browser drives."""
+        if self._presenter_left is None or now - self._presenter_left <= self.grace_s:
+            return
+        clients = self.server.get_clients()
+        self._presenter_token = None
+        self._presenter_left = None
+        if clients:
+            cid = min(clients)
+            self.presenter_id = cid
+            self._presenter_token = uuid.uuid4().hex
+            clients[cid].local_storage.set_item(TOKEN_KEY, self._presenter_token)
+            clients[cid].add_notification("Presenter", "The presenter left: you drive this lab now.",
+                                          auto_close_seconds=6.0)
 
     # --- The loop ----------------------------------------------------------------------------
 
-    def step(self) -> bool:
-        """One loop iteration; returns whether an update was sent."""
-        self.lab.tick()
-        sent = False
-        if self.lab.state.version != self._version or self.lab.state.phase in _ACTIVE:
-            self._send_update()
-            sent = True
-        self._deliver()
+    def step(self) -> int:
+        """One loop iteration over every lab; returns how many updates were sent."""
+        now = time.perf_counter()
+        with self._lock:
+            self._free_expired(time.monotonic())
+            if self.presenter:
+                self._presenter_handover(time.monotonic())
+            sessions = [s for s in self._sessions.values() if s.lab is not None]
+        sent = 0
+        for s in sessions:
+            try:
+                sent += self._step_session(s, now)
+            except Exception as e:  # one lab's failure is reported in that lab only
+                self.loop_error = e
+                st = s.lab.state
+                st.status = f"Error: {e}"
+                st.phase = Phase.IDLE if st.model is None else Phase.FITTED
+                st.version += 1
+                traceback.print_exc()
         return sent
 
-    def _send_update(self) -> None:
-        self._version = self.lab.state.version
-        images = self.gui.render_images()
+    def _step_session(self, s: LabSession, now: float) -> int:
+        lab = s.lab
+        if s.gui is None:  # its browser left (or is being rebuilt): finish busy work, draw nothing
+            if lab.state.phase in _BUSY and not lab.state.lock.locked():
+                lab.tick(now)
+            return 0
+        if lab.state.lock.locked():
+            return 0  # its GUI is being (re)built on the connect thread
+        lab.tick(now)
+        sent = 0
+        if lab.state.version != s.version:
+            self._send_update(s)
+            sent = 1
+        self._deliver(s)
+        return sent
+
+    def _send_update(self, s: LabSession) -> None:
+        s.version = s.lab.state.version
+        images = s.gui.render_images()
         # Frustum textures: the same pictures, smaller (they are a few centimetres in the scene).
         small = [img[::2, ::2] for img in images]
-        with self.server.atomic():
-            self.scene.update(small)
-            self.gui.update(images)
-        self.updates += 1
+        with s.api.atomic():
+            s.scene.update(small)
+            s.gui.update(images)
+        s.updates += 1
 
-    def _deliver(self) -> None:
-        clients = self.server.get_clients()
-        for client_id, name, content in self.lab.pop_downloads():
-            target = clients.get(client_id) if client_id is not None else None
-            (target or self.server).send_file_download(name, content, save_immediately=True)
-        for client_id, title, body in self.lab.pop_notices():
-            # Notifications are per browser: the one who clicked, or everyone for scripted clicks.
-            targets = [clients[client_id]] if client_id in clients else list(clients.values())
-            for client in targets:
-                client.add_notification(title, body, auto_close_seconds=8.0, color="red")
+    def _deliver(self, s: LabSession) -> None:
+        lab = s.lab
+        downloads, notices = lab.pop_downloads(), lab.pop_notices()
+        if not downloads and not notices:
+            return
+        if self.presenter:
+            clients = self.server.get_clients()
+            for client_id, name, content in downloads:
+                target = clients.get(client_id) if client_id is not None else None
+                (target or self.server).send_file_download(name, content, save_immediately=True)
+            for client_id, title, body in notices:
+                targets = [clients[client_id]] if client_id in clients else list(clients.values())
+                for client in targets:
+                    client.add_notification(title, body, auto_close_seconds=8.0, color="red")
+            return
+        api = s.api
+        for _client_id, name, content in downloads:
+            api.send_file_download(name, content, save_immediately=True)
+        for _client_id, title, body in notices:
+            api.add_notification(title, body, auto_close_seconds=8.0, color="red")
+
+    @property
+    def updates(self) -> int:
+        """Scene + image updates sent, all labs (for the benchmark)."""
+        return sum(s.updates for s in self.sessions())
 
     def run(self) -> None:
         """Run the loop until :meth:`stop` (or Ctrl-C)."""
@@ -106,16 +377,7 @@ class LabServer:
         try:
             while not self._stop.is_set():
                 t0 = time.perf_counter()
-                try:
-                    self.step()
-                except Exception as e:  # keep serving; show the error instead of dying
-                    self.loop_error = e
-                    self.lab.state.status = f"Error: {e}"
-                    self.lab.state.phase = Phase.IDLE if self.lab.state.model is None else Phase.FITTED
-                    self.lab.state.version += 1
-                    import traceback
-
-                    traceback.print_exc()
+                self.step()
                 self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
         except KeyboardInterrupt:
             pass
@@ -130,5 +392,15 @@ class LabServer:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
-        self.lab.close()
+        for s in self.sessions():
+            if s.lab is not None:
+                s.lab.close()
+        self.pool.shutdown()
         self.server.stop()
+
+
+def _aim_camera(client: viser.ClientHandle, lab: Lab) -> None:
+    position, look_at = default_camera_pose(lab)
+    client.camera.up_direction = (0.0, 0.0, 1.0)
+    client.camera.position = position
+    client.camera.look_at = look_at
