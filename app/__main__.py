@@ -30,6 +30,10 @@ class Args:
     """Seed of the rig, marker plate, noise and targets."""
     sigma: float = 0.1
     """Marker position noise in the images, pixels."""
+    max_labs: int = 32
+    """Labs at most (one per browser, kept a while after it leaves); more browsers are told it is full."""
+    presenter: bool = False
+    """One lab for a lecture: the first browser drives it, every other browser watches read-only."""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -61,8 +65,12 @@ def main(argv: list[str] | None = None) -> int:
 
     from app.server import LabServer
 
-    lab = LabServer(args.host, args.port, settings)
-    print(f"projkin lab at {lab.url}  (Ctrl-C to stop)")
+    if args.max_labs < 1:
+        print(f"--max-labs must be >= 1, got {args.max_labs}", file=sys.stderr)
+        return 2
+    lab = LabServer(args.host, args.port, settings, max_labs=args.max_labs, presenter=args.presenter)
+    mode = "presenter mode: the first browser drives" if args.presenter else f"a lab per browser, up to {args.max_labs}"
+    print(f"projkin lab at {lab.url}  ({mode}; Ctrl-C to stop)")
     try:
         lab.run()
     finally:

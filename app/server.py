@@ -170,6 +170,7 @@ class LabServer:
             self._connect_presenter(client, token)
             _aim_camera(client, self._shared.lab)
             return
+        full = False
         with self._lock:
             old = self._sessions.get(token) if token else None
             if old is not None and old.left_at is None:
@@ -182,7 +183,6 @@ class LabServer:
                     self.refused_clients += 1
                     full = True
                 else:
-                    full = False
                     token = uuid.uuid4().hex
                     # Reserve the place now: other browsers connecting meanwhile count it.
                     self._sessions[token] = LabSession(None, None, None, client, client.client_id, token)  # type: ignore[arg-type]
