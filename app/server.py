@@ -320,8 +320,8 @@ class LabServer:
         return sent
 
     def _step_session(self, s: LabSession, now: float) -> int:
-        lab = s.lab
-        if s.gui is None:  # its browser left (or is being rebuilt): finish busy work, draw nothing
+        lab, gui, scene, api = s.lab, s.gui, s.scene, s.api  # the connect threads may clear them
+        if gui is None or scene is None or api is None:  # its browser left (or is being rebuilt): finish busy work, draw nothing
             if lab.state.phase in _BUSY and not lab.state.lock.locked():
                 lab.tick(now)
             return 0
@@ -330,19 +330,20 @@ class LabServer:
         lab.tick(now)
         sent = 0
         if lab.state.version != s.version:
-            self._send_update(s)
+            self._send_update(s, gui, scene, api)
             sent = 1
         self._deliver(s)
         return sent
 
-    def _send_update(self, s: LabSession) -> None:
+    def _send_update(self, s: LabSession, gui=None, scene=None, api=None) -> None:
+        gui, scene, api = gui or s.gui, scene or s.scene, api or s.api
         s.version = s.lab.state.version
-        images = s.gui.render_images()
+        images = gui.render_images()
         # Frustum textures: the same pictures, smaller (they are a few centimetres in the scene).
         small = [img[::2, ::2] for img in images]
-        with s.api.atomic():
-            s.scene.update(small)
-            s.gui.update(images)
+        with api.atomic():
+            scene.update(small)
+            gui.update(images)
         s.updates += 1
 
     def _deliver(self, s: LabSession) -> None:
@@ -361,6 +362,8 @@ class LabServer:
                     client.add_notification(title, body, auto_close_seconds=8.0, color="red")
             return
         api = s.api
+        if api is None:
+            return  # its browser left: nothing to deliver to
         for _client_id, name, content in downloads:
             api.send_file_download(name, content, save_immediately=True)
         for _client_id, title, body in notices:

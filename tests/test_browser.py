@@ -1,5 +1,6 @@
-"""Real-browser test: headless Chromium (Debian's package) driven by Playwright opens the lab,
-clicks Run trial motions, Fit model, Random target, Start servo, and waits for Converged.
+"""Real-browser tests: headless Chromium (Debian's package) driven by Playwright opens the lab,
+clicks Run trial motions, Fit model, Random target, Start servo, and waits for Converged; two
+browser contexts (two students) each get their own lab, and one races all servo methods.
 
 SwiftShader WebGL is slow, so every wait is generous; the whole test stays under 4 minutes.
 No browser is downloaded: only /usr/bin/chromium is used.
@@ -37,13 +38,106 @@ def _need(condition: bool, reason: str) -> None:
     pytest.skip(reason)
 
 
-@pytest.mark.timeout(240)
-def test_lab_in_a_real_browser_converges(tmp_path):
+def _launch(p):
+    return p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+
+
+def _need_browser():
     _need(CHROMIUM.exists(), f"{CHROMIUM} is not installed (run scripts/install_chromium.sh)")
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
         _need(False, "the playwright Python package is not installed")
+    return sync_playwright
+
+
+def _new_session(srv, known: set, timeout_s: float = 60.0):
+    """The lab the server built for the page that just opened."""
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < timeout_s:
+        fresh = [s for s in srv.sessions() if s.gui is not None and s.token not in known]
+        if fresh:
+            known.add(fresh[0].token)
+            return fresh[0]
+        time.sleep(0.1)
+    raise AssertionError("no lab was built for the new page")
+
+
+@pytest.mark.timeout(300)
+def test_two_browsers_have_their_own_labs_and_race(tmp_path):
+    """Two browser contexts (two students): A's trial motions leave B's lab as it was, B runs
+    its own; A fits, sets a target, races all methods and sees Race done with four curves; B
+    never sees A's race; Back to start puts A's arm back where the race started."""
+    sync_playwright = _need_browser()
+    import numpy as np
+
+    from app.server import LabServer
+
+    t_start = time.perf_counter()
+    srv = LabServer(port=0, verbose=False).start()
+    known: set = set()
+    try:
+        with sync_playwright() as p:
+            browser = _launch(p)
+            try:
+                pages, errors = [], []
+                for _ in range(2):
+                    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+                    page = ctx.new_page()
+                    page.on("pageerror", lambda e: errors.append(str(e)))
+                    page.goto(srv.url, timeout=90_000)
+                    page.get_by_role("button", name="Run trial motions", exact=True).wait_for(timeout=90_000)
+                    pages.append((page, _new_session(srv, known)))
+                (pa, sa), (pb, sb) = pages
+                assert sa.lab is not sb.lab
+
+                def button(page, label):
+                    return page.get_by_role("button", name=label, exact=True)
+
+                button(pa, "Run trial motions").click(timeout=30_000)
+                pa.get_by_text("Trial motions: joint").first.wait_for(timeout=30_000)
+                # B, meanwhile: its status and buttons are those of an untouched lab.
+                t0 = time.perf_counter()
+                while pb.get_by_text("Ready (rx90").count() == 0:
+                    if time.perf_counter() - t0 > 30:
+                        pb.screenshot(path=str(tmp_path / "b.png"))
+                        raise AssertionError(f"B's status changed: {sb.gui.status.content}")
+                    pb.wait_for_timeout(200)
+                assert button(pb, "Fit model").is_disabled()
+                assert button(pb, "Run trial motions").is_enabled()
+                assert pb.get_by_text("Trial motions: joint").count() == 0
+                # B runs its own.
+                button(pb, "Run trial motions").click(timeout=30_000)
+                pb.get_by_text("Trial motions: joint").first.wait_for(timeout=30_000)
+                button(pa, "Fit model").click(timeout=120_000)
+                button(pa, "Random target").click(timeout=180_000)
+                button(pa, "Race all methods").click(timeout=60_000)
+                pa.get_by_text("Race done").first.wait_for(timeout=150_000)
+                race = sa.lab.state.race
+                assert list(race) == ["projkin (model)", "projkin (eq 25)", "calibrated IBVS", "Broyden UVS"]
+                assert all(log.iterations > 1 for log in race.values())
+                assert len(sa.gui.plot_race.data) == 6  # period, four curves, tolerance
+                assert pb.get_by_text("Race done").count() == 0 and not sb.lab.state.race
+                pb.get_by_text("Trial motions done").first.wait_for(timeout=90_000)  # B's own ran
+                assert sb.lab.state.trials is not None and not sb.lab.state.race
+
+                start = next(iter(race.values())).detections[0]
+                button(pa, "Back to start").click(timeout=30_000)
+                pa.get_by_text("Back at the start").first.wait_for(timeout=30_000)
+                err = np.linalg.norm(sa.lab.state.frame.detections - start, axis=-1)
+                assert np.nanmax(err) < 0.5, err
+                assert srv.loop_error is None
+                assert not errors, f"JavaScript errors in the page: {errors[:3]}"
+            finally:
+                browser.close()
+    finally:
+        srv.stop()
+    assert time.perf_counter() - t_start < 300
+
+
+@pytest.mark.timeout(240)
+def test_lab_in_a_real_browser_converges(tmp_path):
+    sync_playwright = _need_browser()
 
     from app.lab_state import Phase
     from app.server import LabServer
@@ -52,7 +146,7 @@ def test_lab_in_a_real_browser_converges(tmp_path):
     srv = LabServer(port=0, verbose=False).start()
     try:
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+            browser = _launch(p)
             try:
                 page = browser.new_page(viewport={"width": 1600, "height": 1000})
                 errors: list[str] = []
@@ -69,7 +163,7 @@ def test_lab_in_a_real_browser_converges(tmp_path):
                 click("Random target", 120_000)  # enabled once the model is fitted
                 click("Start servo", 60_000)
                 page.get_by_text("Converged").first.wait_for(timeout=120_000)
-                assert srv.lab.state.phase == Phase.CONVERGED, srv.lab.state.status
+                assert srv.lab.state.phase == Phase.CONVERGED, srv.lab.state.status  # the one lab
                 assert srv.loop_error is None
                 page.wait_for_timeout(1000)  # let the last frame arrive before the picture
                 shot = tmp_path / "lab.png"
