@@ -159,7 +159,11 @@ class LabScene:
                 f"/cameras/{name}", fov=float(2 * np.arctan2(H / 2, fy)), aspect=W / H, scale=0.18,
                 color=(40, 120, 255) if c == 0 else (255, 80, 80), wxyz=wxyz, position=pos,
                 thickness=0.004))
-            s.add_label(f"/cameras/{name}/label", f"{name} camera", position=(0.0, -0.12, 0.0))
+            # Left camera's label to its left, the right one's to its right (camera x points
+            # right): the two never overlap, however short the baseline.
+            side = -1.0 if c == 0 else 1.0
+            s.add_label(f"/cameras/{name}/label", f"{name} camera", position=(0.06 * side, -0.10, 0.0),
+                        anchor="bottom-right" if c == 0 else "bottom-left")
         self._world = lab.scene
 
     # --- Per-frame update --------------------------------------------------------------------
@@ -345,4 +349,70 @@ def default_camera_pose(lab: Lab) -> tuple[np.ndarray, np.ndarray]:
     return position, look
 
 
-__all__ = ["LabScene", "default_camera_pose", "geometry_mesh"]
+def scene_points(lab: Lab) -> np.ndarray:
+    """(K, 3) what the 3-D view must show: the arm over its trial region, the plate, both cameras."""
+    q = lab.robot.q_reference
+    pts = [lab.arm_polyline(q), lab.scene.markers_world(q), lab.scene.rig.centers, np.zeros((1, 3))]
+    return np.vstack(pts)
+
+
+#: The framed view's direction: turned this far about the vertical from the plate→cameras line,
+#: and raised this far above the horizontal.
+VIEW_AZIMUTH_DEG, VIEW_ELEVATION_DEG = 35.0, 25.0
+
+
+def framed_camera_pose(lab: Lab, *, fov_rad: float, width_px: int, height_px: int,
+                       left_px: float = 0.0, right_px: float = 0.0,
+                       margin: float = 1.3) -> tuple[np.ndarray, np.ndarray]:
+    """(position, look_at) of a view that frames :func:`scene_points` in the part of a browser's
+    viewport that panels leave free.
+
+    Args:
+        fov_rad: the viewer's vertical field of view.
+        width_px, height_px: its viewport.
+        left_px, right_px: viewport width covered by panels on the left and on the right.
+        margin: room around the scene (1 = touching the edges).
+    """
+    if not (0 < fov_rad < np.pi) or width_px <= 0 or height_px <= 0:
+        raise ValueError(f"bad viewport: fov {fov_rad}, {width_px}×{height_px}")
+    pts = scene_points(lab)
+    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    # From behind and above the cameras, a little to one side, towards the arm: the cameras in
+    # front, their lines of sight to the plate and the arm behind them fit a narrow view (the
+    # part between the two panels) far better than a side view of the whole baseline.
+    plate = lab.scene.markers_world(lab.robot.q_reference).mean(axis=0)
+    d = lab.scene.rig.centers.mean(axis=0) - plate
+    d[2] = 0.0
+    d /= max(np.linalg.norm(d), 1e-9)
+    a = np.deg2rad(VIEW_AZIMUTH_DEG)
+    d = np.array([np.cos(a) * d[0] - np.sin(a) * d[1], np.sin(a) * d[0] + np.cos(a) * d[1], 0.0])
+    e = np.deg2rad(VIEW_ELEVATION_DEG)
+    back = np.cos(e) * d + np.array([0.0, 0.0, np.sin(e)])
+    up = np.array([0.0, 0.0, 1.0])
+    right = np.cross(-back, up)
+    right /= np.linalg.norm(right)
+    up_v = np.cross(right, -back)
+    free_w = max(width_px - left_px - right_px, 0.25 * width_px)
+    target_x = left_px + 0.5 * free_w - 0.5 * width_px  # free part's centre, px from the centre
+    f_px = 0.5 * height_px / np.tan(fov_rad / 2)  # focal length in pixels (vertical fov)
+    rel = pts - centre
+    x, y, z = rel @ right, rel @ up_v, rel @ back
+    d = 3.0 * float(np.max(np.linalg.norm(rel, axis=1))) + 1e-3
+    shift, lift = 0.0, 0.0
+    # A pinhole view of the points: fit their image into the free part, centred (perspective
+    # makes near points move more than far ones, so solve it rather than shift once).
+    for _ in range(60):
+        depth = d - z
+        u = f_px * (x - shift) / depth
+        v = f_px * (y - lift) / depth
+        span_u, span_v = (u.max() - u.min()) * margin, (v.max() - v.min()) * margin
+        scale = max(span_u / free_w, span_v / height_px)
+        d = max(d * scale ** 0.5, float(z.max()) + 0.05)  # closer or farther to fill the free part
+        mid = 0.5 * (u.max() + u.min())
+        shift += 0.5 * (mid - target_x) / f_px * float(np.median(d - z))  # damped: no overshoot
+        lift += 0.5 * 0.5 * (v.max() + v.min()) / f_px * float(np.median(d - z))
+    look = centre + shift * right + lift * up_v
+    return look + d * back, look
+
+
+__all__ = ["LabScene", "default_camera_pose", "framed_camera_pose", "geometry_mesh", "scene_points"]

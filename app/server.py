@@ -30,7 +30,7 @@ from app.fit_pool import FitPool
 from app.gui import LabGui
 from app.lab import Lab
 from app.lab_state import LabSettings, Phase
-from app.scene import LabScene, default_camera_pose
+from app.scene import LabScene, default_camera_pose, framed_camera_pose
 
 #: localStorage key of the browser's lab token (which lab is this browser's on reconnect).
 TOKEN_KEY = "projkin-lab-token"
@@ -402,8 +402,21 @@ class LabServer:
         self.server.stop()
 
 
+#: The images' panel is docked on the left and takes its own room: the 3-D canvas starts beside
+#: it (the browser reports the window's width, not the canvas's). The controls float over the
+#: canvas's right side.
+DOCKED_PANEL_PX, CONTROLS_PX = 440.0, 400.0
+
+
 def _aim_camera(client: viser.ClientHandle, lab: Lab) -> None:
-    position, look_at = default_camera_pose(lab)
+    """Frame the arm, the cameras and the plate between the two panels of this browser."""
+    try:
+        cam = client.camera
+        canvas_w = max(int(cam.image_width) - DOCKED_PANEL_PX, 200)
+        position, look_at = framed_camera_pose(lab, fov_rad=float(cam.fov), width_px=canvas_w,
+                                               height_px=int(cam.image_height), right_px=CONTROLS_PX)
+    except (AssertionError, ValueError):  # no viewport reported yet: the plain side view
+        position, look_at = default_camera_pose(lab)
     client.camera.up_direction = (0.0, 0.0, 1.0)
     client.camera.position = position
     client.camera.look_at = look_at

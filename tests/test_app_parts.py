@@ -135,3 +135,31 @@ def test_settings_are_checked():
         LabSettings(gain="fast").check()
     with pytest.raises(ValueError, match="span"):
         LabSettings(span=10.0).check()
+
+
+@pytest.mark.parametrize("size", [(1280, 800), (1600, 1000), (1920, 1080)])
+def test_framed_view_shows_arm_cameras_and_plate_clear_of_the_panels(size):
+    from app.lab import Lab
+    from app.scene import framed_camera_pose, scene_points
+
+    lab = Lab()
+    try:
+        W, H = size
+        canvas_w, controls, fov = W - 440, 400, 1.309  # Viser's default vertical field of view
+        P, L = framed_camera_pose(lab, fov_rad=fov, width_px=canvas_w, height_px=H, right_px=controls)
+        f = (L - P) / np.linalg.norm(L - P)
+        r = np.cross(f, [0.0, 0.0, 1.0])
+        r /= np.linalg.norm(r)
+        u = np.cross(r, f)
+        X = scene_points(lab) - P
+        z = X @ f
+        assert (z > 0).all()  # everything in front of the viewer
+        fpx = 0.5 * H / np.tan(fov / 2)
+        uu, vv = canvas_w / 2 + fpx * (X @ r) / z, H / 2 - fpx * (X @ u) / z
+        assert uu.min() >= 0 and uu.max() <= canvas_w - controls  # clear of the control panel
+        assert vv.min() >= 0 and vv.max() <= H
+        assert uu.max() - uu.min() > 0.5 * (canvas_w - controls)  # and not lost in a corner
+    finally:
+        lab.close()
+    with pytest.raises(ValueError, match="viewport"):
+        framed_camera_pose(lab, fov_rad=0.0, width_px=100, height_px=100)
