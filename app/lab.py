@@ -169,7 +169,7 @@ class Lab:
         """Render both cameras at q and detect the markers.
 
         Search windows are centred on ``windows`` when given, else on the model's prediction
-        once a model exists (design §7.8), else on the simulator's projection. The last stands in
+        once a model exists (docs/method.md §7), else on the simulator's projection. The last stands in
         for the operator (or the blob tracker) that labels the markers on a real rig before any
         model exists; the measurement itself is always the centroid detected in the image.
         """
@@ -303,6 +303,11 @@ class Lab:
             self.state.status = f"Error: {e}"
             self.notify(None, "Upload refused", str(e))
             self._changed()
+
+    @property
+    def has_pending_output(self) -> bool:
+        """Downloads or notices wait to be delivered, or a metric upgrade is running."""
+        return bool(self._downloads or self._notices or self._metric_future is not None)
 
     @property
     def uploading(self) -> bool:
@@ -491,7 +496,7 @@ class Lab:
             self._fit_future = None
 
     def _start_metric(self) -> None:
-        """Self-calibration (design.md §6) in the worker thread: the loop keeps running."""
+        """Self-calibration (docs/method.md §6) in the worker pool: the loop keeps running."""
         model, trials = self.state.model, self.state.trials
         self.state.metric_md = "*Metric upgrade running…*"
         self._metric_future = self._pool.submit(self_calibrate, model, trials)
@@ -820,6 +825,7 @@ class Lab:
         st = self.state
         fit = st.fit
         return {
+            "note": "joint indices in this file are 0-based (the GUI numbers joints from 1)",
             "robot": st.settings.robot,
             "seed": st.settings.seed,
             "sigma_px": st.settings.sigma_px,
@@ -845,6 +851,7 @@ class Lab:
                 "goal_q": None if st.goal_q is None else [float(v) for v in st.goal_q],
                 "final_q": [float(v) for v in st.q],
             },
+            "race": race_rows(st.race) if st.race else None,
             "status": st.status,
         }
 

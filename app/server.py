@@ -18,6 +18,7 @@ batched scene + GUI update (``atomic()``). An idle lab costs nothing but a versi
 
 from __future__ import annotations
 
+import concurrent.futures
 import threading
 import time
 import traceback
@@ -32,6 +33,8 @@ from app.lab import Lab
 from app.lab_state import LabSettings, Phase
 from app.scene import LabScene, default_camera_pose, framed_camera_pose
 
+#: Frustum textures are refreshed at most this often while a lab is busy (seconds).
+FRUSTUM_TEXTURE_PERIOD_S = 0.5
 #: localStorage key of the browser's lab token (which lab is this browser's on reconnect).
 TOKEN_KEY = "projkin-lab-token"
 #: Phases in which a lab whose browser left keeps running (so a fit or a servo run finishes).
@@ -62,6 +65,7 @@ class LabSession:
     left_at: float | None = None
     version: int = -1
     updates: int = 0
+    texture_t: float = 0.0  # when the frustum textures were last sent
 
 
 class LabServer:
@@ -78,11 +82,14 @@ class LabServer:
         presenter: one lab for everyone: the first browser drives, the others watch.
         grace_s: how long a lab whose browser left is kept for a reconnect.
         fit_workers: fits running at the same time (the shared pool; the rest queue).
+        loop_workers: labs stepped at the same time within one loop iteration (rendering,
+            detection and image encoding release the GIL for much of their time).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, settings: LabSettings | None = None,
                  *, animate: int = 3, rate_hz: float = 25.0, verbose: bool = True, max_labs: int = 32,
-                 presenter: bool = False, grace_s: float = 120.0, fit_workers: int = 1) -> None:
+                 presenter: bool = False, grace_s: float = 120.0, fit_workers: int = 1,
+                 loop_workers: int = 2) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")
         if not grace_s >= 0:
@@ -94,6 +101,8 @@ class LabServer:
         self.presenter = bool(presenter)
         self.grace_s = float(grace_s)
         self.pool = FitPool(fit_workers)
+        self._steppers = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, int(loop_workers)),
+                                                               thread_name_prefix="lab-step")
         self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
         self._lock = threading.RLock()
         self._sessions: dict[str, LabSession] = {}
@@ -306,18 +315,29 @@ class LabServer:
             if self.presenter:
                 self._presenter_handover(time.monotonic())
             sessions = [s for s in self._sessions.values() if s.lab is not None]
-        sent = 0
-        for s in sessions:
-            try:
-                sent += self._step_session(s, now)
-            except Exception as e:  # one lab's failure is reported in that lab only
-                self.loop_error = e
-                st = s.lab.state
-                st.status = f"Error: {e}"
-                st.phase = Phase.IDLE if st.model is None else Phase.FITTED
-                st.version += 1
-                traceback.print_exc()
-        return sent
+        # Idle labs cost a version check; only labs with something to do go to the workers.
+        busy = [s for s in sessions if self._has_work(s)]
+        if len(busy) <= 1:
+            return sum(self._safe_step(s, now) for s in busy)
+        return sum(self._steppers.map(lambda s: self._safe_step(s, now), busy))
+
+    @staticmethod
+    def _has_work(s: LabSession) -> bool:
+        lab = s.lab
+        return (bool(lab.state.commands) or lab.state.phase in _BUSY or lab.uploading
+                or lab.state.version != s.version or lab.has_pending_output)
+
+    def _safe_step(self, s: LabSession, now: float) -> int:
+        try:
+            return self._step_session(s, now)
+        except Exception as e:  # one lab's failure is reported in that lab only
+            self.loop_error = e
+            st = s.lab.state
+            st.status = f"Error: {e}"
+            st.phase = Phase.IDLE if st.model is None else Phase.FITTED
+            st.version += 1
+            traceback.print_exc()
+            return 0
 
     def _step_session(self, s: LabSession, now: float) -> int:
         lab, gui, scene, api = s.lab, s.gui, s.scene, s.api  # the connect threads may clear them
@@ -339,8 +359,14 @@ class LabServer:
         gui, scene, api = gui or s.gui, scene or s.scene, api or s.api
         s.version = s.lab.state.version
         images = gui.render_images()
-        # Frustum textures: the same pictures, smaller (they are a few centimetres in the scene).
-        small = [img[::2, ::2] for img in images]
+        # Frustum textures: the same pictures, smaller (they are a few centimetres in the scene),
+        # at most twice a second while busy: encoding them at every servo period costs more than
+        # anyone sees. Once the lab is idle again the last picture always goes out.
+        now = time.perf_counter()
+        small = None
+        if s.lab.state.phase not in _BUSY or now - s.texture_t >= FRUSTUM_TEXTURE_PERIOD_S:
+            small = [img[::2, ::2] for img in images]
+            s.texture_t = now
         with api.atomic():
             scene.update(small)
             gui.update(images)
@@ -399,6 +425,7 @@ class LabServer:
             if s.lab is not None:
                 s.lab.close()
         self.pool.shutdown()
+        self._steppers.shutdown(wait=False, cancel_futures=True)
         self.server.stop()
 
 
