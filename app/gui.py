@@ -449,7 +449,7 @@ class LabGui:
         """Why each disabled button is disabled (empty for an enabled one), in words."""
         st = self.lab.state
         ph = st.phase
-        sim = st.data_source == "simulated"
+        sim = self.lab.on_this_rig
         busy = {Phase.TRIALS: "wait: trial motions are running", Phase.FITTING: "wait: the fit is running",
                 Phase.SERVOING: "the servo is running (Stop servo first)"}.get(ph)
         if self.lab.uploading:

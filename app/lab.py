@@ -53,6 +53,9 @@ MIN_MARKER_SEPARATION_PX = 14.0
 MAX_UPLOAD_BYTES = 20 * 2**20
 #: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
 _UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="upload")
+#: Uploaded trials are of this rig when its cameras see the markers within this of the file's
+#: image points (median, px) at the recorded joint readings.
+UPLOAD_MATCH_PX = 2.0
 #: Servo periods one tick may run at most (fast playback on a slow loop), to keep it responsive.
 MAX_SERVO_STEPS_PER_TICK = 10
 #: Image error (px) at which the race table and plots mark "converged enough" (besides the
@@ -91,6 +94,7 @@ class Lab:
         self._own_pool = pool is None
         self._pool = pool if pool is not None else FitPool(1)
         self._load_future: concurrent.futures.Future | None = None
+        self._upload_mismatch = ""  # why uploaded trials are not of this rig ("" = they are)
         self._next_servo_t = 0.0
         self._race_queue: list[str] = []
         self._fit_future: concurrent.futures.Future | None = None
@@ -160,7 +164,7 @@ class Lab:
     def predict(self, q: np.ndarray) -> np.ndarray:
         """(2, M, 2) the model's predicted marker images at q (NaN without a model)."""
         M = self.scene.n_markers
-        if self.state.model is None or self.state.data_source != "simulated":
+        if self.state.model is None or not self.on_this_rig:
             return np.full((2, M, 2), np.nan)
         left, right = predict_images(self.state.model, np.asarray(q, float))
         return np.stack([left, right])
@@ -265,6 +269,7 @@ class Lab:
             check_upload_size(name, len(content))
             st.status = f"Reading {name} ({len(content) / 2**20:.1f} MB)…"
             self._load_name = name
+            self._upload_mismatch = f"{name} is still being read and checked"
             self._load_future = _UPLOADS.submit(self._load_named, name, content)
             self._changed()
         elif k == CommandKind.BACK_TO_START:
@@ -303,6 +308,14 @@ class Lab:
             self.state.status = f"Error: {e}"
             self.notify(None, "Upload refused", str(e))
             self._changed()
+            return
+        self._upload_mismatch = self.check_upload_rig()
+        st = self.state
+        if self._upload_mismatch:
+            st.status += f". Fit and download only: {self._upload_mismatch}"
+        else:
+            st.status += " (recorded on this rig: the fitted model can servo the arm)"
+        self._changed()
 
     @property
     def has_pending_output(self) -> bool:
@@ -315,25 +328,53 @@ class Lab:
         return self._load_future is not None
 
     @property
+    def on_this_rig(self) -> bool:
+        """The trial data (simulated here, or an upload checked against it) are of this rig."""
+        return self.state.data_source == "simulated" or not self._upload_mismatch
+
+    @property
     def model_drives_arm(self) -> bool:
         """The model describes this simulated rig, so it can servo the arm."""
-        return self.state.model is not None and self.state.data_source == "simulated"
+        return self.state.model is not None and self.on_this_rig
 
     @property
     def upload_mismatch(self) -> str:
         """Why the model of uploaded trials cannot drive this arm ("" when it can)."""
-        if self.state.data_source == "simulated":
-            return ""
-        return (f"the model was fitted to {self.state.data_source}, recorded on another rig: it "
-                "cannot drive this simulated arm (download it instead)")
+        return "" if self.state.data_source == "simulated" else self._upload_mismatch
+
+    def check_upload_rig(self) -> str:
+        """Whether the loaded trial data were recorded on this lab's rig: "" if so, else why not.
+
+        Judged on the data, not on the file's labels: at the recorded joint readings, this rig's
+        cameras must see the markers where the file says they were seen (a file downloaded from
+        a lab with the same robot and seed passes; any other rig or seed does not).
+        """
+        t, name = self.state.trials, self.state.data_source
+        if t.n_joints != self.n_joints:
+            return (f"{name} has {t.n_joints} joints, this lab's {self.robot.name} has {self.n_joints}: "
+                    "it was recorded on another arm")
+        if t.n_markers != self.scene.n_markers:
+            return f"{name} has {t.n_markers} markers, this lab's plate has {self.scene.n_markers}"
+        if tuple(t.image_size) != tuple(self.image_size):
+            return (f"{name} has {t.image_size[0]}×{t.image_size[1]} images, this lab's cameras "
+                    f"{self.image_size[0]}×{self.image_size[1]}")
+        idx = np.unique(np.linspace(0, t.n_samples - 1, min(t.n_samples, 12)).astype(int))
+        seen = np.stack([t.left[idx], t.right[idx]], axis=1)  # (K, 2, M, 2)
+        here = np.stack([self.scene.rig.project(self.scene.markers_world(t.q[k])) for k in idx])
+        d = np.linalg.norm(seen - here, axis=-1)
+        med = float(np.nanmedian(d)) if np.isfinite(d).any() else float("inf")
+        if not med <= UPLOAD_MATCH_PX:
+            return (f"{name} was recorded on another rig: at its joint readings this lab's cameras "
+                    f"see the markers {med:.0f} px (median) from where the file has them (Reset to "
+                    "the robot and seed it came from, or fit it and download the model)")
+        return ""
 
     def _require_model_for_servo(self) -> None:
         st = self.state
         if st.model is None:
             raise ValueError("no model: press Fit model first")
-        if st.data_source != "simulated":
-            raise ValueError("the model was fitted to uploaded data from another rig: it cannot "
-                             "drive the simulated arm (download it instead)")
+        if not self.on_this_rig:
+            raise ValueError(self._upload_mismatch)
 
     # --- Trial motions -----------------------------------------------------------------------
 
@@ -510,10 +551,10 @@ class Lab:
         except Exception as e:
             st.metric_md = f"Metric upgrade failed: {e}"
         else:
-            truth = ground_truth(self.scene) if st.data_source == "simulated" else None
+            truth = ground_truth(self.scene) if self.on_this_rig else None
             st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source)
             st.metric = result
-            if st.data_source == "simulated":
+            if self.on_this_rig:
                 # Only to draw the recovered robot over the real one: markers at q = 0 and the two
                 # camera centres fix the similarity the metric frame is defined up to.
                 n = self.robot.n_joints
@@ -559,7 +600,7 @@ class Lab:
         st = self.state
         st.model = model
         held = self.held_out_errors()
-        st.T_world_proj = self._alignment() if st.data_source == "simulated" else None
+        st.T_world_proj = self._alignment() if self.on_this_rig else None
         st.fit = FitSummary(
             residual_rms_px=float(model.residual_rms_px),
             held_out_median_px=float(np.median(held)) if held.size else float("nan"),

@@ -268,7 +268,7 @@ class LabScene:
         if T is None:
             return
         model = st.model
-        sim = st.data_source == "simulated"
+        sim = self.lab.on_this_rig  # uploaded trials of another rig: the arm says nothing about them
         if not sim:
             # A model of another rig (uploaded trials): draw it at its own reference
             # configuration; the simulated arm's joints and images say nothing about it.

@@ -3,6 +3,8 @@ projective-to-world alignment, overlays."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -163,3 +165,87 @@ def test_framed_view_shows_arm_cameras_and_plate_clear_of_the_panels(size):
         lab.close()
     with pytest.raises(ValueError, match="viewport"):
         framed_camera_pose(lab, fov_rad=0.0, width_px=100, height_px=100)
+
+
+def test_uploaded_trials_lead_on_only_when_recorded_on_this_rig():
+    """Trials downloaded from a lab lead on in a lab with the same robot and seed (checked on
+    the data: the rig's cameras see the markers where the file has them); another seed's lab
+    says exactly why not."""
+    from app.headless import _run_until
+    from app.lab import Lab
+    from app.lab_state import CommandKind, LabSettings, Phase
+
+    src = Lab(LabSettings(n_steps=3, n_held_out=0))
+    same, other = Lab(LabSettings(n_steps=3)), Lab(LabSettings(seed=1))
+    try:
+        src.push(CommandKind.RUN_TRIALS)
+        _run_until(src, {Phase.TRIALS}, 120, "trials")
+        data = src.trials_json()
+        for lab in (same, other):
+            lab.push(CommandKind.LOAD_TRIALS, ("mine.json", data))
+            t0 = time.perf_counter()
+            lab.tick()
+            while lab.uploading and time.perf_counter() - t0 < 30:
+                time.sleep(0.02)
+                lab.tick()
+            assert lab.state.phase == Phase.TRIALS_DONE, lab.state.status
+        assert same.on_this_rig and same.upload_mismatch == ""
+        assert "recorded on this rig" in same.state.status
+        assert not other.on_this_rig and "another rig" in other.upload_mismatch
+        assert "mine.json" in other.upload_mismatch and "Fit and download only" in other.state.status
+        # Uploads over the size limit are refused before anything is parsed.
+        other.push(CommandKind.LOAD_TRIALS, ("big.json", b" " * (21 * 2**20)))
+        other.tick()
+        assert "big.json" in other.state.status and "upload limit" in other.state.status
+    finally:
+        for lab in (src, same, other):
+            lab.close()
+
+
+def test_fit_pool_queues_and_says_how_many_fits_are_ahead():
+    import threading
+
+    from app.fit_pool import FitPool
+
+    pool = FitPool(1)
+    gate = threading.Event()
+    try:
+        first = pool.submit(gate.wait, 10)
+        second = pool.submit(lambda: 2)
+        third = pool.submit(lambda: 3)
+        t0 = time.perf_counter()
+        while pool.ahead(first) is not None and time.perf_counter() - t0 < 5:
+            time.sleep(0.01)
+        assert pool.ahead(first) is None  # running
+        assert pool.ahead(second) == 1 and pool.ahead(third) == 2
+        gate.set()
+        assert third.result(timeout=5) == 3 and pool.queued == 0
+    finally:
+        gate.set()
+        pool.shutdown()
+    with pytest.raises(ValueError, match="workers"):
+        FitPool(0)
+
+
+def test_paced_servo_runs_at_the_plants_rate_times_the_playback_speed():
+    from app.lab import playback_factor
+
+    assert playback_factor("1× (real time)") == 1.0 and playback_factor("0.1×") == 0.1
+    assert playback_factor("10×") == 10.0 and playback_factor("as fast as possible") is None
+    with pytest.raises(ValueError, match="playback"):
+        playback_factor("warp")
+
+
+def test_settings_check_names_the_field_and_its_limits():
+    from app.lab_state import LIMITS, LabSettings
+
+    for kwargs, match in (({"n_steps": 10**6}, "Positions per motion"), ({"sigma_px": float("nan")}, "finite"),
+                          ({"seed": -1}, "Seed"), ({"span": 100.0}, r"\[0.2, 2\]"), ({"n_steps": 4.5}, "whole"),
+                          ({"lam": "fast"}, "number"), ({"playback": "warp"}, "playback")):
+        with pytest.raises(ValueError, match=match):
+            LabSettings(**kwargs).check()
+    s = LabSettings()
+    for name, (lo, hi) in LIMITS.items():  # the limits themselves are allowed
+        LabSettings(**{name: lo}).check()
+        LabSettings(**{name: hi}).check()
+    assert s.check() is s
