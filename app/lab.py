@@ -615,7 +615,9 @@ class Lab:
         st.frame = self.capture(st.q)
         held_txt = "n/a" if not held.size else f"{st.fit.held_out_median_px:.2f} px"
         st.status = (f"Model fitted in {seconds:.1f} s: residual {st.fit.residual_rms_px:.3f} px RMS, "
-                     f"held-out median {held_txt}. Press Random target")
+                     f"held-out median {held_txt}. "
+                     + ("Press Random target" if self.on_this_rig else
+                        f"Download the model (Model ▸ Download): it cannot servo this arm, {self._upload_mismatch}"))
         st.phase = Phase.FITTED  # last: other threads polling the phase see a complete state
         self._changed()
 

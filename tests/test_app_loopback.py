@@ -240,8 +240,10 @@ def test_upload_and_downloads(server: LabServer):
     wait_for(lambda: st.phase == Phase.TRIALS_DONE and st.data_source == "recorded.json", 20, "upload", srv, s.lab)
     a.click(gui.fit)
     wait_for(lambda: st.phase == Phase.FITTED, 90, "fit of the uploaded data", srv, s.lab)
-    wait_for(lambda: gui.random_target.disabled and gui.random_target.hint, 5, "the reason", srv)
-    assert "recorded.json" in gui.random_target.hint  # says exactly why not
+    # Made on another rig (the default one, not this lab's seed-0 rig): it says exactly why not.
+    wait_for(lambda: gui.random_target.disabled and "recorded.json" in (gui.random_target.hint or ""), 5,
+             "the reason on the disabled button", srv)
+    assert "another rig" in gui.random_target.hint and "another rig" in st.status
     downloads = []
     s.api.send_file_download = lambda name, data, **kw: downloads.append((name, data))
     a.click(gui.dl_model)
