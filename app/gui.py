@@ -34,6 +34,7 @@ from app.lab_state import (
     LabSettings,
     Phase,
 )
+from app.lessons import LESSONS, LessonLog, step_markdown
 from app.render import compose
 from projkin.servo import ServoConfig
 from app.overlays import OverlayBuilder, ViewOptions
@@ -198,6 +199,17 @@ class LabGui:
                                              initial_value="0")
             gui.add_markdown(HELP_FRAME)
 
+        with gui.add_folder("Lessons", expand_by_default=False):
+            self.lesson_log = LessonLog()
+            self.lesson = [0, 0, False]  # lesson, step, answer revealed
+            self.lesson_pick = gui.add_dropdown("Lesson", tuple(l.title for l in LESSONS),
+                                                initial_value=LESSONS[0].title)
+            self.lesson_md = gui.add_markdown("")
+            self.lesson_reveal = gui.add_button("Reveal the answer", icon=viser.Icon.EYE,
+                                                hint="The answer measured in this lab")
+            self.lesson_prev = gui.add_button("Previous step", icon=viser.Icon.ARROW_LEFT, color="gray")
+            self.lesson_next = gui.add_button("Next step", icon=viser.Icon.ARROW_RIGHT)
+
         # Images and plots in a panel of their own, so controls and pictures are seen together.
         self.panel = gui.add_panel()
         W, H = lab.image_size
@@ -346,6 +358,29 @@ class LabGui:
             button.on_click(lambda event, kind=kind: lab.push(CommandKind.DOWNLOAD, kind,
                                                               client_id=_client_id(event)))
 
+        def lesson_cb(action):
+            def cb(event) -> None:
+                names = [l.title for l in LESSONS]
+                k, step, _ = self.lesson
+                if action == "pick":
+                    value = self.lesson_pick.value
+                    if value not in names:  # a client can send anything
+                        self._refuse(event, f"Lesson: refused ({value!r} is not a lesson)")
+                        return
+                    self.lesson = [names.index(value), 0, False]
+                elif action == "reveal":
+                    self.lesson[2] = True
+                else:
+                    n = len(LESSONS[k].steps)
+                    self.lesson = [k, min(max(step + (1 if action == "next" else -1), 0), n - 1), False]
+                lab.state.version += 1  # redraw (the loop renders the text)
+            return cb
+
+        self.lesson_pick.on_update(lesson_cb("pick"))
+        self.lesson_reveal.on_click(lesson_cb("reveal"))
+        self.lesson_prev.on_click(lesson_cb("prev"))
+        self.lesson_next.on_click(lesson_cb("next"))
+
         @self.timeline.on_update
         def _(event) -> None:
             if self._allowed(event) and event.client_id is not None:  # a person dragged it
@@ -383,6 +418,7 @@ class LabGui:
                 return  # nothing changed (e.g. the widget set back after a refusal)
             if name in self._pending:
                 self._pending[name] = value
+                lab.state.version += 1  # show "Reset applies …"
             else:
                 setattr(lab.state.settings, name, value)
             if self.refused and self.refused.startswith(handle.label):
@@ -499,6 +535,10 @@ class LabGui:
         self._set("d_upload", self.upload, "disabled",
                   ph in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING) or self.lab.uploading)
         lines = [f"⚠ {self.refused}"] if self.refused else []
+        waiting = [f"{label} {self._pending[k]}" for k, label in (("robot", "robot"), ("seed", "seed"))
+                   if self._pending[k] != getattr(st.settings, k)]
+        if waiting:
+            lines.append(f"*Reset* applies the new {' and '.join(waiting)}")
         for label in ("Fit model", "Random target", "Start servo"):
             if why[label] and not why["Run trial motions"]:
                 lines.append(f"*{label}* — {why[label]}")
@@ -531,6 +571,15 @@ class LabGui:
         self._set("metric_md", self.metric_md, "content", st.metric_md)
         self._update_plots()
         self._update_race()
+        self.lesson_log.observe(lab)
+        k, step, revealed = self.lesson
+        self._set("lesson_md", self.lesson_md, "content",
+                  step_markdown(LESSONS[k], step, revealed, lab, self.lesson_log))
+        self._set("d_lprev", self.lesson_prev, "disabled", step == 0)
+        self._set("d_lnext", self.lesson_next, "disabled", step == len(LESSONS[k].steps) - 1)
+        self._set("h_lprev", self.lesson_prev, "hint", "Disabled: this is the first step" if step == 0 else None)
+        self._set("h_lnext", self.lesson_next, "hint", "Disabled: this is the last step"
+                  if step == len(LESSONS[k].steps) - 1 else None)
         if images is not None:
             self.img_left.image = images[0]
             self.img_right.image = images[1]

@@ -837,7 +837,9 @@ class Lab:
             return
         if it >= s.max_iterations:
             st.phase = Phase.FITTED
-            st.status = f"Servo gave up after {it} iterations at {cmd.error_px:.2f} px ({cmd.reason})"
+            why = "" if str(cmd.reason) in ("servoing", "") else f" ({cmd.reason})"
+            st.status = (f"Servo gave up after {it} periods (Max servo periods) still {cmd.error_px:.2f} px "
+                         f"from the target{why}")
             self._changed()
             self._servo_ended()
             return

@@ -249,3 +249,49 @@ def test_settings_check_names_the_field_and_its_limits():
         LabSettings(**{name: lo}).check()
         LabSettings(**{name: hi}).check()
     assert s.check() is s
+
+
+def test_lessons_reveal_answers_measured_in_the_lab():
+    from app.lab import Lab
+    from app.lab_state import FitSummary, ServoLog
+    from app.lessons import LESSONS, LessonLog, step_markdown
+
+    lab = Lab()
+    log = LessonLog()
+    try:
+        assert len(LESSONS) == 3 and all(len(l.steps) >= 2 for l in LESSONS)
+        b = LESSONS[1]
+        assert "Not measured yet" in step_markdown(b, 0, True, lab, log)
+        assert "Answer" not in step_markdown(b, 0, False, lab, log)  # hidden until revealed
+
+        def fit(sigma, free, fixed):
+            lab.state.settings.sigma_px = sigma
+            lab.state.fit = FitSummary(free, 0.2, [(j, 9, fixed, free) for j in range(6)], 0, [], 1.0, True)
+            assert log.observe(lab)
+
+        fit(0.1, 0.14, 0.30)
+        text = step_markdown(b, 0, True, lab, log)
+        assert "σ√2 = 0.141 px" in text and "free residual 0.140 px" in text and "fixed 0.300 px" in text
+        fit(0.5, 0.70, 1.2)
+        assert "ratio 5.0" in step_markdown(b, 1, True, lab, log)
+        assert "joint 1: 1.20 px" in step_markdown(LESSONS[0], 1, True, lab, log)  # joints from 1
+
+        def race(gain, periods):
+            lab.state.settings.gain = gain
+            lab.state.race = {}
+            for m, p in periods.items():
+                lg = ServoLog(method=m)
+                lg.error_px = [100.0] * (p - 1) + [0.4]  # reaches 0.5 px at period p
+                lg.q = [np.zeros(6)] * p
+                lab.state.race[m] = lg
+            lab.state.status = "… Race done"
+            assert log.observe(lab)
+
+        c = LESSONS[2]
+        race("constant", {"projkin (model)": 40, "Broyden UVS": 60})
+        assert "projkin (model): 40 periods" in step_markdown(c, 0, True, lab, log)
+        race("adaptive", {"projkin (model)": 12, "Broyden UVS": 30})
+        assert "40 → 12 periods" in step_markdown(c, 1, True, lab, log)
+        assert not log.observe(lab)  # nothing new
+    finally:
+        lab.close()

@@ -1,0 +1,188 @@
+"""Three guided exercises for a class, run in the lab itself: each is a few short steps, each
+step a thing to do, a question, and the answer *measured in this lab* revealed on request (so
+the answer is the student's own data, not a number from the book).
+
+(a) Why one trial motion fixes one joint's operator (the paper's Fig 2, eq 13–14 and 26). (b) What the fixed and free residuals of Table 1 mean: the noise floor σ√2 (eq 29).
+(c) Constant vs adaptive gain, and a fair race of the servo methods (Fig 6, eq 25).
+A teacher can follow them from docs/lessons.md without reading the code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from app.lab import RACE_THRESHOLDS_PX, Lab, race_rows
+
+
+@dataclass
+class LessonLog:
+    """What a lab produced while a class followed the lessons: fits and races, in order.
+
+    Attributes:
+        fits: (σ px, positions per motion, per-joint (joint 1-based, RMS fixed, RMS free),
+            held-out median px) per fit seen.
+        races: (gain mode, λ, λ₀, race rows) per race seen.
+    """
+
+    fits: list = field(default_factory=list)
+    races: list = field(default_factory=list)
+    _fit_seen: object = None
+    _race_seen: tuple = ()
+
+    def observe(self, lab: Lab) -> bool:
+        """Record a new fit or a finished race; returns whether anything was new."""
+        st, new = lab.state, False
+        if st.fit is not None and st.fit is not self._fit_seen:
+            self._fit_seen = st.fit
+            self.fits.append((st.settings.sigma_px, st.settings.n_steps,
+                              [(j + 1, rf, rr) for j, _n, rf, rr in st.fit.per_joint],
+                              st.fit.held_out_median_px))
+            new = True
+        key = tuple((m, log.iterations) for m, log in st.race.items())
+        if st.status.endswith("Race done") and key and key != self._race_seen:
+            self._race_seen = key
+            s = st.settings
+            self.races.append((s.gain, s.lam, s.lam_0, race_rows(st.race)))
+            new = True
+        return new
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step: what to do, what to think about, and the answer measured in the lab."""
+
+    do: str
+    question: str
+    answer: Callable[[Lab, LessonLog], str]
+
+
+@dataclass(frozen=True)
+class Lesson:
+    title: str
+    steps: tuple[Step, ...]
+
+
+def _need_fit(log: LessonLog) -> str | None:
+    return None if log.fits else "*Not measured yet: press Run trial motions, then Fit model.*"
+
+
+def _arcs(lab: Lab, log: LessonLog) -> str:
+    st = lab.state
+    if not st.trail_history and st.trials is None:
+        return "*Not measured yet: press Run trial motions and watch the images.*"
+    n = lab.n_joints
+    spans = "" if st.plan is None else ", ".join(f"joint {j + 1}: {np.degrees(v):.0f}°"
+                                                 for j, v in enumerate(st.plan.spans))
+    return (f"{n} motions, one per joint, each joint alone: every marker traces an arc (a circle "
+            f"in space, seen as a conic in each image). Spans this time: {spans}. One rotation axis "
+            "per motion, so each arc set belongs to one joint's operator Ĥⱼ alone.")
+
+
+def _fixed_per_joint(lab: Lab, log: LessonLog) -> str:
+    if (msg := _need_fit(log)) is not None:
+        return msg
+    _s, _n, joints, _h = log.fits[-1]
+    rows = ", ".join(f"joint {j}: {rf:.2f} px" for j, rf, _rr in joints)
+    return ("Step 1 of the fit (eq 26) estimates each Ĥⱼ from its own motion only, markers fixed. "
+            f"How well each single operator explains its motion (RMS, eq 29): {rows}. Seven "
+            "parameters of a projective rotation (eq 13–14) per joint, fixed by the arcs of that "
+            "joint's motion alone — the circles you can draw with View ▸ Predicted trial circles.")
+
+
+def _positions_effect(lab: Lab, log: LessonLog) -> str:
+    if len(log.fits) < 2:
+        return "*Not measured yet: change Positions per motion, Run trial motions and Fit model again.*"
+    (s0, n0, _j0, h0), (s1, n1, _j1, h1) = log.fits[-2], log.fits[-1]
+    return (f"Held-out median error (views never used in the fit): {h0:.3f} px with {n0} positions per "
+            f"motion, {h1:.3f} px with {n1}. More positions along the same arcs average the noise "
+            "down; wider spans (Trial span) pin the axis down better still.")
+
+
+def _noise_floor(lab: Lab, log: LessonLog) -> str:
+    if (msg := _need_fit(log)) is not None:
+        return msg
+    sigma, _n, joints, _h = log.fits[-1]
+    free = np.mean([rr for _j, _rf, rr in joints])
+    fixed = np.mean([rf for _j, rf, _rr in joints])
+    return (f"σ = {sigma:g} px per coordinate, so the distance between a detection and a perfect "
+            f"prediction has RMS σ√2 = {sigma * np.sqrt(2):.3f} px: the floor no model can beat. "
+            f"Measured: free residual {free:.3f} px (markers re-estimated, step 3, eq 28) — at the "
+            f"floor; fixed {fixed:.3f} px (markers held at their first estimate, eq 26–27) — above it, "
+            "since fixed markers carry their own estimation error. The paper's Table 1: 0.09–0.16 px "
+            "free, 0.14–0.55 px fixed.")
+
+
+def _noise_scaling(lab: Lab, log: LessonLog) -> str:
+    if len(log.fits) < 2:
+        return "*Not measured yet: set Noise σ to 0.5, Run trial motions and Fit model again.*"
+    (s0, _n0, j0, _h0), (s1, _n1, j1, _h1) = log.fits[-2], log.fits[-1]
+    f0, f1 = (np.mean([rr for _j, _rf, rr in j]) for j in (j0, j1))
+    return (f"Free residual {f0:.3f} px at σ = {s0:g}, {f1:.3f} px at σ = {s1:g}: ratio "
+            f"{f1 / max(f0, 1e-12):.1f} for a σ ratio of {s1 / max(s0, 1e-12):.1f}. The residual follows "
+            "the noise (σ√2 each time): it measures the images, not a flaw of the model.")
+
+
+def _race_answer(k: int) -> Callable[[Lab, LessonLog], str]:
+    def answer(lab: Lab, log: LessonLog) -> str:
+        if len(log.races) < k:
+            return f"*Not measured yet: press Race all methods{' again' if k > 1 else ''} and wait for Race done.*"
+        gain, lam, lam_0, rows = log.races[k - 1]
+        t = RACE_THRESHOLDS_PX[0]
+        g = f"constant λ = {lam:g}" if gain == "constant" else f"adaptive λ₀ = {lam_0:g}"
+        parts = [f"{r['method']}: {r['periods_to_px'][f'{t:g}'] or '–'} periods"
+                 for r in rows]
+        text = f"Periods to {t:g} px with {g}: " + "; ".join(parts) + "."
+        if k == 2 and len(log.races) >= 2:
+            g0, l0, l00, rows0 = log.races[0]
+            a = {r["method"]: r["periods_to_px"][f"{t:g}"] for r in rows0}
+            b = {r["method"]: r["periods_to_px"][f"{t:g}"] for r in rows}
+            m = rows[0]["method"]
+            if a.get(m) and b.get(m):
+                text += (f" For {m}: {a[m]} → {b[m]} periods. The adaptive gain is large near the "
+                         "target, where a constant gain crawls (exponential approach), and capped "
+                         "far from it, where a large gain would jump (the paper's Fig 6).")
+        return text
+    return answer
+
+
+LESSONS: tuple[Lesson, ...] = (
+    Lesson("(a) One trial motion fixes one joint's operator", (
+        Step("Press **Run trial motions** and watch both camera images (Cameras tab).",
+             "How many motions are there, and what does each marker trace during one of them?", _arcs),
+        Step("Press **Fit model**. In View, choose *Predicted trial circles* ▸ joint 1, then 2, ….",
+             "Why is one joint's motion enough to fix that joint's operator Ĥⱼ?", _fixed_per_joint),
+        Step("Set *Positions per motion* to 4, press **Run trial motions** and **Fit model** again.",
+             "Does the model predict new views better or worse with fewer positions per motion?",
+             _positions_effect),
+    )),
+    Lesson("(b) Fixed vs free residuals (Table 1)", (
+        Step("With *Noise σ* at 0.1 px, press **Run trial motions**, then **Fit model**; read the "
+             "table in the Model folder.",
+             "Why can no model reach a residual below σ√2, and which column reaches it?", _noise_floor),
+        Step("Set *Noise σ* to 0.5 px, press **Run trial motions** and **Fit model** again.",
+             "How do the residuals change with σ?", _noise_scaling),
+    )),
+    Lesson("(c) Constant vs adaptive gain, and the race (Fig 6)", (
+        Step("After a fit, press **Random target**. Set *Gain mode* to constant, λ = 1, then press "
+             "**Race all methods** and open the Race tab.",
+             "Which method reaches 0.5 px first, and how does a constant gain approach the target?",
+             _race_answer(1)),
+        Step("Press **Back to start**, set *Gain mode* to adaptive, and press **Race all methods** again.",
+             "How many periods does the adaptive gain save, and why?", _race_answer(2)),
+    )),
+)
+
+
+def step_markdown(lesson: Lesson, k: int, revealed: bool, lab: Lab, log: LessonLog) -> str:
+    """Markdown of step k (0-based) of a lesson; the measured answer when revealed."""
+    step = lesson.steps[k]
+    text = (f"**Step {k + 1} of {len(lesson.steps)}.** {step.do}\n\n**Question:** {step.question}")
+    if revealed:
+        text += f"\n\n**Answer (measured here):** {step.answer(lab, log)}"
+    return text
+
+
+__all__ = ["LESSONS", "Lesson", "LessonLog", "Step", "step_markdown"]
