@@ -300,6 +300,28 @@ class LabGui:
         self.lab.notify(cid, "Read-only", "Presenter mode: the presenter drives this lab; you watch.")
         return False
 
+    def _refuse_big_uploads(self) -> None:
+        """Drop an upload over the size limit as soon as the browser announces it, before its
+        parts arrive: Viser would otherwise hold the whole file in memory before on_upload."""
+        from viser import _messages
+
+        gui_api = self.server.gui
+        upload_uuid = self.upload._impl.uuid
+
+        def on_start(client_id, message) -> None:
+            if message.source_component_uuid != upload_uuid or message.size_bytes <= MAX_UPLOAD_BYTES:
+                return
+            gui_api._current_file_upload_states.pop(message.transfer_uuid, None)  # parts now ignored
+            try:
+                check_upload_size(message.filename or "upload", message.size_bytes)
+            except ValueError as e:
+                self._refuse(_ClientEvent(client_id), str(e))
+
+        try:  # Viser's internals: without them the size is still checked once the file is in
+            gui_api._websock_interface.register_handler(_messages.FileTransferStartUpload, on_start)
+        except AttributeError:
+            pass
+
     def _wire(self) -> None:
         lab = self.lab
 
@@ -352,6 +374,8 @@ class LabGui:
             lab.push(CommandKind.LOAD_TRIALS, (name, f.content), client_id=_client_id(event))
             # Drop the handle's copy: the lab holds the bytes until they are parsed.
             self.upload._impl.value = type(f)("", b"")
+
+        self._refuse_big_uploads()
 
         for button, kind in ((self.dl_model, "model"), (self.dl_trials, "trials"),
                              (self.dl_log, "log"), (self.dl_report, "report")):
@@ -673,6 +697,14 @@ def _axes(y_label: str) -> tuple:
     """An x axis titled "servo period" and a y axis with the given title, room for the ticks."""
     return (viser.uplot.Axis(label="servo period (dt = 0.1 s)", labelSize=18, size=36),
             viser.uplot.Axis(label=y_label, labelSize=18, size=56))
+
+
+class _ClientEvent:
+    """Stands in for a GUI event where only the client id is known."""
+
+    def __init__(self, client_id) -> None:
+        self.client = self if client_id is not None else None
+        self.client_id = client_id
 
 
 def _client_id(event) -> int | None:
