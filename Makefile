@@ -21,7 +21,7 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/bench_core.py
-	$(PY) benchmarks/bench_app.py
+	$(PY) benchmarks/bench_app.py --quick
 
 clean:
 	rm -rf $(VENV) build *.egg-info

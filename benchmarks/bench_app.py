@@ -13,7 +13,8 @@ servoing browser. Fit queue: N labs press Fit at once; the wait before each fit 
 
     python benchmarks/bench_app.py [--quick]
 
-Prints tables and writes benchmarks/results/bench_app.md and bench_app.json.
+Prints tables and writes benchmarks/results/bench_app.md and bench_app.json (``--quick``:
+bench_app_quick.md/json, for development and ``make bench``).
 """ 
 
 from __future__ import annotations
@@ -292,7 +293,8 @@ def main() -> None:
     machine = (f"{platform.machine()}, {platform.python_implementation()} {platform.python_version()}, "
                f"{os.cpu_count()} CPUs shared with other work: load average {load[0]:.1f} at the end "
                "(a load above the CPU count means every figure here is lower than on a quiet machine)")
-    out = ROOT / "benchmarks" / "results" / "bench_app.md"
+    # A quick run never overwrites the full one's report.
+    out = ROOT / "benchmarks" / "results" / ("bench_app_quick.md" if args.quick else "bench_app.md")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(
         "# The browser lab under load (`benchmarks/bench_app.py`)\n\n"
@@ -314,7 +316,7 @@ def main() -> None:
         f"Machine: {machine}. Quick run: {args.quick}.\n")
     (out.with_suffix(".json")).write_text(json.dumps({"one_lab": one, "class": klass, "machine": machine,
                                                       "quick": args.quick}, indent=2, default=float) + "\n")
-    print(f"wrote {out.relative_to(ROOT)} and bench_app.json")
+    print(f"wrote {out.relative_to(ROOT)} and {out.with_suffix('.json').name}")
     sys.exit(0 if ok1 and ok2 else 1)
 
 
