@@ -58,9 +58,9 @@ _UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_pref
 UPLOAD_MATCH_PX = 2.0
 #: Servo periods one tick may run at most (fast playback on a slow loop), to keep it responsive.
 MAX_SERVO_STEPS_PER_TICK = 10
-#: Image error (px) at which the race table and plots mark "converged enough" (besides the
-#: servo's own tolerance).
-RACE_THRESHOLDS_PX = (0.5, 0.2)
+#: Image errors (px) the race table counts periods to: 0.5 px, and the servo's own convergence
+#: tolerance (RMS, 0.25 px by default; a threshold below it is never reached: the servo stops).
+RACE_THRESHOLDS_PX = (0.5, ServoConfig().tol_px)
 
 
 def playback_factor(playback: str) -> float | None:

@@ -353,7 +353,16 @@ def scene_points(lab: Lab) -> np.ndarray:
     """(K, 3) what the 3-D view must show: the arm over its trial region, the plate, both cameras."""
     q = lab.robot.q_reference
     pts = [lab.arm_polyline(q), lab.scene.markers_world(q), lab.scene.rig.centers, np.zeros((1, 3))]
+    # Room for the camera labels, which stand outside their frustums (left of the left camera,
+    # right of the right one, about a label's width).
+    for c, view in enumerate(lab.views):
+        T = view.T_world_camera
+        pts.append((T[:3, 3] + (-1.0 if c == 0 else 1.0) * LABEL_WIDTH_M * T[:3, 0])[None])
     return np.vstack(pts)
+
+
+#: About the width of a camera label in the scene at the framed view's distance (metres).
+LABEL_WIDTH_M = 0.35
 
 
 #: The framed view's direction: turned this far about the vertical from the plate→cameras line,
