@@ -23,7 +23,7 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/bench_core.py
-	$(PY) benchmarks/bench_app.py
+	$(PY) benchmarks/bench_app.py --quick
 	$(PY) benchmarks/render.py --quick
 
 clean:

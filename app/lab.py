@@ -17,12 +17,15 @@ from dataclasses import replace
 import numpy as np
 
 from app.align import align_projective_to_world
+from app.fit_pool import FitPool
 from app.lab_state import (
     Command,
     CommandKind,
     FitSummary,
     Frame,
     LabSettings,
+    PLAYBACK,
+    SERVO_METHODS,
     LabState,
     Phase,
     ServoLog,
@@ -48,6 +51,27 @@ from projkin.trials import TrialData
 VISIBILITY_MARGIN_PX = 30.0
 #: Markers closer than this in an image would merge into one blob.
 MIN_MARKER_SEPARATION_PX = 14.0
+#: Largest trials file a lab accepts (a projkin-trials/1 file of thousands of samples is < 5 MB).
+MAX_UPLOAD_BYTES = 20 * 2**20
+#: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
+_UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="upload")
+#: Uploaded trials are of this rig when its cameras see the markers within this of the file's
+#: image points (median, px) at the recorded joint readings.
+UPLOAD_MATCH_PX = 2.0
+#: Servo periods one tick may run at most (fast playback on a slow loop), to keep it responsive.
+MAX_SERVO_STEPS_PER_TICK = 10
+#: Image errors (px) the race table counts periods to: 0.5 px, and the servo's own convergence
+#: tolerance (RMS, 0.25 px by default; a threshold below it is never reached: the servo stops).
+RACE_THRESHOLDS_PX = (0.5, ServoConfig().tol_px)
+
+
+def playback_factor(playback: str) -> float | None:
+    """Simulated seconds per wall-clock second for a :data:`PLAYBACK` option; None = no pacing."""
+    if playback not in PLAYBACK:
+        raise ValueError(f"playback: {playback!r} is not one of {', '.join(PLAYBACK)}")
+    if playback == "as fast as possible":
+        return None
+    return float(playback.split("×")[0])
 
 
 class Lab:
@@ -56,14 +80,25 @@ class Lab:
     Args:
         settings: initial settings (robot, seed, noise, trial plan, servo gain).
         animate: frames drawn between two trial positions (0 for headless: no animation).
+        pool: worker pool for fits and metric upgrades, shared by the labs of one server (by
+            default the lab makes its own, one worker).
+        paced: run the servo at the plant's rate times the playback speed (the browser lab);
+            False runs one period per tick (headless, tests).
     """
 
-    def __init__(self, settings: LabSettings | None = None, *, animate: int = 0) -> None:
+    def __init__(self, settings: LabSettings | None = None, *, animate: int = 0,
+                 pool: FitPool | None = None, paced: bool = False) -> None:
         self.animate = int(animate)
+        self.paced = bool(paced)
         self.render_config = RenderConfig()
         self.detector = DetectorConfig()
         self.state = LabState(settings=(settings or LabSettings()).check())
-        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fit")
+        self._own_pool = pool is None
+        self._pool = pool if pool is not None else FitPool(1)
+        self._load_future: concurrent.futures.Future | None = None
+        self._upload_mismatch = ""  # why uploaded trials are not of this rig ("" = they are)
+        self._next_servo_t = 0.0
+        self._race_queue: list[str] = []
         self._fit_future: concurrent.futures.Future | None = None
         self._metric_future: concurrent.futures.Future | None = None
         self._fit_progress: tuple[str, float] = ("", 0.0)
@@ -132,7 +167,7 @@ class Lab:
     def predict(self, q: np.ndarray) -> np.ndarray:
         """(2, M, 2) the model's predicted marker images at q (NaN without a model)."""
         M = self.scene.n_markers
-        if self.state.model is None or self.state.data_source != "simulated":
+        if self.state.model is None or not self.on_this_rig:
             return np.full((2, M, 2), np.nan)
         left, right = predict_images(self.state.model, np.asarray(q, float))
         return np.stack([left, right])
@@ -163,7 +198,7 @@ class Lab:
         """Render both cameras at q and detect the markers.
 
         Search windows are centred on ``windows`` when given, else on the model's prediction
-        once a model exists (design §7.8), else on the simulator's projection. The last stands in
+        once a model exists (docs/method.md §7), else on the simulator's projection. The last stands in
         for the operator (or the blob tracker) that labels the markers on a real rig before any
         model exists; the measurement itself is always the centroid detected in the image.
         """
@@ -205,8 +240,16 @@ class Lab:
 
     # --- Commands ----------------------------------------------------------------------------
 
-    def tick(self) -> None:
-        """Carry out pending commands, then advance the current phase by one step."""
+    def tick(self, now: float | None = None) -> None:
+        """Carry out pending commands, then advance the current phase by one step.
+
+        Args:
+            now: wall-clock time (``time.perf_counter()``) for the paced servo.
+        """
+        if self._load_future is not None:
+            if not self._load_future.done():
+                return  # an upload is being parsed: commands wait (they stay queued)
+            self._finish_load()
         for cmd in self.state.pop_all():
             try:
                 self._handle(cmd)
@@ -220,7 +263,7 @@ class Lab:
         elif st.phase == Phase.FITTING:
             self._poll_fit()
         elif st.phase == Phase.SERVOING:
-            self._servo_step()
+            self._paced_servo(time.perf_counter() if now is None else now)
         if self._metric_future is not None and self._metric_future.done():
             self._finish_metric()
 
@@ -259,12 +302,26 @@ class Lab:
                 self._start_servo()
         elif k == CommandKind.STOP_SERVO:
             if st.phase == Phase.SERVOING:
+                self._race_queue = []  # Stop ends a race too
                 st.phase = Phase.FITTED
                 st.status = f"Servo stopped by the user after {st.log.iterations} iterations"
                 self._changed()
         elif k == CommandKind.LOAD_TRIALS:
             name, content = cmd.payload
-            self._load_trials(name, content)
+            if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
+                raise ValueError(f"cannot load trial data while {st.phase.value}")
+            check_upload_size(name, len(content))
+            st.status = f"Reading {name} ({len(content) / 2**20:.1f} MB)…"
+            self._load_name = name
+            self._upload_mismatch = f"{name} is still being read and checked"
+            self._load_future = _UPLOADS.submit(self._load_named, name, content)
+            self._changed()
+        elif k == CommandKind.BACK_TO_START:
+            self._back_to_start()
+        elif k == CommandKind.RACE:
+            self._start_race()
+        elif k == CommandKind.SCRUB:
+            self._scrub(cmd.payload)
         elif k == CommandKind.METRIC:
             if st.model is None:
                 raise ValueError("no model yet: press Fit model first")
@@ -279,13 +336,89 @@ class Lab:
             }[cmd.payload]
             self._downloads.append((cmd.client_id, name, content()))
 
+    def _load_named(self, name: str, content: bytes) -> None:
+        """:meth:`_load_trials` in the upload worker; every error names the file."""
+        try:
+            self._load_trials(name, content)
+        except Exception as e:
+            msg = str(e)
+            raise ValueError(msg if name in msg else f"{name}: {msg}") from e
+
+    def _finish_load(self) -> None:
+        fut, self._load_future = self._load_future, None
+        try:
+            fut.result()
+        except Exception as e:
+            self.state.status = f"Error: {e}"
+            self.notify(None, "Upload refused", str(e))
+            self._changed()
+            return
+        self._upload_mismatch = self.check_upload_rig()
+        st = self.state
+        if self._upload_mismatch:
+            st.status += f". Fit and download only: {self._upload_mismatch}"
+        else:
+            st.status += " (recorded on this rig: the fitted model can servo the arm)"
+        self._changed()
+
+    @property
+    def has_pending_output(self) -> bool:
+        """Downloads or notices wait to be delivered, or a metric upgrade is running."""
+        return bool(self._downloads or self._notices or self._metric_future is not None)
+
+    @property
+    def uploading(self) -> bool:
+        """An uploaded file is being read (commands wait)."""
+        return self._load_future is not None
+
+    @property
+    def on_this_rig(self) -> bool:
+        """The trial data (simulated here, or an upload checked against it) are of this rig."""
+        return self.state.data_source == "simulated" or not self._upload_mismatch
+
+    @property
+    def model_drives_arm(self) -> bool:
+        """The model describes this simulated rig, so it can servo the arm."""
+        return self.state.model is not None and self.on_this_rig
+
+    @property
+    def upload_mismatch(self) -> str:
+        """Why the model of uploaded trials cannot drive this arm ("" when it can)."""
+        return "" if self.state.data_source == "simulated" else self._upload_mismatch
+
+    def check_upload_rig(self) -> str:
+        """Whether the loaded trial data were recorded on this lab's rig: "" if so, else why not.
+
+        Judged on the data, not on the file's labels: at the recorded joint readings, this rig's
+        cameras must see the markers where the file says they were seen (a file downloaded from
+        a lab with the same robot and seed passes; any other rig or seed does not).
+        """
+        t, name = self.state.trials, self.state.data_source
+        if t.n_joints != self.n_joints:
+            return (f"{name} has {t.n_joints} joints, this lab's {self.robot.name} has {self.n_joints}: "
+                    "it was recorded on another arm")
+        if t.n_markers != self.scene.n_markers:
+            return f"{name} has {t.n_markers} markers, this lab's plate has {self.scene.n_markers}"
+        if tuple(t.image_size) != tuple(self.image_size):
+            return (f"{name} has {t.image_size[0]}×{t.image_size[1]} images, this lab's cameras "
+                    f"{self.image_size[0]}×{self.image_size[1]}")
+        idx = np.unique(np.linspace(0, t.n_samples - 1, min(t.n_samples, 12)).astype(int))
+        seen = np.stack([t.left[idx], t.right[idx]], axis=1)  # (K, 2, M, 2)
+        here = np.stack([self.scene.rig.project(self.scene.markers_world(t.q[k])) for k in idx])
+        d = np.linalg.norm(seen - here, axis=-1)
+        med = float(np.nanmedian(d)) if np.isfinite(d).any() else float("inf")
+        if not med <= UPLOAD_MATCH_PX:
+            return (f"{name} was recorded on another rig: at its joint readings this lab's cameras "
+                    f"see the markers {med:.0f} px (median) from where the file has them (Reset to "
+                    "the robot and seed it came from, or fit it and download the model)")
+        return ""
+
     def _require_model_for_servo(self) -> None:
         st = self.state
         if st.model is None:
             raise ValueError("no model: press Fit model first")
-        if st.data_source != "simulated":
-            raise ValueError("the model was fitted to uploaded data from another rig: it cannot "
-                             "drive the simulated arm (download it instead)")
+        if not self.on_this_rig:
+            raise ValueError(self._upload_mismatch)
 
     # --- Trial motions -----------------------------------------------------------------------
 
@@ -439,7 +572,7 @@ class Lab:
             # Called from the worker thread: a tuple assignment is atomic, the loop reads it.
             self._fit_progress = (str(stage), float(fraction))
 
-        self._fit_future = self._executor.submit(calibrate, trials, progress=progress)
+        self._fit_future = self._pool.submit(calibrate, trials, progress=progress)
         self._changed()
 
     def _cancel_fit(self) -> None:
@@ -448,10 +581,10 @@ class Lab:
             self._fit_future = None
 
     def _start_metric(self) -> None:
-        """Self-calibration (design.md §6) in the worker thread: the loop keeps running."""
+        """Self-calibration (docs/method.md §6) in the worker pool: the loop keeps running."""
         model, trials = self.state.model, self.state.trials
         self.state.metric_md = "*Metric upgrade running…*"
-        self._metric_future = self._executor.submit(self_calibrate, model, trials)
+        self._metric_future = self._pool.submit(self_calibrate, model, trials)
         self._changed()
 
     def _finish_metric(self) -> None:
@@ -462,10 +595,10 @@ class Lab:
         except Exception as e:
             st.metric_md = f"Metric upgrade failed: {e}"
         else:
-            truth = ground_truth(self.scene) if st.data_source == "simulated" else None
+            truth = ground_truth(self.scene) if self.on_this_rig else None
             st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source)
             st.metric = result
-            if st.data_source == "simulated":
+            if self.on_this_rig:
                 # Only to draw the recovered robot over the real one: markers at q = 0 and the two
                 # camera centres fix the similarity the metric frame is defined up to.
                 n = self.robot.n_joints
@@ -482,6 +615,14 @@ class Lab:
             st.phase = Phase.TRIALS_DONE
             return
         stage, frac = self._fit_progress
+        ahead = self._pool.ahead(fut)
+        if ahead is not None:
+            status = f"Fit queued, {ahead} fit{'s' if ahead != 1 else ''} ahead (one shared worker pool)"
+            if status != st.status:
+                st.status = status
+                self._fit_started = time.perf_counter()  # the fit's own time starts when it runs
+                self._changed()
+            return
         if not fut.done():
             new = 100.0 * min(max(frac, 0.0), 1.0)
             if new != st.progress or stage not in st.status:
@@ -503,7 +644,7 @@ class Lab:
         st = self.state
         st.model = model
         held = self.held_out_errors()
-        st.T_world_proj = self._alignment() if st.data_source == "simulated" else None
+        st.T_world_proj = self._alignment() if self.on_this_rig else None
         st.fit = FitSummary(
             residual_rms_px=float(model.residual_rms_px),
             held_out_median_px=float(np.median(held)) if held.size else float("nan"),
@@ -518,7 +659,9 @@ class Lab:
         st.frame = self.capture(st.q)
         held_txt = "n/a" if not held.size else f"{st.fit.held_out_median_px:.2f} px"
         st.status = (f"Model fitted in {seconds:.1f} s: residual {st.fit.residual_rms_px:.3f} px RMS, "
-                     f"held-out median {held_txt}. Press Random target")
+                     f"held-out median {held_txt}. "
+                     + ("Press Random target" if self.on_this_rig else
+                        f"Download the model (Model ▸ Download): it cannot servo this arm, {self._upload_mismatch}"))
         st.phase = Phase.FITTED  # last: other threads polling the phase see a complete state
         self._changed()
 
@@ -584,19 +727,117 @@ class Lab:
         st.goal_q = goal_q.copy()
         st.targets = frame.detections.copy()
         st.log = ServoLog()
+        st.race = {}
+        st.view_index = None
         st.phase = Phase.FITTED
         err = np.linalg.norm(st.frame.detections - st.targets, axis=-1)
         st.status = f"Target set: image error {np.nanmean(err):.1f} px. Press Start servo"
         self._changed()
 
-    def _start_servo(self) -> None:
+    def _start_servo(self, method: str | None = None) -> None:
         st = self.state
-        s = st.settings
+        s = st.settings if method is None else replace(st.settings, method=method)
+        if method is None:
+            self._race_queue = []  # a single run ends any race
         self._servo = self._make_controller(s, st.targets[0], st.targets[1])
-        st.log = ServoLog()
+        if st.start_q is None or method is None or method == SERVO_METHODS[0]:
+            st.start_q = st.q.copy()
+        st.log = ServoLog(method=s.method)
+        st.view_index = None
         st.phase = Phase.SERVOING
         st.status = f"Servoing ({s.method})…"
+        self._next_servo_t = 0.0  # the first period at once
         self._changed()
+
+    def _paced_servo(self, now: float) -> None:
+        """Servo periods due by ``now``: one per ``dt / speed`` of wall-clock time when paced."""
+        factor = playback_factor(self.state.settings.playback) if self.paced else None
+        if factor is None:
+            self._servo_step()
+            return
+        period = self.state.settings.dt / factor
+        if self._next_servo_t == 0.0 or now - self._next_servo_t > 1.0:
+            self._next_servo_t = now  # first period, or the loop fell far behind: no catch-up burst
+        steps = 0
+        while (self.state.phase == Phase.SERVOING and now >= self._next_servo_t
+               and steps < MAX_SERVO_STEPS_PER_TICK):
+            self._servo_step()
+            self._next_servo_t += period
+            steps += 1
+
+    def _servo_ended(self) -> None:
+        """After a run stopped (converged, gave up, safe stop): the race's next method, if any."""
+        st = self.state
+        if not self._race_queue:
+            return
+        st.race[st.log.method] = st.log
+        if len(self._race_queue) == 1:
+            self._race_queue = []
+            st.status = race_summary(st.race) + " Race done"
+            st.phase = Phase.CONVERGED if all(_converged(l) for l in st.race.values()) else Phase.FITTED
+            self._changed()
+            return
+        self._race_queue.pop(0)
+        st.q = st.start_q.copy()
+        st.frame = self.capture(st.q)
+        self._start_servo(self._race_queue[0])
+        n_done = len(st.race)
+        st.status = (f"Race: method {n_done + 1} of {n_done + len(self._race_queue)} "
+                     f"({self._race_queue[0]}) from the same start…")
+
+    def _start_race(self) -> None:
+        st = self.state
+        self._require_model_for_servo()
+        if st.targets is None:
+            raise ValueError("no target: press Random target (or set a goal configuration)")
+        if st.phase == Phase.SERVOING:
+            raise ValueError("stop the servo before starting a race")
+        if st.start_q is not None and st.log.iterations:
+            st.q = st.start_q.copy()  # the race starts where the last run started
+        st.start_q = st.q.copy()
+        st.race = {}
+        self._race_queue = list(SERVO_METHODS)
+        self._start_servo(self._race_queue[0])
+        st.status = f"Race: method 1 of {len(SERVO_METHODS)} ({SERVO_METHODS[0]}) from the same start…"
+
+    def _back_to_start(self) -> None:
+        st = self.state
+        if st.phase == Phase.SERVOING:
+            raise ValueError("stop the servo first: Back to start moves the arm")
+        if st.start_q is None:
+            raise ValueError("no servo run yet: Back to start returns to where the last run started")
+        st.q = st.start_q.copy()
+        st.frame = self.capture(st.q)
+        st.view_index = None
+        st.phase = Phase.FITTED
+        err = np.linalg.norm(st.frame.detections - st.targets, axis=-1) if st.targets is not None else None
+        err_txt = "" if err is None else f", image error {np.nanmean(err):.1f} px"
+        st.status = f"Back at the start of the last run{err_txt}. Press Start servo or Race all methods"
+        self._changed()
+
+    def _scrub(self, index) -> None:
+        """Show servo period ``index`` of the last run (arm, images, trails, plots), or live."""
+        st = self.state
+        if st.phase == Phase.SERVOING:
+            raise ValueError("the timeline replays a finished run: stop the servo first")
+        n = st.log.iterations
+        if index is None or n == 0:
+            st.view_index = None
+        else:
+            k = int(index)
+            if not 0 <= k < n:
+                raise ValueError(f"timeline: period {k} is outside 0..{n - 1}")
+            st.view_index = k
+        q = st.q if st.view_index is None else st.log.q[st.view_index]
+        st.frame = self.capture(q)  # re-rendered at that period's configuration
+        self._changed()
+
+    def shown_q(self) -> np.ndarray:
+        """The configuration on screen: the scrubbed period's, else the live one."""
+        st = self.state
+        if st.view_index is not None and st.view_index < st.log.iterations:
+            return st.log.q[st.view_index]
+        return st.q
 
     def _make_controller(self, s: LabSettings, target_left: np.ndarray, target_right: np.ndarray):
         """The chosen servo method; every one answers step(q, left, right) -> ServoCommand."""
@@ -623,21 +864,28 @@ class Lab:
         st.log.q.append(st.q.copy())
         st.log.qdot.append(qdot.copy())
         st.log.reason.append(str(cmd.reason))
+        st.log.detections.append(frame.detections.copy())
         it = st.log.iterations
         if cmd.converged:
+            st.log.converged = True
             st.phase = Phase.CONVERGED
             st.status = f"Servo: {cmd.error_px:.2f} px after {it} iterations. Converged"
             self._changed()
+            self._servo_ended()
             return
         if not np.any(qdot) and "probing" not in str(cmd.reason):  # a safe stop: markers lost, jump, ...
             st.phase = Phase.FITTED
             st.status = f"Servo stopped after {it} iterations: {cmd.reason}"
             self._changed()
+            self._servo_ended()
             return
         if it >= s.max_iterations:
             st.phase = Phase.FITTED
-            st.status = f"Servo gave up after {it} iterations at {cmd.error_px:.2f} px ({cmd.reason})"
+            why = "" if str(cmd.reason) in ("servoing", "") else f" ({cmd.reason})"
+            st.status = (f"Servo gave up after {it} periods (Max servo periods) still {cmd.error_px:.2f} px "
+                         f"from the target{why}")
             self._changed()
+            self._servo_ended()
             return
         # Integrate the velocity command over one servo period (the robot's joint controller).
         st.q = np.clip(st.q + qdot * s.dt, self.robot.q_lower, self.robot.q_upper)
@@ -666,6 +914,7 @@ class Lab:
         st = self.state
         fit = st.fit
         return {
+            "note": "joint indices in this file are 0-based (the GUI numbers joints from 1)",
             "robot": st.settings.robot,
             "seed": st.settings.seed,
             "sigma_px": st.settings.sigma_px,
@@ -691,6 +940,7 @@ class Lab:
                 "goal_q": None if st.goal_q is None else [float(v) for v in st.goal_q],
                 "final_q": [float(v) for v in st.q],
             },
+            "race": race_rows(st.race) if st.race else None,
             "status": st.status,
         }
 
@@ -717,10 +967,65 @@ class Lab:
         if getattr(self, "renderer", None) is not None:
             self.renderer.close()
         self._cancel_fit()
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        if self._metric_future is not None:
+            self._metric_future.cancel()
+        if self._own_pool:
+            self._pool.shutdown()
 
 
 def _servo_config(s: LabSettings, q_lower: np.ndarray, q_upper: np.ndarray) -> ServoConfig:
     """ServoConfig from the lab's settings and the arm's joint limits."""
     return ServoConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=min(2.5, s.lam_0), dt=s.dt,
                        q_lower=q_lower, q_upper=q_upper)
+
+
+def check_upload_size(name: str, n_bytes: int) -> None:
+    """Raise ValueError naming the file when it is over :data:`MAX_UPLOAD_BYTES`."""
+    if n_bytes > MAX_UPLOAD_BYTES:
+        raise ValueError(f"{name}: {n_bytes / 2**20:.1f} MB is over the lab's upload limit of "
+                         f"{MAX_UPLOAD_BYTES / 2**20:.0f} MB")
+
+
+def _converged(log: ServoLog) -> bool:
+    return log.converged
+
+
+def periods_to(log: ServoLog, threshold_px: float) -> int | None:
+    """First servo period (1-based count) whose image error is at or below the threshold."""
+    for k, e in enumerate(log.error_px):
+        if e <= threshold_px:
+            return k + 1
+    return None
+
+
+def joint_path_length(log: ServoLog) -> float:
+    """Σ‖q(k+1) − q(k)‖ over the run (rad; metres count as they are for prismatic joints)."""
+    if len(log.q) < 2:
+        return 0.0
+    Q = np.stack(log.q)
+    return float(np.linalg.norm(np.diff(Q, axis=0), axis=1).sum())
+
+
+def race_rows(race: dict) -> list[dict]:
+    """One row per method: periods to each threshold, final error, joint path length."""
+    rows = []
+    for method, log in race.items():
+        rows.append({
+            "method": method,
+            "periods_to_px": {f"{t:g}": periods_to(log, t) for t in RACE_THRESHOLDS_PX},
+            "final_error_px": log.error_px[-1] if log.error_px else None,
+            "joint_path": joint_path_length(log),
+            "periods": log.iterations,
+            "converged": log.converged,
+            "end": log.reason[-1] if log.reason else "",
+        })
+    return rows
+
+
+def race_summary(race: dict) -> str:
+    """One sentence for the status line."""
+    parts = []
+    for r in race_rows(race):
+        p = r["periods_to_px"][f"{RACE_THRESHOLDS_PX[0]:g}"]
+        parts.append(f"{r['method']} {'–' if p is None else p}")
+    return f"Race from one start, periods to {RACE_THRESHOLDS_PX[0]:g} px: " + ", ".join(parts) + "."

@@ -3,6 +3,8 @@ projective-to-world alignment, overlays."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -135,3 +137,161 @@ def test_settings_are_checked():
         LabSettings(gain="fast").check()
     with pytest.raises(ValueError, match="span"):
         LabSettings(span=10.0).check()
+
+
+@pytest.mark.parametrize("size", [(1280, 800), (1600, 1000), (1920, 1080)])
+def test_framed_view_shows_arm_cameras_and_plate_clear_of_the_panels(size):
+    from app.lab import Lab
+    from app.scene import framed_camera_pose, scene_points
+
+    lab = Lab()
+    try:
+        W, H = size
+        canvas_w, controls, fov = W - 440, 400, 1.309  # Viser's default vertical field of view
+        P, L = framed_camera_pose(lab, fov_rad=fov, width_px=canvas_w, height_px=H, right_px=controls)
+        f = (L - P) / np.linalg.norm(L - P)
+        r = np.cross(f, [0.0, 0.0, 1.0])
+        r /= np.linalg.norm(r)
+        u = np.cross(r, f)
+        X = scene_points(lab) - P
+        z = X @ f
+        assert (z > 0).all()  # everything in front of the viewer
+        fpx = 0.5 * H / np.tan(fov / 2)
+        uu, vv = canvas_w / 2 + fpx * (X @ r) / z, H / 2 - fpx * (X @ u) / z
+        assert uu.min() >= 0 and uu.max() <= canvas_w - controls  # clear of the control panel
+        assert vv.min() >= 0 and vv.max() <= H
+        assert uu.max() - uu.min() > 0.5 * (canvas_w - controls)  # and not lost in a corner
+    finally:
+        lab.close()
+    with pytest.raises(ValueError, match="viewport"):
+        framed_camera_pose(lab, fov_rad=0.0, width_px=100, height_px=100)
+
+
+def test_uploaded_trials_lead_on_only_when_recorded_on_this_rig():
+    """Trials downloaded from a lab lead on in a lab with the same robot and seed (checked on
+    the data: the rig's cameras see the markers where the file has them); another seed's lab
+    says exactly why not."""
+    from app.headless import _run_until
+    from app.lab import Lab
+    from app.lab_state import CommandKind, LabSettings, Phase
+
+    src = Lab(LabSettings(n_steps=3, n_held_out=0))
+    same, other = Lab(LabSettings(n_steps=3)), Lab(LabSettings(seed=1))
+    try:
+        src.push(CommandKind.RUN_TRIALS)
+        _run_until(src, {Phase.TRIALS}, 120, "trials")
+        data = src.trials_json()
+        for lab in (same, other):
+            lab.push(CommandKind.LOAD_TRIALS, ("mine.json", data))
+            t0 = time.perf_counter()
+            lab.tick()
+            while lab.uploading and time.perf_counter() - t0 < 30:
+                time.sleep(0.02)
+                lab.tick()
+            assert lab.state.phase == Phase.TRIALS_DONE, lab.state.status
+        assert same.on_this_rig and same.upload_mismatch == ""
+        assert "recorded on this rig" in same.state.status
+        assert not other.on_this_rig and "another rig" in other.upload_mismatch
+        assert "mine.json" in other.upload_mismatch and "Fit and download only" in other.state.status
+        # Uploads over the size limit are refused before anything is parsed.
+        other.push(CommandKind.LOAD_TRIALS, ("big.json", b" " * (21 * 2**20)))
+        other.tick()
+        assert "big.json" in other.state.status and "upload limit" in other.state.status
+    finally:
+        for lab in (src, same, other):
+            lab.close()
+
+
+def test_fit_pool_queues_and_says_how_many_fits_are_ahead():
+    import threading
+
+    from app.fit_pool import FitPool
+
+    pool = FitPool(1)
+    gate = threading.Event()
+    try:
+        first = pool.submit(gate.wait, 10)
+        second = pool.submit(lambda: 2)
+        third = pool.submit(lambda: 3)
+        t0 = time.perf_counter()
+        while pool.ahead(first) is not None and time.perf_counter() - t0 < 5:
+            time.sleep(0.01)
+        assert pool.ahead(first) is None  # running
+        assert pool.ahead(second) == 1 and pool.ahead(third) == 2
+        gate.set()
+        assert third.result(timeout=5) == 3 and pool.queued == 0
+    finally:
+        gate.set()
+        pool.shutdown()
+    with pytest.raises(ValueError, match="workers"):
+        FitPool(0)
+
+
+def test_paced_servo_runs_at_the_plants_rate_times_the_playback_speed():
+    from app.lab import playback_factor
+
+    assert playback_factor("1× (real time)") == 1.0 and playback_factor("0.1×") == 0.1
+    assert playback_factor("10×") == 10.0 and playback_factor("as fast as possible") is None
+    with pytest.raises(ValueError, match="playback"):
+        playback_factor("warp")
+
+
+def test_settings_check_names_the_field_and_its_limits():
+    from app.lab_state import LIMITS, LabSettings
+
+    for kwargs, match in (({"n_steps": 10**6}, "Positions per motion"), ({"sigma_px": float("nan")}, "finite"),
+                          ({"seed": -1}, "Seed"), ({"span": 100.0}, r"\[0.2, 2\]"), ({"n_steps": 4.5}, "whole"),
+                          ({"lam": "fast"}, "number"), ({"playback": "warp"}, "playback")):
+        with pytest.raises(ValueError, match=match):
+            LabSettings(**kwargs).check()
+    s = LabSettings()
+    for name, (lo, hi) in LIMITS.items():  # the limits themselves are allowed
+        LabSettings(**{name: lo}).check()
+        LabSettings(**{name: hi}).check()
+    assert s.check() is s
+
+
+def test_lessons_reveal_answers_measured_in_the_lab():
+    from app.lab import Lab
+    from app.lab_state import FitSummary, ServoLog
+    from app.lessons import LESSONS, LessonLog, step_markdown
+
+    lab = Lab()
+    log = LessonLog()
+    try:
+        assert len(LESSONS) == 3 and all(len(l.steps) >= 2 for l in LESSONS)
+        b = LESSONS[1]
+        assert "Not measured yet" in step_markdown(b, 0, True, lab, log)
+        assert "Answer" not in step_markdown(b, 0, False, lab, log)  # hidden until revealed
+
+        def fit(sigma, free, fixed):
+            lab.state.settings.sigma_px = sigma
+            lab.state.fit = FitSummary(free, 0.2, [(j, 9, fixed, free) for j in range(6)], 0, [], 1.0, True)
+            assert log.observe(lab)
+
+        fit(0.1, 0.14, 0.30)
+        text = step_markdown(b, 0, True, lab, log)
+        assert "σ√2 = 0.141 px" in text and "free residual 0.140 px" in text and "fixed 0.300 px" in text
+        fit(0.5, 0.70, 1.2)
+        assert "ratio 5.0" in step_markdown(b, 1, True, lab, log)
+        assert "joint 1: 1.20 px" in step_markdown(LESSONS[0], 1, True, lab, log)  # joints from 1
+
+        def race(gain, periods):
+            lab.state.settings.gain = gain
+            lab.state.race = {}
+            for m, p in periods.items():
+                lg = ServoLog(method=m)
+                lg.error_px = [100.0] * (p - 1) + [0.4]  # reaches 0.5 px at period p
+                lg.q = [np.zeros(6)] * p
+                lab.state.race[m] = lg
+            lab.state.status = "… Race done"
+            assert log.observe(lab)
+
+        c = LESSONS[2]
+        race("constant", {"projkin (model)": 40, "Broyden UVS": 60})
+        assert "projkin (model): 40 periods" in step_markdown(c, 0, True, lab, log)
+        race("adaptive", {"projkin (model)": 12, "Broyden UVS": 30})
+        assert "40 → 12 periods" in step_markdown(c, 1, True, lab, log)
+        assert not log.observe(lab)  # nothing new
+    finally:
+        lab.close()
