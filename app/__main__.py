@@ -50,16 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     from app.lab_state import LabSettings
 
     settings = LabSettings(robot=args.robot, seed=args.seed, sigma_px=args.sigma)
-    from app.lab import Lab
 
-    Lab.renderer_kind = args.renderer
     if args.headless:
         if args.out is None:
             print("--headless needs --out DIR", file=sys.stderr)
             return 2
         from app.headless import run_headless
 
-        report = run_headless(settings, args.out)
+        report = run_headless(settings, args.out, renderer=args.renderer)
         servo = report["servo"]
         cal = report["calibration"] or {}
         print(f"{args.robot}: residual {cal.get('residual_rms_px', float('nan')):.3f} px, "
@@ -73,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_labs < 1:
         print(f"--max-labs must be >= 1, got {args.max_labs}", file=sys.stderr)
         return 2
-    lab = LabServer(args.host, args.port, settings, max_labs=args.max_labs, presenter=args.presenter)
+    lab = LabServer(args.host, args.port, settings, max_labs=args.max_labs, presenter=args.presenter,
+                    renderer=args.renderer)
     mode = "presenter mode: the first browser drives" if args.presenter else f"a lab per browser, up to {args.max_labs}"
     print(f"projkin lab at {lab.url}  ({mode}; Ctrl-C to stop)")
     try:

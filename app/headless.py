@@ -49,12 +49,14 @@ def run_lab_script(lab: Lab, *, timeout_s: float = 120.0) -> None:
     _run_until(lab, {Phase.SERVOING}, timeout_s, "servo")
 
 
-def run_headless(settings: LabSettings, out: Path | str) -> dict:
-    """Run the scripted lab and write the report files; returns the report."""
+def run_headless(settings: LabSettings, out: Path | str, renderer: str | None = None) -> dict:
+    """Run the scripted lab and write the report files; returns the report.
+
+    ``renderer``: "realistic" or "flat" camera images (default: the lab's, see `Lab`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    lab = Lab(settings, animate=0)
+    lab = Lab(settings, animate=0, renderer=renderer)
     try:
         error = None
         try:

@@ -87,7 +87,11 @@ class Lab:
     """
 
     def __init__(self, settings: LabSettings | None = None, *, animate: int = 0,
-                 pool: FitPool | None = None, paced: bool = False) -> None:
+                 pool: FitPool | None = None, paced: bool = False, renderer: str | None = None) -> None:
+        if renderer is not None:
+            if renderer not in ("realistic", "flat"):
+                raise ValueError(f"renderer: expected 'realistic' or 'flat', got {renderer!r}")
+            self.renderer_kind = renderer  # this lab's, not every lab's
         self.animate = int(animate)
         self.paced = bool(paced)
         self.render_config = RenderConfig()

@@ -89,12 +89,13 @@ class LabServer:
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, settings: LabSettings | None = None,
                  *, animate: int = 3, rate_hz: float = 25.0, verbose: bool = True, max_labs: int = 32,
                  presenter: bool = False, grace_s: float = 120.0, fit_workers: int = 1,
-                 loop_workers: int = 2) -> None:
+                 loop_workers: int = 2, renderer: str | None = None) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")
         if not grace_s >= 0:
             raise ValueError(f"grace_s must be >= 0, got {grace_s}")
         self.settings = (settings or LabSettings()).check()
+        self.renderer = renderer
         self.animate = int(animate)
         self.rate_hz = float(rate_hz)
         self.max_labs = int(max_labs)
@@ -170,7 +171,7 @@ class LabServer:
         return live[0]
 
     def _new_lab(self) -> Lab:
-        return Lab(replace(self.settings), animate=self.animate, pool=self.pool, paced=True)
+        return Lab(replace(self.settings), animate=self.animate, pool=self.pool, paced=True, renderer=self.renderer)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         # Runs on Viser's thread pool: building a lab's scene and GUI never stalls the loop.
