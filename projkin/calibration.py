@@ -24,6 +24,7 @@ from .model import JointReport, ProjectiveModel
 from .projective_rotation import (circle_inliers, expm_operator, operator_candidates,
                                   operator_from_images)
 from .trials import TrialData
+from .uncertainty import fit_uncertainty
 
 ProgressFn = Callable[[str, float], None]
 
@@ -410,6 +411,11 @@ def calibrate(
     H_Q = forward(ops_zero, Q)
     markers_zero = np.linalg.solve(H_Q, chain.markers.T).T
     outliers = [[int(s), int(m), int(c)] for s, c, m in zip(*np.nonzero(rejected))]
+    try:  # the final problem's covariance (docs/method.md §11), kept for predictions and plans
+        uncertainty = fit_uncertainty(chain, Q)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        uncertainty = None
+        notes.append(f"no uncertainty estimate: {exc}")
     report("done", 1.0)
     return ProjectiveModel(
         operators=ops_zero,
@@ -425,4 +431,5 @@ def calibrate(
         warnings=notes,
         reference_q=Q,
         n_observations=int(used.sum()),
+        uncertainty=uncertainty,
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +36,8 @@ class ProjectiveModel:
         outliers: list of [sample, marker, camera] rejected (camera 0 = left, 1 = right).
         joints: per-joint fit report.
         warnings: human-readable warnings (degeneracy, rank deficiency, ...).
+        uncertainty: the fit's covariance (`projkin.uncertainty.ModelUncertainty`), or None
+            (a model file written without it).
     """
 
     operators: np.ndarray
@@ -50,6 +53,7 @@ class ProjectiveModel:
     warnings: list[str] = field(default_factory=list)
     reference_q: np.ndarray | None = None
     n_observations: int = 0
+    uncertainty: Any = None
 
     @property
     def n_joints(self) -> int:

@@ -1,0 +1,253 @@
+"""How sure a fitted model is: parameter covariance and the covariance of any prediction.
+
+At the final bundle's solution (docs/method.md §11), with residual Jacobian J on the chart's
+tangent space and σ̂² = Σ r² / (observations − effective parameters),
+
+    Σ = σ̂² (JᵀJ)⁺,
+
+and a predicted marker image m(q) has covariance J_m Σ J_mᵀ (2×2 per marker and camera),
+J_m = ∂m/∂(parameters) at q. Parameters: 10 chart coordinates per operator at the reference
+configuration, 3 per marker, and the right camera's 7 epipolar coordinates. The left camera and
+the rest of the right one fix the projective gauge, as in the bundle; any direction the data and
+prior still leave free is removed by the pseudo-inverse (a relative eigenvalue cut-off).
+
+The rigidity prior's rows (bundle.ChainProblem) enter JᵀJ: the truth satisfies the prior exactly,
+so it is a constraint, not a measurement (at its default weight it pins the directions it
+constrains to ~10⁻⁶ of their data variance). It does not enter σ̂²: only pixel residuals measure
+the noise, and the effective number of parameters is the trace of the data's hat matrix
+tr(J_d (JᵀJ)⁺ J_dᵀ), which counts a constrained direction as spent. The prior's quadric Q* is a
+nuisance parameter: it is estimated jointly and marginalised out (the covariance keeps the
+operator, marker and camera block only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .bundle import ChainProblem
+from .kinematics import _check_q, predict
+
+EIG_RCOND = 1e-12  # relative cut-off of the pseudo-inverse on the column-scaled normal matrix
+
+
+@dataclass
+class ModelUncertainty:
+    """The fit's covariance and the linearisation point it belongs to.
+
+    Attributes:
+        reference_q: (n,) configuration the chain was parameterised about.
+        operators: (n, 4, 4) operators at the reference (the linearisation point).
+        markers: (M, 4) markers at the reference (last coordinate 1).
+        cameras: (2, 3, 4) cameras (left, right).
+        operator_basis: (n, 10, 4, 4) chart generators E_k of each operator (docs/method.md §3).
+        camera_basis: (7, 3, 4) epipolar directions of the right camera, or None if it was fixed.
+        covariance: (P, P) parameter covariance in px-consistent units, P = 10 n + 3 M (+ 7).
+        prior_information: (P, P) information of the rigidity prior, quadric marginalised out
+            (unit pixel weight: the prior's share of JᵀJ), for planning new trials.
+        sigma_px: σ̂, the estimated image noise per coordinate.
+        n_residuals: used scalar pixel residuals.
+        effective_parameters: trace of the data's hat matrix.
+        gauge_dims: directions removed by the pseudo-inverse.
+    """
+
+    reference_q: np.ndarray
+    operators: np.ndarray
+    markers: np.ndarray
+    cameras: np.ndarray
+    operator_basis: np.ndarray
+    camera_basis: np.ndarray | None
+    covariance: np.ndarray
+    prior_information: np.ndarray
+    sigma_px: float
+    n_residuals: int
+    effective_parameters: float
+    gauge_dims: int = 0
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.operators.shape[0])
+
+    @property
+    def n_markers(self) -> int:
+        return int(self.markers.shape[0])
+
+    @property
+    def n_params(self) -> int:
+        return 10 * self.n_joints + 3 * self.n_markers + (0 if self.camera_basis is None else 7)
+
+    def check(self) -> None:
+        """Raise ValueError if the arrays do not fit together."""
+        n, M, P = self.n_joints, self.n_markers, self.n_params
+        shapes = {"reference_q": (self.reference_q, (n,)), "operators": (self.operators, (n, 4, 4)),
+                  "markers": (self.markers, (M, 4)), "cameras": (self.cameras, (2, 3, 4)),
+                  "operator_basis": (self.operator_basis, (n, 10, 4, 4)),
+                  "covariance": (self.covariance, (P, P)),
+                  "prior_information": (self.prior_information, (P, P))}
+        if self.camera_basis is not None:
+            shapes["camera_basis"] = (self.camera_basis, (7, 3, 4))
+        for name, (a, shape) in shapes.items():
+            if np.shape(a) != shape:
+                raise ValueError(f"uncertainty.{name}: expected shape {shape}, got {np.shape(a)}")
+            if not np.isfinite(a).all():
+                raise ValueError(f"uncertainty.{name}: contains NaN or inf")
+        if not (np.isfinite(self.sigma_px) and self.sigma_px >= 0):
+            raise ValueError(f"uncertainty.sigma_px: expected a non-negative number, got {self.sigma_px!r}")
+
+
+def _pinv_psd(A: np.ndarray, rcond: float = EIG_RCOND) -> tuple[np.ndarray, int]:
+    """Pseudo-inverse of a symmetric PSD (P, P) matrix, column-scaled first; (A⁺, dropped dims)."""
+    d = np.sqrt(np.maximum(np.diag(A), 0.0))
+    d[d == 0] = 1.0
+    As = A / np.outer(d, d)
+    w, V = np.linalg.eigh(As)
+    keep = w > rcond * max(w.max(), 1e-300)
+    inv = (V[:, keep] / w[keep]) @ V[:, keep].T
+    return inv / np.outer(d, d), int((~keep).sum())
+
+
+def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncertainty:
+    """The covariance of a solved chain problem (markers free), at its current solution.
+
+    Args:
+        chain: the final bundle problem (``bundle.solve`` done, weights = the used observations).
+        reference_q: (n,) the configuration the chain's ``t`` is relative to.
+
+    Returns:
+        ModelUncertainty with σ̂ from the pixel residuals.
+    """
+    if not chain.free_markers or sorted(chain.free_joints) != list(range(len(chain.operators))):
+        raise ValueError("fit_uncertainty: needs the final problem (every joint and marker free)")
+    r, J = chain.evaluate(chain.x0())
+    nd = chain.obs.size
+    nq = chain.n_quadric
+    Jd = J[:nd]
+    A = J.T @ J
+    A_inv, gauge = _pinv_psd(A)
+    n_res = 2 * int((chain.weights > 0).sum())
+    p_eff = float(np.einsum("ij,ji->", A_inv, Jd.T @ Jd))
+    dof = n_res - p_eff
+    if dof <= 0:
+        raise ValueError(f"fit_uncertainty: {n_res} residuals cannot estimate the noise of "
+                         f"{p_eff:.1f} effective parameters")
+    sigma2 = float(r[:nd] @ r[:nd]) / dof
+    P = chain.n_params - nq
+    cov = sigma2 * A_inv[:P, :P]  # the quadric marginalised out
+    Jp = J[nd:]
+    Ap = Jp.T @ Jp
+    if nq:  # Schur complement: the prior's information on the other parameters, Q* unknown
+        D_inv, _ = _pinv_psd(Ap[P:, P:])
+        Ap = Ap[:P, :P] - Ap[:P, P:] @ D_inv @ Ap[P:, :P]
+    prior = 0.5 * (Ap + Ap.T)
+    n = len(chain.operators)
+    return ModelUncertainty(
+        reference_q=np.asarray(reference_q, dtype=float).copy(),
+        operators=chain.operators.copy(), markers=chain.markers.copy(),
+        cameras=np.asarray(chain.cameras, dtype=float).copy(),
+        operator_basis=np.stack([chain.bases[i] for i in range(n)]),
+        camera_basis=chain.camera_basis.copy() if chain.free_camera else None,
+        covariance=0.5 * (cov + cov.T), prior_information=prior, sigma_px=float(np.sqrt(sigma2)),
+        n_residuals=n_res, effective_parameters=p_eff, gauge_dims=gauge)
+
+
+def _problem_at(u: ModelUncertainty, q: np.ndarray) -> ChainProblem:
+    """A chain problem at configurations q (K, n) with u's linearisation point and chart bases."""
+    K, n, M = len(q), u.n_joints, u.n_markers
+    prob = ChainProblem(t=q - u.reference_q, obs=np.zeros((K, 2, M, 2)), cameras=u.cameras.copy(),
+                        operators=u.operators, markers=u.markers, free_joints=list(range(n)),
+                        free_markers=True, free_camera=u.camera_basis is not None)
+    # The stored bases, not fresh ones: the covariance's coordinates are defined by them (an SVD
+    # basis is only unique up to sign and rotation within equal singular values).
+    prob.bases = {i: u.operator_basis[i] for i in range(n)}
+    if u.camera_basis is not None:
+        prob.cameras = u.cameras.copy()
+        prob.camera_basis = u.camera_basis
+    return prob
+
+
+def prediction_jacobian(u: ModelUncertainty, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted images and their derivatives with respect to the parameters.
+
+    Args:
+        u: the model's uncertainty (linearisation point).
+        q: (K, n) configurations.
+
+    Returns:
+        uv: (K, 2, M, 2) predicted pixels (camera, marker, uv).
+        J: (K, 2, M, 2, P) ∂uv/∂parameters.
+    """
+    q = np.atleast_2d(_check_q(q, u.n_joints))
+    prob = _problem_at(u, q)
+    r, J = prob.evaluate(prob.x0())
+    K, M = len(q), u.n_markers
+    return r.reshape(K, 2, M, 2), J.reshape(K, 2, M, 2, -1)
+
+
+def prediction_covariance(u: ModelUncertainty, q: np.ndarray, covariance: np.ndarray | None = None
+                          ) -> np.ndarray:
+    """(K, 2, M, 2, 2) covariance (px²) of each marker's predicted image in each camera.
+
+    Args:
+        u: the model's uncertainty.
+        q: (K, n) or (n,) configurations.
+        covariance: (P, P) parameter covariance to propagate (default ``u.covariance``).
+    """
+    _, J = prediction_jacobian(u, q)
+    S = u.covariance if covariance is None else covariance
+    C = np.einsum("kcmap,pr,kcmbr->kcmab", J, S, J)
+    return 0.5 * (C + np.swapaxes(C, -1, -2))
+
+
+def model_prediction_covariance(model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(left_cov, right_cov), each (K, M, 2, 2) px², of a model's predictions at q (K, n).
+
+    Raises:
+        ValueError: if the model carries no uncertainty (fitted before it was kept).
+    """
+    u = getattr(model, "uncertainty", None)
+    if u is None:
+        raise ValueError("the model has no uncertainty block; re-run calibrate (or give the trials)")
+    C = prediction_covariance(u, q)
+    return C[:, 0], C[:, 1]
+
+
+def nees(errors: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Normalised squared errors eᵀ C⁻¹ e: errors (..., 2), cov (..., 2, 2) → (...)."""
+    e = np.asarray(errors, dtype=float)
+    return np.einsum("...a,...ab,...b->...", e, np.linalg.inv(cov), e)
+
+
+def typical_configurations(reference_q: np.ndarray, lower: np.ndarray, upper: np.ndarray, n: int,
+                           rng: np.random.Generator) -> np.ndarray:
+    """(n, n_joints) configurations drawn uniformly in the box [lower, upper] (per joint)."""
+    lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    if lower.shape != np.shape(reference_q) or upper.shape != lower.shape or np.any(upper < lower):
+        raise ValueError("typical_configurations: lower and upper must be (n,) with lower <= upper")
+    return rng.uniform(lower, upper, size=(int(n), lower.size))
+
+
+def predicted_error(model, q: np.ndarray) -> dict:
+    """Expected error of a model's predictions at configurations q (K, n) vs the truth.
+
+    Only predictions inside both images count (what a held-out test can measure). Returns
+    ``{"rms_px", "median_px", "n"}``: RMS √(mean tr C) of the Euclidean error, and the median of
+    the Euclidean error (from the 2×2 covariances: sampled, fixed seed).
+    """
+    u = model.uncertainty
+    left, right = predict(model, q)
+    inside = np.zeros(left.shape[:2], dtype=bool) | True
+    w, h = model.image_size
+    for uv in (left, right):
+        inside &= np.isfinite(uv).all(-1) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) \
+            & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
+    C = prediction_covariance(u, q)  # (K, 2, M, 2, 2)
+    C = C.transpose(0, 2, 1, 3, 4)[inside]  # (N, 2, 2, 2): per camera
+    C = C.reshape(-1, 2, 2)
+    if not len(C):
+        return {"rms_px": float("nan"), "median_px": float("nan"), "n": 0}
+    rms = float(np.sqrt(np.mean(np.trace(C, axis1=1, axis2=2))))
+    L = np.linalg.cholesky(C + 1e-18 * np.eye(2))
+    z = np.random.default_rng(0).standard_normal((64, len(C), 2))
+    med = float(np.median(np.linalg.norm(np.einsum("nab,snb->sna", L, z), axis=-1)))
+    return {"rms_px": rms, "median_px": med, "n": int(len(C))}
