@@ -169,6 +169,8 @@ def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical
     obs = f" over {m.n_observations} observations" if m.n_observations else ""
     lines.append(f"overall RMS: {_fmt_px(m.residual_rms_px)} px{obs}")
     lines.append(f"outliers: {m.n_outliers}")
+    if m.uncertainty is not None and t is not None:
+        lines.append(_typical_error_line(m, t))
     if m.warnings:
         lines.append(f"warnings ({len(m.warnings)}):")
         lines += [f"  - {_one_line(w)}" for w in m.warnings]
@@ -177,6 +179,17 @@ def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical
     if numerical:
         lines.append(f"numerical warnings during the fit: {len(numerical)} (first: {_one_line(numerical[0])})")
     return "\n".join(lines)
+
+
+def _typical_error_line(m: ProjectiveModel, t: TrialData) -> str:
+    """The predicted held-out error at typical configurations (from the fit's covariance)."""
+    try:
+        e = _module("projkin.uncertainty").typical_error(m, t)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        return f"predicted held-out error: not available ({_one_line(str(exc))})"
+    return (f"predicted held-out error: median {_fmt_px(e['median_px'])} px, RMS {_fmt_px(e['rms_px'])} px "
+            f"(noise-free truth, random configurations within the trial motions' ranges; "
+            f"noise σ̂ = {_fmt_px(e['sigma_px'])} px)")
 
 
 def _same_file(a: str, b: str) -> bool:
@@ -259,8 +272,40 @@ def cmd_predict(args: argparse.Namespace) -> int:
             raise CommandError(f"internal: predict returned shapes {left.shape}, {right.shape}, expected {shape}")
     else:
         left = right = np.empty((0, model.n_markers, 2))
-    _write_line(sys.stdout, {"left": _points_json(left), "right": _points_json(right)})
+    out = {"left": _points_json(left), "right": _points_json(right)}
+    if args.covariance:
+        out.update(prediction_covariance_json(model, q, left, right, args.model, args.trials))
+    _write_line(sys.stdout, out)
     return EXIT_OK
+
+
+def model_uncertainty(model: ProjectiveModel, where: str, trials_path: str | None):
+    """The model's uncertainty block, or one computed from its trials (old model files)."""
+    if trials_path is not None:
+        uncertainty = _module("projkin.uncertainty")
+        trials = _load_matching_trials(trials_path, model)
+        try:
+            return uncertainty.uncertainty_from_trials(model, trials)
+        except (ValueError, np.linalg.LinAlgError) as e:
+            raise CommandError(f"{trials_path}: cannot estimate the model's uncertainty: {e}") from None
+    if model.uncertainty is None:
+        raise CommandError(f'{where}: has no "uncertainty" block (written by an older projkin '
+                           "calibrate): calibrate again, or give --trials TRIALS.json (the model's "
+                           "trial data) to compute it")
+    return model.uncertainty
+
+
+def prediction_covariance_json(model: ProjectiveModel, q: np.ndarray, left: np.ndarray,
+                               right: np.ndarray, where: str, trials_path: str | None) -> dict:
+    """``{"left_cov", "right_cov"}``: (K, M) 2×2 covariances (px²), null where no prediction."""
+    u = model_uncertainty(model, where, trials_path)
+    uncertainty = _module("projkin.uncertainty")
+    C = uncertainty.prediction_covariance(u, q) if len(q) else np.empty((0, 2, model.n_markers, 2, 2))
+    out = {}
+    for c, (name, uv) in enumerate((("left_cov", left), ("right_cov", right))):
+        out[name] = [[C[k, c, m].tolist() if np.isfinite(uv[k, m]).all() else None
+                      for m in range(model.n_markers)] for k in range(len(q))]
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -533,6 +578,12 @@ def build_parser() -> argparse.ArgumentParser:
                         description='Print {"left": [[[u, v], ...], ...], "right": [...]} for each q of QS.json.')
     pr.add_argument("model", metavar="MODEL.json")
     pr.add_argument("--q-file", metavar="QS.json", required=True, help='{"q": [[n numbers], ...]}')
+    pr.add_argument("--covariance", action="store_true",
+                    help='add "left_cov" and "right_cov": each prediction\'s 2x2 covariance [px^2] '
+                         "from the fit's own uncertainty")
+    pr.add_argument("--trials", metavar="TRIALS.json", default=None,
+                    help="with --covariance: compute the uncertainty from the model's trial data "
+                         "(for a model file without an uncertainty block)")
     pr.set_defaults(func=cmd_predict)
 
     s = sub.add_parser("servo", help="visual servo over JSON lines on stdin/stdout",

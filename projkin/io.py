@@ -526,7 +526,48 @@ def model_to_json(m: ProjectiveModel) -> dict:
         "outliers": [[int(v) for v in o] for o in m.outliers],
         "joints": [asdict(r) if is_dataclass(r) else dict(r) for r in m.joints],
         "warnings": [str(s) for s in m.warnings],
-    })
+    }) | ({} if m.uncertainty is None else {"uncertainty": _uncertainty_to_json(m.uncertainty)})
+
+
+def _uncertainty_to_json(u: Any) -> dict:
+    """The fit's covariance block (optional field ``uncertainty``, see projkin.uncertainty)."""
+    out = {"parameters": "10 chart coordinates per operator at reference_q, 3 per marker, "
+                         "7 of the right camera",
+           "sigma_px": float(u.sigma_px), "n_residuals": int(u.n_residuals),
+           "effective_parameters": float(u.effective_parameters), "gauge_dims": int(u.gauge_dims)}
+    for name in ("reference_q", "operators", "markers", "cameras", "operator_basis", "camera_basis",
+                 "covariance", "prior_information"):
+        a = getattr(u, name)
+        out[name] = None if a is None else np.asarray(a, dtype=float).tolist()
+    return out
+
+
+def _uncertainty(x: Any, where: _Where) -> Any:
+    """Parse the optional ``uncertainty`` block of a model (shapes checked together)."""
+    from projkin.uncertainty import ModelUncertainty
+
+    x = _object(x, where, "an uncertainty object")
+    arrays: dict[str, Any] = {}
+    for name in ("reference_q", "operators", "markers", "cameras", "operator_basis", "camera_basis",
+                 "covariance", "prior_information"):
+        v = x.get(name)
+        if v is None and name == "camera_basis":
+            arrays[name] = None
+            continue
+        try:
+            arrays[name] = np.asarray(_require(x, name, where, "an array of numbers"), dtype=float)
+        except (TypeError, ValueError):
+            raise where.key(name).error("expected a (nested) list of numbers") from None
+    u = ModelUncertainty(
+        **arrays, sigma_px=_number(_require(x, "sigma_px", where, "σ̂ in pixels"), where.key("sigma_px")),
+        n_residuals=_integer(x.get("n_residuals", 0), where.key("n_residuals"), 0, None, "a count"),
+        effective_parameters=_number(x.get("effective_parameters", 0.0), where.key("effective_parameters")),
+        gauge_dims=_integer(x.get("gauge_dims", 0), where.key("gauge_dims"), 0, None, "a count"))
+    try:
+        u.check()
+    except (ValueError, IndexError) as e:
+        raise where.error(str(e).removeprefix("uncertainty.")) from None
+    return u
 
 
 def _camera(x: Any, where: _Where) -> np.ndarray:
@@ -555,7 +596,7 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     """Validate a decoded ``projkin-model/1`` document and build a ``ProjectiveModel``.
 
     Required: the fields of interface.md. Optional (defaults of ``ProjectiveModel``):
-    ``outliers, joints, warnings, image_size, reference_q, n_observations``.
+    ``outliers, joints, warnings, image_size, reference_q, n_observations, uncertainty``.
     """
     w = _Where(where)
     obj = _check_format(obj, w, FORMAT_MODEL)
@@ -618,6 +659,10 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
         if not isinstance(s, str):
             raise ww.index(i).error(f"expected a string, got {_show(s)}")
 
+    if obj.get("uncertainty") is not None:
+        kwargs["uncertainty"] = _uncertainty(obj["uncertainty"], w.key("uncertainty"))
+        if kwargs["uncertainty"].n_joints != n or kwargs["uncertainty"].n_markers != M:
+            raise w.key("uncertainty").error(f"is for another model (not {n} joints, {M} markers)")
     return ProjectiveModel(
         operators=operators, markers=markers, P_left=P_left, P_right=P_right, residual_rms_px=rms,
         per_joint_rms_px=per_joint, n_outliers=n_outliers, outliers=outliers, joints=joints,

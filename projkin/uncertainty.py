@@ -251,3 +251,50 @@ def predicted_error(model, q: np.ndarray) -> dict:
     z = np.random.default_rng(0).standard_normal((64, len(C), 2))
     med = float(np.median(np.linalg.norm(np.einsum("nab,snb->sna", L, z), axis=-1)))
     return {"rms_px": rms, "median_px": med, "n": int(len(C))}
+
+
+def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUncertainty:
+    """The covariance of a model that was saved without it, from its trial data.
+
+    The chain is rebuilt at the model (operators and markers carried to the reference
+    configuration, eq 16) against the trials' observations, the model's outliers left out, and
+    linearised there: no refit, so the result belongs to the model as it is.
+
+    Args:
+        model: a ProjectiveModel (its ``reference_q``, or the trials' reference when missing).
+        trials: the TrialData the model was fitted to.
+        rigidity: weight of the rigidity prior the model was fitted with (calibrate's default).
+    """
+    from .bundle import common_quadric
+    from .kinematics import forward, operators_at
+
+    if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
+        raise ValueError(f"trials: {trials.n_joints} joints and {trials.n_markers} markers, but the "
+                         f"model has {model.n_joints} joints and {model.n_markers} markers")
+    Q = trials.infer_reference_q() if model.reference_q is None else np.asarray(model.reference_q, float)
+    ops_Q = operators_at(model.operators, Q)
+    M_Q = model.markers @ forward(model.operators, Q).T
+    M_Q = M_Q / M_Q[:, 3:]
+    obs = np.stack([trials.left, trials.right], axis=1)
+    weights = np.isfinite(obs).all(-1).astype(float)
+    for s, m, c in model.outliers:
+        if s < len(weights):
+            weights[s, c, m] = 0.0
+    chain = ChainProblem(t=trials.q - Q, obs=obs, cameras=model.cameras, operators=ops_Q,
+                         markers=M_Q, free_joints=list(range(model.n_joints)), free_markers=True,
+                         weights=weights, rigidity=rigidity,
+                         quadric=common_quadric(ops_Q)[0] if rigidity > 0 else None,
+                         free_camera=True)
+    return fit_uncertainty(chain, Q)
+
+
+def typical_error(model, trials, n: int = 200, rng: np.random.Generator | None = None) -> dict:
+    """Predicted held-out error of a model at typical configurations of its trials.
+
+    ``n`` configurations drawn uniformly in the box of the trial motions' joint ranges (every
+    joint within the span it was moved over), as `predicted_error` (predictions inside both
+    images only). Returns its dict plus ``sigma_px`` (σ̂ of the fit).
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    q = typical_configurations(trials.q[0], trials.q.min(axis=0), trials.q.max(axis=0), n, rng)
+    return predicted_error(model, q) | {"sigma_px": float(model.uncertainty.sigma_px)}

@@ -1,0 +1,127 @@
+"""The model's uncertainty against the simulator: NEES on held-out configurations, file, command."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from projkin import io as pio
+from projkin.calibration import calibrate
+from projkin.kinematics import predict
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import make_trials, observe_many, random_configurations
+from projkin.uncertainty import (nees, predicted_error, prediction_covariance, typical_configurations, typical_error,
+                                 uncertainty_from_trials)
+
+REPO = Path(__file__).resolve().parents[1]
+# (robot, seed, random rig): default rigs and random arms and rigs.
+SCENES = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True), ("random6r", 5, True)]
+
+
+@lru_cache(maxsize=None)
+def fitted(robot: str, seed: int, random_rig: bool, sigma: float):
+    rng = np.random.default_rng(seed)
+    scene = make_scene(robot, rng=rng, random_rig=random_rig)
+    trials = make_trials(scene, sigma=sigma, rng=rng)
+    return scene, trials, calibrate(trials)
+
+
+@pytest.mark.parametrize("sigma", [0.1, 0.5])
+@pytest.mark.parametrize("robot, seed, random_rig", SCENES)
+def test_held_out_nees_and_predicted_error_match_the_truth(robot, seed, random_rig, sigma):
+    scene, _, model = fitted(robot, seed, random_rig, sigma)
+    u = model.uncertainty
+    assert u is not None and u.gauge_dims == 0
+    assert abs(u.sigma_px - sigma) < 0.1 * sigma  # σ̂ from the residual over the dof
+    q = random_configurations(scene, 100, max_offset=0.5, rng=np.random.default_rng(123))
+    truth = np.stack(observe_many(scene, q), axis=1)  # (K, 2, M, 2), noise-free
+    e = np.stack(predict(model, q), axis=1) - truth
+    C = prediction_covariance(u, q)
+    assert C.shape == q.shape[:1] + (2, scene.n_markers, 2, 2)
+    z = nees(e, C)
+    assert np.isfinite(z).all()
+    # χ² with 2 dof has mean 2: measured 1.28-1.66 over these scenes.
+    assert 1.2 <= z.mean() <= 3.5, z.mean()
+    measured = float(np.sqrt(np.mean(np.sum(e**2, axis=-1))))
+    predicted = predicted_error(model, q)["rms_px"]
+    assert abs(predicted / measured - 1) <= 0.3, (predicted, measured)
+
+
+def test_covariance_is_symmetric_psd_and_scales_with_the_noise():
+    _, _, m1 = fitted("ur5", 2, True, 0.1)
+    _, _, m5 = fitted("ur5", 2, True, 0.5)
+    for m in (m1, m5):
+        S = m.uncertainty.covariance
+        assert np.allclose(S, S.T) and np.linalg.eigvalsh(S).min() > -1e-12 * np.abs(S).max()
+    q = m1.reference_q[None] + np.array([[0.3, -0.2, 0.1, 0.4, -0.3, 0.2]])
+    ratio = np.trace(prediction_covariance(m5.uncertainty, q), axis1=-2, axis2=-1) \
+        / np.trace(prediction_covariance(m1.uncertainty, q), axis1=-2, axis2=-1)
+    assert np.allclose(ratio, 25, rtol=0.3)  # same data up to the noise amplitude: σ² ratio
+
+
+def test_model_file_keeps_the_uncertainty_and_old_files_load(tmp_path):
+    _, trials, model = fitted("rx90", 0, False, 0.1)
+    pio.save_model(model, tmp_path / "m.json")
+    back = pio.load_model(tmp_path / "m.json")
+    q = model.reference_q[None] + np.linspace(-0.4, 0.4, 6)[:, None] * np.ones(6)
+    assert np.allclose(prediction_covariance(back.uncertainty, q), prediction_covariance(model.uncertainty, q),
+                       rtol=1e-12, atol=1e-15)
+    doc = pio.model_to_json(model)
+    del doc["uncertainty"]
+    old = pio.model_from_json(doc)
+    assert old.uncertainty is None
+    # Recomputed from the trials at the model: the same covariance (no refit).
+    again = uncertainty_from_trials(old, trials)
+    assert np.allclose(prediction_covariance(again, q), prediction_covariance(model.uncertainty, q), rtol=1e-3)
+    bad = pio.model_to_json(model)
+    bad["uncertainty"]["covariance"] = bad["uncertainty"]["covariance"][:-1]
+    with pytest.raises(ValueError, match=r"m\.json: uncertainty: covariance: expected shape"):
+        pio.model_from_json(bad, "m.json")
+
+
+def test_typical_error_is_the_calibrate_report_line():
+    _, trials, model = fitted("random6r", 3, True, 0.1)
+    e = typical_error(model, trials)
+    assert e["n"] > 100 and 0.02 < e["median_px"] < e["rms_px"] < 0.5
+    with pytest.raises(ValueError, match="lower <= upper"):
+        typical_configurations(np.zeros(2), np.zeros(2), -np.ones(2), 3, np.random.default_rng(0))
+
+
+def run(*args):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return subprocess.run([sys.executable, "-m", "projkin", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=120)
+
+
+def test_predict_covariance_command(tmp_path):
+    _, trials, model = fitted("rx90", 0, False, 0.1)
+    pio.save_model(model, tmp_path / "m.json")
+    pio.save_trials(trials, tmp_path / "t.json")
+    q = model.reference_q[None] + np.array([[0.0] * 6, [0.2, -0.1, 0.1, 0.3, -0.2, 0.4]])
+    (tmp_path / "qs.json").write_text(json.dumps({"q": q.tolist()}))
+    r = run("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out) == {"left", "right", "left_cov", "right_cov"}
+    C = np.asarray(out["right_cov"], dtype=float)
+    assert C.shape == (2, 4, 2, 2)
+    assert np.allclose(C, prediction_covariance(model.uncertainty, q)[:, 1])
+    # A model file without the block: a clear error, or the covariance from its trials.
+    doc = pio.model_to_json(model)
+    del doc["uncertainty"]
+    (tmp_path / "old.json").write_text(json.dumps(doc))
+    r = run("predict", tmp_path / "old.json", "--q-file", tmp_path / "qs.json", "--covariance")
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.startswith("error: ") and "no \"uncertainty\" block" in r.stderr and "--trials" in r.stderr
+    r = run("predict", tmp_path / "old.json", "--q-file", tmp_path / "qs.json", "--covariance",
+            "--trials", tmp_path / "t.json")
+    assert r.returncode == 0, r.stderr
+    assert np.allclose(np.asarray(json.loads(r.stdout)["right_cov"], dtype=float), C, rtol=1e-3)
