@@ -309,6 +309,57 @@ def prediction_covariance_json(model: ProjectiveModel, q: np.ndarray, left: np.n
 
 
 # --------------------------------------------------------------------------------------------
+# plan
+
+
+def plan_report(plan) -> str:
+    """Short human-readable summary of a trial plan."""
+    lines = ["joint  interval used [rad]           positions  (feasible interval)"]
+    for i in range(len(plan.reference_q)):
+        v = plan.q[plan.joint == i, i]
+        lo, hi = plan.intervals[i]
+        lines.append(f"{i:5d}  [{v.min():+.3f}, {v.max():+.3f}]  {v.size:>17}  ([{lo:+.3f}, {hi:+.3f}])")
+    gain = plan.objective / plan.uniform_objective if plan.uniform_objective > 0 else float("nan")
+    lines.append(f"predicted held-out RMS of the next fit: {_fmt_px(plan.predicted_rms_px)} px "
+                 f"({gain:.2f}x the variance of uniform spacing on the same intervals)")
+    lines.append(f"total joint travel: {plan.travel:.2f} (from the reference, through every sample, and back)")
+    lines += [f"note: {_one_line(n)}" for n in plan.notes]
+    return "\n".join(lines)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    for given in (args.model, args.joint_limits, args.trials):
+        if given is not None and args.output != "-" and _same_file(given, args.output):
+            raise CommandError(f"{args.output}: is an input file; refusing to overwrite it")
+    model = pio.load_model(args.model)
+    lower, upper = read_joint_limits(args.joint_limits, model.n_joints)
+    if args.trials is not None or model.uncertainty is None:
+        model = dataclasses.replace(model, uncertainty=model_uncertainty(model, args.model, args.trials))
+    plan_module = _module("projkin.plan")
+    config = plan_module.PlanConfig(positions=args.positions, margin_px=args.margin_px,
+                                    region_offset=args.region)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            plan = plan_module.plan_trials(model, lower, upper, config)
+        except np.linalg.LinAlgError as e:
+            raise CommandError(f"plan: {args.model}: numerical failure: {e}") from None
+        except ValueError as e:
+            raise CommandError(f"plan: {args.model}: {e}") from None
+    text = pio.dumps(plan.to_json())
+    report = plan_report(plan)
+    if args.output == "-":
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        sys.stderr.write(report + "\n")
+    else:
+        pio.write_atomic(args.output, text)
+        print(f"plan written to {args.output}: {len(plan.q)} samples")
+        print(report)
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
 # servo
 
 
@@ -586,6 +637,24 @@ def build_parser() -> argparse.ArgumentParser:
                          "(for a model file without an uncertainty block)")
     pr.set_defaults(func=cmd_predict)
 
+    pl = sub.add_parser("plan", help="trial motions that make the next fit predict best",
+                        description="From a model (e.g. fitted to a short first trial), choose for each joint the "
+                                    "positions of its trial motion, within the limits, every marker predicted inside "
+                                    "both images, that minimise the next fit's predicted held-out error "
+                                    "(A-optimal design, docs/method.md §11). Writes projkin-plan/1 in recording order.")
+    pl.add_argument("model", metavar="MODEL.json")
+    pl.add_argument("--joint-limits", metavar="LIMITS.json", required=True, help='{"lower": [n], "upper": [n]}')
+    pl.add_argument("--positions", type=int, default=9, help="positions per joint (default 9, at least 3)")
+    pl.add_argument("--margin-px", type=_non_negative("--margin-px"), default=20.0,
+                    help="every marker predicted at least this far inside both images (default 20)")
+    pl.add_argument("--region", type=_positive("--region"), default=None,
+                    help="working region: reference ± this per joint (default: every configuration the "
+                         "trial motions can see)")
+    pl.add_argument("--trials", metavar="TRIALS.json", default=None,
+                    help="the model's trial data, to compute its uncertainty (for a model file without it)")
+    pl.add_argument("-o", "--output", metavar="PLAN.json", required=True, help="plan file to write (- for stdout)")
+    pl.set_defaults(func=cmd_plan)
+
     s = sub.add_parser("servo", help="visual servo over JSON lines on stdin/stdout",
                        description='Each stdin line {"q": [...], "left": [...], "right": [...]} is answered by one '
                                    'stdout line {"qdot": [...], "error_px": e, "converged": bool}.')
@@ -653,7 +722,7 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         if args.command is None:
-            raise CommandError("missing command (calibrate, predict, servo, metric or report); see projkin --help")
+            raise CommandError("missing command (calibrate, predict, plan, servo, metric or report); see projkin --help")
         return args.func(args)
     except SystemExit as e:  # --help / --version
         return e.code if isinstance(e.code, int) else EXIT_OK

@@ -1,0 +1,133 @@
+"""Optimal trial design against the simulator: feasible plans that make the next fit better."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from projkin import io as pio
+from projkin.calibration import calibrate
+from projkin.plan import FORMAT_PLAN, PlanConfig, feasible, joint_travel, plan_from_json, plan_trials
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import held_out_errors, make_trials, observe_many
+from projkin.trials import TrialData
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@lru_cache(maxsize=None)
+def first_fit(robot: str, seed: int, random_rig: bool):
+    """A model from a short first trial (5 positions, ±0.3 rad), as a user would start."""
+    rng = np.random.default_rng(seed)
+    scene = make_scene(robot, rng=rng, random_rig=random_rig)
+    trials = make_trials(scene, span=0.3, n_positions=5, sigma=0.1, rng=np.random.default_rng(100 + seed))
+    return scene, trials, calibrate(trials)
+
+
+@lru_cache(maxsize=None)
+def planned(robot: str, seed: int, random_rig: bool, positions: int = 9):
+    scene, _, model = first_fit(robot, seed, random_rig)
+    return plan_trials(model, scene.robot.q_lower, scene.robot.q_upper, PlanConfig(positions=positions))
+
+
+@pytest.mark.parametrize("robot, seed, random_rig", [("ur5", 2, True), ("random6r", 4, True)])
+def test_plan_is_feasible_in_the_simulator_and_in_recording_order(robot, seed, random_rig):
+    scene, _, model = first_fit(robot, seed, random_rig)
+    plan = planned(robot, seed, random_rig)
+    n, K = scene.robot.n_joints, 9
+    Q = model.reference_q
+    assert plan.q.shape == (n * K, n) and np.bincount(plan.joint).tolist() == [K] * n
+    assert np.all(plan.q >= scene.robot.q_lower) and np.all(plan.q <= scene.robot.q_upper)
+    for i in range(n):
+        rows = plan.joint == i
+        others = np.delete(plan.q[rows], i, axis=1)
+        assert np.allclose(others, np.delete(Q, i))  # one joint at a time, others at the reference
+        v = plan.q[rows, i]
+        assert np.all(np.diff(v) > 0) or np.all(np.diff(v) < 0)  # one sweep
+        assert abs(v[0] - Q[i]) <= abs(v[-1] - Q[i]) + 1e-12  # from the nearer end
+        gap = np.min(np.abs(np.diff(np.sort(v))))
+        assert gap >= 0.5 * np.ptp(plan.intervals[i]) / (K - 1) - 1e-9
+    # The truth: every marker in both images with a margin, and the plate faces both cameras.
+    assert scene.visible(plan.q[0], margin=5).all()
+    assert all(scene.visible(q, margin=5).all() for q in plan.q)
+    for q in plan.q:
+        T = scene.robot.T_world_flange(q)
+        normal = T[:3, :3] @ scene.plate.T_flange_plate[:3, 2]
+        to_cam = scene.rig.centers - scene.markers_world(q).mean(axis=0)
+        cos = to_cam @ normal / np.linalg.norm(to_cam, axis=1)
+        assert np.all(np.abs(cos) > 0.2), cos
+    # The design is better than uniform spacing on the same intervals, by its own criterion.
+    assert plan.objective < plan.uniform_objective
+    assert plan.travel == pytest.approx(joint_travel(plan.q, Q))
+    doc = plan.to_json()
+    assert doc["format"] == FORMAT_PLAN and len(doc["samples"]) == n * K
+    q, joint = plan_from_json(json.loads(json.dumps(doc)), n)
+    assert np.allclose(q, plan.q) and (joint == plan.joint).all()
+
+
+def test_planned_trials_predict_better_than_uniform_ones():
+    scene, _, _ = first_fit("rx90", 0, False)
+    plan = planned("rx90", 0, False)
+    rng = np.random.default_rng(7)
+    left, right = observe_many(scene, plan.q, sigma=0.1, rng=rng)
+    t_plan = TrialData(image_size=tuple(scene.rig.image_size), q=plan.q, joint=plan.joint, left=left,
+                       right=right, reference_q=plan.reference_q)
+    t_uniform = make_trials(scene, span=0.6, n_positions=9, sigma=0.1, rng=rng)
+    e_plan = np.nanmedian(held_out_errors(scene, calibrate(t_plan)))
+    e_uniform = np.nanmedian(held_out_errors(scene, calibrate(t_uniform)))
+    assert e_plan <= 0.8 * e_uniform, (e_plan, e_uniform)  # measured 0.57x
+
+
+def test_plan_refuses_bad_input():
+    scene, _, model = first_fit("ur5", 2, True)
+    lo, hi = scene.robot.q_lower, scene.robot.q_upper
+    with pytest.raises(ValueError, match="positions"):
+        plan_trials(model, lo, hi, PlanConfig(positions=2))
+    with pytest.raises(ValueError, match="reference configuration is outside"):
+        plan_trials(model, model.reference_q + 0.1, hi)
+    with pytest.raises(ValueError, match="lower limit must be finite and below"):
+        plan_trials(model, hi, lo)
+    with pytest.raises(ValueError, match="expected 6 lower"):
+        plan_trials(model, lo[:5], hi[:5])
+    old = pio.model_from_json({k: v for k, v in pio.model_to_json(model).items() if k != "uncertainty"})
+    with pytest.raises(ValueError, match="no uncertainty"):
+        plan_trials(old, lo, hi)
+    # The plate check is live: no configuration shows the plate twice as large as the reference.
+    assert not feasible(model, model.reference_q[None], min_plate_area=2.0)[0]
+    assert feasible(model, model.reference_q[None])[0]
+
+
+def run(*args):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return subprocess.run([sys.executable, "-m", "projkin", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=120)
+
+
+def test_plan_command(tmp_path):
+    scene, _, model = first_fit("ur5", 2, True)
+    pio.save_model(model, tmp_path / "m.json")
+    limits = tmp_path / "limits.json"
+    limits.write_text(json.dumps({"lower": scene.robot.q_lower.tolist(), "upper": scene.robot.q_upper.tolist()}))
+    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5, "-o", tmp_path / "plan.json")
+    assert r.returncode == 0, r.stderr
+    assert "total joint travel" in r.stdout and "predicted held-out RMS" in r.stdout
+    q, joint = plan_from_json(json.loads((tmp_path / "plan.json").read_text()), 6)
+    assert np.bincount(joint).tolist() == [5] * 6
+    assert np.allclose(q, planned("ur5", 2, True, 5).q)
+    # Bad input: exit 2, one error line, the existing plan untouched.
+    before = (tmp_path / "plan.json").read_text()
+    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 2, "-o", tmp_path / "plan.json")
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "positions" in r.stderr
+    assert len(r.stderr.splitlines()) == 1 and (tmp_path / "plan.json").read_text() == before
+    r = run("plan", tmp_path / "m.json", "--joint-limits", tmp_path / "m.json", "-o", tmp_path / "plan.json")
+    assert r.returncode == 2 and "lower" in r.stderr
+    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "-o", tmp_path / "m.json")
+    assert r.returncode == 2 and "refusing to overwrite" in r.stderr
