@@ -1,0 +1,154 @@
+"""Planned vs uniform trial motions: held-out error of the next fit and the robot time it costs.
+
+Per scene, noise level σ and data draw (fixed seeds):
+
+1. a short first trial (5 positions per joint, ±0.3 rad about the reference), calibrated;
+2. ``projkin.plan.plan_trials`` on that model with the robot's joint limits (defaults: 9
+   positions per joint, 20 px margin, the whole feasible working region), the plan recorded in
+   the simulator with noise σ and calibrated;
+3. the uniform design of the same size: 9 evenly spaced positions per joint over ±0.6 rad (the
+   project's default trials), recorded with the same σ and calibrated.
+
+Both models are scored on the same 100 random configurations within ±0.5 rad of the reference
+against the noise-free simulator (``projkin.sim.trials.held_out_errors``). A fit counts as broken
+when its held-out median exceeds 5 σ. Robot time is the total joint travel (Σ|Δq| from the
+reference through every sample and back), the first trial's listed beside the planned one.
+Writes ``benchmarks/results/design.md`` and ``design.json``.
+
+    python benchmarks/design.py [--quick]
+
+``--quick``: 2 scenes, σ = 0.1, 1 draw (about a minute); the full run: 8 scenes, σ = 0.1 and
+0.5, 3 draws (about 10 minutes on a quiet 2-core machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from projkin.calibration import calibrate
+from projkin.plan import PlanConfig, joint_travel, plan_trials
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import held_out_errors, make_trials, observe_many
+from projkin.trials import TrialData
+from projkin.uncertainty import predicted_error
+from projkin.sim.trials import random_configurations
+
+RESULTS = Path(__file__).parent / "results"
+SCENES = [("rx90", 0, False), ("ur5", 0, False), ("rx90", 1, True), ("ur5", 2, True),
+          ("random6r", 3, True), ("random6r", 4, True), ("random6r", 5, True), ("random6r", 6, True)]
+QUICK_SCENES = [("rx90", 0, False), ("random6r", 3, True)]
+BROKEN_SIGMAS = 5.0
+
+
+def one_draw(robot: str, seed: int, random_rig: bool, sigma: float, draw: int) -> dict:
+    scene = make_scene(robot, rng=np.random.default_rng(seed), random_rig=random_rig)
+    rng = np.random.default_rng([seed, draw, int(round(1000 * sigma))])
+    first = make_trials(scene, span=0.3, n_positions=5, sigma=sigma, rng=rng)
+    m0 = calibrate(first)
+    t0 = time.process_time()
+    plan = plan_trials(m0, scene.robot.q_lower, scene.robot.q_upper, PlanConfig(positions=9))
+    plan_s = time.process_time() - t0
+    left, right = observe_many(scene, plan.q, sigma=sigma, rng=rng)
+    t_plan = TrialData(image_size=tuple(scene.rig.image_size), q=plan.q, joint=plan.joint, left=left,
+                       right=right, reference_q=plan.reference_q)
+    m_plan = calibrate(t_plan)
+    t_uni = make_trials(scene, span=0.6, n_positions=9, sigma=sigma, rng=rng)
+    m_uni = calibrate(t_uni)
+    q_held = random_configurations(scene, 100, max_offset=0.5, rng=np.random.default_rng(123))
+    out = {"robot": robot, "seed": seed, "random_rig": random_rig, "sigma": sigma, "draw": draw,
+           "plan_cpu_s": plan_s, "travel_first": joint_travel(first.q, first.reference_q),
+           "travel_planned": plan.travel, "travel_uniform": joint_travel(t_uni.q, t_uni.reference_q),
+           "missing_planned": int(np.isnan(left).any(-1).sum() + np.isnan(right).any(-1).sum()),
+           "span_planned": np.ptp(plan.q, axis=0).tolist()}
+    for name, m in (("planned", m_plan), ("uniform", m_uni)):
+        e = held_out_errors(scene, m)
+        med = float(np.nanmedian(e))
+        out[f"held_out_{name}"] = med
+        out[f"broken_{name}"] = bool(not np.isfinite(med) or med > BROKEN_SIGMAS * sigma)
+        out[f"predicted_rms_{name}"] = predicted_error(m, q_held)["rms_px"] if m.uncertainty else None
+        out[f"measured_rms_{name}"] = float(np.sqrt(np.nanmean(e**2)))
+    return out
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    table = []
+    keys = sorted({(r["sigma"], r["robot"], r["seed"], r["random_rig"]) for r in rows})
+    for sigma, robot, seed, rr in keys:
+        rs = [r for r in rows if (r["sigma"], r["robot"], r["seed"], r["random_rig"]) == (sigma, robot, seed, rr)]
+        p = float(np.median([r["held_out_planned"] for r in rs]))
+        u = float(np.median([r["held_out_uniform"] for r in rs]))
+        per = [r["held_out_planned"] / r["held_out_uniform"] for r in rs]
+        table.append({"scene": f"{robot}/{seed}{' random rig' if rr else ''}", "sigma": sigma, "draws": len(rs),
+                      "planned_px": p, "uniform_px": u, "ratio": p / u, "ratio_min": min(per),
+                      "ratio_max": max(per),
+                      "broken": sum(r["broken_planned"] + r["broken_uniform"] for r in rs),
+                      "travel_first": float(np.mean([r["travel_first"] for r in rs])),
+                      "travel_planned": float(np.mean([r["travel_planned"] for r in rs])),
+                      "travel_uniform": float(np.mean([r["travel_uniform"] for r in rs])),
+                      "pred_over_meas_planned": float(np.median([r["predicted_rms_planned"] / r["measured_rms_planned"]
+                                                                 for r in rs])),
+                      "plan_cpu_s": float(np.mean([r["plan_cpu_s"] for r in rs]))})
+    return table
+
+
+def markdown(table: list[dict], elapsed: float, quick: bool) -> str:
+    lines = ["# Planned vs uniform trial motions (`benchmarks/design.py`)", "",
+             f"{'Quick run' if quick else 'Full run'}, {elapsed / 60:.1f} min, {platform.processor() or platform.machine()}. "
+             "Held-out median (px) over 100 configurations within ±0.5 rad (noise-free truth), median over the "
+             "draws; ratio = planned / uniform (per-draw range in brackets). Both designs have 9 positions per "
+             "joint (54 samples). Planned: `projkin plan` defaults on a model from a 5-position ±0.3 rad first "
+             "trial. Travel: Σ|Δq| [rad] from the reference through the samples and back; the first trial's "
+             "travel is extra robot time of the planned route. pred/meas: the planned fit's predicted held-out "
+             "RMS over its measured one.", "",
+             "| scene | σ [px] | draws | planned [px] | uniform ±0.6 [px] | ratio | broken fits | travel planned "
+             "(+ first) | travel uniform | pred/meas | plan CPU [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for t in table:
+        lines.append(f"| {t['scene']} | {t['sigma']:g} | {t['draws']} | {t['planned_px']:.4f} | {t['uniform_px']:.4f} "
+                     f"| **{t['ratio']:.2f}** [{t['ratio_min']:.2f}–{t['ratio_max']:.2f}] | {t['broken']} | "
+                     f"{t['travel_planned']:.1f} (+{t['travel_first']:.1f}) | {t['travel_uniform']:.1f} | "
+                     f"{t['pred_over_meas_planned']:.2f} | {t['plan_cpu_s']:.1f} |")
+    worst = max(t["ratio"] for t in table)
+    broken = sum(t["broken"] for t in table)
+    lines += ["", f"Worst scene ratio: {worst:.2f} (target ≤ 0.80); broken fits: {broken}.",
+              "The planned route costs more robot time: it uses the wide spans the joint limits and the "
+              "cameras allow (that is where the gain comes from: the error falls like span^-1.1)."]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="2 scenes, sigma 0.1, 1 draw")
+    args = ap.parse_args()
+    scenes = QUICK_SCENES if args.quick else SCENES
+    sigmas = (0.1,) if args.quick else (0.1, 0.5)
+    draws = 1 if args.quick else 3
+    jobs = [(s, sg, d) for sg in sigmas for s in scenes for d in range(draws)]
+    rows = []
+    start = time.time()
+    for k, ((robot, seed, rr), sigma, d) in enumerate(jobs):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rows.append(one_draw(robot, seed, rr, sigma, d))
+        r = rows[-1]
+        print(f"[{k + 1}/{len(jobs)}] {robot}/{seed} σ={sigma} draw {d}: planned {r['held_out_planned']:.4f} "
+              f"uniform {r['held_out_uniform']:.4f} ({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
+    table = summarise(rows)
+    text = markdown(table, time.time() - start, args.quick)
+    print(text)
+    RESULTS.mkdir(exist_ok=True)
+    suffix = "_quick" if args.quick else ""
+    (RESULTS / f"design{suffix}.md").write_text(text)
+    (RESULTS / f"design{suffix}.json").write_text(json.dumps({"table": table, "runs": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
