@@ -1,6 +1,7 @@
 """What the camera images show, derived from the lab's state: detections, the model's
 predictions, the servo targets, the trial-motion trails and predicted circles (the paper's
-Fig 2), and the epipolar line of a selected marker.
+Fig 2), the epipolar line of a selected marker, and the uncertainty ellipses of the predictions
+(the fit's own covariance, docs/method.md §11; magnified, the factor in the caption).
 
 Shared by the browser lab and the headless report, so both draw the same pictures.
 """
@@ -15,6 +16,9 @@ from app.lab import Lab
 from app.lab_state import Phase
 from app.render import Overlay, compose, epipolar_lines, roi_around
 from projkin.kinematics import predict
+from projkin.uncertainty import prediction_covariance
+
+ELLIPSE_MIN_PX = 30.0  # the largest magnified ellipse reaches this (full-res pixels): beyond the markers
 
 
 @dataclass
@@ -26,6 +30,30 @@ class ViewOptions:
     epipolar_marker: int | None = 0  # marker whose epipolar lines are drawn, or None
     trails: bool = True
     scale: float = 0.5  # display width / image width
+    ellipses: bool = True  # uncertainty ellipses around the predicted markers
+    ellipse_sigmas: float = 3.0
+
+
+def magnification(axes: np.ndarray, min_px: float = ELLIPSE_MIN_PX) -> float:
+    """The smallest of 1, 2, 5, 10, 20, ... that makes the largest semi-axis reach min_px."""
+    axes = np.asarray(axes, dtype=float)
+    biggest = float(axes[np.isfinite(axes)].max(initial=0.0))
+    k = 1.0
+    while k * biggest < min_px and k < 1e6:
+        k *= 2.5 if str(int(k)).startswith("2") else 2.0
+    return k
+
+
+def ellipse_polylines(centres: np.ndarray, covs: np.ndarray, sigmas: float = 3.0, k: float = 1.0,
+                      n: int = 41) -> list[np.ndarray]:
+    """Polylines (n, 2) of the sigmas-σ ellipses, magnified k times, of predictions centres
+    (M, 2) with covariances (M, 2, 2); none where a prediction is missing."""
+    w, V = np.linalg.eigh(covs)  # (M, 2), (M, 2, 2)
+    axes = sigmas * np.sqrt(np.maximum(w, 0.0))
+    t = np.linspace(0, 2 * np.pi, n)
+    circle = np.stack([np.cos(t), np.sin(t)], axis=1)  # (n, 2)
+    ok = np.isfinite(centres).all(-1) & np.isfinite(axes).all(-1)
+    return [centres[m] + k * (circle * axes[m]) @ V[m].T for m in np.flatnonzero(ok)]
 
 
 class OverlayBuilder:
@@ -37,6 +65,27 @@ class OverlayBuilder:
         self._circle_model = None  # held, not its id(): ids of freed objects get reused
         self._roi_state: dict = {}
         self._circles: list[list[np.ndarray]] = [[], []]
+        self._ellipse_key = None
+        self._ellipse_model = None
+        self._ellipses: tuple[list[list[np.ndarray]], float] = ([[], []], 1.0)
+
+    def ellipses(self, sigmas: float) -> tuple[list[list[np.ndarray]], float]:
+        """Per camera, the magnified uncertainty ellipses of the model's predictions at the
+        frame's configuration, and the magnification (empty without a model or its uncertainty)."""
+        st = self.lab.state
+        frame = st.frame
+        u = getattr(st.model, "uncertainty", None)
+        if u is None or frame is None or frame.predictions is None or not np.isfinite(frame.predictions).any():
+            return [[], []], 1.0
+        key = (frame.q.tobytes(), sigmas)
+        if key != self._ellipse_key or self._ellipse_model is not st.model:
+            C = prediction_covariance(u, frame.q[None])[0]  # (2, M, 2, 2)
+            # One magnification for both images, so that their ellipses compare.
+            k = magnification(sigmas * np.sqrt(np.maximum(np.linalg.eigvalsh(C), 0.0)))
+            polys = [ellipse_polylines(frame.predictions[c], C[c], sigmas, k) for c in range(2)]
+            self._ellipses = (polys, k)
+            self._ellipse_key, self._ellipse_model = key, st.model
+        return self._ellipses
 
     def circles(self, joint: int | None) -> list[list[np.ndarray]]:
         """Per camera, each marker's predicted image path when ``joint`` turns a full circle
@@ -68,6 +117,7 @@ class OverlayBuilder:
             if st.targets is not None:
                 trails = []  # once a target is set, the images are about the servo
         circles = self.circles(options.circles_joint)
+        ellipses, k = self.ellipses(options.ellipse_sigmas) if options.ellipses else ([[], []], 1.0)
         epi = [None, None]
         m = options.epipolar_marker
         if (st.F is not None and st.data_source == "simulated" and m is not None and det is not None
@@ -80,12 +130,14 @@ class OverlayBuilder:
             caption = f"{name}  |  {st.phase.value}"
             if st.phase in (Phase.SERVOING, Phase.CONVERGED) and st.log.error_px:
                 caption += f"  |  error {st.log.error_px[-1]:.2f} px"
+            if ellipses[c]:
+                caption += f"  |  {options.ellipse_sigmas:g}-sigma ellipses x{k:g}"
             out.append(Overlay(
                 detections=None if det is None else det[c],
                 predictions=None if pred is None or not np.isfinite(pred).any() else pred[c],
                 targets=None if st.targets is None else st.targets[c],
                 trails=[t[:, c] for t in trails],
-                circles=circles[c],
+                circles=circles[c] + ellipses[c],
                 epipolar=epi[c],
                 selected=m,
                 caption=caption,

@@ -125,3 +125,15 @@ def test_predict_covariance_command(tmp_path):
             "--trials", tmp_path / "t.json")
     assert r.returncode == 0, r.stderr
     assert np.allclose(np.asarray(json.loads(r.stdout)["right_cov"], dtype=float), C, rtol=1e-3)
+
+
+def test_lab_ellipses_have_the_covariance_axes_and_a_round_magnification():
+    from app.overlays import ellipse_polylines, magnification
+
+    C = np.array([[[4.0, 0.0], [0.0, 1.0]], [[1e-4, 0.0], [0.0, 1e-4]]])
+    centres = np.array([[100.0, 50.0], [np.nan, np.nan]])
+    polys = ellipse_polylines(centres, C, sigmas=3.0, k=10.0)
+    assert len(polys) == 1  # none for a missing prediction
+    d = polys[0] - centres[0]
+    assert np.isclose(np.abs(d[:, 0]).max(), 3 * 2 * 10) and np.isclose(np.abs(d[:, 1]).max(), 3 * 1 * 10, rtol=1e-2)
+    assert [magnification(np.array([a]), 30.0) for a in (40.0, 20.0, 7.0, 0.04)] == [1.0, 2.0, 5.0, 1000.0]
