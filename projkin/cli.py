@@ -544,13 +544,43 @@ def cmd_metric(args: argparse.Namespace) -> int:
     trials = _load_matching_trials(args.trials, model) if args.trials else None
     metric = _module("projkin.metric")
     result = _self_calibrate(metric, model, args.model, trials, refine=not args.no_refine)
+    std = _metric_std(model, args.model, args.trials, args.std) if args.std else None
     if args.table:
         truth = trials.meta.get("truth") if trials is not None else None
-        sys.stdout.write(metric.format_table(result, truth) + "\n")
+        text = metric.format_table(result, truth)
+        if std is not None:
+            text += "\n" + _metric_std_lines(std)
+        sys.stdout.write(text + "\n")
         sys.stdout.flush()
     else:
-        _write_line(sys.stdout, result.to_json())
+        _write_line(sys.stdout, result.to_json() | ({} if std is None else {"std": std}))
     return EXIT_OK
+
+
+def _metric_std(model: ProjectiveModel, where: str, trials_path: str | None, n: int) -> dict:
+    """Standard deviations of the metric results from the fit's covariance (Monte Carlo)."""
+    if n < 2:
+        raise CommandError(f"--std: expected a number of sampled models >= 2, got {n}")
+    u = model_uncertainty(model, where, trials_path)
+    uncertainty = _module("projkin.uncertainty")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            std = uncertainty.metric_std(dataclasses.replace(model, uncertainty=u), n=n)
+        except (ValueError, np.linalg.LinAlgError) as e:
+            raise CommandError(f"metric: {where}: --std: {e}") from None
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in std.items()}
+
+
+def _metric_std_lines(std: dict) -> str:
+    def row(v):
+        return ", ".join(f"{x:.3g}" for x in np.ravel(v))
+    return "\n".join([
+        f"standard deviations (fit covariance, {std['n_samples']} sampled models, linear upgrade):",
+        f"  axis angles [deg]: {row(std['axis_angles_deg'])}",
+        f"  link lengths: {row(std['link_lengths'])}",
+        f"  K_left  fx, fy, skew, cx, cy: {row(np.asarray(std['K_left'])[[0, 1, 0, 0, 1], [0, 1, 1, 2, 2]])}",
+        f"  K_right fx, fy, skew, cx, cy: {row(np.asarray(std['K_right'])[[0, 1, 0, 0, 1], [0, 1, 1, 2, 2]])}"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -684,6 +714,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refine on these observations (the model's trial data) instead of the model's predictions")
     m.add_argument("--table", action="store_true", help="human-readable tables instead of JSON")
     m.add_argument("--no-refine", action="store_true", help="linear upgrade only (no metric bundle adjustment)")
+    m.add_argument("--std", type=int, default=0, metavar="N",
+                   help='add "std": standard deviations of axis angles, link lengths and intrinsics from the '
+                        "fit's covariance (N sampled models through the linear upgrade; e.g. 30)")
     m.set_defaults(func=cmd_metric)
 
     r = sub.add_parser("report", help="markdown report like the paper's Table 1 (residuals, axes, intrinsics)",

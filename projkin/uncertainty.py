@@ -298,3 +298,60 @@ def typical_error(model, trials, n: int = 200, rng: np.random.Generator | None =
     rng = np.random.default_rng(0) if rng is None else rng
     q = typical_configurations(trials.q[0], trials.q.min(axis=0), trials.q.max(axis=0), n, rng)
     return predicted_error(model, q) | {"sigma_px": float(model.uncertainty.sigma_px)}
+
+
+def sample_models(model, n: int, rng: np.random.Generator) -> list:
+    """``n`` models drawn from the fit's Gaussian N(model, Σ) on the chart (operators at the
+    reference, markers, the right camera), carried back to q = 0 (eq 16): for Monte-Carlo
+    propagation through maps without a simple derivative (e.g. the metric upgrade)."""
+    import dataclasses
+
+    from .kinematics import forward, operators_at_zero
+    from .projective_rotation import chart_apply
+
+    u = model.uncertainty
+    if u is None:
+        raise ValueError("the model has no uncertainty block; re-run calibrate (or give the trials)")
+    nj, M = u.n_joints, u.n_markers
+    w, V = np.linalg.eigh(u.covariance)
+    L = V * np.sqrt(np.maximum(w, 0.0))
+    out = []
+    for _ in range(int(n)):
+        x = L @ rng.standard_normal(len(w))
+        ops_Q = np.stack([chart_apply(u.operators[i], u.operator_basis[i], x[10 * i: 10 * i + 10])
+                          for i in range(nj)])
+        off = 10 * nj
+        markers_Q = u.markers + np.c_[x[off: off + 3 * M].reshape(M, 3), np.zeros(M)]
+        cams = u.cameras.copy()
+        if u.camera_basis is not None:
+            cams[1] = cams[1] + np.tensordot(x[off + 3 * M:], u.camera_basis, axes=1)
+        ops0 = operators_at_zero(ops_Q, u.reference_q)
+        markers0 = np.linalg.solve(forward(ops0, u.reference_q), markers_Q.T).T
+        out.append(dataclasses.replace(model, operators=ops0, markers=markers0, P_left=cams[0],
+                                       P_right=cams[1]))
+    return out
+
+
+def metric_std(model, n: int = 30, rng: np.random.Generator | None = None, refine: bool = False) -> dict:
+    """Standard deviations of the self-calibration's results from the fit's uncertainty.
+
+    Monte Carlo: ``n`` models from `sample_models`, each upgraded (projkin.metric; the linear
+    upgrade unless ``refine``). Returns ``{"axis_angles_deg": (n-1,), "link_lengths": (n-1,),
+    "K_left": (3, 3), "K_right": (3, 3), "n_samples": k}`` (k: upgrades that succeeded).
+    """
+    from .metric import self_calibrate
+
+    rng = np.random.default_rng(0) if rng is None else rng
+    keys = ("axis_angles_deg", "link_lengths", "K_left", "K_right")
+    got: dict[str, list] = {k: [] for k in keys}
+    for m in sample_models(model, n, rng):
+        try:
+            r = self_calibrate(m, refine=refine)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        for k in keys:
+            got[k].append(np.asarray(getattr(r, k), dtype=float))
+    k_ok = len(got["K_left"])
+    if k_ok < 2:
+        raise ValueError(f"metric_std: only {k_ok} of {n} sampled models could be upgraded")
+    return {k: np.std(np.stack(v), axis=0, ddof=1) for k, v in got.items()} | {"n_samples": k_ok}

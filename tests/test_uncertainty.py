@@ -137,3 +137,36 @@ def test_lab_ellipses_have_the_covariance_axes_and_a_round_magnification():
     d = polys[0] - centres[0]
     assert np.isclose(np.abs(d[:, 0]).max(), 3 * 2 * 10) and np.isclose(np.abs(d[:, 1]).max(), 3 * 1 * 10, rtol=1e-2)
     assert [magnification(np.array([a]), 30.0) for a in (40.0, 20.0, 7.0, 0.04)] == [1.0, 2.0, 5.0, 1000.0]
+
+
+def test_metric_std_covers_the_true_errors_of_the_linear_upgrade():
+    from projkin.metric import self_calibrate
+    from projkin.uncertainty import metric_std
+
+    z = []
+    for scene in SCENES[:2]:
+        _, trials, model = fitted(*scene, 0.5)
+        std = metric_std(model, n=20)
+        assert std["n_samples"] >= 18
+        truth = trials.meta["truth"]
+        r = self_calibrate(model, refine=False)
+        for k in ("axis_angles_deg", "K_left", "K_right"):
+            s = np.asarray(std[k])
+            used = s > 1e-9  # the constant entries of K (zeros, K[2, 2] = 1) have none
+            assert used.any()
+            z.append(((np.asarray(getattr(r, k)) - np.asarray(truth[k])) / np.where(used, s, 1))[used])
+    z = np.concatenate(z)
+    # Normalised errors: RMS near 1 if the std is right (not 10x off either way).
+    assert 0.3 < np.sqrt(np.mean(z**2)) < 3.0, np.sqrt(np.mean(z**2))
+
+
+def test_metric_std_command(tmp_path):
+    _, _, model = fitted("rx90", 0, False, 0.1)
+    pio.save_model(model, tmp_path / "m.json")
+    r = run("metric", tmp_path / "m.json", "--std", 8)
+    assert r.returncode == 0, r.stderr
+    std = json.loads(r.stdout)["std"]
+    assert len(std["axis_angles_deg"]) == 5 and np.asarray(std["K_left"]).shape == (3, 3)
+    assert 0 < max(std["axis_angles_deg"]) < 1.0  # degrees, at σ = 0.1 px
+    r = run("metric", tmp_path / "m.json", "--std", 1)
+    assert r.returncode == 2 and "--std" in r.stderr
