@@ -236,7 +236,7 @@ def predicted_error(model, q: np.ndarray) -> dict:
     """
     u = model.uncertainty
     left, right = predict(model, q)
-    inside = np.zeros(left.shape[:2], dtype=bool) | True
+    inside = np.ones(left.shape[:2], dtype=bool)
     w, h = model.image_size
     for uv in (left, right):
         inside &= np.isfinite(uv).all(-1) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) \

@@ -27,31 +27,41 @@ SCENES = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True), ("random6
 
 @lru_cache(maxsize=None)
 def fitted(robot: str, seed: int, random_rig: bool, sigma: float):
-    rng = np.random.default_rng(seed)
-    scene = make_scene(robot, rng=rng, random_rig=random_rig)
-    trials = make_trials(scene, sigma=sigma, rng=rng)
+    scene = make_scene(robot, rng=np.random.default_rng(seed), random_rig=random_rig)
+    # An independent noise draw per level (not the same draw scaled).
+    trials = make_trials(scene, sigma=sigma, rng=np.random.default_rng([seed, int(round(1000 * sigma))]))
     return scene, trials, calibrate(trials)
 
 
 @pytest.mark.parametrize("sigma", [0.1, 0.5])
-@pytest.mark.parametrize("robot, seed, random_rig", SCENES)
-def test_held_out_nees_and_predicted_error_match_the_truth(robot, seed, random_rig, sigma):
-    scene, _, model = fitted(robot, seed, random_rig, sigma)
-    u = model.uncertainty
-    assert u is not None and u.gauge_dims == 0
-    assert abs(u.sigma_px - sigma) < 0.1 * sigma  # σ̂ from the residual over the dof
-    q = random_configurations(scene, 100, max_offset=0.5, rng=np.random.default_rng(123))
-    truth = np.stack(observe_many(scene, q), axis=1)  # (K, 2, M, 2), noise-free
-    e = np.stack(predict(model, q), axis=1) - truth
-    C = prediction_covariance(u, q)
-    assert C.shape == q.shape[:1] + (2, scene.n_markers, 2, 2)
-    z = nees(e, C)
-    assert np.isfinite(z).all()
-    # χ² with 2 dof has mean 2: measured 1.28-1.66 over these scenes.
+def test_held_out_nees_and_predicted_error_match_the_truth(sigma):
+    z_all, sq_pred, sq_meas = [], [], []
+    for robot, seed, random_rig in SCENES:
+        scene, _, model = fitted(robot, seed, random_rig, sigma)
+        u = model.uncertainty
+        assert u is not None and u.gauge_dims == 0
+        assert abs(u.sigma_px - sigma) < 0.1 * sigma  # σ̂ from the residual over the dof
+        q = random_configurations(scene, 100, max_offset=0.5, rng=np.random.default_rng(123))
+        truth = np.stack(observe_many(scene, q), axis=1)  # (K, 2, M, 2), noise-free
+        e = np.stack(predict(model, q), axis=1) - truth
+        C = prediction_covariance(u, q)
+        assert C.shape == q.shape[:1] + (2, scene.n_markers, 2, 2)
+        z = nees(e, C)
+        assert np.isfinite(z).all()
+        # One fit's errors at 100 configurations share one parameter error: a scene's mean NEES
+        # scatters (0.6-3.9 over 36 fits, mean 1.75), so the bounds per scene are loose ...
+        assert 0.5 < z.mean() < 5.0, (robot, seed, z.mean())
+        z_all.append(z.ravel())
+        measured = float(np.sqrt(np.mean(np.sum(e**2, axis=-1))))
+        predicted = predicted_error(model, q)["rms_px"]
+        assert 0.5 < predicted / measured < 2.0, (robot, seed, predicted, measured)
+        sq_pred.append(predicted**2)
+        sq_meas.append(measured**2)
+    # ... and tight over the scenes: χ² with 2 dof has mean 2.
+    z = np.concatenate(z_all)
     assert 1.2 <= z.mean() <= 3.5, z.mean()
-    measured = float(np.sqrt(np.mean(np.sum(e**2, axis=-1))))
-    predicted = predicted_error(model, q)["rms_px"]
-    assert abs(predicted / measured - 1) <= 0.3, (predicted, measured)
+    ratio = np.sqrt(np.mean(sq_pred) / np.mean(sq_meas))
+    assert abs(ratio - 1) <= 0.3, ratio
 
 
 def test_covariance_is_symmetric_psd_and_scales_with_the_noise():
