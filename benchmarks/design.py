@@ -7,7 +7,9 @@ Per scene, noise level σ and data draw (fixed seeds):
    positions per joint, 20 px margin, the whole feasible working region), the plan recorded in
    the simulator with noise σ and calibrated;
 3. the uniform design of the same size: 9 evenly spaced positions per joint over ±0.6 rad (the
-   project's default trials), recorded with the same σ and calibrated.
+   project's default trials), recorded with the same σ and calibrated;
+4. for reference, 9 evenly spaced positions over the plan's feasible intervals ("wide"): how
+   much of the gain is the span alone, and how much the exchange adds.
 
 Both models are scored on the same 100 random configurations within ±0.5 rad of the reference
 against the noise-free simulator (``projkin.sim.trials.held_out_errors``). A fit counts as broken
@@ -34,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from projkin.calibration import calibrate
-from projkin.plan import PlanConfig, joint_travel, plan_trials
+from projkin.plan import PlanConfig, joint_travel, plan_trials, recording_order
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials, observe_many
 from projkin.trials import TrialData
@@ -62,13 +64,27 @@ def one_draw(robot: str, seed: int, random_rig: bool, sigma: float, draw: int) -
     m_plan = calibrate(t_plan)
     t_uni = make_trials(scene, span=0.6, n_positions=9, sigma=sigma, rng=rng)
     m_uni = calibrate(t_uni)
+    # The lab planner's idea alone: uniform spacing over the same feasible intervals (own noise
+    # stream, so the two designs above see the data they would without this arm).
+    q_wide, j_wide = [], []
+    for i in range(len(plan.reference_q)):
+        for v in np.linspace(plan.intervals[i, 0], plan.intervals[i, 1], 9):
+            q_wide.append(np.r_[plan.reference_q[:i], v, plan.reference_q[i + 1:]])
+            j_wide.append(i)
+    q_wide, j_wide = np.array(q_wide), np.array(j_wide)
+    order = recording_order(q_wide, j_wide, plan.reference_q)
+    q_wide, j_wide = q_wide[order], j_wide[order]
+    lw, rw = observe_many(scene, q_wide, sigma=sigma, rng=np.random.default_rng([seed, draw, int(round(1000 * sigma)), 1]))
+    m_wide = calibrate(TrialData(image_size=tuple(scene.rig.image_size), q=q_wide, joint=j_wide, left=lw, right=rw,
+                                 reference_q=plan.reference_q))
     q_held = random_configurations(scene, 100, max_offset=0.5, rng=np.random.default_rng(123))
     out = {"robot": robot, "seed": seed, "random_rig": random_rig, "sigma": sigma, "draw": draw,
            "plan_cpu_s": plan_s, "travel_first": joint_travel(first.q, first.reference_q),
            "travel_planned": plan.travel, "travel_uniform": joint_travel(t_uni.q, t_uni.reference_q),
            "missing_planned": int(np.isnan(left).any(-1).sum() + np.isnan(right).any(-1).sum()),
            "span_planned": np.ptp(plan.q, axis=0).tolist()}
-    for name, m in (("planned", m_plan), ("uniform", m_uni)):
+    out["travel_wide"] = joint_travel(q_wide, plan.reference_q)
+    for name, m in (("planned", m_plan), ("uniform", m_uni), ("wide", m_wide)):
         e = held_out_errors(scene, m)
         med = float(np.nanmedian(e))
         out[f"held_out_{name}"] = med
@@ -85,11 +101,16 @@ def summarise(rows: list[dict]) -> list[dict]:
         rs = [r for r in rows if (r["sigma"], r["robot"], r["seed"], r["random_rig"]) == (sigma, robot, seed, rr)]
         p = float(np.median([r["held_out_planned"] for r in rs]))
         u = float(np.median([r["held_out_uniform"] for r in rs]))
+        w = float(np.median([r["held_out_wide"] for r in rs]))
         per = [r["held_out_planned"] / r["held_out_uniform"] for r in rs]
+        per_w = [r["held_out_planned"] / r["held_out_wide"] for r in rs]
         table.append({"scene": f"{robot}/{seed}{' random rig' if rr else ''}", "sigma": sigma, "draws": len(rs),
                       "planned_px": p, "uniform_px": u, "ratio": p / u, "ratio_min": min(per),
                       "ratio_max": max(per),
+                      "wide_px": w, "ratio_wide": p / w, "ratio_wide_min": min(per_w), "ratio_wide_max": max(per_w),
                       "broken": sum(r["broken_planned"] + r["broken_uniform"] for r in rs),
+                      "broken_wide": sum(r["broken_wide"] for r in rs),
+                      "travel_wide": float(np.mean([r["travel_wide"] for r in rs])),
                       "travel_first": float(np.mean([r["travel_first"] for r in rs])),
                       "travel_planned": float(np.mean([r["travel_planned"] for r in rs])),
                       "travel_uniform": float(np.mean([r["travel_uniform"] for r in rs])),
@@ -107,18 +128,25 @@ def markdown(table: list[dict], elapsed: float, quick: bool) -> str:
              "joint (54 samples). Planned: `projkin plan` defaults on a model from a 5-position ±0.3 rad first "
              "trial. Travel: Σ|Δq| [rad] from the reference through the samples and back; the first trial's "
              "travel is extra robot time of the planned route. pred/meas: the planned fit's predicted held-out "
-             "RMS over its measured one.", "",
-             "| scene | σ [px] | draws | planned [px] | uniform ±0.6 [px] | ratio | broken fits | travel planned "
-             "(+ first) | travel uniform | pred/meas | plan CPU [s] |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for t in table:
+             "RMS over its measured one. Wide: 9 evenly spaced positions over the same feasible intervals as the "
+             "plan (what widening the spans alone gives; the exchange's own share is planned / wide).", "",
+             "| scene | σ [px] | draws | planned [px] | uniform ±0.6 [px] | planned / uniform | broken fits "
+             "(planned + uniform) | travel planned (+ first) | travel uniform | wide [px] | planned / wide "
+             "| pred/meas | plan CPU [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for t in sorted(table, key=lambda t: (t["sigma"], t["scene"])):
         lines.append(f"| {t['scene']} | {t['sigma']:g} | {t['draws']} | {t['planned_px']:.4f} | {t['uniform_px']:.4f} "
                      f"| **{t['ratio']:.2f}** [{t['ratio_min']:.2f}–{t['ratio_max']:.2f}] | {t['broken']} | "
                      f"{t['travel_planned']:.1f} (+{t['travel_first']:.1f}) | {t['travel_uniform']:.1f} | "
+                     f"{t['wide_px']:.4f} | {t['ratio_wide']:.2f} [{t['ratio_wide_min']:.2f}–{t['ratio_wide_max']:.2f}] | "
                      f"{t['pred_over_meas_planned']:.2f} | {t['plan_cpu_s']:.1f} |")
     worst = max(t["ratio"] for t in table)
     broken = sum(t["broken"] for t in table)
-    lines += ["", f"Worst scene ratio: {worst:.2f} (target ≤ 0.80); broken fits: {broken}.",
+    worst_draw = max(t["ratio_max"] for t in table)
+    wide = float(np.median([t["ratio_wide"] for t in table]))
+    lines += ["", f"Worst scene ratio planned / uniform: {worst:.2f} (target ≤ 0.80), worst single draw "
+              f"{worst_draw:.2f}; broken fits: {broken} (wide design: {sum(t['broken_wide'] for t in table)}). "
+              f"Planned / wide, median over scenes: {wide:.2f}.",
               "The planned route costs more robot time: it uses the wide spans the joint limits and the "
               "cameras allow (that is where the gain comes from: the error falls like span^-1.1)."]
     return "\n".join(lines) + "\n"
