@@ -79,7 +79,10 @@ class OverlayBuilder:
             return [[], []], 1.0
         key = (frame.q.tobytes(), sigmas)
         if key != self._ellipse_key or self._ellipse_model is not st.model:
-            C = prediction_covariance(u, frame.q[None])[0]  # (2, M, 2, 2)
+            try:
+                C = prediction_covariance(u, frame.q[None])[0]  # (2, M, 2, 2)
+            except Exception:  # a picture aid: never take the lab down with it
+                return [[], []], 1.0
             # One magnification for both images, so that their ellipses compare.
             k = magnification(sigmas * np.sqrt(np.maximum(np.linalg.eigvalsh(C), 0.0)))
             polys = [ellipse_polylines(frame.predictions[c], C[c], sigmas, k) for c in range(2)]

@@ -413,9 +413,9 @@ def calibrate(
     outliers = [[int(s), int(m), int(c)] for s, c, m in zip(*np.nonzero(rejected))]
     try:  # the final problem's covariance (docs/method.md §11), kept for predictions and plans
         uncertainty = fit_uncertainty(chain, Q)
-    except (ValueError, np.linalg.LinAlgError) as exc:
+    except Exception as exc:  # an optional extra: it must never cost the user the fit itself
         uncertainty = None
-        notes.append(f"no uncertainty estimate: {exc}")
+        notes.append(f"no uncertainty estimate: {type(exc).__name__}: {exc}")
     report("done", 1.0)
     return ProjectiveModel(
         operators=ops_zero,
