@@ -17,7 +17,7 @@ when its held-out median exceeds 5 σ. Robot time is the total joint travel (Σ|
 reference through every sample and back), the first trial's listed beside the planned one.
 Writes ``benchmarks/results/design.md`` and ``design.json``.
 
-    python benchmarks/design.py [--quick]
+    python benchmarks/design.py [--quick] [--sigma 0.1 ...] [--draws N]
 
 ``--quick``: 2 scenes, σ = 0.1, 1 draw (about a minute); the full run: 8 scenes, σ = 0.1 and
 0.5, 3 draws (about 10 minutes on a quiet 2-core machine).
@@ -155,10 +155,12 @@ def markdown(table: list[dict], elapsed: float, quick: bool) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 scenes, sigma 0.1, 1 draw")
+    ap.add_argument("--sigma", type=float, nargs="+", default=None, help="noise levels (default 0.1 0.5)")
+    ap.add_argument("--draws", type=int, default=None, help="noise draws per scene and level (default 3)")
     args = ap.parse_args()
     scenes = QUICK_SCENES if args.quick else SCENES
-    sigmas = (0.1,) if args.quick else (0.1, 0.5)
-    draws = 1 if args.quick else 3
+    sigmas = tuple(args.sigma) if args.sigma else ((0.1,) if args.quick else (0.1, 0.5))
+    draws = args.draws if args.draws else (1 if args.quick else 3)
     jobs = [(s, sg, d) for sg in sigmas for s in scenes for d in range(draws)]
     rows = []
     start = time.time()
@@ -174,6 +176,8 @@ def main() -> None:
     print(text)
     RESULTS.mkdir(exist_ok=True)
     suffix = "_quick" if args.quick else ""
+    if args.sigma or args.draws:  # a partial run never overwrites the full one
+        suffix += f"_sigma{'-'.join(f'{v:g}' for v in sigmas)}_draws{draws}"
     (RESULTS / f"design{suffix}.md").write_text(text)
     (RESULTS / f"design{suffix}.json").write_text(json.dumps({"table": table, "runs": rows}, indent=1))
 
