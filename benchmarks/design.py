@@ -50,13 +50,14 @@ QUICK_SCENES = [("rx90", 0, False), ("random6r", 3, True)]
 BROKEN_SIGMAS = 5.0
 
 
-def one_draw(robot: str, seed: int, random_rig: bool, sigma: float, draw: int) -> dict:
+def one_draw(robot: str, seed: int, random_rig: bool, sigma: float, draw: int,
+             region: float | None = None) -> dict:
     scene = make_scene(robot, rng=np.random.default_rng(seed), random_rig=random_rig)
     rng = np.random.default_rng([seed, draw, int(round(1000 * sigma))])
     first = make_trials(scene, span=0.3, n_positions=5, sigma=sigma, rng=rng)
     m0 = calibrate(first)
     t0 = time.process_time()
-    plan = plan_trials(m0, scene.robot.q_lower, scene.robot.q_upper, PlanConfig(positions=9))
+    plan = plan_trials(m0, scene.robot.q_lower, scene.robot.q_upper, PlanConfig(positions=9, region_offset=region))
     plan_s = time.process_time() - t0
     left, right = observe_many(scene, plan.q, sigma=sigma, rng=rng)
     t_plan = TrialData(image_size=tuple(scene.rig.image_size), q=plan.q, joint=plan.joint, left=left,
@@ -120,9 +121,9 @@ def summarise(rows: list[dict]) -> list[dict]:
     return table
 
 
-def markdown(table: list[dict], elapsed: float, quick: bool) -> str:
+def markdown(table: list[dict], elapsed: float, quick: bool, label: str = "") -> str:
     lines = ["# Planned vs uniform trial motions (`benchmarks/design.py`)", "",
-             f"{'Quick run' if quick else 'Full run'}, {elapsed / 60:.1f} min, {platform.processor() or platform.machine()}. "
+             f"{label or ('Quick run' if quick else 'Full run')}, {elapsed / 60:.1f} min, {platform.processor() or platform.machine()}. "
              "Held-out median (px) over 100 configurations within ±0.5 rad (noise-free truth), median over the "
              "draws; ratio = planned / uniform (per-draw range in brackets). Both designs have 9 positions per "
              "joint (54 samples). Planned: `projkin plan` defaults on a model from a 5-position ±0.3 rad first "
@@ -157,6 +158,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="2 scenes, sigma 0.1, 1 draw")
     ap.add_argument("--sigma", type=float, nargs="+", default=None, help="noise levels (default 0.1 0.5)")
     ap.add_argument("--draws", type=int, default=None, help="noise draws per scene and level (default 3)")
+    ap.add_argument("--region", type=float, default=None,
+                    help="plan for the working region reference ± this (default: the whole feasible box)")
     args = ap.parse_args()
     scenes = QUICK_SCENES if args.quick else SCENES
     sigmas = tuple(args.sigma) if args.sigma else ((0.1,) if args.quick else (0.1, 0.5))
@@ -167,17 +170,22 @@ def main() -> None:
     for k, ((robot, seed, rr), sigma, d) in enumerate(jobs):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            rows.append(one_draw(robot, seed, rr, sigma, d))
+            rows.append(one_draw(robot, seed, rr, sigma, d, args.region))
         r = rows[-1]
         print(f"[{k + 1}/{len(jobs)}] {robot}/{seed} σ={sigma} draw {d}: planned {r['held_out_planned']:.4f} "
               f"uniform {r['held_out_uniform']:.4f} ({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
     table = summarise(rows)
-    text = markdown(table, time.time() - start, args.quick)
+    label = ""
+    if args.sigma or args.draws or args.region:
+        label = (f"Partial run (σ = {', '.join(f'{v:g}' for v in sigmas)}, {draws} draw(s)"
+                 + (f", plans for the region reference ± {args.region:g}" if args.region else "") + ")")
+    text = markdown(table, time.time() - start, args.quick, label)
     print(text)
     RESULTS.mkdir(exist_ok=True)
     suffix = "_quick" if args.quick else ""
-    if args.sigma or args.draws:  # a partial run never overwrites the full one
+    if args.sigma or args.draws or args.region:  # a partial run never overwrites the full one
         suffix += f"_sigma{'-'.join(f'{v:g}' for v in sigmas)}_draws{draws}"
+        suffix += f"_region{args.region:g}" if args.region else ""
     (RESULTS / f"design{suffix}.md").write_text(text)
     (RESULTS / f"design{suffix}.json").write_text(json.dumps({"table": table, "runs": rows}, indent=1))
 
