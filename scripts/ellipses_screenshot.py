@@ -1,6 +1,6 @@
 """Screenshot of the lab's camera images after a fit: the predictions' uncertainty ellipses.
 
-    .venv/bin/python scripts/ellipses_screenshot.py docs/img/uncertainty_ellipses.png
+    .venv/bin/python scripts/ellipses_screenshot.py ellipses.png   (the README shows a crop of it)
 """
 
 from __future__ import annotations
