@@ -169,6 +169,8 @@ def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical
     obs = f" over {m.n_observations} observations" if m.n_observations else ""
     lines.append(f"overall RMS: {_fmt_px(m.residual_rms_px)} px{obs}")
     lines.append(f"outliers: {m.n_outliers}")
+    if m.uncertainty is not None and t is not None:
+        lines.append(_typical_error_line(m, t))
     if m.warnings:
         lines.append(f"warnings ({len(m.warnings)}):")
         lines += [f"  - {_one_line(w)}" for w in m.warnings]
@@ -177,6 +179,17 @@ def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical
     if numerical:
         lines.append(f"numerical warnings during the fit: {len(numerical)} (first: {_one_line(numerical[0])})")
     return "\n".join(lines)
+
+
+def _typical_error_line(m: ProjectiveModel, t: TrialData) -> str:
+    """The predicted held-out error at typical configurations (from the fit's covariance)."""
+    try:
+        e = _module("projkin.uncertainty").typical_error(m, t)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        return f"predicted held-out error: not available ({_one_line(str(exc))})"
+    return (f"predicted held-out error: median {_fmt_px(e['median_px'])} px, RMS {_fmt_px(e['rms_px'])} px "
+            f"(noise-free truth, random configurations within the trial motions' ranges; "
+            f"noise σ̂ = {_fmt_px(e['sigma_px'])} px)")
 
 
 def _same_file(a: str, b: str) -> bool:
@@ -259,7 +272,90 @@ def cmd_predict(args: argparse.Namespace) -> int:
             raise CommandError(f"internal: predict returned shapes {left.shape}, {right.shape}, expected {shape}")
     else:
         left = right = np.empty((0, model.n_markers, 2))
-    _write_line(sys.stdout, {"left": _points_json(left), "right": _points_json(right)})
+    out = {"left": _points_json(left), "right": _points_json(right)}
+    if args.covariance:
+        out.update(prediction_covariance_json(model, q, left, right, args.model, args.trials))
+    _write_line(sys.stdout, out)
+    return EXIT_OK
+
+
+def model_uncertainty(model: ProjectiveModel, where: str, trials_path: str | None):
+    """The model's uncertainty block, or one computed from its trials (old model files)."""
+    if trials_path is not None:
+        uncertainty = _module("projkin.uncertainty")
+        trials = _load_matching_trials(trials_path, model)
+        try:
+            return uncertainty.uncertainty_from_trials(model, trials)
+        except (ValueError, np.linalg.LinAlgError) as e:
+            raise CommandError(f"{trials_path}: cannot estimate the model's uncertainty: {e}") from None
+    if model.uncertainty is None:
+        raise CommandError(f'{where}: has no "uncertainty" block (written by an older projkin '
+                           "calibrate): calibrate again, or give --trials TRIALS.json (the model's "
+                           "trial data) to compute it")
+    return model.uncertainty
+
+
+def prediction_covariance_json(model: ProjectiveModel, q: np.ndarray, left: np.ndarray,
+                               right: np.ndarray, where: str, trials_path: str | None) -> dict:
+    """``{"left_cov", "right_cov"}``: (K, M) 2×2 covariances (px²), null where no prediction."""
+    u = model_uncertainty(model, where, trials_path)
+    uncertainty = _module("projkin.uncertainty")
+    C = uncertainty.prediction_covariance(u, q) if len(q) else np.empty((0, 2, model.n_markers, 2, 2))
+    out = {}
+    for c, (name, uv) in enumerate((("left_cov", left), ("right_cov", right))):
+        out[name] = [[C[k, c, m].tolist() if np.isfinite(uv[k, m]).all() else None
+                      for m in range(model.n_markers)] for k in range(len(q))]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# plan
+
+
+def plan_report(plan) -> str:
+    """Short human-readable summary of a trial plan."""
+    lines = ["joint  interval used [rad]           positions  (feasible interval)"]
+    for i in range(len(plan.reference_q)):
+        v = plan.q[plan.joint == i, i]
+        lo, hi = plan.intervals[i]
+        lines.append(f"{i:5d}  [{v.min():+.3f}, {v.max():+.3f}]  {v.size:>17}  ([{lo:+.3f}, {hi:+.3f}])")
+    gain = plan.objective / plan.uniform_objective if plan.uniform_objective > 0 else float("nan")
+    lines.append(f"predicted held-out RMS of the next fit: {_fmt_px(plan.predicted_rms_px)} px "
+                 f"({gain:.2f}x the variance of uniform spacing on the same intervals)")
+    lines.append(f"total joint travel: {plan.travel:.2f} (from the reference, through every sample, and back)")
+    lines += [f"note: {_one_line(n)}" for n in plan.notes]
+    return "\n".join(lines)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    for given in (args.model, args.joint_limits, args.trials):
+        if given is not None and args.output != "-" and _same_file(given, args.output):
+            raise CommandError(f"{args.output}: is an input file; refusing to overwrite it")
+    model = pio.load_model(args.model)
+    lower, upper = read_joint_limits(args.joint_limits, model.n_joints)
+    if args.trials is not None or model.uncertainty is None:
+        model = dataclasses.replace(model, uncertainty=model_uncertainty(model, args.model, args.trials))
+    plan_module = _module("projkin.plan")
+    config = plan_module.PlanConfig(positions=args.positions, margin_px=args.margin_px,
+                                    region_offset=args.region)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            plan = plan_module.plan_trials(model, lower, upper, config)
+        except np.linalg.LinAlgError as e:
+            raise CommandError(f"plan: {args.model}: numerical failure: {e}") from None
+        except ValueError as e:
+            raise CommandError(f"plan: {args.model}: {e}") from None
+    text = pio.dumps(plan.to_json())
+    report = plan_report(plan)
+    if args.output == "-":
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        sys.stderr.write(report + "\n")
+    else:
+        pio.write_atomic(args.output, text)
+        print(f"plan written to {args.output}: {len(plan.q)} samples")
+        print(report)
     return EXIT_OK
 
 
@@ -464,13 +560,43 @@ def cmd_metric(args: argparse.Namespace) -> int:
     trials = _load_matching_trials(args.trials, model) if args.trials else None
     metric = _module("projkin.metric")
     result = _self_calibrate(metric, model, args.model, trials, refine=not args.no_refine)
+    std = _metric_std(model, args.model, args.trials, args.std) if args.std else None
     if args.table:
         truth = trials.meta.get("truth") if trials is not None else None
-        sys.stdout.write(metric.format_table(result, truth) + "\n")
+        text = metric.format_table(result, truth)
+        if std is not None:
+            text += "\n" + _metric_std_lines(std)
+        sys.stdout.write(text + "\n")
         sys.stdout.flush()
     else:
-        _write_line(sys.stdout, result.to_json())
+        _write_line(sys.stdout, result.to_json() | ({} if std is None else {"std": std}))
     return EXIT_OK
+
+
+def _metric_std(model: ProjectiveModel, where: str, trials_path: str | None, n: int) -> dict:
+    """Standard deviations of the metric results from the fit's covariance (Monte Carlo)."""
+    if n < 2:
+        raise CommandError(f"--std: expected a number of sampled models >= 2, got {n}")
+    u = model_uncertainty(model, where, trials_path)
+    uncertainty = _module("projkin.uncertainty")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            std = uncertainty.metric_std(dataclasses.replace(model, uncertainty=u), n=n)
+        except (ValueError, np.linalg.LinAlgError) as e:
+            raise CommandError(f"metric: {where}: --std: {e}") from None
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in std.items()}
+
+
+def _metric_std_lines(std: dict) -> str:
+    def row(v):
+        return ", ".join(f"{x:.3g}" for x in np.ravel(v))
+    return "\n".join([
+        f"standard deviations (fit covariance, {std['n_samples']} sampled models, linear upgrade):",
+        f"  axis angles [deg]: {row(std['axis_angles_deg'])}",
+        f"  link lengths: {row(std['link_lengths'])}",
+        f"  K_left  fx, fy, skew, cx, cy: {row(np.asarray(std['K_left'])[[0, 1, 0, 0, 1], [0, 1, 1, 2, 2]])}",
+        f"  K_right fx, fy, skew, cx, cy: {row(np.asarray(std['K_right'])[[0, 1, 0, 0, 1], [0, 1, 1, 2, 2]])}"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -652,7 +778,31 @@ def build_parser() -> argparse.ArgumentParser:
                         description='Print {"left": [[[u, v], ...], ...], "right": [...]} for each q of QS.json.')
     pr.add_argument("model", metavar="MODEL.json")
     pr.add_argument("--q-file", metavar="QS.json", required=True, help='{"q": [[n numbers], ...]}')
+    pr.add_argument("--covariance", action="store_true",
+                    help='add "left_cov" and "right_cov": each prediction\'s 2x2 covariance [px^2] '
+                         "from the fit's own uncertainty")
+    pr.add_argument("--trials", metavar="TRIALS.json", default=None,
+                    help="with --covariance: compute the uncertainty from the model's trial data "
+                         "(for a model file without an uncertainty block)")
     pr.set_defaults(func=cmd_predict)
+
+    pl = sub.add_parser("plan", help="trial motions that make the next fit predict best",
+                        description="From a model (e.g. fitted to a short first trial), choose for each joint the "
+                                    "positions of its trial motion, within the limits, every marker predicted inside "
+                                    "both images, that minimise the next fit's predicted held-out error "
+                                    "(A-optimal design, docs/method.md §11). Writes projkin-plan/1 in recording order.")
+    pl.add_argument("model", metavar="MODEL.json")
+    pl.add_argument("--joint-limits", metavar="LIMITS.json", required=True, help='{"lower": [n], "upper": [n]}')
+    pl.add_argument("--positions", type=int, default=9, help="positions per joint (default 9, at least 3)")
+    pl.add_argument("--margin-px", type=_non_negative("--margin-px"), default=20.0,
+                    help="every marker predicted at least this far inside both images (default 20)")
+    pl.add_argument("--region", type=_positive("--region"), default=None,
+                    help="working region: reference ± this per joint (default: every configuration the "
+                         "trial motions can see)")
+    pl.add_argument("--trials", metavar="TRIALS.json", default=None,
+                    help="the model's trial data, to compute its uncertainty (for a model file without it)")
+    pl.add_argument("-o", "--output", metavar="PLAN.json", required=True, help="plan file to write (- for stdout)")
+    pl.set_defaults(func=cmd_plan)
 
     s = sub.add_parser("servo", help="visual servo over JSON lines on stdin/stdout",
                        description='Each stdin line {"q": [...], "left": [...], "right": [...]} is answered by one '
@@ -701,6 +851,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refine on these observations (the model's trial data) instead of the model's predictions")
     m.add_argument("--table", action="store_true", help="human-readable tables instead of JSON")
     m.add_argument("--no-refine", action="store_true", help="linear upgrade only (no metric bundle adjustment)")
+    m.add_argument("--std", type=int, default=0, metavar="N",
+                   help='add "std": standard deviations of axis angles, link lengths and intrinsics from the '
+                        "fit's covariance (N sampled models through the linear upgrade; e.g. 30)")
     m.set_defaults(func=cmd_metric)
 
     r = sub.add_parser("report", help="markdown report like the paper's Table 1 (residuals, axes, intrinsics)",
@@ -760,7 +913,8 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         if args.command is None:
-            raise CommandError("missing command (calibrate, predict, servo, metric, report, detect or trials-from-images); see projkin --help")
+            raise CommandError("missing command (calibrate, predict, plan, servo, check-target, metric, report, detect "
+                               "or trials-from-images); see projkin --help")
         return args.func(args)
     except SystemExit as e:  # --help / --version
         return e.code if isinstance(e.code, int) else EXIT_OK
