@@ -1,6 +1,6 @@
 """``python -m projkin``: the same as the ``projkin`` console script."""
 
-from projkin.cli import main
+from projkin.entry import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,8 +1,9 @@
 """The ``projkin`` command (interface.md): ``calibrate``, ``predict``, ``servo``, ``metric``, ``report``.
 
 Every command exits 0 on success and 2 on bad input or failure, printing exactly one line
-``error: <what and where>`` on stderr and never a traceback; Ctrl-C exits 130. Output files are
-written atomically, so nothing given is overwritten on error. The maths modules are imported only
+``error: <what and where>`` on stderr and never a traceback; SIGINT exits 130 and SIGTERM 143
+(``projkin.entry``). ``-o`` goes through ``projkin.io.write_output``, so nothing given is
+overwritten on error. The maths modules are imported only
 by the command that needs them: a bad input file is reported even if they are missing or broken.
 """
 
@@ -14,7 +15,6 @@ import importlib
 import json
 import math
 import os
-import signal
 import sys
 import warnings
 from pathlib import Path
@@ -22,24 +22,24 @@ from typing import Any, Callable, TextIO
 
 import numpy as np
 
-from projkin import __version__
+from projkin import __version__, entry
 from projkin import io as pio
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
 
 EXIT_OK = 0
 EXIT_ERROR = 2
-EXIT_INTERRUPTED = 130
-EXIT_TERMINATED = 143
+EXIT_INTERRUPTED = entry.EXIT_INTERRUPTED
+EXIT_TERMINATED = entry.EXIT_TERMINATED
 DEFAULT_DT = 0.1  # s, the servo's control period (10 Hz as in the paper)
+MAX_LINE_BYTES = 1 << 24  # a servo input line longer than 16 MiB is refused, not buffered
 
 
 class CommandError(Exception):
     """A failure to report as ``error: <message>`` with exit code 2."""
 
 
-class _Terminated(BaseException):
-    """SIGTERM, turned into an exception so temporary files are cleaned up."""
+_Terminated = entry.Terminated  # SIGTERM as an exception (projkin.entry), so temporary files are cleaned up
 
 
 class _Parser(argparse.ArgumentParser):
@@ -180,22 +180,30 @@ def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical
 
 
 def _same_file(a: str, b: str) -> bool:
+    if b == pio.STDOUT:
+        return False
     try:
         return Path(a).resolve() == Path(b).resolve()
-    except OSError:
+    except (OSError, RuntimeError):
         return False
+
+
+def check_output(output: str, *inputs: str | None) -> None:
+    """Before any long work: ``-o`` can be written (``pio.output_target``) and is no input file."""
+    for given in inputs:
+        if given is not None and _same_file(given, output):
+            raise CommandError(f"{output}: is an input file; refusing to overwrite it")
+    pio.output_target(output)
+
+
+def _info_stream(output: str | None) -> TextIO:
+    """Where a command's messages go: stderr when ``-o -`` puts the result on stdout."""
+    return sys.stderr if output == pio.STDOUT else sys.stdout
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     trials = pio.load_trials(args.trials)
-    if _same_file(args.trials, args.output):
-        raise CommandError(f"{args.output}: is the input trials file; refusing to overwrite it")
-    out_dir = Path(args.output).parent
-    # Fail before a long fit rather than after it.
-    if not out_dir.is_dir():
-        raise CommandError(f"{args.output}: cannot write: directory {str(out_dir)!r} does not exist")
-    if Path(args.output).is_dir():
-        raise CommandError(f"{args.output}: cannot write: is a directory")
+    check_output(args.output, args.trials)  # fail before a long fit rather than after it
     _check_calibratable(trials, args.trials)
 
     calibration = _module("projkin.calibration")
@@ -214,8 +222,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise CommandError(f"internal: calibrate returned a {type(model).__name__}, not a ProjectiveModel")
     pio.save_model(model, args.output)
     numerical = [str(w.message) for w in caught]
-    print(f"model written to {args.output}")
-    print(calibration_report(model, trials, numerical))
+    info = _info_stream(args.output)
+    if args.output != pio.STDOUT:
+        print(f"model written to {args.output}", file=info)
+    print(calibration_report(model, trials, numerical), file=info, flush=True)
     return EXIT_OK
 
 
@@ -334,10 +344,8 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
             raise w.key(key).error("missing")
         parse = pio.parse_joints if key == "q" else pio.parse_points
         out.append(parse(obj[key], w.key(key), n_joints if key == "q" else n_markers))
-    t = obj.get("t")
-    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t)):
-        raise w.key("t").error(f"expected a time in seconds, got {pio._show(t)}")
-    return (*out, t)
+    # "t" is returned as given: `projkin.servo.TimeStamps` checks it (size, order) line by line.
+    return (*out, obj.get("t"))
 
 
 def _finite_or_none(v: Any) -> float | None:
@@ -348,17 +356,30 @@ def _finite_or_none(v: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int) -> dict:
+def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, stamps=None) -> dict:
     """The answer to one stdin line: a command, or zero ``qdot`` with an ``"error"`` field.
 
     A line with a time ``"t"`` gets ``"t"`` and ``"valid_until"`` = t + dt back: the robot's
-    watchdog must not apply the command after that (see ``projkin.servo.Watchdog``).
+    watchdog must not apply the command after that (see ``projkin.servo.Watchdog``). ``stamps``
+    (a ``projkin.servo.TimeStamps``) refuses implausible or out-of-order stamps and warns
+    (``"warning"`` field) about repeated ones. Whatever the line, the answer is a dict: the
+    loop goes on.
     """
     zero = [0.0] * n_joints
     try:
         q, left, right, t = parse_servo_line(text, where, n_joints, n_markers)
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": _one_line(e)}
+    except Exception as e:  # e.g. RecursionError, MemoryError on a hostile line: still one answer
+        return {"qdot": zero, "error_px": None, "converged": False,
+                "error": f"{where}: unusable line: {type(e).__name__}"}
+    warning = None
+    try:
+        if stamps is None:
+            stamps = _module("projkin.servo").TimeStamps()
+        t, warning = stamps.check(t)
+    except ValueError as e:
+        return {"qdot": zero, "error_px": None, "converged": False, "error": f"{where}: {_one_line(e)}"}
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -367,6 +388,9 @@ def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int) ->
         if qdot.shape != (n_joints,) or not np.isfinite(qdot).all():
             # Never hand a robot NaN or a wrong-length command: stop instead.
             raise RuntimeError(f"servo produced an unusable qdot {qdot.tolist()}")
+        cfg = servo.config
+        # The cap last, on exactly what is sent, whatever the controller did.
+        qdot = _module("projkin.servo").safe_command(q, qdot, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": f"{where}: {_one_line(e)}"}
     except Exception as e:  # the loop must go on for the next line, and the robot must stop
@@ -385,6 +409,8 @@ def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int) ->
     if t is not None:
         out["t"] = float(t)
         out["valid_until"] = float(t) + float(servo.config.dt)
+    if warning:
+        out["warning"] = warning
     return out
 
 
@@ -399,13 +425,21 @@ def cmd_servo(args: argparse.Namespace) -> int:
         raise CommandError(f"servo: {e}") from None
 
     stdin = sys.stdin.buffer if hasattr(sys.stdin, "buffer") else None
+    stamps = servo_module.TimeStamps()
     n_line = 0
     while True:
-        raw = stdin.readline() if stdin is not None else sys.stdin.readline()
+        raw = stdin.readline(MAX_LINE_BYTES) if stdin is not None else sys.stdin.readline(MAX_LINE_BYTES)
         if not raw:
             return EXIT_OK  # end of input
         n_line += 1
         where = f"line {n_line}"
+        if len(raw) >= MAX_LINE_BYTES and not raw.endswith(b"\n" if isinstance(raw, bytes) else "\n"):
+            # Skip the rest of an endless line in bounded pieces, then answer it once.
+            while raw and not raw.endswith(b"\n" if isinstance(raw, bytes) else "\n"):
+                raw = stdin.readline(MAX_LINE_BYTES) if stdin is not None else sys.stdin.readline(MAX_LINE_BYTES)
+            _write_line(sys.stdout, {"qdot": [0.0] * model.n_joints, "error_px": None, "converged": False,
+                                     "error": f"{where}: longer than {MAX_LINE_BYTES} bytes"})
+            continue
         if isinstance(raw, bytes):
             try:
                 text = raw.decode("utf-8")
@@ -415,7 +449,7 @@ def cmd_servo(args: argparse.Namespace) -> int:
                 continue
         else:
             text = raw
-        _write_line(sys.stdout, servo_answer(servo, text, where, model.n_joints, model.n_markers))
+        _write_line(sys.stdout, servo_answer(servo, text, where, model.n_joints, model.n_markers, stamps))
 
 
 # --------------------------------------------------------------------------------------------
@@ -464,14 +498,7 @@ def cmd_metric(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     trials = pio.load_trials(args.trials)
     if args.output is not None:
-        for given in (args.trials, args.model):
-            if given is not None and _same_file(given, args.output):
-                raise CommandError(f"{args.output}: is an input file; refusing to overwrite it")
-        out_dir = Path(args.output).parent
-        if not out_dir.is_dir():
-            raise CommandError(f"{args.output}: cannot write: directory {str(out_dir)!r} does not exist")
-        if Path(args.output).is_dir():
-            raise CommandError(f"{args.output}: cannot write: is a directory")
+        check_output(args.output, args.trials, args.model)
     if args.model is not None:
         model = pio.load_model(args.model)
         if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
@@ -504,8 +531,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         sys.stdout.write(text)
         sys.stdout.flush()
     else:
-        pio.write_atomic(args.output, text)
-        print(f"report written to {args.output}")
+        pio.write_output(args.output, text)
+        if args.output != pio.STDOUT:
+            print(f"report written to {args.output}")
     return EXIT_OK
 
 
@@ -522,7 +550,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("calibrate", help="fit the projective kinematic model to trial data",
                        description="Fit the projective kinematic model (all steps) and print a short report.")
     c.add_argument("trials", metavar="TRIALS.json", help="trial data (projkin-trials/1)")
-    c.add_argument("-o", "--output", metavar="MODEL.json", required=True, help="model file to write (projkin-model/1)")
+    c.add_argument("-o", "--output", metavar="MODEL.json", required=True,
+                   help="model file to write (projkin-model/1); '-' for stdout (the report then goes to stderr)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     c.add_argument("--rigidity", type=_non_negative("--rigidity"), default=1000.0,
                    help="weight of the rigidity prior (all joints one rigid arm; 0: the plain "
@@ -573,13 +602,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "unless --model is given.")
     r.add_argument("trials", metavar="TRIALS.json", help="trial data (projkin-trials/1)")
     r.add_argument("--model", metavar="MODEL.json", default=None, help="use this model instead of calibrating")
-    r.add_argument("-o", "--output", metavar="REPORT.md", default=None, help="write here instead of stdout")
+    r.add_argument("-o", "--output", metavar="REPORT.md", default=None, help="write here instead of stdout ('-': stdout)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     r.set_defaults(func=cmd_report)
     return p
 
 
 def _error(message: str) -> None:
+    entry._State.reported = True  # the run's one error line (a signal after it adds none)
     try:
         sys.stderr.write(f"error: {_one_line(message)}\n")
         sys.stderr.flush()
@@ -587,17 +617,12 @@ def _error(message: str) -> None:
         pass
 
 
-def _on_sigterm(signum, frame):
-    raise _Terminated()
-
-
 def main(argv: list[str] | None = None) -> int:
-    """Run the ``projkin`` command line; returns the exit code (0, 2, or 130 on Ctrl-C)."""
-    old_term = None
-    try:
-        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
-    except ValueError:  # not the main thread (e.g. called from a test runner thread)
-        pass
+    """Run the ``projkin`` command line; returns the exit code (0, 2, 130 on SIGINT, 143 on SIGTERM).
+
+    The console script (``projkin.entry.main``) installs the signal handlers before this module
+    is imported; called directly, SIGINT arrives as Python's KeyboardInterrupt.
+    """
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -622,12 +647,6 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_TERMINATED
     except Exception as e:  # a bug: still one line and exit 2, never a traceback
         _error(f"internal: {type(e).__name__}: {e}")
-    finally:
-        if old_term is not None:
-            try:
-                signal.signal(signal.SIGTERM, old_term)
-            except ValueError:
-                pass
     return EXIT_ERROR
 
 

@@ -3,8 +3,10 @@
 Every reader validates strictly and raises a ``ValueError`` whose message names the file and the
 place in it, e.g. ``trials.json: samples[12].left[3]: expected [u, v] or null, got "abc"``: these
 files come from other programs (a robot's logger, a tracker), and a clear message at load time is
-worth more than a NaN deep inside a fit. Every writer is atomic (temporary file in the same
-directory, then ``os.replace``), so an interrupted run never leaves a half-written file.
+worth more than a NaN deep inside a fit. Every writer goes through ``write_output`` (the ``-o``
+contract of docs/interface.md): a regular file is replaced atomically (temporary file in the same
+directory, then ``os.replace``), so an interrupted run never leaves a half-written file; symlinks
+are followed, FIFOs and devices written in place, ``-`` is stdout.
 """
 
 from __future__ import annotations
@@ -42,7 +44,9 @@ __all__ = [
     "save_trials",
     "trials_from_json",
     "trials_to_json",
+    "output_target",
     "write_atomic",
+    "write_output",
 ]
 
 MAX_ABS_PIXEL = 1e7  # beyond this a "pixel" is a unit or parsing bug, not an image point
@@ -330,39 +334,130 @@ def dumps(obj: Any) -> str:
     return "{\n" + ",\n".join(lines) + "\n}\n"
 
 
-def write_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` atomically: a temporary file in the same directory, then rename.
+STDOUT = "-"  # ``-o -``: write to standard output
 
-    Readers never see a partial file, and on any error (or Ctrl-C) the old file is untouched.
-    """
+
+def _blocked_signals():
+    """Context: SIGINT/SIGTERM held back (delivered right after) while a regular file is
+    replaced, so an interrupt never leaves a temporary file behind nor half a rename."""
+    import contextlib
+    import signal
+
+    @contextlib.contextmanager
+    def held():
+        sigs = {signal.SIGINT, signal.SIGTERM}
+        try:
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+        except (AttributeError, OSError, ValueError):  # not POSIX
+            yield
+            return
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+    return held()
+
+
+def output_target(path: str | os.PathLike) -> Path | None:
+    """Where ``-o PATH`` writes, checked before any long work: the file a symlink chain leads to
+    (created if new), or None for ``-`` (stdout). ValueError naming ``path`` if it cannot be
+    written: its directory is missing, it is a directory, or a symlink loop."""
+    if str(path) == STDOUT:
+        return None
     p = Path(path)
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise ValueError(f"{path}: cannot write: directory {str(parent)!r} does not exist")
-    if p.is_dir():
-        raise ValueError(f"{path}: cannot write: is a directory")
     try:
-        fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{p.name}.", suffix=".tmp")
+        target = Path(os.path.realpath(p, strict=False))
+    except (OSError, RuntimeError) as e:  # a symlink loop
+        raise ValueError(f"{path}: cannot write: {getattr(e, 'strerror', None) or e}") from None
+    if not target.parent.is_dir():
+        own = p.parent if str(p.parent) else Path(".")
+        where = f"directory {str(own)!r}" if not own.is_dir() else f"its target's directory {str(target.parent)!r}"
+        raise ValueError(f"{path}: cannot write: {where} does not exist")
+    if target.is_dir():
+        raise ValueError(f"{path}: cannot write: is a directory")
+    return target
+
+
+def write_output(path: str | os.PathLike, text: str | bytes) -> None:
+    """Write ``text`` to ``path`` as every ``-o PATH`` does (docs/interface.md).
+
+    - ``-``: standard output (flushed).
+    - A symlink is followed: its target is written, the link is kept.
+    - A FIFO, character or block device (``/dev/stdout``, a pipe to a logger) is written in
+      place: opened and written, never replaced.
+    - A regular file, or a new one, is replaced atomically: a temporary file in the same
+      directory, then a rename, with the old file's permissions kept. Readers never see a
+      partial file, and on any error (or a signal) the old file is untouched.
+
+    Errors are ``ValueError("<path>: cannot write: ...")``.
+    """
+    data = text.encode("utf-8") if isinstance(text, str) else bytes(text)
+    target = output_target(path)
+    if target is None:
+        import sys
+
+        stream = getattr(sys.stdout, "buffer", None)
+        if stream is None:
+            sys.stdout.write(data.decode("utf-8"))
+        else:
+            sys.stdout.flush()
+            stream.write(data)
+        sys.stdout.flush()
+        return
+    try:
+        st = os.stat(target)
+    except FileNotFoundError:
+        st = None
     except OSError as e:
         raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        # mkstemp makes the file 0600; give it the mode a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, p)
-    except BaseException as e:
+    import stat as stat_mod
+
+    if st is not None and not stat_mod.S_ISREG(st.st_mode):
+        # A FIFO or a device: writing is the point; a rename would replace the node.
+        if stat_mod.S_ISSOCK(st.st_mode):
+            raise ValueError(f"{path}: cannot write: is a socket")
         try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, OSError):
+            fd = os.open(target, os.O_WRONLY | getattr(os, "O_NOCTTY", 0))
+            try:
+                view = memoryview(data)
+                while view:
+                    view = view[os.write(fd, view):]
+            finally:
+                os.close(fd)
+        except OSError as e:
             raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
-        raise
+        return
+    parent = target.parent
+    with _blocked_signals():
+        try:
+            fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{target.name}.", suffix=".tmp")
+        except OSError as e:
+            raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            if st is not None:
+                mode = stat_mod.S_IMODE(st.st_mode)
+            else:  # mkstemp makes the file 0600; give it the mode a plain open() would
+                umask = os.umask(0)
+                os.umask(umask)
+                mode = 0o666 & ~umask
+            os.chmod(tmp, mode)
+            os.replace(tmp, target)
+        except BaseException as e:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            if isinstance(e, OSError):
+                raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
+            raise
+
+
+write_atomic = write_output  # the historical name (same contract)
 
 
 # --------------------------------------------------------------------------------------------

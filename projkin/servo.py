@@ -262,6 +262,8 @@ class Servo:
             cams = ("left", "right")
             reason = "servoing without " + ", ".join(
                 f"marker {m} {cams[c]} ({dev[c, m]:.0f} px jump)" for c, m in zip(*np.nonzero(jumped)))
+        # The cap last, on exactly what is returned (idempotent on a command already bounded).
+        qdot = self._bounded(q, qdot)
         return ServoCommand(qdot, rms, False, cond=cond, reason=reason, gain=lam, n_visible=n_vis)
 
     def _innovation(self, q: np.ndarray, s_now: np.ndarray) -> np.ndarray:
@@ -320,11 +322,9 @@ class Servo:
         return min(lam, 1.0 / self.config.dt) * (ik.q - q)
 
     def _bounded(self, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
-        """The speed cap (whole vector scaled) and the joint limits applied to a command."""
-        peak = np.max(np.abs(qdot))
-        if peak > self.config.max_qdot:
-            qdot = qdot * (self.config.max_qdot / peak)
-        return self._respect_limits(q, qdot)
+        """The joint limits, then the speed cap, applied to a command (see `safe_command`)."""
+        cfg = self.config
+        return safe_command(q, qdot, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
 
     def _line_search(self, q, qdot, e, used, s_model) -> tuple[np.ndarray, bool]:
         """Shrink the step until the model predicts a smaller image error; (step, found one).
@@ -344,14 +344,85 @@ class Servo:
             step *= 0.5
         return step, False
 
-    def _respect_limits(self, q: np.ndarray, qdot: np.ndarray) -> np.ndarray:
-        cfg = self.config
-        if cfg.q_lower is None and cfg.q_upper is None:
-            return qdot
-        lo = np.full_like(q, -np.inf) if cfg.q_lower is None else np.asarray(cfg.q_lower, float)
-        hi = np.full_like(q, np.inf) if cfg.q_upper is None else np.asarray(cfg.q_upper, float)
-        q_next = np.clip(q + cfg.dt * qdot, lo, hi)
-        return (q_next - q) / cfg.dt
+
+
+def safe_command(q: np.ndarray, qdot: np.ndarray, dt: float, max_qdot: float | None,
+                 q_lower: np.ndarray | None = None, q_upper: np.ndarray | None = None) -> np.ndarray:
+    """The command a robot may apply: joint limits first, the speed cap last, always.
+
+    The limits cut the step so that one period ends within [q_lower, q_upper] (a reading outside
+    them is steered back towards them); the cap then scales the whole vector (keeping its
+    direction) so that no component exceeds ``max_qdot``. In that order the cap holds whatever
+    the readings: snapping a joint back from outside its limits in one period could otherwise
+    ask for any speed. Scaling a step that ends within the limits keeps it within them.
+
+    Args:
+        q: (n,) joint readings.
+        qdot: (n,) proposed joint velocity; a non-finite one gives zero (stop).
+        dt: control period (s).
+        max_qdot: speed cap (rad/s or m/s per joint), or None for none.
+        q_lower, q_upper: optional (n,) joint limits.
+
+    Returns:
+        (n,) joint velocity with every |component| <= max_qdot.
+    """
+    q = np.asarray(q, dtype=float)
+    qdot = np.array(qdot, dtype=float)
+    if not np.isfinite(qdot).all() or not np.isfinite(q).all():
+        return np.zeros_like(qdot)
+    if q_lower is not None or q_upper is not None:
+        lo = np.full_like(q, -np.inf) if q_lower is None else np.asarray(q_lower, float)
+        hi = np.full_like(q, np.inf) if q_upper is None else np.asarray(q_upper, float)
+        qdot = (np.clip(q + dt * qdot, lo, hi) - q) / dt
+        if not np.isfinite(qdot).all():
+            return np.zeros_like(qdot)
+    if max_qdot is not None and qdot.size:
+        peak = float(np.max(np.abs(qdot)))
+        if peak > max_qdot:
+            qdot = qdot * (max_qdot / peak)
+        # Rounding of the scaling can overshoot by an ulp: the cap is a promise, so clip too.
+        qdot = np.clip(qdot, -max_qdot, max_qdot)
+    return qdot
+
+
+MAX_ABS_TIME = 1e12  # s (~31,700 years): beyond this t + dt == t in floats, or a ns clock sent as s
+
+
+@dataclass
+class TimeStamps:
+    """Checks the optional time stamps ``t`` (s) of a servo's input, line after line.
+
+    A stamp that is not a finite number of seconds of plausible size, or that goes back in time
+    (a stale reading delivered late), is refused: that line must be answered with a stop. A
+    stamp equal to the previous one is accepted with a warning (a repeated reading).
+    """
+
+    last: float | None = None
+
+    def check(self, t) -> tuple[float | None, str | None]:
+        """(t as a float, or None when there is none, warning or None); ValueError if refused."""
+        if t is None:
+            return None, None
+        if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer, np.floating)):
+            raise ValueError(f"t: expected a time in seconds, got a {type(t).__name__}")
+        try:
+            v = float(t)
+        except OverflowError:  # an integer with hundreds of digits
+            raise ValueError(f"t: implausible time stamp, an integer of about {int(int(t).bit_length() * 0.30103) + 1} "
+                             f"digits (expected seconds, |t| <= {MAX_ABS_TIME:g})") from None
+        if not np.isfinite(v):
+            raise ValueError(f"t: expected a finite time in seconds, got {v}")
+        if abs(v) > MAX_ABS_TIME:
+            raise ValueError(f"t: implausible time stamp {v:g} (expected seconds, |t| <= {MAX_ABS_TIME:g})")
+        warning = None
+        if self.last is not None:
+            if v < self.last:
+                raise ValueError(f"t: {v!r} is before the previous line's t = {self.last!r} "
+                                 "(out of order: a stale reading is not served)")
+            if v == self.last:
+                warning = f"t: {v!r} repeats the previous line's time stamp"
+        self.last = v
+        return v, warning
 
 
 @dataclass

@@ -118,7 +118,7 @@ def test_help_and_version():
 
 def test_console_script_is_declared():
     scripts = {e.name: e.value for e in entry_points(group="console_scripts")}
-    assert scripts.get("projkin") == "projkin.cli:main"
+    assert scripts.get("projkin") == "projkin.entry:main"
 
 
 @pytest.mark.parametrize("args, fragment", [

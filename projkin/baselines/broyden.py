@@ -22,10 +22,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.servo import ServoCommand, ServoConfig, damped_pinv, image_error
+from projkin.servo import ServoCommand, ServoConfig, damped_pinv, image_error, safe_command
 
-from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
-                     respect_limits, saturate)
+from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets)
 
 _DEFAULT = ServoConfig()
 
@@ -191,7 +190,7 @@ class BroydenUVS:
             k = len(self._probes)
             qdot = self._probe_step(q, s)
             if qdot is not None:
-                qdot = saturate(qdot, cfg.max_qdot)
+                qdot = safe_command(q, qdot, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
                 return ServoCommand(qdot, rms, False, reason=f"probing joint {k}",
                                     n_visible=(int(seen[0].sum()), int(seen[1].sum())))
         else:
@@ -206,6 +205,6 @@ class BroydenUVS:
         J = self.jacobian[used].reshape(-1, n)
         J_pinv, cond = damped_pinv(J, cfg.damping_threshold)
         lam = cfg.gain_at(rms)
-        qdot = saturate(-lam * (J_pinv @ e[used].reshape(-1)), cfg.max_qdot)
-        qdot = respect_limits(q, qdot, cfg.dt, cfg.q_lower, cfg.q_upper)
+        # Limits first, the speed cap last (projkin.servo.safe_command).
+        qdot = safe_command(q, -lam * (J_pinv @ e[used].reshape(-1)), cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)

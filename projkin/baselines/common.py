@@ -1,4 +1,5 @@
-"""Pieces shared by the baseline servos: gain schedule, input checks, velocity saturation."""
+"""Pieces shared by the baseline servos: gain schedule, input checks (the speed cap and joint limits
+are `projkin.servo.safe_command`, shared with projkin's own servo)."""
 
 from __future__ import annotations
 
@@ -88,19 +89,3 @@ def check_limits(q_lower, q_upper, n: int | None = None):
             raise ValueError(f"{name}: expected ({n if n is not None else 'n'},) numbers, got shape {v.shape}")
         out.append(v)
     return out[0], out[1]
-
-
-def saturate(qdot: np.ndarray, max_qdot: float) -> np.ndarray:
-    """Scale the whole command so no joint exceeds max_qdot (keeps its direction, as ViSP's
-    vpRobot::saturateVelocities)."""
-    peak = float(np.max(np.abs(qdot))) if qdot.size else 0.0
-    return qdot * (max_qdot / peak) if peak > max_qdot else qdot
-
-
-def respect_limits(q, qdot, dt, q_lower, q_upper) -> np.ndarray:
-    """The command cut so that one period never leaves the joint limits."""
-    if q_lower is None and q_upper is None:
-        return qdot
-    lo = np.full_like(q, -np.inf) if q_lower is None else q_lower
-    hi = np.full_like(q, np.inf) if q_upper is None else q_upper
-    return (np.clip(q + dt * qdot, lo, hi) - q) / dt

@@ -24,11 +24,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.servo import ServoCommand, damped_pinv, image_error
+from projkin.servo import ServoCommand, damped_pinv, image_error, safe_command
 from projkin.stereo import triangulate
 
-from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
-                     respect_limits, saturate)
+from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets)
 from .kinematics import MetricKinematics, random_unit, rotation_about, skew
 
 DEPTH_MODES = ("current", "desired")
@@ -335,6 +334,6 @@ class CalibratedIBVS:
         J = self.feature_jacobian(q, x, Z, used)[used].reshape(-1, n)
         J_pinv, cond = damped_pinv(J, cfg.damping_threshold)
         lam = cfg.gain_at(float(np.max(np.abs(e))))
-        qdot = saturate(-lam * (J_pinv @ e), cfg.max_qdot)
-        qdot = respect_limits(q, qdot, cfg.dt, cfg.q_lower, cfg.q_upper)
+        # Limits first, the speed cap last (projkin.servo.safe_command).
+        qdot = safe_command(q, -lam * (J_pinv @ e), cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)
