@@ -363,8 +363,7 @@ class Lab:
         st = self.state
         if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
             raise ValueError(f"cannot load trial data while {st.phase.value}")
-        text = content.decode("utf-8") if isinstance(content, (bytes, bytearray)) else str(content)
-        trials = pio.trials_from_json(pio.loads(text, name), name)
+        trials = pio.trials_from_bytes(content, name)  # the CLI's loader: same BOM handling and messages
         st.trials = trials
         st.held_out = None
         st.model = None

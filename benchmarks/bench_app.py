@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
 from app.server import LabServer  # noqa: E402
+from projkin.threads import limit_process_blas  # noqa: E402
 
 TARGET_HZ = 20.0
 
@@ -151,6 +152,7 @@ def table(results: list[dict]) -> str:
 
 
 def main() -> None:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robot", choices=["rx90", "ur5", "all"], default="all")
     parser.add_argument("--steps", type=int, default=200)

@@ -21,6 +21,7 @@ from projkin.kinematics import forward
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
+from projkin.threads import limit_process_blas
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -37,6 +38,7 @@ def timeit(fn, repeats: int, inner: int = 1) -> dict:
 
 
 def main(repeats: int = 5) -> list[dict]:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     rows = []
     for robot in ("rx90", "ur5"):
         rng = np.random.default_rng(0)

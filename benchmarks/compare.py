@@ -43,6 +43,7 @@ from projkin.kinematics import predict
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
+from projkin.threads import limit_process_blas
 
 RESULTS = Path(__file__).parent / "results"
 METHODS = ("projkin", "IBVS", "Broyden")
@@ -295,6 +296,7 @@ def _pool_run(task):
 
 
 def main(quick: bool = False, workers: int = 1, steps: int | None = None, out: Path = RESULTS) -> dict:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     scenes = QUICK_SCENES if quick else SCENES
     n_targets = 2 if quick else 8
     steps = (60 if quick else 100) if steps is None else steps

@@ -27,6 +27,7 @@ from projkin.calibration import calibrate
 from projkin.metric import self_calibrate, truth_summary
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials
+from projkin.threads import limit_process_blas
 
 RESULTS = Path(__file__).parent / "results"
 SIGMAS = (0.05, 0.1, 0.2, 0.5)
@@ -130,6 +131,7 @@ def table(groups: dict, label: str) -> list[str]:
 
 
 def main(draws: int = 3, quick: bool = False) -> dict:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     arms = ARMS[:3] if quick else ARMS
     sigmas = SIGMAS
     records = []

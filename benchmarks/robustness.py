@@ -50,6 +50,7 @@ from projkin.sim.faults import corrupt, corrupt_images  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402
 from projkin.sim.trials import held_out_errors as sim_held_out_errors  # noqa: E402
 from projkin.sim.trials import make_trials, random_configurations  # noqa: E402
+from projkin.threads import limit_process_blas  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -378,6 +379,7 @@ def library_version() -> dict:
 
 
 def main(quick: bool = False, workers: int = 2, out: Path = RESULTS) -> dict:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     scenes = QUICK_SCENES if quick else SCENES
     draws = 1 if quick else 3
     n_targets = 6 if quick else 8

@@ -23,6 +23,7 @@ from .kinematics import forward, operators_at_zero
 from .model import JointReport, ProjectiveModel
 from .projective_rotation import (circle_inliers, expm_operator, operator_candidates,
                                   operator_from_images)
+from .threads import single_threaded
 from .trials import TrialData
 
 ProgressFn = Callable[[str, float], None]
@@ -306,6 +307,7 @@ def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> f
     return float(np.sum(np.minimum(err[np.isfinite(err)], threshold) ** 2))
 
 
+@single_threaded  # BLAS threads limited at run time, whatever the import order
 def calibrate(
     trials: TrialData,
     *,

@@ -39,9 +39,11 @@ __all__ = [
     "model_from_json",
     "model_to_json",
     "parse_joints",
+    "parse_json_bytes",
     "parse_points",
     "save_model",
     "save_trials",
+    "trials_from_bytes",
     "trials_from_json",
     "trials_to_json",
     "output_target",
@@ -274,20 +276,35 @@ def load_json(path: str | os.PathLike, what: str = "JSON") -> Any:
         raise ValueError(f"{path}: permission denied") from None
     except OSError as e:
         raise ValueError(f"{path}: cannot read: {e.strerror or e}") from None
+    return parse_json_bytes(data, path, what)
+
+
+def parse_json_bytes(data: bytes | bytearray | str, name: str | os.PathLike, what: str = "JSON") -> Any:
+    """Decode the content of a JSON file read or uploaded elsewhere (the lab's upload), exactly
+    as ``load_json`` does: a UTF-8 BOM is accepted, and every failure (empty, binary, not UTF-8,
+    not JSON, duplicated keys) is a ``ValueError("<name>: ...")``.
+    """
+    if isinstance(data, str):
+        data = data.encode("utf-8", "surrogatepass")
+    data = bytes(data)
+    path = str(name)
+    kind = "JSON file" if what == "JSON" else f"JSON {what} file"
     if not data.strip():
-        raise ValueError(f"{path}: empty file (expected a JSON {what} file)")
+        raise ValueError(f"{path}: empty file (expected a {kind})")
+    if b"\x00" in data[:4096]:
+        raise ValueError(f"{path}: not a {kind}: binary data (NUL bytes)")
     try:
         text = data.decode("utf-8-sig")  # tolerate a BOM from Windows editors
     except UnicodeDecodeError as e:
-        raise ValueError(f"{path}: not a JSON {what} file: not UTF-8 text (byte {e.start})") from None
+        raise ValueError(f"{path}: not a {kind}: not UTF-8 text (byte {e.start})") from None
     try:
         return _decode(text)
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not a JSON {what} file: {e.msg} at line {e.lineno} column {e.colno}") from None
+        raise ValueError(f"{path}: not a {kind}: {e.msg} at line {e.lineno} column {e.colno}") from None
     except RecursionError:
-        raise ValueError(f"{path}: not a JSON {what} file: nested too deeply") from None
+        raise ValueError(f"{path}: not a {kind}: nested too deeply") from None
     except ValueError as e:
-        raise ValueError(f"{path}: not a valid JSON {what} file: {e}") from None
+        raise ValueError(f"{path}: not a valid {kind}: {e}") from None
 
 
 def _plain(x: Any) -> Any:
@@ -498,6 +515,11 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
             n_joints = len(raw_q)
             if n_joints == 0:
                 raise ws.key("q").error("empty, expected at least one joint angle")
+            # Check the declared size against the data before allocating (S, n_markers, 2) arrays.
+            for cam in ("left", "right"):
+                pts = sample.get(cam)
+                if isinstance(pts, list) and len(pts) != n_markers:
+                    raise ws.key(cam).error(f"expected {n_markers} markers (n_markers), got {len(pts)}")
             q = np.empty((S, n_joints))
             left = np.empty((S, n_markers, 2))
             right = np.empty((S, n_markers, 2))
@@ -545,6 +567,12 @@ def _check_trials_usable(t: TrialData, w: _Where) -> None:
 def load_trials(path: str | os.PathLike) -> TrialData:
     """Load and validate a ``projkin-trials/1`` file."""
     return trials_from_json(load_json(path, "trials"), str(path))
+
+
+def trials_from_bytes(data: bytes | bytearray | str, name: str) -> TrialData:
+    """A ``projkin-trials/1`` file's content (e.g. uploaded in the lab), read as ``load_trials``
+    reads the file ``name``: the same decoding and checks, the same messages."""
+    return trials_from_json(parse_json_bytes(data, name, "trials"), name)
 
 
 def _point_list(points: np.ndarray) -> list:

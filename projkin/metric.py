@@ -55,6 +55,7 @@ from scipy.optimize import least_squares
 from .kinematics import forward, operators_at
 from .model import ProjectiveModel
 from .projective_rotation import manifold_error
+from .threads import single_threaded
 from .trials import TrialData
 
 __all__ = [
@@ -1031,6 +1032,7 @@ def _summary(c: np.ndarray, w: np.ndarray, K: np.ndarray, tol: float) -> dict:
             "K_left": K[0], "K_right": K[1]}
 
 
+@single_threaded  # BLAS threads limited at run time, whatever the import order
 def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
                    refine: bool = True, parallel_tol_deg: float = PARALLEL_TOL_DEG,
                    span: float = TRIAL_SPAN, n_positions: int = TRIAL_POSITIONS) -> MetricResult:

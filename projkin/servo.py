@@ -15,6 +15,7 @@ from .jacobian import image_jacobian
 from .image_ik import solve_image_ik, solve_image_ik_multistart
 from .kinematics import predict
 from .model import ProjectiveModel
+from .threads import single_threaded
 
 GAIN_MODES = ("adaptive", "constant")
 LAWS = ("model", "jacobian")
@@ -186,6 +187,7 @@ class Servo:
         if (np.isfinite(self.target_left).all(-1) & np.isfinite(self.target_right).all(-1)).sum() < 1:
             raise ValueError("targets: no marker has a target in either image")
 
+    @single_threaded  # BLAS threads limited at run time, whatever the import order
     def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray) -> ServoCommand:
         """One control step from the joint reading q (n,) and measured images (M, 2) each."""
         n, M = self.model.n_joints, self.model.n_markers
