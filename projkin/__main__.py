@@ -1,6 +1,19 @@
 """``python -m projkin``: the same as the ``projkin`` console script."""
 
-from projkin.entry import main
+import os
+import sys
+
+from projkin import entry
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    code = entry.main()
+    if entry.signal_received():
+        # CPython under -m exits by SIGINT (-2, not 130) once a KeyboardInterrupt went through an
+        # exec() of a string (scipy's imports do that): leave with our code, streams flushed.
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
+    raise SystemExit(code)

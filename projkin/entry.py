@@ -30,6 +30,11 @@ class _State:
     done = False  # the run is over: later signals change nothing
 
 
+def signal_received() -> bool:
+    """Whether the last ``main()`` was ended by SIGINT or SIGTERM."""
+    return _State.signum is not None
+
+
 def exit_code(signum: int) -> int:
     return EXIT_TERMINATED if signum == signal.SIGTERM else EXIT_INTERRUPTED
 
