@@ -23,6 +23,13 @@ from scipy.optimize import least_squares
 from .jacobian import prefix_suffix, projection_jacobian
 from .projective_rotation import chart_basis, chart_derivatives, expm_operator, frame_of
 
+# Above this many pixel residuals (~1250 samples of 4 markers) the solves switch from scipy's
+# trf (an SVD of the whole Jacobian per iteration: 13 s and 225 MB at 20,000 extra samples) to
+# Levenberg–Marquardt on normal equations accumulated over chunks of samples: time and memory
+# linear in the samples, a few (p, p) matrices whatever their number.
+LARGE_PROBLEM_RESIDUALS = 20_000
+CHUNK_SAMPLES = 1024
+
 
 @dataclass
 class ChainProblem:
@@ -153,13 +160,17 @@ class ChainProblem:
         PJ = projection_jacobian(m)  # (S, 2, M, 2, 3)
         JGP = np.einsum("scmab,cbd->scmad", PJ, cameras)  # (S,2,M,2,4)
         cols = []
+        # (S, M, 2·2, 4): per sample and marker, both cameras' rows, for batched matmuls.
+        JGPm = JGP.transpose(0, 2, 1, 3, 4).reshape(S, len(markers), 4, 4)
         for i in self.free_joints:
             a = np.einsum("sij,mj->smi", R[:, i], markers)  # E_i R_{i+1} M
             b = np.einsum("sij,mj->smi", R[:, i + 1], markers)  # R_{i+1} M
-            U = np.einsum("scmad,sde->scmae", JGP, L[:, i])
-            W = np.einsum("scmad,sde->scmae", JGP, L[:, i + 1])
-            G = np.einsum("scmap,smq->scmapq", U, a) - np.einsum("scmap,smq->scmapq", W, b)
-            cols.append(np.einsum("scmapq,kpq->scmak", G, gens[i]))  # (S,2,M,2,10)
+            # d uv / d δ_k = JGP (L_i G_k a - L_{i+1} G_k b): (G_k a) first, as (S, M, 4, 10), so
+            # no (S, 2, M, 2, 4, 4) outer products are formed (time and memory per sample).
+            Ga = np.einsum("kpq,smq->smpk", gens[i], a)
+            Gb = np.einsum("kpq,smq->smpk", gens[i], b)
+            col = JGPm @ (L[:, i, None] @ Ga) - JGPm @ (L[:, i + 1, None] @ Gb)  # (S, M, 4, 10)
+            cols.append(col.reshape(S, len(markers), 2, 2, 10).transpose(0, 2, 1, 3, 4))  # (S,2,M,2,10)
         if self.free_markers:
             D = np.einsum("scmad,sde->scmae", JGP, R[:, 0])[..., :3]  # (S,2,M,2,3)
             Mn = len(markers)
@@ -330,10 +341,14 @@ def solve(
             return cache[x.tobytes()][1]
 
         x0 = problem.x0()
-        sol = least_squares(
-            fun, x0, jac=jac, method="trf", loss=rho, f_scale=f_scale, bounds=(lower, upper),
-            x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev,
-        )
+        if problem.obs.size > LARGE_PROBLEM_RESIDUALS:
+            # Many samples: time and memory linear in them (normal equations in chunks).
+            sol = _levenberg_marquardt(problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval)
+        else:
+            sol = least_squares(
+                fun, x0, jac=jac, method="trf", loss=rho, f_scale=f_scale, bounds=(lower, upper),
+                x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev,
+            )
         saved = (problem.operators.copy(), problem.markers.copy())
         problem.commit(sol.x)
         cond = _frame_conditioning(problem)
@@ -360,12 +375,27 @@ def _frame_conditioning(problem: ChainProblem) -> np.ndarray:
 
 def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[int]]:
     """Conditioning of the normal matrix: (condition number, joints in its near-null space)."""
-    _, J = problem.evaluate(problem.x0())
-    # The data alone: the rigidity prior's rows and the quadric's columns are left out.
-    J = J[: problem.obs.size, : problem.n_params - problem.n_quadric]
-    norms = np.linalg.norm(J, axis=0)
-    Js = J / np.maximum(norms, 1e-300)
-    _, s, Vt = np.linalg.svd(Js, full_matrices=False)
+    p = problem.n_params - problem.n_quadric
+    if problem.obs.size > LARGE_PROBLEM_RESIDUALS:
+        # Many samples: the same singular values and vectors from the (p, p) normal matrix,
+        # accumulated in chunks, instead of an SVD of the whole (rows, p) Jacobian.
+        A = np.zeros((p, p))
+        for sub in _sample_chunks(problem):
+            _, Jc = sub.evaluate(sub.x0())
+            Jc = Jc[: sub.obs.size, :p]
+            A += Jc.T @ Jc
+        norms = np.sqrt(np.maximum(np.diag(A), 0.0))
+        inv = 1.0 / np.maximum(norms, 1e-300)
+        lam, V = np.linalg.eigh(A * inv[:, None] * inv[None, :])
+        order = np.argsort(lam)[::-1]
+        s, Vt = np.sqrt(np.maximum(lam[order], 0.0)), V[:, order].T
+    else:
+        _, J = problem.evaluate(problem.x0())
+        # The data alone: the rigidity prior's rows and the quadric's columns are left out.
+        J = J[: problem.obs.size, :p]
+        norms = np.linalg.norm(J, axis=0)
+        Js = J / np.maximum(norms, 1e-300)
+        _, s, Vt = np.linalg.svd(Js, full_matrices=False)
     cond = float(s[0] / max(s[-1], 1e-300))
     weak: list[int] = []
     for v, sv in zip(Vt, s):
@@ -375,3 +405,109 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
             if np.sum(v[10 * k : 10 * k + 10] ** 2) > 0.2 and i not in weak:
                 weak.append(i)
     return cond, weak
+
+
+# --------------------------------------------------------------------------------------------
+# Large problems: Levenberg–Marquardt on normal equations, accumulated over chunks of samples
+
+
+def _sample_chunks(problem: ChainProblem, size: int | None = None):
+    """The problem restricted to consecutive chunks of its samples (shared chart and state)."""
+    import copy
+
+    size = CHUNK_SAMPLES if size is None else size
+    S = len(problem.t)
+    for s0 in range(0, S, size):
+        sub = copy.copy(problem)
+        sl = slice(s0, min(s0 + size, S))
+        sub.t, sub.obs, sub.obs_filled, sub.weights = (problem.t[sl], problem.obs[sl],
+                                                        problem.obs_filled[sl], problem.weights[sl])
+        yield sub
+
+
+@dataclass
+class _LMResult:
+    x: np.ndarray
+    cost: float
+    nfev: int
+
+
+def _normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: float, with_jac: bool):
+    """(cost, JᵀWJ, JᵀWr) at x, the robust loss on the pixel residuals (IRLS weights ρ'),
+    plain squares on the rigidity prior; cost = ½ Σ f_scale² ρ((r/f_scale)²) as scipy's."""
+    p = problem.n_params
+    A = np.zeros((p, p)) if with_jac else None
+    g = np.zeros(p) if with_jac else None
+    cost = 0.0
+    prior = None
+    for sub in _sample_chunks(problem):
+        r, J = sub.evaluate(x, with_jac=with_jac)
+        nd = sub.obs.size
+        rd = r[:nd]
+        rho = _rho(loss, (rd / f_scale) ** 2)
+        cost += 0.5 * f_scale**2 * float(np.sum(rho[0]))
+        if with_jac:
+            Jd = J[:nd]
+            Jw = Jd * rho[1][:, None]
+            A += Jw.T @ Jd
+            g += Jw.T @ rd
+        prior = (r[nd:], None if J is None else J[nd:])
+    if prior is not None and prior[0].size:  # the prior's rows are the same in every chunk
+        rp, Jp = prior
+        cost += 0.5 * float(rp @ rp)
+        if with_jac:
+            A += Jp.T @ Jp
+            g += Jp.T @ rp
+    return cost, A, g
+
+
+def _levenberg_marquardt(problem: ChainProblem, x0: np.ndarray, loss: str, f_scale: float,
+                         lower: np.ndarray, upper: np.ndarray, max_nfev: int,
+                         on_eval: Callable[[], None] | None = None, ftol: float = 1e-12,
+                         xtol: float = 1e-12) -> _LMResult:
+    """Minimise the (robust) cost of a chain problem within bounds by Levenberg–Marquardt.
+
+    Steps solve (JᵀWJ + μ D) h = -JᵀWr, D the diagonal of JᵀWJ (scale invariance, as scipy's
+    ``x_scale="jac"``), and are clipped to the bounds; μ follows Nielsen's update. Each
+    evaluation streams the samples in chunks, so memory stays O(chunk · params + params²).
+    """
+    x = np.clip(x0.astype(float), lower, upper)
+    cost, A, g = _normal_equations(problem, x, loss, f_scale, True)
+    nfev = 1
+    if on_eval is not None:
+        on_eval()
+    D = np.maximum(np.diag(A), 1e-12 * max(float(np.max(np.diag(A), initial=0.0)), 1e-300))
+    mu, nu = 1e-3, 2.0
+    while nfev < max_nfev:
+        D = np.maximum(D, np.diag(A))
+        try:
+            h = np.linalg.solve(A + mu * np.diag(D), -g)
+        except np.linalg.LinAlgError:
+            h = np.linalg.lstsq(A + mu * np.diag(D), -g, rcond=None)[0]
+        x_new = np.clip(x + h, lower, upper)
+        h = x_new - x
+        if np.linalg.norm(h) <= xtol * (np.linalg.norm(x) + xtol):
+            break
+        new_cost, _, _ = _normal_equations(problem, x_new, loss, f_scale, False)
+        nfev += 1
+        if on_eval is not None:
+            on_eval()
+        predicted = -(h @ g + 0.5 * h @ (A @ h))
+        ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
+        if np.isfinite(new_cost) and new_cost < cost and ratio > 0:
+            decrease = cost - new_cost
+            x = x_new
+            cost, A, g = _normal_equations(problem, x, loss, f_scale, True)
+            nfev += 1
+            if on_eval is not None:
+                on_eval()
+            mu *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+            nu = 2.0
+            if decrease <= ftol * max(cost, 1e-300):
+                break
+        else:
+            mu *= nu
+            nu *= 2.0
+            if mu > 1e16:
+                break
+    return _LMResult(x=x, cost=cost, nfev=nfev)

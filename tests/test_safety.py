@@ -379,3 +379,33 @@ def test_lab_upload_reads_as_the_cli(tmp_path):
         lab._load_trials("g.bin", garbage)
     assert str(e.value).startswith("g.bin: not a JSON trials file")
     assert r.stderr == f"error: {tmp_path / 'g.bin'}: {str(e.value)[len('g.bin: '):]}\n"
+
+
+# ------------------------------------------------------------------------------------------------
+# 5. Many samples: the large-problem solver (normal equations in chunks) finds what scipy's does
+
+
+def test_large_problem_solver_matches_scipy(monkeypatch):
+    import projkin.bundle as bundle
+    from projkin.calibration import calibrate
+    from projkin.sim.scene import make_scene
+    from projkin.sim.trials import make_trials, observe_many, random_configurations
+    from projkin.trials import TrialData
+
+    rng = np.random.default_rng(4)
+    scene = make_scene("rx90")
+    t = make_trials(scene, span=0.6, n_positions=9, sigma=0.1, rng=rng, truth=False)
+    q = random_configurations(scene, 60, max_offset=0.3, rng=rng)
+    left, right = observe_many(scene, q, sigma=0.1, rng=rng)
+    t = TrialData(image_size=t.image_size, q=np.r_[t.q, q], joint=np.r_[t.joint, -np.ones(60, int)],
+                  left=np.r_[t.left, left], right=np.r_[t.right, right], reference_q=t.reference_q)
+    assert t.n_samples * 16 < bundle.LARGE_PROBLEM_RESIDUALS  # scipy's trf by default
+    reference = calibrate(t)
+    monkeypatch.setattr(bundle, "LARGE_PROBLEM_RESIDUALS", 0)
+    monkeypatch.setattr(bundle, "CHUNK_SAMPLES", 40)  # several chunks
+    large = calibrate(t)
+    assert large.residual_rms_px < 0.16  # the noise floor (σ = 0.1 px → ~0.14 px RMS)
+    assert abs(large.residual_rms_px - reference.residual_rms_px) < 1e-3 * reference.residual_rms_px
+    held_out = random_configurations(scene, 30, max_offset=0.3, rng=rng)
+    a, b = np.stack(predict(reference, held_out)), np.stack(predict(large, held_out))
+    assert np.nanmax(np.linalg.norm(a - b, axis=-1)) < 0.05  # px: the same model

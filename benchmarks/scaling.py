@@ -1,0 +1,143 @@
+"""How calibration time and memory grow with extra samples (``joint: null``) in the trial data.
+
+Each size runs ``projkin.calibration.calibrate`` in a fresh process (so peak memory is that run's
+own): the simulated RX90 trial motions (9 positions per joint, σ = 0.1 px) plus N extra samples at
+random configurations (every marker seen, same noise). Prints a table and writes
+``benchmarks/results/scaling.md`` and ``scaling.json``: wall time, peak resident memory, the
+residual RMS, and the growth exponents (slope of log time and log memory against log N).
+
+    python benchmarks/scaling.py                    # 1k, 5k, 20k, 100k extra samples
+    python benchmarks/scaling.py --sizes 1000 5000  # a subset
+    python benchmarks/scaling.py --quick            # 0, 1k and 5k, for a quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from projkin.threads import limit_process_blas
+
+RESULTS = Path(__file__).parent / "results"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def trials_with_extra(n_extra: int, seed: int = 0):
+    """Simulated RX90 trial data with n_extra extra samples (``joint: null``)."""
+    from projkin.sim.scene import make_scene
+    from projkin.sim.trials import make_trials, observe_many, random_configurations
+    from projkin.trials import TrialData
+
+    rng = np.random.default_rng(seed)
+    scene = make_scene("rx90")
+    t = make_trials(scene, span=0.6, n_positions=9, sigma=0.1, rng=rng, truth=False)
+    if not n_extra:
+        return t
+    q = random_configurations(scene, n_extra, max_offset=0.3, rng=rng)
+    left, right = observe_many(scene, q, sigma=0.1, rng=rng)
+    return TrialData(image_size=t.image_size, q=np.r_[t.q, q], joint=np.r_[t.joint, -np.ones(n_extra, int)],
+                     left=np.r_[t.left, left], right=np.r_[t.right, right], reference_q=t.reference_q,
+                     meta=t.meta)
+
+
+def one_run(n_extra: int) -> dict:
+    """Calibrate once in this process; the measurement as a dict (printed as JSON by --child)."""
+    limit_process_blas()
+    from projkin.calibration import calibrate
+
+    trials = trials_with_extra(n_extra)
+    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    model = calibrate(trials, progress=lambda stage, f: print(f"[{n_extra}] {stage} {f:.0%}", file=sys.stderr,
+                                                               flush=True))
+    seconds = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    return {"n_extra": n_extra, "n_samples": trials.n_samples, "seconds": seconds,
+            "peak_rss_mib": peak / 1024.0, "rss_before_fit_mib": base_rss / 1024.0,
+            "residual_rms_px": float(model.residual_rms_px), "n_outliers": int(model.n_outliers)}
+
+
+def exponent(xs: list[float], ys: list[float]) -> float:
+    """Slope of log y against log x (least squares); NaN with fewer than two points."""
+    pts = [(math.log(x), math.log(y)) for x, y in zip(xs, ys) if x > 0 and y > 0]
+    if len(pts) < 2:
+        return float("nan")
+    a = np.array(pts)
+    return float(np.polyfit(a[:, 0], a[:, 1], 1)[0])
+
+
+def main(sizes: list[int], timeout: float) -> dict:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
+    rows = []
+    for n in sizes:
+        print(f"calibrating with {n} extra samples ...", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        try:
+            r = subprocess.run([sys.executable, __file__, "--child", str(n)], capture_output=True, text=True,
+                               timeout=timeout, cwd=ROOT)
+        except subprocess.TimeoutExpired:
+            rows.append({"n_extra": n, "seconds": None, "note": f"stopped after {timeout:.0f} s"})
+            continue
+        if r.returncode != 0:
+            rows.append({"n_extra": n, "seconds": None, "note": f"failed: {r.stderr.strip().splitlines()[-1:]}"})
+            continue
+        row = json.loads(r.stdout.strip().splitlines()[-1])
+        row["process_seconds"] = time.perf_counter() - t0
+        rows.append(row)
+        print(f"  {row['seconds']:.1f} s, peak {row['peak_rss_mib']:.0f} MiB, rms {row['residual_rms_px']:.4f} px",
+              file=sys.stderr, flush=True)
+    done = [r for r in rows if r.get("seconds")]
+    big = [r for r in done if r["n_extra"] >= 1000]
+    out = {
+        "machine": f"{platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}",
+        "rows": rows,
+        "time_exponent": exponent([r["n_extra"] for r in big], [r["seconds"] for r in big]),
+        "memory_exponent": exponent([r["n_extra"] for r in big],
+                                    [max(r["peak_rss_mib"] - r["rss_before_fit_mib"], 1e-3) for r in big]),
+    }
+    lines = [
+        "# Calibration scaling with extra samples",
+        "",
+        "`python benchmarks/scaling.py`: simulated RX90 trial motions (54 samples) plus N extra samples "
+        "(`joint: null`) at random configurations, σ = 0.1 px; one fresh process per size, one BLAS thread.",
+        f"Machine: {out['machine']} (2 cores shared with other work: times are upper bounds).",
+        "",
+        "| extra samples | samples | time [s] | peak RSS [MiB] | RSS of the fit [MiB] | residual RMS [px] | note |",
+        "|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        if r.get("seconds"):
+            lines.append(f"| {r['n_extra']} | {r['n_samples']} | {r['seconds']:.1f} | {r['peak_rss_mib']:.0f} | "
+                         f"{r['peak_rss_mib'] - r['rss_before_fit_mib']:.0f} | {r['residual_rms_px']:.4f} | |")
+        else:
+            lines.append(f"| {r['n_extra']} | | | | | | {r.get('note', '')} |")
+    lines += ["", f"Growth exponent (slope of log time against log N, N ≥ 1000): **{out['time_exponent']:.2f}**; "
+                  f"of the fit's memory: **{out['memory_exponent']:.2f}** (1 = linear).", ""]
+    text = "\n".join(lines)
+    print(text)
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "scaling.md").write_text(text)
+    (RESULTS / "scaling.json").write_text(json.dumps(out, indent=1) + "\n")
+    return out
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=[1000, 5000, 20000, 100000])
+    p.add_argument("--quick", action="store_true", help="sizes 0, 1000 and 5000")
+    p.add_argument("--timeout", type=float, default=1800.0, help="seconds per size before giving up")
+    p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.child is not None:
+        print(json.dumps(one_run(a.child)))
+    else:
+        main([0, 1000, 5000] if a.quick else a.sizes, a.timeout)
