@@ -409,3 +409,23 @@ def test_large_problem_solver_matches_scipy(monkeypatch):
     held_out = random_configurations(scene, 30, max_offset=0.3, rng=rng)
     a, b = np.stack(predict(reference, held_out)), np.stack(predict(large, held_out))
     assert np.nanmax(np.linalg.norm(a - b, axis=-1)) < 0.05  # px: the same model
+
+
+# ------------------------------------------------------------------------------------------------
+# The fault campaign (benchmarks/faults.py), its quick subset
+
+
+def test_fault_campaign_quick_subset_has_no_violations():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("faults_campaign", REPO / "benchmarks" / "faults.py")
+    faults = importlib.util.module_from_spec(spec)
+    sys.modules["faults_campaign"] = faults  # its dataclasses look their module up
+    try:
+        spec.loader.exec_module(faults)
+    finally:
+        sys.modules.pop("faults_campaign", None)
+    result = faults.main(quick=True, seed=1, startup=0, write=False)
+    assert result["mutated inputs"]["tried"] == 40 and result["servo stream lines"]["tried"] == 300
+    assert result["signals"]["tried"] == 8
+    assert result["total_violations"] == 0, {k: v for k, v in result.items() if isinstance(v, dict)}
