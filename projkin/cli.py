@@ -1,4 +1,4 @@
-"""The ``projkin`` command (interface.md): ``calibrate``, ``predict``, ``servo``, ``metric``, ``report``.
+"""The ``projkin`` command (docs/interface.md): ``calibrate``, ``predict``, ``servo``, ``metric``, ``report``.
 
 Every command exits 0 on success and 2 on bad input or failure, printing exactly one line
 ``error: <what and where>`` on stderr and never a traceback; SIGINT exits 130 and SIGTERM 143
@@ -543,7 +543,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="projkin", description="Visual servoing with projective kinematics and two uncalibrated "
-                                            "cameras. File formats: interface.md.")
+                                            "cameras. File formats: docs/interface.md.")
     p.add_argument("--version", action="version", version=f"projkin {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 

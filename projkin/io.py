@@ -1,4 +1,4 @@
-"""Reading and writing the files of ``interface.md``: trial data and projective models.
+"""Reading and writing the files of ``docs/interface.md``: trial data and projective models.
 
 Every reader validates strictly and raises a ``ValueError`` whose message names the file and the
 place in it, e.g. ``trials.json: samples[12].left[3]: expected [u, v] or null, got "abc"``: these
@@ -633,7 +633,7 @@ def save_trials(t: TrialData, path: str | os.PathLike) -> None:
 
 
 def model_to_json(m: ProjectiveModel) -> dict:
-    """The ``projkin-model/1`` document of ``m``: the fields of interface.md, then the reports."""
+    """The ``projkin-model/1`` document of ``m``: the fields of docs/interface.md, then the reports."""
     n, M = m.n_joints, m.n_markers
     per_joint = list(m.per_joint_rms_px) if len(m.per_joint_rms_px) else [None] * n
     # The geometry keeps NaN (so saving names it as an error); statistics turn NaN into null.
@@ -677,7 +677,7 @@ def _joint_report(x: Any, where: _Where, n_joints: int) -> JointReport:
 def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> ProjectiveModel:
     """Validate a decoded ``projkin-model/1`` document and build a ``ProjectiveModel``.
 
-    Required: the fields of interface.md. Optional (defaults of ``ProjectiveModel``):
+    Required: the fields of docs/interface.md. Optional (defaults of ``ProjectiveModel``):
     ``outliers, joints, warnings, image_size, reference_q, n_observations``.
     """
     w = _Where(where)
