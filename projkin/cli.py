@@ -180,7 +180,7 @@ def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical
 
 
 def _same_file(a: str, b: str) -> bool:
-    if b == pio.STDOUT:
+    if pio.is_stdout(b):
         return False
     try:
         return Path(a).resolve() == Path(b).resolve()
@@ -197,8 +197,8 @@ def check_output(output: str, *inputs: str | None) -> None:
 
 
 def _info_stream(output: str | None) -> TextIO:
-    """Where a command's messages go: stderr when ``-o -`` puts the result on stdout."""
-    return sys.stderr if output == pio.STDOUT else sys.stdout
+    """Where a command's messages go: stderr when ``-o -`` (or ``/dev/stdout``) puts the result on stdout."""
+    return sys.stderr if output is not None and pio.is_stdout(output) else sys.stdout
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -223,7 +223,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     pio.save_model(model, args.output)
     numerical = [str(w.message) for w in caught]
     info = _info_stream(args.output)
-    if args.output != pio.STDOUT:
+    if info is sys.stdout:
         print(f"model written to {args.output}", file=info)
     print(calibration_report(model, trials, numerical), file=info, flush=True)
     return EXIT_OK
@@ -532,7 +532,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         sys.stdout.flush()
     else:
         pio.write_output(args.output, text)
-        if args.output != pio.STDOUT:
+        if _info_stream(args.output) is sys.stdout:
             print(f"report written to {args.output}")
     return EXIT_OK
 

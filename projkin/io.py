@@ -11,9 +11,11 @@ are followed, FIFOs and devices written in place, ``-`` is stdout.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
+import stat as stat_mod
 import tempfile
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
@@ -46,6 +48,7 @@ __all__ = [
     "trials_from_bytes",
     "trials_from_json",
     "trials_to_json",
+    "is_stdout",
     "output_target",
     "write_atomic",
     "write_output",
@@ -376,13 +379,34 @@ def _blocked_signals():
     return held()
 
 
+def is_stdout(path: str | os.PathLike) -> bool:
+    """Whether ``-o path`` means standard output: ``-``, or the very file (or pipe) that stdout
+    is (``/dev/stdout``, ``/proc/self/fd/1``, or the file stdout is redirected to)."""
+    if str(path) == STDOUT:
+        return True
+    import sys
+
+    try:
+        a, b = os.stat(path), os.fstat(sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError, io.UnsupportedOperation):
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
 def output_target(path: str | os.PathLike) -> Path | None:
     """Where ``-o PATH`` writes, checked before any long work: the file a symlink chain leads to
     (created if new), or None for ``-`` (stdout). ValueError naming ``path`` if it cannot be
     written: its directory is missing, it is a directory, or a symlink loop."""
-    if str(path) == STDOUT:
+    if is_stdout(path):
         return None
     p = Path(path)
+    try:
+        if p.exists() and not p.is_dir() and not stat_mod.S_ISREG(os.stat(p).st_mode):
+            # A FIFO or device, however linked (``/dev/stdout`` → ``/proc/self/fd/1`` → a pipe
+            # that names no path): opened as given, the kernel follows the links.
+            return p
+    except OSError:
+        pass
     try:
         target = Path(os.path.realpath(p, strict=False))
     except (OSError, RuntimeError) as e:  # a symlink loop
@@ -428,8 +452,6 @@ def write_output(path: str | os.PathLike, text: str | bytes) -> None:
         st = None
     except OSError as e:
         raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
-    import stat as stat_mod
-
     if st is not None and not stat_mod.S_ISREG(st.st_mode):
         # A FIFO or a device: writing is the point; a rename would replace the node.
         if stat_mod.S_ISSOCK(st.st_mode):

@@ -255,10 +255,11 @@ def test_calibrate_into_a_fifo_a_symlink_and_stdout(tmp_path):
     assert r.returncode == 0, r.stderr
     assert link.is_symlink() and pio.load_model(target).n_joints == 6
 
-    r = run("calibrate", RECORDED, "-o", "-", "-q")
-    assert r.returncode == 0, r.stderr
-    assert pio.model_from_json(json.loads(r.stdout), "stdout").n_markers == 4  # stdout holds the model alone
-    assert "overall RMS" in r.stderr  # the report moved to stderr
+    for name in ("-", "/dev/stdout"):  # /dev/stdout: a pipe here, written as it is, not replaced
+        r = run("calibrate", RECORDED, "-o", name, "-q")
+        assert r.returncode == 0, r.stderr
+        assert pio.model_from_json(json.loads(r.stdout), "stdout").n_markers == 4  # the model alone
+        assert "overall RMS" in r.stderr  # the report moved to stderr
 
 
 # ------------------------------------------------------------------------------------------------
