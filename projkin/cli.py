@@ -16,6 +16,7 @@ import json
 import math
 import os
 import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Any, Callable, TextIO
@@ -95,17 +96,45 @@ class _Progress:
     the stage changes or the fraction advances by 10%, so logs stay short.
     """
 
+    HEARTBEAT_S = 30.0  # a stage lasting longer (a fit of many samples) says it is still working
+
     def __init__(self, stream: TextIO, enabled: bool = True) -> None:
+        import threading
+
         self.stream = stream
         self.enabled = enabled
         self.tty = enabled and getattr(stream, "isatty", lambda: False)()
         self.stage: str | None = None
         self.last_pct = -100.0
         self.dirty = False
+        self._lock = threading.Lock()
+        self._since = time.monotonic()
+        self._stop = threading.Event()
+        self._thread = None
+        if enabled:
+            self._thread = threading.Thread(target=self._heartbeat, name="projkin-progress", daemon=True)
+            self._thread.start()
+
+    def _heartbeat(self) -> None:
+        while not self._stop.wait(self.HEARTBEAT_S):
+            with self._lock:
+                elapsed = time.monotonic() - self._since
+                if self.stage is None or elapsed < self.HEARTBEAT_S or self._stop.is_set():
+                    continue
+                try:
+                    text = f"[calibrate] {self.stage} (still working, {int(elapsed // 60)}m{int(elapsed % 60):02d}s)"
+                    self.stream.write(("\r" + text + "\033[K") if self.tty else text + "\n")
+                    self.stream.flush()
+                except Exception:
+                    pass
 
     def __call__(self, stage: str, fraction: float | None = None) -> None:
         if not self.enabled:
             return
+        with self._lock:
+            self._report(stage, fraction)
+
+    def _report(self, stage: str, fraction: float | None) -> None:
         try:  # a display problem must never break the fit
             pct = float(fraction) * 100.0 if fraction is not None else float("nan")
             stage = _one_line(stage)
@@ -117,12 +146,19 @@ class _Progress:
                     pct >= 100.0 > self.last_pct):
                 self.stream.write(text + "\n")
                 self.last_pct = pct if math.isfinite(pct) else -100.0
+            if stage != self.stage:
+                self._since = time.monotonic()
             self.stage = stage
             self.stream.flush()
         except Exception:
             pass
 
     def close(self) -> None:
+        self._stop.set()
+        with self._lock:
+            self._close()
+
+    def _close(self) -> None:
         if self.dirty:
             try:
                 self.stream.write("\n")

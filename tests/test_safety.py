@@ -430,3 +430,28 @@ def test_fault_campaign_quick_subset_has_no_violations():
     assert result["mutated inputs"]["tried"] == 40 and result["servo stream lines"]["tried"] == 300
     assert result["signals"]["tried"] == 8
     assert result["total_violations"] == 0, {k: v for k, v in result.items() if isinstance(v, dict)}
+
+
+def test_progress_says_a_long_stage_is_still_working():
+    import io as stdio
+
+    from projkin import cli
+
+    stream = stdio.StringIO()
+    p = cli._Progress(stream)
+    p.HEARTBEAT_S = 0.05
+    p._stop.set()  # restart the heartbeat with the short period
+    p._thread.join(5)
+    p._stop.clear()
+    p._thread = threading.Thread(target=p._heartbeat, daemon=True)
+    p._thread.start()
+    p("step 3: chain and markers free", 0.6)
+    time.sleep(0.4)
+    p.close()
+    p._thread.join(5)
+    lines = stream.getvalue().splitlines()
+    assert lines[0] == "[calibrate] step 3: chain and markers free  60%"
+    assert any(line.startswith("[calibrate] step 3: chain and markers free (still working, 0m00s)") for line in lines[1:])
+    n = len(stream.getvalue())
+    time.sleep(0.2)
+    assert len(stream.getvalue()) == n  # silent once closed
