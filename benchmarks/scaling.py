@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import resource
 import subprocess
@@ -95,39 +96,56 @@ def main(sizes: list[int], timeout: float) -> dict:
         rows.append(row)
         print(f"  {row['seconds']:.1f} s, peak {row['peak_rss_mib']:.0f} MiB, rms {row['residual_rms_px']:.4f} px",
               file=sys.stderr, flush=True)
+    out = {"machine": f"{platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}",
+           "load_average": list(os.getloadavg()), "rows": rows}
+    write(out)
+    return out
+
+
+def solver(n_samples: int, n_markers: int = 4) -> str:
+    """Which bundle solver a problem of this size uses (``projkin.bundle.solve``)."""
+    from projkin.bundle import LARGE_PROBLEM_RESIDUALS
+
+    return "chunked LM" if n_samples * 2 * n_markers * 2 > LARGE_PROBLEM_RESIDUALS else "scipy trf"
+
+
+def write(out: dict) -> None:
+    """Exponents, then the table (stdout, results/scaling.md) and the JSON."""
+    rows = out["rows"]
     done = [r for r in rows if r.get("seconds")]
-    big = [r for r in done if r["n_extra"] >= 1000]
-    out = {
-        "machine": f"{platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}",
-        "rows": rows,
-        "time_exponent": exponent([r["n_extra"] for r in big], [r["seconds"] for r in big]),
-        "memory_exponent": exponent([r["n_extra"] for r in big],
-                                    [max(r["peak_rss_mib"] - r["rss_before_fit_mib"], 1e-3) for r in big]),
-    }
+    for lo in (1000, 5000):
+        big = [r for r in done if r["n_extra"] >= lo]
+        out[f"time_exponent_from_{lo}"] = exponent([r["n_extra"] for r in big], [r["seconds"] for r in big])
+        out[f"memory_exponent_from_{lo}"] = exponent(
+            [r["n_extra"] for r in big], [max(r["peak_rss_mib"] - r["rss_before_fit_mib"], 1e-3) for r in big])
+    load = ", ".join(f"{v:.1f}" for v in out.get("load_average", []))
     lines = [
         "# Calibration scaling with extra samples",
         "",
         "`python benchmarks/scaling.py`: simulated RX90 trial motions (54 samples) plus N extra samples "
         "(`joint: null`) at random configurations, σ = 0.1 px; one fresh process per size, one BLAS thread.",
-        f"Machine: {out['machine']} (2 cores shared with other work: times are upper bounds).",
+        f"Machine: {out['machine']}; 2 cores shared with other work (load average at the end: {load}), so "
+        "times are upper bounds.",
         "",
-        "| extra samples | samples | time [s] | peak RSS [MiB] | RSS of the fit [MiB] | residual RMS [px] | note |",
-        "|---:|---:|---:|---:|---:|---:|---|",
+        "| extra samples | samples | bundle solver | time [s] | peak RSS [MiB] | RSS of the fit [MiB] | residual RMS [px] | note |",
+        "|---:|---:|---|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         if r.get("seconds"):
-            lines.append(f"| {r['n_extra']} | {r['n_samples']} | {r['seconds']:.1f} | {r['peak_rss_mib']:.0f} | "
-                         f"{r['peak_rss_mib'] - r['rss_before_fit_mib']:.0f} | {r['residual_rms_px']:.4f} | |")
+            lines.append(f"| {r['n_extra']} | {r['n_samples']} | {solver(r['n_samples'])} | {r['seconds']:.1f} | "
+                         f"{r['peak_rss_mib']:.0f} | {r['peak_rss_mib'] - r['rss_before_fit_mib']:.0f} | "
+                         f"{r['residual_rms_px']:.4f} | |")
         else:
-            lines.append(f"| {r['n_extra']} | | | | | | {r.get('note', '')} |")
-    lines += ["", f"Growth exponent (slope of log time against log N, N ≥ 1000): **{out['time_exponent']:.2f}**; "
-                  f"of the fit's memory: **{out['memory_exponent']:.2f}** (1 = linear).", ""]
+            lines.append(f"| {r['n_extra']} | | | | | | | {r.get('note', '')} |")
+    lines += ["", "Growth exponents (slope of log against log N; 1 = linear): time "
+                  f"**{out['time_exponent_from_1000']:.2f}** for N ≥ 1000, **{out['time_exponent_from_5000']:.2f}** "
+                  f"for N ≥ 5000 (all on the chunked solver); the fit's memory (peak RSS above the data's) "
+                  f"{out['memory_exponent_from_1000']:.2f} / {out['memory_exponent_from_5000']:.2f}.", ""]
     text = "\n".join(lines)
     print(text)
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "scaling.md").write_text(text)
     (RESULTS / "scaling.json").write_text(json.dumps(out, indent=1) + "\n")
-    return out
 
 
 if __name__ == "__main__":
@@ -136,8 +154,11 @@ if __name__ == "__main__":
     p.add_argument("--quick", action="store_true", help="sizes 0, 1000 and 5000")
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per size before giving up")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--render", action="store_true", help="only rewrite the table from results/scaling.json")
     a = p.parse_args()
-    if a.child is not None:
+    if a.render:
+        write(json.loads((RESULTS / "scaling.json").read_text()))
+    elif a.child is not None:
         print(json.dumps(one_run(a.child)))
     else:
         main([0, 1000, 5000] if a.quick else a.sizes, a.timeout)

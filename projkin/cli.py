@@ -601,8 +601,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.set_defaults(func=cmd_predict)
 
     s = sub.add_parser("servo", help="visual servo over JSON lines on stdin/stdout",
-                       description='Each stdin line {"q": [...], "left": [...], "right": [...]} is answered by one '
-                                   'stdout line {"qdot": [...], "error_px": e, "converged": bool}.')
+                       description='Each stdin line {"q": [...], "left": [...], "right": [...], "t": s (optional)} is '
+                                   'answered by one stdout line {"qdot": [...], "error_px": e, "converged": bool}; a line '
+                                   'it cannot use (or a time stamp out of order) by zero qdot and an "error" field.')
     s.add_argument("model", metavar="MODEL.json")
     s.add_argument("--target", metavar="TARGET.json", required=True, help='{"left": [[u, v], ...], "right": [...]}')
     s.add_argument("--dt", type=_positive("--dt"), default=None,
@@ -616,7 +617,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lam-inf", type=_positive("--lam-inf"), default=None, help="adaptive gain at large error [1/s]")
     s.add_argument("--joint-limits", metavar="LIMITS.json", default=None,
                    help='{"lower": [n], "upper": [n]} radians: no command leaves them within one period')
-    s.add_argument("--max-qdot", type=_positive("--max-qdot"), default=None, help="joint speed limit [rad/s]")
+    s.add_argument("--max-qdot", type=_positive("--max-qdot"), default=None,
+                   help="joint speed limit [rad/s or m/s], applied last: no component of any answer exceeds it, "
+                        "whatever the readings and --joint-limits (default 1)")
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
     s.set_defaults(func=cmd_servo)
 
