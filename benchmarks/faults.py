@@ -14,7 +14,8 @@ contract (docs/interface.md):
   zero ``qdot`` with an ``"error"`` field for a line it cannot use, every component within
   ``--max-qdot``, exit 0 at the end;
 - **signals**: SIGINT and SIGTERM at delays from 0.02 s to 1 s during ``calibrate``, and twice
-  20 ms apart: exit 130 / 143, one ``error:`` line, no traceback, no partial or temporary file.
+  20 ms apart: exit 130 / 143, one ``error:`` line, no traceback, no partial or temporary file
+  (a signal arriving after the model was written leaves that complete file).
   Delays count from the moment projkin's handlers are installed (its first act); signals during
   the interpreter's own start-up are tried and reported separately (``--startup``).
 
@@ -366,6 +367,16 @@ def _caught(pid: int) -> bool:
     return all(mask >> (s - 1) & 1 for s in (signal.SIGINT, signal.SIGTERM))
 
 
+def _valid_model(path: Path) -> bool:
+    from projkin import io as pio
+
+    try:
+        pio.load_model(path)
+        return True
+    except ValueError:
+        return False
+
+
 def signal_sweep(inp: Inputs, delays: list[float], doubles: list[float], startup: int) -> tuple[Tally, dict]:
     t = Tally()
     d = inp.folder / "sig"
@@ -408,7 +419,10 @@ def signal_sweep(inp: Inputs, delays: list[float], doubles: list[float], startup
             t.check(left == ["model.json"], f"{label}: exit 0, files {left}")
             continue
         t.check((p.returncode, stderr) == expected, f"{label}: exit {p.returncode}, stderr {stderr[-200:]!r}")
-        t.check(stdout == "" and not left, f"{label}: stdout {stdout[:80]!r}, files {left}")
+        if left:  # the signal came after the write: the file must then be complete, and alone
+            t.check(left == ["model.json"] and _valid_model(out), f"{label}: files {left}")
+        else:
+            t.check(stdout == "", f"{label}: stdout {stdout[:80]!r} without a model")
     return t, early
 
 

@@ -648,6 +648,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _error(message: str) -> None:
+    if entry.signal_received():
+        # A failure caused by the signal (a library can turn its exception into another, as
+        # numpy's import makes an ImportError of it): the signal is the outcome, and
+        # projkin.entry sets the exit code.
+        message = entry.signal_message()
     entry._State.reported = True  # the run's one error line (a signal after it adds none)
     try:
         sys.stderr.write(f"error: {_one_line(message)}\n")

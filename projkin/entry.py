@@ -35,6 +35,11 @@ def signal_received() -> bool:
     return _State.signum is not None
 
 
+def signal_message() -> str:
+    """The error line's text for the signal received (``interrupted`` / ``terminated``)."""
+    return _MESSAGES.get(_State.signum, "interrupted")
+
+
 def exit_code(signum: int) -> int:
     return EXIT_TERMINATED if signum == signal.SIGTERM else EXIT_INTERRUPTED
 
@@ -99,6 +104,12 @@ def main(argv: list[str] | None = None) -> int:
         except Terminated:
             _State.signum = _State.signum or signal.SIGTERM
             code = EXIT_TERMINATED
+        except Exception as e:
+            # A library can turn the signal's exception into another one (numpy's import makes
+            # an ImportError of it); without a signal this is a broken installation.
+            if _State.signum is None:
+                report_error(f"internal: cannot start: {type(e).__name__}: {e}")
+            code = 2
         if _State.signum is not None:
             # A signal caught anywhere (imports, the command, its error handling) sets the outcome.
             report_error(_MESSAGES.get(_State.signum, "interrupted"))

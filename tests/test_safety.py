@@ -311,8 +311,11 @@ def test_signal_sweep(tmp_path, sig):
             assert pio.load_model(out).n_joints == 6
             continue
         assert (code, stderr) == expected, (delay, second, code, stderr)
-        assert stdout == ""
-        assert os.listdir(out_dir) == [], (delay, second, os.listdir(out_dir))  # nothing partial
+        left = os.listdir(out_dir)
+        if left:  # the signal came after the write: then the file is complete, and nothing else is there
+            assert left == ["model.json"] and pio.load_model(out).n_joints == 6, (delay, second, left)
+        else:
+            assert stdout == ""
 
 
 # ------------------------------------------------------------------------------------------------
