@@ -116,8 +116,11 @@ def main(argv: list[str] | None = None) -> int:
             code = exit_code(_State.signum)
         try:
             sys.stdout.flush()
-        except (OSError, ValueError):
-            pass
+        except (OSError, ValueError):  # the reader went away: no complaint at exit either
+            try:
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            except (OSError, ValueError, AttributeError):
+                pass
         return code
     except (KeyboardInterrupt, Terminated):  # the first signal arrived in the lines above
         report_error(_MESSAGES.get(_State.signum, "interrupted"))
