@@ -23,11 +23,12 @@ from scipy.optimize import least_squares
 from .jacobian import prefix_suffix, projection_jacobian
 from .projective_rotation import chart_basis, chart_derivatives, expm_operator, frame_of
 
-# Above this many pixel residuals (~1250 samples of 4 markers) the solves switch from scipy's
-# trf (an SVD of the whole Jacobian per iteration: 13 s and 225 MB at 20,000 extra samples) to
+# Above this many pixel residuals (500 samples of 4 markers) the solves switch from scipy's trf
+# (an SVD of the whole Jacobian per iteration: 13 s and 225 MB at 20,000 extra samples) to
 # Levenberg–Marquardt on normal equations accumulated over chunks of samples: time and memory
-# linear in the samples, a few (p, p) matrices whatever their number.
-LARGE_PROBLEM_RESIDUALS = 20_000
+# linear in the samples, a few (p, p) matrices whatever their number (3x faster already at 2,000
+# samples, the same minimum).
+LARGE_PROBLEM_RESIDUALS = 8_000
 CHUNK_SAMPLES = 1024
 
 
