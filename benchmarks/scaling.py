@@ -125,7 +125,7 @@ def write(out: dict) -> None:
         "`python benchmarks/scaling.py`: simulated RX90 trial motions (54 samples) plus N extra samples "
         "(`joint: null`) at random configurations, σ = 0.1 px; one fresh process per size, one BLAS thread.",
         f"Machine: {out['machine']}; 2 cores shared with other work (load average at the end: {load}), so "
-        "times are upper bounds.",
+        "times are upper bounds; rows may come from separate runs of the same fit code (see notes).",
         "",
         "| extra samples | samples | bundle solver | time [s] | peak RSS [MiB] | RSS of the fit [MiB] | residual RMS [px] | note |",
         "|---:|---:|---|---:|---:|---:|---:|---|",
@@ -134,7 +134,7 @@ def write(out: dict) -> None:
         if r.get("seconds"):
             lines.append(f"| {r['n_extra']} | {r['n_samples']} | {solver(r['n_samples'])} | {r['seconds']:.1f} | "
                          f"{r['peak_rss_mib']:.0f} | {r['peak_rss_mib'] - r['rss_before_fit_mib']:.0f} | "
-                         f"{r['residual_rms_px']:.4f} | |")
+                         f"{r['residual_rms_px']:.4f} | {r.get('note', '')} |")
         else:
             lines.append(f"| {r['n_extra']} | | | | | | | {r.get('note', '')} |")
     lines += ["", "Growth exponents (slope of log against log N; 1 = linear): time "
