@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
 from app.server import LabServer  # noqa: E402
 from fake_browser import FakeBrowser  # noqa: E402
+from projkin.threads import limit_process_blas  # noqa: E402
 
 TARGET_HZ = 20.0  # part 1: one lab, as fast as possible
 TARGET_CLIENT_HZ = 10.0  # part 2: each servoing browser at the plant's 10 Hz
@@ -266,6 +267,7 @@ def table_class(results: list[dict]) -> str:
 
 
 def main() -> None:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robot", choices=["rx90", "ur5", "all"], default="all")
     parser.add_argument("--steps", type=int, default=200)

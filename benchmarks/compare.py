@@ -51,6 +51,7 @@ from projkin.servo import Servo, ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
+from projkin.threads import limit_process_blas
 
 RESULTS = Path(__file__).parent / "results"
 VISP_IBVS = "IBVS x=‖J⁺e‖∞"
@@ -349,6 +350,7 @@ def _pool_run(task):
 
 def main(quick: bool = False, jobs: int = 1, steps: int | None = None, out: Path = RESULTS,
          dask: str | None = None) -> dict:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     scenes = QUICK_SCENES if quick else SCENES
     n_targets = 2 if quick else 8
     steps = (60 if quick else 100) if steps is None else steps

@@ -36,6 +36,7 @@ from projkin.servo import Servo, ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
+from projkin.threads import limit_process_blas
 
 RESULTS = Path(__file__).parent / "results"
 SCENES = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True)]
@@ -103,6 +104,7 @@ def summarise(rs: list[dict]) -> dict:
 
 
 def main(quick: bool = False, jobs: int = 1, dask: str | None = None, out: Path = RESULTS) -> dict:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     n_targets = 3 if quick else 10
     offsets = (0.4, 0.8)
     tasks = [(k, o, t, g, p, 0.1) for k in SCENES for o in offsets for t in range(n_targets)

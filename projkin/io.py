@@ -1,17 +1,21 @@
-"""Reading and writing the files of ``interface.md``: trial data and projective models.
+"""Reading and writing the files of ``docs/interface.md``: trial data and projective models.
 
 Every reader validates strictly and raises a ``ValueError`` whose message names the file and the
 place in it, e.g. ``trials.json: samples[12].left[3]: expected [u, v] or null, got "abc"``: these
 files come from other programs (a robot's logger, a tracker), and a clear message at load time is
-worth more than a NaN deep inside a fit. Every writer is atomic (temporary file in the same
-directory, then ``os.replace``), so an interrupted run never leaves a half-written file.
+worth more than a NaN deep inside a fit. Every writer goes through ``write_output`` (the ``-o``
+contract of docs/interface.md): a regular file is replaced atomically (temporary file in the same
+directory, then ``os.replace``), so an interrupted run never leaves a half-written file; symlinks
+are followed, FIFOs and devices written in place, ``-`` is stdout.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
+import stat as stat_mod
 import tempfile
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
@@ -37,12 +41,17 @@ __all__ = [
     "model_from_json",
     "model_to_json",
     "parse_joints",
+    "parse_json_bytes",
     "parse_points",
     "save_model",
     "save_trials",
+    "trials_from_bytes",
     "trials_from_json",
     "trials_to_json",
+    "is_stdout",
+    "output_target",
     "write_atomic",
+    "write_output",
 ]
 
 MAX_ABS_PIXEL = 1e7  # beyond this a "pixel" is a unit or parsing bug, not an image point
@@ -270,20 +279,35 @@ def load_json(path: str | os.PathLike, what: str = "JSON") -> Any:
         raise ValueError(f"{path}: permission denied") from None
     except OSError as e:
         raise ValueError(f"{path}: cannot read: {e.strerror or e}") from None
+    return parse_json_bytes(data, path, what)
+
+
+def parse_json_bytes(data: bytes | bytearray | str, name: str | os.PathLike, what: str = "JSON") -> Any:
+    """Decode the content of a JSON file read or uploaded elsewhere (the lab's upload), exactly
+    as ``load_json`` does: a UTF-8 BOM is accepted, and every failure (empty, binary, not UTF-8,
+    not JSON, duplicated keys) is a ``ValueError("<name>: ...")``.
+    """
+    if isinstance(data, str):
+        data = data.encode("utf-8", "surrogatepass")
+    data = bytes(data)
+    path = str(name)
+    kind = "JSON file" if what == "JSON" else f"JSON {what} file"
     if not data.strip():
-        raise ValueError(f"{path}: empty file (expected a JSON {what} file)")
+        raise ValueError(f"{path}: empty file (expected a {kind})")
+    if b"\x00" in data[:4096]:
+        raise ValueError(f"{path}: not a {kind}: binary data (NUL bytes)")
     try:
         text = data.decode("utf-8-sig")  # tolerate a BOM from Windows editors
     except UnicodeDecodeError as e:
-        raise ValueError(f"{path}: not a JSON {what} file: not UTF-8 text (byte {e.start})") from None
+        raise ValueError(f"{path}: not a {kind}: not UTF-8 text (byte {e.start})") from None
     try:
         return _decode(text)
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not a JSON {what} file: {e.msg} at line {e.lineno} column {e.colno}") from None
+        raise ValueError(f"{path}: not a {kind}: {e.msg} at line {e.lineno} column {e.colno}") from None
     except RecursionError:
-        raise ValueError(f"{path}: not a JSON {what} file: nested too deeply") from None
+        raise ValueError(f"{path}: not a {kind}: nested too deeply") from None
     except ValueError as e:
-        raise ValueError(f"{path}: not a valid JSON {what} file: {e}") from None
+        raise ValueError(f"{path}: not a valid {kind}: {e}") from None
 
 
 def _plain(x: Any) -> Any:
@@ -330,39 +354,149 @@ def dumps(obj: Any) -> str:
     return "{\n" + ",\n".join(lines) + "\n}\n"
 
 
-def write_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` atomically: a temporary file in the same directory, then rename.
+STDOUT = "-"  # ``-o -``: write to standard output
 
-    Readers never see a partial file, and on any error (or Ctrl-C) the old file is untouched.
-    """
-    p = Path(path)
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise ValueError(f"{path}: cannot write: directory {str(parent)!r} does not exist")
-    if p.is_dir():
-        raise ValueError(f"{path}: cannot write: is a directory")
+
+def _blocked_signals():
+    """Context: SIGINT/SIGTERM held back (delivered right after) while a regular file is
+    replaced, so an interrupt never leaves a temporary file behind nor half a rename."""
+    import contextlib
+    import signal
+
+    @contextlib.contextmanager
+    def held():
+        sigs = {signal.SIGINT, signal.SIGTERM}
+        try:
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+        except (AttributeError, OSError, ValueError):  # not POSIX
+            yield
+            return
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+    return held()
+
+
+def is_stdout(path: str | os.PathLike) -> bool:
+    """Whether ``-o path`` means standard output: ``-``, or the very file (or pipe) that stdout
+    is (``/dev/stdout``, ``/proc/self/fd/1``, or the file stdout is redirected to)."""
+    if str(path) == STDOUT:
+        return True
+    import sys
+
     try:
-        fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{p.name}.", suffix=".tmp")
+        a, b = os.stat(path), os.fstat(sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError, io.UnsupportedOperation):
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def output_target(path: str | os.PathLike) -> Path | None:
+    """Where ``-o PATH`` writes, checked before any long work: the file a symlink chain leads to
+    (created if new), or None for ``-`` (stdout). ValueError naming ``path`` if it cannot be
+    written: its directory is missing, it is a directory, or a symlink loop."""
+    if is_stdout(path):
+        return None
+    p = Path(path)
+    try:
+        if p.exists() and not p.is_dir() and not stat_mod.S_ISREG(os.stat(p).st_mode):
+            # A FIFO or device, however linked (``/dev/stdout`` → ``/proc/self/fd/1`` → a pipe
+            # that names no path): opened as given, the kernel follows the links.
+            return p
+    except OSError:
+        pass
+    try:
+        target = Path(os.path.realpath(p, strict=False))
+    except (OSError, RuntimeError) as e:  # a symlink loop
+        raise ValueError(f"{path}: cannot write: {getattr(e, 'strerror', None) or e}") from None
+    if not target.parent.is_dir():
+        own = p.parent if str(p.parent) else Path(".")
+        where = f"directory {str(own)!r}" if not own.is_dir() else f"its target's directory {str(target.parent)!r}"
+        raise ValueError(f"{path}: cannot write: {where} does not exist")
+    if target.is_dir():
+        raise ValueError(f"{path}: cannot write: is a directory")
+    return target
+
+
+def write_output(path: str | os.PathLike, text: str | bytes) -> None:
+    """Write ``text`` to ``path`` as every ``-o PATH`` does (docs/interface.md).
+
+    - ``-``: standard output (flushed).
+    - A symlink is followed: its target is written, the link is kept.
+    - A FIFO, character or block device (``/dev/stdout``, a pipe to a logger) is written in
+      place: opened and written, never replaced.
+    - A regular file, or a new one, is replaced atomically: a temporary file in the same
+      directory, then a rename, with the old file's permissions kept. Readers never see a
+      partial file, and on any error (or a signal) the old file is untouched.
+
+    Errors are ``ValueError("<path>: cannot write: ...")``.
+    """
+    data = text.encode("utf-8") if isinstance(text, str) else bytes(text)
+    target = output_target(path)
+    if target is None:
+        import sys
+
+        stream = getattr(sys.stdout, "buffer", None)
+        if stream is None:
+            sys.stdout.write(data.decode("utf-8"))
+        else:
+            sys.stdout.flush()
+            stream.write(data)
+        sys.stdout.flush()
+        return
+    try:
+        st = os.stat(target)
+    except FileNotFoundError:
+        st = None
     except OSError as e:
         raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        # mkstemp makes the file 0600; give it the mode a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, p)
-    except BaseException as e:
+    if st is not None and not stat_mod.S_ISREG(st.st_mode):
+        # A FIFO or a device: writing is the point; a rename would replace the node.
+        if stat_mod.S_ISSOCK(st.st_mode):
+            raise ValueError(f"{path}: cannot write: is a socket")
         try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, OSError):
+            fd = os.open(target, os.O_WRONLY | getattr(os, "O_NOCTTY", 0))
+            try:
+                view = memoryview(data)
+                while view:
+                    view = view[os.write(fd, view):]
+            finally:
+                os.close(fd)
+        except OSError as e:
             raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
-        raise
+        return
+    parent = target.parent
+    with _blocked_signals():
+        try:
+            fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{target.name}.", suffix=".tmp")
+        except OSError as e:
+            raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            if st is not None:
+                mode = stat_mod.S_IMODE(st.st_mode)
+            else:  # mkstemp makes the file 0600; give it the mode a plain open() would
+                umask = os.umask(0)
+                os.umask(umask)
+                mode = 0o666 & ~umask
+            os.chmod(tmp, mode)
+            os.replace(tmp, target)
+        except BaseException as e:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            if isinstance(e, OSError):
+                raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
+            raise
+
+
+write_atomic = write_output  # the historical name (same contract)
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,6 +537,11 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
             n_joints = len(raw_q)
             if n_joints == 0:
                 raise ws.key("q").error("empty, expected at least one joint angle")
+            # Check the declared size against the data before allocating (S, n_markers, 2) arrays.
+            for cam in ("left", "right"):
+                pts = sample.get(cam)
+                if isinstance(pts, list) and len(pts) != n_markers:
+                    raise ws.key(cam).error(f"expected {n_markers} markers (n_markers), got {len(pts)}")
             q = np.empty((S, n_joints))
             left = np.empty((S, n_markers, 2))
             right = np.empty((S, n_markers, 2))
@@ -450,6 +589,12 @@ def _check_trials_usable(t: TrialData, w: _Where) -> None:
 def load_trials(path: str | os.PathLike) -> TrialData:
     """Load and validate a ``projkin-trials/1`` file."""
     return trials_from_json(load_json(path, "trials"), str(path))
+
+
+def trials_from_bytes(data: bytes | bytearray | str, name: str) -> TrialData:
+    """A ``projkin-trials/1`` file's content (e.g. uploaded in the lab), read as ``load_trials``
+    reads the file ``name``: the same decoding and checks, the same messages."""
+    return trials_from_json(parse_json_bytes(data, name, "trials"), name)
 
 
 def _point_list(points: np.ndarray) -> list:
@@ -510,7 +655,7 @@ def save_trials(t: TrialData, path: str | os.PathLike) -> None:
 
 
 def model_to_json(m: ProjectiveModel) -> dict:
-    """The ``projkin-model/1`` document of ``m``: the fields of interface.md, then the reports."""
+    """The ``projkin-model/1`` document of ``m``: the fields of docs/interface.md, then the reports."""
     n, M = m.n_joints, m.n_markers
     per_joint = list(m.per_joint_rms_px) if len(m.per_joint_rms_px) else [None] * n
     # The geometry keeps NaN (so saving names it as an error); statistics turn NaN into null.
@@ -595,7 +740,7 @@ def _joint_report(x: Any, where: _Where, n_joints: int) -> JointReport:
 def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> ProjectiveModel:
     """Validate a decoded ``projkin-model/1`` document and build a ``ProjectiveModel``.
 
-    Required: the fields of interface.md. Optional (defaults of ``ProjectiveModel``):
+    Required: the fields of docs/interface.md. Optional (defaults of ``ProjectiveModel``):
     ``outliers, joints, warnings, image_size, reference_q, n_observations, uncertainty``.
     """
     w = _Where(where)
