@@ -43,12 +43,13 @@ from projkin import io as pio  # noqa: E402
 from projkin.detection import DetectorConfig, detect_discs, detect_tags  # noqa: E402
 from projkin.sim.render import CameraEffects, camera_views, make_renderer  # noqa: E402
 from projkin.sim.render.realistic import PlateLook, gl_available  # noqa: E402
+from projkin.sim.recording import ARUCO_TAGS, record_images  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402
 from projkin.sim.trials import held_out_errors, make_trials, random_configurations, trial_angles  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 EFFECTS = CameraEffects(blur_px=0.7, noise=2.0)
-TAGS = ("DICT_4X4_50", (3, 7, 21, 42))
+TAGS = ARUCO_TAGS
 
 
 def _otsu(img: np.ndarray) -> float:
@@ -116,25 +117,7 @@ def accuracy(quick: bool) -> list[dict]:
 
 
 def _render_folder(folder: Path, scene, kind: str, qs, joints, seed: int) -> Path:
-    r = make_renderer(scene, plate=PlateLook(kind=kind), effects=EFFECTS, rng=np.random.default_rng(seed))
-    views = camera_views(scene.rig)
-    (folder / "img").mkdir(parents=True, exist_ok=True)
-    samples = []
-    for k, (q, j) in enumerate(zip(qs, joints)):
-        entry = {"q": [float(v) for v in q], "joint": int(j)}
-        for c, cam in enumerate(("left", "right")):
-            img, _ = r.render(q, views[c])
-            cv2.imwrite(str(folder / "img" / f"{cam}_{k:03d}.png"), img)
-            entry[cam] = f"img/{cam}_{k:03d}.png"
-        samples.append(entry)
-    r.close()
-    first = scene.rig.project(scene.markers_world(qs[0]))
-    markers = ({"aruco": TAGS[0], "ids": list(TAGS[1])} if kind == "aruco" else
-               {"blobs": {"left": first[0].tolist(), "right": first[1].tolist()}})
-    index = {"format": "projkin-images/1", "n_markers": scene.n_markers, "markers": markers,
-             "reference_q": [float(v) for v in scene.robot.q_reference], "samples": samples}
-    (folder / "index.json").write_text(json.dumps(index))
-    return folder / "index.json"
+    return record_images(folder, scene, qs, joints, kind=kind, effects=EFFECTS, rng=np.random.default_rng(seed))[0]
 
 
 def model_from_images(quick: bool) -> list[dict]:

@@ -17,7 +17,6 @@ import pytest
 from projkin import images
 from projkin import io as pio
 from projkin.model import ProjectiveModel
-from projkin.sim.render import camera_views, make_renderer
 from projkin.sim.scene import make_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -65,31 +64,14 @@ def scene():
 
 def write_folder(folder: Path, scene, kind: str, qs, joints) -> tuple[Path, np.ndarray]:
     """A projkin-images/1 folder rendered by the simulator; returns the index and the true images."""
-    from projkin.sim.render.realistic import PlateLook
+    from projkin.sim.recording import record_images
 
-    r = make_renderer(scene, plate=PlateLook(kind=kind), rng=np.random.default_rng(0), notice=lambda m: None)
-    if kind == "aruco" and r.name == "flat":
-        pytest.skip("ArUco plates need the realistic renderer (no GL context here)")
-    (folder / "img").mkdir(parents=True)
-    views = camera_views(scene.rig)
-    samples, truth = [], []
-    for k, (q, j) in enumerate(zip(qs, joints)):
-        entry = {"q": [float(v) for v in q], "joint": j}
-        for c, cam in enumerate(("left", "right")):
-            img, depth = r.render(q, views[c])
-            cv2.imwrite(str(folder / "img" / f"{cam}_{k:03d}.png"), img)
-            entry[cam] = f"img/{cam}_{k:03d}.png"
-        samples.append(entry)
-        truth.append(scene.rig.project(scene.markers_world(q)))
-    r.close()
-    truth = np.array(truth)  # (S, 2, M, 2)
-    markers = ({"aruco": "DICT_4X4_50", "ids": [3, 7, 21, 42]} if kind == "aruco" else
-               {"blobs": {"left": truth[0, 0].tolist(), "right": truth[0, 1].tolist()}})
-    index = {"format": "projkin-images/1", "n_markers": scene.n_markers, "markers": markers,
-             "reference_q": [float(v) for v in scene.robot.q_reference], "samples": samples}
-    path = folder / "index.json"
-    path.write_text(json.dumps(index))
-    return path, truth
+    try:
+        return record_images(folder, scene, qs, joints, kind=kind, rng=np.random.default_rng(0))
+    except ValueError as e:
+        if "GL context" in str(e):
+            pytest.skip("ArUco plates need the realistic renderer (no GL context here)")
+        raise
 
 
 def trial_qs(scene, joints=(0, 2), offsets=(-0.3, 0.0, 0.3)):

@@ -8,7 +8,10 @@ set-up would give the ``projkin`` commands:
 - ``target.json``  the marker images at a goal configuration (``{"left", "right"}``) for ``servo``,
 - ``goal_q.json``  that goal configuration (``{"q": [[n]]}``), to check where the servo ends,
 - ``start.jsonl``  one servo input line: the readings and marker images at the start,
-- ``limits.json``  the robot's joint limits (``{"lower": [n], "upper": [n]}``).
+- ``limits.json``  the robot's joint limits (``{"lower": [n], "upper": [n]}``),
+- with ``--images discs|aruco``: ``images/`` — the same trial motions recorded as image files
+  (``projkin-images/1``, realistic renders when a GL context can be made) for
+  ``projkin trials-from-images``, and ``start_left.png``/``start_right.png`` for ``projkin detect``.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ def _points(a: np.ndarray) -> list:
 
 
 def write_demo(out: str, robot: str = "rx90", sigma: float = 0.1, seed: int = 0,
-               span: float = 0.6, positions: int = 9, goal_offset: float = 0.3) -> dict[str, str]:
+               span: float = 0.6, positions: int = 9, goal_offset: float = 0.3,
+               images: str | None = None) -> dict[str, str]:
     """Simulate trials, held-out configurations, a goal and a start, and write them into ``out``.
 
     Args:
@@ -39,6 +43,7 @@ def write_demo(out: str, robot: str = "rx90", sigma: float = 0.1, seed: int = 0,
         span: half-range of each trial motion (rad).
         positions: positions per trial motion.
         goal_offset: the goal and the start are drawn within ±goal_offset of the reference (rad).
+        images: None, or "discs" / "aruco": also record the trial motions as image files.
 
     Returns:
         ``{file name: path}`` of what was written.
@@ -74,6 +79,25 @@ def write_demo(out: str, robot: str = "rx90", sigma: float = 0.1, seed: int = 0,
     }
     for name, text in texts.items():
         pio.write_atomic(paths[name], text + "\n")
+    if images is not None:
+        import cv2
+
+        from projkin.sim.recording import record_images
+        from projkin.sim.render import CameraEffects, camera_views, make_renderer
+        from projkin.sim.render.realistic import PlateLook
+
+        effects = CameraEffects(blur_px=0.7, noise=2.0)
+        index, _ = record_images(os.path.join(out, "images"), scene, trials.q, trials.joint, kind=images,
+                                 effects=effects, rng=rng, notice=lambda m: print(f"note: {m}", file=sys.stderr))
+        paths["images/index.json"] = str(index)
+        r = make_renderer(scene, plate=PlateLook(kind=images), effects=effects, rng=rng, notice=lambda m: None)
+        try:
+            for cam, view in zip(("left", "right"), camera_views(scene.rig)):
+                img, _ = r.render(start, view)
+                paths[f"start_{cam}.png"] = os.path.join(out, f"start_{cam}.png")
+                cv2.imwrite(paths[f"start_{cam}.png"], img)
+        finally:
+            r.close()
     return paths
 
 
@@ -85,9 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (0)")
     p.add_argument("--span", type=float, default=0.6, help="trial motion half-range, rad (0.6)")
     p.add_argument("--positions", type=int, default=9, help="positions per trial motion (9)")
+    p.add_argument("--images", choices=("discs", "aruco"), default=None,
+                   help="also record the trial motions as image files (images/, projkin-images/1)")
     args = p.parse_args(argv)
     try:
-        paths = write_demo(args.out, args.robot, args.sigma, args.seed, args.span, args.positions)
+        paths = write_demo(args.out, args.robot, args.sigma, args.seed, args.span, args.positions,
+                           images=args.images)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
