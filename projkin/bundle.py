@@ -1,12 +1,13 @@
 """Bundle adjustment of a projective kinematic chain: residuals and analytic Jacobians (eq 26–29).
 
 The chain is parameterised about a reference configuration Q: M(q) = ∏ exp((q_i - Q_i) Ĥ_i) M_Q,
-each operator on its 10-dof chart Ĥ_i(δ) = S Ĥ_i⁰ S⁻¹ (design.md §3), each marker as a finite
-point (x, y, z, 1) of the conditioned frame. Cameras are fixed (they fix the projective gauge).
+each operator on the chart of its kind (`joints.JointKind`: Ĥ_i(δ) = S Ĥ_i⁰ S⁻¹, 10 dof for a
+rotation, docs/method.md §3, 6 for a translation, §9), each marker as a finite point (x, y, z, 1) of
+the conditioned frame. Cameras are fixed (they fix the projective gauge).
 
 Optionally (``rigidity > 0``) a soft *rigidity prior* ties the operators together: every joint of
 a rigid arm is one metric twist seen through the same H_PE, so all operators annihilate one dual
-absolute quadric, Ĥ_i Q* + Q* Ĥ_iᵀ = 0 (design.md §6). Q* (4×4 symmetric, unit norm) is estimated
+absolute quadric, Ĥ_i Q* + Q* Ĥ_iᵀ = 0 (docs/method.md §6; a prismatic joint's Ĥ_i Q* = 0, §9). Q* (4×4 symmetric, unit norm) is estimated
 with the chain. The truth satisfies the prior exactly, so it adds information without bias; it
 pins the directions a short trial motion leaves undetermined (a weak wrist joint that could
 otherwise drift to a degenerate operator that fits its own trial arc and nothing else).
@@ -21,7 +22,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .jacobian import prefix_suffix, projection_jacobian
-from .projective_rotation import chart_basis, chart_derivatives, expm_operator, frame_of
+from .joints import exponentials, kinds_of
+from .projective_rotation import chart_derivatives
 
 
 @dataclass
@@ -43,6 +45,7 @@ class ChainProblem:
         rigidity: weight of the rigidity prior (0: off), in pixels per unit of
             ‖Ĥ_i Q* + Q* Ĥ_iᵀ‖ / ‖Ĥ_i‖ with ‖Q*‖ = 1.
         quadric: (4, 4) current Q* (estimated from the operators when None and rigidity > 0).
+        joint_types: kind of each of the chain's joints (None: read off the operators).
     """
 
     t: np.ndarray
@@ -56,17 +59,26 @@ class ChainProblem:
     rigidity: float = 0.0
     quadric: np.ndarray | None = None
     free_camera: bool = False
+    joint_types: list[str] | None = None
 
     def __post_init__(self):
+        self.kinds = kinds_of(self.joint_types, self.operators)
+        self.joint_types = [k.name for k in self.kinds]
+        self.op_slices = {}
+        off = 0
+        for i in self.free_joints:
+            self.op_slices[i] = slice(off, off + self.kinds[i].dof)
+            off += self.kinds[i].dof
+        self.n_op = off
         if self.weights is None:
             self.weights = np.isfinite(self.obs).all(-1).astype(float)
         self.obs_filled = np.where(np.isfinite(self.obs), self.obs, 0.0)
         if self.rigidity > 0 and self.quadric is None:
-            self.quadric = common_quadric(self.operators)[0]
+            self.quadric = common_quadric(self.operators, joint_types=self.joint_types)[0]
         self._recentre()
 
     def _recentre(self) -> None:
-        self.bases = {i: chart_basis(self.operators[i]) for i in self.free_joints}
+        self.bases = {i: self.kinds[i].chart_basis(self.operators[i]) for i in self.free_joints}
         if self.free_camera:
             self.cameras = self.cameras.copy()
             self.cameras[1] /= np.linalg.norm(self.cameras[1])
@@ -89,27 +101,27 @@ class ChainProblem:
 
     @property
     def n_params(self) -> int:
-        return (10 * len(self.free_joints) + (3 * len(self.markers) if self.free_markers else 0)
+        return (self.n_op + (3 * len(self.markers) if self.free_markers else 0)
                 + self.n_camera + self.n_quadric)
 
     def cameras_at(self, x: np.ndarray) -> np.ndarray:
         """(2, 3, 4) cameras at x."""
         if not self.free_camera:
             return self.cameras
-        off = 10 * len(self.free_joints) + (3 * len(self.markers) if self.free_markers else 0)
+        off = self.n_op + (3 * len(self.markers) if self.free_markers else 0)
         cams = self.cameras.copy()
         cams[1] = cams[1] + np.tensordot(x[off : off + 7], self.camera_basis, axes=1)
         return cams
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
-        """Operators (n, 4, 4), markers (M, 4) and chart generators {joint: (10, 4, 4)} at x."""
+        """Operators (n, 4, 4), markers (M, 4) and chart generators {joint: (dof, 4, 4)} at x."""
         ops = self.operators.copy()
         gens = {}
-        for k, i in enumerate(self.free_joints):
-            ops[i], gens[i] = chart_derivatives(self.operators[i], self.bases[i], x[10 * k : 10 * k + 10])
+        for i in self.free_joints:
+            ops[i], gens[i] = chart_derivatives(self.operators[i], self.bases[i], x[self.op_slices[i]])
         markers = self.markers
         if self.free_markers:
-            off = 10 * len(self.free_joints)
+            off = self.n_op
             markers = np.c_[x[off : off + 3 * len(self.markers)].reshape(-1, 3), np.ones(len(self.markers))]
         return ops, markers, gens
 
@@ -118,28 +130,28 @@ class ChainProblem:
         return self.quadric + np.tensordot(x[len(x) - 9 :], self.quadric_basis, axes=1)
 
     def _prior(self, x: np.ndarray, ops: np.ndarray, gens: dict, with_jac: bool):
-        """Rigidity residuals (10 n,) and their Jacobian (10 n, n_params)."""
+        """Rigidity residuals (Σ_i len(prior_i),) and their Jacobian (…, n_params)."""
         Qs = self.quadric_at(x)
         n = len(ops)
         w = self.rigidity * self.op_scale  # (n,)
-        r = np.stack([_sym_coords(H @ Qs + Qs @ H.T) for H in ops]) * w[:, None]  # (n, 10)
+        r = [self.kinds[i].prior(ops[i], Qs) * w[i] for i in range(n)]
         if not with_jac:
-            return r.ravel(), None
-        J = np.zeros((n, 10, self.n_params))
-        for k, i in enumerate(self.free_joints):
-            G = gens[i] @ ops[i] - ops[i] @ gens[i]  # (10, 4, 4) dĤ_i/dδ
-            J[i, :, 10 * k : 10 * k + 10] = _sym_coords(G @ Qs + Qs @ G.transpose(0, 2, 1)).T * w[i]
+            return np.concatenate(r), None
+        J = [np.zeros((len(ri), self.n_params)) for ri in r]
+        for i in self.free_joints:
+            G = gens[i] @ ops[i] - ops[i] @ gens[i]  # (dof, 4, 4) dĤ_i/dδ
+            J[i][:, self.op_slices[i]] = self.kinds[i].prior(G, Qs).T * w[i]
         B = self.quadric_basis
         for i in range(n):
-            J[i, :, -9:] = _sym_coords(ops[i] @ B + B @ ops[i].T).T * w[i]
-        return r.ravel(), J.reshape(10 * n, -1)
+            J[i][:, -9:] = self.kinds[i].prior(ops[i][None], B).T * w[i]
+        return np.concatenate(r), np.vstack(J)
 
     def evaluate(self, x: np.ndarray, with_jac: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Weighted residuals (S·2·M·2,) and their Jacobian (S·2·M·2, n_params)."""
         ops, markers, gens = self.unpack(x)
         cameras = self.cameras_at(x)
         S, n = self.t.shape
-        E = expm_operator(ops, self.t)  # (S, n, 4, 4)
+        E = exponentials(ops, self.t, self.joint_types)  # (S, n, 4, 4)
         L, R = prefix_suffix(E)
         X = np.einsum("sij,mj->smi", R[:, 0], markers)  # (S, M, 4)
         m = np.einsum("cij,smj->scmi", cameras, X)  # (S, 2, M, 3)
@@ -159,7 +171,7 @@ class ChainProblem:
             U = np.einsum("scmad,sde->scmae", JGP, L[:, i])
             W = np.einsum("scmad,sde->scmae", JGP, L[:, i + 1])
             G = np.einsum("scmap,smq->scmapq", U, a) - np.einsum("scmap,smq->scmapq", W, b)
-            cols.append(np.einsum("scmapq,kpq->scmak", G, gens[i]))  # (S,2,M,2,10)
+            cols.append(np.einsum("scmapq,kpq->scmak", G, gens[i]))  # (S,2,M,2,dof)
         if self.free_markers:
             D = np.einsum("scmad,sde->scmae", JGP, R[:, 0])[..., :3]  # (S,2,M,2,3)
             Mn = len(markers)
@@ -192,7 +204,7 @@ class ChainProblem:
     def x0(self) -> np.ndarray:
         x = np.zeros(self.n_params)
         if self.free_markers:
-            off = 10 * len(self.free_joints)
+            off = self.n_op
             x[off : off + 3 * len(self.markers)] = self.markers[:, :3].ravel()
         return x
 
@@ -242,22 +254,26 @@ def _sym_matrix(c: np.ndarray) -> np.ndarray:
     return X
 
 
-def common_quadric(operators: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def common_quadric(operators: np.ndarray, weights: np.ndarray | None = None, joint_types=None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Dual absolute quadric Q* (4, 4), unit norm, shared by operators (n, 4, 4) in least squares.
 
-    Minimises Σ_i w_i ‖Ĥ_i Q + Q Ĥ_iᵀ‖² / ‖Ĥ_i‖² over symmetric unit Q (smallest singular vector
-    of the stacked 10n × 10 linear system). Returns ``(Q*, per-operator residuals (n,))``.
+    Minimises Σ_i w_i ‖prior_i(Ĥ_i, Q)‖² / ‖Ĥ_i‖² over symmetric unit Q, prior_i the rigidity
+    condition of joint i's kind (Ĥ Q + Q Ĥᵀ for a rotation, Ĥ Q for a translation): the
+    smallest singular vector of the stacked linear system. Returns ``(Q*, per-operator
+    residuals (n,))``.
     """
     ops = np.asarray(operators, dtype=float)
+    kinds = kinds_of(joint_types, ops)
     basis = _sym_matrix(np.eye(10))  # (10, 4, 4)
     w = np.ones(len(ops)) if weights is None else np.asarray(weights, dtype=float)
     blocks = []
-    for H, wi in zip(ops, w):
+    for H, wi, kind in zip(ops, w, kinds):
         Hn = H / np.linalg.norm(H)
-        blocks.append(np.sqrt(wi) * _sym_coords(Hn @ basis + basis @ Hn.T).T)  # (10 eq, 10 unknowns)
+        blocks.append(np.sqrt(wi) * kind.prior(Hn[None], basis).T)  # (equations, 10 unknowns)
     _, _, Vt = np.linalg.svd(np.vstack(blocks))
     Q = _sym_matrix(Vt[-1])
-    res = np.array([np.linalg.norm(_sym_coords(H @ Q + Q @ H.T)) / np.linalg.norm(H) for H in ops])
+    res = np.array([np.linalg.norm(kind.prior(H, Q)) / np.linalg.norm(H) for H, kind in zip(ops, kinds)])
     return Q, res
 
 
@@ -307,7 +323,7 @@ def solve(
     rigid frame seen through the one fixed H_PE, so its conditioning cannot explode, while
     degenerate operators can still mimic short arcs of a trial motion.
     """
-    n_op = 10 * len(problem.free_joints)
+    n_op = problem.n_op
     lower = np.full(problem.n_params, -np.inf)
     upper = np.full(problem.n_params, np.inf)
     lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
@@ -349,13 +365,7 @@ def solve(
 
 def _frame_conditioning(problem: ChainProblem) -> np.ndarray:
     """(len(free_joints),) condition numbers of the free operators' frames H_J."""
-    out = []
-    for i in problem.free_joints:
-        try:
-            out.append(np.linalg.cond(frame_of(problem.operators[i])))
-        except (ValueError, np.linalg.LinAlgError):
-            out.append(np.inf)
-    return np.array(out)
+    return np.array([problem.kinds[i].conditioning(problem.operators[i]) for i in problem.free_joints])
 
 
 def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[int]]:
@@ -371,7 +381,7 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
     for v, sv in zip(Vt, s):
         if sv > tol * s[0]:
             continue
-        for k, i in enumerate(problem.free_joints):
-            if np.sum(v[10 * k : 10 * k + 10] ** 2) > 0.2 and i not in weak:
+        for i in problem.free_joints:
+            if np.sum(v[problem.op_slices[i]] ** 2) > 0.2 and i not in weak:
                 weak.append(i)
     return cond, weak

@@ -1,7 +1,8 @@
 """Projective robot calibration from trial motions: stereo frame → joints → chain (eq 26–29).
 
 1. Fundamental matrix from all correspondences, canonical cameras, triangulation, conditioning.
-2. Per joint: linear initialisation from all positions of its trial motion, then step 1 (eq 26):
+2. Per joint: linear initialisation from all positions of its trial motion (by its kind, `joints`:
+   markers on circles for a revolute joint, on lines for a prismatic one), then step 1 (eq 26):
    that joint alone, markers fixed.
 3. Step 2 (eq 27): the whole chain, markers fixed. Step 3 (eq 28): markers free too, with a
    robust loss, outlier rejection, and a final least-squares pass on the inliers.
@@ -19,10 +20,9 @@ import numpy as np
 
 from . import stereo
 from .bundle import ChainProblem, common_quadric, rank_report, solve
+from .joints import KINDS, JointKind, check_joint_types
 from .kinematics import forward, operators_at_zero
 from .model import JointReport, ProjectiveModel
-from .projective_rotation import (circle_inliers, expm_operator, operator_candidates,
-                                  operator_from_images)
 from .trials import TrialData
 
 ProgressFn = Callable[[str, float], None]
@@ -52,6 +52,7 @@ def check_trials(trials: TrialData) -> None:
         raise ValueError("trials: q, joint, left and right must have one row per sample")
     if not np.isfinite(trials.q).all():
         raise ValueError("trials: q contains NaN or inf")
+    check_joint_types(trials.joint_types, trials.n_joints)
     vis = trials.visible()
     if not vis.any():
         raise ValueError("trials: no marker is visible in both images in any sample")
@@ -87,19 +88,20 @@ def _frame(trials: TrialData, threshold_px: float):
 
 
 
-def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i: float) -> np.ndarray:
+def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i: float,
+                         kind: JointKind) -> np.ndarray:
     """(M, 4) markers at the reference angle: every position's triangulation carried there by
     exp((Q_i - θ_k) Ĥ), then the per-coordinate median (robust to a bad position)."""
-    E = expm_operator(H, Q_i - theta)  # (K, 4, 4)
+    E = kind.exp(H, Q_i - theta)  # (K, 4, 4)
     moved = _dehomogenise(np.einsum("kij,kmj->kmi", E, pts))  # (K, M, 4), NaN where unseen
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN markers stay NaN
         return np.nanmedian(moved, axis=0)
 
 
-def _joint_problem(H0, pts, theta, Q_i, obs, cameras) -> tuple[ChainProblem, np.ndarray]:
+def _joint_problem(H0, pts, theta, Q_i, obs, cameras, kind: JointKind) -> tuple[ChainProblem, np.ndarray]:
     """Step 1 (eq 26) set-up for one joint: its operator free, markers fixed at the reference."""
-    M_ref = _transported_markers(H0, pts, theta, Q_i)
+    M_ref = _transported_markers(H0, pts, theta, Q_i, kind)
     known = np.isfinite(M_ref[:, 0])
     prob = ChainProblem(
         t=(theta - Q_i)[:, None],
@@ -109,6 +111,7 @@ def _joint_problem(H0, pts, theta, Q_i, obs, cameras) -> tuple[ChainProblem, np.
         markers=np.where(known[:, None], M_ref, np.r_[0.0, 0.0, 0.0, 1.0]),
         free_joints=[0],
         free_markers=False,
+        joint_types=[kind.name],
     )
     return prob, M_ref
 
@@ -122,28 +125,28 @@ def _trimmed_cost(err: np.ndarray, keep: float = 0.75) -> float:
 
 
 def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subsets: int = 8,
-                n_refine: int = 3):
+                n_refine: int = 3, kind: JointKind = KINDS["revolute"]):
     """Initial operator of one joint and its step-1 fit (robust to bad positions and markers).
 
-    Images off their marker's circle (`circle_inliers`: RANSAC per marker and camera) are left
-    out first. Candidates: the linear estimates from the images (`operator_from_images`) and from
-    the triangulated points (`operator_candidates`), from all positions and from random subsets
+    Images off their marker's path (a circle or a line, `JointKind.inliers`: RANSAC per marker and
+    camera) are left out first. Candidates: the linear estimates of the joint's kind from the
+    images (`JointKind.from_images`) and from the triangulated points (`JointKind.candidates`), from all positions and from random subsets
     of positions (RANSAC over positions: a subset free of outliers gives a clean estimate). Each
     is scored by the trimmed image error it explains; the best few are refined (step 1, robust
     loss), the best kept. Returns the step-1 problem, its markers and the errors of all images.
     """
-    keep = circle_inliers(obs, theta, threshold_px)  # (K, 2, M)
+    keep = kind.inliers(obs, theta, threshold_px)  # (K, 2, M)
     obs_in = np.where(keep[..., None], obs, np.nan)
     pts_in = np.where(keep.all(axis=1)[..., None], pts, np.nan)
 
     def linear(sub):
         found = []
         try:
-            found.append(operator_from_images(obs_in[sub], theta[sub] - Q_i, cameras)[0])
+            found.append(kind.from_images(obs_in[sub], theta[sub] - Q_i, cameras)[0])
         except (ValueError, np.linalg.LinAlgError):
             pass
         try:
-            found.extend(operator_candidates(pts_in[sub], theta[sub]))
+            found.extend(kind.candidates(pts_in[sub], theta[sub]))
         except (ValueError, np.linalg.LinAlgError):
             pass
         return found
@@ -158,12 +161,12 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
         raise ValueError("the linear initialisation is degenerate for every subset of positions")
     scored = []
     for H0 in candidates:
-        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras)
+        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras, kind)
         scored.append((_trimmed_cost(prob.observation_errors()), H0))
     scored.sort(key=lambda c: c[0])
     best = None
     for _, H0 in scored[:n_refine]:
-        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras)
+        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras, kind)
         solve(prob, loss="soft_l1", f_scale=1.0, max_nfev=50)
         cost = _trimmed_cost(prob.observation_errors())
         if best is None or cost < best[0]:
@@ -173,12 +176,12 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
     return prob, M_ref, _on_observations(prob, obs * known).observation_errors()
 
 
-def _robust_quadric(ops: np.ndarray, iterations: int = 5) -> np.ndarray:
+def _robust_quadric(ops: np.ndarray, joint_types: list[str], iterations: int = 5) -> np.ndarray:
     """Q* shared by the operators, by iteratively reweighted least squares: a joint whose linear
     initialisation went astray gets little say in the quadric it will be pulled towards."""
     w = np.ones(len(ops))
     for _ in range(iterations):
-        Qs, res = common_quadric(ops, w)
+        Qs, res = common_quadric(ops, w, joint_types)
         scale = max(float(np.median(res)), 1e-12)
         w = 1.0 / np.maximum(res, scale) ** 2
     return Qs
@@ -203,6 +206,7 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
          thorough=frozenset()) -> _Fit:
     """Stereo frame, step 1 per joint, step 2, step 3 with outlier rejection (one pass)."""
     n = trials.n_joints
+    types = trials.types()
     lo, hi = span
 
     def at(f):  # this pass's share of the overall progress
@@ -223,7 +227,7 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
         try:
             effort = dict(n_subsets=32, n_refine=8) if i in thorough else {}
             prob, M_ref, err = _joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng,
-                                           threshold_px, **effort)
+                                           threshold_px, kind=KINDS[types[i]], **effort)
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
         ops_Q[i] = prob.operators[0]
@@ -247,14 +251,15 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
     t_all = trials.q - Q
     chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=ops_Q, markers=M_Q,
                          free_joints=list(range(n)), free_markers=False, rigidity=rigidity,
-                         quadric=_robust_quadric(ops_Q) if rigidity > 0 else None)
+                         quadric=_robust_quadric(ops_Q, types) if rigidity > 0 else None,
+                         joint_types=types)
     solve(chain, loss="soft_l1", f_scale=1.0, max_nfev=50)
 
     # --- Step 3 (eq 28): markers free, robust, then outliers out and a least-squares pass ----
     report("step 3: chain and markers free", at(0.6))
     chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=chain.operators,
                          markers=chain.markers, free_joints=list(range(n)), free_markers=True,
-                         rigidity=rigidity, quadric=chain.quadric)
+                         rigidity=rigidity, quadric=chain.quadric, joint_types=types)
     if loss != "linear":
         solve(chain, loss=loss, f_scale=1.0, max_nfev=100)
     report("step 3: final least-squares pass", at(0.85))
@@ -296,7 +301,7 @@ def _on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | N
     return ChainProblem(t=chain.t, obs=obs, cameras=chain.cameras, operators=chain.operators,
                         markers=chain.markers, free_joints=list(chain.free_joints),
                         free_markers=chain.free_markers, rigidity=chain.rigidity,
-                        quadric=chain.quadric,
+                        quadric=chain.quadric, joint_types=chain.joint_types,
                         free_camera=chain.free_camera if free_camera is None else free_camera)
 
 
@@ -406,8 +411,9 @@ def calibrate(
         per_joint.append(jr.rms_free_px)
 
     # --- Operators and markers at zero (eq 16) -----------------------------------------------
-    ops_zero = operators_at_zero(chain.operators, Q)
-    H_Q = forward(ops_zero, Q)
+    types = trials.types()
+    ops_zero = operators_at_zero(chain.operators, Q, types)
+    H_Q = forward(ops_zero, Q, types)
     markers_zero = np.linalg.solve(H_Q, chain.markers.T).T
     outliers = [[int(s), int(m), int(c)] for s, c, m in zip(*np.nonzero(rejected))]
     report("done", 1.0)
@@ -425,4 +431,5 @@ def calibrate(
         warnings=notes,
         reference_q=Q,
         n_observations=int(used.sum()),
+        joint_types=types,
     )

@@ -25,6 +25,7 @@ from projkin.trials import FORMAT_TRIALS, TrialData
 __all__ = [
     "FORMAT_MODEL",
     "FORMAT_TRIALS",
+    "JOINT_TYPES",
     "MAX_ABS_ANGLE",
     "MAX_ABS_PIXEL",
     "MIN_MARKERS",
@@ -36,6 +37,7 @@ __all__ = [
     "loads",
     "model_from_json",
     "model_to_json",
+    "parse_joint_types",
     "parse_joints",
     "parse_points",
     "save_model",
@@ -213,7 +215,7 @@ def parse_points(x: Any, where: _Where | str | None, n_markers: int) -> np.ndarr
 
 
 def parse_joints(x: Any, where: _Where | str | None, n_joints: int) -> np.ndarray:
-    """(n_joints,) joint angles in radians from a JSON list of numbers."""
+    """(n_joints,) joint readings (radians; metres for prismatic joints) from a JSON list of numbers."""
     where = where if isinstance(where, _Where) else _Where(None, where or "")
     items = _list(x, where, f"a list of {n_joints} joint angles")
     if len(items) != n_joints:
@@ -368,7 +370,28 @@ def write_atomic(path: str | os.PathLike, text: str) -> None:
 # --------------------------------------------------------------------------------------------
 # Trial data: projkin-trials/1
 
-_TRIALS_KEYS = ("format", "image_size", "n_markers", "reference_q", "samples")
+_TRIALS_KEYS = ("format", "image_size", "n_markers", "reference_q", "samples", "joint_types")
+JOINT_TYPES = ("revolute", "prismatic")
+
+
+def parse_joint_types(x: Any, where: _Where, n_joints: int) -> list[str]:
+    """``joint_types``: one of "revolute" / "prismatic" per joint; ``null`` or absent: all revolute."""
+    if x is None:
+        return ["revolute"] * n_joints
+    items = _list(x, where, f'a list of {n_joints} joint types ("revolute" or "prismatic")')
+    if len(items) != n_joints:
+        raise where.error(f"expected {n_joints} joint types (one per joint), got {len(items)}")
+    for i, v in enumerate(items):
+        if v not in JOINT_TYPES:
+            raise where.index(i).error(f'expected "revolute" or "prismatic", got {_show(v)}')
+    return list(items)
+
+
+def _parse_distortion(x: Any, where: _Where) -> dict | None:
+    """``distortion``: the lens model per camera (an object), or ``null`` for pinhole cameras."""
+    if x is None:
+        return None
+    return _object(x, where, "an object (the lens model per camera) or null")
 
 
 def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> TrialData:
@@ -420,8 +443,11 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
     if obj.get("reference_q") is not None:
         reference_q = parse_joints(obj["reference_q"], w.key("reference_q"), n_joints)
 
+    joint_types = None
+    if obj.get("joint_types") is not None:
+        joint_types = parse_joint_types(obj["joint_types"], w.key("joint_types"), n_joints)
     t = TrialData(image_size=image_size, q=q, joint=joint, left=left, right=right, reference_q=reference_q,
-                  meta={k: v for k, v in obj.items() if k not in _TRIALS_KEYS})
+                  meta={k: v for k, v in obj.items() if k not in _TRIALS_KEYS}, joint_types=joint_types)
     _check_trials_usable(t, w)
     return t
 
@@ -477,6 +503,8 @@ def trials_to_json(t: TrialData) -> dict:
     }
     if t.reference_q is not None:
         out["reference_q"] = [float(v) for v in np.asarray(t.reference_q, dtype=float)]
+    if t.joint_types is not None:
+        out["joint_types"] = [str(v) for v in t.joint_types]
     out["samples"] = [
         {
             "q": [float(v) for v in t.q[s]],
@@ -526,6 +554,8 @@ def model_to_json(m: ProjectiveModel) -> dict:
         "outliers": [[int(v) for v in o] for o in m.outliers],
         "joints": [asdict(r) if is_dataclass(r) else dict(r) for r in m.joints],
         "warnings": [str(s) for s in m.warnings],
+        "joint_types": [str(v) for v in m.joint_types],
+        "distortion": m.distortion,
     })
 
 
@@ -597,6 +627,9 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
         kwargs["image_size"] = _image_size(obj["image_size"], w.key("image_size"))
     if obj.get("reference_q") is not None:
         kwargs["reference_q"] = parse_joints(obj["reference_q"], w.key("reference_q"), n)
+    # Optional on reading: model files written before these fields existed still load.
+    kwargs["joint_types"] = parse_joint_types(obj.get("joint_types"), w.key("joint_types"), n)
+    kwargs["distortion"] = _parse_distortion(obj.get("distortion"), w.key("distortion"))
     if obj.get("n_observations") is not None:
         kwargs["n_observations"] = _integer(obj["n_observations"], w.key("n_observations"), 0, None, "a count")
     outliers = []

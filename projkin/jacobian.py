@@ -42,13 +42,15 @@ def projection_jacobian(m: np.ndarray) -> np.ndarray:
     return J
 
 
-def point_jacobian(operators: np.ndarray, markers: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def point_jacobian(operators: np.ndarray, markers: np.ndarray, q: np.ndarray, joint_types=None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """J_H (eq 21) of every marker: d M(q) / d q.
 
     Args:
         operators: (n, 4, 4) operators at zero.
         markers: (M, 4) markers at zero.
         q: (..., n).
+        joint_types: the joints' kinds (None: read off the operators).
 
     Returns:
         X: (..., M, 4) marker points M(q).
@@ -56,7 +58,7 @@ def point_jacobian(operators: np.ndarray, markers: np.ndarray, q: np.ndarray) ->
     """
     operators = np.asarray(operators, dtype=float)
     q = _check_q(q, len(operators))
-    E = joint_exponentials(operators, q)
+    E = joint_exponentials(operators, q, joint_types)
     L, R = prefix_suffix(E)
     # R[..., i] M₀ for i = 0..n-1 is E_{i+1}…Eₙ M₀, the marker seen from just before joint i+1.
     RM = np.einsum("...kij,mj->...kmi", R[..., :-1, :, :], markers)  # (..., n, M, 4)
@@ -77,7 +79,7 @@ def image_jacobian(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, n
         J: (..., 2, M, 2, n): J[..., c, m] = d(pixel of marker m in camera c)/dq.
         s: (..., 2, M, 2) predicted pixels.
     """
-    X, JH = point_jacobian(model.operators, model.markers, q)
+    X, JH = point_jacobian(model.operators, model.markers, q, model.joint_types)
     P = model.cameras  # (2, 3, 4)
     m = np.einsum("cij,...mj->...cmi", P, X)  # (..., 2, M, 3)
     JG = projection_jacobian(m)  # (..., 2, M, 2, 3)

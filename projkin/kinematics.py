@@ -1,6 +1,8 @@
 """Projective forward kinematics: H(q) = exp(q₁Ĥ₁)…exp(qₙĤₙ) (eq 10), operators at Q (eq 16).
 
-Markers rigid with the flange move as M(q) = H(q) M₀ and are seen at m ≃ P M(q).
+Markers rigid with the flange move as M(q) = H(q) M₀ and are seen at m ≃ P M(q). Every function
+takes the joints' kinds as ``joint_types`` (revolute or prismatic, `joints`); None reads them off the
+operators (a prismatic joint's operator is nilpotent).
 """
 
 from __future__ import annotations
@@ -8,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .model import ProjectiveModel
-from .projective_rotation import expm_operator
+from .joints import exponentials, kinds_of
 
 
 def _check_operators(operators: np.ndarray) -> np.ndarray:
@@ -27,11 +29,11 @@ def _check_q(q: np.ndarray, n_joints: int) -> np.ndarray:
     return q
 
 
-def joint_exponentials(operators: np.ndarray, q: np.ndarray) -> np.ndarray:
+def joint_exponentials(operators: np.ndarray, q: np.ndarray, joint_types=None) -> np.ndarray:
     """(..., n, 4, 4) exp(q_i Ĥ_i) for operators (n, 4, 4) and q (..., n)."""
     operators = _check_operators(operators)
     q = _check_q(q, len(operators))
-    return expm_operator(operators, q)
+    return exponentials(operators, q, joint_types)
 
 
 def chain(E: np.ndarray) -> np.ndarray:
@@ -42,12 +44,12 @@ def chain(E: np.ndarray) -> np.ndarray:
     return H
 
 
-def forward(operators: np.ndarray, q: np.ndarray) -> np.ndarray:
+def forward(operators: np.ndarray, q: np.ndarray, joint_types=None) -> np.ndarray:
     """H(q) (eq 10): operators (n, 4, 4), q (..., n) → (..., 4, 4)."""
-    return chain(joint_exponentials(operators, q))
+    return chain(joint_exponentials(operators, q, joint_types))
 
 
-def operators_at(operators: np.ndarray, Q: np.ndarray) -> np.ndarray:
+def operators_at(operators: np.ndarray, Q: np.ndarray, joint_types=None) -> np.ndarray:
     """Operators at configuration Q (eq 16): Ĥ_i(Q) = H_{<i}(Q) Ĥ_i H_{<i}(Q)⁻¹.
 
     Args:
@@ -62,18 +64,19 @@ def operators_at(operators: np.ndarray, Q: np.ndarray) -> np.ndarray:
     if Q.ndim != 1:
         raise ValueError(f"Q: expected shape ({len(operators)},), got {Q.shape}")
     out = np.empty_like(operators)
-    E = joint_exponentials(operators, Q)
+    kinds = kinds_of(joint_types, operators)
+    E = joint_exponentials(operators, Q, joint_types)
     L = np.eye(4)
     L_inv = np.eye(4)
     for i in range(len(operators)):
         out[i] = L @ operators[i] @ L_inv
         L = L @ E[i]
         # exp(θĤ)⁻¹ = exp(-θĤ): exact and cheaper than a general inverse.
-        L_inv = expm_operator(operators[i], -Q[i]) @ L_inv
+        L_inv = kinds[i].exp(operators[i], -Q[i]) @ L_inv
     return out
 
 
-def operators_at_zero(operators_Q: np.ndarray, Q: np.ndarray) -> np.ndarray:
+def operators_at_zero(operators_Q: np.ndarray, Q: np.ndarray, joint_types=None) -> np.ndarray:
     """Inverse of `operators_at`: from operators at Q (n, 4, 4) back to operators at zero.
 
     Joint by joint: Ĥ_i = H_{<i}(Q)⁻¹ Ĥ_i(Q) H_{<i}(Q), where H_{<i}(Q) only involves the operators
@@ -82,21 +85,22 @@ def operators_at_zero(operators_Q: np.ndarray, Q: np.ndarray) -> np.ndarray:
     operators_Q = _check_operators(operators_Q)
     Q = _check_q(Q, len(operators_Q))
     out = np.empty_like(operators_Q)
+    kinds = kinds_of(joint_types, operators_Q)  # conjugation keeps a joint's kind
     L = np.eye(4)
     L_inv = np.eye(4)
     for i in range(len(operators_Q)):
         out[i] = L_inv @ operators_Q[i] @ L
-        L = L @ expm_operator(out[i], Q[i])
-        L_inv = expm_operator(out[i], -Q[i]) @ L_inv
+        L = L @ kinds[i].exp(out[i], Q[i])
+        L_inv = kinds[i].exp(out[i], -Q[i]) @ L_inv
     return out
 
 
-def markers_at(operators: np.ndarray, markers: np.ndarray, q: np.ndarray) -> np.ndarray:
+def markers_at(operators: np.ndarray, markers: np.ndarray, q: np.ndarray, joint_types=None) -> np.ndarray:
     """Marker points M(q) = H(q) M₀: markers (M, 4), q (..., n) → (..., M, 4)."""
     markers = np.asarray(markers, dtype=float)
     if markers.ndim != 2 or markers.shape[1] != 4:
         raise ValueError(f"markers: expected shape (n_markers, 4), got {markers.shape}")
-    H = forward(operators, q)
+    H = forward(operators, q, joint_types)
     return np.einsum("...ij,mj->...mi", H, markers)
 
 
@@ -112,7 +116,7 @@ def predict(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarr
         behind a camera (non-positive projective depth in the model's oriented frame).
     """
     q = _check_q(q, model.n_joints)
-    X = markers_at(model.operators, model.markers, q)  # (..., M, 4)
+    X = markers_at(model.operators, model.markers, q, model.joint_types)  # (..., M, 4)
     out = []
     for P in (model.P_left, model.P_right):
         m = X @ P.T

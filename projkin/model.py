@@ -35,6 +35,9 @@ class ProjectiveModel:
         outliers: list of [sample, marker, camera] rejected (camera 0 = left, 1 = right).
         joints: per-joint fit report.
         warnings: human-readable warnings (degeneracy, rank deficiency, ...).
+        joint_types: one of "revolute" / "prismatic" per joint (default all revolute); a
+            prismatic joint's operator is a projective translation (docs/method.md §9).
+        distortion: the lens model fitted per camera, or None for pinhole cameras.
     """
 
     operators: np.ndarray
@@ -50,6 +53,14 @@ class ProjectiveModel:
     warnings: list[str] = field(default_factory=list)
     reference_q: np.ndarray | None = None
     n_observations: int = 0
+    joint_types: list[str] | None = None
+    distortion: dict | None = None
+
+    def __post_init__(self) -> None:
+        if self.joint_types is None:
+            self.joint_types = ["revolute"] * int(np.shape(self.operators)[0])
+        else:
+            self.joint_types = list(self.joint_types)
 
     @property
     def n_joints(self) -> int:

@@ -18,11 +18,12 @@ class TrialData:
 
     Attributes:
         image_size: (width, height) in pixels.
-        q: (n_samples, n_joints) joint readings in radians.
+        q: (n_samples, n_joints) joint readings (radians, or metres for prismatic joints).
         joint: (n_samples,) index of the joint moving in that sample's trial motion, -1 for
             samples taken elsewhere (``null`` in the file).
         left, right: (n_samples, n_markers, 2) pixel coordinates, NaN where a marker is missing.
         reference_q: (n_joints,) configuration shared by the trial motions, or None to infer it.
+        joint_types: "revolute" (radians) or "prismatic" (metres) per joint; None: all revolute.
     """
 
     image_size: tuple[int, int]
@@ -32,6 +33,11 @@ class TrialData:
     right: np.ndarray
     reference_q: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    joint_types: list[str] | None = None
+
+    def types(self) -> list[str]:
+        """The joint types, all revolute unless given."""
+        return list(self.joint_types) if self.joint_types is not None else ["revolute"] * self.n_joints
 
     @property
     def n_samples(self) -> int:
