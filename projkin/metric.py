@@ -52,9 +52,9 @@ import numpy as np
 from scipy.linalg import rq
 from scipy.optimize import least_squares
 
+from .joints import KINDS, PRISMATIC, infer_joint_types
 from .kinematics import forward, operators_at
 from .model import ProjectiveModel
-from .projective_rotation import manifold_error
 from .trials import TrialData
 
 __all__ = [
@@ -67,6 +67,7 @@ __all__ = [
     "count_directions",
     "decompose_camera",
     "format_table",
+    "place_slides",
     "plane_at_infinity",
     "report_markdown",
     "self_calibrate",
@@ -80,6 +81,7 @@ NEAR_PARALLEL_DEG = 10.0  # below this (and above PARALLEL_TOL_DEG) a common nor
 DIRECTION_TOL_DEG = 1.0  # axis directions closer than this count as one direction
 TRIAL_SPAN = 0.6  # rad, half-range of the synthetic trial motions when no trials are given
 TRIAL_POSITIONS = 9
+SLIDE_SPAN = 0.15  # m, half-range of a prismatic joint's synthetic trial motion
 
 
 # --------------------------------------------------------------------------------------------
@@ -150,14 +152,21 @@ def plane_at_infinity(operators: np.ndarray) -> tuple[np.ndarray, float]:
     (spanning its column space) lie on π∞. Solved by SVD of ``[Ĥ_1/‖Ĥ_1‖ … Ĥ_k/‖Ĥ_k‖]`` (4, 4k).
 
     Args:
-        operators: (k, 4, 4) projective rotations (k ≥ 2, at least two non-parallel axes).
+        operators: (k, 4, 4) projective rotations and translations (slides are recognised as
+            nilpotent operators and also contribute their kernel plane, π∞ itself).
 
     Returns:
         ``(pi (4,) unit, conditioning)`` where conditioning is σ₄/σ₃ of that matrix (near 0: well
         determined; near 1: all axes parallel, π∞ undetermined; 1 when σ₃ vanishes).
     """
     ops = _check_operators(operators)
-    stack = np.concatenate([H / np.linalg.norm(H) for H in ops], axis=1)  # (4, 4k)
+    blocks = [H / np.linalg.norm(H) for H in ops]
+    for H, kind in zip(ops, infer_joint_types(ops)):
+        if kind == PRISMATIC:
+            # A slide a bᵀ has b ≃ π∞ itself (docs/method.md §9): π∞ᵀ (I - b bᵀ) = 0.
+            b = np.linalg.svd(H)[2][0]
+            blocks.append(np.eye(4) - np.outer(b, b))
+    stack = np.concatenate(blocks, axis=1)  # (4, 4k + 4 slides)
     U, s, _ = np.linalg.svd(stack)
     if s[2] < 1e-9 * s[0]:  # rank 2: every column space is the same plane (parallel axes)
         return U[:, 3], 1.0
@@ -229,7 +238,9 @@ def twist_axes(operators: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.nda
     """Axis lines of operators (n, 4, 4) in the frame of the upgrade H (4, 4).
 
     ``T_i = H Ĥ_i H⁻¹`` should be a unit twist; its skew part gives the direction ``w_i`` and
-    ``c_i = w_i × v_i / ‖w_i‖²`` the point of the axis nearest the origin.
+    ``c_i = w_i × v_i / ‖w_i‖²`` the point of the axis nearest the origin. A slide (nilpotent
+    operator) should be ``[[0, v], [0, 0]]``: its direction is v, and it has no axis point (the
+    frame's origin is returned; see `_velocities` for v itself).
 
     Returns:
         ``(points (n, 3), unit directions (n, 3), twist_error (n,))`` where twist_error is
@@ -238,14 +249,21 @@ def twist_axes(operators: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.nda
     ops = _check_operators(operators)
     H = _as_array(H, (4, 4), "H")
     T = H[None] @ ops @ np.linalg.inv(H)[None]
+    pris = np.array([k == PRISMATIC for k in infer_joint_types(ops)])
     w = _unskew(T[:, :3, :3])
     v = T[:, :3, 3]
-    c = np.cross(w, v) / np.sum(w * w, axis=1, keepdims=True)
-    ideal = np.zeros_like(T)
-    ideal[:, :3, :3] = _skew(w)
-    ideal[:, :3, 3] = -np.einsum("nij,nj->ni", _skew(w), c)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.cross(w, v) / np.sum(w * w, axis=1, keepdims=True)
+    c[pris] = 0.0
+    w[pris] = v[pris]
+    ideal = _twist_matrices(w, c, pris)
     err = np.linalg.norm(T - ideal, axis=(1, 2)) / np.linalg.norm(ideal, axis=(1, 2))
     return c, _unit(w), err
+
+
+def _velocities(operators: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """(n, 3) translation part v of H Ĥ_i H⁻¹: a slide's velocity per unit reading."""
+    return (H[None] @ np.asarray(operators, dtype=float) @ np.linalg.inv(H)[None])[:, :3, 3]
 
 
 def decompose_camera(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -458,6 +476,7 @@ class MetricResult:
         axis_points, axis_dirs: (n, 3) a point on each axis and its unit direction, at q = 0
             (a positive joint angle turns right-handed about the direction). The point is the
             foot of the common normal with the next axis (the last axis: with the previous one).
+            A slide has a direction only: its line is drawn through the next revolute axis.
         dh: (n-1, 4) DH rows ``(d, a, alpha, theta)`` of consecutive axes (lengths scaled,
             radians, a signed); NaN where undefined (row 0's d and theta need a base frame).
             Conventions: `ChainGeometry`.
@@ -471,6 +490,10 @@ class MetricResult:
         rms_px: RMS pixel distance of the metric model to the image points it was fitted to.
         n_points: number of image points of that fit.
         linear: the same summary (angles, lengths, K) from the linear upgrade alone.
+        joint_types: "revolute" / "prismatic" per joint.
+        slide_speeds: (n,) base-frame length per metre of each slide's reading (NaN: revolute).
+        metres_per_unit: metres per unit of the base frame's lengths, known from the slides'
+            readings in metres (NaN without a slide: a revolute arm's scale is unobservable).
     """
 
     axis_angles_deg: np.ndarray
@@ -493,6 +516,15 @@ class MetricResult:
     n_points: int = 0
     data: str = ""
     linear: dict = field(default_factory=dict)
+    joint_types: list[str] | None = None
+    slide_speeds: np.ndarray | None = None
+    metres_per_unit: float = float("nan")
+
+    @property
+    def prismatic(self) -> np.ndarray:
+        """(n,) bool: which joints slide."""
+        types = self.joint_types or ["revolute"] * self.n_joints
+        return np.array([t == PRISMATIC for t in types])
 
     @property
     def n_joints(self) -> int:
@@ -508,9 +540,13 @@ class MetricResult:
         q = np.asarray(q, dtype=float)
         if q.shape[-1:] != (n,) or not np.isfinite(q).all():
             raise ValueError(f"q: expected finite (..., {n}) joint angles, got shape {q.shape}")
-        T = _twist_matrices(self.axis_dirs, self.axis_points)  # (n, 4, 4)
-        s, k = np.sin(q)[..., None, None], (1 - np.cos(q))[..., None, None]
-        return np.eye(4) + s * T + k * (T @ T)  # (..., n, 4, 4)
+        pris = self.prismatic
+        w = self.axis_dirs
+        if pris.any():
+            w = np.where(pris[:, None], self.axis_dirs * np.nan_to_num(self.slide_speeds)[:, None], w)
+        T = _twist_matrices(w, self.axis_points, pris)  # (n, 4, 4)
+        f, g = _exp_coefficients(q, pris)
+        return np.eye(4) + f[..., None, None] * T + g[..., None, None] * (T @ T)  # (..., n, 4, 4)
 
     def axes_at(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
         """Axis lines at configuration q (n,) in the base frame: ``(points (n, 3), dirs (n, 3))``.
@@ -554,7 +590,15 @@ class MetricResult:
             "T_world_right": plain(self.T_world_right),
             "axes": {"points": plain(self.axis_points), "directions": plain(self.axis_dirs)},
             "dh": {"columns": ["d", "a", "alpha_deg", "theta_deg"],
-                   "rows": plain(np.c_[self.dh[:, :2], np.degrees(self.dh[:, 2:])])},
+                   "rows": plain(np.c_[self.dh[:, :2], np.degrees(self.dh[:, 2:])]),
+                   # Joint i's variable: theta_i (revolute) or d_i (prismatic, a length).
+                   "variables": ["d" if p else "theta" for p in self.prismatic[:-1]]},
+            "joint_types": [str(t) for t in (self.joint_types or ["revolute"] * self.n_joints)],
+            "slides": [{"joint": int(i), "direction": plain(self.axis_dirs[i]),
+                        "angle_to_previous_deg": plain(self.axis_angles_deg[i - 1]) if i > 0 else None,
+                        "angle_to_next_deg": plain(self.axis_angles_deg[i]) if i < self.n_joints - 1 else None}
+                       for i in np.flatnonzero(self.prismatic)],
+            "metres_per_unit": _nan_to_none(float(self.metres_per_unit)),
             "markers": plain(self.markers),
             "H_upgrade": plain(self.H_upgrade),
             "parallel_pairs": [list(map(int, p)) for p in self.parallel_pairs],
@@ -626,14 +670,29 @@ class _Metric:
     c: np.ndarray  # (n, 3) axis points
     w: np.ndarray  # (n, 3) unit axis directions
     X: np.ndarray  # (M, 3) markers at q = 0
+    pris: np.ndarray | None = None  # (n,) bool: slides (w their velocity, c unused)
 
 
-def _twist_matrices(w: np.ndarray, c: np.ndarray) -> np.ndarray:
+def _twist_matrices(w: np.ndarray, c: np.ndarray, pris: np.ndarray | None = None) -> np.ndarray:
+    """(..., n, 4, 4) metric generators: rotations about axes (w (..., n, 3) unit, c points),
+    and, where ``pris (n,)`` is True, slides [[0, w], [0, 0]] (w the velocity per unit reading:
+    direction times the frame's length per metre; docs/method.md §9)."""
     W = _skew(w)
     T = np.zeros(w.shape[:-1] + (4, 4))
     T[..., :3, :3] = W
     T[..., :3, 3] = -np.einsum("...ij,...j->...i", W, c)
+    if pris is not None and np.any(pris):
+        S = np.zeros_like(T)
+        S[..., :3, 3] = w
+        T = np.where(np.asarray(pris)[:, None, None], S, T)
     return T
+
+
+def _exp_coefficients(q: np.ndarray, pris: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """exp(q T) = I + f T + g T² per joint (q (..., n)): rotations (sin, 1 - cos), slides (q, 0)."""
+    if pris is None or not np.any(pris):
+        return np.sin(q), 1 - np.cos(q)
+    return np.where(pris, q, np.sin(q)), np.where(pris, 0.0, 1 - np.cos(q))
 
 
 def _rotvec_batch(r: np.ndarray) -> np.ndarray:
@@ -647,15 +706,17 @@ def _rotvec_batch(r: np.ndarray) -> np.ndarray:
     return np.where(small, np.eye(3) + _skew(r), R)
 
 
-def _project_batch(K, R, t, c, w, X, q) -> np.ndarray:
+def _project_batch(K, R, t, c, w, X, q, pris=None) -> np.ndarray:
     """(B, 2, S, M, 2) pixels of B metric models at configurations q (S, n).
 
     K (B, 2, 3, 3), R (B, 3, 3), t (B, 3): intrinsics and the right camera's pose (the left
-    camera is [I | 0]); c, w (B, n, 3) axis lines at q = 0; X (B, M, 3) markers at q = 0.
+    camera is [I | 0]); c, w (B, n, 3) axis lines at q = 0 (slides, ``pris (n,)``: w their
+    velocity, c unused); X (B, M, 3) markers at q = 0.
     """
-    T = _twist_matrices(w, c)  # (B, n, 4, 4)
-    sq = np.sin(q)[None, :, :, None, None]
-    kq = (1 - np.cos(q))[None, :, :, None, None]
+    T = _twist_matrices(w, c, pris)  # (B, n, 4, 4)
+    f, g = _exp_coefficients(q, pris)
+    sq = f[None, :, :, None, None]
+    kq = g[None, :, :, None, None]
     E = np.eye(4) + sq * T[:, None] + kq * (T @ T)[:, None]  # (B, S, n, 4, 4)
     H = E[:, :, 0]
     for i in range(1, E.shape[2]):
@@ -673,21 +734,26 @@ def _project_batch(K, R, t, c, w, X, q) -> np.ndarray:
 def _project_metric(m: _Metric, q: np.ndarray) -> np.ndarray:
     """(2, S, M, 2) pixels of the metric model at configurations q (S, n)."""
     return _project_batch(m.K[None], m.R_right[None], m.t_right[None], m.c[None], m.w[None],
-                          m.X[None], q)[0]
+                          m.X[None], q, m.pris)[0]
 
 
 class _Chart:
     """Minimal parametrisation of a `_Metric` about a start (51 dof for 6 joints, 4 markers):
     intrinsics 2 × 5, right camera rotation 3 and translation 2 (scale is the gauge), 4 per
-    axis (direction 2, position 2 across it), 3 per marker."""
+    axis (direction 2, position 2 across it), 3 per slide (its velocity), 3 per marker."""
 
     def __init__(self, m0: _Metric) -> None:
         self.m0 = m0
         n, M = m0.w.shape[0], m0.X.shape[0]
-        self.Uw = np.stack([_perp_basis(w) for w in m0.w])  # (n, 3, 2)
+        self.pris = np.zeros(n, dtype=bool) if m0.pris is None else np.asarray(m0.pris, dtype=bool)
+        self.Uw = np.stack([_perp_basis(_unit(w)) for w in m0.w])  # (n, 3, 2)
         self.Bt = _perp_basis(m0.t_right / np.linalg.norm(m0.t_right))
         self.n, self.M = n, M
-        self.size = 10 + 3 + 2 + 4 * n + 3 * M
+        # Axis parameters: the columns of a (B, n, 4) that exist (a slide has no position: 3).
+        self.axis_mask = np.ones((n, 4), dtype=bool)
+        self.axis_mask[self.pris, 3] = False
+        self.n_axis = int(self.axis_mask.sum())
+        self.size = 10 + 3 + 2 + self.n_axis + 3 * M
 
     def x0(self) -> np.ndarray:
         x = np.zeros(self.size)
@@ -706,15 +772,20 @@ class _Chart:
             K[:, cam, 1, 1], K[:, cam, 1, 2], K[:, cam, 2, 2] = fy, cy, 1.0
         R = _rotvec_batch(xs[:, 10:13]) @ self.m0.R_right
         t = self.m0.t_right + xs[:, 13:15] @ self.Bt.T
-        a = xs[:, 15:15 + 4 * self.n].reshape(B, self.n, 4)
+        a = np.zeros((B, self.n, 4))
+        a[:, self.axis_mask] = xs[:, 15:15 + self.n_axis]
         w = _unit(self.m0.w + np.einsum("nij,bnj->bni", self.Uw, a[..., :2]))
         c = self.m0.c + np.einsum("nij,bnj->bni", self.Uw, a[..., 2:])
-        X = self.m0.X + xs[:, 15 + 4 * self.n:].reshape(B, self.M, 3)
+        if self.pris.any():
+            v = self.m0.w + a[..., :3]  # a slide's velocity, free in 3-D
+            w = np.where(self.pris[:, None], v, w)
+            c = np.where(self.pris[:, None], self.m0.c, c)
+        X = self.m0.X + xs[:, 15 + self.n_axis:].reshape(B, self.M, 3)
         return K, R, t, c, w, X
 
     def model(self, x: np.ndarray) -> _Metric:
         K, R, t, c, w, X = (v[0] for v in self.batch(x[None]))
-        return _Metric(K, R, t, c, w, X)
+        return _Metric(K, R, t, c, w, X, self.pris)
 
 
 def _bundle(m0: _Metric, q: np.ndarray, obs: np.ndarray, max_iter: int = 50):
@@ -728,7 +799,7 @@ def _bundle(m0: _Metric, q: np.ndarray, obs: np.ndarray, max_iter: int = 50):
     target = obs[used]
 
     def batch_residuals(xs):
-        pred = _project_batch(*chart.batch(xs), q)[:, used]  # (B, N, 2)
+        pred = _project_batch(*chart.batch(xs), q, chart.pris)[:, used]  # (B, N, 2)
         r = (pred - target).reshape(len(xs), -1)
         return np.where(np.isfinite(r), r, 1e3)
 
@@ -773,7 +844,11 @@ def _linear_upgrade(ops: np.ndarray, X_seen: np.ndarray, P: np.ndarray) -> tuple
     cameras P (2, 3, 4) saw (they fix the mirror ambiguity: points in front of the cameras)."""
     pi, pi_cond = plane_at_infinity(ops)
     H_a = affine_frame(pi)
-    A = (H_a[None] @ ops @ H_a.T[None])[:, :3, :3]
+    rot = np.array([k != PRISMATIC for k in infer_joint_types(ops)])
+    # A slide's 3×3 block is zero: only rotations constrain the conic.
+    A = (H_a[None] @ ops[rot] @ H_a.T[None])[:, :3, :3]
+    if len(A) == 0:
+        raise ValueError("no metric upgrade: no revolute joint to fix the absolute conic")
     C, conic_cond = absolute_conic(A)
     lam = np.linalg.eigvalsh(C)
     H = upgrade_from(pi, C)
@@ -796,7 +871,8 @@ def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, mb - R @ ma
 
 
-def _axes_from_tracks(tracks: list, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _axes_from_tracks(tracks: list, ref: np.ndarray, pris: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Axis lines at q = 0 (points (n, 3), unit dirs (n, 3)) from the rigid motions of markers.
 
     Args:
@@ -807,8 +883,10 @@ def _axes_from_tracks(tracks: list, ref: np.ndarray) -> tuple[np.ndarray, np.nda
     Only what the markers' motions constrain enters, not the parts of an operator that no marker
     pins down: a start for the bundle adjustment when an operator is far from a metric twist.
     Joint j's axis at ref is brought back to q = 0 through the twists of the joints before it.
+    A slide (``pris[j]``) gets its velocity (translation per unit reading) in place of a direction.
     """
     n = len(tracks)
+    pris = np.zeros(n, dtype=bool) if pris is None else np.asarray(pris, dtype=bool)
     L = np.eye(4)
     c0, w0 = np.zeros((n, 3)), np.zeros((n, 3))
     for j, (Y, theta) in enumerate(tracks):
@@ -820,14 +898,24 @@ def _axes_from_tracks(tracks: list, ref: np.ndarray) -> tuple[np.ndarray, np.nda
             if k == mid or both.sum() < 3 or abs(theta[k] - theta[mid]) < 1e-6:
                 continue
             R, t = _kabsch(Y[mid, both], Y[k, both])
+            if pris[j]:  # a slide: t = Δ v
+                w_sum += t * (theta[k] - theta[mid])
+                rows.append(np.full(3, (theta[k] - theta[mid]) ** 2))
+                continue
             w_sum += _unskew(R) * np.sign(theta[k] - theta[mid])
             rows.append(np.eye(3) - R)
             rhs.append(t)
         if not rows or not np.linalg.norm(w_sum) > 0:
             raise ValueError(f"joint {j}: no rigid motion of the markers to fit an axis to")
+        L_inv = np.linalg.inv(L)
+        if pris[j]:
+            c0[j] = 0.0
+            w0[j] = L_inv[:3, :3] @ (w_sum / np.sum(rows, axis=0))
+            T = _twist_matrices(w0[j][None], c0[j][None], np.array([True]))[0]
+            L = L @ (np.eye(4) + ref[j] * T)
+            continue
         w = w_sum / np.linalg.norm(w_sum)
         c = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
-        L_inv = np.linalg.inv(L)
         c0[j] = L_inv[:3, :3] @ c + L_inv[:3, 3]
         w0[j] = _unit(L_inv[:3, :3] @ w)
         T = _twist_matrices(w0[j], c0[j])
@@ -836,13 +924,14 @@ def _axes_from_tracks(tracks: list, ref: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def _model_tracks(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, ref: np.ndarray,
-                  span: float, k: int = 5) -> list:
-    """Per joint, the metric marker positions (frame of H) the model predicts over ref ± span."""
+                  span, k: int = 5) -> list:
+    """Per joint, the metric marker positions (frame of H) the model predicts over ref ± span
+    (a number or (n,) per joint)."""
     out = []
-    theta0 = np.linspace(-span, span, k)
+    spans = np.broadcast_to(np.asarray(span, dtype=float), (ops.shape[0],))
     for j in range(ops.shape[0]):
         q = np.tile(ref, (k, 1))
-        q[:, j] += theta0
+        q[:, j] += np.linspace(-spans[j], spans[j], k)
         Y = np.einsum("ij,sjk,mk->smi", H, forward(ops, q), markers)
         out.append((Y[..., :3] / Y[..., 3:], q[:, j]))
     return out
@@ -872,8 +961,13 @@ def _metric_start(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, P: np.nda
                   axes: tuple[np.ndarray, np.ndarray] | None = None):
     """The metric model of the upgrade H in the left camera's frame (unit baseline), and the
     (4, 4) map from the projective frame to that frame. ``axes`` (points, dirs) in H's frame
-    replace the axes of the twists H Ĥ H⁻¹."""
-    c, w = twist_axes(ops, H)[:2] if axes is None else axes
+    replace the axes of the twists H Ĥ H⁻¹ (for a slide: its velocity in place of a direction)."""
+    pris = np.array([k == PRISMATIC for k in infer_joint_types(ops)])
+    if axes is None:
+        c, w = twist_axes(ops, H)[:2]
+        w = np.where(pris[:, None], _velocities(ops, H), w)
+    else:
+        c, w = axes
     Xe = markers @ H.T
     Xe = Xe[:, :3] / Xe[:, 3:]
     (K0, R0, t0), (K1, R1, t1) = (decompose_camera(Pc) for Pc in P @ np.linalg.inv(H)[None])
@@ -885,8 +979,10 @@ def _metric_start(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, P: np.nda
     if not baseline > 0:
         raise ValueError("no metric upgrade: the two camera centres coincide")
     G = np.diag([1 / baseline] * 3 + [1.0]) @ G
-    m = _Metric(np.stack([K0, K1]), R_r, t_r / baseline, _apply_similarity(G, c), w @ R0.T,
-                _apply_similarity(G, Xe))
+    w = w @ R0.T
+    w[pris] /= baseline  # a slide's velocity is a length per unit reading
+    m = _Metric(np.stack([K0, K1]), R_r, t_r / baseline, _apply_similarity(G, c), w,
+                _apply_similarity(G, Xe), pris)
     return m, G @ H
 
 
@@ -980,16 +1076,18 @@ def _check_model(model: ProjectiveModel) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 def _synthetic_observations(model: ProjectiveModel, ops: np.ndarray, P: np.ndarray,
-                            markers: np.ndarray, span: float, n_positions: int):
-    """Trial-like motions about the model's reference (or zero) and the model's own images."""
+                            markers: np.ndarray, span, n_positions: int):
+    """Trial-like motions about the model's reference (or zero) and the model's own images
+    (span: half-range, a number or (n,) per joint)."""
     n = ops.shape[0]
+    spans = np.broadcast_to(np.asarray(span, dtype=float), (n,))
     ref = np.zeros(n) if model.reference_q is None else np.asarray(model.reference_q, dtype=float)
     if ref.shape != (n,) or not np.isfinite(ref).all():
         ref = np.zeros(n)
     qs = []
     for i in range(n):
         q = np.tile(ref, (n_positions, 1))
-        q[:, i] += np.linspace(-span, span, n_positions)
+        q[:, i] += np.linspace(-spans[i], spans[i], n_positions)
         qs.append(q)
     q = np.concatenate(qs)
     X = np.einsum("sij,mj->smi", forward(ops, q), markers)  # (S, M, 4)
@@ -1022,6 +1120,54 @@ def _trial_observations(model: ProjectiveModel, trials: TrialData):
         if 0 <= s < obs.shape[1] and 0 <= mk < obs.shape[2] and cam in (0, 1):
             obs[cam, s, mk] = np.nan
     return np.asarray(trials.q, dtype=float), obs
+
+
+def _nearest_on(p_a: np.ndarray, w_a: np.ndarray, p_b: np.ndarray, w_b: np.ndarray) -> np.ndarray:
+    """(3,) the point of line a nearest line b (for parallel lines: nearest b's point)."""
+    w_a, w_b = _unit(w_a), _unit(w_b)
+    cr = np.cross(w_a, w_b)
+    if cr @ cr < 1e-12:
+        return p_a + w_a * ((p_b - p_a) @ w_a)
+    r = p_b - p_a
+    return p_a + (np.cross(r, w_b) @ cr / (cr @ cr)) * w_a
+
+
+def place_slides(points: np.ndarray, dirs: np.ndarray, prismatic: np.ndarray,
+                 markers: np.ndarray | None = None) -> np.ndarray:
+    """(n, 3) axis points with a line for every slide: a prismatic joint has a direction but no
+    axis of its own, so (DH convention) its line is drawn through the next revolute axis (the
+    previous one for a last slide), at that axis' point nearest the revolute axis on the slide's
+    other side (or the next one after; the markers' centroid when there is none). Frame-free.
+
+    Args:
+        points, dirs: (n, 3) axis points and directions (slides: any point, their direction).
+        prismatic: (n,) bool.
+        markers: (M, 3) fallback anchor.
+    """
+    c = np.array(points, dtype=float)
+    pris = np.asarray(prismatic, dtype=bool)
+    rev = np.flatnonzero(~pris)
+    for i in np.flatnonzero(pris):
+        after, before = rev[rev > i], rev[rev < i]
+        if after.size:
+            a, others = after[0], np.r_[before[::-1], after[1:]]
+        elif before.size:
+            a, others = before[-1], before[-2::-1]
+        else:
+            c[i] = markers.mean(0) if markers is not None else 0.0
+            continue
+        if others.size:
+            c[i] = _nearest_on(points[a], dirs[a], points[others[0]], dirs[others[0]])
+        else:
+            anchor = markers.mean(0) if markers is not None else points[a]
+            c[i] = points[a] + _unit(dirs[a]) * ((anchor - points[a]) @ _unit(dirs[a]))
+    return c
+
+
+def _placed(m: _Metric) -> np.ndarray:
+    """`place_slides` of a metric model's axes."""
+    pris = np.zeros(len(m.c), dtype=bool) if m.pris is None else m.pris
+    return place_slides(m.c, m.w, pris, m.X)
 
 
 def _summary(c: np.ndarray, w: np.ndarray, K: np.ndarray, tol: float) -> dict:
@@ -1059,10 +1205,16 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
         raise ValueError(f"n_positions: expected an integer >= 3, got {n_positions!r}")
     warn: list[str] = []
     n = ops.shape[0]
-    bad = [i for i, H in enumerate(ops) if manifold_error(H) > 1e-6]
+    types = list(model.joint_types)
+    pris = np.array([t == PRISMATIC for t in types])
+    if infer_joint_types(ops) != types:
+        raise ValueError(f"model: joint_types {types} do not match its operators (a prismatic joint's "
+                         "operator is nilpotent, a revolute joint's is not)")
+    bad = [i for i, H in enumerate(ops) if not KINDS[types[i]].is_operator(H, 1e-6)]
     if bad:
-        warn.append(f"operators of joints {bad} are not exact projective rotations "
-                    f"(Ĥ³ ≠ -Ĥ); the upgrade uses them as they are")
+        warn.append(f"operators of joints {bad} are not exact projective rotations / translations "
+                    f"(Ĥ³ ≠ -Ĥ or Ĥ² ≠ 0); the upgrade uses them as they are")
+    spans = np.where(pris, SLIDE_SPAN, float(span)) if isinstance(span, (int, float)) else span
 
     # 1.-3. Linear upgrades: π∞ and the conic from the operators at zero and at the reference
     # configuration (the main one), and from each set alone (alternative starts).
@@ -1103,12 +1255,13 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
                     "orientation (mirror) is uncertain")
 
     c_lin, w_lin, twist_err = twist_axes(ops, H)
-    n_dir = count_directions(w_lin)
-    n_all = count_directions(twist_axes(all_ops, H)[1])
+    # Only the rotations' directions fix the absolute conic.
+    n_dir = count_directions(w_lin[~pris])
+    n_all = count_directions(twist_axes(all_ops, H)[1][~np.tile(pris, len(sets))])
     if n_all < 2:
         raise ValueError("no metric upgrade: all joint axes are parallel (one axis direction)")
     if n_dir < 3:
-        ref_note = (f"the operators at the reference configuration ({count_directions(twist_axes(sets[1], H)[1])} "
+        ref_note = (f"the operators at the reference configuration ({count_directions(twist_axes(sets[1], H)[1][~pris])} "
                     "distinct directions) and " if len(sets) > 1 else "")
         warn.append(f"only {n_dir} distinct axis directions at q = 0 (circular points alone need 3 "
                     f"to fix the absolute conic); the upgrade also uses {ref_note}the operators' unit "
@@ -1117,7 +1270,7 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
         warn.append(f"the linear upgrade leaves operators up to {twist_err.max():.2g} (relative) away "
                     f"from metric twists (joint {int(np.argmax(twist_err))})")
     m_lin, H_left = _metric_start(H, ops, markers, P)
-    linear = _summary(m_lin.c, m_lin.w, m_lin.K, parallel_tol_deg)
+    linear = _summary(_placed(m_lin), m_lin.w, m_lin.K, parallel_tol_deg)
 
     m, refined, rms, n_pts, data = m_lin, False, float("nan"), 0, "none"
     if refine:
@@ -1125,9 +1278,9 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
             q, obs = _trial_observations(model, trials)
             data = "trials"
         else:
-            q, obs = _synthetic_observations(model, ops, P, markers, float(span), int(n_positions))
+            q, obs = _synthetic_observations(model, ops, P, markers, spans, int(n_positions))
             data = "model predictions"
-        n_params = 15 + 4 * n + 3 * markers.shape[0]
+        n_params = 15 + 4 * n - int(pris.sum()) + 3 * markers.shape[0]
         if 2 * np.isfinite(obs).all(-1).sum() < 1.5 * n_params:
             warn.append(f"too few image points ({int(np.isfinite(obs).all(-1).sum())}) for the metric bundle "
                         f"adjustment ({n_params} parameters): linear upgrade only")
@@ -1158,13 +1311,13 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
             for H_s in uppers:
                 try:
                     families["twists"].append(_metric_start(H_s, ops, markers, P))
-                    tracks = _model_tracks(H_s, ops, markers, ref_q, float(span))
+                    tracks = _model_tracks(H_s, ops, markers, ref_q, spans)
                     families["model motions"].append(
-                        _metric_start(H_s, ops, markers, P, _axes_from_tracks(tracks, ref_q)))
+                        _metric_start(H_s, ops, markers, P, _axes_from_tracks(tracks, ref_q, pris)))
                     tracks = _trial_tracks(H_s, P, trials, obs) if trials is not None else None
                     if tracks is not None:
                         families["observed motions"].append(
-                            _metric_start(H_s, ops, markers, P, _axes_from_tracks(tracks, t_ref)))
+                            _metric_start(H_s, ops, markers, P, _axes_from_tracks(tracks, t_ref, pris)))
                 except (ValueError, np.linalg.LinAlgError):
                     continue
             fits, best = [], float("inf")
@@ -1196,7 +1349,7 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
             if data == "trials" and rms > 1.1 * floor + 0.02:
                 warn.append(f"the metric model fits the trials at {rms:.3g} px RMS, the projective "
                             f"model at {floor:.3g} px: a wrong minimum, or the data do not come from a "
-                            "rigid arm with revolute joints")
+                            "rigid arm with these joint types")
             if data != "trials" and rms > max(0.4 * floor, 0.05):
                 per = _per_joint_rms(m, q, obs, n, int(n_positions))
                 j = int(np.nanargmax(per))
@@ -1205,12 +1358,17 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
                             f"{per[j]:.3g} px): the projective model is far from any metric arm, so the "
                             "result is unreliable; refine on the trial data (--trials) or recalibrate")
 
-    # 4. Geometry, base frame, outputs.
-    g = chain_geometry(m.c, m.w, parallel_tol_deg)
+    # 4. Geometry, base frame, outputs. A slide has a direction but no line of its own: it is
+    # drawn through a point of the next axis (the DH convention for a prismatic joint).
+    c_geo = _placed(m)
+    g = chain_geometry(c_geo, m.w, parallel_tol_deg)
     scale = float(g.distances.max())
     if not scale > 1e-9 * max(np.ptp(m.c, axis=0).max(), 1e-12):
         warn.append("all consecutive axes intersect: link lengths cannot be normalised (baseline = 1)")
         scale = 1.0
+    # A slide's velocity is the frame's length per metre of its reading: metric scale.
+    speeds = np.linalg.norm(m.w, axis=1)
+    metres_per_unit = float(np.median(scale / speeds[pris])) if pris.any() else float("nan")
     for i in g.parallel:
         warn.append(f"axes {i} and {i + 1} are parallel (angle {g.angles_deg[i]:.3g}°): their common "
                     f"normal is not unique; the link length is the distance between the lines and "
@@ -1222,7 +1380,7 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
             warn.append(f"axes {i} and {i + 1} are nearly parallel (angle {g.angles_deg[i]:.3g}°): their "
                         f"common normal is ill-conditioned (link length {g.distances[i] / scale:.3g}); if "
                         f"they are parallel, their distance is {g_par.distances[i] / scale:.3g}")
-    B = base_frame(m.c, m.w, scale, parallel_tol_deg)
+    B = base_frame(c_geo, m.w, scale, parallel_tol_deg)
     R_b = B[:3, :3] * scale
     T_left = np.eye(4)
     T_right = np.eye(4)
@@ -1237,11 +1395,12 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
         axis_angles_deg=g.angles_deg, link_lengths=g.distances / scale,
         K_left=m.K[0] / m.K[0][2, 2], K_right=m.K[1] / m.K[1][2, 2],
         T_world_left=_pose_in(B, T_left), T_world_right=_pose_in(B, T_right),
-        axis_points=_apply_similarity(B, feet), axis_dirs=m.w @ R_b.T,
+        axis_points=_apply_similarity(B, feet), axis_dirs=_unit(m.w) @ R_b.T,
         dh=dh, markers=_apply_similarity(B, m.X), H_upgrade=B @ H_left,
         warnings=warn, parallel_pairs=[[i, i + 1] for i in g.parallel], n_directions=n_dir,
         twist_error=twist_err, refined=refined, rms_px=rms, n_points=n_pts, data=data,
-        linear=linear)
+        linear=linear, joint_types=types, slide_speeds=np.where(pris, speeds / scale, np.nan),
+        metres_per_unit=metres_per_unit)
 
 
 # --------------------------------------------------------------------------------------------
