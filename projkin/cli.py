@@ -550,8 +550,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lam-0", type=_positive("--lam-0"), default=None, help="adaptive gain at zero error [1/s]")
     s.add_argument("--lam-inf", type=_positive("--lam-inf"), default=None, help="adaptive gain at large error [1/s]")
     s.add_argument("--joint-limits", metavar="LIMITS.json", default=None,
-                   help='{"lower": [n], "upper": [n]} radians: no command leaves them within one period')
-    s.add_argument("--max-qdot", type=_positive("--max-qdot"), default=None, help="joint speed limit [rad/s]")
+                   help='{"lower": [n], "upper": [n]} radians (metres for prismatic joints): no command leaves them within one period')
+    s.add_argument("--max-qdot", type=_positive("--max-qdot"), default=None, help="joint speed limit [rad/s; m/s for prismatic joints]")
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
     s.set_defaults(func=cmd_servo)
 

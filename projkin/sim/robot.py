@@ -1,9 +1,12 @@
 """Simulated robot arms, with Pinocchio as the one source of truth for their kinematics.
 
 ``load_robot("ur5")`` (example-robot-data), ``load_robot("rx90")`` (the shipped
-``assets/rx90/rx90.urdf``, a Stäubli RX90-like arm from its DH parameters) and
+``assets/rx90/rx90.urdf``, a Stäubli RX90-like arm from its DH parameters),
 ``load_robot("random6r", rng=...)`` (a random 6R arm from random DH parameters, for testing the
-method on robots it was never tuned for).
+method on robots it was never tuned for), every arm of example-robot-data that loads offline
+(``EXAMPLE_ROBOTS``: panda, xarm7, ur3, ur10, z1, kinova, bravo7, talos_arm) and any URDF
+(``robot_from_urdf(path, ee=None)``: joint types and limits from the file, the plate on the last
+link of the arm).
 """
 
 from __future__ import annotations
@@ -19,7 +22,14 @@ import pinocchio as pin
 from projkin.sim.dh import check_dh, urdf_from_dh
 from projkin.sim.markers import default_plate_normal
 
-ROBOT_NAMES = ("ur5", "rx90", "random6r")
+#: example-robot-data arms that load offline: our name → its loader class (iiwa is not in 5.0;
+#: its ``ROBOTS["ur3"]`` is the UR5 loader, so the classes are named here).
+EXAMPLE_ROBOTS = {"panda": "PandaLoader", "xarm7": "xArm7Loader", "ur3": "UR3Loader",
+                  "ur10": "UR10Loader", "z1": "Z1Loader", "kinova": "KinovaLoader",
+                  "bravo7": "Bravo7NoEndEffectorLoader", "talos_arm": "TalosArmLoader"}
+ROBOT_NAMES = ("ur5", "rx90", "random6r") + tuple(EXAMPLE_ROBOTS)
+#: Joints whose name says they move a tool, not the arm: locked when loading a URDF.
+TOOL_JOINT_WORDS = ("finger", "gripper", "hand")
 
 ASSETS_DIR = Path(__file__).resolve().parents[2] / "assets"
 RX90_URDF = ASSETS_DIR / "rx90" / "rx90.urdf"
@@ -88,6 +98,12 @@ class SimRobot:
         return int(self.model.nq)
 
     @property
+    def joint_types(self) -> list[str]:
+        """"revolute" or "prismatic" per joint (Pinocchio joint models R* / P*)."""
+        return ["prismatic" if self.model.joints[j].shortname().startswith("JointModelP") else "revolute"
+                for j in range(1, self.model.njoints)]
+
+    @property
     def flange_frame(self) -> str:
         """Name of the flange frame."""
         return str(self.model.frames[self.flange_frame_id].name)
@@ -125,9 +141,10 @@ class SimRobot:
     def joint_axes(self, q) -> tuple[np.ndarray, np.ndarray]:
         """World axis lines of the joints at ``q (n,)``: ``(points (n, 3), unit dirs (n, 3))``."""
         T = self.joint_placements(q)
-        # The angular part of a revolute joint's motion subspace is its axis in the joint frame.
-        local = np.stack([np.asarray(self.data.joints[j].S).reshape(6, -1)[3:, 0]
-                          for j in range(1, self.model.njoints)])
+        # The angular part of a revolute joint's motion subspace is its axis in the joint frame;
+        # a prismatic joint's is zero, its linear part the slide direction.
+        S = [np.asarray(self.data.joints[j].S).reshape(6, -1)[:, 0] for j in range(1, self.model.njoints)]
+        local = np.stack([v[3:] if np.linalg.norm(v[3:]) > 1e-12 else v[:3] for v in S])
         dirs = np.einsum("nij,nj->ni", T[:, :3, :3], local)
         return T[:, :3, 3].copy(), dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
 
@@ -177,7 +194,180 @@ def load_robot(name: str, rng: np.random.Generator | None = None) -> SimRobot:
         return _load_ur5()
     if name == "rx90":
         return _load_rx90()
+    if name in EXAMPLE_ROBOTS:
+        return _load_example_robot(name)
     return random_6r(np.random.default_rng() if rng is None else rng)
+
+
+def _continuous_to_revolute(xml: str) -> str:
+    """URDF text with continuous joints made revolute over ±π (Pinocchio gives continuous joints
+    two coordinates (cos, sin); joint readings are one angle per joint)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(xml)
+    changed = False
+    for j in root.findall("joint"):
+        if j.get("type") != "continuous":
+            continue
+        j.set("type", "revolute")
+        lim = j.find("limit")
+        if lim is None:
+            lim = ET.SubElement(j, "limit", {"effort": "100", "velocity": "2"})
+        lim.set("lower", f"{-np.pi:.9f}")
+        lim.set("upper", f"{np.pi:.9f}")
+        changed = True
+    return ET.tostring(root, encoding="unicode") if changed else xml
+
+
+def _arm_chain(model: pin.Model, ee: str | None) -> tuple[list[int], str]:
+    """Joint ids of the arm (root → end link) and the end link's frame name.
+
+    With ``ee`` the chain is the path from the root to that frame. Without, it follows from the
+    root the child joints that lead to the most movable joints, leaving out tool joints (names
+    with ``TOOL_JOINT_WORDS``), and ends at the child link of the last joint taken.
+    """
+    if ee is not None:
+        if not model.existFrame(ee):
+            links = [str(f.name) for f in model.frames if f.type == pin.FrameType.BODY]
+            raise ValueError(f"--ee {ee!r}: no such link; links: {', '.join(links)}")
+        j = model.frames[model.getFrameId(ee)].parentJoint
+        chain = []
+        while j > 0:
+            chain.append(j)
+            j = model.parents[j]
+        return chain[::-1], ee
+    tool = [any(w in str(model.names[j]).lower() for w in TOOL_JOINT_WORDS) for j in range(model.njoints)]
+    children: dict[int, list[int]] = {}
+    for j in range(1, model.njoints):
+        if not tool[j]:
+            children.setdefault(model.parents[j], []).append(j)
+
+    def depth(j):
+        return 1 + max((depth(c) for c in children.get(j, [])), default=0)
+
+    chain, j = [], 0
+    while children.get(j):
+        j = max(children[j], key=depth)
+        chain.append(j)
+    if not chain:
+        raise ValueError("the URDF has no movable joint")
+    body = [f for f in model.frames if f.type == pin.FrameType.BODY and f.parentJoint == chain[-1]]
+    return chain, str(body[0].name) if body else str(model.names[chain[-1]])
+
+
+def robot_from_urdf(urdf_path, ee: str | None = None, name: str | None = None,
+                    package_dirs: list[str] | None = None, visuals: bool = True,
+                    q_reference=None, rng: np.random.Generator | None = None) -> SimRobot:
+    """A SimRobot from any URDF: joint types and limits from the file, the plate on the last link.
+
+    Args:
+        urdf_path: the URDF file.
+        ee: the link the marker plate is bolted to (default: the last link of the arm, see
+            `_arm_chain`); joints not on the path to it (grippers, other branches) are locked.
+        name: robot name (default: the file's stem).
+        package_dirs: directories that resolve ``package://`` mesh URIs (default: the file's
+            folder and its parents up to four levels).
+        visuals: load the visual meshes (for drawing; slow for some robots).
+        q_reference: (n,) the reference configuration (default: searched, `find_reference`).
+        rng: generator of that search (default: seed 0, so a robot loads the same every time).
+    """
+    path = Path(urdf_path)
+    if not path.is_file():
+        raise ValueError(f"{urdf_path}: no such URDF file")
+    name = name or path.stem
+    if package_dirs is None:
+        package_dirs = [str(d) for d in list(path.resolve().parents)[:5]]
+    xml, model, visual = _build_urdf(str(path.resolve()), tuple(package_dirs), bool(visuals))
+    model = model.copy()
+    visual = None if visual is None else visual.copy()
+    chain, flange = _arm_chain(model, ee)
+    lock = [j for j in range(1, model.njoints) if j not in chain]
+    if lock:
+        if visual is not None:
+            model, visual = pin.buildReducedModel(model, visual, lock, pin.neutral(model))
+        else:
+            model = pin.buildReducedModel(model, lock, pin.neutral(model))
+    if model.nq != model.nv:
+        raise ValueError(f"{urdf_path}: joints with more than one coordinate (floating, planar, "
+                         "spherical) are not supported")
+    robot = _make(name, model, visual, None, flange, np.zeros(model.nq), urdf_path=str(path),
+                  urdf_xml=xml, package_dirs=list(package_dirs))
+    # Unbounded or huge limits: one turn each way.
+    big = ~np.isfinite(robot.q_lower) | ~np.isfinite(robot.q_upper) | (robot.q_upper - robot.q_lower > 4 * np.pi)
+    robot.q_lower[big], robot.q_upper[big] = -np.pi, np.pi
+    robot.q_reference = (find_reference(robot, np.random.default_rng(0) if rng is None else rng)
+                         if q_reference is None else robot.check_q(q_reference))
+    return robot
+
+
+@functools.lru_cache(maxsize=16)
+def _build_urdf(path: str, package_dirs: tuple[str, ...], visuals: bool):
+    # Mesh loading dominates (seconds for some arms): parse once, hand out copies.
+    xml = _continuous_to_revolute(Path(path).read_text())
+    try:
+        model = pin.buildModelFromXML(xml)
+    except Exception as exc:  # Pinocchio raises plain RuntimeErrors on bad URDFs
+        raise ValueError(f"{path}: not a URDF Pinocchio can read: {exc}") from None
+    visual = None
+    if visuals:
+        try:
+            visual = pin.buildGeomFromUrdfString(model, xml, pin.GeometryType.VISUAL,
+                                                 package_dirs=list(package_dirs))
+        except Exception:  # missing meshes: a robot without visuals still simulates
+            visual = None
+    return xml, model, visual
+
+
+def find_reference(robot: SimRobot, rng: np.random.Generator, n_samples: int = 400) -> np.ndarray:
+    """A well-conditioned reference configuration in front of and above the base.
+
+    Draws configurations within the limits (revolute joints within ±1.5 rad of their range's
+    middle) and keeps the one with the best-conditioned flange Jacobian among those with the
+    flange away from the base axis and above the base, the tool not pointing back at the base;
+    then turns the last joint so the plate faces up (`_face_up`).
+    """
+    lo, hi = robot.q_lower, robot.q_upper
+    mid = 0.5 * (lo + hi)
+    pris = np.array([t == "prismatic" for t in robot.joint_types])
+    half = np.where(pris, 0.5 * (hi - lo), np.minimum(0.5 * (hi - lo), 1.5))
+    qs = mid + rng.uniform(-1.0, 1.0, (n_samples, robot.n_joints)) * half
+    reach = max(np.linalg.norm(robot.T_world_flange(q)[:3, 3]) for q in qs[:20])
+    best, best_score = None, np.inf
+    for q in qs:
+        T = robot.T_world_flange(q)
+        p, tool = T[:3, 3], T[:3, 2]
+        if p[2] < 0.15 * reach or np.hypot(p[0], p[1]) < 0.3 * reach or tool[:2] @ p[:2] < 0:
+            continue
+        s = np.linalg.svd(robot.flange_jacobian(q), compute_uv=False)[: min(6, robot.n_joints)]
+        score = s[0] / max(s[-1], 1e-12)
+        if score < best_score:
+            best, best_score = q, score
+    if best is None:
+        best = mid
+    return _face_up(robot, best) if not pris[-1] else best
+
+
+@functools.lru_cache(maxsize=None)
+def _example_urdf(loader_name: str) -> str:
+    # The file only: constructing the loader would build the robot with its meshes (seconds).
+    from example_robot_data import robots_loader as rl
+
+    L = getattr(rl, loader_name)
+    sub = os.path.join(L.path, L.urdf_subpath, L.urdf_filename)
+    path = os.path.normpath(os.path.join(rl.getModelPath(sub), sub))
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: not found")
+    return path
+
+
+def _load_example_robot(name: str) -> SimRobot:
+    try:
+        path = _example_urdf(EXAMPLE_ROBOTS[name])
+    except Exception as exc:
+        raise ValueError(f"robot {name!r}: example-robot-data cannot load it offline: {exc}") from None
+    # .../share/example-robot-data/robots/<pkg>/urdf/x.urdf; URIs package://example-robot-data/...
+    parents = Path(path).parents
+    return robot_from_urdf(path, name=name, package_dirs=[str(parents[4]), str(parents[2])])
 
 
 def robot_from_dh(name: str, dh, q_lower, q_upper, q_reference, *, urdf_path=None) -> SimRobot:

@@ -9,7 +9,7 @@ import numpy as np
 from projkin.sim import rig as _rig
 from projkin.sim.markers import MarkerPlate, default_plate
 from projkin.sim.rig import StereoRig, default_rig
-from projkin.sim.robot import SimRobot, load_robot
+from projkin.sim.robot import SimRobot, load_robot, robot_from_urdf
 
 
 @dataclass
@@ -98,14 +98,16 @@ def make_scene(robot_name: str = "rx90", rng: np.random.Generator | None = None,
                random_rig: bool = False, *, n_markers: int = 4, non_coplanar: bool = False,
                distance: float = 2.0, robot: SimRobot | None = None,
                plate: MarkerPlate | None = None,
-               max_view_angle_deg: float | None = None) -> SimScene:
+               max_view_angle_deg: float | None = None, urdf: str | None = None,
+               ee: str | None = None) -> SimScene:
     """A scene whose rig looks at the marker plate at the robot's reference configuration.
 
     The rig stands ``distance`` from the plate centre, on the side the plate faces
     (:func:`rig_view_direction`).
 
     Args:
-        robot_name: ``"ur5"``, ``"rx90"`` or ``"random6r"`` (ignored when ``robot`` is given).
+        robot_name: one of ``ROBOT_NAMES`` (``"rx90"``, ``"ur5"``, ``"random6r"`` and the
+            example-robot-data arms; ignored when ``robot`` or ``urdf`` is given).
         rng: generator for the random robot, the random rig and a jittered plate; with None,
             the rx90/ur5 scene with the default rig is deterministic.
         random_rig: draw the rig with :func:`projkin.sim.rig.random_rig` (focal 800–1500 px,
@@ -115,7 +117,10 @@ def make_scene(robot_name: str = "rx90", rng: np.random.Generator | None = None,
         distance: metres from the rig to the plate.
         robot, plate: use these instead of loading/making them.
         max_view_angle_deg: see :class:`SimScene`.
+        urdf, ee: a URDF file and the link carrying the plate (`robot_from_urdf`).
     """
+    if robot is None and urdf is not None:
+        robot = robot_from_urdf(urdf, ee=ee)
     if robot is None:
         if robot_name == "random6r" and rng is None:
             rng = np.random.default_rng()

@@ -69,13 +69,14 @@ def observe_many(scene: SimScene, q, sigma: float = 0.0,
 
 def make_trials(scene: SimScene, reference_q=None, span=0.6, n_positions: int = 9,
                 sigma: float = 0.1, rng: np.random.Generator | None = None,
-                joints=None, truth: bool = True) -> TrialData:
+                joints=None, truth: bool = True, stroke: float = 0.1) -> TrialData:
     """Simulate the trial motions of a calibration (one joint at a time about a reference).
 
     Args:
         scene: the simulated robot, plate and rig.
         reference_q: (n,) reference configuration, default the robot's ``q_reference``.
         span: half-range of each trial motion in radians (number or (n,)), cut to the limits.
+        stroke: half-range in metres of a prismatic joint's trial motion (when span is a number).
         n_positions: positions per trial motion.
         sigma: image noise in pixels (per coordinate).
         rng: generator for the noise (a fresh one when None and ``sigma > 0``).
@@ -89,13 +90,17 @@ def make_trials(scene: SimScene, reference_q=None, span=0.6, n_positions: int = 
     """
     robot = scene.robot
     ref = robot.q_reference if reference_q is None else robot.check_q(reference_q)
+    types = robot.joint_types
+    if np.ndim(span) == 0:
+        span = np.where([t == "prismatic" for t in types], stroke, span)
     q, joint = trial_angles(ref, robot.q_lower, robot.q_upper, span, n_positions, joints)
     left, right = observe_many(scene, q, sigma=sigma, rng=rng)
     meta = {"source": "projkin.sim", "robot": robot.name, "sigma": float(sigma)}
     if truth:
         meta["truth"] = ground_truth(scene)
     return TrialData(image_size=tuple(scene.rig.image_size), q=q, joint=joint, left=left,
-                     right=right, reference_q=np.array(ref, dtype=float), meta=meta)
+                     right=right, reference_q=np.array(ref, dtype=float), meta=meta,
+                     joint_types=list(types))
 
 
 def ground_truth(scene: SimScene) -> dict:
