@@ -20,8 +20,9 @@ class Args:
     """Address to listen on (0.0.0.0 shares the lab on the network)."""
     port: int = 8080
     """Port to listen on."""
-    robot: Literal["rx90", "ur5"] = "rx90"
-    """Simulated arm."""
+    robot: Literal["rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7",
+                   "talos_arm"] = "rx90"
+    """Simulated arm (the shipped RX90-like arm, or an example-robot-data arm)."""
     headless: bool = False
     """Run trial motions, fit and servo without a browser, then exit (needs --out)."""
     out: Optional[Path] = None

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-ROBOTS = ("rx90", "ur5")
+ROBOTS = ("rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm")
 GAIN_MODES = ("adaptive", "constant")
 # Servo methods the lab can switch between on the same target (issue: side by side).
 SERVO_METHODS = ("projkin (model)", "projkin (eq 25)", "calibrated IBVS", "Broyden UVS")

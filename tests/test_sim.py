@@ -146,7 +146,8 @@ def test_load_robot_rejects_unknown_names_and_bad_q(rx90):
         rx90.T_world_flange(np.zeros(5))
     with pytest.raises(ValueError, match="non-finite"):
         rx90.T_world_flange(np.full(6, np.nan))
-    assert set(ROBOT_NAMES) == {"ur5", "rx90", "random6r"}
+    assert set(ROBOT_NAMES) == {"ur5", "rx90", "random6r", "panda", "xarm7", "ur3", "ur10", "z1", "kinova",
+                                "bravo7", "talos_arm"}
 
 
 def test_dh_helpers():

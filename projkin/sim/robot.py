@@ -329,7 +329,7 @@ def find_reference(robot: SimRobot, rng: np.random.Generator, n_samples: int = 4
     lo, hi = robot.q_lower, robot.q_upper
     mid = 0.5 * (lo + hi)
     pris = np.array([t == "prismatic" for t in robot.joint_types])
-    half = np.where(pris, 0.5 * (hi - lo), np.minimum(0.5 * (hi - lo), 1.5))
+    half = np.where(pris, 0.25 * (hi - lo), np.minimum(0.5 * (hi - lo), 1.5))  # slides: mid-stroke
     qs = mid + rng.uniform(-1.0, 1.0, (n_samples, robot.n_joints)) * half
     reach = max(np.linalg.norm(robot.T_world_flange(q)[:3, 3]) for q in qs[:20])
     best, best_score = None, np.inf
