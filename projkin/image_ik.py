@@ -147,3 +147,84 @@ def solve_image_ik_multistart(
         close = [r for r in found if r.error_px <= low + max(0.1, 0.25 * low)]
         return min(close, key=lambda r: np.linalg.norm(r.q - q_start))
     return best
+
+
+def nearest_solution(
+    model: ProjectiveModel,
+    s_goal: np.ndarray,
+    q_solution: np.ndarray,
+    q_ref: np.ndarray,
+    used: np.ndarray | None = None,
+    *,
+    max_iter: int = 30,
+    max_step: float = 0.3,
+    null_tol: float = 1e-4,
+) -> ImageIKResult:
+    """The solution of the image IK nearest q_ref, from a solution q_solution, for redundant arms.
+
+    With more joints than the images constrain (7 joints: a one-dimensional self-motion), the
+    configurations whose predicted images are s_goal form a manifold; this walks on it to the
+    point nearest q_ref: each step keeps the images (-J⁺ r) and moves in J's null space towards
+    q_ref (N (q_ref - q), N = I - J⁺J), i.e. it minimises ‖q - q_ref‖ subject to ŝ(q) = s_goal.
+    Without a null space (the images fix every joint) it returns q_solution refined.
+
+    Args:
+        model, s_goal, used: as `solve_image_ik`.
+        q_solution: (n,) a configuration whose images are (near) s_goal.
+        q_ref: (n,) the configuration to stay near (the current reading: least joint motion; or a
+            preferred posture).
+        null_tol: singular values of J below this fraction of the largest span the null space.
+
+    Returns:
+        ImageIKResult at the nearest solution (the image error no larger than at q_solution
+        plus 1e-3 px).
+    """
+    s_goal = np.asarray(s_goal, dtype=float)
+    q = np.asarray(q_solution, dtype=float).copy()
+    q_ref = np.asarray(q_ref, dtype=float)
+    n = model.n_joints
+    if q.shape != (n,) or q_ref.shape != (n,) or not (np.isfinite(q).all() and np.isfinite(q_ref).all()):
+        raise ValueError(f"q_solution, q_ref: expected {n} finite numbers each")
+    used = np.isfinite(s_goal).all(-1) if used is None else np.asarray(used, bool) & np.isfinite(s_goal).all(-1)
+    n_used = max(int(used.sum()), 1)
+    def correct(q, r, J, n_steps=4):
+        # Gauss–Newton back onto the solution set: the least-norm step that zeroes r.
+        for _ in range(n_steps):
+            dq = -np.linalg.lstsq(J, r, rcond=None)[0]
+            r_new, J_new = _residual(model, q + dq, s_goal, used)
+            if not (np.isfinite(r_new).all() and r_new @ r_new < r @ r):
+                break
+            q, r, J = q + dq, r_new, J_new
+        return q, r, J
+
+    r, J = _residual(model, q, s_goal, used)
+    q, r, J = correct(q, r, J)
+    err0 = float(np.sqrt(r @ r / n_used))
+    step = max_step
+    it = 0
+    for it in range(1, max_iter + 1):
+        s = np.linalg.svd(J, compute_uv=False)
+        k = int(np.sum(s > null_tol * s[0]))
+        if k >= n:
+            break  # no self-motion: nothing to choose
+        V_null = np.linalg.svd(J)[2][k:]  # (n - k, n) null-space basis
+        toward = V_null.T @ (V_null @ (q_ref - q))
+        norm = np.linalg.norm(toward)
+        if norm < 1e-8:
+            break
+        moved = False
+        while step > 1e-4:
+            dq = toward * min(1.0, step / norm)
+            q_new, r_new, J_new = correct(q + dq, *_residual(model, q + dq, s_goal, used))
+            err_new = float(np.sqrt(r_new @ r_new / n_used))
+            if np.isfinite(err_new) and err_new <= err0 + 1e-3 and \
+                    np.linalg.norm(q_new - q_ref) < np.linalg.norm(q - q_ref):
+                q, r, J = q_new, r_new, J_new
+                moved = True
+                step = min(2 * step, max_step)
+                break
+            step *= 0.5
+        if not moved:
+            break
+    err = float(np.sqrt(r @ r / n_used))
+    return ImageIKResult(q=q, error_px=err, iterations=it, success=bool(np.isfinite(err)))

@@ -2,7 +2,10 @@
 
 q̇ = -λ J⁺ (s - s*), with J from the model at the current joint reading, a constant or
 error-dependent gain, a damped pseudo-inverse near singularities, a joint-velocity limit and a
-safe stop when too few markers are visible.
+safe stop when too few markers are visible. Targets outside an image are refused; the step keeps
+every seen marker inside both images (the model predicts where they go); when markers are lost
+the arm moves back along its own path to where they were seen; on a redundant arm the goal
+configuration is the one nearest the current reading (least joint motion) or a preferred posture.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .jacobian import image_jacobian
-from .image_ik import solve_image_ik, solve_image_ik_multistart
+from .image_ik import nearest_solution, solve_image_ik, solve_image_ik_multistart
 from .kinematics import predict
 from .model import ProjectiveModel
 
@@ -60,6 +63,15 @@ class ServoConfig:
             above this, 3× the part of the measured error no motion removes to first order
             (noise, model error) and half the current error.
         seed: seed of those random starts (the servo is deterministic for given inputs).
+        posture: optional (n,) preferred configuration: a redundant arm's goal is the solution
+            nearest it (a secondary task in the null space); None: the solution nearest the
+            current reading (least joint motion).
+        image_margin_px: a step must keep every seen marker this far inside both images
+            (predicted by the model); steps that would not
+            are replaced by a constrained least-squares step (SLSQP) that keeps them inside.
+        keep_in_view: apply that check (False: the step alone decides, as before).
+        recover: when too few markers are seen, move back along the path to the last
+            configuration where all were seen (instead of holding still).
     """
 
     gain: str = "adaptive"
@@ -81,6 +93,10 @@ class ServoConfig:
     ik_iterations: int = 30
     ik_accept_px: float = 2.0
     seed: int = 0
+    posture: np.ndarray | None = None
+    image_margin_px: float = 2.0
+    keep_in_view: bool = True
+    recover: bool = True
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -97,6 +113,12 @@ class ServoConfig:
             raise ValueError(f"jump_px: must be a positive number, got {self.jump_px}")
         if int(self.max_ignored) != self.max_ignored or self.max_ignored < 0:
             raise ValueError(f"max_ignored: must be a non-negative integer, got {self.max_ignored}")
+        if self.posture is not None:
+            self.posture = np.asarray(self.posture, dtype=float)
+            if self.posture.ndim != 1 or not np.isfinite(self.posture).all():
+                raise ValueError("posture: expected a vector of finite joint readings")
+        if not (np.isfinite(self.image_margin_px) and self.image_margin_px >= 0):
+            raise ValueError(f"image_margin_px: must be a non-negative number, got {self.image_margin_px}")
 
     def gain_at(self, error_px: float) -> float:
         """λ for an RMS image error in pixels."""
@@ -136,6 +158,17 @@ def damped_pinv(J: np.ndarray, threshold: float = 1e-3) -> tuple[np.ndarray, flo
     return (Vt.T * inv) @ U.T, float(s[0] / max(s[-1], 1e-300))
 
 
+def outside_images(points: np.ndarray, image_size, margin: float = 0.0) -> np.ndarray:
+    """(2, M) bool: finite points (2, M, 2) outside their (width, height) image (pixel centres
+    from (0, 0) to (w - 1, h - 1), half a pixel of border allowed), or within margin px of it."""
+    w, h = image_size
+    p = np.asarray(points, dtype=float)
+    lo = margin - 0.5
+    with np.errstate(invalid="ignore"):
+        out = (p[..., 0] < lo) | (p[..., 0] > w - 1 - lo) | (p[..., 1] < lo) | (p[..., 1] > h - 1 - lo)
+    return out & np.isfinite(p).all(-1)
+
+
 def image_error(
     left: np.ndarray, right: np.ndarray, target_left: np.ndarray, target_right: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -173,6 +206,7 @@ class Servo:
     _q_goal: np.ndarray | None = field(default=None, repr=False)
     _last: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _accept_next: bool = field(default=False, repr=False)
+    _path: list = field(default_factory=list, repr=False)
 
     def __post_init__(self):
         M = self.model.n_markers
@@ -185,6 +219,19 @@ class Servo:
                 raise ValueError(f"{name}: contains inf")
         if (np.isfinite(self.target_left).all(-1) & np.isfinite(self.target_right).all(-1)).sum() < 1:
             raise ValueError("targets: no marker has a target in either image")
+        out = outside_images(np.stack([self.target_left, self.target_right]), self.model.image_size)
+        if out.any():
+            c, m = (int(v[0]) for v in np.nonzero(out))
+            p = (self.target_left, self.target_right)[c][m]
+            w, h = self.model.image_size
+            raise ValueError(f"target_{('left', 'right')[c]}: marker {m} at ({p[0]:.1f}, {p[1]:.1f}) is outside "
+                             f"the {w}x{h} image: that camera cannot see it ({int(out.sum())} target point(s) outside)")
+        n_tl, n_tr = (int(np.isfinite(t).all(-1).sum()) for t in (self.target_left, self.target_right))
+        if min(n_tl, n_tr) < self.config.min_markers:
+            raise ValueError(f"targets: {n_tl} left and {n_tr} right marker targets; the servo needs at least "
+                             f"{self.config.min_markers} in each image")
+        if self.config.posture is not None and self.config.posture.shape != (self.model.n_joints,):
+            raise ValueError(f"posture: expected {self.model.n_joints} joint readings, got {self.config.posture.shape}")
 
     def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray) -> ServoCommand:
         """One control step from the joint reading q (n,) and measured images (M, 2) each."""
@@ -205,7 +252,11 @@ class Servo:
         e, used, rms = image_error(left, right, self.target_left, self.target_right)
         n_vis = (int(used[0].sum()), int(used[1].sum()))
         if min(n_vis) < cfg.min_markers:
-            return ServoCommand(zero, rms, False, reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible", n_visible=n_vis)
+            return self._recover(q, rms, n_vis)
+        if used.sum() == np.isfinite(np.stack([self.target_left, self.target_right])).all(-1).sum():
+            # Every marker with a target is seen: a configuration to come back to.
+            if not self._path or np.linalg.norm(q - self._path[-1]) > 1e-3:
+                self._path.append(q.copy())
         s_now = np.stack([left, right])
         dev = self._innovation(q, s_now)  # (2, M), NaN where unseen
         jumped = np.nan_to_num(dev, nan=0.0) > cfg.jump_px
@@ -257,12 +308,78 @@ class Servo:
                 qdot, descends = self._line_search(q, self._bounded(q, -scale * g), e, used, s_model)
             if not descends:
                 qdot = np.zeros(n)  # no step lowers the predicted error: hold still this period
-        reason = "servoing"
+        kept_in_view = True
+        if cfg.keep_in_view:
+            qdot, kept_in_view = self._in_view(q, qdot, s_now, s_model, lam)
+        reason = "servoing" if kept_in_view else "servoing (step changed to keep the markers in view)"
         if jumped.any():
             cams = ("left", "right")
             reason = "servoing without " + ", ".join(
                 f"marker {m} {cams[c]} ({dev[c, m]:.0f} px jump)" for c, m in zip(*np.nonzero(jumped)))
         return ServoCommand(qdot, rms, False, cond=cond, reason=reason, gain=lam, n_visible=n_vis)
+
+    def _recover(self, q: np.ndarray, rms: float, n_vis: tuple[int, int]) -> ServoCommand:
+        """Too few markers seen: back along the path to the last configuration where all were."""
+        lost = f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible"
+        while self._path and np.linalg.norm(self._path[-1] - q) < 1e-3:
+            self._path.pop()
+        if not self.config.recover or not self._path:
+            return ServoCommand(np.zeros(self.model.n_joints), rms, False, reason=lost, n_visible=n_vis)
+        self._q_goal = None  # the way forward failed: solve afresh once the markers are back
+        back = (self._path[-1] - q) / self.config.dt
+        return ServoCommand(self._bounded(q, back), rms, False, n_visible=n_vis,
+                            reason=f"{lost}; moving back along the path to where they were seen")
+
+    def _in_view(self, q, qdot, s_now, s_model, lam) -> tuple[np.ndarray, bool]:
+        """A step that keeps every seen marker inside both images, and whether qdot was one.
+
+        The model predicts the images after a step Δq (s + ŝ(q + Δq) - ŝ(q)). If qdot's step would
+        take a seen marker out of an image (closer than ``image_margin_px`` to the border), the
+        step is chosen instead by constrained least squares (SLSQP): the predicted error as near
+        (1 - λ dt) of the current one as it can get, every seen marker predicted inside, each
+        joint within the speed cap. Δq = 0 is feasible, so the arm at worst holds still.
+        """
+        cfg = self.config
+        margin = cfg.image_margin_px
+        size = self.model.image_size
+        # Markers seen well inside now must stay so (one already at the border may stay there).
+        seen = np.isfinite(s_now).all(-1) & ~outside_images(s_now, size, margin)
+        if not seen.any():
+            return qdot, True
+        w, h = size
+        lo = margin - 0.5
+        hi = np.array([w - 1 - lo, h - 1 - lo])
+
+        def predicted(dq):
+            return (s_now + (np.stack(predict(self.model, q + dq)) - s_model))[seen]  # (k, 2)
+
+        def slack(dq):
+            p = predicted(dq)
+            return np.nan_to_num(np.concatenate([(p - lo).ravel(), (hi - p).ravel()]), nan=-1e6)
+
+        if slack(cfg.dt * qdot).min() >= 0:
+            return qdot, True
+        from scipy.optimize import minimize
+
+        e = np.stack([s_now[0] - self.target_left, s_now[1] - self.target_right])
+        used = np.isfinite(e).all(-1)
+        want = (1.0 - min(lam * cfg.dt, 1.0)) * e[used]
+
+        def cost(dq):
+            p = s_now + (np.stack(predict(self.model, q + dq)) - s_model)
+            target = np.stack([self.target_left, self.target_right])
+            r = (p - target)[used] - want
+            # A little joint motion in the cost: of equally good steps (a redundant arm's
+            # self-motion), the shortest.
+            return float(np.nansum(r * r)) + 10.0 * float(dq @ dq)
+
+        cap = cfg.dt * cfg.max_qdot
+        res = minimize(cost, np.zeros_like(q), method="SLSQP", bounds=[(-cap, cap)] * len(q),
+                       constraints=[{"type": "ineq", "fun": slack}], options={"maxiter": 50, "ftol": 1e-10})
+        dq = res.x if np.isfinite(res.x).all() and slack(res.x).min() >= -1e-6 else np.zeros_like(q)
+        if cost(dq) >= cost(np.zeros_like(q)):
+            dq = np.zeros_like(q)
+        return self._respect_limits(q, dq / cfg.dt), False
 
     def _innovation(self, q: np.ndarray, s_now: np.ndarray) -> np.ndarray:
         """(2, M) px deviation of each marker image from what the model expects (NaN: unseen).
@@ -316,6 +433,12 @@ class Servo:
         if not ik.success or ik.error_px > max(accept_px, 0.5 * rms):
             self._q_goal = None
             return None
+        # A redundant arm: of all configurations with these images, the one nearest the current
+        # reading (least joint motion) or the preferred posture (a null-space secondary task).
+        ref = q if self.config.posture is None else self.config.posture
+        near = nearest_solution(self.model, s_goal, ik.q, ref, used)
+        if near.success and near.error_px <= ik.error_px + 1e-3:
+            ik = near
         self._q_goal = ik.q
         return min(lam, 1.0 / self.config.dt) * (ik.q - q)
 
