@@ -313,10 +313,21 @@ def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
     kwargs.setdefault("dt", DEFAULT_DT)
     if args.joint_limits is not None:
         kwargs["q_lower"], kwargs["q_upper"] = read_joint_limits(args.joint_limits, n_joints)
+    if getattr(args, "posture", None) is not None:
+        kwargs["posture"] = read_posture(args.posture, n_joints)
     try:
         return servo_module.ServoConfig(**kwargs)
     except (TypeError, ValueError) as e:
         raise CommandError(f"servo: bad option: {e}") from None
+
+
+def read_posture(path: str, n_joints: int) -> np.ndarray:
+    """(n,) preferred configuration from ``{"q": [n]}`` (a redundant arm's null-space goal)."""
+    obj = pio.load_json(path, "posture")
+    w = pio._Where(path)
+    if not isinstance(obj, dict) or "q" not in obj:
+        raise w.error(f'expected {{"q": [{n_joints} joint readings]}}, got {pio._show(obj)}')
+    return pio.parse_joints(obj["q"], w.key("q"), n_joints)
 
 
 def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
@@ -553,6 +564,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='{"lower": [n], "upper": [n]} radians (metres for prismatic joints): no command leaves them within one period')
     s.add_argument("--max-qdot", type=_positive("--max-qdot"), default=None, help="joint speed limit [rad/s; m/s for prismatic joints]")
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
+    s.add_argument("--posture", metavar="Q.json", default=None,
+                   help='{"q": [n]}: a redundant arm (more joints than the images fix) goes to the solution '
+                        "nearest this posture; default: the one nearest its current reading (least joint motion)")
     s.set_defaults(func=cmd_servo)
 
     m = sub.add_parser("metric", help="self-calibration: axis angles, link lengths, intrinsics",

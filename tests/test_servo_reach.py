@@ -173,3 +173,21 @@ def test_a_7_joint_arm_servos_with_the_least_joint_motion(seed):
         q = q + cfg.dt * cmd.qdot
     assert cmd.converged
     assert np.linalg.norm(q - posture) < np.linalg.norm(q_goal - posture)
+
+
+def test_cli_servo_takes_a_posture_file(tmp_path):
+    arm, model = _seven_joint_case()
+    io.save_model(model, tmp_path / "model.json")
+    tl, tr = kinematics.predict(model, arm.reference_q + 0.1)
+    (tmp_path / "target.json").write_text(json.dumps({"left": tl.tolist(), "right": tr.tolist()}))
+    (tmp_path / "posture.json").write_text(json.dumps({"q": [0.0] * 7}))
+    left, right = kinematics.predict(model, arm.reference_q)
+    line = json.dumps({"q": arm.reference_q.tolist(), "left": left.tolist(), "right": right.tolist()})
+    base = [sys.executable, "-m", "projkin", "servo", str(tmp_path / "model.json"), "--target", str(tmp_path / "target.json")]
+    r = subprocess.run(base + ["--posture", str(tmp_path / "posture.json")], input=line + "\n", capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert np.linalg.norm(json.loads(r.stdout)["qdot"]) > 0
+    (tmp_path / "bad.json").write_text(json.dumps({"q": [0.0] * 6}))
+    r = subprocess.run(base + ["--posture", str(tmp_path / "bad.json")], input="", capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "bad.json" in r.stderr and "7" in r.stderr
