@@ -46,6 +46,11 @@ class ChainProblem:
             ‖Ĥ_i Q* + Q* Ĥ_iᵀ‖ / ‖Ĥ_i‖ with ‖Q*‖ = 1.
         quadric: (4, 4) current Q* (estimated from the operators when None and rigidity > 0).
         joint_types: kind of each of the chain's joints (None: read off the operators).
+        lens: (2,) division parameters λ (left, right) to fit with the chain (None: pinhole
+            cameras, obs already undistorted). The residual is then measured in the images as
+            the cameras see them: (1 + λ ρ²)(p - e) - (x - e) for a pinhole projection p and a
+            measurement x at ρ = |x - e| / R from the centre e (`camera`, docs/method.md §10).
+        lens_centre: (2,) e; lens_scale: R (pixels).
     """
 
     t: np.ndarray
@@ -60,8 +65,16 @@ class ChainProblem:
     quadric: np.ndarray | None = None
     free_camera: bool = False
     joint_types: list[str] | None = None
+    lens: np.ndarray | None = None
+    lens_centre: np.ndarray | None = None
+    lens_scale: float = 1.0
 
     def __post_init__(self):
+        if self.lens is not None:
+            self.lens = np.asarray(self.lens, dtype=float).copy()
+            self.lens_centre = np.zeros(2) if self.lens_centre is None else np.asarray(self.lens_centre, float)
+            d = (np.where(np.isfinite(self.obs), self.obs, 0.0) - self.lens_centre) / self.lens_scale
+            self.lens_rho2 = np.sum(d * d, axis=-1)  # (S, 2, M)
         self.kinds = kinds_of(self.joint_types, self.operators)
         self.joint_types = [k.name for k in self.kinds]
         self.op_slices = {}
@@ -100,9 +113,21 @@ class ChainProblem:
         return 7 if self.free_camera else 0
 
     @property
+    def n_lens(self) -> int:
+        return 0 if self.lens is None else 2
+
+    @property
     def n_params(self) -> int:
         return (self.n_op + (3 * len(self.markers) if self.free_markers else 0)
-                + self.n_camera + self.n_quadric)
+                + self.n_camera + self.n_quadric + self.n_lens)
+
+    @property
+    def quadric_offset(self) -> int:
+        return self.n_params - self.n_lens - self.n_quadric
+
+    def lens_at(self, x: np.ndarray) -> np.ndarray | None:
+        """(2,) λ at x, or None."""
+        return None if self.lens is None else self.lens + x[self.n_params - 2:]
 
     def cameras_at(self, x: np.ndarray) -> np.ndarray:
         """(2, 3, 4) cameras at x."""
@@ -127,7 +152,8 @@ class ChainProblem:
 
     def quadric_at(self, x: np.ndarray) -> np.ndarray:
         """(4, 4) Q* at x (the chart origin plus the tangent step)."""
-        return self.quadric + np.tensordot(x[len(x) - 9 :], self.quadric_basis, axes=1)
+        off = self.quadric_offset
+        return self.quadric + np.tensordot(x[off : off + 9], self.quadric_basis, axes=1)
 
     def _prior(self, x: np.ndarray, ops: np.ndarray, gens: dict, with_jac: bool):
         """Rigidity residuals (Σ_i len(prior_i),) and their Jacobian (…, n_params)."""
@@ -142,8 +168,9 @@ class ChainProblem:
             G = gens[i] @ ops[i] - ops[i] @ gens[i]  # (dof, 4, 4) dĤ_i/dδ
             J[i][:, self.op_slices[i]] = self.kinds[i].prior(G, Qs).T * w[i]
         B = self.quadric_basis
+        off = self.quadric_offset
         for i in range(n):
-            J[i][:, -9:] = self.kinds[i].prior(ops[i][None], B).T * w[i]
+            J[i][:, off : off + 9] = self.kinds[i].prior(ops[i][None], B).T * w[i]
         return np.concatenate(r), np.vstack(J)
 
     def evaluate(self, x: np.ndarray, with_jac: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
@@ -157,7 +184,12 @@ class ChainProblem:
         m = np.einsum("cij,smj->scmi", cameras, X)  # (S, 2, M, 3)
         uv = m[..., :2] / m[..., 2:]
         w = self.weights[..., None]
-        r = (uv - self.obs_filled) * w
+        if self.lens is None:
+            r = (uv - self.obs_filled) * w
+        else:
+            lam = self.lens_at(x)
+            f = (1.0 + lam[None, :, None] * self.lens_rho2)[..., None]  # (S, 2, M, 1)
+            r = (f * (uv - self.lens_centre) - (self.obs_filled - self.lens_centre)) * w
         if self.rigidity > 0:
             r_p, J_p = self._prior(x, ops, gens, with_jac)
         if not with_jac:
@@ -185,6 +217,12 @@ class ChainProblem:
             cols.append(C)
         if self.rigidity > 0:
             cols.append(np.zeros(JGP.shape[:-1] + (9,)))
+        if self.lens is not None:
+            cols = [c * f[..., None] for c in cols]  # d/dp of f (p - e) is f
+            Lc = np.zeros(JGP.shape[:-1] + (2,))
+            for c in range(2):
+                Lc[:, c, :, :, c] = self.lens_rho2[:, c, :, None] * (uv[:, c] - self.lens_centre)
+            cols.append(Lc)
         J = np.concatenate(cols, axis=-1) * w[..., None]
         J = J.reshape(-1, J.shape[-1])
         if self.rigidity > 0:
@@ -195,6 +233,8 @@ class ChainProblem:
         """Move the chart origins to x (so the next solve starts at δ = 0)."""
         ops, markers, _ = self.unpack(x)
         self.cameras = self.cameras_at(x)
+        if self.lens is not None:
+            self.lens = self.lens_at(x)
         if self.rigidity > 0:
             self.quadric = self.quadric_at(x)
         self.operators = ops
@@ -372,7 +412,8 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
     """Conditioning of the normal matrix: (condition number, joints in its near-null space)."""
     _, J = problem.evaluate(problem.x0())
     # The data alone: the rigidity prior's rows and the quadric's columns are left out.
-    J = J[: problem.obs.size, : problem.n_params - problem.n_quadric]
+    off = problem.quadric_offset
+    J = np.delete(J[: problem.obs.size], np.s_[off : off + problem.n_quadric], axis=1)
     norms = np.linalg.norm(J, axis=0)
     Js = J / np.maximum(norms, 1e-300)
     _, s, Vt = np.linalg.svd(Js, full_matrices=False)

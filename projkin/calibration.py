@@ -311,7 +311,119 @@ def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> f
     return float(np.sum(np.minimum(err[np.isfinite(err)], threshold) ** 2))
 
 
-def calibrate(
+DISTORTION_MODES = ("auto", "none", "division")
+
+
+def calibrate(trials: TrialData, *, distortion: str = "auto", progress: ProgressFn | None = None,
+              **kwargs) -> ProjectiveModel:
+    """Fit a projective kinematic model, with a lens model when the data support it (§10).
+
+    Args:
+        trials: as `calibrate_pinhole`.
+        distortion: "auto" — one radial division parameter per camera (`camera`), estimated
+            from the epipolar geometry, kept when it explains the correspondences significantly
+            better than pinhole cameras, then refined with the chain; "division" — always
+            fitted; "none" — pinhole cameras (the model's ``distortion`` is None).
+        progress, kwargs: as `calibrate_pinhole` (loss, threshold_px, outlier_sigmas,
+            rigidity, rng).
+
+    Returns:
+        The fitted model; ``residual_rms_px`` and ``per_joint_rms_px`` are measured in the
+        images as the cameras see them (distorted), ``distortion`` is the lens model or None.
+    """
+    if distortion not in DISTORTION_MODES:
+        raise ValueError(f"distortion: expected one of {DISTORTION_MODES}, got {distortion!r}")
+    check_trials(trials)
+    report = progress or (lambda stage, fraction: None)
+    if distortion == "none":
+        return calibrate_pinhole(trials, progress=progress, **kwargs)
+    from . import camera
+
+    vis = trials.visible()
+    try:
+        pair, c0, c1 = camera.estimate_from_stereo(trials.left[vis], trials.right[vis], trials.image_size)
+    except ValueError:
+        return calibrate_pinhole(trials, progress=progress, **kwargs)
+    obs = _obs(trials)
+
+    def undistorted(p):
+        t = copy.copy(trials)
+        u = p.undistort(obs)
+        t.left, t.right = u[:, 0], u[:, 1]
+        return t
+
+    start = camera.LensPair.pinhole(trials.image_size) if c1 >= c0 else pair
+    model = calibrate_pinhole(undistorted(start), progress=lambda s, f: report(s, 0.85 * f), **kwargs)
+    report("lens: the distortion fitted with the chain", 0.9)
+    used = np.isfinite(obs).all(-1)
+    rigidity = kwargs.get("rigidity", RIGIDITY)
+    pinhole = _chain_of(model, trials, obs, used, rigidity)  # the same chain, λ fixed
+    chain = _chain_of(model, trials, obs, used, rigidity, start)
+    # Every observation is judged again with the lens free: an image far from the centre that
+    # the pinhole fit rejected comes back.
+    _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
+    used = chain.weights > 0
+    if distortion == "auto":
+        # A likelihood-ratio test of the two lens parameters on the chain's own residuals.
+        pinhole.weights = used.astype(float)
+        solve(pinhole, loss="linear", max_nfev=100)
+        e1, e0 = chain.observation_errors()[used], pinhole.observation_errors()[used]
+        sigma2 = np.sum(e1**2) / max(2 * used.sum() - chain.n_params, 1)
+        if not np.sum(e0**2) - np.sum(e1**2) > 10.0 * sigma2:
+            # Not supported: pinhole cameras (the fit above is one when it started at λ = 0).
+            return model if start is not pair else calibrate_pinhole(trials, progress=progress, **kwargs)
+    out = _with_chain(model, chain, trials)
+    err = chain.observation_errors()  # measured pixels: the residual is in distorted images
+    rejected = np.isfinite(err) & ~used
+    out.outliers = [[int(s_), int(m_), int(c_)] for s_, c_, m_ in zip(*np.nonzero(rejected))]
+    out.n_outliers = len(out.outliers)
+    out.n_observations = int(used.sum())
+    out.warnings = [w for w in out.warnings if "rejected as outliers" not in w]
+    if rejected.any():
+        out.warnings.append(f"{int(rejected.sum())} observations rejected as outliers (with the lens model)")
+    out.residual_rms_px = _rms(err, used)
+    out.per_joint_rms_px = [_rms(err[trials.joint == i], used[trials.joint == i]) for i in range(trials.n_joints)]
+    for jr, v in zip(out.joints, out.per_joint_rms_px):
+        jr.rms_free_px = v
+    lam = chain.lens
+    out.distortion = camera.LensPair(camera.Lens(float(lam[0]), pair.left.centre, pair.left.scale),
+                                     camera.Lens(float(lam[1]), pair.right.centre, pair.right.scale)).to_json()
+    report("done", 1.0)
+    return out
+
+
+def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: np.ndarray, rigidity: float,
+              lenses=None) -> ChainProblem:
+    """Step 3's chain problem of a fitted model (about the reference), on measured images obs
+    with the lens parameters free when ``lenses`` (a `camera.LensPair`) is given."""
+    from .kinematics import operators_at
+
+    Q = trials.infer_reference_q()
+    types = trials.types()
+    ops_Q = operators_at(model.operators, Q, types)
+    M_Q = model.markers @ forward(model.operators, Q, types).T
+    M_Q = M_Q / M_Q[:, 3:]
+    lens = None if lenses is None else np.array([lenses.left.lam, lenses.right.lam])
+    return ChainProblem(t=trials.q - Q, obs=obs, cameras=model.cameras, operators=ops_Q, markers=M_Q,
+                        free_joints=list(range(trials.n_joints)), free_markers=True, rigidity=rigidity,
+                        free_camera=FREE_CAMERA, joint_types=types,
+                        weights=(used & np.isfinite(obs).all(-1)).astype(float), lens=lens,
+                        lens_centre=None if lenses is None else lenses.left.centre,
+                        lens_scale=1.0 if lenses is None else lenses.left.scale)
+
+
+def _with_chain(model: ProjectiveModel, chain: ChainProblem, trials: TrialData) -> ProjectiveModel:
+    """The model with the chain's operators, markers and cameras (transferred to q = 0)."""
+    Q = trials.infer_reference_q()
+    types = trials.types()
+    out = copy.copy(model)
+    out.operators = operators_at_zero(chain.operators, Q, types)
+    out.markers = np.linalg.solve(forward(out.operators, Q, types), chain.markers.T).T
+    out.P_left, out.P_right = chain.cameras[0], chain.cameras[1]
+    return out
+
+
+def calibrate_pinhole(
     trials: TrialData,
     *,
     progress: ProgressFn | None = None,
@@ -321,7 +433,8 @@ def calibrate(
     rigidity: float = RIGIDITY,
     rng: np.random.Generator | None = None,
 ) -> ProjectiveModel:
-    """Fit a projective kinematic model to trial motions seen by an uncalibrated stereo pair.
+    """Fit a projective kinematic model to trial motions seen by an uncalibrated stereo pair
+    with pinhole cameras (`calibrate` adds the lens model).
 
     When the first pass rejects outliers, the whole fit runs again without them: a gross error
     spoils the linear initialisation, and a chain started there can settle in a wrong basin

@@ -203,7 +203,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            model = calibration.calibrate(trials, progress=progress, rigidity=args.rigidity)
+            model = calibration.calibrate(trials, progress=progress, rigidity=args.rigidity,
+                                          distortion=getattr(args, "distortion", "auto"))
         except np.linalg.LinAlgError as e:  # before ValueError: it is a subclass
             raise CommandError(f"calibrate: {args.trials}: numerical failure: {e}") from None
         except ValueError as e:
@@ -252,7 +253,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
         kinematics = _module("projkin.kinematics")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # NaN for markers behind a camera is a result, not news
-            left, right = kinematics.predict(model, q)
+            left, right = kinematics.predict_images(model, q)  # as the cameras measure them
         left, right = np.asarray(left, dtype=float), np.asarray(right, dtype=float)
         shape = (len(q), model.n_markers, 2)
         if left.shape != shape or right.shape != shape:
@@ -535,6 +536,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("trials", metavar="TRIALS.json", help="trial data (projkin-trials/1)")
     c.add_argument("-o", "--output", metavar="MODEL.json", required=True, help="model file to write (projkin-model/1)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    c.add_argument("--distortion", choices=("auto", "none", "division"), default="auto",
+                   help="lens model: auto — one radial division parameter per camera when the data support "
+                        "it (default); none — pinhole cameras; division — always fitted")
     c.add_argument("--rigidity", type=_non_negative("--rigidity"), default=1000.0,
                    help="weight of the rigidity prior (all joints one rigid arm; 0: the plain "
                         "projective model of the paper; default 1000)")

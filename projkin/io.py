@@ -387,11 +387,18 @@ def parse_joint_types(x: Any, where: _Where, n_joints: int) -> list[str]:
     return list(items)
 
 
-def _parse_distortion(x: Any, where: _Where) -> dict | None:
-    """``distortion``: the lens model per camera (an object), or ``null`` for pinhole cameras."""
+def _parse_distortion(x: Any, where: _Where, image_size=(1024, 768)) -> dict | None:
+    """``distortion``: the lens model per camera (`projkin.camera`), or ``null`` for pinhole cameras."""
     if x is None:
         return None
-    return _object(x, where, "an object (the lens model per camera) or null")
+    from projkin.camera import lens_pair_from_json
+
+    obj = _object(x, where, "an object (the lens model per camera) or null")
+    try:
+        lens_pair_from_json(obj, image_size)
+    except ValueError as e:
+        raise where.error(str(e).split(": ", 1)[-1]) from None
+    return obj
 
 
 def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> TrialData:
@@ -629,7 +636,8 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
         kwargs["reference_q"] = parse_joints(obj["reference_q"], w.key("reference_q"), n)
     # Optional on reading: model files written before these fields existed still load.
     kwargs["joint_types"] = parse_joint_types(obj.get("joint_types"), w.key("joint_types"), n)
-    kwargs["distortion"] = _parse_distortion(obj.get("distortion"), w.key("distortion"))
+    kwargs["distortion"] = _parse_distortion(obj.get("distortion"), w.key("distortion"),
+                                             kwargs.get("image_size", (1024, 768)))
     if obj.get("n_observations") is not None:
         kwargs["n_observations"] = _integer(obj["n_observations"], w.key("n_observations"), 0, None, "a count")
     outliers = []

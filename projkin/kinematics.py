@@ -126,3 +126,15 @@ def predict(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarr
         uv[behind] = np.nan
         out.append(uv)
     return out[0], out[1]
+
+
+def predict_images(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted marker images as the cameras measure them: `predict` through the model's lens
+    model (`camera`, docs/method.md §10); the same as `predict` for pinhole cameras."""
+    from .camera import lenses_of
+
+    left, right = predict(model, q)
+    lenses = lenses_of(model)
+    if lenses is None:
+        return left, right
+    return lenses.left.distort(left), lenses.right.distort(right)

@@ -16,6 +16,7 @@ import numpy as np
 
 from .jacobian import image_jacobian
 from .image_ik import nearest_solution, solve_image_ik, solve_image_ik_multistart
+from .camera import lenses_of
 from .kinematics import predict
 from .model import ProjectiveModel
 
@@ -232,6 +233,12 @@ class Servo:
                              f"{self.config.min_markers} in each image")
         if self.config.posture is not None and self.config.posture.shape != (self.model.n_joints,):
             raise ValueError(f"posture: expected {self.model.n_joints} joint readings, got {self.config.posture.shape}")
+        # A model with a lens model works on pinhole points inside: targets and measurements are
+        # undistorted on the way in (docs/method.md §10).
+        self._lenses = lenses_of(self.model)
+        if self._lenses is not None:
+            self.target_left = self._lenses.left.undistort(self.target_left)
+            self.target_right = self._lenses.right.undistort(self.target_right)
 
     def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray) -> ServoCommand:
         """One control step from the joint reading q (n,) and measured images (M, 2) each."""
@@ -249,6 +256,8 @@ class Servo:
         cfg = self.config
         self.iteration += 1
         zero = np.zeros(n)
+        if self._lenses is not None:
+            left, right = self._lenses.left.undistort(left), self._lenses.right.undistort(right)
         e, used, rms = image_error(left, right, self.target_left, self.target_right)
         n_vis = (int(used[0].sum()), int(used[1].sum()))
         if min(n_vis) < cfg.min_markers:
@@ -342,8 +351,10 @@ class Servo:
         cfg = self.config
         margin = cfg.image_margin_px
         size = self.model.image_size
+        # The image borders bound the measured (distorted) points.
+        measured = (lambda p: p) if self._lenses is None else self._lenses.distort
         # Markers seen well inside now must stay so (one already at the border may stay there).
-        seen = np.isfinite(s_now).all(-1) & ~outside_images(s_now, size, margin)
+        seen = np.isfinite(s_now).all(-1) & ~outside_images(measured(s_now), size, margin)
         if not seen.any():
             return qdot, True
         w, h = size
@@ -351,7 +362,7 @@ class Servo:
         hi = np.array([w - 1 - lo, h - 1 - lo])
 
         def predicted(dq):
-            return (s_now + (np.stack(predict(self.model, q + dq)) - s_model))[seen]  # (k, 2)
+            return measured(s_now + (np.stack(predict(self.model, q + dq)) - s_model))[seen]  # (k, 2)
 
         def slack(dq):
             p = predicted(dq)

@@ -55,7 +55,18 @@ def projection_matrix(K, T_world_cam) -> np.ndarray:
     return K @ np.hstack([R.T, -R.T @ T[:3, 3:]])
 
 
-def project_points(P, points, image_size, margin: float = 0.0) -> np.ndarray:
+def distort_pixels(uv: np.ndarray, K: np.ndarray, k1: float) -> np.ndarray:
+    """OpenCV's radial distortion x_d = x (1 + k1 r²) on normalised coordinates x = K⁻¹ (u, v, 1)
+    of pinhole pixels uv (..., 2) (k1 < 0: barrel, the usual webcam lens)."""
+    if k1 == 0.0:
+        return uv
+    Ki = np.linalg.inv(K)
+    x = uv @ Ki[:2, :2].T + Ki[:2, 2]
+    x = x * (1.0 + k1 * np.sum(x * x, axis=-1, keepdims=True))
+    return x @ K[:2, :2].T + K[:2, 2]
+
+
+def project_points(P, points, image_size, margin: float = 0.0, K=None, k1: float = 0.0) -> np.ndarray:
     """Pixels of world points seen by camera ``P (3, 4)``.
 
     ``P``'s last row must give the depth along the optical axis (``K[2] = [0, 0, 1]``, as
@@ -65,6 +76,7 @@ def project_points(P, points, image_size, margin: float = 0.0) -> np.ndarray:
         points: (..., 3) world points.
         image_size: (width, height).
         margin: pixels a point must keep from the image border to count as seen.
+        K, k1: with k1 ≠ 0, the lens's radial distortion (`distort_pixels`, K the intrinsics).
 
     Returns:
         (..., 2) pixels, NaN for points closer than ``NEAR`` or outside the image.
@@ -78,6 +90,8 @@ def project_points(P, points, image_size, margin: float = 0.0) -> np.ndarray:
     depth = m[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = m[..., :2] / depth[..., None]
+        if k1 != 0.0:
+            uv = distort_pixels(uv, _mat(K, (3, 3), "K"), float(k1))
     seen = ((depth > NEAR) & (uv[..., 0] >= margin) & (uv[..., 0] <= w - 1 - margin)
             & (uv[..., 1] >= margin) & (uv[..., 1] <= h - 1 - margin))
     uv[~seen] = np.nan
@@ -92,6 +106,7 @@ class StereoRig:
         K_left, K_right: (3, 3) intrinsics.
         T_world_left, T_world_right: (4, 4) camera-to-world poses (OpenCV camera frames).
         image_size: (width, height) in pixels.
+        k1: (left, right) OpenCV radial distortion coefficients (0: pinhole lenses).
     """
 
     K_left: np.ndarray
@@ -99,6 +114,7 @@ class StereoRig:
     T_world_left: np.ndarray
     T_world_right: np.ndarray
     image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
+    k1: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self):
         self.K_left = _mat(self.K_left, (3, 3), "K_left")
@@ -142,8 +158,8 @@ class StereoRig:
         A point is not seen when it is behind (or nearly at) a camera or outside the image
         (less than ``margin`` pixels from the border).
         """
-        return np.stack([project_points(P, points_world, self.image_size, margin)
-                         for P in self.P_world])
+        return np.stack([project_points(P, points_world, self.image_size, margin, K, k)
+                         for P, K, k in zip(self.P_world, (self.K_left, self.K_right), self.k1)])
 
 
 def rig_center_direction(azimuth: float, elevation: float) -> np.ndarray:

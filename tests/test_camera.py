@@ -1,0 +1,88 @@
+"""The lens model (projkin.camera) and calibration with lens distortion on data made with OpenCV's
+polynomial model (k1), which the fitted division model only approximates."""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+
+import numpy as np
+import pytest
+from poe_arms import held_out, make_arm, trial_data
+
+from projkin import camera, io
+from projkin.calibration import calibrate
+from projkin.kinematics import predict, predict_images
+from projkin.servo import Servo
+
+
+def test_distort_inverts_undistort_and_barrel_pulls_points_inwards():
+    rng = np.random.default_rng(0)
+    lens = camera.Lens.for_image((1024, 768), lam=-0.15)
+    x = rng.uniform([0, 0], [1023, 767], size=(200, 2))
+    assert np.allclose(lens.distort(lens.undistort(x)), x, atol=1e-9)
+    assert np.allclose(lens.undistort(lens.distort(x)), x, atol=1e-9)
+    corner = np.array([1023.0, 767.0])
+    assert np.linalg.norm(lens.distort(corner) - lens.centre) < np.linalg.norm(corner - lens.centre)
+    assert np.allclose(lens.distort(lens.centre), lens.centre)
+    assert np.isnan(lens.undistort(np.array([np.nan, 1.0]))).any()
+    pin = camera.Lens.for_image((640, 480))
+    assert np.allclose(pin.distort(x), x) and np.allclose(pin.undistort(x), x)
+
+
+def test_lens_json_round_trip_and_bad_values_name_the_field():
+    pair = camera.LensPair(camera.Lens.for_image((640, 480), -0.1), camera.Lens.for_image((640, 480), 0.05))
+    back = camera.lens_pair_from_json(json.loads(json.dumps(pair.to_json())), (640, 480))
+    assert back.left.lam == -0.1 and back.right.lam == 0.05
+    assert camera.lens_pair_from_json(None, (640, 480)) is None
+    bad = pair.to_json()
+    bad["right"]["lambda"] = "strong"
+    with pytest.raises(ValueError, match="distortion.right"):
+        camera.lens_pair_from_json(bad, (640, 480))
+    from test_prismatic import _small_model
+    m = _small_model(["revolute", "revolute", "revolute"])
+    obj = io.model_to_json(m) | {"distortion": bad}
+    with pytest.raises(ValueError, match=r"m.json: distortion"):
+        io.model_from_json(obj, "m.json")
+
+
+@lru_cache(maxsize=None)
+def _case(k1: float, mode: str):
+    rng = np.random.default_rng(1)
+    arm = make_arm(["revolute"] * 4, rng, random_cameras=True)
+    arm.rig.k1 = (k1, 0.8 * k1)
+    trials = trial_data(arm, 0.1, rng, n_positions=7)
+    return arm, trials, calibrate(trials, distortion=mode)
+
+
+def _held_out(arm, model):
+    rng = np.random.default_rng(5)
+    qs = held_out(arm, 100, rng)
+    pred = np.stack(predict_images(model, qs), axis=1)
+    truth = np.stack([np.stack(arm.observe(q, 0.0, rng)) for q in qs])
+    e = np.linalg.norm(pred - truth, axis=-1)
+    return e[np.isfinite(e)]
+
+
+def test_strong_barrel_distortion_is_fitted_and_predicts_as_well_as_a_pinhole_rig():
+    arm_d, _, model_d = _case(-0.2, "auto")
+    arm_p, _, model_p = _case(0.0, "none")
+    assert model_d.distortion is not None and model_d.distortion["left"]["lambda"] < -0.02
+    e_d, e_p = _held_out(arm_d, model_d), _held_out(arm_p, model_p)
+    assert np.median(e_d) <= 1.5 * np.median(e_p)
+    assert np.percentile(e_d, 95) <= 1.5 * np.percentile(e_p, 95)
+    assert model_d.residual_rms_px < 1.15 * 0.1 * np.sqrt(2)  # measured in the distorted images
+    # predict reports what the cameras measure; the servo takes measured targets.
+    q = arm_d.reference_q + 0.1
+    left, _ = predict_images(model_d, q)
+    lenses = camera.lenses_of(model_d)
+    assert np.allclose(left, lenses.left.distort(predict(model_d, q)[0]))
+    Servo(model_d, *predict_images(model_d, q))
+
+
+def test_pinhole_data_lose_nothing_with_distortion_estimation_on():
+    arm, _, auto = _case(0.0, "auto")
+    _, _, none = _case(0.0, "none")
+    e_auto, e_none = _held_out(arm, auto), _held_out(arm, none)
+    assert np.median(e_auto) <= 1.05 * np.median(e_none)
+    assert np.percentile(e_auto, 95) <= 1.05 * np.percentile(e_none, 95)
