@@ -352,22 +352,25 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
         t.left, t.right = u[:, 0], u[:, 1]
         return t
 
-    start = camera.LensPair.pinhole(trials.image_size) if c1 >= c0 else pair
+    n = int(vis.sum())
+    # The epipolar geometry alone can miss a strong distortion (F absorbs part of it): without a
+    # clear sign there (a likelihood-ratio test of the two parameters), the chain starts pinhole.
+    supported = c0 - c1 > 10.0 * max(c1, 1e-12) / n
+    start = pair if supported or distortion == "division" else camera.LensPair.pinhole(trials.image_size)
     model = calibrate_pinhole(undistorted(start), progress=lambda s, f: report(s, 0.85 * f), **kwargs)
     report("lens: the distortion fitted with the chain", 0.9)
     used = np.isfinite(obs).all(-1)
     rigidity = kwargs.get("rigidity", RIGIDITY)
-    pinhole = _chain_of(model, trials, obs, used, rigidity)  # the same chain, λ fixed
+    fixed = _chain_of(model, trials, obs, used, rigidity, start)  # the same chain, λ fixed
     chain = _chain_of(model, trials, obs, used, rigidity, start)
     # Every observation is judged again with the lens free: an image far from the centre that
     # the pinhole fit rejected comes back.
     _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
     used = chain.weights > 0
     if distortion == "auto":
-        # A likelihood-ratio test of the two lens parameters on the chain's own residuals.
-        pinhole.weights = used.astype(float)
-        solve(pinhole, loss="linear", max_nfev=100)
-        e1, e0 = chain.observation_errors()[used], pinhole.observation_errors()[used]
+        # A likelihood-ratio test of the two lens parameters on the chain's own residuals (the
+        # fixed-λ chain is the converged fit: its residuals need no new solve).
+        e1, e0 = chain.observation_errors()[used], fixed.observation_errors()[used]
         sigma2 = np.sum(e1**2) / max(2 * used.sum() - chain.n_params, 1)
         if not np.sum(e0**2) - np.sum(e1**2) > 10.0 * sigma2:
             # Not supported: pinhole cameras (the fit above is one when it started at λ = 0).

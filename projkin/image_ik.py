@@ -159,6 +159,7 @@ def nearest_solution(
     max_iter: int = 30,
     max_step: float = 0.3,
     null_tol: float = 1e-4,
+    slack_px: float = 0.01,
 ) -> ImageIKResult:
     """The solution of the image IK nearest q_ref, from a solution q_solution, for redundant arms.
 
@@ -174,10 +175,12 @@ def nearest_solution(
         q_ref: (n,) the configuration to stay near (the current reading: least joint motion; or a
             preferred posture).
         null_tol: singular values of J below this fraction of the largest span the null space.
+        slack_px: how much the RMS image error may grow on the way (a fitted model's self-motion
+            is only nearly invisible).
 
     Returns:
-        ImageIKResult at the nearest solution (the image error no larger than at q_solution
-        plus 1e-3 px).
+        ImageIKResult at the nearest solution (the image error at most ``slack_px`` above that
+        at q_solution, once corrected).
     """
     s_goal = np.asarray(s_goal, dtype=float)
     q = np.asarray(q_solution, dtype=float).copy()
@@ -188,9 +191,10 @@ def nearest_solution(
     used = np.isfinite(s_goal).all(-1) if used is None else np.asarray(used, bool) & np.isfinite(s_goal).all(-1)
     n_used = max(int(used.sum()), 1)
     def correct(q, r, J, n_steps=4):
-        # Gauss–Newton back onto the solution set: the least-norm step that zeroes r.
+        # Gauss–Newton back onto the solution set: the least-norm step that zeroes r, blind to
+        # the (near-)null directions (1/σ there would turn noise into self-motion).
         for _ in range(n_steps):
-            dq = -np.linalg.lstsq(J, r, rcond=None)[0]
+            dq = -np.linalg.lstsq(J, r, rcond=null_tol)[0]
             r_new, J_new = _residual(model, q + dq, s_goal, used)
             if not (np.isfinite(r_new).all() and r_new @ r_new < r @ r):
                 break
@@ -217,7 +221,7 @@ def nearest_solution(
             dq = toward * min(1.0, step / norm)
             q_new, r_new, J_new = correct(q + dq, *_residual(model, q + dq, s_goal, used))
             err_new = float(np.sqrt(r_new @ r_new / n_used))
-            if np.isfinite(err_new) and err_new <= err0 + 1e-3 and \
+            if np.isfinite(err_new) and err_new <= err0 + slack_px and \
                     np.linalg.norm(q_new - q_ref) < np.linalg.norm(q - q_ref):
                 q, r, J = q_new, r_new, J_new
                 moved = True

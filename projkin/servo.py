@@ -448,7 +448,7 @@ class Servo:
         # reading (least joint motion) or the preferred posture (a null-space secondary task).
         ref = q if self.config.posture is None else self.config.posture
         near = nearest_solution(self.model, s_goal, ik.q, ref, used)
-        if near.success and near.error_px <= ik.error_px + 1e-3:
+        if near.success and near.error_px <= ik.error_px + 0.01 + 0.02 * rms:
             ik = near
         self._q_goal = ik.q
         return min(lam, 1.0 / self.config.dt) * (ik.q - q)

@@ -1,0 +1,135 @@
+"""Generality: the example-robot-data arms × rigs × lens distortion.
+
+For every arm that example-robot-data loads offline (and the shipped rx90), a default and a random
+stereo rig, with pinhole lenses and with OpenCV-polynomial barrel distortion (k1 = −0.2 left,
+−0.16 right): trial motions at σ = 0.1 px → `calibrate` (lens model on "auto") → residual,
+held-out median/p95 (noise-free simulator vs `predict_images`) → servo to random targets
+(measured images with σ = 0.1 px noise, 0.3 px tolerance, ≤ 100 periods): success, periods and
+the joint motion relative to the straight line to the goal configuration (the redundant arms'
+least-motion check). Writes benchmarks/results/generality.{md,json}.
+
+    python benchmarks/generality.py [--quick] [--robots panda xarm7 ...] [--targets 3]
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from projkin.calibration import calibrate
+from projkin.servo import Servo, ServoConfig
+from projkin.sim.robot import EXAMPLE_ROBOTS
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import held_out_errors, make_trials, random_configurations
+
+RESULTS = Path(__file__).resolve().parent / "results"
+K1 = (-0.2, -0.16)
+
+
+@dataclass
+class Args:
+    """Options of the generality benchmark."""
+
+    robots: list[str] = field(default_factory=lambda: ["rx90", *EXAMPLE_ROBOTS])
+    """Arms to run."""
+    quick: bool = False
+    """One rig (default), both lenses, one target per arm: a smoke run."""
+    targets: int = 3
+    """Servo targets per arm, rig and lens."""
+    sigma: float = 0.1
+    """Image noise, px."""
+    seed: int = 0
+    """Seed of rigs, noise and targets."""
+
+
+def servo_run(scene, model, q0, q_goal, sigma, rng, steps=100):
+    tl, tr = scene.observe(q_goal)
+    cfg = ServoConfig(tol_px=0.3)
+    try:
+        servo = Servo(model, tl, tr, cfg)
+    except ValueError as e:  # a target a camera cannot see
+        return {"refused": str(e)}
+    q, path = q0.copy(), 0.0
+    cmd = None
+    for k in range(steps):
+        cmd = servo.step(q, *scene.observe(q, sigma, rng))
+        if cmd.converged:
+            break
+        path += float(np.linalg.norm(cfg.dt * cmd.qdot))
+        q = q + cfg.dt * cmd.qdot
+    straight = float(np.linalg.norm(q_goal - q0))
+    return {"converged": bool(cmd.converged), "periods": k + 1, "error_px": float(cmd.error_px),
+            "motion_ratio": path / straight if straight > 0 else float("nan")}
+
+
+def run_case(name, random_rig, k1, args, rng):
+    t0 = time.time()
+    scene = make_scene(name, rng=rng, random_rig=random_rig)
+    scene.rig.k1 = k1
+    trials = make_trials(scene, sigma=args.sigma, rng=rng)
+    model = calibrate(trials)
+    t_fit = time.time() - t0
+    e = held_out_errors(scene, model, 100, 0.5)
+    e = e[np.isfinite(e)]
+    runs = []
+    goals = random_configurations(scene, args.targets, max_offset=0.4, rng=rng)
+    for q_goal in goals:
+        runs.append(servo_run(scene, model, scene.robot.q_reference.copy(), q_goal, args.sigma, rng))
+    ok = [r for r in runs if r.get("converged")]
+    lam = None if model.distortion is None else [model.distortion[c]["lambda"] for c in ("left", "right")]
+    return {
+        "robot": name, "n_joints": scene.robot.n_joints, "rig": "random" if random_rig else "default",
+        "k1": list(k1), "lambda": lam, "residual_px": model.residual_rms_px, "n_outliers": model.n_outliers,
+        "held_out_median_px": float(np.median(e)), "held_out_p95_px": float(np.percentile(e, 95)),
+        "servo_success": f"{len(ok)}/{len(runs)}",
+        "servo_periods_median": float(np.median([r["periods"] for r in ok])) if ok else float("nan"),
+        "motion_ratio_max": float(max(r["motion_ratio"] for r in ok)) if ok else float("nan"),
+        "fit_s": t_fit, "runs": runs,
+    }
+
+
+def main(args: Args) -> None:
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    rigs = (False,) if args.quick else (False, True)
+    n_targets = 1 if args.quick else args.targets
+    args.targets = n_targets
+    for name in args.robots:
+        for random_rig in rigs:
+            for k1 in ((0.0, 0.0), K1):
+                r = run_case(name, random_rig, k1, args, rng)
+                rows.append(r)
+                print(f"{r['robot']:10s} {r['n_joints']}  {r['rig']:7s} k1 {r['k1'][0]:5.2f}  "
+                      f"λ {'-' if r['lambda'] is None else '%.3f/%.3f' % tuple(r['lambda'])}  "
+                      f"res {r['residual_px']:.3f}  held-out {r['held_out_median_px']:.3f}/{r['held_out_p95_px']:.3f}  "
+                      f"servo {r['servo_success']} ({r['servo_periods_median']:.0f} periods, motion ≤ "
+                      f"{r['motion_ratio_max']:.2f}×)  fit {r['fit_s']:.0f} s", flush=True)
+    RESULTS.mkdir(exist_ok=True)
+    stem = "generality_quick" if args.quick else "generality"
+    (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1))
+    lines = ["# Generality: example-robot-data arms × rigs × lens distortion", "",
+             f"σ = {args.sigma} px; lens: pinhole or OpenCV k1 = {K1[0]} (left) / {K1[1]} (right); calibrate "
+             "with the lens model on auto; held-out: 100 random configurations within ±0.5 rad of the "
+             "reference, noise-free truth vs `predict_images`; servo: targets within ±0.4 rad, σ-noisy "
+             "images, 0.3 px tolerance, ≤ 100 periods; motion: joint path length / straight distance to "
+             "the goal configuration (max over the runs).", "",
+             "| robot | joints | rig | k1 | fitted λ (L/R) | residual px | held-out median px | held-out p95 px | "
+             "servo | periods (median) | motion (max) | fit s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lam = "—" if r["lambda"] is None else "%.3f / %.3f" % tuple(r["lambda"])
+        lines.append(f"| {r['robot']} | {r['n_joints']} | {r['rig']} | {r['k1'][0]:.2f} | {lam} | "
+                     f"{r['residual_px']:.3f} | {r['held_out_median_px']:.3f} | {r['held_out_p95_px']:.3f} | "
+                     f"{r['servo_success']} | {r['servo_periods_median']:.0f} | {r['motion_ratio_max']:.2f} | "
+                     f"{r['fit_s']:.0f} |")
+    (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {RESULTS / (stem + '.md')}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
