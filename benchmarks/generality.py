@@ -93,31 +93,16 @@ def run_case(name, random_rig, k1, args, rng):
     }
 
 
-def main(args: Args) -> None:
-    rng = np.random.default_rng(args.seed)
-    rows = []
-    rigs = (False,) if args.quick else (False, True)
-    n_targets = 1 if args.quick else args.targets
-    args.targets = n_targets
-    for name in args.robots:
-        for random_rig in rigs:
-            for k1 in ((0.0, 0.0), K1):
-                r = run_case(name, random_rig, k1, args, rng)
-                rows.append(r)
-                print(f"{r['robot']:10s} {r['n_joints']}  {r['rig']:7s} k1 {r['k1'][0]:5.2f}  "
-                      f"λ {'-' if r['lambda'] is None else '%.3f/%.3f' % tuple(r['lambda'])}  "
-                      f"res {r['residual_px']:.3f}  held-out {r['held_out_median_px']:.3f}/{r['held_out_p95_px']:.3f}  "
-                      f"servo {r['servo_success']} ({r['servo_periods_median']:.0f} periods, motion ≤ "
-                      f"{r['motion_ratio_max']:.2f}×)  fit {r['fit_s']:.0f} s", flush=True)
+def write(rows: list[dict], args: Args, stem: str) -> None:
     RESULTS.mkdir(exist_ok=True)
-    stem = "generality_quick" if args.quick else "generality"
     (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1))
     lines = ["# Generality: example-robot-data arms × rigs × lens distortion", "",
              f"σ = {args.sigma} px; lens: pinhole or OpenCV k1 = {K1[0]} (left) / {K1[1]} (right); calibrate "
              "with the lens model on auto; held-out: 100 random configurations within ±0.5 rad of the "
              "reference, noise-free truth vs `predict_images`; servo: targets within ±0.4 rad, σ-noisy "
              "images, 0.3 px tolerance, ≤ 100 periods; motion: joint path length / straight distance to "
-             "the goal configuration (max over the runs).", "",
+             "the goal configuration (max over the runs). `python benchmarks/generality.py"
+             f"{' --quick' if args.quick else ''}`.", "",
              "| robot | joints | rig | k1 | fitted λ (L/R) | residual px | held-out median px | held-out p95 px | "
              "servo | periods (median) | motion (max) | fit s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -128,6 +113,26 @@ def main(args: Args) -> None:
                      f"{r['servo_success']} | {r['servo_periods_median']:.0f} | {r['motion_ratio_max']:.2f} | "
                      f"{r['fit_s']:.0f} |")
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
+
+
+def main(args: Args) -> None:
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    rigs = (False,) if args.quick else (False, True)
+    if args.quick:
+        args.targets = 1
+    stem = "generality_quick" if args.quick else "generality"
+    for name in args.robots:
+        for random_rig in rigs:
+            for k1 in ((0.0, 0.0), K1):
+                r = run_case(name, random_rig, k1, args, rng)
+                rows.append(r)
+                print(f"{r['robot']:10s} {r['n_joints']}  {r['rig']:7s} k1 {r['k1'][0]:5.2f}  "
+                      f"λ {'-' if r['lambda'] is None else '%.3f/%.3f' % tuple(r['lambda'])}  "
+                      f"res {r['residual_px']:.3f}  held-out {r['held_out_median_px']:.3f}/{r['held_out_p95_px']:.3f}  "
+                      f"servo {r['servo_success']} ({r['servo_periods_median']:.0f} periods, motion ≤ "
+                      f"{r['motion_ratio_max']:.2f}×)  fit {r['fit_s']:.0f} s", flush=True)
+                write(rows, args, stem)  # after every case: a long run is never lost
     print(f"wrote {RESULTS / (stem + '.md')}")
 
 

@@ -363,9 +363,10 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     rigidity = kwargs.get("rigidity", RIGIDITY)
     fixed = _chain_of(model, trials, obs, used, rigidity, start)  # the same chain, λ fixed
     chain = _chain_of(model, trials, obs, used, rigidity, start)
-    # Every observation is judged again with the lens free: an image far from the centre that
-    # the pinhole fit rejected comes back.
-    _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
+    # Every observation is judged again with the lens free, twice (before and after λ moves): an
+    # image far from the centre that the pinhole fit rejected comes back.
+    for _ in range(2):
+        _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
     used = chain.weights > 0
     if distortion == "auto":
         # A likelihood-ratio test of the two lens parameters on the chain's own residuals (the
@@ -374,7 +375,10 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
         sigma2 = np.sum(e1**2) / max(2 * used.sum() - chain.n_params, 1)
         if not np.sum(e0**2) - np.sum(e1**2) > 10.0 * sigma2:
             # Not supported: pinhole cameras (the fit above is one when it started at λ = 0).
-            return model if start is not pair else calibrate_pinhole(trials, progress=progress, **kwargs)
+            if start is pair:
+                return calibrate_pinhole(trials, progress=progress, **kwargs)
+            report("done", 1.0)
+            return model
     out = _with_chain(model, chain, trials)
     err = chain.observation_errors()  # measured pixels: the residual is in distorted images
     rejected = np.isfinite(err) & ~used
