@@ -368,15 +368,13 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     for _ in range(2):
         _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
     used = chain.weights > 0
-    if distortion == "auto":
-        # A likelihood-ratio test of the two lens parameters on the chain's own residuals (the
-        # fixed-λ chain is the converged fit: its residuals need no new solve).
+    if distortion == "auto" and start is not pair:
+        # The epipolar test saw nothing: a likelihood-ratio test of the two lens parameters on
+        # the chain's own residuals (the fixed-λ chain is the converged pinhole fit: its
+        # residuals need no new solve). Without support, the pinhole fit is the model.
         e1, e0 = chain.observation_errors()[used], fixed.observation_errors()[used]
         sigma2 = np.sum(e1**2) / max(2 * used.sum() - chain.n_params, 1)
         if not np.sum(e0**2) - np.sum(e1**2) > 10.0 * sigma2:
-            # Not supported: pinhole cameras (the fit above is one when it started at λ = 0).
-            if start is pair:
-                return calibrate_pinhole(trials, progress=progress, **kwargs)
             report("done", 1.0)
             return model
     out = _with_chain(model, chain, trials)
