@@ -363,9 +363,11 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     rigidity = kwargs.get("rigidity", RIGIDITY)
     fixed = _chain_of(model, trials, obs, used, rigidity, start)  # the same chain, λ fixed
     chain = _chain_of(model, trials, obs, used, rigidity, start)
-    # Every observation is judged again with the lens free, twice (before and after λ moves): an
-    # image far from the centre that the pinhole fit rejected comes back.
-    for _ in range(2):
+    # Every observation is judged again with the lens free (and once more if λ moved): an image
+    # far from the centre that the pinhole fit rejected comes back.
+    lam0 = chain.lens.copy()
+    _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
+    if np.max(np.abs(chain.lens - lam0)) > 1e-3:
         _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
     used = chain.weights > 0
     if distortion == "auto" and start is not pair:
