@@ -362,7 +362,9 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     used = np.isfinite(obs).all(-1)
     rigidity = kwargs.get("rigidity", RIGIDITY)
     fixed = _chain_of(model, trials, obs, used, rigidity, start)  # the same chain, λ fixed
-    chain = _chain_of(model, trials, obs, used, rigidity, start)
+    # λ starts from the epipolar estimate even when that test was not significant: from 0 the
+    # chain's solve can stay near the pinhole fit it starts from.
+    chain = _chain_of(model, trials, obs, used, rigidity, pair if c1 < c0 else start)
     # Every observation is judged again with the lens free (and once more if λ moved): an image
     # far from the centre that the pinhole fit rejected comes back.
     lam0 = chain.lens.copy()
@@ -376,7 +378,7 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
         # residuals need no new solve). Without support, the pinhole fit is the model.
         e1, e0 = chain.observation_errors()[used], fixed.observation_errors()[used]
         sigma2 = np.sum(e1**2) / max(2 * used.sum() - chain.n_params, 1)
-        if not np.sum(e0**2) - np.sum(e1**2) > 10.0 * sigma2:
+        if not np.sum(e0**2) - np.sum(e1**2) > 6.0 * sigma2:  # χ²(2) at 5 %
             report("done", 1.0)
             return model
     out = _with_chain(model, chain, trials)
