@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-ROBOTS = ("rx90", "ur5")
+ROBOTS = ("rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm")
 GAIN_MODES = ("adaptive", "constant")
 #: Servo playback: how fast simulated time runs against the wall clock ("1×" = the plant's own
 #: rate, one period of ``dt`` per ``dt`` seconds).

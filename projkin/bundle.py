@@ -1,12 +1,13 @@
 """Bundle adjustment of a projective kinematic chain: residuals and analytic Jacobians (eq 26–29).
 
 The chain is parameterised about a reference configuration Q: M(q) = ∏ exp((q_i - Q_i) Ĥ_i) M_Q,
-each operator on its 10-dof chart Ĥ_i(δ) = S Ĥ_i⁰ S⁻¹ (design.md §3), each marker as a finite
-point (x, y, z, 1) of the conditioned frame. Cameras are fixed (they fix the projective gauge).
+each operator on the chart of its kind (`joints.JointKind`: Ĥ_i(δ) = S Ĥ_i⁰ S⁻¹, 10 dof for a
+rotation, docs/method.md §3, 6 for a translation, §9), each marker as a finite point (x, y, z, 1) of
+the conditioned frame. Cameras are fixed (they fix the projective gauge).
 
 Optionally (``rigidity > 0``) a soft *rigidity prior* ties the operators together: every joint of
 a rigid arm is one metric twist seen through the same H_PE, so all operators annihilate one dual
-absolute quadric, Ĥ_i Q* + Q* Ĥ_iᵀ = 0 (design.md §6). Q* (4×4 symmetric, unit norm) is estimated
+absolute quadric, Ĥ_i Q* + Q* Ĥ_iᵀ = 0 (docs/method.md §6; a prismatic joint's Ĥ_i Q* = 0, §9). Q* (4×4 symmetric, unit norm) is estimated
 with the chain. The truth satisfies the prior exactly, so it adds information without bias; it
 pins the directions a short trial motion leaves undetermined (a weak wrist joint that could
 otherwise drift to a degenerate operator that fits its own trial arc and nothing else).
@@ -21,7 +22,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .jacobian import prefix_suffix, projection_jacobian
-from .projective_rotation import chart_basis, chart_derivatives, expm_operator, frame_of
+from .joints import exponentials, kinds_of
+from .projective_rotation import chart_derivatives
 
 # Above this many pixel residuals (500 samples of 4 markers) the solves switch from scipy's trf
 # (an SVD of the whole Jacobian per iteration: 13 s and 225 MB at 20,000 extra samples) to
@@ -51,6 +53,12 @@ class ChainProblem:
         rigidity: weight of the rigidity prior (0: off), in pixels per unit of
             ‖Ĥ_i Q* + Q* Ĥ_iᵀ‖ / ‖Ĥ_i‖ with ‖Q*‖ = 1.
         quadric: (4, 4) current Q* (estimated from the operators when None and rigidity > 0).
+        joint_types: kind of each of the chain's joints (None: read off the operators).
+        lens: (2,) division parameters λ (left, right) to fit with the chain (None: pinhole
+            cameras, obs already undistorted). The residual is then measured in the images as
+            the cameras see them: (1 + λ ρ²)(p - e) - (x - e) for a pinhole projection p and a
+            measurement x at ρ = |x - e| / R from the centre e (`camera`, docs/method.md §10).
+        lens_centre: (2,) e; lens_scale: R (pixels).
     """
 
     t: np.ndarray
@@ -64,17 +72,34 @@ class ChainProblem:
     rigidity: float = 0.0
     quadric: np.ndarray | None = None
     free_camera: bool = False
+    joint_types: list[str] | None = None
+    lens: np.ndarray | None = None
+    lens_centre: np.ndarray | None = None
+    lens_scale: float = 1.0
 
     def __post_init__(self):
+        if self.lens is not None:
+            self.lens = np.asarray(self.lens, dtype=float).copy()
+            self.lens_centre = np.zeros(2) if self.lens_centre is None else np.asarray(self.lens_centre, float)
+            d = (np.where(np.isfinite(self.obs), self.obs, 0.0) - self.lens_centre) / self.lens_scale
+            self.lens_rho2 = np.sum(d * d, axis=-1)  # (S, 2, M)
+        self.kinds = kinds_of(self.joint_types, self.operators)
+        self.joint_types = [k.name for k in self.kinds]
+        self.op_slices = {}
+        off = 0
+        for i in self.free_joints:
+            self.op_slices[i] = slice(off, off + self.kinds[i].dof)
+            off += self.kinds[i].dof
+        self.n_op = off
         if self.weights is None:
             self.weights = np.isfinite(self.obs).all(-1).astype(float)
         self.obs_filled = np.where(np.isfinite(self.obs), self.obs, 0.0)
         if self.rigidity > 0 and self.quadric is None:
-            self.quadric = common_quadric(self.operators)[0]
+            self.quadric = common_quadric(self.operators, joint_types=self.joint_types)[0]
         self._recentre()
 
     def _recentre(self) -> None:
-        self.bases = {i: chart_basis(self.operators[i]) for i in self.free_joints}
+        self.bases = {i: self.kinds[i].chart_basis(self.operators[i]) for i in self.free_joints}
         if self.free_camera:
             self.cameras = self.cameras.copy()
             self.cameras[1] /= np.linalg.norm(self.cameras[1])
@@ -96,64 +121,83 @@ class ChainProblem:
         return 7 if self.free_camera else 0
 
     @property
+    def n_lens(self) -> int:
+        return 0 if self.lens is None else 2
+
+    @property
     def n_params(self) -> int:
-        return (10 * len(self.free_joints) + (3 * len(self.markers) if self.free_markers else 0)
-                + self.n_camera + self.n_quadric)
+        return (self.n_op + (3 * len(self.markers) if self.free_markers else 0)
+                + self.n_camera + self.n_quadric + self.n_lens)
+
+    @property
+    def quadric_offset(self) -> int:
+        return self.n_params - self.n_lens - self.n_quadric
+
+    def lens_at(self, x: np.ndarray) -> np.ndarray | None:
+        """(2,) λ at x, or None."""
+        return None if self.lens is None else self.lens + x[self.n_params - 2:]
 
     def cameras_at(self, x: np.ndarray) -> np.ndarray:
         """(2, 3, 4) cameras at x."""
         if not self.free_camera:
             return self.cameras
-        off = 10 * len(self.free_joints) + (3 * len(self.markers) if self.free_markers else 0)
+        off = self.n_op + (3 * len(self.markers) if self.free_markers else 0)
         cams = self.cameras.copy()
         cams[1] = cams[1] + np.tensordot(x[off : off + 7], self.camera_basis, axes=1)
         return cams
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
-        """Operators (n, 4, 4), markers (M, 4) and chart generators {joint: (10, 4, 4)} at x."""
+        """Operators (n, 4, 4), markers (M, 4) and chart generators {joint: (dof, 4, 4)} at x."""
         ops = self.operators.copy()
         gens = {}
-        for k, i in enumerate(self.free_joints):
-            ops[i], gens[i] = chart_derivatives(self.operators[i], self.bases[i], x[10 * k : 10 * k + 10])
+        for i in self.free_joints:
+            ops[i], gens[i] = chart_derivatives(self.operators[i], self.bases[i], x[self.op_slices[i]])
         markers = self.markers
         if self.free_markers:
-            off = 10 * len(self.free_joints)
+            off = self.n_op
             markers = np.c_[x[off : off + 3 * len(self.markers)].reshape(-1, 3), np.ones(len(self.markers))]
         return ops, markers, gens
 
     def quadric_at(self, x: np.ndarray) -> np.ndarray:
         """(4, 4) Q* at x (the chart origin plus the tangent step)."""
-        return self.quadric + np.tensordot(x[len(x) - 9 :], self.quadric_basis, axes=1)
+        off = self.quadric_offset
+        return self.quadric + np.tensordot(x[off : off + 9], self.quadric_basis, axes=1)
 
     def _prior(self, x: np.ndarray, ops: np.ndarray, gens: dict, with_jac: bool):
-        """Rigidity residuals (10 n,) and their Jacobian (10 n, n_params)."""
+        """Rigidity residuals (Σ_i len(prior_i),) and their Jacobian (…, n_params)."""
         Qs = self.quadric_at(x)
         n = len(ops)
         w = self.rigidity * self.op_scale  # (n,)
-        r = np.stack([_sym_coords(H @ Qs + Qs @ H.T) for H in ops]) * w[:, None]  # (n, 10)
+        r = [self.kinds[i].prior(ops[i], Qs) * w[i] for i in range(n)]
         if not with_jac:
-            return r.ravel(), None
-        J = np.zeros((n, 10, self.n_params))
-        for k, i in enumerate(self.free_joints):
-            G = gens[i] @ ops[i] - ops[i] @ gens[i]  # (10, 4, 4) dĤ_i/dδ
-            J[i, :, 10 * k : 10 * k + 10] = _sym_coords(G @ Qs + Qs @ G.transpose(0, 2, 1)).T * w[i]
+            return np.concatenate(r), None
+        J = [np.zeros((len(ri), self.n_params)) for ri in r]
+        for i in self.free_joints:
+            G = gens[i] @ ops[i] - ops[i] @ gens[i]  # (dof, 4, 4) dĤ_i/dδ
+            J[i][:, self.op_slices[i]] = self.kinds[i].prior(G, Qs).T * w[i]
         B = self.quadric_basis
+        off = self.quadric_offset
         for i in range(n):
-            J[i, :, -9:] = _sym_coords(ops[i] @ B + B @ ops[i].T).T * w[i]
-        return r.ravel(), J.reshape(10 * n, -1)
+            J[i][:, off : off + 9] = self.kinds[i].prior(ops[i][None], B).T * w[i]
+        return np.concatenate(r), np.vstack(J)
 
     def evaluate(self, x: np.ndarray, with_jac: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Weighted residuals (S·2·M·2,) and their Jacobian (S·2·M·2, n_params)."""
         ops, markers, gens = self.unpack(x)
         cameras = self.cameras_at(x)
         S, n = self.t.shape
-        E = expm_operator(ops, self.t)  # (S, n, 4, 4)
+        E = exponentials(ops, self.t, self.joint_types)  # (S, n, 4, 4)
         L, R = prefix_suffix(E)
         X = np.einsum("sij,mj->smi", R[:, 0], markers)  # (S, M, 4)
         m = np.einsum("cij,smj->scmi", cameras, X)  # (S, 2, M, 3)
         uv = m[..., :2] / m[..., 2:]
         w = self.weights[..., None]
-        r = (uv - self.obs_filled) * w
+        if self.lens is None:
+            r = (uv - self.obs_filled) * w
+        else:
+            lam = self.lens_at(x)
+            f = (1.0 + lam[None, :, None] * self.lens_rho2)[..., None]  # (S, 2, M, 1)
+            r = (f * (uv - self.lens_centre) - (self.obs_filled - self.lens_centre)) * w
         if self.rigidity > 0:
             r_p, J_p = self._prior(x, ops, gens, with_jac)
         if not with_jac:
@@ -166,12 +210,13 @@ class ChainProblem:
         for i in self.free_joints:
             a = np.einsum("sij,mj->smi", R[:, i], markers)  # E_i R_{i+1} M
             b = np.einsum("sij,mj->smi", R[:, i + 1], markers)  # R_{i+1} M
-            # d uv / d δ_k = JGP (L_i G_k a - L_{i+1} G_k b): (G_k a) first, as (S, M, 4, 10), so
+            # d uv / d δ_k = JGP (L_i G_k a - L_{i+1} G_k b): (G_k a) first, as (S, M, 4, dof), so
             # no (S, 2, M, 2, 4, 4) outer products are formed (time and memory per sample).
+            dof = gens[i].shape[0]
             Ga = np.einsum("kpq,smq->smpk", gens[i], a)
             Gb = np.einsum("kpq,smq->smpk", gens[i], b)
-            col = JGPm @ (L[:, i, None] @ Ga) - JGPm @ (L[:, i + 1, None] @ Gb)  # (S, M, 4, 10)
-            cols.append(col.reshape(S, len(markers), 2, 2, 10).transpose(0, 2, 1, 3, 4))  # (S,2,M,2,10)
+            col = JGPm @ (L[:, i, None] @ Ga) - JGPm @ (L[:, i + 1, None] @ Gb)  # (S, M, 4, dof)
+            cols.append(col.reshape(S, len(markers), 2, 2, dof).transpose(0, 2, 1, 3, 4))  # (S,2,M,2,dof)
         if self.free_markers:
             D = np.einsum("scmad,sde->scmae", JGP, R[:, 0])[..., :3]  # (S,2,M,2,3)
             Mn = len(markers)
@@ -185,6 +230,12 @@ class ChainProblem:
             cols.append(C)
         if self.rigidity > 0:
             cols.append(np.zeros(JGP.shape[:-1] + (9,)))
+        if self.lens is not None:
+            cols = [c * f[..., None] for c in cols]  # d/dp of f (p - e) is f
+            Lc = np.zeros(JGP.shape[:-1] + (2,))
+            for c in range(2):
+                Lc[:, c, :, :, c] = self.lens_rho2[:, c, :, None] * (uv[:, c] - self.lens_centre)
+            cols.append(Lc)
         J = np.concatenate(cols, axis=-1) * w[..., None]
         J = J.reshape(-1, J.shape[-1])
         if self.rigidity > 0:
@@ -195,6 +246,8 @@ class ChainProblem:
         """Move the chart origins to x (so the next solve starts at δ = 0)."""
         ops, markers, _ = self.unpack(x)
         self.cameras = self.cameras_at(x)
+        if self.lens is not None:
+            self.lens = self.lens_at(x)
         if self.rigidity > 0:
             self.quadric = self.quadric_at(x)
         self.operators = ops
@@ -204,7 +257,7 @@ class ChainProblem:
     def x0(self) -> np.ndarray:
         x = np.zeros(self.n_params)
         if self.free_markers:
-            off = 10 * len(self.free_joints)
+            off = self.n_op
             x[off : off + 3 * len(self.markers)] = self.markers[:, :3].ravel()
         return x
 
@@ -254,22 +307,26 @@ def _sym_matrix(c: np.ndarray) -> np.ndarray:
     return X
 
 
-def common_quadric(operators: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def common_quadric(operators: np.ndarray, weights: np.ndarray | None = None, joint_types=None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Dual absolute quadric Q* (4, 4), unit norm, shared by operators (n, 4, 4) in least squares.
 
-    Minimises Σ_i w_i ‖Ĥ_i Q + Q Ĥ_iᵀ‖² / ‖Ĥ_i‖² over symmetric unit Q (smallest singular vector
-    of the stacked 10n × 10 linear system). Returns ``(Q*, per-operator residuals (n,))``.
+    Minimises Σ_i w_i ‖prior_i(Ĥ_i, Q)‖² / ‖Ĥ_i‖² over symmetric unit Q, prior_i the rigidity
+    condition of joint i's kind (Ĥ Q + Q Ĥᵀ for a rotation, Ĥ Q for a translation): the
+    smallest singular vector of the stacked linear system. Returns ``(Q*, per-operator
+    residuals (n,))``.
     """
     ops = np.asarray(operators, dtype=float)
+    kinds = kinds_of(joint_types, ops)
     basis = _sym_matrix(np.eye(10))  # (10, 4, 4)
     w = np.ones(len(ops)) if weights is None else np.asarray(weights, dtype=float)
     blocks = []
-    for H, wi in zip(ops, w):
+    for H, wi, kind in zip(ops, w, kinds):
         Hn = H / np.linalg.norm(H)
-        blocks.append(np.sqrt(wi) * _sym_coords(Hn @ basis + basis @ Hn.T).T)  # (10 eq, 10 unknowns)
+        blocks.append(np.sqrt(wi) * kind.prior(Hn[None], basis).T)  # (equations, 10 unknowns)
     _, _, Vt = np.linalg.svd(np.vstack(blocks))
     Q = _sym_matrix(Vt[-1])
-    res = np.array([np.linalg.norm(_sym_coords(H @ Q + Q @ H.T)) / np.linalg.norm(H) for H in ops])
+    res = np.array([np.linalg.norm(kind.prior(H, Q)) / np.linalg.norm(H) for H, kind in zip(ops, kinds)])
     return Q, res
 
 
@@ -319,7 +376,7 @@ def solve(
     rigid frame seen through the one fixed H_PE, so its conditioning cannot explode, while
     degenerate operators can still mimic short arcs of a trial motion.
     """
-    n_op = 10 * len(problem.free_joints)
+    n_op = problem.n_op
     lower = np.full(problem.n_params, -np.inf)
     upper = np.full(problem.n_params, np.inf)
     lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
@@ -365,25 +422,21 @@ def solve(
 
 def _frame_conditioning(problem: ChainProblem) -> np.ndarray:
     """(len(free_joints),) condition numbers of the free operators' frames H_J."""
-    out = []
-    for i in problem.free_joints:
-        try:
-            out.append(np.linalg.cond(frame_of(problem.operators[i])))
-        except (ValueError, np.linalg.LinAlgError):
-            out.append(np.inf)
-    return np.array(out)
+    return np.array([problem.kinds[i].conditioning(problem.operators[i]) for i in problem.free_joints])
 
 
 def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[int]]:
     """Conditioning of the normal matrix: (condition number, joints in its near-null space)."""
-    p = problem.n_params - problem.n_quadric
+    # The data alone: the rigidity prior's rows and the quadric's columns are left out.
+    off = problem.quadric_offset
+    keep = np.delete(np.arange(problem.n_params), np.s_[off : off + problem.n_quadric])
     if problem.obs.size > LARGE_PROBLEM_RESIDUALS:
-        # Many samples: the same singular values and vectors from the (p, p) normal matrix,
+        # Many samples: the same singular values and vectors from the normal matrix,
         # accumulated in chunks, instead of an SVD of the whole (rows, p) Jacobian.
-        A = np.zeros((p, p))
+        A = np.zeros((keep.size, keep.size))
         for sub in _sample_chunks(problem):
             _, Jc = sub.evaluate(sub.x0())
-            Jc = Jc[: sub.obs.size, :p]
+            Jc = Jc[: sub.obs.size][:, keep]
             A += Jc.T @ Jc
         norms = np.sqrt(np.maximum(np.diag(A), 0.0))
         inv = 1.0 / np.maximum(norms, 1e-300)
@@ -392,8 +445,7 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
         s, Vt = np.sqrt(np.maximum(lam[order], 0.0)), V[:, order].T
     else:
         _, J = problem.evaluate(problem.x0())
-        # The data alone: the rigidity prior's rows and the quadric's columns are left out.
-        J = J[: problem.obs.size, :p]
+        J = J[: problem.obs.size][:, keep]
         norms = np.linalg.norm(J, axis=0)
         Js = J / np.maximum(norms, 1e-300)
         _, s, Vt = np.linalg.svd(Js, full_matrices=False)
@@ -402,8 +454,8 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
     for v, sv in zip(Vt, s):
         if sv > tol * s[0]:
             continue
-        for k, i in enumerate(problem.free_joints):
-            if np.sum(v[10 * k : 10 * k + 10] ** 2) > 0.2 and i not in weak:
+        for i in problem.free_joints:
+            if np.sum(v[problem.op_slices[i]] ** 2) > 0.2 and i not in weak:
                 weak.append(i)
     return cond, weak
 

@@ -1,7 +1,8 @@
 """Projective robot calibration from trial motions: stereo frame → joints → chain (eq 26–29).
 
 1. Fundamental matrix from all correspondences, canonical cameras, triangulation, conditioning.
-2. Per joint: linear initialisation from all positions of its trial motion, then step 1 (eq 26):
+2. Per joint: linear initialisation from all positions of its trial motion (by its kind, `joints`:
+   markers on circles for a revolute joint, on lines for a prismatic one), then step 1 (eq 26):
    that joint alone, markers fixed.
 3. Step 2 (eq 27): the whole chain, markers fixed. Step 3 (eq 28): markers free too, with a
    robust loss, outlier rejection, and a final least-squares pass on the inliers.
@@ -19,10 +20,9 @@ import numpy as np
 
 from . import stereo
 from .bundle import ChainProblem, common_quadric, rank_report, solve
+from .joints import KINDS, JointKind, check_joint_types
 from .kinematics import forward, operators_at_zero
 from .model import JointReport, ProjectiveModel
-from .projective_rotation import (circle_inliers, expm_operator, operator_candidates,
-                                  operator_from_images)
 from .threads import single_threaded
 from .trials import TrialData
 from .uncertainty import fit_uncertainty
@@ -54,6 +54,7 @@ def check_trials(trials: TrialData) -> None:
         raise ValueError("trials: q, joint, left and right must have one row per sample")
     if not np.isfinite(trials.q).all():
         raise ValueError("trials: q contains NaN or inf")
+    check_joint_types(trials.joint_types, trials.n_joints)
     vis = trials.visible()
     if not vis.any():
         raise ValueError("trials: no marker is visible in both images in any sample")
@@ -89,19 +90,20 @@ def _frame(trials: TrialData, threshold_px: float):
 
 
 
-def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i: float) -> np.ndarray:
+def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i: float,
+                         kind: JointKind) -> np.ndarray:
     """(M, 4) markers at the reference angle: every position's triangulation carried there by
     exp((Q_i - θ_k) Ĥ), then the per-coordinate median (robust to a bad position)."""
-    E = expm_operator(H, Q_i - theta)  # (K, 4, 4)
+    E = kind.exp(H, Q_i - theta)  # (K, 4, 4)
     moved = _dehomogenise(np.einsum("kij,kmj->kmi", E, pts))  # (K, M, 4), NaN where unseen
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN markers stay NaN
         return np.nanmedian(moved, axis=0)
 
 
-def _joint_problem(H0, pts, theta, Q_i, obs, cameras) -> tuple[ChainProblem, np.ndarray]:
+def _joint_problem(H0, pts, theta, Q_i, obs, cameras, kind: JointKind) -> tuple[ChainProblem, np.ndarray]:
     """Step 1 (eq 26) set-up for one joint: its operator free, markers fixed at the reference."""
-    M_ref = _transported_markers(H0, pts, theta, Q_i)
+    M_ref = _transported_markers(H0, pts, theta, Q_i, kind)
     known = np.isfinite(M_ref[:, 0])
     prob = ChainProblem(
         t=(theta - Q_i)[:, None],
@@ -111,6 +113,7 @@ def _joint_problem(H0, pts, theta, Q_i, obs, cameras) -> tuple[ChainProblem, np.
         markers=np.where(known[:, None], M_ref, np.r_[0.0, 0.0, 0.0, 1.0]),
         free_joints=[0],
         free_markers=False,
+        joint_types=[kind.name],
     )
     return prob, M_ref
 
@@ -124,28 +127,28 @@ def _trimmed_cost(err: np.ndarray, keep: float = 0.75) -> float:
 
 
 def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subsets: int = 8,
-                n_refine: int = 3):
+                n_refine: int = 3, kind: JointKind = KINDS["revolute"]):
     """Initial operator of one joint and its step-1 fit (robust to bad positions and markers).
 
-    Images off their marker's circle (`circle_inliers`: RANSAC per marker and camera) are left
-    out first. Candidates: the linear estimates from the images (`operator_from_images`) and from
-    the triangulated points (`operator_candidates`), from all positions and from random subsets
+    Images off their marker's path (a circle or a line, `JointKind.inliers`: RANSAC per marker and
+    camera) are left out first. Candidates: the linear estimates of the joint's kind from the
+    images (`JointKind.from_images`) and from the triangulated points (`JointKind.candidates`), from all positions and from random subsets
     of positions (RANSAC over positions: a subset free of outliers gives a clean estimate). Each
     is scored by the trimmed image error it explains; the best few are refined (step 1, robust
     loss), the best kept. Returns the step-1 problem, its markers and the errors of all images.
     """
-    keep = circle_inliers(obs, theta, threshold_px)  # (K, 2, M)
+    keep = kind.inliers(obs, theta, threshold_px)  # (K, 2, M)
     obs_in = np.where(keep[..., None], obs, np.nan)
     pts_in = np.where(keep.all(axis=1)[..., None], pts, np.nan)
 
     def linear(sub):
         found = []
         try:
-            found.append(operator_from_images(obs_in[sub], theta[sub] - Q_i, cameras)[0])
+            found.append(kind.from_images(obs_in[sub], theta[sub] - Q_i, cameras)[0])
         except (ValueError, np.linalg.LinAlgError):
             pass
         try:
-            found.extend(operator_candidates(pts_in[sub], theta[sub]))
+            found.extend(kind.candidates(pts_in[sub], theta[sub]))
         except (ValueError, np.linalg.LinAlgError):
             pass
         return found
@@ -160,12 +163,12 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
         raise ValueError("the linear initialisation is degenerate for every subset of positions")
     scored = []
     for H0 in candidates:
-        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras)
+        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras, kind)
         scored.append((_trimmed_cost(prob.observation_errors()), H0))
     scored.sort(key=lambda c: c[0])
     best = None
     for _, H0 in scored[:n_refine]:
-        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras)
+        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras, kind)
         solve(prob, loss="soft_l1", f_scale=1.0, max_nfev=50)
         cost = _trimmed_cost(prob.observation_errors())
         if best is None or cost < best[0]:
@@ -175,12 +178,12 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
     return prob, M_ref, _on_observations(prob, obs * known).observation_errors()
 
 
-def _robust_quadric(ops: np.ndarray, iterations: int = 5) -> np.ndarray:
+def _robust_quadric(ops: np.ndarray, joint_types: list[str], iterations: int = 5) -> np.ndarray:
     """Q* shared by the operators, by iteratively reweighted least squares: a joint whose linear
     initialisation went astray gets little say in the quadric it will be pulled towards."""
     w = np.ones(len(ops))
     for _ in range(iterations):
-        Qs, res = common_quadric(ops, w)
+        Qs, res = common_quadric(ops, w, joint_types)
         scale = max(float(np.median(res)), 1e-12)
         w = 1.0 / np.maximum(res, scale) ** 2
     return Qs
@@ -205,6 +208,7 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
          thorough=frozenset()) -> _Fit:
     """Stereo frame, step 1 per joint, step 2, step 3 with outlier rejection (one pass)."""
     n = trials.n_joints
+    types = trials.types()
     lo, hi = span
 
     def at(f):  # this pass's share of the overall progress
@@ -225,7 +229,7 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
         try:
             effort = dict(n_subsets=32, n_refine=8) if i in thorough else {}
             prob, M_ref, err = _joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng,
-                                           threshold_px, **effort)
+                                           threshold_px, kind=KINDS[types[i]], **effort)
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
         ops_Q[i] = prob.operators[0]
@@ -249,14 +253,15 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
     t_all = trials.q - Q
     chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=ops_Q, markers=M_Q,
                          free_joints=list(range(n)), free_markers=False, rigidity=rigidity,
-                         quadric=_robust_quadric(ops_Q) if rigidity > 0 else None)
+                         quadric=_robust_quadric(ops_Q, types) if rigidity > 0 else None,
+                         joint_types=types)
     solve(chain, loss="soft_l1", f_scale=1.0, max_nfev=50)
 
     # --- Step 3 (eq 28): markers free, robust, then outliers out and a least-squares pass ----
     report("step 3: chain and markers free", at(0.6))
     chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=chain.operators,
                          markers=chain.markers, free_joints=list(range(n)), free_markers=True,
-                         rigidity=rigidity, quadric=chain.quadric)
+                         rigidity=rigidity, quadric=chain.quadric, joint_types=types)
     if loss != "linear":
         solve(chain, loss=loss, f_scale=1.0, max_nfev=100)
     report("step 3: final least-squares pass", at(0.85))
@@ -298,7 +303,7 @@ def _on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | N
     return ChainProblem(t=chain.t, obs=obs, cameras=chain.cameras, operators=chain.operators,
                         markers=chain.markers, free_joints=list(chain.free_joints),
                         free_markers=chain.free_markers, rigidity=chain.rigidity,
-                        quadric=chain.quadric,
+                        quadric=chain.quadric, joint_types=chain.joint_types,
                         free_camera=chain.free_camera if free_camera is None else free_camera)
 
 
@@ -308,8 +313,134 @@ def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> f
     return float(np.sum(np.minimum(err[np.isfinite(err)], threshold) ** 2))
 
 
+DISTORTION_MODES = ("auto", "none", "division")
+
+
 @single_threaded  # BLAS threads limited at run time, whatever the import order
-def calibrate(
+def calibrate(trials: TrialData, *, distortion: str = "auto", progress: ProgressFn | None = None,
+              **kwargs) -> ProjectiveModel:
+    """Fit a projective kinematic model, with a lens model when the data support it (§10).
+
+    Args:
+        trials: as `calibrate_pinhole`.
+        distortion: "auto" — one radial division parameter per camera (`camera`), estimated
+            from the epipolar geometry, kept when it explains the correspondences significantly
+            better than pinhole cameras, then refined with the chain; "division" — always
+            fitted; "none" — pinhole cameras (the model's ``distortion`` is None).
+        progress, kwargs: as `calibrate_pinhole` (loss, threshold_px, outlier_sigmas,
+            rigidity, rng).
+
+    Returns:
+        The fitted model; ``residual_rms_px`` and ``per_joint_rms_px`` are measured in the
+        images as the cameras see them (distorted), ``distortion`` is the lens model or None.
+    """
+    if distortion not in DISTORTION_MODES:
+        raise ValueError(f"distortion: expected one of {DISTORTION_MODES}, got {distortion!r}")
+    check_trials(trials)
+    report = progress or (lambda stage, fraction: None)
+    if distortion == "none":
+        return calibrate_pinhole(trials, progress=progress, **kwargs)
+    from . import camera
+
+    vis = trials.visible()
+    try:
+        pair, c0, c1 = camera.estimate_from_stereo(trials.left[vis], trials.right[vis], trials.image_size)
+    except ValueError:
+        return calibrate_pinhole(trials, progress=progress, **kwargs)
+    obs = _obs(trials)
+
+    def undistorted(p):
+        t = copy.copy(trials)
+        u = p.undistort(obs)
+        t.left, t.right = u[:, 0], u[:, 1]
+        return t
+
+    n = int(vis.sum())
+    # The epipolar geometry alone can miss a strong distortion (F absorbs part of it): without a
+    # clear sign there (a likelihood-ratio test of the two parameters), the chain starts pinhole.
+    supported = c0 - c1 > 10.0 * max(c1, 1e-12) / n
+    start = pair if supported or distortion == "division" else camera.LensPair.pinhole(trials.image_size)
+    model = calibrate_pinhole(undistorted(start), progress=lambda s, f: report(s, 0.85 * f), **kwargs)
+    report("lens: the distortion fitted with the chain", 0.9)
+    used = np.isfinite(obs).all(-1)
+    rigidity = kwargs.get("rigidity", RIGIDITY)
+    fixed = _chain_of(model, trials, obs, used, rigidity, start)  # the same chain, λ fixed
+    # λ starts from the epipolar estimate even when that test was not significant: from 0 the
+    # chain's solve can stay near the pinhole fit it starts from.
+    chain = _chain_of(model, trials, obs, used, rigidity, pair if c1 < c0 else start)
+    # Every observation is judged again with the lens free (and once more if λ moved): an image
+    # far from the centre that the pinhole fit rejected comes back.
+    lam0 = chain.lens.copy()
+    _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
+    if np.max(np.abs(chain.lens - lam0)) > 1e-3:
+        _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
+    used = chain.weights > 0
+    if distortion == "auto" and start is not pair:
+        # The epipolar test saw nothing: a likelihood-ratio test of the two lens parameters on
+        # the chain's own residuals (the fixed-λ chain is the converged pinhole fit: its
+        # residuals need no new solve). Without support, the pinhole fit is the model.
+        e1, e0 = chain.observation_errors()[used], fixed.observation_errors()[used]
+        sigma2 = np.sum(e1**2) / max(2 * used.sum() - chain.n_params, 1)
+        if not np.sum(e0**2) - np.sum(e1**2) > 6.0 * sigma2:  # χ²(2) at 5 %
+            report("done", 1.0)
+            return model
+    out = _with_chain(model, chain, trials)
+    err = chain.observation_errors()  # measured pixels: the residual is in distorted images
+    rejected = np.isfinite(err) & ~used
+    out.outliers = [[int(s_), int(m_), int(c_)] for s_, c_, m_ in zip(*np.nonzero(rejected))]
+    out.n_outliers = len(out.outliers)
+    out.n_observations = int(used.sum())
+    out.warnings = [w for w in out.warnings if "rejected as outliers" not in w]
+    if rejected.any():
+        out.warnings.append(f"{int(rejected.sum())} observations rejected as outliers (with the lens model)")
+    out.residual_rms_px = _rms(err, used)
+    out.per_joint_rms_px = [_rms(err[trials.joint == i], used[trials.joint == i]) for i in range(trials.n_joints)]
+    for jr, v in zip(out.joints, out.per_joint_rms_px):
+        jr.rms_free_px = v
+    if out.uncertainty is not None:
+        # The covariance is the pinhole fit's on the undistorted images: the lens parameters' own
+        # uncertainty is not in it.
+        out.warnings.append("uncertainty: from the fit on undistorted images; the lens parameters' own "
+                            "uncertainty is not included")
+    lam = chain.lens
+    out.distortion = camera.LensPair(camera.Lens(float(lam[0]), pair.left.centre, pair.left.scale),
+                                     camera.Lens(float(lam[1]), pair.right.centre, pair.right.scale)).to_json()
+    report("done", 1.0)
+    return out
+
+
+def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: np.ndarray, rigidity: float,
+              lenses=None) -> ChainProblem:
+    """Step 3's chain problem of a fitted model (about the reference), on measured images obs
+    with the lens parameters free when ``lenses`` (a `camera.LensPair`) is given."""
+    from .kinematics import operators_at
+
+    Q = trials.infer_reference_q()
+    types = trials.types()
+    ops_Q = operators_at(model.operators, Q, types)
+    M_Q = model.markers @ forward(model.operators, Q, types).T
+    M_Q = M_Q / M_Q[:, 3:]
+    lens = None if lenses is None else np.array([lenses.left.lam, lenses.right.lam])
+    return ChainProblem(t=trials.q - Q, obs=obs, cameras=model.cameras, operators=ops_Q, markers=M_Q,
+                        free_joints=list(range(trials.n_joints)), free_markers=True, rigidity=rigidity,
+                        free_camera=FREE_CAMERA, joint_types=types,
+                        weights=(used & np.isfinite(obs).all(-1)).astype(float), lens=lens,
+                        lens_centre=None if lenses is None else lenses.left.centre,
+                        lens_scale=1.0 if lenses is None else lenses.left.scale)
+
+
+def _with_chain(model: ProjectiveModel, chain: ChainProblem, trials: TrialData) -> ProjectiveModel:
+    """The model with the chain's operators, markers and cameras (transferred to q = 0)."""
+    Q = trials.infer_reference_q()
+    types = trials.types()
+    out = copy.copy(model)
+    out.operators = operators_at_zero(chain.operators, Q, types)
+    out.markers = np.linalg.solve(forward(out.operators, Q, types), chain.markers.T).T
+    out.P_left, out.P_right = chain.cameras[0], chain.cameras[1]
+    return out
+
+
+def calibrate_pinhole(
     trials: TrialData,
     *,
     progress: ProgressFn | None = None,
@@ -319,7 +450,8 @@ def calibrate(
     rigidity: float = RIGIDITY,
     rng: np.random.Generator | None = None,
 ) -> ProjectiveModel:
-    """Fit a projective kinematic model to trial motions seen by an uncalibrated stereo pair.
+    """Fit a projective kinematic model to trial motions seen by an uncalibrated stereo pair
+    with pinhole cameras (`calibrate` adds the lens model).
 
     When the first pass rejects outliers, the whole fit runs again without them: a gross error
     spoils the linear initialisation, and a chain started there can settle in a wrong basin
@@ -409,8 +541,9 @@ def calibrate(
         per_joint.append(jr.rms_free_px)
 
     # --- Operators and markers at zero (eq 16) -----------------------------------------------
-    ops_zero = operators_at_zero(chain.operators, Q)
-    H_Q = forward(ops_zero, Q)
+    types = trials.types()
+    ops_zero = operators_at_zero(chain.operators, Q, types)
+    H_Q = forward(ops_zero, Q, types)
     markers_zero = np.linalg.solve(H_Q, chain.markers.T).T
     outliers = [[int(s), int(m), int(c)] for s, c, m in zip(*np.nonzero(rejected))]
     try:  # the final problem's covariance (docs/method.md §11), kept for predictions and plans
@@ -434,4 +567,5 @@ def calibrate(
         reference_q=Q,
         n_observations=int(used.sum()),
         uncertainty=uncertainty,
+        joint_types=types,
     )

@@ -260,7 +260,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            model = calibration.calibrate(trials, progress=progress, rigidity=args.rigidity)
+            model = calibration.calibrate(trials, progress=progress, rigidity=args.rigidity,
+                                          distortion=getattr(args, "distortion", "auto"))
         except np.linalg.LinAlgError as e:  # before ValueError: it is a subclass
             raise CommandError(f"calibrate: {args.trials}: numerical failure: {e}") from None
         except ValueError as e:
@@ -311,7 +312,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
         kinematics = _module("projkin.kinematics")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # NaN for markers behind a camera is a result, not news
-            left, right = kinematics.predict(model, q)
+            left, right = kinematics.predict_images(model, q)  # as the cameras measure them
         left, right = np.asarray(left, dtype=float), np.asarray(right, dtype=float)
         shape = (len(q), model.n_markers, 2)
         if left.shape != shape or right.shape != shape:
@@ -471,10 +472,21 @@ def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
     kwargs.setdefault("dt", DEFAULT_DT)
     if args.joint_limits is not None:
         kwargs["q_lower"], kwargs["q_upper"] = read_joint_limits(args.joint_limits, n_joints)
+    if getattr(args, "posture", None) is not None:
+        kwargs["posture"] = read_posture(args.posture, n_joints)
     try:
         return servo_module.ServoConfig(**kwargs)
     except (TypeError, ValueError) as e:
         raise CommandError(f"servo: bad option: {e}") from None
+
+
+def read_posture(path: str, n_joints: int) -> np.ndarray:
+    """(n,) preferred configuration from ``{"q": [n]}`` (a redundant arm's null-space goal)."""
+    obj = pio.load_json(path, "posture")
+    w = pio._Where(path)
+    if not isinstance(obj, dict) or "q" not in obj:
+        raise w.error(f'expected {{"q": [{n_joints} joint readings]}}, got {pio._show(obj)}')
+    return pio.parse_joints(obj["q"], w.key("q"), n_joints)
 
 
 def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
@@ -834,6 +846,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", metavar="MODEL.json", required=True,
                    help="model file to write (projkin-model/1); '-' for stdout (the report then goes to stderr)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    c.add_argument("--distortion", choices=("auto", "none", "division"), default="auto",
+                   help="lens model: auto — one radial division parameter per camera when the data support "
+                        "it (default); none — pinhole cameras; division — always fitted")
     c.add_argument("--rigidity", type=_non_negative("--rigidity"), default=1000.0,
                    help="weight of the rigidity prior (all joints one rigid arm; 0: the plain "
                         "projective model of the paper; default 1000)")
@@ -887,15 +902,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lam-0", type=_positive("--lam-0"), default=None, help="adaptive gain at zero error [1/s]")
     s.add_argument("--lam-inf", type=_positive("--lam-inf"), default=None, help="adaptive gain at large error [1/s]")
     s.add_argument("--joint-limits", metavar="LIMITS.json", default=None,
-                   help='{"lower": [n], "upper": [n]} radians: no command leaves them within one period')
+                   help='{"lower": [n], "upper": [n]} radians (metres for prismatic joints): no command leaves '
+                        'them within one period')
     s.add_argument("--max-qdot", type=_positive("--max-qdot"), default=None,
-                   help="joint speed limit [rad/s or m/s], applied last: no component of any answer exceeds it, "
-                        "whatever the readings and --joint-limits (default 1)")
+                   help="joint speed limit [rad/s; m/s for prismatic joints], applied last: no component of any "
+                        "answer exceeds it, whatever the readings and --joint-limits (default 1)")
     s.add_argument("--max-qddot", type=_positive("--max-qddot"), default=None,
                    help="joint acceleration limit of the planned motion [rad/s²] (default none)")
     s.add_argument("--latency-periods", type=int, default=None, metavar="N",
                    help="the robot's command latency in periods, when known (default: measured from the readings)")
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
+    s.add_argument("--posture", metavar="Q.json", default=None,
+                   help='{"q": [n]}: a redundant arm (more joints than the images fix) goes to the solution '
+                        "nearest this posture; default: the one nearest its current reading (least joint motion)")
     s.set_defaults(func=cmd_servo)
 
     ct = sub.add_parser("check-target", help="whether an image target can be reached (the model's best configuration)",

@@ -38,6 +38,9 @@ class ProjectiveModel:
         warnings: human-readable warnings (degeneracy, rank deficiency, ...).
         uncertainty: the fit's covariance (`projkin.uncertainty.ModelUncertainty`), or None
             (a model file written without it).
+        joint_types: one of "revolute" / "prismatic" per joint (default all revolute); a
+            prismatic joint's operator is a projective translation (docs/method.md §9).
+        distortion: the lens model fitted per camera, or None for pinhole cameras.
     """
 
     operators: np.ndarray
@@ -54,6 +57,14 @@ class ProjectiveModel:
     reference_q: np.ndarray | None = None
     n_observations: int = 0
     uncertainty: Any = None
+    joint_types: list[str] | None = None
+    distortion: dict | None = None
+
+    def __post_init__(self) -> None:
+        if self.joint_types is None:
+            self.joint_types = ["revolute"] * int(np.shape(self.operators)[0])
+        else:
+            self.joint_types = list(self.joint_types)
 
     @property
     def n_joints(self) -> int:
