@@ -1,4 +1,4 @@
-"""Monte Carlo of metric self-calibration errors against image noise (issue 4, design.md §6).
+"""Monte Carlo of metric self-calibration errors against image noise (issue 4, docs/method.md §6).
 
 For each noise level σ and each arm (the RX90-like arm with its default rig, the UR5 with a
 random rig, random 6R arms with random rigs) and several noise draws: simulate the trial

@@ -317,16 +317,18 @@ DISTORTION_MODES = ("auto", "none", "division")
 
 
 @single_threaded  # BLAS threads limited at run time, whatever the import order
-def calibrate(trials: TrialData, *, distortion: str = "auto", progress: ProgressFn | None = None,
+def calibrate(trials: TrialData, *, distortion: str = "none", progress: ProgressFn | None = None,
               **kwargs) -> ProjectiveModel:
     """Fit a projective kinematic model, with a lens model when the data support it (§10).
 
     Args:
         trials: as `calibrate_pinhole`.
-        distortion: "auto" — one radial division parameter per camera (`camera`), estimated
+        distortion: "none" (default) — pinhole cameras (the model's ``distortion`` is None);
+            "auto" — one radial division parameter per camera (`camera`), estimated
             from the epipolar geometry, kept when it explains the correspondences significantly
-            better than pinhole cameras, then refined with the chain; "division" — always
-            fitted; "none" — pinhole cameras (the model's ``distortion`` is None).
+            better than pinhole cameras, then refined with the chain (not the default: with
+            gross outliers in the images it can fit a lens to pinhole data and reject good
+            observations); "division" — always fitted.
         progress, kwargs: as `calibrate_pinhole` (loss, threshold_px, outlier_sigmas,
             rigidity, rng).
 

@@ -576,7 +576,7 @@ class MetricResult:
         return {cam: _k_dict(K) for cam, K in (("left", self.K_left), ("right", self.K_right))}
 
     def to_json(self) -> dict:
-        """interface.md's ``projkin metric`` output (``axis_angles_deg``, ``link_lengths``,
+        """docs/interface.md's ``projkin metric`` output (``axis_angles_deg``, ``link_lengths``,
         ``K_left``, ``K_right``) plus extra fields; plain Python types, NaN as None."""
         def plain(a):
             a = np.asarray(a, dtype=float)
@@ -1182,7 +1182,7 @@ def _summary(c: np.ndarray, w: np.ndarray, K: np.ndarray, tol: float) -> dict:
 def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
                    refine: bool = True, parallel_tol_deg: float = PARALLEL_TOL_DEG,
                    span: float = TRIAL_SPAN, n_positions: int = TRIAL_POSITIONS) -> MetricResult:
-    """Recover the metric robot and both cameras from a projective model (design.md §6).
+    """Recover the metric robot and both cameras from a projective model (docs/method.md §6).
 
     Args:
         model: a fitted `ProjectiveModel` (operators at zero, markers, cameras in one frame).

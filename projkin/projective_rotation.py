@@ -115,7 +115,7 @@ def axis_line(H_hat: np.ndarray) -> np.ndarray:
 
 
 def chart_basis(H_hat0: np.ndarray) -> np.ndarray:
-    """(10, 4, 4) basis E_k of a complement of the centraliser of Ĥ₀ (design.md §3).
+    """(10, 4, 4) basis E_k of a complement of the centraliser of Ĥ₀ (docs/method.md §3).
 
     Ĥ(δ) = S Ĥ₀ S⁻¹ with S = I + Σ δ_k E_k is a minimal local chart of the manifold at Ĥ₀.
     """

@@ -1,7 +1,7 @@
 """Projective stereo: an uncalibrated camera pair used as a projective triangulation device.
 
 Fundamental matrix from all correspondences, the canonical camera pair, a conditioning 4×4 for
-the projective frame, and vectorised linear triangulation (design.md §2, §7.2–7.3).
+the projective frame, and vectorised linear triangulation (docs/method.md §2, §7.2–7.3).
 """
 
 from __future__ import annotations
@@ -158,7 +158,7 @@ def epipole_right(F: np.ndarray) -> np.ndarray:
 
 
 def canonical_cameras(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Canonical camera pair of F: P = [I | 0], P' = [[e']× F | e'] (design.md §2).
+    """Canonical camera pair of F: P = [I | 0], P' = [[e']× F | e'] (docs/method.md §2).
 
     Returns:
         P_left, P_right: (3, 4) each.

@@ -59,7 +59,7 @@ def test_progress_is_reported_in_order():
 
 def test_centred_perpendicular_plate_warns_about_joint_6():
     # Markers on a plate perpendicular to the last axis and centred on it: joint 6 only spins
-    # the plate in its own plane, which leaves its operator partly undetermined (design.md §7).
+    # the plate in its own plane, which leaves its operator partly undetermined (docs/method.md §7).
     s = 0.05
     plate = MarkerPlate(points_flange=np.array([[s, 0, 0.08], [0, s, 0.08], [-s, 0, 0.08], [0, -s, 0.08]]))
     scene = make_scene("rx90", plate=plate)

@@ -1,4 +1,4 @@
-"""Import layering (design.md §8), checked on the source by AST, lazy imports included.
+"""Import layering (docs/method.md §8), checked on the source by AST, lazy imports included.
 
 - projkin/ is the library: it never imports viser (nor the app).
 - Only projkin/sim/ imports Pinocchio, so estimation and servo code runs on a real robot's logs.

@@ -1,4 +1,4 @@
-"""Metric self-calibration (design.md §6) against the simulator's truth, and `projkin metric/report`.
+"""Metric self-calibration (docs/method.md §6) against the simulator's truth, and `projkin metric/report`.
 
 Exact projective models are built straight from the simulator (metric twists of the true axes,
 true cameras and markers, then a random projective change of frame): they test the maths in

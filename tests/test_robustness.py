@@ -58,26 +58,34 @@ def test_wrist_joint_stays_determined_with_outliers():
     assert max(conds) < 10 * min(conds)
 
 
-def test_servo_stops_when_markers_are_lost_mid_run_and_resumes():
+@pytest.mark.parametrize("recover", [False, True])
+def test_servo_stops_or_backs_off_when_markers_are_lost_mid_run_and_resumes(recover):
+    # recover=False: the arm holds still while too few markers are seen; recover=True (default):
+    # it moves back along its own path towards where they were all seen, within the speed cap.
     case = fitted("rx90", 0, False, 0.1)
     scene = case.scene
     rng = np.random.default_rng(1)
     q_goal = random_configurations(scene, 1, max_offset=0.4, rng=rng)[0]
-    servo = Servo(case.model, *scene.observe(q_goal), ServoConfig())
+    servo = Servo(case.model, *scene.observe(q_goal), ServoConfig(recover=recover))
     q = scene.robot.q_reference.copy()
-    stopped = 0
+    lost = 0
     for k in range(100):
         left, right = scene.observe(q, 0.1, rng)
         if 3 <= k < 8:  # the arm hides two markers from the left camera
             left[:2] = np.nan
         cmd = servo.step(q, left, right)
         if 3 <= k < 8:
-            assert np.all(cmd.qdot == 0) and not cmd.converged and "lost" in cmd.reason
-            stopped += 1
+            assert not cmd.converged and "lost" in cmd.reason
+            assert np.abs(cmd.qdot).max() <= servo.config.max_qdot + 1e-12
+            if recover:
+                assert "moving back" in cmd.reason or np.all(cmd.qdot == 0)
+            else:
+                assert np.all(cmd.qdot == 0)
+            lost += 1
         if cmd.converged:
             break
         q = q + 0.1 * cmd.qdot
-    assert stopped == 5 and cmd.converged
+    assert lost == 5 and cmd.converged
 
 
 def test_servo_never_leaves_joint_limits_or_exceeds_speed():

@@ -1,4 +1,4 @@
-"""The marker plate bolted to the robot's flange (design.md §7).
+"""The marker plate bolted to the robot's flange (docs/method.md §7).
 
 A plate perpendicular to the last joint axis and centred on it leaves joint 6 partly
 unobservable (its markers only turn in their own plane about their centroid), so the default
