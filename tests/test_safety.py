@@ -22,8 +22,8 @@ import pytest
 
 from projkin import io as pio
 from projkin.kinematics import predict
-from projkin.model import JointReport, ProjectiveModel
 from projkin.servo import Servo, ServoConfig, TimeStamps, safe_command
+from test_cli import projective_model  # a model with genuine projective rotations
 
 REPO = Path(__file__).resolve().parents[1]
 # shared/ beside the repo (CI), or beside the folder of a git worktree of it.
@@ -43,22 +43,6 @@ def run(*args, stdin: str | None = None, timeout: float = 120) -> subprocess.Com
                           text=True, env=env(), timeout=timeout)
 
 
-def projective_model(n_joints: int = 6, n_markers: int = 4, seed: int = 3) -> ProjectiveModel:
-    """A model with genuine projective rotations (H_J Ĵ H_J⁻¹) and cameras looking at the markers."""
-    rng = np.random.default_rng(seed)
-    J = np.zeros((4, 4))
-    J[0, 1], J[1, 0] = -1.0, 1.0
-    ops = []
-    for _ in range(n_joints):
-        H = np.eye(4) + 0.3 * rng.normal(size=(4, 4))
-        ops.append(H @ J @ np.linalg.inv(H))
-    markers = np.c_[rng.normal(scale=0.2, size=(n_markers, 3)), np.ones(n_markers)]
-    K = np.array([[800.0, 0, 512], [0, 800, 384], [0, 0, 1]])
-    P_left = K @ np.c_[np.eye(3), [0.0, 0.0, 5.0]]
-    P_right = K @ np.c_[np.eye(3), [-0.5, 0.0, 5.0]]
-    return ProjectiveModel(np.array(ops), markers, P_left, P_right, residual_rms_px=0.1,
-                           per_joint_rms_px=[0.1] * n_joints,
-                           joints=[JointReport(i, 5, 0.2, 0.1) for i in range(n_joints)])
 
 
 @pytest.fixture
