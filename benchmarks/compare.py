@@ -473,7 +473,12 @@ def _row(label: str, s: dict, n: int) -> str:
     it = lambda x: f"{_fmt(s[f'median_it_{x:g}'])} ({_fmt(s[f'mean_it_{x:g}'], '{:.1f}')}) [{s[f'reached_{x:g}']}/{n}]"  # noqa: E731
     return (f"| {label} | {100 * s['success']:.0f} % | {it(0.5)} | {it(0.2)} | {it(0.1)} | "
             f"{s['median_final_px']:.3f} | {s['median_path_rad']:.2f} ({s['median_path_ratio']:.2f}×) | {s['median_travel_rad']:.2f} | "
-            f"{_fmt(s['median_worst_cond'])} / {_fmt(s['max_cond'])} | {s['step_ms_median']:.2f} / {s['step_ms_max']:.1f} |")
+            f"{_cond(s['median_worst_cond'])} / {_cond(s['max_cond'])} | {s['step_ms_median']:.2f} / {s['step_ms_max']:.1f} |")
+
+
+def _cond(v):
+    """A condition number: whole numbers up to a million, then as a power of ten."""
+    return _fmt(v, "{:.0f}" if v is None or v < 1e6 else "{:.1e}")
 
 
 HEADER = ("| method | success | it → 0.5 px | it → 0.2 px | it → 0.1 px | final error [px] | joint path to 0.2 px [rad] "
