@@ -17,7 +17,9 @@ from typing import Any
 import numpy as np
 
 ROBOTS = ("rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm")
-GAIN_MODES = ("adaptive", "constant")
+# "planned": straight to the verified goal at the speed limit (the servo's default); "adaptive" and
+# "constant": the paper's Fig 6 gains, which the lessons compare.
+GAIN_MODES = ("adaptive", "constant", "planned")
 #: Servo playback: how fast simulated time runs against the wall clock ("1×" = the plant's own
 #: rate, one period of ``dt`` per ``dt`` seconds).
 PLAYBACK = ("0.1×", "0.25×", "0.5×", "1× (real time)", "2×", "5×", "10×", "as fast as possible")

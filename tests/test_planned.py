@@ -53,3 +53,14 @@ def test_acceleration_limit_shapes_the_planned_motion():
         ServoConfig(max_qddot=0.0)
     with pytest.raises(ValueError, match="gain"):
         ServoConfig(gain="fast")
+
+
+def test_the_lab_offers_the_planned_gain_and_it_is_faster_there(tmp_path):
+    from app.headless import run_headless
+    from app.lab_state import GAIN_MODES, LabSettings
+
+    assert "planned" in GAIN_MODES
+    fast = run_headless(LabSettings(robot="rx90", seed=1, gain="planned"), tmp_path / "planned", renderer="flat")
+    slow = run_headless(LabSettings(robot="rx90", seed=1, gain="adaptive"), tmp_path / "adaptive", renderer="flat")
+    assert fast["servo"]["converged"] and slow["servo"]["converged"]
+    assert fast["servo"]["iterations"] < slow["servo"]["iterations"]
