@@ -485,6 +485,16 @@ HEADER = ("| method | success | it → 0.5 px | it → 0.2 px | it → 0.1 px | 
           "| total travel [rad] | worst cond(J) median / max | step [ms] median / max |\n|---|---|---|---|---|---|---|---|---|---|")
 
 
+def _paired_table(pairs: dict) -> list[str]:
+    """Markdown lines: run-by-run iterations to 0.2 px of method pairs (see `paired`)."""
+    lines = ["", "| comparison | pairs | mean it → 0.2 px (first / second) | first ≤ second | only first / only second reached |",
+             "|---|---|---|---|---|"]
+    for key, p in pairs.items():
+        lines.append(f"| {key.split(' @')[0]} | {p['pairs']} | {_fmt(p['a_mean'], '{:.1f}')} / {_fmt(p['b_mean'], '{:.1f}')} | "
+                     f"{p['a_not_more']} | {p['only_a_reached']} / {p['only_b_reached']} |")
+    return lines
+
+
 def write_report(res: dict, out: Path, quick: bool) -> None:
     n = res["main"]["projkin"]["runs"]
     lines = [
@@ -552,29 +562,22 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
               f"{'holds' if holds_b else 'DOES NOT HOLD'}."]
     lines += ["", "![error envelopes, main plant](compare.main.png)", ""]
     lines += ["", "## Gain ablation (main plant): how much of the speed is the gain at the target?", "",
-              "λ₀ is the gain at zero error: each period the servo moves λ₀·dt of the remaining way, so λ₀ = 8 is "
-              "0.8 per period (projkin's default), λ₀ = 4 is 0.4 (ViSP's tutorial value); λ∞ is the gain far from the target "
-              "(projkin's default 2.5: 0.25 of the way per period). Same runs, only the named gain changed; these "
-              "variants are not defaults.", "",
+              "projkin's default `planned` gain goes straight to its goal at the speed limit and uses λ₀ only near the "
+              "target (within 1 px or 3× the noise): there each period moves λ₀·dt of the remaining way, so λ₀ = 8 "
+              "(the default) is 0.8 per period, λ₀ = 4 (ViSP's tutorial value) 0.4. λ∞ (default 2.5) only enters "
+              "projkin's fallback eq-25 steps; for IBVS λ₀ is its gain at zero error. Same runs, only the named gain "
+              "changed; these variants are not defaults.", "",
               HEADER]
     for m in ("projkin", "projkin λ₀=4", "projkin λ∞=8", "IBVS", "IBVS λ₀=8"):
         lines.append(_row(m, res["main"][m], n))
-    lines += ["", "| comparison | pairs | mean it → 0.2 px (first / second) | first ≤ second | only first / only second reached |",
-              "|---|---|---|---|---|"]
-    for key, p in res["paired_ablation"].items():
-        lines.append(f"| {key.split(' @')[0]} | {p['pairs']} | {_fmt(p['a_mean'], '{:.1f}')} / {_fmt(p['b_mean'], '{:.1f}')} | "
-                     f"{p['a_not_more']} | {p['only_a_reached']} / {p['only_b_reached']} |")
+    lines += _paired_table(res["paired_ablation"])
     lines += ["", f"## Same gain for all: constant λ = {res['same_gain']:g} /s (main plant)", "",
               f"Every method with `gain=\"constant\"`, λ = {res['same_gain']:g} /s (λ·dt = "
               f"{res['same_gain'] * res['plant']['dt']:g} of the remaining way per period); nothing else changed.", "",
               HEADER]
     for m in SAME_GAIN_METHODS:
         lines.append(_row(m, res["main"][m], n))
-    lines += ["", "| comparison | pairs | mean it → 0.2 px (first / second) | first ≤ second | only first / only second reached |",
-              "|---|---|---|---|---|"]
-    for key, p in res["paired_same_gain"].items():
-        lines.append(f"| {key.split(' @')[0]} | {p['pairs']} | {_fmt(p['a_mean'], '{:.1f}')} / {_fmt(p['b_mean'], '{:.1f}')} | "
-                     f"{p['a_not_more']} | {p['only_a_reached']} / {p['only_b_reached']} |")
+    lines += _paired_table(res["paired_same_gain"])
     titles = {"noise": "## Pixel noise sweep (targets ±0.4 rad, exact calibration)",
               "distance": "## Target distance sweep (σ = 0.1 px, exact calibration)",
               "miscalibration": "## Miscalibration sweep of the calibrated methods (σ = 0.1 px, targets ±0.4 rad)",
