@@ -304,7 +304,8 @@ def _on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | N
                         markers=chain.markers, free_joints=list(chain.free_joints),
                         free_markers=chain.free_markers, rigidity=chain.rigidity,
                         quadric=chain.quadric, joint_types=chain.joint_types,
-                        free_camera=chain.free_camera if free_camera is None else free_camera)
+                        free_camera=chain.free_camera if free_camera is None else free_camera,
+                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale)
 
 
 def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
@@ -317,18 +318,22 @@ DISTORTION_MODES = ("auto", "none", "division")
 
 
 @single_threaded  # BLAS threads limited at run time, whatever the import order
-def calibrate(trials: TrialData, *, distortion: str = "none", progress: ProgressFn | None = None,
+def calibrate(trials: TrialData, *, distortion: str = "auto", progress: ProgressFn | None = None,
               **kwargs) -> ProjectiveModel:
     """Fit a projective kinematic model, with a lens model when the data support it (§10).
 
+    The pinhole fit comes first, with its own outlier rejection. The lens parameters (one
+    radial division parameter per camera, `camera`) are then fitted with the chain on that fit's
+    inliers only, so that they cannot absorb gross errors, and kept when they lower the
+    inliers' squared error significantly (a likelihood-ratio test, `lens_is_supported`). Only
+    then is every observation judged again with the lens model: images far from the centre that
+    the pinhole fit rejected come back.
+
     Args:
         trials: as `calibrate_pinhole`.
-        distortion: "none" (default) — pinhole cameras (the model's ``distortion`` is None);
-            "auto" — one radial division parameter per camera (`camera`), estimated
-            from the epipolar geometry, kept when it explains the correspondences significantly
-            better than pinhole cameras, then refined with the chain (not the default: with
-            gross outliers in the images it can fit a lens to pinhole data and reject good
-            observations); "division" — always fitted.
+        distortion: "auto" (default) — the lens model when the data support it, else pinhole
+            cameras (the model's ``distortion`` is None); "none" — pinhole cameras;
+            "division" — the lens model always.
         progress, kwargs: as `calibrate_pinhole` (loss, threshold_px, outlier_sigmas,
             rigidity, rng).
 
@@ -339,54 +344,39 @@ def calibrate(trials: TrialData, *, distortion: str = "none", progress: Progress
     if distortion not in DISTORTION_MODES:
         raise ValueError(f"distortion: expected one of {DISTORTION_MODES}, got {distortion!r}")
     check_trials(trials)
-    report = progress or (lambda stage, fraction: None)
     if distortion == "none":
         return calibrate_pinhole(trials, progress=progress, **kwargs)
     from . import camera
 
-    vis = trials.visible()
-    try:
-        pair, c0, c1 = camera.estimate_from_stereo(trials.left[vis], trials.right[vis], trials.image_size)
-    except ValueError:
-        return calibrate_pinhole(trials, progress=progress, **kwargs)
+    report = progress or (lambda stage, fraction: None)
+    pinhole = calibrate_pinhole(trials, progress=lambda s, f: report(s, 0.8 * f), **kwargs)
+    report("lens: the distortion fitted with the chain", 0.8)
     obs = _obs(trials)
-
-    def undistorted(p):
-        t = copy.copy(trials)
-        u = p.undistort(obs)
-        t.left, t.right = u[:, 0], u[:, 1]
-        return t
-
-    n = int(vis.sum())
-    # The epipolar geometry alone can miss a strong distortion (F absorbs part of it): without a
-    # clear sign there (a likelihood-ratio test of the two parameters), the chain starts pinhole.
-    supported = c0 - c1 > 10.0 * max(c1, 1e-12) / n
-    start = pair if supported or distortion == "division" else camera.LensPair.pinhole(trials.image_size)
-    model = calibrate_pinhole(undistorted(start), progress=lambda s, f: report(s, 0.85 * f), **kwargs)
-    report("lens: the distortion fitted with the chain", 0.9)
-    used = np.isfinite(obs).all(-1)
+    seen = np.isfinite(obs).all(-1)
+    inliers = seen.copy()
+    for s_, m_, c_ in pinhole.outliers:
+        inliers[s_, c_, m_] = False
     rigidity = kwargs.get("rigidity", RIGIDITY)
-    fixed = _chain_of(model, trials, obs, used, rigidity, start)  # the same chain, λ fixed
-    # λ starts from the epipolar estimate even when that test was not significant: from 0 the
-    # chain's solve can stay near the pinhole fit it starts from.
-    chain = _chain_of(model, trials, obs, used, rigidity, pair if c1 < c0 else start)
-    # Every observation is judged again with the lens free (and once more if λ moved): an image
-    # far from the centre that the pinhole fit rejected comes back.
+    outlier_sigmas = kwargs.get("outlier_sigmas", 5.0)
+    fixed = _chain_of(pinhole, trials, obs, inliers, rigidity)  # the pinhole fit, on the same inliers
+    lens_fit = _lens_on_inliers(pinhole, trials, obs, inliers, rigidity)
+    if lens_fit is None:
+        report("done", 1.0)
+        return pinhole
+    e0, e1 = fixed.observation_errors()[inliers], lens_fit.observation_errors()[inliers]
+    import os
+    if distortion == "auto" and not lens_is_supported(e0, e1, lens_fit.n_params):
+        report("done", 1.0)
+        return pinhole
+    # Every observation is judged again with the lens model (and once more if λ moved).
+    report("lens: every observation judged again with the lens model", 0.9)
+    chain = _on_observations(lens_fit, obs)
     lam0 = chain.lens.copy()
-    _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
+    _reject_and_polish(chain, outlier_sigmas)
     if np.max(np.abs(chain.lens - lam0)) > 1e-3:
-        _reject_and_polish(chain, kwargs.get("outlier_sigmas", 5.0))
+        _reject_and_polish(chain, outlier_sigmas)
     used = chain.weights > 0
-    if distortion == "auto" and start is not pair:
-        # The epipolar test saw nothing: a likelihood-ratio test of the two lens parameters on
-        # the chain's own residuals (the fixed-λ chain is the converged pinhole fit: its
-        # residuals need no new solve). Without support, the pinhole fit is the model.
-        e1, e0 = chain.observation_errors()[used], fixed.observation_errors()[used]
-        sigma2 = np.sum(e1**2) / max(2 * used.sum() - chain.n_params, 1)
-        if not np.sum(e0**2) - np.sum(e1**2) > 6.0 * sigma2:  # χ²(2) at 5 %
-            report("done", 1.0)
-            return model
-    out = _with_chain(model, chain, trials)
+    out = _with_chain(pinhole, chain, trials)
     err = chain.observation_errors()  # measured pixels: the residual is in distorted images
     rejected = np.isfinite(err) & ~used
     out.outliers = [[int(s_), int(m_), int(c_)] for s_, c_, m_ in zip(*np.nonzero(rejected))]
@@ -400,15 +390,70 @@ def calibrate(trials: TrialData, *, distortion: str = "none", progress: Progress
     for jr, v in zip(out.joints, out.per_joint_rms_px):
         jr.rms_free_px = v
     if out.uncertainty is not None:
-        # The covariance is the pinhole fit's on the undistorted images: the lens parameters' own
-        # uncertainty is not in it.
-        out.warnings.append("uncertainty: from the fit on undistorted images; the lens parameters' own "
+        # The covariance is the pinhole fit's: the lens parameters' own uncertainty is not in it.
+        out.warnings.append("uncertainty: from the pinhole fit; the lens parameters' own "
                             "uncertainty is not included")
-    lam = chain.lens
-    out.distortion = camera.LensPair(camera.Lens(float(lam[0]), pair.left.centre, pair.left.scale),
-                                     camera.Lens(float(lam[1]), pair.right.centre, pair.right.scale)).to_json()
+    base = camera.LensPair.pinhole(trials.image_size)
+    out.distortion = camera.LensPair(*(camera.Lens(float(lam), b.centre, b.scale)
+                                       for lam, b in zip(chain.lens, base.lenses))).to_json()
     report("done", 1.0)
     return out
+
+
+LENS_SIGNIFICANCE = 0.01  # false-alarm rate of the lens test on pinhole cameras
+
+
+def lens_is_supported(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int,
+                      significance: float = LENS_SIGNIFICANCE) -> bool:
+    """Whether the two lens parameters explain the same inliers significantly better.
+
+    Args:
+        e_pinhole, e_lens: (N,) pixel errors of the same N observations (two coordinates
+            each) under the pinhole fit and under the fit with the lens parameters free.
+        n_params: parameters of the lens fit (for the noise estimate σ̂²).
+        significance: the test's false-alarm rate on pinhole cameras.
+
+    The likelihood-ratio statistic (SSE_pinhole − SSE_lens) / σ̂² is χ²(2)-distributed when the
+    cameras are pinhole, whose survival function is exp(−x / 2): the threshold is
+    2 ln(1 / significance) (9.2 at 1 %). A fixed level rather than one growing with the data
+    (BIC): trial motions often cover a small part of the image, where a homography absorbs most
+    of a lens's bending, yet configurations beyond them still show it.
+    """
+    if not 0 < significance < 1:
+        raise ValueError(f"significance: expected a number in (0, 1), got {significance!r}")
+    e_pinhole, e_lens = np.asarray(e_pinhole, float), np.asarray(e_lens, float)
+    if e_pinhole.shape != e_lens.shape or e_lens.ndim != 1:
+        raise ValueError("e_pinhole and e_lens: expected the errors (N,) of the same observations")
+    sse0, sse1 = float(np.sum(e_pinhole**2)), float(np.sum(e_lens**2))
+    sigma2 = sse1 / max(2 * len(e_lens) - n_params, 1)
+    return sse0 - sse1 > 2.0 * np.log(1.0 / significance) * sigma2
+
+
+def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarray, inliers: np.ndarray,
+                     rigidity: float) -> ChainProblem | None:
+    """The pinhole fit's chain with the lens parameters free, solved on its inliers only.
+
+    Two starts: λ = 0 and the epipolar estimate of the inliers' correspondences (from 0 the solve
+    can stay near the pinhole basin when the distortion is strong); the lower squared error wins.
+    None when the lens cannot be fitted (too few correspondences)."""
+    from . import camera
+
+    both = inliers.all(axis=1)  # (S, M): seen, and kept, in both images
+    starts = [camera.LensPair.pinhole(trials.image_size)]
+    try:
+        pair, c0, c1 = camera.estimate_from_stereo(obs[:, 0][both], obs[:, 1][both], trials.image_size)
+        if c1 < c0:
+            starts.append(pair)
+    except ValueError:
+        pass
+    best, best_sse = None, np.inf
+    for start in starts:
+        chain = _chain_of(pinhole, trials, obs, inliers, rigidity, start)
+        solve(chain, loss="linear", max_nfev=100)
+        sse = float(np.nansum(chain.observation_errors()[inliers] ** 2))
+        if np.isfinite(sse) and sse < best_sse:
+            best, best_sse = chain, sse
+    return best
 
 
 def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: np.ndarray, rigidity: float,

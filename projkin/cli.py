@@ -846,9 +846,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", metavar="MODEL.json", required=True,
                    help="model file to write (projkin-model/1); '-' for stdout (the report then goes to stderr)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
-    c.add_argument("--distortion", choices=("auto", "none", "division"), default="none",
-                   help="lens model: none — pinhole cameras (default); auto — one radial division parameter per "
-                        "camera when the data support it (not yet reliable with gross outliers); division — "
+    c.add_argument("--distortion", choices=("auto", "none", "division"), default="auto",
+                   help="lens model: auto — one radial division parameter per camera when the data support it "
+                        "(default; tested on the pinhole fit's inliers); none — pinhole cameras; division — "
                         "always fitted")
     c.add_argument("--rigidity", type=_non_negative("--rigidity"), default=1000.0,
                    help="weight of the rigidity prior (all joints one rigid arm; 0: the plain "

@@ -86,3 +86,37 @@ def test_pinhole_data_lose_nothing_with_distortion_estimation_on():
     e_auto, e_none = _held_out(arm, auto), _held_out(arm, none)
     assert np.median(e_auto) <= 1.05 * np.median(e_none)
     assert np.percentile(e_auto, 95) <= 1.05 * np.percentile(e_none, 95)
+
+
+def test_lens_test_known_answers_and_bad_input():
+    from projkin.calibration import lens_is_supported
+
+    rng = np.random.default_rng(0)
+    e = np.abs(rng.normal(0.0, 0.14, 2000))
+    assert not lens_is_supported(e, e, 40)  # no gain: pinhole
+    assert not lens_is_supported(e, 0.999 * e, 40)  # statistic 8: below χ²(2) at 1 % (9.2)
+    assert lens_is_supported(e, 0.998 * e, 40)  # statistic 16
+    assert lens_is_supported(e, 0.999 * e, 40, significance=0.05)  # 6.0 at 5 %
+    with pytest.raises(ValueError, match="significance"):
+        lens_is_supported(e, e, 40, significance=1.0)
+    with pytest.raises(ValueError, match="same observations"):
+        lens_is_supported(e, e[:-1], 40)
+
+
+@pytest.mark.parametrize("k1, sigma", [(0.0, 0.5), (-0.2, 0.1)])
+def test_gross_outliers_neither_buy_a_lens_nor_cost_good_observations(k1, sigma):
+    # The lens is fitted and tested on the pinhole fit's inliers: 5 % gross outliers must not
+    # make pinhole data look distorted (σ = 0.5 px), nor a distorted rig reject good observations.
+    from projkin.sim.faults import corrupt
+
+    rng = np.random.default_rng(2)
+    arm = make_arm(["revolute"] * 4, rng, random_cameras=True)
+    arm.rig.k1 = (k1, 0.8 * k1)
+    trials = trial_data(arm, sigma, rng, n_positions=7)
+    injected = corrupt(trials, np.random.default_rng(3), outliers=0.05, missing=0.05)
+    model = calibrate(trials)  # distortion="auto", the default
+    assert (model.distortion is None) == (k1 == 0.0)
+    found = {tuple(o) for o in model.outliers}
+    truth = {(s, m, c) for s, c, m in zip(*np.nonzero(injected))}
+    assert len(found & truth) >= 0.9 * len(truth)
+    assert len(found - truth) <= 0.01 * injected.size
