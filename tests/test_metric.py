@@ -371,7 +371,10 @@ def test_metric_table_and_trials_option(files, capsys):
     args = ["metric", str(files / "model.json"), "--trials", str(files / "trials.json"), "--table"]
     assert cli.main(args) == 0
     out = capsys.readouterr().out
-    assert "angle [deg]" in out and "true [deg]" in out and "fx" in out and "axes 1 and 2 are parallel" in out
+    assert "angle [deg]" in out and "true [deg]" in out and "fx" in out
+    # Joints numbered 1..n for people: rx90's second and third axes are parallel.
+    assert "axes 2 and 3 are parallel" in out and "axes 1 and 2 are parallel" not in out
+    assert " 1-2 " in out and " 5-6 " in out and " 0-1 " not in out
 
 
 def test_metric_command_errors(files, tmp_path, capsys):
@@ -396,6 +399,16 @@ def test_report_is_markdown_with_the_truth_beside(files, capsys):
     assert "| joint | positions | RMS fixed markers [px] | RMS free markers [px] |" in text
     assert "true [deg]" in text and "(true)" in text and "true centre" in text
     assert "Simulated: robot `rx90`" in text
+    # Joints 1..n in the report, in tables and warnings alike; the JSON counts from 0 and says so.
+    residual_rows = [ln for ln in text.split("## Residuals")[1].split("## Metric")[0].splitlines()
+                     if ln.startswith("| ") and not ln.startswith("| joint")]
+    assert [ln.split("|")[1].strip() for ln in residual_rows] == ["1", "2", "3", "4", "5", "6"]
+    assert "| 1-2 |" in text and "| 5-6 |" in text and "| 0-1 |" not in text
+    assert "axes 2 and 3 are parallel" in text
+    capsys.readouterr()
+    assert cli.main(["metric", str(files / "model.json")]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["indices"].startswith("0-based") and any("axes 1 and 2" in w for w in res["warnings"])
     # Refuses to overwrite its input.
     assert cli.main(["report", str(files / "trials.json"), "--model", str(files / "model.json"),
                      "-o", str(files / "trials.json")]) == 2
