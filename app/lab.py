@@ -39,7 +39,7 @@ from projkin.calibration import calibrate
 from projkin.metric import align_similarity, report_markdown, self_calibrate
 from projkin.detection import DetectorConfig, detect_discs, detect_markers, local_threshold
 from projkin.kinematics import markers_at
-from projkin.kinematics import predict as predict_images
+from projkin.kinematics import predict_images  # lens included: windows land on the markers
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.render import make_renderer
 from projkin.sim.scene import make_scene

@@ -29,7 +29,7 @@ import numpy as np
 
 from projkin import io as pio
 from projkin.images import MarkerFinder, MarkerSpec
-from projkin.kinematics import predict
+from projkin.kinematics import predict_images
 from projkin.model import ProjectiveModel
 from projkin.servo import Servo, ServoConfig, Watchdog
 from projkin.trials import TrialData
@@ -112,7 +112,7 @@ def run_servo(left: FrameSource, right: FrameSource, robot: Robot, model: Projec
                 robot.send_qdot(np.zeros_like(q), config.dt)  # no image, no motion
                 return log
             frames.append(_gray(frame))
-        pl, pr = predict(model, q)
+        pl, pr = predict_images(model, q)  # windows where the (distorting) cameras see the markers
         found = {cam: finders[cam].find(img, p) for cam, img, p in zip(("left", "right"), frames, (pl, pr))}
         cmd = servo.step(q, found["left"], found["right"])
         watchdog.command(cmd.qdot, t)
@@ -199,7 +199,7 @@ def main(args: Args) -> int:
     if args.aruco:
         markers = MarkerSpec("aruco", dictionary=args.aruco, ids=[int(v) for v in (args.ids or "").split(",") if v])
     else:
-        pl, pr = predict(model, q0)
+        pl, pr = predict_images(model, q0)
         markers = MarkerSpec("blobs", seeds={"left": pl, "right": pr})
     left, right = open_source(args.left), open_source(args.right)
     robot = PrintingRobot(q0)

@@ -3,8 +3,9 @@ sub-pixel, intensity-weighted centroid.
 
 The same code serves a real rig and the simulator's rendered images. Markers are ordered: the
 caller says where each marker should be (its *prediction*: the previous frame's detection while
-tracking, or the model's ``P H(q) M0`` once a model exists, design §7.8) and the detector looks
-for it inside a window around that point. Missing markers are NaN, never a guess.
+tracking, or the model's once a model exists, docs/method.md §7 — what the camera measures, lens
+distortion included: `projkin.kinematics.predict_images`, not the pinhole `predict`) and the
+detector looks for it inside a window around that point. Missing markers are NaN, never a guess.
 
 Conventions: images are ``(H, W)`` grayscale (uint8 or float); pixel coordinates are ``(u, v)``
 with u right and v down, the centre of the top-left pixel at ``(0, 0)``.

@@ -138,3 +138,57 @@ def test_servo_stops_when_the_frames_end(scene, renderer, tmp_path):
                              real_rig.open_source(str(tmp_path / "right.avi")), robot, model, target,
                              MarkerSpec("blobs", seeds={"left": pl, "right": pr}), max_steps=10)
     assert len(log) == 2 and robot.sent == 3  # two commands, then zero on the missing third frame
+
+
+class DiscCamera:
+    """A camera of a distorting lens: bright discs on black where the lens puts the markers."""
+
+    def __init__(self, points_at, robot, image_size):
+        self.points_at, self.robot, self.size = points_at, robot, image_size
+
+    def read(self):
+        img = np.zeros(self.size[::-1], np.uint8)
+        for u, v in self.points_at(self.robot.q):
+            cv2.circle(img, (int(round(u * 16)), int(round(v * 16))), 6 * 16, 255, -1, cv2.LINE_AA, shift=4)
+        return True, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+
+
+def test_search_windows_are_distorted_predictions_and_land_on_the_markers(scene, monkeypatch):
+    # A strong barrel lens (division λ = -0.3) and the plate off the image centre: the model's
+    # pinhole points are ~29 px from where the cameras see the markers. The loop's search windows
+    # must be the measured (distorted) predictions, and the detections the markers.
+    from projkin import camera
+    from projkin.kinematics import predict, predict_images
+
+    model = true_model(scene)
+    lenses = camera.LensPair(camera.Lens.for_image(scene.rig.image_size, -0.3),
+                             camera.Lens.for_image(scene.rig.image_size, -0.3))
+    model.distortion = lenses.to_json()
+
+    def measured(q, c):
+        return lenses.lenses[c].distort(scene.rig.project(scene.markers_world(q))[c])
+
+    q0 = scene.robot.q_reference + np.array([0.6, 0.3, 0.0, 0.0, 0.0, 0.0])
+    pinhole_offset = np.linalg.norm(np.stack(predict(model, q0)) - np.stack(predict_images(model, q0)), axis=-1)
+    assert pinhole_offset.max() > 20.0
+    windows = []
+    find = real_rig.MarkerFinder.find
+    monkeypatch.setattr(real_rig.MarkerFinder, "find",
+                        lambda self, image, predicted=None: windows.append(predicted) or find(self, image, predicted))
+    robot = SimRobot(q0)
+    cams = [DiscCamera(lambda q, c=c: measured(q, c), robot, scene.rig.image_size) for c in (0, 1)]
+    q_goal = q0 + np.array([0.08, -0.06, 0.05, 0.1, -0.08, 0.1])
+    target = {"left": measured(q_goal, 0), "right": measured(q_goal, 1)}
+    seeds = dict(zip(("left", "right"), predict_images(model, q0)))
+    qs = []
+    log = real_rig.run_servo(cams[0], cams[1], robot, model, target, MarkerSpec("blobs", seeds=seeds),
+                             config=ServoConfig(dt=0.1), max_steps=6,
+                             on_step=lambda s: qs.append(s.q.copy()))
+    assert len(log) >= 2 and len(windows) == 2 * len(log)
+    for k, (entry, q) in enumerate(zip(log, qs)):
+        for c, found in enumerate((entry.left, entry.right)):
+            assert np.abs(windows[2 * k + c] - measured(q, c)).max() < 1e-6  # the true model: exact
+            assert np.isfinite(found).all()
+            assert np.abs(found - measured(q, c)).max() < 0.3
+    assert log[-1].converged and log[0].error_px > 10 * log[-1].error_px  # and the servo gets there
+    assert np.abs(robot.q - q_goal).max() < 0.01
