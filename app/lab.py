@@ -40,7 +40,7 @@ from projkin.metric import align_similarity, report_markdown, self_calibrate
 from projkin.detection import DetectorConfig, detect_discs, detect_markers, local_threshold
 from projkin.kinematics import markers_at
 from projkin.kinematics import predict_images  # lens included: windows land on the markers
-from projkin.servo import Servo, ServoConfig
+from projkin.servo import Servo, ServoConfig, target_refusal
 from projkin.sim.render import make_renderer
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import ground_truth
@@ -51,6 +51,11 @@ from projkin.trials import TrialData
 VISIBILITY_MARGIN_PX = 30.0
 #: Markers closer than this in an image would merge into one blob.
 MIN_MARKER_SEPARATION_PX = 14.0
+# How `Lab.refusal`'s reasons are counted when no random goal is found.
+_REFUSAL_KINDS = (("joint limits", "outside the joint limits"), ("behind a camera", "behind a camera"),
+                  ("target_left", "a marker outside the left image"),
+                  ("target_right", "a marker outside the right image"),
+                  ("apart", "markers too close together"), ("less than", "too near the current view"))
 #: Largest trials file a lab accepts (a projkin-trials/1 file of thousands of samples is < 5 MB).
 MAX_UPLOAD_BYTES = 20 * 2**20
 #: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
@@ -154,17 +159,28 @@ class Lab:
 
     def feasible(self, q: np.ndarray) -> bool:
         """All markers well inside both images and apart from each other, q within limits."""
+        return self.refusal(q) is None
+
+    def refusal(self, q: np.ndarray, margin: float = VISIBILITY_MARGIN_PX) -> str | None:
+        """Why q is no pose for a target or a trial, in words (None: it is): the joint limits, the
+        servo's own visibility check (`target_refusal`, every marker ``margin`` px inside both
+        images, where the cameras see them), markers apart from each other."""
         if not self.robot.within_limits(q):
-            return False
-        uv = self.scene.rig.project(self.scene.markers_world(q), margin=VISIBILITY_MARGIN_PX)
+            return "the configuration is outside the joint limits"
+        uv = self.scene.rig.project(self.scene.markers_world(q), margin=-np.inf)  # NaN: behind a camera
         if not np.isfinite(uv).all():
-            return False
+            return f"{int((~np.isfinite(uv).all(-1)).sum())} marker image(s) behind a camera"
+        why = target_refusal(uv, self.scene.rig.image_size, min_markers=self.scene.n_markers, margin=margin)
+        if why is not None:
+            return why
         for c in range(2):
             d = np.linalg.norm(uv[c][:, None] - uv[c][None], axis=-1)
             d[np.diag_indices_from(d)] = np.inf
             if d.min() < MIN_MARKER_SEPARATION_PX:
-                return False
-        return True
+                i, j = np.unravel_index(np.argmin(d), d.shape)
+                return (f"markers {i} and {j} are {d.min():.0f} px apart in the {('left', 'right')[c]} image "
+                        f"(under {MIN_MARKER_SEPARATION_PX:g} px the detector cannot tell them apart)")
+        return None
 
     # --- Camera pipeline -----------------------------------------------------------------------
 
@@ -706,15 +722,19 @@ class Lab:
         else:
             lo, hi = r.q_reference - 0.3, r.q_reference + 0.3
         now = self.scene.rig.project(self.scene.markers_world(st.q))
+        refused: dict[str, int] = {}
         for _ in range(max_tries):
             q = self.rng.uniform(lo, hi)
-            if not self.feasible(q):
-                continue
-            uv = self.scene.rig.project(self.scene.markers_world(q))
-            if np.nanmean(np.linalg.norm(uv - now, axis=-1)) < 25.0:
-                continue
-            return q
-        raise ValueError("found no reachable goal with all markers visible; try Reset")
+            why = self.refusal(q)
+            if why is None:
+                uv = self.scene.rig.project(self.scene.markers_world(q))
+                if np.nanmean(np.linalg.norm(uv - now, axis=-1)) >= 25.0:
+                    return q
+                why = "the markers would move less than 25 px"
+            kind = next((label for key, label in _REFUSAL_KINDS if key in why), why)
+            refused[kind] = refused.get(kind, 0) + 1
+        common = ", ".join(f"{n}× {k}" for k, n in sorted(refused.items(), key=lambda kv: -kv[1])[:3])
+        raise ValueError(f"found no reachable goal with all markers visible in {max_tries} tries ({common}); try Reset")
 
     def set_target(self, goal_q: np.ndarray) -> None:
         """Image targets = the markers detected in views of the arm at ``goal_q`` (teach by
@@ -723,6 +743,11 @@ class Lab:
         goal_q = self.robot.check_q(goal_q)
         if not self.robot.within_limits(goal_q):
             raise ValueError("goal configuration is outside the joint limits")
+        # The servo's own check, with the margin its steps keep: a target it would refuse, or
+        # could not keep in view, is refused here, saying why.
+        why = self.refusal(goal_q, margin=ServoConfig().image_margin_px)
+        if why is not None:
+            raise ValueError(f"target refused: {why}")
         frame = self.capture(goal_q)
         if not np.isfinite(frame.detections).all():
             lost = int((~np.isfinite(frame.detections).all(-1)).sum())

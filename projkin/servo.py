@@ -197,6 +197,36 @@ def outside_images(points: np.ndarray, image_size, margin: float = 0.0) -> np.nd
     return out & np.isfinite(p).all(-1)
 
 
+def target_refusal(targets: np.ndarray, image_size, min_markers: int = 3, margin: float = 0.0) -> str | None:
+    """Why the cameras cannot see an image target, in words; None when they can.
+
+    The servo's own check (`Servo` refuses such targets): every target point inside its image
+    (`outside_images`, ``margin`` px from the border) and ``min_markers`` targets in each image.
+
+    Args:
+        targets: (2, M, 2) target pixels in the left and right images, NaN for no target.
+        image_size: (width, height).
+        min_markers: targets needed in each image.
+        margin: points closer than this (px) to an image border count as outside.
+    """
+    targets = np.asarray(targets, dtype=float)
+    if targets.ndim != 3 or targets.shape[0] != 2 or targets.shape[2] != 2:
+        raise ValueError(f"targets: expected shape (2, M, 2), got {targets.shape}")
+    out = outside_images(targets, image_size, margin)
+    if out.any():
+        c, m = (int(v[0]) for v in np.nonzero(out))
+        p = targets[c, m]
+        w, h = image_size
+        where = f"the {w}x{h} image" + (f" (or within {margin:g} px of its border)" if margin > 0 else "")
+        return (f"target_{('left', 'right')[c]}: marker {m} at ({p[0]:.1f}, {p[1]:.1f}) is outside {where}: "
+                f"that camera cannot see it ({int(out.sum())} target point(s) outside)")
+    n_tl, n_tr = (int(np.isfinite(t).all(-1).sum()) for t in targets)
+    if min(n_tl, n_tr) < min_markers:
+        return (f"targets: {n_tl} left and {n_tr} right marker targets; the servo needs at least "
+                f"{min_markers} in each image")
+    return None
+
+
 def image_error(
     left: np.ndarray, right: np.ndarray, target_left: np.ndarray, target_right: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -249,17 +279,10 @@ class Servo:
                 raise ValueError(f"{name}: contains inf")
         if (np.isfinite(self.target_left).all(-1) & np.isfinite(self.target_right).all(-1)).sum() < 1:
             raise ValueError("targets: no marker has a target in either image")
-        out = outside_images(np.stack([self.target_left, self.target_right]), self.model.image_size)
-        if out.any():
-            c, m = (int(v[0]) for v in np.nonzero(out))
-            p = (self.target_left, self.target_right)[c][m]
-            w, h = self.model.image_size
-            raise ValueError(f"target_{('left', 'right')[c]}: marker {m} at ({p[0]:.1f}, {p[1]:.1f}) is outside "
-                             f"the {w}x{h} image: that camera cannot see it ({int(out.sum())} target point(s) outside)")
-        n_tl, n_tr = (int(np.isfinite(t).all(-1).sum()) for t in (self.target_left, self.target_right))
-        if min(n_tl, n_tr) < self.config.min_markers:
-            raise ValueError(f"targets: {n_tl} left and {n_tr} right marker targets; the servo needs at least "
-                             f"{self.config.min_markers} in each image")
+        refusal = target_refusal(np.stack([self.target_left, self.target_right]), self.model.image_size,
+                                 self.config.min_markers)
+        if refusal is not None:
+            raise ValueError(refusal)
         if self.config.posture is not None and self.config.posture.shape != (self.model.n_joints,):
             raise ValueError(f"posture: expected {self.model.n_joints} joint readings, got {self.config.posture.shape}")
         # A model with a lens model works on pinhole points inside: targets and measurements are

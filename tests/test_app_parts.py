@@ -295,3 +295,41 @@ def test_lessons_reveal_answers_measured_in_the_lab():
         assert not log.observe(lab)  # nothing new
     finally:
         lab.close()
+
+
+def test_lab_targets_pass_the_servos_visibility_check_and_refusals_say_why():
+    """Goal sliders and random targets are checked by the servo's own code (`target_refusal`):
+    a goal whose markers leave an image is refused naming the marker and camera, as `Servo`
+    would; random goals keep every marker the lab's margin inside both images."""
+    from types import SimpleNamespace
+
+    from app.lab import VISIBILITY_MARGIN_PX, Lab
+    from projkin.servo import Servo
+    from test_images import true_model
+
+    lab = Lab(LabSettings())
+    try:
+        q_out = lab.robot.q_reference + np.array([-1.25, -1.25, -1.0, 0.0, 0.0, 0.0])
+        uv = lab.scene.rig.project(lab.scene.markers_world(q_out), margin=-np.inf)
+        with pytest.raises(ValueError) as by_servo:
+            Servo(true_model(lab.scene), uv[0], uv[1])
+        with pytest.raises(ValueError, match=r"target refused: target_right: marker 0 .* outside the 1024x768") as by_lab:
+            lab.set_target(q_out)
+        assert str(by_servo.value).split(" is outside")[0] in str(by_lab.value)
+        assert lab.state.targets is None and lab.state.goal_q is None
+        w, h = lab.scene.rig.image_size
+        for _ in range(3):
+            q = lab.random_goal()
+            uv = lab.scene.rig.project(lab.scene.markers_world(q))
+            assert np.isfinite(uv).all()
+            assert uv.min() >= VISIBILITY_MARGIN_PX - 0.5
+            assert (uv[..., 0] <= w - 1 - VISIBILITY_MARGIN_PX + 0.5).all()
+            assert (uv[..., 1] <= h - 1 - VISIBILITY_MARGIN_PX + 0.5).all()
+        lab.set_target(q)
+        assert lab.state.targets is not None and np.allclose(lab.state.goal_q, q)
+        # No goal in the box passes: the failure counts the reasons.
+        lab.state.plan = SimpleNamespace(reference_q=q_out, intervals=np.zeros((lab.n_joints, 2)))
+        with pytest.raises(ValueError, match=r"in 5 tries \(5× a marker outside the right image\)"):
+            lab.random_goal(max_tries=5)
+    finally:
+        lab.close()
