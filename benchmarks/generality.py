@@ -14,6 +14,7 @@ least-motion check). Writes benchmarks/results/generality.{md,json}.
 from __future__ import annotations
 
 import json
+import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,6 +94,14 @@ def run_case(name, random_rig, k1, args, rng):
     }
 
 
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=RESULTS.parent, timeout=10).stdout.strip() or "?"
+    except (OSError, subprocess.SubprocessError):
+        return "?"
+
+
 def write(rows: list[dict], args: Args, stem: str) -> None:
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1))
@@ -102,7 +111,9 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
              "reference, noise-free truth vs `predict_images`; servo: targets within ±0.4 rad, σ-noisy "
              "images, 0.3 px tolerance, ≤ 100 periods; motion: joint path length / straight distance to "
              "the goal configuration (max over the runs). `python benchmarks/generality.py"
-             f"{' --quick' if args.quick else ''}`.", "",
+             f"{' --quick' if args.quick else ''} --targets {args.targets}` on commit {_commit()}; the random rigs "
+             "of the pinhole and distorted rows are different draws, the default rigs are the same; fit s "
+             "is wall time of scene, trials and calibration.", "",
              "| robot | joints | rig | k1 | fitted λ (L/R) | residual px | held-out median px | held-out p95 px | "
              "servo | periods (median) | motion (max) | fit s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -112,6 +123,25 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
                      f"{r['residual_px']:.3f} | {r['held_out_median_px']:.3f} | {r['held_out_p95_px']:.3f} | "
                      f"{r['servo_success']} | {r['servo_periods_median']:.0f} | {r['motion_ratio_max']:.2f} | "
                      f"{r['fit_s']:.0f} |")
+    # The default rig is the same rig with and without the lens: its ratios are the lens's cost.
+    ratios = []
+    for r in rows:
+        if r["rig"] == "default" and r["k1"][0] != 0.0:
+            base = next((b for b in rows if b["robot"] == r["robot"] and b["rig"] == "default"
+                         and b["k1"][0] == 0.0), None)
+            if base is not None:
+                ratios.append((r["robot"], r["held_out_median_px"] / base["held_out_median_px"],
+                               r["held_out_p95_px"] / base["held_out_p95_px"], r["lambda"] is not None))
+    if ratios:
+        lines += ["", "Default rig, k1 = %.2f against the same rig without distortion (held-out median / p95; "
+                  "λ kept by the lens test?):" % K1[0], "",
+                  "| robot | median ratio | p95 ratio | λ kept |", "|---|---|---|---|"]
+        lines += [f"| {n} | {a:.2f} | {b:.2f} | {'yes' if kept else 'no'} |" for n, a, b, kept in ratios]
+        lines.append(f"\nmax ratio: median {max(a for _, a, _, _ in ratios):.2f}, "
+                     f"p95 {max(b for _, _, b, _ in ratios):.2f}")
+    lams = [r for r in rows if r["k1"][0] == 0.0]
+    if lams:
+        lines.append(f"pinhole rows with a lens kept: {sum(r['lambda'] is not None for r in lams)} of {len(lams)}")
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
 
 

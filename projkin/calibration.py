@@ -364,8 +364,13 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
         report("done", 1.0)
         return pinhole
     e0, e1 = fixed.observation_errors()[inliers], lens_fit.observation_errors()[inliers]
-    import os
-    if distortion == "auto" and not lens_is_supported(e0, e1, lens_fit.n_params):
+    statistic = lens_statistic(e0, e1, lens_fit.n_params)
+    if distortion == "auto" and statistic <= lens_threshold():
+        if statistic > lens_threshold(WEAK_LENS_SIGNIFICANCE):
+            pinhole.warnings.append(
+                f"lens: weak sign of distortion (likelihood ratio {statistic:.1f}, {lens_threshold():.1f} "
+                "needed): fitted with pinhole cameras; the trial images cover too little of the image to "
+                "tell — `--distortion division` fits the lens anyway")
         report("done", 1.0)
         return pinhole
     # Every observation is judged again with the lens model (and once more if λ moved).
@@ -401,32 +406,45 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
 
 
 LENS_SIGNIFICANCE = 0.01  # false-alarm rate of the lens test on pinhole cameras
+WEAK_LENS_SIGNIFICANCE = 0.05  # beyond this (and short of the test) the model warns
 
 
-def lens_is_supported(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int,
-                      significance: float = LENS_SIGNIFICANCE) -> bool:
-    """Whether the two lens parameters explain the same inliers significantly better.
+def lens_statistic(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int) -> float:
+    """The likelihood-ratio statistic (SSE_pinhole − SSE_lens) / σ̂² of the two lens parameters.
 
     Args:
         e_pinhole, e_lens: (N,) pixel errors of the same N observations (two coordinates
             each) under the pinhole fit and under the fit with the lens parameters free.
-        n_params: parameters of the lens fit (for the noise estimate σ̂²).
-        significance: the test's false-alarm rate on pinhole cameras.
+        n_params: parameters of the lens fit (for the noise estimate σ̂² = SSE_lens / (2N − p)).
 
-    The likelihood-ratio statistic (SSE_pinhole − SSE_lens) / σ̂² is χ²(2)-distributed when the
-    cameras are pinhole, whose survival function is exp(−x / 2): the threshold is
-    2 ln(1 / significance) (9.2 at 1 %). A fixed level rather than one growing with the data
-    (BIC): trial motions often cover a small part of the image, where a homography absorbs most
-    of a lens's bending, yet configurations beyond them still show it.
+    It is χ²(2)-distributed when the cameras are pinhole (`lens_threshold`).
     """
-    if not 0 < significance < 1:
-        raise ValueError(f"significance: expected a number in (0, 1), got {significance!r}")
     e_pinhole, e_lens = np.asarray(e_pinhole, float), np.asarray(e_lens, float)
     if e_pinhole.shape != e_lens.shape or e_lens.ndim != 1:
         raise ValueError("e_pinhole and e_lens: expected the errors (N,) of the same observations")
     sse0, sse1 = float(np.sum(e_pinhole**2)), float(np.sum(e_lens**2))
-    sigma2 = sse1 / max(2 * len(e_lens) - n_params, 1)
-    return sse0 - sse1 > 2.0 * np.log(1.0 / significance) * sigma2
+    return (sse0 - sse1) / max(sse1 / max(2 * len(e_lens) - n_params, 1), 1e-300)
+
+
+def lens_threshold(significance: float = LENS_SIGNIFICANCE) -> float:
+    """The χ²(2) quantile 2 ln(1 / significance) (9.2 at 1 %): its survival function is exp(−x / 2)."""
+    if not 0 < significance < 1:
+        raise ValueError(f"significance: expected a number in (0, 1), got {significance!r}")
+    return 2.0 * np.log(1.0 / significance)
+
+
+def lens_is_supported(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int,
+                      significance: float = LENS_SIGNIFICANCE) -> bool:
+    """Whether the two lens parameters explain the same inliers significantly better: the
+    likelihood-ratio test (`lens_statistic` > `lens_threshold`).
+
+    A fixed level rather than one growing with the data (BIC): trial motions often cover a small
+    part of the image, where a homography absorbs most of a lens's bending, yet configurations
+    beyond them still show it. Measured on such rigs (UR3-sized plates), the test cannot always
+    tell a k1 = −0.2 lens from a pinhole one: then the model warns (`calibrate`).
+    """
+    threshold = lens_threshold(significance)
+    return lens_statistic(e_pinhole, e_lens, n_params) > threshold
 
 
 def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarray, inliers: np.ndarray,
