@@ -407,6 +407,7 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
 
 LENS_SIGNIFICANCE = 0.01  # false-alarm rate of the lens test on pinhole cameras
 WEAK_LENS_SIGNIFICANCE = 0.05  # beyond this (and short of the test) the model warns
+MIN_NOISE_PX = 0.01  # floor of the noise estimate of the lens test (per coordinate)
 
 
 def lens_statistic(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int) -> float:
@@ -415,7 +416,8 @@ def lens_statistic(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int) -> 
     Args:
         e_pinhole, e_lens: (N,) pixel errors of the same N observations (two coordinates
             each) under the pinhole fit and under the fit with the lens parameters free.
-        n_params: parameters of the lens fit (for the noise estimate σ̂² = SSE_lens / (2N − p)).
+        n_params: parameters of the lens fit (for the noise estimate σ̂² = SSE_lens / (2N − p),
+            at least ``MIN_NOISE_PX``²).
 
     It is χ²(2)-distributed when the cameras are pinhole (`lens_threshold`).
     """
@@ -423,7 +425,9 @@ def lens_statistic(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int) -> 
     if e_pinhole.shape != e_lens.shape or e_lens.ndim != 1:
         raise ValueError("e_pinhole and e_lens: expected the errors (N,) of the same observations")
     sse0, sse1 = float(np.sum(e_pinhole**2)), float(np.sum(e_lens**2))
-    return (sse0 - sse1) / max(sse1 / max(2 * len(e_lens) - n_params, 1), 1e-300)
+    # σ̂ no smaller than any detector's noise: on exact (synthetic) data σ̂ → 0, and rounding
+    # errors would look significant.
+    return (sse0 - sse1) / max(sse1 / max(2 * len(e_lens) - n_params, 1), MIN_NOISE_PX**2)
 
 
 def lens_threshold(significance: float = LENS_SIGNIFICANCE) -> float:

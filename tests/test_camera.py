@@ -120,3 +120,10 @@ def test_gross_outliers_neither_buy_a_lens_nor_cost_good_observations(k1, sigma)
     truth = {(s, m, c) for s, c, m in zip(*np.nonzero(injected))}
     assert len(found & truth) >= 0.9 * len(truth)
     assert len(found - truth) <= 0.01 * injected.size
+
+
+def test_exact_data_do_not_buy_a_lens():
+    from projkin.calibration import lens_statistic
+
+    e = np.full(500, 1e-13)
+    assert lens_statistic(e, 0.5 * e, 40) < 1e-10  # σ̂ floored at 0.01 px: rounding is no evidence
