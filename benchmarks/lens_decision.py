@@ -1,0 +1,134 @@
+"""The lens decision of `calibrate`: the likelihood-ratio statistic against what each choice costs.
+
+For each arm, rig (default and random) and lens (pinhole, OpenCV k1 = −0.2 / −0.16), the same trial
+data (σ = 0.1 px) are fitted with pinhole cameras (`--distortion none`) and with the lens always
+fitted (`division`); the held-out median and p95 (100 random configurations within ±0.5 rad,
+noise-free truth vs `predict_images`) are divided by those of the pinhole fit of the same rig
+without distortion. Beside them the test statistic `auto` decides on (`lens_statistic`; kept
+above `lens_threshold()` = 9.2, the χ²(2) 1 % level) and what `auto` therefore gives. Writes
+benchmarks/results/lens_decision.{md,json}.
+
+    python benchmarks/lens_decision.py [--robots z1 bravo7 ...] [--seeds 2 3] [--quick]
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+import projkin.calibration as calibration
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import held_out_errors, make_trials
+
+RESULTS = Path(__file__).resolve().parent / "results"
+K1 = (-0.2, -0.16)
+
+
+@dataclass
+class Args:
+    """Options of the lens-decision benchmark."""
+
+    robots: list[str] = field(default_factory=lambda: ["z1", "bravo7", "ur3", "kinova", "rx90"])
+    """Arms to run (small plates in view are where the decision is hard)."""
+    seeds: list[int] = field(default_factory=lambda: [2, 3])
+    """Seeds of the rigs and trial noise."""
+    sigma: float = 0.1
+    """Image noise, px."""
+    quick: bool = False
+    """One arm, one seed, the default rig: a smoke run."""
+
+
+def held_out(scene, model) -> tuple[float, float]:
+    e = held_out_errors(scene, model, 100, 0.5)
+    e = e[np.isfinite(e)]
+    return float(np.median(e)), float(np.percentile(e, 95))
+
+
+def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
+    """Both lenses on one rig: ratios to the pinhole fit of the pinhole lens."""
+    fits = {}
+    for k1 in ((0.0, 0.0), K1):
+        rng = np.random.default_rng([seed, int(random_rig), 7])
+        scene = make_scene(name, rng=rng, random_rig=random_rig)
+        scene.rig.k1 = k1
+        trials = make_trials(scene, sigma=sigma, rng=rng)
+        none = calibration.calibrate(trials, distortion="none")
+        seen = {}
+        original = calibration.lens_statistic
+
+        def spy(*a, **kw):
+            seen["statistic"] = original(*a, **kw)
+            return seen["statistic"]
+
+        calibration.lens_statistic = spy  # the statistic of this very fit
+        try:
+            division = calibration.calibrate(trials, distortion="division")
+        finally:
+            calibration.lens_statistic = original
+        fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen.get("statistic", float("nan")))
+    base = fits[0.0][0]
+    rows = []
+    for k1, (none, division, stat) in fits.items():
+        kept = stat > calibration.lens_threshold()
+        auto = division if kept else none
+        rows.append({"robot": name, "seed": seed, "rig": "random" if random_rig else "default", "k1": k1,
+                     "statistic": stat, "kept": bool(kept),
+                     "none": [none[0] / base[0], none[1] / base[1]],
+                     "division": [division[0] / base[0], division[1] / base[1]],
+                     "auto": [auto[0] / base[0], auto[1] / base[1]]})
+    return rows
+
+
+def write(rows: list[dict], args: Args, stem: str) -> None:
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1))
+    thr = calibration.lens_threshold()
+    lines = ["# The lens decision: test statistic against the cost of each choice", "",
+             f"σ = {args.sigma} px; held-out median / p95 as ratios to the pinhole fit of the same rig without "
+             f"distortion (≤ 1.05 on pinhole data and ≤ 1.5 with k1 = {K1[0]} are the targets); `auto` keeps the "
+             f"lens when the statistic exceeds {thr:.1f} (χ²(2), 1 %). "
+             f"`python benchmarks/lens_decision.py{' --quick' if args.quick else ''}`.", "",
+             "| robot | seed | rig | k1 | statistic | none | division | auto |", "|---|---|---|---|---|---|---|---|"]
+
+    def pair(v):
+        return f"{v[0]:.2f} / {v[1]:.2f}"
+
+    for r in rows:
+        lines.append(f"| {r['robot']} | {r['seed']} | {r['rig']} | {r['k1']:.2f} | {r['statistic']:.1f}"
+                     f"{' (kept)' if r['kept'] else ''} | {pair(r['none'])} | {pair(r['division'])} | "
+                     f"{pair(r['auto'])} |")
+    pin = [r for r in rows if r["k1"] == 0.0]
+    lens = [r for r in rows if r["k1"] != 0.0]
+    for label, sel, limit in (("pinhole data", pin, 1.05), (f"k1 = {K1[0]}", lens, 1.5)):
+        if sel:
+            lines.append("")
+            for mode in ("none", "division", "auto"):
+                ok = sum(max(r[mode]) <= limit for r in sel)
+                worst = max(max(r[mode]) for r in sel)
+                lines.append(f"- {label}, {mode}: {ok} of {len(sel)} within {limit}× (median and p95), worst {worst:.2f}×")
+    (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
+
+
+def main(args: Args) -> None:
+    stem = "lens_decision_quick" if args.quick else "lens_decision"
+    robots, seeds, rigs = (args.robots[:1], args.seeds[:1], (False,)) if args.quick else (args.robots, args.seeds, (False, True))
+    rows: list[dict] = []
+    for name in robots:
+        for seed in seeds:
+            for random_rig in rigs:
+                for r in run_rig(name, seed, random_rig, args.sigma):
+                    rows.append(r)
+                    print(f"{r['robot']:9s} s{r['seed']} {r['rig']:7s} k1 {r['k1']:5.2f}  statistic {r['statistic']:7.1f}"
+                          f"{' kept' if r['kept'] else '     '}  none {r['none'][0]:.2f}/{r['none'][1]:.2f}  "
+                          f"division {r['division'][0]:.2f}/{r['division'][1]:.2f}  auto {r['auto'][0]:.2f}/"
+                          f"{r['auto'][1]:.2f}", flush=True)
+                write(rows, args, stem)  # after every rig: a long run is never lost
+    print(f"wrote {RESULTS / (stem + '.md')}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
