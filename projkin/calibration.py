@@ -361,6 +361,8 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     fixed = _chain_of(pinhole, trials, obs, inliers, rigidity)  # the pinhole fit, on the same inliers
     lens_fit = _lens_on_inliers(pinhole, trials, obs, inliers, rigidity)
     if lens_fit is None:
+        pinhole.warnings.append("lens: the distortion could not be fitted (the lens chain diverged): "
+                                "pinhole cameras")
         report("done", 1.0)
         return pinhole
     e0, e1 = fixed.observation_errors()[inliers], lens_fit.observation_errors()[inliers]
