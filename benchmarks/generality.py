@@ -6,13 +6,15 @@ stereo rig, with pinhole lenses and with OpenCV-polynomial barrel distortion (k1
 held-out median/p95 (noise-free simulator vs `predict_images`) → servo to random targets
 (measured images with σ = 0.1 px noise, 0.3 px tolerance, ≤ 100 periods): success, periods and
 the joint motion relative to the straight line to the goal configuration (the redundant arms'
-least-motion check). Writes benchmarks/results/generality.{md,json}.
+least-motion check). Both lens rows of a rig share the rig, the trial noise and the targets, so
+their ratio is what the lens costs. Writes benchmarks/results/generality.{md,json}.
 
     python benchmarks/generality.py [--quick] [--robots panda xarm7 ...] [--targets 3]
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import subprocess
 import time
@@ -111,9 +113,8 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
              "reference, noise-free truth vs `predict_images`; servo: targets within ±0.4 rad, σ-noisy "
              "images, 0.3 px tolerance, ≤ 100 periods; motion: joint path length / straight distance to "
              "the goal configuration (max over the runs). `python benchmarks/generality.py"
-             f"{' --quick' if args.quick else ''} --targets {args.targets}` on commit {_commit()}; the random rigs "
-             "of the pinhole and distorted rows are different draws, the default rigs are the same; fit s "
-             "is wall time of scene, trials and calibration.", "",
+             f"{' --quick' if args.quick else ''} --targets {args.targets}` on commit {_commit()}; the two lens rows of a rig share the rig, "
+             "the trial noise and the servo targets; fit s is wall time of scene, trials and calibration.", "",
              "| robot | joints | rig | k1 | fitted λ (L/R) | residual px | held-out median px | held-out p95 px | "
              "servo | periods (median) | motion (max) | fit s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -123,20 +124,21 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
                      f"{r['residual_px']:.3f} | {r['held_out_median_px']:.3f} | {r['held_out_p95_px']:.3f} | "
                      f"{r['servo_success']} | {r['servo_periods_median']:.0f} | {r['motion_ratio_max']:.2f} | "
                      f"{r['fit_s']:.0f} |")
-    # The default rig is the same rig with and without the lens: its ratios are the lens's cost.
+    # The two lens rows of a rig share rig, noise and targets: their ratio is the lens's cost.
     ratios = []
     for r in rows:
-        if r["rig"] == "default" and r["k1"][0] != 0.0:
-            base = next((b for b in rows if b["robot"] == r["robot"] and b["rig"] == "default"
+        if r["k1"][0] != 0.0:
+            base = next((b for b in rows if b["robot"] == r["robot"] and b["rig"] == r["rig"]
                          and b["k1"][0] == 0.0), None)
             if base is not None:
-                ratios.append((r["robot"], r["held_out_median_px"] / base["held_out_median_px"],
+                ratios.append((r["robot"], r["rig"], r["held_out_median_px"] / base["held_out_median_px"],
                                r["held_out_p95_px"] / base["held_out_p95_px"], r["lambda"] is not None))
     if ratios:
-        lines += ["", "Default rig, k1 = %.2f against the same rig without distortion (held-out median / p95; "
-                  "λ kept by the lens test?):" % K1[0], "",
-                  "| robot | median ratio | p95 ratio | λ kept |", "|---|---|---|---|"]
-        lines += [f"| {n} | {a:.2f} | {b:.2f} | {'yes' if kept else 'no'} |" for n, a, b, kept in ratios]
+        lines += ["", "k1 = %.2f against the same rig, noise and targets without distortion (held-out median / "
+                  "p95; λ kept by the lens test?):" % K1[0], "",
+                  "| robot | rig | median ratio | p95 ratio | λ kept |", "|---|---|---|---|---|"]
+        lines += [f"| {n} | {rig} | {a:.2f} | {b:.2f} | {'yes' if kept else 'no'} |" for n, rig, a, b, kept in ratios]
+        ratios = [(n, a, b, kept) for n, _, a, b, kept in ratios]
         lines.append(f"\nmax ratio: median {max(a for _, a, _, _ in ratios):.2f}, "
                      f"p95 {max(b for _, _, b, _ in ratios):.2f}")
     lams = [r for r in rows if r["k1"][0] == 0.0]
@@ -154,7 +156,10 @@ def main(args: Args) -> None:
     stem = "generality_quick" if args.quick else "generality"
     for name in args.robots:
         for random_rig in rigs:
+            state = copy.deepcopy(rng.bit_generator.state)
             for k1 in ((0.0, 0.0), K1):
+                # Both lenses on the same rig, trial noise and targets: their ratio is the lens's cost.
+                rng.bit_generator.state = copy.deepcopy(state)
                 r = run_case(name, random_rig, k1, args, rng)
                 rows.append(r)
                 print(f"{r['robot']:10s} {r['n_joints']}  {r['rig']:7s} k1 {r['k1'][0]:5.2f}  "
