@@ -475,6 +475,8 @@ def _sample_chunks(problem: ChainProblem, size: int | None = None):
         sl = slice(s0, min(s0 + size, S))
         sub.t, sub.obs, sub.obs_filled, sub.weights = (problem.t[sl], problem.obs[sl],
                                                         problem.obs_filled[sl], problem.weights[sl])
+        if problem.lens is not None:  # the lens's per-observation radii, as the observations
+            sub.lens_rho2 = problem.lens_rho2[sl]
         yield sub
 
 

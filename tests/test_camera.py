@@ -127,3 +127,15 @@ def test_exact_data_do_not_buy_a_lens():
 
     e = np.full(500, 1e-13)
     assert lens_statistic(e, 0.5 * e, 40) < 1e-10  # σ̂ floored at 0.01 px: rounding is no evidence
+
+
+def test_lens_fit_is_the_same_with_the_chunked_large_problem_solver(monkeypatch):
+    import projkin.bundle as bundle
+
+    arm, trials, reference = _case(-0.2, "auto")
+    monkeypatch.setattr(bundle, "LARGE_PROBLEM_RESIDUALS", 0)
+    monkeypatch.setattr(bundle, "CHUNK_SAMPLES", 16)  # several chunks, the lens's radii sliced too
+    large = calibrate(trials, distortion="auto")
+    for cam in ("left", "right"):
+        assert abs(large.distortion[cam]["lambda"] - reference.distortion[cam]["lambda"]) < 1e-3
+    assert abs(large.residual_rms_px - reference.residual_rms_px) < 1e-3 * reference.residual_rms_px
