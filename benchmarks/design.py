@@ -9,7 +9,9 @@ Per scene, noise level σ and data draw (fixed seeds):
 3. the uniform design of the same size: 9 evenly spaced positions per joint over ±0.6 rad (the
    project's default trials), recorded with the same σ and calibrated;
 4. for reference, 9 evenly spaced positions over the plan's feasible intervals ("wide"): how
-   much of the gain is the span alone, and how much the exchange adds.
+   much of the gain is the span alone, and how much the exchange adds;
+5. the D-optimal plan (``PlanConfig(criterion="D")``, mean log-determinant of the predicted 2×2
+   covariances) from the same first model, recorded with its own noise stream and calibrated.
 
 Both models are scored on the same 100 random configurations within ±0.5 rad of the reference
 against the noise-free simulator (``projkin.sim.trials.held_out_errors``). A fit counts as broken
@@ -19,8 +21,8 @@ Writes ``benchmarks/results/design.md`` and ``design.json``.
 
     python benchmarks/design.py [--quick] [--sigma 0.1 ...] [--draws N]
 
-``--quick``: 2 scenes, σ = 0.1, 1 draw (about a minute); the full run: 8 scenes, σ = 0.1 and
-0.5, 3 draws (about 10 minutes on a quiet 2-core machine).
+``--quick``: 2 scenes, σ = 0.1, 1 draw (about two minutes); the full run: 8 scenes, σ = 0.1 and
+0.5, 3 draws (about 15 minutes on a quiet 2-core machine).
 """
 
 from __future__ import annotations
@@ -78,6 +80,13 @@ def one_draw(robot: str, seed: int, random_rig: bool, sigma: float, draw: int,
     lw, rw = observe_many(scene, q_wide, sigma=sigma, rng=np.random.default_rng([seed, draw, int(round(1000 * sigma)), 1]))
     m_wide = calibrate(TrialData(image_size=tuple(scene.rig.image_size), q=q_wide, joint=j_wide, left=lw, right=rw,
                                  reference_q=plan.reference_q))
+    t0 = time.process_time()
+    plan_d = plan_trials(m0, scene.robot.q_lower, scene.robot.q_upper,
+                         PlanConfig(positions=9, region_offset=region, criterion="D"))
+    plan_d_s = time.process_time() - t0
+    ld, rd = observe_many(scene, plan_d.q, sigma=sigma, rng=np.random.default_rng([seed, draw, int(round(1000 * sigma)), 2]))
+    m_d = calibrate(TrialData(image_size=tuple(scene.rig.image_size), q=plan_d.q, joint=plan_d.joint, left=ld,
+                              right=rd, reference_q=plan_d.reference_q))
     q_held = random_configurations(scene, 100, max_offset=0.5, rng=np.random.default_rng(123))
     out = {"robot": robot, "seed": seed, "random_rig": random_rig, "sigma": sigma, "draw": draw,
            "plan_cpu_s": plan_s, "travel_first": joint_travel(first.q, first.reference_q),
@@ -85,7 +94,10 @@ def one_draw(robot: str, seed: int, random_rig: bool, sigma: float, draw: int,
            "missing_planned": int(np.isnan(left).any(-1).sum() + np.isnan(right).any(-1).sum()),
            "span_planned": np.ptp(plan.q, axis=0).tolist()}
     out["travel_wide"] = joint_travel(q_wide, plan.reference_q)
-    for name, m in (("planned", m_plan), ("uniform", m_uni), ("wide", m_wide)):
+    out["travel_d"] = plan_d.travel
+    out["plan_d_cpu_s"] = plan_d_s
+    out["same_design_d"] = bool(np.allclose(np.sort(plan_d.q, axis=0), np.sort(plan.q, axis=0)))
+    for name, m in (("planned", m_plan), ("uniform", m_uni), ("wide", m_wide), ("d", m_d)):
         e = held_out_errors(scene, m)
         med = float(np.nanmedian(e))
         out[f"held_out_{name}"] = med
@@ -105,12 +117,19 @@ def summarise(rows: list[dict]) -> list[dict]:
         w = float(np.median([r["held_out_wide"] for r in rs]))
         per = [r["held_out_planned"] / r["held_out_uniform"] for r in rs]
         per_w = [r["held_out_planned"] / r["held_out_wide"] for r in rs]
+        dd = float(np.median([r["held_out_d"] for r in rs]))
+        per_d = [r["held_out_d"] / r["held_out_uniform"] for r in rs]
         table.append({"scene": f"{robot}/{seed}{' random rig' if rr else ''}", "sigma": sigma, "draws": len(rs),
                       "planned_px": p, "uniform_px": u, "ratio": p / u, "ratio_min": min(per),
                       "ratio_max": max(per),
                       "wide_px": w, "ratio_wide": p / w, "ratio_wide_min": min(per_w), "ratio_wide_max": max(per_w),
                       "broken": sum(r["broken_planned"] + r["broken_uniform"] for r in rs),
                       "broken_wide": sum(r["broken_wide"] for r in rs),
+                      "d_px": dd, "ratio_d": dd / u, "ratio_d_min": min(per_d), "ratio_d_max": max(per_d),
+                      "broken_d": sum(r["broken_d"] for r in rs),
+                      "travel_d": float(np.mean([r["travel_d"] for r in rs])),
+                      "same_design_d": sum(r["same_design_d"] for r in rs),
+                      "plan_d_cpu_s": float(np.mean([r["plan_d_cpu_s"] for r in rs])),
                       "travel_wide": float(np.mean([r["travel_wide"] for r in rs])),
                       "travel_first": float(np.mean([r["travel_first"] for r in rs])),
                       "travel_planned": float(np.mean([r["travel_planned"] for r in rs])),
@@ -149,7 +168,23 @@ def markdown(table: list[dict], elapsed: float, quick: bool, label: str = "") ->
               f"{worst_draw:.2f}; broken fits: {broken} (wide design: {sum(t['broken_wide'] for t in table)}). "
               f"Planned / wide, median over scenes: {wide:.2f}.",
               "The planned route costs more robot time: it uses the wide spans the joint limits and the "
-              "cameras allow (that is where the gain comes from: the error falls like span^-1.1)."]
+              "cameras allow (that is where the gain comes from: the error falls like span^-1.1).",
+              "", "## D-optimal beside A-optimal", "",
+              "The same first model planned with `--criterion D` (mean log-determinant of the predicted 2×2 "
+              "covariances over the region), recorded with its own noise stream, scored on the same held-out "
+              "configurations. Same design: draws whose D plan chose exactly the A plan's positions.", "",
+              "| scene | σ [px] | A-planned [px] | D-planned [px] | uniform [px] | A / uniform | D / uniform "
+              "| broken D fits | same design | travel A | travel D | plan CPU A / D [s] |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for t in sorted(table, key=lambda t: (t["sigma"], t["scene"])):
+        lines.append(f"| {t['scene']} | {t['sigma']:g} | {t['planned_px']:.4f} | {t['d_px']:.4f} | {t['uniform_px']:.4f} "
+                     f"| {t['ratio']:.2f} | **{t['ratio_d']:.2f}** [{t['ratio_d_min']:.2f}–{t['ratio_d_max']:.2f}] "
+                     f"| {t['broken_d']} | {t['same_design_d']}/{t['draws']} | {t['travel_planned']:.1f} | "
+                     f"{t['travel_d']:.1f} | {t['plan_cpu_s']:.1f} / {t['plan_d_cpu_s']:.1f} |")
+    lines += ["", f"Worst scene ratio D-planned / uniform: {max(t['ratio_d'] for t in table):.2f}, worst single "
+              f"draw {max(t['ratio_d_max'] for t in table):.2f}; broken D fits: {sum(t['broken_d'] for t in table)}; "
+              f"D / A held-out, median over scenes: "
+              f"{float(np.median([t['d_px'] / t['planned_px'] for t in table])):.2f}."]
     return "\n".join(lines) + "\n"
 
 
@@ -173,7 +208,7 @@ def main() -> None:
             rows.append(one_draw(robot, seed, rr, sigma, d, args.region))
         r = rows[-1]
         print(f"[{k + 1}/{len(jobs)}] {robot}/{seed} σ={sigma} draw {d}: planned {r['held_out_planned']:.4f} "
-              f"uniform {r['held_out_uniform']:.4f} ({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
+              f"D {r['held_out_d']:.4f} uniform {r['held_out_uniform']:.4f} ({time.time() - start:.0f} s)", file=sys.stderr, flush=True)
     table = summarise(rows)
     label = ""
     if args.sigma or args.draws or args.region:

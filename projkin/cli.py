@@ -366,9 +366,11 @@ def plan_report(plan) -> str:
         v = plan.q[plan.joint == i, i]
         lo, hi = plan.intervals[i]
         lines.append(f"{i:5d}  [{v.min():+.3f}, {v.max():+.3f}]  {v.size:>17}  ([{lo:+.3f}, {hi:+.3f}])")
-    gain = plan.objective / plan.uniform_objective if plan.uniform_objective > 0 else float("nan")
+    uniform = getattr(plan, "uniform_predicted_rms_px", float("nan"))
+    gain = (plan.predicted_rms_px / uniform) ** 2 if uniform > 0 else float("nan")
     lines.append(f"predicted held-out RMS of the next fit: {_fmt_px(plan.predicted_rms_px)} px "
-                 f"({gain:.2f}x the variance of uniform spacing on the same intervals)")
+                 f"({gain:.2f}x the variance of uniform spacing on the same intervals; "
+                 f"{getattr(plan, 'criterion', 'A')}-optimal design)")
     lines.append(f"total joint travel: {plan.travel:.2f} (from the reference, through every sample, and back)")
     lines += [f"note: {_one_line(n)}" for n in plan.notes]
     return "\n".join(lines)
@@ -384,7 +386,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         model = dataclasses.replace(model, uncertainty=model_uncertainty(model, args.model, args.trials))
     plan_module = _module("projkin.plan")
     config = plan_module.PlanConfig(positions=args.positions, margin_px=args.margin_px,
-                                    region_offset=args.region)
+                                    region_offset=args.region, criterion=args.criterion)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
@@ -871,7 +873,8 @@ def build_parser() -> argparse.ArgumentParser:
                         description="From a model (e.g. fitted to a short first trial), choose for each joint the "
                                     "positions of its trial motion, within the limits, every marker predicted inside "
                                     "both images, that minimise the next fit's predicted held-out error "
-                                    "(A-optimal design, docs/method.md §11). Writes projkin-plan/1 in recording order.")
+                                    "(A- or D-optimal design, docs/method.md §11). Writes projkin-plan/1 in recording "
+                                    "order.")
     pl.add_argument("model", metavar="MODEL.json")
     pl.add_argument("--joint-limits", metavar="LIMITS.json", required=True, help='{"lower": [n], "upper": [n]}')
     pl.add_argument("--positions", type=int, default=9, help="positions per joint (default 9, at least 3)")
@@ -880,6 +883,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--region", type=_positive("--region"), default=None,
                     help="working region: reference ± this per joint (default: every configuration the "
                          "trial motions can see)")
+    pl.add_argument("--criterion", choices=("A", "D"), default="A",
+                    help="A: least mean variance of the predicted images (default); D: least mean "
+                         "log-determinant of their 2x2 covariances (every point's relative gain alike)")
     pl.add_argument("--trials", metavar="TRIALS.json", default=None,
                     help="the model's trial data, to compute its uncertainty (for a model file without it)")
     pl.add_argument("-o", "--output", metavar="PLAN.json", required=True, help="plan file to write (- for stdout)")

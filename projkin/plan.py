@@ -8,7 +8,10 @@ the predicted prediction error of the next fit over the working region:
 
 J the prediction Jacobians of the current model (projkin.uncertainty) at planned samples s and
 region configurations r, Λ_prior the rigidity prior's information. That is A-optimality on the
-prediction covariance (its mean trace, in units of σ²). Positions come from a grid over each
+prediction covariance (its mean trace, in units of σ²). The D-optimal alternative minimises the
+mean log-determinant of the predicted 2×2 covariances instead (per region configuration, marker
+and camera: the mean log-area of the error ellipses), which weighs every predicted point's
+relative improvement alike rather than its absolute variance. Positions come from a grid over each
 joint's feasible interval (within the limits, every marker predicted inside both images with a
 margin, the marker plate not turned edge-on or away from a camera, connected to the reference),
 keep a minimum spacing (clustered positions make the per-joint initialisation fragile), and are
@@ -27,6 +30,7 @@ from .model import ProjectiveModel
 from .uncertainty import ModelUncertainty, prediction_jacobian
 
 FORMAT_PLAN = "projkin-plan/1"
+CRITERIA = ("A", "D")
 
 
 @dataclass
@@ -47,6 +51,8 @@ class PlanConfig:
             (n,)), cut to the feasible intervals; None: the whole box of feasible intervals.
         rounds: exchange sweeps at most.
         scan_step: radians between the feasibility checks along each joint.
+        criterion: "A" (mean trace of the prediction covariance) or "D" (mean log-determinant
+            of its 2×2 blocks).
     """
 
     positions: int = 9
@@ -58,8 +64,11 @@ class PlanConfig:
     region_offset: float | list | None = None
     rounds: int = 4
     scan_step: float = 0.01
+    criterion: str = "A"
 
     def check(self) -> None:
+        if self.criterion not in CRITERIA:
+            raise ValueError(f"criterion: expected one of {', '.join(CRITERIA)}, got {self.criterion!r}")
         if int(self.positions) != self.positions or self.positions < 3:
             raise ValueError(f"positions: expected an integer >= 3, got {self.positions!r}")
         for name in ("margin_px", "min_plate_area", "min_spacing", "scan_step"):
@@ -80,11 +89,13 @@ class TrialPlan:
         q: (S, n) configurations in recording order.
         joint: (S,) the joint moving in each sample.
         intervals: (n, 2) feasible interval of every joint (the others at the reference).
-        objective: mean tr of the prediction covariance over the region, in units of σ².
+        objective: the criterion's value over the region: A, mean tr of the prediction
+            covariance in units of σ²; D, mean log det of its 2×2 blocks in units of σ⁴.
         uniform_objective: the same for K uniformly spaced positions on the feasible intervals.
         predicted_rms_px: √(σ̂² objective / (2 M · 2)) with the model's σ̂: the predicted RMS
             held-out error per marker image (2 cameras × M markers), if the new recording has
-            the first one's noise.
+            the first one's noise (whatever the criterion).
+        uniform_predicted_rms_px: the same for the uniform design.
         travel: total joint travel from the reference through every sample and back (rad, m).
         reference_q: (n,) the reference configuration.
     """
@@ -98,6 +109,8 @@ class TrialPlan:
     travel: float
     reference_q: np.ndarray
     notes: list[str] = field(default_factory=list)
+    criterion: str = "A"
+    uniform_predicted_rms_px: float = float("nan")
 
     def to_json(self) -> dict:
         """The ``projkin-plan/1`` document."""
@@ -198,10 +211,45 @@ def _sample_rows(u: ModelUncertainty, q: np.ndarray) -> np.ndarray:
 
 
 def _objective(Lam: np.ndarray, W: np.ndarray) -> float:
+    """A: tr(Λ⁻¹ W), W the region's mean JᵀJ (the mean trace of the prediction covariance)."""
     try:
         return float(np.trace(np.linalg.solve(Lam, W)))
     except np.linalg.LinAlgError:
         return float("inf")
+
+
+def _logdet2(C: np.ndarray) -> np.ndarray:
+    """log det of 2×2 blocks C (..., 2, 2) (inf where not positive)."""
+    d = C[..., 0, 0] * C[..., 1, 1] - C[..., 0, 1] * C[..., 1, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(d > 0, np.log(np.where(d > 0, d, 1.0)), np.inf)
+
+
+def _d_objective(Lam: np.ndarray, Jb: np.ndarray) -> float:
+    """D: mean log det(J_b Λ⁻¹ J_bᵀ) over the region's 2-row blocks Jb (B, 2, P)."""
+    try:
+        S = np.linalg.inv(Lam)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(np.mean(_logdet2((Jb @ S) @ Jb.transpose(0, 2, 1))))
+
+
+def _d_gains(S: np.ndarray, R: np.ndarray, Jb: np.ndarray) -> np.ndarray:
+    """(G,) D objective after adding each candidate's rows R (G, r, P) to the information S⁻¹.
+
+    Woodbury: (S⁻¹ + RᵀR)⁻¹ = S − S Rᵀ (I + R S Rᵀ)⁻¹ R S, so every block's covariance is
+    C_b − U_b (I + A)⁻¹ U_bᵀ with U_b = J_b S Rᵀ (B, 2, r): no (P, P) solve per candidate.
+    """
+    B, _, P = Jb.shape
+    G, r, _ = R.shape
+    JS = Jb @ S  # (B, 2, P)
+    C0 = JS @ Jb.transpose(0, 2, 1)  # (B, 2, 2)
+    A = (R @ S) @ R.transpose(0, 2, 1)  # (G, r, r)
+    inv = np.linalg.inv(np.eye(r) + A)
+    U = (JS.reshape(-1, P) @ R.reshape(-1, P).T).reshape(2 * B, G, r).transpose(1, 0, 2)  # (G, 2B, r)
+    V = (U @ inv).reshape(G, B, 2, r)
+    C = C0[None] - np.einsum("gbar,gbcr->gbac", V, U.reshape(G, B, 2, r), optimize=True)
+    return np.mean(_logdet2(C), axis=1)
 
 
 def _spread_ok(values: np.ndarray, x: float, gap: float) -> bool:
@@ -279,7 +327,12 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
     region = _region(model, intervals, config.region_size, config, rng)
     Jr = _sample_rows(u, region)
     W = np.einsum("krp,krs->ps", Jr, Jr) / len(region)
+    Jb = Jr.reshape(-1, 2, Jr.shape[-1])  # (region × camera × marker, uv, P)
     prior = u.prior_information
+    d_opt = config.criterion == "D"
+
+    def criterion(L):
+        return _d_objective(L, Jb) if d_opt else _objective(L, W)
 
     # Start: K uniformly spaced grid positions per joint (the uniform design on the intervals).
     chosen = [list(np.round(np.linspace(0, G - 1, K)).astype(int)) for _ in range(n)]
@@ -292,7 +345,8 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
         return Lam
 
     Lam = information(chosen)
-    uniform_obj = _objective(Lam, W)
+    uniform_obj = criterion(Lam)
+    uniform_a = _objective(Lam, W)
     best_obj = uniform_obj
     for _ in range(config.rounds):
         improved = False
@@ -307,12 +361,15 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
                     S = np.linalg.inv(Lam_minus)
                 except np.linalg.LinAlgError:
                     continue
-                B = S @ W @ S
                 R = cand_rows[i]  # (G, r, P)
-                A = (R @ S) @ R.transpose(0, 2, 1)  # (G, r, r)
-                D = (R @ B) @ R.transpose(0, 2, 1)
-                eye = np.eye(A.shape[1])
-                gain = np.trace(np.linalg.solve(eye + A, D), axis1=1, axis2=2)
+                if d_opt:
+                    gain = -_d_gains(S, R, Jb)  # minus the objective with each candidate
+                else:
+                    B = S @ W @ S
+                    A = (R @ S) @ R.transpose(0, 2, 1)  # (G, r, r)
+                    D = (R @ B) @ R.transpose(0, 2, 1)
+                    eye = np.eye(A.shape[1])
+                    gain = np.trace(np.linalg.solve(eye + A, D), axis1=1, axis2=2)
                 # f(minus) - gain = f(with candidate): pick the largest admissible gain.
                 for c in np.argsort(-gain):
                     if c != old and c in chosen[i]:
@@ -325,8 +382,8 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
                 if c == old:
                     continue
                 Lam_new = Lam_minus + np.einsum("rp,rs->ps", R[c], R[c])
-                obj = _objective(Lam_new, W)
-                if obj < best_obj * (1 - 1e-9):
+                obj = criterion(Lam_new)
+                if obj < best_obj - 1e-9 * abs(best_obj):
                     chosen[i][slot] = int(c)
                     Lam, best_obj, improved = Lam_new, obj, True
         if not improved:
@@ -342,10 +399,11 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
     q_all, joint = np.array(q_list), np.array(j_list, dtype=int)
     order = recording_order(q_all, joint, Q)
     q_all, joint = q_all[order], joint[order]
-    rms = float(u.sigma_px * np.sqrt(best_obj / Jr.shape[1]))
+    rms = float(u.sigma_px * np.sqrt(_objective(Lam, W) / Jr.shape[1]))
     return TrialPlan(q=q_all, joint=joint, intervals=intervals, objective=best_obj,
                      uniform_objective=uniform_obj, predicted_rms_px=rms,
-                     travel=joint_travel(q_all, Q), reference_q=Q, notes=notes)
+                     travel=joint_travel(q_all, Q), reference_q=Q, notes=notes, criterion=config.criterion,
+                     uniform_predicted_rms_px=float(u.sigma_px * np.sqrt(uniform_a / Jr.shape[1])))
 
 
 def plan_from_json(obj, n_joints: int, where: str = "plan") -> tuple[np.ndarray, np.ndarray]:

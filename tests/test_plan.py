@@ -32,9 +32,10 @@ def first_fit(robot: str, seed: int, random_rig: bool):
 
 
 @lru_cache(maxsize=None)
-def planned(robot: str, seed: int, random_rig: bool, positions: int = 9):
+def planned(robot: str, seed: int, random_rig: bool, positions: int = 9, criterion: str = "A"):
     scene, _, model = first_fit(robot, seed, random_rig)
-    return plan_trials(model, scene.robot.q_lower, scene.robot.q_upper, PlanConfig(positions=positions))
+    return plan_trials(model, scene.robot.q_lower, scene.robot.q_upper,
+                       PlanConfig(positions=positions, criterion=criterion))
 
 
 @pytest.mark.parametrize("robot, seed, random_rig", [("ur5", 2, True), ("random6r", 4, True)])
@@ -72,9 +73,13 @@ def test_plan_is_feasible_in_the_simulator_and_in_recording_order(robot, seed, r
     assert np.allclose(q, plan.q) and (joint == plan.joint).all()
 
 
-def test_planned_trials_predict_better_than_uniform_ones():
+@pytest.mark.parametrize("criterion", ["A", "D"])
+def test_planned_trials_predict_better_than_uniform_ones(criterion):
     scene, _, _ = first_fit("rx90", 0, False)
-    plan = planned("rx90", 0, False)
+    plan = planned("rx90", 0, False, criterion=criterion)
+    assert plan.criterion == criterion and plan.objective < plan.uniform_objective
+    assert all(scene.visible(q, margin=5).all() for q in plan.q)
+    assert plan.predicted_rms_px < plan.uniform_predicted_rms_px
     rng = np.random.default_rng(7)
     left, right = observe_many(scene, plan.q, sigma=0.1, rng=rng)
     t_plan = TrialData(image_size=tuple(scene.rig.image_size), q=plan.q, joint=plan.joint, left=left,
@@ -82,7 +87,7 @@ def test_planned_trials_predict_better_than_uniform_ones():
     t_uniform = make_trials(scene, span=0.6, n_positions=9, sigma=0.1, rng=rng)
     e_plan = np.nanmedian(held_out_errors(scene, calibrate(t_plan)))
     e_uniform = np.nanmedian(held_out_errors(scene, calibrate(t_uniform)))
-    assert e_plan <= 0.8 * e_uniform, (e_plan, e_uniform)  # measured 0.57x
+    assert e_plan <= 0.8 * e_uniform, (e_plan, e_uniform)  # measured 0.54x (A and D choose the same positions here)
 
 
 def test_plan_refuses_bad_input():
@@ -90,6 +95,8 @@ def test_plan_refuses_bad_input():
     lo, hi = scene.robot.q_lower, scene.robot.q_upper
     with pytest.raises(ValueError, match="positions"):
         plan_trials(model, lo, hi, PlanConfig(positions=2))
+    with pytest.raises(ValueError, match="criterion: expected one of A, D"):
+        plan_trials(model, lo, hi, PlanConfig(criterion="E"))
     with pytest.raises(ValueError, match="reference configuration is outside"):
         plan_trials(model, model.reference_q + 0.1, hi)
     with pytest.raises(ValueError, match="lower limit must be finite and below"):
@@ -127,6 +134,13 @@ def test_plan_command(tmp_path):
     r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 2, "-o", tmp_path / "plan.json")
     assert r.returncode == 2 and r.stderr.startswith("error: ") and "positions" in r.stderr
     assert len(r.stderr.splitlines()) == 1 and (tmp_path / "plan.json").read_text() == before
+    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5, "--criterion", "D",
+            "-o", tmp_path / "plan_d.json")
+    assert r.returncode == 0 and "D-optimal" in r.stdout, r.stderr
+    q, _ = plan_from_json(json.loads((tmp_path / "plan_d.json").read_text()), 6)
+    assert np.allclose(q, planned("ur5", 2, True, 5, "D").q)
+    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--criterion", "E", "-o", tmp_path / "p.json")
+    assert r.returncode == 2 and "criterion" in r.stderr and not (tmp_path / "p.json").exists()
     r = run("plan", tmp_path / "m.json", "--joint-limits", tmp_path / "m.json", "-o", tmp_path / "plan.json")
     assert r.returncode == 2 and "lower" in r.stderr
     r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "-o", tmp_path / "m.json")
