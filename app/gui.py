@@ -45,7 +45,9 @@ HELP_TRIALS = (
     "its markers trace arcs of circles (the paper's Fig 2). In the projective frame the motion "
     "is a *projective rotation* H(θ) = I + sin θ Ĥ + (1 − cos θ) Ĥ² (eq 13), "
     "Ĥ = H_J Ĵ H_J⁻¹ (eq 14). The planner widens each motion up to the span, within the joint "
-    "limits and with every marker in view: wider motions pin Ĥ down better."
+    "limits and with every marker in view: wider motions pin Ĥ down better. *Plan trial motions* "
+    "records a short probe motion, fits it, and places each joint's positions where they make the "
+    "next fit predict best (`projkin plan`, docs/method.md §11)."
 )
 HELP_FIT = (
     "Stereo: F and a projective frame from all correspondences, P = [I|0], P' = [[e']ₓF | e']. "
@@ -140,6 +142,10 @@ class LabGui:
             self.steps = gui.add_slider("Positions per motion", *LIMITS["n_steps"], 1, s.n_steps,
                                         hint="Applies to the next Run trial motions")
             self.run_trials = gui.add_button("Run trial motions", icon=viser.Icon.PLAYER_PLAY)
+            self.plan_trials = gui.add_button(
+                "Plan trial motions", icon=viser.Icon.ROUTE,
+                hint="A short probe motion, fitted; then the positions that make the next fit predict "
+                     "best (projkin plan), recorded")
             gui.add_markdown(HELP_TRIALS)
 
         with gui.add_folder("Model"):
@@ -338,6 +344,7 @@ class LabGui:
             return cb
 
         self.run_trials.on_click(command(CommandKind.RUN_TRIALS))
+        self.plan_trials.on_click(command(CommandKind.PLAN_TRIALS))
         self.fit.on_click(command(CommandKind.FIT))
         self.metric.on_click(command(CommandKind.METRIC))
         self.random_target.on_click(command(CommandKind.RANDOM_TARGET))
@@ -525,6 +532,7 @@ class LabGui:
                     else self.lab.upload_mismatch or "the model is of another rig")
         out = {}
         out["Run trial motions"] = busy or ""
+        out["Plan trial motions"] = busy or ""
         out["Fit model"] = busy or ("" if st.trials is not None else "needs trial data: press Run trial "
                                     "motions or upload a trials file")
         can_target = st.model is not None and self.lab.model_drives_arm
@@ -554,7 +562,7 @@ class LabGui:
         self._set("progress", self.progress, "value", float(round(st.progress, 1)))
         ph = st.phase
         why = self.disabled_reasons()
-        buttons = {"Run trial motions": self.run_trials, "Fit model": self.fit,
+        buttons = {"Run trial motions": self.run_trials, "Plan trial motions": self.plan_trials, "Fit model": self.fit,
                    "Random target": self.random_target, "Set target from goal": self.set_goal,
                    "Start servo": self.start, "Stop servo": self.stop, "Back to start": self.back,
                    "Race all methods": self.race, "Metric upgrade": self.metric, "Timeline": self.timeline}

@@ -31,7 +31,7 @@ from app.lab_state import (
     ServoLog,
     TrialPlan,
 )
-from app.planner import fixed_plan, plan_trials
+from app.planner import PlanningRun, fit_and_plan, fixed_plan, plan_trials, planned_plan, probe_plan
 from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
@@ -135,6 +135,8 @@ class Lab:
         st.status = f"Ready ({s.robot}, seed {s.seed}): press Run trial motions"
         self._servo = None
         self._trial_rows: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._planning: PlanningRun | None = None  # "Plan trial motions" under way
+        self._trial_label = "Trial motions"
         self._make_renderer()
         st.frame = self.capture(st.q)
         self._changed()
@@ -285,7 +287,12 @@ class Lab:
         elif k == CommandKind.RUN_TRIALS:
             if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
                 raise ValueError(f"cannot run trial motions while {st.phase.value}")
+            self._planning = None
             self._start_trials()
+        elif k == CommandKind.PLAN_TRIALS:
+            if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
+                raise ValueError(f"cannot plan trial motions while {st.phase.value}")
+            self._start_planning()
         elif k == CommandKind.FIT:
             if st.trials is None:
                 raise ValueError("no trial data: press Run trial motions (or upload a trials file)")
@@ -434,9 +441,10 @@ class Lab:
                                max_span=s.span, n_steps=s.n_steps)
         return fixed_plan(r.q_reference, r.q_lower, r.q_upper, s.span, s.n_steps)
 
-    def _start_trials(self) -> None:
+    def _start_trials(self, plan: TrialPlan | None = None, label: str = "Trial motions") -> None:
         st = self.state
-        st.plan = self.make_plan()
+        st.plan = self.make_plan() if plan is None else plan
+        self._trial_label = label
         st.clear_results()
         self._trial_rows = []
         self._samples = st.plan.samples()
@@ -457,7 +465,7 @@ class Lab:
         self._track_joint = None
         st.phase = Phase.TRIALS
         spans = ", ".join(f"{np.degrees(v):.0f}°" for v in st.plan.spans)
-        st.status = f"Trial motions: joint 1 of {self.n_joints} (spans {spans})"
+        st.status = f"{label}: joint 1 of {self.n_joints} (spans {spans})"
         self._changed()
 
     def _trial_step(self) -> None:
@@ -483,7 +491,8 @@ class Lab:
         st.trial_index = done
         st.progress = 100.0 * self._path_index / max(len(self._path), 1)
         if j >= 0:
-            st.status = f"Trial motions: joint {j + 1} of {self.n_joints}, position {done} of {len(self._samples)}"
+            st.status = (f"{self._trial_label}: joint {j + 1} of {self.n_joints}, position {done} of "
+                         f"{len(self._samples)}")
         self._changed()
 
     def _finish_trials(self) -> None:
@@ -499,6 +508,9 @@ class Lab:
             left=det[:, 0], right=det[:, 1], reference_q=st.plan.reference_q.copy(),
             meta={"source": "projkin lab", "robot": self.robot.name,
                   "seed": st.settings.seed, "sigma_px": st.settings.sigma_px})
+        if self._planning is not None and self._planning.stage == "probe":
+            self._submit_planning()
+            return
         st.held_out = self._record_held_out()
         st.q = st.plan.reference_q.copy()
         st.frame = self.capture(st.q)
@@ -506,9 +518,56 @@ class Lab:
         st.phase = Phase.TRIALS_DONE
         st.progress = 100.0
         lost = int((~st.trials.visible()).sum())
-        st.status = (f"Trial motions done: {st.trials.n_samples} samples, {lost} markers lost; "
+        st.status = (f"{self._trial_label} done: {st.trials.n_samples} samples, {lost} markers lost; "
                      f"{len(st.held_out[0])} held-out views. Press Fit model")
+        if self._planning is not None:
+            st.status += f" ({self._planning.summary()})"
+            self._planning = None
         self._changed()
+
+    # --- Planned trial motions (app/planner.py: probe, fit, projkin.plan, planned motions) ---
+
+    def _start_planning(self) -> None:
+        r = self.robot
+        self._planning = PlanningRun()
+        self._start_trials(probe_plan(r.q_reference, r.q_lower, r.q_upper, self.feasible),
+                           label="Plan trial motions: probe motion")
+
+    def _submit_planning(self) -> None:
+        st, run, r = self.state, self._planning, self.robot
+        st.q = st.plan.reference_q.copy()
+        st.frame = self.capture(st.q)
+        run.stage = "fitting"
+        run.future = self._pool.submit(fit_and_plan, st.trials, r.q_lower, r.q_upper, st.settings.n_steps,
+                                       VISIBILITY_MARGIN_PX, progress=run.set_progress)
+        st.phase = Phase.FITTING
+        st.progress = 0.0
+        st.status = "Plan trial motions: fitting the probe motion…"
+        self._changed()
+
+    def _poll_planning(self) -> None:
+        st, run = self.state, self._planning
+        if not run.future.done():
+            stage, frac = run.progress
+            new = 100.0 * min(max(frac, 0.0), 1.0)
+            if new != st.progress or (stage and stage not in st.status):
+                st.progress = new
+                st.status = f"Plan trial motions: {stage or 'queued'} ({new:.0f}%)"
+                self._changed()
+            return
+        try:
+            run.probe_model, run.design = run.future.result()
+        except Exception as e:  # nothing lost: the probe's trials stay, to fit or to run again
+            self._planning = None
+            st.held_out = self._record_held_out()
+            st.phase = Phase.TRIALS_DONE
+            st.status = (f"Planning failed: {e}. The probe motion's {st.trials.n_samples} samples are "
+                         "kept: press Fit model, or Run trial motions")
+            self._changed()
+            return
+        run.stage = "planned"
+        self._start_trials(planned_plan(run.design), label="Planned trial motions")
+        st.status += f"; {run.summary()}"
 
     def _record_held_out(self) -> tuple[np.ndarray, np.ndarray]:
         """Random configurations inside the planned box, to judge the model on data it never saw."""
@@ -579,6 +638,8 @@ class Lab:
         self._changed()
 
     def _cancel_fit(self) -> None:
+        if self._planning is not None and self._planning.future is not None:
+            self._planning.future.cancel()  # as a fit: a running one finishes, its result dropped
         if self._fit_future is not None:
             self._fit_future.cancel()  # a running fit finishes in the background; its result is dropped
             self._fit_future = None
@@ -613,6 +674,9 @@ class Lab:
 
     def _poll_fit(self) -> None:
         st = self.state
+        if self._planning is not None and self._planning.stage == "fitting":
+            self._poll_planning()
+            return
         fut = self._fit_future
         if fut is None:
             st.phase = Phase.TRIALS_DONE

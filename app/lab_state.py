@@ -39,6 +39,7 @@ class Phase(str, enum.Enum):
 
 class CommandKind(str, enum.Enum):
     RUN_TRIALS = "run trials"
+    PLAN_TRIALS = "plan trials"  # probe motion, fit, projkin.plan, then the planned motions
     FIT = "fit"
     RANDOM_TARGET = "random target"
     TARGET_FROM_GOAL = "target from goal"  # payload: goal q (n,)

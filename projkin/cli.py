@@ -370,7 +370,8 @@ def plan_report(plan) -> str:
     gain = (plan.predicted_rms_px / uniform) ** 2 if uniform > 0 else float("nan")
     lines.append(f"predicted held-out RMS of the next fit: {_fmt_px(plan.predicted_rms_px)} px "
                  f"({gain:.2f}x the variance of uniform spacing on the same intervals; "
-                 f"{getattr(plan, 'criterion', 'A')}-optimal design)")
+                 f"{getattr(plan, 'criterion', 'A')}-optimal design; the given model's own: "
+                 f"{_fmt_px(getattr(plan, 'model_predicted_rms_px', float('nan')))} px)")
     lines.append(f"total joint travel: {plan.travel:.2f} (from the reference, through every sample, and back)")
     lines += [f"note: {_one_line(n)}" for n in plan.notes]
     return "\n".join(lines)

@@ -96,6 +96,8 @@ class TrialPlan:
             held-out error per marker image (2 cameras × M markers), if the new recording has
             the first one's noise (whatever the criterion).
         uniform_predicted_rms_px: the same for the uniform design.
+        model_predicted_rms_px: the same for the given model itself (its own covariance), over
+            the same region: what the plan is to improve on.
         travel: total joint travel from the reference through every sample and back (rad, m).
         reference_q: (n,) the reference configuration.
     """
@@ -111,6 +113,7 @@ class TrialPlan:
     notes: list[str] = field(default_factory=list)
     criterion: str = "A"
     uniform_predicted_rms_px: float = float("nan")
+    model_predicted_rms_px: float = float("nan")
 
     def to_json(self) -> dict:
         """The ``projkin-plan/1`` document."""
@@ -403,7 +406,9 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
     return TrialPlan(q=q_all, joint=joint, intervals=intervals, objective=best_obj,
                      uniform_objective=uniform_obj, predicted_rms_px=rms,
                      travel=joint_travel(q_all, Q), reference_q=Q, notes=notes, criterion=config.criterion,
-                     uniform_predicted_rms_px=float(u.sigma_px * np.sqrt(uniform_a / Jr.shape[1])))
+                     uniform_predicted_rms_px=float(u.sigma_px * np.sqrt(uniform_a / Jr.shape[1])),
+                     model_predicted_rms_px=float(np.sqrt(np.einsum("krp,pq,krq->", Jr, u.covariance, Jr,
+                                                                    optimize=True) / Jr[..., 0].size)))
 
 
 def plan_from_json(obj, n_joints: int, where: str = "plan") -> tuple[np.ndarray, np.ndarray]:

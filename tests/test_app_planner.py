@@ -1,0 +1,88 @@
+"""The lab's "Plan trial motions": a probe motion, its fit, projkin.plan, the planned motions;
+the model fitted to them predicts the simulator's truth better than the uniform trial motions'."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("viser")
+pytest.importorskip("websockets.sync.client")
+
+from app.headless import _run_until  # noqa: E402
+from app.lab import Lab  # noqa: E402
+from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
+from app.planner import PROBE_STEPS, PlannedTrialPlan  # noqa: E402
+from projkin.sim.trials import held_out_errors  # noqa: E402
+from test_app_loopback import open_lab, server, wait_for  # noqa: E402,F401  (server: the fixture)
+
+
+def test_planned_lab_trials_beat_the_uniform_ones_against_the_truth(server):
+    srv = server
+    browser, session = open_lab(srv, storage={})
+    gui, lab = session.gui, session.lab
+    st = lab.state
+    assert gui.plan_trials.label == "Plan trial motions" and not gui.plan_trials.disabled
+    seen = set()
+    browser.click(gui.plan_trials)
+    t0 = time.perf_counter()
+    while st.phase != Phase.TRIALS_DONE or "Planned trial motions done" not in st.status:
+        assert srv.loop_error is None and time.perf_counter() - t0 < 90, st.status
+        assert "failed" not in st.status, st.status
+        seen.add(st.status.split(":")[1].strip().split(" ")[0] if ":" in st.status else st.status)
+        time.sleep(0.01)
+    # It went through its stages, and says what it predicts before and after.
+    assert {"probe", "fitting"} <= seen, seen
+    assert "with the probe's model" in st.status and "after the planned motions" in st.status
+    assert isinstance(st.plan, PlannedTrialPlan)
+    design = st.plan.design
+    n = lab.n_joints
+    assert design.predicted_rms_px < design.model_predicted_rms_px
+    # The recorded trials are the plan's positions, in its recording order, within the limits.
+    t = st.trials
+    assert t.n_samples == n * st.settings.n_steps > n * PROBE_STEPS
+    assert np.allclose(t.q, design.q) and (t.joint == design.joint).all()
+    assert np.all(t.q >= lab.robot.q_lower) and np.all(t.q <= lab.robot.q_upper)
+    assert t.visible().mean() > 0.99
+    wait_for(lambda: not gui.fit.disabled, 5, "Fit model to be enabled", srv, lab)
+    browser.click(gui.fit)
+    wait_for(lambda: st.phase == Phase.FITTED, 60, "the fit", srv, lab)
+    planned = float(np.nanmedian(held_out_errors(lab.scene, st.model)))
+    browser.close()
+
+    # The uniform trial motions of the same size on the same rig and noise (Run trial motions).
+    uni = Lab(LabSettings(robot=st.settings.robot, seed=st.settings.seed), animate=0, renderer="flat")
+    try:
+        uni.push(CommandKind.RUN_TRIALS)
+        _run_until(uni, {Phase.TRIALS}, 60, "uniform trials")
+        assert uni.state.trials.n_samples == t.n_samples
+        uni.push(CommandKind.FIT)
+        _run_until(uni, {Phase.FITTING}, 60, "uniform fit")
+        uniform = float(np.nanmedian(held_out_errors(uni.scene, uni.state.model)))
+    finally:
+        uni.close()
+    assert planned <= uniform, (planned, uniform)  # measured 0.037 vs 0.093 px (rx90, seed 0)
+
+
+def test_planning_refused_while_busy_and_dropped_by_reset():
+    lab = Lab(LabSettings(robot="ur5", seed=2), animate=0, renderer="flat")
+    try:
+        lab.push(CommandKind.PLAN_TRIALS)
+        lab.tick()
+        assert lab.state.phase == Phase.TRIALS and "probe motion" in lab.state.status
+        lab.push(CommandKind.PLAN_TRIALS)
+        lab.tick()
+        assert any("cannot plan trial motions while" in body for _, _, body in lab.pop_notices())
+        while lab.state.phase == Phase.TRIALS:
+            lab.tick()
+        assert lab.state.phase == Phase.FITTING and "Plan trial motions" in lab.state.status
+        lab.push(CommandKind.RESET)
+        lab.tick()
+        assert lab.state.phase == Phase.IDLE and lab.state.trials is None
+        time.sleep(0.5)
+        lab.tick()
+        assert lab.state.phase == Phase.IDLE  # the dropped plan does not start its motions
+    finally:
+        lab.close()
