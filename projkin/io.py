@@ -713,14 +713,16 @@ def model_to_json(m: ProjectiveModel) -> dict:
 
 def _uncertainty_to_json(u: Any) -> dict:
     """The fit's covariance block (optional field ``uncertainty``, see projkin.uncertainty)."""
-    out = {"parameters": "10 chart coordinates per operator at reference_q, 3 per marker, "
-                         "7 of the right camera",
+    out = {"parameters": "chart coordinates per operator at reference_q (10 revolute, 6 prismatic), "
+                         "3 per marker, 7 of the right camera",
+           "joint_types": [str(t) for t in u.joint_types],
            "sigma_px": float(u.sigma_px), "n_residuals": int(u.n_residuals),
            "effective_parameters": float(u.effective_parameters), "gauge_dims": int(u.gauge_dims)}
-    for name in ("reference_q", "operators", "markers", "cameras", "operator_basis", "camera_basis",
-                 "covariance", "prior_information"):
+    for name in ("reference_q", "operators", "markers", "cameras", "camera_basis", "covariance",
+                 "prior_information"):
         a = getattr(u, name)
         out[name] = None if a is None else np.asarray(a, dtype=float).tolist()
+    out["operator_basis"] = [np.asarray(b, dtype=float).tolist() for b in u.operator_basis]  # dof_i × 4 × 4
     return out
 
 
@@ -736,6 +738,15 @@ def _uncertainty(x: Any, where: _Where) -> Any:
         if v is None and name == "camera_basis":
             arrays[name] = None
             continue
+        if name == "operator_basis":  # one (dof_i, 4, 4) basis per joint: sizes differ by kind
+            v = _require(x, name, where, "a list of chart bases")
+            if not isinstance(v, list):
+                raise where.key(name).error("expected a list of chart bases (one per joint)")
+            try:
+                arrays[name] = [np.asarray(b, dtype=float) for b in v]
+            except (TypeError, ValueError):
+                raise where.key(name).error("expected a (nested) list of numbers") from None
+            continue
         try:
             arrays[name] = np.asarray(_require(x, name, where, "an array of numbers"), dtype=float)
         except (TypeError, ValueError):
@@ -744,7 +755,9 @@ def _uncertainty(x: Any, where: _Where) -> Any:
         **arrays, sigma_px=_number(_require(x, "sigma_px", where, "σ̂ in pixels"), where.key("sigma_px")),
         n_residuals=_integer(x.get("n_residuals", 0), where.key("n_residuals"), 0, None, "a count"),
         effective_parameters=_number(x.get("effective_parameters", 0.0), where.key("effective_parameters")),
-        gauge_dims=_integer(x.get("gauge_dims", 0), where.key("gauge_dims"), 0, None, "a count"))
+        gauge_dims=_integer(x.get("gauge_dims", 0), where.key("gauge_dims"), 0, None, "a count"),
+        joint_types=None if x.get("joint_types") is None else parse_joint_types(
+            x["joint_types"], where.key("joint_types"), len(arrays["operators"])))
     try:
         u.check()
     except (ValueError, IndexError) as e:

@@ -6,8 +6,9 @@ tangent space and σ̂² = Σ r² / (observations − effective parameters),
     Σ = σ̂² (JᵀJ)⁺,
 
 and a predicted marker image m(q) has covariance J_m Σ J_mᵀ (2×2 per marker and camera),
-J_m = ∂m/∂(parameters) at q. Parameters: 10 chart coordinates per operator at the reference
-configuration, 3 per marker, and the right camera's 7 epipolar coordinates. The left camera and
+J_m = ∂m/∂(parameters) at q. Parameters: the chart coordinates of every operator at the reference
+configuration (its joint kind's chart, projkin.joints: 10 for a revolute joint, 6 for a prismatic
+one, docs/method.md §3 and §9), 3 per marker, and the right camera's 7 epipolar coordinates. The left camera and
 the rest of the right one fix the projective gauge, as in the bundle; any direction the data and
 prior still leave free is removed by the pseudo-inverse (a relative eigenvalue cut-off).
 
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bundle import ChainProblem
+from .joints import KINDS, check_joint_types, infer_joint_types
 from .kinematics import _check_q, predict
 
 EIG_RCOND = 1e-12  # relative cut-off of the pseudo-inverse on the column-scaled normal matrix
@@ -41,15 +43,17 @@ class ModelUncertainty:
         operators: (n, 4, 4) operators at the reference (the linearisation point).
         markers: (M, 4) markers at the reference (last coordinate 1).
         cameras: (2, 3, 4) cameras (left, right).
-        operator_basis: (n, 10, 4, 4) chart generators E_k of each operator (docs/method.md §3).
+        operator_basis: per operator, the (dof_i, 4, 4) chart generators E_k of its joint kind
+            (docs/method.md §3, §9); an (n, 10, 4, 4) array for an all-revolute arm also does.
         camera_basis: (7, 3, 4) epipolar directions of the right camera, or None if it was fixed.
-        covariance: (P, P) parameter covariance in px-consistent units, P = 10 n + 3 M (+ 7).
+        covariance: (P, P) parameter covariance in px-consistent units, P = Σ dof_i + 3 M (+ 7).
         prior_information: (P, P) information of the rigidity prior, quadric marginalised out
             (unit pixel weight: the prior's share of JᵀJ), for planning new trials.
         sigma_px: σ̂, the estimated image noise per coordinate.
         n_residuals: used scalar pixel residuals.
         effective_parameters: trace of the data's hat matrix.
         gauge_dims: directions removed by the pseudo-inverse.
+        joint_types: "revolute" / "prismatic" per joint (None: read off the operators).
     """
 
     reference_q: np.ndarray
@@ -64,6 +68,12 @@ class ModelUncertainty:
     n_residuals: int
     effective_parameters: float
     gauge_dims: int = 0
+    joint_types: list[str] | None = None
+
+    def __post_init__(self):
+        if self.joint_types is None and np.ndim(self.operators) == 3:
+            self.joint_types = infer_joint_types(self.operators)
+        self.operator_basis = [np.asarray(b, dtype=float) for b in self.operator_basis]
 
     @property
     def n_joints(self) -> int:
@@ -74,17 +84,34 @@ class ModelUncertainty:
         return int(self.markers.shape[0])
 
     @property
+    def dofs(self) -> list[int]:
+        """Chart dimension of every operator (its joint kind's)."""
+        return [KINDS[t].dof for t in self.joint_types]
+
+    @property
+    def operator_slices(self) -> list[slice]:
+        """Each operator's coordinates in the parameter vector."""
+        ends = np.cumsum([0] + self.dofs)
+        return [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:])]
+
+    @property
     def n_params(self) -> int:
-        return 10 * self.n_joints + 3 * self.n_markers + (0 if self.camera_basis is None else 7)
+        return sum(self.dofs) + 3 * self.n_markers + (0 if self.camera_basis is None else 7)
 
     def check(self) -> None:
         """Raise ValueError if the arrays do not fit together."""
-        n, M, P = self.n_joints, self.n_markers, self.n_params
+        n, M = self.n_joints, self.n_markers
+        self.joint_types = check_joint_types(self.joint_types, n)
+        P = self.n_params
+        if len(self.operator_basis) != n:
+            raise ValueError(f"uncertainty.operator_basis: expected {n} chart bases (one per joint), "
+                             f"got {len(self.operator_basis)}")
         shapes = {"reference_q": (self.reference_q, (n,)), "operators": (self.operators, (n, 4, 4)),
                   "markers": (self.markers, (M, 4)), "cameras": (self.cameras, (2, 3, 4)),
-                  "operator_basis": (self.operator_basis, (n, 10, 4, 4)),
                   "covariance": (self.covariance, (P, P)),
                   "prior_information": (self.prior_information, (P, P))}
+        for i, (b, d) in enumerate(zip(self.operator_basis, self.dofs)):
+            shapes[f"operator_basis[{i}]"] = (b, (d, 4, 4))
         if self.camera_basis is not None:
             shapes["camera_basis"] = (self.camera_basis, (7, 3, 4))
         for name, (a, shape) in shapes.items():
@@ -145,10 +172,11 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
         reference_q=np.asarray(reference_q, dtype=float).copy(),
         operators=chain.operators.copy(), markers=chain.markers.copy(),
         cameras=np.asarray(chain.cameras, dtype=float).copy(),
-        operator_basis=np.stack([chain.bases[i] for i in range(n)]),
+        operator_basis=[chain.bases[i].copy() for i in range(n)],
         camera_basis=chain.camera_basis.copy() if chain.free_camera else None,
         covariance=0.5 * (cov + cov.T), prior_information=prior, sigma_px=float(np.sqrt(sigma2)),
-        n_residuals=n_res, effective_parameters=p_eff, gauge_dims=gauge)
+        n_residuals=n_res, effective_parameters=p_eff, gauge_dims=gauge,
+        joint_types=list(chain.joint_types))
 
 
 def _problem_at(u: ModelUncertainty, q: np.ndarray) -> ChainProblem:
@@ -156,7 +184,8 @@ def _problem_at(u: ModelUncertainty, q: np.ndarray) -> ChainProblem:
     K, n, M = len(q), u.n_joints, u.n_markers
     prob = ChainProblem(t=q - u.reference_q, obs=np.zeros((K, 2, M, 2)), cameras=u.cameras.copy(),
                         operators=u.operators, markers=u.markers, free_joints=list(range(n)),
-                        free_markers=True, free_camera=u.camera_basis is not None)
+                        free_markers=True, free_camera=u.camera_basis is not None,
+                        joint_types=u.joint_types)
     # The stored bases, not fresh ones: the covariance's coordinates are defined by them (an SVD
     # basis is only unique up to sign and rotation within equal singular values).
     prob.bases = {i: u.operator_basis[i] for i in range(n)}
@@ -272,8 +301,9 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
         raise ValueError(f"trials: {trials.n_joints} joints and {trials.n_markers} markers, but the "
                          f"model has {model.n_joints} joints and {model.n_markers} markers")
     Q = trials.infer_reference_q() if model.reference_q is None else np.asarray(model.reference_q, float)
-    ops_Q = operators_at(model.operators, Q)
-    M_Q = model.markers @ forward(model.operators, Q).T
+    types = getattr(model, "joint_types", None) or None
+    ops_Q = operators_at(model.operators, Q, types)
+    M_Q = model.markers @ forward(model.operators, Q, types).T
     M_Q = M_Q / M_Q[:, 3:]
     obs = np.stack([trials.left, trials.right], axis=1)
     weights = np.isfinite(obs).all(-1).astype(float)
@@ -283,8 +313,8 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
     chain = ChainProblem(t=trials.q - Q, obs=obs, cameras=model.cameras, operators=ops_Q,
                          markers=M_Q, free_joints=list(range(model.n_joints)), free_markers=True,
                          weights=weights, rigidity=rigidity,
-                         quadric=common_quadric(ops_Q)[0] if rigidity > 0 else None,
-                         free_camera=True)
+                         quadric=common_quadric(ops_Q, joint_types=types)[0] if rigidity > 0 else None,
+                         free_camera=True, joint_types=types)
     return fit_uncertainty(chain, Q)
 
 
@@ -315,18 +345,19 @@ def sample_models(model, n: int, rng: np.random.Generator) -> list:
     nj, M = u.n_joints, u.n_markers
     w, V = np.linalg.eigh(u.covariance)
     L = V * np.sqrt(np.maximum(w, 0.0))
+    slices = u.operator_slices
     out = []
     for _ in range(int(n)):
         x = L @ rng.standard_normal(len(w))
-        ops_Q = np.stack([chart_apply(u.operators[i], u.operator_basis[i], x[10 * i: 10 * i + 10])
-                          for i in range(nj)])
-        off = 10 * nj
+        # Ĥ(δ) = S Ĥ₀ S⁻¹ whatever the kind: only the basis (and its size) differs.
+        ops_Q = np.stack([chart_apply(u.operators[i], u.operator_basis[i], x[slices[i]]) for i in range(nj)])
+        off = slices[-1].stop
         markers_Q = u.markers + np.c_[x[off: off + 3 * M].reshape(M, 3), np.zeros(M)]
         cams = u.cameras.copy()
         if u.camera_basis is not None:
             cams[1] = cams[1] + np.tensordot(x[off + 3 * M:], u.camera_basis, axes=1)
-        ops0 = operators_at_zero(ops_Q, u.reference_q)
-        markers0 = np.linalg.solve(forward(ops0, u.reference_q), markers_Q.T).T
+        ops0 = operators_at_zero(ops_Q, u.reference_q, u.joint_types)
+        markers0 = np.linalg.solve(forward(ops0, u.reference_q, u.joint_types), markers_Q.T).T
         out.append(dataclasses.replace(model, operators=ops0, markers=markers0, P_left=cams[0],
                                        P_right=cams[1]))
     return out

@@ -180,3 +180,75 @@ def test_metric_std_command(tmp_path):
     assert 0 < max(std["axis_angles_deg"]) < 1.0  # degrees, at σ = 0.1 px
     r = run("metric", tmp_path / "m.json", "--std", 1)
     assert r.returncode == 2 and "--std" in r.stderr
+
+
+# Prismatic and mixed arms (tests/poe_arms.py: made with scipy's expm, independently of the model).
+POE_ARMS = [(("prismatic", "revolute", "revolute", "prismatic"), 1, 0.1),
+            (("revolute", "prismatic", "revolute"), 2, 0.5),
+            (("revolute", "revolute", "prismatic", "revolute"), 4, 0.5)]
+
+
+@lru_cache(maxsize=None)
+def poe_fitted(types: tuple, seed: int, sigma: float):
+    from poe_arms import make_arm, trial_data
+
+    arm = make_arm(list(types), np.random.default_rng(seed), random_cameras=seed % 2 == 0)
+    trials = trial_data(arm, sigma, np.random.default_rng(100 + seed))
+    return arm, trials, calibrate(trials)
+
+
+def test_prismatic_and_mixed_arms_have_a_covariance_with_held_out_nees_near_two():
+    from poe_arms import held_out
+
+    z_all = []
+    for types, seed, sigma in POE_ARMS:
+        arm, _, model = poe_fitted(types, seed, sigma)
+        u = model.uncertainty
+        assert u is not None and not [w for w in model.warnings if "uncertainty" in w]
+        # Each joint's own chart: 6 coordinates for a slide, 10 for a rotation.
+        assert u.joint_types == list(types) and u.dofs == [6 if t == "prismatic" else 10 for t in types]
+        assert u.covariance.shape == (u.n_params,) * 2 and u.gauge_dims == 0
+        assert abs(u.sigma_px - sigma) < 0.1 * sigma
+        q = held_out(arm, 100, np.random.default_rng(7))
+        truth = np.stack([np.stack(arm.observe(qk, 0.0, np.random.default_rng(0))) for qk in q])  # noise-free
+        e = np.stack(predict(model, q), axis=1) - truth
+        z = nees(e, prediction_covariance(u, q))
+        assert np.isfinite(z).all()
+        assert 0.5 < z.mean() < 5.0, (types, z.mean())  # measured 1.06, 1.57, 1.89
+        measured = float(np.sqrt(np.mean(np.sum(e**2, axis=-1))))
+        assert 0.5 < predicted_error(model, q)["rms_px"] / measured < 2.0, types
+        z_all.append(z.ravel())
+        # The file keeps the per-kind bases.
+        back = pio.model_from_json(json.loads(json.dumps(pio.model_to_json(model))))
+        assert back.uncertainty.joint_types == list(types)
+        assert np.allclose(prediction_covariance(back.uncertainty, q[:5]), prediction_covariance(u, q[:5]))
+    z = np.concatenate(z_all)
+    assert 1.2 <= z.mean() <= 3.5, z.mean()  # χ² with 2 dof: mean 2; measured 1.51
+
+
+def test_predict_covariance_and_plan_on_a_mixed_arm(tmp_path):
+    from projkin.plan import PlanConfig, plan_from_json, plan_trials
+
+    arm, trials, model = poe_fitted(*POE_ARMS[1])
+    # Recomputed from the trials (a file without the block): the covariance the fit kept.
+    again = uncertainty_from_trials(pio.model_from_json({k: v for k, v in pio.model_to_json(model).items()
+                                                         if k != "uncertainty"}), trials)
+    q = trials.q[::7]
+    assert np.allclose(prediction_covariance(again, q), prediction_covariance(model.uncertainty, q), rtol=1e-3)
+    pio.save_model(model, tmp_path / "m.json")
+    (tmp_path / "qs.json").write_text(json.dumps({"q": q.tolist()}))
+    r = run("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
+    assert r.returncode == 0, r.stderr
+    C = np.asarray(json.loads(r.stdout)["left_cov"], dtype=float)
+    assert np.allclose(C, prediction_covariance(model.uncertainty, q)[:, 0])
+    # plan: metres for the slide, radians for the rotations; a feasible design better than uniform.
+    lo, hi = np.array([-np.pi, -0.3, -np.pi]), np.array([np.pi, 0.3, np.pi])
+    (tmp_path / "limits.json").write_text(json.dumps({"lower": lo.tolist(), "upper": hi.tolist()}))
+    r = run("plan", tmp_path / "m.json", "--joint-limits", tmp_path / "limits.json", "--positions", 5,
+            "-o", tmp_path / "plan.json")
+    assert r.returncode == 0, r.stderr
+    qp, joint = plan_from_json(json.loads((tmp_path / "plan.json").read_text()), 3)
+    assert np.bincount(joint).tolist() == [5, 5, 5] and np.all(qp >= lo) and np.all(qp <= hi)
+    assert all(np.isfinite(np.stack(arm.observe(qk, 0.0, np.random.default_rng(0)))).all() for qk in qp)
+    plan = plan_trials(model, lo, hi, PlanConfig(positions=5))
+    assert np.allclose(plan.q, qp) and plan.objective < plan.uniform_objective
