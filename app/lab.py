@@ -46,6 +46,7 @@ from projkin.sim.scene import make_scene
 from projkin.sim.trials import ground_truth
 from projkin.stereo import fundamental_from_points
 from projkin.trials import TrialData
+from projkin.uncertainty import safe_metric_std
 
 #: Pixels every marker keeps from the image border in planned and target configurations.
 VISIBILITY_MARGIN_PX = 30.0
@@ -648,19 +649,19 @@ class Lab:
         """Self-calibration (docs/method.md §6) in the worker pool: the loop keeps running."""
         model, trials = self.state.model, self.state.trials
         self.state.metric_md = "*Metric upgrade running…*"
-        self._metric_future = self._pool.submit(self_calibrate, model, trials)
+        self._metric_future = self._pool.submit(_metric_with_std, model, trials)
         self._changed()
 
     def _finish_metric(self) -> None:
         st = self.state
         fut, self._metric_future = self._metric_future, None
         try:
-            result = fut.result()
+            result, std = fut.result()
         except Exception as e:
             st.metric_md = f"Metric upgrade failed: {e}"
         else:
             truth = ground_truth(self.scene) if self.on_this_rig else None
-            st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source)
+            st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source, std=std)
             st.metric = result
             if self.on_this_rig:
                 # Only to draw the recovered robot over the real one: markers at q = 0 and the two
@@ -1038,6 +1039,11 @@ class Lab:
             self._metric_future.cancel()
         if self._own_pool:
             self._pool.shutdown()
+
+
+def _metric_with_std(model, trials):
+    """Self-calibration and its standard deviations from the fit's covariance (in the pool)."""
+    return self_calibrate(model, trials), safe_metric_std(model)
 
 
 def _servo_config(s: LabSettings, q_lower: np.ndarray, q_upper: np.ndarray) -> ServoConfig:

@@ -689,6 +689,8 @@ def _metric_std_lines(std: dict) -> str:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    if args.std < 0 or args.std == 1:
+        raise CommandError(f"--std: expected 0 (off) or a number of sampled models >= 2, got {args.std}")
     trials = pio.load_trials(args.trials)
     if args.output is not None:
         check_output(args.output, args.trials, args.model)
@@ -718,8 +720,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     except CommandError as e:  # a report without the metric part is still a report
         failure = str(e)
     truth = (trials.meta or {}).get("truth")
+    std = None
+    if result is not None and args.std:
+        if model.uncertainty is None:  # an older model file: from its trials, no refit
+            try:
+                model = dataclasses.replace(model, uncertainty=_module("projkin.uncertainty")
+                                            .uncertainty_from_trials(model, trials))
+            except (ValueError, np.linalg.LinAlgError):
+                pass  # the report says the std is not available
+        std = _module("projkin.uncertainty").safe_metric_std(model, n=args.std)
     text = metric.report_markdown(model, result, trials=trials, truth=truth,
-                                  source=Path(args.trials).name, metric_error=failure)
+                                  source=Path(args.trials).name, metric_error=failure, std=std)
     if args.output is None:
         sys.stdout.write(text)
         sys.stdout.flush()
@@ -960,6 +971,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--model", metavar="MODEL.json", default=None, help="use this model instead of calibrating")
     r.add_argument("-o", "--output", metavar="REPORT.md", default=None, help="write here instead of stdout ('-': stdout)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    r.add_argument("--std", type=int, default=30, metavar="N",
+                   help="standard deviations of the metric results from N models sampled from the fit's "
+                        "covariance (default 30; 0: none)")
     r.set_defaults(func=cmd_report)
 
     d = sub.add_parser("detect", help="find the markers in one stereo pair of images",

@@ -1518,7 +1518,8 @@ def format_table(result: MetricResult, truth: dict | None = None) -> str:
 
 def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
                     trials: TrialData | None = None, truth: dict | None = None,
-                    source: str = "", metric_error: str | None = None) -> str:
+                    source: str = "", metric_error: str | None = None,
+                    std: tuple[dict | None, str | None] | None = None) -> str:
     """Markdown report like the paper's Table 1, with the metric self-calibration.
 
     Per-joint residuals with fixed and with free markers (from ``model.joints``), axis angles,
@@ -1531,6 +1532,8 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
         result: its `MetricResult`, or None when self-calibration failed (``metric_error`` says why).
         trials: the trial data (for the data summary).
         source: the trial file's name, for the title.
+        std: (standard deviations, why not) of `projkin.uncertainty.safe_metric_std`, shown
+            after the intrinsics; None: not shown.
     """
     t = _truth_arrays(truth)
     lines = [f"# projkin calibration report{': ' + source if source else ''}", ""]
@@ -1578,6 +1581,10 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
         lines += ["", "### Intrinsics", ""]
         lines += _md_table(["camera", "fx", "fy", "cx", "cy", "skew"], _k_rows(result, t))
         lines.append("")
+        if std is not None:
+            from .uncertainty import metric_std_markdown
+
+            lines += metric_std_markdown(std[0], [r[0] for r in _axis_rows(result, t)], std[1])
         if "T_world_left" in t and "T_world_right" in t:
             lines += ["### Camera poses (base frame, unit = largest link length)", ""]
             rows = []

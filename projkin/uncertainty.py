@@ -386,3 +386,47 @@ def metric_std(model, n: int = 30, rng: np.random.Generator | None = None, refin
     if k_ok < 2:
         raise ValueError(f"metric_std: only {k_ok} of {n} sampled models could be upgraded")
     return {k: np.std(np.stack(v), axis=0, ddof=1) for k, v in got.items()} | {"n_samples": k_ok}
+
+
+def metric_std_markdown(std: dict | None, axis_labels: list[str] | None = None, error: str | None = None
+                        ) -> list[str]:
+    """Markdown lines of a report: the standard deviations `metric_std` computed.
+
+    Args:
+        std: `metric_std`'s dict (arrays or lists), or None when it could not be computed.
+        axis_labels: one label per pair of consecutive axes, as the report's axis table names
+            them (default "1-2", "2-3", ...).
+        error: why ``std`` is None.
+    """
+    lines = ["### Standard deviations (from the fit's covariance)", ""]
+    if std is None:
+        return lines + [f"Not available: {error or 'the model has no uncertainty block'}", ""]
+    a = np.ravel(np.asarray(std["axis_angles_deg"], dtype=float))
+    ll = np.ravel(np.asarray(std["link_lengths"], dtype=float))
+    labels = axis_labels if axis_labels is not None and len(axis_labels) == a.size else \
+        [f"{i + 1}-{i + 2}" for i in range(a.size)]
+    lines += [f"Monte Carlo over {int(std['n_samples'])} models drawn from the fit's covariance "
+              "(docs/method.md §11), each upgraded linearly (`projkin metric --std`).", "",
+              "| axes | angle std [deg] | link length std |", "|---|---|---|"]
+    lines += [f"| {lab} | {x:.3g} | {y:.3g} |" for lab, x, y in zip(labels, a, ll)]
+    lines += ["", "| camera | fx std | fy std | cx std | cy std | skew std |", "|---|---|---|---|---|---|"]
+    for cam in ("left", "right"):
+        K = np.asarray(std[f"K_{cam}"], dtype=float)
+        lines.append(f"| {cam} | " + " | ".join(f"{v:.3g}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]))
+                     + " |")
+    return lines + [""]
+
+
+def safe_metric_std(model, n: int = 30, rng: np.random.Generator | None = None) -> tuple[dict | None, str | None]:
+    """(`metric_std`, None), or (None, why) when the model has no uncertainty or the upgrade fails:
+    a report keeps going without the standard deviations."""
+    if getattr(model, "uncertainty", None) is None:
+        return None, "the model has no uncertainty block (calibrate again)"
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            return metric_std(model, n=n, rng=rng), None
+        except (ValueError, np.linalg.LinAlgError) as e:
+            return None, str(e)

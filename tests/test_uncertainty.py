@@ -252,3 +252,30 @@ def test_predict_covariance_and_plan_on_a_mixed_arm(tmp_path):
     assert all(np.isfinite(np.stack(arm.observe(qk, 0.0, np.random.default_rng(0)))).all() for qk in qp)
     plan = plan_trials(model, lo, hi, PlanConfig(positions=5))
     assert np.allclose(plan.q, qp) and plan.objective < plan.uniform_objective
+
+
+def test_report_shows_the_metric_standard_deviations(tmp_path):
+    from projkin.metric import report_markdown, self_calibrate
+    from projkin.uncertainty import metric_std, safe_metric_std
+
+    _, trials, model = fitted("rx90", 0, False, 0.1)
+    pio.save_model(model, tmp_path / "m.json")
+    pio.save_trials(trials, tmp_path / "t.json")
+    r = run("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 6)
+    assert r.returncode == 0, r.stderr
+    text = r.stdout
+    assert "### Standard deviations (from the fit's covariance)" in text and "Monte Carlo over 6 models" in text
+    std = metric_std(model, n=6)  # the same seeded draws as the report's
+    section = text.split("### Standard deviations")[1].split("###")[0]
+    rows = [line for line in section.splitlines() if line.startswith("| left |")]
+    fx_std = float(rows[0].split("|")[2])
+    assert fx_std == pytest.approx(std["K_left"][0, 0], rel=1e-2) and fx_std > 0
+    assert f"| {std['axis_angles_deg'][0]:.3g} |" in text
+    # Without an uncertainty block the report says why; --std 0 leaves the section out.
+    old = pio.model_from_json({k: v for k, v in pio.model_to_json(model).items() if k != "uncertainty"})
+    md = report_markdown(old, self_calibrate(old, refine=False), std=safe_metric_std(old))
+    assert "Not available: the model has no uncertainty block" in md
+    r = run("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 0)
+    assert r.returncode == 0 and "Standard deviations" not in r.stdout
+    r = run("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 1)
+    assert r.returncode == 2 and r.stderr.startswith("error: --std")
