@@ -237,11 +237,13 @@ class LabGui:
                              "of the selected marker · blue: predicted trial circle (View folder)")
         with self.panel.add_tab("Plots", viser.Icon.CHART_LINE):
             self.plot_error = gui.add_uplot(
-                (np.zeros(1), np.ones(1), np.full(1, TOL_PX)),
+                (np.zeros(1), np.ones(1), np.full(1, TOL_PX), np.full(1, np.nan)),
                 (viser.uplot.Series(label="period"),
                  viser.uplot.Series(label="error (px)", stroke="#c83232", width=2),
                  viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1,
-                                    dash=(6.0, 4.0))),
+                                    dash=(6.0, 4.0)),
+                 # How sure the model is along the path (docs/method.md §11).
+                 viser.uplot.Series(label="model's predicted 1σ (px)", stroke="#2a9d8f", width=1.5)),
                 title="Image error (log scale)", scales=_LOG_Y, axes=_axes("image error (px)"),
                 aspect=1.6, padding=_PADDING)
             n = lab.n_joints
@@ -684,7 +686,7 @@ class LabGui:
         self._last["plot_n"], self._last["plot_log"] = n, log
         if n == 0:
             x = np.zeros(1)
-            self.plot_error.data = (x, np.ones(1), np.full(1, TOL_PX))
+            self.plot_error.data = (x, np.ones(1), np.full(1, TOL_PX), np.full(1, np.nan))
             self.plot_cond.data = (x, np.ones(1))
             self.plot_joints.data = (x,) + tuple(np.zeros(1) for _ in range(self._plot_joints_n))
             return
@@ -696,7 +698,7 @@ class LabGui:
             cond = np.ones(n)
         else:
             cond = np.where(np.isnan(cond), np.nanmax(cond), cond)
-        self.plot_error.data = (x, err, np.full(n, TOL_PX))
+        self.plot_error.data = (x, err, np.full(n, TOL_PX), self.overlays.path_std(n))
         self.plot_cond.data = (x, cond)
         Q = np.stack(log.q[:n])
         self.plot_joints.data = (x,) + tuple(Q[:, i] for i in range(Q.shape[1]))

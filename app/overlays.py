@@ -16,7 +16,7 @@ from app.lab import Lab
 from app.lab_state import Phase
 from app.render import Overlay, compose, epipolar_lines, roi_around
 from projkin.kinematics import predict
-from projkin.uncertainty import prediction_covariance
+from projkin.uncertainty import prediction_covariance, prediction_rms
 
 ELLIPSE_MIN_PX = 30.0  # the largest magnified ellipse reaches this (full-res pixels): beyond the markers
 
@@ -68,6 +68,7 @@ class OverlayBuilder:
         self._ellipse_key = None
         self._ellipse_model = None
         self._ellipses: tuple[list[list[np.ndarray]], float] = ([[], []], 1.0)
+        self._path_std: tuple = (None, None, np.zeros(0))  # (log, model, values so far)
 
     def ellipses(self, sigmas: float) -> tuple[list[list[np.ndarray]], float]:
         """Per camera, the magnified uncertainty ellipses of the model's predictions at the
@@ -89,6 +90,26 @@ class OverlayBuilder:
             self._ellipses = (polys, k)
             self._ellipse_key, self._ellipse_model = key, st.model
         return self._ellipses
+
+    def path_std(self, n: int) -> np.ndarray:
+        """(n,) the model's predicted RMS image error (px, 1σ) at the servo log's first n
+        configurations: how sure the model is along the path (NaN without its uncertainty)."""
+        st = self.lab.state
+        log, model = st.log, st.model
+        u = getattr(model, "uncertainty", None)
+        if u is None or n == 0:
+            return np.full(n, np.nan)
+        old_log, old_model, vals = self._path_std
+        if old_log is not log or old_model is not model:
+            vals = np.zeros(0)
+        if len(vals) < n:  # only the periods not seen yet
+            try:
+                new = prediction_rms(u, np.stack(log.q[len(vals):n]))
+            except Exception:  # a picture aid: never take the lab down with it
+                new = np.full(n - len(vals), np.nan)
+            vals = np.r_[vals, new]
+        self._path_std = (log, model, vals)
+        return vals[:n]
 
     def circles(self, joint: int | None) -> list[list[np.ndarray]]:
         """Per camera, each marker's predicted image path when ``joint`` turns a full circle

@@ -228,6 +228,13 @@ def prediction_covariance(u: ModelUncertainty, q: np.ndarray, covariance: np.nda
     return 0.5 * (C + np.swapaxes(C, -1, -2))
 
 
+def prediction_rms(u: ModelUncertainty, q: np.ndarray) -> np.ndarray:
+    """(K,) predicted RMS error (px) of the marker images at each configuration q (K, n):
+    √(mean over cameras and markers of tr C), the Euclidean error's 1σ-equivalent."""
+    C = prediction_covariance(u, q)
+    return np.sqrt(np.mean(np.trace(C, axis1=-2, axis2=-1), axis=(1, 2)))
+
+
 def model_prediction_covariance(model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(left_cov, right_cov), each (K, M, 2, 2) px², of a model's predictions at q (K, n).
 

@@ -1,5 +1,6 @@
 """The lab's "Plan trial motions": a probe motion, its fit, projkin.plan, the planned motions;
-the model fitted to them predicts the simulator's truth better than the uniform trial motions'."""
+the model fitted to them predicts the simulator's truth better than the uniform trial motions'.
+And the lab's uncertainty along the servo's path against the truth."""
 
 from __future__ import annotations
 
@@ -19,7 +20,23 @@ from projkin.sim.trials import held_out_errors  # noqa: E402
 from test_app_loopback import open_lab, server, wait_for  # noqa: E402,F401  (server: the fixture)
 
 
-def test_planned_lab_trials_beat_the_uniform_ones_against_the_truth(server):
+@pytest.fixture(scope="module")
+def uniform_lab():
+    """A lab after Run trial motions and Fit model, at the lab's default settings (those of a
+    browser's new lab: the same rig and noise as the planned run below)."""
+    lab = Lab(LabSettings(), animate=0, renderer="flat")
+    try:
+        lab.push(CommandKind.RUN_TRIALS)
+        _run_until(lab, {Phase.TRIALS}, 60, "uniform trials")
+        lab.push(CommandKind.FIT)
+        _run_until(lab, {Phase.FITTING}, 60, "uniform fit")
+        assert lab.state.model is not None, lab.state.status
+        yield lab
+    finally:
+        lab.close()
+
+
+def test_planned_lab_trials_beat_the_uniform_ones_against_the_truth(server, uniform_lab):
     srv = server
     browser, session = open_lab(srv, storage={})
     gui, lab = session.gui, session.lab
@@ -53,16 +70,11 @@ def test_planned_lab_trials_beat_the_uniform_ones_against_the_truth(server):
     browser.close()
 
     # The uniform trial motions of the same size on the same rig and noise (Run trial motions).
-    uni = Lab(LabSettings(robot=st.settings.robot, seed=st.settings.seed), animate=0, renderer="flat")
-    try:
-        uni.push(CommandKind.RUN_TRIALS)
-        _run_until(uni, {Phase.TRIALS}, 60, "uniform trials")
-        assert uni.state.trials.n_samples == t.n_samples
-        uni.push(CommandKind.FIT)
-        _run_until(uni, {Phase.FITTING}, 60, "uniform fit")
-        uniform = float(np.nanmedian(held_out_errors(uni.scene, uni.state.model)))
-    finally:
-        uni.close()
+    uni = uniform_lab.state
+    assert (uni.settings.robot, uni.settings.seed) == (st.settings.robot, st.settings.seed)
+    assert uni.trials.n_samples == t.n_samples
+    assert np.allclose(uniform_lab.scene.rig.P_left, lab.scene.rig.P_left)  # the same rig
+    uniform = float(np.nanmedian(held_out_errors(uniform_lab.scene, uni.model)))
     assert planned <= uniform, (planned, uniform)  # measured 0.037 vs 0.093 px (rx90, seed 0)
 
 
@@ -86,3 +98,32 @@ def test_planning_refused_while_busy_and_dropped_by_reset():
         assert lab.state.phase == Phase.IDLE  # the dropped plan does not start its motions
     finally:
         lab.close()
+
+
+def test_predicted_std_along_the_servo_path_matches_the_true_prediction_error(uniform_lab):
+    from app.overlays import OverlayBuilder
+    from projkin.kinematics import predict_images
+    from projkin.sim.trials import observe_many
+    from projkin.uncertainty import prediction_rms
+
+    lab = uniform_lab
+    lab.push(CommandKind.RANDOM_TARGET)
+    lab.tick()
+    lab.push(CommandKind.START_SERVO)
+    _run_until(lab, {Phase.SERVOING}, 60, "servo")
+    st = lab.state
+    n = st.log.iterations
+    assert n > 5, st.status
+    ov = OverlayBuilder(lab)
+    std = ov.path_std(n)
+    assert std.shape == (n,) and np.isfinite(std).all() and (std > 0).all()
+    assert np.array_equal(ov.path_std(n - 2), std[: n - 2])  # the cached prefix
+    q = np.stack(st.log.q)
+    assert np.allclose(std, prediction_rms(st.model.uncertainty, q))
+    # Against the noise-free truth along the same path: the same size (one fit's errors are
+    # correlated along a path, so only within a factor of 3).
+    truth = np.stack(observe_many(lab.scene, q), axis=1)
+    err = np.stack(predict_images(st.model, q), axis=1) - truth
+    measured = float(np.sqrt(np.nanmean(np.sum(err**2, axis=-1))))
+    predicted = float(np.sqrt(np.mean(std**2)))
+    assert measured / 3 < predicted < 3 * measured, (predicted, measured)
