@@ -75,7 +75,7 @@ def test_planned_lab_trials_beat_the_uniform_ones_against_the_truth(server, unif
     assert uni.trials.n_samples == t.n_samples
     assert np.allclose(uniform_lab.scene.rig.P_left, lab.scene.rig.P_left)  # the same rig
     uniform = float(np.nanmedian(held_out_errors(uniform_lab.scene, uni.model)))
-    assert planned <= uniform, (planned, uniform)  # measured 0.037 vs 0.093 px (rx90, seed 0)
+    assert planned <= uniform, (planned, uniform)  # measured 0.037 vs 0.093 px (rx90, seed 0; 0.39-0.70x on seeds 0-2)
 
 
 def test_planning_refused_while_busy_and_dropped_by_reset():
@@ -126,4 +126,4 @@ def test_predicted_std_along_the_servo_path_matches_the_true_prediction_error(un
     err = np.stack(predict_images(st.model, q), axis=1) - truth
     measured = float(np.sqrt(np.nanmean(np.sum(err**2, axis=-1))))
     predicted = float(np.sqrt(np.mean(std**2)))
-    assert measured / 3 < predicted < 3 * measured, (predicted, measured)
+    assert measured / 3 < predicted < 3 * measured, (predicted, measured)  # measured 0.83 (seeds 0-2: 0.83-1.24)
