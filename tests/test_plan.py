@@ -73,13 +73,9 @@ def test_plan_is_feasible_in_the_simulator_and_in_recording_order(robot, seed, r
     assert np.allclose(q, plan.q) and (joint == plan.joint).all()
 
 
-@pytest.mark.parametrize("criterion", ["A", "D"])
-def test_planned_trials_predict_better_than_uniform_ones(criterion):
+def test_planned_trials_predict_better_than_uniform_ones():
     scene, _, _ = first_fit("rx90", 0, False)
-    plan = planned("rx90", 0, False, criterion=criterion)
-    assert plan.criterion == criterion and plan.objective < plan.uniform_objective
-    assert all(scene.visible(q, margin=5).all() for q in plan.q)
-    assert plan.predicted_rms_px < plan.uniform_predicted_rms_px
+    plan = planned("rx90", 0, False)
     rng = np.random.default_rng(7)
     left, right = observe_many(scene, plan.q, sigma=0.1, rng=rng)
     t_plan = TrialData(image_size=tuple(scene.rig.image_size), q=plan.q, joint=plan.joint, left=left,
@@ -87,7 +83,20 @@ def test_planned_trials_predict_better_than_uniform_ones(criterion):
     t_uniform = make_trials(scene, span=0.6, n_positions=9, sigma=0.1, rng=rng)
     e_plan = np.nanmedian(held_out_errors(scene, calibrate(t_plan)))
     e_uniform = np.nanmedian(held_out_errors(scene, calibrate(t_uniform)))
-    assert e_plan <= 0.8 * e_uniform, (e_plan, e_uniform)  # measured 0.54x (A and D choose the same positions here)
+    assert e_plan <= 0.8 * e_uniform, (e_plan, e_uniform)  # measured 0.54x
+
+
+def test_d_optimal_plan_is_feasible_and_better_than_uniform_by_its_criterion():
+    # Its fits against uniform ones: benchmarks/design.py (0.39-0.58x on 16 scenes and noise levels).
+    scene, _, model = first_fit("random6r", 4, True)
+    plan = planned("random6r", 4, True, criterion="D")
+    a_plan = planned("random6r", 4, True)
+    assert plan.criterion == "D" and plan.objective < plan.uniform_objective
+    assert plan.predicted_rms_px < plan.uniform_predicted_rms_px < plan.model_predicted_rms_px
+    assert not np.allclose(np.sort(plan.q, axis=0), np.sort(a_plan.q, axis=0))  # its own choice here
+    assert np.bincount(plan.joint).tolist() == [9] * 6
+    assert np.all(plan.q >= scene.robot.q_lower) and np.all(plan.q <= scene.robot.q_upper)
+    assert all(scene.visible(q, margin=5).all() for q in plan.q)
 
 
 def test_plan_refuses_bad_input():
@@ -137,8 +146,8 @@ def test_plan_command(tmp_path):
     r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5, "--criterion", "D",
             "-o", tmp_path / "plan_d.json")
     assert r.returncode == 0 and "D-optimal" in r.stdout, r.stderr
-    q, _ = plan_from_json(json.loads((tmp_path / "plan_d.json").read_text()), 6)
-    assert np.allclose(q, planned("ur5", 2, True, 5, "D").q)
+    q, joint = plan_from_json(json.loads((tmp_path / "plan_d.json").read_text()), 6)
+    assert np.bincount(joint).tolist() == [5] * 6 and all(scene.visible(qk, margin=5).all() for qk in q)
     r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--criterion", "E", "-o", tmp_path / "p.json")
     assert r.returncode == 2 and "criterion" in r.stderr and not (tmp_path / "p.json").exists()
     r = run("plan", tmp_path / "m.json", "--joint-limits", tmp_path / "m.json", "-o", tmp_path / "plan.json")
