@@ -127,3 +127,25 @@ def test_predicted_std_along_the_servo_path_matches_the_true_prediction_error(un
     measured = float(np.sqrt(np.nanmean(np.sum(err**2, axis=-1))))
     predicted = float(np.sqrt(np.mean(std**2)))
     assert measured / 3 < predicted < 3 * measured, (predicted, measured)  # measured 0.83 (seeds 0-2: 0.83-1.24)
+
+
+def test_a_failed_plan_keeps_the_probe_trials(monkeypatch):
+    import app.lab
+
+    def fail(*args, **kwargs):
+        raise ValueError("joint 3: cannot move at all without a marker leaving an image")
+
+    monkeypatch.setattr(app.lab, "fit_and_plan", fail)
+    lab = Lab(LabSettings(robot="ur5", seed=2, n_held_out=2), animate=0, renderer="flat")
+    try:
+        lab.push(CommandKind.PLAN_TRIALS)
+        _run_until(lab, {Phase.TRIALS, Phase.FITTING}, 60, "the probe and its plan")
+        st = lab.state
+        assert st.phase == Phase.TRIALS_DONE
+        assert st.status.startswith("Planning failed: joint 3: cannot move") and "are kept" in st.status
+        assert st.trials.n_samples == lab.n_joints * PROBE_STEPS and len(st.held_out[0]) == 2
+        lab.push(CommandKind.RUN_TRIALS)  # and the lab goes on as usual
+        _run_until(lab, {Phase.TRIALS}, 60, "trials")
+        assert st.trials.n_samples == lab.n_joints * st.settings.n_steps and "Trial motions done" in st.status
+    finally:
+        lab.close()
