@@ -413,7 +413,8 @@ def metric_std_markdown(std: dict | None, axis_labels: list[str] | None = None, 
     labels = axis_labels if axis_labels is not None and len(axis_labels) == a.size else \
         [f"{i + 1}-{i + 2}" for i in range(a.size)]
     lines += [f"Monte Carlo over {int(std['n_samples'])} models drawn from the fit's covariance "
-              "(docs/method.md §11), each upgraded linearly (`projkin metric --std`).", "",
+              "(docs/method.md §11), each upgraded linearly (`projkin metric --std`); link lengths are "
+              "in units of the largest (its own std is therefore about 0).", "",
               "| axes | angle std [deg] | link length std |", "|---|---|---|"]
     lines += [f"| {lab} | {x:.3g} | {y:.3g} |" for lab, x, y in zip(labels, a, ll)]
     lines += ["", "| camera | fx std | fy std | cx std | cy std | skew std |", "|---|---|---|---|---|---|"]
