@@ -40,9 +40,9 @@ sys.path.insert(0, str(ROOT))
 
 from projkin import images as pimages  # noqa: E402
 from projkin import io as pio  # noqa: E402
-from projkin.detection import DetectorConfig, detect_discs, detect_tags  # noqa: E402
+from projkin.detection import DetectorConfig, detect_discs, detect_tags, local_threshold  # noqa: E402
 from projkin.sim.render import CameraEffects, camera_views, make_renderer  # noqa: E402
-from projkin.sim.render.realistic import PlateLook, gl_available  # noqa: E402
+from projkin.sim.render.realistic import MIN_DISC_PX, MIN_TAG_MODULE_PX, PlateLook, gl_available  # noqa: E402
 from projkin.sim.recording import ARUCO_TAGS, record_images  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402
 from projkin.sim.trials import held_out_errors, make_trials, random_configurations, trial_angles  # noqa: E402
@@ -74,32 +74,35 @@ def accuracy(quick: bool) -> list[dict]:
             qs = np.vstack([qs, flipped])
             f = scene.rig.K_left[1, 1]
             window = int(max(24, 2.5 * f * 0.012 / distance))
-            stats = {"raw": [], "corrected": [], "tags": []}
-            n_vis = n_found = n_hidden = n_hidden_reported = n_vis70 = n_found70 = 0
+            stats = {"raw": [], "corrected": [], "tags": [], "contour": []}
+            n_vis = n_found = n_hidden = n_hidden_reported = n_det = n_found_det = n_small_found = 0
             for q in qs:
                 truth_lr = scene.rig.project(scene.markers_world(q))
-                T_plate = scene.robot.T_world_flange(q) @ scene.plate.T_flange_plate
                 for c, view in enumerate(views):
                     img, depth = r.render(q, view)
                     vis = r.visible(q, view, depth)
-                    to_cam = view.T_world_camera[:3, 3] - T_plate[:3, 3]
-                    facing = T_plate[:3, 2] @ to_cam / np.linalg.norm(to_cam) >= np.cos(np.deg2rad(70.0))
+                    det = r.detectable(q, view, depth)
                     truth = truth_lr[c]
                     if kind == "discs":
-                        cfg = DetectorConfig(threshold=_otsu(img), window_px=window)
+                        # the threshold from the predicted windows, as the lab and trials-from-images do
+                        level = local_threshold(img, truth, window) or _otsu(img)
+                        cfg = DetectorConfig(threshold=level, window_px=window)
                         raw = detect_discs(img, truth, cfg, vanishing_line=None)
                         found = detect_discs(img, truth, cfg)
-                        stats["raw"] += list(np.linalg.norm(raw - truth, axis=1)[vis])
-                        stats["corrected"] += list(np.linalg.norm(found - truth, axis=1)[vis])
+                        stats["raw"] += list(np.linalg.norm(raw - truth, axis=1)[det])
+                        stats["corrected"] += list(np.linalg.norm(found - truth, axis=1)[det])
                     else:
                         found = detect_tags(img, *TAGS)
-                        stats["tags"] += list(np.linalg.norm(found - truth, axis=1)[vis])
+                        contour = detect_tags(img, *TAGS, refine="contour")
+                        stats["tags"] += list(np.linalg.norm(found - truth, axis=1)[det])
+                        stats["contour"] += list(np.linalg.norm(contour - truth, axis=1)[det])
                     ok = np.isfinite(found).all(axis=1)
                     inside = np.isfinite(truth).all(axis=1)
                     n_vis += int(vis.sum())
                     n_found += int((ok & vis).sum())
-                    n_vis70 += int((vis & facing).sum())
-                    n_found70 += int((ok & vis & facing).sum())
+                    n_det += int(det.sum())
+                    n_found_det += int((ok & det).sum())
+                    n_small_found += int((ok & vis & ~det).sum())
                     hidden = inside & ~vis
                     n_hidden += int(hidden.sum())
                     # a hidden marker "reported": found within a few pixels of where it would be
@@ -108,10 +111,11 @@ def accuracy(quick: bool) -> list[dict]:
             r.close()
             med = {k: float(np.nanmedian(v)) if len(v) else None for k, v in stats.items()}
             rows.append({"robot": robot, "distance_m": distance, "markers": kind, "renderer": r.name,
-                         "median_raw_px": med["raw"], "median_px": med["corrected"] if kind == "discs" else med["tags"],
-                         "found_pct": 100.0 * n_found / max(n_vis, 1), "visible": n_vis,
-                         "found_70_pct": 100.0 * n_found70 / max(n_vis70, 1), "hidden": n_hidden,
-                         "hidden_reported": n_hidden_reported})
+                         "median_raw_px": med["raw"] if kind == "discs" else med["contour"],
+                         "median_px": med["corrected"] if kind == "discs" else med["tags"],
+                         "detectable": n_det, "found_pct": 100.0 * n_found_det / max(n_det, 1),
+                         "visible": n_vis, "found_visible_pct": 100.0 * n_found / max(n_vis, 1),
+                         "small_found": n_small_found, "hidden": n_hidden, "hidden_reported": n_hidden_reported})
             print(rows[-1], flush=True)
     return rows
 
@@ -173,8 +177,12 @@ def recorded_folder() -> dict | None:
     held = np.arange(t.n_samples) % 7
     held = (held == 1) | (held == 5)
     rng = np.random.default_rng(0)
-    out = {"pairs": t.n_samples, "median_px": float(np.nanmedian(err)), "found_pct": float(np.isfinite(err).mean() * 100)}
-    for name, pts in (("images", det), ("ideal", ref + rng.normal(0, 0.1, ref.shape))):
+    offset = np.nanmean((det - ref).reshape(-1, 2), axis=0)  # one shift of every image, both cameras
+    spread = np.linalg.norm(det - ref - offset, axis=-1)
+    out = {"pairs": t.n_samples, "median_px": float(np.nanmedian(err)), "found_pct": float(np.isfinite(err).mean() * 100),
+           "offset_px": [float(x) for x in offset], "median_about_offset_px": float(np.nanmedian(spread))}
+    # diagnostic only: the images' points less the constant offset measured against the truth
+    for name, pts in (("images", det), ("ideal", ref + rng.normal(0, 0.1, ref.shape)), ("images_less_offset", det - offset)):
         from projkin.trials import TrialData
 
         tr = TrialData(image_size=t.image_size, q=t.q[~held], joint=t.joint[~held], left=pts[~held, 0],
@@ -305,15 +313,21 @@ def main() -> int:
           f"noise σ {EFFECTS.noise} gray levels.\n"]
     if "accuracy" in res:
         md += ["\n## Detection accuracy on realistic renders\n",
-               "Median distance to the true projection of the marker centre, over the markers visible in the "
-               "depth buffer; discs before (raw centroid) and after the perspective-bias correction "
-               "(vanishing line estimated from the discs). *hidden reported*: markers hidden (arm, plate back; a third "
-               "of the configurations have the plate turned away by the last joint) that the detector reported within 5 px of their projection. Random configurations within ±0.6 rad "
-               "of the reference include grazing views of the plate (tags need ≥ ~3 px per module).\n\n",
+               "Median distance to the true projection of the marker centre over the *detectable* markers: "
+               "not hidden in the depth buffer (arm, plate back), wholly inside the image, and not foreshortened "
+               f"below what a camera can resolve ({MIN_TAG_MODULE_PX:g} px per tag module, {MIN_DISC_PX:g} px of disc "
+               "minor axis, in the marker's narrowest direction). Discs: raw centroid, then after the perspective-bias "
+               "correction (vanishing line estimated from the discs); tags: OpenCV's contour corners, then the "
+               "corners from aligning the whole tag pattern (the default). *small found*: markers visible but "
+               "below the size minimum that were found anyway. *hidden reported*: markers hidden (a third of the "
+               "configurations have the plate turned away by the last joint) that the detector reported within "
+               "5 px of their projection. Random configurations within ±0.6 rad of the reference include grazing "
+               "views of the plate.\n\n",
                _table(res["accuracy"], [("robot", "robot"), ("distance_m", "distance [m]"), ("markers", "markers"),
-                                        ("median_raw_px", "raw centroid [px]"), ("median_px", "median [px]"),
-                                        ("found_pct", "found [% of visible]"),
-                                        ("found_70_pct", "found, plate ≤ 70° from the view [%]"), ("visible", "visible"),
+                                        ("median_raw_px", "raw centroid / contour [px]"), ("median_px", "median [px]"),
+                                        ("detectable", "detectable"), ("found_pct", "found [% of detectable]"),
+                                        ("visible", "visible"), ("found_visible_pct", "found [% of visible]"),
+                                        ("small_found", "small found"),
                                         ("hidden", "hidden"), ("hidden_reported", "hidden reported")])]
     if "model" in res:
         md += ["\n## Images → trials-from-images → calibrate → held-out\n",
@@ -328,7 +342,14 @@ def main() -> int:
             md += [f"\nRecorded `rx90_aruco` (rendered outside the project, JPEG): tags median "
                    f"{r['median_px']:.3f} px, {r['found_pct']:.1f} % found; held-out (positions 1 and 5 of each "
                    f"motion left out, against its truth) {r['images_held_out_median_px']:.3f} px from the images "
-                   f"vs {r['ideal_held_out_median_px']:.3f} px from truth + σ 0.1 px: ratio {r['ratio']:.2f}.\n"]
+                   f"vs {r['ideal_held_out_median_px']:.3f} px from truth + σ 0.1 px: ratio {r['ratio']:.2f}. "
+                   f"The detections sit at a constant offset ({r['offset_px'][0]:+.3f}, {r['offset_px'][1]:+.3f}) px from this "
+                   f"folder's truth, the same in both cameras, for all four tags and over 60° of tag rotation in the image "
+                   f"(the spread about it: median {r['median_about_offset_px']:.3f} px); on our own renders the "
+                   f"detector shows no such offset (< 0.01 px). A shift of every image is a property of the external "
+                   f"renderer or its truth, which no detector can tell from the scene; less that offset (a diagnostic "
+                   f"that uses the truth) the held-out error is {r['images_less_offset_held_out_median_px']:.3f} px: ratio "
+                   f"{r['images_less_offset_held_out_median_px'] / r['ideal_held_out_median_px']:.2f}.\n"]
     if "servo" in res:
         md += ["\n## Servo in the headless lab, same goal for both renderers\n\n",
                _table(res["servo"], [("seed", "seed"), ("renderer", "renderer"), ("converged", "converged"),

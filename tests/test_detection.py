@@ -239,3 +239,57 @@ def test_tags_on_recorded_images_against_truth():
     e = np.concatenate(errs)
     assert np.isfinite(e).mean() >= 0.95
     assert np.nanmedian(e) <= 0.2
+
+
+def _warped_tag(tag: int, H: np.ndarray, shape=(160, 200), s: int = 8, blur: float = 0.7, noise: float = 2.0,
+                rng=None) -> np.ndarray:
+    """Tag ``tag`` (DICT_4X4_50, 1 px = 1 unit of its 6-module square [0, 6]², white around)
+    seen through the homography ``H`` (tag units → image pixels), supersampled ``s``×."""
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    cell = 40
+    bits = cv2.aruco.generateImageMarker(d, tag, 6 * cell)
+    src = np.full((8 * cell, 8 * cell), 255, np.uint8)
+    src[cell:7 * cell, cell:7 * cell] = bits
+    # src pixel p (centres at integers) is tag unit (p + 0.5) / cell - 1
+    A = np.array([[1.0 / cell, 0, 0.5 / cell - 1], [0, 1.0 / cell, 0.5 / cell - 1], [0, 0, 1]])
+    S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])  # image → supersampled
+    hi = cv2.warpPerspective(src, S @ H @ A, (shape[1] * s, shape[0] * s), flags=cv2.INTER_LINEAR,
+                             borderValue=255)
+    img = cv2.resize(hi.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    img = cv2.GaussianBlur(img, (0, 0), blur) * 0.8 + 20  # contrast and level of a camera, not 0–255
+    img += (rng or np.random.default_rng(0)).normal(0, noise, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_tag_centre_from_the_whole_pattern_under_perspective():
+    """A 4×4 tag seen obliquely (known homography, blur, noise): the pattern alignment puts its
+    centre within 0.05 px of the truth, several times closer than the contour corners."""
+    rng = np.random.default_rng(4)
+    errs = {"template": [], "contour": []}
+    for k in range(6):
+        a, b = rng.uniform(-0.4, 0.4, 2)
+        H = np.array([[9.0 * np.cos(a), -9.0 * np.sin(a), 70.0 + 7 * k], [9.0 * np.sin(a) * 0.6, 7.0 * np.cos(a), 50.0],
+                      [0.004 * b, 0.003, 1.0]])
+        img = _warped_tag(3, H, rng=rng)
+        truth = H @ [3.0, 3.0, 1.0]
+        truth = truth[:2] / truth[2]
+        for mode in errs:
+            found = detect_tags(img, "DICT_4X4_50", [3], refine=mode)[0]
+            errs[mode].append(np.hypot(*(found - truth)))
+    assert np.isfinite(errs["template"]).all() and np.isfinite(errs["contour"]).all()
+    assert np.median(errs["template"]) < 0.05, errs
+    assert np.median(errs["template"]) < 0.5 * np.median(errs["contour"]), errs
+    with pytest.raises(ValueError, match="refine"):
+        detect_tags(img, "DICT_4X4_50", [3], refine="apriltag")
+
+
+def test_tag_refinement_rejects_a_pattern_that_does_not_match():
+    """Aligning the wrong tag's pattern ends with a low correlation: rejected (None), not moved."""
+    from projkin.detection import refine_tag_corners
+
+    H = np.array([[9.0, 0.5, 60.0], [-0.3, 8.5, 40.0], [0.001, 0.002, 1.0]])
+    img = _warped_tag(3, H)
+    corners = cv2.perspectiveTransform(np.array([[[0, 0], [6, 0], [6, 6], [0, 6]]], np.float64), H)[0]
+    good = refine_tag_corners(img, corners + 0.3, "DICT_4X4_50", 3)
+    assert good is not None and np.abs(good - corners).max() < 0.1
+    assert refine_tag_corners(img, corners, "DICT_4X4_50", 21) is None

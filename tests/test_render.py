@@ -85,6 +85,33 @@ def test_occluded_marker_is_not_visible_nor_detected(scene, renderer):
 
 
 @needs_gl
+def test_markers_seen_edge_on_are_not_detectable(scene, renderer):
+    """Facing the camera, each disc's minor axis is its pinhole size and every marker is
+    detectable; seen 88° from the plate normal they are foreshortened below the minimum: not
+    detectable, whatever the depth buffer says."""
+    from projkin.sim.rig import look_at_pose
+
+    q = scene.robot.q_reference
+    T_plate = scene.robot.T_world_flange(q) @ scene.plate.T_flange_plate
+    centre = scene.markers_world(q).mean(axis=0)
+    n = T_plate[:3, 2]
+    side = np.cross(n, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    sizes = {}
+    for angle in (0.0, 88.0):
+        a = np.deg2rad(angle)
+        view = CameraView(K, look_at_pose(centre + 0.8 * (np.cos(a) * n + np.sin(a) * side), centre), SIZE)
+        img, depth = renderer.render(q, view)
+        sizes[angle] = renderer.marker_size_px(q, view)
+        det = renderer.detectable(q, view, depth)
+        assert (det == (angle == 0.0)).all(), (angle, sizes[angle])
+    # 24 mm discs ~0.8 m away at f = 300 px: ~9 px across
+    assert np.all(np.abs(sizes[0.0] - 300.0 * 0.024 / 0.8) < 1.5), sizes[0.0]
+    assert np.all(sizes[88.0] < realistic.MIN_DISC_PX), sizes[88.0]
+
+
+@needs_gl
 def test_arm_hides_markers_seen_from_behind(scene, renderer):
     """Seen from behind the plate (camera on the flange's far side), no marker is visible and
     none is detected in the image."""

@@ -2,7 +2,8 @@
 
 ``renderer.render(q, camera) → (image (H, W) uint8, depth (H, W) float32)`` (``with_depth=False``:
 depth None, faster) and
-``renderer.visible(q, camera, depth) → (M,) bool``, for
+``renderer.visible(q, camera, depth) → (M,) bool`` (not hidden) and
+``renderer.detectable(q, camera, depth) → (M,) bool`` (visible and large enough to be seen), for
 
 - :class:`~projkin.sim.render.realistic.RealisticRenderer` — MuJoCo offscreen: meshes, floor,
   lights, a disc or ArUco plate, occlusion, then blur, noise, exposure and lens distortion;
@@ -70,6 +71,10 @@ class FlatRenderer:
         W, H = camera.image_size
         return np.isfinite(uv).all(axis=1) & (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & \
             (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+
+    def detectable(self, q: np.ndarray, camera: CameraView, depth: np.ndarray | None = None) -> np.ndarray:
+        """The flat renderer draws every marker at full size: detectable where visible."""
+        return self.visible(q, camera, depth)
 
     def close(self) -> None:
         pass

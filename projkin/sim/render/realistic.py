@@ -29,6 +29,12 @@ CACHE_DIR = Path(os.environ.get("PROJKIN_CACHE", Path.home() / ".cache" / "projk
 #: Half-thickness of the discs and tag modules standing proud of the plate (no z-fighting with it).
 MARKER_LIFT_M = 0.00003  # 30 µm: thicker discs show a lit wall that shifts their centroid by ~0.08 px
 
+#: Below these a marker is too foreshortened to be seen at all, as on a real camera: a tag's bits
+#: cannot be read under 2 px per module (Nyquist, before the 0.7 px optics blur), a disc under
+#: 3 px across is a few pixels above threshold, indistinguishable from noise or a highlight.
+MIN_TAG_MODULE_PX = 2.0
+MIN_DISC_PX = 3.0
+
 _GL_ERROR: str | None = None
 _GL_CONTEXT_CLS = None
 
@@ -195,6 +201,13 @@ def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
                                f'size="{cell / 2:.9g} {cell / 2:.9g} {lift:.9g}" rgba="{_fmt(colors.tag_black)}" '
                                'material="matte"/>')
     return "\n".join(out)
+
+
+def aruco_modules(dictionary: str) -> int:
+    """Modules across one tag of ``dictionary``, its black border included."""
+    from projkin.detection import aruco_dictionary
+
+    return int(aruco_dictionary(dictionary).markerSize) + 2
 
 
 def _quat(R: np.ndarray) -> np.ndarray:
@@ -413,6 +426,48 @@ class RealisticRenderer:
                     break
             out[m] = ok
         return out
+
+    def marker_size_px(self, q: np.ndarray, camera: CameraView) -> np.ndarray:
+        """(M,) how large each marker's finest feature is in the image, in pixels, foreshortening
+        included: a disc's minor axis, a tag's module side in the tag's narrowest direction
+        (the smallest singular value of the local plate-to-image map times the module's side).
+        NaN for a marker not wholly inside the image (its rim or corners) or behind the camera."""
+        T = self.scene.robot.T_world_flange(q) @ self.scene.plate.T_flange_plate
+        out = np.full(len(self._points_plate), np.nan)
+        if self.plate.kind == "discs":
+            a = np.linspace(0.0, 2 * np.pi, 32, endpoint=False)
+            ring = self.plate.disc_radius_m * np.c_[np.cos(a), np.sin(a)]
+        else:
+            h = 0.5 * self.plate.tag_size_m
+            ring = np.array([[-h, -h], [h, -h], [h, h], [-h, h]], float)
+        for m, p in enumerate(self._points_plate):
+            pts = np.c_[p[None, :2] + ring, np.full(len(ring), p[2])]
+            uv, z = camera.project(pts @ T[:3, :3].T + T[:3, 3])
+            uv = self._distort(uv, camera)
+            W, H = camera.image_size
+            inside = (uv[:, 0] >= 1) & (uv[:, 0] <= W - 2) & (uv[:, 1] >= 1) & (uv[:, 1] <= H - 2)
+            if not (np.isfinite(uv).all() and (z > 0).all() and inside.all()):
+                continue
+            if self.plate.kind == "discs":
+                # points evenly spread in angle on an ellipse: variance a²/2 along each axis
+                out[m] = 2.0 * np.sqrt(2.0 * max(np.linalg.eigvalsh(np.cov(uv.T))[0], 0.0))
+            else:
+                # local affine map plate → image at the tag: its smallest singular value is the
+                # tag's narrowest image extent per metre (an edge-on tag is a segment: ~0)
+                c = uv
+                J = np.c_[0.5 * (c[1] - c[0] + c[2] - c[3]), 0.5 * (c[3] - c[0] + c[2] - c[1])] / (2 * h)
+                cell = self.plate.tag_size_m / aruco_modules(self.plate.aruco_dictionary)
+                out[m] = np.linalg.svd(J, compute_uv=False)[-1] * cell
+        return out
+
+    def detectable(self, q: np.ndarray, camera: CameraView, depth: np.ndarray) -> np.ndarray:
+        """(M,) bool: markers a camera can see: not hidden (:meth:`visible`: inside the image,
+        in front of the arm, the plate's front) and not foreshortened below
+        :data:`MIN_TAG_MODULE_PX` per tag module or :data:`MIN_DISC_PX` of disc minor axis,
+        and wholly inside the image (:meth:`marker_size_px`)."""
+        size = self.marker_size_px(q, camera)
+        minimum = MIN_DISC_PX if self.plate.kind == "discs" else MIN_TAG_MODULE_PX
+        return self.visible(q, camera, depth) & (np.nan_to_num(size, nan=0.0) >= minimum)
 
     def _distort(self, uv: np.ndarray, camera: CameraView) -> np.ndarray:
         if self.effects.k1 == 0.0 and self.effects.k2 == 0.0:
