@@ -238,7 +238,14 @@ def lab_servo(quick: bool) -> list[dict]:
     return rows
 
 
+#: (mode, samples, background_scale): the full-quality images (the default), the live GUI's mode,
+#: and no anti-aliasing at all for reference.
+TIMING_MODES = (("full quality", 4, 1.0), ("live", 4, 0.5), ("no anti-aliasing", 0, 1.0))
+
+
 def timing(quick: bool) -> list[dict]:
+    """Render + detect per stereo pair, as the lab does (no depth read-back), per mode; the
+    detection error of each mode beside its time (discs, local thresholds)."""
     rows = []
     n = 5 if quick else 15
     for robot in ("rx90", "ur5"):
@@ -246,23 +253,30 @@ def timing(quick: bool) -> list[dict]:
         views = camera_views(scene.rig)
         qs = random_configurations(scene, n, max_offset=0.3, rng=np.random.default_rng(3))
         truth = [scene.rig.project(scene.markers_world(q)) for q in qs]
-        for samples in (4, 0):
-            r = make_renderer(scene, effects=EFFECTS, rng=np.random.default_rng(0), samples=samples)
-            r.render(qs[0], views[0])  # warm-up: context, lens maps
-            tr, td = [], []
+        for mode, samples, scale in TIMING_MODES:
+            r = make_renderer(scene, effects=EFFECTS, rng=np.random.default_rng(0), samples=samples,
+                              background_scale=scale)
+            for v in views:  # warm-up: context, both lens maps, the buffer's size
+                r.render(qs[0], v)
+            tr, td, err, cpu = [], [], [], []
             for q, t in zip(qs, truth):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 imgs = [r.render(q, v, with_depth=False)[0] for v in views]  # as the lab does
                 t1 = time.perf_counter()
+                cpu.append(time.process_time() - c0)
                 for c in range(2):
-                    detect_discs(imgs[c], t[c], DetectorConfig(threshold=150.0))
+                    level = local_threshold(imgs[c], t[c], 24) or 150.0
+                    found = detect_discs(imgs[c], t[c], DetectorConfig(threshold=level))
+                    err += list(np.linalg.norm(found - t[c], axis=1))
                 t2 = time.perf_counter()
                 tr.append(t1 - t0)
                 td.append(t2 - t1)
             r.close()
-            rows.append({"robot": robot, "samples": samples, "backend": os.environ.get("MUJOCO_GL", "egl"),
+            rows.append({"robot": robot, "mode": mode, "samples": samples, "background_scale": scale,
+                         "backend": os.environ.get("MUJOCO_GL", "egl"),
                          "render_pair_ms": 1000 * float(np.median(tr)), "detect_pair_ms": 1000 * float(np.median(td)),
-                         "total_pair_ms": 1000 * float(np.median(np.add(tr, td)))})
+                         "total_pair_ms": 1000 * float(np.median(np.add(tr, td))),
+                         "render_cpu_ms": 1000 * float(np.median(cpu)), "median_px": float(np.nanmedian(err))})
             print(rows[-1], flush=True)
     return rows
 
@@ -358,11 +372,17 @@ def main() -> int:
                                      ("trial_pairs_per_s", "trial pairs/s"), ("servo_updates_per_s", "servo updates/s")])]
     if "timing" in res:
         md += ["\n## Render + detect per stereo pair (1024×768)\n",
-               "Median over random configurations; samples = multisampling of the offscreen buffer "
-               "(4: accurate centroids, the default; 0: aliased edges, faster). Target ≤ 100 ms per pair.\n\n",
-               _table(res["timing"], [("robot", "robot"), ("backend", "GL"), ("samples", "samples"),
-                                      ("render_pair_ms", "render [ms]"), ("detect_pair_ms", "detect [ms]"),
-                                      ("total_pair_ms", "total [ms]")])]
+               "Median over random configurations, as the lab renders (no depth read-back). *full quality*: the "
+               "plate's region supersampled 2×2 (samples = 4), the rest of the frame at full resolution without "
+               "anti-aliasing; *live*: the same plate, the rest at half resolution (background scale 0.5, a quarter "
+               "of the pixels, upsampled); *no anti-aliasing*: samples = 0. Detection error of the discs beside "
+               "each mode's time. Target ≤ 100 ms per pair. The machine is shared by six sessions: the load "
+               "varies by 2× between runs, compare rows of one run; *render CPU* (all of the process's threads, the GL rasteriser's included) depends less on it.\n\n",
+               _table(res["timing"], [("robot", "robot"), ("backend", "GL"), ("mode", "mode"), ("samples", "samples"),
+                                      ("background_scale", "background scale"),
+                                      ("render_pair_ms", "render [ms]"), ("render_cpu_ms", "render CPU [ms]"),
+                                      ("detect_pair_ms", "detect [ms]"),
+                                      ("total_pair_ms", "total [ms]"), ("median_px", "disc error [px]")])]
     RESULTS.mkdir(parents=True, exist_ok=True)
     # A partial or quick run, or another GL backend, never overwrites the full report.
     name = "render" + ("" if parts >= {"accuracy", "model", "servo", "timing"} else "_" + "_".join(sorted(parts)))

@@ -67,6 +67,36 @@ def test_intrinsics_match_the_pinhole_projection(scene, renderer):
 
 
 @needs_gl
+def test_plate_supersampled_and_live_mode_background(scene):
+    """The plate's region is rendered finer (samples) and, in the live mode, at full resolution
+    over a half-resolution frame: discs as accurate as in the full-quality image, while the
+    frame outside the plate is the coarse one; bad settings raise."""
+    q = scene.robot.q_reference
+    view = small_view(camera_views(scene.rig)[0], 0.5)
+    view = CameraView(view.K, view.T_world_camera, (512, 384))
+    truth, _ = view.project(scene.markers_world(q))
+    imgs, errs = {}, {}
+    for name, samples, scale in (("full", 4, 1.0), ("aliased", 0, 1.0), ("live", 4, 0.5)):
+        r = make_renderer(scene, effects=CameraEffects(blur_px=0.0, noise=0.0), rng=np.random.default_rng(0),
+                          samples=samples, background_scale=scale)
+        try:
+            imgs[name] = r.render(q, view)[0].astype(float)
+        finally:
+            r.close()
+        errs[name] = np.median(np.hypot(*(detect_discs(imgs[name], truth, DetectorConfig(threshold=60.0)) - truth).T))
+    assert errs["full"] < 0.06 and errs["live"] < 0.06, errs
+    assert abs(errs["live"] - errs["full"]) < 0.01, errs
+    # away from the plate (the image's corners hold floor or background) the three agree up to resampling,
+    # and the live frame is the smoothed, coarse one
+    far = np.zeros(imgs["full"].shape, bool)
+    far[:40, :40] = far[-40:, -40:] = True
+    assert np.array_equal(imgs["full"][far], imgs["aliased"][far])
+    assert not np.array_equal(imgs["live"], imgs["full"])
+    with pytest.raises(ValueError, match="background_scale"):
+        make_renderer(scene, background_scale=2.0, notice=lambda m: None)
+
+
+@needs_gl
 def test_occluded_marker_is_not_visible_nor_detected(scene, renderer):
     """A box put between the camera and marker 0 hides it: visible() says so from the depth
     buffer and the detector finds nothing there, while the other markers stay visible."""

@@ -81,7 +81,8 @@ class FlatRenderer:
 
 
 def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: CameraEffects | None = None,
-                  rng: np.random.Generator | None = None, notice=None, samples: int = 4):
+                  rng: np.random.Generator | None = None, notice=None, samples: int = 4,
+                  background_scale: float = 1.0):
     """A renderer for ``scene``.
 
     Args:
@@ -91,7 +92,10 @@ def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: Camera
         effects: camera effects (realistic only).
         rng: noise generator.
         notice: called with a one-line message when falling back; default: a ``RuntimeWarning``.
-        samples: multisampling of the realistic renderer (4 accurate, 0 about twice as fast).
+        samples: anti-aliasing samples per pixel on the realistic renderer's marker plate (4: 2×2
+            supersampling, accurate centroids; 0: none).
+        background_scale: the realistic renderer's resolution outside the plate (1 full; 0.5, the
+            live mode, renders a quarter of those pixels).
 
     Returns:
         An object with ``render(q, camera)``, ``visible(q, camera, depth)``, ``name``.
@@ -104,7 +108,7 @@ def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: Camera
             from projkin.sim.render.realistic import PlateLook, RealisticRenderer
 
             return RealisticRenderer(scene, plate=plate or PlateLook(), effects=effects or CameraEffects(), rng=rng,
-                                     samples=samples)
+                                     samples=samples, background_scale=background_scale)
         except (RuntimeError, ImportError, OSError, AttributeError) as e:  # AttributeError: an old MuJoCo
             message = f"realistic renderer unavailable, using the flat renderer: {' '.join(str(e).split())[:300]}"
             if notice is not None:

@@ -120,17 +120,36 @@ class PlateLook:
             raise ValueError(f"PlateLook.kind: expected 'discs' or 'aruco', got {self.kind!r}")
 
 
-def _mesh_obj(path: str) -> str:
-    """An ``.obj``/``.stl`` MuJoCo can read for mesh ``path`` (converted once and cached)."""
-    if path.lower().endswith((".stl", ".obj")):
-        return path
+#: Triangles kept per arm mesh for rendering. A CPU rasteriser pays for every triangle in every
+#: pass (the UR5's 96k triangles cost ~6 ms before a pixel is drawn); a few thousand per link
+#: keep the silhouette within a few millimetres, less than a pixel at the rig's distance.
+MAX_MESH_FACES = 4000
+
+
+def _decimated(mesh, max_faces: int):
+    """``mesh`` with at most ``max_faces`` triangles (quadric decimation), or unchanged when it is
+    small enough or the decimation library is not installed."""
+    if max_faces <= 0 or len(mesh.faces) <= max_faces:
+        return mesh
+    try:
+        return mesh.simplify_quadric_decimation(face_count=max_faces)
+    except (ImportError, ModuleNotFoundError, ValueError):  # fast-simplification missing: full mesh
+        return mesh
+
+
+def _mesh_obj(path: str, max_faces: int = MAX_MESH_FACES) -> str:
+    """An ``.obj`` MuJoCo can read for mesh ``path``, decimated to ``max_faces`` triangles
+    (converted once and cached)."""
     import trimesh
 
-    key = hashlib.sha1(f"{os.path.abspath(path)}:{os.path.getmtime(path)}".encode()).hexdigest()[:12]
+    key = hashlib.sha1(f"{os.path.abspath(path)}:{os.path.getmtime(path)}:{max_faces}".encode()).hexdigest()[:12]
     out = CACHE_DIR / f"{Path(path).stem}-{key}.obj"
     if not out.is_file():
-        CACHE_DIR.mkdir(parents=True, exist_ok=True)
         mesh = trimesh.load(path, force="mesh")
+        if path.lower().endswith((".stl", ".obj")) and len(mesh.faces) <= max_faces:
+            return path
+        CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        mesh = _decimated(mesh, max_faces)
         tmp = out.with_suffix(f".{os.getpid()}.tmp.obj")
         mesh.export(tmp, include_texture=False)
         os.replace(tmp, out)
@@ -163,14 +182,19 @@ def _geom_xml(g, index: int, assets: list[str]) -> str | None:
     return None
 
 
-def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
-    """Geoms of the plate in its own frame (z = normal, markers on the +z face at z = 0)."""
+def _plate_extent(points_plate: np.ndarray, look: PlateLook) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (2,), hi (2,)): the plate's rectangle in its own frame (x, y), metres."""
     xy = points_plate[:, :2]
     if look.kind == "discs":
         reach = look.disc_radius_m
     else:
         reach = 0.5 * look.tag_size_m * (1 + 2 / 6)  # a white quiet zone of one module
-    lo, hi = xy.min(axis=0) - reach - look.margin_m, xy.max(axis=0) + reach + look.margin_m
+    return xy.min(axis=0) - reach - look.margin_m, xy.max(axis=0) + reach + look.margin_m
+
+
+def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
+    """Geoms of the plate in its own frame (z = normal, markers on the +z face at z = 0)."""
+    lo, hi = _plate_extent(points_plate, look)
     c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     t = 0.004  # plate thickness
     base = colors.plate_black if look.kind == "discs" else colors.tag_white
@@ -228,8 +252,14 @@ class RealisticRenderer:
         plate: how the plate looks (discs or ArUco).
         effects: camera effects (the same for both cameras).
         rng: noise generator.
-        samples: multisampling of the offscreen buffer. 4 keeps disc centroids within ~0.03 px
-            at 2 m; 0 (aliased edges, ~0.07 px) renders about twice as fast on a CPU rasteriser.
+        samples: anti-aliasing samples per pixel on the marker plate: its image region is
+            rendered again ``round(√samples)`` times finer and averaged down (4: 2×2, disc
+            centroids within ~0.03 px at 2 m; 9: 3×3; 0 or 1: none, aliased edges, ~0.07 px). The
+            rest of the image is never supersampled: multisampling the whole frame doubled a
+            CPU rasteriser's time for pixels no detector looks at.
+        background_scale: resolution of the image outside the plate relative to the camera's
+            (1: full; 0.5, the live mode: a quarter of the pixels, upsampled; the plate is always
+            rendered at full resolution).
 
     Raises:
         RuntimeError: when no GL context can be made (see :func:`gl_available`).
@@ -241,10 +271,16 @@ class RealisticRenderer:
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
     colors: Look = field(default_factory=Look)
     samples: int = 4
+    background_scale: float = 1.0
     name: str = "realistic"
 
     def __post_init__(self) -> None:
         import mujoco
+
+        if not (isinstance(self.samples, (int, np.integer)) and 0 <= self.samples <= 64):
+            raise ValueError(f"samples: expected an integer in 0..64, got {self.samples!r}")
+        if not (np.isfinite(self.background_scale) and 0.1 <= self.background_scale <= 1.0):
+            raise ValueError(f"background_scale: expected a number in [0.1, 1], got {self.background_scale!r}")
 
         self._ctx_cls = _gl_context_class()
         self._mujoco = mujoco
@@ -252,6 +288,10 @@ class RealisticRenderer:
         T = plate.T_flange_plate
         # Markers in the plate's frame (z along the plate normal).
         self._points_plate = (plate.points_flange - T[:3, 3]) @ T[:3, :3]
+        lo, hi = _plate_extent(self._points_plate, self.plate)
+        # the plate's outline with its thickness (both faces), for the supersampled region
+        self._plate_outline = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                        for z in (0.0, -0.004)], float)
         assets: list[str] = []
         bodies: list[str] = []
         self._geom_names: list[str] = []
@@ -276,7 +316,7 @@ class RealisticRenderer:
   <compiler angle="radian"/>
   <visual>
     <global offwidth="{W0}" offheight="{H0}"/>
-    <quality shadowsize="0" offsamples="{self.samples}"/>
+    <quality shadowsize="0" offsamples="0"/>
     <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
     <map znear="0.01" zfar="50"/>
   </visual>
@@ -370,15 +410,81 @@ class RealisticRenderer:
         mujoco.mj_camlight(m, d)
         self._gl.make_current()
         mujoco.mjv_updateScene(m, d, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._mjv)
-        rect = mujoco.MjrRect(0, 0, W0, H0)
+        K0 = lens.K0
+        # the whole frame, at background_scale of the camera's resolution
+        if self.background_scale < 1.0:
+            w, h = max(int(round(W0 * self.background_scale)), 1), max(int(round(H0 * self.background_scale)), 1)
+            gray, zbuf = self._draw((0, 0, W0, H0), (w, h), K0, with_depth)
+            gray = cv2.resize(gray, (W0, H0), interpolation=cv2.INTER_LINEAR)
+            zbuf = None if zbuf is None else cv2.resize(zbuf, (W0, H0), interpolation=cv2.INTER_NEAREST)
+        else:
+            gray, zbuf = self._draw((0, 0, W0, H0), (W0, H0), K0, with_depth)
+        # the plate again, finer (anti-aliased marker edges) or at full resolution over a coarse frame
+        box = self._plate_box(q, camera, K0, (W0, H0))
+        factor = int(round(np.sqrt(self.samples))) if self.samples > 1 else 1
+        if box is not None:
+            x0, y0, bw, bh = box
+            # at most the buffer, and at most a third of a frame's pixels
+            factor = max(1, min(factor, self._size[0] // bw, self._size[1] // bh,
+                                int(np.sqrt(W0 * H0 / 3.0 / (bw * bh)))))
+            if factor > 1 or self.background_scale < 1.0:
+                fine, fz = self._draw(box, (bw * factor, bh * factor), K0, with_depth)
+                if factor > 1:
+                    fine = cv2.resize(fine, (bw, bh), interpolation=cv2.INTER_AREA)
+                    fz = None if fz is None else fz[factor // 2::factor, factor // 2::factor]
+                gray[y0:y0 + bh, x0:x0 + bw] = fine
+                if zbuf is not None:
+                    zbuf[y0:y0 + bh, x0:x0 + bw] = fz
+        depth = None if zbuf is None else self._linear_depth(zbuf)
+        return apply_effects(gray, depth, lens, self.effects, self.rng)
+
+    def _draw(self, box: tuple[int, int, int, int], size: tuple[int, int], K0: np.ndarray, with_depth: bool
+              ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Render the ideal image's pixels ``box (x0, y0, w, h)`` into ``size (w', h')`` pixels.
+
+        The GL frustum is set to exactly that window of the ideal pinhole ``K0`` (pixel edges at
+        half-integers), so a window is the same picture as the same pixels of the whole frame.
+
+        Returns:
+            ``(gray (h', w') float32, zbuf (h', w') float32 or None)``, rows top-down.
+        """
+        mujoco = self._mujoco
+        x0, y0, bw, bh = box
+        f, cx, cy = K0[0, 0], K0[0, 2], K0[1, 2]
+        for cam in (self._mjv.camera[0], self._mjv.camera[1]):
+            n = cam.frustum_near
+            left, right = (x0 - 0.5 - cx) / f * n, (x0 + bw - 0.5 - cx) / f * n
+            cam.frustum_center = 0.5 * (left + right)
+            cam.frustum_width = 0.5 * (right - left)
+            cam.frustum_top = -(y0 - 0.5 - cy) / f * n
+            cam.frustum_bottom = -(y0 + bh - 0.5 - cy) / f * n
+        rect = mujoco.MjrRect(0, 0, int(size[0]), int(size[1]))
         mujoco.mjr_render(rect, self._mjv, self._mjr)
-        rgb = np.empty((H0, W0, 3), np.uint8)
-        zbuf = np.empty((H0, W0), np.float32) if with_depth else None
+        rgb = np.empty((rect.height, rect.width, 3), np.uint8)
+        zbuf = np.empty((rect.height, rect.width), np.float32) if with_depth else None
         mujoco.mjr_readPixels(rgb, zbuf, rect, self._mjr)
         # GL rows run bottom-up: flip once, in the gray conversion's output
         gray = cv2.flip(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), 0).astype(np.float32)
-        depth = None if zbuf is None else self._linear_depth(zbuf[::-1])
-        return apply_effects(gray, depth, lens, self.effects, self.rng)
+        return gray, (None if zbuf is None else np.ascontiguousarray(zbuf[::-1]))
+
+    def _plate_box(self, q: np.ndarray, camera: CameraView, K0: np.ndarray, size: tuple[int, int]
+                   ) -> tuple[int, int, int, int] | None:
+        """The ideal image's pixel window ``(x0, y0, w, h)`` holding the plate (a few pixels of
+        margin for blur and the lens remap), or None when the plate is not in front of the camera."""
+        T = self.scene.robot.T_world_flange(q) @ self.scene.plate.T_flange_plate
+        world = self._plate_outline @ T[:3, :3].T + T[:3, 3]
+        Tc = np.asarray(camera.T_world_camera, float)
+        pc = (world - Tc[:3, 3]) @ Tc[:3, :3]
+        if (pc[:, 2] <= 0.02).any():
+            return None
+        uv = pc[:, :2] / pc[:, 2:] * K0[0, 0] + K0[:2, 2]
+        pad = 4
+        x0, y0 = np.floor(uv.min(axis=0)).astype(int) - pad
+        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + pad + 1
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, size[0]), min(y1, size[1])
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return None
+        return int(x0), int(y0), int(x1 - x0), int(y1 - y0)
 
     def _linear_depth(self, zbuf: np.ndarray) -> np.ndarray:
         # Reversed-Z buffer (mjDEPTH_ZEROFAR) back to metres, as mujoco.Renderer does.
