@@ -17,9 +17,10 @@ from app.lab_state import ROBOTS
 ROOT = Path(__file__).resolve().parents[1]
 
 
-# The project's own two arms on the default (realistic) images; every other arm on flat images:
-# on realistic ones a gripper in front of the plate (the Panda's hand) hides markers.
-RENDERERS = {robot: "realistic" if robot in ("rx90", "ur5") else "flat" for robot in ROBOTS}
+# The project's own two arms and the Panda (a hand in front of the flange: the plate is mounted
+# beyond it) on the default (realistic) images; the other arms on flat images, which cost a third
+# of the CPU (a realistic run is ~12 s of CPU on 2 cores).
+RENDERERS = {robot: "realistic" if robot in ("rx90", "ur5", "panda") else "flat" for robot in ROBOTS}
 
 
 @pytest.mark.parametrize("robot", ROBOTS)

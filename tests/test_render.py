@@ -226,3 +226,41 @@ def test_fallback_to_flat_with_a_notice_when_no_gl_context():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("flat realistic renderer unavailable"), out.stdout
+
+
+def test_plate_clears_what_the_last_link_carries():
+    """The plate's offset along the tool axis comes from the arm's geometry: the Panda's hand
+    (its fingers reach ~0.22 m past the flange) pushes the tilted plate out beyond it; arms
+    with nothing in front of the flange keep the default 0.07 m."""
+    from projkin.sim.robot import load_robot
+    from projkin.sim.scene import flange_clearance, plate_standoff
+
+    panda = load_robot("panda")
+    reach = flange_clearance(panda)
+    assert 0.18 < reach < 0.3, reach
+    assert plate_standoff(panda) > reach + 0.04
+    for name in ("rx90", "ur5"):
+        assert plate_standoff(load_robot(name)) == pytest.approx(0.07)
+    scene = make_scene("panda", np.random.default_rng(1), random_rig=True)
+    T = scene.plate.T_flange_plate
+    assert T[2, 3] == pytest.approx(plate_standoff(panda))
+
+
+@needs_gl
+def test_panda_markers_are_not_hidden_by_its_hand():
+    """On the Panda's realistic scene, every marker is detectable in both cameras at the
+    reference configuration and found by the detector (its hand used to hide them)."""
+    scene = make_scene("panda", np.random.default_rng(1), random_rig=True)
+    r = make_renderer(scene, effects=CameraEffects(), rng=np.random.default_rng(0))
+    try:
+        q = scene.robot.q_reference
+        for view in camera_views(scene.rig):
+            view = small_view(view, 0.5)
+            view = CameraView(view.K, view.T_world_camera, (512, 384))
+            img, depth = r.render(q, view)
+            assert r.detectable(q, view, depth).all()
+            truth, _ = view.project(scene.markers_world(q))
+            found = detect_discs(img, truth, DetectorConfig(threshold=100.0))
+            assert np.isfinite(found).all() and np.median(np.hypot(*(found - truth).T)) < 0.15
+    finally:
+        r.close()

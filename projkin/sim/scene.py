@@ -94,6 +94,75 @@ def rig_view_direction(robot: SimRobot, plate: MarkerPlate, q=None) -> tuple[flo
     return azimuth, elevation
 
 
+def flange_clearance(robot: SimRobot) -> float:
+    """How far (metres, along the flange's z, the tool axis) the visual geometry carried by the
+    last joint reaches beyond the flange: a hand, a gripper's fingers, a tool. 0 without visuals.
+
+    Meshes are measured by their vertices, primitives by their bounding sphere.
+    """
+    vm = robot.visual_model
+    if vm is None:
+        return 0.0
+    q = robot.q_reference
+    T_inv = np.linalg.inv(robot.T_world_flange(q))
+    placements = robot.geometry_placements(q)
+    joint = robot.model.frames[robot.flange_frame_id].parentJoint
+    reach = 0.0
+    for g in vm.geometryObjects:
+        if g.parentJoint != joint:
+            continue
+        T = T_inv @ placements[g.name]
+        points = _geometry_points(g)
+        if points is None:  # a primitive: its extent along the flange's z
+            z = T[2, 3] + _extent_along(g.geometry, T[2, :3])
+        else:
+            z = float((points @ T[2, :3] + T[2, 3]).max())
+        reach = max(reach, z)
+    return float(reach)
+
+
+def _geometry_points(g) -> np.ndarray | None:
+    """(N, 3) vertices of a mesh geometry in its own frame (scaled), None for a primitive."""
+    path = getattr(g, "meshPath", "")
+    if not path or not type(g.geometry).__name__.startswith("BVH"):
+        return None
+    try:
+        import trimesh
+
+        return np.asarray(trimesh.load(path, force="mesh").vertices, float) * np.asarray(g.meshScale, float)
+    except (ValueError, OSError):  # an unreadable mesh: fall back to nothing rather than fail the scene
+        return None
+
+
+def _extent_along(geometry, d: np.ndarray) -> float:
+    """Half-extent of a primitive (centred, axis along its own z) along unit direction ``d`` (3,)
+    given in its own frame; a sphere's radius for an unknown kind's ``radius``, else 0."""
+    kind = type(geometry).__name__
+    dz = abs(float(d[2]))
+    if kind == "Sphere":
+        return float(geometry.radius)
+    if kind == "Cylinder":
+        return float(geometry.halfLength * dz + geometry.radius * np.sqrt(max(1.0 - dz * dz, 0.0)))
+    if kind == "Capsule":
+        return float(geometry.halfLength * dz + geometry.radius)
+    if kind == "Box":
+        return float(np.abs(d) @ np.asarray(geometry.halfSide, float))
+    return float(getattr(geometry, "radius", 0.0))
+
+
+def plate_standoff(robot: SimRobot, *, width: float = 0.11, tilt_deg: float | None = None,
+                   default: float = 0.07, clearance: float = 0.01) -> float:
+    """Distance of the plate's centre from the flange along the tool axis: ``default`` unless the
+    tilted plate's nearest corner would then come within ``clearance`` of what the last link
+    carries (:func:`flange_clearance`: a hand, a gripper's fingers) — which would hide its
+    markers —, then as far out as needed."""
+    from projkin.sim.markers import DEFAULT_TILT_DEG
+
+    tilt = np.deg2rad(DEFAULT_TILT_DEG if tilt_deg is None else tilt_deg)
+    half_depth = 0.5 * width * np.sqrt(2.0) * abs(np.sin(tilt))  # the square's corner, tilted
+    return float(max(default, flange_clearance(robot) + half_depth + clearance))
+
+
 def make_scene(robot_name: str = "rx90", rng: np.random.Generator | None = None,
                random_rig: bool = False, *, n_markers: int = 4, non_coplanar: bool = False,
                distance: float = 2.0, robot: SimRobot | None = None,
@@ -126,8 +195,9 @@ def make_scene(robot_name: str = "rx90", rng: np.random.Generator | None = None,
             rng = np.random.default_rng()
         robot = load_robot(robot_name, rng=rng)
     if plate is None:
+        # the plate clears a hand or tool the last link carries (decided from its geometry)
         plate = default_plate(n_markers, rng=rng if random_rig else None,
-                              non_coplanar=non_coplanar)
+                              non_coplanar=non_coplanar, standoff=plate_standoff(robot))
     look_at = plate.points_world(robot.T_world_flange(robot.q_reference)).mean(axis=0)
     azimuth, elevation = rig_view_direction(robot, plate)
     if random_rig:
