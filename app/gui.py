@@ -106,7 +106,9 @@ class LabGui:
         self.server = api  # a ClientHandle or the ViserServer: both have .gui and .scene
         self.lab = lab
         lab.render_budget_s = 0.5  # a live lab falls back to flat images rather than lag
-        lab.render_samples = 0  # live: ~2x faster realistic images, centroids ~0.07 px instead of ~0.03
+        # live: the frame at half resolution around a full-resolution, anti-aliased plate (~0.6x the
+        # time of full quality, the same ~0.03 px centroids)
+        lab.render_background_scale = 0.5
         self.scene = scene
         self.may_drive = may_drive or (lambda _client_id: True)
         self.options = ViewOptions()

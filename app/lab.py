@@ -183,9 +183,14 @@ class Lab:
     #: to the flat renderer with a notice, so a crowded server stays responsive (the GUI sets it;
     #: None, for scripted runs, never switches).
     render_budget_s: float | None = None
-    #: Multisampling of the realistic renderer: 4 for accurate disc centroids (scripted runs), 0
-    #: renders a pair about twice as fast (the live GUI sets it).
+    #: Anti-aliasing samples on the realistic renderer's marker plate (4: accurate disc centroids).
     render_samples: int = 4
+    #: The realistic renderer's resolution outside the plate: 1 (scripted runs) or 0.5 (the live
+    #: GUI sets it: a quarter of the pixels, the plate still at full resolution).
+    render_background_scale: float = 1.0
+
+    def _renderer_key(self) -> tuple:
+        return self.renderer_kind, self.render_samples, self.render_background_scale
 
     def _make_renderer(self) -> None:
         old = getattr(self, "renderer", None)
@@ -194,8 +199,8 @@ class Lab:
         # Its own noise generator: targets and plans (self.rng) stay those of the flat renderer.
         self.renderer = make_renderer(self.scene, self.renderer_kind, rng=np.random.default_rng([self.state.settings.seed, 7]),
                                       notice=lambda m: self.notify(None, "Renderer", m),
-                                      samples=self.render_samples)
-        self._renderer_built = (self.renderer_kind, self.render_samples)
+                                      samples=self.render_samples, background_scale=self.render_background_scale)
+        self._renderer_built = self._renderer_key()
         self._render_times: list[float] = []
 
     def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None) -> Frame:
@@ -208,7 +213,7 @@ class Lab:
         """
         q = np.asarray(q, dtype=float)
         X = self.scene.markers_world(q)
-        if (self.renderer_kind, self.render_samples) != self._renderer_built:  # the View option changed
+        if self._renderer_key() != self._renderer_built:  # the View option changed
             self._make_renderer()
         realistic = self.renderer.name == "realistic"
         if realistic:

@@ -48,3 +48,21 @@ def test_lab_falls_back_to_flat_when_the_realistic_pairs_are_too_slow(monkeypatc
         assert any("switched to the flat renderer" in body for _, _, body in lab.pop_notices())
     finally:
         lab.close()
+
+
+@pytest.mark.skipif(not GL_OK, reason=f"no GL context: {GL_WHY}")
+def test_live_mode_keeps_the_detections_of_full_quality(monkeypatch):
+    """The live GUI's renderer (the frame at half resolution, the plate at full): the same
+    detections as full quality to within a few hundredths of a pixel."""
+    monkeypatch.setattr(Lab, "renderer_kind", "realistic")
+    lab = Lab(LabSettings(robot="rx90", seed=1))
+    try:
+        q = lab.robot.q_reference
+        full = lab.capture(q).detections
+        lab.render_background_scale = 0.5
+        live = lab.capture(q)
+        assert lab.renderer.background_scale == 0.5
+        assert np.isfinite(live.detections).all()
+        assert np.median(np.linalg.norm(live.detections - full, axis=-1)) < 0.05
+    finally:
+        lab.close()
