@@ -228,29 +228,37 @@ def test_fallback_to_flat_with_a_notice_when_no_gl_context():
     assert out.stdout.startswith("flat realistic renderer unavailable"), out.stdout
 
 
-def test_plate_clears_what_the_last_link_carries():
-    """The plate's offset along the tool axis comes from the arm's geometry: the Panda's hand
-    (its fingers reach ~0.22 m past the flange) pushes the tilted plate out beyond it; arms
-    with nothing in front of the flange keep the default 0.07 m."""
-    from projkin.sim.robot import load_robot
-    from projkin.sim.scene import flange_clearance, plate_standoff
+@pytest.fixture(scope="module")
+def panda_scene():
+    return make_scene("panda", np.random.default_rng(1), random_rig=True)
 
-    panda = load_robot("panda")
+
+def test_plate_clears_what_the_last_link_carries(scene, panda_scene):
+    """The plate's offset along the tool axis comes from the arm's geometry: the Panda's hand
+    (its fingers reach ~0.22 m past the flange) pushes the tilted plate out beyond it; an arm
+    with nothing in front of the flange (the RX90) keeps the default 0.07 m; a flange whose z
+    points back into the arm (the Kinova's) gets the plate on its -z side, beyond the fingers."""
+    from projkin.sim.robot import load_robot
+    from projkin.sim.scene import flange_clearance, plate_standoff, tool_side
+
+    panda = panda_scene.robot
     reach = flange_clearance(panda)
     assert 0.18 < reach < 0.3, reach
     assert plate_standoff(panda) > reach + 0.04
-    for name in ("rx90", "ur5"):
-        assert plate_standoff(load_robot(name)) == pytest.approx(0.07)
-    scene = make_scene("panda", np.random.default_rng(1), random_rig=True)
-    T = scene.plate.T_flange_plate
-    assert T[2, 3] == pytest.approx(plate_standoff(panda))
+    assert panda_scene.plate.T_flange_plate[2, 3] == pytest.approx(plate_standoff(panda))
+    assert plate_standoff(scene.robot) == pytest.approx(0.07)
+    assert scene.plate.T_flange_plate[2, 3] == pytest.approx(0.07)
+    kinova = load_robot("kinova")
+    assert tool_side(kinova) == -1 and tool_side(panda) == 1 and tool_side(scene.robot) == 1
+    T = make_scene("kinova", np.random.default_rng(1), robot=kinova, random_rig=True).plate.T_flange_plate
+    assert T[2, 3] < -(flange_clearance(kinova, -1) + 0.04) and T[2, 2] < -0.5
 
 
 @needs_gl
-def test_panda_markers_are_not_hidden_by_its_hand():
+def test_panda_markers_are_not_hidden_by_its_hand(panda_scene):
     """On the Panda's realistic scene, every marker is detectable in both cameras at the
-    reference configuration and found by the detector (its hand used to hide them)."""
-    scene = make_scene("panda", np.random.default_rng(1), random_rig=True)
+    reference configuration and found by the detector (its hand used to hide marker 1)."""
+    scene = panda_scene
     r = make_renderer(scene, effects=CameraEffects(), rng=np.random.default_rng(0))
     try:
         q = scene.robot.q_reference

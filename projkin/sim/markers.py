@@ -67,7 +67,7 @@ def rotation_y(angle: float) -> np.ndarray:
 def default_plate(n_markers: int = 4, rng: np.random.Generator | None = None, *,
                   width: float = 0.11, standoff: float = 0.07, tilt_deg: float = DEFAULT_TILT_DEG,
                   off_axis: float = 0.03, non_coplanar: bool = False,
-                  jitter: float = 0.003) -> MarkerPlate:
+                  jitter: float = 0.003, side: int = 1) -> MarkerPlate:
     """A square marker plate, tilted and off the last joint axis.
 
     The plate centre sits ``standoff`` along the tool axis (flange z) and ``off_axis`` along
@@ -83,6 +83,8 @@ def default_plate(n_markers: int = 4, rng: np.random.Generator | None = None, *,
         tilt_deg: tilt of the plate about the flange y axis in degrees.
         off_axis: distance of the plate centre from the tool axis.
         non_coplanar: raise every other marker by ``width / 4`` out of the plate plane.
+        side: +1 mounts the plate on the flange's +z side (the usual tool axis), -1 on its -z
+            side (flanges whose z points back into the arm), turned half a turn about x.
 
     Returns:
         MarkerPlate with ``points_flange (M, 3)``.
@@ -100,8 +102,12 @@ def default_plate(n_markers: int = 4, rng: np.random.Generator | None = None, *,
         p[:, :2] += rng.uniform(-jitter, jitter, (n, 2))
     if non_coplanar:
         p[1::2, 2] = width / 4
+    if side not in (1, -1):
+        raise ValueError(f"side must be +1 or -1, got {side!r}")
     T = np.eye(4)
     T[:3, :3] = rotation_y(np.deg2rad(tilt_deg))
     T[:3, 3] = [off_axis, 0.0, standoff]
+    if side == -1:
+        T = np.diag([1.0, -1.0, -1.0, 1.0]) @ T
     points = p @ T[:3, :3].T + T[:3, 3]
     return MarkerPlate(points_flange=points, T_flange_plate=T, width=float(width))

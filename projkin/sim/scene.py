@@ -94,11 +94,24 @@ def rig_view_direction(robot: SimRobot, plate: MarkerPlate, q=None) -> tuple[flo
     return azimuth, elevation
 
 
-def flange_clearance(robot: SimRobot) -> float:
-    """How far (metres, along the flange's z, the tool axis) the visual geometry carried by the
+def tool_side(robot: SimRobot, *, margin: float = 0.05) -> int:
+    """+1 when the flange's z points away from the arm (the usual tool axis), -1 when the arm's
+    other joints lie on average more than ``margin`` metres along +z (a flange frame whose z
+    points back into the arm, as on the Kinova's and Talos' wrists), from the reference pose."""
+    q = robot.q_reference
+    T_inv = np.linalg.inv(robot.T_world_flange(q))
+    J = robot.joint_placements(q)
+    if len(J) < 2:
+        return 1
+    z = np.array([(T_inv @ T)[2, 3] for T in J[:-1]])
+    return -1 if z.mean() > margin else 1
+
+
+def flange_clearance(robot: SimRobot, side: int = 1) -> float:
+    """How far (metres, along ``side`` times the flange's z) the visual geometry carried by the
     last joint reaches beyond the flange: a hand, a gripper's fingers, a tool. 0 without visuals.
 
-    Meshes are measured by their vertices, primitives by their bounding sphere.
+    Meshes are measured by their vertices, primitives by their extent along that axis.
     """
     vm = robot.visual_model
     if vm is None:
@@ -111,7 +124,7 @@ def flange_clearance(robot: SimRobot) -> float:
     for g in vm.geometryObjects:
         if g.parentJoint != joint:
             continue
-        T = T_inv @ placements[g.name]
+        T = np.diag([1.0, 1.0, float(side), 1.0]) @ T_inv @ placements[g.name]
         points = _geometry_points(g)
         if points is None:  # a primitive: its extent along the flange's z
             z = T[2, 3] + _extent_along(g.geometry, T[2, :3])
@@ -122,10 +135,14 @@ def flange_clearance(robot: SimRobot) -> float:
 
 
 def _geometry_points(g) -> np.ndarray | None:
-    """(N, 3) vertices of a mesh geometry in its own frame (scaled), None for a primitive."""
-    path = getattr(g, "meshPath", "")
-    if not path or not type(g.geometry).__name__.startswith("BVH"):
+    """(N, 3) vertices of a mesh geometry in its own frame (as loaded, scale applied), None for
+    a primitive."""
+    if not type(g.geometry).__name__.startswith("BVH"):
         return None
+    vertices = getattr(g.geometry, "vertices", None)
+    if vertices is not None:  # the mesh Pinocchio already loaded (scaled)
+        return np.asarray(vertices(), float).reshape(-1, 3)
+    path = getattr(g, "meshPath", "")
     try:
         import trimesh
 
@@ -150,7 +167,7 @@ def _extent_along(geometry, d: np.ndarray) -> float:
     return float(getattr(geometry, "radius", 0.0))
 
 
-def plate_standoff(robot: SimRobot, *, width: float = 0.11, tilt_deg: float | None = None,
+def plate_standoff(robot: SimRobot, *, side: int = 1, width: float = 0.11, tilt_deg: float | None = None,
                    default: float = 0.07, clearance: float = 0.01) -> float:
     """Distance of the plate's centre from the flange along the tool axis: ``default`` unless the
     tilted plate's nearest corner would then come within ``clearance`` of what the last link
@@ -160,7 +177,7 @@ def plate_standoff(robot: SimRobot, *, width: float = 0.11, tilt_deg: float | No
 
     tilt = np.deg2rad(DEFAULT_TILT_DEG if tilt_deg is None else tilt_deg)
     half_depth = 0.5 * width * np.sqrt(2.0) * abs(np.sin(tilt))  # the square's corner, tilted
-    return float(max(default, flange_clearance(robot) + half_depth + clearance))
+    return float(max(default, flange_clearance(robot, side) + half_depth + clearance))
 
 
 def make_scene(robot_name: str = "rx90", rng: np.random.Generator | None = None,
@@ -195,9 +212,11 @@ def make_scene(robot_name: str = "rx90", rng: np.random.Generator | None = None,
             rng = np.random.default_rng()
         robot = load_robot(robot_name, rng=rng)
     if plate is None:
-        # the plate clears a hand or tool the last link carries (decided from its geometry)
-        plate = default_plate(n_markers, rng=rng if random_rig else None,
-                              non_coplanar=non_coplanar, standoff=plate_standoff(robot))
+        # on the tool's side of the flange, clear of a hand or tool the last link carries
+        # (decided from the arm's geometry)
+        side = tool_side(robot)
+        plate = default_plate(n_markers, rng=rng if random_rig else None, non_coplanar=non_coplanar,
+                              standoff=plate_standoff(robot, side=side), side=side)
     look_at = plate.points_world(robot.T_world_flange(robot.q_reference)).mean(axis=0)
     azimuth, elevation = rig_view_direction(robot, plate)
     if random_rig:
