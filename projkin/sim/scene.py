@@ -95,16 +95,19 @@ def rig_view_direction(robot: SimRobot, plate: MarkerPlate, q=None) -> tuple[flo
 
 
 def tool_side(robot: SimRobot, *, margin: float = 0.05) -> int:
-    """+1 when the flange's z points away from the arm (the usual tool axis), -1 when the arm's
-    other joints lie on average more than ``margin`` metres along +z (a flange frame whose z
-    points back into the arm, as on the Kinova's and Talos' wrists), from the reference pose."""
+    """+1 when the flange's z is the tool axis (the usual case), -1 for a flange frame whose z
+    points back into the arm: the arm's other joints lie on average more than ``margin`` metres
+    along +z and what the last link carries (a hand, a gripper) reaches ``margin`` farther along
+    -z than along +z (the Kinova's and Talos' wrists), at the reference pose."""
     q = robot.q_reference
     T_inv = np.linalg.inv(robot.T_world_flange(q))
     J = robot.joint_placements(q)
     if len(J) < 2:
         return 1
     z = np.array([(T_inv @ T)[2, 3] for T in J[:-1]])
-    return -1 if z.mean() > margin else 1
+    if z.mean() > margin and flange_clearance(robot, -1) > flange_clearance(robot, 1) + margin:
+        return -1
+    return 1
 
 
 def flange_clearance(robot: SimRobot, side: int = 1) -> float:
