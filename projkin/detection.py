@@ -98,11 +98,15 @@ def _background(patch: np.ndarray, threshold: float) -> float:
 def local_threshold(image: np.ndarray, points: np.ndarray, window_px: int = 24) -> float | None:
     """A threshold halfway between the markers' peak and their dark surround, measured in windows
     around ``points (M, 2)`` (NaN rows skipped), so that a lit floor or arm elsewhere in the image
-    does not set it; None when no window shows a marker (contrast under 30 gray levels)."""
+    does not set it; None when no window shows a marker (contrast under 30 gray levels).
+
+    Markers are the brightest things on their plate: a window whose peak stays well below the
+    brightest window's (under half its contrast) holds no marker — a marker hidden by a gray
+    arm — and does not pull the threshold down to the arm's gray."""
     gray = _as_gray(image)
     H, W = gray.shape
     r = int(window_px)
-    levels = []
+    levels, peaks, floors = [], [], []
     for u, v in np.asarray(points, float).reshape(-1, 2):
         if not (np.isfinite(u) and np.isfinite(v)):
             continue
@@ -112,7 +116,13 @@ def local_threshold(image: np.ndarray, points: np.ndarray, window_px: int = 24) 
             lo, hi = np.percentile(patch, [10, 99.5])
             if hi - lo > 30:
                 levels.append(0.5 * (lo + hi))
-    return float(np.median(levels)) if levels else None
+                peaks.append(hi)
+                floors.append(lo)
+    if not levels:
+        return None
+    peaks, floors, levels = np.array(peaks), np.array(floors), np.array(levels)
+    keep = peaks - np.median(floors) >= 0.5 * (peaks.max() - np.median(floors))
+    return float(np.median(levels[keep]))
 
 
 def find_blobs(image: np.ndarray, config: DetectorConfig | None = None) -> np.ndarray:

@@ -293,3 +293,19 @@ def test_tag_refinement_rejects_a_pattern_that_does_not_match():
     good = refine_tag_corners(img, corners + 0.3, "DICT_4X4_50", 3)
     assert good is not None and np.abs(good - corners).max() < 0.1
     assert refine_tag_corners(img, corners, "DICT_4X4_50", 21) is None
+
+
+def test_local_threshold_ignores_a_window_whose_marker_is_hidden_by_a_gray_arm():
+    """Three windows see a hidden marker (black plate and a gray arm across it), one a white disc:
+    the threshold stays between black and white above the arm's gray, so the arm is no marker."""
+    from projkin.detection import local_threshold
+
+    img = np.full((200, 400), 10, np.uint8)
+    cv2.circle(img, (50, 100), 6, 240, -1)
+    for u in (150, 250, 350):
+        img[80:200, u - 30:u + 5] = 100  # the arm's gray over where the marker would be
+    pts = np.array([[50, 100], [150, 100], [250, 100], [350, 100]], float)
+    level = local_threshold(img, pts, 24)
+    assert 100 < level < 240, level
+    found = detect_markers(img, pts, DetectorConfig(threshold=level, window_px=24))
+    assert np.allclose(found[0], [50, 100], atol=0.1) and np.isnan(found[1:]).all()
