@@ -105,16 +105,19 @@ def apply_effects(gray: np.ndarray, depth: np.ndarray, lens: LensMap, effects: C
     Args:
         gray: (H0, W0) float32 ideal render, gray levels.
         depth: (H0, W0) float32 depth along the optical axis, metres, or None.
-        lens: from :func:`lens_map`.
+        lens: from :func:`lens_map`; None when ``gray`` is in the camera's pixels already.
         effects: blur, noise, exposure.
         rng: noise generator.
 
     Returns:
         ``(image (H, W) uint8, depth (H, W) float32 or None)``.
     """
-    img = cv2.remap(gray, lens.map_u, lens.map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    z = None if depth is None else cv2.remap(depth, lens.map_u, lens.map_v, cv2.INTER_NEAREST,
-                                             borderMode=cv2.BORDER_REPLICATE)
+    if lens is None:  # rendered in the camera's own pixels already
+        img, z = gray, depth
+    else:
+        img = cv2.remap(gray, lens.map_u, lens.map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        z = None if depth is None else cv2.remap(depth, lens.map_u, lens.map_v, cv2.INTER_NEAREST,
+                                                 borderMode=cv2.BORDER_REPLICATE)
     if effects.exposure != 1.0:
         img *= np.float32(effects.exposure)
     if effects.blur_px > 0:

@@ -394,8 +394,12 @@ class RealisticRenderer:
             ``(image (H, W) uint8 gray, depth (H, W) float32 metres along the optical axis)``.
         """
         mujoco = self._mujoco
-        lens = self.lens(camera)
-        W0, H0 = lens.render_size
+        K = np.asarray(camera.K, float)
+        # A pinhole camera without skew is drawn straight into its own pixels (the GL frustum
+        # takes any fx, fy, cx, cy); skew or lens distortion go through the ideal render and a remap.
+        direct = self.effects.k1 == 0.0 and self.effects.k2 == 0.0 and K[0, 1] == 0.0
+        lens = None if direct else self.lens(camera)
+        W0, H0 = tuple(camera.image_size) if direct else lens.render_size
         if self._size[0] < W0 or self._size[1] < H0:
             self._build((max(W0, self._size[0]), max(H0, self._size[1])))
         self._place(np.asarray(q, float))
@@ -404,13 +408,13 @@ class RealisticRenderer:
         T = np.asarray(camera.T_world_camera, float)
         m.cam_pos[0] = T[:3, 3]
         m.cam_quat[0] = _quat(T[:3, :3] @ np.diag([1.0, -1.0, -1.0]))
-        m.cam_fovy[0] = np.rad2deg(2 * np.arctan((H0 / 2) / lens.K0[1, 1]))
+        m.cam_fovy[0] = 45.0  # unused: _draw sets the frustum itself
         # Mocap bodies move with mj_kinematics; the camera and lights follow with mj_camlight.
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
         self._gl.make_current()
         mujoco.mjv_updateScene(m, d, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._mjv)
-        K0 = lens.K0
+        K0 = K if direct else lens.K0
         # the whole frame, at background_scale of the camera's resolution
         if self.background_scale < 1.0:
             w, h = max(int(round(W0 * self.background_scale)), 1), max(int(round(H0 * self.background_scale)), 1)
@@ -440,24 +444,25 @@ class RealisticRenderer:
 
     def _draw(self, box: tuple[int, int, int, int], size: tuple[int, int], K0: np.ndarray, with_depth: bool
               ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Render the ideal image's pixels ``box (x0, y0, w, h)`` into ``size (w', h')`` pixels.
+        """Render the pixels ``box (x0, y0, w, h)`` of the pinhole ``K0 (3, 3)`` (no skew) into
+        ``size (w', h')`` pixels.
 
-        The GL frustum is set to exactly that window of the ideal pinhole ``K0`` (pixel edges at
-        half-integers), so a window is the same picture as the same pixels of the whole frame.
+        The GL frustum is set to exactly that window of ``K0`` (pixel edges at half-integers), so
+        a window is the same picture as the same pixels of the whole frame.
 
         Returns:
             ``(gray (h', w') float32, zbuf (h', w') float32 or None)``, rows top-down.
         """
         mujoco = self._mujoco
         x0, y0, bw, bh = box
-        f, cx, cy = K0[0, 0], K0[0, 2], K0[1, 2]
+        fx, fy, cx, cy = K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2]
         for cam in (self._mjv.camera[0], self._mjv.camera[1]):
             n = cam.frustum_near
-            left, right = (x0 - 0.5 - cx) / f * n, (x0 + bw - 0.5 - cx) / f * n
+            left, right = (x0 - 0.5 - cx) / fx * n, (x0 + bw - 0.5 - cx) / fx * n
             cam.frustum_center = 0.5 * (left + right)
             cam.frustum_width = 0.5 * (right - left)
-            cam.frustum_top = -(y0 - 0.5 - cy) / f * n
-            cam.frustum_bottom = -(y0 + bh - 0.5 - cy) / f * n
+            cam.frustum_top = -(y0 - 0.5 - cy) / fy * n
+            cam.frustum_bottom = -(y0 + bh - 0.5 - cy) / fy * n
         rect = mujoco.MjrRect(0, 0, int(size[0]), int(size[1]))
         mujoco.mjr_render(rect, self._mjv, self._mjr)
         rgb = np.empty((rect.height, rect.width, 3), np.uint8)
@@ -477,7 +482,7 @@ class RealisticRenderer:
         pc = (world - Tc[:3, 3]) @ Tc[:3, :3]
         if (pc[:, 2] <= 0.02).any():
             return None
-        uv = pc[:, :2] / pc[:, 2:] * K0[0, 0] + K0[:2, 2]
+        uv = pc[:, :2] / pc[:, 2:] * np.diag(K0)[:2] + K0[:2, 2]
         pad = 4
         x0, y0 = np.floor(uv.min(axis=0)).astype(int) - pad
         x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + pad + 1
