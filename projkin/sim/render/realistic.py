@@ -401,7 +401,8 @@ class RealisticRenderer:
         lens = None if direct else self.lens(camera)
         W0, H0 = tuple(camera.image_size) if direct else lens.render_size
         if self._size[0] < W0 or self._size[1] < H0:
-            self._build((max(W0, self._size[0]), max(H0, self._size[1])))
+            # twice the frame: room for the plate's finer rendering close up (only the viewport is drawn)
+            self._build((max(2 * W0, self._size[0]), max(2 * H0, self._size[1])))
         self._place(np.asarray(q, float))
         m, d = self.model, self.data
         # MuJoCo's camera looks along its -z with y up; OpenCV's along +z with y down.
@@ -428,9 +429,9 @@ class RealisticRenderer:
         factor = int(round(np.sqrt(self.samples))) if self.samples > 1 else 1
         if box is not None:
             x0, y0, bw, bh = box
-            # at most the buffer, and at most a third of a frame's pixels
+            # at most the buffer, and at most two frames' pixels (a plate filling the view close up)
             factor = max(1, min(factor, self._size[0] // bw, self._size[1] // bh,
-                                int(np.sqrt(W0 * H0 / 3.0 / (bw * bh)))))
+                                int(np.sqrt(2.0 * W0 * H0 / (bw * bh)))))
             if factor > 1 or self.background_scale < 1.0:
                 fine, fz = self._draw(box, (bw * factor, bh * factor), K0, with_depth)
                 if factor > 1:
