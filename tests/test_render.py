@@ -67,6 +67,36 @@ def test_intrinsics_match_the_pinhole_projection(scene, renderer):
 
 
 @needs_gl
+def test_plate_supersampled_and_live_mode_background(scene):
+    """The plate's region is rendered finer (samples) and, in the live mode, at full resolution
+    over a half-resolution frame: discs as accurate as in the full-quality image, while the
+    frame outside the plate is the coarse one; bad settings raise."""
+    q = scene.robot.q_reference
+    view = small_view(camera_views(scene.rig)[0], 0.5)
+    view = CameraView(view.K, view.T_world_camera, (512, 384))
+    truth, _ = view.project(scene.markers_world(q))
+    imgs, errs = {}, {}
+    for name, samples, scale in (("full", 4, 1.0), ("aliased", 0, 1.0), ("live", 4, 0.5)):
+        r = make_renderer(scene, effects=CameraEffects(blur_px=0.0, noise=0.0), rng=np.random.default_rng(0),
+                          samples=samples, background_scale=scale)
+        try:
+            imgs[name] = r.render(q, view)[0].astype(float)
+        finally:
+            r.close()
+        errs[name] = np.median(np.hypot(*(detect_discs(imgs[name], truth, DetectorConfig(threshold=60.0)) - truth).T))
+    assert errs["full"] < 0.06 and errs["live"] < 0.06, errs
+    assert abs(errs["live"] - errs["full"]) < 0.01, errs
+    # away from the plate (the image's corners hold floor or background) the three agree up to resampling,
+    # and the live frame is the smoothed, coarse one
+    far = np.zeros(imgs["full"].shape, bool)
+    far[:40, :40] = far[-40:, -40:] = True
+    assert np.array_equal(imgs["full"][far], imgs["aliased"][far])
+    assert not np.array_equal(imgs["live"], imgs["full"])
+    with pytest.raises(ValueError, match="background_scale"):
+        make_renderer(scene, background_scale=2.0, notice=lambda m: None)
+
+
+@needs_gl
 def test_occluded_marker_is_not_visible_nor_detected(scene, renderer):
     """A box put between the camera and marker 0 hides it: visible() says so from the depth
     buffer and the detector finds nothing there, while the other markers stay visible."""
@@ -82,6 +112,33 @@ def test_occluded_marker_is_not_visible_nor_detected(scene, renderer):
     depth2[v - 6:v + 7, u - 6:u + 7] = z[0] - 0.3
     vis = renderer.visible(q, view, depth2)
     assert not vis[0] and vis[1:].all()
+
+
+@needs_gl
+def test_markers_seen_edge_on_are_not_detectable(scene, renderer):
+    """Facing the camera, each disc's minor axis is its pinhole size and every marker is
+    detectable; seen 88° from the plate normal they are foreshortened below the minimum: not
+    detectable, whatever the depth buffer says."""
+    from projkin.sim.rig import look_at_pose
+
+    q = scene.robot.q_reference
+    T_plate = scene.robot.T_world_flange(q) @ scene.plate.T_flange_plate
+    centre = scene.markers_world(q).mean(axis=0)
+    n = T_plate[:3, 2]
+    side = np.cross(n, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    sizes = {}
+    for angle in (0.0, 88.0):
+        a = np.deg2rad(angle)
+        view = CameraView(K, look_at_pose(centre + 0.8 * (np.cos(a) * n + np.sin(a) * side), centre), SIZE)
+        img, depth = renderer.render(q, view)
+        sizes[angle] = renderer.marker_size_px(q, view)
+        det = renderer.detectable(q, view, depth)
+        assert (det == (angle == 0.0)).all(), (angle, sizes[angle])
+    # 24 mm discs ~0.8 m away at f = 300 px: ~9 px across
+    assert np.all(np.abs(sizes[0.0] - 300.0 * 0.024 / 0.8) < 1.5), sizes[0.0]
+    assert np.all(sizes[88.0] < realistic.MIN_DISC_PX), sizes[88.0]
 
 
 @needs_gl
@@ -169,3 +226,49 @@ def test_fallback_to_flat_with_a_notice_when_no_gl_context():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("flat realistic renderer unavailable"), out.stdout
+
+
+@pytest.fixture(scope="module")
+def panda_scene():
+    return make_scene("panda", np.random.default_rng(1), random_rig=True)
+
+
+def test_plate_clears_what_the_last_link_carries(scene, panda_scene):
+    """The plate's offset along the tool axis comes from the arm's geometry: the Panda's hand
+    (its fingers reach ~0.22 m past the flange) pushes the tilted plate out beyond it; an arm
+    with nothing in front of the flange (the RX90) keeps the default 0.07 m; a flange whose z
+    points back into the arm (the Kinova's) gets the plate on its -z side, beyond the fingers."""
+    from projkin.sim.robot import load_robot
+    from projkin.sim.scene import flange_clearance, plate_standoff, tool_side
+
+    panda = panda_scene.robot
+    reach = flange_clearance(panda)
+    assert 0.18 < reach < 0.3, reach
+    assert plate_standoff(panda) > reach + 0.04
+    assert panda_scene.plate.T_flange_plate[2, 3] == pytest.approx(plate_standoff(panda))
+    assert plate_standoff(scene.robot) == pytest.approx(0.07)
+    assert scene.plate.T_flange_plate[2, 3] == pytest.approx(0.07)
+    kinova = load_robot("kinova")
+    assert tool_side(kinova) == -1 and tool_side(panda) == 1 and tool_side(scene.robot) == 1
+    T = make_scene("kinova", np.random.default_rng(1), robot=kinova, random_rig=True).plate.T_flange_plate
+    assert T[2, 3] < -(flange_clearance(kinova, -1) + 0.04) and T[2, 2] < -0.5
+
+
+@needs_gl
+def test_panda_markers_are_not_hidden_by_its_hand(panda_scene):
+    """On the Panda's realistic scene, every marker is detectable in both cameras at the
+    reference configuration and found by the detector (its hand used to hide marker 1)."""
+    scene = panda_scene
+    r = make_renderer(scene, effects=CameraEffects(), rng=np.random.default_rng(0))
+    try:
+        q = scene.robot.q_reference
+        for view in camera_views(scene.rig):
+            view = small_view(view, 0.5)
+            view = CameraView(view.K, view.T_world_camera, (512, 384))
+            img, depth = r.render(q, view)
+            assert r.detectable(q, view, depth).all()
+            truth, _ = view.project(scene.markers_world(q))
+            found = detect_discs(img, truth, DetectorConfig(threshold=100.0))
+            assert np.isfinite(found).all() and np.median(np.hypot(*(found - truth).T)) < 0.15
+    finally:
+        r.close()
