@@ -39,6 +39,7 @@ from app.render import compose
 from projkin.servo import ServoConfig
 from app.overlays import OverlayBuilder, ViewOptions
 from app.scene import LabScene
+from app.targets_gui import TargetsGui
 
 HELP_TRIALS = (
     "Each joint moves alone about the reference configuration Q while the others stay put; "
@@ -187,6 +188,7 @@ class LabGui:
             self.servo_why = gui.add_markdown("")
             gui.add_markdown(HELP_PLAYBACK)
             gui.add_markdown(HELP_SERVO)
+        self.hand = TargetsGui(self)  # ghost plate, picks, workpiece, target files
 
         with gui.add_folder("View", expand_by_default=False):
             self.show_frame = gui.add_checkbox("Show projective frame", True)
@@ -500,7 +502,7 @@ class LabGui:
         st = self.lab.state
         log = st.log
         if st.frame is None or not log.detections or st.phase == Phase.TRIALS:
-            return self.overlays.display_images(self.options)
+            return self.hand.decorate(self.overlays.display_images(self.options))
         k = len(log.detections) if st.view_index is None else st.view_index + 1
         trail = np.stack(log.detections[:k])  # (K, 2, M, 2)
         out = []
@@ -510,7 +512,7 @@ class LabGui:
                 ov.caption = f"{ov.caption}  |  replay: period {st.view_index + 1} of {log.iterations}"
             roi = self.overlays.roi(c) if self.options.zoom else None
             out.append(compose(st.frame.images[c], ov, scale=self.options.scale, roi=roi))
-        return out
+        return self.hand.decorate(out)
 
     def disabled_reasons(self) -> dict[str, str]:
         """Why each disabled button is disabled (empty for an enabled one), in words."""
@@ -536,7 +538,7 @@ class LabGui:
         elif not can_target:
             out["Start servo"] = no_model
         else:
-            out["Start servo"] = "" if st.targets is not None else no_target
+            out["Start servo"] = no_target if st.targets is None else self.hand.start_reason()
         out["Stop servo"] = "" if ph == Phase.SERVOING else "the servo is not running"
         out["Race all methods"] = out["Start servo"]
         out["Back to start"] = busy or ("" if st.start_q is not None else "no servo run yet")
@@ -600,6 +602,7 @@ class LabGui:
 
         self._set("table", self.table, "content", self._table_md())
         self._set("metric_md", self.metric_md, "content", st.metric_md)
+        self.hand.update()
         self._update_plots()
         self._update_race()
         self.lesson_log.observe(lab)

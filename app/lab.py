@@ -32,6 +32,7 @@ from app.lab_state import (
     TrialPlan,
 )
 from app.planner import fixed_plan, plan_trials
+from app.target_tools import TargetTools
 from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
@@ -135,6 +136,7 @@ class Lab:
         st.status = f"Ready ({s.robot}, seed {s.seed}): press Run trial motions"
         self._servo = None
         self._trial_rows: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.target_tools = TargetTools(self)  # hand-set targets: ghost, picks, workpiece, files
         self._make_renderer()
         st.frame = self.capture(st.q)
         self._changed()
@@ -270,6 +272,7 @@ class Lab:
             self._paced_servo(time.perf_counter() if now is None else now)
         if self._metric_future is not None and self._metric_future.done():
             self._finish_metric()
+        self.target_tools.poll()
 
     def push(self, kind: CommandKind, payload=None, client_id: int | None = None) -> None:
         self.state.push(kind, payload, client_id)
@@ -303,6 +306,7 @@ class Lab:
             if st.targets is None:
                 raise ValueError("no target: press Random target (or set a goal configuration)")
             if st.phase != Phase.SERVOING:
+                self._refuse_unreachable()
                 self._start_servo()
         elif k == CommandKind.STOP_SERVO:
             if st.phase == Phase.SERVOING:
@@ -326,6 +330,8 @@ class Lab:
             self._start_race()
         elif k == CommandKind.SCRUB:
             self._scrub(cmd.payload)
+        elif k == CommandKind.TARGET_TOOL:
+            self.target_tools.handle(cmd.payload)
         elif k == CommandKind.METRIC:
             if st.model is None:
                 raise ValueError("no model yet: press Fit model first")
@@ -337,6 +343,7 @@ class Lab:
                 "trials": ("projkin-trials.json", self.trials_json),
                 "log": ("servo-log.csv", self.servo_log_csv),
                 "report": ("report.json", self.report_json),
+                "target": ("target.json", self.target_tools.target_json),
             }[cmd.payload]
             self._downloads.append((cmd.client_id, name, content()))
 
@@ -367,8 +374,9 @@ class Lab:
 
     @property
     def has_pending_output(self) -> bool:
-        """Downloads or notices wait to be delivered, or a metric upgrade is running."""
-        return bool(self._downloads or self._notices or self._metric_future is not None)
+        """Downloads or notices wait to be delivered, or a metric upgrade or target check is running."""
+        return bool(self._downloads or self._notices or self._metric_future is not None
+                    or self.target_tools.busy)
 
     @property
     def uploading(self) -> bool:
@@ -416,6 +424,12 @@ class Lab:
                     f"see the markers {med:.0f} px (median) from where the file has them (Reset to "
                     "the robot and seed it came from, or fit it and download the model)")
         return ""
+
+    def _refuse_unreachable(self) -> None:
+        """A hand-set target (ghost, picks, workpiece, file) the check found unreachable."""
+        why = self.target_tools.refusal()
+        if why:
+            raise ValueError(f"Start servo refused: {why}")
 
     def _require_model_for_servo(self) -> None:
         st = self.state
@@ -729,6 +743,7 @@ class Lab:
             raise ValueError(f"{lost} target markers are not visible at that goal configuration")
         st.goal_q = goal_q.copy()
         st.targets = frame.detections.copy()
+        self.target_tools.forget()
         st.log = ServoLog()
         st.race = {}
         st.view_index = None
@@ -795,6 +810,7 @@ class Lab:
             raise ValueError("no target: press Random target (or set a goal configuration)")
         if st.phase == Phase.SERVOING:
             raise ValueError("stop the servo before starting a race")
+        self._refuse_unreachable()
         if st.start_q is not None and st.log.iterations:
             st.q = st.start_q.copy()  # the race starts where the last run started
         st.start_q = st.q.copy()

@@ -432,19 +432,7 @@ def _write_line(stream: TextIO, obj: Any) -> None:
 
 def read_target(path: str, n_markers: int) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2), (M, 2) target images from ``{"left": [[u, v] | null, ...], "right": [...]}``."""
-    obj = pio.load_json(path, "target")
-    w = pio._Where(path)
-    if not isinstance(obj, dict):
-        raise ValueError(f'{path}: expected a JSON object {{"left": [...], "right": [...]}}, got {pio._show(obj)}')
-    out = []
-    for cam in ("left", "right"):
-        if cam not in obj:
-            raise w.key(cam).error(f"missing (expected {n_markers} target points [u, v] or null)")
-        out.append(pio.parse_points(obj[cam], w.key(cam), n_markers))
-    both = int((np.isfinite(out[0]).all(-1) & np.isfinite(out[1]).all(-1)).sum())
-    if both < pio.MIN_MARKERS:
-        raise ValueError(f"{path}: only {both} markers have a target in both images, need at least {pio.MIN_MARKERS}")
-    return out[0], out[1]
+    return _module("projkin.targets").parse_target(pio.load_json(path, "target"), path, n_markers)
 
 
 def read_joint_limits(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray]:

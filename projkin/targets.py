@@ -140,13 +140,92 @@ def check_target(model: ProjectiveModel, target_left: np.ndarray, target_right: 
     if not within:
         reasons.append("the configuration found is outside the joint limits")
     if not (np.isfinite(ik.error_px) and ik.error_px <= accept_px):
-        worst = int(np.nanargmax(np.nanmax(marker_err, axis=0))) if np.isfinite(marker_err).any() else -1
+        per_marker = np.where(np.isfinite(marker_err), marker_err, -np.inf).max(axis=0)
+        worst = int(np.argmax(per_marker)) if np.isfinite(per_marker).any() else -1
         why = f"no configuration reproduces the target: best {ik.error_px:.2f} px RMS (accepting {accept_px:.2f})"
         if worst >= 0:
-            why += f", marker {worst + 1} worst ({np.nanmax(marker_err[:, worst]):.1f} px)"
+            why += f", marker {worst} worst ({np.nanmax(marker_err[:, worst]):.1f} px)"
         if np.nanmax(epi) > max(2.0, accept_px):
             bad = int(np.nanargmax(epi))
-            why += f"; marker {bad + 1}'s pair is {epi[bad]:.1f} px off the epipolar geometry"
+            why += f"; marker {bad}'s pair is {epi[bad]:.1f} px off the epipolar geometry"
         reasons.append(why)
     return TargetCheck(not reasons, float(ik.error_px), ik.q, inside, within, epi, marker_err,
                        float(accept_px), reasons)
+
+
+@dataclass
+class SnappedTarget:
+    """The answer of `snap_target`: hand-picked points moved onto the model.
+
+    Attributes:
+        left, right: (M, 2) the snapped target: the model's images at ``check.q`` (every marker,
+            also those that were not picked).
+        moved_px: (2, M) how far each picked point moved (NaN where none was picked).
+        check: the `check_target` answer for the picked points.
+    """
+
+    left: np.ndarray
+    right: np.ndarray
+    moved_px: np.ndarray
+    check: TargetCheck
+
+
+def snap_target(model: ProjectiveModel, picked_left: np.ndarray, picked_right: np.ndarray,
+                **check_kwargs) -> SnappedTarget:
+    """The nearest stereo-consistent target to points picked by hand: the model's images at the
+    configuration that reproduces the picks best (`check_target`, same arguments). Every pair
+    of the answer lies on the model's epipolar geometry, and the arm can reach it (within the
+    limits given) when ``check.reachable`` is True.
+
+    Raises:
+        ValueError: as `check_target` (shapes, fewer than 3 markers picked in both images).
+    """
+    check = check_target(model, picked_left, picked_right, **check_kwargs)
+    left, right = predict(model, check.q[None])
+    snapped = np.stack([left[0], right[0]])
+    picked = np.stack([np.asarray(picked_left, float), np.asarray(picked_right, float)])
+    moved = np.linalg.norm(snapped - picked, axis=-1)  # NaN where nothing was picked
+    return SnappedTarget(snapped[0], snapped[1], moved, check)
+
+
+def epipolar_lines_in_right(model: ProjectiveModel, left: np.ndarray) -> np.ndarray:
+    """(M, 3) the line ``a u + b v + c = 0`` (with a² + b² = 1) in the right image on which the
+    partner of each left point ``left (M, 2)`` must lie, from the model's cameras; NaN rows
+    where a left point is missing. The guide for picking a target's right image by hand."""
+    F = fundamental_from_cameras(model.P_left, model.P_right)
+    x = np.asarray(left, float)
+    lines = np.c_[x, np.ones(len(x))] @ F.T
+    return lines / np.maximum(np.hypot(lines[:, :1], lines[:, 1:2]), 1e-300)
+
+
+def parse_target(obj, name: str, n_markers: int) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2), (M, 2) target images, NaN for ``null``, from the decoded JSON of a target file
+    ``{"left": [[u, v] | null, ...], "right": [...]}`` (docs/interface.md).
+
+    Raises:
+        ValueError: naming the file ``name`` and the field, for anything else, or fewer than
+            3 markers with a target in both images.
+    """
+    from . import io as pio
+
+    w = pio._Where(name)
+    if not isinstance(obj, dict):
+        raise ValueError(f'{name}: expected a JSON object {{"left": [...], "right": [...]}}, got {pio._show(obj)}')
+    out = []
+    for cam in ("left", "right"):
+        if cam not in obj:
+            raise w.key(cam).error(f"missing (expected {n_markers} target points [u, v] or null)")
+        out.append(pio.parse_points(obj[cam], w.key(cam), n_markers))
+    both = int((np.isfinite(out[0]).all(-1) & np.isfinite(out[1]).all(-1)).sum())
+    if both < pio.MIN_MARKERS:
+        raise ValueError(f"{name}: only {both} markers have a target in both images, need at least {pio.MIN_MARKERS}")
+    return out[0], out[1]
+
+
+def target_to_json(left: np.ndarray, right: np.ndarray) -> dict:
+    """The target file's content ``{"left": [[u, v] | null, ...], "right": [...]}``."""
+    def points(p):
+        return [None if not np.isfinite(x).all() else [round(float(x[0]), 4), round(float(x[1]), 4)]
+                for x in np.asarray(p, float)]
+
+    return {"left": points(left), "right": points(right)}

@@ -52,7 +52,7 @@ def test_unreachable_targets_say_why(case):
     bad[2, 1] += 40.0  # one marker of the right image moved off its epipolar line
     c = check_target(m, tl, bad)
     assert not c.reachable and c.error_px > 1.0
-    assert "marker 3" in c.reasons[0] and "epipolar" in c.reasons[0]
+    assert "marker 2" in c.reasons[0] and "epipolar" in c.reasons[0]  # 0-based, as the JSON and the images
     assert np.nanargmax(c.epipolar_px) == 2
     out = tl.copy()
     out[0] = [m.image_size[0] + 50.0, 100.0]
