@@ -30,10 +30,10 @@ HELP_HAND = (
     "view, then on the right one, on the orange epipolar line of its left point; the lab snaps "
     "the picks to the nearest target the model can reach. **Workpiece**: align the plate (the "
     "tool) with a mark (the paper's Fig 3). Every such target is checked by the model's "
-    "image-space IK first: 🟢 reachable, 🟠 nearly (a few px, or only past a joint limit), "
-    "🔴 not — Start servo then says why."
+    "image-space IK first; the ghost turns green (reachable), amber (nearly: a few px, or only "
+    "past a joint limit) or red (not) — and Start servo says why it refuses."
 )
-LEVEL_ICON = {"green": "🟢", "amber": "🟠", "red": "🔴", "checking": "⏳"}
+LEVEL_WORD = {"green": "● green", "amber": "● amber", "red": "● red", "checking": "… checking"}
 COLOR_PICK = (255, 255, 0)
 COLOR_GUIDE = (255, 140, 0)
 COLOR_SNAP = (255, 70, 200)
@@ -177,7 +177,7 @@ class TargetsGui:
         v = tools.verdict
         lines = []
         if tools.source and v is not None:
-            lines.append(f"{LEVEL_ICON[v.level]} **Target from {tools.source}**: {v.summary()}")
+            lines.append(f"**{LEVEL_WORD[v.level]} — target from {tools.source}**: {v.summary()}")
         if tools.refused:
             lines.append(f"⚠ {tools.refused}")
         self._set("verdict", self.verdict_md, "content", "\n\n".join(lines))

@@ -171,7 +171,7 @@ def test_dragging_the_ghost_sets_projected_targets_and_unreachable_is_refused(se
              "targets at the dragged ghost's projection", srv, lab)
     wait_for(lambda: tools.verdict.level == "green", 15, "a reachable verdict", srv, lab)
     wait_for(lambda: gui.hand.scene.box.color == (40, 200, 80) and not gui.start.disabled, 5, "green", srv)
-    assert "🟢" in gui.hand.verdict_md.content
+    assert "green" in gui.hand.verdict_md.content and "reachable" in gui.hand.verdict_md.content
 
     # Far out of the arm's reach (and of the cameras' view): red, and Start servo says why.
     T2 = T1.copy()

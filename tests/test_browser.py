@@ -178,3 +178,50 @@ def test_lab_in_a_real_browser_converges(tmp_path):
     finally:
         srv.stop()
     assert time.perf_counter() - t_start < 240
+
+
+@pytest.mark.timeout(180)
+def test_ghost_plate_posed_in_the_gui_and_servoed_to():
+    """A student fits the model, shows the ghost plate, types a new height into its pose
+    fields, sees the verdict, and servos the real plate onto the ghost."""
+    sync_playwright = _need_browser()
+    import numpy as np
+
+    from app.lab_state import Phase
+    from app.server import LabServer
+
+    srv = LabServer(port=0, verbose=False, animate=0).start()
+    try:
+        with sync_playwright() as p:
+            browser = _launch(p)
+            try:
+                page = browser.new_page(viewport={"width": 1600, "height": 1000})
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                page.goto(srv.url, timeout=90_000)
+                page.get_by_role("button", name="Run trial motions", exact=True).click(timeout=90_000)
+                page.get_by_role("button", name="Fit model", exact=True).click(timeout=90_000)
+                # Enabled once the model is fitted.
+                page.get_by_role("button", name="Ghost to the plate", exact=True).click(timeout=90_000)
+                tools = srv.lab.target_tools
+                page.get_by_text("target from the ghost plate").first.wait_for(timeout=30_000)
+                z0 = float(tools.T_ghost[2, 3])
+                page.get_by_text("Ghost pose", exact=True).first.click()
+                field = page.get_by_label("Ghost z (m)")
+                field.fill(f"{z0 - 0.04:.3f}")
+                field.press("Enter")
+                page.get_by_text("reachable (best IK error").first.wait_for(timeout=30_000)
+                assert abs(tools.T_ghost[2, 3] - (z0 - 0.04)) < 2e-3
+                assert tools.verdict.reachable, tools.verdict.summary()
+                page.get_by_role("button", name="Start servo", exact=True).click(timeout=30_000)
+                page.get_by_text("Converged").first.wait_for(timeout=60_000)
+                st = srv.lab.state
+                assert st.phase == Phase.CONVERGED, st.status
+                d = np.linalg.norm(srv.lab.scene.markers_world(st.q) - tools.ghost_markers_world(), axis=1)
+                assert d.max() < 3e-3, d
+                assert srv.loop_error is None
+                assert not errors, f"JavaScript errors in the page: {errors[:3]}"
+            finally:
+                browser.close()
+    finally:
+        srv.stop()
