@@ -187,10 +187,12 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
     sync_playwright = _need_browser()
     import numpy as np
 
-    from app.lab_state import Phase
+    from app.lab_state import LabSettings, Phase
     from app.server import LabServer
 
-    srv = LabServer(port=0, verbose=False, animate=0).start()
+    t = {"start": time.perf_counter()}
+    srv = LabServer(port=0, verbose=False, animate=0,
+                    settings=LabSettings(playback="as fast as possible")).start()
     try:
         with sync_playwright() as p:
             browser = _launch(p)
@@ -200,11 +202,13 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 page.on("pageerror", lambda e: errors.append(str(e)))
                 page.goto(srv.url, timeout=90_000)
                 page.get_by_role("button", name="Run trial motions", exact=True).click(timeout=90_000)
+                t["page"] = time.perf_counter()
                 page.get_by_role("button", name="Fit model", exact=True).click(timeout=90_000)
                 # Enabled once the model is fitted.
                 page.get_by_role("button", name="Ghost to the plate", exact=True).click(timeout=90_000)
                 tools = srv.lab.target_tools
                 page.get_by_text("target from the ghost plate").first.wait_for(timeout=30_000)
+                t["fitted"] = time.perf_counter()
                 z0 = float(tools.T_ghost[2, 3])
                 page.get_by_text("Ghost pose", exact=True).first.click()
                 field = page.get_by_label("Ghost z (m)")
@@ -215,6 +219,8 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 assert tools.verdict.reachable, tools.verdict.summary()
                 page.get_by_role("button", name="Start servo", exact=True).click(timeout=30_000)
                 page.get_by_text("Converged").first.wait_for(timeout=60_000)
+                t["converged"] = time.perf_counter()
+                print({k: round(v - t["start"], 1) for k, v in t.items()})
                 st = srv.lab.state
                 assert st.phase == Phase.CONVERGED, st.status
                 d = np.linalg.norm(srv.lab.scene.markers_world(st.q) - tools.ghost_markers_world(), axis=1)
