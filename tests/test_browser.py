@@ -214,9 +214,12 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 field = page.get_by_label("Ghost z (m)")
                 field.fill(f"{z0 - 0.04:.3f}")
                 field.press("Enter")
-                page.get_by_text("reachable (best IK error").first.wait_for(timeout=30_000)
-                assert abs(tools.T_ghost[2, 3] - (z0 - 0.04)) < 2e-3
+                t0 = time.perf_counter()  # the typed height reaches the lab, then its verdict
+                while not (abs(tools.T_ghost[2, 3] - (z0 - 0.04)) < 2e-3 and tools.verdict.level != "checking"):
+                    assert time.perf_counter() - t0 < 30, f"the typed pose never arrived: {srv.lab.state.status}"
+                    page.wait_for_timeout(100)
                 assert tools.verdict.reachable, tools.verdict.summary()
+                page.get_by_text("reachable (best IK error").first.wait_for(timeout=30_000)
                 page.get_by_role("button", name="Start servo", exact=True).click(timeout=30_000)
                 page.get_by_text("Converged").first.wait_for(timeout=60_000)
                 t["converged"] = time.perf_counter()
