@@ -20,6 +20,9 @@ from app.target_tools import TargetAction
 LEVEL_COLORS = {"green": (40, 200, 80), "amber": (255, 170, 0), "red": (230, 40, 40),
                 "checking": (160, 160, 170)}
 GHOST_OPACITY = 0.45
+#: While picking, the frustums' images are drawn this many times larger: a click on a few
+#: centimetres of image in the 3-D view would be too coarse.
+PICK_ZOOM = 2.5
 
 
 def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -140,7 +143,7 @@ class GhostScene:
         def _(event) -> None:
             if event.client is None:
                 return  # our own pose update coming back
-            self._push(event, "ghost_pose", pose_matrix(self.gizmo.wxyz, self.gizmo.position))
+            self._push(event, "ghost_drag", pose_matrix(self.gizmo.wxyz, self.gizmo.position))
 
         self.wp_nodes = []
         self._wp = None
@@ -152,6 +155,8 @@ class GhostScene:
     def _hook_frustums(self) -> None:
         """Clicks on the two frustums' images pick target points (when picking)."""
         self._frustums = list(self.lab_scene._frustums)
+        self._frustum_scale = [float(np.atleast_1d(f.scale)[0]) for f in self._frustums]
+        self._zoomed = False
         for c, f in enumerate(self._frustums):
             def on_click(event, c=c, f=f) -> None:
                 tools = self.lab.target_tools
@@ -197,6 +202,11 @@ class GhostScene:
         if self._frustums != list(self.lab_scene._frustums):
             self._hook_frustums()  # the frustums were rebuilt (Reset)
         tools = lab.target_tools
+        zoom = tools.pick_camera is not None
+        if zoom != self._zoomed:
+            self._zoomed = zoom
+            for f, s0 in zip(self._frustums, self._frustum_scale):
+                f.scale = s0 * (PICK_ZOOM if zoom else 1.0)
         show = tools.ghost_visible and tools.T_ghost is not None
         self.gizmo.visible = show
         if show and self._pose_version != tools.pose_version:

@@ -709,16 +709,20 @@ class Lab:
 
     # --- Targets and servo -------------------------------------------------------------------
 
+    def target_region(self, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (n,): ``fraction`` of every trial motion's interval about the reference
+        (the region the model was fitted on), or ±fraction/2 rad about it before any plan."""
+        st, r = self.state, self.robot
+        if st.plan is not None:
+            return (st.plan.reference_q + fraction * st.plan.intervals[:, 0],
+                    st.plan.reference_q + fraction * st.plan.intervals[:, 1])
+        return r.q_reference - fraction / 2, r.q_reference + fraction / 2
+
     def random_goal(self, max_tries: int = 500) -> np.ndarray:
         """A reachable goal: inside the region the trial motions covered, all markers visible,
         and far enough (in the images) from where the markers are now to be worth servoing."""
         st = self.state
-        r = self.robot
-        if st.plan is not None:
-            lo = st.plan.reference_q + 0.6 * st.plan.intervals[:, 0]
-            hi = st.plan.reference_q + 0.6 * st.plan.intervals[:, 1]
-        else:
-            lo, hi = r.q_reference - 0.3, r.q_reference + 0.3
+        lo, hi = self.target_region(0.6)
         now = self.scene.rig.project(self.scene.markers_world(st.q))
         for _ in range(max_tries):
             q = self.rng.uniform(lo, hi)

@@ -31,7 +31,7 @@ AMBER_FACTOR = 5.0
 #: about half a second, far too long for a loop that serves every browser.
 _CHECKS = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="target-check")
 
-ACTIONS = ("ghost_show", "ghost_pose", "ghost_to_plate", "pick_start", "pick", "pick_clear", "snap",
+ACTIONS = ("ghost_show", "ghost_pose", "ghost_drag", "ghost_to_plate", "pick_start", "pick", "pick_clear", "snap",
            "workpiece_show", "align", "load", "record")
 
 
@@ -41,7 +41,8 @@ class TargetAction:
 
     Attributes:
         kind: one of :data:`ACTIONS`.
-        value: ``ghost_show``/``workpiece_show``: bool; ``ghost_pose``: (4, 4) world pose of
+        value: ``ghost_show``/``workpiece_show``: bool; ``ghost_pose`` (typed, or set by a
+            script: the gizmo follows) and ``ghost_drag`` (from the gizmo): (4, 4) world pose of
             the ghost plate; ``pick``: (camera 0/1, (u, v) pixels); ``align``: the workpiece
             mark's index; ``load``: (file name, bytes); the others: None.
     """
@@ -211,6 +212,10 @@ class TargetTools:
         self._set_ghost(self.plate_pose(self.lab.state.q), "the ghost plate")
 
     def _ghost_pose(self, T) -> None:
+        self.pose_version += 1  # not from the gizmo: the gizmo goes there too
+        self._ghost_drag(T)
+
+    def _ghost_drag(self, T) -> None:
         T = np.asarray(T, float)
         if T.shape != (4, 4) or not np.isfinite(T).all() or np.abs(T[:3, 3]).max() > 100.0:
             raise ValueError("ghost plate: expected a finite 4×4 pose within 100 m of the origin")
@@ -415,12 +420,7 @@ def make_workpiece(lab, rng: np.random.Generator, n_marks: int = 3, max_tries: i
     workpiece box stands below them. Whether the *model* can reach each is for the check.
     """
     r = lab.robot
-    st = lab.state
-    if st.plan is not None:
-        lo = st.plan.reference_q + 0.5 * st.plan.intervals[:, 0]
-        hi = st.plan.reference_q + 0.5 * st.plan.intervals[:, 1]
-    else:
-        lo, hi = r.q_reference - 0.25, r.q_reference + 0.25
+    lo, hi = lab.target_region(0.5)
     qs = []
     for _ in range(max_tries):
         if not qs:

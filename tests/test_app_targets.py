@@ -193,6 +193,8 @@ def test_dragging_the_ghost_sets_projected_targets_and_unreachable_is_refused(se
         browser.set_value(h, round(v, 4))
     wait_for(lambda: tools.verdict.level == "green" and np.allclose(tools.T_ghost[:3, 3], T1[:3, 3], atol=1e-3),
              15, "the typed pose", srv, lab)
+    # The gizmo follows typed poses (a drag moves it in the browser itself).
+    wait_for(lambda: np.allclose(gui.hand.scene.gizmo.position, tools.T_ghost[:3, 3]), 5, "the gizmo", srv)
     wait_for(lambda: not gui.start.disabled, 5, "Start servo enabled", srv)
     browser.click(gui.start)
     wait_for(lambda: st.phase == Phase.CONVERGED, 30, "convergence", srv, lab)
@@ -213,6 +215,9 @@ def test_clicked_targets_snap_to_a_consistent_pair(served):
     picks[1, 3] = np.nan  # and one marker is not picked on the right
     browser.click(gui.hand.pick)
     wait_for(lambda: tools.pick_camera == 0, 5, "picking", srv, lab)
+    scale0 = gui.hand.scene._frustum_scale  # as the lab's scene made them
+    wait_for(lambda: all(float(f.scale) > 2 * s0 for f, s0 in zip(s.scene._frustums, scale0)), 5,
+             "the frustums' images enlarged for picking", srv)
 
     def click(c: int, uv) -> None:
         f = s.scene._frustums[c]
@@ -248,4 +253,6 @@ def test_clicked_targets_snap_to_a_consistent_pair(served):
     # ... towards the truth: the snap is nearer to it than the picks were.
     assert np.linalg.norm(snapped - truth, axis=-1).mean() < np.nanmean(hand)
     assert "moved" in gui.hand.pick_md.content
+    wait_for(lambda: all(abs(float(f.scale) - s0) < 1e-9 for f, s0 in zip(s.scene._frustums, scale0)),
+             5, "the frustums back to their size", srv)
     assert srv.loop_error is None

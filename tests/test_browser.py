@@ -51,6 +51,15 @@ def _need_browser():
     return sync_playwright
 
 
+def _open(browser, srv, width: int = 1600, height: int = 1000):
+    """A page on the lab and the list its JavaScript errors go to."""
+    page = browser.new_page(viewport={"width": width, "height": height})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(srv.url, timeout=90_000)
+    return page, errors
+
+
 def _new_session(srv, known: set, timeout_s: float = 60.0):
     """The lab the server built for the page that just opened."""
     t0 = time.perf_counter()
@@ -148,10 +157,7 @@ def test_lab_in_a_real_browser_converges(tmp_path):
         with sync_playwright() as p:
             browser = _launch(p)
             try:
-                page = browser.new_page(viewport={"width": 1600, "height": 1000})
-                errors: list[str] = []
-                page.on("pageerror", lambda e: errors.append(str(e)))
-                page.goto(srv.url, timeout=90_000)
+                page, errors = _open(browser, srv)
 
                 def click(label: str, timeout_ms: int) -> None:
                     # Playwright waits until the button exists and is enabled: the lab enables
@@ -183,7 +189,8 @@ def test_lab_in_a_real_browser_converges(tmp_path):
 @pytest.mark.timeout(180)
 def test_ghost_plate_posed_in_the_gui_and_servoed_to():
     """A student fits the model, shows the ghost plate, types a new height into its pose
-    fields, sees the verdict, and servos the real plate onto the ghost."""
+    fields, sees the verdict, and servos the real plate onto the ghost; then picks two target
+    points by clicking on the left camera frustum's image in the 3-D view."""
     sync_playwright = _need_browser()
     import numpy as np
 
@@ -197,10 +204,7 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
         with sync_playwright() as p:
             browser = _launch(p)
             try:
-                page = browser.new_page(viewport={"width": 1600, "height": 1000})
-                errors: list[str] = []
-                page.on("pageerror", lambda e: errors.append(str(e)))
-                page.goto(srv.url, timeout=90_000)
+                page, errors = _open(browser, srv)
                 page.get_by_role("button", name="Run trial motions", exact=True).click(timeout=90_000)
                 t["page"] = time.perf_counter()
                 page.get_by_role("button", name="Fit model", exact=True).click(timeout=90_000)
@@ -228,6 +232,33 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 assert st.phase == Phase.CONVERGED, st.status
                 d = np.linalg.norm(srv.lab.scene.markers_world(st.q) - tools.ghost_markers_world(), axis=1)
                 assert d.max() < 3e-3, d
+
+                # Picking on the left frustum's image: the view looks down the left camera's
+                # axis, so the canvas centre is the image shown's centre, up-left is up-left.
+                page.get_by_role("button", name="Pick target points", exact=True).click(timeout=30_000)
+                t0 = time.perf_counter()
+                while tools.pick_camera != 0:
+                    assert time.perf_counter() - t0 < 10, srv.lab.state.status
+                    page.wait_for_timeout(100)
+                T = srv.lab.views[0].T_world_camera
+                cam = srv._only().api.camera
+                cam.up_direction = tuple(-T[:3, 1])
+                cam.position = T[:3, 3] - 0.3 * T[:3, 2]
+                cam.look_at = T[:3, 3] + T[:3, 2]
+                page.wait_for_timeout(2000)
+                box = page.locator("canvas").first.bounding_box()
+                cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+                u0, v0, rw = srv.gui.hand.rois_shown[0]
+                W, H = srv.lab.image_size
+                for k, (dx, dy) in enumerate(((0, 0), (-60, -40))):
+                    page.mouse.click(cx + dx, cy + dy)
+                    t0 = time.perf_counter()
+                    while tools.pick_next <= k:
+                        assert time.perf_counter() - t0 < 10, "the click on the frustum never arrived"
+                        page.wait_for_timeout(100)
+                centre = tools.picks[0, 0]
+                assert np.abs(centre - [u0 + rw / 2, v0 + rw * H / W / 2]).max() < 0.02 * rw, centre
+                assert (tools.picks[0, 1] < centre - 5).all(), tools.picks[0, :2]
                 assert srv.loop_error is None
                 assert not errors, f"JavaScript errors in the page: {errors[:3]}"
             finally:
