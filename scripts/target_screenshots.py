@@ -91,6 +91,10 @@ def main() -> int:
             T_far = T.copy()
             T_far[:3, 3] += [0.0, 0.0, 0.5]
             act("ghost_pose", T_far)
+            # Farther back, both in view: the plate and its ghost out of reach above it.
+            middle = 0.5 * (plate + T_far[:3, 3])
+            cam.position = middle + 2.0 * (position - plate)
+            cam.look_at = middle + 0.25 * right
             page.wait_for_timeout(3000)
             page.screenshot(path=str(args.out / "ghost_unreachable.png"))
             print(args.out / "ghost_unreachable.png")
