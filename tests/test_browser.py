@@ -60,6 +60,14 @@ def _open(browser, srv, width: int = 1600, height: int = 1000):
     return page, errors
 
 
+def _poll(page, predicate, timeout_s: float, what: str) -> None:
+    """Wait, letting the page run, until the lab's state says so."""
+    t0 = time.perf_counter()
+    while not predicate():
+        assert time.perf_counter() - t0 < timeout_s, f"timed out waiting for {what}"
+        page.wait_for_timeout(100)
+
+
 def _new_session(srv, known: set, timeout_s: float = 60.0):
     """The lab the server built for the page that just opened."""
     t0 = time.perf_counter()
@@ -218,10 +226,9 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 field = page.get_by_label("Ghost z (m)")
                 field.fill(f"{z0 - 0.04:.3f}")
                 field.press("Enter")
-                t0 = time.perf_counter()  # the typed height reaches the lab, then its verdict
-                while not (abs(tools.T_ghost[2, 3] - (z0 - 0.04)) < 2e-3 and tools.verdict.level != "checking"):
-                    assert time.perf_counter() - t0 < 30, f"the typed pose never arrived: {srv.lab.state.status}"
-                    page.wait_for_timeout(100)
+                # The typed height reaches the lab, then its verdict.
+                _poll(page, lambda: abs(tools.T_ghost[2, 3] - (z0 - 0.04)) < 2e-3 and tools.verdict.level != "checking",
+                      30, "the typed pose")
                 assert tools.verdict.reachable, tools.verdict.summary()
                 page.get_by_text("reachable (best IK error").first.wait_for(timeout=30_000)
                 page.get_by_role("button", name="Start servo", exact=True).click(timeout=30_000)
@@ -236,10 +243,7 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 # Picking on the left frustum's image: the view looks down the left camera's
                 # axis, so the canvas centre is the image shown's centre, up-left is up-left.
                 page.get_by_role("button", name="Pick target points", exact=True).click(timeout=30_000)
-                t0 = time.perf_counter()
-                while tools.pick_camera != 0:
-                    assert time.perf_counter() - t0 < 10, srv.lab.state.status
-                    page.wait_for_timeout(100)
+                _poll(page, lambda: tools.pick_camera == 0, 10, "picking to start")
                 T = srv.lab.views[0].T_world_camera
                 cam = srv._only().api.camera
                 cam.up_direction = tuple(-T[:3, 1])
@@ -252,10 +256,7 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 W, H = srv.lab.image_size
                 for k, (dx, dy) in enumerate(((0, 0), (-60, -40))):
                     page.mouse.click(cx + dx, cy + dy)
-                    t0 = time.perf_counter()
-                    while tools.pick_next <= k:
-                        assert time.perf_counter() - t0 < 10, "the click on the frustum never arrived"
-                        page.wait_for_timeout(100)
+                    _poll(page, lambda: tools.pick_next > k, 10, "the click on the frustum")
                 centre = tools.picks[0, 0]
                 assert np.abs(centre - [u0 + rw / 2, v0 + rw * H / W / 2]).max() < 0.02 * rw, centre
                 assert (tools.picks[0, 1] < centre - 5).all(), tools.picks[0, :2]
