@@ -256,3 +256,36 @@ def test_clicked_targets_snap_to_a_consistent_pair(served):
     wait_for(lambda: all(abs(float(f.scale) - s0) < 1e-9 for f, s0 in zip(s.scene._frustums, scale0)),
              5, "the frustums back to their size", srv)
     assert srv.loop_error is None
+
+
+def test_workpiece_and_target_files_from_the_gui(served):
+    from fake_browser import upload
+
+    srv, browser, s = served
+    lab, gui, st = s.lab, s.gui, s.lab.state
+    tools = lab.target_tools
+    browser.set_value(gui.hand.workpiece, True)
+    wait_for(lambda: gui.hand.scene.wp_nodes and gui.hand.scene.wp_nodes[0].visible, 10, "the workpiece", srv, lab)
+    browser.set_value(gui.hand.mark, "B")
+    wait_for(lambda: gui.hand.mark.value == "B", 5, "the mark", srv)
+    browser.click(gui.hand.align)
+    wait_for(lambda: tools.source == "workpiece mark B" and tools.verdict.level != "checking", 15, "the alignment",
+             srv, lab)
+    T = tools.workpiece.plate_pose(1)
+    assert np.allclose(tools.T_ghost, T) and np.abs(st.targets - projected(lab, T)).max() < 1e-9
+    wait_for(lambda: np.allclose(gui.hand.scene.gizmo.position, T[:3, 3]), 5, "the gizmo on the mark", srv)
+
+    downloads = []
+    s.api.send_file_download = lambda name, data, **kw: downloads.append((name, data))
+    browser.click(gui.hand.save)
+    wait_for(lambda: downloads, 5, "the target file", srv)
+    name, data = downloads[0]
+    assert name == "target.json" and set(json.loads(data)) == {"left", "right"}
+    browser.click(gui.hand.record)
+    wait_for(lambda: tools.source.startswith("the current images"), 5, "Record target", srv, lab)
+    assert np.array_equal(st.targets, st.frame.detections)
+    upload(browser, gui.hand.load, "aligned.json", data)
+    wait_for(lambda: tools.source == "aligned.json" and tools.verdict.level == "green", 15, "the loaded target",
+             srv, lab)
+    assert np.abs(st.targets - projected(lab, T)).max() < 1e-3
+    assert srv.loop_error is None
