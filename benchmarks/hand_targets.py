@@ -1,0 +1,118 @@
+"""Hand-set targets in the lab: how close a workpiece alignment brings the real plate to the
+aligned pose, and how long the target check takes.
+
+For each robot and seed the lab runs its trial motions and fit (flat images, σ px of detection
+noise); then for each of the workpiece's marks it sets the alignment target (the plate at the
+mark's pose, projected through the simulated cameras), servoes with the lab's default gain and
+tolerance (0.25 px RMS) and measures, in the simulator, each marker's distance from where the
+aligned plate puts it (mm). The check's wall time (``projkin.targets.check_target`` through
+``app.target_tools.judge``) is timed on the reachable marks and on the same ghost 0.5 m higher
+(unreachable: the multistart IK tries all its restarts).
+
+    python benchmarks/hand_targets.py [--quick]
+
+Writes benchmarks/results/hand_targets.md and hand_targets.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("PROJKIN_RENDERER", "flat")
+
+from app.headless import _run_until  # noqa: E402
+from app.lab import Lab  # noqa: E402
+from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
+from app.target_tools import TargetAction, judge  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def run(robot: str, seed: int, sigma: float) -> list[dict]:
+    lab = Lab(LabSettings(robot=robot, seed=seed, sigma_px=sigma), animate=0)
+    try:
+        lab.push(CommandKind.RUN_TRIALS)
+        _run_until(lab, {Phase.TRIALS}, 300, "trial motions")
+        lab.push(CommandKind.FIT)
+        _run_until(lab, {Phase.FITTING}, 300, "fit")
+        tools = lab.target_tools
+        rows = []
+        for k in range(3):
+            lab.push(CommandKind.TARGET_TOOL, TargetAction("align", k))
+            lab.tick()
+            tools.finish()
+            T = tools.T_ghost.copy()
+            t0 = time.perf_counter()
+            judge(lab.state.model, lab.state.targets, q_start=lab.state.q, q_lower=lab.robot.q_lower,
+                  q_upper=lab.robot.q_upper)
+            t_reach = time.perf_counter() - t0
+            far = T.copy()
+            far[2, 3] += 0.5
+            uv = lab.scene.rig.project(tools.ghost_markers_world(far))
+            t0 = time.perf_counter()
+            far_verdict = judge(lab.state.model, uv, outside=~np.isfinite(uv).all(-1), q_start=lab.state.q,
+                                q_lower=lab.robot.q_lower, q_upper=lab.robot.q_upper)
+            t_far = time.perf_counter() - t0
+            row = {"robot": robot, "seed": seed, "sigma_px": sigma, "mark": tools.workpiece.marks[k],
+                   "verdict": tools.verdict.level, "far_verdict": far_verdict.level,
+                   "check_s": t_reach, "check_far_s": t_far}
+            if tools.verdict.reachable:
+                lab.push(CommandKind.START_SERVO)
+                _run_until(lab, {Phase.SERVOING}, 300, "servo")
+                d = 1e3 * np.linalg.norm(lab.scene.markers_world(lab.state.q) - tools.ghost_markers_world(T), axis=1)
+                row.update(converged=lab.state.phase == Phase.CONVERGED, periods=lab.state.log.iterations,
+                           error_px=lab.state.log.error_px[-1], rms_mm=float(np.sqrt(np.mean(d ** 2))),
+                           max_mm=float(d.max()))
+            rows.append(row)
+            print(row, flush=True)
+        return rows
+    finally:
+        lab.close()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="one robot, one seed, σ = 0.1 px")
+    args = ap.parse_args()
+    robots = ("rx90",) if args.quick else ("rx90", "ur5")
+    seeds = (0,) if args.quick else (0, 1, 2)
+    sigmas = (0.1,) if args.quick else (0.05, 0.1, 0.2)
+    rows = [r for robot in robots for seed in seeds for sigma in sigmas for r in run(robot, seed, sigma)]
+    RESULTS.mkdir(exist_ok=True)
+    name = "hand_targets_quick" if args.quick else "hand_targets"
+    (RESULTS / f"{name}.json").write_text(json.dumps(rows, indent=2) + "\n")
+    lines = ["# Workpiece alignment in the lab (flat images)", "",
+             "Per robot and noise σ: alignment runs (3 marks × seeds), how many the check found reachable and "
+             "the servo converged on, the markers' distance from the aligned pose after convergence (RMS over "
+             "markers, then median and worst run; worst single marker), and the check's wall time (median; "
+             "reachable marks, and the same ghost 0.5 m higher).", "",
+             "| robot | σ (px) | runs | reachable | converged | RMS mm (median / worst) | worst marker mm "
+             "| check s | unreachable check s (verdict) |",
+             "|:--|--:|--:|--:|--:|--:|--:|--:|--:|"]
+    for robot in robots:
+        for sigma in sigmas:
+            rs = [r for r in rows if r["robot"] == robot and r["sigma_px"] == sigma]
+            done = [r for r in rs if r.get("converged")]
+            rms = [r["rms_mm"] for r in done]
+            worst = max((r["max_mm"] for r in done), default=float("nan"))
+            far = sorted({r["far_verdict"] for r in rs})
+            lines.append(
+                f"| {robot} | {sigma:g} | {len(rs)} | {sum(r['verdict'] == 'green' for r in rs)} | {len(done)} | "
+                f"{np.median(rms):.2f} / {max(rms, default=float('nan')):.2f} | {worst:.2f} | "
+                f"{np.median([r['check_s'] for r in rs]):.3f} | "
+                f"{np.median([r['check_far_s'] for r in rs]):.2f} ({', '.join(far)}) |")
+    lines += ["", f"Machine: {os.cpu_count()} cores, shared; `python benchmarks/hand_targets.py"
+              f"{' --quick' if args.quick else ''}`."]
+    (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
