@@ -61,6 +61,7 @@ class TargetsGui:
         self.lab = lab = lab_gui.lab
         gui = lab_gui.server.gui
         self._last: dict = {}
+        self._hints: dict = {}
         self.rois_shown = [(0.0, 0.0, float(lab.image_size[0]))] * 2
         with gui.add_folder("Set the target by hand"):
             self.verdict_md = gui.add_markdown("")
@@ -190,10 +191,12 @@ class TargetsGui:
                 for h, x in zip(self.pose, pose_to_fields(tools.T_ghost)):
                     h.value = round(x, 4)
         no_model = "" if lab.model_drives_arm else "needs a model of this rig: press Fit model"
-        for key, h in (("to_plate", self.to_plate), ("pick", self.pick), ("align", self.align),
-                       ("record", self.record)):
+        for key, h in (("ghost_box", self.ghost), ("to_plate", self.to_plate), ("pick", self.pick),
+                       ("align", self.align), ("record", self.record), ("load", self.load),
+                       *((f"pose{i}", h) for i, h in enumerate(self.pose))):
+            hint = self._hints.setdefault(key, h.hint)  # its own hint while enabled
             self._set("d_" + key, h, "disabled", bool(no_model))
-            self._set("h_" + key, h, "hint", f"Disabled: {no_model}" if no_model else None)
+            self._set("h_" + key, h, "hint", f"Disabled: {no_model}" if no_model else hint)
         n_pairs = int(np.isfinite(tools.picks).all(-1).all(0).sum())
         self._set("d_snap", self.snap, "disabled", bool(no_model) or n_pairs < 3)
         self._set("d_save", self.save, "disabled", st.targets is None)
