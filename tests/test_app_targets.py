@@ -52,7 +52,8 @@ def test_workpiece_alignment_reaches_its_pose(lab: Lab):
     with pytest.raises(ValueError, match="mark 7"):
         act(lab, "workpiece_show", True)
         tools.workpiece.plate_pose(7)
-    for k in (0, 2):
+    dist = []
+    for k in range(3):
         act(lab, "align", k)
         T = tools.workpiece.plate_pose(k)
         assert np.allclose(tools.T_ghost, T)
@@ -62,9 +63,11 @@ def test_workpiece_alignment_reaches_its_pose(lab: Lab):
         _run_until(lab, {Phase.SERVOING}, 60, "servo")
         assert lab.state.phase == Phase.CONVERGED, lab.state.status
         # The simulator's markers against the aligned plate's: 0.25 px RMS in the images at
-        # ~2 m is about a millimetre in depth with this rig's baseline.
-        d = np.linalg.norm(lab.scene.markers_world(lab.state.q) - tools.ghost_markers_world(T), axis=1)
-        assert np.sqrt(np.mean(d ** 2)) < 1e-3 and d.max() < 2e-3, d
+        # ~2 m is about a millimetre in depth with this rig's baseline (benchmarks/hand_targets.py:
+        # 0.4 mm RMS median, 1.5 mm worst marker over 9 alignments at σ = 0.1 px).
+        dist.append(np.linalg.norm(lab.scene.markers_world(lab.state.q) - tools.ghost_markers_world(T), axis=1))
+    dist = np.array(dist)
+    assert np.sqrt(np.mean(dist ** 2)) < 1e-3 and dist.max() < 2e-3, dist
 
 
 def test_target_files_round_trip_and_record(lab: Lab):
