@@ -32,8 +32,8 @@ from app.lab_state import (
     TrialPlan,
 )
 from app.planner import fixed_plan, plan_trials
-from app.target_tools import TargetTools
 from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
+from app.target_tools import TargetTools
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.calibration import calibrate
@@ -136,9 +136,9 @@ class Lab:
         st.status = f"Ready ({s.robot}, seed {s.seed}): press Run trial motions"
         self._servo = None
         self._trial_rows: list[tuple[int, np.ndarray, np.ndarray]] = []
-        self.target_tools = TargetTools(self)  # hand-set targets: ghost, picks, workpiece, files
         self._make_renderer()
         st.frame = self.capture(st.q)
+        self.target_tools = TargetTools(self)  # hand-set targets: ghost, picks, workpiece, files
         self._changed()
 
     @property
