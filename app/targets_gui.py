@@ -185,7 +185,7 @@ class TargetsGui:
         self._set("ghost", self.ghost, "value", bool(tools.ghost_visible))
         self._set("wp", self.workpiece, "value", bool(tools.workpiece_visible))
         if tools.T_ghost is not None:
-            key = tools.T_ghost.tobytes()
+            key = (tools.T_ghost.tobytes(), tools.pose_version)  # a refused pose puts them back too
             if self._last.get("pose") != key:
                 self._last["pose"] = key
                 for h, x in zip(self.pose, pose_to_fields(tools.T_ghost)):
