@@ -33,6 +33,7 @@ from app.lab_state import (
 )
 from app.planner import PlanningRun, fit_and_plan, fixed_plan, plan_trials, planned_plan, probe_plan
 from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
+from app.target_tools import TargetTools
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.calibration import calibrate
@@ -140,6 +141,7 @@ class Lab:
         self._trial_label = "Trial motions"
         self._make_renderer()
         st.frame = self.capture(st.q)
+        self.target_tools = TargetTools(self)  # hand-set targets: ghost, picks, workpiece, files
         self._changed()
 
     @property
@@ -278,6 +280,7 @@ class Lab:
             self._paced_servo(time.perf_counter() if now is None else now)
         if self._metric_future is not None and self._metric_future.done():
             self._finish_metric()
+        self.target_tools.poll()
 
     def push(self, kind: CommandKind, payload=None, client_id: int | None = None) -> None:
         self.state.push(kind, payload, client_id)
@@ -316,6 +319,7 @@ class Lab:
             if st.targets is None:
                 raise ValueError("no target: press Random target (or set a goal configuration)")
             if st.phase != Phase.SERVOING:
+                self._refuse_unreachable()
                 self._start_servo()
         elif k == CommandKind.STOP_SERVO:
             if st.phase == Phase.SERVOING:
@@ -339,6 +343,8 @@ class Lab:
             self._start_race()
         elif k == CommandKind.SCRUB:
             self._scrub(cmd.payload)
+        elif k == CommandKind.TARGET_TOOL:
+            self.target_tools.handle(cmd.payload)
         elif k == CommandKind.METRIC:
             if st.model is None:
                 raise ValueError("no model yet: press Fit model first")
@@ -350,6 +356,7 @@ class Lab:
                 "trials": ("projkin-trials.json", self.trials_json),
                 "log": ("servo-log.csv", self.servo_log_csv),
                 "report": ("report.json", self.report_json),
+                "target": ("target.json", self.target_tools.target_json),
             }[cmd.payload]
             self._downloads.append((cmd.client_id, name, content()))
 
@@ -380,8 +387,9 @@ class Lab:
 
     @property
     def has_pending_output(self) -> bool:
-        """Downloads or notices wait to be delivered, or a metric upgrade is running."""
-        return bool(self._downloads or self._notices or self._metric_future is not None)
+        """Downloads or notices wait to be delivered, or a metric upgrade or target check is running."""
+        return bool(self._downloads or self._notices or self._metric_future is not None
+                    or self.target_tools.busy)
 
     @property
     def uploading(self) -> bool:
@@ -429,6 +437,12 @@ class Lab:
                     f"see the markers {med:.0f} px (median) from where the file has them (Reset to "
                     "the robot and seed it came from, or fit it and download the model)")
         return ""
+
+    def _refuse_unreachable(self) -> None:
+        """A hand-set target (ghost, picks, workpiece, file) the check found unreachable."""
+        why = self.target_tools.refusal()
+        if why:
+            raise ValueError(f"Start servo refused: {why}")
 
     def _require_model_for_servo(self) -> None:
         st = self.state
@@ -765,16 +779,20 @@ class Lab:
 
     # --- Targets and servo -------------------------------------------------------------------
 
+    def target_region(self, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (n,): ``fraction`` of every trial motion's interval about the reference
+        (the region the model was fitted on), or ±fraction/2 rad about it before any plan."""
+        st, r = self.state, self.robot
+        if st.plan is not None:
+            return (st.plan.reference_q + fraction * st.plan.intervals[:, 0],
+                    st.plan.reference_q + fraction * st.plan.intervals[:, 1])
+        return r.q_reference - fraction / 2, r.q_reference + fraction / 2
+
     def random_goal(self, max_tries: int = 500) -> np.ndarray:
         """A reachable goal: inside the region the trial motions covered, all markers visible,
         and far enough (in the images) from where the markers are now to be worth servoing."""
         st = self.state
-        r = self.robot
-        if st.plan is not None:
-            lo = st.plan.reference_q + 0.6 * st.plan.intervals[:, 0]
-            hi = st.plan.reference_q + 0.6 * st.plan.intervals[:, 1]
-        else:
-            lo, hi = r.q_reference - 0.3, r.q_reference + 0.3
+        lo, hi = self.target_region(0.6)
         now = self.scene.rig.project(self.scene.markers_world(st.q))
         for _ in range(max_tries):
             q = self.rng.uniform(lo, hi)
@@ -799,6 +817,7 @@ class Lab:
             raise ValueError(f"{lost} target markers are not visible at that goal configuration")
         st.goal_q = goal_q.copy()
         st.targets = frame.detections.copy()
+        self.target_tools.forget()
         st.log = ServoLog()
         st.race = {}
         st.view_index = None
@@ -865,6 +884,7 @@ class Lab:
             raise ValueError("no target: press Random target (or set a goal configuration)")
         if st.phase == Phase.SERVOING:
             raise ValueError("stop the servo before starting a race")
+        self._refuse_unreachable()
         if st.start_q is not None and st.log.iterations:
             st.q = st.start_q.copy()  # the race starts where the last run started
         st.start_q = st.q.copy()
