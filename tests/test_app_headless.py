@@ -1,12 +1,12 @@
 """Headless scripted mode: ``python -m app --headless --out DIR`` converges for every robot the
-lab offers, at the default noise, in under 60 s, and writes its report and pictures."""
+lab offers, at the default noise, and writes its report and pictures (its run time is a benchmark
+number, benchmarks/bench_app.py, not a test: a loaded CI machine would make it flaky)."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -26,14 +26,11 @@ RENDERERS = {robot: "realistic" if robot in ("rx90", "ur5", "panda") else "flat"
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_headless_converges(robot: str, tmp_path: Path):
     out = tmp_path / robot
-    t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "app", "--headless", "--out", str(out), "--robot", robot, "--seed", "1",
          "--renderer", RENDERERS[robot]],
         cwd=ROOT, capture_output=True, text=True, timeout=120)
-    seconds = time.perf_counter() - t0
     assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
-    assert seconds < 60, f"{robot}: headless run took {seconds:.1f} s"
 
     report = json.loads((out / "report.json").read_text())
     cal, servo = report["calibration"], report["servo"]
