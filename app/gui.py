@@ -39,13 +39,16 @@ from app.render import compose
 from projkin.servo import ServoConfig
 from app.overlays import OverlayBuilder, ViewOptions
 from app.scene import LabScene
+from app.targets_gui import TargetsGui
 
 HELP_TRIALS = (
     "Each joint moves alone about the reference configuration Q while the others stay put; "
     "its markers trace arcs of circles (the paper's Fig 2). In the projective frame the motion "
     "is a *projective rotation* H(θ) = I + sin θ Ĥ + (1 − cos θ) Ĥ² (eq 13), "
     "Ĥ = H_J Ĵ H_J⁻¹ (eq 14). The planner widens each motion up to the span, within the joint "
-    "limits and with every marker in view: wider motions pin Ĥ down better."
+    "limits and with every marker in view: wider motions pin Ĥ down better. *Plan trial motions* "
+    "records a short probe motion, fits it, and places each joint's positions where they make the "
+    "next fit predict best (`projkin plan`, docs/method.md §11)."
 )
 HELP_FIT = (
     "Stereo: F and a projective frame from all correspondences, P = [I|0], P' = [[e']ₓF | e']. "
@@ -106,7 +109,9 @@ class LabGui:
         self.server = api  # a ClientHandle or the ViserServer: both have .gui and .scene
         self.lab = lab
         lab.render_budget_s = 0.5  # a live lab falls back to flat images rather than lag
-        lab.render_samples = 0  # live: ~2x faster realistic images, centroids ~0.07 px instead of ~0.03
+        # live: the frame at half resolution around a full-resolution, anti-aliased plate (~0.6x the
+        # time of full quality, the same ~0.03 px centroids)
+        lab.render_background_scale = 0.5
         self.scene = scene
         self.may_drive = may_drive or (lambda _client_id: True)
         self.options = ViewOptions()
@@ -140,6 +145,10 @@ class LabGui:
             self.steps = gui.add_slider("Positions per motion", *LIMITS["n_steps"], 1, s.n_steps,
                                         hint="Applies to the next Run trial motions")
             self.run_trials = gui.add_button("Run trial motions", icon=viser.Icon.PLAYER_PLAY)
+            self.plan_trials = gui.add_button(
+                "Plan trial motions", icon=viser.Icon.ROUTE,
+                hint="A short probe motion, fitted; then the positions that make the next fit predict "
+                     "best (projkin plan), recorded")
             gui.add_markdown(HELP_TRIALS)
 
         with gui.add_folder("Model"):
@@ -187,6 +196,7 @@ class LabGui:
             self.servo_why = gui.add_markdown("")
             gui.add_markdown(HELP_PLAYBACK)
             gui.add_markdown(HELP_SERVO)
+        self.hand = TargetsGui(self)  # ghost plate, picks, workpiece, target files
 
         with gui.add_folder("View", expand_by_default=False):
             self.show_frame = gui.add_checkbox("Show projective frame", True)
@@ -231,11 +241,13 @@ class LabGui:
                              "of the selected marker · blue: predicted trial circle (View folder)")
         with self.panel.add_tab("Plots", viser.Icon.CHART_LINE):
             self.plot_error = gui.add_uplot(
-                (np.zeros(1), np.ones(1), np.full(1, TOL_PX)),
+                (np.zeros(1), np.ones(1), np.full(1, TOL_PX), np.full(1, np.nan)),
                 (viser.uplot.Series(label="period"),
                  viser.uplot.Series(label="error (px)", stroke="#c83232", width=2),
                  viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1,
-                                    dash=(6.0, 4.0))),
+                                    dash=(6.0, 4.0)),
+                 # How sure the model is along the path (docs/method.md §11).
+                 viser.uplot.Series(label="model's predicted 1σ (px)", stroke="#2a9d8f", width=1.5)),
                 title="Image error (log scale)", scales=_LOG_Y, axes=_axes("image error (px)"),
                 aspect=1.6, padding=_PADDING)
             n = lab.n_joints
@@ -338,6 +350,7 @@ class LabGui:
             return cb
 
         self.run_trials.on_click(command(CommandKind.RUN_TRIALS))
+        self.plan_trials.on_click(command(CommandKind.PLAN_TRIALS))
         self.fit.on_click(command(CommandKind.FIT))
         self.metric.on_click(command(CommandKind.METRIC))
         self.random_target.on_click(command(CommandKind.RANDOM_TARGET))
@@ -500,7 +513,7 @@ class LabGui:
         st = self.lab.state
         log = st.log
         if st.frame is None or not log.detections or st.phase == Phase.TRIALS:
-            return self.overlays.display_images(self.options)
+            return self.hand.decorate(self.overlays.display_images(self.options))
         k = len(log.detections) if st.view_index is None else st.view_index + 1
         trail = np.stack(log.detections[:k])  # (K, 2, M, 2)
         out = []
@@ -510,7 +523,7 @@ class LabGui:
                 ov.caption = f"{ov.caption}  |  replay: period {st.view_index + 1} of {log.iterations}"
             roi = self.overlays.roi(c) if self.options.zoom else None
             out.append(compose(st.frame.images[c], ov, scale=self.options.scale, roi=roi))
-        return out
+        return self.hand.decorate(out)
 
     def disabled_reasons(self) -> dict[str, str]:
         """Why each disabled button is disabled (empty for an enabled one), in words."""
@@ -525,6 +538,7 @@ class LabGui:
                     else self.lab.upload_mismatch or "the model is of another rig")
         out = {}
         out["Run trial motions"] = busy or ""
+        out["Plan trial motions"] = busy or ""
         out["Fit model"] = busy or ("" if st.trials is not None else "needs trial data: press Run trial "
                                     "motions or upload a trials file")
         can_target = st.model is not None and self.lab.model_drives_arm
@@ -536,7 +550,7 @@ class LabGui:
         elif not can_target:
             out["Start servo"] = no_model
         else:
-            out["Start servo"] = "" if st.targets is not None else no_target
+            out["Start servo"] = no_target if st.targets is None else self.hand.start_reason()
         out["Stop servo"] = "" if ph == Phase.SERVOING else "the servo is not running"
         out["Race all methods"] = out["Start servo"]
         out["Back to start"] = busy or ("" if st.start_q is not None else "no servo run yet")
@@ -554,7 +568,7 @@ class LabGui:
         self._set("progress", self.progress, "value", float(round(st.progress, 1)))
         ph = st.phase
         why = self.disabled_reasons()
-        buttons = {"Run trial motions": self.run_trials, "Fit model": self.fit,
+        buttons = {"Run trial motions": self.run_trials, "Plan trial motions": self.plan_trials, "Fit model": self.fit,
                    "Random target": self.random_target, "Set target from goal": self.set_goal,
                    "Start servo": self.start, "Stop servo": self.stop, "Back to start": self.back,
                    "Race all methods": self.race, "Metric upgrade": self.metric, "Timeline": self.timeline}
@@ -600,6 +614,7 @@ class LabGui:
 
         self._set("table", self.table, "content", self._table_md())
         self._set("metric_md", self.metric_md, "content", st.metric_md)
+        self.hand.update()
         self._update_plots()
         self._update_race()
         self.lesson_log.observe(lab)
@@ -676,7 +691,7 @@ class LabGui:
         self._last["plot_n"], self._last["plot_log"] = n, log
         if n == 0:
             x = np.zeros(1)
-            self.plot_error.data = (x, np.ones(1), np.full(1, TOL_PX))
+            self.plot_error.data = (x, np.ones(1), np.full(1, TOL_PX), np.full(1, np.nan))
             self.plot_cond.data = (x, np.ones(1))
             self.plot_joints.data = (x,) + tuple(np.zeros(1) for _ in range(self._plot_joints_n))
             return
@@ -688,7 +703,7 @@ class LabGui:
             cond = np.ones(n)
         else:
             cond = np.where(np.isnan(cond), np.nanmax(cond), cond)
-        self.plot_error.data = (x, err, np.full(n, TOL_PX))
+        self.plot_error.data = (x, err, np.full(n, TOL_PX), self.overlays.path_std(n))
         self.plot_cond.data = (x, cond)
         Q = np.stack(log.q[:n])
         self.plot_joints.data = (x,) + tuple(Q[:, i] for i in range(Q.shape[1]))

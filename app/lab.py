@@ -31,8 +31,9 @@ from app.lab_state import (
     ServoLog,
     TrialPlan,
 )
-from app.planner import fixed_plan, plan_trials
+from app.planner import PlanningRun, fit_and_plan, fixed_plan, plan_trials, planned_plan, probe_plan
 from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
+from app.target_tools import TargetTools
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.calibration import calibrate
@@ -46,6 +47,7 @@ from projkin.sim.scene import make_scene
 from projkin.sim.trials import ground_truth
 from projkin.stereo import fundamental_from_points
 from projkin.trials import TrialData
+from projkin.uncertainty import safe_metric_std
 
 #: Pixels every marker keeps from the image border in planned and target configurations.
 VISIBILITY_MARGIN_PX = 30.0
@@ -140,8 +142,11 @@ class Lab:
         st.status = f"Ready ({s.robot}, seed {s.seed}): press Run trial motions"
         self._servo = None
         self._trial_rows: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._planning: PlanningRun | None = None  # "Plan trial motions" under way
+        self._trial_label = "Trial motions"
         self._make_renderer()
         st.frame = self.capture(st.q)
+        self.target_tools = TargetTools(self)  # hand-set targets: ghost, picks, workpiece, files
         self._changed()
 
     @property
@@ -199,9 +204,14 @@ class Lab:
     #: to the flat renderer with a notice, so a crowded server stays responsive (the GUI sets it;
     #: None, for scripted runs, never switches).
     render_budget_s: float | None = None
-    #: Multisampling of the realistic renderer: 4 for accurate disc centroids (scripted runs), 0
-    #: renders a pair about twice as fast (the live GUI sets it).
+    #: Anti-aliasing samples on the realistic renderer's marker plate (4: accurate disc centroids).
     render_samples: int = 4
+    #: The realistic renderer's resolution outside the plate: 1 (scripted runs) or 0.5 (the live
+    #: GUI sets it: a quarter of the pixels, the plate still at full resolution).
+    render_background_scale: float = 1.0
+
+    def _renderer_key(self) -> tuple:
+        return self.renderer_kind, self.render_samples, self.render_background_scale
 
     def _make_renderer(self) -> None:
         old = getattr(self, "renderer", None)
@@ -210,8 +220,8 @@ class Lab:
         # Its own noise generator: targets and plans (self.rng) stay those of the flat renderer.
         self.renderer = make_renderer(self.scene, self.renderer_kind, rng=np.random.default_rng([self.state.settings.seed, 7]),
                                       notice=lambda m: self.notify(None, "Renderer", m),
-                                      samples=self.render_samples)
-        self._renderer_built = (self.renderer_kind, self.render_samples)
+                                      samples=self.render_samples, background_scale=self.render_background_scale)
+        self._renderer_built = self._renderer_key()
         self._render_times: list[float] = []
 
     def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None) -> Frame:
@@ -224,7 +234,7 @@ class Lab:
         """
         q = np.asarray(q, dtype=float)
         X = self.scene.markers_world(q)
-        if (self.renderer_kind, self.render_samples) != self._renderer_built:  # the View option changed
+        if self._renderer_key() != self._renderer_built:  # the View option changed
             self._make_renderer()
         realistic = self.renderer.name == "realistic"
         if realistic:
@@ -286,6 +296,7 @@ class Lab:
             self._paced_servo(time.perf_counter() if now is None else now)
         if self._metric_future is not None and self._metric_future.done():
             self._finish_metric()
+        self.target_tools.poll()
 
     def push(self, kind: CommandKind, payload=None, client_id: int | None = None) -> None:
         self.state.push(kind, payload, client_id)
@@ -301,7 +312,12 @@ class Lab:
         elif k == CommandKind.RUN_TRIALS:
             if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
                 raise ValueError(f"cannot run trial motions while {st.phase.value}")
+            self._planning = None
             self._start_trials()
+        elif k == CommandKind.PLAN_TRIALS:
+            if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):
+                raise ValueError(f"cannot plan trial motions while {st.phase.value}")
+            self._start_planning()
         elif k == CommandKind.FIT:
             if st.trials is None:
                 raise ValueError("no trial data: press Run trial motions (or upload a trials file)")
@@ -319,6 +335,7 @@ class Lab:
             if st.targets is None:
                 raise ValueError("no target: press Random target (or set a goal configuration)")
             if st.phase != Phase.SERVOING:
+                self._refuse_unreachable()
                 self._start_servo()
         elif k == CommandKind.STOP_SERVO:
             if st.phase == Phase.SERVOING:
@@ -342,6 +359,8 @@ class Lab:
             self._start_race()
         elif k == CommandKind.SCRUB:
             self._scrub(cmd.payload)
+        elif k == CommandKind.TARGET_TOOL:
+            self.target_tools.handle(cmd.payload)
         elif k == CommandKind.METRIC:
             if st.model is None:
                 raise ValueError("no model yet: press Fit model first")
@@ -353,6 +372,7 @@ class Lab:
                 "trials": ("projkin-trials.json", self.trials_json),
                 "log": ("servo-log.csv", self.servo_log_csv),
                 "report": ("report.json", self.report_json),
+                "target": ("target.json", self.target_tools.target_json),
             }[cmd.payload]
             self._downloads.append((cmd.client_id, name, content()))
 
@@ -383,8 +403,9 @@ class Lab:
 
     @property
     def has_pending_output(self) -> bool:
-        """Downloads or notices wait to be delivered, or a metric upgrade is running."""
-        return bool(self._downloads or self._notices or self._metric_future is not None)
+        """Downloads or notices wait to be delivered, or a metric upgrade or target check is running."""
+        return bool(self._downloads or self._notices or self._metric_future is not None
+                    or self.target_tools.busy)
 
     @property
     def uploading(self) -> bool:
@@ -433,6 +454,12 @@ class Lab:
                     "the robot and seed it came from, or fit it and download the model)")
         return ""
 
+    def _refuse_unreachable(self) -> None:
+        """A hand-set target (ghost, picks, workpiece, file) the check found unreachable."""
+        why = self.target_tools.refusal()
+        if why:
+            raise ValueError(f"Start servo refused: {why}")
+
     def _require_model_for_servo(self) -> None:
         st = self.state
         if st.model is None:
@@ -450,9 +477,10 @@ class Lab:
                                max_span=s.span, n_steps=s.n_steps)
         return fixed_plan(r.q_reference, r.q_lower, r.q_upper, s.span, s.n_steps)
 
-    def _start_trials(self) -> None:
+    def _start_trials(self, plan: TrialPlan | None = None, label: str = "Trial motions") -> None:
         st = self.state
-        st.plan = self.make_plan()
+        st.plan = self.make_plan() if plan is None else plan
+        self._trial_label = label
         st.clear_results()
         self._trial_rows = []
         self._samples = st.plan.samples()
@@ -473,7 +501,7 @@ class Lab:
         self._track_joint = None
         st.phase = Phase.TRIALS
         spans = ", ".join(f"{np.degrees(v):.0f}°" for v in st.plan.spans)
-        st.status = f"Trial motions: joint 1 of {self.n_joints} (spans {spans})"
+        st.status = f"{label}: joint 1 of {self.n_joints} (spans {spans})"
         self._changed()
 
     def _trial_step(self) -> None:
@@ -499,7 +527,8 @@ class Lab:
         st.trial_index = done
         st.progress = 100.0 * self._path_index / max(len(self._path), 1)
         if j >= 0:
-            st.status = f"Trial motions: joint {j + 1} of {self.n_joints}, position {done} of {len(self._samples)}"
+            st.status = (f"{self._trial_label}: joint {j + 1} of {self.n_joints}, position {done} of "
+                         f"{len(self._samples)}")
         self._changed()
 
     def _finish_trials(self) -> None:
@@ -515,6 +544,9 @@ class Lab:
             left=det[:, 0], right=det[:, 1], reference_q=st.plan.reference_q.copy(),
             meta={"source": "projkin lab", "robot": self.robot.name,
                   "seed": st.settings.seed, "sigma_px": st.settings.sigma_px})
+        if self._planning is not None and self._planning.stage == "probe":
+            self._submit_planning()
+            return
         st.held_out = self._record_held_out()
         st.q = st.plan.reference_q.copy()
         st.frame = self.capture(st.q)
@@ -522,9 +554,56 @@ class Lab:
         st.phase = Phase.TRIALS_DONE
         st.progress = 100.0
         lost = int((~st.trials.visible()).sum())
-        st.status = (f"Trial motions done: {st.trials.n_samples} samples, {lost} markers lost; "
+        st.status = (f"{self._trial_label} done: {st.trials.n_samples} samples, {lost} markers lost; "
                      f"{len(st.held_out[0])} held-out views. Press Fit model")
+        if self._planning is not None:
+            st.status += f" ({self._planning.summary()})"
+            self._planning = None
         self._changed()
+
+    # --- Planned trial motions (app/planner.py: probe, fit, projkin.plan, planned motions) ---
+
+    def _start_planning(self) -> None:
+        r = self.robot
+        self._planning = PlanningRun()
+        self._start_trials(probe_plan(r.q_reference, r.q_lower, r.q_upper, self.feasible),
+                           label="Plan trial motions: probe motion")
+
+    def _submit_planning(self) -> None:
+        st, run, r = self.state, self._planning, self.robot
+        st.q = st.plan.reference_q.copy()
+        st.frame = self.capture(st.q)
+        run.stage = "fitting"
+        run.future = self._pool.submit(fit_and_plan, st.trials, r.q_lower, r.q_upper, st.settings.n_steps,
+                                       VISIBILITY_MARGIN_PX, progress=run.set_progress)
+        st.phase = Phase.FITTING
+        st.progress = 0.0
+        st.status = "Plan trial motions: fitting the probe motion…"
+        self._changed()
+
+    def _poll_planning(self) -> None:
+        st, run = self.state, self._planning
+        if not run.future.done():
+            stage, frac = run.progress
+            new = 100.0 * min(max(frac, 0.0), 1.0)
+            if new != st.progress or (stage and stage not in st.status):
+                st.progress = new
+                st.status = f"Plan trial motions: {stage or 'queued'} ({new:.0f}%)"
+                self._changed()
+            return
+        try:
+            run.probe_model, run.design = run.future.result()
+        except Exception as e:  # nothing lost: the probe's trials stay, to fit or to run again
+            self._planning = None
+            st.held_out = self._record_held_out()
+            st.phase = Phase.TRIALS_DONE
+            st.status = (f"Planning failed: {e}. The probe motion's {st.trials.n_samples} samples are "
+                         "kept: press Fit model, or Run trial motions")
+            self._changed()
+            return
+        run.stage = "planned"
+        self._start_trials(planned_plan(run.design), label="Planned trial motions")
+        st.status += f"; {run.summary()}"
 
     def _record_held_out(self) -> tuple[np.ndarray, np.ndarray]:
         """Random configurations inside the planned box, to judge the model on data it never saw."""
@@ -595,6 +674,8 @@ class Lab:
         self._changed()
 
     def _cancel_fit(self) -> None:
+        if self._planning is not None and self._planning.future is not None:
+            self._planning.future.cancel()  # as a fit: a running one finishes, its result dropped
         if self._fit_future is not None:
             self._fit_future.cancel()  # a running fit finishes in the background; its result is dropped
             self._fit_future = None
@@ -603,19 +684,19 @@ class Lab:
         """Self-calibration (docs/method.md §6) in the worker pool: the loop keeps running."""
         model, trials = self.state.model, self.state.trials
         self.state.metric_md = "*Metric upgrade running…*"
-        self._metric_future = self._pool.submit(self_calibrate, model, trials)
+        self._metric_future = self._pool.submit(_metric_with_std, model, trials)
         self._changed()
 
     def _finish_metric(self) -> None:
         st = self.state
         fut, self._metric_future = self._metric_future, None
         try:
-            result = fut.result()
+            result, std = fut.result()
         except Exception as e:
             st.metric_md = f"Metric upgrade failed: {e}"
         else:
             truth = ground_truth(self.scene) if self.on_this_rig else None
-            st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source)
+            st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source, std=std)
             st.metric = result
             if self.on_this_rig:
                 # Only to draw the recovered robot over the real one: markers at q = 0 and the two
@@ -629,6 +710,9 @@ class Lab:
 
     def _poll_fit(self) -> None:
         st = self.state
+        if self._planning is not None and self._planning.stage == "fitting":
+            self._poll_planning()
+            return
         fut = self._fit_future
         if fut is None:
             st.phase = Phase.TRIALS_DONE
@@ -711,16 +795,20 @@ class Lab:
 
     # --- Targets and servo -------------------------------------------------------------------
 
+    def target_region(self, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (n,): ``fraction`` of every trial motion's interval about the reference
+        (the region the model was fitted on), or ±fraction/2 rad about it before any plan."""
+        st, r = self.state, self.robot
+        if st.plan is not None:
+            return (st.plan.reference_q + fraction * st.plan.intervals[:, 0],
+                    st.plan.reference_q + fraction * st.plan.intervals[:, 1])
+        return r.q_reference - fraction / 2, r.q_reference + fraction / 2
+
     def random_goal(self, max_tries: int = 500) -> np.ndarray:
         """A reachable goal: inside the region the trial motions covered, all markers visible,
         and far enough (in the images) from where the markers are now to be worth servoing."""
         st = self.state
-        r = self.robot
-        if st.plan is not None:
-            lo = st.plan.reference_q + 0.6 * st.plan.intervals[:, 0]
-            hi = st.plan.reference_q + 0.6 * st.plan.intervals[:, 1]
-        else:
-            lo, hi = r.q_reference - 0.3, r.q_reference + 0.3
+        lo, hi = self.target_region(0.6)
         now = self.scene.rig.project(self.scene.markers_world(st.q))
         refused: dict[str, int] = {}
         for _ in range(max_tries):
@@ -754,6 +842,7 @@ class Lab:
             raise ValueError(f"{lost} target markers are not visible at that goal configuration")
         st.goal_q = goal_q.copy()
         st.targets = frame.detections.copy()
+        self.target_tools.forget()
         st.log = ServoLog()
         st.race = {}
         st.view_index = None
@@ -820,6 +909,7 @@ class Lab:
             raise ValueError("no target: press Random target (or set a goal configuration)")
         if st.phase == Phase.SERVOING:
             raise ValueError("stop the servo before starting a race")
+        self._refuse_unreachable()
         if st.start_q is not None and st.log.iterations:
             st.q = st.start_q.copy()  # the race starts where the last run started
         st.start_q = st.q.copy()
@@ -999,6 +1089,11 @@ class Lab:
             self._metric_future.cancel()
         if self._own_pool:
             self._pool.shutdown()
+
+
+def _metric_with_std(model, trials):
+    """Self-calibration and its standard deviations from the fit's covariance (in the pool)."""
+    return self_calibrate(model, trials), safe_metric_std(model)
 
 
 def _servo_config(s: LabSettings, q_lower: np.ndarray, q_upper: np.ndarray) -> ServoConfig:

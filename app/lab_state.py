@@ -39,6 +39,7 @@ class Phase(str, enum.Enum):
 
 class CommandKind(str, enum.Enum):
     RUN_TRIALS = "run trials"
+    PLAN_TRIALS = "plan trials"  # probe motion, fit, projkin.plan, then the planned motions
     FIT = "fit"
     RANDOM_TARGET = "random target"
     TARGET_FROM_GOAL = "target from goal"  # payload: goal q (n,)
@@ -51,6 +52,7 @@ class CommandKind(str, enum.Enum):
     BACK_TO_START = "back to start"  # the arm back to where the last servo run started
     RACE = "race"  # every servo method from the same start on the same target
     SCRUB = "scrub"  # payload: servo period to show (int), or None for the live state
+    TARGET_TOOL = "target tool"  # payload: app.target_tools.TargetAction (ghost, picks, workpiece, files)
 
 
 @dataclass

@@ -366,9 +366,12 @@ def plan_report(plan) -> str:
         v = plan.q[plan.joint == i, i]
         lo, hi = plan.intervals[i]
         lines.append(f"{i:5d}  [{v.min():+.3f}, {v.max():+.3f}]  {v.size:>17}  ([{lo:+.3f}, {hi:+.3f}])")
-    gain = plan.objective / plan.uniform_objective if plan.uniform_objective > 0 else float("nan")
+    uniform = getattr(plan, "uniform_predicted_rms_px", float("nan"))
+    gain = (plan.predicted_rms_px / uniform) ** 2 if uniform > 0 else float("nan")
     lines.append(f"predicted held-out RMS of the next fit: {_fmt_px(plan.predicted_rms_px)} px "
-                 f"({gain:.2f}x the variance of uniform spacing on the same intervals)")
+                 f"({gain:.2f}x the variance of uniform spacing on the same intervals; "
+                 f"{getattr(plan, 'criterion', 'A')}-optimal design; the given model's own: "
+                 f"{_fmt_px(getattr(plan, 'model_predicted_rms_px', float('nan')))} px)")
     lines.append(f"total joint travel: {plan.travel:.2f} (from the reference, through every sample, and back)")
     lines += [f"note: {_one_line(n)}" for n in plan.notes]
     return "\n".join(lines)
@@ -384,7 +387,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         model = dataclasses.replace(model, uncertainty=model_uncertainty(model, args.model, args.trials))
     plan_module = _module("projkin.plan")
     config = plan_module.PlanConfig(positions=args.positions, margin_px=args.margin_px,
-                                    region_offset=args.region)
+                                    region_offset=args.region, criterion=args.criterion)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
@@ -432,19 +435,7 @@ def _write_line(stream: TextIO, obj: Any) -> None:
 
 def read_target(path: str, n_markers: int) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2), (M, 2) target images from ``{"left": [[u, v] | null, ...], "right": [...]}``."""
-    obj = pio.load_json(path, "target")
-    w = pio._Where(path)
-    if not isinstance(obj, dict):
-        raise ValueError(f'{path}: expected a JSON object {{"left": [...], "right": [...]}}, got {pio._show(obj)}')
-    out = []
-    for cam in ("left", "right"):
-        if cam not in obj:
-            raise w.key(cam).error(f"missing (expected {n_markers} target points [u, v] or null)")
-        out.append(pio.parse_points(obj[cam], w.key(cam), n_markers))
-    both = int((np.isfinite(out[0]).all(-1) & np.isfinite(out[1]).all(-1)).sum())
-    if both < pio.MIN_MARKERS:
-        raise ValueError(f"{path}: only {both} markers have a target in both images, need at least {pio.MIN_MARKERS}")
-    return out[0], out[1]
+    return _module("projkin.targets").parse_target(pio.load_json(path, "target"), path, n_markers)
 
 
 def read_joint_limits(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
@@ -686,6 +677,8 @@ def _metric_std_lines(std: dict) -> str:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    if args.std < 0 or args.std == 1:
+        raise CommandError(f"--std: expected 0 (off) or a number of sampled models >= 2, got {args.std}")
     trials = pio.load_trials(args.trials)
     if args.output is not None:
         check_output(args.output, args.trials, args.model)
@@ -715,8 +708,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     except CommandError as e:  # a report without the metric part is still a report
         failure = str(e)
     truth = (trials.meta or {}).get("truth")
+    std = None
+    if result is not None and args.std:
+        if model.uncertainty is None:  # an older model file: from its trials, no refit
+            try:
+                model = dataclasses.replace(model, uncertainty=_module("projkin.uncertainty")
+                                            .uncertainty_from_trials(model, trials))
+            except (ValueError, np.linalg.LinAlgError):
+                pass  # the report says the std is not available
+        std = _module("projkin.uncertainty").safe_metric_std(model, n=args.std)
     text = metric.report_markdown(model, result, trials=trials, truth=truth,
-                                  source=Path(args.trials).name, metric_error=failure)
+                                  source=Path(args.trials).name, metric_error=failure, std=std)
     if args.output is None:
         sys.stdout.write(text)
         sys.stdout.flush()
@@ -871,7 +873,8 @@ def build_parser() -> argparse.ArgumentParser:
                         description="From a model (e.g. fitted to a short first trial), choose for each joint the "
                                     "positions of its trial motion, within the limits, every marker predicted inside "
                                     "both images, that minimise the next fit's predicted held-out error "
-                                    "(A-optimal design, docs/method.md §11). Writes projkin-plan/1 in recording order.")
+                                    "(A- or D-optimal design, docs/method.md §11). Writes projkin-plan/1 in recording "
+                                    "order.")
     pl.add_argument("model", metavar="MODEL.json")
     pl.add_argument("--joint-limits", metavar="LIMITS.json", required=True, help='{"lower": [n], "upper": [n]}')
     pl.add_argument("--positions", type=int, default=9, help="positions per joint (default 9, at least 3)")
@@ -880,6 +883,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--region", type=_positive("--region"), default=None,
                     help="working region: reference ± this per joint (default: every configuration the "
                          "trial motions can see)")
+    pl.add_argument("--criterion", choices=("A", "D"), default="A",
+                    help="A: least mean variance of the predicted images (default); D: least mean "
+                         "log-determinant of their 2x2 covariances (every point's relative gain alike)")
     pl.add_argument("--trials", metavar="TRIALS.json", default=None,
                     help="the model's trial data, to compute its uncertainty (for a model file without it)")
     pl.add_argument("-o", "--output", metavar="PLAN.json", required=True, help="plan file to write (- for stdout)")
@@ -953,6 +959,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--model", metavar="MODEL.json", default=None, help="use this model instead of calibrating")
     r.add_argument("-o", "--output", metavar="REPORT.md", default=None, help="write here instead of stdout ('-': stdout)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    r.add_argument("--std", type=int, default=30, metavar="N",
+                   help="standard deviations of the metric results from N models sampled from the fit's "
+                        "covariance (default 30; 0: none)")
     r.set_defaults(func=cmd_report)
 
     d = sub.add_parser("detect", help="find the markers in one stereo pair of images",

@@ -51,6 +51,23 @@ def _need_browser():
     return sync_playwright
 
 
+def _open(browser, srv, width: int = 1600, height: int = 1000):
+    """A page on the lab and the list its JavaScript errors go to."""
+    page = browser.new_page(viewport={"width": width, "height": height})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(srv.url, timeout=90_000)
+    return page, errors
+
+
+def _poll(page, predicate, timeout_s: float, what: str) -> None:
+    """Wait, letting the page run, until the lab's state says so."""
+    t0 = time.perf_counter()
+    while not predicate():
+        assert time.perf_counter() - t0 < timeout_s, f"timed out waiting for {what}"
+        page.wait_for_timeout(100)
+
+
 def _new_session(srv, known: set, timeout_s: float = 60.0):
     """The lab the server built for the page that just opened."""
     t0 = time.perf_counter()
@@ -148,10 +165,7 @@ def test_lab_in_a_real_browser_converges(tmp_path):
         with sync_playwright() as p:
             browser = _launch(p)
             try:
-                page = browser.new_page(viewport={"width": 1600, "height": 1000})
-                errors: list[str] = []
-                page.on("pageerror", lambda e: errors.append(str(e)))
-                page.goto(srv.url, timeout=90_000)
+                page, errors = _open(browser, srv)
 
                 def click(label: str, timeout_ms: int) -> None:
                     # Playwright waits until the button exists and is enabled: the lab enables
@@ -178,3 +192,77 @@ def test_lab_in_a_real_browser_converges(tmp_path):
     finally:
         srv.stop()
     assert time.perf_counter() - t_start < 240
+
+
+@pytest.mark.timeout(180)
+def test_ghost_plate_posed_in_the_gui_and_servoed_to():
+    """A student fits the model, shows the ghost plate, types a new height into its pose
+    fields, sees the verdict, and servos the real plate onto the ghost; then picks two target
+    points by clicking on the left camera frustum's image in the 3-D view."""
+    sync_playwright = _need_browser()
+    import numpy as np
+
+    from app.lab_state import LabSettings, Phase
+    from app.server import LabServer
+
+    t = {"start": time.perf_counter()}
+    srv = LabServer(port=0, verbose=False, animate=0,
+                    settings=LabSettings(playback="as fast as possible")).start()
+    try:
+        with sync_playwright() as p:
+            browser = _launch(p)
+            try:
+                page, errors = _open(browser, srv)
+                page.get_by_role("button", name="Run trial motions", exact=True).click(timeout=90_000)
+                t["page"] = time.perf_counter()
+                page.get_by_role("button", name="Fit model", exact=True).click(timeout=90_000)
+                # Enabled once the model is fitted.
+                page.get_by_role("button", name="Ghost to the plate", exact=True).click(timeout=90_000)
+                tools = srv.lab.target_tools
+                page.get_by_text("target from the ghost plate").first.wait_for(timeout=30_000)
+                t["fitted"] = time.perf_counter()
+                z0 = float(tools.T_ghost[2, 3])
+                page.get_by_text("Ghost pose", exact=True).first.click()
+                field = page.get_by_label("Ghost z (m)")
+                field.fill(f"{z0 - 0.04:.3f}")
+                field.press("Enter")
+                # The typed height reaches the lab, then its verdict.
+                _poll(page, lambda: abs(tools.T_ghost[2, 3] - (z0 - 0.04)) < 2e-3 and tools.verdict.level != "checking",
+                      30, "the typed pose")
+                assert tools.verdict.reachable, tools.verdict.summary()
+                page.get_by_text("reachable (best IK error").first.wait_for(timeout=30_000)
+                page.get_by_role("button", name="Start servo", exact=True).click(timeout=30_000)
+                page.get_by_text("Converged").first.wait_for(timeout=60_000)
+                t["converged"] = time.perf_counter()
+                print({k: round(v - t["start"], 1) for k, v in t.items()})
+                st = srv.lab.state
+                assert st.phase == Phase.CONVERGED, st.status
+                d = np.linalg.norm(srv.lab.scene.markers_world(st.q) - tools.ghost_markers_world(), axis=1)
+                assert d.max() < 3e-3, d
+
+                # Picking on the left frustum's image: the view looks down the left camera's
+                # axis, so the canvas centre is the image shown's centre, up-left is up-left.
+                page.get_by_role("button", name="Pick target points", exact=True).click(timeout=30_000)
+                _poll(page, lambda: tools.pick_camera == 0, 10, "picking to start")
+                T = srv.lab.views[0].T_world_camera
+                cam = srv._only().api.camera
+                cam.up_direction = tuple(-T[:3, 1])
+                cam.position = T[:3, 3] - 0.3 * T[:3, 2]
+                cam.look_at = T[:3, 3] + T[:3, 2]
+                page.wait_for_timeout(2000)
+                box = page.locator("canvas").first.bounding_box()
+                cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+                u0, v0, rw = srv.gui.hand.rois_shown[0]
+                W, H = srv.lab.image_size
+                for k, (dx, dy) in enumerate(((0, 0), (-60, -40))):
+                    page.mouse.click(cx + dx, cy + dy)
+                    _poll(page, lambda: tools.pick_next > k, 10, "the click on the frustum")
+                centre = tools.picks[0, 0]
+                assert np.abs(centre - [u0 + rw / 2, v0 + rw * H / W / 2]).max() < 0.02 * rw, centre
+                assert (tools.picks[0, 1] < centre - 5).all(), tools.picks[0, :2]
+                assert srv.loop_error is None
+                assert not errors, f"JavaScript errors in the page: {errors[:3]}"
+            finally:
+                browser.close()
+    finally:
+        srv.stop()

@@ -2,7 +2,8 @@
 
 ``renderer.render(q, camera) → (image (H, W) uint8, depth (H, W) float32)`` (``with_depth=False``:
 depth None, faster) and
-``renderer.visible(q, camera, depth) → (M,) bool``, for
+``renderer.visible(q, camera, depth) → (M,) bool`` (not hidden) and
+``renderer.detectable(q, camera, depth) → (M,) bool`` (visible and large enough to be seen), for
 
 - :class:`~projkin.sim.render.realistic.RealisticRenderer` — MuJoCo offscreen: meshes, floor,
   lights, a disc or ArUco plate, occlusion, then blur, noise, exposure and lens distortion;
@@ -71,12 +72,17 @@ class FlatRenderer:
         return np.isfinite(uv).all(axis=1) & (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & \
             (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
 
+    def detectable(self, q: np.ndarray, camera: CameraView, depth: np.ndarray | None = None) -> np.ndarray:
+        """The flat renderer draws every marker at full size: detectable where visible."""
+        return self.visible(q, camera, depth)
+
     def close(self) -> None:
         pass
 
 
 def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: CameraEffects | None = None,
-                  rng: np.random.Generator | None = None, notice=None, samples: int = 4):
+                  rng: np.random.Generator | None = None, notice=None, samples: int = 4,
+                  background_scale: float = 1.0):
     """A renderer for ``scene``.
 
     Args:
@@ -86,7 +92,10 @@ def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: Camera
         effects: camera effects (realistic only).
         rng: noise generator.
         notice: called with a one-line message when falling back; default: a ``RuntimeWarning``.
-        samples: multisampling of the realistic renderer (4 accurate, 0 about twice as fast).
+        samples: anti-aliasing samples per pixel on the realistic renderer's marker plate (4: 2×2
+            supersampling, accurate centroids; 0: none).
+        background_scale: the realistic renderer's resolution outside the plate (1 full; 0.5, the
+            live mode, renders a quarter of those pixels).
 
     Returns:
         An object with ``render(q, camera)``, ``visible(q, camera, depth)``, ``name``.
@@ -99,7 +108,7 @@ def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: Camera
             from projkin.sim.render.realistic import PlateLook, RealisticRenderer
 
             return RealisticRenderer(scene, plate=plate or PlateLook(), effects=effects or CameraEffects(), rng=rng,
-                                     samples=samples)
+                                     samples=samples, background_scale=background_scale)
         except (RuntimeError, ImportError, OSError, AttributeError) as e:  # AttributeError: an old MuJoCo
             message = f"realistic renderer unavailable, using the flat renderer: {' '.join(str(e).split())[:300]}"
             if notice is not None:

@@ -29,6 +29,12 @@ CACHE_DIR = Path(os.environ.get("PROJKIN_CACHE", Path.home() / ".cache" / "projk
 #: Half-thickness of the discs and tag modules standing proud of the plate (no z-fighting with it).
 MARKER_LIFT_M = 0.00003  # 30 µm: thicker discs show a lit wall that shifts their centroid by ~0.08 px
 
+#: Below these a marker is too foreshortened to be seen at all, as on a real camera: a tag's bits
+#: cannot be read under 2 px per module (Nyquist, before the 0.7 px optics blur), a disc under
+#: 3 px across is a few pixels above threshold, indistinguishable from noise or a highlight.
+MIN_TAG_MODULE_PX = 2.0
+MIN_DISC_PX = 3.0
+
 _GL_ERROR: str | None = None
 _GL_CONTEXT_CLS = None
 
@@ -114,17 +120,36 @@ class PlateLook:
             raise ValueError(f"PlateLook.kind: expected 'discs' or 'aruco', got {self.kind!r}")
 
 
-def _mesh_obj(path: str) -> str:
-    """An ``.obj``/``.stl`` MuJoCo can read for mesh ``path`` (converted once and cached)."""
-    if path.lower().endswith((".stl", ".obj")):
-        return path
+#: Triangles kept per arm mesh for rendering. A CPU rasteriser pays for every triangle in every
+#: pass (the UR5's 96k triangles cost ~6 ms before a pixel is drawn); a few thousand per link
+#: keep the silhouette within a few millimetres, less than a pixel at the rig's distance.
+MAX_MESH_FACES = 4000
+
+
+def _decimated(mesh, max_faces: int):
+    """``mesh`` with at most ``max_faces`` triangles (quadric decimation), or unchanged when it is
+    small enough or the decimation library is not installed."""
+    if max_faces <= 0 or len(mesh.faces) <= max_faces:
+        return mesh
+    try:
+        return mesh.simplify_quadric_decimation(face_count=max_faces)
+    except (ImportError, ModuleNotFoundError, ValueError):  # fast-simplification missing: full mesh
+        return mesh
+
+
+def _mesh_obj(path: str, max_faces: int = MAX_MESH_FACES) -> str:
+    """An ``.obj`` MuJoCo can read for mesh ``path``, decimated to ``max_faces`` triangles
+    (converted once and cached)."""
     import trimesh
 
-    key = hashlib.sha1(f"{os.path.abspath(path)}:{os.path.getmtime(path)}".encode()).hexdigest()[:12]
+    key = hashlib.sha1(f"{os.path.abspath(path)}:{os.path.getmtime(path)}:{max_faces}".encode()).hexdigest()[:12]
     out = CACHE_DIR / f"{Path(path).stem}-{key}.obj"
     if not out.is_file():
-        CACHE_DIR.mkdir(parents=True, exist_ok=True)
         mesh = trimesh.load(path, force="mesh")
+        if path.lower().endswith((".stl", ".obj")) and len(mesh.faces) <= max_faces:
+            return path
+        CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        mesh = _decimated(mesh, max_faces)
         tmp = out.with_suffix(f".{os.getpid()}.tmp.obj")
         mesh.export(tmp, include_texture=False)
         os.replace(tmp, out)
@@ -157,14 +182,19 @@ def _geom_xml(g, index: int, assets: list[str]) -> str | None:
     return None
 
 
-def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
-    """Geoms of the plate in its own frame (z = normal, markers on the +z face at z = 0)."""
+def _plate_extent(points_plate: np.ndarray, look: PlateLook) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (2,), hi (2,)): the plate's rectangle in its own frame (x, y), metres."""
     xy = points_plate[:, :2]
     if look.kind == "discs":
         reach = look.disc_radius_m
     else:
         reach = 0.5 * look.tag_size_m * (1 + 2 / 6)  # a white quiet zone of one module
-    lo, hi = xy.min(axis=0) - reach - look.margin_m, xy.max(axis=0) + reach + look.margin_m
+    return xy.min(axis=0) - reach - look.margin_m, xy.max(axis=0) + reach + look.margin_m
+
+
+def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
+    """Geoms of the plate in its own frame (z = normal, markers on the +z face at z = 0)."""
+    lo, hi = _plate_extent(points_plate, look)
     c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     t = 0.004  # plate thickness
     base = colors.plate_black if look.kind == "discs" else colors.tag_white
@@ -197,6 +227,13 @@ def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
     return "\n".join(out)
 
 
+def aruco_modules(dictionary: str) -> int:
+    """Modules across one tag of ``dictionary``, its black border included."""
+    from projkin.detection import aruco_dictionary
+
+    return int(aruco_dictionary(dictionary).markerSize) + 2
+
+
 def _quat(R: np.ndarray) -> np.ndarray:
     """(4,) unit quaternion (w, x, y, z) of a rotation matrix."""
     import mujoco
@@ -215,8 +252,14 @@ class RealisticRenderer:
         plate: how the plate looks (discs or ArUco).
         effects: camera effects (the same for both cameras).
         rng: noise generator.
-        samples: multisampling of the offscreen buffer. 4 keeps disc centroids within ~0.03 px
-            at 2 m; 0 (aliased edges, ~0.07 px) renders about twice as fast on a CPU rasteriser.
+        samples: anti-aliasing samples per pixel on the marker plate: its image region is
+            rendered again ``round(√samples)`` times finer and averaged down (4: 2×2, disc
+            centroids within ~0.03 px at 2 m; 9: 3×3; 0 or 1: none, aliased edges, ~0.07 px). The
+            rest of the image is never supersampled: multisampling the whole frame doubled a
+            CPU rasteriser's time for pixels no detector looks at.
+        background_scale: resolution of the image outside the plate relative to the camera's
+            (1: full; 0.5, the live mode: a quarter of the pixels, upsampled; the plate is always
+            rendered at full resolution).
 
     Raises:
         RuntimeError: when no GL context can be made (see :func:`gl_available`).
@@ -228,10 +271,16 @@ class RealisticRenderer:
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
     colors: Look = field(default_factory=Look)
     samples: int = 4
+    background_scale: float = 1.0
     name: str = "realistic"
 
     def __post_init__(self) -> None:
         import mujoco
+
+        if not (isinstance(self.samples, (int, np.integer)) and 0 <= self.samples <= 64):
+            raise ValueError(f"samples: expected an integer in 0..64, got {self.samples!r}")
+        if not (np.isfinite(self.background_scale) and 0.1 <= self.background_scale <= 1.0):
+            raise ValueError(f"background_scale: expected a number in [0.1, 1], got {self.background_scale!r}")
 
         self._ctx_cls = _gl_context_class()
         self._mujoco = mujoco
@@ -239,6 +288,10 @@ class RealisticRenderer:
         T = plate.T_flange_plate
         # Markers in the plate's frame (z along the plate normal).
         self._points_plate = (plate.points_flange - T[:3, 3]) @ T[:3, :3]
+        lo, hi = _plate_extent(self._points_plate, self.plate)
+        # the plate's outline with its thickness (both faces), for the supersampled region
+        self._plate_outline = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                        for z in (0.0, -0.004)], float)
         assets: list[str] = []
         bodies: list[str] = []
         self._geom_names: list[str] = []
@@ -263,7 +316,7 @@ class RealisticRenderer:
   <compiler angle="radian"/>
   <visual>
     <global offwidth="{W0}" offheight="{H0}"/>
-    <quality shadowsize="0" offsamples="{self.samples}"/>
+    <quality shadowsize="0" offsamples="0"/>
     <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
     <map znear="0.01" zfar="50"/>
   </visual>
@@ -341,31 +394,103 @@ class RealisticRenderer:
             ``(image (H, W) uint8 gray, depth (H, W) float32 metres along the optical axis)``.
         """
         mujoco = self._mujoco
-        lens = self.lens(camera)
-        W0, H0 = lens.render_size
+        K = np.asarray(camera.K, float)
+        # A pinhole camera without skew is drawn straight into its own pixels (the GL frustum
+        # takes any fx, fy, cx, cy); skew or lens distortion go through the ideal render and a remap.
+        direct = self.effects.k1 == 0.0 and self.effects.k2 == 0.0 and K[0, 1] == 0.0
+        lens = None if direct else self.lens(camera)
+        W0, H0 = tuple(camera.image_size) if direct else lens.render_size
         if self._size[0] < W0 or self._size[1] < H0:
-            self._build((max(W0, self._size[0]), max(H0, self._size[1])))
+            # twice the frame: room for the plate's finer rendering close up (only the viewport is drawn)
+            self._build((max(2 * W0, self._size[0]), max(2 * H0, self._size[1])))
         self._place(np.asarray(q, float))
         m, d = self.model, self.data
         # MuJoCo's camera looks along its -z with y up; OpenCV's along +z with y down.
         T = np.asarray(camera.T_world_camera, float)
         m.cam_pos[0] = T[:3, 3]
         m.cam_quat[0] = _quat(T[:3, :3] @ np.diag([1.0, -1.0, -1.0]))
-        m.cam_fovy[0] = np.rad2deg(2 * np.arctan((H0 / 2) / lens.K0[1, 1]))
+        m.cam_fovy[0] = 45.0  # unused: _draw sets the frustum itself
         # Mocap bodies move with mj_kinematics; the camera and lights follow with mj_camlight.
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
         self._gl.make_current()
         mujoco.mjv_updateScene(m, d, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._mjv)
-        rect = mujoco.MjrRect(0, 0, W0, H0)
+        K0 = K if direct else lens.K0
+        # the whole frame, at background_scale of the camera's resolution
+        if self.background_scale < 1.0:
+            w, h = max(int(round(W0 * self.background_scale)), 1), max(int(round(H0 * self.background_scale)), 1)
+            gray, zbuf = self._draw((0, 0, W0, H0), (w, h), K0, with_depth)
+            gray = cv2.resize(gray, (W0, H0), interpolation=cv2.INTER_LINEAR)
+            zbuf = None if zbuf is None else cv2.resize(zbuf, (W0, H0), interpolation=cv2.INTER_NEAREST)
+        else:
+            gray, zbuf = self._draw((0, 0, W0, H0), (W0, H0), K0, with_depth)
+        # the plate again, finer (anti-aliased marker edges) or at full resolution over a coarse frame
+        box = self._plate_box(q, camera, K0, (W0, H0))
+        factor = int(round(np.sqrt(self.samples))) if self.samples > 1 else 1
+        if box is not None:
+            x0, y0, bw, bh = box
+            # at most the buffer, and at most two frames' pixels (a plate filling the view close up)
+            factor = max(1, min(factor, self._size[0] // bw, self._size[1] // bh,
+                                int(np.sqrt(2.0 * W0 * H0 / (bw * bh)))))
+            if factor > 1 or self.background_scale < 1.0:
+                fine, fz = self._draw(box, (bw * factor, bh * factor), K0, with_depth)
+                if factor > 1:
+                    fine = cv2.resize(fine, (bw, bh), interpolation=cv2.INTER_AREA)
+                    fz = None if fz is None else fz[factor // 2::factor, factor // 2::factor]
+                gray[y0:y0 + bh, x0:x0 + bw] = fine
+                if zbuf is not None:
+                    zbuf[y0:y0 + bh, x0:x0 + bw] = fz
+        depth = None if zbuf is None else self._linear_depth(zbuf)
+        return apply_effects(gray, depth, lens, self.effects, self.rng)
+
+    def _draw(self, box: tuple[int, int, int, int], size: tuple[int, int], K0: np.ndarray, with_depth: bool
+              ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Render the pixels ``box (x0, y0, w, h)`` of the pinhole ``K0 (3, 3)`` (no skew) into
+        ``size (w', h')`` pixels.
+
+        The GL frustum is set to exactly that window of ``K0`` (pixel edges at half-integers), so
+        a window is the same picture as the same pixels of the whole frame.
+
+        Returns:
+            ``(gray (h', w') float32, zbuf (h', w') float32 or None)``, rows top-down.
+        """
+        mujoco = self._mujoco
+        x0, y0, bw, bh = box
+        fx, fy, cx, cy = K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2]
+        for cam in (self._mjv.camera[0], self._mjv.camera[1]):
+            n = cam.frustum_near
+            left, right = (x0 - 0.5 - cx) / fx * n, (x0 + bw - 0.5 - cx) / fx * n
+            cam.frustum_center = 0.5 * (left + right)
+            cam.frustum_width = 0.5 * (right - left)
+            cam.frustum_top = -(y0 - 0.5 - cy) / fy * n
+            cam.frustum_bottom = -(y0 + bh - 0.5 - cy) / fy * n
+        rect = mujoco.MjrRect(0, 0, int(size[0]), int(size[1]))
         mujoco.mjr_render(rect, self._mjv, self._mjr)
-        rgb = np.empty((H0, W0, 3), np.uint8)
-        zbuf = np.empty((H0, W0), np.float32) if with_depth else None
+        rgb = np.empty((rect.height, rect.width, 3), np.uint8)
+        zbuf = np.empty((rect.height, rect.width), np.float32) if with_depth else None
         mujoco.mjr_readPixels(rgb, zbuf, rect, self._mjr)
         # GL rows run bottom-up: flip once, in the gray conversion's output
         gray = cv2.flip(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), 0).astype(np.float32)
-        depth = None if zbuf is None else self._linear_depth(zbuf[::-1])
-        return apply_effects(gray, depth, lens, self.effects, self.rng)
+        return gray, (None if zbuf is None else np.ascontiguousarray(zbuf[::-1]))
+
+    def _plate_box(self, q: np.ndarray, camera: CameraView, K0: np.ndarray, size: tuple[int, int]
+                   ) -> tuple[int, int, int, int] | None:
+        """The ideal image's pixel window ``(x0, y0, w, h)`` holding the plate (a few pixels of
+        margin for blur and the lens remap), or None when the plate is not in front of the camera."""
+        T = self.scene.robot.T_world_flange(q) @ self.scene.plate.T_flange_plate
+        world = self._plate_outline @ T[:3, :3].T + T[:3, 3]
+        Tc = np.asarray(camera.T_world_camera, float)
+        pc = (world - Tc[:3, 3]) @ Tc[:3, :3]
+        if (pc[:, 2] <= 0.02).any():
+            return None
+        uv = pc[:, :2] / pc[:, 2:] * np.diag(K0)[:2] + K0[:2, 2]
+        pad = 4
+        x0, y0 = np.floor(uv.min(axis=0)).astype(int) - pad
+        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + pad + 1
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, size[0]), min(y1, size[1])
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return None
+        return int(x0), int(y0), int(x1 - x0), int(y1 - y0)
 
     def _linear_depth(self, zbuf: np.ndarray) -> np.ndarray:
         # Reversed-Z buffer (mjDEPTH_ZEROFAR) back to metres, as mujoco.Renderer does.
@@ -413,6 +538,48 @@ class RealisticRenderer:
                     break
             out[m] = ok
         return out
+
+    def marker_size_px(self, q: np.ndarray, camera: CameraView) -> np.ndarray:
+        """(M,) how large each marker's finest feature is in the image, in pixels, foreshortening
+        included: a disc's minor axis, a tag's module side in the tag's narrowest direction
+        (the smallest singular value of the local plate-to-image map times the module's side).
+        NaN for a marker not wholly inside the image (its rim or corners) or behind the camera."""
+        T = self.scene.robot.T_world_flange(q) @ self.scene.plate.T_flange_plate
+        out = np.full(len(self._points_plate), np.nan)
+        if self.plate.kind == "discs":
+            a = np.linspace(0.0, 2 * np.pi, 32, endpoint=False)
+            ring = self.plate.disc_radius_m * np.c_[np.cos(a), np.sin(a)]
+        else:
+            h = 0.5 * self.plate.tag_size_m
+            ring = np.array([[-h, -h], [h, -h], [h, h], [-h, h]], float)
+        for m, p in enumerate(self._points_plate):
+            pts = np.c_[p[None, :2] + ring, np.full(len(ring), p[2])]
+            uv, z = camera.project(pts @ T[:3, :3].T + T[:3, 3])
+            uv = self._distort(uv, camera)
+            W, H = camera.image_size
+            inside = (uv[:, 0] >= 1) & (uv[:, 0] <= W - 2) & (uv[:, 1] >= 1) & (uv[:, 1] <= H - 2)
+            if not (np.isfinite(uv).all() and (z > 0).all() and inside.all()):
+                continue
+            if self.plate.kind == "discs":
+                # points evenly spread in angle on an ellipse: variance a²/2 along each axis
+                out[m] = 2.0 * np.sqrt(2.0 * max(np.linalg.eigvalsh(np.cov(uv.T))[0], 0.0))
+            else:
+                # local affine map plate → image at the tag: its smallest singular value is the
+                # tag's narrowest image extent per metre (an edge-on tag is a segment: ~0)
+                c = uv
+                J = np.c_[0.5 * (c[1] - c[0] + c[2] - c[3]), 0.5 * (c[3] - c[0] + c[2] - c[1])] / (2 * h)
+                cell = self.plate.tag_size_m / aruco_modules(self.plate.aruco_dictionary)
+                out[m] = np.linalg.svd(J, compute_uv=False)[-1] * cell
+        return out
+
+    def detectable(self, q: np.ndarray, camera: CameraView, depth: np.ndarray) -> np.ndarray:
+        """(M,) bool: markers a camera can see: not hidden (:meth:`visible`: inside the image,
+        in front of the arm, the plate's front) and not foreshortened below
+        :data:`MIN_TAG_MODULE_PX` per tag module or :data:`MIN_DISC_PX` of disc minor axis,
+        and wholly inside the image (:meth:`marker_size_px`)."""
+        size = self.marker_size_px(q, camera)
+        minimum = MIN_DISC_PX if self.plate.kind == "discs" else MIN_TAG_MODULE_PX
+        return self.visible(q, camera, depth) & (np.nan_to_num(size, nan=0.0) >= minimum)
 
     def _distort(self, uv: np.ndarray, camera: CameraView) -> np.ndarray:
         if self.effects.k1 == 0.0 and self.effects.k2 == 0.0:
