@@ -94,9 +94,12 @@ def render_view(
     config = config or RenderConfig()
     rng = rng or np.random.default_rng()
     W, H = view.image_size
-    img = np.full((H, W), config.background, dtype=np.float32)
     f = 0.5 * (view.K[0, 0] + view.K[1, 1])
-
+    # Only a box around the arm and the markers differs from background + noise, which comes
+    # ready-made from a cached bank (_background): the pixel arithmetic below runs in that box
+    # alone, with the same operations per pixel as over the whole image.
+    box = None  # (x0, y0, x1, y1)
+    arm = None
     if config.draw_arm and arm_points_world is not None and len(arm_points_world) > 1:
         uv, z = view.project(arm_points_world)
         arm = np.zeros((H, W), dtype=np.uint8)
@@ -108,21 +111,66 @@ def render_view(
             p0 = tuple(int(round(c * 16)) for c in uv[a])
             p1 = tuple(int(round(c * 16)) for c in uv[a + 1])
             cv2.line(arm, p0, p1, 255, thick, cv2.LINE_AA, shift=4)
-        img = np.maximum(img, arm.astype(np.float32) * (config.arm_level / 255.0))
+        x, y, w, h = cv2.boundingRect(arm)
+        if w > 0 and h > 0:
+            box = (x, y, x + w, y + h)
 
     uv, z = view.project(markers_world)
     if jitter_px > 0:
         uv = uv + rng.normal(0.0, jitter_px, uv.shape)
+    discs = []
     # Far markers first so that near ones are drawn over them (a crude z-buffer).
     for m in np.argsort(-np.nan_to_num(z, nan=-np.inf)):
         if not np.isfinite(uv[m]).all() or z[m] <= 0:
             continue
         r = max(f * config.marker_radius_m / z[m], 0.8)
-        _draw_disc(img, uv[m, 0], uv[m, 1], r, config.marker_level)
+        d = _disc_box(uv[m, 0], uv[m, 1], r, W, H)
+        if d is None:
+            continue
+        discs.append((uv[m, 0], uv[m, 1], r))
+        box = d if box is None else (min(box[0], d[0]), min(box[1], d[1]), max(box[2], d[2]), max(box[3], d[3]))
 
-    if config.sensor_noise > 0:
-        img += _sensor_noise(img.shape, rng) * np.float32(config.sensor_noise)
-    return np.clip(img, 0, 255).astype(np.uint8)
+    window = _noise_window((H, W), rng) if config.sensor_noise > 0 else None
+    out = _background((H, W), config.background, config.sensor_noise, window)
+    if box is None:
+        return out
+    x0, y0, x1, y1 = box
+    img = np.full((y1 - y0, x1 - x0), config.background, dtype=np.float32)
+    if arm is not None:
+        img = np.maximum(img, arm[y0:y1, x0:x1].astype(np.float32) * (config.arm_level / 255.0))
+    for u, v, r in discs:
+        _draw_disc(img, u - x0, v - y0, r, config.marker_level)
+    if window is not None:
+        k, dy, dx = window
+        img += _NOISE_BANK[(H, W)][k, dy + y0 : dy + y1, dx + x0 : dx + x1] * np.float32(config.sensor_noise)
+    out[y0:y1, x0:x1] = np.clip(img, 0, 255).astype(np.uint8)
+    return out
+
+
+def _disc_box(u: float, v: float, r: float, W: int, H: int) -> tuple[int, int, int, int] | None:
+    """The pixels :func:`_draw_disc` touches, ``(x0, y0, x1, y1)``, or None (off the image)."""
+    x0, x1 = max(int(np.floor(u - r - 2)), 0), min(int(np.ceil(u + r + 2)) + 1, W)
+    y0, y1 = max(int(np.floor(v - r - 2)), 0), min(int(np.ceil(v + r + 2)) + 1, H)
+    return None if x0 >= x1 or y0 >= y1 else (x0, y0, x1, y1)
+
+
+_BACKGROUND_BANK: dict[tuple, np.ndarray] = {}
+
+
+def _background(shape: tuple[int, int], level: float, noise: float,
+                window: tuple[int, int, int, int] | None) -> np.ndarray:
+    """(H, W) uint8 background + noise: the noise bank's ``window`` at ``level``, cached."""
+    H, W = shape
+    if window is None:
+        return np.full(shape, np.clip(level, 0, 255), np.float32).astype(np.uint8)
+    key = (shape, float(level), float(noise))
+    bank = _BACKGROUND_BANK.get(key)
+    if bank is None:
+        _sensor_noise(shape, np.random.default_rng(0))  # makes the noise bank
+        bank = np.clip(np.float32(level) + _NOISE_BANK[shape] * np.float32(noise), 0, 255).astype(np.uint8)
+        _BACKGROUND_BANK[key] = bank
+    k, dy, dx = window
+    return bank[k, dy : dy + H, dx : dx + W].copy()
 
 
 _NOISE_BANK: dict[tuple[int, int], np.ndarray] = {}
@@ -136,9 +184,14 @@ def _sensor_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarra
     random crop of a pre-drawn bank is free and, for a detector, just as random.
     """
     H, W = shape
-    bank = _NOISE_BANK.get(shape)
-    if bank is None:
-        bank = np.random.default_rng(0).standard_normal((4, H + _NOISE_PAD, W + _NOISE_PAD)).astype(np.float32)
-        _NOISE_BANK[shape] = bank
-    k, dy, dx = rng.integers(0, 4), rng.integers(0, _NOISE_PAD), rng.integers(0, _NOISE_PAD)
-    return bank[k, dy : dy + H, dx : dx + W]
+    k, dy, dx = _noise_window(shape, rng)
+    return _NOISE_BANK[shape][k, dy : dy + H, dx : dx + W]
+
+
+def _noise_window(shape: tuple[int, int], rng: np.random.Generator) -> tuple[int, int, int]:
+    """(frame, dy, dx) of the next noise window; makes the bank of ``shape`` on first use."""
+    H, W = shape
+    if shape not in _NOISE_BANK:
+        _NOISE_BANK[shape] = np.random.default_rng(0).standard_normal(
+            (4, H + _NOISE_PAD, W + _NOISE_PAD)).astype(np.float32)
+    return int(rng.integers(0, 4)), int(rng.integers(0, _NOISE_PAD)), int(rng.integers(0, _NOISE_PAD))
