@@ -105,7 +105,9 @@ class LabGui:
                  may_drive: Callable[[int | None], bool] | None = None) -> None:
         self.server = api  # a ClientHandle or the ViserServer: both have .gui and .scene
         self.lab = lab
-        lab.render_budget_s = 0.5  # a live lab falls back to flat images rather than lag
+        # A live lab renders smaller, then flat, images rather than lag (app.render_policy):
+        # a pair may take about one servo period's worth of the loop.
+        lab.render_budget_s = 0.15
         lab.render_samples = 0  # live: ~2x faster realistic images, centroids ~0.07 px instead of ~0.03
         self.scene = scene
         self.may_drive = may_drive or (lambda _client_id: True)
@@ -224,8 +226,8 @@ class LabGui:
             # The status again, above the images: on a projector the control panel may be
             # scrolled away from its top.
             self.status_cameras = gui.add_markdown(self._status_md())
-            self.img_left = gui.add_image(blank, label="Left camera", format="jpeg", jpeg_quality=85)
-            self.img_right = gui.add_image(blank, label="Right camera", format="jpeg", jpeg_quality=85)
+            self.img_left = gui.add_image(blank, label="Left camera", format="jpeg", jpeg_quality=80)
+            self.img_right = gui.add_image(blank, label="Right camera", format="jpeg", jpeg_quality=80)
             gui.add_markdown("Green +: detected centroid · cyan ○: model prediction P H(q) M₀ · "
                              "magenta □: target · yellow: trial-motion arcs · orange: epipolar line "
                              "of the selected marker · blue: predicted trial circle (View folder)")
@@ -487,7 +489,9 @@ class LabGui:
     def _status_md(self) -> str:
         # The status line ends with the lab's own status text, so it ends with "Converged"
         # exactly when the servo reached its tolerance.
-        return f"**Status** — {self.lab.state.status}"
+        notice = self.lab.render_notice
+        head = f"⚠ *Camera images*: {notice}\n\n" if notice else ""
+        return f"{head}**Status** — {self.lab.state.status}"
 
     def _set(self, key: str, handle, attr: str, value) -> None:
         """Assign only on change: every assignment is a message to every browser."""

@@ -14,6 +14,7 @@ import os
 import time
 from dataclasses import replace
 
+import cv2
 import numpy as np
 
 from app.align import align_projective_to_world
@@ -32,6 +33,7 @@ from app.lab_state import (
     TrialPlan,
 )
 from app.planner import fixed_plan, plan_trials
+from app.render_policy import LEVELS, REDUCED_SCALE, RenderPolicy
 from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
@@ -60,6 +62,8 @@ _UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_pref
 UPLOAD_MATCH_PX = 2.0
 #: Servo periods one tick may run at most (fast playback on a slow loop), to keep it responsive.
 MAX_SERVO_STEPS_PER_TICK = 10
+#: Wall-clock time whose servo periods one display frame shows at most (s): at 1× one period.
+MAX_FRAME_S = 0.1
 #: Image errors (px) the race table counts periods to: 0.5 px, and the servo's own convergence
 #: tolerance (RMS, 0.25 px by default; a threshold below it is never reached: the servo stops).
 RACE_THRESHOLDS_PX = (0.5, ServoConfig().tol_px)
@@ -179,9 +183,10 @@ class Lab:
     #: Renderer for the camera images: "realistic" (MuJoCo, the default; flat when no GL context
     #: can be made) or "flat". The PROJKIN_RENDERER environment variable sets the default.
     renderer_kind: str = os.environ.get("PROJKIN_RENDERER", "realistic")
-    #: A stereo pair slower than this (s, running median) in the realistic renderer switches the lab
-    #: to the flat renderer with a notice, so a crowded server stays responsive (the GUI sets it;
-    #: None, for scripted runs, never switches).
+    #: Frame-time budget of a stereo pair (s, running median) on the realistic renderer: slower
+    #: pairs step the lab down to smaller realistic images, then to flat ones, with a notice, and
+    #: back up when the server has room (:class:`app.render_policy.RenderPolicy`), so a crowded
+    #: server stays responsive. The GUI sets it; None (scripted runs) never changes the images.
     render_budget_s: float | None = None
     #: Multisampling of the realistic renderer: 4 for accurate disc centroids (scripted runs), 0
     #: renders a pair about twice as fast (the live GUI sets it).
@@ -196,7 +201,44 @@ class Lab:
                                       notice=lambda m: self.notify(None, "Renderer", m),
                                       samples=self.render_samples)
         self._renderer_built = (self.renderer_kind, self.render_samples)
-        self._render_times: list[float] = []
+        self._render_policy: RenderPolicy | None = None
+        self._small_views: tuple[CameraView, ...] | None = None
+
+    def _policy(self) -> RenderPolicy | None:
+        """The rendering level's policy of a live lab on the realistic renderer, else None."""
+        if self.render_budget_s is None or self.renderer.name != "realistic":
+            return None
+        if self._render_policy is None or self._render_policy.budget_s != self.render_budget_s:
+            self._render_policy = RenderPolicy(self.render_budget_s)
+        return self._render_policy
+
+    @property
+    def render_notice(self) -> str:
+        """Why this lab's images are not full realistic ones now ("" when they are)."""
+        policy = self._render_policy if self.renderer.name == "realistic" else None
+        return "" if policy is None or self.render_budget_s is None else policy.notice
+
+    @property
+    def render_level(self) -> str:
+        """The images made now: one of :data:`app.render_policy.LEVELS`."""
+        if self.renderer.name != "realistic":
+            return "flat"
+        policy = self._policy()
+        return LEVELS[0] if policy is None else policy.name
+
+    def _reduced_views(self) -> tuple[CameraView, ...]:
+        """The cameras at :data:`REDUCED_SCALE` of their size (pixel centres kept in place)."""
+        if self._small_views is None:
+            s = REDUCED_SCALE
+            out = []
+            for v in self.views:
+                K = v.K.copy()
+                K[:2] *= s
+                K[:2, 2] += 0.5 * s - 0.5  # (u + ½)·s − ½: the same pixel-centre convention
+                W, H = v.image_size
+                out.append(CameraView(K, v.T_world_camera, (int(round(W * s)), int(round(H * s)))))
+            self._small_views = tuple(out)
+        return self._small_views
 
     def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None) -> Frame:
         """Render both cameras at q and detect the markers.
@@ -210,16 +252,17 @@ class Lab:
         X = self.scene.markers_world(q)
         if (self.renderer_kind, self.render_samples) != self._renderer_built:  # the View option changed
             self._make_renderer()
-        realistic = self.renderer.name == "realistic"
+        policy = self._policy()
+        level = policy.level if policy is not None else 0
+        realistic = self.renderer.name == "realistic" and LEVELS[level] != "flat"
+        t0 = time.perf_counter()
         if realistic:
-            t0 = time.perf_counter()
-            images = np.stack([self.renderer.render(q, v, with_depth=False)[0] for v in self.views])
-            self._render_times = (self._render_times + [time.perf_counter() - t0])[-5:]
-            budget = self.render_budget_s
-            if budget is not None and len(self._render_times) == 5 and np.median(self._render_times) > budget:
-                self.notify(None, "Renderer", f"realistic images take {np.median(self._render_times):.2f} s "
-                                              "per stereo pair here: switched to the flat renderer")
-                self.renderer_kind = "flat"
+            views = self.views if level == 0 else self._reduced_views()
+            images = [self.renderer.render(q, v, with_depth=False)[0] for v in views]
+            if level:  # back to the cameras' size: detector and overlays work in their pixels
+                W, H = self.image_size
+                images = [cv2.resize(im, (W, H), interpolation=cv2.INTER_LINEAR) for im in images]
+            images = np.stack(images)
         else:
             arm = self.arm_polyline(q)
             images = np.stack([
@@ -227,6 +270,11 @@ class Lab:
                             jitter_px=self.state.settings.sigma_px, rng=self.rng)
                 for v in self.views
             ])
+        if policy is not None:
+            notice = policy.observe(time.perf_counter() - t0, time.perf_counter())
+            if notice:
+                self.notify(None, "Camera images", notice)
+                self._changed()
         predictions = self.predict(q)
         if windows is None:
             windows = predictions
@@ -759,14 +807,26 @@ class Lab:
             self._servo_step()
             return
         period = self.state.settings.dt / factor
-        if self._next_servo_t == 0.0 or now - self._next_servo_t > 1.0:
-            self._next_servo_t = now  # first period, or the loop fell far behind: no catch-up burst
+        # Every period a display frame can show, at most MAX_FRAME_S of them: a loop that falls
+        # behind (a crowded server) slows the servo down rather than run periods nobody sees.
+        max_steps = int(np.clip(round(MAX_FRAME_S / period), 1, MAX_SERVO_STEPS_PER_TICK))
+        if self._next_servo_t == 0.0 or now - self._next_servo_t > max_steps * period:
+            self._next_servo_t = now  # first period, or the loop fell behind: no catch-up burst
         steps = 0
         while (self.state.phase == Phase.SERVOING and now >= self._next_servo_t
-               and steps < MAX_SERVO_STEPS_PER_TICK):
+               and steps < max_steps):
             self._servo_step()
             self._next_servo_t += period
             steps += 1
+
+    def servo_due(self, now: float) -> bool:
+        """A servo period is due by ``now`` (always, unpaced): between periods of a paced servo
+        the loop has nothing to do for this lab."""
+        if self.state.phase != Phase.SERVOING:
+            return False
+        if not self.paced or playback_factor(self.state.settings.playback) is None:
+            return True
+        return self._next_servo_t == 0.0 or now >= self._next_servo_t
 
     def _servo_ended(self) -> None:
         """After a run stopped (converged, gave up, safe stop): the race's next method, if any."""

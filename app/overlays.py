@@ -18,6 +18,8 @@ from app.render import Overlay, compose, epipolar_lines, roi_around
 from projkin.kinematics import predict
 from projkin.uncertainty import prediction_covariance
 
+#: Joint motion (rad, any joint) after which the ellipses' covariance is computed anew.
+ELLIPSE_Q_STEP = 0.02
 ELLIPSE_MIN_PX = 30.0  # the largest magnified ellipse reaches this (full-res pixels): beyond the markers
 
 
@@ -29,7 +31,7 @@ class ViewOptions:
     circles_joint: int | None = None  # draw this joint's predicted trial-motion circles
     epipolar_marker: int | None = 0  # marker whose epipolar lines are drawn, or None
     trails: bool = True
-    scale: float = 0.5  # display width / image width
+    scale: float = 0.42  # display width / image width: 430 px, the docked panel's image width
     ellipses: bool = True  # uncertainty ellipses around the predicted markers
     ellipse_sigmas: float = 3.0
 
@@ -68,6 +70,7 @@ class OverlayBuilder:
         self._ellipse_key = None
         self._ellipse_model = None
         self._ellipses: tuple[list[list[np.ndarray]], float] = ([[], []], 1.0)
+        self._cov = None  # (model, q, (2, M, 2, 2) covariance) last computed
 
     def ellipses(self, sigmas: float) -> tuple[list[list[np.ndarray]], float]:
         """Per camera, the magnified uncertainty ellipses of the model's predictions at the
@@ -79,10 +82,16 @@ class OverlayBuilder:
             return [[], []], 1.0
         key = (frame.q.tobytes(), sigmas)
         if key != self._ellipse_key or self._ellipse_model is not st.model:
-            try:
-                C = prediction_covariance(u, frame.q[None])[0]  # (2, M, 2, 2)
-            except Exception:  # a picture aid: never take the lab down with it
-                return [[], []], 1.0
+            # The covariance changes slowly with q and costs more than the rest of a display
+            # frame: it is recomputed once q has moved ELLIPSE_Q_STEP from where it was last
+            # computed; the ellipses themselves follow the predictions at every frame.
+            C = self._cov[2] if self._cov is not None and self._cov[0] is st.model else None
+            if C is None or np.max(np.abs(frame.q - self._cov[1])) > ELLIPSE_Q_STEP:
+                try:
+                    C = prediction_covariance(u, frame.q[None])[0]  # (2, M, 2, 2)
+                except Exception:  # a picture aid: never take the lab down with it
+                    return [[], []], 1.0
+                self._cov = (st.model, frame.q.copy(), C)
             # One magnification for both images, so that their ellipses compare.
             k = magnification(sigmas * np.sqrt(np.maximum(np.linalg.eigvalsh(C), 0.0)))
             polys = [ellipse_polylines(frame.predictions[c], C[c], sigmas, k) for c in range(2)]

@@ -62,6 +62,11 @@ def _pt(p: np.ndarray, s: float) -> tuple[int, int]:
     return int(round(p[0] * s * 16)), int(round(p[1] * s * 16))
 
 
+def _pts(points: np.ndarray, s: float) -> np.ndarray:
+    """(K, 2) int32 :func:`_pt` of every point at once (polylines: one call, not K)."""
+    return np.round(np.asarray(points, float) * (s * 16)).astype(np.int32)
+
+
 def roi_around(points: np.ndarray, image_size: tuple[int, int], *, pad: float = 60.0,
                min_width: float = 256.0) -> tuple[float, float, float]:
     """A zoom window ``(u0, v0, width)`` with the image's aspect ratio around ``points (..., 2)``.
@@ -146,7 +151,7 @@ def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
         poly = np.asarray(poly)
         ok = np.isfinite(poly).all(axis=1)
         if ok.sum() >= 2:
-            pts = np.array([_pt(p, s) for p in poly[ok]], dtype=np.int32)
+            pts = _pts(poly[ok], s)
             cv2.polylines(out, [pts], False, COLOR_CIRCLE, 1, aa, 4)
 
     for trail in overlay.trails or []:
@@ -154,7 +159,7 @@ def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
         for m in range(trail.shape[1]):
             ok = np.isfinite(trail[:, m]).all(axis=1)
             if ok.sum() >= 2:
-                pts = np.array([_pt(p, s) for p in trail[ok, m]], dtype=np.int32)
+                pts = _pts(trail[ok, m], s)
                 cv2.polylines(out, [pts], False, COLOR_TRAIL, 1, aa, 4)
 
     r = int(np.clip(round(6 * s), 5, 12))

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 import viser
-import viser.transforms as vtf
 
 from app.align import apply_h, line_segment
 from app.lab import Lab
@@ -41,7 +40,38 @@ RAW_FRAME_SIZE = 0.35
 
 def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(wxyz, position) of a 4×4 pose, as Viser scene nodes take them."""
-    return vtf.SO3.from_matrix(T[:3, :3]).wxyz, T[:3, 3].copy()
+    return quaternion_wxyz(T[:3, :3]), T[:3, 3].copy()
+
+
+def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion (w, x, y, z) of a (3, 3) rotation matrix, w >= 0.
+
+    Shepperd's method: the largest of 1 + trace and the 1 ± 2 R_ii − trace terms under the
+    square root, so it stays accurate near 180°. Per scene update it runs once per link: the
+    generic ``SO3.from_matrix`` costs ~20× as much.
+    """
+    R = np.asarray(R, float)
+    m00, m11, m22 = R[0, 0], R[1, 1], R[2, 2]
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        w = 0.5 * np.sqrt(1.0 + tr)
+        k = 0.25 / w
+        q = (w, (R[2, 1] - R[1, 2]) * k, (R[0, 2] - R[2, 0]) * k, (R[1, 0] - R[0, 1]) * k)
+    elif m00 >= m11 and m00 >= m22:
+        x = 0.5 * np.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        k = 0.25 / x
+        q = ((R[2, 1] - R[1, 2]) * k, x, (R[0, 1] + R[1, 0]) * k, (R[0, 2] + R[2, 0]) * k)
+    elif m11 >= m22:
+        y = 0.5 * np.sqrt(max(1.0 - m00 + m11 - m22, 0.0))
+        k = 0.25 / y
+        q = ((R[0, 2] - R[2, 0]) * k, (R[0, 1] + R[1, 0]) * k, y, (R[1, 2] + R[2, 1]) * k)
+    else:
+        z = 0.5 * np.sqrt(max(1.0 - m00 - m11 + m22, 0.0))
+        k = 0.25 / z
+        q = ((R[1, 0] - R[0, 1]) * k, (R[0, 2] + R[2, 0]) * k, (R[1, 2] + R[2, 1]) * k, z)
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
 
 
 @functools.lru_cache(maxsize=64)
@@ -117,6 +147,7 @@ class LabScene:
         self._model = None  # the model whose cached drawings we hold
         self._raw_T = None
         self._trial_points_proj = None
+        self._static_key = None  # (targets, T_draw_proj bytes) that pc_targets / pc_trials show
 
     # --- World (rebuilt on Reset when robot or rig change) -----------------------------------
 
@@ -277,6 +308,7 @@ class LabScene:
             self._model = model
             self._raw_T = None
             self._trial_points_proj = None
+            self._static_key = None
             T = self.T_draw_proj()
             if st.trials is not None:
                 vis = st.trials.visible()
@@ -294,7 +326,15 @@ class LabScene:
             return _finite(apply_h(T, X))
 
         self.pc_triangulated.points = tri(st.frame.detections if st.frame is not None and sim else None)
-        self.pc_targets.points = tri(st.targets if sim else None)
+        # Targets and trial points only move when the target, the model or the drawing map
+        # change: triangulated and mapped once, not at every servo period.
+        targets = st.targets if sim else None
+        key = (None if targets is None else np.asarray(targets).tobytes(), T.tobytes())
+        if key != self._static_key:
+            self._static_key = key
+            self.pc_targets.points = tri(targets)
+            if self._trial_points_proj is not None:
+                self.pc_trials.points = _finite(apply_h(T, self._trial_points_proj))
         self.pc_predicted.points = _finite(apply_h(T, markers_at(model.operators, model.markers, q)))
         if len(self.pc_predicted.points):
             self.frame_label.position = self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15])
@@ -302,7 +342,6 @@ class LabScene:
         self.frame_label.text = ("projective frame, raw (as reconstructed)" if raw
                                  else "projective frame, aligned to the world by a fitted 4×4")
         if self.show_trial_points and self._trial_points_proj is not None:
-            self.pc_trials.points = _finite(apply_h(T, self._trial_points_proj))
             self.pc_trials.visible = True
         else:
             self.pc_trials.visible = False

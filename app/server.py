@@ -317,16 +317,18 @@ class LabServer:
                 self._presenter_handover(time.monotonic())
             sessions = [s for s in self._sessions.values() if s.lab is not None]
         # Idle labs cost a version check; only labs with something to do go to the workers.
-        busy = [s for s in sessions if self._has_work(s)]
+        busy = [s for s in sessions if self._has_work(s, now)]
         if len(busy) <= 1:
             return sum(self._safe_step(s, now) for s in busy)
         return sum(self._steppers.map(lambda s: self._safe_step(s, now), busy))
 
     @staticmethod
-    def _has_work(s: LabSession) -> bool:
+    def _has_work(s: LabSession, now: float) -> bool:
         lab = s.lab
-        return (bool(lab.state.commands) or lab.state.phase in _BUSY or lab.uploading
-                or lab.state.version != s.version or lab.has_pending_output)
+        ph = lab.state.phase
+        # A paced servo between two periods has nothing to do (costs a clock check).
+        return (bool(lab.state.commands) or ph in (Phase.TRIALS, Phase.FITTING) or lab.servo_due(now)
+                or lab.uploading or lab.state.version != s.version or lab.has_pending_output)
 
     def _safe_step(self, s: LabSession, now: float) -> int:
         try:

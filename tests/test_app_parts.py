@@ -295,3 +295,91 @@ def test_lessons_reveal_answers_measured_in_the_lab():
         assert not log.observe(lab)  # nothing new
     finally:
         lab.close()
+
+
+def test_render_policy_steps_down_to_smaller_then_flat_and_back_up():
+    from app.render_policy import LEVELS, RenderPolicy
+
+    p = RenderPolicy(budget_s=0.1, window=3, hold_s=2.0)
+    t = 0.0
+
+    def feed(seconds, n):
+        """Pairs of ``seconds`` every 0.1 s, ``n`` of them or up to the first change of level."""
+        nonlocal t
+        for _ in range(n):
+            t += 0.1
+            note = p.observe(seconds, t)
+            if note:
+                return [note]
+        return []
+
+    assert feed(0.05, 10) == [] and p.name == LEVELS[0] and p.notice == ""  # within the budget
+    notes = feed(0.4, 3)  # crowded: full-size pairs take 4x the budget
+    assert p.name == "realistic, smaller" and "half size" in notes[0] and "0.40 s" in notes[0]
+    feed(0.2, 3)  # smaller pairs (measured: 2x cheaper) still over the budget
+    assert p.name == "flat" and "flat images" in p.notice
+    assert feed(0.02, 60) == [] and p.name == "flat"  # 10x cheaper: smaller would take 0.2 s
+    notes = feed(0.002, 60)  # the load drops: smaller pairs would take 0.02 s
+    assert p.name == "realistic, smaller" and "room again" in notes[0]
+    feed(0.01, 60)  # full pairs would take 0.02 s
+    assert p.name == "realistic" and p.notice == ""
+    with pytest.raises(ValueError, match="budget_s"):
+        RenderPolicy(budget_s=0.0)
+
+
+def test_lab_renders_smaller_then_flat_images_under_load_with_a_notice(monkeypatch):
+    """A fake realistic renderer whose pairs cost load × pixels on a fake clock: a crowded server
+    (load up) steps the lab down to half-size images, then flat, with a notice in its status;
+    a quiet one (load down) brings realistic images back."""
+    import app.lab as lab_module
+    from app.lab import Lab
+
+    clock = {"t": 0.0, "load": 1.0}
+
+    class Clock:
+        @staticmethod
+        def perf_counter():
+            return clock["t"]
+
+    class SlowRealistic:
+        name = "realistic"
+
+        def render(self, q, view, with_depth=False):
+            W, H = view.image_size
+            clock["t"] += clock["load"] * 1e-7 * W * H  # 0.08 s per full-size image at load 1
+            img = render_view(view, np.zeros((0, 3)), rng=np.random.default_rng(0))
+            return img, None
+
+        def close(self):
+            pass
+
+    flat = lab_module.render_view
+
+    def timed_flat(*args, **kwargs):
+        clock["t"] += clock["load"] * 2e-3
+        return flat(*args, **kwargs)
+
+    monkeypatch.setattr(lab_module, "time", Clock)
+    monkeypatch.setattr(lab_module, "render_view", timed_flat)
+    lab = Lab(LabSettings(robot="rx90", seed=1))
+    try:
+        lab.renderer = SlowRealistic()
+        lab.render_budget_s = 0.5
+        q = lab.robot.q_reference
+        seen = []
+        for load in (1.0, 5.0, 20.0, 20.0, 1.0, 1.0, 1.0):
+            clock["load"] = load
+            for _ in range(40):
+                clock["t"] += 0.1  # one servo period between captures
+                frame = lab.capture(q)
+                assert frame.images.shape == (2, lab.image_size[1], lab.image_size[0])
+                if not seen or seen[-1][0] != lab.render_level:
+                    seen.append((lab.render_level, lab.render_notice))
+        levels = [s[0] for s in seen]
+        assert levels == ["realistic", "realistic, smaller", "flat", "realistic, smaller", "realistic"], seen
+        assert seen[-1][1] == ""
+        assert "half size" in seen[1][1] and "flat images" in seen[2][1]
+        bodies = [body for _, title, body in lab.pop_notices() if title == "Camera images"]
+        assert any("half size" in b for b in bodies) and any("room again" in b for b in bodies)
+    finally:
+        lab.close()

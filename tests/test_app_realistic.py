@@ -34,17 +34,28 @@ def test_lab_captures_realistic_images_and_switches_to_flat(monkeypatch):
         lab.close()
 
 
-def test_lab_falls_back_to_flat_when_the_realistic_pairs_are_too_slow(monkeypatch):
-    """A crowded server: pairs slower than the budget switch the lab to flat with a notice."""
+def test_lab_falls_back_to_smaller_then_flat_when_the_realistic_pairs_are_too_slow(monkeypatch):
+    """A crowded server: pairs slower than the budget step the lab down to half-size realistic
+    images (the markers still found to a fraction of a pixel), then to flat, with notices."""
     monkeypatch.setattr(Lab, "renderer_kind", "realistic")
     lab = Lab(LabSettings(robot="rx90", seed=1))
     try:
         if lab.renderer.name != "realistic":
             pytest.skip("no realistic renderer here")
         lab.render_budget_s = 1e-6
-        for _ in range(6):
-            lab.capture(lab.robot.q_reference)
-        assert lab.renderer.name == "flat"
-        assert any("switched to the flat renderer" in body for _, _, body in lab.pop_notices())
+        q = lab.robot.q_reference
+        truth = np.stack(lab.scene.rig.project(lab.scene.markers_world(q)))
+        for _ in range(5):
+            lab.capture(q)
+        assert lab.render_level == "realistic, smaller" and "half size" in lab.render_notice
+        frame = lab.capture(q)
+        assert frame.images.shape == (2, lab.image_size[1], lab.image_size[0])
+        err = np.linalg.norm(frame.detections - truth, axis=-1)
+        assert np.isfinite(err).all() and np.median(err) < 0.3, err
+        for _ in range(5):
+            lab.capture(q)
+        assert lab.render_level == "flat" and "flat images" in lab.render_notice
+        bodies = [body for _, _, body in lab.pop_notices()]
+        assert any("half size" in b for b in bodies) and any("flat images" in b for b in bodies)
     finally:
         lab.close()
