@@ -11,6 +11,7 @@ from __future__ import annotations
 import concurrent.futures
 import json
 import os
+import threading
 import time
 from dataclasses import replace
 
@@ -57,6 +58,19 @@ MIN_MARKER_SEPARATION_PX = 14.0
 MAX_UPLOAD_BYTES = 20 * 2**20
 #: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
 _UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="upload")
+#: Every GL call of every lab's realistic renderer runs on this one thread: a GL context is
+#: current in one thread at a time (EGL refuses a second, EGL_BAD_ACCESS), while the loop steps
+#: labs on a pool of threads; and the CPU rasteriser spreads one render over the cores itself.
+_GL_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gl")
+
+
+def on_gl_thread(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` on :data:`_GL_THREAD` (at once when called there); its result."""
+    if threading.current_thread().name.startswith("gl_"):
+        return fn(*args, **kwargs)
+    return _GL_THREAD.submit(fn, *args, **kwargs).result()
+
+
 #: Uploaded trials are of this rig when its cameras see the markers within this of the file's
 #: image points (median, px) at the recorded joint readings.
 UPLOAD_MATCH_PX = 2.0
@@ -195,11 +209,12 @@ class Lab:
     def _make_renderer(self) -> None:
         old = getattr(self, "renderer", None)
         if old is not None:
-            old.close()
+            on_gl_thread(old.close)
         # Its own noise generator: targets and plans (self.rng) stay those of the flat renderer.
-        self.renderer = make_renderer(self.scene, self.renderer_kind, rng=np.random.default_rng([self.state.settings.seed, 7]),
-                                      notice=lambda m: self.notify(None, "Renderer", m),
-                                      samples=self.render_samples)
+        self.renderer = on_gl_thread(make_renderer, self.scene, self.renderer_kind,
+                                     rng=np.random.default_rng([self.state.settings.seed, 7]),
+                                     notice=lambda m: self.notify(None, "Renderer", m),
+                                     samples=self.render_samples)
         self._renderer_built = (self.renderer_kind, self.render_samples)
         self._render_policy: RenderPolicy | None = None
         self._small_views: tuple[CameraView, ...] | None = None
@@ -258,7 +273,7 @@ class Lab:
         t0 = time.perf_counter()
         if realistic:
             views = self.views if level == 0 else self._reduced_views()
-            images = [self.renderer.render(q, v, with_depth=False)[0] for v in views]
+            images = on_gl_thread(lambda: [self.renderer.render(q, v, with_depth=False)[0] for v in views])
             if level:  # back to the cameras' size: detector and overlays work in their pixels
                 W, H = self.image_size
                 images = [cv2.resize(im, (W, H), interpolation=cv2.INTER_LINEAR) for im in images]
@@ -1028,7 +1043,7 @@ class Lab:
 
     def close(self) -> None:
         if getattr(self, "renderer", None) is not None:
-            self.renderer.close()
+            on_gl_thread(self.renderer.close)
         self._cancel_fit()
         if self._metric_future is not None:
             self._metric_future.cancel()

@@ -383,3 +383,35 @@ def test_lab_renders_smaller_then_flat_images_under_load_with_a_notice(monkeypat
         assert any("half size" in b for b in bodies) and any("room again" in b for b in bodies)
     finally:
         lab.close()
+
+
+def test_a_paced_servo_has_no_work_between_its_periods():
+    """The loop skips a lab servoing at 1× until its next period is due (no CPU in between),
+    and a loop that fell behind shows every period rather than running a burst of them."""
+    from dataclasses import replace
+
+    from app.lab import Lab
+    from app.lab_state import Phase
+    from app.server import LabServer, LabSession
+
+    lab = Lab(LabSettings(robot="rx90", seed=1), paced=True)
+    try:
+        session = LabSession(lab, None, None, None, None, "t", version=lab.state.version)
+        st = lab.state
+        assert not LabServer._has_work(session, 0.0)  # idle
+        st.phase = Phase.SERVOING
+        lab._next_servo_t = 5.0
+        assert not lab.servo_due(4.95) and not LabServer._has_work(session, 4.95)
+        assert lab.servo_due(5.0) and LabServer._has_work(session, 5.0)
+        st.settings = replace(st.settings, playback="as fast as possible")
+        assert lab.servo_due(4.95)  # unpaced: always due
+        st.settings = replace(st.settings, playback="1× (real time)")
+        steps = []
+        lab._servo_step = lambda: steps.append(1)
+        lab._paced_servo(5.35)  # 3.5 periods late at 1×: one period, then on from now
+        assert len(steps) == 1 and lab._next_servo_t == pytest.approx(5.45)
+        st.settings = replace(st.settings, playback="10×")
+        lab._paced_servo(5.45 + 0.085)  # 10× = 100 periods/s: the periods due in one frame
+        assert 8 <= len(steps) - 1 <= 10
+    finally:
+        lab.close()

@@ -59,3 +59,21 @@ def test_lab_falls_back_to_smaller_then_flat_when_the_realistic_pairs_are_too_sl
         assert any("half size" in b for b in bodies) and any("flat images" in b for b in bodies)
     finally:
         lab.close()
+
+
+@pytest.mark.skipif(not GL_OK, reason=f"no GL context: {GL_WHY}")
+def test_labs_render_realistic_images_from_any_thread(monkeypatch):
+    """The server steps labs on a pool of threads: a lab built on one thread captures on others
+    (a GL context is current in one thread at a time; the lab keeps all GL work on one)."""
+    import concurrent.futures
+
+    monkeypatch.setattr(Lab, "renderer_kind", "realistic")
+    labs = [Lab(LabSettings(robot="rx90", seed=1)), Lab(LabSettings(robot="ur5", seed=2))]
+    try:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+            frames = list(pool.map(lambda k: labs[k % 2].capture(labs[k % 2].robot.q_reference), range(4)))
+        assert all(np.isfinite(f.detections).all() for f in frames)
+        assert all(lab.renderer.name == "realistic" for lab in labs)
+    finally:
+        for lab in labs:
+            lab.close()
