@@ -102,7 +102,7 @@ def render_view(
     arm = None
     if config.draw_arm and arm_points_world is not None and len(arm_points_world) > 1:
         uv, z = view.project(arm_points_world)
-        arm = np.zeros((H, W), dtype=np.uint8)
+        segments = []
         for a in range(len(uv) - 1):
             if not (np.isfinite(uv[a]).all() and np.isfinite(uv[a + 1]).all()):
                 continue
@@ -110,10 +110,24 @@ def render_view(
             thick = int(np.clip(2 * f * config.arm_radius_m / depth, 1, 200))
             p0 = tuple(int(round(c * 16)) for c in uv[a])
             p1 = tuple(int(round(c * 16)) for c in uv[a + 1])
-            cv2.line(arm, p0, p1, 255, thick, cv2.LINE_AA, shift=4)
-        x, y, w, h = cv2.boundingRect(arm)
-        if w > 0 and h > 0:
-            box = (x, y, x + w, y + h)
+            segments.append((p0, p1, thick))
+        if segments:
+            # The lines are drawn on a canvas of their own bounding box (whole pixels: the
+            # same pixels as on a canvas of the whole image), clipped to the image.
+            ends = np.array([p for p0, p1, _ in segments for p in (p0, p1)], float) / 16.0
+            reach = max(t for _, _, t in segments) / 2.0 + 3.0
+            ax0, ay0 = (max(int(np.floor(v - reach)), 0) for v in ends.min(axis=0))
+            ax1, ay1 = (int(np.ceil(v + reach)) + 1 for v in ends.max(axis=0))
+            ax1, ay1 = min(ax1, W), min(ay1, H)
+            if ax0 < ax1 and ay0 < ay1:
+                canvas = np.zeros((ay1 - ay0, ax1 - ax0), dtype=np.uint8)
+                for (u0, v0), (u1, v1), thick in segments:
+                    cv2.line(canvas, (u0 - 16 * ax0, v0 - 16 * ay0), (u1 - 16 * ax0, v1 - 16 * ay0),
+                             255, thick, cv2.LINE_AA, shift=4)
+                x, y, w, h = cv2.boundingRect(canvas)
+                if w > 0 and h > 0:
+                    box = (ax0 + x, ay0 + y, ax0 + x + w, ay0 + y + h)
+                    arm = (canvas, ax0, ay0)
 
     uv, z = view.project(markers_world)
     if jitter_px > 0:
@@ -137,7 +151,15 @@ def render_view(
     x0, y0, x1, y1 = box
     img = np.full((y1 - y0, x1 - x0), config.background, dtype=np.float32)
     if arm is not None:
-        img = np.maximum(img, arm[y0:y1, x0:x1].astype(np.float32) * (config.arm_level / 255.0))
+        canvas, ax0, ay0 = arm
+        layer = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
+        ch, cw = canvas.shape
+        # The canvas's part inside the box (the box holds the arm's pixels and the markers').
+        sx0, sy0 = max(x0 - ax0, 0), max(y0 - ay0, 0)
+        sx1, sy1 = min(x1 - ax0, cw), min(y1 - ay0, ch)
+        if sx0 < sx1 and sy0 < sy1:
+            layer[ay0 + sy0 - y0 : ay0 + sy1 - y0, ax0 + sx0 - x0 : ax0 + sx1 - x0] = canvas[sy0:sy1, sx0:sx1]
+        img = np.maximum(img, layer.astype(np.float32) * (config.arm_level / 255.0))
     for u, v, r in discs:
         _draw_disc(img, u - x0, v - y0, r, config.marker_level)
     if window is not None:
