@@ -175,8 +175,14 @@ class LabScene:
         w = max(float(plate.width), 0.05)
         self.plate_node = s.add_box("/plate", dimensions=(w, w, 0.004), color=(60, 60, 70))
         r = lab.render_config.marker_radius_m
+        # The markers are children of the plate (fixed on it): one pose per update moves them all.
+        q0 = robot.q_reference
+        T_plate = robot.T_world_flange(q0) @ plate.T_flange_plate
+        X = lab.scene.markers_world(q0)
+        local = (X - T_plate[:3, 3]) @ T_plate[:3, :3]
         self.marker_nodes = [
-            s.add_icosphere(f"/markers/{m}", radius=r, color=(250, 250, 250), subdivisions=2)
+            s.add_icosphere(f"/plate/markers/{m}", radius=r, color=(250, 250, 250), subdivisions=2,
+                            position=tuple(local[m]))
             for m in range(lab.scene.n_markers)
         ]
         for f in self._frustums:
@@ -246,8 +252,6 @@ class LabScene:
                 h.wxyz, h.position = _pose(T)
         T_flange = lab.robot.T_world_flange(q)
         self.plate_node.wxyz, self.plate_node.position = _pose(T_flange @ lab.scene.plate.T_flange_plate)
-        for node, p in zip(self.marker_nodes, st.frame.markers_world if st.frame is not None else []):
-            node.position = p
         if frame_images is not None:
             for f, img in zip(self._frustums, frame_images):
                 f.image = img

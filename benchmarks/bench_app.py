@@ -232,10 +232,26 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
                 s.lab._changed()
         for s in servo:
             # A slow constant gain keeps every lab servoing for the whole window.
-            s.lab.state.settings.gain, s.lab.state.settings.lam = "constant", 0.1
-            s.lab.push(CommandKind.RANDOM_TARGET)
+            st = s.lab.state
+            st.settings.gain, st.settings.lam, st.settings.max_iterations = "constant", 0.1, 2000
+        for attempt in range(5):  # a random goal may hide a marker behind the arm (realistic images)
+            for s in servo:
+                if s.lab.state.targets is None:
+                    s.lab.state.status = "waiting for a target"
+                    s.lab.push(CommandKind.RANDOM_TARGET)
+            wait(lambda: all(s.lab.state.targets is not None or s.lab.state.status.startswith("Error")
+                             for s in servo), 120, "the targets")
+            if all(s.lab.state.targets is not None for s in servo):
+                break
+        else:
+            raise SystemExit("no target for every lab: " + "; ".join(
+                sorted({s.lab.state.status for s in servo if s.lab.state.targets is None})))
+        for s in servo:
             s.lab.push(CommandKind.START_SERVO)
-        wait(lambda: all(s.lab.state.phase == Phase.SERVOING for s in servo), 60, "servoing")
+        try:  # started (a realistic run may stop early: a marker hidden behind the arm)
+            wait(lambda: all(s.lab.state.log.iterations > 0 for s in servo), 120, "servoing")
+        except SystemExit as e:
+            raise SystemExit(f"{e}: " + "; ".join(sorted({s.lab.state.status for s in servo}))) from None
         time.sleep(1.0)  # past the first periods (the realistic labs settle their image level)
         u0 = [s.updates for s in servo]
         p0 = [s.lab.state.log.iterations for s in servo]
@@ -246,8 +262,11 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
         cpu = cpu_seconds() - c0
         n_updates = sum(s.updates for s in servo) - sum(u0)
         still = sum(s.lab.state.phase == Phase.SERVOING for s in servo)
-        rates = [(s.updates - u) / wall for s, u in zip(servo, u0)]
-        periods = [(s.lab.state.log.iterations - p) / wall for s, p in zip(servo, p0)]
+        # Rates of the labs that servoed through the whole window (a realistic run can stop early:
+        # a marker hidden behind the arm); all of them if none did.
+        live = [k for k, s in enumerate(servo) if s.lab.state.phase == Phase.SERVOING] or list(range(n_servo))
+        rates = [(servo[k].updates - u0[k]) / wall for k in live]
+        periods = [(servo[k].lab.state.log.iterations - p0[k]) / wall for k in live]
         mb = (sum(fleet.bytes()) - b0) / wall / 1e6 / n_servo
         levels = Counter(s.lab.render_level for s in servo)
         for s in servo:
@@ -338,7 +357,7 @@ def table_class(results: list[dict]) -> str:
         levels = ", ".join(f"{n} {k}" for k, n in sorted(r["image_levels"].items()))
         fits = ("– | – | –" if not r["fits"] else
                 f"{r['fits']} | {w['median']:.1f} / {w['max']:.1f} | {d['median']:.1f} / {d['max']:.1f}")
-        lines.append(f"| {r['clients']} | {r['servoing']} | {r['renderer']} | {r['idle_cpu_cores']:.3f} | "
+        lines.append(f"| {r['clients']} | {r['servoing']} ({r['still_servoing']} throughout) | {r['renderer']} | {r['idle_cpu_cores']:.3f} | "
                      f"{r['servo_cpu_cores']:.2f} | {r['cpu_ms_per_update']:.1f} | "
                      f"{u['min']:.1f} / {u['median']:.1f} | {r['quiet_updates_per_s_per_client']:.1f} | "
                      f"{p['min']:.1f} / {p['median']:.1f} | {levels} | {r['mb_per_s_per_browser']:.2f} | {fits} |")
@@ -419,6 +438,7 @@ def main() -> None:
         f"{t1}{before_txt}\n\n"
         "## A class: one lab per browser\n\n"
         "Servoing labs run at the plant's rate (1×: 10 periods/s wanted, one update per period); "
+        "rates are of the labs that servoed through the whole window (*throughout*); "
         "the other labs stay idle. With the realistic renderer each live lab renders smaller, then "
         "flat, images when its stereo pairs exceed the frame-time budget (`app/render_policy.py`); "
         "*images at the end* counts the servoing labs per level. Fits: that many labs press Fit at "
