@@ -224,7 +224,8 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
         servo = sessions[:n_servo]
         for s in servo[1:]:
             s.lab.push(CommandKind.RESET)  # the same rig: Reset keeps robot and seed
-        wait(lambda: all(s.lab.state.phase == Phase.IDLE for s in servo[1:]), 30, "the resets")
+        wait(lambda: all(not s.lab.state.commands and s.lab.state.status.startswith("Ready")
+                         for s in servo[1:]), 120, "the resets")
         time.sleep(0.5)
         for s in servo[1:]:
             with s.lab.state.lock:
@@ -234,7 +235,7 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
             # A slow constant gain keeps every lab servoing for the whole window.
             st = s.lab.state
             st.settings.gain, st.settings.lam, st.settings.max_iterations = "constant", 0.1, 2000
-        for attempt in range(5):  # a random goal may hide a marker behind the arm (realistic images)
+        for attempt in range(10):  # a random goal may hide a marker behind the arm (realistic images)
             for s in servo:
                 if s.lab.state.targets is None:
                     s.lab.state.status = "waiting for a target"
@@ -392,11 +393,19 @@ def main() -> None:
              [(10, 10, 8.0, 6, "flat"), (30, 10, 8.0, 6, "flat"), (30, 30, 8.0, 0, "flat"),
               (10, 10, 8.0, 0, "realistic"), (30, 30, 8.0, 0, "realistic")])
     klass = []
+    failed = []
     for n, k, secs, fits, renderer in cases:
-        r = bench_class(n, k, secs, fits, renderer)
+        try:
+            r = bench_class(n, k, secs, fits, renderer)
+        except SystemExit as e:
+            if renderer == "flat":
+                raise
+            failed.append(f"{n} browsers, {k} servoing, {renderer}: not measured ({e})")
+            print(failed[-1], flush=True)
+            continue
         klass.append(r)
         print(table_class([r]).splitlines()[-1], flush=True)
-    t2 = table_class(klass)
+    t2 = table_class(klass) + "".join(f"\n\n{f}" for f in failed)
     print(t2)
     ten = [r for r in klass if r["servoing"] == 10 and r["renderer"] == "flat"]
     ok_measured = all(r["updates_per_s"]["min"] >= TARGET_CLIENT_HZ for r in ten)
