@@ -106,7 +106,7 @@ class LabGui:
         self.server = api  # a ClientHandle or the ViserServer: both have .gui and .scene
         self.lab = lab
         # A live lab renders smaller, then flat, images rather than lag (app.render_policy):
-        # a pair may take about one servo period's worth of the loop.
+        # pairs slower than 0.15 s cannot keep up with a 10 Hz servo (dt = 0.1 s) on screen.
         lab.render_budget_s = 0.15
         lab.render_samples = 0  # live: ~2x faster realistic images, centroids ~0.07 px instead of ~0.03
         self.scene = scene

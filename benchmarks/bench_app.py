@@ -154,6 +154,9 @@ def bench_one(robot: str, steps: int, renderer: str = "flat") -> dict:
         lab, gui, scene, api = s.lab, s.gui, s.scene, s.api
         lab.render_budget_s = None  # part 1 measures the renderer asked for, never a fallback
         prepare(srv, lab)
+        # A slow constant gain: every update is one servo period (not the set-up of a new target
+        # after a quick convergence), as in part 2.
+        lab.state.settings.gain, lab.state.settings.lam, lab.state.settings.max_iterations = "constant", 0.1, 2000
         parts = {"servo step (render + detect + control)": [], "display images": [],
                  "scene update": [], "GUI update (images, plots)": [], "total": []}
         b0 = sum(fleet.bytes())
@@ -365,71 +368,63 @@ def table_class(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robot", choices=["rx90", "ur5", "all"], default="all")
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--quick", action="store_true", help="short runs, 10 browsers only (development)")
-    parser.add_argument("--one-lab-only", type=Path, default=None, metavar="JSON",
-                        help="run part 1 (flat) only and write its results to JSON: for a before/after "
-                             "comparison, run this copy of the script in a checkout of the older code")
-    args = parser.parse_args()
-    robots = ["rx90", "ur5"] if args.robot == "all" else [args.robot]
-    steps = 40 if args.quick else args.steps
-    one = [bench_one(r, steps) for r in robots]
-    if args.one_lab_only is not None:
-        print(table_one(one))
-        args.one_lab_only.write_text(json.dumps({"one_lab": one, "load_average": os.getloadavg()[0]},
-                                                indent=2, default=float) + "\n")
-        return
-    one.append(bench_one("rx90", steps // 2, renderer="realistic"))
-    t1 = table_one(one)
-    print(t1, flush=True)
+def compare_before(old_tree: Path, commit: str, robot: str, steps: int, repeats: int) -> dict:
+    """Part 1 (flat) on the older code and on this code, alternately ``repeats`` times each, so
+    that both see the same load on the machine: the same script runs in both trees."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    shutil.copy(__file__, old_tree / "benchmarks" / "bench_app.py")
+    runs = {"before": [], "after": []}
+    for _ in range(repeats):
+        for key, tree in (("after", ROOT), ("before", old_tree)):
+            with tempfile.TemporaryDirectory() as tmp:
+                out = Path(tmp) / "one.json"
+                subprocess.run([sys.executable, str(tree / "benchmarks" / "bench_app.py"), "--one-lab-only",
+                                str(out), "--robot", robot, "--steps", str(steps)], cwd=tree, check=True,
+                               stdout=subprocess.DEVNULL)
+                r = json.loads(out.read_text())
+            run = r["one_lab"][0]
+            runs[key].append({"cpu_ms_per_update": run["cpu_ms_per_update"], "load_average": r["load_average"],
+                              "ms": run["ms"]})
+            print(f"{key}: {run['cpu_ms_per_update']:.1f} CPU ms per update (load {r['load_average']:.1f})",
+                  flush=True)
+    return {"commit": commit, "robot": robot, "steps": steps, **runs,
+            "note": "part 1 of benchmarks/bench_app.py (flat) run alternately on the code of commit "
+                    f"{commit} (before) and on this code (after), {repeats} times each"}
+
+
+def before_after_table(before: dict) -> str:
+    b = [r["cpu_ms_per_update"] for r in before["before"]]
+    a = [r["cpu_ms_per_update"] for r in before["after"]]
+    loads = [r["load_average"] for r in before["before"] + before["after"]]
+    parts = list(before["before"][0]["ms"])[:4]
+    rows = ["| | CPU ms per update (median, runs) | updates/s a quiet 2-core machine sustains | "
+            + " | ".join(f"{k} (step CPU ms)" for k in parts) + " |",
+            "|---|---:|---:|" + "---:|" * len(parts)]
+    for label, key, v in ((f"before (commit {before['commit']})", "before", b), ("after (this code)", "after", a)):
+        med = {k: float(np.median([r["ms"][k][0] for r in before[key]])) for k in parts}
+        rows.append(f"| {label} | {np.median(v):.1f} ({', '.join(f'{x:.1f}' for x in v)}) | "
+                    f"{CORES / (np.median(v) / 1e3):.0f} | " + " | ".join(f"{med[k]:.1f}" for k in parts) + " |")
+    return (f"Before / after, {before['robot']}, flat: part 1 run alternately on the older code and on this "
+            f"code, {len(b)} times each, so that both see the same load (load average "
+            f"{min(loads):.1f}–{max(loads):.1f}; `--compare-before`, `benchmarks/results/bench_app_before.json`). "
+            f"CPU per update: {np.median(b) / np.median(a):.1f}× less.\n\n" + "\n".join(rows))
+
+
+def write_report(data: dict, quick: bool) -> Path:
+    """bench_app.md (or _quick.md) from the results (``--report-only`` rebuilds it from the JSON)."""
+    one, klass, failed = data["one_lab"], data["class"], data.get("failed", [])
+    t1, t2 = table_one(one), table_class(klass) + "".join(f"\n\n{f}" for f in failed)
     before_file = ROOT / "benchmarks" / "results" / "bench_app_before.json"
     before = json.loads(before_file.read_text()) if before_file.exists() else None
-    # (browsers, servoing, seconds per measurement, fits pressed at once, renderer)
-    cases = ([(10, 10, 4.0, 3, "flat")] if args.quick else
-             [(10, 10, 8.0, 6, "flat"), (30, 10, 8.0, 6, "flat"), (30, 30, 8.0, 0, "flat"),
-              (10, 10, 8.0, 0, "realistic"), (30, 30, 8.0, 0, "realistic")])
-    klass = []
-    failed = []
-    for n, k, secs, fits, renderer in cases:
-        try:
-            r = bench_class(n, k, secs, fits, renderer)
-        except SystemExit as e:
-            if renderer == "flat":
-                raise
-            failed.append(f"{n} browsers, {k} servoing, {renderer}: not measured ({e})")
-            print(failed[-1], flush=True)
-            continue
-        klass.append(r)
-        print(table_class([r]).splitlines()[-1], flush=True)
-    t2 = table_class(klass) + "".join(f"\n\n{f}" for f in failed)
-    print(t2)
+    before_txt = "" if before is None or "before" not in before else "\n\n" + before_after_table(before)
     ten = [r for r in klass if r["servoing"] == 10 and r["renderer"] == "flat"]
     ok_measured = all(r["updates_per_s"]["min"] >= TARGET_CLIENT_HZ for r in ten)
     ok_quiet = all(r["quiet_updates_per_s_per_client"] >= TARGET_CLIENT_HZ for r in ten)
     W, H = one[0]["image_size"]
-    load = os.getloadavg()
-    machine = (f"{platform.machine()}, {platform.python_implementation()} {platform.python_version()}, "
-               f"{os.cpu_count()} CPUs shared with other work: load average {load[0]:.1f} at the end "
-               "(a load above the CPU count means every measured rate here is lower than on a quiet machine)")
-    before_txt = ""
-    if before is not None:
-        rows = ["| robot | CPU ms per update before | after | updates/s a quiet 2-core machine sustains, before | after |",
-                "|---|---:|---:|---:|---:|"]
-        for b in before["one_lab"]:
-            a = next((r for r in one if r["robot"] == b["robot"] and r["renderer"] == "flat"), None)
-            if a is not None:
-                rows.append(f"| {b['robot']} | {b['cpu_ms_per_update']:.1f} | {a['cpu_ms_per_update']:.1f} | "
-                            f"{b['quiet_updates_per_s']:.0f} | {a['quiet_updates_per_s']:.0f} |")
-        before_txt = ("\n\nBefore / after (flat renderer): \"before\" is part 1 of this script run on the code "
-                      f"of commit {before.get('commit', '?')} (`--one-lab-only`, "
-                      f"`benchmarks/results/bench_app_before.json`, load average {before['load_average']:.1f} then).\n\n"
-                      + "\n".join(rows))
-    # A quick run never overwrites the full one's report.
-    out = ROOT / "benchmarks" / "results" / ("bench_app_quick.md" if args.quick else "bench_app.md")
+    out = ROOT / "benchmarks" / "results" / ("bench_app_quick.md" if quick else "bench_app.md")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(
         "# The browser lab under load (`benchmarks/bench_app.py`)\n\n"
@@ -438,12 +433,15 @@ def main() -> None:
         "sent; **updates/s a quiet 2-core machine sustains** = 2 cores / CPU-s per update (shared by "
         "the servoing labs in part 2), the rate this server would reach with the machine to itself. "
         "Other work shares this machine's 2 cores, so the *measured* rates are lower; both are "
-        "shown, labelled.\n\n"
+        "shown, labelled. CPU time per update also grows with the machine's load (shared caches and "
+        "cores): it varied by about ±25 % between runs here.\n\n"
         "## One lab, servo as fast as possible\n\n"
         f"One update = one servo iteration on two rendered {W}×{H} images (detection included), "
         "the display images with overlays, and one batched Viser scene + GUI update read by a "
-        "connected websocket client. Step columns: mean CPU milliseconds of the stepping thread per "
-        "part of the step.\n\n"
+        "connected websocket client (a slow constant gain: every update is a servo period). "
+        "Step columns: mean CPU milliseconds of the stepping thread per "
+        "part of the step (the realistic renderer's images are made on the shared GL thread: "
+        "in the process's CPU, not in the step's).\n\n"
         f"{t1}{before_txt}\n\n"
         "## A class: one lab per browser\n\n"
         "Servoing labs run at the plant's rate (1×: 10 periods/s wanted, one update per period); "
@@ -457,12 +455,72 @@ def main() -> None:
         f"{'PASS' if ok_quiet else 'FAIL'}: ≥ {TARGET_CLIENT_HZ:.0f} updates/s per browser with 10 servoing "
         "(flat) on a quiet 2-core machine (from the CPU per update). "
         f"{'PASS' if ok_measured else 'FAIL'}: the same, measured here under the other work's load.\n\n"
-        f"Machine: {machine}. Quick run: {args.quick}.\n")
-    (out.with_suffix(".json")).write_text(json.dumps({"one_lab": one, "class": klass, "before": before,
-                                                      "machine": machine, "quick": args.quick},
-                                                     indent=2, default=float) + "\n")
+        f"Machine: {data['machine']}. Quick run: {quick}.\n")
+    return out
+
+
+def main() -> None:
+    limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robot", choices=["rx90", "ur5", "all"], default="all")
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--quick", action="store_true", help="short runs, 10 browsers only (development)")
+    parser.add_argument("--one-lab-only", type=Path, default=None, metavar="JSON",
+                        help="run part 1 (flat) only and write its results to JSON")
+    parser.add_argument("--compare-before", nargs=2, default=None, metavar=("TREE", "COMMIT"),
+                        help="part 1 alternately in TREE (a checkout of COMMIT, the older code) and here; "
+                             "writes benchmarks/results/bench_app_before.json")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per side of --compare-before")
+    parser.add_argument("--report-only", action="store_true", help="rebuild the markdown from the JSON")
+    args = parser.parse_args()
+    robots = ["rx90", "ur5"] if args.robot == "all" else [args.robot]
+    steps = 40 if args.quick else args.steps
+    results = ROOT / "benchmarks" / "results"
+    if args.compare_before is not None:
+        tree, commit = Path(args.compare_before[0]).resolve(), args.compare_before[1]
+        data = compare_before(tree, commit, robots[0], steps, args.repeats)
+        (results / "bench_app_before.json").write_text(json.dumps(data, indent=2, default=float) + "\n")
+        print(before_after_table(data))
+        return
+    if args.report_only:
+        name = "bench_app_quick.json" if args.quick else "bench_app.json"
+        print(f"wrote {write_report(json.loads((results / name).read_text()), args.quick).relative_to(ROOT)}")
+        return
+    one = [bench_one(r, steps) for r in robots]
+    if args.one_lab_only is not None:
+        print(table_one(one))
+        args.one_lab_only.write_text(json.dumps({"one_lab": one, "load_average": os.getloadavg()[0]},
+                                                indent=2, default=float) + "\n")
+        return
+    one.append(bench_one("rx90", steps // 2, renderer="realistic"))
+    print(table_one(one), flush=True)
+    # (browsers, servoing, seconds per measurement, fits pressed at once, renderer)
+    cases = ([(10, 10, 4.0, 3, "flat")] if args.quick else
+             [(10, 10, 8.0, 6, "flat"), (30, 10, 8.0, 6, "flat"), (30, 30, 8.0, 0, "flat"),
+              (10, 10, 8.0, 0, "realistic"), (30, 30, 8.0, 0, "realistic")])
+    klass, failed = [], []
+    for n, k, secs, fits, renderer in cases:
+        try:
+            r = bench_class(n, k, secs, fits, renderer)
+        except SystemExit as e:
+            if renderer == "flat":
+                raise
+            failed.append(f"{n} browsers, {k} servoing, {renderer}: not measured ({e})")
+            print(failed[-1], flush=True)
+            continue
+        klass.append(r)
+        print(table_class([r]).splitlines()[-1], flush=True)
+    print(table_class(klass))
+    load = os.getloadavg()
+    machine = (f"{platform.machine()}, {platform.python_implementation()} {platform.python_version()}, "
+               f"{os.cpu_count()} CPUs shared with other work: load average {load[0]:.1f} at the end "
+               "(a load above the CPU count means every measured rate here is lower than on a quiet machine)")
+    data = {"one_lab": one, "class": klass, "failed": failed, "machine": machine, "quick": args.quick}
+    out = write_report(data, args.quick)
+    (out.with_suffix(".json")).write_text(json.dumps(data, indent=2, default=float) + "\n")
     print(f"wrote {out.relative_to(ROOT)} and {out.with_suffix('.json').name}")
-    sys.exit(0 if ok_quiet else 1)
+    ten = [r for r in klass if r["servoing"] == 10 and r["renderer"] == "flat"]
+    sys.exit(0 if all(r["quiet_updates_per_s_per_client"] >= TARGET_CLIENT_HZ for r in ten) else 1)
 
 
 if __name__ == "__main__":
