@@ -71,6 +71,15 @@ def on_gl_thread(fn, *args, **kwargs):
     return _GL_THREAD.submit(fn, *args, **kwargs).result()
 
 
+def _close_renderer(renderer) -> None:
+    """Close a renderer with its own GL context current: freeing its GL objects while another
+    lab's context is current would delete that lab's (GL names are per context and alike)."""
+    gl = getattr(renderer, "_gl", None)
+    if gl is not None:
+        gl.make_current()
+    renderer.close()
+
+
 #: Uploaded trials are of this rig when its cameras see the markers within this of the file's
 #: image points (median, px) at the recorded joint readings.
 UPLOAD_MATCH_PX = 2.0
@@ -209,7 +218,7 @@ class Lab:
     def _make_renderer(self) -> None:
         old = getattr(self, "renderer", None)
         if old is not None:
-            on_gl_thread(old.close)
+            on_gl_thread(_close_renderer, old)
         # Its own noise generator: targets and plans (self.rng) stay those of the flat renderer.
         self.renderer = on_gl_thread(make_renderer, self.scene, self.renderer_kind,
                                      rng=np.random.default_rng([self.state.settings.seed, 7]),
@@ -1043,7 +1052,7 @@ class Lab:
 
     def close(self) -> None:
         if getattr(self, "renderer", None) is not None:
-            on_gl_thread(self.renderer.close)
+            on_gl_thread(_close_renderer, self.renderer)
         self._cancel_fit()
         if self._metric_future is not None:
             self._metric_future.cancel()

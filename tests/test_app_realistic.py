@@ -64,15 +64,35 @@ def test_lab_falls_back_to_smaller_then_flat_when_the_realistic_pairs_are_too_sl
 @pytest.mark.skipif(not GL_OK, reason=f"no GL context: {GL_WHY}")
 def test_labs_render_realistic_images_from_any_thread(monkeypatch):
     """The server steps labs on a pool of threads: a lab built on one thread captures on others
-    (a GL context is current in one thread at a time; the lab keeps all GL work on one)."""
+    (a GL context is current in one thread at a time; the lab keeps all GL work on one). A lab
+    that rebuilds its renderer (the live GUI's samples = 0) leaves the other labs' images intact."""
     import concurrent.futures
 
     monkeypatch.setattr(Lab, "renderer_kind", "realistic")
     labs = [Lab(LabSettings(robot="rx90", seed=1)), Lab(LabSettings(robot="ur5", seed=2))]
     try:
-        with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-            frames = list(pool.map(lambda k: labs[k % 2].capture(labs[k % 2].robot.q_reference), range(4)))
-        assert all(np.isfinite(f.detections).all() for f in frames)
+        for lab in labs:
+            lab.render_samples = 0  # rebuilt (old renderer closed) at its first capture
+
+        def capture(k):
+            lab = labs[k % 2]
+            q = lab.robot.q_reference
+            truth = np.stack(lab.scene.rig.project(lab.scene.markers_world(q)))
+            return np.linalg.norm(lab.capture(q).detections - truth, axis=-1)
+
+        # As the loop does: each lab once per round, the two at once, on a different thread
+        # every round (never one lab on two threads at once).
+        threads = [concurrent.futures.ThreadPoolExecutor(max_workers=1) for _ in range(2)]
+        errors = []
+        try:
+            for rnd in range(3):
+                futures = [threads[(k + rnd) % 2].submit(capture, k) for k in range(2)]
+                errors += [f.result() for f in futures]
+        finally:
+            for t in threads:
+                t.shutdown()
+        for err in errors:
+            assert np.isfinite(err).all() and np.median(err) < 0.3, err
         assert all(lab.renderer.name == "realistic" for lab in labs)
     finally:
         for lab in labs:
