@@ -71,6 +71,15 @@ def on_gl_thread(fn, *args, **kwargs):
     return _GL_THREAD.submit(fn, *args, **kwargs).result()
 
 
+def _render_pair(renderer, q: np.ndarray, views) -> list[np.ndarray]:
+    """Both views' images, with the renderer's own GL context current from the start (a render
+    that grows its buffers frees the old ones first: in its own context, not the last lab's)."""
+    gl = getattr(renderer, "_gl", None)
+    if gl is not None:
+        gl.make_current()
+    return [renderer.render(q, v, with_depth=False)[0] for v in views]
+
+
 def _close_renderer(renderer) -> None:
     """Close a renderer with its own GL context current: freeing its GL objects while another
     lab's context is current would delete that lab's (GL names are per context and alike)."""
@@ -282,7 +291,7 @@ class Lab:
         t0 = time.perf_counter()
         if realistic:
             views = self.views if level == 0 else self._reduced_views()
-            images = on_gl_thread(lambda: [self.renderer.render(q, v, with_depth=False)[0] for v in views])
+            images = on_gl_thread(_render_pair, self.renderer, q, views)
             if level:  # back to the cameras' size: detector and overlays work in their pixels
                 W, H = self.image_size
                 images = [cv2.resize(im, (W, H), interpolation=cv2.INTER_LINEAR) for im in images]

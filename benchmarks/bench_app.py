@@ -455,7 +455,8 @@ def write_report(data: dict, quick: bool) -> Path:
         f"{'PASS' if ok_quiet else 'FAIL'}: ≥ {TARGET_CLIENT_HZ:.0f} updates/s per browser with 10 servoing "
         "(flat) on a quiet 2-core machine (from the CPU per update). "
         f"{'PASS' if ok_measured else 'FAIL'}: the same, measured here under the other work's load.\n\n"
-        f"Machine: {data['machine']}. Quick run: {quick}.\n")
+        "" + "".join(f"{note}\n\n" for note in data.get("notes", []))
+        + f"Machine: {data['machine']}. Quick run: {quick}.\n")
     return out
 
 
