@@ -11,9 +11,11 @@ from __future__ import annotations
 import concurrent.futures
 import json
 import os
+import threading
 import time
 from dataclasses import replace
 
+import cv2
 import numpy as np
 
 from app.align import align_projective_to_world
@@ -32,6 +34,7 @@ from app.lab_state import (
     TrialPlan,
 )
 from app.planner import PlanningRun, fit_and_plan, fixed_plan, plan_trials, planned_plan, probe_plan
+from app.render_policy import LEVELS, REDUCED_SCALE, RenderPolicy
 from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
 from app.target_tools import TargetTools
 from projkin import io as pio
@@ -62,11 +65,44 @@ _REFUSAL_KINDS = (("joint limits", "outside the joint limits"), ("behind a camer
 MAX_UPLOAD_BYTES = 20 * 2**20
 #: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
 _UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="upload")
+#: Every GL call of every lab's realistic renderer runs on this one thread: a GL context is
+#: current in one thread at a time (EGL refuses a second, EGL_BAD_ACCESS), while the loop steps
+#: labs on a pool of threads; and the CPU rasteriser spreads one render over the cores itself.
+_GL_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gl")
+
+
+def on_gl_thread(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` on :data:`_GL_THREAD` (at once when called there); its result."""
+    if threading.current_thread().name.startswith("gl_"):
+        return fn(*args, **kwargs)
+    return _GL_THREAD.submit(fn, *args, **kwargs).result()
+
+
+def _render_pair(renderer, q: np.ndarray, views) -> list[np.ndarray]:
+    """Both views' images, with the renderer's own GL context current from the start (a render
+    that grows its buffers frees the old ones first: in its own context, not the last lab's)."""
+    gl = getattr(renderer, "_gl", None)
+    if gl is not None:
+        gl.make_current()
+    return [renderer.render(q, v, with_depth=False)[0] for v in views]
+
+
+def _close_renderer(renderer) -> None:
+    """Close a renderer with its own GL context current: freeing its GL objects while another
+    lab's context is current would delete that lab's (GL names are per context and alike)."""
+    gl = getattr(renderer, "_gl", None)
+    if gl is not None:
+        gl.make_current()
+    renderer.close()
+
+
 #: Uploaded trials are of this rig when its cameras see the markers within this of the file's
 #: image points (median, px) at the recorded joint readings.
 UPLOAD_MATCH_PX = 2.0
 #: Servo periods one tick may run at most (fast playback on a slow loop), to keep it responsive.
 MAX_SERVO_STEPS_PER_TICK = 10
+#: Wall-clock time whose servo periods one display frame shows at most (s): at 1× one period.
+MAX_FRAME_S = 0.1
 #: Image errors (px) the race table counts periods to: 0.5 px, and the servo's own convergence
 #: tolerance (RMS, 0.25 px by default; a threshold below it is never reached: the servo stops).
 RACE_THRESHOLDS_PX = (0.5, ServoConfig().tol_px)
@@ -200,9 +236,10 @@ class Lab:
     #: Renderer for the camera images: "realistic" (MuJoCo, the default; flat when no GL context
     #: can be made) or "flat". The PROJKIN_RENDERER environment variable sets the default.
     renderer_kind: str = os.environ.get("PROJKIN_RENDERER", "realistic")
-    #: A stereo pair slower than this (s, running median) in the realistic renderer switches the lab
-    #: to the flat renderer with a notice, so a crowded server stays responsive (the GUI sets it;
-    #: None, for scripted runs, never switches).
+    #: Frame-time budget of a stereo pair (s, running median) on the realistic renderer: slower
+    #: pairs step the lab down to smaller realistic images, then to flat ones, with a notice, and
+    #: back up when the server has room (:class:`app.render_policy.RenderPolicy`), so a crowded
+    #: server stays responsive. The GUI sets it; None (scripted runs) never changes the images.
     render_budget_s: float | None = None
     #: Anti-aliasing samples on the realistic renderer's marker plate (4: accurate disc centroids).
     render_samples: int = 4
@@ -216,13 +253,51 @@ class Lab:
     def _make_renderer(self) -> None:
         old = getattr(self, "renderer", None)
         if old is not None:
-            old.close()
+            on_gl_thread(_close_renderer, old)
         # Its own noise generator: targets and plans (self.rng) stay those of the flat renderer.
-        self.renderer = make_renderer(self.scene, self.renderer_kind, rng=np.random.default_rng([self.state.settings.seed, 7]),
-                                      notice=lambda m: self.notify(None, "Renderer", m),
-                                      samples=self.render_samples, background_scale=self.render_background_scale)
+        self.renderer = on_gl_thread(make_renderer, self.scene, self.renderer_kind,
+                                     rng=np.random.default_rng([self.state.settings.seed, 7]),
+                                     notice=lambda m: self.notify(None, "Renderer", m),
+                                     samples=self.render_samples, background_scale=self.render_background_scale)
         self._renderer_built = self._renderer_key()
-        self._render_times: list[float] = []
+        self._render_policy: RenderPolicy | None = None
+        self._small_views: tuple[CameraView, ...] | None = None
+
+    def _policy(self) -> RenderPolicy | None:
+        """The rendering level's policy of a live lab on the realistic renderer, else None."""
+        if self.render_budget_s is None or self.renderer.name != "realistic":
+            return None
+        if self._render_policy is None or self._render_policy.budget_s != self.render_budget_s:
+            self._render_policy = RenderPolicy(self.render_budget_s)
+        return self._render_policy
+
+    @property
+    def render_notice(self) -> str:
+        """Why this lab's images are not full realistic ones now ("" when they are)."""
+        policy = self._render_policy if self.renderer.name == "realistic" else None
+        return "" if policy is None or self.render_budget_s is None else policy.notice
+
+    @property
+    def render_level(self) -> str:
+        """The images made now: one of :data:`app.render_policy.LEVELS`."""
+        if self.renderer.name != "realistic":
+            return "flat"
+        policy = self._policy()
+        return LEVELS[0] if policy is None else policy.name
+
+    def _reduced_views(self) -> tuple[CameraView, ...]:
+        """The cameras at :data:`REDUCED_SCALE` of their size (pixel centres kept in place)."""
+        if self._small_views is None:
+            s = REDUCED_SCALE
+            out = []
+            for v in self.views:
+                K = v.K.copy()
+                K[:2] *= s
+                K[:2, 2] += 0.5 * s - 0.5  # (u + ½)·s − ½: the same pixel-centre convention
+                W, H = v.image_size
+                out.append(CameraView(K, v.T_world_camera, (int(round(W * s)), int(round(H * s)))))
+            self._small_views = tuple(out)
+        return self._small_views
 
     def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None) -> Frame:
         """Render both cameras at q and detect the markers.
@@ -236,16 +311,17 @@ class Lab:
         X = self.scene.markers_world(q)
         if self._renderer_key() != self._renderer_built:  # the View option changed
             self._make_renderer()
-        realistic = self.renderer.name == "realistic"
+        policy = self._policy()
+        level = policy.level if policy is not None else 0
+        realistic = self.renderer.name == "realistic" and LEVELS[level] != "flat"
+        t0 = time.perf_counter()
         if realistic:
-            t0 = time.perf_counter()
-            images = np.stack([self.renderer.render(q, v, with_depth=False)[0] for v in self.views])
-            self._render_times = (self._render_times + [time.perf_counter() - t0])[-5:]
-            budget = self.render_budget_s
-            if budget is not None and len(self._render_times) == 5 and np.median(self._render_times) > budget:
-                self.notify(None, "Renderer", f"realistic images take {np.median(self._render_times):.2f} s "
-                                              "per stereo pair here: switched to the flat renderer")
-                self.renderer_kind = "flat"
+            views = self.views if level == 0 else self._reduced_views()
+            images = on_gl_thread(_render_pair, self.renderer, q, views)
+            if level:  # back to the cameras' size: detector and overlays work in their pixels
+                W, H = self.image_size
+                images = [cv2.resize(im, (W, H), interpolation=cv2.INTER_LINEAR) for im in images]
+            images = np.stack(images)
         else:
             arm = self.arm_polyline(q)
             images = np.stack([
@@ -253,6 +329,11 @@ class Lab:
                             jitter_px=self.state.settings.sigma_px, rng=self.rng)
                 for v in self.views
             ])
+        if policy is not None:
+            notice = policy.observe(time.perf_counter() - t0, time.perf_counter())
+            if notice:
+                self.notify(None, "Camera images", notice)
+                self._changed()
         predictions = self.predict(q)
         if windows is None:
             windows = predictions
@@ -873,14 +954,26 @@ class Lab:
             self._servo_step()
             return
         period = self.state.settings.dt / factor
-        if self._next_servo_t == 0.0 or now - self._next_servo_t > 1.0:
-            self._next_servo_t = now  # first period, or the loop fell far behind: no catch-up burst
+        # Every period a display frame can show, at most MAX_FRAME_S of them: a loop that falls
+        # behind (a crowded server) slows the servo down rather than run periods nobody sees.
+        max_steps = int(np.clip(round(MAX_FRAME_S / period), 1, MAX_SERVO_STEPS_PER_TICK))
+        if self._next_servo_t == 0.0 or now - self._next_servo_t > max_steps * period:
+            self._next_servo_t = now  # first period, or the loop fell behind: no catch-up burst
         steps = 0
         while (self.state.phase == Phase.SERVOING and now >= self._next_servo_t
-               and steps < MAX_SERVO_STEPS_PER_TICK):
+               and steps < max_steps):
             self._servo_step()
             self._next_servo_t += period
             steps += 1
+
+    def servo_due(self, now: float) -> bool:
+        """A servo period is due by ``now`` (always, unpaced): between periods of a paced servo
+        the loop has nothing to do for this lab."""
+        if self.state.phase != Phase.SERVOING:
+            return False
+        if not self.paced or playback_factor(self.state.settings.playback) is None:
+            return True
+        return self._next_servo_t == 0.0 or now >= self._next_servo_t
 
     def _servo_ended(self) -> None:
         """After a run stopped (converged, gave up, safe stop): the race's next method, if any."""
@@ -1083,7 +1176,7 @@ class Lab:
 
     def close(self) -> None:
         if getattr(self, "renderer", None) is not None:
-            self.renderer.close()
+            on_gl_thread(_close_renderer, self.renderer)
         self._cancel_fit()
         if self._metric_future is not None:
             self._metric_future.cancel()

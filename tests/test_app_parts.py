@@ -333,3 +333,123 @@ def test_lab_targets_pass_the_servos_visibility_check_and_refusals_say_why():
             lab.random_goal(max_tries=5)
     finally:
         lab.close()
+
+
+def test_render_policy_steps_down_to_smaller_then_flat_and_back_up():
+    from app.render_policy import LEVELS, RenderPolicy
+
+    p = RenderPolicy(budget_s=0.1, window=3, hold_s=2.0)
+    t = 0.0
+
+    def feed(seconds, n):
+        """Pairs of ``seconds`` every 0.1 s, ``n`` of them or up to the first change of level."""
+        nonlocal t
+        for _ in range(n):
+            t += 0.1
+            note = p.observe(seconds, t)
+            if note:
+                return [note]
+        return []
+
+    assert feed(0.05, 10) == [] and p.name == LEVELS[0] and p.notice == ""  # within the budget
+    notes = feed(0.4, 3)  # crowded: full-size pairs take 4x the budget
+    assert p.name == "realistic, smaller" and "half size" in notes[0] and "0.40 s" in notes[0]
+    feed(0.2, 3)  # smaller pairs (measured: 2x cheaper) still over the budget
+    assert p.name == "flat" and "flat images" in p.notice
+    assert feed(0.02, 60) == [] and p.name == "flat"  # 10x cheaper: smaller would take 0.2 s
+    notes = feed(0.002, 60)  # the load drops: smaller pairs would take 0.02 s
+    assert p.name == "realistic, smaller" and "room again" in notes[0]
+    feed(0.01, 60)  # full pairs would take 0.02 s
+    assert p.name == "realistic" and p.notice == ""
+    with pytest.raises(ValueError, match="budget_s"):
+        RenderPolicy(budget_s=0.0)
+
+
+def test_lab_renders_smaller_then_flat_images_under_load_with_a_notice(monkeypatch):
+    """A fake realistic renderer whose pairs cost load × pixels on a fake clock: a crowded server
+    (load up) steps the lab down to half-size images, then flat, with a notice in its status;
+    a quiet one (load down) brings realistic images back."""
+    import app.lab as lab_module
+    from app.lab import Lab
+
+    clock = {"t": 0.0, "load": 1.0}
+
+    class Clock:
+        @staticmethod
+        def perf_counter():
+            return clock["t"]
+
+    class SlowRealistic:
+        name = "realistic"
+
+        def render(self, q, view, with_depth=False):
+            W, H = view.image_size
+            clock["t"] += clock["load"] * 1e-7 * W * H  # 0.08 s per full-size image at load 1
+            img = render_view(view, np.zeros((0, 3)), rng=np.random.default_rng(0))
+            return img, None
+
+        def close(self):
+            pass
+
+    flat = lab_module.render_view
+
+    def timed_flat(*args, **kwargs):
+        clock["t"] += clock["load"] * 2e-3
+        return flat(*args, **kwargs)
+
+    monkeypatch.setattr(lab_module, "time", Clock)
+    monkeypatch.setattr(lab_module, "render_view", timed_flat)
+    lab = Lab(LabSettings(robot="rx90", seed=1))
+    try:
+        lab.renderer = SlowRealistic()
+        lab.render_budget_s = 0.5
+        q = lab.robot.q_reference
+        seen = []
+        for load in (1.0, 5.0, 20.0, 20.0, 1.0, 1.0, 1.0):
+            clock["load"] = load
+            for _ in range(40):
+                clock["t"] += 0.1  # one servo period between captures
+                frame = lab.capture(q)
+                assert frame.images.shape == (2, lab.image_size[1], lab.image_size[0])
+                if not seen or seen[-1][0] != lab.render_level:
+                    seen.append((lab.render_level, lab.render_notice))
+        levels = [s[0] for s in seen]
+        assert levels == ["realistic", "realistic, smaller", "flat", "realistic, smaller", "realistic"], seen
+        assert seen[-1][1] == ""
+        assert "half size" in seen[1][1] and "flat images" in seen[2][1]
+        bodies = [body for _, title, body in lab.pop_notices() if title == "Camera images"]
+        assert any("half size" in b for b in bodies) and any("room again" in b for b in bodies)
+    finally:
+        lab.close()
+
+
+def test_a_paced_servo_has_no_work_between_its_periods():
+    """The loop skips a lab servoing at 1× until its next period is due (no CPU in between),
+    and a loop that fell behind shows every period rather than running a burst of them."""
+    from dataclasses import replace
+
+    from app.lab import Lab
+    from app.lab_state import Phase
+    from app.server import LabServer, LabSession
+
+    lab = Lab(LabSettings(robot="rx90", seed=1), paced=True)
+    try:
+        session = LabSession(lab, None, None, None, None, "t", version=lab.state.version)
+        st = lab.state
+        assert not LabServer._has_work(session, 0.0)  # idle
+        st.phase = Phase.SERVOING
+        lab._next_servo_t = 5.0
+        assert not lab.servo_due(4.95) and not LabServer._has_work(session, 4.95)
+        assert lab.servo_due(5.0) and LabServer._has_work(session, 5.0)
+        st.settings = replace(st.settings, playback="as fast as possible")
+        assert lab.servo_due(4.95)  # unpaced: always due
+        st.settings = replace(st.settings, playback="1× (real time)")
+        steps = []
+        lab._servo_step = lambda: steps.append(1)
+        lab._paced_servo(5.35)  # 3.5 periods late at 1×: one period, then on from now
+        assert len(steps) == 1 and lab._next_servo_t == pytest.approx(5.45)
+        st.settings = replace(st.settings, playback="10×")
+        lab._paced_servo(5.45 + 0.085)  # 10× = 100 periods/s: the periods due in one frame
+        assert 8 <= len(steps) - 1 <= 10
+    finally:
+        lab.close()
