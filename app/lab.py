@@ -79,21 +79,9 @@ def on_gl_thread(fn, *args, **kwargs):
 
 
 def _render_pair(renderer, q: np.ndarray, views) -> list[np.ndarray]:
-    """Both views' images, with the renderer's own GL context current from the start (a render
-    that grows its buffers frees the old ones first: in its own context, not the last lab's)."""
-    gl = getattr(renderer, "_gl", None)
-    if gl is not None:
-        gl.make_current()
+    """Both views' images (the renderer makes its own GL context current, also when it frees
+    buffers it outgrew)."""
     return [renderer.render(q, v, with_depth=False)[0] for v in views]
-
-
-def _close_renderer(renderer) -> None:
-    """Close a renderer with its own GL context current: freeing its GL objects while another
-    lab's context is current would delete that lab's (GL names are per context and alike)."""
-    gl = getattr(renderer, "_gl", None)
-    if gl is not None:
-        gl.make_current()
-    renderer.close()
 
 
 #: Uploaded trials are of this rig when its cameras see the markers within this of the file's
@@ -253,7 +241,7 @@ class Lab:
     def _make_renderer(self) -> None:
         old = getattr(self, "renderer", None)
         if old is not None:
-            on_gl_thread(_close_renderer, old)
+            on_gl_thread(old.close)
         # Its own noise generator: targets and plans (self.rng) stay those of the flat renderer.
         self.renderer = on_gl_thread(make_renderer, self.scene, self.renderer_kind,
                                      rng=np.random.default_rng([self.state.settings.seed, 7]),
@@ -1176,7 +1164,7 @@ class Lab:
 
     def close(self) -> None:
         if getattr(self, "renderer", None) is not None:
-            on_gl_thread(_close_renderer, self.renderer)
+            on_gl_thread(self.renderer.close)
         self._cancel_fit()
         if self._metric_future is not None:
             self._metric_future.cancel()

@@ -353,7 +353,10 @@ class RealisticRenderer:
         self._cam.fixedcamid = 0
 
     def _free_gl(self) -> None:
+        # GL names are per context and alike across contexts: freeing with another renderer's
+        # context current would delete that renderer's objects, so make this one's current first.
         try:
+            self._gl.make_current()
             self._mjr.free()
             self._gl.free()
         except Exception:
