@@ -126,8 +126,39 @@ def _trimmed_cost(err: np.ndarray, keep: float = 0.75) -> float:
     return float(np.mean(e[: max(1, int(keep * e.size))] ** 2))
 
 
+def _candidate_errors(Hs: np.ndarray, pts, theta, Q_i, obs, cameras, kind: JointKind) -> np.ndarray:
+    """(C, K, 2, M) image errors of C candidate operators (C, 4, 4) with step 1's set-up, as
+    `_joint_problem(...).observation_errors()` of each, in one batched evaluation: markers
+    transported to the reference (`_transported_markers`), moved to every position, projected."""
+    E = kind.exp(Hs[:, None], (Q_i - theta)[None])  # (C, K, 4, 4)
+    moved = _dehomogenise(np.einsum("ckij,kmj->ckmi", E, pts))  # (C, K, M, 4)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN markers stay NaN
+        M_ref = np.nanmedian(moved, axis=1)  # (C, M, 4)
+    X = np.einsum("ckij,cmj->ckmi", kind.exp(Hs[:, None], (theta - Q_i)[None]), M_ref)
+    m = np.einsum("aij,ckmj->ckami", cameras, X)  # (C, K, 2, M, 3)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.linalg.norm(m[..., :2] / m[..., 2:] - obs[None], axis=-1)
+
+
+def _trimmed_costs(err: np.ndarray, keep: float = 0.75) -> np.ndarray:
+    """`_trimmed_cost` of each candidate's errors (C, ...) → (C,)."""
+    return np.array([_trimmed_cost(e, keep) for e in err])
+
+
+def _at_noise_level(err: np.ndarray, threshold_px: float) -> bool:
+    """Whether errors (any shape, NaN: not seen) look like image noise alone: a noise level
+    σ̂ (from the median, Rayleigh) well inside the inlier threshold, and no error beyond the
+    largest that σ̂ explains among this many (tail probability 1e-3 over all of them)."""
+    e = err[np.isfinite(err)]
+    if e.size < 8:
+        return False
+    sigma = float(np.median(e)) / np.sqrt(2 * np.log(2))
+    return sigma <= threshold_px / 3 and float(e.max()) <= sigma * np.sqrt(2 * np.log(1e3 * e.size))
+
+
 def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subsets: int = 8,
-                n_refine: int = 3, kind: JointKind = KINDS["revolute"]):
+                n_refine: int = 3, kind: JointKind = KINDS["revolute"], adaptive: bool = True):
     """Initial operator of one joint and its step-1 fit (robust to bad positions and markers).
 
     Images off their marker's path (a circle or a line, `JointKind.inliers`: RANSAC per marker and
@@ -153,29 +184,44 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
             pass
         return found
 
-    K = len(theta)
-    candidates = linear(np.arange(K))
-    size = max(4, (K + 1) // 2)
-    if K > size:
-        for _ in range(n_subsets):
-            candidates.extend(linear(np.sort(rng.choice(K, size=size, replace=False)))[:2])
-    if not candidates:
-        raise ValueError("the linear initialisation is degenerate for every subset of positions")
-    scored = []
-    for H0 in candidates:
-        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras, kind)
-        scored.append((_trimmed_cost(prob.observation_errors()), H0))
-    scored.sort(key=lambda c: c[0])
-    best = None
-    for _, H0 in scored[:n_refine]:
+    def refine(H0):
         prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras, kind)
         solve(prob, loss="soft_l1", f_scale=1.0, max_nfev=50)
-        cost = _trimmed_cost(prob.observation_errors())
-        if best is None or cost < best[0]:
-            best = (cost, prob, M_ref)
-    _, prob, M_ref = best
-    known = np.where(np.isfinite(M_ref[:, 0]), 1.0, np.nan)[None, None, :, None]
-    return prob, M_ref, _on_observations(prob, obs * known).observation_errors()
+        err_in = prob.observation_errors()
+        return _trimmed_cost(err_in), prob, M_ref, err_in
+
+    def result(best):
+        _, prob, M_ref, _ = best
+        known = np.where(np.isfinite(M_ref[:, 0]), 1.0, np.nan)[None, None, :, None]
+        return prob, M_ref, _on_observations(prob, obs * known).observation_errors()
+
+    K = len(theta)
+    candidates = linear(np.arange(K))
+    costs = _trimmed_costs(_candidate_errors(np.array(candidates), pts_in, theta, Q_i, obs_in, cameras, kind)) \
+        if candidates else np.zeros(0)
+    refined: dict[int, tuple] = {}
+    if candidates and adaptive:
+        # Adaptive: the best estimate from all positions, refined, already explains the joint's
+        # images at the noise level in most trials; random subsets are only for the others.
+        first = int(np.argmin(costs))
+        refined[first] = refine(candidates[first])
+        if _at_noise_level(refined[first][3], threshold_px):
+            return result(refined[first])
+    size = max(4, (K + 1) // 2)
+    if K > size:
+        extra = []
+        for _ in range(n_subsets):
+            extra.extend(linear(np.sort(rng.choice(K, size=size, replace=False)))[:2])
+        if extra:
+            costs = np.r_[costs, _trimmed_costs(_candidate_errors(np.array(extra), pts_in, theta, Q_i, obs_in,
+                                                                  cameras, kind))]
+            candidates = candidates + extra
+    if not candidates:
+        raise ValueError("the linear initialisation is degenerate for every subset of positions")
+    for j in np.argsort(costs, kind="stable")[:n_refine]:
+        if int(j) not in refined:
+            refined[int(j)] = refine(candidates[j])
+    return result(min(refined.values(), key=lambda r: r[0]))
 
 
 def _robust_quadric(ops: np.ndarray, joint_types: list[str], iterations: int = 5) -> np.ndarray:
@@ -227,7 +273,7 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
         rows = np.flatnonzero(trials.joint == i)
         theta = trials.q[rows, i]
         try:
-            effort = dict(n_subsets=32, n_refine=8) if i in thorough else {}
+            effort = dict(n_subsets=32, n_refine=8, adaptive=False) if i in thorough else {}
             prob, M_ref, err = _joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng,
                                            threshold_px, kind=KINDS[types[i]], **effort)
         except (ValueError, np.linalg.LinAlgError) as exc:

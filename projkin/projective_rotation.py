@@ -144,35 +144,57 @@ def chart_derivatives(
     return S @ H_hat0 @ S_inv, basis @ S_inv
 
 
-def _motion_system(points: np.ndarray, angles: np.ndarray, min_delta: float):
-    """Stack the linear constraints of all position pairs: SA vec(A) + SB vec(B) = b."""
+def pair_normal_equations(points: np.ndarray, use) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normal equations of the cross-product constraints of each position pair, batched.
+
+    For a pair (k, l) and a marker seen at both, M_l ∧ (M_k + Y M_k) = 0 for the unknown 4×4 Y
+    (Y = sin Δ A + (1 - cos Δ) B for a rotation, Δ Ĥ for a translation): six equations linear in
+    vec Y. Their squares sum to (u + Y M_k)ᵀ Π (u + Y M_k) with u = M_k, Π = ‖M_l‖² I - M_l M_lᵀ,
+    so each pair's normal matrix is Σ_markers Π ⊗ M_k M_kᵀ (row-major vec Y) and its right side
+    -Σ vec(Π M_k M_kᵀ): the same least-squares problem as the stacked rows, without forming
+    them (K² M rows of 16).
+
+    Args:
+        points: (K, M, 4) homogeneous points (NaN rows = missing), each normalised to unit norm.
+        use: (k_idx, l_idx) of ``np.triu_indices(K, 1)`` → bool mask of the pairs to use.
+
+    Returns:
+        pairs (P, 2) positions (k, l) used; G (P, 16, 16) normal matrices; r (P, 16) right
+        sides. ValueError when no pair shares a visible marker.
+    """
     X = points / np.linalg.norm(points, axis=2, keepdims=True)
     ok = np.isfinite(X).all(axis=2)
-    K = len(angles)
-    k_idx, l_idx = np.triu_indices(K, 1)
-    pairs = [(p, q) for p in range(4) for q in range(p + 1, 4)]
-    SA, SB, rhs = [], [], []
-    for k, l in zip(k_idx, l_idx):
-        d = angles[l] - angles[k]
-        if abs(d) < max(min_delta, 1e-9):
-            continue
-        m = ok[k] & ok[l]
-        if not m.any():
-            continue
-        Mk, Ml = X[k, m], X[l, m]  # (n, 4)
-        for p, q in pairs:
-            # Ml[p] N[q] - Ml[q] N[p] = 0 with N = Mk + s A Mk + c B Mk; the coefficient of
-            # A[r, j] is s (Ml[p] δ_rq - Ml[q] δ_rp) Mk[j], the same for B with c.
-            coef = np.zeros((len(Mk), 4, 4))
-            coef[:, q, :] += Ml[:, p, None] * Mk
-            coef[:, p, :] -= Ml[:, q, None] * Mk
-            coef = coef.reshape(len(Mk), 16)
-            SA.append(np.sin(d) * coef)
-            SB.append((1 - np.cos(d)) * coef)
-            rhs.append(-(Ml[:, p] * Mk[:, q] - Ml[:, q] * Mk[:, p]))
-    if not SA:
+    X = np.where(ok[..., None], X, 0.0)
+    k_idx, l_idx = np.triu_indices(len(points), 1)
+    sel = np.flatnonzero(use(k_idx, l_idx))
+    k_idx, l_idx = k_idx[sel], l_idx[sel]
+    seen = ok[k_idx] & ok[l_idx]  # (P, M)
+    keep = seen.any(axis=1)
+    if not keep.any():
         raise ValueError("trial motion: no pair of positions shares a visible marker")
-    return np.vstack(SA), np.vstack(SB), np.concatenate(rhs)
+    k_idx, l_idx, seen = k_idx[keep], l_idx[keep], seen[keep]
+    Mk, Ml = X[k_idx] * seen[..., None], X[l_idx]  # (P, M, 4), unseen markers zero
+    Pi = np.sum(Ml * Ml, -1)[..., None, None] * np.eye(4) - Ml[..., :, None] * Ml[..., None, :]
+    G = np.einsum("pmab,pmc,pmd->pacbd", Pi, Mk, Mk).reshape(-1, 16, 16)
+    r = -np.einsum("pmab,pmb,pmc->pac", Pi, Mk, Mk).reshape(-1, 16)
+    return np.c_[k_idx, l_idx], G, r
+
+
+def _solve_normal(G: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Least-squares solution of normal equations G x = r, Jacobi-scaled (columns of different
+    magnitude, e.g. sin Δ and 1 - cos Δ, would otherwise square into a poor condition)."""
+    d = np.sqrt(np.maximum(np.diag(G), 1e-300))
+    return np.linalg.lstsq(G / d[:, None] / d[None, :], r / d, rcond=None)[0] / d
+
+
+def _motion_system(points: np.ndarray, angles: np.ndarray, min_delta: float):
+    """Normal equations of all position pairs' constraints in (A, B): (G (32, 32), r (32,))."""
+    thresh = max(min_delta, 1e-9)
+    pairs, G, r = pair_normal_equations(points, lambda k, l: np.abs(angles[l] - angles[k]) >= thresh)
+    d = angles[pairs[:, 1]] - angles[pairs[:, 0]]
+    w = np.stack([np.sin(d), 1 - np.cos(d)])  # (2, P)
+    GG = np.einsum("ap,bp,pij->aibj", w, w, G).reshape(32, 32)
+    return GG, np.einsum("ap,pi->ai", w, r).reshape(32)
 
 
 def _check_motion(points: np.ndarray, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -209,15 +231,15 @@ def operator_candidates(points: np.ndarray, angles: np.ndarray) -> list[np.ndarr
     out: list[np.ndarray] = []
     for min_delta in (0.0, 0.4 * span):
         try:
-            SA, SB, b = _motion_system(points, angles, min_delta)
-            sol = np.linalg.lstsq(np.c_[SA, SB], b, rcond=None)[0]
+            G, r = _motion_system(points, angles, min_delta)
+            sol = _solve_normal(G, r)
             A = project_to_manifold(sol[:16].reshape(4, 4))
         except (ValueError, np.linalg.LinAlgError):
             continue
         out.append(A)
-        for _ in range(4):  # enforce B = A² by alternation
+        for _ in range(4):  # enforce B = A² by alternation: A alone, B = A² moved to the right
             try:
-                a = np.linalg.lstsq(SA, b - SB @ (A @ A).ravel(), rcond=None)[0]
+                a = _solve_normal(G[:16, :16], r[:16] - G[:16, 16:] @ (A @ A).ravel())
                 A = project_to_manifold(a.reshape(4, 4))
             except (ValueError, np.linalg.LinAlgError):
                 break
@@ -249,12 +271,41 @@ def _normalising_transforms(images: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
+def image_rows(images: np.ndarray, cameras: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of [u]× P for every image, in normalised image coordinates (one array operation).
+
+    Args:
+        images: (K, C, M, 2) pixels (NaN where missing); cameras: (C, 3, 4).
+
+    Returns:
+        rows (K, C, M, 2, 4), zero where the image is missing; seen (K, C, M) bool.
+    """
+    T = _normalising_transforms(images)
+    P = np.einsum("cij,cjk->cik", T, cameras)
+    P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+    seen = np.isfinite(images).all(-1)
+    x = np.where(seen[..., None], images, 0.0)
+    u = np.einsum("cij,kcmj->kcmi", T[:, :, :2], x) + T[None, :, None, :, 2]  # (K, C, M, 3)
+    Pc = P[None, :, None]  # (1, C, 1, 3, 4)
+    r1 = u[..., 1, None] * Pc[..., 2, :] - Pc[..., 1, :]
+    r2 = Pc[..., 0, :] - u[..., 0, None] * Pc[..., 2, :]
+    rows = np.stack([r1, r2], axis=-2) * seen[..., None, None]
+    return rows, seen
+
+
+def null_vectors(rows: np.ndarray) -> np.ndarray:
+    """(B, n) unit right null vectors of a stack of (B, r, n) systems (zero rows do not count)."""
+    return np.linalg.svd(rows, full_matrices=False)[2][:, -1] if rows.shape[1] >= rows.shape[2] \
+        else np.linalg.svd(rows)[2][:, -1]
+
+
 def marker_trajectories(images: np.ndarray, angles: np.ndarray, cameras: np.ndarray) -> np.ndarray:
     """Per-marker trajectory vectors of one trial motion, linearly from the images.
 
     A marker moved by a joint follows M(θ) = a + sin θ b + (1 - cos θ) c with a = M(0),
     b = Ĥ a, c = Ĥ² a (eq 13), so m_k ≃ P (a + sin θ_k b + (1 - cos θ_k) c) in each camera:
-    linear in (a, b, c) through [m_k]× P (…) = 0, solved in normalised image coordinates.
+    linear in (a, b, c) through [m_k]× P (…) = 0, solved in normalised image coordinates (all
+    markers' systems in one batched SVD).
 
     Args:
         images: (K, C, M, 2) pixels of the K positions (NaN where missing).
@@ -265,26 +316,15 @@ def marker_trajectories(images: np.ndarray, angles: np.ndarray, cameras: np.ndar
         (M, 3, 4): rows a, b, c of each marker (unit norm overall), NaN for markers seen in
         fewer than 6 images.
     """
-    T = _normalising_transforms(images)
-    P = np.einsum("cij,cjk->cik", T, cameras)
-    P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
-    K, C, M, _ = images.shape
-    s, c1 = np.sin(angles), 1.0 - np.cos(angles)
+    rows, seen = image_rows(images, cameras)
+    K, C, M = seen.shape
+    s, c1 = np.sin(angles)[:, None, None, None, None], (1.0 - np.cos(angles))[:, None, None, None, None]
+    A = np.concatenate([rows, s * rows, c1 * rows], axis=-1)  # (K, C, M, 2, 12)
     out = np.full((M, 3, 4), np.nan)
-    for m in range(M):
-        rows = []
-        for k in range(K):
-            for c in range(C):
-                x = images[k, c, m]
-                if not np.isfinite(x).all():
-                    continue
-                u = T[c] @ np.r_[x, 1.0]
-                A = np.array([u[1] * P[c, 2] - P[c, 1], P[c, 0] - u[0] * P[c, 2]])  # two rows of [u]× P
-                rows.append(np.c_[A, s[k] * A, c1[k] * A])
-        if len(rows) < 6:
-            continue
-        A = np.vstack(rows)
-        out[m] = np.linalg.svd(A)[2][-1].reshape(3, 4)
+    enough = seen.sum(axis=(0, 1)) >= 6
+    if enough.any():
+        A = A[:, :, enough].transpose(2, 0, 1, 3, 4).reshape(int(enough.sum()), -1, 12)
+        out[enough] = null_vectors(A).reshape(-1, 3, 4)
     return out
 
 
@@ -344,14 +384,13 @@ def operator_from_images(
     ok = np.isfinite(traj).all(axis=(1, 2))
     if not ok.any():
         raise ValueError("trial motion: no marker is seen in enough images")
-    rows, rhs = [], []
-    eye = np.eye(4)
-    for a, b, c in traj[ok]:
-        for x, y in ((a, b), (b, c), (c, -b)):
-            rows.append(np.kron(eye, x[None, :]))  # (4, 16): (Ĥ x)_r = Σ_j Ĥ[r, j] x_j
-            rhs.append(y)
-    sol = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
-    H = project_to_manifold(sol.reshape(4, 4))
+    a, b, c = traj[ok, 0], traj[ok, 1], traj[ok, 2]
+    H = project_to_manifold(solve_operator(np.r_[a, b, c], np.r_[b, c, -b]))
     markers = np.full((images.shape[2], 4), np.nan)
     markers[ok] = traj[ok, 0]
     return H, markers
+
+
+def solve_operator(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(4, 4) least-squares Ĥ of Ĥ x_i = y_i over the rows of x, y (N, 4): Ĥᵀ = lstsq(x, y)."""
+    return np.linalg.lstsq(x, y, rcond=None)[0].T

@@ -18,7 +18,8 @@ import itertools
 
 import numpy as np
 
-from .projective_rotation import _check_operator, _normalising_transforms
+from .projective_rotation import (_check_operator, _solve_normal, image_rows, null_vectors,
+                                  pair_normal_equations, solve_operator)
 
 CHART_DOF = 6  # a, b up to the scale they share, bᵀ a = 0: 4 + 4 - 1 - 1
 
@@ -137,29 +138,14 @@ def operator_candidates(points: np.ndarray, readings: np.ndarray) -> list[np.nda
         list of (4, 4) projective translations.
     """
     points, readings = _check_motion(points, readings)
-    X = points / np.linalg.norm(points, axis=2, keepdims=True)
-    ok = np.isfinite(X).all(axis=2)
     span = np.ptp(readings)
-    pairs = [(p, q) for p in range(4) for q in range(p + 1, 4)]
     out = []
     for min_delta in (0.0, 0.4 * span):
-        rows, rhs = [], []
-        for k, l in zip(*np.triu_indices(len(readings), 1)):
-            d = readings[l] - readings[k]
-            if abs(d) <= max(min_delta, 1e-12):
-                continue
-            m = ok[k] & ok[l]
-            Mk, Ml = X[k, m], X[l, m]
-            for p, q in pairs:
-                coef = np.zeros((len(Mk), 4, 4))
-                coef[:, q, :] += Ml[:, p, None] * Mk
-                coef[:, p, :] -= Ml[:, q, None] * Mk
-                rows.append(d * coef.reshape(len(Mk), 16))
-                rhs.append(-(Ml[:, p] * Mk[:, q] - Ml[:, q] * Mk[:, p]))
-        if not rows:
-            continue
+        thresh = max(min_delta, 1e-12)
         try:
-            sol = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+            pairs, G, r = pair_normal_equations(points, lambda k, l: np.abs(readings[l] - readings[k]) > thresh)
+            d = readings[pairs[:, 1]] - readings[pairs[:, 0]]
+            sol = _solve_normal(np.einsum("p,pij->ij", d * d, G), d @ r)
             out.append(project_to_manifold(sol.reshape(4, 4)))
         except (ValueError, np.linalg.LinAlgError):
             continue
@@ -182,24 +168,14 @@ def marker_trajectories(images: np.ndarray, readings: np.ndarray, cameras: np.nd
         (M, 2, 4): rows a, c of each marker (unit norm overall), NaN for markers seen in fewer
         than 4 images.
     """
-    T = _normalising_transforms(images)
-    P = np.einsum("cij,cjk->cik", T, cameras)
-    P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
-    K, C, M, _ = images.shape
+    rows, seen = image_rows(images, cameras)
+    M = seen.shape[2]
+    A = np.concatenate([rows, readings[:, None, None, None, None] * rows], axis=-1)  # (K, C, M, 2, 8)
     out = np.full((M, 2, 4), np.nan)
-    for m in range(M):
-        rows = []
-        for k in range(K):
-            for c in range(C):
-                x = images[k, c, m]
-                if not np.isfinite(x).all():
-                    continue
-                u = T[c] @ np.r_[x, 1.0]
-                A = np.array([u[1] * P[c, 2] - P[c, 1], P[c, 0] - u[0] * P[c, 2]])
-                rows.append(np.c_[A, readings[k] * A])
-        if len(rows) < 4:
-            continue
-        out[m] = np.linalg.svd(np.vstack(rows))[2][-1].reshape(2, 4)
+    enough = seen.sum(axis=(0, 1)) >= 4
+    if enough.any():
+        A = A[:, :, enough].transpose(2, 0, 1, 3, 4).reshape(int(enough.sum()), -1, 8)
+        out[enough] = null_vectors(A).reshape(-1, 2, 4)
     return out
 
 
@@ -221,13 +197,8 @@ def operator_from_images(
     ok = np.isfinite(traj).all(axis=(1, 2))
     if not ok.any():
         raise ValueError("trial motion: no marker is seen in enough images")
-    rows, rhs = [], []
-    eye = np.eye(4)
-    for a, c in traj[ok]:
-        for x, y in ((a, c), (c, np.zeros(4))):
-            rows.append(np.kron(eye, x[None, :]))
-            rhs.append(y)
-    sol = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    a, c = traj[ok, 0], traj[ok, 1]
+    sol = solve_operator(np.r_[a, c], np.r_[c, np.zeros_like(c)])
     H = project_to_manifold(sol.reshape(4, 4))
     markers = np.full((images.shape[2], 4), np.nan)
     markers[ok] = traj[ok, 0]
