@@ -9,6 +9,15 @@ residual RMS, and the growth exponents (slope of log time and log memory against
     python benchmarks/scaling.py                    # 1k, 5k, 20k, 100k extra samples
     python benchmarks/scaling.py --sizes 1000 5000  # a subset
     python benchmarks/scaling.py --quick            # 0, 1k and 5k, for a quick look
+    python benchmarks/scaling.py --cpu              # CPU time: positions × markers × joints
+
+``--cpu`` times the whole fit in CPU seconds (``time.process_time``, one BLAS thread: other
+processes on the machine barely change it) over a grid of trial sizes — positions per joint ×
+markers × joints (the 6-joint RX90 and the 7-joint Panda) — and writes
+``benchmarks/results/calibration_cpu.md`` and ``.json`` with the growth exponents. ``--label``
+names the code measured; rows of other labels already in the JSON are kept, so a run of an older
+checkout (``PYTHONPATH=<old tree> python benchmarks/scaling.py --cpu --label before``) stands
+beside the current one.
 """
 
 from __future__ import annotations
@@ -148,6 +157,85 @@ def write(out: dict) -> None:
     (RESULTS / "scaling.json").write_text(json.dumps(out, indent=1) + "\n")
 
 
+CPU_GRID = [("rx90", k, m) for k in (9, 18, 36) for m in (4, 8, 16)] + [("panda", 9, 4), ("panda", 36, 16)]
+
+
+def cpu_grid(label: str, repeats: int = 3) -> dict:
+    """Calibration CPU seconds (best of ``repeats``) and held-out error over `CPU_GRID`."""
+    limit_process_blas()
+    import projkin
+    from projkin.calibration import calibrate
+    from projkin.sim.scene import make_scene
+    from projkin.sim.trials import held_out_errors, make_trials
+
+    rows = []
+    for robot, k, m in CPU_GRID:
+        scene = make_scene(robot, n_markers=m)
+        trials = make_trials(scene, span=0.6, n_positions=k, sigma=0.1, rng=np.random.default_rng(0), truth=False)
+        calibrate(trials)  # warm caches and imports
+        times = []
+        for _ in range(repeats):
+            t0 = time.process_time()
+            model = calibrate(trials)
+            times.append(time.process_time() - t0)
+        err = held_out_errors(scene, model, n=100)
+        rows.append({"label": label, "robot": robot, "joints": scene.robot.n_joints, "positions": k, "markers": m,
+                     "cpu_s": min(times), "residual_rms_px": float(model.residual_rms_px),
+                     "held_out_median_px": float(np.median(err)), "held_out_p95_px": float(np.percentile(err, 95))})
+        print(f"[{label}] {robot} {k} × {m}: {min(times):.3f} s CPU, held-out median {np.median(err):.4f} px",
+              file=sys.stderr, flush=True)
+    path = RESULTS / "calibration_cpu.json"
+    old = json.loads(path.read_text()) if path.exists() else {"rows": []}
+    out = {"machine": f"{platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}",
+           "rows": [r for r in old["rows"] if r["label"] != label] + rows,
+           "sources": {**old.get("sources", {}), label: str(Path(projkin.__file__).parent)}}
+    write_cpu(out)
+    return out
+
+
+def cpu_exponents(rows: list[dict]) -> dict:
+    """Growth exponents of CPU time in positions, markers and joints: least squares of
+    log t = a log K + b log M + c log n + const over the rows."""
+    A = np.array([[math.log(r["positions"]), math.log(r["markers"]), math.log(r["joints"]), 1.0] for r in rows])
+    y = np.log([r["cpu_s"] for r in rows])
+    if np.linalg.matrix_rank(A) < 4:
+        return {}
+    a = np.linalg.lstsq(A, y, rcond=None)[0]
+    return {"positions": float(a[0]), "markers": float(a[1]), "joints": float(a[2])}
+
+
+def write_cpu(out: dict) -> None:
+    labels = list(dict.fromkeys(r["label"] for r in out["rows"]))
+    by = {(r["label"], r["robot"], r["positions"], r["markers"]): r for r in out["rows"]}
+    keys = list(dict.fromkeys((r["robot"], r["joints"], r["positions"], r["markers"]) for r in out["rows"]))
+    lines = ["# Calibration CPU time: positions × markers × joints", "",
+             "`python benchmarks/scaling.py --cpu`: `calibrate` with its defaults on simulated trial motions "
+             "(σ = 0.1 px, ±0.6 rad, default rig), CPU seconds (`time.process_time`, best of 3, one BLAS thread); "
+             "held-out: median pixel error of 100 random configurations within ±0.5 rad against the noise-free "
+             f"simulator. Machine: {out['machine']}.", "",
+             "| arm | joints | positions per joint | markers | " + " | ".join(
+                 f"{lab}: CPU [s] | {lab}: held-out median [px]" for lab in labels) + " |",
+             "|---|---:|---:|---:|" + "---:|---:|" * len(labels)]
+    for robot, n, k, m in keys:
+        cells = []
+        for lab in labels:
+            r = by.get((lab, robot, k, m))
+            cells += ["" if r is None else f"{r['cpu_s']:.3f}", "" if r is None else f"{r['held_out_median_px']:.4f}"]
+        lines.append(f"| {robot} | {n} | {k} | {m} | " + " | ".join(cells) + " |")
+    lines += ["", "Growth exponents (least squares of log CPU time against log positions, log markers and log "
+                  "joints over the rows; 1 = linear):", ""]
+    for lab in labels:
+        ex = cpu_exponents([r for r in out["rows"] if r["label"] == lab])
+        if ex:
+            lines.append(f"- {lab}: positions **{ex['positions']:.2f}**, markers **{ex['markers']:.2f}**, "
+                         f"joints **{ex['joints']:.2f}**")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "calibration_cpu.md").write_text(text)
+    (RESULTS / "calibration_cpu.json").write_text(json.dumps(out, indent=1) + "\n")
+
+
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[1000, 5000, 20000, 100000])
@@ -155,8 +243,12 @@ if __name__ == "__main__":
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per size before giving up")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--render", action="store_true", help="only rewrite the table from results/scaling.json")
+    p.add_argument("--cpu", action="store_true", help="CPU time over positions × markers × joints instead")
+    p.add_argument("--label", default="after", help="name of the code measured by --cpu (default 'after')")
     a = p.parse_args()
-    if a.render:
+    if a.cpu:
+        cpu_grid(a.label)
+    elif a.render:
         write(json.loads((RESULTS / "scaling.json").read_text()))
     elif a.child is not None:
         print(json.dumps(one_run(a.child)))

@@ -8,8 +8,9 @@ schedule it replaced, on three plants: the kinematic one (each joint clipped at 
 dynamic one (`projkin.sim.dynamics.DynamicPlant`: rigid-body dynamics under PI velocity loops)
 with 1 and 2 periods of command latency that the servo is not told. Image-error overshoot (the
 rise after the error first fell below 10 % of its start, relative to the start) and the success
-at σ = 0.5 and 1 px are reported beside it, and the controller's wall time per step measured
-inside these loops (the first, cold step apart from the warm ones).
+at σ = 0.5 and 1 px are reported beside it, and the controller's CPU time per step measured
+inside these loops (``time.thread_time``, one BLAS thread: steady on a shared machine; the first,
+cold step apart from the warm ones). ``--lam-0`` sets λ₀ of both gains.
 
     python benchmarks/speed_limit.py [--quick] [--jobs 2] [--dask ADDRESS]
 
@@ -61,7 +62,7 @@ def overshoot(e: np.ndarray) -> float:
 
 
 def run_one(task) -> dict:
-    key, offset, target, gain, plant_name, sigma = task
+    key, offset, target, gain, plant_name, sigma, lam_0 = task
     scene, model = scene_and_model(key)
     idx = SCENES.index(key)
     goal = random_configurations(scene, target + 1, max_offset=offset,
@@ -74,7 +75,8 @@ def run_one(task) -> dict:
     else:
         plant = DynamicPlant(scene, q0, dt=DT, sigma=sigma, max_joint_speed=SPEED,
                              latency_periods=int(plant_name[-1]), rng=rng)
-    log = run_loop(Servo(model, tl, tr, ServoConfig(tol_px=0.01, gain=gain)), plant, STEPS)
+    cfg = ServoConfig(tol_px=0.01, gain=gain) if lam_0 is None else ServoConfig(tol_px=0.01, gain=gain, lam_0=lam_0)
+    log = run_loop(Servo(model, tl, tr, cfg), plant, STEPS)
     e = log.error_px
     latency = 0 if plant_name == "kinematic" else int(plant_name[-1])
     # The plant's bound; a command latency adds its periods to any controller's.
@@ -84,7 +86,7 @@ def run_one(task) -> dict:
             "sigma": sigma, "bound": bound, "periods": int(hit[0]) if hit.size else None,
             "ratio": float(hit[0] / bound) if hit.size else None,
             "final_px": float(np.sqrt(np.mean(e[-10:] ** 2))), "overshoot": overshoot(e),
-            "cold_ms": float(1e3 * log.step_s[0]), "warm_ms": (1e3 * log.step_s[1:]).tolist()}
+            "cold_ms": float(1e3 * log.step_cpu_s[0]), "warm_ms": (1e3 * log.step_cpu_s[1:]).tolist()}
 
 
 def summarise(rs: list[dict]) -> dict:
@@ -103,13 +105,14 @@ def summarise(rs: list[dict]) -> dict:
             "warm_ms_median": float(np.median(warm)), "warm_ms_p99": float(np.percentile(warm, 99))}
 
 
-def main(quick: bool = False, jobs: int = 1, dask: str | None = None, out: Path = RESULTS) -> dict:
+def main(quick: bool = False, jobs: int = 1, dask: str | None = None, out: Path = RESULTS,
+         lam_0: float | None = None) -> dict:
     limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     n_targets = 3 if quick else 10
     offsets = (0.4, 0.8)
-    tasks = [(k, o, t, g, p, 0.1) for k in SCENES for o in offsets for t in range(n_targets)
+    tasks = [(k, o, t, g, p, 0.1, lam_0) for k in SCENES for o in offsets for t in range(n_targets)
              for g in GAINS for p in PLANTS]
-    tasks += [(k, 0.4, t, g, "kinematic", s) for k in SCENES for t in range(n_targets) for g in GAINS
+    tasks += [(k, 0.4, t, g, "kinematic", s, lam_0) for k in SCENES for t in range(n_targets) for g in GAINS
               for s in (0.5, 1.0)]
     t0 = time.perf_counter()
     prog = Progress(len(tasks), "speed limit")
@@ -123,6 +126,7 @@ def main(quick: bool = False, jobs: int = 1, dask: str | None = None, out: Path 
         groups.setdefault((r["plant"], r["sigma"], r["offset"], r["gain"]), []).append(r)
     res = {"machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
            "wall_s": time.perf_counter() - t0, "quick": quick, "targets_per_scene": n_targets,
+           "lam_0": ServoConfig().lam_0 if lam_0 is None else lam_0,
            "scenes": [list(k) for k in SCENES],
            "groups": [{"plant": k[0], "sigma": k[1], "offset": k[2], "gain": k[3], **summarise(v)}
                       for k, v in sorted(groups.items(), key=lambda kv: (PLANTS.index(kv[0][0]), kv[0][1:]))],
@@ -148,8 +152,9 @@ def write_report(res: dict, path: Path) -> None:
              "and the drives' torque limits make it unreachable. *Reached*: runs that got "
              f"below {REACH_PX} px. *Success*: final error (last 10 periods) below {SUCCESS_PX:g} px. *Overshoot*: "
              "rise of the image error after it first fell below 10 % of its start, relative to the start "
-             "(median / max). *Steps*: the controller's wall time per step inside these loops, the first (cold: "
-             "image-space IK with random starts) apart from the warm ones. "
+             "(median / max). *Steps*: the controller's CPU time per step inside these loops (`time.thread_time`, "
+             "one BLAS thread), the first (cold: image-space IK with random starts) apart from the warm ones. "
+             f"λ₀ = {res.get('lam_0', 8.0):g}. "
              f"Machine: {res['machine']}; {res['wall_s']:.0f} s wall (a shared machine: times are noisy).", "",
              "| plant | σ [px] | targets | gain | reached | periods / bound: mean / median / worst | success | "
              "final error [px] | overshoot | cold step [ms] median / p99 | warm step [ms] median / p99 |",
@@ -161,7 +166,7 @@ def write_report(res: dict, path: Path) -> None:
                      f"{g['overshoot_median']:.2f} / {g['overshoot_max']:.2f} | "
                      f"{g['cold_ms_median']:.1f} / {g['cold_ms_p99']:.1f} | {g['warm_ms_median']:.2f} / {g['warm_ms_p99']:.2f} |")
     lines += ["", f"{n} runs per row unless fewer targets were drawn. The adaptive rows are the schedule of the paper's "
-              "Fig 6 (λ₀ = 8 near, λ∞ = 2.5 far from the target), kept as `--gain adaptive`."]
+              f"Fig 6 (λ₀ = {res.get('lam_0', 8.0):g} near, λ∞ = 2.5 far from the target), kept as `--gain adaptive`."]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -170,8 +175,9 @@ def cli() -> None:
     ap.add_argument("--quick", action="store_true", help="3 targets per scene and offset (about a minute)")
     add_arguments(ap, default_jobs=min(2, os.cpu_count() or 1))
     ap.add_argument("--out", type=Path, default=RESULTS, help="output directory")
+    ap.add_argument("--lam-0", type=float, default=None, help="λ₀ of both gains (default: ServoConfig's)")
     a = ap.parse_args()
-    main(a.quick, a.jobs, a.dask, a.out)
+    main(a.quick, a.jobs, a.dask, a.out, a.lam_0)
     print((a.out / "speed_limit.md").read_text())
 
 

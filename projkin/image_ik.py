@@ -40,6 +40,7 @@ def solve_image_ik(
     max_step: float = 0.2,
     max_iter: int = 50,
     tol_px: float = 1e-9,
+    mu0: float = 1e-3,
 ) -> ImageIKResult:
     """Configuration nearest q_start whose model images are s_goal.
 
@@ -51,6 +52,9 @@ def solve_image_ik(
         max_step: joint-space step cap per iteration (rad, Euclidean norm).
         max_iter: iteration limit.
         tol_px: stop when the RMS error falls below this.
+        mu0: initial Levenberg–Marquardt damping, relative to diag(JᵀJ). Near the solution (a
+            warm start) a small one is Gauss–Newton: the default 1e-3 exceeds the smallest
+            eigenvalue of JᵀJ of a poorly conditioned arm and crawls along that direction.
     """
     s_goal = np.asarray(s_goal, dtype=float)
     M = model.n_markers
@@ -79,13 +83,19 @@ def solve_image_ik(
             break
         D = np.diag(np.maximum(np.diag(A), 1e-12))
         if mu is None:
-            mu = 1e-3
+            mu = mu0
         improved = False
-        for _ in range(8):  # past that, no step of any length helps: a (local) minimum
+        for k in range(8):  # past that, no step of any length helps: a (local) minimum
             dq = -np.linalg.solve(A + mu * D, g)
             norm = np.linalg.norm(dq)
             if norm > max_step:
                 dq *= max_step / norm
+            if k == 0:
+                # The linearisation's predicted decrease: below the stopping test's share of
+                # the cost, the step would end the solve anyway, so it is not evaluated.
+                r_lin = r + J @ dq
+                if cost - r_lin @ r_lin < 1e-9 * cost:
+                    break
             r_new, J_new = _residual(model, q + dq, s_goal, used)
             if np.isfinite(r_new).all() and r_new @ r_new < cost:
                 q, r, J, cost = q + dq, r_new, J_new, r_new @ r_new
@@ -167,7 +177,8 @@ def nearest_solution(
     configurations whose predicted images are s_goal form a manifold; this walks on it to the
     point nearest q_ref: each step keeps the images (-J⁺ r) and moves in J's null space towards
     q_ref (N (q_ref - q), N = I - J⁺J), i.e. it minimises ‖q - q_ref‖ subject to ŝ(q) = s_goal.
-    Without a null space (the images fix every joint) it returns q_solution refined.
+    Without a null space at q_solution (the images fix every joint) it returns q_solution as
+    it is.
 
     Args:
         model, s_goal, used: as `solve_image_ik`.
@@ -202,6 +213,11 @@ def nearest_solution(
         return q, r, J
 
     r, J = _residual(model, q, s_goal, used)
+    s = np.linalg.svd(J, compute_uv=False)
+    if int(np.sum(s > null_tol * s[0])) >= n:
+        # No self-motion (the images fix every joint): q_solution is the only nearby solution.
+        return ImageIKResult(q=q, error_px=float(np.sqrt(r @ r / n_used)), iterations=0,
+                             success=bool(np.isfinite(r).all()))
     q, r, J = correct(q, r, J)
     err0 = float(np.sqrt(r @ r / n_used))
     step = max_step

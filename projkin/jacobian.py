@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kinematics import _check_q, joint_exponentials
+from .joints import exponentials_of
+from .kinematics import _check_q, chain_constants, joint_exponentials
 from .model import ProjectiveModel
 
 
@@ -19,15 +20,13 @@ def prefix_suffix(E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         R: (..., n + 1, 4, 4) with R[i] = E_{i+1}…Eₙ (R[n] = I).
     """
     n = E.shape[-3]
-    shape = E.shape[:-3]
-    L = np.empty(shape + (n + 1, 4, 4))
-    R = np.empty(shape + (n + 1, 4, 4))
-    L[..., 0, :, :] = np.eye(4)
-    R[..., n, :, :] = np.eye(4)
-    for i in range(n):
-        L[..., i + 1, :, :] = L[..., i, :, :] @ E[..., i, :, :]
-        R[..., n - 1 - i, :, :] = E[..., n - 1 - i, :, :] @ R[..., n - i, :, :]
-    return L, R
+    eye = np.broadcast_to(np.eye(4), E.shape[:-3] + (4, 4))
+    Es = [E[..., i, :, :] for i in range(n)]
+    L, R = [eye], [eye]
+    for i in range(n):  # lists, stacked once: cheaper than n strided writes per product
+        L.append(L[-1] @ Es[i])
+        R.append(Es[n - 1 - i] @ R[-1])
+    return np.stack(L, axis=-3), np.stack(R[::-1], axis=-3)
 
 
 def projection_jacobian(m: np.ndarray) -> np.ndarray:
@@ -79,11 +78,17 @@ def image_jacobian(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, n
         J: (..., 2, M, 2, n): J[..., c, m] = d(pixel of marker m in camera c)/dq.
         s: (..., 2, M, 2) predicted pixels.
     """
-    X, JH = point_jacobian(model.operators, model.markers, q, model.joint_types)
-    P = model.cameras  # (2, 3, 4)
-    m = np.einsum("cij,...mj->...cmi", P, X)  # (..., 2, M, 3)
-    JG = projection_jacobian(m)  # (..., 2, M, 2, 3)
-    PJ = np.einsum("cij,...mjn->...cmin", P, JH)  # (..., 2, M, 3, n)
-    J = np.einsum("...cmab,...cmbn->...cman", JG, PJ)
-    s = m[..., :2] / m[..., 2:]
-    return J, s
+    # The servo and its IK call this ~10 times a period: the model's constants are cached
+    # (`chain_constants`) and every product is a batched matmul over joints and markers.
+    c = chain_constants(model)
+    q = _check_q(q, c.ops.shape[0])
+    L, R = prefix_suffix(exponentials_of(c.kinds, c.ops, c.ops2, q))
+    RM = R[..., :-1, :, :] @ c.markers_T  # (..., n, 4, M): E_{k+1}…Eₙ M₀
+    JH = L[..., :-1, :, :] @ (c.ops @ RM)  # (..., n, 4, M): L_k Ĥ_k R_k M₀ (eq 21)
+    m = c.cameras @ RM[..., None, 0, :, :]  # (..., 2, 3, M)
+    PJ = c.cameras[:, None] @ JH[..., None, :, :, :]  # (..., 2, n, 3, M)
+    w = m[..., 2, :]
+    uv = m[..., :2, :] / w[..., None, :]  # (..., 2, 2, M)
+    # J_G (eq 22) applied without forming it: (P J_H)_{u,v} - (u, v) (P J_H)_w, over w.
+    J = (PJ[..., :2, :] - uv[..., None, :, :] * PJ[..., 2:, :]) / w[..., None, None, :]  # (..., 2, n, 2, M)
+    return np.moveaxis(J, -3, -1).swapaxes(-3, -2), uv.swapaxes(-1, -2)

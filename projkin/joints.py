@@ -159,13 +159,25 @@ def exponentials(operators: np.ndarray, q: np.ndarray, joint_types: Sequence[str
                  ) -> np.ndarray:
     """(..., n, 4, 4) exp(q_i Ĥ_i) for operators (n, 4, 4) and readings q (..., n)."""
     ops = np.asarray(operators, dtype=float)
-    q = np.asarray(q, dtype=float)
-    kinds = kinds_of(joint_types, ops)
+    return exponentials_of(kinds_of(joint_types, ops), ops, ops @ ops, np.asarray(q, dtype=float))
+
+
+_EYE4 = np.eye(4)
+
+
+def exponentials_of(kinds: Sequence[JointKind], ops: np.ndarray, ops2: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """`exponentials` with the kinds and Ĥ_i² (n, 4, 4) already known (the servo's inner loops):
+    one coefficient call per kind, not per joint."""
     f = np.empty(q.shape)
     g = np.empty(q.shape)
-    for i, kind in enumerate(kinds):
-        f[..., i], g[..., i] = kind.coefficients(q[..., i])
-    return np.eye(4) + f[..., None, None] * ops + g[..., None, None] * (ops @ ops)
+    names = [k.name for k in kinds]
+    for kind in {k.name: k for k in kinds}.values():
+        idx = [i for i, nm in enumerate(names) if nm == kind.name]
+        if len(idx) == len(names):
+            f[...], g[...] = kind.coefficients(q)
+        else:
+            f[..., idx], g[..., idx] = kind.coefficients(q[..., idx])
+    return _EYE4 + f[..., None, None] * ops + g[..., None, None] * ops2
 
 
 def exponential(operator: np.ndarray, q: np.ndarray | float, joint_type: str | None = None) -> np.ndarray:

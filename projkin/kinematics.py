@@ -7,10 +7,12 @@ operators (a prismatic joint's operator is nilpotent).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .model import ProjectiveModel
-from .joints import exponentials, kinds_of
+from .joints import JointKind, exponentials, exponentials_of, kinds_of
 
 
 def _check_operators(operators: np.ndarray) -> np.ndarray:
@@ -27,6 +29,40 @@ def _check_q(q: np.ndarray, n_joints: int) -> np.ndarray:
     if not np.isfinite(q).all():
         raise ValueError("q: contains NaN or inf")
     return q
+
+
+@dataclass(frozen=True)
+class ChainConstants:
+    """What FK and the image Jacobian need of a model, once: operators (n, 4, 4), their squares,
+    kinds, markers (4, M) as columns, cameras (2, 3, 4) and each camera's orientation sign
+    (2, M) of the markers (for `predict`'s behind-the-camera test)."""
+
+    key: bytes
+    kinds: tuple[JointKind, ...]
+    ops: np.ndarray
+    ops2: np.ndarray
+    markers_T: np.ndarray
+    cameras: np.ndarray
+    sign: np.ndarray
+
+
+def chain_constants(model: ProjectiveModel) -> ChainConstants:
+    """The model's `ChainConstants`, cached on the model and rebuilt when its operators,
+    markers, cameras or joint types change (compared by value: a model is a plain dataclass
+    that callers may edit)."""
+    ops = _check_operators(model.operators)
+    markers = np.asarray(model.markers, dtype=float)
+    P = np.stack([np.asarray(model.P_left, dtype=float), np.asarray(model.P_right, dtype=float)])
+    key = b"".join([ops.tobytes(), markers.tobytes(), P.tobytes(), repr(model.joint_types).encode()])
+    cached = model.__dict__.get("_chain_constants")
+    if cached is not None and cached.key == key:
+        return cached
+    if markers.ndim != 2 or markers.shape[1] != 4:
+        raise ValueError(f"markers: expected shape (n_markers, 4), got {markers.shape}")
+    c = ChainConstants(key=key, kinds=tuple(kinds_of(model.joint_types, ops)), ops=ops.copy(), ops2=ops @ ops,
+                       markers_T=markers.T.copy(), cameras=P, sign=np.sign(markers @ P[:, 2].T).T)
+    model.__dict__["_chain_constants"] = c
+    return c
 
 
 def joint_exponentials(operators: np.ndarray, q: np.ndarray, joint_types=None) -> np.ndarray:
@@ -115,17 +151,14 @@ def predict(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarr
         left, right: (K, M, 2) (or (M, 2) for a single q) pixels; NaN where a marker would be
         behind a camera (non-positive projective depth in the model's oriented frame).
     """
-    q = _check_q(q, model.n_joints)
-    X = markers_at(model.operators, model.markers, q, model.joint_types)  # (..., M, 4)
-    out = []
-    for P in (model.P_left, model.P_right):
-        m = X @ P.T
-        uv = m[..., :2] / m[..., 2:]
-        sign = np.sign(model.markers @ P[2]).reshape((1,) * (m.ndim - 2) + (-1,))
-        behind = (m[..., 2] * sign) <= 0
-        uv[behind] = np.nan
-        out.append(uv)
-    return out[0], out[1]
+    c = chain_constants(model)
+    q = _check_q(q, c.ops.shape[0])
+    X = chain(exponentials_of(c.kinds, c.ops, c.ops2, q)) @ c.markers_T  # (..., 4, M)
+    m = c.cameras @ X[..., None, :, :]  # (..., 2, 3, M)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (m[..., :2, :] / m[..., 2:, :]).swapaxes(-1, -2)  # (..., 2, M, 2)
+    uv[(m[..., 2, :] * c.sign) <= 0] = np.nan
+    return uv[..., 0, :, :], uv[..., 1, :, :]
 
 
 def predict_images(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -341,7 +341,8 @@ class Servo:
             floor_px = float(np.sqrt(np.sum(r_lin**2) / max(used.sum(), 1)))
             near = rms <= max(PLANNED_NEAR_PX, 3.0 * floor_px)
             qdot = self._model_step(q, e, used, s_model, rms, lam, max(cfg.ik_accept_px, 3.0 * floor_px), q_ahead,
-                                    deadbeat=cfg.gain == "planned" and not near)
+                                    deadbeat=cfg.gain == "planned" and not near,
+                                    fixed_by_images=Jv.shape[0] >= n and cond < 1e3)
         model_step = qdot is not None
         if qdot is None:
             qdot = -lam * (J_pinv @ ev_ahead)
@@ -442,7 +443,16 @@ class Servo:
         cap = cfg.dt * cfg.max_qdot
         res = minimize(cost, np.zeros_like(q), method="SLSQP", bounds=[(-cap, cap)] * len(q),
                        constraints=[{"type": "ineq", "fun": slack}], options={"maxiter": 50, "ftol": 1e-10})
-        dq = res.x if np.isfinite(res.x).all() and slack(res.x).min() >= -1e-6 else np.zeros_like(q)
+        dq = res.x if np.isfinite(res.x).all() else np.zeros_like(q)
+        # SLSQP can stop a hair outside the constraints (e.g. -2e-6 px after a failed line
+        # search); Δq = 0 is feasible, so shrinking towards it restores feasibility — rejecting
+        # the step instead held the arm still in the same state, period after period.
+        for _ in range(20):
+            if slack(dq).min() >= -1e-6:
+                break
+            dq = 0.7 * dq
+        else:
+            dq = np.zeros_like(q)
         if cost(dq) >= cost(np.zeros_like(q)):
             dq = np.zeros_like(q)
         return safe_command(q, dq / cfg.dt, cfg.dt, None, cfg.q_lower, cfg.q_upper), False  # the cap comes last
@@ -460,11 +470,14 @@ class Servo:
         if self._accept_next:
             self._accept_next = False
             return np.where(seen, 0.0, np.nan)
-        s_model = np.stack(predict(self.model, q))
+        if self._last is None:
+            s_model = np.stack(predict(self.model, q))
+        else:  # both predictions in one batched call
+            q_prev, s_prev = self._last
+            s_model, s_model_prev = np.stack(predict(self.model, np.stack([q, q_prev])), axis=1)
         dev = np.linalg.norm(s_now - s_model, axis=-1)
         if self._last is not None:
-            q_prev, s_prev = self._last
-            moved = (s_now - s_prev) - (s_model - np.stack(predict(self.model, q_prev)))
+            moved = (s_now - s_prev) - (s_model - s_model_prev)
             rel = np.linalg.norm(moved, axis=-1)
             dev = np.where(np.isfinite(rel), np.fmin(rel, dev), dev)
         return np.where(seen, dev, np.nan)
@@ -475,7 +488,7 @@ class Servo:
         self._accept_next = True
 
     def _model_step(self, q, e, used, s_model, rms, lam, accept_px, q_ahead=None,
-                    deadbeat: bool = False) -> np.ndarray | None:
+                    deadbeat: bool = False, fixed_by_images: bool = False) -> np.ndarray | None:
         """Joint velocity towards the model's configuration for the measured error, or None.
 
         The measured error moves the model's own prediction: the goal for the model is
@@ -485,10 +498,11 @@ class Servo:
         straight joint-space line instead of the linearisation's curve.
         """
         s_goal = np.where(used[..., None], s_model - e, np.nan)
-        if self._q_goal is not None:
+        warm = self._q_goal is not None
+        if warm:
             # Warm: the goal only moves with the measurement noise and the model error.
             ik = solve_image_ik(self.model, s_goal, self._q_goal, used, max_iter=self.config.ik_iterations,
-                                tol_px=1e-3 * rms)
+                                tol_px=1e-3 * rms, mu0=1e-6)
         else:
             # Cold: the whole way to the goal, past local minima of the image error.
             # Its acceptance ignores the noise floor: far from the target the linearisation's
@@ -502,10 +516,13 @@ class Servo:
             return None
         # A redundant arm: of all configurations with these images, the one nearest the current
         # reading (least joint motion) or the preferred posture (a null-space secondary task).
-        ref = q if self.config.posture is None else self.config.posture
-        near = nearest_solution(self.model, s_goal, ik.q, ref, used)
-        if near.success and near.error_px <= ik.error_px + 0.01 + 0.02 * rms:
-            ik = near
+        # A warm goal near a reading whose Jacobian is well conditioned (cond < 1e3, far from
+        # nearest_solution's null-space test at 1e4) has no self-motion to walk: skipped.
+        if not (warm and fixed_by_images):
+            ref = q if self.config.posture is None else self.config.posture
+            near = nearest_solution(self.model, s_goal, ik.q, ref, used)
+            if near.success and near.error_px <= ik.error_px + 0.01 + 0.02 * rms:
+                ik = near
         self._q_goal = ik.q
         if deadbeat:
             # Land on the goal; the limits shape the way there. Once near, λ₀ again: a
@@ -551,14 +568,16 @@ class Servo:
             e0 = np.sum(e[used] ** 2)
         else:
             e0 = np.sum((e + np.stack(predict(self.model, q)) - s_model)[used] ** 2)
-        step = qdot.copy()
-        for _ in range(8):
-            s_next = np.stack(predict(self.model, q + dt * step))
-            e_pred = e + (s_next - s_model)
-            if np.sum(e_pred[used] ** 2) < e0:
-                return step, True
-            step *= 0.5
-        return step, False
+        # All eight halvings predicted in one batched call; the longest that descends wins.
+        scales = 0.5 ** np.arange(8)
+        steps = scales[:, None] * qdot
+        left, right = predict(self.model, q + dt * steps)  # (8, M, 2) each
+        e_pred = e + (np.stack([left, right], axis=1) - s_model)  # (8, 2, M, 2)
+        with np.errstate(invalid="ignore"):
+            descends = np.flatnonzero(np.sum(e_pred[:, used] ** 2, axis=(1, 2)) < e0)
+        if descends.size:
+            return steps[descends[0]], True
+        return 0.5 * steps[-1], False
 
 
 

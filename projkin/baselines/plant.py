@@ -88,6 +88,7 @@ class LoopLog:
     q: np.ndarray
     commands: list
     step_s: np.ndarray
+    step_cpu_s: np.ndarray | None = None  # the controller's CPU time (this thread) per period
 
 
 def rms_error(left, right, target_left, target_right) -> float:
@@ -105,16 +106,17 @@ def run_loop(controller, plant: ScenePlant, steps: int, target_left=None, target
     """
     tl = controller.target_left if target_left is None else np.asarray(target_left, float)
     tr = controller.target_right if target_right is None else np.asarray(target_right, float)
-    errors, qs, cmds, times = [], [], [], []
+    errors, qs, cmds, times, cpu = [], [], [], [], []
     for _ in range(int(steps)):
         errors.append(rms_error(*plant.true_images(), tl, tr))
         q, left, right = plant.read()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         cmd = controller.step(q, left, right)
+        cpu.append(time.thread_time() - c0)
         times.append(time.perf_counter() - t0)
         qs.append(q)
         cmds.append(cmd)
         plant.command(cmd.qdot)
     errors.append(rms_error(*plant.true_images(), tl, tr))
     qs.append(plant.q.copy())
-    return LoopLog(np.array(errors), np.array(qs), cmds, np.array(times))
+    return LoopLog(np.array(errors), np.array(qs), cmds, np.array(times), np.array(cpu))

@@ -1,0 +1,75 @@
+"""The servo's inner loops: the batched image Jacobian and FK on cached model constants, the
+warm IK's damping, and the early exit of `nearest_solution` (projkin.jacobian, kinematics, image_ik)."""
+
+import numpy as np
+
+from projkin import image_ik, kinematics
+from projkin.jacobian import image_jacobian
+from test_cli import projective_model
+
+
+def _numeric_jacobian(model, q, h=1e-6):
+    cols = []
+    for i in range(len(q)):
+        dq = np.zeros_like(q)
+        dq[i] = h
+        plus, minus = np.stack(kinematics.predict(model, q + dq)), np.stack(kinematics.predict(model, q - dq))
+        cols.append((plus - minus) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def test_image_jacobian_matches_finite_differences_single_and_batched():
+    model = projective_model(n_markers=5)
+    rng = np.random.default_rng(0)
+    qs = 0.3 * rng.normal(size=(3, 6))
+    J, s = image_jacobian(model, qs)
+    assert J.shape == (3, 2, 5, 2, 6) and s.shape == (3, 2, 5, 2)
+    for k, q in enumerate(qs):
+        J1, s1 = image_jacobian(model, q)
+        np.testing.assert_allclose(J1, J[k], atol=1e-9)
+        np.testing.assert_allclose(s1, np.stack(kinematics.predict(model, q)), atol=1e-9)
+        np.testing.assert_allclose(J1, _numeric_jacobian(model, q), rtol=1e-5, atol=1e-4)
+
+
+def test_cached_constants_follow_a_model_edited_in_place():
+    model = projective_model()
+    q = np.full(6, 0.2)
+    J0, s0 = image_jacobian(model, q)
+    model.operators[2] *= 1.5  # in place: a cache keyed on identity would miss this
+    model.P_left = model.P_left @ np.diag([1.0, 1.0, 1.0, 1.1])
+    J1, s1 = image_jacobian(model, q)
+    fresh = projective_model()
+    fresh.operators[2] *= 1.5
+    fresh.P_left = fresh.P_left @ np.diag([1.0, 1.0, 1.0, 1.1])
+    J2, s2 = image_jacobian(fresh, q)
+    assert not np.allclose(J0, J1)
+    np.testing.assert_allclose(J1, J2, atol=1e-12)
+    np.testing.assert_allclose(s1, s2, atol=1e-12)
+    np.testing.assert_allclose(np.stack(kinematics.predict(model, q)), s2, atol=1e-12)
+
+
+def test_warm_ik_with_small_damping_reaches_the_same_solution_in_fewer_evaluations(monkeypatch):
+    model = projective_model()
+    rng = np.random.default_rng(1)
+    q_true = 0.2 * rng.normal(size=6)
+    s_goal = np.stack(kinematics.predict(model, q_true)) + rng.normal(scale=0.1, size=(2, 4, 2))
+    start = q_true + 0.02 * rng.normal(size=6)  # a warm start: the last period's goal
+    calls = []
+    orig = image_ik._residual
+    monkeypatch.setattr(image_ik, "_residual", lambda *a: calls.append(1) or orig(*a))
+    slow = image_ik.solve_image_ik(model, s_goal, start, tol_px=1e-4)
+    n_slow, calls[:] = len(calls), []
+    fast = image_ik.solve_image_ik(model, s_goal, start, tol_px=1e-4, mu0=1e-6)
+    n_fast = len(calls)
+    assert fast.error_px <= slow.error_px + 1e-6
+    np.testing.assert_allclose(fast.q, slow.q, atol=1e-4)
+    assert n_fast < n_slow
+
+
+def test_nearest_solution_returns_a_solution_the_images_fix_as_it_is():
+    model = projective_model()
+    q = np.full(6, 0.1)
+    s_goal = np.stack(kinematics.predict(model, q))
+    res = image_ik.nearest_solution(model, s_goal, q, q + 0.3)
+    np.testing.assert_array_equal(res.q, q)
+    assert res.iterations == 0 and res.error_px < 1e-9
