@@ -196,6 +196,10 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
         return prob, M_ref, _on_observations(prob, obs * known).observation_errors()
 
     K = len(theta)
+    size = max(4, (K + 1) // 2)
+    # The subsets are drawn whether or not they are used, so the generator's state after this
+    # joint (and every later joint's subsets) does not depend on which joints stopped early.
+    subsets = [np.sort(rng.choice(K, size=size, replace=False)) for _ in range(n_subsets)] if K > size else []
     candidates = linear(np.arange(K))
     costs = _trimmed_costs(_candidate_errors(np.array(candidates), pts_in, theta, Q_i, obs_in, cameras, kind)) \
         if candidates else np.zeros(0)
@@ -207,11 +211,10 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
         refined[first] = refine(candidates[first])
         if _at_noise_level(refined[first][3], threshold_px):
             return result(refined[first])
-    size = max(4, (K + 1) // 2)
-    if K > size:
+    if subsets:
         extra = []
-        for _ in range(n_subsets):
-            extra.extend(linear(np.sort(rng.choice(K, size=size, replace=False)))[:2])
+        for sub in subsets:
+            extra.extend(linear(sub)[:2])
         if extra:
             costs = np.r_[costs, _trimmed_costs(_candidate_errors(np.array(extra), pts_in, theta, Q_i, obs_in,
                                                                   cameras, kind))]

@@ -12,15 +12,12 @@ from projkin.sim.trials import make_trials
 REV = KINDS["revolute"]
 
 
-class _CountingRng:
-    """A generator that counts the random subsets drawn."""
-
-    def __init__(self):
-        self.rng, self.calls = np.random.default_rng(0), 0
-
-    def choice(self, *args, **kwargs):
-        self.calls += 1
-        return self.rng.choice(*args, **kwargs)
+def _count_solves(monkeypatch) -> list:
+    """Step-1 refinements run by `_joint_init` (1: the all-positions candidate was kept)."""
+    calls = []
+    orig = cal.solve
+    monkeypatch.setattr(cal, "solve", lambda *a, **k: calls.append(1) or orig(*a, **k))
+    return calls
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +78,7 @@ def test_noise_level_test_accepts_rayleigh_noise_and_refuses_a_misfit():
     assert not cal._at_noise_level(noise[:5], threshold_px=3.0)  # too few to judge
 
 
-def test_adaptive_initialisation_matches_the_full_search_and_falls_back_on_a_bad_position(joint_data):
+def test_adaptive_initialisation_matches_the_full_search_and_falls_back_on_a_bad_position(joint_data, monkeypatch):
     pts, theta, Q_i, obs, cams = joint_data
     fast = cal._joint_init(pts, theta, Q_i, obs, cams, np.random.default_rng(0), 3.0)
     full = cal._joint_init(pts, theta, Q_i, obs, cams, np.random.default_rng(0), 3.0, adaptive=False)
@@ -89,18 +86,24 @@ def test_adaptive_initialisation_matches_the_full_search_and_falls_back_on_a_bad
     # Step 1 only starts the chain (steps 2–3 refine it): within 10 % of the full search's RMS.
     assert np.sqrt(np.nanmean(e_fast**2)) <= 1.1 * np.sqrt(np.nanmean(e_full**2))
     assert np.sqrt(np.nanmean(e_fast**2)) < 0.3  # at σ = 0.1 px
+    # The generator is left in the same state either way: later joints draw the same subsets.
+    r1, r2 = np.random.default_rng(0), np.random.default_rng(0)
+    cal._joint_init(pts, theta, Q_i, obs, cams, r1, 3.0)
+    cal._joint_init(pts, theta, Q_i, obs, cams, r2, 3.0, adaptive=False)
+    assert r1.random() == r2.random()
     # Five positions: too few for the per-marker circle RANSAC to vote (it needs six), so a
     # position whose reading is off by 0.15 rad stays in; no single operator explains it at the
     # noise level, and the subsets are searched: the pick (by trimmed image error) is then at
     # least as good as the full search's, which refines a subset of the same candidates.
     sub = np.argsort(theta)[::2][:5]
-    clean = _CountingRng()
-    cal._joint_init(pts[sub], theta[sub], Q_i, obs[sub], cams, clean, 3.0)
-    assert clean.calls == 0  # clean data: the all-positions candidate is kept
+    solves = _count_solves(monkeypatch)
+    cal._joint_init(pts[sub], theta[sub], Q_i, obs[sub], cams, np.random.default_rng(0), 3.0)
+    assert len(solves) == 1  # clean data: the all-positions candidate is kept
     bad = theta[sub].copy()
     bad[2] += 0.15
-    rng = _CountingRng()
-    prob, _, _ = cal._joint_init(pts[sub], bad, Q_i, obs[sub], cams, rng, 3.0)
-    assert rng.calls > 0, "the noise-level test should have sent a bad position to the subset search"
-    prob_full, _, _ = cal._joint_init(pts[sub], bad, Q_i, obs[sub], cams, _CountingRng(), 3.0, adaptive=False)
+    solves.clear()
+    prob, _, _ = cal._joint_init(pts[sub], bad, Q_i, obs[sub], cams, np.random.default_rng(0), 3.0)
+    assert len(solves) > 1, "the noise-level test should have sent a bad position to the subset search"
+    prob_full, _, _ = cal._joint_init(pts[sub], bad, Q_i, obs[sub], cams, np.random.default_rng(0), 3.0,
+                                      adaptive=False)
     assert cal._trimmed_cost(prob.observation_errors()) <= cal._trimmed_cost(prob_full.observation_errors()) + 1e-12
