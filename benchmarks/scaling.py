@@ -188,7 +188,8 @@ def cpu_grid(label: str, repeats: int = 3) -> dict:
     old = json.loads(path.read_text()) if path.exists() else {"rows": []}
     out = {"machine": f"{platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}",
            "rows": [r for r in old["rows"] if r["label"] != label] + rows,
-           "sources": {**old.get("sources", {}), label: str(Path(projkin.__file__).parent)}}
+           "sources": {**old.get("sources", {}), label: str(Path(projkin.__file__).parent)},
+           "load_average": {**old.get("load_average", {}), label: list(os.getloadavg())}}
     write_cpu(out)
     return out
 
@@ -222,8 +223,14 @@ def write_cpu(out: dict) -> None:
             r = by.get((lab, robot, k, m))
             cells += ["" if r is None else f"{r['cpu_s']:.3f}", "" if r is None else f"{r['held_out_median_px']:.4f}"]
         lines.append(f"| {robot} | {n} | {k} | {m} | " + " | ".join(cells) + " |")
+    loads = out.get("load_average", {})
+    if loads:
+        lines += ["", "1-min load average at the end of each run (2 cores shared with other work: CPU time grows "
+                      "under heavy load too, through shared caches): "
+                  + ", ".join(f"{lab} {v[0]:.1f}" for lab, v in loads.items()) + "."]
     lines += ["", "Growth exponents (least squares of log CPU time against log positions, log markers and log "
-                  "joints over the rows; 1 = linear):", ""]
+                  "joints over the rows; 1 = linear; the joints' exponent compares two different arms, 6 and 7 "
+                  "joints, so it mixes the arm with the count):", ""]
     for lab in labels:
         ex = cpu_exponents([r for r in out["rows"] if r["label"] == lab])
         if ex:
@@ -242,11 +249,14 @@ if __name__ == "__main__":
     p.add_argument("--quick", action="store_true", help="sizes 0, 1000 and 5000")
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per size before giving up")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--render", action="store_true", help="only rewrite the table from results/scaling.json")
+    p.add_argument("--render", action="store_true",
+                   help="only rewrite the table from results/scaling.json (with --cpu: calibration_cpu.json)")
     p.add_argument("--cpu", action="store_true", help="CPU time over positions × markers × joints instead")
     p.add_argument("--label", default="after", help="name of the code measured by --cpu (default 'after')")
     a = p.parse_args()
-    if a.cpu:
+    if a.cpu and a.render:
+        write_cpu(json.loads((RESULTS / "calibration_cpu.json").read_text()))
+    elif a.cpu:
         cpu_grid(a.label)
     elif a.render:
         write(json.loads((RESULTS / "scaling.json").read_text()))

@@ -46,7 +46,9 @@ class ServoConfig:
             paper's Fig 6); "constant" — λ = lam.
         lam: constant gain (1/s).
         lam_0, lam_inf, lam_slope: adaptive gain at zero error (1/s), at large error (1/s), and
-            its slope at zero (1/s per px).
+            its slope at zero (1/s per px). λ₀ is also the planned gain's once near the target:
+            4 (λ·dt = 0.4) averages the image noise over a few periods — 0.043 px final error
+            at σ = 0.1 px against 0.070 with 8, at the same speed to 0.2 px.
         dt: control period (s); lam·dt near 1 is deadbeat, above 2 unstable.
         max_qdot: joint-speed limit (rad/s), enforced by scaling the whole command.
         max_qddot: joint-acceleration limit (rad/s²) of the planned motion, or None: the
@@ -97,7 +99,7 @@ class ServoConfig:
 
     gain: str = "planned"
     lam: float = 1.0
-    lam_0: float = 8.0
+    lam_0: float = 4.0
     lam_inf: float = 2.5
     lam_slope: float = 0.5
     dt: float = 0.1

@@ -69,8 +69,10 @@ def test_visp_adaptive_gain():
     assert cfg.gain_at(0.0) == pytest.approx(4.0) and cfg.gain_at(1e3) == pytest.approx(0.4)
     assert (cfg.gain_at(1e-7) - cfg.gain_at(0.0)) / 1e-7 == pytest.approx(-30.0, rel=1e-4)
     assert adaptive_gain(0.1, 4.0, 0.4, 30.0) == pytest.approx(3.6 * np.exp(-30 * 0.1 / 3.6) + 0.4)
-    # Broyden uses projkin's own schedule.
-    b, s = BroydenConfig(), ServoConfig()
+    # Broyden uses projkin's adaptive schedule with λ₀ = 8: its linear law needs the larger gain
+    # near the target, where projkin's λ₀ = 4 only filters the noise after its IK goal.
+    b, s = BroydenConfig(), ServoConfig(gain="adaptive", lam_0=8.0)
+    assert b.lam_0 == 8.0 and ServoConfig().lam_0 == 4.0
     assert all(b.gain_at(x) == pytest.approx(s.gain_at(x)) for x in (0.0, 1.0, 50.0))
 
 

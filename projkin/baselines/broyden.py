@@ -50,7 +50,9 @@ class BroydenConfig:
 
     gain: str = "adaptive"
     lam: float = _DEFAULT.lam
-    lam_0: float = _DEFAULT.lam_0
+    # 8, not projkin's 4: the estimated Jacobian's linear law needs the larger gain near the
+    # target to arrive within a run (projkin's λ₀ = 4 only filters noise after its IK goal).
+    lam_0: float = 8.0
     lam_inf: float = _DEFAULT.lam_inf
     lam_slope: float = _DEFAULT.lam_slope
     dt: float = _DEFAULT.dt
