@@ -10,6 +10,7 @@ residual RMS, and the growth exponents (slope of log time and log memory against
     python benchmarks/scaling.py --sizes 1000 5000  # a subset
     python benchmarks/scaling.py --quick            # 0, 1k and 5k, for a quick look
     python benchmarks/scaling.py --cpu              # CPU time: positions × markers × joints
+    python benchmarks/scaling.py --cpu-pair OLD     # before (an older tree) and after, alternately
 
 ``--cpu`` times the whole fit in CPU seconds (``time.process_time``, one BLAS thread: other
 processes on the machine barely change it) over a grid of trial sizes — positions per joint ×
@@ -194,6 +195,62 @@ def cpu_grid(label: str, repeats: int = 3) -> dict:
     return out
 
 
+def cpu_one(robot: str, k: int, m: int, repeats: int = 3) -> dict:
+    """One grid point in this process (``--cpu-one``): best CPU seconds of ``repeats`` fits."""
+    limit_process_blas()
+    from projkin.calibration import calibrate
+    from projkin.sim.scene import make_scene
+    from projkin.sim.trials import make_trials
+
+    scene = make_scene(robot, n_markers=m)
+    trials = make_trials(scene, span=0.6, n_positions=k, sigma=0.1, rng=np.random.default_rng(0), truth=False)
+    calibrate(trials)
+    times = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        model = calibrate(trials)
+        times.append(time.process_time() - t0)
+    return {"robot": robot, "positions": k, "markers": m, "cpu_s": min(times),
+            "residual_rms_px": float(model.residual_rms_px)}
+
+
+def cpu_pair(old_tree: str, rounds: int = 3) -> dict:
+    """Before (projkin from ``old_tree``) and after (this checkout) alternately, a fresh process
+    per fit size and round, so the machine's load at the time weighs on both alike."""
+    sizes = [("rx90", 9, 4), ("rx90", 36, 16)]
+    rows: dict = {}
+    for r in range(rounds):
+        for label, path in (("before", old_tree), ("after", None)):
+            env = dict(os.environ)
+            if path:
+                env["PYTHONPATH"] = path
+            for robot, k, m in sizes:
+                out = subprocess.run([sys.executable, __file__, "--cpu-one", robot, str(k), str(m)], env=env,
+                                     capture_output=True, text=True, cwd=ROOT, check=True)
+                row = json.loads(out.stdout.strip().splitlines()[-1])
+                rows.setdefault((label, robot, k, m), []).append(row["cpu_s"])
+                print(f"round {r}: {label} {robot} {k} × {m}: {row['cpu_s']:.3f} s", file=sys.stderr, flush=True)
+    res = {"load_average_end": list(os.getloadavg()), "rounds": rounds,
+           "rows": [{"label": lab, "robot": rb, "positions": k, "markers": m, "cpu_s_best": min(v), "cpu_s_all": v}
+                    for (lab, rb, k, m), v in rows.items()]}
+    lines = ["# Calibration CPU time, before and after, measured alternately", "",
+             f"`python benchmarks/scaling.py --cpu-pair OLD_TREE`: {rounds} rounds, each running the before and "
+             "the after code in fresh processes one after the other (best of 3 fits each, one BLAS thread, "
+             "`time.process_time`), σ = 0.1 px, default rig. 1-min load average at the end: "
+             f"{res['load_average_end'][0]:.1f}.", "",
+             "| arm | positions per joint | markers | before: best [s] | after: best [s] | after / before | "
+             "all rounds before / after [s] |", "|---|---:|---:|---:|---:|---:|---|"]
+    for robot, k, m in sizes:
+        b, a = rows[("before", robot, k, m)], rows[("after", robot, k, m)]
+        lines.append(f"| {robot} | {k} | {m} | {min(b):.3f} | {min(a):.3f} | {min(a) / min(b):.2f} | "
+                     f"{', '.join(f'{v:.2f}' for v in b)} / {', '.join(f'{v:.2f}' for v in a)} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    (RESULTS / "calibration_cpu_pair.md").write_text(text)
+    (RESULTS / "calibration_cpu_pair.json").write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
 def cpu_exponents(rows: list[dict]) -> dict:
     """Growth exponents of CPU time in positions, markers and joints: least squares of
     log t = a log K + b log M + c log n + const over the rows."""
@@ -253,8 +310,15 @@ if __name__ == "__main__":
                    help="only rewrite the table from results/scaling.json (with --cpu: calibration_cpu.json)")
     p.add_argument("--cpu", action="store_true", help="CPU time over positions × markers × joints instead")
     p.add_argument("--label", default="after", help="name of the code measured by --cpu (default 'after')")
+    p.add_argument("--cpu-pair", metavar="OLD_TREE", default=None,
+                   help="before (projkin imported from OLD_TREE) and after, alternately, at 6×9×4 and 6×36×16")
+    p.add_argument("--cpu-one", nargs=3, default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
-    if a.cpu and a.render:
+    if a.cpu_one:
+        print(json.dumps(cpu_one(a.cpu_one[0], int(a.cpu_one[1]), int(a.cpu_one[2]))))
+    elif a.cpu_pair:
+        cpu_pair(a.cpu_pair)
+    elif a.cpu and a.render:
         write_cpu(json.loads((RESULTS / "calibration_cpu.json").read_text()))
     elif a.cpu:
         cpu_grid(a.label)
