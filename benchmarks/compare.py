@@ -158,7 +158,7 @@ def make_controller(method: str, scene, model, tl, tr, miscal: Miscalibration):
     if method == "projkin λ₀=4":
         return Servo(model, tl, tr, ServoConfig(tol_px=TOL_PX, lam_0=4.0))
     if method == "projkin λ∞=8":  # flat gain 8: 0.8 of the way per period at every error
-        return Servo(model, tl, tr, ServoConfig(tol_px=TOL_PX, lam_inf=8.0))
+        return Servo(model, tl, tr, ServoConfig(tol_px=TOL_PX, lam_0=8.0, lam_inf=8.0))
     if method == "projkin ik_accept_px=0.5":
         return Servo(model, tl, tr, ServoConfig(tol_px=TOL_PX, ik_accept_px=0.5))
     if method == "IBVS":
@@ -564,7 +564,8 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
     lines += ["", "## Gain ablation (main plant): how much of the speed is the gain at the target?", "",
               "projkin's default `planned` gain goes straight to its goal at the speed limit and uses λ₀ only near the "
               "target (within 1 px or 3× the noise): there each period moves λ₀·dt of the remaining way, so λ₀ = 8 "
-              "(the default) is 0.8 per period, λ₀ = 4 (ViSP's tutorial value) 0.4. λ∞ (default 2.5) only enters "
+              f"is 0.8 per period, λ₀ = 4 (ViSP's tutorial value) 0.4; the default is λ₀ = "
+              f"{res['projkin_config']['lam_0']:g}. λ∞ (default 2.5) only enters "
               "projkin's fallback eq-25 steps; for IBVS λ₀ is its gain at zero error. Same runs, only the named gain "
               "changed; these variants are not defaults.", "",
               HEADER]
