@@ -567,7 +567,7 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
               f"is 0.8 per period, λ₀ = 4 (ViSP's tutorial value) 0.4; the default is λ₀ = "
               f"{res['projkin_config']['lam_0']:g}. λ∞ (default 2.5) only enters "
               "projkin's fallback eq-25 steps; for IBVS λ₀ is its gain at zero error. Same runs, only the named gain "
-              "changed; these variants are not defaults.", "",
+              "changed; the variants other than the default's own λ₀ are not defaults.", "",
               HEADER]
     for m in ("projkin", "projkin λ₀=4", "projkin λ∞=8", "IBVS", "IBVS λ₀=8"):
         lines.append(_row(m, res["main"][m], n))
