@@ -133,7 +133,7 @@ def _sampson(xl: np.ndarray, xr: np.ndarray, w: np.ndarray | None = None) -> np.
     A = np.einsum("ni,nj->nij", b, a).reshape(-1, 9)
     if w is not None:
         A = A * w[:, None]
-    F = np.linalg.svd(A)[2][-1].reshape(3, 3)
+    F = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 3)
     U, s, Vt = np.linalg.svd(F)
     F = Tb.T @ (U @ np.diag([s[0], s[1], 0.0]) @ Vt) @ Ta
     pl, pr = np.c_[xl, np.ones(len(xl))], np.c_[xr, np.ones(len(xr))]

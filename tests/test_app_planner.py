@@ -18,19 +18,15 @@ from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
 from app.planner import PROBE_STEPS, PlannedTrialPlan  # noqa: E402
 from projkin.sim.trials import held_out_errors  # noqa: E402
 from test_app_loopback import open_lab, server, wait_for  # noqa: E402,F401  (server: the fixture)
+from test_app_targets import fitted_lab  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def uniform_lab():
     """A lab after Run trial motions and Fit model, at the lab's default settings (those of a
     browser's new lab: the same rig and noise as the planned run below)."""
-    lab = Lab(LabSettings(), animate=0, renderer="flat")
+    lab = fitted_lab()
     try:
-        lab.push(CommandKind.RUN_TRIALS)
-        _run_until(lab, {Phase.TRIALS}, 60, "uniform trials")
-        lab.push(CommandKind.FIT)
-        _run_until(lab, {Phase.FITTING}, 60, "uniform fit")
-        assert lab.state.model is not None, lab.state.status
         yield lab
     finally:
         lab.close()
