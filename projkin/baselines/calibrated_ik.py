@@ -23,7 +23,7 @@ from projkin.model import JointReport, ProjectiveModel
 from projkin.projective_rotation import from_twist
 from projkin.servo import Servo, ServoConfig
 
-from .ibvs import Miscalibration, StereoCalibration
+from .ibvs import Miscalibration, StereoCalibration, scene_calibration
 from .kinematics import MetricKinematics
 
 
@@ -78,12 +78,7 @@ class CalibratedIK:
         ``plate.points_flange`` — the simulator's SimScene. The plate is known exactly (CAD);
         ``miscalibration`` perturbs cameras and kinematics as for ``CalibratedIBVS``.
         """
-        cal = StereoCalibration.from_rig(scene.rig)
-        kin = MetricKinematics.from_robot(scene.robot)
-        if miscalibration is not None:
-            if not isinstance(miscalibration, Miscalibration):
-                raise ValueError("miscalibration: expected a Miscalibration")
-            cal, kin = miscalibration.apply(cal, kin)
+        cal, kin = scene_calibration(scene, miscalibration)
         model = metric_projective_model(cal, kin, scene.plate.points_flange, scene.rig.image_size,
                                         getattr(scene.robot, "q_reference", None))
         return Servo(model, target_left, target_right, ServoConfig() if config is None else config)

@@ -152,6 +152,19 @@ class Miscalibration:
         return ", ".join(parts) if parts else "exact"
 
 
+def scene_calibration(scene, miscalibration: "Miscalibration | None" = None
+                      ) -> tuple[StereoCalibration, MetricKinematics]:
+    """What a calibrated system knows of a simulated scene: its stereo calibration and metric
+    kinematics (``scene.rig``, ``scene.robot``), perturbed by ``miscalibration`` when given."""
+    cal = StereoCalibration.from_rig(scene.rig)
+    kin = MetricKinematics.from_robot(scene.robot)
+    if miscalibration is not None:
+        if not isinstance(miscalibration, Miscalibration):
+            raise ValueError("miscalibration: expected a Miscalibration")
+        cal, kin = miscalibration.apply(cal, kin)
+    return cal, kin
+
+
 @dataclass
 class IBVSConfig:
     """Control-law settings of the calibrated IBVS (gains of ViSP's IBVS tutorials).
@@ -265,12 +278,7 @@ class CalibratedIBVS:
         ``scene`` needs ``rig`` (K_left, K_right, T_world_left, T_world_right) and ``robot``
         (n_joints, joint_axes(q), T_world_flange(q)) — the simulator's SimScene.
         """
-        cal = StereoCalibration.from_rig(scene.rig)
-        kin = MetricKinematics.from_robot(scene.robot)
-        if miscalibration is not None:
-            if not isinstance(miscalibration, Miscalibration):
-                raise ValueError("miscalibration: expected a Miscalibration")
-            cal, kin = miscalibration.apply(cal, kin)
+        cal, kin = scene_calibration(scene, miscalibration)
         return cls(cal, kin, target_left, target_right, IBVSConfig() if config is None else config, **kw)
 
     @property
