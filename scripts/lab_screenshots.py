@@ -20,6 +20,17 @@ from test_browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 SIZES = ((1280, 800), (1920, 1080))
 
 
+def close_software_webgl_notice(page) -> None:
+    """Close viser's "Software WebGL rendering detected" notice: headless Chromium has no GPU,
+    a user's browser normally does, so it does not belong in the README's pictures."""
+    notice = page.get_by_text("Software WebGL rendering detected")
+    try:
+        notice.locator("xpath=ancestor::div[.//button][1]").locator("button").first.click(timeout=3000)
+        notice.wait_for(state="hidden", timeout=3000)
+    except Exception:  # not shown (a GPU), or a viser whose notice looks different: keep going
+        pass
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", type=Path, default=ROOT / "docs")
@@ -37,6 +48,7 @@ def main() -> int:
                 page.goto(srv.url, timeout=90_000)
                 page.get_by_role("button", name="Run trial motions", exact=True).wait_for(timeout=90_000)
                 page.wait_for_timeout(6000)  # meshes and images arrive, the notification fades
+                close_software_webgl_notice(page)
                 path = args.out / f"lab_{w}x{h}.png"
                 page.screenshot(path=str(path))
                 print(path)
