@@ -1072,7 +1072,8 @@ class Lab:
             self._changed()
             self._servo_ended()
             return
-        if not np.any(qdot) and "probing" not in str(cmd.reason):  # a safe stop: markers lost, jump, ...
+        moving_on = any(w in str(cmd.reason) for w in ("probing", "settling"))  # a zero step that goes on
+        if not np.any(qdot) and not moving_on:  # a safe stop: markers lost, jump, ...
             st.phase = Phase.FITTED
             st.status = f"Servo stopped after {it} iterations: {cmd.reason}"
             self._changed()

@@ -10,6 +10,7 @@ configuration is the one nearest the current reading (least joint motion) or a p
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -95,6 +96,17 @@ class ServoConfig:
         keep_in_view: apply that check (False: the step alone decides, as before).
         recover: when too few markers are seen, move back along the path to the last
             configuration where all were seen (instead of holding still).
+        settle_periods, settle_px: the settle after the measured error first falls below
+            ``tol_px`` (`Servo._settle_step`): up to ``settle_periods`` more periods that servo
+            on the running mean of the measured errors (each moved by the model to the current
+            reading) instead of the last noisy one, so the pose becomes the average of k
+            measurements (noise σ/√k). Converged once the part of that mean that motion can
+            remove and its predicted noise are both below ``settle_px`` (px RMS), or after
+            ``settle_periods``. A noise-free image converges at once, as without the settle; at
+            σ = 0.1 px it takes about 9 periods and leaves about a third of the error (docs/api.md,
+            benchmarks/settle.py). ``settle_periods = 0``: converged at the first measurement
+            below ``tol_px``. Once settled, the servo holds still and stays converged while the
+            measured error stays below 2 × ``tol_px``.
     """
 
     gain: str = "planned"
@@ -122,6 +134,8 @@ class ServoConfig:
     image_margin_px: float = 2.0
     keep_in_view: bool = True
     recover: bool = True
+    settle_periods: int = 20
+    settle_px: float = 0.03
 
     def __post_init__(self):
         if self.latency_periods is not None and (
@@ -149,6 +163,10 @@ class ServoConfig:
                 raise ValueError("posture: expected a vector of finite joint readings")
         if not (np.isfinite(self.image_margin_px) and self.image_margin_px >= 0):
             raise ValueError(f"image_margin_px: must be a non-negative number, got {self.image_margin_px}")
+        if int(self.settle_periods) != self.settle_periods or not 0 <= self.settle_periods <= 1000:
+            raise ValueError(f"settle_periods: must be an integer from 0 to 1000, got {self.settle_periods!r}")
+        if not (np.isfinite(self.settle_px) and self.settle_px > 0):
+            raise ValueError(f"settle_px: must be a positive number, got {self.settle_px}")
 
     def gain_at(self, error_px: float) -> float:
         """λ for an RMS image error in pixels."""
@@ -268,6 +286,8 @@ class Servo:
     _accept_next: bool = field(default=False, repr=False)
     _response: MotionResponse | None = field(default=None, repr=False)
     _path: list = field(default_factory=list, repr=False)
+    _settle: list = field(default_factory=list, repr=False)  # (q, e, ŝ(q)) of each settle period
+    _settled: bool = field(default=False, repr=False)
 
     def __post_init__(self):
         self._response = MotionResponse(self.config.dt, fixed_lag=self.config.latency_periods)
@@ -348,8 +368,10 @@ class Servo:
             n_vis = (int(used[0].sum()), int(used[1].sum()))
         self._last = (q.copy(), s_now)
         self.last_error_px = rms
-        if rms < cfg.tol_px:
-            return ServoCommand(zero, rms, True, reason="converged", n_visible=n_vis)
+        if rms < cfg.tol_px or self._settle or self._settled:
+            cmd = self._settle_step(q, e, used, rms, n_vis)
+            if cmd is not None:
+                return cmd
         J, s_model = image_jacobian(self.model, q)  # (2, M, 2, n), (2, M, 2)
         Jv = J[used].reshape(-1, n)
         ev = e[used].reshape(-1)
@@ -407,6 +429,63 @@ class Servo:
         # with the limits from the reading itself, not from where the motion in flight leads.
         qdot = self._bounded(q_now, qdot)
         return ServoCommand(qdot, rms, False, cond=cond, reason=reason, gain=lam, n_visible=n_vis)
+
+    def _settle_step(self, q, e, used, rms, n_vis) -> ServoCommand | None:
+        """Near the target: converged, a settle step, or None (a disturbance: servo as usual).
+
+        Each settle period's error is moved to the current reading by the model's prediction
+        (e_j + ŝ(q) - ŝ(q_j), exact to first order for the sub-pixel motions here) and the mean
+        of those k errors is cancelled by a deadbeat step (J⁺ at q, planned from where the
+        commands in flight put the arm). The arm then sits at the mean of k measurements: a
+        running average, the noise of its pose σ/√k. σ is estimated from the scatter of the k
+        errors about their mean (k ≥ 2), or from the first error's part that no motion removes
+        (k = 1: zero on a noise-free image, which thus converges at once). The predicted error
+        left by the noise is σ √(2r / (d k)) px RMS (r = rank of J, d coordinates used).
+        """
+        cfg = self.config
+        n = self.model.n_joints
+        zero = np.zeros(n)
+        if self._settled:
+            if rms <= 2.0 * cfg.tol_px:
+                return ServoCommand(zero, rms, True, reason="converged (settled)", n_visible=n_vis)
+            self._settled = False  # moved away from the target: servo again
+            return None
+        if cfg.settle_periods == 0:
+            return ServoCommand(zero, rms, True, reason="converged", n_visible=n_vis)
+        if self._settle and not rms <= 2.0 * cfg.tol_px:
+            self._settle = []  # far above the noise the settle assumes: a disturbance
+            return None
+        J, s_model = image_jacobian(self.model, q)
+        self._settle.append((q.copy(), e.copy(), s_model))
+        k = len(self._settle)
+        E = np.stack([ej + (s_model - sj) for _, ej, sj in self._settle])  # (k, 2, M, 2)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a marker unseen in every period
+            e_mean = np.nanmean(E, axis=0)
+        use = used & np.isfinite(e_mean).all(-1)
+        Jv = J[use].reshape(-1, n)
+        ev = e_mean[use].reshape(-1)
+        d = ev.size
+        J_pinv, cond = damped_pinv(Jv, cfg.damping_threshold)
+        removable = Jv @ (J_pinv @ ev)
+        r = min(n, d)
+        if k == 1:
+            sigma2 = float(np.sum((ev - removable) ** 2)) / max(d - r, 1)
+        else:
+            dev = E[:, use] - e_mean[use]
+            sigma2 = float(np.nansum(dev ** 2)) / max((k - 1) * d, 1)
+        noise_px = float(np.sqrt(sigma2 * 2.0 * r / max(d * k, 1)))
+        mean_px = float(np.sqrt(np.sum(removable ** 2) / max(d // 2, 1)))
+        what = f"mean of {k} error(s) {mean_px:.3f} px, its noise {noise_px:.3f} px"
+        if (mean_px <= cfg.settle_px and noise_px <= cfg.settle_px) or k > cfg.settle_periods:
+            self._settle = []
+            self._settled = True
+            return ServoCommand(zero, rms, True, cond=cond, reason=f"converged (settled: {what})", n_visible=n_vis)
+        q_ahead = self._ahead(q)
+        ev_ahead = ev + Jv @ (q_ahead - q)
+        qdot = self._bounded(q, -(J_pinv @ ev_ahead) / cfg.dt)
+        return ServoCommand(qdot, rms, False, cond=cond, reason=f"settling ({what})", gain=1.0 / cfg.dt,
+                            n_visible=n_vis)
 
     def _recover(self, q: np.ndarray, rms: float, n_vis: tuple[int, int]) -> ServoCommand:
         """Too few markers seen: back along the path to the last configuration where all were."""
