@@ -3,15 +3,18 @@ aligned pose, and how long the target check takes.
 
 For each robot and seed the lab runs its trial motions and fit (flat images, σ px of detection
 noise); then for each of the workpiece's marks it sets the alignment target (the plate at the
-mark's pose, projected through the simulated cameras), servoes with the lab's default gain and
-tolerance (0.25 px RMS) and measures, in the simulator, each marker's distance from where the
-aligned plate puts it (mm). The check's wall time (``projkin.targets.check_target`` through
-``app.target_tools.judge``) is timed on the reachable marks and on the same ghost 0.5 m higher
+mark's pose, projected through the simulated cameras), servoes with the lab's default gain,
+tolerance (0.25 px RMS) and settle (``ServoConfig.settle_periods``; ``--settle-periods 0`` for
+the servo without it) and measures, in the simulator, each marker's distance from where the
+aligned plate puts it (mm), the true (noise-free) RMS image error at the end against the
+measured one, and how many periods the settle took. The check's wall time
+(``projkin.targets.check_target`` through ``app.target_tools.judge``) is timed on the reachable marks and on the same ghost 0.5 m higher
 (unreachable: the multistart IK tries all its restarts).
 
-    python benchmarks/hand_targets.py [--quick]
+    python benchmarks/hand_targets.py [--quick] [--settle-periods N]
 
-Writes benchmarks/results/hand_targets.md and hand_targets.json.
+Writes benchmarks/results/hand_targets.md and hand_targets.json (``_settle<N>`` added to the
+names when N is given).
 """
 
 from __future__ import annotations
@@ -20,12 +23,14 @@ import argparse
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 os.environ.setdefault("PROJKIN_RENDERER", "flat")
 
+import app.lab as lab_module  # noqa: E402
 from app.headless import _run_until  # noqa: E402
 from app.lab import Lab  # noqa: E402
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
@@ -65,10 +70,15 @@ def run(robot: str, seed: int, sigma: float) -> list[dict]:
             if tools.verdict.reachable:
                 lab.push(CommandKind.START_SERVO)
                 _run_until(lab, {Phase.SERVOING}, 300, "servo")
-                d = 1e3 * np.linalg.norm(lab.scene.markers_world(lab.state.q) - tools.ghost_markers_world(T), axis=1)
-                row.update(converged=lab.state.phase == Phase.CONVERGED, periods=lab.state.log.iterations,
-                           error_px=lab.state.log.error_px[-1], rms_mm=float(np.sqrt(np.mean(d ** 2))),
-                           max_mm=float(d.max()))
+                X = lab.scene.markers_world(lab.state.q)
+                d = 1e3 * np.linalg.norm(X - tools.ghost_markers_world(T), axis=1)
+                e_true = lab.scene.rig.project(X) - lab.state.targets
+                log = lab.state.log
+                settling = sum("settling" in r for r in log.reason)
+                row.update(converged=lab.state.phase == Phase.CONVERGED, periods=log.iterations,
+                           settle_periods=settling, error_px=log.error_px[-1],
+                           true_px=float(np.sqrt(np.nanmean(np.sum(e_true ** 2, axis=-1)))),
+                           rms_mm=float(np.sqrt(np.mean(d ** 2))), max_mm=float(d.max()))
             rows.append(row)
             print(row, flush=True)
         return rows
@@ -79,22 +89,30 @@ def run(robot: str, seed: int, sigma: float) -> list[dict]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="one robot, one seed, σ = 0.1 px")
+    ap.add_argument("--settle-periods", type=int, default=None,
+                    help="the servo's settle_periods (default: the lab's; 0: no settle)")
     args = ap.parse_args()
+    if args.settle_periods is not None:
+        lab_config = lab_module._servo_config
+        lab_module._servo_config = lambda *a: replace(lab_config(*a), settle_periods=args.settle_periods)
     robots = ("rx90",) if args.quick else ("rx90", "ur5")
     seeds = (0,) if args.quick else (0, 1, 2)
     sigmas = (0.1,) if args.quick else (0.05, 0.1, 0.2)
     rows = [r for robot in robots for seed in seeds for sigma in sigmas for r in run(robot, seed, sigma)]
     RESULTS.mkdir(exist_ok=True)
-    name = "hand_targets_quick" if args.quick else "hand_targets"
+    name = ("hand_targets_quick" if args.quick else "hand_targets") + (
+        "" if args.settle_periods is None else f"_settle{args.settle_periods}")
     (RESULTS / f"{name}.json").write_text(json.dumps(rows, indent=2) + "\n")
     lines = ["# Workpiece alignment in the lab (flat images)", "",
              "Per robot and noise σ: alignment runs (3 marks × seeds), how many the check found reachable and "
              "the servo converged on, the markers' distance from the aligned pose after convergence (RMS over "
-             "markers, then median and worst run; worst single marker), and the check's wall time (median; "
-             "reachable marks, and the same ghost 0.5 m higher).", "",
+             "markers, then median and worst run; worst single marker), the true (noise-free) and the measured "
+             "RMS image error at the end (median), the periods (median / worst) and of them the settle's "
+             f"(settle_periods = {'the lab default' if args.settle_periods is None else args.settle_periods}), "
+             "and the check's wall time (median; reachable marks, and the same ghost 0.5 m higher).", "",
              "| robot | σ (px) | runs | reachable | converged | RMS mm (median / worst) | worst marker mm "
-             "| check s | unreachable check s (verdict) |",
-             "|:--|--:|--:|--:|--:|--:|--:|--:|--:|"]
+             "| true px | measured px | periods | settle periods | check s | unreachable check s (verdict) |",
+             "|:--|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
     for robot in robots:
         for sigma in sigmas:
             rs = [r for r in rows if r["robot"] == robot and r["sigma_px"] == sigma]
@@ -105,10 +123,14 @@ def main() -> int:
             lines.append(
                 f"| {robot} | {sigma:g} | {len(rs)} | {sum(r['verdict'] == 'green' for r in rs)} | {len(done)} | "
                 f"{np.median(rms):.2f} / {max(rms, default=float('nan')):.2f} | {worst:.2f} | "
+                f"{np.median([r['true_px'] for r in done]):.3f} | {np.median([r['error_px'] for r in done]):.3f} | "
+                f"{np.median([r['periods'] for r in done]):.0f} / {max(r['periods'] for r in done)} | "
+                f"{np.median([r['settle_periods'] for r in done]):.0f} / {max(r['settle_periods'] for r in done)} | "
                 f"{np.median([r['check_s'] for r in rs]):.3f} | "
                 f"{np.median([r['check_far_s'] for r in rs]):.2f} ({', '.join(far)}) |")
     lines += ["", f"Machine: {os.cpu_count()} cores, shared; `python benchmarks/hand_targets.py"
-              f"{' --quick' if args.quick else ''}`."]
+              f"{' --quick' if args.quick else ''}"
+              f"{'' if args.settle_periods is None else f' --settle-periods {args.settle_periods}'}`."]
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -459,7 +459,8 @@ def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
     kwargs = {k: v for k, v in {"law": args.law, "gain": args.gain, "lam": args.lam, "lam_0": args.lam_0,
                                  "lam_inf": args.lam_inf, "max_qdot": args.max_qdot, "tol_px": args.tol_px,
                                  "dt": args.dt, "max_qddot": args.max_qddot,
-                                 "latency_periods": args.latency_periods}.items() if v is not None}
+                                 "latency_periods": args.latency_periods, "settle_periods": args.settle_periods,
+                                 "settle_px": args.settle_px}.items() if v is not None}
     kwargs.setdefault("dt", DEFAULT_DT)
     if args.joint_limits is not None:
         kwargs["q_lower"], kwargs["q_upper"] = read_joint_limits(args.joint_limits, n_joints)
@@ -919,6 +920,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--latency-periods", type=int, default=None, metavar="N",
                    help="the robot's command latency in periods, when known (default: measured from the readings)")
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
+    s.add_argument("--settle-periods", type=int, default=None, metavar="N",
+                   help="after the error falls below --tol-px, up to N periods servoing on the mean of the measured "
+                        "errors before converged (default 20; 0: converged at once, no settle)")
+    s.add_argument("--settle-px", type=_positive("--settle-px"), default=None,
+                   help="the settle ends once that mean and its noise are below this [px] (default 0.03)")
     s.add_argument("--posture", metavar="Q.json", default=None,
                    help='{"q": [n]}: a redundant arm (more joints than the images fix) goes to the solution '
                         "nearest this posture; default: the one nearest its current reading (least joint motion)")

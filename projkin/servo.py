@@ -376,6 +376,12 @@ class Servo:
         Jv = J[used].reshape(-1, n)
         ev = e[used].reshape(-1)
         J_pinv, cond = damped_pinv(Jv, cfg.damping_threshold)
+        if cfg.settle_periods and rms <= 2.0 * cfg.tol_px:
+            # Above tol_px only by the part no motion removes (the noise): settle now rather
+            # than wait for a lucky frame below it.
+            removable_px = float(np.sqrt(np.sum((Jv @ (J_pinv @ ev)) ** 2) / max(used.sum(), 1)))
+            if removable_px < cfg.tol_px:
+                return self._settle_step(q, e, used, rms, n_vis, J, s_model)
         lam = cfg.gain_at(rms)
         # Plan from where the commands already sent will have put the arm (latency).
         q_ahead = self._ahead(q)
@@ -430,8 +436,11 @@ class Servo:
         qdot = self._bounded(q_now, qdot)
         return ServoCommand(qdot, rms, False, cond=cond, reason=reason, gain=lam, n_visible=n_vis)
 
-    def _settle_step(self, q, e, used, rms, n_vis) -> ServoCommand | None:
+    def _settle_step(self, q, e, used, rms, n_vis, J=None, s_model=None) -> ServoCommand | None:
         """Near the target: converged, a settle step, or None (a disturbance: servo as usual).
+
+        The settle starts at the first measured error below ``tol_px``, or below 2 × ``tol_px``
+        when the part of it that motion can remove is below ``tol_px`` (the rest is noise).
 
         Each settle period's error is moved to the current reading by the model's prediction
         (e_j + ŝ(q) - ŝ(q_j), exact to first order for the sub-pixel motions here) and the mean
@@ -455,7 +464,8 @@ class Servo:
         if self._settle and not rms <= 2.0 * cfg.tol_px:
             self._settle = []  # far above the noise the settle assumes: a disturbance
             return None
-        J, s_model = image_jacobian(self.model, q)
+        if J is None:
+            J, s_model = image_jacobian(self.model, q)
         self._settle.append((q.copy(), e.copy(), s_model))
         k = len(self._settle)
         E = np.stack([ej + (s_model - sj) for _, ej, sj in self._settle])  # (k, 2, M, 2)

@@ -1,0 +1,100 @@
+"""The servo's settle: after the measured error falls below tol_px, it servoes on the running mean
+of the measured errors, so the pose it stops at averages the image noise out; noise-free images
+converge at once; a settled servo holds still, and servoes again when the arm is pushed away."""
+
+import numpy as np
+import pytest
+
+from projkin import kinematics
+from projkin.baselines import ScenePlant
+from projkin.baselines.plant import rms_error
+from projkin.servo import Servo, ServoConfig
+from projkin.sim.trials import random_configurations
+from sim_cases import fitted
+from test_servo import plant_model
+
+
+def until_converged(servo: Servo, plant: ScenePlant, steps: int = 80):
+    """(periods, last command) of a run stopped at the first converged answer."""
+    for k in range(steps):
+        cmd = servo.step(*plant.read())
+        if cmd.converged:
+            return k + 1, cmd
+        plant.command(cmd.qdot)
+    raise AssertionError(f"not converged in {steps} periods: {cmd.error_px:.3f} px, {cmd.reason}")
+
+
+@pytest.fixture(scope="module")
+def case():
+    return fitted("rx90", 0, False, 0.1)
+
+
+@pytest.fixture(scope="module")
+def goals(case):
+    sc = case.scene
+    return [sc.observe(q) for q in random_configurations(sc, 4, max_offset=0.3, rng=np.random.default_rng(5))]
+
+
+def test_settle_averages_the_image_noise_out(case, goals):
+    sc = case.scene
+    with_settle, without, extra = [], [], []
+    for k, (tl, tr) in enumerate(goals):
+        for settle, out in ((20, with_settle), (0, without)):
+            plant = ScenePlant(sc, sc.robot.q_reference.copy(), sigma=0.1, rng=np.random.default_rng(k))
+            periods, cmd = until_converged(Servo(case.model, tl, tr, ServoConfig(settle_periods=settle)), plant)
+            out.append(rms_error(*plant.true_images(), tl, tr))
+            if settle:
+                extra.append(periods)
+                assert "settled" in cmd.reason and np.all(cmd.qdot == 0), cmd.reason
+            else:
+                extra[-1] -= periods
+                assert cmd.reason == "converged"
+    with_settle, without = np.array(with_settle), np.array(without)
+    # One noisy measurement leaves √(6/8)·σ ≈ 0.09 px RMS; the mean of k leaves that over √k.
+    assert np.sqrt(np.mean(with_settle ** 2)) < 0.5 * np.sqrt(np.mean(without ** 2)), (with_settle, without)
+    assert with_settle.max() < 0.06, with_settle
+    # What it costs: the settle's periods, at most settle_periods (+1 for the converged answer).
+    assert all(0 < x <= 21 for x in extra), extra
+
+
+def test_noise_free_images_converge_at_once():
+    model, rng = plant_model(3)
+    q = 0.1 * rng.normal(size=6)
+    tl, tr = kinematics.predict(model, q + 0.1)
+    periods = []
+    for settle in (20, 0):
+        servo, qk = Servo(model, tl, tr, ServoConfig(settle_periods=settle)), q.copy()
+        for k in range(60):
+            cmd = servo.step(qk, *kinematics.predict(model, qk))
+            if cmd.converged:
+                break
+            qk = qk + 0.1 * cmd.qdot
+        assert cmd.converged
+        periods.append(k)
+    assert periods[0] == periods[1]  # the noise estimate of one exact image is zero: no settle
+
+
+def test_a_settled_servo_holds_still_and_servoes_again_when_pushed(case, goals):
+    sc = case.scene
+    tl, tr = goals[0]
+    plant = ScenePlant(sc, sc.robot.q_reference.copy(), sigma=0.1, rng=np.random.default_rng(9))
+    servo = Servo(case.model, tl, tr)
+    until_converged(servo, plant)
+    q_settled = plant.q.copy()
+    for _ in range(5):  # new noisy images: still converged, no motion
+        cmd = servo.step(*plant.read())
+        assert cmd.converged and np.all(cmd.qdot == 0), cmd.reason
+    assert np.array_equal(plant.q, q_settled)
+    plant.q = plant.q + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.05])  # someone moves the wrist
+    cmd = servo.step(*plant.read())
+    assert not cmd.converged and np.any(cmd.qdot != 0) and "settl" not in cmd.reason, cmd.reason
+    plant.command(cmd.qdot)
+    until_converged(servo, plant)
+    assert rms_error(*plant.true_images(), tl, tr) < 0.06
+
+
+@pytest.mark.parametrize("kw", [{"settle_periods": -1}, {"settle_periods": 2.5}, {"settle_px": 0.0},
+                                {"settle_px": np.nan}])
+def test_bad_settle_config_raises(kw):
+    with pytest.raises(ValueError, match=next(iter(kw))):
+        ServoConfig(**kw)
