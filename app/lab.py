@@ -1040,7 +1040,7 @@ class Lab:
 
     def _make_controller(self, s: LabSettings, target_left: np.ndarray, target_right: np.ndarray):
         """The chosen servo method; every one answers step(q, left, right) -> ServoCommand."""
-        cfg = _servo_config(s, self.robot.q_lower, self.robot.q_upper)
+        cfg = self.target_tools.servo_config(_servo_config(s, self.robot.q_lower, self.robot.q_upper))
         if s.method == "projkin (model)":
             return Servo(self.state.model, target_left, target_right, cfg)
         if s.method == "projkin (eq 25)":
@@ -1068,7 +1068,8 @@ class Lab:
         if cmd.converged:
             st.log.converged = True
             st.phase = Phase.CONVERGED
-            st.status = f"Servo: {cmd.error_px:.2f} px after {it} iterations. Converged"
+            settled = str(cmd.reason)[len("converged"):] if str(cmd.reason).startswith("converged (") else ""
+            st.status = f"Servo: {cmd.error_px:.2f} px after {it} iterations{settled}. Converged"
             self._changed()
             self._servo_ended()
             return
@@ -1090,6 +1091,8 @@ class Lab:
         # Integrate the velocity command over one servo period (the robot's joint controller).
         st.q = np.clip(st.q + qdot * s.dt, self.robot.q_lower, self.robot.q_upper)
         st.status = f"Servoing: iteration {it}, image error {cmd.error_px:.2f} px, cond(J) {cmd.cond:.0f}"
+        if str(cmd.reason).startswith("settling"):
+            st.status += f", {cmd.reason}"
         self._changed()
 
     # --- Results out -------------------------------------------------------------------------

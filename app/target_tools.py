@@ -15,18 +15,23 @@ widgets; both only queue :class:`TargetAction` commands, which the loop carries 
 from __future__ import annotations
 
 import concurrent.futures
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from app.lab_state import Phase, ServoLog
 from projkin import io as pio
+from projkin.servo import ServoConfig
 from projkin.targets import TargetCheck, check_target, parse_target, snap_target, target_to_json
 
 #: An unreachable target is still "amber" (nearly) when its best IK error is below this many
 #: times the check's acceptance (a few pixels): a small nudge of the ghost reaches it.
 AMBER_FACTOR = 5.0
+#: A hand-set target (a workpiece alignment above all) is about where the tool ends up: its servo
+#: settles longer than the library's default (settle_px 0.03, 20 periods), until the pose's
+#: predicted noise is 0.015 px RMS, or for 60 periods (6 s at 10 Hz; about 35 at σ = 0.1 px).
+HAND_SETTLE = {"settle_px": 0.015, "settle_periods": 60}
 #: Checks of all labs run here, off the loop: a multistart IK of an unreachable target takes
 #: about half a second, far too long for a loop that serves every browser.
 _CHECKS = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="target-check")
@@ -158,6 +163,10 @@ class TargetTools:
         self.verdict = None
         self._wanted = None
         self.moved_px = None
+
+    def servo_config(self, cfg: ServoConfig) -> ServoConfig:
+        """The servo settings for the current target: the longer settle for a hand-set one."""
+        return replace(cfg, **HAND_SETTLE) if self.source else cfg
 
     def refusal(self) -> str:
         """Why Start servo must not go to the current target ("" when it may)."""

@@ -4,17 +4,19 @@ aligned pose, and how long the target check takes.
 For each robot and seed the lab runs its trial motions and fit (flat images, σ px of detection
 noise); then for each of the workpiece's marks it sets the alignment target (the plate at the
 mark's pose, projected through the simulated cameras), servoes with the lab's default gain,
-tolerance (0.25 px RMS) and settle (``ServoConfig.settle_periods``; ``--settle-periods 0`` for
-the servo without it) and measures, in the simulator, each marker's distance from where the
-aligned plate puts it (mm), the true (noise-free) RMS image error at the end against the
-measured one, and how many periods the settle took. The check's wall time
-(``projkin.targets.check_target`` through ``app.target_tools.judge``) is timed on the reachable marks and on the same ghost 0.5 m higher
+tolerance (0.25 px RMS) and hand-set target settle (``app.target_tools.HAND_SETTLE``;
+``--settle-periods N`` and ``--settle-px PX`` change it, ``--settle-periods 0`` is the servo
+without it) and measures, in the simulator, each marker's distance from where the aligned plate
+puts it (mm), the true (noise-free) RMS image error at the end against the measured one, the
+detector's bias there (its RMS error on a noise-free image of that pose), and how many periods
+the settle took. The check's wall time (``projkin.targets.check_target`` through
+``app.target_tools.judge``) is timed on the reachable marks and on the same ghost 0.5 m higher
 (unreachable: the multistart IK tries all its restarts).
 
-    python benchmarks/hand_targets.py [--quick] [--settle-periods N]
+    python benchmarks/hand_targets.py [--quick] [--settle-periods N] [--settle-px PX]
 
-Writes benchmarks/results/hand_targets.md and hand_targets.json (``_settle<N>`` added to the
-names when N is given).
+Writes benchmarks/results/hand_targets.md and hand_targets.json (``_settle<N>[_<PX>px]`` added to
+the names when the settle is changed).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 
 os.environ.setdefault("PROJKIN_RENDERER", "flat")
 
-import app.lab as lab_module  # noqa: E402
+import app.target_tools as target_tools  # noqa: E402
 from app.headless import _run_until  # noqa: E402
 from app.lab import Lab  # noqa: E402
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
@@ -73,11 +75,17 @@ def run(robot: str, seed: int, sigma: float) -> list[dict]:
                 X = lab.scene.markers_world(lab.state.q)
                 d = 1e3 * np.linalg.norm(X - tools.ghost_markers_world(T), axis=1)
                 e_true = lab.scene.rig.project(X) - lab.state.targets
+                # The detector's own error at that pose, without the noise: a floor no servo removes.
+                noisy = lab.state.settings
+                lab.state.settings = replace(noisy, sigma_px=0.0)
+                bias = lab.capture(lab.state.q).detections - lab.scene.rig.project(X)
+                lab.state.settings = noisy
                 log = lab.state.log
                 settling = sum("settling" in r for r in log.reason)
                 row.update(converged=lab.state.phase == Phase.CONVERGED, periods=log.iterations,
                            settle_periods=settling, error_px=log.error_px[-1],
                            true_px=float(np.sqrt(np.nanmean(np.sum(e_true ** 2, axis=-1)))),
+                           bias_px=float(np.sqrt(np.nanmean(np.sum(bias ** 2, axis=-1)))),
                            rms_mm=float(np.sqrt(np.mean(d ** 2))), max_mm=float(d.max()))
             rows.append(row)
             print(row, flush=True)
@@ -90,29 +98,32 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="one robot, one seed, σ = 0.1 px")
     ap.add_argument("--settle-periods", type=int, default=None,
-                    help="the servo's settle_periods (default: the lab's; 0: no settle)")
+                    help="the servo's settle_periods (default: the lab's for hand-set targets; 0: no settle)")
+    ap.add_argument("--settle-px", type=float, default=None, help="the servo's settle_px (default: the lab's)")
     args = ap.parse_args()
-    if args.settle_periods is not None:
-        lab_config = lab_module._servo_config
-        lab_module._servo_config = lambda *a: replace(lab_config(*a), settle_periods=args.settle_periods)
+    settle = {k: v for k, v in (("settle_periods", args.settle_periods), ("settle_px", args.settle_px)) if v is not None}
+    target_tools.HAND_SETTLE = {**target_tools.HAND_SETTLE, **settle}
     robots = ("rx90",) if args.quick else ("rx90", "ur5")
     seeds = (0,) if args.quick else (0, 1, 2)
     sigmas = (0.1,) if args.quick else (0.05, 0.1, 0.2)
     rows = [r for robot in robots for seed in seeds for sigma in sigmas for r in run(robot, seed, sigma)]
     RESULTS.mkdir(exist_ok=True)
     name = ("hand_targets_quick" if args.quick else "hand_targets") + (
-        "" if args.settle_periods is None else f"_settle{args.settle_periods}")
+        "" if not settle else f"_settle{target_tools.HAND_SETTLE['settle_periods']}"
+        + ("" if args.settle_px is None else f"_{args.settle_px:g}px"))
     (RESULTS / f"{name}.json").write_text(json.dumps(rows, indent=2) + "\n")
     lines = ["# Workpiece alignment in the lab (flat images)", "",
              "Per robot and noise σ: alignment runs (3 marks × seeds), how many the check found reachable and "
              "the servo converged on, the markers' distance from the aligned pose after convergence (RMS over "
              "markers, then median and worst run; worst single marker), the true (noise-free) and the measured "
-             "RMS image error at the end (median), the periods (median / worst) and of them the settle's "
-             f"(settle_periods = {'the lab default' if args.settle_periods is None else args.settle_periods}), "
+             "RMS image error at the end and the detector's bias there (RMS error on a noise-free image; median "
+             "/ worst), the periods (median / worst) and of them the settle's "
+             f"(settle_periods = {target_tools.HAND_SETTLE['settle_periods']}, settle_px = "
+             f"{target_tools.HAND_SETTLE['settle_px']:g}), "
              "and the check's wall time (median; reachable marks, and the same ghost 0.5 m higher).", "",
              "| robot | σ (px) | runs | reachable | converged | RMS mm (median / worst) | worst marker mm "
-             "| true px | measured px | periods | settle periods | check s | unreachable check s (verdict) |",
-             "|:--|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
+             "| true px | measured px | bias px | periods | settle periods | check s | unreachable check s (verdict) |",
+             "|:--|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
     for robot in robots:
         for sigma in sigmas:
             rs = [r for r in rows if r["robot"] == robot and r["sigma_px"] == sigma]
@@ -124,13 +135,14 @@ def main() -> int:
                 f"| {robot} | {sigma:g} | {len(rs)} | {sum(r['verdict'] == 'green' for r in rs)} | {len(done)} | "
                 f"{np.median(rms):.2f} / {max(rms, default=float('nan')):.2f} | {worst:.2f} | "
                 f"{np.median([r['true_px'] for r in done]):.3f} | {np.median([r['error_px'] for r in done]):.3f} | "
+                f"{np.median([r['bias_px'] for r in done]):.3f} / {max(r['bias_px'] for r in done):.3f} | "
                 f"{np.median([r['periods'] for r in done]):.0f} / {max(r['periods'] for r in done)} | "
                 f"{np.median([r['settle_periods'] for r in done]):.0f} / {max(r['settle_periods'] for r in done)} | "
                 f"{np.median([r['check_s'] for r in rs]):.3f} | "
                 f"{np.median([r['check_far_s'] for r in rs]):.2f} ({', '.join(far)}) |")
     lines += ["", f"Machine: {os.cpu_count()} cores, shared; `python benchmarks/hand_targets.py"
               f"{' --quick' if args.quick else ''}"
-              f"{'' if args.settle_periods is None else f' --settle-periods {args.settle_periods}'}`."]
+              + "".join(f" --{k.replace('_', '-')} {v:g}" for k, v in settle.items()) + "`."]
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -68,3 +68,18 @@ def run_cases(fn: Callable[[Any], Any], cases: Iterable[Any], *, jobs: int = 1,
         client.run(_add_bench_dir, BENCH_DIR)  # the workers import the benchmark modules by name
         with joblib.parallel_config(backend="dask"):
             yield from joblib.Parallel(return_as="generator")(joblib.delayed(fn)(c) for c in cases)
+
+
+def run_all(fn: Callable[[Any], Any], cases: Iterable[Any], what: str, *, jobs: int = 1,
+            dask: str | None = None) -> list[Any]:
+    """``run_cases`` collected into a list, with a progress line on stderr (``charts.Progress``)."""
+    from charts import Progress
+
+    cases = list(cases)
+    prog = Progress(len(cases), what)
+    out = []
+    for r in run_cases(fn, cases, jobs=jobs, dask=dask):
+        out.append(r)
+        prog.update()
+    prog.close()
+    return out

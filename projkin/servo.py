@@ -103,7 +103,7 @@ class ServoConfig:
             measurements (noise σ/√k). Converged once the part of that mean that motion can
             remove and its predicted noise are both below ``settle_px`` (px RMS), or after
             ``settle_periods``. A noise-free image converges at once, as without the settle; at
-            σ = 0.1 px it takes about 9 periods and leaves about a third of the error (docs/api.md,
+            σ = 0.1 px it takes about 8 periods and leaves about a third of the error (docs/api.md,
             benchmarks/settle.py). ``settle_periods = 0``: converged at the first measurement
             below ``tol_px``. Once settled, the servo holds still and stays converged while the
             measured error stays below 2 × ``tol_px``.
@@ -449,7 +449,8 @@ class Servo:
         running average, the noise of its pose σ/√k. σ is estimated from the scatter of the k
         errors about their mean (k ≥ 2), or from the first error's part that no motion removes
         (k = 1: zero on a noise-free image, which thus converges at once). The predicted error
-        left by the noise is σ √(2r / (d k)) px RMS (r = rank of J, d coordinates used).
+        left by the noise is σ √(2r / (d k)) px RMS (r = rank of J, d coordinates used). A mean
+        whose removable part exceeds ``tol_px`` ends the settle: the usual law goes on.
         """
         cfg = self.config
         n = self.model.n_joints
@@ -487,13 +488,22 @@ class Servo:
         noise_px = float(np.sqrt(sigma2 * 2.0 * r / max(d * k, 1)))
         mean_px = float(np.sqrt(np.sum(removable ** 2) / max(d // 2, 1)))
         what = f"mean of {k} error(s) {mean_px:.3f} px, its noise {noise_px:.3f} px"
+        if mean_px > cfg.tol_px:
+            # The mean says the arm is not near after all (a poorly observed direction, a model
+            # error the steps cannot cancel): the usual law, whose IK goal and line search guard it.
+            self._settle = []
+            return None
         if (mean_px <= cfg.settle_px and noise_px <= cfg.settle_px) or k > cfg.settle_periods:
             self._settle = []
             self._settled = True
             return ServoCommand(zero, rms, True, cond=cond, reason=f"converged (settled: {what})", n_visible=n_vis)
         q_ahead = self._ahead(q)
         ev_ahead = ev + Jv @ (q_ahead - q)
-        qdot = self._bounded(q, -(J_pinv @ ev_ahead) / cfg.dt)
+        qdot = self._bounded(q_ahead, -(J_pinv @ ev_ahead) / cfg.dt)
+        # The model must predict a smaller mean error (a poorly conditioned J can ask for a long,
+        # wrong step); none: hold still, the mean goes on averaging.
+        qdot, descends = self._line_search(q_ahead, qdot, e_mean, use, s_model, q)
+        qdot = self._bounded(q, qdot if descends else zero)
         return ServoCommand(qdot, rms, False, cond=cond, reason=f"settling ({what})", gain=1.0 / cfg.dt,
                             n_visible=n_vis)
 

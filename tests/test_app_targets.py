@@ -62,12 +62,15 @@ def test_workpiece_alignment_reaches_its_pose(lab: Lab):
         lab.push(CommandKind.START_SERVO)
         _run_until(lab, {Phase.SERVOING}, 60, "servo")
         assert lab.state.phase == Phase.CONVERGED, lab.state.status
-        # The simulator's markers against the aligned plate's: 0.25 px RMS in the images at
-        # ~2 m is about a millimetre in depth with this rig's baseline (benchmarks/hand_targets.py:
-        # 0.4 mm RMS median, 1.5 mm worst marker over 9 alignments at σ = 0.1 px).
+        # Converged on the mean of the settle's measurements, not on one noisy image.
+        assert "settled" in lab.state.log.reason[-1] and "settling" in lab.state.log.reason[-2]
+        # The simulator's markers against the aligned plate's: at 14–19 mm per px in depth with
+        # this rig, 1 mm needs ~0.05 px of true image error, below one image's noise (σ = 0.1 px).
         dist.append(np.linalg.norm(lab.scene.markers_world(lab.state.q) - tools.ghost_markers_world(T), axis=1))
     dist = np.array(dist)
-    assert np.sqrt(np.mean(dist ** 2)) < 1e-3 and dist.max() < 2e-3, dist
+    # Every marker within 1 mm (benchmarks/hand_targets.py, 18 alignments per σ over both robots:
+    # worst marker 0.64 mm at σ = 0.1 px, 0.80 mm at 0.2 px; 1.84 mm at 0.1 px without the settle).
+    assert dist.max() < 1e-3, dist
 
 
 def test_target_files_round_trip_and_record(lab: Lab):

@@ -1,16 +1,21 @@
 """The servo's settle: after the measured error falls below tol_px, it servoes on the running mean
 of the measured errors, so the pose it stops at averages the image noise out; noise-free images
-converge at once; a settled servo holds still, and servoes again when the arm is pushed away."""
+converge at once; a settled servo holds still, and servoes again when the arm is pushed away; the
+CLI's JSON-lines answers keep their fields through it."""
+
+import json
 
 import numpy as np
 import pytest
 
+from projkin import io as pio
 from projkin import kinematics
 from projkin.baselines import ScenePlant
 from projkin.baselines.plant import rms_error
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted
+from test_cli import run
 from test_servo import plant_model
 
 
@@ -98,3 +103,29 @@ def test_a_settled_servo_holds_still_and_servoes_again_when_pushed(case, goals):
 def test_bad_settle_config_raises(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         ServoConfig(**kw)
+
+
+def test_cli_answers_keep_their_fields_while_settling(tmp_path):
+    model, rng = plant_model(4)
+    q = 0.1 * rng.normal(size=6)
+    tl, tr = kinematics.predict(model, q)
+    pio.save_model(model, tmp_path / "model.json")
+    (tmp_path / "target.json").write_text(json.dumps({"left": tl.tolist(), "right": tr.tolist()}))
+    # The arm at its target, seen with 0.1 px of noise, line after line (it does not move).
+    lines = [json.dumps({"q": q.tolist(), "left": (tl + rng.normal(0, 0.1, tl.shape)).tolist(),
+                         "right": (tr + rng.normal(0, 0.1, tr.shape)).tolist()}) for _ in range(30)]
+    res = run("servo", tmp_path / "model.json", "--target", tmp_path / "target.json", stdin="\n".join(lines) + "\n")
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    answers = [json.loads(a) for a in res.stdout.splitlines()]
+    assert len(answers) == 30
+    for a in answers:
+        assert {"qdot", "error_px", "converged", "reason"} <= set(a) and "error" not in a, a
+    done = [a["converged"] for a in answers]
+    first = done.index(True)
+    # Settling first (one line is not enough at this noise), then converged for good, holding still.
+    assert 2 <= first <= 21 and all(done[first:]), done
+    assert all(a["reason"].startswith("settling (") for a in answers[:first])
+    assert all(a["qdot"] == [0.0] * 6 for a in answers[first:])
+    off = run("servo", tmp_path / "model.json", "--target", tmp_path / "target.json", "--settle-periods", "0",
+              stdin=lines[0] + "\n")
+    assert json.loads(off.stdout)["converged"] is True
