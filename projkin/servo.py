@@ -446,7 +446,8 @@ class Servo:
         (e_j + ŝ(q) - ŝ(q_j), exact to first order for the sub-pixel motions here) and the mean
         of those k errors is cancelled by a deadbeat step (J⁺ at q, planned from where the
         commands in flight put the arm). The arm then sits at the mean of k measurements: a
-        running average, the noise of its pose σ/√k. σ is estimated from the scatter of the k
+        running average, the noise of its pose σ/√k (from k = 5 on, an image point farther than
+        5 robust σ from its median over the settle is left out of it). σ is estimated from the scatter of the k
         errors about their mean (k ≥ 2), or from the first error's part that no motion removes
         (k = 1: zero on a noise-free image, which thus converges at once). The predicted error
         left by the noise is σ √(2r / (d k)) px RMS (r = rank of J, d coordinates used). A mean
@@ -462,9 +463,6 @@ class Servo:
             return None
         if cfg.settle_periods == 0:
             return ServoCommand(zero, rms, True, reason="converged", n_visible=n_vis)
-        if self._settle and not rms <= 2.0 * cfg.tol_px:
-            self._settle = []  # far above the noise the settle assumes: a disturbance
-            return None
         if J is None:
             J, s_model = image_jacobian(self.model, q)
         self._settle.append((q.copy(), e.copy(), s_model))
@@ -472,7 +470,22 @@ class Servo:
         E = np.stack([ej + (s_model - sj) for _, ej, sj in self._settle])  # (k, 2, M, 2)
         with np.errstate(invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a marker unseen in every period
+            if k >= 5:
+                # A gross outlier under the jump threshold must not pull the mean: an image point
+                # farther than 5 robust σ from its median over the settle is left out (σ from the
+                # MAD without the zeros an odd k puts there; 5 σ: < 0.5 % of good points).
+                med = np.nanmedian(E, axis=0)
+                dev = np.abs(E - med)
+                s_rob = 1.4826 * float(np.nanmedian(dev[dev > 0])) if (dev > 0).any() else 0.0
+                far = np.linalg.norm(E - med, axis=-1) > max(5.0 * s_rob, 0.01)
+                E = np.where(far[..., None], np.nan, E)
             e_mean = np.nanmean(E, axis=0)
+        now = E[-1][used & np.isfinite(E[-1]).all(-1)]  # this period's image points kept
+        if k > 1 and not (len(now) and np.sqrt(np.mean(np.sum(now ** 2, axis=-1))) <= 2.0 * cfg.tol_px
+                          and np.isfinite(E[-1]).all(-1).sum(axis=1).min() >= cfg.min_markers):
+            self._settle = []  # far above the noise the settle assumes, beyond a few outliers: a disturbance
+            return None
+        count = np.isfinite(E).all(-1).sum(axis=0)  # (2, M) periods averaged per image point
         use = used & np.isfinite(e_mean).all(-1)
         Jv = J[use].reshape(-1, n)
         ev = e_mean[use].reshape(-1)
@@ -480,12 +493,13 @@ class Servo:
         J_pinv, cond = damped_pinv(Jv, cfg.damping_threshold)
         removable = Jv @ (J_pinv @ ev)
         r = min(n, d)
-        if k == 1:
+        k_eff = float(np.mean(count[use])) if use.any() else 1.0
+        if k_eff <= 1.0:
             sigma2 = float(np.sum((ev - removable) ** 2)) / max(d - r, 1)
         else:
             dev = E[:, use] - e_mean[use]
-            sigma2 = float(np.nansum(dev ** 2)) / max((k - 1) * d, 1)
-        noise_px = float(np.sqrt(sigma2 * 2.0 * r / max(d * k, 1)))
+            sigma2 = float(np.nansum(dev ** 2)) / max(2 * int(count[use].sum() - use.sum()), 1)
+        noise_px = float(np.sqrt(sigma2 * 2.0 * r / max(d * k_eff, 1)))
         mean_px = float(np.sqrt(np.sum(removable ** 2) / max(d // 2, 1)))
         what = f"mean of {k} error(s) {mean_px:.3f} px, its noise {noise_px:.3f} px"
         if mean_px > cfg.tol_px:

@@ -98,6 +98,27 @@ def test_a_settled_servo_holds_still_and_servoes_again_when_pushed(case, goals):
     assert rms_error(*plant.true_images(), tl, tr) < 0.06
 
 
+def test_an_outlier_during_the_settle_is_left_out_of_the_mean(case, goals):
+    sc = case.scene
+    tl, tr = goals[1]
+    plant = ScenePlant(sc, sc.robot.q_reference.copy(), sigma=0.1, rng=np.random.default_rng(3))
+    servo = Servo(case.model, tl, tr)
+    counts = []
+    for _ in range(80):
+        q, left, right = plant.read()
+        if len(counts) == 4:  # the fifth settle period: a blob 3 px off (under the 20 px jump check)
+            left[0] += [3.0, 0.0]
+        cmd = servo.step(q, left, right)
+        if "settling" in cmd.reason:
+            counts.append(int(cmd.reason.split("mean of ")[1].split()[0]))
+        if cmd.converged:
+            break
+        plant.command(cmd.qdot)
+    assert cmd.converged and "settled" in cmd.reason, cmd.reason
+    assert counts == list(range(1, len(counts) + 1)) and len(counts) > 5, counts  # one settle, not restarted
+    assert rms_error(*plant.true_images(), tl, tr) < 0.06
+
+
 @pytest.mark.parametrize("kw", [{"settle_periods": -1}, {"settle_periods": 2.5}, {"settle_px": 0.0},
                                 {"settle_px": np.nan}])
 def test_bad_settle_config_raises(kw):
