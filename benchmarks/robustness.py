@@ -174,8 +174,8 @@ def run_servo(model, key, q_goal, setting: Setting, rng: np.random.Generator,
             lost += 1
         elif cmd.reason.startswith("image jump"):
             jump += 1
-        elif cmd.reason not in ("servoing", "converged"):
-            other += 1
+        elif cmd.reason not in ("servoing", "converged") and not cmd.reason.startswith(("settling (", "converged (")):
+            other += 1  # the settle's periods (ServoConfig.settle_periods) are servoing too
         trailing_jump = trailing_jump + 1 if cmd.reason.startswith("image jump") else 0
         if cmd.converged:
             converged = True

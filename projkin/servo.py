@@ -445,13 +445,15 @@ class Servo:
         Each settle period's error is moved to the current reading by the model's prediction
         (e_j + ŝ(q) - ŝ(q_j), exact to first order for the sub-pixel motions here) and the mean
         of those k errors is cancelled by a deadbeat step (J⁺ at q, planned from where the
-        commands in flight put the arm). The arm then sits at the mean of k measurements: a
-        running average, the noise of its pose σ/√k (from k = 5 on, an image point farther than
-        5 robust σ from its median over the settle is left out of it). σ is estimated from the scatter of the k
-        errors about their mean (k ≥ 2), or from the first error's part that no motion removes
-        (k = 1: zero on a noise-free image, which thus converges at once). The predicted error
-        left by the noise is σ √(2r / (d k)) px RMS (r = rank of J, d coordinates used). A mean
-        whose removable part exceeds ``tol_px`` ends the settle: the usual law goes on.
+        commands in flight put the arm, and only if the model predicts it lowers the mean). The
+        arm then sits at the mean of k measurements: a running average, the noise of its pose
+        σ/√k (from k = 5 on, an image point farther than 5 robust σ from its median over the
+        settle is left out of it). σ is estimated from the scatter of the k errors about their
+        mean (k ≥ 2), or from the first error's part that no motion removes (k = 1: zero on a
+        noise-free image, which thus converges at once). The predicted error left by the noise
+        is σ √(2r / (d k)) px RMS (r = rank of J, d coordinates used). A mean whose removable
+        part exceeds ``tol_px``, or a period whose kept points are more than 2 × ``tol_px`` off
+        (the arm was moved), ends the settle: the usual law goes on.
         """
         cfg = self.config
         n = self.model.n_joints

@@ -69,7 +69,7 @@ def test_workpiece_alignment_reaches_its_pose(lab: Lab):
         dist.append(np.linalg.norm(lab.scene.markers_world(lab.state.q) - tools.ghost_markers_world(T), axis=1))
     dist = np.array(dist)
     # Every marker within 1 mm (benchmarks/hand_targets.py, 18 alignments per σ over both robots:
-    # worst marker 0.64 mm at σ = 0.1 px, 0.80 mm at 0.2 px; 1.84 mm at 0.1 px without the settle).
+    # worst marker 0.62 mm at σ = 0.1 px, 0.80 mm at 0.2 px; 1.64 mm at 0.1 px without the settle).
     assert dist.max() < 1e-3, dist
 
 
