@@ -462,6 +462,10 @@ def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
                                  "latency_periods": args.latency_periods, "settle_periods": args.settle_periods,
                                  "settle_px": args.settle_px}.items() if v is not None}
     kwargs.setdefault("dt", DEFAULT_DT)
+    # The JSON-lines protocol's "converged" means "within --tol-px, holding still" for the tools
+    # built on it; the settle (which answers "converged": false while it averages) is opt-in here.
+    if args.settle_periods is None:
+        kwargs["settle_periods"] = 0
     if args.joint_limits is not None:
         kwargs["q_lower"], kwargs["q_upper"] = read_joint_limits(args.joint_limits, n_joints)
     if getattr(args, "posture", None) is not None:
@@ -922,7 +926,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
     s.add_argument("--settle-periods", type=int, default=None, metavar="N",
                    help="after the error falls below --tol-px, up to N periods servoing on the mean of the measured "
-                        "errors before converged (default 20; 0: converged at once, no settle)")
+                        "errors before converged (default 0: converged at the first line within --tol-px, as the "
+                        "JSON-lines protocol has it; 20 gives about 3x less error at rest at 0.1 px of noise)")
     s.add_argument("--settle-px", type=_positive("--settle-px"), default=None,
                    help="the settle ends once that mean and its noise are below this [px] (default 0.03)")
     s.add_argument("--posture", metavar="Q.json", default=None,

@@ -491,8 +491,9 @@ def test_servo_json_lines(calibrated, tmp_path):
                                              "right": pio._plain(t.right[at_ref[0]])})
     far = int(np.flatnonzero(t.joint == 0)[0])  # joint 0 at reference - 0.6 rad
     lines = [_line(t, far), "}{ garbage", _line(t, at_ref[1])]
-    # No settle: the third line alone is within --tol-px (tests/test_servo_settle.py has the settle's).
-    res = run("servo", model, "--target", target, "--tol-px", "1.0", "--gain", "adaptive", "--settle-periods", "0",
+    # The default (no settle): the third line alone is within --tol-px, so converged, holding still
+    # (tests/test_servo_settle.py has the settle's).
+    res = run("servo", model, "--target", target, "--tol-px", "1.0", "--gain", "adaptive",
               stdin="\n".join(lines) + "\n")
     assert res.returncode == 0 and res.stderr == "", res.stderr
     a = [json.loads(s) for s in res.stdout.splitlines()]

@@ -135,7 +135,8 @@ def test_cli_answers_keep_their_fields_while_settling(tmp_path):
     # The arm at its target, seen with 0.1 px of noise, line after line (it does not move).
     lines = [json.dumps({"q": q.tolist(), "left": (tl + rng.normal(0, 0.1, tl.shape)).tolist(),
                          "right": (tr + rng.normal(0, 0.1, tr.shape)).tolist()}) for _ in range(30)]
-    res = run("servo", tmp_path / "model.json", "--target", tmp_path / "target.json", stdin="\n".join(lines) + "\n")
+    res = run("servo", tmp_path / "model.json", "--target", tmp_path / "target.json", "--settle-periods", "20",
+              stdin="\n".join(lines) + "\n")
     assert res.returncode == 0 and res.stderr == "", res.stderr
     answers = [json.loads(a) for a in res.stdout.splitlines()]
     assert len(answers) == 30
@@ -147,6 +148,6 @@ def test_cli_answers_keep_their_fields_while_settling(tmp_path):
     assert 2 <= first <= 21 and all(done[first:]), done
     assert all(a["reason"].startswith("settling (") for a in answers[:first])
     assert all(a["qdot"] == [0.0] * 6 for a in answers[first:])
-    off = run("servo", tmp_path / "model.json", "--target", tmp_path / "target.json", "--settle-periods", "0",
+    off = run("servo", tmp_path / "model.json", "--target", tmp_path / "target.json",  # the CLI default: off
               stdin=lines[0] + "\n")
     assert json.loads(off.stdout)["converged"] is True
