@@ -1,7 +1,9 @@
 """What the camera images show, derived from the lab's state: detections, the model's
 predictions, the servo targets, the trial-motion trails and predicted circles (the paper's
 Fig 2), the epipolar line of a selected marker, and the uncertainty ellipses of the predictions
-(the fit's own covariance, docs/method.md §11; magnified, the factor in the caption).
+(the fit's own covariance, docs/method.md §11; magnified, the factor in the caption). With a
+fitted lens model (docs/method.md §10) everything the model predicts is drawn as the cameras
+measure it: predictions and circles distorted, epipolar lines as curves.
 
 Shared by the browser lab and the headless report, so both draw the same pictures.
 """
@@ -14,8 +16,9 @@ import numpy as np
 
 from app.lab import Lab
 from app.lab_state import Phase
-from app.render import Overlay, compose, epipolar_lines, roi_around
-from projkin.kinematics import predict
+from app.render import Overlay, compose, epipolar_lines, fundamental_from_cameras, roi_around
+from projkin.camera import lenses_of
+from projkin.kinematics import predict_images
 from projkin.uncertainty import prediction_covariance, prediction_rms
 
 #: Joint motion (rad, any joint) after which the ellipses' covariance is computed anew.
@@ -72,6 +75,7 @@ class OverlayBuilder:
         self._ellipses: tuple[list[list[np.ndarray]], float] = ([[], []], 1.0)
         self._path_std: tuple = (None, None, np.zeros(0))  # (log, model, values so far)
         self._cov = None  # (model, q, (2, M, 2, 2) covariance) last computed
+        self._lens_model = None  # (model, its LensPair or None, its F) for the epipolar curves
 
     def ellipses(self, sigmas: float) -> tuple[list[list[np.ndarray]], float]:
         """Per camera, the magnified uncertainty ellipses of the model's predictions at the
@@ -131,10 +135,26 @@ class OverlayBuilder:
             theta = np.linspace(-np.pi, np.pi, 97)
             q = np.repeat(st.q[None], len(theta), axis=0)
             q[:, joint] = st.q[joint] + theta
-            left, right = predict(st.model, q)  # (K, M, 2)
+            left, right = predict_images(st.model, q)  # (K, M, 2), as the cameras measure them
             self._circles = [[uv[:, m] for m in range(uv.shape[1])] for uv in (left, right)]
             self._circle_key, self._circle_model = key, st.model
         return self._circles
+
+    def epipolar_curves(self, det: np.ndarray, m: int) -> list[np.ndarray | None] | None:
+        """Per camera, the (K, 2) epipolar curve of the other camera's detection of marker m as
+        the fitted lens model predicts it; None when the model has no lens (straight lines)."""
+        model = self.lab.state.model
+        if self._lens_model is None or self._lens_model[0] is not model:
+            lenses = None if model is None else lenses_of(model)
+            F = None if lenses is None else fundamental_from_cameras(model.P_left, model.P_right)
+            self._lens_model = (model, lenses, F)
+        _, lenses, F = self._lens_model
+        if lenses is None:
+            return None
+        # The pinhole line of the other camera's undistorted point, then bent by this lens.
+        in_right, in_left = epipolar_lines(F, lenses.left.undistort(det[0, m]), lenses.right.undistort(det[1, m]))
+        return [None if ell is None else lens.distort_line(ell, self.lab.image_size)
+                for ell, lens in ((in_left, lenses.left), (in_right, lenses.right))]
 
     def overlays(self, options: ViewOptions) -> list[Overlay]:
         lab = self.lab
@@ -151,13 +171,15 @@ class OverlayBuilder:
                 trails = []  # once a target is set, the images are about the servo
         circles = self.circles(options.circles_joint)
         ellipses, k = self.ellipses(options.ellipse_sigmas) if options.ellipses else ([[], []], 1.0)
-        epi = [None, None]
+        epi, curves = [None, None], None
         m = options.epipolar_marker
         if (st.F is not None and st.data_source == "simulated" and m is not None and det is not None
                 and m < det.shape[1]):
-            # The line of the right detection in the left image, and vice versa.
-            in_right, in_left = epipolar_lines(st.F, det[0, m], det[1, m])
-            epi = [in_left, in_right]
+            curves = self.epipolar_curves(det, m)
+            if curves is None:
+                # The line of the right detection in the left image, and vice versa.
+                in_right, in_left = epipolar_lines(st.F, det[0, m], det[1, m])
+                epi = [in_left, in_right]
         out = []
         for c, name in enumerate(("left", "right")):
             caption = f"{name}  |  {st.phase.value}"
@@ -172,6 +194,7 @@ class OverlayBuilder:
                 trails=[t[:, c] for t in trails],
                 circles=circles[c] + ellipses[c],
                 epipolar=epi[c],
+                epipolar_curve=None if curves is None else curves[c],
                 selected=m,
                 caption=caption,
             ))

@@ -43,6 +43,8 @@ class Overlay:
             Fig 2), drawn as one polyline per marker and motion.
         circles: list of (K, 2) polylines: predicted trial-motion circles, or empty.
         epipolar: (3,) line (a, b, c) with a·u + b·v + c = 0, or None.
+        epipolar_curve: (K, 2) polyline drawn instead of ``epipolar``: the epipolar line as a
+            camera with lens distortion sees it (a curve), or None.
         selected: index of the marker whose epipolar line is drawn in the other image.
         caption: text drawn in the top-left corner.
     """
@@ -53,6 +55,7 @@ class Overlay:
     trails: list[np.ndarray] = field(default_factory=list)
     circles: list[np.ndarray] = field(default_factory=list)
     epipolar: np.ndarray | None = None
+    epipolar_curve: np.ndarray | None = None
     selected: int | None = None
     caption: str = ""
 
@@ -130,7 +133,7 @@ def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
         epipolar=None if overlay.epipolar is None else np.array(
             [overlay.epipolar[0], overlay.epipolar[1],
              overlay.epipolar[2] + overlay.epipolar[0] * off[0] + overlay.epipolar[1] * off[1]]),
-        selected=overlay.selected, caption=overlay.caption)
+        epipolar_curve=shift(overlay.epipolar_curve), selected=overlay.selected, caption=overlay.caption)
     W, H = w / s, h / s
 
     if overlay.epipolar is not None and np.isfinite(overlay.epipolar).all():
@@ -146,6 +149,9 @@ def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
         pts = [p for p in pts if -1 <= p[0] <= W and -1 <= p[1] <= H]
         if len(pts) >= 2:
             cv2.line(out, _pt(np.array(pts[0]), s), _pt(np.array(pts[1]), s), COLOR_EPIPOLAR, 1, aa, 4)
+
+    if overlay.epipolar_curve is not None and len(overlay.epipolar_curve) >= 2:
+        cv2.polylines(out, [_pts(overlay.epipolar_curve, s)], False, COLOR_EPIPOLAR, 1, aa, 4)
 
     for poly in overlay.circles:
         poly = np.asarray(poly)

@@ -52,6 +52,28 @@ class Lens:
             factor = 2.0 / (1.0 + np.sqrt(disc))
         return self.centre + self.scale * u * factor
 
+    def distort_line(self, line: np.ndarray, image_size, n: int = 200) -> np.ndarray:
+        """(K ≤ n, 2) polyline: the measured image of the pinhole line ``line (3,)`` (a·u + b·v + c = 0
+        on pinhole points) inside the image, a curve when λ ≠ 0 (an epipolar line as the camera
+        sees it). Empty (0, 2) when the line misses the image."""
+        line = np.asarray(line, dtype=float)
+        if line.shape != (3,) or not np.isfinite(line).all() or np.hypot(line[0], line[1]) == 0:
+            raise ValueError(f"line: expected a finite (3,) line (a, b, c) with (a, b) ≠ 0, got {line}")
+        w, h = image_size
+        a, b, c = line / np.hypot(line[0], line[1])
+        # The pinhole points of the whole image lie within a few half-diagonals of the centre
+        # (λ ≥ −1): sample the line over that span, then keep what lands inside the image.
+        foot = -c * np.array([a, b])  # the line's point nearest the origin
+        t0 = np.dot(self.centre - foot, [-b, a])
+        t = t0 + np.linspace(-4.0, 4.0, 8 * n) * self.scale
+        pts = self.distort(foot + t[:, None] * np.array([-b, a]))
+        inside = np.isfinite(pts).all(-1) & (pts[:, 0] >= -0.5) & (pts[:, 0] <= w - 0.5) \
+            & (pts[:, 1] >= -0.5) & (pts[:, 1] <= h - 0.5)
+        idx = np.flatnonzero(inside)
+        if len(idx) < 2:
+            return np.zeros((0, 2))
+        return pts[np.unique(np.linspace(idx[0], idx[-1], n).round().astype(int))]
+
     def to_json(self) -> dict:
         return {"lambda": float(self.lam), "centre": [float(v) for v in self.centre], "scale": float(self.scale)}
 

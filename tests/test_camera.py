@@ -30,6 +30,22 @@ def test_distort_inverts_undistort_and_barrel_pulls_points_inwards():
     assert np.allclose(pin.distort(x), x) and np.allclose(pin.undistort(x), x)
 
 
+def test_a_pinhole_line_seen_through_the_lens_is_a_curve_across_the_image():
+    lens = camera.Lens.for_image((1024, 768), lam=-0.15)
+    line = np.array([0.3, 1.0, -650.0])  # v = 650 - 0.3 u on pinhole points, off-centre
+    curve = lens.distort_line(line, (1024, 768))
+    assert len(curve) > 100 and np.isfinite(curve).all()
+    u = lens.undistort(curve)
+    assert np.max(np.abs(u @ line[:2] + line[2]) / np.hypot(*line[:2])) < 1e-9  # on the line
+    assert curve[:, 0].min() < 5 and curve[:, 0].max() > 1018  # from border to border
+    assert np.ptp(curve @ line[:2] / np.hypot(*line[:2])) > 5  # bent: no straight line
+    straight = camera.Lens.for_image((1024, 768)).distort_line(line, (1024, 768))
+    assert np.allclose(straight @ line[:2] + line[2], 0, atol=1e-9)
+    assert len(lens.distort_line(np.array([0.0, 1.0, 5000.0]), (1024, 768))) == 0  # misses the image
+    with pytest.raises(ValueError, match="line"):
+        lens.distort_line(np.array([0.0, 0.0, 1.0]), (1024, 768))
+
+
 def test_lens_json_round_trip_and_bad_values_name_the_field():
     pair = camera.LensPair(camera.Lens.for_image((640, 480), -0.1), camera.Lens.for_image((640, 480), 0.05))
     back = camera.lens_pair_from_json(json.loads(json.dumps(pair.to_json())), (640, 480))

@@ -1,0 +1,76 @@
+"""The lab's camera overlays with a fitted lens model: the model's predicted markers, trial-motion
+circles and epipolar curves are drawn where the distorted cameras measure the markers, not
+where pinhole cameras would see them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.lab import Lab
+from app.lab_state import Frame, LabSettings, Phase
+from app.overlays import OverlayBuilder, ViewOptions
+from app.render import compose, fundamental_from_cameras
+from projkin.calibration import calibrate
+from projkin.kinematics import predict
+from projkin.sim.trials import make_trials, random_configurations
+
+
+def distance_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
+    """Pixels from the point p (2,) to the nearest segment of poly (K, 2)."""
+    a, b = poly[:-1], poly[1:]
+    d = b - a
+    t = np.clip(np.einsum("ki,ki->k", p - a, d) / np.maximum(np.einsum("ki,ki->k", d, d), 1e-300), 0, 1)
+    return float(np.min(np.linalg.norm(a + t[:, None] * d - p, axis=1)))
+
+
+@pytest.fixture(scope="module")
+def lens_lab():
+    """A lab whose cameras have barrel lenses (OpenCV k1 = −0.2 / −0.16), with the model fitted on
+    the simulator's trial motions of that rig and a frame seen off the reference."""
+    lab = Lab(LabSettings(seed=0), animate=0)
+    scene = lab.scene
+    scene.rig.k1 = (-0.2, -0.16)
+    trials = make_trials(scene, sigma=0.1, rng=np.random.default_rng(1))
+    model = calibrate(trials, distortion="division")
+    assert model.distortion is not None
+    st = lab.state
+    st.model, st.phase = model, Phase.FITTED
+    st.F = fundamental_from_cameras(model.P_left, model.P_right)
+    # Of some configurations within the model's range, the one whose markers are farthest out.
+    qs = random_configurations(scene, 40, 0.5, rng=np.random.default_rng(2))
+    W, H = lab.image_size
+    centre = np.array([(W - 1) / 2, (H - 1) / 2])
+    q = qs[np.argmax([np.linalg.norm(scene.rig.project(scene.markers_world(q)) - centre, axis=-1).min()
+                      for q in qs])]
+    X = scene.markers_world(q)
+    det = scene.rig.project(X)  # what the distorted cameras measure (noise-free)
+    assert np.isfinite(det).all()
+    st.q = q
+    st.frame = Frame(q=q, images=np.zeros((2, H, W), np.uint8), detections=det, predictions=lab.predict(q),
+                     markers_world=X)
+    yield lab
+    lab.close()
+
+
+def test_overlays_of_a_lens_model_land_on_the_measured_markers(lens_lab: Lab):
+    lab, st = lens_lab, lens_lab.state
+    det = st.frame.detections
+    joint = 1
+    overlays = OverlayBuilder(lab).overlays(ViewOptions(circles_joint=joint, epipolar_marker=0, ellipses=False))
+    pinhole = np.stack(predict(st.model, st.q))  # (2, M, 2): what pinhole cameras would show
+    assert np.nanmax(np.linalg.norm(pinhole - det, axis=-1)) > 3.0  # the lens matters here
+    for c, ov in enumerate(overlays):
+        # Predicted markers: on the detections (model error, sub-pixel), not at the pinhole points.
+        assert np.max(np.linalg.norm(ov.predictions - det[c], axis=-1)) < 0.5
+        # Each marker's circle of the joint passes through its detection.
+        assert len(ov.circles) == det.shape[1]
+        for m, circle in enumerate(ov.circles):
+            assert distance_to_polyline(det[c, m], circle) < 0.5
+        # The epipolar curve of marker 0 (from the other image) passes through its detection
+        # here; a straight pinhole line through the lens would not.
+        assert ov.epipolar is None and ov.epipolar_curve is not None and len(ov.epipolar_curve) > 10
+        assert distance_to_polyline(det[c, 0], ov.epipolar_curve) < 0.5
+        image = compose(st.frame.images[c], ov, scale=0.5)
+        assert image.shape == (st.frame.images.shape[1] // 2, st.frame.images.shape[2] // 2, 3)
+        assert image.any()  # the curves and markers were drawn
