@@ -4,8 +4,9 @@ For each arm, rig (default and random) and lens (pinhole, OpenCV k1 = −0.2 / �
 data (σ = 0.1 px) are fitted with pinhole cameras (`--distortion none`) and with the lens always
 fitted (`division`); the held-out median and p95 (100 random configurations within ±0.5 rad,
 noise-free truth vs `predict_images`) are divided by those of the pinhole fit of the same rig
-without distortion. Beside them the test statistic `auto` decides on (`lens_statistic`; kept
-above `lens_threshold()` = 9.2, the χ²(2) 1 % level) and what `auto` therefore gives. Writes
+without distortion. Beside them the test statistic `auto` decides on (`lens_evidence`; kept
+above `lens_threshold()` = 9.2, the χ²(2) 1 % level), what `auto` therefore gives, how far out the
+trial markers reach and the corner shift of a lens that could pass unseen (when `auto` warns). Writes
 benchmarks/results/lens_decision.{md,json}.
 
     python benchmarks/lens_decision.py [--robots z1 bravo7 ...] [--seeds 2 3] [--quick]
@@ -58,25 +59,30 @@ def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
         trials = make_trials(scene, sigma=sigma, rng=rng)
         none = calibration.calibrate(trials, distortion="none")
         seen = {}
-        original = calibration.lens_statistic
+        original = calibration.lens_evidence
 
         def spy(*a, **kw):
-            seen["statistic"] = original(*a, **kw)
-            return seen["statistic"]
+            seen["evidence"] = original(*a, **kw)
+            return seen["evidence"]
 
-        calibration.lens_statistic = spy  # the statistic of this very fit
+        calibration.lens_evidence = spy  # the evidence of this very fit
         try:
             division = calibration.calibrate(trials, distortion="division")
         finally:
-            calibration.lens_statistic = original
-        fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen.get("statistic", float("nan")))
+            calibration.lens_evidence = original
+        fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen["evidence"])
     base = fits[0.0][0]
     rows = []
-    for k1, (none, division, stat) in fits.items():
+    for k1, (none, division, ev) in fits.items():
+        stat = ev.statistic
         kept = stat > calibration.lens_threshold()
         auto = division if kept else none
         rows.append({"robot": name, "seed": seed, "rig": "random" if random_rig else "default", "k1": k1,
-                     "statistic": stat, "kept": bool(kept),
+                     "statistic": stat, "kept": bool(kept), "reach": ev.reach.tolist(),
+                     "lambda": ev.lam.tolist(), "lambda_se": ev.lam_se.tolist(),
+                     "unseen_bend_px": (ev.unseen_lambda() * ev.scale_px).tolist(),
+                     "warned": bool(not kept and (stat > calibration.lens_threshold(calibration.WEAK_LENS_SIGNIFICANCE)
+                                                  or ev.undetermined())),
                      "none": [none[0] / base[0], none[1] / base[1]],
                      "division": [division[0] / base[0], division[1] / base[1]],
                      "auto": [auto[0] / base[0], auto[1] / base[1]]})
@@ -92,15 +98,20 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
              f"distortion (≤ 1.05 on pinhole data and ≤ 1.5 with k1 = {K1[0]} are the targets); `auto` keeps the "
              f"lens when the statistic exceeds {thr:.1f} (χ²(2), 1 %). "
              f"`python benchmarks/lens_decision.py{' --quick' if args.quick else ''}`.", "",
-             "| robot | seed | rig | k1 | statistic | none | division | auto |", "|---|---|---|---|---|---|---|---|"]
+             "reach: how far out the trial markers reach, in half-diagonals from the image centre (left / right); "
+             "unseen: the corner shift (px) of a lens that could pass the test unseen (√9.2 · se(λ) · R); "
+             "warned: `auto` kept no lens and warned (weak evidence or a lens that could pass unseen).", "",
+             "| robot | seed | rig | k1 | reach | statistic | unseen px | none | division | auto |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
 
     def pair(v):
         return f"{v[0]:.2f} / {v[1]:.2f}"
 
     for r in rows:
-        lines.append(f"| {r['robot']} | {r['seed']} | {r['rig']} | {r['k1']:.2f} | {r['statistic']:.1f}"
-                     f"{' (kept)' if r['kept'] else ''} | {pair(r['none'])} | {pair(r['division'])} | "
-                     f"{pair(r['auto'])} |")
+        lines.append(f"| {r['robot']} | {r['seed']} | {r['rig']} | {r['k1']:.2f} | {pair(r['reach'])} | "
+                     f"{r['statistic']:.1f}{' (kept)' if r['kept'] else ' (warned)' if r['warned'] else ''} | "
+                     f"{r['unseen_bend_px'][0]:.0f} / {r['unseen_bend_px'][1]:.0f} | {pair(r['none'])} | "
+                     f"{pair(r['division'])} | {pair(r['auto'])} |")
     pin = [r for r in rows if r["k1"] == 0.0]
     lens = [r for r in rows if r["k1"] != 0.0]
     for label, sel, limit in (("pinhole data", pin, 1.05), (f"k1 = {K1[0]}", lens, 1.5)):
@@ -110,6 +121,11 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
                 ok = sum(max(r[mode]) <= limit for r in sel)
                 worst = max(max(r[mode]) for r in sel)
                 lines.append(f"- {label}, {mode}: {ok} of {len(sel)} within {limit}× (median and p95), worst {worst:.2f}×")
+            miss = [r for r in sel if max(r["auto"]) > limit]
+            lines.append(f"- {label}, auto misses: {len(miss)}, of which warned {sum(r['warned'] for r in miss)}"
+                         + "".join(f"; {r['robot']} s{r['seed']} {r['rig']} (reach {max(r['reach']):.2f}, "
+                                   f"statistic {r['statistic']:.1f})" for r in miss))
+            lines.append(f"- {label}: `auto` warned on {sum(r['warned'] for r in sel)} of {len(sel)}")
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
 
 
@@ -123,7 +139,7 @@ def main(args: Args) -> None:
                 for r in run_rig(name, seed, random_rig, args.sigma):
                     rows.append(r)
                     print(f"{r['robot']:9s} s{r['seed']} {r['rig']:7s} k1 {r['k1']:5.2f}  statistic {r['statistic']:7.1f}"
-                          f"{' kept' if r['kept'] else '     '}  none {r['none'][0]:.2f}/{r['none'][1]:.2f}  "
+                          f"{' kept' if r['kept'] else ' warn' if r['warned'] else '     '}  reach {max(r['reach']):.2f}  none {r['none'][0]:.2f}/{r['none'][1]:.2f}  "
                           f"division {r['division'][0]:.2f}/{r['division'][1]:.2f}  auto {r['auto'][0]:.2f}/"
                           f"{r['auto'][1]:.2f}", flush=True)
                 write(rows, args, stem)  # after every rig: a long run is never lost

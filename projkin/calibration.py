@@ -414,14 +414,12 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
                                 "pinhole cameras")
         report("done", 1.0)
         return pinhole
-    e0, e1 = fixed.observation_errors()[inliers], lens_fit.observation_errors()[inliers]
-    statistic = lens_statistic(e0, e1, lens_fit.n_params)
+    evidence = lens_evidence(fixed, lens_fit, inliers, trials.image_size)
+    statistic = evidence.statistic
     if distortion == "auto" and statistic <= lens_threshold():
-        if statistic > lens_threshold(WEAK_LENS_SIGNIFICANCE):
-            pinhole.warnings.append(
-                f"lens: weak sign of distortion (likelihood ratio {statistic:.1f}, {lens_threshold():.1f} "
-                "needed): fitted with pinhole cameras; the trial images cover too little of the image to "
-                "tell — `--distortion division` fits the lens anyway")
+        weak = statistic > lens_threshold(WEAK_LENS_SIGNIFICANCE)
+        if weak or evidence.undetermined():
+            pinhole.warnings.append(evidence.warning(weak))
         report("done", 1.0)
         return pinhole
     # Every observation is judged again with the lens model (and once more if λ moved).
@@ -479,6 +477,80 @@ def lens_statistic(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int) -> 
     # σ̂ no smaller than any detector's noise: on exact (synthetic) data σ̂ → 0, and rounding
     # errors would look significant.
     return (sse0 - sse1) / max(sse1 / max(2 * len(e_lens) - n_params, 1), MIN_NOISE_PX**2)
+
+
+UNSEEN_LENS_LAMBDA = 0.05  # a lens this strong (a typical webcam's) should not pass unseen
+
+
+@dataclass
+class LensEvidence:
+    """What the trial motions say about the lens (docs/method.md §10), per camera (left, right).
+
+    Attributes:
+        statistic: the likelihood-ratio statistic of the two λ (`lens_statistic`).
+        lam: (2,) the fitted λ; lam_se: (2,) their standard errors (the lens fit's Gauss–Newton
+            covariance, the chain's other parameters free).
+        reach: (2,) how far out the trial markers reach: the largest distance from the image
+            centre in half-diagonals (1: a corner).
+        scale_px: the half-diagonal R (px).
+    """
+
+    statistic: float
+    lam: np.ndarray
+    lam_se: np.ndarray
+    reach: np.ndarray
+    scale_px: float
+
+    def unseen_lambda(self, significance: float = LENS_SIGNIFICANCE) -> np.ndarray:
+        """(2,) |λ| a lens may have and still, typically, pass the test unseen: √threshold · se."""
+        return np.sqrt(lens_threshold(significance)) * self.lam_se
+
+    def undetermined(self) -> bool:
+        """Whether a lens as strong as UNSEEN_LENS_LAMBDA could pass unseen in either camera."""
+        return bool(np.max(self.unseen_lambda()) > UNSEEN_LENS_LAMBDA)
+
+    def warning(self, weak: bool) -> str:
+        """The model's warning when the lens was not kept: how weak the evidence is and why."""
+        bend = self.unseen_lambda() * self.scale_px  # ≈ the shift of an image corner, px
+        reach = " / ".join(f"{100 * r:.0f} %" for r in self.reach)
+        head = (f"lens: weak sign of distortion (likelihood ratio {self.statistic:.1f}, "
+                f"{lens_threshold():.1f} needed)" if weak else "lens: not determined by these trials")
+        return (f"{head}: fitted with pinhole cameras; the trial markers reach {reach} of the way to the "
+                f"image corners (left / right), and a lens that shifts the corners by up to "
+                f"{' / '.join(f'{b:.0f}' for b in bend)} px could pass unseen — trial motions that reach "
+                "further out (wider joint spans, more of the image) tell; `--distortion division` fits "
+                "the lens anyway (at a cost in accuracy when the lenses are pinhole)")
+
+
+def lens_evidence(pinhole: ChainProblem, lens_fit: ChainProblem, inliers: np.ndarray,
+                  image_size) -> LensEvidence:
+    """The lens test's evidence: statistic, λ ± se, and how far out the inliers reach.
+
+    Args:
+        pinhole, lens_fit: the same chain on the same observations, with pinhole cameras and
+            with λ fitted (`ChainProblem` with ``lens``).
+        inliers: (S, 2, M) the observations both were fitted to.
+    """
+    from .bundle import _normal_equations
+
+    e0, e1 = pinhole.observation_errors()[inliers], lens_fit.observation_errors()[inliers]
+    statistic = lens_statistic(e0, e1, lens_fit.n_params)
+    _, A, _ = _normal_equations(lens_fit, lens_fit.x0(), "linear", 1.0, True)
+    # The λ block of the inverse information: the Schur complement, the other parameters free
+    # (pinv: the chain's charts may leave a near-gauge direction).
+    p = lens_fit.n_params - 2
+    S_ = A[p:, p:] - A[p:, :p] @ np.linalg.pinv(A[:p, :p], rcond=1e-12) @ A[:p, p:]
+    sigma2 = max(float(np.sum(e1**2)) / max(2 * len(e1) - lens_fit.n_params, 1), MIN_NOISE_PX**2)
+    try:
+        se = np.sqrt(np.maximum(np.diag(np.linalg.inv(S_)), 0.0) * sigma2)
+    except np.linalg.LinAlgError:
+        se = np.full(2, np.inf)
+    w, h = image_size
+    centre, scale = np.array([(w - 1) / 2.0, (h - 1) / 2.0]), float(np.hypot(w, h) / 2.0)
+    obs = lens_fit.obs
+    reach = np.array([np.max(np.linalg.norm(obs[:, c][inliers[:, c]] - centre, axis=-1), initial=0.0) / scale
+                      for c in range(2)])
+    return LensEvidence(float(statistic), np.array(lens_fit.lens, float), se, reach, scale)
 
 
 def lens_threshold(significance: float = LENS_SIGNIFICANCE) -> float:

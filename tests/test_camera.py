@@ -119,6 +119,25 @@ def test_lens_test_known_answers_and_bad_input():
         lens_is_supported(e, e[:-1], 40)
 
 
+def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
+    from projkin.calibration import LensEvidence
+
+    rng = np.random.default_rng(1)
+    arm = make_arm(["revolute"] * 4, rng, random_cameras=True)
+    narrow = calibrate(trial_data(arm, 0.1, rng, n_positions=7, span_rad=0.15))  # ±0.15 rad motions
+    said = [w for w in narrow.warnings if w.startswith("lens: not determined")]
+    assert narrow.distortion is None and len(said) == 1, narrow.warnings
+    assert "reach" in said[0] and "could pass unseen" in said[0] and "--distortion division" in said[0]
+    _, _, wide = _case(0.0, "auto")  # ±0.6 rad: the lens test has the power it needs
+    assert not any(w.startswith("lens:") for w in wide.warnings), wide.warnings
+    # Known answers: √9.2 · se, corner shifts in px of the half-diagonal, percentages of reach.
+    ev = LensEvidence(3.0, np.array([0.01, -0.02]), np.array([0.02, 0.01]), np.array([0.2, 0.35]), 640.0)
+    assert np.allclose(ev.unseen_lambda(), np.sqrt(2 * np.log(100)) * ev.lam_se)
+    assert ev.undetermined() and not LensEvidence(3.0, ev.lam, ev.lam_se / 4, ev.reach, 640.0).undetermined()
+    text = ev.warning(weak=False)
+    assert "20 % / 35 %" in text and f"{0.02 * np.sqrt(2 * np.log(100)) * 640:.0f} / " in text
+
+
 @pytest.mark.parametrize("k1, sigma", [(0.0, 0.5), (-0.2, 0.1)])
 def test_gross_outliers_neither_buy_a_lens_nor_cost_good_observations(k1, sigma):
     # The lens is fitted and tested on the pinhole fit's inliers: 5 % gross outliers must not
