@@ -6,7 +6,11 @@ CPU seconds (`time.process_time`, one BLAS thread via `projkin.threads`), best o
 the modes alternated so that load from other work hits both alike. Writes
 benchmarks/results/lens_cpu.{md,json}.
 
-    python benchmarks/lens_cpu.py [--sizes 9x4 36x16] [--repeats 3] [--quick]
+    python benchmarks/lens_cpu.py [--sizes 9x4 36x16] [--repeats 3] [--quick] [--label after]
+    PYTHONPATH=<older tree> python benchmarks/lens_cpu.py --label before  # beside it
+
+Rows of other labels already in the JSON are kept, so an older checkout's run stands beside the
+current one.
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ class Args:
     """Timed fits per mode and size (the best counts)."""
     quick: bool = False
     """The smallest size only, two repeats."""
+    label: str = "current"
+    """Names the code measured (rows of other labels in the JSON are kept)."""
 
 
 def cpu_seconds(fit) -> tuple[float, object]:
@@ -66,20 +72,23 @@ def run_size(positions: int, markers: int, k1: float, repeats: int) -> dict:
             "none_s": best["none"], "auto_s": best["auto"], "lens_kept": bool(kept)}
 
 
-def write(rows: list[dict], quick: bool) -> None:
+def write(rows: list[dict], quick: bool, label: str) -> None:
     RESULTS.mkdir(exist_ok=True)
     stem = "lens_cpu_quick" if quick else "lens_cpu"
-    (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1) + "\n")
+    path = RESULTS / f"{stem}.json"
+    old = json.loads(path.read_text()) if path.exists() else []
+    rows = [r for r in old if r.get("label") != label] + [dict(r, label=label) for r in rows]
+    path.write_text(json.dumps(rows, indent=1) + "\n")
     lines = ["# The lens test's CPU cost", "",
              f"`python benchmarks/lens_cpu.py{' --quick' if quick else ''}`: `calibrate` on the RX90's simulated "
              "trial motions (default rig, σ = 0.1 px), CPU seconds (`time.process_time`, one BLAS thread), best "
              f"of the repeats, modes alternated. Machine: {platform.machine()}, {os.cpu_count()} cores shared with "
              f"other work (1-min load {os.getloadavg()[0]:.1f} at the end).", "",
-             "| joints × positions × markers | data | none [s] | auto [s] | auto / none | lens kept |",
-             "|---|---|---:|---:|---:|---|"]
+             "| code | joints × positions × markers | data | none [s] | auto [s] | auto / none | lens kept |",
+             "|---|---|---|---:|---:|---:|---|"]
     for r in rows:
         data = "pinhole" if r["k1"] == 0 else f"k1 = {r['k1']:g}"
-        lines.append(f"| {r['joints']} × {r['positions']} × {r['markers']} | {data} | {r['none_s']:.2f} | "
+        lines.append(f"| {r['label']} | {r['joints']} × {r['positions']} × {r['markers']} | {data} | {r['none_s']:.2f} | "
                      f"{r['auto_s']:.2f} | {r['auto_s'] / r['none_s']:.2f} | {'yes' if r['lens_kept'] else 'no'} |")
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
 
@@ -100,7 +109,7 @@ def main(args: Args) -> None:
             print(f"{r['joints']} × {positions:3d} × {markers:2d}  k1 {k1:5.2f}  none {r['none_s']:.2f} s  "
                   f"auto {r['auto_s']:.2f} s  ({r['auto_s'] / r['none_s']:.2f}×, lens {'kept' if r['lens_kept'] else 'not kept'})",
                   flush=True)
-            write(rows, args.quick)
+            write(rows, args.quick, args.label)
     print(f"wrote {RESULTS / ('lens_cpu_quick.md' if args.quick else 'lens_cpu.md')}")
 
 
