@@ -3,7 +3,8 @@ predictions, the servo targets, the trial-motion trails and predicted circles (t
 Fig 2), the epipolar line of a selected marker, and the uncertainty ellipses of the predictions
 (the fit's own covariance, docs/method.md §11; magnified, the factor in the caption). With a
 fitted lens model (docs/method.md §10) everything the model predicts is drawn as the cameras
-measure it: predictions and circles distorted, epipolar lines as curves.
+measure it: predictions and circles distorted, epipolar lines as curves, ellipses through the
+lens's Jacobian.
 
 Shared by the browser lab and the headless report, so both draw the same pictures.
 """
@@ -97,6 +98,12 @@ class OverlayBuilder:
                 except Exception:  # a picture aid: never take the lab down with it
                     return [[], []], 1.0
                 self._cov = (st.model, frame.q.copy(), C)
+            lenses = lenses_of(st.model)
+            if lenses is not None:  # the pinhole predictions' covariance as the cameras measure it
+                J = np.stack([lens.distort_jacobian(lens.undistort(frame.predictions[c]))
+                              for c, lens in enumerate(lenses.lenses)])  # (2, M, 2, 2)
+                J[~np.isfinite(J).all(axis=(-1, -2))] = np.eye(2)  # markers not predicted
+                C = J @ C @ np.swapaxes(J, -1, -2)
             # One magnification for both images, so that their ellipses compare.
             k = magnification(sigmas * np.sqrt(np.maximum(np.linalg.eigvalsh(C), 0.0)))
             polys = [ellipse_polylines(frame.predictions[c], C[c], sigmas, k) for c in range(2)]

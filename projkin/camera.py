@@ -52,6 +52,17 @@ class Lens:
             factor = 2.0 / (1.0 + np.sqrt(disc))
         return self.centre + self.scale * u * factor
 
+    def distort_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """(..., 2, 2) derivative of `distort` at pinhole points x (..., 2): carries a pinhole
+        prediction's covariance C to the measured image as J C Jᵀ (NaN where `distort` is)."""
+        u = (np.asarray(x, dtype=float) - self.centre) / self.scale
+        rho2 = np.sum(u * u, axis=-1)[..., None, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.sqrt(1.0 - 4.0 * self.lam * rho2)
+            f = 2.0 / (1.0 + s)
+            df = 4.0 * self.lam / (s * (1.0 + s) ** 2)  # d f / d ρ²
+        return f * np.eye(2) + 2.0 * df * u[..., :, None] * u[..., None, :]
+
     def distort_line(self, line: np.ndarray, image_size, n: int = 200) -> np.ndarray:
         """(K ≤ n, 2) polyline: the measured image of the pinhole line ``line (3,)`` (a·u + b·v + c = 0
         on pinhole points) inside the image, a curve when λ ≠ 0 (an epipolar line as the camera

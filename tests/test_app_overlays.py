@@ -4,6 +4,8 @@ where pinhole cameras would see them."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -74,3 +76,20 @@ def test_overlays_of_a_lens_model_land_on_the_measured_markers(lens_lab: Lab):
         image = compose(st.frame.images[c], ov, scale=0.5)
         assert image.shape == (st.frame.images.shape[1] // 2, st.frame.images.shape[2] // 2, 3)
         assert image.any()  # the curves and markers were drawn
+    # Uncertainty ellipses: around the distorted predictions, their covariance carried through
+    # the lens (J C Jᵀ: barrel lenses shrink it off-centre).
+    builder = OverlayBuilder(lab)
+    polys, k = builder.ellipses(3.0)
+    base = OverlayBuilder(lab)
+    lab.state.model = replace(st.model, distortion=None)  # the same fit as pinhole cameras
+    try:
+        pin_polys, pin_k = base.ellipses(3.0)
+    finally:
+        lab.state.model = builder._ellipse_model
+    for c in range(2):
+        assert len(polys[c]) == det.shape[1]
+        for m, poly in enumerate(polys[c]):
+            assert np.linalg.norm(poly[:-1].mean(axis=0) - st.frame.predictions[c, m]) < 1e-6
+            size = np.ptp(poly, axis=0).max() / k
+            pin_size = np.ptp(pin_polys[c][m], axis=0).max() / pin_k
+            assert 0.9 < size / pin_size < 0.995  # barrel: 2-4 % smaller here, never the same

@@ -25,6 +25,10 @@ def test_distort_inverts_undistort_and_barrel_pulls_points_inwards():
     corner = np.array([1023.0, 767.0])
     assert np.linalg.norm(lens.distort(corner) - lens.centre) < np.linalg.norm(corner - lens.centre)
     assert np.allclose(lens.distort(lens.centre), lens.centre)
+    h = 1e-4  # the Jacobian of distort against central differences
+    J = lens.distort_jacobian(x[:5])
+    fd = np.stack([(lens.distort(x[:5] + h * e) - lens.distort(x[:5] - h * e)) / (2 * h) for e in np.eye(2)], -1)
+    assert J.shape == (5, 2, 2) and np.allclose(J, fd, atol=1e-7)
     assert np.isnan(lens.undistort(np.array([np.nan, 1.0]))).any()
     pin = camera.Lens.for_image((640, 480))
     assert np.allclose(pin.distort(x), x) and np.allclose(pin.undistort(x), x)
