@@ -178,3 +178,30 @@ def test_lens_fit_is_the_same_with_the_chunked_large_problem_solver(monkeypatch)
     for cam in ("left", "right"):
         assert abs(large.distortion[cam]["lambda"] - reference.distortion[cam]["lambda"]) < 1e-3
     assert abs(large.residual_rms_px - reference.residual_rms_px) < 1e-3 * reference.residual_rms_px
+
+
+def test_epipolar_lens_estimate_recovers_division_lenses_from_correspondences_alone():
+    # The fallback start of the lens fit (`_lens_on_inliers`): λ of both cameras from stereo
+    # correspondences spread over the images, with no kinematic model.
+    rng = np.random.default_rng(4)
+    size = (1024, 768)
+    K = np.array([[800.0, 0, 511.5], [0, 800.0, 383.5], [0, 0, 1]])
+    X = rng.uniform([-1.0, -0.7, 1.6], [1.0, 0.7, 2.4], size=(300, 3))
+    a = np.deg2rad(12.0)
+    R = np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])
+
+    def image(P):
+        m = np.c_[X, np.ones(len(X))] @ P.T
+        return m[:, :2] / m[:, 2:]
+
+    xl = image(K @ np.c_[np.eye(3), np.zeros(3)])
+    xr = image(K @ np.c_[R, [-0.4, 0.0, 0.1]])
+    truth = camera.LensPair(camera.Lens.for_image(size, -0.12), camera.Lens.for_image(size, -0.08))
+    dl, dr = truth.left.distort(xl), truth.right.distort(xr)
+    ok = ((dl >= 0) & (dl < size)).all(1) & ((dr >= 0) & (dr < size)).all(1)
+    noise = rng.normal(0.0, 0.1, size=(2, ok.sum(), 2))
+    pair, c0, c1 = camera.estimate_from_stereo(dl[ok] + noise[0], dr[ok] + noise[1], size)
+    assert c1 < c0
+    assert abs(pair.left.lam + 0.12) < 0.02 and abs(pair.right.lam + 0.08) < 0.02, (pair.left.lam, pair.right.lam)
+    with pytest.raises(ValueError, match="12 correspondences"):
+        camera.estimate_from_stereo(dl[:5], dr[:5], size)
