@@ -21,6 +21,7 @@ from app.ghost import GhostScene, pose_matrix
 from app.lab import MAX_UPLOAD_BYTES, check_upload_size
 from app.lab_state import CommandKind
 from app.target_tools import TargetAction
+from projkin.camera import lenses_of
 from projkin.targets import epipolar_lines_in_right
 
 HELP_HAND = (
@@ -235,6 +236,7 @@ class TargetsGui:
             return images
         out = []
         lines = epipolar_lines_in_right(lab.state.model, tools.picks[0])
+        lenses = lenses_of(lab.state.model)
         snapped = lab.state.targets if tools.moved_px is not None else None
         for c, img in enumerate(images):
             img = img.copy()
@@ -254,7 +256,16 @@ class TargetsGui:
                     us = np.array([u0, u0 + rw])
                     vs = -(a * us + cc) / b
                     width = 2 if m == tools.pick_next else 1
-                    cv2.line(img, px((us[0], vs[0])), px((us[1], vs[1])), COLOR_GUIDE, width, cv2.LINE_AA)
+                    if lenses is not None:  # the guide as the right camera sees it: a curve
+                        curve = lenses.right.distort_line(ell, lab.image_size)
+                        if len(curve) >= 2:
+                            cv2.polylines(img, [np.array([px(p) for p in curve], np.int32)], False, COLOR_GUIDE,
+                                          width, cv2.LINE_AA)
+                            shown = curve[(curve[:, 0] >= u0) & (curve[:, 0] <= u0 + rw)]
+                            if len(shown):  # the label where the curve enters the zoom window
+                                us, vs = shown[[0, -1], 0], shown[[0, -1], 1]
+                    else:
+                        cv2.line(img, px((us[0], vs[0])), px((us[1], vs[1])), COLOR_GUIDE, width, cv2.LINE_AA)
                     cv2.putText(img, f"{m}", px((us[0] + 8 / s, vs[0])), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                                 COLOR_GUIDE, 1, cv2.LINE_AA)
             for m, p in enumerate(tools.picks[c]):

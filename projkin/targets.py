@@ -15,15 +15,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .camera import lenses_of
 from .image_ik import solve_image_ik_multistart
-from .kinematics import predict
+from .kinematics import predict_images
 from .model import ProjectiveModel
 from .stereo import fundamental_from_cameras, sampson_distances
 
 
 def epipolar_distances(model: ProjectiveModel, left: np.ndarray, right: np.ndarray) -> np.ndarray:
     """(M,) first-order distance in pixels of each stereo pair to the model's epipolar geometry
-    (NaN where a point is missing). A consistent target has them at the noise level."""
+    (NaN where a point is missing). A consistent target has them at the noise level. The points
+    are measured images: with a lens model (docs/method.md §10) they are undistorted first."""
+    left, right = _pinhole(model, left, right)
     F = fundamental_from_cameras(model.P_left, model.P_right)
     F = F / np.linalg.norm(F)
     both = np.isfinite(left).all(-1) & np.isfinite(right).all(-1)
@@ -123,9 +126,11 @@ def check_target(model: ProjectiveModel, target_left: np.ndarray, target_right: 
         raise ValueError(f"accept_px: must be a positive number, got {accept_px!r}")
     s_goal = np.stack([tl, tr])
     used = np.isfinite(s_goal).all(-1)
-    ik = solve_image_ik_multistart(model, s_goal, q_start, used, accept_px=accept_px, explore=True,
-                                   rng=np.random.default_rng(0) if rng is None else rng)
-    pred = np.stack(predict(model, ik.q[None]))[:, 0]
+    # The image IK works on pinhole points (the model's chain); errors are reported in the
+    # measured images, as the targets were given.
+    ik = solve_image_ik_multistart(model, np.stack(_pinhole(model, tl, tr)), q_start, used, accept_px=accept_px,
+                                   explore=True, rng=np.random.default_rng(0) if rng is None else rng)
+    pred = np.stack(predict_images(model, ik.q[None]))[:, 0]
     marker_err = np.where(used, np.linalg.norm(pred - s_goal, axis=-1), np.nan)
     inside = bool(inside_image(tl, model.image_size).all() and inside_image(tr, model.image_size).all())
     within = True
@@ -181,7 +186,7 @@ def snap_target(model: ProjectiveModel, picked_left: np.ndarray, picked_right: n
         ValueError: as `check_target` (shapes, fewer than 3 markers picked in both images).
     """
     check = check_target(model, picked_left, picked_right, **check_kwargs)
-    left, right = predict(model, check.q[None])
+    left, right = predict_images(model, check.q[None])  # as the cameras measure them
     snapped = np.stack([left[0], right[0]])
     picked = np.stack([np.asarray(picked_left, float), np.asarray(picked_right, float)])
     moved = np.linalg.norm(snapped - picked, axis=-1)  # NaN where nothing was picked
@@ -191,11 +196,25 @@ def snap_target(model: ProjectiveModel, picked_left: np.ndarray, picked_right: n
 def epipolar_lines_in_right(model: ProjectiveModel, left: np.ndarray) -> np.ndarray:
     """(M, 3) the line ``a u + b v + c = 0`` (with a² + b² = 1) in the right image on which the
     partner of each left point ``left (M, 2)`` must lie, from the model's cameras; NaN rows
-    where a left point is missing. The guide for picking a target's right image by hand."""
+    where a left point is missing. The guide for picking a target's right image by hand. With a
+    lens model the guide is that of the undistorted points: a straight line near the measured
+    curve (`projkin.camera.Lens.distort_line` draws the curve)."""
     F = fundamental_from_cameras(model.P_left, model.P_right)
     x = np.asarray(left, float)
+    lenses = lenses_of(model)
+    if lenses is not None:
+        x = lenses.left.undistort(x)
     lines = np.c_[x, np.ones(len(x))] @ F.T
     return lines / np.maximum(np.hypot(lines[:, :1], lines[:, 1:2]), 1e-300)
+
+
+def _pinhole(model: ProjectiveModel, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Measured points (M, 2) of both cameras as pinhole points of the model's lens model."""
+    lenses = lenses_of(model)
+    left, right = np.asarray(left, float), np.asarray(right, float)
+    if lenses is None:
+        return left, right
+    return lenses.left.undistort(left), lenses.right.undistort(right)
 
 
 def parse_target(obj, name: str, n_markers: int) -> tuple[np.ndarray, np.ndarray]:

@@ -14,8 +14,10 @@ from app.lab_state import Frame, LabSettings, Phase
 from app.overlays import OverlayBuilder, ViewOptions
 from app.render import compose, fundamental_from_cameras
 from projkin.calibration import calibrate
+from projkin.camera import lenses_of
 from projkin.kinematics import predict
 from projkin.sim.trials import make_trials, random_configurations
+from projkin.targets import epipolar_lines_in_right
 
 
 def distance_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
@@ -93,3 +95,40 @@ def test_overlays_of_a_lens_model_land_on_the_measured_markers(lens_lab: Lab):
             size = np.ptp(poly, axis=0).max() / k
             pin_size = np.ptp(pin_polys[c][m], axis=0).max() / pin_k
             assert 0.9 < size / pin_size < 0.995  # barrel: 2-4 % smaller here, never the same
+
+
+def test_hand_pick_guides_of_a_lens_model_pass_through_the_right_markers(lens_lab: Lab):
+    # Picking a target by hand: the right image's guide of each left pick is the epipolar curve
+    # as the right camera sees it, through that marker's right image.
+    from types import SimpleNamespace
+
+    from app.targets_gui import TargetsGui
+
+    lab, st = lens_lab, lens_lab.state
+    det = st.frame.detections
+    tools = lab.target_tools
+    tools.picks[:] = np.nan
+    tools.picks[0] = det[0]
+    tools.pick_camera, tools.pick_next, tools.moved_px = 1, 0, None
+    W, H = lab.image_size
+    owner = SimpleNamespace(options=ViewOptions(zoom=False), overlays=OverlayBuilder(lab))
+    gui = SimpleNamespace(owner=owner, lab=lab, rois_shown=None)
+    blank = [np.zeros((H, W, 3), np.uint8)] * 2  # full-resolution display: 1 px = 1 px
+    try:
+        out = TargetsGui.decorate(gui, blank)
+    finally:
+        tools.pick_camera = None
+    guide = out[1].any(axis=-1)  # only the guides (and their labels) are drawn in the right image
+    assert guide.any() and (out[1][guide][:, 2] == 0).all()  # the guide colour has no blue
+    ys, xs = np.nonzero(guide)
+    lines = epipolar_lines_in_right(st.model, det[0])
+    right_lens = lenses_of(st.model).right
+    for m in range(det.shape[1]):
+        # Some guide pixel within 1.5 px of every right marker, and of every point of its
+        # epipolar curve from border to border (a straight line is off by more at the ends).
+        assert np.min(np.hypot(xs - det[1, m, 0], ys - det[1, m, 1])) < 1.5
+        curve = right_lens.distort_line(lines[m], lab.image_size)
+        straight = curve[0] + np.outer(np.linspace(0, 1, 50), curve[-1] - curve[0])
+        assert np.max([distance_to_polyline(p, curve) for p in straight]) > 3.0  # the bend matters
+        gaps = np.hypot(xs[None] - curve[:, :1], ys[None] - curve[:, 1:]).min(axis=1)
+        assert gaps.max() < 1.5, gaps.max()

@@ -205,3 +205,28 @@ def test_epipolar_lens_estimate_recovers_division_lenses_from_correspondences_al
     assert abs(pair.left.lam + 0.12) < 0.02 and abs(pair.right.lam + 0.08) < 0.02, (pair.left.lam, pair.right.lam)
     with pytest.raises(ValueError, match="12 correspondences"):
         camera.estimate_from_stereo(dl[:5], dr[:5], size)
+
+
+def test_targets_of_a_lens_model_are_measured_images():
+    # A target is what the cameras would measure (distorted): check_target reaches the model's
+    # own measured images exactly, its epipolar distances are those of the undistorted points,
+    # and a snapped target is again measured images.
+    from projkin.targets import check_target, epipolar_distances, epipolar_lines_in_right, snap_target
+
+    arm, _, model = _case(-0.2, "auto")
+    assert model.distortion is not None
+    q = arm.reference_q + np.array([0.3, -0.25, 0.2, -0.3])
+    left, right = predict_images(model, q)
+    pin_left, pin_right = predict(model, q)
+    assert np.max(np.linalg.norm(left - pin_left, axis=-1)) > 2.0  # the lens matters here
+    check = check_target(model, left, right)
+    assert check.reachable and check.error_px < 1e-3, check.reasons
+    assert np.nanmax(check.marker_error_px) < 1e-3 and np.nanmax(check.epipolar_px) < 1e-6
+    assert np.nanmax(epipolar_distances(model, left, right)) < 1e-6
+    lines = epipolar_lines_in_right(model, left)  # on the undistorted right points
+    u = camera.lenses_of(model).right.undistort(right)
+    assert np.max(np.abs(np.sum(lines[:, :2] * u, axis=1) + lines[:, 2])) < 1e-6
+    snapped = snap_target(model, left + 0.3, right - 0.3)  # picks a little off
+    near = np.stack(predict_images(model, snapped.check.q))
+    assert np.allclose(np.stack([snapped.left, snapped.right]), near)
+    assert np.nanmax(np.abs(np.stack([snapped.left, snapped.right]) - np.stack([left, right]))) < 1.0
