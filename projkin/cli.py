@@ -775,7 +775,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
         kinematics = _module("projkin.kinematics")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            pl, pr_ = kinematics.predict(model, np.asarray(args.q, float)[None])
+            pl, pr_ = kinematics.predict_images(model, np.asarray(args.q, float)[None])  # windows: measured
         predicted = {"left": np.asarray(pl, float)[0], "right": np.asarray(pr_, float)[0]}
         spec = images.MarkerSpec("blobs", seeds=predicted)
     out = {}

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .kinematics import _check_q, predict
+from .kinematics import _check_q, predict_images
 from .model import ProjectiveModel
 from .uncertainty import ModelUncertainty, prediction_jacobian
 
@@ -141,9 +141,9 @@ def feasible(model: ProjectiveModel, q: np.ndarray, margin_px: float = 20.0,
     q = np.atleast_2d(_check_q(q, model.n_joints))
     ref = model.reference_q if reference_q is None else reference_q
     w, h = model.image_size
-    left, right = predict(model, q)
+    left, right = predict_images(model, q)  # as the cameras measure them (a lens bends)
     ok = np.ones(len(q), dtype=bool)
-    refs = predict(model, np.asarray(ref, dtype=float)[None])
+    refs = predict_images(model, np.asarray(ref, dtype=float)[None])
     for uv, uv_ref in zip((left, right), refs):
         inside = np.isfinite(uv).all(-1) & (uv[..., 0] >= margin_px) & (uv[..., 0] <= w - 1 - margin_px) \
             & (uv[..., 1] >= margin_px) & (uv[..., 1] <= h - 1 - margin_px)

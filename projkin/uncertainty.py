@@ -29,7 +29,7 @@ import numpy as np
 
 from .bundle import ChainProblem
 from .joints import KINDS, check_joint_types, infer_joint_types
-from .kinematics import _check_q, predict
+from .kinematics import _check_q, predict_images
 
 EIG_RCOND = 1e-12  # relative cut-off of the pseudo-inverse on the column-scaled normal matrix
 
@@ -271,7 +271,7 @@ def predicted_error(model, q: np.ndarray) -> dict:
     the Euclidean error (from the 2×2 covariances: sampled, fixed seed).
     """
     u = model.uncertainty
-    left, right = predict(model, q)
+    left, right = predict_images(model, q)  # inside the images as measured (a lens bends)
     inside = np.ones(left.shape[:2], dtype=bool)
     w, h = model.image_size
     for uv in (left, right):

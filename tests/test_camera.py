@@ -230,3 +230,25 @@ def test_targets_of_a_lens_model_are_measured_images():
     near = np.stack(predict_images(model, snapped.check.q))
     assert np.allclose(np.stack([snapped.left, snapped.right]), near)
     assert np.nanmax(np.abs(np.stack([snapped.left, snapped.right]) - np.stack([left, right]))) < 1.0
+
+
+def test_trial_planning_judges_visibility_in_the_measured_images():
+    # A barrel lens pulls far points inwards: with the lens model, configurations whose pinhole
+    # images leave the image may still be seen, and `plan.feasible` says so.
+    from projkin.plan import feasible
+
+    arm, _, model = _case(-0.2, "auto")
+    rng = np.random.default_rng(7)
+    qs = arm.reference_q + rng.uniform(-1.2, 1.2, size=(400, arm.n_joints))
+    w, h = model.image_size
+    margin = 20.0
+
+    def inside(uv):
+        return (np.isfinite(uv).all(-1) & (uv[..., 0] >= margin) & (uv[..., 0] <= w - 1 - margin)
+                & (uv[..., 1] >= margin) & (uv[..., 1] <= h - 1 - margin)).all(-1)
+
+    measured, pinhole = np.stack(predict_images(model, qs)), np.stack(predict(model, qs))
+    ok = feasible(model, qs, margin_px=margin, min_plate_area=0.0)  # also: the plate not flipped
+    seen, seen_pinhole = inside(measured[0]) & inside(measured[1]), inside(pinhole[0]) & inside(pinhole[1])
+    assert ok.sum() > 20 and not (ok & ~seen).any()
+    assert (ok & ~seen_pinhole).sum() >= 3, (ok & ~seen_pinhole).sum()  # seen only through the lens
