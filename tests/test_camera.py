@@ -25,9 +25,29 @@ def test_distort_inverts_undistort_and_barrel_pulls_points_inwards():
     corner = np.array([1023.0, 767.0])
     assert np.linalg.norm(lens.distort(corner) - lens.centre) < np.linalg.norm(corner - lens.centre)
     assert np.allclose(lens.distort(lens.centre), lens.centre)
+    h = 1e-4  # the Jacobian of distort against central differences
+    J = lens.distort_jacobian(x[:5])
+    fd = np.stack([(lens.distort(x[:5] + h * e) - lens.distort(x[:5] - h * e)) / (2 * h) for e in np.eye(2)], -1)
+    assert J.shape == (5, 2, 2) and np.allclose(J, fd, atol=1e-7)
     assert np.isnan(lens.undistort(np.array([np.nan, 1.0]))).any()
     pin = camera.Lens.for_image((640, 480))
     assert np.allclose(pin.distort(x), x) and np.allclose(pin.undistort(x), x)
+
+
+def test_a_pinhole_line_seen_through_the_lens_is_a_curve_across_the_image():
+    lens = camera.Lens.for_image((1024, 768), lam=-0.15)
+    line = np.array([0.3, 1.0, -650.0])  # v = 650 - 0.3 u on pinhole points, off-centre
+    curve = lens.distort_line(line, (1024, 768))
+    assert len(curve) > 100 and np.isfinite(curve).all()
+    u = lens.undistort(curve)
+    assert np.max(np.abs(u @ line[:2] + line[2]) / np.hypot(*line[:2])) < 1e-9  # on the line
+    assert curve[:, 0].min() < 5 and curve[:, 0].max() > 1018  # from border to border
+    assert np.ptp(curve @ line[:2] / np.hypot(*line[:2])) > 5  # bent: no straight line
+    straight = camera.Lens.for_image((1024, 768)).distort_line(line, (1024, 768))
+    assert np.allclose(straight @ line[:2] + line[2], 0, atol=1e-9)
+    assert len(lens.distort_line(np.array([0.0, 1.0, 5000.0]), (1024, 768))) == 0  # misses the image
+    with pytest.raises(ValueError, match="line"):
+        lens.distort_line(np.array([0.0, 0.0, 1.0]), (1024, 768))
 
 
 def test_lens_json_round_trip_and_bad_values_name_the_field():
@@ -103,6 +123,25 @@ def test_lens_test_known_answers_and_bad_input():
         lens_is_supported(e, e[:-1], 40)
 
 
+def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
+    from projkin.calibration import LensEvidence
+
+    rng = np.random.default_rng(1)
+    arm = make_arm(["revolute"] * 4, rng, random_cameras=True)
+    narrow = calibrate(trial_data(arm, 0.1, rng, n_positions=7, span_rad=0.15))  # ±0.15 rad motions
+    said = [w for w in narrow.warnings if w.startswith("lens: not determined")]
+    assert narrow.distortion is None and len(said) == 1, narrow.warnings
+    assert "reach" in said[0] and "could pass unseen" in said[0] and "--distortion division" in said[0]
+    _, _, wide = _case(0.0, "auto")  # ±0.6 rad: the lens test has the power it needs
+    assert not any(w.startswith("lens:") for w in wide.warnings), wide.warnings
+    # Known answers: √9.2 · se, corner shifts in px of the half-diagonal, percentages of reach.
+    ev = LensEvidence(3.0, np.array([0.01, -0.02]), np.array([0.02, 0.01]), np.array([0.2, 0.35]), 640.0)
+    assert np.allclose(ev.unseen_lambda(), np.sqrt(2 * np.log(100)) * ev.lam_se)
+    assert ev.undetermined() and not LensEvidence(3.0, ev.lam, ev.lam_se / 4, ev.reach, 640.0).undetermined()
+    text = ev.warning(weak=False)
+    assert "20 % / 35 %" in text and f"{0.02 * np.sqrt(2 * np.log(100)) * 640:.0f} / " in text
+
+
 @pytest.mark.parametrize("k1, sigma", [(0.0, 0.5), (-0.2, 0.1)])
 def test_gross_outliers_neither_buy_a_lens_nor_cost_good_observations(k1, sigma):
     # The lens is fitted and tested on the pinhole fit's inliers: 5 % gross outliers must not
@@ -139,3 +178,77 @@ def test_lens_fit_is_the_same_with_the_chunked_large_problem_solver(monkeypatch)
     for cam in ("left", "right"):
         assert abs(large.distortion[cam]["lambda"] - reference.distortion[cam]["lambda"]) < 1e-3
     assert abs(large.residual_rms_px - reference.residual_rms_px) < 1e-3 * reference.residual_rms_px
+
+
+def test_epipolar_lens_estimate_recovers_division_lenses_from_correspondences_alone():
+    # The fallback start of the lens fit (`_lens_on_inliers`): λ of both cameras from stereo
+    # correspondences spread over the images, with no kinematic model.
+    rng = np.random.default_rng(4)
+    size = (1024, 768)
+    K = np.array([[800.0, 0, 511.5], [0, 800.0, 383.5], [0, 0, 1]])
+    X = rng.uniform([-1.0, -0.7, 1.6], [1.0, 0.7, 2.4], size=(300, 3))
+    a = np.deg2rad(12.0)
+    R = np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])
+
+    def image(P):
+        m = np.c_[X, np.ones(len(X))] @ P.T
+        return m[:, :2] / m[:, 2:]
+
+    xl = image(K @ np.c_[np.eye(3), np.zeros(3)])
+    xr = image(K @ np.c_[R, [-0.4, 0.0, 0.1]])
+    truth = camera.LensPair(camera.Lens.for_image(size, -0.12), camera.Lens.for_image(size, -0.08))
+    dl, dr = truth.left.distort(xl), truth.right.distort(xr)
+    ok = ((dl >= 0) & (dl < size)).all(1) & ((dr >= 0) & (dr < size)).all(1)
+    noise = rng.normal(0.0, 0.1, size=(2, ok.sum(), 2))
+    pair, c0, c1 = camera.estimate_from_stereo(dl[ok] + noise[0], dr[ok] + noise[1], size)
+    assert c1 < c0
+    assert abs(pair.left.lam + 0.12) < 0.02 and abs(pair.right.lam + 0.08) < 0.02, (pair.left.lam, pair.right.lam)
+    with pytest.raises(ValueError, match="12 correspondences"):
+        camera.estimate_from_stereo(dl[:5], dr[:5], size)
+
+
+def test_targets_of_a_lens_model_are_measured_images():
+    # A target is what the cameras would measure (distorted): check_target reaches the model's
+    # own measured images exactly, its epipolar distances are those of the undistorted points,
+    # and a snapped target is again measured images.
+    from projkin.targets import check_target, epipolar_distances, epipolar_lines_in_right, snap_target
+
+    arm, _, model = _case(-0.2, "auto")
+    assert model.distortion is not None
+    q = arm.reference_q + np.array([0.3, -0.25, 0.2, -0.3])
+    left, right = predict_images(model, q)
+    pin_left, pin_right = predict(model, q)
+    assert np.max(np.linalg.norm(left - pin_left, axis=-1)) > 2.0  # the lens matters here
+    check = check_target(model, left, right)
+    assert check.reachable and check.error_px < 1e-3, check.reasons
+    assert np.nanmax(check.marker_error_px) < 1e-3 and np.nanmax(check.epipolar_px) < 1e-6
+    assert np.nanmax(epipolar_distances(model, left, right)) < 1e-6
+    lines = epipolar_lines_in_right(model, left)  # on the undistorted right points
+    u = camera.lenses_of(model).right.undistort(right)
+    assert np.max(np.abs(np.sum(lines[:, :2] * u, axis=1) + lines[:, 2])) < 1e-6
+    snapped = snap_target(model, left + 0.3, right - 0.3)  # picks a little off
+    near = np.stack(predict_images(model, snapped.check.q))
+    assert np.allclose(np.stack([snapped.left, snapped.right]), near)
+    assert np.nanmax(np.abs(np.stack([snapped.left, snapped.right]) - np.stack([left, right]))) < 1.0
+
+
+def test_trial_planning_judges_visibility_in_the_measured_images():
+    # A barrel lens pulls far points inwards: with the lens model, configurations whose pinhole
+    # images leave the image may still be seen, and `plan.feasible` says so.
+    from projkin.plan import feasible
+
+    arm, _, model = _case(-0.2, "auto")
+    rng = np.random.default_rng(7)
+    qs = arm.reference_q + rng.uniform(-1.2, 1.2, size=(400, arm.n_joints))
+    w, h = model.image_size
+    margin = 20.0
+
+    def inside(uv):
+        return (np.isfinite(uv).all(-1) & (uv[..., 0] >= margin) & (uv[..., 0] <= w - 1 - margin)
+                & (uv[..., 1] >= margin) & (uv[..., 1] <= h - 1 - margin)).all(-1)
+
+    measured, pinhole = np.stack(predict_images(model, qs)), np.stack(predict(model, qs))
+    ok = feasible(model, qs, margin_px=margin, min_plate_area=0.0)  # also: the plate not flipped
+    seen, seen_pinhole = inside(measured[0]) & inside(measured[1]), inside(pinhole[0]) & inside(pinhole[1])
+    assert ok.sum() > 20 and not (ok & ~seen).any()
+    assert (ok & ~seen_pinhole).sum() >= 3, (ok & ~seen_pinhole).sum()  # seen only through the lens
