@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from projkin.servo import ServoConfig
+
 ROBOTS = ("rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm")
 # "planned": straight to the verified goal at the speed limit (the servo's default); "adaptive" and
 # "constant": the paper's Fig 6 gains, which the lessons compare.
@@ -78,7 +80,8 @@ class LabSettings:
             Broyden uncalibrated servoing (probes each joint, then rank-one updates).
         gain: servo gain mode.
         lam: constant servo gain λ (1/s).
-        lam_0: adaptive gain at zero error λ₀ (1/s); λ∞ = min(2.5, λ₀) far from the target.
+        lam_0: adaptive gain at zero error λ₀ (1/s), the library's default (`ServoConfig.lam_0`);
+            λ∞ = min(2.5, λ₀) far from the target.
         dt: servo period in seconds (the paper's rig ran at 10 Hz).
         max_iterations: the servo gives up after this many steps.
         n_held_out: random configurations recorded after the trials to judge the model.
@@ -93,7 +96,7 @@ class LabSettings:
     method: str = SERVO_METHODS[0]
     gain: str = "adaptive"
     lam: float = 1.0
-    lam_0: float = 8.0
+    lam_0: float = ServoConfig.lam_0
     dt: float = 0.1
     max_iterations: int = 300
     n_held_out: int = 8

@@ -8,8 +8,10 @@ from __future__ import annotations
 import numpy as np
 
 from .joints import exponentials_of
-from .kinematics import _check_q, chain_constants, joint_exponentials
+from .kinematics import ChainConstants, _check_q, chain_constants, joint_exponentials
 from .model import ProjectiveModel
+
+_EYE4 = np.eye(4)
 
 
 def prefix_suffix(E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -19,14 +21,26 @@ def prefix_suffix(E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         L: (..., n + 1, 4, 4) with L[i] = E₁…E_i (L[0] = I).
         R: (..., n + 1, 4, 4) with R[i] = E_{i+1}…Eₙ (R[n] = I).
     """
-    n = E.shape[-3]
-    eye = np.broadcast_to(np.eye(4), E.shape[:-3] + (4, 4))
-    Es = [E[..., i, :, :] for i in range(n)]
-    L, R = [eye], [eye]
-    for i in range(n):  # lists, stacked once: cheaper than n strided writes per product
-        L.append(L[-1] @ Es[i])
-        R.append(Es[n - 1 - i] @ R[-1])
-    return np.stack(L, axis=-3), np.stack(R[::-1], axis=-3)
+    Et = np.moveaxis(E, -3, 0)
+    L, R = _open_products(Et)
+    full = L[-1] @ Et[-1]  # E₁…Eₙ
+    eye = np.broadcast_to(_EYE4, full.shape)
+    return np.moveaxis(np.concatenate([L, full[None]]), 0, -3), np.moveaxis(np.concatenate([R, eye[None]]), 0, -3)
+
+
+def _open_products(E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joint-first products of E (n, ..., 4, 4): L[k] = E₁…E_k (L[0] = I) and R[k] = E_{k+1}…Eₙ,
+    k = 0…n-1, each (n, ..., 4, 4). Joint-first, every product writes a contiguous block (the
+    servo's inner loop: strided writes and stacking cost more than the 4×4 products)."""
+    n = E.shape[0]
+    L = np.empty_like(E)
+    R = np.empty_like(E)
+    L[0] = _EYE4
+    R[n - 1] = E[n - 1]
+    for i in range(1, n):
+        np.matmul(L[i - 1], E[i - 1], out=L[i])
+        np.matmul(E[n - 1 - i], R[n - i], out=R[n - 1 - i])
+    return L, R
 
 
 def projection_jacobian(m: np.ndarray) -> np.ndarray:
@@ -78,17 +92,26 @@ def image_jacobian(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, n
         J: (..., 2, M, 2, n): J[..., c, m] = d(pixel of marker m in camera c)/dq.
         s: (..., 2, M, 2) predicted pixels.
     """
-    # The servo and its IK call this ~10 times a period: the model's constants are cached
-    # (`chain_constants`) and every product is a batched matmul over joints and markers.
-    c = chain_constants(model)
-    q = _check_q(q, c.ops.shape[0])
-    L, R = prefix_suffix(exponentials_of(c.kinds, c.ops, c.ops2, q))
-    RM = R[..., :-1, :, :] @ c.markers_T  # (..., n, 4, M): E_{k+1}…Eₙ M₀
-    JH = L[..., :-1, :, :] @ (c.ops @ RM)  # (..., n, 4, M): L_k Ĥ_k R_k M₀ (eq 21)
-    m = c.cameras @ RM[..., None, 0, :, :]  # (..., 2, 3, M)
-    PJ = c.cameras[:, None] @ JH[..., None, :, :, :]  # (..., 2, n, 3, M)
-    w = m[..., 2, :]
-    uv = m[..., :2, :] / w[..., None, :]  # (..., 2, 2, M)
+    return image_jacobian_of(chain_constants(model), q)
+
+
+def image_jacobian_of(c: ChainConstants, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`image_jacobian` from a model's `ChainConstants` (a solver's loop fetches them once)."""
+    # The servo and its IK call this ~10 times a period: every product is a batched matmul over
+    # joints, configurations and markers, joint-first (contiguous per joint).
+    n = c.ops.shape[0]
+    q = _check_q(q, n)
+    batch = q.shape[:-1]
+    qt = np.moveaxis(q, -1, 0)  # (n, ...)
+    ops = c.ops.reshape((n,) + (1,) * len(batch) + (4, 4))
+    E = exponentials_of(c.kinds, ops, c.ops2.reshape(ops.shape), qt, joint_axis=0)  # (n, ..., 4, 4)
+    L, R = _open_products(E)
+    RM = R @ c.markers_T  # (n, ..., 4, M): E_{k+1}…Eₙ M₀
+    JH = L @ (ops @ RM)  # (n, ..., 4, M): L_k Ĥ_k R_k M₀ (eq 21)
+    m = c.cameras @ RM[0][..., None, :, :]  # (..., 2, 3, M)
+    PJ = c.cameras @ JH[..., None, :, :]  # (n, ..., 2, 3, M)
+    w = m[..., 2:, :]
+    uv = m[..., :2, :] / w  # (..., 2, 2, M)
     # J_G (eq 22) applied without forming it: (P J_H)_{u,v} - (u, v) (P J_H)_w, over w.
-    J = (PJ[..., :2, :] - uv[..., None, :, :] * PJ[..., 2:, :]) / w[..., None, None, :]  # (..., 2, n, 2, M)
-    return np.moveaxis(J, -3, -1).swapaxes(-3, -2), uv.swapaxes(-1, -2)
+    J = (PJ[..., :2, :] - uv * PJ[..., 2:, :]) / w  # (n, ..., 2, 2, M)
+    return np.moveaxis(J, 0, -1).swapaxes(-3, -2), uv.swapaxes(-1, -2)

@@ -165,18 +165,22 @@ def exponentials(operators: np.ndarray, q: np.ndarray, joint_types: Sequence[str
 _EYE4 = np.eye(4)
 
 
-def exponentials_of(kinds: Sequence[JointKind], ops: np.ndarray, ops2: np.ndarray, q: np.ndarray) -> np.ndarray:
+def exponentials_of(kinds: Sequence[JointKind], ops: np.ndarray, ops2: np.ndarray, q: np.ndarray,
+                    joint_axis: int = -1) -> np.ndarray:
     """`exponentials` with the kinds and Ĥ_i² (n, 4, 4) already known (the servo's inner loops):
-    one coefficient call per kind, not per joint."""
-    f = np.empty(q.shape)
-    g = np.empty(q.shape)
+    one coefficient call per kind, not per joint. ``joint_axis=0``: q is (n, ...) and ops, ops2
+    broadcast against it as (n, ..., 4, 4); the result is joint-first (n, ..., 4, 4)."""
     names = [k.name for k in kinds]
-    for kind in {k.name: k for k in kinds}.values():
-        idx = [i for i, nm in enumerate(names) if nm == kind.name]
-        if len(idx) == len(names):
-            f[...], g[...] = kind.coefficients(q)
-        else:
-            f[..., idx], g[..., idx] = kind.coefficients(q[..., idx])
+    if names and all(nm == names[0] for nm in names):
+        f, g = kinds[0].coefficients(q)
+    else:
+        f = np.empty(q.shape)
+        g = np.empty(q.shape)
+        qj = np.moveaxis(q, joint_axis, 0)
+        fj, gj = np.moveaxis(f, joint_axis, 0), np.moveaxis(g, joint_axis, 0)  # views of f, g
+        for kind in {k.name: k for k in kinds}.values():
+            idx = [i for i, nm in enumerate(names) if nm == kind.name]
+            fj[idx], gj[idx] = kind.coefficients(qj[idx])
     return _EYE4 + f[..., None, None] * ops + g[..., None, None] * ops2
 
 
