@@ -12,23 +12,149 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .jacobian import image_jacobian
+from .jacobian import image_jacobian, image_jacobian_of
+from .kinematics import chain_constants
 from .model import ProjectiveModel
 
 
 @dataclass
 class ImageIKResult:
-    """q (n,), RMS pixel error of the used markers, iterations, success flag."""
+    """q (n,), RMS pixel error of the used markers, iterations, success flag; ``images``: the
+    model's image Jacobian and images at q (`image_jacobian`'s J, s) where the solver has them
+    (a warm start of the next solve from q can reuse them)."""
 
     q: np.ndarray
     error_px: float
     iterations: int
     success: bool
+    images: tuple[np.ndarray, np.ndarray] | None = None
 
 
-def _residual(model, q, s_goal, used):
-    J, s = image_jacobian(model, q)
-    return (s - s_goal)[used].ravel(), J[used].reshape(-1, model.n_joints)
+def _residual(model, q, s_goal, used, constants=None, full=False):
+    """Residuals (..., m) and their Jacobian (..., m, n) of the used marker images at q (..., n);
+    with ``full`` also the whole image Jacobian and images (`image_jacobian`'s J, s)."""
+    J, s = image_jacobian(model, q) if constants is None else image_jacobian_of(constants, q)
+    lead = q.shape[:-1]
+    out = (s - s_goal)[..., used, :].reshape(lead + (-1,)), J[..., used, :, :].reshape(lead + (-1, q.shape[-1]))
+    return out + (J, s) if full else out
+
+
+@dataclass
+class BatchIKResult:
+    """`solve_image_ik_batch`'s result per start: q (K, n), RMS pixel error (K,), iterations
+    (K,), and whether each solve finished (False: ended early by ``until``)."""
+
+    q: np.ndarray
+    error_px: np.ndarray
+    iterations: np.ndarray
+    finished: np.ndarray
+
+    def result(self, k: int) -> ImageIKResult:
+        err = float(self.error_px[k])
+        return ImageIKResult(q=self.q[k].copy(), error_px=err, iterations=int(self.iterations[k]),
+                             success=bool(np.isfinite(err)))
+
+
+def _check_goal(model, s_goal, used):
+    s_goal = np.asarray(s_goal, dtype=float)
+    M = model.n_markers
+    if s_goal.shape != (2, M, 2):
+        raise ValueError(f"s_goal: expected shape (2, {M}, 2), got {s_goal.shape}")
+    used = np.isfinite(s_goal).all(-1) if used is None else np.asarray(used, bool) & np.isfinite(s_goal).all(-1)
+    if not used.any():
+        raise ValueError("s_goal: no marker image to match")
+    return s_goal, used
+
+
+def solve_image_ik_batch(
+    model: ProjectiveModel,
+    s_goal: np.ndarray,
+    q_starts: np.ndarray,
+    used: np.ndarray | None = None,
+    *,
+    max_step: float = 0.2,
+    max_iter: int = 50,
+    tol_px: float = 1e-9,
+    mu0: float = 1e-3,
+    rtol: float = 1e-9,
+    until=None,
+) -> BatchIKResult:
+    """`solve_image_ik` from K starts at once: every evaluation of the model is one batched call
+    over the starts still running (K starts cost little more than one: the work per start is
+    a few 4×4 products, the overhead per call is the same).
+
+    Each start follows exactly the iterations it would alone: a trust-region Levenberg–Marquardt
+    whose trial steps are evaluated one per pass (a rejected step raises that start's damping
+    for the next pass).
+
+    Args:
+        q_starts: (K, n) start configurations.
+        until: optional callable ``until(error_px (K,), finished (K,) bool) -> bool``, called
+            after every pass; True ends the solve (starts still running are returned where
+            they are, not finished).
+        others: as `solve_image_ik`.
+    """
+    s_goal, used = _check_goal(model, s_goal, used)
+    n = model.n_joints
+    Q = np.array(q_starts, dtype=float)
+    if Q.ndim != 2 or Q.shape[1] != n or not np.isfinite(Q).all():
+        raise ValueError(f"q_starts: expected (K, {n}) finite numbers, got shape {Q.shape}")
+    K = len(Q)
+    n_used = int(used.sum())
+    c = chain_constants(model)  # once: the model does not change during the solve
+    r, J = _residual(model, Q, s_goal, used, c)
+    cost = np.einsum("km,km->k", r, r)
+    mu = np.full(K, float(mu0))
+    it = np.zeros(K, int)
+    tries = np.zeros(K, int)
+    fresh = np.ones(K, bool)  # a new linearisation: the outer iteration's tests are due
+    running = np.ones(K, bool)
+    diag = np.eye(n, dtype=bool)
+    # Every pass works on all K rows (masks, no gathering: at these sizes a numpy call costs
+    # the same for 1 or 25 rows); a finished row's state is left as it is.
+    while running.any():
+        A = np.swapaxes(J, 1, 2) @ J  # only changes where a step was accepted (fresh rows)
+        g = (np.swapaxes(J, 1, 2) @ r[..., None])[..., 0]
+        f = running & fresh
+        if f.any():
+            it += f
+            # First-order optimality: the residual is (nearly) orthogonal to the range of J, so
+            # the rest of the misfit cannot be reached (noise, model error or a local minimum).
+            stop = (it > max_iter) | (cost < n_used * tol_px**2) | (
+                np.linalg.norm(g, axis=1) <= 1e-6 * np.linalg.norm(J, axis=(1, 2)) * np.sqrt(cost))
+            np.minimum(it, max_iter, out=it)
+            running &= ~(f & stop)
+        Am = A.copy()
+        Am[:, diag] += mu[:, None] * np.maximum(A[:, diag], 1e-12)
+        dq = -np.linalg.solve(Am, g[..., None])[..., 0]
+        norm = np.linalg.norm(dq, axis=1)
+        dq *= np.minimum(1.0, max_step / np.maximum(norm, 1e-300))[:, None]
+        # The linearisation's predicted decrease: below the stopping test's share of the cost,
+        # the step would end the solve anyway, so it is not evaluated.
+        r_lin = r + (J @ dq[..., None])[..., 0]
+        running &= ~(fresh & (cost - np.einsum("km,km->k", r_lin, r_lin) < rtol * cost))
+        if not running.any():
+            break
+        fresh[:] = False
+        dq *= running[:, None]
+        r_new, J_new = _residual(model, Q + dq, s_goal, used, c)
+        cost_new = np.einsum("km,km->k", r_new, r_new)
+        with np.errstate(invalid="ignore"):
+            ok = running & np.isfinite(cost_new) & (cost_new < cost)
+        done = ok & ((np.linalg.norm(dq, axis=1) < 1e-12) | (cost - cost_new < rtol * cost))
+        Q += dq * ok[:, None]
+        r = np.where(ok[:, None], r_new, r)
+        J = np.where(ok[:, None, None], J_new, J)
+        cost = np.where(ok, cost_new, cost)
+        rejected = running & ~ok
+        mu = np.where(ok, np.maximum(mu / 3.0, 1e-12), np.where(rejected, 4.0 * mu, mu))
+        tries = np.where(ok, 0, tries + rejected)
+        fresh = ok
+        # Eight rejections in a row: no step of any length helps, a (local) minimum.
+        running &= ~(done | (tries >= 8))
+        if until is not None and running.any() and until(np.sqrt(cost / n_used), ~running):
+            break
+    return BatchIKResult(q=Q, error_px=np.sqrt(cost / n_used), iterations=it, finished=~running)
 
 
 def solve_image_ik(
@@ -41,6 +167,8 @@ def solve_image_ik(
     max_iter: int = 50,
     tol_px: float = 1e-9,
     mu0: float = 1e-3,
+    start_images: tuple[np.ndarray, np.ndarray] | None = None,
+    rtol: float = 1e-9,
 ) -> ImageIKResult:
     """Configuration nearest q_start whose model images are s_goal.
 
@@ -55,19 +183,22 @@ def solve_image_ik(
         mu0: initial Levenberg–Marquardt damping, relative to diag(JᵀJ). Near the solution (a
             warm start) a small one is Gauss–Newton: the default 1e-3 exceeds the smallest
             eigenvalue of JᵀJ of a poorly conditioned arm and crawls along that direction.
+        start_images: `image_jacobian`'s (J, s) at q_start when known (a previous solve's
+            ``images``): saves the first evaluation.
+        rtol: a step that lowers the squared error by less than this fraction (or is predicted
+            to, by the linearisation) ends the solve.
     """
-    s_goal = np.asarray(s_goal, dtype=float)
-    M = model.n_markers
-    if s_goal.shape != (2, M, 2):
-        raise ValueError(f"s_goal: expected shape (2, {M}, 2), got {s_goal.shape}")
+    s_goal, used = _check_goal(model, s_goal, used)
     q = np.asarray(q_start, dtype=float).copy()
     if q.shape != (model.n_joints,) or not np.isfinite(q).all():
         raise ValueError(f"q_start: expected {model.n_joints} finite numbers, got shape {q.shape}")
-    used = np.isfinite(s_goal).all(-1) if used is None else np.asarray(used, bool) & np.isfinite(s_goal).all(-1)
     n_used = int(used.sum())
-    if n_used == 0:
-        raise ValueError("s_goal: no marker image to match")
-    r, J = _residual(model, q, s_goal, used)
+    c = chain_constants(model)  # once: the model does not change during the solve
+    if start_images is None:
+        r, J, Jf, sf = _residual(model, q, s_goal, used, c, True)
+    else:
+        Jf, sf = start_images
+        r, J = (sf - s_goal)[used].ravel(), Jf[used].reshape(-1, model.n_joints)
     cost = r @ r
     mu = None
     it = 0
@@ -79,7 +210,7 @@ def solve_image_ik(
         g = J.T @ r
         # First-order optimality: the residual is (nearly) orthogonal to the range of J, so
         # the rest of the misfit cannot be reached (noise, model error or a local minimum).
-        if np.linalg.norm(g) <= 1e-6 * np.linalg.norm(J) * np.sqrt(cost):
+        if g @ g <= 1e-12 * np.sum(J * J) * cost:
             break
         D = np.diag(np.maximum(np.diag(A), 1e-12))
         if mu is None:
@@ -87,28 +218,28 @@ def solve_image_ik(
         improved = False
         for k in range(8):  # past that, no step of any length helps: a (local) minimum
             dq = -np.linalg.solve(A + mu * D, g)
-            norm = np.linalg.norm(dq)
+            norm = np.sqrt(dq @ dq)
             if norm > max_step:
                 dq *= max_step / norm
             if k == 0:
                 # The linearisation's predicted decrease: below the stopping test's share of
                 # the cost, the step would end the solve anyway, so it is not evaluated.
                 r_lin = r + J @ dq
-                if cost - r_lin @ r_lin < 1e-9 * cost:
+                if cost - r_lin @ r_lin < rtol * cost:
                     break
-            r_new, J_new = _residual(model, q + dq, s_goal, used)
+            r_new, J_new, Jf_new, sf_new = _residual(model, q + dq, s_goal, used, c, True)
             if np.isfinite(r_new).all() and r_new @ r_new < cost:
-                q, r, J, cost = q + dq, r_new, J_new, r_new @ r_new
+                q, r, J, cost, Jf, sf = q + dq, r_new, J_new, r_new @ r_new, Jf_new, sf_new
                 mu = max(mu / 3.0, 1e-12)
                 improved = True
                 break
             mu *= 4.0
-        if not improved or np.linalg.norm(dq) < 1e-12:
+        if not improved or dq @ dq < 1e-24:
             break
-        if cost_before - cost < 1e-9 * cost_before:
+        if cost_before - cost < rtol * cost_before:
             break
     err = float(np.sqrt(cost / n_used))
-    return ImageIKResult(q=q, error_px=err, iterations=it, success=bool(np.isfinite(err)))
+    return ImageIKResult(q=q, error_px=err, iterations=it, success=bool(np.isfinite(err)), images=(Jf, sf))
 
 
 def solve_image_ik_multistart(
@@ -123,6 +254,7 @@ def solve_image_ik_multistart(
     accept_px: float = 0.5,
     max_iter: int = 120,
     explore: bool = False,
+    batch: int = 8,
 ) -> ImageIKResult:
     """`solve_image_ik` from q_start, then from random starts around it if that ends in a local
     minimum (error above accept_px) — or always, with ``explore``, until three solutions below
@@ -134,24 +266,41 @@ def solve_image_ik_multistart(
     pixel or two of the goal images, below any acceptance threshold that tolerates noise; it
     loses to the true solution on error.
 
+    The starts run ``batch`` at a time (`solve_image_ik_batch`); a batch ends as soon as its
+    solve from q_start (in the first batch) has finished and three solutions below accept_px
+    are found, so starts crawling in a local minimum cost nothing once enough are found.
+
     Args:
         rng: generator of the random starts (uniform within ±spread rad of q_start).
+        batch: starts solved at once.
     """
-    best = solve_image_ik(model, s_goal, q_start, used, max_iter=max_iter)
-    if best.error_px <= accept_px and not explore:
-        return best
-    rng = np.random.default_rng(0) if rng is None else rng
     q_start = np.asarray(q_start, dtype=float)
-    found: list[ImageIKResult] = [best] if best.error_px <= accept_px else []
-    for _ in range(n_starts):
-        if len(found) >= 3:
-            break
-        start = q_start + rng.uniform(-spread, spread, size=q_start.shape)
-        res = solve_image_ik(model, s_goal, start, used, max_iter=max_iter)
-        if res.error_px <= accept_px:
-            found.append(res)
-        elif res.error_px < best.error_px:
-            best = res
+    rng = np.random.default_rng(0) if rng is None else rng
+    if not explore:
+        best = solve_image_ik(model, s_goal, q_start, used, max_iter=max_iter)
+        if best.error_px <= accept_px:
+            return best
+        found, pending = [], [q_start + rng.uniform(-spread, spread, size=q_start.shape) for _ in range(n_starts)]
+    else:
+        best = None
+        found, pending = [], [q_start] + [q_start + rng.uniform(-spread, spread, size=q_start.shape)
+                                          for _ in range(n_starts)]
+    first = best is None  # q_start is the first start of the first batch
+    while pending and len(found) < 3:
+        starts, pending = np.stack(pending[:batch]), pending[batch:]
+        need = 3 - len(found)
+
+        def enough(err, done, wait_first=first):
+            return (not wait_first or done[0]) and int(np.sum(done & (err <= accept_px))) >= need
+
+        res = solve_image_ik_batch(model, s_goal, starts, used, max_iter=max_iter, until=enough)
+        for k in range(len(starts)):
+            r = res.result(k)
+            if res.finished[k] and r.error_px <= accept_px:
+                found.append(r)
+            elif best is None or r.error_px < best.error_px:
+                best = r
+        first = False
     if found:
         low = min(r.error_px for r in found)
         close = [r for r in found if r.error_px <= low + max(0.1, 0.25 * low)]

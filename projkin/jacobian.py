@@ -102,7 +102,7 @@ def image_jacobian_of(c: ChainConstants, q: np.ndarray) -> tuple[np.ndarray, np.
     n = c.ops.shape[0]
     q = _check_q(q, n)
     batch = q.shape[:-1]
-    qt = np.moveaxis(q, -1, 0)  # (n, ...)
+    qt = q.T if q.ndim <= 2 else np.moveaxis(q, -1, 0)  # (n, ...)
     ops = c.ops.reshape((n,) + (1,) * len(batch) + (4, 4))
     E = exponentials_of(c.kinds, ops, c.ops2.reshape(ops.shape), qt, joint_axis=0)  # (n, ..., 4, 4)
     L, R = _open_products(E)
@@ -114,4 +114,5 @@ def image_jacobian_of(c: ChainConstants, q: np.ndarray) -> tuple[np.ndarray, np.
     uv = m[..., :2, :] / w  # (..., 2, 2, M)
     # J_G (eq 22) applied without forming it: (P J_H)_{u,v} - (u, v) (P J_H)_w, over w.
     J = (PJ[..., :2, :] - uv * PJ[..., 2:, :]) / w  # (n, ..., 2, 2, M)
-    return np.moveaxis(J, 0, -1).swapaxes(-3, -2), uv.swapaxes(-1, -2)
+    k = len(batch)  # (n, ..., c, uv, M) → (..., c, M, uv, n) in one view
+    return J.transpose(tuple(range(1, k + 1)) + (k + 1, k + 3, k + 2, 0)), uv.swapaxes(-1, -2)

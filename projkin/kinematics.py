@@ -37,7 +37,7 @@ class ChainConstants:
     kinds, markers (4, M) as columns, cameras (2, 3, 4) and each camera's orientation sign
     (2, M) of the markers (for `predict`'s behind-the-camera test)."""
 
-    key: bytes
+    key: tuple
     kinds: tuple[JointKind, ...]
     ops: np.ndarray
     ops2: np.ndarray
@@ -50,13 +50,17 @@ def chain_constants(model: ProjectiveModel) -> ChainConstants:
     """The model's `ChainConstants`, cached on the model and rebuilt when its operators,
     markers, cameras or joint types change (compared by value: a model is a plain dataclass
     that callers may edit)."""
-    ops = _check_operators(model.operators)
+    ops = np.asarray(model.operators, dtype=float)
     markers = np.asarray(model.markers, dtype=float)
-    P = np.stack([np.asarray(model.P_left, dtype=float), np.asarray(model.P_right, dtype=float)])
-    key = b"".join([ops.tobytes(), markers.tobytes(), P.tobytes(), repr(model.joint_types).encode()])
+    P_left, P_right = np.asarray(model.P_left, dtype=float), np.asarray(model.P_right, dtype=float)
+    # Called several times per servo period: the key is cheap bytes, nothing stacked.
+    key = (ops.tobytes(), ops.shape, markers.tobytes(), markers.shape, P_left.tobytes(), P_right.tobytes(),
+           repr(model.joint_types))
     cached = model.__dict__.get("_chain_constants")
     if cached is not None and cached.key == key:
         return cached
+    ops = _check_operators(ops)
+    P = np.stack([P_left, P_right])
     if markers.ndim != 2 or markers.shape[1] != 4:
         raise ValueError(f"markers: expected shape (n_markers, 4), got {markers.shape}")
     c = ChainConstants(key=key, kinds=tuple(kinds_of(model.joint_types, ops)), ops=ops.copy(), ops2=ops @ ops,

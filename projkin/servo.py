@@ -18,7 +18,7 @@ from .jacobian import image_jacobian
 from .image_ik import nearest_solution, solve_image_ik, solve_image_ik_multistart
 from .camera import lenses_of
 from .latency import MotionResponse
-from .kinematics import predict
+from .kinematics import chain_constants, predict
 from .model import ProjectiveModel
 from .threads import single_threaded
 
@@ -268,6 +268,7 @@ class Servo:
     _accept_next: bool = field(default=False, repr=False)
     _response: MotionResponse | None = field(default=None, repr=False)
     _path: list = field(default_factory=list, repr=False)
+    _goal_images: tuple | None = field(default=None, repr=False)
 
     def __post_init__(self):
         self._response = MotionResponse(self.config.dt, fixed_lag=self.config.latency_periods)
@@ -525,9 +526,12 @@ class Servo:
         s_goal = np.where(used[..., None], s_model - e, np.nan)
         warm = self._q_goal is not None
         if warm:
-            # Warm: the goal only moves with the measurement noise and the model error.
+            # Warm: the goal only moves with the measurement noise and the model error. The last
+            # solve's images at that goal are reused while the model is the same.
+            c = chain_constants(self.model)
+            images = self._goal_images[1] if self._goal_images is not None and self._goal_images[0] is c else None
             ik = solve_image_ik(self.model, s_goal, self._q_goal, used, max_iter=self.config.ik_iterations,
-                                tol_px=1e-3 * rms, mu0=1e-6)
+                                tol_px=1e-3 * rms, mu0=1e-6, start_images=images, rtol=1e-4)
         else:
             # Cold: the whole way to the goal, past local minima of the image error.
             # Its acceptance ignores the noise floor: far from the target the linearisation's
@@ -549,6 +553,7 @@ class Servo:
             if near.success and near.error_px <= ik.error_px + 0.01 + 0.02 * rms:
                 ik = near
         self._q_goal = ik.q
+        self._goal_images = None if ik.images is None else (chain_constants(self.model), ik.images)
         if deadbeat:
             # Land on the goal; the limits shape the way there. Once near, λ₀ again: a
             # fraction of the way each period filters the goal's noise.
