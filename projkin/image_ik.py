@@ -266,9 +266,10 @@ def solve_image_ik_multistart(
     pixel or two of the goal images, below any acceptance threshold that tolerates noise; it
     loses to the true solution on error.
 
-    The starts run ``batch`` at a time (`solve_image_ik_batch`); a batch ends as soon as its
-    solve from q_start (in the first batch) has finished and three solutions below accept_px
-    are found, so starts crawling in a local minimum cost nothing once enough are found.
+    The starts run ``batch`` at a time (`solve_image_ik_batch`); a batch ends as soon as three
+    solutions below accept_px are found and the solve from q_start (first in the first batch)
+    has finished or is still above accept_px, so starts crawling in a local minimum cost nothing
+    once enough are found.
 
     Args:
         rng: generator of the random starts (uniform within ±spread rad of q_start).
@@ -291,7 +292,11 @@ def solve_image_ik_multistart(
         need = 3 - len(found)
 
         def enough(err, done, wait_first=first):
-            return (not wait_first or done[0]) and int(np.sum(done & (err <= accept_px))) >= need
+            # The solve from q_start is waited for while it is converging (below accept_px):
+            # its solution is usually the nearest. Still above it once the others are found,
+            # it is crawling in another basin.
+            return (not wait_first or done[0] or err[0] > accept_px) and \
+                int(np.sum(done & (err <= accept_px))) >= need
 
         res = solve_image_ik_batch(model, s_goal, starts, used, max_iter=max_iter, until=enough)
         for k in range(len(starts)):
