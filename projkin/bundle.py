@@ -32,6 +32,12 @@ from .projective_rotation import chart_derivatives
 # samples, the same minimum).
 LARGE_PROBLEM_RESIDUALS = 8_000
 CHUNK_SAMPLES = 1024
+# A solve stops once an iteration lowers the cost by less than this many noise variances in
+# all (χ²/2 units: the cost of N residuals at noise level σ is about N σ²/2, one standard error
+# on one parameter costs σ²/2): a decrease the data cannot tell from zero. As a relative
+# tolerance that is NOISE_FLOOR_CHI2 / N, scale-free in σ.
+NOISE_FLOOR_CHI2 = 1e-3
+CHART_STEP_DONE = 1e-4
 
 
 @dataclass
@@ -382,6 +388,7 @@ def solve(
     lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
     cond0 = _frame_conditioning(problem)
     rho = _data_only_loss(loss, problem.obs.size) if problem.n_quadric and loss != "linear" else loss
+    ftol = max(1e-12, NOISE_FLOOR_CHI2 / max(2.0 * float(np.count_nonzero(problem.weights)), 1.0))
     for _ in range(rounds):
         cache: dict = {}
 
@@ -401,11 +408,11 @@ def solve(
         x0 = problem.x0()
         if problem.obs.size > LARGE_PROBLEM_RESIDUALS:
             # Many samples: time and memory linear in them (normal equations in chunks).
-            sol = _levenberg_marquardt(problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval)
+            sol = _levenberg_marquardt(problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval, ftol=ftol)
         else:
             sol = least_squares(
                 fun, x0, jac=jac, method="trf", loss=rho, f_scale=f_scale, bounds=(lower, upper),
-                x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev,
+                x_scale="jac", xtol=1e-12, ftol=ftol, gtol=1e-12, max_nfev=max_nfev,
             )
         saved = (problem.operators.copy(), problem.markers.copy())
         problem.commit(sol.x)
@@ -415,7 +422,10 @@ def solve(
             problem._recentre()
             break
         step = np.abs(sol.x - x0)
-        if np.max(step[:n_op], initial=0.0) < 1e-6:
+        # Re-centring only undoes the chart's curvature, second order in the step: after a
+        # round of chart steps below 1e-4 the next would move them by ~1e-8 (and it costs a
+        # solve's setup and two evaluations).
+        if np.max(step[:n_op], initial=0.0) < CHART_STEP_DONE:
             break
     return problem
 
