@@ -73,3 +73,38 @@ def test_nearest_solution_returns_a_solution_the_images_fix_as_it_is():
     res = image_ik.nearest_solution(model, s_goal, q, q + 0.3)
     np.testing.assert_array_equal(res.q, q)
     assert res.iterations == 0 and res.error_px < 1e-9
+
+
+def test_batched_ik_follows_each_start_as_the_single_solve():
+    model = projective_model()
+    rng = np.random.default_rng(0)
+    q_true = 0.2 * rng.normal(size=6)
+    starts = q_true + rng.uniform(-0.4, 0.4, size=(6, 6))
+    s_goal = np.stack(kinematics.predict(model, q_true)) + rng.normal(scale=0.1, size=(2, 4, 2))
+    batch = image_ik.solve_image_ik_batch(model, s_goal, starts, max_iter=60)
+    assert batch.q.shape == (6, 6) and batch.finished.all()
+    for k, start in enumerate(starts):
+        one = image_ik.solve_image_ik(model, s_goal, start, max_iter=60)
+        np.testing.assert_allclose(batch.q[k], one.q, atol=1e-9)
+        assert abs(batch.error_px[k] - one.error_px) < 1e-9 and batch.iterations[k] == one.iterations
+    with np.testing.assert_raises(ValueError):
+        image_ik.solve_image_ik_batch(model, s_goal, starts[:, :5])
+
+
+def test_batched_ik_stops_when_told_and_the_multistart_stops_once_three_solutions_are_found(monkeypatch):
+    model = projective_model()
+    rng = np.random.default_rng(3)
+    q_true = 0.2 * rng.normal(size=6)
+    s_goal = np.stack(kinematics.predict(model, q_true))
+    starts = q_true + rng.uniform(-0.4, 0.4, size=(4, 6))
+    early = image_ik.solve_image_ik_batch(model, s_goal, starts, until=lambda err, done: True)
+    assert not early.finished.any() and (early.iterations == 1).all()
+    calls = []
+    orig = image_ik._residual
+    monkeypatch.setattr(image_ik, "_residual", lambda *a: calls.append(1) or orig(*a))
+    res = image_ik.solve_image_ik_multistart(model, s_goal, q_true + 0.05, accept_px=0.5, explore=True,
+                                             rng=np.random.default_rng(0))
+    np.testing.assert_allclose(res.q, q_true, atol=1e-6)
+    # One batch of eight starts, ended once three had converged: far fewer evaluations than
+    # three solves one after another (each ~10), let alone all 25 starts.
+    assert len(calls) <= 20
