@@ -11,6 +11,7 @@ residual RMS, and the growth exponents (slope of log time and log memory against
     python benchmarks/scaling.py --quick            # 0, 1k and 5k, for a quick look
     python benchmarks/scaling.py --cpu              # CPU time: positions × markers × joints
     python benchmarks/scaling.py --cpu-pair OLD     # before (an older tree) and after, alternately
+    ... --distortion none                           # either of those with pinhole cameras
 
 ``--cpu`` times the whole fit in CPU seconds (``time.process_time``, one BLAS thread: other
 processes on the machine barely change it) over a grid of trial sizes — positions per joint ×
@@ -161,8 +162,9 @@ def write(out: dict) -> None:
 CPU_GRID = [("rx90", k, m) for k in (9, 18, 36) for m in (4, 8, 16)] + [("panda", 9, 4), ("panda", 36, 16)]
 
 
-def cpu_grid(label: str, repeats: int = 3) -> dict:
-    """Calibration CPU seconds (best of ``repeats``) and held-out error over `CPU_GRID`."""
+def cpu_grid(label: str, repeats: int = 3, distortion: str = "auto") -> dict:
+    """Calibration CPU seconds (best of ``repeats``) and held-out error over `CPU_GRID`, with
+    ``calibrate``'s lens test (``distortion="auto"``, its default) or pinhole cameras ("none")."""
     limit_process_blas()
     import projkin
     from projkin.calibration import calibrate
@@ -173,29 +175,34 @@ def cpu_grid(label: str, repeats: int = 3) -> dict:
     for robot, k, m in CPU_GRID:
         scene = make_scene(robot, n_markers=m)
         trials = make_trials(scene, span=0.6, n_positions=k, sigma=0.1, rng=np.random.default_rng(0), truth=False)
-        calibrate(trials)  # warm caches and imports
+        calibrate(trials, distortion=distortion)  # warm caches and imports
         times = []
         for _ in range(repeats):
             t0 = time.process_time()
-            model = calibrate(trials)
+            model = calibrate(trials, distortion=distortion)
             times.append(time.process_time() - t0)
         err = held_out_errors(scene, model, n=100)
-        rows.append({"label": label, "robot": robot, "joints": scene.robot.n_joints, "positions": k, "markers": m,
+        rows.append({"label": label, "distortion": distortion, "robot": robot, "joints": scene.robot.n_joints, "positions": k, "markers": m,
                      "cpu_s": min(times), "residual_rms_px": float(model.residual_rms_px),
                      "held_out_median_px": float(np.median(err)), "held_out_p95_px": float(np.percentile(err, 95))})
-        print(f"[{label}] {robot} {k} × {m}: {min(times):.3f} s CPU, held-out median {np.median(err):.4f} px",
+        print(f"[{label}, {distortion}] {robot} {k} × {m}: {min(times):.3f} s CPU, held-out median {np.median(err):.4f} px",
               file=sys.stderr, flush=True)
     path = RESULTS / "calibration_cpu.json"
     old = json.loads(path.read_text()) if path.exists() else {"rows": []}
     out = {"machine": f"{platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}",
-           "rows": [r for r in old["rows"] if r["label"] != label] + rows,
+           "rows": [r for r in old["rows"] if _group(r) != (label, distortion)] + rows,
            "sources": {**old.get("sources", {}), label: str(Path(projkin.__file__).parent)},
-           "load_average": {**old.get("load_average", {}), label: list(os.getloadavg())}}
+           "load_average": {**old.get("load_average", {}), f"{label}, {distortion}": list(os.getloadavg())}}
     write_cpu(out)
     return out
 
 
-def cpu_one(robot: str, k: int, m: int, repeats: int = 3) -> dict:
+def _group(row: dict) -> tuple[str, str]:
+    """(label, lens mode) of a CPU row; rows from before the mode was recorded were pinhole."""
+    return row["label"], row.get("distortion", "none")
+
+
+def cpu_one(robot: str, k: int, m: int, repeats: int = 3, distortion: str = "auto") -> dict:
     """One grid point in this process (``--cpu-one``): best CPU seconds of ``repeats`` fits."""
     limit_process_blas()
     from projkin.calibration import calibrate
@@ -204,17 +211,17 @@ def cpu_one(robot: str, k: int, m: int, repeats: int = 3) -> dict:
 
     scene = make_scene(robot, n_markers=m)
     trials = make_trials(scene, span=0.6, n_positions=k, sigma=0.1, rng=np.random.default_rng(0), truth=False)
-    calibrate(trials)
+    calibrate(trials, distortion=distortion)
     times = []
     for _ in range(repeats):
         t0 = time.process_time()
-        model = calibrate(trials)
+        model = calibrate(trials, distortion=distortion)
         times.append(time.process_time() - t0)
     return {"robot": robot, "positions": k, "markers": m, "cpu_s": min(times),
             "residual_rms_px": float(model.residual_rms_px)}
 
 
-def cpu_pair(old_tree: str, rounds: int = 3) -> dict:
+def cpu_pair(old_tree: str, rounds: int = 3, distortion: str = "auto") -> dict:
     """Before (projkin from ``old_tree``) and after (this checkout) alternately, a fresh process
     per fit size and round, so the machine's load at the time weighs on both alike."""
     sizes = [("rx90", 9, 4), ("rx90", 36, 16)]
@@ -225,18 +232,20 @@ def cpu_pair(old_tree: str, rounds: int = 3) -> dict:
             if path:
                 env["PYTHONPATH"] = path
             for robot, k, m in sizes:
-                out = subprocess.run([sys.executable, __file__, "--cpu-one", robot, str(k), str(m)], env=env,
+                out = subprocess.run([sys.executable, __file__, "--cpu-one", robot, str(k), str(m),
+                                      "--distortion", distortion], env=env,
                                      capture_output=True, text=True, cwd=ROOT, check=True)
                 row = json.loads(out.stdout.strip().splitlines()[-1])
                 rows.setdefault((label, robot, k, m), []).append(row["cpu_s"])
                 print(f"round {r}: {label} {robot} {k} × {m}: {row['cpu_s']:.3f} s", file=sys.stderr, flush=True)
-    res = {"load_average_end": list(os.getloadavg()), "rounds": rounds,
+    res = {"load_average_end": list(os.getloadavg()), "rounds": rounds, "distortion": distortion,
            "rows": [{"label": lab, "robot": rb, "positions": k, "markers": m, "cpu_s_best": min(v), "cpu_s_all": v}
                     for (lab, rb, k, m), v in rows.items()]}
     lines = ["# Calibration CPU time, before and after, measured alternately", "",
              f"`python benchmarks/scaling.py --cpu-pair OLD_TREE`: {rounds} rounds, each running the before and "
              "the after code in fresh processes one after the other (best of 3 fits each, one BLAS thread, "
-             "`time.process_time`), σ = 0.1 px, default rig. 1-min load average at the end: "
+             "`time.process_time`), σ = 0.1 px, default rig, "
+             f"`calibrate(distortion={distortion!r})`. 1-min load average at the end: "
              f"{res['load_average_end'][0]:.1f}.", "",
              "| arm | positions per joint | markers | before: best [s] | after: best [s] | after / before | "
              "all rounds before / after [s] |", "|---|---:|---:|---:|---:|---:|---|"]
@@ -246,8 +255,9 @@ def cpu_pair(old_tree: str, rounds: int = 3) -> dict:
                      f"{', '.join(f'{v:.2f}' for v in b)} / {', '.join(f'{v:.2f}' for v in a)} |")
     text = "\n".join(lines) + "\n"
     print(text)
-    (RESULTS / "calibration_cpu_pair.md").write_text(text)
-    (RESULTS / "calibration_cpu_pair.json").write_text(json.dumps(res, indent=1) + "\n")
+    stem = "calibration_cpu_pair" if distortion == "auto" else f"calibration_cpu_pair_{distortion}"
+    (RESULTS / f"{stem}.md").write_text(text)
+    (RESULTS / f"{stem}.json").write_text(json.dumps(res, indent=1) + "\n")
     return res
 
 
@@ -263,16 +273,16 @@ def cpu_exponents(rows: list[dict]) -> dict:
 
 
 def write_cpu(out: dict) -> None:
-    labels = list(dict.fromkeys(r["label"] for r in out["rows"]))
-    by = {(r["label"], r["robot"], r["positions"], r["markers"]): r for r in out["rows"]}
+    labels = list(dict.fromkeys(_group(r) for r in out["rows"]))
+    by = {(_group(r), r["robot"], r["positions"], r["markers"]): r for r in out["rows"]}
     keys = list(dict.fromkeys((r["robot"], r["joints"], r["positions"], r["markers"]) for r in out["rows"]))
     lines = ["# Calibration CPU time: positions × markers × joints", "",
-             "`python benchmarks/scaling.py --cpu`: `calibrate` with its defaults on simulated trial motions "
+             "`python benchmarks/scaling.py --cpu [--distortion auto|none]`: `calibrate` on simulated trial motions "
              "(σ = 0.1 px, ±0.6 rad, default rig), CPU seconds (`time.process_time`, best of 3, one BLAS thread); "
              "held-out: median pixel error of 100 random configurations within ±0.5 rad against the noise-free "
              f"simulator. Machine: {out['machine']}.", "",
              "| arm | joints | positions per joint | markers | " + " | ".join(
-                 f"{lab}: CPU [s] | {lab}: held-out median [px]" for lab in labels) + " |",
+                 f"{lab}, {mode}: CPU [s] | {lab}, {mode}: held-out median [px]" for lab, mode in labels) + " |",
              "|---|---:|---:|---:|" + "---:|---:|" * len(labels)]
     for robot, n, k, m in keys:
         cells = []
@@ -288,10 +298,10 @@ def write_cpu(out: dict) -> None:
     lines += ["", "Growth exponents (least squares of log CPU time against log positions, log markers and log "
                   "joints over the rows; 1 = linear; the joints' exponent compares two different arms, 6 and 7 "
                   "joints, so it mixes the arm with the count):", ""]
-    for lab in labels:
-        ex = cpu_exponents([r for r in out["rows"] if r["label"] == lab])
+    for lab, mode in labels:
+        ex = cpu_exponents([r for r in out["rows"] if _group(r) == (lab, mode)])
         if ex:
-            lines.append(f"- {lab}: positions **{ex['positions']:.2f}**, markers **{ex['markers']:.2f}**, "
+            lines.append(f"- {lab}, {mode}: positions **{ex['positions']:.2f}**, markers **{ex['markers']:.2f}**, "
                          f"joints **{ex['joints']:.2f}**")
     text = "\n".join(lines) + "\n"
     print(text)
@@ -313,15 +323,17 @@ if __name__ == "__main__":
     p.add_argument("--cpu-pair", metavar="OLD_TREE", default=None,
                    help="before (projkin imported from OLD_TREE) and after, alternately, at 6×9×4 and 6×36×16")
     p.add_argument("--cpu-one", nargs=3, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--distortion", choices=("auto", "none"), default="auto",
+                   help="lens mode of --cpu, --cpu-pair: calibrate's default lens test, or pinhole cameras")
     a = p.parse_args()
     if a.cpu_one:
-        print(json.dumps(cpu_one(a.cpu_one[0], int(a.cpu_one[1]), int(a.cpu_one[2]))))
+        print(json.dumps(cpu_one(a.cpu_one[0], int(a.cpu_one[1]), int(a.cpu_one[2]), distortion=a.distortion)))
     elif a.cpu_pair:
-        cpu_pair(a.cpu_pair)
+        cpu_pair(a.cpu_pair, distortion=a.distortion)
     elif a.cpu and a.render:
         write_cpu(json.loads((RESULTS / "calibration_cpu.json").read_text()))
     elif a.cpu:
-        cpu_grid(a.label)
+        cpu_grid(a.label, distortion=a.distortion)
     elif a.render:
         write(json.loads((RESULTS / "scaling.json").read_text()))
     elif a.child is not None:
