@@ -95,8 +95,10 @@ def image_jacobian(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, n
     return image_jacobian_of(chain_constants(model), q)
 
 
-def image_jacobian_of(c: ChainConstants, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`image_jacobian` from a model's `ChainConstants` (a solver's loop fetches them once)."""
+def image_jacobian_of(c: ChainConstants, q: np.ndarray, depths: bool = False) -> tuple[np.ndarray, ...]:
+    """`image_jacobian` from a model's `ChainConstants` (a solver's loop fetches them once); with
+    ``depths`` also each marker's projective depth (..., 2, M) in each camera (the third
+    coordinate of P M(q): `predict`'s test for a marker behind a camera)."""
     # The servo and its IK call this ~10 times a period: every product is a batched matmul over
     # joints, configurations and markers, joint-first (contiguous per joint).
     n = c.ops.shape[0]
@@ -115,4 +117,5 @@ def image_jacobian_of(c: ChainConstants, q: np.ndarray) -> tuple[np.ndarray, np.
     # J_G (eq 22) applied without forming it: (P J_H)_{u,v} - (u, v) (P J_H)_w, over w.
     J = (PJ[..., :2, :] - uv * PJ[..., 2:, :]) / w  # (n, ..., 2, 2, M)
     k = len(batch)  # (n, ..., c, uv, M) → (..., c, M, uv, n) in one view
-    return J.transpose(tuple(range(1, k + 1)) + (k + 1, k + 3, k + 2, 0)), uv.swapaxes(-1, -2)
+    out = J.transpose(tuple(range(1, k + 1)) + (k + 1, k + 3, k + 2, 0)), uv.swapaxes(-1, -2)
+    return out + (w[..., 0, :],) if depths else out

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .jacobian import image_jacobian
+from .jacobian import image_jacobian_of
 from .image_ik import nearest_solution, solve_image_ik, solve_image_ik_multistart
 from .camera import lenses_of
 from .latency import MotionResponse
@@ -269,6 +269,7 @@ class Servo:
     _response: MotionResponse | None = field(default=None, repr=False)
     _path: list = field(default_factory=list, repr=False)
     _goal_images: tuple | None = field(default=None, repr=False)
+    _next_images: tuple | None = field(default=None, repr=False)
 
     def __post_init__(self):
         self._response = MotionResponse(self.config.dt, fixed_lag=self.config.latency_periods)
@@ -333,7 +334,11 @@ class Servo:
             if not self._path or np.linalg.norm(q - self._path[-1]) > 1e-3:
                 self._path.append(q.copy())
         s_now = np.stack([left, right])
-        dev = self._innovation(q, s_now)  # (2, M), NaN where unseen
+        # The model at the reading, once: the innovation test, the Jacobian and the step use it.
+        c = chain_constants(self.model)
+        J, s_model, depth = image_jacobian_of(c, q, depths=True)  # (2, M, 2, n), (2, M, 2), (2, M)
+        s_pred = np.where((depth * c.sign <= 0)[..., None], np.nan, s_model)  # as `predict`: NaN behind
+        dev = self._innovation(q, s_now, (c, s_pred))  # (2, M), NaN where unseen
         jumped = np.nan_to_num(dev, nan=0.0) > cfg.jump_px
         if jumped.any():
             n_jump = jumped.sum(axis=1)
@@ -347,11 +352,10 @@ class Servo:
             left, right = s_now
             e, used, rms = image_error(left, right, self.target_left, self.target_right)
             n_vis = (int(used[0].sum()), int(used[1].sum()))
-        self._last = (q.copy(), s_now)
+        self._last = (q.copy(), s_now, (c, s_pred))
         self.last_error_px = rms
         if rms < cfg.tol_px:
             return ServoCommand(zero, rms, True, reason="converged", n_visible=n_vis)
-        J, s_model = image_jacobian(self.model, q)  # (2, M, 2, n), (2, M, 2)
         Jv = J[used].reshape(-1, n)
         ev = e[used].reshape(-1)
         J_pinv, cond = damped_pinv(Jv, cfg.damping_threshold)
@@ -443,8 +447,15 @@ class Servo:
         lo = margin - 0.5
         hi = np.array([w - 1 - lo, h - 1 - lo])
 
+        known = self._next_images  # the line search's prediction of this very step, if it made one
+        self._next_images = None
+
         def predicted(dq):
-            return measured(s_now + (np.stack(predict(self.model, q + dq)) - s_model))[seen]  # (k, 2)
+            if known is not None and np.array_equal(known[0], q) and np.array_equal(cfg.dt * known[1], dq):
+                images = known[2]
+            else:
+                images = np.stack(predict(self.model, q + dq))
+            return measured(s_now + (images - s_model))[seen]  # (k, 2)
 
         def slack(dq):
             p = predicted(dq)
@@ -483,24 +494,26 @@ class Servo:
             dq = np.zeros_like(q)
         return safe_command(q, dq / cfg.dt, cfg.dt, None, cfg.q_lower, cfg.q_upper), False  # the cap comes last
 
-    def _innovation(self, q: np.ndarray, s_now: np.ndarray) -> np.ndarray:
+    def _innovation(self, q: np.ndarray, s_now: np.ndarray, model_at_q) -> np.ndarray:
         """(2, M) px deviation of each marker image from what the model expects (NaN: unseen).
 
         The smaller of: the measured image motion since the last accepted step against the
         motion the model predicts from the joint readings (robust to a model's absolute error),
         and the image against the model's prediction at q (robust to a corrupted reference).
         Before the first accepted step only the latter (a mislabelled first image must not
-        become the reference). 0 right after `accept_images()`.
+        become the reference). 0 right after `accept_images()`. ``model_at_q``: (chain constants,
+        the model's prediction at q); the last period's is reused for its reading while the
+        model is the same.
         """
         seen = np.isfinite(s_now).all(-1)
         if self._accept_next:
             self._accept_next = False
             return np.where(seen, 0.0, np.nan)
-        if self._last is None:
-            s_model = np.stack(predict(self.model, q))
-        else:  # both predictions in one batched call
-            q_prev, s_prev = self._last
-            s_model, s_model_prev = np.stack(predict(self.model, np.stack([q, q_prev])), axis=1)
+        c, s_model = model_at_q
+        if self._last is not None:
+            q_prev, s_prev, (c_prev, s_model_prev) = self._last
+            if c_prev is not c:
+                s_model_prev = np.stack(predict(self.model, q_prev))
         dev = np.linalg.norm(s_now - s_model, axis=-1)
         if self._last is not None:
             moved = (s_now - s_prev) - (s_model - s_model_prev)
@@ -606,7 +619,10 @@ class Servo:
         with np.errstate(invalid="ignore"):
             descends = np.flatnonzero(np.sum(e_pred[:, used] ** 2, axis=(1, 2)) < e0)
         if descends.size:
-            return steps[descends[0]], True
+            k = descends[0]
+            # The model's images after that step, for the in-view check of the same step.
+            self._next_images = (q.copy(), steps[k].copy(), np.stack([left[k], right[k]]))
+            return steps[k], True
         return 0.5 * steps[-1], False
 
 
