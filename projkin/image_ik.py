@@ -85,7 +85,9 @@ def solve_image_ik_batch(
 
     Each start follows exactly the iterations it would alone: a trust-region Levenberg–Marquardt
     whose trial steps are evaluated one per pass (a rejected step raises that start's damping
-    for the next pass).
+    for the next pass). `solve_image_ik` is the same algorithm written for one start: the servo's
+    warm solve every period, where the masks' bookkeeping would cost 1.6× its time (tests check
+    that the two agree start by start).
 
     Args:
         q_starts: (K, n) start configurations.
