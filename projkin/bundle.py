@@ -32,10 +32,12 @@ from .projective_rotation import chart_derivatives
 # samples, the same minimum).
 LARGE_PROBLEM_RESIDUALS = 8_000
 CHUNK_SAMPLES = 1024
-# A solve stops once an iteration lowers the cost by less than this many noise variances in
-# all (χ²/2 units: the cost of N residuals at noise level σ is about N σ²/2, one standard error
-# on one parameter costs σ²/2): a decrease the data cannot tell from zero. As a relative
-# tolerance that is NOISE_FLOOR_CHI2 / N, scale-free in σ.
+# The calibration's chain steps stop once an iteration lowers the cost by less than this many
+# noise variances in all (χ²/2 units: the cost of N residuals at noise level σ is about N σ²/2,
+# one standard error on one parameter costs σ²/2): a decrease the data cannot tell from zero.
+# As a relative tolerance that is NOISE_FLOOR_CHI2 / N, scale-free in σ. Solves whose costs pick
+# one candidate among several (step 1's initialisations) converge fully: there a knife-edge
+# choice can change the basin the whole fit ends in.
 NOISE_FLOOR_CHI2 = 1e-3
 CHART_STEP_DONE = 1e-4
 
@@ -373,6 +375,7 @@ def solve(
     rounds: int = 3,
     on_eval: Callable[[], None] | None = None,
     chart_bound: float = 0.5,
+    noise_floor: float | None = None,
 ) -> ChainProblem:
     """Minimise the pixel residuals of a chain problem in place (LM / TRF with robust loss).
 
@@ -381,6 +384,9 @@ def solve(
     that makes an operator's frame H_J degenerate is undone: a projective rotation's H_J is a
     rigid frame seen through the one fixed H_PE, so its conditioning cannot explode, while
     degenerate operators can still mimic short arcs of a trial motion.
+
+    ``noise_floor`` (χ² units, e.g. `NOISE_FLOOR_CHI2`): stop once an iteration lowers the cost
+    by less than that many noise variances in all; None: converge fully (relative 1e-12).
     """
     n_op = problem.n_op
     lower = np.full(problem.n_params, -np.inf)
@@ -388,7 +394,8 @@ def solve(
     lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
     cond0 = _frame_conditioning(problem)
     rho = _data_only_loss(loss, problem.obs.size) if problem.n_quadric and loss != "linear" else loss
-    ftol = max(1e-12, NOISE_FLOOR_CHI2 / max(2.0 * float(np.count_nonzero(problem.weights)), 1.0))
+    ftol = 1e-12 if noise_floor is None else \
+        max(1e-12, noise_floor / max(2.0 * float(np.count_nonzero(problem.weights)), 1.0))
     for _ in range(rounds):
         cache: dict = {}
 

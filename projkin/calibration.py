@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from . import stereo
-from .bundle import ChainProblem, common_quadric, rank_report, solve
+from .bundle import NOISE_FLOOR_CHI2, ChainProblem, common_quadric, rank_report, solve
 from .joints import KINDS, JointKind, check_joint_types
 from .kinematics import forward, operators_at_zero
 from .model import JointReport, ProjectiveModel
@@ -304,7 +304,9 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
                          free_joints=list(range(n)), free_markers=False, rigidity=rigidity,
                          quadric=_robust_quadric(ops_Q, types) if rigidity > 0 else None,
                          joint_types=types)
-    solve(chain, loss="soft_l1", f_scale=1.0, max_nfev=50)
+    # Steps 2 and 3 stop at the noise floor (bundle.NOISE_FLOOR_CHI2); step 1's candidates
+    # converge fully: their costs are compared, and a knife-edge choice among them changes the basin.
+    solve(chain, loss="soft_l1", f_scale=1.0, max_nfev=50, noise_floor=NOISE_FLOOR_CHI2)
 
     # --- Step 3 (eq 28): markers free, robust, then outliers out and a least-squares pass ----
     report("step 3: chain and markers free", at(0.6))
@@ -312,7 +314,7 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
                          markers=chain.markers, free_joints=list(range(n)), free_markers=True,
                          rigidity=rigidity, quadric=chain.quadric, joint_types=types)
     if loss != "linear":
-        solve(chain, loss=loss, f_scale=1.0, max_nfev=100)
+        solve(chain, loss=loss, f_scale=1.0, max_nfev=100, noise_floor=NOISE_FLOOR_CHI2)
     report("step 3: final least-squares pass", at(0.85))
     # The right camera's epipolar parameters join only the last pass, from a converged chain:
     # freed earlier, they let a poorly initialised joint drag the frame into a wrong basin.
@@ -330,7 +332,8 @@ def _reject_and_polish(chain: ChainProblem, outlier_sigmas: float) -> tuple[np.n
     threshold = max(outlier_sigmas * sigma, 1e-3)
     rejected = seen & (err > threshold)
     chain.weights = (seen & ~rejected).astype(float)
-    solve(chain, loss="linear", max_nfev=100)
+    # To the noise floor: what it leaves moves the lens test's likelihood ratio by ~1e-4.
+    solve(chain, loss="linear", max_nfev=100, noise_floor=NOISE_FLOOR_CHI2)
     return rejected, threshold
 
 
