@@ -19,6 +19,8 @@ from __future__ import annotations
 from dataclasses import replace
 from typing import Callable
 
+import time
+
 import numpy as np
 import viser
 import viser.uplot
@@ -34,6 +36,7 @@ from app.lab_state import (
     LabSettings,
     Phase,
 )
+from app.lab_worker import Encoded, RemoteImages
 from app.lessons import LESSONS, LessonLog, step_markdown
 from app.render import compose
 from projkin.servo import ServoConfig
@@ -512,22 +515,46 @@ class LabGui:
             self._last[key] = value
             setattr(handle, attr, value)
 
+    def _display_overlays(self) -> tuple[list, list]:
+        """Per camera, what the display image shows (overlays, with the servo run's trail up to
+        the period shown) and its zoom window (None: the whole image)."""
+        st = self.lab.state
+        log = st.log
+        overlays = self.overlays.overlays(self.options)
+        if log.detections and st.phase != Phase.TRIALS:
+            k = len(log.detections) if st.view_index is None else st.view_index + 1
+            trail = np.stack(log.detections[:k])  # (K, 2, M, 2)
+            for c, ov in enumerate(overlays):
+                ov.trails = list(ov.trails) + [trail[:, c]]
+                if st.view_index is not None:
+                    ov.caption = f"{ov.caption}  |  replay: period {st.view_index + 1} of {log.iterations}"
+        rois = [self.overlays.roi(c) if self.options.zoom else None for c in range(2)]
+        return overlays, rois
+
     def render_images(self) -> list[np.ndarray]:
         """Display images with overlays, and the servo run's trail up to the period shown."""
         st = self.lab.state
-        log = st.log
-        if st.frame is None or not log.detections or st.phase == Phase.TRIALS:
+        if st.frame is None:
             return self.hand.decorate(self.overlays.display_images(self.options))
-        k = len(log.detections) if st.view_index is None else st.view_index + 1
-        trail = np.stack(log.detections[:k])  # (K, 2, M, 2)
-        out = []
-        for c, ov in enumerate(self.overlays.overlays(self.options)):
-            ov.trails = list(ov.trails) + [trail[:, c]]
-            if st.view_index is not None:
-                ov.caption = f"{ov.caption}  |  replay: period {st.view_index + 1} of {log.iterations}"
-            roi = self.overlays.roi(c) if self.options.zoom else None
-            out.append(compose(st.frame.images[c], ov, scale=self.options.scale, roi=roi))
-        return self.hand.decorate(out)
+        overlays, rois = self._display_overlays()
+        return self.hand.decorate([compose(st.frame.images[c], ov, scale=self.options.scale, roi=rois[c])
+                                   for c, ov in enumerate(overlays)])
+
+    def render_encoded(self, texture: bool) -> tuple[list[Encoded], list[Encoded] | None] | None:
+        """The display images composed and JPEG-encoded in the image worker that holds the
+        frame's pixels (``app.lab_worker``), and their frustum textures when ``texture``; None
+        when they are drawn here (:meth:`render_images`): no worker, or hand-set target picks
+        drawn over them."""
+        st = self.lab.state
+        frame = st.frame
+        if frame is None or not isinstance(frame.images, RemoteImages):
+            return None
+        tools = self.lab.target_tools
+        if st.model is not None and (tools.pick_camera is not None or tools.moved_px is not None):
+            return None  # TargetsGui.decorate draws the picks on the images: here
+        self.hand.decorate([])  # the zoom windows the picks map through (nothing to draw)
+        overlays, rois = self._display_overlays()
+        return frame.images.pixels.display(frame.images, overlays, self.options.scale, rois, texture)
 
     def disabled_reasons(self) -> dict[str, str]:
         """Why each disabled button is disabled (empty for an enabled one), in words."""
@@ -631,8 +658,12 @@ class LabGui:
         self._set("h_lnext", self.lesson_next, "hint", "Disabled: this is the last step"
                   if step == len(LESSONS[k].steps) - 1 else None)
         if images is not None:
-            self.img_left.image = images[0]
-            self.img_right.image = images[1]
+            for handle, image in zip((self.img_left, self.img_right), images):
+                if isinstance(image, Encoded):  # encoded in the image worker: sent as they are
+                    handle._format = "jpeg"
+                    handle._data = image.data
+                else:
+                    handle.image = image
 
     def _table_md(self) -> str:
         st = self.lab.state
@@ -692,6 +723,14 @@ class LabGui:
         n = log.iterations if st.view_index is None else min(st.view_index + 1, log.iterations)
         if self._last.get("plot_n") == n and self._last.get("plot_log") is log:
             return
+        # While the servo runs, the plots (whole curves, resent each time) follow at
+        # PLOT_PERIOD_S: the arm and the images show every period; the curves are complete at
+        # the run's end, and a replay follows the timeline at once.
+        now = time.monotonic()
+        if (st.phase == Phase.SERVOING and self._last.get("plot_log") is log
+                and now - self._last.get("plot_t", 0.0) < PLOT_PERIOD_S):
+            return
+        self._last["plot_t"] = now
         self._last["plot_n"], self._last["plot_log"] = n, log
         if n == 0:
             x = np.zeros(1)
@@ -713,6 +752,8 @@ class LabGui:
         self.plot_joints.data = (x,) + tuple(Q[:, i] for i in range(Q.shape[1]))
 
 
+#: While the servo runs, the plots are redrawn at most this often (s): 4 Hz.
+PLOT_PERIOD_S = 0.25
 #: The servo's convergence threshold (RMS image error), drawn as a line on the error plots.
 TOL_PX = ServoConfig().tol_px
 _LOG_Y = {"x": {"time": False, "auto": True}, "y": {"distr": 3, "log": 10}}

@@ -235,6 +235,10 @@ class Lab:
     #: GUI sets it: a quarter of the pixels, the plate still at full resolution).
     render_background_scale: float = 1.0
 
+    #: Flat images made in a worker process (:class:`app.lab_worker.LabPixels`): the server sets
+    #: it; None draws them here (scripted runs, tests).
+    pixels = None
+
     def _renderer_key(self) -> tuple:
         return self.renderer_kind, self.render_samples, self.render_background_scale
 
@@ -310,7 +314,7 @@ class Lab:
                 W, H = self.image_size
                 images = [cv2.resize(im, (W, H), interpolation=cv2.INTER_LINEAR) for im in images]
             images = np.stack(images)
-        else:
+        elif self.pixels is None:
             arm = self.arm_polyline(q)
             images = np.stack([
                 render_view(v, X, arm_points_world=arm, config=self.render_config,
@@ -327,6 +331,14 @@ class Lab:
             windows = predictions
             if not np.isfinite(windows).all():
                 windows = np.where(np.isfinite(windows), windows, self.scene.rig.project(X))
+        if not realistic and self.pixels is not None:
+            # Flat images drawn and searched in a worker process (app.lab_worker): they stay
+            # there, for the display images (Frame.images copies them out when read).
+            detections, images = self.pixels.capture(self.views, self.render_config, self.detector,
+                                                     self.state.settings.seed, X, self.arm_polyline(q),
+                                                     self.state.settings.sigma_px, np.asarray(windows, float))
+            return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions,
+                         markers_world=X)
         if realistic:  # shaded discs: perspective-corrected centres (one plate, docs/method.md §7)
             detections = np.stack([
                 detect_discs(images[c], windows[c], replace(self.detector, threshold=local_threshold(
@@ -1163,6 +1175,9 @@ class Lab:
         self.state.version += 1
 
     def close(self) -> None:
+        if self.pixels is not None:
+            self.pixels.close()
+            self.pixels = None
         if getattr(self, "renderer", None) is not None:
             on_gl_thread(self.renderer.close)
         self._cancel_fit()

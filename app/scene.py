@@ -21,6 +21,7 @@ import viser
 
 from app.align import apply_h, line_segment
 from app.lab import Lab
+from app.lab_worker import Encoded
 from projkin.kinematics import markers_at, operators_at
 from projkin.projective_rotation import axis_line
 from projkin.stereo import triangulate
@@ -254,7 +255,11 @@ class LabScene:
         self.plate_node.wxyz, self.plate_node.position = _pose(T_flange @ lab.scene.plate.T_flange_plate)
         if frame_images is not None:
             for f, img in zip(self._frustums, frame_images):
-                f.image = img
+                if isinstance(img, Encoded):  # encoded in the image worker: sent as they are
+                    f._format = "jpeg"
+                    f._image_data = img.data
+                else:
+                    f.image = img
         self._update_true_axes(q)
         self._update_metric_axes(q)
         self._update_projective(q)

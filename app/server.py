@@ -31,6 +31,7 @@ from app.fit_pool import FitPool
 from app.gui import LabGui
 from app.lab import Lab
 from app.lab_state import LabSettings, Phase
+from app.lab_worker import PixelWorkers
 from app.scene import LabScene, default_camera_pose, framed_camera_pose
 
 #: Frustum textures are refreshed at most this often while a lab is busy (seconds).
@@ -82,14 +83,18 @@ class LabServer:
         presenter: one lab for everyone: the first browser drives, the others watch.
         grace_s: how long a lab whose browser left is kept for a reconnect.
         fit_workers: fits running at the same time (the shared pool; the rest queue).
-        loop_workers: labs stepped at the same time within one loop iteration (rendering,
-            detection and image encoding release the GIL for much of their time).
+        loop_workers: labs stepped at the same time within one loop iteration (while one waits
+            for its image worker, the others run).
+        pixel_workers: processes drawing the labs' flat images, detecting their markers and
+            encoding their display images, off this process's interpreter lock
+            (:mod:`app.lab_worker`; None: one per core; 0: all in this process).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, settings: LabSettings | None = None,
                  *, animate: int = 3, rate_hz: float = 25.0, verbose: bool = True, max_labs: int = 32,
                  presenter: bool = False, grace_s: float = 120.0, fit_workers: int = 1,
-                 loop_workers: int = 2, renderer: str | None = None) -> None:
+                 loop_workers: int = 4, renderer: str | None = None,
+                 pixel_workers: int | None = None) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")
         if not grace_s >= 0:
@@ -102,6 +107,7 @@ class LabServer:
         self.presenter = bool(presenter)
         self.grace_s = float(grace_s)
         self.pool = FitPool(fit_workers)
+        self.pixels = None if pixel_workers == 0 else PixelWorkers(pixel_workers)
         self._steppers = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, int(loop_workers)),
                                                                thread_name_prefix="lab-step")
         self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
@@ -171,7 +177,10 @@ class LabServer:
         return live[0]
 
     def _new_lab(self) -> Lab:
-        return Lab(replace(self.settings), animate=self.animate, pool=self.pool, paced=True, renderer=self.renderer)
+        lab = Lab(replace(self.settings), animate=self.animate, pool=self.pool, paced=True, renderer=self.renderer)
+        if self.pixels is not None:
+            lab.pixels = self.pixels.lab()
+        return lab
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         # Runs on Viser's thread pool: building a lab's scene and GUI never stalls the loop.
@@ -361,15 +370,20 @@ class LabServer:
     def _send_update(self, s: LabSession, gui=None, scene=None, api=None) -> None:
         gui, scene, api = gui or s.gui, scene or s.scene, api or s.api
         s.version = s.lab.state.version
-        images = gui.render_images()
         # Frustum textures: the same pictures, smaller (they are a few centimetres in the scene),
         # at most twice a second while busy: encoding them at every servo period costs more than
         # anyone sees. Once the lab is idle again the last picture always goes out.
         now = time.perf_counter()
-        small = None
-        if s.lab.state.phase not in _BUSY or now - s.texture_t >= FRUSTUM_TEXTURE_PERIOD_S:
-            small = [img[::2, ::2] for img in images]
+        texture = s.lab.state.phase not in _BUSY or now - s.texture_t >= FRUSTUM_TEXTURE_PERIOD_S
+        if texture:
             s.texture_t = now
+        # Flat images live in an image worker: composed and encoded there (app.lab_worker).
+        encoded = gui.render_encoded(texture)
+        if encoded is not None:
+            images, small = encoded
+        else:
+            images = gui.render_images()
+            small = [img[::2, ::2] for img in images] if texture else None
         with api.atomic():
             scene.update(small)
             gui.update(images)
@@ -429,6 +443,8 @@ class LabServer:
                 s.lab.close()
         self.pool.shutdown()
         self._steppers.shutdown(wait=False, cancel_futures=True)
+        if self.pixels is not None:
+            self.pixels.shutdown()
         self.server.stop()
 
 

@@ -52,9 +52,12 @@ TARGET_CLIENT_HZ = 10.0  # part 2: each servoing browser at the plant's 10 Hz
 CORES = 2  # the machine the class server is sized for
 
 
-def cpu_seconds() -> float:
+def cpu_seconds(srv: LabServer | None = None) -> float:
+    """CPU seconds of this process, and of the server's image workers when ``srv`` is given
+    (the scripted browsers' process is not counted)."""
     r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
+    workers = srv.pixels.cpu_seconds() if srv is not None and srv.pixels is not None else 0.0
+    return r.ru_utime + r.ru_stime + workers
 
 
 def wait(predicate, timeout: float, what: str) -> None:
@@ -160,7 +163,7 @@ def bench_one(robot: str, steps: int, renderer: str = "flat") -> dict:
         parts = {"servo step (render + detect + control)": [], "display images": [],
                  "scene update": [], "GUI update (images, plots)": [], "total": []}
         b0 = sum(fleet.bytes())
-        t_all, c_all = time.perf_counter(), cpu_seconds()
+        t_all, c_all, s_all = time.perf_counter(), cpu_seconds(srv), cpu_seconds()
         for _ in range(steps):
             if lab.state.phase != Phase.SERVOING:
                 lab.push(CommandKind.RANDOM_TARGET)
@@ -169,8 +172,12 @@ def bench_one(robot: str, steps: int, renderer: str = "flat") -> dict:
             t0 = time.thread_time()
             lab.tick()
             t1 = time.thread_time()
-            images = gui.render_images()
-            small = [img[::2, ::2] for img in images]
+            encoded = gui.render_encoded(True)
+            if encoded is not None:  # composed and encoded in the image worker
+                images, small = encoded
+            else:
+                images = gui.render_images()
+                small = [img[::2, ::2] for img in images]
             t2 = time.thread_time()
             with api.atomic():
                 scene.update(small)
@@ -181,7 +188,7 @@ def bench_one(robot: str, steps: int, renderer: str = "flat") -> dict:
             srv._deliver(s)
             for key, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
                 parts[key].append(dt)
-        wall, cpu = time.perf_counter() - t_all, cpu_seconds() - c_all
+        wall, cpu, own = time.perf_counter() - t_all, cpu_seconds(srv) - c_all, cpu_seconds() - s_all
         time.sleep(0.3)  # let the reader catch up before counting bytes
         return {
             "robot": robot,
@@ -189,6 +196,7 @@ def bench_one(robot: str, steps: int, renderer: str = "flat") -> dict:
             "steps": steps,
             "updates_per_s": steps / wall,
             "cpu_ms_per_update": 1e3 * cpu / steps,
+            "server_cpu_ms_per_update": 1e3 * own / steps,  # the server process alone (no workers)
             "quiet_updates_per_s": CORES * steps / cpu,
             "ms": {k: (1e3 * np.mean(v), 1e3 * np.percentile(v, 95)) for k, v in parts.items()},
             "mb_per_s": (sum(fleet.bytes()) - b0) / wall / 1e6,
@@ -214,9 +222,9 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
         time.sleep(1.0)  # first updates out
 
         # Idle: nobody presses anything.
-        c0, w0 = cpu_seconds(), time.perf_counter()
+        c0, w0 = cpu_seconds(srv), time.perf_counter()
         time.sleep(seconds)
-        idle_cpu = (cpu_seconds() - c0) / (time.perf_counter() - w0)
+        idle_cpu = (cpu_seconds(srv) - c0) / (time.perf_counter() - w0)
 
         # A model for every lab (one real fit, shared), then k labs servo at 1×.
         src = sessions[0].lab
@@ -260,10 +268,10 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
         u0 = [s.updates for s in servo]
         p0 = [s.lab.state.log.iterations for s in servo]
         b0 = sum(fleet.bytes())
-        c0, w0 = cpu_seconds(), time.perf_counter()
+        c0, s0, w0 = cpu_seconds(srv), cpu_seconds(), time.perf_counter()
         time.sleep(seconds)
         wall = time.perf_counter() - w0
-        cpu = cpu_seconds() - c0
+        cpu, own = cpu_seconds(srv) - c0, cpu_seconds() - s0
         n_updates = sum(s.updates for s in servo) - sum(u0)
         still = sum(s.lab.state.phase == Phase.SERVOING for s in servo)
         # Rates of the labs that servoed through the whole window (a realistic run can stop early:
@@ -277,11 +285,15 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
             s.lab.push(CommandKind.STOP_SERVO)
         time.sleep(0.5)
         cpu_ms = 1e3 * cpu / max(n_updates, 1)
+        own_ms = 1e3 * own / max(n_updates, 1)
         out = {
             "clients": n_clients, "servoing": n_servo, "renderer": renderer, "connect_s": connect_s,
             "idle_cpu_cores": idle_cpu, "servo_cpu_cores": cpu / wall,
             "cpu_ms_per_update": cpu_ms,
-            "quiet_updates_per_s_per_client": CORES / (cpu_ms / 1e3) / n_servo,
+            "server_cpu_ms_per_update": own_ms, "server_cpu_cores": own / wall,
+            # Both limits: the machine's cores (all processes), and the server process's
+            # interpreter lock (at most one core of its Python, counted as if all of it were).
+            "quiet_updates_per_s_per_client": min(CORES / (cpu_ms / 1e3), 1.0 / (own_ms / 1e3)) / n_servo,
             "updates_per_s": {"min": min(rates), "median": float(np.median(rates)), "max": max(rates)},
             "servo_periods_per_s": {"min": min(periods), "median": float(np.median(periods))},
             "still_servoing": still, "image_levels": dict(levels),

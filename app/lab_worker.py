@@ -1,0 +1,323 @@
+"""The labs' pixel work in worker processes: flat camera images, marker detection, display images
+with overlays and their JPEG encoding, off the server's interpreter lock.
+
+The browser lab is one Python process: with a class servoing, its interpreter lock, not the
+cores, limits the updates it sends. The work on pixels (drawing two 1024×768 measurement images,
+detecting the markers in them, composing the display images, encoding them as JPEG) is a third
+of an update's CPU and needs no lab state beyond a few small arrays, so it runs here, one process
+per core. Only small messages cross: marker and arm points in, detections out; overlays in,
+JPEG bytes out. The measurement images stay in the worker that drew them.
+
+:class:`PixelWorkers` is the pool (one per server); :class:`LabPixels` is one lab's handle on it,
+which :class:`app.lab.Lab` uses in place of its own flat renderer when the server gives it one
+(a scripted lab, ``app.headless`` and the tests draw in their own process, as before).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import itertools
+import multiprocessing
+import os
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+#: JPEG quality of the display images (the GUI's image widgets) and of the frustum textures.
+DISPLAY_JPEG_QUALITY = 80
+TEXTURE_JPEG_QUALITY = 75
+#: Captures whose measurement images a worker keeps per lab (a held-out or target capture may
+#: come after the frame on screen); an older one is drawn again when it must be shown.
+KEPT_CAPTURES = 3
+
+
+@dataclass
+class Encoded:
+    """A display image already encoded: what a Viser image widget or frustum sends.
+
+    Attributes:
+        data: JPEG bytes.
+        shape: (h, w, 3) of the image they encode.
+    """
+
+    data: bytes
+    shape: tuple[int, int, int]
+
+
+# --- The worker process ------------------------------------------------------------------------
+
+class _LabImages:
+    """One lab's rendering set-up and its last measurement images (in the worker)."""
+
+    def __init__(self, views, render_config, detector, seed: int) -> None:
+        self.views, self.render_config, self.detector = views, render_config, detector
+        # The worker's own noise generator: the lab's (targets, plans) is not consumed here.
+        self.rng = np.random.default_rng([int(seed), 11])
+        self.images: dict[int, np.ndarray] = {}  # capture id -> (2, H, W) uint8, the last few
+
+    def render(self, capture_id: int, markers_world, arm_points, jitter_px) -> np.ndarray:
+        from projkin.sim.render.flat import render_view
+
+        images = np.stack([
+            render_view(v, markers_world, arm_points_world=arm_points, config=self.render_config,
+                        jitter_px=jitter_px, rng=self.rng)
+            for v in self.views])
+        self.images[capture_id] = images
+        while len(self.images) > KEPT_CAPTURES:
+            del self.images[next(iter(self.images))]
+        return images
+
+
+def _encode(image: np.ndarray, quality: int) -> Encoded:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpeg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
+                           [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return Encoded(buf.tobytes(), tuple(image.shape))
+
+
+def _capture(lab: _LabImages, capture_id, markers_world, arm_points, jitter_px, windows) -> np.ndarray:
+    from projkin.detection import detect_markers
+
+    images = lab.render(capture_id, markers_world, arm_points, jitter_px)
+    return np.stack([detect_markers(images[c], windows[c], lab.detector) for c in range(2)])
+
+
+def _display(lab: _LabImages, capture_id, overlays, scale: float, rois, texture: bool):
+    from app.render import compose
+
+    if capture_id not in lab.images:
+        return None  # no longer kept: the server asks for it to be drawn again
+    images = [compose(lab.images[capture_id][c], ov, scale=scale, roi=rois[c]) for c, ov in enumerate(overlays)]
+    shown = [_encode(im, DISPLAY_JPEG_QUALITY) for im in images]
+    # Frustum textures: the same pictures at half size (a few centimetres in the 3-D scene).
+    small = [_encode(np.ascontiguousarray(im[::2, ::2]), TEXTURE_JPEG_QUALITY) for im in images] if texture else None
+    return shown, small
+
+
+def _worker_main(conn) -> None:
+    """Serve requests ``(id, op, lab_id, *args)`` until the pipe closes; answer ``(id, ok, value)``."""
+    import cv2
+
+    from projkin.threads import limit_process_blas
+
+    cv2.setNumThreads(1)  # one process per core already
+    limit_process_blas()
+    labs: dict[int, _LabImages] = {}
+    while True:
+        try:
+            rid, op, lab_id, *args = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            if op == "setup":
+                labs[lab_id] = _LabImages(*args)
+                out = None
+            elif op == "capture":
+                out = _capture(labs[lab_id], *args)
+            elif op == "display":
+                out = _display(labs[lab_id], *args)
+            elif op == "render":
+                labs[lab_id].render(*args)
+                out = None
+            elif op == "images":
+                out = labs[lab_id].images.get(args[0])
+            elif op == "drop":
+                labs.pop(lab_id, None)
+                out = None
+            elif op == "stop":
+                conn.send((rid, True, None))
+                return
+            else:
+                raise ValueError(f"unknown request {op!r}")
+            conn.send((rid, True, out))
+        except Exception as e:  # reported in the lab that asked, the worker serves on
+            conn.send((rid, False, f"{type(e).__name__}: {e}"))
+
+
+# --- The server side ---------------------------------------------------------------------------
+
+class _Worker:
+    """One worker process and its pipe. Requests from many threads are queued in the pipe at once
+    (each tagged, the answers matched by a reader thread): the worker never waits for the server
+    to send its next request while another lab's is ready."""
+
+    def __init__(self, ctx) -> None:
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="lab-pixels")
+        self.proc.start()
+        child.close()
+        self.labs = 0
+        self._send_lock = threading.Lock()
+        self._pending: dict[int, concurrent.futures.Future] = {}
+        self._ids = itertools.count()
+        self._reader = threading.Thread(target=self._read, daemon=True, name="lab-pixels-reader")
+        self._reader.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                rid, ok, value = self.conn.recv()
+            except (EOFError, OSError):
+                break
+            fut = self._pending.pop(rid, None)
+            if fut is not None:
+                fut.set_result((ok, value))
+        with self._send_lock:
+            pending, self._pending = self._pending, {}
+        for fut in pending.values():
+            fut.set_result((False, "the lab's image worker stopped"))
+
+    def call(self, op: str, lab_id: int, *args):
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        with self._send_lock:
+            if not self._reader.is_alive():
+                raise RuntimeError("the lab's image worker stopped")
+            rid = next(self._ids)
+            self._pending[rid] = fut
+            self.conn.send((rid, op, lab_id, *args))
+        ok, value = fut.result()  # waiting releases the interpreter lock
+        if not ok:
+            raise RuntimeError(f"image worker: {value}")
+        return value
+
+
+class PixelWorkers:
+    """Worker processes for the labs' pixel work (started at the first lab that asks).
+
+    Args:
+        workers: processes, ≥ 1 (by default one per core, at most 4).
+    """
+
+    def __init__(self, workers: int | None = None) -> None:
+        n = min(os.cpu_count() or 1, 4) if workers is None else int(workers)
+        if n < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.n_workers = n
+        self._workers: list[_Worker] = []
+        self._lock = threading.Lock()
+        self._ids = itertools.count()
+        self._closed = False
+
+    def _start(self) -> None:
+        # spawn: the server's threads (Viser, the loop) must not be forked mid-flight.
+        ctx = multiprocessing.get_context("spawn")
+        self._workers = [_Worker(ctx) for _ in range(self.n_workers)]
+
+    def lab(self) -> "LabPixels":
+        """A handle for one more lab, on the worker with the fewest labs."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the image workers are shut down")
+            if not self._workers:
+                self._start()
+            w = min(self._workers, key=lambda w: w.labs)
+            w.labs += 1
+            return LabPixels(self, w, next(self._ids))
+
+    def cpu_seconds(self) -> float:
+        """User + system CPU seconds of the worker processes so far (for the benchmark)."""
+        total = 0.0
+        tick = os.sysconf("SC_CLK_TCK")
+        for w in self._workers:
+            try:
+                with open(f"/proc/{w.proc.pid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                total += (int(fields[11]) + int(fields[12])) / tick
+            except (OSError, IndexError, ValueError):
+                pass
+        return total
+
+    def shutdown(self) -> None:
+        with self._lock:
+            self._closed = True
+            workers, self._workers = self._workers, []
+        for w in workers:
+            try:
+                w.call("stop", -1)
+            except Exception:
+                pass
+            w.proc.join(timeout=5)
+            if w.proc.is_alive():
+                w.proc.terminate()
+
+
+class LabPixels:
+    """One lab's flat images, detections and display images, made in a worker process."""
+
+    def __init__(self, pool: PixelWorkers, worker: _Worker, lab_id: int) -> None:
+        self._pool, self._worker, self.lab_id = pool, worker, lab_id
+        self._setup = None  # (views, render_config, detector, seed) the worker holds
+        self._ids = itertools.count()
+
+    def _ensure_setup(self, views, render_config, detector, seed: int) -> None:
+        key = (views, render_config, detector, int(seed))
+        old = self._setup
+        if old is None or any(a is not b for a, b in zip(old[:3], key[:3])) or old[3] != key[3]:
+            self._worker.call("setup", self.lab_id, views, render_config, detector, int(seed))
+            self._setup = key
+
+    def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
+                arm_points: np.ndarray, jitter_px: float, windows: np.ndarray) -> tuple[np.ndarray, "RemoteImages"]:
+        """Render both views (markers (M, 3), arm polyline (K, 3)) and detect the markers in
+        search windows centred on ``windows`` (2, M, 2): detections (2, M, 2) and the images,
+        which stay in the worker."""
+        self._ensure_setup(views, render_config, detector, seed)
+        capture_id = next(self._ids)
+        det = self._worker.call("capture", self.lab_id, capture_id, markers_world, arm_points,
+                                float(jitter_px), windows)
+        H, W = views[0].image_size[1], views[0].image_size[0]
+        return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px)))
+
+    def display(self, images: "RemoteImages", overlays, scale: float, rois,
+                texture: bool) -> tuple[list[Encoded], list[Encoded] | None]:
+        """The display images of a capture with ``overlays`` (one per camera), JPEG-encoded, and
+        their half-size frustum textures when ``texture``."""
+        args = (images.capture_id, overlays, float(scale), rois, bool(texture))
+        out = self._worker.call("display", self.lab_id, *args)
+        if out is None:  # no longer kept in the worker: drawn again (same points, new noise)
+            self._worker.call("render", self.lab_id, images.capture_id, *images.inputs)
+            out = self._worker.call("display", self.lab_id, *args)
+        return out
+
+    def images(self, images: "RemoteImages") -> np.ndarray:
+        """(2, H, W) uint8 measurement images of a capture, copied out of the worker."""
+        out = self._worker.call("images", self.lab_id, images.capture_id)
+        if out is None:
+            self._worker.call("render", self.lab_id, images.capture_id, *images.inputs)
+            out = self._worker.call("images", self.lab_id, images.capture_id)
+        return out
+
+    def close(self) -> None:
+        self._worker.labs -= 1
+        try:
+            self._worker.call("drop", self.lab_id)
+        except Exception:  # the pool is already shut down
+            pass
+
+
+class RemoteImages:
+    """A capture's measurement images kept in a worker: ``Frame.images`` of a lab drawn there.
+    Indexing or ``np.asarray`` copies them out (once); the display path composes them there."""
+
+    def __init__(self, pixels: LabPixels, capture_id: int, shape: tuple[int, int, int], inputs) -> None:
+        self.pixels, self.capture_id, self.shape, self.inputs = pixels, capture_id, shape, inputs
+        self._local: np.ndarray | None = None
+
+    def local(self) -> np.ndarray:
+        if self._local is None:
+            self._local = self.pixels.images(self)
+        return self._local
+
+    def __getitem__(self, key):
+        return self.local()[key]
+
+    def __array__(self, dtype=None, copy=None):
+        a = self.local()
+        return a if dtype is None else a.astype(dtype)
+
+    def __len__(self) -> int:
+        return self.shape[0]
