@@ -37,6 +37,9 @@ class Args:
     """Labs at most (one per browser, kept a while after it leaves); more browsers are told it is full."""
     presenter: bool = False
     """One lab for a lecture: the first browser drives it, every other browser watches read-only."""
+    worker_processes: Optional[int] = None
+    """Processes that run the labs' servo periods (flat images, detection, the controller's step,
+    display JPEGs) beside the server; 0 runs them in the server process. Default: one per core."""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -72,8 +75,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_labs < 1:
         print(f"--max-labs must be >= 1, got {args.max_labs}", file=sys.stderr)
         return 2
+    if args.worker_processes is not None and args.worker_processes < 0:
+        print(f"--worker-processes must be >= 0, got {args.worker_processes}", file=sys.stderr)
+        return 2
     lab = LabServer(args.host, args.port, settings, max_labs=args.max_labs, presenter=args.presenter,
-                    renderer=args.renderer)
+                    renderer=args.renderer, worker_processes=args.worker_processes)
     mode = "presenter mode: the first browser drives" if args.presenter else f"a lab per browser, up to {args.max_labs}"
     print(f"projkin lab at {lab.url}  ({mode}; Ctrl-C to stop)")
     try:

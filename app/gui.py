@@ -554,7 +554,7 @@ class LabGui:
             return None  # TargetsGui.decorate draws the picks on the images: here
         self.hand.decorate([])  # the zoom windows the picks map through (nothing to draw)
         overlays, rois = self._display_overlays()
-        return frame.images.pixels.display(frame.images, overlays, self.options.scale, rois, texture)
+        return frame.images.worker.display(frame.images, overlays, self.options.scale, rois, texture)
 
     def disabled_reasons(self) -> dict[str, str]:
         """Why each disabled button is disabled (empty for an enabled one), in words."""

@@ -235,9 +235,10 @@ class Lab:
     #: GUI sets it: a quarter of the pixels, the plate still at full resolution).
     render_background_scale: float = 1.0
 
-    #: Flat images made in a worker process (:class:`app.lab_worker.LabPixels`): the server sets
-    #: it; None draws them here (scripted runs, tests).
-    pixels = None
+    #: This lab's share of the server's worker processes (:class:`app.lab_worker.LabWorker`):
+    #: flat images, detection and the servo controller's step run there. The server sets it;
+    #: None runs them here (scripted runs, tests).
+    worker = None
 
     def _renderer_key(self) -> tuple:
         return self.renderer_kind, self.render_samples, self.render_background_scale
@@ -314,7 +315,7 @@ class Lab:
                 W, H = self.image_size
                 images = [cv2.resize(im, (W, H), interpolation=cv2.INTER_LINEAR) for im in images]
             images = np.stack(images)
-        elif self.pixels is None:
+        elif self.worker is None:
             arm = self.arm_polyline(q)
             images = np.stack([
                 render_view(v, X, arm_points_world=arm, config=self.render_config,
@@ -331,10 +332,10 @@ class Lab:
             windows = predictions
             if not np.isfinite(windows).all():
                 windows = np.where(np.isfinite(windows), windows, self.scene.rig.project(X))
-        if not realistic and self.pixels is not None:
+        if not realistic and self.worker is not None:
             # Flat images drawn and searched in a worker process (app.lab_worker): they stay
             # there, for the display images (Frame.images copies them out when read).
-            detections, images = self.pixels.capture(self.views, self.render_config, self.detector,
+            detections, images = self.worker.capture(self.views, self.render_config, self.detector,
                                                      self.state.settings.seed, X, self.arm_polyline(q),
                                                      self.state.settings.sigma_px, np.asarray(windows, float))
             return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions,
@@ -938,6 +939,8 @@ class Lab:
         if method is None:
             self._race_queue = []  # a single run ends any race
         self._servo = self._make_controller(s, st.targets[0], st.targets[1])
+        if self.worker is not None:  # it steps in the lab's worker process (app.lab_worker)
+            self._servo = self.worker.controller(self._servo)
         if st.start_q is None or method is None or method == SERVO_METHODS[0]:
             st.start_q = st.q.copy()
         st.log = ServoLog(method=s.method)
@@ -1175,9 +1178,9 @@ class Lab:
         self.state.version += 1
 
     def close(self) -> None:
-        if self.pixels is not None:
-            self.pixels.close()
-            self.pixels = None
+        if self.worker is not None:
+            self.worker.close()
+            self.worker = None
         if getattr(self, "renderer", None) is not None:
             on_gl_thread(self.renderer.close)
         self._cancel_fit()

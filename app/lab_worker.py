@@ -1,24 +1,31 @@
-"""The labs' pixel work in worker processes: flat camera images, marker detection, display images
-with overlays and their JPEG encoding, off the server's interpreter lock.
+"""The labs' servo periods in worker processes: flat camera images, marker detection, the servo
+controller's step, display images with overlays and their JPEG encoding, off the server's
+interpreter lock.
 
 The browser lab is one Python process: with a class servoing, its interpreter lock, not the
 cores, limits the updates it sends. The work on pixels (drawing two 1024×768 measurement images,
-detecting the markers in them, composing the display images, encoding them as JPEG) is a third
-of an update's CPU and needs no lab state beyond a few small arrays, so it runs here, one process
-per core. Only small messages cross: marker and arm points in, detections out; overlays in,
-JPEG bytes out. The measurement images stay in the worker that drew them.
+detecting the markers in them, composing the display images, encoding them as JPEG) and the
+servo controller's step are half of an update's CPU and need no lab state beyond a few small
+arrays and the controller itself, so they run here, one process per core. Only small messages
+cross: marker and arm points in, detections out; joint readings and detections in, the velocity
+command out; overlays in, JPEG bytes out. The measurement images and the controller (with its
+state: adaptive gain, Broyden estimate) stay in the worker.
 
-:class:`PixelWorkers` is the pool (one per server); :class:`LabPixels` is one lab's handle on it,
-which :class:`app.lab.Lab` uses in place of its own flat renderer when the server gives it one
-(a scripted lab, ``app.headless`` and the tests draw in their own process, as before).
+:class:`WorkerPool` is the pool (one per server); :class:`LabWorker` is one lab's share of it,
+which :class:`app.lab.Lab` uses for its flat images and its servo controller when the server
+gives it one (a scripted lab, ``app.headless`` and the parts tests run all in their own process,
+as before). The realistic renderer's images are made in the server process (its GL thread);
+their labs' controllers still step in the workers.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import copy
 import itertools
 import multiprocessing
 import os
+import pickle
 import threading
 from dataclasses import dataclass
 
@@ -98,6 +105,21 @@ def _display(lab: _LabImages, capture_id, overlays, scale: float, rois, texture:
     return shown, small
 
 
+def _joint_kind(name: str):
+    from projkin.joints import KINDS
+
+    return KINDS[name]
+
+
+def _pickle_joint_kinds() -> None:
+    """Joint kinds (functions in a table) cross as their name: the worker's own table."""
+    import copyreg
+
+    from projkin.joints import JointKind
+
+    copyreg.pickle(JointKind, lambda kind: (_joint_kind, (kind.name,)))
+
+
 def _worker_main(conn) -> None:
     """Serve requests ``(id, op, lab_id, *args)`` until the pipe closes; answer ``(id, ok, value)``."""
     import cv2
@@ -106,7 +128,9 @@ def _worker_main(conn) -> None:
 
     cv2.setNumThreads(1)  # one process per core already
     limit_process_blas()
+    _pickle_joint_kinds()
     labs: dict[int, _LabImages] = {}
+    controllers: dict[int, object] = {}  # lab id -> its servo controller
     while True:
         try:
             rid, op, lab_id, *args = conn.recv()
@@ -125,8 +149,16 @@ def _worker_main(conn) -> None:
                 out = None
             elif op == "images":
                 out = labs[lab_id].images.get(args[0])
+            elif op == "controller":
+                controllers[lab_id] = pickle.loads(args[0])
+                out = None
+            elif op == "step":
+                out = controllers[lab_id].step(*args)
+            elif op == "ping":
+                out = None
             elif op == "drop":
                 labs.pop(lab_id, None)
+                controllers.pop(lab_id, None)
                 out = None
             elif op == "stop":
                 conn.send((rid, True, None))
@@ -147,14 +179,14 @@ class _Worker:
 
     def __init__(self, ctx) -> None:
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="lab-pixels")
+        self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="lab-worker")
         self.proc.start()
         child.close()
         self.labs = 0
         self._send_lock = threading.Lock()
         self._pending: dict[int, concurrent.futures.Future] = {}
         self._ids = itertools.count()
-        self._reader = threading.Thread(target=self._read, daemon=True, name="lab-pixels-reader")
+        self._reader = threading.Thread(target=self._read, daemon=True, name="lab-worker-reader")
         self._reader.start()
 
     def _read(self) -> None:
@@ -185,8 +217,8 @@ class _Worker:
         return value
 
 
-class PixelWorkers:
-    """Worker processes for the labs' pixel work (started at the first lab that asks).
+class WorkerPool:
+    """Worker processes for the labs' servo periods (started by :meth:`start` or at the first lab).
 
     Args:
         workers: processes, ≥ 1 (by default one per core, at most 4).
@@ -207,7 +239,20 @@ class PixelWorkers:
         ctx = multiprocessing.get_context("spawn")
         self._workers = [_Worker(ctx) for _ in range(self.n_workers)]
 
-    def lab(self) -> "LabPixels":
+    def start(self) -> "WorkerPool":
+        """Start the processes now (they import their modules meanwhile); else at the first lab."""
+        with self._lock:
+            if not self._workers and not self._closed:
+                self._start()
+        return self
+
+    def ping(self) -> None:
+        """Wait until every worker answers (started and ready)."""
+        self.start()
+        for w in list(self._workers):
+            w.call("ping", -1)
+
+    def lab(self) -> "LabWorker":
         """A handle for one more lab, on the worker with the fewest labs."""
         with self._lock:
             if self._closed:
@@ -216,7 +261,7 @@ class PixelWorkers:
                 self._start()
             w = min(self._workers, key=lambda w: w.labs)
             w.labs += 1
-            return LabPixels(self, w, next(self._ids))
+            return LabWorker(self, w, next(self._ids))
 
     def cpu_seconds(self) -> float:
         """User + system CPU seconds of the worker processes so far (for the benchmark)."""
@@ -245,20 +290,23 @@ class PixelWorkers:
                 w.proc.terminate()
 
 
-class LabPixels:
-    """One lab's flat images, detections and display images, made in a worker process."""
+class LabWorker:
+    """One lab's share of a worker process: its flat images, detections, servo controller and
+    display images."""
 
-    def __init__(self, pool: PixelWorkers, worker: _Worker, lab_id: int) -> None:
+    def __init__(self, pool: WorkerPool, worker: _Worker, lab_id: int) -> None:
         self._pool, self._worker, self.lab_id = pool, worker, lab_id
         self._setup = None  # (views, render_config, detector, seed) the worker holds
         self._ids = itertools.count()
 
     def _ensure_setup(self, views, render_config, detector, seed: int) -> None:
-        key = (views, render_config, detector, int(seed))
+        # The views are rebuilt on Reset; the configurations are changed in place (View options):
+        # copies are compared by value.
         old = self._setup
-        if old is None or any(a is not b for a, b in zip(old[:3], key[:3])) or old[3] != key[3]:
+        if (old is None or old[0] is not views or old[1] != render_config or old[2] != detector
+                or old[3] != int(seed)):
             self._worker.call("setup", self.lab_id, views, render_config, detector, int(seed))
-            self._setup = key
+            self._setup = (views, copy.copy(render_config), copy.copy(detector), int(seed))
 
     def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
                 arm_points: np.ndarray, jitter_px: float, windows: np.ndarray) -> tuple[np.ndarray, "RemoteImages"]:
@@ -291,6 +339,18 @@ class LabPixels:
             out = self._worker.call("images", self.lab_id, images.capture_id)
         return out
 
+    def controller(self, controller):
+        """Move a servo controller (anything with ``step(q, left, right)``) into this lab's
+        worker: a stand-in whose ``step`` runs there. The controller itself when it cannot be
+        sent (it then steps here, as before)."""
+        _pickle_joint_kinds()
+        try:
+            data = pickle.dumps(controller)
+        except Exception:  # e.g. a closure in a new controller: it steps in this process
+            return controller
+        self._worker.call("controller", self.lab_id, data)
+        return RemoteController(self, type(controller).__name__)
+
     def close(self) -> None:
         self._worker.labs -= 1
         try:
@@ -303,13 +363,13 @@ class RemoteImages:
     """A capture's measurement images kept in a worker: ``Frame.images`` of a lab drawn there.
     Indexing or ``np.asarray`` copies them out (once); the display path composes them there."""
 
-    def __init__(self, pixels: LabPixels, capture_id: int, shape: tuple[int, int, int], inputs) -> None:
-        self.pixels, self.capture_id, self.shape, self.inputs = pixels, capture_id, shape, inputs
+    def __init__(self, worker: LabWorker, capture_id: int, shape: tuple[int, int, int], inputs) -> None:
+        self.worker, self.capture_id, self.shape, self.inputs = worker, capture_id, shape, inputs
         self._local: np.ndarray | None = None
 
     def local(self) -> np.ndarray:
         if self._local is None:
-            self._local = self.pixels.images(self)
+            self._local = self.worker.images(self)
         return self._local
 
     def __getitem__(self, key):
@@ -321,3 +381,14 @@ class RemoteImages:
 
     def __len__(self) -> int:
         return self.shape[0]
+
+
+class RemoteController:
+    """A lab's servo controller running in its worker: ``step`` as the controller's own."""
+
+    def __init__(self, worker: LabWorker, kind: str) -> None:
+        self.worker, self.kind = worker, kind
+
+    def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray):
+        return self.worker._worker.call("step", self.worker.lab_id, np.asarray(q, float),
+                                        np.asarray(left, float), np.asarray(right, float))

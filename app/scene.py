@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 import viser
+from viser import _messages
 
 from app.align import apply_h, line_segment
 from app.lab import Lab
@@ -42,6 +43,31 @@ RAW_FRAME_SIZE = 0.35
 def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(wxyz, position) of a 4×4 pose, as Viser scene nodes take them."""
     return quaternion_wxyz(T[:3, :3]), T[:3, 3].copy()
+
+
+def set_pose(handle, T: np.ndarray) -> None:
+    """Pose a scene node from a 4×4, sending only the parts that changed.
+
+    The arm's links move at every servo period, for every lab: Viser's own setters compare each
+    value with ``np.allclose`` and cast it again, which costs more than the message itself. Here
+    the comparison is on plain floats and the node's messages are queued directly (the public
+    setters stand in if this Viser's handles differ).
+    """
+    wxyz, pos = _pose(T)
+    impl = getattr(handle, "_impl", None)
+    api = getattr(impl, "api", None)
+    if api is None or not hasattr(api, "_queue_scene_message"):
+        handle.wxyz, handle.position = wxyz, pos
+        return
+    if impl.removed:
+        raise RuntimeError(f"Cannot pose the removed scene node {impl.name!r}")
+    for current, new, message in ((impl.wxyz, wxyz, _messages.SetOrientationMessage),
+                                  (impl.position, pos, _messages.SetPositionMessage)):
+        values = tuple(float(v) for v in new)
+        if all(abs(a - b) <= 1e-9 for a, b in zip(current.tolist(), values)):
+            continue
+        current[:] = values
+        api._queue_scene_message(message(impl.name, values))
 
 
 def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
@@ -109,7 +135,8 @@ def geometry_mesh(geometry_object) -> trimesh.Trimesh | None:
 @dataclass
 class _RobotNodes:
     name: str
-    meshes: dict  # geometry name -> MeshHandle
+    meshes: dict  # geometry name -> MeshHandle (a child of its link's frame)
+    links: dict  # geometry name whose pose moves the link -> FrameHandle of that link
 
 
 class LabScene:
@@ -156,22 +183,33 @@ class LabScene:
         lab, s = self.lab, self.server.scene
         robot = lab.robot
         if self._robot is not None:
-            for h in self._robot.meshes.values():
+            for h in list(self._robot.meshes.values()) + list(self._robot.links.values()):
                 h.remove()
-        meshes = {}
+        meshes, links = {}, {}
         palette = [(230, 230, 235), (255, 150, 40)]
         if robot.visual_model is not None:
+            # The meshes of one link move together: one frame per link (posed at every update),
+            # its meshes fixed in it, so a link of several meshes costs one pose, not several.
+            placements = robot.geometry_placements(robot.q_reference)
+            first: dict[int, str] = {}  # parent joint -> the geometry that poses its link
             for k, g in enumerate(robot.visual_model.geometryObjects):
                 mesh = geometry_mesh(g)
                 if mesh is None:
                     continue
+                name, joint = str(g.name), int(getattr(g, "parentJoint", k))
+                if joint not in first:
+                    first[joint] = name
+                    links[name] = s.add_frame(f"/robot/link{joint}", show_axes=False)
+                    set_pose(links[name], placements[name])
+                T_local = np.linalg.inv(placements[first[joint]]) @ placements[name]
                 rgba = np.asarray(g.meshColor, float)
                 default_color = np.allclose(rgba[:3], 0.9) or rgba[3] <= 0
                 color = palette[k % 2] if default_color else tuple(int(255 * c) for c in rgba[:3])
-                meshes[str(g.name)] = s.add_mesh_simple(
-                    f"/robot/{g.name}", mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32),
-                    color=color, opacity=None, flat_shading=False)
-        self._robot = _RobotNodes(robot.name, meshes)
+                wxyz, pos = _pose(T_local)
+                meshes[name] = s.add_mesh_simple(
+                    f"/robot/link{joint}/{name}", mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32),
+                    color=color, opacity=None, flat_shading=False, wxyz=wxyz, position=pos)
+        self._robot = _RobotNodes(robot.name, meshes, links)
         plate = lab.scene.plate
         w = max(float(plate.width), 0.05)
         self.plate_node = s.add_box("/plate", dimensions=(w, w, 0.004), color=(60, 60, 70))
@@ -248,11 +286,11 @@ class LabScene:
             self._build_world()
         q = lab.shown_q()  # the timeline's period when scrubbing, else the live configuration
         for name, T in lab.robot.geometry_placements(q).items():
-            h = self._robot.meshes.get(name)
+            h = self._robot.links.get(name)
             if h is not None:
-                h.wxyz, h.position = _pose(T)
+                set_pose(h, T)
         T_flange = lab.robot.T_world_flange(q)
-        self.plate_node.wxyz, self.plate_node.position = _pose(T_flange @ lab.scene.plate.T_flange_plate)
+        set_pose(self.plate_node, T_flange @ lab.scene.plate.T_flange_plate)
         if frame_images is not None:
             for f, img in zip(self._frustums, frame_images):
                 if isinstance(img, Encoded):  # encoded in the image worker: sent as they are

@@ -31,7 +31,7 @@ from app.fit_pool import FitPool
 from app.gui import LabGui
 from app.lab import Lab
 from app.lab_state import LabSettings, Phase
-from app.lab_worker import PixelWorkers
+from app.lab_worker import WorkerPool
 from app.scene import LabScene, default_camera_pose, framed_camera_pose
 
 #: Frustum textures are refreshed at most this often while a lab is busy (seconds).
@@ -85,7 +85,7 @@ class LabServer:
         fit_workers: fits running at the same time (the shared pool; the rest queue).
         loop_workers: labs stepped at the same time within one loop iteration (while one waits
             for its image worker, the others run).
-        pixel_workers: processes drawing the labs' flat images, detecting their markers and
+        worker_processes: processes drawing the labs' flat images, detecting their markers and
             encoding their display images, off this process's interpreter lock
             (:mod:`app.lab_worker`; None: one per core; 0: all in this process).
     """
@@ -94,7 +94,7 @@ class LabServer:
                  *, animate: int = 3, rate_hz: float = 25.0, verbose: bool = True, max_labs: int = 32,
                  presenter: bool = False, grace_s: float = 120.0, fit_workers: int = 1,
                  loop_workers: int = 4, renderer: str | None = None,
-                 pixel_workers: int | None = None) -> None:
+                 worker_processes: int | None = None) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")
         if not grace_s >= 0:
@@ -107,7 +107,8 @@ class LabServer:
         self.presenter = bool(presenter)
         self.grace_s = float(grace_s)
         self.pool = FitPool(fit_workers)
-        self.pixels = None if pixel_workers == 0 else PixelWorkers(pixel_workers)
+        # Started now: they import their modules while the first browser connects.
+        self.workers = None if worker_processes == 0 else WorkerPool(worker_processes).start()
         self._steppers = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, int(loop_workers)),
                                                                thread_name_prefix="lab-step")
         self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
@@ -178,8 +179,8 @@ class LabServer:
 
     def _new_lab(self) -> Lab:
         lab = Lab(replace(self.settings), animate=self.animate, pool=self.pool, paced=True, renderer=self.renderer)
-        if self.pixels is not None:
-            lab.pixels = self.pixels.lab()
+        if self.workers is not None:
+            lab.worker = self.workers.lab()
         return lab
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
@@ -443,8 +444,8 @@ class LabServer:
                 s.lab.close()
         self.pool.shutdown()
         self._steppers.shutdown(wait=False, cancel_futures=True)
-        if self.pixels is not None:
-            self.pixels.shutdown()
+        if self.workers is not None:
+            self.workers.shutdown()
         self.server.stop()
 
 

@@ -56,7 +56,7 @@ def cpu_seconds(srv: LabServer | None = None) -> float:
     """CPU seconds of this process, and of the server's image workers when ``srv`` is given
     (the scripted browsers' process is not counted)."""
     r = resource.getrusage(resource.RUSAGE_SELF)
-    workers = srv.pixels.cpu_seconds() if srv is not None and srv.pixels is not None else 0.0
+    workers = srv.workers.cpu_seconds() if srv is not None and srv.workers is not None else 0.0
     return r.ru_utime + r.ru_stime + workers
 
 
@@ -219,6 +219,8 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
              f"{n_clients} labs")
         connect_s = time.perf_counter() - t0
         sessions = [s for s in srv.sessions() if s.gui is not None]
+        if srv.workers is not None:
+            srv.workers.ping()  # the image workers are up (not starting) before idle is measured
         time.sleep(1.0)  # first updates out
 
         # Idle: nobody presses anything.
