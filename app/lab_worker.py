@@ -352,7 +352,8 @@ class LabWorker:
         return RemoteController(self, type(controller).__name__)
 
     def close(self) -> None:
-        self._worker.labs -= 1
+        with self._pool._lock:
+            self._worker.labs -= 1
         try:
             self._worker.call("drop", self.lab_id)
         except Exception:  # the pool is already shut down

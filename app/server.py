@@ -93,7 +93,7 @@ class LabServer:
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, settings: LabSettings | None = None,
                  *, animate: int = 3, rate_hz: float = 25.0, verbose: bool = True, max_labs: int = 32,
                  presenter: bool = False, grace_s: float = 120.0, fit_workers: int = 1,
-                 loop_workers: int = 4, renderer: str | None = None,
+                 loop_workers: int = 8, renderer: str | None = None,
                  worker_processes: int | None = None) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")

@@ -4,7 +4,9 @@ of each servoing browser (flat renderer, and the realistic one beside it), and h
 in the shared fit pool.
 
 The scripted browsers (``tests/fake_browser.py``) run in a child process, so the server's CPU
-figures are the server's alone (a class's browsers run on other machines).
+figures are the server's alone (a class's browsers run on other machines). The server's CPU is
+its own process's and its worker processes' (``app.lab_worker``: flat images, detection, the
+servo controller's step, display JPEGs), both given.
 
 Part 1: each update is one loop step of ``app.server.LabServer`` for one lab: one servo
 iteration (render both cameras, detect the markers, one control step), the display images with
@@ -56,7 +58,8 @@ def cpu_seconds(srv: LabServer | None = None) -> float:
     """CPU seconds of this process, and of the server's image workers when ``srv`` is given
     (the scripted browsers' process is not counted)."""
     r = resource.getrusage(resource.RUSAGE_SELF)
-    workers = srv.workers.cpu_seconds() if srv is not None and srv.workers is not None else 0.0
+    pool = getattr(srv, "workers", None)  # None on code older than the worker processes
+    workers = pool.cpu_seconds() if pool is not None else 0.0
     return r.ru_utime + r.ru_stime + workers
 
 
@@ -172,8 +175,8 @@ def bench_one(robot: str, steps: int, renderer: str = "flat") -> dict:
             t0 = time.thread_time()
             lab.tick()
             t1 = time.thread_time()
-            encoded = gui.render_encoded(True)
-            if encoded is not None:  # composed and encoded in the image worker
+            encoded = gui.render_encoded(True) if hasattr(gui, "render_encoded") else None
+            if encoded is not None:  # composed and encoded in the lab's worker process
                 images, small = encoded
             else:
                 images = gui.render_images()
@@ -219,7 +222,7 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
              f"{n_clients} labs")
         connect_s = time.perf_counter() - t0
         sessions = [s for s in srv.sessions() if s.gui is not None]
-        if srv.workers is not None:
+        if getattr(srv, "workers", None) is not None:
             srv.workers.ping()  # the image workers are up (not starting) before idle is measured
         time.sleep(1.0)  # first updates out
 
@@ -294,8 +297,10 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
             "cpu_ms_per_update": cpu_ms,
             "server_cpu_ms_per_update": own_ms, "server_cpu_cores": own / wall,
             # Both limits: the machine's cores (all processes), and the server process's
-            # interpreter lock (at most one core of its Python, counted as if all of it were).
-            "quiet_updates_per_s_per_client": min(CORES / (cpu_ms / 1e3), 1.0 / (own_ms / 1e3)) / n_servo,
+            # interpreter lock: its CPU per update at one core (or at the cores it was seen to use,
+            # if more: the parts that release the lock).
+            "quiet_updates_per_s_per_client": min(CORES / (cpu_ms / 1e3),
+                                                  max(1.0, own / wall) / (own_ms / 1e3)) / n_servo,
             "updates_per_s": {"min": min(rates), "median": float(np.median(rates)), "max": max(rates)},
             "servo_periods_per_s": {"min": min(periods), "median": float(np.median(periods))},
             "still_servoing": still, "image_levels": dict(levels),
@@ -349,15 +354,16 @@ def fit_queue(fitters: list, src) -> dict:
 
 
 def table_one(results: list[dict]) -> str:
-    lines = ["| robot | renderer | updates/s (measured) | CPU ms per update | updates/s a quiet 2-core machine "
-             "sustains (2 cores / CPU-s per update) | step CPU ms (mean / p95) | servo | images | scene | GUI "
-             "| sent MB/s |",
+    lines = ["| robot | renderer | updates/s (measured) | CPU ms per update (all; server process) | updates/s a "
+             "quiet 2-core machine sustains (2 cores / CPU-s per update) | step CPU ms (mean / p95) | servo | images "
+             "| scene | GUI | sent MB/s |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         ms = r["ms"]
         keys = list(ms)
         lines.append(
-            f"| {r['robot']} | {r.get('renderer', 'flat')} | {r['updates_per_s']:.1f} | {r['cpu_ms_per_update']:.1f} | "
+            f"| {r['robot']} | {r.get('renderer', 'flat')} | {r['updates_per_s']:.1f} | {r['cpu_ms_per_update']:.1f}; "
+            f"{r.get('server_cpu_ms_per_update', r['cpu_ms_per_update']):.1f} | "
             f"{r['quiet_updates_per_s']:.0f} | {ms['total'][0]:.1f} / {ms['total'][1]:.1f} | "
             + " | ".join(f"{ms[k][0]:.1f}" for k in keys[:4])
             + f" | {r['mb_per_s']:.2f} |")
@@ -365,7 +371,8 @@ def table_one(results: list[dict]) -> str:
 
 
 def table_class(results: list[dict]) -> str:
-    lines = ["| browsers | servoing | renderer | CPU all idle (cores) | CPU servoing (cores) | CPU ms per update | "
+    lines = ["| browsers | servoing | renderer | CPU all idle (cores) | CPU servoing (cores; server process) | "
+             "CPU ms per update (all; server process) | "
              "updates/s per servoing browser, measured (min / median) | updates/s per browser a quiet 2-core "
              "machine sustains | servo periods/s (min / median) | images at the end | MB/s per servoing browser | "
              "fits pressed at once | wait before fit starts (median / max, s) | fit done (median / max, s) |",
@@ -376,15 +383,17 @@ def table_class(results: list[dict]) -> str:
         fits = ("– | – | –" if not r["fits"] else
                 f"{r['fits']} | {w['median']:.1f} / {w['max']:.1f} | {d['median']:.1f} / {d['max']:.1f}")
         lines.append(f"| {r['clients']} | {r['servoing']} ({r['still_servoing']} throughout) | {r['renderer']} | {r['idle_cpu_cores']:.3f} | "
-                     f"{r['servo_cpu_cores']:.2f} | {r['cpu_ms_per_update']:.1f} | "
+                     f"{r['servo_cpu_cores']:.2f}; {r.get('server_cpu_cores', r['servo_cpu_cores']):.2f} | "
+                     f"{r['cpu_ms_per_update']:.1f}; {r.get('server_cpu_ms_per_update', r['cpu_ms_per_update']):.1f} | "
                      f"{u['min']:.1f} / {u['median']:.1f} | {r['quiet_updates_per_s_per_client']:.1f} | "
                      f"{p['min']:.1f} / {p['median']:.1f} | {levels} | {r['mb_per_s_per_browser']:.2f} | {fits} |")
     return "\n".join(lines)
 
 
 def compare_before(old_tree: Path, commit: str, robot: str, steps: int, repeats: int) -> dict:
-    """Part 1 (flat) on the older code and on this code, alternately ``repeats`` times each, so
-    that both see the same load on the machine: the same script runs in both trees."""
+    """Part 1 (flat) and a class of 10 servoing browsers (flat) on the older code and on this
+    code, alternately ``repeats`` times each, so that both see the same load on the machine: the
+    same script runs in both trees."""
     import shutil
     import subprocess
     import tempfile
@@ -396,17 +405,20 @@ def compare_before(old_tree: Path, commit: str, robot: str, steps: int, repeats:
             with tempfile.TemporaryDirectory() as tmp:
                 out = Path(tmp) / "one.json"
                 subprocess.run([sys.executable, str(tree / "benchmarks" / "bench_app.py"), "--one-lab-only",
-                                str(out), "--robot", robot, "--steps", str(steps)], cwd=tree, check=True,
-                               stdout=subprocess.DEVNULL)
+                                str(out), "--robot", robot, "--steps", str(steps), "--with-class"], cwd=tree,
+                               check=True, stdout=subprocess.DEVNULL)
                 r = json.loads(out.read_text())
             run = r["one_lab"][0]
+            k = r["class"][0]
             runs[key].append({"cpu_ms_per_update": run["cpu_ms_per_update"], "load_average": r["load_average"],
-                              "ms": run["ms"]})
-            print(f"{key}: {run['cpu_ms_per_update']:.1f} CPU ms per update (load {r['load_average']:.1f})",
-                  flush=True)
+                              "ms": run["ms"], "class": k})
+            print(f"{key}: {run['cpu_ms_per_update']:.1f} CPU ms per update alone, "
+                  f"{k['cpu_ms_per_update']:.1f} with 10 servoing at {k['updates_per_s']['median']:.1f} "
+                  f"updates/s each (load {r['load_average']:.1f})", flush=True)
     return {"commit": commit, "robot": robot, "steps": steps, **runs,
-            "note": "part 1 of benchmarks/bench_app.py (flat) run alternately on the code of commit "
-                    f"{commit} (before) and on this code (after), {repeats} times each"}
+            "note": "part 1 of benchmarks/bench_app.py (flat) and 10 browsers servoing (flat) run "
+                    f"alternately on the code of commit {commit} (before) and on this code (after), "
+                    f"{repeats} times each"}
 
 
 def before_after_table(before: dict) -> str:
@@ -421,10 +433,26 @@ def before_after_table(before: dict) -> str:
         med = {k: float(np.median([r["ms"][k][0] for r in before[key]])) for k in parts}
         rows.append(f"| {label} | {np.median(v):.1f} ({', '.join(f'{x:.1f}' for x in v)}) | "
                     f"{CORES / (np.median(v) / 1e3):.0f} | " + " | ".join(f"{med[k]:.1f}" for k in parts) + " |")
-    return (f"Before / after, {before['robot']}, flat: part 1 run alternately on the older code and on this "
-            f"code, {len(b)} times each, so that both see the same load (load average "
-            f"{min(loads):.1f}–{max(loads):.1f}; `--compare-before`, `benchmarks/results/bench_app_before.json`). "
-            f"CPU per update: {np.median(b) / np.median(a):.1f}× less.\n\n" + "\n".join(rows))
+    out = (f"Before / after, {before['robot']}, flat: part 1 run alternately on the older code and on this "
+           f"code, {len(b)} times each, so that both see the same load (load average "
+           f"{min(loads):.1f}–{max(loads):.1f}; `--compare-before`, `benchmarks/results/bench_app_before.json`). "
+           f"CPU per update: {np.median(b) / np.median(a):.1f}× less.\n\n" + "\n".join(rows))
+    if "class" not in before["before"][0]:
+        return out
+    rows = ["| | CPU ms per update, all processes (runs) | of it in the server process | "
+            "updates/s per browser, measured (runs) | updates/s per browser a quiet 2-core machine sustains |",
+            "|---|---:|---:|---:|---:|"]
+    for label, key in ((f"before (commit {before['commit']})", "before"), ("after (this code)", "after")):
+        ks = [r["class"] for r in before[key]]
+        cpu = [k["cpu_ms_per_update"] for k in ks]
+        own = [k.get("server_cpu_ms_per_update", k["cpu_ms_per_update"]) for k in ks]
+        rate = [k["updates_per_s"]["median"] for k in ks]
+        quiet = [k["quiet_updates_per_s_per_client"] for k in ks]
+        rows.append(f"| {label} | {np.median(cpu):.1f} ({', '.join(f'{x:.1f}' for x in cpu)}) | "
+                    f"{np.median(own):.1f} | {np.median(rate):.1f} ({', '.join(f'{x:.1f}' for x in rate)}) | "
+                    f"{np.median(quiet):.1f} |")
+    return (out + "\n\nThe same runs, 10 browsers servoing at once (flat, each at 1×: 10 updates/s "
+            "wanted); the older code is one process (its CPU is all the server's):\n\n" + "\n".join(rows))
 
 
 def write_report(data: dict, quick: bool) -> Path:
@@ -443,19 +471,27 @@ def write_report(data: dict, quick: bool) -> Path:
     out.write_text(
         "# The browser lab under load (`benchmarks/bench_app.py`)\n\n"
         "The scripted browsers run in a child process: every CPU figure is the lab server's alone "
-        "(1.0 = one core busy). **CPU ms per update** is the server's CPU time over the updates it "
-        "sent; **updates/s a quiet 2-core machine sustains** = 2 cores / CPU-s per update (shared by "
-        "the servoing labs in part 2), the rate this server would reach with the machine to itself. "
-        "Other work shares this machine's 2 cores, so the *measured* rates are lower; both are "
-        "shown, labelled. CPU time per update also grows with the machine's load (shared caches and "
-        "cores): it varied by about ±25 % between runs here.\n\n"
+        "(1.0 = one core busy): its own process and its worker processes (`app/lab_worker.py`: "
+        "flat images, marker detection, the servo controller's step and the display JPEGs run "
+        "there, off the server's interpreter lock). **CPU ms per update** is that CPU time over the "
+        "updates sent; **updates/s a quiet 2-core machine sustains** = the lower of 2 cores / CPU-s "
+        "per update (all processes) and 1 core / the server process's CPU-s per update (its "
+        "interpreter lock; the cores it was seen to use if more), shared by the servoing labs in "
+        "part 2: the rate this server would reach with the machine to itself. Other work shares "
+        "this machine's 2 cores, so the *measured* rates are lower; both are shown, labelled. CPU "
+        "time per update also grows with the machine's load (shared caches and cores): it varied "
+        "by about ±25 % between runs here. While a servo runs, each update carries the arm, both "
+        "camera images and the status; the plots follow at 4 Hz and the frustum textures at 2 Hz "
+        "(complete again once the run stops).\n\n"
         "## One lab, servo as fast as possible\n\n"
         f"One update = one servo iteration on two rendered {W}×{H} images (detection included), "
         "the display images with overlays, and one batched Viser scene + GUI update read by a "
         "connected websocket client (a slow constant gain: every update is a servo period). "
-        "Step columns: mean CPU milliseconds of the stepping thread per "
-        "part of the step (the realistic renderer's images are made on the shared GL thread: "
-        "in the process's CPU, not in the step's).\n\n"
+        "Step columns: mean CPU milliseconds of the server's stepping thread per "
+        "part of the step (what the lab's worker process does for it — flat images, detection, the "
+        "controller's step, composing and encoding the display images — and the realistic "
+        "renderer's images, made on the shared GL thread, are in the CPU per update, not in the "
+        "step's).\n\n"
         f"{t1}{before_txt}\n\n"
         "## A class: one lab per browser\n\n"
         "Servoing labs run at the plant's rate (1×: 10 periods/s wanted, one update per period); "
@@ -482,6 +518,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="short runs, 10 browsers only (development)")
     parser.add_argument("--one-lab-only", type=Path, default=None, metavar="JSON",
                         help="run part 1 (flat) only and write its results to JSON")
+    parser.add_argument("--with-class", action="store_true",
+                        help="with --one-lab-only: also 10 browsers servoing (flat, 6 s)")
     parser.add_argument("--compare-before", nargs=2, default=None, metavar=("TREE", "COMMIT"),
                         help="part 1 alternately in TREE (a checkout of COMMIT, the older code) and here; "
                              "writes benchmarks/results/bench_app_before.json")
@@ -504,7 +542,8 @@ def main() -> None:
     one = [bench_one(r, steps) for r in robots]
     if args.one_lab_only is not None:
         print(table_one(one))
-        args.one_lab_only.write_text(json.dumps({"one_lab": one, "load_average": os.getloadavg()[0]},
+        klass = [bench_class(10, 10, 6.0, 0, "flat")] if args.with_class else []
+        args.one_lab_only.write_text(json.dumps({"one_lab": one, "class": klass, "load_average": os.getloadavg()[0]},
                                                 indent=2, default=float) + "\n")
         return
     one.append(bench_one("rx90", steps // 2, renderer="realistic"))
