@@ -436,7 +436,9 @@ def before_after_table(before: dict) -> str:
     out = (f"Before / after, {before['robot']}, flat: part 1 run alternately on the older code and on this "
            f"code, {len(b)} times each, so that both see the same load (load average "
            f"{min(loads):.1f}–{max(loads):.1f}; `--compare-before`, `benchmarks/results/bench_app_before.json`). "
-           f"CPU per update: {np.median(b) / np.median(a):.1f}× less.\n\n" + "\n".join(rows))
+           f"CPU per update, all processes: {np.median(b):.1f} ms before, {np.median(a):.1f} ms after "
+           "(work moved to the worker processes costs about what it cost in the server; the stepping "
+           "thread's columns show what stays in the server process).\n\n" + "\n".join(rows))
     if "class" not in before["before"][0]:
         return out
     rows = ["| | CPU ms per update, all processes (runs) | of it in the server process | "
