@@ -16,10 +16,9 @@ motions", "Fit model", "Random target", "Start servo", "Stop servo", "Reset", "B
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 from typing import Callable
-
-import time
 
 import numpy as np
 import viser
@@ -541,7 +540,7 @@ class LabGui:
                                    for c, ov in enumerate(overlays)])
 
     def render_encoded(self, texture: bool) -> tuple[list[Encoded], list[Encoded] | None] | None:
-        """The display images composed and JPEG-encoded in the image worker that holds the
+        """The display images composed and JPEG-encoded in the lab's worker process, which holds the
         frame's pixels (``app.lab_worker``), and their frustum textures when ``texture``; None
         when they are drawn here (:meth:`render_images`): no worker, or hand-set target picks
         drawn over them."""
@@ -659,7 +658,7 @@ class LabGui:
                   if step == len(LESSONS[k].steps) - 1 else None)
         if images is not None:
             for handle, image in zip((self.img_left, self.img_right), images):
-                if isinstance(image, Encoded):  # encoded in the image worker: sent as they are
+                if isinstance(image, Encoded):  # encoded in the lab's worker process: sent as they are
                     handle._format = "jpeg"
                     handle._data = image.data
                 else:

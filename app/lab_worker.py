@@ -121,7 +121,8 @@ def _pickle_joint_kinds() -> None:
 
 
 def _worker_main(conn) -> None:
-    """Serve requests ``(id, op, lab_id, *args)`` until the pipe closes; answer ``(id, ok, value)``."""
+    """Serve requests ``(id, op, lab_id, *args)`` until the pipe closes; answer ``(id, ok, value)``
+    (``value`` the exception when not ``ok``)."""
     import cv2
 
     from projkin.threads import limit_process_blas
@@ -166,8 +167,11 @@ def _worker_main(conn) -> None:
             else:
                 raise ValueError(f"unknown request {op!r}")
             conn.send((rid, True, out))
-        except Exception as e:  # reported in the lab that asked, the worker serves on
-            conn.send((rid, False, f"{type(e).__name__}: {e}"))
+        except Exception as e:  # raised again in the lab that asked; the worker serves on
+            try:
+                conn.send((rid, False, e))
+            except Exception:  # an exception that does not pickle: its words
+                conn.send((rid, False, RuntimeError(f"{type(e).__name__}: {e}")))
 
 
 # --- The server side ---------------------------------------------------------------------------
@@ -201,19 +205,19 @@ class _Worker:
         with self._send_lock:
             pending, self._pending = self._pending, {}
         for fut in pending.values():
-            fut.set_result((False, "the lab's image worker stopped"))
+            fut.set_result((False, RuntimeError("the lab's worker process stopped")))
 
     def call(self, op: str, lab_id: int, *args):
         fut: concurrent.futures.Future = concurrent.futures.Future()
         with self._send_lock:
             if not self._reader.is_alive():
-                raise RuntimeError("the lab's image worker stopped")
+                raise RuntimeError("the lab's worker process stopped")
             rid = next(self._ids)
             self._pending[rid] = fut
             self.conn.send((rid, op, lab_id, *args))
         ok, value = fut.result()  # waiting releases the interpreter lock
         if not ok:
-            raise RuntimeError(f"image worker: {value}")
+            raise value if isinstance(value, BaseException) else RuntimeError(f"lab worker process: {value}")
         return value
 
 
@@ -256,7 +260,7 @@ class WorkerPool:
         """A handle for one more lab, on the worker with the fewest labs."""
         with self._lock:
             if self._closed:
-                raise RuntimeError("the image workers are shut down")
+                raise RuntimeError("the lab worker processes are shut down")
             if not self._workers:
                 self._start()
             w = min(self._workers, key=lambda w: w.labs)

@@ -293,7 +293,7 @@ class LabScene:
         set_pose(self.plate_node, T_flange @ lab.scene.plate.T_flange_plate)
         if frame_images is not None:
             for f, img in zip(self._frustums, frame_images):
-                if isinstance(img, Encoded):  # encoded in the image worker: sent as they are
+                if isinstance(img, Encoded):  # encoded in the lab's worker process: sent as they are
                     f._format = "jpeg"
                     f._image_data = img.data
                 else:

@@ -10,10 +10,12 @@ once queues ("Fit queued, 3 fits ahead") instead of thrashing the cores.
 In presenter mode (``--presenter``) there is one lab on the server's shared GUI: the first
 browser drives it, every other browser watches the same lab read-only (for a lecture).
 
-One loop thread owns the labs: for each it carries out the commands the GUI callbacks queued,
-advances the current phase (a trial position, a poll of the fit, servo periods due at the
-plant's rate), and, only when something changed, renders the camera images and sends one
-batched scene + GUI update (``atomic()``). An idle lab costs nothing but a version check.
+One loop owns the labs: for each with work (several at a time, on a few threads) it carries out
+the commands the GUI callbacks queued, advances the current phase (a trial position, a poll of
+the fit, servo periods due at the plant's rate), and, only when something changed, makes the
+display images and sends one batched scene + GUI update (``atomic()``). The pixel work and the
+servo controller's step run in worker processes (:mod:`app.lab_worker`), off this process's
+interpreter lock. An idle lab costs nothing but a version check.
 """
 
 from __future__ import annotations
@@ -84,10 +86,10 @@ class LabServer:
         grace_s: how long a lab whose browser left is kept for a reconnect.
         fit_workers: fits running at the same time (the shared pool; the rest queue).
         loop_workers: labs stepped at the same time within one loop iteration (while one waits
-            for its image worker, the others run).
-        worker_processes: processes drawing the labs' flat images, detecting their markers and
-            encoding their display images, off this process's interpreter lock
-            (:mod:`app.lab_worker`; None: one per core; 0: all in this process).
+            for its worker process, the others run).
+        worker_processes: processes that draw the labs' flat images, detect their markers, step
+            their servo controllers and encode their display images, off this process's
+            interpreter lock (:mod:`app.lab_worker`; None: one per core; 0: all in this process).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, settings: LabSettings | None = None,
@@ -378,7 +380,7 @@ class LabServer:
         texture = s.lab.state.phase not in _BUSY or now - s.texture_t >= FRUSTUM_TEXTURE_PERIOD_S
         if texture:
             s.texture_t = now
-        # Flat images live in an image worker: composed and encoded there (app.lab_worker).
+        # Flat images live in the lab's worker process: composed and encoded there (app.lab_worker).
         encoded = gui.render_encoded(texture)
         if encoded is not None:
             images, small = encoded

@@ -117,6 +117,23 @@ def test_servo_controller_steps_in_the_worker_as_in_the_server(pool):
         lab.close()
 
 
+def test_a_controllers_error_in_the_worker_is_raised_in_the_lab_as_it_is(pool):
+    lab = Lab(LabSettings())
+    lab.worker = pool.lab()
+    try:
+        remote = lab.worker.controller(_Refuses())
+        with pytest.raises(ValueError, match="markers lost: 2 of 4"):
+            remote.step(lab.robot.q_reference, np.zeros((4, 2)), np.zeros((4, 2)))
+        assert lab.capture(lab.robot.q_reference).detections.shape == (2, 4, 2)  # it serves on
+    finally:
+        lab.close()
+
+
+class _Refuses:
+    def step(self, q, left, right):
+        raise ValueError("markers lost: 2 of 4")
+
+
 def test_worker_pool_checks_its_size_and_refuses_labs_once_shut_down():
     with pytest.raises(ValueError, match="workers must be >= 1"):
         WorkerPool(0)
