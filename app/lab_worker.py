@@ -120,6 +120,15 @@ def _pickle_joint_kinds() -> None:
     copyreg.pickle(JointKind, lambda kind: (_joint_kind, (kind.name,)))
 
 
+LOST = "the lab's worker process stopped and was started again"
+
+
+def _known(labs: dict, lab_id: int) -> _LabImages:
+    if lab_id not in labs:
+        raise RuntimeError(LOST + ": its camera images are drawn again at the next capture")
+    return labs[lab_id]
+
+
 def _worker_main(conn) -> None:
     """Serve requests ``(id, op, lab_id, *args)`` until the pipe closes; answer ``(id, ok, value)``
     (``value`` the exception when not ``ok``)."""
@@ -142,18 +151,20 @@ def _worker_main(conn) -> None:
                 labs[lab_id] = _LabImages(*args)
                 out = None
             elif op == "capture":
-                out = _capture(labs[lab_id], *args)
+                out = _capture(_known(labs, lab_id), *args)
             elif op == "display":
-                out = _display(labs[lab_id], *args)
+                out = _display(_known(labs, lab_id), *args)
             elif op == "render":
-                labs[lab_id].render(*args)
+                _known(labs, lab_id).render(*args)
                 out = None
             elif op == "images":
-                out = labs[lab_id].images.get(args[0])
+                out = _known(labs, lab_id).images.get(args[0])
             elif op == "controller":
                 controllers[lab_id] = pickle.loads(args[0])
                 out = None
             elif op == "step":
+                if lab_id not in controllers:
+                    raise RuntimeError(LOST + ": press Start servo again")
                 out = controllers[lab_id].step(*args)
             elif op == "ping":
                 out = None
@@ -207,6 +218,9 @@ class _Worker:
         for fut in pending.values():
             fut.set_result((False, RuntimeError("the lab's worker process stopped")))
 
+    def alive(self) -> bool:
+        return self._reader.is_alive() and self.proc.is_alive()
+
     def call(self, op: str, lab_id: int, *args):
         fut: concurrent.futures.Future = concurrent.futures.Future()
         with self._send_lock:
@@ -237,6 +251,8 @@ class WorkerPool:
         self._lock = threading.Lock()
         self._ids = itertools.count()
         self._closed = False
+        self.replaced = 0  # processes started again after one stopped
+        self._successors: dict[_Worker, _Worker] = {}
 
     def _start(self) -> None:
         # spawn: the server's threads (Viser, the loop) must not be forked mid-flight.
@@ -266,6 +282,19 @@ class WorkerPool:
             w = min(self._workers, key=lambda w: w.labs)
             w.labs += 1
             return LabWorker(self, w, next(self._ids))
+
+    def _replace(self, dead: _Worker) -> _Worker:
+        """A running process in place of one that stopped (once, whichever lab notices first)."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the lab worker processes are shut down")
+            if dead not in self._successors:
+                fresh = _Worker(multiprocessing.get_context("spawn"))
+                fresh.labs = dead.labs
+                self._workers[self._workers.index(dead)] = fresh
+                self._successors[dead] = fresh
+                self.replaced += 1
+            return self._successors[dead]
 
     def cpu_seconds(self) -> float:
         """User + system CPU seconds of the worker processes so far (for the benchmark)."""
@@ -303,13 +332,23 @@ class LabWorker:
         self._setup = None  # (views, render_config, detector, seed) the worker holds
         self._ids = itertools.count()
 
+    def _call(self, op: str, *args):
+        if not self._worker.alive():
+            # Its process stopped (killed, crashed): this lab moves to a new one, set up again
+            # as it was; a servo controller lost with the old one is an error in this lab only
+            # ("press Start servo again"), a lost capture is drawn again.
+            self._worker = self._pool._replace(self._worker)
+            if self._setup is not None and op != "setup":
+                self._worker.call("setup", self.lab_id, *self._setup)
+        return self._worker.call(op, self.lab_id, *args)
+
     def _ensure_setup(self, views, render_config, detector, seed: int) -> None:
         # The views are rebuilt on Reset; the configurations are changed in place (View options):
         # copies are compared by value.
         old = self._setup
         if (old is None or old[0] is not views or old[1] != render_config or old[2] != detector
                 or old[3] != int(seed)):
-            self._worker.call("setup", self.lab_id, views, render_config, detector, int(seed))
+            self._call("setup", views, render_config, detector, int(seed))
             self._setup = (views, copy.copy(render_config), copy.copy(detector), int(seed))
 
     def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
@@ -319,8 +358,8 @@ class LabWorker:
         which stay in the worker."""
         self._ensure_setup(views, render_config, detector, seed)
         capture_id = next(self._ids)
-        det = self._worker.call("capture", self.lab_id, capture_id, markers_world, arm_points,
-                                float(jitter_px), windows)
+        det = self._call("capture", capture_id, markers_world, arm_points,
+                          float(jitter_px), windows)
         H, W = views[0].image_size[1], views[0].image_size[0]
         return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px)))
 
@@ -329,18 +368,18 @@ class LabWorker:
         """The display images of a capture with ``overlays`` (one per camera), JPEG-encoded, and
         their half-size frustum textures when ``texture``."""
         args = (images.capture_id, overlays, float(scale), rois, bool(texture))
-        out = self._worker.call("display", self.lab_id, *args)
+        out = self._call("display", *args)
         if out is None:  # no longer kept in the worker: drawn again (same points, new noise)
-            self._worker.call("render", self.lab_id, images.capture_id, *images.inputs)
-            out = self._worker.call("display", self.lab_id, *args)
+            self._call("render", images.capture_id, *images.inputs)
+            out = self._call("display", *args)
         return out
 
     def images(self, images: "RemoteImages") -> np.ndarray:
         """(2, H, W) uint8 measurement images of a capture, copied out of the worker."""
-        out = self._worker.call("images", self.lab_id, images.capture_id)
+        out = self._call("images", images.capture_id)
         if out is None:
-            self._worker.call("render", self.lab_id, images.capture_id, *images.inputs)
-            out = self._worker.call("images", self.lab_id, images.capture_id)
+            self._call("render", images.capture_id, *images.inputs)
+            out = self._call("images", images.capture_id)
         return out
 
     def controller(self, controller):
@@ -352,7 +391,7 @@ class LabWorker:
             data = pickle.dumps(controller)
         except Exception:  # e.g. a closure in a new controller: it steps in this process
             return controller
-        self._worker.call("controller", self.lab_id, data)
+        self._call("controller", data)
         return RemoteController(self, type(controller).__name__)
 
     def close(self) -> None:
@@ -395,5 +434,5 @@ class RemoteController:
         self.worker, self.kind = worker, kind
 
     def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray):
-        return self.worker._worker.call("step", self.worker.lab_id, np.asarray(q, float),
-                                        np.asarray(left, float), np.asarray(right, float))
+        return self.worker._call("step", np.asarray(q, float), np.asarray(left, float),
+                                 np.asarray(right, float))

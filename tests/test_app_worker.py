@@ -134,6 +134,24 @@ class _Refuses:
         raise ValueError("markers lost: 2 of 4")
 
 
+def test_a_lab_whose_worker_process_stopped_moves_to_a_new_one():
+    p = WorkerPool(1).start()
+    lab = Lab(LabSettings())
+    lab.worker = p.lab()
+    try:
+        q = lab.robot.q_reference
+        before = lab.capture(q).detections
+        proc = lab.worker._worker.proc
+        proc.kill()
+        proc.join(5)
+        after = lab.capture(q)  # set up again in a new process, same markers
+        assert p.replaced == 1 and np.abs(after.detections - before).max() < 0.5
+        assert np.asarray(after.images).shape == (2, 768, 1024)
+    finally:
+        lab.close()
+        p.shutdown()
+
+
 def test_worker_pool_checks_its_size_and_refuses_labs_once_shut_down():
     with pytest.raises(ValueError, match="workers must be >= 1"):
         WorkerPool(0)
