@@ -751,8 +751,10 @@ class LabGui:
         self.plot_joints.data = (x,) + tuple(Q[:, i] for i in range(Q.shape[1]))
 
 
-#: While the servo runs, the plots are redrawn at most this often (s): 4 Hz.
-PLOT_PERIOD_S = 0.25
+#: While the servo runs, the plots are redrawn at most this often (s): 2 Hz (each redraw resends
+#: whole curves and the model's predicted 1σ along the path, which costs more than the rest of
+#: an update).
+PLOT_PERIOD_S = 0.5
 #: The servo's convergence threshold (RMS image error), drawn as a line on the error plots.
 TOL_PX = ServoConfig().tol_px
 _LOG_Y = {"x": {"time": False, "auto": True}, "y": {"distr": 3, "log": 10}}

@@ -483,7 +483,7 @@ def write_report(data: dict, quick: bool) -> Path:
         "this machine's 2 cores, so the *measured* rates are lower; both are shown, labelled. CPU "
         "time per update also grows with the machine's load (shared caches and cores): it varied "
         "by about ±25 % between runs here. While a servo runs, each update carries the arm, both "
-        "camera images and the status; the plots follow at 4 Hz and the frustum textures at 2 Hz "
+        "camera images and the status; the plots and the frustum textures follow at 2 Hz "
         "(complete again once the run stops).\n\n"
         "## One lab, servo as fast as possible\n\n"
         f"One update = one servo iteration on two rendered {W}×{H} images (detection included), "
