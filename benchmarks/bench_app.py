@@ -457,6 +457,21 @@ def before_after_table(before: dict) -> str:
             "wanted); the older code is one process (its CPU is all the server's):\n\n" + "\n".join(rows))
 
 
+def why_rate(r: dict) -> str:
+    """The measured rate of a class run and what a quiet machine would give, in words."""
+    cpu, own = r["cpu_ms_per_update"], r.get("server_cpu_ms_per_update", r["cpu_ms_per_update"])
+    cores_limit = CORES * 1e3 / cpu
+    lock_limit = max(1.0, r.get("server_cpu_cores", 1.0)) * 1e3 / own
+    binds = "the machine's cores bind" if cores_limit <= lock_limit else "the server's interpreter lock binds"
+    return (f"**{r['clients']} browsers, {r['servoing']} servoing ({r['renderer']})**: measured here "
+            f"{r['updates_per_s']['median']:.1f} updates/s per servoing browser at load average "
+            f"{r['load_average']:.1f} on {CORES} cores (other work ran meanwhile; the server and its "
+            f"workers got {r['servo_cpu_cores']:.2f} cores). Each update cost {cpu:.1f} ms of CPU in all, "
+            f"{own:.1f} ms of it in the server process: with the machine to itself, its {CORES} cores allow "
+            f"{cores_limit:.0f} updates/s and the server's interpreter lock {lock_limit:.0f} updates/s, so "
+            f"{min(cores_limit, lock_limit) / r['servoing']:.1f} per servoing browser ({binds} first).")
+
+
 def write_report(data: dict, quick: bool) -> Path:
     """bench_app.md (or _quick.md) from the results (``--report-only`` rebuilds it from the JSON)."""
     one, klass, failed = data["one_lab"], data["class"], data.get("failed", [])
@@ -504,6 +519,7 @@ def write_report(data: dict, quick: bool) -> Path:
         "once on the same trial data; one shared worker runs them one after the other, the rest "
         "queue (their status says \"Fit queued, N fits ahead\").\n\n"
         f"{t2}\n\n"
+        + "".join(f"{why_rate(r)}\n\n" for r in ten) +
         f"{'PASS' if ok_quiet else 'FAIL'}: ≥ {TARGET_CLIENT_HZ:.0f} updates/s per browser with 10 servoing "
         "(flat) on a quiet 2-core machine (from the CPU per update). "
         f"{'PASS' if ok_measured else 'FAIL'}: the same, measured here under the other work's load.\n\n"
