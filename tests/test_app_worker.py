@@ -23,6 +23,15 @@ def pool():
     p.shutdown()
 
 
+@pytest.fixture
+def lab(pool):
+    """A lab whose flat images and servo controller are made in the pool's worker."""
+    lab = Lab(LabSettings())
+    lab.worker = pool.lab()
+    yield lab
+    lab.close()
+
+
 def _decode(e: Encoded) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(e.data, np.uint8), cv2.IMREAD_COLOR)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -66,67 +75,52 @@ def _overlays(lab, opts):
     return OverlayBuilder(lab).overlays(opts)
 
 
-def test_worker_follows_view_changes_and_redraws_a_capture_it_no_longer_keeps(pool):
-    lab = Lab(LabSettings())
-    lab.worker = pool.lab()
-    try:
-        q = lab.robot.q_reference
-        first = lab.capture(q)
-        with_arm = np.asarray(first.images).astype(int)
-        lab.render_config.draw_arm = False  # the View option, changed in place
-        without = np.asarray(lab.capture(q).images).astype(int)
-        # The silhouette (gray 58) is gone: far fewer mid-gray pixels.
-        assert ((without > 45) & (without < 70)).sum() < 0.5 * ((with_arm > 45) & (with_arm < 70)).sum()
-        for _ in range(5):
-            lab.capture(q)  # the first capture drops out of the worker's few kept ones
-        opts = ViewOptions(zoom=False)
-        shown, _ = lab.worker.display(first.images, _overlays(lab, opts), opts.scale, [None, None], False)
-        assert _decode(shown[0]).shape[:2] == (round(768 * opts.scale), round(1024 * opts.scale))
-    finally:
-        lab.close()
+def test_worker_follows_view_changes_and_redraws_a_capture_it_no_longer_keeps(lab):
+    q = lab.robot.q_reference
+    first = lab.capture(q)
+    with_arm = np.asarray(first.images).astype(int)
+    lab.render_config.draw_arm = False  # the View option, changed in place
+    without = np.asarray(lab.capture(q).images).astype(int)
+    # The silhouette (gray 58) is gone: far fewer mid-gray pixels.
+    assert ((without > 45) & (without < 70)).sum() < 0.5 * ((with_arm > 45) & (with_arm < 70)).sum()
+    for _ in range(5):
+        lab.capture(q)  # the first capture drops out of the worker's few kept ones
+    opts = ViewOptions(zoom=False)
+    shown, _ = lab.worker.display(first.images, _overlays(lab, opts), opts.scale, [None, None], False)
+    assert _decode(shown[0]).shape[:2] == (round(768 * opts.scale), round(1024 * opts.scale))
 
 
-def test_servo_controller_steps_in_the_worker_as_in_the_server(pool):
+def test_servo_controller_steps_in_the_worker_as_in_the_server(lab):
     from projkin.servo import Servo
     from test_images import true_model
 
-    lab = Lab(LabSettings())
-    lab.worker = pool.lab()
-    try:
-        model = true_model(lab.scene)
-        goal = lab.robot.q_reference + 0.1
-        uv = lab.scene.rig.project(lab.scene.markers_world(goal))
-        local = Servo(model, uv[0], uv[1])
-        remote = lab.worker.controller(copy.deepcopy(local))
-        assert isinstance(remote, RemoteController)
-        q = lab.robot.q_reference.copy()
-        commands = []
-        for _ in range(4):  # its state (gain, settle phase) lives on in the worker
-            seen = lab.scene.rig.project(lab.scene.markers_world(q))
-            a, b = local.step(q, seen[0], seen[1]), remote.step(q, seen[0], seen[1])
-            assert np.allclose(a.qdot, b.qdot, atol=1e-12) and a.error_px == pytest.approx(b.error_px)
-            assert a.converged == b.converged and a.reason == b.reason
-            commands.append(a)
-            q = q + 0.1 * np.asarray(a.qdot)
-        assert np.abs(commands[0].qdot).max() > 0.01 and commands[0].error_px > 5.0  # it moved
-        # A controller that cannot cross to the worker steps where it is.
-        unpicklable = Servo(model, uv[0], uv[1])
-        unpicklable.hook = lambda: None
-        assert lab.worker.controller(unpicklable) is unpicklable
-    finally:
-        lab.close()
+    model = true_model(lab.scene)
+    goal = lab.robot.q_reference + 0.1
+    uv = lab.scene.rig.project(lab.scene.markers_world(goal))
+    local = Servo(model, uv[0], uv[1])
+    remote = lab.worker.controller(copy.deepcopy(local))
+    assert isinstance(remote, RemoteController)
+    q = lab.robot.q_reference.copy()
+    commands = []
+    for _ in range(4):  # its state (gain, settle phase) lives on in the worker
+        seen = lab.scene.rig.project(lab.scene.markers_world(q))
+        a, b = local.step(q, seen[0], seen[1]), remote.step(q, seen[0], seen[1])
+        assert np.allclose(a.qdot, b.qdot, atol=1e-12) and a.error_px == pytest.approx(b.error_px)
+        assert a.converged == b.converged and a.reason == b.reason
+        commands.append(a)
+        q = q + 0.1 * np.asarray(a.qdot)
+    assert np.abs(commands[0].qdot).max() > 0.01 and commands[0].error_px > 5.0  # it moved
+    # A controller that cannot cross to the worker steps where it is.
+    unpicklable = Servo(model, uv[0], uv[1])
+    unpicklable.hook = lambda: None
+    assert lab.worker.controller(unpicklable) is unpicklable
 
 
-def test_a_controllers_error_in_the_worker_is_raised_in_the_lab_as_it_is(pool):
-    lab = Lab(LabSettings())
-    lab.worker = pool.lab()
-    try:
-        remote = lab.worker.controller(_Refuses())
-        with pytest.raises(ValueError, match="markers lost: 2 of 4"):
-            remote.step(lab.robot.q_reference, np.zeros((4, 2)), np.zeros((4, 2)))
-        assert lab.capture(lab.robot.q_reference).detections.shape == (2, 4, 2)  # it serves on
-    finally:
-        lab.close()
+def test_a_controllers_error_in_the_worker_is_raised_in_the_lab_as_it_is(lab):
+    remote = lab.worker.controller(_Refuses())
+    with pytest.raises(ValueError, match="markers lost: 2 of 4"):
+        remote.step(lab.robot.q_reference, np.zeros((4, 2)), np.zeros((4, 2)))
+    assert lab.capture(lab.robot.q_reference).detections.shape == (2, 4, 2)  # it serves on
 
 
 class _Refuses:
