@@ -105,21 +105,6 @@ def _display(lab: _LabImages, capture_id, overlays, scale: float, rois, texture:
     return shown, small
 
 
-def _joint_kind(name: str):
-    from projkin.joints import KINDS
-
-    return KINDS[name]
-
-
-def _pickle_joint_kinds() -> None:
-    """Joint kinds (functions in a table) cross as their name: the worker's own table."""
-    import copyreg
-
-    from projkin.joints import JointKind
-
-    copyreg.pickle(JointKind, lambda kind: (_joint_kind, (kind.name,)))
-
-
 LOST = "the lab's worker process stopped and was started again"
 
 
@@ -138,7 +123,6 @@ def _worker_main(conn) -> None:
 
     cv2.setNumThreads(1)  # one process per core already
     limit_process_blas()
-    _pickle_joint_kinds()
     labs: dict[int, _LabImages] = {}
     controllers: dict[int, object] = {}  # lab id -> its servo controller
     while True:
@@ -386,7 +370,6 @@ class LabWorker:
         """Move a servo controller (anything with ``step(q, left, right)``) into this lab's
         worker: a stand-in whose ``step`` runs there. The controller itself when it cannot be
         sent (it then steps here, as before)."""
-        _pickle_joint_kinds()
         try:
             data = pickle.dumps(controller)
         except Exception:  # e.g. a closure in a new controller: it steps in this process

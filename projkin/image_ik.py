@@ -315,6 +315,19 @@ def solve_image_ik_multistart(
     return best
 
 
+RIGID_DOF = 6  # the markers ride on one rigid link: their images fix at most its 6-dof pose
+
+
+def _image_rank(s: np.ndarray, null_tol: float) -> int:
+    """How many joint directions the images constrain, from J's singular values s (descending).
+
+    At most the plate's 6 degrees of freedom, whatever the threshold says: a fitted model's
+    self-motion is only nearly invisible (its singular value can be 1e-4 of the largest), and
+    counting it as constrained would leave a 7-joint arm wherever the IK ended on it.
+    """
+    return min(int(np.sum(s > null_tol * s[0])), RIGID_DOF)
+
+
 def nearest_solution(
     model: ProjectiveModel,
     s_goal: np.ndarray,
@@ -370,7 +383,7 @@ def nearest_solution(
 
     r, J = _residual(model, q, s_goal, used)
     s = np.linalg.svd(J, compute_uv=False)
-    if int(np.sum(s > null_tol * s[0])) >= n:
+    if _image_rank(s, null_tol) >= n:
         # No self-motion (the images fix every joint): q_solution is the only nearby solution.
         return ImageIKResult(q=q, error_px=float(np.sqrt(r @ r / n_used)), iterations=0,
                              success=bool(np.isfinite(r).all()))
@@ -380,7 +393,7 @@ def nearest_solution(
     it = 0
     for it in range(1, max_iter + 1):
         s = np.linalg.svd(J, compute_uv=False)
-        k = int(np.sum(s > null_tol * s[0]))
+        k = _image_rank(s, null_tol)
         if k >= n:
             break  # no self-motion: nothing to choose
         V_null = np.linalg.svd(J)[2][k:]  # (n - k, n) null-space basis

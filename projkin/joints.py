@@ -71,6 +71,11 @@ class JointKind:
         H_hat = np.asarray(H_hat, dtype=float)
         return np.eye(4) + f[..., None, None] * H_hat + g[..., None, None] * (H_hat @ H_hat)
 
+    def __reduce__(self):
+        # A kind holds functions (some lambdas), so it pickles as its name: a model, servo or
+        # controller sent to another process finds that process's own table.
+        return (_kind_named, (self.name,))
+
 
 def _flat(X: np.ndarray) -> np.ndarray:
     return X.reshape(X.shape[:-2] + (16,))
@@ -120,6 +125,10 @@ PRISMATIC_KIND = JointKind(
 )
 
 KINDS = {REVOLUTE: REVOLUTE_KIND, PRISMATIC: PRISMATIC_KIND}
+
+
+def _kind_named(name: str) -> JointKind:
+    return KINDS[name]
 
 # ‖Ĥ²‖ / ‖Ĥ‖² of a rotation is at least ~1/cond(H_J)², of a translation zero to rounding.
 _NILPOTENT_TOL = 1e-9

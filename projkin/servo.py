@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .jacobian import image_jacobian_of
-from .image_ik import nearest_solution, solve_image_ik, solve_image_ik_multistart
+from .image_ik import RIGID_DOF, nearest_solution, solve_image_ik, solve_image_ik_multistart
 from .camera import lenses_of
 from .latency import MotionResponse
 from .kinematics import chain_constants, predict
@@ -191,11 +191,13 @@ class ServoCommand:
     n_visible: tuple[int, int] = (0, 0)
 
 
-def damped_pinv(J: np.ndarray, threshold: float = 1e-3) -> tuple[np.ndarray, float]:
+def damped_pinv(J: np.ndarray, threshold: float = 1e-3, max_rank: int | None = None) -> tuple[np.ndarray, float]:
     """Damped least-squares pseudo-inverse of J (r, n) and its condition number.
 
     Damping μ² = (1 - (σ_min / ε)²) (ε)² rises smoothly once σ_min falls below ε = threshold·σ_max,
-    so the command stays bounded through singularities and equals J⁺ away from them.
+    so the command stays bounded through singularities and equals J⁺ away from them. With
+    ``max_rank``, directions beyond the first max_rank are left out (a redundant arm's
+    self-motion, which the images do not see: no motion along it for image noise).
     """
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
     if s.size == 0 or s[0] <= 0:
@@ -203,6 +205,8 @@ def damped_pinv(J: np.ndarray, threshold: float = 1e-3) -> tuple[np.ndarray, flo
     eps = threshold * s[0]
     mu2 = 0.0 if s[-1] >= eps else (1.0 - (s[-1] / eps) ** 2) * eps**2
     inv = s / (s**2 + mu2)
+    if max_rank is not None:
+        inv[max_rank:] = 0.0
     return (Vt.T * inv) @ U.T, float(s[0] / max(s[-1], 1e-300))
 
 
@@ -495,9 +499,9 @@ class Servo:
         Jv = J[use].reshape(-1, n)
         ev = e_mean[use].reshape(-1)
         d = ev.size
-        J_pinv, cond = damped_pinv(Jv, cfg.damping_threshold)
+        J_pinv, cond = damped_pinv(Jv, cfg.damping_threshold, max_rank=RIGID_DOF)
         removable = Jv @ (J_pinv @ ev)
-        r = min(n, d)
+        r = min(n, d, RIGID_DOF)
         k_eff = float(np.mean(count[use])) if use.any() else 1.0
         if k_eff <= 1.0:
             sigma2 = float(np.sum((ev - removable) ** 2)) / max(d - r, 1)

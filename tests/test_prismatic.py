@@ -308,3 +308,20 @@ def test_metric_recovers_slide_directions_link_lengths_and_the_scale_in_metres(t
     assert [s["joint"] for s in out["slides"]] == np.flatnonzero(pris).tolist()
     assert out["dh"]["variables"] == ["d" if p else "theta" for p in pris[:-1]]
     assert out["joint_types"] == list(types)
+
+
+def test_models_with_slides_pickle_and_predict_the_same_in_another_process():
+    """The lab steps servos in worker processes: a model (its joint kinds hold functions) must
+    cross by pickle and come back as the same kinds, predicting the same images."""
+    import pickle
+
+    from projkin.kinematics import chain_constants
+
+    types = ("revolute", "prismatic", "revolute")
+    model = _small_model(types)
+    kinds = pickle.loads(pickle.dumps(chain_constants(model))).kinds
+    assert [k is joints.KINDS[t] for k, t in zip(kinds, types)] == [True] * 3
+    back = pickle.loads(pickle.dumps(model))
+    q = np.array([0.3, 0.05, -0.2])
+    for a, b in zip(predict(model, q), predict(back, q)):
+        np.testing.assert_array_equal(a, b)
