@@ -210,6 +210,23 @@ def damped_pinv(J: np.ndarray, threshold: float = 1e-3, max_rank: int | None = N
     return (Vt.T * inv) @ U.T, float(s[0] / max(s[-1], 1e-300))
 
 
+def _shrunk_pinv(J: np.ndarray, e: np.ndarray, var: float, J_pinv: np.ndarray) -> np.ndarray:
+    """J_pinv (n, r) with each image direction of J (r, n) weighted by how far the error e (r,)
+    along it stands above its noise variance var (px²): w = max(0, 1 - var / c²), c = uᵀe.
+
+    Near a singularity a weakly seen direction turns noise-level pixels into long joint motions
+    (a 0.18 px mean moved a wrist 0.14 rad); a direction where the mean is no larger than its
+    noise is left alone, one where it clearly stands out is corrected in full.
+    """
+    U, _, _ = np.linalg.svd(J, full_matrices=False)
+    k = min(U.shape[1], RIGID_DOF)
+    U = U[:, :k]
+    c = U.T @ e
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(c * c > 0, np.clip(1.0 - var / (c * c), 0.0, 1.0), 0.0)
+    return J_pinv @ (U * w) @ U.T
+
+
 def outside_images(points: np.ndarray, image_size, margin: float = 0.0) -> np.ndarray:
     """(2, M) bool: finite points (2, M, 2) outside their (width, height) image (pixel centres
     from (0, 0) to (w - 1, h - 1), half a pixel of border allowed), or within margin px of it."""
@@ -522,7 +539,7 @@ class Servo:
             return ServoCommand(zero, rms, True, cond=cond, reason=f"converged (settled: {what})", n_visible=n_vis)
         q_ahead = self._ahead(q)
         ev_ahead = ev + Jv @ (q_ahead - q)
-        qdot = self._bounded(q_ahead, -(J_pinv @ ev_ahead) / cfg.dt)
+        qdot = self._bounded(q_ahead, -(_shrunk_pinv(Jv, ev, sigma2 / k_eff, J_pinv) @ ev_ahead) / cfg.dt)
         # The model must predict a smaller mean error (a poorly conditioned J can ask for a long,
         # wrong step); none: hold still, the mean goes on averaging.
         qdot, descends = self._line_search(q_ahead, qdot, e_mean, use, s_model, q)
