@@ -288,32 +288,49 @@ def solve_image_ik_multistart(
         best = None
         found, pending = [], [q_start] + [q_start + rng.uniform(-spread, spread, size=q_start.shape)
                                           for _ in range(n_starts)]
-    first = best is None  # q_start is the first start of the first batch
-    while pending and len(found) < 3:
-        starts, pending = np.stack(pending[:batch]), pending[batch:]
-        need = 3 - len(found)
 
-        def enough(err, done, wait_first=first):
-            # The solve from q_start is waited for while it is converging (below accept_px):
-            # its solution is usually the nearest. Still above it once the others are found,
-            # it is crawling in another basin.
-            return (not wait_first or done[0] or err[0] > accept_px) and \
-                int(np.sum(done & (err <= accept_px))) >= need
+    def search(pending, first):
+        # Batches of starts until three solutions below accept_px are found.
+        found, best_here = [], None
+        while pending and len(found) < 3:
+            starts, pending = np.stack(pending[:batch]), pending[batch:]
+            need = 3 - len(found)
 
-        res = solve_image_ik_batch(model, s_goal, starts, used, max_iter=max_iter, until=enough)
-        for k in range(len(starts)):
-            r = res.result(k)
-            if res.finished[k] and r.error_px <= accept_px:
-                found.append(r)
-            elif best is None or r.error_px < best.error_px:
-                best = r
-        first = False
+            def enough(err, done, wait_first=first):
+                # The solve from q_start is waited for while it is converging (below accept_px):
+                # its solution is usually the nearest. Still above it once the others are found,
+                # it is crawling in another basin.
+                return (not wait_first or done[0] or err[0] > accept_px) and \
+                    int(np.sum(done & (err <= accept_px))) >= need
+
+            res = solve_image_ik_batch(model, s_goal, starts, used, max_iter=max_iter, until=enough)
+            for k in range(len(starts)):
+                r = res.result(k)
+                if res.finished[k] and r.error_px <= accept_px:
+                    found.append(r)
+                elif best_here is None or r.error_px < best_here.error_px:
+                    best_here = r
+            first = False
+        return found, best_here
+
+    found, best_round = search(pending, first=best is None)  # q_start first when exploring
+    if explore and found and min(float(np.abs(r.q - q_start).max()) for r in found) > FAR_SOLUTION:
+        # Every solution is far from q_start in some joint (a wrist flipped by π, when the
+        # straight way crosses the wrist singularity): the nearby one can lie beyond the starts'
+        # spread. One more round, twice as wide.
+        more, _ = search([q_start + rng.uniform(-2 * spread, 2 * spread, size=q_start.shape)
+                          for _ in range(n_starts)], first=False)
+        found += more
+    if best_round is not None and (best is None or best_round.error_px < best.error_px):
+        best = best_round
     if found:
         low = min(r.error_px for r in found)
         close = [r for r in found if r.error_px <= low + max(0.1, 0.25 * low)]
         return min(close, key=lambda r: np.linalg.norm(r.q - q_start))
     return best
 
+
+FAR_SOLUTION = 1.0  # rad (m): a solution farther than this from the start in a joint is "far"
 
 RIGID_DOF = 6  # the markers ride on one rigid link: their images fix at most its 6-dof pose
 

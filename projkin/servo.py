@@ -369,6 +369,11 @@ class Servo:
         e, used, rms = image_error(left, right, self.target_left, self.target_right)
         n_vis = (int(used[0].sum()), int(used[1].sum()))
         if min(n_vis) < cfg.min_markers:
+            if self._settle or self._settled:
+                # At the target with markers unseen this period: hold still (the way back along
+                # the path is for markers lost on the way there).
+                return ServoCommand(zero, rms, self._settled, n_visible=n_vis,
+                                    reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible; settling, holding still")
             return self._recover(q, rms, n_vis)
         if used.sum() == np.isfinite(np.stack([self.target_left, self.target_right])).all(-1).sum():
             # Every marker with a target is seen: a configuration to come back to.
@@ -506,10 +511,14 @@ class Servo:
                 far = np.linalg.norm(E - med, axis=-1) > max(5.0 * s_rob, 0.01)
                 E = np.where(far[..., None], np.nan, E)
             e_mean = np.nanmean(E, axis=0)
-        now = E[-1][used & np.isfinite(E[-1]).all(-1)]  # this period's image points kept
+        kept = used & np.isfinite(E[-1]).all(-1)
+        now = E[-1][kept]  # this period's image points kept
         if k > 1 and not (len(now) and np.sqrt(np.mean(np.sum(now ** 2, axis=-1))) <= 2.0 * cfg.tol_px
-                          and np.isfinite(E[-1]).all(-1).sum(axis=1).min() >= cfg.min_markers):
-            self._settle = []  # far above the noise the settle assumes, beyond a few outliers: a disturbance
+                          and 2 * kept.sum() >= used.sum()):
+            # Far above the noise the settle assumes, or most of this period's points far from
+            # their median (beyond a few outliers): a disturbance. Markers merely unseen this
+            # period are none: the mean goes on without them.
+            self._settle = []
             return None
         count = np.isfinite(E).all(-1).sum(axis=0)  # (2, M) periods averaged per image point
         use = used & np.isfinite(e_mean).all(-1)

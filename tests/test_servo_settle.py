@@ -151,3 +151,25 @@ def test_cli_answers_keep_their_fields_while_settling(tmp_path):
     off = run("servo", tmp_path / "model.json", "--target", tmp_path / "target.json",  # the CLI default: off
               stdin=lines[0] + "\n")
     assert json.loads(off.stdout)["converged"] is True
+
+
+def test_settle_goes_on_through_markers_missing_at_random(case, goals):
+    """A fifth of the marker images lost each period (a camera then often sees fewer than 3):
+    the settle holds still through those periods and still converges near the target (it used
+    to restart at every such period and never converge in 17 of 96 robustness runs)."""
+    sc = case.scene
+    for k, (tl, tr) in enumerate(goals):
+        plant = ScenePlant(sc, sc.robot.q_reference.copy(), sigma=0.5, rng=np.random.default_rng(k))
+        servo = Servo(case.model, tl, tr, ServoConfig(settle_periods=20, tol_px=1.5))
+        rng = np.random.default_rng(100 + k)
+        for period in range(120):
+            q, left, right = plant.read()
+            left, right = left.copy(), right.copy()
+            left[rng.random(len(left)) < 0.2] = np.nan
+            right[rng.random(len(right)) < 0.2] = np.nan
+            cmd = servo.step(q, left, right)
+            if cmd.converged:
+                break
+            plant.command(cmd.qdot)
+        assert cmd.converged, (period, cmd.reason)
+        assert rms_error(*plant.true_images(), tl, tr) < 0.3
