@@ -271,7 +271,9 @@ def solve_image_ik_multistart(
     The starts run ``batch`` at a time (`solve_image_ik_batch`); a batch ends as soon as three
     solutions below accept_px are found and the solve from q_start (first in the first batch)
     has finished or is still above accept_px, so starts crawling in a local minimum cost nothing
-    once enough are found.
+    once enough are found. With ``explore``, when every solution found is more than
+    `FAR_SOLUTION` from q_start in some joint, one more round of starts twice as wide looks for
+    a nearer one.
 
     Args:
         rng: generator of the random starts (uniform within ±spread rad of q_start).
@@ -283,11 +285,10 @@ def solve_image_ik_multistart(
         best = solve_image_ik(model, s_goal, q_start, used, max_iter=max_iter)
         if best.error_px <= accept_px:
             return best
-        found, pending = [], [q_start + rng.uniform(-spread, spread, size=q_start.shape) for _ in range(n_starts)]
+        pending = [q_start + rng.uniform(-spread, spread, size=q_start.shape) for _ in range(n_starts)]
     else:
         best = None
-        found, pending = [], [q_start] + [q_start + rng.uniform(-spread, spread, size=q_start.shape)
-                                          for _ in range(n_starts)]
+        pending = [q_start] + [q_start + rng.uniform(-spread, spread, size=q_start.shape) for _ in range(n_starts)]
 
     def search(pending, first):
         # Batches of starts until three solutions below accept_px are found.
