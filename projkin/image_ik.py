@@ -171,6 +171,7 @@ def solve_image_ik(
     mu0: float = 1e-3,
     start_images: tuple[np.ndarray, np.ndarray] | None = None,
     rtol: float = 1e-9,
+    max_rank: int | None = None,
 ) -> ImageIKResult:
     """Configuration nearest q_start whose model images are s_goal.
 
@@ -189,11 +190,17 @@ def solve_image_ik(
             ``images``): saves the first evaluation.
         rtol: a step that lowers the squared error by less than this fraction (or is predicted
             to, by the linearisation) ends the solve.
+        max_rank: step only along J's ``max_rank`` strongest directions (minimum-norm
+            Gauss–Newton steps), e.g. `RIGID_DOF` on a redundant arm: a fitted model's
+            self-motion is only nearly invisible, and a solve free to slide along it drifts by
+            tenths of a radian to gain hundredths of a pixel of noise. None: every direction.
     """
     s_goal, used = _check_goal(model, s_goal, used)
     q = np.asarray(q_start, dtype=float).copy()
     if q.shape != (model.n_joints,) or not np.isfinite(q).all():
         raise ValueError(f"q_start: expected {model.n_joints} finite numbers, got shape {q.shape}")
+    if max_rank is not None and max_rank < 1:
+        raise ValueError(f"max_rank: expected at least 1, got {max_rank}")
     n_used = int(used.sum())
     c = chain_constants(model)  # once: the model does not change during the solve
     if start_images is None:
@@ -218,8 +225,15 @@ def solve_image_ik(
         if mu is None:
             mu = mu0
         improved = False
+        if max_rank is not None and max_rank < model.n_joints:
+            U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+            k_rank = min(max_rank, int(np.sum(sv > 1e-12 * sv[0])))
+            dq_gn = -Vt[:k_rank].T @ ((U[:, :k_rank].T @ r) / sv[:k_rank])
         for k in range(8):  # past that, no step of any length helps: a (local) minimum
-            dq = -np.linalg.solve(A + mu * D, g)
+            if max_rank is not None and max_rank < model.n_joints:
+                dq = dq_gn / (1.0 + mu)  # Marquardt damping, relative, within the kept directions
+            else:
+                dq = -np.linalg.solve(A + mu * D, g)
             norm = np.sqrt(dq @ dq)
             if norm > max_step:
                 dq *= max_step / norm

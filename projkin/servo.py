@@ -686,8 +686,12 @@ class Servo:
             # solve's images at that goal are reused while the model is the same.
             c = chain_constants(self.model)
             images = self._goal_images[1] if self._goal_images is not None and self._goal_images[0] is c else None
+            # On a redundant arm the warm solve keeps to the directions the images fix: free to
+            # slide along the (nearly invisible) self-motion, it drifts by tenths of a radian a
+            # period on noise, and `nearest_solution` pulls it back: a wandering goal.
             ik = solve_image_ik(self.model, s_goal, self._q_goal, used, max_iter=self.config.ik_iterations,
-                                tol_px=1e-3 * rms, mu0=1e-6, start_images=images, rtol=1e-4)
+                                tol_px=1e-3 * rms, mu0=1e-6, start_images=images, rtol=1e-4,
+                                max_rank=RIGID_DOF if self.model.n_joints > RIGID_DOF else None)
         else:
             # Cold: the whole way to the goal, past local minima of the image error.
             # Its acceptance ignores the noise floor: far from the target the linearisation's
@@ -696,6 +700,14 @@ class Servo:
                 self.model, s_goal, q, used, rng=np.random.default_rng(self.config.seed),
                 accept_px=self.config.ik_accept_px, explore=True,
             )
+            if self.model.n_joints > RIGID_DOF and self.config.posture is None:
+                # A redundant arm: the multistart's solution lies anywhere on the goal's solution
+                # set, and walking along it towards q can stop at a local minimum of the distance.
+                # Minimum-norm Gauss–Newton steps from q itself land near the nearest point.
+                direct = solve_image_ik(self.model, s_goal, q, used, max_iter=120, max_rank=RIGID_DOF)
+                if direct.success and direct.error_px <= ik.error_px + max(0.1, 0.25 * ik.error_px) and \
+                        np.linalg.norm(direct.q - q) < np.linalg.norm(ik.q - q):
+                    ik = direct
         if not ik.success or ik.error_px > max(accept_px, 0.5 * rms):
             self._q_goal = None
             return None
@@ -705,8 +717,11 @@ class Servo:
         # nearest_solution's null-space test at 1e4) has no self-motion to walk: skipped.
         if not (warm and fixed_by_images):
             ref = q if self.config.posture is None else self.config.posture
-            near = nearest_solution(self.model, s_goal, ik.q, ref, used)
-            if near.success and near.error_px <= ik.error_px + 0.01 + 0.02 * rms:
+            # Far from the target the goal's pixels need not be exact (the warm solves refine
+            # it on the way): the walk may give up 2 % of the error to reach the nearest goal.
+            slack = 0.01 + 0.02 * rms
+            near = nearest_solution(self.model, s_goal, ik.q, ref, used, slack_px=slack)
+            if near.success and near.error_px <= ik.error_px + slack:
                 ik = near
         self._q_goal = ik.q
         self._goal_images = None if ik.images is None else (chain_constants(self.model), ik.images)

@@ -191,3 +191,46 @@ def test_cli_servo_takes_a_posture_file(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"q": [0.0] * 6}))
     r = subprocess.run(base + ["--posture", str(tmp_path / "bad.json")], input="", capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "bad.json" in r.stderr and "7" in r.stderr
+
+
+def test_a_warm_ik_with_max_rank_keeps_off_the_self_motion():
+    # Noisy goal images, solved from the noise-free goal: the minimum-norm steps reach the same
+    # error without moving along the self-motion (J's null direction), which the images do not see.
+    from projkin.image_ik import solve_image_ik
+    from projkin.jacobian import image_jacobian
+
+    arm, model = _seven_joint_case()
+    rng = np.random.default_rng(3)
+    q_goal = arm.reference_q + rng.uniform(-0.3, 0.3, 7)
+    s_goal = np.stack(kinematics.predict(model, q_goal)) + rng.normal(0.0, 0.1, (2, model.n_markers, 2))
+    null = np.linalg.svd(image_jacobian(model, q_goal)[0].reshape(-1, 7))[2][-1]
+    free = solve_image_ik(model, s_goal, q_goal, mu0=1e-6)
+    kept = solve_image_ik(model, s_goal, q_goal, mu0=1e-6, max_rank=6)
+    assert kept.error_px <= free.error_px + 1e-6
+    assert abs(null @ (kept.q - q_goal)) < 1e-5 < abs(null @ (free.q - q_goal))
+    with pytest.raises(ValueError):
+        solve_image_ik(model, s_goal, q_goal, max_rank=0)
+
+
+def test_a_fitted_xarm7_servos_with_the_least_joint_motion():
+    # A calibrated model's self-motion is only nearly invisible: a warm solve free to slide on it
+    # drifted by tenths of a radian a period, and the arm moved 1.4x the straight way (goal 3).
+    from projkin.calibration import calibrate
+    from projkin.sim.scene import make_scene
+    from projkin.sim.trials import make_trials, random_configurations
+
+    rng = np.random.default_rng([2, 0, 7])
+    scene = make_scene("xarm7", rng=rng)
+    model = calibrate(make_trials(scene, sigma=0.1, rng=rng))
+    q0 = scene.robot.q_reference.copy()
+    for q_goal in random_configurations(scene, 4, max_offset=0.4, rng=rng):
+        servo = Servo(model, *scene.observe(q_goal), ServoConfig(tol_px=0.3))
+        q, path = q0.copy(), 0.0
+        for _ in range(60):
+            cmd = servo.step(q, *scene.observe(q, 0.1, rng))
+            if cmd.converged:
+                break
+            path += np.linalg.norm(servo.config.dt * cmd.qdot)
+            q = q + servo.config.dt * cmd.qdot
+        assert cmd.converged
+        assert path <= 1.15 * np.linalg.norm(q_goal - q0)

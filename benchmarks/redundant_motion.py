@@ -1,0 +1,100 @@
+"""Redundant arms: the servo's joint motion against the straight line to the goal configuration.
+
+A 7-joint arm has a one-dimensional self-motion the images do not see; of the configurations
+with the target images the servo should take the one nearest where it starts (least joint
+motion). For each arm (fitted model: trial motions at σ = 0.1 px, `calibrate`), seed and rig
+(default and random), four targets within ±0.4 rad of the reference, servo on σ-noisy images
+(0.3 px tolerance, ≤ 100 periods). motion = joint path length / ‖q_goal − q0‖; below 1 means a
+solution nearer the start than the goal configuration itself. Every case has its own random
+generator (seed, rig): one case's servo periods do not change the next case's rig.
+Writes benchmarks/results/redundant_motion.{md,json}.
+
+    python benchmarks/redundant_motion.py [--robots panda xarm7] [--seeds 12]
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from projkin.calibration import calibrate
+from projkin.servo import Servo, ServoConfig
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import make_trials, random_configurations
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+@dataclass
+class Args:
+    """Options of the redundant-motion benchmark."""
+
+    robots: list[str] = field(default_factory=lambda: ["panda", "xarm7"])
+    """7-joint arms to run."""
+    seeds: int = 12
+    """Seeds per arm (each: a default and a random rig)."""
+    targets: int = 4
+    """Servo targets per seed and rig."""
+    sigma: float = 0.1
+    """Image noise, px."""
+
+
+def servo_run(scene, model, q0, q_goal, sigma, rng, steps=100) -> dict:
+    cfg = ServoConfig(tol_px=0.3)
+    servo = Servo(model, *scene.observe(q_goal), cfg)
+    q, path = q0.copy(), 0.0
+    for k in range(steps):
+        cmd = servo.step(q, *scene.observe(q, sigma, rng))
+        if cmd.converged:
+            break
+        path += float(np.linalg.norm(cfg.dt * cmd.qdot))
+        q = q + cfg.dt * cmd.qdot
+    straight = float(np.linalg.norm(q_goal - q0))
+    return {"converged": bool(cmd.converged), "periods": k + 1, "motion_ratio": path / straight,
+            "end_from_start": float(np.linalg.norm(q - q0)), "straight": straight}
+
+
+def main(args: Args) -> None:
+    rows = []
+    for name in args.robots:
+        runs = []
+        for seed in range(args.seeds):
+            for random_rig in (False, True):
+                rng = np.random.default_rng([seed, int(random_rig), 7])
+                scene = make_scene(name, rng=rng, random_rig=random_rig)
+                model = calibrate(make_trials(scene, sigma=args.sigma, rng=rng))
+                q0 = scene.robot.q_reference.copy()
+                for j, q_goal in enumerate(random_configurations(scene, args.targets, max_offset=0.4, rng=rng)):
+                    r = servo_run(scene, model, q0, q_goal, args.sigma, rng)
+                    runs.append({"seed": seed, "rig": "random" if random_rig else "default", "target": j, **r})
+            print(f"{name} seed {seed}: motion ≤ {max(r['motion_ratio'] for r in runs):.2f}×", flush=True)
+        m = np.array([r["motion_ratio"] for r in runs])
+        ok = [r for r in runs if r["converged"]]
+        rows.append({"robot": name, "runs": runs, "n": len(runs), "converged": len(ok),
+                     "periods_median": float(np.median([r["periods"] for r in ok])),
+                     "motion_median": float(np.median(m)), "motion_p95": float(np.percentile(m, 95)),
+                     "motion_max": float(m.max()), "above_1_15": int(np.sum(m > 1.15))})
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "redundant_motion.json").write_text(json.dumps(rows, indent=1))
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=RESULTS.parent).stdout.strip() or "?"
+    lines = ["# Redundant arms: joint motion against the straight line to the goal configuration", "",
+             f"σ = {args.sigma} px; fitted models; {args.seeds} seeds × default/random rig × {args.targets} targets "
+             f"within ±0.4 rad per arm; 0.3 px tolerance, ≤ 100 periods; motion = joint path length / straight "
+             f"distance to the goal configuration. `python benchmarks/redundant_motion.py` on commit {commit}.", "",
+             "| robot | runs | converged | periods (median) | motion median | motion p95 | motion max | runs above 1.15× |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['robot']} | {r['n']} | {r['converged']} | {r['periods_median']:.0f} | "
+                     f"{r['motion_median']:.2f} | {r['motion_p95']:.2f} | {r['motion_max']:.2f} | {r['above_1_15']} |")
+    (RESULTS / "redundant_motion.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
