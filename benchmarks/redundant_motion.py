@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from generality import servo_run  # the same servo run as the generality table's
+
 from projkin.calibration import calibrate
-from projkin.servo import Servo, ServoConfig
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
 
@@ -42,21 +43,6 @@ class Args:
     """Servo targets per seed and rig."""
     sigma: float = 0.1
     """Image noise, px."""
-
-
-def servo_run(scene, model, q0, q_goal, sigma, rng, steps=100) -> dict:
-    cfg = ServoConfig(tol_px=0.3)
-    servo = Servo(model, *scene.observe(q_goal), cfg)
-    q, path = q0.copy(), 0.0
-    for k in range(steps):
-        cmd = servo.step(q, *scene.observe(q, sigma, rng))
-        if cmd.converged:
-            break
-        path += float(np.linalg.norm(cfg.dt * cmd.qdot))
-        q = q + cfg.dt * cmd.qdot
-    straight = float(np.linalg.norm(q_goal - q0))
-    return {"converged": bool(cmd.converged), "periods": k + 1, "motion_ratio": path / straight,
-            "end_from_start": float(np.linalg.norm(q - q0)), "straight": straight}
 
 
 def main(args: Args) -> None:
