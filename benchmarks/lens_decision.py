@@ -49,6 +49,11 @@ def held_out(scene, model) -> tuple[float, float]:
     return float(np.median(e)), float(np.percentile(e, 95))
 
 
+def json_lams(model) -> list[float]:
+    d = model.distortion
+    return [0.0, 0.0] if d is None else [d["left"]["lambda"], d["right"]["lambda"]]
+
+
 def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
     """Both lenses on one rig: ratios to the pinhole fit of the pinhole lens."""
     fits = {}
@@ -70,13 +75,20 @@ def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
             division = calibration.calibrate(trials, distortion="division")
         finally:
             calibration.lens_evidence = original
-        fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen["evidence"])
+        shrink = calibration.calibrate(trials, distortion="shrink")
+        fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen["evidence"], held_out(scene, shrink),
+                       json_lams(shrink))
     base = fits[0.0][0]
     rows = []
-    for k1, (none, division, ev) in fits.items():
+    for k1, (none, division, ev, shrink, shrink_lam) in fits.items():
         stat = ev.statistic
         kept = stat > calibration.lens_threshold()
         auto = division if kept else none
+        cov = ev.covariance()
+        rho = float(cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1]))
+        bstat = ev.barrel_statistic()
+        barrel_kept = bstat > calibration.barrel_threshold(correlation=rho) or stat > calibration.lens_threshold(0.001)
+        barrel = division if barrel_kept else none
         rows.append({"robot": name, "seed": seed, "rig": "random" if random_rig else "default", "k1": k1,
                      "statistic": stat, "kept": bool(kept), "reach": ev.reach.tolist(),
                      "lambda": ev.lam.tolist(), "lambda_se": ev.lam_se.tolist(),
@@ -85,7 +97,10 @@ def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
                                                   or ev.undetermined())),
                      "none": [none[0] / base[0], none[1] / base[1]],
                      "division": [division[0] / base[0], division[1] / base[1]],
-                     "auto": [auto[0] / base[0], auto[1] / base[1]]})
+                     "auto": [auto[0] / base[0], auto[1] / base[1]],
+                     "shrink": [shrink[0] / base[0], shrink[1] / base[1]], "shrink_lambda": shrink_lam,
+                     "barrel_statistic": bstat, "correlation": rho, "barrel_kept": bool(barrel_kept),
+                     "barrel": [barrel[0] / base[0], barrel[1] / base[1]]})
     return rows
 
 
@@ -101,8 +116,8 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
              "reach: how far out the trial markers reach, in half-diagonals from the image centre (left / right); "
              "unseen: the corner shift (px) of a lens that could pass the test unseen (√9.2 · se(λ) · R); "
              "warned: `auto` kept no lens and warned (weak evidence or a lens that could pass unseen).", "",
-             "| robot | seed | rig | k1 | reach | statistic | unseen px | none | division | auto |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| robot | seed | rig | k1 | reach | statistic | unseen px | none | division | auto | shrink | barrel stat | barrel |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def pair(v):
         return f"{v[0]:.2f} / {v[1]:.2f}"
@@ -111,13 +126,14 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
         lines.append(f"| {r['robot']} | {r['seed']} | {r['rig']} | {r['k1']:.2f} | {pair(r['reach'])} | "
                      f"{r['statistic']:.1f}{' (kept)' if r['kept'] else ' (warned)' if r['warned'] else ''} | "
                      f"{r['unseen_bend_px'][0]:.0f} / {r['unseen_bend_px'][1]:.0f} | {pair(r['none'])} | "
-                     f"{pair(r['division'])} | {pair(r['auto'])} |")
+                     f"{pair(r['division'])} | {pair(r['auto'])} | {pair(r['shrink'])} | "
+                     f"{r['barrel_statistic']:.1f}{' (kept)' if r['barrel_kept'] else ''} | {pair(r['barrel'])} |")
     pin = [r for r in rows if r["k1"] == 0.0]
     lens = [r for r in rows if r["k1"] != 0.0]
     for label, sel, limit in (("pinhole data", pin, 1.05), (f"k1 = {K1[0]}", lens, 1.5)):
         if sel:
             lines.append("")
-            for mode in ("none", "division", "auto"):
+            for mode in ("none", "division", "auto", "shrink", "barrel"):
                 ok = sum(max(r[mode]) <= limit for r in sel)
                 worst = max(max(r[mode]) for r in sel)
                 lines.append(f"- {label}, {mode}: {ok} of {len(sel)} within {limit}× (median and p95), worst {worst:.2f}×")
@@ -141,7 +157,8 @@ def main(args: Args) -> None:
                     print(f"{r['robot']:9s} s{r['seed']} {r['rig']:7s} k1 {r['k1']:5.2f}  statistic {r['statistic']:7.1f}"
                           f"{' kept' if r['kept'] else ' warn' if r['warned'] else '     '}  reach {max(r['reach']):.2f}  none {r['none'][0]:.2f}/{r['none'][1]:.2f}  "
                           f"division {r['division'][0]:.2f}/{r['division'][1]:.2f}  auto {r['auto'][0]:.2f}/"
-                          f"{r['auto'][1]:.2f}", flush=True)
+                          f"{r['auto'][1]:.2f}  shrink {r['shrink'][0]:.2f}/{r['shrink'][1]:.2f}  barrel {r['barrel_statistic']:.1f}"
+                          f" {r['barrel'][0]:.2f}/{r['barrel'][1]:.2f}", flush=True)
                 write(rows, args, stem)  # after every rig: a long run is never lost
     print(f"wrote {RESULTS / (stem + '.md')}")
 

@@ -357,7 +357,8 @@ def _on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | N
                         free_markers=chain.free_markers, rigidity=chain.rigidity,
                         quadric=chain.quadric, joint_types=chain.joint_types,
                         free_camera=chain.free_camera if free_camera is None else free_camera,
-                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale)
+                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale,
+                        lens_prior=chain.lens_prior)
 
 
 def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
@@ -366,7 +367,7 @@ def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> f
     return float(np.sum(np.minimum(err[np.isfinite(err)], threshold) ** 2))
 
 
-DISTORTION_MODES = ("auto", "none", "division")
+DISTORTION_MODES = ("auto", "none", "division", "shrink")
 
 
 @single_threaded  # BLAS threads limited at run time, whatever the import order
@@ -419,6 +420,12 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
         return pinhole
     evidence = lens_evidence(fixed, lens_fit, inliers, trials.image_size)
     statistic = evidence.statistic
+    if distortion == "shrink":
+        e0 = fixed.observation_errors()[inliers]
+        sigma = np.sqrt(max(float(np.sum(e0**2)) / max(2 * len(e0) - fixed.n_params, 1), MIN_NOISE_PX**2))
+        shrunk = _lens_on_inliers(pinhole, trials, obs, inliers, rigidity,
+                                  lens_prior=sigma / LENS_PRIOR_SCALE)
+        lens_fit = shrunk if shrunk is not None else lens_fit
     if distortion == "auto" and statistic <= lens_threshold():
         weak = statistic > lens_threshold(WEAK_LENS_SIGNIFICANCE)
         if weak or evidence.undetermined():
@@ -482,6 +489,7 @@ def lens_statistic(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int) -> 
     return (sse0 - sse1) / max(sse1 / max(2 * len(e_lens) - n_params, 1), MIN_NOISE_PX**2)
 
 
+LENS_PRIOR_SCALE = 0.1  # prior s.d. of λ: a webcam's k1 of −0.05…−0.3 times tan²(half-diagonal field of view) 0.33…1
 UNSEEN_LENS_LAMBDA = 0.05  # a lens this strong (a typical webcam's) should not pass unseen
 
 
@@ -496,6 +504,7 @@ class LensEvidence:
         reach: (2,) how far out the trial markers reach: the largest distance from the image
             centre in half-diagonals (1: a corner).
         scale_px: the half-diagonal R (px).
+        lam_cov: (2, 2) the covariance of λ (None: diagonal, from lam_se).
     """
 
     statistic: float
@@ -503,6 +512,17 @@ class LensEvidence:
     lam_se: np.ndarray
     reach: np.ndarray
     scale_px: float
+    lam_cov: np.ndarray | None = None
+
+    def covariance(self) -> np.ndarray:
+        """(2, 2) the covariance of λ."""
+        return np.diag(self.lam_se**2) if self.lam_cov is None else self.lam_cov
+
+    def barrel_statistic(self) -> float:
+        """The likelihood-ratio statistic of barrel lenses (λ ≤ 0 in both cameras) against
+        pinhole ones: `statistic` less the quadratic (Gauss–Newton) distance from λ̂ to the
+        nearest barrel λ; equal to `statistic` when both λ̂ ≤ 0."""
+        return max(self.statistic - _orthant_distance(self.lam, self.covariance()), 0.0)
 
     def unseen_lambda(self, significance: float = LENS_SIGNIFICANCE) -> np.ndarray:
         """(2,) |λ| a lens may have and still, typically, pass the test unseen: √threshold · se."""
@@ -545,15 +565,54 @@ def lens_evidence(pinhole: ChainProblem, lens_fit: ChainProblem, inliers: np.nda
     S_ = A[p:, p:] - A[p:, :p] @ np.linalg.pinv(A[:p, :p], rcond=1e-12) @ A[:p, p:]
     sigma2 = max(float(np.sum(e1**2)) / max(2 * len(e1) - lens_fit.n_params, 1), MIN_NOISE_PX**2)
     try:
-        se = np.sqrt(np.maximum(np.diag(np.linalg.inv(S_)), 0.0) * sigma2)
+        cov = np.linalg.inv(S_) * sigma2
+        se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     except np.linalg.LinAlgError:
-        se = np.full(2, np.inf)
+        cov, se = None, np.full(2, np.inf)
     w, h = image_size
     centre, scale = np.array([(w - 1) / 2.0, (h - 1) / 2.0]), float(np.hypot(w, h) / 2.0)
     obs = lens_fit.obs
     reach = np.array([np.max(np.linalg.norm(obs[:, c][inliers[:, c]] - centre, axis=-1), initial=0.0) / scale
                       for c in range(2)])
-    return LensEvidence(float(statistic), np.array(lens_fit.lens, float), se, reach, scale)
+    return LensEvidence(float(statistic), np.array(lens_fit.lens, float), se, reach, scale, cov)
+
+
+def _orthant_distance(lam: np.ndarray, cov: np.ndarray) -> float:
+    """min over λ ≤ 0 of (λ − lam)ᵀ cov⁻¹ (λ − lam), lam (2,): the best of the four active sets
+    (a convex quadratic on the quadrant; its minimiser is one of them)."""
+    lam = np.asarray(lam, float)
+    if np.all(lam <= 0):
+        return 0.0
+    try:
+        P = np.linalg.inv(cov)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    best = float(lam @ P @ lam)  # both at 0
+    for k in range(2):
+        j = 1 - k  # λ_k = 0, λ_j free: d_j = −P_jk d_k / P_jj
+        d = np.zeros(2)
+        d[k] = -lam[k]
+        d[j] = -P[j, k] * d[k] / P[j, j]
+        if lam[j] + d[j] <= 0:
+            best = min(best, float(d @ P @ d))
+    return best
+
+
+def barrel_threshold(significance: float = LENS_SIGNIFICANCE, correlation: float = 0.0) -> float:
+    """The quantile of the one-sided (λ ≤ 0) statistic on pinhole cameras: a χ̄² mixture,
+    ½ χ²(1) + w χ²(2) (+ a point mass at 0), w = ¼ + asin(ρ) / 2π for λ's correlation ρ
+    (7.3 at 1 % for ρ = 0, against χ²(2)'s 9.2)."""
+    from scipy.optimize import brentq
+    from scipy.special import erfc
+
+    if not 0 < significance < 1:
+        raise ValueError(f"significance: expected a number in (0, 1), got {significance!r}")
+    w2 = 0.25 + np.arcsin(np.clip(correlation, -1.0, 1.0)) / (2 * np.pi)
+
+    def tail(c):
+        return 0.5 * erfc(np.sqrt(c / 2)) + w2 * np.exp(-c / 2) - significance
+
+    return float(brentq(tail, 1e-9, 100.0))
 
 
 def lens_threshold(significance: float = LENS_SIGNIFICANCE) -> float:
@@ -578,7 +637,7 @@ def lens_is_supported(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int,
 
 
 def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarray, inliers: np.ndarray,
-                     rigidity: float) -> ChainProblem | None:
+                     rigidity: float, lens_prior=None) -> ChainProblem | None:
     """The pinhole fit's chain with the lens parameters free, solved on its inliers only.
 
     From λ = 0: started at the pinhole fit, the solve found the same λ and squared error (to
@@ -588,7 +647,7 @@ def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarra
     from . import camera
 
     def fitted(start):
-        chain = _chain_of(pinhole, trials, obs, inliers, rigidity, start)
+        chain = _chain_of(pinhole, trials, obs, inliers, rigidity, start, lens_prior)
         # The test needs the statistic to ~0.1, not the optimum to 10⁻¹²: one round of 20
         # evaluations moved it by ≤ 0.12 on the 10 rigs measured, at half the CPU time (a kept
         # lens is solved to convergence again with every observation, `calibrate`).
@@ -607,7 +666,7 @@ def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarra
 
 
 def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: np.ndarray, rigidity: float,
-              lenses=None) -> ChainProblem:
+              lenses=None, lens_prior=None) -> ChainProblem:
     """Step 3's chain problem of a fitted model (about the reference), on measured images obs
     with the lens parameters free when ``lenses`` (a `camera.LensPair`) is given."""
     from .kinematics import operators_at
@@ -623,7 +682,7 @@ def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: 
                         free_camera=FREE_CAMERA, joint_types=types,
                         weights=(used & np.isfinite(obs).all(-1)).astype(float), lens=lens,
                         lens_centre=None if lenses is None else lenses.left.centre,
-                        lens_scale=1.0 if lenses is None else lenses.left.scale)
+                        lens_scale=1.0 if lenses is None else lenses.left.scale, lens_prior=lens_prior)
 
 
 def _with_chain(model: ProjectiveModel, chain: ChainProblem, trials: TrialData) -> ProjectiveModel:
