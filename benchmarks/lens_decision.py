@@ -4,9 +4,11 @@ For each arm, rig (default and random) and lens (pinhole, OpenCV k1 = −0.2 / �
 data (σ = 0.1 px) are fitted with pinhole cameras (`--distortion none`) and with the lens always
 fitted (`division`); the held-out median and p95 (100 random configurations within ±0.5 rad,
 noise-free truth vs `predict_images`) are divided by those of the pinhole fit of the same rig
-without distortion. Beside them the test statistic `auto` decides on (`lens_evidence`; kept
-above `lens_threshold()` = 9.2, the χ²(2) 1 % level), what `auto` therefore gives, how far out the
-trial markers reach and the corner shift of a lens that could pass unseen (when `auto` warns). Writes
+without distortion. Beside them the statistics `auto` decides on (`lens_evidence`,
+`LensEvidence.supported`: the one-sided barrel statistic above `barrel_threshold()` ≈ 7.3, the
+χ̄² 1 % level, or the two-sided statistic above χ²(2) at 0.1 %, 13.8), what `auto` therefore gives,
+what the earlier two-sided test alone (χ²(2) 1 %, 9.2) gave, how far out the trial markers reach and
+the corner shift of a lens that could pass unseen (when `auto` warns). Writes
 benchmarks/results/lens_decision.{md,json}.
 
     python benchmarks/lens_decision.py [--robots z1 bravo7 ...] [--seeds 2 3] [--quick]
@@ -49,11 +51,6 @@ def held_out(scene, model) -> tuple[float, float]:
     return float(np.median(e)), float(np.percentile(e, 95))
 
 
-def json_lams(model) -> list[float]:
-    d = model.distortion
-    return [0.0, 0.0] if d is None else [d["left"]["lambda"], d["right"]["lambda"]]
-
-
 def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
     """Both lenses on one rig: ratios to the pinhole fit of the pinhole lens."""
     fits = {}
@@ -75,65 +72,60 @@ def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
             division = calibration.calibrate(trials, distortion="division")
         finally:
             calibration.lens_evidence = original
-        shrink = calibration.calibrate(trials, distortion="shrink")
-        fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen["evidence"], held_out(scene, shrink),
-                       json_lams(shrink))
+        fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen["evidence"])
     base = fits[0.0][0]
     rows = []
-    for k1, (none, division, ev, shrink, shrink_lam) in fits.items():
+    for k1, (none, division, ev) in fits.items():
         stat = ev.statistic
-        kept = stat > calibration.lens_threshold()
+        kept = ev.supported()
         auto = division if kept else none
-        cov = ev.covariance()
-        rho = float(cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1]))
-        bstat = ev.barrel_statistic()
-        barrel_kept = bstat > calibration.barrel_threshold(correlation=rho) or stat > calibration.lens_threshold(0.001)
-        barrel = division if barrel_kept else none
+        two_sided = division if stat > calibration.lens_threshold() else none
         rows.append({"robot": name, "seed": seed, "rig": "random" if random_rig else "default", "k1": k1,
                      "statistic": stat, "kept": bool(kept), "reach": ev.reach.tolist(),
                      "lambda": ev.lam.tolist(), "lambda_se": ev.lam_se.tolist(),
                      "unseen_bend_px": (ev.unseen_lambda() * ev.scale_px).tolist(),
-                     "warned": bool(not kept and (stat > calibration.lens_threshold(calibration.WEAK_LENS_SIGNIFICANCE)
+                     "barrel_statistic": ev.barrel_statistic(), "correlation": ev.correlation,
+                     "barrel_threshold": calibration.barrel_threshold(correlation=ev.correlation),
+                     "warned": bool(not kept and (ev.supported(calibration.WEAK_LENS_SIGNIFICANCE)
                                                   or ev.undetermined())),
                      "none": [none[0] / base[0], none[1] / base[1]],
                      "division": [division[0] / base[0], division[1] / base[1]],
                      "auto": [auto[0] / base[0], auto[1] / base[1]],
-                     "shrink": [shrink[0] / base[0], shrink[1] / base[1]], "shrink_lambda": shrink_lam,
-                     "barrel_statistic": bstat, "correlation": rho, "barrel_kept": bool(barrel_kept),
-                     "barrel": [barrel[0] / base[0], barrel[1] / base[1]]})
+                     "two-sided": [two_sided[0] / base[0], two_sided[1] / base[1]]})
     return rows
 
 
 def write(rows: list[dict], args: Args, stem: str) -> None:
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1))
-    thr = calibration.lens_threshold()
     lines = ["# The lens decision: test statistic against the cost of each choice", "",
              f"σ = {args.sigma} px; held-out median / p95 as ratios to the pinhole fit of the same rig without "
              f"distortion (≤ 1.05 on pinhole data and ≤ 1.5 with k1 = {K1[0]} are the targets); `auto` keeps the "
-             f"lens when the statistic exceeds {thr:.1f} (χ²(2), 1 %). "
+             f"lens when the barrel statistic (λ ≤ 0) exceeds its χ̄² 1 % level (≈ {calibration.barrel_threshold():.1f}) "
+             f"or the two-sided statistic exceeds χ²(2) at 0.1 % ({calibration.lens_threshold(0.001):.1f}); "
+             f"two-sided: the earlier rule, χ²(2) at 1 % ({calibration.lens_threshold():.1f}). "
              f"`python benchmarks/lens_decision.py{' --quick' if args.quick else ''}`.", "",
              "reach: how far out the trial markers reach, in half-diagonals from the image centre (left / right); "
-             "unseen: the corner shift (px) of a lens that could pass the test unseen (√9.2 · se(λ) · R); "
+             "unseen: the corner shift (px) of a lens that could pass the test unseen (√7.3 · se(λ) · R); "
              "warned: `auto` kept no lens and warned (weak evidence or a lens that could pass unseen).", "",
-             "| robot | seed | rig | k1 | reach | statistic | unseen px | none | division | auto | shrink | barrel stat | barrel |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| robot | seed | rig | k1 | reach | statistic | barrel statistic | unseen px | none | division | two-sided | auto |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def pair(v):
         return f"{v[0]:.2f} / {v[1]:.2f}"
 
     for r in rows:
         lines.append(f"| {r['robot']} | {r['seed']} | {r['rig']} | {r['k1']:.2f} | {pair(r['reach'])} | "
-                     f"{r['statistic']:.1f}{' (kept)' if r['kept'] else ' (warned)' if r['warned'] else ''} | "
+                     f"{r['statistic']:.1f} | {r['barrel_statistic']:.1f}"
+                     f"{' (kept)' if r['kept'] else ' (warned)' if r['warned'] else ''} | "
                      f"{r['unseen_bend_px'][0]:.0f} / {r['unseen_bend_px'][1]:.0f} | {pair(r['none'])} | "
-                     f"{pair(r['division'])} | {pair(r['auto'])} | {pair(r['shrink'])} | "
-                     f"{r['barrel_statistic']:.1f}{' (kept)' if r['barrel_kept'] else ''} | {pair(r['barrel'])} |")
+                     f"{pair(r['division'])} | {pair(r['two-sided'])} | {pair(r['auto'])} |")
     pin = [r for r in rows if r["k1"] == 0.0]
     lens = [r for r in rows if r["k1"] != 0.0]
     for label, sel, limit in (("pinhole data", pin, 1.05), (f"k1 = {K1[0]}", lens, 1.5)):
         if sel:
             lines.append("")
-            for mode in ("none", "division", "auto", "shrink", "barrel"):
+            for mode in ("none", "division", "two-sided", "auto"):
                 ok = sum(max(r[mode]) <= limit for r in sel)
                 worst = max(max(r[mode]) for r in sel)
                 lines.append(f"- {label}, {mode}: {ok} of {len(sel)} within {limit}× (median and p95), worst {worst:.2f}×")
@@ -157,8 +149,7 @@ def main(args: Args) -> None:
                     print(f"{r['robot']:9s} s{r['seed']} {r['rig']:7s} k1 {r['k1']:5.2f}  statistic {r['statistic']:7.1f}"
                           f"{' kept' if r['kept'] else ' warn' if r['warned'] else '     '}  reach {max(r['reach']):.2f}  none {r['none'][0]:.2f}/{r['none'][1]:.2f}  "
                           f"division {r['division'][0]:.2f}/{r['division'][1]:.2f}  auto {r['auto'][0]:.2f}/"
-                          f"{r['auto'][1]:.2f}  shrink {r['shrink'][0]:.2f}/{r['shrink'][1]:.2f}  barrel {r['barrel_statistic']:.1f}"
-                          f" {r['barrel'][0]:.2f}/{r['barrel'][1]:.2f}", flush=True)
+                          f"{r['auto'][1]:.2f}  barrel statistic {r['barrel_statistic']:.1f}", flush=True)
                 write(rows, args, stem)  # after every rig: a long run is never lost
     print(f"wrote {RESULTS / (stem + '.md')}")
 

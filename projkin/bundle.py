@@ -67,9 +67,6 @@ class ChainProblem:
             the cameras see them: (1 + λ ρ²)(p - e) - (x - e) for a pinhole projection p and a
             measurement x at ρ = |x - e| / R from the centre e (`camera`, docs/method.md §10).
         lens_centre: (2,) e; lens_scale: R (pixels).
-        lens_prior: (2,) weights w (pixels per unit λ; 0: none) of a zero-mean Gaussian prior on
-            λ: residual rows w λ, w = σ / s for image noise σ (px) and a prior scale s, so the
-            solve is the MAP estimate (docs/method.md §10).
     """
 
     t: np.ndarray
@@ -87,7 +84,6 @@ class ChainProblem:
     lens: np.ndarray | None = None
     lens_centre: np.ndarray | None = None
     lens_scale: float = 1.0
-    lens_prior: np.ndarray | None = None
 
     def __post_init__(self):
         if self.lens is not None:
@@ -95,10 +91,6 @@ class ChainProblem:
             self.lens_centre = np.zeros(2) if self.lens_centre is None else np.asarray(self.lens_centre, float)
             d = (np.where(np.isfinite(self.obs), self.obs, 0.0) - self.lens_centre) / self.lens_scale
             self.lens_rho2 = np.sum(d * d, axis=-1)  # (S, 2, M)
-        if self.lens is None or self.lens_prior is None or not np.any(self.lens_prior):
-            self.lens_prior = None
-        else:
-            self.lens_prior = np.broadcast_to(np.asarray(self.lens_prior, dtype=float), (2,)).copy()
         self.kinds = kinds_of(self.joint_types, self.operators)
         self.joint_types = [k.name for k in self.kinds]
         self.op_slices = {}
@@ -214,18 +206,10 @@ class ChainProblem:
             lam = self.lens_at(x)
             f = (1.0 + lam[None, :, None] * self.lens_rho2)[..., None]  # (S, 2, M, 1)
             r = (f * (uv - self.lens_centre) - (self.obs_filled - self.lens_centre)) * w
-        extra_r, extra_J = [], []
         if self.rigidity > 0:
             r_p, J_p = self._prior(x, ops, gens, with_jac)
-            extra_r.append(r_p)
-            extra_J.append(J_p)
-        if self.lens_prior is not None:
-            extra_r.append(self.lens_prior * self.lens_at(x))
-            J_l = np.zeros((2, self.n_params))
-            J_l[:, self.n_params - 2:] = np.diag(self.lens_prior)
-            extra_J.append(J_l)
         if not with_jac:
-            return np.concatenate([r.ravel()] + extra_r), None
+            return (np.r_[r.ravel(), r_p] if self.rigidity > 0 else r.ravel()), None
         PJ = projection_jacobian(m)  # (S, 2, M, 2, 3)
         JGP = np.einsum("scmab,cbd->scmad", PJ, cameras)  # (S,2,M,2,4)
         cols = []
@@ -262,7 +246,9 @@ class ChainProblem:
             cols.append(Lc)
         J = np.concatenate(cols, axis=-1) * w[..., None]
         J = J.reshape(-1, J.shape[-1])
-        return np.concatenate([r.ravel()] + extra_r), np.vstack([J] + extra_J)
+        if self.rigidity > 0:
+            return np.r_[r.ravel(), r_p], np.vstack([J, J_p])
+        return r.ravel(), J
 
     def commit(self, x: np.ndarray) -> None:
         """Move the chart origins to x (so the next solve starts at δ = 0)."""
@@ -375,7 +361,7 @@ def _rho(loss: str, z: np.ndarray) -> np.ndarray:
 
 def _data_only_loss(loss: str, n_data: int) -> Callable[[np.ndarray], np.ndarray]:
     """The robust loss on the first n_data residuals (pixels), plain squares on the rest (the
-    rigidity and lens priors: they are not observations that can be outliers)."""
+    rigidity prior: it is not an observation that can be an outlier)."""
     def rho(z):
         return np.concatenate([_rho(loss, z[:n_data]), _rho("linear", z[n_data:])], axis=1)
     return rho
@@ -407,8 +393,7 @@ def solve(
     upper = np.full(problem.n_params, np.inf)
     lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
     cond0 = _frame_conditioning(problem)
-    priors = problem.n_quadric or problem.lens_prior is not None
-    rho = _data_only_loss(loss, problem.obs.size) if priors and loss != "linear" else loss
+    rho = _data_only_loss(loss, problem.obs.size) if problem.n_quadric and loss != "linear" else loss
     ftol = 1e-12 if noise_floor is None else \
         max(1e-12, noise_floor / max(2.0 * float(np.count_nonzero(problem.weights)), 1.0))
     for _ in range(rounds):

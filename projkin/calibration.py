@@ -357,8 +357,7 @@ def _on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | N
                         free_markers=chain.free_markers, rigidity=chain.rigidity,
                         quadric=chain.quadric, joint_types=chain.joint_types,
                         free_camera=chain.free_camera if free_camera is None else free_camera,
-                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale,
-                        lens_prior=chain.lens_prior)
+                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale)
 
 
 def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
@@ -367,7 +366,7 @@ def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> f
     return float(np.sum(np.minimum(err[np.isfinite(err)], threshold) ** 2))
 
 
-DISTORTION_MODES = ("auto", "none", "division", "shrink")
+DISTORTION_MODES = ("auto", "none", "division")
 
 
 @single_threaded  # BLAS threads limited at run time, whatever the import order
@@ -378,7 +377,7 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     The pinhole fit comes first, with its own outlier rejection. The lens parameters (one
     radial division parameter per camera, `camera`) are then fitted with the chain on that fit's
     inliers only, so that they cannot absorb gross errors, and kept when they lower the
-    inliers' squared error significantly (a likelihood-ratio test, `lens_is_supported`). Only
+    inliers' squared error significantly (a likelihood-ratio test, `LensEvidence.supported`). Only
     then is every observation judged again with the lens model: images far from the centre that
     the pinhole fit rejected come back.
 
@@ -419,15 +418,8 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
         report("done", 1.0)
         return pinhole
     evidence = lens_evidence(fixed, lens_fit, inliers, trials.image_size)
-    statistic = evidence.statistic
-    if distortion == "shrink":
-        e0 = fixed.observation_errors()[inliers]
-        sigma = np.sqrt(max(float(np.sum(e0**2)) / max(2 * len(e0) - fixed.n_params, 1), MIN_NOISE_PX**2))
-        shrunk = _lens_on_inliers(pinhole, trials, obs, inliers, rigidity,
-                                  lens_prior=sigma / LENS_PRIOR_SCALE)
-        lens_fit = shrunk if shrunk is not None else lens_fit
-    if distortion == "auto" and statistic <= lens_threshold():
-        weak = statistic > lens_threshold(WEAK_LENS_SIGNIFICANCE)
+    if distortion == "auto" and not evidence.supported():
+        weak = evidence.supported(WEAK_LENS_SIGNIFICANCE)
         if weak or evidence.undetermined():
             pinhole.warnings.append(evidence.warning(weak))
         report("done", 1.0)
@@ -464,8 +456,9 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     return out
 
 
-LENS_SIGNIFICANCE = 0.01  # false-alarm rate of the lens test on pinhole cameras
+LENS_SIGNIFICANCE = 0.01  # false-alarm rate of the (barrel) lens test on pinhole cameras
 WEAK_LENS_SIGNIFICANCE = 0.05  # beyond this (and short of the test) the model warns
+PINCUSHION_FRACTION = 0.1  # λ > 0 (pincushion) is kept at a tenth of the barrel test's level
 MIN_NOISE_PX = 0.01  # floor of the noise estimate of the lens test (per coordinate)
 
 
@@ -489,7 +482,6 @@ def lens_statistic(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int) -> 
     return (sse0 - sse1) / max(sse1 / max(2 * len(e_lens) - n_params, 1), MIN_NOISE_PX**2)
 
 
-LENS_PRIOR_SCALE = 0.1  # prior s.d. of λ: a webcam's k1 of −0.05…−0.3 times tan²(half-diagonal field of view) 0.33…1
 UNSEEN_LENS_LAMBDA = 0.05  # a lens this strong (a typical webcam's) should not pass unseen
 
 
@@ -518,6 +510,21 @@ class LensEvidence:
         """(2, 2) the covariance of λ."""
         return np.diag(self.lam_se**2) if self.lam_cov is None else self.lam_cov
 
+    @property
+    def correlation(self) -> float:
+        """The correlation of the two λ."""
+        C = self.covariance()
+        d = np.sqrt(C[0, 0] * C[1, 1])
+        return float(C[0, 1] / d) if np.isfinite(d) and d > 0 else 0.0
+
+    def supported(self, significance: float = LENS_SIGNIFICANCE) -> bool:
+        """Whether the data support a lens model: the one-sided test of barrel lenses
+        (`barrel_statistic` > `barrel_threshold`; real webcams' lenses bend barrel-wise, k1 < 0),
+        or the two-sided one (χ²(2)) at a tenth of the level for λ > 0. On pinhole cameras it
+        keeps a lens in at most 1.1 · significance of the fits."""
+        return (self.barrel_statistic() > barrel_threshold(significance, self.correlation)
+                or self.statistic > lens_threshold(PINCUSHION_FRACTION * significance))
+
     def barrel_statistic(self) -> float:
         """The likelihood-ratio statistic of barrel lenses (λ ≤ 0 in both cameras) against
         pinhole ones: `statistic` less the quadratic (Gauss–Newton) distance from λ̂ to the
@@ -525,8 +532,8 @@ class LensEvidence:
         return max(self.statistic - _orthant_distance(self.lam, self.covariance()), 0.0)
 
     def unseen_lambda(self, significance: float = LENS_SIGNIFICANCE) -> np.ndarray:
-        """(2,) |λ| a lens may have and still, typically, pass the test unseen: √threshold · se."""
-        return np.sqrt(lens_threshold(significance)) * self.lam_se
+        """(2,) |λ| a barrel lens may have and still, typically, pass the test unseen: √threshold · se."""
+        return np.sqrt(barrel_threshold(significance, self.correlation)) * self.lam_se
 
     def undetermined(self) -> bool:
         """Whether a lens as strong as UNSEEN_LENS_LAMBDA could pass unseen in either camera."""
@@ -536,8 +543,9 @@ class LensEvidence:
         """The model's warning when the lens was not kept: how weak the evidence is and why."""
         bend = self.unseen_lambda() * self.scale_px  # ≈ the shift of an image corner, px
         reach = " / ".join(f"{100 * r:.0f} %" for r in self.reach)
-        head = (f"lens: weak sign of distortion (likelihood ratio {self.statistic:.1f}, "
-                f"{lens_threshold():.1f} needed)" if weak else "lens: not determined by these trials")
+        head = (f"lens: weak sign of distortion (likelihood ratio {self.barrel_statistic():.1f}, "
+                f"{barrel_threshold(correlation=self.correlation):.1f} needed)" if weak
+                else "lens: not determined by these trials")
         return (f"{head}: fitted with pinhole cameras; the trial markers reach {reach} of the way to the "
                 f"image corners (left / right), and a lens that shifts the corners by up to "
                 f"{' / '.join(f'{b:.0f}' for b in bend)} px could pass unseen — trial motions that reach "
@@ -637,7 +645,7 @@ def lens_is_supported(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int,
 
 
 def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarray, inliers: np.ndarray,
-                     rigidity: float, lens_prior=None) -> ChainProblem | None:
+                     rigidity: float) -> ChainProblem | None:
     """The pinhole fit's chain with the lens parameters free, solved on its inliers only.
 
     From λ = 0: started at the pinhole fit, the solve found the same λ and squared error (to
@@ -647,7 +655,7 @@ def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarra
     from . import camera
 
     def fitted(start):
-        chain = _chain_of(pinhole, trials, obs, inliers, rigidity, start, lens_prior)
+        chain = _chain_of(pinhole, trials, obs, inliers, rigidity, start)
         # The test needs the statistic to ~0.1, not the optimum to 10⁻¹²: one round of 20
         # evaluations moved it by ≤ 0.12 on the 10 rigs measured, at half the CPU time (a kept
         # lens is solved to convergence again with every observation, `calibrate`).
@@ -666,7 +674,7 @@ def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarra
 
 
 def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: np.ndarray, rigidity: float,
-              lenses=None, lens_prior=None) -> ChainProblem:
+              lenses=None) -> ChainProblem:
     """Step 3's chain problem of a fitted model (about the reference), on measured images obs
     with the lens parameters free when ``lenses`` (a `camera.LensPair`) is given."""
     from .kinematics import operators_at
@@ -682,7 +690,7 @@ def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: 
                         free_camera=FREE_CAMERA, joint_types=types,
                         weights=(used & np.isfinite(obs).all(-1)).astype(float), lens=lens,
                         lens_centre=None if lenses is None else lenses.left.centre,
-                        lens_scale=1.0 if lenses is None else lenses.left.scale, lens_prior=lens_prior)
+                        lens_scale=1.0 if lenses is None else lenses.left.scale)
 
 
 def _with_chain(model: ProjectiveModel, chain: ChainProblem, trials: TrialData) -> ProjectiveModel:

@@ -134,12 +134,53 @@ def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
     assert "reach" in said[0] and "could pass unseen" in said[0] and "--distortion division" in said[0]
     _, _, wide = _case(0.0, "auto")  # ±0.6 rad: the lens test has the power it needs
     assert not any(w.startswith("lens:") for w in wide.warnings), wide.warnings
-    # Known answers: √9.2 · se, corner shifts in px of the half-diagonal, percentages of reach.
+    # Known answers: √7.29 · se (the barrel test's 1 % level, uncorrelated λ), corner shifts in
+    # px of the half-diagonal, percentages of reach.
     ev = LensEvidence(3.0, np.array([0.01, -0.02]), np.array([0.02, 0.01]), np.array([0.2, 0.35]), 640.0)
-    assert np.allclose(ev.unseen_lambda(), np.sqrt(2 * np.log(100)) * ev.lam_se)
+    assert np.allclose(ev.unseen_lambda(), np.sqrt(7.2895) * ev.lam_se, rtol=1e-4)
     assert ev.undetermined() and not LensEvidence(3.0, ev.lam, ev.lam_se / 4, ev.reach, 640.0).undetermined()
     text = ev.warning(weak=False)
-    assert "20 % / 35 %" in text and f"{0.02 * np.sqrt(2 * np.log(100)) * 640:.0f} / " in text
+    assert "20 % / 35 %" in text and f"{0.02 * np.sqrt(7.2895) * 640:.0f} / " in text
+
+
+def test_barrel_lens_test_known_answers():
+    from scipy.stats import chi2
+
+    from projkin.calibration import LensEvidence, barrel_threshold
+
+    # χ̄² of the quadrant, uncorrelated λ: ½ P(χ²(1) > c) + ¼ P(χ²(2) > c) = α.
+    for alpha in (0.01, 0.05):
+        c = barrel_threshold(alpha)
+        assert 0.5 * chi2.sf(c, 1) + 0.25 * chi2.sf(c, 2) == pytest.approx(alpha, rel=1e-6)
+    assert barrel_threshold(0.01) == pytest.approx(7.29, abs=0.01)  # χ²(2): 9.21
+    # Correlated λ: the quadrant holds more (ρ > 0) or less (ρ < 0) of the null's mass.
+    assert barrel_threshold(0.01, 0.5) > barrel_threshold(0.01) > barrel_threshold(0.01, -0.5)
+    with pytest.raises(ValueError, match="significance"):
+        barrel_threshold(0.0)
+
+    def evidence(lam, se=(0.01, 0.01), cov=None):
+        lam, se = np.array(lam, float), np.array(se, float)
+        stat = float(np.sum((lam / se) ** 2)) if cov is None else float(lam @ np.linalg.solve(cov, lam))
+        return LensEvidence(stat, lam, se, np.array([0.3, 0.3]), 640.0, cov)
+
+    barrel = evidence([-0.03, -0.02])  # both barrel: the whole statistic, 13
+    assert barrel.barrel_statistic() == pytest.approx(13.0) and barrel.supported()
+    mixed = evidence([0.03, -0.02])  # the left camera's pincushion part does not count
+    assert mixed.barrel_statistic() == pytest.approx(4.0) and not mixed.supported()
+    # ... unless the two-sided statistic (13) passes χ²(2) at a tenth of the level: not at 1 %
+    # (13.8), but at 5 % (10.6: a weak sign).
+    assert mixed.supported(0.05)
+    pincushion = evidence([0.04, 0.0])  # 16 > 13.8
+    assert pincushion.barrel_statistic() == 0.0 and pincushion.supported()
+    # Correlated λ: the quadratic distance to the quadrant, against a brute-force search.
+    cov = np.array([[1.0, 0.6], [0.6, 1.0]]) * 1e-4
+    lam = np.array([0.012, -0.03])
+    ev = evidence(lam, cov=cov)
+    g = np.linspace(-0.08, 0.0, 801)
+    G = np.stack(np.meshgrid(g, g, indexing="ij"), -1) - lam
+    brute = np.min(np.einsum("...i,ij,...j->...", G, np.linalg.inv(cov), G))
+    assert ev.statistic - ev.barrel_statistic() == pytest.approx(brute, rel=1e-3)
+    assert ev.correlation == pytest.approx(0.6)
 
 
 @pytest.mark.parametrize("k1, sigma", [(0.0, 0.5), (-0.2, 0.1)])
