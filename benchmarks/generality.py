@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from projkin.calibration import calibrate
+import projkin.calibration as calibration
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.robot import EXAMPLE_ROBOTS
 from projkin.sim.scene import make_scene
@@ -75,8 +75,20 @@ def run_case(name, random_rig, k1, args, rng):
     scene = make_scene(name, rng=rng, random_rig=random_rig)
     scene.rig.k1 = k1
     trials = make_trials(scene, sigma=args.sigma, rng=rng)
-    model = calibrate(trials)
+    seen = {}
+    original = calibration.lens_evidence
+
+    def spy(*a, **kw):  # the lens test's evidence of this very fit
+        seen["evidence"] = original(*a, **kw)
+        return seen["evidence"]
+
+    calibration.lens_evidence = spy
+    try:
+        model = calibration.calibrate(trials)
+    finally:
+        calibration.lens_evidence = original
     t_fit = time.time() - t0
+    ev = seen.get("evidence")
     e = held_out_errors(scene, model, 100, 0.5)
     e = e[np.isfinite(e)]
     runs = []
@@ -93,6 +105,10 @@ def run_case(name, random_rig, k1, args, rng):
         "servo_periods_median": float(np.median([r["periods"] for r in ok])) if ok else float("nan"),
         "motion_ratio_max": float(max(r["motion_ratio"] for r in ok)) if ok else float("nan"),
         "fit_s": t_fit, "runs": runs,
+        "lens_statistic": None if ev is None else ev.statistic,
+        "barrel_statistic": None if ev is None else ev.barrel_statistic(),
+        "reach": None if ev is None else ev.reach.tolist(),
+        "lens_warnings": [w.split(":")[0] + ": " + w.split(":")[1] for w in model.warnings if w.startswith("lens:")],
     }
 
 
@@ -132,13 +148,23 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
                          and b["k1"][0] == 0.0), None)
             if base is not None:
                 ratios.append((r["robot"], r["rig"], r["held_out_median_px"] / base["held_out_median_px"],
-                               r["held_out_p95_px"] / base["held_out_p95_px"], r["lambda"] is not None))
+                               r["held_out_p95_px"] / base["held_out_p95_px"], r["lambda"] is not None, r))
     if ratios:
         lines += ["", "k1 = %.2f against the same rig, noise and targets without distortion (held-out median / "
-                  "p95; λ kept by the lens test?):" % K1[0], "",
-                  "| robot | rig | median ratio | p95 ratio | λ kept |", "|---|---|---|---|---|"]
-        lines += [f"| {n} | {rig} | {a:.2f} | {b:.2f} | {'yes' if kept else 'no'} |" for n, rig, a, b, kept in ratios]
-        ratios = [(n, a, b, kept) for n, _, a, b, kept in ratios]
+                  "p95; λ kept by the lens test? its barrel statistic, how far out the trial markers reach "
+                  "in half-diagonals (left / right), and the lens warning when it kept none):" % K1[0], "",
+                  "| robot | rig | median ratio | p95 ratio | λ kept | barrel statistic | reach | warning |",
+                  "|---|---|---|---|---|---|---|---|"]
+
+        def evidence(r):
+            if r.get("barrel_statistic") is None:
+                return "— | — | —"
+            return (f"{r['barrel_statistic']:.1f} | {r['reach'][0]:.2f} / {r['reach'][1]:.2f} | "
+                    f"{'; '.join(r['lens_warnings']) or '—'}")
+
+        lines += [f"| {n} | {rig} | {a:.2f} | {b:.2f} | {'yes' if kept else 'no'} | {evidence(r)} |"
+                  for n, rig, a, b, kept, r in ratios]
+        ratios = [(n, a, b, kept) for n, _, a, b, kept, _ in ratios]
         lines.append(f"\nmax ratio: median {max(a for _, a, _, _ in ratios):.2f}, "
                      f"p95 {max(b for _, _, b, _ in ratios):.2f}")
     lams = [r for r in rows if r["k1"][0] == 0.0]
