@@ -43,6 +43,9 @@ class Args:
     """Image noise, px."""
     quick: bool = False
     """One arm, one seed, the default rig: a smoke run."""
+    centre_offset: float = 0.0
+    """Move both cameras' principal points (OpenCV's centre of distortion) by (d, −0.75 d) px off the
+    image centre: `calibrate` then estimates the lens centres where the data determine them."""
 
 
 def held_out(scene, model) -> tuple[float, float]:
@@ -51,13 +54,24 @@ def held_out(scene, model) -> tuple[float, float]:
     return float(np.median(e)), float(np.percentile(e, 95))
 
 
-def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
+def centre_shift(model) -> list[list[float]] | None:
+    """(2, 2) the fitted lens centres less the image centre (None: pinhole)."""
+    if model.distortion is None:
+        return None
+    w, h = model.image_size
+    return [[c - o for c, o in zip(model.distortion[cam]["centre"], ((w - 1) / 2, (h - 1) / 2))]
+            for cam in ("left", "right")]
+
+
+def run_rig(name: str, seed: int, random_rig: bool, sigma: float, centre_offset: float = 0.0) -> list[dict]:
     """Both lenses on one rig: ratios to the pinhole fit of the pinhole lens."""
     fits = {}
     for k1 in ((0.0, 0.0), K1):
         rng = np.random.default_rng([seed, int(random_rig), 7])
         scene = make_scene(name, rng=rng, random_rig=random_rig)
         scene.rig.k1 = k1
+        for K in (scene.rig.K_left, scene.rig.K_right):
+            K[:2, 2] += [centre_offset, -0.75 * centre_offset]
         trials = make_trials(scene, sigma=sigma, rng=rng)
         none = calibration.calibrate(trials, distortion="none")
         seen = {}
@@ -72,10 +86,10 @@ def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
             division = calibration.calibrate(trials, distortion="division")
         finally:
             calibration.lens_evidence = original
-        fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen["evidence"])
+        fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen["evidence"], centre_shift(division))
     base = fits[0.0][0]
     rows = []
-    for k1, (none, division, ev) in fits.items():
+    for k1, (none, division, ev, shift) in fits.items():
         stat = ev.statistic
         kept = ev.supported()
         auto = division if kept else none
@@ -91,6 +105,7 @@ def run_rig(name: str, seed: int, random_rig: bool, sigma: float) -> list[dict]:
                      "none": [none[0] / base[0], none[1] / base[1]],
                      "division": [division[0] / base[0], division[1] / base[1]],
                      "auto": [auto[0] / base[0], auto[1] / base[1]],
+                     "centre_shift_px": shift,
                      "two-sided": [two_sided[0] / base[0], two_sided[1] / base[1]]})
     return rows
 
@@ -104,22 +119,31 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
              f"lens when the barrel statistic (λ ≤ 0) exceeds its χ̄² 1 % level (≈ {calibration.barrel_threshold():.1f}) "
              f"or the two-sided statistic exceeds χ²(2) at 0.1 % ({calibration.lens_threshold(0.001):.1f}); "
              f"two-sided: the earlier rule, χ²(2) at 1 % ({calibration.lens_threshold():.1f}). "
-             f"`python benchmarks/lens_decision.py{' --quick' if args.quick else ''}`.", "",
+             f"`python benchmarks/lens_decision.py{' --quick' if args.quick else ''}"
+             f"{f' --centre-offset {args.centre_offset:g}' if args.centre_offset else ''}`"
+             f"{f' (principal points, so the centres of distortion, moved by ({args.centre_offset:g}, {-0.75 * args.centre_offset:g}) px)' if args.centre_offset else ''}.", "",
              "reach: how far out the trial markers reach, in half-diagonals from the image centre (left / right); "
              "unseen: the corner shift (px) of a lens that could pass the test unseen (√7.3 · se(λ) · R); "
              "warned: `auto` kept no lens and warned (weak evidence or a lens that could pass unseen).", "",
-             "| robot | seed | rig | k1 | reach | statistic | barrel statistic | unseen px | none | division | two-sided | auto |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "centre: where the lens fit (`division`) put the centres of distortion, px from the image centre "
+             "(left; right; — : at the image centre).", "",
+             "| robot | seed | rig | k1 | reach | statistic | barrel statistic | unseen px | none | division | two-sided | auto | centre |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def pair(v):
         return f"{v[0]:.2f} / {v[1]:.2f}"
+
+    def centre(v):
+        if v is None or not np.any(v):
+            return "—"
+        return "; ".join(f"{c[0]:+.0f}, {c[1]:+.0f}" for c in v)
 
     for r in rows:
         lines.append(f"| {r['robot']} | {r['seed']} | {r['rig']} | {r['k1']:.2f} | {pair(r['reach'])} | "
                      f"{r['statistic']:.1f} | {r['barrel_statistic']:.1f}"
                      f"{' (kept)' if r['kept'] else ' (warned)' if r['warned'] else ''} | "
                      f"{r['unseen_bend_px'][0]:.0f} / {r['unseen_bend_px'][1]:.0f} | {pair(r['none'])} | "
-                     f"{pair(r['division'])} | {pair(r['two-sided'])} | {pair(r['auto'])} |")
+                     f"{pair(r['division'])} | {pair(r['two-sided'])} | {pair(r['auto'])} | {centre(r['centre_shift_px'])} |")
     pin = [r for r in rows if r["k1"] == 0.0]
     lens = [r for r in rows if r["k1"] != 0.0]
     for label, sel, limit in (("pinhole data", pin, 1.05), (f"k1 = {K1[0]}", lens, 1.5)):
@@ -139,12 +163,14 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
 
 def main(args: Args) -> None:
     stem = "lens_decision_quick" if args.quick else "lens_decision"
+    if args.centre_offset:
+        stem += f"_offset{args.centre_offset:g}"
     robots, seeds, rigs = (args.robots[:1], args.seeds[:1], (False,)) if args.quick else (args.robots, args.seeds, (False, True))
     rows: list[dict] = []
     for name in robots:
         for seed in seeds:
             for random_rig in rigs:
-                for r in run_rig(name, seed, random_rig, args.sigma):
+                for r in run_rig(name, seed, random_rig, args.sigma, args.centre_offset):
                     rows.append(r)
                     print(f"{r['robot']:9s} s{r['seed']} {r['rig']:7s} k1 {r['k1']:5.2f}  statistic {r['statistic']:7.1f}"
                           f"{' kept' if r['kept'] else ' warn' if r['warned'] else '     '}  reach {max(r['reach']):.2f}  none {r['none'][0]:.2f}/{r['none'][1]:.2f}  "

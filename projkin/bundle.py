@@ -66,7 +66,9 @@ class ChainProblem:
             cameras, obs already undistorted). The residual is then measured in the images as
             the cameras see them: (1 + λ ρ²)(p - e) - (x - e) for a pinhole projection p and a
             measurement x at ρ = |x - e| / R from the centre e (`camera`, docs/method.md §10).
-        lens_centre: (2,) e; lens_scale: R (pixels).
+        lens_centre: (2,) e, or (2, 2) one per camera (left, right); lens_scale: R (pixels).
+        free_lens_centre: fit the centres e of both cameras too (4 parameters, pixels, before the
+            two λ): the residual's derivative in e is (1 - f) I - (2 λ / R²) (p - e)(x - e)ᵀ.
     """
 
     t: np.ndarray
@@ -84,13 +86,15 @@ class ChainProblem:
     lens: np.ndarray | None = None
     lens_centre: np.ndarray | None = None
     lens_scale: float = 1.0
+    free_lens_centre: bool = False
 
     def __post_init__(self):
         if self.lens is not None:
             self.lens = np.asarray(self.lens, dtype=float).copy()
-            self.lens_centre = np.zeros(2) if self.lens_centre is None else np.asarray(self.lens_centre, float)
-            d = (np.where(np.isfinite(self.obs), self.obs, 0.0) - self.lens_centre) / self.lens_scale
-            self.lens_rho2 = np.sum(d * d, axis=-1)  # (S, 2, M)
+            c = np.zeros(2) if self.lens_centre is None else np.asarray(self.lens_centre, float)
+            self.lens_centre = np.broadcast_to(c, (2, 2)).copy()  # (camera, uv)
+        elif self.free_lens_centre:
+            raise ValueError("free_lens_centre needs the lens parameters (lens=...)")
         self.kinds = kinds_of(self.joint_types, self.operators)
         self.joint_types = [k.name for k in self.kinds]
         self.op_slices = {}
@@ -130,7 +134,7 @@ class ChainProblem:
 
     @property
     def n_lens(self) -> int:
-        return 0 if self.lens is None else 2
+        return 0 if self.lens is None else 6 if self.free_lens_centre else 2
 
     @property
     def n_params(self) -> int:
@@ -144,6 +148,12 @@ class ChainProblem:
     def lens_at(self, x: np.ndarray) -> np.ndarray | None:
         """(2,) λ at x, or None."""
         return None if self.lens is None else self.lens + x[self.n_params - 2:]
+
+    def lens_centre_at(self, x: np.ndarray) -> np.ndarray | None:
+        """(2, 2) the lens centres (left, right) at x, or None."""
+        if self.lens is None or not self.free_lens_centre:
+            return self.lens_centre
+        return self.lens_centre + x[self.n_params - 6 : self.n_params - 2].reshape(2, 2)
 
     def cameras_at(self, x: np.ndarray) -> np.ndarray:
         """(2, 3, 4) cameras at x."""
@@ -204,8 +214,11 @@ class ChainProblem:
             r = (uv - self.obs_filled) * w
         else:
             lam = self.lens_at(x)
-            f = (1.0 + lam[None, :, None] * self.lens_rho2)[..., None]  # (S, 2, M, 1)
-            r = (f * (uv - self.lens_centre) - (self.obs_filled - self.lens_centre)) * w
+            e = self.lens_centre_at(x)[None, :, None, :]  # (1, 2, 1, 2)
+            xe = self.obs_filled - e
+            rho2 = np.sum(xe * xe, axis=-1) / self.lens_scale**2  # (S, 2, M)
+            f = (1.0 + lam[None, :, None] * rho2)[..., None]  # (S, 2, M, 1)
+            r = (f * (uv - e) - xe) * w
         if self.rigidity > 0:
             r_p, J_p = self._prior(x, ops, gens, with_jac)
         if not with_jac:
@@ -240,9 +253,17 @@ class ChainProblem:
             cols.append(np.zeros(JGP.shape[:-1] + (9,)))
         if self.lens is not None:
             cols = [c * f[..., None] for c in cols]  # d/dp of f (p - e) is f
+            if self.free_lens_centre:
+                pe = uv - e
+                Ec = np.zeros(JGP.shape[:-1] + (4,))  # (S, 2, M, 2, 4)
+                for c in range(2):
+                    Jc = ((1.0 - f[:, c, :, :, None]) * np.eye(2)
+                          - (2.0 * lam[c] / self.lens_scale**2) * pe[:, c, :, :, None] * xe[:, c, :, None, :])
+                    Ec[:, c, :, :, 2 * c : 2 * c + 2] = Jc
+                cols.append(Ec)
             Lc = np.zeros(JGP.shape[:-1] + (2,))
             for c in range(2):
-                Lc[:, c, :, :, c] = self.lens_rho2[:, c, :, None] * (uv[:, c] - self.lens_centre)
+                Lc[:, c, :, :, c] = rho2[:, c, :, None] * (uv[:, c] - e[0, c])
             cols.append(Lc)
         J = np.concatenate(cols, axis=-1) * w[..., None]
         J = J.reshape(-1, J.shape[-1])
@@ -255,6 +276,7 @@ class ChainProblem:
         ops, markers, _ = self.unpack(x)
         self.cameras = self.cameras_at(x)
         if self.lens is not None:
+            self.lens_centre = self.lens_centre_at(x)
             self.lens = self.lens_at(x)
         if self.rigidity > 0:
             self.quadric = self.quadric_at(x)
@@ -492,8 +514,6 @@ def _sample_chunks(problem: ChainProblem, size: int | None = None):
         sl = slice(s0, min(s0 + size, S))
         sub.t, sub.obs, sub.obs_filled, sub.weights = (problem.t[sl], problem.obs[sl],
                                                         problem.obs_filled[sl], problem.weights[sl])
-        if problem.lens is not None:  # the lens's per-observation radii, as the observations
-            sub.lens_rho2 = problem.lens_rho2[sl]
         yield sub
 
 

@@ -357,7 +357,8 @@ def _on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | N
                         free_markers=chain.free_markers, rigidity=chain.rigidity,
                         quadric=chain.quadric, joint_types=chain.joint_types,
                         free_camera=chain.free_camera if free_camera is None else free_camera,
-                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale)
+                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale,
+                        free_lens_centre=chain.free_lens_centre)
 
 
 def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
@@ -431,6 +432,7 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     _reject_and_polish(chain, outlier_sigmas)
     if np.max(np.abs(chain.lens - lam0)) > 1e-3:
         _reject_and_polish(chain, outlier_sigmas)
+    chain = _with_lens_centres(chain)
     used = chain.weights > 0
     out = _with_chain(pinhole, chain, trials)
     err = chain.observation_errors()  # measured pixels: the residual is in distorted images
@@ -450,8 +452,8 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
         out.warnings.append("uncertainty: from the pinhole fit; the lens parameters' own "
                             "uncertainty is not included")
     base = camera.LensPair.pinhole(trials.image_size)
-    out.distortion = camera.LensPair(*(camera.Lens(float(lam), b.centre, b.scale)
-                                       for lam, b in zip(chain.lens, base.lenses))).to_json()
+    out.distortion = camera.LensPair(*(camera.Lens(float(lam), np.array(e, float), b.scale)
+                                       for lam, e, b in zip(chain.lens, chain.lens_centre, base.lenses))).to_json()
     report("done", 1.0)
     return out
 
@@ -553,6 +555,56 @@ class LensEvidence:
                 "the lens anyway (at a cost in accuracy when the lenses are pinhole)")
 
 
+# The lens centres are estimated when the statistic of their 4 coordinates passes χ²(4) at
+# CENTRE_SIGNIFICANCE and their standard errors are below CENTRE_MAX_SE half-diagonals. Akaike's
+# rule (statistic > 8) moved a centred lens's centre by 55 px (2.5 se) on a kinova rig, at 1.2×
+# the held-out error: the division model's mismatch to a polynomial lens also pulls on e.
+CENTRE_SIGNIFICANCE = 0.01
+CENTRE_MAX_SE = 0.05
+
+
+def _tail_covariance(chain: ChainProblem, k: int, sigma2: float) -> np.ndarray | None:
+    """(k, k) covariance of the chain's last k parameters, the others free: σ̂² times the inverse
+    of the Schur complement of the Gauss–Newton normal matrix (pinv: the chain's charts may
+    leave a near-gauge direction). None when singular."""
+    from .bundle import _normal_equations
+
+    _, A, _ = _normal_equations(chain, chain.x0(), "linear", 1.0, True)
+    p = chain.n_params - k
+    S_ = A[p:, p:] - A[p:, :p] @ np.linalg.pinv(A[:p, :p], rcond=1e-12) @ A[:p, p:]
+    try:
+        return np.linalg.inv(S_) * sigma2
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _with_lens_centres(chain: ChainProblem) -> ChainProblem:
+    """The lens chain with both cameras' centres of distortion free, when the data determine
+    them: the likelihood-ratio statistic of the 4 centre coordinates passes χ²(4) at
+    CENTRE_SIGNIFICANCE (13.3 at 1 %) and their standard errors are below CENTRE_MAX_SE half-diagonals
+    (docs/method.md §10). Else the chain as it was (centres at the image centre)."""
+    from scipy.stats import chi2
+
+    used = chain.weights > 0
+    free = ChainProblem(t=chain.t, obs=chain.obs, cameras=chain.cameras, operators=chain.operators,
+                        markers=chain.markers, free_joints=list(chain.free_joints),
+                        free_markers=chain.free_markers, rigidity=chain.rigidity, quadric=chain.quadric,
+                        joint_types=chain.joint_types, free_camera=chain.free_camera,
+                        weights=chain.weights.copy(), lens=chain.lens, lens_centre=chain.lens_centre,
+                        lens_scale=chain.lens_scale, free_lens_centre=True)
+    solve(free, loss="linear", max_nfev=50, noise_floor=NOISE_FLOOR_CHI2)
+    e0, e1 = chain.observation_errors()[used], free.observation_errors()[used]
+    if not np.isfinite(e1).all():
+        return chain
+    statistic = lens_statistic(e0, e1, free.n_params)
+    sigma2 = max(float(np.sum(e1**2)) / max(2 * len(e1) - free.n_params, 1), MIN_NOISE_PX**2)
+    cov = _tail_covariance(free, 6, sigma2)
+    se = np.full(4, np.inf) if cov is None else np.sqrt(np.maximum(np.diag(cov)[:4], 0.0))
+    if statistic <= chi2.isf(CENTRE_SIGNIFICANCE, 4) or np.max(se) >= CENTRE_MAX_SE * chain.lens_scale:
+        return chain
+    return free
+
+
 def lens_evidence(pinhole: ChainProblem, lens_fit: ChainProblem, inliers: np.ndarray,
                   image_size) -> LensEvidence:
     """The lens test's evidence: statistic, λ ± se, and how far out the inliers reach.
@@ -562,21 +614,11 @@ def lens_evidence(pinhole: ChainProblem, lens_fit: ChainProblem, inliers: np.nda
             with λ fitted (`ChainProblem` with ``lens``).
         inliers: (S, 2, M) the observations both were fitted to.
     """
-    from .bundle import _normal_equations
-
     e0, e1 = pinhole.observation_errors()[inliers], lens_fit.observation_errors()[inliers]
     statistic = lens_statistic(e0, e1, lens_fit.n_params)
-    _, A, _ = _normal_equations(lens_fit, lens_fit.x0(), "linear", 1.0, True)
-    # The λ block of the inverse information: the Schur complement, the other parameters free
-    # (pinv: the chain's charts may leave a near-gauge direction).
-    p = lens_fit.n_params - 2
-    S_ = A[p:, p:] - A[p:, :p] @ np.linalg.pinv(A[:p, :p], rcond=1e-12) @ A[:p, p:]
     sigma2 = max(float(np.sum(e1**2)) / max(2 * len(e1) - lens_fit.n_params, 1), MIN_NOISE_PX**2)
-    try:
-        cov = np.linalg.inv(S_) * sigma2
-        se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    except np.linalg.LinAlgError:
-        cov, se = None, np.full(2, np.inf)
+    cov = _tail_covariance(lens_fit, 2, sigma2)  # the λ block, the other parameters free
+    se = np.full(2, np.inf) if cov is None else np.sqrt(np.maximum(np.diag(cov), 0.0))
     w, h = image_size
     centre, scale = np.array([(w - 1) / 2.0, (h - 1) / 2.0]), float(np.hypot(w, h) / 2.0)
     obs = lens_fit.obs
@@ -689,7 +731,7 @@ def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: 
                         free_joints=list(range(trials.n_joints)), free_markers=True, rigidity=rigidity,
                         free_camera=FREE_CAMERA, joint_types=types,
                         weights=(used & np.isfinite(obs).all(-1)).astype(float), lens=lens,
-                        lens_centre=None if lenses is None else lenses.left.centre,
+                        lens_centre=None if lenses is None else np.stack([l.centre for l in lenses.lenses]),
                         lens_scale=1.0 if lenses is None else lenses.left.scale)
 
 

@@ -1,8 +1,8 @@
 """The lens model: pinhole cameras with one radial division parameter each (docs/method.md §10).
 
 A measured (distorted) point x_d maps to its pinhole point x_u = e + (x_d - e) / (1 + λ ρ²),
-ρ = |x_d - e| / R, with the centre of distortion e at the image centre and R the image's
-half-diagonal (so λ is O(0.1) for real lenses; barrel distortion has λ < 0). The inverse (pinhole
+ρ = |x_d - e| / R, with the centre of distortion e at the image centre (or where `calibrate`
+estimated it, when the data determine it) and R the image's half-diagonal (so λ is O(0.1) for real lenses; barrel distortion has λ < 0). The inverse (pinhole
 to measured) is closed form. Stereo, bundle, prediction and the servo call this module: the model
 works on pinhole (undistorted) points inside, and reports predictions as the cameras measure them.
 
