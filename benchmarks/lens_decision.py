@@ -46,6 +46,8 @@ class Args:
     centre_offset: float = 0.0
     """Move both cameras' principal points (OpenCV's centre of distortion) by (d, −0.75 d) px off the
     image centre: `calibrate` then estimates the lens centres where the data determine them."""
+    fixed_centre: bool = False
+    """Hold the lens centres at the image centre (what `--centre-offset` costs without their estimate)."""
 
 
 def held_out(scene, model) -> tuple[float, float]:
@@ -120,7 +122,8 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
              f"or the two-sided statistic exceeds χ²(2) at 0.1 % ({calibration.lens_threshold(0.001):.1f}); "
              f"two-sided: the earlier rule, χ²(2) at 1 % ({calibration.lens_threshold():.1f}). "
              f"`python benchmarks/lens_decision.py{' --quick' if args.quick else ''}"
-             f"{f' --centre-offset {args.centre_offset:g}' if args.centre_offset else ''}`"
+             f"{f' --centre-offset {args.centre_offset:g}' if args.centre_offset else ''}"
+             f"{' --fixed-centre' if args.fixed_centre else ''}`"
              f"{f' (principal points, so the centres of distortion, moved by ({args.centre_offset:g}, {-0.75 * args.centre_offset:g}) px)' if args.centre_offset else ''}.", "",
              "reach: how far out the trial markers reach, in half-diagonals from the image centre (left / right); "
              "unseen: the corner shift (px) of a lens that could pass the test unseen (√7.3 · se(λ) · R); "
@@ -165,6 +168,9 @@ def main(args: Args) -> None:
     stem = "lens_decision_quick" if args.quick else "lens_decision"
     if args.centre_offset:
         stem += f"_offset{args.centre_offset:g}"
+    if args.fixed_centre:
+        stem += "_fixed_centre"
+        calibration.CENTRE_MAX_SE = 0.0  # no standard error is below it: the centres never move
     robots, seeds, rigs = (args.robots[:1], args.seeds[:1], (False,)) if args.quick else (args.robots, args.seeds, (False, True))
     rows: list[dict] = []
     for name in robots:
