@@ -592,7 +592,9 @@ def _with_lens_centres(chain: ChainProblem) -> ChainProblem:
                         joint_types=chain.joint_types, free_camera=chain.free_camera,
                         weights=chain.weights.copy(), lens=chain.lens, lens_centre=chain.lens_centre,
                         lens_scale=chain.lens_scale, free_lens_centre=True)
-    solve(free, loss="linear", max_nfev=50, noise_floor=NOISE_FLOOR_CHI2)
+    # The test needs the statistic to ~0.1, not the optimum (as the lens test, `_lens_on_inliers`):
+    # one round of 20 evaluations; a kept centre is then solved to the noise floor.
+    solve(free, loss="linear", max_nfev=20, rounds=1)
     e0, e1 = chain.observation_errors()[used], free.observation_errors()[used]
     if not np.isfinite(e1).all():
         return chain
@@ -602,6 +604,7 @@ def _with_lens_centres(chain: ChainProblem) -> ChainProblem:
     se = np.full(4, np.inf) if cov is None else np.sqrt(np.maximum(np.diag(cov)[:4], 0.0))
     if statistic <= chi2.isf(CENTRE_SIGNIFICANCE, 4) or np.max(se) >= CENTRE_MAX_SE * chain.lens_scale:
         return chain
+    solve(free, loss="linear", max_nfev=50, noise_floor=NOISE_FLOOR_CHI2)
     return free
 
 
