@@ -556,10 +556,11 @@ class LensEvidence:
 
 
 # The lens centres are estimated when the statistic of their 4 coordinates passes χ²(4) at
-# CENTRE_SIGNIFICANCE and their standard errors are below CENTRE_MAX_SE half-diagonals. Akaike's
-# rule (statistic > 8) moved a centred lens's centre by 55 px (2.5 se) on a kinova rig, at 1.2×
-# the held-out error: the division model's mismatch to a polynomial lens also pulls on e.
-CENTRE_SIGNIFICANCE = 0.01
+# CENTRE_SIGNIFICANCE and their standard errors are below CENTRE_MAX_SE half-diagonals. The
+# division model's mismatch to a real lens (OpenCV's polynomial on non-square pixels) pulls on e
+# too: centred lenses scored 9.8 (kinova) and 15.2 (bravo7; e moved 2.5 se, λ 1.7×, held-out 1.7×)
+# against 26–77 for centres 100 px off, so the level is a tenth of the lens test's.
+CENTRE_SIGNIFICANCE = 0.001
 CENTRE_MAX_SE = 0.05
 
 
@@ -581,7 +582,7 @@ def _tail_covariance(chain: ChainProblem, k: int, sigma2: float) -> np.ndarray |
 def _with_lens_centres(chain: ChainProblem) -> ChainProblem:
     """The lens chain with both cameras' centres of distortion free, when the data determine
     them: the likelihood-ratio statistic of the 4 centre coordinates passes χ²(4) at
-    CENTRE_SIGNIFICANCE (13.3 at 1 %) and their standard errors are below CENTRE_MAX_SE half-diagonals
+    CENTRE_SIGNIFICANCE (18.5 at 0.1 %) and their standard errors are below CENTRE_MAX_SE half-diagonals
     (docs/method.md §10). Else the chain as it was (centres at the image centre)."""
     from scipy.stats import chi2
 

@@ -296,8 +296,8 @@ def test_trial_planning_judges_visibility_in_the_measured_images():
 
 
 def test_a_lens_centred_off_the_image_centre_has_its_centre_estimated(monkeypatch):
-    # OpenCV's distortion centre is the principal point: put both 90 px left and 60 px down of the
-    # image centre (a cheap webcam's sensor can sit that far off).
+    # OpenCV's distortion centre is the principal point: put both 120 px left and 90 px down of
+    # the image centre (a cheap webcam's sensor can sit that far off).
     import projkin.calibration as calibration
 
     def fitted(offset):
@@ -308,7 +308,7 @@ def test_a_lens_centred_off_the_image_centre_has_its_centre_estimated(monkeypatc
             K[:2, 2] += offset
         return arm, calibrate(trial_data(arm, 0.1, rng, n_positions=7))
 
-    offset = np.array([-90.0, 60.0])
+    offset = np.array([-120.0, 90.0])
     arm, model = fitted(offset)
     centre = np.array([(w - 1) / 2.0 for w in arm.rig.image_size])
     for cam, K in (("left", arm.rig.K_left), ("right", arm.rig.K_right)):
@@ -317,7 +317,7 @@ def test_a_lens_centred_off_the_image_centre_has_its_centre_estimated(monkeypatc
     _, fixed = fitted(offset)
     assert np.allclose(fixed.distortion["left"]["centre"], centre)
     e, e_fixed = _held_out(arm, model), _held_out(arm, fixed)
-    assert np.percentile(e, 95) < 0.85 * np.percentile(e_fixed, 95)  # 0.151 against 0.194 px
+    assert np.percentile(e, 95) < 0.8 * np.percentile(e_fixed, 95)  # 0.151 against 0.235 px
     # A lens centred on the image: its centre is not worth the 4 parameters, it stays put.
     _, _, centred = _case(-0.2, "auto")
     assert np.allclose(centred.distortion["left"]["centre"], centre)
