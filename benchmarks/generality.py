@@ -108,7 +108,7 @@ def run_case(name, random_rig, k1, args, rng):
         "lens_statistic": None if ev is None else ev.statistic,
         "barrel_statistic": None if ev is None else ev.barrel_statistic(),
         "reach": None if ev is None else ev.reach.tolist(),
-        "lens_warnings": [w.split(":")[0] + ": " + w.split(":")[1] for w in model.warnings if w.startswith("lens:")],
+        "lens_warnings": [w.split(":")[0] + ": " + w.split(":")[1].strip() for w in model.warnings if w.startswith("lens:")],
     }
 
 
