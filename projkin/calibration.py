@@ -357,7 +357,8 @@ def _on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | N
                         free_markers=chain.free_markers, rigidity=chain.rigidity,
                         quadric=chain.quadric, joint_types=chain.joint_types,
                         free_camera=chain.free_camera if free_camera is None else free_camera,
-                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale)
+                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale,
+                        free_lens_centre=chain.free_lens_centre)
 
 
 def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
@@ -377,7 +378,7 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     The pinhole fit comes first, with its own outlier rejection. The lens parameters (one
     radial division parameter per camera, `camera`) are then fitted with the chain on that fit's
     inliers only, so that they cannot absorb gross errors, and kept when they lower the
-    inliers' squared error significantly (a likelihood-ratio test, `lens_is_supported`). Only
+    inliers' squared error significantly (a likelihood-ratio test, `LensEvidence.supported`). Only
     then is every observation judged again with the lens model: images far from the centre that
     the pinhole fit rejected come back.
 
@@ -418,9 +419,8 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
         report("done", 1.0)
         return pinhole
     evidence = lens_evidence(fixed, lens_fit, inliers, trials.image_size)
-    statistic = evidence.statistic
-    if distortion == "auto" and statistic <= lens_threshold():
-        weak = statistic > lens_threshold(WEAK_LENS_SIGNIFICANCE)
+    if distortion == "auto" and not evidence.supported():
+        weak = evidence.supported(WEAK_LENS_SIGNIFICANCE)
         if weak or evidence.undetermined():
             pinhole.warnings.append(evidence.warning(weak))
         report("done", 1.0)
@@ -432,6 +432,7 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     _reject_and_polish(chain, outlier_sigmas)
     if np.max(np.abs(chain.lens - lam0)) > 1e-3:
         _reject_and_polish(chain, outlier_sigmas)
+    chain = _with_lens_centres(chain)
     used = chain.weights > 0
     out = _with_chain(pinhole, chain, trials)
     err = chain.observation_errors()  # measured pixels: the residual is in distorted images
@@ -451,14 +452,15 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
         out.warnings.append("uncertainty: from the pinhole fit; the lens parameters' own "
                             "uncertainty is not included")
     base = camera.LensPair.pinhole(trials.image_size)
-    out.distortion = camera.LensPair(*(camera.Lens(float(lam), b.centre, b.scale)
-                                       for lam, b in zip(chain.lens, base.lenses))).to_json()
+    out.distortion = camera.LensPair(*(camera.Lens(float(lam), np.array(e, float), b.scale)
+                                       for lam, e, b in zip(chain.lens, chain.lens_centre, base.lenses))).to_json()
     report("done", 1.0)
     return out
 
 
-LENS_SIGNIFICANCE = 0.01  # false-alarm rate of the lens test on pinhole cameras
+LENS_SIGNIFICANCE = 0.01  # false-alarm rate of the (barrel) lens test on pinhole cameras
 WEAK_LENS_SIGNIFICANCE = 0.05  # beyond this (and short of the test) the model warns
+PINCUSHION_FRACTION = 0.1  # λ > 0 (pincushion) is kept at a tenth of the barrel test's level
 MIN_NOISE_PX = 0.01  # floor of the noise estimate of the lens test (per coordinate)
 
 
@@ -496,6 +498,7 @@ class LensEvidence:
         reach: (2,) how far out the trial markers reach: the largest distance from the image
             centre in half-diagonals (1: a corner).
         scale_px: the half-diagonal R (px).
+        lam_cov: (2, 2) the covariance of λ (None: diagonal, from lam_se).
     """
 
     statistic: float
@@ -503,10 +506,36 @@ class LensEvidence:
     lam_se: np.ndarray
     reach: np.ndarray
     scale_px: float
+    lam_cov: np.ndarray | None = None
+
+    def covariance(self) -> np.ndarray:
+        """(2, 2) the covariance of λ."""
+        return np.diag(self.lam_se**2) if self.lam_cov is None else self.lam_cov
+
+    @property
+    def correlation(self) -> float:
+        """The correlation of the two λ."""
+        C = self.covariance()
+        d = np.sqrt(C[0, 0] * C[1, 1])
+        return float(C[0, 1] / d) if np.isfinite(d) and d > 0 else 0.0
+
+    def supported(self, significance: float = LENS_SIGNIFICANCE) -> bool:
+        """Whether the data support a lens model: the one-sided test of barrel lenses
+        (`barrel_statistic` > `barrel_threshold`; real webcams' lenses bend barrel-wise, k1 < 0),
+        or the two-sided one (χ²(2)) at a tenth of the level for λ > 0. On pinhole cameras it
+        keeps a lens in at most 1.1 · significance of the fits."""
+        return (self.barrel_statistic() > barrel_threshold(significance, self.correlation)
+                or self.statistic > lens_threshold(PINCUSHION_FRACTION * significance))
+
+    def barrel_statistic(self) -> float:
+        """The likelihood-ratio statistic of barrel lenses (λ ≤ 0 in both cameras) against
+        pinhole ones: `statistic` less the quadratic (Gauss–Newton) distance from λ̂ to the
+        nearest barrel λ; equal to `statistic` when both λ̂ ≤ 0."""
+        return max(self.statistic - _orthant_distance(self.lam, self.covariance()), 0.0)
 
     def unseen_lambda(self, significance: float = LENS_SIGNIFICANCE) -> np.ndarray:
-        """(2,) |λ| a lens may have and still, typically, pass the test unseen: √threshold · se."""
-        return np.sqrt(lens_threshold(significance)) * self.lam_se
+        """(2,) |λ| a barrel lens may have and still, typically, pass the test unseen: √threshold · se."""
+        return np.sqrt(barrel_threshold(significance, self.correlation)) * self.lam_se
 
     def undetermined(self) -> bool:
         """Whether a lens as strong as UNSEEN_LENS_LAMBDA could pass unseen in either camera."""
@@ -516,13 +545,68 @@ class LensEvidence:
         """The model's warning when the lens was not kept: how weak the evidence is and why."""
         bend = self.unseen_lambda() * self.scale_px  # ≈ the shift of an image corner, px
         reach = " / ".join(f"{100 * r:.0f} %" for r in self.reach)
-        head = (f"lens: weak sign of distortion (likelihood ratio {self.statistic:.1f}, "
-                f"{lens_threshold():.1f} needed)" if weak else "lens: not determined by these trials")
+        head = (f"lens: weak sign of distortion (likelihood ratio {self.barrel_statistic():.1f}, "
+                f"{barrel_threshold(correlation=self.correlation):.1f} needed)" if weak
+                else "lens: not determined by these trials")
         return (f"{head}: fitted with pinhole cameras; the trial markers reach {reach} of the way to the "
                 f"image corners (left / right), and a lens that shifts the corners by up to "
                 f"{' / '.join(f'{b:.0f}' for b in bend)} px could pass unseen — trial motions that reach "
                 "further out (wider joint spans, more of the image) tell; `--distortion division` fits "
                 "the lens anyway (at a cost in accuracy when the lenses are pinhole)")
+
+
+# The lens centres are estimated when the statistic of their 4 coordinates passes χ²(4) at
+# CENTRE_SIGNIFICANCE and their standard errors are below CENTRE_MAX_SE half-diagonals. The
+# division model's mismatch to a real lens (OpenCV's polynomial on non-square pixels) pulls on e
+# too: centred lenses scored 9.8 (kinova) and 15.2 (bravo7; e moved 2.5 se, λ 1.7×, held-out 1.7×)
+# against 26–77 for centres 100 px off, so the level is a tenth of the lens test's.
+CENTRE_SIGNIFICANCE = 0.001
+CENTRE_MAX_SE = 0.05
+
+
+def _tail_covariance(chain: ChainProblem, k: int, sigma2: float) -> np.ndarray | None:
+    """(k, k) covariance of the chain's last k parameters, the others free: σ̂² times the inverse
+    of the Schur complement of the Gauss–Newton normal matrix (pinv: the chain's charts may
+    leave a near-gauge direction). None when singular."""
+    from .bundle import _normal_equations
+
+    _, A, _ = _normal_equations(chain, chain.x0(), "linear", 1.0, True)
+    p = chain.n_params - k
+    S_ = A[p:, p:] - A[p:, :p] @ np.linalg.pinv(A[:p, :p], rcond=1e-12) @ A[:p, p:]
+    try:
+        return np.linalg.inv(S_) * sigma2
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _with_lens_centres(chain: ChainProblem) -> ChainProblem:
+    """The lens chain with both cameras' centres of distortion free, when the data determine
+    them: the likelihood-ratio statistic of the 4 centre coordinates passes χ²(4) at
+    CENTRE_SIGNIFICANCE (18.5 at 0.1 %) and their standard errors are below CENTRE_MAX_SE half-diagonals
+    (docs/method.md §10). Else the chain as it was (centres at the image centre)."""
+    from scipy.stats import chi2
+
+    used = chain.weights > 0
+    free = ChainProblem(t=chain.t, obs=chain.obs, cameras=chain.cameras, operators=chain.operators,
+                        markers=chain.markers, free_joints=list(chain.free_joints),
+                        free_markers=chain.free_markers, rigidity=chain.rigidity, quadric=chain.quadric,
+                        joint_types=chain.joint_types, free_camera=chain.free_camera,
+                        weights=chain.weights.copy(), lens=chain.lens, lens_centre=chain.lens_centre,
+                        lens_scale=chain.lens_scale, free_lens_centre=True)
+    # The test needs the statistic to ~0.1, not the optimum (as the lens test, `_lens_on_inliers`):
+    # one round of 20 evaluations; a kept centre is then solved to the noise floor.
+    solve(free, loss="linear", max_nfev=20, rounds=1)
+    e0, e1 = chain.observation_errors()[used], free.observation_errors()[used]
+    if not np.isfinite(e1).all():
+        return chain
+    statistic = lens_statistic(e0, e1, free.n_params)
+    sigma2 = max(float(np.sum(e1**2)) / max(2 * len(e1) - free.n_params, 1), MIN_NOISE_PX**2)
+    cov = _tail_covariance(free, 6, sigma2)
+    se = np.full(4, np.inf) if cov is None else np.sqrt(np.maximum(np.diag(cov)[:4], 0.0))
+    if statistic <= chi2.isf(CENTRE_SIGNIFICANCE, 4) or np.max(se) >= CENTRE_MAX_SE * chain.lens_scale:
+        return chain
+    solve(free, loss="linear", max_nfev=50, noise_floor=NOISE_FLOOR_CHI2)
+    return free
 
 
 def lens_evidence(pinhole: ChainProblem, lens_fit: ChainProblem, inliers: np.ndarray,
@@ -534,26 +618,55 @@ def lens_evidence(pinhole: ChainProblem, lens_fit: ChainProblem, inliers: np.nda
             with λ fitted (`ChainProblem` with ``lens``).
         inliers: (S, 2, M) the observations both were fitted to.
     """
-    from .bundle import _normal_equations
-
     e0, e1 = pinhole.observation_errors()[inliers], lens_fit.observation_errors()[inliers]
     statistic = lens_statistic(e0, e1, lens_fit.n_params)
-    _, A, _ = _normal_equations(lens_fit, lens_fit.x0(), "linear", 1.0, True)
-    # The λ block of the inverse information: the Schur complement, the other parameters free
-    # (pinv: the chain's charts may leave a near-gauge direction).
-    p = lens_fit.n_params - 2
-    S_ = A[p:, p:] - A[p:, :p] @ np.linalg.pinv(A[:p, :p], rcond=1e-12) @ A[:p, p:]
     sigma2 = max(float(np.sum(e1**2)) / max(2 * len(e1) - lens_fit.n_params, 1), MIN_NOISE_PX**2)
-    try:
-        se = np.sqrt(np.maximum(np.diag(np.linalg.inv(S_)), 0.0) * sigma2)
-    except np.linalg.LinAlgError:
-        se = np.full(2, np.inf)
+    cov = _tail_covariance(lens_fit, 2, sigma2)  # the λ block, the other parameters free
+    se = np.full(2, np.inf) if cov is None else np.sqrt(np.maximum(np.diag(cov), 0.0))
     w, h = image_size
     centre, scale = np.array([(w - 1) / 2.0, (h - 1) / 2.0]), float(np.hypot(w, h) / 2.0)
     obs = lens_fit.obs
     reach = np.array([np.max(np.linalg.norm(obs[:, c][inliers[:, c]] - centre, axis=-1), initial=0.0) / scale
                       for c in range(2)])
-    return LensEvidence(float(statistic), np.array(lens_fit.lens, float), se, reach, scale)
+    return LensEvidence(float(statistic), np.array(lens_fit.lens, float), se, reach, scale, cov)
+
+
+def _orthant_distance(lam: np.ndarray, cov: np.ndarray) -> float:
+    """min over λ ≤ 0 of (λ − lam)ᵀ cov⁻¹ (λ − lam), lam (2,): the best of the four active sets
+    (a convex quadratic on the quadrant; its minimiser is one of them)."""
+    lam = np.asarray(lam, float)
+    if np.all(lam <= 0):
+        return 0.0
+    try:
+        P = np.linalg.inv(cov)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    best = float(lam @ P @ lam)  # both at 0
+    for k in range(2):
+        j = 1 - k  # λ_k = 0, λ_j free: d_j = −P_jk d_k / P_jj
+        d = np.zeros(2)
+        d[k] = -lam[k]
+        d[j] = -P[j, k] * d[k] / P[j, j]
+        if lam[j] + d[j] <= 0:
+            best = min(best, float(d @ P @ d))
+    return best
+
+
+def barrel_threshold(significance: float = LENS_SIGNIFICANCE, correlation: float = 0.0) -> float:
+    """The quantile of the one-sided (λ ≤ 0) statistic on pinhole cameras: a χ̄² mixture,
+    ½ χ²(1) + w χ²(2) (+ a point mass at 0), w = ¼ + asin(ρ) / 2π for λ's correlation ρ
+    (7.3 at 1 % for ρ = 0, against χ²(2)'s 9.2)."""
+    from scipy.optimize import brentq
+    from scipy.special import erfc
+
+    if not 0 < significance < 1:
+        raise ValueError(f"significance: expected a number in (0, 1), got {significance!r}")
+    w2 = 0.25 + np.arcsin(np.clip(correlation, -1.0, 1.0)) / (2 * np.pi)
+
+    def tail(c):
+        return 0.5 * erfc(np.sqrt(c / 2)) + w2 * np.exp(-c / 2) - significance
+
+    return float(brentq(tail, 1e-9, 100.0))
 
 
 def lens_threshold(significance: float = LENS_SIGNIFICANCE) -> float:
@@ -622,7 +735,7 @@ def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: 
                         free_joints=list(range(trials.n_joints)), free_markers=True, rigidity=rigidity,
                         free_camera=FREE_CAMERA, joint_types=types,
                         weights=(used & np.isfinite(obs).all(-1)).astype(float), lens=lens,
-                        lens_centre=None if lenses is None else lenses.left.centre,
+                        lens_centre=None if lenses is None else np.stack([l.centre for l in lenses.lenses]),
                         lens_scale=1.0 if lenses is None else lenses.left.scale)
 
 
