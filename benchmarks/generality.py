@@ -14,10 +14,10 @@ their ratio is what the lens costs. Writes benchmarks/results/generality.{md,jso
 
 from __future__ import annotations
 
-import copy
 import json
 import subprocess
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -174,7 +174,6 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
 
 
 def main(args: Args) -> None:
-    rng = np.random.default_rng(args.seed)
     rows = []
     rigs = (False,) if args.quick else (False, True)
     if args.quick:
@@ -182,10 +181,11 @@ def main(args: Args) -> None:
     stem = "generality_quick" if args.quick else "generality"
     for name in args.robots:
         for random_rig in rigs:
-            state = copy.deepcopy(rng.bit_generator.state)
             for k1 in ((0.0, 0.0), K1):
-                # Both lenses on the same rig, trial noise and targets: their ratio is the lens's cost.
-                rng.bit_generator.state = copy.deepcopy(state)
+                # Each arm and rig its own generator (a case's servo periods do not change the next
+                # case's rig), the same for both lenses: the same rig, trial noise and targets, so
+                # their ratio is the lens's cost.
+                rng = np.random.default_rng([args.seed, zlib.crc32(name.encode()), int(random_rig)])
                 r = run_case(name, random_rig, k1, args, rng)
                 rows.append(r)
                 print(f"{r['robot']:10s} {r['n_joints']}  {r['rig']:7s} k1 {r['k1'][0]:5.2f}  "
