@@ -745,7 +745,8 @@ class LabGui:
             cond = np.ones(n)
         else:
             cond = np.where(np.isnan(cond), np.nanmax(cond), cond)
-        self.plot_error.data = (x, err, np.full(n, TOL_PX), self.overlays.path_std(n))
+        batch = PATH_STD_BATCH if st.phase == Phase.SERVOING else 1  # complete once the run stops
+        self.plot_error.data = (x, err, np.full(n, TOL_PX), self.overlays.path_std(n, batch))
         self.plot_cond.data = (x, cond)
         Q = np.stack(log.q[:n])
         self.plot_joints.data = (x,) + tuple(Q[:, i] for i in range(Q.shape[1]))
@@ -755,6 +756,9 @@ class LabGui:
 #: whole curves and the model's predicted 1σ along the path, which costs more than the rest of
 #: an update).
 PLOT_PERIOD_S = 0.5
+#: While the servo runs, the model's predicted 1σ along the path (the error plot's band) is
+#: computed for this many new periods at a time (its cost is mostly fixed per computation).
+PATH_STD_BATCH = 20
 #: The servo's convergence threshold (RMS image error), drawn as a line on the error plots.
 TOL_PX = ServoConfig().tol_px
 _LOG_Y = {"x": {"time": False, "auto": True}, "y": {"distr": 3, "log": 10}}

@@ -33,6 +33,7 @@ from app.lab_state import (
     ServoLog,
     TrialPlan,
 )
+from app.lab_worker import RemoteController
 from app.planner import PlanningRun, fit_and_plan, fixed_plan, plan_trials, planned_plan, probe_plan
 from app.render_policy import LEVELS, REDUCED_SCALE, RenderPolicy
 from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
@@ -91,6 +92,8 @@ UPLOAD_MATCH_PX = 2.0
 MAX_SERVO_STEPS_PER_TICK = 10
 #: Wall-clock time whose servo periods one display frame shows at most (s): at 1× one period.
 MAX_FRAME_S = 0.1
+#: How far (s) a paced servo may fall behind its clock and still catch up, one period per tick.
+MAX_LAG_S = 0.5
 #: Image errors (px) the race table counts periods to: 0.5 px, and the servo's own convergence
 #: tolerance (RMS, 0.25 px by default; a threshold below it is never reached: the servo stops).
 RACE_THRESHOLDS_PX = (0.5, ServoConfig().tol_px)
@@ -139,6 +142,7 @@ class Lab:
         self._fit_progress: tuple[str, float] = ("", 0.0)
         self._fit_started = 0.0
         self._servo = None
+        self._captured_cmd = None  # the servo command of the last capture(step=True), if any
         self._downloads: list[tuple[int | None, str, bytes]] = []
         self._notices: list[tuple[int | None, str, str]] = []
         self._build()
@@ -292,8 +296,12 @@ class Lab:
             self._small_views = tuple(out)
         return self._small_views
 
-    def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None) -> Frame:
+    def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None, step: bool = False) -> Frame:
         """Render both cameras at q and detect the markers.
+
+        With ``step``, a servo controller running in the same worker process as the flat images
+        steps there on this capture's detections (one round trip per servo period): its command
+        is left in ``self._captured_cmd`` (None when it did not step there).
 
         Search windows are centred on ``windows`` when given, else on the model's prediction
         once a model exists (docs/method.md §7), else on the simulator's projection. The last stands in
@@ -335,9 +343,11 @@ class Lab:
         if not realistic and self.worker is not None:
             # Flat images drawn and searched in a worker process (app.lab_worker): they stay
             # there, for the display images (Frame.images copies them out when read).
-            detections, images = self.worker.capture(self.views, self.render_config, self.detector,
-                                                     self.state.settings.seed, X, self.arm_polyline(q),
-                                                     self.state.settings.sigma_px, np.asarray(windows, float))
+            remote = step and isinstance(self._servo, RemoteController) and self._servo.worker is self.worker
+            detections, images, self._captured_cmd = self.worker.capture(
+                self.views, self.render_config, self.detector, self.state.settings.seed, X,
+                self.arm_polyline(q), self.state.settings.sigma_px, np.asarray(windows, float),
+                step_q=q if remote else None)
             return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions,
                          markers_world=X)
         if realistic:  # shaded discs: perspective-corrected centres (one plate, docs/method.md §7)
@@ -960,8 +970,11 @@ class Lab:
         # Every period a display frame can show, at most MAX_FRAME_S of them: a loop that falls
         # behind (a crowded server) slows the servo down rather than run periods nobody sees.
         max_steps = int(np.clip(round(MAX_FRAME_S / period), 1, MAX_SERVO_STEPS_PER_TICK))
-        if self._next_servo_t == 0.0 or now - self._next_servo_t > max_steps * period:
-            self._next_servo_t = now  # first period, or the loop fell behind: no catch-up burst
+        # A late period is caught up (the next one is due at once: one more update, so every
+        # period is still shown) while the loop is at most MAX_LAG_S behind; beyond that the
+        # servo restarts its clock rather than run a long catch-up.
+        if self._next_servo_t == 0.0 or now - self._next_servo_t > max(MAX_LAG_S, max_steps * period):
+            self._next_servo_t = now  # first period, or the loop fell far behind
         steps = 0
         while (self.state.phase == Phase.SERVOING and now >= self._next_servo_t
                and steps < max_steps):
@@ -977,6 +990,15 @@ class Lab:
         if not self.paced or playback_factor(self.state.settings.playback) is None:
             return True
         return self._next_servo_t == 0.0 or now >= self._next_servo_t
+
+    def next_servo_time(self) -> float | None:
+        """When the next period of a paced servo is due (``time.perf_counter()``), else None: the
+        loop sleeps until then rather than a whole loop period (a late period is a slower plant)."""
+        if self.state.phase != Phase.SERVOING or not self.paced:
+            return None
+        if playback_factor(self.state.settings.playback) is None:
+            return 0.0  # as fast as possible: always due
+        return self._next_servo_t
 
     def _servo_ended(self) -> None:
         """After a run stopped (converged, gave up, safe stop): the race's next method, if any."""
@@ -1069,9 +1091,12 @@ class Lab:
     def _servo_step(self) -> None:
         st = self.state
         s = st.settings
-        frame = self.capture(st.q)
+        self._captured_cmd = None
+        frame = self.capture(st.q, step=True)
         st.frame = frame
-        cmd = self._servo.step(st.q, frame.detections[0], frame.detections[1])
+        cmd = self._captured_cmd  # stepped in the worker with the capture, else here
+        if cmd is None:
+            cmd = self._servo.step(st.q, frame.detections[0], frame.detections[1])
         qdot = np.asarray(cmd.qdot, float)
         st.log.error_px.append(float(cmd.error_px))
         st.log.cond.append(float(cmd.cond))

@@ -136,6 +136,12 @@ def _worker_main(conn) -> None:
                 out = None
             elif op == "capture":
                 out = _capture(_known(labs, lab_id), *args)
+            elif op == "capture_step":  # a servo period in one round trip: capture, then step
+                q, capture_args = args[0], args[1:]
+                if lab_id not in controllers:
+                    raise RuntimeError(LOST + ": press Start servo again")
+                det = _capture(_known(labs, lab_id), *capture_args)
+                out = (det, controllers[lab_id].step(q, det[0], det[1]))
             elif op == "display":
                 out = _display(_known(labs, lab_id), *args)
             elif op == "render":
@@ -336,16 +342,23 @@ class LabWorker:
             self._setup = (views, copy.copy(render_config), copy.copy(detector), int(seed))
 
     def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
-                arm_points: np.ndarray, jitter_px: float, windows: np.ndarray) -> tuple[np.ndarray, "RemoteImages"]:
+                arm_points: np.ndarray, jitter_px: float, windows: np.ndarray,
+                step_q: np.ndarray | None = None) -> tuple[np.ndarray, "RemoteImages", object]:
         """Render both views (markers (M, 3), arm polyline (K, 3)) and detect the markers in
-        search windows centred on ``windows`` (2, M, 2): detections (2, M, 2) and the images,
-        which stay in the worker."""
+        search windows centred on ``windows`` (2, M, 2): detections (2, M, 2), the images,
+        which stay in the worker, and, when ``step_q`` (n,) is given, this lab's servo
+        controller's command for that joint reading and these detections (one round trip for a
+        servo period, not two), else None."""
         self._ensure_setup(views, render_config, detector, seed)
         capture_id = next(self._ids)
-        det = self._call("capture", capture_id, markers_world, arm_points,
-                          float(jitter_px), windows)
+        args = (capture_id, markers_world, arm_points, float(jitter_px), windows)
+        cmd = None
+        if step_q is None:
+            det = self._call("capture", *args)
+        else:
+            det, cmd = self._call("capture_step", np.asarray(step_q, float), *args)
         H, W = views[0].image_size[1], views[0].image_size[0]
-        return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px)))
+        return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px))), cmd
 
     def display(self, images: "RemoteImages", overlays, scale: float, rois,
                 texture: bool) -> tuple[list[Encoded], list[Encoded] | None]:

@@ -111,9 +111,13 @@ class OverlayBuilder:
             self._ellipse_key, self._ellipse_model = key, st.model
         return self._ellipses
 
-    def path_std(self, n: int) -> np.ndarray:
+    def path_std(self, n: int, min_new: int = 1) -> np.ndarray:
         """(n,) the model's predicted RMS image error (px, 1σ) at the servo log's first n
-        configurations: how sure the model is along the path (NaN without its uncertainty)."""
+        configurations: how sure the model is along the path (NaN without its uncertainty).
+
+        ``min_new``: compute the periods not seen yet only once there are at least that many
+        (NaN for them until then): each computation has a fixed cost of several milliseconds,
+        whatever the number of periods (a running servo passes PATH_STD_BATCH)."""
         st = self.lab.state
         log, model = st.log, st.model
         u = getattr(model, "uncertainty", None)
@@ -122,14 +126,14 @@ class OverlayBuilder:
         old_log, old_model, vals = self._path_std
         if old_log is not log or old_model is not model:
             vals = np.zeros(0)
-        if len(vals) < n:  # only the periods not seen yet
+        if len(vals) < n and n - len(vals) >= min_new:  # only the periods not seen yet
             try:
                 new = prediction_rms(u, np.stack(log.q[len(vals):n]))
             except Exception:  # a picture aid: never take the lab down with it
                 new = np.full(n - len(vals), np.nan)
             vals = np.r_[vals, new]
         self._path_std = (log, model, vals)
-        return vals[:n]
+        return np.r_[vals[:n], np.full(max(n - len(vals), 0), np.nan)]
 
     def circles(self, joint: int | None) -> list[list[np.ndarray]]:
         """Per camera, each marker's predicted image path when ``joint`` turns a full circle

@@ -121,6 +121,8 @@ class LabServer:
         self._presenter_token: str | None = None
         self._presenter_left: float | None = None
         self._stop = threading.Event()
+        self._wake = threading.Event()  # the loop's sleep ends early: a step ended, or stop()
+        self._in_flight: set[str] = set()  # tokens of the labs being stepped (run())
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
         self.refused_clients = 0  # browsers turned away because the lab was full
@@ -290,13 +292,15 @@ class LabServer:
     def _free_expired(self, now: float) -> None:
         """Free labs whose browser left more than the grace period ago (lock held)."""
         for token, s in list(self._sessions.items()):
-            if s.lab is not None and s.left_at is not None and now - s.left_at > self.grace_s:
+            if (s.lab is not None and s.left_at is not None and now - s.left_at > self.grace_s
+                    and token not in self._in_flight):
                 del self._sessions[token]
                 s.lab.close()
 
     def _evict_oldest_detached(self) -> None:
         """Make room for a new browser: free the lab that has waited longest for its own."""
-        detached = [s for s in self._sessions.values() if s.lab is not None and s.left_at is not None]
+        detached = [s for s in self._sessions.values()
+                    if s.lab is not None and s.left_at is not None and s.token not in self._in_flight]
         if detached:
             s = min(detached, key=lambda s: s.left_at)
             del self._sessions[s.token]
@@ -421,15 +425,49 @@ class LabServer:
         return sum(s.updates for s in self.sessions())
 
     def run(self) -> None:
-        """Run the loop until :meth:`stop` (or Ctrl-C)."""
+        """Run the loop until :meth:`stop` (or Ctrl-C).
+
+        Unlike :meth:`step`, a lab's step does not wait for the other labs' steps: each busy lab
+        is handed to the stepping threads when it has work and is not already being stepped, and
+        the loop wakes at the next paced servo period (or when a step ends), not a whole loop
+        period later, so that ten labs servoing at 1× each get their 10 periods a second instead
+        of losing the time the slowest lab of a round takes."""
         period = 1.0 / self.rate_hz
         try:
             while not self._stop.is_set():
                 t0 = time.perf_counter()
-                self.step()
-                self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
+                self._wake.clear()
+                due = self._dispatch(t0)
+                self._wake.wait(max(0.0, min(t0 + period, due) - time.perf_counter()))
         except KeyboardInterrupt:
             pass
+
+    def _dispatch(self, now: float) -> float:
+        """Hand every lab with work that is not being stepped to the stepping threads; returns
+        the earliest next paced servo period of the others (``inf`` if none)."""
+        with self._lock:
+            self._free_expired(time.monotonic())
+            if self.presenter:
+                self._presenter_handover(time.monotonic())
+            sessions = [s for s in self._sessions.values() if s.lab is not None]
+        due = float("inf")
+        for s in sessions:
+            if s.token in self._in_flight:
+                continue
+            if self._has_work(s, now):
+                self._in_flight.add(s.token)
+                fut = self._steppers.submit(self._safe_step, s, now)
+                fut.add_done_callback(lambda f, token=s.token: self._stepped(token, f))
+            else:
+                t = s.lab.next_servo_time()
+                if t is not None:
+                    due = min(due, t)
+        return due
+
+    def _stepped(self, token: str, fut: concurrent.futures.Future) -> None:
+        self._in_flight.discard(token)
+        if not fut.cancelled() and fut.exception() is None and fut.result():
+            self._wake.set()  # it sent an update: its next period may be due already
 
     def start(self) -> "LabServer":
         """Run the loop in a background thread (tests, benchmarks)."""
@@ -439,6 +477,7 @@ class LabServer:
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
         for s in self.sessions():

@@ -428,7 +428,7 @@ def test_a_paced_servo_has_no_work_between_its_periods():
     and a loop that fell behind shows every period rather than running a burst of them."""
     from dataclasses import replace
 
-    from app.lab import Lab
+    from app.lab import MAX_LAG_S, Lab
     from app.lab_state import Phase
     from app.server import LabServer, LabSession
 
@@ -446,10 +446,14 @@ def test_a_paced_servo_has_no_work_between_its_periods():
         st.settings = replace(st.settings, playback="1× (real time)")
         steps = []
         lab._servo_step = lambda: steps.append(1)
-        lab._paced_servo(5.35)  # 3.5 periods late at 1×: one period, then on from now
-        assert len(steps) == 1 and lab._next_servo_t == pytest.approx(5.45)
+        lab._paced_servo(5.35)  # 3.5 periods late at 1×: one period per tick, caught up
+        assert len(steps) == 1 and lab._next_servo_t == pytest.approx(5.1)
+        assert lab.next_servo_time() == pytest.approx(5.1) and lab.servo_due(5.35)
+        lab._paced_servo(5.35 + MAX_LAG_S + 0.01)  # further behind than MAX_LAG_S: on from now
+        assert len(steps) == 2 and lab._next_servo_t == pytest.approx(5.35 + MAX_LAG_S + 0.11)
         st.settings = replace(st.settings, playback="10×")
-        lab._paced_servo(5.45 + 0.085)  # 10× = 100 periods/s: the periods due in one frame
-        assert 8 <= len(steps) - 1 <= 10
+        t = lab._next_servo_t
+        lab._paced_servo(t + 0.085)  # 10× = 100 periods/s: the periods due in one frame
+        assert 8 <= len(steps) - 2 <= 10
     finally:
         lab.close()

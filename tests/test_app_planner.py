@@ -111,7 +111,12 @@ def test_predicted_std_along_the_servo_path_matches_the_true_prediction_error(un
     n = st.log.iterations
     assert n > 5, st.status
     ov = OverlayBuilder(lab)
-    std = ov.path_std(n)
+    # In batches (a running servo's plots): the new periods wait until there are min_new of them.
+    part = ov.path_std(n - 3)
+    assert np.isfinite(part).all()
+    waiting = ov.path_std(n, min_new=4)
+    assert np.array_equal(waiting[: n - 3], part) and np.isnan(waiting[n - 3:]).all()
+    std = ov.path_std(n, min_new=3)
     assert std.shape == (n,) and np.isfinite(std).all() and (std > 0).all()
     assert np.array_equal(ov.path_std(n - 2), std[: n - 2])  # the cached prefix
     q = np.stack(st.log.q)
