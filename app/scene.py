@@ -23,7 +23,8 @@ from viser import _messages
 from app.align import apply_h, line_segment
 from app.lab import Lab
 from app.lab_worker import Encoded
-from projkin.kinematics import markers_at, operators_at
+from projkin.joints import REVOLUTE, exponentials_of
+from projkin.kinematics import chain_constants, markers_at
 from projkin.projective_rotation import axis_line
 from projkin.stereo import triangulate
 
@@ -173,6 +174,7 @@ class LabScene:
         self.true_axes_nodes = None
         self.metric_axes_nodes = None
         self._model = None  # the model whose cached drawings we hold
+        self._axes0 = None  # (chain constants, (n, 2, 4) joint axes at zero) of the model drawn
         self._raw_T = None
         self._trial_points_proj = None
         self._static_key = None  # (targets, T_draw_proj bytes) that pc_targets / pc_trials show
@@ -382,7 +384,8 @@ class LabScene:
             self.pc_targets.points = tri(targets)
             if self._trial_points_proj is not None:
                 self.pc_trials.points = _finite(apply_h(T, self._trial_points_proj))
-        self.pc_predicted.points = _finite(apply_h(T, markers_at(model.operators, model.markers, q)))
+        markers_q, axes_q = self._chain_at(model, q)
+        self.pc_predicted.points = _finite(apply_h(T, markers_q))
         if len(self.pc_predicted.points):
             self.frame_label.position = self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15])
         raw = self.raw_frame or st.T_world_proj is None
@@ -395,15 +398,14 @@ class LabScene:
 
         # Joint axes: the kernel of each operator at q, a projective line; draw 0.3 m of it near
         # the matching true joint (aligned) or near the raw frame's marker centroid (raw).
-        ops = operators_at(model.operators, q)
         if self.raw_frame or st.T_world_proj is None or not sim:
             pts = self.pc_predicted.points
-            near = np.repeat(pts.mean(axis=0, keepdims=True) if len(pts) else np.zeros((1, 3)), len(ops), 0)
+            near = np.repeat(pts.mean(axis=0, keepdims=True) if len(pts) else np.zeros((1, 3)), len(axes_q), 0)
         else:
             near = self.lab.robot.joint_axes(q)[0]
         segs = []
-        for i, H in enumerate(ops):
-            seg = line_segment(T, axis_line(H), near[i], 0.3 if not self.raw_frame else RAW_FRAME_SIZE)
+        for i, line in enumerate(axes_q):
+            seg = line_segment(T, line, near[i], 0.3 if not self.raw_frame else RAW_FRAME_SIZE)
             if seg is not None and np.isfinite(seg).all():
                 segs.append(seg)
         segs = np.asarray(segs, np.float32).reshape(-1, 2, 3)
@@ -414,6 +416,26 @@ class LabScene:
                 "/projective/axes", segs, colors=COLOR_AXIS, thickness=0.010)
         else:
             self.axes_nodes.points = segs
+
+
+    def _chain_at(self, model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's marker points H(q) M₀ (M, 4) and joint axes (n, 2, 4) at q, from one
+        chain product: the axis of Ĥ_i(q) = L Ĥ_i L⁻¹ (eq 16, L = H_{<i}(q)) is L ker Ĥ_i, so the
+        kernels are found once per model (an SVD each) rather than at every servo period. A
+        prismatic joint's kernel is larger than a line: its axis is taken from Ĥ_i(q) itself."""
+        c = chain_constants(model)
+        if self._axes0 is None or self._axes0[0] is not c:
+            self._axes0 = (c, np.stack([axis_line(H) for H in c.ops]))
+        E = exponentials_of(c.kinds, c.ops, c.ops2, np.asarray(q, float))  # (n, 4, 4)
+        L = np.eye(4)
+        axes = np.empty((len(E), 2, 4))
+        for i, k in enumerate(c.kinds):
+            if k.name == REVOLUTE:
+                axes[i] = self._axes0[1][i] @ L.T
+            else:
+                axes[i] = axis_line(L @ c.ops[i] @ np.linalg.inv(L))
+            L = L @ E[i]
+        return (L @ c.markers_T).T, axes
 
 
 def _finite(x: np.ndarray) -> np.ndarray:

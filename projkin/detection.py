@@ -92,6 +92,21 @@ def _components(patch: np.ndarray, threshold: float):
 
 
 def _background(patch: np.ndarray, threshold: float) -> float:
+    """Median gray level of the pixels at or below ``threshold``; 0 when there are none."""
+    if patch.dtype == np.uint8:
+        # The same median from the histogram of the dark levels (a servo period runs this
+        # for every marker in both images; a histogram of 256 bins beats a partial sort).
+        top = int(np.floor(threshold))
+        if top < 0:
+            return 0.0
+        counts = np.bincount(patch.ravel(), minlength=256)[: min(top, 255) + 1]
+        n = int(counts.sum())
+        if n == 0:
+            return 0.0
+        cum = np.cumsum(counts)
+        lo = int(np.searchsorted(cum, (n - 1) // 2, side="right"))  # the sorted values' middle pair
+        hi = int(np.searchsorted(cum, n // 2, side="right"))
+        return 0.5 * (lo + hi)
     dark = patch[patch <= threshold]
     return float(np.median(dark)) if dark.size else 0.0
 
@@ -206,9 +221,14 @@ def detect_markers(
                 best, best_d = k, d
         if best < 0:
             continue
-        mask = labels == best
-        u, v = _centroid(patch, mask, _background(patch, config.threshold))
-        out[m] = (u + x0, v + y0)
+        # The centroid's pixels: the blob's box and the one-pixel rim _centroid grows it by
+        # (the same sums as over the whole window, on fewer pixels).
+        x, y, w, h, _ = stats[best]
+        bx0, by0 = max(x - 1, 0), max(y - 1, 0)
+        bx1, by1 = min(x + w + 1, patch.shape[1]), min(y + h + 1, patch.shape[0])
+        mask = labels[by0:by1, bx0:bx1] == best
+        u, v = _centroid(patch[by0:by1, bx0:bx1], mask, _background(patch, config.threshold))
+        out[m] = (u + bx0 + x0, v + by0 + y0)
     # Two predictions that landed on one blob: a merge (or a wrong prediction); keep neither.
     finite = np.isfinite(out).all(axis=1)
     idx = np.flatnonzero(finite)

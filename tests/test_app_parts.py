@@ -457,3 +457,40 @@ def test_a_paced_servo_has_no_work_between_its_periods():
         assert 8 <= len(steps) - 2 <= 10
     finally:
         lab.close()
+
+
+@pytest.mark.parametrize("prismatic", [False, True])
+def test_scene_draws_the_models_markers_and_joint_axes_at_q_from_one_chain_product(prismatic):
+    """The projective frame's markers and joint axes (the kernels found once per model, moved by
+    the chain) are those of markers_at and axis_line(operators_at) at every q, prismatic joints
+    included."""
+    import types
+    from dataclasses import replace
+
+    from app.scene import LabScene
+    from projkin.kinematics import markers_at, operators_at
+    from projkin.projective_rotation import axis_line
+    from projkin.sim.scene import make_scene
+    from test_images import true_model
+
+    scene = make_scene("rx90")
+    model = true_model(scene)
+    if prismatic:  # joint 2 slides along x instead
+        ops = model.operators.copy()
+        ops[1] = 0.0
+        ops[1][0, 3] = 1.0
+        model = replace(model, operators=ops,
+                        joint_types=["revolute", "prismatic"] + ["revolute"] * (len(ops) - 2))
+    holder = types.SimpleNamespace(_axes0=None)
+    rng = np.random.default_rng(4)
+    T = np.eye(4) + 0.05 * rng.normal(size=(4, 4))  # a drawing map that is not the identity
+    for _ in range(3):
+        q = scene.robot.q_reference + rng.uniform(-0.5, 0.5, scene.robot.n_joints)
+        X, axes = LabScene._chain_at(holder, model, q)
+        assert np.allclose(X, markers_at(model.operators, model.markers, q, model.joint_types), atol=1e-10)
+        for i, H in enumerate(operators_at(model.operators, q, model.joint_types)):
+            near = rng.normal(size=3)
+            a, b = line_segment(T, axes[i], near, 0.3), line_segment(T, axis_line(H), near, 0.3)
+            assert (a is None) == (b is None)
+            if a is not None:  # the same line: the same segment (up to its direction's sign)
+                assert np.allclose(a, b, atol=1e-7) or np.allclose(a, b[::-1], atol=1e-7)

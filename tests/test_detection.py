@@ -309,3 +309,41 @@ def test_local_threshold_ignores_a_window_whose_marker_is_hidden_by_a_gray_arm()
     assert 100 < level < 240, level
     found = detect_markers(img, pts, DetectorConfig(threshold=level, window_px=24))
     assert np.allclose(found[0], [50, 100], atol=0.1) and np.isnan(found[1:]).all()
+
+
+def test_background_median_from_the_histogram_is_numpys_median():
+    from projkin.detection import _background
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 7, 50, 2401):
+        patch = rng.integers(0, 256, n).astype(np.uint8).reshape(-1, 1)
+        for threshold in (-1.0, 0.0, 40.5, 110.0, 255.0, 300.0):
+            dark = patch[patch <= threshold]
+            want = float(np.median(dark)) if dark.size else 0.0
+            assert _background(patch, threshold) == want
+            assert _background(patch.astype(float), threshold) == want  # the general path
+
+
+def test_centroids_are_those_of_the_whole_window():
+    """Centroid sums over the blob's box and rim are the window's sums (noise and a near
+    neighbour in the window included)."""
+    import cv2
+
+    centres = np.array([[60.3, 50.7], [71.8, 52.2], [200.9, 180.05]])
+    img = disc_image(centres, noise=3.0, seed=2)
+    cfg = DetectorConfig()
+    found = detect_markers(img, centres, cfg)
+    r = cfg.window_px
+    for (pu, pv), (fu, fv) in zip(centres, found):
+        x0, y0 = int(round(pu)) - r, int(round(pv)) - r
+        patch = img[y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
+        n, labels, stats, _ = cv2.connectedComponentsWithStats((patch > cfg.threshold).astype(np.uint8), connectivity=8)
+        k = 1 + int(np.argmin([np.hypot(*(stats[i, :2] + 0.5 * (stats[i, 2:4] - 1) - (pu - x0, pv - y0)))
+                               for i in range(1, n)]))
+        grown = cv2.dilate((labels == k).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        bg = float(np.median(patch[patch <= cfg.threshold]))
+        w = np.where(grown, np.clip(patch - bg, 0.0, None), 0.0)
+        vs, us = np.indices(patch.shape)
+        assert fu == pytest.approx((w * us).sum() / w.sum() + x0, abs=1e-9)
+        assert fv == pytest.approx((w * vs).sum() / w.sum() + y0, abs=1e-9)
+        assert abs(fu - pu) < 0.2 and abs(fv - pv) < 0.2
