@@ -63,6 +63,16 @@ def cpu_seconds(srv: LabServer | None = None) -> float:
     return r.ru_utime + r.ru_stime + workers
 
 
+def process_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (Linux /proc; 0.0 where unreadable)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 def wait(predicate, timeout: float, what: str) -> None:
     t0 = time.perf_counter()
     while not predicate():
@@ -138,6 +148,11 @@ class BrowserFleet:
         self._conn.send("bytes")
         return self._conn.recv()
 
+    def cpu_seconds(self) -> float:
+        """User + system CPU seconds of the scripted browsers' process so far (they receive and
+        decode every message, as a browser on another machine would)."""
+        return process_cpu_seconds(self._proc.pid)
+
     def close(self) -> None:
         try:
             self._conn.send("close")
@@ -166,7 +181,7 @@ def bench_one(robot: str, steps: int, renderer: str = "flat") -> dict:
         parts = {"servo step (render + detect + control)": [], "display images": [],
                  "scene update": [], "GUI update (images, plots)": [], "total": []}
         b0 = sum(fleet.bytes())
-        t_all, c_all, s_all = time.perf_counter(), cpu_seconds(srv), cpu_seconds()
+        t_all, c_all, s_all, f_all = time.perf_counter(), cpu_seconds(srv), cpu_seconds(), fleet.cpu_seconds()
         for _ in range(steps):
             if lab.state.phase != Phase.SERVOING:
                 lab.push(CommandKind.RANDOM_TARGET)
@@ -192,7 +207,8 @@ def bench_one(robot: str, steps: int, renderer: str = "flat") -> dict:
             for key, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
                 parts[key].append(dt)
         wall, cpu, own = time.perf_counter() - t_all, cpu_seconds(srv) - c_all, cpu_seconds() - s_all
-        time.sleep(0.3)  # let the reader catch up before counting bytes
+        time.sleep(0.3)  # let the reader catch up before counting bytes (and CPU)
+        browsers = fleet.cpu_seconds() - f_all
         return {
             "robot": robot,
             "renderer": lab.renderer.name,
@@ -200,6 +216,7 @@ def bench_one(robot: str, steps: int, renderer: str = "flat") -> dict:
             "updates_per_s": steps / wall,
             "cpu_ms_per_update": 1e3 * cpu / steps,
             "server_cpu_ms_per_update": 1e3 * own / steps,  # the server process alone (no workers)
+            "browsers_cpu_ms_per_update": 1e3 * browsers / steps,  # the scripted browsers' process
             "quiet_updates_per_s": CORES * steps / cpu,
             "ms": {k: (1e3 * np.mean(v), 1e3 * np.percentile(v, 95)) for k, v in parts.items()},
             "mb_per_s": (sum(fleet.bytes()) - b0) / wall / 1e6,
@@ -273,10 +290,12 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
         u0 = [s.updates for s in servo]
         p0 = [s.lab.state.log.iterations for s in servo]
         b0 = sum(fleet.bytes())
+        f0 = fleet.cpu_seconds()
         c0, s0, w0 = cpu_seconds(srv), cpu_seconds(), time.perf_counter()
         time.sleep(seconds)
         wall = time.perf_counter() - w0
         cpu, own = cpu_seconds(srv) - c0, cpu_seconds() - s0
+        browsers = fleet.cpu_seconds() - f0
         n_updates = sum(s.updates for s in servo) - sum(u0)
         still = sum(s.lab.state.phase == Phase.SERVOING for s in servo)
         # Rates of the labs that servoed through the whole window (a realistic run can stop early:
@@ -296,6 +315,7 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
             "idle_cpu_cores": idle_cpu, "servo_cpu_cores": cpu / wall,
             "cpu_ms_per_update": cpu_ms,
             "server_cpu_ms_per_update": own_ms, "server_cpu_cores": own / wall,
+            "browsers_cpu_ms_per_update": 1e3 * browsers / max(n_updates, 1),
             # Both limits: the machine's cores (all processes), and the server process's
             # interpreter lock: its CPU per update at one core (or at the cores it was seen to use,
             # if more: the parts that release the lock).
@@ -356,8 +376,8 @@ def fit_queue(fitters: list, src) -> dict:
 def table_one(results: list[dict]) -> str:
     lines = ["| robot | renderer | updates/s (measured) | CPU ms per update (all; server process) | updates/s a "
              "quiet 2-core machine sustains (2 cores / CPU-s per update) | step CPU ms (mean / p95) | servo | images "
-             "| scene | GUI | sent MB/s |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| scene | GUI | sent MB/s | scripted browser's CPU ms per update |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         ms = r["ms"]
         keys = list(ms)
@@ -366,8 +386,12 @@ def table_one(results: list[dict]) -> str:
             f"{r.get('server_cpu_ms_per_update', r['cpu_ms_per_update']):.1f} | "
             f"{r['quiet_updates_per_s']:.0f} | {ms['total'][0]:.1f} / {ms['total'][1]:.1f} | "
             + " | ".join(f"{ms[k][0]:.1f}" for k in keys[:4])
-            + f" | {r['mb_per_s']:.2f} |")
+            + f" | {r['mb_per_s']:.2f} | {_ms(r.get('browsers_cpu_ms_per_update'))} |")
     return "\n".join(lines)
+
+
+def _ms(v) -> str:
+    return "–" if v is None else f"{v:.2f}"
 
 
 def table_class(results: list[dict]) -> str:
@@ -375,8 +399,9 @@ def table_class(results: list[dict]) -> str:
              "CPU ms per update (all; server process) | "
              "updates/s per servoing browser, measured (min / median) | updates/s per browser a quiet 2-core "
              "machine sustains | servo periods/s (min / median) | images at the end | MB/s per servoing browser | "
-             "fits pressed at once | wait before fit starts (median / max, s) | fit done (median / max, s) |",
-             "|---:|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|"]
+             "fits pressed at once | wait before fit starts (median / max, s) | fit done (median / max, s) | "
+             "scripted browsers' CPU ms per update | load average (1 min, at the end) |",
+             "|---:|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         u, p, w, d = r["updates_per_s"], r["servo_periods_per_s"], r["fit_wait_s"], r["fit_done_s"]
         levels = ", ".join(f"{n} {k}" for k, n in sorted(r["image_levels"].items()))
@@ -386,7 +411,8 @@ def table_class(results: list[dict]) -> str:
                      f"{r['servo_cpu_cores']:.2f}; {r.get('server_cpu_cores', r['servo_cpu_cores']):.2f} | "
                      f"{r['cpu_ms_per_update']:.1f}; {r.get('server_cpu_ms_per_update', r['cpu_ms_per_update']):.1f} | "
                      f"{u['min']:.1f} / {u['median']:.1f} | {r['quiet_updates_per_s_per_client']:.1f} | "
-                     f"{p['min']:.1f} / {p['median']:.1f} | {levels} | {r['mb_per_s_per_browser']:.2f} | {fits} |")
+                     f"{p['min']:.1f} / {p['median']:.1f} | {levels} | {r['mb_per_s_per_browser']:.2f} | {fits} | "
+                     f"{_ms(r.get('browsers_cpu_ms_per_update'))} | {r.get('load_average', float('nan')):.1f} |")
     return "\n".join(lines)
 
 
@@ -469,7 +495,11 @@ def why_rate(r: dict) -> str:
             f"workers got {r['servo_cpu_cores']:.2f} cores). Each update cost {cpu:.1f} ms of CPU in all, "
             f"{own:.1f} ms of it in the server process: with the machine to itself, its {CORES} cores allow "
             f"{cores_limit:.0f} updates/s and the server's interpreter lock {lock_limit:.0f} updates/s, so "
-            f"{min(cores_limit, lock_limit) / r['servoing']:.1f} per servoing browser ({binds} first).")
+            f"{min(cores_limit, lock_limit) / r['servoing']:.1f} per servoing browser ({binds} first)."
+            + ("" if r.get("browsers_cpu_ms_per_update") is None else
+               f" The scripted browsers (another process on this machine, not counted above) took "
+               f"{r['browsers_cpu_ms_per_update']:.2f} ms of CPU per update, "
+               f"{100 * r['browsers_cpu_ms_per_update'] / cpu:.0f} % of the server's."))
 
 
 def write_report(data: dict, quick: bool) -> Path:
@@ -480,6 +510,10 @@ def write_report(data: dict, quick: bool) -> Path:
     before = json.loads(before_file.read_text()) if before_file.exists() else None
     before_txt = "" if before is None or "before" not in before else "\n\n" + before_after_table(before)
     ten = [r for r in klass if r["servoing"] == 10 and r["renderer"] == "flat"]
+    alone = [r for r in klass if r["servoing"] == 1]
+    pacing = "".join(
+        f"**One lab alone at 1×**: {r['servo_periods_per_s']['median']:.2f} servo periods/s and "
+        f"{r['updates_per_s']['median']:.2f} updates/s measured (10 wanted).\n\n" for r in alone)
     ok_measured = all(r["updates_per_s"]["min"] >= TARGET_CLIENT_HZ for r in ten)
     ok_quiet = all(r["quiet_updates_per_s_per_client"] >= TARGET_CLIENT_HZ for r in ten)
     W, H = one[0]["image_size"]
@@ -488,6 +522,8 @@ def write_report(data: dict, quick: bool) -> Path:
     out.write_text(
         "# The browser lab under load (`benchmarks/bench_app.py`)\n\n"
         "The scripted browsers run in a child process: every CPU figure is the lab server's alone "
+        "unless labelled *scripted browsers* (their process's own CPU, given beside: they receive "
+        "and decode every message, standing in for browsers on other machines) "
         "(1.0 = one core busy): its own process and its worker processes (`app/lab_worker.py`: "
         "flat images, marker detection, the servo controller's step and the display JPEGs run "
         "there, off the server's interpreter lock). **CPU ms per update** is that CPU time over the "
@@ -511,7 +547,12 @@ def write_report(data: dict, quick: bool) -> Path:
         "step's).\n\n"
         f"{t1}{before_txt}\n\n"
         "## A class: one lab per browser\n\n"
-        "Servoing labs run at the plant's rate (1×: 10 periods/s wanted, one update per period); "
+        "Servoing labs run at the plant's rate (1×: 10 periods/s wanted, one update per period). "
+        "The loop hands each lab to the stepping threads as soon as it has work (not after the "
+        "slowest lab of a round) and sleeps until the next lab's period is due; a lab that falls "
+        "behind catches up, one period per update, while it is less than 0.5 s late "
+        "(`app.lab.MAX_LAG_S`). The first row is one lab alone: the pacing, with nothing else to "
+        "wait for. "
         "rates are of the labs that servoed through the whole window (*throughout*); "
         "the other labs stay idle. With the realistic renderer each live lab renders smaller, then "
         "flat, images when its stereo pairs exceed the frame-time budget (`app/render_policy.py`); "
@@ -519,7 +560,7 @@ def write_report(data: dict, quick: bool) -> Path:
         "once on the same trial data; one shared worker runs them one after the other, the rest "
         "queue (their status says \"Fit queued, N fits ahead\").\n\n"
         f"{t2}\n\n"
-        + "".join(f"{why_rate(r)}\n\n" for r in ten) +
+        + pacing + "".join(f"{why_rate(r)}\n\n" for r in ten) +
         f"{'PASS' if ok_quiet else 'FAIL'}: ≥ {TARGET_CLIENT_HZ:.0f} updates/s per browser with 10 servoing "
         "(flat) on a quiet 2-core machine (from the CPU per update). "
         f"{'PASS' if ok_measured else 'FAIL'}: the same, measured here under the other work's load.\n\n"
@@ -567,8 +608,9 @@ def main() -> None:
     one.append(bench_one("rx90", steps // 2, renderer="realistic"))
     print(table_one(one), flush=True)
     # (browsers, servoing, seconds per measurement, fits pressed at once, renderer)
-    cases = ([(10, 10, 4.0, 3, "flat")] if args.quick else
-             [(10, 10, 8.0, 6, "flat"), (30, 10, 8.0, 6, "flat"), (30, 30, 8.0, 0, "flat"),
+    # One lab at 1× first: the pacing alone (it must reach the plant's 10 periods/s).
+    cases = ([(1, 1, 4.0, 0, "flat"), (10, 10, 4.0, 3, "flat")] if args.quick else
+             [(1, 1, 8.0, 0, "flat"), (10, 10, 8.0, 6, "flat"), (30, 10, 8.0, 6, "flat"), (30, 30, 8.0, 0, "flat"),
               (10, 10, 8.0, 0, "realistic"), (30, 30, 8.0, 0, "realistic")])
     klass, failed = [], []
     for n, k, secs, fits, renderer in cases:
