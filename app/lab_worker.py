@@ -61,15 +61,17 @@ class _LabImages:
         self.views, self.render_config, self.detector = views, render_config, detector
         # The worker's own noise generator: the lab's (targets, plans) is not consumed here.
         self.rng = np.random.default_rng([int(seed), 11])
-        self.images: dict[int, np.ndarray] = {}  # capture id -> (2, H, W) uint8, the last few
+        # capture id -> both cameras' (H, W) uint8 images, the last few (not stacked: a copy of
+        # 1.5 MB per servo period that only the rare "images" request needs)
+        self.images: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    def render(self, capture_id: int, markers_world, arm_points, jitter_px) -> np.ndarray:
+    def render(self, capture_id: int, markers_world, arm_points, jitter_px) -> tuple[np.ndarray, np.ndarray]:
         from projkin.sim.render.flat import render_view
 
-        images = np.stack([
+        images = tuple(
             render_view(v, markers_world, arm_points_world=arm_points, config=self.render_config,
                         jitter_px=jitter_px, rng=self.rng)
-            for v in self.views])
+            for v in self.views)
         self.images[capture_id] = images
         while len(self.images) > KEPT_CAPTURES:
             del self.images[next(iter(self.images))]
@@ -148,7 +150,8 @@ def _worker_main(conn) -> None:
                 _known(labs, lab_id).render(*args)
                 out = None
             elif op == "images":
-                out = _known(labs, lab_id).images.get(args[0])
+                pair = _known(labs, lab_id).images.get(args[0])
+                out = None if pair is None else np.stack(pair)
             elif op == "controller":
                 controllers[lab_id] = pickle.loads(args[0])
                 out = None

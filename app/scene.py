@@ -175,6 +175,7 @@ class LabScene:
         self.metric_axes_nodes = None
         self._model = None  # the model whose cached drawings we hold
         self._axes0 = None  # (chain constants, (n, 2, 4) joint axes at zero) of the model drawn
+        self._true_axes_at = None  # (robot, q bytes, the arm's joint axes there)
         self._raw_T = None
         self._trial_points_proj = None
         self._static_key = None  # (targets, T_draw_proj bytes) that pc_targets / pc_trials show
@@ -310,7 +311,7 @@ class LabScene:
             if self.true_axes_nodes is not None:
                 self.true_axes_nodes.visible = False
             return
-        p, d = self.lab.robot.joint_axes(q)
+        p, d = self._true_axes(q)
         segs = np.stack([p - 0.15 * d, p + 0.15 * d], axis=1).astype(np.float32)
         if self.true_axes_nodes is None or len(self.true_axes_nodes.points) != len(segs):
             if self.true_axes_nodes is not None:
@@ -402,7 +403,7 @@ class LabScene:
             pts = self.pc_predicted.points
             near = np.repeat(pts.mean(axis=0, keepdims=True) if len(pts) else np.zeros((1, 3)), len(axes_q), 0)
         else:
-            near = self.lab.robot.joint_axes(q)[0]
+            near = self._true_axes(q)[0]
         segs = []
         for i, line in enumerate(axes_q):
             seg = line_segment(T, line, near[i], 0.3 if not self.raw_frame else RAW_FRAME_SIZE)
@@ -417,6 +418,15 @@ class LabScene:
         else:
             self.axes_nodes.points = segs
 
+
+    def _true_axes(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The simulated arm's joint axes at q (points, directions), once per update (the true
+        axes and the projective axes' anchors both need them)."""
+        robot, key = self.lab.robot, np.asarray(q, float).tobytes()
+        held = self._true_axes_at
+        if held is None or held[0] is not robot or held[1] != key:
+            held = self._true_axes_at = (robot, key, robot.joint_axes(q))
+        return held[2]
 
     def _chain_at(self, model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model's marker points H(q) M₀ (M, 4) and joint axes (n, 2, 4) at q, from one
