@@ -55,20 +55,61 @@ def set_pose(handle, T: np.ndarray) -> None:
     setters stand in if this Viser's handles differ).
     """
     wxyz, pos = _pose(T)
+    _set_transform(handle, wxyz, pos)
+
+
+def set_position(handle, position: np.ndarray) -> None:
+    """Move a scene node (e.g. a label) to ``position`` (3,), as :func:`set_pose` does."""
+    _set_transform(handle, None, np.asarray(position, float))
+
+
+def _set_transform(handle, wxyz: np.ndarray | None, pos: np.ndarray) -> None:
     impl = getattr(handle, "_impl", None)
     api = getattr(impl, "api", None)
     if api is None or not hasattr(api, "_queue_scene_message"):
-        handle.wxyz, handle.position = wxyz, pos
+        if wxyz is not None:
+            handle.wxyz = wxyz
+        handle.position = pos
         return
     if impl.removed:
         raise RuntimeError(f"Cannot pose the removed scene node {impl.name!r}")
-    for current, new, message in ((impl.wxyz, wxyz, _messages.SetOrientationMessage),
-                                  (impl.position, pos, _messages.SetPositionMessage)):
+    parts = ((impl.position, pos, _messages.SetPositionMessage),)
+    if wxyz is not None:
+        parts = ((impl.wxyz, wxyz, _messages.SetOrientationMessage),) + parts
+    for current, new, message in parts:
         values = tuple(float(v) for v in new)
         if all(abs(a - b) <= 1e-9 for a, b in zip(current.tolist(), values)):
             continue
         current[:] = values
         api._queue_scene_message(message(impl.name, values))
+
+
+def set_points(handle, points: np.ndarray) -> None:
+    """Assign a scene node's ``points`` array (point cloud, line segments), sending it only when
+    it changed.
+
+    Several nodes per lab change at every servo period: Viser's generic setter works out each
+    value's cast from the type hints anew (``npt.NDArray[...]`` subscripted per assignment),
+    which costs more than the message. Here the value is cast to the stored array's dtype and
+    the node's update is queued as that setter would (the setter stands in if this Viser's
+    handles differ).
+    """
+    impl = getattr(handle, "_impl", None)
+    current = getattr(getattr(impl, "props", None), "points", None)
+    if not isinstance(current, np.ndarray) or not hasattr(handle, "_queue_update"):
+        handle.points = points
+        return
+    if impl.removed:
+        raise RuntimeError(f"Cannot assign to 'points' on the removed scene node {impl.name!r}")
+    value = np.asarray(points).astype(current.dtype)  # a fresh array, never the caller's
+    if value.shape == current.shape:
+        if np.array_equal(current, value):
+            return
+        current[:] = value
+    else:
+        impl.props.points = value.copy()
+    handle._queue_update("points", value)  # its own snapshot: the stored array is updated in place
+    handle._on_prop_assigned("points")
 
 
 def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
@@ -319,7 +360,7 @@ class LabScene:
             self.true_axes_nodes = self.server.scene.add_line_segments(
                 "/truth/axes", segs, colors=COLOR_TRUE_AXIS, thickness=0.005)
         else:
-            self.true_axes_nodes.points = segs
+            set_points(self.true_axes_nodes, segs)
         self.true_axes_nodes.visible = True
 
     def _update_metric_axes(self, q: np.ndarray) -> None:
@@ -339,7 +380,7 @@ class LabScene:
             self.metric_axes_nodes = self.server.scene.add_line_segments(
                 "/metric/axes", segs, colors=COLOR_METRIC_AXIS, thickness=0.008)
         else:
-            self.metric_axes_nodes.points = segs
+            set_points(self.metric_axes_nodes, segs)
         self.metric_axes_nodes.visible = True
 
     def _update_projective(self, q: np.ndarray) -> None:
@@ -375,7 +416,7 @@ class LabScene:
             X = triangulate(model.P_left, model.P_right, uv[0][ok], uv[1][ok])
             return _finite(apply_h(T, X))
 
-        self.pc_triangulated.points = tri(st.frame.detections if st.frame is not None and sim else None)
+        set_points(self.pc_triangulated, tri(st.frame.detections if st.frame is not None and sim else None))
         # Targets and trial points only move when the target, the model or the drawing map
         # change: triangulated and mapped once, not at every servo period.
         targets = st.targets if sim else None
@@ -386,12 +427,14 @@ class LabScene:
             if self._trial_points_proj is not None:
                 self.pc_trials.points = _finite(apply_h(T, self._trial_points_proj))
         markers_q, axes_q = self._chain_at(model, q)
-        self.pc_predicted.points = _finite(apply_h(T, markers_q))
+        set_points(self.pc_predicted, _finite(apply_h(T, markers_q)))
         if len(self.pc_predicted.points):
-            self.frame_label.position = self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15])
+            set_position(self.frame_label, self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15]))
         raw = self.raw_frame or st.T_world_proj is None
-        self.frame_label.text = ("projective frame, raw (as reconstructed)" if raw
-                                 else "projective frame, aligned to the world by a fitted 4×4")
+        text = ("projective frame, raw (as reconstructed)" if raw
+                else "projective frame, aligned to the world by a fitted 4×4")
+        if self.frame_label.text != text:  # read back cheaply; the setter's casts are not
+            self.frame_label.text = text
         if self.show_trial_points and self._trial_points_proj is not None:
             self.pc_trials.visible = True
         else:
@@ -416,7 +459,7 @@ class LabScene:
             self.axes_nodes = self.server.scene.add_line_segments(
                 "/projective/axes", segs, colors=COLOR_AXIS, thickness=0.010)
         else:
-            self.axes_nodes.points = segs
+            set_points(self.axes_nodes, segs)
 
 
     def _true_axes(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

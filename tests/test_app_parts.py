@@ -494,3 +494,39 @@ def test_scene_draws_the_models_markers_and_joint_axes_at_q_from_one_chain_produ
             assert (a is None) == (b is None)
             if a is not None:  # the same line: the same segment (up to its direction's sign)
                 assert np.allclose(a, b, atol=1e-7) or np.allclose(a, b[::-1], atol=1e-7)
+
+
+def test_scene_setters_send_a_nodes_points_and_position_only_when_they_change(monkeypatch):
+    import viser
+
+    from app.scene import set_points, set_position
+
+    server = viser.ViserServer(port=0, verbose=False)
+    try:
+        pc = server.scene.add_point_cloud("/p", points=np.zeros((3, 3), np.float32), colors=(255, 0, 0))
+        segs = server.scene.add_line_segments("/s", np.zeros((2, 2, 3), np.float32), colors=(0, 0, 255))
+        sent = []
+        monkeypatch.setattr(server.scene, "_queue_scene_message", sent.append)
+        set_points(pc, np.zeros((3, 3)))
+        assert sent == []  # unchanged
+        new = np.arange(9.0).reshape(3, 3)
+        set_points(pc, new)
+        assert len(sent) == 1 and sent[0].updates["points"].dtype == pc.points.dtype  # viser's precision
+        assert np.array_equal(pc.points, new) and np.array_equal(sent[0].updates["points"], new)
+        new[:] = -1.0  # the caller's array, then the stored one, change later: the message does not
+        pc.points[:] = 7.0
+        assert np.array_equal(sent[0].updates["points"], np.arange(9.0).reshape(3, 3))
+        set_points(pc, np.ones((5, 3)))  # another size
+        assert len(sent) == 2 and pc.points.shape == (5, 3)
+        set_points(segs, np.ones((4, 2, 3)))
+        assert len(sent) == 3 and segs.points.shape == (4, 2, 3)
+        label = server.scene.add_label("/l", "x")
+        sent.clear()
+        set_position(label, np.array([1.0, 2.0, 3.0]))
+        set_position(label, np.array([1.0, 2.0, 3.0]))
+        assert len(sent) == 1 and np.allclose(label.position, [1.0, 2.0, 3.0])
+        pc.remove()
+        with pytest.raises(RuntimeError, match="removed"):
+            set_points(pc, np.zeros((3, 3)))
+    finally:
+        server.stop()
