@@ -122,7 +122,7 @@ class LabServer:
         self._presenter_left: float | None = None
         self._stop = threading.Event()
         self._wake = threading.Event()  # the loop's sleep ends early: a step ended, or stop()
-        self._in_flight: set[str] = set()  # tokens of the labs being stepped (run())
+        self._in_flight: dict[str, concurrent.futures.Future] = {}  # labs being stepped (run()), by token
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
         self.refused_clients = 0  # browsers turned away because the lab was full
@@ -455,8 +455,7 @@ class LabServer:
             if s.token in self._in_flight:
                 continue
             if self._has_work(s, now):
-                self._in_flight.add(s.token)
-                fut = self._steppers.submit(self._safe_step, s, now)
+                self._in_flight[s.token] = fut = self._steppers.submit(self._safe_step, s, now)
                 fut.add_done_callback(lambda f, token=s.token: self._stepped(token, f))
             else:
                 t = s.lab.next_servo_time()
@@ -465,7 +464,7 @@ class LabServer:
         return due
 
     def _stepped(self, token: str, fut: concurrent.futures.Future) -> None:
-        self._in_flight.discard(token)
+        self._in_flight.pop(token, None)
         if not fut.cancelled() and fut.exception() is None and fut.result():
             self._wake.set()  # it sent an update: its next period may be due already
 
@@ -480,6 +479,8 @@ class LabServer:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
+        # Steps still running finish before their labs close (each is one servo period at most).
+        concurrent.futures.wait(list(self._in_flight.values()), timeout=10.0)
         for s in self.sessions():
             if s.lab is not None:
                 s.lab.close()

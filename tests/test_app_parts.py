@@ -530,3 +530,44 @@ def test_scene_setters_send_a_nodes_points_and_position_only_when_they_change(mo
             set_points(pc, np.zeros((3, 3)))
     finally:
         server.stop()
+
+
+def test_the_loop_steps_each_lab_when_it_is_due_not_after_the_slowest_lab(monkeypatch):
+    """LabServer.run(): a lab whose step is slow (a crowded worker) does not hold back another
+    lab's periods, and a lab's next period starts when due, not at the next loop tick."""
+    from app.server import LabServer, LabSession
+
+    class FakeLab:
+        def __init__(self, seconds):
+            self.seconds, self.next_t, self.steps = seconds, time.perf_counter(), []
+
+        def next_servo_time(self):
+            return self.next_t
+
+        def close(self):
+            pass
+
+    def has_work(s, now):
+        return now >= s.lab.next_t
+
+    def step(self, s, now):
+        s.lab.steps.append(time.perf_counter())
+        s.lab.next_t += 0.1  # 10 periods/s wanted
+        time.sleep(s.lab.seconds)
+        return 1
+
+    monkeypatch.setattr(LabServer, "_has_work", staticmethod(has_work))
+    monkeypatch.setattr(LabServer, "_safe_step", step)
+    srv = LabServer(port=0, verbose=False, worker_processes=0, rate_hz=4.0)  # a slow loop tick
+    fast, slow = FakeLab(0.0), FakeLab(0.35)
+    for name, lab in (("fast", fast), ("slow", slow)):
+        srv._sessions[name] = LabSession(lab, None, None, None, None, name)
+    srv.start()
+    try:
+        time.sleep(1.6)
+    finally:
+        srv.stop()
+    n_fast = sum(t - fast.steps[0] < 1.5 for t in fast.steps)
+    assert n_fast >= 13, n_fast  # 15 periods due in 1.5 s; a loop waiting on the slow lab: ~5
+    assert len(slow.steps) <= 6
+    assert np.diff(fast.steps[:n_fast]).max() < 0.2  # never a whole slow step (or tick) late
