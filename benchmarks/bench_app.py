@@ -463,8 +463,8 @@ def before_after_table(before: dict) -> str:
            f"code, {len(b)} times each, so that both see the same load (load average "
            f"{min(loads):.1f}–{max(loads):.1f}; `--compare-before`, `benchmarks/results/bench_app_before.json`). "
            f"CPU per update, all processes: {np.median(b):.1f} ms before, {np.median(a):.1f} ms after "
-           "(work moved to the worker processes costs about what it cost in the server; the stepping "
-           "thread's columns show what stays in the server process).\n\n" + "\n".join(rows))
+           "(the stepping thread's columns: the server process's share of a step, by part).\n\n"
+           + "\n".join(rows))
     if "class" not in before["before"][0]:
         return out
     rows = ["| | CPU ms per update, all processes (runs) | of it in the server process | "
@@ -479,8 +479,8 @@ def before_after_table(before: dict) -> str:
         rows.append(f"| {label} | {np.median(cpu):.1f} ({', '.join(f'{x:.1f}' for x in cpu)}) | "
                     f"{np.median(own):.1f} | {np.median(rate):.1f} ({', '.join(f'{x:.1f}' for x in rate)}) | "
                     f"{np.median(quiet):.1f} |")
-    return (out + "\n\nThe same runs, 10 browsers servoing at once (flat, each at 1×: 10 updates/s "
-            "wanted); the older code is one process (its CPU is all the server's):\n\n" + "\n".join(rows))
+    return (out + "\n\nThe same runs, 10 browsers servoing at once for 6 s (flat, each at 1×: 10 "
+            "updates/s wanted):\n\n" + "\n".join(rows))
 
 
 def why_rate(r: dict) -> str:
