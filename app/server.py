@@ -327,16 +327,19 @@ class LabServer:
     def step(self) -> int:
         """One loop iteration over every lab; returns how many updates were sent."""
         now = time.perf_counter()
+        # Idle labs cost a version check; only labs with something to do go to the workers.
+        busy = [s for s in self._housekeep() if self._has_work(s, now)]
+        if len(busy) <= 1:
+            return sum(self._safe_step(s, now) for s in busy)
+        return sum(self._steppers.map(lambda s: self._safe_step(s, now), busy))
+
+    def _housekeep(self) -> list[LabSession]:
+        """Free expired labs, hand the presenter's lab over if due; the labs to consider."""
         with self._lock:
             self._free_expired(time.monotonic())
             if self.presenter:
                 self._presenter_handover(time.monotonic())
-            sessions = [s for s in self._sessions.values() if s.lab is not None]
-        # Idle labs cost a version check; only labs with something to do go to the workers.
-        busy = [s for s in sessions if self._has_work(s, now)]
-        if len(busy) <= 1:
-            return sum(self._safe_step(s, now) for s in busy)
-        return sum(self._steppers.map(lambda s: self._safe_step(s, now), busy))
+            return [s for s in self._sessions.values() if s.lab is not None]
 
     @staticmethod
     def _has_work(s: LabSession, now: float) -> bool:
@@ -445,13 +448,8 @@ class LabServer:
     def _dispatch(self, now: float) -> float:
         """Hand every lab with work that is not being stepped to the stepping threads; returns
         the earliest next paced servo period of the others (``inf`` if none)."""
-        with self._lock:
-            self._free_expired(time.monotonic())
-            if self.presenter:
-                self._presenter_handover(time.monotonic())
-            sessions = [s for s in self._sessions.values() if s.lab is not None]
         due = float("inf")
-        for s in sessions:
+        for s in self._housekeep():
             if s.token in self._in_flight:
                 continue
             if self._has_work(s, now):
