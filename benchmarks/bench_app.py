@@ -391,6 +391,16 @@ def table_one(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _paced_in_window(r: dict) -> bool:
+    """The slowest servoing browser's updates in the window are those of exact 10 Hz pacing, to
+    within one: floor(10 W) − 1 or more in a window of W s (a lab paced at exactly 10 Hz sends
+    floor or ceil of 10 W, one fewer while it catches up a late period)."""
+    w = r.get("window_s")
+    if w is None:
+        return r["updates_per_s"]["min"] >= TARGET_CLIENT_HZ
+    return round(r["updates_per_s"]["min"] * w) >= int(np.floor(TARGET_CLIENT_HZ * w)) - 1
+
+
 def _ms(v) -> str:
     return "–" if v is None else f"{v:.2f}"
 
@@ -515,9 +525,7 @@ def write_report(data: dict, quick: bool) -> Path:
     pacing = "".join(
         f"**One lab alone at 1×**: {r['servo_periods_per_s']['median']:.2f} servo periods/s and "
         f"{r['updates_per_s']['median']:.2f} updates/s measured (10 wanted).\n\n" for r in alone)
-    # A lab paced at exactly 10 Hz sends 80 or 81 updates in an 8 s window: "≥ 10 /s" is met
-    # within one update over the window (the count's own granularity).
-    ok_measured = all(r["updates_per_s"]["min"] >= TARGET_CLIENT_HZ - 1.0 / r.get("window_s", 1e9) for r in ten)
+    ok_measured = all(_paced_in_window(r) for r in ten)
     ok_quiet = all(r["quiet_updates_per_s_per_client"] >= TARGET_CLIENT_HZ for r in ten)
     W, H = one[0]["image_size"]
     out = ROOT / "benchmarks" / "results" / ("bench_app_quick.md" if quick else "bench_app.md")
@@ -567,8 +575,9 @@ def write_report(data: dict, quick: bool) -> Path:
         f"{'PASS' if ok_quiet else 'FAIL'}: ≥ {TARGET_CLIENT_HZ:.0f} updates/s per browser with 10 servoing "
         "(flat) on a quiet 2-core machine (from the CPU per update). "
         f"{'PASS' if ok_measured else 'FAIL'}: the same, measured here under the other work's load "
-        "(the slowest servoing browser, within one update over the measuring window: a lab paced at "
-        "exactly 10 Hz sends 80 or 81 updates in 8 s).\n\n"
+        "(the slowest servoing browser's updates in the 8 s window, to within one of exact 10 Hz "
+        "pacing: 79 or more; a lab paced at exactly 10 Hz sends 80 or 81, one fewer while it "
+        "catches up a late period).\n\n"
         "" + "".join(f"{note}\n\n" for note in data.get("notes", []))
         + f"Machine: {data['machine']}. Quick run: {quick}.\n")
     return out
