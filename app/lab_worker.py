@@ -61,15 +61,17 @@ class _LabImages:
         self.views, self.render_config, self.detector = views, render_config, detector
         # The worker's own noise generator: the lab's (targets, plans) is not consumed here.
         self.rng = np.random.default_rng([int(seed), 11])
-        self.images: dict[int, np.ndarray] = {}  # capture id -> (2, H, W) uint8, the last few
+        # capture id -> both cameras' (H, W) uint8 images, the last few (not stacked: a copy of
+        # 1.5 MB per servo period that only the rare "images" request needs)
+        self.images: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    def render(self, capture_id: int, markers_world, arm_points, jitter_px) -> np.ndarray:
+    def render(self, capture_id: int, markers_world, arm_points, jitter_px) -> tuple[np.ndarray, np.ndarray]:
         from projkin.sim.render.flat import render_view
 
-        images = np.stack([
+        images = tuple(
             render_view(v, markers_world, arm_points_world=arm_points, config=self.render_config,
                         jitter_px=jitter_px, rng=self.rng)
-            for v in self.views])
+            for v in self.views)
         self.images[capture_id] = images
         while len(self.images) > KEPT_CAPTURES:
             del self.images[next(iter(self.images))]
@@ -136,13 +138,20 @@ def _worker_main(conn) -> None:
                 out = None
             elif op == "capture":
                 out = _capture(_known(labs, lab_id), *args)
+            elif op == "capture_step":  # a servo period in one round trip: capture, then step
+                q, capture_args = args[0], args[1:]
+                if lab_id not in controllers:
+                    raise RuntimeError(LOST + ": press Start servo again")
+                det = _capture(_known(labs, lab_id), *capture_args)
+                out = (det, controllers[lab_id].step(q, det[0], det[1]))
             elif op == "display":
                 out = _display(_known(labs, lab_id), *args)
             elif op == "render":
                 _known(labs, lab_id).render(*args)
                 out = None
             elif op == "images":
-                out = _known(labs, lab_id).images.get(args[0])
+                pair = _known(labs, lab_id).images.get(args[0])
+                out = None if pair is None else np.stack(pair)
             elif op == "controller":
                 controllers[lab_id] = pickle.loads(args[0])
                 out = None
@@ -336,16 +345,23 @@ class LabWorker:
             self._setup = (views, copy.copy(render_config), copy.copy(detector), int(seed))
 
     def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
-                arm_points: np.ndarray, jitter_px: float, windows: np.ndarray) -> tuple[np.ndarray, "RemoteImages"]:
+                arm_points: np.ndarray, jitter_px: float, windows: np.ndarray,
+                step_q: np.ndarray | None = None) -> tuple[np.ndarray, "RemoteImages", object]:
         """Render both views (markers (M, 3), arm polyline (K, 3)) and detect the markers in
-        search windows centred on ``windows`` (2, M, 2): detections (2, M, 2) and the images,
-        which stay in the worker."""
+        search windows centred on ``windows`` (2, M, 2): detections (2, M, 2), the images,
+        which stay in the worker, and, when ``step_q`` (n,) is given, this lab's servo
+        controller's command for that joint reading and these detections (one round trip for a
+        servo period, not two), else None."""
         self._ensure_setup(views, render_config, detector, seed)
         capture_id = next(self._ids)
-        det = self._call("capture", capture_id, markers_world, arm_points,
-                          float(jitter_px), windows)
+        args = (capture_id, markers_world, arm_points, float(jitter_px), windows)
+        cmd = None
+        if step_q is None:
+            det = self._call("capture", *args)
+        else:
+            det, cmd = self._call("capture_step", np.asarray(step_q, float), *args)
         H, W = views[0].image_size[1], views[0].image_size[0]
-        return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px)))
+        return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px))), cmd
 
     def display(self, images: "RemoteImages", overlays, scale: float, rois,
                 texture: bool) -> tuple[list[Encoded], list[Encoded] | None]:

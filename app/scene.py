@@ -23,7 +23,8 @@ from viser import _messages
 from app.align import apply_h, line_segment
 from app.lab import Lab
 from app.lab_worker import Encoded
-from projkin.kinematics import markers_at, operators_at
+from projkin.joints import REVOLUTE, exponentials_of
+from projkin.kinematics import chain_constants, markers_at
 from projkin.projective_rotation import axis_line
 from projkin.stereo import triangulate
 
@@ -54,20 +55,61 @@ def set_pose(handle, T: np.ndarray) -> None:
     setters stand in if this Viser's handles differ).
     """
     wxyz, pos = _pose(T)
+    _set_transform(handle, wxyz, pos)
+
+
+def set_position(handle, position: np.ndarray) -> None:
+    """Move a scene node (e.g. a label) to ``position`` (3,), as :func:`set_pose` does."""
+    _set_transform(handle, None, np.asarray(position, float))
+
+
+def _set_transform(handle, wxyz: np.ndarray | None, pos: np.ndarray) -> None:
     impl = getattr(handle, "_impl", None)
     api = getattr(impl, "api", None)
     if api is None or not hasattr(api, "_queue_scene_message"):
-        handle.wxyz, handle.position = wxyz, pos
+        if wxyz is not None:
+            handle.wxyz = wxyz
+        handle.position = pos
         return
     if impl.removed:
         raise RuntimeError(f"Cannot pose the removed scene node {impl.name!r}")
-    for current, new, message in ((impl.wxyz, wxyz, _messages.SetOrientationMessage),
-                                  (impl.position, pos, _messages.SetPositionMessage)):
+    parts = ((impl.position, pos, _messages.SetPositionMessage),)
+    if wxyz is not None:
+        parts = ((impl.wxyz, wxyz, _messages.SetOrientationMessage),) + parts
+    for current, new, message in parts:
         values = tuple(float(v) for v in new)
         if all(abs(a - b) <= 1e-9 for a, b in zip(current.tolist(), values)):
             continue
         current[:] = values
         api._queue_scene_message(message(impl.name, values))
+
+
+def set_points(handle, points: np.ndarray) -> None:
+    """Assign a scene node's ``points`` array (point cloud, line segments), sending it only when
+    it changed.
+
+    Several nodes per lab change at every servo period: Viser's generic setter works out each
+    value's cast from the type hints anew (``npt.NDArray[...]`` subscripted per assignment),
+    which costs more than the message. Here the value is cast to the stored array's dtype and
+    the node's update is queued as that setter would (the setter stands in if this Viser's
+    handles differ).
+    """
+    impl = getattr(handle, "_impl", None)
+    current = getattr(getattr(impl, "props", None), "points", None)
+    if not isinstance(current, np.ndarray) or not hasattr(handle, "_queue_update"):
+        handle.points = points
+        return
+    if impl.removed:
+        raise RuntimeError(f"Cannot assign to 'points' on the removed scene node {impl.name!r}")
+    value = np.asarray(points).astype(current.dtype)  # a fresh array, never the caller's
+    if value.shape == current.shape:
+        if np.array_equal(current, value):
+            return
+        current[:] = value
+    else:
+        impl.props.points = value.copy()
+    handle._queue_update("points", value)  # its own snapshot: the stored array is updated in place
+    handle._on_prop_assigned("points")
 
 
 def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
@@ -173,6 +215,8 @@ class LabScene:
         self.true_axes_nodes = None
         self.metric_axes_nodes = None
         self._model = None  # the model whose cached drawings we hold
+        self._axes0 = None  # (chain constants, (n, 2, 4) joint axes at zero) of the model drawn
+        self._true_axes_at = None  # (robot, q bytes, the arm's joint axes there)
         self._raw_T = None
         self._trial_points_proj = None
         self._static_key = None  # (targets, T_draw_proj bytes) that pc_targets / pc_trials show
@@ -308,7 +352,7 @@ class LabScene:
             if self.true_axes_nodes is not None:
                 self.true_axes_nodes.visible = False
             return
-        p, d = self.lab.robot.joint_axes(q)
+        p, d = self._true_axes(q)
         segs = np.stack([p - 0.15 * d, p + 0.15 * d], axis=1).astype(np.float32)
         if self.true_axes_nodes is None or len(self.true_axes_nodes.points) != len(segs):
             if self.true_axes_nodes is not None:
@@ -316,7 +360,7 @@ class LabScene:
             self.true_axes_nodes = self.server.scene.add_line_segments(
                 "/truth/axes", segs, colors=COLOR_TRUE_AXIS, thickness=0.005)
         else:
-            self.true_axes_nodes.points = segs
+            set_points(self.true_axes_nodes, segs)
         self.true_axes_nodes.visible = True
 
     def _update_metric_axes(self, q: np.ndarray) -> None:
@@ -336,7 +380,7 @@ class LabScene:
             self.metric_axes_nodes = self.server.scene.add_line_segments(
                 "/metric/axes", segs, colors=COLOR_METRIC_AXIS, thickness=0.008)
         else:
-            self.metric_axes_nodes.points = segs
+            set_points(self.metric_axes_nodes, segs)
         self.metric_axes_nodes.visible = True
 
     def _update_projective(self, q: np.ndarray) -> None:
@@ -372,7 +416,7 @@ class LabScene:
             X = triangulate(model.P_left, model.P_right, uv[0][ok], uv[1][ok])
             return _finite(apply_h(T, X))
 
-        self.pc_triangulated.points = tri(st.frame.detections if st.frame is not None and sim else None)
+        set_points(self.pc_triangulated, tri(st.frame.detections if st.frame is not None and sim else None))
         # Targets and trial points only move when the target, the model or the drawing map
         # change: triangulated and mapped once, not at every servo period.
         targets = st.targets if sim else None
@@ -382,12 +426,15 @@ class LabScene:
             self.pc_targets.points = tri(targets)
             if self._trial_points_proj is not None:
                 self.pc_trials.points = _finite(apply_h(T, self._trial_points_proj))
-        self.pc_predicted.points = _finite(apply_h(T, markers_at(model.operators, model.markers, q)))
+        markers_q, axes_q = self._chain_at(model, q)
+        set_points(self.pc_predicted, _finite(apply_h(T, markers_q)))
         if len(self.pc_predicted.points):
-            self.frame_label.position = self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15])
+            set_position(self.frame_label, self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15]))
         raw = self.raw_frame or st.T_world_proj is None
-        self.frame_label.text = ("projective frame, raw (as reconstructed)" if raw
-                                 else "projective frame, aligned to the world by a fitted 4×4")
+        text = ("projective frame, raw (as reconstructed)" if raw
+                else "projective frame, aligned to the world by a fitted 4×4")
+        if self.frame_label.text != text:  # read back cheaply; the setter's casts are not
+            self.frame_label.text = text
         if self.show_trial_points and self._trial_points_proj is not None:
             self.pc_trials.visible = True
         else:
@@ -395,15 +442,14 @@ class LabScene:
 
         # Joint axes: the kernel of each operator at q, a projective line; draw 0.3 m of it near
         # the matching true joint (aligned) or near the raw frame's marker centroid (raw).
-        ops = operators_at(model.operators, q)
         if self.raw_frame or st.T_world_proj is None or not sim:
             pts = self.pc_predicted.points
-            near = np.repeat(pts.mean(axis=0, keepdims=True) if len(pts) else np.zeros((1, 3)), len(ops), 0)
+            near = np.repeat(pts.mean(axis=0, keepdims=True) if len(pts) else np.zeros((1, 3)), len(axes_q), 0)
         else:
-            near = self.lab.robot.joint_axes(q)[0]
+            near = self._true_axes(q)[0]
         segs = []
-        for i, H in enumerate(ops):
-            seg = line_segment(T, axis_line(H), near[i], 0.3 if not self.raw_frame else RAW_FRAME_SIZE)
+        for i, line in enumerate(axes_q):
+            seg = line_segment(T, line, near[i], 0.3 if not self.raw_frame else RAW_FRAME_SIZE)
             if seg is not None and np.isfinite(seg).all():
                 segs.append(seg)
         segs = np.asarray(segs, np.float32).reshape(-1, 2, 3)
@@ -413,7 +459,36 @@ class LabScene:
             self.axes_nodes = self.server.scene.add_line_segments(
                 "/projective/axes", segs, colors=COLOR_AXIS, thickness=0.010)
         else:
-            self.axes_nodes.points = segs
+            set_points(self.axes_nodes, segs)
+
+
+    def _true_axes(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The simulated arm's joint axes at q (points, directions), once per update (the true
+        axes and the projective axes' anchors both need them)."""
+        robot, key = self.lab.robot, np.asarray(q, float).tobytes()
+        held = self._true_axes_at
+        if held is None or held[0] is not robot or held[1] != key:
+            held = self._true_axes_at = (robot, key, robot.joint_axes(q))
+        return held[2]
+
+    def _chain_at(self, model, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's marker points H(q) M₀ (M, 4) and joint axes (n, 2, 4) at q, from one
+        chain product: the axis of Ĥ_i(q) = L Ĥ_i L⁻¹ (eq 16, L = H_{<i}(q)) is L ker Ĥ_i, so the
+        kernels are found once per model (an SVD each) rather than at every servo period. A
+        prismatic joint's kernel is larger than a line: its axis is taken from Ĥ_i(q) itself."""
+        c = chain_constants(model)
+        if self._axes0 is None or self._axes0[0] is not c:
+            self._axes0 = (c, np.stack([axis_line(H) for H in c.ops]))
+        E = exponentials_of(c.kinds, c.ops, c.ops2, np.asarray(q, float))  # (n, 4, 4)
+        L = np.eye(4)
+        axes = np.empty((len(E), 2, 4))
+        for i, k in enumerate(c.kinds):
+            if k.name == REVOLUTE:
+                axes[i] = self._axes0[1][i] @ L.T
+            else:
+                axes[i] = axis_line(L @ c.ops[i] @ np.linalg.inv(L))
+            L = L @ E[i]
+        return (L @ c.markers_T).T, axes
 
 
 def _finite(x: np.ndarray) -> np.ndarray:

@@ -428,7 +428,7 @@ def test_a_paced_servo_has_no_work_between_its_periods():
     and a loop that fell behind shows every period rather than running a burst of them."""
     from dataclasses import replace
 
-    from app.lab import Lab
+    from app.lab import MAX_LAG_S, Lab
     from app.lab_state import Phase
     from app.server import LabServer, LabSession
 
@@ -446,10 +446,128 @@ def test_a_paced_servo_has_no_work_between_its_periods():
         st.settings = replace(st.settings, playback="1× (real time)")
         steps = []
         lab._servo_step = lambda: steps.append(1)
-        lab._paced_servo(5.35)  # 3.5 periods late at 1×: one period, then on from now
-        assert len(steps) == 1 and lab._next_servo_t == pytest.approx(5.45)
+        lab._paced_servo(5.35)  # 3.5 periods late at 1×: one period per tick, caught up
+        assert len(steps) == 1 and lab._next_servo_t == pytest.approx(5.1)
+        assert lab.next_servo_time() == pytest.approx(5.1) and lab.servo_due(5.35)
+        lab._paced_servo(5.35 + MAX_LAG_S + 0.01)  # further behind than MAX_LAG_S: on from now
+        assert len(steps) == 2 and lab._next_servo_t == pytest.approx(5.35 + MAX_LAG_S + 0.11)
         st.settings = replace(st.settings, playback="10×")
-        lab._paced_servo(5.45 + 0.085)  # 10× = 100 periods/s: the periods due in one frame
-        assert 8 <= len(steps) - 1 <= 10
+        t = lab._next_servo_t
+        lab._paced_servo(t + 0.085)  # 10× = 100 periods/s: the periods due in one frame
+        assert 8 <= len(steps) - 2 <= 10
     finally:
         lab.close()
+
+
+@pytest.mark.parametrize("prismatic", [False, True])
+def test_scene_draws_the_models_markers_and_joint_axes_at_q_from_one_chain_product(prismatic):
+    """The projective frame's markers and joint axes (the kernels found once per model, moved by
+    the chain) are those of markers_at and axis_line(operators_at) at every q, prismatic joints
+    included."""
+    import types
+    from dataclasses import replace
+
+    from app.scene import LabScene
+    from projkin.kinematics import markers_at, operators_at
+    from projkin.projective_rotation import axis_line
+    from projkin.sim.scene import make_scene
+    from test_images import true_model
+
+    scene = make_scene("rx90")
+    model = true_model(scene)
+    if prismatic:  # joint 2 slides along x instead
+        ops = model.operators.copy()
+        ops[1] = 0.0
+        ops[1][0, 3] = 1.0
+        model = replace(model, operators=ops,
+                        joint_types=["revolute", "prismatic"] + ["revolute"] * (len(ops) - 2))
+    holder = types.SimpleNamespace(_axes0=None)
+    rng = np.random.default_rng(4)
+    T = np.eye(4) + 0.05 * rng.normal(size=(4, 4))  # a drawing map that is not the identity
+    for _ in range(3):
+        q = scene.robot.q_reference + rng.uniform(-0.5, 0.5, scene.robot.n_joints)
+        X, axes = LabScene._chain_at(holder, model, q)
+        assert np.allclose(X, markers_at(model.operators, model.markers, q, model.joint_types), atol=1e-10)
+        for i, H in enumerate(operators_at(model.operators, q, model.joint_types)):
+            near = rng.normal(size=3)
+            a, b = line_segment(T, axes[i], near, 0.3), line_segment(T, axis_line(H), near, 0.3)
+            assert (a is None) == (b is None)
+            if a is not None:  # the same line: the same segment (up to its direction's sign)
+                assert np.allclose(a, b, atol=1e-7) or np.allclose(a, b[::-1], atol=1e-7)
+
+
+def test_scene_setters_send_a_nodes_points_and_position_only_when_they_change(monkeypatch):
+    import viser
+
+    from app.scene import set_points, set_position
+
+    server = viser.ViserServer(port=0, verbose=False)
+    try:
+        pc = server.scene.add_point_cloud("/p", points=np.zeros((3, 3), np.float32), colors=(255, 0, 0))
+        segs = server.scene.add_line_segments("/s", np.zeros((2, 2, 3), np.float32), colors=(0, 0, 255))
+        sent = []
+        monkeypatch.setattr(server.scene, "_queue_scene_message", sent.append)
+        set_points(pc, np.zeros((3, 3)))
+        assert sent == []  # unchanged
+        new = np.arange(9.0).reshape(3, 3)
+        set_points(pc, new)
+        assert len(sent) == 1 and sent[0].updates["points"].dtype == pc.points.dtype  # viser's precision
+        assert np.array_equal(pc.points, new) and np.array_equal(sent[0].updates["points"], new)
+        new[:] = -1.0  # the caller's array, then the stored one, change later: the message does not
+        pc.points[:] = 7.0
+        assert np.array_equal(sent[0].updates["points"], np.arange(9.0).reshape(3, 3))
+        set_points(pc, np.ones((5, 3)))  # another size
+        assert len(sent) == 2 and pc.points.shape == (5, 3)
+        set_points(segs, np.ones((4, 2, 3)))
+        assert len(sent) == 3 and segs.points.shape == (4, 2, 3)
+        label = server.scene.add_label("/l", "x")
+        sent.clear()
+        set_position(label, np.array([1.0, 2.0, 3.0]))
+        set_position(label, np.array([1.0, 2.0, 3.0]))
+        assert len(sent) == 1 and np.allclose(label.position, [1.0, 2.0, 3.0])
+        pc.remove()
+        with pytest.raises(RuntimeError, match="removed"):
+            set_points(pc, np.zeros((3, 3)))
+    finally:
+        server.stop()
+
+
+def test_the_loop_steps_each_lab_when_it_is_due_not_after_the_slowest_lab(monkeypatch):
+    """LabServer.run(): a lab whose step is slow (a crowded worker) does not hold back another
+    lab's periods, and a lab's next period starts when due, not at the next loop tick."""
+    from app.server import LabServer, LabSession
+
+    class FakeLab:
+        def __init__(self, seconds):
+            self.seconds, self.next_t, self.steps = seconds, time.perf_counter(), []
+
+        def next_servo_time(self):
+            return self.next_t
+
+        def close(self):
+            pass
+
+    def has_work(s, now):
+        return now >= s.lab.next_t
+
+    def step(self, s, now):
+        s.lab.steps.append(time.perf_counter())
+        s.lab.next_t += 0.1  # 10 periods/s wanted
+        time.sleep(s.lab.seconds)
+        return 1
+
+    monkeypatch.setattr(LabServer, "_has_work", staticmethod(has_work))
+    monkeypatch.setattr(LabServer, "_safe_step", step)
+    srv = LabServer(port=0, verbose=False, worker_processes=0, rate_hz=4.0)  # a slow loop tick
+    fast, slow = FakeLab(0.0), FakeLab(0.35)
+    for name, lab in (("fast", fast), ("slow", slow)):
+        srv._sessions[name] = LabSession(lab, None, None, None, None, name)
+    srv.start()
+    try:
+        time.sleep(1.6)
+    finally:
+        srv.stop()
+    n_fast = sum(t - fast.steps[0] < 1.5 for t in fast.steps)
+    assert n_fast >= 13, n_fast  # 15 periods due in 1.5 s; a loop waiting on the slow lab: ~5
+    assert len(slow.steps) <= 6
+    assert np.diff(fast.steps[:n_fast]).max() < 0.2  # never a whole slow step (or tick) late
