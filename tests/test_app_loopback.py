@@ -182,12 +182,15 @@ def test_stop_back_to_start_race_and_reset(server: LabServer):
     a.set_value(gui.gain, "constant")
     a.set_value(gui.lam, 0.3)
     wait_for(lambda: st.settings.lam == 0.3, 5, "the gain", srv)
+    t0 = time.perf_counter()
     a.click(gui.start)
     wait_for(lambda: st.phase == Phase.SERVOING and st.log.iterations >= 2, 10, "servoing", srv, s.lab)
-    n0, t0 = st.log.iterations, time.perf_counter()
-    time.sleep(1.0)
-    rate = (st.log.iterations - n0) / (time.perf_counter() - t0)
-    assert 7.0 <= rate <= 13.0, f"{rate:.1f} periods/s at 1× (plant: 10 Hz)"
+    time.sleep(max(0.0, t0 + 2.0 - time.perf_counter()))
+    n, elapsed = st.log.iterations, time.perf_counter() - t0
+    # Never ahead of the plant's clock (a late period is caught up, never run early), and not
+    # far behind it on a loaded machine. A rate over a short window can exceed 10 /s while a
+    # late period is caught up, so the count is checked against the time since the start.
+    assert 0.6 * 10.0 * elapsed <= n <= 10.0 * elapsed + 2, f"{n} periods in {elapsed:.2f} s at 1× (plant: 10 Hz)"
     a.click(gui.stop)
     wait_for(lambda: st.phase == Phase.FITTED, 5, "servo to stop", srv, s.lab)
     assert "stopped by the user" in st.status
