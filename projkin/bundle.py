@@ -69,6 +69,9 @@ class ChainProblem:
         lens_centre: (2,) e, or (2, 2) one per camera (left, right); lens_scale: R (pixels).
         free_lens_centre: fit the centres e of both cameras too (4 parameters, pixels, before the
             two λ): the residual's derivative in e is (1 - f) I - (2 λ / R²) (p - e)(x - e)ᵀ.
+        charts: (operator bases {joint: basis}, camera basis or None) to use instead of fresh
+            ones, with the cameras as given: a stored linearisation's coordinates are defined by
+            its own bases (an SVD basis is unique only up to sign and rotation).
     """
 
     t: np.ndarray
@@ -87,6 +90,7 @@ class ChainProblem:
     lens_centre: np.ndarray | None = None
     lens_scale: float = 1.0
     free_lens_centre: bool = False
+    charts: tuple | None = None
 
     def __post_init__(self):
         if self.lens is not None:
@@ -108,7 +112,15 @@ class ChainProblem:
         self.obs_filled = np.where(np.isfinite(self.obs), self.obs, 0.0)
         if self.rigidity > 0 and self.quadric is None:
             self.quadric = common_quadric(self.operators, joint_types=self.joint_types)[0]
-        self._recentre()
+        if self.charts is None:
+            self._recentre()
+        else:
+            cameras = self.cameras
+            if self.rigidity > 0:
+                self._recentre()  # for the quadric's chart; bases and cameras as given
+            self.cameras, self.bases = cameras, dict(self.charts[0])
+            if self.free_camera:
+                self.camera_basis = self.charts[1]
 
     def _recentre(self) -> None:
         self.bases = {i: self.kinds[i].chart_basis(self.operators[i]) for i in self.free_joints}

@@ -182,17 +182,13 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
 def _problem_at(u: ModelUncertainty, q: np.ndarray) -> ChainProblem:
     """A chain problem at configurations q (K, n) with u's linearisation point and chart bases."""
     K, n, M = len(q), u.n_joints, u.n_markers
-    prob = ChainProblem(t=q - u.reference_q, obs=np.zeros((K, 2, M, 2)), cameras=u.cameras.copy(),
-                        operators=u.operators, markers=u.markers, free_joints=list(range(n)),
-                        free_markers=True, free_camera=u.camera_basis is not None,
-                        joint_types=u.joint_types)
     # The stored bases, not fresh ones: the covariance's coordinates are defined by them (an SVD
     # basis is only unique up to sign and rotation within equal singular values).
-    prob.bases = {i: u.operator_basis[i] for i in range(n)}
-    if u.camera_basis is not None:
-        prob.cameras = u.cameras.copy()
-        prob.camera_basis = u.camera_basis
-    return prob
+    return ChainProblem(t=q - u.reference_q, obs=np.zeros((K, 2, M, 2)), cameras=u.cameras.copy(),
+                        operators=u.operators, markers=u.markers, free_joints=list(range(n)),
+                        free_markers=True, free_camera=u.camera_basis is not None,
+                        joint_types=u.joint_types,
+                        charts=({i: u.operator_basis[i] for i in range(n)}, u.camera_basis))
 
 
 def prediction_jacobian(u: ModelUncertainty, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -108,3 +108,26 @@ def test_epipolar_basis_spans_exactly_what_changes_the_fundamental_matrix():
     # ... and every basis direction changes it.
     for D in B:
         assert epipolar_distance(P_right + 1e-3 * D) > 1e-6
+
+
+@pytest.mark.parametrize("rigidity", [0.0, 50.0])
+def test_given_charts_are_used_as_they_are(rigidity):
+    # A stored linearisation's bases and cameras, not fresh ones: the same residuals and Jacobian
+    # as a problem whose bases were set by hand after construction (the old way).
+    rng = np.random.default_rng(4)
+    prob, _ = chain(rng, rigidity=rigidity, free_camera=True)
+    bases = {i: -b for i, b in prob.bases.items()}  # another valid basis: the signs flipped
+    cameras = prob.cameras * 3.0  # not normalised: must stay as given
+    given = ChainProblem(t=prob.t, obs=prob.obs, cameras=cameras, operators=prob.operators,
+                         markers=prob.markers, free_joints=prob.free_joints, free_markers=True,
+                         rigidity=rigidity, free_camera=True, charts=(bases, -prob.camera_basis))
+    assert all(np.array_equal(given.bases[i], bases[i]) for i in bases)
+    assert np.array_equal(given.cameras, cameras) and np.array_equal(given.camera_basis, -prob.camera_basis)
+    by_hand = ChainProblem(t=prob.t, obs=prob.obs, cameras=cameras, operators=prob.operators,
+                           markers=prob.markers, free_joints=prob.free_joints, free_markers=True,
+                           rigidity=rigidity, free_camera=True)
+    by_hand.bases, by_hand.cameras, by_hand.camera_basis = bases, cameras, -prob.camera_basis
+    x = given.x0() + 1e-3 * rng.normal(size=given.n_params)
+    r1, J1 = given.evaluate(x)
+    r2, J2 = by_hand.evaluate(x)
+    assert np.allclose(r1, r2) and np.allclose(J1, J2)
