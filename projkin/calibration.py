@@ -253,6 +253,14 @@ class _Fit:
     threshold_px: float
 
 
+#: The initialisation's effort for a joint that needs it: more random position subsets, more
+#: candidates refined, no early stop.
+THOROUGH_INIT = dict(n_subsets=32, n_refine=8, adaptive=False)
+#: A joint whose step-1 RMS error exceeds this many times the joints' median is initialised again,
+#: thoroughly.
+STEP1_OUTLIER_RATIO = 3.0
+
+
 def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, rigidity,
          thorough=frozenset()) -> _Fit:
     """Stereo frame, step 1 per joint, step 2, step 3 with outlier rejection (one pass)."""
@@ -271,22 +279,36 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
     ops_Q = np.zeros((n, 4, 4))
     markers_per_joint = []
     joints = []
-    for i in range(n):
-        report(f"step 1: joint {i} ({i + 1} of {n})", at(0.05 + 0.35 * i / n))
+    def init_joint(i, thorough_here):
         rows = np.flatnonzero(trials.joint == i)
         theta = trials.q[rows, i]
         try:
-            effort = dict(n_subsets=32, n_refine=8, adaptive=False) if i in thorough else {}
+            effort = THOROUGH_INIT if thorough_here else {}
             prob, M_ref, err = _joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng,
                                            threshold_px, kind=KINDS[types[i]], **effort)
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
-        ops_Q[i] = prob.operators[0]
         used = np.isfinite(err)
         rms_fixed = _rms(err, used & (err < max(10 * np.nanmedian(err), 1e-9)))
+        return prob.operators[0], M_ref, JointReport(joint=i, n_positions=len(np.unique(theta)),
+                                                     rms_fixed_px=rms_fixed, rms_free_px=float("nan"))
+
+    for i in range(n):
+        report(f"step 1: joint {i} ({i + 1} of {n})", at(0.05 + 0.35 * i / n))
+        ops_Q[i], M_ref, joint = init_joint(i, i in thorough)
         markers_per_joint.append(M_ref)
-        joints.append(JointReport(joint=i, n_positions=len(np.unique(theta)), rms_fixed_px=rms_fixed,
-                                  rms_free_px=float("nan")))
+        joints.append(joint)
+    # A joint whose step-1 error stands far above the others' (all see the same triangulated
+    # markers and noise) was likely initialised in a wrong basin by an unlucky draw of position
+    # subsets: once more with the thorough effort, kept if it explains its images better.
+    rms_all = np.array([j.rms_fixed_px for j in joints])
+    typical = float(np.nanmedian(rms_all))
+    for i in np.flatnonzero(rms_all > STEP1_OUTLIER_RATIO * typical):
+        if i in thorough:
+            continue
+        op, M_ref, joint = init_joint(int(i), True)
+        if joint.rms_fixed_px < joints[i].rms_fixed_px:
+            ops_Q[i], markers_per_joint[i], joints[i] = op, M_ref, joint
 
     # Markers at the reference: median of the per-joint transports (refined in step 3), so one
     # poorly fitted joint cannot drag them off.

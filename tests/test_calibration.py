@@ -119,3 +119,20 @@ def test_rigidity_prior_pins_a_weak_wrist_and_can_be_turned_off():
     plain = np.nanmedian(errors(scene, calibrate(trials, rigidity=0.0)))
     rigid = np.nanmedian(errors(scene, calibrate(trials)))
     assert rigid < 0.12 and plain > 2 * rigid
+
+
+def test_a_joint_initialised_in_a_wrong_basin_is_initialised_again():
+    # σ = 0.5 px on a random rig: an unlucky draw of position subsets put joints 3 and 5 of this
+    # kinova in a wrong basin (step-1 error 3.5 px against the others' 1.0), and the whole fit
+    # followed (held-out median 8.4 px, 6 good observations rejected). A joint whose step-1 error
+    # stands far above the others' is initialised again, thoroughly.
+    from projkin.sim.trials import held_out_errors as held_out
+
+    rng = np.random.default_rng([1, 1, 9])
+    scene = make_scene("kinova", rng=rng, random_rig=True)
+    model = calibrate(make_trials(scene, sigma=0.5, rng=rng), distortion="none")
+    e = held_out(scene, model, 100, 0.5)
+    assert np.nanmedian(e) < 1.0  # 0.29 px; the wrong basin: 8.4 px
+    assert model.n_outliers == 0
+    step1 = np.array([j.rms_fixed_px for j in model.joints])
+    assert step1.max() < 3.0 * np.median(step1)
