@@ -259,6 +259,8 @@ THOROUGH_INIT = dict(n_subsets=32, n_refine=8, adaptive=False)
 #: A joint whose step-1 RMS error exceeds this many times the joints' median is initialised again,
 #: thoroughly.
 STEP1_OUTLIER_RATIO = 3.0
+#: Fresh fits from other random subsets while a joint explains too few of its trial images.
+FAILED_RESTARTS = 2
 
 
 def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, rigidity,
@@ -845,6 +847,17 @@ def calibrate_pinhole(
         chain = _on_observations(fit.chain, obs)
         rejected, threshold = _reject_and_polish(chain, outlier_sigmas)
         fit = _Fit(chain, fit.joints, rejected, threshold)
+    for _ in range(FAILED_RESTARTS):
+        # A joint still explaining too few of its images: the fit may sit in a wrong basin that
+        # the random position subsets led it to. Fresh fits on other draws compete on the MSAC
+        # score over every observation (a rejected one costs the threshold).
+        if not _failed_joints(trials, fit.rejected):
+            break
+        report("a joint explains too few of its images: fitting again from other subsets", 0.9)
+        other = _fit(trials, obs, Q, rng, report, (0.9, 0.9), *args,
+                     thorough=frozenset(range(trials.n_joints)))
+        if _truncated_cost(other.chain, obs, fit.threshold_px) < _truncated_cost(fit.chain, obs, fit.threshold_px):
+            fit = other
     chain = fit.chain
     rejected = fit.rejected
     err = chain.observation_errors()

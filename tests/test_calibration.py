@@ -136,3 +136,18 @@ def test_a_joint_initialised_in_a_wrong_basin_is_initialised_again():
     assert model.n_outliers == 0
     step1 = np.array([j.rms_fixed_px for j in model.joints])
     assert step1.max() < 3.0 * np.median(step1)
+
+
+def test_a_fit_that_leaves_a_joint_unexplained_is_tried_again_from_other_subsets():
+    # σ = 0.5 px, a small plate on a random rig: the second pass settled where the last joint
+    # explained too few of its images (22 good observations rejected, held-out median 3.6 px).
+    # Fresh, thorough fits from other position subsets compete on the MSAC score over every
+    # observation.
+    from projkin.sim.trials import held_out_errors as held_out
+
+    rng = np.random.default_rng([0, 1, 9])
+    scene = make_scene("z1", rng=rng, random_rig=True)
+    model = calibrate(make_trials(scene, sigma=0.5, rng=rng), distortion="none")
+    assert np.nanmedian(held_out(scene, model, 100, 0.5)) < 1.0  # 0.31 px; before: 3.6 px
+    assert model.n_outliers == 0
+    assert not any("not to be trusted" in w for w in model.warnings)
