@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import copy
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -375,14 +375,9 @@ def _failed_joints(trials: TrialData, rejected: np.ndarray) -> list[int]:
 
 def _on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | None = None
                      ) -> ChainProblem:
-    """The same chain (cameras, operators, markers, quadric) against other observations."""
-    return ChainProblem(t=chain.t, obs=obs, cameras=chain.cameras, operators=chain.operators,
-                        markers=chain.markers, free_joints=list(chain.free_joints),
-                        free_markers=chain.free_markers, rigidity=chain.rigidity,
-                        quadric=chain.quadric, joint_types=chain.joint_types,
-                        free_camera=chain.free_camera if free_camera is None else free_camera,
-                        lens=chain.lens, lens_centre=chain.lens_centre, lens_scale=chain.lens_scale,
-                        free_lens_centre=chain.free_lens_centre)
+    """The same chain (cameras, operators, markers, quadric, lens) against other observations."""
+    return replace(chain, obs=obs, weights=None, free_joints=list(chain.free_joints),
+                   free_camera=chain.free_camera if free_camera is None else free_camera)
 
 
 def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
@@ -611,12 +606,8 @@ def _with_lens_centres(chain: ChainProblem) -> ChainProblem:
     from scipy.stats import chi2
 
     used = chain.weights > 0
-    free = ChainProblem(t=chain.t, obs=chain.obs, cameras=chain.cameras, operators=chain.operators,
-                        markers=chain.markers, free_joints=list(chain.free_joints),
-                        free_markers=chain.free_markers, rigidity=chain.rigidity, quadric=chain.quadric,
-                        joint_types=chain.joint_types, free_camera=chain.free_camera,
-                        weights=chain.weights.copy(), lens=chain.lens, lens_centre=chain.lens_centre,
-                        lens_scale=chain.lens_scale, free_lens_centre=True)
+    free = replace(chain, free_joints=list(chain.free_joints), weights=chain.weights.copy(),
+                   free_lens_centre=True)
     # The test needs the statistic to ~0.1, not the optimum (as the lens test, `_lens_on_inliers`):
     # one round of 20 evaluations; a kept centre is then solved to the noise floor.
     solve(free, loss="linear", max_nfev=20, rounds=1)
