@@ -369,13 +369,14 @@ def library_version() -> dict:
     def git(*args):
         try:
             return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10,
-                                  check=True).stdout.strip()
+                                  check=True).stdout.rstrip()
         except (OSError, subprocess.SubprocessError):
             return None
 
     status = git("status", "--porcelain", "--", "projkin")
     return {"commit": git("rev-parse", "--short", "HEAD"),
-            "changed": [line[3:] for line in status.splitlines()] if status else [],
+            # Porcelain lines are "XY path": a leading status blank must not be stripped.
+            "changed": [line[3:] for line in status.splitlines() if line.strip()] if status else [],
             "sources_sha256": digest.hexdigest()[:16]}
 
 

@@ -22,6 +22,7 @@ from . import stereo
 from .bundle import NOISE_FLOOR_CHI2, ChainProblem, common_quadric, rank_report, solve
 from .joints import KINDS, JointKind, check_joint_types
 from .kinematics import forward, operators_at_zero
+from .metric_upgrade import frame_from_quadric
 from .model import JointReport, ProjectiveModel
 from .threads import single_threaded
 from .trials import TrialData
@@ -158,7 +159,8 @@ def _at_noise_level(err: np.ndarray, threshold_px: float) -> bool:
 
 
 def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subsets: int = 8,
-                n_refine: int = 3, kind: JointKind = KINDS["revolute"], adaptive: bool = True):
+                n_refine: int = 3, kind: JointKind = KINDS["revolute"], adaptive: bool = True,
+                seeds: tuple = ()):
     """Initial operator of one joint and its step-1 fit (robust to bad positions and markers).
 
     Images off their marker's path (a circle or a line, `JointKind.inliers`: RANSAC per marker and
@@ -166,7 +168,8 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
     images (`JointKind.from_images`) and from the triangulated points (`JointKind.candidates`), from all positions and from random subsets
     of positions (RANSAC over positions: a subset free of outliers gives a clean estimate). Each
     is scored by the trimmed image error it explains; the best few are refined (step 1, robust
-    loss), the best kept. Returns the step-1 problem, its markers and the errors of all images.
+    loss), the best kept. ``seeds``: further candidate operators (4, 4), scored alike. Returns
+    the step-1 problem, its markers and the errors of all images.
     """
     keep = kind.inliers(obs, theta, threshold_px)  # (K, 2, M)
     obs_in = np.where(keep[..., None], obs, np.nan)
@@ -200,7 +203,7 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
     # The subsets are drawn whether or not they are used, so the generator's state after this
     # joint (and every later joint's subsets) does not depend on which joints stopped early.
     subsets = [np.sort(rng.choice(K, size=size, replace=False)) for _ in range(n_subsets)] if K > size else []
-    candidates = linear(np.arange(K))
+    candidates = linear(np.arange(K)) + [np.asarray(H, dtype=float) for H in seeds]
     costs = _trimmed_costs(_candidate_errors(np.array(candidates), pts_in, theta, Q_i, obs_in, cameras, kind)) \
         if candidates else np.zeros(0)
     refined: dict[int, tuple] = {}
@@ -225,6 +228,28 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
         if int(j) not in refined:
             refined[int(j)] = refine(candidates[j])
     return result(min(refined.values(), key=lambda r: r[0]))
+
+
+def _metric_seed(ops: np.ndarray, trusted: np.ndarray, joint_types: list[str], kind: JointKind,
+                 pts: np.ndarray, theta: np.ndarray) -> np.ndarray | None:
+    """A joint's operator (4, 4) from its trial motion in the metric frame that the trusted
+    joints' operators agree on (their common quadric Q*, `metric_upgrade.frame_from_quadric`),
+    or None when they agree on none.
+
+    Args:
+        ops: (n, 4, 4) step-1 operators; trusted: (n,) bool, the joints whose operators count.
+        kind: the joint's kind; pts: (K, M, 4) its triangulated markers; theta: (K,) readings.
+    """
+    Qs, _ = common_quadric(ops, trusted.astype(float), joint_types)
+    try:
+        T = frame_from_quadric(Qs)
+        X = np.einsum("ij,kmj->kmi", np.linalg.inv(T), pts)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            X = X[..., :3] / X[..., 3:]
+        H = T @ kind.from_metric_motion(X, theta) @ np.linalg.inv(T)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    return H if np.isfinite(H).all() else None
 
 
 def _robust_quadric(ops: np.ndarray, joint_types: list[str], iterations: int = 5) -> np.ndarray:
@@ -281,13 +306,13 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
     ops_Q = np.zeros((n, 4, 4))
     markers_per_joint = []
     joints = []
-    def init_joint(i, thorough_here):
+    def init_joint(i, thorough_here, seeds=()):
         rows = np.flatnonzero(trials.joint == i)
         theta = trials.q[rows, i]
         try:
             effort = THOROUGH_INIT if thorough_here else {}
             prob, M_ref, err = _joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng,
-                                           threshold_px, kind=KINDS[types[i]], **effort)
+                                           threshold_px, kind=KINDS[types[i]], seeds=seeds, **effort)
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
         used = np.isfinite(err)
@@ -311,6 +336,20 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
         op, M_ref, joint = init_joint(int(i), True)
         if joint.rms_fixed_px < joints[i].rms_fixed_px:
             ops_Q[i], markers_per_joint[i], joints[i] = op, M_ref, joint
+    # Still far above the others: the joint's own trial motion (short, one-sided) does not fix
+    # the 10 unknowns of a projective rotation. The other joints agree on a metric frame (their
+    # common dual absolute quadric, §6), where its motion has 4 (a slide 3): a further seed.
+    rms_all = np.array([j.rms_fixed_px for j in joints])
+    stray = rms_all > STEP1_OUTLIER_RATIO * typical
+    if stray.any() and (~stray).sum() >= 2:
+        for i in np.flatnonzero(stray):
+            seed = _metric_seed(ops_Q, ~stray, types, KINDS[types[i]], points[trials.joint == i],
+                                trials.q[trials.joint == i, i])
+            if seed is None:
+                continue
+            op, M_ref, joint = init_joint(int(i), False, seeds=(seed,))
+            if joint.rms_fixed_px < joints[i].rms_fixed_px:
+                ops_Q[i], markers_per_joint[i], joints[i] = op, M_ref, joint
 
     # Markers at the reference: median of the per-joint transports (refined in step 3), so one
     # poorly fitted joint cannot drag them off.

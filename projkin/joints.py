@@ -50,6 +50,8 @@ class JointKind:
             consistent with their marker's path (a circle or a line).
         prior: (Ĥ, Q) → residual vector of the rigidity prior, bilinear in Ĥ and Q.
         conditioning: Ĥ → condition number of its frame (inf when degenerate).
+        from_metric_motion: (points (K, M, 3), readings (K,)) → (4, 4) metric generator of the
+            motion of points seen in a frame known up to a similarity (fewer unknowns).
     """
 
     name: str
@@ -64,6 +66,7 @@ class JointKind:
     inliers: Callable[..., np.ndarray]
     prior: Callable[[np.ndarray, np.ndarray], np.ndarray]
     conditioning: Callable[[np.ndarray], float]
+    from_metric_motion: Callable[..., np.ndarray]
 
     def exp(self, H_hat: np.ndarray, q: np.ndarray | float) -> np.ndarray:
         """exp(qĤ): (4, 4) or (..., 4, 4) operator(s) broadcast against q (...) → (..., 4, 4)."""
@@ -107,6 +110,7 @@ REVOLUTE_KIND = JointKind(
     inliers=rot.circle_inliers,
     prior=lambda H, Q: _sym_coords(H @ Q + Q @ np.swapaxes(H, -1, -2)),
     conditioning=_rotation_conditioning,
+    from_metric_motion=rot.twist_from_metric_motion,
 )
 
 PRISMATIC_KIND = JointKind(
@@ -122,6 +126,7 @@ PRISMATIC_KIND = JointKind(
     inliers=tra.line_inliers,
     prior=lambda H, Q: _flat(H @ Q),
     conditioning=_translation_conditioning,
+    from_metric_motion=tra.generator_from_metric_motion,
 )
 
 KINDS = {REVOLUTE: REVOLUTE_KIND, PRISMATIC: PRISMATIC_KIND}

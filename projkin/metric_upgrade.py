@@ -97,6 +97,23 @@ def plane_at_infinity(operators: np.ndarray) -> tuple[np.ndarray, float]:
     return U[:, 3], float(s[3] / s[2])
 
 
+def frame_from_quadric(Q: np.ndarray, min_ratio: float = 1e-6) -> np.ndarray:
+    """(4, 4) T with Q ≃ T diag(1, 1, 1, 0) Tᵀ: a frame X = T X_metric of a dual absolute
+    quadric (4, 4), metric up to a similarity (its null vector is the plane at infinity).
+
+    Raises ValueError when Q is not (nearly) positive semi-definite of rank 3 (up to sign), i.e.
+    the operators it came from do not agree on a metric frame.
+    """
+    Q = _as_array(Q, (4, 4), "Q")
+    s, V = np.linalg.eigh(0.5 * (Q + Q.T))
+    order = np.argsort(np.abs(s))[::-1]
+    s, V = s[order], V[:, order]
+    s = s if s[0] > 0 else -s
+    if s[2] <= min_ratio * s[0] or abs(s[3]) > 0.5 * s[2]:
+        raise ValueError(f"Q: not a dual absolute quadric (eigenvalues {np.round(s / s[0], 6).tolist()})")
+    return np.c_[V[:, :3] * np.sqrt(s[:3]), V[:, 3]]
+
+
 def affine_frame(pi: np.ndarray) -> np.ndarray:
     """(4, 4) orthogonal H_a whose last row is π∞ (unit): maps π∞ to (0, 0, 0, 1)."""
     pi = _as_array(pi, (4,), "pi")

@@ -250,6 +250,83 @@ def operator_candidates(points: np.ndarray, angles: np.ndarray) -> list[np.ndarr
     return out
 
 
+def _kabsch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation R minimising Σ ‖R (a - ā) - (b - b̄)‖² over rows of A, B (N, 3)."""
+    U, _, Vt = np.linalg.svd((B - B.mean(0)).T @ (A - A.mean(0)))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ D @ Vt
+
+
+def _rotation_about(w: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) rotations by angles (K,) about the unit axis w (3,) (Rodrigues)."""
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    s, c = np.sin(angles)[:, None, None], (1.0 - np.cos(angles))[:, None, None]
+    return np.eye(3) + s * W + c * (W @ W)
+
+
+def twist_from_metric_motion(points: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Metric twist (4, 4) of one trial motion seen in a frame known up to a similarity.
+
+    In such a frame a revolute joint turns its markers about a line, by the known angles:
+    X_k = R(w, θ_k)(X − c) + c. With the angles known only the axis is unknown (4 dof, against
+    the 10 of a projective rotation), so a short or one-sided trial motion that leaves the
+    projective estimates (`operator_candidates`, `operator_from_images`) in a wrong basin still
+    determines it. The axis direction starts from the rotation between the two most distant
+    positions (Procrustes), then w, c and the markers are refined in least squares over every
+    seen point.
+
+    Args:
+        points: (K, M, 3) marker points in the frame (NaN rows = unseen), K ≥ 2 positions.
+        angles: (K,) joint readings (any origin: the twist does not depend on it).
+
+    Returns:
+        (4, 4) twist T̂ = [[ [w]×, −[w]× c ], [0, 0]] (`from_twist`).
+    """
+    from scipy.optimize import least_squares
+
+    points = np.asarray(points, dtype=float)
+    angles = np.asarray(angles, dtype=float)
+    if points.ndim != 3 or points.shape[2] != 3 or angles.shape != points.shape[:1]:
+        raise ValueError(f"points (K, M, 3) and angles (K,) expected, got {points.shape}, {angles.shape}")
+    seen = np.isfinite(points).all(-1)
+    t = angles - angles[np.argmax(seen.sum(1))]
+    # The pair of positions with the widest angle that shares ≥ 3 markers fixes the first axis.
+    best = None
+    for k in range(len(t)):
+        for l in range(k + 1, len(t)):
+            both = seen[k] & seen[l]
+            if both.sum() >= 3 and abs(np.sin(t[l] - t[k])) > 1e-3 and \
+                    (best is None or abs(t[l] - t[k]) > abs(t[best[1]] - t[best[0]])):
+                best = (k, l)
+    if best is None:
+        raise ValueError("trial motion: no two positions share three markers")
+    k, l = best
+    both = seen[k] & seen[l]
+    R = _kabsch(points[k, both], points[l, both])
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if np.linalg.norm(axis) < 1e-12:
+        raise ValueError("trial motion: the markers do not turn")
+    w0 = axis / np.linalg.norm(axis) * np.sign(t[l] - t[k])
+    X0 = np.where(seen[:, :, None], points, np.nan)
+    # Markers at t = 0: every position's points turned back about a line through their centroid.
+    ctr = np.nanmean(X0.reshape(-1, 3), axis=0)
+    Rb = _rotation_about(w0, -t)
+    M0 = np.nanmedian(np.einsum("kij,kmj->kmi", Rb, X0 - ctr) + ctr, axis=0)
+    M0 = np.where(np.isfinite(M0), M0, ctr)
+    scale = max(float(np.nanstd(X0)), 1e-12)
+
+    def residuals(x):
+        w = x[:3] / max(np.linalg.norm(x[:3]), 1e-12)
+        c, M = x[3:6], x[6:].reshape(-1, 3)
+        pred = np.einsum("kij,mj->kmi", _rotation_about(w, t), M - c) + c
+        return np.where(seen[..., None], pred - np.nan_to_num(X0), 0.0).ravel() / scale
+
+    x0 = np.r_[w0, ctr, M0.ravel()]
+    x = least_squares(residuals, x0, method="lm", max_nfev=200 * len(x0)).x
+    w = x[:3] / np.linalg.norm(x[:3])
+    return from_twist(w, x[3:6])
+
+
 def operator_from_motion(points: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """(4, 4) plain linear estimate of `operator_candidates` (points (K, M, 4), angles (K,))."""
     return operator_candidates(points, angles)[0]

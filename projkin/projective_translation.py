@@ -154,6 +154,39 @@ def operator_candidates(points: np.ndarray, readings: np.ndarray) -> list[np.nda
     return out
 
 
+def generator_from_metric_motion(points: np.ndarray, readings: np.ndarray) -> np.ndarray:
+    """Metric generator (4, 4) of one slide seen in a frame known up to a similarity.
+
+    In such a frame every marker moves by the same vector t per unit reading, X_k = X + d_k t
+    (3 unknowns against the 6 of a projective translation): t is the pooled least-squares slope
+    of every marker's points against the readings.
+
+    Args:
+        points: (K, M, 3) marker points in the frame (NaN rows = unseen).
+        readings: (K,) joint readings.
+
+    Returns:
+        (4, 4) generator [[0, t], [0, 0]] (t in the frame's units per unit reading).
+    """
+    points = np.asarray(points, dtype=float)
+    d = np.asarray(readings, dtype=float)
+    if points.ndim != 3 or points.shape[2] != 3 or d.shape != points.shape[:1]:
+        raise ValueError(f"points (K, M, 3) and readings (K,) expected, got {points.shape}, {d.shape}")
+    seen = np.isfinite(points).all(-1)  # (K, M)
+    w = seen.astype(float)
+    n = np.maximum(w.sum(0), 1.0)
+    d_mean = (w * d[:, None]).sum(0) / n  # (M,)
+    X_mean = np.nansum(np.where(seen[..., None], points, 0.0), axis=0) / n[:, None]
+    dd = np.where(seen, d[:, None] - d_mean, 0.0)  # (K, M)
+    den = float(np.sum(dd**2))
+    if den < 1e-18:
+        raise ValueError("trial motion: the readings do not vary")
+    t = np.einsum("km,kmi->i", dd, np.where(seen[..., None], points - X_mean, 0.0)) / den
+    T = np.zeros((4, 4))
+    T[:3, 3] = t
+    return T
+
+
 def marker_trajectories(images: np.ndarray, readings: np.ndarray, cameras: np.ndarray) -> np.ndarray:
     """Per-marker line vectors (a, c) of one slide's trial motion, linearly from the images.
 

@@ -138,6 +138,24 @@ def test_a_joint_initialised_in_a_wrong_basin_is_initialised_again():
     assert step1.max() < 3.0 * np.median(step1)
 
 
+def test_a_short_one_sided_trial_motion_is_initialised_in_the_other_joints_metric_frame():
+    # σ = 0.5 px: this talos arm's reference sits near joint 2's and joint 5's limits, so their
+    # trial motions are one-sided and short (0.7 / 0.6 rad, joint 5 moves the markers 38-53 px).
+    # Their own images left the 10 unknowns of a projective rotation in a wrong basin (step 1
+    # 9 / 7 px against the others' 0.8-1.5), even thoroughly initialised; whether steps 2-3 got
+    # out of it was decided by last-bit rounding (held-out median 0.7, 19 or 730 px from run to
+    # run). In the metric frame of the other joints' common quadric the motion has 4 unknowns.
+    from projkin.sim.trials import held_out_errors as held_out
+
+    rng = np.random.default_rng([1, True, 9])
+    scene = make_scene("talos_arm", rng=rng, random_rig=True)
+    model = calibrate(make_trials(scene, sigma=0.5, rng=rng), distortion="none")
+    step1 = np.array([j.rms_fixed_px for j in model.joints])
+    assert step1.max() < 2.0 * np.median(step1)  # joints 2 and 5: 0.79 / 0.77 px; before 9 / 7
+    assert np.median(held_out(scene, model, 100, 0.5)) < 1.0  # 0.73 px
+    assert model.n_outliers == 0
+
+
 def test_a_fit_that_leaves_a_joint_unexplained_is_tried_again_from_other_subsets():
     # σ = 0.5 px, a small plate on a random rig: the second pass settled where the last joint
     # explained too few of its images (22 good observations rejected, held-out median 3.6 px).

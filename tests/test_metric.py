@@ -421,3 +421,19 @@ def test_simulated_trials_carry_a_small_optional_truth_block(files):
     assert set(truth_block) >= {"axis_angles_deg", "link_lengths", "K_left", "K_right"}
     assert len(json.dumps(truth_block)) < 3000
     assert "truth" not in make_trials(scene_of("rx90", 0, False), sigma=0.0, truth=False).meta
+
+
+def test_frame_from_quadric_is_metric_up_to_a_similarity():
+    from projkin.metric_upgrade import frame_from_quadric
+
+    rng = np.random.default_rng(5)
+    T = rng.normal(size=(4, 4)) + 2 * np.eye(4)
+    Q = T @ np.diag([1.0, 1.0, 1.0, 0.0]) @ T.T
+    F = frame_from_quadric(-7.0 * Q)  # any scale and sign
+    S = np.linalg.inv(F) @ T  # metric frame to the recovered one: a similarity
+    S /= S[3, 3]
+    assert np.allclose(S[3, :3], 0.0, atol=1e-9)
+    A = S[:3, :3]
+    assert np.allclose(A @ A.T, (A @ A.T)[0, 0] * np.eye(3), atol=1e-9)
+    with pytest.raises(ValueError, match="dual absolute quadric"):
+        frame_from_quadric(np.diag([1.0, 1.0, -1.0, 0.0]))

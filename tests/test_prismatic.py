@@ -325,3 +325,16 @@ def test_models_with_slides_pickle_and_predict_the_same_in_another_process():
     q = np.array([0.3, 0.05, -0.2])
     for a, b in zip(predict(model, q), predict(back, q)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_slide_seen_in_a_metric_frame_is_its_mean_displacement_per_metre():
+    rng = np.random.default_rng(4)
+    t = np.array([0.3, -0.2, 0.9])
+    markers = rng.normal(size=(4, 3))
+    d = np.linspace(0.0, 0.15, 6)
+    pts = markers[None] + d[:, None, None] * t + rng.normal(scale=1e-4, size=(6, 4, 3))
+    pts[1, 2] = np.nan
+    G = pt.generator_from_metric_motion(pts, d)
+    assert np.allclose(G[:3, 3], t, atol=5e-3) and np.count_nonzero(G[:, :3]) == 0 and not G[3].any()
+    with pytest.raises(ValueError, match="do not vary"):
+        pt.generator_from_metric_motion(pts, np.zeros(6))

@@ -135,3 +135,30 @@ def test_circle_inliers_flag_images_off_their_markers_circle():
     assert pr.circle_inliers(images, trials.q[:, 1], threshold_px=3.0).all()
     with pytest.raises(ValueError, match="angles"):
         pr.circle_inliers(bad, trials.q[:3, 1], threshold_px=3.0)
+
+
+def test_twist_from_metric_motion_recovers_the_axis_from_a_short_one_sided_motion():
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=3)
+    c = rng.normal(size=3)
+    truth = pr.from_twist(w, c)
+    markers = np.c_[rng.normal(size=(4, 3)) + 2.0, np.ones(4)]
+    angles = np.linspace(0.1, 0.7, 9)  # one side of the reference, 0.6 rad
+    pts = np.einsum("kij,mj->kmi", pr.expm_operator(truth, angles - 0.4), markers)[..., :3]
+    pts += rng.normal(scale=1e-3, size=pts.shape)
+    pts[2, 1] = np.nan  # an unseen marker
+    est = pr.twist_from_metric_motion(pts, angles)
+    # Compared by their action on points: the motion the estimate predicts for every position.
+    moved = np.einsum("kij,mj->kmi", pr.expm_operator(est, angles - 0.4), markers)[..., :3]
+    want = np.einsum("kij,mj->kmi", pr.expm_operator(truth, angles - 0.4), markers)[..., :3]
+    assert np.abs(moved - want).max() < 0.02
+    axis = est[[2, 0, 1], [1, 2, 0]]
+    assert np.degrees(np.arccos(abs(axis @ w) / np.linalg.norm(w))) < 1.0
+
+
+def test_twist_from_metric_motion_rejects_bad_input():
+    with pytest.raises(ValueError, match="points"):
+        pr.twist_from_metric_motion(np.zeros((5, 4, 4)), np.zeros(5))
+    with pytest.raises(ValueError, match="three markers"):
+        pts = np.random.default_rng(0).normal(size=(5, 2, 3))
+        pr.twist_from_metric_motion(pts, np.linspace(0, 1, 5))
