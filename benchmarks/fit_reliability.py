@@ -67,9 +67,11 @@ def run_case(name: str, seed: int, random_rig: bool, sigma: float) -> dict:
 
 
 def _commit() -> str:
+    """HEAD's short hash, marked when projkin/ differs from it (the numbers are the tree's)."""
+    def git(*a):
+        return subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent).stdout.strip()
+        return git("rev-parse", "--short", "HEAD") + (" + uncommitted changes" if git("status", "--porcelain", "--", "../projkin") else "")
     except OSError:
         return "?"
 

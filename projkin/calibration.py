@@ -72,10 +72,14 @@ def check_trials(trials: TrialData) -> None:
 
 
 def _frame(trials: TrialData, threshold_px: float):
-    """Robust F, canonical cameras and the conditioned frame; triangulated points (S, M, 4)."""
+    """Robust F, canonical cameras and the conditioned frame; triangulated points (S, M, 4), the
+    stereo outliers (S, M) and the image noise the epipolar distances of F's inliers show (px per
+    coordinate: the Sampson distance is the noise's component normal to the epipolar manifold)."""
     vis = trials.visible()
     xl, xr = trials.left[vis], trials.right[vis]
     F, inliers = stereo.fundamental_from_points(xl, xr, threshold_px=threshold_px)
+    d = stereo.sampson_distances(F, xl[inliers], xr[inliers])
+    epipolar_sigma = float(np.sqrt(np.sum(d**2) / max(len(d) - 7, 1)))  # F: 7 dof
     P_left, P_right = stereo.canonical_cameras(F)
     X = stereo.triangulate(P_left, P_right, xl, xr)
     G = stereo.conditioning_transform(X[inliers], P_left)
@@ -87,7 +91,7 @@ def _frame(trials: TrialData, threshold_px: float):
     points[vis] = _dehomogenise(X @ G.T)
     stereo_outliers = np.zeros(vis.shape, dtype=bool)
     stereo_outliers[vis] = ~inliers
-    return np.stack([P_left, P_right]), points, stereo_outliers
+    return np.stack([P_left, P_right]), points, stereo_outliers, (epipolar_sigma, int(inliers.sum()))
 
 
 
@@ -276,6 +280,7 @@ class _Fit:
     joints: list[JointReport]
     rejected: np.ndarray  # (S, 2, M) bool
     threshold_px: float
+    epipolar: tuple[float, int] = (float("nan"), 0)  # noise σ̂ (px) from F's inliers, their number
 
 
 #: The initialisation's effort for a joint that needs it: more random position subsets, more
@@ -299,7 +304,7 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
         return lo + (hi - lo) * f
 
     report("stereo frame", at(0.0))
-    cameras, points, stereo_out = _frame(trials, threshold_px)
+    cameras, points, stereo_out, epipolar = _frame(trials, threshold_px)
     points[stereo_out] = np.nan  # inconsistent with F: not used to initialise
 
     # --- Per joint: linear initialisation and step 1 (markers fixed) -------------------------
@@ -383,7 +388,43 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
     # freed earlier, they let a poorly initialised joint drag the frame into a wrong basin.
     chain = _on_observations(chain, obs, free_camera=FREE_CAMERA)
     rejected, threshold = _reject_and_polish(chain, outlier_sigmas)
-    return _Fit(chain, joints, rejected, threshold)
+    return _Fit(chain, joints, rejected, threshold, epipolar)
+
+
+#: The model's residual may exceed √2 σ̂ (σ̂: the image noise F's epipolar distances show) by
+#: this fraction, or by 3 standard errors of σ̂ if more, before the fit is reported as leaving
+#: more error than the images' noise. Good fits at σ = 0.5–1 px: up to 5 % above.
+RESIDUAL_EXCESS = 0.15
+EXCESS_PREFIX = "residual "
+
+
+def residual_excess_warning(residual_px: float, epipolar_sigma_px: float, n_pairs: int) -> str | None:
+    """The warning when a model leaves more error than the images' own noise explains, else None.
+
+    Every marker image is a measurement with noise σ per coordinate, so a model at the truth
+    leaves an RMS of about √2 σ per image (a little less after the fit). The stereo pairs show σ
+    independently of the kinematics: their distances to the epipolar geometry (σ̂ from
+    ``n_pairs`` pairs, standard error σ̂ / √(2 n)). A residual well above √2 σ̂ means the model
+    does not explain the trial images: a wrong basin of the fit, or joint readings or an arm that
+    are not what the model assumes (backlash, a loose plate, a mislabelled joint).
+    """
+    if not (np.isfinite(residual_px) and np.isfinite(epipolar_sigma_px)) or n_pairs < 8:
+        return None
+    sigma = max(epipolar_sigma_px, MIN_NOISE_PX)
+    expected = np.sqrt(2.0) * sigma
+    if residual_px <= expected * (1.0 + max(RESIDUAL_EXCESS, 3.0 / np.sqrt(2.0 * n_pairs))):
+        return None
+    return (f"{EXCESS_PREFIX}{residual_px:.3g} px is {residual_px / expected:.2f}x what the image noise explains "
+            f"(sqrt(2) x {sigma:.3g} px, the noise the stereo pairs' epipolar distances show): the fit "
+            "may sit in a wrong basin, or the joint readings or the arm are not what the model assumes; "
+            "check its predictions on images it was not fitted to, and move each joint over a wider, "
+            "two-sided span")
+
+
+def _fit_excess(fit: _Fit) -> bool:
+    """Whether a pass leaves more error than its images' noise explains (`residual_excess_warning`)."""
+    err = fit.chain.observation_errors()
+    return residual_excess_warning(_rms(err, (fit.chain.weights > 0) & ~fit.rejected), *fit.epipolar) is not None
 
 
 def _reject_and_polish(chain: ChainProblem, outlier_sigmas: float) -> tuple[np.ndarray, float]:
@@ -460,7 +501,7 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     from . import camera
 
     report = progress or (lambda stage, fraction: None)
-    pinhole = calibrate_pinhole(trials, progress=lambda s, f: report(s, 0.8 * f), **kwargs)
+    pinhole, epipolar = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.8 * f), **kwargs)
     report("lens: the distortion fitted with the chain", 0.8)
     obs = _obs(trials)
     seen = np.isfinite(obs).all(-1)
@@ -502,6 +543,10 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     if rejected.any():
         out.warnings.append(f"{int(rejected.sum())} observations rejected as outliers (with the lens model)")
     out.residual_rms_px = _rms(err, used)
+    out.warnings = [w for w in out.warnings if not w.startswith(EXCESS_PREFIX)]  # the pinhole fit's
+    excess = residual_excess_warning(out.residual_rms_px, *epipolar)
+    if excess:
+        out.warnings.append(excess)
     out.per_joint_rms_px = [_rms(err[trials.joint == i], used[trials.joint == i]) for i in range(trials.n_joints)]
     for jr, v in zip(out.joints, out.per_joint_rms_px):
         jr.rms_free_px = v
@@ -804,7 +849,7 @@ def _with_chain(model: ProjectiveModel, chain: ChainProblem, trials: TrialData) 
     return out
 
 
-def calibrate_pinhole(
+def _fit_pinhole(
     trials: TrialData,
     *,
     progress: ProgressFn | None = None,
@@ -813,30 +858,8 @@ def calibrate_pinhole(
     outlier_sigmas: float = 5.0,
     rigidity: float = RIGIDITY,
     rng: np.random.Generator | None = None,
-) -> ProjectiveModel:
-    """Fit a projective kinematic model to trial motions seen by an uncalibrated stereo pair
-    with pinhole cameras (`calibrate` adds the lens model).
-
-    When the first pass rejects outliers, the whole fit runs again without them: a gross error
-    spoils the linear initialisation, and a chain started there can settle in a wrong basin
-    that fits the trial samples yet predicts other configurations badly.
-
-    Args:
-        trials: joint readings and marker images; every joint needs a trial motion with ≥ 3
-            distinct positions, the other joints at the reference configuration.
-        progress: called as progress(stage, fraction) with the overall fraction done in [0, 1].
-        loss: robust loss of step 3 ("huber", "soft_l1", "cauchy" or "linear").
-        threshold_px: inlier threshold of the robust fundamental matrix.
-        outlier_sigmas: observations whose error exceeds this many estimated σ are rejected.
-        rigidity: weight of the rigidity prior of steps 2 and 3 (all operators annihilate one
-            dual absolute quadric, as those of a rigid arm do); 0 turns it off, leaving the
-            paper's plain projective model.
-        rng: generator for the random position subsets of the initialisation (default: seed 0,
-            so a fit is repeatable).
-
-    Returns:
-        The fitted model, operators and markers at q = 0, with per-joint report and warnings.
-    """
+) -> tuple[ProjectiveModel, tuple[float, int]]:
+    """`calibrate_pinhole`, and the image noise its stereo pairs show (σ̂ px, pairs) for `calibrate`."""
     check_trials(trials)
     if loss not in LOSSES:
         raise ValueError(f"loss: expected one of {LOSSES}, got {loss!r}")
@@ -876,14 +899,15 @@ def calibrate_pinhole(
         report("outliers: final check of every observation", 0.9)
         chain = _on_observations(fit.chain, obs)
         rejected, threshold = _reject_and_polish(chain, outlier_sigmas)
-        fit = _Fit(chain, fit.joints, rejected, threshold)
+        fit = _Fit(chain, fit.joints, rejected, threshold, fit.epipolar)
     for _ in range(FAILED_RESTARTS):
-        # A joint still explaining too few of its images: the fit may sit in a wrong basin that
-        # the random position subsets led it to. Fresh fits on other draws compete on the MSAC
-        # score over every observation (a rejected one costs the threshold).
-        if not _failed_joints(trials, fit.rejected):
+        # A joint still explaining too few of its images, or a residual above what the images'
+        # noise explains: the fit may sit in a wrong basin that the random position subsets led
+        # it to. Fresh fits on other draws compete on the MSAC score over every observation (a
+        # rejected one costs the threshold).
+        if not _failed_joints(trials, fit.rejected) and not _fit_excess(fit):
             break
-        report("a joint explains too few of its images: fitting again from other subsets", 0.9)
+        report("the fit explains its images poorly: fitting again from other subsets", 0.9)
         other = _fit(trials, obs, Q, rng, report, (0.9, 0.9), *args,
                      thorough=frozenset(range(trials.n_joints)))
         if _truncated_cost(other.chain, obs, fit.threshold_px) < _truncated_cost(fit.chain, obs, fit.threshold_px):
@@ -904,6 +928,9 @@ def calibrate_pinhole(
         )
     if rejected.any():
         notes.append(f"{int(rejected.sum())} observations rejected as outliers (> {fit.threshold_px:.3g} px)")
+    excess = residual_excess_warning(_rms(err, used), *fit.epipolar)
+    if excess:
+        notes.append(excess)
     for i in _failed_joints(trials, rejected):
         notes.append(f"joint {i}: the model explains too few of its trial images (over "
                      f"{MAX_REJECTED_FRACTION:.0%} rejected): its operator is not to be trusted; "
@@ -943,4 +970,41 @@ def calibrate_pinhole(
         n_observations=int(used.sum()),
         uncertainty=uncertainty,
         joint_types=types,
-    )
+    ), fit.epipolar
+
+
+def calibrate_pinhole(
+    trials: TrialData,
+    *,
+    progress: ProgressFn | None = None,
+    loss: str = "huber",
+    threshold_px: float = 3.0,
+    outlier_sigmas: float = 5.0,
+    rigidity: float = RIGIDITY,
+    rng: np.random.Generator | None = None,
+) -> ProjectiveModel:
+    """Fit a projective kinematic model to trial motions seen by an uncalibrated stereo pair
+    with pinhole cameras (`calibrate` adds the lens model).
+
+    When the first pass rejects outliers, the whole fit runs again without them: a gross error
+    spoils the linear initialisation, and a chain started there can settle in a wrong basin
+    that fits the trial samples yet predicts other configurations badly.
+
+    Args:
+        trials: joint readings and marker images; every joint needs a trial motion with ≥ 3
+            distinct positions, the other joints at the reference configuration.
+        progress: called as progress(stage, fraction) with the overall fraction done in [0, 1].
+        loss: robust loss of step 3 ("huber", "soft_l1", "cauchy" or "linear").
+        threshold_px: inlier threshold of the robust fundamental matrix.
+        outlier_sigmas: observations whose error exceeds this many estimated σ are rejected.
+        rigidity: weight of the rigidity prior of steps 2 and 3 (all operators annihilate one
+            dual absolute quadric, as those of a rigid arm do); 0 turns it off, leaving the
+            paper's plain projective model.
+        rng: generator for the random position subsets of the initialisation (default: seed 0,
+            so a fit is repeatable).
+
+    Returns:
+        The fitted model, operators and markers at q = 0, with per-joint report and warnings.
+    """
+    return _fit_pinhole(trials, progress=progress, loss=loss, threshold_px=threshold_px,
+                        outlier_sigmas=outlier_sigmas, rigidity=rigidity, rng=rng)[0]

@@ -169,3 +169,33 @@ def test_a_fit_that_leaves_a_joint_unexplained_is_tried_again_from_other_subsets
     assert np.nanmedian(held_out(scene, model, 100, 0.5)) < 1.0  # 0.31 px; before: 3.6 px
     assert model.n_outliers == 0
     assert not any("not to be trusted" in w for w in model.warnings)
+
+
+def test_the_residual_is_judged_against_the_noise_the_stereo_pairs_show():
+    from projkin.calibration import residual_excess_warning
+
+    # √2 σ is what a model at the truth leaves per marker image.
+    assert residual_excess_warning(1.40, 1.0, 400) is None
+    assert residual_excess_warning(1.55, 1.0, 400) is None  # within 15 %
+    w = residual_excess_warning(1.78, 1.03, 400)
+    assert w is not None and "1.22x" in w and "wrong basin" in w
+    assert residual_excess_warning(1.78, 1.03, 20) is None  # 20 pairs: σ̂ only known to 16 %
+    assert residual_excess_warning(float("nan"), 1.0, 400) is None
+    assert residual_excess_warning(1e-6, 0.0, 400) is None  # noise-free data: the floor
+
+
+def test_a_fit_that_leaves_more_error_than_the_noise_is_tried_again():
+    # σ = 1 px on this talos arm (reference next to two joints' limits): four joints' step 1
+    # ended far off (8-20 px), none far enough above the median to be re-initialised, and the
+    # fit settled at a residual 1.22x what the noise explains (√2 σ̂ from the epipolar
+    # distances): held-out median 108-5600 px from run to run with only "5 observations
+    # rejected" to say so. That residual now starts fresh fits from other subsets.
+    import zlib
+
+    from projkin.sim.trials import held_out_errors as held_out
+
+    rng = np.random.default_rng([0, zlib.crc32(b"talos_arm"), 0])
+    scene = make_scene("talos_arm", rng=rng)
+    model = calibrate(make_trials(scene, sigma=1.0, rng=rng), distortion="none")
+    assert np.median(held_out(scene, model, 100, 0.5)) < 2.0  # 1.34 px
+    assert not any(w.startswith("residual ") for w in model.warnings)
