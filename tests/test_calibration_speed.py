@@ -24,7 +24,7 @@ def _count_solves(monkeypatch) -> list:
 def joint_data():
     scene = make_scene("rx90", n_markers=5)
     trials = make_trials(scene, n_positions=9, sigma=0.1, rng=np.random.default_rng(3), truth=False)
-    cams, pts, out = cal._frame(trials, 3.0)
+    cams, pts, out, _ = cal._frame(trials, 3.0)
     pts[out] = np.nan
     obs = cal._obs(trials)
     Q = trials.infer_reference_q()
