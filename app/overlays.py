@@ -99,7 +99,9 @@ class OverlayBuilder:
                     return [[], []], 1.0
                 self._cov = (st.model, frame.q.copy(), C)
             lenses = lenses_of(st.model)
-            if lenses is not None:  # the pinhole predictions' covariance as the cameras measure it
+            if lenses is not None and getattr(u, "lens", None) is None:
+                # An uncertainty without the lens (older model files): the pinhole predictions'
+                # covariance carried to the images as the cameras measure them.
                 J = np.stack([lens.distort_jacobian(lens.undistort(frame.predictions[c]))
                               for c, lens in enumerate(lenses.lenses)])  # (2, M, 2, 2)
                 J[~np.isfinite(J).all(axis=(-1, -2))] = np.eye(2)  # markers not predicted

@@ -466,10 +466,14 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     out.per_joint_rms_px = [_rms(err[trials.joint == i], used[trials.joint == i]) for i in range(trials.n_joints)]
     for jr, v in zip(out.joints, out.per_joint_rms_px):
         jr.rms_free_px = v
-    if out.uncertainty is not None:
-        # The covariance is the pinhole fit's: the lens parameters' own uncertainty is not in it.
-        out.warnings.append("uncertainty: from the pinhole fit; the lens parameters' own "
-                            "uncertainty is not included")
+    # The final lens chain's covariance (docs/method.md §11): λ (and the centres, when estimated)
+    # are parameters of it like the operators, markers and right camera.
+    out.warnings = [w for w in out.warnings if not w.startswith("no uncertainty estimate")]
+    try:
+        out.uncertainty = fit_uncertainty(chain, trials.infer_reference_q())
+    except Exception as exc:  # an optional extra: it must never cost the user the fit itself
+        out.uncertainty = None
+        out.warnings.append(f"no uncertainty estimate: {type(exc).__name__}: {exc}")
     base = camera.LensPair.pinhole(trials.image_size)
     out.distortion = camera.LensPair(*(camera.Lens(float(lam), np.array(e, float), b.scale)
                                        for lam, e, b in zip(chain.lens, chain.lens_centre, base.lenses))).to_json()

@@ -714,7 +714,10 @@ def model_to_json(m: ProjectiveModel) -> dict:
 def _uncertainty_to_json(u: Any) -> dict:
     """The fit's covariance block (optional field ``uncertainty``, see projkin.uncertainty)."""
     out = {"parameters": "chart coordinates per operator at reference_q (10 revolute, 6 prismatic), "
-                         "3 per marker, 7 of the right camera",
+                         "3 per marker, 7 of the right camera"
+                         + ("" if u.lens is None else ", then the lens: " + (
+                             "the centres (left u, v, right u, v) and " if u.free_lens_centre else "")
+                            + "lambda (left, right)"),
            "joint_types": [str(t) for t in u.joint_types],
            "sigma_px": float(u.sigma_px), "n_residuals": int(u.n_residuals),
            "effective_parameters": float(u.effective_parameters), "gauge_dims": int(u.gauge_dims)}
@@ -723,7 +726,28 @@ def _uncertainty_to_json(u: Any) -> dict:
         a = getattr(u, name)
         out[name] = None if a is None else np.asarray(a, dtype=float).tolist()
     out["operator_basis"] = [np.asarray(b, dtype=float).tolist() for b in u.operator_basis]  # dof_i × 4 × 4
+    if u.lens is not None:  # optional: without it the covariance is the pinhole cameras'
+        out["lens"] = {"lambda": [float(v) for v in u.lens], "centre": np.asarray(u.lens_centre, float).tolist(),
+                       "scale": float(u.lens_scale), "centre_free": bool(u.free_lens_centre)}
     return out
+
+
+def _uncertainty_lens(x: Any, where: _Where) -> dict:
+    """The optional ``lens`` of an uncertainty block: the linearisation point of its lens
+    parameters (ModelUncertainty's lens fields; {} when absent: pinhole cameras)."""
+    if x is None:
+        return {}
+    x = _object(x, where, "a lens object (lambda, centre, scale, centre_free)")
+    free = x.get("centre_free", False)
+    if not isinstance(free, bool):
+        raise where.key("centre_free").error(f"expected true or false, got {_show(free)}")
+    try:
+        lam = np.asarray(_require(x, "lambda", where, "[left, right]"), dtype=float)
+        centre = np.asarray(_require(x, "centre", where, "[[u, v], [u, v]]"), dtype=float)
+    except (TypeError, ValueError):
+        raise where.error("lambda and centre: expected lists of numbers") from None
+    return {"lens": lam, "lens_centre": centre, "free_lens_centre": free,
+            "lens_scale": _number(_require(x, "scale", where, "R in pixels"), where.key("scale"))}
 
 
 def _uncertainty(x: Any, where: _Where) -> Any:
@@ -757,7 +781,8 @@ def _uncertainty(x: Any, where: _Where) -> Any:
         effective_parameters=_number(x.get("effective_parameters", 0.0), where.key("effective_parameters")),
         gauge_dims=_integer(x.get("gauge_dims", 0), where.key("gauge_dims"), 0, None, "a count"),
         joint_types=None if x.get("joint_types") is None else parse_joint_types(
-            x["joint_types"], where.key("joint_types"), len(arrays["operators"])))
+            x["joint_types"], where.key("joint_types"), len(arrays["operators"])),
+        **_uncertainty_lens(x.get("lens"), where.key("lens")))
     try:
         u.check()
     except (ValueError, IndexError) as e:

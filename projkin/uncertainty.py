@@ -8,9 +8,13 @@ tangent space and σ̂² = Σ r² / (observations − effective parameters),
 and a predicted marker image m(q) has covariance J_m Σ J_mᵀ (2×2 per marker and camera),
 J_m = ∂m/∂(parameters) at q. Parameters: the chart coordinates of every operator at the reference
 configuration (its joint kind's chart, projkin.joints: 10 for a revolute joint, 6 for a prismatic
-one, docs/method.md §3 and §9), 3 per marker, and the right camera's 7 epipolar coordinates. The left camera and
-the rest of the right one fix the projective gauge, as in the bundle; any direction the data and
-prior still leave free is removed by the pseudo-inverse (a relative eigenvalue cut-off).
+one, docs/method.md §3 and §9), 3 per marker, and the right camera's 7 epipolar coordinates;
+with a lens model (docs/method.md §10) also the centres of distortion (2 per camera, when
+`calibrate` estimated them) and the division parameters λ (one per camera), last. The left camera
+and the rest of the right one fix the projective gauge, as in the bundle; any direction the data
+and prior still leave free is removed by the pseudo-inverse (a relative eigenvalue cut-off). With
+a lens, a prediction is the measured (distorted) image of the pinhole prediction: J_m carries the
+lens's derivative, and λ (and the centres) their own columns.
 
 The rigidity prior's rows (bundle.ChainProblem) enter JᵀJ: the truth satisfies the prior exactly,
 so it is a constraint, not a measurement (at its default weight it pins the directions it
@@ -54,6 +58,10 @@ class ModelUncertainty:
         effective_parameters: trace of the data's hat matrix.
         gauge_dims: directions removed by the pseudo-inverse.
         joint_types: "revolute" / "prismatic" per joint (None: read off the operators).
+        lens: (2,) division parameters λ (left, right) when the model has a lens: then the last
+            2 parameters (None: pinhole cameras, or a lens whose uncertainty was not kept).
+        lens_centre: (2, 2) centres of distortion (camera, uv), px; lens_scale: R, px.
+        free_lens_centre: the centres are parameters too (4, before the two λ).
     """
 
     reference_q: np.ndarray
@@ -69,11 +77,34 @@ class ModelUncertainty:
     effective_parameters: float
     gauge_dims: int = 0
     joint_types: list[str] | None = None
+    lens: np.ndarray | None = None
+    lens_centre: np.ndarray | None = None
+    lens_scale: float = 1.0
+    free_lens_centre: bool = False
 
     def __post_init__(self):
         if self.joint_types is None and np.ndim(self.operators) == 3:
             self.joint_types = infer_joint_types(self.operators)
         self.operator_basis = [np.asarray(b, dtype=float) for b in self.operator_basis]
+        if self.lens is not None:
+            self.lens = np.asarray(self.lens, dtype=float)
+            self.lens_centre = np.asarray(self.lens_centre, dtype=float)
+        elif self.free_lens_centre:
+            raise ValueError("uncertainty.free_lens_centre: needs the lens parameters (lens)")
+
+    @property
+    def n_lens(self) -> int:
+        """Lens parameters at the end of the parameter vector (0, 2, or 6 with the centres)."""
+        return 0 if self.lens is None else 6 if self.free_lens_centre else 2
+
+    def lenses(self):
+        """The `camera.LensPair` of the linearisation point (None: pinhole cameras)."""
+        from .camera import Lens, LensPair
+
+        if self.lens is None:
+            return None
+        return LensPair(*(Lens(float(lam), np.asarray(e, float), float(self.lens_scale))
+                          for lam, e in zip(self.lens, self.lens_centre)))
 
     @property
     def n_joints(self) -> int:
@@ -96,7 +127,7 @@ class ModelUncertainty:
 
     @property
     def n_params(self) -> int:
-        return sum(self.dofs) + 3 * self.n_markers + (0 if self.camera_basis is None else 7)
+        return sum(self.dofs) + 3 * self.n_markers + (0 if self.camera_basis is None else 7) + self.n_lens
 
     def check(self) -> None:
         """Raise ValueError if the arrays do not fit together."""
@@ -114,6 +145,11 @@ class ModelUncertainty:
             shapes[f"operator_basis[{i}]"] = (b, (d, 4, 4))
         if self.camera_basis is not None:
             shapes["camera_basis"] = (self.camera_basis, (7, 3, 4))
+        if self.lens is not None:
+            shapes["lens.lambda"] = (self.lens, (2,))
+            shapes["lens.centre"] = (self.lens_centre, (2, 2))
+            if not (np.isfinite(self.lens_scale) and self.lens_scale > 0):
+                raise ValueError(f"uncertainty.lens.scale: expected a positive number, got {self.lens_scale!r}")
         for name, (a, shape) in shapes.items():
             if np.shape(a) != shape:
                 raise ValueError(f"uncertainty.{name}: expected shape {shape}, got {np.shape(a)}")
@@ -159,15 +195,21 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
         raise ValueError(f"fit_uncertainty: {n_res} residuals cannot estimate the noise of "
                          f"{p_eff:.1f} effective parameters")
     sigma2 = float(r[:nd] @ r[:nd]) / dof
-    P = chain.n_params - nq
-    cov = sigma2 * A_inv[:P, :P]  # the quadric marginalised out
+    # The quadric's 9 coordinates sit between the camera's and the lens's: marginalised out.
+    quad = np.arange(chain.quadric_offset, chain.quadric_offset + nq)
+    keep = np.setdiff1d(np.arange(chain.n_params), quad)
+    cov = sigma2 * A_inv[np.ix_(keep, keep)]
     Jp = J[nd:]
     Ap = Jp.T @ Jp
+    prior = Ap[np.ix_(keep, keep)]
     if nq:  # Schur complement: the prior's information on the other parameters, Q* unknown
-        D_inv, _ = _pinv_psd(Ap[P:, P:])
-        Ap = Ap[:P, :P] - Ap[:P, P:] @ D_inv @ Ap[P:, :P]
-    prior = 0.5 * (Ap + Ap.T)
+        D_inv, _ = _pinv_psd(Ap[np.ix_(quad, quad)])
+        prior = prior - Ap[np.ix_(keep, quad)] @ D_inv @ Ap[np.ix_(quad, keep)]
+    prior = 0.5 * (prior + prior.T)
     n = len(chain.operators)
+    lens = None if chain.lens is None else dict(
+        lens=np.array(chain.lens, float), lens_centre=np.array(chain.lens_centre, float),
+        lens_scale=float(chain.lens_scale), free_lens_centre=bool(chain.free_lens_centre))
     return ModelUncertainty(
         reference_q=np.asarray(reference_q, dtype=float).copy(),
         operators=chain.operators.copy(), markers=chain.markers.copy(),
@@ -176,7 +218,7 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
         camera_basis=chain.camera_basis.copy() if chain.free_camera else None,
         covariance=0.5 * (cov + cov.T), prior_information=prior, sigma_px=float(np.sqrt(sigma2)),
         n_residuals=n_res, effective_parameters=p_eff, gauge_dims=gauge,
-        joint_types=list(chain.joint_types))
+        joint_types=list(chain.joint_types), **(lens or {}))
 
 
 def _problem_at(u: ModelUncertainty, q: np.ndarray) -> ChainProblem:
@@ -206,7 +248,35 @@ def prediction_jacobian(u: ModelUncertainty, q: np.ndarray) -> tuple[np.ndarray,
     prob = _problem_at(u, q)
     r, J = prob.evaluate(prob.x0())
     K, M = len(q), u.n_markers
-    return r.reshape(K, 2, M, 2), J.reshape(K, 2, M, 2, -1)
+    uv, J = r.reshape(K, 2, M, 2), J.reshape(K, 2, M, 2, -1)
+    pair = u.lenses()
+    if pair is None:
+        return uv, J
+    return _through_lens(pair, uv, J, u.free_lens_centre)
+
+
+def _through_lens(pair, uv: np.ndarray, J: np.ndarray, free_centre: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole predictions uv (K, 2, M, 2) and their Jacobian J (K, 2, M, 2, P₀) carried to the
+    measured images: x = e + (p − e) g(ρ²), g = 2 / (1 + s), s = √(1 − 4 λ ρ²), ρ = |p − e| / R
+    (`camera.Lens.distort`). Columns: D J for the pinhole parameters (D = ∂x/∂p), then the
+    centres' I − D (when free), then λ's (p − e) ∂g/∂λ = (p − e) 4 ρ² / (s (1 + s)²)."""
+    K, _, M, _, P0 = J.shape
+    n_extra = 6 if free_centre else 2
+    x = np.empty_like(uv)
+    Jx = np.zeros((K, 2, M, 2, P0 + n_extra))
+    for c, lens in enumerate(pair.lenses):
+        p = uv[:, c]
+        D = lens.distort_jacobian(p)  # (K, M, 2, 2)
+        x[:, c] = lens.distort(p)
+        Jx[:, c, :, :, :P0] = D @ J[:, c]
+        d = (p - lens.centre) / lens.scale
+        rho2 = np.sum(d * d, axis=-1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.sqrt(1.0 - 4.0 * lens.lam * rho2)
+            Jx[:, c, :, :, P0 + n_extra - 2 + c] = (p - lens.centre) * 4.0 * rho2 / (s * (1.0 + s) ** 2)
+        if free_centre:
+            Jx[:, c, :, :, P0 + 2 * c: P0 + 2 * c + 2] = np.eye(2) - D
+    return x, Jx
 
 
 def prediction_covariance(u: ModelUncertainty, q: np.ndarray, covariance: np.ndarray | None = None
@@ -313,11 +383,20 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
     for s, m, c in model.outliers:
         if s < len(weights):
             weights[s, c, m] = 0.0
+    from .camera import Lens, lenses_of
+
+    pair = lenses_of(model)
+    lens = {}
+    if pair is not None:  # the lens parameters at the model's values, the centres free if estimated
+        image = Lens.for_image(model.image_size)
+        lens = dict(lens=np.array([l.lam for l in pair.lenses]),
+                    lens_centre=np.stack([l.centre for l in pair.lenses]), lens_scale=pair.left.scale,
+                    free_lens_centre=any(np.max(np.abs(l.centre - image.centre)) > 1e-9 for l in pair.lenses))
     chain = ChainProblem(t=trials.q - Q, obs=obs, cameras=model.cameras, operators=ops_Q,
                          markers=M_Q, free_joints=list(range(model.n_joints)), free_markers=True,
                          weights=weights, rigidity=rigidity,
                          quadric=common_quadric(ops_Q, joint_types=types)[0] if rigidity > 0 else None,
-                         free_camera=True, joint_types=types)
+                         free_camera=True, joint_types=types, **lens)
     return fit_uncertainty(chain, Q)
 
 
@@ -358,11 +437,19 @@ def sample_models(model, n: int, rng: np.random.Generator) -> list:
         markers_Q = u.markers + np.c_[x[off: off + 3 * M].reshape(M, 3), np.zeros(M)]
         cams = u.cameras.copy()
         if u.camera_basis is not None:
-            cams[1] = cams[1] + np.tensordot(x[off + 3 * M:], u.camera_basis, axes=1)
+            cams[1] = cams[1] + np.tensordot(x[off + 3 * M: off + 3 * M + 7], u.camera_basis, axes=1)
         ops0 = operators_at_zero(ops_Q, u.reference_q, u.joint_types)
         markers0 = np.linalg.solve(forward(ops0, u.reference_q, u.joint_types), markers_Q.T).T
+        extra = {}
+        if u.lens is not None:  # λ (and the centres) drawn with the rest
+            from .camera import Lens, LensPair
+
+            tail = x[len(x) - u.n_lens:]
+            centres = u.lens_centre + (tail[:4].reshape(2, 2) if u.free_lens_centre else 0.0)
+            extra["distortion"] = LensPair(*(Lens(float(lam), e, u.lens_scale) for lam, e in
+                                             zip(u.lens + tail[-2:], centres))).to_json()
         out.append(dataclasses.replace(model, operators=ops0, markers=markers0, P_left=cams[0],
-                                       P_right=cams[1]))
+                                       P_right=cams[1], **extra))
     return out
 
 

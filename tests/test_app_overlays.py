@@ -16,6 +16,7 @@ from app.render import compose, fundamental_from_cameras
 from projkin.calibration import calibrate
 from projkin.camera import lenses_of
 from projkin.kinematics import predict
+from projkin.uncertainty import prediction_covariance
 from projkin.sim.trials import make_trials, random_configurations
 from projkin.targets import epipolar_lines_in_right
 
@@ -78,23 +79,36 @@ def test_overlays_of_a_lens_model_land_on_the_measured_markers(lens_lab: Lab):
         image = compose(st.frame.images[c], ov, scale=0.5)
         assert image.shape == (st.frame.images.shape[1] // 2, st.frame.images.shape[2] // 2, 3)
         assert image.any()  # the curves and markers were drawn
-    # Uncertainty ellipses: around the distorted predictions, their covariance carried through
-    # the lens (J C Jᵀ: barrel lenses shrink it off-centre).
+    # Uncertainty ellipses: around the distorted predictions, with the measured images'
+    # covariance (the lens's parameters and derivative included, projkin.uncertainty).
+    model = st.model
     builder = OverlayBuilder(lab)
     polys, k = builder.ellipses(3.0)
+    C = prediction_covariance(model.uncertainty, st.q[None])[0]
+    u = model.uncertainty
+    n = u.n_params - u.n_lens  # an uncertainty block without the lens (older model files) ...
+    old_u = replace(u, lens=None, lens_centre=None, free_lens_centre=False, covariance=u.covariance[:n, :n],
+                    prior_information=u.prior_information[:n, :n])
+    old_polys = OverlayBuilder(lab)
     base = OverlayBuilder(lab)
-    lab.state.model = replace(st.model, distortion=None)  # the same fit as pinhole cameras
     try:
+        lab.state.model = replace(model, uncertainty=old_u)
+        old_polys, old_k = old_polys.ellipses(3.0)
+        lab.state.model = replace(model, distortion=None, uncertainty=old_u)  # ... and pinhole cameras
         pin_polys, pin_k = base.ellipses(3.0)
     finally:
-        lab.state.model = builder._ellipse_model
+        lab.state.model = model
     for c in range(2):
         assert len(polys[c]) == det.shape[1]
         for m, poly in enumerate(polys[c]):
             assert np.linalg.norm(poly[:-1].mean(axis=0) - st.frame.predictions[c, m]) < 1e-6
-            size = np.ptp(poly, axis=0).max() / k
+            # The ellipse's extent is √C's largest axis extent: its bounding box in each direction.
+            assert np.isclose(np.ptp(poly, axis=0).max() / k, 2 * 3.0 * np.sqrt(np.diag(C[c, m])).max(), rtol=0.02)
+            # Without the lens block the overlay carries the pinhole covariance through the lens
+            # itself (J C Jᵀ: barrel lenses shrink it off-centre).
+            old_size = np.ptp(old_polys[c][m], axis=0).max() / old_k
             pin_size = np.ptp(pin_polys[c][m], axis=0).max() / pin_k
-            assert 0.9 < size / pin_size < 0.995  # barrel: 2-4 % smaller here, never the same
+            assert 0.9 < old_size / pin_size < 0.995  # barrel: 2-4 % smaller here, never the same
 
 
 def test_hand_pick_guides_of_a_lens_model_pass_through_the_right_markers(lens_lab: Lab):

@@ -14,7 +14,7 @@ import pytest
 
 from projkin import io as pio
 from projkin.calibration import calibrate
-from projkin.kinematics import predict
+from projkin.kinematics import predict, predict_images
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
 from projkin.uncertainty import (nees, predicted_error, prediction_covariance, typical_configurations, typical_error,
@@ -279,3 +279,137 @@ def test_report_shows_the_metric_standard_deviations(tmp_path):
     assert r.returncode == 0 and "Standard deviations" not in r.stdout
     r = run("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 1)
     assert r.returncode == 2 and r.stderr.startswith("error: --std")
+
+
+# A lens (OpenCV polynomial k1 = −0.2, made by the simulator, not the division model that is fitted).
+LENS_SCENES = [("rx90", 0, False), ("ur5", 2, True)]
+LENS_DRAWS = 8
+
+
+@lru_cache(maxsize=None)
+def lens_fits(robot: str, seed: int, random_rig: bool):
+    """The scene with k1 = −0.2 and LENS_DRAWS fits of independent noise draws (σ = 0.1 px)."""
+    scene = make_scene(robot, rng=np.random.default_rng(seed), random_rig=random_rig)
+    scene.rig.k1 = (-0.2, -0.2)
+    models = [calibrate(make_trials(scene, sigma=0.1, rng=np.random.default_rng([seed, 100 + d])))
+              for d in range(LENS_DRAWS)]
+    return scene, models
+
+
+def test_lens_parameters_are_in_the_covariance_and_match_the_scatter_of_refits():
+    from projkin.uncertainty import prediction_jacobian
+
+    for robot, seed, random_rig in LENS_SCENES:
+        scene, models = lens_fits(robot, seed, random_rig)
+        q = random_configurations(scene, 40, max_offset=0.5, rng=np.random.default_rng(123))
+        truth = np.stack(observe_many(scene, q), axis=1)
+        preds, covs, lams, lam_se = [], [], [], []
+        for m in models:
+            u = m.uncertainty
+            assert m.distortion is not None and u is not None and u.lens is not None, m.warnings
+            assert not [w for w in m.warnings if w.startswith(("uncertainty", "no uncertainty"))], m.warnings
+            assert u.n_params == sum(u.dofs) + 3 * u.n_markers + 7 + u.n_lens and u.gauge_dims == 0
+            assert np.allclose(u.lens, [m.distortion[c]["lambda"] for c in ("left", "right")])
+            uv, _ = prediction_jacobian(u, q)  # measured (distorted) images, as predict gives them
+            assert np.allclose(uv, np.stack(predict_images(m, q), axis=1), atol=1e-9, equal_nan=True)
+            preds.append(uv)
+            covs.append(prediction_covariance(u, q))
+            lams.append(u.lens)
+            lam_se.append(np.sqrt(np.diag(u.covariance)[-2:]))
+        preds, covs = np.array(preds), np.array(covs)
+        # λ's standard error against the scatter of λ over the refits (8 draws: the sample std
+        # is within ±40 % of the truth with probability ≈ 0.95); measured ratios 0.9-1.1.
+        ratio = np.mean(lam_se, axis=0) / np.std(lams, axis=0, ddof=1)
+        assert np.all((0.6 < ratio) & (ratio < 1.6)), (robot, ratio)
+        # NEES of the predictions against the noise-free truth and against the refits' scatter
+        # about their mean (χ², 2 dof: mean 2; measured 1.8-2.0 on both scenes).
+        z_truth = nees(preds - truth, covs)
+        z_scatter = nees(preds - preds.mean(axis=0), covs) * LENS_DRAWS / (LENS_DRAWS - 1)
+        assert 1.2 < np.nanmean(z_truth) < 3.2, (robot, np.nanmean(z_truth))
+        assert 1.2 < np.nanmean(z_scatter) < 3.2, (robot, np.nanmean(z_scatter))
+
+
+def test_lens_jacobian_columns_are_the_derivatives_of_the_distorted_predictions():
+    import dataclasses
+
+    from projkin.uncertainty import prediction_jacobian
+
+    scene, models = lens_fits(*LENS_SCENES[1])
+    m = models[0]
+    q = random_configurations(scene, 5, max_offset=0.5, rng=np.random.default_rng(1))
+    _, J = prediction_jacobian(m.uncertainty, q)
+    base = np.stack(predict_images(m, q), axis=1)
+    for c, cam in enumerate(("left", "right")):
+        h = 1e-6
+        d = {**m.distortion, cam: {**m.distortion[cam], "lambda": m.distortion[cam]["lambda"] + h}}
+        fd = (np.stack(predict_images(dataclasses.replace(m, distortion=d), q), axis=1) - base) / h
+        col = J[..., m.uncertainty.n_params - 2 + c]
+        assert np.allclose(fd, col, atol=1e-4 * np.abs(col).max()), cam
+        assert np.abs(col[:, 1 - c]).max() == 0  # λ of one camera does not move the other's image
+    # With the centres free (as calibrate estimates them when the data determine them): their
+    # columns against finite differences too, at the same linearisation point.
+    u = dataclasses.replace(m.uncertainty, free_lens_centre=True,
+                            covariance=np.zeros((m.uncertainty.n_params + 4,) * 2),
+                            prior_information=np.zeros((m.uncertainty.n_params + 4,) * 2))
+    u.check()
+    _, Jc = prediction_jacobian(u, q)
+    for k in range(4):
+        c, a = divmod(k, 2)
+        cam = ("left", "right")[c]
+        centre = list(m.distortion[cam]["centre"])
+        centre[a] += 1e-4
+        d = {**m.distortion, cam: {**m.distortion[cam], "centre": centre}}
+        fd = (np.stack(predict_images(dataclasses.replace(m, distortion=d), q), axis=1) - base) / 1e-4
+        assert np.allclose(fd, Jc[..., u.n_params - 6 + k], atol=1e-5), k
+
+
+def test_lens_uncertainty_file_and_from_trials_and_pinhole_unchanged(tmp_path):
+    from projkin.bundle import ChainProblem
+    from projkin.uncertainty import _pinv_psd
+
+    scene, models = lens_fits(*LENS_SCENES[0])
+    model = models[0]
+    q = model.reference_q[None] + np.linspace(-0.4, 0.4, 6)[:, None] * np.ones(6)
+    pio.save_model(model, tmp_path / "m.json")
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["uncertainty"]["lens"]["centre_free"] is False and len(doc["uncertainty"]["lens"]["lambda"]) == 2
+    back = pio.load_model(tmp_path / "m.json")
+    assert np.allclose(prediction_covariance(back.uncertainty, q), prediction_covariance(model.uncertainty, q),
+                       rtol=1e-12, atol=1e-15)
+    # Recomputed from the trials at the model (no refit): the same covariance, λ included.
+    trials = make_trials(scene, sigma=0.1, rng=np.random.default_rng([LENS_SCENES[0][1], 100]))
+    again = uncertainty_from_trials(pio.model_from_json({k: v for k, v in doc.items() if k != "uncertainty"}), trials)
+    assert again.lens is not None
+    assert np.allclose(prediction_covariance(again, q), prediction_covariance(model.uncertainty, q), rtol=1e-3)
+    # A block written before the lens was kept in it loads as the pinhole cameras' covariance.
+    old = json.loads(json.dumps(doc))
+    del old["uncertainty"]["lens"]
+    n_old = model.uncertainty.n_params - 2
+    for k in ("covariance", "prior_information"):
+        old["uncertainty"][k] = np.asarray(old["uncertainty"][k])[:n_old, :n_old].tolist()
+    u_old = pio.model_from_json(old).uncertainty
+    assert u_old.lens is None and u_old.n_params == n_old
+    bad = json.loads(json.dumps(doc))
+    bad["uncertainty"]["lens"]["lambda"] = [0.1]
+    with pytest.raises(ValueError, match=r"uncertainty: lens\.lambda: expected shape"):
+        pio.model_from_json(bad, "m.json")
+    # The CLI's covariances are the measured images' (the lens's share included).
+    (tmp_path / "qs.json").write_text(json.dumps({"q": q.tolist()}))
+    r = run("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
+    assert r.returncode == 0, r.stderr
+    assert np.allclose(np.asarray(json.loads(r.stdout)["left_cov"], float), prediction_covariance(model.uncertainty, q)[:, 0])
+    # A pinhole model: no lens block, and the covariance is σ̂² (JᵀJ)⁺ of the final chain with the
+    # quadric marginalised (its coordinates last), as before the lens joined.
+    _, trials_p, pin = fitted("rx90", 0, False, 0.1)
+    u = pin.uncertainty
+    assert pin.distortion is None and u.lens is None and u.n_params == sum(u.dofs) + 3 * u.n_markers + 7
+    chain = ChainProblem(t=trials_p.q - u.reference_q, obs=np.stack([trials_p.left, trials_p.right], 1),
+                         cameras=u.cameras, operators=u.operators, markers=u.markers, free_joints=list(range(6)),
+                         free_markers=True, rigidity=1000.0, free_camera=True,
+                         charts=({i: u.operator_basis[i] for i in range(6)}, u.camera_basis))
+    for s, mk, c in pin.outliers:
+        chain.weights[s, c, mk] = 0.0
+    _, J = chain.evaluate(chain.x0())
+    A_inv, _ = _pinv_psd(J.T @ J)
+    assert np.allclose(u.covariance, u.sigma_px**2 * A_inv[:u.n_params, :u.n_params], rtol=1e-6,
+                       atol=1e-9 * np.abs(u.covariance).max())
