@@ -573,9 +573,12 @@ class LensEvidence:
                 else "lens: not determined by these trials")
         return (f"{head}: fitted with pinhole cameras; the trial markers reach {reach} of the way to the "
                 f"image corners (left / right), and a lens that shifts the corners by up to "
-                f"{' / '.join(f'{b:.0f}' for b in bend)} px could pass unseen — trial motions that reach "
-                "further out (wider joint spans, more of the image) tell; `--distortion division` fits "
-                "the lens anyway (at a cost in accuracy when the lenses are pinhole)")
+                f"{' / '.join(f'{b:.0f}' for b in bend)} px could pass unseen — to tell, record trial "
+                "motions that reach further out: `projkin plan MODEL.json --joint-limits LIMITS.json -o "
+                "PLAN.json` plans them from this model (each joint over the widest span that keeps the "
+                "markers in view, toward the image corners, the lens weighed), then calibrate those trials; "
+                "`--distortion division` fits the lens anyway (at a cost in accuracy when the lenses are "
+                "pinhole)")
 
 
 # The lens centres are estimated when the statistic of their 4 coordinates passes χ²(4) at

@@ -387,7 +387,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
         model = dataclasses.replace(model, uncertainty=model_uncertainty(model, args.model, args.trials))
     plan_module = _module("projkin.plan")
     config = plan_module.PlanConfig(positions=args.positions, margin_px=args.margin_px,
-                                    region_offset=args.region, criterion=args.criterion)
+                                    region_offset=args.region, criterion=args.criterion,
+                                    distortion=args.distortion)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
@@ -891,6 +892,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--criterion", choices=("A", "D"), default="A",
                     help="A: least mean variance of the predicted images (default); D: least mean "
                          "log-determinant of their 2x2 covariances (every point's relative gain alike)")
+    pl.add_argument("--distortion", choices=("auto", "none"), default="auto",
+                    help="the lens model of the next calibrate: auto (default; both cameras' lens parameters "
+                         "are weighed too, at 0 when the model has no lens) or none (pinhole cameras)")
     pl.add_argument("--trials", metavar="TRIALS.json", default=None,
                     help="the model's trial data, to compute its uncertainty (for a model file without it)")
     pl.add_argument("-o", "--output", metavar="PLAN.json", required=True, help="plan file to write (- for stdout)")

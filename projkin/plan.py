@@ -17,6 +17,12 @@ margin, the marker plate not turned edge-on or away from a camera, connected to 
 keep a minimum spacing (clustered positions make the per-joint initialisation fragile), and are
 chosen by coordinate exchange from the uniform design. They are written in recording order: per
 joint, from the end nearer the reference to the other end.
+
+The lens (docs/method.md §10): the next `calibrate` fits one division parameter λ per camera when
+the data determine it, and λ's estimation variance is part of the next fit's prediction error. So
+λ is a parameter of the design too (``PlanConfig.distortion = "auto"``): at the model's λ when the
+first model kept a lens, else at λ = 0 — a first trial too short to see a lens is exactly the case
+where the planned positions must determine it, which takes markers toward the image corners.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from .uncertainty import ModelUncertainty, prediction_jacobian
 
 FORMAT_PLAN = "projkin-plan/1"
 CRITERIA = ("A", "D")
+DISTORTION_MODES = ("auto", "none")
 
 
 @dataclass
@@ -53,6 +60,9 @@ class PlanConfig:
         scan_step: radians between the feasibility checks along each joint.
         criterion: "A" (mean trace of the prediction covariance) or "D" (mean log-determinant
             of its 2×2 blocks).
+        distortion: the lens model of the next fit: "auto" (calibrate's default: λ of both
+            cameras are design parameters, at λ = 0 when the model has no lens), or "none"
+            (`calibrate --distortion none`: pinhole cameras, the model's λ held fixed).
     """
 
     positions: int = 9
@@ -65,10 +75,13 @@ class PlanConfig:
     rounds: int = 4
     scan_step: float = 0.01
     criterion: str = "A"
+    distortion: str = "auto"
 
     def check(self) -> None:
         if self.criterion not in CRITERIA:
             raise ValueError(f"criterion: expected one of {', '.join(CRITERIA)}, got {self.criterion!r}")
+        if self.distortion not in DISTORTION_MODES:
+            raise ValueError(f"distortion: expected one of {', '.join(DISTORTION_MODES)}, got {self.distortion!r}")
         if int(self.positions) != self.positions or self.positions < 3:
             raise ValueError(f"positions: expected an integer >= 3, got {self.positions!r}")
         for name in ("margin_px", "min_plate_area", "min_spacing", "scan_step"):
@@ -207,6 +220,35 @@ def _region(model: ProjectiveModel, intervals: np.ndarray, size: int, config: Pl
     return q[ok][:size] if ok.any() else Q[None]
 
 
+def design_uncertainty(model: ProjectiveModel, distortion: str = "auto") -> ModelUncertainty:
+    """The model's uncertainty with the parameters the next fit estimates (`PlanConfig.distortion`).
+
+    "auto" on a model without a lens in its uncertainty: λ = 0 of both cameras (at the image centre,
+    R the half-diagonal) appended as parameters without information of their own (the model's
+    covariance is 0 there: it held λ at 0); their information comes from the planned samples.
+    "none": the lens parameters dropped (held at the model's values, the marginal covariance of
+    the rest).
+    """
+    from dataclasses import replace
+
+    from .camera import Lens
+
+    u = model.uncertainty
+    if distortion == "none" and u.lens is not None:
+        n = u.n_params - u.n_lens
+        return replace(u, lens=None, lens_centre=None, free_lens_centre=False, covariance=u.covariance[:n, :n],
+                       prior_information=u.prior_information[:n, :n])
+    if distortion == "auto" and u.lens is None:
+        image = Lens.for_image(model.image_size)
+        P = u.n_params + 2
+        pad = np.zeros((P, P))
+        cov, prior = pad.copy(), pad.copy()
+        cov[:-2, :-2], prior[:-2, :-2] = u.covariance, u.prior_information
+        return replace(u, lens=np.zeros(2), lens_centre=np.stack([image.centre, image.centre]),
+                       lens_scale=image.scale, covariance=cov, prior_information=prior)
+    return u
+
+
 def _sample_rows(u: ModelUncertainty, q: np.ndarray) -> np.ndarray:
     """(K, R, P) Jacobian rows of the predicted images (2 cameras × M markers × uv) at q."""
     _, J = prediction_jacobian(u, q)
@@ -294,9 +336,9 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
     config = PlanConfig() if config is None else config
     config.check()
     rng = np.random.default_rng(0) if rng is None else rng
-    u = model.uncertainty
-    if u is None:
+    if model.uncertainty is None:
         raise ValueError("the model has no uncertainty block; calibrate again (or give its trials)")
+    u = design_uncertainty(model, config.distortion)
     if model.reference_q is None:
         raise ValueError("the model has no reference_q (the configuration its trial motions started from)")
     n = model.n_joints
@@ -311,6 +353,9 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
     Q = np.asarray(model.reference_q, dtype=float)
     intervals = feasible_intervals(model, lower, upper, config)
     notes = []
+    if u.lens is not None and model.uncertainty.lens is None:
+        notes.append("the model has no lens: planned with both cameras' lens parameters free at λ = 0 "
+                     "(positions that also determine a lens; `--distortion none` plans for pinhole cameras)")
     width = intervals[:, 1] - intervals[:, 0]
     for i in np.flatnonzero(width < 0.2):
         notes.append(f"joint {i}: only {width[i]:.3g} of travel keeps every marker in view; its operator "

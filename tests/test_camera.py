@@ -132,6 +132,7 @@ def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
     said = [w for w in narrow.warnings if w.startswith("lens: not determined")]
     assert narrow.distortion is None and len(said) == 1, narrow.warnings
     assert "reach" in said[0] and "could pass unseen" in said[0] and "--distortion division" in said[0]
+    assert "`projkin plan MODEL.json --joint-limits" in said[0]  # what to do about it
     _, _, wide = _case(0.0, "auto")  # ±0.6 rad: the lens test has the power it needs
     assert not any(w.startswith("lens:") for w in wide.warnings), wide.warnings
     # Known answers: √7.29 · se (the barrel test's 1 % level, uncorrelated λ), corner shifts in

@@ -106,6 +106,8 @@ def test_plan_refuses_bad_input():
         plan_trials(model, lo, hi, PlanConfig(positions=2))
     with pytest.raises(ValueError, match="criterion: expected one of A, D"):
         plan_trials(model, lo, hi, PlanConfig(criterion="E"))
+    with pytest.raises(ValueError, match="distortion: expected one of auto, none"):
+        plan_trials(model, lo, hi, PlanConfig(distortion="division"))
     with pytest.raises(ValueError, match="reference configuration is outside"):
         plan_trials(model, model.reference_q + 0.1, hi)
     with pytest.raises(ValueError, match="lower limit must be finite and below"):
@@ -138,6 +140,13 @@ def test_plan_command(tmp_path):
     q, joint = plan_from_json(json.loads((tmp_path / "plan.json").read_text()), 6)
     assert np.bincount(joint).tolist() == [5] * 6
     assert np.allclose(q, planned("ur5", 2, True, 5).q)
+    assert "note: the model has no lens: planned with both cameras' lens parameters free" in r.stdout
+    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5, "--distortion", "none",
+            "-o", tmp_path / "plan_none.json")
+    assert r.returncode == 0 and "no lens" not in r.stdout, r.stderr
+    q_none, _ = plan_from_json(json.loads((tmp_path / "plan_none.json").read_text()), 6)
+    assert np.allclose(q_none, plan_trials(model, scene.robot.q_lower, scene.robot.q_upper,
+                                           PlanConfig(positions=5, distortion="none")).q)
     # Bad input: exit 2, one error line, the existing plan untouched.
     before = (tmp_path / "plan.json").read_text()
     r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 2, "-o", tmp_path / "plan.json")
@@ -154,3 +163,44 @@ def test_plan_command(tmp_path):
     assert r.returncode == 2 and "lower" in r.stderr
     r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "-o", tmp_path / "m.json")
     assert r.returncode == 2 and "refusing to overwrite" in r.stderr
+
+
+def lens_pipeline(k1):
+    """The pipeline a user runs on a rig whose short first trial cannot see the lens (z1, the
+    default rig of seed 2, benchmarks/lens_decision.py's generator): first trial → calibrate →
+    plan → the plan recorded → calibrate. Returns (scene, first model, plan, final model)."""
+    scene = make_scene("z1", rng=np.random.default_rng([2, 0, 7]), random_rig=False)
+    scene.rig.k1 = k1
+    first = make_trials(scene, span=0.3, n_positions=5, sigma=0.1, rng=np.random.default_rng([2, 0, 7, 1, 1]))
+    m0 = calibrate(first)
+    plan = plan_trials(m0, scene.robot.q_lower, scene.robot.q_upper)
+    left, right = observe_many(scene, plan.q, sigma=0.1, rng=np.random.default_rng([2, 0, 7, 1, 2]))
+    t = TrialData(image_size=tuple(scene.rig.image_size), q=plan.q, joint=plan.joint, left=left, right=right,
+                  reference_q=plan.reference_q)
+    return scene, m0, plan, calibrate(t)
+
+
+def test_planned_trials_determine_a_lens_the_first_trial_could_not():
+    from projkin.plan import design_uncertainty
+
+    scene, m0, plan, model = lens_pipeline((-0.2, -0.16))
+    # The first trial's markers stay near the image centre: no lens kept, and the model says so
+    # and what to do.
+    said = [w for w in m0.warnings if w.startswith("lens:")]
+    assert m0.distortion is None and said and "projkin plan" in said[0], m0.warnings
+    # The plan weighs λ of both cameras at 0 (the next calibrate fits a lens when the data show it).
+    u = design_uncertainty(m0)
+    assert u.lens is not None and np.all(u.lens == 0) and u.n_params == m0.uncertainty.n_params + 2
+    assert design_uncertainty(m0, "none") is m0.uncertainty
+    assert any("no lens: planned with both cameras' lens parameters" in n for n in plan.notes)
+    # The planned trials determine it: kept, its standard error a fraction of its size (the
+    # first trial's could not tell |λ| 0.05 from 0), and no lens warning.
+    assert model.distortion is not None and not [w for w in model.warnings if w.startswith("lens:")]
+    lam_se = np.sqrt(np.diag(model.uncertainty.covariance)[-2:])
+    assert np.all(lam_se < 0.2 * np.abs(model.uncertainty.lens)), (lam_se, model.uncertainty.lens)
+    # What the lens costs through this pipeline, against its pinhole twin through the same one:
+    # within the 1.5x floor (the default trials: 1.18x / 1.61x; measured here 1.00x / 1.20x).
+    scene0, _, _, twin = lens_pipeline((0.0, 0.0))
+    e, e0 = held_out_errors(scene, model), held_out_errors(scene0, twin)
+    e, e0 = e[np.isfinite(e)], e0[np.isfinite(e0)]
+    assert np.median(e) <= 1.5 * np.median(e0) and np.percentile(e, 95) <= 1.5 * np.percentile(e0, 95)
