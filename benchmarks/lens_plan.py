@@ -42,8 +42,9 @@ import tyro
 from projkin.calibration import calibrate
 from projkin.plan import PlanConfig, plan_trials
 from projkin.sim.scene import make_scene
-from projkin.sim.trials import held_out_errors, make_trials, observe_many
+from projkin.sim.trials import held_out_errors, make_trials, observe_many, random_configurations
 from projkin.trials import TrialData
+from projkin.uncertainty import predicted_error
 
 RESULTS = Path(__file__).resolve().parent / "results"
 K1 = (-0.2, -0.16)
@@ -89,8 +90,14 @@ def reach(trials: TrialData) -> float:
 def summary(scene, trials: TrialData, model, extra: dict | None = None) -> dict:
     med, p95 = held_out(scene, model)
     u = model.uncertainty
+    # The model's own expectation of its held-out error at the same configurations (its
+    # covariance, λ's share included): free of the one noise draw's luck that the measured
+    # error of a single fit carries.
+    q = random_configurations(scene, 100, max_offset=0.5, rng=np.random.default_rng(123))
+    predicted = predicted_error(model, q)["rms_px"] if u is not None else float("nan")
     lam_se = None if u is None or u.lens is None else np.sqrt(np.diag(u.covariance)[-2:]).tolist()
-    return {"median_px": med, "p95_px": p95, "reach": reach(trials), "samples": int(len(trials.q)),
+    return {"median_px": med, "p95_px": p95, "predicted_rms_px": predicted, "reach": reach(trials),
+            "samples": int(len(trials.q)),
             "lambda": None if model.distortion is None else [model.distortion[c]["lambda"] for c in ("left", "right")],
             "lambda_se": lam_se,
             "lens_warning": next((w.split(":")[1].strip() for w in model.warnings if w.startswith("lens:")), None),
@@ -116,7 +123,7 @@ def run_lens(name: str, scene_rng_seed: list[int], random_rig: bool, k1, sigma: 
         t = TrialData(image_size=tuple(scene.rig.image_size), q=plan.q, joint=plan.joint, left=left, right=right,
                       reference_q=plan.reference_q)
         out[variant] = summary(scene, t, calibrate(t), {"travel": plan.travel,
-                                                        "predicted_rms_px": plan.predicted_rms_px})
+                                                        "plan_predicted_rms_px": plan.predicted_rms_px})
     out["cpu_s"] = time.process_time() - t0
     return out
 
@@ -127,6 +134,7 @@ def run_rig(name: str, seed_key: list[int], random_rig: bool, label: str, sigma:
     row = {"robot": name, "rig": label, "draw": draw, "pinhole": pin, "lens": lens}
     for v in VARIANTS:
         row[f"ratio_{v}"] = [lens[v]["median_px"] / pin[v]["median_px"], lens[v]["p95_px"] / pin[v]["p95_px"]]
+        row[f"predicted_ratio_{v}"] = lens[v]["predicted_rms_px"] / pin[v]["predicted_rms_px"]
     # What planning with λ costs (or gains) the same data without a lens, and the lens rig.
     for twin in ("pinhole", "lens"):
         f = fits[(0.0, 0.0)] if twin == "pinhole" else fits[K1]
@@ -172,16 +180,20 @@ def write(rows: list[dict], args: Args, stem: str, elapsed: float) -> None:
              "is the default (lens on auto). Held-out: 100 configurations within ±0.5 rad, noise-free truth. "
              "Ratio = lens rig / pinhole twin under the same pipeline (median / p95; floor ≤ 1.5). reach: how far "
              "out the recorded markers reach, half-diagonals. λ (left) ± its standard error from the model's "
-             "covariance; — : no lens kept ((warned): the lens was called not determined).", "",
-             "| robot | rig | default ratio | planned ratio | no-λ ratio | reach default / planned / no λ (lens rig) "
+             "covariance; — : no lens kept ((warned): the lens was called not determined). pred.: the ratio of the "
+             "two final models' own predicted held-out RMS (`predicted_error` at the same configurations, from "
+             "each model's covariance, λ's share included): the expected cost of the lens, without the one noise "
+             "draw's luck of a measured ratio (a model that kept no lens on a lens rig does not know its own misfit: "
+             "there it is no guide).", "",
+             "| robot | rig | default ratio | planned ratio | planned pred. | no-λ ratio | reach default / planned / no λ (lens rig) "
              "| λ default | λ planned | pinhole twin: planned / no λ | pinhole twin: planned / default | "
              "lens rig: planned / default |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L = r["lens"]
         draw = f" d{r['draw']}" if args.draws > 1 else ""
         lines.append(f"| {r['robot']} | {r['rig']}{draw} | {pair(r['ratio_default'])} | **{pair(r['ratio_planned'])}** | "
-                     f"{pair(r['ratio_planned_no_lambda'])} | {L['default']['reach']:.2f} / {L['planned']['reach']:.2f} / "
+                     f"{r['predicted_ratio_planned']:.2f} | {pair(r['ratio_planned_no_lambda'])} | {L['default']['reach']:.2f} / {L['planned']['reach']:.2f} / "
                      f"{L['planned_no_lambda']['reach']:.2f} | {lam(L['default'])} | {lam(L['planned'])} | "
                      f"{pair(r['pinhole_planned_over_no_lambda'])} | {pair(r['pinhole_planned_over_default'])} | "
                      f"{pair(r['lens_planned_over_default'])} |")
@@ -190,8 +202,10 @@ def write(rows: list[dict], args: Args, stem: str, elapsed: float) -> None:
                      ("planned_no_lambda", "planned, λ not weighed")):
         ok = sum(max(r[f"ratio_{v}"]) <= FLOOR for r in rows)
         worst = max(rows, key=lambda r: max(r[f"ratio_{v}"]))
+        pred = np.array([r[f"predicted_ratio_{v}"] for r in rows])
         lines.append(f"- {label}: {ok} of {len(rows)} rigs within {FLOOR}× (median and p95); worst "
-                     f"{max(worst[f'ratio_{v}']):.2f}× ({worst['robot']} {worst['rig']})")
+                     f"{max(worst[f'ratio_{v}']):.2f}× ({worst['robot']} {worst['rig']}); predicted RMS ratio "
+                     f"{np.nanmin(pred):.2f}–{np.nanmax(pred):.2f}× (median {np.nanmedian(pred):.2f})")
     for twin in ("pinhole", "lens"):
         v = np.array([r[f"{twin}_planned_over_no_lambda"] for r in rows])
         g = np.exp(np.mean(np.log(v), axis=0))

@@ -318,11 +318,11 @@ def test_lens_parameters_are_in_the_covariance_and_match_the_scatter_of_refits()
             lam_se.append(np.sqrt(np.diag(u.covariance)[-2:]))
         preds, covs = np.array(preds), np.array(covs)
         # λ's standard error against the scatter of λ over the refits (8 draws: the sample std
-        # is within ±40 % of the truth with probability ≈ 0.95); measured ratios 0.9-1.1.
+        # is within ±40 % of the truth with probability ≈ 0.95); measured ratios 0.98-1.26.
         ratio = np.mean(lam_se, axis=0) / np.std(lams, axis=0, ddof=1)
         assert np.all((0.6 < ratio) & (ratio < 1.6)), (robot, ratio)
         # NEES of the predictions against the noise-free truth and against the refits' scatter
-        # about their mean (χ², 2 dof: mean 2; measured 1.8-2.0 on both scenes).
+        # about their mean (χ², 2 dof: mean 2; measured 1.71 / 1.59 on rx90, 1.92 / 1.89 on ur5).
         z_truth = nees(preds - truth, covs)
         z_scatter = nees(preds - preds.mean(axis=0), covs) * LENS_DRAWS / (LENS_DRAWS - 1)
         assert 1.2 < np.nanmean(z_truth) < 3.2, (robot, np.nanmean(z_truth))
