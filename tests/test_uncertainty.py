@@ -413,3 +413,27 @@ def test_lens_uncertainty_file_and_from_trials_and_pinhole_unchanged(tmp_path):
     A_inv, _ = _pinv_psd(J.T @ J)
     assert np.allclose(u.covariance, u.sigma_px**2 * A_inv[:u.n_params, :u.n_params], rtol=1e-6,
                        atol=1e-9 * np.abs(u.covariance).max())
+
+
+def test_lens_centres_estimated_by_calibrate_are_parameters_of_the_covariance():
+    # Principal points (OpenCV's centres of distortion) 100 px off the image centre, on a rig whose
+    # trials determine them (benchmarks/lens_decision.py --centre-offset 80).
+    scene = make_scene("kinova", rng=np.random.default_rng([2, 0, 7]), random_rig=False)
+    scene.rig.k1 = (-0.2, -0.16)
+    for K in (scene.rig.K_left, scene.rig.K_right):
+        K[:2, 2] += [80, -60]
+    trials = make_trials(scene, sigma=0.1, rng=np.random.default_rng([0, 5]))
+    model = calibrate(trials)
+    u = model.uncertainty
+    assert u is not None and u.free_lens_centre and u.n_lens == 6, model.warnings
+    w, h = scene.rig.image_size
+    truth_centre = np.array([(w - 1) / 2 + 80, (h - 1) / 2 - 60])
+    se = np.sqrt(np.diag(u.covariance)[-6:-2]).reshape(2, 2)
+    assert np.all(se > 1) and np.all(np.abs(u.lens_centre - truth_centre) < 4 * se + 10), (u.lens_centre, se)
+    q = random_configurations(scene, 50, max_offset=0.5, rng=np.random.default_rng(123))
+    truth = np.stack(observe_many(scene, q), axis=1)
+    z = nees(np.stack(predict_images(model, q), axis=1) - truth, prediction_covariance(u, q))
+    assert 0.5 < np.nanmean(z) < 5.0, np.nanmean(z)  # one fit (measured 2.4; 1.2-2.6 over 6 draws, mean 1.9)
+    again = uncertainty_from_trials(model, trials)  # the centres free again: they are off the image centre
+    assert again.free_lens_centre and np.allclose(prediction_covariance(again, q[:5]), prediction_covariance(u, q[:5]),
+                                                  rtol=1e-3)
