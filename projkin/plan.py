@@ -223,15 +223,16 @@ def _region(model: ProjectiveModel, intervals: np.ndarray, size: int, config: Pl
 def design_uncertainty(model: ProjectiveModel, distortion: str = "auto") -> ModelUncertainty:
     """The model's uncertainty with the parameters the next fit estimates (`PlanConfig.distortion`).
 
-    "auto" on a model without a lens in its uncertainty: λ = 0 of both cameras (at the image centre,
-    R the half-diagonal) appended as parameters without information of their own (the model's
-    covariance is 0 there: it held λ at 0); their information comes from the planned samples.
+    "auto" on a model without a lens in its uncertainty: λ of both cameras appended as parameters
+    without information of their own — at 0 (the image centre, R the half-diagonal) for pinhole
+    cameras, else at the model's lens (the model's covariance is 0 there: it held λ fixed); their
+    information comes from the planned samples.
     "none": the lens parameters dropped (held at the model's values, the marginal covariance of
     the rest).
     """
     from dataclasses import replace
 
-    from .camera import Lens
+    from .camera import LensPair, lenses_of
 
     u = model.uncertainty
     if distortion == "none" and u.lens is not None:
@@ -239,13 +240,15 @@ def design_uncertainty(model: ProjectiveModel, distortion: str = "auto") -> Mode
         return replace(u, lens=None, lens_centre=None, free_lens_centre=False, covariance=u.covariance[:n, :n],
                        prior_information=u.prior_information[:n, :n])
     if distortion == "auto" and u.lens is None:
-        image = Lens.for_image(model.image_size)
+        # At the model's own lens when it has one (a block written before the lens joined it).
+        pair = lenses_of(model) or LensPair.pinhole(model.image_size)
         P = u.n_params + 2
         pad = np.zeros((P, P))
         cov, prior = pad.copy(), pad.copy()
         cov[:-2, :-2], prior[:-2, :-2] = u.covariance, u.prior_information
-        return replace(u, lens=np.zeros(2), lens_centre=np.stack([image.centre, image.centre]),
-                       lens_scale=image.scale, covariance=cov, prior_information=prior)
+        return replace(u, lens=np.array([l.lam for l in pair.lenses]),
+                       lens_centre=np.stack([l.centre for l in pair.lenses]), lens_scale=pair.left.scale,
+                       covariance=cov, prior_information=prior)
     return u
 
 
@@ -353,7 +356,7 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
     Q = np.asarray(model.reference_q, dtype=float)
     intervals = feasible_intervals(model, lower, upper, config)
     notes = []
-    if u.lens is not None and model.uncertainty.lens is None:
+    if u.lens is not None and model.uncertainty.lens is None and model.distortion is None:
         notes.append("the model has no lens: planned with both cameras' lens parameters free at λ = 0 "
                      "(positions that also determine a lens; `--distortion none` plans for pinhole cameras)")
     width = intervals[:, 1] - intervals[:, 0]

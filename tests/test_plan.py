@@ -198,6 +198,16 @@ def test_planned_trials_determine_a_lens_the_first_trial_could_not():
     assert model.distortion is not None and not [w for w in model.warnings if w.startswith("lens:")]
     lam_se = np.sqrt(np.diag(model.uncertainty.covariance)[-2:])
     assert np.all(lam_se < 0.2 * np.abs(model.uncertainty.lens)), (lam_se, model.uncertainty.lens)
+    # A lens model: "none" drops λ; an uncertainty block without it (older files) gets the model's λ.
+    from dataclasses import replace
+
+    u1 = model.uncertainty
+    n = u1.n_params - u1.n_lens
+    assert design_uncertainty(model, "none").n_params == n and design_uncertainty(model) is u1
+    old_u = replace(u1, lens=None, lens_centre=None, free_lens_centre=False, covariance=u1.covariance[:n, :n],
+                    prior_information=u1.prior_information[:n, :n])
+    d = design_uncertainty(replace(model, uncertainty=old_u))
+    assert d.n_params == n + 2 and np.allclose(d.lens, u1.lens) and np.allclose(d.lens_centre, u1.lens_centre)
     # What the lens costs through this pipeline, against its pinhole twin through the same one:
     # within the 1.5x floor (the default trials: 1.18x / 1.61x; measured here 1.00x / 1.20x).
     scene0, _, _, twin = lens_pipeline((0.0, 0.0))
