@@ -498,10 +498,38 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     check_trials(trials)
     if distortion == "none":
         return calibrate_pinhole(trials, progress=progress, **kwargs)
+    report = progress or (lambda stage, fraction: None)
+    # Restarts for a residual above the noise wait until the lens had its say: a lens explains
+    # such a residual more often (and more cheaply) than a wrong basin does.
+    pinhole, epipolar = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.8 * f),
+                                     excess_restarts=False, **kwargs)
+    out = _with_lens(pinhole, epipolar, trials, distortion, report, kwargs)
+    if any(w.startswith(EXCESS_PREFIX) for w in out.warnings):
+        report("the fit explains its images poorly: fitting again from other subsets", 0.8)
+        again, _ = _fit_pinhole(trials, **kwargs)
+        other = _with_lens(again, epipolar, trials, distortion, report, kwargs)
+        if _model_cost(other, trials, epipolar) < _model_cost(out, trials, epipolar):
+            out = other
+    report("done", 1.0)
+    return out
+
+
+def _model_cost(model: ProjectiveModel, trials: TrialData, epipolar: tuple[float, int]) -> float:
+    """MSAC score of a model over every trial observation: squared errors, each capped at the
+    outlier threshold a noise of σ̂ (the stereo pairs') sets (5 √2 σ̂)."""
+    from .kinematics import predict_images
+
+    err = np.linalg.norm(np.stack(predict_images(model, trials.q), axis=1) - _obs(trials), axis=-1)
+    cap = 5.0 * np.sqrt(2.0) * max(epipolar[0], MIN_NOISE_PX)
+    return float(np.sum(np.minimum(np.nan_to_num(err, nan=cap), cap)[np.isfinite(_obs(trials)).all(-1)] ** 2))
+
+
+def _with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: TrialData, distortion: str,
+               report: ProgressFn, kwargs: dict) -> ProjectiveModel:
+    """`calibrate`'s lens stage on a pinhole fit: the lens fitted on its inliers, tested, and (if
+    kept or asked for) every observation judged again with it."""
     from . import camera
 
-    report = progress or (lambda stage, fraction: None)
-    pinhole, epipolar = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.8 * f), **kwargs)
     report("lens: the distortion fitted with the chain", 0.8)
     obs = _obs(trials)
     seen = np.isfinite(obs).all(-1)
@@ -515,14 +543,12 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     if lens_fit is None:
         pinhole.warnings.append("lens: the distortion could not be fitted (the lens chain diverged): "
                                 "pinhole cameras")
-        report("done", 1.0)
         return pinhole
     evidence = lens_evidence(fixed, lens_fit, inliers, trials.image_size)
     if distortion == "auto" and not evidence.supported():
         weak = evidence.supported(WEAK_LENS_SIGNIFICANCE)
         if weak or evidence.undetermined():
             pinhole.warnings.append(evidence.warning(weak))
-        report("done", 1.0)
         return pinhole
     # Every observation is judged again with the lens model (and once more if λ moved).
     report("lens: every observation judged again with the lens model", 0.9)
@@ -561,7 +587,6 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     base = camera.LensPair.pinhole(trials.image_size)
     out.distortion = camera.LensPair(*(camera.Lens(float(lam), np.array(e, float), b.scale)
                                        for lam, e, b in zip(chain.lens, chain.lens_centre, base.lenses))).to_json()
-    report("done", 1.0)
     return out
 
 
@@ -865,8 +890,11 @@ def _fit_pinhole(
     outlier_sigmas: float = 5.0,
     rigidity: float = RIGIDITY,
     rng: np.random.Generator | None = None,
+    excess_restarts: bool = True,
 ) -> tuple[ProjectiveModel, tuple[float, int]]:
-    """`calibrate_pinhole`, and the image noise its stereo pairs show (σ̂ px, pairs) for `calibrate`."""
+    """`calibrate_pinhole`, and the image noise its stereo pairs show (σ̂ px, pairs) for `calibrate`.
+    ``excess_restarts=False``: a residual above the noise alone starts no fresh fits (`calibrate`
+    first asks whether a lens explains it)."""
     check_trials(trials)
     if loss not in LOSSES:
         raise ValueError(f"loss: expected one of {LOSSES}, got {loss!r}")
@@ -912,7 +940,7 @@ def _fit_pinhole(
         # noise explains: the fit may sit in a wrong basin that the random position subsets led
         # it to. Fresh fits on other draws compete on the MSAC score over every observation (a
         # rejected one costs the threshold).
-        if not _failed_joints(trials, fit.rejected) and not _fit_excess(fit):
+        if not _failed_joints(trials, fit.rejected) and not (excess_restarts and _fit_excess(fit)):
             break
         report("the fit explains its images poorly: fitting again from other subsets", 0.9)
         other = _fit(trials, obs, Q, rng, report, (0.9, 0.9), *args,

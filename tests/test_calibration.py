@@ -199,3 +199,21 @@ def test_a_fit_that_leaves_more_error_than_the_noise_is_tried_again():
     model = calibrate(make_trials(scene, sigma=1.0, rng=rng), distortion="none")
     assert np.median(held_out(scene, model, 100, 0.5)) < 2.0  # 1.34 px
     assert not any(w.startswith("residual ") for w in model.warnings)
+
+
+def test_a_residual_a_lens_explains_is_not_reported_as_a_poor_fit():
+    # OpenCV k1 = -0.3 on both cameras: pinhole cameras cannot explain these images (residual
+    # 1.3-1.4x the noise the stereo pairs show), the lens model can; the fresh fits a poor
+    # residual starts wait for the lens test.
+    import zlib
+
+    rng = np.random.default_rng([0, zlib.crc32(b"ur10"), 0])
+    scene = make_scene("ur10", rng=rng)
+    scene.rig.k1 = (-0.3, -0.3)
+    trials = make_trials(scene, sigma=0.1, rng=rng)
+    pinhole = calibrate(trials, distortion="none")
+    assert any(w.startswith("residual ") and "what the image noise explains" in w for w in pinhole.warnings)
+    model = calibrate(trials)
+    assert model.distortion is not None
+    assert not any(w.startswith("residual ") for w in model.warnings)
+    assert model.residual_rms_px < 1.05 * np.sqrt(2) * 0.1
