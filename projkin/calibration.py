@@ -677,9 +677,15 @@ class LensEvidence:
         """The model's warning when the lens was not kept: how weak the evidence is and why."""
         bend = self.unseen_lambda() * self.scale_px  # ≈ the shift of an image corner, px
         reach = " / ".join(f"{100 * r:.0f} %" for r in self.reach)
-        head = (f"lens: weak sign of distortion (likelihood ratio {self.barrel_statistic():.1f}, "
-                f"{barrel_threshold(correlation=self.correlation):.1f} needed)" if weak
-                else "lens: not determined by these trials")
+        if not weak:
+            head = "lens: not determined by these trials"
+        elif self.barrel_statistic() > barrel_threshold(WEAK_LENS_SIGNIFICANCE, self.correlation):
+            head = (f"lens: weak sign of distortion (likelihood ratio {self.barrel_statistic():.1f}, "
+                    f"{barrel_threshold(correlation=self.correlation):.1f} needed)")
+        else:  # only the two-sided statistic: λ̂ > 0, which real lenses rarely are
+            head = (f"lens: weak sign of pincushion distortion (λ > 0, likelihood ratio {self.statistic:.1f}, "
+                    f"{lens_threshold(PINCUSHION_FRACTION * LENS_SIGNIFICANCE):.1f} needed; real lenses "
+                    "rarely bend that way: it may be a misfit of the kinematics instead)")
         return (f"{head}: fitted with pinhole cameras; the trial markers reach {reach} of the way to the "
                 f"image corners (left / right), and a lens that shifts the corners by up to "
                 f"{' / '.join(f'{b:.0f}' for b in bend)} px could pass unseen — to tell, record trial "

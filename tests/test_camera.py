@@ -171,6 +171,9 @@ def test_barrel_lens_test_known_answers():
     # ... unless the two-sided statistic (13) passes χ²(2) at a tenth of the level: not at 1 %
     # (13.8), but at 5 % (10.6: a weak sign).
     assert mixed.supported(0.05)
+    # Its warning names what the evidence is: a pincushion lens, by the two-sided statistic.
+    assert "pincushion" in mixed.warning(True) and "13.0, 13.8 needed" in mixed.warning(True)
+    assert "weak sign of distortion (likelihood ratio 13.0" in barrel.warning(True)
     pincushion = evidence([0.04, 0.0])  # 16 > 13.8
     assert pincushion.barrel_statistic() == 0.0 and pincushion.supported()
     # Correlated λ: the quadratic distance to the quadrant, against a brute-force search.
