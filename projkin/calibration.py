@@ -887,17 +887,10 @@ def _with_chain(model: ProjectiveModel, chain: ChainProblem, trials: TrialData) 
     return out
 
 
-def _fit_pinhole(
-    trials: TrialData,
-    *,
-    progress: ProgressFn | None = None,
-    loss: str = "huber",
-    threshold_px: float = 3.0,
-    outlier_sigmas: float = 5.0,
-    rigidity: float = RIGIDITY,
-    rng: np.random.Generator | None = None,
-    excess_restarts: bool = True,
-) -> tuple[ProjectiveModel, tuple[float, int]]:
+def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss: str = "huber",
+                 threshold_px: float = 3.0, outlier_sigmas: float = 5.0, rigidity: float = RIGIDITY,
+                 rng: np.random.Generator | None = None, excess_restarts: bool = True,
+                 ) -> tuple[ProjectiveModel, tuple[float, int]]:
     """`calibrate_pinhole`, and the image noise its stereo pairs show (σ̂ px, pairs) for `calibrate`.
     ``excess_restarts=False``: a residual above the noise alone starts no fresh fits (`calibrate`
     first asks whether a lens explains it)."""
