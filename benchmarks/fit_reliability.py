@@ -3,13 +3,13 @@
 Every example-robot-data arm (and rx90, ur5), several seeds, the default and a random rig, trial
 motions at σ = 0.5 px (9 uniform positions per joint, ±0.6 rad about a reference chosen inside
 the limits, so a joint near a limit moves one-sided) → `calibrate_pinhole` (the pinhole fit whose
-basin the lens fit inherits) → held-out median (noise-free simulator vs `predict_images`, 100
+basin the lens fit inherits; `--distortion auto` for `calibrate`'s default) → held-out median (noise-free simulator vs `predict_images`, 100
 configurations within ±0.5 rad). A fit is *bad* when its held-out median exceeds 2σ (good fits
 score 0.6–1.5σ), *silent* when it is bad and carries no warning beyond an outlier count. Also
 the step-1 errors of every joint (the initialisation that decides the basin) and process CPU
 time. Writes benchmarks/results/fit_reliability.{md,json}.
 
-    python benchmarks/fit_reliability.py [--quick] [--seeds 4] [--sigma 0.5]
+    python benchmarks/fit_reliability.py [--quick] [--seeds 4] [--sigma 0.5] [--distortion auto]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from projkin.calibration import calibrate_pinhole
+from projkin.calibration import calibrate
 from projkin.sim.robot import EXAMPLE_ROBOTS
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials
@@ -47,23 +47,28 @@ class Args:
     """talos_arm and kinova, 2 seeds: a smoke run."""
     out: str = "fit_reliability"
     """Stem of the result files in benchmarks/results/."""
+    distortion: str = "none"
+    """`calibrate`'s lens mode: "none" (`calibrate_pinhole`, the basin the lens fit inherits) or
+    "auto" (what `projkin calibrate` runs: the lens tested, restarts after the lens stage)."""
 
 
-def run_case(name: str, seed: int, random_rig: bool, sigma: float) -> dict:
+def run_case(name: str, seed: int, random_rig: bool, sigma: float, distortion: str = "none") -> dict:
     rng = np.random.default_rng([seed, zlib.crc32(name.encode()), int(random_rig)])
     scene = make_scene(name, rng=rng, random_rig=random_rig)
     trials = make_trials(scene, sigma=sigma, rng=rng)
     t0 = time.process_time()
-    model = calibrate_pinhole(trials)
+    model = calibrate(trials, distortion=distortion)
     cpu = time.process_time() - t0
     e = held_out_errors(scene, model, 100, 0.5)
     med = float(np.median(np.where(np.isfinite(e), e, 1e4)))  # behind a camera: as bad as it gets
-    warned = [w for w in model.warnings if "rejected as outliers" not in w]
+    # Warnings that a fit may be poor; the lens's "not determined" ones speak of the lens only.
+    warned = [w for w in model.warnings if "rejected as outliers" not in w and not w.startswith("lens:")]
     return {"robot": name, "seed": seed, "rig": "random" if random_rig else "default",
             "held_out_median_px": med, "residual_px": model.residual_rms_px,
             "outliers": model.n_outliers, "warnings": model.warnings, "warned": bool(warned),
             "step1_px": [j.rms_fixed_px for j in model.joints], "cpu_s": cpu,
-            "bad": med > 2 * sigma, "silent": med > 2 * sigma and not warned}
+            "bad": med > 2 * sigma, "silent": med > 2 * sigma and not warned,
+            "lens_kept": model.distortion is not None}
 
 
 def _commit() -> str:
@@ -81,10 +86,11 @@ def write(rows: list[dict], args: Args) -> str:
     silent = [r for r in rows if r["silent"]]
     med = np.array([r["held_out_median_px"] for r in rows])
     lines = [f"# Fit reliability at σ = {args.sigma} px (`benchmarks/fit_reliability.py`, commit {_commit()})", "",
-             f"{len(rows)} pinhole fits (`calibrate_pinhole`): {len(args.robots)} arms × {args.seeds} seeds × "
+             f"{len(rows)} fits (`calibrate(distortion={args.distortion!r})`, pinhole cameras simulated): {len(args.robots)} arms × {args.seeds} seeds × "
              "default/random rig, 9 uniform positions per joint. Bad: held-out median > 2σ; silent: bad "
-             "with no warning but the outlier count.", "",
-             f"- bad fits: **{len(bad)}**, silent: **{len(silent)}**",
+             "with no warning but the outlier count (and the lens's).", "",
+             f"- bad fits: **{len(bad)}**, silent: **{len(silent)}**; a lens kept (the cameras are "
+             f"pinhole): {sum(r.get('lens_kept', False) for r in rows)}",
              f"- held-out median over all fits: median {np.median(med):.3f} px, max {med.max():.3f} px",
              f"- CPU (process time) of all fits: {sum(r['cpu_s'] for r in rows):.1f} s", "",
              "| robot | rig | fits | bad | held-out median px (median / max) | outliers (total) | CPU s |",
@@ -117,7 +123,7 @@ def main(args: Args) -> None:
     rows = []
     cases = [(n, s, rr) for n in args.robots for s in range(args.seeds) for rr in (False, True)]
     for k, (name, seed, rr) in enumerate(cases):
-        r = run_case(name, seed, rr, args.sigma)
+        r = run_case(name, seed, rr, args.sigma, args.distortion)
         rows.append(r)
         print(f"[{k + 1}/{len(cases)}] {name} s{seed} {r['rig']}: held-out {r['held_out_median_px']:.3f} px, "
               f"{r['outliers']} outliers, {r['cpu_s']:.1f} s{'  BAD' if r['bad'] else ''}"

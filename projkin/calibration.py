@@ -558,6 +558,10 @@ def _with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tr
     if np.max(np.abs(chain.lens - lam0)) > 1e-3:
         _reject_and_polish(chain, outlier_sigmas)
     chain = _with_lens_centres(chain)
+    implausible = _implausible_lens(chain.lens)
+    if implausible:
+        pinhole.warnings.append(implausible)
+        return pinhole
     used = chain.weights > 0
     out = _with_chain(pinhole, chain, trials)
     err = chain.observation_errors()  # measured pixels: the residual is in distorted images
@@ -588,6 +592,24 @@ def _with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tr
     out.distortion = camera.LensPair(*(camera.Lens(float(lam), np.array(e, float), b.scale)
                                        for lam, e, b in zip(chain.lens, chain.lens_centre, base.lenses))).to_json()
     return out
+
+
+#: No real lens bends pincushion-wise (λ > 0) this strongly: OpenCV k1 = −0.2 on 1024 × 768
+#: images fits λ of −0.03…−0.09 (benchmarks/generality.py), so λ = 0.3 is k1 ≈ +1; a fit beyond
+#: it absorbed a misfit of the kinematics. Beyond `camera.MAX_ABS_LAMBDA` either way a model
+#: file would not load.
+MAX_PINCUSHION_LAMBDA = 0.3
+
+
+def _implausible_lens(lam: np.ndarray) -> str | None:
+    """The warning for fitted λ (2,) that no real lens has (then the fit stays pinhole), or None."""
+    from .camera import MAX_ABS_LAMBDA
+
+    lam = np.asarray(lam, dtype=float)
+    if np.isfinite(lam).all() and np.max(np.abs(lam)) <= MAX_ABS_LAMBDA and np.max(lam) <= MAX_PINCUSHION_LAMBDA:
+        return None
+    return (f"lens: the fit ran to lambda {lam[0]:.3g} / {lam[1]:.3g} (left / right), which no real lens has: "
+            "it absorbed a misfit of the kinematics, not a lens; fitted with pinhole cameras")
 
 
 LENS_SIGNIFICANCE = 0.01  # false-alarm rate of the (barrel) lens test on pinhole cameras

@@ -1,5 +1,7 @@
 """Calibration against the simulator's ground truth: exactness, noise floor, held-out error."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -217,3 +219,22 @@ def test_a_residual_a_lens_explains_is_not_reported_as_a_poor_fit():
     assert model.distortion is not None
     assert not any(w.startswith("residual ") for w in model.warnings)
     assert model.residual_rms_px < 1.05 * np.sqrt(2) * 0.1
+
+
+def test_a_lens_no_real_camera_has_is_not_kept():
+    # σ = 1 px, talos_arm on a random rig: the lens stage let λ run to 0.60 / 1.26 (pincushion,
+    # 10-20x any real lens) to absorb a misfit of the kinematics, and kept it: the model file
+    # then failed to load (|λ| > 1). Such a lens is refused, with a warning.
+    import zlib
+
+    from projkin import io as pio
+    from projkin.kinematics import predict_images
+
+    rng = np.random.default_rng([0, zlib.crc32(b"talos_arm"), 1])
+    scene = make_scene("talos_arm", rng=rng, random_rig=True)
+    trials = make_trials(scene, sigma=1.0, rng=rng)
+    model = calibrate(trials)
+    assert model.distortion is None
+    assert any("which no real lens has" in w for w in model.warnings)
+    loaded = pio.model_from_json(json.loads(json.dumps(pio.model_to_json(model))))
+    assert np.isfinite(np.stack(predict_images(loaded, trials.q[:3]))).all()
