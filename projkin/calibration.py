@@ -503,11 +503,11 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     # such a residual more often (and more cheaply) than a wrong basin does.
     pinhole, epipolar = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.8 * f),
                                      excess_restarts=False, **kwargs)
-    out = _with_lens(pinhole, epipolar, trials, distortion, report, kwargs)
+    out = _with_lens(pinhole, epipolar, trials, distortion, report, kwargs, (0.8, 0.9))
     if any(w.startswith(EXCESS_PREFIX) for w in out.warnings):
-        report("the fit explains its images poorly: fitting again from other subsets", 0.8)
-        again, _ = _fit_pinhole(trials, **kwargs)
-        other = _with_lens(again, epipolar, trials, distortion, report, kwargs)
+        report("the fit explains its images poorly: fitting again from other subsets", 0.9)
+        again, _ = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.9 + 0.04 * f), **kwargs)
+        other = _with_lens(again, epipolar, trials, distortion, report, kwargs, (0.95, 0.98))
         if _model_cost(other, trials, epipolar) < _model_cost(out, trials, epipolar):
             out = other
     report("done", 1.0)
@@ -519,18 +519,19 @@ def _model_cost(model: ProjectiveModel, trials: TrialData, epipolar: tuple[float
     outlier threshold a noise of σ̂ (the stereo pairs') sets (5 √2 σ̂)."""
     from .kinematics import predict_images
 
-    err = np.linalg.norm(np.stack(predict_images(model, trials.q), axis=1) - _obs(trials), axis=-1)
+    obs = _obs(trials)
+    err = np.linalg.norm(np.stack(predict_images(model, trials.q), axis=1) - obs, axis=-1)
     cap = 5.0 * np.sqrt(2.0) * max(epipolar[0], MIN_NOISE_PX)
-    return float(np.sum(np.minimum(np.nan_to_num(err, nan=cap), cap)[np.isfinite(_obs(trials)).all(-1)] ** 2))
+    return float(np.sum(np.minimum(np.nan_to_num(err, nan=cap), cap)[np.isfinite(obs).all(-1)] ** 2))
 
 
 def _with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: TrialData, distortion: str,
-               report: ProgressFn, kwargs: dict) -> ProjectiveModel:
+               report: ProgressFn, kwargs: dict, span: tuple[float, float]) -> ProjectiveModel:
     """`calibrate`'s lens stage on a pinhole fit: the lens fitted on its inliers, tested, and (if
-    kept or asked for) every observation judged again with it."""
+    kept or asked for) every observation judged again with it; progress reported within span."""
     from . import camera
 
-    report("lens: the distortion fitted with the chain", 0.8)
+    report("lens: the distortion fitted with the chain", span[0])
     obs = _obs(trials)
     seen = np.isfinite(obs).all(-1)
     inliers = seen.copy()
@@ -551,7 +552,7 @@ def _with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tr
             pinhole.warnings.append(evidence.warning(weak))
         return pinhole
     # Every observation is judged again with the lens model (and once more if λ moved).
-    report("lens: every observation judged again with the lens model", 0.9)
+    report("lens: every observation judged again with the lens model", span[1])
     chain = _on_observations(lens_fit, obs)
     lam0 = chain.lens.copy()
     _reject_and_polish(chain, outlier_sigmas)

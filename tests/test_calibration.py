@@ -198,9 +198,18 @@ def test_a_fit_that_leaves_more_error_than_the_noise_is_tried_again():
 
     rng = np.random.default_rng([0, zlib.crc32(b"talos_arm"), 0])
     scene = make_scene("talos_arm", rng=rng)
-    model = calibrate(make_trials(scene, sigma=1.0, rng=rng), distortion="none")
+    trials = make_trials(scene, sigma=1.0, rng=rng)
+    model = calibrate(trials, distortion="none")
     assert np.median(held_out(scene, model, 100, 0.5)) < 2.0  # 1.34 px
     assert not any(w.startswith("residual ") for w in model.warnings)
+    # With the lens test on (the default), the fresh fits follow the lens stage; progress only
+    # moves forward through both.
+    seen = []
+    model = calibrate(trials, progress=lambda stage, f: seen.append((stage, f)))
+    assert np.median(held_out(scene, model, 100, 0.5)) < 2.0
+    assert any("fitting again" in stage for stage, _ in seen)
+    fractions = [f for _, f in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
 
 
 def test_a_residual_a_lens_explains_is_not_reported_as_a_poor_fit():
