@@ -9,6 +9,7 @@ No browser is downloaded: only /usr/bin/chromium is used.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -112,7 +113,9 @@ def test_two_browsers_have_their_own_labs_and_race(tmp_path):
                     return page.get_by_role("button", name=label, exact=True)
 
                 button(pa, "Run trial motions").click(timeout=30_000)
-                pa.get_by_text("Trial motions: joint").first.wait_for(timeout=30_000)
+                # Running or already done: a loaded machine's browser can miss the few seconds
+                # the running status shows (the server sends the latest state, not every one).
+                pa.get_by_text(re.compile(r"Trial motions(: joint| done)")).first.wait_for(timeout=30_000)
                 # B, meanwhile: its status and buttons are those of an untouched lab.
                 t0 = time.perf_counter()
                 while pb.get_by_text("Ready (rx90").count() == 0:
