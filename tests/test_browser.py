@@ -115,7 +115,12 @@ def test_two_browsers_have_their_own_labs_and_race(tmp_path):
                 button(pa, "Run trial motions").click(timeout=30_000)
                 # Running or already done: a loaded machine's browser can miss the few seconds
                 # the running status shows (the server sends the latest state, not every one).
-                pa.get_by_text(re.compile(r"Trial motions(: joint| done)")).first.wait_for(timeout=30_000)
+                try:
+                    pa.get_by_text(re.compile(r"Trial motions(: joint| done)")).first.wait_for(timeout=30_000)
+                except Exception as e:  # say where lab A stood, for a failure seen once in CI
+                    pa.screenshot(path=str(tmp_path / "a.png"))
+                    raise AssertionError(f"A's status after 30 s: {sa.gui.status.content!r} "
+                                         f"(phase {sa.lab.state.phase})") from e
                 # B, meanwhile: its status and buttons are those of an untouched lab.
                 t0 = time.perf_counter()
                 while pb.get_by_text("Ready (rx90").count() == 0:
