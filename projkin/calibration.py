@@ -247,10 +247,11 @@ def _metric_seed(ops: np.ndarray, trusted: np.ndarray, joint_types: list[str], k
     Qs, _ = common_quadric(ops, trusted.astype(float), joint_types)
     try:
         T = frame_from_quadric(Qs)
-        X = np.einsum("ij,kmj->kmi", np.linalg.inv(T), pts)
+        T_inv = np.linalg.inv(T)
+        X = np.einsum("ij,kmj->kmi", T_inv, pts)
         with np.errstate(invalid="ignore", divide="ignore"):
             X = X[..., :3] / X[..., 3:]
-        H = T @ kind.from_metric_motion(X, theta) @ np.linalg.inv(T)
+        H = T @ kind.from_metric_motion(X, theta) @ T_inv
     except (ValueError, np.linalg.LinAlgError):
         return None
     return H if np.isfinite(H).all() else None
@@ -501,12 +502,13 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     report = progress or (lambda stage, fraction: None)
     # Restarts for a residual above the noise wait until the lens had its say: a lens explains
     # such a residual more often (and more cheaply) than a wrong basin does.
-    pinhole, epipolar = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.8 * f),
-                                     excess_restarts=False, **kwargs)
+    pinhole, epipolar, stop = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.8 * f),
+                                           excess_restarts=False, **kwargs)
     out = _with_lens(pinhole, epipolar, trials, distortion, report, kwargs, (0.8, 0.9))
     if any(w.startswith(EXCESS_PREFIX) for w in out.warnings):
         report("the fit explains its images poorly: fitting again from other subsets", 0.9)
-        again, _ = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.9 + 0.04 * f), **kwargs)
+        again, _, _ = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.9 + 0.04 * f), resume=stop,
+                                   **kwargs)
         other = _with_lens(again, epipolar, trials, distortion, report, kwargs, (0.95, 0.98))
         if _model_cost(other, trials, epipolar) < _model_cost(out, trials, epipolar):
             out = other
@@ -913,10 +915,11 @@ def _with_chain(model: ProjectiveModel, chain: ChainProblem, trials: TrialData) 
 def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss: str = "huber",
                  threshold_px: float = 3.0, outlier_sigmas: float = 5.0, rigidity: float = RIGIDITY,
                  rng: np.random.Generator | None = None, excess_restarts: bool = True,
-                 ) -> tuple[ProjectiveModel, tuple[float, int]]:
-    """`calibrate_pinhole`, and the image noise its stereo pairs show (σ̂ px, pairs) for `calibrate`.
-    ``excess_restarts=False``: a residual above the noise alone starts no fresh fits (`calibrate`
-    first asks whether a lens explains it)."""
+                 resume: tuple | None = None) -> tuple[ProjectiveModel, tuple[float, int], tuple]:
+    """`calibrate_pinhole`, the image noise its stereo pairs show (σ̂ px, pairs) and where it
+    stopped (its last pass and generator) for `calibrate`. ``excess_restarts=False``: a residual
+    above the noise alone starts no fresh fits (`calibrate` first asks whether a lens explains
+    it); ``resume``: such a stop, to go on from with the fresh fits (its passes are not run again)."""
     check_trials(trials)
     if loss not in LOSSES:
         raise ValueError(f"loss: expected one of {LOSSES}, got {loss!r}")
@@ -930,11 +933,11 @@ def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss:
     Q = trials.infer_reference_q()
     obs = _obs(trials)
     args = (loss, threshold_px, outlier_sigmas, rigidity)
-    fit = _fit(trials, obs, Q, rng, report, (0.0, 0.5), *args)
+    fit, rng = resume if resume is not None else (_fit(trials, obs, Q, rng, report, (0.0, 0.5), *args), rng)
     # Gross errors are sparse: a joint whose trial images are rejected wholesale was fitted in
     # a wrong basin. Its images are kept, and the second pass initialises it more thoroughly.
     failed = _failed_joints(trials, fit.rejected)
-    if fit.rejected.any():
+    if fit.rejected.any() and resume is None:
         # A fresh fit without the rejected observations, kept if it explains the remaining
         # ones better (MSAC score): gross errors can spoil the first pass's initialisation.
         clean_obs = obs.copy()
@@ -1027,7 +1030,7 @@ def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss:
         n_observations=int(used.sum()),
         uncertainty=uncertainty,
         joint_types=types,
-    ), fit.epipolar
+    ), fit.epipolar, (fit, rng)
 
 
 def calibrate_pinhole(
