@@ -1,7 +1,8 @@
 """Renderers of the simulated cameras: one interface, two implementations.
 
 ``renderer.render(q, camera) → (image (H, W) uint8, depth (H, W) float32)`` (``with_depth=False``:
-depth None, faster) and
+depth None, faster), ``renderer.render_exposure(qs, camera) → image`` (renders at ``qs (S, n)``
+averaged: motion blur) and
 ``renderer.visible(q, camera, depth) → (M,) bool`` (not hidden) and
 ``renderer.detectable(q, camera, depth) → (M,) bool`` (visible and large enough to be seen), for
 
@@ -65,6 +66,26 @@ class FlatRenderer:
                           jitter_px=self.jitter_px, rng=self.rng)
         depth = np.full(img.shape, np.inf, np.float32) if with_depth else None  # nothing hides anything
         return img, depth
+
+    def render_exposure(self, qs: np.ndarray, camera: CameraView) -> np.ndarray:
+        """A motion-blurred image: the noise-free disc images at configurations ``qs (S, n)``
+        averaged, then the sensor noise added once. Returns (H, W) uint8."""
+        from dataclasses import replace
+
+        from projkin.sim.render.flat import _sensor_noise
+
+        qs = np.atleast_2d(np.asarray(qs, float))
+        if qs.ndim != 2 or not len(qs):
+            raise ValueError(f"qs: expected (S, n) configurations, S >= 1, got shape {qs.shape}")
+        clean = replace(self.config, sensor_noise=0.0)
+        acc = np.zeros(tuple(camera.image_size)[::-1], np.float32)
+        for q in qs:
+            acc += render_view(camera, self.scene.markers_world(q), arm_points_world=self.arm_polyline(q),
+                               config=clean, jitter_px=self.jitter_px, rng=self.rng)
+        acc /= np.float32(len(qs))
+        if self.config.sensor_noise > 0:
+            acc += _sensor_noise(acc.shape, self.rng) * np.float32(self.config.sensor_noise)
+        return np.clip(acc, 0, 255).astype(np.uint8)
 
     def visible(self, q: np.ndarray, camera: CameraView, depth: np.ndarray | None = None) -> np.ndarray:
         uv, z = camera.project(self.scene.markers_world(q))

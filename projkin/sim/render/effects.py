@@ -26,6 +26,8 @@ class CameraEffects:
         exposure: multiplies the intensities (1: as rendered).
         k1, k2: OpenCV radial distortion coefficients on normalised coordinates
             (``x_d = x (1 + k1 r² + k2 r⁴)``); 0 for a pinhole camera.
+        vignetting: fraction of the light lost in the image corners, falling off as
+            ``1 - vignetting · (r / r_corner)²`` from the image centre; 0 (default) for none.
     """
 
     blur_px: float = 0.7
@@ -33,6 +35,7 @@ class CameraEffects:
     exposure: float = 1.0
     k1: float = 0.0
     k2: float = 0.0
+    vignetting: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("blur_px", "noise", "exposure"):
@@ -42,6 +45,8 @@ class CameraEffects:
         for name in ("k1", "k2"):
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"CameraEffects.{name}: expected a finite number, got {getattr(self, name)!r}")
+        if not (np.isfinite(self.vignetting) and 0.0 <= self.vignetting < 1.0):
+            raise ValueError(f"CameraEffects.vignetting: expected a number in [0, 1), got {self.vignetting!r}")
 
     @property
     def distortion(self) -> np.ndarray:
@@ -120,8 +125,26 @@ def apply_effects(gray: np.ndarray, depth: np.ndarray, lens: LensMap, effects: C
                                                  borderMode=cv2.BORDER_REPLICATE)
     if effects.exposure != 1.0:
         img *= np.float32(effects.exposure)
+    if effects.vignetting > 0:
+        img = img * vignetting_gain(img.shape, effects.vignetting)
     if effects.blur_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), effects.blur_px)
     if effects.noise > 0:
         img += _sensor_noise(img.shape, rng) * np.float32(effects.noise)
     return np.clip(img, 0, 255).astype(np.uint8), z
+
+
+_VIGNETTING: dict[tuple, np.ndarray] = {}
+
+
+def vignetting_gain(shape: tuple[int, int], vignetting: float) -> np.ndarray:
+    """(H, W) float32 gain ``1 - vignetting · (r / r_corner)²`` about the image centre (cached)."""
+    key = (int(shape[0]), int(shape[1]), float(vignetting))
+    gain = _VIGNETTING.get(key)
+    if gain is None:
+        H, W = key[:2]
+        v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+        r2 = ((u - (W - 1) / 2) ** 2 + (v - (H - 1) / 2) ** 2) / (((W - 1) / 2) ** 2 + ((H - 1) / 2) ** 2)
+        gain = (1.0 - np.float32(vignetting) * r2).astype(np.float32)
+        _VIGNETTING[key] = gain
+    return gain

@@ -385,18 +385,9 @@ class RealisticRenderer:
             self._lens[key] = lens_map(camera.K, camera.image_size, self.effects)
         return self._lens[key]
 
-    def render(self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
-               ) -> tuple[np.ndarray, np.ndarray | None]:
-        """The camera's image at configuration ``q (n,)``.
-
-        Args:
-            with_depth: also read back the depth buffer (~25% of the time on a CPU rasteriser);
-                without it the depth returned is None.
-
-        Returns:
-            ``(image (H, W) uint8 gray, depth (H, W) float32 metres along the optical axis)``.
-        """
-        mujoco = self._mujoco
+    def _setup(self, camera: CameraView) -> tuple[LensMap | None, np.ndarray, tuple[int, int]]:
+        """``(lens or None, K0 (3, 3), (W0, H0))`` of the ideal render for ``camera``, the GL buffer
+        grown to hold it."""
         K = np.asarray(camera.K, float)
         # A pinhole camera without skew is drawn straight into its own pixels (the GL frustum
         # takes any fx, fy, cx, cy); skew or lens distortion go through the ideal render and a remap.
@@ -406,6 +397,11 @@ class RealisticRenderer:
         if self._size[0] < W0 or self._size[1] < H0:
             # twice the frame: room for the plate's finer rendering close up (only the viewport is drawn)
             self._build((max(2 * W0, self._size[0]), max(2 * H0, self._size[1])))
+        return lens, (K if direct else lens.K0), (W0, H0)
+
+    def _pose(self, q: np.ndarray, camera: CameraView) -> None:
+        """Place the arm and plate at ``q (n,)`` and the camera, and update MuJoCo's scene."""
+        mujoco = self._mujoco
         self._place(np.asarray(q, float))
         m, d = self.model, self.data
         # MuJoCo's camera looks along its -z with y up; OpenCV's along +z with y down.
@@ -418,7 +414,20 @@ class RealisticRenderer:
         mujoco.mj_camlight(m, d)
         self._gl.make_current()
         mujoco.mjv_updateScene(m, d, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._mjv)
-        K0 = K if direct else lens.K0
+
+    def render(self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The camera's image at configuration ``q (n,)``.
+
+        Args:
+            with_depth: also read back the depth buffer (~25% of the time on a CPU rasteriser);
+                without it the depth returned is None.
+
+        Returns:
+            ``(image (H, W) uint8 gray, depth (H, W) float32 metres along the optical axis)``.
+        """
+        lens, K0, (W0, H0) = self._setup(camera)
+        self._pose(q, camera)
         # the whole frame, at background_scale of the camera's resolution
         if self.background_scale < 1.0:
             w, h = max(int(round(W0 * self.background_scale)), 1), max(int(round(H0 * self.background_scale)), 1)
@@ -445,6 +454,43 @@ class RealisticRenderer:
                     zbuf[y0:y0 + bh, x0:x0 + bw] = fz
         depth = None if zbuf is None else self._linear_depth(zbuf)
         return apply_effects(gray, depth, lens, self.effects, self.rng)
+
+    def render_exposure(self, qs: np.ndarray, camera: CameraView) -> np.ndarray:
+        """A motion-blurred image: the ideal renders at configurations ``qs (S, n)`` (spread over
+        the exposure) averaged, then the camera's effects (lens, blur, noise) applied once.
+
+        Only the plate's region (the union of its boxes over ``qs``) is rendered at each
+        configuration, finer as in :meth:`render`; the rest of the frame once, at the middle
+        configuration, at ``background_scale``. No depth is read back.
+
+        Returns:
+            (H, W) uint8 gray image.
+        """
+        qs = np.atleast_2d(np.asarray(qs, float))
+        if qs.ndim != 2 or not len(qs):
+            raise ValueError(f"qs: expected (S, n) configurations, S >= 1, got shape {qs.shape}")
+        lens, K0, (W0, H0) = self._setup(camera)
+        self._pose(qs[len(qs) // 2], camera)
+        s = self.background_scale
+        w, h = max(int(round(W0 * s)), 1), max(int(round(H0 * s)), 1)
+        gray, _ = self._draw((0, 0, W0, H0), (w, h), K0, False)
+        if (w, h) != (W0, H0):
+            gray = cv2.resize(gray, (W0, H0), interpolation=cv2.INTER_LINEAR)
+        boxes = [b for b in (self._plate_box(q, camera, K0, (W0, H0)) for q in qs) if b is not None]
+        if boxes:
+            x0, y0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+            x1, y1 = max(b[0] + b[2] for b in boxes), max(b[1] + b[3] for b in boxes)
+            box = (x0, y0, x1 - x0, y1 - y0)
+            factor = int(round(np.sqrt(self.samples))) if self.samples > 1 else 1
+            factor = max(1, min(factor, self._size[0] // box[2], self._size[1] // box[3],
+                                int(np.sqrt(2.0 * W0 * H0 / (box[2] * box[3])))))
+            acc = np.zeros((box[3], box[2]), np.float32)
+            for q in qs:
+                self._pose(q, camera)
+                fine, _ = self._draw(box, (box[2] * factor, box[3] * factor), K0, False)
+                acc += fine if factor == 1 else cv2.resize(fine, box[2:], interpolation=cv2.INTER_AREA)
+            gray[y0:y1, x0:x1] = acc / np.float32(len(qs))
+        return apply_effects(gray, None, lens, self.effects, self.rng)[0]
 
     def _draw(self, box: tuple[int, int, int, int], size: tuple[int, int], K0: np.ndarray, with_depth: bool
               ) -> tuple[np.ndarray, np.ndarray | None]:
