@@ -461,7 +461,9 @@ def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
                                  "lam_inf": args.lam_inf, "max_qdot": args.max_qdot, "tol_px": args.tol_px,
                                  "dt": args.dt, "max_qddot": args.max_qddot,
                                  "latency_periods": args.latency_periods, "settle_periods": args.settle_periods,
-                                 "settle_px": args.settle_px}.items() if v is not None}
+                                 "settle_px": args.settle_px, "exposure_s": getattr(args, "exposure_s", None),
+                                 "max_image_speed_px": getattr(args, "max_image_speed", None)}.items()
+              if v is not None}
     kwargs.setdefault("dt", DEFAULT_DT)
     # The JSON-lines protocol's "converged" means "within --tol-px, holding still" for the tools
     # built on it; the settle (which answers "converged": false while it averages) is opt-in here.
@@ -487,8 +489,9 @@ def read_posture(path: str, n_joints: int) -> np.ndarray:
 
 
 def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
-    """(q (n,), left (M, 2), right (M, 2), t or None) from one JSON line
-    ``{"q": [...], "left": [...], "right": [...], "t": seconds (optional)}``."""
+    """(q (n,), left (M, 2), right (M, 2), t or None, t_image or None) from one JSON line
+    ``{"q": [...], "left": [...], "right": [...], "t": seconds, "t_image": seconds}`` (both
+    times optional; ``t_image``: when the images were exposed, mid-exposure)."""
     if not text.strip():
         raise ValueError(f"{where}: empty line")
     obj = pio.loads(text, where)
@@ -502,7 +505,11 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
         parse = pio.parse_joints if key == "q" else pio.parse_points
         out.append(parse(obj[key], w.key(key), n_joints if key == "q" else n_markers))
     # "t" is returned as given: `projkin.servo.TimeStamps` checks it (size, order) line by line.
-    return (*out, obj.get("t"))
+    t_image = obj.get("t_image")
+    if t_image is not None and (isinstance(t_image, bool) or not isinstance(t_image, (int, float))
+                                or not math.isfinite(t_image)):
+        raise w.key("t_image").error(f"expected a finite time in seconds, got {pio._show(t_image)}")
+    return (*out, obj.get("t"), t_image)
 
 
 def _finite_or_none(v: Any) -> float | None:
@@ -522,9 +529,16 @@ def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, st
     (``"warning"`` field) about repeated ones. Whatever the line, the answer is a dict: the
     loop goes on.
     """
+    answer = _servo_answer(servo, text, where, n_joints, n_markers, stamps)
+    if answer.get("error") and hasattr(servo, "hold"):
+        servo.hold()  # the robot stops on this answer: the servo must know (motion in flight)
+    return answer
+
+
+def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, stamps) -> dict:
     zero = [0.0] * n_joints
     try:
-        q, left, right, t = parse_servo_line(text, where, n_joints, n_markers)
+        q, left, right, t, t_image = parse_servo_line(text, where, n_joints, n_markers)
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": _one_line(e)}
     except Exception as e:  # e.g. RecursionError, MemoryError on a hostile line: still one answer
@@ -535,12 +549,17 @@ def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, st
         if stamps is None:
             stamps = _module("projkin.servo").TimeStamps()
         t, warning = stamps.check(t)
+        if t_image is not None and t is None:
+            t_image, warning = None, "t_image ignored: the line has no t to measure it against"
+        elif t_image is not None and t_image > t:
+            raise ValueError(f"t_image: {t_image!r} is after the line's t = {t!r} (images are exposed before "
+                             "their joint reading)")
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": f"{where}: {_one_line(e)}"}
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            cmd = servo.step(q, left, right)
+            cmd = servo.step(q, left, right, t=t, t_image=t_image)
         qdot = np.asarray(cmd.qdot, dtype=float)
         if qdot.shape != (n_joints,) or not np.isfinite(qdot).all():
             # Never hand a robot NaN or a wrong-length command: stop instead.
@@ -563,6 +582,8 @@ def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, st
         out["cond"] = cond
     if getattr(cmd, "reason", None):
         out["reason"] = str(cmd.reason)
+    if getattr(cmd, "bridged", 0):
+        out["bridged"] = int(cmd.bridged)  # marker images the model predicted over a short loss
     if t is not None:
         out["t"] = float(t)
         out["valid_until"] = float(t) + float(servo.config.dt)
@@ -901,9 +922,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl.set_defaults(func=cmd_plan)
 
     s = sub.add_parser("servo", help="visual servo over JSON lines on stdin/stdout",
-                       description='Each stdin line {"q": [...], "left": [...], "right": [...], "t": s (optional)} is '
-                                   'answered by one stdout line {"qdot": [...], "error_px": e, "converged": bool}; a line '
-                                   'it cannot use (or a time stamp out of order) by zero qdot and an "error" field.')
+                       description='Each stdin line {"q": [...], "left": [...], "right": [...], "t": s, "t_image": s} '
+                                   '("t", the reading\'s time, and "t_image", when its images were exposed '
+                                   '(mid-exposure), optional) is answered by one stdout line {"qdot": [...], '
+                                   '"error_px": e, "converged": bool}; "error_px" is null when no marker with a target '
+                                   'was measured (or predicted by the model over a short loss) that period. A line it '
+                                   'cannot use (or a time stamp out of order) is answered by zero qdot and an "error" '
+                                   'field.')
     s.add_argument("model", metavar="MODEL.json")
     s.add_argument("--target", metavar="TARGET.json", required=True, help='{"left": [[u, v], ...], "right": [...]}')
     s.add_argument("--dt", type=_positive("--dt"), default=None,
@@ -927,6 +952,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="joint acceleration limit of the planned motion [rad/s²] (default none)")
     s.add_argument("--latency-periods", type=int, default=None, metavar="N",
                    help="the robot's command latency in periods, when known (default: measured from the readings)")
+    s.add_argument("--exposure-s", type=_non_negative("--exposure-s"), default=None, metavar="S",
+                   help="the cameras' exposure time [s]: a line without \"t_image\" was exposed over the S before "
+                        "its reading, so the servo plans from the configuration at mid-exposure (default: the reading's)")
+    s.add_argument("--max-image-speed", type=_positive("--max-image-speed"), default=None, metavar="PX",
+                   help="fastest a marker's image may move per period [px], predicted by the model for each command "
+                        "(default: learned from the images: markers lost at speed lower it)")
     s.add_argument("--tol-px", type=_positive("--tol-px"), default=None, help="convergence tolerance [px]")
     s.add_argument("--settle-periods", type=int, default=None, metavar="N",
                    help="after the error falls below --tol-px, up to N periods servoing on the mean of the measured "

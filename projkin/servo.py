@@ -18,6 +18,7 @@ import numpy as np
 from .jacobian import image_jacobian_of
 from .image_ik import RIGID_DOF, nearest_solution, solve_image_ik, solve_image_ik_multistart
 from .camera import lenses_of
+from .image_speed import ImageLag, ImageSpeedLimit, LostMarkers, ReadingHistory
 from .latency import MotionResponse
 from .kinematics import chain_constants, predict
 from .model import ProjectiveModel
@@ -96,6 +97,24 @@ class ServoConfig:
         keep_in_view: apply that check (False: the step alone decides, as before).
         recover: when too few markers are seen, move back along the path to the last
             configuration where all were seen (instead of holding still).
+        exposure_s: the cameras' exposure time (s), when known: a line without ``t_image`` was
+            exposed over the ``exposure_s`` before its reading, so its images show the arm at
+            ``t - exposure_s / 2`` (mid-exposure), and the servo plans from the configuration
+            there (`projkin.image_speed.ReadingHistory`) instead of from the later reading.
+        max_image_speed_px: the fastest any marker's image may move per period (px, predicted
+            by the model for the command), or None (default): learned from the images — markers
+            lost while moving fast lower it (`projkin.image_speed.ImageSpeedLimit`), so a servo
+            whose images blur past detection at full speed slows down to what they survive. On
+            sharp images nothing is lost and the plant's own bound (``max_qdot``) rules.
+        learn_image_speed: learn that limit when none is told (False: never limit).
+        learn_image_lag: when a line gives no ``t_image`` and no ``exposure_s`` is set, learn
+            how far behind its reading an image shows the arm (a blurred image shows the plate
+            mid-exposure; `projkin.image_speed.ImageLag`) and plan from there.
+        bridge_periods, bridge_px: a marker lost at speed for at most ``bridge_periods`` periods
+            plus the command latency (measured or told: a slowed-down command shows in the images
+            that much later), whose model image moved at most ``bridge_px`` since its last
+            detection, is predicted from the joint reading by the model
+            (`projkin.image_speed.LostMarkers`) instead of ending the motion (0: no bridging).
         settle_periods, settle_px: the settle after the measured error first falls below
             ``tol_px`` (`Servo._settle_step`): up to ``settle_periods`` more periods that servo
             on the running mean of the measured errors (each moved by the model to the current
@@ -136,6 +155,12 @@ class ServoConfig:
     recover: bool = True
     settle_periods: int = 20
     settle_px: float = 0.03
+    exposure_s: float | None = None
+    max_image_speed_px: float | None = None
+    learn_image_speed: bool = True
+    learn_image_lag: bool = True
+    bridge_periods: int = 4
+    bridge_px: float = 300.0
 
     def __post_init__(self):
         if self.latency_periods is not None and (
@@ -167,6 +192,15 @@ class ServoConfig:
             raise ValueError(f"settle_periods: must be an integer from 0 to 1000, got {self.settle_periods!r}")
         if not (np.isfinite(self.settle_px) and self.settle_px > 0):
             raise ValueError(f"settle_px: must be a positive number, got {self.settle_px}")
+        if self.exposure_s is not None and not (np.isfinite(self.exposure_s) and 0 <= self.exposure_s <= 1.0):
+            raise ValueError(f"exposure_s: must be a number of seconds from 0 to 1, got {self.exposure_s!r}")
+        if self.max_image_speed_px is not None and not (
+                np.isfinite(self.max_image_speed_px) and self.max_image_speed_px > 0):
+            raise ValueError(f"max_image_speed_px: must be a positive number, got {self.max_image_speed_px!r}")
+        if int(self.bridge_periods) != self.bridge_periods or not 0 <= self.bridge_periods <= 10:
+            raise ValueError(f"bridge_periods: must be an integer from 0 to 10, got {self.bridge_periods!r}")
+        if not (np.isfinite(self.bridge_px) and self.bridge_px >= 0):
+            raise ValueError(f"bridge_px: must be a non-negative number, got {self.bridge_px!r}")
 
     def gain_at(self, error_px: float) -> float:
         """λ for an RMS image error in pixels."""
@@ -189,6 +223,8 @@ class ServoCommand:
     reason: str = ""
     gain: float = 0.0
     n_visible: tuple[int, int] = (0, 0)
+    bridged: int = 0  # marker images predicted by the model over a short loss (counted in n_visible)
+    image_speed_px: float = float("inf")  # the image-speed limit in force (px per period)
 
 
 def damped_pinv(J: np.ndarray, threshold: float = 1e-3, max_rank: int | None = None) -> tuple[np.ndarray, float]:
@@ -311,9 +347,18 @@ class Servo:
     _settled: bool = field(default=False, repr=False)
     _goal_images: tuple | None = field(default=None, repr=False)
     _next_images: tuple | None = field(default=None, repr=False)
+    _q_read: np.ndarray | None = field(default=None, repr=False)  # this period's joint reading
+    _clock: float | None = field(default=None, repr=False)
 
     def __post_init__(self):
-        self._response = MotionResponse(self.config.dt, fixed_lag=self.config.latency_periods)
+        cfg = self.config
+        self._response = MotionResponse(cfg.dt, fixed_lag=cfg.latency_periods)
+        self._history = ReadingHistory()
+        self._speed = ImageSpeedLimit(fixed_px=cfg.max_image_speed_px, learn=cfg.learn_image_speed)
+        self._bridge = LostMarkers(cfg.bridge_periods, cfg.bridge_px)
+        self._lag = ImageLag()
+        self._seen_before: np.ndarray | None = None  # (2, M) detected (or bridged) last period
+        self._q_read_before: np.ndarray | None = None  # the last period's reading
         M = self.model.n_markers
         self.target_left = np.asarray(self.target_left, dtype=float)
         self.target_right = np.asarray(self.target_right, dtype=float)
@@ -338,20 +383,56 @@ class Servo:
             self.target_right = self._lenses.right.undistort(self.target_right)
 
     @single_threaded  # BLAS threads limited at run time, whatever the import order
-    def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray) -> ServoCommand:
-        """One control step from the joint reading q (n,) and measured images (M, 2) each."""
-        cmd = self._step(q, left, right)
+    def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t: float | None = None,
+             t_image: float | None = None) -> ServoCommand:
+        """One control step from the joint reading q (n,) and measured images (M, 2) each.
+
+        Args:
+            q: (n,) joint reading.
+            left, right: (M, 2) measured marker images, NaN for lost markers.
+            t: the reading's time (s); None: the last one plus ``dt``.
+            t_image: when the images were exposed (s, mid-exposure; at most ``t``); None: ``t``,
+                or ``t - exposure_s / 2`` with a known exposure. The servo plans from the
+                configuration at that time (the readings interpolated), so blur lag and latency
+                do not turn into overshoot.
+        """
+        q = np.asarray(q, dtype=float)
+        t_read = self._check_times(t, t_image)
+        cmd = self._step(q, left, right, t_read, t_image)
         self._response.record(q, cmd.qdot)  # how the arm follows its commands (latency)
         return cmd
 
-    def _ahead(self, q: np.ndarray) -> np.ndarray:
-        """Where the arm will be when the next command acts: q plus the motion still in flight."""
-        flight = self._response.in_flight(q)
-        return q + flight if flight.shape == q.shape else q
+    def hold(self) -> None:
+        """The robot was told to stop by an answer that is not a step (a line the servo could
+        not use): a zero command at the last reading, so the motion still in flight is known."""
+        if self._q_read is not None:
+            self._response.record(self._q_read, np.zeros_like(self._q_read))
 
-    def _step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray) -> ServoCommand:
+    def _check_times(self, t, t_image) -> float:
+        """The reading's time on the servo's clock (the last plus dt when not given)."""
+        for name, v in (("t", t), ("t_image", t_image)):
+            if v is not None and not (isinstance(v, (int, float, np.number)) and not isinstance(v, bool)
+                                      and np.isfinite(v)):
+                raise ValueError(f"{name}: expected a finite time in seconds, got {v!r}")
+        if t is not None:
+            t_read = float(t)
+        else:
+            t_read = 0.0 if self._clock is None else self._clock + self.config.dt
+        if t_image is not None and t is not None and t_image > t_read + 1e-9:
+            raise ValueError(f"t_image: {t_image!r} is after the reading's t = {t_read!r} "
+                             "(images are exposed before their joint reading is served)")
+        return t_read
+
+    def _ahead(self, q: np.ndarray) -> np.ndarray:
+        """Where the arm will be when the next command acts: the reading plus the motion still
+        in flight (``q``: the reading, the configuration the images show, or a goal on the way)."""
+        reading = q if self._q_read is None else self._q_read
+        flight = self._response.in_flight(reading)
+        return reading + flight if flight.shape == reading.shape else q
+
+    def _step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t_read: float,
+              t_image: float | None) -> ServoCommand:
         n, M = self.model.n_joints, self.model.n_markers
-        q = np.asarray(q, dtype=float)
         left = np.asarray(left, dtype=float)
         right = np.asarray(right, dtype=float)
         if q.shape != (n,) or not np.isfinite(q).all():
@@ -364,26 +445,53 @@ class Servo:
         cfg = self.config
         self.iteration += 1
         zero = np.zeros(n)
+        self._clock = t_read
+        self._history.add(t_read, q)
+        self._q_read = q.copy()
+        learned = t_image is None and not cfg.exposure_s and cfg.learn_image_lag
+        if t_image is None and cfg.exposure_s:
+            t_image = t_read - 0.5 * cfg.exposure_s
+        elif learned and self._lag.periods > 0:
+            t_image = t_read - self._lag.periods * cfg.dt
+        # The configuration the images show: the readings at the image's time (mid-exposure).
+        q = self._history.q_at(t_image) if t_image is not None and t_image < t_read else q
         if self._lenses is not None:
             left, right = self._lenses.left.undistort(left), self._lenses.right.undistort(right)
+        s_now = np.stack([left, right])
+        # The model where the images were taken, once: the innovation test, the Jacobian, the
+        # bridge over lost markers and the step use it.
+        c = chain_constants(self.model)
+        J, s_model, depth = image_jacobian_of(c, q, depths=True)  # (2, M, 2, n), (2, M, 2), (2, M)
+        s_pred = np.where((depth * c.sign <= 0)[..., None], np.nan, s_model)  # as `predict`: NaN behind
+        if learned and self._q_read_before is not None and self._q_read_before.shape == q.shape:
+            # The images against the model at the reading (first order from where they were
+            # taken), along the readings' last motion: how far behind they show the arm.
+            at_reading = s_pred + J @ (self._q_read - q)
+            self._lag.observe(s_now - at_reading, J @ (self._q_read - self._q_read_before))
+        s_now, bridged, speed_loss = self._bridged(s_now, s_pred, J)
+        left, right = s_now
         e, used, rms = image_error(left, right, self.target_left, self.target_right)
         n_vis = (int(used[0].sum()), int(used[1].sum()))
+        n_bridged = int((bridged & used).sum())
+        if n_bridged and rms < 2.0 * cfg.tol_px:
+            # Near the target only real detections count: convergence is never declared on
+            # the model's own predictions.
+            s_now = np.where(bridged[..., None], np.nan, s_now)
+            left, right = s_now
+            e, used, rms = image_error(left, right, self.target_left, self.target_right)
+            n_vis = (int(used[0].sum()), int(used[1].sum()))
+            bridged, n_bridged = np.zeros_like(bridged), 0
         if min(n_vis) < cfg.min_markers:
             if self._settle or self._settled:
                 # At the target with markers unseen this period: hold still (the way back along
                 # the path is for markers lost on the way there).
                 return ServoCommand(zero, rms, self._settled, n_visible=n_vis,
                                     reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible; settling, holding still")
-            return self._recover(q, rms, n_vis)
-        if used.sum() == np.isfinite(np.stack([self.target_left, self.target_right])).all(-1).sum():
+            return self._recover(q, rms, n_vis, J)
+        if (used & ~bridged).sum() == np.isfinite(np.stack([self.target_left, self.target_right])).all(-1).sum():
             # Every marker with a target is seen: a configuration to come back to.
             if not self._path or np.linalg.norm(q - self._path[-1]) > 1e-3:
                 self._path.append(q.copy())
-        s_now = np.stack([left, right])
-        # The model at the reading, once: the innovation test, the Jacobian and the step use it.
-        c = chain_constants(self.model)
-        J, s_model, depth = image_jacobian_of(c, q, depths=True)  # (2, M, 2, n), (2, M, 2), (2, M)
-        s_pred = np.where((depth * c.sign <= 0)[..., None], np.nan, s_model)  # as `predict`: NaN behind
         dev = self._innovation(q, s_now, (c, s_pred))  # (2, M), NaN where unseen
         jumped = np.nan_to_num(dev, nan=0.0) > cfg.jump_px
         if jumped.any():
@@ -414,7 +522,8 @@ class Servo:
             if removable_px < cfg.tol_px:
                 return self._settle_step(q, e, used, rms, n_vis, J, s_model)
         lam = cfg.gain_at(rms)
-        # Plan from where the commands already sent will have put the arm (latency).
+        # Plan from where the commands already sent will have put the arm (latency), the error
+        # moved there from the configuration the images show.
         q_ahead = self._ahead(q)
         ev_ahead = ev + Jv @ (q_ahead - q)
         qdot = None
@@ -462,10 +571,64 @@ class Servo:
             cams = ("left", "right")
             reason = "servoing without " + ", ".join(
                 f"marker {m} {cams[c]} ({dev[c, m]:.0f} px jump)" for c, m in zip(*np.nonzero(jumped)))
+        qdot, slowed = self._image_speed(qdot, J)
+        reason += self._notes(n_bridged, slowed, speed_loss)
         # The cap last, on exactly what is returned (idempotent on a command already bounded),
         # with the limits from the reading itself, not from where the motion in flight leads.
-        qdot = self._bounded(q_now, qdot)
-        return ServoCommand(qdot, rms, False, cond=cond, reason=reason, gain=lam, n_visible=n_vis)
+        qdot = self._bounded(self._q_read, qdot)
+        return ServoCommand(qdot, rms, False, cond=cond, reason=reason, gain=lam, n_visible=n_vis,
+                            bridged=n_bridged, image_speed_px=self._speed.limit_px)
+
+    def _bridged(self, s_now: np.ndarray, s_pred: np.ndarray, J: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The images with markers lost for a period or two filled in by the model, which of
+        them were, and whether markers were lost to speed this period (the limit learns).
+
+        Args:
+            s_now: (2, M, 2) this period's (pinhole) detections, NaN where lost.
+            s_pred: (2, M, 2) the model's images where they were taken (NaN behind a camera).
+            J: (2, M, 2, n) the image Jacobian there.
+        """
+        measured = (lambda p: p) if self._lenses is None else self._lenses.distort
+        seen = np.isfinite(s_now).all(-1)
+        inside = np.isfinite(s_pred).all(-1) & ~outside_images(measured(s_pred), self.model.image_size,
+                                                                self.config.image_margin_px)
+        speed_loss = False
+        reading, before = self._q_read, self._q_read_before
+        if self._seen_before is not None and before is not None and reading is not None and \
+                self._seen_before.shape == seen.shape and before.shape == reading.shape:
+            # The speed the images were taken at: the readings' last motion (the velocity at the
+            # exposure, whatever was commanded), to first order.
+            moved = np.linalg.norm(J @ (reading - before), axis=-1)
+            speed_loss = self._speed.observe(moved, self._seen_before, seen, inside)
+        self._q_read_before = None if reading is None else reading.copy()
+        if self._settle or self._settled:  # at rest the settle averages real images only
+            self._seen_before = seen
+            return s_now, np.zeros_like(seen), speed_loss
+        w = self._response.weights
+        latency = int(round(float(np.arange(w.size) @ w) / max(float(w.sum()), 1e-12)))
+        self._bridge.max_periods = 0 if self.config.bridge_periods == 0 else self.config.bridge_periods + latency
+        filled, bridged = self._bridge.fill(s_now, np.where(inside[..., None], s_pred, np.nan))
+        self._seen_before = seen | bridged
+        return filled, bridged, speed_loss
+
+    def _image_speed(self, qdot: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, bool]:
+        """qdot scaled so that no marker's image moves faster than the limit (px per period,
+        to first order: J q̇ dt), and whether it was."""
+        rate = np.linalg.norm(J @ qdot, axis=-1) * self.config.dt  # (2, M) px per period
+        peak = float(np.nanmax(rate)) if np.isfinite(rate).any() else float("nan")
+        k = self._speed.scale(peak)
+        return (qdot * k, True) if k < 1.0 else (qdot, False)
+
+    def _notes(self, n_bridged: int, slowed: bool, speed_loss: bool) -> str:
+        notes = []
+        if n_bridged:
+            notes.append(f"{n_bridged} marker image(s) predicted by the model over a short loss")
+        if speed_loss:
+            notes.append("markers lost at speed")
+        if slowed:
+            notes.append(f"image speed limited to {self._speed.limit_px:.1f} px per period")
+        return "" if not notes else " (" + "; ".join(notes) + ")"
 
     def _settle_step(self, q, e, used, rms, n_vis, J, s_model) -> ServoCommand | None:
         """Near the target: converged, a settle step, or None (a disturbance: servo as usual).
@@ -552,21 +715,27 @@ class Servo:
         # The model must predict a smaller mean error (a poorly conditioned J can ask for a long,
         # wrong step); none: hold still, the mean goes on averaging.
         qdot, descends = self._line_search(q_ahead, qdot, e_mean, use, s_model, q)
-        qdot = self._bounded(q, qdot if descends else zero)
+        qdot = self._bounded(self._q_read if self._q_read is not None else q, qdot if descends else zero)
         return ServoCommand(qdot, rms, False, cond=cond, reason=f"settling ({what})", gain=1.0 / cfg.dt,
                             n_visible=n_vis)
 
-    def _recover(self, q: np.ndarray, rms: float, n_vis: tuple[int, int]) -> ServoCommand:
-        """Too few markers seen: back along the path to the last configuration where all were."""
+    def _recover(self, q: np.ndarray, rms: float, n_vis: tuple[int, int], J: np.ndarray) -> ServoCommand:
+        """Too few markers seen: back along the path to the last configuration where all were,
+        planned from where the commands already sent will put the arm (as every step is)."""
         lost = f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible"
-        while self._path and np.linalg.norm(self._path[-1] - q) < 1e-3:
+        ahead = self._ahead(q)
+        while self._path and np.linalg.norm(self._path[-1] - ahead) < 1e-3:  # reached (or will be)
             self._path.pop()
         if not self.config.recover or not self._path:
             return ServoCommand(np.zeros(self.model.n_joints), rms, False, reason=lost, n_visible=n_vis)
         self._q_goal = None  # the way forward failed: solve afresh once the markers are back
-        back = (self._path[-1] - q) / self.config.dt
-        return ServoCommand(self._bounded(q, back), rms, False, n_visible=n_vis,
-                            reason=f"{lost}; moving back along the path to where they were seen")
+        back = self._bounded(ahead, (self._path[-1] - ahead) / self.config.dt)
+        back, slowed = self._image_speed(back, J)
+        reading = self._q_read if self._q_read is not None else q
+        return ServoCommand(self._bounded(reading, back), rms, False, n_visible=n_vis,
+                            image_speed_px=self._speed.limit_px,
+                            reason=f"{lost}; moving back along the path to where they were seen"
+                                   + self._notes(0, slowed, False))
 
     def _in_view(self, q, qdot, s_now, s_model, lam) -> tuple[np.ndarray, bool]:
         """A step that keeps every seen marker inside both images, and whether qdot was one.

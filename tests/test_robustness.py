@@ -62,11 +62,13 @@ def test_wrist_joint_stays_determined_with_outliers():
 def test_servo_stops_or_backs_off_when_markers_are_lost_mid_run_and_resumes(recover):
     # recover=False: the arm holds still while too few markers are seen; recover=True (default):
     # it moves back along its own path towards where they were all seen, within the speed cap.
+    # (Without bridging: by default markers lost in fast motion are first predicted by the model
+    # for a few periods, `test_short_losses_in_fast_motion_are_bridged_by_the_model`.)
     case = fitted("rx90", 0, False, 0.1)
     scene = case.scene
     rng = np.random.default_rng(1)
     q_goal = random_configurations(scene, 1, max_offset=0.4, rng=rng)[0]
-    servo = Servo(case.model, *scene.observe(q_goal), ServoConfig(recover=recover))
+    servo = Servo(case.model, *scene.observe(q_goal), ServoConfig(recover=recover, bridge_periods=0))
     q = scene.robot.q_reference.copy()
     lost = 0
     for k in range(100):
@@ -86,6 +88,33 @@ def test_servo_stops_or_backs_off_when_markers_are_lost_mid_run_and_resumes(reco
             break
         q = q + 0.1 * cmd.qdot
     assert lost == 5 and cmd.converged
+
+
+def test_short_losses_in_fast_motion_are_bridged_by_the_model():
+    # The same hidden markers with the default bridge: predicted from the joint readings for a few
+    # periods (the motion goes on), then, the loss lasting longer, the way back as above.
+    case = fitted("rx90", 0, False, 0.1)
+    scene = case.scene
+    rng = np.random.default_rng(1)
+    q_goal = random_configurations(scene, 1, max_offset=0.4, rng=rng)[0]
+    servo = Servo(case.model, *scene.observe(q_goal), ServoConfig())
+    q = scene.robot.q_reference.copy()
+    reasons = []
+    for k in range(100):
+        left, right = scene.observe(q, 0.1, rng)
+        if 3 <= k < 12:
+            left[:2] = np.nan
+        cmd = servo.step(q, left, right)
+        if 3 <= k < 12:
+            reasons.append(cmd.reason)
+            assert not cmd.converged and np.abs(cmd.qdot).max() <= servo.config.max_qdot + 1e-12
+        if cmd.converged:
+            break
+        q = q + 0.1 * cmd.qdot
+    bridged = ["predicted by the model" in r for r in reasons]
+    assert bridged[0] and sum(bridged) <= servo.config.bridge_periods + 1  # bounded in time
+    assert any("lost" in r for r in reasons)  # then lost, as without the bridge
+    assert cmd.converged
 
 
 def test_servo_never_leaves_joint_limits_or_exceeds_speed():
