@@ -592,3 +592,35 @@ def test_servo_options_time_stamps_and_joint_limits(calibrated, tmp_path):
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "lower limit" in res.stderr
     res = run("servo", model, "--target", target, stdin=line.replace("12.5", '"soon"') + "\n")
     assert "error" in json.loads(res.stdout) and "t" in json.loads(res.stdout)["error"]
+
+
+def test_servo_lines_with_image_times_and_the_camera_options(tmp_path, model_file):
+    from projkin.kinematics import predict
+
+    model = pio.load_model(model_file)
+    tl, tr = predict(model, np.zeros((1, 6)))
+    target = dump(tmp_path / "target.json", {"left": tl[0].tolist(), "right": tr[0].tolist()})
+    q = np.full(6, 0.05)
+    l, r = predict(model, q[None])
+
+    def line(**extra):
+        return json.dumps({"q": q.tolist(), "left": l[0].tolist(), "right": r[0].tolist(), **extra})
+
+    lost = json.dumps({"q": q.tolist(), "left": [None] * 4, "right": [None] * 4, "t": 0.4})
+    lines = [line(t=0.1, t_image=0.085), line(t=0.2, t_image=0.25), line(t_image=0.3), line(t=0.3, t_image="x"),
+             lost]
+    res = run("servo", model_file, "--target", target, "--max-image-speed", "5", "--exposure-s", "0.03",
+              stdin="\n".join(lines) + "\n")
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    a = [json.loads(s) for s in res.stdout.splitlines()]
+    assert "error" not in a[0] and np.any(np.asarray(a[0]["qdot"]) != 0)
+    # The told image speed bounds the predicted motion of every marker (to first order).
+    moved = np.stack(predict(model, (q + 0.1 * np.asarray(a[0]["qdot"]))[None])) - np.stack(predict(model, q[None]))
+    assert np.nanmax(np.linalg.norm(moved, axis=-1)) <= 5.0 * 1.05
+    assert "t_image" in a[1]["error"] and "after" in a[1]["error"] and a[1]["qdot"] == [0.0] * 6
+    assert "error" not in a[2] and "t_image ignored" in a[2]["warning"]
+    assert "t_image" in a[3]["error"] and a[3]["qdot"] == [0.0] * 6
+    # Nothing seen: error_px is null (the command only undoes what is still in flight, capped).
+    assert a[4]["error_px"] is None and "lost" in a[4]["reason"] and max(map(abs, a[4]["qdot"])) <= 1.0
+    for bad in (["--exposure-s", "-1"], ["--max-image-speed", "0"]):
+        assert_error(run("servo", model_file, "--target", target, *bad, stdin=""), bad[0])
