@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .jacobian import image_jacobian, image_jacobian_of
-from .kinematics import chain_constants
-from .model import ProjectiveModel
+from projkin.jacobian import image_jacobian, image_jacobian_of
+from projkin.kinematics import chain_constants
+from projkin.model import ProjectiveModel
 
 
 @dataclass

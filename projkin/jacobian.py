@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .joints import exponentials_of
-from .kinematics import ChainConstants, _check_q, chain_constants, joint_exponentials
-from .model import ProjectiveModel
+from projkin.joints import exponentials_of
+from projkin.kinematics import ChainConstants, _check_q, chain_constants, joint_exponentials
+from projkin.model import ProjectiveModel
 
 _EYE4 = np.eye(4)
 

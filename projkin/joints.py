@@ -17,8 +17,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from . import projective_rotation as rot
-from . import projective_translation as tra
+from projkin import projective_rotation as rot
+from projkin import projective_translation as tra
 
 REVOLUTE = "revolute"
 PRISMATIC = "prismatic"

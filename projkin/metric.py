@@ -49,26 +49,26 @@ from __future__ import annotations
 
 import numpy as np
 
-from .joints import KINDS, PRISMATIC, infer_joint_types
-from .kinematics import forward, operators_at
-from .metric_bundle import (  # noqa: F401 (the public names are re-exported)
+from projkin.joints import KINDS, PRISMATIC, infer_joint_types
+from projkin.kinematics import forward, operators_at
+from projkin.metric_bundle import (  # noqa: F401 (the public names are re-exported)
     _Metric, _axes_from_tracks, _bundle, _camera_upgrade, _linear_upgrade, _metric_start,
     _model_tracks, _per_joint_rms, _refine_upgrade, _rms_of, _trial_tracks
 )
-from .metric_geometry import (  # noqa: F401 (the public names are re-exported)
+from projkin.metric_geometry import (  # noqa: F401 (the public names are re-exported)
     ChainGeometry, DIRECTION_TOL_DEG, MetricResult, NEAR_PARALLEL_DEG, PARALLEL_TOL_DEG,
     _apply_similarity, _pose_in, align_similarity, base_frame, chain_geometry, count_directions,
     place_slides, truth_summary
 )
-from .metric_report import (  # noqa: F401 (the public names are re-exported)
+from projkin.metric_report import (  # noqa: F401 (the public names are re-exported)
     format_table, report_markdown
 )
-from .metric_upgrade import (  # noqa: F401 (the public names are re-exported)
+from projkin.metric_upgrade import (  # noqa: F401 (the public names are re-exported)
     _as_array, _unit, absolute_conic, decompose_camera, plane_at_infinity, twist_axes, upgrade_from
 )
-from .model import ProjectiveModel
-from .threads import single_threaded
-from .trials import TrialData
+from projkin.model import ProjectiveModel
+from projkin.threads import single_threaded
+from projkin.trials import TrialData
 
 __all__ = [
     "ChainGeometry",

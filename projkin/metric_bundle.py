@@ -11,11 +11,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from .joints import PRISMATIC, infer_joint_types
-from .kinematics import forward
-from .trials import TrialData
-from .metric_upgrade import _skew, _unskew, _unit, _perp_basis, plane_at_infinity, affine_frame, _SYM, _IU, _SYM_W, absolute_conic, upgrade_from, _twist_matrices, _exp_coefficients, twist_axes, _velocities, decompose_camera, _camera_depths
-from .metric_geometry import _apply_similarity
+from projkin.joints import PRISMATIC, infer_joint_types
+from projkin.kinematics import forward
+from projkin.trials import TrialData
+from projkin.metric_upgrade import (
+    _skew, _unskew, _unit, _perp_basis, plane_at_infinity, affine_frame, _SYM, _IU, _SYM_W, absolute_conic,
+    upgrade_from, _twist_matrices, _exp_coefficients, twist_axes, _velocities, decompose_camera, _camera_depths,
+)
+from projkin.metric_geometry import _apply_similarity
 
 
 @dataclass
@@ -271,7 +274,7 @@ def _model_tracks(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, ref: np.n
 
 def _trial_tracks(H: np.ndarray, P: np.ndarray, trials: TrialData, obs: np.ndarray) -> list | None:
     """Per joint, metric marker positions (frame of H) triangulated from its trial samples."""
-    from .stereo import triangulate
+    from projkin.stereo import triangulate
 
     out = []
     joint = np.asarray(trials.joint)

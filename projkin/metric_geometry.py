@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from .joints import PRISMATIC
-from .metric_upgrade import _unit, _perp_basis, _line_angle_deg, _as_array, _twist_matrices, _exp_coefficients
+from projkin.joints import PRISMATIC
+from projkin.metric_upgrade import _unit, _perp_basis, _line_angle_deg, _as_array, _twist_matrices, _exp_coefficients
 
 
 PARALLEL_TOL_DEG = 2.0  # consecutive axes closer than this (as lines) are treated as parallel

@@ -11,10 +11,10 @@ from typing import Any
 
 import numpy as np
 
-from .metric_geometry import MetricResult
-from .metric_upgrade import _rotation_angle_deg
-from .model import ProjectiveModel
-from .trials import TrialData
+from projkin.metric_geometry import MetricResult
+from projkin.metric_upgrade import _rotation_angle_deg
+from projkin.model import ProjectiveModel
+from projkin.trials import TrialData
 
 # Joint references in the warnings of the model and of the metric result (0-based, as in their
 # JSON): "joint 2", "joints [0, 3]", "axes 1 and 2".
@@ -204,7 +204,7 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
         lines += _md_table(["camera", "fx", "fy", "cx", "cy", "skew"], _k_rows(result, t))
         lines.append("")
         if std is not None:
-            from .uncertainty import metric_std_markdown
+            from projkin.uncertainty import metric_std_markdown
 
             lines += metric_std_markdown(std[0], [r[0] for r in _axis_rows(result, t)], std[1])
         if "T_world_left" in t and "T_world_right" in t:

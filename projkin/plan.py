@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .kinematics import _check_q, predict_images
-from .model import ProjectiveModel
-from .uncertainty import ModelUncertainty, prediction_jacobian
+from projkin.kinematics import _check_q, predict_images
+from projkin.model import ProjectiveModel
+from projkin.uncertainty import ModelUncertainty, prediction_jacobian
 
 FORMAT_PLAN = "projkin-plan/1"
 CRITERIA = ("A", "D")
@@ -232,7 +232,7 @@ def design_uncertainty(model: ProjectiveModel, distortion: str = "auto") -> Mode
     """
     from dataclasses import replace
 
-    from .camera import LensPair, lenses_of
+    from projkin.camera import LensPair, lenses_of
 
     u = model.uncertainty
     if distortion == "none" and u.lens is not None:

@@ -15,14 +15,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .jacobian import image_jacobian_of
-from .image_ik import RIGID_DOF, nearest_solution, solve_image_ik, solve_image_ik_multistart
-from .camera import lenses_of
-from .image_speed import ImageLag, ImageSpeedLimit, LostMarkers, ReadingHistory
-from .latency import MotionResponse
-from .kinematics import chain_constants, predict
-from .model import ProjectiveModel
-from .threads import single_threaded
+from projkin.jacobian import image_jacobian_of
+from projkin.image_ik import RIGID_DOF, nearest_solution, solve_image_ik, solve_image_ik_multistart
+from projkin.camera import lenses_of
+from projkin.image_speed import ImageLag, ImageSpeedLimit, LostMarkers, ReadingHistory
+from projkin.latency import MotionResponse
+from projkin.kinematics import chain_constants, predict
+from projkin.model import ProjectiveModel
+from projkin.threads import single_threaded
 
 GAIN_MODES = ("adaptive", "constant")
 # "planned": the model law goes straight to its verified goal at the robot's limits (below).

@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .camera import lenses_of
-from .image_ik import solve_image_ik_multistart
-from .kinematics import predict_images
-from .model import ProjectiveModel
-from .stereo import fundamental_from_cameras, sampson_distances
+from projkin.camera import lenses_of
+from projkin.image_ik import solve_image_ik_multistart
+from projkin.kinematics import predict_images
+from projkin.model import ProjectiveModel
+from projkin.stereo import fundamental_from_cameras, sampson_distances
 
 
 def epipolar_distances(model: ProjectiveModel, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -225,7 +225,7 @@ def parse_target(obj, name: str, n_markers: int) -> tuple[np.ndarray, np.ndarray
         ValueError: naming the file ``name`` and the field, for anything else, or fewer than
             3 markers with a target in both images.
     """
-    from . import io as pio
+    from projkin import io as pio
 
     w = pio._Where(name)
     if not isinstance(obj, dict):

@@ -31,9 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bundle import ChainProblem
-from .joints import KINDS, check_joint_types, infer_joint_types
-from .kinematics import _check_q, predict_images
+from projkin.bundle import ChainProblem
+from projkin.joints import KINDS, check_joint_types, infer_joint_types
+from projkin.kinematics import _check_q, predict_images
 
 EIG_RCOND = 1e-12  # relative cut-off of the pseudo-inverse on the column-scaled normal matrix
 
@@ -99,7 +99,7 @@ class ModelUncertainty:
 
     def lenses(self):
         """The `camera.LensPair` of the linearisation point (None: pinhole cameras)."""
-        from .camera import Lens, LensPair
+        from projkin.camera import Lens, LensPair
 
         if self.lens is None:
             return None
@@ -367,8 +367,8 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
         trials: the TrialData the model was fitted to.
         rigidity: weight of the rigidity prior the model was fitted with (calibrate's default).
     """
-    from .bundle import common_quadric
-    from .kinematics import forward, operators_at
+    from projkin.bundle import common_quadric
+    from projkin.kinematics import forward, operators_at
 
     if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
         raise ValueError(f"trials: {trials.n_joints} joints and {trials.n_markers} markers, but the "
@@ -383,7 +383,7 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
     for s, m, c in model.outliers:
         if s < len(weights):
             weights[s, c, m] = 0.0
-    from .camera import Lens, lenses_of
+    from projkin.camera import Lens, lenses_of
 
     pair = lenses_of(model)
     lens = {}
@@ -418,8 +418,8 @@ def sample_models(model, n: int, rng: np.random.Generator) -> list:
     propagation through maps without a simple derivative (e.g. the metric upgrade)."""
     import dataclasses
 
-    from .kinematics import forward, operators_at_zero
-    from .projective_rotation import chart_apply
+    from projkin.kinematics import forward, operators_at_zero
+    from projkin.projective_rotation import chart_apply
 
     u = model.uncertainty
     if u is None:
@@ -442,7 +442,7 @@ def sample_models(model, n: int, rng: np.random.Generator) -> list:
         markers0 = np.linalg.solve(forward(ops0, u.reference_q, u.joint_types), markers_Q.T).T
         extra = {}
         if u.lens is not None:  # λ (and the centres) drawn with the rest
-            from .camera import Lens, LensPair
+            from projkin.camera import Lens, LensPair
 
             tail = x[len(x) - u.n_lens:]
             centres = u.lens_centre + (tail[:4].reshape(2, 2) if u.free_lens_centre else 0.0)
@@ -460,7 +460,7 @@ def metric_std(model, n: int = 30, rng: np.random.Generator | None = None, refin
     upgrade unless ``refine``). Returns ``{"axis_angles_deg": (n-1,), "link_lengths": (n-1,),
     "K_left": (3, 3), "K_right": (3, 3), "n_samples": k}`` (k: upgrades that succeeded).
     """
-    from .metric import self_calibrate
+    from projkin.metric import self_calibrate
 
     rng = np.random.default_rng(0) if rng is None else rng
     keys = ("axis_angles_deg", "link_lengths", "K_left", "K_right")

@@ -24,7 +24,9 @@ import numpy as np
 
 from projkin.servo import ServoCommand, ServoConfig, damped_pinv, image_error, safe_command
 
-from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets)
+from projkin.baselines.common import (
+    adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
+)
 
 _DEFAULT = ServoConfig()
 

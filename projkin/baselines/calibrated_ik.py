@@ -23,8 +23,8 @@ from projkin.model import JointReport, ProjectiveModel
 from projkin.projective_rotation import from_twist
 from projkin.servo import Servo, ServoConfig
 
-from .ibvs import Miscalibration, StereoCalibration, scene_calibration
-from .kinematics import MetricKinematics
+from projkin.baselines.ibvs import Miscalibration, StereoCalibration, scene_calibration
+from projkin.baselines.kinematics import MetricKinematics
 
 
 def metric_projective_model(calibration: StereoCalibration, kinematics: MetricKinematics,

@@ -31,8 +31,10 @@ import numpy as np
 from projkin.servo import ServoCommand, damped_pinv, image_error, safe_command
 from projkin.stereo import triangulate
 
-from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets)
-from .kinematics import MetricKinematics, random_unit, rotation_about, skew
+from projkin.baselines.common import (
+    adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
+)
+from projkin.baselines.kinematics import MetricKinematics, random_unit, rotation_about, skew
 
 DEPTH_MODES = ("current", "desired")
 GAIN_INPUTS = ("error", "visp")
