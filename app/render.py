@@ -17,7 +17,7 @@ import numpy as np
 
 
 # The measurement renderer lives in the simulator; re-exported here for the lab's callers.
-from projkin.sim.render.flat import CameraView, RenderConfig, _draw_disc, _sensor_noise, render_view  # noqa: E402,F401
+from projkin.sim.render.flat import CameraView, RenderConfig, draw_disc as _draw_disc, sensor_noise as _sensor_noise, render_view  # noqa: E402,F401
 
 
 # --- Display -----------------------------------------------------------------------------------

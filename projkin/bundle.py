@@ -536,7 +536,7 @@ class _LMResult:
     nfev: int
 
 
-def _normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: float, with_jac: bool):
+def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: float, with_jac: bool):
     """(cost, JᵀWJ, JᵀWr) at x, the robust loss on the pixel residuals (IRLS weights ρ'),
     plain squares on the rigidity prior; cost = ½ Σ f_scale² ρ((r/f_scale)²) as scipy's."""
     p = problem.n_params
@@ -576,7 +576,7 @@ def _levenberg_marquardt(problem: ChainProblem, x0: np.ndarray, loss: str, f_sca
     evaluation streams the samples in chunks, so memory stays O(chunk · params + params²).
     """
     x = np.clip(x0.astype(float), lower, upper)
-    cost, A, g = _normal_equations(problem, x, loss, f_scale, True)
+    cost, A, g = normal_equations(problem, x, loss, f_scale, True)
     nfev = 1
     if on_eval is not None:
         on_eval()
@@ -592,7 +592,7 @@ def _levenberg_marquardt(problem: ChainProblem, x0: np.ndarray, loss: str, f_sca
         h = x_new - x
         if np.linalg.norm(h) <= xtol * (np.linalg.norm(x) + xtol):
             break
-        new_cost, _, _ = _normal_equations(problem, x_new, loss, f_scale, False)
+        new_cost, _, _ = normal_equations(problem, x_new, loss, f_scale, False)
         nfev += 1
         if on_eval is not None:
             on_eval()
@@ -601,7 +601,7 @@ def _levenberg_marquardt(problem: ChainProblem, x0: np.ndarray, loss: str, f_sca
         if np.isfinite(new_cost) and new_cost < cost and ratio > 0:
             decrease = cost - new_cost
             x = x_new
-            cost, A, g = _normal_equations(problem, x, loss, f_scale, True)
+            cost, A, g = normal_equations(problem, x, loss, f_scale, True)
             nfev += 1
             if on_eval is not None:
                 on_eval()

@@ -71,7 +71,7 @@ def check_trials(trials: TrialData) -> None:
             )
 
 
-def _frame(trials: TrialData, threshold_px: float):
+def frame(trials: TrialData, threshold_px: float):
     """Robust F, canonical cameras and the conditioned frame; triangulated points (S, M, 4), the
     stereo outliers (S, M) and the image noise the epipolar distances of F's inliers show (px per
     coordinate: the Sampson distance is the noise's component normal to the epipolar manifold)."""
@@ -106,7 +106,7 @@ def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i:
         return np.nanmedian(moved, axis=0)
 
 
-def _joint_problem(H0, pts, theta, Q_i, obs, cameras, kind: JointKind) -> tuple[ChainProblem, np.ndarray]:
+def joint_problem(H0, pts, theta, Q_i, obs, cameras, kind: JointKind) -> tuple[ChainProblem, np.ndarray]:
     """Step 1 (eq 26) set-up for one joint: its operator free, markers fixed at the reference."""
     M_ref = _transported_markers(H0, pts, theta, Q_i, kind)
     known = np.isfinite(M_ref[:, 0])
@@ -123,7 +123,7 @@ def _joint_problem(H0, pts, theta, Q_i, obs, cameras, kind: JointKind) -> tuple[
     return prob, M_ref
 
 
-def _trimmed_cost(err: np.ndarray, keep: float = 0.75) -> float:
+def trimmed_cost(err: np.ndarray, keep: float = 0.75) -> float:
     """Mean squared error of the best `keep` fraction of observations (ignores outliers)."""
     e = np.sort(err[np.isfinite(err)])
     if e.size == 0:
@@ -131,9 +131,9 @@ def _trimmed_cost(err: np.ndarray, keep: float = 0.75) -> float:
     return float(np.mean(e[: max(1, int(keep * e.size))] ** 2))
 
 
-def _candidate_errors(Hs: np.ndarray, pts, theta, Q_i, obs, cameras, kind: JointKind) -> np.ndarray:
+def candidate_errors(Hs: np.ndarray, pts, theta, Q_i, obs, cameras, kind: JointKind) -> np.ndarray:
     """(C, K, 2, M) image errors of C candidate operators (C, 4, 4) with step 1's set-up, as
-    `_joint_problem(...).observation_errors()` of each, in one batched evaluation: markers
+    `joint_problem(...).observation_errors()` of each, in one batched evaluation: markers
     transported to the reference (`_transported_markers`), moved to every position, projected."""
     E = kind.exp(Hs[:, None], (Q_i - theta)[None])  # (C, K, 4, 4)
     moved = _dehomogenise(np.einsum("ckij,kmj->ckmi", E, pts))  # (C, K, M, 4)
@@ -147,11 +147,11 @@ def _candidate_errors(Hs: np.ndarray, pts, theta, Q_i, obs, cameras, kind: Joint
 
 
 def _trimmed_costs(err: np.ndarray, keep: float = 0.75) -> np.ndarray:
-    """`_trimmed_cost` of each candidate's errors (C, ...) → (C,)."""
-    return np.array([_trimmed_cost(e, keep) for e in err])
+    """`trimmed_cost` of each candidate's errors (C, ...) → (C,)."""
+    return np.array([trimmed_cost(e, keep) for e in err])
 
 
-def _at_noise_level(err: np.ndarray, threshold_px: float) -> bool:
+def at_noise_level(err: np.ndarray, threshold_px: float) -> bool:
     """Whether errors (any shape, NaN: not seen) look like image noise alone: a noise level
     σ̂ (from the median, Rayleigh) well inside the inlier threshold, and no error beyond the
     largest that σ̂ explains among this many (tail probability 1e-3 over all of them)."""
@@ -162,7 +162,7 @@ def _at_noise_level(err: np.ndarray, threshold_px: float) -> bool:
     return sigma <= threshold_px / 3 and float(e.max()) <= sigma * np.sqrt(2 * np.log(1e3 * e.size))
 
 
-def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subsets: int = 8,
+def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subsets: int = 8,
                 n_refine: int = 3, kind: JointKind = KINDS["revolute"], adaptive: bool = True,
                 seeds: tuple = ()):
     """Initial operator of one joint and its step-1 fit (robust to bad positions and markers).
@@ -192,10 +192,10 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
         return found
 
     def refine(H0):
-        prob, M_ref = _joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras, kind)
+        prob, M_ref = joint_problem(H0, pts_in, theta, Q_i, obs_in, cameras, kind)
         solve(prob, loss="soft_l1", f_scale=1.0, max_nfev=50)
         err_in = prob.observation_errors()
-        return _trimmed_cost(err_in), prob, M_ref, err_in
+        return trimmed_cost(err_in), prob, M_ref, err_in
 
     def result(best):
         _, prob, M_ref, _ = best
@@ -208,7 +208,7 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
     # joint (and every later joint's subsets) does not depend on which joints stopped early.
     subsets = [np.sort(rng.choice(K, size=size, replace=False)) for _ in range(n_subsets)] if K > size else []
     candidates = linear(np.arange(K)) + [np.asarray(H, dtype=float) for H in seeds]
-    costs = _trimmed_costs(_candidate_errors(np.array(candidates), pts_in, theta, Q_i, obs_in, cameras, kind)) \
+    costs = _trimmed_costs(candidate_errors(np.array(candidates), pts_in, theta, Q_i, obs_in, cameras, kind)) \
         if candidates else np.zeros(0)
     refined: dict[int, tuple] = {}
     if candidates and adaptive:
@@ -216,14 +216,14 @@ def _joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subse
         # images at the noise level in most trials; random subsets are only for the others.
         first = int(np.argmin(costs))
         refined[first] = refine(candidates[first])
-        if _at_noise_level(refined[first][3], threshold_px):
+        if at_noise_level(refined[first][3], threshold_px):
             return result(refined[first])
     if subsets:
         extra = []
         for sub in subsets:
             extra.extend(linear(sub)[:2])
         if extra:
-            costs = np.r_[costs, _trimmed_costs(_candidate_errors(np.array(extra), pts_in, theta, Q_i, obs_in,
+            costs = np.r_[costs, _trimmed_costs(candidate_errors(np.array(extra), pts_in, theta, Q_i, obs_in,
                                                                   cameras, kind))]
             candidates = candidates + extra
     if not candidates:
@@ -268,7 +268,7 @@ def _robust_quadric(ops: np.ndarray, joint_types: list[str], iterations: int = 5
     return Qs
 
 
-def _obs(trials: TrialData) -> np.ndarray:
+def observations(trials: TrialData) -> np.ndarray:
     """(S, 2, M, 2) observations in the bundle's layout."""
     return np.stack([trials.left, trials.right], axis=1)
 
@@ -305,7 +305,7 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
         return lo + (hi - lo) * f
 
     report("stereo frame", at(0.0))
-    cameras, points, stereo_out, epipolar = _frame(trials, threshold_px)
+    cameras, points, stereo_out, epipolar = frame(trials, threshold_px)
     points[stereo_out] = np.nan  # inconsistent with F: not used to initialise
 
     # --- Per joint: linear initialisation and step 1 (markers fixed) -------------------------
@@ -317,7 +317,7 @@ def _fit(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, 
         theta = trials.q[rows, i]
         try:
             effort = THOROUGH_INIT if thorough_here else {}
-            prob, M_ref, err = _joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng,
+            prob, M_ref, err = joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng,
                                            threshold_px, kind=KINDS[types[i]], seeds=seeds, **effort)
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
@@ -444,7 +444,7 @@ def _reject_and_polish(chain: ChainProblem, outlier_sigmas: float) -> tuple[np.n
 
 def _failed_joints(trials: TrialData, rejected: np.ndarray) -> list[int]:
     """Joints with more than MAX_REJECTED_FRACTION of their trial images rejected."""
-    seen = np.isfinite(_obs(trials)).all(-1)
+    seen = np.isfinite(observations(trials)).all(-1)
     out = []
     for i in range(trials.n_joints):
         rows = trials.joint == i
@@ -521,7 +521,7 @@ def _model_cost(model: ProjectiveModel, trials: TrialData, epipolar: tuple[float
     outlier threshold a noise of σ̂ (the stereo pairs') sets (5 √2 σ̂)."""
     from projkin.kinematics import predict_images
 
-    obs = _obs(trials)
+    obs = observations(trials)
     err = np.linalg.norm(np.stack(predict_images(model, trials.q), axis=1) - obs, axis=-1)
     cap = 5.0 * np.sqrt(2.0) * max(epipolar[0], MIN_NOISE_PX)
     return float(np.sum(np.minimum(np.nan_to_num(err, nan=cap), cap)[np.isfinite(obs).all(-1)] ** 2))
@@ -534,7 +534,7 @@ def _with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tr
     from projkin import camera
 
     report("lens: the distortion fitted with the chain", span[0])
-    obs = _obs(trials)
+    obs = observations(trials)
     seen = np.isfinite(obs).all(-1)
     inliers = seen.copy()
     for s_, m_, c_ in pinhole.outliers:
@@ -734,9 +734,9 @@ def _tail_covariance(chain: ChainProblem, k: int, sigma2: float) -> np.ndarray |
     """(k, k) covariance of the chain's last k parameters, the others free: σ̂² times the inverse
     of the Schur complement of the Gauss–Newton normal matrix (pinv: the chain's charts may
     leave a near-gauge direction). None when singular."""
-    from projkin.bundle import _normal_equations
+    from projkin.bundle import normal_equations
 
-    _, A, _ = _normal_equations(chain, chain.x0(), "linear", 1.0, True)
+    _, A, _ = normal_equations(chain, chain.x0(), "linear", 1.0, True)
     p = chain.n_params - k
     S_ = A[p:, p:] - A[p:, :p] @ np.linalg.pinv(A[:p, :p], rcond=1e-12) @ A[:p, p:]
     try:
@@ -931,7 +931,7 @@ def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss:
     rng = np.random.default_rng(0) if rng is None else rng
     report = progress or (lambda stage, fraction: None)
     Q = trials.infer_reference_q()
-    obs = _obs(trials)
+    obs = observations(trials)
     args = (loss, threshold_px, outlier_sigmas, rigidity)
     fit, rng = resume if resume is not None else (_fit(trials, obs, Q, rng, report, (0.0, 0.5), *args), rng)
     # Gross errors are sparse: a joint whose trial images are rejected wholesale was fitted in

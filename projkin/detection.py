@@ -60,7 +60,7 @@ class DetectorConfig:
     merge_px: float = 1.0
 
 
-def _as_gray(image: np.ndarray) -> np.ndarray:
+def as_gray(image: np.ndarray) -> np.ndarray:
     image = np.asarray(image)
     if image.ndim == 3 and image.shape[2] in (3, 4):
         image = image[..., :3].mean(axis=2)
@@ -91,7 +91,7 @@ def _components(patch: np.ndarray, threshold: float):
     return n, labels, stats
 
 
-def _background(patch: np.ndarray, threshold: float) -> float:
+def background_level(patch: np.ndarray, threshold: float) -> float:
     """Median gray level of the pixels at or below ``threshold``; 0 when there are none."""
     if patch.dtype == np.uint8:
         # The same median from the histogram of the dark levels (a servo period runs this
@@ -119,7 +119,7 @@ def local_threshold(image: np.ndarray, points: np.ndarray, window_px: int = 24) 
     Markers are the brightest things on their plate: a window whose peak stays well below the
     brightest window's (under half its contrast) holds no marker — a marker hidden by a gray
     arm — and does not pull the threshold down to the arm's gray."""
-    gray = _as_gray(image)
+    gray = as_gray(image)
     H, W = gray.shape
     r = int(window_px)
     levels, peaks, floors = [], [], []
@@ -153,9 +153,9 @@ def find_blobs(image: np.ndarray, config: DetectorConfig | None = None) -> np.nd
         v then u so the result is deterministic.
     """
     config = config or DetectorConfig()
-    gray = _as_gray(image)
+    gray = as_gray(image)
     n, labels, stats = _components(gray, config.threshold)
-    background = _background(gray, config.threshold)
+    background = background_level(gray, config.threshold)
     out = []
     for k in range(1, n):
         x, y, w, h, area = stats[k]
@@ -188,7 +188,7 @@ def detect_markers(
         cut by the image border, or where two markers claim the same blob.
     """
     config = config or DetectorConfig()
-    gray = _as_gray(image)
+    gray = as_gray(image)
     predicted = np.asarray(predicted, dtype=float)
     if predicted.ndim != 2 or predicted.shape[1] != 2:
         raise ValueError(f"predicted: expected (M, 2), got shape {predicted.shape}")
@@ -227,7 +227,7 @@ def detect_markers(
         bx0, by0 = max(x - 1, 0), max(y - 1, 0)
         bx1, by1 = min(x + w + 1, patch.shape[1]), min(y + h + 1, patch.shape[0])
         mask = labels[by0:by1, bx0:bx1] == best
-        u, v = _centroid(patch[by0:by1, bx0:bx1], mask, _background(patch, config.threshold))
+        u, v = _centroid(patch[by0:by1, bx0:bx1], mask, background_level(patch, config.threshold))
         out[m] = (u + bx0 + x0, v + by0 + y0)
     # Two predictions that landed on one blob: a merge (or a wrong prediction); keep neither.
     finite = np.isfinite(out).all(axis=1)
@@ -473,7 +473,7 @@ def detect_discs(
         (M, 2) disc centres in pixels, NaN where not found.
     """
     config = config or DetectorConfig()
-    gray = _as_gray(image)
+    gray = as_gray(image)
     found = detect_markers(gray, predicted, config)
     if isinstance(vanishing_line, str) and vanishing_line != "auto":
         raise ValueError(f"vanishing_line: expected a (3,) line, 'auto' or None, got {vanishing_line!r}")
@@ -494,7 +494,7 @@ def detect_discs(
         k = labels[cv_ - y0, cu - x0] if 0 <= cv_ - y0 < patch.shape[0] and 0 <= cu - x0 < patch.shape[1] else 0
         if k == 0:  # the centroid of a ring-like blob: take the largest component instead
             k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA])) if n > 1 else 0
-        C = blob_conic(patch, labels == k, _background(patch, config.threshold)) if k else None
+        C = blob_conic(patch, labels == k, background_level(patch, config.threshold)) if k else None
         conics.append(None if C is None else _shift_conic(C, x0, y0))
     if isinstance(vanishing_line, str):
         line = vanishing_line_from_discs([C for C in conics if C is not None])

@@ -30,7 +30,7 @@ class ImageIKResult:
     images: tuple[np.ndarray, np.ndarray] | None = None
 
 
-def _residual(model, q, s_goal, used, constants=None, full=False):
+def residual(model, q, s_goal, used, constants=None, full=False):
     """Residuals (..., m) and their Jacobian (..., m, n) of the used marker images at q (..., n);
     with ``full`` also the whole image Jacobian and images (`image_jacobian`'s J, s)."""
     J, s = image_jacobian(model, q) if constants is None else image_jacobian_of(constants, q)
@@ -104,7 +104,7 @@ def solve_image_ik_batch(
     K = len(Q)
     n_used = int(used.sum())
     c = chain_constants(model)  # once: the model does not change during the solve
-    r, J = _residual(model, Q, s_goal, used, c)
+    r, J = residual(model, Q, s_goal, used, c)
     cost = np.einsum("km,km->k", r, r)
     mu = np.full(K, float(mu0))
     it = np.zeros(K, int)
@@ -139,7 +139,7 @@ def solve_image_ik_batch(
             break
         fresh[:] = False
         dq *= running[:, None]
-        r_new, J_new = _residual(model, Q + dq, s_goal, used, c)
+        r_new, J_new = residual(model, Q + dq, s_goal, used, c)
         cost_new = np.einsum("km,km->k", r_new, r_new)
         with np.errstate(invalid="ignore"):
             ok = running & np.isfinite(cost_new) & (cost_new < cost)
@@ -204,7 +204,7 @@ def solve_image_ik(
     n_used = int(used.sum())
     c = chain_constants(model)  # once: the model does not change during the solve
     if start_images is None:
-        r, J, Jf, sf = _residual(model, q, s_goal, used, c, True)
+        r, J, Jf, sf = residual(model, q, s_goal, used, c, True)
     else:
         Jf, sf = start_images
         r, J = (sf - s_goal)[used].ravel(), Jf[used].reshape(-1, model.n_joints)
@@ -243,7 +243,7 @@ def solve_image_ik(
                 r_lin = r + J @ dq
                 if cost - r_lin @ r_lin < rtol * cost:
                     break
-            r_new, J_new, Jf_new, sf_new = _residual(model, q + dq, s_goal, used, c, True)
+            r_new, J_new, Jf_new, sf_new = residual(model, q + dq, s_goal, used, c, True)
             if np.isfinite(r_new).all() and r_new @ r_new < cost:
                 q, r, J, cost, Jf, sf = q + dq, r_new, J_new, r_new @ r_new, Jf_new, sf_new
                 mu = max(mu / 3.0, 1e-12)
@@ -407,13 +407,13 @@ def nearest_solution(
         # the (near-)null directions (1/σ there would turn noise into self-motion).
         for _ in range(n_steps):
             dq = -np.linalg.lstsq(J, r, rcond=null_tol)[0]
-            r_new, J_new = _residual(model, q + dq, s_goal, used)
+            r_new, J_new = residual(model, q + dq, s_goal, used)
             if not (np.isfinite(r_new).all() and r_new @ r_new < r @ r):
                 break
             q, r, J = q + dq, r_new, J_new
         return q, r, J
 
-    r, J = _residual(model, q, s_goal, used)
+    r, J = residual(model, q, s_goal, used)
     s = np.linalg.svd(J, compute_uv=False)
     if _image_rank(s, null_tol) >= n:
         # No self-motion (the images fix every joint): q_solution is the only nearby solution.
@@ -436,7 +436,7 @@ def nearest_solution(
         moved = False
         while step > 1e-4:
             dq = toward * min(1.0, step / norm)
-            q_new, r_new, J_new = correct(q + dq, *_residual(model, q + dq, s_goal, used))
+            q_new, r_new, J_new = correct(q + dq, *residual(model, q + dq, s_goal, used))
             err_new = float(np.sqrt(r_new @ r_new / n_used))
             if np.isfinite(err_new) and err_new <= err0 + slack_px and \
                     np.linalg.norm(q_new - q_ref) < np.linalg.norm(q - q_ref):

@@ -67,25 +67,25 @@ MIN_MARKERS = 3  # fewer markers than this do not pin down a rigid motion
 # Locations and checks of single values
 
 
-class _Where:
+class Where:
     """A place in a JSON document, for error messages: ``file: samples[3].left[1]``."""
 
     def __init__(self, file: str | os.PathLike | None, path: str = "") -> None:
         self.file = "" if file is None else str(file)
         self.path = path
 
-    def key(self, name: str) -> _Where:
-        return _Where(self.file, f"{self.path}.{name}" if self.path else name)
+    def key(self, name: str) -> Where:
+        return Where(self.file, f"{self.path}.{name}" if self.path else name)
 
-    def index(self, i: int) -> _Where:
-        return _Where(self.file, f"{self.path}[{i}]")
+    def index(self, i: int) -> Where:
+        return Where(self.file, f"{self.path}[{i}]")
 
     def error(self, message: str) -> ValueError:
         parts = [p for p in (self.file, self.path) if p]
         return ValueError(": ".join([*parts, message]))
 
 
-def _show(x: Any, limit: int = 40) -> str:
+def show(x: Any, limit: int = 40) -> str:
     """Short JSON-like text of a value for messages (``"abc"``, ``NaN``, ``true``)."""
     try:
         text = json.dumps(x, allow_nan=True)
@@ -99,40 +99,40 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
 
 
-def _number(x: Any, where: _Where, *, limit: float | None = None, what: str = "a number") -> float:
+def _number(x: Any, where: Where, *, limit: float | None = None, what: str = "a number") -> float:
     if not _is_number(x):
-        raise where.error(f"expected {what}, got {_show(x)}")
+        raise where.error(f"expected {what}, got {show(x)}")
     try:
         v = float(x)
     except OverflowError:  # an integer with hundreds of digits
         raise where.error(f"expected {what}, got a huge integer") from None
     if not math.isfinite(v):
-        raise where.error(f"expected a finite number, got {_show(x)}")
+        raise where.error(f"expected a finite number, got {show(x)}")
     if limit is not None and abs(v) > limit:
         raise where.error(f"implausible value {v!r} (|x| > {limit:g})")
     return v
 
 
-def _number_or_null(x: Any, where: _Where, *, nonnegative: bool = False) -> float:
+def _number_or_null(x: Any, where: Where, *, nonnegative: bool = False) -> float:
     """A finite number, or ``null`` read as NaN (a statistic that was not computed)."""
     if x is None:
         return float("nan")
     v = _number(x, where)
     if nonnegative and v < 0:
-        raise where.error(f"expected a number >= 0, got {_show(x)}")
+        raise where.error(f"expected a number >= 0, got {show(x)}")
     return v
 
 
-def _integer(x: Any, where: _Where, lo: int | None = None, hi: int | None = None, what: str = "an integer") -> int:
+def integer(x: Any, where: Where, lo: int | None = None, hi: int | None = None, what: str = "an integer") -> int:
     """An integer in [lo, hi]; integral floats such as ``2.0`` are accepted (MATLAB, numpy writers)."""
     if not _is_number(x):
-        raise where.error(f"expected {what}, got {_show(x)}")
+        raise where.error(f"expected {what}, got {show(x)}")
     try:
         v = float(x)
     except OverflowError:
         raise where.error(f"expected {what}, got a huge integer") from None
     if not math.isfinite(v) or v != int(v):
-        raise where.error(f"expected {what}, got {_show(x)}")
+        raise where.error(f"expected {what}, got {show(x)}")
     i = int(x)
     if (lo is not None and i < lo) or (hi is not None and i > hi):
         rng = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
@@ -140,44 +140,44 @@ def _integer(x: Any, where: _Where, lo: int | None = None, hi: int | None = None
     return i
 
 
-def _list(x: Any, where: _Where, what: str, n: int | None = None) -> list:
+def as_list(x: Any, where: Where, what: str, n: int | None = None) -> list:
     if not isinstance(x, list):
-        raise where.error(f"expected {what}, got {_show(x)}")
+        raise where.error(f"expected {what}, got {show(x)}")
     if n is not None and len(x) != n:
         raise where.error(f"expected {what}, got a list of {len(x)}")
     return x
 
 
-def _object(x: Any, where: _Where, what: str = "an object") -> dict:
+def as_object(x: Any, where: Where, what: str = "an object") -> dict:
     if not isinstance(x, dict):
-        raise where.error(f"expected {what}, got {_show(x)}")
+        raise where.error(f"expected {what}, got {show(x)}")
     return x
 
 
-def _require(obj: dict, name: str, where: _Where, what: str) -> Any:
+def require(obj: dict, name: str, where: Where, what: str) -> Any:
     if name not in obj:
         raise where.key(name).error(f"missing (expected {what})")
     return obj[name]
 
 
-def _vector(x: Any, where: _Where, n: int, what: str, limit: float | None = None) -> np.ndarray:
-    items = _list(x, where, what, n)
+def _vector(x: Any, where: Where, n: int, what: str, limit: float | None = None) -> np.ndarray:
+    items = as_list(x, where, what, n)
     return np.array([_number(v, where.index(i), limit=limit) for i, v in enumerate(items)], dtype=float)
 
 
-def _matrix(x: Any, where: _Where, rows: int, cols: int) -> np.ndarray:
+def _matrix(x: Any, where: Where, rows: int, cols: int) -> np.ndarray:
     what = f"a {rows}x{cols} matrix (list of {rows} rows of {cols} numbers)"
-    items = _list(x, where, what, rows)
+    items = as_list(x, where, what, rows)
     out = np.empty((rows, cols))
     for r, row in enumerate(items):
         if not isinstance(row, list) or len(row) != cols:
-            raise where.index(r).error(f"expected a row of {cols} numbers, got {_show(row)}")
+            raise where.index(r).error(f"expected a row of {cols} numbers, got {show(row)}")
         out[r] = [_number(v, where.index(r).index(c)) for c, v in enumerate(row)]
     return out
 
 
-def _check_format(obj: Any, where: _Where, expected: str) -> dict:
-    obj = _object(obj, where, f'a JSON object with "format": "{expected}"')
+def check_format(obj: Any, where: Where, expected: str) -> dict:
+    obj = as_object(obj, where, f'a JSON object with "format": "{expected}"')
     if "format" not in obj:
         raise where.key("format").error(f'missing (expected "{expected}")')
     tag = obj["format"]
@@ -187,13 +187,13 @@ def _check_format(obj: Any, where: _Where, expected: str) -> dict:
             hint = " (this is a trial data file)"
         elif tag == FORMAT_MODEL:
             hint = " (this is a model file)"
-        raise where.key("format").error(f'expected "{expected}", got {_show(tag)}{hint}')
+        raise where.key("format").error(f'expected "{expected}", got {show(tag)}{hint}')
     return obj
 
 
-def _image_size(x: Any, where: _Where) -> tuple[int, int]:
-    items = _list(x, where, "[width, height] in pixels", 2)
-    w, h = (_integer(v, where.index(i), 1, MAX_IMAGE_SIDE, "a positive integer") for i, v in enumerate(items))
+def _image_size(x: Any, where: Where) -> tuple[int, int]:
+    items = as_list(x, where, "[width, height] in pixels", 2)
+    w, h = (integer(v, where.index(i), 1, MAX_IMAGE_SIDE, "a positive integer") for i, v in enumerate(items))
     return (w, h)
 
 
@@ -201,7 +201,7 @@ def _image_size(x: Any, where: _Where) -> tuple[int, int]:
 # Shared pieces: image points and joint vectors (also used for q-files, targets, servo lines)
 
 
-def parse_points(x: Any, where: _Where | str | None, n_markers: int) -> np.ndarray:
+def parse_points(x: Any, where: Where | str | None, n_markers: int) -> np.ndarray:
     """(n_markers, 2) pixels from a JSON list of ``[u, v]`` or ``null`` (NaN) per marker.
 
     Args:
@@ -209,8 +209,8 @@ def parse_points(x: Any, where: _Where | str | None, n_markers: int) -> np.ndarr
         where: a location for messages (a string is taken as the prefix, e.g. ``"line 3: left"``).
         n_markers: expected number of markers.
     """
-    where = where if isinstance(where, _Where) else _Where(None, where or "")
-    items = _list(x, where, f"a list of {n_markers} markers ([u, v] or null)")
+    where = where if isinstance(where, Where) else Where(None, where or "")
+    items = as_list(x, where, f"a list of {n_markers} markers ([u, v] or null)")
     if len(items) != n_markers:
         raise where.error(f"expected {n_markers} markers (n_markers), got {len(items)}")
     out = np.full((n_markers, 2), np.nan)
@@ -218,15 +218,15 @@ def parse_points(x: Any, where: _Where | str | None, n_markers: int) -> np.ndarr
         if p is None:
             continue
         if not isinstance(p, list) or len(p) != 2:
-            raise where.index(m).error(f"expected [u, v] or null, got {_show(p)}")
+            raise where.index(m).error(f"expected [u, v] or null, got {show(p)}")
         out[m] = [_number(v, where.index(m).index(k), limit=MAX_ABS_PIXEL) for k, v in enumerate(p)]
     return out
 
 
-def parse_joints(x: Any, where: _Where | str | None, n_joints: int) -> np.ndarray:
+def parse_joints(x: Any, where: Where | str | None, n_joints: int) -> np.ndarray:
     """(n_joints,) joint readings (radians; metres for prismatic joints) from a JSON list of numbers."""
-    where = where if isinstance(where, _Where) else _Where(None, where or "")
-    items = _list(x, where, f"a list of {n_joints} joint angles")
+    where = where if isinstance(where, Where) else Where(None, where or "")
+    items = as_list(x, where, f"a list of {n_joints} joint angles")
     if len(items) != n_joints:
         raise where.error(f"expected {n_joints} joint angles, got {len(items)}")
     return np.array([_number(v, where.index(i), limit=MAX_ABS_ANGLE) for i, v in enumerate(items)])
@@ -252,7 +252,7 @@ def _decode(text: str) -> Any:
 
 def loads(text: str, where: str | None = None) -> Any:
     """Decode one JSON text strictly (no duplicated keys); errors are ``ValueError("where: ...")``."""
-    w = _Where(where)
+    w = Where(where)
     try:
         return _decode(text)
     except json.JSONDecodeError as e:
@@ -312,10 +312,10 @@ def parse_json_bytes(data: bytes | bytearray | str, name: str | os.PathLike, wha
         raise ValueError(f"{path}: not a valid {kind}: {e}") from None
 
 
-def _plain(x: Any) -> Any:
+def plain(x: Any) -> Any:
     """JSON-ready copy: numpy arrays and scalars to lists and Python numbers, NaN/inf to null."""
     if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
+        return plain(x.tolist())
     if isinstance(x, (bool, np.bool_)):
         return bool(x)
     if isinstance(x, (int, np.integer)):
@@ -324,11 +324,11 @@ def _plain(x: Any) -> Any:
         v = float(x)
         return v if math.isfinite(v) else None
     if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
+        return {str(k): plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
+        return [plain(v) for v in x]
     if is_dataclass(x) and not isinstance(x, type):
-        return _plain(asdict(x))
+        return plain(asdict(x))
     if x is None or isinstance(x, str):
         return x
     raise TypeError(f"cannot write a {type(x).__name__} to JSON")
@@ -339,7 +339,7 @@ def dumps(obj: Any) -> str:
 
     Floats are written with ``repr`` precision (round trip exact); NaN and inf become ``null``.
     """
-    obj = _plain(obj)
+    obj = plain(obj)
 
     def compact(v: Any) -> str:
         return json.dumps(v, allow_nan=False, ensure_ascii=False)
@@ -508,26 +508,26 @@ _TRIALS_KEYS = ("format", "image_size", "n_markers", "reference_q", "samples", "
 JOINT_TYPES = ("revolute", "prismatic")
 
 
-def parse_joint_types(x: Any, where: _Where, n_joints: int) -> list[str]:
+def parse_joint_types(x: Any, where: Where, n_joints: int) -> list[str]:
     """``joint_types``: one of "revolute" / "prismatic" per joint; ``null`` or absent: all revolute."""
     if x is None:
         return ["revolute"] * n_joints
-    items = _list(x, where, f'a list of {n_joints} joint types ("revolute" or "prismatic")')
+    items = as_list(x, where, f'a list of {n_joints} joint types ("revolute" or "prismatic")')
     if len(items) != n_joints:
         raise where.error(f"expected {n_joints} joint types (one per joint), got {len(items)}")
     for i, v in enumerate(items):
         if v not in JOINT_TYPES:
-            raise where.index(i).error(f'expected "revolute" or "prismatic", got {_show(v)}')
+            raise where.index(i).error(f'expected "revolute" or "prismatic", got {show(v)}')
     return list(items)
 
 
-def _parse_distortion(x: Any, where: _Where, image_size=(1024, 768)) -> dict | None:
+def _parse_distortion(x: Any, where: Where, image_size=(1024, 768)) -> dict | None:
     """``distortion``: the lens model per camera (`projkin.camera`), or ``null`` for pinhole cameras."""
     if x is None:
         return None
     from projkin.camera import lens_pair_from_json
 
-    obj = _object(x, where, "an object (the lens model per camera) or null")
+    obj = as_object(x, where, "an object (the lens model per camera) or null")
     try:
         lens_pair_from_json(obj, image_size)
     except ValueError as e:
@@ -546,12 +546,12 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
         TrialData with ``q (S, n)``, ``joint (S,)`` (-1 for ``null``), ``left, right (S, M, 2)``
         (NaN for ``null``). Unknown top-level fields are kept in ``meta``.
     """
-    w = _Where(where)
-    obj = _check_format(obj, w, FORMAT_TRIALS)
-    image_size = _image_size(_require(obj, "image_size", w, "[width, height]"), w.key("image_size"))
-    n_markers = _integer(_require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
+    w = Where(where)
+    obj = check_format(obj, w, FORMAT_TRIALS)
+    image_size = _image_size(require(obj, "image_size", w, "[width, height]"), w.key("image_size"))
+    n_markers = integer(require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
                          "a positive integer")
-    samples = _list(_require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
+    samples = as_list(require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
     if not samples:
         raise w.key("samples").error("empty, expected at least one sample")
 
@@ -561,8 +561,8 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
     joint = np.full(S, -1, dtype=int)
     for s, sample in enumerate(samples):
         ws = w.key("samples").index(s)
-        sample = _object(sample, ws, 'a sample {"q": [...], "joint": i, "left": [...], "right": [...]}')
-        raw_q = _list(_require(sample, "q", ws, "joint readings"), ws.key("q"), "a list of joint angles")
+        sample = as_object(sample, ws, 'a sample {"q": [...], "joint": i, "left": [...], "right": [...]}')
+        raw_q = as_list(require(sample, "q", ws, "joint readings"), ws.key("q"), "a list of joint angles")
         if n_joints is None:
             n_joints = len(raw_q)
             if n_joints == 0:
@@ -579,11 +579,11 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
             raise ws.key("q").error(f"expected {n_joints} joint angles (as in samples[0].q), got {len(raw_q)}")
         q[s] = parse_joints(raw_q, ws.key("q"), n_joints)
         # Required even when null: a misspelt key must not silently drop a trial sample.
-        j = _require(sample, "joint", ws, "a joint index or null")
+        j = require(sample, "joint", ws, "a joint index or null")
         if j is not None:
-            joint[s] = _integer(j, ws.key("joint"), 0, n_joints - 1, "a joint index or null")
+            joint[s] = integer(j, ws.key("joint"), 0, n_joints - 1, "a joint index or null")
         for cam, arr in (("left", left), ("right", right)):
-            arr[s] = parse_points(_require(sample, cam, ws, "marker images"), ws.key(cam), n_markers)
+            arr[s] = parse_points(require(sample, cam, ws, "marker images"), ws.key(cam), n_markers)
 
     reference_q = None
     if obj.get("reference_q") is not None:
@@ -598,7 +598,7 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
     return t
 
 
-def _check_trials_usable(t: TrialData, w: _Where) -> None:
+def _check_trials_usable(t: TrialData, w: Where) -> None:
     """Data-level checks: enough markers seen, enough samples for every moved joint."""
     vis = t.visible()
     if not (np.isfinite(t.left).any() or np.isfinite(t.right).any()):
@@ -672,7 +672,7 @@ def trials_to_json(t: TrialData) -> dict:
         if str(k) in out or str(k) in _TRIALS_KEYS:
             continue
         try:
-            out[str(k)] = _plain(v)
+            out[str(k)] = plain(v)
         except TypeError:
             pass
     return out
@@ -696,7 +696,7 @@ def model_to_json(m: ProjectiveModel) -> dict:
     # The geometry keeps NaN (so saving names it as an error); statistics turn NaN into null.
     geometry = {name: np.asarray(getattr(m, name), dtype=float).tolist()
                 for name in ("operators", "markers", "P_left", "P_right")}
-    return {"format": FORMAT_MODEL, "n_joints": n, "n_markers": M, **geometry} | _plain({
+    return {"format": FORMAT_MODEL, "n_joints": n, "n_markers": M, **geometry} | plain({
         "residual_rms_px": m.residual_rms_px,
         "per_joint_rms_px": per_joint,
         "n_outliers": int(m.n_outliers),
@@ -732,29 +732,29 @@ def _uncertainty_to_json(u: Any) -> dict:
     return out
 
 
-def _uncertainty_lens(x: Any, where: _Where) -> dict:
+def _uncertainty_lens(x: Any, where: Where) -> dict:
     """The optional ``lens`` of an uncertainty block: the linearisation point of its lens
     parameters (ModelUncertainty's lens fields; {} when absent: pinhole cameras)."""
     if x is None:
         return {}
-    x = _object(x, where, "a lens object (lambda, centre, scale, centre_free)")
+    x = as_object(x, where, "a lens object (lambda, centre, scale, centre_free)")
     free = x.get("centre_free", False)
     if not isinstance(free, bool):
-        raise where.key("centre_free").error(f"expected true or false, got {_show(free)}")
+        raise where.key("centre_free").error(f"expected true or false, got {show(free)}")
     try:
-        lam = np.asarray(_require(x, "lambda", where, "[left, right]"), dtype=float)
-        centre = np.asarray(_require(x, "centre", where, "[[u, v], [u, v]]"), dtype=float)
+        lam = np.asarray(require(x, "lambda", where, "[left, right]"), dtype=float)
+        centre = np.asarray(require(x, "centre", where, "[[u, v], [u, v]]"), dtype=float)
     except (TypeError, ValueError):
         raise where.error("lambda and centre: expected lists of numbers") from None
     return {"lens": lam, "lens_centre": centre, "free_lens_centre": free,
-            "lens_scale": _number(_require(x, "scale", where, "R in pixels"), where.key("scale"))}
+            "lens_scale": _number(require(x, "scale", where, "R in pixels"), where.key("scale"))}
 
 
-def _uncertainty(x: Any, where: _Where) -> Any:
+def _uncertainty(x: Any, where: Where) -> Any:
     """Parse the optional ``uncertainty`` block of a model (shapes checked together)."""
     from projkin.uncertainty import ModelUncertainty
 
-    x = _object(x, where, "an uncertainty object")
+    x = as_object(x, where, "an uncertainty object")
     arrays: dict[str, Any] = {}
     for name in ("reference_q", "operators", "markers", "cameras", "operator_basis", "camera_basis",
                  "covariance", "prior_information"):
@@ -763,7 +763,7 @@ def _uncertainty(x: Any, where: _Where) -> Any:
             arrays[name] = None
             continue
         if name == "operator_basis":  # one (dof_i, 4, 4) basis per joint: sizes differ by kind
-            v = _require(x, name, where, "a list of chart bases")
+            v = require(x, name, where, "a list of chart bases")
             if not isinstance(v, list):
                 raise where.key(name).error("expected a list of chart bases (one per joint)")
             try:
@@ -772,14 +772,14 @@ def _uncertainty(x: Any, where: _Where) -> Any:
                 raise where.key(name).error("expected a (nested) list of numbers") from None
             continue
         try:
-            arrays[name] = np.asarray(_require(x, name, where, "an array of numbers"), dtype=float)
+            arrays[name] = np.asarray(require(x, name, where, "an array of numbers"), dtype=float)
         except (TypeError, ValueError):
             raise where.key(name).error("expected a (nested) list of numbers") from None
     u = ModelUncertainty(
-        **arrays, sigma_px=_number(_require(x, "sigma_px", where, "σ̂ in pixels"), where.key("sigma_px")),
-        n_residuals=_integer(x.get("n_residuals", 0), where.key("n_residuals"), 0, None, "a count"),
+        **arrays, sigma_px=_number(require(x, "sigma_px", where, "σ̂ in pixels"), where.key("sigma_px")),
+        n_residuals=integer(x.get("n_residuals", 0), where.key("n_residuals"), 0, None, "a count"),
         effective_parameters=_number(x.get("effective_parameters", 0.0), where.key("effective_parameters")),
-        gauge_dims=_integer(x.get("gauge_dims", 0), where.key("gauge_dims"), 0, None, "a count"),
+        gauge_dims=integer(x.get("gauge_dims", 0), where.key("gauge_dims"), 0, None, "a count"),
         joint_types=None if x.get("joint_types") is None else parse_joint_types(
             x["joint_types"], where.key("joint_types"), len(arrays["operators"])),
         **_uncertainty_lens(x.get("lens"), where.key("lens")))
@@ -790,22 +790,22 @@ def _uncertainty(x: Any, where: _Where) -> Any:
     return u
 
 
-def _camera(x: Any, where: _Where) -> np.ndarray:
+def _camera(x: Any, where: Where) -> np.ndarray:
     P = _matrix(x, where, 3, 4)
     if np.linalg.matrix_rank(P) < 3:
         raise where.error("camera matrix of rank < 3")
     return P
 
 
-def _joint_report(x: Any, where: _Where, n_joints: int) -> JointReport:
-    x = _object(x, where, "a joint report object")
+def _joint_report(x: Any, where: Where, n_joints: int) -> JointReport:
+    x = as_object(x, where, "a joint report object")
     rd = x.get("rank_deficient", False)
     if not isinstance(rd, bool):
-        raise where.key("rank_deficient").error(f"expected true or false, got {_show(rd)}")
+        raise where.key("rank_deficient").error(f"expected true or false, got {show(rd)}")
     return JointReport(
-        joint=_integer(_require(x, "joint", where, "a joint index"), where.key("joint"), 0, n_joints - 1,
+        joint=integer(require(x, "joint", where, "a joint index"), where.key("joint"), 0, n_joints - 1,
                        "a joint index"),
-        n_positions=_integer(x.get("n_positions", 0), where.key("n_positions"), 0, None, "a count"),
+        n_positions=integer(x.get("n_positions", 0), where.key("n_positions"), 0, None, "a count"),
         rms_fixed_px=_number_or_null(x.get("rms_fixed_px"), where.key("rms_fixed_px"), nonnegative=True),
         rms_free_px=_number_or_null(x.get("rms_free_px"), where.key("rms_free_px"), nonnegative=True),
         rank_deficient=rd,
@@ -818,21 +818,21 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     Required: the fields of docs/interface.md. Optional (defaults of ``ProjectiveModel``):
     ``outliers, joints, warnings, image_size, reference_q, n_observations, uncertainty``.
     """
-    w = _Where(where)
-    obj = _check_format(obj, w, FORMAT_MODEL)
-    n = _integer(_require(obj, "n_joints", w, "the number of joints"), w.key("n_joints"), 1, None,
+    w = Where(where)
+    obj = check_format(obj, w, FORMAT_MODEL)
+    n = integer(require(obj, "n_joints", w, "the number of joints"), w.key("n_joints"), 1, None,
                  "a positive integer")
-    M = _integer(_require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
+    M = integer(require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
                  "a positive integer")
 
     wo = w.key("operators")
-    ops = _list(_require(obj, "operators", w, f"{n} 4x4 operators"), wo, f"a list of {n} 4x4 operators")
+    ops = as_list(require(obj, "operators", w, f"{n} 4x4 operators"), wo, f"a list of {n} 4x4 operators")
     if len(ops) != n:
         raise wo.error(f"expected {n} operators (n_joints), got {len(ops)}")
     operators = np.stack([_matrix(H, wo.index(i), 4, 4) for i, H in enumerate(ops)])
 
     wm = w.key("markers")
-    mk = _list(_require(obj, "markers", w, f"{M} homogeneous 4-vectors"), wm, f"a list of {M} 4-vectors")
+    mk = as_list(require(obj, "markers", w, f"{M} homogeneous 4-vectors"), wm, f"a list of {M} 4-vectors")
     if len(mk) != M:
         raise wm.error(f"expected {M} markers (n_markers), got {len(mk)}")
     markers = np.stack([_vector(X, wm.index(i), 4, "a homogeneous point [x, y, z, w]") for i, X in enumerate(mk)])
@@ -840,17 +840,17 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     if zero.size:
         raise wm.index(int(zero[0])).error("the zero vector is not a homogeneous point")
 
-    P_left = _camera(_require(obj, "P_left", w, "a 3x4 camera matrix"), w.key("P_left"))
-    P_right = _camera(_require(obj, "P_right", w, "a 3x4 camera matrix"), w.key("P_right"))
+    P_left = _camera(require(obj, "P_left", w, "a 3x4 camera matrix"), w.key("P_left"))
+    P_right = _camera(require(obj, "P_right", w, "a 3x4 camera matrix"), w.key("P_right"))
 
-    rms = _number_or_null(_require(obj, "residual_rms_px", w, "the residual RMS in pixels"),
+    rms = _number_or_null(require(obj, "residual_rms_px", w, "the residual RMS in pixels"),
                           w.key("residual_rms_px"), nonnegative=True)
     wp = w.key("per_joint_rms_px")
-    pj = _list(_require(obj, "per_joint_rms_px", w, f"{n} RMS values"), wp, f"a list of {n} RMS values")
+    pj = as_list(require(obj, "per_joint_rms_px", w, f"{n} RMS values"), wp, f"a list of {n} RMS values")
     if len(pj) != n:
         raise wp.error(f"expected {n} values (n_joints), got {len(pj)}")
     per_joint = [_number_or_null(v, wp.index(i), nonnegative=True) for i, v in enumerate(pj)]
-    n_outliers = _integer(_require(obj, "n_outliers", w, "the number of outliers"), w.key("n_outliers"), 0, None,
+    n_outliers = integer(require(obj, "n_outliers", w, "the number of outliers"), w.key("n_outliers"), 0, None,
                           "a count")
 
     kwargs: dict[str, Any] = {}
@@ -863,25 +863,25 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     kwargs["distortion"] = _parse_distortion(obj.get("distortion"), w.key("distortion"),
                                              kwargs.get("image_size", (1024, 768)))
     if obj.get("n_observations") is not None:
-        kwargs["n_observations"] = _integer(obj["n_observations"], w.key("n_observations"), 0, None, "a count")
+        kwargs["n_observations"] = integer(obj["n_observations"], w.key("n_observations"), 0, None, "a count")
     outliers = []
     wl = w.key("outliers")
-    for i, o in enumerate(_list(obj.get("outliers", []), wl, "a list of [sample, marker, camera]")):
+    for i, o in enumerate(as_list(obj.get("outliers", []), wl, "a list of [sample, marker, camera]")):
         if not isinstance(o, list) or len(o) != 3:
-            raise wl.index(i).error(f"expected [sample, marker, camera], got {_show(o)}")
+            raise wl.index(i).error(f"expected [sample, marker, camera], got {show(o)}")
         outliers.append([
-            _integer(o[0], wl.index(i).index(0), 0, None, "a sample index"),
-            _integer(o[1], wl.index(i).index(1), 0, M - 1, "a marker index"),
-            _integer(o[2], wl.index(i).index(2), 0, 1, "a camera index (0 left, 1 right)"),
+            integer(o[0], wl.index(i).index(0), 0, None, "a sample index"),
+            integer(o[1], wl.index(i).index(1), 0, M - 1, "a marker index"),
+            integer(o[2], wl.index(i).index(2), 0, 1, "a camera index (0 left, 1 right)"),
         ])
     wj = w.key("joints")
-    joints = [_joint_report(r, wj.index(i), n) for i, r in enumerate(_list(obj.get("joints", []), wj,
+    joints = [_joint_report(r, wj.index(i), n) for i, r in enumerate(as_list(obj.get("joints", []), wj,
                                                                              "a list of joint reports"))]
     ww = w.key("warnings")
-    warnings = _list(obj.get("warnings", []), ww, "a list of strings")
+    warnings = as_list(obj.get("warnings", []), ww, "a list of strings")
     for i, s in enumerate(warnings):
         if not isinstance(s, str):
-            raise ww.index(i).error(f"expected a string, got {_show(s)}")
+            raise ww.index(i).error(f"expected a string, got {show(s)}")
 
     if obj.get("uncertainty") is not None:
         kwargs["uncertainty"] = _uncertainty(obj["uncertainty"], w.key("uncertainty"))

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from projkin.joints import exponentials_of
-from projkin.kinematics import ChainConstants, _check_q, chain_constants, joint_exponentials
+from projkin.kinematics import ChainConstants, check_q, chain_constants, joint_exponentials
 from projkin.model import ProjectiveModel
 
 _EYE4 = np.eye(4)
@@ -70,7 +70,7 @@ def point_jacobian(operators: np.ndarray, markers: np.ndarray, q: np.ndarray, jo
         J_H: (..., M, 4, n) with J_H[..., m, :, i] = Ĥ_i(q) M_m(q) = L_i Ĥ_i R_{i-1} M₀.
     """
     operators = np.asarray(operators, dtype=float)
-    q = _check_q(q, len(operators))
+    q = check_q(q, len(operators))
     E = joint_exponentials(operators, q, joint_types)
     L, R = prefix_suffix(E)
     # R[..., i] M₀ for i = 0..n-1 is E_{i+1}…Eₙ M₀, the marker seen from just before joint i+1.
@@ -102,7 +102,7 @@ def image_jacobian_of(c: ChainConstants, q: np.ndarray, depths: bool = False) ->
     # The servo and its IK call this ~10 times a period: every product is a batched matmul over
     # joints, configurations and markers, joint-first (contiguous per joint).
     n = c.ops.shape[0]
-    q = _check_q(q, n)
+    q = check_q(q, n)
     batch = q.shape[:-1]
     qt = q.T if q.ndim <= 2 else np.moveaxis(q, -1, 0)  # (n, ...)
     ops = c.ops.reshape((n,) + (1,) * len(batch) + (4, 4))

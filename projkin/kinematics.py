@@ -22,7 +22,7 @@ def _check_operators(operators: np.ndarray) -> np.ndarray:
     return operators
 
 
-def _check_q(q: np.ndarray, n_joints: int) -> np.ndarray:
+def check_q(q: np.ndarray, n_joints: int) -> np.ndarray:
     q = np.asarray(q, dtype=float)
     if q.shape[-1:] != (n_joints,):
         raise ValueError(f"q: expected last dimension {n_joints}, got shape {q.shape}")
@@ -72,7 +72,7 @@ def chain_constants(model: ProjectiveModel) -> ChainConstants:
 def joint_exponentials(operators: np.ndarray, q: np.ndarray, joint_types=None) -> np.ndarray:
     """(..., n, 4, 4) exp(q_i Ĥ_i) for operators (n, 4, 4) and q (..., n)."""
     operators = _check_operators(operators)
-    q = _check_q(q, len(operators))
+    q = check_q(q, len(operators))
     return exponentials(operators, q, joint_types)
 
 
@@ -100,7 +100,7 @@ def operators_at(operators: np.ndarray, Q: np.ndarray, joint_types=None) -> np.n
         (n, 4, 4).
     """
     operators = _check_operators(operators)
-    Q = _check_q(Q, len(operators))
+    Q = check_q(Q, len(operators))
     if Q.ndim != 1:
         raise ValueError(f"Q: expected shape ({len(operators)},), got {Q.shape}")
     out = np.empty_like(operators)
@@ -123,7 +123,7 @@ def operators_at_zero(operators_Q: np.ndarray, Q: np.ndarray, joint_types=None) 
     at zero of the joints before i, which are already known.
     """
     operators_Q = _check_operators(operators_Q)
-    Q = _check_q(Q, len(operators_Q))
+    Q = check_q(Q, len(operators_Q))
     out = np.empty_like(operators_Q)
     kinds = kinds_of(joint_types, operators_Q)  # conjugation keeps a joint's kind
     L = np.eye(4)
@@ -156,7 +156,7 @@ def predict(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarr
         behind a camera (non-positive projective depth in the model's oriented frame).
     """
     c = chain_constants(model)
-    q = _check_q(q, c.ops.shape[0])
+    q = check_q(q, c.ops.shape[0])
     X = chain(exponentials_of(c.kinds, c.ops, c.ops2, q)) @ c.markers_T  # (..., 4, M)
     m = c.cameras @ X[..., None, :, :]  # (..., 2, 3, M)
     with np.errstate(divide="ignore", invalid="ignore"):

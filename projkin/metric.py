@@ -52,19 +52,19 @@ import numpy as np
 from projkin.joints import KINDS, PRISMATIC, infer_joint_types
 from projkin.kinematics import forward, operators_at
 from projkin.metric_bundle import (  # noqa: F401 (the public names are re-exported)
-    _Metric, _axes_from_tracks, _bundle, _camera_upgrade, _linear_upgrade, _metric_start,
-    _model_tracks, _per_joint_rms, _refine_upgrade, _rms_of, _trial_tracks
+    Metric, axes_from_tracks, bundle, camera_upgrade, linear_upgrade, metric_start,
+    model_tracks, per_joint_rms, refine_upgrade, rms_of, trial_tracks
 )
 from projkin.metric_geometry import (  # noqa: F401 (the public names are re-exported)
     ChainGeometry, DIRECTION_TOL_DEG, MetricResult, NEAR_PARALLEL_DEG, PARALLEL_TOL_DEG,
-    _apply_similarity, _pose_in, align_similarity, base_frame, chain_geometry, count_directions,
+    apply_similarity, pose_in, align_similarity, base_frame, chain_geometry, count_directions,
     place_slides, truth_summary
 )
 from projkin.metric_report import (  # noqa: F401 (the public names are re-exported)
     format_table, report_markdown
 )
 from projkin.metric_upgrade import (  # noqa: F401 (the public names are re-exported)
-    _as_array, _unit, absolute_conic, decompose_camera, plane_at_infinity, twist_axes, upgrade_from
+    as_array, unit, absolute_conic, decompose_camera, plane_at_infinity, twist_axes, upgrade_from
 )
 from projkin.model import ProjectiveModel
 from projkin.threads import single_threaded
@@ -110,8 +110,8 @@ def _check_model(model: ProjectiveModel) -> tuple[np.ndarray, np.ndarray, np.nda
         raise ValueError(f"model.markers: expected shape (M, 4), got {markers.shape}")
     if not np.isfinite(markers).all():
         raise ValueError("model.markers: contain NaN or inf")
-    P = np.stack([_as_array(model.P_left, (3, 4), "model.P_left"),
-                  _as_array(model.P_right, (3, 4), "model.P_right")])
+    P = np.stack([as_array(model.P_left, (3, 4), "model.P_left"),
+                  as_array(model.P_right, (3, 4), "model.P_right")])
     for i, H in enumerate(ops):
         if not np.linalg.norm(H) > 0:
             raise ValueError(f"model.operators[{i}]: zero matrix, not a projective rotation")
@@ -165,7 +165,7 @@ def _trial_observations(model: ProjectiveModel, trials: TrialData):
     return np.asarray(trials.q, dtype=float), obs
 
 
-def _placed(m: _Metric) -> np.ndarray:
+def _placed(m: Metric) -> np.ndarray:
     """`place_slides` of a metric model's axes."""
     pris = np.zeros(len(m.c), dtype=bool) if m.pris is None else m.pris
     return place_slides(m.c, m.w, pris, m.X)
@@ -227,13 +227,13 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
     all_ops = np.concatenate(sets)
     ref_q = np.asarray(ref, dtype=float) if len(sets) > 1 else np.zeros(n)
     X_ref = markers @ forward(ops, ref_q).T  # seen by the cameras: in front of them
-    H, info = _linear_upgrade(all_ops, X_ref, P)
+    H, info = linear_upgrade(all_ops, X_ref, P)
     if info["pi_cond"] > 0.3 and n >= 3:
         # One operator far from the others' plane at infinity: leave each joint out in turn.
         alt = []
         for j in range(n):
             try:
-                alt.append((*_linear_upgrade(np.concatenate([S[np.arange(n) != j] for S in sets]), X_ref, P), j))
+                alt.append((*linear_upgrade(np.concatenate([S[np.arange(n) != j] for S in sets]), X_ref, P), j))
             except (ValueError, np.linalg.LinAlgError):
                 continue
         if alt:
@@ -271,7 +271,7 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
     if twist_err.max() > 1e-2:
         warn.append(f"the linear upgrade leaves operators up to {twist_err.max():.2g} (relative) away "
                     f"from metric twists (joint {int(np.argmax(twist_err))})")
-    m_lin, H_left = _metric_start(H, ops, markers, P)
+    m_lin, H_left = metric_start(H, ops, markers, P)
     linear = _summary(_placed(m_lin), m_lin.w, m_lin.K, parallel_tol_deg)
 
     m, refined, rms, n_pts, data = m_lin, False, float("nan"), 0, "none"
@@ -295,7 +295,7 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
             # keeps the lowest final RMS: one operator far from a metric rotation (a projective
             # fit in a poor minimum) or a noisy conic must not leave it in a wrong minimum.
             uppers = [H]
-            H_alg = _refine_upgrade(all_ops, H)
+            H_alg = refine_upgrade(all_ops, H)
             if H_alg is not None:
                 uppers.append(H_alg)
             subsets = sets if len(sets) > 1 else []
@@ -303,7 +303,7 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
                 subsets = subsets + [np.concatenate([S[np.arange(n) != j] for S in sets]) for j in range(n)]
             for S in subsets:
                 try:
-                    H_s, info_s = _linear_upgrade(S, X_ref, P)
+                    H_s, info_s = linear_upgrade(S, X_ref, P)
                 except (ValueError, np.linalg.LinAlgError):
                     continue
                 if info_s["pi_cond"] < 0.3:
@@ -312,33 +312,33 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
             families: dict[str, list] = {"twists": [], "model motions": [], "observed motions": []}
             for H_s in uppers:
                 try:
-                    families["twists"].append(_metric_start(H_s, ops, markers, P))
-                    tracks = _model_tracks(H_s, ops, markers, ref_q, spans)
+                    families["twists"].append(metric_start(H_s, ops, markers, P))
+                    tracks = model_tracks(H_s, ops, markers, ref_q, spans)
                     families["model motions"].append(
-                        _metric_start(H_s, ops, markers, P, _axes_from_tracks(tracks, ref_q, pris)))
-                    tracks = _trial_tracks(H_s, P, trials, obs) if trials is not None else None
+                        metric_start(H_s, ops, markers, P, axes_from_tracks(tracks, ref_q, pris)))
+                    tracks = trial_tracks(H_s, P, trials, obs) if trials is not None else None
                     if tracks is not None:
                         families["observed motions"].append(
-                            _metric_start(H_s, ops, markers, P, _axes_from_tracks(tracks, t_ref, pris)))
+                            metric_start(H_s, ops, markers, P, axes_from_tracks(tracks, t_ref, pris)))
                 except (ValueError, np.linalg.LinAlgError):
                     continue
             fits, best = [], float("inf")
             for name, starts in families.items():
                 if not starts:
                     continue
-                rms0 = np.array([_rms_of(st[0], q, obs) for st in starts])
+                rms0 = np.array([rms_of(st[0], q, obs) for st in starts])
                 if not np.isfinite(rms0).any():
                     continue
                 k = int(np.nanargmin(rms0))
                 best = min(best, float(rms0[k]))
-                m_ba, rms_k, _, n_pts, _ = _bundle(starts[k][0], q, obs)
+                m_ba, rms_k, _, n_pts, _ = bundle(starts[k][0], q, obs)
                 if np.isfinite(rms_k) and np.all(m_ba.K[:, [0, 1], [0, 1]] > 0):
                     fits.append((rms_k, name, m_ba))
             if fits and min(f[0] for f in fits) <= best + 1e-12:
                 rms, _, m = min(fits, key=lambda f: f[0])
                 refined = True
                 P_m = np.stack([m.K[0] @ np.eye(3, 4), m.K[1] @ np.c_[m.R_right, m.t_right]])
-                H_left = _camera_upgrade(P, P_m)
+                H_left = camera_upgrade(P, P_m)
                 worst = max(f[0] for f in fits)
                 if worst - rms > 0.05 + 0.5 * rms:
                     warn.append("the metric bundle adjustment has several minima (" + ", ".join(
@@ -353,7 +353,7 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
                             f"model at {floor:.3g} px: a wrong minimum, or the data do not come from a "
                             "rigid arm with these joint types")
             if data != "trials" and rms > max(0.4 * floor, 0.05):
-                per = _per_joint_rms(m, q, obs, n, int(n_positions))
+                per = per_joint_rms(m, q, obs, n, int(n_positions))
                 j = int(np.nanargmax(per))
                 warn.append(f"the metric model is {rms:.3g} px RMS from the projective model's predictions "
                             f"(the projective model fits its data at {floor:.3g} px; worst joint {j}: "
@@ -396,9 +396,9 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
     return MetricResult(
         axis_angles_deg=g.angles_deg, link_lengths=g.distances / scale,
         K_left=m.K[0] / m.K[0][2, 2], K_right=m.K[1] / m.K[1][2, 2],
-        T_world_left=_pose_in(B, T_left), T_world_right=_pose_in(B, T_right),
-        axis_points=_apply_similarity(B, feet), axis_dirs=_unit(m.w) @ R_b.T,
-        dh=dh, markers=_apply_similarity(B, m.X), H_upgrade=B @ H_left,
+        T_world_left=pose_in(B, T_left), T_world_right=pose_in(B, T_right),
+        axis_points=apply_similarity(B, feet), axis_dirs=unit(m.w) @ R_b.T,
+        dh=dh, markers=apply_similarity(B, m.X), H_upgrade=B @ H_left,
         warnings=warn, parallel_pairs=[[i, i + 1] for i in g.parallel], n_directions=n_dir,
         twist_error=twist_err, refined=refined, rms_px=rms, n_points=n_pts, data=data,
         linear=linear, joint_types=types, slide_speeds=np.where(pris, speeds / scale, np.nan),

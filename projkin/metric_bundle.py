@@ -15,14 +15,14 @@ from projkin.joints import PRISMATIC, infer_joint_types
 from projkin.kinematics import forward
 from projkin.trials import TrialData
 from projkin.metric_upgrade import (
-    _skew, _unskew, _unit, _perp_basis, plane_at_infinity, affine_frame, _SYM, _IU, _SYM_W, absolute_conic,
-    upgrade_from, _twist_matrices, _exp_coefficients, twist_axes, _velocities, decompose_camera, _camera_depths,
+    skew, unskew, unit, perp_basis, plane_at_infinity, affine_frame, SYM, IU, SYM_W, absolute_conic,
+    upgrade_from, twist_matrices, exp_coefficients, twist_axes, velocities, decompose_camera, camera_depths,
 )
-from projkin.metric_geometry import _apply_similarity
+from projkin.metric_geometry import apply_similarity
 
 
 @dataclass
-class _Metric:
+class Metric:
     """A metric model in the left camera's frame (lengths in any unit)."""
 
     K: np.ndarray  # (2, 3, 3)
@@ -37,12 +37,12 @@ class _Metric:
 def _rotvec_batch(r: np.ndarray) -> np.ndarray:
     """(B, 3) rotation vectors → (B, 3, 3) rotations (Rodrigues)."""
     th = np.linalg.norm(r, axis=-1)[:, None, None]
-    K = _skew(r) / np.where(th > 1e-12, th, 1.0)
+    K = skew(r) / np.where(th > 1e-12, th, 1.0)
     small = th < 1e-12
     sin = np.where(small, 0.0, np.sin(th))
     cos = np.where(small, 0.0, 1 - np.cos(th))
     R = np.eye(3) + sin * K + cos * (K @ K)
-    return np.where(small, np.eye(3) + _skew(r), R)
+    return np.where(small, np.eye(3) + skew(r), R)
 
 
 def _project_batch(K, R, t, c, w, X, q, pris=None) -> np.ndarray:
@@ -52,8 +52,8 @@ def _project_batch(K, R, t, c, w, X, q, pris=None) -> np.ndarray:
     camera is [I | 0]); c, w (B, n, 3) axis lines at q = 0 (slides, ``pris (n,)``: w their
     velocity, c unused); X (B, M, 3) markers at q = 0.
     """
-    T = _twist_matrices(w, c, pris)  # (B, n, 4, 4)
-    f, g = _exp_coefficients(q, pris)
+    T = twist_matrices(w, c, pris)  # (B, n, 4, 4)
+    f, g = exp_coefficients(q, pris)
     sq = f[None, :, :, None, None]
     kq = g[None, :, :, None, None]
     E = np.eye(4) + sq * T[:, None] + kq * (T @ T)[:, None]  # (B, S, n, 4, 4)
@@ -70,23 +70,23 @@ def _project_batch(K, R, t, c, w, X, q, pris=None) -> np.ndarray:
     return np.stack(out, axis=1)
 
 
-def _project_metric(m: _Metric, q: np.ndarray) -> np.ndarray:
+def _project_metric(m: Metric, q: np.ndarray) -> np.ndarray:
     """(2, S, M, 2) pixels of the metric model at configurations q (S, n)."""
     return _project_batch(m.K[None], m.R_right[None], m.t_right[None], m.c[None], m.w[None],
                           m.X[None], q, m.pris)[0]
 
 
 class _Chart:
-    """Minimal parametrisation of a `_Metric` about a start (51 dof for 6 joints, 4 markers):
+    """Minimal parametrisation of a `Metric` about a start (51 dof for 6 joints, 4 markers):
     intrinsics 2 × 5, right camera rotation 3 and translation 2 (scale is the gauge), 4 per
     axis (direction 2, position 2 across it), 3 per slide (its velocity), 3 per marker."""
 
-    def __init__(self, m0: _Metric) -> None:
+    def __init__(self, m0: Metric) -> None:
         self.m0 = m0
         n, M = m0.w.shape[0], m0.X.shape[0]
         self.pris = np.zeros(n, dtype=bool) if m0.pris is None else np.asarray(m0.pris, dtype=bool)
-        self.Uw = np.stack([_perp_basis(_unit(w)) for w in m0.w])  # (n, 3, 2)
-        self.Bt = _perp_basis(m0.t_right / np.linalg.norm(m0.t_right))
+        self.Uw = np.stack([perp_basis(unit(w)) for w in m0.w])  # (n, 3, 2)
+        self.Bt = perp_basis(m0.t_right / np.linalg.norm(m0.t_right))
         self.n, self.M = n, M
         # Axis parameters: the columns of a (B, n, 4) that exist (a slide has no position: 3).
         self.axis_mask = np.ones((n, 4), dtype=bool)
@@ -113,7 +113,7 @@ class _Chart:
         t = self.m0.t_right + xs[:, 13:15] @ self.Bt.T
         a = np.zeros((B, self.n, 4))
         a[:, self.axis_mask] = xs[:, 15:15 + self.n_axis]
-        w = _unit(self.m0.w + np.einsum("nij,bnj->bni", self.Uw, a[..., :2]))
+        w = unit(self.m0.w + np.einsum("nij,bnj->bni", self.Uw, a[..., :2]))
         c = self.m0.c + np.einsum("nij,bnj->bni", self.Uw, a[..., 2:])
         if self.pris.any():
             v = self.m0.w + a[..., :3]  # a slide's velocity, free in 3-D
@@ -122,12 +122,12 @@ class _Chart:
         X = self.m0.X + xs[:, 15 + self.n_axis:].reshape(B, self.M, 3)
         return K, R, t, c, w, X
 
-    def model(self, x: np.ndarray) -> _Metric:
+    def model(self, x: np.ndarray) -> Metric:
         K, R, t, c, w, X = (v[0] for v in self.batch(x[None]))
-        return _Metric(K, R, t, c, w, X, self.pris)
+        return Metric(K, R, t, c, w, X, self.pris)
 
 
-def _bundle(m0: _Metric, q: np.ndarray, obs: np.ndarray, max_iter: int = 50):
+def bundle(m0: Metric, q: np.ndarray, obs: np.ndarray, max_iter: int = 50):
     """Fit the metric model to image points obs (2, S, M, 2) (NaN = unused) at q (S, n).
 
     Levenberg–Marquardt with a forward-difference Jacobian computed for all parameters in one
@@ -159,7 +159,7 @@ def _bundle(m0: _Metric, q: np.ndarray, obs: np.ndarray, max_iter: int = 50):
     return chart.model(sol.x), rms, rms0, int(used.sum()), sol
 
 
-def _camera_upgrade(P_proj: np.ndarray, P_metric: np.ndarray) -> np.ndarray:
+def camera_upgrade(P_proj: np.ndarray, P_metric: np.ndarray) -> np.ndarray:
     """(4, 4) H with P_proj[c] ≃ P_metric[c] H for both cameras (linear least squares, (2, 3, 4))."""
     rows = []
     for c in range(2):
@@ -174,7 +174,7 @@ def _camera_upgrade(P_proj: np.ndarray, P_metric: np.ndarray) -> np.ndarray:
     return H / np.linalg.norm(H)
 
 
-def _linear_upgrade(ops: np.ndarray, X_seen: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, dict]:
+def linear_upgrade(ops: np.ndarray, X_seen: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, dict]:
     """Linear upgrade H (4, 4) from operators (k, 4, 4); X_seen (M, 4) projective points the
     cameras P (2, 3, 4) saw (they fix the mirror ambiguity: points in front of the cameras)."""
     pi, pi_cond = plane_at_infinity(ops)
@@ -189,7 +189,7 @@ def _linear_upgrade(ops: np.ndarray, X_seen: np.ndarray, P: np.ndarray) -> tuple
     H = upgrade_from(pi, C)
     Y = X_seen @ H.T
     P_E = P @ np.linalg.inv(H)[None]
-    depth = np.stack([_camera_depths(Pc, Y[:, :3] / Y[:, 3:]) for Pc in P_E])
+    depth = np.stack([camera_depths(Pc, Y[:, :3] / Y[:, 3:]) for Pc in P_E])
     front = np.sign(np.median(depth, axis=1))
     if front.sum() < 0:
         H = np.diag([1.0, 1.0, -1.0, 1.0]) @ H
@@ -206,7 +206,7 @@ def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, mb - R @ ma
 
 
-def _axes_from_tracks(tracks: list, ref: np.ndarray, pris: np.ndarray | None = None
+def axes_from_tracks(tracks: list, ref: np.ndarray, pris: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Axis lines at q = 0 (points (n, 3), unit dirs (n, 3)) from the rigid motions of markers.
 
@@ -237,7 +237,7 @@ def _axes_from_tracks(tracks: list, ref: np.ndarray, pris: np.ndarray | None = N
                 w_sum += t * (theta[k] - theta[mid])
                 rows.append(np.full(3, (theta[k] - theta[mid]) ** 2))
                 continue
-            w_sum += _unskew(R) * np.sign(theta[k] - theta[mid])
+            w_sum += unskew(R) * np.sign(theta[k] - theta[mid])
             rows.append(np.eye(3) - R)
             rhs.append(t)
         if not rows or not np.linalg.norm(w_sum) > 0:
@@ -246,19 +246,19 @@ def _axes_from_tracks(tracks: list, ref: np.ndarray, pris: np.ndarray | None = N
         if pris[j]:
             c0[j] = 0.0
             w0[j] = L_inv[:3, :3] @ (w_sum / np.sum(rows, axis=0))
-            T = _twist_matrices(w0[j][None], c0[j][None], np.array([True]))[0]
+            T = twist_matrices(w0[j][None], c0[j][None], np.array([True]))[0]
             L = L @ (np.eye(4) + ref[j] * T)
             continue
         w = w_sum / np.linalg.norm(w_sum)
         c = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
         c0[j] = L_inv[:3, :3] @ c + L_inv[:3, 3]
-        w0[j] = _unit(L_inv[:3, :3] @ w)
-        T = _twist_matrices(w0[j], c0[j])
+        w0[j] = unit(L_inv[:3, :3] @ w)
+        T = twist_matrices(w0[j], c0[j])
         L = L @ (np.eye(4) + math.sin(ref[j]) * T + (1 - math.cos(ref[j])) * T @ T)
     return c0, w0
 
 
-def _model_tracks(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, ref: np.ndarray,
+def model_tracks(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, ref: np.ndarray,
                   span, k: int = 5) -> list:
     """Per joint, the metric marker positions (frame of H) the model predicts over ref ± span
     (a number or (n,) per joint)."""
@@ -272,7 +272,7 @@ def _model_tracks(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, ref: np.n
     return out
 
 
-def _trial_tracks(H: np.ndarray, P: np.ndarray, trials: TrialData, obs: np.ndarray) -> list | None:
+def trial_tracks(H: np.ndarray, P: np.ndarray, trials: TrialData, obs: np.ndarray) -> list | None:
     """Per joint, metric marker positions (frame of H) triangulated from its trial samples."""
     from projkin.stereo import triangulate
 
@@ -292,7 +292,7 @@ def _trial_tracks(H: np.ndarray, P: np.ndarray, trials: TrialData, obs: np.ndarr
     return out
 
 
-def _metric_start(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, P: np.ndarray,
+def metric_start(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, P: np.ndarray,
                   axes: tuple[np.ndarray, np.ndarray] | None = None):
     """The metric model of the upgrade H in the left camera's frame (unit baseline), and the
     (4, 4) map from the projective frame to that frame. ``axes`` (points, dirs) in H's frame
@@ -300,7 +300,7 @@ def _metric_start(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, P: np.nda
     pris = np.array([k == PRISMATIC for k in infer_joint_types(ops)])
     if axes is None:
         c, w = twist_axes(ops, H)[:2]
-        w = np.where(pris[:, None], _velocities(ops, H), w)
+        w = np.where(pris[:, None], velocities(ops, H), w)
     else:
         c, w = axes
     Xe = markers @ H.T
@@ -316,8 +316,8 @@ def _metric_start(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, P: np.nda
     G = np.diag([1 / baseline] * 3 + [1.0]) @ G
     w = w @ R0.T
     w[pris] /= baseline  # a slide's velocity is a length per unit reading
-    m = _Metric(np.stack([K0, K1]), R_r, t_r / baseline, _apply_similarity(G, c), w,
-                _apply_similarity(G, Xe), pris)
+    m = Metric(np.stack([K0, K1]), R_r, t_r / baseline, apply_similarity(G, c), w,
+                apply_similarity(G, Xe), pris)
     return m, G @ H
 
 
@@ -330,7 +330,7 @@ def _upgrade_basis() -> np.ndarray:
         E.append(B)
     for k in range(6):
         B = np.zeros((4, 4))
-        B[:3, :3] = _SYM[k]
+        B[:3, :3] = SYM[k]
         E.append(B)
     E = np.array(E)
     # The symmetric block minus its trace part (a scale is a similarity): 5 directions.
@@ -345,7 +345,7 @@ def _upgrade_basis() -> np.ndarray:
 _UPGRADE_BASIS = _upgrade_basis()
 
 
-def _refine_upgrade(ops: np.ndarray, H0: np.ndarray) -> np.ndarray | None:
+def refine_upgrade(ops: np.ndarray, H0: np.ndarray) -> np.ndarray | None:
     """H0 refined over its 8 dof (π∞, conic) so that every H Ĥ H⁻¹ is as near a twist as possible.
 
     Residuals per operator: the symmetric part of the 3×3 block and the last row of H Ĥ H⁻¹, in
@@ -356,7 +356,7 @@ def _refine_upgrade(ops: np.ndarray, H0: np.ndarray) -> np.ndarray | None:
         T = H[None] @ ops @ np.linalg.inv(H)[None]
         W = T[:, :3, :3]
         sym = 0.5 * (W + np.swapaxes(W, 1, 2))
-        return np.concatenate([sym[:, _IU[0], _IU[1]] * _SYM_W, T[:, 3, :]], axis=1).ravel()
+        return np.concatenate([sym[:, IU[0], IU[1]] * SYM_W, T[:, 3, :]], axis=1).ravel()
 
     try:
         r0 = residuals(np.zeros(8))
@@ -368,13 +368,13 @@ def _refine_upgrade(ops: np.ndarray, H0: np.ndarray) -> np.ndarray | None:
     return (np.eye(4) + np.tensordot(sol.x, _UPGRADE_BASIS, axes=1)) @ H0
 
 
-def _per_joint_rms(m: _Metric, q: np.ndarray, obs: np.ndarray, n: int, k: int) -> np.ndarray:
+def per_joint_rms(m: Metric, q: np.ndarray, obs: np.ndarray, n: int, k: int) -> np.ndarray:
     """(n,) RMS pixel distance over each joint's block of k synthetic trial configurations."""
     d = np.sum((_project_metric(m, q) - obs) ** 2, axis=-1)  # (2, S, M)
     return np.array([np.sqrt(np.nanmean(d[:, j * k:(j + 1) * k])) for j in range(n)])
 
 
-def _rms_of(m: _Metric, q: np.ndarray, obs: np.ndarray) -> float:
+def rms_of(m: Metric, q: np.ndarray, obs: np.ndarray) -> float:
     used = np.isfinite(obs).all(-1)
     with np.errstate(all="ignore"):
         d = _project_metric(m, q)[used] - obs[used]

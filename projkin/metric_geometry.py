@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from projkin.joints import PRISMATIC
-from projkin.metric_upgrade import _unit, _perp_basis, _line_angle_deg, _as_array, _twist_matrices, _exp_coefficients
+from projkin.metric_upgrade import unit, perp_basis, line_angle_deg, as_array, twist_matrices, exp_coefficients
 
 
 PARALLEL_TOL_DEG = 2.0  # consecutive axes closer than this (as lines) are treated as parallel
@@ -26,7 +26,7 @@ def count_directions(dirs: np.ndarray, tol_deg: float = DIRECTION_TOL_DEG) -> in
     """Number of distinct line directions among unit vectors dirs (n, 3) (greedy, tol in degrees)."""
     reps: list[np.ndarray] = []
     for d in np.asarray(dirs, dtype=float):
-        if all(_line_angle_deg(d, r) > tol_deg for r in reps):
+        if all(line_angle_deg(d, r) > tol_deg for r in reps):
             reps.append(d)
     return len(reps)
 
@@ -77,12 +77,12 @@ def chain_geometry(points: np.ndarray, dirs: np.ndarray,
     p = np.asarray(points, dtype=float)
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 2:
         raise ValueError(f"points: expected shape (n >= 2, 3), got {p.shape}")
-    w = _as_array(dirs, p.shape, "dirs")
+    w = as_array(dirs, p.shape, "dirs")
     if not np.isfinite(p).all():
         raise ValueError("points: contain NaN or inf")
     if np.any(np.linalg.norm(w, axis=1) < 1e-12):
         raise ValueError("dirs: contain a zero vector")
-    w = _unit(w)
+    w = unit(w)
     n = p.shape[0]
     angles = np.zeros(n - 1)
     dist = np.zeros(n - 1)
@@ -94,7 +94,7 @@ def chain_geometry(points: np.ndarray, dirs: np.ndarray,
     prev_x = None
     for i in range(n - 1):
         wi, wj = w[i], w[i + 1]
-        angles[i] = _line_angle_deg(wi, wj)
+        angles[i] = line_angle_deg(wi, wj)
         cr = np.cross(wi, wj)
         if angles[i] < parallel_tol_deg:
             parallel.append(i)
@@ -112,7 +112,7 @@ def chain_geometry(points: np.ndarray, dirs: np.ndarray,
                 x = prev_x - wi * (prev_x @ wi)
                 x = x / np.linalg.norm(x)
             else:
-                x = _perp_basis(wi)[:, 0]
+                x = perp_basis(wi)[:, 0]
         else:
             r = p[i + 1] - p[i]
             nn = cr @ cr
@@ -140,7 +140,7 @@ def base_frame(points: np.ndarray, dirs: np.ndarray, scale: float,
     x along that normal, lengths divided by ``scale`` (the largest common-normal distance).
     """
     g = chain_geometry(points[:2], dirs[:2], parallel_tol_deg)
-    z = _unit(np.asarray(dirs[0], dtype=float))
+    z = unit(np.asarray(dirs[0], dtype=float))
     x = g.normals[0] - z * (g.normals[0] @ z)
     x = x / np.linalg.norm(x)
     y = np.cross(z, x)
@@ -151,17 +151,17 @@ def base_frame(points: np.ndarray, dirs: np.ndarray, scale: float,
     return G
 
 
-def _apply_similarity(G: np.ndarray, X: np.ndarray) -> np.ndarray:
+def apply_similarity(G: np.ndarray, X: np.ndarray) -> np.ndarray:
     return X @ G[:3, :3].T + G[:3, 3]
 
 
-def _pose_in(G: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+def pose_in(G: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
     """Camera-to-world pose re-expressed in the frame X' = G X (G a similarity)."""
     s = np.cbrt(np.linalg.det(G[:3, :3]))
     R = G[:3, :3] / s
     T = np.eye(4)
     T[:3, :3] = R @ T_world_cam[:3, :3]
-    T[:3, 3] = _apply_similarity(G, T_world_cam[:3, 3])
+    T[:3, 3] = apply_similarity(G, T_world_cam[:3, 3])
     return T
 
 
@@ -188,7 +188,7 @@ def align_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarra
 
 def _nearest_on(p_a: np.ndarray, w_a: np.ndarray, p_b: np.ndarray, w_b: np.ndarray) -> np.ndarray:
     """(3,) the point of line a nearest line b (for parallel lines: nearest b's point)."""
-    w_a, w_b = _unit(w_a), _unit(w_b)
+    w_a, w_b = unit(w_a), unit(w_b)
     cr = np.cross(w_a, w_b)
     if cr @ cr < 1e-12:
         return p_a + w_a * ((p_b - p_a) @ w_a)
@@ -224,7 +224,7 @@ def place_slides(points: np.ndarray, dirs: np.ndarray, prismatic: np.ndarray,
             c[i] = _nearest_on(points[a], dirs[a], points[others[0]], dirs[others[0]])
         else:
             anchor = markers.mean(0) if markers is not None else points[a]
-            c[i] = points[a] + _unit(dirs[a]) * ((anchor - points[a]) @ _unit(dirs[a]))
+            c[i] = points[a] + unit(dirs[a]) * ((anchor - points[a]) @ unit(dirs[a]))
     return c
 
 
@@ -312,8 +312,8 @@ class MetricResult:
         w = self.axis_dirs
         if pris.any():
             w = np.where(pris[:, None], self.axis_dirs * np.nan_to_num(self.slide_speeds)[:, None], w)
-        T = _twist_matrices(w, self.axis_points, pris)  # (n, 4, 4)
-        f, g = _exp_coefficients(q, pris)
+        T = twist_matrices(w, self.axis_points, pris)  # (n, 4, 4)
+        f, g = exp_coefficients(q, pris)
         return np.eye(4) + f[..., None, None] * T + g[..., None, None] * (T @ T)  # (..., n, 4, 4)
 
     def axes_at(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -411,7 +411,7 @@ def truth_summary(axis_points: np.ndarray, axis_dirs: np.ndarray, K_left: np.nda
         in the base frame]}`` as plain lists (NaN as None).
     """
     p = np.asarray(axis_points, dtype=float)
-    w = _unit(np.asarray(axis_dirs, dtype=float))
+    w = unit(np.asarray(axis_dirs, dtype=float))
     g = chain_geometry(p, w, parallel_tol_deg)
     scale = float(g.distances.max()) if g.distances.max() > 0 else 1.0
     dh = np.c_[g.dh[:, :2] / scale, np.degrees(g.dh[:, 2:])]
@@ -421,6 +421,6 @@ def truth_summary(axis_points: np.ndarray, axis_dirs: np.ndarray, K_left: np.nda
            "K_right": np.asarray(K_right, dtype=float).tolist()}
     if T_world_left is not None and T_world_right is not None:
         G = base_frame(p, w, scale, parallel_tol_deg)
-        out["T_world_left"] = _pose_in(G, np.asarray(T_world_left, dtype=float)).tolist()
-        out["T_world_right"] = _pose_in(G, np.asarray(T_world_right, dtype=float)).tolist()
+        out["T_world_left"] = pose_in(G, np.asarray(T_world_left, dtype=float)).tolist()
+        out["T_world_right"] = pose_in(G, np.asarray(T_world_right, dtype=float)).tolist()
     return out

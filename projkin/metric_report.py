@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from projkin.metric_geometry import MetricResult
-from projkin.metric_upgrade import _rotation_angle_deg
+from projkin.metric_upgrade import rotation_angle_deg
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
 
@@ -216,7 +216,7 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
                 rows.append([cam, ", ".join(f"{v:.4f}" for v in T[:3, 3]),
                              ", ".join(f"{v:.4f}" for v in Tt[:3, 3]),
                              _fmt(float(np.linalg.norm(T[:3, 3] - Tt[:3, 3])), 4),
-                             _fmt(_rotation_angle_deg(T[:3, :3].T @ Tt[:3, :3]), 3)])
+                             _fmt(rotation_angle_deg(T[:3, :3].T @ Tt[:3, :3]), 3)])
             lines += _md_table(["camera", "centre", "true centre", "error", "rotation error [deg]"], rows)
             lines.append("")
     warn = list(model.warnings) + (list(result.warnings) if result is not None else [])

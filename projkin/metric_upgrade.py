@@ -16,7 +16,7 @@ from scipy.linalg import rq
 from projkin.joints import PRISMATIC, infer_joint_types
 
 
-def _skew(w: np.ndarray) -> np.ndarray:
+def skew(w: np.ndarray) -> np.ndarray:
     """(..., 3) → (..., 3, 3) cross-product matrices."""
     w = np.asarray(w, dtype=float)
     W = np.zeros(w.shape[:-1] + (3, 3))
@@ -26,32 +26,32 @@ def _skew(w: np.ndarray) -> np.ndarray:
     return W
 
 
-def _unskew(W: np.ndarray) -> np.ndarray:
+def unskew(W: np.ndarray) -> np.ndarray:
     """(..., 3, 3) → (..., 3) axial vector of the skew part."""
     return 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
                            W[..., 1, 0] - W[..., 0, 1]], axis=-1)
 
 
-def _unit(v: np.ndarray, axis: int = -1) -> np.ndarray:
+def unit(v: np.ndarray, axis: int = -1) -> np.ndarray:
     return v / np.linalg.norm(v, axis=axis, keepdims=True)
 
 
-def _perp_basis(w: np.ndarray) -> np.ndarray:
+def perp_basis(w: np.ndarray) -> np.ndarray:
     """(3, 2) orthonormal basis of the plane perpendicular to the unit vector w (3,)."""
     u = np.linalg.svd(w.reshape(1, 3))[2][1:].T
     return u
 
 
-def _rotation_angle_deg(R: np.ndarray) -> float:
+def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
-def _line_angle_deg(u: np.ndarray, v: np.ndarray) -> float:
+def line_angle_deg(u: np.ndarray, v: np.ndarray) -> float:
     """Angle in [0°, 90°] between the lines of directions u, v (3,)."""
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), abs(float(u @ v)))))
 
 
-def _as_array(x: Any, shape: tuple, name: str) -> np.ndarray:
+def as_array(x: Any, shape: tuple, name: str) -> np.ndarray:
     a = np.asarray(x, dtype=float)
     if a.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
@@ -104,7 +104,7 @@ def frame_from_quadric(Q: np.ndarray, min_ratio: float = 1e-6) -> np.ndarray:
     Raises ValueError when Q is not (nearly) positive semi-definite of rank 3 (up to sign), i.e.
     the operators it came from do not agree on a metric frame.
     """
-    Q = _as_array(Q, (4, 4), "Q")
+    Q = as_array(Q, (4, 4), "Q")
     s, V = np.linalg.eigh(0.5 * (Q + Q.T))
     order = np.argsort(np.abs(s))[::-1]
     s, V = s[order], V[:, order]
@@ -116,7 +116,7 @@ def frame_from_quadric(Q: np.ndarray, min_ratio: float = 1e-6) -> np.ndarray:
 
 def affine_frame(pi: np.ndarray) -> np.ndarray:
     """(4, 4) orthogonal H_a whose last row is π∞ (unit): maps π∞ to (0, 0, 0, 1)."""
-    pi = _as_array(pi, (4,), "pi")
+    pi = as_array(pi, (4,), "pi")
     pi = pi / np.linalg.norm(pi)
     Q = np.linalg.svd(pi.reshape(1, 4))[2]  # rows: pi (±), then a basis of its complement
     H_a = np.vstack([Q[1:], pi])
@@ -130,9 +130,9 @@ def _sym_basis() -> np.ndarray:
     return E
 
 
-_SYM = _sym_basis()
-_IU = np.triu_indices(3)
-_SYM_W = np.where(_IU[0] == _IU[1], 1.0, math.sqrt(2.0))  # Frobenius weights of the 6 entries
+SYM = _sym_basis()
+IU = np.triu_indices(3)
+SYM_W = np.where(IU[0] == IU[1], 1.0, math.sqrt(2.0))  # Frobenius weights of the 6 entries
 
 
 def absolute_conic(blocks: np.ndarray) -> tuple[np.ndarray, float]:
@@ -149,12 +149,12 @@ def absolute_conic(blocks: np.ndarray) -> tuple[np.ndarray, float]:
     rows = []
     for Ai in A:
         Ai = Ai / np.linalg.norm(Ai)
-        out = Ai[None] @ _SYM + _SYM @ Ai.T[None]  # (6 basis, 3, 3)
-        rows.append((out[:, _IU[0], _IU[1]] * _SYM_W).T)  # (6 equations, 6 unknowns)
+        out = Ai[None] @ SYM + SYM @ Ai.T[None]  # (6 basis, 3, 3)
+        rows.append((out[:, IU[0], IU[1]] * SYM_W).T)  # (6 equations, 6 unknowns)
     M = np.vstack(rows)
     _, s, Vt = np.linalg.svd(M)
     c = Vt[-1]
-    C = np.tensordot(c, _SYM, axes=1)
+    C = np.tensordot(c, SYM, axes=1)
     if np.trace(C) < 0:
         C = -C
     return C, float(s[-1] / max(s[-2], 1e-300))
@@ -163,7 +163,7 @@ def absolute_conic(blocks: np.ndarray) -> tuple[np.ndarray, float]:
 def upgrade_from(pi: np.ndarray, C: np.ndarray) -> np.ndarray:
     """(4, 4) upgrade H = [[S, 0], [0, 1]] H_a with C = S⁻¹ S⁻ᵀ (C made positive definite)."""
     H_a = affine_frame(pi)
-    C = _as_array(C, (3, 3), "C")
+    C = as_array(C, (3, 3), "C")
     C = 0.5 * (C + C.T)
     lam, V = np.linalg.eigh(C)
     if lam[0] <= 0:
@@ -175,11 +175,11 @@ def upgrade_from(pi: np.ndarray, C: np.ndarray) -> np.ndarray:
     return H_m @ H_a
 
 
-def _twist_matrices(w: np.ndarray, c: np.ndarray, pris: np.ndarray | None = None) -> np.ndarray:
+def twist_matrices(w: np.ndarray, c: np.ndarray, pris: np.ndarray | None = None) -> np.ndarray:
     """(..., n, 4, 4) metric generators: rotations about axes (w (..., n, 3) unit, c points),
     and, where ``pris (n,)`` is True, slides [[0, w], [0, 0]] (w the velocity per unit reading:
     direction times the frame's length per metre; docs/method.md §9)."""
-    W = _skew(w)
+    W = skew(w)
     T = np.zeros(w.shape[:-1] + (4, 4))
     T[..., :3, :3] = W
     T[..., :3, 3] = -np.einsum("...ij,...j->...i", W, c)
@@ -190,7 +190,7 @@ def _twist_matrices(w: np.ndarray, c: np.ndarray, pris: np.ndarray | None = None
     return T
 
 
-def _exp_coefficients(q: np.ndarray, pris: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def exp_coefficients(q: np.ndarray, pris: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """exp(q T) = I + f T + g T² per joint (q (..., n)): rotations (sin, 1 - cos), slides (q, 0)."""
     if pris is None or not np.any(pris):
         return np.sin(q), 1 - np.cos(q)
@@ -203,28 +203,28 @@ def twist_axes(operators: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.nda
     ``T_i = H Ĥ_i H⁻¹`` should be a unit twist; its skew part gives the direction ``w_i`` and
     ``c_i = w_i × v_i / ‖w_i‖²`` the point of the axis nearest the origin. A slide (nilpotent
     operator) should be ``[[0, v], [0, 0]]``: its direction is v, and it has no axis point (the
-    frame's origin is returned; see `_velocities` for v itself).
+    frame's origin is returned; see `velocities` for v itself).
 
     Returns:
         ``(points (n, 3), unit directions (n, 3), twist_error (n,))`` where twist_error is
         ‖T − twist(w, c)‖ / ‖twist‖ (zero for an exact metric upgrade).
     """
     ops = _check_operators(operators)
-    H = _as_array(H, (4, 4), "H")
+    H = as_array(H, (4, 4), "H")
     T = H[None] @ ops @ np.linalg.inv(H)[None]
     pris = np.array([k == PRISMATIC for k in infer_joint_types(ops)])
-    w = _unskew(T[:, :3, :3])
+    w = unskew(T[:, :3, :3])
     v = T[:, :3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
         c = np.cross(w, v) / np.sum(w * w, axis=1, keepdims=True)
     c[pris] = 0.0
     w[pris] = v[pris]
-    ideal = _twist_matrices(w, c, pris)
+    ideal = twist_matrices(w, c, pris)
     err = np.linalg.norm(T - ideal, axis=(1, 2)) / np.linalg.norm(ideal, axis=(1, 2))
-    return c, _unit(w), err
+    return c, unit(w), err
 
 
-def _velocities(operators: np.ndarray, H: np.ndarray) -> np.ndarray:
+def velocities(operators: np.ndarray, H: np.ndarray) -> np.ndarray:
     """(n, 3) translation part v of H Ĥ_i H⁻¹: a slide's velocity per unit reading."""
     return (H[None] @ np.asarray(operators, dtype=float) @ np.linalg.inv(H)[None])[:, :3, 3]
 
@@ -235,7 +235,7 @@ def decompose_camera(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     Returns:
         ``(K (3, 3), R (3, 3), t (3,))``; the sign of P is chosen so that det(P[:, :3]) > 0.
     """
-    P = _as_array(P, (3, 4), "P")
+    P = as_array(P, (3, 4), "P")
     if np.linalg.det(P[:, :3]) < 0:
         P = -P
     K, R = rq(P[:, :3])
@@ -245,7 +245,7 @@ def decompose_camera(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return K / K[2, 2], R, t
 
 
-def _camera_depths(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+def camera_depths(P: np.ndarray, X: np.ndarray) -> np.ndarray:
     """Depths of Euclidean points X (N, 3) in front (> 0) of camera P (3, 4) sign-fixed by det."""
     P = P if np.linalg.det(P[:, :3]) > 0 else -P
     return X @ P[2, :3] + P[2, 3]

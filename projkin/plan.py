@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.kinematics import _check_q, predict_images
+from projkin.kinematics import check_q, predict_images
 from projkin.model import ProjectiveModel
 from projkin.uncertainty import ModelUncertainty, prediction_jacobian
 
@@ -151,7 +151,7 @@ def feasible(model: ProjectiveModel, q: np.ndarray, margin_px: float = 20.0,
         min_plate_area: minimum ratio of the markers' signed image area to that at reference_q.
         reference_q: (n,) configuration the plate's area is compared with (model.reference_q).
     """
-    q = np.atleast_2d(_check_q(q, model.n_joints))
+    q = np.atleast_2d(check_q(q, model.n_joints))
     ref = model.reference_q if reference_q is None else reference_q
     w, h = model.image_size
     left, right = predict_images(model, q)  # as the cameras measure them (a lens bends)

@@ -16,7 +16,7 @@ J_HAT = np.array(
 )
 
 
-def _check_operator(H_hat: np.ndarray, name: str = "H_hat") -> np.ndarray:
+def check_operator(H_hat: np.ndarray, name: str = "H_hat") -> np.ndarray:
     H_hat = np.asarray(H_hat, dtype=float)
     if H_hat.shape[-2:] != (4, 4):
         raise ValueError(f"{name}: expected shape (..., 4, 4), got {H_hat.shape}")
@@ -35,7 +35,7 @@ def expm_operator(H_hat: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
     Returns:
         (..., 4, 4) homographies.
     """
-    H_hat = _check_operator(H_hat)
+    H_hat = check_operator(H_hat)
     theta = np.asarray(theta, dtype=float)
     s = np.sin(theta)[..., None, None]
     c = (1.0 - np.cos(theta))[..., None, None]
@@ -69,20 +69,20 @@ def from_twist(axis_direction: np.ndarray, axis_point: np.ndarray) -> np.ndarray
 
 def manifold_error(H_hat: np.ndarray) -> float:
     """‖Ĥ³ + Ĥ‖ / ‖Ĥ‖: zero exactly for a projective rotation."""
-    H_hat = _check_operator(H_hat)
+    H_hat = check_operator(H_hat)
     return float(np.linalg.norm(H_hat @ H_hat @ H_hat + H_hat) / max(np.linalg.norm(H_hat), 1e-300))
 
 
 def is_projective_rotation(H_hat: np.ndarray, tol: float = 1e-8) -> bool:
     """True if Ĥ³ = -Ĥ and rank Ĥ = 2 to tolerance."""
-    H_hat = _check_operator(H_hat)
+    H_hat = check_operator(H_hat)
     s = np.linalg.svd(H_hat, compute_uv=False)
     return manifold_error(H_hat) < tol and s[2] < tol * s[0] and s[1] > tol * s[0]
 
 
 def frame_of(H_hat: np.ndarray) -> np.ndarray:
     """(4, 4) H_J with Ĥ ≈ H_J Ĵ H_J⁻¹: columns Re v, -Im v (v the +i eigenvector), kernel."""
-    H_hat = _check_operator(H_hat)
+    H_hat = check_operator(H_hat)
     w, V = np.linalg.eig(H_hat)
     k = int(np.argmax(w.imag))
     if w[k].imag <= 0:
@@ -110,7 +110,7 @@ def project_to_manifold(A: np.ndarray) -> np.ndarray:
 
 def axis_line(H_hat: np.ndarray) -> np.ndarray:
     """(2, 4) two homogeneous points spanning ker Ĥ: the joint axis as a projective line."""
-    H_hat = _check_operator(H_hat)
+    H_hat = check_operator(H_hat)
     return np.linalg.svd(H_hat)[2][2:]
 
 
@@ -119,7 +119,7 @@ def chart_basis(H_hat0: np.ndarray) -> np.ndarray:
 
     Ĥ(δ) = S Ĥ₀ S⁻¹ with S = I + Σ δ_k E_k is a minimal local chart of the manifold at Ĥ₀.
     """
-    H0 = _check_operator(H_hat0, "H_hat0")
+    H0 = check_operator(H_hat0, "H_hat0")
     # vec(X Ĥ - Ĥ X) = (Ĥᵀ ⊗ I - I ⊗ Ĥ) vec(X) in row-major vec: X Ĥ → kron(I, Ĥᵀ), Ĥ X → kron(Ĥ, I)
     L = np.kron(np.eye(4), H0.T) - np.kron(H0, np.eye(4))
     _, s, Vt = np.linalg.svd(L)
@@ -180,14 +180,14 @@ def pair_normal_equations(points: np.ndarray, use) -> tuple[np.ndarray, np.ndarr
     return np.c_[k_idx, l_idx], G, r
 
 
-def _solve_normal(G: np.ndarray, r: np.ndarray) -> np.ndarray:
+def solve_normal(G: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Least-squares solution of normal equations G x = r, Jacobi-scaled (columns of different
     magnitude, e.g. sin Δ and 1 - cos Δ, would otherwise square into a poor condition)."""
     d = np.sqrt(np.maximum(np.diag(G), 1e-300))
     return np.linalg.lstsq(G / d[:, None] / d[None, :], r / d, rcond=None)[0] / d
 
 
-def _motion_system(points: np.ndarray, angles: np.ndarray, min_delta: float):
+def motion_system(points: np.ndarray, angles: np.ndarray, min_delta: float):
     """Normal equations of all position pairs' constraints in (A, B): (G (32, 32), r (32,))."""
     thresh = max(min_delta, 1e-9)
     pairs, G, r = pair_normal_equations(points, lambda k, l: np.abs(angles[l] - angles[k]) >= thresh)
@@ -231,15 +231,15 @@ def operator_candidates(points: np.ndarray, angles: np.ndarray) -> list[np.ndarr
     out: list[np.ndarray] = []
     for min_delta in (0.0, 0.4 * span):
         try:
-            G, r = _motion_system(points, angles, min_delta)
-            sol = _solve_normal(G, r)
+            G, r = motion_system(points, angles, min_delta)
+            sol = solve_normal(G, r)
             A = project_to_manifold(sol[:16].reshape(4, 4))
         except (ValueError, np.linalg.LinAlgError):
             continue
         out.append(A)
         for _ in range(4):  # enforce B = A² by alternation: A alone, B = A² moved to the right
             try:
-                a = _solve_normal(G[:16, :16], r[:16] - G[:16, 16:] @ (A @ A).ravel())
+                a = solve_normal(G[:16, :16], r[:16] - G[:16, 16:] @ (A @ A).ravel())
                 A = project_to_manifold(a.reshape(4, 4))
             except (ValueError, np.linalg.LinAlgError):
                 break

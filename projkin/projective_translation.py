@@ -18,7 +18,7 @@ import itertools
 
 import numpy as np
 
-from projkin.projective_rotation import (_check_operator, _solve_normal, image_rows, null_vectors,
+from projkin.projective_rotation import (check_operator, solve_normal, image_rows, null_vectors,
                                   pair_normal_equations, solve_operator)
 
 CHART_DOF = 6  # a, b up to the scale they share, bᵀ a = 0: 4 + 4 - 1 - 1
@@ -34,7 +34,7 @@ def expm_operator(H_hat: np.ndarray, d: np.ndarray | float) -> np.ndarray:
     Returns:
         (..., 4, 4) homographies.
     """
-    H_hat = _check_operator(H_hat)
+    H_hat = check_operator(H_hat)
     d = np.asarray(d, dtype=float)
     return np.eye(4) + d[..., None, None] * H_hat
 
@@ -54,14 +54,14 @@ def from_direction(direction: np.ndarray) -> np.ndarray:
 
 def factors(H_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(a, b) with Ĥ ≈ a bᵀ, ‖b‖ = 1: the slide's point at infinity and the plane at infinity."""
-    H_hat = _check_operator(H_hat)
+    H_hat = check_operator(H_hat)
     U, s, Vt = np.linalg.svd(H_hat)
     return U[:, 0] * s[0], Vt[0]
 
 
 def manifold_error(H_hat: np.ndarray) -> float:
     """‖Ĥ²‖ / ‖Ĥ‖² plus the relative rank-1 defect: zero exactly for a projective translation."""
-    H_hat = _check_operator(H_hat)
+    H_hat = check_operator(H_hat)
     s = np.linalg.svd(H_hat, compute_uv=False)
     n = max(s[0], 1e-300)
     return float(np.linalg.norm(H_hat @ H_hat) / n**2 + s[1] / n)
@@ -69,7 +69,7 @@ def manifold_error(H_hat: np.ndarray) -> float:
 
 def is_projective_translation(H_hat: np.ndarray, tol: float = 1e-8) -> bool:
     """True if Ĥ is non-zero, rank 1 and Ĥ² = 0 to tolerance."""
-    H_hat = _check_operator(H_hat)
+    H_hat = check_operator(H_hat)
     return bool(np.linalg.norm(H_hat) > 0 and manifold_error(H_hat) < tol)
 
 
@@ -79,7 +79,7 @@ def project_to_manifold(A: np.ndarray) -> np.ndarray:
     Alternates the best rank-1 factorisation with the constraint: a is made orthogonal to b
     (the least change of a bᵀ in Frobenius norm for fixed b), then b refitted for that a.
     """
-    A = _check_operator(A, "A")
+    A = check_operator(A, "A")
     a, b = factors(A)
     if np.linalg.norm(a) < 1e-300:
         raise ValueError("operator is zero: not a translation")
@@ -106,7 +106,7 @@ def chart_basis(H_hat0: np.ndarray) -> np.ndarray:
     Ĥ(δ) = S Ĥ₀ S⁻¹ with S = I + Σ δ_k E_k stays exactly rank 1 and nilpotent; the chart's
     derivatives are those of `projective_rotation.chart_derivatives` (any conjugation chart).
     """
-    H0 = _check_operator(H_hat0, "H_hat0")
+    H0 = check_operator(H_hat0, "H_hat0")
     L = np.kron(np.eye(4), H0.T) - np.kron(H0, np.eye(4))
     return np.linalg.svd(L)[2][:CHART_DOF].reshape(CHART_DOF, 4, 4)
 
@@ -145,7 +145,7 @@ def operator_candidates(points: np.ndarray, readings: np.ndarray) -> list[np.nda
         try:
             pairs, G, r = pair_normal_equations(points, lambda k, l: np.abs(readings[l] - readings[k]) > thresh)
             d = readings[pairs[:, 1]] - readings[pairs[:, 0]]
-            sol = _solve_normal(np.einsum("p,pij->ij", d * d, G), d @ r)
+            sol = solve_normal(np.einsum("p,pij->ij", d * d, G), d @ r)
             out.append(project_to_manifold(sol.reshape(4, 4)))
         except (ValueError, np.linalg.LinAlgError):
             continue

@@ -227,9 +227,9 @@ def parse_target(obj, name: str, n_markers: int) -> tuple[np.ndarray, np.ndarray
     """
     from projkin import io as pio
 
-    w = pio._Where(name)
+    w = pio.Where(name)
     if not isinstance(obj, dict):
-        raise ValueError(f'{name}: expected a JSON object {{"left": [...], "right": [...]}}, got {pio._show(obj)}')
+        raise ValueError(f'{name}: expected a JSON object {{"left": [...], "right": [...]}}, got {pio.show(obj)}')
     out = []
     for cam in ("left", "right"):
         if cam not in obj:

@@ -33,7 +33,7 @@ import numpy as np
 
 from projkin.bundle import ChainProblem
 from projkin.joints import KINDS, check_joint_types, infer_joint_types
-from projkin.kinematics import _check_q, predict_images
+from projkin.kinematics import check_q, predict_images
 
 EIG_RCOND = 1e-12  # relative cut-off of the pseudo-inverse on the column-scaled normal matrix
 
@@ -159,7 +159,7 @@ class ModelUncertainty:
             raise ValueError(f"uncertainty.sigma_px: expected a non-negative number, got {self.sigma_px!r}")
 
 
-def _pinv_psd(A: np.ndarray, rcond: float = EIG_RCOND) -> tuple[np.ndarray, int]:
+def pinv_psd(A: np.ndarray, rcond: float = EIG_RCOND) -> tuple[np.ndarray, int]:
     """Pseudo-inverse of a symmetric PSD (P, P) matrix, column-scaled first; (A⁺, dropped dims)."""
     d = np.sqrt(np.maximum(np.diag(A), 0.0))
     d[d == 0] = 1.0
@@ -187,7 +187,7 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
     nq = chain.n_quadric
     Jd = J[:nd]
     A = J.T @ J
-    A_inv, gauge = _pinv_psd(A)
+    A_inv, gauge = pinv_psd(A)
     n_res = 2 * int((chain.weights > 0).sum())
     p_eff = float(np.einsum("ij,ji->", A_inv, Jd.T @ Jd))
     dof = n_res - p_eff
@@ -203,7 +203,7 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
     Ap = Jp.T @ Jp
     prior = Ap[np.ix_(keep, keep)]
     if nq:  # Schur complement: the prior's information on the other parameters, Q* unknown
-        D_inv, _ = _pinv_psd(Ap[np.ix_(quad, quad)])
+        D_inv, _ = pinv_psd(Ap[np.ix_(quad, quad)])
         prior = prior - Ap[np.ix_(keep, quad)] @ D_inv @ Ap[np.ix_(quad, keep)]
     prior = 0.5 * (prior + prior.T)
     n = len(chain.operators)
@@ -244,7 +244,7 @@ def prediction_jacobian(u: ModelUncertainty, q: np.ndarray) -> tuple[np.ndarray,
         uv: (K, 2, M, 2) predicted pixels (camera, marker, uv).
         J: (K, 2, M, 2, P) ∂uv/∂parameters.
     """
-    q = np.atleast_2d(_check_q(q, u.n_joints))
+    q = np.atleast_2d(check_q(q, u.n_joints))
     prob = _problem_at(u, q)
     r, J = prob.evaluate(prob.x0())
     K, M = len(q), u.n_markers

@@ -24,9 +24,9 @@ def _count_solves(monkeypatch) -> list:
 def joint_data():
     scene = make_scene("rx90", n_markers=5)
     trials = make_trials(scene, n_positions=9, sigma=0.1, rng=np.random.default_rng(3), truth=False)
-    cams, pts, out, _ = cal._frame(trials, 3.0)
+    cams, pts, out, _ = cal.frame(trials, 3.0)
     pts[out] = np.nan
-    obs = cal._obs(trials)
+    obs = cal.observations(trials)
     Q = trials.infer_reference_q()
     rows = trials.joint == 1
     return pts[rows], trials.q[rows, 1], Q[1], obs[rows], cams
@@ -37,8 +37,8 @@ def test_batched_candidate_errors_equal_the_step_1_problem(joint_data):
     obs = obs.copy()
     obs[2, 0, 1] = np.nan  # a missing image stays missing
     cands = REV.candidates(pts, theta)
-    err = cal._candidate_errors(np.array(cands), pts, theta, Q_i, obs, cams, REV)
-    ref = np.stack([cal._joint_problem(H, pts, theta, Q_i, obs, cams, REV)[0].observation_errors() for H in cands])
+    err = cal.candidate_errors(np.array(cands), pts, theta, Q_i, obs, cams, REV)
+    ref = np.stack([cal.joint_problem(H, pts, theta, Q_i, obs, cams, REV)[0].observation_errors() for H in cands])
     assert err.shape == ref.shape == (len(cands), 9, 2, 5)
     assert np.array_equal(np.isnan(err), np.isnan(ref))
     np.testing.assert_allclose(err, ref, atol=1e-9)
@@ -46,7 +46,7 @@ def test_batched_candidate_errors_equal_the_step_1_problem(joint_data):
 
 def test_normal_equations_solve_the_stacked_pair_constraints(joint_data):
     pts, theta = joint_data[0], joint_data[1] - joint_data[2]
-    G, r = pr._motion_system(pts, theta, 0.0)
+    G, r = pr.motion_system(pts, theta, 0.0)
     # The same least-squares problem as the explicit rows M_l ∧ ((I + sA + cB) M_k) = 0.
     X = pts / np.linalg.norm(pts, axis=2, keepdims=True)
     rows, rhs = [], []
@@ -64,32 +64,32 @@ def test_normal_equations_solve_the_stacked_pair_constraints(joint_data):
     A, b = np.array(rows), np.array(rhs)
     np.testing.assert_allclose(G, A.T @ A, atol=1e-10)
     np.testing.assert_allclose(r, A.T @ b, atol=1e-10)
-    np.testing.assert_allclose(pr._solve_normal(G, r), np.linalg.lstsq(A, b, rcond=None)[0], rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(pr.solve_normal(G, r), np.linalg.lstsq(A, b, rcond=None)[0], rtol=1e-6, atol=1e-8)
 
 
 def test_noise_level_test_accepts_rayleigh_noise_and_refuses_a_misfit():
     rng = np.random.default_rng(0)
     noise = np.linalg.norm(rng.normal(scale=0.3, size=(500, 2)), axis=1)
-    assert cal._at_noise_level(noise, threshold_px=3.0)
+    assert cal.at_noise_level(noise, threshold_px=3.0)
     one_bad = noise.copy()
     one_bad[7] = 6.0  # 20 σ: no noise explains it
-    assert not cal._at_noise_level(one_bad, threshold_px=3.0)
-    assert not cal._at_noise_level(10 * noise, threshold_px=3.0)  # σ 3 px: beyond threshold / 3
-    assert not cal._at_noise_level(noise[:5], threshold_px=3.0)  # too few to judge
+    assert not cal.at_noise_level(one_bad, threshold_px=3.0)
+    assert not cal.at_noise_level(10 * noise, threshold_px=3.0)  # σ 3 px: beyond threshold / 3
+    assert not cal.at_noise_level(noise[:5], threshold_px=3.0)  # too few to judge
 
 
 def test_adaptive_initialisation_matches_the_full_search_and_falls_back_on_a_bad_position(joint_data, monkeypatch):
     pts, theta, Q_i, obs, cams = joint_data
-    fast = cal._joint_init(pts, theta, Q_i, obs, cams, np.random.default_rng(0), 3.0)
-    full = cal._joint_init(pts, theta, Q_i, obs, cams, np.random.default_rng(0), 3.0, adaptive=False)
+    fast = cal.joint_init(pts, theta, Q_i, obs, cams, np.random.default_rng(0), 3.0)
+    full = cal.joint_init(pts, theta, Q_i, obs, cams, np.random.default_rng(0), 3.0, adaptive=False)
     e_fast, e_full = fast[2], full[2]
     # Step 1 only starts the chain (steps 2–3 refine it): within 10 % of the full search's RMS.
     assert np.sqrt(np.nanmean(e_fast**2)) <= 1.1 * np.sqrt(np.nanmean(e_full**2))
     assert np.sqrt(np.nanmean(e_fast**2)) < 0.3  # at σ = 0.1 px
     # The generator is left in the same state either way: later joints draw the same subsets.
     r1, r2 = np.random.default_rng(0), np.random.default_rng(0)
-    cal._joint_init(pts, theta, Q_i, obs, cams, r1, 3.0)
-    cal._joint_init(pts, theta, Q_i, obs, cams, r2, 3.0, adaptive=False)
+    cal.joint_init(pts, theta, Q_i, obs, cams, r1, 3.0)
+    cal.joint_init(pts, theta, Q_i, obs, cams, r2, 3.0, adaptive=False)
     assert r1.random() == r2.random()
     # Five positions: too few for the per-marker circle RANSAC to vote (it needs six), so a
     # position whose reading is off by 0.15 rad stays in; no single operator explains it at the
@@ -97,13 +97,13 @@ def test_adaptive_initialisation_matches_the_full_search_and_falls_back_on_a_bad
     # least as good as the full search's, which refines a subset of the same candidates.
     sub = np.argsort(theta)[::2][:5]
     solves = _count_solves(monkeypatch)
-    cal._joint_init(pts[sub], theta[sub], Q_i, obs[sub], cams, np.random.default_rng(0), 3.0)
+    cal.joint_init(pts[sub], theta[sub], Q_i, obs[sub], cams, np.random.default_rng(0), 3.0)
     assert len(solves) == 1  # clean data: the all-positions candidate is kept
     bad = theta[sub].copy()
     bad[2] += 0.15
     solves.clear()
-    prob, _, _ = cal._joint_init(pts[sub], bad, Q_i, obs[sub], cams, np.random.default_rng(0), 3.0)
+    prob, _, _ = cal.joint_init(pts[sub], bad, Q_i, obs[sub], cams, np.random.default_rng(0), 3.0)
     assert len(solves) > 1, "the noise-level test should have sent a bad position to the subset search"
-    prob_full, _, _ = cal._joint_init(pts[sub], bad, Q_i, obs[sub], cams, np.random.default_rng(0), 3.0,
+    prob_full, _, _ = cal.joint_init(pts[sub], bad, Q_i, obs[sub], cams, np.random.default_rng(0), 3.0,
                                       adaptive=False)
-    assert cal._trimmed_cost(prob.observation_errors()) <= cal._trimmed_cost(prob_full.observation_errors()) + 1e-12
+    assert cal.trimmed_cost(prob.observation_errors()) <= cal.trimmed_cost(prob_full.observation_errors()) + 1e-12

@@ -312,7 +312,7 @@ def test_local_threshold_ignores_a_window_whose_marker_is_hidden_by_a_gray_arm()
 
 
 def test_background_median_from_the_histogram_is_numpys_median():
-    from projkin.detection import _background
+    from projkin.detection import background_level
 
     rng = np.random.default_rng(5)
     for n in (1, 2, 7, 50, 2401):
@@ -320,8 +320,8 @@ def test_background_median_from_the_histogram_is_numpys_median():
         for threshold in (-1.0, 0.0, 40.5, 110.0, 255.0, 300.0):
             dark = patch[patch <= threshold]
             want = float(np.median(dark)) if dark.size else 0.0
-            assert _background(patch, threshold) == want
-            assert _background(patch.astype(float), threshold) == want  # the general path
+            assert background_level(patch, threshold) == want
+            assert background_level(patch.astype(float), threshold) == want  # the general path
 
 
 def test_centroids_are_those_of_the_whole_window():

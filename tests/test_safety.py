@@ -425,7 +425,7 @@ def test_progress_says_a_long_stage_is_still_working():
     from projkin import cli
 
     stream = stdio.StringIO()
-    p = cli._Progress(stream)
+    p = cli.Progress(stream)
     p.HEARTBEAT_S = 0.05
     p._stop.set()  # restart the heartbeat with the short period
     p._thread.join(5)

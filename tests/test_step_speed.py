@@ -55,8 +55,8 @@ def test_warm_ik_with_small_damping_reaches_the_same_solution_in_fewer_evaluatio
     s_goal = np.stack(kinematics.predict(model, q_true)) + rng.normal(scale=0.1, size=(2, 4, 2))
     start = q_true + 0.02 * rng.normal(size=6)  # a warm start: the last period's goal
     calls = []
-    orig = image_ik._residual
-    monkeypatch.setattr(image_ik, "_residual", lambda *a: calls.append(1) or orig(*a))
+    orig = image_ik.residual
+    monkeypatch.setattr(image_ik, "residual", lambda *a: calls.append(1) or orig(*a))
     slow = image_ik.solve_image_ik(model, s_goal, start, tol_px=1e-4)
     n_slow, calls[:] = len(calls), []
     fast = image_ik.solve_image_ik(model, s_goal, start, tol_px=1e-4, mu0=1e-6)
@@ -100,8 +100,8 @@ def test_batched_ik_stops_when_told_and_the_multistart_stops_once_three_solution
     early = image_ik.solve_image_ik_batch(model, s_goal, starts, until=lambda err, done: True)
     assert not early.finished.any() and (early.iterations == 1).all()
     calls = []
-    orig = image_ik._residual
-    monkeypatch.setattr(image_ik, "_residual", lambda *a: calls.append(1) or orig(*a))
+    orig = image_ik.residual
+    monkeypatch.setattr(image_ik, "residual", lambda *a: calls.append(1) or orig(*a))
     res = image_ik.solve_image_ik_multistart(model, s_goal, q_true + 0.05, accept_px=0.5, explore=True,
                                              rng=np.random.default_rng(0))
     np.testing.assert_allclose(res.q, q_true, atol=1e-6)

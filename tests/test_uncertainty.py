@@ -365,7 +365,7 @@ def test_lens_jacobian_columns_are_the_derivatives_of_the_distorted_predictions(
 
 def test_lens_uncertainty_file_and_from_trials_and_pinhole_unchanged(tmp_path):
     from projkin.bundle import ChainProblem
-    from projkin.uncertainty import _pinv_psd
+    from projkin.uncertainty import pinv_psd
 
     scene, models = lens_fits(*LENS_SCENES[0])
     model = models[0]
@@ -410,7 +410,7 @@ def test_lens_uncertainty_file_and_from_trials_and_pinhole_unchanged(tmp_path):
     for s, mk, c in pin.outliers:
         chain.weights[s, c, mk] = 0.0
     _, J = chain.evaluate(chain.x0())
-    A_inv, _ = _pinv_psd(J.T @ J)
+    A_inv, _ = pinv_psd(J.T @ J)
     assert np.allclose(u.covariance, u.sigma_px**2 * A_inv[:u.n_params, :u.n_params], rtol=1e-6,
                        atol=1e-9 * np.abs(u.covariance).max())
 

@@ -72,7 +72,7 @@ class FlatRenderer:
         averaged, then the sensor noise added once. Returns (H, W) uint8."""
         from dataclasses import replace
 
-        from projkin.sim.render.flat import _sensor_noise
+        from projkin.sim.render.flat import sensor_noise
 
         qs = np.atleast_2d(np.asarray(qs, float))
         if qs.ndim != 2 or not len(qs):
@@ -84,7 +84,7 @@ class FlatRenderer:
                                config=clean, jitter_px=self.jitter_px, rng=self.rng)
         acc /= np.float32(len(qs))
         if self.config.sensor_noise > 0:
-            acc += _sensor_noise(acc.shape, self.rng) * np.float32(self.config.sensor_noise)
+            acc += sensor_noise(acc.shape, self.rng) * np.float32(self.config.sensor_noise)
         return np.clip(acc, 0, 255).astype(np.uint8)
 
     def visible(self, q: np.ndarray, camera: CameraView, depth: np.ndarray | None = None) -> np.ndarray:

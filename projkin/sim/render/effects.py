@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from projkin.sim.render.flat import _sensor_noise  # a random crop of pre-drawn noise: ~free
+from projkin.sim.render.flat import sensor_noise  # a random crop of pre-drawn noise: ~free
 
 
 @dataclass
@@ -130,7 +130,7 @@ def apply_effects(gray: np.ndarray, depth: np.ndarray, lens: LensMap, effects: C
     if effects.blur_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), effects.blur_px)
     if effects.noise > 0:
-        img += _sensor_noise(img.shape, rng) * np.float32(effects.noise)
+        img += sensor_noise(img.shape, rng) * np.float32(effects.noise)
     return np.clip(img, 0, 255).astype(np.uint8), z
 
 

@@ -53,7 +53,7 @@ class RenderConfig:
     draw_arm: bool = True
 
 
-def _draw_disc(img: np.ndarray, u: float, v: float, r: float, level: float) -> None:
+def draw_disc(img: np.ndarray, u: float, v: float, r: float, level: float) -> None:
     """Anti-aliased disc: pixel coverage ≈ clip(r + ½ − distance, 0, 1), composited by max."""
     H, W = img.shape
     x0, x1 = max(int(np.floor(u - r - 2)), 0), min(int(np.ceil(u + r + 2)) + 1, W)
@@ -161,7 +161,7 @@ def render_view(
             layer[ay0 + sy0 - y0 : ay0 + sy1 - y0, ax0 + sx0 - x0 : ax0 + sx1 - x0] = canvas[sy0:sy1, sx0:sx1]
         img = np.maximum(img, layer.astype(np.float32) * (config.arm_level / 255.0))
     for u, v, r in discs:
-        _draw_disc(img, u - x0, v - y0, r, config.marker_level)
+        draw_disc(img, u - x0, v - y0, r, config.marker_level)
     if window is not None:
         k, dy, dx = window
         img += _NOISE_BANK[(H, W)][k, dy + y0 : dy + y1, dx + x0 : dx + x1] * np.float32(config.sensor_noise)
@@ -170,7 +170,7 @@ def render_view(
 
 
 def _disc_box(u: float, v: float, r: float, W: int, H: int) -> tuple[int, int, int, int] | None:
-    """The pixels :func:`_draw_disc` touches, ``(x0, y0, x1, y1)``, or None (off the image)."""
+    """The pixels :func:`draw_disc` touches, ``(x0, y0, x1, y1)``, or None (off the image)."""
     x0, x1 = max(int(np.floor(u - r - 2)), 0), min(int(np.ceil(u + r + 2)) + 1, W)
     y0, y1 = max(int(np.floor(v - r - 2)), 0), min(int(np.ceil(v + r + 2)) + 1, H)
     return None if x0 >= x1 or y0 >= y1 else (x0, y0, x1, y1)
@@ -188,7 +188,7 @@ def _background(shape: tuple[int, int], level: float, noise: float,
     key = (shape, float(level), float(noise))
     bank = _BACKGROUND_BANK.get(key)
     if bank is None:
-        _sensor_noise(shape, np.random.default_rng(0))  # makes the noise bank
+        sensor_noise(shape, np.random.default_rng(0))  # makes the noise bank
         bank = np.clip(np.float32(level) + _NOISE_BANK[shape] * np.float32(noise), 0, 255).astype(np.uint8)
         _BACKGROUND_BANK[key] = bank
     k, dy, dx = window
@@ -199,7 +199,7 @@ _NOISE_BANK: dict[tuple[int, int], np.ndarray] = {}
 _NOISE_PAD = 64
 
 
-def _sensor_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+def sensor_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
     """Unit Gaussian noise of ``shape``: a random window of a few pre-drawn frames.
 
     Drawing 800k normals per image per camera costs ~20 ms, more than the rest of a frame; a
