@@ -43,13 +43,13 @@ from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSCon
 from projkin.calibration import calibrate
 from projkin.metric import align_similarity, report_markdown, self_calibrate
 from projkin.detection import DetectorConfig, detect_discs, detect_markers, local_threshold
-from projkin.kinematics import markers_at
-from projkin.kinematics import predict_images  # lens included: windows land on the markers
+from projkin.geometry.kinematics import markers_at
+from projkin.geometry.kinematics import predict_images  # lens included: windows land on the markers
 from projkin.servo import Servo, ServoConfig, target_refusal
 from projkin.sim.render import make_renderer
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import ground_truth
-from projkin.stereo import fundamental_from_points
+from projkin.geometry.stereo import fundamental_from_points
 from projkin.trials import TrialData
 from projkin.uncertainty import safe_metric_std
 

@@ -23,10 +23,10 @@ from viser import _messages
 from app.align import apply_h, line_segment
 from app.lab import Lab
 from app.lab_worker import Encoded
-from projkin.joints import REVOLUTE, exponentials_of
-from projkin.kinematics import chain_constants, markers_at
-from projkin.projective_rotation import axis_line
-from projkin.stereo import triangulate
+from projkin.geometry.joints import REVOLUTE, exponentials_of
+from projkin.geometry.kinematics import chain_constants, markers_at
+from projkin.geometry.rotations import axis_line
+from projkin.geometry.stereo import triangulate
 
 # RGB colours shared with the image overlays (app.render) where they mean the same thing.
 COLOR_TRIANGULATED = (80, 255, 80)

@@ -21,7 +21,7 @@ from app.ghost import GhostScene, pose_matrix
 from app.lab import MAX_UPLOAD_BYTES, check_upload_size
 from app.lab_state import CommandKind
 from app.target_tools import TargetAction
-from projkin.camera import lenses_of
+from projkin.geometry.camera import lenses_of
 from projkin.targets import epipolar_lines_in_right
 
 HELP_HAND = (

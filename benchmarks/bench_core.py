@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from projkin.calibration import calibrate
-from projkin.jacobian import image_jacobian
-from projkin.kinematics import forward
+from projkin.geometry.jacobian import image_jacobian
+from projkin.geometry.kinematics import forward
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations

@@ -46,7 +46,7 @@ from parallel import add_arguments, run_cases  # noqa: E402
 from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, CalibratedIK, IBVSConfig, Miscalibration,
                                ScenePlant, run_loop)
 from projkin.calibration import calibrate
-from projkin.kinematics import predict
+from projkin.geometry.kinematics import predict
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.scene import make_scene

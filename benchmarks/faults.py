@@ -92,7 +92,7 @@ class Inputs:
 def make_inputs(folder: Path) -> Inputs:
     from projkin import io as pio
     from projkin.calibration import calibrate
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     trials = synthetic_trials()
     model = calibrate(pio.trials_from_json(trials, "trials"))
@@ -287,7 +287,7 @@ def mutated_inputs(inp: Inputs, n_cases: int, rng: np.random.Generator) -> Tally
 
 def servo_stream(inp: Inputs, n_lines: int, rng: np.random.Generator, max_qdot: float = 0.5) -> Tally:
     from projkin import io as pio
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     t = Tally()
     d = inp.folder

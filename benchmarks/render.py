@@ -160,7 +160,7 @@ def recorded_folder() -> dict | None:
     the held-out error on every seventh pair's neighbours (positions 1 and 5 of each motion left
     out) for detected points and for the truth plus σ = 0.1 px."""
     from projkin.calibration import calibrate
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     for base in (ROOT.parent, ROOT.parents[1]):
         folder = base / "shared" / "data" / "rx90_aruco"

@@ -29,7 +29,7 @@ import numpy as np
 
 from projkin import io as pio
 from projkin.images import MarkerFinder, MarkerSpec
-from projkin.kinematics import predict_images
+from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
 from projkin.servo import Servo, ServoConfig, Watchdog
 from projkin.trials import TrialData

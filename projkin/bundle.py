@@ -21,9 +21,9 @@ from typing import Callable
 import numpy as np
 from scipy.optimize import least_squares
 
-from projkin.jacobian import prefix_suffix, projection_jacobian
-from projkin.joints import exponentials, kinds_of
-from projkin.projective_rotation import chart_derivatives
+from projkin.geometry.jacobian import prefix_suffix, projection_jacobian
+from projkin.geometry.joints import exponentials, kinds_of
+from projkin.geometry.rotations import chart_derivatives
 
 # Above this many pixel residuals (500 samples of 4 markers) the solves switch from scipy's trf
 # (an SVD of the whole Jacobian per iteration: 13 s and 225 MB at 20,000 extra samples) to

@@ -18,10 +18,10 @@ from typing import Callable
 
 import numpy as np
 
-from projkin import stereo
+from projkin.geometry import stereo
 from projkin.bundle import NOISE_FLOOR_CHI2, ChainProblem, common_quadric, rank_report, solve
-from projkin.joints import KINDS, JointKind, check_joint_types
-from projkin.kinematics import forward, operators_at_zero
+from projkin.geometry.joints import KINDS, JointKind, check_joint_types
+from projkin.geometry.kinematics import forward, operators_at_zero
 from projkin.metric_upgrade import frame_from_quadric
 from projkin.model import JointReport, ProjectiveModel
 from projkin.threads import single_threaded
@@ -519,7 +519,7 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
 def _model_cost(model: ProjectiveModel, trials: TrialData, epipolar: tuple[float, int]) -> float:
     """MSAC score of a model over every trial observation: squared errors, each capped at the
     outlier threshold a noise of σ̂ (the stereo pairs') sets (5 √2 σ̂)."""
-    from projkin.kinematics import predict_images
+    from projkin.geometry.kinematics import predict_images
 
     obs = observations(trials)
     err = np.linalg.norm(np.stack(predict_images(model, trials.q), axis=1) - obs, axis=-1)
@@ -531,7 +531,7 @@ def _with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tr
                report: ProgressFn, kwargs: dict, span: tuple[float, float]) -> ProjectiveModel:
     """`calibrate`'s lens stage on a pinhole fit: the lens fitted on its inliers, tested, and (if
     kept or asked for) every observation judged again with it; progress reported within span."""
-    from projkin import camera
+    from projkin.geometry import camera
 
     report("lens: the distortion fitted with the chain", span[0])
     obs = observations(trials)
@@ -606,7 +606,7 @@ MAX_PINCUSHION_LAMBDA = 0.3
 
 def _implausible_lens(lam: np.ndarray) -> str | None:
     """The warning for fitted λ (2,) that no real lens has (then the fit stays pinhole), or None."""
-    from projkin.camera import MAX_ABS_LAMBDA
+    from projkin.geometry.camera import MAX_ABS_LAMBDA
 
     lam = np.asarray(lam, dtype=float)
     if np.isfinite(lam).all() and np.max(np.abs(lam)) <= MAX_ABS_LAMBDA and np.max(lam) <= MAX_PINCUSHION_LAMBDA:
@@ -860,7 +860,7 @@ def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarra
     10⁻³ px²) as one started at the epipolar estimate on every rig measured (33 rigs, k1 from
     −0.45 to +0.15), so the epipolar estimate (`camera.estimate_from_stereo`) is only the fallback
     when that solve fails. None when the lens cannot be fitted."""
-    from projkin import camera
+    from projkin.geometry import camera
 
     def fitted(start):
         chain = _chain_of(pinhole, trials, obs, inliers, rigidity, start)
@@ -885,7 +885,7 @@ def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: 
               lenses=None) -> ChainProblem:
     """Step 3's chain problem of a fitted model (about the reference), on measured images obs
     with the lens parameters free when ``lenses`` (a `camera.LensPair`) is given."""
-    from projkin.kinematics import operators_at
+    from projkin.geometry.kinematics import operators_at
 
     Q = trials.infer_reference_q()
     types = trials.types()

@@ -4,7 +4,7 @@ sub-pixel, intensity-weighted centroid.
 The same code serves a real rig and the simulator's rendered images. Markers are ordered: the
 caller says where each marker should be (its *prediction*: the previous frame's detection while
 tracking, or the model's once a model exists, docs/method.md §7 — what the camera measures, lens
-distortion included: `projkin.kinematics.predict_images`, not the pinhole `predict`) and the
+distortion included: `projkin.geometry.kinematics.predict_images`, not the pinhole `predict`) and the
 detector looks for it inside a window around that point. Missing markers are NaN, never a guess.
 
 Conventions: images are ``(H, W)`` grayscale (uint8 or float); pixel coordinates are ``(u, v)``

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from projkin.jacobian import image_jacobian, image_jacobian_of
-from projkin.kinematics import chain_constants
+from projkin.geometry.jacobian import image_jacobian, image_jacobian_of
+from projkin.geometry.kinematics import chain_constants
 from projkin.model import ProjectiveModel
 
 

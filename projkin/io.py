@@ -522,10 +522,10 @@ def parse_joint_types(x: Any, where: Where, n_joints: int) -> list[str]:
 
 
 def _parse_distortion(x: Any, where: Where, image_size=(1024, 768)) -> dict | None:
-    """``distortion``: the lens model per camera (`projkin.camera`), or ``null`` for pinhole cameras."""
+    """``distortion``: the lens model per camera (`projkin.geometry.camera`), or ``null`` for pinhole cameras."""
     if x is None:
         return None
-    from projkin.camera import lens_pair_from_json
+    from projkin.geometry.camera import lens_pair_from_json
 
     obj = as_object(x, where, "an object (the lens model per camera) or null")
     try:

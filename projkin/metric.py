@@ -49,8 +49,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from projkin.joints import KINDS, PRISMATIC, infer_joint_types
-from projkin.kinematics import forward, operators_at
+from projkin.geometry.joints import KINDS, PRISMATIC, infer_joint_types
+from projkin.geometry.kinematics import forward, operators_at
 from projkin.metric_bundle import (  # noqa: F401 (the public names are re-exported)
     Metric, axes_from_tracks, bundle, camera_upgrade, linear_upgrade, metric_start,
     model_tracks, per_joint_rms, refine_upgrade, rms_of, trial_tracks

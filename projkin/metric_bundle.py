@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from projkin.joints import PRISMATIC, infer_joint_types
-from projkin.kinematics import forward
+from projkin.geometry.joints import PRISMATIC, infer_joint_types
+from projkin.geometry.kinematics import forward
 from projkin.trials import TrialData
 from projkin.metric_upgrade import (
     skew, unskew, unit, perp_basis, plane_at_infinity, affine_frame, SYM, IU, SYM_W, absolute_conic,
@@ -274,7 +274,7 @@ def model_tracks(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, ref: np.nd
 
 def trial_tracks(H: np.ndarray, P: np.ndarray, trials: TrialData, obs: np.ndarray) -> list | None:
     """Per joint, metric marker positions (frame of H) triangulated from its trial samples."""
-    from projkin.stereo import triangulate
+    from projkin.geometry.stereo import triangulate
 
     out = []
     joint = np.asarray(trials.joint)

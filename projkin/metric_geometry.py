@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from projkin.joints import PRISMATIC
+from projkin.geometry.joints import PRISMATIC
 from projkin.metric_upgrade import unit, perp_basis, line_angle_deg, as_array, twist_matrices, exp_coefficients
 
 

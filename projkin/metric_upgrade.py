@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import rq
 
-from projkin.joints import PRISMATIC, infer_joint_types
+from projkin.geometry.joints import PRISMATIC, infer_joint_types
 
 
 def skew(w: np.ndarray) -> np.ndarray:

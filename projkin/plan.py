@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.kinematics import check_q, predict_images
+from projkin.geometry.kinematics import check_q, predict_images
 from projkin.model import ProjectiveModel
 from projkin.uncertainty import ModelUncertainty, prediction_jacobian
 
@@ -232,7 +232,7 @@ def design_uncertainty(model: ProjectiveModel, distortion: str = "auto") -> Mode
     """
     from dataclasses import replace
 
-    from projkin.camera import LensPair, lenses_of
+    from projkin.geometry.camera import LensPair, lenses_of
 
     u = model.uncertainty
     if distortion == "none" and u.lens is not None:

@@ -15,12 +15,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.jacobian import image_jacobian_of
+from projkin.geometry.jacobian import image_jacobian_of
 from projkin.image_ik import RIGID_DOF, nearest_solution, solve_image_ik, solve_image_ik_multistart
-from projkin.camera import lenses_of
+from projkin.geometry.camera import lenses_of
 from projkin.image_speed import ImageLag, ImageSpeedLimit, LostMarkers, ReadingHistory
 from projkin.latency import MotionResponse
-from projkin.kinematics import chain_constants, predict
+from projkin.geometry.kinematics import chain_constants, predict
 from projkin.model import ProjectiveModel
 from projkin.threads import single_threaded
 

@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.camera import lenses_of
+from projkin.geometry.camera import lenses_of
 from projkin.image_ik import solve_image_ik_multistart
-from projkin.kinematics import predict_images
+from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
-from projkin.stereo import fundamental_from_cameras, sampson_distances
+from projkin.geometry.stereo import fundamental_from_cameras, sampson_distances
 
 
 def epipolar_distances(model: ProjectiveModel, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -198,7 +198,7 @@ def epipolar_lines_in_right(model: ProjectiveModel, left: np.ndarray) -> np.ndar
     partner of each left point ``left (M, 2)`` must lie, from the model's cameras; NaN rows
     where a left point is missing. The guide for picking a target's right image by hand. With a
     lens model the guide is that of the undistorted points: a straight line near the measured
-    curve (`projkin.camera.Lens.distort_line` draws the curve)."""
+    curve (`projkin.geometry.camera.Lens.distort_line` draws the curve)."""
     F = fundamental_from_cameras(model.P_left, model.P_right)
     x = np.asarray(left, float)
     lenses = lenses_of(model)

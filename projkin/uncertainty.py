@@ -7,7 +7,7 @@ tangent space and σ̂² = Σ r² / (observations − effective parameters),
 
 and a predicted marker image m(q) has covariance J_m Σ J_mᵀ (2×2 per marker and camera),
 J_m = ∂m/∂(parameters) at q. Parameters: the chart coordinates of every operator at the reference
-configuration (its joint kind's chart, projkin.joints: 10 for a revolute joint, 6 for a prismatic
+configuration (its joint kind's chart, projkin.geometry.joints: 10 for a revolute joint, 6 for a prismatic
 one, docs/method.md §3 and §9), 3 per marker, and the right camera's 7 epipolar coordinates;
 with a lens model (docs/method.md §10) also the centres of distortion (2 per camera, when
 `calibrate` estimated them) and the division parameters λ (one per camera), last. The left camera
@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from projkin.bundle import ChainProblem
-from projkin.joints import KINDS, check_joint_types, infer_joint_types
-from projkin.kinematics import check_q, predict_images
+from projkin.geometry.joints import KINDS, check_joint_types, infer_joint_types
+from projkin.geometry.kinematics import check_q, predict_images
 
 EIG_RCOND = 1e-12  # relative cut-off of the pseudo-inverse on the column-scaled normal matrix
 
@@ -99,7 +99,7 @@ class ModelUncertainty:
 
     def lenses(self):
         """The `camera.LensPair` of the linearisation point (None: pinhole cameras)."""
-        from projkin.camera import Lens, LensPair
+        from projkin.geometry.camera import Lens, LensPair
 
         if self.lens is None:
             return None
@@ -368,7 +368,7 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
         rigidity: weight of the rigidity prior the model was fitted with (calibrate's default).
     """
     from projkin.bundle import common_quadric
-    from projkin.kinematics import forward, operators_at
+    from projkin.geometry.kinematics import forward, operators_at
 
     if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
         raise ValueError(f"trials: {trials.n_joints} joints and {trials.n_markers} markers, but the "
@@ -383,7 +383,7 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
     for s, m, c in model.outliers:
         if s < len(weights):
             weights[s, c, m] = 0.0
-    from projkin.camera import Lens, lenses_of
+    from projkin.geometry.camera import Lens, lenses_of
 
     pair = lenses_of(model)
     lens = {}
@@ -418,8 +418,8 @@ def sample_models(model, n: int, rng: np.random.Generator) -> list:
     propagation through maps without a simple derivative (e.g. the metric upgrade)."""
     import dataclasses
 
-    from projkin.kinematics import forward, operators_at_zero
-    from projkin.projective_rotation import chart_apply
+    from projkin.geometry.kinematics import forward, operators_at_zero
+    from projkin.geometry.rotations import chart_apply
 
     u = model.uncertainty
     if u is None:
@@ -442,7 +442,7 @@ def sample_models(model, n: int, rng: np.random.Generator) -> list:
         markers0 = np.linalg.solve(forward(ops0, u.reference_q, u.joint_types), markers_Q.T).T
         extra = {}
         if u.lens is not None:  # λ (and the centres) drawn with the rest
-            from projkin.camera import Lens, LensPair
+            from projkin.geometry.camera import Lens, LensPair
 
             tail = x[len(x) - u.n_lens:]
             centres = u.lens_centre + (tail[:4].reshape(2, 2) if u.free_lens_centre else 0.0)

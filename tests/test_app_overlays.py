@@ -14,8 +14,8 @@ from app.lab_state import Frame, LabSettings, Phase
 from app.overlays import OverlayBuilder, ViewOptions
 from app.render import compose, fundamental_from_cameras
 from projkin.calibration import calibrate
-from projkin.camera import lenses_of
-from projkin.kinematics import predict
+from projkin.geometry.camera import lenses_of
+from projkin.geometry.kinematics import predict
 from projkin.uncertainty import prediction_covariance
 from projkin.sim.trials import make_trials, random_configurations
 from projkin.targets import epipolar_lines_in_right

@@ -468,8 +468,8 @@ def test_scene_draws_the_models_markers_and_joint_axes_at_q_from_one_chain_produ
     from dataclasses import replace
 
     from app.scene import LabScene
-    from projkin.kinematics import markers_at, operators_at
-    from projkin.projective_rotation import axis_line
+    from projkin.geometry.kinematics import markers_at, operators_at
+    from projkin.geometry.rotations import axis_line
     from projkin.sim.scene import make_scene
     from test_images import true_model
 

@@ -98,7 +98,7 @@ def test_planning_refused_while_busy_and_dropped_by_reset():
 
 def test_predicted_std_along_the_servo_path_matches_the_true_prediction_error(uniform_lab):
     from app.overlays import OverlayBuilder
-    from projkin.kinematics import predict_images
+    from projkin.geometry.kinematics import predict_images
     from projkin.sim.trials import observe_many
     from projkin.uncertainty import prediction_rms
 

@@ -226,7 +226,7 @@ def test_bad_input_raises():
 @pytest.mark.parametrize("name, seed, random_rig", EASY)
 def test_metric_projective_model_reproduces_the_simulator(name, seed, random_rig):
     from projkin.baselines import metric_projective_model
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
     from projkin.sim.trials import observe_many
 
     sc = scene(name, seed, random_rig)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from projkin import projective_rotation as pr
+from projkin.geometry import rotations as pr
 from projkin.bundle import ChainProblem, common_quadric, solve
 
 
@@ -84,7 +84,7 @@ def test_rigidity_prior_pins_a_joint_its_data_leave_free():
 
 def test_epipolar_basis_spans_exactly_what_changes_the_fundamental_matrix():
     from projkin.bundle import epipolar_basis
-    from projkin.stereo import project, triangulate
+    from projkin.geometry.stereo import project, triangulate
 
     rng = np.random.default_rng(4)
     P_left, P_right = rng.normal(size=(2, 3, 4))

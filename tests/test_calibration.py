@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from projkin.calibration import calibrate
-from projkin.projective_rotation import is_projective_rotation
+from projkin.geometry.rotations import is_projective_rotation
 from projkin.sim.markers import MarkerPlate
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials
@@ -237,7 +237,7 @@ def test_a_lens_no_real_camera_has_is_not_kept():
     import zlib
 
     from projkin import io as pio
-    from projkin.kinematics import predict_images
+    from projkin.geometry.kinematics import predict_images
 
     rng = np.random.default_rng([0, zlib.crc32(b"talos_arm"), 1])
     scene = make_scene("talos_arm", rng=rng, random_rig=True)

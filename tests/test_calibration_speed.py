@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from projkin import calibration as cal
-from projkin import projective_rotation as pr
-from projkin.joints import KINDS
+from projkin.geometry import rotations as pr
+from projkin.geometry.joints import KINDS
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials
 

@@ -1,4 +1,4 @@
-"""The lens model (projkin.camera) and calibration with lens distortion on data made with OpenCV's
+"""The lens model (projkin.geometry.camera) and calibration with lens distortion on data made with OpenCV's
 polynomial model (k1), which the fitted division model only approximates."""
 
 from __future__ import annotations
@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from poe_arms import held_out, make_arm, trial_data
 
-from projkin import camera, io
+from projkin.geometry import camera
+from projkin import io
 from projkin.calibration import calibrate
-from projkin.kinematics import predict, predict_images
+from projkin.geometry.kinematics import predict, predict_images
 from projkin.servo import Servo
 
 

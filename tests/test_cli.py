@@ -375,7 +375,7 @@ def test_servo_bad_target(tmp_path, model_file, content, fragment):
 
 
 def test_servo_protocol_survives_garbage(tmp_path, model_file):
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     model = pio.load_model(model_file)
     tl, tr = predict(model, np.zeros((1, 6)))
@@ -406,7 +406,7 @@ def test_servo_protocol_survives_garbage(tmp_path, model_file):
 def test_servo_ctrl_c_exits_130(tmp_path, model_file):
     import signal
 
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     model = pio.load_model(model_file)
     tl, tr = predict(model, np.zeros((1, 6)))
@@ -510,7 +510,7 @@ def test_servo_closed_loop_answers_each_line_at_once(calibrated, tmp_path):
 
     The model itself plays the robot and cameras; the loop must reach the target.
     """
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     r, model_path = calibrated
     assert r.returncode == 0, r.stderr
@@ -595,7 +595,7 @@ def test_servo_options_time_stamps_and_joint_limits(calibrated, tmp_path):
 
 
 def test_servo_lines_with_image_times_and_the_camera_options(tmp_path, model_file):
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     model = pio.load_model(model_file)
     tl, tr = predict(model, np.zeros((1, 6)))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from projkin import kinematics, projective_rotation as pr
-from projkin.jacobian import image_jacobian, point_jacobian
+from projkin.geometry import kinematics, rotations as pr
+from projkin.geometry.jacobian import image_jacobian, point_jacobian
 from projkin.model import ProjectiveModel
 
 

@@ -16,12 +16,12 @@ import pytest
 
 from projkin import cli
 from projkin import io as pio
-from projkin.kinematics import predict
+from projkin.geometry.kinematics import predict
 from projkin.metric import (
     MetricResult, align_similarity, chain_geometry, decompose_camera, self_calibrate, truth_summary,
 )
 from projkin.model import JointReport, ProjectiveModel
-from projkin.projective_rotation import from_twist
+from projkin.geometry.rotations import from_twist
 from projkin.sim.robot import RX90_DH
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations

@@ -11,11 +11,12 @@ import pytest
 from poe_arms import held_out, make_arm, trial_data, twist
 from scipy.linalg import expm
 
-from projkin import io, joints
-from projkin import projective_translation as pt
+from projkin import io
+from projkin.geometry import joints
+from projkin.geometry import translations as pt
 from projkin.bundle import ChainProblem, common_quadric
 from projkin.calibration import calibrate
-from projkin.kinematics import forward, operators_at, operators_at_zero, predict
+from projkin.geometry.kinematics import forward, operators_at, operators_at_zero, predict
 from projkin.metric import chain_geometry, place_slides, self_calibrate
 
 SIGMA = 0.1
@@ -64,7 +65,7 @@ def test_project_to_manifold_keeps_exact_operators_and_repairs_noisy_ones():
 
 
 def test_chart_is_minimal_stays_on_the_manifold_and_has_exact_derivatives():
-    from projkin.projective_rotation import chart_derivatives
+    from projkin.geometry.rotations import chart_derivatives
 
     rng = np.random.default_rng(2)
     H0, _ = _slide(rng, _random_homography(rng))
@@ -315,7 +316,7 @@ def test_models_with_slides_pickle_and_predict_the_same_in_another_process():
     cross by pickle and come back as the same kinds, predicting the same images."""
     import pickle
 
-    from projkin.kinematics import chain_constants
+    from projkin.geometry.kinematics import chain_constants
 
     types = ("revolute", "prismatic", "revolute")
     model = _small_model(types)

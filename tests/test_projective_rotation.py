@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from projkin import projective_rotation as pr
+from projkin.geometry import rotations as pr
 
 
 def random_operator(rng):

@@ -110,7 +110,7 @@ def test_servo_closes_the_loop_through_frames(scene, renderer):
     robot = SimRobot(scene.robot.q_reference)
     views = camera_views(scene.rig)
     cams = [RenderedCamera(renderer, v, robot) for v in views]
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     pl, pr = predict(model, robot.q)
     log = real_rig.run_servo(cams[0], cams[1], robot, model, target,
@@ -131,7 +131,7 @@ def test_servo_stops_when_the_frames_end(scene, renderer, tmp_path):
         write_video(tmp_path / f"{c}.avi", [f, f])
     target = dict(zip(("left", "right"), scene.rig.project(scene.markers_world(q0 + 0.05))))
     robot = SimRobot(q0)
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     pl, pr = predict(model, q0)
     log = real_rig.run_servo(real_rig.open_source(str(tmp_path / "left.avi")),
@@ -157,8 +157,8 @@ def test_search_windows_are_distorted_predictions_and_land_on_the_markers(scene,
     # A strong barrel lens (division λ = -0.3) and the plate off the image centre: the model's
     # pinhole points are ~29 px from where the cameras see the markers. The loop's search windows
     # must be the measured (distorted) predictions, and the detections the markers.
-    from projkin import camera
-    from projkin.kinematics import predict, predict_images
+    from projkin.geometry import camera
+    from projkin.geometry.kinematics import predict, predict_images
 
     model = true_model(scene)
     lenses = camera.LensPair(camera.Lens.for_image(scene.rig.image_size, -0.3),

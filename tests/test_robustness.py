@@ -53,7 +53,7 @@ def test_wrist_joint_stays_determined_with_outliers():
     model = calibrate(trials)
     assert np.median(held_out_errors(Case(scene, model, 0.5, np.random.default_rng(0)))) < 1.0
     assert not any("rank-deficient" in w for w in model.warnings)
-    from projkin.projective_rotation import frame_of
+    from projkin.geometry.rotations import frame_of
     conds = [np.linalg.cond(frame_of(H)) for H in model.operators]
     assert max(conds) < 10 * min(conds)
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from projkin import io as pio
-from projkin.kinematics import predict
+from projkin.geometry.kinematics import predict
 from projkin.servo import Servo, ServoConfig, TimeStamps, safe_command
 from test_cli import projective_model  # a model with genuine projective rotations
 

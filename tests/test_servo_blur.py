@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from projkin.baselines.plant import rms_error
-from projkin.kinematics import predict
+from projkin.geometry.kinematics import predict
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.blur_plant import BlurPlant
 from projkin.sim.trials import random_configurations

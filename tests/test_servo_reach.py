@@ -13,7 +13,8 @@ import pytest
 from poe_arms import make_arm
 from test_servo import plant_model
 
-from projkin import io, kinematics
+from projkin import io
+from projkin.geometry import kinematics
 from projkin.image_ik import nearest_solution
 from projkin.servo import Servo, ServoConfig, outside_images
 
@@ -135,7 +136,7 @@ def test_nearest_solution_walks_the_self_motion_to_the_reference():
     assert res.error_px < 1e-6
     assert np.linalg.norm(res.q - q_ref) < np.linalg.norm(q_goal - q_ref) - 1e-3
     # First-order optimality: what is left of q_ref - q lies in the images' directions.
-    from projkin.jacobian import image_jacobian
+    from projkin.geometry.jacobian import image_jacobian
     J = image_jacobian(model, res.q)[0].reshape(-1, 7)
     null = np.linalg.svd(J)[2][-1]
     assert abs(null @ (q_ref - res.q)) < 1e-5
@@ -197,7 +198,7 @@ def test_a_warm_ik_with_max_rank_keeps_off_the_self_motion():
     # Noisy goal images, solved from the noise-free goal: the minimum-norm steps reach the same
     # error without moving along the self-motion (J's null direction), which the images do not see.
     from projkin.image_ik import solve_image_ik
-    from projkin.jacobian import image_jacobian
+    from projkin.geometry.jacobian import image_jacobian
 
     arm, model = _seven_joint_case()
     rng = np.random.default_rng(3)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from projkin import io as pio
-from projkin import kinematics
+from projkin.geometry import kinematics
 from projkin.baselines import ScenePlant
 from projkin.baselines.plant import rms_error
 from projkin.servo import Servo, ServoConfig

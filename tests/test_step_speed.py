@@ -1,10 +1,11 @@
 """The servo's inner loops: the batched image Jacobian and FK on cached model constants, the
-warm IK's damping, and the early exit of `nearest_solution` (projkin.jacobian, kinematics, image_ik)."""
+warm IK's damping, and the early exit of `nearest_solution` (projkin.geometry.jacobian, kinematics, image_ik)."""
 
 import numpy as np
 
-from projkin import image_ik, kinematics
-from projkin.jacobian import image_jacobian
+from projkin import image_ik
+from projkin.geometry import kinematics
+from projkin.geometry.jacobian import image_jacobian
 from test_cli import projective_model
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from projkin import stereo
+from projkin.geometry import stereo
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)):

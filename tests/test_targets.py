@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from projkin import io as pio
-from projkin.kinematics import predict
-from projkin.stereo import fundamental_from_cameras
+from projkin.geometry.kinematics import predict
+from projkin.geometry.stereo import fundamental_from_cameras
 from projkin.targets import check_target, epipolar_distances
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted

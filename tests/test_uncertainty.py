@@ -14,7 +14,7 @@ import pytest
 
 from projkin import io as pio
 from projkin.calibration import calibrate
-from projkin.kinematics import predict, predict_images
+from projkin.geometry.kinematics import predict, predict_images
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
 from projkin.uncertainty import (nees, predicted_error, prediction_covariance, typical_configurations, typical_error,

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from projkin.kinematics import forward, operators_at
+from projkin.geometry.kinematics import forward, operators_at
 from projkin.model import JointReport, ProjectiveModel
-from projkin.projective_rotation import from_twist
+from projkin.geometry.rotations import from_twist
 from projkin.servo import Servo, ServoConfig
 
 from projkin.baselines.ibvs import Miscalibration, StereoCalibration, scene_calibration

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from projkin.servo import ServoCommand, damped_pinv, image_error, safe_command
-from projkin.stereo import triangulate
+from projkin.geometry.stereo import triangulate
 
 from projkin.baselines.common import (
     adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,

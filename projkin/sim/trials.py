@@ -181,7 +181,7 @@ def held_out_errors(scene: SimScene, model, n: int = 100, max_offset: float = 0.
         (n, 2, M) pixel distances per configuration, camera and marker; NaN where the model
         puts a marker behind a camera.
     """
-    from projkin.kinematics import predict_images
+    from projkin.geometry.kinematics import predict_images
 
     q = random_configurations(scene, n, max_offset=max_offset, rng=np.random.default_rng(seed))
     truth = np.stack(observe_many(scene, q))  # (2, n, M, 2)

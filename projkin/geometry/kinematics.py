@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from projkin.model import ProjectiveModel
-from projkin.joints import JointKind, exponentials, exponentials_of, kinds_of
+from projkin.geometry.joints import JointKind, exponentials, exponentials_of, kinds_of
 
 
 def _check_operators(operators: np.ndarray) -> np.ndarray:
@@ -168,7 +168,7 @@ def predict(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def predict_images(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Predicted marker images as the cameras measure them: `predict` through the model's lens
     model (`camera`, docs/method.md §10); the same as `predict` for pinhole cameras."""
-    from projkin.camera import lenses_of
+    from projkin.geometry.camera import lenses_of
 
     left, right = predict(model, q)
     lenses = lenses_of(model)

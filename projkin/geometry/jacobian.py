@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from projkin.joints import exponentials_of
-from projkin.kinematics import ChainConstants, check_q, chain_constants, joint_exponentials
+from projkin.geometry.joints import exponentials_of
+from projkin.geometry.kinematics import ChainConstants, check_q, chain_constants, joint_exponentials
 from projkin.model import ProjectiveModel
 
 _EYE4 = np.eye(4)

@@ -17,8 +17,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from projkin import projective_rotation as rot
-from projkin import projective_translation as tra
+from projkin.geometry import rotations as rot
+from projkin.geometry import translations as tra
 
 REVOLUTE = "revolute"
 PRISMATIC = "prismatic"
