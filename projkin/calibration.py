@@ -22,7 +22,7 @@ from projkin.geometry import stereo
 from projkin.bundle import NOISE_FLOOR_CHI2, ChainProblem, common_quadric, rank_report, solve
 from projkin.geometry.joints import KINDS, JointKind, check_joint_types
 from projkin.geometry.kinematics import forward, operators_at_zero
-from projkin.metric_upgrade import frame_from_quadric
+from projkin.geometry.quadric import frame_from_quadric
 from projkin.model import JointReport, ProjectiveModel
 from projkin.threads import single_threaded
 from projkin.trials import TrialData

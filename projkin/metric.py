@@ -63,8 +63,9 @@ from projkin.metric_geometry import (  # noqa: F401 (the public names are re-exp
 from projkin.metric_report import (  # noqa: F401 (the public names are re-exported)
     format_table, report_markdown
 )
+from projkin.geometry.checks import as_array  # noqa: F401 (the public names are re-exported)
 from projkin.metric_upgrade import (  # noqa: F401 (the public names are re-exported)
-    as_array, unit, absolute_conic, decompose_camera, plane_at_infinity, twist_axes, upgrade_from
+    unit, absolute_conic, decompose_camera, plane_at_infinity, twist_axes, upgrade_from,
 )
 from projkin.model import ProjectiveModel
 from projkin.threads import single_threaded

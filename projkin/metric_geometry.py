@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 
 from projkin.geometry.joints import PRISMATIC
-from projkin.metric_upgrade import unit, perp_basis, line_angle_deg, as_array, twist_matrices, exp_coefficients
+from projkin.metric_upgrade import unit, perp_basis, line_angle_deg, twist_matrices, exp_coefficients
+from projkin.geometry.checks import as_array
 
 
 PARALLEL_TOL_DEG = 2.0  # consecutive axes closer than this (as lines) are treated as parallel

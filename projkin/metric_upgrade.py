@@ -14,6 +14,7 @@ import numpy as np
 from scipy.linalg import rq
 
 from projkin.geometry.joints import PRISMATIC, infer_joint_types
+from projkin.geometry.checks import as_array
 
 
 def skew(w: np.ndarray) -> np.ndarray:
@@ -51,15 +52,6 @@ def line_angle_deg(u: np.ndarray, v: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), abs(float(u @ v)))))
 
 
-def as_array(x: Any, shape: tuple, name: str) -> np.ndarray:
-    a = np.asarray(x, dtype=float)
-    if a.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name}: contains NaN or inf")
-    return a
-
-
 def _check_operators(operators: Any) -> np.ndarray:
     ops = np.asarray(operators, dtype=float)
     if ops.ndim != 3 or ops.shape[1:] != (4, 4) or ops.shape[0] < 2:
@@ -95,23 +87,6 @@ def plane_at_infinity(operators: np.ndarray) -> tuple[np.ndarray, float]:
     if s[2] < 1e-9 * s[0]:  # rank 2: every column space is the same plane (parallel axes)
         return U[:, 3], 1.0
     return U[:, 3], float(s[3] / s[2])
-
-
-def frame_from_quadric(Q: np.ndarray, min_ratio: float = 1e-6) -> np.ndarray:
-    """(4, 4) T with Q ≃ T diag(1, 1, 1, 0) Tᵀ: a frame X = T X_metric of a dual absolute
-    quadric (4, 4), metric up to a similarity (its null vector is the plane at infinity).
-
-    Raises ValueError when Q is not (nearly) positive semi-definite of rank 3 (up to sign), i.e.
-    the operators it came from do not agree on a metric frame.
-    """
-    Q = as_array(Q, (4, 4), "Q")
-    s, V = np.linalg.eigh(0.5 * (Q + Q.T))
-    order = np.argsort(np.abs(s))[::-1]
-    s, V = s[order], V[:, order]
-    s = s if s[0] > 0 else -s
-    if s[2] <= min_ratio * s[0] or abs(s[3]) > 0.5 * s[2]:
-        raise ValueError(f"Q: not a dual absolute quadric (eigenvalues {np.round(s / s[0], 6).tolist()})")
-    return np.c_[V[:, :3] * np.sqrt(s[:3]), V[:, 3]]
 
 
 def affine_frame(pi: np.ndarray) -> np.ndarray:

@@ -31,7 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.geometry.kinematics import check_q, predict_images
+from projkin.geometry.checks import check_q
+from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
 from projkin.uncertainty import ModelUncertainty, prediction_jacobian
 

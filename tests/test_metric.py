@@ -424,7 +424,7 @@ def test_simulated_trials_carry_a_small_optional_truth_block(files):
 
 
 def test_frame_from_quadric_is_metric_up_to_a_similarity():
-    from projkin.metric_upgrade import frame_from_quadric
+    from projkin.geometry.quadric import frame_from_quadric
 
     rng = np.random.default_rng(5)
     T = rng.normal(size=(4, 4)) + 2 * np.eye(4)

@@ -13,6 +13,7 @@ import numpy as np
 
 from projkin.model import ProjectiveModel
 from projkin.geometry.joints import JointKind, exponentials, exponentials_of, kinds_of
+from projkin.geometry.checks import check_q
 
 
 def _check_operators(operators: np.ndarray) -> np.ndarray:
@@ -20,15 +21,6 @@ def _check_operators(operators: np.ndarray) -> np.ndarray:
     if operators.ndim != 3 or operators.shape[1:] != (4, 4):
         raise ValueError(f"operators: expected shape (n_joints, 4, 4), got {operators.shape}")
     return operators
-
-
-def check_q(q: np.ndarray, n_joints: int) -> np.ndarray:
-    q = np.asarray(q, dtype=float)
-    if q.shape[-1:] != (n_joints,):
-        raise ValueError(f"q: expected last dimension {n_joints}, got shape {q.shape}")
-    if not np.isfinite(q).all():
-        raise ValueError("q: contains NaN or inf")
-    return q
 
 
 @dataclass(frozen=True)
