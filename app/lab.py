@@ -40,7 +40,7 @@ from app.render import CameraView, RenderConfig, fundamental_from_cameras, rende
 from app.target_tools import TargetTools
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.metric import align_similarity, report_markdown, self_calibrate
 from projkin.detection import DetectorConfig, detect_discs, detect_markers, local_threshold
 from projkin.geometry.kinematics import markers_at
@@ -51,7 +51,7 @@ from projkin.sim.scene import make_scene
 from projkin.sim.trials import ground_truth
 from projkin.geometry.stereo import fundamental_from_points
 from projkin.trials import TrialData
-from projkin.uncertainty import safe_metric_std
+from projkin.estimation.uncertainty import safe_metric_std
 
 #: Pixels every marker keeps from the image border in planned and target configurations.
 VISIBILITY_MARGIN_PX = 30.0

@@ -23,9 +23,9 @@ from typing import Any, Callable
 import numpy as np
 
 from app.lab_state import TrialPlan
-from projkin.calibration import calibrate
-from projkin.plan import PlanConfig
-from projkin.plan import plan_trials as plan_design
+from projkin.estimation.calibration import calibrate
+from projkin.estimation.plan import PlanConfig
+from projkin.estimation.plan import plan_trials as plan_design
 
 #: The probe motion: 5 positions over at most 0.6 rad per joint (±0.3 rad, as `projkin plan`
 #: expects its first model), within the limits and visibility.

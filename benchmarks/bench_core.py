@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.geometry.jacobian import image_jacobian
 from projkin.geometry.kinematics import forward
 from projkin.servo import Servo, ServoConfig

@@ -45,7 +45,7 @@ from charts import Progress, rounded  # noqa: E402  (benchmarks/ is the script's
 from parallel import add_arguments, run_cases  # noqa: E402
 from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, CalibratedIK, IBVSConfig, Miscalibration,
                                ScenePlant, run_loop)
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.dynamics import DynamicPlant

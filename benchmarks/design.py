@@ -3,7 +3,7 @@
 Per scene, noise level σ and data draw (fixed seeds):
 
 1. a short first trial (5 positions per joint, ±0.3 rad about the reference), calibrated;
-2. ``projkin.plan.plan_trials`` on that model with the robot's joint limits (defaults: 9
+2. ``projkin.estimation.plan.plan_trials`` on that model with the robot's joint limits (defaults: 9
    positions per joint, 20 px margin, the whole feasible working region), the plan recorded in
    the simulator with noise σ and calibrated;
 3. the uniform design of the same size: 9 evenly spaced positions per joint over ±0.6 rad (the
@@ -37,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-from projkin.calibration import calibrate
-from projkin.plan import PlanConfig, joint_travel, plan_trials, recording_order
+from projkin.estimation.calibration import calibrate
+from projkin.estimation.plan import PlanConfig, joint_travel, plan_trials, recording_order
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials, observe_many
 from projkin.trials import TrialData
-from projkin.uncertainty import predicted_error
+from projkin.estimation.uncertainty import predicted_error
 from projkin.sim.trials import random_configurations
 
 RESULTS = Path(__file__).parent / "results"

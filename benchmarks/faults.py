@@ -91,7 +91,7 @@ class Inputs:
 
 def make_inputs(folder: Path) -> Inputs:
     from projkin import io as pio
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
     from projkin.geometry.kinematics import predict
 
     trials = synthetic_trials()

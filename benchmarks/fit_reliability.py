@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.sim.robot import EXAMPLE_ROBOTS
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-import projkin.calibration as calibration
+import projkin.estimation.calibration as calibration
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.robot import EXAMPLE_ROBOTS
 from projkin.sim.scene import make_scene

@@ -51,7 +51,7 @@ def cpu_seconds(fit) -> tuple[float, object]:
 
 
 def run_size(positions: int, markers: int, k1: float, repeats: int) -> dict:
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
     from projkin.sim.scene import make_scene
     from projkin.sim.trials import make_trials
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-import projkin.calibration as calibration
+import projkin.estimation.calibration as calibration
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials
 

@@ -39,12 +39,12 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from projkin.calibration import calibrate
-from projkin.plan import PlanConfig, plan_trials
+from projkin.estimation.calibration import calibrate
+from projkin.estimation.plan import PlanConfig, plan_trials
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials, observe_many, random_configurations
 from projkin.trials import TrialData
-from projkin.uncertainty import predicted_error
+from projkin.estimation.uncertainty import predicted_error
 
 RESULTS = Path(__file__).resolve().parent / "results"
 K1 = (-0.2, -0.16)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from parallel import add_arguments, run_cases  # noqa: E402  (benchmarks/ is the script's folder)
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.metric import self_calibrate, truth_summary
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials

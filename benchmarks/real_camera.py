@@ -41,7 +41,7 @@ import numpy as np
 from charts import rounded  # noqa: E402  (benchmarks/ is the script's folder)
 from parallel import add_arguments, run_all  # noqa: E402
 from projkin.baselines.plant import rms_error
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict_images
 from projkin.servo import Servo
 from projkin.sim.real_camera import CameraPlant, RealCamera, camera_trials

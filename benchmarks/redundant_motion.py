@@ -24,7 +24,7 @@ import tyro
 
 from generality import servo_run  # the same servo run as the generality table's
 
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
 

@@ -125,7 +125,7 @@ def _render_folder(folder: Path, scene, kind: str, qs, joints, seed: int) -> Pat
 
 
 def model_from_images(quick: bool) -> list[dict]:
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
 
     rows = []
     cases = [("rx90", "discs"), ("rx90", "aruco"), ("ur5", "discs"), ("random6r", "aruco")]
@@ -159,7 +159,7 @@ def recorded_folder() -> dict | None:
     """The recorded ArUco folder (rendered outside the project): detection against its truth, and
     the held-out error on every seventh pair's neighbours (positions 1 and 5 of each motion left
     out) for detected points and for the truth plus σ = 0.1 px."""
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
     from projkin.geometry.kinematics import predict
 
     for base in (ROOT.parent, ROOT.parents[1]):

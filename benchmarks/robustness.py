@@ -11,7 +11,7 @@ One factor at a time around a base, on the simulator (fixed seeds, common random
 
 Scenes: rx90 and ur5 with their default rigs, two random 6R arms with random rigs. Per scene and
 data draw, the trial motions (9 positions per joint) are simulated with noise σ, corrupted, and
-calibrated with `projkin.calibration.calibrate`; the model is scored on 100 random configurations
+calibrated with `projkin.estimation.calibration.calibrate`; the model is scored on 100 random configurations
 within ±0.5 rad of the reference against the noise-free simulator (the held-out definition of
 ``projkin.sim.trials.held_out_errors``), then servos to random targets within ±0.4 rad from the
 reference configuration with the default ``ServoConfig`` except ``tol_px = max(0.3, 3σ)``, on
@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # charts.py beside thi
 from charts import Progress, line_chart, rounded, stack_images  # noqa: E402
 from parallel import add_arguments, run_cases  # noqa: E402
 
-from projkin.calibration import calibrate  # noqa: E402
+from projkin.estimation.calibration import calibrate  # noqa: E402
 from projkin.servo import Servo, ServoConfig  # noqa: E402
 from projkin.sim.faults import corrupt, corrupt_images  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402

@@ -1,6 +1,6 @@
 """How calibration time and memory grow with extra samples (``joint: null``) in the trial data.
 
-Each size runs ``projkin.calibration.calibrate`` in a fresh process (so peak memory is that run's
+Each size runs ``projkin.estimation.calibration.calibrate`` in a fresh process (so peak memory is that run's
 own): the simulated RX90 trial motions (9 positions per joint, σ = 0.1 px) plus N extra samples at
 random configurations (every marker seen, same noise). Prints a table and writes
 ``benchmarks/results/scaling.md`` and ``scaling.json``: wall time, peak resident memory, the
@@ -64,7 +64,7 @@ def trials_with_extra(n_extra: int, seed: int = 0):
 def one_run(n_extra: int) -> dict:
     """Calibrate once in this process; the measurement as a dict (printed as JSON by --child)."""
     limit_process_blas()
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
 
     trials = trials_with_extra(n_extra)
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -114,8 +114,8 @@ def main(sizes: list[int], timeout: float) -> dict:
 
 
 def solver(n_samples: int, n_markers: int = 4) -> str:
-    """Which bundle solver a problem of this size uses (``projkin.bundle.solve``)."""
-    from projkin.bundle import LARGE_PROBLEM_RESIDUALS
+    """Which bundle solver a problem of this size uses (``projkin.estimation.bundle.solve``)."""
+    from projkin.estimation.bundle import LARGE_PROBLEM_RESIDUALS
 
     return "chunked LM" if n_samples * 2 * n_markers * 2 > LARGE_PROBLEM_RESIDUALS else "scipy trf"
 
@@ -167,7 +167,7 @@ def cpu_grid(label: str, repeats: int = 3, distortion: str = "auto") -> dict:
     ``calibrate``'s lens test (``distortion="auto"``, its default) or pinhole cameras ("none")."""
     limit_process_blas()
     import projkin
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
     from projkin.sim.scene import make_scene
     from projkin.sim.trials import held_out_errors, make_trials
 
@@ -205,7 +205,7 @@ def _group(row: dict) -> tuple[str, str]:
 def cpu_one(robot: str, k: int, m: int, repeats: int = 3, distortion: str = "auto") -> dict:
     """One grid point in this process (``--cpu-one``): best CPU seconds of ``repeats`` fits."""
     limit_process_blas()
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
     from projkin.sim.scene import make_scene
     from projkin.sim.trials import make_trials
 

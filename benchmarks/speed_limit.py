@@ -32,7 +32,7 @@ import numpy as np
 from charts import Progress, rounded  # noqa: E402  (benchmarks/ is the script's folder)
 from parallel import add_arguments, run_cases  # noqa: E402
 from projkin.baselines import ScenePlant, run_loop
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.scene import make_scene

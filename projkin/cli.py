@@ -220,7 +220,7 @@ def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical
 def _typical_error_line(m: ProjectiveModel, t: TrialData) -> str:
     """The predicted held-out error at typical configurations (from the fit's covariance)."""
     try:
-        e = _module("projkin.uncertainty").typical_error(m, t)
+        e = _module("projkin.estimation.uncertainty").typical_error(m, t)
     except (ValueError, np.linalg.LinAlgError) as exc:
         return f"predicted held-out error: not available ({_one_line(str(exc))})"
     return (f"predicted held-out error: median {_fmt_px(e['median_px'])} px, RMS {_fmt_px(e['rms_px'])} px "
@@ -255,7 +255,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     check_output(args.output, args.trials)  # fail before a long fit rather than after it
     _check_calibratable(trials, args.trials)
 
-    calibration = _module("projkin.calibration")
+    calibration = _module("projkin.estimation.calibration")
     progress = Progress(sys.stderr, enabled=not args.quiet)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -329,7 +329,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
 def model_uncertainty(model: ProjectiveModel, where: str, trials_path: str | None):
     """The model's uncertainty block, or one computed from its trials (old model files)."""
     if trials_path is not None:
-        uncertainty = _module("projkin.uncertainty")
+        uncertainty = _module("projkin.estimation.uncertainty")
         trials = _load_matching_trials(trials_path, model)
         try:
             return uncertainty.uncertainty_from_trials(model, trials)
@@ -346,7 +346,7 @@ def prediction_covariance_json(model: ProjectiveModel, q: np.ndarray, left: np.n
                                right: np.ndarray, where: str, trials_path: str | None) -> dict:
     """``{"left_cov", "right_cov"}``: (K, M) 2×2 covariances (px²), null where no prediction."""
     u = model_uncertainty(model, where, trials_path)
-    uncertainty = _module("projkin.uncertainty")
+    uncertainty = _module("projkin.estimation.uncertainty")
     C = uncertainty.prediction_covariance(u, q) if len(q) else np.empty((0, 2, model.n_markers, 2, 2))
     out = {}
     for c, (name, uv) in enumerate((("left_cov", left), ("right_cov", right))):
@@ -385,7 +385,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     lower, upper = read_joint_limits(args.joint_limits, model.n_joints)
     if args.trials is not None or model.uncertainty is None:
         model = dataclasses.replace(model, uncertainty=model_uncertainty(model, args.model, args.trials))
-    plan_module = _module("projkin.plan")
+    plan_module = _module("projkin.estimation.plan")
     config = plan_module.PlanConfig(positions=args.positions, margin_px=args.margin_px,
                                     region_offset=args.region, criterion=args.criterion,
                                     distortion=args.distortion)
@@ -678,7 +678,7 @@ def _metric_std(model: ProjectiveModel, where: str, trials_path: str | None, n: 
     if n < 2:
         raise CommandError(f"--std: expected a number of sampled models >= 2, got {n}")
     u = model_uncertainty(model, where, trials_path)
-    uncertainty = _module("projkin.uncertainty")
+    uncertainty = _module("projkin.estimation.uncertainty")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
@@ -716,7 +716,7 @@ def cmd_report(args: argparse.Namespace) -> int:
                                f"{args.model} has {model.n_joints} joints and {model.n_markers} markers")
     else:
         _check_calibratable(trials, args.trials)
-        calibration = _module("projkin.calibration")
+        calibration = _module("projkin.estimation.calibration")
         progress = Progress(sys.stderr, enabled=not args.quiet)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -739,11 +739,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     if result is not None and args.std:
         if model.uncertainty is None:  # an older model file: from its trials, no refit
             try:
-                model = dataclasses.replace(model, uncertainty=_module("projkin.uncertainty")
+                model = dataclasses.replace(model, uncertainty=_module("projkin.estimation.uncertainty")
                                             .uncertainty_from_trials(model, trials))
             except (ValueError, np.linalg.LinAlgError):
                 pass  # the report says the std is not available
-        std = _module("projkin.uncertainty").safe_metric_std(model, n=args.std)
+        std = _module("projkin.estimation.uncertainty").safe_metric_std(model, n=args.std)
     text = metric.report_markdown(model, result, trials=trials, truth=truth,
                                   source=Path(args.trials).name, metric_error=failure, std=std)
     if args.output is None:

@@ -712,7 +712,7 @@ def model_to_json(m: ProjectiveModel) -> dict:
 
 
 def _uncertainty_to_json(u: Any) -> dict:
-    """The fit's covariance block (optional field ``uncertainty``, see projkin.uncertainty)."""
+    """The fit's covariance block (optional field ``uncertainty``, see projkin.estimation.uncertainty)."""
     out = {"parameters": "chart coordinates per operator at reference_q (10 revolute, 6 prismatic), "
                          "3 per marker, 7 of the right camera"
                          + ("" if u.lens is None else ", then the lens: " + (
@@ -752,7 +752,7 @@ def _uncertainty_lens(x: Any, where: Where) -> dict:
 
 def _uncertainty(x: Any, where: Where) -> Any:
     """Parse the optional ``uncertainty`` block of a model (shapes checked together)."""
-    from projkin.uncertainty import ModelUncertainty
+    from projkin.estimation.uncertainty import ModelUncertainty
 
     x = as_object(x, where, "an uncertainty object")
     arrays: dict[str, Any] = {}

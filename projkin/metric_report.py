@@ -153,7 +153,7 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
         result: its `MetricResult`, or None when self-calibration failed (``metric_error`` says why).
         trials: the trial data (for the data summary).
         source: the trial file's name, for the title.
-        std: (standard deviations, why not) of `projkin.uncertainty.safe_metric_std`, shown
+        std: (standard deviations, why not) of `projkin.estimation.uncertainty.safe_metric_std`, shown
             after the intrinsics; None: not shown.
     """
     t = _truth_arrays(truth)
@@ -204,7 +204,7 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
         lines += _md_table(["camera", "fx", "fy", "cx", "cy", "skew"], _k_rows(result, t))
         lines.append("")
         if std is not None:
-            from projkin.uncertainty import metric_std_markdown
+            from projkin.estimation.uncertainty import metric_std_markdown
 
             lines += metric_std_markdown(std[0], [r[0] for r in _axis_rows(result, t)], std[1])
         if "T_world_left" in t and "T_world_right" in t:

@@ -36,7 +36,7 @@ class ProjectiveModel:
         outliers: list of [sample, marker, camera] rejected (camera 0 = left, 1 = right).
         joints: per-joint fit report.
         warnings: human-readable warnings (degeneracy, rank deficiency, ...).
-        uncertainty: the fit's covariance (`projkin.uncertainty.ModelUncertainty`), or None
+        uncertainty: the fit's covariance (`projkin.estimation.uncertainty.ModelUncertainty`), or None
             (a model file written without it).
         joint_types: one of "revolute" / "prismatic" per joint (default all revolute); a
             prismatic joint's operator is a projective translation (docs/method.md §9).

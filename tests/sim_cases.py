@@ -7,7 +7,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.model import ProjectiveModel
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.scene import SimScene, make_scene

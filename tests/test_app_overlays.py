@@ -13,10 +13,10 @@ from app.lab import Lab
 from app.lab_state import Frame, LabSettings, Phase
 from app.overlays import OverlayBuilder, ViewOptions
 from app.render import compose, fundamental_from_cameras
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.geometry.camera import lenses_of
 from projkin.geometry.kinematics import predict
-from projkin.uncertainty import prediction_covariance
+from projkin.estimation.uncertainty import prediction_covariance
 from projkin.sim.trials import make_trials, random_configurations
 from projkin.targets import epipolar_lines_in_right
 
@@ -80,7 +80,7 @@ def test_overlays_of_a_lens_model_land_on_the_measured_markers(lens_lab: Lab):
         assert image.shape == (st.frame.images.shape[1] // 2, st.frame.images.shape[2] // 2, 3)
         assert image.any()  # the curves and markers were drawn
     # Uncertainty ellipses: around the distorted predictions, with the measured images'
-    # covariance (the lens's parameters and derivative included, projkin.uncertainty).
+    # covariance (the lens's parameters and derivative included, projkin.estimation.uncertainty).
     model = st.model
     builder = OverlayBuilder(lab)
     polys, k = builder.ellipses(3.0)

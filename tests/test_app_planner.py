@@ -1,4 +1,4 @@
-"""The lab's "Plan trial motions": a probe motion, its fit, projkin.plan, the planned motions;
+"""The lab's "Plan trial motions": a probe motion, its fit, projkin.estimation.plan, the planned motions;
 the model fitted to them predicts the simulator's truth better than the uniform trial motions'.
 And the lab's uncertainty along the servo's path against the truth."""
 
@@ -100,7 +100,7 @@ def test_predicted_std_along_the_servo_path_matches_the_true_prediction_error(un
     from app.overlays import OverlayBuilder
     from projkin.geometry.kinematics import predict_images
     from projkin.sim.trials import observe_many
-    from projkin.uncertainty import prediction_rms
+    from projkin.estimation.uncertainty import prediction_rms
 
     lab = uniform_lab
     lab.push(CommandKind.RANDOM_TARGET)

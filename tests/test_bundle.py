@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from projkin.geometry import rotations as pr
-from projkin.bundle import ChainProblem, common_quadric, solve
+from projkin.estimation.bundle import ChainProblem, common_quadric, solve
 
 
 def chain(rng, n=3, S=12, M=4, rigidity=0.0, still=(), free_camera=False):
@@ -83,7 +83,7 @@ def test_rigidity_prior_pins_a_joint_its_data_leave_free():
 
 
 def test_epipolar_basis_spans_exactly_what_changes_the_fundamental_matrix():
-    from projkin.bundle import epipolar_basis
+    from projkin.estimation.bundle import epipolar_basis
     from projkin.geometry.stereo import project, triangulate
 
     rng = np.random.default_rng(4)

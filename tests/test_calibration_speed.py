@@ -1,9 +1,9 @@
-"""Step 1's adaptive initialisation and batched linear algebra (projkin.calibration, projective_rotation)."""
+"""Step 1's adaptive initialisation and batched linear algebra (projkin.estimation.calibration, projective_rotation)."""
 
 import numpy as np
 import pytest
 
-from projkin import calibration as cal
+from projkin.estimation import calibration as cal
 from projkin.geometry import rotations as pr
 from projkin.geometry.joints import KINDS
 from projkin.sim.scene import make_scene

@@ -12,7 +12,7 @@ from poe_arms import held_out, make_arm, trial_data
 
 from projkin.geometry import camera
 from projkin import io
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict, predict_images
 from projkin.servo import Servo
 
@@ -110,7 +110,7 @@ def test_pinhole_data_lose_nothing_with_distortion_estimation_on():
 
 
 def test_lens_test_known_answers_and_bad_input():
-    from projkin.calibration import lens_is_supported
+    from projkin.estimation.calibration import lens_is_supported
 
     rng = np.random.default_rng(0)
     e = np.abs(rng.normal(0.0, 0.14, 2000))
@@ -125,7 +125,7 @@ def test_lens_test_known_answers_and_bad_input():
 
 
 def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
-    from projkin.calibration import LensEvidence
+    from projkin.estimation.calibration import LensEvidence
 
     rng = np.random.default_rng(1)
     arm = make_arm(["revolute"] * 4, rng, random_cameras=True)
@@ -148,7 +148,7 @@ def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
 def test_barrel_lens_test_known_answers():
     from scipy.stats import chi2
 
-    from projkin.calibration import LensEvidence, barrel_threshold
+    from projkin.estimation.calibration import LensEvidence, barrel_threshold
 
     # χ̄² of the quadrant, uncorrelated λ: ½ P(χ²(1) > c) + ¼ P(χ²(2) > c) = α.
     for alpha in (0.01, 0.05):
@@ -208,14 +208,14 @@ def test_gross_outliers_neither_buy_a_lens_nor_cost_good_observations(k1, sigma)
 
 
 def test_exact_data_do_not_buy_a_lens():
-    from projkin.calibration import lens_statistic
+    from projkin.estimation.calibration import lens_statistic
 
     e = np.full(500, 1e-13)
     assert lens_statistic(e, 0.5 * e, 40) < 1e-10  # σ̂ floored at 0.01 px: rounding is no evidence
 
 
 def test_lens_fit_is_the_same_with_the_chunked_large_problem_solver(monkeypatch):
-    import projkin.bundle as bundle
+    import projkin.estimation.bundle as bundle
 
     arm, trials, reference = _case(-0.2, "auto")
     monkeypatch.setattr(bundle, "LARGE_PROBLEM_RESIDUALS", 0)
@@ -281,7 +281,7 @@ def test_targets_of_a_lens_model_are_measured_images():
 def test_trial_planning_judges_visibility_in_the_measured_images():
     # A barrel lens pulls far points inwards: with the lens model, configurations whose pinhole
     # images leave the image may still be seen, and `plan.feasible` says so.
-    from projkin.plan import feasible
+    from projkin.estimation.plan import feasible
 
     arm, _, model = _case(-0.2, "auto")
     rng = np.random.default_rng(7)
@@ -303,7 +303,7 @@ def test_trial_planning_judges_visibility_in_the_measured_images():
 def test_a_lens_centred_off_the_image_centre_has_its_centre_estimated(monkeypatch):
     # OpenCV's distortion centre is the principal point: put both 120 px left and 90 px down of
     # the image centre (a cheap webcam's sensor can sit that far off).
-    import projkin.calibration as calibration
+    import projkin.estimation.calibration as calibration
 
     def fitted(offset):
         rng = np.random.default_rng(1)

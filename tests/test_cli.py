@@ -218,7 +218,7 @@ class FakeCalibration:
 
 
 def _run_main(monkeypatch, capsys, behaviour, args):
-    monkeypatch.setitem(sys.modules, "projkin.calibration", FakeCalibration(behaviour))
+    monkeypatch.setitem(sys.modules, "projkin.estimation.calibration", FakeCalibration(behaviour))
     code = cli.main([str(a) for a in args])
     out, err = capsys.readouterr()
     return code, out, err
@@ -248,7 +248,7 @@ def test_calibrate_report_and_progress(tmp_path, sentinel, monkeypatch, capsys):
 def test_calibrate_rigidity_option(tmp_path, sentinel, monkeypatch, capsys):
     trials = dump(tmp_path / "trials.json", trials_doc())
     fake = FakeCalibration(lambda t: projective_model())
-    monkeypatch.setitem(sys.modules, "projkin.calibration", fake)
+    monkeypatch.setitem(sys.modules, "projkin.estimation.calibration", fake)
     assert cli.main(["calibrate", str(trials), "-o", str(sentinel), "--rigidity", "0"]) == 0
     assert fake.kwargs["rigidity"] == 0.0
     assert cli.main(["calibrate", str(trials), "-o", str(sentinel)]) == 0
@@ -429,7 +429,7 @@ def test_servo_ctrl_c_exits_130(tmp_path, model_file):
 
 
 # ------------------------------------------------------------------------------------------------
-# End to end on the recorded data (needs projkin.calibration and projkin.servo)
+# End to end on the recorded data (needs projkin.estimation.calibration and projkin.servo)
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from projkin import io as pio
-from projkin.calibration import calibrate
-from projkin.plan import FORMAT_PLAN, PlanConfig, feasible, joint_travel, plan_from_json, plan_trials
+from projkin.estimation.calibration import calibrate
+from projkin.estimation.plan import FORMAT_PLAN, PlanConfig, feasible, joint_travel, plan_from_json, plan_trials
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials, observe_many
 from projkin.trials import TrialData
@@ -181,7 +181,7 @@ def lens_pipeline(k1):
 
 
 def test_planned_trials_determine_a_lens_the_first_trial_could_not():
-    from projkin.plan import design_uncertainty
+    from projkin.estimation.plan import design_uncertainty
 
     scene, m0, plan, model = lens_pipeline((-0.2, -0.16))
     # The first trial's markers stay near the image centre: no lens kept, and the model says so

@@ -14,8 +14,8 @@ from scipy.linalg import expm
 from projkin import io
 from projkin.geometry import joints
 from projkin.geometry import translations as pt
-from projkin.bundle import ChainProblem, common_quadric
-from projkin.calibration import calibrate
+from projkin.estimation.bundle import ChainProblem, common_quadric
+from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import forward, operators_at, operators_at_zero, predict
 from projkin.metric import chain_geometry, place_slides, self_calibrate
 

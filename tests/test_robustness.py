@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.servo import Servo, ServoConfig, Watchdog
 from projkin.sim.faults import corrupt
 from projkin.sim.scene import make_scene

@@ -326,7 +326,7 @@ def test_hot_paths_limit_blas_threads_whatever_the_import_order():
     from threadpoolctl import threadpool_info, threadpool_limits
 
     from projkin import threads
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
     from projkin.metric import self_calibrate
 
     for f in (calibrate, self_calibrate, Servo.step):
@@ -374,8 +374,8 @@ def test_lab_upload_reads_as_the_cli(tmp_path):
 
 
 def test_large_problem_solver_matches_scipy(monkeypatch):
-    import projkin.bundle as bundle
-    from projkin.calibration import calibrate
+    import projkin.estimation.bundle as bundle
+    from projkin.estimation.calibration import calibrate
     from projkin.sim.scene import make_scene
     from projkin.sim.trials import make_trials, observe_many, random_configurations
     from projkin.trials import TrialData

@@ -216,7 +216,7 @@ def test_a_warm_ik_with_max_rank_keeps_off_the_self_motion():
 def test_a_fitted_xarm7_servos_with_the_least_joint_motion():
     # A calibrated model's self-motion is only nearly invisible: a warm solve free to slide on it
     # drifted by tenths of a radian a period, and the arm moved 1.4x the straight way (goal 3).
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
     from projkin.sim.scene import make_scene
     from projkin.sim.trials import make_trials, random_configurations
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.sim.robot import EXAMPLE_ROBOTS, ROBOT_NAMES, load_robot, robot_from_urdf
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials

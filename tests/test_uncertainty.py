@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 
 from projkin import io as pio
-from projkin.calibration import calibrate
+from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict, predict_images
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
-from projkin.uncertainty import (nees, predicted_error, prediction_covariance, typical_configurations, typical_error,
-                                 uncertainty_from_trials)
+from projkin.estimation.uncertainty import (
+    nees, predicted_error, prediction_covariance, typical_configurations, typical_error, uncertainty_from_trials,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 # (robot, seed, random rig): default rigs and random arms and rigs.
@@ -151,7 +152,7 @@ def test_lab_ellipses_have_the_covariance_axes_and_a_round_magnification():
 
 def test_metric_std_covers_the_true_errors_of_the_linear_upgrade():
     from projkin.metric import self_calibrate
-    from projkin.uncertainty import metric_std
+    from projkin.estimation.uncertainty import metric_std
 
     z = []
     for scene in SCENES[:2]:
@@ -227,7 +228,7 @@ def test_prismatic_and_mixed_arms_have_a_covariance_with_held_out_nees_near_two(
 
 
 def test_predict_covariance_and_plan_on_a_mixed_arm(tmp_path):
-    from projkin.plan import PlanConfig, plan_from_json, plan_trials
+    from projkin.estimation.plan import PlanConfig, plan_from_json, plan_trials
 
     arm, trials, model = poe_fitted(*POE_ARMS[1])
     # Recomputed from the trials (a file without the block): the covariance the fit kept.
@@ -256,7 +257,7 @@ def test_predict_covariance_and_plan_on_a_mixed_arm(tmp_path):
 
 def test_report_shows_the_metric_standard_deviations(tmp_path):
     from projkin.metric import report_markdown, self_calibrate
-    from projkin.uncertainty import metric_std, safe_metric_std
+    from projkin.estimation.uncertainty import metric_std, safe_metric_std
 
     _, trials, model = fitted("rx90", 0, False, 0.1)
     pio.save_model(model, tmp_path / "m.json")
@@ -297,7 +298,7 @@ def lens_fits(robot: str, seed: int, random_rig: bool):
 
 
 def test_lens_parameters_are_in_the_covariance_and_match_the_scatter_of_refits():
-    from projkin.uncertainty import prediction_jacobian
+    from projkin.estimation.uncertainty import prediction_jacobian
 
     for robot, seed, random_rig in LENS_SCENES:
         scene, models = lens_fits(robot, seed, random_rig)
@@ -332,7 +333,7 @@ def test_lens_parameters_are_in_the_covariance_and_match_the_scatter_of_refits()
 def test_lens_jacobian_columns_are_the_derivatives_of_the_distorted_predictions():
     import dataclasses
 
-    from projkin.uncertainty import prediction_jacobian
+    from projkin.estimation.uncertainty import prediction_jacobian
 
     scene, models = lens_fits(*LENS_SCENES[1])
     m = models[0]
@@ -364,8 +365,8 @@ def test_lens_jacobian_columns_are_the_derivatives_of_the_distorted_predictions(
 
 
 def test_lens_uncertainty_file_and_from_trials_and_pinhole_unchanged(tmp_path):
-    from projkin.bundle import ChainProblem
-    from projkin.uncertainty import pinv_psd
+    from projkin.estimation.bundle import ChainProblem
+    from projkin.estimation.uncertainty import pinv_psd
 
     scene, models = lens_fits(*LENS_SCENES[0])
     model = models[0]

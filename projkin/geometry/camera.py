@@ -205,7 +205,7 @@ def estimate_from_stereo(xl: np.ndarray, xr: np.ndarray, image_size, scale_px: f
         return float(np.sum(np.log1p((d / scale_px) ** 2)))
 
     c0 = cost(np.zeros(2))
-    # A start for the chain's own solve (`projkin.calibration`), not the final λ: 10⁻³ in λ (a
+    # A start for the chain's own solve (`projkin.estimation.calibration`), not the final λ: 10⁻³ in λ (a
     # pixel at the corners) and 10⁻³ in the cost are enough, and take half the evaluations.
     best = minimize(cost, np.zeros(2), method="Nelder-Mead",
                     options={"xatol": 1e-3, "fatol": 1e-3, "initial_simplex": [[0, 0], [0.05, 0], [0, 0.05]]})

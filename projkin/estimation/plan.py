@@ -6,7 +6,7 @@ the predicted prediction error of the next fit over the working region:
 
     f = mean over region configurations r of tr(J_r (Σ_s J_sᵀ J_s + Λ_prior)⁻¹ J_rᵀ),
 
-J the prediction Jacobians of the current model (projkin.uncertainty) at planned samples s and
+J the prediction Jacobians of the current model (projkin.estimation.uncertainty) at planned samples s and
 region configurations r, Λ_prior the rigidity prior's information. That is A-optimality on the
 prediction covariance (its mean trace, in units of σ²). The D-optimal alternative minimises the
 mean log-determinant of the predicted 2×2 covariances instead (per region configuration, marker
@@ -34,7 +34,7 @@ import numpy as np
 from projkin.geometry.checks import check_q
 from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
-from projkin.uncertainty import ModelUncertainty, prediction_jacobian
+from projkin.estimation.uncertainty import ModelUncertainty, prediction_jacobian
 
 FORMAT_PLAN = "projkin-plan/1"
 CRITERIA = ("A", "D")

@@ -19,14 +19,14 @@ from typing import Callable
 import numpy as np
 
 from projkin.geometry import stereo
-from projkin.bundle import NOISE_FLOOR_CHI2, ChainProblem, common_quadric, rank_report, solve
+from projkin.estimation.bundle import NOISE_FLOOR_CHI2, ChainProblem, common_quadric, rank_report, solve
 from projkin.geometry.joints import KINDS, JointKind, check_joint_types
 from projkin.geometry.kinematics import forward, operators_at_zero
 from projkin.geometry.quadric import frame_from_quadric
 from projkin.model import JointReport, ProjectiveModel
 from projkin.threads import single_threaded
 from projkin.trials import TrialData
-from projkin.uncertainty import fit_uncertainty
+from projkin.estimation.uncertainty import fit_uncertainty
 
 ProgressFn = Callable[[str, float], None]
 
@@ -734,7 +734,7 @@ def _tail_covariance(chain: ChainProblem, k: int, sigma2: float) -> np.ndarray |
     """(k, k) covariance of the chain's last k parameters, the others free: σ̂² times the inverse
     of the Schur complement of the Gauss–Newton normal matrix (pinv: the chain's charts may
     leave a near-gauge direction). None when singular."""
-    from projkin.bundle import normal_equations
+    from projkin.estimation.bundle import normal_equations
 
     _, A, _ = normal_equations(chain, chain.x0(), "linear", 1.0, True)
     p = chain.n_params - k

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from projkin.bundle import ChainProblem
+from projkin.estimation.bundle import ChainProblem
 from projkin.geometry.joints import KINDS, check_joint_types, infer_joint_types
 from projkin.geometry.checks import check_q
 from projkin.geometry.kinematics import predict_images
@@ -368,7 +368,7 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
         trials: the TrialData the model was fitted to.
         rigidity: weight of the rigidity prior the model was fitted with (calibrate's default).
     """
-    from projkin.bundle import common_quadric
+    from projkin.estimation.bundle import common_quadric
     from projkin.geometry.kinematics import forward, operators_at
 
     if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
