@@ -25,6 +25,7 @@ import numpy as np
 import tyro
 
 import projkin.estimation.calibration as calibration
+import projkin.estimation.lens_test as lens_test
 from projkin.servo import Servo, ServoConfig
 from projkin.sim.robot import EXAMPLE_ROBOTS
 from projkin.sim.scene import make_scene
@@ -76,17 +77,17 @@ def run_case(name, random_rig, k1, args, rng):
     scene.rig.k1 = k1
     trials = make_trials(scene, sigma=args.sigma, rng=rng)
     seen = {}
-    original = calibration.lens_evidence
+    original = lens_test.lens_evidence
 
     def spy(*a, **kw):  # the lens test's evidence of this very fit
         seen["evidence"] = original(*a, **kw)
         return seen["evidence"]
 
-    calibration.lens_evidence = spy
+    lens_test.lens_evidence = spy
     try:
         model = calibration.calibrate(trials)
     finally:
-        calibration.lens_evidence = original
+        lens_test.lens_evidence = original
     t_fit = time.time() - t0
     ev = seen.get("evidence")
     e = held_out_errors(scene, model, 100, 0.5)

@@ -24,6 +24,7 @@ import numpy as np
 import tyro
 
 import projkin.estimation.calibration as calibration
+import projkin.estimation.lens_test as lens_test
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials
 
@@ -77,17 +78,17 @@ def run_rig(name: str, seed: int, random_rig: bool, sigma: float, centre_offset:
         trials = make_trials(scene, sigma=sigma, rng=rng)
         none = calibration.calibrate(trials, distortion="none")
         seen = {}
-        original = calibration.lens_evidence
+        original = lens_test.lens_evidence
 
         def spy(*a, **kw):
             seen["evidence"] = original(*a, **kw)
             return seen["evidence"]
 
-        calibration.lens_evidence = spy  # the evidence of this very fit
+        lens_test.lens_evidence = spy  # the evidence of this very fit
         try:
             division = calibration.calibrate(trials, distortion="division")
         finally:
-            calibration.lens_evidence = original
+            lens_test.lens_evidence = original
         fits[k1[0]] = (held_out(scene, none), held_out(scene, division), seen["evidence"], centre_shift(division))
     base = fits[0.0][0]
     rows = []
@@ -95,14 +96,14 @@ def run_rig(name: str, seed: int, random_rig: bool, sigma: float, centre_offset:
         stat = ev.statistic
         kept = ev.supported()
         auto = division if kept else none
-        two_sided = division if stat > calibration.lens_threshold() else none
+        two_sided = division if stat > lens_test.lens_threshold() else none
         rows.append({"robot": name, "seed": seed, "rig": "random" if random_rig else "default", "k1": k1,
                      "statistic": stat, "kept": bool(kept), "reach": ev.reach.tolist(),
                      "lambda": ev.lam.tolist(), "lambda_se": ev.lam_se.tolist(),
                      "unseen_bend_px": (ev.unseen_lambda() * ev.scale_px).tolist(),
                      "barrel_statistic": ev.barrel_statistic(), "correlation": ev.correlation,
-                     "barrel_threshold": calibration.barrel_threshold(correlation=ev.correlation),
-                     "warned": bool(not kept and (ev.supported(calibration.WEAK_LENS_SIGNIFICANCE)
+                     "barrel_threshold": lens_test.barrel_threshold(correlation=ev.correlation),
+                     "warned": bool(not kept and (ev.supported(lens_test.WEAK_LENS_SIGNIFICANCE)
                                                   or ev.undetermined())),
                      "none": [none[0] / base[0], none[1] / base[1]],
                      "division": [division[0] / base[0], division[1] / base[1]],
@@ -118,9 +119,9 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
     lines = ["# The lens decision: test statistic against the cost of each choice", "",
              f"σ = {args.sigma} px; held-out median / p95 as ratios to the pinhole fit of the same rig without "
              f"distortion (≤ 1.05 on pinhole data and ≤ 1.5 with k1 = {K1[0]} are the targets); `auto` keeps the "
-             f"lens when the barrel statistic (λ ≤ 0) exceeds its χ̄² 1 % level (≈ {calibration.barrel_threshold():.1f}) "
-             f"or the two-sided statistic exceeds χ²(2) at 0.1 % ({calibration.lens_threshold(0.001):.1f}); "
-             f"two-sided: the earlier rule, χ²(2) at 1 % ({calibration.lens_threshold():.1f}). "
+             f"lens when the barrel statistic (λ ≤ 0) exceeds its χ̄² 1 % level (≈ {lens_test.barrel_threshold():.1f}) "
+             f"or the two-sided statistic exceeds χ²(2) at 0.1 % ({lens_test.lens_threshold(0.001):.1f}); "
+             f"two-sided: the earlier rule, χ²(2) at 1 % ({lens_test.lens_threshold():.1f}). "
              f"`python benchmarks/lens_decision.py{' --quick' if args.quick else ''}"
              f"{f' --centre-offset {args.centre_offset:g}' if args.centre_offset else ''}"
              f"{' --fixed-centre' if args.fixed_centre else ''}`"
@@ -170,7 +171,7 @@ def main(args: Args) -> None:
         stem += f"_offset{args.centre_offset:g}"
     if args.fixed_centre:
         stem += "_fixed_centre"
-        calibration.CENTRE_MAX_SE = 0.0  # no standard error is below it: the centres never move
+        lens_test.CENTRE_MAX_SE = 0.0  # no standard error is below it: the centres never move
     robots, seeds, rigs = (args.robots[:1], args.seeds[:1], (False,)) if args.quick else (args.robots, args.seeds, (False, True))
     rows: list[dict] = []
     for name in robots:

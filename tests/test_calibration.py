@@ -174,7 +174,7 @@ def test_a_fit_that_leaves_a_joint_unexplained_is_tried_again_from_other_subsets
 
 
 def test_the_residual_is_judged_against_the_noise_the_stereo_pairs_show():
-    from projkin.estimation.calibration import residual_excess_warning
+    from projkin.estimation.passes import residual_excess_warning
 
     # √2 σ is what a model at the truth leaves per marker image.
     assert residual_excess_warning(1.40, 1.0, 400) is None

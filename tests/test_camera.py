@@ -110,7 +110,7 @@ def test_pinhole_data_lose_nothing_with_distortion_estimation_on():
 
 
 def test_lens_test_known_answers_and_bad_input():
-    from projkin.estimation.calibration import lens_is_supported
+    from projkin.estimation.lens_test import lens_is_supported
 
     rng = np.random.default_rng(0)
     e = np.abs(rng.normal(0.0, 0.14, 2000))
@@ -125,7 +125,7 @@ def test_lens_test_known_answers_and_bad_input():
 
 
 def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
-    from projkin.estimation.calibration import LensEvidence
+    from projkin.estimation.lens_test import LensEvidence
 
     rng = np.random.default_rng(1)
     arm = make_arm(["revolute"] * 4, rng, random_cameras=True)
@@ -148,7 +148,7 @@ def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
 def test_barrel_lens_test_known_answers():
     from scipy.stats import chi2
 
-    from projkin.estimation.calibration import LensEvidence, barrel_threshold
+    from projkin.estimation.lens_test import LensEvidence, barrel_threshold
 
     # χ̄² of the quadrant, uncorrelated λ: ½ P(χ²(1) > c) + ¼ P(χ²(2) > c) = α.
     for alpha in (0.01, 0.05):
@@ -208,7 +208,7 @@ def test_gross_outliers_neither_buy_a_lens_nor_cost_good_observations(k1, sigma)
 
 
 def test_exact_data_do_not_buy_a_lens():
-    from projkin.estimation.calibration import lens_statistic
+    from projkin.estimation.lens_test import lens_statistic
 
     e = np.full(500, 1e-13)
     assert lens_statistic(e, 0.5 * e, 40) < 1e-10  # σ̂ floored at 0.01 px: rounding is no evidence
@@ -303,7 +303,7 @@ def test_trial_planning_judges_visibility_in_the_measured_images():
 def test_a_lens_centred_off_the_image_centre_has_its_centre_estimated(monkeypatch):
     # OpenCV's distortion centre is the principal point: put both 120 px left and 90 px down of
     # the image centre (a cheap webcam's sensor can sit that far off).
-    import projkin.estimation.calibration as calibration
+    import projkin.estimation.lens_test as lens_test
 
     def fitted(offset):
         rng = np.random.default_rng(1)
@@ -318,7 +318,7 @@ def test_a_lens_centred_off_the_image_centre_has_its_centre_estimated(monkeypatc
     centre = np.array([(w - 1) / 2.0 for w in arm.rig.image_size])
     for cam, K in (("left", arm.rig.K_left), ("right", arm.rig.K_right)):
         assert np.linalg.norm(np.array(model.distortion[cam]["centre"]) - K[:2, 2]) < 25.0, model.distortion
-    monkeypatch.setattr(calibration, "CENTRE_MAX_SE", 0.0)  # the centres held at the image centre
+    monkeypatch.setattr(lens_test, "CENTRE_MAX_SE", 0.0)  # the centres held at the image centre
     _, fixed = fitted(offset)
     assert np.allclose(fixed.distortion["left"]["centre"], centre)
     e, e_fixed = _held_out(arm, model), _held_out(arm, fixed)

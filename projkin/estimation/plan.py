@@ -31,10 +31,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from projkin.estimation.uncertainty import ModelUncertainty, prediction_jacobian
 from projkin.geometry.checks import check_q
 from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
-from projkin.estimation.uncertainty import ModelUncertainty, prediction_jacobian
 
 FORMAT_PLAN = "projkin-plan/1"
 CRITERIA = ("A", "D")

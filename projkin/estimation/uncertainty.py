@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from projkin.estimation.bundle import ChainProblem
-from projkin.geometry.joints import KINDS, check_joint_types, infer_joint_types
 from projkin.geometry.checks import check_q
+from projkin.geometry.joints import KINDS, check_joint_types, infer_joint_types
 from projkin.geometry.kinematics import predict_images
 
 EIG_RCOND = 1e-12  # relative cut-off of the pseudo-inverse on the column-scaled normal matrix
