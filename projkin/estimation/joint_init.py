@@ -185,7 +185,7 @@ def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subset
 def metric_seed(ops: np.ndarray, trusted: np.ndarray, joint_types: list[str], kind: JointKind,
                  pts: np.ndarray, theta: np.ndarray) -> np.ndarray | None:
     """A joint's operator (4, 4) from its trial motion in the metric frame that the trusted
-    joints' operators agree on (their common quadric Q*, `metric_upgrade.frame_from_quadric`),
+    joints' operators agree on (their common quadric Q*, `geometry.quadric.frame_from_quadric`),
     or None when they agree on none.
 
     Args:

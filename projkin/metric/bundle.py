@@ -13,12 +13,27 @@ from scipy.optimize import least_squares
 
 from projkin.geometry.joints import PRISMATIC, infer_joint_types
 from projkin.geometry.kinematics import forward
-from projkin.trials import TrialData
-from projkin.metric_upgrade import (
-    skew, unskew, unit, perp_basis, plane_at_infinity, affine_frame, SYM, IU, SYM_W, absolute_conic,
-    upgrade_from, twist_matrices, exp_coefficients, twist_axes, velocities, decompose_camera, camera_depths,
+from projkin.metric.geometry import apply_similarity
+from projkin.metric.upgrade import (
+    IU,
+    SYM,
+    SYM_W,
+    absolute_conic,
+    affine_frame,
+    camera_depths,
+    decompose_camera,
+    exp_coefficients,
+    perp_basis,
+    plane_at_infinity,
+    skew,
+    twist_axes,
+    twist_matrices,
+    unit,
+    unskew,
+    upgrade_from,
+    velocities,
 )
-from projkin.metric_geometry import apply_similarity
+from projkin.trials import TrialData
 
 
 @dataclass

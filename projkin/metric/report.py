@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from projkin.metric_geometry import MetricResult
-from projkin.metric_upgrade import rotation_angle_deg
+from projkin.metric.geometry import MetricResult
+from projkin.metric.upgrade import rotation_angle_deg
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
 

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 from scipy.linalg import rq
 
-from projkin.geometry.joints import PRISMATIC, infer_joint_types
 from projkin.geometry.checks import as_array
+from projkin.geometry.joints import PRISMATIC, infer_joint_types
 
 
 def skew(w: np.ndarray) -> np.ndarray:

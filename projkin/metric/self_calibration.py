@@ -39,9 +39,9 @@ poses in a robot-base frame. Degenerate configurations (fewer than three distinc
 directions, parallel or nearly parallel consecutive axes, a non-definite or poorly determined
 conic, a poor fit) are reported in ``MetricResult.warnings``.
 
-The steps live in their own modules, re-exported here: `metric_upgrade` (steps 1–3),
-`metric_geometry` (the chain of axis lines, `MetricResult`), `metric_bundle` (step 4 and its
-starts) and `metric_report` (tables and the markdown report); this module runs them
+The steps live in their own modules of `projkin.metric` (which re-exports the public names):
+`upgrade` (steps 1–3), `geometry` (the chain of axis lines, `MetricResult`), `bundle` (step 4 and
+its starts) and `report` (tables and the markdown report); this module runs them
 (`self_calibrate`). Pure numpy/scipy; shapes are in the docstrings. Bad input raises ``ValueError``.
 """
 
@@ -49,46 +49,40 @@ from __future__ import annotations
 
 import numpy as np
 
+from projkin.geometry.checks import as_array
 from projkin.geometry.joints import KINDS, PRISMATIC, infer_joint_types
 from projkin.geometry.kinematics import forward, operators_at
-from projkin.metric_bundle import (  # noqa: F401 (the public names are re-exported)
-    Metric, axes_from_tracks, bundle, camera_upgrade, linear_upgrade, metric_start,
-    model_tracks, per_joint_rms, refine_upgrade, rms_of, trial_tracks
+from projkin.metric.bundle import (
+    Metric,
+    axes_from_tracks,
+    bundle,
+    camera_upgrade,
+    linear_upgrade,
+    metric_start,
+    model_tracks,
+    per_joint_rms,
+    refine_upgrade,
+    rms_of,
+    trial_tracks,
 )
-from projkin.metric_geometry import (  # noqa: F401 (the public names are re-exported)
-    ChainGeometry, DIRECTION_TOL_DEG, MetricResult, NEAR_PARALLEL_DEG, PARALLEL_TOL_DEG,
-    apply_similarity, pose_in, align_similarity, base_frame, chain_geometry, count_directions,
-    place_slides, truth_summary
+from projkin.metric.geometry import (
+    NEAR_PARALLEL_DEG,
+    PARALLEL_TOL_DEG,
+    MetricResult,
+    apply_similarity,
+    base_frame,
+    chain_geometry,
+    count_directions,
+    place_slides,
+    pose_in,
 )
-from projkin.metric_report import (  # noqa: F401 (the public names are re-exported)
-    format_table, report_markdown
-)
-from projkin.geometry.checks import as_array  # noqa: F401 (the public names are re-exported)
-from projkin.metric_upgrade import (  # noqa: F401 (the public names are re-exported)
-    unit, absolute_conic, decompose_camera, plane_at_infinity, twist_axes, upgrade_from,
+from projkin.metric.upgrade import (
+    twist_axes,
+    unit,
 )
 from projkin.model import ProjectiveModel
 from projkin.threads import single_threaded
 from projkin.trials import TrialData
-
-__all__ = [
-    "ChainGeometry",
-    "MetricResult",
-    "absolute_conic",
-    "align_similarity",
-    "base_frame",
-    "chain_geometry",
-    "count_directions",
-    "decompose_camera",
-    "format_table",
-    "place_slides",
-    "plane_at_infinity",
-    "report_markdown",
-    "self_calibrate",
-    "truth_summary",
-    "twist_axes",
-    "upgrade_from",
-]
 
 TRIAL_SPAN = 0.6  # rad, half-range of the synthetic trial motions when no trials are given
 TRIAL_POSITIONS = 9
