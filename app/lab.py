@@ -51,7 +51,7 @@ from projkin.sim.scene import make_scene
 from projkin.sim.trials import ground_truth
 from projkin.geometry.stereo import fundamental_from_points
 from projkin.trials import TrialData
-from projkin.estimation.uncertainty import safe_metric_std
+from projkin.metric.std import safe_metric_std
 
 #: Pixels every marker keeps from the image border in planned and target configurations.
 VISIBILITY_MARGIN_PX = 30.0

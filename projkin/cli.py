@@ -678,11 +678,11 @@ def _metric_std(model: ProjectiveModel, where: str, trials_path: str | None, n: 
     if n < 2:
         raise CommandError(f"--std: expected a number of sampled models >= 2, got {n}")
     u = model_uncertainty(model, where, trials_path)
-    uncertainty = _module("projkin.estimation.uncertainty")
+    metric_std = _module("projkin.metric.std")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            std = uncertainty.metric_std(dataclasses.replace(model, uncertainty=u), n=n)
+            std = metric_std.metric_std(dataclasses.replace(model, uncertainty=u), n=n)
         except (ValueError, np.linalg.LinAlgError) as e:
             raise CommandError(f"metric: {where}: --std: {e}") from None
     return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in std.items()}
@@ -743,7 +743,7 @@ def cmd_report(args: argparse.Namespace) -> int:
                                             .uncertainty_from_trials(model, trials))
             except (ValueError, np.linalg.LinAlgError):
                 pass  # the report says the std is not available
-        std = _module("projkin.estimation.uncertainty").safe_metric_std(model, n=args.std)
+        std = _module("projkin.metric.std").safe_metric_std(model, n=args.std)
     text = metric.report_markdown(model, result, trials=trials, truth=truth,
                                   source=Path(args.trials).name, metric_error=failure, std=std)
     if args.output is None:

@@ -152,7 +152,7 @@ def test_lab_ellipses_have_the_covariance_axes_and_a_round_magnification():
 
 def test_metric_std_covers_the_true_errors_of_the_linear_upgrade():
     from projkin.metric import self_calibrate
-    from projkin.estimation.uncertainty import metric_std
+    from projkin.metric.std import metric_std
 
     z = []
     for scene in SCENES[:2]:
@@ -257,7 +257,7 @@ def test_predict_covariance_and_plan_on_a_mixed_arm(tmp_path):
 
 def test_report_shows_the_metric_standard_deviations(tmp_path):
     from projkin.metric import report_markdown, self_calibrate
-    from projkin.estimation.uncertainty import metric_std, safe_metric_std
+    from projkin.metric.std import metric_std, safe_metric_std
 
     _, trials, model = fitted("rx90", 0, False, 0.1)
     pio.save_model(model, tmp_path / "m.json")

@@ -153,7 +153,7 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
         result: its `MetricResult`, or None when self-calibration failed (``metric_error`` says why).
         trials: the trial data (for the data summary).
         source: the trial file's name, for the title.
-        std: (standard deviations, why not) of `projkin.estimation.uncertainty.safe_metric_std`, shown
+        std: (standard deviations, why not) of `projkin.metric.std.safe_metric_std`, shown
             after the intrinsics; None: not shown.
     """
     t = _truth_arrays(truth)
@@ -204,8 +204,6 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
         lines += _md_table(["camera", "fx", "fy", "cx", "cy", "skew"], _k_rows(result, t))
         lines.append("")
         if std is not None:
-            from projkin.estimation.uncertainty import metric_std_markdown
-
             lines += metric_std_markdown(std[0], [r[0] for r in _axis_rows(result, t)], std[1])
         if "T_world_left" in t and "T_world_right" in t:
             lines += ["### Camera poses (base frame, unit = largest link length)", ""]
@@ -223,3 +221,33 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
     lines += ["## Warnings", ""]
     lines += [f"- {one_based(w)}" for w in warn] if warn else ["none"]
     return "\n".join(lines) + "\n"
+
+
+def metric_std_markdown(std: dict | None, axis_labels: list[str] | None = None, error: str | None = None
+                        ) -> list[str]:
+    """Markdown lines of a report: the standard deviations `metric_std` computed.
+
+    Args:
+        std: `metric_std`'s dict (arrays or lists), or None when it could not be computed.
+        axis_labels: one label per pair of consecutive axes, as the report's axis table names
+            them (default "1-2", "2-3", ...).
+        error: why ``std`` is None.
+    """
+    lines = ["### Standard deviations (from the fit's covariance)", ""]
+    if std is None:
+        return lines + [f"Not available: {error or 'the model has no uncertainty block'}", ""]
+    a = np.ravel(np.asarray(std["axis_angles_deg"], dtype=float))
+    ll = np.ravel(np.asarray(std["link_lengths"], dtype=float))
+    labels = axis_labels if axis_labels is not None and len(axis_labels) == a.size else \
+        [f"{i + 1}-{i + 2}" for i in range(a.size)]
+    lines += [f"Monte Carlo over {int(std['n_samples'])} models drawn from the fit's covariance "
+              "(docs/method.md §11), each upgraded linearly (`projkin metric --std`); link lengths are "
+              "in units of the largest (its own std is therefore about 0).", "",
+              "| axes | angle std [deg] | link length std |", "|---|---|---|"]
+    lines += [f"| {lab} | {x:.3g} | {y:.3g} |" for lab, x, y in zip(labels, a, ll)]
+    lines += ["", "| camera | fx std | fy std | cx std | cy std | skew std |", "|---|---|---|---|---|---|"]
+    for cam in ("left", "right"):
+        K = np.asarray(std[f"K_{cam}"], dtype=float)
+        lines.append(f"| {cam} | " + " | ".join(f"{v:.3g}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]))
+                     + " |")
+    return lines + [""]
