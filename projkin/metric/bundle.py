@@ -14,24 +14,11 @@ from scipy.optimize import least_squares
 from projkin.geometry.joints import PRISMATIC, infer_joint_types
 from projkin.geometry.kinematics import forward
 from projkin.metric.geometry import apply_similarity
+from projkin.metric.linalg import (
+    IU, SYM, SYM_W, camera_depths, exp_coefficients, perp_basis, skew, twist_matrices, unit, unskew, velocities,
+)
 from projkin.metric.upgrade import (
-    IU,
-    SYM,
-    SYM_W,
-    absolute_conic,
-    affine_frame,
-    camera_depths,
-    decompose_camera,
-    exp_coefficients,
-    perp_basis,
-    plane_at_infinity,
-    skew,
-    twist_axes,
-    twist_matrices,
-    unit,
-    unskew,
-    upgrade_from,
-    velocities,
+    absolute_conic, affine_frame, decompose_camera, plane_at_infinity, twist_axes, upgrade_from,
 )
 from projkin.trials import TrialData
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from projkin.geometry.checks import as_array
 from projkin.geometry.joints import PRISMATIC
-from projkin.metric.upgrade import exp_coefficients, line_angle_deg, perp_basis, twist_matrices, unit
+from projkin.metric.linalg import exp_coefficients, line_angle_deg, perp_basis, twist_matrices, unit
 
 PARALLEL_TOL_DEG = 2.0  # consecutive axes closer than this (as lines) are treated as parallel
 NEAR_PARALLEL_DEG = 10.0  # below this (and above PARALLEL_TOL_DEG) a common normal is ill-conditioned

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from projkin.metric.geometry import MetricResult
-from projkin.metric.upgrade import rotation_angle_deg
+from projkin.metric.linalg import rotation_angle_deg
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
 
