@@ -22,7 +22,7 @@ from app.lab import MAX_UPLOAD_BYTES, check_upload_size
 from app.lab_state import CommandKind
 from app.target_tools import TargetAction
 from projkin.geometry.camera import lenses_of
-from projkin.targets import epipolar_lines_in_right
+from projkin.control.targets import epipolar_lines_in_right
 
 HELP_HAND = (
     "Set the target the way the task is given, in the images. **Ghost plate**: drag its gizmo "

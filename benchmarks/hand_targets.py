@@ -9,7 +9,7 @@ tolerance (0.25 px RMS) and hand-set target settle (``app.target_tools.HAND_SETT
 without it) and measures, in the simulator, each marker's distance from where the aligned plate
 puts it (mm), the true (noise-free) RMS image error at the end against the measured one, the
 detector's bias there (its RMS error on a noise-free image of that pose), and how many periods
-the settle took. The check's wall time (``projkin.targets.check_target`` through
+the settle took. The check's wall time (``projkin.control.targets.check_target`` through
 ``app.target_tools.judge``) is timed on the reachable marks and on the same ghost 0.5 m higher
 (unreachable: the multistart IK tries all its restarts).
 

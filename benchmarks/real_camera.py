@@ -5,7 +5,7 @@ cameras with GitHub issue 28's lens (k1 −0.15, k2 0.02, principal points (+12,
 noise σ 2 gray levels, 25 % vignetting): a model is calibrated from sharp trial images (rendered
 by MuJoCo, JPEG q85, tags detected: `projkin.sim.real_camera.camera_trials`, the lens estimated by
 `calibrate`'s default), a few reachable targets are drawn (every tag found in both sharp images at
-the goal), and `projkin.servo.Servo` with its default config runs on `CameraPlant` under
+the goal), and `projkin.control.servo.Servo` with its default config runs on `CameraPlant` under
 
 - **sharp**: exposure 0, no latency;
 - **sharp + latency 1**: exposure 0, commands acting one period late;
@@ -43,7 +43,7 @@ from parallel import add_arguments, run_all  # noqa: E402
 from projkin.baselines.plant import rms_error
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict_images
-from projkin.servo import Servo
+from projkin.control.servo import Servo
 from projkin.sim.real_camera import CameraPlant, RealCamera, camera_trials
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import random_configurations

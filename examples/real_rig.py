@@ -31,7 +31,7 @@ from projkin import io as pio
 from projkin.images import MarkerFinder, MarkerSpec
 from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
-from projkin.servo import Servo, ServoConfig, Watchdog
+from projkin.control.servo import Servo, ServoConfig, Watchdog
 from projkin.trials import TrialData
 
 

@@ -18,7 +18,7 @@ from projkin.geometry.camera import lenses_of
 from projkin.geometry.kinematics import predict
 from projkin.estimation.uncertainty import prediction_covariance
 from projkin.sim.trials import make_trials, random_configurations
-from projkin.targets import epipolar_lines_in_right
+from projkin.control.targets import epipolar_lines_in_right
 
 
 def distance_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:

@@ -304,7 +304,7 @@ def test_lab_targets_pass_the_servos_visibility_check_and_refusals_say_why():
     from types import SimpleNamespace
 
     from app.lab import VISIBILITY_MARGIN_PX, Lab
-    from projkin.servo import Servo
+    from projkin.control.servo import Servo
     from test_images import true_model
 
     lab = Lab(LabSettings())

@@ -15,7 +15,7 @@ from app.headless import _run_until
 from app.lab import Lab
 from app.lab_state import CommandKind, LabSettings, Phase
 from app.target_tools import TargetAction, judge
-from projkin.targets import epipolar_distances, parse_target, target_to_json
+from projkin.control.targets import epipolar_distances, parse_target, target_to_json
 
 
 def fitted_lab(seed: int = 0) -> Lab:

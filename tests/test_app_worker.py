@@ -91,7 +91,7 @@ def test_worker_follows_view_changes_and_redraws_a_capture_it_no_longer_keeps(la
 
 
 def test_servo_controller_steps_in_the_worker_as_in_the_server(lab):
-    from projkin.servo import Servo
+    from projkin.control.servo import Servo
     from test_images import true_model
 
     model = true_model(lab.scene)
@@ -119,7 +119,7 @@ def test_servo_controller_steps_in_the_worker_as_in_the_server(lab):
 def test_a_servo_period_captures_and_steps_in_one_round_trip(lab, monkeypatch):
     """capture(step=True) steps the lab's controller in the worker on the capture's own
     detections: the command the controller gives on those detections, one request not two."""
-    from projkin.servo import Servo
+    from projkin.control.servo import Servo
     from test_images import true_model
 
     model = true_model(lab.scene)

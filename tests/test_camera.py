@@ -14,7 +14,7 @@ from projkin.geometry import camera
 from projkin import io
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict, predict_images
-from projkin.servo import Servo
+from projkin.control.servo import Servo
 
 
 def test_distort_inverts_undistort_and_barrel_pulls_points_inwards():
@@ -257,7 +257,7 @@ def test_targets_of_a_lens_model_are_measured_images():
     # A target is what the cameras would measure (distorted): check_target reaches the model's
     # own measured images exactly, its epipolar distances are those of the undistorted points,
     # and a snapped target is again measured images.
-    from projkin.targets import check_target, epipolar_distances, epipolar_lines_in_right, snap_target
+    from projkin.control.targets import check_target, epipolar_distances, epipolar_lines_in_right, snap_target
 
     arm, _, model = _case(-0.2, "auto")
     assert model.distortion is not None

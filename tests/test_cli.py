@@ -429,7 +429,7 @@ def test_servo_ctrl_c_exits_130(tmp_path, model_file):
 
 
 # ------------------------------------------------------------------------------------------------
-# End to end on the recorded data (needs projkin.estimation.calibration and projkin.servo)
+# End to end on the recorded data (needs projkin.estimation.calibration and projkin.control.servo)
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,9 @@
-"""projkin.image_speed: image times, the learned image-speed limit, bridged losses, the image lag."""
+"""projkin.control.image_speed: image times, the learned image-speed limit, bridged losses, the image lag."""
 
 import numpy as np
 import pytest
 
-from projkin.image_speed import ImageLag, ImageSpeedLimit, LostMarkers, ReadingHistory
+from projkin.control.image_speed import ImageLag, ImageSpeedLimit, LostMarkers, ReadingHistory
 
 
 def test_reading_history_interpolates_and_clamps():

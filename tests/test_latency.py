@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from projkin.baselines import run_loop
-from projkin.latency import MotionResponse
-from projkin.servo import Servo, ServoConfig
+from projkin.control.latency import MotionResponse
+from projkin.control.servo import Servo, ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted

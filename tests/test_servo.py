@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from projkin.geometry import kinematics
-from projkin.servo import Servo, ServoConfig, damped_pinv
+from projkin.control.servo import Servo, ServoConfig, damped_pinv
 from test_kinematics import random_model
 
 

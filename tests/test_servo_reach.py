@@ -15,8 +15,8 @@ from test_servo import plant_model
 
 from projkin import io
 from projkin.geometry import kinematics
-from projkin.image_ik import nearest_solution
-from projkin.servo import Servo, ServoConfig, outside_images
+from projkin.control.image_ik import nearest_solution
+from projkin.control.servo import Servo, ServoConfig, outside_images
 
 
 def test_a_target_outside_an_image_is_refused_naming_the_marker(tmp_path):
@@ -197,7 +197,7 @@ def test_cli_servo_takes_a_posture_file(tmp_path):
 def test_a_warm_ik_with_max_rank_keeps_off_the_self_motion():
     # Noisy goal images, solved from the noise-free goal: the minimum-norm steps reach the same
     # error without moving along the self-motion (J's null direction), which the images do not see.
-    from projkin.image_ik import solve_image_ik
+    from projkin.control.image_ik import solve_image_ik
     from projkin.geometry.jacobian import image_jacobian
 
     arm, model = _seven_joint_case()

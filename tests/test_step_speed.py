@@ -3,7 +3,7 @@ warm IK's damping, and the early exit of `nearest_solution` (projkin.geometry.ja
 
 import numpy as np
 
-from projkin import image_ik
+from projkin.control import image_ik
 from projkin.geometry import kinematics
 from projkin.geometry.jacobian import image_jacobian
 from test_cli import projective_model

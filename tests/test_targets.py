@@ -10,7 +10,7 @@ import pytest
 from projkin import io as pio
 from projkin.geometry.kinematics import predict
 from projkin.geometry.stereo import fundamental_from_cameras
-from projkin.targets import check_target, epipolar_distances
+from projkin.control.targets import check_target, epipolar_distances
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted
 

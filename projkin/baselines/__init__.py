@@ -9,7 +9,7 @@
 - ``BroydenUVS`` (``broyden.py``): uncalibrated servoing with a Jacobian measured by probe motions
   and corrected by rank-one Broyden updates.
 
-Every controller here, like ``projkin.servo.Servo``, has ``step(q, left, right) -> ServoCommand``,
+Every controller here, like ``projkin.control.servo.Servo``, has ``step(q, left, right) -> ServoCommand``,
 so one loop (``plant.run_loop``) drives any of them. Pure numpy: the simulator's objects are only
 read through their attributes (no Pinocchio import here).
 """

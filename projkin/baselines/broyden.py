@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.servo import ServoCommand, ServoConfig, damped_pinv, image_error, safe_command
+from projkin.control.servo import ServoCommand, ServoConfig, damped_pinv, image_error, safe_command
 
 from projkin.baselines.common import (
     adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
@@ -36,7 +36,7 @@ class BroydenConfig:
     """Settings of the Broyden servo.
 
     Attributes:
-        gain, lam, lam_0, lam_inf, lam_slope: gain schedule, as ``projkin.servo.ServoConfig``
+        gain, lam, lam_0, lam_inf, lam_slope: gain schedule, as ``projkin.control.servo.ServoConfig``
             (adaptive on the RMS pixel error with projkin's λ₀, λ∞, λ'₀; projkin's own
             default "planned" needs its model's IK goal, which Broyden has not).
         dt: control period (s).
@@ -97,7 +97,7 @@ class BroydenUVS:
         config: settings.
         jacobian: optional (2, M, 2, n) initial Jacobian (pixels per radian); skips the probes.
 
-    ``step(q, left, right) -> ServoCommand``, as ``projkin.servo.Servo``; the first n calls
+    ``step(q, left, right) -> ServoCommand``, as ``projkin.control.servo.Servo``; the first n calls
     (without ``jacobian``) return the probe motions.
     """
 
@@ -210,6 +210,6 @@ class BroydenUVS:
         J = self.jacobian[used].reshape(-1, n)
         J_pinv, cond = damped_pinv(J, cfg.damping_threshold)
         lam = cfg.gain_at(rms)
-        # Limits first, the speed cap last (projkin.servo.safe_command).
+        # Limits first, the speed cap last (projkin.control.servo.safe_command).
         qdot = safe_command(q, -lam * (J_pinv @ e[used].reshape(-1)), cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)

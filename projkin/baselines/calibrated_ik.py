@@ -4,7 +4,7 @@ This baseline isolates the cost of not calibrating. A calibrated system knows ea
 intrinsics and pose and the arm's kinematics (URDF/DH), and the marker plate on the flange (CAD).
 Written as a projective model whose frame happens to be metric (``H_PE = I``, docs/method.md
 §2–4), that knowledge runs through exactly the same control law, gains, limits and safety stops
-as projkin's servo (``projkin.servo.Servo``); only the model differs. A comparison of projkin
+as projkin's servo (``projkin.control.servo.Servo``); only the model differs. A comparison of projkin
 against ``CalibratedIK`` therefore measures the estimated projective model against the true (or a
 miscalibrated) metric one, not one control law against another.
 
@@ -21,7 +21,7 @@ import numpy as np
 from projkin.geometry.kinematics import forward, operators_at
 from projkin.model import JointReport, ProjectiveModel
 from projkin.geometry.rotations import from_twist
-from projkin.servo import Servo, ServoConfig
+from projkin.control.servo import Servo, ServoConfig
 
 from projkin.baselines.ibvs import Miscalibration, StereoCalibration, scene_calibration
 from projkin.baselines.kinematics import MetricKinematics
@@ -64,7 +64,7 @@ def metric_projective_model(calibration: StereoCalibration, kinematics: MetricKi
 
 
 class CalibratedIK:
-    """Factory of the calibrated-IK controller: a ``projkin.servo.Servo`` on the metric model."""
+    """Factory of the calibrated-IK controller: a ``projkin.control.servo.Servo`` on the metric model."""
 
     name = "calibrated IK"
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.servo import ServoCommand, damped_pinv, image_error, safe_command
+from projkin.control.servo import ServoCommand, damped_pinv, image_error, safe_command
 from projkin.geometry.stereo import triangulate
 
 from projkin.baselines.common import (
@@ -246,7 +246,7 @@ class CalibratedIBVS:
         target_left, target_right: (M, 2) target pixels (NaN for markers without a target).
         config: control-law settings.
 
-    ``step(q, left, right) -> ServoCommand``, as ``projkin.servo.Servo``.
+    ``step(q, left, right) -> ServoCommand``, as ``projkin.control.servo.Servo``.
     """
 
     calibration: StereoCalibration
@@ -355,6 +355,6 @@ class CalibratedIBVS:
         J_pinv, cond = damped_pinv(J, cfg.damping_threshold)
         e1 = J_pinv @ e
         lam = cfg.gain_at(float(np.max(np.abs(e1 if cfg.gain_input == "visp" else e))))
-        # Limits first, the speed cap last (projkin.servo.safe_command).
+        # Limits first, the speed cap last (projkin.control.servo.safe_command).
         qdot = safe_command(q, -lam * e1, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)

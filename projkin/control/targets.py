@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from projkin.geometry.camera import lenses_of
-from projkin.image_ik import solve_image_ik_multistart
+from projkin.control.image_ik import solve_image_ik_multistart
 from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
 from projkin.geometry.stereo import fundamental_from_cameras, sampson_distances

@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from projkin.geometry.jacobian import image_jacobian_of
-from projkin.image_ik import RIGID_DOF, nearest_solution, solve_image_ik, solve_image_ik_multistart
+from projkin.control.image_ik import RIGID_DOF, nearest_solution, solve_image_ik, solve_image_ik_multistart
 from projkin.geometry.camera import lenses_of
-from projkin.image_speed import ImageLag, ImageSpeedLimit, LostMarkers, ReadingHistory
-from projkin.latency import MotionResponse
+from projkin.control.image_speed import ImageLag, ImageSpeedLimit, LostMarkers, ReadingHistory
+from projkin.control.latency import MotionResponse
 from projkin.geometry.kinematics import chain_constants, predict
 from projkin.model import ProjectiveModel
 from projkin.threads import single_threaded
@@ -86,7 +86,7 @@ class ServoConfig:
         seed: seed of those random starts (the servo is deterministic for given inputs).
         latency_periods: the robot's command latency in periods when known; None (default)
             measures how the arm responds to the commands from the joint readings
-            (`projkin.latency.MotionResponse`). Either way each step is planned from where the
+            (`projkin.control.latency.MotionResponse`). Either way each step is planned from where the
             arm will be once the commands already sent have acted.
         posture: optional (n,) preferred configuration: a redundant arm's goal is the solution
             nearest it (a secondary task in the null space); None: the solution nearest the
@@ -100,21 +100,21 @@ class ServoConfig:
         exposure_s: the cameras' exposure time (s), when known: a line without ``t_image`` was
             exposed over the ``exposure_s`` before its reading, so its images show the arm at
             ``t - exposure_s / 2`` (mid-exposure), and the servo plans from the configuration
-            there (`projkin.image_speed.ReadingHistory`) instead of from the later reading.
+            there (`projkin.control.image_speed.ReadingHistory`) instead of from the later reading.
         max_image_speed_px: the fastest any marker's image may move per period (px, predicted
             by the model for the command), or None (default): learned from the images — markers
-            lost while moving fast lower it (`projkin.image_speed.ImageSpeedLimit`), so a servo
+            lost while moving fast lower it (`projkin.control.image_speed.ImageSpeedLimit`), so a servo
             whose images blur past detection at full speed slows down to what they survive. On
             sharp images nothing is lost and the plant's own bound (``max_qdot``) rules.
         learn_image_speed: learn that limit when none is told (False: never limit).
         learn_image_lag: when a line gives no ``t_image`` and no ``exposure_s`` is set, learn
             how far behind its reading an image shows the arm (a blurred image shows the plate
-            mid-exposure; `projkin.image_speed.ImageLag`) and plan from there.
+            mid-exposure; `projkin.control.image_speed.ImageLag`) and plan from there.
         bridge_periods, bridge_px: a marker lost at speed for at most ``bridge_periods`` periods
             plus the command latency (measured or told: a slowed-down command shows in the images
             that much later), whose model image moved at most ``bridge_px`` since its last
             detection, is predicted from the joint reading by the model
-            (`projkin.image_speed.LostMarkers`) instead of ending the motion (0: no bridging).
+            (`projkin.control.image_speed.LostMarkers`) instead of ending the motion (0: no bridging).
         settle_periods, settle_px: the settle after the measured error first falls below
             ``tol_px`` (`Servo._settle_step`): up to ``settle_periods`` more periods that servo
             on the running mean of the measured errors (each moved by the model to the current
