@@ -38,7 +38,7 @@ from app.lab_state import (
 from app.lab_worker import Encoded, RemoteImages
 from app.lessons import LESSONS, LessonLog, step_markdown
 from app.render import compose
-from projkin.control.servo import ServoConfig
+from projkin.control.config import ServoConfig
 from app.overlays import OverlayBuilder, ViewOptions
 from app.scene import LabScene
 from app.targets_gui import TargetsGui

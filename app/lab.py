@@ -45,7 +45,9 @@ from projkin.metric import align_similarity, report_markdown, self_calibrate
 from projkin.detection import DetectorConfig, detect_discs, detect_markers, local_threshold
 from projkin.geometry.kinematics import markers_at
 from projkin.geometry.kinematics import predict_images  # lens included: windows land on the markers
-from projkin.control.servo import Servo, ServoConfig, target_refusal
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.targets import target_refusal
 from projkin.sim.render import make_renderer
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import ground_truth

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from projkin.control.servo import ServoConfig
+from projkin.control.config import ServoConfig
 
 ROBOTS = ("rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm")
 # "planned": straight to the verified goal at the speed limit (the servo's default); "adaptive" and

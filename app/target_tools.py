@@ -22,7 +22,7 @@ import numpy as np
 
 from app.lab_state import Phase, ServoLog
 from projkin import io as pio
-from projkin.control.servo import ServoConfig
+from projkin.control.config import ServoConfig
 from projkin.control.targets import TargetCheck, check_target, parse_target, snap_target, target_to_json
 
 #: An unreachable target is still "amber" (nearly) when its best IK error is below this many

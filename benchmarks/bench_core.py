@@ -18,7 +18,8 @@ import numpy as np
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.jacobian import image_jacobian
 from projkin.geometry.kinematics import forward
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
 from projkin.threads import limit_process_blas

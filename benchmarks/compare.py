@@ -47,7 +47,8 @@ from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, Calibr
                                ScenePlant, run_loop)
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from projkin.baselines.ibvs import interaction_matrix
-from projkin.control.servo import damped_pinv
+from projkin.control.law import damped_pinv
 
 RESULTS = Path(__file__).parent / "results"
 GAINS = (0.08, 0.1)

@@ -26,7 +26,8 @@ import tyro
 
 import projkin.estimation.calibration as calibration
 import projkin.estimation.lens_test as lens_test
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.robot import EXAMPLE_ROBOTS
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials, random_configurations

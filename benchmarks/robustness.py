@@ -46,7 +46,8 @@ from charts import Progress, line_chart, rounded, stack_images  # noqa: E402
 from parallel import add_arguments, run_cases  # noqa: E402
 
 from projkin.estimation.calibration import calibrate  # noqa: E402
-from projkin.control.servo import Servo, ServoConfig  # noqa: E402
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig  # noqa: E402
 from projkin.sim.faults import corrupt, corrupt_images  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402
 from projkin.sim.trials import held_out_errors as sim_held_out_errors  # noqa: E402

@@ -31,7 +31,8 @@ from parallel import add_arguments, run_all  # noqa: E402
 from speed_limit import DT, SCENES, SPEED, scene_and_model  # noqa: E402
 from projkin.baselines import ScenePlant
 from projkin.baselines.plant import rms_error
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.trials import random_configurations
 from projkin.threads import limit_process_blas

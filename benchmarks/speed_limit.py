@@ -33,7 +33,8 @@ from charts import Progress, rounded  # noqa: E402  (benchmarks/ is the script's
 from parallel import add_arguments, run_cases  # noqa: E402
 from projkin.baselines import ScenePlant, run_loop
 from projkin.estimation.calibration import calibrate
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations

@@ -31,7 +31,9 @@ from projkin import io as pio
 from projkin.images import MarkerFinder, MarkerSpec
 from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
-from projkin.control.servo import Servo, ServoConfig, Watchdog
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.safety import Watchdog
 from projkin.trials import TrialData
 
 

@@ -504,7 +504,7 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
             raise w.key(key).error("missing")
         parse = pio.parse_joints if key == "q" else pio.parse_points
         out.append(parse(obj[key], w.key(key), n_joints if key == "q" else n_markers))
-    # "t" is returned as given: `projkin.control.servo.TimeStamps` checks it (size, order) line by line.
+    # "t" is returned as given: `projkin.control.safety.TimeStamps` checks it (size, order) line by line.
     t_image = obj.get("t_image")
     if t_image is not None and (isinstance(t_image, bool) or not isinstance(t_image, (int, float))
                                 or not math.isfinite(t_image)):
@@ -524,8 +524,8 @@ def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, st
     """The answer to one stdin line: a command, or zero ``qdot`` with an ``"error"`` field.
 
     A line with a time ``"t"`` gets ``"t"`` and ``"valid_until"`` = t + dt back: the robot's
-    watchdog must not apply the command after that (see ``projkin.control.servo.Watchdog``). ``stamps``
-    (a ``projkin.control.servo.TimeStamps``) refuses implausible or out-of-order stamps and warns
+    watchdog must not apply the command after that (see ``projkin.control.safety.Watchdog``). ``stamps``
+    (a ``projkin.control.safety.TimeStamps``) refuses implausible or out-of-order stamps and warns
     (``"warning"`` field) about repeated ones. Whatever the line, the answer is a dict: the
     loop goes on.
     """
@@ -547,7 +547,7 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
     warning = None
     try:
         if stamps is None:
-            stamps = _module("projkin.control.servo").TimeStamps()
+            stamps = _module("projkin.control").TimeStamps()
         t, warning = stamps.check(t)
         if t_image is not None and t is None:
             t_image, warning = None, "t_image ignored: the line has no t to measure it against"
@@ -566,7 +566,7 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
             raise RuntimeError(f"servo produced an unusable qdot {qdot.tolist()}")
         cfg = servo.config
         # The cap last, on exactly what is sent, whatever the controller did.
-        qdot = _module("projkin.control.servo").safe_command(q, qdot, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
+        qdot = _module("projkin.control").safe_command(q, qdot, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": f"{where}: {_one_line(e)}"}
     except Exception as e:  # the loop must go on for the next line, and the robot must stop
@@ -595,7 +595,7 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
 def cmd_servo(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
     target_left, target_right = read_target(args.target, model.n_markers)
-    servo_module = _module("projkin.control.servo")
+    servo_module = _module("projkin.control")
     config = servo_config(servo_module, args, model.n_joints)
     try:
         servo = servo_module.Servo(model, target_left, target_right, config)

@@ -9,7 +9,8 @@ import numpy as np
 
 from projkin.estimation.calibration import calibrate
 from projkin.model import ProjectiveModel
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.scene import SimScene, make_scene
 from projkin.sim.trials import held_out_errors as trials_held_out_errors
 from projkin.sim.trials import make_trials

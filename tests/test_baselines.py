@@ -8,7 +8,8 @@ from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSCo
                                Miscalibration, Plant, ScenePlant, StereoCalibration, interaction_matrix,
                                run_loop)
 from projkin.baselines.common import adaptive_gain
-from projkin.control.servo import Servo, ServoCommand, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoCommand, ServoConfig
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted

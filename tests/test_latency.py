@@ -6,7 +6,8 @@ import pytest
 
 from projkin.baselines import run_loop
 from projkin.control.latency import MotionResponse
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from projkin.control.servo import ServoConfig
+from projkin.control.config import ServoConfig
 from projkin.sim.trials import random_configurations
 from sim_cases import CASES, fitted, run_servo
 

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from projkin.baselines import ScenePlant, run_loop
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted
 

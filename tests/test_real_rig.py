@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from projkin.images import MarkerSpec
-from projkin.control.servo import ServoConfig
+from projkin.control.config import ServoConfig
 from projkin.sim.render import camera_views, make_renderer
 from projkin.sim.scene import make_scene
 from test_images import true_model

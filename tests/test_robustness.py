@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from projkin.estimation.calibration import calibrate
-from projkin.control.servo import Servo, ServoConfig, Watchdog
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.safety import Watchdog
 from projkin.sim.faults import corrupt
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations

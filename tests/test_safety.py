@@ -22,7 +22,9 @@ import pytest
 
 from projkin import io as pio
 from projkin.geometry.kinematics import predict
-from projkin.control.servo import Servo, ServoConfig, TimeStamps, safe_command
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.safety import TimeStamps, safe_command
 from test_cli import projective_model  # a model with genuine projective rotations
 
 REPO = Path(__file__).resolve().parents[1]

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from projkin.geometry import kinematics
-from projkin.control.servo import Servo, ServoConfig, damped_pinv
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.law import damped_pinv
 from test_kinematics import random_model
 
 

@@ -6,7 +6,8 @@ import pytest
 
 from projkin.baselines.plant import rms_error
 from projkin.geometry.kinematics import predict
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.blur_plant import BlurPlant
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted

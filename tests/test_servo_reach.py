@@ -16,7 +16,9 @@ from test_servo import plant_model
 from projkin import io
 from projkin.geometry import kinematics
 from projkin.control.image_ik import nearest_solution
-from projkin.control.servo import Servo, ServoConfig, outside_images
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.targets import outside_images
 
 
 def test_a_target_outside_an_image_is_refused_naming_the_marker(tmp_path):

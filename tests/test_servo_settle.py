@@ -12,7 +12,8 @@ from projkin import io as pio
 from projkin.geometry import kinematics
 from projkin.baselines import ScenePlant
 from projkin.baselines.plant import rms_error
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted
 from test_cli import run

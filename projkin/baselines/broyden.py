@@ -22,7 +22,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.control.servo import ServoCommand, ServoConfig, damped_pinv, image_error, safe_command
+from projkin.control.config import ServoCommand, ServoConfig
+from projkin.control.law import damped_pinv, image_error
+from projkin.control.safety import safe_command
 
 from projkin.baselines.common import (
     adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
@@ -36,7 +38,7 @@ class BroydenConfig:
     """Settings of the Broyden servo.
 
     Attributes:
-        gain, lam, lam_0, lam_inf, lam_slope: gain schedule, as ``projkin.control.servo.ServoConfig``
+        gain, lam, lam_0, lam_inf, lam_slope: gain schedule, as ``projkin.control.config.ServoConfig``
             (adaptive on the RMS pixel error with projkin's λ₀, λ∞, λ'₀; projkin's own
             default "planned" needs its model's IK goal, which Broyden has not).
         dt: control period (s).
@@ -210,6 +212,6 @@ class BroydenUVS:
         J = self.jacobian[used].reshape(-1, n)
         J_pinv, cond = damped_pinv(J, cfg.damping_threshold)
         lam = cfg.gain_at(rms)
-        # Limits first, the speed cap last (projkin.control.servo.safe_command).
+        # Limits first, the speed cap last (projkin.control.safety.safe_command).
         qdot = safe_command(q, -lam * (J_pinv @ e[used].reshape(-1)), cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)

@@ -21,7 +21,8 @@ import numpy as np
 from projkin.geometry.kinematics import forward, operators_at
 from projkin.model import JointReport, ProjectiveModel
 from projkin.geometry.rotations import from_twist
-from projkin.control.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 
 from projkin.baselines.ibvs import Miscalibration, StereoCalibration, scene_calibration
 from projkin.baselines.kinematics import MetricKinematics

@@ -1,5 +1,5 @@
 """Pieces shared by the baseline servos: gain schedule, input checks (the speed cap and joint limits
-are `projkin.control.servo.safe_command`, shared with projkin's own servo)."""
+are `projkin.control.safety.safe_command`, shared with projkin's own servo)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ GAIN_MODES = ("adaptive", "constant")
 def stop_or_converged(n_visible: tuple[int, int], rms: float, n_joints: int, min_markers: int,
                       tol_px: float):
     """The zero command of a safe stop (too few usable markers) or of convergence, else None."""
-    from projkin.control.servo import ServoCommand  # the shared command type
+    from projkin.control.config import ServoCommand  # the shared command type
 
     zero = np.zeros(n_joints)
     if min(n_visible) < min_markers:

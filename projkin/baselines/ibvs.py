@@ -28,7 +28,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.control.servo import ServoCommand, damped_pinv, image_error, safe_command
+from projkin.control.config import ServoCommand
+from projkin.control.law import damped_pinv, image_error
+from projkin.control.safety import safe_command
 from projkin.geometry.stereo import triangulate
 
 from projkin.baselines.common import (
@@ -355,6 +357,6 @@ class CalibratedIBVS:
         J_pinv, cond = damped_pinv(J, cfg.damping_threshold)
         e1 = J_pinv @ e
         lam = cfg.gain_at(float(np.max(np.abs(e1 if cfg.gain_input == "visp" else e))))
-        # Limits first, the speed cap last (projkin.control.servo.safe_command).
+        # Limits first, the speed cap last (projkin.control.safety.safe_command).
         qdot = safe_command(q, -lam * e1, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)

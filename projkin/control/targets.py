@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.geometry.camera import lenses_of
 from projkin.control.image_ik import solve_image_ik_multistart
+from projkin.geometry.camera import lenses_of
 from projkin.geometry.kinematics import predict_images
-from projkin.model import ProjectiveModel
 from projkin.geometry.stereo import fundamental_from_cameras, sampson_distances
+from projkin.model import ProjectiveModel
 
 
 def epipolar_distances(model: ProjectiveModel, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -248,3 +248,44 @@ def target_to_json(left: np.ndarray, right: np.ndarray) -> dict:
                 for x in np.asarray(p, float)]
 
     return {"left": points(left), "right": points(right)}
+
+
+def outside_images(points: np.ndarray, image_size, margin: float = 0.0) -> np.ndarray:
+    """(2, M) bool: finite points (2, M, 2) outside their (width, height) image (pixel centres
+    from (0, 0) to (w - 1, h - 1), half a pixel of border allowed), or within margin px of it."""
+    w, h = image_size
+    p = np.asarray(points, dtype=float)
+    lo = margin - 0.5
+    with np.errstate(invalid="ignore"):
+        out = (p[..., 0] < lo) | (p[..., 0] > w - 1 - lo) | (p[..., 1] < lo) | (p[..., 1] > h - 1 - lo)
+    return out & np.isfinite(p).all(-1)
+
+
+def target_refusal(targets: np.ndarray, image_size, min_markers: int = 3, margin: float = 0.0) -> str | None:
+    """Why the cameras cannot see an image target, in words; None when they can.
+
+    The servo's own check (`Servo` refuses such targets): every target point inside its image
+    (`outside_images`, ``margin`` px from the border) and ``min_markers`` targets in each image.
+
+    Args:
+        targets: (2, M, 2) target pixels in the left and right images, NaN for no target.
+        image_size: (width, height).
+        min_markers: targets needed in each image.
+        margin: points closer than this (px) to an image border count as outside.
+    """
+    targets = np.asarray(targets, dtype=float)
+    if targets.ndim != 3 or targets.shape[0] != 2 or targets.shape[2] != 2:
+        raise ValueError(f"targets: expected shape (2, M, 2), got {targets.shape}")
+    out = outside_images(targets, image_size, margin)
+    if out.any():
+        c, m = (int(v[0]) for v in np.nonzero(out))
+        p = targets[c, m]
+        w, h = image_size
+        where = f"the {w}x{h} image" + (f" (or within {margin:g} px of its border)" if margin > 0 else "")
+        return (f"target_{('left', 'right')[c]}: marker {m} at ({p[0]:.1f}, {p[1]:.1f}) is outside {where}: "
+                f"that camera cannot see it ({int(out.sum())} target point(s) outside)")
+    n_tl, n_tr = (int(np.isfinite(t).all(-1).sum()) for t in targets)
+    if min(n_tl, n_tr) < min_markers:
+        return (f"targets: {n_tl} left and {n_tr} right marker targets; the servo needs at least "
+                f"{min_markers} in each image")
+    return None
