@@ -42,7 +42,8 @@ from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.estimation.calibration import calibrate
 from projkin.metric import align_similarity, report_markdown, self_calibrate
-from projkin.detection import DetectorConfig, detect_discs, detect_markers, local_threshold
+from projkin.vision.blobs import DetectorConfig, detect_markers, local_threshold
+from projkin.vision.discs import detect_discs
 from projkin.geometry.kinematics import markers_at
 from projkin.geometry.kinematics import predict_images  # lens included: windows land on the markers
 from projkin.control.servo import Servo

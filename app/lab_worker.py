@@ -89,7 +89,7 @@ def _encode(image: np.ndarray, quality: int) -> Encoded:
 
 
 def _capture(lab: _LabImages, capture_id, markers_world, arm_points, jitter_px, windows) -> np.ndarray:
-    from projkin.detection import detect_markers
+    from projkin.vision.blobs import detect_markers
 
     images = lab.render(capture_id, markers_world, arm_points, jitter_px)
     return np.stack([detect_markers(images[c], windows[c], lab.detector) for c in range(2)])

@@ -38,9 +38,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from projkin import images as pimages  # noqa: E402
+from projkin.vision import images as pimages  # noqa: E402
 from projkin import io as pio  # noqa: E402
-from projkin.detection import DetectorConfig, detect_discs, detect_tags, local_threshold  # noqa: E402
+from projkin.vision.blobs import DetectorConfig, local_threshold  # noqa: E402
+from projkin.vision.discs import detect_discs  # noqa: E402
+from projkin.vision.tags import detect_tags  # noqa: E402
 from projkin.sim.render import CameraEffects, camera_views, make_renderer  # noqa: E402
 from projkin.sim.render.realistic import MIN_DISC_PX, MIN_TAG_MODULE_PX, PlateLook, gl_available  # noqa: E402
 from projkin.sim.recording import ARUCO_TAGS, record_images  # noqa: E402

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from projkin import io as pio
-from projkin.images import MarkerFinder, MarkerSpec
+from projkin.vision.images import MarkerFinder, MarkerSpec
 from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
 from projkin.control.servo import Servo

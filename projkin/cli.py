@@ -778,8 +778,8 @@ def _float_list(text: str) -> list[float]:
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    images = _module("projkin.images")
-    detection = _module("projkin.detection")
+    images = _module("projkin.vision.images")
+    detection = _module("projkin.vision")
     n = args.n_markers
     if n < 1:
         raise CommandError(f"--n-markers: expected a positive integer, got {n}")
@@ -814,7 +814,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
 
 
 def cmd_trials_from_images(args: argparse.Namespace) -> int:
-    images = _module("projkin.images")
+    images = _module("projkin.vision.images")
     index = images.load_index(args.index)
     if args.output != "-":
         if _same_file(args.index, args.output):

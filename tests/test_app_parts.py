@@ -22,7 +22,7 @@ from app.render import (
     render_view,
     roi_around,
 )
-from projkin.detection import detect_markers
+from projkin.vision.blobs import detect_markers
 
 
 def camera(f=1000.0, size=(640, 480)):

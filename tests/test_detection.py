@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from projkin.detection import (
+from projkin.vision.blobs import (
     DetectorConfig,
     MarkerTracker,
     assign_blobs,
@@ -111,14 +111,10 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 
-from projkin.detection import (  # noqa: E402
-    conic_centre,
-    detect_discs,
-    detect_tags,
-    pole,
-    vanishing_line_from_discs,
-    vanishing_line_from_plane,
+from projkin.vision.discs import (  # noqa: E402
+    conic_centre, detect_discs, pole, vanishing_line_from_discs, vanishing_line_from_plane,
 )
+from projkin.vision.tags import detect_tags  # noqa: E402
 
 
 def _plate_view(distance: float, tilt_deg: float = 50.0):
@@ -285,7 +281,7 @@ def test_tag_centre_from_the_whole_pattern_under_perspective():
 
 def test_tag_refinement_rejects_a_pattern_that_does_not_match():
     """Aligning the wrong tag's pattern ends with a low correlation: rejected (None), not moved."""
-    from projkin.detection import refine_tag_corners
+    from projkin.vision.tags import refine_tag_corners
 
     H = np.array([[9.0, 0.5, 60.0], [-0.3, 8.5, 40.0], [0.001, 0.002, 1.0]])
     img = _warped_tag(3, H)
@@ -298,7 +294,7 @@ def test_tag_refinement_rejects_a_pattern_that_does_not_match():
 def test_local_threshold_ignores_a_window_whose_marker_is_hidden_by_a_gray_arm():
     """Three windows see a hidden marker (black plate and a gray arm across it), one a white disc:
     the threshold stays between black and white above the arm's gray, so the arm is no marker."""
-    from projkin.detection import local_threshold
+    from projkin.vision.blobs import local_threshold
 
     img = np.full((200, 400), 10, np.uint8)
     cv2.circle(img, (50, 100), 6, 240, -1)
@@ -312,7 +308,7 @@ def test_local_threshold_ignores_a_window_whose_marker_is_hidden_by_a_gray_arm()
 
 
 def test_background_median_from_the_histogram_is_numpys_median():
-    from projkin.detection import background_level
+    from projkin.vision.blobs import background_level
 
     rng = np.random.default_rng(5)
     for n in (1, 2, 7, 50, 2401):

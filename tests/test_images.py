@@ -1,4 +1,4 @@
-"""projkin.images and the ``detect`` / ``trials-from-images`` commands, on image folders the
+"""projkin.vision.images and the ``detect`` / ``trials-from-images`` commands, on image folders the
 simulator renders (discs and ArUco tags) and on the recorded ArUco folder; bad input of every kind
 gives exit 2 with one ``error:`` line naming the file, and nothing is overwritten."""
 
@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from projkin import images
+from projkin.vision import images
 from projkin import io as pio
 from projkin.model import ProjectiveModel
 from projkin.sim.scene import make_scene

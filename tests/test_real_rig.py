@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from projkin.images import MarkerSpec
+from projkin.vision.images import MarkerSpec
 from projkin.control.config import ServoConfig
 from projkin.sim.render import camera_views, make_renderer
 from projkin.sim.scene import make_scene

@@ -10,7 +10,9 @@ import sys
 import numpy as np
 import pytest
 
-from projkin.detection import DetectorConfig, detect_discs, detect_markers, detect_tags
+from projkin.vision.blobs import DetectorConfig, detect_markers
+from projkin.vision.discs import detect_discs
+from projkin.vision.tags import detect_tags
 from projkin.sim.render import CameraEffects, CameraView, FlatRenderer, camera_views, make_renderer
 from projkin.sim.render.effects import lens_map
 from projkin.sim.scene import make_scene

@@ -131,7 +131,9 @@ def detect(image: np.ndarray, predicted: np.ndarray, markers: str, window_px: fl
     """(M, 2) markers found in ``image (H, W)`` near ``predicted (M, 2)`` (NaN rows: not looked
     for): tags by id in the predictions' box, discs in windows; a detection farther than
     ``window_px`` from its prediction is rejected (NaN), as a tracker's gate."""
-    from projkin.detection import DetectorConfig, detect_discs, detect_tags, local_threshold
+    from projkin.vision.blobs import DetectorConfig, local_threshold
+    from projkin.vision.discs import detect_discs
+    from projkin.vision.tags import detect_tags
 
     predicted = np.asarray(predicted, float)
     out = np.full(predicted.shape, np.nan)
@@ -308,12 +310,12 @@ def camera_trials(scene: SimScene, camera: RealCamera, *, markers: str = "aruco"
                   notice=None):
     """Trial motions recorded through ``camera`` (sharp images, `camera.trial_jpeg_quality`) and
     detected, as a real rig's calibration: `projkin.sim.recording.record_images` then
-    `projkin.images.trials_from_images`.
+    `projkin.vision.images.trials_from_images`.
 
     Returns:
         ``(TrialData, true images (S, 2, M, 2))`` — the truth is pinhole (the recorder's).
     """
-    from projkin.images import load_index, trials_from_images
+    from projkin.vision.images import load_index, trials_from_images
     from projkin.sim.recording import record_images
     from projkin.sim.trials import trial_angles
 

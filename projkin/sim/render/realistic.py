@@ -206,7 +206,7 @@ def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
             out.append(f'<geom type="cylinder" pos="{p[0]:.9g} {p[1]:.9g} {p[2] + lift:.9g}" '
                        f'size="{look.disc_radius_m:.9g} {lift:.9g}" rgba="{_fmt(colors.disc_white)}" material="matte"/>')
         return "\n".join(out)
-    from projkin.detection import aruco_dictionary
+    from projkin.vision.tags import aruco_dictionary
 
     dictionary = aruco_dictionary(look.aruco_dictionary)
     n = dictionary.markerSize + 2
@@ -229,7 +229,7 @@ def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
 
 def aruco_modules(dictionary: str) -> int:
     """Modules across one tag of ``dictionary``, its black border included."""
-    from projkin.detection import aruco_dictionary
+    from projkin.vision.tags import aruco_dictionary
 
     return int(aruco_dictionary(dictionary).markerSize) + 2
 

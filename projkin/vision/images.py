@@ -16,7 +16,9 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from projkin import detection
+from projkin.vision.blobs import DetectorConfig, as_gray, assign_blobs, find_blobs, local_threshold
+from projkin.vision.discs import detect_discs
+from projkin.vision.tags import aruco_dictionary, detect_tags
 from projkin import io as pio
 from projkin.trials import TrialData
 
@@ -72,7 +74,7 @@ def _marker_spec(x: Any, w, n_markers: int) -> MarkerSpec:
         if not isinstance(name, str):
             raise w.key("aruco").error(f"expected a dictionary name such as \"DICT_4X4_50\", got {pio.show(name)}")
         try:
-            detection.aruco_dictionary(name)
+            aruco_dictionary(name)
         except ValueError as e:
             raise w.key("aruco").error(str(e)) from None
         ids = pio.as_list(pio.require(obj, "ids", w, "the tag id of each marker"), w.key("ids"), "a list of tag ids",
@@ -155,43 +157,43 @@ class MarkerFinder:
     """
 
     def __init__(self, spec: MarkerSpec, n_markers: int, camera: str,
-                 config: detection.DetectorConfig | None = None) -> None:
+                 config: DetectorConfig | None = None) -> None:
         self.spec = spec
         self.n_markers = n_markers
         self.config = config
         self.last = spec.seeds[camera].copy() if spec.kind == "blobs" else np.full((n_markers, 2), np.nan)
 
-    def _config(self, gray: np.ndarray, guess: np.ndarray) -> detection.DetectorConfig:
+    def _config(self, gray: np.ndarray, guess: np.ndarray) -> DetectorConfig:
         """The given config, else one whose threshold sits halfway between the discs' peak and
         the plate around them near the guesses (a lit floor or arm elsewhere in the image must not
         set it); Otsu's threshold of the whole image without guesses."""
         if self.config is not None:
             return self.config
-        level = detection.local_threshold(gray, guess)
+        level = local_threshold(gray, guess)
         if level is not None:
-            return detection.DetectorConfig(threshold=level)
+            return DetectorConfig(threshold=level)
         t, _ = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-        return detection.DetectorConfig(threshold=float(max(t, 40.0)))
+        return DetectorConfig(threshold=float(max(t, 40.0)))
 
     def find(self, image: np.ndarray, predicted: np.ndarray | None = None) -> np.ndarray:
         """(M, 2) marker positions in ``image``, NaN where lost."""
         if self.spec.kind == "aruco":
-            return detection.detect_tags(image, self.spec.dictionary, self.spec.ids)
-        gray = detection.as_gray(image)
+            return detect_tags(image, self.spec.dictionary, self.spec.ids)
+        gray = as_gray(image)
         guess = self.last.copy()
         if predicted is not None:
             predicted = np.asarray(predicted, float)
             ok = np.isfinite(predicted).all(axis=1)
             guess[ok] = predicted[ok]
         config = self._config(gray, guess)
-        blobs = _on_dark(gray, detection.find_blobs(gray, config), config.threshold)
+        blobs = _on_dark(gray, find_blobs(gray, config), config.threshold)
         # Spacing between markers bounds how far a match may be from its guess.
         g = guess[np.isfinite(guess).all(axis=1)]
         spacing = np.min([np.hypot(*(a - b)) for i, a in enumerate(g) for b in g[i + 1:]]) if len(g) > 1 else 50.0
         reach = max(0.45 * spacing, 4.0)
         moved = _plate_motion(blobs, guess, reach)
-        matched = detection.assign_blobs(blobs, moved, reach)
-        found = detection.detect_discs(gray, matched, config)
+        matched = assign_blobs(blobs, moved, reach)
+        found = detect_discs(gray, matched, config)
         ok = np.isfinite(found).all(axis=1)
         self.last[ok] = found[ok]
         return found
