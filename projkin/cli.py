@@ -25,6 +25,8 @@ import numpy as np
 
 from projkin import __version__, entry
 from projkin import io as pio
+from projkin.io import checks as io_checks
+from projkin.io import jsonfile
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
 
@@ -291,14 +293,14 @@ def _points_json(a: np.ndarray) -> list:
 def read_q_file(path: str, n_joints: int) -> np.ndarray:
     """(K, n) configurations from ``{"q": [[n numbers], ...]}``."""
     obj = pio.load_json(path, "q")
-    w = pio.Where(path)
+    w = io_checks.Where(path)
     if not isinstance(obj, dict):
-        raise ValueError(f'{path}: expected a JSON object {{"q": [[{n_joints} numbers], ...]}}, got {pio.show(obj)}')
+        raise ValueError(f'{path}: expected a JSON object {{"q": [[{n_joints} numbers], ...]}}, got {io_checks.show(obj)}')
     if "q" not in obj:
         raise w.key("q").error(f"missing (expected a list of configurations of {n_joints} joint angles)")
     qs = obj["q"]
     if not isinstance(qs, list):
-        raise w.key("q").error(f"expected a list of configurations, got {pio.show(qs)}")
+        raise w.key("q").error(f"expected a list of configurations, got {io_checks.show(qs)}")
     q = np.empty((len(qs), n_joints))
     for k, row in enumerate(qs):
         q[k] = pio.parse_joints(row, w.key("q").index(k), n_joints)
@@ -430,7 +432,7 @@ def cmd_check_target(args: argparse.Namespace) -> int:
 
 
 def _write_line(stream: TextIO, obj: Any) -> None:
-    stream.write(json.dumps(pio.plain(obj), allow_nan=False) + "\n")
+    stream.write(json.dumps(jsonfile.plain(obj), allow_nan=False) + "\n")
     stream.flush()
 
 
@@ -442,9 +444,9 @@ def read_target(path: str, n_markers: int) -> tuple[np.ndarray, np.ndarray]:
 def read_joint_limits(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
     """(lower (n,), upper (n,)) from ``{"lower": [n], "upper": [n]}`` (radians)."""
     obj = pio.load_json(path, "joint limits")
-    w = pio.Where(path)
+    w = io_checks.Where(path)
     if not isinstance(obj, dict):
-        raise w.error(f'expected {{"lower": [...], "upper": [...]}}, got {pio.show(obj)}')
+        raise w.error(f'expected {{"lower": [...], "upper": [...]}}, got {io_checks.show(obj)}')
     out = []
     for key in ("lower", "upper"):
         if key not in obj:
@@ -482,9 +484,9 @@ def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
 def read_posture(path: str, n_joints: int) -> np.ndarray:
     """(n,) preferred configuration from ``{"q": [n]}`` (a redundant arm's null-space goal)."""
     obj = pio.load_json(path, "posture")
-    w = pio.Where(path)
+    w = io_checks.Where(path)
     if not isinstance(obj, dict) or "q" not in obj:
-        raise w.error(f'expected {{"q": [{n_joints} joint readings]}}, got {pio.show(obj)}')
+        raise w.error(f'expected {{"q": [{n_joints} joint readings]}}, got {io_checks.show(obj)}')
     return pio.parse_joints(obj["q"], w.key("q"), n_joints)
 
 
@@ -495,9 +497,9 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
     if not text.strip():
         raise ValueError(f"{where}: empty line")
     obj = pio.loads(text, where)
-    w = pio.Where(where)
+    w = io_checks.Where(where)
     if not isinstance(obj, dict):
-        raise w.error(f'expected a JSON object {{"q": [...], "left": [...], "right": [...]}}, got {pio.show(obj)}')
+        raise w.error(f'expected a JSON object {{"q": [...], "left": [...], "right": [...]}}, got {io_checks.show(obj)}')
     out = []
     for key in ("q", "left", "right"):
         if key not in obj:
@@ -508,7 +510,7 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
     t_image = obj.get("t_image")
     if t_image is not None and (isinstance(t_image, bool) or not isinstance(t_image, (int, float))
                                 or not math.isfinite(t_image)):
-        raise w.key("t_image").error(f"expected a finite time in seconds, got {pio.show(t_image)}")
+        raise w.key("t_image").error(f"expected a finite time in seconds, got {io_checks.show(t_image)}")
     return (*out, obj.get("t"), t_image)
 
 

@@ -20,6 +20,7 @@ import pytest
 
 from projkin import cli
 from projkin import io as pio
+from projkin.io import jsonfile
 from projkin.model import JointReport, ProjectiveModel
 
 REPO = Path(__file__).resolve().parents[1]
@@ -476,7 +477,7 @@ def test_predict_reproduces_recorded_images(calibrated, tmp_path):
 
 
 def _line(t, s):
-    return json.dumps({"q": t.q[s].tolist(), "left": pio.plain(t.left[s]), "right": pio.plain(t.right[s])})
+    return json.dumps({"q": t.q[s].tolist(), "left": jsonfile.plain(t.left[s]), "right": jsonfile.plain(t.right[s])})
 
 
 @needs_recorded
@@ -487,8 +488,8 @@ def test_servo_json_lines(calibrated, tmp_path):
     # Samples 4, 13, 22, ... are all at reference_q (the middle of each trial), with their own noise.
     at_ref = [s for s in range(t.n_samples) if np.allclose(t.q[s], t.reference_q)]
     assert len(at_ref) >= 2
-    target = dump(tmp_path / "target.json", {"left": pio.plain(t.left[at_ref[0]]),
-                                             "right": pio.plain(t.right[at_ref[0]])})
+    target = dump(tmp_path / "target.json", {"left": jsonfile.plain(t.left[at_ref[0]]),
+                                             "right": jsonfile.plain(t.right[at_ref[0]])})
     far = int(np.flatnonzero(t.joint == 0)[0])  # joint 0 at reference - 0.6 rad
     lines = [_line(t, far), "}{ garbage", _line(t, at_ref[1])]
     # The default (no settle): the third line alone is within --tol-px, so converged, holding still
@@ -517,7 +518,7 @@ def test_servo_closed_loop_answers_each_line_at_once(calibrated, tmp_path):
     model = pio.load_model(model_path)
     t = pio.load_trials(RECORDED)
     tl, tr = predict(model, t.reference_q[None])
-    target = dump(tmp_path / "target.json", {"left": pio.plain(tl[0]), "right": pio.plain(tr[0])})
+    target = dump(tmp_path / "target.json", {"left": jsonfile.plain(tl[0]), "right": jsonfile.plain(tr[0])})
     dt = 0.1
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-m", "projkin", "servo", str(model_path), "--target", str(target),
@@ -528,7 +529,7 @@ def test_servo_closed_loop_answers_each_line_at_once(calibrated, tmp_path):
         converged, errors = False, []
         for _ in range(200):
             l, rr = predict(model, q[None])
-            proc.stdin.write(json.dumps({"q": q.tolist(), "left": pio.plain(l[0]), "right": pio.plain(rr[0])}) + "\n")
+            proc.stdin.write(json.dumps({"q": q.tolist(), "left": jsonfile.plain(l[0]), "right": jsonfile.plain(rr[0])}) + "\n")
             proc.stdin.flush()
             ready, _, _ = select.select([proc.stdout], [], [], 60)
             assert ready, "no answer within 60 s: the servo does not flush each line"
@@ -572,12 +573,12 @@ def test_servo_options_time_stamps_and_joint_limits(calibrated, tmp_path):
     assert r.returncode == 0, r.stderr
     t = pio.load_trials(RECORDED)
     at_ref = [s for s in range(t.n_samples) if np.allclose(t.q[s], t.reference_q)]
-    target = dump(tmp_path / "target.json", {"left": pio.plain(t.left[at_ref[0]]),
-                                             "right": pio.plain(t.right[at_ref[0]])})
+    target = dump(tmp_path / "target.json", {"left": jsonfile.plain(t.left[at_ref[0]]),
+                                             "right": jsonfile.plain(t.right[at_ref[0]])})
     far = int(np.flatnonzero(t.joint == 0)[0])  # joint 0 at reference - 0.6 rad
     q = t.q[far]
     limits = dump(tmp_path / "limits.json", {"lower": (q - 0.01).tolist(), "upper": (q + 0.01).tolist()})
-    line = json.dumps({"q": q.tolist(), "left": pio.plain(t.left[far]), "right": pio.plain(t.right[far]),
+    line = json.dumps({"q": q.tolist(), "left": jsonfile.plain(t.left[far]), "right": jsonfile.plain(t.right[far]),
                        "t": 12.5})
     for law in ("model", "jacobian"):
         res = run("servo", model, "--target", target, "--law", law, "--lam-0", "6", "--lam-inf", "2",

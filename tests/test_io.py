@@ -194,7 +194,7 @@ def test_interrupted_write_leaves_old_file(tmp_path, monkeypatch):
     def interrupted(src, dst):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pio.os, "replace", interrupted)
+    monkeypatch.setattr(os, "replace", interrupted)  # the os module io.output writes with
     with pytest.raises(KeyboardInterrupt):
         pio.save_model(random_model(), path)
     assert path.read_text() == "sentinel"

@@ -226,10 +226,11 @@ def parse_target(obj, name: str, n_markers: int) -> tuple[np.ndarray, np.ndarray
             3 markers with a target in both images.
     """
     from projkin import io as pio
+    from projkin.io.checks import Where, show
 
-    w = pio.Where(name)
+    w = Where(name)
     if not isinstance(obj, dict):
-        raise ValueError(f'{name}: expected a JSON object {{"left": [...], "right": [...]}}, got {pio.show(obj)}')
+        raise ValueError(f'{name}: expected a JSON object {{"left": [...], "right": [...]}}, got {show(obj)}')
     out = []
     for cam in ("left", "right"):
         if cam not in obj:

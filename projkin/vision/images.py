@@ -20,6 +20,7 @@ from projkin.vision.blobs import DetectorConfig, as_gray, assign_blobs, find_blo
 from projkin.vision.discs import detect_discs
 from projkin.vision.tags import aruco_dictionary, detect_tags
 from projkin import io as pio
+from projkin.io.checks import Where, as_list, as_object, check_format, integer, require, show
 from projkin.trials import TrialData
 
 FORMAT_IMAGES = "projkin-images/1"
@@ -68,24 +69,24 @@ _INDEX_KEYS = ("format", "n_markers", "markers", "reference_q", "samples")
 
 
 def _marker_spec(x: Any, w, n_markers: int) -> MarkerSpec:
-    obj = pio.as_object(x, w, 'an object {"aruco": DICT, "ids": [...]} or {"blobs": {"left": ..., "right": ...}}')
+    obj = as_object(x, w, 'an object {"aruco": DICT, "ids": [...]} or {"blobs": {"left": ..., "right": ...}}')
     if "aruco" in obj:
         name = obj["aruco"]
         if not isinstance(name, str):
-            raise w.key("aruco").error(f"expected a dictionary name such as \"DICT_4X4_50\", got {pio.show(name)}")
+            raise w.key("aruco").error(f"expected a dictionary name such as \"DICT_4X4_50\", got {show(name)}")
         try:
             aruco_dictionary(name)
         except ValueError as e:
             raise w.key("aruco").error(str(e)) from None
-        ids = pio.as_list(pio.require(obj, "ids", w, "the tag id of each marker"), w.key("ids"), "a list of tag ids",
+        ids = as_list(require(obj, "ids", w, "the tag id of each marker"), w.key("ids"), "a list of tag ids",
                         n_markers)
-        ids = [pio.integer(v, w.key("ids").index(i), 0, None, "a tag id") for i, v in enumerate(ids)]
+        ids = [integer(v, w.key("ids").index(i), 0, None, "a tag id") for i, v in enumerate(ids)]
         if len(set(ids)) != len(ids):
             raise w.key("ids").error(f"repeated tag id in {ids}")
         return MarkerSpec("aruco", dictionary=name, ids=ids)
     if "blobs" in obj:
-        b = pio.as_object(obj["blobs"], w.key("blobs"), 'an object {"left": [[u, v], ...], "right": [...]}')
-        seeds = {cam: pio.parse_points(pio.require(b, cam, w.key("blobs"), "marker positions in the first sample"),
+        b = as_object(obj["blobs"], w.key("blobs"), 'an object {"left": [[u, v], ...], "right": [...]}')
+        seeds = {cam: pio.parse_points(require(b, cam, w.key("blobs"), "marker positions in the first sample"),
                                        w.key("blobs").key(cam), n_markers) for cam in ("left", "right")}
         return MarkerSpec("blobs", seeds=seeds)
     raise w.error('expected "aruco" (with "ids") or "blobs"')
@@ -95,32 +96,32 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
     """Load and validate a ``projkin-images/1`` index; image paths are resolved, not yet read."""
     path = Path(path)
     obj = pio.load_json(path, "image index")
-    w = pio.Where(str(path))
-    obj = pio.check_format(obj, w, FORMAT_IMAGES)
-    n_markers = pio.integer(pio.require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
+    w = Where(str(path))
+    obj = check_format(obj, w, FORMAT_IMAGES)
+    n_markers = integer(require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
                              "a positive integer")
-    markers = _marker_spec(pio.require(obj, "markers", w, "how to find the markers"), w.key("markers"), n_markers)
-    raw = pio.as_list(pio.require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
+    markers = _marker_spec(require(obj, "markers", w, "how to find the markers"), w.key("markers"), n_markers)
+    raw = as_list(require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
     if not raw:
         raise w.key("samples").error("empty, expected at least one sample")
     samples: list[ImageSample] = []
     n_joints = None
     for s, sample in enumerate(raw):
         ws = w.key("samples").index(s)
-        sample = pio.as_object(sample, ws, 'a sample {"q": [...], "joint": i, "left": "...", "right": "..."}')
-        raw_q = pio.as_list(pio.require(sample, "q", ws, "joint readings"), ws.key("q"), "a list of joint angles")
+        sample = as_object(sample, ws, 'a sample {"q": [...], "joint": i, "left": "...", "right": "..."}')
+        raw_q = as_list(require(sample, "q", ws, "joint readings"), ws.key("q"), "a list of joint angles")
         if n_joints is None:
             n_joints = len(raw_q)
             if n_joints == 0:
                 raise ws.key("q").error("empty, expected at least one joint angle")
         q = pio.parse_joints(raw_q, ws.key("q"), n_joints)
-        j = pio.require(sample, "joint", ws, "a joint index or null")
-        joint = -1 if j is None else pio.integer(j, ws.key("joint"), 0, n_joints - 1, "a joint index or null")
+        j = require(sample, "joint", ws, "a joint index or null")
+        joint = -1 if j is None else integer(j, ws.key("joint"), 0, n_joints - 1, "a joint index or null")
         files = []
         for cam in ("left", "right"):
-            name = pio.require(sample, cam, ws, "an image path")
+            name = require(sample, cam, ws, "an image path")
             if not isinstance(name, str) or not name:
-                raise ws.key(cam).error(f"expected an image path relative to the index, got {pio.show(name)}")
+                raise ws.key(cam).error(f"expected an image path relative to the index, got {show(name)}")
             files.append(path.parent / name)
         samples.append(ImageSample(q=q, joint=joint, left=files[0], right=files[1]))
     reference_q = None
