@@ -2,7 +2,7 @@
 
 The library is pure numpy/scipy; only ``projkin.sim`` imports Pinocchio and nothing here imports
 Viser (the lab in ``app/`` does). Everything is imported on demand: ``import projkin`` loads no
-numpy, so the console script (``projkin.entry``) can install its signal handlers first.
+numpy, so the console script (``projkin.cli.entry``) can install its signal handlers first.
 """
 
 from __future__ import annotations

@@ -3,11 +3,12 @@
 import os
 import sys
 
-from projkin import entry
+from projkin.cli import entry
+from projkin.cli import signals
 
 if __name__ == "__main__":
     code = entry.main()
-    if entry.signal_received():
+    if signals.signal_received():
         # CPython under -m exits by SIGINT (-2, not 130) once a KeyboardInterrupt went through an
         # exec() of a string (scipy's imports do that): leave with our code, streams flushed.
         for stream in (sys.stdout, sys.stderr):

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from projkin import cli
+from projkin.cli import common as cli_common
 from projkin import io as pio
 from projkin.io import jsonfile
 from projkin.model import JointReport, ProjectiveModel
@@ -119,7 +120,7 @@ def test_help_and_version():
 
 def test_console_script_is_declared():
     scripts = {e.name: e.value for e in entry_points(group="console_scripts")}
-    assert scripts.get("projkin") == "projkin.entry:main"
+    assert scripts.get("projkin") == "projkin.cli.entry:main"
 
 
 @pytest.mark.parametrize("args, fragment", [
@@ -268,7 +269,7 @@ def test_progress_on_a_terminal_rewrites_one_line():
             return True
 
     stream = Tty()
-    p = cli.Progress(stream)
+    p = cli_common.Progress(stream)
     p("step 1/3 joints", 0.25)
     p("step 1/3 joints", float("nan"))  # a broken fraction never breaks the fit
     p("step 2/3 chain", 1.0)

@@ -77,7 +77,7 @@ def ids(paths):
 
 
 def test_sources_found():
-    assert (PROJKIN / "io.py") in LIBRARY and (PROJKIN / "cli.py") in CORE
+    assert (PROJKIN / "io" / "__init__.py") in LIBRARY and (PROJKIN / "cli" / "__init__.py") in CORE
     assert all((PROJKIN / "sim") not in p.parents for p in CORE)
 
 

@@ -253,7 +253,7 @@ def test_calibrate_into_a_fifo_a_symlink_and_stdout(tmp_path):
 
 
 def handlers_installed(pid: int) -> bool:
-    """Whether the process catches both SIGINT and SIGTERM (its first act, see projkin.entry)."""
+    """Whether the process catches both SIGINT and SIGTERM (its first act, see projkin.cli.entry)."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
     except OSError:
@@ -424,10 +424,10 @@ def test_fault_campaign_quick_subset_has_no_violations():
 def test_progress_says_a_long_stage_is_still_working():
     import io as stdio
 
-    from projkin import cli
+    from projkin.cli import common as cli_common
 
     stream = stdio.StringIO()
-    p = cli.Progress(stream)
+    p = cli_common.Progress(stream)
     p.HEARTBEAT_S = 0.05
     p._stop.set()  # restart the heartbeat with the short period
     p._thread.join(5)

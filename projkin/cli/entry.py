@@ -6,7 +6,8 @@ in a row — ends a run the same way: exit 130 (SIGINT) or 143 (SIGTERM), one ``
 stderr, no traceback, and no partial output file (regular files are written atomically with the
 signals held back, see ``projkin.io.write_output``).
 
-This module imports nothing but the standard library's ``os``, ``signal`` and ``sys``.
+This module imports nothing but the standard library's ``os``, ``signal`` and ``sys`` (and
+`signals`, which imports no more); the commands (`run`) are imported once the handlers are in.
 """
 
 from __future__ import annotations
@@ -15,58 +16,21 @@ import os
 import signal
 import sys
 
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
-EXIT_TERMINATED = 143  # 128 + SIGTERM
-_MESSAGES = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
-
-
-class Terminated(BaseException):
-    """SIGTERM, raised like KeyboardInterrupt so that ``finally`` blocks clean up."""
-
-
-class _State:
-    signum: int | None = None  # the first signal received
-    reported = False  # an ``error:`` line has been printed
-    done = False  # the run is over: later signals change nothing
-
-
-def signal_received() -> bool:
-    """Whether the last ``main()`` was ended by SIGINT or SIGTERM."""
-    return _State.signum is not None
-
-
-def signal_message() -> str:
-    """The error line's text for the signal received (``interrupted`` / ``terminated``)."""
-    return _MESSAGES.get(_State.signum, "interrupted")
-
-
-def exit_code(signum: int) -> int:
-    return EXIT_TERMINATED if signum == signal.SIGTERM else EXIT_INTERRUPTED
-
-
-def report_error(message: str) -> None:
-    """Print the run's one ``error:`` line on stderr (later calls print nothing)."""
-    if _State.reported:
-        return
-    _State.reported = True
-    line = "error: " + (" ".join(str(message).split()) or "unknown error") + "\n"
-    try:
-        sys.stderr.flush()
-        os.write(2, line.encode("utf-8", "replace"))  # unbuffered: also safe inside a handler
-    except (OSError, ValueError, AttributeError):
-        pass
+from projkin.cli.signals import (
+    EXIT_INTERRUPTED, EXIT_TERMINATED, MESSAGES, SignalState, Terminated, exit_code, report_error,
+)
 
 
 def _on_signal(signum, frame):
-    if _State.done:
+    if SignalState.done:
         return
-    if _State.signum is None:
+    if SignalState.signum is None:
         # The first: unwind (temporary files are removed on the way) to the one error line.
-        _State.signum = signum
+        SignalState.signum = signum
         raise KeyboardInterrupt() if signum == signal.SIGINT else Terminated()
     # A second while unwinding from the first: stop now, the same way.
-    report_error(_MESSAGES.get(_State.signum, "interrupted"))
-    os._exit(exit_code(_State.signum))
+    report_error(MESSAGES.get(SignalState.signum, "interrupted"))
+    os._exit(exit_code(SignalState.signum))
 
 
 def install() -> bool:
@@ -90,30 +54,30 @@ def _quiet_after_exit() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run ``projkin`` (``projkin.cli.main``) with the signal handling above; the exit code."""
-    _State.signum, _State.reported, _State.done = None, False, False
+    """Run ``projkin`` (``projkin.cli.run.main``) with the signal handling above; the exit code."""
+    SignalState.signum, SignalState.reported, SignalState.done = None, False, False
     installed = install()
     try:
         try:
-            from projkin import cli  # numpy and friends: interruptible from here on
+            from projkin.cli import run  # numpy and friends: interruptible from here on
 
-            code = cli.main(argv)
+            code = run.main(argv)
         except KeyboardInterrupt:
-            _State.signum = _State.signum or signal.SIGINT
+            SignalState.signum = SignalState.signum or signal.SIGINT
             code = EXIT_INTERRUPTED
         except Terminated:
-            _State.signum = _State.signum or signal.SIGTERM
+            SignalState.signum = SignalState.signum or signal.SIGTERM
             code = EXIT_TERMINATED
         except Exception as e:
             # A library can turn the signal's exception into another one (numpy's import makes
             # an ImportError of it); without a signal this is a broken installation.
-            if _State.signum is None:
+            if SignalState.signum is None:
                 report_error(f"internal: cannot start: {type(e).__name__}: {e}")
             code = 2
-        if _State.signum is not None:
+        if SignalState.signum is not None:
             # A signal caught anywhere (imports, the command, its error handling) sets the outcome.
-            report_error(_MESSAGES.get(_State.signum, "interrupted"))
-            code = exit_code(_State.signum)
+            report_error(MESSAGES.get(SignalState.signum, "interrupted"))
+            code = exit_code(SignalState.signum)
         try:
             sys.stdout.flush()
         except (OSError, ValueError):  # the reader went away: no complaint at exit either
@@ -123,10 +87,10 @@ def main(argv: list[str] | None = None) -> int:
                 pass
         return code
     except (KeyboardInterrupt, Terminated):  # the first signal arrived in the lines above
-        report_error(_MESSAGES.get(_State.signum, "interrupted"))
-        return exit_code(_State.signum or signal.SIGINT)
+        report_error(MESSAGES.get(SignalState.signum, "interrupted"))
+        return exit_code(SignalState.signum or signal.SIGINT)
     finally:
-        _State.done = True
+        SignalState.done = True
         if installed:
             _quiet_after_exit()
 

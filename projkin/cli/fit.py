@@ -1,0 +1,185 @@
+"""``projkin calibrate``, ``predict`` and ``plan`` (docs/interface.md): the fit of eq 26–29, its
+predictions (eq 10, 16) with their covariance (§11), and trial motions planned from a model."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import warnings
+
+import numpy as np
+
+from projkin import io as pio
+from projkin.cli.common import (
+    EXIT_OK,
+    CommandError,
+    Progress,
+    check_calibratable,
+    fmt_px,
+    info_stream,
+    module,
+    one_line,
+    points_json,
+    same_file,
+    write_line,
+    check_output,
+    model_uncertainty,
+    read_joint_limits,
+    read_q_file,
+)
+from projkin.model import ProjectiveModel
+from projkin.trials import TrialData
+
+
+def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical: list[str] | None = None) -> str:
+    """Short human-readable report of a fitted model (per-joint residuals, outliers, warnings)."""
+    lines = []
+    if t is not None:
+        lines.append(f"data: {t.n_samples} samples, {t.n_joints} joints, {t.n_markers} markers")
+    lines.append("joint  positions  rms fixed [px]  rms free [px]")
+    reports = {r.joint: r for r in m.joints}
+    for j in range(m.n_joints):
+        r = reports.get(j)
+        free = r.rms_free_px if r is not None else (m.per_joint_rms_px[j] if j < len(m.per_joint_rms_px) else None)
+        flag = "  rank deficient" if r is not None and r.rank_deficient else ""
+        lines.append(f"{j:5d}  {(r.n_positions if r is not None else '-'):>9}  "
+                     f"{fmt_px(r.rms_fixed_px if r is not None else None):>14}  {fmt_px(free):>13}{flag}")
+    obs = f" over {m.n_observations} observations" if m.n_observations else ""
+    lines.append(f"overall RMS: {fmt_px(m.residual_rms_px)} px{obs}")
+    lines.append(f"outliers: {m.n_outliers}")
+    if m.uncertainty is not None and t is not None:
+        lines.append(_typical_error_line(m, t))
+    if m.warnings:
+        lines.append(f"warnings ({len(m.warnings)}):")
+        lines += [f"  - {one_line(w)}" for w in m.warnings]
+    else:
+        lines.append("warnings: none")
+    if numerical:
+        lines.append(f"numerical warnings during the fit: {len(numerical)} (first: {one_line(numerical[0])})")
+    return "\n".join(lines)
+
+
+def _typical_error_line(m: ProjectiveModel, t: TrialData) -> str:
+    """The predicted held-out error at typical configurations (from the fit's covariance)."""
+    try:
+        e = module("projkin.estimation.uncertainty").typical_error(m, t)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        return f"predicted held-out error: not available ({one_line(str(exc))})"
+    return (f"predicted held-out error: median {fmt_px(e['median_px'])} px, RMS {fmt_px(e['rms_px'])} px "
+            f"(noise-free truth, random configurations within the trial motions' ranges; "
+            f"noise σ̂ = {fmt_px(e['sigma_px'])} px)")
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    trials = pio.load_trials(args.trials)
+    check_output(args.output, args.trials)  # fail before a long fit rather than after it
+    check_calibratable(trials, args.trials)
+
+    calibration = module("projkin.estimation.calibration")
+    progress = Progress(sys.stderr, enabled=not args.quiet)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            model = calibration.calibrate(trials, progress=progress, rigidity=args.rigidity,
+                                          distortion=getattr(args, "distortion", "auto"))
+        except np.linalg.LinAlgError as e:  # before ValueError: it is a subclass
+            raise CommandError(f"calibrate: {args.trials}: numerical failure: {e}") from None
+        except ValueError as e:
+            raise CommandError(f"calibrate: {args.trials}: {e}") from None
+        finally:
+            progress.close()
+    if not isinstance(model, ProjectiveModel):
+        raise CommandError(f"internal: calibrate returned a {type(model).__name__}, not a ProjectiveModel")
+    pio.save_model(model, args.output)
+    numerical = [str(w.message) for w in caught]
+    info = info_stream(args.output)
+    if info is sys.stdout:
+        print(f"model written to {args.output}", file=info)
+    print(calibration_report(model, trials, numerical), file=info, flush=True)
+    return EXIT_OK
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    model = pio.load_model(args.model)
+    q = read_q_file(args.q_file, model.n_joints)
+    if len(q):
+        kinematics = module("projkin.kinematics")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # NaN for markers behind a camera is a result, not news
+            left, right = kinematics.predict_images(model, q)  # as the cameras measure them
+        left, right = np.asarray(left, dtype=float), np.asarray(right, dtype=float)
+        shape = (len(q), model.n_markers, 2)
+        if left.shape != shape or right.shape != shape:
+            raise CommandError(f"internal: predict returned shapes {left.shape}, {right.shape}, expected {shape}")
+    else:
+        left = right = np.empty((0, model.n_markers, 2))
+    out = {"left": points_json(left), "right": points_json(right)}
+    if args.covariance:
+        out.update(prediction_covariance_json(model, q, left, right, args.model, args.trials))
+    write_line(sys.stdout, out)
+    return EXIT_OK
+
+
+def prediction_covariance_json(model: ProjectiveModel, q: np.ndarray, left: np.ndarray,
+                               right: np.ndarray, where: str, trials_path: str | None) -> dict:
+    """``{"left_cov", "right_cov"}``: (K, M) 2×2 covariances (px²), null where no prediction."""
+    u = model_uncertainty(model, where, trials_path)
+    uncertainty = module("projkin.estimation.uncertainty")
+    C = uncertainty.prediction_covariance(u, q) if len(q) else np.empty((0, 2, model.n_markers, 2, 2))
+    out = {}
+    for c, (name, uv) in enumerate((("left_cov", left), ("right_cov", right))):
+        out[name] = [[C[k, c, m].tolist() if np.isfinite(uv[k, m]).all() else None
+                      for m in range(model.n_markers)] for k in range(len(q))]
+    return out
+
+
+def plan_report(plan) -> str:
+    """Short human-readable summary of a trial plan."""
+    lines = ["joint  interval used [rad]           positions  (feasible interval)"]
+    for i in range(len(plan.reference_q)):
+        v = plan.q[plan.joint == i, i]
+        lo, hi = plan.intervals[i]
+        lines.append(f"{i:5d}  [{v.min():+.3f}, {v.max():+.3f}]  {v.size:>17}  ([{lo:+.3f}, {hi:+.3f}])")
+    uniform = getattr(plan, "uniform_predicted_rms_px", float("nan"))
+    gain = (plan.predicted_rms_px / uniform) ** 2 if uniform > 0 else float("nan")
+    lines.append(f"predicted held-out RMS of the next fit: {fmt_px(plan.predicted_rms_px)} px "
+                 f"({gain:.2f}x the variance of uniform spacing on the same intervals; "
+                 f"{getattr(plan, 'criterion', 'A')}-optimal design; the given model's own: "
+                 f"{fmt_px(getattr(plan, 'model_predicted_rms_px', float('nan')))} px)")
+    lines.append(f"total joint travel: {plan.travel:.2f} (from the reference, through every sample, and back)")
+    lines += [f"note: {one_line(n)}" for n in plan.notes]
+    return "\n".join(lines)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    for given in (args.model, args.joint_limits, args.trials):
+        if given is not None and args.output != "-" and same_file(given, args.output):
+            raise CommandError(f"{args.output}: is an input file; refusing to overwrite it")
+    model = pio.load_model(args.model)
+    lower, upper = read_joint_limits(args.joint_limits, model.n_joints)
+    if args.trials is not None or model.uncertainty is None:
+        model = dataclasses.replace(model, uncertainty=model_uncertainty(model, args.model, args.trials))
+    plan_module = module("projkin.estimation.plan")
+    config = plan_module.PlanConfig(positions=args.positions, margin_px=args.margin_px,
+                                    region_offset=args.region, criterion=args.criterion,
+                                    distortion=args.distortion)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            plan = plan_module.plan_trials(model, lower, upper, config)
+        except np.linalg.LinAlgError as e:
+            raise CommandError(f"plan: {args.model}: numerical failure: {e}") from None
+        except ValueError as e:
+            raise CommandError(f"plan: {args.model}: {e}") from None
+    text = pio.dumps(plan.to_json())
+    report = plan_report(plan)
+    if args.output == "-":
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        sys.stderr.write(report + "\n")
+    else:
+        pio.write_atomic(args.output, text)
+        print(f"plan written to {args.output}: {len(plan.q)} samples")
+        print(report)
+    return EXIT_OK
