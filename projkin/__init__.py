@@ -3,6 +3,22 @@
 The library is pure numpy/scipy; only ``projkin.sim`` imports Pinocchio and nothing here imports
 Viser (the lab in ``app/`` does). Everything is imported on demand: ``import projkin`` loads no
 numpy, so the console script (``projkin.cli.entry``) can install its signal handlers first.
+
+The folders follow the pipeline of docs/method.md, each ``__init__`` naming the equations it holds:
+
+- ``geometry``: the model's maths: the projective frame (eq 5), projective rotations and
+  translations (eq 11–15, §9), the forward kinematics (eq 10, 16), the motor–image Jacobian
+  (eq 19–24), the lens (§10).
+- ``estimation``: the model from trial motions (eq 26–29, §7), the lens test (§10), the model's
+  uncertainty and trial motions planned from it (§11).
+- ``metric``: the metric self-calibration (§6).
+- ``control``: the visual servo (eq 25, §5), image IK and targets (§4–5).
+- ``vision``: markers in images (§7.1) and recorded images.
+- ``io``: the files of docs/interface.md; ``cli``: the ``projkin`` command.
+- ``sim``: the simulator (Pinocchio); ``baselines``: the controllers projkin is compared with.
+
+The names most programs need are here (``__all__``); ``model``, ``trials`` and ``threads`` are the
+shared core.
 """
 
 from __future__ import annotations
@@ -16,15 +32,53 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+# The public API (docs/api.md), each name resolved from its module on first use.
 _LAZY = {
+    # the model and the trial data
     "FORMAT_MODEL": "projkin.model",
     "JointReport": "projkin.model",
     "ProjectiveModel": "projkin.model",
     "FORMAT_TRIALS": "projkin.trials",
     "TrialData": "projkin.trials",
+    # calibration from trial motions (eq 26-29)
+    "calibrate": "projkin.estimation.calibration",
+    "calibrate_pinhole": "projkin.estimation.calibration",
+    # predictions (eq 10, 16) and the motor-image Jacobian (eq 19-24)
+    "predict": "projkin.geometry.kinematics",
+    "predict_images": "projkin.geometry.kinematics",
+    "image_jacobian": "projkin.geometry.jacobian",
+    # the servo (eq 25)
+    "Servo": "projkin.control.servo",
+    "ServoConfig": "projkin.control.config",
+    "ServoCommand": "projkin.control.config",
+    "safe_command": "projkin.control.safety",
+    "check_target": "projkin.control.targets",
+    # trial motions planned from a model's uncertainty
+    "plan_trials": "projkin.estimation.plan",
+    "PlanConfig": "projkin.estimation.plan",
+    # metric self-calibration
+    "self_calibrate": "projkin.metric",
+    "MetricResult": "projkin.metric",
+    # markers in images
+    "DetectorConfig": "projkin.vision",
+    "detect_markers": "projkin.vision",
+    "detect_discs": "projkin.vision",
+    "detect_tags": "projkin.vision",
+    "MarkerTracker": "projkin.vision",
+    "trials_from_images": "projkin.vision.images",
+    # the files of docs/interface.md
+    "load_trials": "projkin.io",
+    "save_trials": "projkin.io",
+    "trials_from_json": "projkin.io",
+    "trials_to_json": "projkin.io",
+    "load_model": "projkin.io",
+    "save_model": "projkin.io",
+    "model_from_json": "projkin.io",
+    "model_to_json": "projkin.io",
+    "write_output": "projkin.io",
 }
 
-__all__ = ["FORMAT_MODEL", "FORMAT_TRIALS", "JointReport", "ProjectiveModel", "TrialData", "__version__"]
+__all__ = [*_LAZY, "__version__"]
 
 
 def _version() -> str:
