@@ -165,7 +165,7 @@ def test_a_7_joint_arm_servos_with_the_least_joint_motion(seed):
     assert path <= 1.15 * np.linalg.norm(q_goal - q0)
     # A preferred posture instead: the goal moves along the self-motion towards it.
     posture = q_goal + 0.5 * np.linalg.svd(
-        __import__("projkin.jacobian", fromlist=["x"]).image_jacobian(model, q_goal)[0].reshape(-1, 7))[2][-1]
+        __import__("projkin.geometry.jacobian", fromlist=["x"]).image_jacobian(model, q_goal)[0].reshape(-1, 7))[2][-1]
     servo = Servo(model, tl, tr, ServoConfig(tol_px=0.3, posture=posture))
     q = q0.copy()
     for _ in range(100):

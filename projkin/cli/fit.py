@@ -104,7 +104,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
     q = read_q_file(args.q_file, model.n_joints)
     if len(q):
-        kinematics = module("projkin.kinematics")
+        kinematics = module("projkin.geometry.kinematics")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # NaN for markers behind a camera is a result, not news
             left, right = kinematics.predict_images(model, q)  # as the cameras measure them

@@ -43,7 +43,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
             raise CommandError(f"{args.model}: has {model.n_markers} markers, but --n-markers is {n}")
         if len(args.q) != model.n_joints:
             raise CommandError(f"--q: expected {model.n_joints} joint values for {args.model}, got {len(args.q)}")
-        kinematics = module("projkin.kinematics")
+        kinematics = module("projkin.geometry.kinematics")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             pl, pr_ = kinematics.predict_images(model, np.asarray(args.q, float)[None])  # windows: measured
