@@ -119,7 +119,8 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
     lines = ["# The lens decision: test statistic against the cost of each choice", "",
              f"σ = {args.sigma} px; held-out median / p95 as ratios to the pinhole fit of the same rig without "
              f"distortion (≤ 1.05 on pinhole data and ≤ 1.5 with k1 = {K1[0]} are the targets); `auto` keeps the "
-             f"lens when the barrel statistic (λ ≤ 0) exceeds its χ̄² 1 % level (≈ {lens_test.barrel_threshold():.1f}) "
+             f"lens when the barrel statistic (λ ≤ 0) exceeds its χ̄² 1 % level "
+             f"(≈ {lens_test.barrel_threshold():.1f}) "
              f"or the two-sided statistic exceeds χ²(2) at 0.1 % ({lens_test.lens_threshold(0.001):.1f}); "
              f"two-sided: the earlier rule, χ²(2) at 1 % ({lens_test.lens_threshold():.1f}). "
              f"`python benchmarks/lens_decision.py{' --quick' if args.quick else ''}"

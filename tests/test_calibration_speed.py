@@ -1,4 +1,5 @@
-"""Step 1's adaptive initialisation and batched linear algebra (projkin.estimation.calibration, projective_rotation)."""
+"""Step 1's adaptive initialisation and batched linear algebra (projkin.estimation.joint_init,
+projkin.geometry.rotations)."""
 
 import numpy as np
 import pytest
@@ -39,7 +40,8 @@ def test_batched_candidate_errors_equal_the_step_1_problem(joint_data):
     obs[2, 0, 1] = np.nan  # a missing image stays missing
     cands = REV.candidates(pts, theta)
     err = joint_init.candidate_errors(np.array(cands), pts, theta, Q_i, obs, cams, REV)
-    ref = np.stack([joint_init.joint_problem(H, pts, theta, Q_i, obs, cams, REV)[0].observation_errors() for H in cands])
+    ref = np.stack([joint_init.joint_problem(H, pts, theta, Q_i, obs, cams, REV)[0].observation_errors()
+                    for H in cands])
     assert err.shape == ref.shape == (len(cands), 9, 2, 5)
     assert np.array_equal(np.isnan(err), np.isnan(ref))
     np.testing.assert_allclose(err, ref, atol=1e-9)
@@ -107,4 +109,5 @@ def test_adaptive_initialisation_matches_the_full_search_and_falls_back_on_a_bad
     assert len(solves) > 1, "the noise-level test should have sent a bad position to the subset search"
     prob_full, _, _ = joint_init.joint_init(pts[sub], bad, Q_i, obs[sub], cams, np.random.default_rng(0), 3.0,
                                       adaptive=False)
-    assert joint_init.trimmed_cost(prob.observation_errors()) <= joint_init.trimmed_cost(prob_full.observation_errors()) + 1e-12
+    assert joint_init.trimmed_cost(prob.observation_errors()) <= \
+        joint_init.trimmed_cost(prob_full.observation_errors()) + 1e-12

@@ -530,7 +530,8 @@ def test_servo_closed_loop_answers_each_line_at_once(calibrated, tmp_path):
         converged, errors = False, []
         for _ in range(200):
             l, rr = predict(model, q[None])
-            proc.stdin.write(json.dumps({"q": q.tolist(), "left": jsonfile.plain(l[0]), "right": jsonfile.plain(rr[0])}) + "\n")
+            proc.stdin.write(json.dumps({"q": q.tolist(), "left": jsonfile.plain(l[0]),
+                                         "right": jsonfile.plain(rr[0])}) + "\n")
             proc.stdin.flush()
             ready, _, _ = select.select([proc.stdout], [], [], 60)
             assert ready, "no answer within 60 s: the servo does not flush each line"

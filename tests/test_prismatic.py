@@ -34,7 +34,7 @@ def _slide(rng, G):
 
 
 # --------------------------------------------------------------------------------------------
-# projective_translation
+# projkin.geometry.translations
 
 
 def test_conjugated_slide_is_rank_one_nilpotent_with_plane_at_infinity_as_kernel():

@@ -5,6 +5,8 @@
 - No module of projkin/ uses another module's ``_private`` names.
 - No file of projkin/ over 650 lines, at most 8 modules directly in projkin/.
 - The sub-packages depend on each other only as the pipeline goes (``PACKAGE_LAYERS``).
+- Module paths written as strings (the CLI's lazy ``module("projkin.…")``, ``import_module``,
+  ``sys.modules`` keys) name modules that exist.
 - ``projkin.__all__`` resolves, lazily: ``import projkin`` (and the console script's modules) load
   no numpy, and ``projkin.cli.entry`` / ``projkin.cli.signals`` import only the standard library.
 """
@@ -15,7 +17,6 @@ import ast
 import importlib
 import subprocess
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 import pytest
@@ -321,7 +322,7 @@ def test_every_name_in_all_resolves():
 
 @pytest.mark.parametrize("module", ["projkin", "projkin.cli", "projkin.cli.entry"])
 def test_import_loads_no_numpy(module):
-    code = f"import sys, {module}\nassert 'numpy' not in sys.modules, sorted(m for m in sys.modules if 'numpy' in m)[:3]"
+    code = f"import sys, {module}\nassert 'numpy' not in sys.modules, [m for m in sys.modules if 'numpy' in m][:3]"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert r.returncode == 0, f"import {module} loads numpy:\n{r.stderr}"
 
@@ -344,3 +345,43 @@ def test_console_script_modules_import_only_the_standard_library(name, allowed):
 def test_the_package_layers_have_no_cycle():
     declared = {a: set(bs) for a, bs in PACKAGE_LAYERS.items() if a not in ("cli", "sim")}  # the top layers
     assert not strongly_connected(declared)
+
+
+IMPORTERS = {"import_module", "__import__", "module", "find_spec", "importorskip"}
+
+
+def module_path_strings(roots: list[Path], repo: Path = REPO) -> list[tuple[str, str]]:
+    """(where, name) of each string naming a projkin/app module in code: the first argument of
+    ``import_module``, ``__import__``, the CLI's ``module``, ``find_spec`` and ``importorskip``,
+    and the key of ``setitem(sys.modules, key, ...)``."""
+    out = []
+    for path in (p for r in roots for p in py_files(r)):
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            f = node.func
+            fname = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else ""
+            args = node.args
+            if fname == "setitem" and len(args) >= 2 and ast.unparse(args[0]) == "sys.modules":
+                arg = args[1]
+            elif fname in IMPORTERS and args:
+                arg = args[0]
+            else:
+                continue
+            if isinstance(arg, ast.Constant) and isinstance(arg.value, str) and \
+                    arg.value.split(".")[0] in ("projkin", "app"):
+                out.append((f"{path.relative_to(repo)}:{node.lineno}", arg.value))
+    return out
+
+
+def module_exists(name: str, repo: Path = REPO) -> bool:
+    path = repo.joinpath(*name.split("."))
+    return path.with_suffix(".py").is_file() or (path / "__init__.py").is_file()
+
+
+def test_module_paths_in_strings_exist():
+    strings = module_path_strings([REPO / d for d in ("projkin", "app", "tests", "benchmarks", "examples", "scripts")])
+    assert len(strings) > 20  # the CLI's lazy imports at least
+    missing = [f"{where}: {name}" for where, name in strings if not module_exists(name)]
+    assert not missing, "module paths in strings that name no module:\n" + "\n".join(missing)

@@ -15,7 +15,7 @@ from typing import Any, Callable, TextIO
 import numpy as np
 
 from projkin import io as pio
-from projkin.io import checks as io_checks
+from projkin.io.checks import Where, show
 from projkin.io import jsonfile
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
@@ -202,14 +202,14 @@ def points_json(a: np.ndarray) -> list:
 def read_q_file(path: str, n_joints: int) -> np.ndarray:
     """(K, n) configurations from ``{"q": [[n numbers], ...]}``."""
     obj = pio.load_json(path, "q")
-    w = io_checks.Where(path)
+    w = Where(path)
     if not isinstance(obj, dict):
-        raise ValueError(f'{path}: expected a JSON object {{"q": [[{n_joints} numbers], ...]}}, got {io_checks.show(obj)}')
+        raise ValueError(f'{path}: expected a JSON object {{"q": [[{n_joints} numbers], ...]}}, got {show(obj)}')
     if "q" not in obj:
         raise w.key("q").error(f"missing (expected a list of configurations of {n_joints} joint angles)")
     qs = obj["q"]
     if not isinstance(qs, list):
-        raise w.key("q").error(f"expected a list of configurations, got {io_checks.show(qs)}")
+        raise w.key("q").error(f"expected a list of configurations, got {show(qs)}")
     q = np.empty((len(qs), n_joints))
     for k, row in enumerate(qs):
         q[k] = pio.parse_joints(row, w.key("q").index(k), n_joints)
@@ -240,9 +240,9 @@ def write_line(stream: TextIO, obj: Any) -> None:
 def read_joint_limits(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
     """(lower (n,), upper (n,)) from ``{"lower": [n], "upper": [n]}`` (radians)."""
     obj = pio.load_json(path, "joint limits")
-    w = io_checks.Where(path)
+    w = Where(path)
     if not isinstance(obj, dict):
-        raise w.error(f'expected {{"lower": [...], "upper": [...]}}, got {io_checks.show(obj)}')
+        raise w.error(f'expected {{"lower": [...], "upper": [...]}}, got {show(obj)}')
     out = []
     for key in ("lower", "upper"):
         if key not in obj:

@@ -22,7 +22,7 @@ from projkin.cli.common import (
     write_line,
     read_joint_limits,
 )
-from projkin.io import checks as io_checks
+from projkin.io.checks import Where, show
 
 
 def cmd_check_target(args: argparse.Namespace) -> int:
@@ -72,9 +72,9 @@ def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
 def read_posture(path: str, n_joints: int) -> np.ndarray:
     """(n,) preferred configuration from ``{"q": [n]}`` (a redundant arm's null-space goal)."""
     obj = pio.load_json(path, "posture")
-    w = io_checks.Where(path)
+    w = Where(path)
     if not isinstance(obj, dict) or "q" not in obj:
-        raise w.error(f'expected {{"q": [{n_joints} joint readings]}}, got {io_checks.show(obj)}')
+        raise w.error(f'expected {{"q": [{n_joints} joint readings]}}, got {show(obj)}')
     return pio.parse_joints(obj["q"], w.key("q"), n_joints)
 
 
@@ -85,9 +85,9 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
     if not text.strip():
         raise ValueError(f"{where}: empty line")
     obj = pio.loads(text, where)
-    w = io_checks.Where(where)
+    w = Where(where)
     if not isinstance(obj, dict):
-        raise w.error(f'expected a JSON object {{"q": [...], "left": [...], "right": [...]}}, got {io_checks.show(obj)}')
+        raise w.error(f'expected a JSON object {{"q": [...], "left": [...], "right": [...]}}, got {show(obj)}')
     out = []
     for key in ("q", "left", "right"):
         if key not in obj:
@@ -98,7 +98,7 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
     t_image = obj.get("t_image")
     if t_image is not None and (isinstance(t_image, bool) or not isinstance(t_image, (int, float))
                                 or not math.isfinite(t_image)):
-        raise w.key("t_image").error(f"expected a finite time in seconds, got {io_checks.show(t_image)}")
+        raise w.key("t_image").error(f"expected a finite time in seconds, got {show(t_image)}")
     return (*out, obj.get("t"), t_image)
 
 

@@ -6,7 +6,7 @@ projective-to-metric homography of the rig, its operator Ĥ = a bᵀ is rank 1 a
 (bᵀ a = 0): ``a`` is the slide's point at infinity and ``b`` the plane at infinity itself. A marker
 moves on a straight line, linearly in the reading d: M(d) = M + d a (bᵀ M).
 
-This module mirrors `projective_rotation`: the exponential, a 6-dof local chart (conjugation
+This module mirrors `rotations`: the exponential, a 6-dof local chart (conjugation
 S Ĥ₀ S⁻¹, the same mechanism as the rotations' chart), the projection of an approximate matrix
 onto the manifold, linear initialisers from all positions of one trial motion (from the
 triangulated points and straight from the images), and a robust line test of each marker's images.
@@ -104,7 +104,7 @@ def chart_basis(H_hat0: np.ndarray) -> np.ndarray:
     """(6, 4, 4) basis E_k of a complement of the centraliser of Ĥ₀ (conjugation chart).
 
     Ĥ(δ) = S Ĥ₀ S⁻¹ with S = I + Σ δ_k E_k stays exactly rank 1 and nilpotent; the chart's
-    derivatives are those of `projective_rotation.chart_derivatives` (any conjugation chart).
+    derivatives are those of `rotations.chart_derivatives` (any conjugation chart).
     """
     H0 = check_operator(H_hat0, "H_hat0")
     L = np.kron(np.eye(4), H0.T) - np.kron(H0, np.eye(4))
