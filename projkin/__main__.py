@@ -3,8 +3,7 @@
 import os
 import sys
 
-from projkin.cli import entry
-from projkin.cli import signals
+from projkin.cli import entry, signals
 
 if __name__ == "__main__":
     code = entry.main()

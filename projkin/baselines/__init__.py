@@ -16,8 +16,7 @@ read through their attributes (no Pinocchio import here).
 
 from projkin.baselines.broyden import BroydenConfig, BroydenUVS
 from projkin.baselines.calibrated_ik import CalibratedIK, metric_projective_model
-from projkin.baselines.ibvs import (CalibratedIBVS, IBVSConfig, Miscalibration, StereoCalibration,
-                                    interaction_matrix)
+from projkin.baselines.ibvs import CalibratedIBVS, IBVSConfig, Miscalibration, StereoCalibration, interaction_matrix
 from projkin.baselines.kinematics import MetricKinematics
 from projkin.baselines.plant import LoopLog, Plant, ScenePlant, rms_error, run_loop
 

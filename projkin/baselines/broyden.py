@@ -22,13 +22,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from projkin.baselines.common import (
+    adaptive_gain,
+    check_gains,
+    check_limits,
+    check_measurement,
+    check_targets,
+    stop_or_converged,
+)
 from projkin.control.config import ServoCommand, ServoConfig
 from projkin.control.law import damped_pinv, image_error
 from projkin.control.safety import safe_command
-
-from projkin.baselines.common import (
-    adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
-)
 
 _DEFAULT = ServoConfig()
 

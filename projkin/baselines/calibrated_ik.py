@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from projkin.geometry.kinematics import forward, operators_at
-from projkin.model import JointReport, ProjectiveModel
-from projkin.geometry.rotations import from_twist
-from projkin.control.servo import Servo
-from projkin.control.config import ServoConfig
-
 from projkin.baselines.ibvs import Miscalibration, StereoCalibration, scene_calibration
 from projkin.baselines.kinematics import MetricKinematics
+from projkin.control.config import ServoConfig
+from projkin.control.servo import Servo
+from projkin.geometry.kinematics import forward, operators_at
+from projkin.geometry.rotations import from_twist
+from projkin.model import JointReport, ProjectiveModel
 
 
 def metric_projective_model(calibration: StereoCalibration, kinematics: MetricKinematics,

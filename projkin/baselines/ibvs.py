@@ -28,15 +28,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from projkin.baselines.common import (
+    adaptive_gain,
+    check_gains,
+    check_limits,
+    check_measurement,
+    check_targets,
+    stop_or_converged,
+)
+from projkin.baselines.kinematics import MetricKinematics, random_unit, rotation_about, skew
 from projkin.control.config import ServoCommand
 from projkin.control.law import damped_pinv, image_error
 from projkin.control.safety import safe_command
 from projkin.geometry.stereo import triangulate
-
-from projkin.baselines.common import (
-    adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets,
-)
-from projkin.baselines.kinematics import MetricKinematics, random_unit, rotation_about, skew
 
 DEPTH_MODES = ("current", "desired")
 GAIN_INPUTS = ("error", "visp")

@@ -15,8 +15,8 @@ from typing import Any, Callable, TextIO
 import numpy as np
 
 from projkin import io as pio
-from projkin.io.checks import Where, show
 from projkin.io import jsonfile
+from projkin.io.checks import Where, show
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
 

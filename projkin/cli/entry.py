@@ -17,7 +17,13 @@ import signal
 import sys
 
 from projkin.cli.signals import (
-    EXIT_INTERRUPTED, EXIT_TERMINATED, MESSAGES, SignalState, Terminated, exit_code, report_error,
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    MESSAGES,
+    SignalState,
+    Terminated,
+    exit_code,
+    report_error,
 )
 
 

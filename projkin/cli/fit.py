@@ -16,17 +16,17 @@ from projkin.cli.common import (
     CommandError,
     Progress,
     check_calibratable,
+    check_output,
     fmt_px,
     info_stream,
+    model_uncertainty,
     module,
     one_line,
     points_json,
-    same_file,
-    write_line,
-    check_output,
-    model_uncertainty,
     read_joint_limits,
     read_q_file,
+    same_file,
+    write_line,
 )
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData

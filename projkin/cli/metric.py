@@ -17,12 +17,12 @@ from projkin.cli.common import (
     CommandError,
     Progress,
     check_calibratable,
+    check_output,
     info_stream,
     load_matching_trials,
+    model_uncertainty,
     module,
     write_line,
-    check_output,
-    model_uncertainty,
 )
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData

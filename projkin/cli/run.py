@@ -16,7 +16,16 @@ import sys
 from projkin import __version__
 from projkin.cli import signals
 from projkin.cli.common import (
-    DEFAULT_DT, EXIT_ERROR, EXIT_OK, CommandError, Parser, float_list, int_list, non_negative, one_line, positive,
+    DEFAULT_DT,
+    EXIT_ERROR,
+    EXIT_OK,
+    CommandError,
+    Parser,
+    float_list,
+    int_list,
+    non_negative,
+    one_line,
+    positive,
 )
 from projkin.cli.fit import cmd_calibrate, cmd_plan, cmd_predict
 from projkin.cli.metric import cmd_metric, cmd_report

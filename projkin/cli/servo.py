@@ -13,14 +13,14 @@ import numpy as np
 
 from projkin import io as pio
 from projkin.cli.common import (
-    EXIT_OK,
     DEFAULT_DT,
+    EXIT_OK,
     MAX_LINE_BYTES,
     CommandError,
     module,
     one_line,
-    write_line,
     read_joint_limits,
+    write_line,
 )
 from projkin.io.checks import Where, show
 

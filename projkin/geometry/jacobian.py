@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from projkin.geometry.checks import check_q
 from projkin.geometry.joints import exponentials_of
 from projkin.geometry.kinematics import ChainConstants, chain_constants, joint_exponentials
-from projkin.geometry.checks import check_q
 from projkin.model import ProjectiveModel
 
 _EYE4 = np.eye(4)

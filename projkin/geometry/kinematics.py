@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from projkin.model import ProjectiveModel
-from projkin.geometry.joints import JointKind, exponentials, exponentials_of, kinds_of
 from projkin.geometry.checks import check_q
+from projkin.geometry.joints import JointKind, exponentials, exponentials_of, kinds_of
+from projkin.model import ProjectiveModel
 
 
 def _check_operators(operators: np.ndarray) -> np.ndarray:

@@ -18,8 +18,14 @@ import itertools
 
 import numpy as np
 
-from projkin.geometry.rotations import (check_operator, solve_normal, image_rows, null_vectors,
-                                  pair_normal_equations, solve_operator)
+from projkin.geometry.rotations import (
+    check_operator,
+    image_rows,
+    null_vectors,
+    pair_normal_equations,
+    solve_normal,
+    solve_operator,
+)
 
 CHART_DOF = 6  # a, b up to the scale they share, bᵀ a = 0: 4 + 4 - 1 - 1
 

@@ -18,7 +18,7 @@ are followed, FIFOs and devices written in place, ``-`` is stdout.
 The names below (``__all__``) are re-exported here.
 """
 
-from projkin.io.checks import MAX_ABS_ANGLE, MAX_ABS_PIXEL, JOINT_TYPES, parse_joint_types, parse_joints, parse_points
+from projkin.io.checks import JOINT_TYPES, MAX_ABS_ANGLE, MAX_ABS_PIXEL, parse_joint_types, parse_joints, parse_points
 from projkin.io.jsonfile import dumps, load_json, loads, parse_json_bytes
 from projkin.io.model_file import load_model, model_from_json, model_to_json, save_model
 from projkin.io.output import is_stdout, output_target, write_atomic, write_output

@@ -11,19 +11,19 @@ import numpy as np
 
 from projkin.io.checks import (
     Where,
-    parse_image_size,
-    matrix,
-    number,
-    number_or_null,
-    vector,
     as_list,
     as_object,
     check_format,
     integer,
+    matrix,
+    number,
+    number_or_null,
+    parse_image_size,
     parse_joint_types,
     parse_joints,
     require,
     show,
+    vector,
 )
 from projkin.io.jsonfile import dumps, load_json, plain
 from projkin.io.output import write_atomic

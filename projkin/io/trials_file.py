@@ -9,11 +9,11 @@ import numpy as np
 
 from projkin.io.checks import (
     Where,
-    parse_image_size,
     as_list,
     as_object,
     check_format,
     integer,
+    parse_image_size,
     parse_joint_types,
     parse_joints,
     parse_points,

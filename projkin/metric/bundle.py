@@ -15,10 +15,25 @@ from projkin.geometry.joints import PRISMATIC, infer_joint_types
 from projkin.geometry.kinematics import forward
 from projkin.metric.geometry import apply_similarity
 from projkin.metric.linalg import (
-    IU, SYM, SYM_W, camera_depths, exp_coefficients, perp_basis, skew, twist_matrices, unit, unskew, velocities,
+    IU,
+    SYM,
+    SYM_W,
+    camera_depths,
+    exp_coefficients,
+    perp_basis,
+    skew,
+    twist_matrices,
+    unit,
+    unskew,
+    velocities,
 )
 from projkin.metric.upgrade import (
-    absolute_conic, affine_frame, decompose_camera, plane_at_infinity, twist_axes, upgrade_from,
+    absolute_conic,
+    affine_frame,
+    decompose_camera,
+    plane_at_infinity,
+    twist_axes,
+    upgrade_from,
 )
 from projkin.trials import TrialData
 

@@ -76,8 +76,8 @@ from projkin.metric.geometry import (
     place_slides,
     pose_in,
 )
-from projkin.metric.upgrade import twist_axes
 from projkin.metric.linalg import unit
+from projkin.metric.upgrade import twist_axes
 from projkin.model import ProjectiveModel
 from projkin.threads import single_threaded
 from projkin.trials import TrialData

@@ -315,9 +315,9 @@ def camera_trials(scene: SimScene, camera: RealCamera, *, markers: str = "aruco"
     Returns:
         ``(TrialData, true images (S, 2, M, 2))`` — the truth is pinhole (the recorder's).
     """
-    from projkin.vision.images import load_index, trials_from_images
     from projkin.sim.recording import record_images
     from projkin.sim.trials import trial_angles
+    from projkin.vision.images import load_index, trials_from_images
 
     robot = scene.robot
     q, joint = trial_angles(robot.q_reference, robot.q_lower, robot.q_upper, span, n_positions)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from projkin.vision.blobs import DetectorConfig, connected_components, as_gray, background_level, detect_markers
+from projkin.vision.blobs import DetectorConfig, as_gray, background_level, connected_components, detect_markers
 
 # A disc seen obliquely images to a filled ellipse whose centroid is the ellipse's centre, which is
 # not the image of the disc's centre: the image of the centre is the pole of the plate's vanishing

@@ -16,12 +16,12 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from projkin.vision.blobs import DetectorConfig, as_gray, assign_blobs, find_blobs, local_threshold
-from projkin.vision.discs import detect_discs
-from projkin.vision.tags import aruco_dictionary, detect_tags
 from projkin import io as pio
 from projkin.io.checks import Where, as_list, as_object, check_format, integer, require, show
 from projkin.trials import TrialData
+from projkin.vision.blobs import DetectorConfig, as_gray, assign_blobs, find_blobs, local_threshold
+from projkin.vision.discs import detect_discs
+from projkin.vision.tags import aruco_dictionary, detect_tags
 
 FORMAT_IMAGES = "projkin-images/1"
 

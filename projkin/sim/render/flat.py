@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+
 @dataclass
 class CameraView:
     """A pinhole camera as the renderer needs it.
