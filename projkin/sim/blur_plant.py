@@ -5,66 +5,51 @@ shutter is open over the last ``exposure`` fraction of each period, so a blurred
 at the mean of its positions over the exposure (mid-exposure, behind the joint reading), and a
 marker whose image sweeps more than ``detect_max_px`` during the exposure is lost (a tag blurred
 past decoding). Commands act ``latency_periods`` late, each joint at most ``max_joint_speed``.
-It is the quick twin of the rendered `projkin.sim.real_camera` plant, with the interface of
-`projkin.baselines.ScenePlant` (``read``, ``command``, ``true_images``, ``q``) plus the reading's
-time ``t`` and its images' time ``t_image``.
+It is the quick twin of the rendered `projkin.sim.real_camera` plant: a `projkin.baselines.ScenePlant`
+(``read``, ``command``, ``true_images``, ``q``) with the reading's time ``t`` and its images' time
+``t_image``.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from projkin.baselines.plant import ScenePlant
+
 
 @dataclass
-class BlurPlant:
+class BlurPlant(ScenePlant):
     """Kinematic joints with command latency, cameras with motion blur, on a simulated scene.
 
-    Args:
-        scene: a `projkin.sim.scene.SimScene` (``robot``, ``observe``).
-        q: (n,) start configuration (at rest).
-        dt: control period (s).
-        sigma: image noise (px per coordinate).
+    Args (besides `ScenePlant`'s scene, q, dt, sigma, max_joint_speed, rng):
         exposure: fraction of each period the shutter is open, at its end (0: sharp, at the
             reading).
         detect_max_px: a marker whose image moves more than this during the exposure is lost;
             inf: never.
         latency_periods: periods between a command and its action.
-        max_joint_speed: per-joint speed clip (rad/s).
         sub_steps: positions averaged over the exposure.
-        rng: noise generator.
+        t: the clock (s) at the start.
     """
 
-    scene: object
-    q: np.ndarray
-    dt: float = 0.1
-    sigma: float = 0.1
     exposure: float = 0.3
     detect_max_px: float = 6.0
     latency_periods: int = 1
-    max_joint_speed: float = 1.0
     sub_steps: int = 8
-    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
     t: float = 0.0
 
     def __post_init__(self):
-        robot = self.scene.robot
-        self.q = np.array(robot.check_q(self.q), dtype=float)
+        super().__post_init__()
         if not 0.0 <= self.exposure <= 1.0:
             raise ValueError(f"exposure: must be a fraction of the period from 0 to 1, got {self.exposure!r}")
         if not self.detect_max_px > 0:
             raise ValueError(f"detect_max_px: must be positive, got {self.detect_max_px!r}")
         if int(self.latency_periods) != self.latency_periods or self.latency_periods < 0:
             raise ValueError(f"latency_periods: must be a non-negative integer, got {self.latency_periods!r}")
-        for name in ("dt", "max_joint_speed"):
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ValueError(f"{name}: must be a positive number, got {getattr(self, name)!r}")
         if int(self.sub_steps) != self.sub_steps or self.sub_steps < 2:
             raise ValueError(f"sub_steps: must be an integer >= 2, got {self.sub_steps!r}")
-        self._lo = np.asarray(robot.q_lower, dtype=float)
-        self._hi = np.asarray(robot.q_upper, dtype=float)
         self._pending: deque[np.ndarray] = deque(np.zeros(self.q.size) for _ in range(int(self.latency_periods)))
         self._q_start = self.q.copy()  # configuration at the start of the last period
         self.t_image = self.t
@@ -79,8 +64,7 @@ class BlurPlant:
         marker images exposed over its last ``exposure``, NaN where lost."""
         if self.exposure == 0.0:
             self.t_image = self.t
-            left, right = self.scene.observe(self.q, self.sigma, self.rng)
-            return self.q.copy(), left, right
+            return super().read()
         fractions = np.linspace(1.0 - self.exposure, 1.0, int(self.sub_steps))
         tracks = np.stack([np.stack(self.scene.observe(self._q_at(a))) for a in fractions])  # (k, 2, M, 2)
         mean = tracks.mean(axis=0)
@@ -93,17 +77,12 @@ class BlurPlant:
         self.t_image = self.t - 0.5 * self.exposure * self.dt
         return self.q.copy(), mean[0], mean[1]
 
-    def true_images(self) -> tuple[np.ndarray, np.ndarray]:
-        """Noise-free, sharp marker images at the current configuration (for scoring)."""
-        return self.scene.observe(self.q)
-
     def command(self, qdot) -> None:
         """Queue the command; the one due now moves the arm for one period."""
         qdot = np.asarray(qdot, dtype=float)
         if qdot.shape != self.q.shape or not np.isfinite(qdot).all():
             raise ValueError(f"qdot: expected {self.q.size} finite numbers, got shape {qdot.shape}")
         self._pending.append(qdot.copy())
-        v = np.clip(self._pending.popleft(), -self.max_joint_speed, self.max_joint_speed)
         self._q_start = self.q.copy()
-        self.q = np.clip(self.q + self.dt * v, self._lo, self._hi)
+        super().command(self._pending.popleft())
         self.t += self.dt
