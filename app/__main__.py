@@ -31,6 +31,9 @@ class Args:
     """Seed of the rig, marker plate, noise and targets."""
     sigma: float = 0.1
     """Marker position noise in the images, pixels."""
+    real_camera: bool = False
+    """See the arm through a real camera (Setup ▸ Real camera): lens, off-centre principal points,
+    sensor noise, vignetting; while servoing motion blur and commands one period late."""
     renderer: Literal["realistic", "flat"] = "realistic"
     """Camera images: realistic (MuJoCo: shaded arm, occlusion, blur, noise) or flat (discs on black)."""
     max_labs: int = 32
@@ -53,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from app.lab_state import LabSettings
 
-    settings = LabSettings(robot=args.robot, seed=args.seed, sigma_px=args.sigma)
+    settings = LabSettings(robot=args.robot, seed=args.seed, sigma_px=args.sigma, real_camera=args.real_camera)
 
     if args.headless:
         if args.out is None:
@@ -64,10 +67,17 @@ def main(argv: list[str] | None = None) -> int:
         report = run_headless(settings, args.out, renderer=args.renderer)
         servo = report["servo"]
         cal = report["calibration"] or {}
+        reach = (servo.get("periods_to_px") or {}).get("0.5")
+        camera = ""
+        if args.real_camera:
+            limit = (servo.get("camera") or {}).get("image_speed_px")
+            camera = (", real camera: image speed " + ("never limited" if limit is None else f"limited to {limit:.0f} px "
+                                                       "per period"))
         print(f"{args.robot}: residual {cal.get('residual_rms_px', float('nan')):.3f} px, "
               f"held-out {cal.get('held_out_median_px', float('nan')):.3f} px, "
               f"servo {'converged' if servo['converged'] else 'NOT converged'} in "
-              f"{servo['iterations']} iterations ({report['seconds']:.1f} s) -> {args.out}")
+              f"{servo['iterations']} iterations ({'–' if reach is None else reach} to 0.5 px{camera}; "
+              f"{report['seconds']:.1f} s) -> {args.out}")
         return 0 if servo["converged"] else 1
 
     from app.server import LabServer

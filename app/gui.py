@@ -36,7 +36,7 @@ from app.lab_state import (
     Phase,
 )
 from app.lab_worker import Encoded, RemoteImages
-from app.lessons import LESSONS, LessonLog, step_markdown
+from app.lessons import ALL_LESSONS, LessonLog, step_markdown
 from app.render import compose
 from projkin.servo import ServoConfig
 from app.overlays import OverlayBuilder, ViewOptions
@@ -138,6 +138,11 @@ class LabGui:
             self.sigma = gui.add_slider("Noise σ (px)", *LIMITS["sigma_px"], 0.05, s.sigma_px,
                                         hint="Marker position noise in the rendered images; "
                                              "applies to the next images")
+            self.real_camera = gui.add_checkbox(
+                "Real camera", s.real_camera,
+                hint="A real camera: lens, off-centre principal points, sensor noise, vignetting; "
+                     "while servoing motion blur over the last 30 % of each period and commands one "
+                     "period late. Applied by Reset (the trial images go through the same lens)")
             self.reset = gui.add_button("Reset", color="gray", icon=viser.Icon.REFRESH)
 
         with gui.add_folder("Trial motions"):
@@ -198,6 +203,7 @@ class LabGui:
             self.timeline = gui.add_slider("Timeline (servo period)", 0, 1, 1, 0, disabled=True,
                                            hint="Replay the last run: drag to a period")
             self.servo_why = gui.add_markdown("")
+            self.camera_md = gui.add_markdown("")  # the real camera's readout (Setup ▸ Real camera)
             gui.add_markdown(HELP_PLAYBACK)
             gui.add_markdown(HELP_SERVO)
         self.hand = TargetsGui(self)  # ghost plate, picks, workpiece, target files
@@ -222,8 +228,8 @@ class LabGui:
         with gui.add_folder("Lessons", expand_by_default=False):
             self.lesson_log = LessonLog()
             self.lesson = [0, 0, False]  # lesson, step, answer revealed
-            self.lesson_pick = gui.add_dropdown("Lesson", tuple(l.title for l in LESSONS),
-                                                initial_value=LESSONS[0].title)
+            self.lesson_pick = gui.add_dropdown("Lesson", tuple(l.title for l in ALL_LESSONS),
+                                                initial_value=ALL_LESSONS[0].title)
             self.lesson_md = gui.add_markdown("")
             self.lesson_reveal = gui.add_button("Reveal the answer", icon=viser.Icon.EYE,
                                                 hint="The answer measured in this lab")
@@ -238,6 +244,7 @@ class LabGui:
             # The status again, above the images: on a projector the control panel may be
             # scrolled away from its top.
             self.status_cameras = gui.add_markdown(self._status_md())
+            self.camera_md_cameras = gui.add_markdown("")
             self.img_left = gui.add_image(blank, label="Left camera", format="jpeg", jpeg_quality=80)
             self.img_right = gui.add_image(blank, label="Right camera", format="jpeg", jpeg_quality=80)
             gui.add_markdown("Green +: detected centroid · cyan ○: model prediction P H(q) M₀ · "
@@ -407,7 +414,7 @@ class LabGui:
 
         def lesson_cb(action):
             def cb(event) -> None:
-                names = [l.title for l in LESSONS]
+                names = [l.title for l in ALL_LESSONS]
                 k, step, _ = self.lesson
                 if action == "pick":
                     value = self.lesson_pick.value
@@ -418,7 +425,7 @@ class LabGui:
                 elif action == "reveal":
                     self.lesson[2] = True
                 else:
-                    n = len(LESSONS[k].steps)
+                    n = len(ALL_LESSONS[k].steps)
                     self.lesson = [k, min(max(step + (1 if action == "next" else -1), 0), n - 1), False]
                 lab.state.version += 1  # redraw (the loop renders the text)
             return cb
@@ -436,12 +443,14 @@ class LabGui:
         # Settings: each value a browser sends is checked against LIMITS (LabSettings.check)
         # before it is used; a refused value is reported and the widget set back.
         fields = [(self.robot, "robot", str), (self.seed, "seed", None), (self.sigma, "sigma_px", float),
+                  (self.real_camera, "real_camera", bool),
                   (self.auto_plan, "auto_plan", bool), (self.span, "span", float),
                   (self.steps, "n_steps", None), (self.method, "method", str), (self.gain, "gain", str),
                   (self.lam, "lam", float), (self.lam_0, "lam_0", float),
                   (self.playback, "playback", str)]
-        # Robot and seed only apply on Reset: their checked values wait here till then.
-        self._pending = {"robot": lab.state.settings.robot, "seed": lab.state.settings.seed}
+        # Robot, seed and the real camera only apply on Reset: their checked values wait here till then.
+        self._pending = {"robot": lab.state.settings.robot, "seed": lab.state.settings.seed,
+                         "real_camera": lab.state.settings.real_camera}
 
         def on_setting(event, handle, name: str, conv) -> None:
             current = self._pending[name] if name in self._pending else getattr(lab.state.settings, name)
@@ -497,7 +506,8 @@ class LabGui:
 
     def settings_from_widgets(self) -> LabSettings:
         """The settings Reset applies: the checked values (never a widget's raw value)."""
-        return replace(self.lab.state.settings, robot=self._pending["robot"], seed=self._pending["seed"])
+        return replace(self.lab.state.settings, robot=self._pending["robot"], seed=self._pending["seed"],
+                       real_camera=self._pending["real_camera"])
 
     # --- Update from state -------------------------------------------------------------------
 
@@ -595,6 +605,9 @@ class LabGui:
         st = lab.state
         self._set("status", self.status, "content", self._status_md())
         self._set("status_cameras", self.status_cameras, "content", self._status_md())
+        readout = lab.camera_readout()
+        self._set("camera_md", self.camera_md, "content", readout)
+        self._set("camera_md_cameras", self.camera_md_cameras, "content", readout)
         self._set("progress", self.progress, "value", float(round(st.progress, 1)))
         ph = st.phase
         why = self.disabled_reasons()
@@ -612,6 +625,8 @@ class LabGui:
         lines = [f"⚠ {self.refused}"] if self.refused else []
         waiting = [f"{label} {self._pending[k]}" for k, label in (("robot", "robot"), ("seed", "seed"))
                    if self._pending[k] != getattr(st.settings, k)]
+        if self._pending["real_camera"] != st.settings.real_camera:
+            waiting.append("real camera setting (" + ("on" if self._pending["real_camera"] else "off") + ")")
         if waiting:
             lines.append(f"*Reset* applies the new {' and '.join(waiting)}")
         for label in ("Fit model", "Random target", "Start servo"):
@@ -650,12 +665,12 @@ class LabGui:
         self.lesson_log.observe(lab)
         k, step, revealed = self.lesson
         self._set("lesson_md", self.lesson_md, "content",
-                  step_markdown(LESSONS[k], step, revealed, lab, self.lesson_log))
+                  step_markdown(ALL_LESSONS[k], step, revealed, lab, self.lesson_log))
         self._set("d_lprev", self.lesson_prev, "disabled", step == 0)
-        self._set("d_lnext", self.lesson_next, "disabled", step == len(LESSONS[k].steps) - 1)
+        self._set("d_lnext", self.lesson_next, "disabled", step == len(ALL_LESSONS[k].steps) - 1)
         self._set("h_lprev", self.lesson_prev, "hint", "Disabled: this is the first step" if step == 0 else None)
         self._set("h_lnext", self.lesson_next, "hint", "Disabled: this is the last step"
-                  if step == len(LESSONS[k].steps) - 1 else None)
+                  if step == len(ALL_LESSONS[k].steps) - 1 else None)
         if images is not None:
             for handle, image in zip((self.img_left, self.img_right), images):
                 if isinstance(image, Encoded):  # encoded in the lab's worker process: sent as they are

@@ -9,11 +9,13 @@ run and a browser session share every line of the pipeline.
 from __future__ import annotations
 
 import concurrent.futures
+import inspect
 import json
 import os
 import threading
 import time
-from dataclasses import replace
+from collections import deque
+from dataclasses import asdict, replace
 
 import cv2
 import numpy as np
@@ -36,7 +38,14 @@ from app.lab_state import (
 from app.lab_worker import RemoteController
 from app.planner import PlanningRun, fit_and_plan, fixed_plan, plan_trials, planned_plan, probe_plan
 from app.render_policy import LEVELS, REDUCED_SCALE, RenderPolicy
-from app.render import CameraView, RenderConfig, fundamental_from_cameras, render_view
+from app.render import (
+    CameraView,
+    RenderConfig,
+    fundamental_from_cameras,
+    lens_warp,
+    render_exposure_view,
+    render_view,
+)
 from app.target_tools import TargetTools
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
@@ -46,6 +55,8 @@ from projkin.detection import DetectorConfig, detect_discs, detect_markers, loca
 from projkin.kinematics import markers_at
 from projkin.kinematics import predict_images  # lens included: windows land on the markers
 from projkin.servo import Servo, ServoConfig, target_refusal
+from projkin.sim.real_camera import RealCamera
+from projkin.sim.real_camera import project as lens_project
 from projkin.sim.render import make_renderer
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import ground_truth
@@ -83,6 +94,21 @@ def _render_pair(renderer, q: np.ndarray, views) -> list[np.ndarray]:
     """Both views' images (the renderer makes its own GL context current, also when it frees
     buffers it outgrew)."""
     return [renderer.render(q, v, with_depth=False)[0] for v in views]
+
+
+def _render_exposure_pair(renderer, qs: np.ndarray, views) -> list[np.ndarray]:
+    """Both views' motion-blurred images: the renders at configurations ``qs (S, n)`` averaged."""
+    return [renderer.render_exposure(qs, v) for v in views]
+
+
+def takes_times(controller) -> bool:
+    """Whether ``controller.step`` takes the reading's and the images' times (``t``, ``t_image``:
+    `projkin.servo.Servo`; the baselines' step takes only (q, left, right))."""
+    try:
+        params = inspect.signature(controller.step).parameters
+    except (TypeError, ValueError):
+        return False
+    return "t" in params and "t_image" in params
 
 
 #: Uploaded trials are of this rig when its cameras see the markers within this of the file's
@@ -153,8 +179,13 @@ class Lab:
         """(Re)load robot, plate and rig for the current settings; back to idle."""
         s = self.state.settings
         self.rng = np.random.default_rng(s.seed)
+        # Setup ▸ Real camera: GitHub issue 28's camera (projkin.sim.real_camera), for every image
+        # of this lab, trials included; None: the ideal cameras.
+        self.camera: RealCamera | None = RealCamera() if s.real_camera else None
         # A random but sensible rig per seed: "two uncalibrated cameras" means any two.
         self.scene = make_scene(s.robot, np.random.default_rng(s.seed), random_rig=True)
+        if self.camera is not None:  # both principal points off centre (the world is the same)
+            self.scene = self.camera.scene(self.scene)
         self.robot = self.scene.robot
         rig = self.scene.rig
         self.views = (
@@ -169,6 +200,8 @@ class Lab:
         st.progress = 0.0
         st.status = f"Ready ({s.robot}, seed {s.seed}): press Run trial motions"
         self._servo = None
+        self._servo_times = False  # the servo's step takes t, t_image (projkin's Servo)
+        self._reset_plant()
         self._trial_rows: list[tuple[int, np.ndarray, np.ndarray]] = []
         self._planning: PlanningRun | None = None  # "Plan trial motions" under way
         self._trial_label = "Trial motions"
@@ -252,7 +285,8 @@ class Lab:
         if old is not None:
             on_gl_thread(old.close)
         # Its own noise generator: targets and plans (self.rng) stay those of the flat renderer.
-        self.renderer = on_gl_thread(make_renderer, self.scene, self.renderer_kind,
+        effects = None if self.camera is None else self.camera.effects()  # lens, noise, vignetting
+        self.renderer = on_gl_thread(make_renderer, self.scene, self.renderer_kind, effects=effects,
                                      rng=np.random.default_rng([self.state.settings.seed, 7]),
                                      notice=lambda m: self.notify(None, "Renderer", m),
                                      samples=self.render_samples, background_scale=self.render_background_scale)
@@ -296,12 +330,42 @@ class Lab:
             self._small_views = tuple(out)
         return self._small_views
 
-    def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None, step: bool = False) -> Frame:
+    def true_images(self, q: np.ndarray, lens: bool = False) -> np.ndarray:
+        """(2, M, 2) the simulator's noise-free marker images at q, NaN outside an image; with
+        ``lens``, through the real camera's lens (as its realistic images show them)."""
+        if lens and self.camera is not None:
+            return lens_project(self.scene, np.asarray(q, float), self.camera.k1, self.camera.k2)
+        return self.scene.rig.project(self.scene.markers_world(np.asarray(q, float)))
+
+    def _flat_exposure(self, q: np.ndarray, exposure: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The real camera's flat images' input: per camera and sub-frame (the reading alone when
+        the image is sharp), the markers (2, S, M, 3) and the arm's polyline (2, S, K, 3) moved
+        to where the pinhole flat renderer draws them through the lens (`app.render.lens_warp`)."""
+        qs = np.asarray(q, float)[None] if exposure is None else np.asarray(exposure, float)
+        X = np.stack([self.scene.markers_world(qk) for qk in qs])
+        arm = np.stack([self.arm_polyline(qk) for qk in qs])
+        k1, k2 = self.camera.k1, self.camera.k2
+        return (np.stack([lens_warp(v, X, k1, k2) for v in self.views]),
+                np.stack([lens_warp(v, arm, k1, k2) for v in self.views]))
+
+    def _flat_config(self) -> RenderConfig:
+        """The flat images' look: the real camera's sensor noise when it is on."""
+        if self.camera is None:
+            return self.render_config
+        return replace(self.render_config, sensor_noise=self.camera.noise)
+
+    def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None, step: bool = False,
+                exposure: np.ndarray | None = None, times: tuple = ()) -> Frame:
         """Render both cameras at q and detect the markers.
 
         With ``step``, a servo controller running in the same worker process as the flat images
         steps there on this capture's detections (one round trip per servo period): its command
-        is left in ``self._captured_cmd`` (None when it did not step there).
+        is left in ``self._captured_cmd`` (None when it did not step there); ``times``
+        (``(t, t_image)`` or ``()``) go to its step.
+
+        ``exposure`` (S, n): the configurations the arm passed through while the shutter was
+        open (the real camera in motion); the images are their renders averaged (motion blur),
+        the joint reading is still ``q``.
 
         Search windows are centred on ``windows`` when given, else on the model's prediction
         once a model exists (docs/method.md §7), else on the simulator's projection. The last stands in
@@ -315,18 +379,30 @@ class Lab:
         policy = self._policy()
         level = policy.level if policy is not None else 0
         realistic = self.renderer.name == "realistic" and LEVELS[level] != "flat"
+        lens = self.camera is not None  # the images show the real camera's lens (both renderers)
+        blurred = exposure is not None and len(exposure) > 1
         t0 = time.perf_counter()
         if realistic:
             views = self.views if level == 0 else self._reduced_views()
-            images = on_gl_thread(_render_pair, self.renderer, q, views)
+            if blurred:
+                images = on_gl_thread(_render_exposure_pair, self.renderer, np.asarray(exposure, float), views)
+            else:
+                images = on_gl_thread(_render_pair, self.renderer, q, views)
             if level:  # back to the cameras' size: detector and overlays work in their pixels
                 W, H = self.image_size
                 images = [cv2.resize(im, (W, H), interpolation=cv2.INTER_LINEAR) for im in images]
             images = np.stack(images)
+        elif self.worker is None and self.camera is not None:
+            Xs, arms = self._flat_exposure(q, exposure)
+            images = np.stack([
+                render_exposure_view(v, Xs[c], arms[c], config=self._flat_config(),
+                                     jitter_px=self.state.settings.sigma_px, rng=self.rng)
+                for c, v in enumerate(self.views)
+            ])
         elif self.worker is None:
             arm = self.arm_polyline(q)
             images = np.stack([
-                render_view(v, X, arm_points_world=arm, config=self.render_config,
+                render_view(v, X, arm_points_world=arm, config=self._flat_config(),
                             jitter_px=self.state.settings.sigma_px, rng=self.rng)
                 for v in self.views
             ])
@@ -339,15 +415,19 @@ class Lab:
         if windows is None:
             windows = predictions
             if not np.isfinite(windows).all():
-                windows = np.where(np.isfinite(windows), windows, self.scene.rig.project(X))
+                windows = np.where(np.isfinite(windows), windows, self.true_images(q, lens))
         if not realistic and self.worker is not None:
             # Flat images drawn and searched in a worker process (app.lab_worker): they stay
             # there, for the display images (Frame.images copies them out when read).
             remote = step and isinstance(self._servo, RemoteController) and self._servo.worker is self.worker
+            if self.camera is not None:  # per camera, through the lens; the sub-frames averaged there
+                Xw, arm = self._flat_exposure(q, exposure)
+            else:
+                Xw, arm = X, self.arm_polyline(q)
             detections, images, self._captured_cmd = self.worker.capture(
-                self.views, self.render_config, self.detector, self.state.settings.seed, X,
-                self.arm_polyline(q), self.state.settings.sigma_px, np.asarray(windows, float),
-                step_q=q if remote else None)
+                self.views, self._flat_config(), self.detector, self.state.settings.seed, Xw,
+                arm, self.state.settings.sigma_px, np.asarray(windows, float),
+                step_q=q if remote else None, step_times=times)
             return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions,
                          markers_world=X)
         if realistic:  # shaded discs: perspective-corrected centres (one plate, docs/method.md §7)
@@ -848,6 +928,7 @@ class Lab:
             warnings=list(model.warnings),
             seconds=seconds,
             aligned=st.T_world_proj is not None,
+            lens=getattr(model, "distortion", None) is not None,
         )
         st.F = fundamental_from_cameras(model.P_left, model.P_right)
         st.progress = 100.0
@@ -949,11 +1030,13 @@ class Lab:
         if method is None:
             self._race_queue = []  # a single run ends any race
         self._servo = self._make_controller(s, st.targets[0], st.targets[1])
+        self._servo_times = self.camera is not None and takes_times(self._servo)
         if self.worker is not None:  # it steps in the lab's worker process (app.lab_worker)
             self._servo = self.worker.controller(self._servo)
         if st.start_q is None or method is None or method == SERVO_METHODS[0]:
             st.start_q = st.q.copy()
-        st.log = ServoLog(method=s.method)
+        self._reset_plant()  # the arm at rest where the run starts, no command in flight
+        st.log = ServoLog(method=s.method, real_camera=self.camera is not None)
         st.view_index = None
         st.phase = Phase.SERVOING
         st.status = f"Servoing ({s.method})…"
@@ -1088,22 +1171,72 @@ class Lab:
         return BroydenUVS(self.robot.n_joints, target_left, target_right,
                           BroydenConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=cfg.lam_inf, **common))
 
+    # --- The plant: the arm's joint controller, seen through the cameras ----------------------
+
+    def _reset_plant(self) -> None:
+        """The arm at rest at the current configuration, no command in flight, the clock at 0."""
+        n = self.robot.n_joints
+        latency = 0 if self.camera is None else self.camera.latency_periods
+        self._in_flight: deque = deque(np.zeros(n) for _ in range(latency))
+        self._motion = (self.state.q.copy(), np.zeros(n))  # the last period's start and velocity
+        self._servo_clock = 0.0  # the joint reading's time (s)
+
+    def _exposure(self) -> np.ndarray | None:
+        """(S, n) configurations the arm passed through while the real camera's shutter was open
+        (the end of the last period's motion), or None: a sharp image at the reading."""
+        if self.camera is None:
+            return None
+        q0, v = self._motion
+        if not np.any(v):
+            return None
+        offsets = self.camera.exposure_offsets(self.state.settings.dt)
+        return np.clip(q0 + offsets[:, None] * v, self.robot.q_lower, self.robot.q_upper)
+
+    def image_times(self) -> tuple[float, float] | tuple[()]:
+        """``(t, t_image)`` of this period for the servo: the joint reading's time and the images'
+        (mid-exposure); ``()`` without the real camera or for a servo whose step takes no times."""
+        if self.camera is None or not self._servo_times:
+            return ()
+        dt = self.state.settings.dt
+        t = self._servo_clock
+        return t, t - dt + float(self.camera.exposure_offsets(dt).mean())
+
+    def _integrate(self, qdot: np.ndarray) -> None:
+        """One servo period of the robot's joint controller: the velocity command integrated
+        (the real camera's: the command of ``latency_periods`` periods ago)."""
+        st, dt = self.state, self.state.settings.dt
+        if self.camera is None:
+            st.q = np.clip(st.q + qdot * dt, self.robot.q_lower, self.robot.q_upper)
+            return
+        self._in_flight.append(np.array(qdot, float))
+        v = self._in_flight.popleft()
+        self._motion = (st.q.copy(), v)
+        st.q = np.clip(st.q + v * dt, self.robot.q_lower, self.robot.q_upper)
+        self._servo_clock += dt
+
     def _servo_step(self) -> None:
         st = self.state
         s = st.settings
         self._captured_cmd = None
-        frame = self.capture(st.q, step=True)
+        times = self.image_times()
+        frame = self.capture(st.q, step=True, exposure=self._exposure(), times=times)
         st.frame = frame
         cmd = self._captured_cmd  # stepped in the worker with the capture, else here
         if cmd is None:
-            cmd = self._servo.step(st.q, frame.detections[0], frame.detections[1])
+            cmd = self._servo.step(st.q, frame.detections[0], frame.detections[1],
+                                   **dict(zip(("t", "t_image"), times)))
         qdot = np.asarray(cmd.qdot, float)
+        truth = self.true_images(st.q, lens=True)
+        lost = int((np.isfinite(truth).all(-1) & ~np.isfinite(frame.detections).all(-1)).sum())
         st.log.error_px.append(float(cmd.error_px))
         st.log.cond.append(float(cmd.cond))
         st.log.q.append(st.q.copy())
         st.log.qdot.append(qdot.copy())
         st.log.reason.append(str(cmd.reason))
         st.log.detections.append(frame.detections.copy())
+        st.log.lost.append(lost)
+        st.log.bridged.append(int(getattr(cmd, "bridged", 0)))
+        st.log.image_speed_px.append(float(getattr(cmd, "image_speed_px", float("inf"))))
         it = st.log.iterations
         if cmd.converged:
             st.log.converged = True
@@ -1129,11 +1262,35 @@ class Lab:
             self._servo_ended()
             return
         # Integrate the velocity command over one servo period (the robot's joint controller).
-        st.q = np.clip(st.q + qdot * s.dt, self.robot.q_lower, self.robot.q_upper)
+        self._integrate(qdot)
         st.status = f"Servoing: iteration {it}, image error {cmd.error_px:.2f} px, cond(J) {cmd.cond:.0f}"
         if str(cmd.reason).startswith("settling"):
             st.status += f", {cmd.reason}"
+        if self.camera is not None:
+            st.status += "; camera: " + camera_period(st.log, it - 1)
         self._changed()
+
+    def camera_readout(self) -> str:
+        """Markdown: what the real camera does and did to the servo (the period on screen and
+        the run so far); "" without the real camera."""
+        cam = self.camera
+        if cam is None:
+            return ""
+        dt = self.state.settings.dt
+        lag_ms = 1e3 * (dt - float(cam.exposure_offsets(dt).mean()))
+        du, dv = cam.principal_offset
+        text = (f"**Real camera** — lens k1 {cam.k1:g}, k2 {cam.k2:g}, principal points ({du:+g}, {dv:+g}) px "
+                f"off centre, sensor noise σ {cam.noise:g}, vignetting {100 * cam.vignetting:.0f} %. Servo images "
+                f"exposed over the last {100 * cam.exposure:.0f} % of each period (motion blur; stamped "
+                f"mid-exposure, {lag_ms:.0f} ms before the joint reading); commands act {cam.latency_periods} "
+                f"period{'s' if cam.latency_periods != 1 else ''} late.")
+        log = self.state.log
+        if log.iterations and len(log.lost) == log.iterations:
+            k = log.iterations - 1 if self.state.view_index is None else min(self.state.view_index, log.iterations - 1)
+            run = camera_summary(log)
+            text += (f"\n\nPeriod {k + 1}: {camera_period(log, k)}. Run so far: {run['markers_lost']} marker(s) "
+                     f"lost in {run['periods_with_losses']} period(s), {run['bridged']} bridged by the model.")
+        return text
 
     # --- Results out -------------------------------------------------------------------------
 
@@ -1161,6 +1318,8 @@ class Lab:
             "robot": st.settings.robot,
             "seed": st.settings.seed,
             "sigma_px": st.settings.sigma_px,
+            "real_camera": self.camera is not None,
+            "camera": None if self.camera is None else asdict(self.camera),
             "calibration": None if fit is None else {
                 "residual_rms_px": fit.residual_rms_px,
                 "held_out_median_px": fit.held_out_median_px,
@@ -1172,11 +1331,14 @@ class Lab:
                     for j, n, f, r in fit.per_joint
                 ],
                 "warnings": fit.warnings,
+                "lens": fit.lens,
             },
             "servo": {
                 "converged": st.phase == Phase.CONVERGED,
                 "iterations": st.log.iterations,
                 "final_error_px": st.log.error_px[-1] if st.log.error_px else None,
+                "periods_to_px": {f"{t:g}": periods_to(st.log, t) for t in RACE_THRESHOLDS_PX},
+                "camera": camera_summary(st.log),
                 "method": st.settings.method,
                 "gain": st.settings.gain,
                 "lam": st.settings.lam,
@@ -1280,3 +1442,62 @@ def race_summary(race: dict) -> str:
         p = r["periods_to_px"][f"{RACE_THRESHOLDS_PX[0]:g}"]
         parts.append(f"{r['method']} {'–' if p is None else p}")
     return f"Race from one start, periods to {RACE_THRESHOLDS_PX[0]:g} px: " + ", ".join(parts) + "."
+
+
+def camera_period(log: ServoLog, k: int) -> str:
+    """What the camera did to servo period ``k`` (0-based), in words: markers lost, bridged,
+    and the image-speed limit in force (learned from markers lost at speed)."""
+    lost, bridged = log.lost[k], log.bridged[k]
+    text = f"{lost} marker{'s' if lost != 1 else ''} lost, {bridged} bridged"
+    limit = log.image_speed_px[k]
+    if np.isfinite(limit):
+        text += f", image speed limited to {limit:.0f} px per period (markers lost at speed)"
+    return text
+
+
+def camera_summary(log: ServoLog) -> dict:
+    """What the camera did over a run: markers lost and bridged in all, the periods with losses,
+    the image-speed limit at the end (None: never limited) and the period it was first learned."""
+    limits = np.asarray(log.image_speed_px, float)
+    limited = np.flatnonzero(np.isfinite(limits))
+    return {
+        "markers_lost": int(sum(log.lost)),
+        "periods_with_losses": int(sum(1 for v in log.lost if v)),
+        "bridged": int(sum(log.bridged)),
+        "image_speed_px": float(limits[limited[-1]]) if limited.size else None,
+        "image_speed_first_period": int(limited[0]) + 1 if limited.size else None,
+    }
+
+
+def first_motion(log: ServoLog) -> tuple[int | None, int | None]:
+    """(the first period whose command moves, the first period whose joint reading differs
+    from the run's start), 1-based: one apart on an ideal plant, more with command latency."""
+    cmd = next((k + 1 for k, v in enumerate(log.qdot) if np.any(v)), None)
+    moved = next((k + 1 for k, q in enumerate(log.q) if k and np.any(q != log.q[0])), None)
+    return cmd, moved
+
+
+def blur_lag(lab: Lab, log: ServoLog) -> dict | None:
+    """How far behind the joint reading a run's images showed the arm, in its fastest period:
+    the markers' image motion since the last reading (px, simulator truth), and the median
+    distance of the detections from the true images at the reading and at mid-exposure
+    (``q`` interpolated between the two readings, as the lab's plant moves at constant velocity
+    through a period). None before two periods, or with no marker seen while moving."""
+    if log.iterations < 2 or lab.camera is None:
+        return None
+    truth = [lab.true_images(q, lens=True) for q in log.q]
+    speed = [float(np.nanmax(np.linalg.norm(truth[k] - truth[k - 1], axis=-1)))
+             if np.isfinite(truth[k] - truth[k - 1]).any() else 0.0 for k in range(1, log.iterations)]
+    k = 1 + int(np.argmax(speed))
+    if speed[k - 1] <= 0.0:
+        return None
+    mid = 1.0 - 0.5 * lab.camera.exposure  # the exposure's middle, as a fraction of the period
+    q_mid = log.q[k - 1] + mid * (log.q[k] - log.q[k - 1])
+    det = log.detections[k]
+    d_read = np.linalg.norm(det - truth[k], axis=-1)
+    d_mid = np.linalg.norm(det - lab.true_images(q_mid, lens=True), axis=-1)
+    ok = np.isfinite(d_read) & np.isfinite(d_mid)
+    if not ok.any():
+        return None
+    return {"period": k + 1, "speed_px": speed[k - 1], "from_reading_px": float(np.median(d_read[ok])),
+            "from_mid_exposure_px": float(np.median(d_mid[ok]))}

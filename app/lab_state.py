@@ -85,6 +85,11 @@ class LabSettings:
         dt: servo period in seconds (the paper's rig ran at 10 Hz).
         max_iterations: the servo gives up after this many steps.
         n_held_out: random configurations recorded after the trials to judge the model.
+        real_camera: see the arm through `projkin.sim.real_camera.RealCamera` (GitHub issue 28's
+            camera): lens, principal points off centre, sensor noise and vignetting in every
+            image, and while servoing motion blur over the end of each period and commands
+            acting one period late. Applied by Reset (the trial images must be taken through
+            the same lens).
     """
 
     robot: str = "rx90"
@@ -101,6 +106,7 @@ class LabSettings:
     max_iterations: int = 300
     n_held_out: int = 8
     playback: str = PLAYBACK[3]
+    real_camera: bool = False
 
     def check(self) -> "LabSettings":
         """Raise ValueError naming the field unless every value is within :data:`LIMITS`.
@@ -123,8 +129,9 @@ class LabSettings:
                 raise ValueError(f"{label}: must be a whole number, got {v}")
             if not (lo <= v <= hi):
                 raise ValueError(f"{label}: {v:g} is outside [{lo:g}, {hi:g}]")
-        if not isinstance(self.auto_plan, (bool, np.bool_)):
-            raise ValueError(f"auto_plan: expected true or false, got {self.auto_plan!r}")
+        for name in ("auto_plan", "real_camera"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         return self
 
 
@@ -209,8 +216,15 @@ class ServoLog:
     qdot: list[np.ndarray] = field(default_factory=list)
     reason: list[str] = field(default_factory=list)
     detections: list[np.ndarray] = field(default_factory=list)  # (2, M, 2) per period, for replay
+    # What the camera did to each period (GUI readout, lessons, report): markers inside an image
+    # that were not detected, marker images the servo predicted over a short loss
+    # (`ServoCommand.bridged`), the image-speed limit in force (px per period, inf: none).
+    lost: list[int] = field(default_factory=list)
+    bridged: list[int] = field(default_factory=list)
+    image_speed_px: list[float] = field(default_factory=list)
     method: str = ""
     converged: bool = False
+    real_camera: bool = False  # the run was seen through the real camera (blur, latency)
 
     @property
     def iterations(self) -> int:
@@ -220,11 +234,15 @@ class ServoLog:
         n = len(self.q[0]) if self.q else 0
         head = ["iteration", "error_px", "cond"] + [f"q{i + 1}" for i in range(n)]
         head += [f"qdot{i + 1}" for i in range(n)] + ["reason"]
+        if self.real_camera:
+            head += ["markers_lost", "bridged", "image_speed_px"]
         rows = [",".join(head)]
         for k in range(self.iterations):
             vals = [str(k), f"{self.error_px[k]:.6g}", f"{self.cond[k]:.6g}"]
             vals += [f"{v:.6g}" for v in self.q[k]] + [f"{v:.6g}" for v in self.qdot[k]]
             vals.append(self.reason[k].replace(",", ";"))
+            if self.real_camera:
+                vals += [str(self.lost[k]), str(self.bridged[k]), f"{self.image_speed_px[k]:.6g}"]
             rows.append(",".join(vals))
         return "\n".join(rows) + "\n"
 
@@ -240,6 +258,7 @@ class FitSummary:
     warnings: list[str]
     seconds: float
     aligned: bool  # a projective→world 4×4 could be fitted (simulated data only)
+    lens: bool = False  # the fit kept a lens model (calibrate's default: when the data show one)
 
 
 @dataclass

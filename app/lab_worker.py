@@ -66,12 +66,22 @@ class _LabImages:
         self.images: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def render(self, capture_id: int, markers_world, arm_points, jitter_px) -> tuple[np.ndarray, np.ndarray]:
+        """Both cameras' images of markers (M, 3) and the arm's polyline (K, 3); or, per camera
+        and over the S sub-frames of an exposure (averaged: motion blur), (2, S, M, 3) and
+        (2, S, K, 3) (the real camera: `app.render.render_exposure_view`)."""
         from projkin.sim.render.flat import render_view
 
-        images = tuple(
-            render_view(v, markers_world, arm_points_world=arm_points, config=self.render_config,
-                        jitter_px=jitter_px, rng=self.rng)
-            for v in self.views)
+        if np.ndim(markers_world) == 4:
+            from app.render import render_exposure_view
+
+            images = tuple(render_exposure_view(v, markers_world[c], arm_points[c], config=self.render_config,
+                                                jitter_px=jitter_px, rng=self.rng)
+                           for c, v in enumerate(self.views))
+        else:
+            images = tuple(
+                render_view(v, markers_world, arm_points_world=arm_points, config=self.render_config,
+                            jitter_px=jitter_px, rng=self.rng)
+                for v in self.views)
         self.images[capture_id] = images
         while len(self.images) > KEPT_CAPTURES:
             del self.images[next(iter(self.images))]
@@ -139,11 +149,11 @@ def _worker_main(conn) -> None:
             elif op == "capture":
                 out = _capture(_known(labs, lab_id), *args)
             elif op == "capture_step":  # a servo period in one round trip: capture, then step
-                q, capture_args = args[0], args[1:]
+                q, times, capture_args = args[0], args[1], args[2:]
                 if lab_id not in controllers:
                     raise RuntimeError(LOST + ": press Start servo again")
                 det = _capture(_known(labs, lab_id), *capture_args)
-                out = (det, controllers[lab_id].step(q, det[0], det[1]))
+                out = (det, controllers[lab_id].step(q, det[0], det[1], *times))
             elif op == "display":
                 out = _display(_known(labs, lab_id), *args)
             elif op == "render":
@@ -346,12 +356,14 @@ class LabWorker:
 
     def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
                 arm_points: np.ndarray, jitter_px: float, windows: np.ndarray,
-                step_q: np.ndarray | None = None) -> tuple[np.ndarray, "RemoteImages", object]:
-        """Render both views (markers (M, 3), arm polyline (K, 3)) and detect the markers in
+                step_q: np.ndarray | None = None, step_times: tuple = ()) -> tuple[np.ndarray, "RemoteImages", object]:
+        """Render both views (markers (M, 3), arm polyline (K, 3); or per camera (2, S, M, 3) and
+        (2, S, K, 3): S sub-frames averaged, a motion-blurred exposure) and detect the markers in
         search windows centred on ``windows`` (2, M, 2): detections (2, M, 2), the images,
         which stay in the worker, and, when ``step_q`` (n,) is given, this lab's servo
         controller's command for that joint reading and these detections (one round trip for a
-        servo period, not two), else None."""
+        servo period, not two; ``step_times``: ``(t, t_image)`` passed on to its step, or
+        ``()``), else None."""
         self._ensure_setup(views, render_config, detector, seed)
         capture_id = next(self._ids)
         args = (capture_id, markers_world, arm_points, float(jitter_px), windows)
@@ -359,7 +371,7 @@ class LabWorker:
         if step_q is None:
             det = self._call("capture", *args)
         else:
-            det, cmd = self._call("capture_step", np.asarray(step_q, float), *args)
+            det, cmd = self._call("capture_step", np.asarray(step_q, float), tuple(step_times), *args)
         H, W = views[0].image_size[1], views[0].image_size[0]
         return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px))), cmd
 
@@ -432,6 +444,10 @@ class RemoteController:
     def __init__(self, worker: LabWorker, kind: str) -> None:
         self.worker, self.kind = worker, kind
 
-    def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray):
+    def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t: float | None = None,
+             t_image: float | None = None):
+        """The controller's step there; ``t``, ``t_image`` (the reading's and the images' times)
+        only for a controller that takes them (`projkin.servo.Servo`), else left out."""
+        times = () if t is None and t_image is None else (t, t_image)
         return self.worker._call("step", np.asarray(q, float), np.asarray(left, float),
-                                 np.asarray(right, float))
+                                 np.asarray(right, float), *times)

@@ -1,9 +1,11 @@
-"""Three guided exercises for a class, run in the lab itself: each is a few short steps, each
+"""Four guided exercises for a class, run in the lab itself: each is a few short steps, each
 step a thing to do, a question, and the answer *measured in this lab* revealed on request (so
 the answer is the student's own data, not a number from the book).
 
 (a) Why one trial motion fixes one joint's operator (the paper's Fig 2, eq 13–14 and 26). (b) What the fixed and free residuals of Table 1 mean: the noise floor σ√2 (eq 29).
 (c) Constant vs adaptive gain, and a fair race of the servo methods (Fig 6, eq 25).
+(d) Why a real camera slows the servo down: motion blur, images stamped mid-exposure, command
+latency and the image-speed limit learned from markers lost at speed (Setup ▸ Real camera).
 A teacher can follow them from docs/lessons.md without reading the code.
 """
 
@@ -14,7 +16,8 @@ from typing import Callable
 
 import numpy as np
 
-from app.lab import RACE_THRESHOLDS_PX, Lab, race_rows
+from app.lab import RACE_THRESHOLDS_PX, Lab, blur_lag, camera_summary, first_motion, periods_to, race_rows
+from app.lab_state import Phase
 
 
 @dataclass
@@ -25,12 +28,21 @@ class LessonLog:
         fits: (σ px, positions per motion, per-joint (joint 1-based, RMS fixed, RMS free),
             held-out median px) per fit seen.
         races: (gain mode, λ, λ₀, race rows) per race seen.
+        fit_cameras: per fit seen, {"real_camera", "lens" (a lens model kept), "residual_px",
+            "held_out_px"}.
+        runs: per single servo run seen once it ended (not the race's), what it measured:
+            camera on or off, gain, start error, periods to 0.5 px, what the camera did
+            (`app.lab.camera_summary`), the first command and first motion (`app.lab.first_motion`)
+            and the blur's lag (`app.lab.blur_lag`).
     """
 
     fits: list = field(default_factory=list)
     races: list = field(default_factory=list)
+    fit_cameras: list = field(default_factory=list)
+    runs: list = field(default_factory=list)
     _fit_seen: object = None
     _race_seen: tuple = ()
+    _run_seen: object = None
 
     def observe(self, lab: Lab) -> bool:
         """Record a new fit or a finished race; returns whether anything was new."""
@@ -40,6 +52,21 @@ class LessonLog:
             self.fits.append((st.settings.sigma_px, st.settings.n_steps,
                               [(j + 1, rf, rr) for j, _n, rf, rr in st.fit.per_joint],
                               st.fit.held_out_median_px))
+            self.fit_cameras.append({"real_camera": lab.camera is not None, "lens": st.fit.lens,
+                                     "residual_px": st.fit.residual_rms_px, "held_out_px": st.fit.held_out_median_px})
+            new = True
+        log = st.log
+        in_race = any(l is log for l in st.race.values())
+        if (st.phase != Phase.SERVOING and log.iterations and log is not self._run_seen and not in_race
+                and len(log.lost) == log.iterations):
+            self._run_seen = log
+            self.runs.append({
+                "real_camera": log.real_camera, "method": log.method, "gain": st.settings.gain,
+                "start_px": log.error_px[0], "periods": periods_to(log, RACE_THRESHOLDS_PX[0]),
+                "iterations": log.iterations, "final_px": log.error_px[-1], "converged": log.converged,
+                "camera": camera_summary(log), "motion": first_motion(log),
+                "lag": blur_lag(lab, log) if log.real_camera else None,
+            })
             new = True
         key = tuple((m, log.iterations) for m, log in st.race.items())
         if st.status.endswith("Race done") and key and key != self._race_seen:
@@ -148,6 +175,86 @@ def _race_answer(k: int) -> Callable[[Lab, LessonLog], str]:
     return answer
 
 
+def _last_run(log: LessonLog, real_camera: bool) -> dict | None:
+    return next((r for r in reversed(log.runs) if r["real_camera"] == real_camera), None)
+
+
+def _periods(r: dict) -> str:
+    t = RACE_THRESHOLDS_PX[0]
+    p = "never" if r["periods"] is None else f"{r['periods']} periods"
+    return f"{p} to {t:g} px from {r['start_px']:.0f} px ({r['method']}, {r['gain']} gain)"
+
+
+def _ideal_run(lab: Lab, log: LessonLog) -> str:
+    r = _last_run(log, False)
+    if r is None:
+        return "*Not measured yet: with Real camera off, press Random target, then Start servo and wait for it to end.*"
+    cmd, moved = r["motion"]
+    moved_txt = "" if cmd is None or moved is None else (
+        f" The first command (period {cmd}) shows in the joint reading of period {moved}: at once.")
+    return (f"Ideal cameras: {_periods(r)}. Each image is sharp and taken at the joint reading, and each "
+            f"command acts in the period it is sent.{moved_txt}")
+
+
+def _lens_fit(lab: Lab, log: LessonLog) -> str:
+    fit = next((f for f in reversed(log.fit_cameras) if f["real_camera"]), None)
+    if fit is None:
+        return "*Not measured yet: tick Real camera, press Reset, Run trial motions and Fit model.*"
+    cam = lab.camera
+    lens = (f"k1 {cam.k1:g}, k2 {cam.k2:g}, principal points {cam.principal_offset[0]:+g}, "
+            f"{cam.principal_offset[1]:+g} px off centre" if cam is not None else "the real camera's")
+    kept = ("kept a lens model: the trial images show the lens's curvature, and the model predicts the "
+            "markers where the distorted images have them" if fit["lens"] else
+            "kept pinhole cameras: these trial images gave too little sign of the lens to fit one")
+    ideal = next((f for f in reversed(log.fit_cameras) if not f["real_camera"]), None)
+    before = "" if ideal is None else (f" (ideal cameras: residual {ideal['residual_px']:.3f} px, held-out "
+                                       f"{ideal['held_out_px']:.3f} px)")
+    return (f"Through the lens ({lens}) the fit {kept}: residual {fit['residual_px']:.3f} px RMS, held-out "
+            f"median {fit['held_out_px']:.3f} px{before}. An off-centre principal point is just another "
+            "projective camera: the projective model absorbs it.")
+
+
+def _real_camera_run(lab: Lab, log: LessonLog) -> str:
+    r = _last_run(log, True)
+    if r is None:
+        return ("*Not measured yet: with Real camera on (and Reset, trials, fit), press Random target, "
+                "then Start servo and wait for it to end.*")
+    parts = [f"Real camera: {_periods(r)}"]
+    ideal = _last_run(log, False)
+    if ideal is not None:
+        parts[0] += f"; ideal cameras: {_periods(ideal)}"
+    parts[0] += "."
+    cmd, moved = r["motion"]
+    if cmd is not None and moved is not None:
+        late = moved - cmd - 1
+        parts.append(f"**Latency**: the first command (period {cmd}) shows in the joint reading of period "
+                     f"{moved}, {late} period{'s' if late != 1 else ''} later than on the ideal plant: every "
+                     "correction acts late, so the servo plans from where the commands already sent will put "
+                     "the arm, not from where it is.")
+    lag = r["lag"]
+    if lag is not None:
+        parts.append(f"**Motion blur**: in period {lag['period']} the markers moved {lag['speed_px']:.0f} px; "
+                     f"their blurred images were detected {lag['from_reading_px']:.1f} px from where the "
+                     f"markers were at the joint reading but {lag['from_mid_exposure_px']:.1f} px from "
+                     "where they were in the middle of the exposure. The images are stamped mid-exposure "
+                     "(t_image), so the servo compares them with the model at that moment, not at the "
+                     "reading.")
+    cam = r["camera"]
+    if cam["markers_lost"] or cam["image_speed_px"] is not None:
+        text = (f"**Markers lost at speed**: {cam['markers_lost']} marker image(s) lost in "
+                f"{cam['periods_with_losses']} period(s), {cam['bridged']} of them bridged by the model's "
+                "prediction for a period or two")
+        if cam["image_speed_px"] is not None:
+            text += (f"; from those losses the servo learned an image-speed limit of "
+                     f"{cam['image_speed_px']:.0f} px per period (in force from period "
+                     f"{cam['image_speed_first_period']}) and slowed down to what the images survive")
+        parts.append(text + ".")
+    else:
+        parts.append("**No marker was lost** at this run's speeds: the servo needed no image-speed limit. A "
+                     "farther goal (Servo ▸ Goal configuration) moves the markers faster.")
+    return " ".join(parts)
+
+
 LESSONS: tuple[Lesson, ...] = (
     Lesson("(a) One trial motion fixes one joint's operator", (
         Step("Press **Run trial motions** and watch both camera images (Cameras tab).",
@@ -174,6 +281,20 @@ LESSONS: tuple[Lesson, ...] = (
              "How many periods does the adaptive gain save, and why?", _race_answer(2)),
     )),
 )
+#: Beyond the paper's rig (GitHub issue 28): the servo through a real camera (Setup ▸ Real camera).
+REAL_CAMERA_LESSON = Lesson("(d) Why a real camera slows the servo down", (
+        Step("With *Real camera* off (Setup), run the trial motions and fit; set *Gain mode* to planned, "
+             "press **Random target**, then **Start servo**.",
+             "How many periods does the servo take to 0.5 px with ideal cameras?", _ideal_run),
+        Step("Tick *Real camera* (Setup), press **Reset**, then **Run trial motions** and **Fit model**.",
+             "The trial images now go through a lens whose principal points are off centre: what does the "
+             "fit make of it?", _lens_fit),
+        Step("Set *Gain mode* to planned, press **Random target** and **Start servo**; watch the camera "
+             "readout under the status (Cameras tab).",
+             "Why does the servo slow down, and what did the camera do to it?", _real_camera_run),
+))
+#: Every lesson the lab offers (its Lessons folder): the paper's three (`LESSONS`), then the real camera's.
+ALL_LESSONS: tuple[Lesson, ...] = LESSONS + (REAL_CAMERA_LESSON,)
 
 
 def step_markdown(lesson: Lesson, k: int, revealed: bool, lab: Lab, log: LessonLog) -> str:
@@ -185,4 +306,4 @@ def step_markdown(lesson: Lesson, k: int, revealed: bool, lab: Lab, log: LessonL
     return text
 
 
-__all__ = ["LESSONS", "Lesson", "LessonLog", "Step", "step_markdown"]
+__all__ = ["ALL_LESSONS", "LESSONS", "REAL_CAMERA_LESSON", "Lesson", "LessonLog", "Step", "step_markdown"]

@@ -20,6 +20,63 @@ import numpy as np
 from projkin.sim.render.flat import CameraView, RenderConfig, _draw_disc, _sensor_noise, render_view  # noqa: E402,F401
 
 
+def lens_warp(view: CameraView, points_world: np.ndarray, k1: float, k2: float) -> np.ndarray:
+    """World points (..., 3) moved, each at its own depth, to where the pinhole ``view`` sees them
+    through the lens ``(k1, k2)`` (OpenCV radial distortion on normalised coordinates, as
+    `projkin.sim.real_camera.project`): the flat renderer then draws a distorted image.
+    Points behind the camera stay where they are."""
+    P = np.asarray(points_world, float)
+    T = np.asarray(view.T_world_camera, float)
+    Xc = (P - T[:3, 3]) @ T[:3, :3]  # camera frame
+    z = Xc[..., 2:3]
+    front = z > 1e-6
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(front, Xc[..., :2] / z, 0.0)
+    r2 = np.sum(x * x, axis=-1, keepdims=True)
+    xd = x * (1.0 + k1 * r2 + k2 * r2 * r2)
+    warped = np.concatenate([xd * z, z], axis=-1)
+    out = warped @ T[:3, :3].T + T[:3, 3]
+    return np.where(front, out, P)
+
+
+def render_exposure_view(view: CameraView, markers_world: np.ndarray, arm_points_world: np.ndarray | None, *,
+                         config: RenderConfig, jitter_px: float = 0.0,
+                         rng: np.random.Generator | None = None) -> np.ndarray:
+    """A motion-blurred flat measurement image: the noise-free renders at each sub-frame of the
+    exposure averaged, then the sensor noise added once (as
+    `projkin.sim.render.FlatRenderer.render_exposure`).
+
+    Args:
+        view: the camera.
+        markers_world: (S, M, 3) marker centres at each of S sub-frames.
+        arm_points_world: (S, L, 3) the arm's polyline at each sub-frame, or None.
+        config: look of the image (its ``sensor_noise`` is added once, to the average).
+        jitter_px: σ of the marker measurement noise: one displacement per marker for the
+            whole exposure (the same marker drawn with the same error in every sub-frame).
+        rng: noise generator.
+
+    Returns:
+        (H, W) uint8 image.
+    """
+    from dataclasses import replace
+
+    rng = rng or np.random.default_rng()
+    Xs = np.asarray(markers_world, float)
+    if Xs.ndim != 3 or not len(Xs):
+        raise ValueError(f"markers_world: expected (S, M, 3) sub-frames, S >= 1, got shape {Xs.shape}")
+    clean = replace(config, sensor_noise=0.0)
+    seed = int(rng.integers(2**63))  # the jitter's draw, repeated in every sub-frame
+    acc = np.zeros(tuple(view.image_size)[::-1], np.float32)
+    for k, X in enumerate(Xs):
+        arm = None if arm_points_world is None else arm_points_world[k]
+        acc += render_view(view, X, arm_points_world=arm, config=clean, jitter_px=jitter_px,
+                           rng=np.random.default_rng(seed))
+    acc /= np.float32(len(Xs))
+    if config.sensor_noise > 0:
+        acc += _sensor_noise(acc.shape, rng) * np.float32(config.sensor_noise)
+    return np.clip(acc, 0, 255).astype(np.uint8)
+
+
 # --- Display -----------------------------------------------------------------------------------
 
 # RGB colours, chosen to read on a projector as well as on a screen.
