@@ -46,7 +46,8 @@ PACKAGE_LAYERS = {
     "vision": {"io"},
     "io": {"geometry", "estimation"},  # lazily: the lens model and the uncertainty block of a model file
     "cli": {"geometry", "estimation", "metric", "control", "vision", "io"},
-    "sim": {"geometry", "estimation", "metric", "control", "vision", "io"},
+    "sim": {"geometry", "estimation", "metric", "control", "vision", "io",
+            "baselines"},  # sim.blur_plant is a baselines.plant.ScenePlant with blur and latency on top
     "baselines": {"geometry", "control"},
 }
 ONLY_FROM = {
