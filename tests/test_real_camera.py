@@ -197,3 +197,33 @@ def test_render_exposure_of_one_configuration_is_the_render(scene):
         m = r.render_exposure(np.stack([q, q2]), views[0]).astype(float)
         assert np.abs(m - 0.5 * (b + c)).mean() < 0.5 < np.abs(b - c).mean()
         r.close()
+
+
+@pytest.mark.skipif(not GL, reason="ArUco tags need the realistic renderer (no GL context)")
+def test_tags_blurred_past_decoding_are_found_by_the_tracker_at_mid_exposure(scene):
+    cam = replace(RealCamera(), latency_periods=0)
+    p = CameraPlant(scene, scene.robot.q_reference, camera=cam, markers="aruco", track_blur=True,
+                    rng=np.random.default_rng(0), notice=lambda m: None)
+    decoder = CameraPlant(scene, scene.robot.q_reference, camera=cam, markers="aruco",
+                          rng=np.random.default_rng(0), notice=lambda m: None)
+    n = p.q.size
+    for x in (p, decoder):
+        x.read()  # sharp at rest: the tracker's reference view
+    v = np.zeros(n)
+    v[0] = 1.0  # ~25 px per period, blurred over ~7.5 px: past decoding
+    for x in (p, decoder):  # two periods at speed, read after each as a servo does
+        x.command(v)
+        x.read()
+        x.command(v)
+    _, l_dec, r_dec = decoder.read()
+    assert np.isfinite(np.stack([l_dec, r_dec])).all(-1).sum() <= 2  # the decoder alone loses them
+    _, left, right = p.read()
+    found = np.stack([left, right])
+    ok = np.isfinite(found).all(-1)
+    assert ok.sum() >= 6
+    d_image = dist(found, np.stack(p.true_images_at(p.q_image)))[ok.ravel()]
+    d_reading = dist(found, np.stack(p.true_images()))[ok.ravel()]
+    # Within a pixel of mid-exposure (0.3-0.7 px here), a tenth of how far the reading's projection is.
+    assert np.median(d_image) < 0.8 and (d_image < 0.2 * d_reading).all(), (d_image, d_reading)
+    p.close()
+    decoder.close()

@@ -175,6 +175,8 @@ class CameraPlant:
         markers: "aruco" (needs the realistic renderer) or "discs".
         renderer: "realistic" (the flat one when no GL context can be made) or "flat" (no lens).
         window_px: gate of the detection around each prediction (pixels).
+        track_blur: tags the decoder loses to motion blur are found by their dark mass near
+            the prediction (`projkin.vision.tags.TagTracker`); False: the decoder alone.
         background_scale: the realistic renderer's resolution outside the plate.
         rng: the sensor noise's generator.
         notice: called with a message when the renderer falls back.
@@ -192,6 +194,7 @@ class CameraPlant:
     markers: str = "aruco"
     renderer: str = "realistic"
     window_px: float = 30.0
+    track_blur: bool = False
     background_scale: float = 0.5
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
     notice: Callable[[str], None] | None = None
@@ -231,6 +234,13 @@ class CameraPlant:
         self.t_image, self.q_image = float("nan"), self.q.copy()
         self.images: tuple | None = None
         self.lost, self.lost_total, self.reads = 0, 0, 0
+        if self.track_blur and self.markers == "aruco":
+            from projkin.vision.tags import TagTracker
+
+            self._trackers: list | None = [TagTracker(*ARUCO) for _ in self._views]
+        else:
+            self._trackers = None
+        self._windows_before: np.ndarray | None = None
 
     @property
     def renderer_name(self) -> str:
@@ -277,18 +287,34 @@ class CameraPlant:
                 ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(self.camera.jpeg_quality)])
                 img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
             images.append(img)
-            found.append(detect(img, windows[c], self.markers, self.window_px))
+            if self._trackers is not None:
+                found.append(self._tracked(c, img, windows[c]))
+            else:
+                found.append(detect(img, windows[c], self.markers, self.window_px))
+        self._windows_before = windows
         self.images = tuple(images)
         self.lost = int((np.isfinite(truth).all(-1) & ~np.isfinite(np.stack(found)).all(-1)).sum())
         self.lost_total += self.lost
         self.reads += 1
         return self.q.copy(), found[0], found[1]
 
+    def _tracked(self, c: int, image: np.ndarray, windows: np.ndarray) -> np.ndarray:
+        """(M, 2) tags decoded or, blurred, found by the camera's tracker near ``windows``; the
+        blur's length taken from the windows' motion since the last read over the exposure."""
+        motion = np.zeros_like(windows)
+        if self._windows_before is not None:
+            motion = self.camera.exposure * (windows - self._windows_before[c])
+        # The windows are at the reading, the exposure's end: mid-exposure is half a blur back.
+        found = self._trackers[c].find(image, windows - 0.5 * np.nan_to_num(motion), motion)
+        near = np.isfinite(windows).all(axis=1) & (np.hypot(*(found - windows).T) <= self.window_px)
+        return np.where(near[:, None], found, np.nan)
+
     def place(self, q) -> None:
         """Put the arm at ``q (n,)``, at rest, with no commands in flight."""
         self.q = np.array(self.scene.robot.check_q(q), dtype=float)
         self._q_start, self._v = self.q.copy(), np.zeros(self.q.size)
         self._pending = deque(np.zeros(self.q.size) for _ in range(self.camera.latency_periods))
+        self._windows_before = None
 
     def command(self, qdot) -> None:
         """Queue the command; run one period of the command ``latency_periods`` back."""

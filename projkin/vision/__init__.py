@@ -4,7 +4,8 @@
   intensity-weighted centroid; markers kept in order by their predictions (tracking).
 - ``discs``: disc markers, their centroids corrected for perspective (the pole of the plate's
   vanishing line).
-- ``tags``: ArUco tags, their corners refined against the tag's template.
+- ``tags``: ArUco tags, their corners refined against the tag's template; tags through motion
+  blur found by their dark mass near their prediction (``TagTracker``).
 - ``images``: trials from recorded images (an index of image files, docs/interface.md).
 
 The detectors' public names (the former ``projkin.vision``) are re-exported here.
@@ -27,7 +28,7 @@ from projkin.vision.discs import (
     vanishing_line_from_discs,
     vanishing_line_from_plane,
 )
-from projkin.vision.tags import aruco_dictionary, detect_tags, refine_tag_corners, tag_template
+from projkin.vision.tags import TagTracker, aruco_dictionary, detect_tags, refine_tag_corners, tag_corners, tag_template
 
 __all__ = [
     "DetectorConfig",
@@ -47,4 +48,6 @@ __all__ = [
     "detect_tags",
     "tag_template",
     "refine_tag_corners",
+    "tag_corners",
+    "TagTracker",
 ]
