@@ -253,8 +253,8 @@ class TagTracker:
     plate's rotation and foreshortening to first order) and smeared along the tag's image motion
     over the exposure (``motion_px``). A uniform smear is the exposure's average, so the match
     is the tag's centre at mid-exposure (docs/method.md §5). On the simulator's renders at
-    10–17 px of blur, the decoder finds none of the tags and the tracker finds them to a median of
-    0.1–0.3 px (a few to 1–3 px, the correlation being flat along the blur).
+    10–17 px of blur the decoder finds at most 2 of 8 tags and the tracker the others, to a median
+    of 0.1–0.5 px from mid-exposure (a few to 1–3 px: the correlation is flat along the blur).
 
     Args:
         dictionary: OpenCV predefined dictionary name.
