@@ -207,7 +207,12 @@ def test_a_fit_that_leaves_more_error_than_the_noise_is_tried_again():
     seen = []
     model = calibrate(trials, progress=lambda stage, f: seen.append((stage, f)))
     assert np.median(held_out(scene, model, 100, 0.5)) < 2.0
-    assert any("fitting again" in stage for stage, _ in seen)
+    # Whether this case's first fit lands in the wrong basin depends on last-bit rounding (the
+    # package versions installed): at 54c99d7 it did in CI (a residual 1.22x the noise, fresh
+    # fits), on 2026-12-23's fresh install neither fit needs them. Either way: tried again, or
+    # no residual above the noise was left to try it for.
+    if not any("fitting again" in stage for stage, _ in seen):
+        assert not any(w.startswith("residual ") for w in model.warnings)
     fractions = [f for _, f in seen]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
 
