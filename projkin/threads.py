@@ -14,7 +14,8 @@ import contextlib
 import functools
 import os
 import sys
-from typing import Callable, Iterator, TypeVar
+from collections.abc import Callable, Iterator
+from typing import TypeVar
 
 F = TypeVar("F", bound=Callable)
 

@@ -74,7 +74,7 @@ class StereoCalibration:
         self.K, self.T_base_cam = K, T
 
     @classmethod
-    def from_rig(cls, rig) -> "StereoCalibration":
+    def from_rig(cls, rig) -> StereoCalibration:
         """Exact calibration of a rig object with ``K_left, K_right, T_world_left,
         T_world_right`` (the simulator's StereoRig; the robot base is its world frame)."""
         return cls(np.stack([rig.K_left, rig.K_right]), np.stack([rig.T_world_left, rig.T_world_right]))
@@ -89,7 +89,7 @@ class StereoCalibration:
         return out
 
     def perturbed(self, rng: np.random.Generator, focal_pct: float = 0.0, pos_mm: float = 0.0,
-                  rot_deg: float = 0.0) -> "StereoCalibration":
+                  rot_deg: float = 0.0) -> StereoCalibration:
         """A miscalibrated copy: each camera's focal length off by ±``focal_pct`` %, its centre
         moved by ``pos_mm`` mm and its orientation turned by ``rot_deg`` degrees (random
         directions)."""
@@ -160,7 +160,7 @@ class Miscalibration:
         return ", ".join(parts) if parts else "exact"
 
 
-def scene_calibration(scene, miscalibration: "Miscalibration | None" = None
+def scene_calibration(scene, miscalibration: Miscalibration | None = None
                       ) -> tuple[StereoCalibration, MetricKinematics]:
     """What a calibrated system knows of a simulated scene: its stereo calibration and metric
     kinematics (``scene.rig``, ``scene.robot``), perturbed by ``miscalibration`` when given."""
@@ -280,7 +280,7 @@ class CalibratedIBVS:
 
     @classmethod
     def from_scene(cls, scene, target_left, target_right, config: IBVSConfig | None = None,
-                   miscalibration: Miscalibration | None = None, **kw) -> "CalibratedIBVS":
+                   miscalibration: Miscalibration | None = None, **kw) -> CalibratedIBVS:
         """IBVS with the (optionally miscalibrated) calibration of a simulated scene.
 
         ``scene`` needs ``rig`` (K_left, K_right, T_world_left, T_world_right) and ``robot``

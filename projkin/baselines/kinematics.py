@@ -86,7 +86,7 @@ class MetricKinematics:
         return int(self.axis_points.shape[0])
 
     @classmethod
-    def from_robot(cls, robot) -> "MetricKinematics":
+    def from_robot(cls, robot) -> MetricKinematics:
         """Exact kinematics of a robot object with ``n_joints``, ``joint_axes(q)`` and
         ``T_world_flange(q)`` (the simulator's SimRobot; its base is the world frame)."""
         n = int(robot.n_joints)
@@ -127,7 +127,7 @@ class MetricKinematics:
         p = T[:3, 3]
         return np.vstack([np.cross(dirs, p - points).T, dirs.T])
 
-    def perturbed(self, rng: np.random.Generator, mm: float = 0.0, deg: float = 0.0) -> "MetricKinematics":
+    def perturbed(self, rng: np.random.Generator, mm: float = 0.0, deg: float = 0.0) -> MetricKinematics:
         """A miscalibrated copy, as a real arm's nominal (URDF/DH) kinematics differ from it.
 
         Every joint axis is shifted by ``mm`` millimetres (perpendicular to itself) and tilted by

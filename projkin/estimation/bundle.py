@@ -15,8 +15,8 @@ otherwise drift to a degenerate operator that fits its own trial arc and nothing
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from scipy.optimize import least_squares

@@ -32,7 +32,7 @@ class Lens:
     scale: float
 
     @classmethod
-    def for_image(cls, image_size, lam: float = 0.0) -> "Lens":
+    def for_image(cls, image_size, lam: float = 0.0) -> Lens:
         w, h = image_size
         return cls(float(lam), np.array([(w - 1) / 2.0, (h - 1) / 2.0]), float(np.hypot(w, h) / 2.0))
 
@@ -97,7 +97,7 @@ class LensPair:
     right: Lens
 
     @classmethod
-    def pinhole(cls, image_size) -> "LensPair":
+    def pinhole(cls, image_size) -> LensPair:
         return cls(Lens.for_image(image_size), Lens.for_image(image_size))
 
     @property

@@ -347,7 +347,7 @@ def find_reference(robot: SimRobot, rng: np.random.Generator, n_samples: int = 4
     return _face_up(robot, best) if not pris[-1] else best
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _example_urdf(loader_name: str) -> str:
     # The file only: constructing the loader would build the robot with its meshes (seconds).
     from example_robot_data import robots_loader as rl
@@ -469,7 +469,7 @@ def _make(name, model, visual, collision, flange, q_reference, **kw) -> SimRobot
         collision_model=collision, **kw)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _parse_urdf(urdf_path: str, package_dirs: tuple[str, ...]):
     # Mesh loading dominates (~0.4 s for the UR5): parse once, hand out copies.
     model = pin.buildModelFromUrdf(urdf_path)

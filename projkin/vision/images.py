@@ -9,9 +9,10 @@ read, the markers are detected in it, and lost markers become NaN (``null`` in t
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
