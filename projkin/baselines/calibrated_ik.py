@@ -51,7 +51,7 @@ def metric_projective_model(calibration: StereoCalibration, kinematics: MetricKi
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1 or not np.isfinite(p).all():
         raise ValueError(f"points_flange: expected finite (M, 3) points, got shape {p.shape}")
     n = kinematics.n_joints
-    twists = np.stack([from_twist(w, c) for w, c in zip(kinematics.axis_dirs, kinematics.axis_points)])
+    twists = np.stack([from_twist(w, c) for w, c in zip(kinematics.axis_dirs, kinematics.axis_points, strict=True)])
     o = kinematics.joint_offsets
     markers_raw = np.c_[p, np.ones(len(p))] @ kinematics.T_flange_zero.T  # (M, 4) at q + o = 0
     operators = operators_at(twists, o)

@@ -211,7 +211,7 @@ def solve_image_ik(
     cost = r @ r
     mu = None
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007  the count is read after the loop
         if np.sqrt(cost / n_used) < tol_px:
             break
         cost_before = cost
@@ -311,7 +311,7 @@ def solve_image_ik_multistart(
             starts, pending = np.stack(pending[:batch]), pending[batch:]
             need = 3 - len(found)
 
-            def enough(err, done, wait_first=first):
+            def enough(err, done, wait_first=first, need=need):
                 # The solve from q_start is waited for while it is converging (below accept_px):
                 # its solution is usually the nearest. Still above it once the others are found,
                 # it is crawling in another basin.
@@ -423,7 +423,7 @@ def nearest_solution(
     err0 = float(np.sqrt(r @ r / n_used))
     step = max_step
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007  the count is read after the loop
         s = np.linalg.svd(J, compute_uv=False)
         k = _image_rank(s, null_tol)
         if k >= n:

@@ -279,7 +279,7 @@ class Servo:
         if jumped.any():
             cams = ("left", "right")
             reason = "servoing without " + ", ".join(
-                f"marker {m} {cams[c]} ({dev[c, m]:.0f} px jump)" for c, m in zip(*np.nonzero(jumped)))
+                f"marker {m} {cams[c]} ({dev[c, m]:.0f} px jump)" for c, m in zip(*np.nonzero(jumped), strict=True))
         qdot, slowed = self._image_speed(qdot, J)
         reason += self._notes(n_bridged, slowed, speed_loss)
         # The cap last, on exactly what is returned (idempotent on a command already bounded),

@@ -7,10 +7,11 @@ the conditioned frame. Cameras are fixed (they fix the projective gauge).
 
 Optionally (``rigidity > 0``) a soft *rigidity prior* ties the operators together: every joint of
 a rigid arm is one metric twist seen through the same H_PE, so all operators annihilate one dual
-absolute quadric, Ĥ_i Q* + Q* Ĥ_iᵀ = 0 (docs/method.md §6; a prismatic joint's Ĥ_i Q* = 0, §9). Q* (4×4 symmetric, unit norm) is estimated
-with the chain. The truth satisfies the prior exactly, so it adds information without bias; it
-pins the directions a short trial motion leaves undetermined (a weak wrist joint that could
-otherwise drift to a degenerate operator that fits its own trial arc and nothing else).
+absolute quadric, Ĥ_i Q* + Q* Ĥ_iᵀ = 0 (docs/method.md §6; a prismatic joint's Ĥ_i Q* = 0, §9).
+Q* (4×4 symmetric, unit norm) is estimated with the chain. The truth satisfies the prior exactly,
+so it adds information without bias; it pins the directions a short trial motion leaves
+undetermined (a weak wrist joint that could otherwise drift to a degenerate operator that fits its
+own trial arc and nothing else).
 """
 
 from __future__ import annotations
@@ -363,12 +364,12 @@ def common_quadric(operators: np.ndarray, weights: np.ndarray | None = None, joi
     basis = _sym_matrix(np.eye(10))  # (10, 4, 4)
     w = np.ones(len(ops)) if weights is None else np.asarray(weights, dtype=float)
     blocks = []
-    for H, wi, kind in zip(ops, w, kinds):
+    for H, wi, kind in zip(ops, w, kinds, strict=True):
         Hn = H / np.linalg.norm(H)
         blocks.append(np.sqrt(wi) * kind.prior(Hn[None], basis).T)  # (equations, 10 unknowns)
     _, _, Vt = np.linalg.svd(np.vstack(blocks))
     Q = _sym_matrix(Vt[-1])
-    res = np.array([np.linalg.norm(kind.prior(H, Q)) / np.linalg.norm(H) for H, kind in zip(ops, kinds)])
+    res = np.array([np.linalg.norm(kind.prior(H, Q)) / np.linalg.norm(H) for H, kind in zip(ops, kinds, strict=True)])
     return Q, res
 
 
@@ -401,6 +402,26 @@ def _data_only_loss(loss: str, n_data: int) -> Callable[[np.ndarray], np.ndarray
     return rho
 
 
+def _cached_evaluation(problem: ChainProblem, on_eval: Callable[[], None] | None):
+    """``(fun, jac)`` for least_squares sharing one ``problem.evaluate`` per x (the last one)."""
+    cache: dict = {}
+
+    def fun(x):
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = problem.evaluate(x)
+            if on_eval is not None:
+                on_eval()
+        return cache[key][0]
+
+    def jac(x):
+        fun(x)
+        return cache[x.tobytes()][1]
+
+    return fun, jac
+
+
 def solve(
     problem: ChainProblem,
     loss: str = "linear",
@@ -431,21 +452,7 @@ def solve(
     ftol = 1e-12 if noise_floor is None else \
         max(1e-12, noise_floor / max(2.0 * float(np.count_nonzero(problem.weights)), 1.0))
     for _ in range(rounds):
-        cache: dict = {}
-
-        def fun(x):
-            key = x.tobytes()
-            if key not in cache:
-                cache.clear()
-                cache[key] = problem.evaluate(x)
-                if on_eval is not None:
-                    on_eval()
-            return cache[key][0]
-
-        def jac(x):
-            fun(x)
-            return cache[x.tobytes()][1]
-
+        fun, jac = _cached_evaluation(problem, on_eval)
         x0 = problem.x0()
         if problem.obs.size > LARGE_PROBLEM_RESIDUALS:
             # Many samples: time and memory linear in them (normal equations in chunks).
@@ -502,7 +509,7 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
         _, s, Vt = np.linalg.svd(Js, full_matrices=False)
     cond = float(s[0] / max(s[-1], 1e-300))
     weak: list[int] = []
-    for v, sv in zip(Vt, s):
+    for v, sv in zip(Vt, s, strict=True):
         if sv > tol * s[0]:
             continue
         for i in problem.free_joints:

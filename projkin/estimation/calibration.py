@@ -232,7 +232,7 @@ def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss:
     ops_zero = operators_at_zero(chain.operators, Q, types)
     H_Q = forward(ops_zero, Q, types)
     markers_zero = np.linalg.solve(H_Q, chain.markers.T).T
-    outliers = [[int(s), int(m), int(c)] for s, c, m in zip(*np.nonzero(rejected))]
+    outliers = [[int(s), int(m), int(c)] for s, c, m in zip(*np.nonzero(rejected), strict=True)]
     try:  # the final problem's covariance (docs/method.md §11), kept for predictions and plans
         uncertainty = fit_uncertainty(chain, Q)
     except Exception as exc:  # an optional extra: it must never cost the user the fit itself

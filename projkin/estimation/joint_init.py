@@ -117,11 +117,12 @@ def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subset
 
     Images off their marker's path (a circle or a line, `JointKind.inliers`: RANSAC per marker and
     camera) are left out first. Candidates: the linear estimates of the joint's kind from the
-    images (`JointKind.from_images`) and from the triangulated points (`JointKind.candidates`), from all positions and from random subsets
-    of positions (RANSAC over positions: a subset free of outliers gives a clean estimate). Each
-    is scored by the trimmed image error it explains; the best few are refined (step 1, robust
-    loss), the best kept. ``seeds``: further candidate operators (4, 4), scored alike. Returns
-    the step-1 problem, its markers and the errors of all images.
+    images (`JointKind.from_images`) and from the triangulated points (`JointKind.candidates`),
+    from all positions and from random subsets of positions (RANSAC over positions: a subset free
+    of outliers gives a clean estimate). Each is scored by the trimmed image error it explains;
+    the best few are refined (step 1, robust loss), the best kept. ``seeds``: further candidate
+    operators (4, 4), scored alike. Returns the step-1 problem, its markers and the errors of all
+    images.
     """
     keep = kind.inliers(obs, theta, threshold_px)  # (K, 2, M)
     obs_in = np.where(keep[..., None], obs, np.nan)

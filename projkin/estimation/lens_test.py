@@ -81,7 +81,7 @@ def with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tri
     out = _with_chain(pinhole, chain, trials)
     err = chain.observation_errors()  # measured pixels: the residual is in distorted images
     rejected = np.isfinite(err) & ~used
-    out.outliers = [[int(s_), int(m_), int(c_)] for s_, c_, m_ in zip(*np.nonzero(rejected))]
+    out.outliers = [[int(s_), int(m_), int(c_)] for s_, c_, m_ in zip(*np.nonzero(rejected), strict=True)]
     out.n_outliers = len(out.outliers)
     out.n_observations = int(used.sum())
     out.warnings = [w for w in out.warnings if "rejected as outliers" not in w]
@@ -93,7 +93,7 @@ def with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tri
     if excess:
         out.warnings.append(excess)
     out.per_joint_rms_px = [rms(err[trials.joint == i], used[trials.joint == i]) for i in range(trials.n_joints)]
-    for jr, v in zip(out.joints, out.per_joint_rms_px):
+    for jr, v in zip(out.joints, out.per_joint_rms_px, strict=True):
         jr.rms_free_px = v
     # The final lens chain's covariance (docs/method.md §11): λ (and the centres, when estimated)
     # are parameters of it like the operators, markers and right camera.
@@ -105,7 +105,7 @@ def with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tri
         out.warnings.append(f"no uncertainty estimate: {type(exc).__name__}: {exc}")
     base = camera.LensPair.pinhole(trials.image_size)
     out.distortion = camera.LensPair(*(camera.Lens(float(lam), np.array(e, float), b.scale)
-                                       for lam, e, b in zip(chain.lens, chain.lens_centre, base.lenses))).to_json()
+                                       for lam, e, b in zip(chain.lens, chain.lens_centre, base.lenses, strict=True))).to_json()
     return out
 
 

@@ -132,7 +132,7 @@ class TrialPlan:
     def to_json(self) -> dict:
         """The ``projkin-plan/1`` document."""
         return {"format": FORMAT_PLAN,
-                "samples": [{"q": [float(v) for v in q], "joint": int(j)} for q, j in zip(self.q, self.joint)]}
+                "samples": [{"q": [float(v) for v in q], "joint": int(j)} for q, j in zip(self.q, self.joint, strict=True)]}
 
 
 def _polygon_area(uv: np.ndarray) -> np.ndarray:
@@ -158,7 +158,7 @@ def feasible(model: ProjectiveModel, q: np.ndarray, margin_px: float = 20.0,
     left, right = predict_images(model, q)  # as the cameras measure them (a lens bends)
     ok = np.ones(len(q), dtype=bool)
     refs = predict_images(model, np.asarray(ref, dtype=float)[None])
-    for uv, uv_ref in zip((left, right), refs):
+    for uv, uv_ref in zip((left, right), refs, strict=True):
         inside = np.isfinite(uv).all(-1) & (uv[..., 0] >= margin_px) & (uv[..., 0] <= w - 1 - margin_px) \
             & (uv[..., 1] >= margin_px) & (uv[..., 1] <= h - 1 - margin_px)
         ok &= inside.all(-1)

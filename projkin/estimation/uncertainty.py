@@ -105,7 +105,7 @@ class ModelUncertainty:
         if self.lens is None:
             return None
         return LensPair(*(Lens(float(lam), np.asarray(e, float), float(self.lens_scale))
-                          for lam, e in zip(self.lens, self.lens_centre)))
+                          for lam, e in zip(self.lens, self.lens_centre, strict=True)))
 
     @property
     def n_joints(self) -> int:
@@ -124,7 +124,7 @@ class ModelUncertainty:
     def operator_slices(self) -> list[slice]:
         """Each operator's coordinates in the parameter vector."""
         ends = np.cumsum([0] + self.dofs)
-        return [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:])]
+        return [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:], strict=True)]
 
     @property
     def n_params(self) -> int:
@@ -142,7 +142,7 @@ class ModelUncertainty:
                   "markers": (self.markers, (M, 4)), "cameras": (self.cameras, (2, 3, 4)),
                   "covariance": (self.covariance, (P, P)),
                   "prior_information": (self.prior_information, (P, P))}
-        for i, (b, d) in enumerate(zip(self.operator_basis, self.dofs)):
+        for i, (b, d) in enumerate(zip(self.operator_basis, self.dofs, strict=True)):
             shapes[f"operator_basis[{i}]"] = (b, (d, 4, 4))
         if self.camera_basis is not None:
             shapes["camera_basis"] = (self.camera_basis, (7, 3, 4))
@@ -448,7 +448,7 @@ def sample_models(model, n: int, rng: np.random.Generator) -> list:
             tail = x[len(x) - u.n_lens:]
             centres = u.lens_centre + (tail[:4].reshape(2, 2) if u.free_lens_centre else 0.0)
             extra["distortion"] = LensPair(*(Lens(float(lam), e, u.lens_scale) for lam, e in
-                                             zip(u.lens + tail[-2:], centres))).to_json()
+                                             zip(u.lens + tail[-2:], centres, strict=True))).to_json()
         out.append(dataclasses.replace(model, operators=ops0, markers=markers0, P_left=cams[0],
                                        P_right=cams[1], **extra))
     return out

@@ -2,9 +2,10 @@
 
 A measured (distorted) point x_d maps to its pinhole point x_u = e + (x_d - e) / (1 + λ ρ²),
 ρ = |x_d - e| / R, with the centre of distortion e at the image centre (or where `calibrate`
-estimated it, when the data determine it) and R the image's half-diagonal (so λ is O(0.1) for real lenses; barrel distortion has λ < 0). The inverse (pinhole
-to measured) is closed form. Stereo, bundle, prediction and the servo call this module: the model
-works on pinhole (undistorted) points inside, and reports predictions as the cameras measure them.
+estimated it, when the data determine it) and R the image's half-diagonal (so λ is O(0.1) for
+real lenses; barrel distortion has λ < 0). The inverse (pinhole to measured) is closed form.
+Stereo, bundle, prediction and the servo call this module: the model works on pinhole
+(undistorted) points inside, and reports predictions as the cameras measure them.
 
 The division parameters are estimated from the epipolar geometry of all stereo correspondences
 (`estimate_from_stereo`: λ such that the undistorted points fit one fundamental matrix best) and

@@ -149,7 +149,7 @@ def operator_candidates(points: np.ndarray, readings: np.ndarray) -> list[np.nda
     for min_delta in (0.0, 0.4 * span):
         thresh = max(min_delta, 1e-12)
         try:
-            pairs, G, r = pair_normal_equations(points, lambda k, l: np.abs(readings[l] - readings[k]) > thresh)
+            pairs, G, r = pair_normal_equations(points, lambda k, l, thresh=thresh: np.abs(readings[l] - readings[k]) > thresh)
             d = readings[pairs[:, 1]] - readings[pairs[:, 0]]
             sol = solve_normal(np.einsum("p,pij->ij", d * d, G), d @ r)
             out.append(project_to_manifold(sol.reshape(4, 4)))
@@ -248,7 +248,7 @@ def _line_fit(d: np.ndarray, x: np.ndarray) -> np.ndarray:
     """(3, 2) A with x_k ≃ A (d_k, 1) (a 1-D homography: the image of a line, projectively
     parameterised), by DLT over the given positions."""
     rows = []
-    for dk, (u, v) in zip(d, x):
+    for dk, (u, v) in zip(d, x, strict=True):
         p = np.array([dk, 1.0])
         rows.append(np.r_[-p, np.zeros(2), u * p])
         rows.append(np.r_[np.zeros(2), -p, v * p])

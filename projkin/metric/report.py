@@ -90,14 +90,14 @@ def _k_rows(result: MetricResult, truth: dict) -> list[list[str]]:
             rows.append([f"{cam} (true)"] + [_fmt(float(v), 2) for v in tv])
             rows.append([f"{cam} (error)", f"{100 * (vals[0] / tv[0] - 1):+.2f} %",
                          f"{100 * (vals[1] / tv[1] - 1):+.2f} %"]
-                        + [_fmt(float(a - b), 2) for a, b in zip(vals[2:], tv[2:])])
+                        + [_fmt(float(a - b), 2) for a, b in zip(vals[2:], tv[2:], strict=True)])
     return rows
 
 
 def _text_table(head: list[str], rows: list[list[str]]) -> list[str]:
     widths = [max(len(h), *(len(r[k]) for r in rows)) for k, h in enumerate(head)]
-    out = ["  ".join(h.rjust(wd) for h, wd in zip(head, widths))]
-    out += ["  ".join(c.rjust(wd) for c, wd in zip(r, widths)) for r in rows]
+    out = ["  ".join(h.rjust(wd) for h, wd in zip(head, widths, strict=True))]
+    out += ["  ".join(c.rjust(wd) for c, wd in zip(r, widths, strict=True)) for r in rows]
     return out
 
 
@@ -244,7 +244,7 @@ def metric_std_markdown(std: dict | None, axis_labels: list[str] | None = None, 
               "(docs/method.md §11), each upgraded linearly (`projkin metric --std`); link lengths are "
               "in units of the largest (its own std is therefore about 0).", "",
               "| axes | angle std [deg] | link length std |", "|---|---|---|"]
-    lines += [f"| {lab} | {x:.3g} | {y:.3g} |" for lab, x, y in zip(labels, a, ll)]
+    lines += [f"| {lab} | {x:.3g} | {y:.3g} |" for lab, x, y in zip(labels, a, ll, strict=True)]
     lines += ["", "| camera | fx std | fy std | cx std | cy std | skew std |", "|---|---|---|---|---|---|"]
     for cam in ("left", "right"):
         K = np.asarray(std[f"K_{cam}"], dtype=float)

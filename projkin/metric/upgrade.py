@@ -42,7 +42,7 @@ def plane_at_infinity(operators: np.ndarray) -> tuple[np.ndarray, float]:
     """
     ops = _check_operators(operators)
     blocks = [H / np.linalg.norm(H) for H in ops]
-    for H, kind in zip(ops, infer_joint_types(ops)):
+    for H, kind in zip(ops, infer_joint_types(ops), strict=True):
         if kind == PRISMATIC:
             # A slide a bᵀ has b ≃ π∞ itself (docs/method.md §9): π∞ᵀ (I - b bᵀ) = 0.
             b = np.linalg.svd(H)[2][0]

@@ -92,7 +92,7 @@ def write_demo(out: str, robot: str = "rx90", sigma: float = 0.1, seed: int = 0,
         paths["images/index.json"] = str(index)
         r = make_renderer(scene, plate=PlateLook(kind=images), effects=effects, rng=rng, notice=lambda m: None)
         try:
-            for cam, view in zip(("left", "right"), camera_views(scene.rig)):
+            for cam, view in zip(("left", "right"), camera_views(scene.rig), strict=True):
                 img, _ = r.render(start, view)
                 paths[f"start_{cam}.png"] = os.path.join(out, f"start_{cam}.png")
                 cv2.imwrite(paths[f"start_{cam}.png"], img)
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
-    for name, path in paths.items():
+    for path in paths.values():
         print(f"wrote {path}")
     return 0
 

@@ -66,7 +66,7 @@ def dh_frames(dh, q, T_base=None, T_tool=None) -> np.ndarray:
         raise ValueError(f"q must have shape ({dh.shape[0]},), got {q.shape}")
     T = np.eye(4) if T_base is None else np.asarray(T_base, dtype=float)
     frames = [T]
-    for (d, a, alpha, offset), qi in zip(dh, q):
+    for (d, a, alpha, offset), qi in zip(dh, q, strict=True):
         T = T @ rot_z(qi) @ dh_static(d, a, alpha, offset)
         frames.append(T)
     frames.append(T if T_tool is None else T @ np.asarray(T_tool, dtype=float))

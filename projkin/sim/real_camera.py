@@ -114,7 +114,7 @@ def project(scene: SimScene, q, k1: float = 0.0, k2: float = 0.0) -> np.ndarray:
     rig = scene.rig
     W, H = rig.image_size
     out = np.full((2, len(X), 2), np.nan)
-    for c, (P, K) in enumerate(zip(rig.P_world, (rig.K_left, rig.K_right))):
+    for c, (P, K) in enumerate(zip(rig.P_world, (rig.K_left, rig.K_right), strict=True)):
         m = X @ P[:, :3].T + P[:, 3]
         front = m[:, 2] > NEAR
         x = np.linalg.solve(K, m[front].T).T  # normalised pinhole coordinates

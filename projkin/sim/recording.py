@@ -62,7 +62,7 @@ def record_images(folder: str | Path, scene, qs, joints, *, kind: str = "discs",
         ext = "png" if jpeg_quality is None else "jpg"
         params = [] if jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
         samples, truth = [], []
-        for k, (q, j) in enumerate(zip(qs, joints)):
+        for k, (q, j) in enumerate(zip(qs, joints, strict=True)):
             entry = {"q": [float(v) for v in q], "joint": None if j is None or j < 0 else int(j)}
             for c, cam in enumerate(("left", "right")):
                 img, _ = r.render(q, views[c])

@@ -159,7 +159,7 @@ class StereoRig:
         (less than ``margin`` pixels from the border).
         """
         return np.stack([project_points(P, points_world, self.image_size, margin, K, k)
-                         for P, K, k in zip(self.P_world, (self.K_left, self.K_right), self.k1)])
+                         for P, K, k in zip(self.P_world, (self.K_left, self.K_right), self.k1, strict=True)])
 
 
 def rig_center_direction(azimuth: float, elevation: float) -> np.ndarray:

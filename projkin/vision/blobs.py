@@ -254,7 +254,7 @@ def assign_blobs(blobs: np.ndarray, predicted: np.ndarray, max_distance: float) 
     big = 1e9
     cost = np.where(d <= max_distance, d, big)
     r_idx, c_idx = linear_sum_assignment(cost)
-    for r_i, c_i in zip(r_idx, c_idx):
+    for r_i, c_i in zip(r_idx, c_idx, strict=True):
         if cost[r_i, c_i] < big:
             out[rows[r_i]] = blobs[c_i]
     return out

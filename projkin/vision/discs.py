@@ -198,7 +198,7 @@ def detect_discs(
     conics: list[np.ndarray | None] = []
     H, W = gray.shape
     r = int(config.window_px)
-    for m, (u, v) in enumerate(found):
+    for u, v in found:
         if not np.isfinite([u, v]).all():
             conics.append(None)
             continue

@@ -213,7 +213,7 @@ def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
     cell = look.tag_size_m / n
     if len(look.aruco_ids) < len(points_plate):
         raise ValueError(f"PlateLook.aruco_ids: {len(look.aruco_ids)} ids for {len(points_plate)} markers")
-    for p, tag in zip(points_plate, look.aruco_ids):
+    for p, tag in zip(points_plate, look.aruco_ids, strict=False):  # the ids may outnumber the markers
         bits = cv2.aruco.generateImageMarker(dictionary, int(tag), n) < 128  # (n, n) True = black
         for r in range(n):
             for k in range(n):
@@ -577,7 +577,7 @@ class RealisticRenderer:
             # nearest pixel's depth may lie that much in front of the point itself.
             slope = min(np.sqrt(max(1.0 - cos * cos, 0.0)) / max(cos, 1e-6), 30.0)
             ok = True
-            for (u, v), zz in zip(uv, z):
+            for (u, v), zz in zip(uv, z, strict=True):
                 iu, iv = int(round(u)), int(round(v))
                 if not (np.isfinite(u) and 0 <= iu < W and 0 <= iv < H):
                     ok = False
