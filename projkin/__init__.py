@@ -24,6 +24,7 @@ shared core.
 from __future__ import annotations
 
 import os
+from typing import TYPE_CHECKING
 
 # projkin's matrices are small (tens of columns): multi-threaded BLAS only adds overhead, and
 # with a fit running beside a server or render loop its spinning threads slowed fits tenfold
@@ -78,7 +79,69 @@ _LAZY = {
     "write_output": "projkin.io",
 }
 
-__all__ = [*_LAZY, "__version__"]
+__all__ = [
+    "FORMAT_MODEL",
+    "JointReport",
+    "ProjectiveModel",
+    "FORMAT_TRIALS",
+    "TrialData",
+    "calibrate",
+    "calibrate_pinhole",
+    "predict",
+    "predict_images",
+    "image_jacobian",
+    "Servo",
+    "ServoConfig",
+    "ServoCommand",
+    "safe_command",
+    "check_target",
+    "plan_trials",
+    "PlanConfig",
+    "self_calibrate",
+    "MetricResult",
+    "DetectorConfig",
+    "detect_markers",
+    "detect_discs",
+    "detect_tags",
+    "MarkerTracker",
+    "trials_from_images",
+    "load_trials",
+    "save_trials",
+    "trials_from_json",
+    "trials_to_json",
+    "load_model",
+    "save_model",
+    "model_from_json",
+    "model_to_json",
+    "write_output",
+    "__version__",
+]
+
+if TYPE_CHECKING:  # the same names for type checkers (py.typed), which do not run __getattr__
+    from projkin.control.config import ServoCommand, ServoConfig
+    from projkin.control.safety import safe_command
+    from projkin.control.servo import Servo
+    from projkin.control.targets import check_target
+    from projkin.estimation.calibration import calibrate, calibrate_pinhole
+    from projkin.estimation.plan import PlanConfig, plan_trials
+    from projkin.geometry.jacobian import image_jacobian
+    from projkin.geometry.kinematics import predict, predict_images
+    from projkin.io import (
+        load_model,
+        load_trials,
+        model_from_json,
+        model_to_json,
+        save_model,
+        save_trials,
+        trials_from_json,
+        trials_to_json,
+        write_output,
+    )
+    from projkin.metric import MetricResult, self_calibrate
+    from projkin.model import FORMAT_MODEL, JointReport, ProjectiveModel
+    from projkin.trials import FORMAT_TRIALS, TrialData
+    from projkin.vision import DetectorConfig, MarkerTracker, detect_discs, detect_markers, detect_tags
+    from projkin.vision.images import trials_from_images
 
 
 def _version() -> str:
