@@ -21,7 +21,19 @@ from projkin.baselines.kinematics import MetricKinematics
 from projkin.baselines.plant import LoopLog, Plant, ScenePlant, rms_error, run_loop
 
 __all__ = [
-    "BroydenConfig", "BroydenUVS", "CalibratedIBVS", "CalibratedIK", "IBVSConfig", "LoopLog", "MetricKinematics",
-    "Miscalibration", "Plant", "ScenePlant", "StereoCalibration", "interaction_matrix", "metric_projective_model", "rms_error",
+    "BroydenConfig",
+    "BroydenUVS",
+    "CalibratedIBVS",
+    "CalibratedIK",
+    "IBVSConfig",
+    "LoopLog",
+    "MetricKinematics",
+    "Miscalibration",
+    "Plant",
+    "ScenePlant",
+    "StereoCalibration",
+    "interaction_matrix",
+    "metric_projective_model",
+    "rms_error",
     "run_loop",
 ]

@@ -83,8 +83,9 @@ class BroydenConfig:
         if not (np.isfinite(self.min_update_rad) and self.min_update_rad >= 0):
             raise ValueError(f"min_update_rad: must be a non-negative number, got {self.min_update_rad!r}")
         if self.probe_rad > self.max_qdot * self.dt:
-            raise ValueError(f"probe_rad: {self.probe_rad} rad cannot be moved in one period at "
-                             f"max_qdot = {self.max_qdot} rad/s")
+            raise ValueError(
+                f"probe_rad: {self.probe_rad} rad cannot be moved in one period at max_qdot = {self.max_qdot} rad/s"
+            )
         self.q_lower, self.q_upper = check_limits(self.q_lower, self.q_upper)
 
     def gain_at(self, error_px: float) -> float:
@@ -202,8 +203,9 @@ class BroydenUVS:
             qdot = self._probe_step(q, s)
             if qdot is not None:
                 qdot = safe_command(q, qdot, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
-                return ServoCommand(qdot, rms, False, reason=f"probing joint {k}",
-                                    n_visible=(int(seen[0].sum()), int(seen[1].sum())))
+                return ServoCommand(
+                    qdot, rms, False, reason=f"probing joint {k}", n_visible=(int(seen[0].sum()), int(seen[1].sum()))
+                )
         else:
             self._update(q, s)
         self._last = (q.copy(), s)

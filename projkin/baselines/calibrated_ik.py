@@ -27,9 +27,13 @@ from projkin.geometry.rotations import from_twist
 from projkin.model import JointReport, ProjectiveModel
 
 
-def metric_projective_model(calibration: StereoCalibration, kinematics: MetricKinematics,
-                            points_flange: np.ndarray, image_size: tuple[int, int],
-                            reference_q: np.ndarray | None = None) -> ProjectiveModel:
+def metric_projective_model(
+    calibration: StereoCalibration,
+    kinematics: MetricKinematics,
+    points_flange: np.ndarray,
+    image_size: tuple[int, int],
+    reference_q: np.ndarray | None = None,
+) -> ProjectiveModel:
     """The calibrated cameras and kinematics as a projective model in the (metric) base frame.
 
     Args:
@@ -57,10 +61,17 @@ def metric_projective_model(calibration: StereoCalibration, kinematics: MetricKi
     operators = operators_at(twists, o)
     markers = markers_raw @ forward(twists, o).T
     P = calibration.P
-    return ProjectiveModel(operators, markers, P[0], P[1], image_size=tuple(image_size),
-                           residual_rms_px=0.0, per_joint_rms_px=[0.0] * n,
-                           joints=[JointReport(i, 0, 0.0, 0.0) for i in range(n)],
-                           reference_q=None if reference_q is None else np.asarray(reference_q, float))
+    return ProjectiveModel(
+        operators,
+        markers,
+        P[0],
+        P[1],
+        image_size=tuple(image_size),
+        residual_rms_px=0.0,
+        per_joint_rms_px=[0.0] * n,
+        joints=[JointReport(i, 0, 0.0, 0.0) for i in range(n)],
+        reference_q=None if reference_q is None else np.asarray(reference_q, float),
+    )
 
 
 class CalibratedIK:
@@ -69,8 +80,13 @@ class CalibratedIK:
     name = "calibrated IK"
 
     @staticmethod
-    def from_scene(scene, target_left, target_right, config: ServoConfig | None = None,
-                   miscalibration: Miscalibration | None = None) -> Servo:
+    def from_scene(
+        scene,
+        target_left,
+        target_right,
+        config: ServoConfig | None = None,
+        miscalibration: Miscalibration | None = None,
+    ) -> Servo:
         """The servo law of ``config`` on the (optionally miscalibrated) metric model of a scene.
 
         ``scene`` needs ``rig`` (K_left, K_right, T_world_left, T_world_right, image_size),
@@ -79,6 +95,7 @@ class CalibratedIK:
         ``miscalibration`` perturbs cameras and kinematics as for ``CalibratedIBVS``.
         """
         cal, kin = scene_calibration(scene, miscalibration)
-        model = metric_projective_model(cal, kin, scene.plate.points_flange, scene.rig.image_size,
-                                        getattr(scene.robot, "q_reference", None))
+        model = metric_projective_model(
+            cal, kin, scene.plate.points_flange, scene.rig.image_size, getattr(scene.robot, "q_reference", None)
+        )
         return Servo(model, target_left, target_right, ServoConfig() if config is None else config)

@@ -8,15 +8,19 @@ import numpy as np
 GAIN_MODES = ("adaptive", "constant")
 
 
-def stop_or_converged(n_visible: tuple[int, int], rms: float, n_joints: int, min_markers: int,
-                      tol_px: float):
+def stop_or_converged(n_visible: tuple[int, int], rms: float, n_joints: int, min_markers: int, tol_px: float):
     """The zero command of a safe stop (too few usable markers) or of convergence, else None."""
     from projkin.control.config import ServoCommand  # the shared command type
 
     zero = np.zeros(n_joints)
     if min(n_visible) < min_markers:
-        return ServoCommand(zero, rms, False, n_visible=n_visible,
-                            reason=f"markers lost: {n_visible[0]} left, {n_visible[1]} right usable")
+        return ServoCommand(
+            zero,
+            rms,
+            False,
+            n_visible=n_visible,
+            reason=f"markers lost: {n_visible[0]} left, {n_visible[1]} right usable",
+        )
     if rms < tol_px:
         return ServoCommand(zero, rms, True, reason="converged", n_visible=n_visible)
     return None

@@ -88,8 +88,9 @@ class StereoCalibration:
             out[c] = self.K[c] @ np.hstack([R.T, -(R.T @ C)[:, None]])
         return out
 
-    def perturbed(self, rng: np.random.Generator, focal_pct: float = 0.0, pos_mm: float = 0.0,
-                  rot_deg: float = 0.0) -> StereoCalibration:
+    def perturbed(
+        self, rng: np.random.Generator, focal_pct: float = 0.0, pos_mm: float = 0.0, rot_deg: float = 0.0
+    ) -> StereoCalibration:
         """A miscalibrated copy: each camera's focal length off by ±``focal_pct`` %, its centre
         moved by ``pos_mm`` mm and its orientation turned by ``rot_deg`` degrees (random
         directions)."""
@@ -138,8 +139,9 @@ class Miscalibration:
     def exact(self) -> bool:
         return not any((self.focal_pct, self.cam_pos_mm, self.cam_rot_deg, self.dh_mm, self.dh_deg))
 
-    def apply(self, calibration: StereoCalibration, kinematics: MetricKinematics
-              ) -> tuple[StereoCalibration, MetricKinematics]:
+    def apply(
+        self, calibration: StereoCalibration, kinematics: MetricKinematics
+    ) -> tuple[StereoCalibration, MetricKinematics]:
         """The perturbed (calibration, kinematics); unchanged objects when exact."""
         if self.exact:
             return calibration, kinematics
@@ -160,8 +162,9 @@ class Miscalibration:
         return ", ".join(parts) if parts else "exact"
 
 
-def scene_calibration(scene, miscalibration: Miscalibration | None = None
-                      ) -> tuple[StereoCalibration, MetricKinematics]:
+def scene_calibration(
+    scene, miscalibration: Miscalibration | None = None
+) -> tuple[StereoCalibration, MetricKinematics]:
     """What a calibrated system knows of a simulated scene: its stereo calibration and metric
     kinematics (``scene.rig``, ``scene.robot``), perturbed by ``miscalibration`` when given."""
     cal = StereoCalibration.from_rig(scene.rig)
@@ -279,8 +282,15 @@ class CalibratedIBVS:
         self._Z_star = self._depths(self.target_left, self.target_right)
 
     @classmethod
-    def from_scene(cls, scene, target_left, target_right, config: IBVSConfig | None = None,
-                   miscalibration: Miscalibration | None = None, **kw) -> CalibratedIBVS:
+    def from_scene(
+        cls,
+        scene,
+        target_left,
+        target_right,
+        config: IBVSConfig | None = None,
+        miscalibration: Miscalibration | None = None,
+        **kw,
+    ) -> CalibratedIBVS:
         """IBVS with the (optionally miscalibrated) calibration of a simulated scene.
 
         ``scene`` needs ``rig`` (K_left, K_right, T_world_left, T_world_right) and ``robot``

@@ -91,8 +91,9 @@ class MetricKinematics:
         ``T_world_flange(q)`` (the simulator's SimRobot; its base is the world frame)."""
         n = int(robot.n_joints)
         points, dirs = robot.joint_axes(np.zeros(n))
-        return cls(np.asarray(points, float), np.asarray(dirs, float),
-                   np.asarray(robot.T_world_flange(np.zeros(n)), float))
+        return cls(
+            np.asarray(points, float), np.asarray(dirs, float), np.asarray(robot.T_world_flange(np.zeros(n)), float)
+        )
 
     def _check_q(self, q) -> np.ndarray:
         q = np.asarray(q, dtype=float)

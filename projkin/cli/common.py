@@ -43,6 +43,7 @@ def one_line(text: str) -> str:
 
 def _number(name: str, zero_ok: bool = False) -> Callable[[str], float]:
     """argparse type: a finite number > 0 (or ≥ 0 with zero_ok)."""
+
     def parse(text: str) -> float:
         try:
             v = float(text)
@@ -126,8 +127,12 @@ class Progress:
             if self.tty:
                 self.stream.write("\r" + text + "\033[K")
                 self.dirty = True
-            elif stage != self.stage or not math.isfinite(pct) or pct >= self.last_pct + 10.0 or (
-                    pct >= 100.0 > self.last_pct):
+            elif (
+                stage != self.stage
+                or not math.isfinite(pct)
+                or pct >= self.last_pct + 10.0
+                or (pct >= 100.0 > self.last_pct)
+            ):
                 self.stream.write(text + "\n")
                 self.last_pct = pct if math.isfinite(pct) else -100.0
             if stage != self.stage:
@@ -157,12 +162,15 @@ def check_calibratable(t: TrialData, where: str) -> None:
     for j in range(t.n_joints):
         rows = t.joint == j
         if not rows.any():
-            raise CommandError(f"{where}: samples: joint {j} has no trial samples; "
-                               "calibrate needs a trial motion of every joint")
+            raise CommandError(
+                f"{where}: samples: joint {j} has no trial samples; calibrate needs a trial motion of every joint"
+            )
         angles = t.q[rows, j]
         if np.ptp(angles) < 1e-6:
-            raise CommandError(f"{where}: samples: joint {j} does not move in its trial motion "
-                               f"(all {int(rows.sum())} samples at q[{j}] = {angles[0]:.6g})")
+            raise CommandError(
+                f"{where}: samples: joint {j} does not move in its trial motion "
+                f"(all {int(rows.sum())} samples at q[{j}] = {angles[0]:.6g})"
+            )
 
 
 def fmt_px(v: Any) -> str:
@@ -227,9 +235,11 @@ def model_uncertainty(model: ProjectiveModel, where: str, trials_path: str | Non
         except (ValueError, np.linalg.LinAlgError) as e:
             raise CommandError(f"{trials_path}: cannot estimate the model's uncertainty: {e}") from None
     if model.uncertainty is None:
-        raise CommandError(f'{where}: has no "uncertainty" block (written by an older projkin '
-                           "calibrate): calibrate again, or give --trials TRIALS.json (the model's "
-                           "trial data) to compute it")
+        raise CommandError(
+            f'{where}: has no "uncertainty" block (written by an older projkin '
+            "calibrate): calibrate again, or give --trials TRIALS.json (the model's "
+            "trial data) to compute it"
+        )
     return model.uncertainty
 
 
@@ -257,8 +267,10 @@ def read_joint_limits(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray]
 def load_matching_trials(path: str, model: ProjectiveModel) -> TrialData:
     trials = pio.load_trials(path)
     if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
-        raise CommandError(f"{path}: {trials.n_joints} joints and {trials.n_markers} markers, but the model "
-                           f"has {model.n_joints} joints and {model.n_markers} markers")
+        raise CommandError(
+            f"{path}: {trials.n_joints} joints and {trials.n_markers} markers, but the model "
+            f"has {model.n_joints} joints and {model.n_markers} markers"
+        )
     return trials
 
 

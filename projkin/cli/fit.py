@@ -43,8 +43,10 @@ def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical
         r = reports.get(j)
         free = r.rms_free_px if r is not None else (m.per_joint_rms_px[j] if j < len(m.per_joint_rms_px) else None)
         flag = "  rank deficient" if r is not None and r.rank_deficient else ""
-        lines.append(f"{j:5d}  {(r.n_positions if r is not None else '-'):>9}  "
-                     f"{fmt_px(r.rms_fixed_px if r is not None else None):>14}  {fmt_px(free):>13}{flag}")
+        lines.append(
+            f"{j:5d}  {(r.n_positions if r is not None else '-'):>9}  "
+            f"{fmt_px(r.rms_fixed_px if r is not None else None):>14}  {fmt_px(free):>13}{flag}"
+        )
     obs = f" over {m.n_observations} observations" if m.n_observations else ""
     lines.append(f"overall RMS: {fmt_px(m.residual_rms_px)} px{obs}")
     lines.append(f"outliers: {m.n_outliers}")
@@ -66,9 +68,11 @@ def _typical_error_line(m: ProjectiveModel, t: TrialData) -> str:
         e = module("projkin.estimation.uncertainty").typical_error(m, t)
     except (ValueError, np.linalg.LinAlgError) as exc:
         return f"predicted held-out error: not available ({one_line(str(exc))})"
-    return (f"predicted held-out error: median {fmt_px(e['median_px'])} px, RMS {fmt_px(e['rms_px'])} px "
-            f"(noise-free truth, random configurations within the trial motions' ranges; "
-            f"noise σ̂ = {fmt_px(e['sigma_px'])} px)")
+    return (
+        f"predicted held-out error: median {fmt_px(e['median_px'])} px, RMS {fmt_px(e['rms_px'])} px "
+        f"(noise-free truth, random configurations within the trial motions' ranges; "
+        f"noise σ̂ = {fmt_px(e['sigma_px'])} px)"
+    )
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -81,8 +85,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            model = calibration.calibrate(trials, progress=progress, rigidity=args.rigidity,
-                                          distortion=getattr(args, "distortion", "auto"))
+            model = calibration.calibrate(
+                trials, progress=progress, rigidity=args.rigidity, distortion=getattr(args, "distortion", "auto")
+            )
         except np.linalg.LinAlgError as e:  # before ValueError: it is a subclass
             raise CommandError(f"calibrate: {args.trials}: numerical failure: {e}") from None
         except ValueError as e:
@@ -121,16 +126,19 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def prediction_covariance_json(model: ProjectiveModel, q: np.ndarray, left: np.ndarray,
-                               right: np.ndarray, where: str, trials_path: str | None) -> dict:
+def prediction_covariance_json(
+    model: ProjectiveModel, q: np.ndarray, left: np.ndarray, right: np.ndarray, where: str, trials_path: str | None
+) -> dict:
     """``{"left_cov", "right_cov"}``: (K, M) 2×2 covariances (px²), null where no prediction."""
     u = model_uncertainty(model, where, trials_path)
     uncertainty = module("projkin.estimation.uncertainty")
     C = uncertainty.prediction_covariance(u, q) if len(q) else np.empty((0, 2, model.n_markers, 2, 2))
     out = {}
     for c, (name, uv) in enumerate((("left_cov", left), ("right_cov", right))):
-        out[name] = [[C[k, c, m].tolist() if np.isfinite(uv[k, m]).all() else None
-                      for m in range(model.n_markers)] for k in range(len(q))]
+        out[name] = [
+            [C[k, c, m].tolist() if np.isfinite(uv[k, m]).all() else None for m in range(model.n_markers)]
+            for k in range(len(q))
+        ]
     return out
 
 
@@ -143,10 +151,12 @@ def plan_report(plan) -> str:
         lines.append(f"{i:5d}  [{v.min():+.3f}, {v.max():+.3f}]  {v.size:>17}  ([{lo:+.3f}, {hi:+.3f}])")
     uniform = getattr(plan, "uniform_predicted_rms_px", float("nan"))
     gain = (plan.predicted_rms_px / uniform) ** 2 if uniform > 0 else float("nan")
-    lines.append(f"predicted held-out RMS of the next fit: {fmt_px(plan.predicted_rms_px)} px "
-                 f"({gain:.2f}x the variance of uniform spacing on the same intervals; "
-                 f"{getattr(plan, 'criterion', 'A')}-optimal design; the given model's own: "
-                 f"{fmt_px(getattr(plan, 'model_predicted_rms_px', float('nan')))} px)")
+    lines.append(
+        f"predicted held-out RMS of the next fit: {fmt_px(plan.predicted_rms_px)} px "
+        f"({gain:.2f}x the variance of uniform spacing on the same intervals; "
+        f"{getattr(plan, 'criterion', 'A')}-optimal design; the given model's own: "
+        f"{fmt_px(getattr(plan, 'model_predicted_rms_px', float('nan')))} px)"
+    )
     lines.append(f"total joint travel: {plan.travel:.2f} (from the reference, through every sample, and back)")
     lines += [f"note: {one_line(n)}" for n in plan.notes]
     return "\n".join(lines)
@@ -161,9 +171,13 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if args.trials is not None or model.uncertainty is None:
         model = dataclasses.replace(model, uncertainty=model_uncertainty(model, args.model, args.trials))
     plan_module = module("projkin.estimation.plan")
-    config = plan_module.PlanConfig(positions=args.positions, margin_px=args.margin_px,
-                                    region_offset=args.region, criterion=args.criterion,
-                                    distortion=args.distortion)
+    config = plan_module.PlanConfig(
+        positions=args.positions,
+        margin_px=args.margin_px,
+        region_offset=args.region,
+        criterion=args.criterion,
+        distortion=args.distortion,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:

@@ -28,8 +28,7 @@ from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
 
 
-def _self_calibrate(metric, model: ProjectiveModel, where: str, trials: TrialData | None = None,
-                    refine: bool = True):
+def _self_calibrate(metric, model: ProjectiveModel, where: str, trials: TrialData | None = None, refine: bool = True):
     """``metric.self_calibrate`` with its failures turned into one-line command errors."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # numerical chatter is not the user's business here
@@ -77,12 +76,16 @@ def _metric_std(model: ProjectiveModel, where: str, trials_path: str | None, n: 
 def _metric_std_lines(std: dict) -> str:
     def row(v):
         return ", ".join(f"{x:.3g}" for x in np.ravel(v))
-    return "\n".join([
-        f"standard deviations (fit covariance, {std['n_samples']} sampled models, linear upgrade):",
-        f"  axis angles [deg]: {row(std['axis_angles_deg'])}",
-        f"  link lengths: {row(std['link_lengths'])}",
-        f"  K_left  fx, fy, skew, cx, cy: {row(np.asarray(std['K_left'])[[0, 1, 0, 0, 1], [0, 1, 1, 2, 2]])}",
-        f"  K_right fx, fy, skew, cx, cy: {row(np.asarray(std['K_right'])[[0, 1, 0, 0, 1], [0, 1, 1, 2, 2]])}"])
+
+    return "\n".join(
+        [
+            f"standard deviations (fit covariance, {std['n_samples']} sampled models, linear upgrade):",
+            f"  axis angles [deg]: {row(std['axis_angles_deg'])}",
+            f"  link lengths: {row(std['link_lengths'])}",
+            f"  K_left  fx, fy, skew, cx, cy: {row(np.asarray(std['K_left'])[[0, 1, 0, 0, 1], [0, 1, 1, 2, 2]])}",
+            f"  K_right fx, fy, skew, cx, cy: {row(np.asarray(std['K_right'])[[0, 1, 0, 0, 1], [0, 1, 1, 2, 2]])}",
+        ]
+    )
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -94,8 +97,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.model is not None:
         model = pio.load_model(args.model)
         if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
-            raise CommandError(f"{args.trials}: {trials.n_joints} joints and {trials.n_markers} markers, but "
-                               f"{args.model} has {model.n_joints} joints and {model.n_markers} markers")
+            raise CommandError(
+                f"{args.trials}: {trials.n_joints} joints and {trials.n_markers} markers, but "
+                f"{args.model} has {model.n_joints} joints and {model.n_markers} markers"
+            )
     else:
         check_calibratable(trials, args.trials)
         calibration = module("projkin.estimation.calibration")
@@ -121,13 +126,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     if result is not None and args.std:
         if model.uncertainty is None:  # an older model file: from its trials, no refit
             try:
-                model = dataclasses.replace(model, uncertainty=module("projkin.estimation.uncertainty")
-                                            .uncertainty_from_trials(model, trials))
+                model = dataclasses.replace(
+                    model, uncertainty=module("projkin.estimation.uncertainty").uncertainty_from_trials(model, trials)
+                )
             except (ValueError, np.linalg.LinAlgError):
                 pass  # the report says the std is not available
         std = module("projkin.metric.std").safe_metric_std(model, n=args.std)
-    text = metric.report_markdown(model, result, trials=trials, truth=truth,
-                                  source=Path(args.trials).name, metric_error=failure, std=std)
+    text = metric.report_markdown(
+        model, result, trials=trials, truth=truth, source=Path(args.trials).name, metric_error=failure, std=std
+    )
     if args.output is None:
         sys.stdout.write(text)
         sys.stdout.flush()

@@ -34,8 +34,9 @@ def cmd_check_target(args: argparse.Namespace) -> int:
     targets = module("projkin.control.targets")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        check = targets.check_target(model, target_left, target_right, q_lower=lower, q_upper=upper,
-                                     accept_px=args.accept_px)
+        check = targets.check_target(
+            model, target_left, target_right, q_lower=lower, q_upper=upper, accept_px=args.accept_px
+        )
     write_line(sys.stdout, check.to_json())
     return EXIT_OK
 
@@ -47,13 +48,26 @@ def read_target(path: str, n_markers: int) -> tuple[np.ndarray, np.ndarray]:
 
 def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
     """A ``ServoConfig`` from the command-line options (defaults for those not given)."""
-    kwargs = {k: v for k, v in {"law": args.law, "gain": args.gain, "lam": args.lam, "lam_0": args.lam_0,
-                                 "lam_inf": args.lam_inf, "max_qdot": args.max_qdot, "tol_px": args.tol_px,
-                                 "dt": args.dt, "max_qddot": args.max_qddot,
-                                 "latency_periods": args.latency_periods, "settle_periods": args.settle_periods,
-                                 "settle_px": args.settle_px, "exposure_s": getattr(args, "exposure_s", None),
-                                 "max_image_speed_px": getattr(args, "max_image_speed", None)}.items()
-              if v is not None}
+    kwargs = {
+        k: v
+        for k, v in {
+            "law": args.law,
+            "gain": args.gain,
+            "lam": args.lam,
+            "lam_0": args.lam_0,
+            "lam_inf": args.lam_inf,
+            "max_qdot": args.max_qdot,
+            "tol_px": args.tol_px,
+            "dt": args.dt,
+            "max_qddot": args.max_qddot,
+            "latency_periods": args.latency_periods,
+            "settle_periods": args.settle_periods,
+            "settle_px": args.settle_px,
+            "exposure_s": getattr(args, "exposure_s", None),
+            "max_image_speed_px": getattr(args, "max_image_speed", None),
+        }.items()
+        if v is not None
+    }
     kwargs.setdefault("dt", DEFAULT_DT)
     # The JSON-lines protocol's "converged" means "within --tol-px, holding still" for the tools
     # built on it; the settle (which answers "converged": false while it averages) is opt-in here.
@@ -96,8 +110,9 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
         out.append(parse(obj[key], w.key(key), n_joints if key == "q" else n_markers))
     # "t" is returned as given: `projkin.control.safety.TimeStamps` checks it (size, order) line by line.
     t_image = obj.get("t_image")
-    if t_image is not None and (isinstance(t_image, bool) or not isinstance(t_image, (int, float))
-                                or not math.isfinite(t_image)):
+    if t_image is not None and (
+        isinstance(t_image, bool) or not isinstance(t_image, (int, float)) or not math.isfinite(t_image)
+    ):
         raise w.key("t_image").error(f"expected a finite time in seconds, got {show(t_image)}")
     return (*out, obj.get("t"), t_image)
 
@@ -132,8 +147,12 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": one_line(e)}
     except Exception as e:  # e.g. RecursionError, MemoryError on a hostile line: still one answer
-        return {"qdot": zero, "error_px": None, "converged": False,
-                "error": f"{where}: unusable line: {type(e).__name__}"}
+        return {
+            "qdot": zero,
+            "error_px": None,
+            "converged": False,
+            "error": f"{where}: unusable line: {type(e).__name__}",
+        }
     warning = None
     try:
         if stamps is None:
@@ -142,8 +161,9 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
         if t_image is not None and t is None:
             t_image, warning = None, "t_image ignored: the line has no t to measure it against"
         elif t_image is not None and t_image > t:
-            raise ValueError(f"t_image: {t_image!r} is after the line's t = {t!r} (images are exposed before "
-                             "their joint reading)")
+            raise ValueError(
+                f"t_image: {t_image!r} is after the line's t = {t!r} (images are exposed before their joint reading)"
+            )
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": f"{where}: {one_line(e)}"}
     try:
@@ -160,8 +180,12 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": f"{where}: {one_line(e)}"}
     except Exception as e:  # the loop must go on for the next line, and the robot must stop
-        return {"qdot": zero, "error_px": None, "converged": False,
-                "error": f"{where}: internal: {type(e).__name__}: {one_line(e)}"}
+        return {
+            "qdot": zero,
+            "error_px": None,
+            "converged": False,
+            "error": f"{where}: internal: {type(e).__name__}: {one_line(e)}",
+        }
     out: dict[str, Any] = {
         "qdot": [float(v) for v in qdot],
         "error_px": _finite_or_none(getattr(cmd, "error_px", None)),
@@ -205,15 +229,29 @@ def cmd_servo(args: argparse.Namespace) -> int:
             # Skip the rest of an endless line in bounded pieces, then answer it once.
             while raw and not raw.endswith(b"\n" if isinstance(raw, bytes) else "\n"):
                 raw = stdin.readline(MAX_LINE_BYTES) if stdin is not None else sys.stdin.readline(MAX_LINE_BYTES)
-            write_line(sys.stdout, {"qdot": [0.0] * model.n_joints, "error_px": None, "converged": False,
-                                     "error": f"{where}: longer than {MAX_LINE_BYTES} bytes"})
+            write_line(
+                sys.stdout,
+                {
+                    "qdot": [0.0] * model.n_joints,
+                    "error_px": None,
+                    "converged": False,
+                    "error": f"{where}: longer than {MAX_LINE_BYTES} bytes",
+                },
+            )
             continue
         if isinstance(raw, bytes):
             try:
                 text = raw.decode("utf-8")
             except UnicodeDecodeError:
-                write_line(sys.stdout, {"qdot": [0.0] * model.n_joints, "error_px": None, "converged": False,
-                                         "error": f"{where}: not UTF-8 text"})
+                write_line(
+                    sys.stdout,
+                    {
+                        "qdot": [0.0] * model.n_joints,
+                        "error_px": None,
+                        "converged": False,
+                        "error": f"{where}: not UTF-8 text",
+                    },
+                )
                 continue
         else:
             text = raw

@@ -29,15 +29,19 @@ def cmd_detect(args: argparse.Namespace) -> int:
         raise CommandError(f"--n-markers: expected a positive integer, got {n}")
     if args.aruco is not None:
         if args.ids is None or len(args.ids) != n:
-            raise CommandError(f"--ids: expected {n} tag ids (one per marker, --n-markers {n}), "
-                               f"got {0 if args.ids is None else len(args.ids)}")
+            raise CommandError(
+                f"--ids: expected {n} tag ids (one per marker, --n-markers {n}), "
+                f"got {0 if args.ids is None else len(args.ids)}"
+            )
         detection.aruco_dictionary(args.aruco)  # unknown name: error before reading images
         spec = images.MarkerSpec("aruco", dictionary=args.aruco, ids=args.ids)
         predicted = {"left": None, "right": None}
     else:
         if args.model is None or args.q is None:
-            raise CommandError("blobs need --model MODEL.json and --q q1,q2,... (markers are ordered by the "
-                               "model's prediction), or give --aruco DICT --ids ...")
+            raise CommandError(
+                "blobs need --model MODEL.json and --q q1,q2,... (markers are ordered by the "
+                "model's prediction), or give --aruco DICT --ids ..."
+            )
         model = pio.load_model(args.model)
         if model.n_markers != n:
             raise CommandError(f"{args.model}: has {model.n_markers} markers, but --n-markers is {n}")
@@ -92,10 +96,15 @@ def cmd_trials_from_images(args: argparse.Namespace) -> int:
         pio.write_atomic(args.output, text)
     found_l, found_r = np.isfinite(trials.left).all(-1), np.isfinite(trials.right).all(-1)
     total = found_l.size
-    msg = (f"{index.n_markers} markers in {trials.n_samples} stereo pairs: found {int(found_l.sum())}/{total} left, "
-           f"{int(found_r.sum())}/{total} right")
-    lost = [f"{m}: {int((~found_l[:, m]).sum())}+{int((~found_r[:, m]).sum())}" for m in range(index.n_markers)
-            if (~found_l[:, m]).any() or (~found_r[:, m]).any()]
+    msg = (
+        f"{index.n_markers} markers in {trials.n_samples} stereo pairs: found {int(found_l.sum())}/{total} left, "
+        f"{int(found_r.sum())}/{total} right"
+    )
+    lost = [
+        f"{m}: {int((~found_l[:, m]).sum())}+{int((~found_r[:, m]).sum())}"
+        for m in range(index.n_markers)
+        if (~found_l[:, m]).any() or (~found_r[:, m]).any()
+    ]
     msg += "; lost (left+right) " + ", ".join(lost) if lost else "; none lost"
     print(msg, file=sys.stderr if args.output == "-" else sys.stdout)
     if args.output != "-":

@@ -27,5 +27,13 @@ from projkin.control.safety import TimeStamps, Watchdog, safe_command
 from projkin.control.servo import Servo
 from projkin.control.targets import check_target, target_refusal
 
-__all__ = ["Servo", "ServoCommand", "ServoConfig", "TimeStamps", "Watchdog", "check_target", "safe_command",
-           "target_refusal"]
+__all__ = [
+    "Servo",
+    "ServoCommand",
+    "ServoConfig",
+    "TimeStamps",
+    "Watchdog",
+    "check_target",
+    "safe_command",
+    "target_refusal",
+]

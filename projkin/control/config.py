@@ -146,7 +146,8 @@ class ServoConfig:
 
     def __post_init__(self):
         if self.latency_periods is not None and (
-                int(self.latency_periods) != self.latency_periods or not 0 <= self.latency_periods <= 10):
+            int(self.latency_periods) != self.latency_periods or not 0 <= self.latency_periods <= 10
+        ):
             raise ValueError(f"latency_periods: must be an integer from 0 to 10, got {self.latency_periods!r}")
         if self.law not in LAWS:
             raise ValueError(f"law: expected one of {LAWS}, got {self.law!r}")
@@ -177,7 +178,8 @@ class ServoConfig:
         if self.exposure_s is not None and not (np.isfinite(self.exposure_s) and 0 <= self.exposure_s <= 1.0):
             raise ValueError(f"exposure_s: must be a number of seconds from 0 to 1, got {self.exposure_s!r}")
         if self.max_image_speed_px is not None and not (
-                np.isfinite(self.max_image_speed_px) and self.max_image_speed_px > 0):
+            np.isfinite(self.max_image_speed_px) and self.max_image_speed_px > 0
+        ):
             raise ValueError(f"max_image_speed_px: must be a positive number, got {self.max_image_speed_px!r}")
         if int(self.bridge_periods) != self.bridge_periods or not 0 <= self.bridge_periods <= 10:
             raise ValueError(f"bridge_periods: must be an integer from 0 to 10, got {self.bridge_periods!r}")

@@ -28,8 +28,19 @@ class Goal:
         self.q_goal: np.ndarray | None = None
         self.goal_images: tuple | None = None
 
-    def model_step(self, q, e, used, s_model, rms, lam, accept_px, q_ahead=None,
-                    deadbeat: bool = False, fixed_by_images: bool = False) -> np.ndarray | None:
+    def model_step(
+        self,
+        q,
+        e,
+        used,
+        s_model,
+        rms,
+        lam,
+        accept_px,
+        q_ahead=None,
+        deadbeat: bool = False,
+        fixed_by_images: bool = False,
+    ) -> np.ndarray | None:
         """Joint velocity towards the model's configuration for the measured error, or None.
 
         The measured error moves the model's own prediction: the goal for the model is
@@ -48,24 +59,41 @@ class Goal:
             # On a redundant arm the warm solve keeps to the directions the images fix: free to
             # slide along the (nearly invisible) self-motion, it drifts by tenths of a radian a
             # period on noise, and `nearest_solution` pulls it back: a wandering goal.
-            ik = solve_image_ik(self.servo.model, s_goal, self.q_goal, used, max_iter=self.servo.config.ik_iterations,
-                                tol_px=1e-3 * rms, mu0=1e-6, start_images=images, rtol=1e-4,
-                                max_rank=RIGID_DOF if self.servo.model.n_joints > RIGID_DOF else None)
+            ik = solve_image_ik(
+                self.servo.model,
+                s_goal,
+                self.q_goal,
+                used,
+                max_iter=self.servo.config.ik_iterations,
+                tol_px=1e-3 * rms,
+                mu0=1e-6,
+                start_images=images,
+                rtol=1e-4,
+                max_rank=RIGID_DOF if self.servo.model.n_joints > RIGID_DOF else None,
+            )
         else:
             # Cold: the whole way to the goal, past local minima of the image error.
             # Its acceptance ignores the noise floor: far from the target the linearisation's
             # residual is no noise estimate, and accepting it would accept local minima.
             ik = solve_image_ik_multistart(
-                self.servo.model, s_goal, q, used, rng=np.random.default_rng(self.servo.config.seed),
-                accept_px=self.servo.config.ik_accept_px, explore=True,
+                self.servo.model,
+                s_goal,
+                q,
+                used,
+                rng=np.random.default_rng(self.servo.config.seed),
+                accept_px=self.servo.config.ik_accept_px,
+                explore=True,
             )
             if self.servo.model.n_joints > RIGID_DOF and self.servo.config.posture is None:
                 # A redundant arm: the multistart's solution lies anywhere on the goal's solution
                 # set, and walking along it towards q can stop at a local minimum of the distance.
                 # Minimum-norm Gauss–Newton steps from q itself land near the nearest point.
                 direct = solve_image_ik(self.servo.model, s_goal, q, used, max_iter=120, max_rank=RIGID_DOF)
-                if direct.success and direct.error_px <= ik.error_px + max(0.1, 0.25 * ik.error_px) and \
-                        np.linalg.norm(direct.q - q) < np.linalg.norm(ik.q - q):
+                if (
+                    direct.success
+                    and direct.error_px <= ik.error_px + max(0.1, 0.25 * ik.error_px)
+                    and np.linalg.norm(direct.q - q) < np.linalg.norm(ik.q - q)
+                ):
                     ik = direct
         if not ik.success or ik.error_px > max(accept_px, 0.5 * rms):
             self.q_goal = None

@@ -51,8 +51,9 @@ class BatchIKResult:
 
     def result(self, k: int) -> ImageIKResult:
         err = float(self.error_px[k])
-        return ImageIKResult(q=self.q[k].copy(), error_px=err, iterations=int(self.iterations[k]),
-                             success=bool(np.isfinite(err)))
+        return ImageIKResult(
+            q=self.q[k].copy(), error_px=err, iterations=int(self.iterations[k]), success=bool(np.isfinite(err))
+        )
 
 
 def _check_goal(model, s_goal, used):
@@ -122,8 +123,11 @@ def solve_image_ik_batch(
             it += f
             # First-order optimality: the residual is (nearly) orthogonal to the range of J, so
             # the rest of the misfit cannot be reached (noise, model error or a local minimum).
-            stop = (it > max_iter) | (cost < n_used * tol_px**2) | (
-                np.linalg.norm(g, axis=1) <= 1e-6 * np.linalg.norm(J, axis=(1, 2)) * np.sqrt(cost))
+            stop = (
+                (it > max_iter)
+                | (cost < n_used * tol_px**2)
+                | (np.linalg.norm(g, axis=1) <= 1e-6 * np.linalg.norm(J, axis=(1, 2)) * np.sqrt(cost))
+            )
             np.minimum(it, max_iter, out=it)
             running &= ~(f & stop)
         Am = A.copy()
@@ -315,8 +319,9 @@ def solve_image_ik_multistart(
                 # The solve from q_start is waited for while it is converging (below accept_px):
                 # its solution is usually the nearest. Still above it once the others are found,
                 # it is crawling in another basin.
-                return (not wait_first or done[0] or err[0] > accept_px) and \
-                    int(np.sum(done & (err <= accept_px))) >= need
+                return (not wait_first or done[0] or err[0] > accept_px) and int(
+                    np.sum(done & (err <= accept_px))
+                ) >= need
 
             res = solve_image_ik_batch(model, s_goal, starts, used, max_iter=max_iter, until=enough)
             for k in range(len(starts)):
@@ -333,8 +338,9 @@ def solve_image_ik_multistart(
         # Every solution is far from q_start in some joint (a wrist flipped by π, when the
         # straight way crosses the wrist singularity): the nearby one can lie beyond the starts'
         # spread. One more round, twice as wide.
-        more, _ = search([q_start + rng.uniform(-2 * spread, 2 * spread, size=q_start.shape)
-                          for _ in range(n_starts)], first=False)
+        more, _ = search(
+            [q_start + rng.uniform(-2 * spread, 2 * spread, size=q_start.shape) for _ in range(n_starts)], first=False
+        )
         found += more
     if best_round is not None and (best is None or best_round.error_px < best.error_px):
         best = best_round
@@ -402,6 +408,7 @@ def nearest_solution(
         raise ValueError(f"q_solution, q_ref: expected {n} finite numbers each")
     used = np.isfinite(s_goal).all(-1) if used is None else np.asarray(used, bool) & np.isfinite(s_goal).all(-1)
     n_used = max(int(used.sum()), 1)
+
     def correct(q, r, J, n_steps=4):
         # Gauss–Newton back onto the solution set: the least-norm step that zeroes r, blind to
         # the (near-)null directions (1/σ there would turn noise into self-motion).
@@ -417,8 +424,9 @@ def nearest_solution(
     s = np.linalg.svd(J, compute_uv=False)
     if _image_rank(s, null_tol) >= n:
         # No self-motion (the images fix every joint): q_solution is the only nearby solution.
-        return ImageIKResult(q=q, error_px=float(np.sqrt(r @ r / n_used)), iterations=0,
-                             success=bool(np.isfinite(r).all()))
+        return ImageIKResult(
+            q=q, error_px=float(np.sqrt(r @ r / n_used)), iterations=0, success=bool(np.isfinite(r).all())
+        )
     q, r, J = correct(q, r, J)
     err0 = float(np.sqrt(r @ r / n_used))
     step = max_step
@@ -438,8 +446,11 @@ def nearest_solution(
             dq = toward * min(1.0, step / norm)
             q_new, r_new, J_new = correct(q + dq, *residual(model, q + dq, s_goal, used))
             err_new = float(np.sqrt(r_new @ r_new / n_used))
-            if np.isfinite(err_new) and err_new <= err0 + slack_px and \
-                    np.linalg.norm(q_new - q_ref) < np.linalg.norm(q - q_ref):
+            if (
+                np.isfinite(err_new)
+                and err_new <= err0 + slack_px
+                and np.linalg.norm(q_new - q_ref) < np.linalg.norm(q - q_ref)
+            ):
                 q, r, J = q_new, r_new, J_new
                 moved = True
                 step = min(2 * step, max_step)

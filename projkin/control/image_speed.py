@@ -125,8 +125,7 @@ class ImageSpeedLimit:
             raise ValueError("ImageSpeedLimit: needs 0 < back_off < 1, grow >= 1, min_px > 0 and 0 < ceiling <= 1")
         self._found = deque(maxlen=max(1, int(self.memory)))
 
-    def observe(self, moved_px: np.ndarray, expected: np.ndarray, seen_now: np.ndarray,
-                inside_now: np.ndarray) -> bool:
+    def observe(self, moved_px: np.ndarray, expected: np.ndarray, seen_now: np.ndarray, inside_now: np.ndarray) -> bool:
         """Learn from one period; True when markers were lost to speed this period.
 
         Args:
@@ -192,9 +191,9 @@ class LostMarkers:
     max_periods: int = 3
     max_px: float = 300.0
     min_px: float = 4.0
-    _offset: np.ndarray | None = field(default=None, repr=False)   # (2, M, 2) measured − model
-    _model: np.ndarray | None = field(default=None, repr=False)    # (2, M, 2) model at last seen
-    _age: np.ndarray | None = field(default=None, repr=False)      # (2, M) periods since seen
+    _offset: np.ndarray | None = field(default=None, repr=False)  # (2, M, 2) measured − model
+    _model: np.ndarray | None = field(default=None, repr=False)  # (2, M, 2) model at last seen
+    _age: np.ndarray | None = field(default=None, repr=False)  # (2, M) periods since seen
 
     def __post_init__(self):
         if int(self.max_periods) != self.max_periods or not 0 <= self.max_periods <= 10:
@@ -224,9 +223,15 @@ class LostMarkers:
         if self.max_periods > 0:
             age = self._age + 1
             moved = np.linalg.norm(model_now - self._model, axis=-1)
-            ok = ~seen & (age <= self.max_periods) & np.isfinite(moved) & (moved <= self.max_px) & \
-                (moved >= self.min_px) & \
-                np.isfinite(model_now).all(-1) & np.isfinite(self._offset).all(-1)
+            ok = (
+                ~seen
+                & (age <= self.max_periods)
+                & np.isfinite(moved)
+                & (moved <= self.max_px)
+                & (moved >= self.min_px)
+                & np.isfinite(model_now).all(-1)
+                & np.isfinite(self._offset).all(-1)
+            )
             out[ok] = model_now[ok] + self._offset[ok]
             bridged = ok
         # Only real detections become the reference of later bridges.

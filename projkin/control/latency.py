@@ -104,9 +104,10 @@ class MotionResponse:
             # Per joint, the part of what was sent that has not shown up, never beyond it, and
             # never more than the last max_lag + 1 commands: an older one has acted or never will.
             rest = np.where(np.sign(sent) * (sent - moved) > 0, sent - moved, 0.0)
-            recent = self.dt * np.sum(u[-(self.max_lag + 1):], axis=0)
-            return np.where(np.abs(rest) > np.abs(recent), np.where(np.sign(rest) == np.sign(recent), recent, 0.0),
-                            rest)
+            recent = self.dt * np.sum(u[-(self.max_lag + 1) :], axis=0)
+            return np.where(
+                np.abs(rest) > np.abs(recent), np.where(np.sign(rest) == np.sign(recent), recent, 0.0), rest
+            )
         w = self.weights
         tail = np.r_[np.cumsum(w[::-1])[::-1], 0.0]  # tail[j] = Σ_{l≥j} w_l
         out = np.zeros_like(u[-1])

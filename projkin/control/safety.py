@@ -9,8 +9,14 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def safe_command(q: np.ndarray, qdot: np.ndarray, dt: float, max_qdot: float | None,
-                 q_lower: np.ndarray | None = None, q_upper: np.ndarray | None = None) -> np.ndarray:
+def safe_command(
+    q: np.ndarray,
+    qdot: np.ndarray,
+    dt: float,
+    max_qdot: float | None,
+    q_lower: np.ndarray | None = None,
+    q_upper: np.ndarray | None = None,
+) -> np.ndarray:
     """The command a robot may apply: joint limits first, the speed cap last, always.
 
     The limits cut the step so that one period ends within [q_lower, q_upper] (a reading outside
@@ -71,8 +77,10 @@ class TimeStamps:
         try:
             v = float(t)
         except OverflowError:  # an integer with hundreds of digits
-            raise ValueError(f"t: implausible time stamp, an integer of about {int(int(t).bit_length() * 0.30103) + 1} "
-                             f"digits (expected seconds, |t| <= {MAX_ABS_TIME:g})") from None
+            raise ValueError(
+                f"t: implausible time stamp, an integer of about {int(int(t).bit_length() * 0.30103) + 1} "
+                f"digits (expected seconds, |t| <= {MAX_ABS_TIME:g})"
+            ) from None
         if not np.isfinite(v):
             raise ValueError(f"t: expected a finite time in seconds, got {v}")
         if abs(v) > MAX_ABS_TIME:
@@ -80,8 +88,10 @@ class TimeStamps:
         warning = None
         if self.last is not None:
             if v < self.last:
-                raise ValueError(f"t: {v!r} is before the previous line's t = {self.last!r} "
-                                 "(out of order: a stale reading is not served)")
+                raise ValueError(
+                    f"t: {v!r} is before the previous line's t = {self.last!r} "
+                    "(out of order: a stale reading is not served)"
+                )
             if v == self.last:
                 warning = f"t: {v!r} repeats the previous line's time stamp"
         self.last = v

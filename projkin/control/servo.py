@@ -78,8 +78,9 @@ class Servo:
                 raise ValueError(f"{name}: contains inf")
         if (np.isfinite(self.target_left).all(-1) & np.isfinite(self.target_right).all(-1)).sum() < 1:
             raise ValueError("targets: no marker has a target in either image")
-        refusal = target_refusal(np.stack([self.target_left, self.target_right]), self.model.image_size,
-                                 self.config.min_markers)
+        refusal = target_refusal(
+            np.stack([self.target_left, self.target_right]), self.model.image_size, self.config.min_markers
+        )
         if refusal is not None:
             raise ValueError(refusal)
         if self.config.posture is not None and self.config.posture.shape != (self.model.n_joints,):
@@ -92,8 +93,9 @@ class Servo:
             self.target_right = self.lenses.right.undistort(self.target_right)
 
     @single_threaded  # BLAS threads limited at run time, whatever the import order
-    def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t: float | None = None,
-             t_image: float | None = None) -> ServoCommand:
+    def step(
+        self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t: float | None = None, t_image: float | None = None
+    ) -> ServoCommand:
         """One control step from the joint reading q (n,) and measured images (M, 2) each.
 
         Args:
@@ -120,16 +122,19 @@ class Servo:
     def _check_times(self, t, t_image) -> float:
         """The reading's time on the servo's clock (the last plus dt when not given)."""
         for name, v in (("t", t), ("t_image", t_image)):
-            if v is not None and not (isinstance(v, (int, float, np.number)) and not isinstance(v, bool)
-                                      and np.isfinite(v)):
+            if v is not None and not (
+                isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and np.isfinite(v)
+            ):
                 raise ValueError(f"{name}: expected a finite time in seconds, got {v!r}")
         if t is not None:
             t_read = float(t)
         else:
             t_read = 0.0 if self._clock is None else self._clock + self.config.dt
         if t_image is not None and t is not None and t_image > t_read + 1e-9:
-            raise ValueError(f"t_image: {t_image!r} is after the reading's t = {t_read!r} "
-                             "(images are exposed before their joint reading is served)")
+            raise ValueError(
+                f"t_image: {t_image!r} is after the reading's t = {t_read!r} "
+                "(images are exposed before their joint reading is served)"
+            )
         return t_read
 
     def ahead(self, q: np.ndarray) -> np.ndarray:
@@ -139,8 +144,9 @@ class Servo:
         flight = self.response.in_flight(reading)
         return reading + flight if flight.shape == reading.shape else q
 
-    def _step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t_read: float,
-              t_image: float | None) -> ServoCommand:
+    def _step(
+        self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t_read: float, t_image: float | None
+    ) -> ServoCommand:
         n, M = self.model.n_joints, self.model.n_markers
         left = np.asarray(left, dtype=float)
         right = np.asarray(right, dtype=float)
@@ -194,8 +200,13 @@ class Servo:
             if self.settle.active:
                 # At the target with markers unseen this period: hold still (the way back along
                 # the path is for markers lost on the way there).
-                return ServoCommand(zero, rms, self.settle.settled, n_visible=n_vis,
-                                    reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible; settling, holding still")
+                return ServoCommand(
+                    zero,
+                    rms,
+                    self.settle.settled,
+                    n_visible=n_vis,
+                    reason=f"markers lost: {n_vis[0]} left, {n_vis[1]} right visible; settling, holding still",
+                )
             return self._recover(q, rms, n_vis, J)
         if (used & ~bridged).sum() == np.isfinite(np.stack([self.target_left, self.target_right])).all(-1).sum():
             # Every marker with a target is seen: a configuration to come back to.
@@ -205,12 +216,17 @@ class Servo:
         jumped = np.nan_to_num(dev, nan=0.0) > cfg.jump_px
         if jumped.any():
             n_jump = jumped.sum(axis=1)
-            left_after = (np.array(n_vis) - (jumped & used).sum(axis=1))
+            left_after = np.array(n_vis) - (jumped & used).sum(axis=1)
             worst = float(np.nanmax(dev))
             if n_jump.max() > cfg.max_ignored or left_after.min() < cfg.min_markers:
-                return ServoCommand(zero, rms, False, n_visible=n_vis,
-                                    reason=f"image jump: {int(n_jump.sum())} marker image(s) up to "
-                                           f"{worst:.1f} px off the model's prediction")
+                return ServoCommand(
+                    zero,
+                    rms,
+                    False,
+                    n_visible=n_vis,
+                    reason=f"image jump: {int(n_jump.sum())} marker image(s) up to "
+                    f"{worst:.1f} px off the model's prediction",
+                )
             s_now = np.where(jumped[..., None], np.nan, s_now)  # this period without them
             left, right = s_now
             e, used, rms = image_error(left, right, self.target_left, self.target_right)
@@ -242,9 +258,18 @@ class Servo:
             r_lin = ev - Jv @ (J_pinv @ ev)
             floor_px = float(np.sqrt(np.sum(r_lin**2) / max(used.sum(), 1)))
             near = rms <= max(PLANNED_NEAR_PX, 3.0 * floor_px)
-            qdot = self.goal.model_step(q, e, used, s_model, rms, lam, max(cfg.ik_accept_px, 3.0 * floor_px), q_ahead,
-                                    deadbeat=cfg.gain == "planned" and not near,
-                                    fixed_by_images=Jv.shape[0] >= n and cond < 1e3)
+            qdot = self.goal.model_step(
+                q,
+                e,
+                used,
+                s_model,
+                rms,
+                lam,
+                max(cfg.ik_accept_px, 3.0 * floor_px),
+                q_ahead,
+                deadbeat=cfg.gain == "planned" and not near,
+                fixed_by_images=Jv.shape[0] >= n and cond < 1e3,
+            )
         model_step = qdot is not None
         if qdot is None:
             qdot = -lam * (J_pinv @ ev_ahead)
@@ -261,8 +286,9 @@ class Servo:
                 # direction the images barely see): drop it, so the next period solves cold,
                 # and take the linear law's step this period.
                 self.goal.q_goal = None
-                qdot, descends = self.view.line_search(q, self.bounded(q, -lam * (J_pinv @ ev_ahead)), e, used, s_model,
-                                                   q_now)
+                qdot, descends = self.view.line_search(
+                    q, self.bounded(q, -lam * (J_pinv @ ev_ahead)), e, used, s_model, q_now
+                )
             if not descends:
                 # Clipped by joint limits a step can stop being a descent direction; the
                 # steepest-descent direction -Jᵀe stays one under clipping (same signs).
@@ -279,17 +305,26 @@ class Servo:
         if jumped.any():
             cams = ("left", "right")
             reason = "servoing without " + ", ".join(
-                f"marker {m} {cams[c]} ({dev[c, m]:.0f} px jump)" for c, m in zip(*np.nonzero(jumped), strict=True))
+                f"marker {m} {cams[c]} ({dev[c, m]:.0f} px jump)" for c, m in zip(*np.nonzero(jumped), strict=True)
+            )
         qdot, slowed = self._image_speed(qdot, J)
         reason += self._notes(n_bridged, slowed, speed_loss)
         # The cap last, on exactly what is returned (idempotent on a command already bounded),
         # with the limits from the reading itself, not from where the motion in flight leads.
         qdot = self.bounded(self.q_read, qdot)
-        return ServoCommand(qdot, rms, False, cond=cond, reason=reason, gain=lam, n_visible=n_vis,
-                            bridged=n_bridged, image_speed_px=self._speed.limit_px)
+        return ServoCommand(
+            qdot,
+            rms,
+            False,
+            cond=cond,
+            reason=reason,
+            gain=lam,
+            n_visible=n_vis,
+            bridged=n_bridged,
+            image_speed_px=self._speed.limit_px,
+        )
 
-    def _bridged(self, s_now: np.ndarray, s_pred: np.ndarray, J: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, bool]:
+    def _bridged(self, s_now: np.ndarray, s_pred: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """The images with markers lost for a period or two filled in by the model, which of
         them were, and whether markers were lost to speed this period (the limit learns).
 
@@ -300,12 +335,18 @@ class Servo:
         """
         measured = (lambda p: p) if self.lenses is None else self.lenses.distort
         seen = np.isfinite(s_now).all(-1)
-        inside = np.isfinite(s_pred).all(-1) & ~outside_images(measured(s_pred), self.model.image_size,
-                                                                self.config.image_margin_px)
+        inside = np.isfinite(s_pred).all(-1) & ~outside_images(
+            measured(s_pred), self.model.image_size, self.config.image_margin_px
+        )
         speed_loss = False
         reading, before = self.q_read, self._q_read_before
-        if self._seen_before is not None and before is not None and reading is not None and \
-                self._seen_before.shape == seen.shape and before.shape == reading.shape:
+        if (
+            self._seen_before is not None
+            and before is not None
+            and reading is not None
+            and self._seen_before.shape == seen.shape
+            and before.shape == reading.shape
+        ):
             # The speed the images were taken at: the readings' last motion (the velocity at the
             # exposure, whatever was commanded), to first order.
             moved = np.linalg.norm(J @ (reading - before), axis=-1)
@@ -352,10 +393,14 @@ class Servo:
         back = self.bounded(ahead, (self._path[-1] - ahead) / self.config.dt)
         back, slowed = self._image_speed(back, J)
         reading = self.q_read if self.q_read is not None else q
-        return ServoCommand(self.bounded(reading, back), rms, False, n_visible=n_vis,
-                            image_speed_px=self._speed.limit_px,
-                            reason=f"{lost}; moving back along the path to where they were seen"
-                                   + self._notes(0, slowed, False))
+        return ServoCommand(
+            self.bounded(reading, back),
+            rms,
+            False,
+            n_visible=n_vis,
+            image_speed_px=self._speed.limit_px,
+            reason=f"{lost}; moving back along the path to where they were seen" + self._notes(0, slowed, False),
+        )
 
     def accept_images(self) -> None:
         """Take the next measurement as the new reference even if it jumped (operator override)."""
@@ -365,5 +410,3 @@ class Servo:
         """The joint limits, then the speed cap, applied to a command (see `safe_command`)."""
         cfg = self.config
         return safe_command(q, qdot, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
-
-

@@ -80,8 +80,9 @@ class Settle:
             e_mean = np.nanmean(E, axis=0)
         kept = used & np.isfinite(E[-1]).all(-1)
         now = E[-1][kept]  # this period's image points kept
-        if k > 1 and not (len(now) and np.sqrt(np.mean(np.sum(now ** 2, axis=-1))) <= 2.0 * cfg.tol_px
-                          and 2 * kept.sum() >= used.sum()):
+        if k > 1 and not (
+            len(now) and np.sqrt(np.mean(np.sum(now**2, axis=-1))) <= 2.0 * cfg.tol_px and 2 * kept.sum() >= used.sum()
+        ):
             # Far above the noise the settle assumes, or most of this period's points far from
             # their median (beyond a few outliers): a disturbance. Markers merely unseen this
             # period are none: the mean goes on without them.
@@ -100,9 +101,9 @@ class Settle:
             sigma2 = float(np.sum((ev - removable) ** 2)) / max(d - r, 1)
         else:
             dev = E[:, use] - e_mean[use]
-            sigma2 = float(np.nansum(dev ** 2)) / max(2 * int(count[use].sum() - use.sum()), 1)
+            sigma2 = float(np.nansum(dev**2)) / max(2 * int(count[use].sum() - use.sum()), 1)
         noise_px = float(np.sqrt(sigma2 * 2.0 * r / max(d * k_eff, 1)))
-        mean_px = float(np.sqrt(np.sum(removable ** 2) / max(d // 2, 1)))
+        mean_px = float(np.sqrt(np.sum(removable**2) / max(d // 2, 1)))
         what = f"mean of {k} error(s) {mean_px:.3f} px, its noise {noise_px:.3f} px"
         if mean_px > cfg.tol_px:
             # The mean says the arm is not near after all (a poorly observed direction, a model
@@ -120,5 +121,6 @@ class Settle:
         # wrong step); none: hold still, the mean goes on averaging.
         qdot, descends = self.servo.view.line_search(q_ahead, qdot, e_mean, use, s_model, q)
         qdot = self.servo.bounded(self.servo.q_read if self.servo.q_read is not None else q, qdot if descends else zero)
-        return ServoCommand(qdot, rms, False, cond=cond, reason=f"settling ({what})", gain=1.0 / cfg.dt,
-                            n_visible=n_vis)
+        return ServoCommand(
+            qdot, rms, False, cond=cond, reason=f"settling ({what})", gain=1.0 / cfg.dt, n_visible=n_vis
+        )

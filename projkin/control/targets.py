@@ -64,15 +64,21 @@ class TargetCheck:
 
     def to_json(self) -> dict:
         """The ``projkin check-target`` answer (interface keys first, then the details)."""
+
         def nums(a):
             return [None if not np.isfinite(v) else round(float(v), 4) for v in np.ravel(a)]
 
-        return {"reachable": self.reachable, "error_px": round(float(self.error_px), 4),
-                "q": [round(float(v), 6) for v in self.q], "inside_images": self.inside_images,
-                "within_limits": self.within_limits, "accept_px": self.accept_px,
-                "epipolar_px": nums(self.epipolar_px),
-                "marker_error_px": {"left": nums(self.marker_error_px[0]), "right": nums(self.marker_error_px[1])},
-                "reasons": self.reasons}
+        return {
+            "reachable": self.reachable,
+            "error_px": round(float(self.error_px), 4),
+            "q": [round(float(v), 6) for v in self.q],
+            "inside_images": self.inside_images,
+            "within_limits": self.within_limits,
+            "accept_px": self.accept_px,
+            "epipolar_px": nums(self.epipolar_px),
+            "marker_error_px": {"left": nums(self.marker_error_px[0]), "right": nums(self.marker_error_px[1])},
+            "reasons": self.reasons,
+        }
 
 
 def inside_image(points: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
@@ -84,10 +90,17 @@ def inside_image(points: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
     return ~np.isfinite(p).all(-1) | ok
 
 
-def check_target(model: ProjectiveModel, target_left: np.ndarray, target_right: np.ndarray, *,
-                 q_start: np.ndarray | None = None, q_lower: np.ndarray | None = None,
-                 q_upper: np.ndarray | None = None, accept_px: float | None = None,
-                 rng: np.random.Generator | None = None) -> TargetCheck:
+def check_target(
+    model: ProjectiveModel,
+    target_left: np.ndarray,
+    target_right: np.ndarray,
+    *,
+    q_start: np.ndarray | None = None,
+    q_lower: np.ndarray | None = None,
+    q_upper: np.ndarray | None = None,
+    accept_px: float | None = None,
+    rng: np.random.Generator | None = None,
+) -> TargetCheck:
     """The model's best configuration for an image target, and whether it reaches it.
 
     Args:
@@ -128,8 +141,15 @@ def check_target(model: ProjectiveModel, target_left: np.ndarray, target_right: 
     used = np.isfinite(s_goal).all(-1)
     # The image IK works on pinhole points (the model's chain); errors are reported in the
     # measured images, as the targets were given.
-    ik = solve_image_ik_multistart(model, np.stack(_pinhole(model, tl, tr)), q_start, used, accept_px=accept_px,
-                                   explore=True, rng=np.random.default_rng(0) if rng is None else rng)
+    ik = solve_image_ik_multistart(
+        model,
+        np.stack(_pinhole(model, tl, tr)),
+        q_start,
+        used,
+        accept_px=accept_px,
+        explore=True,
+        rng=np.random.default_rng(0) if rng is None else rng,
+    )
     pred = np.stack(predict_images(model, ik.q[None]))[:, 0]
     marker_err = np.where(used, np.linalg.norm(pred - s_goal, axis=-1), np.nan)
     inside = bool(inside_image(tl, model.image_size).all() and inside_image(tr, model.image_size).all())
@@ -154,8 +174,9 @@ def check_target(model: ProjectiveModel, target_left: np.ndarray, target_right: 
             bad = int(np.nanargmax(epi))
             why += f"; marker {bad}'s pair is {epi[bad]:.1f} px off the epipolar geometry"
         reasons.append(why)
-    return TargetCheck(not reasons, float(ik.error_px), ik.q, inside, within, epi, marker_err,
-                       float(accept_px), reasons)
+    return TargetCheck(
+        not reasons, float(ik.error_px), ik.q, inside, within, epi, marker_err, float(accept_px), reasons
+    )
 
 
 @dataclass
@@ -175,8 +196,9 @@ class SnappedTarget:
     check: TargetCheck
 
 
-def snap_target(model: ProjectiveModel, picked_left: np.ndarray, picked_right: np.ndarray,
-                **check_kwargs) -> SnappedTarget:
+def snap_target(
+    model: ProjectiveModel, picked_left: np.ndarray, picked_right: np.ndarray, **check_kwargs
+) -> SnappedTarget:
     """The nearest stereo-consistent target to points picked by hand: the model's images at the
     configuration that reproduces the picks best (`check_target`, same arguments). Every pair
     of the answer lies on the model's epipolar geometry, and the arm can reach it (within the
@@ -244,9 +266,12 @@ def parse_target(obj, name: str, n_markers: int) -> tuple[np.ndarray, np.ndarray
 
 def target_to_json(left: np.ndarray, right: np.ndarray) -> dict:
     """The target file's content ``{"left": [[u, v] | null, ...], "right": [...]}``."""
+
     def points(p):
-        return [None if not np.isfinite(x).all() else [round(float(x[0]), 4), round(float(x[1]), 4)]
-                for x in np.asarray(p, float)]
+        return [
+            None if not np.isfinite(x).all() else [round(float(x[0]), 4), round(float(x[1]), 4)]
+            for x in np.asarray(p, float)
+        ]
 
     return {"left": points(left), "right": points(right)}
 
@@ -283,10 +308,14 @@ def target_refusal(targets: np.ndarray, image_size, min_markers: int = 3, margin
         p = targets[c, m]
         w, h = image_size
         where = f"the {w}x{h} image" + (f" (or within {margin:g} px of its border)" if margin > 0 else "")
-        return (f"target_{('left', 'right')[c]}: marker {m} at ({p[0]:.1f}, {p[1]:.1f}) is outside {where}: "
-                f"that camera cannot see it ({int(out.sum())} target point(s) outside)")
+        return (
+            f"target_{('left', 'right')[c]}: marker {m} at ({p[0]:.1f}, {p[1]:.1f}) is outside {where}: "
+            f"that camera cannot see it ({int(out.sum())} target point(s) outside)"
+        )
     n_tl, n_tr = (int(np.isfinite(t).all(-1).sum()) for t in targets)
     if min(n_tl, n_tr) < min_markers:
-        return (f"targets: {n_tl} left and {n_tr} right marker targets; the servo needs at least "
-                f"{min_markers} in each image")
+        return (
+            f"targets: {n_tl} left and {n_tr} right marker targets; the servo needs at least "
+            f"{min_markers} in each image"
+        )
     return None

@@ -84,8 +84,14 @@ class View:
             return float(np.nansum(r * r)) + 10.0 * float(dq @ dq)
 
         cap = cfg.dt * cfg.max_qdot
-        res = minimize(cost, np.zeros_like(q), method="SLSQP", bounds=[(-cap, cap)] * len(q),
-                       constraints=[{"type": "ineq", "fun": slack}], options={"maxiter": 50, "ftol": 1e-10})
+        res = minimize(
+            cost,
+            np.zeros_like(q),
+            method="SLSQP",
+            bounds=[(-cap, cap)] * len(q),
+            constraints=[{"type": "ineq", "fun": slack}],
+            options={"maxiter": 50, "ftol": 1e-10},
+        )
         dq = res.x if np.isfinite(res.x).all() else np.zeros_like(q)
         # SLSQP can stop a hair outside the constraints (e.g. -2e-6 px after a failed line
         # search); Δq = 0 is feasible, so shrinking towards it restores feasibility — rejecting

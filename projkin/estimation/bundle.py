@@ -151,8 +151,13 @@ class ChainProblem:
 
     @property
     def n_params(self) -> int:
-        return (self.n_op + (3 * len(self.markers) if self.free_markers else 0)
-                + self.n_camera + self.n_quadric + self.n_lens)
+        return (
+            self.n_op
+            + (3 * len(self.markers) if self.free_markers else 0)
+            + self.n_camera
+            + self.n_quadric
+            + self.n_lens
+        )
 
     @property
     def quadric_offset(self) -> int:
@@ -160,7 +165,7 @@ class ChainProblem:
 
     def lens_at(self, x: np.ndarray) -> np.ndarray | None:
         """(2,) λ at x, or None."""
-        return None if self.lens is None else self.lens + x[self.n_params - 2:]
+        return None if self.lens is None else self.lens + x[self.n_params - 2 :]
 
     def lens_centre_at(self, x: np.ndarray) -> np.ndarray | None:
         """(2, 2) the lens centres (left, right) at x, or None."""
@@ -270,8 +275,9 @@ class ChainProblem:
                 pe = uv - e
                 Ec = np.zeros(JGP.shape[:-1] + (4,))  # (S, 2, M, 2, 4)
                 for c in range(2):
-                    Jc = ((1.0 - f[:, c, :, :, None]) * np.eye(2)
-                          - (2.0 * lam[c] / self.lens_scale**2) * pe[:, c, :, :, None] * xe[:, c, :, None, :])
+                    Jc = (1.0 - f[:, c, :, :, None]) * np.eye(2) - (2.0 * lam[c] / self.lens_scale**2) * pe[
+                        :, c, :, :, None
+                    ] * xe[:, c, :, None, :]
                     Ec[:, c, :, :, 2 * c : 2 * c + 2] = Jc
                 cols.append(Ec)
             Lc = np.zeros(JGP.shape[:-1] + (2,))
@@ -350,8 +356,9 @@ def _sym_matrix(c: np.ndarray) -> np.ndarray:
     return X
 
 
-def common_quadric(operators: np.ndarray, weights: np.ndarray | None = None, joint_types=None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def common_quadric(
+    operators: np.ndarray, weights: np.ndarray | None = None, joint_types=None
+) -> tuple[np.ndarray, np.ndarray]:
     """Dual absolute quadric Q* (4, 4), unit norm, shared by operators (n, 4, 4) in least squares.
 
     Minimises Σ_i w_i ‖prior_i(Ĥ_i, Q)‖² / ‖Ĥ_i‖² over symmetric unit Q, prior_i the rigidity
@@ -380,8 +387,9 @@ def _rho(loss: str, z: np.ndarray) -> np.ndarray:
     if loss == "huber":
         big = z > 1.0
         sz = np.sqrt(np.where(big, z, 1.0))
-        return np.stack([np.where(big, 2.0 * sz - 1.0, z), np.where(big, 1.0 / sz, 1.0),
-                         np.where(big, -0.5 / sz**3, 0.0)])
+        return np.stack(
+            [np.where(big, 2.0 * sz - 1.0, z), np.where(big, 1.0 / sz, 1.0), np.where(big, -0.5 / sz**3, 0.0)]
+        )
     if loss == "soft_l1":
         t = 1.0 + z
         return np.stack([2.0 * (np.sqrt(t) - 1.0), 1.0 / np.sqrt(t), -0.5 / t**1.5])
@@ -397,8 +405,10 @@ def _rho(loss: str, z: np.ndarray) -> np.ndarray:
 def _data_only_loss(loss: str, n_data: int) -> Callable[[np.ndarray], np.ndarray]:
     """The robust loss on the first n_data residuals (pixels), plain squares on the rest (the
     rigidity prior: it is not an observation that can be an outlier)."""
+
     def rho(z):
         return np.concatenate([_rho(loss, z[:n_data]), _rho("linear", z[n_data:])], axis=1)
+
     return rho
 
 
@@ -449,8 +459,11 @@ def solve(
     lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
     cond0 = _frame_conditioning(problem)
     rho = _data_only_loss(loss, problem.obs.size) if problem.n_quadric and loss != "linear" else loss
-    ftol = 1e-12 if noise_floor is None else \
-        max(1e-12, noise_floor / max(2.0 * float(np.count_nonzero(problem.weights)), 1.0))
+    ftol = (
+        1e-12
+        if noise_floor is None
+        else max(1e-12, noise_floor / max(2.0 * float(np.count_nonzero(problem.weights)), 1.0))
+    )
     for _ in range(rounds):
         fun, jac = _cached_evaluation(problem, on_eval)
         x0 = problem.x0()
@@ -459,8 +472,18 @@ def solve(
             sol = _levenberg_marquardt(problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval, ftol=ftol)
         else:
             sol = least_squares(
-                fun, x0, jac=jac, method="trf", loss=rho, f_scale=f_scale, bounds=(lower, upper),
-                x_scale="jac", xtol=1e-12, ftol=ftol, gtol=1e-12, max_nfev=max_nfev,
+                fun,
+                x0,
+                jac=jac,
+                method="trf",
+                loss=rho,
+                f_scale=f_scale,
+                bounds=(lower, upper),
+                x_scale="jac",
+                xtol=1e-12,
+                ftol=ftol,
+                gtol=1e-12,
+                max_nfev=max_nfev,
             )
         saved = (problem.operators.copy(), problem.markers.copy())
         problem.commit(sol.x)
@@ -531,8 +554,12 @@ def _sample_chunks(problem: ChainProblem, size: int | None = None):
     for s0 in range(0, S, size):
         sub = copy.copy(problem)
         sl = slice(s0, min(s0 + size, S))
-        sub.t, sub.obs, sub.obs_filled, sub.weights = (problem.t[sl], problem.obs[sl],
-                                                        problem.obs_filled[sl], problem.weights[sl])
+        sub.t, sub.obs, sub.obs_filled, sub.weights = (
+            problem.t[sl],
+            problem.obs[sl],
+            problem.obs_filled[sl],
+            problem.weights[sl],
+        )
         yield sub
 
 
@@ -572,10 +599,18 @@ def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: f
     return cost, A, g
 
 
-def _levenberg_marquardt(problem: ChainProblem, x0: np.ndarray, loss: str, f_scale: float,
-                         lower: np.ndarray, upper: np.ndarray, max_nfev: int,
-                         on_eval: Callable[[], None] | None = None, ftol: float = 1e-12,
-                         xtol: float = 1e-12) -> _LMResult:
+def _levenberg_marquardt(
+    problem: ChainProblem,
+    x0: np.ndarray,
+    loss: str,
+    f_scale: float,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    max_nfev: int,
+    on_eval: Callable[[], None] | None = None,
+    ftol: float = 1e-12,
+    xtol: float = 1e-12,
+) -> _LMResult:
     """Minimise the (robust) cost of a chain problem within bounds by Levenberg–Marquardt.
 
     Steps solve (JᵀWJ + μ D) h = -JᵀWr, D the diagonal of JᵀWJ (scale invariance, as scipy's

@@ -65,8 +65,7 @@ def check_trials(trials: TrialData) -> None:
         n_pos = len(np.unique(np.round(trials.q[rows, i], 9)))
         if n_pos < MIN_POSITIONS:
             raise ValueError(
-                f"trials: joint {i} has {n_pos} distinct positions in its trial motion, "
-                f"need at least {MIN_POSITIONS}"
+                f"trials: joint {i} has {n_pos} distinct positions in its trial motion, need at least {MIN_POSITIONS}"
             )
 
 
@@ -92,8 +91,9 @@ DISTORTION_MODES = ("auto", "none", "division")
 
 
 @single_threaded  # BLAS threads limited at run time, whatever the import order
-def calibrate(trials: TrialData, *, distortion: str = "auto", progress: ProgressFn | None = None,
-              **kwargs) -> ProjectiveModel:
+def calibrate(
+    trials: TrialData, *, distortion: str = "auto", progress: ProgressFn | None = None, **kwargs
+) -> ProjectiveModel:
     """Fit a projective kinematic model, with a lens model when the data support it (§10).
 
     The pinhole fit comes first, with its own outlier rejection. The lens parameters (one
@@ -123,13 +123,13 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     report = progress or (lambda stage, fraction: None)
     # Restarts for a residual above the noise wait until the lens had its say: a lens explains
     # such a residual more often (and more cheaply) than a wrong basin does.
-    pinhole, epipolar, stop = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.8 * f),
-                                           excess_restarts=False, **kwargs)
+    pinhole, epipolar, stop = _fit_pinhole(
+        trials, progress=lambda s, f: report(s, 0.8 * f), excess_restarts=False, **kwargs
+    )
     out = with_lens(pinhole, epipolar, trials, distortion, report, kwargs, (0.8, 0.9))
     if any(w.startswith(EXCESS_PREFIX) for w in out.warnings):
         report("the fit explains its images poorly: fitting again from other subsets", 0.9)
-        again, _, _ = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.9 + 0.04 * f), resume=stop,
-                                   **kwargs)
+        again, _, _ = _fit_pinhole(trials, progress=lambda s, f: report(s, 0.9 + 0.04 * f), resume=stop, **kwargs)
         other = with_lens(again, epipolar, trials, distortion, report, kwargs, (0.95, 0.98))
         if model_cost(other, trials, epipolar) < model_cost(out, trials, epipolar):
             out = other
@@ -137,10 +137,18 @@ def calibrate(trials: TrialData, *, distortion: str = "auto", progress: Progress
     return out
 
 
-def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss: str = "huber",
-                 threshold_px: float = 3.0, outlier_sigmas: float = 5.0, rigidity: float = RIGIDITY,
-                 rng: np.random.Generator | None = None, excess_restarts: bool = True,
-                 resume: tuple | None = None) -> tuple[ProjectiveModel, tuple[float, int], tuple]:
+def _fit_pinhole(
+    trials: TrialData,
+    *,
+    progress: ProgressFn | None = None,
+    loss: str = "huber",
+    threshold_px: float = 3.0,
+    outlier_sigmas: float = 5.0,
+    rigidity: float = RIGIDITY,
+    rng: np.random.Generator | None = None,
+    excess_restarts: bool = True,
+    resume: tuple | None = None,
+) -> tuple[ProjectiveModel, tuple[float, int], tuple]:
     """`calibrate_pinhole`, the image noise its stereo pairs show (σ̂ px, pairs) and where it
     stopped (its last pass and generator) for `calibrate`. ``excess_restarts=False``: a residual
     above the noise alone starts no fresh fits (`calibrate` first asks whether a lens explains
@@ -172,12 +180,12 @@ def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss:
         clean.left, clean.right = clean_obs[:, 0], clean_obs[:, 1]
         try:
             check_trials(clean)
-            second = fit_chain(clean, clean_obs, Q, rng, report, (0.5, 0.9), *args,
-                          thorough=frozenset(failed))
+            second = fit_chain(clean, clean_obs, Q, rng, report, (0.5, 0.9), *args, thorough=frozenset(failed))
         except ValueError:
             second = None
-        if second is not None and _truncated_cost(second.chain, clean_obs, fit.threshold_px) \
-                < _truncated_cost(fit.chain, clean_obs, fit.threshold_px):
+        if second is not None and _truncated_cost(second.chain, clean_obs, fit.threshold_px) < _truncated_cost(
+            fit.chain, clean_obs, fit.threshold_px
+        ):
             fit = second
         # Every observation is judged again by the chosen chain: a good observation that a poor
         # intermediate model rejected comes back.
@@ -193,8 +201,7 @@ def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss:
         if not _failed_joints(trials, fit.rejected) and not (excess_restarts and fit_excess(fit)):
             break
         report("the fit explains its images poorly: fitting again from other subsets", 0.9)
-        other = fit_chain(trials, obs, Q, rng, report, (0.9, 0.9), *args,
-                     thorough=frozenset(range(trials.n_joints)))
+        other = fit_chain(trials, obs, Q, rng, report, (0.9, 0.9), *args, thorough=frozenset(range(trials.n_joints)))
         if _truncated_cost(other.chain, obs, fit.threshold_px) < _truncated_cost(fit.chain, obs, fit.threshold_px):
             fit = other
     chain = fit.chain
@@ -217,9 +224,11 @@ def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss:
     if excess:
         notes.append(excess)
     for i in _failed_joints(trials, rejected):
-        notes.append(f"joint {i}: the model explains too few of its trial images (over "
-                     f"{MAX_REJECTED_FRACTION:.0%} rejected): its operator is not to be trusted; "
-                     "check its trial data")
+        notes.append(
+            f"joint {i}: the model explains too few of its trial images (over "
+            f"{MAX_REJECTED_FRACTION:.0%} rejected): its operator is not to be trusted; "
+            "check its trial data"
+        )
 
     per_joint = []
     for i, jr in enumerate(fit.joints):
@@ -239,23 +248,27 @@ def _fit_pinhole(trials: TrialData, *, progress: ProgressFn | None = None, loss:
         uncertainty = None
         notes.append(f"no uncertainty estimate: {type(exc).__name__}: {exc}")
     report("done", 1.0)
-    return ProjectiveModel(
-        operators=ops_zero,
-        markers=markers_zero,
-        P_left=chain.cameras[0],
-        P_right=chain.cameras[1],
-        image_size=tuple(trials.image_size),
-        residual_rms_px=rms(err, used),
-        per_joint_rms_px=per_joint,
-        n_outliers=int(rejected.sum()),
-        outliers=outliers,
-        joints=fit.joints,
-        warnings=notes,
-        reference_q=Q,
-        n_observations=int(used.sum()),
-        uncertainty=uncertainty,
-        joint_types=types,
-    ), fit.epipolar, (fit, rng)
+    return (
+        ProjectiveModel(
+            operators=ops_zero,
+            markers=markers_zero,
+            P_left=chain.cameras[0],
+            P_right=chain.cameras[1],
+            image_size=tuple(trials.image_size),
+            residual_rms_px=rms(err, used),
+            per_joint_rms_px=per_joint,
+            n_outliers=int(rejected.sum()),
+            outliers=outliers,
+            joints=fit.joints,
+            warnings=notes,
+            reference_q=Q,
+            n_observations=int(used.sum()),
+            uncertainty=uncertainty,
+            joint_types=types,
+        ),
+        fit.epipolar,
+        (fit, rng),
+    )
 
 
 def calibrate_pinhole(
@@ -291,5 +304,12 @@ def calibrate_pinhole(
     Returns:
         The fitted model, operators and markers at q = 0, with per-joint report and warnings.
     """
-    return _fit_pinhole(trials, progress=progress, loss=loss, threshold_px=threshold_px,
-                        outlier_sigmas=outlier_sigmas, rigidity=rigidity, rng=rng)[0]
+    return _fit_pinhole(
+        trials,
+        progress=progress,
+        loss=loss,
+        threshold_px=threshold_px,
+        outlier_sigmas=outlier_sigmas,
+        rigidity=rigidity,
+        rng=rng,
+    )[0]

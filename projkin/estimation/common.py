@@ -26,8 +26,12 @@ def observations(trials: TrialData) -> np.ndarray:
     return np.stack([trials.left, trials.right], axis=1)
 
 
-def on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | None = None
-                     ) -> ChainProblem:
+def on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | None = None) -> ChainProblem:
     """The same chain (cameras, operators, markers, quadric, lens) against other observations."""
-    return replace(chain, obs=obs, weights=None, free_joints=list(chain.free_joints),
-                   free_camera=chain.free_camera if free_camera is None else free_camera)
+    return replace(
+        chain,
+        obs=obs,
+        weights=None,
+        free_joints=list(chain.free_joints),
+        free_camera=chain.free_camera if free_camera is None else free_camera,
+    )

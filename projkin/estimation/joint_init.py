@@ -43,8 +43,7 @@ def frame(trials: TrialData, threshold_px: float):
     return np.stack([P_left, P_right]), points, stereo_outliers, (epipolar_sigma, int(inliers.sum()))
 
 
-def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i: float,
-                         kind: JointKind) -> np.ndarray:
+def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i: float, kind: JointKind) -> np.ndarray:
     """(M, 4) markers at the reference angle: every position's triangulation carried there by
     exp((Q_i - θ_k) Ĥ), then the per-coordinate median (robust to a bad position)."""
     E = kind.exp(H, Q_i - theta)  # (K, 4, 4)
@@ -110,9 +109,20 @@ def at_noise_level(err: np.ndarray, threshold_px: float) -> bool:
     return sigma <= threshold_px / 3 and float(e.max()) <= sigma * np.sqrt(2 * np.log(1e3 * e.size))
 
 
-def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subsets: int = 8,
-                n_refine: int = 3, kind: JointKind = KINDS["revolute"], adaptive: bool = True,
-                seeds: tuple = ()):
+def joint_init(
+    pts,
+    theta,
+    Q_i,
+    obs,
+    cameras,
+    rng,
+    threshold_px: float,
+    n_subsets: int = 8,
+    n_refine: int = 3,
+    kind: JointKind = KINDS["revolute"],
+    adaptive: bool = True,
+    seeds: tuple = (),
+):
     """Initial operator of one joint and its step-1 fit (robust to bad positions and markers).
 
     Images off their marker's path (a circle or a line, `JointKind.inliers`: RANSAC per marker and
@@ -157,8 +167,11 @@ def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subset
     # joint (and every later joint's subsets) does not depend on which joints stopped early.
     subsets = [np.sort(rng.choice(K, size=size, replace=False)) for _ in range(n_subsets)] if K > size else []
     candidates = linear(np.arange(K)) + [np.asarray(H, dtype=float) for H in seeds]
-    costs = _trimmed_costs(candidate_errors(np.array(candidates), pts_in, theta, Q_i, obs_in, cameras, kind)) \
-        if candidates else np.zeros(0)
+    costs = (
+        _trimmed_costs(candidate_errors(np.array(candidates), pts_in, theta, Q_i, obs_in, cameras, kind))
+        if candidates
+        else np.zeros(0)
+    )
     refined: dict[int, tuple] = {}
     if candidates and adaptive:
         # Adaptive: the best estimate from all positions, refined, already explains the joint's
@@ -172,8 +185,9 @@ def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subset
         for sub in subsets:
             extra.extend(linear(sub)[:2])
         if extra:
-            costs = np.r_[costs, _trimmed_costs(candidate_errors(np.array(extra), pts_in, theta, Q_i, obs_in,
-                                                                  cameras, kind))]
+            costs = np.r_[
+                costs, _trimmed_costs(candidate_errors(np.array(extra), pts_in, theta, Q_i, obs_in, cameras, kind))
+            ]
             candidates = candidates + extra
     if not candidates:
         raise ValueError("the linear initialisation is degenerate for every subset of positions")
@@ -183,8 +197,9 @@ def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subset
     return result(min(refined.values(), key=lambda r: r[0]))
 
 
-def metric_seed(ops: np.ndarray, trusted: np.ndarray, joint_types: list[str], kind: JointKind,
-                 pts: np.ndarray, theta: np.ndarray) -> np.ndarray | None:
+def metric_seed(
+    ops: np.ndarray, trusted: np.ndarray, joint_types: list[str], kind: JointKind, pts: np.ndarray, theta: np.ndarray
+) -> np.ndarray | None:
     """A joint's operator (4, 4) from its trial motion in the metric frame that the trusted
     joints' operators agree on (their common quadric Q*, `geometry.quadric.frame_from_quadric`),
     or None when they agree on none.

@@ -39,8 +39,15 @@ def model_cost(model: ProjectiveModel, trials: TrialData, epipolar: tuple[float,
     return float(np.sum(np.minimum(np.nan_to_num(err, nan=cap), cap)[np.isfinite(obs).all(-1)] ** 2))
 
 
-def with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: TrialData, distortion: str,
-               report: ProgressFn, kwargs: dict, span: tuple[float, float]) -> ProjectiveModel:
+def with_lens(
+    pinhole: ProjectiveModel,
+    epipolar: tuple[float, int],
+    trials: TrialData,
+    distortion: str,
+    report: ProgressFn,
+    kwargs: dict,
+    span: tuple[float, float],
+) -> ProjectiveModel:
     """`calibrate`'s lens stage on a pinhole fit: the lens fitted on its inliers, tested, and (if
     kept or asked for) every observation judged again with it; progress reported within span."""
     from projkin.geometry import camera
@@ -56,8 +63,7 @@ def with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tri
     fixed = _chain_of(pinhole, trials, obs, inliers, rigidity)  # the pinhole fit, on the same inliers
     lens_fit = _lens_on_inliers(pinhole, trials, obs, inliers, rigidity)
     if lens_fit is None:
-        pinhole.warnings.append("lens: the distortion could not be fitted (the lens chain diverged): "
-                                "pinhole cameras")
+        pinhole.warnings.append("lens: the distortion could not be fitted (the lens chain diverged): pinhole cameras")
         return pinhole
     evidence = lens_evidence(fixed, lens_fit, inliers, trials.image_size)
     if distortion == "auto" and not evidence.supported():
@@ -104,8 +110,12 @@ def with_lens(pinhole: ProjectiveModel, epipolar: tuple[float, int], trials: Tri
         out.uncertainty = None
         out.warnings.append(f"no uncertainty estimate: {type(exc).__name__}: {exc}")
     base = camera.LensPair.pinhole(trials.image_size)
-    out.distortion = camera.LensPair(*(camera.Lens(float(lam), np.array(e, float), b.scale)
-                                       for lam, e, b in zip(chain.lens, chain.lens_centre, base.lenses, strict=True))).to_json()
+    out.distortion = camera.LensPair(
+        *(
+            camera.Lens(float(lam), np.array(e, float), b.scale)
+            for lam, e, b in zip(chain.lens, chain.lens_centre, base.lenses, strict=True)
+        )
+    ).to_json()
     return out
 
 
@@ -123,8 +133,10 @@ def _implausible_lens(lam: np.ndarray) -> str | None:
     lam = np.asarray(lam, dtype=float)
     if np.isfinite(lam).all() and np.max(np.abs(lam)) <= MAX_ABS_LAMBDA and np.max(lam) <= MAX_PINCUSHION_LAMBDA:
         return None
-    return (f"lens: the fit ran to lambda {lam[0]:.3g} / {lam[1]:.3g} (left / right), which no real lens has: "
-            "it absorbed a misfit of the kinematics, not a lens; fitted with pinhole cameras")
+    return (
+        f"lens: the fit ran to lambda {lam[0]:.3g} / {lam[1]:.3g} (left / right), which no real lens has: "
+        "it absorbed a misfit of the kinematics, not a lens; fitted with pinhole cameras"
+    )
 
 
 LENS_SIGNIFICANCE = 0.01  # false-alarm rate of the (barrel) lens test on pinhole cameras
@@ -192,8 +204,9 @@ class LensEvidence:
         (`barrel_statistic` > `barrel_threshold`; real webcams' lenses bend barrel-wise, k1 < 0),
         or the two-sided one (χ²(2)) at a tenth of the level for λ > 0. On pinhole cameras it
         keeps a lens in at most 1.1 · significance of the fits."""
-        return (self.barrel_statistic() > barrel_threshold(significance, self.correlation)
-                or self.statistic > lens_threshold(PINCUSHION_FRACTION * significance))
+        return self.barrel_statistic() > barrel_threshold(
+            significance, self.correlation
+        ) or self.statistic > lens_threshold(PINCUSHION_FRACTION * significance)
 
     def barrel_statistic(self) -> float:
         """The likelihood-ratio statistic of barrel lenses (λ ≤ 0 in both cameras) against
@@ -216,20 +229,26 @@ class LensEvidence:
         if not weak:
             head = "lens: not determined by these trials"
         elif self.barrel_statistic() > barrel_threshold(WEAK_LENS_SIGNIFICANCE, self.correlation):
-            head = (f"lens: weak sign of distortion (likelihood ratio {self.barrel_statistic():.1f}, "
-                    f"{barrel_threshold(correlation=self.correlation):.1f} needed)")
+            head = (
+                f"lens: weak sign of distortion (likelihood ratio {self.barrel_statistic():.1f}, "
+                f"{barrel_threshold(correlation=self.correlation):.1f} needed)"
+            )
         else:  # only the two-sided statistic: λ̂ > 0, which real lenses rarely are
-            head = (f"lens: weak sign of pincushion distortion (λ > 0, likelihood ratio {self.statistic:.1f}, "
-                    f"{lens_threshold(PINCUSHION_FRACTION * LENS_SIGNIFICANCE):.1f} needed; real lenses "
-                    "rarely bend that way: it may be a misfit of the kinematics instead)")
-        return (f"{head}: fitted with pinhole cameras; the trial markers reach {reach} of the way to the "
-                f"image corners (left / right), and a lens that shifts the corners by up to "
-                f"{' / '.join(f'{b:.0f}' for b in bend)} px could pass unseen — to tell, record trial "
-                "motions that reach further out: `projkin plan MODEL.json --joint-limits LIMITS.json -o "
-                "PLAN.json` plans them from this model (each joint over the widest span that keeps the "
-                "markers in view, toward the image corners, the lens weighed), then calibrate those trials; "
-                "`--distortion division` fits the lens anyway (at a cost in accuracy when the lenses are "
-                "pinhole)")
+            head = (
+                f"lens: weak sign of pincushion distortion (λ > 0, likelihood ratio {self.statistic:.1f}, "
+                f"{lens_threshold(PINCUSHION_FRACTION * LENS_SIGNIFICANCE):.1f} needed; real lenses "
+                "rarely bend that way: it may be a misfit of the kinematics instead)"
+            )
+        return (
+            f"{head}: fitted with pinhole cameras; the trial markers reach {reach} of the way to the "
+            f"image corners (left / right), and a lens that shifts the corners by up to "
+            f"{' / '.join(f'{b:.0f}' for b in bend)} px could pass unseen — to tell, record trial "
+            "motions that reach further out: `projkin plan MODEL.json --joint-limits LIMITS.json -o "
+            "PLAN.json` plans them from this model (each joint over the widest span that keeps the "
+            "markers in view, toward the image corners, the lens weighed), then calibrate those trials; "
+            "`--distortion division` fits the lens anyway (at a cost in accuracy when the lenses are "
+            "pinhole)"
+        )
 
 
 # The lens centres are estimated when the statistic of their 4 coordinates passes χ²(4) at
@@ -264,8 +283,7 @@ def _with_lens_centres(chain: ChainProblem) -> ChainProblem:
     from scipy.stats import chi2
 
     used = chain.weights > 0
-    free = replace(chain, free_joints=list(chain.free_joints), weights=chain.weights.copy(),
-                   free_lens_centre=True)
+    free = replace(chain, free_joints=list(chain.free_joints), weights=chain.weights.copy(), free_lens_centre=True)
     # The test needs the statistic to ~0.1, not the optimum (as the lens test, `_lens_on_inliers`):
     # one round of 20 evaluations; a kept centre is then solved to the noise floor.
     solve(free, loss="linear", max_nfev=20, rounds=1)
@@ -282,8 +300,7 @@ def _with_lens_centres(chain: ChainProblem) -> ChainProblem:
     return free
 
 
-def lens_evidence(pinhole: ChainProblem, lens_fit: ChainProblem, inliers: np.ndarray,
-                  image_size) -> LensEvidence:
+def lens_evidence(pinhole: ChainProblem, lens_fit: ChainProblem, inliers: np.ndarray, image_size) -> LensEvidence:
     """The lens test's evidence: statistic, λ ± se, and how far out the inliers reach.
 
     Args:
@@ -299,8 +316,9 @@ def lens_evidence(pinhole: ChainProblem, lens_fit: ChainProblem, inliers: np.nda
     w, h = image_size
     centre, scale = np.array([(w - 1) / 2.0, (h - 1) / 2.0]), float(np.hypot(w, h) / 2.0)
     obs = lens_fit.obs
-    reach = np.array([np.max(np.linalg.norm(obs[:, c][inliers[:, c]] - centre, axis=-1), initial=0.0) / scale
-                      for c in range(2)])
+    reach = np.array(
+        [np.max(np.linalg.norm(obs[:, c][inliers[:, c]] - centre, axis=-1), initial=0.0) / scale for c in range(2)]
+    )
     return LensEvidence(float(statistic), np.array(lens_fit.lens, float), se, reach, scale, cov)
 
 
@@ -349,8 +367,9 @@ def lens_threshold(significance: float = LENS_SIGNIFICANCE) -> float:
     return 2.0 * np.log(1.0 / significance)
 
 
-def lens_is_supported(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int,
-                      significance: float = LENS_SIGNIFICANCE) -> bool:
+def lens_is_supported(
+    e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int, significance: float = LENS_SIGNIFICANCE
+) -> bool:
     """Whether the two lens parameters explain the same inliers significantly better: the
     likelihood-ratio test (`lens_statistic` > `lens_threshold`).
 
@@ -363,8 +382,9 @@ def lens_is_supported(e_pinhole: np.ndarray, e_lens: np.ndarray, n_params: int,
     return lens_statistic(e_pinhole, e_lens, n_params) > threshold
 
 
-def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarray, inliers: np.ndarray,
-                     rigidity: float) -> ChainProblem | None:
+def _lens_on_inliers(
+    pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarray, inliers: np.ndarray, rigidity: float
+) -> ChainProblem | None:
     """The pinhole fit's chain with the lens parameters free, solved on its inliers only.
 
     From λ = 0: started at the pinhole fit, the solve found the same λ and squared error (to
@@ -392,8 +412,9 @@ def _lens_on_inliers(pinhole: ProjectiveModel, trials: TrialData, obs: np.ndarra
     return fitted(pair) if c1 < c0 else None
 
 
-def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: np.ndarray, rigidity: float,
-              lenses=None) -> ChainProblem:
+def _chain_of(
+    model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: np.ndarray, rigidity: float, lenses=None
+) -> ChainProblem:
     """Step 3's chain problem of a fitted model (about the reference), on measured images obs
     with the lens parameters free when ``lenses`` (a `camera.LensPair`) is given."""
     from projkin.geometry.kinematics import operators_at
@@ -404,12 +425,22 @@ def _chain_of(model: ProjectiveModel, trials: TrialData, obs: np.ndarray, used: 
     M_Q = model.markers @ forward(model.operators, Q, types).T
     M_Q = M_Q / M_Q[:, 3:]
     lens = None if lenses is None else np.array([lenses.left.lam, lenses.right.lam])
-    return ChainProblem(t=trials.q - Q, obs=obs, cameras=model.cameras, operators=ops_Q, markers=M_Q,
-                        free_joints=list(range(trials.n_joints)), free_markers=True, rigidity=rigidity,
-                        free_camera=FREE_CAMERA, joint_types=types,
-                        weights=(used & np.isfinite(obs).all(-1)).astype(float), lens=lens,
-                        lens_centre=None if lenses is None else np.stack([l.centre for l in lenses.lenses]),
-                        lens_scale=1.0 if lenses is None else lenses.left.scale)
+    return ChainProblem(
+        t=trials.q - Q,
+        obs=obs,
+        cameras=model.cameras,
+        operators=ops_Q,
+        markers=M_Q,
+        free_joints=list(range(trials.n_joints)),
+        free_markers=True,
+        rigidity=rigidity,
+        free_camera=FREE_CAMERA,
+        joint_types=types,
+        weights=(used & np.isfinite(obs).all(-1)).astype(float),
+        lens=lens,
+        lens_centre=None if lenses is None else np.stack([l.centre for l in lenses.lenses]),
+        lens_scale=1.0 if lenses is None else lenses.left.scale,
+    )
 
 
 def _with_chain(model: ProjectiveModel, chain: ChainProblem, trials: TrialData) -> ProjectiveModel:

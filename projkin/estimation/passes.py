@@ -44,8 +44,9 @@ STEP1_OUTLIER_RATIO = 3.0
 FAILED_RESTARTS = 2
 
 
-def fit_chain(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, rigidity,
-         thorough=frozenset()) -> Fit:
+def fit_chain(
+    trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sigmas, rigidity, thorough=frozenset()
+) -> Fit:
     """Stereo frame, step 1 per joint, step 2, step 3 with outlier rejection (one pass)."""
     n = trials.n_joints
     types = trials.types()
@@ -62,19 +63,33 @@ def fit_chain(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sig
     ops_Q = np.zeros((n, 4, 4))
     markers_per_joint = []
     joints = []
+
     def init_joint(i, thorough_here, seeds=()):
         rows = np.flatnonzero(trials.joint == i)
         theta = trials.q[rows, i]
         try:
             effort = THOROUGH_INIT if thorough_here else {}
-            prob, M_ref, err = joint_init(points[rows], theta, Q[i], obs[rows], cameras, rng,
-                                           threshold_px, kind=KINDS[types[i]], seeds=seeds, **effort)
+            prob, M_ref, err = joint_init(
+                points[rows],
+                theta,
+                Q[i],
+                obs[rows],
+                cameras,
+                rng,
+                threshold_px,
+                kind=KINDS[types[i]],
+                seeds=seeds,
+                **effort,
+            )
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
         used = np.isfinite(err)
         rms_fixed = rms(err, used & (err < max(10 * np.nanmedian(err), 1e-9)))
-        return prob.operators[0], M_ref, JointReport(joint=i, n_positions=len(np.unique(theta)),
-                                                     rms_fixed_px=rms_fixed, rms_free_px=float("nan"))
+        return (
+            prob.operators[0],
+            M_ref,
+            JointReport(joint=i, n_positions=len(np.unique(theta)), rms_fixed_px=rms_fixed, rms_free_px=float("nan")),
+        )
 
     for i in range(n):
         report(f"step 1: joint {i} ({i + 1} of {n})", at(0.05 + 0.35 * i / n))
@@ -99,8 +114,9 @@ def fit_chain(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sig
     stray = rms_all > STEP1_OUTLIER_RATIO * typical
     if stray.any() and (~stray).sum() >= 2:
         for i in np.flatnonzero(stray):
-            seed = metric_seed(ops_Q, ~stray, types, KINDS[types[i]], points[trials.joint == i],
-                                trials.q[trials.joint == i, i])
+            seed = metric_seed(
+                ops_Q, ~stray, types, KINDS[types[i]], points[trials.joint == i], trials.q[trials.joint == i, i]
+            )
             if seed is None:
                 continue
             op, M_ref, joint = init_joint(int(i), False, seeds=(seed,))
@@ -119,19 +135,36 @@ def fit_chain(trials, obs, Q, rng, report, span, loss, threshold_px, outlier_sig
     # --- Step 2 (eq 27): whole chain, markers fixed -------------------------------------------
     report("step 2: chain, markers fixed", at(0.4))
     t_all = trials.q - Q
-    chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=ops_Q, markers=M_Q,
-                         free_joints=list(range(n)), free_markers=False, rigidity=rigidity,
-                         quadric=robust_quadric(ops_Q, types) if rigidity > 0 else None,
-                         joint_types=types)
+    chain = ChainProblem(
+        t=t_all,
+        obs=obs,
+        cameras=cameras,
+        operators=ops_Q,
+        markers=M_Q,
+        free_joints=list(range(n)),
+        free_markers=False,
+        rigidity=rigidity,
+        quadric=robust_quadric(ops_Q, types) if rigidity > 0 else None,
+        joint_types=types,
+    )
     # Steps 2 and 3 stop at the noise floor (bundle.NOISE_FLOOR_CHI2); step 1's candidates
     # converge fully: their costs are compared, and a knife-edge choice among them changes the basin.
     solve(chain, loss="soft_l1", f_scale=1.0, max_nfev=50, noise_floor=NOISE_FLOOR_CHI2)
 
     # --- Step 3 (eq 28): markers free, robust, then outliers out and a least-squares pass ----
     report("step 3: chain and markers free", at(0.6))
-    chain = ChainProblem(t=t_all, obs=obs, cameras=cameras, operators=chain.operators,
-                         markers=chain.markers, free_joints=list(range(n)), free_markers=True,
-                         rigidity=rigidity, quadric=chain.quadric, joint_types=types)
+    chain = ChainProblem(
+        t=t_all,
+        obs=obs,
+        cameras=cameras,
+        operators=chain.operators,
+        markers=chain.markers,
+        free_joints=list(range(n)),
+        free_markers=True,
+        rigidity=rigidity,
+        quadric=chain.quadric,
+        joint_types=types,
+    )
     if loss != "linear":
         solve(chain, loss=loss, f_scale=1.0, max_nfev=100, noise_floor=NOISE_FLOOR_CHI2)
     report("step 3: final least-squares pass", at(0.85))
@@ -165,11 +198,13 @@ def residual_excess_warning(residual_px: float, epipolar_sigma_px: float, n_pair
     expected = np.sqrt(2.0) * sigma
     if residual_px <= expected * (1.0 + max(RESIDUAL_EXCESS, 3.0 / np.sqrt(2.0 * n_pairs))):
         return None
-    return (f"{EXCESS_PREFIX}{residual_px:.3g} px is {residual_px / expected:.2f}x what the image noise explains "
-            f"(sqrt(2) x {sigma:.3g} px, the noise the stereo pairs' epipolar distances show): the fit "
-            "may sit in a wrong basin, or the joint readings or the arm are not what the model assumes; "
-            "check its predictions on images it was not fitted to, and move each joint over a wider, "
-            "two-sided span")
+    return (
+        f"{EXCESS_PREFIX}{residual_px:.3g} px is {residual_px / expected:.2f}x what the image noise explains "
+        f"(sqrt(2) x {sigma:.3g} px, the noise the stereo pairs' epipolar distances show): the fit "
+        "may sit in a wrong basin, or the joint readings or the arm are not what the model assumes; "
+        "check its predictions on images it was not fitted to, and move each joint over a wider, "
+        "two-sided span"
+    )
 
 
 def fit_excess(fit: Fit) -> bool:

@@ -131,8 +131,10 @@ class TrialPlan:
 
     def to_json(self) -> dict:
         """The ``projkin-plan/1`` document."""
-        return {"format": FORMAT_PLAN,
-                "samples": [{"q": [float(v) for v in q], "joint": int(j)} for q, j in zip(self.q, self.joint, strict=True)]}
+        return {
+            "format": FORMAT_PLAN,
+            "samples": [{"q": [float(v) for v in q], "joint": int(j)} for q, j in zip(self.q, self.joint, strict=True)],
+        }
 
 
 def _polygon_area(uv: np.ndarray) -> np.ndarray:
@@ -141,8 +143,13 @@ def _polygon_area(uv: np.ndarray) -> np.ndarray:
     return 0.5 * np.sum(x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y, axis=-1)
 
 
-def feasible(model: ProjectiveModel, q: np.ndarray, margin_px: float = 20.0,
-             min_plate_area: float = 0.3, reference_q: np.ndarray | None = None) -> np.ndarray:
+def feasible(
+    model: ProjectiveModel,
+    q: np.ndarray,
+    margin_px: float = 20.0,
+    min_plate_area: float = 0.3,
+    reference_q: np.ndarray | None = None,
+) -> np.ndarray:
     """(K,) bool: every marker predicted inside both images with a margin, plate not edge-on.
 
     Args:
@@ -159,8 +166,13 @@ def feasible(model: ProjectiveModel, q: np.ndarray, margin_px: float = 20.0,
     ok = np.ones(len(q), dtype=bool)
     refs = predict_images(model, np.asarray(ref, dtype=float)[None])
     for uv, uv_ref in zip((left, right), refs, strict=True):
-        inside = np.isfinite(uv).all(-1) & (uv[..., 0] >= margin_px) & (uv[..., 0] <= w - 1 - margin_px) \
-            & (uv[..., 1] >= margin_px) & (uv[..., 1] <= h - 1 - margin_px)
+        inside = (
+            np.isfinite(uv).all(-1)
+            & (uv[..., 0] >= margin_px)
+            & (uv[..., 0] <= w - 1 - margin_px)
+            & (uv[..., 1] >= margin_px)
+            & (uv[..., 1] <= h - 1 - margin_px)
+        )
         ok &= inside.all(-1)
         if model.n_markers >= 3:
             a_ref = _polygon_area(uv_ref[0])
@@ -170,8 +182,7 @@ def feasible(model: ProjectiveModel, q: np.ndarray, margin_px: float = 20.0,
     return ok
 
 
-def feasible_intervals(model: ProjectiveModel, lower: np.ndarray, upper: np.ndarray,
-                       config: PlanConfig) -> np.ndarray:
+def feasible_intervals(model: ProjectiveModel, lower: np.ndarray, upper: np.ndarray, config: PlanConfig) -> np.ndarray:
     """(n, 2) for every joint the feasible interval (`feasible`) around the reference, others fixed.
 
     Raises:
@@ -180,11 +191,15 @@ def feasible_intervals(model: ProjectiveModel, lower: np.ndarray, upper: np.ndar
     Q = np.asarray(model.reference_q, dtype=float)
     if np.any(Q < lower) or np.any(Q > upper):
         bad = int(np.flatnonzero((Q < lower) | (Q > upper))[0])
-        raise ValueError(f"joint limits: the model's reference configuration is outside them (joint {bad}: "
-                         f"{Q[bad]:.4g} not in [{lower[bad]:.4g}, {upper[bad]:.4g}])")
+        raise ValueError(
+            f"joint limits: the model's reference configuration is outside them (joint {bad}: "
+            f"{Q[bad]:.4g} not in [{lower[bad]:.4g}, {upper[bad]:.4g}])"
+        )
     if not feasible(model, Q[None], config.margin_px, config.min_plate_area)[0]:
-        raise ValueError(f"the model predicts a marker within {config.margin_px:g} px of an image border (or "
-                         "outside) at its reference configuration: no trial motion can start there")
+        raise ValueError(
+            f"the model predicts a marker within {config.margin_px:g} px of an image border (or "
+            "outside) at its reference configuration: no trial motion can start there"
+        )
     out = np.zeros((len(Q), 2))
     for i in range(len(Q)):
         n_steps = int(np.ceil((upper[i] - lower[i]) / config.scan_step)) + 1
@@ -203,8 +218,9 @@ def feasible_intervals(model: ProjectiveModel, lower: np.ndarray, upper: np.ndar
     return out
 
 
-def _region(model: ProjectiveModel, intervals: np.ndarray, size: int, config: PlanConfig,
-            rng: np.random.Generator) -> np.ndarray:
+def _region(
+    model: ProjectiveModel, intervals: np.ndarray, size: int, config: PlanConfig, rng: np.random.Generator
+) -> np.ndarray:
     """(≤ size, n) configurations of the working region: uniform in the box of the feasible
     intervals, every marker inside both images (the box shrinks about the reference if few are)."""
     Q = np.asarray(model.reference_q, dtype=float)
@@ -238,8 +254,14 @@ def design_uncertainty(model: ProjectiveModel, distortion: str = "auto") -> Mode
     u = model.uncertainty
     if distortion == "none" and u.lens is not None:
         n = u.n_params - u.n_lens
-        return replace(u, lens=None, lens_centre=None, free_lens_centre=False, covariance=u.covariance[:n, :n],
-                       prior_information=u.prior_information[:n, :n])
+        return replace(
+            u,
+            lens=None,
+            lens_centre=None,
+            free_lens_centre=False,
+            covariance=u.covariance[:n, :n],
+            prior_information=u.prior_information[:n, :n],
+        )
     if distortion == "auto" and u.lens is None:
         # At the model's own lens when it has one (a block written before the lens joined it).
         pair = lenses_of(model) or LensPair.pinhole(model.image_size)
@@ -247,9 +269,14 @@ def design_uncertainty(model: ProjectiveModel, distortion: str = "auto") -> Mode
         pad = np.zeros((P, P))
         cov, prior = pad.copy(), pad.copy()
         cov[:-2, :-2], prior[:-2, :-2] = u.covariance, u.prior_information
-        return replace(u, lens=np.array([l.lam for l in pair.lenses]),
-                       lens_centre=np.stack([l.centre for l in pair.lenses]), lens_scale=pair.left.scale,
-                       covariance=cov, prior_information=prior)
+        return replace(
+            u,
+            lens=np.array([l.lam for l in pair.lenses]),
+            lens_centre=np.stack([l.centre for l in pair.lenses]),
+            lens_scale=pair.left.scale,
+            covariance=cov,
+            prior_information=prior,
+        )
     return u
 
 
@@ -324,8 +351,9 @@ def joint_travel(q: np.ndarray, reference_q: np.ndarray) -> float:
     return float(np.abs(np.diff(path, axis=0)).sum())
 
 
-def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None = None,
-                rng: np.random.Generator | None = None) -> TrialPlan:
+def plan_trials(
+    model: ProjectiveModel, lower, upper, config: PlanConfig | None = None, rng: np.random.Generator | None = None
+) -> TrialPlan:
     """The trial motions (K positions per joint) that minimise the next fit's prediction error.
 
     Args:
@@ -358,15 +386,21 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
     intervals = feasible_intervals(model, lower, upper, config)
     notes = []
     if u.lens is not None and model.uncertainty.lens is None and model.distortion is None:
-        notes.append("the model has no lens: planned with both cameras' lens parameters free at λ = 0 "
-                     "(positions that also determine a lens; `--distortion none` plans for pinhole cameras)")
+        notes.append(
+            "the model has no lens: planned with both cameras' lens parameters free at λ = 0 "
+            "(positions that also determine a lens; `--distortion none` plans for pinhole cameras)"
+        )
     width = intervals[:, 1] - intervals[:, 0]
     for i in np.flatnonzero(width < 0.2):
-        notes.append(f"joint {i}: only {width[i]:.3g} of travel keeps every marker in view; its operator "
-                     "will be weakly determined")
+        notes.append(
+            f"joint {i}: only {width[i]:.3g} of travel keeps every marker in view; its operator "
+            "will be weakly determined"
+        )
     if np.any(width <= 0):
-        raise ValueError(f"joint {int(np.flatnonzero(width <= 0)[0])}: cannot move at all without a marker "
-                         "leaving an image (or the plate turning edge-on)")
+        raise ValueError(
+            f"joint {int(np.flatnonzero(width <= 0)[0])}: cannot move at all without a marker "
+            "leaving an image (or the plate turning edge-on)"
+        )
 
     # Candidates per joint and their Jacobian rows.
     cand_q, cand_rows = [], []
@@ -452,12 +486,22 @@ def plan_trials(model: ProjectiveModel, lower, upper, config: PlanConfig | None 
     order = recording_order(q_all, joint, Q)
     q_all, joint = q_all[order], joint[order]
     rms = float(u.sigma_px * np.sqrt(_objective(Lam, W) / Jr.shape[1]))
-    return TrialPlan(q=q_all, joint=joint, intervals=intervals, objective=best_obj,
-                     uniform_objective=uniform_obj, predicted_rms_px=rms,
-                     travel=joint_travel(q_all, Q), reference_q=Q, notes=notes, criterion=config.criterion,
-                     uniform_predicted_rms_px=float(u.sigma_px * np.sqrt(uniform_a / Jr.shape[1])),
-                     model_predicted_rms_px=float(np.sqrt(np.einsum("krp,pq,krq->", Jr, u.covariance, Jr,
-                                                                    optimize=True) / Jr[..., 0].size)))
+    return TrialPlan(
+        q=q_all,
+        joint=joint,
+        intervals=intervals,
+        objective=best_obj,
+        uniform_objective=uniform_obj,
+        predicted_rms_px=rms,
+        travel=joint_travel(q_all, Q),
+        reference_q=Q,
+        notes=notes,
+        criterion=config.criterion,
+        uniform_predicted_rms_px=float(u.sigma_px * np.sqrt(uniform_a / Jr.shape[1])),
+        model_predicted_rms_px=float(
+            np.sqrt(np.einsum("krp,pq,krq->", Jr, u.covariance, Jr, optimize=True) / Jr[..., 0].size)
+        ),
+    )
 
 
 def plan_from_json(obj, n_joints: int, where: str = "plan") -> tuple[np.ndarray, np.ndarray]:
@@ -471,7 +515,7 @@ def plan_from_json(obj, n_joints: int, where: str = "plan") -> tuple[np.ndarray,
     joint = np.empty(len(samples), dtype=int)
     for k, s in enumerate(samples):
         if not isinstance(s, dict) or not isinstance(s.get("q"), list) or len(s["q"]) != n_joints:
-            raise ValueError(f"{where}: samples[{k}]: expected {{\"q\": [{n_joints} numbers], \"joint\": i}}")
+            raise ValueError(f'{where}: samples[{k}]: expected {{"q": [{n_joints} numbers], "joint": i}}')
         q[k] = np.asarray(s["q"], dtype=float)
         j = s.get("joint")
         if not isinstance(j, int) or not 0 <= j < n_joints:

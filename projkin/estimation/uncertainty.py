@@ -104,8 +104,12 @@ class ModelUncertainty:
 
         if self.lens is None:
             return None
-        return LensPair(*(Lens(float(lam), np.asarray(e, float), float(self.lens_scale))
-                          for lam, e in zip(self.lens, self.lens_centre, strict=True)))
+        return LensPair(
+            *(
+                Lens(float(lam), np.asarray(e, float), float(self.lens_scale))
+                for lam, e in zip(self.lens, self.lens_centre, strict=True)
+            )
+        )
 
     @property
     def n_joints(self) -> int:
@@ -136,12 +140,17 @@ class ModelUncertainty:
         self.joint_types = check_joint_types(self.joint_types, n)
         P = self.n_params
         if len(self.operator_basis) != n:
-            raise ValueError(f"uncertainty.operator_basis: expected {n} chart bases (one per joint), "
-                             f"got {len(self.operator_basis)}")
-        shapes = {"reference_q": (self.reference_q, (n,)), "operators": (self.operators, (n, 4, 4)),
-                  "markers": (self.markers, (M, 4)), "cameras": (self.cameras, (2, 3, 4)),
-                  "covariance": (self.covariance, (P, P)),
-                  "prior_information": (self.prior_information, (P, P))}
+            raise ValueError(
+                f"uncertainty.operator_basis: expected {n} chart bases (one per joint), got {len(self.operator_basis)}"
+            )
+        shapes = {
+            "reference_q": (self.reference_q, (n,)),
+            "operators": (self.operators, (n, 4, 4)),
+            "markers": (self.markers, (M, 4)),
+            "cameras": (self.cameras, (2, 3, 4)),
+            "covariance": (self.covariance, (P, P)),
+            "prior_information": (self.prior_information, (P, P)),
+        }
         for i, (b, d) in enumerate(zip(self.operator_basis, self.dofs, strict=True)):
             shapes[f"operator_basis[{i}]"] = (b, (d, 4, 4))
         if self.camera_basis is not None:
@@ -193,8 +202,9 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
     p_eff = float(np.einsum("ij,ji->", A_inv, Jd.T @ Jd))
     dof = n_res - p_eff
     if dof <= 0:
-        raise ValueError(f"fit_uncertainty: {n_res} residuals cannot estimate the noise of "
-                         f"{p_eff:.1f} effective parameters")
+        raise ValueError(
+            f"fit_uncertainty: {n_res} residuals cannot estimate the noise of {p_eff:.1f} effective parameters"
+        )
     sigma2 = float(r[:nd] @ r[:nd]) / dof
     # The quadric's 9 coordinates sit between the camera's and the lens's: marginalised out.
     quad = np.arange(chain.quadric_offset, chain.quadric_offset + nq)
@@ -208,18 +218,32 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
         prior = prior - Ap[np.ix_(keep, quad)] @ D_inv @ Ap[np.ix_(quad, keep)]
     prior = 0.5 * (prior + prior.T)
     n = len(chain.operators)
-    lens = None if chain.lens is None else dict(
-        lens=np.array(chain.lens, float), lens_centre=np.array(chain.lens_centre, float),
-        lens_scale=float(chain.lens_scale), free_lens_centre=bool(chain.free_lens_centre))
+    lens = (
+        None
+        if chain.lens is None
+        else dict(
+            lens=np.array(chain.lens, float),
+            lens_centre=np.array(chain.lens_centre, float),
+            lens_scale=float(chain.lens_scale),
+            free_lens_centre=bool(chain.free_lens_centre),
+        )
+    )
     return ModelUncertainty(
         reference_q=np.asarray(reference_q, dtype=float).copy(),
-        operators=chain.operators.copy(), markers=chain.markers.copy(),
+        operators=chain.operators.copy(),
+        markers=chain.markers.copy(),
         cameras=np.asarray(chain.cameras, dtype=float).copy(),
         operator_basis=[chain.bases[i].copy() for i in range(n)],
         camera_basis=chain.camera_basis.copy() if chain.free_camera else None,
-        covariance=0.5 * (cov + cov.T), prior_information=prior, sigma_px=float(np.sqrt(sigma2)),
-        n_residuals=n_res, effective_parameters=p_eff, gauge_dims=gauge,
-        joint_types=list(chain.joint_types), **(lens or {}))
+        covariance=0.5 * (cov + cov.T),
+        prior_information=prior,
+        sigma_px=float(np.sqrt(sigma2)),
+        n_residuals=n_res,
+        effective_parameters=p_eff,
+        gauge_dims=gauge,
+        joint_types=list(chain.joint_types),
+        **(lens or {}),
+    )
 
 
 def _problem_at(u: ModelUncertainty, q: np.ndarray) -> ChainProblem:
@@ -227,11 +251,18 @@ def _problem_at(u: ModelUncertainty, q: np.ndarray) -> ChainProblem:
     K, n, M = len(q), u.n_joints, u.n_markers
     # The stored bases, not fresh ones: the covariance's coordinates are defined by them (an SVD
     # basis is only unique up to sign and rotation within equal singular values).
-    return ChainProblem(t=q - u.reference_q, obs=np.zeros((K, 2, M, 2)), cameras=u.cameras.copy(),
-                        operators=u.operators, markers=u.markers, free_joints=list(range(n)),
-                        free_markers=True, free_camera=u.camera_basis is not None,
-                        joint_types=u.joint_types,
-                        charts=({i: u.operator_basis[i] for i in range(n)}, u.camera_basis))
+    return ChainProblem(
+        t=q - u.reference_q,
+        obs=np.zeros((K, 2, M, 2)),
+        cameras=u.cameras.copy(),
+        operators=u.operators,
+        markers=u.markers,
+        free_joints=list(range(n)),
+        free_markers=True,
+        free_camera=u.camera_basis is not None,
+        joint_types=u.joint_types,
+        charts=({i: u.operator_basis[i] for i in range(n)}, u.camera_basis),
+    )
 
 
 def prediction_jacobian(u: ModelUncertainty, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -276,12 +307,11 @@ def _through_lens(pair, uv: np.ndarray, J: np.ndarray, free_centre: bool) -> tup
             s = np.sqrt(1.0 - 4.0 * lens.lam * rho2)
             Jx[:, c, :, :, P0 + n_extra - 2 + c] = (p - lens.centre) * 4.0 * rho2 / (s * (1.0 + s) ** 2)
         if free_centre:
-            Jx[:, c, :, :, P0 + 2 * c: P0 + 2 * c + 2] = np.eye(2) - D
+            Jx[:, c, :, :, P0 + 2 * c : P0 + 2 * c + 2] = np.eye(2) - D
     return x, Jx
 
 
-def prediction_covariance(u: ModelUncertainty, q: np.ndarray, covariance: np.ndarray | None = None
-                          ) -> np.ndarray:
+def prediction_covariance(u: ModelUncertainty, q: np.ndarray, covariance: np.ndarray | None = None) -> np.ndarray:
     """(K, 2, M, 2, 2) covariance (px²) of each marker's predicted image in each camera.
 
     Args:
@@ -321,8 +351,9 @@ def nees(errors: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return np.einsum("...a,...ab,...b->...", e, np.linalg.inv(cov), e)
 
 
-def typical_configurations(reference_q: np.ndarray, lower: np.ndarray, upper: np.ndarray, n: int,
-                           rng: np.random.Generator) -> np.ndarray:
+def typical_configurations(
+    reference_q: np.ndarray, lower: np.ndarray, upper: np.ndarray, n: int, rng: np.random.Generator
+) -> np.ndarray:
     """(n, n_joints) configurations drawn uniformly in the box [lower, upper] (per joint)."""
     lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
     if lower.shape != np.shape(reference_q) or upper.shape != lower.shape or np.any(upper < lower):
@@ -342,8 +373,13 @@ def predicted_error(model, q: np.ndarray) -> dict:
     inside = np.ones(left.shape[:2], dtype=bool)
     w, h = model.image_size
     for uv in (left, right):
-        inside &= np.isfinite(uv).all(-1) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) \
-            & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
+        inside &= (
+            np.isfinite(uv).all(-1)
+            & (uv[..., 0] >= 0)
+            & (uv[..., 0] <= w - 1)
+            & (uv[..., 1] >= 0)
+            & (uv[..., 1] <= h - 1)
+        )
     C = prediction_covariance(u, q)  # (K, 2, M, 2, 2)
     C = C.transpose(0, 2, 1, 3, 4)[inside]  # (N, 2, 2, 2): per camera
     C = C.reshape(-1, 2, 2)
@@ -372,8 +408,10 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
     from projkin.geometry.kinematics import forward, operators_at
 
     if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
-        raise ValueError(f"trials: {trials.n_joints} joints and {trials.n_markers} markers, but the "
-                         f"model has {model.n_joints} joints and {model.n_markers} markers")
+        raise ValueError(
+            f"trials: {trials.n_joints} joints and {trials.n_markers} markers, but the "
+            f"model has {model.n_joints} joints and {model.n_markers} markers"
+        )
     Q = trials.infer_reference_q() if model.reference_q is None else np.asarray(model.reference_q, float)
     types = getattr(model, "joint_types", None) or None
     ops_Q = operators_at(model.operators, Q, types)
@@ -390,14 +428,27 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
     lens = {}
     if pair is not None:  # the lens parameters at the model's values, the centres free if estimated
         image = Lens.for_image(model.image_size)
-        lens = dict(lens=np.array([l.lam for l in pair.lenses]),
-                    lens_centre=np.stack([l.centre for l in pair.lenses]), lens_scale=pair.left.scale,
-                    free_lens_centre=any(np.max(np.abs(l.centre - image.centre)) > 1e-9 for l in pair.lenses))
-    chain = ChainProblem(t=trials.q - Q, obs=obs, cameras=model.cameras, operators=ops_Q,
-                         markers=M_Q, free_joints=list(range(model.n_joints)), free_markers=True,
-                         weights=weights, rigidity=rigidity,
-                         quadric=common_quadric(ops_Q, joint_types=types)[0] if rigidity > 0 else None,
-                         free_camera=True, joint_types=types, **lens)
+        lens = dict(
+            lens=np.array([l.lam for l in pair.lenses]),
+            lens_centre=np.stack([l.centre for l in pair.lenses]),
+            lens_scale=pair.left.scale,
+            free_lens_centre=any(np.max(np.abs(l.centre - image.centre)) > 1e-9 for l in pair.lenses),
+        )
+    chain = ChainProblem(
+        t=trials.q - Q,
+        obs=obs,
+        cameras=model.cameras,
+        operators=ops_Q,
+        markers=M_Q,
+        free_joints=list(range(model.n_joints)),
+        free_markers=True,
+        weights=weights,
+        rigidity=rigidity,
+        quadric=common_quadric(ops_Q, joint_types=types)[0] if rigidity > 0 else None,
+        free_camera=True,
+        joint_types=types,
+        **lens,
+    )
     return fit_uncertainty(chain, Q)
 
 
@@ -435,22 +486,22 @@ def sample_models(model, n: int, rng: np.random.Generator) -> list:
         # Ĥ(δ) = S Ĥ₀ S⁻¹ whatever the kind: only the basis (and its size) differs.
         ops_Q = np.stack([chart_apply(u.operators[i], u.operator_basis[i], x[slices[i]]) for i in range(nj)])
         off = slices[-1].stop
-        markers_Q = u.markers + np.c_[x[off: off + 3 * M].reshape(M, 3), np.zeros(M)]
+        markers_Q = u.markers + np.c_[x[off : off + 3 * M].reshape(M, 3), np.zeros(M)]
         cams = u.cameras.copy()
         if u.camera_basis is not None:
-            cams[1] = cams[1] + np.tensordot(x[off + 3 * M: off + 3 * M + 7], u.camera_basis, axes=1)
+            cams[1] = cams[1] + np.tensordot(x[off + 3 * M : off + 3 * M + 7], u.camera_basis, axes=1)
         ops0 = operators_at_zero(ops_Q, u.reference_q, u.joint_types)
         markers0 = np.linalg.solve(forward(ops0, u.reference_q, u.joint_types), markers_Q.T).T
         extra = {}
         if u.lens is not None:  # λ (and the centres) drawn with the rest
             from projkin.geometry.camera import Lens, LensPair
 
-            tail = x[len(x) - u.n_lens:]
+            tail = x[len(x) - u.n_lens :]
             centres = u.lens_centre + (tail[:4].reshape(2, 2) if u.free_lens_centre else 0.0)
-            extra["distortion"] = LensPair(*(Lens(float(lam), e, u.lens_scale) for lam, e in
-                                             zip(u.lens + tail[-2:], centres, strict=True))).to_json()
-        out.append(dataclasses.replace(model, operators=ops0, markers=markers0, P_left=cams[0],
-                                       P_right=cams[1], **extra))
+            extra["distortion"] = LensPair(
+                *(Lens(float(lam), e, u.lens_scale) for lam, e in zip(u.lens + tail[-2:], centres, strict=True))
+            ).to_json()
+        out.append(
+            dataclasses.replace(model, operators=ops0, markers=markers0, P_left=cams[0], P_right=cams[1], **extra)
+        )
     return out
-
-

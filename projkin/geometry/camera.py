@@ -79,8 +79,13 @@ class Lens:
         t0 = np.dot(self.centre - foot, [-b, a])
         t = t0 + np.linspace(-4.0, 4.0, 8 * n) * self.scale
         pts = self.distort(foot + t[:, None] * np.array([-b, a]))
-        inside = np.isfinite(pts).all(-1) & (pts[:, 0] >= -0.5) & (pts[:, 0] <= w - 0.5) \
-            & (pts[:, 1] >= -0.5) & (pts[:, 1] <= h - 0.5)
+        inside = (
+            np.isfinite(pts).all(-1)
+            & (pts[:, 0] >= -0.5)
+            & (pts[:, 0] <= w - 0.5)
+            & (pts[:, 1] >= -0.5)
+            & (pts[:, 1] <= h - 0.5)
+        )
         idx = np.flatnonzero(inside)
         if len(idx) < 2:
             return np.zeros((0, 2))
@@ -136,10 +141,18 @@ def lens_pair_from_json(obj: dict | None, image_size) -> LensPair | None:
             scale = float(c.get("scale", Lens.for_image(image_size).scale))
         except (KeyError, TypeError, ValueError):
             raise ValueError(f"distortion.{cam}: lambda, centre [x, y] and scale must be numbers") from None
-        if not (np.isfinite(lam) and abs(lam) <= MAX_ABS_LAMBDA and centre.shape == (2,)
-                and np.isfinite(centre).all() and np.isfinite(scale) and scale > 0):
-            raise ValueError(f"distortion.{cam}: lambda in [-{MAX_ABS_LAMBDA}, {MAX_ABS_LAMBDA}], a finite "
-                             "centre and a positive scale expected")
+        if not (
+            np.isfinite(lam)
+            and abs(lam) <= MAX_ABS_LAMBDA
+            and centre.shape == (2,)
+            and np.isfinite(centre).all()
+            and np.isfinite(scale)
+            and scale > 0
+        ):
+            raise ValueError(
+                f"distortion.{cam}: lambda in [-{MAX_ABS_LAMBDA}, {MAX_ABS_LAMBDA}], a finite "
+                "centre and a positive scale expected"
+            )
         lenses.append(Lens(lam, centre, scale))
     return LensPair(*lenses)
 
@@ -177,8 +190,9 @@ def _sampson(xl: np.ndarray, xr: np.ndarray, w: np.ndarray | None = None) -> np.
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
-def estimate_from_stereo(xl: np.ndarray, xr: np.ndarray, image_size, scale_px: float = 1.0
-                         ) -> tuple[LensPair, float, float]:
+def estimate_from_stereo(
+    xl: np.ndarray, xr: np.ndarray, image_size, scale_px: float = 1.0
+) -> tuple[LensPair, float, float]:
     """Division parameters of both cameras from stereo correspondences xl, xr (N, 2).
 
     Minimises the robust (Cauchy, ``scale_px``) cost of the Sampson distances of the undistorted
@@ -194,8 +208,9 @@ def estimate_from_stereo(xl: np.ndarray, xr: np.ndarray, image_size, scale_px: f
     def cost(lams):
         if np.max(np.abs(lams)) > MAX_ABS_LAMBDA:
             return 1e30
-        pair = LensPair(Lens(lams[0], base.left.centre, base.left.scale),
-                        Lens(lams[1], base.right.centre, base.right.scale))
+        pair = LensPair(
+            Lens(lams[0], base.left.centre, base.left.scale), Lens(lams[1], base.right.centre, base.right.scale)
+        )
         ul, ur = pair.left.undistort(xl), pair.right.undistort(xr)
         if not (np.isfinite(ul).all() and np.isfinite(ur).all()):
             return 1e30
@@ -208,16 +223,21 @@ def estimate_from_stereo(xl: np.ndarray, xr: np.ndarray, image_size, scale_px: f
     c0 = cost(np.zeros(2))
     # A start for the chain's own solve (`projkin.estimation.calibration`), not the final λ: 10⁻³ in λ (a
     # pixel at the corners) and 10⁻³ in the cost are enough, and take half the evaluations.
-    best = minimize(cost, np.zeros(2), method="Nelder-Mead",
-                    options={"xatol": 1e-3, "fatol": 1e-3, "initial_simplex": [[0, 0], [0.05, 0], [0, 0.05]]})
+    best = minimize(
+        cost,
+        np.zeros(2),
+        method="Nelder-Mead",
+        options={"xatol": 1e-3, "fatol": 1e-3, "initial_simplex": [[0, 0], [0.05, 0], [0, 0.05]]},
+    )
     lams = best.x if best.fun < c0 else np.zeros(2)
-    pair = LensPair(Lens(float(lams[0]), base.left.centre, base.left.scale),
-                    Lens(float(lams[1]), base.right.centre, base.right.scale))
+    pair = LensPair(
+        Lens(float(lams[0]), base.left.centre, base.left.scale),
+        Lens(float(lams[1]), base.right.centre, base.right.scale),
+    )
     return pair, c0, float(min(best.fun, c0))
 
 
-def refine_with_predictions(pair: LensPair, predicted: np.ndarray, measured: np.ndarray,
-                            used: np.ndarray) -> LensPair:
+def refine_with_predictions(pair: LensPair, predicted: np.ndarray, measured: np.ndarray, used: np.ndarray) -> LensPair:
     """λ of each camera such that the distorted pinhole predictions meet the measurements.
 
     Args:
@@ -234,7 +254,6 @@ def refine_with_predictions(pair: LensPair, predicted: np.ndarray, measured: np.
             e = np.sum(d * d, axis=-1)
             return float(np.sum(np.log1p(e))) if np.isfinite(e).all() else 1e30
 
-        r = minimize_scalar(cost, bounds=(lens.lam - 0.2, lens.lam + 0.2), method="bounded",
-                            options={"xatol": 1e-7})
+        r = minimize_scalar(cost, bounds=(lens.lam - 0.2, lens.lam + 0.2), method="bounded", options={"xatol": 1e-7})
         out.append(Lens(float(r.x) if r.fun <= cost(lens.lam) else lens.lam, lens.centre, lens.scale))
     return LensPair(*out)

@@ -56,8 +56,9 @@ def projection_jacobian(m: np.ndarray) -> np.ndarray:
     return J
 
 
-def point_jacobian(operators: np.ndarray, markers: np.ndarray, q: np.ndarray, joint_types=None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def point_jacobian(
+    operators: np.ndarray, markers: np.ndarray, q: np.ndarray, joint_types=None
+) -> tuple[np.ndarray, np.ndarray]:
     """J_H (eq 21) of every marker: d M(q) / d q.
 
     Args:

@@ -135,6 +135,7 @@ KINDS = {REVOLUTE: REVOLUTE_KIND, PRISMATIC: PRISMATIC_KIND}
 def _kind_named(name: str) -> JointKind:
     return KINDS[name]
 
+
 # ‖Ĥ²‖ / ‖Ĥ‖² of a rotation is at least ~1/cond(H_J)², of a translation zero to rounding.
 _NILPOTENT_TOL = 1e-9
 
@@ -169,8 +170,7 @@ def kinds_of(joint_types: Sequence[str] | None, operators: np.ndarray) -> list[J
     return [KINDS[t] for t in types]
 
 
-def exponentials(operators: np.ndarray, q: np.ndarray, joint_types: Sequence[str] | None = None
-                 ) -> np.ndarray:
+def exponentials(operators: np.ndarray, q: np.ndarray, joint_types: Sequence[str] | None = None) -> np.ndarray:
     """(..., n, 4, 4) exp(q_i Ĥ_i) for operators (n, 4, 4) and readings q (..., n)."""
     ops = np.asarray(operators, dtype=float)
     return exponentials_of(kinds_of(joint_types, ops), ops, ops @ ops, np.asarray(q, dtype=float))
@@ -179,8 +179,9 @@ def exponentials(operators: np.ndarray, q: np.ndarray, joint_types: Sequence[str
 _EYE4 = np.eye(4)
 
 
-def exponentials_of(kinds: Sequence[JointKind], ops: np.ndarray, ops2: np.ndarray, q: np.ndarray,
-                    joint_axis: int = -1) -> np.ndarray:
+def exponentials_of(
+    kinds: Sequence[JointKind], ops: np.ndarray, ops2: np.ndarray, q: np.ndarray, joint_axis: int = -1
+) -> np.ndarray:
     """`exponentials` with the kinds and Ĥ_i² (n, 4, 4) already known (the servo's inner loops):
     one coefficient call per kind, not per joint. ``joint_axis=0``: q is (n, ...) and ops, ops2
     broadcast against it as (n, ..., 4, 4); the result is joint-first (n, ..., 4, 4)."""

@@ -46,8 +46,15 @@ def chain_constants(model: ProjectiveModel) -> ChainConstants:
     markers = np.asarray(model.markers, dtype=float)
     P_left, P_right = np.asarray(model.P_left, dtype=float), np.asarray(model.P_right, dtype=float)
     # Called several times per servo period: the key is cheap bytes, nothing stacked.
-    key = (ops.tobytes(), ops.shape, markers.tobytes(), markers.shape, P_left.tobytes(), P_right.tobytes(),
-           repr(model.joint_types))
+    key = (
+        ops.tobytes(),
+        ops.shape,
+        markers.tobytes(),
+        markers.shape,
+        P_left.tobytes(),
+        P_right.tobytes(),
+        repr(model.joint_types),
+    )
     cached = model.__dict__.get("_chain_constants")
     if cached is not None and cached.key == key:
         return cached
@@ -55,8 +62,15 @@ def chain_constants(model: ProjectiveModel) -> ChainConstants:
     P = np.stack([P_left, P_right])
     if markers.ndim != 2 or markers.shape[1] != 4:
         raise ValueError(f"markers: expected shape (n_markers, 4), got {markers.shape}")
-    c = ChainConstants(key=key, kinds=tuple(kinds_of(model.joint_types, ops)), ops=ops.copy(), ops2=ops @ ops,
-                       markers_T=markers.T.copy(), cameras=P, sign=np.sign(markers @ P[:, 2].T).T)
+    c = ChainConstants(
+        key=key,
+        kinds=tuple(kinds_of(model.joint_types, ops)),
+        ops=ops.copy(),
+        ops2=ops @ ops,
+        markers_T=markers.T.copy(),
+        cameras=P,
+        sign=np.sign(markers @ P[:, 2].T).T,
+    )
     model.__dict__["_chain_constants"] = c
     return c
 

@@ -11,9 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-J_HAT = np.array(
-    [[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]
-)
+J_HAT = np.array([[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
 
 
 def check_operator(H_hat: np.ndarray, name: str = "H_hat") -> np.ndarray:
@@ -132,9 +130,7 @@ def chart_apply(H_hat0: np.ndarray, basis: np.ndarray, delta: np.ndarray) -> np.
     return S @ H_hat0 @ np.linalg.inv(S)
 
 
-def chart_derivatives(
-    H_hat0: np.ndarray, basis: np.ndarray, delta: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def chart_derivatives(H_hat0: np.ndarray, basis: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Generators X_k = E_k S⁻¹ at δ: dĤ/dδ_k = [X_k, Ĥ] and d exp(θĤ)/dδ_k = [X_k, exp(θĤ)].
 
     Both follow from Ĥ(δ) = S Ĥ₀ S⁻¹. Returns (Ĥ(δ) (4, 4), X (10, 4, 4)).
@@ -295,8 +291,11 @@ def twist_from_metric_motion(points: np.ndarray, angles: np.ndarray) -> np.ndarr
     for k in range(len(t)):
         for l in range(k + 1, len(t)):
             both = seen[k] & seen[l]
-            if both.sum() >= 3 and abs(np.sin(t[l] - t[k])) > 1e-3 and \
-                    (best is None or abs(t[l] - t[k]) > abs(t[best[1]] - t[best[0]])):
+            if (
+                both.sum() >= 3
+                and abs(np.sin(t[l] - t[k])) > 1e-3
+                and (best is None or abs(t[l] - t[k]) > abs(t[best[1]] - t[best[0]]))
+            ):
                 best = (k, l)
     if best is None:
         raise ValueError("trial motion: no two positions share three markers")
@@ -372,8 +371,11 @@ def image_rows(images: np.ndarray, cameras: np.ndarray) -> tuple[np.ndarray, np.
 
 def null_vectors(rows: np.ndarray) -> np.ndarray:
     """(B, n) unit right null vectors of a stack of (B, r, n) systems (zero rows do not count)."""
-    return np.linalg.svd(rows, full_matrices=False)[2][:, -1] if rows.shape[1] >= rows.shape[2] \
+    return (
+        np.linalg.svd(rows, full_matrices=False)[2][:, -1]
+        if rows.shape[1] >= rows.shape[2]
         else np.linalg.svd(rows)[2][:, -1]
+    )
 
 
 def marker_trajectories(images: np.ndarray, angles: np.ndarray, cameras: np.ndarray) -> np.ndarray:
@@ -435,16 +437,15 @@ def circle_inliers(images: np.ndarray, angles: np.ndarray, threshold_px: float) 
             k = np.flatnonzero(seen[:, c, m])
             if len(k) < 6:
                 continue
-            _, mask = cv2.findHomography(circle[k], images[k, c, m], cv2.RANSAC, threshold_px,
-                                         maxIters=500, confidence=0.999)
+            _, mask = cv2.findHomography(
+                circle[k], images[k, c, m], cv2.RANSAC, threshold_px, maxIters=500, confidence=0.999
+            )
             if mask is not None and mask.sum() >= 4:
                 keep[k, c, m] = mask.ravel().astype(bool)
     return keep
 
 
-def operator_from_images(
-    images: np.ndarray, angles: np.ndarray, cameras: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def operator_from_images(images: np.ndarray, angles: np.ndarray, cameras: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linear estimate of a joint's operator straight from its trial motion's images.
 
     From each marker's trajectory vectors (a, b, c) (`marker_trajectories`), Ĥ a = b, Ĥ b = c and

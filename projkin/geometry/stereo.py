@@ -95,8 +95,9 @@ def fundamental_from_points(
         # calls: seed it so that the same data give the same F (and the same fit) anywhere.
         cv2.setRNGSeed(0)
         try:
-            Fn, _ = cv2.findFundamentalMat(xl, xr, method, ransacReprojThreshold=threshold_px * scale,
-                                           confidence=0.99999, maxIters=5000)
+            Fn, _ = cv2.findFundamentalMat(
+                xl, xr, method, ransacReprojThreshold=threshold_px * scale, confidence=0.99999, maxIters=5000
+            )
         except cv2.error:
             Fn = None
         if Fn is not None and Fn.shape[1:] == (3,) and len(Fn) >= 3:
@@ -130,8 +131,7 @@ def fundamental_from_points(
     return F, inliers
 
 
-def _refine_fundamental(F0: np.ndarray, xl: np.ndarray, xr: np.ndarray,
-                        f_scale: float | None = None) -> np.ndarray:
+def _refine_fundamental(F0: np.ndarray, xl: np.ndarray, xr: np.ndarray, f_scale: float | None = None) -> np.ndarray:
     """Minimise Sampson distances over F = [e']× M (rank 2 by construction); with f_scale, a
     Cauchy loss of that scale (robust to outliers) instead of plain squares."""
     e = epipole_right(F0)
@@ -145,8 +145,7 @@ def _refine_fundamental(F0: np.ndarray, xl: np.ndarray, xr: np.ndarray,
     if f_scale is None:
         sol = least_squares(fun, x0, method="lm", xtol=1e-14, ftol=1e-14, max_nfev=200)
     else:
-        sol = least_squares(fun, x0, method="trf", loss="cauchy", f_scale=f_scale, xtol=1e-12,
-                            ftol=1e-12, max_nfev=200)
+        sol = least_squares(fun, x0, method="trf", loss="cauchy", f_scale=f_scale, xtol=1e-12, ftol=1e-12, max_nfev=200)
     F = skew(sol.x[9:]) @ sol.x[:9].reshape(3, 3)
     return F / np.linalg.norm(F)
 
@@ -172,9 +171,7 @@ def canonical_cameras(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return P_left, P_right
 
 
-def triangulate(
-    P_left: np.ndarray, P_right: np.ndarray, x_left: np.ndarray, x_right: np.ndarray
-) -> np.ndarray:
+def triangulate(P_left: np.ndarray, P_right: np.ndarray, x_left: np.ndarray, x_right: np.ndarray) -> np.ndarray:
     """Linear (DLT) triangulation of many points at once.
 
     The sign of each homogeneous point is fixed so that its depth in the left camera is

@@ -149,7 +149,9 @@ def operator_candidates(points: np.ndarray, readings: np.ndarray) -> list[np.nda
     for min_delta in (0.0, 0.4 * span):
         thresh = max(min_delta, 1e-12)
         try:
-            pairs, G, r = pair_normal_equations(points, lambda k, l, thresh=thresh: np.abs(readings[l] - readings[k]) > thresh)
+            pairs, G, r = pair_normal_equations(
+                points, lambda k, l, thresh=thresh: np.abs(readings[l] - readings[k]) > thresh
+            )
             d = readings[pairs[:, 1]] - readings[pairs[:, 0]]
             sol = solve_normal(np.einsum("p,pij->ij", d * d, G), d @ r)
             out.append(project_to_manifold(sol.reshape(4, 4)))

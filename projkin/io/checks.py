@@ -215,5 +215,3 @@ def parse_joint_types(x: Any, where: Where, n_joints: int) -> list[str]:
 
 # --------------------------------------------------------------------------------------------
 # Model: projkin-model/1
-
-

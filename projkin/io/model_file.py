@@ -36,41 +36,60 @@ def model_to_json(m: ProjectiveModel) -> dict:
     n, M = m.n_joints, m.n_markers
     per_joint = list(m.per_joint_rms_px) if len(m.per_joint_rms_px) else [None] * n
     # The geometry keeps NaN (so saving names it as an error); statistics turn NaN into null.
-    geometry = {name: np.asarray(getattr(m, name), dtype=float).tolist()
-                for name in ("operators", "markers", "P_left", "P_right")}
-    return {"format": FORMAT_MODEL, "n_joints": n, "n_markers": M, **geometry} | plain({
-        "residual_rms_px": m.residual_rms_px,
-        "per_joint_rms_px": per_joint,
-        "n_outliers": int(m.n_outliers),
-        "n_observations": int(m.n_observations),
-        "image_size": [int(m.image_size[0]), int(m.image_size[1])],
-        "reference_q": None if m.reference_q is None else np.asarray(m.reference_q, dtype=float),
-        "outliers": [[int(v) for v in o] for o in m.outliers],
-        "joints": [asdict(r) if is_dataclass(r) else dict(r) for r in m.joints],
-        "warnings": [str(s) for s in m.warnings],
-        "joint_types": [str(v) for v in m.joint_types],
-        "distortion": m.distortion,
-    }) | ({} if m.uncertainty is None else {"uncertainty": _uncertainty_to_json(m.uncertainty)})
+    geometry = {
+        name: np.asarray(getattr(m, name), dtype=float).tolist()
+        for name in ("operators", "markers", "P_left", "P_right")
+    }
+    return (
+        {"format": FORMAT_MODEL, "n_joints": n, "n_markers": M, **geometry}
+        | plain(
+            {
+                "residual_rms_px": m.residual_rms_px,
+                "per_joint_rms_px": per_joint,
+                "n_outliers": int(m.n_outliers),
+                "n_observations": int(m.n_observations),
+                "image_size": [int(m.image_size[0]), int(m.image_size[1])],
+                "reference_q": None if m.reference_q is None else np.asarray(m.reference_q, dtype=float),
+                "outliers": [[int(v) for v in o] for o in m.outliers],
+                "joints": [asdict(r) if is_dataclass(r) else dict(r) for r in m.joints],
+                "warnings": [str(s) for s in m.warnings],
+                "joint_types": [str(v) for v in m.joint_types],
+                "distortion": m.distortion,
+            }
+        )
+        | ({} if m.uncertainty is None else {"uncertainty": _uncertainty_to_json(m.uncertainty)})
+    )
 
 
 def _uncertainty_to_json(u: Any) -> dict:
     """The fit's covariance block (optional field ``uncertainty``, see projkin.estimation.uncertainty)."""
-    out = {"parameters": "chart coordinates per operator at reference_q (10 revolute, 6 prismatic), "
-                         "3 per marker, 7 of the right camera"
-                         + ("" if u.lens is None else ", then the lens: " + (
-                             "the centres (left u, v, right u, v) and " if u.free_lens_centre else "")
-                            + "lambda (left, right)"),
-           "joint_types": [str(t) for t in u.joint_types],
-           "sigma_px": float(u.sigma_px), "n_residuals": int(u.n_residuals),
-           "effective_parameters": float(u.effective_parameters), "gauge_dims": int(u.gauge_dims)}
-    for name in ("reference_q", "operators", "markers", "cameras", "camera_basis", "covariance",
-                 "prior_information"):
+    out = {
+        "parameters": "chart coordinates per operator at reference_q (10 revolute, 6 prismatic), "
+        "3 per marker, 7 of the right camera"
+        + (
+            ""
+            if u.lens is None
+            else ", then the lens: "
+            + ("the centres (left u, v, right u, v) and " if u.free_lens_centre else "")
+            + "lambda (left, right)"
+        ),
+        "joint_types": [str(t) for t in u.joint_types],
+        "sigma_px": float(u.sigma_px),
+        "n_residuals": int(u.n_residuals),
+        "effective_parameters": float(u.effective_parameters),
+        "gauge_dims": int(u.gauge_dims),
+    }
+    for name in ("reference_q", "operators", "markers", "cameras", "camera_basis", "covariance", "prior_information"):
         a = getattr(u, name)
         out[name] = None if a is None else np.asarray(a, dtype=float).tolist()
     out["operator_basis"] = [np.asarray(b, dtype=float).tolist() for b in u.operator_basis]  # dof_i × 4 × 4
     if u.lens is not None:  # optional: without it the covariance is the pinhole cameras'
-        out["lens"] = {"lambda": [float(v) for v in u.lens], "centre": np.asarray(u.lens_centre, float).tolist(),
-                       "scale": float(u.lens_scale), "centre_free": bool(u.free_lens_centre)}
+        out["lens"] = {
+            "lambda": [float(v) for v in u.lens],
+            "centre": np.asarray(u.lens_centre, float).tolist(),
+            "scale": float(u.lens_scale),
+            "centre_free": bool(u.free_lens_centre),
+        }
     return out
 
 
@@ -88,8 +107,12 @@ def _uncertainty_lens(x: Any, where: Where) -> dict:
         centre = np.asarray(require(x, "centre", where, "[[u, v], [u, v]]"), dtype=float)
     except (TypeError, ValueError):
         raise where.error("lambda and centre: expected lists of numbers") from None
-    return {"lens": lam, "lens_centre": centre, "free_lens_centre": free,
-            "lens_scale": number(require(x, "scale", where, "R in pixels"), where.key("scale"))}
+    return {
+        "lens": lam,
+        "lens_centre": centre,
+        "free_lens_centre": free,
+        "lens_scale": number(require(x, "scale", where, "R in pixels"), where.key("scale")),
+    }
 
 
 def _uncertainty(x: Any, where: Where) -> Any:
@@ -98,8 +121,16 @@ def _uncertainty(x: Any, where: Where) -> Any:
 
     x = as_object(x, where, "an uncertainty object")
     arrays: dict[str, Any] = {}
-    for name in ("reference_q", "operators", "markers", "cameras", "operator_basis", "camera_basis",
-                 "covariance", "prior_information"):
+    for name in (
+        "reference_q",
+        "operators",
+        "markers",
+        "cameras",
+        "operator_basis",
+        "camera_basis",
+        "covariance",
+        "prior_information",
+    ):
         v = x.get(name)
         if v is None and name == "camera_basis":
             arrays[name] = None
@@ -118,13 +149,16 @@ def _uncertainty(x: Any, where: Where) -> Any:
         except (TypeError, ValueError):
             raise where.key(name).error("expected a (nested) list of numbers") from None
     u = ModelUncertainty(
-        **arrays, sigma_px=number(require(x, "sigma_px", where, "σ̂ in pixels"), where.key("sigma_px")),
+        **arrays,
+        sigma_px=number(require(x, "sigma_px", where, "σ̂ in pixels"), where.key("sigma_px")),
         n_residuals=integer(x.get("n_residuals", 0), where.key("n_residuals"), 0, None, "a count"),
         effective_parameters=number(x.get("effective_parameters", 0.0), where.key("effective_parameters")),
         gauge_dims=integer(x.get("gauge_dims", 0), where.key("gauge_dims"), 0, None, "a count"),
-        joint_types=None if x.get("joint_types") is None else parse_joint_types(
-            x["joint_types"], where.key("joint_types"), len(arrays["operators"])),
-        **_uncertainty_lens(x.get("lens"), where.key("lens")))
+        joint_types=None
+        if x.get("joint_types") is None
+        else parse_joint_types(x["joint_types"], where.key("joint_types"), len(arrays["operators"])),
+        **_uncertainty_lens(x.get("lens"), where.key("lens")),
+    )
     try:
         u.check()
     except (ValueError, IndexError) as e:
@@ -145,8 +179,9 @@ def _joint_report(x: Any, where: Where, n_joints: int) -> JointReport:
     if not isinstance(rd, bool):
         raise where.key("rank_deficient").error(f"expected true or false, got {show(rd)}")
     return JointReport(
-        joint=integer(require(x, "joint", where, "a joint index"), where.key("joint"), 0, n_joints - 1,
-                       "a joint index"),
+        joint=integer(
+            require(x, "joint", where, "a joint index"), where.key("joint"), 0, n_joints - 1, "a joint index"
+        ),
         n_positions=integer(x.get("n_positions", 0), where.key("n_positions"), 0, None, "a count"),
         rms_fixed_px=number_or_null(x.get("rms_fixed_px"), where.key("rms_fixed_px"), nonnegative=True),
         rms_free_px=number_or_null(x.get("rms_free_px"), where.key("rms_free_px"), nonnegative=True),
@@ -162,10 +197,10 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     """
     w = Where(where)
     obj = check_format(obj, w, FORMAT_MODEL)
-    n = integer(require(obj, "n_joints", w, "the number of joints"), w.key("n_joints"), 1, None,
-                 "a positive integer")
-    M = integer(require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
-                 "a positive integer")
+    n = integer(require(obj, "n_joints", w, "the number of joints"), w.key("n_joints"), 1, None, "a positive integer")
+    M = integer(
+        require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None, "a positive integer"
+    )
 
     wo = w.key("operators")
     ops = as_list(require(obj, "operators", w, f"{n} 4x4 operators"), wo, f"a list of {n} 4x4 operators")
@@ -185,15 +220,17 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     P_left = _camera(require(obj, "P_left", w, "a 3x4 camera matrix"), w.key("P_left"))
     P_right = _camera(require(obj, "P_right", w, "a 3x4 camera matrix"), w.key("P_right"))
 
-    rms = number_or_null(require(obj, "residual_rms_px", w, "the residual RMS in pixels"),
-                          w.key("residual_rms_px"), nonnegative=True)
+    rms = number_or_null(
+        require(obj, "residual_rms_px", w, "the residual RMS in pixels"), w.key("residual_rms_px"), nonnegative=True
+    )
     wp = w.key("per_joint_rms_px")
     pj = as_list(require(obj, "per_joint_rms_px", w, f"{n} RMS values"), wp, f"a list of {n} RMS values")
     if len(pj) != n:
         raise wp.error(f"expected {n} values (n_joints), got {len(pj)}")
     per_joint = [number_or_null(v, wp.index(i), nonnegative=True) for i, v in enumerate(pj)]
-    n_outliers = integer(require(obj, "n_outliers", w, "the number of outliers"), w.key("n_outliers"), 0, None,
-                          "a count")
+    n_outliers = integer(
+        require(obj, "n_outliers", w, "the number of outliers"), w.key("n_outliers"), 0, None, "a count"
+    )
 
     kwargs: dict[str, Any] = {}
     if obj.get("image_size") is not None:
@@ -202,8 +239,9 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
         kwargs["reference_q"] = parse_joints(obj["reference_q"], w.key("reference_q"), n)
     # Optional on reading: model files written before these fields existed still load.
     kwargs["joint_types"] = parse_joint_types(obj.get("joint_types"), w.key("joint_types"), n)
-    kwargs["distortion"] = parse_distortion(obj.get("distortion"), w.key("distortion"),
-                                             kwargs.get("image_size", (1024, 768)))
+    kwargs["distortion"] = parse_distortion(
+        obj.get("distortion"), w.key("distortion"), kwargs.get("image_size", (1024, 768))
+    )
     if obj.get("n_observations") is not None:
         kwargs["n_observations"] = integer(obj["n_observations"], w.key("n_observations"), 0, None, "a count")
     outliers = []
@@ -211,14 +249,18 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     for i, o in enumerate(as_list(obj.get("outliers", []), wl, "a list of [sample, marker, camera]")):
         if not isinstance(o, list) or len(o) != 3:
             raise wl.index(i).error(f"expected [sample, marker, camera], got {show(o)}")
-        outliers.append([
-            integer(o[0], wl.index(i).index(0), 0, None, "a sample index"),
-            integer(o[1], wl.index(i).index(1), 0, M - 1, "a marker index"),
-            integer(o[2], wl.index(i).index(2), 0, 1, "a camera index (0 left, 1 right)"),
-        ])
+        outliers.append(
+            [
+                integer(o[0], wl.index(i).index(0), 0, None, "a sample index"),
+                integer(o[1], wl.index(i).index(1), 0, M - 1, "a marker index"),
+                integer(o[2], wl.index(i).index(2), 0, 1, "a camera index (0 left, 1 right)"),
+            ]
+        )
     wj = w.key("joints")
-    joints = [_joint_report(r, wj.index(i), n) for i, r in enumerate(as_list(obj.get("joints", []), wj,
-                                                                             "a list of joint reports"))]
+    joints = [
+        _joint_report(r, wj.index(i), n)
+        for i, r in enumerate(as_list(obj.get("joints", []), wj, "a list of joint reports"))
+    ]
     ww = w.key("warnings")
     warnings = as_list(obj.get("warnings", []), ww, "a list of strings")
     for i, s in enumerate(warnings):
@@ -230,9 +272,18 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
         if kwargs["uncertainty"].n_joints != n or kwargs["uncertainty"].n_markers != M:
             raise w.key("uncertainty").error(f"is for another model (not {n} joints, {M} markers)")
     return ProjectiveModel(
-        operators=operators, markers=markers, P_left=P_left, P_right=P_right, residual_rms_px=rms,
-        per_joint_rms_px=per_joint, n_outliers=n_outliers, outliers=outliers, joints=joints,
-        warnings=list(warnings), **kwargs)
+        operators=operators,
+        markers=markers,
+        P_left=P_left,
+        P_right=P_right,
+        residual_rms_px=rms,
+        per_joint_rms_px=per_joint,
+        n_outliers=n_outliers,
+        outliers=outliers,
+        joints=joints,
+        warnings=list(warnings),
+        **kwargs,
+    )
 
 
 def load_model(path: str | os.PathLike) -> ProjectiveModel:

@@ -118,7 +118,7 @@ def write_output(path: str | os.PathLike, text: str | bytes) -> None:
             try:
                 view = memoryview(data)
                 while view:
-                    view = view[os.write(fd, view):]
+                    view = view[os.write(fd, view) :]
             finally:
                 os.close(fd)
         except OSError as e:

@@ -58,8 +58,9 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
     w = Where(where)
     obj = check_format(obj, w, FORMAT_TRIALS)
     image_size = parse_image_size(require(obj, "image_size", w, "[width, height]"), w.key("image_size"))
-    n_markers = integer(require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
-                         "a positive integer")
+    n_markers = integer(
+        require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None, "a positive integer"
+    )
     samples = as_list(require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
     if not samples:
         raise w.key("samples").error("empty, expected at least one sample")
@@ -101,8 +102,16 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
     joint_types = None
     if obj.get("joint_types") is not None:
         joint_types = parse_joint_types(obj["joint_types"], w.key("joint_types"), n_joints)
-    t = TrialData(image_size=image_size, q=q, joint=joint, left=left, right=right, reference_q=reference_q,
-                  meta={k: v for k, v in obj.items() if k not in _TRIALS_KEYS}, joint_types=joint_types)
+    t = TrialData(
+        image_size=image_size,
+        q=q,
+        joint=joint,
+        left=left,
+        right=right,
+        reference_q=reference_q,
+        meta={k: v for k, v in obj.items() if k not in _TRIALS_KEYS},
+        joint_types=joint_types,
+    )
     _check_trials_usable(t, w)
     return t
 
@@ -117,7 +126,8 @@ def _check_trials_usable(t: TrialData, w: Where) -> None:
         ids = [int(i) for i in np.flatnonzero(seen)]
         raise w.key("samples").error(
             f"only {int(seen.sum())} of {t.n_markers} markers are ever seen in both images {ids}, "
-            f"need at least {MIN_MARKERS}")
+            f"need at least {MIN_MARKERS}"
+        )
     useful = vis.any(axis=1)  # samples with at least one stereo observation
     for j in np.unique(t.joint[t.joint >= 0]):
         rows = t.joint == j
@@ -125,7 +135,8 @@ def _check_trials_usable(t: TrialData, w: Where) -> None:
         if n_use < MIN_SAMPLES_PER_JOINT:
             extra = "" if n_use == n_all else f" ({n_all - n_use} of its {n_all} have no marker seen in both images)"
             raise w.key("samples").error(
-                f"joint {int(j)} has {n_use} usable trial samples{extra}, need at least {MIN_SAMPLES_PER_JOINT}")
+                f"joint {int(j)} has {n_use} usable trial samples{extra}, need at least {MIN_SAMPLES_PER_JOINT}"
+            )
 
 
 def load_trials(path: str | os.PathLike) -> TrialData:
@@ -147,11 +158,18 @@ def _trials_shapes(t: TrialData) -> None:
     q = np.asarray(t.q)
     S = q.shape[0] if q.ndim == 2 else -1
     left, right, joint = np.asarray(t.left), np.asarray(t.right), np.asarray(t.joint)
-    if q.ndim != 2 or left.ndim != 3 or left.shape[0] != S or left.shape[2] != 2 or right.shape != left.shape \
-            or joint.shape != (S,):
+    if (
+        q.ndim != 2
+        or left.ndim != 3
+        or left.shape[0] != S
+        or left.shape[2] != 2
+        or right.shape != left.shape
+        or joint.shape != (S,)
+    ):
         raise ValueError(
             f"TrialData: inconsistent shapes q {q.shape}, joint {joint.shape}, left {left.shape}, right {right.shape}; "
-            "expected (S, n), (S,), (S, M, 2), (S, M, 2)")
+            "expected (S, n), (S,), (S, M, 2), (S, M, 2)"
+        )
 
 
 def trials_to_json(t: TrialData) -> dict:

@@ -89,8 +89,7 @@ def _project_batch(K, R, t, c, w, X, q, pris=None) -> np.ndarray:
 
 def _project_metric(m: Metric, q: np.ndarray) -> np.ndarray:
     """(2, S, M, 2) pixels of the metric model at configurations q (S, n)."""
-    return _project_batch(m.K[None], m.R_right[None], m.t_right[None], m.c[None], m.w[None],
-                          m.X[None], q, m.pris)[0]
+    return _project_batch(m.K[None], m.R_right[None], m.t_right[None], m.c[None], m.w[None], m.X[None], q, m.pris)[0]
 
 
 class _Chart:
@@ -115,7 +114,7 @@ class _Chart:
         x = np.zeros(self.size)
         for cam in range(2):
             K = self.m0.K[cam]
-            x[5 * cam:5 * cam + 5] = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]
+            x[5 * cam : 5 * cam + 5] = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]
         return x
 
     def batch(self, xs: np.ndarray):
@@ -129,14 +128,14 @@ class _Chart:
         R = _rotvec_batch(xs[:, 10:13]) @ self.m0.R_right
         t = self.m0.t_right + xs[:, 13:15] @ self.Bt.T
         a = np.zeros((B, self.n, 4))
-        a[:, self.axis_mask] = xs[:, 15:15 + self.n_axis]
+        a[:, self.axis_mask] = xs[:, 15 : 15 + self.n_axis]
         w = unit(self.m0.w + np.einsum("nij,bnj->bni", self.Uw, a[..., :2]))
         c = self.m0.c + np.einsum("nij,bnj->bni", self.Uw, a[..., 2:])
         if self.pris.any():
             v = self.m0.w + a[..., :3]  # a slide's velocity, free in 3-D
             w = np.where(self.pris[:, None], v, w)
             c = np.where(self.pris[:, None], self.m0.c, c)
-        X = self.m0.X + xs[:, 15 + self.n_axis:].reshape(B, self.M, 3)
+        X = self.m0.X + xs[:, 15 + self.n_axis :].reshape(B, self.M, 3)
         return K, R, t, c, w, X
 
     def model(self, x: np.ndarray) -> Metric:
@@ -210,8 +209,12 @@ def linear_upgrade(ops: np.ndarray, X_seen: np.ndarray, P: np.ndarray) -> tuple[
     front = np.sign(np.median(depth, axis=1))
     if front.sum() < 0:
         H = np.diag([1.0, 1.0, -1.0, 1.0]) @ H
-    return H, {"pi_cond": pi_cond, "conic_cond": conic_cond, "conic_ratio": float(lam[0] / lam[-1]),
-               "mirror_disagree": bool(front[0] != front[1])}
+    return H, {
+        "pi_cond": pi_cond,
+        "conic_cond": conic_cond,
+        "conic_ratio": float(lam[0] / lam[-1]),
+        "mirror_disagree": bool(front[0] != front[1]),
+    }
 
 
 def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -223,8 +226,7 @@ def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, mb - R @ ma
 
 
-def axes_from_tracks(tracks: list, ref: np.ndarray, pris: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def axes_from_tracks(tracks: list, ref: np.ndarray, pris: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Axis lines at q = 0 (points (n, 3), unit dirs (n, 3)) from the rigid motions of markers.
 
     Args:
@@ -275,8 +277,7 @@ def axes_from_tracks(tracks: list, ref: np.ndarray, pris: np.ndarray | None = No
     return c0, w0
 
 
-def model_tracks(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, ref: np.ndarray,
-                  span, k: int = 5) -> list:
+def model_tracks(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, ref: np.ndarray, span, k: int = 5) -> list:
     """Per joint, the metric marker positions (frame of H) the model predicts over ref ± span
     (a number or (n,) per joint)."""
     out = []
@@ -309,8 +310,13 @@ def trial_tracks(H: np.ndarray, P: np.ndarray, trials: TrialData, obs: np.ndarra
     return out
 
 
-def metric_start(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, P: np.ndarray,
-                  axes: tuple[np.ndarray, np.ndarray] | None = None):
+def metric_start(
+    H: np.ndarray,
+    ops: np.ndarray,
+    markers: np.ndarray,
+    P: np.ndarray,
+    axes: tuple[np.ndarray, np.ndarray] | None = None,
+):
     """The metric model of the upgrade H in the left camera's frame (unit baseline), and the
     (4, 4) map from the projective frame to that frame. ``axes`` (points, dirs) in H's frame
     replace the axes of the twists H Ĥ H⁻¹ (for a slide: its velocity in place of a direction)."""
@@ -333,8 +339,7 @@ def metric_start(H: np.ndarray, ops: np.ndarray, markers: np.ndarray, P: np.ndar
     G = np.diag([1 / baseline] * 3 + [1.0]) @ G
     w = w @ R0.T
     w[pris] /= baseline  # a slide's velocity is a length per unit reading
-    m = Metric(np.stack([K0, K1]), R_r, t_r / baseline, apply_similarity(G, c), w,
-                apply_similarity(G, Xe), pris)
+    m = Metric(np.stack([K0, K1]), R_r, t_r / baseline, apply_similarity(G, c), w, apply_similarity(G, Xe), pris)
     return m, G @ H
 
 
@@ -368,6 +373,7 @@ def refine_upgrade(ops: np.ndarray, H0: np.ndarray) -> np.ndarray | None:
     Residuals per operator: the symmetric part of the 3×3 block and the last row of H Ĥ H⁻¹, in
     a frame normalised by the upgrade itself. Returns None when it does not improve.
     """
+
     def residuals(d):
         H = (np.eye(4) + np.tensordot(d, _UPGRADE_BASIS, axes=1)) @ H0
         T = H[None] @ ops @ np.linalg.inv(H)[None]
@@ -388,7 +394,7 @@ def refine_upgrade(ops: np.ndarray, H0: np.ndarray) -> np.ndarray | None:
 def per_joint_rms(m: Metric, q: np.ndarray, obs: np.ndarray, n: int, k: int) -> np.ndarray:
     """(n,) RMS pixel distance over each joint's block of k synthetic trial configurations."""
     d = np.sum((_project_metric(m, q) - obs) ** 2, axis=-1)  # (2, S, M)
-    return np.array([np.sqrt(np.nanmean(d[:, j * k:(j + 1) * k])) for j in range(n)])
+    return np.array([np.sqrt(np.nanmean(d[:, j * k : (j + 1) * k])) for j in range(n)])
 
 
 def rms_of(m: Metric, q: np.ndarray, obs: np.ndarray) -> float:

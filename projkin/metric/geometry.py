@@ -60,8 +60,7 @@ class ChainGeometry:
     parallel: list[int] = field(default_factory=list)
 
 
-def chain_geometry(points: np.ndarray, dirs: np.ndarray,
-                   parallel_tol_deg: float = PARALLEL_TOL_DEG) -> ChainGeometry:
+def chain_geometry(points: np.ndarray, dirs: np.ndarray, parallel_tol_deg: float = PARALLEL_TOL_DEG) -> ChainGeometry:
     """Angles, common normals and DH parameters of a chain of axis lines.
 
     Parallel consecutive axes (closer than ``parallel_tol_deg``) have no unique common normal:
@@ -132,8 +131,9 @@ def chain_geometry(points: np.ndarray, dirs: np.ndarray,
     return ChainGeometry(angles, dist, dh, feet, normals, parallel)
 
 
-def base_frame(points: np.ndarray, dirs: np.ndarray, scale: float,
-               parallel_tol_deg: float = PARALLEL_TOL_DEG) -> np.ndarray:
+def base_frame(
+    points: np.ndarray, dirs: np.ndarray, scale: float, parallel_tol_deg: float = PARALLEL_TOL_DEG
+) -> np.ndarray:
     """(4, 4) similarity taking a metric frame to the robot-base frame of the axes.
 
     Base frame: origin at the foot on axis 0 of its common normal with axis 1, z along axis 0,
@@ -196,8 +196,9 @@ def _nearest_on(p_a: np.ndarray, w_a: np.ndarray, p_b: np.ndarray, w_b: np.ndarr
     return p_a + (np.cross(r, w_b) @ cr / (cr @ cr)) * w_a
 
 
-def place_slides(points: np.ndarray, dirs: np.ndarray, prismatic: np.ndarray,
-                 markers: np.ndarray | None = None) -> np.ndarray:
+def place_slides(
+    points: np.ndarray, dirs: np.ndarray, prismatic: np.ndarray, markers: np.ndarray | None = None
+) -> np.ndarray:
     """(n, 3) axis points with a line for every slide: a prismatic joint has a direction but no
     axis of its own, so (DH convention) its line is drawn through the next revolute axis (the
     previous one for a last slide), at that axis' point nearest the revolute axis on the slide's
@@ -345,6 +346,7 @@ class MetricResult:
     def to_json(self) -> dict:
         """docs/interface.md's ``projkin metric`` output (``axis_angles_deg``, ``link_lengths``,
         ``K_left``, ``K_right``) plus extra fields; plain Python types, NaN as None."""
+
         def plain(a):
             a = np.asarray(a, dtype=float)
             return _nan_to_none(a.tolist())
@@ -357,15 +359,22 @@ class MetricResult:
             "T_world_left": plain(self.T_world_left),
             "T_world_right": plain(self.T_world_right),
             "axes": {"points": plain(self.axis_points), "directions": plain(self.axis_dirs)},
-            "dh": {"columns": ["d", "a", "alpha_deg", "theta_deg"],
-                   "rows": plain(np.c_[self.dh[:, :2], np.degrees(self.dh[:, 2:])]),
-                   # Joint i's variable: theta_i (revolute) or d_i (prismatic, a length).
-                   "variables": ["d" if p else "theta" for p in self.prismatic[:-1]]},
+            "dh": {
+                "columns": ["d", "a", "alpha_deg", "theta_deg"],
+                "rows": plain(np.c_[self.dh[:, :2], np.degrees(self.dh[:, 2:])]),
+                # Joint i's variable: theta_i (revolute) or d_i (prismatic, a length).
+                "variables": ["d" if p else "theta" for p in self.prismatic[:-1]],
+            },
             "joint_types": [str(t) for t in (self.joint_types or ["revolute"] * self.n_joints)],
-            "slides": [{"joint": int(i), "direction": plain(self.axis_dirs[i]),
-                        "angle_to_previous_deg": plain(self.axis_angles_deg[i - 1]) if i > 0 else None,
-                        "angle_to_next_deg": plain(self.axis_angles_deg[i]) if i < self.n_joints - 1 else None}
-                       for i in np.flatnonzero(self.prismatic)],
+            "slides": [
+                {
+                    "joint": int(i),
+                    "direction": plain(self.axis_dirs[i]),
+                    "angle_to_previous_deg": plain(self.axis_angles_deg[i - 1]) if i > 0 else None,
+                    "angle_to_next_deg": plain(self.axis_angles_deg[i]) if i < self.n_joints - 1 else None,
+                }
+                for i in np.flatnonzero(self.prismatic)
+            ],
             "metres_per_unit": _nan_to_none(float(self.metres_per_unit)),
             "markers": plain(self.markers),
             "H_upgrade": plain(self.H_upgrade),
@@ -377,13 +386,18 @@ class MetricResult:
             "data": self.data,
             "warnings": [str(w) for w in self.warnings],
             "indices": "0-based: joint i, axis i, slides[].joint, parallel_pairs and the warnings count "
-                       "joints from 0 (the tables and reports for people number them 1..n)",
+            "joints from 0 (the tables and reports for people number them 1..n)",
         }
 
 
 def _k_dict(K: np.ndarray) -> dict:
-    return {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]),
-            "cy": float(K[1, 2]), "skew": float(K[0, 1])}
+    return {
+        "fx": float(K[0, 0]),
+        "fy": float(K[1, 1]),
+        "cx": float(K[0, 2]),
+        "cy": float(K[1, 2]),
+        "skew": float(K[0, 1]),
+    }
 
 
 def _nan_to_none(x):
@@ -394,10 +408,15 @@ def _nan_to_none(x):
     return x
 
 
-def truth_summary(axis_points: np.ndarray, axis_dirs: np.ndarray, K_left: np.ndarray,
-                  K_right: np.ndarray, T_world_left: np.ndarray | None = None,
-                  T_world_right: np.ndarray | None = None,
-                  parallel_tol_deg: float = PARALLEL_TOL_DEG) -> dict:
+def truth_summary(
+    axis_points: np.ndarray,
+    axis_dirs: np.ndarray,
+    K_left: np.ndarray,
+    K_right: np.ndarray,
+    T_world_left: np.ndarray | None = None,
+    T_world_right: np.ndarray | None = None,
+    parallel_tol_deg: float = PARALLEL_TOL_DEG,
+) -> dict:
     """Known (e.g. simulated) robot and cameras in the conventions of `MetricResult.to_json`.
 
     Args:
@@ -415,10 +434,13 @@ def truth_summary(axis_points: np.ndarray, axis_dirs: np.ndarray, K_left: np.nda
     g = chain_geometry(p, w, parallel_tol_deg)
     scale = float(g.distances.max()) if g.distances.max() > 0 else 1.0
     dh = np.c_[g.dh[:, :2] / scale, np.degrees(g.dh[:, 2:])]
-    out = {"axis_angles_deg": g.angles_deg.tolist(), "link_lengths": (g.distances / scale).tolist(),
-           "dh": _nan_to_none(dh.tolist()),
-           "K_left": np.asarray(K_left, dtype=float).tolist(),
-           "K_right": np.asarray(K_right, dtype=float).tolist()}
+    out = {
+        "axis_angles_deg": g.angles_deg.tolist(),
+        "link_lengths": (g.distances / scale).tolist(),
+        "dh": _nan_to_none(dh.tolist()),
+        "K_left": np.asarray(K_left, dtype=float).tolist(),
+        "K_right": np.asarray(K_right, dtype=float).tolist(),
+    }
     if T_world_left is not None and T_world_right is not None:
         G = base_frame(p, w, scale, parallel_tol_deg)
         out["T_world_left"] = pose_in(G, np.asarray(T_world_left, dtype=float)).tolist()

@@ -21,8 +21,9 @@ def skew(w: np.ndarray) -> np.ndarray:
 
 def unskew(W: np.ndarray) -> np.ndarray:
     """(..., 3, 3) → (..., 3) axial vector of the skew part."""
-    return 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
-                           W[..., 1, 0] - W[..., 0, 1]], axis=-1)
+    return 0.5 * np.stack(
+        [W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]], axis=-1
+    )
 
 
 def unit(v: np.ndarray, axis: int = -1) -> np.ndarray:

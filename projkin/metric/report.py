@@ -23,8 +23,10 @@ _JOINT_REF = re.compile(r"\b(joints? |axes )(\[?)(\d+(?:(?:, | and )\d+)*)")
 
 def one_based(text: str) -> str:
     """A warning's joint and axis references renumbered 1..n, as the tables number them."""
+
     def renumber(m: re.Match) -> str:
         return m.group(1) + m.group(2) + re.sub(r"\d+", lambda d: str(int(d.group()) + 1), m.group(3))
+
     return _JOINT_REF.sub(renumber, " ".join(str(text).split()))
 
 
@@ -33,8 +35,14 @@ def _truth_arrays(truth: Any) -> dict:
     if not isinstance(truth, dict):
         return {}
     out = {}
-    for key, shape in (("axis_angles_deg", None), ("link_lengths", None), ("K_left", (3, 3)),
-                       ("K_right", (3, 3)), ("T_world_left", (4, 4)), ("T_world_right", (4, 4))):
+    for key, shape in (
+        ("axis_angles_deg", None),
+        ("link_lengths", None),
+        ("K_left", (3, 3)),
+        ("K_right", (3, 3)),
+        ("T_world_left", (4, 4)),
+        ("T_world_right", (4, 4)),
+    ):
         try:
             a = np.asarray(truth[key], dtype=float)
         except (KeyError, TypeError, ValueError):
@@ -88,9 +96,10 @@ def _k_rows(result: MetricResult, truth: dict) -> list[list[str]]:
         if Kt is not None:
             tv = [Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], Kt[0, 1]]
             rows.append([f"{cam} (true)"] + [_fmt(float(v), 2) for v in tv])
-            rows.append([f"{cam} (error)", f"{100 * (vals[0] / tv[0] - 1):+.2f} %",
-                         f"{100 * (vals[1] / tv[1] - 1):+.2f} %"]
-                        + [_fmt(float(a - b), 2) for a, b in zip(vals[2:], tv[2:], strict=True)])
+            rows.append(
+                [f"{cam} (error)", f"{100 * (vals[0] / tv[0] - 1):+.2f} %", f"{100 * (vals[1] / tv[1] - 1):+.2f} %"]
+                + [_fmt(float(a - b), 2) for a, b in zip(vals[2:], tv[2:], strict=True)]
+            )
     return rows
 
 
@@ -116,17 +125,21 @@ def format_table(result: MetricResult, truth: dict | None = None) -> str:
     """
     t = _truth_arrays(truth)
     n = len(result.axis_angles_deg)
-    lines = [f"metric self-calibration: {result.n_joints} joints"
-             + (f", bundle adjustment on {result.n_points} image points ({result.data}), "
-                f"RMS {result.rms_px:.3f} px" if result.refined else ", linear upgrade only")]
+    lines = [
+        f"metric self-calibration: {result.n_joints} joints"
+        + (
+            f", bundle adjustment on {result.n_points} image points ({result.data}), RMS {result.rms_px:.3f} px"
+            if result.refined
+            else ", linear upgrade only"
+        )
+    ]
     lines += _text_table(_axis_header(t, n), _axis_rows(result, t))
     lines.append("lengths in units of the largest common-normal distance")
     lines.append("")
     lines += _text_table(["camera", "fx", "fy", "cx", "cy", "skew"], _k_rows(result, t))
     lines.append("")
     for cam, T in (("left", result.T_world_left), ("right", result.T_world_right)):
-        lines.append(f"{cam} camera centre in the base frame: "
-                     + ", ".join(f"{v:.4f}" for v in T[:3, 3]))
+        lines.append(f"{cam} camera centre in the base frame: " + ", ".join(f"{v:.4f}" for v in T[:3, 3]))
     lines.append(f"baseline: {np.linalg.norm(result.T_world_left[:3, 3] - result.T_world_right[:3, 3]):.4f}")
     if result.warnings:
         lines.append(f"warnings ({len(result.warnings)}):")
@@ -136,10 +149,16 @@ def format_table(result: MetricResult, truth: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
-                    trials: TrialData | None = None, truth: dict | None = None,
-                    source: str = "", metric_error: str | None = None,
-                    std: tuple[dict | None, str | None] | None = None) -> str:
+def report_markdown(
+    model: ProjectiveModel,
+    result: MetricResult | None,
+    *,
+    trials: TrialData | None = None,
+    truth: dict | None = None,
+    source: str = "",
+    metric_error: str | None = None,
+    std: tuple[dict | None, str | None] | None = None,
+) -> str:
     """Markdown report like the paper's Table 1, with the metric self-calibration.
 
     Per-joint residuals with fixed and with free markers (from ``model.joints``), axis angles,
@@ -159,45 +178,69 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
     t = _truth_arrays(truth)
     lines = [f"# projkin calibration report{': ' + source if source else ''}", ""]
     if trials is not None:
-        lines.append(f"Data: {trials.n_samples} samples, {trials.n_joints} joints, {trials.n_markers} "
-                     f"markers, images {trials.image_size[0]}×{trials.image_size[1]} px.")
+        lines.append(
+            f"Data: {trials.n_samples} samples, {trials.n_joints} joints, {trials.n_markers} "
+            f"markers, images {trials.image_size[0]}×{trials.image_size[1]} px."
+        )
         meta = trials.meta or {}
         if meta.get("source") == "projkin.sim":
-            lines.append(f"Simulated: robot `{meta.get('robot', '?')}`, image noise σ = "
-                         f"{meta.get('sigma', '?')} px per coordinate"
-                         + (" — true values from the simulator beside the recovered ones." if t else "."))
+            lines.append(
+                f"Simulated: robot `{meta.get('robot', '?')}`, image noise σ = "
+                f"{meta.get('sigma', '?')} px per coordinate"
+                + (" — true values from the simulator beside the recovered ones." if t else ".")
+            )
     obs = f" over {model.n_observations} observations" if model.n_observations else ""
-    lines += [f"Projective model: overall RMS {_fmt(model.residual_rms_px)} px{obs}, "
-              f"{model.n_outliers} outliers.", ""]
+    lines += [f"Projective model: overall RMS {_fmt(model.residual_rms_px)} px{obs}, {model.n_outliers} outliers.", ""]
 
-    lines += ["## Residuals per joint (Table 1)", "",
-              "Joints are numbered 1..n here and below (the model and metric JSON files count from 0).", ""]
+    lines += [
+        "## Residuals per joint (Table 1)",
+        "",
+        "Joints are numbered 1..n here and below (the model and metric JSON files count from 0).",
+        "",
+    ]
     reports = {r.joint: r for r in model.joints}
     rows = []
     for j in range(model.n_joints):
         r = reports.get(j)
-        free = r.rms_free_px if r is not None else (
-            model.per_joint_rms_px[j] if j < len(model.per_joint_rms_px) else float("nan"))
-        rows.append([str(j + 1), str(r.n_positions) if r is not None else "-",
-                     _fmt(r.rms_fixed_px if r is not None else float("nan")), _fmt(free),
-                     "yes" if r is not None and r.rank_deficient else ""])
-    lines += _md_table(["joint", "positions", "RMS fixed markers [px]", "RMS free markers [px]",
-                        "rank deficient"], rows)
+        free = (
+            r.rms_free_px
+            if r is not None
+            else (model.per_joint_rms_px[j] if j < len(model.per_joint_rms_px) else float("nan"))
+        )
+        rows.append(
+            [
+                str(j + 1),
+                str(r.n_positions) if r is not None else "-",
+                _fmt(r.rms_fixed_px if r is not None else float("nan")),
+                _fmt(free),
+                "yes" if r is not None and r.rank_deficient else "",
+            ]
+        )
+    lines += _md_table(
+        ["joint", "positions", "RMS fixed markers [px]", "RMS free markers [px]", "rank deficient"], rows
+    )
     lines.append("")
-    lines.append("Fixed: each joint alone with its markers fixed where its triangulations put them at the reference "
-                 "(eq 26); free: the final model with the markers free too (eq 28).")
+    lines.append(
+        "Fixed: each joint alone with its markers fixed where its triangulations put them at the reference "
+        "(eq 26); free: the final model with the markers free too (eq 28)."
+    )
     lines.append("")
 
     lines += ["## Metric self-calibration", ""]
     if result is None:
         lines += [f"Failed: {metric_error or 'unknown error'}", ""]
     else:
-        how = (f"bundle adjustment on {result.n_points} image points ({result.data}), RMS "
-               f"{result.rms_px:.3f} px" if result.refined else "linear upgrade only")
-        lines += [f"Upgrade: plane at infinity and absolute conic from the operators, then {how}.",
-                  "Angles between consecutive axes (as lines, 0–90°); link lengths are common-normal "
-                  "distances in units of the largest; DH rows per pair of axes (d in the same unit).",
-                  ""]
+        how = (
+            f"bundle adjustment on {result.n_points} image points ({result.data}), RMS {result.rms_px:.3f} px"
+            if result.refined
+            else "linear upgrade only"
+        )
+        lines += [
+            f"Upgrade: plane at infinity and absolute conic from the operators, then {how}.",
+            "Angles between consecutive axes (as lines, 0–90°); link lengths are common-normal "
+            "distances in units of the largest; DH rows per pair of axes (d in the same unit).",
+            "",
+        ]
         n = len(result.axis_angles_deg)
         lines += _md_table(_axis_header(t, n), _axis_rows(result, t))
         lines += ["", "### Intrinsics", ""]
@@ -211,10 +254,15 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
             for cam in ("left", "right"):
                 T = getattr(result, f"T_world_{cam}")
                 Tt = t[f"T_world_{cam}"]
-                rows.append([cam, ", ".join(f"{v:.4f}" for v in T[:3, 3]),
-                             ", ".join(f"{v:.4f}" for v in Tt[:3, 3]),
-                             _fmt(float(np.linalg.norm(T[:3, 3] - Tt[:3, 3])), 4),
-                             _fmt(rotation_angle_deg(T[:3, :3].T @ Tt[:3, :3]), 3)])
+                rows.append(
+                    [
+                        cam,
+                        ", ".join(f"{v:.4f}" for v in T[:3, 3]),
+                        ", ".join(f"{v:.4f}" for v in Tt[:3, 3]),
+                        _fmt(float(np.linalg.norm(T[:3, 3] - Tt[:3, 3])), 4),
+                        _fmt(rotation_angle_deg(T[:3, :3].T @ Tt[:3, :3]), 3),
+                    ]
+                )
             lines += _md_table(["camera", "centre", "true centre", "error", "rotation error [deg]"], rows)
             lines.append("")
     warn = list(model.warnings) + (list(result.warnings) if result is not None else [])
@@ -223,8 +271,7 @@ def report_markdown(model: ProjectiveModel, result: MetricResult | None, *,
     return "\n".join(lines) + "\n"
 
 
-def metric_std_markdown(std: dict | None, axis_labels: list[str] | None = None, error: str | None = None
-                        ) -> list[str]:
+def metric_std_markdown(std: dict | None, axis_labels: list[str] | None = None, error: str | None = None) -> list[str]:
     """Markdown lines of a report: the standard deviations `metric_std` computed.
 
     Args:
@@ -238,16 +285,24 @@ def metric_std_markdown(std: dict | None, axis_labels: list[str] | None = None, 
         return lines + [f"Not available: {error or 'the model has no uncertainty block'}", ""]
     a = np.ravel(np.asarray(std["axis_angles_deg"], dtype=float))
     ll = np.ravel(np.asarray(std["link_lengths"], dtype=float))
-    labels = axis_labels if axis_labels is not None and len(axis_labels) == a.size else \
-        [f"{i + 1}-{i + 2}" for i in range(a.size)]
-    lines += [f"Monte Carlo over {int(std['n_samples'])} models drawn from the fit's covariance "
-              "(docs/method.md §11), each upgraded linearly (`projkin metric --std`); link lengths are "
-              "in units of the largest (its own std is therefore about 0).", "",
-              "| axes | angle std [deg] | link length std |", "|---|---|---|"]
+    labels = (
+        axis_labels
+        if axis_labels is not None and len(axis_labels) == a.size
+        else [f"{i + 1}-{i + 2}" for i in range(a.size)]
+    )
+    lines += [
+        f"Monte Carlo over {int(std['n_samples'])} models drawn from the fit's covariance "
+        "(docs/method.md §11), each upgraded linearly (`projkin metric --std`); link lengths are "
+        "in units of the largest (its own std is therefore about 0).",
+        "",
+        "| axes | angle std [deg] | link length std |",
+        "|---|---|---|",
+    ]
     lines += [f"| {lab} | {x:.3g} | {y:.3g} |" for lab, x, y in zip(labels, a, ll, strict=True)]
     lines += ["", "| camera | fx std | fy std | cx std | cy std | skew std |", "|---|---|---|---|---|---|"]
     for cam in ("left", "right"):
         K = np.asarray(std[f"K_{cam}"], dtype=float)
-        lines.append(f"| {cam} | " + " | ".join(f"{v:.3g}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]))
-                     + " |")
+        lines.append(
+            f"| {cam} | " + " | ".join(f"{v:.3g}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1])) + " |"
+        )
     return lines + [""]

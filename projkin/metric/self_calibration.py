@@ -94,8 +94,9 @@ def _check_model(model: ProjectiveModel) -> tuple[np.ndarray, np.ndarray, np.nda
     if ops.ndim != 3 or ops.shape[1:] != (4, 4):
         raise ValueError(f"model.operators: expected shape (n_joints, 4, 4), got {ops.shape}")
     if ops.shape[0] < 2:
-        raise ValueError(f"model: {ops.shape[0]} joint(s); self-calibration needs at least 2 "
-                         "joints with non-parallel axes")
+        raise ValueError(
+            f"model: {ops.shape[0]} joint(s); self-calibration needs at least 2 joints with non-parallel axes"
+        )
     if not np.isfinite(ops).all():
         raise ValueError("model.operators: contain NaN or inf")
     markers = np.asarray(model.markers, dtype=float)
@@ -103,16 +104,16 @@ def _check_model(model: ProjectiveModel) -> tuple[np.ndarray, np.ndarray, np.nda
         raise ValueError(f"model.markers: expected shape (M, 4), got {markers.shape}")
     if not np.isfinite(markers).all():
         raise ValueError("model.markers: contain NaN or inf")
-    P = np.stack([as_array(model.P_left, (3, 4), "model.P_left"),
-                  as_array(model.P_right, (3, 4), "model.P_right")])
+    P = np.stack([as_array(model.P_left, (3, 4), "model.P_left"), as_array(model.P_right, (3, 4), "model.P_right")])
     for i, H in enumerate(ops):
         if not np.linalg.norm(H) > 0:
             raise ValueError(f"model.operators[{i}]: zero matrix, not a projective rotation")
     return ops, markers, P
 
 
-def _synthetic_observations(model: ProjectiveModel, ops: np.ndarray, P: np.ndarray,
-                            markers: np.ndarray, span, n_positions: int):
+def _synthetic_observations(
+    model: ProjectiveModel, ops: np.ndarray, P: np.ndarray, markers: np.ndarray, span, n_positions: int
+):
     """Trial-like motions about the model's reference (or zero) and the model's own images
     (span: half-range, a number or (n,) per joint)."""
     n = ops.shape[0]
@@ -134,8 +135,13 @@ def _synthetic_observations(model: ProjectiveModel, ops: np.ndarray, P: np.ndarr
         m = X @ P[c].T
         sign = np.sign(X_ref @ P[c][2])[None]
         uv = m[..., :2] / m[..., 2:]
-        bad = (m[..., 2] * sign <= 0) | (uv[..., 0] < -0.5) | (uv[..., 1] < -0.5) \
-            | (uv[..., 0] > w - 0.5) | (uv[..., 1] > h - 0.5)
+        bad = (
+            (m[..., 2] * sign <= 0)
+            | (uv[..., 0] < -0.5)
+            | (uv[..., 1] < -0.5)
+            | (uv[..., 0] > w - 0.5)
+            | (uv[..., 1] > h - 0.5)
+        )
         uv[bad] = np.nan
         obs[c] = uv
     return q, obs
@@ -145,8 +151,10 @@ def _trial_observations(model: ProjectiveModel, trials: TrialData):
     if not isinstance(trials, TrialData):
         raise ValueError(f"trials: expected a TrialData, got {type(trials).__name__}")
     if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
-        raise ValueError(f"trials: {trials.n_joints} joints and {trials.n_markers} markers, the model "
-                         f"has {model.n_joints} and {model.n_markers}")
+        raise ValueError(
+            f"trials: {trials.n_joints} joints and {trials.n_markers} markers, the model "
+            f"has {model.n_joints} and {model.n_markers}"
+        )
     obs = np.stack([np.asarray(trials.left, dtype=float), np.asarray(trials.right, dtype=float)]).copy()
     for o in model.outliers or []:
         try:
@@ -167,14 +175,19 @@ def _placed(m: Metric) -> np.ndarray:
 def _summary(c: np.ndarray, w: np.ndarray, K: np.ndarray, tol: float) -> dict:
     g = chain_geometry(c, w, tol)
     scale = float(g.distances.max()) if g.distances.max() > 0 else 1.0
-    return {"axis_angles_deg": g.angles_deg, "link_lengths": g.distances / scale,
-            "K_left": K[0], "K_right": K[1]}
+    return {"axis_angles_deg": g.angles_deg, "link_lengths": g.distances / scale, "K_left": K[0], "K_right": K[1]}
 
 
 @single_threaded  # BLAS threads limited at run time, whatever the import order
-def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
-                   refine: bool = True, parallel_tol_deg: float = PARALLEL_TOL_DEG,
-                   span: float = TRIAL_SPAN, n_positions: int = TRIAL_POSITIONS) -> MetricResult:
+def self_calibrate(
+    model: ProjectiveModel,
+    trials: TrialData | None = None,
+    *,
+    refine: bool = True,
+    parallel_tol_deg: float = PARALLEL_TOL_DEG,
+    span: float = TRIAL_SPAN,
+    n_positions: int = TRIAL_POSITIONS,
+) -> MetricResult:
     """Recover the metric robot and both cameras from a projective model (docs/method.md §6).
 
     Args:
@@ -203,12 +216,16 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
     types = list(model.joint_types)
     pris = np.array([t == PRISMATIC for t in types])
     if infer_joint_types(ops) != types:
-        raise ValueError(f"model: joint_types {types} do not match its operators (a prismatic joint's "
-                         "operator is nilpotent, a revolute joint's is not)")
+        raise ValueError(
+            f"model: joint_types {types} do not match its operators (a prismatic joint's "
+            "operator is nilpotent, a revolute joint's is not)"
+        )
     bad = [i for i, H in enumerate(ops) if not KINDS[types[i]].is_operator(H, 1e-6)]
     if bad:
-        warn.append(f"operators of joints {bad} are not exact projective rotations / translations "
-                    f"(Ĥ³ ≠ -Ĥ or Ĥ² ≠ 0); the upgrade uses them as they are")
+        warn.append(
+            f"operators of joints {bad} are not exact projective rotations / translations "
+            f"(Ĥ³ ≠ -Ĥ or Ĥ² ≠ 0); the upgrade uses them as they are"
+        )
     spans = np.where(pris, SLIDE_SPAN, float(span)) if isinstance(span, (int, float)) else span
 
     # 1.-3. Linear upgrades: π∞ and the conic from the operators at zero and at the reference
@@ -232,22 +249,29 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
         if alt:
             H_j, info_j, j = min(alt, key=lambda a: a[1]["pi_cond"])
             if info_j["pi_cond"] <= 0.3:
-                warn.append(f"joint {j}'s operator does not share the other joints' plane at infinity "
-                            f"(singular-value ratio {info['pi_cond']:.2f} with it, {info_j['pi_cond']:.2f} "
-                            "without): left out of the linear upgrade")
+                warn.append(
+                    f"joint {j}'s operator does not share the other joints' plane at infinity "
+                    f"(singular-value ratio {info['pi_cond']:.2f} with it, {info_j['pi_cond']:.2f} "
+                    "without): left out of the linear upgrade"
+                )
                 H, info = H_j, info_j
     if info["pi_cond"] > 0.3:
-        raise ValueError("no metric upgrade: the plane at infinity is undetermined (all joint axes "
-                         "parallel, or operators far from metric rotations; singular-value ratio "
-                         f"{info['pi_cond']:.2f})")
+        raise ValueError(
+            "no metric upgrade: the plane at infinity is undetermined (all joint axes "
+            "parallel, or operators far from metric rotations; singular-value ratio "
+            f"{info['pi_cond']:.2f})"
+        )
     if info["conic_ratio"] <= 1e-9:
-        warn.append(f"the absolute conic from the operators is not positive definite (eigenvalue "
-                    f"ratio {info['conic_ratio']:.2g}): noise too large; clipped to definite")
+        warn.append(
+            f"the absolute conic from the operators is not positive definite (eigenvalue "
+            f"ratio {info['conic_ratio']:.2g}): noise too large; clipped to definite"
+        )
     if info["conic_cond"] > 0.3:
         warn.append(f"the absolute conic is poorly determined (singular-value ratio {info['conic_cond']:.2f})")
     if info["mirror_disagree"]:
-        warn.append("the cameras disagree on which side of them the markers are: the frame's "
-                    "orientation (mirror) is uncertain")
+        warn.append(
+            "the cameras disagree on which side of them the markers are: the frame's orientation (mirror) is uncertain"
+        )
 
     c_lin, w_lin, twist_err = twist_axes(ops, H)
     # Only the rotations' directions fix the absolute conic.
@@ -256,14 +280,22 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
     if n_all < 2:
         raise ValueError("no metric upgrade: all joint axes are parallel (one axis direction)")
     if n_dir < 3:
-        ref_note = (f"the operators at the reference configuration ({count_directions(twist_axes(sets[1], H)[1][~pris])} "
-                    "distinct directions) and " if len(sets) > 1 else "")
-        warn.append(f"only {n_dir} distinct axis directions at q = 0 (circular points alone need 3 "
-                    f"to fix the absolute conic); the upgrade also uses {ref_note}the operators' unit "
-                    f"rotation rate, with which 2 non-parallel axes suffice")
+        ref_note = (
+            f"the operators at the reference configuration ({count_directions(twist_axes(sets[1], H)[1][~pris])} "
+            "distinct directions) and "
+            if len(sets) > 1
+            else ""
+        )
+        warn.append(
+            f"only {n_dir} distinct axis directions at q = 0 (circular points alone need 3 "
+            f"to fix the absolute conic); the upgrade also uses {ref_note}the operators' unit "
+            f"rotation rate, with which 2 non-parallel axes suffice"
+        )
     if twist_err.max() > 1e-2:
-        warn.append(f"the linear upgrade leaves operators up to {twist_err.max():.2g} (relative) away "
-                    f"from metric twists (joint {int(np.argmax(twist_err))})")
+        warn.append(
+            f"the linear upgrade leaves operators up to {twist_err.max():.2g} (relative) away "
+            f"from metric twists (joint {int(np.argmax(twist_err))})"
+        )
     m_lin, H_left = metric_start(H, ops, markers, P)
     linear = _summary(_placed(m_lin), m_lin.w, m_lin.K, parallel_tol_deg)
 
@@ -277,8 +309,10 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
             data = "model predictions"
         n_params = 15 + 4 * n - int(pris.sum()) + 3 * markers.shape[0]
         if 2 * np.isfinite(obs).all(-1).sum() < 1.5 * n_params:
-            warn.append(f"too few image points ({int(np.isfinite(obs).all(-1).sum())}) for the metric bundle "
-                        f"adjustment ({n_params} parameters): linear upgrade only")
+            warn.append(
+                f"too few image points ({int(np.isfinite(obs).all(-1).sum())}) for the metric bundle "
+                f"adjustment ({n_params} parameters): linear upgrade only"
+            )
         else:
             # Starts, in three families: the linear upgrades (from all operators, their
             # algebraic refinement to exact twists, each operator set alone, each joint left
@@ -308,11 +342,13 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
                     families["twists"].append(metric_start(H_s, ops, markers, P))
                     tracks = model_tracks(H_s, ops, markers, ref_q, spans)
                     families["model motions"].append(
-                        metric_start(H_s, ops, markers, P, axes_from_tracks(tracks, ref_q, pris)))
+                        metric_start(H_s, ops, markers, P, axes_from_tracks(tracks, ref_q, pris))
+                    )
                     tracks = trial_tracks(H_s, P, trials, obs) if trials is not None else None
                     if tracks is not None:
                         families["observed motions"].append(
-                            metric_start(H_s, ops, markers, P, axes_from_tracks(tracks, t_ref, pris)))
+                            metric_start(H_s, ops, markers, P, axes_from_tracks(tracks, t_ref, pris))
+                        )
                 except (ValueError, np.linalg.LinAlgError):
                     continue
             fits, best = [], float("inf")
@@ -334,24 +370,32 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
                 H_left = camera_upgrade(P, P_m)
                 worst = max(f[0] for f in fits)
                 if worst - rms > 0.05 + 0.5 * rms:
-                    warn.append("the metric bundle adjustment has several minima (" + ", ".join(
-                        f"{f[1]}: {f[0]:.3g} px" for f in fits) + "); kept the best")
+                    warn.append(
+                        "the metric bundle adjustment has several minima ("
+                        + ", ".join(f"{f[1]}: {f[0]:.3g} px" for f in fits)
+                        + "); kept the best"
+                    )
             else:
-                warn.append(f"the metric bundle adjustment did not improve the fit (start {best:.3g} px): "
-                            "linear upgrade kept")
+                warn.append(
+                    f"the metric bundle adjustment did not improve the fit (start {best:.3g} px): linear upgrade kept"
+                )
                 rms = best
             floor = model.residual_rms_px if np.isfinite(model.residual_rms_px) else 0.0
             if data == "trials" and rms > 1.1 * floor + 0.02:
-                warn.append(f"the metric model fits the trials at {rms:.3g} px RMS, the projective "
-                            f"model at {floor:.3g} px: a wrong minimum, or the data do not come from a "
-                            "rigid arm with these joint types")
+                warn.append(
+                    f"the metric model fits the trials at {rms:.3g} px RMS, the projective "
+                    f"model at {floor:.3g} px: a wrong minimum, or the data do not come from a "
+                    "rigid arm with these joint types"
+                )
             if data != "trials" and rms > max(0.4 * floor, 0.05):
                 per = per_joint_rms(m, q, obs, n, int(n_positions))
                 j = int(np.nanargmax(per))
-                warn.append(f"the metric model is {rms:.3g} px RMS from the projective model's predictions "
-                            f"(the projective model fits its data at {floor:.3g} px; worst joint {j}: "
-                            f"{per[j]:.3g} px): the projective model is far from any metric arm, so the "
-                            "result is unreliable; refine on the trial data (--trials) or recalibrate")
+                warn.append(
+                    f"the metric model is {rms:.3g} px RMS from the projective model's predictions "
+                    f"(the projective model fits its data at {floor:.3g} px; worst joint {j}: "
+                    f"{per[j]:.3g} px): the projective model is far from any metric arm, so the "
+                    "result is unreliable; refine on the trial data (--trials) or recalibrate"
+                )
 
     # 4. Geometry, base frame, outputs. A slide has a direction but no line of its own: it is
     # drawn through a point of the next axis (the DH convention for a prismatic joint).
@@ -365,16 +409,20 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
     speeds = np.linalg.norm(m.w, axis=1)
     metres_per_unit = float(np.median(scale / speeds[pris])) if pris.any() else float("nan")
     for i in g.parallel:
-        warn.append(f"axes {i} and {i + 1} are parallel (angle {g.angles_deg[i]:.3g}°): their common "
-                    f"normal is not unique; the link length is the distance between the lines and "
-                    f"d_{i} is set to 0 by convention")
+        warn.append(
+            f"axes {i} and {i + 1} are parallel (angle {g.angles_deg[i]:.3g}°): their common "
+            f"normal is not unique; the link length is the distance between the lines and "
+            f"d_{i} is set to 0 by convention"
+        )
     near = [i for i in range(n - 1) if i not in g.parallel and g.angles_deg[i] < NEAR_PARALLEL_DEG]
     if near:
         g_par = chain_geometry(m.c, m.w, NEAR_PARALLEL_DEG)
         for i in near:
-            warn.append(f"axes {i} and {i + 1} are nearly parallel (angle {g.angles_deg[i]:.3g}°): their "
-                        f"common normal is ill-conditioned (link length {g.distances[i] / scale:.3g}); if "
-                        f"they are parallel, their distance is {g_par.distances[i] / scale:.3g}")
+            warn.append(
+                f"axes {i} and {i + 1} are nearly parallel (angle {g.angles_deg[i]:.3g}°): their "
+                f"common normal is ill-conditioned (link length {g.distances[i] / scale:.3g}); if "
+                f"they are parallel, their distance is {g_par.distances[i] / scale:.3g}"
+            )
     B = base_frame(c_geo, m.w, scale, parallel_tol_deg)
     R_b = B[:3, :3] * scale
     T_left = np.eye(4)
@@ -387,12 +435,27 @@ def self_calibrate(model: ProjectiveModel, trials: TrialData | None = None, *,
     # last axis: with the previous one), independent of any frame's origin.
     feet = np.r_[g.feet[:, 0], g.feet[-1:, 1]]
     return MetricResult(
-        axis_angles_deg=g.angles_deg, link_lengths=g.distances / scale,
-        K_left=m.K[0] / m.K[0][2, 2], K_right=m.K[1] / m.K[1][2, 2],
-        T_world_left=pose_in(B, T_left), T_world_right=pose_in(B, T_right),
-        axis_points=apply_similarity(B, feet), axis_dirs=unit(m.w) @ R_b.T,
-        dh=dh, markers=apply_similarity(B, m.X), H_upgrade=B @ H_left,
-        warnings=warn, parallel_pairs=[[i, i + 1] for i in g.parallel], n_directions=n_dir,
-        twist_error=twist_err, refined=refined, rms_px=rms, n_points=n_pts, data=data,
-        linear=linear, joint_types=types, slide_speeds=np.where(pris, speeds / scale, np.nan),
-        metres_per_unit=metres_per_unit)
+        axis_angles_deg=g.angles_deg,
+        link_lengths=g.distances / scale,
+        K_left=m.K[0] / m.K[0][2, 2],
+        K_right=m.K[1] / m.K[1][2, 2],
+        T_world_left=pose_in(B, T_left),
+        T_world_right=pose_in(B, T_right),
+        axis_points=apply_similarity(B, feet),
+        axis_dirs=unit(m.w) @ R_b.T,
+        dh=dh,
+        markers=apply_similarity(B, m.X),
+        H_upgrade=B @ H_left,
+        warnings=warn,
+        parallel_pairs=[[i, i + 1] for i in g.parallel],
+        n_directions=n_dir,
+        twist_error=twist_err,
+        refined=refined,
+        rms_px=rms,
+        n_points=n_pts,
+        data=data,
+        linear=linear,
+        joint_types=types,
+        slide_speeds=np.where(pris, speeds / scale, np.nan),
+        metres_per_unit=metres_per_unit,
+    )

@@ -144,5 +144,3 @@ def decompose_camera(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     K, R = K @ D, D @ R
     t = np.linalg.solve(K, P[:, 3])
     return K / K[2, 2], R, t
-
-

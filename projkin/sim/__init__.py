@@ -11,7 +11,16 @@ from projkin.sim.scene import SimScene, make_scene
 from projkin.sim.trials import make_trials, random_configurations
 
 __all__ = [
-    "ROBOT_NAMES", "MarkerPlate", "SimRobot", "SimScene", "StereoRig", "default_plate",
-    "default_rig", "load_robot", "make_scene", "make_trials", "random_configurations",
+    "ROBOT_NAMES",
+    "MarkerPlate",
+    "SimRobot",
+    "SimScene",
+    "StereoRig",
+    "default_plate",
+    "default_rig",
+    "load_robot",
+    "make_scene",
+    "make_trials",
+    "random_configurations",
     "random_rig",
 ]

@@ -26,13 +26,19 @@ import numpy as np
 
 def _points(a: np.ndarray) -> list:
     """(M, 2) pixels → JSON rows, NaN → null."""
-    return [None if not np.all(np.isfinite(p)) else [round(float(p[0]), 3), round(float(p[1]), 3)]
-            for p in a]
+    return [None if not np.all(np.isfinite(p)) else [round(float(p[0]), 3), round(float(p[1]), 3)] for p in a]
 
 
-def write_demo(out: str, robot: str = "rx90", sigma: float = 0.1, seed: int = 0,
-               span: float = 0.6, positions: int = 9, goal_offset: float = 0.3,
-               images: str | None = None) -> dict[str, str]:
+def write_demo(
+    out: str,
+    robot: str = "rx90",
+    sigma: float = 0.1,
+    seed: int = 0,
+    span: float = 0.6,
+    positions: int = 9,
+    goal_offset: float = 0.3,
+    images: str | None = None,
+) -> dict[str, str]:
     """Simulate trials, held-out configurations, a goal and a start, and write them into ``out``.
 
     Args:
@@ -65,17 +71,19 @@ def write_demo(out: str, robot: str = "rx90", sigma: float = 0.1, seed: int = 0,
     robot_ = scene.robot
 
     os.makedirs(out, exist_ok=True)
-    paths = {name: os.path.join(out, name) for name in
-             ("trials.json", "qs.json", "target.json", "goal_q.json", "start.jsonl", "limits.json")}
+    paths = {
+        name: os.path.join(out, name)
+        for name in ("trials.json", "qs.json", "target.json", "goal_q.json", "start.jsonl", "limits.json")
+    }
     pio.save_trials(trials, paths["trials.json"])
     texts = {
         "qs.json": json.dumps({"q": np.round(held_out, 6).tolist()}),
         "target.json": json.dumps({"left": _points(target_left), "right": _points(target_right)}),
         "goal_q.json": json.dumps({"q": [np.round(goal, 6).tolist()]}),
-        "start.jsonl": json.dumps({"q": np.round(start, 6).tolist(), "left": _points(start_left),
-                                   "right": _points(start_right)}),
-        "limits.json": json.dumps({"lower": robot_.q_lower.tolist(),
-                                   "upper": robot_.q_upper.tolist()}),
+        "start.jsonl": json.dumps(
+            {"q": np.round(start, 6).tolist(), "left": _points(start_left), "right": _points(start_right)}
+        ),
+        "limits.json": json.dumps({"lower": robot_.q_lower.tolist(), "upper": robot_.q_upper.tolist()}),
     }
     for name, text in texts.items():
         pio.write_atomic(paths[name], text + "\n")
@@ -87,8 +95,16 @@ def write_demo(out: str, robot: str = "rx90", sigma: float = 0.1, seed: int = 0,
         from projkin.sim.render.realistic import PlateLook
 
         effects = CameraEffects(blur_px=0.7, noise=2.0)
-        index, _ = record_images(os.path.join(out, "images"), scene, trials.q, trials.joint, kind=images,
-                                 effects=effects, rng=rng, notice=lambda m: print(f"note: {m}", file=sys.stderr))
+        index, _ = record_images(
+            os.path.join(out, "images"),
+            scene,
+            trials.q,
+            trials.joint,
+            kind=images,
+            effects=effects,
+            rng=rng,
+            notice=lambda m: print(f"note: {m}", file=sys.stderr),
+        )
         paths["images/index.json"] = str(index)
         r = make_renderer(scene, plate=PlateLook(kind=images), effects=effects, rng=rng, notice=lambda m: None)
         try:
@@ -109,12 +125,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (0)")
     p.add_argument("--span", type=float, default=0.6, help="trial motion half-range, rad (0.6)")
     p.add_argument("--positions", type=int, default=9, help="positions per trial motion (9)")
-    p.add_argument("--images", choices=("discs", "aruco"), default=None,
-                   help="also record the trial motions as image files (images/, projkin-images/1)")
+    p.add_argument(
+        "--images",
+        choices=("discs", "aruco"),
+        default=None,
+        help="also record the trial motions as image files (images/, projkin-images/1)",
+    )
     args = p.parse_args(argv)
     try:
-        paths = write_demo(args.out, args.robot, args.sigma, args.seed, args.span, args.positions,
-                           images=args.images)
+        paths = write_demo(args.out, args.robot, args.sigma, args.seed, args.span, args.positions, images=args.images)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

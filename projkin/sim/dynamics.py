@@ -125,8 +125,9 @@ class DynamicPlant:
         self.v = np.zeros(n)
         self._lo = np.asarray(robot.q_lower, dtype=float)
         self._hi = np.asarray(robot.q_upper, dtype=float)
-        self._effort = np.where(np.isfinite(self.model.effortLimit) & (self.model.effortLimit > 0),
-                                self.model.effortLimit, 100.0).astype(float)
+        self._effort = np.where(
+            np.isfinite(self.model.effortLimit) & (self.model.effortLimit > 0), self.model.effortLimit, 100.0
+        ).astype(float)
         inertia = np.diag(pin.crba(self.model, self.data, self.q)).copy()
         w = 2 * np.pi * self.bandwidth_hz
         self._kp = inertia * w

@@ -30,9 +30,13 @@ def _fraction(name: str, value) -> float:
     return v
 
 
-def corrupt_images(images: np.ndarray, rng: np.random.Generator, outliers: float = 0.05,
-                   missing: float = 0.05, magnitude_px: tuple[float, float] = OUTLIER_PX,
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def corrupt_images(
+    images: np.ndarray,
+    rng: np.random.Generator,
+    outliers: float = 0.05,
+    missing: float = 0.05,
+    magnitude_px: tuple[float, float] = OUTLIER_PX,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gross outliers and missing markers in one camera's images.
 
     Args:
@@ -71,8 +75,13 @@ def corrupt_images(images: np.ndarray, rng: np.random.Generator, outliers: float
     return images, out & ~lost & seen, lost & seen
 
 
-def corrupt(trials, rng: np.random.Generator, outliers: float = 0.05, missing: float = 0.05,
-            magnitude_px: tuple[float, float] = OUTLIER_PX) -> np.ndarray:
+def corrupt(
+    trials,
+    rng: np.random.Generator,
+    outliers: float = 0.05,
+    missing: float = 0.05,
+    magnitude_px: tuple[float, float] = OUTLIER_PX,
+) -> np.ndarray:
     """Gross outliers and missing markers, per image, in trial data (in place).
 
     Args:

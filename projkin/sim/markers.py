@@ -64,10 +64,18 @@ def rotation_y(angle: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def default_plate(n_markers: int = 4, rng: np.random.Generator | None = None, *,
-                  width: float = 0.11, standoff: float = 0.07, tilt_deg: float = DEFAULT_TILT_DEG,
-                  off_axis: float = 0.03, non_coplanar: bool = False,
-                  jitter: float = 0.003, side: int = 1) -> MarkerPlate:
+def default_plate(
+    n_markers: int = 4,
+    rng: np.random.Generator | None = None,
+    *,
+    width: float = 0.11,
+    standoff: float = 0.07,
+    tilt_deg: float = DEFAULT_TILT_DEG,
+    off_axis: float = 0.03,
+    non_coplanar: bool = False,
+    jitter: float = 0.003,
+    side: int = 1,
+) -> MarkerPlate:
     """A square marker plate, tilted and off the last joint axis.
 
     The plate centre sits ``standoff`` along the tool axis (flange z) and ``off_axis`` along

@@ -88,8 +88,9 @@ class RealCamera:
         """The renderer's `projkin.sim.render.CameraEffects` of this lens and sensor."""
         from projkin.sim.render import CameraEffects
 
-        return CameraEffects(blur_px=self.optics_blur_px, noise=self.noise, k1=self.k1, k2=self.k2,
-                             vignetting=self.vignetting)
+        return CameraEffects(
+            blur_px=self.optics_blur_px, noise=self.noise, k1=self.k1, k2=self.k2, vignetting=self.vignetting
+        )
 
     def scene(self, scene: SimScene) -> SimScene:
         """``scene`` seen through this camera: both principal points moved by ``principal_offset``."""
@@ -145,7 +146,7 @@ def detect(image: np.ndarray, predicted: np.ndarray, markers: str, window_px: fl
         reach = 3.0 * window_px  # the tags' own size and their motion
         x0, y0 = np.maximum(np.floor(predicted[ok].min(axis=0) - reach).astype(int), 0)
         x1, y1 = np.ceil(predicted[ok].max(axis=0) + reach).astype(int) + 1
-        found = detect_tags(image[y0:min(y1, H), x0:min(x1, W)], *ARUCO) + [x0, y0]
+        found = detect_tags(image[y0 : min(y1, H), x0 : min(x1, W)], *ARUCO) + [x0, y0]
     else:
         window = int(np.ceil(window_px))
         level = local_threshold(image, predicted, window)
@@ -211,13 +212,21 @@ class CameraPlant:
         if not isinstance(self.camera, RealCamera):
             raise ValueError(f"camera: expected a RealCamera, got {type(self.camera).__name__}")
         self.view_scene = self.camera.scene(self.scene)
-        self._renderer = make_renderer(self.view_scene, self.renderer, plate=PlateLook(kind=self.markers),
-                                       effects=self.camera.effects(), rng=self.rng, notice=self.notice,
-                                       background_scale=self.background_scale)
+        self._renderer = make_renderer(
+            self.view_scene,
+            self.renderer,
+            plate=PlateLook(kind=self.markers),
+            effects=self.camera.effects(),
+            rng=self.rng,
+            notice=self.notice,
+            background_scale=self.background_scale,
+        )
         if self._renderer.name == "flat":
             if self.markers == "aruco":
                 self._renderer.close()
-                raise ValueError("markers 'aruco' need the realistic renderer (no GL context could be made): use 'discs'")
+                raise ValueError(
+                    "markers 'aruco' need the realistic renderer (no GL context could be made): use 'discs'"
+                )
             self._renderer.config.sensor_noise = self.camera.noise
         # the flat renderer draws pinhole images: its truth has no lens
         self.lens = (self.camera.k1, self.camera.k2) if self._renderer.name == "realistic" else (0.0, 0.0)
@@ -305,9 +314,17 @@ class CameraPlant:
         self._renderer.close()
 
 
-def camera_trials(scene: SimScene, camera: RealCamera, *, markers: str = "aruco", span: float = 0.6,
-                  n_positions: int = 9, rng: np.random.Generator | None = None, renderer: str = "realistic",
-                  notice=None):
+def camera_trials(
+    scene: SimScene,
+    camera: RealCamera,
+    *,
+    markers: str = "aruco",
+    span: float = 0.6,
+    n_positions: int = 9,
+    rng: np.random.Generator | None = None,
+    renderer: str = "realistic",
+    notice=None,
+):
     """Trial motions recorded through ``camera`` (sharp images, `camera.trial_jpeg_quality`) and
     detected, as a real rig's calibration: `projkin.sim.recording.record_images` then
     `projkin.vision.images.trials_from_images`.
@@ -322,8 +339,17 @@ def camera_trials(scene: SimScene, camera: RealCamera, *, markers: str = "aruco"
     robot = scene.robot
     q, joint = trial_angles(robot.q_reference, robot.q_lower, robot.q_upper, span, n_positions)
     with tempfile.TemporaryDirectory() as tmp:
-        path, truth = record_images(Path(tmp), camera.scene(scene), q, joint, kind=markers, effects=camera.effects(),
-                                    rng=rng or np.random.default_rng(0), notice=notice, renderer=renderer,
-                                    jpeg_quality=camera.trial_jpeg_quality)
+        path, truth = record_images(
+            Path(tmp),
+            camera.scene(scene),
+            q,
+            joint,
+            kind=markers,
+            effects=camera.effects(),
+            rng=rng or np.random.default_rng(0),
+            notice=notice,
+            renderer=renderer,
+            jpeg_quality=camera.trial_jpeg_quality,
+        )
         trials = trials_from_images(load_index(path))
     return trials, truth

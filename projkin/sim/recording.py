@@ -17,9 +17,19 @@ import numpy as np
 ARUCO_TAGS = ("DICT_4X4_50", (3, 7, 21, 42))
 
 
-def record_images(folder: str | Path, scene, qs, joints, *, kind: str = "discs", effects=None,
-                  rng: np.random.Generator | None = None, notice=None, renderer: str = "realistic",
-                  jpeg_quality: int | None = None) -> tuple[Path, np.ndarray]:
+def record_images(
+    folder: str | Path,
+    scene,
+    qs,
+    joints,
+    *,
+    kind: str = "discs",
+    effects=None,
+    rng: np.random.Generator | None = None,
+    notice=None,
+    renderer: str = "realistic",
+    jpeg_quality: int | None = None,
+) -> tuple[Path, np.ndarray]:
     """Render ``qs`` into ``folder`` (``img/left_000.png`` …) and write ``folder/index.json``.
 
     Args:
@@ -51,8 +61,14 @@ def record_images(folder: str | Path, scene, qs, joints, *, kind: str = "discs",
     if qs.ndim != 2 or len(joints) != len(qs) or not len(qs):
         raise ValueError(f"qs (S, n) and joints (S,) must have the same length ≥ 1, got {qs.shape} and {len(joints)}")
     kw = {} if effects is None else {"effects": effects}
-    r = make_renderer(scene, renderer, plate=PlateLook(kind=kind), rng=rng or np.random.default_rng(0),
-                      notice=notice or (lambda m: None), **kw)
+    r = make_renderer(
+        scene,
+        renderer,
+        plate=PlateLook(kind=kind),
+        rng=rng or np.random.default_rng(0),
+        notice=notice or (lambda m: None),
+        **kw,
+    )
     try:
         if kind == "aruco" and r.name == "flat":
             raise ValueError("ArUco plates need the realistic renderer (no GL context could be made)")
@@ -74,10 +90,18 @@ def record_images(folder: str | Path, scene, qs, joints, *, kind: str = "discs",
     finally:
         r.close()
     truth = np.array(truth)
-    markers = ({"aruco": ARUCO_TAGS[0], "ids": list(ARUCO_TAGS[1])} if kind == "aruco" else
-               {"blobs": {"left": truth[0, 0].tolist(), "right": truth[0, 1].tolist()}})
-    index = {"format": "projkin-images/1", "n_markers": scene.n_markers, "markers": markers,
-             "reference_q": [float(v) for v in scene.robot.q_reference], "samples": samples}
+    markers = (
+        {"aruco": ARUCO_TAGS[0], "ids": list(ARUCO_TAGS[1])}
+        if kind == "aruco"
+        else {"blobs": {"left": truth[0, 0].tolist(), "right": truth[0, 1].tolist()}}
+    )
+    index = {
+        "format": "projkin-images/1",
+        "n_markers": scene.n_markers,
+        "markers": markers,
+        "reference_q": [float(v) for v in scene.robot.q_reference],
+        "samples": samples,
+    }
     path = folder / "index.json"
     path.write_text(json.dumps(index, indent=1))
     return path, truth

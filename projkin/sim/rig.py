@@ -92,8 +92,13 @@ def project_points(P, points, image_size, margin: float = 0.0, K=None, k1: float
         uv = m[..., :2] / depth[..., None]
         if k1 != 0.0:
             uv = distort_pixels(uv, _mat(K, (3, 3), "K"), float(k1))
-    seen = ((depth > NEAR) & (uv[..., 0] >= margin) & (uv[..., 0] <= w - 1 - margin)
-            & (uv[..., 1] >= margin) & (uv[..., 1] <= h - 1 - margin))
+    seen = (
+        (depth > NEAR)
+        & (uv[..., 0] >= margin)
+        & (uv[..., 0] <= w - 1 - margin)
+        & (uv[..., 1] >= margin)
+        & (uv[..., 1] <= h - 1 - margin)
+    )
     uv[~seen] = np.nan
     return uv
 
@@ -124,8 +129,7 @@ class StereoRig:
         self.image_size = _image_size(self.image_size)
         for name, K in (("K_left", self.K_left), ("K_right", self.K_right)):
             if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
-                raise ValueError(f"{name} must be upper triangular with positive focal "
-                                 f"lengths and last row [0, 0, 1]")
+                raise ValueError(f"{name} must be upper triangular with positive focal lengths and last row [0, 0, 1]")
 
     @property
     def P_left(self) -> np.ndarray:
@@ -158,8 +162,12 @@ class StereoRig:
         A point is not seen when it is behind (or nearly at) a camera or outside the image
         (less than ``margin`` pixels from the border).
         """
-        return np.stack([project_points(P, points_world, self.image_size, margin, K, k)
-                         for P, K, k in zip(self.P_world, (self.K_left, self.K_right), self.k1, strict=True)])
+        return np.stack(
+            [
+                project_points(P, points_world, self.image_size, margin, K, k)
+                for P, K, k in zip(self.P_world, (self.K_left, self.K_right), self.k1, strict=True)
+            ]
+        )
 
 
 def rig_center_direction(azimuth: float, elevation: float) -> np.ndarray:
@@ -168,10 +176,21 @@ def rig_center_direction(azimuth: float, elevation: float) -> np.ndarray:
     return np.array([ce * np.cos(azimuth), ce * np.sin(azimuth), np.sin(elevation)])
 
 
-def verging_rig(look_at, K_left, K_right, *, distance: float = 2.0, baseline: float = 0.4,
-                azimuth: float = 0.0, elevation: float = np.deg2rad(25.0),
-                aim_left=None, aim_right=None, roll_left: float = 0.0,
-                roll_right: float = 0.0, image_size=DEFAULT_IMAGE_SIZE) -> StereoRig:
+def verging_rig(
+    look_at,
+    K_left,
+    K_right,
+    *,
+    distance: float = 2.0,
+    baseline: float = 0.4,
+    azimuth: float = 0.0,
+    elevation: float = np.deg2rad(25.0),
+    aim_left=None,
+    aim_right=None,
+    roll_left: float = 0.0,
+    roll_right: float = 0.0,
+    image_size=DEFAULT_IMAGE_SIZE,
+) -> StereoRig:
     """A stereo pair ``distance`` from ``look_at (3,)``, both cameras aimed at it.
 
     The rig centre is at ``look_at + distance * rig_center_direction(azimuth, elevation)``,
@@ -181,8 +200,7 @@ def verging_rig(look_at, K_left, K_right, *, distance: float = 2.0, baseline: fl
     """
     target = _vec3(look_at, "look_at")
     if not distance > 0 or not baseline > 0:
-        raise ValueError(f"distance and baseline must be positive, got {distance!r}, "
-                         f"{baseline!r}")
+        raise ValueError(f"distance and baseline must be positive, got {distance!r}, {baseline!r}")
     back = rig_center_direction(azimuth, elevation)
     center = target + distance * back
     right = np.cross(-back, [0.0, 0.0, 1.0])
@@ -196,22 +214,46 @@ def verging_rig(look_at, K_left, K_right, *, distance: float = 2.0, baseline: fl
     return StereoRig(K_left, K_right, T_left, T_right, image_size)
 
 
-def default_rig(look_at, *, distance: float = 2.0, baseline: float = 0.4,
-                focal: float = 1200.0, azimuth: float = 0.0,
-                elevation: float = np.deg2rad(25.0),
-                image_size=DEFAULT_IMAGE_SIZE) -> StereoRig:
+def default_rig(
+    look_at,
+    *,
+    distance: float = 2.0,
+    baseline: float = 0.4,
+    focal: float = 1200.0,
+    azimuth: float = 0.0,
+    elevation: float = np.deg2rad(25.0),
+    image_size=DEFAULT_IMAGE_SIZE,
+) -> StereoRig:
     """A fixed, symmetric verging pair looking at ``look_at (3,)`` (principal points centred)."""
     w, h = _image_size(image_size)
     K = intrinsics(focal, focal, (w - 1) / 2, (h - 1) / 2)
-    return verging_rig(look_at, K, K.copy(), distance=distance, baseline=baseline,
-                       azimuth=azimuth, elevation=elevation, image_size=(w, h))
+    return verging_rig(
+        look_at,
+        K,
+        K.copy(),
+        distance=distance,
+        baseline=baseline,
+        azimuth=azimuth,
+        elevation=elevation,
+        image_size=(w, h),
+    )
 
 
-def random_rig(rng: np.random.Generator, look_at, distance=2.0, baseline=0.4, *,
-               focal_range=(800.0, 1500.0), azimuth=None, elevation=None,
-               principal_offset: float = 5.0, aspect_jitter: float = 0.01,
-               roll_deg: float = 2.0, aim_jitter: float = 0.03,
-               image_size=DEFAULT_IMAGE_SIZE) -> StereoRig:
+def random_rig(
+    rng: np.random.Generator,
+    look_at,
+    distance=2.0,
+    baseline=0.4,
+    *,
+    focal_range=(800.0, 1500.0),
+    azimuth=None,
+    elevation=None,
+    principal_offset: float = 5.0,
+    aspect_jitter: float = 0.01,
+    roll_deg: float = 2.0,
+    aim_jitter: float = 0.03,
+    image_size=DEFAULT_IMAGE_SIZE,
+) -> StereoRig:
     """A random but sensible verging stereo pair looking at ``look_at (3,)``.
 
     Each camera draws its focal length from ``focal_range``, an aspect ratio within
@@ -243,21 +285,24 @@ def random_rig(rng: np.random.Generator, look_at, distance=2.0, baseline=0.4, *,
     def camera():
         f = rng.uniform(lo, hi)
         aspect = 1.0 + rng.uniform(-aspect_jitter, aspect_jitter)
-        c = np.array([(w - 1) / 2, (h - 1) / 2]) + rng.uniform(-principal_offset,
-                                                             principal_offset, 2)
+        c = np.array([(w - 1) / 2, (h - 1) / 2]) + rng.uniform(-principal_offset, principal_offset, 2)
         return intrinsics(f, f * aspect, c[0], c[1])
 
     roll = np.deg2rad(roll_deg)
     return verging_rig(
-        target, camera(), camera(),
-        distance=draw(distance, "distance"), baseline=draw(baseline, "baseline"),
+        target,
+        camera(),
+        camera(),
+        distance=draw(distance, "distance"),
+        baseline=draw(baseline, "baseline"),
         azimuth=rng.uniform(-np.pi, np.pi) if azimuth is None else float(azimuth),
-        elevation=(rng.uniform(np.deg2rad(10), np.deg2rad(40)) if elevation is None
-                   else float(elevation)),
+        elevation=(rng.uniform(np.deg2rad(10), np.deg2rad(40)) if elevation is None else float(elevation)),
         aim_left=target + rng.normal(0.0, aim_jitter, 3),
         aim_right=target + rng.normal(0.0, aim_jitter, 3),
-        roll_left=rng.uniform(-roll, roll), roll_right=rng.uniform(-roll, roll),
-        image_size=(w, h))
+        roll_left=rng.uniform(-roll, roll),
+        roll_right=rng.uniform(-roll, roll),
+        image_size=(w, h),
+    )
 
 
 def _vec3(v, what) -> np.ndarray:
@@ -279,8 +324,7 @@ def _mat(A, shape, what) -> np.ndarray:
 def _pose(T, what) -> np.ndarray:
     T = _mat(T, (4, 4), what)
     R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) \
-            or np.linalg.det(R) < 0:
+    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
         raise ValueError(f"{what} must be a rigid transform (rotation and translation)")
     return T
 

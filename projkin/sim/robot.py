@@ -24,9 +24,16 @@ from projkin.sim.markers import default_plate_normal
 
 #: example-robot-data arms that load offline: our name → its loader class (iiwa is not in 5.0;
 #: its ``ROBOTS["ur3"]`` is the UR5 loader, so the classes are named here).
-EXAMPLE_ROBOTS = {"panda": "PandaLoader", "xarm7": "xArm7Loader", "ur3": "UR3Loader",
-                  "ur10": "UR10Loader", "z1": "Z1Loader", "kinova": "KinovaLoader",
-                  "bravo7": "Bravo7NoEndEffectorLoader", "talos_arm": "TalosArmLoader"}
+EXAMPLE_ROBOTS = {
+    "panda": "PandaLoader",
+    "xarm7": "xArm7Loader",
+    "ur3": "UR3Loader",
+    "ur10": "UR10Loader",
+    "z1": "Z1Loader",
+    "kinova": "KinovaLoader",
+    "bravo7": "Bravo7NoEndEffectorLoader",
+    "talos_arm": "TalosArmLoader",
+}
 ROBOT_NAMES = ("ur5", "rx90", "random6r") + tuple(EXAMPLE_ROBOTS)
 #: Joints whose name says they move a tool, not the arm: locked when loading a URDF.
 TOOL_JOINT_WORDS = ("finger", "gripper", "hand")
@@ -40,14 +47,16 @@ _D2R = np.pi / 180.0
 #: upper arm a2 = 0.45 m, forearm d4 = 0.45 m, joints 2 and 3 parallel, spherical wrist, flange
 #: 0.085 m past the wrist centre. The offsets make q = 0 the arm pointing straight up ("candle"),
 #: the zero of the published joint limits; positive q2, q3 lean and bend the arm towards +x.
-RX90_DH = np.array([
-    [0.42, 0.0, -90 * _D2R, 0.0],
-    [0.0, 0.45, 0.0, -90 * _D2R],
-    [0.0, 0.0, 90 * _D2R, 90 * _D2R],
-    [0.45, 0.0, -90 * _D2R, 0.0],
-    [0.0, 0.0, 90 * _D2R, 0.0],
-    [0.085, 0.0, 0.0, 0.0],
-])
+RX90_DH = np.array(
+    [
+        [0.42, 0.0, -90 * _D2R, 0.0],
+        [0.0, 0.45, 0.0, -90 * _D2R],
+        [0.0, 0.0, 90 * _D2R, 90 * _D2R],
+        [0.45, 0.0, -90 * _D2R, 0.0],
+        [0.0, 0.0, 90 * _D2R, 0.0],
+        [0.085, 0.0, 0.0, 0.0],
+    ]
+)
 #: RX90 joint limits (approximately the published ones), radians.
 RX90_Q_LOWER = np.array([-160.0, -137.5, -142.5, -270.0, -105.0, -270.0]) * _D2R
 RX90_Q_UPPER = np.array([160.0, 137.5, 142.5, 270.0, 120.5, 270.0]) * _D2R
@@ -99,9 +108,11 @@ class SimRobot:
 
     @property
     def joint_types(self) -> list[str]:
-        """"revolute" or "prismatic" per joint (Pinocchio joint models R* / P*)."""
-        return ["prismatic" if self.model.joints[j].shortname().startswith("JointModelP") else "revolute"
-                for j in range(1, self.model.njoints)]
+        """ "revolute" or "prismatic" per joint (Pinocchio joint models R* / P*)."""
+        return [
+            "prismatic" if self.model.joints[j].shortname().startswith("JointModelP") else "revolute"
+            for j in range(1, self.model.njoints)
+        ]
 
     @property
     def flange_frame(self) -> str:
@@ -155,8 +166,11 @@ class SimRobot:
         """
         q = self.check_q(q)
         pin.framesForwardKinematics(self.model, self.data, q)
-        return {str(f.name): self.data.oMf[i].homogeneous.copy()
-                for i, f in enumerate(self.model.frames) if f.type == pin.FrameType.BODY}
+        return {
+            str(f.name): self.data.oMf[i].homogeneous.copy()
+            for i, f in enumerate(self.model.frames)
+            if f.type == pin.FrameType.BODY
+        }
 
     def geometry_placements(self, q) -> dict[str, np.ndarray]:
         """World poses ``{visual geometry name: (4, 4)}`` at ``q (n,)`` (empty without visuals)."""
@@ -167,14 +181,17 @@ class SimRobot:
             self.visual_data = pin.GeometryData(self.visual_model)
         pin.forwardKinematics(self.model, self.data, q)
         pin.updateGeometryPlacements(self.model, self.data, self.visual_model, self.visual_data)
-        return {str(g.name): self.visual_data.oMg[i].homogeneous.copy()
-                for i, g in enumerate(self.visual_model.geometryObjects)}
+        return {
+            str(g.name): self.visual_data.oMg[i].homogeneous.copy()
+            for i, g in enumerate(self.visual_model.geometryObjects)
+        }
 
     def flange_jacobian(self, q) -> np.ndarray:
         """(6, n) flange Jacobian (linear; angular) in the world-aligned frame at the flange."""
         q = self.check_q(q)
-        return pin.computeFrameJacobian(self.model, self.data, q, self.flange_frame_id,
-                                        pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).copy()
+        return pin.computeFrameJacobian(
+            self.model, self.data, q, self.flange_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        ).copy()
 
 
 def load_robot(name: str, rng: np.random.Generator | None = None) -> SimRobot:
@@ -255,9 +272,15 @@ def _arm_chain(model: pin.Model, ee: str | None) -> tuple[list[int], str]:
     return chain, str(body[0].name) if body else str(model.names[chain[-1]])
 
 
-def robot_from_urdf(urdf_path, ee: str | None = None, name: str | None = None,
-                    package_dirs: list[str] | None = None, visuals: bool = True,
-                    q_reference=None, rng: np.random.Generator | None = None) -> SimRobot:
+def robot_from_urdf(
+    urdf_path,
+    ee: str | None = None,
+    name: str | None = None,
+    package_dirs: list[str] | None = None,
+    visuals: bool = True,
+    q_reference=None,
+    rng: np.random.Generator | None = None,
+) -> SimRobot:
     """A SimRobot from any URDF: joint types and limits from the file, the plate on the last link.
 
     Args:
@@ -288,15 +311,28 @@ def robot_from_urdf(urdf_path, ee: str | None = None, name: str | None = None,
         else:
             model = pin.buildReducedModel(model, lock, pin.neutral(model))
     if model.nq != model.nv:
-        raise ValueError(f"{urdf_path}: joints with more than one coordinate (floating, planar, "
-                         "spherical) are not supported")
-    robot = _make(name, model, visual, None, flange, np.zeros(model.nq), urdf_path=str(path),
-                  urdf_xml=xml, package_dirs=list(package_dirs))
+        raise ValueError(
+            f"{urdf_path}: joints with more than one coordinate (floating, planar, spherical) are not supported"
+        )
+    robot = _make(
+        name,
+        model,
+        visual,
+        None,
+        flange,
+        np.zeros(model.nq),
+        urdf_path=str(path),
+        urdf_xml=xml,
+        package_dirs=list(package_dirs),
+    )
     # Unbounded or huge limits: one turn each way.
     big = ~np.isfinite(robot.q_lower) | ~np.isfinite(robot.q_upper) | (robot.q_upper - robot.q_lower > 4 * np.pi)
     robot.q_lower[big], robot.q_upper[big] = -np.pi, np.pi
-    robot.q_reference = (find_reference(robot, np.random.default_rng(0) if rng is None else rng)
-                         if q_reference is None else robot.check_q(q_reference))
+    robot.q_reference = (
+        find_reference(robot, np.random.default_rng(0) if rng is None else rng)
+        if q_reference is None
+        else robot.check_q(q_reference)
+    )
     return robot
 
 
@@ -311,8 +347,7 @@ def _build_urdf(path: str, package_dirs: tuple[str, ...], visuals: bool):
     visual = None
     if visuals:
         try:
-            visual = pin.buildGeomFromUrdfString(model, xml, pin.GeometryType.VISUAL,
-                                                 package_dirs=list(package_dirs))
+            visual = pin.buildGeomFromUrdfString(model, xml, pin.GeometryType.VISUAL, package_dirs=list(package_dirs))
         except Exception:  # missing meshes: a robot without visuals still simulates
             visual = None
     return xml, model, visual
@@ -387,9 +422,18 @@ def robot_from_dh(name: str, dh, q_lower, q_upper, q_reference, *, urdf_path=Non
     if model.nq != dh.shape[0]:
         raise ValueError(f"{name}: URDF has {model.nq} joints, DH table {dh.shape[0]}")
     visual = pin.buildGeomFromUrdfString(model, xml, pin.GeometryType.VISUAL)
-    return _make(name, model, visual, None, "flange", q_reference,
-                 urdf_path=None if urdf_path is None else str(urdf_path), urdf_xml=xml,
-                 package_dirs=[], dh=dh)
+    return _make(
+        name,
+        model,
+        visual,
+        None,
+        "flange",
+        q_reference,
+        urdf_path=None if urdf_path is None else str(urdf_path),
+        urdf_xml=xml,
+        package_dirs=[],
+        dh=dh,
+    )
 
 
 def random_6r(rng: np.random.Generator, max_tries: int = 200) -> SimRobot:
@@ -459,22 +503,25 @@ def _make(name, model, visual, collision, flange, q_reference, **kw) -> SimRobot
         raise ValueError(f"{name}: no frame {flange!r} in the model")
     q_reference = np.asarray(q_reference, dtype=float)
     return SimRobot(
-        name=name, model=model, data=model.createData(),
+        name=name,
+        model=model,
+        data=model.createData(),
         flange_frame_id=int(model.getFrameId(flange)),
         q_lower=np.array(model.lowerPositionLimit, dtype=float),
         q_upper=np.array(model.upperPositionLimit, dtype=float),
         q_reference=q_reference.copy(),
         visual_model=visual,
         visual_data=None if visual is None else pin.GeometryData(visual),
-        collision_model=collision, **kw)
+        collision_model=collision,
+        **kw,
+    )
 
 
 @functools.cache
 def _parse_urdf(urdf_path: str, package_dirs: tuple[str, ...]):
     # Mesh loading dominates (~0.4 s for the UR5): parse once, hand out copies.
     model = pin.buildModelFromUrdf(urdf_path)
-    visual = pin.buildGeomFromUrdf(model, urdf_path, pin.GeometryType.VISUAL,
-                                   package_dirs=list(package_dirs))
+    visual = pin.buildGeomFromUrdf(model, urdf_path, pin.GeometryType.VISUAL, package_dirs=list(package_dirs))
     return model, visual
 
 
@@ -488,19 +535,34 @@ def _load_ur5() -> SimRobot:
     model, visual = _parse_urdf(urdf, package_dirs)
     model, visual = model.copy(), visual.copy()
     if model.nq != 6:  # keep only the 6 arm joints, should the URDF ever grow grippers
-        keep = [model.getJointId(n) for n in ("shoulder_pan_joint", "shoulder_lift_joint",
-                                              "elbow_joint", "wrist_1_joint",
-                                              "wrist_2_joint", "wrist_3_joint")]
+        keep = [
+            model.getJointId(n)
+            for n in (
+                "shoulder_pan_joint",
+                "shoulder_lift_joint",
+                "elbow_joint",
+                "wrist_1_joint",
+                "wrist_2_joint",
+                "wrist_3_joint",
+            )
+        ]
         lock = [j for j in range(1, model.njoints) if j not in keep]
         model, visual = pin.buildReducedModel(model, visual, lock, pin.neutral(model))
-    return _make("ur5", model, visual, None, "tool0", _UR5_Q_REFERENCE,
-                 urdf_path=urdf, urdf_xml=Path(urdf).read_text(),
-                 package_dirs=list(package_dirs))
+    return _make(
+        "ur5",
+        model,
+        visual,
+        None,
+        "tool0",
+        _UR5_Q_REFERENCE,
+        urdf_path=urdf,
+        urdf_xml=Path(urdf).read_text(),
+        package_dirs=list(package_dirs),
+    )
 
 
 def _load_rx90() -> SimRobot:
     # An installed (non-editable) package has no assets/: the URDF text is regenerated from the
     # same DH table then, so the model is identical.
     path = RX90_URDF if RX90_URDF.is_file() else None
-    return robot_from_dh("rx90", RX90_DH, RX90_Q_LOWER, RX90_Q_UPPER, _RX90_Q_REFERENCE,
-                         urdf_path=path)
+    return robot_from_dh("rx90", RX90_DH, RX90_Q_LOWER, RX90_Q_UPPER, _RX90_Q_REFERENCE, urdf_path=path)

@@ -40,8 +40,9 @@ class SimScene:
         """(M, 3) world marker positions at configuration ``q (n,)``."""
         return self.plate.points_world(self.robot.T_world_flange(q))
 
-    def observe(self, q, sigma: float = 0.0, rng: np.random.Generator | None = None,
-                margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    def observe(
+        self, q, sigma: float = 0.0, rng: np.random.Generator | None = None, margin: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Marker images at configuration ``q (n,)``.
 
         Args:
@@ -53,8 +54,7 @@ class SimScene:
             ``(left (M, 2), right (M, 2))`` pixels, NaN for markers not seen (behind a camera
             or outside the image; visibility is decided before the noise is added).
         """
-        if not (isinstance(sigma, (int, float, np.number)) and np.isfinite(sigma)
-                and sigma >= 0):
+        if not (isinstance(sigma, (int, float, np.number)) and np.isfinite(sigma) and sigma >= 0):
             raise ValueError(f"sigma must be a non-negative number, got {sigma!r}")
         T = self.robot.T_world_flange(q)
         points = self.plate.points_world(T)
@@ -89,8 +89,7 @@ def rig_view_direction(robot: SimRobot, plate: MarkerPlate, q=None) -> tuple[flo
     if np.hypot(*horizontal) < 1e-3:  # flange above the base: any direction; take +x
         horizontal = np.array([1.0, 0.0])
     azimuth = float(np.arctan2(horizontal[1], horizontal[0]))
-    elevation = float(np.clip(np.arcsin(np.clip(normal[2], -1, 1)), np.deg2rad(15),
-                              np.deg2rad(35)))
+    elevation = float(np.clip(np.arcsin(np.clip(normal[2], -1, 1)), np.deg2rad(15), np.deg2rad(35)))
     return azimuth, elevation
 
 
@@ -170,8 +169,15 @@ def _extent_along(geometry, d: np.ndarray) -> float:
     return float(getattr(geometry, "radius", 0.0))
 
 
-def plate_standoff(robot: SimRobot, *, side: int = 1, width: float = 0.11, tilt_deg: float | None = None,
-                   default: float = 0.07, clearance: float = 0.01) -> float:
+def plate_standoff(
+    robot: SimRobot,
+    *,
+    side: int = 1,
+    width: float = 0.11,
+    tilt_deg: float | None = None,
+    default: float = 0.07,
+    clearance: float = 0.01,
+) -> float:
     """Distance of the plate's centre from the flange along the tool axis: ``default`` unless the
     tilted plate's nearest corner would then come within ``clearance`` of what the last link
     carries (:func:`flange_clearance`: a hand, a gripper's fingers) — which would hide its
@@ -183,12 +189,20 @@ def plate_standoff(robot: SimRobot, *, side: int = 1, width: float = 0.11, tilt_
     return float(max(default, flange_clearance(robot, side) + half_depth + clearance))
 
 
-def make_scene(robot_name: str = "rx90", rng: np.random.Generator | None = None,
-               random_rig: bool = False, *, n_markers: int = 4, non_coplanar: bool = False,
-               distance: float = 2.0, robot: SimRobot | None = None,
-               plate: MarkerPlate | None = None,
-               max_view_angle_deg: float | None = None, urdf: str | None = None,
-               ee: str | None = None) -> SimScene:
+def make_scene(
+    robot_name: str = "rx90",
+    rng: np.random.Generator | None = None,
+    random_rig: bool = False,
+    *,
+    n_markers: int = 4,
+    non_coplanar: bool = False,
+    distance: float = 2.0,
+    robot: SimRobot | None = None,
+    plate: MarkerPlate | None = None,
+    max_view_angle_deg: float | None = None,
+    urdf: str | None = None,
+    ee: str | None = None,
+) -> SimScene:
     """A scene whose rig looks at the marker plate at the robot's reference configuration.
 
     The rig stands ``distance`` from the plate centre, on the side the plate faces
@@ -218,17 +232,25 @@ def make_scene(robot_name: str = "rx90", rng: np.random.Generator | None = None,
         # on the tool's side of the flange, clear of a hand or tool the last link carries
         # (decided from the arm's geometry)
         side = tool_side(robot)
-        plate = default_plate(n_markers, rng=rng if random_rig else None, non_coplanar=non_coplanar,
-                              standoff=plate_standoff(robot, side=side), side=side)
+        plate = default_plate(
+            n_markers,
+            rng=rng if random_rig else None,
+            non_coplanar=non_coplanar,
+            standoff=plate_standoff(robot, side=side),
+            side=side,
+        )
     look_at = plate.points_world(robot.T_world_flange(robot.q_reference)).mean(axis=0)
     azimuth, elevation = rig_view_direction(robot, plate)
     if random_rig:
         rng = np.random.default_rng() if rng is None else rng
         rig = _rig.random_rig(
-            rng, look_at, distance=distance, baseline=(0.3, 0.5),
+            rng,
+            look_at,
+            distance=distance,
+            baseline=(0.3, 0.5),
             azimuth=azimuth + rng.uniform(-0.4, 0.4),
-            elevation=np.clip(elevation + rng.uniform(-0.2, 0.2), np.deg2rad(5),
-                              np.deg2rad(45)))
+            elevation=np.clip(elevation + rng.uniform(-0.2, 0.2), np.deg2rad(5), np.deg2rad(45)),
+        )
     else:
         rig = default_rig(look_at, distance=distance, azimuth=azimuth, elevation=elevation)
     return SimScene(robot=robot, plate=plate, rig=rig, max_view_angle_deg=max_view_angle_deg)

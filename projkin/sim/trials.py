@@ -8,8 +8,9 @@ from projkin.sim.scene import SimScene
 from projkin.trials import TrialData
 
 
-def trial_angles(reference_q, q_lower, q_upper, span=0.6, n_positions: int = 9,
-                 joints=None) -> tuple[np.ndarray, np.ndarray]:
+def trial_angles(
+    reference_q, q_lower, q_upper, span=0.6, n_positions: int = 9, joints=None
+) -> tuple[np.ndarray, np.ndarray]:
     """Configurations of the trial motions: each joint alone, the others at the reference.
 
     Joint ``i`` takes ``n_positions`` evenly spread values over
@@ -27,24 +28,26 @@ def trial_angles(reference_q, q_lower, q_upper, span=0.6, n_positions: int = 9,
     n = ref.shape[0] if ref.ndim == 1 else -1
     lo, hi = np.asarray(q_lower, dtype=float), np.asarray(q_upper, dtype=float)
     if ref.ndim != 1 or lo.shape != (n,) or hi.shape != (n,):
-        raise ValueError(f"reference_q, q_lower, q_upper must be (n,) vectors, got "
-                         f"{ref.shape}, {lo.shape}, {hi.shape}")
+        raise ValueError(f"reference_q, q_lower, q_upper must be (n,) vectors, got {ref.shape}, {lo.shape}, {hi.shape}")
     if np.any(ref < lo) or np.any(ref > hi):
         raise ValueError("reference_q is outside the joint limits")
-    span = np.broadcast_to(np.asarray(span, dtype=float), (n,)) if np.ndim(span) == 0 \
-        else np.asarray(span, dtype=float)
+    span = np.broadcast_to(np.asarray(span, dtype=float), (n,)) if np.ndim(span) == 0 else np.asarray(span, dtype=float)
     if span.shape != (n,) or np.any(~np.isfinite(span)) or np.any(span <= 0):
         raise ValueError(f"span must be a positive number or ({n},) vector, got {span!r}")
     if int(n_positions) != n_positions or n_positions < 2:
         raise ValueError(f"n_positions must be an integer >= 2, got {n_positions!r}")
     joints = np.arange(n) if joints is None else np.asarray(joints)
-    if joints.ndim != 1 or joints.size == 0 or not np.issubdtype(joints.dtype, np.integer) \
-            or np.any((joints < 0) | (joints >= n)) or len(set(joints.tolist())) != joints.size:
+    if (
+        joints.ndim != 1
+        or joints.size == 0
+        or not np.issubdtype(joints.dtype, np.integer)
+        or np.any((joints < 0) | (joints >= n))
+        or len(set(joints.tolist())) != joints.size
+    ):
         raise ValueError(f"joints must be distinct indices in [0, {n}), got {joints!r}")
     qs, idx = [], []
     for i in joints:
-        values = np.linspace(max(ref[i] - span[i], lo[i]), min(ref[i] + span[i], hi[i]),
-                             int(n_positions))
+        values = np.linspace(max(ref[i] - span[i], lo[i]), min(ref[i] + span[i], hi[i]), int(n_positions))
         q = np.tile(ref, (values.size, 1))
         q[:, i] = values
         qs.append(q)
@@ -52,8 +55,9 @@ def trial_angles(reference_q, q_lower, q_upper, span=0.6, n_positions: int = 9,
     return np.concatenate(qs), np.concatenate(idx)
 
 
-def observe_many(scene: SimScene, q, sigma: float = 0.0,
-                 rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+def observe_many(
+    scene: SimScene, q, sigma: float = 0.0, rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Marker images at many configurations ``q (K, n)``: ``(left (K, M, 2), right (K, M, 2))``."""
     q = np.asarray(q, dtype=float)
     if q.ndim != 2 or q.shape[1] != scene.robot.n_joints:
@@ -67,9 +71,17 @@ def observe_many(scene: SimScene, q, sigma: float = 0.0,
     return left, right
 
 
-def make_trials(scene: SimScene, reference_q=None, span=0.6, n_positions: int = 9,
-                sigma: float = 0.1, rng: np.random.Generator | None = None,
-                joints=None, truth: bool = True, stroke: float = 0.1) -> TrialData:
+def make_trials(
+    scene: SimScene,
+    reference_q=None,
+    span=0.6,
+    n_positions: int = 9,
+    sigma: float = 0.1,
+    rng: np.random.Generator | None = None,
+    joints=None,
+    truth: bool = True,
+    stroke: float = 0.1,
+) -> TrialData:
     """Simulate the trial motions of a calibration (one joint at a time about a reference).
 
     Args:
@@ -98,9 +110,16 @@ def make_trials(scene: SimScene, reference_q=None, span=0.6, n_positions: int = 
     meta = {"source": "projkin.sim", "robot": robot.name, "sigma": float(sigma)}
     if truth:
         meta["truth"] = ground_truth(scene)
-    return TrialData(image_size=tuple(scene.rig.image_size), q=q, joint=joint, left=left,
-                     right=right, reference_q=np.array(ref, dtype=float), meta=meta,
-                     joint_types=list(types))
+    return TrialData(
+        image_size=tuple(scene.rig.image_size),
+        q=q,
+        joint=joint,
+        left=left,
+        right=right,
+        reference_q=np.array(ref, dtype=float),
+        meta=meta,
+        joint_types=list(types),
+    )
 
 
 def ground_truth(scene: SimScene) -> dict:
@@ -114,13 +133,19 @@ def ground_truth(scene: SimScene) -> dict:
 
     points, dirs = scene.robot.joint_axes(np.zeros(scene.robot.n_joints))
     rig = scene.rig
-    return truth_summary(points, dirs, rig.K_left, rig.K_right, rig.T_world_left,
-                         rig.T_world_right)
+    return truth_summary(points, dirs, rig.K_left, rig.K_right, rig.T_world_left, rig.T_world_right)
 
 
-def random_configurations(scene: SimScene, n: int, max_offset: float = 0.5,
-                          rng: np.random.Generator | None = None, reference_q=None, *,
-                          margin: float = 0.0, max_tries: int | None = None) -> np.ndarray:
+def random_configurations(
+    scene: SimScene,
+    n: int,
+    max_offset: float = 0.5,
+    rng: np.random.Generator | None = None,
+    reference_q=None,
+    *,
+    margin: float = 0.0,
+    max_tries: int | None = None,
+) -> np.ndarray:
     """Random configurations with every marker seen in both images (rejection sampling).
 
     Each joint is drawn uniformly within ``reference ± max_offset``, cut to the joint limits.
@@ -146,8 +171,7 @@ def random_configurations(scene: SimScene, n: int, max_offset: float = 0.5,
     ref = robot.q_reference if reference_q is None else robot.check_q(reference_q)
     off = np.asarray(max_offset, dtype=float)
     if off.shape not in ((), ref.shape) or np.any(~np.isfinite(off)) or np.any(off < 0):
-        raise ValueError(f"max_offset must be a non-negative number or ({ref.size},) vector, "
-                         f"got {max_offset!r}")
+        raise ValueError(f"max_offset must be a non-negative number or ({ref.size},) vector, got {max_offset!r}")
     rng = np.random.default_rng() if rng is None else rng
     lo = np.maximum(ref - off, robot.q_lower)
     hi = np.minimum(ref + off, robot.q_upper)
@@ -160,13 +184,14 @@ def random_configurations(scene: SimScene, n: int, max_offset: float = 0.5,
         if scene.visible(q, margin=margin).all():
             found.append(q)
     if len(found) < n:
-        raise RuntimeError(f"random_configurations: found {len(found)} of {n} configurations "
-                           f"with all markers visible in {max_tries} draws")
+        raise RuntimeError(
+            f"random_configurations: found {len(found)} of {n} configurations "
+            f"with all markers visible in {max_tries} draws"
+        )
     return np.array(found).reshape(n, ref.size)
 
 
-def held_out_errors(scene: SimScene, model, n: int = 100, max_offset: float = 0.5,
-                    seed: int = 123) -> np.ndarray:
+def held_out_errors(scene: SimScene, model, n: int = 100, max_offset: float = 0.5, seed: int = 123) -> np.ndarray:
     """How well a model predicts configurations it was not fitted on (the held-out test).
 
     ``n`` random configurations within ``reference ± max_offset`` with every marker in view

@@ -118,7 +118,7 @@ def local_threshold(image: np.ndarray, points: np.ndarray, window_px: int = 24) 
         if not (np.isfinite(u) and np.isfinite(v)):
             continue
         x0, y0 = int(max(round(u) - r, 0)), int(max(round(v) - r, 0))
-        patch = gray[y0:int(min(round(v) + r + 1, H)), x0:int(min(round(u) + r + 1, W))]
+        patch = gray[y0 : int(min(round(v) + r + 1, H)), x0 : int(min(round(u) + r + 1, W))]
         if patch.size >= 9:
             lo, hi = np.percentile(patch, [10, 99.5])
             if hi - lo > 30:

@@ -26,8 +26,17 @@ from projkin.vision.tags import aruco_dictionary, detect_tags
 
 FORMAT_IMAGES = "projkin-images/1"
 
-__all__ = ["FORMAT_IMAGES", "MarkerSpec", "ImageIndex", "ImageSample", "load_index", "read_image",
-           "MarkerFinder", "check_images", "trials_from_images"]
+__all__ = [
+    "FORMAT_IMAGES",
+    "MarkerSpec",
+    "ImageIndex",
+    "ImageSample",
+    "load_index",
+    "read_image",
+    "MarkerFinder",
+    "check_images",
+    "trials_from_images",
+]
 
 
 @dataclass
@@ -74,21 +83,26 @@ def _marker_spec(x: Any, w, n_markers: int) -> MarkerSpec:
     if "aruco" in obj:
         name = obj["aruco"]
         if not isinstance(name, str):
-            raise w.key("aruco").error(f"expected a dictionary name such as \"DICT_4X4_50\", got {show(name)}")
+            raise w.key("aruco").error(f'expected a dictionary name such as "DICT_4X4_50", got {show(name)}')
         try:
             aruco_dictionary(name)
         except ValueError as e:
             raise w.key("aruco").error(str(e)) from None
-        ids = as_list(require(obj, "ids", w, "the tag id of each marker"), w.key("ids"), "a list of tag ids",
-                        n_markers)
+        ids = as_list(require(obj, "ids", w, "the tag id of each marker"), w.key("ids"), "a list of tag ids", n_markers)
         ids = [integer(v, w.key("ids").index(i), 0, None, "a tag id") for i, v in enumerate(ids)]
         if len(set(ids)) != len(ids):
             raise w.key("ids").error(f"repeated tag id in {ids}")
         return MarkerSpec("aruco", dictionary=name, ids=ids)
     if "blobs" in obj:
         b = as_object(obj["blobs"], w.key("blobs"), 'an object {"left": [[u, v], ...], "right": [...]}')
-        seeds = {cam: pio.parse_points(require(b, cam, w.key("blobs"), "marker positions in the first sample"),
-                                       w.key("blobs").key(cam), n_markers) for cam in ("left", "right")}
+        seeds = {
+            cam: pio.parse_points(
+                require(b, cam, w.key("blobs"), "marker positions in the first sample"),
+                w.key("blobs").key(cam),
+                n_markers,
+            )
+            for cam in ("left", "right")
+        }
         return MarkerSpec("blobs", seeds=seeds)
     raise w.error('expected "aruco" (with "ids") or "blobs"')
 
@@ -99,8 +113,9 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
     obj = pio.load_json(path, "image index")
     w = Where(str(path))
     obj = check_format(obj, w, FORMAT_IMAGES)
-    n_markers = integer(require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None,
-                             "a positive integer")
+    n_markers = integer(
+        require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None, "a positive integer"
+    )
     markers = _marker_spec(require(obj, "markers", w, "how to find the markers"), w.key("markers"), n_markers)
     raw = as_list(require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
     if not raw:
@@ -128,8 +143,14 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
     reference_q = None
     if obj.get("reference_q") is not None:
         reference_q = pio.parse_joints(obj["reference_q"], w.key("reference_q"), n_joints)
-    return ImageIndex(path=path, n_markers=n_markers, markers=markers, samples=samples, reference_q=reference_q,
-                      meta={k: v for k, v in obj.items() if k not in _INDEX_KEYS})
+    return ImageIndex(
+        path=path,
+        n_markers=n_markers,
+        markers=markers,
+        samples=samples,
+        reference_q=reference_q,
+        meta={k: v for k, v in obj.items() if k not in _INDEX_KEYS},
+    )
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
@@ -158,8 +179,7 @@ class MarkerFinder:
         config: blob detector parameters; the threshold is chosen per image (Otsu) when None.
     """
 
-    def __init__(self, spec: MarkerSpec, n_markers: int, camera: str,
-                 config: DetectorConfig | None = None) -> None:
+    def __init__(self, spec: MarkerSpec, n_markers: int, camera: str, config: DetectorConfig | None = None) -> None:
         self.spec = spec
         self.n_markers = n_markers
         self.config = config
@@ -191,7 +211,7 @@ class MarkerFinder:
         blobs = _on_dark(gray, find_blobs(gray, config), config.threshold)
         # Spacing between markers bounds how far a match may be from its guess.
         g = guess[np.isfinite(guess).all(axis=1)]
-        spacing = np.min([np.hypot(*(a - b)) for i, a in enumerate(g) for b in g[i + 1:]]) if len(g) > 1 else 50.0
+        spacing = np.min([np.hypot(*(a - b)) for i, a in enumerate(g) for b in g[i + 1 :]]) if len(g) > 1 else 50.0
         reach = max(0.45 * spacing, 4.0)
         moved = _plate_motion(blobs, guess, reach)
         matched = assign_blobs(blobs, moved, reach)
@@ -335,8 +355,10 @@ def trials_from_images(index: ImageIndex, progress: Callable[[int, int], None] |
             img = read_image(file)
             size = (img.shape[1], img.shape[0])
             if sizes.setdefault(cam, size) != size:
-                raise ValueError(f"{file}: image size {size[0]}x{size[1]}, but the first {cam} image is "
-                                 f"{sizes[cam][0]}x{sizes[cam][1]}")
+                raise ValueError(
+                    f"{file}: image size {size[0]}x{size[1]}, but the first {cam} image is "
+                    f"{sizes[cam][0]}x{sizes[cam][1]}"
+                )
             finder = finders[cam]
             if memory[cam]:
                 finder.last = _guess(memory[cam], q, s, finder.last)
@@ -346,5 +368,12 @@ def trials_from_images(index: ImageIndex, progress: Callable[[int, int], None] |
             progress(done + 1, S)
     meta = dict(index.meta)
     meta["source_images"] = str(index.path.name)
-    return TrialData(image_size=sizes["left"], q=q, joint=np.array([s.joint for s in index.samples]), left=left,
-                     right=right, reference_q=index.reference_q, meta=meta)
+    return TrialData(
+        image_size=sizes["left"],
+        q=q,
+        joint=np.array([s.joint for s in index.samples]),
+        left=left,
+        right=right,
+        reference_q=index.reference_q,
+        meta=meta,
+    )

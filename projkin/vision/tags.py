@@ -46,8 +46,9 @@ def _detector(dictionary: str):
     return det
 
 
-def tag_template(dictionary: str, tag: int, cell_px: int = _TEMPLATE_CELL_PX,
-                 quiet: float = _TEMPLATE_QUIET) -> tuple[np.ndarray, np.ndarray]:
+def tag_template(
+    dictionary: str, tag: int, cell_px: int = _TEMPLATE_CELL_PX, quiet: float = _TEMPLATE_QUIET
+) -> tuple[np.ndarray, np.ndarray]:
     """The ideal image of one tag and its outer corners.
 
     Args:
@@ -68,7 +69,9 @@ def tag_template(dictionary: str, tag: int, cell_px: int = _TEMPLATE_CELL_PX,
         bits = cv2.aruco.generateImageMarker(d, int(tag), n)
         q = int(round(quiet * cell_px))
         t = np.full((n * cell_px + 2 * q,) * 2, 255, np.float32)
-        t[q:q + n * cell_px, q:q + n * cell_px] = cv2.resize(bits, (n * cell_px,) * 2, interpolation=cv2.INTER_NEAREST)
+        t[q : q + n * cell_px, q : q + n * cell_px] = cv2.resize(
+            bits, (n * cell_px,) * 2, interpolation=cv2.INTER_NEAREST
+        )
         a, b = q - 0.5, q + n * cell_px - 0.5  # pixel centres at integers: edges at half-integers
         out = (t, np.array([[a, a], [b, a], [b, b], [a, b]], np.float32))
         if cell_px != _TEMPLATE_CELL_PX or quiet != _TEMPLATE_QUIET:
@@ -77,8 +80,15 @@ def tag_template(dictionary: str, tag: int, cell_px: int = _TEMPLATE_CELL_PX,
     return _TEMPLATES[key]
 
 
-def refine_tag_corners(gray: np.ndarray, corners: np.ndarray, dictionary: str, tag: int, *,
-                       min_correlation: float = 0.8, max_shift_px: float = 3.0) -> np.ndarray | None:
+def refine_tag_corners(
+    gray: np.ndarray,
+    corners: np.ndarray,
+    dictionary: str,
+    tag: int,
+    *,
+    min_correlation: float = 0.8,
+    max_shift_px: float = 3.0,
+) -> np.ndarray | None:
     """A tag's corners from the homography that best maps its ideal pattern onto the image.
 
     The contour corners OpenCV returns come from four line fits to the thresholded outline: a

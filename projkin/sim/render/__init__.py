@@ -25,16 +25,27 @@ import numpy as np
 from projkin.sim.render.effects import CameraEffects, lens_map
 from projkin.sim.render.flat import CameraView, RenderConfig, render_view
 
-__all__ = ["CameraView", "CameraEffects", "RenderConfig", "FlatRenderer", "make_renderer", "render_view",
-           "camera_views", "lens_map", "RENDERER_KINDS"]
+__all__ = [
+    "CameraView",
+    "CameraEffects",
+    "RenderConfig",
+    "FlatRenderer",
+    "make_renderer",
+    "render_view",
+    "camera_views",
+    "lens_map",
+    "RENDERER_KINDS",
+]
 
 RENDERER_KINDS = ("realistic", "flat")
 
 
 def camera_views(rig) -> tuple[CameraView, CameraView]:
     """The (left, right) cameras of a :class:`projkin.sim.rig.StereoRig`."""
-    return (CameraView(rig.K_left, rig.T_world_left, rig.image_size),
-            CameraView(rig.K_right, rig.T_world_right, rig.image_size))
+    return (
+        CameraView(rig.K_left, rig.T_world_left, rig.image_size),
+        CameraView(rig.K_right, rig.T_world_right, rig.image_size),
+    )
 
 
 @dataclass
@@ -59,11 +70,13 @@ class FlatRenderer:
         T = robot.joint_placements(q)
         return np.vstack([[0.0, 0.0, 0.0], T[:, :3, 3], robot.T_world_flange(q)[:3, 3]])
 
-    def render(self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
-               ) -> tuple[np.ndarray, np.ndarray | None]:
+    def render(
+        self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         X = self.scene.markers_world(q)
-        img = render_view(camera, X, arm_points_world=self.arm_polyline(q), config=self.config,
-                          jitter_px=self.jitter_px, rng=self.rng)
+        img = render_view(
+            camera, X, arm_points_world=self.arm_polyline(q), config=self.config, jitter_px=self.jitter_px, rng=self.rng
+        )
         depth = np.full(img.shape, np.inf, np.float32) if with_depth else None  # nothing hides anything
         return img, depth
 
@@ -80,8 +93,14 @@ class FlatRenderer:
         clean = replace(self.config, sensor_noise=0.0)
         acc = np.zeros(tuple(camera.image_size)[::-1], np.float32)
         for q in qs:
-            acc += render_view(camera, self.scene.markers_world(q), arm_points_world=self.arm_polyline(q),
-                               config=clean, jitter_px=self.jitter_px, rng=self.rng)
+            acc += render_view(
+                camera,
+                self.scene.markers_world(q),
+                arm_points_world=self.arm_polyline(q),
+                config=clean,
+                jitter_px=self.jitter_px,
+                rng=self.rng,
+            )
         acc /= np.float32(len(qs))
         if self.config.sensor_noise > 0:
             acc += sensor_noise(acc.shape, self.rng) * np.float32(self.config.sensor_noise)
@@ -90,8 +109,14 @@ class FlatRenderer:
     def visible(self, q: np.ndarray, camera: CameraView, depth: np.ndarray | None = None) -> np.ndarray:
         uv, z = camera.project(self.scene.markers_world(q))
         W, H = camera.image_size
-        return np.isfinite(uv).all(axis=1) & (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & \
-            (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+        return (
+            np.isfinite(uv).all(axis=1)
+            & (z > 0)
+            & (uv[:, 0] >= 0)
+            & (uv[:, 0] <= W - 1)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] <= H - 1)
+        )
 
     def detectable(self, q: np.ndarray, camera: CameraView, depth: np.ndarray | None = None) -> np.ndarray:
         """The flat renderer draws every marker at full size: detectable where visible."""
@@ -101,9 +126,17 @@ class FlatRenderer:
         pass
 
 
-def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: CameraEffects | None = None,
-                  rng: np.random.Generator | None = None, notice=None, samples: int = 4,
-                  background_scale: float = 1.0):
+def make_renderer(
+    scene,
+    kind: str = "realistic",
+    *,
+    plate=None,
+    effects: CameraEffects | None = None,
+    rng: np.random.Generator | None = None,
+    notice=None,
+    samples: int = 4,
+    background_scale: float = 1.0,
+):
     """A renderer for ``scene``.
 
     Args:
@@ -128,8 +161,14 @@ def make_renderer(scene, kind: str = "realistic", *, plate=None, effects: Camera
         try:
             from projkin.sim.render.realistic import PlateLook, RealisticRenderer
 
-            return RealisticRenderer(scene, plate=plate or PlateLook(), effects=effects or CameraEffects(), rng=rng,
-                                     samples=samples, background_scale=background_scale)
+            return RealisticRenderer(
+                scene,
+                plate=plate or PlateLook(),
+                effects=effects or CameraEffects(),
+                rng=rng,
+                samples=samples,
+                background_scale=background_scale,
+            )
         except (RuntimeError, ImportError, OSError, AttributeError) as e:  # AttributeError: an old MuJoCo
             message = f"realistic renderer unavailable, using the flat renderer: {' '.join(str(e).split())[:300]}"
             if notice is not None:

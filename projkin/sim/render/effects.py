@@ -70,8 +70,9 @@ class LensMap:
     map_v: np.ndarray
 
 
-def lens_map(K: np.ndarray, image_size: tuple[int, int], effects: CameraEffects, *, margin_px: int = 4,
-             max_render_px: int = 4096) -> LensMap:
+def lens_map(
+    K: np.ndarray, image_size: tuple[int, int], effects: CameraEffects, *, margin_px: int = 4, max_render_px: int = 4096
+) -> LensMap:
     """The remap from an ideal render to the camera ``K (3, 3)``, ``image_size (W, H)``.
 
     The ideal render's focal length is ``K[1, 1]`` (so its pixels are about the camera's) and it
@@ -87,15 +88,18 @@ def lens_map(K: np.ndarray, image_size: tuple[int, int], effects: CameraEffects,
         x = np.linalg.solve(K, np.vstack([pix.reshape(-1, 2).T, np.ones(W * H)]))
         x = (x[:2] / x[2]).T
     else:
-        x = cv2.undistortPoints(pix, K, effects.distortion,
-                                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)).reshape(-1, 2)
+        x = cv2.undistortPoints(
+            pix, K, effects.distortion, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+        ).reshape(-1, 2)
     f = float(K[1, 1])
     half_w = int(np.ceil(f * np.abs(x[:, 0]).max())) + margin_px
     half_h = int(np.ceil(f * np.abs(x[:, 1]).max())) + margin_px
     W0, H0 = 2 * half_w, 2 * half_h
     if max(W0, H0) > max_render_px:
-        raise ValueError(f"lens distortion needs a {W0}x{H0} render (more than {max_render_px} px): "
-                         f"k1={effects.k1}, k2={effects.k2} bend the image too far")
+        raise ValueError(
+            f"lens distortion needs a {W0}x{H0} render (more than {max_render_px} px): "
+            f"k1={effects.k1}, k2={effects.k2} bend the image too far"
+        )
     # OpenGL's frustum spans pixel edges: the principal point sits between the two middle pixels.
     K0 = np.array([[f, 0.0, W0 / 2 - 0.5], [0.0, f, H0 / 2 - 0.5], [0.0, 0.0, 1.0]])
     map_u = (f * x[:, 0] + K0[0, 2]).reshape(H, W).astype(np.float32)
@@ -103,8 +107,9 @@ def lens_map(K: np.ndarray, image_size: tuple[int, int], effects: CameraEffects,
     return LensMap(K0=K0, render_size=(W0, H0), map_u=map_u, map_v=map_v)
 
 
-def apply_effects(gray: np.ndarray, depth: np.ndarray, lens: LensMap, effects: CameraEffects,
-                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def apply_effects(
+    gray: np.ndarray, depth: np.ndarray, lens: LensMap, effects: CameraEffects, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Camera image and depth from an ideal render.
 
     Args:
@@ -121,8 +126,11 @@ def apply_effects(gray: np.ndarray, depth: np.ndarray, lens: LensMap, effects: C
         img, z = gray, depth
     else:
         img = cv2.remap(gray, lens.map_u, lens.map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        z = None if depth is None else cv2.remap(depth, lens.map_u, lens.map_v, cv2.INTER_NEAREST,
-                                                 borderMode=cv2.BORDER_REPLICATE)
+        z = (
+            None
+            if depth is None
+            else cv2.remap(depth, lens.map_u, lens.map_v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        )
     if effects.exposure != 1.0:
         img *= np.float32(effects.exposure)
     if effects.vignetting > 0:

@@ -123,8 +123,15 @@ def render_view(
             if ax0 < ax1 and ay0 < ay1:
                 canvas = np.zeros((ay1 - ay0, ax1 - ax0), dtype=np.uint8)
                 for (u0, v0), (u1, v1), thick in segments:
-                    cv2.line(canvas, (u0 - 16 * ax0, v0 - 16 * ay0), (u1 - 16 * ax0, v1 - 16 * ay0),
-                             255, thick, cv2.LINE_AA, shift=4)
+                    cv2.line(
+                        canvas,
+                        (u0 - 16 * ax0, v0 - 16 * ay0),
+                        (u1 - 16 * ax0, v1 - 16 * ay0),
+                        255,
+                        thick,
+                        cv2.LINE_AA,
+                        shift=4,
+                    )
                 x, y, w, h = cv2.boundingRect(canvas)
                 if w > 0 and h > 0:
                     box = (ax0 + x, ay0 + y, ax0 + x + w, ay0 + y + h)
@@ -180,8 +187,9 @@ def _disc_box(u: float, v: float, r: float, W: int, H: int) -> tuple[int, int, i
 _BACKGROUND_BANK: dict[tuple, np.ndarray] = {}
 
 
-def _background(shape: tuple[int, int], level: float, noise: float,
-                window: tuple[int, int, int, int] | None) -> np.ndarray:
+def _background(
+    shape: tuple[int, int], level: float, noise: float, window: tuple[int, int, int, int] | None
+) -> np.ndarray:
     """(H, W) uint8 background + noise: the noise bank's ``window`` at ``level``, cached."""
     H, W = shape
     if window is None:
@@ -215,6 +223,7 @@ def _noise_window(shape: tuple[int, int], rng: np.random.Generator) -> tuple[int
     """(frame, dy, dx) of the next noise window; makes the bank of ``shape`` on first use."""
     H, W = shape
     if shape not in _NOISE_BANK:
-        _NOISE_BANK[shape] = np.random.default_rng(0).standard_normal(
-            (4, H + _NOISE_PAD, W + _NOISE_PAD)).astype(np.float32)
+        _NOISE_BANK[shape] = (
+            np.random.default_rng(0).standard_normal((4, H + _NOISE_PAD, W + _NOISE_PAD)).astype(np.float32)
+        )
     return int(rng.integers(0, 4)), int(rng.integers(0, _NOISE_PAD)), int(rng.integers(0, _NOISE_PAD))

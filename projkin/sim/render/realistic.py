@@ -198,13 +198,17 @@ def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
     c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     t = 0.004  # plate thickness
     base = colors.plate_black if look.kind == "discs" else colors.tag_white
-    out = [f'<geom type="box" pos="{c[0]:.9g} {c[1]:.9g} {-t / 2:.9g}" size="{half[0]:.9g} {half[1]:.9g} {t / 2:.9g}" '
-           f'rgba="{_fmt(base)}" material="matte"/>']
+    out = [
+        f'<geom type="box" pos="{c[0]:.9g} {c[1]:.9g} {-t / 2:.9g}" size="{half[0]:.9g} {half[1]:.9g} {t / 2:.9g}" '
+        f'rgba="{_fmt(base)}" material="matte"/>'
+    ]
     lift = MARKER_LIFT_M
     if look.kind == "discs":
         for p in points_plate:
-            out.append(f'<geom type="cylinder" pos="{p[0]:.9g} {p[1]:.9g} {p[2] + lift:.9g}" '
-                       f'size="{look.disc_radius_m:.9g} {lift:.9g}" rgba="{_fmt(colors.disc_white)}" material="matte"/>')
+            out.append(
+                f'<geom type="cylinder" pos="{p[0]:.9g} {p[1]:.9g} {p[2] + lift:.9g}" '
+                f'size="{look.disc_radius_m:.9g} {lift:.9g}" rgba="{_fmt(colors.disc_white)}" material="matte"/>'
+            )
         return "\n".join(out)
     from projkin.vision.tags import aruco_dictionary
 
@@ -221,9 +225,11 @@ def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
                     # image row r runs down = plate -y, column k runs right = plate +x
                     x = p[0] + (k + 0.5 - n / 2) * cell
                     y = p[1] - (r + 0.5 - n / 2) * cell
-                    out.append(f'<geom type="box" pos="{x:.9g} {y:.9g} {p[2] + lift:.9g}" '
-                               f'size="{cell / 2:.9g} {cell / 2:.9g} {lift:.9g}" rgba="{_fmt(colors.tag_black)}" '
-                               'material="matte"/>')
+                    out.append(
+                        f'<geom type="box" pos="{x:.9g} {y:.9g} {p[2] + lift:.9g}" '
+                        f'size="{cell / 2:.9g} {cell / 2:.9g} {lift:.9g}" rgba="{_fmt(colors.tag_black)}" '
+                        'material="matte"/>'
+                    )
     return "\n".join(out)
 
 
@@ -290,8 +296,9 @@ class RealisticRenderer:
         self._points_plate = (plate.points_flange - T[:3, 3]) @ T[:3, :3]
         lo, hi = _plate_extent(self._points_plate, self.plate)
         # the plate's outline with its thickness (both faces), for the supersampled region
-        self._plate_outline = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                                        for z in (0.0, -0.004)], float)
+        self._plate_outline = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (0.0, -0.004)], float
+        )
         assets: list[str] = []
         bodies: list[str] = []
         self._geom_names: list[str] = []
@@ -302,7 +309,9 @@ class RealisticRenderer:
                 continue
             self._geom_names.append(str(g.name))
             bodies.append(f'<body name="g{i}" mocap="true">{xml}</body>')
-        bodies.append(f'<body name="plate" mocap="true">{_plate_xml(self._points_plate, self.plate, self.colors)}</body>')
+        bodies.append(
+            f'<body name="plate" mocap="true">{_plate_xml(self._points_plate, self.plate, self.colors)}</body>'
+        )
         self._lens: dict[tuple, LensMap] = {}
         self._size = (16, 16)
         self._xml_parts = (assets, bodies)
@@ -415,8 +424,9 @@ class RealisticRenderer:
         self._gl.make_current()
         mujoco.mjv_updateScene(m, d, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._mjv)
 
-    def render(self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
-               ) -> tuple[np.ndarray, np.ndarray | None]:
+    def render(
+        self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """The camera's image at configuration ``q (n,)``.
 
         Args:
@@ -442,16 +452,17 @@ class RealisticRenderer:
         if box is not None:
             x0, y0, bw, bh = box
             # at most the buffer, and at most two frames' pixels (a plate filling the view close up)
-            factor = max(1, min(factor, self._size[0] // bw, self._size[1] // bh,
-                                int(np.sqrt(2.0 * W0 * H0 / (bw * bh)))))
+            factor = max(
+                1, min(factor, self._size[0] // bw, self._size[1] // bh, int(np.sqrt(2.0 * W0 * H0 / (bw * bh))))
+            )
             if factor > 1 or self.background_scale < 1.0:
                 fine, fz = self._draw(box, (bw * factor, bh * factor), K0, with_depth)
                 if factor > 1:
                     fine = cv2.resize(fine, (bw, bh), interpolation=cv2.INTER_AREA)
-                    fz = None if fz is None else fz[factor // 2::factor, factor // 2::factor]
-                gray[y0:y0 + bh, x0:x0 + bw] = fine
+                    fz = None if fz is None else fz[factor // 2 :: factor, factor // 2 :: factor]
+                gray[y0 : y0 + bh, x0 : x0 + bw] = fine
                 if zbuf is not None:
-                    zbuf[y0:y0 + bh, x0:x0 + bw] = fz
+                    zbuf[y0 : y0 + bh, x0 : x0 + bw] = fz
         depth = None if zbuf is None else self._linear_depth(zbuf)
         return apply_effects(gray, depth, lens, self.effects, self.rng)
 
@@ -482,8 +493,15 @@ class RealisticRenderer:
             x1, y1 = max(b[0] + b[2] for b in boxes), max(b[1] + b[3] for b in boxes)
             box = (x0, y0, x1 - x0, y1 - y0)
             factor = int(round(np.sqrt(self.samples))) if self.samples > 1 else 1
-            factor = max(1, min(factor, self._size[0] // box[2], self._size[1] // box[3],
-                                int(np.sqrt(2.0 * W0 * H0 / (box[2] * box[3])))))
+            factor = max(
+                1,
+                min(
+                    factor,
+                    self._size[0] // box[2],
+                    self._size[1] // box[3],
+                    int(np.sqrt(2.0 * W0 * H0 / (box[2] * box[3]))),
+                ),
+            )
             acc = np.zeros((box[3], box[2]), np.float32)
             for q in qs:
                 self._pose(q, camera)
@@ -492,8 +510,9 @@ class RealisticRenderer:
             gray[y0:y1, x0:x1] = acc / np.float32(len(qs))
         return apply_effects(gray, None, lens, self.effects, self.rng)[0]
 
-    def _draw(self, box: tuple[int, int, int, int], size: tuple[int, int], K0: np.ndarray, with_depth: bool
-              ) -> tuple[np.ndarray, np.ndarray | None]:
+    def _draw(
+        self, box: tuple[int, int, int, int], size: tuple[int, int], K0: np.ndarray, with_depth: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """Render the pixels ``box (x0, y0, w, h)`` of the pinhole ``K0 (3, 3)`` (no skew) into
         ``size (w', h')`` pixels.
 
@@ -522,8 +541,9 @@ class RealisticRenderer:
         gray = cv2.flip(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), 0).astype(np.float32)
         return gray, (None if zbuf is None else np.ascontiguousarray(zbuf[::-1]))
 
-    def _plate_box(self, q: np.ndarray, camera: CameraView, K0: np.ndarray, size: tuple[int, int]
-                   ) -> tuple[int, int, int, int] | None:
+    def _plate_box(
+        self, q: np.ndarray, camera: CameraView, K0: np.ndarray, size: tuple[int, int]
+    ) -> tuple[int, int, int, int] | None:
         """The ideal image's pixel window ``(x0, y0, w, h)`` holding the plate (a few pixels of
         margin for blur and the lens remap), or None when the plate is not in front of the camera."""
         T = self.scene.robot.T_world_flange(q) @ self.scene.plate.T_flange_plate
@@ -641,6 +661,7 @@ def distort_pixels(uv: np.ndarray, K: np.ndarray, distortion: np.ndarray) -> np.
     uv = np.asarray(uv, float).reshape(-1, 2)
     x = np.linalg.solve(K, np.vstack([uv.T, np.ones(len(uv))]))
     x = (x / x[2]).T
-    out, _ = cv2.projectPoints(x.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.asarray(K, float),
-                               np.asarray(distortion, float))
+    out, _ = cv2.projectPoints(
+        x.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.asarray(K, float), np.asarray(distortion, float)
+    )
     return out.reshape(-1, 2)
