@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
+from projkin.estimation.losses import data_only_loss, loss_terms
 from projkin.geometry.jacobian import prefix_suffix, projection_jacobian
 from projkin.geometry.joints import exponentials, kinds_of
 from projkin.geometry.rotations import chart_derivatives
@@ -380,38 +381,6 @@ def common_quadric(
     return Q, res
 
 
-def _rho(loss: str, z: np.ndarray) -> np.ndarray:
-    """(3, m) value, first and second derivative of scipy's robust losses at z = (r / f_scale)²."""
-    if loss == "linear":
-        return np.stack([z, np.ones_like(z), np.zeros_like(z)])
-    if loss == "huber":
-        big = z > 1.0
-        sz = np.sqrt(np.where(big, z, 1.0))
-        return np.stack(
-            [np.where(big, 2.0 * sz - 1.0, z), np.where(big, 1.0 / sz, 1.0), np.where(big, -0.5 / sz**3, 0.0)]
-        )
-    if loss == "soft_l1":
-        t = 1.0 + z
-        return np.stack([2.0 * (np.sqrt(t) - 1.0), 1.0 / np.sqrt(t), -0.5 / t**1.5])
-    if loss == "cauchy":
-        t = 1.0 + z
-        return np.stack([np.log1p(z), 1.0 / t, -1.0 / t**2])
-    if loss == "arctan":
-        t = 1.0 + z**2
-        return np.stack([np.arctan(z), 1.0 / t, -2.0 * z / t**2])
-    raise ValueError(f"loss: unknown robust loss {loss!r}")
-
-
-def _data_only_loss(loss: str, n_data: int) -> Callable[[np.ndarray], np.ndarray]:
-    """The robust loss on the first n_data residuals (pixels), plain squares on the rest (the
-    rigidity prior: it is not an observation that can be an outlier)."""
-
-    def rho(z):
-        return np.concatenate([_rho(loss, z[:n_data]), _rho("linear", z[n_data:])], axis=1)
-
-    return rho
-
-
 def _cached_evaluation(problem: ChainProblem, on_eval: Callable[[], None] | None):
     """``(fun, jac)`` for least_squares sharing one ``problem.evaluate`` per x (the last one)."""
     cache: dict = {}
@@ -458,7 +427,7 @@ def solve(
     upper = np.full(problem.n_params, np.inf)
     lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
     cond0 = _frame_conditioning(problem)
-    rho = _data_only_loss(loss, problem.obs.size) if problem.n_quadric and loss != "linear" else loss
+    rho = data_only_loss(loss, problem.obs.size) if problem.n_quadric and loss != "linear" else loss
     ftol = (
         1e-12
         if noise_floor is None
@@ -582,7 +551,7 @@ def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: f
         r, J = sub.evaluate(x, with_jac=with_jac)
         nd = sub.obs.size
         rd = r[:nd]
-        rho = _rho(loss, (rd / f_scale) ** 2)
+        rho = loss_terms(loss, (rd / f_scale) ** 2)
         cost += 0.5 * f_scale**2 * float(np.sum(rho[0]))
         if with_jac:
             Jd = J[:nd]
