@@ -57,7 +57,7 @@ class ProjectiveModel:
     reference_q: np.ndarray | None = None
     n_observations: int = 0
     uncertainty: Any = None
-    joint_types: list[str] | None = None
+    joint_types: list[str] = None  # type: ignore[assignment]  # None: all revolute (__post_init__)
     distortion: dict | None = None
 
     def __post_init__(self) -> None:

@@ -186,6 +186,7 @@ class BroydenUVS:
         if np.linalg.norm(dq) < max(self.config.min_update_rad, 1e-12):
             return
         ds = (s - self._last[1]).reshape(-1)
+        assert self.jacobian is not None  # not probing
         J = self.jacobian.reshape(-1, self.n_joints)
         ok = np.isfinite(ds) & np.isfinite(J).all(axis=1)
         J[ok] += self.config.update_rate * np.outer(ds[ok] - J[ok] @ dq, dq) / (dq @ dq)
@@ -209,6 +210,7 @@ class BroydenUVS:
         else:
             self._update(q, s)
         self._last = (q.copy(), s)
+        assert self.jacobian is not None  # given, or measured by the probes
         known = np.isfinite(self.jacobian).all(axis=(-1, -2))  # (2, M)
         used = seen & known
         n_vis = (int(used[0].sum()), int(used[1].sum()))

@@ -61,12 +61,13 @@ def metric_projective_model(
     operators = operators_at(twists, o)
     markers = markers_raw @ forward(twists, o).T
     P = calibration.P
+    w, h = image_size
     return ProjectiveModel(
         operators,
         markers,
         P[0],
         P[1],
-        image_size=tuple(image_size),
+        image_size=(w, h),
         residual_rms_px=0.0,
         per_joint_rms_px=[0.0] * n,
         joints=[JointReport(i, 0, 0.0, 0.0) for i in range(n)],

@@ -81,9 +81,9 @@ def check_measurement(q, left, right, n: int, M: int) -> tuple[np.ndarray, np.nd
     return out[0], out[1], out[2]
 
 
-def check_limits(q_lower, q_upper, n: int | None = None):
+def check_limits(q_lower, q_upper, n: int | None = None) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Optional (n,) joint limits as arrays (None stays None)."""
-    out = []
+    out: list[np.ndarray | None] = []
     for name, v in (("q_lower", q_lower), ("q_upper", q_upper)):
         if v is None:
             out.append(None)

@@ -57,7 +57,7 @@ class MetricKinematics:
     axis_points: np.ndarray
     axis_dirs: np.ndarray
     T_flange_zero: np.ndarray
-    joint_offsets: np.ndarray = field(default=None)  # type: ignore[assignment]
+    joint_offsets: np.ndarray = field(default=None)  # type: ignore[arg-type]  # None: zeros, in __post_init__
 
     def __post_init__(self):
         p = np.asarray(self.axis_points, dtype=float)

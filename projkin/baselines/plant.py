@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -31,6 +31,16 @@ class Plant(Protocol):
         ...
 
 
+class SceneLike(Protocol):
+    """What ``ScenePlant`` needs of a scene (the simulator's SimScene has it)."""
+
+    robot: Any  # check_q(q), q_lower, q_upper
+
+    def observe(
+        self, q: np.ndarray, sigma: float = ..., rng: np.random.Generator | None = ...
+    ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
 @dataclass
 class ScenePlant:
     """A ``Plant`` on a simulated scene (anything with ``robot`` and ``observe(q, sigma, rng)``).
@@ -44,7 +54,7 @@ class ScenePlant:
         rng: noise generator.
     """
 
-    scene: object
+    scene: SceneLike
     q: np.ndarray
     dt: float = 0.1
     sigma: float = 0.1

@@ -11,7 +11,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, NoReturn, TextIO
 
 import numpy as np
 
@@ -33,11 +33,11 @@ class CommandError(Exception):
 
 class Parser(argparse.ArgumentParser):
     # argparse prints usage plus "prog: error: ..." and exits; we want one "error: ..." line.
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         raise CommandError(f"{self.prog}: {message} (see --help)")
 
 
-def one_line(text: str) -> str:
+def one_line(text: object) -> str:
     return " ".join(str(text).split()) or "unknown error"
 
 

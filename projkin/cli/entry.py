@@ -19,11 +19,11 @@ import sys
 from projkin.cli.signals import (
     EXIT_INTERRUPTED,
     EXIT_TERMINATED,
-    MESSAGES,
     SignalState,
     Terminated,
     exit_code,
     report_error,
+    signal_message,
 )
 
 
@@ -35,7 +35,7 @@ def _on_signal(signum, frame):
         SignalState.signum = signum
         raise KeyboardInterrupt() if signum == signal.SIGINT else Terminated()
     # A second while unwinding from the first: stop now, the same way.
-    report_error(MESSAGES.get(SignalState.signum, "interrupted"))
+    report_error(signal_message())
     os._exit(exit_code(SignalState.signum))
 
 
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             code = 2
         if SignalState.signum is not None:
             # A signal caught anywhere (imports, the command, its error handling) sets the outcome.
-            report_error(MESSAGES.get(SignalState.signum, "interrupted"))
+            report_error(signal_message())
             code = exit_code(SignalState.signum)
         try:
             sys.stdout.flush()
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                 pass
         return code
     except (KeyboardInterrupt, Terminated):  # the first signal arrived in the lines above
-        report_error(MESSAGES.get(SignalState.signum, "interrupted"))
+        report_error(signal_message())
         return exit_code(SignalState.signum or signal.SIGINT)
     finally:
         SignalState.done = True

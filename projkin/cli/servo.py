@@ -206,6 +206,10 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
     return out
 
 
+def _ends_line(raw: bytes | str) -> bool:
+    return raw.endswith(b"\n") if isinstance(raw, bytes) else raw.endswith("\n")
+
+
 def cmd_servo(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
     target_left, target_right = read_target(args.target, model.n_markers)
@@ -225,9 +229,9 @@ def cmd_servo(args: argparse.Namespace) -> int:
             return EXIT_OK  # end of input
         n_line += 1
         where = f"line {n_line}"
-        if len(raw) >= MAX_LINE_BYTES and not raw.endswith(b"\n" if isinstance(raw, bytes) else "\n"):
+        if len(raw) >= MAX_LINE_BYTES and not _ends_line(raw):
             # Skip the rest of an endless line in bounded pieces, then answer it once.
-            while raw and not raw.endswith(b"\n" if isinstance(raw, bytes) else "\n"):
+            while raw and not _ends_line(raw):
                 raw = stdin.readline(MAX_LINE_BYTES) if stdin is not None else sys.stdin.readline(MAX_LINE_BYTES)
             write_line(
                 sys.stdout,

@@ -10,7 +10,7 @@ import sys
 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 EXIT_TERMINATED = 143  # 128 + SIGTERM
-MESSAGES = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
+MESSAGES: dict[int, str] = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
 
 
 class Terminated(BaseException):
@@ -32,7 +32,8 @@ def signal_received() -> bool:
 
 def signal_message() -> str:
     """The error line's text for the signal received (``interrupted`` / ``terminated``)."""
-    return MESSAGES.get(SignalState.signum, "interrupted")
+    signum = SignalState.signum
+    return "interrupted" if signum is None else MESSAGES.get(signum, "interrupted")
 
 
 def exit_code(signum: int) -> int:

@@ -50,8 +50,9 @@ class Goal:
         straight joint-space line instead of the linearisation's curve.
         """
         s_goal = np.where(used[..., None], s_model - e, np.nan)
-        warm = self.q_goal is not None
-        if warm:
+        q_warm = self.q_goal
+        warm = q_warm is not None
+        if q_warm is not None:
             # Warm: the goal only moves with the measurement noise and the model error. The last
             # solve's images at that goal are reused while the model is the same.
             c = chain_constants(self.servo.model)
@@ -62,7 +63,7 @@ class Goal:
             ik = solve_image_ik(
                 self.servo.model,
                 s_goal,
-                self.q_goal,
+                q_warm,
                 used,
                 max_iter=self.servo.config.ik_iterations,
                 tol_px=1e-3 * rms,

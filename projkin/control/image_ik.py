@@ -310,7 +310,8 @@ def solve_image_ik_multistart(
 
     def search(pending, first):
         # Batches of starts until three solutions below accept_px are found.
-        found, best_here = [], None
+        found: list[ImageIKResult] = []
+        best_here: ImageIKResult | None = None
         while pending and len(found) < 3:
             starts, pending = np.stack(pending[:batch]), pending[batch:]
             need = 3 - len(found)
@@ -348,6 +349,7 @@ def solve_image_ik_multistart(
         low = min(r.error_px for r in found)
         close = [r for r in found if r.error_px <= low + max(0.1, 0.25 * low)]
         return min(close, key=lambda r: np.linalg.norm(r.q - q_start))
+    assert best is not None  # every start ends in found or in best_round
     return best
 
 

@@ -214,7 +214,7 @@ class LostMarkers:
         measured = np.asarray(measured, float)
         model_now = np.asarray(model_now, float)
         seen = np.isfinite(measured).all(-1)
-        if self._age is None or self._age.shape != seen.shape:
+        if self._age is None or self._offset is None or self._model is None or self._age.shape != seen.shape:
             self._offset = np.full(measured.shape, np.nan)
             self._model = np.full(measured.shape, np.nan)
             self._age = np.full(seen.shape, np.inf)

@@ -51,7 +51,7 @@ class Servo:
     config: ServoConfig = field(default_factory=ServoConfig)
     iteration: int = 0
     last_error_px: float = float("nan")
-    response: MotionResponse | None = field(default=None, init=False, repr=False)
+    response: MotionResponse = field(init=False, repr=False)  # made by __post_init__
     _path: list = field(default_factory=list, repr=False)
     q_read: np.ndarray | None = field(default=None, init=False, repr=False)  # this period's joint reading
     _clock: float | None = field(default=None, repr=False)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal, overload
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -83,7 +84,7 @@ class ChainProblem:
     markers: np.ndarray
     free_joints: list[int]
     free_markers: bool
-    weights: np.ndarray = field(default=None)  # type: ignore[assignment]
+    weights: np.ndarray = field(default=None)  # type: ignore[arg-type]  # None: from obs, in __post_init__
     rigidity: float = 0.0
     quadric: np.ndarray | None = None
     free_camera: bool = False
@@ -131,6 +132,7 @@ class ChainProblem:
             self.cameras[1] /= np.linalg.norm(self.cameras[1])
             self.camera_basis = epipolar_basis(self.cameras[0], self.cameras[1])
         if self.rigidity > 0:
+            assert self.quadric is not None  # set by __post_init__
             q = _sym_coords(self.quadric)
             q /= np.linalg.norm(q)
             self.quadric = _sym_matrix(q)
@@ -218,6 +220,10 @@ class ChainProblem:
             J[i][:, off : off + 9] = self.kinds[i].prior(ops[i][None], B).T * w[i]
         return np.concatenate(r), np.vstack(J)
 
+    @overload
+    def evaluate(self, x: np.ndarray, with_jac: Literal[True] = True) -> tuple[np.ndarray, np.ndarray]: ...
+    @overload
+    def evaluate(self, x: np.ndarray, with_jac: bool) -> tuple[np.ndarray, np.ndarray | None]: ...
     def evaluate(self, x: np.ndarray, with_jac: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Weighted residuals (S·2·M·2,) and their Jacobian (S·2·M·2, n_params)."""
         ops, markers, gens = self.unpack(x)
@@ -232,8 +238,9 @@ class ChainProblem:
         if self.lens is None:
             r = (uv - self.obs_filled) * w
         else:
-            lam = self.lens_at(x)
-            e = self.lens_centre_at(x)[None, :, None, :]  # (1, 2, 1, 2)
+            lam, centre = self.lens_at(x), self.lens_centre_at(x)
+            assert lam is not None and centre is not None  # self.lens is set
+            e = centre[None, :, None, :]  # (1, 2, 1, 2)
             xe = self.obs_filled - e
             rho2 = np.sum(xe * xe, axis=-1) / self.lens_scale**2  # (S, 2, M)
             f = (1.0 + lam[None, :, None] * rho2)[..., None]  # (S, 2, M, 1)
@@ -271,6 +278,7 @@ class ChainProblem:
         if self.rigidity > 0:
             cols.append(np.zeros(JGP.shape[:-1] + (9,)))
         if self.lens is not None:
+            assert lam is not None  # with f, e, xe and rho2 from the residual's lens branch above
             cols = [c * f[..., None] for c in cols]  # d/dp of f (p - e) is f
             if self.free_lens_centre:
                 pe = uv - e
@@ -562,7 +570,7 @@ def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: f
     if prior is not None and prior[0].size:  # the prior's rows are the same in every chunk
         rp, Jp = prior
         cost += 0.5 * float(rp @ rp)
-        if with_jac:
+        if A is not None and g is not None and Jp is not None:  # with_jac
             A += Jp.T @ Jp
             g += Jp.T @ rp
     return cost, A, g

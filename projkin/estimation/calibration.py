@@ -248,13 +248,14 @@ def _fit_pinhole(
         uncertainty = None
         notes.append(f"no uncertainty estimate: {type(exc).__name__}: {exc}")
     report("done", 1.0)
+    w, h = trials.image_size
     return (
         ProjectiveModel(
             operators=ops_zero,
             markers=markers_zero,
             P_left=chain.cameras[0],
             P_right=chain.cameras[1],
-            image_size=tuple(trials.image_size),
+            image_size=(w, h),
             residual_rms_px=rms(err, used),
             per_joint_rms_px=per_joint,
             n_outliers=int(rejected.sum()),

@@ -31,7 +31,7 @@ def on_observations(chain: ChainProblem, obs: np.ndarray, free_camera: bool | No
     return replace(
         chain,
         obs=obs,
-        weights=None,
+        weights=None,  # type: ignore[arg-type]  # None: recomputed from obs (ChainProblem.__post_init__)
         free_joints=list(chain.free_joints),
         free_camera=chain.free_camera if free_camera is None else free_camera,
     )

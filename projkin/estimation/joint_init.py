@@ -9,6 +9,7 @@ absolute quadric (the metric seed)."""
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import numpy as np
 
@@ -136,7 +137,7 @@ def joint_init(
     """
     keep = kind.inliers(obs, theta, threshold_px)  # (K, 2, M)
     obs_in = np.where(keep[..., None], obs, np.nan)
-    pts_in = np.where(keep.all(axis=1)[..., None], pts, np.nan)
+    pts_in = np.where(np.all(keep, axis=1)[..., None], pts, np.nan)
 
     def linear(sub):
         found = []
@@ -234,4 +235,4 @@ def robust_quadric(ops: np.ndarray, joint_types: list[str], iterations: int = 5)
 
 #: The initialisation's effort for a joint that needs it: more random position subsets, more
 #: candidates refined, no early stop.
-THOROUGH_INIT = dict(n_subsets=32, n_refine=8, adaptive=False)
+THOROUGH_INIT: dict[str, Any] = dict(n_subsets=32, n_refine=8, adaptive=False)

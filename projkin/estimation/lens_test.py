@@ -74,11 +74,13 @@ def with_lens(
     # Every observation is judged again with the lens model (and once more if λ moved).
     report("lens: every observation judged again with the lens model", span[1])
     chain = on_observations(lens_fit, obs)
+    assert chain.lens is not None  # a lens chain
     lam0 = chain.lens.copy()
     reject_and_polish(chain, outlier_sigmas)
     if np.max(np.abs(chain.lens - lam0)) > 1e-3:
         reject_and_polish(chain, outlier_sigmas)
     chain = _with_lens_centres(chain)
+    assert chain.lens is not None and chain.lens_centre is not None  # a lens chain
     implausible = _implausible_lens(chain.lens)
     if implausible:
         pinhole.warnings.append(implausible)

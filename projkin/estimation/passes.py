@@ -8,6 +8,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -68,7 +69,7 @@ def fit_chain(
         rows = np.flatnonzero(trials.joint == i)
         theta = trials.q[rows, i]
         try:
-            effort = THOROUGH_INIT if thorough_here else {}
+            effort: dict[str, Any] = THOROUGH_INIT if thorough_here else {}
             prob, M_ref, err = joint_init(
                 points[rows],
                 theta,
@@ -101,7 +102,7 @@ def fit_chain(
     # subsets: once more with the thorough effort, kept if it explains its images better.
     rms_all = np.array([j.rms_fixed_px for j in joints])
     typical = float(np.nanmedian(rms_all))
-    for i in np.flatnonzero(rms_all > STEP1_OUTLIER_RATIO * typical):
+    for i in np.flatnonzero(rms_all > STEP1_OUTLIER_RATIO * typical).tolist():
         if i in thorough:
             continue
         op, M_ref, joint = init_joint(int(i), True)
@@ -113,7 +114,7 @@ def fit_chain(
     rms_all = np.array([j.rms_fixed_px for j in joints])
     stray = rms_all > STEP1_OUTLIER_RATIO * typical
     if stray.any() and (~stray).sum() >= 2:
-        for i in np.flatnonzero(stray):
+        for i in np.flatnonzero(stray).tolist():
             seed = metric_seed(
                 ops_Q, ~stray, types, KINDS[types[i]], points[trials.joint == i], trials.q[trials.joint == i, i]
             )

@@ -391,7 +391,7 @@ def plan_trials(
             "(positions that also determine a lens; `--distortion none` plans for pinhole cameras)"
         )
     width = intervals[:, 1] - intervals[:, 0]
-    for i in np.flatnonzero(width < 0.2):
+    for i in np.flatnonzero(width < 0.2).tolist():
         notes.append(
             f"joint {i}: only {width[i]:.3g} of travel keeps every marker in view; its operator "
             "will be weakly determined"

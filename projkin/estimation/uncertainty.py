@@ -28,6 +28,7 @@ operator, marker and camera block only).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -35,6 +36,9 @@ from projkin.estimation.bundle import ChainProblem
 from projkin.geometry.checks import check_q
 from projkin.geometry.joints import KINDS, check_joint_types, infer_joint_types
 from projkin.geometry.kinematics import predict_images
+
+if TYPE_CHECKING:
+    from projkin.geometry.camera import LensPair
 
 EIG_RCOND = 1e-12  # relative cut-off of the pseudo-inverse on the column-scaled normal matrix
 
@@ -69,7 +73,7 @@ class ModelUncertainty:
     operators: np.ndarray
     markers: np.ndarray
     cameras: np.ndarray
-    operator_basis: np.ndarray
+    operator_basis: list[np.ndarray]
     camera_basis: np.ndarray | None
     covariance: np.ndarray
     prior_information: np.ndarray
@@ -98,11 +102,11 @@ class ModelUncertainty:
         """Lens parameters at the end of the parameter vector (0, 2, or 6 with the centres)."""
         return 0 if self.lens is None else 6 if self.free_lens_centre else 2
 
-    def lenses(self):
+    def lenses(self) -> LensPair | None:
         """The `camera.LensPair` of the linearisation point (None: pinhole cameras)."""
         from projkin.geometry.camera import Lens, LensPair
 
-        if self.lens is None:
+        if self.lens is None or self.lens_centre is None:  # both or neither (__post_init__)
             return None
         return LensPair(
             *(
@@ -122,6 +126,7 @@ class ModelUncertainty:
     @property
     def dofs(self) -> list[int]:
         """Chart dimension of every operator (its joint kind's)."""
+        assert self.joint_types is not None  # read off the operators by __post_init__
         return [KINDS[t].dof for t in self.joint_types]
 
     @property
@@ -143,7 +148,7 @@ class ModelUncertainty:
             raise ValueError(
                 f"uncertainty.operator_basis: expected {n} chart bases (one per joint), got {len(self.operator_basis)}"
             )
-        shapes = {
+        shapes: dict[str, tuple[Any, tuple[int, ...]]] = {  # anything given, checked here
             "reference_q": (self.reference_q, (n,)),
             "operators": (self.operators, (n, 4, 4)),
             "markers": (self.markers, (M, 4)),
@@ -218,7 +223,7 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
         prior = prior - Ap[np.ix_(keep, quad)] @ D_inv @ Ap[np.ix_(quad, keep)]
     prior = 0.5 * (prior + prior.T)
     n = len(chain.operators)
-    lens = (
+    lens: dict[str, Any] | None = (
         None
         if chain.lens is None
         else dict(
@@ -241,7 +246,7 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
         n_residuals=n_res,
         effective_parameters=p_eff,
         gauge_dims=gauge,
-        joint_types=list(chain.joint_types),
+        joint_types=[k.name for k in chain.kinds],
         **(lens or {}),
     )
 
@@ -425,7 +430,7 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
     from projkin.geometry.camera import Lens, lenses_of
 
     pair = lenses_of(model)
-    lens = {}
+    lens: dict[str, Any] = {}
     if pair is not None:  # the lens parameters at the model's values, the centres free if estimated
         image = Lens.for_image(model.image_size)
         lens = dict(

@@ -5,6 +5,8 @@
 
 from __future__ import annotations
 
+from typing import Literal, overload
+
 import numpy as np
 
 from projkin.geometry.checks import check_q
@@ -97,6 +99,16 @@ def image_jacobian(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, n
     return image_jacobian_of(chain_constants(model), q)
 
 
+@overload
+def image_jacobian_of(
+    c: ChainConstants, q: np.ndarray, depths: Literal[False] = False
+) -> tuple[np.ndarray, np.ndarray]: ...
+@overload
+def image_jacobian_of(
+    c: ChainConstants, q: np.ndarray, depths: Literal[True]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+@overload
+def image_jacobian_of(c: ChainConstants, q: np.ndarray, depths: bool) -> tuple[np.ndarray, ...]: ...
 def image_jacobian_of(c: ChainConstants, q: np.ndarray, depths: bool = False) -> tuple[np.ndarray, ...]:
     """`image_jacobian` from a model's `ChainConstants` (a solver's loop fetches them once); with
     ``depths`` also each marker's projective depth (..., 2, M) in each camera (the third

@@ -104,7 +104,7 @@ REVOLUTE_KIND = JointKind(
     coefficients=lambda q: (np.sin(q), 1.0 - np.cos(q)),
     chart_basis=rot.chart_basis,
     project=rot.project_to_manifold,
-    is_operator=lambda H, tol=1e-8: rot.is_projective_rotation(H, tol),
+    is_operator=rot.is_projective_rotation,
     candidates=rot.operator_candidates,
     from_images=rot.operator_from_images,
     inliers=rot.circle_inliers,
@@ -120,7 +120,7 @@ PRISMATIC_KIND = JointKind(
     coefficients=lambda q: (q, 0.5 * q**2),  # Ĥ² = 0: g only keeps the exponential series exact
     chart_basis=tra.chart_basis,
     project=tra.project_to_manifold,
-    is_operator=lambda H, tol=1e-8: tra.is_projective_translation(H, tol),
+    is_operator=tra.is_projective_translation,
     candidates=tra.operator_candidates,
     from_images=tra.operator_from_images,
     inliers=tra.line_inliers,

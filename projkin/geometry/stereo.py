@@ -115,6 +115,7 @@ def fundamental_from_points(
         cost = float(np.sum(np.log1p((sampson_distances(F1, xl, xr) / f_scale) ** 2)))
         if best is None or cost < best[0]:
             best = (cost, F1)
+    assert best is not None  # starts is not empty
     Fn = best[1]
 
     def inliers_of(Fn):  # by Sampson distance in pixels; the 8 best if fewer pass

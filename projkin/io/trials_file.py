@@ -66,14 +66,14 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
         raise w.key("samples").error("empty, expected at least one sample")
 
     S = len(samples)
-    n_joints = None
-    q = left = right = None
+    n_joints = 0  # and the arrays: from samples[0]
+    q = left = right = np.empty(0)
     joint = np.full(S, -1, dtype=int)
     for s, sample in enumerate(samples):
         ws = w.key("samples").index(s)
         sample = as_object(sample, ws, 'a sample {"q": [...], "joint": i, "left": [...], "right": [...]}')
         raw_q = as_list(require(sample, "q", ws, "joint readings"), ws.key("q"), "a list of joint angles")
-        if n_joints is None:
+        if s == 0:
             n_joints = len(raw_q)
             if n_joints == 0:
                 raise ws.key("q").error("empty, expected at least one joint angle")

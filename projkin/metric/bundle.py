@@ -117,7 +117,7 @@ class _Chart:
             x[5 * cam : 5 * cam + 5] = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]
         return x
 
-    def batch(self, xs: np.ndarray):
+    def batch(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Model arrays (see `_project_batch`) of parameter vectors xs (B, size)."""
         B = xs.shape[0]
         K = np.zeros((B, 2, 3, 3))
@@ -345,16 +345,16 @@ def metric_start(
 
 def _upgrade_basis() -> np.ndarray:
     """(8, 4, 4) directions of H that change π∞ (3) and the conic (5), not the similarity."""
-    E = []
+    blocks = []
     for j in range(3):
         B = np.zeros((4, 4))
         B[3, j] = 1.0
-        E.append(B)
+        blocks.append(B)
     for k in range(6):
         B = np.zeros((4, 4))
         B[:3, :3] = SYM[k]
-        E.append(B)
-    E = np.array(E)
+        blocks.append(B)
+    E = np.array(blocks)
     # The symmetric block minus its trace part (a scale is a similarity): 5 directions.
     sym = E[3:].reshape(6, 16)
     trace = np.zeros(16)

@@ -124,7 +124,7 @@ def chain_geometry(points: np.ndarray, dirs: np.ndarray, parallel_tol_deg: float
         normals[i] = x
         alpha = math.atan2(float(np.cross(wi, wj) @ x), float(wi @ wj))
         dh[i, 1], dh[i, 2] = float((fj - fi) @ x), alpha
-        if i > 0 and prev_foot is not None:
+        if i > 0 and prev_foot is not None and prev_x is not None:  # both set together
             dh[i, 0] = float((fi - prev_foot) @ wi)
             dh[i, 3] = math.atan2(float(np.cross(prev_x, x) @ wi), float(prev_x @ x))
         prev_foot, prev_x = fj, x
@@ -312,6 +312,7 @@ class MetricResult:
         pris = self.prismatic
         w = self.axis_dirs
         if pris.any():
+            assert self.slide_speeds is not None  # a model with slides has their speeds
             w = np.where(pris[:, None], self.axis_dirs * np.nan_to_num(self.slide_speeds)[:, None], w)
         T = twist_matrices(w, self.axis_points, pris)  # (n, 4, 4)
         f, g = exp_coefficients(q, pris)

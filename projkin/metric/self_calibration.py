@@ -344,10 +344,10 @@ def self_calibrate(
                     families["model motions"].append(
                         metric_start(H_s, ops, markers, P, axes_from_tracks(tracks, ref_q, pris))
                     )
-                    tracks = trial_tracks(H_s, P, trials, obs) if trials is not None else None
-                    if tracks is not None:
+                    observed = trial_tracks(H_s, P, trials, obs) if trials is not None else None
+                    if observed is not None and t_ref is not None:  # both from trials
                         families["observed motions"].append(
-                            metric_start(H_s, ops, markers, P, axes_from_tracks(tracks, t_ref, pris))
+                            metric_start(H_s, ops, markers, P, axes_from_tracks(observed, t_ref, pris))
                         )
                 except (ValueError, np.linalg.LinAlgError):
                     continue

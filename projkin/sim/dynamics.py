@@ -22,9 +22,13 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
+
+if TYPE_CHECKING:
+    from projkin.sim.scene import SimScene
 
 # Mass per metre of link and the smallest link mass given to links that have no inertial data.
 _ROD_KG_PER_M = 8.0
@@ -88,7 +92,7 @@ class DynamicPlant:
         rng: noise generator.
     """
 
-    scene: object
+    scene: SimScene
     q: np.ndarray
     dt: float = 0.1
     sigma: float = 0.1

@@ -26,7 +26,7 @@ class MarkerPlate:
     """
 
     points_flange: np.ndarray
-    T_flange_plate: np.ndarray | None = None
+    T_flange_plate: np.ndarray = None  # type: ignore[assignment]  # None: the flange frame (set in __post_init__)
     width: float = 0.0
 
     def __post_init__(self):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -77,19 +78,20 @@ def record_images(
         views = camera_views(scene.rig)
         ext = "png" if jpeg_quality is None else "jpg"
         params = [] if jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
-        samples, truth = [], []
+        samples: list[dict[str, Any]] = []
+        seen: list[np.ndarray] = []
         for k, (q, j) in enumerate(zip(qs, joints, strict=True)):
-            entry = {"q": [float(v) for v in q], "joint": None if j is None or j < 0 else int(j)}
+            entry: dict[str, Any] = {"q": [float(v) for v in q], "joint": None if j is None or j < 0 else int(j)}
             for c, cam in enumerate(("left", "right")):
                 img, _ = r.render(q, views[c])
                 name = f"img/{cam}_{k:03d}.{ext}"
                 cv2.imwrite(str(folder / name), img, params)
                 entry[cam] = name
             samples.append(entry)
-            truth.append(scene.rig.project(scene.markers_world(q)))
+            seen.append(scene.rig.project(scene.markers_world(q)))
     finally:
         r.close()
-    truth = np.array(truth)
+    truth = np.array(seen)
     markers = (
         {"aruco": ARUCO_TAGS[0], "ids": list(ARUCO_TAGS[1])}
         if kind == "aruco"

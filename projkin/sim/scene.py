@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -148,7 +149,8 @@ def _geometry_points(g) -> np.ndarray | None:
     try:
         import trimesh
 
-        return np.asarray(trimesh.load(path, force="mesh").vertices, float) * np.asarray(g.meshScale, float)
+        mesh = cast("trimesh.Trimesh", trimesh.load(path, force="mesh"))  # force="mesh": one Trimesh
+        return np.asarray(mesh.vertices, float) * np.asarray(g.meshScale, float)
     except (ValueError, OSError):  # an unreadable mesh: fall back to nothing rather than fail the scene
         return None
 

@@ -110,8 +110,9 @@ def make_trials(
     meta = {"source": "projkin.sim", "robot": robot.name, "sigma": float(sigma)}
     if truth:
         meta["truth"] = ground_truth(scene)
+    w, h = scene.rig.image_size
     return TrialData(
-        image_size=tuple(scene.rig.image_size),
+        image_size=(w, h),
         q=q,
         joint=joint,
         left=left,

@@ -127,9 +127,9 @@ def local_threshold(image: np.ndarray, points: np.ndarray, window_px: int = 24) 
                 floors.append(lo)
     if not levels:
         return None
-    peaks, floors, levels = np.array(peaks), np.array(floors), np.array(levels)
-    keep = peaks - np.median(floors) >= 0.5 * (peaks.max() - np.median(floors))
-    return float(np.median(levels[keep]))
+    p, fl, lv = np.array(peaks), np.array(floors), np.array(levels)
+    keep = p - np.median(fl) >= 0.5 * (p.max() - np.median(fl))
+    return float(np.median(lv[keep]))
 
 
 def find_blobs(image: np.ndarray, config: DetectorConfig | None = None) -> np.ndarray:

@@ -121,12 +121,12 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
     if not raw:
         raise w.key("samples").error("empty, expected at least one sample")
     samples: list[ImageSample] = []
-    n_joints = None
+    n_joints = 0  # from samples[0]
     for s, sample in enumerate(raw):
         ws = w.key("samples").index(s)
         sample = as_object(sample, ws, 'a sample {"q": [...], "joint": i, "left": "...", "right": "..."}')
         raw_q = as_list(require(sample, "q", ws, "joint readings"), ws.key("q"), "a list of joint angles")
-        if n_joints is None:
+        if s == 0:
             n_joints = len(raw_q)
             if n_joints == 0:
                 raise ws.key("q").error("empty, expected at least one joint angle")

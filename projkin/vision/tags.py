@@ -121,7 +121,10 @@ def refine_tag_corners(
     H0 = cv2.getPerspectiveTransform(tc, (corners - [x0, y0]).astype(np.float32))
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-6)
     try:
-        rho, H = cv2.findTransformECC(template, patch, H0.astype(np.float32), cv2.MOTION_HOMOGRAPHY, criteria, None, 5)
+        # OpenCV's stubs want a mask array with gaussFiltSize; None (no mask) is what the C++ takes
+        rho, H = cv2.findTransformECC(  # type: ignore[call-overload]
+            template, patch, H0.astype(np.float32), cv2.MOTION_HOMOGRAPHY, criteria, None, 5
+        )
     except cv2.error:  # no convergence, or a degenerate warp
         return None
     if not np.isfinite(H).all() or rho < min_correlation:

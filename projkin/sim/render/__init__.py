@@ -19,11 +19,15 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from projkin.sim.render.effects import CameraEffects, lens_map
 from projkin.sim.render.flat import CameraView, RenderConfig, render_view
+
+if TYPE_CHECKING:
+    from projkin.sim.scene import SimScene
 
 __all__ = [
     "CameraView",
@@ -59,7 +63,7 @@ class FlatRenderer:
         rng: noise generator.
     """
 
-    scene: object
+    scene: SimScene
     config: RenderConfig = field(default_factory=RenderConfig)
     jitter_px: float = 0.0
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
@@ -103,7 +107,8 @@ class FlatRenderer:
             )
         acc /= np.float32(len(qs))
         if self.config.sensor_noise > 0:
-            acc += sensor_noise(acc.shape, self.rng) * np.float32(self.config.sensor_noise)
+            H, W = acc.shape
+            acc += sensor_noise((H, W), self.rng) * np.float32(self.config.sensor_noise)
         return np.clip(acc, 0, 255).astype(np.uint8)
 
     def visible(self, q: np.ndarray, camera: CameraView, depth: np.ndarray | None = None) -> np.ndarray:

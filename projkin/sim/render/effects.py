@@ -108,8 +108,12 @@ def lens_map(
 
 
 def apply_effects(
-    gray: np.ndarray, depth: np.ndarray, lens: LensMap, effects: CameraEffects, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
+    gray: np.ndarray,
+    depth: np.ndarray | None,
+    lens: LensMap | None,
+    effects: CameraEffects,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Camera image and depth from an ideal render.
 
     Args:

@@ -187,9 +187,7 @@ def _disc_box(u: float, v: float, r: float, W: int, H: int) -> tuple[int, int, i
 _BACKGROUND_BANK: dict[tuple, np.ndarray] = {}
 
 
-def _background(
-    shape: tuple[int, int], level: float, noise: float, window: tuple[int, int, int, int] | None
-) -> np.ndarray:
+def _background(shape: tuple[int, int], level: float, noise: float, window: tuple[int, int, int] | None) -> np.ndarray:
     """(H, W) uint8 background + noise: the noise bank's ``window`` at ``level``, cached."""
     H, W = shape
     if window is None:

@@ -13,6 +13,7 @@ import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -83,7 +84,7 @@ def mesh_obj(path: str, max_faces: int = MAX_MESH_FACES) -> str:
     key = hashlib.sha1(f"{os.path.abspath(path)}:{os.path.getmtime(path)}:{max_faces}".encode()).hexdigest()[:12]
     out = CACHE_DIR / f"{Path(path).stem}-{key}.obj"
     if not out.is_file():
-        mesh = trimesh.load(path, force="mesh")
+        mesh = cast("trimesh.Trimesh", trimesh.load(path, force="mesh"))  # force="mesh": one Trimesh
         if path.lower().endswith((".stl", ".obj")) and len(mesh.faces) <= max_faces:
             return path
         CACHE_DIR.mkdir(parents=True, exist_ok=True)

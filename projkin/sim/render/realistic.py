@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import sys
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -22,6 +23,9 @@ import numpy as np
 from projkin.sim.render.effects import CameraEffects, LensMap, apply_effects, lens_map
 from projkin.sim.render.flat import CameraView
 from projkin.sim.render.mjcf import Look, PlateLook, fmt, geom_xml, plate_extent, plate_xml
+
+if TYPE_CHECKING:
+    from projkin.sim.scene import SimScene
 
 #: Below these a marker is too foreshortened to be seen at all, as on a real camera: a tag's bits
 #: cannot be read under 2 px per module (Nyquist, before the 0.7 px optics blur), a disc under
@@ -117,7 +121,7 @@ class RealisticRenderer:
         RuntimeError: when no GL context can be made (see :func:`gl_available`).
     """
 
-    scene: object
+    scene: SimScene
     plate: PlateLook = field(default_factory=PlateLook)
     effects: CameraEffects = field(default_factory=CameraEffects)
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
@@ -248,11 +252,11 @@ class RealisticRenderer:
         # takes any fx, fy, cx, cy); skew or lens distortion go through the ideal render and a remap.
         direct = self.effects.k1 == 0.0 and self.effects.k2 == 0.0 and K[0, 1] == 0.0
         lens = None if direct else self.lens(camera)
-        W0, H0 = tuple(camera.image_size) if direct else lens.render_size
+        (W0, H0), K0 = (tuple(camera.image_size), K) if lens is None else (lens.render_size, lens.K0)
         if self._size[0] < W0 or self._size[1] < H0:
             # twice the frame: room for the plate's finer rendering close up (only the viewport is drawn)
             self._build((max(2 * W0, self._size[0]), max(2 * H0, self._size[1])))
-        return lens, (K if direct else lens.K0), (W0, H0)
+        return lens, K0, (W0, H0)
 
     def _pose(self, q: np.ndarray, camera: CameraView) -> None:
         """Place the arm and plate at ``q (n,)`` and the camera, and update MuJoCo's scene."""
@@ -307,7 +311,7 @@ class RealisticRenderer:
                     fine = cv2.resize(fine, (bw, bh), interpolation=cv2.INTER_AREA)
                     fz = None if fz is None else fz[factor // 2 :: factor, factor // 2 :: factor]
                 gray[y0 : y0 + bh, x0 : x0 + bw] = fine
-                if zbuf is not None:
+                if zbuf is not None and fz is not None:  # both with_depth
                     zbuf[y0 : y0 + bh, x0 : x0 + bw] = fz
         depth = None if zbuf is None else self._linear_depth(zbuf)
         return apply_effects(gray, depth, lens, self.effects, self.rng)
