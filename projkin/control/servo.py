@@ -245,7 +245,9 @@ class Servo:
             # than wait for a lucky frame below it.
             removable_px = float(np.sqrt(np.sum((Jv @ (J_pinv @ ev)) ** 2) / max(used.sum(), 1)))
             if removable_px < cfg.tol_px:
-                return self.settle.step(q, e, used, rms, n_vis, J, s_model)
+                cmd = self.settle.step(q, e, used, rms, n_vis, J, s_model)
+                if cmd is not None:  # None: not settling after all, the usual law below
+                    return cmd
         lam = cfg.gain_at(rms)
         # Plan from where the commands already sent will have put the arm (latency), the error
         # moved there from the configuration the images show.
