@@ -11,52 +11,19 @@ from __future__ import annotations
 
 import hashlib
 import os
-from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:
+    from projkin.sim.render.realistic import Look, PlateLook
 
 CACHE_DIR = Path(os.environ.get("PROJKIN_CACHE", Path.home() / ".cache" / "projkin")) / "meshes"
 
 #: Half-thickness of the discs and tag modules standing proud of the plate (no z-fighting with it).
 MARKER_LIFT_M = 0.00003  # 30 µm: thicker discs show a lit wall that shifts their centroid by ~0.08 px
-
-
-@dataclass
-class Look:
-    """Materials of the realistic scene (RGBA in 0–1)."""
-
-    floor: tuple = (0.42, 0.42, 0.40, 1.0)
-    plate_black: tuple = (0.03, 0.03, 0.03, 1.0)
-    disc_white: tuple = (0.97, 0.97, 0.97, 1.0)
-    tag_white: tuple = (0.95, 0.95, 0.95, 1.0)
-    tag_black: tuple = (0.03, 0.03, 0.03, 1.0)
-
-
-@dataclass
-class PlateLook:
-    """The marker plate as drawn.
-
-    Attributes:
-        kind: ``"discs"`` (white discs on a black plate) or ``"aruco"`` (tags on a white plate).
-        disc_radius_m: disc radius.
-        tag_size_m: outer edge of a tag (black border included); ≥ 50 mm keeps ≥ 5 px per module.
-        aruco_dictionary, aruco_ids: the tags' dictionary and ids (marker i is tag ids[i]).
-        margin_m: plate border around the outermost marker.
-    """
-
-    kind: str = "discs"
-    disc_radius_m: float = 0.012
-    tag_size_m: float = 0.05
-    aruco_dictionary: str = "DICT_4X4_50"
-    aruco_ids: tuple = (3, 7, 21, 42)
-    margin_m: float = 0.02
-
-    def __post_init__(self) -> None:
-        if self.kind not in ("discs", "aruco"):
-            raise ValueError(f"PlateLook.kind: expected 'discs' or 'aruco', got {self.kind!r}")
 
 
 #: Triangles kept per arm mesh for rendering. A CPU rasteriser pays for every triangle in every

@@ -22,7 +22,7 @@ import numpy as np
 
 from projkin.sim.render.effects import CameraEffects, LensMap, apply_effects, lens_map
 from projkin.sim.render.flat import CameraView
-from projkin.sim.render.mjcf import Look, PlateLook, fmt, geom_xml, plate_extent, plate_xml
+from projkin.sim.render.mjcf import fmt, geom_xml, plate_extent, plate_xml
 
 if TYPE_CHECKING:
     from projkin.sim.scene import SimScene
@@ -81,6 +81,41 @@ def gl_available() -> tuple[bool, str]:
         return True, ""
     except RuntimeError as e:
         return False, str(e)
+
+
+@dataclass
+class Look:
+    """Materials of the realistic scene (RGBA in 0–1)."""
+
+    floor: tuple = (0.42, 0.42, 0.40, 1.0)
+    plate_black: tuple = (0.03, 0.03, 0.03, 1.0)
+    disc_white: tuple = (0.97, 0.97, 0.97, 1.0)
+    tag_white: tuple = (0.95, 0.95, 0.95, 1.0)
+    tag_black: tuple = (0.03, 0.03, 0.03, 1.0)
+
+
+@dataclass
+class PlateLook:
+    """The marker plate as drawn.
+
+    Attributes:
+        kind: ``"discs"`` (white discs on a black plate) or ``"aruco"`` (tags on a white plate).
+        disc_radius_m: disc radius.
+        tag_size_m: outer edge of a tag (black border included); ≥ 50 mm keeps ≥ 5 px per module.
+        aruco_dictionary, aruco_ids: the tags' dictionary and ids (marker i is tag ids[i]).
+        margin_m: plate border around the outermost marker.
+    """
+
+    kind: str = "discs"
+    disc_radius_m: float = 0.012
+    tag_size_m: float = 0.05
+    aruco_dictionary: str = "DICT_4X4_50"
+    aruco_ids: tuple = (3, 7, 21, 42)
+    margin_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("discs", "aruco"):
+            raise ValueError(f"PlateLook.kind: expected 'discs' or 'aruco', got {self.kind!r}")
 
 
 def aruco_modules(dictionary: str) -> int:
