@@ -154,8 +154,8 @@ class GhostScene:
 
     def _hook_frustums(self) -> None:
         """Clicks on the two frustums' images pick target points (when picking)."""
-        self._frustums = list(self.lab_scene._frustums)
-        self._frustum_scale = [float(np.atleast_1d(f.scale)[0]) for f in self._frustums]
+        self._frustums = list(self.lab_scene.frustums)
+        self.frustum_scale = [float(np.atleast_1d(f.scale)[0]) for f in self._frustums]
         self._zoomed = False
         for c, f in enumerate(self._frustums):
             def on_click(event, c=c, f=f) -> None:
@@ -199,13 +199,13 @@ class GhostScene:
         lab = self.lab
         if self._world is not lab.scene:
             self._build()
-        if self._frustums != list(self.lab_scene._frustums):
+        if self._frustums != list(self.lab_scene.frustums):
             self._hook_frustums()  # the frustums were rebuilt (Reset)
         tools = lab.target_tools
         zoom = tools.pick_camera is not None
         if zoom != self._zoomed:
             self._zoomed = zoom
-            for f, s0 in zip(self._frustums, self._frustum_scale):
+            for f, s0 in zip(self._frustums, self.frustum_scale):
                 f.scale = s0 * (PICK_ZOOM if zoom else 1.0)
         show = tools.ghost_visible and tools.T_ghost is not None
         self.gizmo.visible = show

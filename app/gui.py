@@ -24,6 +24,7 @@ import numpy as np
 import viser
 import viser.uplot
 
+from app import viser_compat
 from app.lab import MAX_UPLOAD_BYTES, RACE_THRESHOLDS_PX, Lab, check_upload_size, race_rows
 from app.lab_state import (
     GAIN_MODES,
@@ -317,12 +318,12 @@ class LabGui:
             title="Joint angles", scales={"x": {"time": False, "auto": True}},
             axes=_axes("joint angle (rad)"), aspect=1.6, padding=_PADDING)
 
-    def _refuse(self, event, message: str) -> None:
+    def refuse(self, event, message: str) -> None:
         self.refused = message
         self.lab.notify(_client_id(event), "Refused", message)
         self.lab.state.version += 1  # show it
 
-    def _allowed(self, event) -> bool:
+    def allowed(self, event) -> bool:
         cid = _client_id(event)
         if cid is None or self.may_drive(cid):
             return True
@@ -332,31 +333,27 @@ class LabGui:
     def _refuse_big_uploads(self) -> None:
         """Drop an upload over the size limit as soon as the browser announces it, before its
         parts arrive: Viser would otherwise hold the whole file in memory before on_upload."""
-        from viser import _messages
-
         gui_api = self.server.gui
-        upload_uuid = self.upload._impl.uuid
+        upload_uuid = viser_compat.upload_uuid(self.upload)
 
         def on_start(client_id, message) -> None:
             if message.source_component_uuid != upload_uuid or message.size_bytes <= MAX_UPLOAD_BYTES:
                 return
-            gui_api._current_file_upload_states.pop(message.transfer_uuid, None)  # parts now ignored
+            viser_compat.drop_upload(gui_api, message.transfer_uuid)  # parts now ignored
             try:
                 check_upload_size(message.filename or "upload", message.size_bytes)
             except ValueError as e:
-                self._refuse(_ClientEvent(client_id), str(e))
+                self.refuse(_ClientEvent(client_id), str(e))
 
-        try:  # Viser's internals: without them the size is still checked once the file is in
-            gui_api._websock_interface.register_handler(_messages.FileTransferStartUpload, on_start)
-        except AttributeError:
-            pass
+        # Viser's internals: without them the size is still checked once the file is in
+        viser_compat.on_upload_start(gui_api, self.upload, on_start)
 
     def _wire(self) -> None:
         lab = self.lab
 
         def command(kind):
             def cb(event) -> None:
-                if self._allowed(event):
+                if self.allowed(event):
                     lab.push(kind, client_id=_client_id(event))
             return cb
 
@@ -372,21 +369,21 @@ class LabGui:
 
         @self.reset.on_click
         def _(event) -> None:
-            if not self._allowed(event):
+            if not self.allowed(event):
                 return
             try:
                 settings = self.settings_from_widgets().check()
             except ValueError as e:
-                self._refuse(event, f"Reset refused: {e}")
+                self.refuse(event, f"Reset refused: {e}")
                 return
             lab.push(CommandKind.RESET, settings, client_id=_client_id(event))
 
         @self.set_goal.on_click
         def _(event) -> None:
-            if self._allowed(event):
+            if self.allowed(event):
                 goal = np.array([h.value for h in self.goal_sliders], float)
                 if not np.isfinite(goal).all():
-                    self._refuse(event, "goal configuration: every joint needs a finite value")
+                    self.refuse(event, "goal configuration: every joint needs a finite value")
                     return
                 lab.push(CommandKind.TARGET_FROM_GOAL, goal, client_id=_client_id(event))
 
@@ -394,16 +391,16 @@ class LabGui:
         def _(event) -> None:
             f = self.upload.value
             name = f.name or "upload.json"
-            if not self._allowed(event):
+            if not self.allowed(event):
                 return
             try:
                 check_upload_size(name, len(f.content))
             except ValueError as e:
-                self._refuse(event, str(e))
+                self.refuse(event, str(e))
                 return
             lab.push(CommandKind.LOAD_TRIALS, (name, f.content), client_id=_client_id(event))
             # Drop the handle's copy: the lab holds the bytes until they are parsed.
-            self.upload._impl.value = type(f)("", b"")
+            viser_compat.clear_upload(self.upload)
 
         self._refuse_big_uploads()
 
@@ -419,7 +416,7 @@ class LabGui:
                 if action == "pick":
                     value = self.lesson_pick.value
                     if value not in names:  # a client can send anything
-                        self._refuse(event, f"Lesson: refused ({value!r} is not a lesson)")
+                        self.refuse(event, f"Lesson: refused ({value!r} is not a lesson)")
                         return
                     self.lesson = [names.index(value), 0, False]
                 elif action == "reveal":
@@ -437,7 +434,7 @@ class LabGui:
 
         @self.timeline.on_update
         def _(event) -> None:
-            if self._allowed(event) and event.client_id is not None:  # a person dragged it
+            if self.allowed(event) and event.client_id is not None:  # a person dragged it
                 lab.push(CommandKind.SCRUB, int(self.timeline.value), client_id=_client_id(event))
 
         # Settings: each value a browser sends is checked against LIMITS (LabSettings.check)
@@ -449,14 +446,14 @@ class LabGui:
                   (self.lam, "lam", float), (self.lam_0, "lam_0", float),
                   (self.playback, "playback", str)]
         # Robot, seed and the real camera only apply on Reset: their checked values wait here till then.
-        self._pending = {"robot": lab.state.settings.robot, "seed": lab.state.settings.seed,
+        self.pending = {"robot": lab.state.settings.robot, "seed": lab.state.settings.seed,
                          "real_camera": lab.state.settings.real_camera}
 
         def on_setting(event, handle, name: str, conv) -> None:
-            current = self._pending[name] if name in self._pending else getattr(lab.state.settings, name)
+            current = self.pending[name] if name in self.pending else getattr(lab.state.settings, name)
             value = handle.value
             try:
-                if not self._allowed(event):
+                if not self.allowed(event):
                     raise PermissionError
                 if conv is None:  # whole numbers: check the number as sent, then store an int
                     replace(lab.state.settings, **{name: float(value)}).check()
@@ -466,14 +463,14 @@ class LabGui:
                 replace(lab.state.settings, **{name: value}).check()
             except (ValueError, TypeError, OverflowError, PermissionError) as e:
                 if not isinstance(e, PermissionError):
-                    self._refuse(event, f"{handle.label}: refused ({e}); kept {current}")
+                    self.refuse(event, f"{handle.label}: refused ({e}); kept {current}")
                 if handle.value != current:
                     handle.value = current  # back to the value in use (its callback accepts it)
                 return
             if value == current:
                 return  # nothing changed (e.g. the widget set back after a refusal)
-            if name in self._pending:
-                self._pending[name] = value
+            if name in self.pending:
+                self.pending[name] = value
                 lab.state.version += 1  # show "Reset applies …"
             else:
                 setattr(lab.state.settings, name, value)
@@ -485,7 +482,7 @@ class LabGui:
             handle.on_update(lambda event, h=handle, n=name, c=conv: on_setting(event, h, n, c))
 
         def view_options(event) -> None:
-            if not self._allowed(event):
+            if not self.allowed(event):
                 return
             self.options.zoom = bool(self.zoom.value)
             v = self.circles.value
@@ -506,8 +503,8 @@ class LabGui:
 
     def settings_from_widgets(self) -> LabSettings:
         """The settings Reset applies: the checked values (never a widget's raw value)."""
-        return replace(self.lab.state.settings, robot=self._pending["robot"], seed=self._pending["seed"],
-                       real_camera=self._pending["real_camera"])
+        return replace(self.lab.state.settings, robot=self.pending["robot"], seed=self.pending["seed"],
+                       real_camera=self.pending["real_camera"])
 
     # --- Update from state -------------------------------------------------------------------
 
@@ -623,10 +620,10 @@ class LabGui:
         self._set("d_upload", self.upload, "disabled",
                   ph in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING) or self.lab.uploading)
         lines = [f"⚠ {self.refused}"] if self.refused else []
-        waiting = [f"{label} {self._pending[k]}" for k, label in (("robot", "robot"), ("seed", "seed"))
-                   if self._pending[k] != getattr(st.settings, k)]
-        if self._pending["real_camera"] != st.settings.real_camera:
-            waiting.append("real camera setting (" + ("on" if self._pending["real_camera"] else "off") + ")")
+        waiting = [f"{label} {self.pending[k]}" for k, label in (("robot", "robot"), ("seed", "seed"))
+                   if self.pending[k] != getattr(st.settings, k)]
+        if self.pending["real_camera"] != st.settings.real_camera:
+            waiting.append("real camera setting (" + ("on" if self.pending["real_camera"] else "off") + ")")
         if waiting:
             lines.append(f"*Reset* applies the new {' and '.join(waiting)}")
         for label in ("Fit model", "Random target", "Start servo"):
@@ -674,8 +671,7 @@ class LabGui:
         if images is not None:
             for handle, image in zip((self.img_left, self.img_right), images):
                 if isinstance(image, Encoded):  # encoded in the lab's worker process: sent as they are
-                    handle._format = "jpeg"
-                    handle._data = image.data
+                    viser_compat.set_gui_jpeg(handle, image.data)
                 else:
                     handle.image = image
 

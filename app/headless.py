@@ -20,7 +20,9 @@ from app.overlays import OverlayBuilder, ViewOptions
 from app.render import plot_convergence
 
 
-def _run_until(lab: Lab, busy: set[Phase], timeout_s: float, what: str) -> None:
+def run_until(lab: Lab, busy: set[Phase], timeout_s: float, what: str) -> None:
+    """Tick ``lab`` until its phase leaves ``busy`` (TimeoutError after ``timeout_s``, naming
+    ``what`` and the status): the loop step of the server, for scripts and tests."""
     t0 = time.perf_counter()
     lab.tick()
     while lab.state.phase in busy:
@@ -34,11 +36,11 @@ def _run_until(lab: Lab, busy: set[Phase], timeout_s: float, what: str) -> None:
 def run_lab_script(lab: Lab, *, timeout_s: float = 120.0) -> None:
     """Trial motions, fit, random target, servo: the four buttons, in order."""
     lab.push(CommandKind.RUN_TRIALS)
-    _run_until(lab, {Phase.TRIALS}, timeout_s, "trial motions")
+    run_until(lab, {Phase.TRIALS}, timeout_s, "trial motions")
     if lab.state.trials is None:
         raise RuntimeError(f"trial motions failed: {lab.state.status}")
     lab.push(CommandKind.FIT)
-    _run_until(lab, {Phase.FITTING}, timeout_s, "fit")
+    run_until(lab, {Phase.FITTING}, timeout_s, "fit")
     if lab.state.model is None:
         raise RuntimeError(f"fit failed: {lab.state.status}")
     lab.push(CommandKind.RANDOM_TARGET)
@@ -46,7 +48,7 @@ def run_lab_script(lab: Lab, *, timeout_s: float = 120.0) -> None:
     if lab.state.targets is None:
         raise RuntimeError(f"no target: {lab.state.status}")
     lab.push(CommandKind.START_SERVO)
-    _run_until(lab, {Phase.SERVOING}, timeout_s, "servo")
+    run_until(lab, {Phase.SERVOING}, timeout_s, "servo")
 
 
 def run_headless(settings: LabSettings, out: Path | str, renderer: str | None = None) -> dict:

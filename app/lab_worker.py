@@ -335,7 +335,14 @@ class LabWorker:
         self._setup = None  # (views, render_config, detector, seed) the worker holds
         self._ids = itertools.count()
 
-    def _call(self, op: str, *args):
+    @property
+    def process(self):
+        """The worker process this lab's share runs in now (``multiprocessing.Process``)."""
+        return self._worker.proc
+
+    def call(self, op: str, *args):
+        """One request ``op`` to this lab's worker process, its answer (a new process, set up
+        again, when the old one stopped)."""
         if not self._worker.alive():
             # Its process stopped (killed, crashed): this lab moves to a new one, set up again
             # as it was; a servo controller lost with the old one is an error in this lab only
@@ -351,7 +358,7 @@ class LabWorker:
         old = self._setup
         if (old is None or old[0] is not views or old[1] != render_config or old[2] != detector
                 or old[3] != int(seed)):
-            self._call("setup", views, render_config, detector, int(seed))
+            self.call("setup", views, render_config, detector, int(seed))
             self._setup = (views, copy.copy(render_config), copy.copy(detector), int(seed))
 
     def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
@@ -369,9 +376,9 @@ class LabWorker:
         args = (capture_id, markers_world, arm_points, float(jitter_px), windows)
         cmd = None
         if step_q is None:
-            det = self._call("capture", *args)
+            det = self.call("capture", *args)
         else:
-            det, cmd = self._call("capture_step", np.asarray(step_q, float), tuple(step_times), *args)
+            det, cmd = self.call("capture_step", np.asarray(step_q, float), tuple(step_times), *args)
         H, W = views[0].image_size[1], views[0].image_size[0]
         return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px))), cmd
 
@@ -380,18 +387,18 @@ class LabWorker:
         """The display images of a capture with ``overlays`` (one per camera), JPEG-encoded, and
         their half-size frustum textures when ``texture``."""
         args = (images.capture_id, overlays, float(scale), rois, bool(texture))
-        out = self._call("display", *args)
+        out = self.call("display", *args)
         if out is None:  # no longer kept in the worker: drawn again (same points, new noise)
-            self._call("render", images.capture_id, *images.inputs)
-            out = self._call("display", *args)
+            self.call("render", images.capture_id, *images.inputs)
+            out = self.call("display", *args)
         return out
 
     def images(self, images: "RemoteImages") -> np.ndarray:
         """(2, H, W) uint8 measurement images of a capture, copied out of the worker."""
-        out = self._call("images", images.capture_id)
+        out = self.call("images", images.capture_id)
         if out is None:
-            self._call("render", images.capture_id, *images.inputs)
-            out = self._call("images", images.capture_id)
+            self.call("render", images.capture_id, *images.inputs)
+            out = self.call("images", images.capture_id)
         return out
 
     def controller(self, controller):
@@ -402,7 +409,7 @@ class LabWorker:
             data = pickle.dumps(controller)
         except Exception:  # e.g. a closure in a new controller: it steps in this process
             return controller
-        self._call("controller", data)
+        self.call("controller", data)
         return RemoteController(self, type(controller).__name__)
 
     def close(self) -> None:
@@ -449,5 +456,5 @@ class RemoteController:
         """The controller's step there; ``t``, ``t_image`` (the reading's and the images' times)
         only for a controller that takes them (`projkin.servo.Servo`), else left out."""
         times = () if t is None and t_image is None else (t, t_image)
-        return self.worker._call("step", np.asarray(q, float), np.asarray(left, float),
+        return self.worker.call("step", np.asarray(q, float), np.asarray(left, float),
                                  np.asarray(right, float), *times)

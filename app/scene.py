@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 import viser
-from viser import _messages
 
+from app import viser_compat
 from app.align import apply_h, line_segment
 from app.lab import Lab
 from app.lab_worker import Encoded
@@ -55,33 +55,12 @@ def set_pose(handle, T: np.ndarray) -> None:
     setters stand in if this Viser's handles differ).
     """
     wxyz, pos = _pose(T)
-    _set_transform(handle, wxyz, pos)
+    viser_compat.set_transform(handle, wxyz, pos)
 
 
 def set_position(handle, position: np.ndarray) -> None:
     """Move a scene node (e.g. a label) to ``position`` (3,), as :func:`set_pose` does."""
-    _set_transform(handle, None, np.asarray(position, float))
-
-
-def _set_transform(handle, wxyz: np.ndarray | None, pos: np.ndarray) -> None:
-    impl = getattr(handle, "_impl", None)
-    api = getattr(impl, "api", None)
-    if api is None or not hasattr(api, "_queue_scene_message"):
-        if wxyz is not None:
-            handle.wxyz = wxyz
-        handle.position = pos
-        return
-    if impl.removed:
-        raise RuntimeError(f"Cannot pose the removed scene node {impl.name!r}")
-    parts = ((impl.position, pos, _messages.SetPositionMessage),)
-    if wxyz is not None:
-        parts = ((impl.wxyz, wxyz, _messages.SetOrientationMessage),) + parts
-    for current, new, message in parts:
-        values = tuple(float(v) for v in new)
-        if all(abs(a - b) <= 1e-9 for a, b in zip(current.tolist(), values)):
-            continue
-        current[:] = values
-        api._queue_scene_message(message(impl.name, values))
+    viser_compat.set_transform(handle, None, np.asarray(position, float))
 
 
 def set_points(handle, points: np.ndarray) -> None:
@@ -92,24 +71,9 @@ def set_points(handle, points: np.ndarray) -> None:
     value's cast from the type hints anew (``npt.NDArray[...]`` subscripted per assignment),
     which costs more than the message. Here the value is cast to the stored array's dtype and
     the node's update is queued as that setter would (the setter stands in if this Viser's
-    handles differ).
+    handles differ; `app.viser_compat.set_points`).
     """
-    impl = getattr(handle, "_impl", None)
-    current = getattr(getattr(impl, "props", None), "points", None)
-    if not isinstance(current, np.ndarray) or not hasattr(handle, "_queue_update"):
-        handle.points = points
-        return
-    if impl.removed:
-        raise RuntimeError(f"Cannot assign to 'points' on the removed scene node {impl.name!r}")
-    value = np.asarray(points).astype(current.dtype)  # a fresh array, never the caller's
-    if value.shape == current.shape:
-        if np.array_equal(current, value):
-            return
-        current[:] = value
-    else:
-        impl.props.points = value.copy()
-    handle._queue_update("points", value)  # its own snapshot: the stored array is updated in place
-    handle._on_prop_assigned("points")
+    viser_compat.set_points(handle, points)
 
 
 def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
@@ -196,7 +160,7 @@ class LabScene:
         s.add_grid("/ground", width=4.0, height=4.0, cell_size=0.25, plane="xy",
                    cell_color=(200, 200, 200), section_color=(150, 150, 150))
         self._robot: _RobotNodes | None = None
-        self._frustums: list = []
+        self.frustums: list = []
         self._world = None  # the SimScene drawn (held, not its id(): ids get reused)
         self._build_world()
         # The projective frame: all under one node so the toggle hides it at once.
@@ -268,14 +232,14 @@ class LabScene:
                             position=tuple(local[m]))
             for m in range(lab.scene.n_markers)
         ]
-        for f in self._frustums:
+        for f in self.frustums:
             f.remove()
         W, H = lab.image_size
-        self._frustums = []
+        self.frustums = []
         for c, (view, name) in enumerate(zip(lab.views, ("left", "right"))):
             fy = view.K[1, 1]
             wxyz, pos = _pose(view.T_world_camera)
-            self._frustums.append(s.add_camera_frustum(
+            self.frustums.append(s.add_camera_frustum(
                 f"/cameras/{name}", fov=float(2 * np.arctan2(H / 2, fy)), aspect=W / H, scale=0.18,
                 color=(40, 120, 255) if c == 0 else (255, 80, 80), wxyz=wxyz, position=pos,
                 thickness=0.004))
@@ -336,10 +300,9 @@ class LabScene:
         T_flange = lab.robot.T_world_flange(q)
         set_pose(self.plate_node, T_flange @ lab.scene.plate.T_flange_plate)
         if frame_images is not None:
-            for f, img in zip(self._frustums, frame_images):
+            for f, img in zip(self.frustums, frame_images):
                 if isinstance(img, Encoded):  # encoded in the lab's worker process: sent as they are
-                    f._format = "jpeg"
-                    f._image_data = img.data
+                    viser_compat.set_frustum_jpeg(f, img.data)
                 else:
                     f.image = img
         self._update_true_axes(q)

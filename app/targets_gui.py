@@ -94,13 +94,13 @@ class TargetsGui:
                                               "(teach by showing)")
             gui.add_markdown(HELP_HAND)
         self.scene = GhostScene(lab_gui.server, lab, lab_gui.scene, lambda: self.rois_shown,
-                                lab_gui._allowed)
+                                lab_gui.allowed)
         self._wire()
 
     # --- Callbacks: queue commands only --------------------------------------------------------
 
     def _push(self, event, kind: str, value=None) -> None:
-        if self.owner._allowed(event):
+        if self.owner.allowed(event):
             cid = None if event is None or event.client is None else int(event.client.client_id)
             self.lab.push(CommandKind.TARGET_TOOL, TargetAction(kind, value), client_id=cid)
 
@@ -121,7 +121,7 @@ class TargetsGui:
             try:
                 T = fields_to_pose([h.value for h in self.pose])
             except (TypeError, ValueError) as e:
-                self.owner._refuse(event, f"Ghost pose: refused ({e})")
+                self.owner.refuse(event, f"Ghost pose: refused ({e})")
                 return
             self._push(event, "ghost_pose", T)
 
@@ -137,7 +137,7 @@ class TargetsGui:
         def _(event) -> None:
             marks = ("A", "B", "C")
             if self.mark.value not in marks:  # a client can send anything
-                self.owner._refuse(event, f"Alignment mark: refused ({self.mark.value!r})")
+                self.owner.refuse(event, f"Alignment mark: refused ({self.mark.value!r})")
                 return
             self._push(event, "align", marks.index(self.mark.value))
 
@@ -153,7 +153,7 @@ class TargetsGui:
             try:
                 check_upload_size(name, len(f.content))
             except ValueError as e:
-                self.owner._refuse(event, str(e))
+                self.owner.refuse(event, str(e))
                 return
             self._push(event, "load", (name, f.content))
 

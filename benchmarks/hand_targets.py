@@ -33,7 +33,7 @@ import numpy as np
 os.environ.setdefault("PROJKIN_RENDERER", "flat")
 
 import app.target_tools as target_tools  # noqa: E402
-from app.headless import _run_until  # noqa: E402
+from app.headless import run_until  # noqa: E402
 from app.lab import Lab  # noqa: E402
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
 from app.target_tools import TargetAction, judge  # noqa: E402
@@ -45,9 +45,9 @@ def run(robot: str, seed: int, sigma: float) -> list[dict]:
     lab = Lab(LabSettings(robot=robot, seed=seed, sigma_px=sigma), animate=0)
     try:
         lab.push(CommandKind.RUN_TRIALS)
-        _run_until(lab, {Phase.TRIALS}, 300, "trial motions")
+        run_until(lab, {Phase.TRIALS}, 300, "trial motions")
         lab.push(CommandKind.FIT)
-        _run_until(lab, {Phase.FITTING}, 300, "fit")
+        run_until(lab, {Phase.FITTING}, 300, "fit")
         tools = lab.target_tools
         rows = []
         for k in range(3):
@@ -71,7 +71,7 @@ def run(robot: str, seed: int, sigma: float) -> list[dict]:
                    "check_s": t_reach, "check_far_s": t_far}
             if tools.verdict.reachable:
                 lab.push(CommandKind.START_SERVO)
-                _run_until(lab, {Phase.SERVOING}, 300, "servo")
+                run_until(lab, {Phase.SERVOING}, 300, "servo")
                 X = lab.scene.markers_world(lab.state.q)
                 d = 1e3 * np.linalg.norm(X - tools.ghost_markers_world(T), axis=1)
                 e_true = lab.scene.rig.project(X) - lab.state.targets

@@ -200,7 +200,7 @@ def lab_servo(quick: bool) -> list[dict]:
     from app.headless import run_lab_script  # noqa: F401  (same steps as the headless lab)
     from app.lab import Lab
     from app.lab_state import CommandKind, LabSettings, Phase
-    from app.headless import _run_until
+    from app.headless import run_until
 
     rows = []
     for seed in (0,) if quick else (0, 1, 2):
@@ -211,10 +211,10 @@ def lab_servo(quick: bool) -> list[dict]:
             try:
                 t0 = time.perf_counter()
                 lab.push(CommandKind.RUN_TRIALS)
-                _run_until(lab, {Phase.TRIALS}, 600, "trials")
+                run_until(lab, {Phase.TRIALS}, 600, "trials")
                 t_trials = time.perf_counter() - t0
                 lab.push(CommandKind.FIT)
-                _run_until(lab, {Phase.FITTING}, 600, "fit")
+                run_until(lab, {Phase.FITTING}, 600, "fit")
                 if goal is None:  # one goal per seed, for both renderers
                     goal = random_configurations(lab.scene, 1, max_offset=0.3, rng=np.random.default_rng(seed + 100),
                                                  margin=40.0)[0]
@@ -222,7 +222,7 @@ def lab_servo(quick: bool) -> list[dict]:
                 lab.tick()
                 lab.push(CommandKind.START_SERVO)
                 t0 = time.perf_counter()
-                _run_until(lab, {Phase.SERVOING}, 600, "servo")
+                run_until(lab, {Phase.SERVOING}, 600, "servo")
                 t_servo = time.perf_counter() - t0
                 rep = lab.report()
                 it = rep["servo"]["iterations"]

@@ -10,7 +10,7 @@ import sys
 import cv2
 import numpy as np
 
-from app.headless import _run_until
+from app.headless import run_until
 from app.lab import Lab
 from app.lab_state import CommandKind, LabSettings, Phase
 from app.overlays import OverlayBuilder, ViewOptions
@@ -20,9 +20,9 @@ def main(path: str, robot: str = "ur5", seed: int = 3) -> None:
     lab = Lab(LabSettings(robot=robot, seed=seed), animate=0)
     try:
         lab.push(CommandKind.RUN_TRIALS)
-        _run_until(lab, {Phase.TRIALS}, 120, "trial motions")
+        run_until(lab, {Phase.TRIALS}, 120, "trial motions")
         lab.push(CommandKind.FIT)
-        _run_until(lab, {Phase.FITTING}, 120, "fit")
+        run_until(lab, {Phase.FITTING}, 120, "fit")
         lab.tick()
         images = OverlayBuilder(lab).display_images(ViewOptions(zoom=True, scale=0.75, trails=False,
                                                                 epipolar_marker=None))

@@ -222,7 +222,7 @@ def test_stop_back_to_start_race_and_reset(server: LabServer):
 
     # Reset to the other robot: a new scene, sliders for its joints, back to idle.
     a.set_value(gui.robot, "ur5")
-    wait_for(lambda: gui._pending["robot"] == "ur5", 5, "the robot choice", srv)
+    wait_for(lambda: gui.pending["robot"] == "ur5", 5, "the robot choice", srv)
     a.click(gui.reset)
     wait_for(lambda: st.phase == Phase.IDLE and s.lab.robot.name == "ur5", 20, "reset", srv, s.lab)
     wait_for(lambda: len(gui.goal_sliders) == s.lab.n_joints, 5, "goal sliders", srv)

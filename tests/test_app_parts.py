@@ -171,7 +171,7 @@ def test_uploaded_trials_lead_on_only_when_recorded_on_this_rig():
     """Trials downloaded from a lab lead on in a lab with the same robot and seed (checked on
     the data: the rig's cameras see the markers where the file has them); another seed's lab
     says exactly why not."""
-    from app.headless import _run_until
+    from app.headless import run_until
     from app.lab import Lab
     from app.lab_state import CommandKind, LabSettings, Phase
 
@@ -179,7 +179,7 @@ def test_uploaded_trials_lead_on_only_when_recorded_on_this_rig():
     same, other = Lab(LabSettings(n_steps=3)), Lab(LabSettings(seed=1))
     try:
         src.push(CommandKind.RUN_TRIALS)
-        _run_until(src, {Phase.TRIALS}, 120, "trials")
+        run_until(src, {Phase.TRIALS}, 120, "trials")
         data = src.trials_json()
         for lab in (same, other):
             lab.push(CommandKind.LOAD_TRIALS, ("mine.json", data))

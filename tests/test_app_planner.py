@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("viser")
 pytest.importorskip("websockets.sync.client")
 
-from app.headless import _run_until  # noqa: E402
+from app.headless import run_until  # noqa: E402
 from app.lab import Lab  # noqa: E402
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
 from app.planner import PROBE_STEPS, PlannedTrialPlan  # noqa: E402
@@ -106,7 +106,7 @@ def test_predicted_std_along_the_servo_path_matches_the_true_prediction_error(un
     lab.push(CommandKind.RANDOM_TARGET)
     lab.tick()
     lab.push(CommandKind.START_SERVO)
-    _run_until(lab, {Phase.SERVOING}, 60, "servo")
+    run_until(lab, {Phase.SERVOING}, 60, "servo")
     st = lab.state
     n = st.log.iterations
     assert n > 5, st.status
@@ -140,13 +140,13 @@ def test_a_failed_plan_keeps_the_probe_trials(monkeypatch):
     lab = Lab(LabSettings(robot="ur5", seed=2, n_held_out=2), animate=0, renderer="flat")
     try:
         lab.push(CommandKind.PLAN_TRIALS)
-        _run_until(lab, {Phase.TRIALS, Phase.FITTING}, 60, "the probe and its plan")
+        run_until(lab, {Phase.TRIALS, Phase.FITTING}, 60, "the probe and its plan")
         st = lab.state
         assert st.phase == Phase.TRIALS_DONE
         assert st.status.startswith("Planning failed: joint 3: cannot move") and "are kept" in st.status
         assert st.trials.n_samples == lab.n_joints * PROBE_STEPS and len(st.held_out[0]) == 2
         lab.push(CommandKind.RUN_TRIALS)  # and the lab goes on as usual
-        _run_until(lab, {Phase.TRIALS}, 60, "trials")
+        run_until(lab, {Phase.TRIALS}, 60, "trials")
         assert st.trials.n_samples == lab.n_joints * st.settings.n_steps and "Trial motions done" in st.status
     finally:
         lab.close()

@@ -274,7 +274,7 @@ def test_realistic_images_through_the_lens_and_markers_lost_at_speed(monkeypatch
     are the lens's images of the markers and the trial images make calibrate keep a lens model.
     Servoing to a far goal at full speed, the blurred discs are lost: the lab counts them, the
     servo bridges them and learns an image-speed limit, and the status says so; it converges."""
-    from app.headless import _run_until
+    from app.headless import run_until
     from projkin.sim.render.realistic import gl_available
 
     ok, why = gl_available()
@@ -289,9 +289,9 @@ def test_realistic_images_through_the_lens_and_markers_lost_at_speed(monkeypatch
         err = np.linalg.norm(lab.capture(q).detections - lab.true_images(q, lens=True), axis=-1)
         assert np.isfinite(err).all() and np.median(err) < 0.15, err
         lab.push(CommandKind.RUN_TRIALS)
-        _run_until(lab, {Phase.TRIALS}, 300, "trials")
+        run_until(lab, {Phase.TRIALS}, 300, "trials")
         lab.push(CommandKind.FIT)
-        _run_until(lab, {Phase.FITTING}, 300, "fit")
+        run_until(lab, {Phase.FITTING}, 300, "fit")
         assert lab.state.fit.lens, lab.state.fit.warnings
         lab.push(CommandKind.TARGET_FROM_GOAL, far_goal(lab))
         lab.push(CommandKind.START_SERVO)

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from app.headless import _run_until
+from app.headless import run_until
 from app.lab import Lab
 from app.lab_state import CommandKind, LabSettings, Phase
 from app.target_tools import TargetAction, judge
@@ -21,9 +21,9 @@ from projkin.targets import epipolar_distances, parse_target, target_to_json
 def fitted_lab(seed: int = 0) -> Lab:
     lab = Lab(LabSettings(seed=seed), animate=0)
     lab.push(CommandKind.RUN_TRIALS)
-    _run_until(lab, {Phase.TRIALS}, 60, "trial motions")
+    run_until(lab, {Phase.TRIALS}, 60, "trial motions")
     lab.push(CommandKind.FIT)
-    _run_until(lab, {Phase.FITTING}, 60, "fit")
+    run_until(lab, {Phase.FITTING}, 60, "fit")
     assert lab.state.model is not None, lab.state.status
     return lab
 
@@ -60,7 +60,7 @@ def test_workpiece_alignment_reaches_its_pose(lab: Lab):
         assert np.nanmax(np.abs(lab.state.targets - projected(lab, T))) < 1e-9
         assert tools.verdict.level == "green", tools.verdict.summary()
         lab.push(CommandKind.START_SERVO)
-        _run_until(lab, {Phase.SERVOING}, 60, "servo")
+        run_until(lab, {Phase.SERVOING}, 60, "servo")
         assert lab.state.phase == Phase.CONVERGED, lab.state.status
         # Converged on the mean of the settle's measurements, not on one noisy image.
         assert "settled" in lab.state.log.reason[-1] and "settling" in lab.state.log.reason[-2]
@@ -221,12 +221,12 @@ def test_clicked_targets_snap_to_a_consistent_pair(served):
     picks[1, 3] = np.nan  # and one marker is not picked on the right
     browser.click(gui.hand.pick)
     wait_for(lambda: tools.pick_camera == 0, 5, "picking", srv, lab)
-    scale0 = gui.hand.scene._frustum_scale  # as the lab's scene made them
-    wait_for(lambda: all(float(f.scale) > 2 * s0 for f, s0 in zip(s.scene._frustums, scale0)), 5,
+    scale0 = gui.hand.scene.frustum_scale  # as the lab's scene made them
+    wait_for(lambda: all(float(f.scale) > 2 * s0 for f, s0 in zip(s.scene.frustums, scale0)), 5,
              "the frustums' images enlarged for picking", srv)
 
     def click(c: int, uv) -> None:
-        f = s.scene._frustums[c]
+        f = s.scene.frustums[c]
         view = lab.views[c]
         p = pixel_to_frustum_point(view.T_world_camera, float(f.fov), float(f.aspect), float(f.scale),
                                    uv, gui.hand.rois_shown[c], lab.image_size)
@@ -259,7 +259,7 @@ def test_clicked_targets_snap_to_a_consistent_pair(served):
     # ... towards the truth: the snap is nearer to it than the picks were.
     assert np.linalg.norm(snapped - truth, axis=-1).mean() < np.nanmean(hand)
     assert "moved" in gui.hand.pick_md.content
-    wait_for(lambda: all(abs(float(f.scale) - s0) < 1e-9 for f, s0 in zip(s.scene._frustums, scale0)),
+    wait_for(lambda: all(abs(float(f.scale) - s0) < 1e-9 for f, s0 in zip(s.scene.frustums, scale0)),
              5, "the frustums back to their size", srv)
     assert srv.loop_error is None
 

@@ -128,8 +128,8 @@ def test_a_servo_period_captures_and_steps_in_one_round_trip(lab, monkeypatch):
     local = Servo(model, uv[0], uv[1])
     lab._servo = lab.worker.controller(copy.deepcopy(local))
     ops = []
-    call = lab.worker._call
-    monkeypatch.setattr(lab.worker, "_call", lambda op, *a: ops.append(op) or call(op, *a))
+    call = lab.worker.call
+    monkeypatch.setattr(lab.worker, "call", lambda op, *a: ops.append(op) or call(op, *a))
     q = lab.robot.q_reference.copy()
     for _ in range(3):
         ops.clear()
@@ -163,7 +163,7 @@ def test_a_lab_whose_worker_process_stopped_moves_to_a_new_one():
     try:
         q = lab.robot.q_reference
         before = lab.capture(q).detections
-        proc = lab.worker._worker.proc
+        proc = lab.worker.process
         proc.kill()
         proc.join(5)
         after = lab.capture(q)  # set up again in a new process, same markers
