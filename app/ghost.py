@@ -4,7 +4,7 @@ target), coloured by the target check (green reachable, amber nearly, red not); 
 workpiece with its alignment marks (the paper's Fig 3 task); and clicks on the camera frustums'
 images, which pick target points in the images.
 
-Callbacks only queue commands (``app.target_tools.TargetAction``); the loop does the work and
+Callbacks only queue commands (``app.lab.hand_targets.TargetAction``); the loop does the work and
 :meth:`GhostScene.update` shows the result.
 """
 
@@ -15,7 +15,7 @@ import viser
 import viser.transforms as vtf
 
 from app.lab_state import CommandKind
-from app.target_tools import TargetAction
+from app.lab.hand_targets import TargetAction
 
 LEVEL_COLORS = {"green": (40, 200, 80), "amber": (255, 170, 0), "red": (230, 40, 40),
                 "checking": (160, 160, 170)}

@@ -54,7 +54,7 @@ class CommandKind(str, enum.Enum):
     BACK_TO_START = "back to start"  # the arm back to where the last servo run started
     RACE = "race"  # every servo method from the same start on the same target
     SCRUB = "scrub"  # payload: servo period to show (int), or None for the live state
-    TARGET_TOOL = "target tool"  # payload: app.target_tools.TargetAction (ghost, picks, workpiece, files)
+    TARGET_TOOL = "target tool"  # payload: app.lab.hand_targets.TargetAction (ghost, picks, workpiece, files)
 
 
 @dataclass

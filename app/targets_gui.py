@@ -7,7 +7,7 @@ points are picked on the camera frustums' images in the 3-D view (``on_click`` o
 the click's ray meets the image plane, see ``app.ghost``). The guides are drawn on the
 camera panels' images and on the frustums alike.
 
-Callbacks only queue commands; the loop does the work (``app.target_tools``).
+Callbacks only queue commands; the loop does the work (``app.lab.hand_targets``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import viser.transforms as vtf
 from app.ghost import GhostScene, pose_matrix
 from app.lab import MAX_UPLOAD_BYTES, check_upload_size
 from app.lab_state import CommandKind
-from app.target_tools import TargetAction
+from app.lab.hand_targets import TargetAction
 from projkin.camera import lenses_of
 from projkin.targets import epipolar_lines_in_right
 

@@ -4,13 +4,13 @@ aligned pose, and how long the target check takes.
 For each robot and seed the lab runs its trial motions and fit (flat images, σ px of detection
 noise); then for each of the workpiece's marks it sets the alignment target (the plate at the
 mark's pose, projected through the simulated cameras), servoes with the lab's default gain,
-tolerance (0.25 px RMS) and hand-set target settle (``app.target_tools.HAND_SETTLE``;
+tolerance (0.25 px RMS) and hand-set target settle (``app.lab.hand_targets.HAND_SETTLE``;
 ``--settle-periods N`` and ``--settle-px PX`` change it, ``--settle-periods 0`` is the servo
 without it) and measures, in the simulator, each marker's distance from where the aligned plate
 puts it (mm), the true (noise-free) RMS image error at the end against the measured one, the
 detector's bias there (its RMS error on a noise-free image of that pose), and how many periods
 the settle took. The check's wall time (``projkin.targets.check_target`` through
-``app.target_tools.judge``) is timed on the reachable marks and on the same ghost 0.5 m higher
+``app.lab.hand_targets.judge``) is timed on the reachable marks and on the same ghost 0.5 m higher
 (unreachable: the multistart IK tries all its restarts).
 
     python benchmarks/hand_targets.py [--quick] [--settle-periods N] [--settle-px PX]
@@ -32,11 +32,11 @@ import numpy as np
 
 os.environ.setdefault("PROJKIN_RENDERER", "flat")
 
-import app.target_tools as target_tools  # noqa: E402
+import app.lab.hand_targets as target_tools  # noqa: E402
 from app.headless import run_until  # noqa: E402
 from app.lab import Lab  # noqa: E402
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
-from app.target_tools import TargetAction, judge  # noqa: E402
+from app.lab.hand_targets import TargetAction, judge  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 

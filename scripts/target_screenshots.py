@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from app.lab_state import CommandKind, LabSettings  # noqa: E402
 from app.server import LabServer  # noqa: E402
-from app.target_tools import TargetAction  # noqa: E402
+from app.lab.hand_targets import TargetAction  # noqa: E402
 from test_browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 
 

@@ -369,7 +369,7 @@ def test_lab_renders_smaller_then_flat_images_under_load_with_a_notice(monkeypat
     """A fake realistic renderer whose pairs cost load × pixels on a fake clock: a crowded server
     (load up) steps the lab down to half-size images, then flat, with a notice in its status;
     a quiet one (load down) brings realistic images back."""
-    import app.lab as lab_module
+    import app.lab.engine as lab_module
     from app.lab import Lab
 
     clock = {"t": 0.0, "load": 1.0}

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import app.lab as lab_module
+import app.lab.engine as lab_module
 from app.headless import run_lab_script
 from app.lab import Lab, blur_lag, camera_period, camera_summary, first_motion, periods_to
 from app.lab_state import CommandKind, LabSettings, Phase, ServoLog

@@ -14,7 +14,7 @@ import pytest
 from app.headless import run_until
 from app.lab import Lab
 from app.lab_state import CommandKind, LabSettings, Phase
-from app.target_tools import TargetAction, judge
+from app.lab.hand_targets import TargetAction, judge
 from projkin.targets import epipolar_distances, parse_target, target_to_json
 
 

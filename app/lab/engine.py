@@ -46,7 +46,7 @@ from app.render import (
     render_exposure_view,
     render_view,
 )
-from app.target_tools import TargetTools
+from app.lab.hand_targets import TargetTools
 from projkin import io as pio
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
 from projkin.calibration import calibrate

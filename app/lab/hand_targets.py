@@ -345,7 +345,7 @@ class TargetTools:
         self._set_ghost(T, f"workpiece mark {self.workpiece.marks[int(k)]}")
 
     def _load(self, value) -> None:
-        from app.lab import check_upload_size
+        from app.lab.engine import check_upload_size
 
         name, content = value
         self._ready(f"loading {name}")
