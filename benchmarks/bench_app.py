@@ -108,7 +108,7 @@ def share_fit(src, dst) -> None:
     had run them: a class does not need 30 real fits to be benchmarked servoing."""
     st, so = dst.state, src.state
     st.plan, st.trials, st.held_out = so.plan, so.trials, so.held_out
-    dst._accept_model(so.model, so.fit.seconds)
+    dst.fitter.accept_model(so.model, so.fit.seconds)
 
 
 # --- Browsers in a child process ----------------------------------------------------------------
@@ -263,7 +263,7 @@ def bench_class(n_clients: int, n_servo: int, seconds: float, n_fits: int, rende
         for s in servo[1:]:
             with s.lab.state.lock:
                 share_fit(src, s.lab)
-                s.lab._changed()
+                s.lab.changed()
         for s in servo:
             # A slow constant gain keeps every lab servoing for the whole window.
             st = s.lab.state

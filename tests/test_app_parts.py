@@ -369,7 +369,7 @@ def test_lab_renders_smaller_then_flat_images_under_load_with_a_notice(monkeypat
     """A fake realistic renderer whose pairs cost load × pixels on a fake clock: a crowded server
     (load up) steps the lab down to half-size images, then flat, with a notice in its status;
     a quiet one (load down) brings realistic images back."""
-    import app.lab.engine as lab_module
+    import app.lab.camera as camera_module
     from app.lab import Lab
 
     clock = {"t": 0.0, "load": 1.0}
@@ -391,14 +391,14 @@ def test_lab_renders_smaller_then_flat_images_under_load_with_a_notice(monkeypat
         def close(self):
             pass
 
-    flat = lab_module.render_view
+    flat = camera_module.render_view
 
     def timed_flat(*args, **kwargs):
         clock["t"] += clock["load"] * 2e-3
         return flat(*args, **kwargs)
 
-    monkeypatch.setattr(lab_module, "time", Clock)
-    monkeypatch.setattr(lab_module, "render_view", timed_flat)
+    monkeypatch.setattr(camera_module, "time", Clock)
+    monkeypatch.setattr(camera_module, "render_view", timed_flat)
     lab = Lab(LabSettings(robot="rx90", seed=1))
     try:
         lab.renderer = SlowRealistic()
@@ -438,22 +438,22 @@ def test_a_paced_servo_has_no_work_between_its_periods():
         st = lab.state
         assert not LabServer._has_work(session, 0.0)  # idle
         st.phase = Phase.SERVOING
-        lab._next_servo_t = 5.0
+        lab.servo.next_t = 5.0
         assert not lab.servo_due(4.95) and not LabServer._has_work(session, 4.95)
         assert lab.servo_due(5.0) and LabServer._has_work(session, 5.0)
         st.settings = replace(st.settings, playback="as fast as possible")
         assert lab.servo_due(4.95)  # unpaced: always due
         st.settings = replace(st.settings, playback="1× (real time)")
         steps = []
-        lab._servo_step = lambda: steps.append(1)
-        lab._paced_servo(5.35)  # 3.5 periods late at 1×: one period per tick, caught up
-        assert len(steps) == 1 and lab._next_servo_t == pytest.approx(5.1)
+        lab.servo.step = lambda: steps.append(1)
+        lab.servo.paced(5.35)  # 3.5 periods late at 1×: one period per tick, caught up
+        assert len(steps) == 1 and lab.servo.next_t == pytest.approx(5.1)
         assert lab.next_servo_time() == pytest.approx(5.1) and lab.servo_due(5.35)
-        lab._paced_servo(5.35 + MAX_LAG_S + 0.01)  # further behind than MAX_LAG_S: on from now
-        assert len(steps) == 2 and lab._next_servo_t == pytest.approx(5.35 + MAX_LAG_S + 0.11)
+        lab.servo.paced(5.35 + MAX_LAG_S + 0.01)  # further behind than MAX_LAG_S: on from now
+        assert len(steps) == 2 and lab.servo.next_t == pytest.approx(5.35 + MAX_LAG_S + 0.11)
         st.settings = replace(st.settings, playback="10×")
-        t = lab._next_servo_t
-        lab._paced_servo(t + 0.085)  # 10× = 100 periods/s: the periods due in one frame
+        t = lab.servo.next_t
+        lab.servo.paced(t + 0.085)  # 10× = 100 periods/s: the periods due in one frame
         assert 8 <= len(steps) - 2 <= 10
     finally:
         lab.close()

@@ -131,12 +131,12 @@ def test_predicted_std_along_the_servo_path_matches_the_true_prediction_error(un
 
 
 def test_a_failed_plan_keeps_the_probe_trials(monkeypatch):
-    import app.lab.engine
+    import app.lab.trials
 
     def fail(*args, **kwargs):
         raise ValueError("joint 3: cannot move at all without a marker leaving an image")
 
-    monkeypatch.setattr(app.lab.engine, "fit_and_plan", fail)
+    monkeypatch.setattr(app.lab.trials, "fit_and_plan", fail)
     lab = Lab(LabSettings(robot="ur5", seed=2, n_held_out=2), animate=0, renderer="flat")
     try:
         lab.push(CommandKind.PLAN_TRIALS)

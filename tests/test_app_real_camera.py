@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import app.lab.engine as lab_module
+import app.lab.servo as servo_module
 from app.headless import run_lab_script
 from app.lab import Lab, blur_lag, camera_period, camera_summary, first_motion, periods_to
 from app.lab_state import CommandKind, LabSettings, Phase, ServoLog
@@ -110,7 +110,7 @@ def test_a_servo_through_the_real_camera_converges_late_and_blurred(monkeypatch)
     their mid-exposure images. The servo is told both times; the status and the readout say
     what the camera did; the lesson's answer quotes these measurements."""
     calls: list = []
-    monkeypatch.setattr(lab_module, "Servo", timed_servo(calls))
+    monkeypatch.setattr(servo_module, "Servo", timed_servo(calls))
     s = LabSettings(robot="rx90", seed=1, real_camera=True, gain="planned")
     lab = Lab(s)
     lessons = LessonLog()
@@ -192,7 +192,7 @@ def test_without_the_real_camera_the_lab_is_as_before(monkeypatch):
     measured at 13d98a6 and with this lab's code at the same projkin; a change of projkin's
     servo moves them)."""
     calls: list = []
-    monkeypatch.setattr(lab_module, "Servo", timed_servo(calls))
+    monkeypatch.setattr(servo_module, "Servo", timed_servo(calls))
     lab = Lab(LabSettings(robot="rx90", seed=1))
     try:
         run_lab_script(lab)
@@ -243,7 +243,7 @@ def test_the_worker_processes_draw_the_blurred_images_and_step_with_the_times():
         end = here.true_images(qs[-1], lens=True)
         assert np.median(np.linalg.norm(a.detections - end, axis=-1)) > 1.0  # blurred: behind the end
         run_lab_script(there)
-        assert isinstance(there._servo, RemoteController)
+        assert isinstance(there.servo.controller, RemoteController)
         log = there.state.log
         assert log.converged and log.error_px[-1] < 0.5, there.state.status
         assert first_motion(log) == (1, 3)

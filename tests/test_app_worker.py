@@ -126,7 +126,7 @@ def test_a_servo_period_captures_and_steps_in_one_round_trip(lab, monkeypatch):
     goal = lab.robot.q_reference + 0.1
     uv = lab.scene.rig.project(lab.scene.markers_world(goal))
     local = Servo(model, uv[0], uv[1])
-    lab._servo = lab.worker.controller(copy.deepcopy(local))
+    lab.servo.controller = lab.worker.controller(copy.deepcopy(local))
     ops = []
     call = lab.worker.call
     monkeypatch.setattr(lab.worker, "call", lambda op, *a: ops.append(op) or call(op, *a))
@@ -134,14 +134,14 @@ def test_a_servo_period_captures_and_steps_in_one_round_trip(lab, monkeypatch):
     for _ in range(3):
         ops.clear()
         frame = lab.capture(q, step=True)
-        cmd = lab._captured_cmd
+        cmd = lab.pipeline.captured_cmd
         assert ops[-1:] == ["capture_step"] and "capture" not in ops and "step" not in ops
         a = local.step(q, frame.detections[0], frame.detections[1])
         assert np.allclose(a.qdot, cmd.qdot, atol=1e-12) and a.error_px == pytest.approx(cmd.error_px)
         q = q + 0.1 * np.asarray(a.qdot)
     assert np.abs(a.qdot).max() > 0.001
     lab.capture(q)
-    assert lab._captured_cmd is None  # a plain capture steps nothing
+    assert lab.pipeline.captured_cmd is None  # a plain capture steps nothing
 
 
 def test_a_controllers_error_in_the_worker_is_raised_in_the_lab_as_it_is(lab):

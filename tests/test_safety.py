@@ -358,13 +358,13 @@ def test_lab_upload_reads_as_the_cli(tmp_path):
     bom.write_bytes(b"\xef\xbb\xbf" + content)
     assert pio.load_trials(bom).n_samples == pio.trials_from_bytes(b"\xef\xbb\xbf" + content, "bom.json").n_samples
     lab = Lab()
-    lab._load_trials("bom.json", b"\xef\xbb\xbf" + content)
+    lab.transfer.load_trials("bom.json", b"\xef\xbb\xbf" + content)
     assert lab.state.trials.n_samples == pio.load_trials(RECORDED).n_samples
     garbage = bytes(range(256)) * 4
     (tmp_path / "g.bin").write_bytes(garbage)
     r = run("calibrate", tmp_path / "g.bin", "-o", tmp_path / "m.json")
     with pytest.raises(ValueError) as e:
-        lab._load_trials("g.bin", garbage)
+        lab.transfer.load_trials("g.bin", garbage)
     assert str(e.value).startswith("g.bin: not a JSON trials file")
     assert r.stderr == f"error: {tmp_path / 'g.bin'}: {str(e.value)[len('g.bin: '):]}\n"
 

@@ -9,21 +9,28 @@ green (reachable), amber (seen by both cameras and nearly reached: within a few 
 outside the joint limits), red (not reachable, or a marker outside an image).
 
 No viser here: ``app.ghost`` draws the ghost and the workpiece, ``app.targets_gui`` holds the
-widgets; both only queue :class:`TargetAction` commands, which the loop carries out here.
+widgets; both only queue :class:`TargetAction` commands, which the loop carries out here once
+their preconditions hold (``app.lab.preconditions``: a model of this rig, nothing running, for
+every action that sets the target; the panel's widgets are disabled by the same rules).
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app.lab_state import Phase, ServoLog
+import app.lab.preconditions as preconditions
+from app.lab.transfer import check_upload_size
+from app.lab_state import CommandKind, Phase, ServoLog
 from projkin import io as pio
 from projkin.servo import ServoConfig
 from projkin.targets import TargetCheck, check_target, parse_target, snap_target, target_to_json
+
+if TYPE_CHECKING:
+    from app.lab.engine import Lab
 
 #: An unreachable target is still "amber" (nearly) when its best IK error is below this many
 #: times the check's acceptance (a few pixels): a small nudge of the ghost reaches it.
@@ -135,7 +142,7 @@ def judge(model, targets: np.ndarray, *, outside: np.ndarray | None = None, q_st
 class TargetTools:
     """The hand-target state of one lab and the actions on it (run by the loop)."""
 
-    def __init__(self, lab) -> None:
+    def __init__(self, lab: Lab) -> None:
         self.lab = lab
         self.source = ""  # what set the current target, in words ("" = Random target / goal)
         self.verdict: Verdict | None = None
@@ -168,17 +175,26 @@ class TargetTools:
         """The servo settings for the current target: the longer settle for a hand-set one."""
         return replace(cfg, **HAND_SETTLE) if self.source else cfg
 
-    def refusal(self) -> str:
-        """Why Start servo must not go to the current target ("" when it may)."""
+    def refusal(self, wait: bool = False) -> str:
+        """Why the servo must not go to the current target ("" when it may: none set by hand, or
+        found reachable). ``wait``: for the check of the current target first, up to 10 s (the
+        command handler's; Start servo needs the verdict, the GUI says it is being checked)."""
         if not self.source:
             return ""
-        self.finish(timeout=10.0)
+        if wait:
+            self.finish(timeout=10.0)
         v = self.verdict
         if v is None or v.level == "checking":
-            return f"the target ({self.source}) is still being checked: press Start servo again"
+            return f"the target ({self.source}) is still being checked: wait for its verdict"
         if v.reachable:
             return ""
         return f"the target ({self.source}) is {v.summary()}"
+
+    def refuse_quietly(self, why: str) -> None:
+        """A gizmo drag refused (a drag sends many poses): say why, and put the gizmo back."""
+        self.refused = why
+        self.pose_version += 1
+        self.lab.changed()
 
     def ghost_markers_world(self, T_world_plate: np.ndarray | None = None) -> np.ndarray:
         """(M, 3) where the markers are when the plate stands at ``T_world_plate`` (default the
@@ -194,29 +210,19 @@ class TargetTools:
     # --- Actions -------------------------------------------------------------------------------
 
     def handle(self, action: TargetAction) -> None:
+        """Carry out an action, its preconditions checked (``Lab.handle``)."""
         if not isinstance(action, TargetAction) or action.kind not in ACTIONS:
             raise ValueError(f"target tool: unknown action {action!r}")
         getattr(self, "_" + action.kind)(action.value)
-        self.lab.state.version += 1
-
-    def _ready(self, what: str) -> None:
-        lab, st = self.lab, self.lab.state
-        if st.model is None:
-            raise ValueError(f"{what} needs a model: press Fit model first")
-        if not lab.on_this_rig:
-            raise ValueError(lab.upload_mismatch)
-        if st.phase == Phase.SERVOING:
-            raise ValueError(f"stop the servo before changing the target ({what})")
+        self.lab.changed()
 
     def _ghost_show(self, show) -> None:
         show = bool(show)
         if show and self.T_ghost is None:
-            self._ready("the ghost plate")
             self._ghost_to_plate(None)
         self.ghost_visible = show
 
     def _ghost_to_plate(self, _value) -> None:
-        self._ready("the ghost plate")
         self.pose_version += 1
         self._set_ghost(self.plate_pose(self.lab.state.q), "the ghost plate")
 
@@ -231,13 +237,6 @@ class TargetTools:
         R = T[:3, :3]
         if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise ValueError("ghost plate: the pose's rotation is not a rotation")
-        try:
-            self._ready("the ghost plate")
-        except ValueError as e:
-            # A drag sends many poses: refuse them quietly, and put the gizmo back.
-            self.refused = str(e)
-            self.pose_version += 1
-            return
         self._set_ghost(T, "the ghost plate")
 
     def _set_ghost(self, T: np.ndarray, source: str) -> None:
@@ -267,7 +266,6 @@ class TargetTools:
         self.poll()
 
     def _pick_start(self, _value) -> None:
-        self._ready("picking target points")
         self.picks[:] = np.nan
         self.pick_camera, self.pick_next = 0, 0
         self.moved_px = None
@@ -310,12 +308,9 @@ class TargetTools:
         self._snap(None)
 
     def _snap(self, _value) -> None:
-        self._ready("snapping the picked points")
         lab = self.lab
+        preconditions.require(lab, (CommandKind.TARGET_TOOL, "snap"))  # also after the last pick
         both = np.isfinite(self.picks).all(-1).all(0)
-        if both.sum() < pio.MIN_MARKERS:
-            raise ValueError(f"snap: pick at least {pio.MIN_MARKERS} markers in both images "
-                             f"(now {int(both.sum())})")
         picks = np.where(both[None, :, None], self.picks, np.nan)
         snapped = snap_target(lab.state.model, picks[0], picks[1], q_start=lab.state.q,
                               q_lower=lab.robot.q_lower, q_upper=lab.robot.q_upper)
@@ -335,7 +330,6 @@ class TargetTools:
         self.workpiece_visible = show
 
     def _align(self, k) -> None:
-        self._ready("aligning with the workpiece")
         if self.workpiece is None:
             self._workpiece_show(True)
         self.workpiece_visible = True
@@ -345,17 +339,13 @@ class TargetTools:
         self._set_ghost(T, f"workpiece mark {self.workpiece.marks[int(k)]}")
 
     def _load(self, value) -> None:
-        from app.lab.engine import check_upload_size
-
         name, content = value
-        self._ready(f"loading {name}")
         check_upload_size(name, len(content))
         obj = pio.parse_json_bytes(content, name, "target")
         left, right = parse_target(obj, name, self.lab.scene.n_markers)
         self._set_targets(np.stack([left, right]), name)
 
     def _record(self, _value) -> None:
-        self._ready("recording a target")
         det = self.lab.state.frame.detections
         both = np.isfinite(det).all(-1).all(0)
         if both.sum() < pio.MIN_MARKERS:
@@ -418,7 +408,7 @@ class TargetTools:
                 st.status = f"Target from {self.source}: {verdict.summary()}. Press Start servo"
             else:
                 st.status = f"Target from {self.source}: {verdict.summary()}"
-        st.version += 1
+        self.lab.changed()
 
 
 def make_workpiece(lab, rng: np.random.Generator, n_marks: int = 3, max_tries: int = 400) -> Workpiece:

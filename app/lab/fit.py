@@ -1,0 +1,202 @@
+"""The fit of the projective model (``projkin.calibration.calibrate``, in the shared worker pool:
+the loop keeps running), judged on the held-out views and aligned to the world only to draw it;
+and the metric upgrade (self-calibration, docs/method.md §6) with its standard deviations."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from app.align import align_projective_to_world
+from app.lab_state import FitSummary, Phase
+from app.render import fundamental_from_cameras
+from projkin.calibration import calibrate
+from projkin.kinematics import markers_at, predict_images
+from projkin.metric import align_similarity, report_markdown, self_calibrate
+from projkin.sim.trials import ground_truth
+from projkin.uncertainty import safe_metric_std
+
+if TYPE_CHECKING:
+    from app.lab.engine import Lab
+
+
+def metric_with_std(model, trials):
+    """Self-calibration and its standard deviations from the fit's covariance (in the pool)."""
+    return self_calibrate(model, trials), safe_metric_std(model)
+
+
+class FitRun:
+    """The fit (phase ``FITTING``) and the metric upgrade of one lab."""
+
+    def __init__(self, lab: Lab) -> None:
+        self.lab = lab
+        self._future: concurrent.futures.Future | None = None
+        self._metric_future: concurrent.futures.Future | None = None
+        self._progress: tuple[str, float] = ("", 0.0)
+        self._started = 0.0
+
+    def start(self) -> None:
+        lab = self.lab
+        st = lab.state
+        st.phase = Phase.FITTING
+        st.progress = 0.0
+        st.status = "Fitting the projective model…"
+        self._progress = ("start", 0.0)
+        self._started = time.perf_counter()
+        trials = st.trials
+
+        def progress(stage: str, fraction: float) -> None:
+            # Called from the worker thread: a tuple assignment is atomic, the loop reads it.
+            self._progress = (str(stage), float(fraction))
+
+        self._future = lab.pool.submit(calibrate, trials, progress=progress)
+        lab.changed()
+
+    def cancel(self) -> None:
+        """Drop a running fit (and the planning's): it finishes in the background, its result
+        dropped."""
+        self.lab.motions.cancel()
+        if self._future is not None:
+            self._future.cancel()  # a running fit finishes in the background; its result is dropped
+            self._future = None
+
+    def poll(self) -> None:
+        """The loop's step in phase ``FITTING``: progress, or the fitted model."""
+        lab = self.lab
+        st = lab.state
+        if lab.motions.fitting:
+            lab.motions.poll_planning()
+            return
+        fut = self._future
+        if fut is None:
+            st.phase = Phase.TRIALS_DONE
+            return
+        stage, frac = self._progress
+        ahead = lab.pool.ahead(fut)
+        if ahead is not None:
+            status = f"Fit queued, {ahead} fit{'s' if ahead != 1 else ''} ahead (one shared worker pool)"
+            if status != st.status:
+                st.status = status
+                self._started = time.perf_counter()  # the fit's own time starts when it runs
+                lab.changed()
+            return
+        if not fut.done():
+            new = 100.0 * min(max(frac, 0.0), 1.0)
+            if new != st.progress or stage not in st.status:
+                st.progress = new
+                st.status = f"Fitting the projective model: {stage} ({new:.0f}%)"
+                lab.changed()
+            return
+        self._future = None
+        try:
+            model = fut.result()
+        except Exception as e:
+            st.phase = Phase.TRIALS_DONE
+            st.status = f"Fit failed: {e}"
+            lab.changed()
+            return
+        self.accept_model(model, time.perf_counter() - self._started)
+
+    def accept_model(self, model, seconds: float) -> None:
+        """Take ``model`` as the lab's (fitted in ``seconds``): its summary, alignment, status."""
+        lab = self.lab
+        st = lab.state
+        st.model = model
+        held = self.held_out_errors()
+        st.T_world_proj = self.alignment() if lab.on_this_rig else None
+        st.fit = FitSummary(
+            residual_rms_px=float(model.residual_rms_px),
+            held_out_median_px=float(np.median(held)) if held.size else float("nan"),
+            per_joint=[(r.joint, r.n_positions, r.rms_fixed_px, r.rms_free_px) for r in model.joints],
+            n_outliers=int(model.n_outliers),
+            warnings=list(model.warnings),
+            seconds=seconds,
+            aligned=st.T_world_proj is not None,
+            lens=getattr(model, "distortion", None) is not None,
+        )
+        st.F = fundamental_from_cameras(model.P_left, model.P_right)
+        st.progress = 100.0
+        st.frame = lab.capture(st.q)
+        held_txt = "n/a" if not held.size else f"{st.fit.held_out_median_px:.2f} px"
+        st.status = (f"Model fitted in {seconds:.1f} s: residual {st.fit.residual_rms_px:.3f} px RMS, "
+                     f"held-out median {held_txt}. "
+                     + ("Press Random target" if lab.on_this_rig else
+                        f"Download the model (Model ▸ Download): it cannot servo this arm, {lab.transfer.mismatch}"))
+        st.phase = Phase.FITTED  # last: other threads polling the phase see a complete state
+        lab.changed()
+
+    def held_out_errors(self) -> np.ndarray:
+        """Pixel distances between model predictions and detections on the held-out views."""
+        st = self.lab.state
+        if st.held_out is None or len(st.held_out[0]) == 0 or st.model is None:
+            return np.zeros(0)
+        q, det = st.held_out
+        left, right = predict_images(st.model, q)
+        err = np.linalg.norm(np.stack([left, right], axis=1) - det, axis=-1)
+        return err[np.isfinite(err)]
+
+    def alignment(self) -> np.ndarray | None:
+        """4×4 from the projective frame to the world, fitted on the trial configurations.
+
+        Only for drawing: the model's marker points H(q) M₀ against the simulator's true marker
+        positions. A real rig has no such ground truth; the method never uses it.
+        """
+        lab = self.lab
+        st = lab.state
+        q = st.trials.q
+        X_proj = markers_at(st.model.operators, st.model.markers, q).reshape(-1, 4)
+        X_world = np.stack([lab.scene.markers_world(qk) for qk in q]).reshape(-1, 3)
+        try:
+            return align_projective_to_world(X_proj, X_world)
+        except ValueError:
+            return None
+
+    # --- Metric upgrade ----------------------------------------------------------------------
+
+    @property
+    def metric_running(self) -> bool:
+        """A metric upgrade runs (or its result waits for the loop)."""
+        return self._metric_future is not None
+
+    def start_metric(self) -> None:
+        """Self-calibration (docs/method.md §6) in the worker pool: the loop keeps running."""
+        lab = self.lab
+        model, trials = lab.state.model, lab.state.trials
+        lab.state.metric_md = "*Metric upgrade running…*"
+        self._metric_future = lab.pool.submit(metric_with_std, model, trials)
+        lab.changed()
+
+    def poll_metric(self) -> None:
+        """Take a finished metric upgrade (every tick, whatever the phase)."""
+        if self._metric_future is not None and self._metric_future.done():
+            self.finish_metric()
+
+    def finish_metric(self) -> None:
+        lab = self.lab
+        st = lab.state
+        fut, self._metric_future = self._metric_future, None
+        try:
+            result, std = fut.result()
+        except Exception as e:
+            st.metric_md = f"Metric upgrade failed: {e}"
+        else:
+            truth = ground_truth(lab.scene) if lab.on_this_rig else None
+            st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source, std=std)
+            st.metric = result
+            if lab.on_this_rig:
+                # Only to draw the recovered robot over the real one: markers at q = 0 and the two
+                # camera centres fix the similarity the metric frame is defined up to.
+                n = lab.robot.n_joints
+                src = np.r_[result.markers_at(np.zeros(n)), result.T_world_left[None, :3, 3],
+                            result.T_world_right[None, :3, 3]]
+                dst = np.r_[lab.scene.markers_world(np.zeros(n)), lab.scene.rig.centers]
+                st.T_world_metric = align_similarity(src, dst)
+        lab.changed()
+
+    def close(self) -> None:
+        self.cancel()
+        if self._metric_future is not None:
+            self._metric_future.cancel()

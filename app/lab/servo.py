@@ -1,0 +1,367 @@
+"""Targets and the servo: a random or goal target (teach by showing), the chosen servo method run
+period by period on the plant (paced at the plant's rate times the playback speed in the
+browser lab), the race of every method from one start, back to the start, and the timeline's
+replay of a finished run."""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from app.lab.plant import Plant
+from app.lab.race import converged, race_summary
+from app.lab.readout import camera_period
+from app.lab_state import PLAYBACK, SERVO_METHODS, LabSettings, Phase, ServoLog
+from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
+from projkin.servo import Servo, ServoConfig
+
+if TYPE_CHECKING:
+    from app.lab.engine import Lab
+
+# How `Lab.refusal`'s reasons are counted when no random goal is found.
+REFUSAL_KINDS = (("joint limits", "outside the joint limits"), ("behind a camera", "behind a camera"),
+                 ("target_left", "a marker outside the left image"),
+                 ("target_right", "a marker outside the right image"),
+                 ("apart", "markers too close together"), ("less than", "too near the current view"))
+#: Servo periods one tick may run at most (fast playback on a slow loop), to keep it responsive.
+MAX_SERVO_STEPS_PER_TICK = 10
+#: Wall-clock time whose servo periods one display frame shows at most (s): at 1× one period.
+MAX_FRAME_S = 0.1
+#: How far (s) a paced servo may fall behind its clock and still catch up, one period per tick.
+MAX_LAG_S = 0.5
+
+
+def playback_factor(playback: str) -> float | None:
+    """Simulated seconds per wall-clock second for a :data:`PLAYBACK` option; None = no pacing."""
+    if playback not in PLAYBACK:
+        raise ValueError(f"playback: {playback!r} is not one of {', '.join(PLAYBACK)}")
+    if playback == "as fast as possible":
+        return None
+    return float(playback.split("×")[0])
+
+
+def takes_times(controller) -> bool:
+    """Whether ``controller.step`` takes the reading's and the images' times (``t``, ``t_image``:
+    `projkin.servo.Servo`; the baselines' step takes only (q, left, right))."""
+    try:
+        params = inspect.signature(controller.step).parameters
+    except (TypeError, ValueError):
+        return False
+    return "t" in params and "t_image" in params
+
+
+def servo_config(s: LabSettings, q_lower: np.ndarray, q_upper: np.ndarray) -> ServoConfig:
+    """ServoConfig from the lab's settings and the arm's joint limits."""
+    return ServoConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=min(2.5, s.lam_0), dt=s.dt,
+                       q_lower=q_lower, q_upper=q_upper)
+
+
+class ServoRun:
+    """Targets, the servo run and the race of one lab (phase ``SERVOING``).
+
+    Attributes:
+        controller: the running servo method (``step(q, left, right) -> ServoCommand``; a
+            ``RemoteController`` when it steps in the lab's worker process), None before a run.
+        takes_times: the controller's step takes ``t`` and ``t_image`` (projkin's Servo with
+            the real camera).
+        next_t: when the next period of a paced servo is due (``time.perf_counter()``; 0: at once).
+        race_queue: the race's methods still to run, the running one first ([] outside a race).
+        plant: the arm's joint controller (:class:`app.lab.plant.Plant`).
+    """
+
+    def __init__(self, lab: Lab) -> None:
+        self.lab = lab
+        self.next_t = 0.0
+        self.race_queue: list[str] = []
+        self.plant = Plant(lab)
+        self.controller = None
+        self.takes_times = False
+
+    def reset(self) -> None:
+        """No controller, the plant at rest (a new world)."""
+        self.controller = None
+        self.takes_times = False  # the servo's step takes t, t_image (projkin's Servo)
+        self.plant.reset()
+
+    # --- Targets -------------------------------------------------------------------------------
+
+    def target_region(self, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (n,): ``fraction`` of every trial motion's interval about the reference
+        (the region the model was fitted on), or ±fraction/2 rad about it before any plan."""
+        st, r = self.lab.state, self.lab.robot
+        if st.plan is not None:
+            return (st.plan.reference_q + fraction * st.plan.intervals[:, 0],
+                    st.plan.reference_q + fraction * st.plan.intervals[:, 1])
+        return r.q_reference - fraction / 2, r.q_reference + fraction / 2
+
+    def random_goal(self, max_tries: int = 500) -> np.ndarray:
+        """A reachable goal: inside the region the trial motions covered, all markers visible,
+        and far enough (in the images) from where the markers are now to be worth servoing."""
+        lab = self.lab
+        st = lab.state
+        lo, hi = self.target_region(0.6)
+        now = lab.scene.rig.project(lab.scene.markers_world(st.q))
+        refused: dict[str, int] = {}
+        for _ in range(max_tries):
+            q = lab.rng.uniform(lo, hi)
+            why = lab.refusal(q)
+            if why is None:
+                uv = lab.scene.rig.project(lab.scene.markers_world(q))
+                if np.nanmean(np.linalg.norm(uv - now, axis=-1)) >= 25.0:
+                    return q
+                why = "the markers would move less than 25 px"
+            kind = next((label for key, label in REFUSAL_KINDS if key in why), why)
+            refused[kind] = refused.get(kind, 0) + 1
+        common = ", ".join(f"{n}× {k}" for k, n in sorted(refused.items(), key=lambda kv: -kv[1])[:3])
+        raise ValueError(f"found no reachable goal with all markers visible in {max_tries} tries ({common}); try Reset")
+
+    def set_target(self, goal_q: np.ndarray) -> None:
+        """Image targets = the markers detected in views of the arm at ``goal_q`` (teach by
+        showing: the arm visits the goal once, the cameras record where the markers are)."""
+        lab = self.lab
+        st = lab.state
+        goal_q = lab.robot.check_q(goal_q)
+        if not lab.robot.within_limits(goal_q):
+            raise ValueError("goal configuration is outside the joint limits")
+        # The servo's own check, with the margin its steps keep: a target it would refuse, or
+        # could not keep in view, is refused here, saying why.
+        why = lab.refusal(goal_q, margin=ServoConfig().image_margin_px)
+        if why is not None:
+            raise ValueError(f"target refused: {why}")
+        frame = lab.capture(goal_q)
+        if not np.isfinite(frame.detections).all():
+            lost = int((~np.isfinite(frame.detections).all(-1)).sum())
+            raise ValueError(f"{lost} target markers are not visible at that goal configuration")
+        st.goal_q = goal_q.copy()
+        st.targets = frame.detections.copy()
+        lab.target_tools.forget()
+        st.log = ServoLog()
+        st.race = {}
+        st.view_index = None
+        st.phase = Phase.FITTED
+        err = np.linalg.norm(st.frame.detections - st.targets, axis=-1)
+        st.status = f"Target set: image error {np.nanmean(err):.1f} px. Press Start servo"
+        lab.changed()
+
+    # --- The run -------------------------------------------------------------------------------
+
+    def start(self, method: str | None = None) -> None:
+        """Start servoing to the target with ``method`` (default: the settings' method, which
+        ends any race)."""
+        lab = self.lab
+        st = lab.state
+        s = st.settings if method is None else replace(st.settings, method=method)
+        if method is None:
+            self.race_queue = []  # a single run ends any race
+        self.controller = self.make_controller(s, st.targets[0], st.targets[1])
+        self.takes_times = lab.camera is not None and takes_times(self.controller)
+        if lab.worker is not None:  # it steps in the lab's worker process (app.lab_worker)
+            self.controller = lab.worker.controller(self.controller)
+        if st.start_q is None or method is None or method == SERVO_METHODS[0]:
+            st.start_q = st.q.copy()
+        self.plant.reset()  # the arm at rest where the run starts, no command in flight
+        st.log = ServoLog(method=s.method, real_camera=lab.camera is not None)
+        st.view_index = None
+        st.phase = Phase.SERVOING
+        st.status = f"Servoing ({s.method})…"
+        self.next_t = 0.0  # the first period at once
+        lab.changed()
+
+    def stop(self) -> None:
+        """Stop servo (the command; a race ends too)."""
+        st = self.lab.state
+        self.race_queue = []  # Stop ends a race too
+        st.phase = Phase.FITTED
+        st.status = f"Servo stopped by the user after {st.log.iterations} iterations"
+        self.lab.changed()
+
+    def paced(self, now: float) -> None:
+        """Servo periods due by ``now``: one per ``dt / speed`` of wall-clock time when paced."""
+        lab = self.lab
+        factor = playback_factor(lab.state.settings.playback) if lab.paced else None
+        if factor is None:
+            self.step()
+            return
+        period = lab.state.settings.dt / factor
+        # Every period a display frame can show, at most MAX_FRAME_S of them: a loop that falls
+        # behind (a crowded server) slows the servo down rather than run periods nobody sees.
+        max_steps = int(np.clip(round(MAX_FRAME_S / period), 1, MAX_SERVO_STEPS_PER_TICK))
+        # A late period is caught up (the next one is due at once: one more update, so every
+        # period is still shown) while the loop is at most MAX_LAG_S behind; beyond that the
+        # servo restarts its clock rather than run a long catch-up.
+        if self.next_t == 0.0 or now - self.next_t > max(MAX_LAG_S, max_steps * period):
+            self.next_t = now  # first period, or the loop fell far behind
+        steps = 0
+        while (lab.state.phase == Phase.SERVOING and now >= self.next_t
+               and steps < max_steps):
+            self.step()
+            self.next_t += period
+            steps += 1
+
+    def due(self, now: float) -> bool:
+        """A servo period is due by ``now`` (always, unpaced): between periods of a paced servo
+        the loop has nothing to do for this lab."""
+        lab = self.lab
+        if lab.state.phase != Phase.SERVOING:
+            return False
+        if not lab.paced or playback_factor(lab.state.settings.playback) is None:
+            return True
+        return self.next_t == 0.0 or now >= self.next_t
+
+    def next_time(self) -> float | None:
+        """When the next period of a paced servo is due (``time.perf_counter()``), else None: the
+        loop sleeps until then rather than a whole loop period (a late period is a slower plant)."""
+        lab = self.lab
+        if lab.state.phase != Phase.SERVOING or not lab.paced:
+            return None
+        if playback_factor(lab.state.settings.playback) is None:
+            return 0.0  # as fast as possible: always due
+        return self.next_t
+
+    def ended(self) -> None:
+        """After a run stopped (converged, gave up, safe stop): the race's next method, if any."""
+        lab = self.lab
+        st = lab.state
+        if not self.race_queue:
+            return
+        st.race[st.log.method] = st.log
+        if len(self.race_queue) == 1:
+            self.race_queue = []
+            st.status = race_summary(st.race) + " Race done"
+            st.phase = Phase.CONVERGED if all(converged(l) for l in st.race.values()) else Phase.FITTED
+            lab.changed()
+            return
+        self.race_queue.pop(0)
+        st.q = st.start_q.copy()
+        st.frame = lab.capture(st.q)
+        self.start(self.race_queue[0])
+        n_done = len(st.race)
+        st.status = (f"Race: method {n_done + 1} of {n_done + len(self.race_queue)} "
+                     f"({self.race_queue[0]}) from the same start…")
+
+    def start_race(self) -> None:
+        """Race all methods: every servo method from the same start on the same target."""
+        st = self.lab.state
+        if st.start_q is not None and st.log.iterations:
+            st.q = st.start_q.copy()  # the race starts where the last run started
+        st.start_q = st.q.copy()
+        st.race = {}
+        self.race_queue = list(SERVO_METHODS)
+        self.start(self.race_queue[0])
+        st.status = f"Race: method 1 of {len(SERVO_METHODS)} ({SERVO_METHODS[0]}) from the same start…"
+
+    def back_to_start(self) -> None:
+        """The arm back to where the last servo run started."""
+        lab = self.lab
+        st = lab.state
+        st.q = st.start_q.copy()
+        st.frame = lab.capture(st.q)
+        st.view_index = None
+        st.phase = Phase.FITTED
+        err = np.linalg.norm(st.frame.detections - st.targets, axis=-1) if st.targets is not None else None
+        err_txt = "" if err is None else f", image error {np.nanmean(err):.1f} px"
+        st.status = f"Back at the start of the last run{err_txt}. Press Start servo or Race all methods"
+        lab.changed()
+
+    def scrub(self, index) -> None:
+        """Show servo period ``index`` of the last run (arm, images, trails, plots), or live."""
+        lab = self.lab
+        st = lab.state
+        n = st.log.iterations
+        if index is None or n == 0:
+            st.view_index = None
+        else:
+            k = int(index)
+            if not 0 <= k < n:
+                raise ValueError(f"timeline: period {k} is outside 0..{n - 1}")
+            st.view_index = k
+        q = st.q if st.view_index is None else st.log.q[st.view_index]
+        st.frame = lab.capture(q)  # re-rendered at that period's configuration
+        lab.changed()
+
+    def shown_q(self) -> np.ndarray:
+        """The configuration on screen: the scrubbed period's, else the live one."""
+        st = self.lab.state
+        if st.view_index is not None and st.view_index < st.log.iterations:
+            return st.log.q[st.view_index]
+        return st.q
+
+    def make_controller(self, s: LabSettings, target_left: np.ndarray, target_right: np.ndarray):
+        """The chosen servo method; every one answers step(q, left, right) -> ServoCommand."""
+        lab = self.lab
+        cfg = lab.target_tools.servo_config(servo_config(s, lab.robot.q_lower, lab.robot.q_upper))
+        if s.method == "projkin (model)":
+            return Servo(lab.state.model, target_left, target_right, cfg)
+        if s.method == "projkin (eq 25)":
+            return Servo(lab.state.model, target_left, target_right, replace(cfg, law="jacobian"))
+        common = dict(dt=s.dt, max_qdot=cfg.max_qdot, tol_px=cfg.tol_px, q_lower=cfg.q_lower, q_upper=cfg.q_upper)
+        if s.method == "calibrated IBVS":
+            return CalibratedIBVS.from_scene(lab.scene, target_left, target_right, IBVSConfig(**common))
+        return BroydenUVS(lab.robot.n_joints, target_left, target_right,
+                          BroydenConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=cfg.lam_inf, **common))
+
+    def image_times(self) -> tuple[float, float] | tuple[()]:
+        """``(t, t_image)`` of this period for the servo: the joint reading's time and the images'
+        (mid-exposure); ``()`` without the real camera or for a servo whose step takes no times."""
+        return self.plant.times() if self.takes_times else ()
+
+    def step(self) -> None:
+        """One servo period: capture, the controller's command, the log, then the plant moves."""
+        lab = self.lab
+        st = lab.state
+        s = st.settings
+        lab.pipeline.captured_cmd = None
+        times = self.image_times()
+        frame = lab.capture(st.q, step=True, exposure=self.plant.exposure(), times=times)
+        st.frame = frame
+        cmd = lab.pipeline.captured_cmd  # stepped in the worker with the capture, else here
+        if cmd is None:
+            cmd = self.controller.step(st.q, frame.detections[0], frame.detections[1],
+                                       **dict(zip(("t", "t_image"), times)))
+        qdot = np.asarray(cmd.qdot, float)
+        truth = lab.true_images(st.q, lens=True)
+        lost = int((np.isfinite(truth).all(-1) & ~np.isfinite(frame.detections).all(-1)).sum())
+        st.log.error_px.append(float(cmd.error_px))
+        st.log.cond.append(float(cmd.cond))
+        st.log.q.append(st.q.copy())
+        st.log.qdot.append(qdot.copy())
+        st.log.reason.append(str(cmd.reason))
+        st.log.detections.append(frame.detections.copy())
+        st.log.lost.append(lost)
+        st.log.bridged.append(int(getattr(cmd, "bridged", 0)))
+        st.log.image_speed_px.append(float(getattr(cmd, "image_speed_px", float("inf"))))
+        it = st.log.iterations
+        if cmd.converged:
+            st.log.converged = True
+            st.phase = Phase.CONVERGED
+            settled = str(cmd.reason)[len("converged"):] if str(cmd.reason).startswith("converged (") else ""
+            st.status = f"Servo: {cmd.error_px:.2f} px after {it} iterations{settled}. Converged"
+            lab.changed()
+            self.ended()
+            return
+        moving_on = any(w in str(cmd.reason) for w in ("probing", "settling"))  # a zero step that goes on
+        if not np.any(qdot) and not moving_on:  # a safe stop: markers lost, jump, ...
+            st.phase = Phase.FITTED
+            st.status = f"Servo stopped after {it} iterations: {cmd.reason}"
+            lab.changed()
+            self.ended()
+            return
+        if it >= s.max_iterations:
+            st.phase = Phase.FITTED
+            why = "" if str(cmd.reason) in ("servoing", "") else f" ({cmd.reason})"
+            st.status = (f"Servo gave up after {it} periods (Max servo periods) still {cmd.error_px:.2f} px "
+                         f"from the target{why}")
+            lab.changed()
+            self.ended()
+            return
+        # Integrate the velocity command over one servo period (the robot's joint controller).
+        self.plant.integrate(qdot)
+        st.status = f"Servoing: iteration {it}, image error {cmd.error_px:.2f} px, cond(J) {cmd.cond:.0f}"
+        if str(cmd.reason).startswith("settling"):
+            st.status += f", {cmd.reason}"
+        if lab.camera is not None:
+            st.status += "; camera: " + camera_period(st.log, it - 1)
+        lab.changed()

@@ -1,0 +1,248 @@
+"""Files in and out of a lab: uploaded trials (parsed off the loop, checked against this rig),
+and the downloads (model, trials, servo log, report; the target file is the hand targets')."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+from dataclasses import asdict
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from app.lab.race import RACE_THRESHOLDS_PX, periods_to, race_rows
+from app.lab.readout import camera_summary
+from app.lab_state import Phase
+from projkin import io as pio
+
+if TYPE_CHECKING:
+    from app.lab.engine import Lab
+
+#: Largest trials file a lab accepts (a projkin-trials/1 file of thousands of samples is < 5 MB).
+MAX_UPLOAD_BYTES = 20 * 2**20
+#: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
+UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="upload")
+#: Uploaded trials are of this rig when its cameras see the markers within this of the file's
+#: image points (median, px) at the recorded joint readings.
+UPLOAD_MATCH_PX = 2.0
+
+
+def check_upload_size(name: str, n_bytes: int) -> None:
+    """Raise ValueError naming the file when it is over :data:`MAX_UPLOAD_BYTES`."""
+    if n_bytes > MAX_UPLOAD_BYTES:
+        raise ValueError(f"{name}: {n_bytes / 2**20:.1f} MB is over the lab's upload limit of "
+                         f"{MAX_UPLOAD_BYTES / 2**20:.0f} MB")
+
+
+class Transfers:
+    """Uploads and downloads of one lab.
+
+    Attributes:
+        mismatch: why the uploaded trial data are not of this rig ("" when they are, or none
+            were uploaded; read through ``Lab.upload_mismatch``).
+    """
+
+    def __init__(self, lab: Lab) -> None:
+        self.lab = lab
+        self._load_future: concurrent.futures.Future | None = None
+        self._load_name = ""
+        self.mismatch = ""  # why uploaded trials are not of this rig ("" = they are)
+        self._downloads: list[tuple[int | None, str, bytes]] = []
+
+    # --- Uploads -------------------------------------------------------------------------------
+
+    def load(self, name: str, content: bytes) -> None:
+        """Load trial data (the command): parsed in :data:`UPLOADS`; commands wait meanwhile."""
+        st = self.lab.state
+        check_upload_size(name, len(content))
+        st.status = f"Reading {name} ({len(content) / 2**20:.1f} MB)…"
+        self._load_name = name
+        self.mismatch = f"{name} is still being read and checked"
+        self._load_future = UPLOADS.submit(self.load_named, name, content)
+        self.lab.changed()
+
+    @property
+    def uploading(self) -> bool:
+        """An uploaded file is being read (commands wait)."""
+        return self._load_future is not None
+
+    def poll(self) -> bool:
+        """Take a parsed upload; True while one is still being parsed (commands wait)."""
+        if self._load_future is not None:
+            if not self._load_future.done():
+                return True
+            self.finish_load()
+        return False
+
+    def load_named(self, name: str, content: bytes) -> None:
+        """:meth:`load_trials` in the upload worker; every error names the file."""
+        try:
+            self.load_trials(name, content)
+        except Exception as e:
+            msg = str(e)
+            raise ValueError(msg if name in msg else f"{name}: {msg}") from e
+
+    def finish_load(self) -> None:
+        lab = self.lab
+        fut, self._load_future = self._load_future, None
+        try:
+            fut.result()
+        except Exception as e:
+            lab.state.status = f"Error: {e}"
+            lab.notify(None, "Upload refused", str(e))
+            lab.changed()
+            return
+        self.mismatch = self.check_upload_rig()
+        st = lab.state
+        if self.mismatch:
+            st.status += f". Fit and download only: {self.mismatch}"
+        else:
+            st.status += " (recorded on this rig: the fitted model can servo the arm)"
+        lab.changed()
+
+    def load_trials(self, name: str, content: bytes) -> None:
+        """Parse ``content`` as a trials file and make it the lab's trial data (no model yet)."""
+        lab = self.lab
+        st = lab.state
+        if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):  # changed while it was queued
+            raise ValueError(f"cannot load trial data while {st.phase.value}")
+        trials = pio.trials_from_bytes(content, name)  # the CLI's loader: same BOM handling and messages
+        st.trials = trials
+        st.held_out = None
+        st.model = None
+        st.fit = None
+        st.T_world_proj = None
+        st.targets = None
+        st.plan = None
+        st.trail_history = []
+        st.data_source = name
+        st.phase = Phase.TRIALS_DONE
+        st.F = lab.motions.fundamental_from_trials()
+        st.status = (f"Loaded {name}: {trials.n_samples} samples, {trials.n_joints} joints, "
+                     f"{trials.n_markers} markers. Press Fit model")
+        lab.changed()
+
+    @property
+    def on_this_rig(self) -> bool:
+        """The trial data (simulated here, or an upload checked against it) are of this rig."""
+        return self.lab.state.data_source == "simulated" or not self.mismatch
+
+    @property
+    def model_drives_arm(self) -> bool:
+        """The model describes this simulated rig, so it can servo the arm."""
+        return self.lab.state.model is not None and self.on_this_rig
+
+    @property
+    def upload_mismatch(self) -> str:
+        """Why the model of uploaded trials cannot drive this arm ("" when it can)."""
+        return "" if self.lab.state.data_source == "simulated" else self.mismatch
+
+    def check_upload_rig(self) -> str:
+        """Whether the loaded trial data were recorded on this lab's rig: "" if so, else why not.
+
+        Judged on the data, not on the file's labels: at the recorded joint readings, this rig's
+        cameras must see the markers where the file says they were seen (a file downloaded from
+        a lab with the same robot and seed passes; any other rig or seed does not).
+        """
+        lab = self.lab
+        t, name = lab.state.trials, lab.state.data_source
+        if t.n_joints != lab.n_joints:
+            return (f"{name} has {t.n_joints} joints, this lab's {lab.robot.name} has {lab.n_joints}: "
+                    "it was recorded on another arm")
+        if t.n_markers != lab.scene.n_markers:
+            return f"{name} has {t.n_markers} markers, this lab's plate has {lab.scene.n_markers}"
+        if tuple(t.image_size) != tuple(lab.image_size):
+            return (f"{name} has {t.image_size[0]}×{t.image_size[1]} images, this lab's cameras "
+                    f"{lab.image_size[0]}×{lab.image_size[1]}")
+        idx = np.unique(np.linspace(0, t.n_samples - 1, min(t.n_samples, 12)).astype(int))
+        seen = np.stack([t.left[idx], t.right[idx]], axis=1)  # (K, 2, M, 2)
+        here = np.stack([lab.scene.rig.project(lab.scene.markers_world(t.q[k])) for k in idx])
+        d = np.linalg.norm(seen - here, axis=-1)
+        med = float(np.nanmedian(d)) if np.isfinite(d).any() else float("inf")
+        if not med <= UPLOAD_MATCH_PX:
+            return (f"{name} was recorded on another rig: at its joint readings this lab's cameras "
+                    f"see the markers {med:.0f} px (median) from where the file has them (Reset to "
+                    "the robot and seed it came from, or fit it and download the model)")
+        return ""
+
+    # --- Downloads -----------------------------------------------------------------------------
+
+    def download(self, kind: str, client_id: int | None) -> None:
+        """Queue a download (the command) for ``client_id``: "model", "trials", "log",
+        "report" or "target"."""
+        name, content = {
+            "model": ("projkin-model.json", self.model_json),
+            "trials": ("projkin-trials.json", self.trials_json),
+            "log": ("servo-log.csv", self.servo_log_csv),
+            "report": ("report.json", self.report_json),
+            "target": ("target.json", self.lab.target_tools.target_json),
+        }[kind]
+        self._downloads.append((client_id, name, content()))
+
+    def pop_downloads(self) -> list[tuple[int | None, str, bytes]]:
+        out, self._downloads = self._downloads, []
+        return out
+
+    @property
+    def pending(self) -> bool:
+        """Downloads wait to be delivered."""
+        return bool(self._downloads)
+
+    def model_json(self) -> bytes:
+        if self.lab.state.model is None:
+            raise ValueError("no model yet: press Fit model first")
+        return (pio.dumps(pio.model_to_json(self.lab.state.model)) + "\n").encode()
+
+    def trials_json(self) -> bytes:
+        if self.lab.state.trials is None:
+            raise ValueError("no trial data yet: press Run trial motions first")
+        return (pio.dumps(pio.trials_to_json(self.lab.state.trials)) + "\n").encode()
+
+    def servo_log_csv(self) -> bytes:
+        if not self.lab.state.log.iterations:
+            raise ValueError("no servo log yet: press Start servo first")
+        return self.lab.state.log.to_csv().encode()
+
+    def report(self) -> dict:
+        """The headless report (also downloadable from the GUI)."""
+        lab = self.lab
+        st = lab.state
+        fit = st.fit
+        return {
+            "note": "joint indices in this file are 0-based (the GUI numbers joints from 1)",
+            "robot": st.settings.robot,
+            "seed": st.settings.seed,
+            "sigma_px": st.settings.sigma_px,
+            "real_camera": lab.camera is not None,
+            "camera": None if lab.camera is None else asdict(lab.camera),
+            "calibration": None if fit is None else {
+                "residual_rms_px": fit.residual_rms_px,
+                "held_out_median_px": fit.held_out_median_px,
+                "n_outliers": fit.n_outliers,
+                "seconds": fit.seconds,
+                "spans_rad": None if st.plan is None else [float(v) for v in st.plan.spans],
+                "per_joint": [
+                    {"joint": j, "positions": n, "rms_fixed_px": f, "rms_free_px": r}
+                    for j, n, f, r in fit.per_joint
+                ],
+                "warnings": fit.warnings,
+                "lens": fit.lens,
+            },
+            "servo": {
+                "converged": st.phase == Phase.CONVERGED,
+                "iterations": st.log.iterations,
+                "final_error_px": st.log.error_px[-1] if st.log.error_px else None,
+                "periods_to_px": {f"{t:g}": periods_to(st.log, t) for t in RACE_THRESHOLDS_PX},
+                "camera": camera_summary(st.log),
+                "method": st.settings.method,
+                "gain": st.settings.gain,
+                "lam": st.settings.lam,
+                "goal_q": None if st.goal_q is None else [float(v) for v in st.goal_q],
+                "final_q": [float(v) for v in st.q],
+            },
+            "race": race_rows(st.race) if st.race else None,
+            "status": st.status,
+        }
+
+    def report_json(self) -> bytes:
+        return (json.dumps(self.report(), indent=2, default=float) + "\n").encode()
