@@ -25,6 +25,7 @@ import viser
 import viser.uplot
 
 from app import viser_compat
+import app.lab.preconditions as preconditions
 from app.lab import MAX_UPLOAD_BYTES, RACE_THRESHOLDS_PX, Lab, check_upload_size, race_rows
 from app.lab_state import (
     GAIN_MODES,
@@ -122,6 +123,7 @@ class LabGui:
         self.options = ViewOptions()
         self.overlays = OverlayBuilder(lab)
         self._last = {}
+        self._hints: dict = {}
         self.refused = ""  # the last refused value's message, shown under the status
         gui = api.gui
         s = lab.state.settings
@@ -563,39 +565,52 @@ class LabGui:
         return frame.images.worker.display(frame.images, overlays, self.options.scale, rois, texture)
 
     def disabled_reasons(self) -> dict[str, str]:
-        """Why each disabled button is disabled (empty for an enabled one), in words."""
+        """Why each control is disabled ("" for an enabled one), in words: the messages of the
+        lab's precondition table (``app.lab.preconditions``), which the command handler refuses
+        with, so a control is enabled exactly when its command would be carried out."""
+        return preconditions.disabled_reasons(self.lab)
+
+    def controls(self) -> dict[str, object]:
+        """The controls of :data:`app.lab.preconditions.LABELS` (label -> widget)."""
+        return {"Reset": self.reset, "Run trial motions": self.run_trials, "Plan trial motions": self.plan_trials,
+                "Upload trials (projkin-trials/1)": self.upload, "Fit model": self.fit,
+                "Random target": self.random_target, "Set target from goal": self.set_goal,
+                "Start servo": self.start, "Stop servo": self.stop, "Race all methods": self.race,
+                "Back to start": self.back, "Timeline": self.timeline, "Metric upgrade": self.metric,
+                "Download model (JSON)": self.dl_model, "Download trials (JSON)": self.dl_trials,
+                "Download servo log (CSV)": self.dl_log, "Download report (JSON)": self.dl_report}
+
+    def set_enabled(self, key: str, handle, reason: str) -> None:
+        """Disable ``handle`` with ``reason`` as its tooltip ("Disabled: …"), or enable it with its
+        own hint back."""
+        hint = self._hints.setdefault(key, handle.hint)  # its own hint while enabled
+        self._set("d_" + key, handle, "disabled", bool(reason))
+        self._set("h_" + key, handle, "hint", f"Disabled: {reason}" if reason else hint)
+
+    def update_controls(self) -> None:
+        """Enable or disable every control by the lab's precondition table, saying why."""
         st = self.lab.state
-        ph = st.phase
-        sim = self.lab.on_this_rig
-        busy = {Phase.TRIALS: "wait: trial motions are running", Phase.FITTING: "wait: the fit is running",
-                Phase.SERVOING: "the servo is running (Stop servo first)"}.get(ph)
-        if self.lab.uploading:
-            busy = "wait: the uploaded file is being read"
-        no_model = ("needs a model of this rig: press Fit model" if sim or st.model is None
-                    else self.lab.upload_mismatch or "the model is of another rig")
-        out = {}
-        out["Run trial motions"] = busy or ""
-        out["Plan trial motions"] = busy or ""
-        out["Fit model"] = busy or ("" if st.trials is not None else "needs trial data: press Run trial "
-                                    "motions or upload a trials file")
-        can_target = st.model is not None and self.lab.model_drives_arm
-        out["Random target"] = busy or ("" if can_target else no_model)
-        out["Set target from goal"] = out["Random target"]
-        no_target = "needs a target: press Random target"
-        if busy:
-            out["Start servo"] = busy
-        elif not can_target:
-            out["Start servo"] = no_model
-        else:
-            out["Start servo"] = no_target if st.targets is None else self.hand.start_reason()
-        out["Stop servo"] = "" if ph == Phase.SERVOING else "the servo is not running"
-        out["Race all methods"] = out["Start servo"]
-        out["Back to start"] = busy or ("" if st.start_q is not None else "no servo run yet")
-        out["Metric upgrade"] = busy if ph in (Phase.TRIALS, Phase.FITTING) else (
-            "" if st.model is not None else "needs a model: press Fit model")
-        out["Timeline"] = (busy if ph == Phase.SERVOING else
-                           ("" if st.log.iterations > 1 else "replays a servo run: none yet"))
-        return out
+        why = self.disabled_reasons()
+        for label, handle in self.controls().items():
+            # The tooltip says why while disabled (the hint line below lists them too).
+            self.set_enabled(label, handle, why[label])
+        lines = [f"⚠ {self.refused}"] if self.refused else []
+        waiting = [f"{label} {self.pending[k]}" for k, label in (("robot", "robot"), ("seed", "seed"))
+                   if self.pending[k] != getattr(st.settings, k)]
+        if self.pending["real_camera"] != st.settings.real_camera:
+            waiting.append("real camera setting (" + ("on" if self.pending["real_camera"] else "off") + ")")
+        if waiting:
+            lines.append(f"*Reset* applies the new {' and '.join(waiting)}")
+        for label in ("Fit model", "Random target", "Start servo"):
+            if why[label] and not why["Run trial motions"]:
+                lines.append(_reason_md(label, why[label]))
+                break  # the next step only: the others follow from it
+        self._set("why", self.why, "content", "\n\n".join(lines))
+        servo_lines = [_reason_md(label, why[label]) for label in ("Start servo", "Back to start", "Timeline")
+                       if why[label]]
+        self._set("servo_why", self.servo_why, "content", "Disabled: " + "; ".join(servo_lines)
+                  if servo_lines else "")
+        self.hand.update_controls()
 
     def update(self, images: list[np.ndarray] | None = None) -> None:
         lab = self.lab
@@ -606,35 +621,7 @@ class LabGui:
         self._set("camera_md", self.camera_md, "content", readout)
         self._set("camera_md_cameras", self.camera_md_cameras, "content", readout)
         self._set("progress", self.progress, "value", float(round(st.progress, 1)))
-        ph = st.phase
-        why = self.disabled_reasons()
-        buttons = {"Run trial motions": self.run_trials, "Plan trial motions": self.plan_trials, "Fit model": self.fit,
-                   "Random target": self.random_target, "Set target from goal": self.set_goal,
-                   "Start servo": self.start, "Stop servo": self.stop, "Back to start": self.back,
-                   "Race all methods": self.race, "Metric upgrade": self.metric, "Timeline": self.timeline}
-        for label, handle in buttons.items():
-            reason = why[label]
-            self._set("d_" + label, handle, "disabled", bool(reason))
-            # The tooltip says why while disabled (the hint line below lists them too).
-            self._set("h_" + label, handle, "hint", f"Disabled: {reason}" if reason else None)
-        self._set("d_upload", self.upload, "disabled",
-                  ph in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING) or self.lab.uploading)
-        lines = [f"⚠ {self.refused}"] if self.refused else []
-        waiting = [f"{label} {self.pending[k]}" for k, label in (("robot", "robot"), ("seed", "seed"))
-                   if self.pending[k] != getattr(st.settings, k)]
-        if self.pending["real_camera"] != st.settings.real_camera:
-            waiting.append("real camera setting (" + ("on" if self.pending["real_camera"] else "off") + ")")
-        if waiting:
-            lines.append(f"*Reset* applies the new {' and '.join(waiting)}")
-        for label in ("Fit model", "Random target", "Start servo"):
-            if why[label] and not why["Run trial motions"]:
-                lines.append(f"*{label}* — {why[label]}")
-                break  # the next step only: the others follow from it
-        self._set("why", self.why, "content", "\n\n".join(lines))
-        servo_lines = [f"*{label}* — {why[label]}" for label in ("Start servo", "Back to start", "Timeline")
-                       if why[label]]
-        self._set("servo_why", self.servo_why, "content", "Disabled: " + "; ".join(servo_lines)
-                  if servo_lines else "")
+        self.update_controls()
         n_log = st.log.iterations
         self._set("tl_max", self.timeline, "max", max(1, n_log - 1))
         shown = (n_log - 1 if st.view_index is None else st.view_index) if n_log else 0
@@ -788,6 +775,14 @@ class _ClientEvent:
     def __init__(self, client_id) -> None:
         self.client = self if client_id is not None else None
         self.client_id = client_id
+
+
+def _reason_md(label: str, reason: str) -> str:
+    """A disabled control's reason as a line under the status: "*Start servo* — …" (a reason that
+    names the control already reads "*Start servo* refused: …")."""
+    if reason.startswith(f"{label} "):
+        return f"*{label}*{reason[len(label):]}"
+    return f"*{label}* — {reason}"
 
 
 def _client_id(event) -> int | None:

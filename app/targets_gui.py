@@ -17,6 +17,7 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
+import app.lab.preconditions as preconditions
 from app.ghost import GhostScene, pose_matrix
 from app.lab import MAX_UPLOAD_BYTES, check_upload_size
 from app.lab_state import CommandKind
@@ -159,23 +160,33 @@ class TargetsGui:
 
     # --- From the lab's state ----------------------------------------------------------------
 
-    def start_reason(self) -> str:
-        """Why Start servo is disabled for a hand-set target ("" when it is not)."""
-        tools = self.lab.target_tools
-        if not tools.source or tools.verdict is None:
-            return ""
-        if tools.verdict.level == "checking":
-            return "wait: the target is being checked"
-        return "" if tools.verdict.reachable else f"the target ({tools.source}) is {tools.verdict.summary()}"
+    def controls(self) -> dict[str, tuple]:
+        """The panel's controls: name -> (widget, the precondition row of its command)."""
+        action = preconditions.HAND_ACTIONS
+        return {"ghost_box": (self.ghost, action["ghost_show"]), "to_plate": (self.to_plate, action["ghost_to_plate"]),
+                **{f"pose{i}": (h, action["ghost_pose"]) for i, h in enumerate(self.pose)},
+                "pick": (self.pick, action["pick_start"]), "snap": (self.snap, action["snap"]),
+                "clear": (self.clear, action["pick_clear"]), "wp_box": (self.workpiece, action["workpiece_show"]),
+                "align": (self.align, action["align"]), "load": (self.load, action["load"]),
+                "save": (self.save, (CommandKind.DOWNLOAD, "target")), "record": (self.record, action["record"])}
 
     def _set(self, key, handle, attr, value) -> None:
         if self._last.get(key) != value:
             self._last[key] = value
             setattr(handle, attr, value)
 
+    def update_controls(self) -> None:
+        """Enable or disable the panel's controls by the rules the command handler refuses with
+        (``app.lab.preconditions``), saying why."""
+        for key, (h, row) in self.controls().items():
+            reason = preconditions.why_not(self.lab, row)
+            hint = self._hints.setdefault(key, h.hint)  # its own hint while enabled
+            self._set("d_" + key, h, "disabled", bool(reason))
+            self._set("h_" + key, h, "hint", f"Disabled: {reason}" if reason else hint)
+
     def update(self) -> None:
-        lab, tools = self.lab, self.lab.target_tools
-        st = lab.state
+        """Copy the hand targets' state into the panel and the scene (the controls: :meth:`update_controls`)."""
+        tools = self.lab.target_tools
         v = tools.verdict
         lines = []
         if tools.source and v is not None:
@@ -191,16 +202,6 @@ class TargetsGui:
                 self._last["pose"] = key
                 for h, x in zip(self.pose, pose_to_fields(tools.T_ghost)):
                     h.value = round(x, 4)
-        no_model = "" if lab.model_drives_arm else "needs a model of this rig: press Fit model"
-        for key, h in (("ghost_box", self.ghost), ("to_plate", self.to_plate), ("pick", self.pick),
-                       ("align", self.align), ("record", self.record), ("load", self.load),
-                       *((f"pose{i}", h) for i, h in enumerate(self.pose))):
-            hint = self._hints.setdefault(key, h.hint)  # its own hint while enabled
-            self._set("d_" + key, h, "disabled", bool(no_model))
-            self._set("h_" + key, h, "hint", f"Disabled: {no_model}" if no_model else hint)
-        n_pairs = int(np.isfinite(tools.picks).all(-1).all(0).sum())
-        self._set("d_snap", self.snap, "disabled", bool(no_model) or n_pairs < 3)
-        self._set("d_save", self.save, "disabled", st.targets is None)
         self._set("pick_md", self.pick_md, "content", self._pick_md())
         self.scene.update()
 
