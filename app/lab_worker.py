@@ -286,7 +286,7 @@ class WorkerPool:
             w.labs += 1
             return LabWorker(self, w, next(self._ids))
 
-    def _replace(self, dead: _Worker) -> _Worker:
+    def replace(self, dead: _Worker) -> _Worker:
         """A running process in place of one that stopped (once, whichever lab notices first)."""
         with self._lock:
             if self._closed:
@@ -298,6 +298,11 @@ class WorkerPool:
                 self._successors[dead] = fresh
                 self.replaced += 1
             return self._successors[dead]
+
+    def release(self, worker: _Worker) -> None:
+        """A lab leaves ``worker`` (the next lab goes to the least used process)."""
+        with self._lock:
+            worker.labs -= 1
 
     def cpu_seconds(self) -> float:
         """User + system CPU seconds of the worker processes so far (for the benchmark)."""
@@ -347,7 +352,7 @@ class LabWorker:
             # Its process stopped (killed, crashed): this lab moves to a new one, set up again
             # as it was; a servo controller lost with the old one is an error in this lab only
             # ("press Start servo again"), a lost capture is drawn again.
-            self._worker = self._pool._replace(self._worker)
+            self._worker = self._pool.replace(self._worker)
             if self._setup is not None and op != "setup":
                 self._worker.call("setup", self.lab_id, *self._setup)
         return self._worker.call(op, self.lab_id, *args)
@@ -413,8 +418,7 @@ class LabWorker:
         return RemoteController(self, type(controller).__name__)
 
     def close(self) -> None:
-        with self._pool._lock:
-            self._worker.labs -= 1
+        self._pool.release(self._worker)
         try:
             self._worker.call("drop", self.lab_id)
         except Exception:  # the pool is already shut down

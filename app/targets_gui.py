@@ -19,7 +19,7 @@ import viser.transforms as vtf
 
 import app.lab.preconditions as preconditions
 from app.ghost import GhostScene, pose_matrix
-from app.lab import MAX_UPLOAD_BYTES, check_upload_size
+from app.lab.transfer import check_upload_size
 from app.lab_state import CommandKind
 from app.lab.hand_targets import TargetAction
 from projkin.camera import lenses_of
