@@ -21,9 +21,10 @@ live plots), ``help`` (the texts); which controls are enabled is the lab's preco
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
+import viser
 
 import app.lab.preconditions as preconditions
 from app import viser_compat
@@ -33,10 +34,11 @@ from app.gui.wiring import client_id, wire
 from app.lab import Lab
 from app.lab_state import LabSettings, Phase
 from app.lab_worker import Encoded, RemoteImages
-from app.lessons import ALL_LESSONS, step_markdown
+from app.lessons import ALL_LESSONS, LessonLog, step_markdown
 from app.overlays import OverlayBuilder, ViewOptions
 from app.render import compose
 from app.scene import LabScene
+from app.targets_gui import TargetsGui
 
 
 class LabGui:
@@ -49,6 +51,84 @@ class LabGui:
         may_drive: ``may_drive(client_id)`` says whether that browser may change anything
             (presenter mode: only the presenter); refused browsers get a message.
     """
+
+    # The widgets (``app.gui.widgets.build_widgets``); the labels are the lab's interface.
+    status: viser.GuiMarkdownHandle
+    progress: Any
+    why: viser.GuiMarkdownHandle  # why buttons are disabled, refused values
+    # Setup
+    robot: viser.GuiDropdownHandle
+    seed: viser.GuiNumberHandle
+    sigma: viser.GuiSliderHandle
+    real_camera: viser.GuiCheckboxHandle
+    reset: viser.GuiButtonHandle
+    # Trial motions
+    auto_plan: viser.GuiCheckboxHandle
+    span: viser.GuiSliderHandle
+    steps: viser.GuiSliderHandle
+    run_trials: viser.GuiButtonHandle
+    plan_trials: viser.GuiButtonHandle
+    # Model
+    fit: viser.GuiButtonHandle
+    upload: viser.GuiUploadButtonHandle
+    table: viser.GuiMarkdownHandle
+    metric: viser.GuiButtonHandle
+    metric_md: viser.GuiMarkdownHandle
+    dl_model: viser.GuiButtonHandle
+    dl_trials: viser.GuiButtonHandle
+    dl_log: viser.GuiButtonHandle
+    dl_report: viser.GuiButtonHandle
+    # Servo
+    random_target: viser.GuiButtonHandle
+    goal_sliders: list
+    goal_folder_robot: object  # the robot the sliders are for (rebuilt after Reset)
+    goal_container: viser.GuiFolderHandle
+    set_goal: viser.GuiButtonHandle
+    method: viser.GuiDropdownHandle
+    gain: viser.GuiDropdownHandle
+    lam: viser.GuiSliderHandle
+    lam_0: viser.GuiSliderHandle
+    playback: viser.GuiDropdownHandle
+    start: viser.GuiButtonHandle
+    stop: viser.GuiButtonHandle
+    back: viser.GuiButtonHandle
+    race: viser.GuiButtonHandle
+    timeline: viser.GuiSliderHandle
+    servo_why: viser.GuiMarkdownHandle
+    camera_md: viser.GuiMarkdownHandle
+    hand: TargetsGui
+    # View
+    show_frame: viser.GuiCheckboxHandle
+    raw: viser.GuiCheckboxHandle
+    true_axes: viser.GuiCheckboxHandle
+    trial_points: viser.GuiCheckboxHandle
+    zoom: viser.GuiCheckboxHandle
+    silhouette: viser.GuiCheckboxHandle
+    renderer: viser.GuiDropdownHandle
+    circles: viser.GuiDropdownHandle
+    epipolar: viser.GuiDropdownHandle
+    # Lessons
+    lesson_log: LessonLog
+    lesson: list  # [lesson, step, answer revealed]
+    lesson_pick: viser.GuiDropdownHandle
+    lesson_md: viser.GuiMarkdownHandle
+    lesson_reveal: viser.GuiButtonHandle
+    lesson_prev: viser.GuiButtonHandle
+    lesson_next: viser.GuiButtonHandle
+    # The panel: Cameras, Plots, Race
+    panel: Any
+    status_cameras: viser.GuiMarkdownHandle
+    camera_md_cameras: viser.GuiMarkdownHandle
+    img_left: viser.GuiImageHandle
+    img_right: viser.GuiImageHandle
+    plot_error: viser.GuiUplotHandle
+    plot_joints: viser.GuiUplotHandle
+    plot_joints_n: int
+    plot_cond: viser.GuiUplotHandle
+    race_md: viser.GuiMarkdownHandle
+    plot_race: viser.GuiUplotHandle
+    # Robot, seed and the real camera wait for Reset here, checked (``app.gui.wiring``).
+    pending: dict
 
     def __init__(self, api, lab: Lab, scene: LabScene,
                  may_drive: Callable[[int | None], bool] | None = None) -> None:

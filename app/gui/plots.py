@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from app.lab import RACE_THRESHOLDS_PX, race_rows
+from app.lab.race import RACE_THRESHOLDS_PX, race_rows
 from app.lab_state import SERVO_METHODS, Phase
 from projkin.servo import ServoConfig
 
