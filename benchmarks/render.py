@@ -38,9 +38,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from projkin import images as pimages  # noqa: E402
+from projkin.vision import images as pimages  # noqa: E402
 from projkin import io as pio  # noqa: E402
-from projkin.detection import DetectorConfig, detect_discs, detect_tags, local_threshold  # noqa: E402
+from projkin.vision.blobs import DetectorConfig, local_threshold  # noqa: E402
+from projkin.vision.discs import detect_discs  # noqa: E402
+from projkin.vision.tags import detect_tags  # noqa: E402
 from projkin.sim.render import CameraEffects, camera_views, make_renderer  # noqa: E402
 from projkin.sim.render.realistic import MIN_DISC_PX, MIN_TAG_MODULE_PX, PlateLook, gl_available  # noqa: E402
 from projkin.sim.recording import ARUCO_TAGS, record_images  # noqa: E402
@@ -125,7 +127,7 @@ def _render_folder(folder: Path, scene, kind: str, qs, joints, seed: int) -> Pat
 
 
 def model_from_images(quick: bool) -> list[dict]:
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
 
     rows = []
     cases = [("rx90", "discs"), ("rx90", "aruco"), ("ur5", "discs"), ("random6r", "aruco")]
@@ -159,8 +161,8 @@ def recorded_folder() -> dict | None:
     """The recorded ArUco folder (rendered outside the project): detection against its truth, and
     the held-out error on every seventh pair's neighbours (positions 1 and 5 of each motion left
     out) for detected points and for the truth plus σ = 0.1 px."""
-    from projkin.calibration import calibrate
-    from projkin.kinematics import predict
+    from projkin.estimation.calibration import calibrate
+    from projkin.geometry.kinematics import predict
 
     for base in (ROOT.parent, ROOT.parents[1]):
         folder = base / "shared" / "data" / "rx90_aruco"

@@ -28,10 +28,12 @@ import cv2
 import numpy as np
 
 from projkin import io as pio
-from projkin.images import MarkerFinder, MarkerSpec
-from projkin.kinematics import predict_images
+from projkin.vision.images import MarkerFinder, MarkerSpec
+from projkin.geometry.kinematics import predict_images
 from projkin.model import ProjectiveModel
-from projkin.servo import Servo, ServoConfig, Watchdog
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.safety import Watchdog
 from projkin.trials import TrialData
 
 

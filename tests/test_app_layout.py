@@ -15,10 +15,6 @@ APP = REPO / "app"
 MAX_LINES = 650
 #: The one module that may use Viser's private internals (it says which, and falls back).
 VISER_COMPAT = APP / "viser_compat.py"
-#: Private names of projkin that app uses until projkin makes them public (plan 23 §D, on the
-#: restructuring branch): to be emptied when it is merged.
-PROJKIN_PENDING = {"app/render.py:20: from projkin.sim.render.flat import _draw_disc",
-                   "app/render.py:20: from projkin.sim.render.flat import _sensor_noise"}
 
 
 def py_files(root: Path) -> list[Path]:
@@ -146,8 +142,7 @@ def test_the_lab_and_its_hand_targets_import_one_way():
 
 def test_no_private_names_across_app_modules():
     modules = {module_name(p) for p in py_files(APP)}
-    uses = [u for p in py_files(APP) if p != VISER_COMPAT for u in private_uses(p, modules)
-            if u not in PROJKIN_PENDING]
+    uses = [u for p in py_files(APP) if p != VISER_COMPAT for u in private_uses(p, modules)]
     assert not uses, "private names of other modules (Viser's go through app/viser_compat.py):\n" + "\n".join(uses)
 
 

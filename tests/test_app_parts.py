@@ -22,7 +22,7 @@ from app.render import (
     render_view,
     roi_around,
 )
-from projkin.detection import detect_markers
+from projkin.vision.blobs import detect_markers
 
 
 def camera(f=1000.0, size=(640, 480)):
@@ -304,7 +304,7 @@ def test_lab_targets_pass_the_servos_visibility_check_and_refusals_say_why():
     from types import SimpleNamespace
 
     from app.lab import VISIBILITY_MARGIN_PX, Lab
-    from projkin.servo import Servo
+    from projkin.control.servo import Servo
     from test_images import true_model
 
     lab = Lab(LabSettings())
@@ -468,8 +468,8 @@ def test_scene_draws_the_models_markers_and_joint_axes_at_q_from_one_chain_produ
     from dataclasses import replace
 
     from app.scene import LabScene
-    from projkin.kinematics import markers_at, operators_at
-    from projkin.projective_rotation import axis_line
+    from projkin.geometry.kinematics import markers_at, operators_at
+    from projkin.geometry.rotations import axis_line
     from projkin.sim.scene import make_scene
     from test_images import true_model
 

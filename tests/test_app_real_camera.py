@@ -23,7 +23,7 @@ from app.headless import run_lab_script
 from app.lab import Lab, blur_lag, camera_period, camera_summary, first_motion, periods_to
 from app.lab_state import CommandKind, LabSettings, Phase, ServoLog
 from app.lessons import REAL_CAMERA_LESSON, LessonLog, step_markdown
-from projkin.servo import Servo
+from projkin.control.servo import Servo
 from projkin.sim.real_camera import RealCamera
 
 ROOT = Path(__file__).resolve().parents[1]

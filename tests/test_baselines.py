@@ -8,7 +8,8 @@ from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSCo
                                Miscalibration, Plant, ScenePlant, StereoCalibration, interaction_matrix,
                                run_loop)
 from projkin.baselines.common import adaptive_gain
-from projkin.servo import Servo, ServoCommand, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoCommand, ServoConfig
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import random_configurations
 from sim_cases import fitted
@@ -226,7 +227,7 @@ def test_bad_input_raises():
 @pytest.mark.parametrize("name, seed, random_rig", EASY)
 def test_metric_projective_model_reproduces_the_simulator(name, seed, random_rig):
     from projkin.baselines import metric_projective_model
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
     from projkin.sim.trials import observe_many
 
     sc = scene(name, seed, random_rig)

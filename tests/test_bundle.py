@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from projkin import projective_rotation as pr
-from projkin.bundle import ChainProblem, common_quadric, solve
+from projkin.geometry import rotations as pr
+from projkin.estimation.bundle import ChainProblem, common_quadric, solve
 
 
 def chain(rng, n=3, S=12, M=4, rigidity=0.0, still=(), free_camera=False):
@@ -83,8 +83,8 @@ def test_rigidity_prior_pins_a_joint_its_data_leave_free():
 
 
 def test_epipolar_basis_spans_exactly_what_changes_the_fundamental_matrix():
-    from projkin.bundle import epipolar_basis
-    from projkin.stereo import project, triangulate
+    from projkin.estimation.bundle import epipolar_basis
+    from projkin.geometry.stereo import project, triangulate
 
     rng = np.random.default_rng(4)
     P_left, P_right = rng.normal(size=(2, 3, 4))

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from projkin.calibration import calibrate
-from projkin.projective_rotation import is_projective_rotation
+from projkin.estimation.calibration import calibrate
+from projkin.geometry.rotations import is_projective_rotation
 from projkin.sim.markers import MarkerPlate
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials
@@ -174,7 +174,7 @@ def test_a_fit_that_leaves_a_joint_unexplained_is_tried_again_from_other_subsets
 
 
 def test_the_residual_is_judged_against_the_noise_the_stereo_pairs_show():
-    from projkin.calibration import residual_excess_warning
+    from projkin.estimation.passes import residual_excess_warning
 
     # √2 σ is what a model at the truth leaves per marker image.
     assert residual_excess_warning(1.40, 1.0, 400) is None
@@ -237,7 +237,7 @@ def test_a_lens_no_real_camera_has_is_not_kept():
     import zlib
 
     from projkin import io as pio
-    from projkin.kinematics import predict_images
+    from projkin.geometry.kinematics import predict_images
 
     rng = np.random.default_rng([0, zlib.crc32(b"talos_arm"), 1])
     scene = make_scene("talos_arm", rng=rng, random_rig=True)

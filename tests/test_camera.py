@@ -1,4 +1,4 @@
-"""The lens model (projkin.camera) and calibration with lens distortion on data made with OpenCV's
+"""The lens model (projkin.geometry.camera) and calibration with lens distortion on data made with OpenCV's
 polynomial model (k1), which the fitted division model only approximates."""
 
 from __future__ import annotations
@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from poe_arms import held_out, make_arm, trial_data
 
-from projkin import camera, io
-from projkin.calibration import calibrate
-from projkin.kinematics import predict, predict_images
-from projkin.servo import Servo
+from projkin.geometry import camera
+from projkin import io
+from projkin.estimation.calibration import calibrate
+from projkin.geometry.kinematics import predict, predict_images
+from projkin.control.servo import Servo
 
 
 def test_distort_inverts_undistort_and_barrel_pulls_points_inwards():
@@ -109,7 +110,7 @@ def test_pinhole_data_lose_nothing_with_distortion_estimation_on():
 
 
 def test_lens_test_known_answers_and_bad_input():
-    from projkin.calibration import lens_is_supported
+    from projkin.estimation.lens_test import lens_is_supported
 
     rng = np.random.default_rng(0)
     e = np.abs(rng.normal(0.0, 0.14, 2000))
@@ -124,7 +125,7 @@ def test_lens_test_known_answers_and_bad_input():
 
 
 def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
-    from projkin.calibration import LensEvidence
+    from projkin.estimation.lens_test import LensEvidence
 
     rng = np.random.default_rng(1)
     arm = make_arm(["revolute"] * 4, rng, random_cameras=True)
@@ -147,7 +148,7 @@ def test_trials_that_cannot_show_a_lens_say_so_with_how_far_out_they_reach():
 def test_barrel_lens_test_known_answers():
     from scipy.stats import chi2
 
-    from projkin.calibration import LensEvidence, barrel_threshold
+    from projkin.estimation.lens_test import LensEvidence, barrel_threshold
 
     # χ̄² of the quadrant, uncorrelated λ: ½ P(χ²(1) > c) + ¼ P(χ²(2) > c) = α.
     for alpha in (0.01, 0.05):
@@ -207,14 +208,14 @@ def test_gross_outliers_neither_buy_a_lens_nor_cost_good_observations(k1, sigma)
 
 
 def test_exact_data_do_not_buy_a_lens():
-    from projkin.calibration import lens_statistic
+    from projkin.estimation.lens_test import lens_statistic
 
     e = np.full(500, 1e-13)
     assert lens_statistic(e, 0.5 * e, 40) < 1e-10  # σ̂ floored at 0.01 px: rounding is no evidence
 
 
 def test_lens_fit_is_the_same_with_the_chunked_large_problem_solver(monkeypatch):
-    import projkin.bundle as bundle
+    import projkin.estimation.bundle as bundle
 
     arm, trials, reference = _case(-0.2, "auto")
     monkeypatch.setattr(bundle, "LARGE_PROBLEM_RESIDUALS", 0)
@@ -256,7 +257,7 @@ def test_targets_of_a_lens_model_are_measured_images():
     # A target is what the cameras would measure (distorted): check_target reaches the model's
     # own measured images exactly, its epipolar distances are those of the undistorted points,
     # and a snapped target is again measured images.
-    from projkin.targets import check_target, epipolar_distances, epipolar_lines_in_right, snap_target
+    from projkin.control.targets import check_target, epipolar_distances, epipolar_lines_in_right, snap_target
 
     arm, _, model = _case(-0.2, "auto")
     assert model.distortion is not None
@@ -280,7 +281,7 @@ def test_targets_of_a_lens_model_are_measured_images():
 def test_trial_planning_judges_visibility_in_the_measured_images():
     # A barrel lens pulls far points inwards: with the lens model, configurations whose pinhole
     # images leave the image may still be seen, and `plan.feasible` says so.
-    from projkin.plan import feasible
+    from projkin.estimation.plan import feasible
 
     arm, _, model = _case(-0.2, "auto")
     rng = np.random.default_rng(7)
@@ -302,7 +303,7 @@ def test_trial_planning_judges_visibility_in_the_measured_images():
 def test_a_lens_centred_off_the_image_centre_has_its_centre_estimated(monkeypatch):
     # OpenCV's distortion centre is the principal point: put both 120 px left and 90 px down of
     # the image centre (a cheap webcam's sensor can sit that far off).
-    import projkin.calibration as calibration
+    import projkin.estimation.lens_test as lens_test
 
     def fitted(offset):
         rng = np.random.default_rng(1)
@@ -317,7 +318,7 @@ def test_a_lens_centred_off_the_image_centre_has_its_centre_estimated(monkeypatc
     centre = np.array([(w - 1) / 2.0 for w in arm.rig.image_size])
     for cam, K in (("left", arm.rig.K_left), ("right", arm.rig.K_right)):
         assert np.linalg.norm(np.array(model.distortion[cam]["centre"]) - K[:2, 2]) < 25.0, model.distortion
-    monkeypatch.setattr(calibration, "CENTRE_MAX_SE", 0.0)  # the centres held at the image centre
+    monkeypatch.setattr(lens_test, "CENTRE_MAX_SE", 0.0)  # the centres held at the image centre
     _, fixed = fitted(offset)
     assert np.allclose(fixed.distortion["left"]["centre"], centre)
     e, e_fixed = _held_out(arm, model), _held_out(arm, fixed)

@@ -19,7 +19,9 @@ import numpy as np
 import pytest
 
 from projkin import cli
+from projkin.cli import common as cli_common
 from projkin import io as pio
+from projkin.io import jsonfile
 from projkin.model import JointReport, ProjectiveModel
 
 REPO = Path(__file__).resolve().parents[1]
@@ -118,7 +120,7 @@ def test_help_and_version():
 
 def test_console_script_is_declared():
     scripts = {e.name: e.value for e in entry_points(group="console_scripts")}
-    assert scripts.get("projkin") == "projkin.entry:main"
+    assert scripts.get("projkin") == "projkin.cli.entry:main"
 
 
 @pytest.mark.parametrize("args, fragment", [
@@ -218,7 +220,7 @@ class FakeCalibration:
 
 
 def _run_main(monkeypatch, capsys, behaviour, args):
-    monkeypatch.setitem(sys.modules, "projkin.calibration", FakeCalibration(behaviour))
+    monkeypatch.setitem(sys.modules, "projkin.estimation.calibration", FakeCalibration(behaviour))
     code = cli.main([str(a) for a in args])
     out, err = capsys.readouterr()
     return code, out, err
@@ -248,7 +250,7 @@ def test_calibrate_report_and_progress(tmp_path, sentinel, monkeypatch, capsys):
 def test_calibrate_rigidity_option(tmp_path, sentinel, monkeypatch, capsys):
     trials = dump(tmp_path / "trials.json", trials_doc())
     fake = FakeCalibration(lambda t: projective_model())
-    monkeypatch.setitem(sys.modules, "projkin.calibration", fake)
+    monkeypatch.setitem(sys.modules, "projkin.estimation.calibration", fake)
     assert cli.main(["calibrate", str(trials), "-o", str(sentinel), "--rigidity", "0"]) == 0
     assert fake.kwargs["rigidity"] == 0.0
     assert cli.main(["calibrate", str(trials), "-o", str(sentinel)]) == 0
@@ -267,7 +269,7 @@ def test_progress_on_a_terminal_rewrites_one_line():
             return True
 
     stream = Tty()
-    p = cli._Progress(stream)
+    p = cli_common.Progress(stream)
     p("step 1/3 joints", 0.25)
     p("step 1/3 joints", float("nan"))  # a broken fraction never breaks the fit
     p("step 2/3 chain", 1.0)
@@ -375,7 +377,7 @@ def test_servo_bad_target(tmp_path, model_file, content, fragment):
 
 
 def test_servo_protocol_survives_garbage(tmp_path, model_file):
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     model = pio.load_model(model_file)
     tl, tr = predict(model, np.zeros((1, 6)))
@@ -406,7 +408,7 @@ def test_servo_protocol_survives_garbage(tmp_path, model_file):
 def test_servo_ctrl_c_exits_130(tmp_path, model_file):
     import signal
 
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     model = pio.load_model(model_file)
     tl, tr = predict(model, np.zeros((1, 6)))
@@ -429,7 +431,7 @@ def test_servo_ctrl_c_exits_130(tmp_path, model_file):
 
 
 # ------------------------------------------------------------------------------------------------
-# End to end on the recorded data (needs projkin.calibration and projkin.servo)
+# End to end on the recorded data (needs projkin.estimation.calibration and projkin.control.servo)
 
 
 @pytest.fixture(scope="module")
@@ -476,7 +478,7 @@ def test_predict_reproduces_recorded_images(calibrated, tmp_path):
 
 
 def _line(t, s):
-    return json.dumps({"q": t.q[s].tolist(), "left": pio._plain(t.left[s]), "right": pio._plain(t.right[s])})
+    return json.dumps({"q": t.q[s].tolist(), "left": jsonfile.plain(t.left[s]), "right": jsonfile.plain(t.right[s])})
 
 
 @needs_recorded
@@ -487,8 +489,8 @@ def test_servo_json_lines(calibrated, tmp_path):
     # Samples 4, 13, 22, ... are all at reference_q (the middle of each trial), with their own noise.
     at_ref = [s for s in range(t.n_samples) if np.allclose(t.q[s], t.reference_q)]
     assert len(at_ref) >= 2
-    target = dump(tmp_path / "target.json", {"left": pio._plain(t.left[at_ref[0]]),
-                                             "right": pio._plain(t.right[at_ref[0]])})
+    target = dump(tmp_path / "target.json", {"left": jsonfile.plain(t.left[at_ref[0]]),
+                                             "right": jsonfile.plain(t.right[at_ref[0]])})
     far = int(np.flatnonzero(t.joint == 0)[0])  # joint 0 at reference - 0.6 rad
     lines = [_line(t, far), "}{ garbage", _line(t, at_ref[1])]
     # The default (no settle): the third line alone is within --tol-px, so converged, holding still
@@ -510,14 +512,14 @@ def test_servo_closed_loop_answers_each_line_at_once(calibrated, tmp_path):
 
     The model itself plays the robot and cameras; the loop must reach the target.
     """
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     r, model_path = calibrated
     assert r.returncode == 0, r.stderr
     model = pio.load_model(model_path)
     t = pio.load_trials(RECORDED)
     tl, tr = predict(model, t.reference_q[None])
-    target = dump(tmp_path / "target.json", {"left": pio._plain(tl[0]), "right": pio._plain(tr[0])})
+    target = dump(tmp_path / "target.json", {"left": jsonfile.plain(tl[0]), "right": jsonfile.plain(tr[0])})
     dt = 0.1
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-m", "projkin", "servo", str(model_path), "--target", str(target),
@@ -528,7 +530,8 @@ def test_servo_closed_loop_answers_each_line_at_once(calibrated, tmp_path):
         converged, errors = False, []
         for _ in range(200):
             l, rr = predict(model, q[None])
-            proc.stdin.write(json.dumps({"q": q.tolist(), "left": pio._plain(l[0]), "right": pio._plain(rr[0])}) + "\n")
+            proc.stdin.write(json.dumps({"q": q.tolist(), "left": jsonfile.plain(l[0]),
+                                         "right": jsonfile.plain(rr[0])}) + "\n")
             proc.stdin.flush()
             ready, _, _ = select.select([proc.stdout], [], [], 60)
             assert ready, "no answer within 60 s: the servo does not flush each line"
@@ -572,12 +575,12 @@ def test_servo_options_time_stamps_and_joint_limits(calibrated, tmp_path):
     assert r.returncode == 0, r.stderr
     t = pio.load_trials(RECORDED)
     at_ref = [s for s in range(t.n_samples) if np.allclose(t.q[s], t.reference_q)]
-    target = dump(tmp_path / "target.json", {"left": pio._plain(t.left[at_ref[0]]),
-                                             "right": pio._plain(t.right[at_ref[0]])})
+    target = dump(tmp_path / "target.json", {"left": jsonfile.plain(t.left[at_ref[0]]),
+                                             "right": jsonfile.plain(t.right[at_ref[0]])})
     far = int(np.flatnonzero(t.joint == 0)[0])  # joint 0 at reference - 0.6 rad
     q = t.q[far]
     limits = dump(tmp_path / "limits.json", {"lower": (q - 0.01).tolist(), "upper": (q + 0.01).tolist()})
-    line = json.dumps({"q": q.tolist(), "left": pio._plain(t.left[far]), "right": pio._plain(t.right[far]),
+    line = json.dumps({"q": q.tolist(), "left": jsonfile.plain(t.left[far]), "right": jsonfile.plain(t.right[far]),
                        "t": 12.5})
     for law in ("model", "jacobian"):
         res = run("servo", model, "--target", target, "--law", law, "--lam-0", "6", "--lam-inf", "2",
@@ -595,7 +598,7 @@ def test_servo_options_time_stamps_and_joint_limits(calibrated, tmp_path):
 
 
 def test_servo_lines_with_image_times_and_the_camera_options(tmp_path, model_file):
-    from projkin.kinematics import predict
+    from projkin.geometry.kinematics import predict
 
     model = pio.load_model(model_file)
     tl, tr = predict(model, np.zeros((1, 6)))

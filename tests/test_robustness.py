@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 
-from projkin.calibration import calibrate
-from projkin.servo import Servo, ServoConfig, Watchdog
+from projkin.estimation.calibration import calibrate
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.safety import Watchdog
 from projkin.sim.faults import corrupt
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
@@ -53,7 +55,7 @@ def test_wrist_joint_stays_determined_with_outliers():
     model = calibrate(trials)
     assert np.median(held_out_errors(Case(scene, model, 0.5, np.random.default_rng(0)))) < 1.0
     assert not any("rank-deficient" in w for w in model.warnings)
-    from projkin.projective_rotation import frame_of
+    from projkin.geometry.rotations import frame_of
     conds = [np.linalg.cond(frame_of(H)) for H in model.operators]
     assert max(conds) < 10 * min(conds)
 

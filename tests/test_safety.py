@@ -21,8 +21,10 @@ import numpy as np
 import pytest
 
 from projkin import io as pio
-from projkin.kinematics import predict
-from projkin.servo import Servo, ServoConfig, TimeStamps, safe_command
+from projkin.geometry.kinematics import predict
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.safety import TimeStamps, safe_command
 from test_cli import projective_model  # a model with genuine projective rotations
 
 REPO = Path(__file__).resolve().parents[1]
@@ -251,7 +253,7 @@ def test_calibrate_into_a_fifo_a_symlink_and_stdout(tmp_path):
 
 
 def handlers_installed(pid: int) -> bool:
-    """Whether the process catches both SIGINT and SIGTERM (its first act, see projkin.entry)."""
+    """Whether the process catches both SIGINT and SIGTERM (its first act, see projkin.cli.entry)."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
     except OSError:
@@ -326,7 +328,7 @@ def test_hot_paths_limit_blas_threads_whatever_the_import_order():
     from threadpoolctl import threadpool_info, threadpool_limits
 
     from projkin import threads
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
     from projkin.metric import self_calibrate
 
     for f in (calibrate, self_calibrate, Servo.step):
@@ -374,8 +376,8 @@ def test_lab_upload_reads_as_the_cli(tmp_path):
 
 
 def test_large_problem_solver_matches_scipy(monkeypatch):
-    import projkin.bundle as bundle
-    from projkin.calibration import calibrate
+    import projkin.estimation.bundle as bundle
+    from projkin.estimation.calibration import calibrate
     from projkin.sim.scene import make_scene
     from projkin.sim.trials import make_trials, observe_many, random_configurations
     from projkin.trials import TrialData
@@ -422,10 +424,10 @@ def test_fault_campaign_quick_subset_has_no_violations():
 def test_progress_says_a_long_stage_is_still_working():
     import io as stdio
 
-    from projkin import cli
+    from projkin.cli import common as cli_common
 
     stream = stdio.StringIO()
-    p = cli._Progress(stream)
+    p = cli_common.Progress(stream)
     p.HEARTBEAT_S = 0.05
     p._stop.set()  # restart the heartbeat with the short period
     p._thread.join(5)

@@ -13,9 +13,12 @@ import pytest
 from poe_arms import make_arm
 from test_servo import plant_model
 
-from projkin import io, kinematics
-from projkin.image_ik import nearest_solution
-from projkin.servo import Servo, ServoConfig, outside_images
+from projkin import io
+from projkin.geometry import kinematics
+from projkin.control.image_ik import nearest_solution
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
+from projkin.control.targets import outside_images
 
 
 def test_a_target_outside_an_image_is_refused_naming_the_marker(tmp_path):
@@ -135,7 +138,7 @@ def test_nearest_solution_walks_the_self_motion_to_the_reference():
     assert res.error_px < 1e-6
     assert np.linalg.norm(res.q - q_ref) < np.linalg.norm(q_goal - q_ref) - 1e-3
     # First-order optimality: what is left of q_ref - q lies in the images' directions.
-    from projkin.jacobian import image_jacobian
+    from projkin.geometry.jacobian import image_jacobian
     J = image_jacobian(model, res.q)[0].reshape(-1, 7)
     null = np.linalg.svd(J)[2][-1]
     assert abs(null @ (q_ref - res.q)) < 1e-5
@@ -162,7 +165,7 @@ def test_a_7_joint_arm_servos_with_the_least_joint_motion(seed):
     assert path <= 1.15 * np.linalg.norm(q_goal - q0)
     # A preferred posture instead: the goal moves along the self-motion towards it.
     posture = q_goal + 0.5 * np.linalg.svd(
-        __import__("projkin.jacobian", fromlist=["x"]).image_jacobian(model, q_goal)[0].reshape(-1, 7))[2][-1]
+        __import__("projkin.geometry.jacobian", fromlist=["x"]).image_jacobian(model, q_goal)[0].reshape(-1, 7))[2][-1]
     servo = Servo(model, tl, tr, ServoConfig(tol_px=0.3, posture=posture))
     q = q0.copy()
     for _ in range(100):
@@ -196,8 +199,8 @@ def test_cli_servo_takes_a_posture_file(tmp_path):
 def test_a_warm_ik_with_max_rank_keeps_off_the_self_motion():
     # Noisy goal images, solved from the noise-free goal: the minimum-norm steps reach the same
     # error without moving along the self-motion (J's null direction), which the images do not see.
-    from projkin.image_ik import solve_image_ik
-    from projkin.jacobian import image_jacobian
+    from projkin.control.image_ik import solve_image_ik
+    from projkin.geometry.jacobian import image_jacobian
 
     arm, model = _seven_joint_case()
     rng = np.random.default_rng(3)
@@ -215,7 +218,7 @@ def test_a_warm_ik_with_max_rank_keeps_off_the_self_motion():
 def test_a_fitted_xarm7_servos_with_the_least_joint_motion():
     # A calibrated model's self-motion is only nearly invisible: a warm solve free to slide on it
     # drifted by tenths of a radian a period, and the arm moved 1.4x the straight way (goal 3).
-    from projkin.calibration import calibrate
+    from projkin.estimation.calibration import calibrate
     from projkin.sim.scene import make_scene
     from projkin.sim.trials import make_trials, random_configurations
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from app.lab.race import RACE_THRESHOLDS_PX, race_rows
 from app.lab_state import SERVO_METHODS, Phase
-from projkin.servo import ServoConfig
+from projkin.control.config import ServoConfig
 
 if TYPE_CHECKING:
     from app.gui.panel import LabGui

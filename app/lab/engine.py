@@ -39,7 +39,7 @@ from app.lab.trials import TrialMotions
 from app.lab.world import VISIBILITY_MARGIN_PX
 from app.lab_state import Command, CommandKind, Frame, LabSettings, LabState, Phase, TrialPlan
 from app.render import CameraView, RenderConfig
-from projkin.detection import DetectorConfig
+from projkin.vision.blobs import DetectorConfig
 from projkin.sim.real_camera import RealCamera
 from projkin.sim.scene import make_scene
 

@@ -13,11 +13,11 @@ import numpy as np
 from app.align import align_projective_to_world
 from app.lab_state import FitSummary, Phase
 from app.render import fundamental_from_cameras
-from projkin.calibration import calibrate
-from projkin.kinematics import markers_at, predict_images
+from projkin.estimation.calibration import calibrate
+from projkin.geometry.kinematics import markers_at, predict_images
 from projkin.metric import align_similarity, report_markdown, self_calibrate
 from projkin.sim.trials import ground_truth
-from projkin.uncertainty import safe_metric_std
+from projkin.metric.std import safe_metric_std
 
 if TYPE_CHECKING:
     from app.lab.engine import Lab

@@ -26,8 +26,8 @@ import app.lab.preconditions as preconditions
 from app.lab.transfer import check_upload_size
 from app.lab_state import CommandKind, Phase, ServoLog
 from projkin import io as pio
-from projkin.servo import ServoConfig
-from projkin.targets import TargetCheck, check_target, parse_target, snap_target, target_to_json
+from projkin.control.config import ServoConfig
+from projkin.control.targets import TargetCheck, check_target, parse_target, snap_target, target_to_json
 
 if TYPE_CHECKING:
     from app.lab.engine import Lab

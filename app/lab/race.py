@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from app.lab_state import ServoLog
-from projkin.servo import ServoConfig
+from projkin.control.config import ServoConfig
 
 #: Image errors (px) the race table counts periods to: 0.5 px, and the servo's own convergence
 #: tolerance (RMS, 0.25 px by default; a threshold below it is never reached: the servo stops).

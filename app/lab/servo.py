@@ -16,7 +16,8 @@ from app.lab.race import converged, race_summary
 from app.lab.readout import camera_period
 from app.lab_state import PLAYBACK, SERVO_METHODS, LabSettings, Phase, ServoLog
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
-from projkin.servo import Servo, ServoConfig
+from projkin.control.servo import Servo
+from projkin.control.config import ServoConfig
 
 if TYPE_CHECKING:
     from app.lab.engine import Lab

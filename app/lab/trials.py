@@ -12,7 +12,7 @@ import numpy as np
 from app.lab.world import VISIBILITY_MARGIN_PX
 from app.lab_state import Phase, TrialPlan
 from app.planner import PlanningRun, fit_and_plan, fixed_plan, plan_trials, planned_plan, probe_plan
-from projkin.stereo import fundamental_from_points
+from projkin.geometry.stereo import fundamental_from_points
 from projkin.trials import TrialData
 
 if TYPE_CHECKING:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from projkin.servo import target_refusal
+from projkin.control.targets import target_refusal
 
 #: Pixels every marker keeps from the image border in planned and target configurations.
 VISIBILITY_MARGIN_PX = 30.0

@@ -9,15 +9,14 @@
 - ``BroydenUVS`` (``broyden.py``): uncalibrated servoing with a Jacobian measured by probe motions
   and corrected by rank-one Broyden updates.
 
-Every controller here, like ``projkin.servo.Servo``, has ``step(q, left, right) -> ServoCommand``,
+Every controller here, like ``projkin.control.servo.Servo``, has ``step(q, left, right) -> ServoCommand``,
 so one loop (``plant.run_loop``) drives any of them. Pure numpy: the simulator's objects are only
 read through their attributes (no Pinocchio import here).
 """
 
 from projkin.baselines.broyden import BroydenConfig, BroydenUVS
 from projkin.baselines.calibrated_ik import CalibratedIK, metric_projective_model
-from projkin.baselines.ibvs import (CalibratedIBVS, IBVSConfig, Miscalibration, StereoCalibration,
-                                    interaction_matrix)
+from projkin.baselines.ibvs import CalibratedIBVS, IBVSConfig, Miscalibration, StereoCalibration, interaction_matrix
 from projkin.baselines.kinematics import MetricKinematics
 from projkin.baselines.plant import LoopLog, Plant, ScenePlant, rms_error, run_loop
 

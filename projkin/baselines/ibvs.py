@@ -28,11 +28,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.servo import ServoCommand, damped_pinv, image_error, safe_command
-from projkin.stereo import triangulate
-
-from .common import (adaptive_gain, stop_or_converged, check_gains, check_limits, check_measurement, check_targets)
-from .kinematics import MetricKinematics, random_unit, rotation_about, skew
+from projkin.baselines.common import (
+    adaptive_gain,
+    check_gains,
+    check_limits,
+    check_measurement,
+    check_targets,
+    stop_or_converged,
+)
+from projkin.baselines.kinematics import MetricKinematics, random_unit, rotation_about, skew
+from projkin.control.config import ServoCommand
+from projkin.control.law import damped_pinv, image_error
+from projkin.control.safety import safe_command
+from projkin.geometry.stereo import triangulate
 
 DEPTH_MODES = ("current", "desired")
 GAIN_INPUTS = ("error", "visp")
@@ -244,7 +252,7 @@ class CalibratedIBVS:
         target_left, target_right: (M, 2) target pixels (NaN for markers without a target).
         config: control-law settings.
 
-    ``step(q, left, right) -> ServoCommand``, as ``projkin.servo.Servo``.
+    ``step(q, left, right) -> ServoCommand``, as ``projkin.control.servo.Servo``.
     """
 
     calibration: StereoCalibration
@@ -353,6 +361,6 @@ class CalibratedIBVS:
         J_pinv, cond = damped_pinv(J, cfg.damping_threshold)
         e1 = J_pinv @ e
         lam = cfg.gain_at(float(np.max(np.abs(e1 if cfg.gain_input == "visp" else e))))
-        # Limits first, the speed cap last (projkin.servo.safe_command).
+        # Limits first, the speed cap last (projkin.control.safety.safe_command).
         qdot = safe_command(q, -lam * e1, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
         return ServoCommand(qdot, rms, False, cond=cond, reason="servoing", gain=lam, n_visible=n_vis)
