@@ -4,7 +4,7 @@ target), coloured by the target check (green reachable, amber nearly, red not); 
 workpiece with its alignment marks (the paper's Fig 3 task); and clicks on the camera frustums'
 images, which pick target points in the images.
 
-Callbacks only queue commands (``app.target_tools.TargetAction``); the loop does the work and
+Callbacks only queue commands (``app.lab.hand_targets.TargetAction``); the loop does the work and
 :meth:`GhostScene.update` shows the result.
 """
 
@@ -15,7 +15,7 @@ import viser
 import viser.transforms as vtf
 
 from app.lab_state import CommandKind
-from app.target_tools import TargetAction
+from app.lab.hand_targets import TargetAction
 
 LEVEL_COLORS = {"green": (40, 200, 80), "amber": (255, 170, 0), "red": (230, 40, 40),
                 "checking": (160, 160, 170)}
@@ -154,8 +154,8 @@ class GhostScene:
 
     def _hook_frustums(self) -> None:
         """Clicks on the two frustums' images pick target points (when picking)."""
-        self._frustums = list(self.lab_scene._frustums)
-        self._frustum_scale = [float(np.atleast_1d(f.scale)[0]) for f in self._frustums]
+        self._frustums = list(self.lab_scene.frustums)
+        self.frustum_scale = [float(np.atleast_1d(f.scale)[0]) for f in self._frustums]
         self._zoomed = False
         for c, f in enumerate(self._frustums):
             def on_click(event, c=c, f=f) -> None:
@@ -199,13 +199,13 @@ class GhostScene:
         lab = self.lab
         if self._world is not lab.scene:
             self._build()
-        if self._frustums != list(self.lab_scene._frustums):
+        if self._frustums != list(self.lab_scene.frustums):
             self._hook_frustums()  # the frustums were rebuilt (Reset)
         tools = lab.target_tools
         zoom = tools.pick_camera is not None
         if zoom != self._zoomed:
             self._zoomed = zoom
-            for f, s0 in zip(self._frustums, self._frustum_scale):
+            for f, s0 in zip(self._frustums, self.frustum_scale):
                 f.scale = s0 * (PICK_ZOOM if zoom else 1.0)
         show = tools.ghost_visible and tools.T_ghost is not None
         self.gizmo.visible = show

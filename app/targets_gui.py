@@ -7,7 +7,7 @@ points are picked on the camera frustums' images in the 3-D view (``on_click`` o
 the click's ray meets the image plane, see ``app.ghost``). The guides are drawn on the
 camera panels' images and on the frustums alike.
 
-Callbacks only queue commands; the loop does the work (``app.target_tools``).
+Callbacks only queue commands; the loop does the work (``app.lab.hand_targets``).
 """
 
 from __future__ import annotations
@@ -17,10 +17,11 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
+import app.lab.preconditions as preconditions
 from app.ghost import GhostScene, pose_matrix
-from app.lab import MAX_UPLOAD_BYTES, check_upload_size
+from app.lab.transfer import check_upload_size
 from app.lab_state import CommandKind
-from app.target_tools import TargetAction
+from app.lab.hand_targets import TargetAction
 from projkin.geometry.camera import lenses_of
 from projkin.control.targets import epipolar_lines_in_right
 
@@ -94,13 +95,13 @@ class TargetsGui:
                                               "(teach by showing)")
             gui.add_markdown(HELP_HAND)
         self.scene = GhostScene(lab_gui.server, lab, lab_gui.scene, lambda: self.rois_shown,
-                                lab_gui._allowed)
+                                lab_gui.allowed)
         self._wire()
 
     # --- Callbacks: queue commands only --------------------------------------------------------
 
     def _push(self, event, kind: str, value=None) -> None:
-        if self.owner._allowed(event):
+        if self.owner.allowed(event):
             cid = None if event is None or event.client is None else int(event.client.client_id)
             self.lab.push(CommandKind.TARGET_TOOL, TargetAction(kind, value), client_id=cid)
 
@@ -121,7 +122,7 @@ class TargetsGui:
             try:
                 T = fields_to_pose([h.value for h in self.pose])
             except (TypeError, ValueError) as e:
-                self.owner._refuse(event, f"Ghost pose: refused ({e})")
+                self.owner.refuse(event, f"Ghost pose: refused ({e})")
                 return
             self._push(event, "ghost_pose", T)
 
@@ -137,7 +138,7 @@ class TargetsGui:
         def _(event) -> None:
             marks = ("A", "B", "C")
             if self.mark.value not in marks:  # a client can send anything
-                self.owner._refuse(event, f"Alignment mark: refused ({self.mark.value!r})")
+                self.owner.refuse(event, f"Alignment mark: refused ({self.mark.value!r})")
                 return
             self._push(event, "align", marks.index(self.mark.value))
 
@@ -153,29 +154,39 @@ class TargetsGui:
             try:
                 check_upload_size(name, len(f.content))
             except ValueError as e:
-                self.owner._refuse(event, str(e))
+                self.owner.refuse(event, str(e))
                 return
             self._push(event, "load", (name, f.content))
 
     # --- From the lab's state ----------------------------------------------------------------
 
-    def start_reason(self) -> str:
-        """Why Start servo is disabled for a hand-set target ("" when it is not)."""
-        tools = self.lab.target_tools
-        if not tools.source or tools.verdict is None:
-            return ""
-        if tools.verdict.level == "checking":
-            return "wait: the target is being checked"
-        return "" if tools.verdict.reachable else f"the target ({tools.source}) is {tools.verdict.summary()}"
+    def controls(self) -> dict[str, tuple]:
+        """The panel's controls: name -> (widget, the precondition row of its command)."""
+        action = preconditions.HAND_ACTIONS
+        return {"ghost_box": (self.ghost, action["ghost_show"]), "to_plate": (self.to_plate, action["ghost_to_plate"]),
+                **{f"pose{i}": (h, action["ghost_pose"]) for i, h in enumerate(self.pose)},
+                "pick": (self.pick, action["pick_start"]), "snap": (self.snap, action["snap"]),
+                "clear": (self.clear, action["pick_clear"]), "wp_box": (self.workpiece, action["workpiece_show"]),
+                "align": (self.align, action["align"]), "load": (self.load, action["load"]),
+                "save": (self.save, (CommandKind.DOWNLOAD, "target")), "record": (self.record, action["record"])}
 
     def _set(self, key, handle, attr, value) -> None:
         if self._last.get(key) != value:
             self._last[key] = value
             setattr(handle, attr, value)
 
+    def update_controls(self) -> None:
+        """Enable or disable the panel's controls by the rules the command handler refuses with
+        (``app.lab.preconditions``), saying why."""
+        for key, (h, row) in self.controls().items():
+            reason = preconditions.why_not(self.lab, row)
+            hint = self._hints.setdefault(key, h.hint)  # its own hint while enabled
+            self._set("d_" + key, h, "disabled", bool(reason))
+            self._set("h_" + key, h, "hint", f"Disabled: {reason}" if reason else hint)
+
     def update(self) -> None:
-        lab, tools = self.lab, self.lab.target_tools
-        st = lab.state
+        """Copy the hand targets' state into the panel and the scene (the controls: :meth:`update_controls`)."""
+        tools = self.lab.target_tools
         v = tools.verdict
         lines = []
         if tools.source and v is not None:
@@ -191,16 +202,6 @@ class TargetsGui:
                 self._last["pose"] = key
                 for h, x in zip(self.pose, pose_to_fields(tools.T_ghost)):
                     h.value = round(x, 4)
-        no_model = "" if lab.model_drives_arm else "needs a model of this rig: press Fit model"
-        for key, h in (("ghost_box", self.ghost), ("to_plate", self.to_plate), ("pick", self.pick),
-                       ("align", self.align), ("record", self.record), ("load", self.load),
-                       *((f"pose{i}", h) for i, h in enumerate(self.pose))):
-            hint = self._hints.setdefault(key, h.hint)  # its own hint while enabled
-            self._set("d_" + key, h, "disabled", bool(no_model))
-            self._set("h_" + key, h, "hint", f"Disabled: {no_model}" if no_model else hint)
-        n_pairs = int(np.isfinite(tools.picks).all(-1).all(0).sum())
-        self._set("d_snap", self.snap, "disabled", bool(no_model) or n_pairs < 3)
-        self._set("d_save", self.save, "disabled", st.targets is None)
         self._set("pick_md", self.pick_md, "content", self._pick_md())
         self.scene.update()
 
