@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 
 @dataclass
@@ -25,7 +25,7 @@ class Args:
     """Simulated arm (the shipped RX90-like arm, or an example-robot-data arm)."""
     headless: bool = False
     """Run trial motions, fit and servo without a browser, then exit (needs --out)."""
-    out: Optional[Path] = None
+    out: Path | None = None
     """Directory for the headless report (report.json, left.png, right.png, convergence.png)."""
     seed: int = 0
     """Seed of the rig, marker plate, noise and targets."""
@@ -40,7 +40,7 @@ class Args:
     """Labs at most (one per browser, kept a while after it leaves); more browsers are told it is full."""
     presenter: bool = False
     """One lab for a lecture: the first browser drives it, every other browser watches read-only."""
-    worker_processes: Optional[int] = None
+    worker_processes: int | None = None
     """Processes that run the labs' servo periods (flat images, detection, the controller's step,
     display JPEGs) beside the server; 0 runs them in the server process. Default: one per core."""
 

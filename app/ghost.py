@@ -11,11 +11,10 @@ Callbacks only queue commands (``app.lab.hand_targets.TargetAction``); the loop 
 from __future__ import annotations
 
 import numpy as np
-import viser
 import viser.transforms as vtf
 
-from app.lab_state import CommandKind
 from app.lab.hand_targets import TargetAction
+from app.lab_state import CommandKind
 
 LEVEL_COLORS = {"green": (40, 200, 80), "amber": (255, 170, 0), "red": (230, 40, 40),
                 "checking": (160, 160, 170)}

@@ -108,7 +108,7 @@ class LabSettings:
     playback: str = PLAYBACK[3]
     real_camera: bool = False
 
-    def check(self) -> "LabSettings":
+    def check(self) -> LabSettings:
         """Raise ValueError naming the field unless every value is within :data:`LIMITS`.
 
         The GUI's widgets show the same limits, and the server checks every value a browser

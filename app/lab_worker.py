@@ -262,7 +262,7 @@ class WorkerPool:
         ctx = multiprocessing.get_context("spawn")
         self._workers = [_Worker(ctx) for _ in range(self.n_workers)]
 
-    def start(self) -> "WorkerPool":
+    def start(self) -> WorkerPool:
         """Start the processes now (they import their modules meanwhile); else at the first lab."""
         with self._lock:
             if not self._workers and not self._closed:
@@ -275,7 +275,7 @@ class WorkerPool:
         for w in list(self._workers):
             w.call("ping", -1)
 
-    def lab(self) -> "LabWorker":
+    def lab(self) -> LabWorker:
         """A handle for one more lab, on the worker with the fewest labs."""
         with self._lock:
             if self._closed:
@@ -368,7 +368,7 @@ class LabWorker:
 
     def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
                 arm_points: np.ndarray, jitter_px: float, windows: np.ndarray,
-                step_q: np.ndarray | None = None, step_times: tuple = ()) -> tuple[np.ndarray, "RemoteImages", object]:
+                step_q: np.ndarray | None = None, step_times: tuple = ()) -> tuple[np.ndarray, RemoteImages, object]:
         """Render both views (markers (M, 3), arm polyline (K, 3); or per camera (2, S, M, 3) and
         (2, S, K, 3): S sub-frames averaged, a motion-blurred exposure) and detect the markers in
         search windows centred on ``windows`` (2, M, 2): detections (2, M, 2), the images,
@@ -387,7 +387,7 @@ class LabWorker:
         H, W = views[0].image_size[1], views[0].image_size[0]
         return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px))), cmd
 
-    def display(self, images: "RemoteImages", overlays, scale: float, rois,
+    def display(self, images: RemoteImages, overlays, scale: float, rois,
                 texture: bool) -> tuple[list[Encoded], list[Encoded] | None]:
         """The display images of a capture with ``overlays`` (one per camera), JPEG-encoded, and
         their half-size frustum textures when ``texture``."""
@@ -398,7 +398,7 @@ class LabWorker:
             out = self.call("display", *args)
         return out
 
-    def images(self, images: "RemoteImages") -> np.ndarray:
+    def images(self, images: RemoteImages) -> np.ndarray:
         """(2, H, W) uint8 measurement images of a capture, copied out of the worker."""
         out = self.call("images", images.capture_id)
         if out is None:

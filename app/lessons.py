@@ -11,8 +11,8 @@ A teacher can follow them from docs/lessons.md without reading the code.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 

@@ -18,9 +18,9 @@ import numpy as np
 from app.lab import Lab
 from app.lab_state import Phase
 from app.render import Overlay, compose, epipolar_lines, fundamental_from_cameras, roi_around
+from projkin.estimation.uncertainty import prediction_covariance, prediction_rms
 from projkin.geometry.camera import lenses_of
 from projkin.geometry.kinematics import predict_images
-from projkin.estimation.uncertainty import prediction_covariance, prediction_rms
 
 #: Joint motion (rad, any joint) after which the ellipses' covariance is computed anew.
 ELLIPSE_Q_STEP = 0.02

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-
 # The measurement renderer lives in the simulator; re-exported here for the lab's callers.
-from projkin.sim.render.flat import CameraView, RenderConfig, draw_disc as _draw_disc, sensor_noise as _sensor_noise, render_view  # noqa: E402,F401
+from projkin.sim.render.flat import CameraView, RenderConfig, render_view
+from projkin.sim.render.flat import sensor_noise as _sensor_noise
 
 
 def lens_warp(view: CameraView, points_world: np.ndarray, k1: float, k2: float) -> np.ndarray:

@@ -466,7 +466,7 @@ class LabServer:
         if not fut.cancelled() and fut.exception() is None and fut.result():
             self._wake.set()  # it sent an update: its next period may be due already
 
-    def start(self) -> "LabServer":
+    def start(self) -> LabServer:
         """Run the loop in a background thread (tests, benchmarks)."""
         self._thread = threading.Thread(target=self.run, name="lab-loop", daemon=True)
         self._thread.start()

@@ -17,13 +17,13 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
-import app.lab.preconditions as preconditions
 from app.ghost import GhostScene, pose_matrix
+from app.lab import preconditions
+from app.lab.hand_targets import TargetAction
 from app.lab.transfer import check_upload_size
 from app.lab_state import CommandKind
-from app.lab.hand_targets import TargetAction
-from projkin.geometry.camera import lenses_of
 from projkin.control.targets import epipolar_lines_in_right
+from projkin.geometry.camera import lenses_of
 
 HELP_HAND = (
     "Set the target the way the task is given, in the images. **Ghost plate**: drag its gizmo "

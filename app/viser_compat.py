@@ -9,7 +9,7 @@ and nowhere else (``tests/test_app_layout.py`` allows private names of other mod
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from viser import _messages
 

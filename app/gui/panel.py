@@ -20,18 +20,18 @@ live plots), ``help`` (the texts); which controls are enabled is the lab's preco
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import viser
 
-import app.lab.preconditions as preconditions
 from app import viser_compat
 from app.gui.plots import Plots, fit_table_md
 from app.gui.widgets import build_goal_sliders, build_widgets, joint_options, make_joint_plot, marker_options
 from app.gui.wiring import client_id, wire
-from app.lab import Lab
+from app.lab import Lab, preconditions
 from app.lab_state import LabSettings, Phase
 from app.lab_worker import Encoded, RemoteImages
 from app.lessons import ALL_LESSONS, LessonLog, step_markdown

@@ -20,11 +20,11 @@ from app.lab_state import Frame
 from app.lab_worker import RemoteController
 from app.render import CameraView, RenderConfig, lens_warp, render_exposure_view, render_view
 from app.render_policy import LEVELS, REDUCED_SCALE, RenderPolicy
-from projkin.vision.discs import detect_discs
-from projkin.vision.blobs import detect_markers, local_threshold
 from projkin.geometry.kinematics import predict_images  # lens included: windows land on the markers
 from projkin.sim.real_camera import project as lens_project
 from projkin.sim.render import make_renderer
+from projkin.vision.blobs import detect_markers, local_threshold
+from projkin.vision.discs import detect_discs
 
 if TYPE_CHECKING:
     from app.lab.engine import Lab

@@ -27,8 +27,7 @@ from dataclasses import replace
 import numpy as np
 
 from app.fit_pool import FitPool
-import app.lab.preconditions as preconditions
-import app.lab.world as world
+from app.lab import preconditions, world
 from app.lab.camera import CameraPipeline
 from app.lab.fit import FitRun
 from app.lab.hand_targets import TargetTools
@@ -39,9 +38,9 @@ from app.lab.trials import TrialMotions
 from app.lab.world import VISIBILITY_MARGIN_PX
 from app.lab_state import Command, CommandKind, Frame, LabSettings, LabState, Phase, TrialPlan
 from app.render import CameraView, RenderConfig
-from projkin.vision.blobs import DetectorConfig
 from projkin.sim.real_camera import RealCamera
 from projkin.sim.scene import make_scene
+from projkin.vision.blobs import DetectorConfig
 
 
 class Lab:

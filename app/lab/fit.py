@@ -16,8 +16,8 @@ from app.render import fundamental_from_cameras
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import markers_at, predict_images
 from projkin.metric import align_similarity, report_markdown, self_calibrate
-from projkin.sim.trials import ground_truth
 from projkin.metric.std import safe_metric_std
+from projkin.sim.trials import ground_truth
 
 if TYPE_CHECKING:
     from app.lab.engine import Lab

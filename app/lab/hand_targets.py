@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-import app.lab.preconditions as preconditions
+from app.lab import preconditions
 from app.lab.transfer import check_upload_size
 from app.lab_state import CommandKind, Phase, ServoLog
 from projkin import io as pio

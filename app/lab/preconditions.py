@@ -34,8 +34,9 @@ result would never be taken (the loop polls a fit only in phase *fitting*).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Union
+from typing import TYPE_CHECKING, Union
 
 import numpy as np
 
@@ -68,9 +69,9 @@ class Row:
 
     label: str
     verb: str
-    rules: tuple["Rule", ...] = ()
-    quiet: tuple["Rule", ...] = ()
-    on_quiet: Callable[["Lab", str], None] | None = None
+    rules: tuple[Rule, ...] = ()
+    quiet: tuple[Rule, ...] = ()
+    on_quiet: Callable[[Lab, str], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ class Rule:
 
     name: str
     holds: str
-    check: Callable[["Lab", Row, bool], str]
+    check: Callable[[Lab, Row, bool], str]
 
     def __call__(self, lab: Lab, row: Row, wait: bool = False) -> str:
         return self.check(lab, row, wait)

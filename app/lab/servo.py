@@ -16,8 +16,8 @@ from app.lab.race import converged, race_summary
 from app.lab.readout import camera_period
 from app.lab_state import PLAYBACK, SERVO_METHODS, LabSettings, Phase, ServoLog
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
-from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
+from projkin.control.servo import Servo
 
 if TYPE_CHECKING:
     from app.lab.engine import Lab
@@ -41,7 +41,7 @@ def playback_factor(playback: str) -> float | None:
         raise ValueError(f"playback: {playback!r} is not one of {', '.join(PLAYBACK)}")
     if playback == "as fast as possible":
         return None
-    return float(playback.split("×")[0])
+    return float(playback.split("×", maxsplit=1)[0])
 
 
 def takes_times(controller) -> bool:
