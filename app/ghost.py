@@ -204,7 +204,7 @@ class GhostScene:
         zoom = tools.pick_camera is not None
         if zoom != self._zoomed:
             self._zoomed = zoom
-            for f, s0 in zip(self._frustums, self.frustum_scale):
+            for f, s0 in zip(self._frustums, self.frustum_scale, strict=True):
                 f.scale = s0 * (PICK_ZOOM if zoom else 1.0)
         show = tools.ghost_visible and tools.T_ghost is not None
         self.gizmo.visible = show

@@ -2,7 +2,8 @@
 step a thing to do, a question, and the answer *measured in this lab* revealed on request (so
 the answer is the student's own data, not a number from the book).
 
-(a) Why one trial motion fixes one joint's operator (the paper's Fig 2, eq 13–14 and 26). (b) What the fixed and free residuals of Table 1 mean: the noise floor σ√2 (eq 29).
+(a) Why one trial motion fixes one joint's operator (the paper's Fig 2, eq 13–14 and 26).
+(b) What the fixed and free residuals of Table 1 mean: the noise floor σ√2 (eq 29).
 (c) Constant vs adaptive gain, and a fair race of the servo methods (Fig 6, eq 25).
 (d) Why a real camera slows the servo down: motion blur, images stamped mid-exposure, command
 latency and the image-speed limit learned from markers lost at speed (Setup ▸ Real camera).
@@ -122,7 +123,7 @@ def _fixed_per_joint(lab: Lab, log: LessonLog) -> str:
 def _positions_effect(lab: Lab, log: LessonLog) -> str:
     if len(log.fits) < 2:
         return "*Not measured yet: change Positions per motion, Run trial motions and Fit model again.*"
-    (s0, n0, _j0, h0), (s1, n1, _j1, h1) = log.fits[-2], log.fits[-1]
+    (_s0, n0, _j0, h0), (_s1, n1, _j1, h1) = log.fits[-2], log.fits[-1]
     return (f"Held-out median error (views never used in the fit): {h0:.3f} px with {n0} positions per "
             f"motion, {h1:.3f} px with {n1}. More positions along the same arcs average the noise "
             "down; wider spans (Trial span) pin the axis down better still.")

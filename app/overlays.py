@@ -229,7 +229,7 @@ class OverlayBuilder:
         box = np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in pts]) if pts else np.zeros((0, 2))
         box = box[np.isfinite(box).all(axis=1)]
         prev = self._roi_state.get(c)
-        same = prev is not None and all(a is b for a, b in zip(prev[0], key))
+        same = prev is not None and all(a is b for a, b in zip(prev[0], key, strict=True))
         if same and len(box):
             box = np.vstack([box, prev[1]])
         if len(box):

@@ -182,7 +182,7 @@ def planned_plan(design) -> PlannedTrialPlan:
     counts = np.bincount(design.joint, minlength=n)
     return PlannedTrialPlan(reference_q=Q.copy(), intervals=intervals, n_steps=int(counts.max()),
                             limited_by=["plan"] * n,
-                            positions=[(int(j), q.copy()) for j, q in zip(design.joint, design.q)],
+                            positions=[(int(j), q.copy()) for j, q in zip(design.joint, design.q, strict=True)],
                             design=design)
 
 

@@ -166,7 +166,6 @@ def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
     w, h = max(int(round(W * scale)), 1), max(int(round(H * scale)), 1)
     if roi is not None:
         u0, v0, rw = roi
-        rh = rw * H / W
         s = w / rw
         # Affine crop-and-scale in one resampling step (sub-pixel window origin).
         A = np.array([[s, 0.0, -u0 * s], [0.0, s, -v0 * s]])
@@ -176,7 +175,6 @@ def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
         small = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         s = w / W
         off = np.zeros(2)
-        rh = H
     out = cv2.cvtColor(small, cv2.COLOR_GRAY2RGB)
     aa = cv2.LINE_AA
 

@@ -236,7 +236,7 @@ class LabScene:
             f.remove()
         W, H = lab.image_size
         self.frustums = []
-        for c, (view, name) in enumerate(zip(lab.views, ("left", "right"))):
+        for c, (view, name) in enumerate(zip(lab.views, ("left", "right"), strict=True)):
             fy = view.K[1, 1]
             wxyz, pos = _pose(view.T_world_camera)
             self.frustums.append(s.add_camera_frustum(
@@ -288,7 +288,6 @@ class LabScene:
     def update(self, frame_images: list[np.ndarray] | None = None) -> None:
         """Pose everything for the lab's current state; ``frame_images`` go on the frustums."""
         lab = self.lab
-        st = lab.state
         if self._world is not lab.scene:
             self._model = None
             self._build_world()
@@ -300,7 +299,7 @@ class LabScene:
         T_flange = lab.robot.T_world_flange(q)
         set_pose(self.plate_node, T_flange @ lab.scene.plate.T_flange_plate)
         if frame_images is not None:
-            for f, img in zip(self.frustums, frame_images):
+            for f, img in zip(self.frustums, frame_images, strict=True):
                 if isinstance(img, Encoded):  # encoded in the lab's worker process: sent as they are
                     viser_compat.set_frustum_jpeg(f, img.data)
                 else:

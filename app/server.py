@@ -363,7 +363,8 @@ class LabServer:
 
     def _step_session(self, s: LabSession, now: float) -> int:
         lab, gui, scene, api = s.lab, s.gui, s.scene, s.api  # the connect threads may clear them
-        if gui is None or scene is None or api is None:  # its browser left (or is being rebuilt): finish busy work, draw nothing
+        # its browser left (or is being rebuilt): finish busy work, draw nothing
+        if gui is None or scene is None or api is None:
             if lab.state.phase in _BUSY and not lab.state.lock.locked():
                 lab.tick(now)
             return 0

@@ -200,7 +200,7 @@ class TargetsGui:
             key = (tools.T_ghost.tobytes(), tools.pose_version)  # a refused pose puts them back too
             if self._last.get("pose") != key:
                 self._last["pose"] = key
-                for h, x in zip(self.pose, pose_to_fields(tools.T_ghost)):
+                for h, x in zip(self.pose, pose_to_fields(tools.T_ghost), strict=True):
                     h.value = round(x, 4)
         self._set("pick_md", self.pick_md, "content", self._pick_md())
         self.scene.update()
@@ -244,7 +244,7 @@ class TargetsGui:
             u0, v0, rw = self.rois_shown[c]
             s = img.shape[1] / rw
 
-            def px(p):
+            def px(p, u0=u0, v0=v0, s=s):
                 return int(round((p[0] - u0) * s)), int(round((p[1] - v0) * s))
 
             if c == 1 and tools.pick_camera == 1:

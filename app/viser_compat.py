@@ -39,7 +39,7 @@ def set_transform(handle, wxyz, pos) -> None:
         parts = ((impl.wxyz, wxyz, _messages.SetOrientationMessage),) + parts
     for current, new, message in parts:
         values = tuple(float(v) for v in new)
-        if all(abs(a - b) <= 1e-9 for a, b in zip(current.tolist(), values)):
+        if all(abs(a - b) <= 1e-9 for a, b in zip(current.tolist(), values, strict=True)):
             continue
         current[:] = values
         api._queue_scene_message(message(impl.name, values))

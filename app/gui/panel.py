@@ -303,7 +303,8 @@ class LabGui:
                 self.plot_joints_n = lab.n_joints
         if st.goal_q is not None and self._last.get("goal") != st.goal_q.tobytes():
             self._last["goal"] = st.goal_q.tobytes()
-            for h, v in zip(self.goal_sliders, st.goal_q):
+            # not strict, as before: a goal and sliders of two robots (a reset) pair as far as they go
+            for h, v in zip(self.goal_sliders, st.goal_q, strict=False):
                 h.value = float(np.clip(v, h.min, h.max))
 
         self._set("table", self.table, "content", fit_table_md(lab))
@@ -321,7 +322,7 @@ class LabGui:
         self._set("h_lnext", self.lesson_next, "hint", "Disabled: this is the last step"
                   if step == len(ALL_LESSONS[k].steps) - 1 else None)
         if images is not None:
-            for handle, image in zip((self.img_left, self.img_right), images):
+            for handle, image in zip((self.img_left, self.img_right), images, strict=True):
                 if isinstance(image, Encoded):  # encoded in the lab's worker process: sent as they are
                     viser_compat.set_gui_jpeg(handle, image.data)
                 else:

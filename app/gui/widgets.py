@@ -198,7 +198,7 @@ def build_widgets(g: LabGui) -> None:
             (np.zeros(1),) + tuple(np.ones(1) for _ in SERVO_METHODS) + (np.full(1, TOL_PX),),
             (viser.uplot.Series(label="period"),)
             + tuple(viser.uplot.Series(label=m, stroke=c, width=2, spanGaps=False)
-                    for m, c in zip(SERVO_METHODS, RACE_COLORS))
+                    for m, c in zip(SERVO_METHODS, RACE_COLORS, strict=True))
             + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1,
                                   dash=(6.0, 4.0)),),
             title="Race: image error per method, same start and target", scales=_LOG_Y,

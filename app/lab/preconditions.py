@@ -36,7 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Union
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -47,7 +47,7 @@ if TYPE_CHECKING:
     from app.lab.engine import Lab
 
 #: A row's key: the command kind, or (kind, what) for downloads and hand-target actions.
-Key = Union[CommandKind, tuple[CommandKind, str]]
+Key = CommandKind | tuple[CommandKind, str]
 
 _BUSY = {Phase.TRIALS: "trial motions are running", Phase.FITTING: "the fit is running",
          Phase.SERVOING: "the servo is running (Stop servo first)"}

@@ -321,7 +321,7 @@ class ServoRun:
         cmd = lab.pipeline.captured_cmd  # stepped in the worker with the capture, else here
         if cmd is None:
             cmd = self.controller.step(st.q, frame.detections[0], frame.detections[1],
-                                       **dict(zip(("t", "t_image"), times)))
+                                       **dict(zip(("t", "t_image"), times, strict=False)))  # times: () or (t, t_image)
         qdot = np.asarray(cmd.qdot, float)
         truth = lab.true_images(st.q, lens=True)
         lost = int((np.isfinite(truth).all(-1) & ~np.isfinite(frame.detections).all(-1)).sum())
