@@ -20,8 +20,7 @@ class Args:
     """Address to listen on (0.0.0.0 shares the lab on the network)."""
     port: int = 8080
     """Port to listen on."""
-    robot: Literal["rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7",
-                   "talos_arm"] = "rx90"
+    robot: Literal["rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm"] = "rx90"
     """Simulated arm (the shipped RX90-like arm, or an example-robot-data arm)."""
     headless: bool = False
     """Run trial motions, fit and servo without a browser, then exit (needs --out)."""
@@ -71,13 +70,16 @@ def main(argv: list[str] | None = None) -> int:
         camera = ""
         if args.real_camera:
             limit = (servo.get("camera") or {}).get("image_speed_px")
-            camera = (", real camera: image speed " + ("never limited" if limit is None else f"limited to {limit:.0f} px "
-                                                       "per period"))
-        print(f"{args.robot}: residual {cal.get('residual_rms_px', float('nan')):.3f} px, "
-              f"held-out {cal.get('held_out_median_px', float('nan')):.3f} px, "
-              f"servo {'converged' if servo['converged'] else 'NOT converged'} in "
-              f"{servo['iterations']} iterations ({'–' if reach is None else reach} to 0.5 px{camera}; "
-              f"{report['seconds']:.1f} s) -> {args.out}")
+            camera = ", real camera: image speed " + (
+                "never limited" if limit is None else f"limited to {limit:.0f} px per period"
+            )
+        print(
+            f"{args.robot}: residual {cal.get('residual_rms_px', float('nan')):.3f} px, "
+            f"held-out {cal.get('held_out_median_px', float('nan')):.3f} px, "
+            f"servo {'converged' if servo['converged'] else 'NOT converged'} in "
+            f"{servo['iterations']} iterations ({'–' if reach is None else reach} to 0.5 px{camera}; "
+            f"{report['seconds']:.1f} s) -> {args.out}"
+        )
         return 0 if servo["converged"] else 1
 
     from app.server import LabServer
@@ -88,8 +90,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker_processes is not None and args.worker_processes < 0:
         print(f"--worker-processes must be >= 0, got {args.worker_processes}", file=sys.stderr)
         return 2
-    lab = LabServer(args.host, args.port, settings, max_labs=args.max_labs, presenter=args.presenter,
-                    renderer=args.renderer, worker_processes=args.worker_processes)
+    lab = LabServer(
+        args.host,
+        args.port,
+        settings,
+        max_labs=args.max_labs,
+        presenter=args.presenter,
+        renderer=args.renderer,
+        worker_processes=args.worker_processes,
+    )
     mode = "presenter mode: the first browser drives" if args.presenter else f"a lab per browser, up to {args.max_labs}"
     print(f"projkin lab at {lab.url}  ({mode}; Ctrl-C to stop)")
     try:

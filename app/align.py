@@ -62,6 +62,7 @@ def align_projective_to_world(X_proj: np.ndarray, X_world: np.ndarray, refine: b
         A[r::3, 12:16] = -xw[:, r : r + 1] * Xp
     Hn = np.linalg.svd(A)[2][-1].reshape(4, 4)
     if refine:
+
         def residual(h):
             Y = Xp @ h.reshape(4, 4).T
             return (Y[:, :3] / Y[:, 3:] - xw).ravel()
@@ -88,7 +89,7 @@ def line_segment(H: np.ndarray, line: np.ndarray, near: np.ndarray, half_length:
     Returns:
         (2, 3) end points, or None when the line maps to infinity.
     """
-    A, B = (np.asarray(line, float) @ np.asarray(H, float).T)
+    A, B = np.asarray(line, float) @ np.asarray(H, float).T
     # Direction: the combination with zero weight (the line's point at infinity).
     d = A[3] * B[:3] - B[3] * A[:3]
     if np.linalg.norm(d) < 1e-12:

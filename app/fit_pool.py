@@ -21,8 +21,7 @@ class FitPool:
         if int(workers) < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = int(workers)
-        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=self.workers,
-                                                               thread_name_prefix="fit")
+        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="fit")
         self._lock = threading.Lock()
         self._waiting: list[concurrent.futures.Future] = []  # submitted, not started, in order
         self._running = 0

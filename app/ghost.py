@@ -16,8 +16,7 @@ import viser.transforms as vtf
 from app.lab.hand_targets import TargetAction
 from app.lab_state import CommandKind
 
-LEVEL_COLORS = {"green": (40, 200, 80), "amber": (255, 170, 0), "red": (230, 40, 40),
-                "checking": (160, 160, 170)}
+LEVEL_COLORS = {"green": (40, 200, 80), "amber": (255, 170, 0), "red": (230, 40, 40), "checking": (160, 160, 170)}
 GHOST_OPACITY = 0.45
 #: While picking, the frustums' images are drawn this many times larger: a click on a few
 #: centimetres of image in the 3-D view would be too coarse.
@@ -45,9 +44,16 @@ def _image_plane(fov: float, aspect: float, scale: float) -> tuple[float, float]
     return y / s * scale, 1.0 / s * scale
 
 
-def frustum_click_to_pixel(T_world_camera: np.ndarray, fov: float, aspect: float, scale: float,
-                           ray_origin, ray_direction, roi: tuple[float, float, float],
-                           image_size: tuple[int, int]) -> np.ndarray | None:
+def frustum_click_to_pixel(
+    T_world_camera: np.ndarray,
+    fov: float,
+    aspect: float,
+    scale: float,
+    ray_origin,
+    ray_direction,
+    roi: tuple[float, float, float],
+    image_size: tuple[int, int],
+) -> np.ndarray | None:
     """(2,) full-resolution pixel that a click ray hits on a frustum's image, or None.
 
     Args:
@@ -73,8 +79,15 @@ def frustum_click_to_pixel(T_world_camera: np.ndarray, fov: float, aspect: float
     return np.array([u0 + a * rw, v0 + b * rw * H / W])
 
 
-def pixel_to_frustum_point(T_world_camera: np.ndarray, fov: float, aspect: float, scale: float,
-                           uv, roi: tuple[float, float, float], image_size: tuple[int, int]) -> np.ndarray:
+def pixel_to_frustum_point(
+    T_world_camera: np.ndarray,
+    fov: float,
+    aspect: float,
+    scale: float,
+    uv,
+    roi: tuple[float, float, float],
+    image_size: tuple[int, int],
+) -> np.ndarray:
     """(3,) world point on a frustum's image where pixel ``uv`` is shown (the inverse of
     :func:`frustum_click_to_pixel`; for scripted clicks)."""
     W, H = image_size
@@ -124,18 +137,21 @@ class GhostScene:
                 h.remove()
         plate = lab.scene.plate
         w = max(float(plate.width), 0.05)
-        self.gizmo = s.add_transform_controls("/ghost", scale=0.22, line_width=3.0, visible=False,
-                                              depth_test=False)
-        self.box = s.add_box("/ghost/plate", dimensions=(w, w, 0.006), color=LEVEL_COLORS["checking"],
-                             opacity=GHOST_OPACITY)
+        self.gizmo = s.add_transform_controls("/ghost", scale=0.22, line_width=3.0, visible=False, depth_test=False)
+        self.box = s.add_box(
+            "/ghost/plate", dimensions=(w, w, 0.006), color=LEVEL_COLORS["checking"], opacity=GHOST_OPACITY
+        )
         # The markers in the plate's own frame: points_flange seen from the plate.
         T_plate_flange = np.linalg.inv(plate.T_flange_plate)
         pts = plate.points_flange @ T_plate_flange[:3, :3].T + T_plate_flange[:3, 3]
         r = lab.render_config.marker_radius_m
-        self.marker_nodes = [s.add_icosphere(f"/ghost/marker_{m}", radius=r, color=(255, 70, 200),
-                                             opacity=0.7, position=p) for m, p in enumerate(pts)]
-        self.label = s.add_label("/ghost/label", "ghost plate: the target", position=(0.0, 0.0, 0.06),
-                                 anchor="bottom-center")
+        self.marker_nodes = [
+            s.add_icosphere(f"/ghost/marker_{m}", radius=r, color=(255, 70, 200), opacity=0.7, position=p)
+            for m, p in enumerate(pts)
+        ]
+        self.label = s.add_label(
+            "/ghost/label", "ghost plate: the target", position=(0.0, 0.0, 0.06), anchor="bottom-center"
+        )
         self.ghost = [self.gizmo]  # children go with it
 
         @self.gizmo.on_update
@@ -157,16 +173,25 @@ class GhostScene:
         self.frustum_scale = [float(np.atleast_1d(f.scale)[0]) for f in self._frustums]
         self._zoomed = False
         for c, f in enumerate(self._frustums):
+
             def on_click(event, c=c, f=f) -> None:
                 tools = self.lab.target_tools
                 if tools.pick_camera is None:
                     return
                 view = self.lab.views[c]
-                uv = frustum_click_to_pixel(view.T_world_camera, float(f.fov), float(f.aspect),
-                                            float(np.atleast_1d(f.scale)[0]), event.ray_origin,
-                                            event.ray_direction, self.rois()[c], self.lab.image_size)
+                uv = frustum_click_to_pixel(
+                    view.T_world_camera,
+                    float(f.fov),
+                    float(f.aspect),
+                    float(np.atleast_1d(f.scale)[0]),
+                    event.ray_origin,
+                    event.ray_direction,
+                    self.rois()[c],
+                    self.lab.image_size,
+                )
                 if uv is not None:
                     self._push(event, "pick", (c, (float(uv[0]), float(uv[1]))))
+
             f.on_click(on_click)
 
     def _build_workpiece(self, wp) -> None:
@@ -175,22 +200,33 @@ class GhostScene:
             h.remove()
         wxyz, pos = _pose(wp.T_world_workpiece)
         root = s.add_frame("/workpiece", show_axes=False, wxyz=wxyz, position=pos)
-        box = s.add_box("/workpiece/box", dimensions=tuple(wp.size), color=(150, 110, 70),
-                        position=(0.0, 0.0, -wp.size[2] / 2))
+        box = s.add_box(
+            "/workpiece/box", dimensions=tuple(wp.size), color=(150, 110, 70), position=(0.0, 0.0, -wp.size[2] / 2)
+        )
         nodes = [root, box]
         w = max(float(self.lab.scene.plate.width), 0.05)
         for k, name in enumerate(wp.marks):
             wxyz, pos = _pose(wp.T_workpiece_plate[k])
-            nodes.append(s.add_frame(f"/workpiece/mark_{name}", axes_length=0.05, axes_radius=0.003,
-                                     wxyz=wxyz, position=pos))
-            nodes.append(s.add_box(f"/workpiece/mark_{name}/outline", dimensions=(w, w, 0.004),
-                                   color=(120, 80, 40), wireframe=True))
-            nodes.append(s.add_label(f"/workpiece/mark_{name}/label", f"mark {name}",
-                                     position=(0.0, 0.0, 0.03), anchor="bottom-left"))
+            nodes.append(
+                s.add_frame(f"/workpiece/mark_{name}", axes_length=0.05, axes_radius=0.003, wxyz=wxyz, position=pos)
+            )
+            nodes.append(
+                s.add_box(
+                    f"/workpiece/mark_{name}/outline", dimensions=(w, w, 0.004), color=(120, 80, 40), wireframe=True
+                )
+            )
+            nodes.append(
+                s.add_label(
+                    f"/workpiece/mark_{name}/label", f"mark {name}", position=(0.0, 0.0, 0.03), anchor="bottom-left"
+                )
+            )
             # A post from the workpiece's top face up to the mark: the fixture it stands for.
             top = np.array([pos[0], pos[1], 0.0])
-            nodes.append(s.add_spline_catmull_rom(f"/workpiece/post_{name}", np.stack([top, pos]),
-                                                  color=(150, 110, 70), thickness=0.004))
+            nodes.append(
+                s.add_spline_catmull_rom(
+                    f"/workpiece/post_{name}", np.stack([top, pos]), color=(150, 110, 70), thickness=0.004
+                )
+            )
         self.wp_nodes = nodes
         self._wp = wp
 
@@ -217,9 +253,12 @@ class GhostScene:
         if level != self._level:
             self._level = level
             self.box.color = LEVEL_COLORS[level]
-            self.label.text = {"green": "ghost plate: reachable", "amber": "ghost plate: nearly reachable",
-                               "red": "ghost plate: not reachable",
-                               "checking": "ghost plate: checking…"}[level]
+            self.label.text = {
+                "green": "ghost plate: reachable",
+                "amber": "ghost plate: nearly reachable",
+                "red": "ghost plate: not reachable",
+                "checking": "ghost plate: checking…",
+            }[level]
         wp = tools.workpiece
         if wp is not None and wp is not self._wp:
             self._build_workpiece(wp)

@@ -72,12 +72,14 @@ def run_headless(settings: LabSettings, out: Path | str, renderer: str | None = 
         if report["calibration"] is None:
             report["calibration"] = {"residual_rms_px": None, "held_out_median_px": None}
         (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
-        images = OverlayBuilder(lab).display_images(ViewOptions(zoom=True, scale=0.75, trails=False,
-                                                                epipolar_marker=None))
+        images = OverlayBuilder(lab).display_images(
+            ViewOptions(zoom=True, scale=0.75, trails=False, epipolar_marker=None)
+        )
         for name, img in zip(("left", "right"), images, strict=True):
             cv2.imwrite(str(out / f"{name}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-        conv = plot_convergence(np.asarray(lab.state.log.error_px),
-                                title=f"{settings.robot}: servo image error, {settings.gain} gain")
+        conv = plot_convergence(
+            np.asarray(lab.state.log.error_px), title=f"{settings.robot}: servo image error, {settings.gain} gain"
+        )
         cv2.imwrite(str(out / "convergence.png"), cv2.cvtColor(conv, cv2.COLOR_RGB2BGR))
         return report
     finally:

@@ -114,8 +114,12 @@ class LabSettings:
         The GUI's widgets show the same limits, and the server checks every value a browser
         sends against them (a client can send anything, not only what its widgets allow).
         """
-        for name, options in (("robot", ROBOTS), ("method", SERVO_METHODS), ("gain", GAIN_MODES),
-                              ("playback", PLAYBACK)):
+        for name, options in (
+            ("robot", ROBOTS),
+            ("method", SERVO_METHODS),
+            ("gain", GAIN_MODES),
+            ("playback", PLAYBACK),
+        ):
             if getattr(self, name) not in options:
                 raise ValueError(f"{name}: {getattr(self, name)!r} is not one of {', '.join(options)}")
         for name, (lo, hi) in LIMITS.items():
@@ -150,9 +154,15 @@ LIMITS: dict[str, tuple[float, float]] = {
 INTEGER_FIELDS = {"seed", "n_steps", "max_iterations", "n_held_out"}
 #: What the GUI calls each setting (messages name the widget a user sees).
 LABELS = {
-    "seed": "Seed", "sigma_px": "Noise σ (px)", "span": "Trial span (rad)",
-    "n_steps": "Positions per motion", "lam": "λ (constant gain)", "lam_0": "λ₀ (adaptive gain)",
-    "dt": "Servo period dt (s)", "max_iterations": "Max servo periods", "n_held_out": "Held-out views",
+    "seed": "Seed",
+    "sigma_px": "Noise σ (px)",
+    "span": "Trial span (rad)",
+    "n_steps": "Positions per motion",
+    "lam": "λ (constant gain)",
+    "lam_0": "λ₀ (adaptive gain)",
+    "dt": "Servo period dt (s)",
+    "max_iterations": "Max servo periods",
+    "n_held_out": "Held-out views",
 }
 
 

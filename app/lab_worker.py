@@ -54,6 +54,7 @@ class Encoded:
 
 # --- The worker process ------------------------------------------------------------------------
 
+
 class _LabImages:
     """One lab's rendering set-up and its last measurement images (in the worker)."""
 
@@ -74,14 +75,24 @@ class _LabImages:
         if np.ndim(markers_world) == 4:
             from app.render import render_exposure_view
 
-            images = tuple(render_exposure_view(v, markers_world[c], arm_points[c], config=self.render_config,
-                                                jitter_px=jitter_px, rng=self.rng)
-                           for c, v in enumerate(self.views))
+            images = tuple(
+                render_exposure_view(
+                    v, markers_world[c], arm_points[c], config=self.render_config, jitter_px=jitter_px, rng=self.rng
+                )
+                for c, v in enumerate(self.views)
+            )
         else:
             images = tuple(
-                render_view(v, markers_world, arm_points_world=arm_points, config=self.render_config,
-                            jitter_px=jitter_px, rng=self.rng)
-                for v in self.views)
+                render_view(
+                    v,
+                    markers_world,
+                    arm_points_world=arm_points,
+                    config=self.render_config,
+                    jitter_px=jitter_px,
+                    rng=self.rng,
+                )
+                for v in self.views
+            )
         self.images[capture_id] = images
         while len(self.images) > KEPT_CAPTURES:
             del self.images[next(iter(self.images))]
@@ -91,8 +102,9 @@ class _LabImages:
 def _encode(image: np.ndarray, quality: int) -> Encoded:
     import cv2
 
-    ok, buf = cv2.imencode(".jpeg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
-                           [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
+    ok, buf = cv2.imencode(
+        ".jpeg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)]
+    )
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return Encoded(buf.tobytes(), tuple(image.shape))
@@ -189,6 +201,7 @@ def _worker_main(conn) -> None:
 
 
 # --- The server side ---------------------------------------------------------------------------
+
 
 class _Worker:
     """One worker process and its pipe. Requests from many threads are queued in the pipe at once
@@ -361,14 +374,23 @@ class LabWorker:
         # The views are rebuilt on Reset; the configurations are changed in place (View options):
         # copies are compared by value.
         old = self._setup
-        if (old is None or old[0] is not views or old[1] != render_config or old[2] != detector
-                or old[3] != int(seed)):
+        if old is None or old[0] is not views or old[1] != render_config or old[2] != detector or old[3] != int(seed):
             self.call("setup", views, render_config, detector, int(seed))
             self._setup = (views, copy.copy(render_config), copy.copy(detector), int(seed))
 
-    def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
-                arm_points: np.ndarray, jitter_px: float, windows: np.ndarray,
-                step_q: np.ndarray | None = None, step_times: tuple = ()) -> tuple[np.ndarray, RemoteImages, object]:
+    def capture(
+        self,
+        views,
+        render_config,
+        detector,
+        seed: int,
+        markers_world: np.ndarray,
+        arm_points: np.ndarray,
+        jitter_px: float,
+        windows: np.ndarray,
+        step_q: np.ndarray | None = None,
+        step_times: tuple = (),
+    ) -> tuple[np.ndarray, RemoteImages, object]:
         """Render both views (markers (M, 3), arm polyline (K, 3); or per camera (2, S, M, 3) and
         (2, S, K, 3): S sub-frames averaged, a motion-blurred exposure) and detect the markers in
         search windows centred on ``windows`` (2, M, 2): detections (2, M, 2), the images,
@@ -387,8 +409,9 @@ class LabWorker:
         H, W = views[0].image_size[1], views[0].image_size[0]
         return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px))), cmd
 
-    def display(self, images: RemoteImages, overlays, scale: float, rois,
-                texture: bool) -> tuple[list[Encoded], list[Encoded] | None]:
+    def display(
+        self, images: RemoteImages, overlays, scale: float, rois, texture: bool
+    ) -> tuple[list[Encoded], list[Encoded] | None]:
         """The display images of a capture with ``overlays`` (one per camera), JPEG-encoded, and
         their half-size frustum textures when ``texture``."""
         args = (images.capture_id, overlays, float(scale), rois, bool(texture))
@@ -455,10 +478,10 @@ class RemoteController:
     def __init__(self, worker: LabWorker, kind: str) -> None:
         self.worker, self.kind = worker, kind
 
-    def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t: float | None = None,
-             t_image: float | None = None):
+    def step(
+        self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t: float | None = None, t_image: float | None = None
+    ):
         """The controller's step there; ``t``, ``t_image`` (the reading's and the images' times)
         only for a controller that takes them (`projkin.servo.Servo`), else left out."""
         times = () if t is None and t_image is None else (t, t_image)
-        return self.worker.call("step", np.asarray(q, float), np.asarray(left, float),
-                                 np.asarray(right, float), *times)
+        return self.worker.call("step", np.asarray(q, float), np.asarray(left, float), np.asarray(right, float), *times)

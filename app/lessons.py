@@ -50,24 +50,48 @@ class LessonLog:
         st, new = lab.state, False
         if st.fit is not None and st.fit is not self._fit_seen:
             self._fit_seen = st.fit
-            self.fits.append((st.settings.sigma_px, st.settings.n_steps,
-                              [(j + 1, rf, rr) for j, _n, rf, rr in st.fit.per_joint],
-                              st.fit.held_out_median_px))
-            self.fit_cameras.append({"real_camera": lab.camera is not None, "lens": st.fit.lens,
-                                     "residual_px": st.fit.residual_rms_px, "held_out_px": st.fit.held_out_median_px})
+            self.fits.append(
+                (
+                    st.settings.sigma_px,
+                    st.settings.n_steps,
+                    [(j + 1, rf, rr) for j, _n, rf, rr in st.fit.per_joint],
+                    st.fit.held_out_median_px,
+                )
+            )
+            self.fit_cameras.append(
+                {
+                    "real_camera": lab.camera is not None,
+                    "lens": st.fit.lens,
+                    "residual_px": st.fit.residual_rms_px,
+                    "held_out_px": st.fit.held_out_median_px,
+                }
+            )
             new = True
         log = st.log
         in_race = any(l is log for l in st.race.values())
-        if (st.phase != Phase.SERVOING and log.iterations and log is not self._run_seen and not in_race
-                and len(log.lost) == log.iterations):
+        if (
+            st.phase != Phase.SERVOING
+            and log.iterations
+            and log is not self._run_seen
+            and not in_race
+            and len(log.lost) == log.iterations
+        ):
             self._run_seen = log
-            self.runs.append({
-                "real_camera": log.real_camera, "method": log.method, "gain": st.settings.gain,
-                "start_px": log.error_px[0], "periods": periods_to(log, RACE_THRESHOLDS_PX[0]),
-                "iterations": log.iterations, "final_px": log.error_px[-1], "converged": log.converged,
-                "camera": camera_summary(log), "motion": first_motion(log),
-                "lag": blur_lag(lab, log) if log.real_camera else None,
-            })
+            self.runs.append(
+                {
+                    "real_camera": log.real_camera,
+                    "method": log.method,
+                    "gain": st.settings.gain,
+                    "start_px": log.error_px[0],
+                    "periods": periods_to(log, RACE_THRESHOLDS_PX[0]),
+                    "iterations": log.iterations,
+                    "final_px": log.error_px[-1],
+                    "converged": log.converged,
+                    "camera": camera_summary(log),
+                    "motion": first_motion(log),
+                    "lag": blur_lag(lab, log) if log.real_camera else None,
+                }
+            )
             new = True
         key = tuple((m, log.iterations) for m, log in st.race.items())
         if st.status.endswith("Race done") and key and key != self._race_seen:
@@ -102,11 +126,16 @@ def _arcs(lab: Lab, log: LessonLog) -> str:
     if not st.trail_history and st.trials is None:
         return "*Not measured yet: press Run trial motions and watch the images.*"
     n = lab.n_joints
-    spans = "" if st.plan is None else ", ".join(f"joint {j + 1}: {np.degrees(v):.0f}°"
-                                                 for j, v in enumerate(st.plan.spans))
-    return (f"{n} motions, one per joint, each joint alone: every marker traces an arc (a circle "
-            f"in space, seen as a conic in each image). Spans this time: {spans}. One rotation axis "
-            "per motion, so each arc set belongs to one joint's operator Ĥⱼ alone.")
+    spans = (
+        ""
+        if st.plan is None
+        else ", ".join(f"joint {j + 1}: {np.degrees(v):.0f}°" for j, v in enumerate(st.plan.spans))
+    )
+    return (
+        f"{n} motions, one per joint, each joint alone: every marker traces an arc (a circle "
+        f"in space, seen as a conic in each image). Spans this time: {spans}. One rotation axis "
+        "per motion, so each arc set belongs to one joint's operator Ĥⱼ alone."
+    )
 
 
 def _fixed_per_joint(lab: Lab, log: LessonLog) -> str:
@@ -114,19 +143,23 @@ def _fixed_per_joint(lab: Lab, log: LessonLog) -> str:
         return msg
     _s, _n, joints, _h = log.fits[-1]
     rows = ", ".join(f"joint {j}: {rf:.2f} px" for j, rf, _rr in joints)
-    return ("Step 1 of the fit (eq 26) estimates each Ĥⱼ from its own motion only, markers fixed. "
-            f"How well each single operator explains its motion (RMS, eq 29): {rows}. Seven "
-            "parameters of a projective rotation (eq 13–14) per joint, fixed by the arcs of that "
-            "joint's motion alone — the circles you can draw with View ▸ Predicted trial circles.")
+    return (
+        "Step 1 of the fit (eq 26) estimates each Ĥⱼ from its own motion only, markers fixed. "
+        f"How well each single operator explains its motion (RMS, eq 29): {rows}. Seven "
+        "parameters of a projective rotation (eq 13–14) per joint, fixed by the arcs of that "
+        "joint's motion alone — the circles you can draw with View ▸ Predicted trial circles."
+    )
 
 
 def _positions_effect(lab: Lab, log: LessonLog) -> str:
     if len(log.fits) < 2:
         return "*Not measured yet: change Positions per motion, Run trial motions and Fit model again.*"
     (_s0, n0, _j0, h0), (_s1, n1, _j1, h1) = log.fits[-2], log.fits[-1]
-    return (f"Held-out median error (views never used in the fit): {h0:.3f} px with {n0} positions per "
-            f"motion, {h1:.3f} px with {n1}. More positions along the same arcs average the noise "
-            "down; wider spans (Trial span) pin the axis down better still.")
+    return (
+        f"Held-out median error (views never used in the fit): {h0:.3f} px with {n0} positions per "
+        f"motion, {h1:.3f} px with {n1}. More positions along the same arcs average the noise "
+        "down; wider spans (Trial span) pin the axis down better still."
+    )
 
 
 def _noise_floor(lab: Lab, log: LessonLog) -> str:
@@ -135,12 +168,14 @@ def _noise_floor(lab: Lab, log: LessonLog) -> str:
     sigma, _n, joints, _h = log.fits[-1]
     free = np.mean([rr for _j, _rf, rr in joints])
     fixed = np.mean([rf for _j, rf, _rr in joints])
-    return (f"σ = {sigma:g} px per coordinate, so the distance between a detection and a perfect "
-            f"prediction has RMS σ√2 = {sigma * np.sqrt(2):.3f} px: the floor no model can beat. "
-            f"Measured: free residual {free:.3f} px (markers re-estimated, step 3, eq 28) — at the "
-            f"floor; fixed {fixed:.3f} px (markers held at their first estimate, eq 26–27) — above it, "
-            "since fixed markers carry their own estimation error. The paper's Table 1: 0.09–0.16 px "
-            "free, 0.14–0.55 px fixed.")
+    return (
+        f"σ = {sigma:g} px per coordinate, so the distance between a detection and a perfect "
+        f"prediction has RMS σ√2 = {sigma * np.sqrt(2):.3f} px: the floor no model can beat. "
+        f"Measured: free residual {free:.3f} px (markers re-estimated, step 3, eq 28) — at the "
+        f"floor; fixed {fixed:.3f} px (markers held at their first estimate, eq 26–27) — above it, "
+        "since fixed markers carry their own estimation error. The paper's Table 1: 0.09–0.16 px "
+        "free, 0.14–0.55 px fixed."
+    )
 
 
 def _noise_scaling(lab: Lab, log: LessonLog) -> str:
@@ -148,9 +183,11 @@ def _noise_scaling(lab: Lab, log: LessonLog) -> str:
         return "*Not measured yet: set Noise σ to 0.5, Run trial motions and Fit model again.*"
     (s0, _n0, j0, _h0), (s1, _n1, j1, _h1) = log.fits[-2], log.fits[-1]
     f0, f1 = (np.mean([rr for _j, _rf, rr in j]) for j in (j0, j1))
-    return (f"Free residual {f0:.3f} px at σ = {s0:g}, {f1:.3f} px at σ = {s1:g}: ratio "
-            f"{f1 / max(f0, 1e-12):.1f} for a σ ratio of {s1 / max(s0, 1e-12):.1f}. The residual follows "
-            "the noise (σ√2 each time): it measures the images, not a flaw of the model.")
+    return (
+        f"Free residual {f0:.3f} px at σ = {s0:g}, {f1:.3f} px at σ = {s1:g}: ratio "
+        f"{f1 / max(f0, 1e-12):.1f} for a σ ratio of {s1 / max(s0, 1e-12):.1f}. The residual follows "
+        "the noise (σ√2 each time): it measures the images, not a flaw of the model."
+    )
 
 
 def _race_answer(k: int) -> Callable[[Lab, LessonLog], str]:
@@ -160,8 +197,7 @@ def _race_answer(k: int) -> Callable[[Lab, LessonLog], str]:
         gain, lam, lam_0, rows = log.races[k - 1]
         t = RACE_THRESHOLDS_PX[0]
         g = f"constant λ = {lam:g}" if gain == "constant" else f"adaptive λ₀ = {lam_0:g}"
-        parts = [f"{r['method']}: {r['periods_to_px'][f'{t:g}'] or '–'} periods"
-                 for r in rows]
+        parts = [f"{r['method']}: {r['periods_to_px'][f'{t:g}'] or '–'} periods" for r in rows]
         text = f"Periods to {t:g} px with {g}: " + "; ".join(parts) + "."
         if k == 2 and len(log.races) >= 2:
             g0, l0, l00, rows0 = log.races[0]
@@ -169,10 +205,13 @@ def _race_answer(k: int) -> Callable[[Lab, LessonLog], str]:
             b = {r["method"]: r["periods_to_px"][f"{t:g}"] for r in rows}
             m = rows[0]["method"]
             if a.get(m) and b.get(m):
-                text += (f" For {m}: {a[m]} → {b[m]} periods. The adaptive gain is large near the "
-                         "target, where a constant gain crawls (exponential approach), and capped "
-                         "far from it, where a large gain would jump (the paper's Fig 6).")
+                text += (
+                    f" For {m}: {a[m]} → {b[m]} periods. The adaptive gain is large near the "
+                    "target, where a constant gain crawls (exponential approach), and capped "
+                    "far from it, where a large gain would jump (the paper's Fig 6)."
+                )
         return text
+
     return answer
 
 
@@ -191,10 +230,15 @@ def _ideal_run(lab: Lab, log: LessonLog) -> str:
     if r is None:
         return "*Not measured yet: with Real camera off, press Random target, then Start servo and wait for it to end.*"
     cmd, moved = r["motion"]
-    moved_txt = "" if cmd is None or moved is None else (
-        f" The first command (period {cmd}) shows in the joint reading of period {moved}: at once.")
-    return (f"Ideal cameras: {_periods(r)}. Each image is sharp and taken at the joint reading, and each "
-            f"command acts in the period it is sent.{moved_txt}")
+    moved_txt = (
+        ""
+        if cmd is None or moved is None
+        else (f" The first command (period {cmd}) shows in the joint reading of period {moved}: at once.")
+    )
+    return (
+        f"Ideal cameras: {_periods(r)}. Each image is sharp and taken at the joint reading, and each "
+        f"command acts in the period it is sent.{moved_txt}"
+    )
 
 
 def _lens_fit(lab: Lab, log: LessonLog) -> str:
@@ -202,24 +246,38 @@ def _lens_fit(lab: Lab, log: LessonLog) -> str:
     if fit is None:
         return "*Not measured yet: tick Real camera, press Reset, Run trial motions and Fit model.*"
     cam = lab.camera
-    lens = (f"k1 {cam.k1:g}, k2 {cam.k2:g}, principal points {cam.principal_offset[0]:+g}, "
-            f"{cam.principal_offset[1]:+g} px off centre" if cam is not None else "the real camera's")
-    kept = ("kept a lens model: the trial images show the lens's curvature, and the model predicts the "
-            "markers where the distorted images have them" if fit["lens"] else
-            "kept pinhole cameras: these trial images gave too little sign of the lens to fit one")
+    lens = (
+        f"k1 {cam.k1:g}, k2 {cam.k2:g}, principal points {cam.principal_offset[0]:+g}, "
+        f"{cam.principal_offset[1]:+g} px off centre"
+        if cam is not None
+        else "the real camera's"
+    )
+    kept = (
+        "kept a lens model: the trial images show the lens's curvature, and the model predicts the "
+        "markers where the distorted images have them"
+        if fit["lens"]
+        else "kept pinhole cameras: these trial images gave too little sign of the lens to fit one"
+    )
     ideal = next((f for f in reversed(log.fit_cameras) if not f["real_camera"]), None)
-    before = "" if ideal is None else (f" (ideal cameras: residual {ideal['residual_px']:.3f} px, held-out "
-                                       f"{ideal['held_out_px']:.3f} px)")
-    return (f"Through the lens ({lens}) the fit {kept}: residual {fit['residual_px']:.3f} px RMS, held-out "
-            f"median {fit['held_out_px']:.3f} px{before}. An off-centre principal point is just another "
-            "projective camera: the projective model absorbs it.")
+    before = (
+        ""
+        if ideal is None
+        else (f" (ideal cameras: residual {ideal['residual_px']:.3f} px, held-out {ideal['held_out_px']:.3f} px)")
+    )
+    return (
+        f"Through the lens ({lens}) the fit {kept}: residual {fit['residual_px']:.3f} px RMS, held-out "
+        f"median {fit['held_out_px']:.3f} px{before}. An off-centre principal point is just another "
+        "projective camera: the projective model absorbs it."
+    )
 
 
 def _real_camera_run(lab: Lab, log: LessonLog) -> str:
     r = _last_run(log, True)
     if r is None:
-        return ("*Not measured yet: with Real camera on (and Reset, trials, fit), press Random target, "
-                "then Start servo and wait for it to end.*")
+        return (
+            "*Not measured yet: with Real camera on (and Reset, trials, fit), press Random target, "
+            "then Start servo and wait for it to end.*"
+        )
     parts = [f"Real camera: {_periods(r)}"]
     ideal = _last_run(log, False)
     if ideal is not None:
@@ -228,72 +286,122 @@ def _real_camera_run(lab: Lab, log: LessonLog) -> str:
     cmd, moved = r["motion"]
     if cmd is not None and moved is not None:
         late = moved - cmd - 1
-        parts.append(f"**Latency**: the first command (period {cmd}) shows in the joint reading of period "
-                     f"{moved}, {late} period{'s' if late != 1 else ''} later than on the ideal plant: every "
-                     "correction acts late, so the servo plans from where the commands already sent will put "
-                     "the arm, not from where it is.")
+        parts.append(
+            f"**Latency**: the first command (period {cmd}) shows in the joint reading of period "
+            f"{moved}, {late} period{'s' if late != 1 else ''} later than on the ideal plant: every "
+            "correction acts late, so the servo plans from where the commands already sent will put "
+            "the arm, not from where it is."
+        )
     lag = r["lag"]
     if lag is not None:
-        parts.append(f"**Motion blur**: in period {lag['period']} the markers moved {lag['speed_px']:.0f} px; "
-                     f"their blurred images were detected {lag['from_reading_px']:.1f} px from where the "
-                     f"markers were at the joint reading but {lag['from_mid_exposure_px']:.1f} px from "
-                     "where they were in the middle of the exposure. The images are stamped mid-exposure "
-                     "(t_image), so the servo compares them with the model at that moment, not at the "
-                     "reading.")
+        parts.append(
+            f"**Motion blur**: in period {lag['period']} the markers moved {lag['speed_px']:.0f} px; "
+            f"their blurred images were detected {lag['from_reading_px']:.1f} px from where the "
+            f"markers were at the joint reading but {lag['from_mid_exposure_px']:.1f} px from "
+            "where they were in the middle of the exposure. The images are stamped mid-exposure "
+            "(t_image), so the servo compares them with the model at that moment, not at the "
+            "reading."
+        )
     cam = r["camera"]
     if cam["markers_lost"] or cam["image_speed_px"] is not None:
-        text = (f"**Markers lost at speed**: {cam['markers_lost']} marker image(s) lost in "
-                f"{cam['periods_with_losses']} period(s), {cam['bridged']} of them bridged by the model's "
-                "prediction for a period or two")
+        text = (
+            f"**Markers lost at speed**: {cam['markers_lost']} marker image(s) lost in "
+            f"{cam['periods_with_losses']} period(s), {cam['bridged']} of them bridged by the model's "
+            "prediction for a period or two"
+        )
         if cam["image_speed_px"] is not None:
-            text += (f"; from those losses the servo learned an image-speed limit of "
-                     f"{cam['image_speed_px']:.0f} px per period (in force from period "
-                     f"{cam['image_speed_first_period']}) and slowed down to what the images survive")
+            text += (
+                f"; from those losses the servo learned an image-speed limit of "
+                f"{cam['image_speed_px']:.0f} px per period (in force from period "
+                f"{cam['image_speed_first_period']}) and slowed down to what the images survive"
+            )
         parts.append(text + ".")
     else:
-        parts.append("**No marker was lost** at this run's speeds: the servo needed no image-speed limit. A "
-                     "farther goal (Servo ▸ Goal configuration) moves the markers faster.")
+        parts.append(
+            "**No marker was lost** at this run's speeds: the servo needed no image-speed limit. A "
+            "farther goal (Servo ▸ Goal configuration) moves the markers faster."
+        )
     return " ".join(parts)
 
 
 LESSONS: tuple[Lesson, ...] = (
-    Lesson("(a) One trial motion fixes one joint's operator", (
-        Step("Press **Run trial motions** and watch both camera images (Cameras tab).",
-             "How many motions are there, and what does each marker trace during one of them?", _arcs),
-        Step("Press **Fit model**. In View, choose *Predicted trial circles* ▸ joint 1, then 2, ….",
-             "Why is one joint's motion enough to fix that joint's operator Ĥⱼ?", _fixed_per_joint),
-        Step("Set *Positions per motion* to 4, press **Run trial motions** and **Fit model** again.",
-             "Does the model predict new views better or worse with fewer positions per motion?",
-             _positions_effect),
-    )),
-    Lesson("(b) Fixed vs free residuals (Table 1)", (
-        Step("With *Noise σ* at 0.1 px, press **Run trial motions**, then **Fit model**; read the "
-             "table in the Model folder.",
-             "Why can no model reach a residual below σ√2, and which column reaches it?", _noise_floor),
-        Step("Set *Noise σ* to 0.5 px, press **Run trial motions** and **Fit model** again.",
-             "How do the residuals change with σ?", _noise_scaling),
-    )),
-    Lesson("(c) Constant vs adaptive gain, and the race (Fig 6)", (
-        Step("After a fit, press **Random target**. Set *Gain mode* to constant, λ = 1, then press "
-             "**Race all methods** and open the Race tab.",
-             "Which method reaches 0.5 px first, and how does a constant gain approach the target?",
-             _race_answer(1)),
-        Step("Press **Back to start**, set *Gain mode* to adaptive, and press **Race all methods** again.",
-             "How many periods does the adaptive gain save, and why?", _race_answer(2)),
-    )),
+    Lesson(
+        "(a) One trial motion fixes one joint's operator",
+        (
+            Step(
+                "Press **Run trial motions** and watch both camera images (Cameras tab).",
+                "How many motions are there, and what does each marker trace during one of them?",
+                _arcs,
+            ),
+            Step(
+                "Press **Fit model**. In View, choose *Predicted trial circles* ▸ joint 1, then 2, ….",
+                "Why is one joint's motion enough to fix that joint's operator Ĥⱼ?",
+                _fixed_per_joint,
+            ),
+            Step(
+                "Set *Positions per motion* to 4, press **Run trial motions** and **Fit model** again.",
+                "Does the model predict new views better or worse with fewer positions per motion?",
+                _positions_effect,
+            ),
+        ),
+    ),
+    Lesson(
+        "(b) Fixed vs free residuals (Table 1)",
+        (
+            Step(
+                "With *Noise σ* at 0.1 px, press **Run trial motions**, then **Fit model**; read the "
+                "table in the Model folder.",
+                "Why can no model reach a residual below σ√2, and which column reaches it?",
+                _noise_floor,
+            ),
+            Step(
+                "Set *Noise σ* to 0.5 px, press **Run trial motions** and **Fit model** again.",
+                "How do the residuals change with σ?",
+                _noise_scaling,
+            ),
+        ),
+    ),
+    Lesson(
+        "(c) Constant vs adaptive gain, and the race (Fig 6)",
+        (
+            Step(
+                "After a fit, press **Random target**. Set *Gain mode* to constant, λ = 1, then press "
+                "**Race all methods** and open the Race tab.",
+                "Which method reaches 0.5 px first, and how does a constant gain approach the target?",
+                _race_answer(1),
+            ),
+            Step(
+                "Press **Back to start**, set *Gain mode* to adaptive, and press **Race all methods** again.",
+                "How many periods does the adaptive gain save, and why?",
+                _race_answer(2),
+            ),
+        ),
+    ),
 )
 #: Beyond the paper's rig (GitHub issue 28): the servo through a real camera (Setup ▸ Real camera).
-REAL_CAMERA_LESSON = Lesson("(d) Why a real camera slows the servo down", (
-        Step("With *Real camera* off (Setup), run the trial motions and fit; set *Gain mode* to planned, "
-             "press **Random target**, then **Start servo**.",
-             "How many periods does the servo take to 0.5 px with ideal cameras?", _ideal_run),
-        Step("Tick *Real camera* (Setup), press **Reset**, then **Run trial motions** and **Fit model**.",
-             "The trial images now go through a lens whose principal points are off centre: what does the "
-             "fit make of it?", _lens_fit),
-        Step("Set *Gain mode* to planned, press **Random target** and **Start servo**; watch the camera "
-             "readout under the status (Cameras tab).",
-             "Why does the servo slow down, and what did the camera do to it?", _real_camera_run),
-))
+REAL_CAMERA_LESSON = Lesson(
+    "(d) Why a real camera slows the servo down",
+    (
+        Step(
+            "With *Real camera* off (Setup), run the trial motions and fit; set *Gain mode* to planned, "
+            "press **Random target**, then **Start servo**.",
+            "How many periods does the servo take to 0.5 px with ideal cameras?",
+            _ideal_run,
+        ),
+        Step(
+            "Tick *Real camera* (Setup), press **Reset**, then **Run trial motions** and **Fit model**.",
+            "The trial images now go through a lens whose principal points are off centre: what does the "
+            "fit make of it?",
+            _lens_fit,
+        ),
+        Step(
+            "Set *Gain mode* to planned, press **Random target** and **Start servo**; watch the camera "
+            "readout under the status (Cameras tab).",
+            "Why does the servo slow down, and what did the camera do to it?",
+            _real_camera_run,
+        ),
+    ),
+)
 #: Every lesson the lab offers (its Lessons folder): the paper's three (`LESSONS`), then the real camera's.
 ALL_LESSONS: tuple[Lesson, ...] = LESSONS + (REAL_CAMERA_LESSON,)
 
@@ -301,7 +409,7 @@ ALL_LESSONS: tuple[Lesson, ...] = LESSONS + (REAL_CAMERA_LESSON,)
 def step_markdown(lesson: Lesson, k: int, revealed: bool, lab: Lab, log: LessonLog) -> str:
     """Markdown of step k (0-based) of a lesson; the measured answer when revealed."""
     step = lesson.steps[k]
-    text = (f"**Step {k + 1} of {len(lesson.steps)}.** {step.do}\n\n**Question:** {step.question}")
+    text = f"**Step {k + 1} of {len(lesson.steps)}.** {step.do}\n\n**Question:** {step.question}"
     if revealed:
         text += f"\n\n**Answer (measured here):** {step.answer(lab, log)}"
     return text

@@ -50,8 +50,9 @@ def magnification(axes: np.ndarray, min_px: float = ELLIPSE_MIN_PX) -> float:
     return k
 
 
-def ellipse_polylines(centres: np.ndarray, covs: np.ndarray, sigmas: float = 3.0, k: float = 1.0,
-                      n: int = 41) -> list[np.ndarray]:
+def ellipse_polylines(
+    centres: np.ndarray, covs: np.ndarray, sigmas: float = 3.0, k: float = 1.0, n: int = 41
+) -> list[np.ndarray]:
     """Polylines (n, 2) of the sigmas-σ ellipses, magnified k times, of predictions centres
     (M, 2) with covariances (M, 2, 2); none where a prediction is missing."""
     w, V = np.linalg.eigh(covs)  # (M, 2), (M, 2, 2)
@@ -102,8 +103,12 @@ class OverlayBuilder:
             if lenses is not None and getattr(u, "lens", None) is None:
                 # An uncertainty without the lens (older model files): the pinhole predictions'
                 # covariance carried to the images as the cameras measure them.
-                J = np.stack([lens.distort_jacobian(lens.undistort(frame.predictions[c]))
-                              for c, lens in enumerate(lenses.lenses)])  # (2, M, 2, 2)
+                J = np.stack(
+                    [
+                        lens.distort_jacobian(lens.undistort(frame.predictions[c]))
+                        for c, lens in enumerate(lenses.lenses)
+                    ]
+                )  # (2, M, 2, 2)
                 J[~np.isfinite(J).all(axis=(-1, -2))] = np.eye(2)  # markers not predicted
                 C = J @ C @ np.swapaxes(J, -1, -2)
             # One magnification for both images, so that their ellipses compare.
@@ -130,7 +135,7 @@ class OverlayBuilder:
             vals = np.zeros(0)
         if len(vals) < n and n - len(vals) >= min_new:  # only the periods not seen yet
             try:
-                new = prediction_rms(u, np.stack(log.q[len(vals):n]))
+                new = prediction_rms(u, np.stack(log.q[len(vals) : n]))
             except Exception:  # a picture aid: never take the lab down with it
                 new = np.full(n - len(vals), np.nan)
             vals = np.r_[vals, new]
@@ -166,8 +171,10 @@ class OverlayBuilder:
             return None
         # The pinhole line of the other camera's undistorted point, then bent by this lens.
         in_right, in_left = epipolar_lines(F, lenses.left.undistort(det[0, m]), lenses.right.undistort(det[1, m]))
-        return [None if ell is None else lens.distort_line(ell, self.lab.image_size)
-                for ell, lens in ((in_left, lenses.left), (in_right, lenses.right))]
+        return [
+            None if ell is None else lens.distort_line(ell, self.lab.image_size)
+            for ell, lens in ((in_left, lenses.left), (in_right, lenses.right))
+        ]
 
     def overlays(self, options: ViewOptions) -> list[Overlay]:
         lab = self.lab
@@ -186,8 +193,13 @@ class OverlayBuilder:
         ellipses, k = self.ellipses(options.ellipse_sigmas) if options.ellipses else ([[], []], 1.0)
         epi, curves = [None, None], None
         m = options.epipolar_marker
-        if (st.F is not None and st.data_source == "simulated" and m is not None and det is not None
-                and m < det.shape[1]):
+        if (
+            st.F is not None
+            and st.data_source == "simulated"
+            and m is not None
+            and det is not None
+            and m < det.shape[1]
+        ):
             curves = self.epipolar_curves(det, m)
             if curves is None:
                 # The line of the right detection in the left image, and vice versa.
@@ -200,17 +212,19 @@ class OverlayBuilder:
                 caption += f"  |  error {st.log.error_px[-1]:.2f} px"
             if ellipses[c]:
                 caption += f"  |  {options.ellipse_sigmas:g}-sigma ellipses x{k:g}"
-            out.append(Overlay(
-                detections=None if det is None else det[c],
-                predictions=None if pred is None or not np.isfinite(pred).any() else pred[c],
-                targets=None if st.targets is None else st.targets[c],
-                trails=[t[:, c] for t in trails],
-                circles=circles[c] + ellipses[c],
-                epipolar=epi[c],
-                epipolar_curve=None if curves is None else curves[c],
-                selected=m,
-                caption=caption,
-            ))
+            out.append(
+                Overlay(
+                    detections=None if det is None else det[c],
+                    predictions=None if pred is None or not np.isfinite(pred).any() else pred[c],
+                    targets=None if st.targets is None else st.targets[c],
+                    trails=[t[:, c] for t in trails],
+                    circles=circles[c] + ellipses[c],
+                    epipolar=epi[c],
+                    epipolar_curve=None if curves is None else curves[c],
+                    selected=m,
+                    caption=caption,
+                )
+            )
         return out
 
     def roi(self, c: int) -> tuple[float, float, float]:

@@ -96,12 +96,17 @@ def plan_trials(
             limited_by.append("span")
         else:
             limited_by.append(why["lo"] or why["hi"] or "span")
-    return TrialPlan(reference_q=reference_q.copy(), intervals=intervals, n_steps=int(n_steps),
-                     limited_by=limited_by)
+    return TrialPlan(reference_q=reference_q.copy(), intervals=intervals, n_steps=int(n_steps), limited_by=limited_by)
 
 
-def fixed_plan(reference_q: np.ndarray, q_lower: np.ndarray, q_upper: np.ndarray, span: float,
-               n_steps: int, limit_margin: float = 0.05) -> TrialPlan:
+def fixed_plan(
+    reference_q: np.ndarray,
+    q_lower: np.ndarray,
+    q_upper: np.ndarray,
+    span: float,
+    n_steps: int,
+    limit_margin: float = 0.05,
+) -> TrialPlan:
     """The user's override: every joint swings ``span`` radians centred on the reference (shifted,
     not shrunk, where a joint limit is in the way)."""
     reference_q = np.asarray(reference_q, dtype=float)
@@ -115,8 +120,7 @@ def fixed_plan(reference_q: np.ndarray, q_lower: np.ndarray, q_upper: np.ndarray
         if intervals[j, 1] > hi_room:
             intervals[j] -= intervals[j, 1] - hi_room
         intervals[j, 0] = max(intervals[j, 0], -lo_room)
-    return TrialPlan(reference_q=reference_q.copy(), intervals=intervals, n_steps=int(n_steps),
-                     limited_by=["user"] * n)
+    return TrialPlan(reference_q=reference_q.copy(), intervals=intervals, n_steps=int(n_steps), limited_by=["user"] * n)
 
 
 @dataclass
@@ -136,17 +140,25 @@ class PlannedTrialPlan(TrialPlan):
         return [(j, q.copy()) for j, q in self.positions]
 
 
-def probe_plan(reference_q: np.ndarray, q_lower: np.ndarray, q_upper: np.ndarray,
-               feasible: Callable[[np.ndarray], bool]) -> TrialPlan:
+def probe_plan(
+    reference_q: np.ndarray, q_lower: np.ndarray, q_upper: np.ndarray, feasible: Callable[[np.ndarray], bool]
+) -> TrialPlan:
     """The short first motion a plan starts from: `plan_trials` up to `PROBE_SPAN`, `PROBE_STEPS`."""
     plan = plan_trials(reference_q, q_lower, q_upper, feasible, max_span=PROBE_SPAN, n_steps=PROBE_STEPS)
     plan.limited_by = [f"probe ({why})" for why in plan.limited_by]
     return plan
 
 
-def fit_and_plan(trials, q_lower: np.ndarray, q_upper: np.ndarray, positions: int, margin_px: float,
-                 criterion: str = "A", limit_margin: float = 0.05,
-                 progress: Callable[[str, float], None] | None = None):
+def fit_and_plan(
+    trials,
+    q_lower: np.ndarray,
+    q_upper: np.ndarray,
+    positions: int,
+    margin_px: float,
+    criterion: str = "A",
+    limit_margin: float = 0.05,
+    progress: Callable[[str, float], None] | None = None,
+):
     """Fit the probe's trials and plan ``positions`` per joint from that model (projkin.plan).
 
     Args:
@@ -165,8 +177,7 @@ def fit_and_plan(trials, q_lower: np.ndarray, q_upper: np.ndarray, positions: in
     report(f"planning {positions} positions per joint ({criterion}-optimal)", FIT_SHARE)
     lo = np.asarray(q_lower, dtype=float) + limit_margin
     hi = np.asarray(q_upper, dtype=float) - limit_margin
-    design = plan_design(model, lo, hi, PlanConfig(positions=int(positions), margin_px=margin_px,
-                                                   criterion=criterion))
+    design = plan_design(model, lo, hi, PlanConfig(positions=int(positions), margin_px=margin_px, criterion=criterion))
     report("planned", 1.0)
     return model, design
 
@@ -180,10 +191,14 @@ def planned_plan(design) -> PlannedTrialPlan:
         v = design.q[design.joint == i, i] - Q[i]
         intervals[i] = (min(v.min(), 0.0), max(v.max(), 0.0)) if v.size else (0.0, 0.0)
     counts = np.bincount(design.joint, minlength=n)
-    return PlannedTrialPlan(reference_q=Q.copy(), intervals=intervals, n_steps=int(counts.max()),
-                            limited_by=["plan"] * n,
-                            positions=[(int(j), q.copy()) for j, q in zip(design.joint, design.q, strict=True)],
-                            design=design)
+    return PlannedTrialPlan(
+        reference_q=Q.copy(),
+        intervals=intervals,
+        n_steps=int(counts.max()),
+        limited_by=["plan"] * n,
+        positions=[(int(j), q.copy()) for j, q in zip(design.joint, design.q, strict=True)],
+        design=design,
+    )
 
 
 @dataclass
@@ -205,9 +220,11 @@ class PlanningRun:
         d = self.design
         if d is None:
             return ""
-        txt = (f"predicted held-out RMS {_px(d.model_predicted_rms_px)} px with the probe's model, "
-               f"{_px(d.predicted_rms_px)} px after the planned motions ({d.criterion}-optimal; uniform "
-               f"spacing of the same spans: {_px(d.uniform_predicted_rms_px)} px); joint travel {d.travel:.1f}")
+        txt = (
+            f"predicted held-out RMS {_px(d.model_predicted_rms_px)} px with the probe's model, "
+            f"{_px(d.predicted_rms_px)} px after the planned motions ({d.criterion}-optimal; uniform "
+            f"spacing of the same spans: {_px(d.uniform_predicted_rms_px)} px); joint travel {d.travel:.1f}"
+        )
         return txt
 
 

@@ -39,9 +39,15 @@ def lens_warp(view: CameraView, points_world: np.ndarray, k1: float, k2: float) 
     return np.where(front, out, P)
 
 
-def render_exposure_view(view: CameraView, markers_world: np.ndarray, arm_points_world: np.ndarray | None, *,
-                         config: RenderConfig, jitter_px: float = 0.0,
-                         rng: np.random.Generator | None = None) -> np.ndarray:
+def render_exposure_view(
+    view: CameraView,
+    markers_world: np.ndarray,
+    arm_points_world: np.ndarray | None,
+    *,
+    config: RenderConfig,
+    jitter_px: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
     """A motion-blurred flat measurement image: the noise-free renders at each sub-frame of the
     exposure averaged, then the sensor noise added once (as
     `projkin.sim.render.FlatRenderer.render_exposure`).
@@ -69,8 +75,9 @@ def render_exposure_view(view: CameraView, markers_world: np.ndarray, arm_points
     acc = np.zeros(tuple(view.image_size)[::-1], np.float32)
     for k, X in enumerate(Xs):
         arm = None if arm_points_world is None else arm_points_world[k]
-        acc += render_view(view, X, arm_points_world=arm, config=clean, jitter_px=jitter_px,
-                           rng=np.random.default_rng(seed))
+        acc += render_view(
+            view, X, arm_points_world=arm, config=clean, jitter_px=jitter_px, rng=np.random.default_rng(seed)
+        )
     acc /= np.float32(len(Xs))
     if config.sensor_noise > 0:
         acc += _sensor_noise(acc.shape, rng) * np.float32(config.sensor_noise)
@@ -127,8 +134,9 @@ def _pts(points: np.ndarray, s: float) -> np.ndarray:
     return np.round(np.asarray(points, float) * (s * 16)).astype(np.int32)
 
 
-def roi_around(points: np.ndarray, image_size: tuple[int, int], *, pad: float = 60.0,
-               min_width: float = 256.0) -> tuple[float, float, float]:
+def roi_around(
+    points: np.ndarray, image_size: tuple[int, int], *, pad: float = 60.0, min_width: float = 256.0
+) -> tuple[float, float, float]:
     """A zoom window ``(u0, v0, width)`` with the image's aspect ratio around ``points (..., 2)``.
 
     Markers fill a small part of a 1024-pixel image seen from 2 m; a projector shows the
@@ -149,8 +157,9 @@ def roi_around(points: np.ndarray, image_size: tuple[int, int], *, pad: float = 
     return u0, v0, float(width)
 
 
-def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
-            roi: tuple[float, float, float] | None = None) -> np.ndarray:
+def compose(
+    image: np.ndarray, overlay: Overlay, scale: float = 0.5, roi: tuple[float, float, float] | None = None
+) -> np.ndarray:
     """Display image: the measurement image in colour, with overlays.
 
     Args:
@@ -182,13 +191,24 @@ def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
         return None if p is None else np.asarray(p, float) - off
 
     overlay = Overlay(
-        detections=shift(overlay.detections), predictions=shift(overlay.predictions),
-        targets=shift(overlay.targets), trails=[shift(t) for t in overlay.trails],
+        detections=shift(overlay.detections),
+        predictions=shift(overlay.predictions),
+        targets=shift(overlay.targets),
+        trails=[shift(t) for t in overlay.trails],
         circles=[np.asarray(c, float) - off for c in overlay.circles],
-        epipolar=None if overlay.epipolar is None else np.array(
-            [overlay.epipolar[0], overlay.epipolar[1],
-             overlay.epipolar[2] + overlay.epipolar[0] * off[0] + overlay.epipolar[1] * off[1]]),
-        epipolar_curve=shift(overlay.epipolar_curve), selected=overlay.selected, caption=overlay.caption)
+        epipolar=None
+        if overlay.epipolar is None
+        else np.array(
+            [
+                overlay.epipolar[0],
+                overlay.epipolar[1],
+                overlay.epipolar[2] + overlay.epipolar[0] * off[0] + overlay.epipolar[1] * off[1],
+            ]
+        ),
+        epipolar_curve=shift(overlay.epipolar_curve),
+        selected=overlay.selected,
+        caption=overlay.caption,
+    )
     W, H = w / s, h / s
 
     if overlay.epipolar is not None and np.isfinite(overlay.epipolar).all():
@@ -241,8 +261,9 @@ def compose(image: np.ndarray, overlay: Overlay, scale: float = 0.5,
                 cv2.line(out, (x - k, y), (x + k, y), COLOR_DETECTION, 1, aa, 4)
                 cv2.line(out, (x, y - k), (x, y + k), COLOR_DETECTION, 1, aa, 4)
                 label = f"{m}" if overlay.selected != m else f"[{m}]"
-                cv2.putText(out, label, (x // 16 + r + 2, y // 16 - r), cv2.FONT_HERSHEY_SIMPLEX,
-                            0.4, COLOR_DETECTION, 1, aa)
+                cv2.putText(
+                    out, label, (x // 16 + r + 2, y // 16 - r), cv2.FONT_HERSHEY_SIMPLEX, 0.4, COLOR_DETECTION, 1, aa
+                )
     if overlay.caption:
         cv2.putText(out, overlay.caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (230, 230, 230), 1, aa)
     return out
@@ -290,8 +311,9 @@ def plot_convergence(errors: np.ndarray, size: tuple[int, int] = (640, 400), tit
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
     if title:
         cv2.putText(img, title, (left, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "iteration", (left + pw // 2 - 30, H - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        img, "iteration", (left + pw // 2 - 30, H - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA
+    )
     if len(e) == 0:
         return img
     lo = np.floor(np.log10(e.min()))
@@ -311,10 +333,17 @@ def plot_convergence(errors: np.ndarray, size: tuple[int, int] = (640, 400), tit
         cv2.putText(img, f"1e{dec}", (8, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     for i in np.linspace(0, n - 1, min(n, 6)).astype(int):
         x, _ = xy(i, 10.0**lo)
-        cv2.putText(img, str(i), (x - 6, top + ph + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
-                    cv2.LINE_AA)
+        cv2.putText(img, str(i), (x - 6, top + ph + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     pts = np.array([xy(i, v) for i, v in enumerate(e)], np.int32)
     cv2.polylines(img, [pts], False, (200, 40, 40), 2, cv2.LINE_AA)
-    cv2.putText(img, "image error [px] (log)", (left + 6, top + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                (200, 40, 40), 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        "image error [px] (log)",
+        (left + 6, top + 16),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.45,
+        (200, 40, 40),
+        1,
+        cv2.LINE_AA,
+    )
     return img

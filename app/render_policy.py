@@ -74,7 +74,7 @@ class RenderPolicy:
         """Record one stereo pair's time; returns a notice when the level changed, else None."""
         if self._since is None:
             self._since = now
-        self._times = (self._times + [float(seconds)])[-self.window:]
+        self._times = (self._times + [float(seconds)])[-self.window :]
         if len(self._times) < self.window:
             return None
         med = float(np.median(self._times))
@@ -85,15 +85,24 @@ class RenderPolicy:
             if self._stepped_up_at is not None and now - self._stepped_up_at < 2 * self.hold_s:
                 self.hold_s = min(2 * self.hold_s, self.max_hold_s)  # the step up did not hold
             self._drop_median = med
-            return self._enter(self.level + 1, now,
-                               f"stereo pairs took {med:.2f} s (budget {self.budget_s:.2f} s): {_WHY[self.level + 1]}")
+            return self._enter(
+                self.level + 1,
+                now,
+                f"stereo pairs took {med:.2f} s (budget {self.budget_s:.2f} s): {_WHY[self.level + 1]}",
+            )
         ratio = self._ratio.get(self.level)
-        if (self.level > 0 and ratio is not None and now - self._since >= self.hold_s
-                and med * ratio < self.recover_margin * self.budget_s):
+        if (
+            self.level > 0
+            and ratio is not None
+            and now - self._since >= self.hold_s
+            and med * ratio < self.recover_margin * self.budget_s
+        ):
             self._stepped_up_at = now
             self._ratio.pop(self.level, None)  # measured anew at the next step down
-            text = (f"the server has room again: back to {LEVELS[self.level - 1]} images "
-                    f"(expected {med * ratio:.2f} s per pair, budget {self.budget_s:.2f} s)")
+            text = (
+                f"the server has room again: back to {LEVELS[self.level - 1]} images "
+                f"(expected {med * ratio:.2f} s per pair, budget {self.budget_s:.2f} s)"
+            )
             return self._enter(self.level - 1, now, text)
         if self._stepped_up_at is not None and now - self._stepped_up_at > 4 * self.hold_s:
             self.hold_s = max(self.hold_s / 2, 1.0)  # the last step up held

@@ -157,8 +157,15 @@ class LabScene:
         self.show_trial_points = True
         s = server.scene
         s.set_up_direction("+z")
-        s.add_grid("/ground", width=4.0, height=4.0, cell_size=0.25, plane="xy",
-                   cell_color=(200, 200, 200), section_color=(150, 150, 150))
+        s.add_grid(
+            "/ground",
+            width=4.0,
+            height=4.0,
+            cell_size=0.25,
+            plane="xy",
+            cell_color=(200, 200, 200),
+            section_color=(150, 150, 150),
+        )
         self._robot: _RobotNodes | None = None
         self.frustums: list = []
         self._world = None  # the SimScene drawn (held, not its id(): ids get reused)
@@ -166,14 +173,38 @@ class LabScene:
         # The projective frame: all under one node so the toggle hides it at once.
         self.proj_root = s.add_frame("/projective", show_axes=False)
         empty = np.zeros((0, 3), np.float32)
-        self.pc_triangulated = s.add_point_cloud("/projective/triangulated", empty, colors=COLOR_TRIANGULATED,
-                                                 point_size=0.018, point_shape="circle", precision="float32")
-        self.pc_predicted = s.add_point_cloud("/projective/predicted", empty, colors=COLOR_PREDICTED,
-                                              point_size=0.03, point_shape="diamond", precision="float32")
-        self.pc_targets = s.add_point_cloud("/projective/targets", empty, colors=COLOR_TARGET,
-                                            point_size=0.03, point_shape="square", precision="float32")
-        self.pc_trials = s.add_point_cloud("/projective/trial_points", empty, colors=COLOR_TRIAL,
-                                           point_size=0.008, point_shape="circle", precision="float32")
+        self.pc_triangulated = s.add_point_cloud(
+            "/projective/triangulated",
+            empty,
+            colors=COLOR_TRIANGULATED,
+            point_size=0.018,
+            point_shape="circle",
+            precision="float32",
+        )
+        self.pc_predicted = s.add_point_cloud(
+            "/projective/predicted",
+            empty,
+            colors=COLOR_PREDICTED,
+            point_size=0.03,
+            point_shape="diamond",
+            precision="float32",
+        )
+        self.pc_targets = s.add_point_cloud(
+            "/projective/targets",
+            empty,
+            colors=COLOR_TARGET,
+            point_size=0.03,
+            point_shape="square",
+            precision="float32",
+        )
+        self.pc_trials = s.add_point_cloud(
+            "/projective/trial_points",
+            empty,
+            colors=COLOR_TRIAL,
+            point_size=0.008,
+            point_shape="circle",
+            precision="float32",
+        )
         self.frame_label = s.add_label("/projective/label", "projective frame", anchor="bottom-center")
         self.axes_nodes = None
         self.true_axes_nodes = None
@@ -215,8 +246,15 @@ class LabScene:
                 color = palette[k % 2] if default_color else tuple(int(255 * c) for c in rgba[:3])
                 wxyz, pos = _pose(T_local)
                 meshes[name] = s.add_mesh_simple(
-                    f"/robot/link{joint}/{name}", mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32),
-                    color=color, opacity=None, flat_shading=False, wxyz=wxyz, position=pos)
+                    f"/robot/link{joint}/{name}",
+                    mesh.vertices.astype(np.float32),
+                    mesh.faces.astype(np.uint32),
+                    color=color,
+                    opacity=None,
+                    flat_shading=False,
+                    wxyz=wxyz,
+                    position=pos,
+                )
         self._robot = _RobotNodes(robot.name, meshes, links)
         plate = lab.scene.plate
         w = max(float(plate.width), 0.05)
@@ -228,8 +266,9 @@ class LabScene:
         X = lab.scene.markers_world(q0)
         local = (X - T_plate[:3, 3]) @ T_plate[:3, :3]
         self.marker_nodes = [
-            s.add_icosphere(f"/plate/markers/{m}", radius=r, color=(250, 250, 250), subdivisions=2,
-                            position=tuple(local[m]))
+            s.add_icosphere(
+                f"/plate/markers/{m}", radius=r, color=(250, 250, 250), subdivisions=2, position=tuple(local[m])
+            )
             for m in range(lab.scene.n_markers)
         ]
         for f in self.frustums:
@@ -239,15 +278,27 @@ class LabScene:
         for c, (view, name) in enumerate(zip(lab.views, ("left", "right"), strict=True)):
             fy = view.K[1, 1]
             wxyz, pos = _pose(view.T_world_camera)
-            self.frustums.append(s.add_camera_frustum(
-                f"/cameras/{name}", fov=float(2 * np.arctan2(H / 2, fy)), aspect=W / H, scale=0.18,
-                color=(40, 120, 255) if c == 0 else (255, 80, 80), wxyz=wxyz, position=pos,
-                thickness=0.004))
+            self.frustums.append(
+                s.add_camera_frustum(
+                    f"/cameras/{name}",
+                    fov=float(2 * np.arctan2(H / 2, fy)),
+                    aspect=W / H,
+                    scale=0.18,
+                    color=(40, 120, 255) if c == 0 else (255, 80, 80),
+                    wxyz=wxyz,
+                    position=pos,
+                    thickness=0.004,
+                )
+            )
             # Left camera's label to its left, the right one's to its right (camera x points
             # right): the two never overlap, however short the baseline.
             side = -1.0 if c == 0 else 1.0
-            s.add_label(f"/cameras/{name}/label", f"{name} camera", position=(0.06 * side, -0.10, 0.0),
-                        anchor="bottom-right" if c == 0 else "bottom-left")
+            s.add_label(
+                f"/cameras/{name}/label",
+                f"{name} camera",
+                position=(0.06 * side, -0.10, 0.0),
+                anchor="bottom-right" if c == 0 else "bottom-left",
+            )
         self._world = lab.scene
 
     # --- Per-frame update --------------------------------------------------------------------
@@ -320,7 +371,8 @@ class LabScene:
             if self.true_axes_nodes is not None:
                 self.true_axes_nodes.remove()
             self.true_axes_nodes = self.server.scene.add_line_segments(
-                "/truth/axes", segs, colors=COLOR_TRUE_AXIS, thickness=0.005)
+                "/truth/axes", segs, colors=COLOR_TRUE_AXIS, thickness=0.005
+            )
         else:
             set_points(self.true_axes_nodes, segs)
         self.true_axes_nodes.visible = True
@@ -340,7 +392,8 @@ class LabScene:
             if self.metric_axes_nodes is not None:
                 self.metric_axes_nodes.remove()
             self.metric_axes_nodes = self.server.scene.add_line_segments(
-                "/metric/axes", segs, colors=COLOR_METRIC_AXIS, thickness=0.008)
+                "/metric/axes", segs, colors=COLOR_METRIC_AXIS, thickness=0.008
+            )
         else:
             set_points(self.metric_axes_nodes, segs)
         self.metric_axes_nodes.visible = True
@@ -366,8 +419,9 @@ class LabScene:
             if st.trials is not None:
                 vis = st.trials.visible()
                 if vis.any():
-                    self._trial_points_proj = triangulate(model.P_left, model.P_right,
-                                                          st.trials.left[vis], st.trials.right[vis])
+                    self._trial_points_proj = triangulate(
+                        model.P_left, model.P_right, st.trials.left[vis], st.trials.right[vis]
+                    )
 
         def tri(uv: np.ndarray | None) -> np.ndarray:
             if uv is None:
@@ -393,8 +447,11 @@ class LabScene:
         if len(self.pc_predicted.points):
             set_position(self.frame_label, self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15]))
         raw = self.raw_frame or st.T_world_proj is None
-        text = ("projective frame, raw (as reconstructed)" if raw
-                else "projective frame, aligned to the world by a fitted 4×4")
+        text = (
+            "projective frame, raw (as reconstructed)"
+            if raw
+            else "projective frame, aligned to the world by a fitted 4×4"
+        )
         if self.frame_label.text != text:  # read back cheaply; the setter's casts are not
             self.frame_label.text = text
         if self.show_trial_points and self._trial_points_proj is not None:
@@ -419,10 +476,10 @@ class LabScene:
             if self.axes_nodes is not None:
                 self.axes_nodes.remove()
             self.axes_nodes = self.server.scene.add_line_segments(
-                "/projective/axes", segs, colors=COLOR_AXIS, thickness=0.010)
+                "/projective/axes", segs, colors=COLOR_AXIS, thickness=0.010
+            )
         else:
             set_points(self.axes_nodes, segs)
-
 
     def _true_axes(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The simulated arm's joint axes at q (points, directions), once per update (the true
@@ -493,9 +550,16 @@ LABEL_WIDTH_M = 0.35
 VIEW_AZIMUTH_DEG, VIEW_ELEVATION_DEG = 35.0, 25.0
 
 
-def framed_camera_pose(lab: Lab, *, fov_rad: float, width_px: int, height_px: int,
-                       left_px: float = 0.0, right_px: float = 0.0,
-                       margin: float = 1.3) -> tuple[np.ndarray, np.ndarray]:
+def framed_camera_pose(
+    lab: Lab,
+    *,
+    fov_rad: float,
+    width_px: int,
+    height_px: int,
+    left_px: float = 0.0,
+    right_px: float = 0.0,
+    margin: float = 1.3,
+) -> tuple[np.ndarray, np.ndarray]:
     """(position, look_at) of a view that frames :func:`scene_points` in the part of a browser's
     viewport that panels leave free.
 
@@ -539,7 +603,7 @@ def framed_camera_pose(lab: Lab, *, fov_rad: float, width_px: int, height_px: in
         v = f_px * (y - lift) / depth
         span_u, span_v = (u.max() - u.min()) * margin, (v.max() - v.min()) * margin
         scale = max(span_u / free_w, span_v / height_px)
-        d = max(d * scale ** 0.5, float(z.max()) + 0.05)  # closer or farther to fill the free part
+        d = max(d * scale**0.5, float(z.max()) + 0.05)  # closer or farther to fill the free part
         mid = 0.5 * (u.max() + u.min())
         shift += 0.5 * (mid - target_x) / f_px * float(np.median(d - z))  # damped: no overshoot
         lift += 0.5 * 0.5 * (v.max() + v.min()) / f_px * float(np.median(d - z))

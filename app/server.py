@@ -92,11 +92,23 @@ class LabServer:
             interpreter lock (:mod:`app.lab_worker`; None: one per core; 0: all in this process).
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8080, settings: LabSettings | None = None,
-                 *, animate: int = 3, rate_hz: float = 25.0, verbose: bool = True, max_labs: int = 32,
-                 presenter: bool = False, grace_s: float = 120.0, fit_workers: int = 1,
-                 loop_workers: int = 8, renderer: str | None = None,
-                 worker_processes: int | None = None) -> None:
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        settings: LabSettings | None = None,
+        *,
+        animate: int = 3,
+        rate_hz: float = 25.0,
+        verbose: bool = True,
+        max_labs: int = 32,
+        presenter: bool = False,
+        grace_s: float = 120.0,
+        fit_workers: int = 1,
+        loop_workers: int = 8,
+        renderer: str | None = None,
+        worker_processes: int | None = None,
+    ) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")
         if not grace_s >= 0:
@@ -111,8 +123,9 @@ class LabServer:
         self.pool = FitPool(fit_workers)
         # Started now: they import their modules while the first browser connects.
         self.workers = None if worker_processes == 0 else WorkerPool(worker_processes).start()
-        self._steppers = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, int(loop_workers)),
-                                                               thread_name_prefix="lab-step")
+        self._steppers = concurrent.futures.ThreadPoolExecutor(
+            max_workers=max(1, int(loop_workers)), thread_name_prefix="lab-step"
+        )
         self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
         self._lock = threading.RLock()
         self._sessions: dict[str, LabSession] = {}
@@ -214,11 +227,14 @@ class LabServer:
                 old.left_at = None  # not freed while we rebuild its GUI
         if full:
             client.gui.configure_theme(dark_mode=False, show_logo=False)
-            msg = (f"**The lab is full**: {self.max_labs} labs are in use on this server "
-                   f"(`--max-labs {self.max_labs}`). Try again in a few minutes, or ask for a larger limit.")
+            msg = (
+                f"**The lab is full**: {self.max_labs} labs are in use on this server "
+                f"(`--max-labs {self.max_labs}`). Try again in a few minutes, or ask for a larger limit."
+            )
             client.gui.add_markdown(msg)
-            client.add_notification("Lab full", msg.replace("**", "").replace("`", ""), color="red",
-                                    auto_close_seconds=None)
+            client.add_notification(
+                "Lab full", msg.replace("**", "").replace("`", ""), color="red", auto_close_seconds=None
+            )
             return
         try:
             client.gui.configure_theme(dark_mode=False, control_width="large", show_logo=False)
@@ -268,11 +284,13 @@ class LabServer:
                 mine = False
         if mine:
             client.local_storage.set_item(TOKEN_KEY, self._presenter_token)
-            client.add_notification("Presenter", "You drive this lab; everyone else watches it.",
-                                    auto_close_seconds=6.0)
+            client.add_notification(
+                "Presenter", "You drive this lab; everyone else watches it.", auto_close_seconds=6.0
+            )
         else:
-            client.add_notification("Watching", "Presenter mode: you watch the presenter's lab "
-                                    "(read-only).", auto_close_seconds=6.0)
+            client.add_notification(
+                "Watching", "Presenter mode: you watch the presenter's lab (read-only).", auto_close_seconds=6.0
+            )
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         now = time.monotonic()
@@ -292,15 +310,22 @@ class LabServer:
     def _free_expired(self, now: float) -> None:
         """Free labs whose browser left more than the grace period ago (lock held)."""
         for token, s in list(self._sessions.items()):
-            if (s.lab is not None and s.left_at is not None and now - s.left_at > self.grace_s
-                    and token not in self._in_flight):
+            if (
+                s.lab is not None
+                and s.left_at is not None
+                and now - s.left_at > self.grace_s
+                and token not in self._in_flight
+            ):
                 del self._sessions[token]
                 s.lab.close()
 
     def _evict_oldest_detached(self) -> None:
         """Make room for a new browser: free the lab that has waited longest for its own."""
-        detached = [s for s in self._sessions.values()
-                    if s.lab is not None and s.left_at is not None and s.token not in self._in_flight]
+        detached = [
+            s
+            for s in self._sessions.values()
+            if s.lab is not None and s.left_at is not None and s.token not in self._in_flight
+        ]
         if detached:
             s = min(detached, key=lambda s: s.left_at)
             del self._sessions[s.token]
@@ -319,8 +344,9 @@ class LabServer:
             self.presenter_id = cid
             self._presenter_token = uuid.uuid4().hex
             clients[cid].local_storage.set_item(TOKEN_KEY, self._presenter_token)
-            clients[cid].add_notification("Presenter", "The presenter left: you drive this lab now.",
-                                          auto_close_seconds=6.0)
+            clients[cid].add_notification(
+                "Presenter", "The presenter left: you drive this lab now.", auto_close_seconds=6.0
+            )
 
     # --- The loop ----------------------------------------------------------------------------
 
@@ -346,8 +372,14 @@ class LabServer:
         lab = s.lab
         ph = lab.state.phase
         # A paced servo between two periods has nothing to do (costs a clock check).
-        return (bool(lab.state.commands) or ph in (Phase.TRIALS, Phase.FITTING) or lab.servo_due(now)
-                or lab.uploading or lab.state.version != s.version or lab.has_pending_output)
+        return (
+            bool(lab.state.commands)
+            or ph in (Phase.TRIALS, Phase.FITTING)
+            or lab.servo_due(now)
+            or lab.uploading
+            or lab.state.version != s.version
+            or lab.has_pending_output
+        )
 
     def _safe_step(self, s: LabSession, now: float) -> int:
         try:
@@ -501,8 +533,9 @@ def _aim_camera(client: viser.ClientHandle, lab: Lab) -> None:
     try:
         cam = client.camera
         canvas_w = max(int(cam.image_width) - DOCKED_PANEL_PX, 200)
-        position, look_at = framed_camera_pose(lab, fov_rad=float(cam.fov), width_px=canvas_w,
-                                               height_px=int(cam.image_height), right_px=CONTROLS_PX)
+        position, look_at = framed_camera_pose(
+            lab, fov_rad=float(cam.fov), width_px=canvas_w, height_px=int(cam.image_height), right_px=CONTROLS_PX
+        )
     except (AssertionError, ValueError):  # no viewport reported yet: the plain side view
         position, look_at = default_camera_pose(lab)
     client.camera.up_direction = (0.0, 0.0, 1.0)

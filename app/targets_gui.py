@@ -67,35 +67,49 @@ class TargetsGui:
         self.rois_shown = [(0.0, 0.0, float(lab.image_size[0]))] * 2
         with gui.add_folder("Set the target by hand"):
             self.verdict_md = gui.add_markdown("")
-            self.ghost = gui.add_checkbox("Ghost plate", False, hint="A translucent plate on a gizmo in "
-                                          "the 3-D view: its markers' images are the target")
-            self.to_plate = gui.add_button("Ghost to the plate", icon=viser.Icon.ARROWS_MOVE,
-                                           hint="Put the ghost where the plate is now")
+            self.ghost = gui.add_checkbox(
+                "Ghost plate",
+                False,
+                hint="A translucent plate on a gizmo in the 3-D view: its markers' images are the target",
+            )
+            self.to_plate = gui.add_button(
+                "Ghost to the plate", icon=viser.Icon.ARROWS_MOVE, hint="Put the ghost where the plate is now"
+            )
             with gui.add_folder("Ghost pose", expand_by_default=False):
-                self.pose = [gui.add_number(f"Ghost {label}", 0.0, step=0.001 if "m" in label else 0.1)
-                             for label in POSE_FIELDS]
-            self.pick = gui.add_button("Pick target points", icon=viser.Icon.POINTER,
-                                       hint="Then click on the left frustum's image, marker by marker, "
-                                            "then on the right one's")
-            self.snap = gui.add_button("Snap picked points", icon=viser.Icon.MAGNET,
-                                       hint="To the nearest consistent stereo target (the model's IK)")
+                self.pose = [
+                    gui.add_number(f"Ghost {label}", 0.0, step=0.001 if "m" in label else 0.1) for label in POSE_FIELDS
+                ]
+            self.pick = gui.add_button(
+                "Pick target points",
+                icon=viser.Icon.POINTER,
+                hint="Then click on the left frustum's image, marker by marker, then on the right one's",
+            )
+            self.snap = gui.add_button(
+                "Snap picked points",
+                icon=viser.Icon.MAGNET,
+                hint="To the nearest consistent stereo target (the model's IK)",
+            )
             self.clear = gui.add_button("Clear picks", color="gray", icon=viser.Icon.ERASER)
             self.pick_md = gui.add_markdown("")
-            self.workpiece = gui.add_checkbox("Workpiece", False, hint="A workpiece with alignment marks "
-                                              "A, B, C in the 3-D view")
+            self.workpiece = gui.add_checkbox(
+                "Workpiece", False, hint="A workpiece with alignment marks A, B, C in the 3-D view"
+            )
             self.mark = gui.add_dropdown("Alignment mark", ("A", "B", "C"), initial_value="A")
             self.align = gui.add_button("Align the tool with the mark", icon=viser.Icon.TARGET_ARROW)
-            self.load = gui.add_upload_button("Load target (JSON)", icon=viser.Icon.UPLOAD,
-                                              mime_type="application/json",
-                                              hint='{"left": [[u, v] | null, ...], "right": [...]} '
-                                                   "(docs/interface.md)")
+            self.load = gui.add_upload_button(
+                "Load target (JSON)",
+                icon=viser.Icon.UPLOAD,
+                mime_type="application/json",
+                hint='{"left": [[u, v] | null, ...], "right": [...]} (docs/interface.md)',
+            )
             self.save = gui.add_button("Save target (JSON)", icon=viser.Icon.DOWNLOAD)
-            self.record = gui.add_button("Record target", icon=viser.Icon.CAMERA,
-                                         hint="The markers in the current images become the target "
-                                              "(teach by showing)")
+            self.record = gui.add_button(
+                "Record target",
+                icon=viser.Icon.CAMERA,
+                hint="The markers in the current images become the target (teach by showing)",
+            )
             gui.add_markdown(HELP_HAND)
-        self.scene = GhostScene(lab_gui.server, lab, lab_gui.scene, lambda: self.rois_shown,
-                                lab_gui.allowed)
+        self.scene = GhostScene(lab_gui.server, lab, lab_gui.scene, lambda: self.rois_shown, lab_gui.allowed)
         self._wire()
 
     # --- Callbacks: queue commands only --------------------------------------------------------
@@ -163,12 +177,19 @@ class TargetsGui:
     def controls(self) -> dict[str, tuple]:
         """The panel's controls: name -> (widget, the precondition row of its command)."""
         action = preconditions.HAND_ACTIONS
-        return {"ghost_box": (self.ghost, action["ghost_show"]), "to_plate": (self.to_plate, action["ghost_to_plate"]),
-                **{f"pose{i}": (h, action["ghost_pose"]) for i, h in enumerate(self.pose)},
-                "pick": (self.pick, action["pick_start"]), "snap": (self.snap, action["snap"]),
-                "clear": (self.clear, action["pick_clear"]), "wp_box": (self.workpiece, action["workpiece_show"]),
-                "align": (self.align, action["align"]), "load": (self.load, action["load"]),
-                "save": (self.save, (CommandKind.DOWNLOAD, "target")), "record": (self.record, action["record"])}
+        return {
+            "ghost_box": (self.ghost, action["ghost_show"]),
+            "to_plate": (self.to_plate, action["ghost_to_plate"]),
+            **{f"pose{i}": (h, action["ghost_pose"]) for i, h in enumerate(self.pose)},
+            "pick": (self.pick, action["pick_start"]),
+            "snap": (self.snap, action["snap"]),
+            "clear": (self.clear, action["pick_clear"]),
+            "wp_box": (self.workpiece, action["workpiece_show"]),
+            "align": (self.align, action["align"]),
+            "load": (self.load, action["load"]),
+            "save": (self.save, (CommandKind.DOWNLOAD, "target")),
+            "record": (self.record, action["record"]),
+        }
 
     def _set(self, key, handle, attr, value) -> None:
         if self._last.get(key) != value:
@@ -260,22 +281,37 @@ class TargetsGui:
                     if lenses is not None:  # the guide as the right camera sees it: a curve
                         curve = lenses.right.distort_line(ell, lab.image_size)
                         if len(curve) >= 2:
-                            cv2.polylines(img, [np.array([px(p) for p in curve], np.int32)], False, COLOR_GUIDE,
-                                          width, cv2.LINE_AA)
+                            cv2.polylines(
+                                img,
+                                [np.array([px(p) for p in curve], np.int32)],
+                                False,
+                                COLOR_GUIDE,
+                                width,
+                                cv2.LINE_AA,
+                            )
                             shown = curve[(curve[:, 0] >= u0) & (curve[:, 0] <= u0 + rw)]
                             if len(shown):  # the label where the curve enters the zoom window
                                 us, vs = shown[[0, -1], 0], shown[[0, -1], 1]
                     else:
                         cv2.line(img, px((us[0], vs[0])), px((us[1], vs[1])), COLOR_GUIDE, width, cv2.LINE_AA)
-                    cv2.putText(img, f"{m}", px((us[0] + 8 / s, vs[0])), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                                COLOR_GUIDE, 1, cv2.LINE_AA)
+                    cv2.putText(
+                        img,
+                        f"{m}",
+                        px((us[0] + 8 / s, vs[0])),
+                        cv2.FONT_HERSHEY_SIMPLEX,
+                        0.4,
+                        COLOR_GUIDE,
+                        1,
+                        cv2.LINE_AA,
+                    )
             for m, p in enumerate(tools.picks[c]):
                 if not np.isfinite(p).all():
                     continue
                 x, y = px(p)
                 cv2.drawMarker(img, (x, y), COLOR_PICK, cv2.MARKER_TILTED_CROSS, 12, 1, cv2.LINE_AA)
-                cv2.putText(img, f"pick {m}", (x + 6, y + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, COLOR_PICK, 1,
-                            cv2.LINE_AA)
+                cv2.putText(
+                    img, f"pick {m}", (x + 6, y + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, COLOR_PICK, 1, cv2.LINE_AA
+                )
                 if snapped is not None and np.isfinite(snapped[c, m]).all():
                     cv2.arrowedLine(img, (x, y), px(snapped[c, m]), COLOR_SNAP, 1, cv2.LINE_AA, tipLength=0.2)
             out.append(img)

@@ -130,8 +130,7 @@ class LabGui:
     # Robot, seed and the real camera wait for Reset here, checked (``app.gui.wiring``).
     pending: dict
 
-    def __init__(self, api, lab: Lab, scene: LabScene,
-                 may_drive: Callable[[int | None], bool] | None = None) -> None:
+    def __init__(self, api, lab: Lab, scene: LabScene, may_drive: Callable[[int | None], bool] | None = None) -> None:
         self.server = api  # a ClientHandle or the ViserServer: both have .gui and .scene
         self.lab = lab
         # A live lab renders smaller, then flat, images rather than lag (app.render_policy):
@@ -167,8 +166,12 @@ class LabGui:
 
     def settings_from_widgets(self) -> LabSettings:
         """The settings Reset applies: the checked values (never a widget's raw value)."""
-        return replace(self.lab.state.settings, robot=self.pending["robot"], seed=self.pending["seed"],
-                       real_camera=self.pending["real_camera"])
+        return replace(
+            self.lab.state.settings,
+            robot=self.pending["robot"],
+            seed=self.pending["seed"],
+            real_camera=self.pending["real_camera"],
+        )
 
     # --- Update from state -------------------------------------------------------------------
 
@@ -208,8 +211,9 @@ class LabGui:
         if st.frame is None:
             return self.hand.decorate(self.overlays.display_images(self.options))
         overlays, rois = self._display_overlays()
-        return self.hand.decorate([compose(st.frame.images[c], ov, scale=self.options.scale, roi=rois[c])
-                                   for c, ov in enumerate(overlays)])
+        return self.hand.decorate(
+            [compose(st.frame.images[c], ov, scale=self.options.scale, roi=rois[c]) for c, ov in enumerate(overlays)]
+        )
 
     def render_encoded(self, texture: bool) -> tuple[list[Encoded], list[Encoded] | None] | None:
         """The display images composed and JPEG-encoded in the lab's worker process, which holds the
@@ -235,13 +239,25 @@ class LabGui:
 
     def controls(self) -> dict[str, object]:
         """The controls of :data:`app.lab.preconditions.LABELS` (label -> widget)."""
-        return {"Reset": self.reset, "Run trial motions": self.run_trials, "Plan trial motions": self.plan_trials,
-                "Upload trials (projkin-trials/1)": self.upload, "Fit model": self.fit,
-                "Random target": self.random_target, "Set target from goal": self.set_goal,
-                "Start servo": self.start, "Stop servo": self.stop, "Race all methods": self.race,
-                "Back to start": self.back, "Timeline": self.timeline, "Metric upgrade": self.metric,
-                "Download model (JSON)": self.dl_model, "Download trials (JSON)": self.dl_trials,
-                "Download servo log (CSV)": self.dl_log, "Download report (JSON)": self.dl_report}
+        return {
+            "Reset": self.reset,
+            "Run trial motions": self.run_trials,
+            "Plan trial motions": self.plan_trials,
+            "Upload trials (projkin-trials/1)": self.upload,
+            "Fit model": self.fit,
+            "Random target": self.random_target,
+            "Set target from goal": self.set_goal,
+            "Start servo": self.start,
+            "Stop servo": self.stop,
+            "Race all methods": self.race,
+            "Back to start": self.back,
+            "Timeline": self.timeline,
+            "Metric upgrade": self.metric,
+            "Download model (JSON)": self.dl_model,
+            "Download trials (JSON)": self.dl_trials,
+            "Download servo log (CSV)": self.dl_log,
+            "Download report (JSON)": self.dl_report,
+        }
 
     def set_enabled(self, key: str, handle, reason: str) -> None:
         """Disable ``handle`` with ``reason`` as its tooltip ("Disabled: …"), or enable it with its
@@ -258,8 +274,11 @@ class LabGui:
             # The tooltip says why while disabled (the hint line below lists them too).
             self.set_enabled(label, handle, why[label])
         lines = [f"⚠ {self.refused}"] if self.refused else []
-        waiting = [f"{label} {self.pending[k]}" for k, label in (("robot", "robot"), ("seed", "seed"))
-                   if self.pending[k] != getattr(st.settings, k)]
+        waiting = [
+            f"{label} {self.pending[k]}"
+            for k, label in (("robot", "robot"), ("seed", "seed"))
+            if self.pending[k] != getattr(st.settings, k)
+        ]
         if self.pending["real_camera"] != st.settings.real_camera:
             waiting.append("real camera setting (" + ("on" if self.pending["real_camera"] else "off") + ")")
         if waiting:
@@ -269,10 +288,10 @@ class LabGui:
                 lines.append(_reason_md(label, why[label]))
                 break  # the next step only: the others follow from it
         self._set("why", self.why, "content", "\n\n".join(lines))
-        servo_lines = [_reason_md(label, why[label]) for label in ("Start servo", "Back to start", "Timeline")
-                       if why[label]]
-        self._set("servo_why", self.servo_why, "content", "Disabled: " + "; ".join(servo_lines)
-                  if servo_lines else "")
+        servo_lines = [
+            _reason_md(label, why[label]) for label in ("Start servo", "Back to start", "Timeline") if why[label]
+        ]
+        self._set("servo_why", self.servo_why, "content", "Disabled: " + "; ".join(servo_lines) if servo_lines else "")
         self.hand.update_controls()
 
     def update(self, images: list[np.ndarray] | None = None) -> None:
@@ -314,13 +333,18 @@ class LabGui:
         self.plots.update_race()
         self.lesson_log.observe(lab)
         k, step, revealed = self.lesson
-        self._set("lesson_md", self.lesson_md, "content",
-                  step_markdown(ALL_LESSONS[k], step, revealed, lab, self.lesson_log))
+        self._set(
+            "lesson_md", self.lesson_md, "content", step_markdown(ALL_LESSONS[k], step, revealed, lab, self.lesson_log)
+        )
         self._set("d_lprev", self.lesson_prev, "disabled", step == 0)
         self._set("d_lnext", self.lesson_next, "disabled", step == len(ALL_LESSONS[k].steps) - 1)
         self._set("h_lprev", self.lesson_prev, "hint", "Disabled: this is the first step" if step == 0 else None)
-        self._set("h_lnext", self.lesson_next, "hint", "Disabled: this is the last step"
-                  if step == len(ALL_LESSONS[k].steps) - 1 else None)
+        self._set(
+            "h_lnext",
+            self.lesson_next,
+            "hint",
+            "Disabled: this is the last step" if step == len(ALL_LESSONS[k].steps) - 1 else None,
+        )
         if images is not None:
             for handle, image in zip((self.img_left, self.img_right), images, strict=True):
                 if isinstance(image, Encoded):  # encoded in the lab's worker process: sent as they are
@@ -333,5 +357,5 @@ def _reason_md(label: str, reason: str) -> str:
     """A disabled control's reason as a line under the status: "*Start servo* — …" (a reason that
     names the control already reads "*Start servo* refused: …")."""
     if reason.startswith(f"{label} "):
-        return f"*{label}*{reason[len(label):]}"
+        return f"*{label}*{reason[len(label) :]}"
     return f"*{label}* — {reason}"

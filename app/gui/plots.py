@@ -35,16 +35,18 @@ def fit_table_md(lab: Lab) -> str:
     if fit is None:
         return ""
     spans = st.plan.spans if st.plan is not None else None
-    rows = ["| joint | positions | span | RMS fixed (px) | RMS free (px) |",
-            "|---:|---:|---:|---:|---:|"]
+    rows = ["| joint | positions | span | RMS fixed (px) | RMS free (px) |", "|---:|---:|---:|---:|---:|"]
     for j, n, rf, rr in fit.per_joint:
         span = f"{np.degrees(spans[j]):.0f}°" if spans is not None else "–"
         rows.append(f"| {j + 1} | {n} | {span} | {rf:.3f} | {rr:.3f} |")
     held = "n/a" if not np.isfinite(fit.held_out_median_px) else f"{fit.held_out_median_px:.3f} px"
-    lines = ["\n".join(rows), "",
-             f"Residual **{fit.residual_rms_px:.3f} px** RMS, held-out median **{held}**, "
-             f"{fit.n_outliers} outliers, {fit.seconds:.1f} s. (Paper, Table 1: 0.09–0.16 px free, "
-             f"0.14–0.55 px fixed.)"]
+    lines = [
+        "\n".join(rows),
+        "",
+        f"Residual **{fit.residual_rms_px:.3f} px** RMS, held-out median **{held}**, "
+        f"{fit.n_outliers} outliers, {fit.seconds:.1f} s. (Paper, Table 1: 0.09–0.16 px free, "
+        f"0.14–0.55 px fixed.)",
+    ]
     for w in fit.warnings:
         lines.append(f"\n⚠ {w}")
     return "\n".join(lines)
@@ -68,10 +70,11 @@ class Plots:
             return
         self._seen["race"] = key
         if not race:
-            self.g.race_md.content = ("Press **Race all methods** (Servo folder) once a target is set: "
-                                      "every method from the same start, one after the other.")
-            self.g.plot_race.data = ((np.zeros(1),) + tuple(np.ones(1) for _ in SERVO_METHODS)
-                                     + (np.full(1, TOL_PX),))
+            self.g.race_md.content = (
+                "Press **Race all methods** (Servo folder) once a target is set: "
+                "every method from the same start, one after the other."
+            )
+            self.g.plot_race.data = (np.zeros(1),) + tuple(np.ones(1) for _ in SERVO_METHODS) + (np.full(1, TOL_PX),)
             return
         n = max(log.iterations for log in race.values())
         x = np.arange(1, n + 1, dtype=float)
@@ -84,15 +87,21 @@ class Plots:
             ys.append(y)
         self.g.plot_race.data = (x,) + tuple(ys) + (np.full(n, TOL_PX),)
         t1, t2 = RACE_THRESHOLDS_PX
-        rows = [f"| method | periods to {t1:g} px | to {t2:g} px | final error (px) | joint path (rad) |",
-                "|:---|---:|---:|---:|---:|"]
+        rows = [
+            f"| method | periods to {t1:g} px | to {t2:g} px | final error (px) | joint path (rad) |",
+            "|:---|---:|---:|---:|---:|",
+        ]
         for r in race_rows(race):
             p1, p2 = (r["periods_to_px"][f"{t:g}"] for t in RACE_THRESHOLDS_PX)
             end = "" if r["converged"] else " (did not converge)"
-            rows.append(f"| {r['method']}{end} | {'–' if p1 is None else p1} | {'–' if p2 is None else p2} | "
-                        f"{r['final_error_px']:.2f} | {r['joint_path']:.2f} |")
-        self.g.race_md.content = ("\n".join(rows) + "\n\nSame start, same target, same gains "
-                                  f"({self.g.lab.state.settings.gain}). – = never reached.")
+            rows.append(
+                f"| {r['method']}{end} | {'–' if p1 is None else p1} | {'–' if p2 is None else p2} | "
+                f"{r['final_error_px']:.2f} | {r['joint_path']:.2f} |"
+            )
+        self.g.race_md.content = (
+            "\n".join(rows) + "\n\nSame start, same target, same gains "
+            f"({self.g.lab.state.settings.gain}). – = never reached."
+        )
 
     def update_plots(self) -> None:
         """The servo's plots: image error (with the model's 1σ), cond(J), joint angles."""
@@ -105,8 +114,11 @@ class Plots:
         # PLOT_PERIOD_S: the arm and the images show every period; the curves are complete at
         # the run's end, and a replay follows the timeline at once.
         now = time.monotonic()
-        if (st.phase == Phase.SERVOING and self._seen.get("plot_log") is log
-                and now - self._seen.get("plot_t", 0.0) < PLOT_PERIOD_S):
+        if (
+            st.phase == Phase.SERVOING
+            and self._seen.get("plot_log") is log
+            and now - self._seen.get("plot_t", 0.0) < PLOT_PERIOD_S
+        ):
             return
         self._seen["plot_t"] = now
         self._seen["plot_n"], self._seen["plot_log"] = n, log

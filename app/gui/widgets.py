@@ -36,8 +36,10 @@ _PADDING = (14, 10, 0, 4)  # top, right, bottom, left (px): room for the top tic
 
 def _axes(y_label: str) -> tuple:
     """An x axis titled "servo period" and a y axis with the given title, room for the ticks."""
-    return (viser.uplot.Axis(label="servo period (dt = 0.1 s)", labelSize=18, size=36),
-            viser.uplot.Axis(label=y_label, labelSize=18, size=56))
+    return (
+        viser.uplot.Axis(label="servo period (dt = 0.1 s)", labelSize=18, size=36),
+        viser.uplot.Axis(label=y_label, labelSize=18, size=56),
+    )
 
 
 def build_widgets(g: LabGui) -> None:
@@ -52,40 +54,60 @@ def build_widgets(g: LabGui) -> None:
     g.why = gui.add_markdown("")  # why buttons are disabled, refused values
 
     with gui.add_folder("Setup"):
-        g.robot = gui.add_dropdown("Robot", ROBOTS, initial_value=s.robot,
-                                   hint="Applied by Reset")
-        g.seed = gui.add_number("Seed", s.seed, min=LIMITS["seed"][0], max=LIMITS["seed"][1], step=1,
-                                hint="Rig, marker plate, noise and targets; applied by Reset")
-        g.sigma = gui.add_slider("Noise σ (px)", *LIMITS["sigma_px"], 0.05, s.sigma_px,
-                                 hint="Marker position noise in the rendered images; "
-                                      "applies to the next images")
+        g.robot = gui.add_dropdown("Robot", ROBOTS, initial_value=s.robot, hint="Applied by Reset")
+        g.seed = gui.add_number(
+            "Seed",
+            s.seed,
+            min=LIMITS["seed"][0],
+            max=LIMITS["seed"][1],
+            step=1,
+            hint="Rig, marker plate, noise and targets; applied by Reset",
+        )
+        g.sigma = gui.add_slider(
+            "Noise σ (px)",
+            *LIMITS["sigma_px"],
+            0.05,
+            s.sigma_px,
+            hint="Marker position noise in the rendered images; applies to the next images",
+        )
         g.real_camera = gui.add_checkbox(
-            "Real camera", s.real_camera,
+            "Real camera",
+            s.real_camera,
             hint="A real camera: lens, off-centre principal points, sensor noise, vignetting; "
-                 "while servoing motion blur over the last 30 % of each period and commands one "
-                 "period late. Applied by Reset (the trial images go through the same lens)")
+            "while servoing motion blur over the last 30 % of each period and commands one "
+            "period late. Applied by Reset (the trial images go through the same lens)",
+        )
         g.reset = gui.add_button("Reset", color="gray", icon=viser.Icon.REFRESH)
 
     with gui.add_folder("Trial motions"):
-        g.auto_plan = gui.add_checkbox("Plan spans automatically", s.auto_plan,
-                                       hint="Widest motion up to the span, within limits and "
-                                            "with every marker visible")
-        g.span = gui.add_slider("Trial span (rad)", *LIMITS["span"], 0.05, s.span,
-                                hint="Applies to the next Run trial motions")
-        g.steps = gui.add_slider("Positions per motion", *LIMITS["n_steps"], 1, s.n_steps,
-                                 hint="Applies to the next Run trial motions")
+        g.auto_plan = gui.add_checkbox(
+            "Plan spans automatically",
+            s.auto_plan,
+            hint="Widest motion up to the span, within limits and with every marker visible",
+        )
+        g.span = gui.add_slider(
+            "Trial span (rad)", *LIMITS["span"], 0.05, s.span, hint="Applies to the next Run trial motions"
+        )
+        g.steps = gui.add_slider(
+            "Positions per motion", *LIMITS["n_steps"], 1, s.n_steps, hint="Applies to the next Run trial motions"
+        )
         g.run_trials = gui.add_button("Run trial motions", icon=viser.Icon.PLAYER_PLAY)
         g.plan_trials = gui.add_button(
-            "Plan trial motions", icon=viser.Icon.ROUTE,
+            "Plan trial motions",
+            icon=viser.Icon.ROUTE,
             hint="A short probe motion, fitted; then the positions that make the next fit predict "
-                 "best (projkin plan), recorded")
+            "best (projkin plan), recorded",
+        )
         gui.add_markdown(HELP_TRIALS)
 
     with gui.add_folder("Model"):
         g.fit = gui.add_button("Fit model", icon=viser.Icon.MATH_FUNCTION, disabled=True)
         g.upload = gui.add_upload_button(
-            "Upload trials (projkin-trials/1)", icon=viser.Icon.UPLOAD, mime_type="application/json",
-            hint=f"A projkin-trials/1 JSON file, at most {MAX_UPLOAD_BYTES // 2**20} MB (docs/interface.md)")
+            "Upload trials (projkin-trials/1)",
+            icon=viser.Icon.UPLOAD,
+            mime_type="application/json",
+            hint=f"A projkin-trials/1 JSON file, at most {MAX_UPLOAD_BYTES // 2**20} MB (docs/interface.md)",
+        )
         g.table = gui.add_markdown("")
         gui.add_markdown(HELP_FIT)
         with gui.add_folder("Metric upgrade", expand_by_default=False):
@@ -112,17 +134,26 @@ def build_widgets(g: LabGui) -> None:
         g.gain = gui.add_dropdown("Gain mode", GAIN_MODES, initial_value=s.gain)
         g.lam = gui.add_slider("λ (constant gain, 1/s)", *LIMITS["lam"], 0.1, s.lam)
         g.lam_0 = gui.add_slider("λ₀ (adaptive gain at zero error, 1/s)", *LIMITS["lam_0"], 0.1, s.lam_0)
-        g.playback = gui.add_dropdown("Playback speed", PLAYBACK, initial_value=s.playback,
-                                      hint="Servo periods of dt = 0.1 s shown at this speed")
-        g.start = gui.add_button("Start servo", color="green", icon=viser.Icon.PLAYER_PLAY,
-                                 disabled=True)
+        g.playback = gui.add_dropdown(
+            "Playback speed", PLAYBACK, initial_value=s.playback, hint="Servo periods of dt = 0.1 s shown at this speed"
+        )
+        g.start = gui.add_button("Start servo", color="green", icon=viser.Icon.PLAYER_PLAY, disabled=True)
         g.stop = gui.add_button("Stop servo", color="red", icon=viser.Icon.PLAYER_STOP, disabled=True)
-        g.back = gui.add_button("Back to start", icon=viser.Icon.ARROW_BACK_UP, disabled=True,
-                                hint="The arm back to where the last servo run started")
-        g.race = gui.add_button("Race all methods", icon=viser.Icon.FLAG, disabled=True,
-                                hint="All four servo methods from the same start on the same target")
-        g.timeline = gui.add_slider("Timeline (servo period)", 0, 1, 1, 0, disabled=True,
-                                    hint="Replay the last run: drag to a period")
+        g.back = gui.add_button(
+            "Back to start",
+            icon=viser.Icon.ARROW_BACK_UP,
+            disabled=True,
+            hint="The arm back to where the last servo run started",
+        )
+        g.race = gui.add_button(
+            "Race all methods",
+            icon=viser.Icon.FLAG,
+            disabled=True,
+            hint="All four servo methods from the same start on the same target",
+        )
+        g.timeline = gui.add_slider(
+            "Timeline (servo period)", 0, 1, 1, 0, disabled=True, hint="Replay the last run: drag to a period"
+        )
         g.servo_why = gui.add_markdown("")
         g.camera_md = gui.add_markdown("")  # the real camera's readout (Setup ▸ Real camera)
         gui.add_markdown(HELP_PLAYBACK)
@@ -136,24 +167,26 @@ def build_widgets(g: LabGui) -> None:
         g.trial_points = gui.add_checkbox("Show triangulated trial points", True)
         g.zoom = gui.add_checkbox("Zoom images to markers", True)
         g.silhouette = gui.add_checkbox("Arm silhouette in images", True)
-        g.renderer = gui.add_dropdown("Camera images", ("realistic", "flat"),
-                                      initial_value=lab.renderer_kind,
-                                      hint="realistic: shaded arm, occlusion, blur and noise (MuJoCo); "
-                                           "flat: white discs on black, fast")
-        g.circles = gui.add_dropdown("Predicted trial circles", ("off",) + joint_options(lab),
-                                     initial_value="off")
-        g.epipolar = gui.add_dropdown("Epipolar line of marker", marker_options(lab),
-                                      initial_value="0")
+        g.renderer = gui.add_dropdown(
+            "Camera images",
+            ("realistic", "flat"),
+            initial_value=lab.renderer_kind,
+            hint="realistic: shaded arm, occlusion, blur and noise (MuJoCo); flat: white discs on black, fast",
+        )
+        g.circles = gui.add_dropdown("Predicted trial circles", ("off",) + joint_options(lab), initial_value="off")
+        g.epipolar = gui.add_dropdown("Epipolar line of marker", marker_options(lab), initial_value="0")
         gui.add_markdown(HELP_FRAME)
 
     with gui.add_folder("Lessons", expand_by_default=False):
         g.lesson_log = LessonLog()
         g.lesson = [0, 0, False]  # lesson, step, answer revealed
-        g.lesson_pick = gui.add_dropdown("Lesson", tuple(l.title for l in ALL_LESSONS),
-                                         initial_value=ALL_LESSONS[0].title)
+        g.lesson_pick = gui.add_dropdown(
+            "Lesson", tuple(l.title for l in ALL_LESSONS), initial_value=ALL_LESSONS[0].title
+        )
         g.lesson_md = gui.add_markdown("")
-        g.lesson_reveal = gui.add_button("Reveal the answer", icon=viser.Icon.EYE,
-                                         hint="The answer measured in this lab")
+        g.lesson_reveal = gui.add_button(
+            "Reveal the answer", icon=viser.Icon.EYE, hint="The answer measured in this lab"
+        )
         g.lesson_prev = gui.add_button("Previous step", icon=viser.Icon.ARROW_LEFT, color="gray")
         g.lesson_next = gui.add_button("Next step", icon=viser.Icon.ARROW_RIGHT)
 
@@ -168,41 +201,55 @@ def build_widgets(g: LabGui) -> None:
         g.camera_md_cameras = gui.add_markdown("")
         g.img_left = gui.add_image(blank, label="Left camera", format="jpeg", jpeg_quality=80)
         g.img_right = gui.add_image(blank, label="Right camera", format="jpeg", jpeg_quality=80)
-        gui.add_markdown("Green +: detected centroid · cyan ○: model prediction P H(q) M₀ · "
-                         "magenta □: target · yellow: trial-motion arcs · orange: epipolar line "
-                         "of the selected marker · blue: predicted trial circle (View folder)")
+        gui.add_markdown(
+            "Green +: detected centroid · cyan ○: model prediction P H(q) M₀ · "
+            "magenta □: target · yellow: trial-motion arcs · orange: epipolar line "
+            "of the selected marker · blue: predicted trial circle (View folder)"
+        )
     with g.panel.add_tab("Plots", viser.Icon.CHART_LINE):
         g.plot_error = gui.add_uplot(
             (np.zeros(1), np.ones(1), np.full(1, TOL_PX), np.full(1, np.nan)),
-            (viser.uplot.Series(label="period"),
-             viser.uplot.Series(label="error (px)", stroke="#c83232", width=2),
-             viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1,
-                                dash=(6.0, 4.0)),
-             # How sure the model is along the path (docs/method.md §11).
-             viser.uplot.Series(label="model's predicted 1σ (px)", stroke="#2a9d8f", width=1.5)),
-            title="Image error (log scale)", scales=_LOG_Y, axes=_axes("image error (px)"),
-            aspect=1.6, padding=_PADDING)
+            (
+                viser.uplot.Series(label="period"),
+                viser.uplot.Series(label="error (px)", stroke="#c83232", width=2),
+                viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1, dash=(6.0, 4.0)),
+                # How sure the model is along the path (docs/method.md §11).
+                viser.uplot.Series(label="model's predicted 1σ (px)", stroke="#2a9d8f", width=1.5),
+            ),
+            title="Image error (log scale)",
+            scales=_LOG_Y,
+            axes=_axes("image error (px)"),
+            aspect=1.6,
+            padding=_PADDING,
+        )
         n = lab.n_joints
         g.plot_joints_n = n
         g.plot_joints = make_joint_plot(g, n)
         g.plot_cond = gui.add_uplot(
             (np.zeros(1), np.ones(1)),
-            (viser.uplot.Series(label="period"),
-             viser.uplot.Series(label="cond(J)", stroke="#3050c0", width=2)),
-            title="Condition number of the image Jacobian", scales=_LOG_Y, axes=_axes("cond(J)"),
-            aspect=1.6, padding=_PADDING)
+            (viser.uplot.Series(label="period"), viser.uplot.Series(label="cond(J)", stroke="#3050c0", width=2)),
+            title="Condition number of the image Jacobian",
+            scales=_LOG_Y,
+            axes=_axes("cond(J)"),
+            aspect=1.6,
+            padding=_PADDING,
+        )
     with g.panel.add_tab("Race", viser.Icon.FLAG):
-        g.race_md = gui.add_markdown("Press **Race all methods** (Servo folder) once a "
-                                     "target is set.")
+        g.race_md = gui.add_markdown("Press **Race all methods** (Servo folder) once a target is set.")
         g.plot_race = gui.add_uplot(
             (np.zeros(1),) + tuple(np.ones(1) for _ in SERVO_METHODS) + (np.full(1, TOL_PX),),
             (viser.uplot.Series(label="period"),)
-            + tuple(viser.uplot.Series(label=m, stroke=c, width=2, spanGaps=False)
-                    for m, c in zip(SERVO_METHODS, RACE_COLORS, strict=True))
-            + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1,
-                                  dash=(6.0, 4.0)),),
-            title="Race: image error per method, same start and target", scales=_LOG_Y,
-            axes=_axes("image error (px)"), aspect=1.3, padding=_PADDING)
+            + tuple(
+                viser.uplot.Series(label=m, stroke=c, width=2, spanGaps=False)
+                for m, c in zip(SERVO_METHODS, RACE_COLORS, strict=True)
+            )
+            + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1, dash=(6.0, 4.0)),),
+            title="Race: image error per method, same start and target",
+            scales=_LOG_Y,
+            axes=_axes("image error (px)"),
+            aspect=1.3,
+            padding=_PADDING,
+        )
     g.panel.dock_left()
     g.panel.set_width(440)
 
@@ -213,7 +260,7 @@ def joint_options(lab: Lab) -> tuple[str, ...]:
 
 
 def marker_options(lab: Lab) -> tuple[str, ...]:
-    """"off" and the markers' numbers (the epipolar line's dropdown)."""
+    """ "off" and the markers' numbers (the epipolar line's dropdown)."""
     return ("off",) + tuple(str(m) for m in range(lab.scene.n_markers))
 
 
@@ -226,8 +273,9 @@ def build_goal_sliders(g: LabGui) -> None:
     with g.goal_container:
         for i in range(r.n_joints):
             lo, hi = float(r.q_lower[i]), float(r.q_upper[i])
-            g.goal_sliders.append(g.server.gui.add_slider(
-                f"q{i + 1} (rad)", lo, hi, 0.01, float(np.clip(r.q_reference[i], lo, hi))))
+            g.goal_sliders.append(
+                g.server.gui.add_slider(f"q{i + 1} (rad)", lo, hi, 0.01, float(np.clip(r.q_reference[i], lo, hi)))
+            )
     g.goal_folder_robot = g.lab.robot  # the object itself: ids get reused
 
 
@@ -237,7 +285,10 @@ def make_joint_plot(g: LabGui, n: int):
     return g.server.gui.add_uplot(
         tuple(np.zeros(1) for _ in range(n + 1)),
         (viser.uplot.Series(label="iteration"),)
-        + tuple(viser.uplot.Series(label=f"q{i + 1}", stroke=colors[i % len(colors)], width=1.5)
-                for i in range(n)),
-        title="Joint angles", scales={"x": {"time": False, "auto": True}},
-        axes=_axes("joint angle (rad)"), aspect=1.6, padding=_PADDING)
+        + tuple(viser.uplot.Series(label=f"q{i + 1}", stroke=colors[i % len(colors)], width=1.5) for i in range(n)),
+        title="Joint angles",
+        scales={"x": {"time": False, "auto": True}},
+        axes=_axes("joint angle (rad)"),
+        aspect=1.6,
+        padding=_PADDING,
+    )

@@ -26,6 +26,7 @@ def wire(g: LabGui) -> None:
         def cb(event) -> None:
             if g.allowed(event):
                 lab.push(kind, client_id=client_id(event))
+
         return cb
 
     g.run_trials.on_click(command(CommandKind.RUN_TRIALS))
@@ -75,10 +76,8 @@ def wire(g: LabGui) -> None:
 
     refuse_big_uploads(g)
 
-    for button, kind in ((g.dl_model, "model"), (g.dl_trials, "trials"),
-                         (g.dl_log, "log"), (g.dl_report, "report")):
-        button.on_click(lambda event, kind=kind: lab.push(CommandKind.DOWNLOAD, kind,
-                                                          client_id=client_id(event)))
+    for button, kind in ((g.dl_model, "model"), (g.dl_trials, "trials"), (g.dl_log, "log"), (g.dl_report, "report")):
+        button.on_click(lambda event, kind=kind: lab.push(CommandKind.DOWNLOAD, kind, client_id=client_id(event)))
 
     def lesson_cb(action):
         def cb(event) -> None:
@@ -96,6 +95,7 @@ def wire(g: LabGui) -> None:
                 n = len(ALL_LESSONS[k].steps)
                 g.lesson = [k, min(max(step + (1 if action == "next" else -1), 0), n - 1), False]
             lab.state.version += 1  # redraw (the loop renders the text)
+
         return cb
 
     g.lesson_pick.on_update(lesson_cb("pick"))
@@ -110,15 +110,26 @@ def wire(g: LabGui) -> None:
 
     # Settings: each value a browser sends is checked against LIMITS (LabSettings.check)
     # before it is used; a refused value is reported and the widget set back.
-    fields = [(g.robot, "robot", str), (g.seed, "seed", None), (g.sigma, "sigma_px", float),
-              (g.real_camera, "real_camera", bool),
-              (g.auto_plan, "auto_plan", bool), (g.span, "span", float),
-              (g.steps, "n_steps", None), (g.method, "method", str), (g.gain, "gain", str),
-              (g.lam, "lam", float), (g.lam_0, "lam_0", float),
-              (g.playback, "playback", str)]
+    fields = [
+        (g.robot, "robot", str),
+        (g.seed, "seed", None),
+        (g.sigma, "sigma_px", float),
+        (g.real_camera, "real_camera", bool),
+        (g.auto_plan, "auto_plan", bool),
+        (g.span, "span", float),
+        (g.steps, "n_steps", None),
+        (g.method, "method", str),
+        (g.gain, "gain", str),
+        (g.lam, "lam", float),
+        (g.lam_0, "lam_0", float),
+        (g.playback, "playback", str),
+    ]
     # Robot, seed and the real camera only apply on Reset: their checked values wait here till then.
-    g.pending = {"robot": lab.state.settings.robot, "seed": lab.state.settings.seed,
-                 "real_camera": lab.state.settings.real_camera}
+    g.pending = {
+        "robot": lab.state.settings.robot,
+        "seed": lab.state.settings.seed,
+        "real_camera": lab.state.settings.real_camera,
+    }
 
     def on_setting(event, handle, name: str, conv) -> None:
         current = g.pending[name] if name in g.pending else getattr(lab.state.settings, name)
@@ -168,8 +179,17 @@ def wire(g: LabGui) -> None:
         lab.renderer_kind = str(g.renderer.value)  # the loop's next capture switches renderer
         lab.state.version += 1  # redraw
 
-    for h in (g.zoom, g.circles, g.epipolar, g.show_frame, g.raw, g.true_axes,
-              g.trial_points, g.silhouette, g.renderer):
+    for h in (
+        g.zoom,
+        g.circles,
+        g.epipolar,
+        g.show_frame,
+        g.raw,
+        g.true_axes,
+        g.trial_points,
+        g.silhouette,
+        g.renderer,
+    ):
         h.on_update(view_options)
 
 

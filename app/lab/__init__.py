@@ -16,6 +16,18 @@ from app.lab.servo import MAX_LAG_S, playback_factor
 from app.lab.transfer import MAX_UPLOAD_BYTES, check_upload_size
 from app.lab.world import VISIBILITY_MARGIN_PX
 
-__all__ = ["Lab", "MAX_LAG_S", "MAX_UPLOAD_BYTES", "RACE_THRESHOLDS_PX", "VISIBILITY_MARGIN_PX", "blur_lag",
-           "camera_period", "camera_summary", "check_upload_size", "first_motion", "periods_to",
-           "playback_factor", "race_rows"]
+__all__ = [
+    "Lab",
+    "MAX_LAG_S",
+    "MAX_UPLOAD_BYTES",
+    "RACE_THRESHOLDS_PX",
+    "VISIBILITY_MARGIN_PX",
+    "blur_lag",
+    "camera_period",
+    "camera_summary",
+    "check_upload_size",
+    "first_motion",
+    "periods_to",
+    "playback_factor",
+    "race_rows",
+]

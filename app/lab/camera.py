@@ -95,10 +95,16 @@ class CameraPipeline:
             on_gl_thread(old.close)
         # Its own noise generator: targets and plans (lab.rng) stay those of the flat renderer.
         effects = None if lab.camera is None else lab.camera.effects()  # lens, noise, vignetting
-        self.renderer = on_gl_thread(make_renderer, lab.scene, lab.renderer_kind, effects=effects,
-                                     rng=np.random.default_rng([lab.state.settings.seed, 7]),
-                                     notice=lambda m: lab.notify(None, "Renderer", m),
-                                     samples=lab.render_samples, background_scale=lab.render_background_scale)
+        self.renderer = on_gl_thread(
+            make_renderer,
+            lab.scene,
+            lab.renderer_kind,
+            effects=effects,
+            rng=np.random.default_rng([lab.state.settings.seed, 7]),
+            notice=lambda m: lab.notify(None, "Renderer", m),
+            samples=lab.render_samples,
+            background_scale=lab.render_background_scale,
+        )
         self._renderer_built = self._renderer_key()
         self._render_policy = None
         self._small_views = None
@@ -157,8 +163,10 @@ class CameraPipeline:
         X = np.stack([lab.scene.markers_world(qk) for qk in qs])
         arm = np.stack([lab.arm_polyline(qk) for qk in qs])
         k1, k2 = lab.camera.k1, lab.camera.k2
-        return (np.stack([lens_warp(v, X, k1, k2) for v in lab.views]),
-                np.stack([lens_warp(v, arm, k1, k2) for v in lab.views]))
+        return (
+            np.stack([lens_warp(v, X, k1, k2) for v in lab.views]),
+            np.stack([lens_warp(v, arm, k1, k2) for v in lab.views]),
+        )
 
     def _flat_config(self) -> RenderConfig:
         """The flat images' look: the real camera's sensor noise when it is on."""
@@ -167,8 +175,15 @@ class CameraPipeline:
             return lab.render_config
         return replace(lab.render_config, sensor_noise=lab.camera.noise)
 
-    def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None, step: bool = False,
-                exposure: np.ndarray | None = None, times: tuple = ()) -> Frame:
+    def capture(
+        self,
+        q: np.ndarray,
+        *,
+        windows: np.ndarray | None = None,
+        step: bool = False,
+        exposure: np.ndarray | None = None,
+        times: tuple = (),
+    ) -> Frame:
         """Render both cameras at q and detect the markers.
 
         With ``step``, a servo controller running in the same worker process as the flat images
@@ -208,18 +223,34 @@ class CameraPipeline:
             images = np.stack(images)
         elif lab.worker is None and lab.camera is not None:
             Xs, arms = self._flat_exposure(q, exposure)
-            images = np.stack([
-                render_exposure_view(v, Xs[c], arms[c], config=self._flat_config(),
-                                     jitter_px=lab.state.settings.sigma_px, rng=lab.rng)
-                for c, v in enumerate(lab.views)
-            ])
+            images = np.stack(
+                [
+                    render_exposure_view(
+                        v,
+                        Xs[c],
+                        arms[c],
+                        config=self._flat_config(),
+                        jitter_px=lab.state.settings.sigma_px,
+                        rng=lab.rng,
+                    )
+                    for c, v in enumerate(lab.views)
+                ]
+            )
         elif lab.worker is None:
             arm = lab.arm_polyline(q)
-            images = np.stack([
-                render_view(v, X, arm_points_world=arm, config=self._flat_config(),
-                            jitter_px=lab.state.settings.sigma_px, rng=lab.rng)
-                for v in lab.views
-            ])
+            images = np.stack(
+                [
+                    render_view(
+                        v,
+                        X,
+                        arm_points_world=arm,
+                        config=self._flat_config(),
+                        jitter_px=lab.state.settings.sigma_px,
+                        rng=lab.rng,
+                    )
+                    for v in lab.views
+                ]
+            )
         if policy is not None:
             notice = policy.observe(time.perf_counter() - t0, time.perf_counter())
             if notice:
@@ -240,21 +271,36 @@ class CameraPipeline:
             else:
                 Xw, arm = X, lab.arm_polyline(q)
             detections, images, self.captured_cmd = lab.worker.capture(
-                lab.views, self._flat_config(), lab.detector, lab.state.settings.seed, Xw,
-                arm, lab.state.settings.sigma_px, np.asarray(windows, float),
-                step_q=q if remote else None, step_times=times)
-            return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions,
-                         markers_world=X)
+                lab.views,
+                self._flat_config(),
+                lab.detector,
+                lab.state.settings.seed,
+                Xw,
+                arm,
+                lab.state.settings.sigma_px,
+                np.asarray(windows, float),
+                step_q=q if remote else None,
+                step_times=times,
+            )
+            return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions, markers_world=X)
         if realistic:  # shaded discs: perspective-corrected centres (one plate, docs/method.md §7)
             detector = lab.detector
-            detections = np.stack([
-                detect_discs(images[c], windows[c], replace(detector, threshold=local_threshold(
-                    images[c], windows[c], detector.window_px) or detector.threshold))
-                for c in range(2)])
+            detections = np.stack(
+                [
+                    detect_discs(
+                        images[c],
+                        windows[c],
+                        replace(
+                            detector,
+                            threshold=local_threshold(images[c], windows[c], detector.window_px) or detector.threshold,
+                        ),
+                    )
+                    for c in range(2)
+                ]
+            )
         else:
             detections = np.stack([detect_markers(images[c], windows[c], lab.detector) for c in range(2)])
-        return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions,
-                     markers_world=X)
+        return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions, markers_world=X)
 
     def close(self) -> None:
         if self.renderer is not None:

@@ -74,8 +74,15 @@ class Lab:
     #: None runs them here (scripted runs, tests).
     worker = None
 
-    def __init__(self, settings: LabSettings | None = None, *, animate: int = 0,
-                 pool: FitPool | None = None, paced: bool = False, renderer: str | None = None) -> None:
+    def __init__(
+        self,
+        settings: LabSettings | None = None,
+        *,
+        animate: int = 0,
+        pool: FitPool | None = None,
+        paced: bool = False,
+        renderer: str | None = None,
+    ) -> None:
         if renderer is not None:
             if renderer not in ("realistic", "flat"):
                 raise ValueError(f"renderer: expected 'realistic' or 'flat', got {renderer!r}")
@@ -236,13 +243,19 @@ class Lab:
     @property
     def has_pending_output(self) -> bool:
         """Downloads or notices wait to be delivered, or a metric upgrade or target check is running."""
-        return bool(self.transfer.pending or self._notices or self.fitter.metric_running
-                    or self.target_tools.busy)
+        return bool(self.transfer.pending or self._notices or self.fitter.metric_running or self.target_tools.busy)
 
     # --- The parts' outside API --------------------------------------------------------------
 
-    def capture(self, q: np.ndarray, *, windows: np.ndarray | None = None, step: bool = False,
-                exposure: np.ndarray | None = None, times: tuple = ()) -> Frame:
+    def capture(
+        self,
+        q: np.ndarray,
+        *,
+        windows: np.ndarray | None = None,
+        step: bool = False,
+        exposure: np.ndarray | None = None,
+        times: tuple = (),
+    ) -> Frame:
         """Render both cameras at q and detect the markers (:meth:`app.lab.camera.CameraPipeline.capture`)."""
         return self.pipeline.capture(q, windows=windows, step=step, exposure=exposure, times=times)
 

@@ -121,10 +121,15 @@ class FitRun:
         st.progress = 100.0
         st.frame = lab.capture(st.q)
         held_txt = "n/a" if not held.size else f"{st.fit.held_out_median_px:.2f} px"
-        st.status = (f"Model fitted in {seconds:.1f} s: residual {st.fit.residual_rms_px:.3f} px RMS, "
-                     f"held-out median {held_txt}. "
-                     + ("Press Random target" if lab.on_this_rig else
-                        f"Download the model (Model ▸ Download): it cannot servo this arm, {lab.transfer.mismatch}"))
+        st.status = (
+            f"Model fitted in {seconds:.1f} s: residual {st.fit.residual_rms_px:.3f} px RMS, "
+            f"held-out median {held_txt}. "
+            + (
+                "Press Random target"
+                if lab.on_this_rig
+                else f"Download the model (Model ▸ Download): it cannot servo this arm, {lab.transfer.mismatch}"
+            )
+        )
         st.phase = Phase.FITTED  # last: other threads polling the phase see a complete state
         lab.changed()
 
@@ -190,8 +195,9 @@ class FitRun:
                 # Only to draw the recovered robot over the real one: markers at q = 0 and the two
                 # camera centres fix the similarity the metric frame is defined up to.
                 n = lab.robot.n_joints
-                src = np.r_[result.markers_at(np.zeros(n)), result.T_world_left[None, :3, 3],
-                            result.T_world_right[None, :3, 3]]
+                src = np.r_[
+                    result.markers_at(np.zeros(n)), result.T_world_left[None, :3, 3], result.T_world_right[None, :3, 3]
+                ]
                 dst = np.r_[lab.scene.markers_world(np.zeros(n)), lab.scene.rig.centers]
                 st.T_world_metric = align_similarity(src, dst)
         lab.changed()

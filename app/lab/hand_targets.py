@@ -43,8 +43,20 @@ HAND_SETTLE = {"settle_px": 0.015, "settle_periods": 60}
 #: about half a second, far too long for a loop that serves every browser.
 _CHECKS = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="target-check")
 
-ACTIONS = ("ghost_show", "ghost_pose", "ghost_drag", "ghost_to_plate", "pick_start", "pick", "pick_clear", "snap",
-           "workpiece_show", "align", "load", "record")
+ACTIONS = (
+    "ghost_show",
+    "ghost_pose",
+    "ghost_drag",
+    "ghost_to_plate",
+    "pick_start",
+    "pick",
+    "pick_clear",
+    "snap",
+    "workpiece_show",
+    "align",
+    "load",
+    "record",
+)
 
 
 @dataclass
@@ -114,8 +126,9 @@ class Workpiece:
         return self.T_world_workpiece @ self.T_workpiece_plate[int(k)]
 
 
-def judge(model, targets: np.ndarray, *, outside: np.ndarray | None = None, q_start=None,
-          q_lower=None, q_upper=None) -> Verdict:
+def judge(
+    model, targets: np.ndarray, *, outside: np.ndarray | None = None, q_start=None, q_lower=None, q_upper=None
+) -> Verdict:
     """The verdict on image targets (2, M, 2): ``check_target`` on the markers with a target in
     both images, plus every marker that ``outside (2, M)`` says is outside an image."""
     reasons = []
@@ -127,8 +140,10 @@ def judge(model, targets: np.ndarray, *, outside: np.ndarray | None = None, q_st
                 reasons.append(f"{which} outside the {name} image")
     both = np.isfinite(targets).all(-1).all(0)
     if both.sum() < pio.MIN_MARKERS:
-        return Verdict("red", reasons + [f"only {int(both.sum())} markers have a target in both images, "
-                                         f"need at least {pio.MIN_MARKERS}"])
+        return Verdict(
+            "red",
+            reasons + [f"only {int(both.sum())} markers have a target in both images, need at least {pio.MIN_MARKERS}"],
+        )
     t = np.where(both[None, :, None], targets, np.nan)
     check = check_target(model, t[0], t[1], q_start=q_start, q_lower=q_lower, q_upper=q_upper)
     reasons += check.reasons
@@ -269,8 +284,9 @@ class TargetTools:
         self.picks[:] = np.nan
         self.pick_camera, self.pick_next = 0, 0
         self.moved_px = None
-        self.lab.state.status = ("Picking a target: click marker 0's target in the left camera's image "
-                                 "(its frustum in the 3-D view)")
+        self.lab.state.status = (
+            "Picking a target: click marker 0's target in the left camera's image (its frustum in the 3-D view)"
+        )
 
     def _pick_clear(self, _value) -> None:
         self.picks[:] = np.nan
@@ -297,13 +313,15 @@ class TargetTools:
         self.pick_next += 1
         self.refused = ""
         if self.pick_next < M:
-            self.lab.state.status = (f"Picking a target: marker {self.pick_next} in the {names[cam]} image"
-                                     + (" (on its orange epipolar line)" if cam == 1 else ""))
+            self.lab.state.status = f"Picking a target: marker {self.pick_next} in the {names[cam]} image" + (
+                " (on its orange epipolar line)" if cam == 1 else ""
+            )
             return
         if cam == 0:
             self.pick_camera, self.pick_next = 1, 0
-            self.lab.state.status = ("Picking a target: now marker 0 in the right image, on the orange "
-                                     "epipolar line of its left point")
+            self.lab.state.status = (
+                "Picking a target: now marker 0 in the right image, on the orange epipolar line of its left point"
+            )
             return
         self._snap(None)
 
@@ -312,16 +330,24 @@ class TargetTools:
         preconditions.require(lab, (CommandKind.TARGET_TOOL, "snap"))  # also after the last pick
         both = np.isfinite(self.picks).all(-1).all(0)
         picks = np.where(both[None, :, None], self.picks, np.nan)
-        snapped = snap_target(lab.state.model, picks[0], picks[1], q_start=lab.state.q,
-                              q_lower=lab.robot.q_lower, q_upper=lab.robot.q_upper)
+        snapped = snap_target(
+            lab.state.model,
+            picks[0],
+            picks[1],
+            q_start=lab.state.q,
+            q_lower=lab.robot.q_lower,
+            q_upper=lab.robot.q_upper,
+        )
         self.pick_camera = None
         self._set_targets(np.stack([snapped.left, snapped.right]), "picked points")
         # Every point picked, also one whose partner was not: how far the snap put it.
         self.moved_px = np.linalg.norm(self.lab.state.targets - self.picks, axis=-1)
         moved = self.moved_px[np.isfinite(self.moved_px)]
-        self.lab.state.status = (f"Picked points snapped to the nearest consistent stereo target "
-                                 f"(moved {moved.mean():.1f} px on average, at most {moved.max():.1f} px): "
-                                 "checking…")
+        self.lab.state.status = (
+            f"Picked points snapped to the nearest consistent stereo target "
+            f"(moved {moved.mean():.1f} px on average, at most {moved.max():.1f} px): "
+            "checking…"
+        )
 
     def _workpiece_show(self, show) -> None:
         show = bool(show)
@@ -389,8 +415,15 @@ class TargetTools:
             self._future_key = self._wanted
             self._wanted = None
             outside = None if self.ghost_outside is None else self.ghost_outside.copy()
-            self._future = _CHECKS.submit(judge, st.model, st.targets.copy(), outside=outside, q_start=q_start,
-                                          q_lower=self.lab.robot.q_lower, q_upper=self.lab.robot.q_upper)
+            self._future = _CHECKS.submit(
+                judge,
+                st.model,
+                st.targets.copy(),
+                outside=outside,
+                q_start=q_start,
+                q_lower=self.lab.robot.q_lower,
+                q_upper=self.lab.robot.q_upper,
+            )
 
     def finish(self, timeout: float = 10.0) -> None:
         """Wait for the check of the current target (Start servo needs the verdict)."""

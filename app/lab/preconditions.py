@@ -49,8 +49,11 @@ if TYPE_CHECKING:
 #: A row's key: the command kind, or (kind, what) for downloads and hand-target actions.
 Key = CommandKind | tuple[CommandKind, str]
 
-_BUSY = {Phase.TRIALS: "trial motions are running", Phase.FITTING: "the fit is running",
-         Phase.SERVOING: "the servo is running (Stop servo first)"}
+_BUSY = {
+    Phase.TRIALS: "trial motions are running",
+    Phase.FITTING: "the fit is running",
+    Phase.SERVOING: "the servo is running (Stop servo first)",
+}
 _UPLOADING = "an uploaded file is being read"
 
 
@@ -148,8 +151,9 @@ def _hand_target_ok(lab: Lab, row: Row, wait: bool) -> str:
 
 
 def _has_start(lab: Lab, row: Row, wait: bool) -> str:
-    return ("" if lab.state.start_q is not None else
-            "no servo run yet: Back to start returns to where the last run started")
+    return (
+        "" if lab.state.start_q is not None else "no servo run yet: Back to start returns to where the last run started"
+    )
 
 
 def _has_run(lab: Lab, row: Row, wait: bool) -> str:
@@ -170,8 +174,7 @@ def _new_ghost_not_busy(lab: Lab, row: Row, wait: bool) -> str:
 
 def _has_pick_pairs(lab: Lab, row: Row, wait: bool) -> str:
     n = int(np.isfinite(lab.target_tools.picks).all(-1).all(0).sum())
-    return "" if n >= pio.MIN_MARKERS else (f"snap: pick at least {pio.MIN_MARKERS} markers in both images "
-                                             f"(now {n})")
+    return "" if n >= pio.MIN_MARKERS else (f"snap: pick at least {pio.MIN_MARKERS} markers in both images (now {n})")
 
 
 NOT_BUSY = Rule("NOT_BUSY", "the phase is not trials, fitting or servoing and no upload is being read", _not_busy)
@@ -182,19 +185,39 @@ HAS_TRIALS = Rule("HAS_TRIALS", "trial data exist (recorded or uploaded)", _has_
 HAS_MODEL = Rule("HAS_MODEL", "a model exists", _has_model)
 MODEL_OF_RIG = Rule("MODEL_OF_RIG", "a model of this rig exists (not of another rig's upload)", _model_of_rig)
 HAS_TARGET = Rule("HAS_TARGET", "a target is set", _has_target)
-HAND_TARGET_OK = Rule("HAND_TARGET_OK", "a hand-set target's check is done and found it reachable (the handler "
-                      "waits for the check first)", _hand_target_ok)
+HAND_TARGET_OK = Rule(
+    "HAND_TARGET_OK",
+    "a hand-set target's check is done and found it reachable (the handler waits for the check first)",
+    _hand_target_ok,
+)
 HAS_START = Rule("HAS_START", "a servo run has a start", _has_start)
 HAS_RUN = Rule("HAS_RUN", "the servo log has two periods or more (a timeline to drag)", _has_run)
 HAS_LOG = Rule("HAS_LOG", "the servo log has a period", _has_log)
 METRIC_IDLE = Rule("METRIC_IDLE", "no metric upgrade is running", _metric_idle)
-NEW_GHOST_NOT_BUSY = Rule("NEW_GHOST_NOT_BUSY", "a ghost plate exists, or one can be made: NOT_BUSY",
-                          _new_ghost_not_busy)
-HAS_PICK_PAIRS = Rule("HAS_PICK_PAIRS", f"at least {pio.MIN_MARKERS} markers are picked in both images",
-                      _has_pick_pairs)
+NEW_GHOST_NOT_BUSY = Rule(
+    "NEW_GHOST_NOT_BUSY", "a ghost plate exists, or one can be made: NOT_BUSY", _new_ghost_not_busy
+)
+HAS_PICK_PAIRS = Rule(
+    "HAS_PICK_PAIRS", f"at least {pio.MIN_MARKERS} markers are picked in both images", _has_pick_pairs
+)
 
-RULES = (NOT_BUSY, MODEL_SETTLED, NOT_SERVOING, SERVOING, HAS_TRIALS, HAS_MODEL, MODEL_OF_RIG, HAS_TARGET,
-         HAND_TARGET_OK, HAS_START, HAS_RUN, HAS_LOG, METRIC_IDLE, NEW_GHOST_NOT_BUSY, HAS_PICK_PAIRS)
+RULES = (
+    NOT_BUSY,
+    MODEL_SETTLED,
+    NOT_SERVOING,
+    SERVOING,
+    HAS_TRIALS,
+    HAS_MODEL,
+    MODEL_OF_RIG,
+    HAS_TARGET,
+    HAND_TARGET_OK,
+    HAS_START,
+    HAS_RUN,
+    HAS_LOG,
+    METRIC_IDLE,
+    NEW_GHOST_NOT_BUSY,
+    HAS_PICK_PAIRS,
+)
 
 
 def _refuse_drag(lab: Lab, why: str) -> None:
@@ -221,8 +244,9 @@ PRECONDITIONS: dict[Key, Row] = {
     _K.RACE: Row("Race all methods", "start a race", _TO_TARGET),
     _K.BACK_TO_START: Row("Back to start", "go back to the start", (NOT_BUSY, HAS_START)),
     _K.SCRUB: Row("Timeline", "replay a run", (NOT_SERVOING, HAS_RUN)),
-    _K.METRIC: Row("Metric upgrade", "run the metric upgrade", (MODEL_SETTLED, HAS_MODEL, METRIC_IDLE),
-                   quiet=(METRIC_IDLE,)),
+    _K.METRIC: Row(
+        "Metric upgrade", "run the metric upgrade", (MODEL_SETTLED, HAS_MODEL, METRIC_IDLE), quiet=(METRIC_IDLE,)
+    ),
     _DL: Row("Download", "download"),  # an unknown download: its handler says so
     (_DL, "model"): Row("Download model (JSON)", "download the model", (HAS_MODEL,)),
     (_DL, "trials"): Row("Download trials (JSON)", "download the trials", (HAS_TRIALS,)),
@@ -233,8 +257,9 @@ PRECONDITIONS: dict[Key, Row] = {
     (_TT, "ghost_show"): Row("Ghost plate", "show the ghost plate", (MODEL_OF_RIG, NEW_GHOST_NOT_BUSY)),
     (_TT, "ghost_to_plate"): Row("Ghost to the plate", "change the target", _SET_TARGET),
     (_TT, "ghost_pose"): Row("Ghost pose", "change the target", _SET_TARGET),
-    (_TT, "ghost_drag"): Row("Ghost plate's gizmo", "change the target", _SET_TARGET, quiet=_SET_TARGET,
-                             on_quiet=_refuse_drag),
+    (_TT, "ghost_drag"): Row(
+        "Ghost plate's gizmo", "change the target", _SET_TARGET, quiet=_SET_TARGET, on_quiet=_refuse_drag
+    ),
     (_TT, "pick_start"): Row("Pick target points", "change the target", _SET_TARGET),
     (_TT, "pick"): Row("A pick on a frustum's image", "pick a target point"),  # the picking's own state
     (_TT, "pick_clear"): Row("Clear picks", "clear the picks"),
@@ -246,8 +271,11 @@ PRECONDITIONS: dict[Key, Row] = {
 }
 
 #: The GUI's controls outside the hand-target panel: label -> row key.
-LABELS: dict[str, Key] = {row.label: key for key, row in PRECONDITIONS.items()
-                          if key not in (_TT, _DL, (_DL, "target")) and not (isinstance(key, tuple) and key[0] == _TT)}
+LABELS: dict[str, Key] = {
+    row.label: key
+    for key, row in PRECONDITIONS.items()
+    if key not in (_TT, _DL, (_DL, "target")) and not (isinstance(key, tuple) and key[0] == _TT)
+}
 #: The hand-target panel's actions: action -> row key.
 HAND_ACTIONS: dict[str, Key] = {key[1]: key for key in PRECONDITIONS if isinstance(key, tuple) and key[0] == _TT}
 

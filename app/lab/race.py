@@ -37,15 +37,17 @@ def race_rows(race: dict) -> list[dict]:
     """One row per method: periods to each threshold, final error, joint path length."""
     rows = []
     for method, log in race.items():
-        rows.append({
-            "method": method,
-            "periods_to_px": {f"{t:g}": periods_to(log, t) for t in RACE_THRESHOLDS_PX},
-            "final_error_px": log.error_px[-1] if log.error_px else None,
-            "joint_path": joint_path_length(log),
-            "periods": log.iterations,
-            "converged": log.converged,
-            "end": log.reason[-1] if log.reason else "",
-        })
+        rows.append(
+            {
+                "method": method,
+                "periods_to_px": {f"{t:g}": periods_to(log, t) for t in RACE_THRESHOLDS_PX},
+                "final_error_px": log.error_px[-1] if log.error_px else None,
+                "joint_path": joint_path_length(log),
+                "periods": log.iterations,
+                "converged": log.converged,
+                "end": log.reason[-1] if log.reason else "",
+            }
+        )
     return rows
 
 

@@ -23,17 +23,21 @@ def camera_readout(lab: Lab) -> str:
     dt = lab.state.settings.dt
     lag_ms = 1e3 * (dt - float(cam.exposure_offsets(dt).mean()))
     du, dv = cam.principal_offset
-    text = (f"**Real camera** — lens k1 {cam.k1:g}, k2 {cam.k2:g}, principal points ({du:+g}, {dv:+g}) px "
-            f"off centre, sensor noise σ {cam.noise:g}, vignetting {100 * cam.vignetting:.0f} %. Servo images "
-            f"exposed over the last {100 * cam.exposure:.0f} % of each period (motion blur; stamped "
-            f"mid-exposure, {lag_ms:.0f} ms before the joint reading); commands act {cam.latency_periods} "
-            f"period{'s' if cam.latency_periods != 1 else ''} late.")
+    text = (
+        f"**Real camera** — lens k1 {cam.k1:g}, k2 {cam.k2:g}, principal points ({du:+g}, {dv:+g}) px "
+        f"off centre, sensor noise σ {cam.noise:g}, vignetting {100 * cam.vignetting:.0f} %. Servo images "
+        f"exposed over the last {100 * cam.exposure:.0f} % of each period (motion blur; stamped "
+        f"mid-exposure, {lag_ms:.0f} ms before the joint reading); commands act {cam.latency_periods} "
+        f"period{'s' if cam.latency_periods != 1 else ''} late."
+    )
     log = lab.state.log
     if log.iterations and len(log.lost) == log.iterations:
         k = log.iterations - 1 if lab.state.view_index is None else min(lab.state.view_index, log.iterations - 1)
         run = camera_summary(log)
-        text += (f"\n\nPeriod {k + 1}: {camera_period(log, k)}. Run so far: {run['markers_lost']} marker(s) "
-                 f"lost in {run['periods_with_losses']} period(s), {run['bridged']} bridged by the model.")
+        text += (
+            f"\n\nPeriod {k + 1}: {camera_period(log, k)}. Run so far: {run['markers_lost']} marker(s) "
+            f"lost in {run['periods_with_losses']} period(s), {run['bridged']} bridged by the model."
+        )
     return text
 
 
@@ -79,8 +83,12 @@ def blur_lag(lab: Lab, log: ServoLog) -> dict | None:
     if log.iterations < 2 or lab.camera is None:
         return None
     truth = [lab.true_images(q, lens=True) for q in log.q]
-    speed = [float(np.nanmax(np.linalg.norm(truth[k] - truth[k - 1], axis=-1)))
-             if np.isfinite(truth[k] - truth[k - 1]).any() else 0.0 for k in range(1, log.iterations)]
+    speed = [
+        float(np.nanmax(np.linalg.norm(truth[k] - truth[k - 1], axis=-1)))
+        if np.isfinite(truth[k] - truth[k - 1]).any()
+        else 0.0
+        for k in range(1, log.iterations)
+    ]
     k = 1 + int(np.argmax(speed))
     if speed[k - 1] <= 0.0:
         return None
@@ -92,5 +100,9 @@ def blur_lag(lab: Lab, log: ServoLog) -> dict | None:
     ok = np.isfinite(d_read) & np.isfinite(d_mid)
     if not ok.any():
         return None
-    return {"period": k + 1, "speed_px": speed[k - 1], "from_reading_px": float(np.median(d_read[ok])),
-            "from_mid_exposure_px": float(np.median(d_mid[ok]))}
+    return {
+        "period": k + 1,
+        "speed_px": speed[k - 1],
+        "from_reading_px": float(np.median(d_read[ok])),
+        "from_mid_exposure_px": float(np.median(d_mid[ok])),
+    }

@@ -23,10 +23,14 @@ if TYPE_CHECKING:
     from app.lab.engine import Lab
 
 # How `Lab.refusal`'s reasons are counted when no random goal is found.
-REFUSAL_KINDS = (("joint limits", "outside the joint limits"), ("behind a camera", "behind a camera"),
-                 ("target_left", "a marker outside the left image"),
-                 ("target_right", "a marker outside the right image"),
-                 ("apart", "markers too close together"), ("less than", "too near the current view"))
+REFUSAL_KINDS = (
+    ("joint limits", "outside the joint limits"),
+    ("behind a camera", "behind a camera"),
+    ("target_left", "a marker outside the left image"),
+    ("target_right", "a marker outside the right image"),
+    ("apart", "markers too close together"),
+    ("less than", "too near the current view"),
+)
 #: Servo periods one tick may run at most (fast playback on a slow loop), to keep it responsive.
 MAX_SERVO_STEPS_PER_TICK = 10
 #: Wall-clock time whose servo periods one display frame shows at most (s): at 1× one period.
@@ -56,8 +60,9 @@ def takes_times(controller) -> bool:
 
 def servo_config(s: LabSettings, q_lower: np.ndarray, q_upper: np.ndarray) -> ServoConfig:
     """ServoConfig from the lab's settings and the arm's joint limits."""
-    return ServoConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=min(2.5, s.lam_0), dt=s.dt,
-                       q_lower=q_lower, q_upper=q_upper)
+    return ServoConfig(
+        gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=min(2.5, s.lam_0), dt=s.dt, q_lower=q_lower, q_upper=q_upper
+    )
 
 
 class ServoRun:
@@ -94,8 +99,10 @@ class ServoRun:
         (the region the model was fitted on), or ±fraction/2 rad about it before any plan."""
         st, r = self.lab.state, self.lab.robot
         if st.plan is not None:
-            return (st.plan.reference_q + fraction * st.plan.intervals[:, 0],
-                    st.plan.reference_q + fraction * st.plan.intervals[:, 1])
+            return (
+                st.plan.reference_q + fraction * st.plan.intervals[:, 0],
+                st.plan.reference_q + fraction * st.plan.intervals[:, 1],
+            )
         return r.q_reference - fraction / 2, r.q_reference + fraction / 2
 
     def random_goal(self, max_tries: int = 500) -> np.ndarray:
@@ -196,8 +203,7 @@ class ServoRun:
         if self.next_t == 0.0 or now - self.next_t > max(MAX_LAG_S, max_steps * period):
             self.next_t = now  # first period, or the loop fell far behind
         steps = 0
-        while (lab.state.phase == Phase.SERVOING and now >= self.next_t
-               and steps < max_steps):
+        while lab.state.phase == Phase.SERVOING and now >= self.next_t and steps < max_steps:
             self.step()
             self.next_t += period
             steps += 1
@@ -240,8 +246,9 @@ class ServoRun:
         st.frame = lab.capture(st.q)
         self.start(self.race_queue[0])
         n_done = len(st.race)
-        st.status = (f"Race: method {n_done + 1} of {n_done + len(self.race_queue)} "
-                     f"({self.race_queue[0]}) from the same start…")
+        st.status = (
+            f"Race: method {n_done + 1} of {n_done + len(self.race_queue)} ({self.race_queue[0]}) from the same start…"
+        )
 
     def start_race(self) -> None:
         """Race all methods: every servo method from the same start on the same target."""
@@ -301,8 +308,12 @@ class ServoRun:
         common = dict(dt=s.dt, max_qdot=cfg.max_qdot, tol_px=cfg.tol_px, q_lower=cfg.q_lower, q_upper=cfg.q_upper)
         if s.method == "calibrated IBVS":
             return CalibratedIBVS.from_scene(lab.scene, target_left, target_right, IBVSConfig(**common))
-        return BroydenUVS(lab.robot.n_joints, target_left, target_right,
-                          BroydenConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=cfg.lam_inf, **common))
+        return BroydenUVS(
+            lab.robot.n_joints,
+            target_left,
+            target_right,
+            BroydenConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=cfg.lam_inf, **common),
+        )
 
     def image_times(self) -> tuple[float, float] | tuple[()]:
         """``(t, t_image)`` of this period for the servo: the joint reading's time and the images'
@@ -320,8 +331,9 @@ class ServoRun:
         st.frame = frame
         cmd = lab.pipeline.captured_cmd  # stepped in the worker with the capture, else here
         if cmd is None:
-            cmd = self.controller.step(st.q, frame.detections[0], frame.detections[1],
-                                       **dict(zip(("t", "t_image"), times, strict=False)))  # times: () or (t, t_image)
+            cmd = self.controller.step(
+                st.q, frame.detections[0], frame.detections[1], **dict(zip(("t", "t_image"), times, strict=False))
+            )  # times: () or (t, t_image)
         qdot = np.asarray(cmd.qdot, float)
         truth = lab.true_images(st.q, lens=True)
         lost = int((np.isfinite(truth).all(-1) & ~np.isfinite(frame.detections).all(-1)).sum())
@@ -338,7 +350,7 @@ class ServoRun:
         if cmd.converged:
             st.log.converged = True
             st.phase = Phase.CONVERGED
-            settled = str(cmd.reason)[len("converged"):] if str(cmd.reason).startswith("converged (") else ""
+            settled = str(cmd.reason)[len("converged") :] if str(cmd.reason).startswith("converged (") else ""
             st.status = f"Servo: {cmd.error_px:.2f} px after {it} iterations{settled}. Converged"
             lab.changed()
             self.ended()
@@ -353,8 +365,9 @@ class ServoRun:
         if it >= s.max_iterations:
             st.phase = Phase.FITTED
             why = "" if str(cmd.reason) in ("servoing", "") else f" ({cmd.reason})"
-            st.status = (f"Servo gave up after {it} periods (Max servo periods) still {cmd.error_px:.2f} px "
-                         f"from the target{why}")
+            st.status = (
+                f"Servo gave up after {it} periods (Max servo periods) still {cmd.error_px:.2f} px from the target{why}"
+            )
             lab.changed()
             self.ended()
             return

@@ -30,8 +30,9 @@ UPLOAD_MATCH_PX = 2.0
 def check_upload_size(name: str, n_bytes: int) -> None:
     """Raise ValueError naming the file when it is over :data:`MAX_UPLOAD_BYTES`."""
     if n_bytes > MAX_UPLOAD_BYTES:
-        raise ValueError(f"{name}: {n_bytes / 2**20:.1f} MB is over the lab's upload limit of "
-                         f"{MAX_UPLOAD_BYTES / 2**20:.0f} MB")
+        raise ValueError(
+            f"{name}: {n_bytes / 2**20:.1f} MB is over the lab's upload limit of {MAX_UPLOAD_BYTES / 2**20:.0f} MB"
+        )
 
 
 class Transfers:
@@ -118,8 +119,10 @@ class Transfers:
         st.data_source = name
         st.phase = Phase.TRIALS_DONE
         st.F = lab.motions.fundamental_from_trials()
-        st.status = (f"Loaded {name}: {trials.n_samples} samples, {trials.n_joints} joints, "
-                     f"{trials.n_markers} markers. Press Fit model")
+        st.status = (
+            f"Loaded {name}: {trials.n_samples} samples, {trials.n_joints} joints, "
+            f"{trials.n_markers} markers. Press Fit model"
+        )
         lab.changed()
 
     @property
@@ -147,22 +150,28 @@ class Transfers:
         lab = self.lab
         t, name = lab.state.trials, lab.state.data_source
         if t.n_joints != lab.n_joints:
-            return (f"{name} has {t.n_joints} joints, this lab's {lab.robot.name} has {lab.n_joints}: "
-                    "it was recorded on another arm")
+            return (
+                f"{name} has {t.n_joints} joints, this lab's {lab.robot.name} has {lab.n_joints}: "
+                "it was recorded on another arm"
+            )
         if t.n_markers != lab.scene.n_markers:
             return f"{name} has {t.n_markers} markers, this lab's plate has {lab.scene.n_markers}"
         if tuple(t.image_size) != tuple(lab.image_size):
-            return (f"{name} has {t.image_size[0]}×{t.image_size[1]} images, this lab's cameras "
-                    f"{lab.image_size[0]}×{lab.image_size[1]}")
+            return (
+                f"{name} has {t.image_size[0]}×{t.image_size[1]} images, this lab's cameras "
+                f"{lab.image_size[0]}×{lab.image_size[1]}"
+            )
         idx = np.unique(np.linspace(0, t.n_samples - 1, min(t.n_samples, 12)).astype(int))
         seen = np.stack([t.left[idx], t.right[idx]], axis=1)  # (K, 2, M, 2)
         here = np.stack([lab.scene.rig.project(lab.scene.markers_world(t.q[k])) for k in idx])
         d = np.linalg.norm(seen - here, axis=-1)
         med = float(np.nanmedian(d)) if np.isfinite(d).any() else float("inf")
         if not med <= UPLOAD_MATCH_PX:
-            return (f"{name} was recorded on another rig: at its joint readings this lab's cameras "
-                    f"see the markers {med:.0f} px (median) from where the file has them (Reset to "
-                    "the robot and seed it came from, or fit it and download the model)")
+            return (
+                f"{name} was recorded on another rig: at its joint readings this lab's cameras "
+                f"see the markers {med:.0f} px (median) from where the file has them (Reset to "
+                "the robot and seed it came from, or fit it and download the model)"
+            )
         return ""
 
     # --- Downloads -----------------------------------------------------------------------------
@@ -215,15 +224,16 @@ class Transfers:
             "sigma_px": st.settings.sigma_px,
             "real_camera": lab.camera is not None,
             "camera": None if lab.camera is None else asdict(lab.camera),
-            "calibration": None if fit is None else {
+            "calibration": None
+            if fit is None
+            else {
                 "residual_rms_px": fit.residual_rms_px,
                 "held_out_median_px": fit.held_out_median_px,
                 "n_outliers": fit.n_outliers,
                 "seconds": fit.seconds,
                 "spans_rad": None if st.plan is None else [float(v) for v in st.plan.spans],
                 "per_joint": [
-                    {"joint": j, "positions": n, "rms_fixed_px": f, "rms_free_px": r}
-                    for j, n, f, r in fit.per_joint
+                    {"joint": j, "positions": n, "rms_fixed_px": f, "rms_free_px": r} for j, n, f, r in fit.per_joint
                 ],
                 "warnings": fit.warnings,
                 "lens": fit.lens,

@@ -42,8 +42,7 @@ class TrialMotions:
         s = lab.state.settings
         r = lab.robot
         if s.auto_plan:
-            return plan_trials(r.q_reference, r.q_lower, r.q_upper, lab.feasible,
-                               max_span=s.span, n_steps=s.n_steps)
+            return plan_trials(r.q_reference, r.q_lower, r.q_upper, lab.feasible, max_span=s.span, n_steps=s.n_steps)
         return fixed_plan(r.q_reference, r.q_lower, r.q_upper, s.span, s.n_steps)
 
     def run(self) -> None:
@@ -104,8 +103,7 @@ class TrialMotions:
         st.trial_index = done
         st.progress = 100.0 * self._path_index / max(len(self._path), 1)
         if j >= 0:
-            st.status = (f"{self.label}: joint {j + 1} of {lab.n_joints}, position {done} of "
-                         f"{len(self._samples)}")
+            st.status = f"{self.label}: joint {j + 1} of {lab.n_joints}, position {done} of {len(self._samples)}"
         lab.changed()
 
     def finish(self) -> None:
@@ -118,10 +116,19 @@ class TrialMotions:
         q = np.stack([r[1] for r in rows])
         det = np.stack([r[2] for r in rows])  # (S, 2, M, 2)
         st.trials = TrialData(
-            image_size=lab.image_size, q=q, joint=np.array([r[0] for r in rows], dtype=int),
-            left=det[:, 0], right=det[:, 1], reference_q=st.plan.reference_q.copy(),
-            meta={"source": "projkin lab", "robot": lab.robot.name,
-                  "seed": st.settings.seed, "sigma_px": st.settings.sigma_px})
+            image_size=lab.image_size,
+            q=q,
+            joint=np.array([r[0] for r in rows], dtype=int),
+            left=det[:, 0],
+            right=det[:, 1],
+            reference_q=st.plan.reference_q.copy(),
+            meta={
+                "source": "projkin lab",
+                "robot": lab.robot.name,
+                "seed": st.settings.seed,
+                "sigma_px": st.settings.sigma_px,
+            },
+        )
         if self.planning is not None and self.planning.stage == "probe":
             self.submit_planning()
             return
@@ -132,8 +139,10 @@ class TrialMotions:
         st.phase = Phase.TRIALS_DONE
         st.progress = 100.0
         lost = int((~st.trials.visible()).sum())
-        st.status = (f"{self.label} done: {st.trials.n_samples} samples, {lost} markers lost; "
-                     f"{len(st.held_out[0])} held-out views. Press Fit model")
+        st.status = (
+            f"{self.label} done: {st.trials.n_samples} samples, {lost} markers lost; "
+            f"{len(st.held_out[0])} held-out views. Press Fit model"
+        )
         if self.planning is not None:
             st.status += f" ({self.planning.summary()})"
             self.planning = None
@@ -144,8 +153,9 @@ class TrialMotions:
     def start_planning(self) -> None:
         r = self.lab.robot
         self.planning = PlanningRun()
-        self.start(probe_plan(r.q_reference, r.q_lower, r.q_upper, self.lab.feasible),
-                   label="Plan trial motions: probe motion")
+        self.start(
+            probe_plan(r.q_reference, r.q_lower, r.q_upper, self.lab.feasible), label="Plan trial motions: probe motion"
+        )
 
     @property
     def fitting(self) -> bool:
@@ -158,8 +168,15 @@ class TrialMotions:
         st.q = st.plan.reference_q.copy()
         st.frame = lab.capture(st.q)
         run.stage = "fitting"
-        run.future = lab.pool.submit(fit_and_plan, st.trials, r.q_lower, r.q_upper, st.settings.n_steps,
-                                     VISIBILITY_MARGIN_PX, progress=run.set_progress)
+        run.future = lab.pool.submit(
+            fit_and_plan,
+            st.trials,
+            r.q_lower,
+            r.q_upper,
+            st.settings.n_steps,
+            VISIBILITY_MARGIN_PX,
+            progress=run.set_progress,
+        )
         st.phase = Phase.FITTING
         st.progress = 0.0
         st.status = "Plan trial motions: fitting the probe motion…"
@@ -182,8 +199,10 @@ class TrialMotions:
             self.planning = None
             st.held_out = self.record_held_out()
             st.phase = Phase.TRIALS_DONE
-            st.status = (f"Planning failed: {e}. The probe motion's {st.trials.n_samples} samples are "
-                         "kept: press Fit model, or Run trial motions")
+            st.status = (
+                f"Planning failed: {e}. The probe motion's {st.trials.n_samples} samples are "
+                "kept: press Fit model, or Run trial motions"
+            )
             lab.changed()
             return
         run.stage = "planned"

@@ -37,6 +37,8 @@ def refusal(scene, q: np.ndarray, margin: float = VISIBILITY_MARGIN_PX) -> str |
         d[np.diag_indices_from(d)] = np.inf
         if d.min() < MIN_MARKER_SEPARATION_PX:
             i, j = np.unravel_index(np.argmin(d), d.shape)
-            return (f"markers {i} and {j} are {d.min():.0f} px apart in the {('left', 'right')[c]} image "
-                    f"(under {MIN_MARKER_SEPARATION_PX:g} px the detector cannot tell them apart)")
+            return (
+                f"markers {i} and {j} are {d.min():.0f} px apart in the {('left', 'right')[c]} image "
+                f"(under {MIN_MARKER_SEPARATION_PX:g} px the detector cannot tell them apart)"
+            )
     return None
