@@ -282,7 +282,7 @@ class LabState:
     phase: Phase = Phase.IDLE
     status: str = "Ready: press Run trial motions"
     progress: float = 0.0  # 0–100, of the current phase
-    q: np.ndarray | None = None
+    q: np.ndarray = None  # type: ignore[assignment]  # the arm's configuration, from the Lab's first reset on
     frame: Frame | None = None
     plan: TrialPlan | None = None
     trial_index: int = 0

@@ -12,6 +12,7 @@ Shared by the browser lab and the headless report, so both draw the same picture
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,6 +22,10 @@ from app.render import Overlay, compose, epipolar_lines, fundamental_from_camera
 from projkin.estimation.uncertainty import prediction_covariance, prediction_rms
 from projkin.geometry.camera import lenses_of
 from projkin.geometry.kinematics import predict_images
+
+if TYPE_CHECKING:
+    from projkin.geometry.camera import LensPair
+    from projkin.model import ProjectiveModel
 
 #: Joint motion (rad, any joint) after which the ellipses' covariance is computed anew.
 ELLIPSE_Q_STEP = 0.02
@@ -68,16 +73,17 @@ class OverlayBuilder:
 
     def __init__(self, lab: Lab) -> None:
         self.lab = lab
-        self._circle_key = None
-        self._circle_model = None  # held, not its id(): ids of freed objects get reused
-        self._roi_state: dict = {}
+        self._circle_key: tuple[int, bytes] | None = None
+        self._circle_model: ProjectiveModel | None = None  # held, not its id(): ids of freed objects get reused
+        self._roi_state: dict[int, tuple[tuple, np.ndarray]] = {}
         self._circles: list[list[np.ndarray]] = [[], []]
-        self._ellipse_key = None
-        self._ellipse_model = None
+        self._ellipse_key: tuple | None = None
+        self._ellipse_model: ProjectiveModel | None = None
         self._ellipses: tuple[list[list[np.ndarray]], float] = ([[], []], 1.0)
         self._path_std: tuple = (None, None, np.zeros(0))  # (log, model, values so far)
-        self._cov = None  # (model, q, (2, M, 2, 2) covariance) last computed
-        self._lens_model = None  # (model, its LensPair or None, its F) for the epipolar curves
+        self._cov: tuple[ProjectiveModel, np.ndarray, np.ndarray] | None = None  # (model, q, (2, M, 2, 2) covariance)
+        # (model, its LensPair or None, its F) for the epipolar curves
+        self._lens_model: tuple[ProjectiveModel | None, LensPair | None, np.ndarray | None] | None = None
 
     def ellipses(self, sigmas: float) -> tuple[list[list[np.ndarray]], float]:
         """Per camera, the magnified uncertainty ellipses of the model's predictions at the
@@ -92,13 +98,15 @@ class OverlayBuilder:
             # The covariance changes slowly with q and costs more than the rest of a display
             # frame: it is recomputed once q has moved ELLIPSE_Q_STEP from where it was last
             # computed; the ellipses themselves follow the predictions at every frame.
-            C = self._cov[2] if self._cov is not None and self._cov[0] is st.model else None
-            if C is None or np.max(np.abs(frame.q - self._cov[1])) > ELLIPSE_Q_STEP:
+            cov = self._cov if self._cov is not None and self._cov[0] is st.model else None
+            if cov is None or np.max(np.abs(frame.q - cov[1])) > ELLIPSE_Q_STEP:
                 try:
                     C = prediction_covariance(u, frame.q[None])[0]  # (2, M, 2, 2)
                 except Exception:  # a picture aid: never take the lab down with it
                     return [[], []], 1.0
                 self._cov = (st.model, frame.q.copy(), C)
+            else:
+                C = cov[2]
             lenses = lenses_of(st.model)
             if lenses is not None and getattr(u, "lens", None) is None:
                 # An uncertainty without the lens (older model files): the pinhole predictions'
@@ -167,7 +175,7 @@ class OverlayBuilder:
             F = None if lenses is None else fundamental_from_cameras(model.P_left, model.P_right)
             self._lens_model = (model, lenses, F)
         _, lenses, F = self._lens_model
-        if lenses is None:
+        if lenses is None or F is None:  # F with the lenses
             return None
         # The pinhole line of the other camera's undistorted point, then bent by this lens.
         in_right, in_left = epipolar_lines(F, lenses.left.undistort(det[0, m]), lenses.right.undistort(det[1, m]))
@@ -244,7 +252,7 @@ class OverlayBuilder:
         box = box[np.isfinite(box).all(axis=1)]
         prev = self._roi_state.get(c)
         same = prev is not None and all(a is b for a, b in zip(prev[0], key, strict=True))
-        if same and len(box):
+        if same and len(box) and prev is not None:
             box = np.vstack([box, prev[1]])
         if len(box):
             self._roi_state[c] = (key, np.array([box.min(axis=0), box.max(axis=0)]))

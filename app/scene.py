@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -27,6 +28,12 @@ from projkin.geometry.joints import REVOLUTE, exponentials_of
 from projkin.geometry.kinematics import chain_constants, markers_at
 from projkin.geometry.rotations import axis_line
 from projkin.geometry.stereo import triangulate
+
+if TYPE_CHECKING:
+    from projkin.geometry.kinematics import ChainConstants
+    from projkin.model import ProjectiveModel
+    from projkin.sim.robot import SimRobot
+    from projkin.sim.scene import SimScene
 
 # RGB colours shared with the image overlays (app.render) where they mean the same thing.
 COLOR_TRIANGULATED = (80, 255, 80)
@@ -102,9 +109,9 @@ def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
         z = 0.5 * np.sqrt(max(1.0 - m00 - m11 + m22, 0.0))
         k = 0.25 / z
         q = ((R[1, 0] - R[0, 1]) * k, (R[0, 2] + R[2, 0]) * k, (R[1, 2] + R[2, 1]) * k, z)
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+    wxyz = np.array(q)
+    wxyz /= np.linalg.norm(wxyz)
+    return -wxyz if wxyz[0] < 0 else wxyz
 
 
 @functools.lru_cache(maxsize=64)
@@ -168,7 +175,7 @@ class LabScene:
         )
         self._robot: _RobotNodes | None = None
         self.frustums: list = []
-        self._world = None  # the SimScene drawn (held, not its id(): ids get reused)
+        self._world: SimScene | None = None  # the SimScene drawn (held, not its id(): ids get reused)
         self._build_world()
         # The projective frame: all under one node so the toggle hides it at once.
         self.proj_root = s.add_frame("/projective", show_axes=False)
@@ -206,15 +213,17 @@ class LabScene:
             precision="float32",
         )
         self.frame_label = s.add_label("/projective/label", "projective frame", anchor="bottom-center")
-        self.axes_nodes = None
-        self.true_axes_nodes = None
-        self.metric_axes_nodes = None
-        self._model = None  # the model whose cached drawings we hold
-        self._axes0 = None  # (chain constants, (n, 2, 4) joint axes at zero) of the model drawn
-        self._true_axes_at = None  # (robot, q bytes, the arm's joint axes there)
-        self._raw_T = None
-        self._trial_points_proj = None
-        self._static_key = None  # (targets, T_draw_proj bytes) that pc_targets / pc_trials show
+        self.axes_nodes: viser.LineSegmentsHandle | None = None
+        self.true_axes_nodes: viser.LineSegmentsHandle | None = None
+        self.metric_axes_nodes: viser.LineSegmentsHandle | None = None
+        self._model: ProjectiveModel | None = None  # the model whose cached drawings we hold
+        # (chain constants, (n, 2, 4) joint axes at zero) of the model drawn
+        self._axes0: tuple[ChainConstants, np.ndarray] | None = None
+        # (robot, q bytes, the arm's joint axes there)
+        self._true_axes_at: tuple[SimRobot, bytes, tuple[np.ndarray, np.ndarray]] | None = None
+        self._raw_T: np.ndarray | None = None
+        self._trial_points_proj: np.ndarray | None = None
+        self._static_key: tuple | None = None  # (targets, T_draw_proj bytes) that pc_targets / pc_trials show
 
     # --- World (rebuilt on Reset when robot or rig change) -----------------------------------
 
@@ -243,7 +252,8 @@ class LabScene:
                 T_local = np.linalg.inv(placements[first[joint]]) @ placements[name]
                 rgba = np.asarray(g.meshColor, float)
                 default_color = np.allclose(rgba[:3], 0.9) or rgba[3] <= 0
-                color = palette[k % 2] if default_color else tuple(int(255 * c) for c in rgba[:3])
+                red, green, blue = (int(255 * c) for c in rgba[:3])
+                color = palette[k % 2] if default_color else (red, green, blue)
                 wxyz, pos = _pose(T_local)
                 meshes[name] = s.add_mesh_simple(
                     f"/robot/link{joint}/{name}",
@@ -317,7 +327,7 @@ class LabScene:
         as the fit left it), sized to fit and put beside the arm."""
         st = self.lab.state
         if self._model is not st.model or self._raw_T is None:
-            q = st.trials.q if st.trials is not None else st.q[None]
+            q = st.trials.q if st.trials is not None else np.asarray(st.q)[None]
             X = markers_at(st.model.operators, st.model.markers, q).reshape(-1, 4)
             x = X[:, :3] / X[:, 3:]
             c = np.nanmean(x, axis=0)
@@ -342,6 +352,7 @@ class LabScene:
         if self._world is not lab.scene:
             self._model = None
             self._build_world()
+        assert self._robot is not None  # made by _build_world
         q = lab.shown_q()  # the timeline's period when scrubbing, else the live configuration
         for name, T in lab.robot.geometry_placements(q).items():
             h = self._robot.links.get(name)
@@ -416,6 +427,7 @@ class LabScene:
             self._trial_points_proj = None
             self._static_key = None
             T = self.T_draw_proj()
+            assert T is not None  # the same model
             if st.trials is not None:
                 vis = st.trials.visible()
                 if vis.any():
@@ -466,12 +478,12 @@ class LabScene:
             near = np.repeat(pts.mean(axis=0, keepdims=True) if len(pts) else np.zeros((1, 3)), len(axes_q), 0)
         else:
             near = self._true_axes(q)[0]
-        segs = []
+        found = []
         for i, line in enumerate(axes_q):
             seg = line_segment(T, line, near[i], 0.3 if not self.raw_frame else RAW_FRAME_SIZE)
             if seg is not None and np.isfinite(seg).all():
-                segs.append(seg)
-        segs = np.asarray(segs, np.float32).reshape(-1, 2, 3)
+                found.append(seg)
+        segs = np.asarray(found, np.float32).reshape(-1, 2, 3)
         if self.axes_nodes is None or len(self.axes_nodes.points) != len(segs):
             if self.axes_nodes is not None:
                 self.axes_nodes.remove()
@@ -554,8 +566,8 @@ def framed_camera_pose(
     lab: Lab,
     *,
     fov_rad: float,
-    width_px: int,
-    height_px: int,
+    width_px: float,
+    height_px: float,
     left_px: float = 0.0,
     right_px: float = 0.0,
     margin: float = 1.3,

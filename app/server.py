@@ -21,6 +21,7 @@ interpreter lock. An idle lab costs nothing but a version check.
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import threading
 import time
 import traceback
@@ -62,7 +63,7 @@ class LabSession:
     lab: Lab
     scene: LabScene | None
     gui: LabGui | None
-    api: object
+    api: viser.ClientHandle | viser.ViserServer | None
     client_id: int | None
     token: str
     left_at: float | None = None
@@ -181,11 +182,15 @@ class LabServer:
 
     @property
     def gui(self) -> LabGui:
-        return self._only().gui
+        gui = self._only().gui
+        assert gui is not None  # _only's lab is shown
+        return gui
 
     @property
     def scene(self) -> LabScene:
-        return self._only().scene
+        scene = self._only().scene
+        assert scene is not None  # _only's lab is shown
+        return scene
 
     def _only(self) -> LabSession:
         with self._lock:
@@ -236,6 +241,7 @@ class LabServer:
                 "Lab full", msg.replace("**", "").replace("`", ""), color="red", auto_close_seconds=None
             )
             return
+        assert token is not None  # the reconnecting lab's, or a new one
         try:
             client.gui.configure_theme(dark_mode=False, control_width="large", show_logo=False)
             lab = old.lab if old is not None else self._new_lab()
@@ -283,6 +289,7 @@ class LabServer:
             else:
                 mine = False
         if mine:
+            assert self._presenter_token is not None  # set above
             client.local_storage.set_item(TOKEN_KEY, self._presenter_token)
             client.add_notification(
                 "Presenter", "You drive this lab; everyone else watches it.", auto_close_seconds=6.0
@@ -327,7 +334,7 @@ class LabServer:
             if s.lab is not None and s.left_at is not None and s.token not in self._in_flight
         ]
         if detached:
-            s = min(detached, key=lambda s: s.left_at)
+            s = min(detached, key=lambda s: s.left_at if s.left_at is not None else 0.0)  # all have left
             del self._sessions[s.token]
             s.lab.close()
 
@@ -487,7 +494,7 @@ class LabServer:
                 continue
             if self._has_work(s, now):
                 self._in_flight[s.token] = fut = self._steppers.submit(self._safe_step, s, now)
-                fut.add_done_callback(lambda f, token=s.token: self._stepped(token, f))
+                fut.add_done_callback(functools.partial(self._stepped, s.token))
             else:
                 t = s.lab.next_servo_time()
                 if t is not None:

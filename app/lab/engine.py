@@ -23,6 +23,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -41,6 +42,9 @@ from app.render import CameraView, RenderConfig
 from projkin.sim.real_camera import RealCamera
 from projkin.sim.scene import make_scene
 from projkin.vision.blobs import DetectorConfig
+
+if TYPE_CHECKING:
+    from app.lab_worker import LabWorker
 
 
 class Lab:
@@ -72,7 +76,7 @@ class Lab:
     #: This lab's share of the server's worker processes (:class:`app.lab_worker.LabWorker`):
     #: flat images, detection and the servo controller's step run there. The server sets it;
     #: None runs them here (scripted runs, tests).
-    worker = None
+    worker: LabWorker | None = None
 
     def __init__(
         self,
