@@ -119,7 +119,7 @@ class GhostScene:
         self._world = None
         self._frustums: list = []
         self._pose_version = -1
-        self._level = None
+        self._level: str | None = None
         self._wp = None
         self._build()
 
@@ -160,7 +160,7 @@ class GhostScene:
                 return  # our own pose update coming back
             self._push(event, "ghost_drag", pose_matrix(self.gizmo.wxyz, self.gizmo.position))
 
-        self.wp_nodes = []
+        self.wp_nodes: list = []
         self._wp = None
         self._world = lab.scene
         self._pose_version = -1

@@ -12,11 +12,14 @@ import collections
 import enum
 import threading
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from projkin.control.config import ServoConfig
+
+if TYPE_CHECKING:
+    from app.lab_worker import RemoteImages
 
 ROBOTS = ("rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm")
 # "planned": straight to the verified goal at the speed limit (the servo's default); "adaptive" and
@@ -172,14 +175,15 @@ class Frame:
 
     Attributes:
         q: (n,) configuration.
-        images: (2, H, W) uint8 measurement images, left then right.
+        images: (2, H, W) uint8 measurement images, left then right (or a handle on them, when
+            the lab's worker process holds them).
         detections: (2, M, 2) detected marker centroids, NaN where lost.
         predictions: (2, M, 2) the model's predictions at q (NaN before a model exists).
         markers_world: (M, 3) true marker positions (simulator ground truth, for drawing only).
     """
 
     q: np.ndarray
-    images: np.ndarray
+    images: np.ndarray | RemoteImages
     detections: np.ndarray
     predictions: np.ndarray
     markers_world: np.ndarray

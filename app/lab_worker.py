@@ -28,6 +28,7 @@ import os
 import pickle
 import threading
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -75,14 +76,14 @@ class _LabImages:
         if np.ndim(markers_world) == 4:
             from app.render import render_exposure_view
 
-            images = tuple(
+            left, right = (
                 render_exposure_view(
                     v, markers_world[c], arm_points[c], config=self.render_config, jitter_px=jitter_px, rng=self.rng
                 )
                 for c, v in enumerate(self.views)
             )
         else:
-            images = tuple(
+            left, right = (
                 render_view(
                     v,
                     markers_world,
@@ -93,6 +94,7 @@ class _LabImages:
                 )
                 for v in self.views
             )
+        images = (left, right)
         self.images[capture_id] = images
         while len(self.images) > KEPT_CAPTURES:
             del self.images[next(iter(self.images))]
@@ -148,12 +150,13 @@ def _worker_main(conn) -> None:
     cv2.setNumThreads(1)  # one process per core already
     limit_process_blas()
     labs: dict[int, _LabImages] = {}
-    controllers: dict[int, object] = {}  # lab id -> its servo controller
+    controllers: dict[int, Any] = {}  # lab id -> its servo controller (anything with step)
     while True:
         try:
             rid, op, lab_id, *args = conn.recv()
         except (EOFError, OSError):
             return
+        out: Any  # the request's answer
         try:
             if op == "setup":
                 labs[lab_id] = _LabImages(*args)
@@ -350,7 +353,7 @@ class LabWorker:
 
     def __init__(self, pool: WorkerPool, worker: _Worker, lab_id: int) -> None:
         self._pool, self._worker, self.lab_id = pool, worker, lab_id
-        self._setup = None  # (views, render_config, detector, seed) the worker holds
+        self._setup: tuple | None = None  # (views, render_config, detector, seed) the worker holds
         self._ids = itertools.count()
 
     @property

@@ -80,7 +80,8 @@ def render_exposure_view(
         )
     acc /= np.float32(len(Xs))
     if config.sensor_noise > 0:
-        acc += _sensor_noise(acc.shape, rng) * np.float32(config.sensor_noise)
+        H, W = acc.shape
+        acc += _sensor_noise((H, W), rng) * np.float32(config.sensor_noise)
     return np.clip(acc, 0, 255).astype(np.uint8)
 
 
@@ -232,16 +233,14 @@ def compose(
         poly = np.asarray(poly)
         ok = np.isfinite(poly).all(axis=1)
         if ok.sum() >= 2:
-            pts = _pts(poly[ok], s)
-            cv2.polylines(out, [pts], False, COLOR_CIRCLE, 1, aa, 4)
+            cv2.polylines(out, [_pts(poly[ok], s)], False, COLOR_CIRCLE, 1, aa, 4)
 
     for trail in overlay.trails or []:
         trail = np.asarray(trail)  # (K, M, 2): one trial motion
         for m in range(trail.shape[1]):
             ok = np.isfinite(trail[:, m]).all(axis=1)
             if ok.sum() >= 2:
-                pts = _pts(trail[ok, m], s)
-                cv2.polylines(out, [pts], False, COLOR_TRAIL, 1, aa, 4)
+                cv2.polylines(out, [_pts(trail[ok, m], s)], False, COLOR_TRAIL, 1, aa, 4)
 
     r = int(np.clip(round(6 * s), 5, 12))
     if overlay.targets is not None:

@@ -10,6 +10,7 @@ and nowhere else (``tests/test_app_layout.py`` allows private names of other mod
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 from viser import _messages
 
@@ -25,7 +26,7 @@ def set_transform(handle, wxyz, pos) -> None:
     with ``np.allclose`` and cast the value again). The public setters stand in when this
     Viser's handles differ.
     """
-    impl = getattr(handle, "_impl", None)
+    impl: Any = getattr(handle, "_impl", None)  # Viser's private node state: duck-typed
     api = getattr(impl, "api", None)
     if api is None or not hasattr(api, "_queue_scene_message"):
         if wxyz is not None:
@@ -34,7 +35,7 @@ def set_transform(handle, wxyz, pos) -> None:
         return
     if impl.removed:
         raise RuntimeError(f"Cannot pose the removed scene node {impl.name!r}")
-    parts = ((impl.position, pos, _messages.SetPositionMessage),)
+    parts: tuple[tuple[Any, Any, Any], ...] = ((impl.position, pos, _messages.SetPositionMessage),)
     if wxyz is not None:
         parts = ((impl.wxyz, wxyz, _messages.SetOrientationMessage),) + parts
     for current, new, message in parts:
@@ -54,7 +55,7 @@ def set_points(handle, points) -> None:
     """
     import numpy as np
 
-    impl = getattr(handle, "_impl", None)
+    impl: Any = getattr(handle, "_impl", None)  # Viser's private node state: duck-typed
     current = getattr(getattr(impl, "props", None), "points", None)
     if not isinstance(current, np.ndarray) or not hasattr(handle, "_queue_update"):
         handle.points = points

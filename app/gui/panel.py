@@ -143,7 +143,7 @@ class LabGui:
         self.may_drive = may_drive or (lambda _client_id: True)
         self.options = ViewOptions()
         self.overlays = OverlayBuilder(lab)
-        self._last = {}
+        self._last: dict[str, Any] = {}
         self._hints: dict = {}
         self.refused = ""  # the last refused value's message, shown under the status
         build_widgets(self)

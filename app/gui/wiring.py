@@ -4,8 +4,9 @@ widget set back); the loop in ``app.server`` does the work."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -76,8 +77,11 @@ def wire(g: LabGui) -> None:
 
     refuse_big_uploads(g)
 
+    def download(kind: str) -> Callable[[Any], None]:
+        return lambda event: lab.push(CommandKind.DOWNLOAD, kind, client_id=client_id(event))
+
     for button, kind in ((g.dl_model, "model"), (g.dl_trials, "trials"), (g.dl_log, "log"), (g.dl_report, "report")):
-        button.on_click(lambda event, kind=kind: lab.push(CommandKind.DOWNLOAD, kind, client_id=client_id(event)))
+        button.on_click(download(kind))
 
     def lesson_cb(action):
         def cb(event) -> None:
@@ -138,7 +142,8 @@ def wire(g: LabGui) -> None:
             if not g.allowed(event):
                 raise PermissionError
             if conv is None:  # whole numbers: check the number as sent, then store an int
-                replace(lab.state.settings, **{name: float(value)}).check()
+                as_float: dict[str, Any] = {name: float(value)}
+                replace(lab.state.settings, **as_float).check()
                 value = int(value)
             else:
                 value = conv(value)
@@ -160,8 +165,11 @@ def wire(g: LabGui) -> None:
             g.refused = ""
             lab.state.version += 1
 
+    def setting(h, n: str, c) -> Callable[[Any], None]:
+        return lambda event: on_setting(event, h, n, c)
+
     for handle, name, conv in fields:
-        handle.on_update(lambda event, h=handle, n=name, c=conv: on_setting(event, h, n, c))
+        handle.on_update(setting(handle, name, conv))
 
     def view_options(event) -> None:
         if not g.allowed(event):

@@ -11,7 +11,7 @@ import concurrent.futures
 import threading
 import time
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -68,8 +68,8 @@ class CameraPipeline:
 
     def __init__(self, lab: Lab) -> None:
         self.lab = lab
-        self.renderer = None
-        self.captured_cmd = None
+        self.renderer: Any = None  # a FlatRenderer or RealisticRenderer, made by make_renderer
+        self.captured_cmd: Any = None  # the worker's servo command stepped with the capture
         self._renderer_built: tuple | None = None
         self._render_policy: RenderPolicy | None = None
         self._small_views: tuple[CameraView, ...] | None = None
@@ -162,6 +162,7 @@ class CameraPipeline:
         qs = np.asarray(q, float)[None] if exposure is None else np.asarray(exposure, float)
         X = np.stack([lab.scene.markers_world(qk) for qk in qs])
         arm = np.stack([lab.arm_polyline(qk) for qk in qs])
+        assert lab.camera is not None  # the real camera's images
         k1, k2 = lab.camera.k1, lab.camera.k2
         return (
             np.stack([lens_warp(v, X, k1, k2) for v in lab.views]),

@@ -146,7 +146,8 @@ class Lab:
 
     @property
     def image_size(self) -> tuple[int, int]:
-        return tuple(self.scene.rig.image_size)
+        w, h = self.scene.rig.image_size
+        return (w, h)
 
     def arm_polyline(self, q: np.ndarray) -> np.ndarray:
         """(n + 2, 3) base, joint origins and flange: the silhouette's skeleton."""

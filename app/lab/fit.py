@@ -183,6 +183,7 @@ class FitRun:
         lab = self.lab
         st = lab.state
         fut, self._metric_future = self._metric_future, None
+        assert fut is not None  # finished once, when it is done
         try:
             result, std = fut.result()
         except Exception as e:

@@ -38,7 +38,7 @@ AMBER_FACTOR = 5.0
 #: A hand-set target (a workpiece alignment above all) is about where the tool ends up: its servo
 #: settles longer than the library's default (settle_px 0.03, 20 periods), until the pose's
 #: predicted noise is 0.015 px RMS, or for 60 periods (6 s at 10 Hz; about 35 at σ = 0.1 px).
-HAND_SETTLE = {"settle_px": 0.015, "settle_periods": 60}
+HAND_SETTLE: dict[str, Any] = {"settle_px": 0.015, "settle_periods": 60}
 #: Checks of all labs run here, off the loop: a multistart IK of an unreachable target takes
 #: about half a second, far too long for a loop that serves every browser.
 _CHECKS = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="target-check")
@@ -171,7 +171,7 @@ class TargetTools:
         self.moved_px: np.ndarray | None = None  # (2, M) how far the snap moved each pick
         self.workpiece: Workpiece | None = None
         self.workpiece_visible = False
-        self.mark = None  # index of the workpiece mark last aligned to
+        self.mark: int | None = None  # index of the workpiece mark last aligned to
         self.refused = ""  # the last refused action, in words
         self._future: concurrent.futures.Future | None = None
         self._future_key: bytes | None = None
@@ -359,6 +359,7 @@ class TargetTools:
         if self.workpiece is None:
             self._workpiece_show(True)
         self.workpiece_visible = True
+        assert self.workpiece is not None  # made by _workpiece_show
         T = self.workpiece.plate_pose(int(k))
         self.mark = int(k)
         self.pose_version += 1
@@ -372,7 +373,9 @@ class TargetTools:
         self._set_targets(np.stack([left, right]), name)
 
     def _record(self, _value) -> None:
-        det = self.lab.state.frame.detections
+        frame = self.lab.state.frame
+        assert frame is not None  # the arm's images, captured since the reset
+        det = frame.detections
         both = np.isfinite(det).all(-1).all(0)
         if both.sum() < pio.MIN_MARKERS:
             raise ValueError(f"record: only {int(both.sum())} markers are seen in both images now")
@@ -453,7 +456,7 @@ def make_workpiece(lab, rng: np.random.Generator, n_marks: int = 3, max_tries: i
     """
     r = lab.robot
     lo, hi = lab.target_region(0.5)
-    qs = []
+    qs: list[np.ndarray] = []
     for _ in range(max_tries):
         if not qs:
             q = rng.uniform(lo, hi)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -83,7 +83,7 @@ class ServoRun:
         self.next_t = 0.0
         self.race_queue: list[str] = []
         self.plant = Plant(lab)
-        self.controller = None
+        self.controller: Any = None  # a Servo, CalibratedIBVS, BroydenUVS or the worker's stand-in
         self.takes_times = False
 
     def reset(self) -> None:
@@ -150,6 +150,7 @@ class ServoRun:
         st.race = {}
         st.view_index = None
         st.phase = Phase.FITTED
+        assert st.frame is not None  # the arm's images, captured since the reset
         err = np.linalg.norm(st.frame.detections - st.targets, axis=-1)
         st.status = f"Target set: image error {np.nanmean(err):.1f} px. Press Start servo"
         lab.changed()
@@ -164,6 +165,7 @@ class ServoRun:
         s = st.settings if method is None else replace(st.settings, method=method)
         if method is None:
             self.race_queue = []  # a single run ends any race
+        assert st.targets is not None  # refused without a target (preconditions)
         self.controller = self.make_controller(s, st.targets[0], st.targets[1])
         self.takes_times = lab.camera is not None and takes_times(self.controller)
         if lab.worker is not None:  # it steps in the lab's worker process (app.lab_worker)
@@ -242,6 +244,7 @@ class ServoRun:
             lab.changed()
             return
         self.race_queue.pop(0)
+        assert st.start_q is not None  # where the race's runs start
         st.q = st.start_q.copy()
         st.frame = lab.capture(st.q)
         self.start(self.race_queue[0])
@@ -265,10 +268,12 @@ class ServoRun:
         """The arm back to where the last servo run started."""
         lab = self.lab
         st = lab.state
+        assert st.start_q is not None  # refused without a run (preconditions)
         st.q = st.start_q.copy()
         st.frame = lab.capture(st.q)
         st.view_index = None
         st.phase = Phase.FITTED
+        assert st.frame is not None  # the arm's images, captured since the reset
         err = np.linalg.norm(st.frame.detections - st.targets, axis=-1) if st.targets is not None else None
         err_txt = "" if err is None else f", image error {np.nanmean(err):.1f} px"
         st.status = f"Back at the start of the last run{err_txt}. Press Start servo or Race all methods"
@@ -305,7 +310,9 @@ class ServoRun:
             return Servo(lab.state.model, target_left, target_right, cfg)
         if s.method == "projkin (eq 25)":
             return Servo(lab.state.model, target_left, target_right, replace(cfg, law="jacobian"))
-        common = dict(dt=s.dt, max_qdot=cfg.max_qdot, tol_px=cfg.tol_px, q_lower=cfg.q_lower, q_upper=cfg.q_upper)
+        common: dict[str, Any] = dict(
+            dt=s.dt, max_qdot=cfg.max_qdot, tol_px=cfg.tol_px, q_lower=cfg.q_lower, q_upper=cfg.q_upper
+        )
         if s.method == "calibrated IBVS":
             return CalibratedIBVS.from_scene(lab.scene, target_left, target_right, IBVSConfig(**common))
         return BroydenUVS(

@@ -86,6 +86,7 @@ class Transfers:
     def finish_load(self) -> None:
         lab = self.lab
         fut, self._load_future = self._load_future, None
+        assert fut is not None  # finished once, when it is done
         try:
             fut.result()
         except Exception as e:

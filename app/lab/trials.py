@@ -72,7 +72,7 @@ class TrialMotions:
         for a in range(1, lab.animate + 1):  # and back to the reference
             self._path.append((-1, q_prev + (st.plan.reference_q - q_prev) * a / (lab.animate + 1), False))
         self._path_index = 0
-        self._track_joint = None
+        self._track_joint: int | None = None
         st.phase = Phase.TRIALS
         spans = ", ".join(f"{np.degrees(v):.0f}°" for v in st.plan.spans)
         st.status = f"{label}: joint 1 of {lab.n_joints} (spans {spans})"
@@ -109,6 +109,7 @@ class TrialMotions:
     def finish(self) -> None:
         lab = self.lab
         st = lab.state
+        assert st.plan is not None  # the motions ran on it
         if st.trail:
             st.trail_history.append(np.array(st.trail))
         st.trail = []
@@ -165,6 +166,7 @@ class TrialMotions:
     def submit_planning(self) -> None:
         lab = self.lab
         st, run, r = lab.state, self.planning, lab.robot
+        assert run is not None and st.plan is not None  # the probe motion of a planning run
         st.q = st.plan.reference_q.copy()
         st.frame = lab.capture(st.q)
         run.stage = "fitting"
@@ -185,6 +187,7 @@ class TrialMotions:
     def poll_planning(self) -> None:
         lab = self.lab
         st, run = lab.state, self.planning
+        assert run is not None  # polled while its fit runs
         if not run.future.done():
             stage, frac = run.progress
             new = 100.0 * min(max(frac, 0.0), 1.0)
@@ -219,9 +222,11 @@ class TrialMotions:
         lab = self.lab
         st = lab.state
         n = st.settings.n_held_out
+        assert st.plan is not None  # inside the planned box
         lo = st.plan.reference_q + st.plan.intervals[:, 0]
         hi = st.plan.reference_q + st.plan.intervals[:, 1]
-        qs, dets = [], []
+        qs: list[np.ndarray] = []
+        dets: list[np.ndarray] = []
         for _ in range(200 * max(n, 1)):
             if len(qs) >= n:
                 break
