@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import concurrent.futures
 import threading
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 
 class FitPool:
@@ -20,8 +21,7 @@ class FitPool:
         if int(workers) < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = int(workers)
-        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=self.workers,
-                                                               thread_name_prefix="fit")
+        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="fit")
         self._lock = threading.Lock()
         self._waiting: list[concurrent.futures.Future] = []  # submitted, not started, in order
         self._running = 0

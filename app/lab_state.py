@@ -12,11 +12,14 @@ import collections
 import enum
 import threading
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from projkin.control.config import ServoConfig
+
+if TYPE_CHECKING:
+    from app.lab_worker import RemoteImages
 
 ROBOTS = ("rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm")
 # "planned": straight to the verified goal at the speed limit (the servo's default); "adaptive" and
@@ -54,7 +57,7 @@ class CommandKind(str, enum.Enum):
     BACK_TO_START = "back to start"  # the arm back to where the last servo run started
     RACE = "race"  # every servo method from the same start on the same target
     SCRUB = "scrub"  # payload: servo period to show (int), or None for the live state
-    TARGET_TOOL = "target tool"  # payload: app.target_tools.TargetAction (ghost, picks, workpiece, files)
+    TARGET_TOOL = "target tool"  # payload: app.lab.hand_targets.TargetAction (ghost, picks, workpiece, files)
 
 
 @dataclass
@@ -108,14 +111,18 @@ class LabSettings:
     playback: str = PLAYBACK[3]
     real_camera: bool = False
 
-    def check(self) -> "LabSettings":
+    def check(self) -> LabSettings:
         """Raise ValueError naming the field unless every value is within :data:`LIMITS`.
 
         The GUI's widgets show the same limits, and the server checks every value a browser
         sends against them (a client can send anything, not only what its widgets allow).
         """
-        for name, options in (("robot", ROBOTS), ("method", SERVO_METHODS), ("gain", GAIN_MODES),
-                              ("playback", PLAYBACK)):
+        for name, options in (
+            ("robot", ROBOTS),
+            ("method", SERVO_METHODS),
+            ("gain", GAIN_MODES),
+            ("playback", PLAYBACK),
+        ):
             if getattr(self, name) not in options:
                 raise ValueError(f"{name}: {getattr(self, name)!r} is not one of {', '.join(options)}")
         for name, (lo, hi) in LIMITS.items():
@@ -150,9 +157,15 @@ LIMITS: dict[str, tuple[float, float]] = {
 INTEGER_FIELDS = {"seed", "n_steps", "max_iterations", "n_held_out"}
 #: What the GUI calls each setting (messages name the widget a user sees).
 LABELS = {
-    "seed": "Seed", "sigma_px": "Noise σ (px)", "span": "Trial span (rad)",
-    "n_steps": "Positions per motion", "lam": "λ (constant gain)", "lam_0": "λ₀ (adaptive gain)",
-    "dt": "Servo period dt (s)", "max_iterations": "Max servo periods", "n_held_out": "Held-out views",
+    "seed": "Seed",
+    "sigma_px": "Noise σ (px)",
+    "span": "Trial span (rad)",
+    "n_steps": "Positions per motion",
+    "lam": "λ (constant gain)",
+    "lam_0": "λ₀ (adaptive gain)",
+    "dt": "Servo period dt (s)",
+    "max_iterations": "Max servo periods",
+    "n_held_out": "Held-out views",
 }
 
 
@@ -162,14 +175,15 @@ class Frame:
 
     Attributes:
         q: (n,) configuration.
-        images: (2, H, W) uint8 measurement images, left then right.
+        images: (2, H, W) uint8 measurement images, left then right (or a handle on them, when
+            the lab's worker process holds them).
         detections: (2, M, 2) detected marker centroids, NaN where lost.
         predictions: (2, M, 2) the model's predictions at q (NaN before a model exists).
         markers_world: (M, 3) true marker positions (simulator ground truth, for drawing only).
     """
 
     q: np.ndarray
-    images: np.ndarray
+    images: np.ndarray | RemoteImages
     detections: np.ndarray
     predictions: np.ndarray
     markers_world: np.ndarray
@@ -272,7 +286,7 @@ class LabState:
     phase: Phase = Phase.IDLE
     status: str = "Ready: press Run trial motions"
     progress: float = 0.0  # 0–100, of the current phase
-    q: np.ndarray | None = None
+    q: np.ndarray = None  # type: ignore[assignment]  # the arm's configuration, from the Lab's first reset on
     frame: Frame | None = None
     plan: TrialPlan | None = None
     trial_index: int = 0

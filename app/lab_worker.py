@@ -28,6 +28,7 @@ import os
 import pickle
 import threading
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +55,7 @@ class Encoded:
 
 # --- The worker process ------------------------------------------------------------------------
 
+
 class _LabImages:
     """One lab's rendering set-up and its last measurement images (in the worker)."""
 
@@ -74,14 +76,25 @@ class _LabImages:
         if np.ndim(markers_world) == 4:
             from app.render import render_exposure_view
 
-            images = tuple(render_exposure_view(v, markers_world[c], arm_points[c], config=self.render_config,
-                                                jitter_px=jitter_px, rng=self.rng)
-                           for c, v in enumerate(self.views))
+            left, right = (
+                render_exposure_view(
+                    v, markers_world[c], arm_points[c], config=self.render_config, jitter_px=jitter_px, rng=self.rng
+                )
+                for c, v in enumerate(self.views)
+            )
         else:
-            images = tuple(
-                render_view(v, markers_world, arm_points_world=arm_points, config=self.render_config,
-                            jitter_px=jitter_px, rng=self.rng)
-                for v in self.views)
+            left, right = (
+                render_view(
+                    v,
+                    markers_world,
+                    arm_points_world=arm_points,
+                    config=self.render_config,
+                    jitter_px=jitter_px,
+                    rng=self.rng,
+                )
+                for v in self.views
+            )
+        images = (left, right)
         self.images[capture_id] = images
         while len(self.images) > KEPT_CAPTURES:
             del self.images[next(iter(self.images))]
@@ -91,8 +104,9 @@ class _LabImages:
 def _encode(image: np.ndarray, quality: int) -> Encoded:
     import cv2
 
-    ok, buf = cv2.imencode(".jpeg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
-                           [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
+    ok, buf = cv2.imencode(
+        ".jpeg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)]
+    )
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return Encoded(buf.tobytes(), tuple(image.shape))
@@ -136,12 +150,13 @@ def _worker_main(conn) -> None:
     cv2.setNumThreads(1)  # one process per core already
     limit_process_blas()
     labs: dict[int, _LabImages] = {}
-    controllers: dict[int, object] = {}  # lab id -> its servo controller
+    controllers: dict[int, Any] = {}  # lab id -> its servo controller (anything with step)
     while True:
         try:
             rid, op, lab_id, *args = conn.recv()
         except (EOFError, OSError):
             return
+        out: Any  # the request's answer
         try:
             if op == "setup":
                 labs[lab_id] = _LabImages(*args)
@@ -189,6 +204,7 @@ def _worker_main(conn) -> None:
 
 
 # --- The server side ---------------------------------------------------------------------------
+
 
 class _Worker:
     """One worker process and its pipe. Requests from many threads are queued in the pipe at once
@@ -262,7 +278,7 @@ class WorkerPool:
         ctx = multiprocessing.get_context("spawn")
         self._workers = [_Worker(ctx) for _ in range(self.n_workers)]
 
-    def start(self) -> "WorkerPool":
+    def start(self) -> WorkerPool:
         """Start the processes now (they import their modules meanwhile); else at the first lab."""
         with self._lock:
             if not self._workers and not self._closed:
@@ -275,7 +291,7 @@ class WorkerPool:
         for w in list(self._workers):
             w.call("ping", -1)
 
-    def lab(self) -> "LabWorker":
+    def lab(self) -> LabWorker:
         """A handle for one more lab, on the worker with the fewest labs."""
         with self._lock:
             if self._closed:
@@ -286,7 +302,7 @@ class WorkerPool:
             w.labs += 1
             return LabWorker(self, w, next(self._ids))
 
-    def _replace(self, dead: _Worker) -> _Worker:
+    def replace(self, dead: _Worker) -> _Worker:
         """A running process in place of one that stopped (once, whichever lab notices first)."""
         with self._lock:
             if self._closed:
@@ -298,6 +314,11 @@ class WorkerPool:
                 self._successors[dead] = fresh
                 self.replaced += 1
             return self._successors[dead]
+
+    def release(self, worker: _Worker) -> None:
+        """A lab leaves ``worker`` (the next lab goes to the least used process)."""
+        with self._lock:
+            worker.labs -= 1
 
     def cpu_seconds(self) -> float:
         """User + system CPU seconds of the worker processes so far (for the benchmark)."""
@@ -332,15 +353,22 @@ class LabWorker:
 
     def __init__(self, pool: WorkerPool, worker: _Worker, lab_id: int) -> None:
         self._pool, self._worker, self.lab_id = pool, worker, lab_id
-        self._setup = None  # (views, render_config, detector, seed) the worker holds
+        self._setup: tuple | None = None  # (views, render_config, detector, seed) the worker holds
         self._ids = itertools.count()
 
-    def _call(self, op: str, *args):
+    @property
+    def process(self):
+        """The worker process this lab's share runs in now (``multiprocessing.Process``)."""
+        return self._worker.proc
+
+    def call(self, op: str, *args):
+        """One request ``op`` to this lab's worker process, its answer (a new process, set up
+        again, when the old one stopped)."""
         if not self._worker.alive():
             # Its process stopped (killed, crashed): this lab moves to a new one, set up again
             # as it was; a servo controller lost with the old one is an error in this lab only
             # ("press Start servo again"), a lost capture is drawn again.
-            self._worker = self._pool._replace(self._worker)
+            self._worker = self._pool.replace(self._worker)
             if self._setup is not None and op != "setup":
                 self._worker.call("setup", self.lab_id, *self._setup)
         return self._worker.call(op, self.lab_id, *args)
@@ -349,14 +377,23 @@ class LabWorker:
         # The views are rebuilt on Reset; the configurations are changed in place (View options):
         # copies are compared by value.
         old = self._setup
-        if (old is None or old[0] is not views or old[1] != render_config or old[2] != detector
-                or old[3] != int(seed)):
-            self._call("setup", views, render_config, detector, int(seed))
+        if old is None or old[0] is not views or old[1] != render_config or old[2] != detector or old[3] != int(seed):
+            self.call("setup", views, render_config, detector, int(seed))
             self._setup = (views, copy.copy(render_config), copy.copy(detector), int(seed))
 
-    def capture(self, views, render_config, detector, seed: int, markers_world: np.ndarray,
-                arm_points: np.ndarray, jitter_px: float, windows: np.ndarray,
-                step_q: np.ndarray | None = None, step_times: tuple = ()) -> tuple[np.ndarray, "RemoteImages", object]:
+    def capture(
+        self,
+        views,
+        render_config,
+        detector,
+        seed: int,
+        markers_world: np.ndarray,
+        arm_points: np.ndarray,
+        jitter_px: float,
+        windows: np.ndarray,
+        step_q: np.ndarray | None = None,
+        step_times: tuple = (),
+    ) -> tuple[np.ndarray, RemoteImages, object]:
         """Render both views (markers (M, 3), arm polyline (K, 3); or per camera (2, S, M, 3) and
         (2, S, K, 3): S sub-frames averaged, a motion-blurred exposure) and detect the markers in
         search windows centred on ``windows`` (2, M, 2): detections (2, M, 2), the images,
@@ -369,29 +406,30 @@ class LabWorker:
         args = (capture_id, markers_world, arm_points, float(jitter_px), windows)
         cmd = None
         if step_q is None:
-            det = self._call("capture", *args)
+            det = self.call("capture", *args)
         else:
-            det, cmd = self._call("capture_step", np.asarray(step_q, float), tuple(step_times), *args)
+            det, cmd = self.call("capture_step", np.asarray(step_q, float), tuple(step_times), *args)
         H, W = views[0].image_size[1], views[0].image_size[0]
         return det, RemoteImages(self, capture_id, (2, H, W), (markers_world, arm_points, float(jitter_px))), cmd
 
-    def display(self, images: "RemoteImages", overlays, scale: float, rois,
-                texture: bool) -> tuple[list[Encoded], list[Encoded] | None]:
+    def display(
+        self, images: RemoteImages, overlays, scale: float, rois, texture: bool
+    ) -> tuple[list[Encoded], list[Encoded] | None]:
         """The display images of a capture with ``overlays`` (one per camera), JPEG-encoded, and
         their half-size frustum textures when ``texture``."""
         args = (images.capture_id, overlays, float(scale), rois, bool(texture))
-        out = self._call("display", *args)
+        out = self.call("display", *args)
         if out is None:  # no longer kept in the worker: drawn again (same points, new noise)
-            self._call("render", images.capture_id, *images.inputs)
-            out = self._call("display", *args)
+            self.call("render", images.capture_id, *images.inputs)
+            out = self.call("display", *args)
         return out
 
-    def images(self, images: "RemoteImages") -> np.ndarray:
+    def images(self, images: RemoteImages) -> np.ndarray:
         """(2, H, W) uint8 measurement images of a capture, copied out of the worker."""
-        out = self._call("images", images.capture_id)
+        out = self.call("images", images.capture_id)
         if out is None:
-            self._call("render", images.capture_id, *images.inputs)
-            out = self._call("images", images.capture_id)
+            self.call("render", images.capture_id, *images.inputs)
+            out = self.call("images", images.capture_id)
         return out
 
     def controller(self, controller):
@@ -402,12 +440,11 @@ class LabWorker:
             data = pickle.dumps(controller)
         except Exception:  # e.g. a closure in a new controller: it steps in this process
             return controller
-        self._call("controller", data)
+        self.call("controller", data)
         return RemoteController(self, type(controller).__name__)
 
     def close(self) -> None:
-        with self._pool._lock:
-            self._worker.labs -= 1
+        self._pool.release(self._worker)
         try:
             self._worker.call("drop", self.lab_id)
         except Exception:  # the pool is already shut down
@@ -444,10 +481,10 @@ class RemoteController:
     def __init__(self, worker: LabWorker, kind: str) -> None:
         self.worker, self.kind = worker, kind
 
-    def step(self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t: float | None = None,
-             t_image: float | None = None):
+    def step(
+        self, q: np.ndarray, left: np.ndarray, right: np.ndarray, t: float | None = None, t_image: float | None = None
+    ):
         """The controller's step there; ``t``, ``t_image`` (the reading's and the images' times)
         only for a controller that takes them (`projkin.servo.Servo`), else left out."""
         times = () if t is None and t_image is None else (t, t_image)
-        return self.worker._call("step", np.asarray(q, float), np.asarray(left, float),
-                                 np.asarray(right, float), *times)
+        return self.worker.call("step", np.asarray(q, float), np.asarray(left, float), np.asarray(right, float), *times)

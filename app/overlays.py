@@ -12,15 +12,20 @@ Shared by the browser lab and the headless report, so both draw the same picture
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from app.lab import Lab
 from app.lab_state import Phase
 from app.render import Overlay, compose, epipolar_lines, fundamental_from_cameras, roi_around
+from projkin.estimation.uncertainty import prediction_covariance, prediction_rms
 from projkin.geometry.camera import lenses_of
 from projkin.geometry.kinematics import predict_images
-from projkin.estimation.uncertainty import prediction_covariance, prediction_rms
+
+if TYPE_CHECKING:
+    from projkin.geometry.camera import LensPair
+    from projkin.model import ProjectiveModel
 
 #: Joint motion (rad, any joint) after which the ellipses' covariance is computed anew.
 ELLIPSE_Q_STEP = 0.02
@@ -50,8 +55,9 @@ def magnification(axes: np.ndarray, min_px: float = ELLIPSE_MIN_PX) -> float:
     return k
 
 
-def ellipse_polylines(centres: np.ndarray, covs: np.ndarray, sigmas: float = 3.0, k: float = 1.0,
-                      n: int = 41) -> list[np.ndarray]:
+def ellipse_polylines(
+    centres: np.ndarray, covs: np.ndarray, sigmas: float = 3.0, k: float = 1.0, n: int = 41
+) -> list[np.ndarray]:
     """Polylines (n, 2) of the sigmas-σ ellipses, magnified k times, of predictions centres
     (M, 2) with covariances (M, 2, 2); none where a prediction is missing."""
     w, V = np.linalg.eigh(covs)  # (M, 2), (M, 2, 2)
@@ -67,16 +73,17 @@ class OverlayBuilder:
 
     def __init__(self, lab: Lab) -> None:
         self.lab = lab
-        self._circle_key = None
-        self._circle_model = None  # held, not its id(): ids of freed objects get reused
-        self._roi_state: dict = {}
+        self._circle_key: tuple[int, bytes] | None = None
+        self._circle_model: ProjectiveModel | None = None  # held, not its id(): ids of freed objects get reused
+        self._roi_state: dict[int, tuple[tuple, np.ndarray]] = {}
         self._circles: list[list[np.ndarray]] = [[], []]
-        self._ellipse_key = None
-        self._ellipse_model = None
+        self._ellipse_key: tuple | None = None
+        self._ellipse_model: ProjectiveModel | None = None
         self._ellipses: tuple[list[list[np.ndarray]], float] = ([[], []], 1.0)
         self._path_std: tuple = (None, None, np.zeros(0))  # (log, model, values so far)
-        self._cov = None  # (model, q, (2, M, 2, 2) covariance) last computed
-        self._lens_model = None  # (model, its LensPair or None, its F) for the epipolar curves
+        self._cov: tuple[ProjectiveModel, np.ndarray, np.ndarray] | None = None  # (model, q, (2, M, 2, 2) covariance)
+        # (model, its LensPair or None, its F) for the epipolar curves
+        self._lens_model: tuple[ProjectiveModel | None, LensPair | None, np.ndarray | None] | None = None
 
     def ellipses(self, sigmas: float) -> tuple[list[list[np.ndarray]], float]:
         """Per camera, the magnified uncertainty ellipses of the model's predictions at the
@@ -91,19 +98,25 @@ class OverlayBuilder:
             # The covariance changes slowly with q and costs more than the rest of a display
             # frame: it is recomputed once q has moved ELLIPSE_Q_STEP from where it was last
             # computed; the ellipses themselves follow the predictions at every frame.
-            C = self._cov[2] if self._cov is not None and self._cov[0] is st.model else None
-            if C is None or np.max(np.abs(frame.q - self._cov[1])) > ELLIPSE_Q_STEP:
+            cov = self._cov if self._cov is not None and self._cov[0] is st.model else None
+            if cov is None or np.max(np.abs(frame.q - cov[1])) > ELLIPSE_Q_STEP:
                 try:
                     C = prediction_covariance(u, frame.q[None])[0]  # (2, M, 2, 2)
                 except Exception:  # a picture aid: never take the lab down with it
                     return [[], []], 1.0
                 self._cov = (st.model, frame.q.copy(), C)
+            else:
+                C = cov[2]
             lenses = lenses_of(st.model)
             if lenses is not None and getattr(u, "lens", None) is None:
                 # An uncertainty without the lens (older model files): the pinhole predictions'
                 # covariance carried to the images as the cameras measure them.
-                J = np.stack([lens.distort_jacobian(lens.undistort(frame.predictions[c]))
-                              for c, lens in enumerate(lenses.lenses)])  # (2, M, 2, 2)
+                J = np.stack(
+                    [
+                        lens.distort_jacobian(lens.undistort(frame.predictions[c]))
+                        for c, lens in enumerate(lenses.lenses)
+                    ]
+                )  # (2, M, 2, 2)
                 J[~np.isfinite(J).all(axis=(-1, -2))] = np.eye(2)  # markers not predicted
                 C = J @ C @ np.swapaxes(J, -1, -2)
             # One magnification for both images, so that their ellipses compare.
@@ -130,7 +143,7 @@ class OverlayBuilder:
             vals = np.zeros(0)
         if len(vals) < n and n - len(vals) >= min_new:  # only the periods not seen yet
             try:
-                new = prediction_rms(u, np.stack(log.q[len(vals):n]))
+                new = prediction_rms(u, np.stack(log.q[len(vals) : n]))
             except Exception:  # a picture aid: never take the lab down with it
                 new = np.full(n - len(vals), np.nan)
             vals = np.r_[vals, new]
@@ -162,12 +175,14 @@ class OverlayBuilder:
             F = None if lenses is None else fundamental_from_cameras(model.P_left, model.P_right)
             self._lens_model = (model, lenses, F)
         _, lenses, F = self._lens_model
-        if lenses is None:
+        if lenses is None or F is None:  # F with the lenses
             return None
         # The pinhole line of the other camera's undistorted point, then bent by this lens.
         in_right, in_left = epipolar_lines(F, lenses.left.undistort(det[0, m]), lenses.right.undistort(det[1, m]))
-        return [None if ell is None else lens.distort_line(ell, self.lab.image_size)
-                for ell, lens in ((in_left, lenses.left), (in_right, lenses.right))]
+        return [
+            None if ell is None else lens.distort_line(ell, self.lab.image_size)
+            for ell, lens in ((in_left, lenses.left), (in_right, lenses.right))
+        ]
 
     def overlays(self, options: ViewOptions) -> list[Overlay]:
         lab = self.lab
@@ -186,8 +201,13 @@ class OverlayBuilder:
         ellipses, k = self.ellipses(options.ellipse_sigmas) if options.ellipses else ([[], []], 1.0)
         epi, curves = [None, None], None
         m = options.epipolar_marker
-        if (st.F is not None and st.data_source == "simulated" and m is not None and det is not None
-                and m < det.shape[1]):
+        if (
+            st.F is not None
+            and st.data_source == "simulated"
+            and m is not None
+            and det is not None
+            and m < det.shape[1]
+        ):
             curves = self.epipolar_curves(det, m)
             if curves is None:
                 # The line of the right detection in the left image, and vice versa.
@@ -200,17 +220,19 @@ class OverlayBuilder:
                 caption += f"  |  error {st.log.error_px[-1]:.2f} px"
             if ellipses[c]:
                 caption += f"  |  {options.ellipse_sigmas:g}-sigma ellipses x{k:g}"
-            out.append(Overlay(
-                detections=None if det is None else det[c],
-                predictions=None if pred is None or not np.isfinite(pred).any() else pred[c],
-                targets=None if st.targets is None else st.targets[c],
-                trails=[t[:, c] for t in trails],
-                circles=circles[c] + ellipses[c],
-                epipolar=epi[c],
-                epipolar_curve=None if curves is None else curves[c],
-                selected=m,
-                caption=caption,
-            ))
+            out.append(
+                Overlay(
+                    detections=None if det is None else det[c],
+                    predictions=None if pred is None or not np.isfinite(pred).any() else pred[c],
+                    targets=None if st.targets is None else st.targets[c],
+                    trails=[t[:, c] for t in trails],
+                    circles=circles[c] + ellipses[c],
+                    epipolar=epi[c],
+                    epipolar_curve=None if curves is None else curves[c],
+                    selected=m,
+                    caption=caption,
+                )
+            )
         return out
 
     def roi(self, c: int) -> tuple[float, float, float]:
@@ -229,8 +251,8 @@ class OverlayBuilder:
         box = np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in pts]) if pts else np.zeros((0, 2))
         box = box[np.isfinite(box).all(axis=1)]
         prev = self._roi_state.get(c)
-        same = prev is not None and all(a is b for a, b in zip(prev[0], key))
-        if same and len(box):
+        same = prev is not None and all(a is b for a, b in zip(prev[0], key, strict=True))
+        if same and len(box) and prev is not None:
             box = np.vstack([box, prev[1]])
         if len(box):
             self._roi_state[c] = (key, np.array([box.min(axis=0), box.max(axis=0)]))

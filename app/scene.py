@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
 import viser
-from viser import _messages
 
+from app import viser_compat
 from app.align import apply_h, line_segment
 from app.lab import Lab
 from app.lab_worker import Encoded
@@ -27,6 +28,12 @@ from projkin.geometry.joints import REVOLUTE, exponentials_of
 from projkin.geometry.kinematics import chain_constants, markers_at
 from projkin.geometry.rotations import axis_line
 from projkin.geometry.stereo import triangulate
+
+if TYPE_CHECKING:
+    from projkin.geometry.kinematics import ChainConstants
+    from projkin.model import ProjectiveModel
+    from projkin.sim.robot import SimRobot
+    from projkin.sim.scene import SimScene
 
 # RGB colours shared with the image overlays (app.render) where they mean the same thing.
 COLOR_TRIANGULATED = (80, 255, 80)
@@ -55,33 +62,12 @@ def set_pose(handle, T: np.ndarray) -> None:
     setters stand in if this Viser's handles differ).
     """
     wxyz, pos = _pose(T)
-    _set_transform(handle, wxyz, pos)
+    viser_compat.set_transform(handle, wxyz, pos)
 
 
 def set_position(handle, position: np.ndarray) -> None:
     """Move a scene node (e.g. a label) to ``position`` (3,), as :func:`set_pose` does."""
-    _set_transform(handle, None, np.asarray(position, float))
-
-
-def _set_transform(handle, wxyz: np.ndarray | None, pos: np.ndarray) -> None:
-    impl = getattr(handle, "_impl", None)
-    api = getattr(impl, "api", None)
-    if api is None or not hasattr(api, "_queue_scene_message"):
-        if wxyz is not None:
-            handle.wxyz = wxyz
-        handle.position = pos
-        return
-    if impl.removed:
-        raise RuntimeError(f"Cannot pose the removed scene node {impl.name!r}")
-    parts = ((impl.position, pos, _messages.SetPositionMessage),)
-    if wxyz is not None:
-        parts = ((impl.wxyz, wxyz, _messages.SetOrientationMessage),) + parts
-    for current, new, message in parts:
-        values = tuple(float(v) for v in new)
-        if all(abs(a - b) <= 1e-9 for a, b in zip(current.tolist(), values)):
-            continue
-        current[:] = values
-        api._queue_scene_message(message(impl.name, values))
+    viser_compat.set_transform(handle, None, np.asarray(position, float))
 
 
 def set_points(handle, points: np.ndarray) -> None:
@@ -92,24 +78,9 @@ def set_points(handle, points: np.ndarray) -> None:
     value's cast from the type hints anew (``npt.NDArray[...]`` subscripted per assignment),
     which costs more than the message. Here the value is cast to the stored array's dtype and
     the node's update is queued as that setter would (the setter stands in if this Viser's
-    handles differ).
+    handles differ; `app.viser_compat.set_points`).
     """
-    impl = getattr(handle, "_impl", None)
-    current = getattr(getattr(impl, "props", None), "points", None)
-    if not isinstance(current, np.ndarray) or not hasattr(handle, "_queue_update"):
-        handle.points = points
-        return
-    if impl.removed:
-        raise RuntimeError(f"Cannot assign to 'points' on the removed scene node {impl.name!r}")
-    value = np.asarray(points).astype(current.dtype)  # a fresh array, never the caller's
-    if value.shape == current.shape:
-        if np.array_equal(current, value):
-            return
-        current[:] = value
-    else:
-        impl.props.points = value.copy()
-    handle._queue_update("points", value)  # its own snapshot: the stored array is updated in place
-    handle._on_prop_assigned("points")
+    viser_compat.set_points(handle, points)
 
 
 def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
@@ -138,9 +109,9 @@ def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
         z = 0.5 * np.sqrt(max(1.0 - m00 - m11 + m22, 0.0))
         k = 0.25 / z
         q = ((R[1, 0] - R[0, 1]) * k, (R[0, 2] + R[2, 0]) * k, (R[1, 2] + R[2, 1]) * k, z)
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+    wxyz = np.array(q)
+    wxyz /= np.linalg.norm(wxyz)
+    return -wxyz if wxyz[0] < 0 else wxyz
 
 
 @functools.lru_cache(maxsize=64)
@@ -193,33 +164,66 @@ class LabScene:
         self.show_trial_points = True
         s = server.scene
         s.set_up_direction("+z")
-        s.add_grid("/ground", width=4.0, height=4.0, cell_size=0.25, plane="xy",
-                   cell_color=(200, 200, 200), section_color=(150, 150, 150))
+        s.add_grid(
+            "/ground",
+            width=4.0,
+            height=4.0,
+            cell_size=0.25,
+            plane="xy",
+            cell_color=(200, 200, 200),
+            section_color=(150, 150, 150),
+        )
         self._robot: _RobotNodes | None = None
-        self._frustums: list = []
-        self._world = None  # the SimScene drawn (held, not its id(): ids get reused)
+        self.frustums: list = []
+        self._world: SimScene | None = None  # the SimScene drawn (held, not its id(): ids get reused)
         self._build_world()
         # The projective frame: all under one node so the toggle hides it at once.
         self.proj_root = s.add_frame("/projective", show_axes=False)
         empty = np.zeros((0, 3), np.float32)
-        self.pc_triangulated = s.add_point_cloud("/projective/triangulated", empty, colors=COLOR_TRIANGULATED,
-                                                 point_size=0.018, point_shape="circle", precision="float32")
-        self.pc_predicted = s.add_point_cloud("/projective/predicted", empty, colors=COLOR_PREDICTED,
-                                              point_size=0.03, point_shape="diamond", precision="float32")
-        self.pc_targets = s.add_point_cloud("/projective/targets", empty, colors=COLOR_TARGET,
-                                            point_size=0.03, point_shape="square", precision="float32")
-        self.pc_trials = s.add_point_cloud("/projective/trial_points", empty, colors=COLOR_TRIAL,
-                                           point_size=0.008, point_shape="circle", precision="float32")
+        self.pc_triangulated = s.add_point_cloud(
+            "/projective/triangulated",
+            empty,
+            colors=COLOR_TRIANGULATED,
+            point_size=0.018,
+            point_shape="circle",
+            precision="float32",
+        )
+        self.pc_predicted = s.add_point_cloud(
+            "/projective/predicted",
+            empty,
+            colors=COLOR_PREDICTED,
+            point_size=0.03,
+            point_shape="diamond",
+            precision="float32",
+        )
+        self.pc_targets = s.add_point_cloud(
+            "/projective/targets",
+            empty,
+            colors=COLOR_TARGET,
+            point_size=0.03,
+            point_shape="square",
+            precision="float32",
+        )
+        self.pc_trials = s.add_point_cloud(
+            "/projective/trial_points",
+            empty,
+            colors=COLOR_TRIAL,
+            point_size=0.008,
+            point_shape="circle",
+            precision="float32",
+        )
         self.frame_label = s.add_label("/projective/label", "projective frame", anchor="bottom-center")
-        self.axes_nodes = None
-        self.true_axes_nodes = None
-        self.metric_axes_nodes = None
-        self._model = None  # the model whose cached drawings we hold
-        self._axes0 = None  # (chain constants, (n, 2, 4) joint axes at zero) of the model drawn
-        self._true_axes_at = None  # (robot, q bytes, the arm's joint axes there)
-        self._raw_T = None
-        self._trial_points_proj = None
-        self._static_key = None  # (targets, T_draw_proj bytes) that pc_targets / pc_trials show
+        self.axes_nodes: viser.LineSegmentsHandle | None = None
+        self.true_axes_nodes: viser.LineSegmentsHandle | None = None
+        self.metric_axes_nodes: viser.LineSegmentsHandle | None = None
+        self._model: ProjectiveModel | None = None  # the model whose cached drawings we hold
+        # (chain constants, (n, 2, 4) joint axes at zero) of the model drawn
+        self._axes0: tuple[ChainConstants, np.ndarray] | None = None
+        # (robot, q bytes, the arm's joint axes there)
+        self._true_axes_at: tuple[SimRobot, bytes, tuple[np.ndarray, np.ndarray]] | None = None
+        self._raw_T: np.ndarray | None = None
+        self._trial_points_proj: np.ndarray | None = None
+        self._static_key: tuple | None = None  # (targets, T_draw_proj bytes) that pc_targets / pc_trials show
 
     # --- World (rebuilt on Reset when robot or rig change) -----------------------------------
 
@@ -248,11 +252,19 @@ class LabScene:
                 T_local = np.linalg.inv(placements[first[joint]]) @ placements[name]
                 rgba = np.asarray(g.meshColor, float)
                 default_color = np.allclose(rgba[:3], 0.9) or rgba[3] <= 0
-                color = palette[k % 2] if default_color else tuple(int(255 * c) for c in rgba[:3])
+                red, green, blue = (int(255 * c) for c in rgba[:3])
+                color = palette[k % 2] if default_color else (red, green, blue)
                 wxyz, pos = _pose(T_local)
                 meshes[name] = s.add_mesh_simple(
-                    f"/robot/link{joint}/{name}", mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32),
-                    color=color, opacity=None, flat_shading=False, wxyz=wxyz, position=pos)
+                    f"/robot/link{joint}/{name}",
+                    mesh.vertices.astype(np.float32),
+                    mesh.faces.astype(np.uint32),
+                    color=color,
+                    opacity=None,
+                    flat_shading=False,
+                    wxyz=wxyz,
+                    position=pos,
+                )
         self._robot = _RobotNodes(robot.name, meshes, links)
         plate = lab.scene.plate
         w = max(float(plate.width), 0.05)
@@ -264,26 +276,39 @@ class LabScene:
         X = lab.scene.markers_world(q0)
         local = (X - T_plate[:3, 3]) @ T_plate[:3, :3]
         self.marker_nodes = [
-            s.add_icosphere(f"/plate/markers/{m}", radius=r, color=(250, 250, 250), subdivisions=2,
-                            position=tuple(local[m]))
+            s.add_icosphere(
+                f"/plate/markers/{m}", radius=r, color=(250, 250, 250), subdivisions=2, position=tuple(local[m])
+            )
             for m in range(lab.scene.n_markers)
         ]
-        for f in self._frustums:
+        for f in self.frustums:
             f.remove()
         W, H = lab.image_size
-        self._frustums = []
-        for c, (view, name) in enumerate(zip(lab.views, ("left", "right"))):
+        self.frustums = []
+        for c, (view, name) in enumerate(zip(lab.views, ("left", "right"), strict=True)):
             fy = view.K[1, 1]
             wxyz, pos = _pose(view.T_world_camera)
-            self._frustums.append(s.add_camera_frustum(
-                f"/cameras/{name}", fov=float(2 * np.arctan2(H / 2, fy)), aspect=W / H, scale=0.18,
-                color=(40, 120, 255) if c == 0 else (255, 80, 80), wxyz=wxyz, position=pos,
-                thickness=0.004))
+            self.frustums.append(
+                s.add_camera_frustum(
+                    f"/cameras/{name}",
+                    fov=float(2 * np.arctan2(H / 2, fy)),
+                    aspect=W / H,
+                    scale=0.18,
+                    color=(40, 120, 255) if c == 0 else (255, 80, 80),
+                    wxyz=wxyz,
+                    position=pos,
+                    thickness=0.004,
+                )
+            )
             # Left camera's label to its left, the right one's to its right (camera x points
             # right): the two never overlap, however short the baseline.
             side = -1.0 if c == 0 else 1.0
-            s.add_label(f"/cameras/{name}/label", f"{name} camera", position=(0.06 * side, -0.10, 0.0),
-                        anchor="bottom-right" if c == 0 else "bottom-left")
+            s.add_label(
+                f"/cameras/{name}/label",
+                f"{name} camera",
+                position=(0.06 * side, -0.10, 0.0),
+                anchor="bottom-right" if c == 0 else "bottom-left",
+            )
         self._world = lab.scene
 
     # --- Per-frame update --------------------------------------------------------------------
@@ -302,7 +327,7 @@ class LabScene:
         as the fit left it), sized to fit and put beside the arm."""
         st = self.lab.state
         if self._model is not st.model or self._raw_T is None:
-            q = st.trials.q if st.trials is not None else st.q[None]
+            q = st.trials.q if st.trials is not None else np.asarray(st.q)[None]
             X = markers_at(st.model.operators, st.model.markers, q).reshape(-1, 4)
             x = X[:, :3] / X[:, 3:]
             c = np.nanmean(x, axis=0)
@@ -324,10 +349,10 @@ class LabScene:
     def update(self, frame_images: list[np.ndarray] | None = None) -> None:
         """Pose everything for the lab's current state; ``frame_images`` go on the frustums."""
         lab = self.lab
-        st = lab.state
         if self._world is not lab.scene:
             self._model = None
             self._build_world()
+        assert self._robot is not None  # made by _build_world
         q = lab.shown_q()  # the timeline's period when scrubbing, else the live configuration
         for name, T in lab.robot.geometry_placements(q).items():
             h = self._robot.links.get(name)
@@ -336,10 +361,9 @@ class LabScene:
         T_flange = lab.robot.T_world_flange(q)
         set_pose(self.plate_node, T_flange @ lab.scene.plate.T_flange_plate)
         if frame_images is not None:
-            for f, img in zip(self._frustums, frame_images):
+            for f, img in zip(self.frustums, frame_images, strict=True):
                 if isinstance(img, Encoded):  # encoded in the lab's worker process: sent as they are
-                    f._format = "jpeg"
-                    f._image_data = img.data
+                    viser_compat.set_frustum_jpeg(f, img.data)
                 else:
                     f.image = img
         self._update_true_axes(q)
@@ -358,7 +382,8 @@ class LabScene:
             if self.true_axes_nodes is not None:
                 self.true_axes_nodes.remove()
             self.true_axes_nodes = self.server.scene.add_line_segments(
-                "/truth/axes", segs, colors=COLOR_TRUE_AXIS, thickness=0.005)
+                "/truth/axes", segs, colors=COLOR_TRUE_AXIS, thickness=0.005
+            )
         else:
             set_points(self.true_axes_nodes, segs)
         self.true_axes_nodes.visible = True
@@ -378,7 +403,8 @@ class LabScene:
             if self.metric_axes_nodes is not None:
                 self.metric_axes_nodes.remove()
             self.metric_axes_nodes = self.server.scene.add_line_segments(
-                "/metric/axes", segs, colors=COLOR_METRIC_AXIS, thickness=0.008)
+                "/metric/axes", segs, colors=COLOR_METRIC_AXIS, thickness=0.008
+            )
         else:
             set_points(self.metric_axes_nodes, segs)
         self.metric_axes_nodes.visible = True
@@ -401,11 +427,13 @@ class LabScene:
             self._trial_points_proj = None
             self._static_key = None
             T = self.T_draw_proj()
+            assert T is not None  # the same model
             if st.trials is not None:
                 vis = st.trials.visible()
                 if vis.any():
-                    self._trial_points_proj = triangulate(model.P_left, model.P_right,
-                                                          st.trials.left[vis], st.trials.right[vis])
+                    self._trial_points_proj = triangulate(
+                        model.P_left, model.P_right, st.trials.left[vis], st.trials.right[vis]
+                    )
 
         def tri(uv: np.ndarray | None) -> np.ndarray:
             if uv is None:
@@ -431,8 +459,11 @@ class LabScene:
         if len(self.pc_predicted.points):
             set_position(self.frame_label, self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15]))
         raw = self.raw_frame or st.T_world_proj is None
-        text = ("projective frame, raw (as reconstructed)" if raw
-                else "projective frame, aligned to the world by a fitted 4×4")
+        text = (
+            "projective frame, raw (as reconstructed)"
+            if raw
+            else "projective frame, aligned to the world by a fitted 4×4"
+        )
         if self.frame_label.text != text:  # read back cheaply; the setter's casts are not
             self.frame_label.text = text
         if self.show_trial_points and self._trial_points_proj is not None:
@@ -447,20 +478,20 @@ class LabScene:
             near = np.repeat(pts.mean(axis=0, keepdims=True) if len(pts) else np.zeros((1, 3)), len(axes_q), 0)
         else:
             near = self._true_axes(q)[0]
-        segs = []
+        found = []
         for i, line in enumerate(axes_q):
             seg = line_segment(T, line, near[i], 0.3 if not self.raw_frame else RAW_FRAME_SIZE)
             if seg is not None and np.isfinite(seg).all():
-                segs.append(seg)
-        segs = np.asarray(segs, np.float32).reshape(-1, 2, 3)
+                found.append(seg)
+        segs = np.asarray(found, np.float32).reshape(-1, 2, 3)
         if self.axes_nodes is None or len(self.axes_nodes.points) != len(segs):
             if self.axes_nodes is not None:
                 self.axes_nodes.remove()
             self.axes_nodes = self.server.scene.add_line_segments(
-                "/projective/axes", segs, colors=COLOR_AXIS, thickness=0.010)
+                "/projective/axes", segs, colors=COLOR_AXIS, thickness=0.010
+            )
         else:
             set_points(self.axes_nodes, segs)
-
 
     def _true_axes(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The simulated arm's joint axes at q (points, directions), once per update (the true
@@ -531,9 +562,16 @@ LABEL_WIDTH_M = 0.35
 VIEW_AZIMUTH_DEG, VIEW_ELEVATION_DEG = 35.0, 25.0
 
 
-def framed_camera_pose(lab: Lab, *, fov_rad: float, width_px: int, height_px: int,
-                       left_px: float = 0.0, right_px: float = 0.0,
-                       margin: float = 1.3) -> tuple[np.ndarray, np.ndarray]:
+def framed_camera_pose(
+    lab: Lab,
+    *,
+    fov_rad: float,
+    width_px: float,
+    height_px: float,
+    left_px: float = 0.0,
+    right_px: float = 0.0,
+    margin: float = 1.3,
+) -> tuple[np.ndarray, np.ndarray]:
     """(position, look_at) of a view that frames :func:`scene_points` in the part of a browser's
     viewport that panels leave free.
 
@@ -577,7 +615,7 @@ def framed_camera_pose(lab: Lab, *, fov_rad: float, width_px: int, height_px: in
         v = f_px * (y - lift) / depth
         span_u, span_v = (u.max() - u.min()) * margin, (v.max() - v.min()) * margin
         scale = max(span_u / free_w, span_v / height_px)
-        d = max(d * scale ** 0.5, float(z.max()) + 0.05)  # closer or farther to fill the free part
+        d = max(d * scale**0.5, float(z.max()) + 0.05)  # closer or farther to fill the free part
         mid = 0.5 * (u.max() + u.min())
         shift += 0.5 * (mid - target_x) / f_px * float(np.median(d - z))  # damped: no overshoot
         lift += 0.5 * 0.5 * (v.max() + v.min()) / f_px * float(np.median(d - z))

@@ -21,6 +21,7 @@ interpreter lock. An idle lab costs nothing but a version check.
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import threading
 import time
 import traceback
@@ -62,7 +63,7 @@ class LabSession:
     lab: Lab
     scene: LabScene | None
     gui: LabGui | None
-    api: object
+    api: viser.ClientHandle | viser.ViserServer | None
     client_id: int | None
     token: str
     left_at: float | None = None
@@ -92,11 +93,23 @@ class LabServer:
             interpreter lock (:mod:`app.lab_worker`; None: one per core; 0: all in this process).
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8080, settings: LabSettings | None = None,
-                 *, animate: int = 3, rate_hz: float = 25.0, verbose: bool = True, max_labs: int = 32,
-                 presenter: bool = False, grace_s: float = 120.0, fit_workers: int = 1,
-                 loop_workers: int = 8, renderer: str | None = None,
-                 worker_processes: int | None = None) -> None:
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        settings: LabSettings | None = None,
+        *,
+        animate: int = 3,
+        rate_hz: float = 25.0,
+        verbose: bool = True,
+        max_labs: int = 32,
+        presenter: bool = False,
+        grace_s: float = 120.0,
+        fit_workers: int = 1,
+        loop_workers: int = 8,
+        renderer: str | None = None,
+        worker_processes: int | None = None,
+    ) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")
         if not grace_s >= 0:
@@ -111,8 +124,9 @@ class LabServer:
         self.pool = FitPool(fit_workers)
         # Started now: they import their modules while the first browser connects.
         self.workers = None if worker_processes == 0 else WorkerPool(worker_processes).start()
-        self._steppers = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, int(loop_workers)),
-                                                               thread_name_prefix="lab-step")
+        self._steppers = concurrent.futures.ThreadPoolExecutor(
+            max_workers=max(1, int(loop_workers)), thread_name_prefix="lab-step"
+        )
         self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
         self._lock = threading.RLock()
         self._sessions: dict[str, LabSession] = {}
@@ -168,11 +182,15 @@ class LabServer:
 
     @property
     def gui(self) -> LabGui:
-        return self._only().gui
+        gui = self._only().gui
+        assert gui is not None  # _only's lab is shown
+        return gui
 
     @property
     def scene(self) -> LabScene:
-        return self._only().scene
+        scene = self._only().scene
+        assert scene is not None  # _only's lab is shown
+        return scene
 
     def _only(self) -> LabSession:
         with self._lock:
@@ -214,12 +232,16 @@ class LabServer:
                 old.left_at = None  # not freed while we rebuild its GUI
         if full:
             client.gui.configure_theme(dark_mode=False, show_logo=False)
-            msg = (f"**The lab is full**: {self.max_labs} labs are in use on this server "
-                   f"(`--max-labs {self.max_labs}`). Try again in a few minutes, or ask for a larger limit.")
+            msg = (
+                f"**The lab is full**: {self.max_labs} labs are in use on this server "
+                f"(`--max-labs {self.max_labs}`). Try again in a few minutes, or ask for a larger limit."
+            )
             client.gui.add_markdown(msg)
-            client.add_notification("Lab full", msg.replace("**", "").replace("`", ""), color="red",
-                                    auto_close_seconds=None)
+            client.add_notification(
+                "Lab full", msg.replace("**", "").replace("`", ""), color="red", auto_close_seconds=None
+            )
             return
+        assert token is not None  # the reconnecting lab's, or a new one
         try:
             client.gui.configure_theme(dark_mode=False, control_width="large", show_logo=False)
             lab = old.lab if old is not None else self._new_lab()
@@ -267,12 +289,15 @@ class LabServer:
             else:
                 mine = False
         if mine:
+            assert self._presenter_token is not None  # set above
             client.local_storage.set_item(TOKEN_KEY, self._presenter_token)
-            client.add_notification("Presenter", "You drive this lab; everyone else watches it.",
-                                    auto_close_seconds=6.0)
+            client.add_notification(
+                "Presenter", "You drive this lab; everyone else watches it.", auto_close_seconds=6.0
+            )
         else:
-            client.add_notification("Watching", "Presenter mode: you watch the presenter's lab "
-                                    "(read-only).", auto_close_seconds=6.0)
+            client.add_notification(
+                "Watching", "Presenter mode: you watch the presenter's lab (read-only).", auto_close_seconds=6.0
+            )
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         now = time.monotonic()
@@ -292,17 +317,24 @@ class LabServer:
     def _free_expired(self, now: float) -> None:
         """Free labs whose browser left more than the grace period ago (lock held)."""
         for token, s in list(self._sessions.items()):
-            if (s.lab is not None and s.left_at is not None and now - s.left_at > self.grace_s
-                    and token not in self._in_flight):
+            if (
+                s.lab is not None
+                and s.left_at is not None
+                and now - s.left_at > self.grace_s
+                and token not in self._in_flight
+            ):
                 del self._sessions[token]
                 s.lab.close()
 
     def _evict_oldest_detached(self) -> None:
         """Make room for a new browser: free the lab that has waited longest for its own."""
-        detached = [s for s in self._sessions.values()
-                    if s.lab is not None and s.left_at is not None and s.token not in self._in_flight]
+        detached = [
+            s
+            for s in self._sessions.values()
+            if s.lab is not None and s.left_at is not None and s.token not in self._in_flight
+        ]
         if detached:
-            s = min(detached, key=lambda s: s.left_at)
+            s = min(detached, key=lambda s: s.left_at if s.left_at is not None else 0.0)  # all have left
             del self._sessions[s.token]
             s.lab.close()
 
@@ -319,8 +351,9 @@ class LabServer:
             self.presenter_id = cid
             self._presenter_token = uuid.uuid4().hex
             clients[cid].local_storage.set_item(TOKEN_KEY, self._presenter_token)
-            clients[cid].add_notification("Presenter", "The presenter left: you drive this lab now.",
-                                          auto_close_seconds=6.0)
+            clients[cid].add_notification(
+                "Presenter", "The presenter left: you drive this lab now.", auto_close_seconds=6.0
+            )
 
     # --- The loop ----------------------------------------------------------------------------
 
@@ -346,8 +379,14 @@ class LabServer:
         lab = s.lab
         ph = lab.state.phase
         # A paced servo between two periods has nothing to do (costs a clock check).
-        return (bool(lab.state.commands) or ph in (Phase.TRIALS, Phase.FITTING) or lab.servo_due(now)
-                or lab.uploading or lab.state.version != s.version or lab.has_pending_output)
+        return (
+            bool(lab.state.commands)
+            or ph in (Phase.TRIALS, Phase.FITTING)
+            or lab.servo_due(now)
+            or lab.uploading
+            or lab.state.version != s.version
+            or lab.has_pending_output
+        )
 
     def _safe_step(self, s: LabSession, now: float) -> int:
         try:
@@ -363,7 +402,8 @@ class LabServer:
 
     def _step_session(self, s: LabSession, now: float) -> int:
         lab, gui, scene, api = s.lab, s.gui, s.scene, s.api  # the connect threads may clear them
-        if gui is None or scene is None or api is None:  # its browser left (or is being rebuilt): finish busy work, draw nothing
+        # its browser left (or is being rebuilt): finish busy work, draw nothing
+        if gui is None or scene is None or api is None:
             if lab.state.phase in _BUSY and not lab.state.lock.locked():
                 lab.tick(now)
             return 0
@@ -454,7 +494,7 @@ class LabServer:
                 continue
             if self._has_work(s, now):
                 self._in_flight[s.token] = fut = self._steppers.submit(self._safe_step, s, now)
-                fut.add_done_callback(lambda f, token=s.token: self._stepped(token, f))
+                fut.add_done_callback(functools.partial(self._stepped, s.token))
             else:
                 t = s.lab.next_servo_time()
                 if t is not None:
@@ -466,7 +506,7 @@ class LabServer:
         if not fut.cancelled() and fut.exception() is None and fut.result():
             self._wake.set()  # it sent an update: its next period may be due already
 
-    def start(self) -> "LabServer":
+    def start(self) -> LabServer:
         """Run the loop in a background thread (tests, benchmarks)."""
         self._thread = threading.Thread(target=self.run, name="lab-loop", daemon=True)
         self._thread.start()
@@ -500,8 +540,9 @@ def _aim_camera(client: viser.ClientHandle, lab: Lab) -> None:
     try:
         cam = client.camera
         canvas_w = max(int(cam.image_width) - DOCKED_PANEL_PX, 200)
-        position, look_at = framed_camera_pose(lab, fov_rad=float(cam.fov), width_px=canvas_w,
-                                               height_px=int(cam.image_height), right_px=CONTROLS_PX)
+        position, look_at = framed_camera_pose(
+            lab, fov_rad=float(cam.fov), width_px=canvas_w, height_px=int(cam.image_height), right_px=CONTROLS_PX
+        )
     except (AssertionError, ValueError):  # no viewport reported yet: the plain side view
         position, look_at = default_camera_pose(lab)
     client.camera.up_direction = (0.0, 0.0, 1.0)

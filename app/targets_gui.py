@@ -7,7 +7,7 @@ points are picked on the camera frustums' images in the 3-D view (``on_click`` o
 the click's ray meets the image plane, see ``app.ghost``). The guides are drawn on the
 camera panels' images and on the frustums alike.
 
-Callbacks only queue commands; the loop does the work (``app.target_tools``).
+Callbacks only queue commands; the loop does the work (``app.lab.hand_targets``).
 """
 
 from __future__ import annotations
@@ -18,11 +18,12 @@ import viser
 import viser.transforms as vtf
 
 from app.ghost import GhostScene, pose_matrix
-from app.lab import MAX_UPLOAD_BYTES, check_upload_size
+from app.lab import preconditions
+from app.lab.hand_targets import TargetAction
+from app.lab.transfer import check_upload_size
 from app.lab_state import CommandKind
-from app.target_tools import TargetAction
-from projkin.geometry.camera import lenses_of
 from projkin.control.targets import epipolar_lines_in_right
+from projkin.geometry.camera import lenses_of
 
 HELP_HAND = (
     "Set the target the way the task is given, in the images. **Ghost plate**: drag its gizmo "
@@ -66,41 +67,55 @@ class TargetsGui:
         self.rois_shown = [(0.0, 0.0, float(lab.image_size[0]))] * 2
         with gui.add_folder("Set the target by hand"):
             self.verdict_md = gui.add_markdown("")
-            self.ghost = gui.add_checkbox("Ghost plate", False, hint="A translucent plate on a gizmo in "
-                                          "the 3-D view: its markers' images are the target")
-            self.to_plate = gui.add_button("Ghost to the plate", icon=viser.Icon.ARROWS_MOVE,
-                                           hint="Put the ghost where the plate is now")
+            self.ghost = gui.add_checkbox(
+                "Ghost plate",
+                False,
+                hint="A translucent plate on a gizmo in the 3-D view: its markers' images are the target",
+            )
+            self.to_plate = gui.add_button(
+                "Ghost to the plate", icon=viser.Icon.ARROWS_MOVE, hint="Put the ghost where the plate is now"
+            )
             with gui.add_folder("Ghost pose", expand_by_default=False):
-                self.pose = [gui.add_number(f"Ghost {label}", 0.0, step=0.001 if "m" in label else 0.1)
-                             for label in POSE_FIELDS]
-            self.pick = gui.add_button("Pick target points", icon=viser.Icon.POINTER,
-                                       hint="Then click on the left frustum's image, marker by marker, "
-                                            "then on the right one's")
-            self.snap = gui.add_button("Snap picked points", icon=viser.Icon.MAGNET,
-                                       hint="To the nearest consistent stereo target (the model's IK)")
+                self.pose = [
+                    gui.add_number(f"Ghost {label}", 0.0, step=0.001 if "m" in label else 0.1) for label in POSE_FIELDS
+                ]
+            self.pick = gui.add_button(
+                "Pick target points",
+                icon=viser.Icon.POINTER,
+                hint="Then click on the left frustum's image, marker by marker, then on the right one's",
+            )
+            self.snap = gui.add_button(
+                "Snap picked points",
+                icon=viser.Icon.MAGNET,
+                hint="To the nearest consistent stereo target (the model's IK)",
+            )
             self.clear = gui.add_button("Clear picks", color="gray", icon=viser.Icon.ERASER)
             self.pick_md = gui.add_markdown("")
-            self.workpiece = gui.add_checkbox("Workpiece", False, hint="A workpiece with alignment marks "
-                                              "A, B, C in the 3-D view")
+            self.workpiece = gui.add_checkbox(
+                "Workpiece", False, hint="A workpiece with alignment marks A, B, C in the 3-D view"
+            )
             self.mark = gui.add_dropdown("Alignment mark", ("A", "B", "C"), initial_value="A")
             self.align = gui.add_button("Align the tool with the mark", icon=viser.Icon.TARGET_ARROW)
-            self.load = gui.add_upload_button("Load target (JSON)", icon=viser.Icon.UPLOAD,
-                                              mime_type="application/json",
-                                              hint='{"left": [[u, v] | null, ...], "right": [...]} '
-                                                   "(docs/interface.md)")
+            self.load = gui.add_upload_button(
+                "Load target (JSON)",
+                icon=viser.Icon.UPLOAD,
+                mime_type="application/json",
+                hint='{"left": [[u, v] | null, ...], "right": [...]} (docs/interface.md)',
+            )
             self.save = gui.add_button("Save target (JSON)", icon=viser.Icon.DOWNLOAD)
-            self.record = gui.add_button("Record target", icon=viser.Icon.CAMERA,
-                                         hint="The markers in the current images become the target "
-                                              "(teach by showing)")
+            self.record = gui.add_button(
+                "Record target",
+                icon=viser.Icon.CAMERA,
+                hint="The markers in the current images become the target (teach by showing)",
+            )
             gui.add_markdown(HELP_HAND)
-        self.scene = GhostScene(lab_gui.server, lab, lab_gui.scene, lambda: self.rois_shown,
-                                lab_gui._allowed)
+        self.scene = GhostScene(lab_gui.server, lab, lab_gui.scene, lambda: self.rois_shown, lab_gui.allowed)
         self._wire()
 
     # --- Callbacks: queue commands only --------------------------------------------------------
 
     def _push(self, event, kind: str, value=None) -> None:
-        if self.owner._allowed(event):
+        if self.owner.allowed(event):
             cid = None if event is None or event.client is None else int(event.client.client_id)
             self.lab.push(CommandKind.TARGET_TOOL, TargetAction(kind, value), client_id=cid)
 
@@ -121,7 +136,7 @@ class TargetsGui:
             try:
                 T = fields_to_pose([h.value for h in self.pose])
             except (TypeError, ValueError) as e:
-                self.owner._refuse(event, f"Ghost pose: refused ({e})")
+                self.owner.refuse(event, f"Ghost pose: refused ({e})")
                 return
             self._push(event, "ghost_pose", T)
 
@@ -137,7 +152,7 @@ class TargetsGui:
         def _(event) -> None:
             marks = ("A", "B", "C")
             if self.mark.value not in marks:  # a client can send anything
-                self.owner._refuse(event, f"Alignment mark: refused ({self.mark.value!r})")
+                self.owner.refuse(event, f"Alignment mark: refused ({self.mark.value!r})")
                 return
             self._push(event, "align", marks.index(self.mark.value))
 
@@ -153,29 +168,46 @@ class TargetsGui:
             try:
                 check_upload_size(name, len(f.content))
             except ValueError as e:
-                self.owner._refuse(event, str(e))
+                self.owner.refuse(event, str(e))
                 return
             self._push(event, "load", (name, f.content))
 
     # --- From the lab's state ----------------------------------------------------------------
 
-    def start_reason(self) -> str:
-        """Why Start servo is disabled for a hand-set target ("" when it is not)."""
-        tools = self.lab.target_tools
-        if not tools.source or tools.verdict is None:
-            return ""
-        if tools.verdict.level == "checking":
-            return "wait: the target is being checked"
-        return "" if tools.verdict.reachable else f"the target ({tools.source}) is {tools.verdict.summary()}"
+    def controls(self) -> dict[str, tuple]:
+        """The panel's controls: name -> (widget, the precondition row of its command)."""
+        action = preconditions.HAND_ACTIONS
+        return {
+            "ghost_box": (self.ghost, action["ghost_show"]),
+            "to_plate": (self.to_plate, action["ghost_to_plate"]),
+            **{f"pose{i}": (h, action["ghost_pose"]) for i, h in enumerate(self.pose)},
+            "pick": (self.pick, action["pick_start"]),
+            "snap": (self.snap, action["snap"]),
+            "clear": (self.clear, action["pick_clear"]),
+            "wp_box": (self.workpiece, action["workpiece_show"]),
+            "align": (self.align, action["align"]),
+            "load": (self.load, action["load"]),
+            "save": (self.save, (CommandKind.DOWNLOAD, "target")),
+            "record": (self.record, action["record"]),
+        }
 
     def _set(self, key, handle, attr, value) -> None:
         if self._last.get(key) != value:
             self._last[key] = value
             setattr(handle, attr, value)
 
+    def update_controls(self) -> None:
+        """Enable or disable the panel's controls by the rules the command handler refuses with
+        (``app.lab.preconditions``), saying why."""
+        for key, (h, row) in self.controls().items():
+            reason = preconditions.why_not(self.lab, row)
+            hint = self._hints.setdefault(key, h.hint)  # its own hint while enabled
+            self._set("d_" + key, h, "disabled", bool(reason))
+            self._set("h_" + key, h, "hint", f"Disabled: {reason}" if reason else hint)
+
     def update(self) -> None:
-        lab, tools = self.lab, self.lab.target_tools
-        st = lab.state
+        """Copy the hand targets' state into the panel and the scene (the controls: :meth:`update_controls`)."""
+        tools = self.lab.target_tools
         v = tools.verdict
         lines = []
         if tools.source and v is not None:
@@ -189,18 +221,8 @@ class TargetsGui:
             key = (tools.T_ghost.tobytes(), tools.pose_version)  # a refused pose puts them back too
             if self._last.get("pose") != key:
                 self._last["pose"] = key
-                for h, x in zip(self.pose, pose_to_fields(tools.T_ghost)):
+                for h, x in zip(self.pose, pose_to_fields(tools.T_ghost), strict=True):
                     h.value = round(x, 4)
-        no_model = "" if lab.model_drives_arm else "needs a model of this rig: press Fit model"
-        for key, h in (("ghost_box", self.ghost), ("to_plate", self.to_plate), ("pick", self.pick),
-                       ("align", self.align), ("record", self.record), ("load", self.load),
-                       *((f"pose{i}", h) for i, h in enumerate(self.pose))):
-            hint = self._hints.setdefault(key, h.hint)  # its own hint while enabled
-            self._set("d_" + key, h, "disabled", bool(no_model))
-            self._set("h_" + key, h, "hint", f"Disabled: {no_model}" if no_model else hint)
-        n_pairs = int(np.isfinite(tools.picks).all(-1).all(0).sum())
-        self._set("d_snap", self.snap, "disabled", bool(no_model) or n_pairs < 3)
-        self._set("d_save", self.save, "disabled", st.targets is None)
         self._set("pick_md", self.pick_md, "content", self._pick_md())
         self.scene.update()
 
@@ -243,7 +265,7 @@ class TargetsGui:
             u0, v0, rw = self.rois_shown[c]
             s = img.shape[1] / rw
 
-            def px(p):
+            def px(p, u0=u0, v0=v0, s=s):
                 return int(round((p[0] - u0) * s)), int(round((p[1] - v0) * s))
 
             if c == 1 and tools.pick_camera == 1:
@@ -259,22 +281,37 @@ class TargetsGui:
                     if lenses is not None:  # the guide as the right camera sees it: a curve
                         curve = lenses.right.distort_line(ell, lab.image_size)
                         if len(curve) >= 2:
-                            cv2.polylines(img, [np.array([px(p) for p in curve], np.int32)], False, COLOR_GUIDE,
-                                          width, cv2.LINE_AA)
+                            cv2.polylines(
+                                img,
+                                [np.array([px(p) for p in curve], np.int32)],
+                                False,
+                                COLOR_GUIDE,
+                                width,
+                                cv2.LINE_AA,
+                            )
                             shown = curve[(curve[:, 0] >= u0) & (curve[:, 0] <= u0 + rw)]
                             if len(shown):  # the label where the curve enters the zoom window
                                 us, vs = shown[[0, -1], 0], shown[[0, -1], 1]
                     else:
                         cv2.line(img, px((us[0], vs[0])), px((us[1], vs[1])), COLOR_GUIDE, width, cv2.LINE_AA)
-                    cv2.putText(img, f"{m}", px((us[0] + 8 / s, vs[0])), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                                COLOR_GUIDE, 1, cv2.LINE_AA)
+                    cv2.putText(
+                        img,
+                        f"{m}",
+                        px((us[0] + 8 / s, vs[0])),
+                        cv2.FONT_HERSHEY_SIMPLEX,
+                        0.4,
+                        COLOR_GUIDE,
+                        1,
+                        cv2.LINE_AA,
+                    )
             for m, p in enumerate(tools.picks[c]):
                 if not np.isfinite(p).all():
                     continue
                 x, y = px(p)
                 cv2.drawMarker(img, (x, y), COLOR_PICK, cv2.MARKER_TILTED_CROSS, 12, 1, cv2.LINE_AA)
-                cv2.putText(img, f"pick {m}", (x + 6, y + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, COLOR_PICK, 1,
-                            cv2.LINE_AA)
+                cv2.putText(
+                    img, f"pick {m}", (x + 6, y + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, COLOR_PICK, 1, cv2.LINE_AA
+                )
                 if snapped is not None and np.isfinite(snapped[c, m]).all():
                     cv2.arrowedLine(img, (x, y), px(snapped[c, m]), COLOR_SNAP, 1, cv2.LINE_AA, tipLength=0.2)
             out.append(img)

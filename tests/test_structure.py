@@ -28,13 +28,10 @@ APP = REPO / "app"
 MAX_LINES = 650
 MAX_TOP_MODULES = 8
 
-# Cycles allowed to remain, each named: (the modules of the cycle, why). app.lab imports
-# app.target_tools (the hand-set targets part) and target_tools imports app.lab back, lazily, for
-# check_upload_size; the Lab's split (plan 23 §E) removes it.
-ALLOWED_CYCLES = {
-    frozenset({"app.lab", "app.target_tools"}): "app.target_tools -> app.lab (lazy check_upload_size), "
-                                                "until the Lab's split (plan 23 §E)",
-}
+# Cycles allowed to remain, each named: (the modules of the cycle, why). None: the last one,
+# app.lab <-> app.target_tools, went with the Lab's split (plan 23 §E; hand_targets imports
+# app.lab.transfer, the Lab only under TYPE_CHECKING).
+ALLOWED_CYCLES: dict[frozenset, str] = {}
 
 # Which sub-packages of projkin each may import (the shared core, projkin/*.py, is open to all).
 # (package, other): modules of package allowed to make that import, when only some are.

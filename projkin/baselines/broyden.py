@@ -83,8 +83,9 @@ class BroydenConfig:
         if not (np.isfinite(self.min_update_rad) and self.min_update_rad >= 0):
             raise ValueError(f"min_update_rad: must be a non-negative number, got {self.min_update_rad!r}")
         if self.probe_rad > self.max_qdot * self.dt:
-            raise ValueError(f"probe_rad: {self.probe_rad} rad cannot be moved in one period at "
-                             f"max_qdot = {self.max_qdot} rad/s")
+            raise ValueError(
+                f"probe_rad: {self.probe_rad} rad cannot be moved in one period at max_qdot = {self.max_qdot} rad/s"
+            )
         self.q_lower, self.q_upper = check_limits(self.q_lower, self.q_upper)
 
     def gain_at(self, error_px: float) -> float:
@@ -185,6 +186,7 @@ class BroydenUVS:
         if np.linalg.norm(dq) < max(self.config.min_update_rad, 1e-12):
             return
         ds = (s - self._last[1]).reshape(-1)
+        assert self.jacobian is not None  # not probing
         J = self.jacobian.reshape(-1, self.n_joints)
         ok = np.isfinite(ds) & np.isfinite(J).all(axis=1)
         J[ok] += self.config.update_rate * np.outer(ds[ok] - J[ok] @ dq, dq) / (dq @ dq)
@@ -202,11 +204,13 @@ class BroydenUVS:
             qdot = self._probe_step(q, s)
             if qdot is not None:
                 qdot = safe_command(q, qdot, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
-                return ServoCommand(qdot, rms, False, reason=f"probing joint {k}",
-                                    n_visible=(int(seen[0].sum()), int(seen[1].sum())))
+                return ServoCommand(
+                    qdot, rms, False, reason=f"probing joint {k}", n_visible=(int(seen[0].sum()), int(seen[1].sum()))
+                )
         else:
             self._update(q, s)
         self._last = (q.copy(), s)
+        assert self.jacobian is not None  # given, or measured by the probes
         known = np.isfinite(self.jacobian).all(axis=(-1, -2))  # (2, M)
         used = seen & known
         n_vis = (int(used[0].sum()), int(used[1].sum()))

@@ -27,9 +27,13 @@ from projkin.geometry.rotations import from_twist
 from projkin.model import JointReport, ProjectiveModel
 
 
-def metric_projective_model(calibration: StereoCalibration, kinematics: MetricKinematics,
-                            points_flange: np.ndarray, image_size: tuple[int, int],
-                            reference_q: np.ndarray | None = None) -> ProjectiveModel:
+def metric_projective_model(
+    calibration: StereoCalibration,
+    kinematics: MetricKinematics,
+    points_flange: np.ndarray,
+    image_size: tuple[int, int],
+    reference_q: np.ndarray | None = None,
+) -> ProjectiveModel:
     """The calibrated cameras and kinematics as a projective model in the (metric) base frame.
 
     Args:
@@ -51,16 +55,24 @@ def metric_projective_model(calibration: StereoCalibration, kinematics: MetricKi
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1 or not np.isfinite(p).all():
         raise ValueError(f"points_flange: expected finite (M, 3) points, got shape {p.shape}")
     n = kinematics.n_joints
-    twists = np.stack([from_twist(w, c) for w, c in zip(kinematics.axis_dirs, kinematics.axis_points)])
+    twists = np.stack([from_twist(w, c) for w, c in zip(kinematics.axis_dirs, kinematics.axis_points, strict=True)])
     o = kinematics.joint_offsets
     markers_raw = np.c_[p, np.ones(len(p))] @ kinematics.T_flange_zero.T  # (M, 4) at q + o = 0
     operators = operators_at(twists, o)
     markers = markers_raw @ forward(twists, o).T
     P = calibration.P
-    return ProjectiveModel(operators, markers, P[0], P[1], image_size=tuple(image_size),
-                           residual_rms_px=0.0, per_joint_rms_px=[0.0] * n,
-                           joints=[JointReport(i, 0, 0.0, 0.0) for i in range(n)],
-                           reference_q=None if reference_q is None else np.asarray(reference_q, float))
+    w, h = image_size
+    return ProjectiveModel(
+        operators,
+        markers,
+        P[0],
+        P[1],
+        image_size=(w, h),
+        residual_rms_px=0.0,
+        per_joint_rms_px=[0.0] * n,
+        joints=[JointReport(i, 0, 0.0, 0.0) for i in range(n)],
+        reference_q=None if reference_q is None else np.asarray(reference_q, float),
+    )
 
 
 class CalibratedIK:
@@ -69,8 +81,13 @@ class CalibratedIK:
     name = "calibrated IK"
 
     @staticmethod
-    def from_scene(scene, target_left, target_right, config: ServoConfig | None = None,
-                   miscalibration: Miscalibration | None = None) -> Servo:
+    def from_scene(
+        scene,
+        target_left,
+        target_right,
+        config: ServoConfig | None = None,
+        miscalibration: Miscalibration | None = None,
+    ) -> Servo:
         """The servo law of ``config`` on the (optionally miscalibrated) metric model of a scene.
 
         ``scene`` needs ``rig`` (K_left, K_right, T_world_left, T_world_right, image_size),
@@ -79,6 +96,7 @@ class CalibratedIK:
         ``miscalibration`` perturbs cameras and kinematics as for ``CalibratedIBVS``.
         """
         cal, kin = scene_calibration(scene, miscalibration)
-        model = metric_projective_model(cal, kin, scene.plate.points_flange, scene.rig.image_size,
-                                        getattr(scene.robot, "q_reference", None))
+        model = metric_projective_model(
+            cal, kin, scene.plate.points_flange, scene.rig.image_size, getattr(scene.robot, "q_reference", None)
+        )
         return Servo(model, target_left, target_right, ServoConfig() if config is None else config)

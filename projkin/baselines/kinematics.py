@@ -57,7 +57,7 @@ class MetricKinematics:
     axis_points: np.ndarray
     axis_dirs: np.ndarray
     T_flange_zero: np.ndarray
-    joint_offsets: np.ndarray = field(default=None)  # type: ignore[assignment]
+    joint_offsets: np.ndarray = field(default=None)  # type: ignore[arg-type]  # None: zeros, in __post_init__
 
     def __post_init__(self):
         p = np.asarray(self.axis_points, dtype=float)
@@ -86,13 +86,14 @@ class MetricKinematics:
         return int(self.axis_points.shape[0])
 
     @classmethod
-    def from_robot(cls, robot) -> "MetricKinematics":
+    def from_robot(cls, robot) -> MetricKinematics:
         """Exact kinematics of a robot object with ``n_joints``, ``joint_axes(q)`` and
         ``T_world_flange(q)`` (the simulator's SimRobot; its base is the world frame)."""
         n = int(robot.n_joints)
         points, dirs = robot.joint_axes(np.zeros(n))
-        return cls(np.asarray(points, float), np.asarray(dirs, float),
-                   np.asarray(robot.T_world_flange(np.zeros(n)), float))
+        return cls(
+            np.asarray(points, float), np.asarray(dirs, float), np.asarray(robot.T_world_flange(np.zeros(n)), float)
+        )
 
     def _check_q(self, q) -> np.ndarray:
         q = np.asarray(q, dtype=float)
@@ -127,7 +128,7 @@ class MetricKinematics:
         p = T[:3, 3]
         return np.vstack([np.cross(dirs, p - points).T, dirs.T])
 
-    def perturbed(self, rng: np.random.Generator, mm: float = 0.0, deg: float = 0.0) -> "MetricKinematics":
+    def perturbed(self, rng: np.random.Generator, mm: float = 0.0, deg: float = 0.0) -> MetricKinematics:
         """A miscalibrated copy, as a real arm's nominal (URDF/DH) kinematics differ from it.
 
         Every joint axis is shifted by ``mm`` millimetres (perpendicular to itself) and tilted by

@@ -7,20 +7,23 @@ the conditioned frame. Cameras are fixed (they fix the projective gauge).
 
 Optionally (``rigidity > 0``) a soft *rigidity prior* ties the operators together: every joint of
 a rigid arm is one metric twist seen through the same H_PE, so all operators annihilate one dual
-absolute quadric, Ĥ_i Q* + Q* Ĥ_iᵀ = 0 (docs/method.md §6; a prismatic joint's Ĥ_i Q* = 0, §9). Q* (4×4 symmetric, unit norm) is estimated
-with the chain. The truth satisfies the prior exactly, so it adds information without bias; it
-pins the directions a short trial motion leaves undetermined (a weak wrist joint that could
-otherwise drift to a degenerate operator that fits its own trial arc and nothing else).
+absolute quadric, Ĥ_i Q* + Q* Ĥ_iᵀ = 0 (docs/method.md §6; a prismatic joint's Ĥ_i Q* = 0, §9).
+Q* (4×4 symmetric, unit norm) is estimated with the chain. The truth satisfies the prior exactly,
+so it adds information without bias; it pins the directions a short trial motion leaves
+undetermined (a weak wrist joint that could otherwise drift to a degenerate operator that fits its
+own trial arc and nothing else).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Literal, overload
 
 import numpy as np
 from scipy.optimize import least_squares
 
+from projkin.estimation.losses import data_only_loss, loss_terms
 from projkin.geometry.jacobian import prefix_suffix, projection_jacobian
 from projkin.geometry.joints import exponentials, kinds_of
 from projkin.geometry.rotations import chart_derivatives
@@ -81,7 +84,7 @@ class ChainProblem:
     markers: np.ndarray
     free_joints: list[int]
     free_markers: bool
-    weights: np.ndarray = field(default=None)  # type: ignore[assignment]
+    weights: np.ndarray = field(default=None)  # type: ignore[arg-type]  # None: from obs, in __post_init__
     rigidity: float = 0.0
     quadric: np.ndarray | None = None
     free_camera: bool = False
@@ -129,6 +132,7 @@ class ChainProblem:
             self.cameras[1] /= np.linalg.norm(self.cameras[1])
             self.camera_basis = epipolar_basis(self.cameras[0], self.cameras[1])
         if self.rigidity > 0:
+            assert self.quadric is not None  # set by __post_init__
             q = _sym_coords(self.quadric)
             q /= np.linalg.norm(q)
             self.quadric = _sym_matrix(q)
@@ -150,8 +154,13 @@ class ChainProblem:
 
     @property
     def n_params(self) -> int:
-        return (self.n_op + (3 * len(self.markers) if self.free_markers else 0)
-                + self.n_camera + self.n_quadric + self.n_lens)
+        return (
+            self.n_op
+            + (3 * len(self.markers) if self.free_markers else 0)
+            + self.n_camera
+            + self.n_quadric
+            + self.n_lens
+        )
 
     @property
     def quadric_offset(self) -> int:
@@ -159,7 +168,7 @@ class ChainProblem:
 
     def lens_at(self, x: np.ndarray) -> np.ndarray | None:
         """(2,) λ at x, or None."""
-        return None if self.lens is None else self.lens + x[self.n_params - 2:]
+        return None if self.lens is None else self.lens + x[self.n_params - 2 :]
 
     def lens_centre_at(self, x: np.ndarray) -> np.ndarray | None:
         """(2, 2) the lens centres (left, right) at x, or None."""
@@ -211,6 +220,10 @@ class ChainProblem:
             J[i][:, off : off + 9] = self.kinds[i].prior(ops[i][None], B).T * w[i]
         return np.concatenate(r), np.vstack(J)
 
+    @overload
+    def evaluate(self, x: np.ndarray, with_jac: Literal[True] = True) -> tuple[np.ndarray, np.ndarray]: ...
+    @overload
+    def evaluate(self, x: np.ndarray, with_jac: bool) -> tuple[np.ndarray, np.ndarray | None]: ...
     def evaluate(self, x: np.ndarray, with_jac: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Weighted residuals (S·2·M·2,) and their Jacobian (S·2·M·2, n_params)."""
         ops, markers, gens = self.unpack(x)
@@ -225,8 +238,9 @@ class ChainProblem:
         if self.lens is None:
             r = (uv - self.obs_filled) * w
         else:
-            lam = self.lens_at(x)
-            e = self.lens_centre_at(x)[None, :, None, :]  # (1, 2, 1, 2)
+            lam, centre = self.lens_at(x), self.lens_centre_at(x)
+            assert lam is not None and centre is not None  # self.lens is set
+            e = centre[None, :, None, :]  # (1, 2, 1, 2)
             xe = self.obs_filled - e
             rho2 = np.sum(xe * xe, axis=-1) / self.lens_scale**2  # (S, 2, M)
             f = (1.0 + lam[None, :, None] * rho2)[..., None]  # (S, 2, M, 1)
@@ -264,13 +278,15 @@ class ChainProblem:
         if self.rigidity > 0:
             cols.append(np.zeros(JGP.shape[:-1] + (9,)))
         if self.lens is not None:
+            assert lam is not None  # with f, e, xe and rho2 from the residual's lens branch above
             cols = [c * f[..., None] for c in cols]  # d/dp of f (p - e) is f
             if self.free_lens_centre:
                 pe = uv - e
                 Ec = np.zeros(JGP.shape[:-1] + (4,))  # (S, 2, M, 2, 4)
                 for c in range(2):
-                    Jc = ((1.0 - f[:, c, :, :, None]) * np.eye(2)
-                          - (2.0 * lam[c] / self.lens_scale**2) * pe[:, c, :, :, None] * xe[:, c, :, None, :])
+                    Jc = (1.0 - f[:, c, :, :, None]) * np.eye(2) - (2.0 * lam[c] / self.lens_scale**2) * pe[
+                        :, c, :, :, None
+                    ] * xe[:, c, :, None, :]
                     Ec[:, c, :, :, 2 * c : 2 * c + 2] = Jc
                 cols.append(Ec)
             Lc = np.zeros(JGP.shape[:-1] + (2,))
@@ -349,8 +365,9 @@ def _sym_matrix(c: np.ndarray) -> np.ndarray:
     return X
 
 
-def common_quadric(operators: np.ndarray, weights: np.ndarray | None = None, joint_types=None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def common_quadric(
+    operators: np.ndarray, weights: np.ndarray | None = None, joint_types=None
+) -> tuple[np.ndarray, np.ndarray]:
     """Dual absolute quadric Q* (4, 4), unit norm, shared by operators (n, 4, 4) in least squares.
 
     Minimises Σ_i w_i ‖prior_i(Ĥ_i, Q)‖² / ‖Ĥ_i‖² over symmetric unit Q, prior_i the rigidity
@@ -363,42 +380,33 @@ def common_quadric(operators: np.ndarray, weights: np.ndarray | None = None, joi
     basis = _sym_matrix(np.eye(10))  # (10, 4, 4)
     w = np.ones(len(ops)) if weights is None else np.asarray(weights, dtype=float)
     blocks = []
-    for H, wi, kind in zip(ops, w, kinds):
+    for H, wi, kind in zip(ops, w, kinds, strict=True):
         Hn = H / np.linalg.norm(H)
         blocks.append(np.sqrt(wi) * kind.prior(Hn[None], basis).T)  # (equations, 10 unknowns)
     _, _, Vt = np.linalg.svd(np.vstack(blocks))
     Q = _sym_matrix(Vt[-1])
-    res = np.array([np.linalg.norm(kind.prior(H, Q)) / np.linalg.norm(H) for H, kind in zip(ops, kinds)])
+    res = np.array([np.linalg.norm(kind.prior(H, Q)) / np.linalg.norm(H) for H, kind in zip(ops, kinds, strict=True)])
     return Q, res
 
 
-def _rho(loss: str, z: np.ndarray) -> np.ndarray:
-    """(3, m) value, first and second derivative of scipy's robust losses at z = (r / f_scale)²."""
-    if loss == "linear":
-        return np.stack([z, np.ones_like(z), np.zeros_like(z)])
-    if loss == "huber":
-        big = z > 1.0
-        sz = np.sqrt(np.where(big, z, 1.0))
-        return np.stack([np.where(big, 2.0 * sz - 1.0, z), np.where(big, 1.0 / sz, 1.0),
-                         np.where(big, -0.5 / sz**3, 0.0)])
-    if loss == "soft_l1":
-        t = 1.0 + z
-        return np.stack([2.0 * (np.sqrt(t) - 1.0), 1.0 / np.sqrt(t), -0.5 / t**1.5])
-    if loss == "cauchy":
-        t = 1.0 + z
-        return np.stack([np.log1p(z), 1.0 / t, -1.0 / t**2])
-    if loss == "arctan":
-        t = 1.0 + z**2
-        return np.stack([np.arctan(z), 1.0 / t, -2.0 * z / t**2])
-    raise ValueError(f"loss: unknown robust loss {loss!r}")
+def _cached_evaluation(problem: ChainProblem, on_eval: Callable[[], None] | None):
+    """``(fun, jac)`` for least_squares sharing one ``problem.evaluate`` per x (the last one)."""
+    cache: dict = {}
 
+    def fun(x):
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = problem.evaluate(x)
+            if on_eval is not None:
+                on_eval()
+        return cache[key][0]
 
-def _data_only_loss(loss: str, n_data: int) -> Callable[[np.ndarray], np.ndarray]:
-    """The robust loss on the first n_data residuals (pixels), plain squares on the rest (the
-    rigidity prior: it is not an observation that can be an outlier)."""
-    def rho(z):
-        return np.concatenate([_rho(loss, z[:n_data]), _rho("linear", z[n_data:])], axis=1)
-    return rho
+    def jac(x):
+        fun(x)
+        return cache[x.tobytes()][1]
+
+    return fun, jac
 
 
 def solve(
@@ -427,33 +435,32 @@ def solve(
     upper = np.full(problem.n_params, np.inf)
     lower[:n_op], upper[:n_op] = -chart_bound, chart_bound
     cond0 = _frame_conditioning(problem)
-    rho = _data_only_loss(loss, problem.obs.size) if problem.n_quadric and loss != "linear" else loss
-    ftol = 1e-12 if noise_floor is None else \
-        max(1e-12, noise_floor / max(2.0 * float(np.count_nonzero(problem.weights)), 1.0))
+    rho = data_only_loss(loss, problem.obs.size) if problem.n_quadric and loss != "linear" else loss
+    ftol = (
+        1e-12
+        if noise_floor is None
+        else max(1e-12, noise_floor / max(2.0 * float(np.count_nonzero(problem.weights)), 1.0))
+    )
     for _ in range(rounds):
-        cache: dict = {}
-
-        def fun(x):
-            key = x.tobytes()
-            if key not in cache:
-                cache.clear()
-                cache[key] = problem.evaluate(x)
-                if on_eval is not None:
-                    on_eval()
-            return cache[key][0]
-
-        def jac(x):
-            fun(x)
-            return cache[x.tobytes()][1]
-
+        fun, jac = _cached_evaluation(problem, on_eval)
         x0 = problem.x0()
         if problem.obs.size > LARGE_PROBLEM_RESIDUALS:
             # Many samples: time and memory linear in them (normal equations in chunks).
             sol = _levenberg_marquardt(problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval, ftol=ftol)
         else:
             sol = least_squares(
-                fun, x0, jac=jac, method="trf", loss=rho, f_scale=f_scale, bounds=(lower, upper),
-                x_scale="jac", xtol=1e-12, ftol=ftol, gtol=1e-12, max_nfev=max_nfev,
+                fun,
+                x0,
+                jac=jac,
+                method="trf",
+                loss=rho,
+                f_scale=f_scale,
+                bounds=(lower, upper),
+                x_scale="jac",
+                xtol=1e-12,
+                ftol=ftol,
+                gtol=1e-12,
+                max_nfev=max_nfev,
             )
         saved = (problem.operators.copy(), problem.markers.copy())
         problem.commit(sol.x)
@@ -502,7 +509,7 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
         _, s, Vt = np.linalg.svd(Js, full_matrices=False)
     cond = float(s[0] / max(s[-1], 1e-300))
     weak: list[int] = []
-    for v, sv in zip(Vt, s):
+    for v, sv in zip(Vt, s, strict=True):
         if sv > tol * s[0]:
             continue
         for i in problem.free_joints:
@@ -524,8 +531,12 @@ def _sample_chunks(problem: ChainProblem, size: int | None = None):
     for s0 in range(0, S, size):
         sub = copy.copy(problem)
         sl = slice(s0, min(s0 + size, S))
-        sub.t, sub.obs, sub.obs_filled, sub.weights = (problem.t[sl], problem.obs[sl],
-                                                        problem.obs_filled[sl], problem.weights[sl])
+        sub.t, sub.obs, sub.obs_filled, sub.weights = (
+            problem.t[sl],
+            problem.obs[sl],
+            problem.obs_filled[sl],
+            problem.weights[sl],
+        )
         yield sub
 
 
@@ -548,7 +559,7 @@ def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: f
         r, J = sub.evaluate(x, with_jac=with_jac)
         nd = sub.obs.size
         rd = r[:nd]
-        rho = _rho(loss, (rd / f_scale) ** 2)
+        rho = loss_terms(loss, (rd / f_scale) ** 2)
         cost += 0.5 * f_scale**2 * float(np.sum(rho[0]))
         if with_jac:
             Jd = J[:nd]
@@ -559,16 +570,24 @@ def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: f
     if prior is not None and prior[0].size:  # the prior's rows are the same in every chunk
         rp, Jp = prior
         cost += 0.5 * float(rp @ rp)
-        if with_jac:
+        if A is not None and g is not None and Jp is not None:  # with_jac
             A += Jp.T @ Jp
             g += Jp.T @ rp
     return cost, A, g
 
 
-def _levenberg_marquardt(problem: ChainProblem, x0: np.ndarray, loss: str, f_scale: float,
-                         lower: np.ndarray, upper: np.ndarray, max_nfev: int,
-                         on_eval: Callable[[], None] | None = None, ftol: float = 1e-12,
-                         xtol: float = 1e-12) -> _LMResult:
+def _levenberg_marquardt(
+    problem: ChainProblem,
+    x0: np.ndarray,
+    loss: str,
+    f_scale: float,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    max_nfev: int,
+    on_eval: Callable[[], None] | None = None,
+    ftol: float = 1e-12,
+    xtol: float = 1e-12,
+) -> _LMResult:
     """Minimise the (robust) cost of a chain problem within bounds by Levenberg–Marquardt.
 
     Steps solve (JᵀWJ + μ D) h = -JᵀWr, D the diagonal of JᵀWJ (scale invariance, as scipy's

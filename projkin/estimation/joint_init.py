@@ -9,6 +9,7 @@ absolute quadric (the metric seed)."""
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import numpy as np
 
@@ -43,8 +44,7 @@ def frame(trials: TrialData, threshold_px: float):
     return np.stack([P_left, P_right]), points, stereo_outliers, (epipolar_sigma, int(inliers.sum()))
 
 
-def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i: float,
-                         kind: JointKind) -> np.ndarray:
+def _transported_markers(H: np.ndarray, pts: np.ndarray, theta: np.ndarray, Q_i: float, kind: JointKind) -> np.ndarray:
     """(M, 4) markers at the reference angle: every position's triangulation carried there by
     exp((Q_i - θ_k) Ĥ), then the per-coordinate median (robust to a bad position)."""
     E = kind.exp(H, Q_i - theta)  # (K, 4, 4)
@@ -110,22 +110,34 @@ def at_noise_level(err: np.ndarray, threshold_px: float) -> bool:
     return sigma <= threshold_px / 3 and float(e.max()) <= sigma * np.sqrt(2 * np.log(1e3 * e.size))
 
 
-def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subsets: int = 8,
-                n_refine: int = 3, kind: JointKind = KINDS["revolute"], adaptive: bool = True,
-                seeds: tuple = ()):
+def joint_init(
+    pts,
+    theta,
+    Q_i,
+    obs,
+    cameras,
+    rng,
+    threshold_px: float,
+    n_subsets: int = 8,
+    n_refine: int = 3,
+    kind: JointKind = KINDS["revolute"],
+    adaptive: bool = True,
+    seeds: tuple = (),
+):
     """Initial operator of one joint and its step-1 fit (robust to bad positions and markers).
 
     Images off their marker's path (a circle or a line, `JointKind.inliers`: RANSAC per marker and
     camera) are left out first. Candidates: the linear estimates of the joint's kind from the
-    images (`JointKind.from_images`) and from the triangulated points (`JointKind.candidates`), from all positions and from random subsets
-    of positions (RANSAC over positions: a subset free of outliers gives a clean estimate). Each
-    is scored by the trimmed image error it explains; the best few are refined (step 1, robust
-    loss), the best kept. ``seeds``: further candidate operators (4, 4), scored alike. Returns
-    the step-1 problem, its markers and the errors of all images.
+    images (`JointKind.from_images`) and from the triangulated points (`JointKind.candidates`),
+    from all positions and from random subsets of positions (RANSAC over positions: a subset free
+    of outliers gives a clean estimate). Each is scored by the trimmed image error it explains;
+    the best few are refined (step 1, robust loss), the best kept. ``seeds``: further candidate
+    operators (4, 4), scored alike. Returns the step-1 problem, its markers and the errors of all
+    images.
     """
     keep = kind.inliers(obs, theta, threshold_px)  # (K, 2, M)
     obs_in = np.where(keep[..., None], obs, np.nan)
-    pts_in = np.where(keep.all(axis=1)[..., None], pts, np.nan)
+    pts_in = np.where(np.all(keep, axis=1)[..., None], pts, np.nan)
 
     def linear(sub):
         found = []
@@ -156,8 +168,11 @@ def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subset
     # joint (and every later joint's subsets) does not depend on which joints stopped early.
     subsets = [np.sort(rng.choice(K, size=size, replace=False)) for _ in range(n_subsets)] if K > size else []
     candidates = linear(np.arange(K)) + [np.asarray(H, dtype=float) for H in seeds]
-    costs = _trimmed_costs(candidate_errors(np.array(candidates), pts_in, theta, Q_i, obs_in, cameras, kind)) \
-        if candidates else np.zeros(0)
+    costs = (
+        _trimmed_costs(candidate_errors(np.array(candidates), pts_in, theta, Q_i, obs_in, cameras, kind))
+        if candidates
+        else np.zeros(0)
+    )
     refined: dict[int, tuple] = {}
     if candidates and adaptive:
         # Adaptive: the best estimate from all positions, refined, already explains the joint's
@@ -171,8 +186,9 @@ def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subset
         for sub in subsets:
             extra.extend(linear(sub)[:2])
         if extra:
-            costs = np.r_[costs, _trimmed_costs(candidate_errors(np.array(extra), pts_in, theta, Q_i, obs_in,
-                                                                  cameras, kind))]
+            costs = np.r_[
+                costs, _trimmed_costs(candidate_errors(np.array(extra), pts_in, theta, Q_i, obs_in, cameras, kind))
+            ]
             candidates = candidates + extra
     if not candidates:
         raise ValueError("the linear initialisation is degenerate for every subset of positions")
@@ -182,8 +198,9 @@ def joint_init(pts, theta, Q_i, obs, cameras, rng, threshold_px: float, n_subset
     return result(min(refined.values(), key=lambda r: r[0]))
 
 
-def metric_seed(ops: np.ndarray, trusted: np.ndarray, joint_types: list[str], kind: JointKind,
-                 pts: np.ndarray, theta: np.ndarray) -> np.ndarray | None:
+def metric_seed(
+    ops: np.ndarray, trusted: np.ndarray, joint_types: list[str], kind: JointKind, pts: np.ndarray, theta: np.ndarray
+) -> np.ndarray | None:
     """A joint's operator (4, 4) from its trial motion in the metric frame that the trusted
     joints' operators agree on (their common quadric Q*, `geometry.quadric.frame_from_quadric`),
     or None when they agree on none.
@@ -218,4 +235,4 @@ def robust_quadric(ops: np.ndarray, joint_types: list[str], iterations: int = 5)
 
 #: The initialisation's effort for a joint that needs it: more random position subsets, more
 #: candidates refined, no early stop.
-THOROUGH_INIT = dict(n_subsets=32, n_refine=8, adaptive=False)
+THOROUGH_INIT: dict[str, Any] = dict(n_subsets=32, n_refine=8, adaptive=False)

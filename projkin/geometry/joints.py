@@ -12,8 +12,8 @@ few things and are otherwise the same for every joint.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -104,7 +104,7 @@ REVOLUTE_KIND = JointKind(
     coefficients=lambda q: (np.sin(q), 1.0 - np.cos(q)),
     chart_basis=rot.chart_basis,
     project=rot.project_to_manifold,
-    is_operator=lambda H, tol=1e-8: rot.is_projective_rotation(H, tol),
+    is_operator=rot.is_projective_rotation,
     candidates=rot.operator_candidates,
     from_images=rot.operator_from_images,
     inliers=rot.circle_inliers,
@@ -120,7 +120,7 @@ PRISMATIC_KIND = JointKind(
     coefficients=lambda q: (q, 0.5 * q**2),  # Ĥ² = 0: g only keeps the exponential series exact
     chart_basis=tra.chart_basis,
     project=tra.project_to_manifold,
-    is_operator=lambda H, tol=1e-8: tra.is_projective_translation(H, tol),
+    is_operator=tra.is_projective_translation,
     candidates=tra.operator_candidates,
     from_images=tra.operator_from_images,
     inliers=tra.line_inliers,
@@ -134,6 +134,7 @@ KINDS = {REVOLUTE: REVOLUTE_KIND, PRISMATIC: PRISMATIC_KIND}
 
 def _kind_named(name: str) -> JointKind:
     return KINDS[name]
+
 
 # ‖Ĥ²‖ / ‖Ĥ‖² of a rotation is at least ~1/cond(H_J)², of a translation zero to rounding.
 _NILPOTENT_TOL = 1e-9
@@ -169,8 +170,7 @@ def kinds_of(joint_types: Sequence[str] | None, operators: np.ndarray) -> list[J
     return [KINDS[t] for t in types]
 
 
-def exponentials(operators: np.ndarray, q: np.ndarray, joint_types: Sequence[str] | None = None
-                 ) -> np.ndarray:
+def exponentials(operators: np.ndarray, q: np.ndarray, joint_types: Sequence[str] | None = None) -> np.ndarray:
     """(..., n, 4, 4) exp(q_i Ĥ_i) for operators (n, 4, 4) and readings q (..., n)."""
     ops = np.asarray(operators, dtype=float)
     return exponentials_of(kinds_of(joint_types, ops), ops, ops @ ops, np.asarray(q, dtype=float))
@@ -179,8 +179,9 @@ def exponentials(operators: np.ndarray, q: np.ndarray, joint_types: Sequence[str
 _EYE4 = np.eye(4)
 
 
-def exponentials_of(kinds: Sequence[JointKind], ops: np.ndarray, ops2: np.ndarray, q: np.ndarray,
-                    joint_axis: int = -1) -> np.ndarray:
+def exponentials_of(
+    kinds: Sequence[JointKind], ops: np.ndarray, ops2: np.ndarray, q: np.ndarray, joint_axis: int = -1
+) -> np.ndarray:
     """`exponentials` with the kinds and Ĥ_i² (n, 4, 4) already known (the servo's inner loops):
     one coefficient call per kind, not per joint. ``joint_axis=0``: q is (n, ...) and ops, ops2
     broadcast against it as (n, ..., 4, 4); the result is joint-first (n, ..., 4, 4)."""

@@ -22,9 +22,13 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
+
+if TYPE_CHECKING:
+    from projkin.sim.scene import SimScene
 
 # Mass per metre of link and the smallest link mass given to links that have no inertial data.
 _ROD_KG_PER_M = 8.0
@@ -88,7 +92,7 @@ class DynamicPlant:
         rng: noise generator.
     """
 
-    scene: object
+    scene: SimScene
     q: np.ndarray
     dt: float = 0.1
     sigma: float = 0.1
@@ -125,8 +129,9 @@ class DynamicPlant:
         self.v = np.zeros(n)
         self._lo = np.asarray(robot.q_lower, dtype=float)
         self._hi = np.asarray(robot.q_upper, dtype=float)
-        self._effort = np.where(np.isfinite(self.model.effortLimit) & (self.model.effortLimit > 0),
-                                self.model.effortLimit, 100.0).astype(float)
+        self._effort = np.where(
+            np.isfinite(self.model.effortLimit) & (self.model.effortLimit > 0), self.model.effortLimit, 100.0
+        ).astype(float)
         inertia = np.diag(pin.crba(self.model, self.data, self.q)).copy()
         w = 2 * np.pi * self.bandwidth_hz
         self._kp = inertia * w

@@ -118,7 +118,7 @@ def local_threshold(image: np.ndarray, points: np.ndarray, window_px: int = 24) 
         if not (np.isfinite(u) and np.isfinite(v)):
             continue
         x0, y0 = int(max(round(u) - r, 0)), int(max(round(v) - r, 0))
-        patch = gray[y0:int(min(round(v) + r + 1, H)), x0:int(min(round(u) + r + 1, W))]
+        patch = gray[y0 : int(min(round(v) + r + 1, H)), x0 : int(min(round(u) + r + 1, W))]
         if patch.size >= 9:
             lo, hi = np.percentile(patch, [10, 99.5])
             if hi - lo > 30:
@@ -127,9 +127,9 @@ def local_threshold(image: np.ndarray, points: np.ndarray, window_px: int = 24) 
                 floors.append(lo)
     if not levels:
         return None
-    peaks, floors, levels = np.array(peaks), np.array(floors), np.array(levels)
-    keep = peaks - np.median(floors) >= 0.5 * (peaks.max() - np.median(floors))
-    return float(np.median(levels[keep]))
+    p, fl, lv = np.array(peaks), np.array(floors), np.array(levels)
+    keep = p - np.median(fl) >= 0.5 * (p.max() - np.median(fl))
+    return float(np.median(lv[keep]))
 
 
 def find_blobs(image: np.ndarray, config: DetectorConfig | None = None) -> np.ndarray:
@@ -254,7 +254,7 @@ def assign_blobs(blobs: np.ndarray, predicted: np.ndarray, max_distance: float) 
     big = 1e9
     cost = np.where(d <= max_distance, d, big)
     r_idx, c_idx = linear_sum_assignment(cost)
-    for r_i, c_i in zip(r_idx, c_idx):
+    for r_i, c_i in zip(r_idx, c_idx, strict=True):
         if cost[r_i, c_i] < big:
             out[rows[r_i]] = blobs[c_i]
     return out

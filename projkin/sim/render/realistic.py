@@ -12,22 +12,20 @@ reported invisible by the depth buffer.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import sys
 from dataclasses import dataclass, field
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from projkin.sim.render.effects import CameraEffects, LensMap, apply_effects, lens_map
 from projkin.sim.render.flat import CameraView
+from projkin.sim.render.mjcf import fmt, geom_xml, plate_extent, plate_xml
 
-CACHE_DIR = Path(os.environ.get("PROJKIN_CACHE", Path.home() / ".cache" / "projkin")) / "meshes"
-
-#: Half-thickness of the discs and tag modules standing proud of the plate (no z-fighting with it).
-MARKER_LIFT_M = 0.00003  # 30 µm: thicker discs show a lit wall that shifts their centroid by ~0.08 px
+if TYPE_CHECKING:
+    from projkin.sim.scene import SimScene
 
 #: Below these a marker is too foreshortened to be seen at all, as on a real camera: a tag's bits
 #: cannot be read under 2 px per module (Nyquist, before the 0.7 px optics blur), a disc under
@@ -120,113 +118,6 @@ class PlateLook:
             raise ValueError(f"PlateLook.kind: expected 'discs' or 'aruco', got {self.kind!r}")
 
 
-#: Triangles kept per arm mesh for rendering. A CPU rasteriser pays for every triangle in every
-#: pass (the UR5's 96k triangles cost ~6 ms before a pixel is drawn); a few thousand per link
-#: keep the silhouette within a few millimetres, less than a pixel at the rig's distance.
-MAX_MESH_FACES = 4000
-
-
-def _decimated(mesh, max_faces: int):
-    """``mesh`` with at most ``max_faces`` triangles (quadric decimation), or unchanged when it is
-    small enough or the decimation library is not installed."""
-    if max_faces <= 0 or len(mesh.faces) <= max_faces:
-        return mesh
-    try:
-        return mesh.simplify_quadric_decimation(face_count=max_faces)
-    except (ImportError, ModuleNotFoundError, ValueError):  # fast-simplification missing: full mesh
-        return mesh
-
-
-def _mesh_obj(path: str, max_faces: int = MAX_MESH_FACES) -> str:
-    """An ``.obj`` MuJoCo can read for mesh ``path``, decimated to ``max_faces`` triangles
-    (converted once and cached)."""
-    import trimesh
-
-    key = hashlib.sha1(f"{os.path.abspath(path)}:{os.path.getmtime(path)}:{max_faces}".encode()).hexdigest()[:12]
-    out = CACHE_DIR / f"{Path(path).stem}-{key}.obj"
-    if not out.is_file():
-        mesh = trimesh.load(path, force="mesh")
-        if path.lower().endswith((".stl", ".obj")) and len(mesh.faces) <= max_faces:
-            return path
-        CACHE_DIR.mkdir(parents=True, exist_ok=True)
-        mesh = _decimated(mesh, max_faces)
-        tmp = out.with_suffix(f".{os.getpid()}.tmp.obj")
-        mesh.export(tmp, include_texture=False)
-        os.replace(tmp, out)
-    return str(out)
-
-
-def _fmt(v) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
-
-
-def _geom_xml(g, index: int, assets: list[str]) -> str | None:
-    """MJCF geom for one Pinocchio geometry object (its placement is its mocap body's)."""
-    kind = type(g.geometry).__name__
-    rgba = np.asarray(g.meshColor, float)
-    if not np.all(rgba >= 0) or rgba[3] <= 0:
-        rgba = np.array([0.7, 0.7, 0.72, 1.0])
-    common = f'rgba="{_fmt(rgba)}" material="arm"'
-    if g.meshPath and kind.startswith("BVH"):
-        name = f"mesh{index}"
-        assets.append(f'<mesh name="{name}" file="{_mesh_obj(g.meshPath)}" scale="{_fmt(g.meshScale)}"/>')
-        return f'<geom type="mesh" mesh="{name}" {common}/>'
-    if kind == "Cylinder":
-        return f'<geom type="cylinder" size="{g.geometry.radius:.9g} {g.geometry.halfLength:.9g}" {common}/>'
-    if kind == "Capsule":
-        return f'<geom type="capsule" size="{g.geometry.radius:.9g} {g.geometry.halfLength:.9g}" {common}/>'
-    if kind == "Sphere":
-        return f'<geom type="sphere" size="{g.geometry.radius:.9g}" {common}/>'
-    if kind == "Box":
-        return f'<geom type="box" size="{_fmt(np.asarray(g.geometry.halfSide))}" {common}/>'
-    return None
-
-
-def _plate_extent(points_plate: np.ndarray, look: PlateLook) -> tuple[np.ndarray, np.ndarray]:
-    """(lo (2,), hi (2,)): the plate's rectangle in its own frame (x, y), metres."""
-    xy = points_plate[:, :2]
-    if look.kind == "discs":
-        reach = look.disc_radius_m
-    else:
-        reach = 0.5 * look.tag_size_m * (1 + 2 / 6)  # a white quiet zone of one module
-    return xy.min(axis=0) - reach - look.margin_m, xy.max(axis=0) + reach + look.margin_m
-
-
-def _plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
-    """Geoms of the plate in its own frame (z = normal, markers on the +z face at z = 0)."""
-    lo, hi = _plate_extent(points_plate, look)
-    c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    t = 0.004  # plate thickness
-    base = colors.plate_black if look.kind == "discs" else colors.tag_white
-    out = [f'<geom type="box" pos="{c[0]:.9g} {c[1]:.9g} {-t / 2:.9g}" size="{half[0]:.9g} {half[1]:.9g} {t / 2:.9g}" '
-           f'rgba="{_fmt(base)}" material="matte"/>']
-    lift = MARKER_LIFT_M
-    if look.kind == "discs":
-        for p in points_plate:
-            out.append(f'<geom type="cylinder" pos="{p[0]:.9g} {p[1]:.9g} {p[2] + lift:.9g}" '
-                       f'size="{look.disc_radius_m:.9g} {lift:.9g}" rgba="{_fmt(colors.disc_white)}" material="matte"/>')
-        return "\n".join(out)
-    from projkin.vision.tags import aruco_dictionary
-
-    dictionary = aruco_dictionary(look.aruco_dictionary)
-    n = dictionary.markerSize + 2
-    cell = look.tag_size_m / n
-    if len(look.aruco_ids) < len(points_plate):
-        raise ValueError(f"PlateLook.aruco_ids: {len(look.aruco_ids)} ids for {len(points_plate)} markers")
-    for p, tag in zip(points_plate, look.aruco_ids):
-        bits = cv2.aruco.generateImageMarker(dictionary, int(tag), n) < 128  # (n, n) True = black
-        for r in range(n):
-            for k in range(n):
-                if bits[r, k]:
-                    # image row r runs down = plate -y, column k runs right = plate +x
-                    x = p[0] + (k + 0.5 - n / 2) * cell
-                    y = p[1] - (r + 0.5 - n / 2) * cell
-                    out.append(f'<geom type="box" pos="{x:.9g} {y:.9g} {p[2] + lift:.9g}" '
-                               f'size="{cell / 2:.9g} {cell / 2:.9g} {lift:.9g}" rgba="{_fmt(colors.tag_black)}" '
-                               'material="matte"/>')
-    return "\n".join(out)
-
-
 def aruco_modules(dictionary: str) -> int:
     """Modules across one tag of ``dictionary``, its black border included."""
     from projkin.vision.tags import aruco_dictionary
@@ -265,7 +156,7 @@ class RealisticRenderer:
         RuntimeError: when no GL context can be made (see :func:`gl_available`).
     """
 
-    scene: object
+    scene: SimScene
     plate: PlateLook = field(default_factory=PlateLook)
     effects: CameraEffects = field(default_factory=CameraEffects)
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
@@ -288,21 +179,24 @@ class RealisticRenderer:
         T = plate.T_flange_plate
         # Markers in the plate's frame (z along the plate normal).
         self._points_plate = (plate.points_flange - T[:3, 3]) @ T[:3, :3]
-        lo, hi = _plate_extent(self._points_plate, self.plate)
+        lo, hi = plate_extent(self._points_plate, self.plate)
         # the plate's outline with its thickness (both faces), for the supersampled region
-        self._plate_outline = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                                        for z in (0.0, -0.004)], float)
+        self._plate_outline = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (0.0, -0.004)], float
+        )
         assets: list[str] = []
         bodies: list[str] = []
         self._geom_names: list[str] = []
         vm = robot.visual_model
         for i, g in enumerate([] if vm is None else vm.geometryObjects):
-            xml = _geom_xml(g, i, assets)
+            xml = geom_xml(g, i, assets)
             if xml is None:
                 continue
             self._geom_names.append(str(g.name))
             bodies.append(f'<body name="g{i}" mocap="true">{xml}</body>')
-        bodies.append(f'<body name="plate" mocap="true">{_plate_xml(self._points_plate, self.plate, self.colors)}</body>')
+        bodies.append(
+            f'<body name="plate" mocap="true">{plate_xml(self._points_plate, self.plate, self.colors)}</body>'
+        )
         self._lens: dict[tuple, LensMap] = {}
         self._size = (16, 16)
         self._xml_parts = (assets, bodies)
@@ -322,7 +216,7 @@ class RealisticRenderer:
   </visual>
   <asset>
     <texture name="grid" type="2d" builtin="checker" width="256" height="256"
-             rgb1="{_fmt(self.colors.floor[:3])}" rgb2="{_fmt(np.array(self.colors.floor[:3]) * 0.8)}"/>
+             rgb1="{fmt(self.colors.floor[:3])}" rgb2="{fmt(np.array(self.colors.floor[:3]) * 0.8)}"/>
     <material name="floor" texture="grid" texrepeat="8 8" reflectance="0"/>
     <material name="arm" specular="0.3" shininess="0.4"/>
     <material name="matte" specular="0" shininess="0"/>
@@ -393,11 +287,11 @@ class RealisticRenderer:
         # takes any fx, fy, cx, cy); skew or lens distortion go through the ideal render and a remap.
         direct = self.effects.k1 == 0.0 and self.effects.k2 == 0.0 and K[0, 1] == 0.0
         lens = None if direct else self.lens(camera)
-        W0, H0 = tuple(camera.image_size) if direct else lens.render_size
+        (W0, H0), K0 = (tuple(camera.image_size), K) if lens is None else (lens.render_size, lens.K0)
         if self._size[0] < W0 or self._size[1] < H0:
             # twice the frame: room for the plate's finer rendering close up (only the viewport is drawn)
             self._build((max(2 * W0, self._size[0]), max(2 * H0, self._size[1])))
-        return lens, (K if direct else lens.K0), (W0, H0)
+        return lens, K0, (W0, H0)
 
     def _pose(self, q: np.ndarray, camera: CameraView) -> None:
         """Place the arm and plate at ``q (n,)`` and the camera, and update MuJoCo's scene."""
@@ -415,8 +309,9 @@ class RealisticRenderer:
         self._gl.make_current()
         mujoco.mjv_updateScene(m, d, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._mjv)
 
-    def render(self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
-               ) -> tuple[np.ndarray, np.ndarray | None]:
+    def render(
+        self, q: np.ndarray, camera: CameraView, *, with_depth: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """The camera's image at configuration ``q (n,)``.
 
         Args:
@@ -442,16 +337,17 @@ class RealisticRenderer:
         if box is not None:
             x0, y0, bw, bh = box
             # at most the buffer, and at most two frames' pixels (a plate filling the view close up)
-            factor = max(1, min(factor, self._size[0] // bw, self._size[1] // bh,
-                                int(np.sqrt(2.0 * W0 * H0 / (bw * bh)))))
+            factor = max(
+                1, min(factor, self._size[0] // bw, self._size[1] // bh, int(np.sqrt(2.0 * W0 * H0 / (bw * bh))))
+            )
             if factor > 1 or self.background_scale < 1.0:
                 fine, fz = self._draw(box, (bw * factor, bh * factor), K0, with_depth)
                 if factor > 1:
                     fine = cv2.resize(fine, (bw, bh), interpolation=cv2.INTER_AREA)
-                    fz = None if fz is None else fz[factor // 2::factor, factor // 2::factor]
-                gray[y0:y0 + bh, x0:x0 + bw] = fine
-                if zbuf is not None:
-                    zbuf[y0:y0 + bh, x0:x0 + bw] = fz
+                    fz = None if fz is None else fz[factor // 2 :: factor, factor // 2 :: factor]
+                gray[y0 : y0 + bh, x0 : x0 + bw] = fine
+                if zbuf is not None and fz is not None:  # both with_depth
+                    zbuf[y0 : y0 + bh, x0 : x0 + bw] = fz
         depth = None if zbuf is None else self._linear_depth(zbuf)
         return apply_effects(gray, depth, lens, self.effects, self.rng)
 
@@ -482,8 +378,15 @@ class RealisticRenderer:
             x1, y1 = max(b[0] + b[2] for b in boxes), max(b[1] + b[3] for b in boxes)
             box = (x0, y0, x1 - x0, y1 - y0)
             factor = int(round(np.sqrt(self.samples))) if self.samples > 1 else 1
-            factor = max(1, min(factor, self._size[0] // box[2], self._size[1] // box[3],
-                                int(np.sqrt(2.0 * W0 * H0 / (box[2] * box[3])))))
+            factor = max(
+                1,
+                min(
+                    factor,
+                    self._size[0] // box[2],
+                    self._size[1] // box[3],
+                    int(np.sqrt(2.0 * W0 * H0 / (box[2] * box[3]))),
+                ),
+            )
             acc = np.zeros((box[3], box[2]), np.float32)
             for q in qs:
                 self._pose(q, camera)
@@ -492,8 +395,9 @@ class RealisticRenderer:
             gray[y0:y1, x0:x1] = acc / np.float32(len(qs))
         return apply_effects(gray, None, lens, self.effects, self.rng)[0]
 
-    def _draw(self, box: tuple[int, int, int, int], size: tuple[int, int], K0: np.ndarray, with_depth: bool
-              ) -> tuple[np.ndarray, np.ndarray | None]:
+    def _draw(
+        self, box: tuple[int, int, int, int], size: tuple[int, int], K0: np.ndarray, with_depth: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """Render the pixels ``box (x0, y0, w, h)`` of the pinhole ``K0 (3, 3)`` (no skew) into
         ``size (w', h')`` pixels.
 
@@ -522,8 +426,9 @@ class RealisticRenderer:
         gray = cv2.flip(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), 0).astype(np.float32)
         return gray, (None if zbuf is None else np.ascontiguousarray(zbuf[::-1]))
 
-    def _plate_box(self, q: np.ndarray, camera: CameraView, K0: np.ndarray, size: tuple[int, int]
-                   ) -> tuple[int, int, int, int] | None:
+    def _plate_box(
+        self, q: np.ndarray, camera: CameraView, K0: np.ndarray, size: tuple[int, int]
+    ) -> tuple[int, int, int, int] | None:
         """The ideal image's pixel window ``(x0, y0, w, h)`` holding the plate (a few pixels of
         margin for blur and the lens remap), or None when the plate is not in front of the camera."""
         T = self.scene.robot.T_world_flange(q) @ self.scene.plate.T_flange_plate
@@ -577,7 +482,7 @@ class RealisticRenderer:
             # nearest pixel's depth may lie that much in front of the point itself.
             slope = min(np.sqrt(max(1.0 - cos * cos, 0.0)) / max(cos, 1e-6), 30.0)
             ok = True
-            for (u, v), zz in zip(uv, z):
+            for (u, v), zz in zip(uv, z, strict=True):
                 iu, iv = int(round(u)), int(round(v))
                 if not (np.isfinite(u) and 0 <= iu < W and 0 <= iv < H):
                     ok = False
@@ -641,6 +546,7 @@ def distort_pixels(uv: np.ndarray, K: np.ndarray, distortion: np.ndarray) -> np.
     uv = np.asarray(uv, float).reshape(-1, 2)
     x = np.linalg.solve(K, np.vstack([uv.T, np.ones(len(uv))]))
     x = (x / x[2]).T
-    out, _ = cv2.projectPoints(x.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.asarray(K, float),
-                               np.asarray(distortion, float))
+    out, _ = cv2.projectPoints(
+        x.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.asarray(K, float), np.asarray(distortion, float)
+    )
     return out.reshape(-1, 2)

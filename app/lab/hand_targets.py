@@ -9,21 +9,28 @@ green (reachable), amber (seen by both cameras and nearly reached: within a few 
 outside the joint limits), red (not reachable, or a marker outside an image).
 
 No viser here: ``app.ghost`` draws the ghost and the workpiece, ``app.targets_gui`` holds the
-widgets; both only queue :class:`TargetAction` commands, which the loop carries out here.
+widgets; both only queue :class:`TargetAction` commands, which the loop carries out here once
+their preconditions hold (``app.lab.preconditions``: a model of this rig, nothing running, for
+every action that sets the target; the panel's widgets are disabled by the same rules).
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app.lab_state import Phase, ServoLog
+from app.lab import preconditions
+from app.lab.transfer import check_upload_size
+from app.lab_state import CommandKind, Phase, ServoLog
 from projkin import io as pio
 from projkin.control.config import ServoConfig
 from projkin.control.targets import TargetCheck, check_target, parse_target, snap_target, target_to_json
+
+if TYPE_CHECKING:
+    from app.lab.engine import Lab
 
 #: An unreachable target is still "amber" (nearly) when its best IK error is below this many
 #: times the check's acceptance (a few pixels): a small nudge of the ghost reaches it.
@@ -31,13 +38,25 @@ AMBER_FACTOR = 5.0
 #: A hand-set target (a workpiece alignment above all) is about where the tool ends up: its servo
 #: settles longer than the library's default (settle_px 0.03, 20 periods), until the pose's
 #: predicted noise is 0.015 px RMS, or for 60 periods (6 s at 10 Hz; about 35 at σ = 0.1 px).
-HAND_SETTLE = {"settle_px": 0.015, "settle_periods": 60}
+HAND_SETTLE: dict[str, Any] = {"settle_px": 0.015, "settle_periods": 60}
 #: Checks of all labs run here, off the loop: a multistart IK of an unreachable target takes
 #: about half a second, far too long for a loop that serves every browser.
 _CHECKS = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="target-check")
 
-ACTIONS = ("ghost_show", "ghost_pose", "ghost_drag", "ghost_to_plate", "pick_start", "pick", "pick_clear", "snap",
-           "workpiece_show", "align", "load", "record")
+ACTIONS = (
+    "ghost_show",
+    "ghost_pose",
+    "ghost_drag",
+    "ghost_to_plate",
+    "pick_start",
+    "pick",
+    "pick_clear",
+    "snap",
+    "workpiece_show",
+    "align",
+    "load",
+    "record",
+)
 
 
 @dataclass
@@ -107,8 +126,9 @@ class Workpiece:
         return self.T_world_workpiece @ self.T_workpiece_plate[int(k)]
 
 
-def judge(model, targets: np.ndarray, *, outside: np.ndarray | None = None, q_start=None,
-          q_lower=None, q_upper=None) -> Verdict:
+def judge(
+    model, targets: np.ndarray, *, outside: np.ndarray | None = None, q_start=None, q_lower=None, q_upper=None
+) -> Verdict:
     """The verdict on image targets (2, M, 2): ``check_target`` on the markers with a target in
     both images, plus every marker that ``outside (2, M)`` says is outside an image."""
     reasons = []
@@ -120,8 +140,10 @@ def judge(model, targets: np.ndarray, *, outside: np.ndarray | None = None, q_st
                 reasons.append(f"{which} outside the {name} image")
     both = np.isfinite(targets).all(-1).all(0)
     if both.sum() < pio.MIN_MARKERS:
-        return Verdict("red", reasons + [f"only {int(both.sum())} markers have a target in both images, "
-                                         f"need at least {pio.MIN_MARKERS}"])
+        return Verdict(
+            "red",
+            reasons + [f"only {int(both.sum())} markers have a target in both images, need at least {pio.MIN_MARKERS}"],
+        )
     t = np.where(both[None, :, None], targets, np.nan)
     check = check_target(model, t[0], t[1], q_start=q_start, q_lower=q_lower, q_upper=q_upper)
     reasons += check.reasons
@@ -135,7 +157,7 @@ def judge(model, targets: np.ndarray, *, outside: np.ndarray | None = None, q_st
 class TargetTools:
     """The hand-target state of one lab and the actions on it (run by the loop)."""
 
-    def __init__(self, lab) -> None:
+    def __init__(self, lab: Lab) -> None:
         self.lab = lab
         self.source = ""  # what set the current target, in words ("" = Random target / goal)
         self.verdict: Verdict | None = None
@@ -149,7 +171,7 @@ class TargetTools:
         self.moved_px: np.ndarray | None = None  # (2, M) how far the snap moved each pick
         self.workpiece: Workpiece | None = None
         self.workpiece_visible = False
-        self.mark = None  # index of the workpiece mark last aligned to
+        self.mark: int | None = None  # index of the workpiece mark last aligned to
         self.refused = ""  # the last refused action, in words
         self._future: concurrent.futures.Future | None = None
         self._future_key: bytes | None = None
@@ -168,17 +190,26 @@ class TargetTools:
         """The servo settings for the current target: the longer settle for a hand-set one."""
         return replace(cfg, **HAND_SETTLE) if self.source else cfg
 
-    def refusal(self) -> str:
-        """Why Start servo must not go to the current target ("" when it may)."""
+    def refusal(self, wait: bool = False) -> str:
+        """Why the servo must not go to the current target ("" when it may: none set by hand, or
+        found reachable). ``wait``: for the check of the current target first, up to 10 s (the
+        command handler's; Start servo needs the verdict, the GUI says it is being checked)."""
         if not self.source:
             return ""
-        self.finish(timeout=10.0)
+        if wait:
+            self.finish(timeout=10.0)
         v = self.verdict
         if v is None or v.level == "checking":
-            return f"the target ({self.source}) is still being checked: press Start servo again"
+            return f"the target ({self.source}) is still being checked: wait for its verdict"
         if v.reachable:
             return ""
         return f"the target ({self.source}) is {v.summary()}"
+
+    def refuse_quietly(self, why: str) -> None:
+        """A gizmo drag refused (a drag sends many poses): say why, and put the gizmo back."""
+        self.refused = why
+        self.pose_version += 1
+        self.lab.changed()
 
     def ghost_markers_world(self, T_world_plate: np.ndarray | None = None) -> np.ndarray:
         """(M, 3) where the markers are when the plate stands at ``T_world_plate`` (default the
@@ -194,29 +225,19 @@ class TargetTools:
     # --- Actions -------------------------------------------------------------------------------
 
     def handle(self, action: TargetAction) -> None:
+        """Carry out an action, its preconditions checked (``Lab.handle``)."""
         if not isinstance(action, TargetAction) or action.kind not in ACTIONS:
             raise ValueError(f"target tool: unknown action {action!r}")
         getattr(self, "_" + action.kind)(action.value)
-        self.lab.state.version += 1
-
-    def _ready(self, what: str) -> None:
-        lab, st = self.lab, self.lab.state
-        if st.model is None:
-            raise ValueError(f"{what} needs a model: press Fit model first")
-        if not lab.on_this_rig:
-            raise ValueError(lab.upload_mismatch)
-        if st.phase == Phase.SERVOING:
-            raise ValueError(f"stop the servo before changing the target ({what})")
+        self.lab.changed()
 
     def _ghost_show(self, show) -> None:
         show = bool(show)
         if show and self.T_ghost is None:
-            self._ready("the ghost plate")
             self._ghost_to_plate(None)
         self.ghost_visible = show
 
     def _ghost_to_plate(self, _value) -> None:
-        self._ready("the ghost plate")
         self.pose_version += 1
         self._set_ghost(self.plate_pose(self.lab.state.q), "the ghost plate")
 
@@ -231,13 +252,6 @@ class TargetTools:
         R = T[:3, :3]
         if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise ValueError("ghost plate: the pose's rotation is not a rotation")
-        try:
-            self._ready("the ghost plate")
-        except ValueError as e:
-            # A drag sends many poses: refuse them quietly, and put the gizmo back.
-            self.refused = str(e)
-            self.pose_version += 1
-            return
         self._set_ghost(T, "the ghost plate")
 
     def _set_ghost(self, T: np.ndarray, source: str) -> None:
@@ -267,12 +281,12 @@ class TargetTools:
         self.poll()
 
     def _pick_start(self, _value) -> None:
-        self._ready("picking target points")
         self.picks[:] = np.nan
         self.pick_camera, self.pick_next = 0, 0
         self.moved_px = None
-        self.lab.state.status = ("Picking a target: click marker 0's target in the left camera's image "
-                                 "(its frustum in the 3-D view)")
+        self.lab.state.status = (
+            "Picking a target: click marker 0's target in the left camera's image (its frustum in the 3-D view)"
+        )
 
     def _pick_clear(self, _value) -> None:
         self.picks[:] = np.nan
@@ -299,34 +313,41 @@ class TargetTools:
         self.pick_next += 1
         self.refused = ""
         if self.pick_next < M:
-            self.lab.state.status = (f"Picking a target: marker {self.pick_next} in the {names[cam]} image"
-                                     + (" (on its orange epipolar line)" if cam == 1 else ""))
+            self.lab.state.status = f"Picking a target: marker {self.pick_next} in the {names[cam]} image" + (
+                " (on its orange epipolar line)" if cam == 1 else ""
+            )
             return
         if cam == 0:
             self.pick_camera, self.pick_next = 1, 0
-            self.lab.state.status = ("Picking a target: now marker 0 in the right image, on the orange "
-                                     "epipolar line of its left point")
+            self.lab.state.status = (
+                "Picking a target: now marker 0 in the right image, on the orange epipolar line of its left point"
+            )
             return
         self._snap(None)
 
     def _snap(self, _value) -> None:
-        self._ready("snapping the picked points")
         lab = self.lab
+        preconditions.require(lab, (CommandKind.TARGET_TOOL, "snap"))  # also after the last pick
         both = np.isfinite(self.picks).all(-1).all(0)
-        if both.sum() < pio.MIN_MARKERS:
-            raise ValueError(f"snap: pick at least {pio.MIN_MARKERS} markers in both images "
-                             f"(now {int(both.sum())})")
         picks = np.where(both[None, :, None], self.picks, np.nan)
-        snapped = snap_target(lab.state.model, picks[0], picks[1], q_start=lab.state.q,
-                              q_lower=lab.robot.q_lower, q_upper=lab.robot.q_upper)
+        snapped = snap_target(
+            lab.state.model,
+            picks[0],
+            picks[1],
+            q_start=lab.state.q,
+            q_lower=lab.robot.q_lower,
+            q_upper=lab.robot.q_upper,
+        )
         self.pick_camera = None
         self._set_targets(np.stack([snapped.left, snapped.right]), "picked points")
         # Every point picked, also one whose partner was not: how far the snap put it.
         self.moved_px = np.linalg.norm(self.lab.state.targets - self.picks, axis=-1)
         moved = self.moved_px[np.isfinite(self.moved_px)]
-        self.lab.state.status = (f"Picked points snapped to the nearest consistent stereo target "
-                                 f"(moved {moved.mean():.1f} px on average, at most {moved.max():.1f} px): "
-                                 "checking…")
+        self.lab.state.status = (
+            f"Picked points snapped to the nearest consistent stereo target "
+            f"(moved {moved.mean():.1f} px on average, at most {moved.max():.1f} px): "
+            "checking…"
+        )
 
     def _workpiece_show(self, show) -> None:
         show = bool(show)
@@ -335,28 +356,26 @@ class TargetTools:
         self.workpiece_visible = show
 
     def _align(self, k) -> None:
-        self._ready("aligning with the workpiece")
         if self.workpiece is None:
             self._workpiece_show(True)
         self.workpiece_visible = True
+        assert self.workpiece is not None  # made by _workpiece_show
         T = self.workpiece.plate_pose(int(k))
         self.mark = int(k)
         self.pose_version += 1
         self._set_ghost(T, f"workpiece mark {self.workpiece.marks[int(k)]}")
 
     def _load(self, value) -> None:
-        from app.lab import check_upload_size
-
         name, content = value
-        self._ready(f"loading {name}")
         check_upload_size(name, len(content))
         obj = pio.parse_json_bytes(content, name, "target")
         left, right = parse_target(obj, name, self.lab.scene.n_markers)
         self._set_targets(np.stack([left, right]), name)
 
     def _record(self, _value) -> None:
-        self._ready("recording a target")
-        det = self.lab.state.frame.detections
+        frame = self.lab.state.frame
+        assert frame is not None  # the arm's images, captured since the reset
+        det = frame.detections
         both = np.isfinite(det).all(-1).all(0)
         if both.sum() < pio.MIN_MARKERS:
             raise ValueError(f"record: only {int(both.sum())} markers are seen in both images now")
@@ -399,8 +418,15 @@ class TargetTools:
             self._future_key = self._wanted
             self._wanted = None
             outside = None if self.ghost_outside is None else self.ghost_outside.copy()
-            self._future = _CHECKS.submit(judge, st.model, st.targets.copy(), outside=outside, q_start=q_start,
-                                          q_lower=self.lab.robot.q_lower, q_upper=self.lab.robot.q_upper)
+            self._future = _CHECKS.submit(
+                judge,
+                st.model,
+                st.targets.copy(),
+                outside=outside,
+                q_start=q_start,
+                q_lower=self.lab.robot.q_lower,
+                q_upper=self.lab.robot.q_upper,
+            )
 
     def finish(self, timeout: float = 10.0) -> None:
         """Wait for the check of the current target (Start servo needs the verdict)."""
@@ -418,7 +444,7 @@ class TargetTools:
                 st.status = f"Target from {self.source}: {verdict.summary()}. Press Start servo"
             else:
                 st.status = f"Target from {self.source}: {verdict.summary()}"
-        st.version += 1
+        self.lab.changed()
 
 
 def make_workpiece(lab, rng: np.random.Generator, n_marks: int = 3, max_tries: int = 400) -> Workpiece:
@@ -430,7 +456,7 @@ def make_workpiece(lab, rng: np.random.Generator, n_marks: int = 3, max_tries: i
     """
     r = lab.robot
     lo, hi = lab.target_region(0.5)
-    qs = []
+    qs: list[np.ndarray] = []
     for _ in range(max_tries):
         if not qs:
             q = rng.uniform(lo, hi)
