@@ -9,7 +9,7 @@ PY := $(VENV)/bin/python
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test,docs]'
+	$(PY) -m pip install -q -e '.[test,docs,dev]'
 	touch $@
 
 run: $(VENV)/.installed
@@ -19,8 +19,17 @@ run: $(VENV)/.installed
 test: $(VENV)/.installed
 	bash scripts/install_chromium.sh
 	bash scripts/install_gl.sh
+	$(VENV)/bin/ruff check projkin app
+	$(VENV)/bin/ruff format --check projkin app
+	$(VENV)/bin/mypy
 	$(PY) -m pytest -q
 	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict -q
+
+# Lint, format and type checks alone (make test runs them first).
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check projkin app
+	$(VENV)/bin/ruff format --check projkin app
+	$(VENV)/bin/mypy
 
 # The documentation site into build/site/ (a broken link or API reference fails it).
 docs: $(VENV)/.installed

@@ -297,7 +297,7 @@ class CameraPlant:
                 img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
             images.append(img)
             if self._trackers is not None:
-                found.append(self._tracked(c, img, windows[c]))
+                found.append(self._tracked(self._trackers[c], c, img, windows[c]))
             else:
                 found.append(detect(img, windows[c], self.markers, self.window_px))
         self._windows_before = windows
@@ -307,14 +307,14 @@ class CameraPlant:
         self.reads += 1
         return self.q.copy(), found[0], found[1]
 
-    def _tracked(self, c: int, image: np.ndarray, windows: np.ndarray) -> np.ndarray:
+    def _tracked(self, tracker, c: int, image: np.ndarray, windows: np.ndarray) -> np.ndarray:
         """(M, 2) tags decoded or, blurred, found by the camera's tracker near ``windows``; the
         blur's length taken from the windows' motion since the last read over the exposure."""
         motion = np.zeros_like(windows)
         if self._windows_before is not None:
             motion = self.camera.exposure * (windows - self._windows_before[c])
         # The windows are at the reading, the exposure's end: mid-exposure is half a blur back.
-        found = self._trackers[c].find(image, windows - 0.5 * np.nan_to_num(motion), motion)
+        found = tracker.find(image, windows - 0.5 * np.nan_to_num(motion), motion)
         near = np.isfinite(windows).all(axis=1) & (np.hypot(*(found - windows).T) <= self.window_px)
         return np.where(near[:, None], found, np.nan)
 

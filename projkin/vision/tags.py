@@ -203,13 +203,15 @@ def detect_tags(image: np.ndarray, dictionary: str, ids, *, refine: str = "templ
 
 def _shifted(image: np.ndarray, d: np.ndarray) -> np.ndarray:
     """``image`` (float32) translated by ``d`` (2,) pixels, bilinear, borders replicated."""
-    M = np.float32([[1, 0, d[0]], [0, 1, d[1]]])
-    return cv2.warpAffine(image, M, (image.shape[1], image.shape[0]), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REPLICATE)
+    M = np.array([[1, 0, d[0]], [0, 1, d[1]]], np.float32)
+    return cv2.warpAffine(
+        image, M, (image.shape[1], image.shape[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
 
 
-def blurred_template(sharp: np.ndarray, A: np.ndarray, quad: np.ndarray, blur: np.ndarray,
-                     margin: int = 3) -> tuple[np.ndarray, np.ndarray] | None:
+def blurred_template(
+    sharp: np.ndarray, A: np.ndarray, quad: np.ndarray, blur: np.ndarray, margin: int = 3
+) -> tuple[np.ndarray, np.ndarray] | None:
     """What a tag looks like now, blurred: the sharp image moved by ``A`` and smeared along
     ``blur``.
 
@@ -234,11 +236,19 @@ def blurred_template(sharp: np.ndarray, A: np.ndarray, quad: np.ndarray, blur: n
         return None
     A_patch = np.asarray(A, np.float64).copy()
     A_patch[:, 2] -= [x0 - pad, y0 - pad]
-    patch = cv2.warpAffine(sharp.astype(np.float32), A_patch, (x1 - x0 + 2 * pad, y1 - y0 + 2 * pad),
-                           flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    patch = cv2.warpAffine(
+        sharp.astype(np.float32),
+        A_patch,
+        (x1 - x0 + 2 * pad, y1 - y0 + 2 * pad),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
     n = max(2, int(np.ceil(np.hypot(*blur))) + 1)
-    smear = sum(_shifted(patch, (k / (n - 1) - 0.5) * blur) for k in range(n)) / n  # the exposure, uniform
-    return smear[pad:pad + y1 - y0, pad:pad + x1 - x0].astype(np.float32), np.array([x0, y0], float)
+    smear: np.ndarray = np.zeros_like(patch)
+    for k in range(n):  # the exposure, uniform
+        smear += _shifted(patch, (k / (n - 1) - 0.5) * blur)
+    smear = smear / np.float32(n)
+    return smear[pad : pad + y1 - y0, pad : pad + x1 - x0].astype(np.float32), np.array([x0, y0], float)
 
 
 def _peak(R: np.ndarray) -> tuple[np.ndarray, float]:
@@ -287,8 +297,9 @@ class TagTracker:
         if not 0.0 < self.min_correlation <= 1.0:
             raise ValueError(f"min_correlation: expected a number in (0, 1], got {self.min_correlation!r}")
 
-    def find(self, image: np.ndarray, predicted: np.ndarray | None = None,
-             motion_px: np.ndarray | None = None) -> np.ndarray:
+    def find(
+        self, image: np.ndarray, predicted: np.ndarray | None = None, motion_px: np.ndarray | None = None
+    ) -> np.ndarray:
         """(M, 2) tag centres, NaN where neither decoded nor matched.
 
         Args:
@@ -310,16 +321,27 @@ class TagTracker:
             blur = np.zeros(out.shape) if motion_px is None else np.nan_to_num(np.asarray(motion_px, float))
             if blur.shape != out.shape:
                 raise ValueError(f"motion_px: expected shape {out.shape}, got {blur.shape}")
-            self._match(gray, predicted, blur, found, out)
+            self._match(self._sharp, self._corners, gray, predicted, blur, found, out)
         if found.sum() >= 3:  # a sharp view: the reference of later matches
             self._sharp, self._corners = gray, corners
         return out
 
-    def _match(self, gray, predicted, blur, found, out) -> None:
-        """Fill ``out`` for the tags lost in ``gray`` by matching their blurred templates."""
-        seen = np.isfinite(self._corners).all(axis=(1, 2))
-        before = np.array([_diagonal_intersection(c) if ok else (np.nan, np.nan)
-                           for c, ok in zip(self._corners, seen, strict=True)])
+    def _match(
+        self,
+        sharp: np.ndarray,
+        corners: np.ndarray,
+        gray: np.ndarray,
+        predicted: np.ndarray,
+        blur: np.ndarray,
+        found: np.ndarray,
+        out: np.ndarray,
+    ) -> None:
+        """Fill ``out`` for the tags lost in ``gray`` by matching their blurred templates, made from
+        the reference view ``sharp`` and its tags' ``corners`` (M, 4, 2)."""
+        seen = np.isfinite(corners).all(axis=(1, 2))
+        before = np.array(
+            [_diagonal_intersection(c) if ok else (np.nan, np.nan) for c, ok in zip(corners, seen, strict=True)]
+        )
         pairs = seen & np.isfinite(predicted).all(axis=1)
         if pairs.sum() < 3:
             return  # no map of the plate from the old view to this one
@@ -327,14 +349,14 @@ class TagTracker:
         if A is None or not np.isfinite(A).all():
             return
         for m in np.flatnonzero(~found & pairs):
-            quad = cv2.transform(self._corners[m][None].astype(np.float32), A)[0].astype(float)
-            made = blurred_template(self._sharp, A, quad, blur[m])
+            quad = cv2.transform(corners[m][None].astype(np.float32), A)[0].astype(float)
+            made = blurred_template(sharp, A, quad, blur[m])
             if made is None:
                 continue
             template, top_left = made
             reach = int(np.ceil(0.5 * np.hypot(*blur[m]))) + 4  # how far the prediction may be off
             h, w = template.shape
-            x0, y0 = (np.round(top_left).astype(int) - reach)
+            x0, y0 = np.round(top_left).astype(int) - reach
             x1, y1 = x0 + w + 2 * reach, y0 + h + 2 * reach
             if x0 < 0 or y0 < 0 or x1 > gray.shape[1] or y1 > gray.shape[0]:
                 continue
