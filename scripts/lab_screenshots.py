@@ -15,7 +15,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from app.server import LabServer  # noqa: E402
-from test_browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+from helpers.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 
 SIZES = ((1280, 800), (1920, 1080))
 

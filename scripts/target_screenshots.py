@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from app.lab_state import CommandKind, LabSettings  # noqa: E402
 from app.server import LabServer  # noqa: E402
 from app.target_tools import TargetAction  # noqa: E402
-from test_browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+from helpers.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 
 
 def _wait(predicate, timeout: float, what: str) -> None:

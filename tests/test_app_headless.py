@@ -13,8 +13,7 @@ import cv2
 import pytest
 
 from app.lab_state import ROBOTS
-
-ROOT = Path(__file__).resolve().parents[1]
+from helpers import REPO
 
 
 # The project's own two arms and the Panda (a hand in front of the flange: the plate is mounted
@@ -29,7 +28,7 @@ def test_headless_converges(robot: str, tmp_path: Path):
     proc = subprocess.run(
         [sys.executable, "-m", "app", "--headless", "--out", str(out), "--robot", robot, "--seed", "1",
          "--renderer", RENDERERS[robot]],
-        cwd=ROOT, capture_output=True, text=True, timeout=120)
+        cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
 
     report = json.loads((out / "report.json").read_text())

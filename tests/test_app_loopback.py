@@ -15,48 +15,9 @@ pytest.importorskip("viser")
 pytest.importorskip("websockets.sync.client")
 
 from app.lab_state import Phase  # noqa: E402
-from app.server import LabServer, LabSession  # noqa: E402
+from app.server import LabServer  # noqa: E402
 from fake_browser import FakeBrowser, upload  # noqa: E402
-
-
-def wait_for(predicate, timeout: float, what: str, srv: LabServer, lab=None) -> float:
-    t0 = time.perf_counter()
-    while not predicate():
-        if srv.loop_error is not None:
-            raise AssertionError(f"loop error while waiting for {what}: {srv.loop_error!r}")
-        if time.perf_counter() - t0 > timeout:
-            status = lab.state.status if lab is not None else "?"
-            raise AssertionError(f"timed out waiting for {what}; status: {status}")
-        time.sleep(0.02)
-    return time.perf_counter() - t0
-
-
-def open_lab(srv: LabServer, storage: dict | None = None) -> tuple[FakeBrowser, LabSession]:
-    """A browser and the lab the server gave it."""
-    before = set(srv.server.get_clients())
-    browser = FakeBrowser(srv.port, storage)
-    wait_for(lambda: set(srv.server.get_clients()) - before, 10, "the browser to register", srv)
-    (cid,) = set(srv.server.get_clients()) - before
-    wait_for(lambda: srv.session_of(cid) is not None and srv.session_of(cid).gui is not None, 20,
-             "its lab", srv)
-    return browser, srv.session_of(cid)
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
-
-@pytest.fixture
-def server():
-    srv = LabServer(port=0, verbose=False, animate=1, rate_hz=60.0, grace_s=30.0).start()
-    try:
-        yield srv
-    finally:
-        srv.stop()
+from helpers.lab import open_lab, rss_mb, wait_for  # noqa: E402
 
 
 def test_each_browser_has_its_own_lab_to_converged(server: LabServer):

@@ -305,7 +305,7 @@ def test_lab_targets_pass_the_servos_visibility_check_and_refusals_say_why():
 
     from app.lab import VISIBILITY_MARGIN_PX, Lab
     from projkin.control.servo import Servo
-    from test_images import true_model
+    from helpers.models import true_model
 
     lab = Lab(LabSettings())
     try:
@@ -471,7 +471,7 @@ def test_scene_draws_the_models_markers_and_joint_axes_at_q_from_one_chain_produ
     from projkin.geometry.kinematics import markers_at, operators_at
     from projkin.geometry.rotations import axis_line
     from projkin.sim.scene import make_scene
-    from test_images import true_model
+    from helpers.models import true_model
 
     scene = make_scene("rx90")
     model = true_model(scene)

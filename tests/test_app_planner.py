@@ -16,9 +16,8 @@ from app.headless import _run_until  # noqa: E402
 from app.lab import Lab  # noqa: E402
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
 from app.planner import PROBE_STEPS, PlannedTrialPlan  # noqa: E402
+from helpers.lab import fitted_lab, open_lab, wait_for  # noqa: E402
 from projkin.sim.trials import held_out_errors  # noqa: E402
-from test_app_loopback import open_lab, server, wait_for  # noqa: E402,F401  (server: the fixture)
-from test_app_targets import fitted_lab  # noqa: E402
 
 
 @pytest.fixture(scope="module")

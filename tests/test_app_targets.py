@@ -13,19 +13,10 @@ import pytest
 
 from app.headless import _run_until
 from app.lab import Lab
-from app.lab_state import CommandKind, LabSettings, Phase
+from app.lab_state import CommandKind, Phase
 from app.target_tools import TargetAction, judge
+from helpers.lab import fitted_lab
 from projkin.control.targets import epipolar_distances, parse_target, target_to_json
-
-
-def fitted_lab(seed: int = 0) -> Lab:
-    lab = Lab(LabSettings(seed=seed), animate=0)
-    lab.push(CommandKind.RUN_TRIALS)
-    _run_until(lab, {Phase.TRIALS}, 60, "trial motions")
-    lab.push(CommandKind.FIT)
-    _run_until(lab, {Phase.FITTING}, 60, "fit")
-    assert lab.state.model is not None, lab.state.status
-    return lab
 
 
 def act(lab: Lab, kind: str, value=None) -> None:
@@ -132,7 +123,7 @@ from viser import _messages  # noqa: E402
 
 from app.ghost import pixel_to_frustum_point  # noqa: E402
 from app.server import LabServer  # noqa: E402
-from test_app_loopback import open_lab, wait_for  # noqa: E402
+from helpers.lab import open_lab, wait_for  # noqa: E402
 
 
 @pytest.fixture(scope="module")

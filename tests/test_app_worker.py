@@ -92,7 +92,7 @@ def test_worker_follows_view_changes_and_redraws_a_capture_it_no_longer_keeps(la
 
 def test_servo_controller_steps_in_the_worker_as_in_the_server(lab):
     from projkin.control.servo import Servo
-    from test_images import true_model
+    from helpers.models import true_model
 
     model = true_model(lab.scene)
     goal = lab.robot.q_reference + 0.1
@@ -120,7 +120,7 @@ def test_a_servo_period_captures_and_steps_in_one_round_trip(lab, monkeypatch):
     """capture(step=True) steps the lab's controller in the worker on the capture's own
     detections: the command the controller gives on those detections, one request not two."""
     from projkin.control.servo import Servo
-    from test_images import true_model
+    from helpers.models import true_model
 
     model = true_model(lab.scene)
     goal = lab.robot.q_reference + 0.1

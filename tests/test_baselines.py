@@ -4,6 +4,7 @@ convergence, the sanity match with projkin's servo, miscalibration, bad input.""
 import numpy as np
 import pytest
 
+from helpers.sim_cases import fitted
 from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig, MetricKinematics,
                                Miscalibration, Plant, ScenePlant, StereoCalibration, interaction_matrix,
                                run_loop)
@@ -12,7 +13,6 @@ from projkin.control.servo import Servo
 from projkin.control.config import ServoCommand, ServoConfig
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import random_configurations
-from sim_cases import fitted
 
 EASY = [("rx90", 0, False), ("ur5", 0, False), ("random6r", 3, True)]
 

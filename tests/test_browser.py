@@ -12,21 +12,11 @@ import os
 import re
 import shutil
 import time
-from pathlib import Path
 
 import pytest
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from helpers.browser import CHROMIUM, CHROMIUM_ARGS
+
 IN_CI = os.environ.get("CI", "").lower() == "true"
 
 

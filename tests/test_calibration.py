@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 
+from helpers.sim_cases import CASES, fitted, held_out_errors
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.rotations import is_projective_rotation
 from projkin.sim.markers import MarkerPlate
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials
 from projkin.trials import TrialData
-from sim_cases import CASES, fitted, held_out_errors
 
 
 @pytest.mark.parametrize("robot, seed, random_rig", CASES)

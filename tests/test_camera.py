@@ -8,7 +8,8 @@ from functools import lru_cache
 
 import numpy as np
 import pytest
-from poe_arms import held_out, make_arm, trial_data
+from helpers.models import small_model
+from helpers.poe_arms import held_out, make_arm, trial_data
 
 from projkin.geometry import camera
 from projkin import io
@@ -60,8 +61,7 @@ def test_lens_json_round_trip_and_bad_values_name_the_field():
     bad["right"]["lambda"] = "strong"
     with pytest.raises(ValueError, match="distortion.right"):
         camera.lens_pair_from_json(bad, (640, 480))
-    from test_prismatic import _small_model
-    m = _small_model(["revolute", "revolute", "revolute"])
+    m = small_model(["revolute", "revolute", "revolute"])
     obj = io.model_to_json(m) | {"distortion": bad}
     with pytest.raises(ValueError, match=r"m.json: distortion"):
         io.model_from_json(obj, "m.json")

@@ -18,35 +18,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers.cli import assert_error, env, run_projkin
+from helpers.models import projective_model
 from projkin import cli
 from projkin.cli import common as cli_common
 from projkin import io as pio
 from projkin.io import jsonfile
-from projkin.model import JointReport, ProjectiveModel
 
 REPO = Path(__file__).resolve().parents[1]
 RECORDED = REPO.parent / "shared" / "data" / "rx90_sigma0.1.trials.json"
 needs_recorded = pytest.mark.skipif(not RECORDED.exists(), reason=f"recorded trial data not found at {RECORDED}")
 SENTINEL = "sentinel: must survive any failed run\n"
-
-
-def run(*args, stdin: str | None = None, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = dict(os.environ)
-    # The sources under test, whatever the state of the installed package.
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    return subprocess.run([sys.executable, "-m", "projkin", *map(str, args)], input=stdin, capture_output=True,
-                          text=True, cwd=cwd, env=env, timeout=timeout)
-
-
-def assert_error(r: subprocess.CompletedProcess, *fragments: str) -> str:
-    assert "Traceback" not in r.stderr, r.stderr
-    assert r.returncode == 2, (r.returncode, r.stderr)
-    lines = r.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
-    assert r.stdout == "", r.stdout
-    for f in fragments:
-        assert f in lines[0], lines[0]
-    return lines[0]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -66,23 +48,6 @@ def trials_doc(n_joints: int = 6, n_markers: int = 4, per_joint: int = 5) -> dic
             samples.append({"q": q, "joint": j, "left": pts[0], "right": pts[1]})
     return {"format": "projkin-trials/1", "image_size": [1024, 768], "n_markers": n_markers,
             "reference_q": ref, "samples": samples}
-
-
-def projective_model(n_joints: int = 6, n_markers: int = 4, seed: int = 3) -> ProjectiveModel:
-    """A model with genuine projective rotations (H_J Ĵ H_J⁻¹) and cameras looking at the markers."""
-    rng = np.random.default_rng(seed)
-    J = np.zeros((4, 4))
-    J[0, 1], J[1, 0] = -1.0, 1.0
-    ops = []
-    for _ in range(n_joints):
-        H = np.eye(4) + 0.3 * rng.normal(size=(4, 4))
-        ops.append(H @ J @ np.linalg.inv(H))
-    markers = np.c_[rng.normal(scale=0.2, size=(n_markers, 3)), np.ones(n_markers)]
-    K = np.array([[800.0, 0, 512], [0, 800, 384], [0, 0, 1]])
-    P_left = K @ np.c_[np.eye(3), [0.0, 0.0, 5.0]]
-    P_right = K @ np.c_[np.eye(3), [-0.5, 0.0, 5.0]]
-    return ProjectiveModel(np.array(ops), markers, P_left, P_right, residual_rms_px=0.1,
-                           per_joint_rms_px=[0.1] * n_joints, joints=[JointReport(i, 5, 0.2, 0.1) for i in range(n_joints)])
 
 
 def dump(path: Path, obj) -> Path:
@@ -108,13 +73,13 @@ def assert_untouched(out: Path) -> None:
 
 
 def test_help_and_version():
-    r = run("--help")
+    r = run_projkin("--help")
     assert r.returncode == 0 and r.stderr == ""
     for command in ("calibrate", "predict", "servo", "metric"):
         assert command in r.stdout
-    r = run("servo", "--help")
+    r = run_projkin("servo", "--help")
     assert r.returncode == 0 and "--target" in r.stdout and "--max-qdot" in r.stdout
-    r = run("--version")
+    r = run_projkin("--version")
     assert r.returncode == 0 and r.stdout.startswith("projkin ")
 
 
@@ -136,7 +101,7 @@ def test_console_script_is_declared():
     (["calibrate", "t.json", "-o", "m.json", "--bogus"], "unrecognized arguments: --bogus"),
 ])
 def test_usage_errors(tmp_path, args, fragment):
-    assert_error(run(*args, cwd=tmp_path), fragment)
+    assert_error(run_projkin(*args, cwd=tmp_path), fragment)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -186,7 +151,7 @@ def test_calibrate_bad_trials(tmp_path, sentinel, case):
     trials = tmp_path / "trials.json"
     if content is not None:
         dump(trials, content)
-    line = assert_error(run("calibrate", trials, "-o", sentinel, cwd=tmp_path), fragment)
+    line = assert_error(run_projkin("calibrate", trials, "-o", sentinel, cwd=tmp_path), fragment)
     assert str(trials) in line  # names the file
     assert_untouched(sentinel)
 
@@ -194,14 +159,14 @@ def test_calibrate_bad_trials(tmp_path, sentinel, case):
 def test_calibrate_refuses_to_overwrite_its_input(tmp_path):
     trials = dump(tmp_path / "trials.json", trials_doc())
     before = trials.read_text()
-    assert_error(run("calibrate", "trials.json", "-o", "./trials.json", cwd=tmp_path), "refusing to overwrite")
+    assert_error(run_projkin("calibrate", "trials.json", "-o", "./trials.json", cwd=tmp_path), "refusing to overwrite")
     assert trials.read_text() == before
 
 
 def test_calibrate_output_directory_missing(tmp_path):
     trials = dump(tmp_path / "trials.json", trials_doc())
-    assert_error(run("calibrate", trials, "-o", tmp_path / "nope" / "m.json"), "does not exist")
-    assert_error(run("calibrate", trials, "-o", tmp_path), "is a directory")
+    assert_error(run_projkin("calibrate", trials, "-o", tmp_path / "nope" / "m.json"), "does not exist")
+    assert_error(run_projkin("calibrate", trials, "-o", tmp_path), "is a directory")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -331,30 +296,30 @@ def test_predict_bad_q_file(tmp_path, model_file, content, fragment):
     qs = tmp_path / "qs.json"
     if content is not None:
         dump(qs, content)
-    line = assert_error(run("predict", model_file, "--q-file", qs), fragment)
+    line = assert_error(run_projkin("predict", model_file, "--q-file", qs), fragment)
     assert str(qs) in line
 
 
 def test_predict_bad_model(tmp_path):
     qs = dump(tmp_path / "qs.json", {"q": [[0.0] * 6]})
-    assert_error(run("predict", tmp_path / "nope.json", "--q-file", qs), "no such file (expected a model file)")
+    assert_error(run_projkin("predict", tmp_path / "nope.json", "--q-file", qs), "no such file (expected a model file)")
     trials = dump(tmp_path / "trials.json", trials_doc())
-    assert_error(run("predict", trials, "--q-file", qs), 'format: expected "projkin-model/1"', "trial data file")
+    assert_error(run_projkin("predict", trials, "--q-file", qs), 'format: expected "projkin-model/1"', "trial data file")
     doc = pio.model_to_json(projective_model())
     doc["operators"] = doc["operators"][:5]
     bad = dump(tmp_path / "bad.json", doc)
-    assert_error(run("predict", bad, "--q-file", qs), f"{bad}: operators: expected 6 operators")
+    assert_error(run_projkin("predict", bad, "--q-file", qs), f"{bad}: operators: expected 6 operators")
 
 
 def test_predict_output_format(tmp_path, model_file):
     q = np.linspace(-0.3, 0.3, 6)
     qs = dump(tmp_path / "qs.json", {"q": [q.tolist(), (q * 0).tolist()]})
-    r = run("predict", model_file, "--q-file", qs)
+    r = run_projkin("predict", model_file, "--q-file", qs)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert set(out) == {"left", "right"}
     assert np.asarray(out["left"], dtype=float).shape == (2, 4, 2)
-    r = run("predict", model_file, "--q-file", dump(tmp_path / "none.json", {"q": []}))
+    r = run_projkin("predict", model_file, "--q-file", dump(tmp_path / "none.json", {"q": []}))
     assert r.returncode == 0 and json.loads(r.stdout) == {"left": [], "right": []}
 
 
@@ -372,7 +337,7 @@ def test_servo_bad_target(tmp_path, model_file, content, fragment):
     target = tmp_path / "target.json"
     if content is not None:
         dump(target, content)
-    line = assert_error(run("servo", model_file, "--target", target, stdin=""), fragment)
+    line = assert_error(run_projkin("servo", model_file, "--target", target, stdin=""), fragment)
     assert str(target) in line
 
 
@@ -388,7 +353,7 @@ def test_servo_protocol_survives_garbage(tmp_path, model_file):
     lost = json.dumps({"q": q.tolist(), "left": [None] * 4, "right": r[0].tolist()})
     lines = [good, "this is not json", '{"q": [1, 2], "left": [], "right": []}', '{"q": [NaN, 0, 0, 0, 0, 0]}',
              '[1, 2, 3]', "", lost, good]
-    res = run("servo", model_file, "--target", target, stdin="\n".join(lines) + "\n")
+    res = run_projkin("servo", model_file, "--target", target, stdin="\n".join(lines) + "\n")
     assert res.returncode == 0 and res.stderr == "", res.stderr
     answers = [json.loads(s) for s in res.stdout.splitlines()]
     assert len(answers) == len(lines)
@@ -413,9 +378,8 @@ def test_servo_ctrl_c_exits_130(tmp_path, model_file):
     model = pio.load_model(model_file)
     tl, tr = predict(model, np.zeros((1, 6)))
     target = dump(tmp_path / "target.json", {"left": tl[0].tolist(), "right": tr[0].tolist()})
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-m", "projkin", "servo", str(model_file), "--target", str(target)],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
     try:
         proc.stdin.write(json.dumps({"q": [0.0] * 6, "left": tl[0].tolist(), "right": tr[0].tolist()}) + "\n")
         proc.stdin.flush()
@@ -439,7 +403,7 @@ def calibrated(tmp_path_factory):
     if not RECORDED.exists():
         pytest.skip(f"recorded trial data not found at {RECORDED}")
     out = tmp_path_factory.mktemp("cal") / "rx90.model.json"
-    r = run("calibrate", RECORDED, "-o", out)
+    r = run_projkin("calibrate", RECORDED, "-o", out)
     return r, out
 
 
@@ -466,7 +430,7 @@ def test_predict_reproduces_recorded_images(calibrated, tmp_path):
     assert r.returncode == 0, r.stderr
     t = pio.load_trials(RECORDED)
     qs = dump(tmp_path / "qs.json", {"q": t.q.tolist()})
-    res = run("predict", model, "--q-file", qs)
+    res = run_projkin("predict", model, "--q-file", qs)
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     for cam, data in (("left", t.left), ("right", t.right)):
@@ -495,7 +459,7 @@ def test_servo_json_lines(calibrated, tmp_path):
     lines = [_line(t, far), "}{ garbage", _line(t, at_ref[1])]
     # The default (no settle): the third line alone is within --tol-px, so converged, holding still
     # (tests/test_servo_settle.py has the settle's).
-    res = run("servo", model, "--target", target, "--tol-px", "1.0", "--gain", "adaptive",
+    res = run_projkin("servo", model, "--target", target, "--tol-px", "1.0", "--gain", "adaptive",
               stdin="\n".join(lines) + "\n")
     assert res.returncode == 0 and res.stderr == "", res.stderr
     a = [json.loads(s) for s in res.stdout.splitlines()]
@@ -521,10 +485,9 @@ def test_servo_closed_loop_answers_each_line_at_once(calibrated, tmp_path):
     tl, tr = predict(model, t.reference_q[None])
     target = dump(tmp_path / "target.json", {"left": jsonfile.plain(tl[0]), "right": jsonfile.plain(tr[0])})
     dt = 0.1
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-m", "projkin", "servo", str(model_path), "--target", str(target),
                              "--dt", str(dt), "--gain", "adaptive"],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
     try:
         q = t.reference_q + np.array([0.2, -0.15, 0.1, 0.2, -0.2, 0.25])
         converged, errors = False, []
@@ -557,7 +520,7 @@ def test_servo_closed_loop_answers_each_line_at_once(calibrated, tmp_path):
 def test_metric_command(calibrated):
     r, model = calibrated
     assert r.returncode == 0, r.stderr
-    res = run("metric", model)
+    res = run_projkin("metric", model)
     try:
         import projkin.metric  # noqa: F401
     except ModuleNotFoundError:
@@ -583,7 +546,7 @@ def test_servo_options_time_stamps_and_joint_limits(calibrated, tmp_path):
     line = json.dumps({"q": q.tolist(), "left": jsonfile.plain(t.left[far]), "right": jsonfile.plain(t.right[far]),
                        "t": 12.5})
     for law in ("model", "jacobian"):
-        res = run("servo", model, "--target", target, "--law", law, "--lam-0", "6", "--lam-inf", "2",
+        res = run_projkin("servo", model, "--target", target, "--law", law, "--lam-0", "6", "--lam-inf", "2",
                   "--joint-limits", limits, "--dt", "0.05", stdin=line + "\n")
         assert res.returncode == 0 and res.stderr == "", res.stderr
         a = json.loads(res.stdout)
@@ -591,9 +554,9 @@ def test_servo_options_time_stamps_and_joint_limits(calibrated, tmp_path):
         # One period may not leave the limits: |qdot| · dt ≤ 0.01 rad.
         assert np.all(np.abs(np.array(a["qdot"])) * 0.05 <= 0.01 + 1e-9) and any(a["qdot"])
     bad = dump(tmp_path / "bad_limits.json", {"lower": [0.0] * 6, "upper": [0.0] * 6})
-    res = run("servo", model, "--target", target, "--joint-limits", bad, stdin="")
+    res = run_projkin("servo", model, "--target", target, "--joint-limits", bad, stdin="")
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "lower limit" in res.stderr
-    res = run("servo", model, "--target", target, stdin=line.replace("12.5", '"soon"') + "\n")
+    res = run_projkin("servo", model, "--target", target, stdin=line.replace("12.5", '"soon"') + "\n")
     assert "error" in json.loads(res.stdout) and "t" in json.loads(res.stdout)["error"]
 
 
@@ -612,7 +575,7 @@ def test_servo_lines_with_image_times_and_the_camera_options(tmp_path, model_fil
     lost = json.dumps({"q": q.tolist(), "left": [None] * 4, "right": [None] * 4, "t": 0.4})
     lines = [line(t=0.1, t_image=0.085), line(t=0.2, t_image=0.25), line(t_image=0.3), line(t=0.3, t_image="x"),
              lost]
-    res = run("servo", model_file, "--target", target, "--max-image-speed", "5", "--exposure-s", "0.03",
+    res = run_projkin("servo", model_file, "--target", target, "--max-image-speed", "5", "--exposure-s", "0.03",
               stdin="\n".join(lines) + "\n")
     assert res.returncode == 0 and res.stderr == "", res.stderr
     a = [json.loads(s) for s in res.stdout.splitlines()]
@@ -626,4 +589,4 @@ def test_servo_lines_with_image_times_and_the_camera_options(tmp_path, model_fil
     # Nothing seen: error_px is null (the command only undoes what is still in flight, capped).
     assert a[4]["error_px"] is None and "lost" in a[4]["reason"] and max(map(abs, a[4]["qdot"])) <= 1.0
     for bad in (["--exposure-s", "-1"], ["--max-image-speed", "0"]):
-        assert_error(run("servo", model_file, "--target", target, *bad, stdin=""), bad[0])
+        assert_error(run_projkin("servo", model_file, "--target", target, *bad, stdin=""), bad[0])

@@ -2,13 +2,14 @@
 the interaction matrix equals ``CentralCamera.visjac_p`` and his classic 4-point example takes the
 same steps (85 at λ = 0.08, 68 at 0.1) with our law as with his ``IBVS`` class."""
 
-import os
 import sys
 
 import pytest
 
+from helpers import REPO
+
 pytest.importorskip("machinevisiontoolbox")
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 import corke_crosscheck  # noqa: E402
 

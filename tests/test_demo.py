@@ -5,15 +5,17 @@ import json
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from helpers import REPO
+from helpers.cli import env
 
 
-def run(*args, cwd):
-    return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+def run(*args, cwd, stdin: str | None = None):
+    """``python *args`` in ``cwd``, on the sources under test."""
+    return subprocess.run([sys.executable, *args], cwd=cwd, input=stdin, capture_output=True, text=True, env=env(),
+                          timeout=300)
 
 
 def test_demo_data_set_drives_every_readme_command(tmp_path):
@@ -31,8 +33,8 @@ def test_demo_data_set_drives_every_readme_command(tmp_path):
     assert r.returncode == 0 and json.loads(r.stdout)["reachable"] is True
     goal = np.array(json.loads((demo / "goal_q.json").read_text())["q"][0])
     assert np.abs(np.array(json.loads(r.stdout)["q"]) - goal).max() < 0.05
-    r = subprocess.run([sys.executable, "-m", "projkin", "servo", "model.json", "--target", "target.json"], cwd=demo,
-                       input=(demo / "start.jsonl").read_text(), capture_output=True, text=True, timeout=120)
+    r = run("-m", "projkin", "servo", "model.json", "--target", "target.json", cwd=demo,
+            stdin=(demo / "start.jsonl").read_text())
     answer = json.loads(r.stdout.splitlines()[0])
     assert r.returncode == 0 and not answer["converged"] and np.abs(answer["qdot"]).max() > 0
     r = run("-m", "projkin", "trials-from-images", "images/index.json", "-o", "img.trials.json", cwd=demo)
@@ -55,11 +57,11 @@ def test_bad_demo_options_exit_2(tmp_path):
 
 def test_docs_and_code_cite_only_what_ships():
     # The team's notes beside the repository are not the users': cite docs/method.md instead.
-    files = [ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "projkin").rglob("*.py"),
-             *(ROOT / "app").rglob("*.py"), *(ROOT / "examples").rglob("*.py")]
+    files = [REPO / "README.md", *(REPO / "docs").glob("*.md"), *(REPO / "projkin").rglob("*.py"),
+             *(REPO / "app").rglob("*.py"), *(REPO / "examples").rglob("*.py")]
     bad = []
     for f in files:
         for k, line in enumerate(f.read_text(encoding="utf-8").splitlines(), 1):
             if re.search(r"(?<![\w/])design\.md|\.\./shared|shared/(data|design|interface)", line):
-                bad.append(f"{f.relative_to(ROOT)}:{k}: {line.strip()[:100]}")
+                bad.append(f"{f.relative_to(REPO)}:{k}: {line.strip()[:100]}")
     assert not bad, "\n".join(bad)

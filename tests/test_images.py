@@ -6,55 +6,21 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from helpers.cli import assert_error, run_projkin
+from helpers.models import true_model
 from projkin.vision import images
 from projkin import io as pio
-from projkin.model import ProjectiveModel
 from projkin.sim.scene import make_scene
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = [p / "shared" / "data" for p in REPO.parents[:3]]
+SHARED = [p / "shared" / "data" for p in Path(__file__).resolve().parents[1:4]]
 ARUCO = next((p / "rx90_aruco" for p in SHARED if (p / "rx90_aruco" / "index.json").exists()), None)
 needs_aruco = pytest.mark.skipif(ARUCO is None, reason="recorded ArUco images not found beside the repository")
-
-
-def run(*args, timeout: float = 120) -> subprocess.CompletedProcess:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    return subprocess.run([sys.executable, "-m", "projkin", *map(str, args)], capture_output=True, text=True,
-                          env=env, timeout=timeout)
-
-
-def assert_error(r, *fragments):
-    assert "Traceback" not in r.stderr, r.stderr
-    assert r.returncode == 2, (r.returncode, r.stderr)
-    lines = r.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
-    for f in fragments:
-        assert f in lines[0], lines[0]
-
-
-def true_model(scene) -> ProjectiveModel:
-    """The simulator's metric truth as a projective model (the frame is the world): joint twists
-    at q = 0 (eq 11) and the markers at q = 0, so the model's predictions are the true images."""
-    n = scene.robot.n_joints
-    points, dirs = scene.robot.joint_axes(np.zeros(n))
-    ops = []
-    for c, w in zip(points, dirs):
-        W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-        T = np.zeros((4, 4))
-        T[:3, :3], T[:3, 3] = W, -W @ c
-        ops.append(T)
-    X = scene.markers_world(np.zeros(n))
-    return ProjectiveModel(np.array(ops), np.c_[X, np.ones(len(X))], scene.rig.P_left, scene.rig.P_right,
-                           image_size=scene.rig.image_size, residual_rms_px=0.0, per_joint_rms_px=[0.0] * n)
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +70,7 @@ def test_trials_from_images_keeps_identity(tmp_path, folders, scene, kind):
         pytest.skip("ArUco plates need the realistic renderer (no GL context here)")
     index, truth, qs, js = folders[kind]
     out = tmp_path / "trials.json"
-    r = run("trials-from-images", index, "-o", out, "-q")
+    r = run_projkin("trials-from-images", index, "-o", out, "-q")
     assert r.returncode == 0, r.stderr
     assert "found" in r.stdout and f"written to {out}" in r.stdout
     t = pio.load_trials(out)
@@ -138,7 +104,7 @@ def test_lost_marker_is_null(tmp_path, folders):
 @needs_aruco
 def test_recorded_aruco_folder(tmp_path):
     out = tmp_path / "trials.json"
-    r = run("trials-from-images", ARUCO / "index.json", "-o", out)
+    r = run_projkin("trials-from-images", ARUCO / "index.json", "-o", out)
     assert r.returncode == 0, r.stderr
     assert "[trials-from-images] 42/42 pairs" in r.stderr
     t = pio.load_trials(out)
@@ -175,10 +141,10 @@ def index_doc(tmp_path: Path, n_images: int = 1, **changes) -> Path:
 def test_missing_and_unreadable_images_are_named(tmp_path, sentinel):
     index = index_doc(tmp_path, 2)
     (tmp_path / "img" / "right1.png").unlink()
-    assert_error(run("trials-from-images", index, "-o", sentinel), "right1.png", "not found")
+    assert_error(run_projkin("trials-from-images", index, "-o", sentinel), "right1.png", "not found")
     assert sentinel.read_text() == "sentinel\n"
     (tmp_path / "img" / "right1.png").write_bytes(b"\x89PNG garbage")
-    assert_error(run("trials-from-images", index, "-o", sentinel), "right1.png", "cannot read the image")
+    assert_error(run_projkin("trials-from-images", index, "-o", sentinel), "right1.png", "cannot read the image")
     assert sentinel.read_text() == "sentinel\n" and os.listdir(sentinel.parent) == [sentinel.name]
 
 
@@ -193,16 +159,16 @@ def test_missing_and_unreadable_images_are_named(tmp_path, sentinel):
 ])
 def test_bad_index(tmp_path, sentinel, change, fragment):
     index = index_doc(tmp_path, **change)
-    assert_error(run("trials-from-images", index, "-o", sentinel), str(index), fragment)
+    assert_error(run_projkin("trials-from-images", index, "-o", sentinel), str(index), fragment)
     assert sentinel.read_text() == "sentinel\n"
 
 
 def test_all_markers_lost_is_an_error_and_writes_nothing(tmp_path, sentinel):
     index = index_doc(tmp_path, 2)
     # -q: an error found after detection follows the progress lines
-    assert_error(run("trials-from-images", index, "-o", sentinel, "-q"), "not written")
+    assert_error(run_projkin("trials-from-images", index, "-o", sentinel, "-q"), "not written")
     assert sentinel.read_text() == "sentinel\n"
-    assert_error(run("trials-from-images", index, "-o", tmp_path / "nodir" / "t.json"), "does not exist")
+    assert_error(run_projkin("trials-from-images", index, "-o", tmp_path / "nodir" / "t.json"), "does not exist")
 
 
 def test_detect_blobs_with_the_model_and_tags(tmp_path, scene, folders):
@@ -212,16 +178,16 @@ def test_detect_blobs_with_the_model_and_tags(tmp_path, scene, folders):
     left, right = index.parent / "img" / "left_000.png", index.parent / "img" / "right_000.png"
     q = ",".join(f"{v:.12g}" for v in qs[0])
     assert q.startswith("-")  # a negative first reading needs --q=...
-    r = run("detect", left, right, "--n-markers", 4, "--model", model, f"--q={q}")
+    r = run_projkin("detect", left, right, "--n-markers", 4, "--model", model, f"--q={q}")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     found = np.array([out["left"], out["right"]], float)
     assert np.hypot(*(found - truth[0]).reshape(-1, 2).T).max() < 0.5
-    assert_error(run("detect", left, right, "--n-markers", 4), "--model")
-    assert_error(run("detect", left, right, "--n-markers", 3, "--model", model, f"--q={q}"), "markers")
-    assert_error(run("detect", left, right, "--n-markers", 4, "--model", model, "--q", "1,2"), "--q")
-    assert_error(run("detect", left, right, "--n-markers", 2, "--aruco", "DICT_4X4_50", "--ids", "3"), "--ids")
-    assert_error(run("detect", left, tmp_path / "none.png", "--n-markers", 1, "--aruco", "DICT_4X4_50", "--ids", "3"),
-                 "none.png", "not found")
-    r = run("detect", left, right, "--n-markers", 2, "--aruco", "DICT_4X4_50", "--ids", "3,7")
+    assert_error(run_projkin("detect", left, right, "--n-markers", 4), "--model")
+    assert_error(run_projkin("detect", left, right, "--n-markers", 3, "--model", model, f"--q={q}"), "markers")
+    assert_error(run_projkin("detect", left, right, "--n-markers", 4, "--model", model, "--q", "1,2"), "--q")
+    assert_error(run_projkin("detect", left, right, "--n-markers", 2, "--aruco", "DICT_4X4_50", "--ids", "3"), "--ids")
+    assert_error(run_projkin("detect", left, tmp_path / "none.png", "--n-markers", 1, "--aruco", "DICT_4X4_50",
+                             "--ids", "3"), "none.png", "not found")
+    r = run_projkin("detect", left, right, "--n-markers", 2, "--aruco", "DICT_4X4_50", "--ids", "3,7")
     assert r.returncode == 0 and json.loads(r.stdout) == {"left": [None, None], "right": [None, None]}

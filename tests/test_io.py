@@ -43,7 +43,8 @@ def trials_doc(n_joints: int = 2, n_markers: int = 3, per_joint: int = 3) -> dic
             "reference_q": ref, "samples": samples}
 
 
-def random_model(n_joints: int = 3, n_markers: int = 4, seed: int = 1) -> ProjectiveModel:
+def model_with_every_field(n_joints: int = 3, n_markers: int = 4, seed: int = 1) -> ProjectiveModel:
+    """A random model with every optional field set (outliers, joint reports, warnings, ...)."""
     rng = np.random.default_rng(seed)
     return ProjectiveModel(
         operators=rng.normal(size=(n_joints, 4, 4)),
@@ -118,7 +119,7 @@ def test_trials_from_arrays_with_numpy_meta(tmp_path):
 
 
 def test_model_round_trip(tmp_path):
-    m = random_model()
+    m = model_with_every_field()
     path = tmp_path / "m.json"
     pio.save_model(m, path)
     doc = strict_json(path)
@@ -142,7 +143,7 @@ def test_model_round_trip(tmp_path):
 
 def test_model_minimal_fields_and_defaults(tmp_path):
     """A model holding only the fields interface.md requires loads with the dataclass defaults."""
-    doc = pio.model_to_json(random_model())
+    doc = pio.model_to_json(model_with_every_field())
     for key in ("outliers", "joints", "warnings", "image_size", "reference_q", "n_observations"):
         del doc[key]
     m = pio.model_from_json(doc, "m.json")
@@ -151,7 +152,7 @@ def test_model_minimal_fields_and_defaults(tmp_path):
 
 
 def test_model_nan_statistics_are_null():
-    m = random_model()
+    m = model_with_every_field()
     m.residual_rms_px = float("nan")
     m.per_joint_rms_px = []
     doc = pio.model_to_json(m)
@@ -180,7 +181,7 @@ def test_load_recorded_data(tmp_path):
 
 def test_invalid_model_never_overwrites(tmp_path):
     path = write(tmp_path, "sentinel", "m.json")
-    m = random_model()
+    m = model_with_every_field()
     m.markers[1] = 0.0
     with pytest.raises(ValueError, match=r"m\.json \(not written\): markers\[1\]: the zero vector"):
         pio.save_model(m, path)
@@ -196,21 +197,21 @@ def test_interrupted_write_leaves_old_file(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "replace", interrupted)  # the os module io.output writes with
     with pytest.raises(KeyboardInterrupt):
-        pio.save_model(random_model(), path)
+        pio.save_model(model_with_every_field(), path)
     assert path.read_text() == "sentinel"
     assert os.listdir(tmp_path) == ["m.json"]  # temporary file removed
 
 
 def test_write_errors_are_value_errors(tmp_path):
     with pytest.raises(ValueError, match=r"cannot write: directory .* does not exist"):
-        pio.save_model(random_model(), tmp_path / "missing" / "m.json")
+        pio.save_model(model_with_every_field(), tmp_path / "missing" / "m.json")
     with pytest.raises(ValueError, match=r"cannot write: is a directory"):
-        pio.save_model(random_model(), tmp_path)
+        pio.save_model(model_with_every_field(), tmp_path)
 
 
 def test_written_file_mode_is_not_private(tmp_path):
     path = tmp_path / "m.json"
-    pio.save_model(random_model(), path)
+    pio.save_model(model_with_every_field(), path)
     umask = os.umask(0)
     os.umask(umask)
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask
@@ -396,7 +397,7 @@ REQUIRED_MODEL = ["format", "n_joints", "n_markers", "operators", "markers", "P_
 
 @pytest.mark.parametrize("key", REQUIRED_MODEL)
 def test_model_missing_field(key):
-    doc = pio.model_to_json(random_model())
+    doc = pio.model_to_json(model_with_every_field())
     del doc[key]
     with pytest.raises(ValueError, match=rf"^m\.json: {key}: missing"):
         pio.model_from_json(doc, "m.json")
@@ -434,7 +435,7 @@ BAD_MODEL = [
 
 @pytest.mark.parametrize("path, value, message", BAD_MODEL, ids=[m[:40] for _, _, m in BAD_MODEL])
 def test_bad_model(tmp_path, path, value, message):
-    doc = _set(copy.deepcopy(pio.model_to_json(random_model())), path, value)
+    doc = _set(copy.deepcopy(pio.model_to_json(model_with_every_field())), path, value)
     file = write(tmp_path, doc, "m.json")
     with pytest.raises(ValueError) as e:
         pio.load_model(file)

@@ -3,23 +3,9 @@
 import numpy as np
 import pytest
 
+from helpers.models import random_model
 from projkin.geometry import kinematics, rotations as pr
 from projkin.geometry.jacobian import image_jacobian, point_jacobian
-from projkin.model import ProjectiveModel
-
-
-def random_model(rng, n=6, M=4):
-    H_PE = np.eye(4) + 0.2 * rng.normal(size=(4, 4))
-    ops = np.stack(
-        [np.linalg.inv(H_PE) @ pr.from_twist(rng.normal(size=3), rng.normal(size=3)) @ H_PE for _ in range(n)]
-    )
-    markers = np.c_[rng.normal(size=(M, 3)), np.ones(M)]
-    P = rng.normal(size=(2, 3, 4))
-    # Put the markers well in front of both cameras.
-    for c in range(2):
-        P[c, :2] *= 300.0  # pixels: hundreds per unit
-        P[c, 2] = [0.0, 0.0, 0.0, 10.0]
-    return ProjectiveModel(operators=ops, markers=markers, P_left=P[0], P_right=P[1])
 
 
 def test_forward_is_product_of_exponentials():

@@ -4,13 +4,13 @@ in flight will put it, so it settles on a plant with dynamics and 1–2 periods 
 import numpy as np
 import pytest
 
+from helpers.sim_cases import fitted
 from projkin.baselines import run_loop
 from projkin.control.latency import MotionResponse
 from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
 from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.trials import random_configurations
-from sim_cases import fitted
 
 
 @pytest.mark.parametrize("lag", [0, 1, 2, 3])

@@ -14,6 +14,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
+from helpers.sim_cases import fitted
 from projkin import cli
 from projkin import io as pio
 from projkin.geometry.kinematics import predict
@@ -26,7 +27,6 @@ from projkin.sim.robot import RX90_DH
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
 from projkin.trials import TrialData
-from sim_cases import fitted
 
 # ------------------------------------------------------------------------------------------------
 # Helpers

@@ -1,13 +1,13 @@
 """Benchmark sweeps through joblib and a local dask.distributed cluster give the serial results."""
 
-import os
 import sys
 
 import numpy as np
 import pytest
 
-BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
-sys.path.insert(0, BENCH)
+from helpers import REPO
+
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 import compare  # noqa: E402
 from parallel import run_cases  # noqa: E402

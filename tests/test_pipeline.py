@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from helpers.sim_cases import CASES, fitted, run_servo
 from projkin.control.config import ServoConfig
 from projkin.sim.trials import random_configurations
-from sim_cases import CASES, fitted, run_servo
 
 
 def goals(case, n, seed):

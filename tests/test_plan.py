@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from helpers.cli import run_projkin
 from projkin import io as pio
 from projkin.estimation.calibration import calibrate
 from projkin.estimation.plan import FORMAT_PLAN, PlanConfig, feasible, joint_travel, plan_from_json, plan_trials
@@ -19,7 +16,6 @@ from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials, observe_many
 from projkin.trials import TrialData
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 @lru_cache(maxsize=None)
@@ -122,26 +118,20 @@ def test_plan_refuses_bad_input():
     assert feasible(model, model.reference_q[None])[0]
 
 
-def run(*args):
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    return subprocess.run([sys.executable, "-m", "projkin", *map(str, args)], capture_output=True, text=True,
-                          env=env, timeout=120)
-
-
 def test_plan_command(tmp_path):
     scene, _, model = first_fit("ur5", 2, True)
     pio.save_model(model, tmp_path / "m.json")
     limits = tmp_path / "limits.json"
     limits.write_text(json.dumps({"lower": scene.robot.q_lower.tolist(), "upper": scene.robot.q_upper.tolist()}))
-    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5, "-o", tmp_path / "plan.json")
+    r = run_projkin("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5,
+                    "-o", tmp_path / "plan.json")
     assert r.returncode == 0, r.stderr
     assert "total joint travel" in r.stdout and "predicted held-out RMS" in r.stdout
     q, joint = plan_from_json(json.loads((tmp_path / "plan.json").read_text()), 6)
     assert np.bincount(joint).tolist() == [5] * 6
     assert np.allclose(q, planned("ur5", 2, True, 5).q)
     assert "note: the model has no lens: planned with both cameras' lens parameters free" in r.stdout
-    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5, "--distortion", "none",
+    r = run_projkin("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5, "--distortion", "none",
             "-o", tmp_path / "plan_none.json")
     assert r.returncode == 0 and "no lens" not in r.stdout, r.stderr
     q_none, _ = plan_from_json(json.loads((tmp_path / "plan_none.json").read_text()), 6)
@@ -149,19 +139,21 @@ def test_plan_command(tmp_path):
                                            PlanConfig(positions=5, distortion="none")).q)
     # Bad input: exit 2, one error line, the existing plan untouched.
     before = (tmp_path / "plan.json").read_text()
-    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 2, "-o", tmp_path / "plan.json")
+    r = run_projkin("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 2,
+                    "-o", tmp_path / "plan.json")
     assert r.returncode == 2 and r.stderr.startswith("error: ") and "positions" in r.stderr
     assert len(r.stderr.splitlines()) == 1 and (tmp_path / "plan.json").read_text() == before
-    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5, "--criterion", "D",
+    r = run_projkin("plan", tmp_path / "m.json", "--joint-limits", limits, "--positions", 5, "--criterion", "D",
             "-o", tmp_path / "plan_d.json")
     assert r.returncode == 0 and "D-optimal" in r.stdout, r.stderr
     q, joint = plan_from_json(json.loads((tmp_path / "plan_d.json").read_text()), 6)
     assert np.bincount(joint).tolist() == [5] * 6 and all(scene.visible(qk, margin=5).all() for qk in q)
-    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "--criterion", "E", "-o", tmp_path / "p.json")
+    r = run_projkin("plan", tmp_path / "m.json", "--joint-limits", limits, "--criterion", "E",
+                    "-o", tmp_path / "p.json")
     assert r.returncode == 2 and "criterion" in r.stderr and not (tmp_path / "p.json").exists()
-    r = run("plan", tmp_path / "m.json", "--joint-limits", tmp_path / "m.json", "-o", tmp_path / "plan.json")
+    r = run_projkin("plan", tmp_path / "m.json", "--joint-limits", tmp_path / "m.json", "-o", tmp_path / "plan.json")
     assert r.returncode == 2 and "lower" in r.stderr
-    r = run("plan", tmp_path / "m.json", "--joint-limits", limits, "-o", tmp_path / "m.json")
+    r = run_projkin("plan", tmp_path / "m.json", "--joint-limits", limits, "-o", tmp_path / "m.json")
     assert r.returncode == 2 and "refusing to overwrite" in r.stderr
 
 

@@ -4,11 +4,11 @@ few periods as the plant allows, within the speed and acceleration limits, settl
 import numpy as np
 import pytest
 
+from helpers.sim_cases import fitted
 from projkin.baselines import ScenePlant, run_loop
 from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
 from projkin.sim.trials import random_configurations
-from sim_cases import fitted
 
 
 def plant_bound(q0, goal, dt=0.1, speed=1.0):

@@ -1,5 +1,5 @@
 """Prismatic joints: projective translations, the joint-kind interface, formats, calibration and
-the metric upgrade on arms made independently of the model (tests/poe_arms.py)."""
+the metric upgrade on arms made independently of the model (tests/helpers/poe_arms.py)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ from functools import lru_cache
 
 import numpy as np
 import pytest
-from poe_arms import held_out, make_arm, trial_data, twist
 from scipy.linalg import expm
 
+from helpers.models import random_homography, small_model
+from helpers.poe_arms import held_out, make_arm, trial_data, twist
 from projkin import io
 from projkin.geometry import joints
 from projkin.geometry import translations as pt
@@ -20,11 +21,6 @@ from projkin.geometry.kinematics import forward, operators_at, operators_at_zero
 from projkin.metric import chain_geometry, place_slides, self_calibrate
 
 SIGMA = 0.1
-
-
-def _random_homography(rng):
-    G = np.eye(4) + 0.3 * rng.normal(size=(4, 4))
-    return G / np.cbrt(abs(np.linalg.det(G)))
 
 
 def _slide(rng, G):
@@ -39,7 +35,7 @@ def _slide(rng, G):
 
 def test_conjugated_slide_is_rank_one_nilpotent_with_plane_at_infinity_as_kernel():
     rng = np.random.default_rng(0)
-    H, pi = _slide(rng, _random_homography(rng))
+    H, pi = _slide(rng, random_homography(rng))
     assert pt.is_projective_translation(H)
     assert not pt.is_projective_translation(H + 0.01 * rng.normal(size=(4, 4)))
     a, b = pt.factors(H)
@@ -52,7 +48,7 @@ def test_conjugated_slide_is_rank_one_nilpotent_with_plane_at_infinity_as_kernel
 
 def test_project_to_manifold_keeps_exact_operators_and_repairs_noisy_ones():
     rng = np.random.default_rng(1)
-    H, _ = _slide(rng, _random_homography(rng))
+    H, _ = _slide(rng, random_homography(rng))
     assert np.allclose(pt.project_to_manifold(H), H, atol=1e-10)
     noisy = H + 1e-3 * np.linalg.norm(H) * rng.normal(size=(4, 4))
     P = pt.project_to_manifold(noisy)
@@ -68,7 +64,7 @@ def test_chart_is_minimal_stays_on_the_manifold_and_has_exact_derivatives():
     from projkin.geometry.rotations import chart_derivatives
 
     rng = np.random.default_rng(2)
-    H0, _ = _slide(rng, _random_homography(rng))
+    H0, _ = _slide(rng, random_homography(rng))
     B = pt.chart_basis(H0)
     assert B.shape == (6, 4, 4)
     # The six directions move Ĥ independently (a minimal chart: 6 dof).
@@ -87,7 +83,7 @@ def test_chart_is_minimal_stays_on_the_manifold_and_has_exact_derivatives():
 
 def test_linear_initialisers_recover_a_slide_exactly_from_noise_free_motion():
     rng = np.random.default_rng(3)
-    G = _random_homography(rng)
+    G = random_homography(rng)
     H, _ = _slide(rng, G)
     X0 = np.c_[rng.normal(size=(5, 3)), np.ones(5)]
     d = np.linspace(-0.15, 0.15, 7)
@@ -126,7 +122,7 @@ def test_line_inliers_flag_an_image_off_its_line():
 
 def test_exponentials_and_kinds_of_a_mixed_chain():
     rng = np.random.default_rng(5)
-    G = _random_homography(rng)
+    G = random_homography(rng)
     Gi = np.linalg.inv(G)
     T_rot = twist("revolute", [0.2, 0.1, 1.0], [0.1, 0.0, 0.3])
     T_sl = twist("prismatic", [1.0, 0.3, 0.2])
@@ -152,7 +148,7 @@ def test_exponentials_and_kinds_of_a_mixed_chain():
 def test_rigidity_prior_holds_exactly_for_slides_and_rotations():
     """All operators of a rigid arm annihilate one dual absolute quadric (Ĥ Q* = 0 for a slide)."""
     rng = np.random.default_rng(6)
-    G = _random_homography(rng)
+    G = random_homography(rng)
     Gi = np.linalg.inv(G)
     arm = make_arm(["revolute", "prismatic", "revolute", "prismatic"], rng)
     ops = np.stack([Gi @ X @ G for X in arm.twists])
@@ -167,7 +163,7 @@ def test_rigidity_prior_holds_exactly_for_slides_and_rotations():
 def test_bundle_jacobian_of_a_chain_with_slides_matches_finite_differences():
     rng = np.random.default_rng(7)
     arm = make_arm(["revolute", "prismatic", "revolute"], rng)
-    G = _random_homography(rng)
+    G = random_homography(rng)
     Gi = np.linalg.inv(G)
     ops = np.stack([Gi @ X @ G for X in arm.twists])
     X_world = arm.markers_world(np.zeros(3))
@@ -192,21 +188,8 @@ def test_bundle_jacobian_of_a_chain_with_slides_matches_finite_differences():
 # Formats
 
 
-def _small_model(types):
-    rng = np.random.default_rng(8)
-    G = _random_homography(rng)
-    Gi = np.linalg.inv(G)
-    arm = make_arm(types, rng)
-    from projkin.model import ProjectiveModel
-    X = arm.markers_world(np.zeros(len(types)))
-    return ProjectiveModel(operators=np.stack([Gi @ T @ G for T in arm.twists]),
-                           markers=np.c_[X, np.ones(len(X))] @ Gi.T, P_left=arm.rig.P_left @ G,
-                           P_right=arm.rig.P_right @ G, per_joint_rms_px=[0.1] * len(types),
-                           residual_rms_px=0.1, joint_types=types)
-
-
 def test_model_files_hold_joint_types_and_distortion_and_old_files_still_load(tmp_path):
-    m = _small_model(["revolute", "prismatic", "revolute"])
+    m = small_model(["revolute", "prismatic", "revolute"])
     path = tmp_path / "model.json"
     io.save_model(m, path)
     obj = json.loads(path.read_text())
@@ -216,7 +199,7 @@ def test_model_files_hold_joint_types_and_distortion_and_old_files_still_load(tm
     assert back.joint_types == m.joint_types
     assert np.allclose(predict(back, np.array([0.1, 0.05, -0.2]))[0], predict(m, np.array([0.1, 0.05, -0.2]))[0])
     # A file written before these fields existed: all revolute.
-    rev = _small_model(["revolute", "revolute", "revolute"])
+    rev = small_model(["revolute", "revolute", "revolute"])
     old = io.model_to_json(rev)
     del old["joint_types"], old["distortion"]
     assert io.model_from_json(old).joint_types == ["revolute"] * 3
@@ -319,7 +302,7 @@ def test_models_with_slides_pickle_and_predict_the_same_in_another_process():
     from projkin.geometry.kinematics import chain_constants
 
     types = ("revolute", "prismatic", "revolute")
-    model = _small_model(types)
+    model = small_model(types)
     kinds = pickle.loads(pickle.dumps(chain_constants(model))).kinds
     assert [k is joints.KINDS[t] for k, t in zip(kinds, types)] == [True] * 3
     back = pickle.loads(pickle.dumps(model))

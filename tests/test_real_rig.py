@@ -11,13 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
+from helpers import REPO
+from helpers.models import true_model
 from projkin.vision.images import MarkerSpec
 from projkin.control.config import ServoConfig
 from projkin.sim.render import camera_views, make_renderer
 from projkin.sim.scene import make_scene
-from test_images import true_model
 
-REPO = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("real_rig", REPO / "examples" / "real_rig.py")
 real_rig = importlib.util.module_from_spec(spec)
 sys.modules["real_rig"] = real_rig  # dataclasses look their module up

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from helpers.sim_cases import Case, fitted, held_out_errors
 from projkin.estimation.calibration import calibrate
 from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
@@ -10,7 +11,6 @@ from projkin.control.safety import Watchdog
 from projkin.sim.faults import corrupt
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
-from sim_cases import Case, fitted, held_out_errors
 
 
 # Scenes and seeds as benchmarks/robustness.py (scene index i, draw d: trial noise from seed

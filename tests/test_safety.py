@@ -20,31 +20,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import REPO
+from helpers.cli import env, run_projkin
+from helpers.models import projective_model  # a model with genuine projective rotations
 from projkin import io as pio
 from projkin.geometry.kinematics import predict
 from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
 from projkin.control.safety import TimeStamps, safe_command
-from test_cli import projective_model  # a model with genuine projective rotations
 
-REPO = Path(__file__).resolve().parents[1]
 # shared/ beside the repo (CI), or beside the folder of a git worktree of it.
 RECORDED = next((d / "shared" / "data" / "rx90_sigma0.1.trials.json" for d in (REPO.parent, REPO.parent.parent)
                  if (d / "shared" / "data").is_dir()), REPO.parent / "shared" / "data" / "rx90_sigma0.1.trials.json")
 needs_recorded = pytest.mark.skipif(not RECORDED.exists(), reason=f"recorded trial data not found at {RECORDED}")
-
-
-def env() -> dict:
-    e = dict(os.environ)
-    e["PYTHONPATH"] = os.pathsep.join([str(REPO), e.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    return e
-
-
-def run(*args, stdin: str | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "projkin", *map(str, args)], input=stdin, capture_output=True,
-                          text=True, env=env(), timeout=timeout)
-
-
 
 
 @pytest.fixture
@@ -106,7 +94,7 @@ def test_cli_servo_cap_holds_outside_the_limits(servo_files):
     model, d = servo_files
     rng = np.random.default_rng(2)
     lines = [json.dumps(reading(model, rng.uniform(-1.5, 1.5, 6))) for _ in range(40)]
-    r = run("servo", d / "model.json", "--target", d / "target.json", "--max-qdot", "0.5",
+    r = run_projkin("servo", d / "model.json", "--target", d / "target.json", "--max-qdot", "0.5",
             "--joint-limits", d / "limits.json", stdin="\n".join(lines) + "\n")
     assert r.returncode == 0, r.stderr
     answers = [json.loads(a) for a in r.stdout.splitlines()]
@@ -151,7 +139,7 @@ def test_cli_servo_survives_any_time_stamp(servo_files):
         line("2.0"),
         json.dumps(ok),  # no t at all
     ]) + "\n"
-    r = run("servo", d / "model.json", "--target", d / "target.json", stdin=stdin)
+    r = run_projkin("servo", d / "model.json", "--target", d / "target.json", stdin=stdin)
     assert r.returncode == 0 and r.stderr == "", r.stderr
     a = [json.loads(x) for x in r.stdout.splitlines()]
     assert len(a) == 8
@@ -226,7 +214,7 @@ def test_calibrate_into_a_fifo_a_symlink_and_stdout(tmp_path):
     os.mkfifo(fifo)
     got: list = []
     th = read_fifo(fifo, got)
-    r = run("calibrate", RECORDED, "-o", fifo, "-q")
+    r = run_projkin("calibrate", RECORDED, "-o", fifo, "-q")
     th.join(30)
     assert r.returncode == 0, r.stderr
     assert stat.S_ISFIFO(fifo.stat().st_mode)
@@ -237,12 +225,12 @@ def test_calibrate_into_a_fifo_a_symlink_and_stdout(tmp_path):
     target.write_text("old")
     link = tmp_path / "current.json"
     link.symlink_to(target)
-    r = run("calibrate", RECORDED, "-o", link, "-q")
+    r = run_projkin("calibrate", RECORDED, "-o", link, "-q")
     assert r.returncode == 0, r.stderr
     assert link.is_symlink() and pio.load_model(target).n_joints == 6
 
     for name in ("-", "/dev/stdout"):  # /dev/stdout: a pipe here, written as it is, not replaced
-        r = run("calibrate", RECORDED, "-o", name, "-q")
+        r = run_projkin("calibrate", RECORDED, "-o", name, "-q")
         assert r.returncode == 0, r.stderr
         assert pio.model_from_json(json.loads(r.stdout), "stdout").n_markers == 4  # the model alone
         assert "overall RMS" in r.stderr  # the report moved to stderr
@@ -314,7 +302,7 @@ def test_huge_n_markers_is_refused_before_allocating(tmp_path):
                        for k in range(4)]}
     path = tmp_path / "t.json"
     path.write_text(json.dumps(doc))
-    r = run("calibrate", path, "-o", tmp_path / "m.json")
+    r = run_projkin("calibrate", path, "-o", tmp_path / "m.json")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.startswith(f"error: {path}: samples[0].left: expected 1000000000 markers (n_markers), got 4")
     assert "MemoryError" not in r.stderr and not (tmp_path / "m.json").exists()
@@ -364,7 +352,7 @@ def test_lab_upload_reads_as_the_cli(tmp_path):
     assert lab.state.trials.n_samples == pio.load_trials(RECORDED).n_samples
     garbage = bytes(range(256)) * 4
     (tmp_path / "g.bin").write_bytes(garbage)
-    r = run("calibrate", tmp_path / "g.bin", "-o", tmp_path / "m.json")
+    r = run_projkin("calibrate", tmp_path / "g.bin", "-o", tmp_path / "m.json")
     with pytest.raises(ValueError) as e:
         lab._load_trials("g.bin", garbage)
     assert str(e.value).startswith("g.bin: not a JSON trials file")

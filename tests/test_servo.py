@@ -3,22 +3,11 @@
 import numpy as np
 import pytest
 
+from helpers.models import plant_model
 from projkin.geometry import kinematics
 from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
 from projkin.control.law import damped_pinv
-from test_kinematics import random_model
-
-
-def plant_model(seed=0):
-    rng = np.random.default_rng(seed)
-    model = random_model(rng)
-    # Its random cameras image the markers around (0, 0): shift them into a big image, so that
-    # targets are inside the images (the servo refuses others).
-    T = np.array([[1.0, 0.0, 5000.0], [0.0, 1.0, 5000.0], [0.0, 0.0, 1.0]])
-    model.P_left, model.P_right = T @ model.P_left, T @ model.P_right
-    model.image_size = (10000, 10000)
-    return model, rng
 
 
 def test_adaptive_gain_schedule():

@@ -4,13 +4,13 @@ their readings, one period of command latency (`projkin.sim.blur_plant.BlurPlant
 import numpy as np
 import pytest
 
+from helpers.sim_cases import fitted
 from projkin.baselines.plant import rms_error
 from projkin.geometry.kinematics import predict
 from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
 from projkin.sim.blur_plant import BlurPlant
 from projkin.sim.trials import random_configurations
-from sim_cases import fitted
 
 PERIODS = 60
 

@@ -4,15 +4,14 @@ leave the images on the way, markers lost, and redundant (7-joint) arms."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from functools import lru_cache
 
 import numpy as np
 import pytest
-from poe_arms import make_arm
-from test_servo import plant_model
 
+from helpers.cli import run_projkin
+from helpers.models import plant_model
+from helpers.poe_arms import make_arm
 from projkin import io
 from projkin.geometry import kinematics
 from projkin.control.image_ik import nearest_solution
@@ -35,8 +34,7 @@ def test_a_target_outside_an_image_is_refused_naming_the_marker(tmp_path):
     # The command line: exit 2, one error line, before reading any input.
     io.save_model(model, tmp_path / "model.json")
     (tmp_path / "target.json").write_text(json.dumps({"left": bad.tolist(), "right": tr.tolist()}))
-    r = subprocess.run([sys.executable, "-m", "projkin", "servo", str(tmp_path / "model.json"), "--target",
-                        str(tmp_path / "target.json")], input="", capture_output=True, text=True, timeout=120)
+    r = run_projkin("servo", tmp_path / "model.json", "--target", tmp_path / "target.json", stdin="")
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.startswith("error:") and "outside" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
@@ -186,13 +184,12 @@ def test_cli_servo_takes_a_posture_file(tmp_path):
     (tmp_path / "posture.json").write_text(json.dumps({"q": [0.0] * 7}))
     left, right = kinematics.predict(model, arm.reference_q)
     line = json.dumps({"q": arm.reference_q.tolist(), "left": left.tolist(), "right": right.tolist()})
-    base = [sys.executable, "-m", "projkin", "servo", str(tmp_path / "model.json"), "--target", str(tmp_path / "target.json")]
-    r = subprocess.run(base + ["--posture", str(tmp_path / "posture.json")], input=line + "\n", capture_output=True,
-                       text=True, timeout=120)
+    base = ["servo", tmp_path / "model.json", "--target", tmp_path / "target.json"]
+    r = run_projkin(*base, "--posture", tmp_path / "posture.json", stdin=line + "\n")
     assert r.returncode == 0, r.stderr
     assert np.linalg.norm(json.loads(r.stdout)["qdot"]) > 0
     (tmp_path / "bad.json").write_text(json.dumps({"q": [0.0] * 6}))
-    r = subprocess.run(base + ["--posture", str(tmp_path / "bad.json")], input="", capture_output=True, text=True, timeout=120)
+    r = run_projkin(*base, "--posture", tmp_path / "bad.json", stdin="")
     assert r.returncode == 2 and "bad.json" in r.stderr and "7" in r.stderr
 
 

@@ -8,6 +8,9 @@ import json
 import numpy as np
 import pytest
 
+from helpers.cli import run_projkin
+from helpers.models import plant_model
+from helpers.sim_cases import fitted
 from projkin import io as pio
 from projkin.geometry import kinematics
 from projkin.baselines import ScenePlant
@@ -15,9 +18,6 @@ from projkin.baselines.plant import rms_error
 from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
 from projkin.sim.trials import random_configurations
-from sim_cases import fitted
-from test_cli import run
-from test_servo import plant_model
 
 
 def until_converged(servo: Servo, plant: ScenePlant, steps: int = 80):
@@ -136,7 +136,7 @@ def test_cli_answers_keep_their_fields_while_settling(tmp_path):
     # The arm at its target, seen with 0.1 px of noise, line after line (it does not move).
     lines = [json.dumps({"q": q.tolist(), "left": (tl + rng.normal(0, 0.1, tl.shape)).tolist(),
                          "right": (tr + rng.normal(0, 0.1, tr.shape)).tolist()}) for _ in range(30)]
-    res = run("servo", tmp_path / "model.json", "--target", tmp_path / "target.json", "--settle-periods", "20",
+    res = run_projkin("servo", tmp_path / "model.json", "--target", tmp_path / "target.json", "--settle-periods", "20",
               stdin="\n".join(lines) + "\n")
     assert res.returncode == 0 and res.stderr == "", res.stderr
     answers = [json.loads(a) for a in res.stdout.splitlines()]
@@ -149,7 +149,7 @@ def test_cli_answers_keep_their_fields_while_settling(tmp_path):
     assert 2 <= first <= 21 and all(done[first:]), done
     assert all(a["reason"].startswith("settling (") for a in answers[:first])
     assert all(a["qdot"] == [0.0] * 6 for a in answers[first:])
-    off = run("servo", tmp_path / "model.json", "--target", tmp_path / "target.json",  # the CLI default: off
+    off = run_projkin("servo", tmp_path / "model.json", "--target", tmp_path / "target.json",  # the CLI default: off
               stdin=lines[0] + "\n")
     assert json.loads(off.stdout)["converged"] is True
 

@@ -3,10 +3,10 @@ warm IK's damping, and the early exit of `nearest_solution` (projkin.geometry.ja
 
 import numpy as np
 
+from helpers.models import projective_model
 from projkin.control import image_ik
 from projkin.geometry import kinematics
 from projkin.geometry.jacobian import image_jacobian
-from test_cli import projective_model
 
 
 def _numeric_jacobian(model, q, h=1e-6):

@@ -1,18 +1,17 @@
 """Target checks (`projkin check-target`): reachable targets found, inconsistent ones explained."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from helpers.cli import run_projkin
+from helpers.sim_cases import fitted
 from projkin import io as pio
 from projkin.geometry.kinematics import predict
 from projkin.geometry.stereo import fundamental_from_cameras
 from projkin.control.targets import check_target, epipolar_distances
 from projkin.sim.trials import random_configurations
-from sim_cases import fitted
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +71,10 @@ def test_check_target_command(case, tmp_path):
     goal = random_configurations(sc, 1, max_offset=0.3, rng=np.random.default_rng(9))[0]
     tl, tr = sc.observe(goal)
     (tmp_path / "target.json").write_text(json.dumps({"left": tl.tolist(), "right": tr.tolist()}))
-    run = lambda *a: subprocess.run([sys.executable, "-m", "projkin", "check-target", *a], cwd=tmp_path,  # noqa: E731
-                                    capture_output=True, text=True, timeout=120)
+
+    def run(*args):
+        return run_projkin("check-target", *args, cwd=tmp_path)
+
     r = run("model.json", "target.json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)

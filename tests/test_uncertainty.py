@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from helpers.cli import run_projkin
 from projkin import io as pio
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict, predict_images
@@ -21,7 +18,6 @@ from projkin.estimation.uncertainty import (
     nees, predicted_error, prediction_covariance, typical_configurations, typical_error, uncertainty_from_trials,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 # (robot, seed, random rig): default rigs and random arms and rigs.
 SCENES = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True), ("random6r", 5, True)]
 
@@ -105,20 +101,13 @@ def test_typical_error_is_the_calibrate_report_line():
         typical_configurations(np.zeros(2), np.zeros(2), -np.ones(2), 3, np.random.default_rng(0))
 
 
-def run(*args):
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    return subprocess.run([sys.executable, "-m", "projkin", *map(str, args)], capture_output=True, text=True,
-                          env=env, timeout=120)
-
-
 def test_predict_covariance_command(tmp_path):
     _, trials, model = fitted("rx90", 0, False, 0.1)
     pio.save_model(model, tmp_path / "m.json")
     pio.save_trials(trials, tmp_path / "t.json")
     q = model.reference_q[None] + np.array([[0.0] * 6, [0.2, -0.1, 0.1, 0.3, -0.2, 0.4]])
     (tmp_path / "qs.json").write_text(json.dumps({"q": q.tolist()}))
-    r = run("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
+    r = run_projkin("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert set(out) == {"left", "right", "left_cov", "right_cov"}
@@ -129,10 +118,10 @@ def test_predict_covariance_command(tmp_path):
     doc = pio.model_to_json(model)
     del doc["uncertainty"]
     (tmp_path / "old.json").write_text(json.dumps(doc))
-    r = run("predict", tmp_path / "old.json", "--q-file", tmp_path / "qs.json", "--covariance")
+    r = run_projkin("predict", tmp_path / "old.json", "--q-file", tmp_path / "qs.json", "--covariance")
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.startswith("error: ") and "no \"uncertainty\" block" in r.stderr and "--trials" in r.stderr
-    r = run("predict", tmp_path / "old.json", "--q-file", tmp_path / "qs.json", "--covariance",
+    r = run_projkin("predict", tmp_path / "old.json", "--q-file", tmp_path / "qs.json", "--covariance",
             "--trials", tmp_path / "t.json")
     assert r.returncode == 0, r.stderr
     assert np.allclose(np.asarray(json.loads(r.stdout)["right_cov"], dtype=float), C, rtol=1e-3)
@@ -174,12 +163,12 @@ def test_metric_std_covers_the_true_errors_of_the_linear_upgrade():
 def test_metric_std_command(tmp_path):
     _, _, model = fitted("rx90", 0, False, 0.1)
     pio.save_model(model, tmp_path / "m.json")
-    r = run("metric", tmp_path / "m.json", "--std", 8)
+    r = run_projkin("metric", tmp_path / "m.json", "--std", 8)
     assert r.returncode == 0, r.stderr
     std = json.loads(r.stdout)["std"]
     assert len(std["axis_angles_deg"]) == 5 and np.asarray(std["K_left"]).shape == (3, 3)
     assert 0 < max(std["axis_angles_deg"]) < 1.0  # degrees, at σ = 0.1 px
-    r = run("metric", tmp_path / "m.json", "--std", 1)
+    r = run_projkin("metric", tmp_path / "m.json", "--std", 1)
     assert r.returncode == 2 and "--std" in r.stderr
 
 
@@ -191,7 +180,7 @@ POE_ARMS = [(("prismatic", "revolute", "revolute", "prismatic"), 1, 0.1),
 
 @lru_cache(maxsize=None)
 def poe_fitted(types: tuple, seed: int, sigma: float):
-    from poe_arms import make_arm, trial_data
+    from helpers.poe_arms import make_arm, trial_data
 
     arm = make_arm(list(types), np.random.default_rng(seed), random_cameras=seed % 2 == 0)
     trials = trial_data(arm, sigma, np.random.default_rng(100 + seed))
@@ -199,7 +188,7 @@ def poe_fitted(types: tuple, seed: int, sigma: float):
 
 
 def test_prismatic_and_mixed_arms_have_a_covariance_with_held_out_nees_near_two():
-    from poe_arms import held_out
+    from helpers.poe_arms import held_out
 
     z_all = []
     for types, seed, sigma in POE_ARMS:
@@ -238,14 +227,14 @@ def test_predict_covariance_and_plan_on_a_mixed_arm(tmp_path):
     assert np.allclose(prediction_covariance(again, q), prediction_covariance(model.uncertainty, q), rtol=1e-3)
     pio.save_model(model, tmp_path / "m.json")
     (tmp_path / "qs.json").write_text(json.dumps({"q": q.tolist()}))
-    r = run("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
+    r = run_projkin("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
     assert r.returncode == 0, r.stderr
     C = np.asarray(json.loads(r.stdout)["left_cov"], dtype=float)
     assert np.allclose(C, prediction_covariance(model.uncertainty, q)[:, 0])
     # plan: metres for the slide, radians for the rotations; a feasible design better than uniform.
     lo, hi = np.array([-np.pi, -0.3, -np.pi]), np.array([np.pi, 0.3, np.pi])
     (tmp_path / "limits.json").write_text(json.dumps({"lower": lo.tolist(), "upper": hi.tolist()}))
-    r = run("plan", tmp_path / "m.json", "--joint-limits", tmp_path / "limits.json", "--positions", 5,
+    r = run_projkin("plan", tmp_path / "m.json", "--joint-limits", tmp_path / "limits.json", "--positions", 5,
             "-o", tmp_path / "plan.json")
     assert r.returncode == 0, r.stderr
     qp, joint = plan_from_json(json.loads((tmp_path / "plan.json").read_text()), 3)
@@ -262,7 +251,7 @@ def test_report_shows_the_metric_standard_deviations(tmp_path):
     _, trials, model = fitted("rx90", 0, False, 0.1)
     pio.save_model(model, tmp_path / "m.json")
     pio.save_trials(trials, tmp_path / "t.json")
-    r = run("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 6)
+    r = run_projkin("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 6)
     assert r.returncode == 0, r.stderr
     text = r.stdout
     assert "### Standard deviations (from the fit's covariance)" in text and "Monte Carlo over 6 models" in text
@@ -276,9 +265,9 @@ def test_report_shows_the_metric_standard_deviations(tmp_path):
     old = pio.model_from_json({k: v for k, v in pio.model_to_json(model).items() if k != "uncertainty"})
     md = report_markdown(old, self_calibrate(old, refine=False), std=safe_metric_std(old))
     assert "Not available: the model has no uncertainty block" in md
-    r = run("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 0)
+    r = run_projkin("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 0)
     assert r.returncode == 0 and "Standard deviations" not in r.stdout
-    r = run("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 1)
+    r = run_projkin("report", tmp_path / "t.json", "--model", tmp_path / "m.json", "--std", 1)
     assert r.returncode == 2 and r.stderr.startswith("error: --std")
 
 
@@ -396,7 +385,7 @@ def test_lens_uncertainty_file_and_from_trials_and_pinhole_unchanged(tmp_path):
         pio.model_from_json(bad, "m.json")
     # The CLI's covariances are the measured images' (the lens's share included).
     (tmp_path / "qs.json").write_text(json.dumps({"q": q.tolist()}))
-    r = run("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
+    r = run_projkin("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
     assert r.returncode == 0, r.stderr
     assert np.allclose(np.asarray(json.loads(r.stdout)["left_cov"], float), prediction_covariance(model.uncertainty, q)[:, 0])
     # A pinhole model: no lens block, and the covariance is σ̂² (JᵀJ)⁺ of the final chain with the
