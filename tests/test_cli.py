@@ -19,15 +19,13 @@ import numpy as np
 import pytest
 
 from helpers.cli import assert_error, env, run_projkin
+from helpers.data import RECORDED, needs_recorded
 from helpers.models import projective_model
 from projkin import cli
 from projkin.cli import common as cli_common
 from projkin import io as pio
 from projkin.io import jsonfile
 
-REPO = Path(__file__).resolve().parents[1]
-RECORDED = REPO.parent / "shared" / "data" / "rx90_sigma0.1.trials.json"
-needs_recorded = pytest.mark.skipif(not RECORDED.exists(), reason=f"recorded trial data not found at {RECORDED}")
 SENTINEL = "sentinel: must survive any failed run\n"
 
 
@@ -400,8 +398,6 @@ def test_servo_ctrl_c_exits_130(tmp_path, model_file):
 
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory):
-    if not RECORDED.exists():
-        pytest.skip(f"recorded trial data not found at {RECORDED}")
     out = tmp_path_factory.mktemp("cal") / "rx90.model.json"
     r = run_projkin("calibrate", RECORDED, "-o", out)
     return r, out

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from helpers.data import ARUCO, needs_aruco
 from projkin.vision.blobs import (
     DetectorConfig,
     MarkerTracker,
@@ -106,8 +107,6 @@ def test_bad_shapes_raise():
 
 
 # --- perspective bias of disc centroids, ArUco tags ----------------------------------------------
-
-from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 
@@ -215,11 +214,7 @@ def test_tags_by_id_with_missing_and_duplicate_ids():
         detect_tags(img, "DICT_9X9_1", [3])
 
 
-SHARED = [p / "shared" / "data" for p in Path(__file__).resolve().parents[1:4]]
-ARUCO = next((p / "rx90_aruco" for p in SHARED if (p / "rx90_aruco" / "index.json").exists()), None)
-
-
-@pytest.mark.skipif(ARUCO is None, reason="recorded ArUco images not found beside the repository")
+@needs_aruco
 def test_tags_on_recorded_images_against_truth():
     """The recorded ArUco folder (rendered outside the project): median error ≤ 0.2 px, ≥ 95 % found."""
     import json

@@ -13,14 +13,11 @@ import numpy as np
 import pytest
 
 from helpers.cli import assert_error, run_projkin
+from helpers.data import ARUCO, needs_aruco
 from helpers.models import true_model
 from projkin.vision import images
 from projkin import io as pio
 from projkin.sim.scene import make_scene
-
-SHARED = [p / "shared" / "data" for p in Path(__file__).resolve().parents[1:4]]
-ARUCO = next((p / "rx90_aruco" for p in SHARED if (p / "rx90_aruco" / "index.json").exists()), None)
-needs_aruco = pytest.mark.skipif(ARUCO is None, reason="recorded ArUco images not found beside the repository")
 
 
 @pytest.fixture(scope="module")

@@ -10,16 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers.data import RECORDED, needs_recorded
 from projkin import io as pio
 from projkin.model import JointReport, ProjectiveModel
 from projkin.trials import TrialData
-
-REPO = Path(__file__).resolve().parents[1]
-# CI runs a fresh clone elsewhere with shared/ copied beside it: look next to the repo.
-SHARED_DATA = REPO.parent / "shared" / "data"
-RECORDED = SHARED_DATA / "rx90_sigma0.1.trials.json"
-
-needs_recorded = pytest.mark.skipif(not RECORDED.exists(), reason=f"recorded trial data not found at {RECORDED}")
 
 
 # ------------------------------------------------------------------------------------------------

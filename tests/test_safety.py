@@ -22,17 +22,13 @@ import pytest
 
 from helpers import REPO
 from helpers.cli import env, run_projkin
+from helpers.data import RECORDED, needs_recorded
 from helpers.models import projective_model  # a model with genuine projective rotations
 from projkin import io as pio
 from projkin.geometry.kinematics import predict
 from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
 from projkin.control.safety import TimeStamps, safe_command
-
-# shared/ beside the repo (CI), or beside the folder of a git worktree of it.
-RECORDED = next((d / "shared" / "data" / "rx90_sigma0.1.trials.json" for d in (REPO.parent, REPO.parent.parent)
-                 if (d / "shared" / "data").is_dir()), REPO.parent / "shared" / "data" / "rx90_sigma0.1.trials.json")
-needs_recorded = pytest.mark.skipif(not RECORDED.exists(), reason=f"recorded trial data not found at {RECORDED}")
 
 
 @pytest.fixture
