@@ -8,12 +8,12 @@ import pytest
 
 from app.lab import Lab
 from app.lab_state import LabSettings
-from projkin.sim.render.realistic import gl_available
+from helpers.gl import needs_gl
 
-GL_OK, GL_WHY = gl_available()
+pytestmark = pytest.mark.gl  # every test renders with the realistic renderer
 
 
-@pytest.mark.skipif(not GL_OK, reason=f"no GL context: {GL_WHY}")
+@needs_gl
 def test_lab_captures_realistic_images_and_switches_to_flat(monkeypatch):
     monkeypatch.setattr(Lab, "renderer_kind", "realistic")
     lab = Lab(LabSettings(robot="rx90", seed=1))
@@ -61,7 +61,7 @@ def test_lab_falls_back_to_smaller_then_flat_when_the_realistic_pairs_are_too_sl
         lab.close()
 
 
-@pytest.mark.skipif(not GL_OK, reason=f"no GL context: {GL_WHY}")
+@needs_gl
 def test_live_mode_keeps_the_detections_of_full_quality(monkeypatch):
     """The live GUI's renderer (the frame at half resolution, the plate at full): the same
     detections as full quality to within a few hundredths of a pixel."""

@@ -17,6 +17,8 @@ import pytest
 
 from helpers.browser import CHROMIUM, CHROMIUM_ARGS
 
+pytestmark = pytest.mark.browser
+
 IN_CI = os.environ.get("CI", "").lower() == "true"
 
 

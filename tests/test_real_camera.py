@@ -6,16 +6,16 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from helpers.gl import GL_OK, gl
 from projkin.baselines import run_loop
 from projkin.sim.real_camera import CameraPlant, RealCamera, project
 from projkin.sim.render import CameraEffects, FlatRenderer, camera_views, make_renderer
 from projkin.sim.render.effects import vignetting_gain
-from projkin.sim.render.realistic import PlateLook, gl_available
+from projkin.sim.render.realistic import PlateLook
 from projkin.sim.rig import intrinsics
 from projkin.sim.scene import make_scene
 
-GL = gl_available()[0]
-MARKERS = "aruco" if GL else "discs"  # tags need the realistic renderer; without GL, flat discs
+MARKERS = "aruco" if GL_OK else "discs"  # tags need the realistic renderer; without GL, flat discs
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +65,7 @@ def test_defaults_sharp_twin_and_exposure_times():
     assert g[0, 0] == pytest.approx(0.75) and g[-1, -1] == pytest.approx(0.75) and g.max() == pytest.approx(1.0, abs=1e-4)
 
 
+@gl
 def test_plant_errors_and_interface(scene):
     with pytest.raises(ValueError, match="markers"):
         CameraPlant(scene, scene.robot.q_reference, markers="dots")
@@ -85,6 +86,7 @@ def test_plant_errors_and_interface(scene):
     p.close()
 
 
+@gl
 @pytest.mark.parametrize("latency", [0, 2])
 def test_latency_shows_in_the_reading_exactly_that_many_periods_later(scene, latency):
     p = plant(scene, exposure=0.0, latency_periods=latency)
@@ -103,6 +105,7 @@ def test_latency_shows_in_the_reading_exactly_that_many_periods_later(scene, lat
     p.close()
 
 
+@gl
 def test_speed_cap_and_joint_limits(scene):
     p = plant(scene, exposure=0.0, latency_periods=0)
     q0 = p.q.copy()
@@ -120,9 +123,10 @@ def test_speed_cap_and_joint_limits(scene):
     p.close()
 
 
+@gl
 def test_sharp_image_detections_match_the_true_projection_through_the_lens(scene):
     p = plant(scene, exposure=0.0, latency_periods=0)
-    assert p.renderer_name == ("realistic" if GL else "flat")
+    assert p.renderer_name == ("realistic" if GL_OK else "flat")
     q = p.q.copy()
     q[0] += 0.3  # the plate towards the image's edge, where the lens moves it by ~2 px
     for k, at in enumerate((p.q.copy(), q)):
@@ -133,13 +137,14 @@ def test_sharp_image_detections_match_the_true_projection_through_the_lens(scene
         d = dist(np.stack([left, right]), truth)
         assert np.median(d) < 0.1 and d.max() < 0.3, d
         assert p.t_image == p.t
-    if GL:  # the lens and the principal point do move the markers: the pinhole is pixels off
+    if GL_OK:  # the lens and the principal point do move the markers: the pinhole is pixels off
         assert dist(project(p.view_scene, p.q), truth).max() > 1.5
         shifted = project(scene, p.q, *p.lens)
         np.testing.assert_allclose(np.median(truth - shifted, axis=(0, 1)), [12.0, -8.0], atol=2.0)
     p.close()
 
 
+@gl
 def test_blur_lags_to_mid_exposure_loses_tags_at_speed_and_is_sharp_at_rest(scene):
     p = plant(scene, latency_periods=0)
     n = p.q.size
@@ -179,13 +184,14 @@ def test_blur_lags_to_mid_exposure_loses_tags_at_speed_and_is_sharp_at_rest(scen
     p.close()
 
 
+@gl
 def test_render_exposure_of_one_configuration_is_the_render(scene):
     views = camera_views(scene.rig)
     q = scene.robot.q_reference
     flat = FlatRenderer(scene, rng=np.random.default_rng(0))
     flat.config.sensor_noise = 0.0
     np.testing.assert_array_equal(flat.render_exposure(q[None], views[0]), flat.render(q, views[0])[0])
-    if GL:
+    if GL_OK:
         r = make_renderer(scene, plate=PlateLook(kind="aruco"), effects=CameraEffects(blur_px=0.0, noise=0.0),
                           rng=np.random.default_rng(0))
         a, b = r.render_exposure(q[None], views[0]).astype(float), r.render(q, views[0], with_depth=False)[0]

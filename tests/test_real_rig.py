@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from helpers import REPO
+from helpers.gl import gl
 from helpers.models import true_model
 from projkin.vision.images import MarkerSpec
 from projkin.control.config import ServoConfig
@@ -46,6 +47,7 @@ def write_video(path: Path, frames) -> None:
     w.release()
 
 
+@gl  # the renderer fixture: realistic when a GL context can be made
 def test_trial_motion_videos_to_trial_data(tmp_path, scene, renderer):
     views = camera_views(scene.rig)
     qs, joints = [], []
@@ -103,6 +105,7 @@ class RenderedCamera:
         return ok, cv2.imdecode(buf, cv2.IMREAD_COLOR)
 
 
+@gl  # the renderer fixture: realistic when a GL context can be made
 def test_servo_closes_the_loop_through_frames(scene, renderer):
     model = true_model(scene)
     q_goal = scene.robot.q_reference + np.array([0.08, -0.06, 0.05, 0.1, -0.08, 0.1])
@@ -122,6 +125,7 @@ def test_servo_closes_the_loop_through_frames(scene, renderer):
     assert log[0].error_px > 10 * log[-1].error_px
 
 
+@gl  # the renderer fixture: realistic when a GL context can be made
 def test_servo_stops_when_the_frames_end(scene, renderer, tmp_path):
     """A camera that runs out of frames: the loop sends zero velocity and returns."""
     model = true_model(scene)

@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 
+from helpers.gl import GL_OK, GL_WHY, needs_gl
 from projkin.vision.blobs import DetectorConfig, detect_markers
 from projkin.vision.discs import detect_discs
 from projkin.vision.tags import detect_tags
@@ -18,8 +19,6 @@ from projkin.sim.render.effects import lens_map
 from projkin.sim.scene import make_scene
 
 realistic = pytest.importorskip("projkin.sim.render.realistic")
-GL_OK, GL_WHY = realistic.gl_available()
-needs_gl = pytest.mark.skipif(not GL_OK, reason=f"no GL context: {GL_WHY}")
 
 SIZE = (320, 240)
 
