@@ -271,6 +271,7 @@ def interrupted_run(out: Path, sig: int, delay: float, second: float | None = No
 def test_signal_sweep(tmp_path, sig):
     expected = {signal.SIGINT: (130, "error: interrupted\n"), signal.SIGTERM: (143, "error: terminated\n")}[sig]
     cases = [(d, None) for d in (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.6, 1.0)] + [(0.05, 0.02), (0.3, 0.02)]
+    finished = []
     for delay, second in cases:
         out_dir = tmp_path / f"{delay}-{second}"
         out_dir.mkdir()
@@ -279,6 +280,7 @@ def test_signal_sweep(tmp_path, sig):
         assert "Traceback" not in stderr, (delay, second, stderr)
         if code == 0:  # finished before the signal: then complete
             assert pio.load_model(out).n_joints == 6
+            finished.append((delay, second))
             continue
         assert (code, stderr) == expected, (delay, second, code, stderr)
         left = os.listdir(out_dir)
@@ -286,6 +288,11 @@ def test_signal_sweep(tmp_path, sig):
             assert left == ["model.json"] and pio.load_model(out).n_joints == 6, (delay, second, left)
         else:
             assert stdout == ""
+    # The sweep tests signals only if they land. The calibration of the recorded data takes over a
+    # second of CPU after the handlers are installed (1.5 s for the whole process here), so a run
+    # never finishes within 0.2 s of them, on any machine, at any load: those signals all land.
+    early = [c for c in cases if c[0] <= 0.2]
+    assert not set(early) & set(finished), f"runs that finished before an early signal: {finished}"
 
 
 # ------------------------------------------------------------------------------------------------
