@@ -517,11 +517,6 @@ def test_metric_command(calibrated):
     r, model = calibrated
     assert r.returncode == 0, r.stderr
     res = run_projkin("metric", model)
-    try:
-        import projkin.metric  # noqa: F401
-    except ModuleNotFoundError:
-        assert_error(res, "error: metric: not implemented yet")
-        return
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     assert len(out["axis_angles_deg"]) == 5 and len(out["link_lengths"]) == 5
