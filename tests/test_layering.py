@@ -106,8 +106,7 @@ def test_app_does_not_import_pinocchio_directly(path):
 
 def test_app_imports_projkin():
     files = py_files(APP)
-    if not files:
-        pytest.skip("app/ (the Viser lab) has no Python files yet")
+    assert files, f"no Python files found under {APP}"
     users = [p for p in files if any(top(n) == "projkin" for n in imports_of(p))]
     assert users, "app/ never imports projkin: the lab should drive the library, not reimplement it"
     # Every projkin module the lab names exists (catches renames breaking the lab).
