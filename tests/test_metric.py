@@ -289,16 +289,29 @@ def test_to_json_has_the_interface_keys_and_is_strict_json():
     assert isinstance(back["warnings"], list) and back["warnings"]
 
 
-def test_runs_fast():
-    import time
+def test_runs_fast(monkeypatch):
+    """Its work, counted (the time depends on the machine's load): one bundle adjustment per
+    family of starts at most, each Jacobian one batched evaluation of all the parameters' steps.
+    Measured: 2 bundle adjustments, 38 batched projections of 446 parameter sets in all (0.6 s)."""
+    import projkin.metric.bundle as metric_bundle
+    import projkin.metric.self_calibration as self_calibration
 
     case = fitted("random6r", 3, True, 0.1)  # noisy: the bundle adjustment has work to do
-    times = []
-    for _ in range(3):  # best of three: a loaded test machine is not the code's fault
-        t0 = time.perf_counter()
-        self_calibrate(case.model)
-        times.append(time.perf_counter() - t0)
-    assert min(times) < 2.0, times
+    work = {"projections": 0, "parameter sets": 0}
+    project = metric_bundle._project_batch
+
+    def counted(K, *args, **kwargs):
+        work["projections"] += 1
+        work["parameter sets"] += len(K)
+        return project(K, *args, **kwargs)
+
+    monkeypatch.setattr(metric_bundle, "_project_batch", counted)
+    bundles = []
+    bundle = metric_bundle.bundle
+    monkeypatch.setattr(self_calibration, "bundle", lambda *a, **k: bundles.append(1) or bundle(*a, **k))
+    self_calibrate(case.model)
+    assert 1 <= len(bundles) <= 3, len(bundles)  # the three families: twists, model motions, observed motions
+    assert work["projections"] <= 80 and work["parameter sets"] <= 900, work
 
 
 # ------------------------------------------------------------------------------------------------
