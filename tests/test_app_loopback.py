@@ -148,10 +148,12 @@ def test_stop_back_to_start_race_and_reset(server: LabServer):
     wait_for(lambda: st.phase == Phase.SERVOING and st.log.iterations >= 2, 10, "servoing", srv, s.lab)
     time.sleep(max(0.0, t0 + 2.0 - time.perf_counter()))
     n, elapsed = st.log.iterations, time.perf_counter() - t0
-    # Never ahead of the plant's clock (a late period is caught up, never run early), and not
-    # far behind it on a loaded machine. A rate over a short window can exceed 10 /s while a
-    # late period is caught up, so the count is checked against the time since the start.
-    assert 0.6 * 10.0 * elapsed <= n <= 10.0 * elapsed + 2, f"{n} periods in {elapsed:.2f} s at 1× (plant: 10 Hz)"
+    # Never ahead of the plant's clock (a late period is caught up, never run early). A rate over
+    # a short window can exceed 10 /s while a late period is caught up, so the count is checked
+    # against the time since the start. How far behind a loaded machine falls is not checked here
+    # (it depends on the load); the catching up is, on given clock times, in
+    # test_app_parts.py::test_a_paced_servo_has_no_work_between_its_periods.
+    assert 2 <= n <= 10.0 * elapsed + 2, f"{n} periods in {elapsed:.2f} s at 1× (plant: 10 Hz)"
     a.click(gui.stop)
     wait_for(lambda: st.phase == Phase.FITTED, 5, "servo to stop", srv, s.lab)
     assert "stopped by the user" in st.status
