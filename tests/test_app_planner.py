@@ -38,13 +38,17 @@ def test_planned_lab_trials_beat_the_uniform_ones_against_the_truth(server, unif
     st = lab.state
     assert gui.plan_trials.label == "Plan trial motions" and not gui.plan_trials.disabled
     seen = set()
-    browser.click(gui.plan_trials)
-    t0 = time.perf_counter()
-    while st.phase != Phase.TRIALS_DONE or "Planned trial motions done" not in st.status:
-        assert srv.loop_error is None and time.perf_counter() - t0 < 90, st.status
+
+    def planned() -> bool:
+        if st.phase == Phase.TRIALS_DONE and "Planned trial motions done" in st.status:
+            return True
         assert "failed" not in st.status, st.status
         seen.add(st.status.split(":")[1].strip().split(" ")[0] if ":" in st.status else st.status)
-        time.sleep(0.01)
+        return False
+
+    browser.click(gui.plan_trials)
+    # A hang guard, not a speed check: on a loaded machine the probe's fit alone can take a minute.
+    wait_for(planned, 180, "the planned trial motions", srv, lab)
     # It went through its stages, and says what it predicts before and after.
     assert {"probe", "fitting"} <= seen, seen
     assert "with the probe's model" in st.status and "after the planned motions" in st.status
