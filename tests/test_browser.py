@@ -2,7 +2,8 @@
 clicks Run trial motions, Fit model, Random target, Start servo, and waits for Converged; two
 browser contexts (two students) each get their own lab, and one races all servo methods.
 
-SwiftShader WebGL is slow, so every wait is generous; the whole test stays under 4 minutes.
+SwiftShader WebGL is slow, so every wait is generous: each step has its own timeout, each test
+its pytest-timeout.
 No browser is downloaded: only /usr/bin/chromium is used.
 """
 
@@ -83,7 +84,6 @@ def test_two_browsers_have_their_own_labs_and_race(tmp_path):
 
     from app.server import LabServer
 
-    t_start = time.perf_counter()
     srv = LabServer(port=0, verbose=False).start()
     known: set = set()
     try:
@@ -150,7 +150,6 @@ def test_two_browsers_have_their_own_labs_and_race(tmp_path):
                 browser.close()
     finally:
         srv.stop()
-    assert time.perf_counter() - t_start < 300
 
 
 @pytest.mark.timeout(240)
@@ -160,7 +159,6 @@ def test_lab_in_a_real_browser_converges(tmp_path):
     from app.lab_state import Phase
     from app.server import LabServer
 
-    t_start = time.perf_counter()
     srv = LabServer(port=0, verbose=False).start()
     try:
         with sync_playwright() as p:
@@ -192,7 +190,6 @@ def test_lab_in_a_real_browser_converges(tmp_path):
                 browser.close()
     finally:
         srv.stop()
-    assert time.perf_counter() - t_start < 240
 
 
 @pytest.mark.timeout(180)
