@@ -551,9 +551,10 @@ def test_the_loop_steps_each_lab_when_it_is_due_not_after_the_slowest_lab(monkey
         return now >= s.lab.next_t
 
     def step(self, s, now):
-        s.lab.steps.append(time.perf_counter())
+        due, start = s.lab.next_t, time.perf_counter()
         s.lab.next_t += 0.1  # 10 periods/s wanted
         time.sleep(s.lab.seconds)
+        s.lab.steps.append((due, start, time.perf_counter()))
         return 1
 
     monkeypatch.setattr(LabServer, "_has_work", staticmethod(has_work))
@@ -562,12 +563,24 @@ def test_the_loop_steps_each_lab_when_it_is_due_not_after_the_slowest_lab(monkey
     fast, slow = FakeLab(0.0), FakeLab(0.35)
     for name, lab in (("fast", fast), ("slow", slow)):
         srv._sessions[name] = LabSession(lab, None, None, None, None, name)
+    # The loop sleeps until the earliest period due among the labs it is not stepping, not a
+    # whole tick (0.25 s here): the clock times are given, so this holds at any load.
+    t = time.perf_counter()
+    fast.next_t, slow.next_t = t + 0.03, t + 0.2
+    assert srv._dispatch(t) == t + 0.03 and not srv._in_flight
+    fast.next_t = slow.next_t = t
     srv.start()
     try:
         time.sleep(1.6)
     finally:
         srv.stop()
-    n_fast = sum(t - fast.steps[0] < 1.5 for t in fast.steps)
-    assert n_fast >= 13, n_fast  # 15 periods due in 1.5 s; a loop waiting on the slow lab: ~5
+    # Orderings on the loop's clock, not rates (a loaded machine runs fewer periods, never
+    # different ones): no period starts before it is due, ...
+    assert all(start >= due for due, start, _ in fast.steps + slow.steps)
+    # ... the slow lab is stepped no more often than its steps allow, ...
     assert len(slow.steps) <= 6
-    assert np.diff(fast.steps[:n_fast]).max() < 0.2  # never a whole slow step (or tick) late
+    # ... and the fast lab's periods start while a slow step runs: a loop that waited for the
+    # slowest lab would start them with the slow steps or between them, never inside (~3 per
+    # slow step when idle).
+    inside = [start for _, start, _ in fast.steps if any(a + 0.05 < start < b for _, a, b in slow.steps)]
+    assert len(slow.steps) >= 2 and len(inside) >= len(slow.steps), (len(inside), len(fast.steps), len(slow.steps))
