@@ -22,6 +22,7 @@ from helpers import REPO
 RENDERERS = {robot: "realistic" if robot in ("rx90", "ur5", "panda") else "flat" for robot in ROBOTS}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_headless_converges(robot: str, tmp_path: Path):
     out = tmp_path / robot

@@ -31,6 +31,7 @@ def uniform_lab():
         lab.close()
 
 
+@pytest.mark.slow
 def test_planned_lab_trials_beat_the_uniform_ones_against_the_truth(server, uniform_lab):
     srv = server
     browser, session = open_lab(srv, storage={})

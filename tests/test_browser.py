@@ -18,7 +18,7 @@ import pytest
 
 from helpers.browser import CHROMIUM, CHROMIUM_ARGS
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 IN_CI = os.environ.get("CI", "").lower() == "true"
 

@@ -158,6 +158,7 @@ def test_a_short_one_sided_trial_motion_is_initialised_in_the_other_joints_metri
     assert model.n_outliers == 0
 
 
+@pytest.mark.slow
 def test_a_fit_that_leaves_a_joint_unexplained_is_tried_again_from_other_subsets():
     # σ = 0.5 px, a small plate on a random rig: the second pass settled where the last joint
     # explained too few of its images (22 good observations rejected, held-out median 3.6 px).
@@ -186,6 +187,7 @@ def test_the_residual_is_judged_against_the_noise_the_stereo_pairs_show():
     assert residual_excess_warning(1e-6, 0.0, 400) is None  # noise-free data: the floor
 
 
+@pytest.mark.slow
 def test_a_fit_that_leaves_more_error_than_the_noise_is_tried_again():
     # σ = 1 px on this talos arm (reference next to two joints' limits): four joints' step 1
     # ended far off (8-20 px), none far enough above the median to be re-initialised, and the
@@ -230,6 +232,7 @@ def test_a_residual_a_lens_explains_is_not_reported_as_a_poor_fit():
     assert model.residual_rms_px < 1.05 * np.sqrt(2) * 0.1
 
 
+@pytest.mark.slow
 def test_a_lens_no_real_camera_has_is_not_kept():
     # σ = 1 px, talos_arm on a random rig: the lens stage let λ run to 0.60 / 1.26 (pincushion,
     # 10-20x any real lens) to absorb a misfit of the kinematics, and kept it: the model file

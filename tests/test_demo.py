@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from helpers import REPO
 from helpers.cli import env
@@ -18,6 +19,7 @@ def run(*args, cwd, stdin: str | None = None):
                           timeout=300)
 
 
+@pytest.mark.slow
 def test_demo_data_set_drives_every_readme_command(tmp_path):
     r = run("-m", "projkin.sim", "--out", "demo", "--positions", "5", "--images", "discs", cwd=tmp_path)
     assert r.returncode == 0, r.stderr

@@ -25,6 +25,7 @@ def tasks():
     return [(key, t, m, setting, 15, model) for t in range(2) for m in ("projkin", "IBVS")]
 
 
+@pytest.mark.slow
 def test_joblib_and_dask_runs_equal_the_serial_run(tasks):
     distributed = pytest.importorskip("distributed")
     serial = [_without_timings(r) for r in run_cases(compare.run_one, tasks)]

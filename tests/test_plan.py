@@ -34,6 +34,7 @@ def planned(robot: str, seed: int, random_rig: bool, positions: int = 9, criteri
                        PlanConfig(positions=positions, criterion=criterion))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("robot, seed, random_rig", [("ur5", 2, True), ("random6r", 4, True)])
 def test_plan_is_feasible_in_the_simulator_and_in_recording_order(robot, seed, random_rig):
     scene, _, model = first_fit(robot, seed, random_rig)
@@ -69,6 +70,7 @@ def test_plan_is_feasible_in_the_simulator_and_in_recording_order(robot, seed, r
     assert np.allclose(q, plan.q) and (joint == plan.joint).all()
 
 
+@pytest.mark.slow
 def test_planned_trials_predict_better_than_uniform_ones():
     scene, _, _ = first_fit("rx90", 0, False)
     plan = planned("rx90", 0, False)
@@ -82,6 +84,7 @@ def test_planned_trials_predict_better_than_uniform_ones():
     assert e_plan <= 0.8 * e_uniform, (e_plan, e_uniform)  # measured 0.54x
 
 
+@pytest.mark.slow
 def test_d_optimal_plan_is_feasible_and_better_than_uniform_by_its_criterion():
     # Its fits against uniform ones: benchmarks/design.py (0.39-0.58x on 16 scenes and noise levels).
     scene, _, model = first_fit("random6r", 4, True)
@@ -118,6 +121,7 @@ def test_plan_refuses_bad_input():
     assert feasible(model, model.reference_q[None])[0]
 
 
+@pytest.mark.slow
 def test_plan_command(tmp_path):
     scene, _, model = first_fit("ur5", 2, True)
     pio.save_model(model, tmp_path / "m.json")
@@ -172,6 +176,7 @@ def lens_pipeline(k1):
     return scene, m0, plan, calibrate(t)
 
 
+@pytest.mark.slow
 def test_planned_trials_determine_a_lens_the_first_trial_could_not():
     from projkin.estimation.plan import design_uncertainty
 

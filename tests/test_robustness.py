@@ -27,6 +27,7 @@ def scene_and_trials(i: int, draw: int, sigma: float):
     return scene, make_trials(scene, sigma=sigma, rng=np.random.default_rng([i, draw, 1]), truth=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("i, draw", HALF_PIXEL_CASES)
 def test_outliers_and_missing_markers_at_half_a_pixel(i, draw):
     sigma = 0.5

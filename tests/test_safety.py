@@ -204,6 +204,7 @@ def test_write_output_into_a_fifo(tmp_path):
     assert got == [b"through the pipe\n"] and stat.S_ISFIFO(fifo.stat().st_mode)
 
 
+@pytest.mark.slow
 @needs_recorded
 def test_calibrate_into_a_fifo_a_symlink_and_stdout(tmp_path):
     fifo = tmp_path / "model.fifo"
@@ -266,6 +267,7 @@ def interrupted_run(out: Path, sig: int, delay: float, second: float | None = No
     return p.returncode, stdout, stderr
 
 
+@pytest.mark.slow
 @needs_recorded
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_sweep(tmp_path, sig):
@@ -396,6 +398,7 @@ def test_large_problem_solver_matches_scipy(monkeypatch):
 # The fault campaign (benchmarks/faults.py), its quick subset
 
 
+@pytest.mark.slow
 def test_fault_campaign_quick_subset_has_no_violations():
     import importlib.util
 

@@ -30,6 +30,7 @@ def fitted(robot: str, seed: int, random_rig: bool, sigma: float):
     return scene, trials, calibrate(trials)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sigma", [0.1, 0.5])
 def test_held_out_nees_and_predicted_error_match_the_truth(sigma):
     z_all, sq_pred, sq_meas = [], [], []
@@ -286,6 +287,7 @@ def lens_fits(robot: str, seed: int, random_rig: bool):
     return scene, models
 
 
+@pytest.mark.slow
 def test_lens_parameters_are_in_the_covariance_and_match_the_scatter_of_refits():
     from projkin.estimation.uncertainty import prediction_jacobian
 
