@@ -245,9 +245,18 @@ def test_max_labs_and_presenter_mode():
         assert s is s2  # one lab, everyone sees it
         wait_for(lambda: srv.presenter_id is not None, 5, "a presenter", srv)
         st = s.lab.state
+        refusals = []
+        notify = s.lab.notify
+
+        def counted(client_id, title, body):
+            refusals.append(title)
+            notify(client_id, title, body)
+
+        s.lab.notify = counted
         watcher.click(s.gui.run_trials)
         watcher.set_value(s.gui.steps, 4)
-        time.sleep(0.5)
+        # Both reached the lab and were refused (a fixed sleep passed whether they had arrived or not).
+        wait_for(lambda: refusals.count("Read-only") >= 2, 10, "the watcher's click and change to be refused", srv)
         assert st.phase == Phase.IDLE and st.settings.n_steps == 9  # read-only
         wait_for(lambda: s.gui.steps.value == 9, 5, "the watcher's change to be undone", srv)
         presenter.click(s.gui.run_trials)
