@@ -429,7 +429,9 @@ def test_progress_says_a_long_stage_is_still_working():
     p._thread = threading.Thread(target=p._heartbeat, daemon=True)
     p._thread.start()
     p("step 3: chain and markers free", 0.6)
-    time.sleep(0.4)
+    t0 = time.monotonic()  # a heartbeat every 0.05 s: wait for one, however loaded the machine
+    while stream.getvalue().count("\n") < 2 and time.monotonic() - t0 < 10:
+        time.sleep(0.01)
     p.close()
     p._thread.join(5)
     lines = stream.getvalue().splitlines()
