@@ -173,7 +173,7 @@ def test_metric_std_command(tmp_path):
     assert r.returncode == 2 and "--std" in r.stderr
 
 
-# Prismatic and mixed arms (tests/poe_arms.py: made with scipy's expm, independently of the model).
+# Prismatic and mixed arms (tests/helpers/poe_arms.py: made with scipy's expm, independently of the model).
 POE_ARMS = [(("prismatic", "revolute", "revolute", "prismatic"), 1, 0.1),
             (("revolute", "prismatic", "revolute"), 2, 0.5),
             (("revolute", "revolute", "prismatic", "revolute"), 4, 0.5)]
