@@ -30,7 +30,10 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture
 def server():
-    """A lab server on a free port (the loopback tests' browsers connect to it), stopped after."""
+    """A lab server on a free port (the loopback tests' browsers connect to it), stopped after;
+    skipped without viser or its websocket client."""
+    pytest.importorskip("viser")
+    pytest.importorskip("websockets.sync.client")
     from app.server import LabServer
 
     srv = LabServer(port=0, verbose=False, animate=1, rate_hz=60.0, grace_s=30.0).start()

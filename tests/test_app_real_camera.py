@@ -11,7 +11,6 @@ import json
 import re
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,10 +22,11 @@ from app.headless import run_lab_script
 from app.lab import Lab, blur_lag, camera_period, camera_summary, first_motion, periods_to
 from app.lab_state import CommandKind, LabSettings, Phase, ServoLog
 from app.lessons import REAL_CAMERA_LESSON, LessonLog, step_markdown
+from helpers import REPO
+from helpers.gl import needs_gl
+from helpers.lab import open_lab, wait_for
 from projkin.control.servo import Servo
 from projkin.sim.real_camera import RealCamera
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def timed_servo(calls: list):
@@ -64,30 +64,14 @@ def test_the_real_camera_is_a_checked_setting_that_reset_applies():
         LabSettings(real_camera="yes").check()
 
 
-def test_the_toggle_waits_for_reset_in_the_browsers_lab():
-    pytest.importorskip("viser")
-    pytest.importorskip("websockets.sync.client")
-    from app.server import LabServer
-    from fake_browser import FakeBrowser
-
-    srv = LabServer(port=0, verbose=False, animate=1, rate_hz=60.0, grace_s=30.0).start()
-    browser = None
+def test_the_toggle_waits_for_reset_in_the_browsers_lab(server):
+    srv = server
+    browser, session = open_lab(srv)
     try:
-        browser = FakeBrowser(srv.port)
-        t0 = time.perf_counter()
-        while not srv.server.get_clients() or srv.session_of(next(iter(srv.server.get_clients()))) is None \
-                or srv.session_of(next(iter(srv.server.get_clients()))).gui is None:
-            assert time.perf_counter() - t0 < 30, "no lab for the browser"
-            time.sleep(0.02)
-        session = srv.session_of(next(iter(srv.server.get_clients())))
         gui, lab = session.gui, session.lab
 
         def wait(pred, what):
-            t0 = time.perf_counter()
-            while not pred():
-                assert srv.loop_error is None, srv.loop_error
-                assert time.perf_counter() - t0 < 20, f"timed out waiting for {what}: {lab.state.status}"
-                time.sleep(0.02)
+            wait_for(pred, 20, what, srv, lab)
 
         assert gui.real_camera.label == "Real camera" and gui.real_camera.value is False
         browser.set_value(gui.real_camera, True)
@@ -99,9 +83,7 @@ def test_the_toggle_waits_for_reset_in_the_browsers_lab():
              "the camera readout")
         assert "real camera" not in gui.why.content
     finally:
-        if browser is not None:
-            browser.close()
-        srv.stop()
+        browser.close()
 
 
 def test_a_servo_through_the_real_camera_converges_late_and_blurred(monkeypatch):
@@ -214,7 +196,7 @@ def test_headless_real_camera_flag_records_it_in_the_report(tmp_path: Path):
     proc = subprocess.run(
         [sys.executable, "-m", "app", "--headless", "--out", str(out), "--robot", "rx90", "--seed", "1",
          "--renderer", "flat", "--real-camera"],
-        cwd=ROOT, capture_output=True, text=True, timeout=300)
+        cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
     assert "real camera: image speed" in proc.stdout and "to 0.5 px" in proc.stdout
     report = json.loads((out / "report.json").read_text())
@@ -269,17 +251,14 @@ def far_goal(lab: Lab, tries: int = 3000) -> np.ndarray:
     return best
 
 
+@needs_gl
 def test_realistic_images_through_the_lens_and_markers_lost_at_speed(monkeypatch):
     """The realistic renderer with the real camera's lens, noise and vignetting: the detections
     are the lens's images of the markers and the trial images make calibrate keep a lens model.
     Servoing to a far goal at full speed, the blurred discs are lost: the lab counts them, the
     servo bridges them and learns an image-speed limit, and the status says so; it converges."""
     from app.headless import _run_until
-    from projkin.sim.render.realistic import gl_available
 
-    ok, why = gl_available()
-    if not ok:
-        pytest.skip(f"no GL context: {why}")
     monkeypatch.setattr(Lab, "renderer_kind", "realistic")
     lab = Lab(LabSettings(robot="rx90", seed=1, real_camera=True, gain="planned"))
     try:

@@ -205,7 +205,8 @@ def test_render_exposure_of_one_configuration_is_the_render(scene):
         r.close()
 
 
-@pytest.mark.skipif(not GL, reason="ArUco tags need the realistic renderer (no GL context)")
+@gl
+@pytest.mark.skipif(not GL_OK, reason="ArUco tags need the realistic renderer (no GL context)")
 def test_tags_blurred_past_decoding_are_found_by_the_tracker_at_mid_exposure(scene):
     cam = replace(RealCamera(), latency_periods=0)
     p = CameraPlant(scene, scene.robot.q_reference, camera=cam, markers="aruco", track_blur=True,
