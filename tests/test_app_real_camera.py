@@ -191,6 +191,7 @@ def test_without_the_real_camera_the_lab_is_as_before(monkeypatch):
         lab.close()
 
 
+@pytest.mark.slow
 def test_headless_real_camera_flag_records_it_in_the_report(tmp_path: Path):
     out = tmp_path / "rc"
     proc = subprocess.run(
@@ -251,6 +252,7 @@ def far_goal(lab: Lab, tries: int = 3000) -> np.ndarray:
     return best
 
 
+@pytest.mark.slow
 @needs_gl
 def test_realistic_images_through_the_lens_and_markers_lost_at_speed(monkeypatch):
     """The realistic renderer with the real camera's lens, noise and vignetting: the detections
