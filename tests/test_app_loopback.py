@@ -15,48 +15,9 @@ pytest.importorskip("viser")
 pytest.importorskip("websockets.sync.client")
 
 from app.lab_state import Phase  # noqa: E402
-from app.server import LabServer, LabSession  # noqa: E402
+from app.server import LabServer  # noqa: E402
 from fake_browser import FakeBrowser, upload  # noqa: E402
-
-
-def wait_for(predicate, timeout: float, what: str, srv: LabServer, lab=None) -> float:
-    t0 = time.perf_counter()
-    while not predicate():
-        if srv.loop_error is not None:
-            raise AssertionError(f"loop error while waiting for {what}: {srv.loop_error!r}")
-        if time.perf_counter() - t0 > timeout:
-            status = lab.state.status if lab is not None else "?"
-            raise AssertionError(f"timed out waiting for {what}; status: {status}")
-        time.sleep(0.02)
-    return time.perf_counter() - t0
-
-
-def open_lab(srv: LabServer, storage: dict | None = None) -> tuple[FakeBrowser, LabSession]:
-    """A browser and the lab the server gave it."""
-    before = set(srv.server.get_clients())
-    browser = FakeBrowser(srv.port, storage)
-    wait_for(lambda: set(srv.server.get_clients()) - before, 10, "the browser to register", srv)
-    (cid,) = set(srv.server.get_clients()) - before
-    wait_for(lambda: srv.session_of(cid) is not None and srv.session_of(cid).gui is not None, 20,
-             "its lab", srv)
-    return browser, srv.session_of(cid)
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
-
-@pytest.fixture
-def server():
-    srv = LabServer(port=0, verbose=False, animate=1, rate_hz=60.0, grace_s=30.0).start()
-    try:
-        yield srv
-    finally:
-        srv.stop()
+from helpers.lab import open_lab, rss_mb, wait_for  # noqa: E402
 
 
 def test_each_browser_has_its_own_lab_to_converged(server: LabServer):
@@ -187,10 +148,12 @@ def test_stop_back_to_start_race_and_reset(server: LabServer):
     wait_for(lambda: st.phase == Phase.SERVOING and st.log.iterations >= 2, 10, "servoing", srv, s.lab)
     time.sleep(max(0.0, t0 + 2.0 - time.perf_counter()))
     n, elapsed = st.log.iterations, time.perf_counter() - t0
-    # Never ahead of the plant's clock (a late period is caught up, never run early), and not
-    # far behind it on a loaded machine. A rate over a short window can exceed 10 /s while a
-    # late period is caught up, so the count is checked against the time since the start.
-    assert 0.6 * 10.0 * elapsed <= n <= 10.0 * elapsed + 2, f"{n} periods in {elapsed:.2f} s at 1× (plant: 10 Hz)"
+    # Never ahead of the plant's clock (a late period is caught up, never run early). A rate over
+    # a short window can exceed 10 /s while a late period is caught up, so the count is checked
+    # against the time since the start. How far behind a loaded machine falls is not checked here
+    # (it depends on the load); the catching up is, on given clock times, in
+    # test_app_parts.py::test_a_paced_servo_has_no_work_between_its_periods.
+    assert 2 <= n <= 10.0 * elapsed + 2, f"{n} periods in {elapsed:.2f} s at 1× (plant: 10 Hz)"
     a.click(gui.stop)
     wait_for(lambda: st.phase == Phase.FITTED, 5, "servo to stop", srv, s.lab)
     assert "stopped by the user" in st.status
@@ -282,9 +245,18 @@ def test_max_labs_and_presenter_mode():
         assert s is s2  # one lab, everyone sees it
         wait_for(lambda: srv.presenter_id is not None, 5, "a presenter", srv)
         st = s.lab.state
+        refusals = []
+        notify = s.lab.notify
+
+        def counted(client_id, title, body):
+            refusals.append(title)
+            notify(client_id, title, body)
+
+        s.lab.notify = counted
         watcher.click(s.gui.run_trials)
         watcher.set_value(s.gui.steps, 4)
-        time.sleep(0.5)
+        # Both reached the lab and were refused (a fixed sleep passed whether they had arrived or not).
+        wait_for(lambda: refusals.count("Read-only") >= 2, 10, "the watcher's click and change to be refused", srv)
         assert st.phase == Phase.IDLE and st.settings.n_steps == 9  # read-only
         wait_for(lambda: s.gui.steps.value == 9, 5, "the watcher's change to be undone", srv)
         presenter.click(s.gui.run_trials)

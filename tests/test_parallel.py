@@ -1,13 +1,13 @@
 """Benchmark sweeps through joblib and a local dask.distributed cluster give the serial results."""
 
-import os
 import sys
 
 import numpy as np
 import pytest
 
-BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
-sys.path.insert(0, BENCH)
+from helpers import REPO
+
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 import compare  # noqa: E402
 from parallel import run_cases  # noqa: E402
@@ -25,6 +25,7 @@ def tasks():
     return [(key, t, m, setting, 15, model) for t in range(2) for m in ("projkin", "IBVS")]
 
 
+@pytest.mark.slow
 def test_joblib_and_dask_runs_equal_the_serial_run(tasks):
     distributed = pytest.importorskip("distributed")
     serial = [_without_timings(r) for r in run_cases(compare.run_one, tasks)]

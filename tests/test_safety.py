@@ -20,31 +20,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import REPO
+from helpers.cli import env, run_projkin
+from helpers.data import RECORDED, needs_recorded
+from helpers.models import projective_model  # a model with genuine projective rotations
 from projkin import io as pio
 from projkin.geometry.kinematics import predict
 from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
 from projkin.control.safety import TimeStamps, safe_command
-from test_cli import projective_model  # a model with genuine projective rotations
-
-REPO = Path(__file__).resolve().parents[1]
-# shared/ beside the repo (CI), or beside the folder of a git worktree of it.
-RECORDED = next((d / "shared" / "data" / "rx90_sigma0.1.trials.json" for d in (REPO.parent, REPO.parent.parent)
-                 if (d / "shared" / "data").is_dir()), REPO.parent / "shared" / "data" / "rx90_sigma0.1.trials.json")
-needs_recorded = pytest.mark.skipif(not RECORDED.exists(), reason=f"recorded trial data not found at {RECORDED}")
-
-
-def env() -> dict:
-    e = dict(os.environ)
-    e["PYTHONPATH"] = os.pathsep.join([str(REPO), e.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    return e
-
-
-def run(*args, stdin: str | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "projkin", *map(str, args)], input=stdin, capture_output=True,
-                          text=True, env=env(), timeout=timeout)
-
-
 
 
 @pytest.fixture
@@ -106,7 +90,7 @@ def test_cli_servo_cap_holds_outside_the_limits(servo_files):
     model, d = servo_files
     rng = np.random.default_rng(2)
     lines = [json.dumps(reading(model, rng.uniform(-1.5, 1.5, 6))) for _ in range(40)]
-    r = run("servo", d / "model.json", "--target", d / "target.json", "--max-qdot", "0.5",
+    r = run_projkin("servo", d / "model.json", "--target", d / "target.json", "--max-qdot", "0.5",
             "--joint-limits", d / "limits.json", stdin="\n".join(lines) + "\n")
     assert r.returncode == 0, r.stderr
     answers = [json.loads(a) for a in r.stdout.splitlines()]
@@ -151,7 +135,7 @@ def test_cli_servo_survives_any_time_stamp(servo_files):
         line("2.0"),
         json.dumps(ok),  # no t at all
     ]) + "\n"
-    r = run("servo", d / "model.json", "--target", d / "target.json", stdin=stdin)
+    r = run_projkin("servo", d / "model.json", "--target", d / "target.json", stdin=stdin)
     assert r.returncode == 0 and r.stderr == "", r.stderr
     a = [json.loads(x) for x in r.stdout.splitlines()]
     assert len(a) == 8
@@ -220,13 +204,14 @@ def test_write_output_into_a_fifo(tmp_path):
     assert got == [b"through the pipe\n"] and stat.S_ISFIFO(fifo.stat().st_mode)
 
 
+@pytest.mark.slow
 @needs_recorded
 def test_calibrate_into_a_fifo_a_symlink_and_stdout(tmp_path):
     fifo = tmp_path / "model.fifo"
     os.mkfifo(fifo)
     got: list = []
     th = read_fifo(fifo, got)
-    r = run("calibrate", RECORDED, "-o", fifo, "-q")
+    r = run_projkin("calibrate", RECORDED, "-o", fifo, "-q")
     th.join(30)
     assert r.returncode == 0, r.stderr
     assert stat.S_ISFIFO(fifo.stat().st_mode)
@@ -237,12 +222,12 @@ def test_calibrate_into_a_fifo_a_symlink_and_stdout(tmp_path):
     target.write_text("old")
     link = tmp_path / "current.json"
     link.symlink_to(target)
-    r = run("calibrate", RECORDED, "-o", link, "-q")
+    r = run_projkin("calibrate", RECORDED, "-o", link, "-q")
     assert r.returncode == 0, r.stderr
     assert link.is_symlink() and pio.load_model(target).n_joints == 6
 
     for name in ("-", "/dev/stdout"):  # /dev/stdout: a pipe here, written as it is, not replaced
-        r = run("calibrate", RECORDED, "-o", name, "-q")
+        r = run_projkin("calibrate", RECORDED, "-o", name, "-q")
         assert r.returncode == 0, r.stderr
         assert pio.model_from_json(json.loads(r.stdout), "stdout").n_markers == 4  # the model alone
         assert "overall RMS" in r.stderr  # the report moved to stderr
@@ -282,11 +267,13 @@ def interrupted_run(out: Path, sig: int, delay: float, second: float | None = No
     return p.returncode, stdout, stderr
 
 
+@pytest.mark.slow
 @needs_recorded
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_sweep(tmp_path, sig):
     expected = {signal.SIGINT: (130, "error: interrupted\n"), signal.SIGTERM: (143, "error: terminated\n")}[sig]
     cases = [(d, None) for d in (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.6, 1.0)] + [(0.05, 0.02), (0.3, 0.02)]
+    finished = []
     for delay, second in cases:
         out_dir = tmp_path / f"{delay}-{second}"
         out_dir.mkdir()
@@ -295,6 +282,7 @@ def test_signal_sweep(tmp_path, sig):
         assert "Traceback" not in stderr, (delay, second, stderr)
         if code == 0:  # finished before the signal: then complete
             assert pio.load_model(out).n_joints == 6
+            finished.append((delay, second))
             continue
         assert (code, stderr) == expected, (delay, second, code, stderr)
         left = os.listdir(out_dir)
@@ -302,6 +290,11 @@ def test_signal_sweep(tmp_path, sig):
             assert left == ["model.json"] and pio.load_model(out).n_joints == 6, (delay, second, left)
         else:
             assert stdout == ""
+    # The sweep tests signals only if they land. The calibration of the recorded data takes over a
+    # second of CPU after the handlers are installed (1.5 s for the whole process here), so a run
+    # never finishes within 0.2 s of them, on any machine, at any load: those signals all land.
+    early = [c for c in cases if c[0] <= 0.2]
+    assert not set(early) & set(finished), f"runs that finished before an early signal: {finished}"
 
 
 # ------------------------------------------------------------------------------------------------
@@ -314,7 +307,7 @@ def test_huge_n_markers_is_refused_before_allocating(tmp_path):
                        for k in range(4)]}
     path = tmp_path / "t.json"
     path.write_text(json.dumps(doc))
-    r = run("calibrate", path, "-o", tmp_path / "m.json")
+    r = run_projkin("calibrate", path, "-o", tmp_path / "m.json")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.startswith(f"error: {path}: samples[0].left: expected 1000000000 markers (n_markers), got 4")
     assert "MemoryError" not in r.stderr and not (tmp_path / "m.json").exists()
@@ -364,7 +357,7 @@ def test_lab_upload_reads_as_the_cli(tmp_path):
     assert lab.state.trials.n_samples == pio.load_trials(RECORDED).n_samples
     garbage = bytes(range(256)) * 4
     (tmp_path / "g.bin").write_bytes(garbage)
-    r = run("calibrate", tmp_path / "g.bin", "-o", tmp_path / "m.json")
+    r = run_projkin("calibrate", tmp_path / "g.bin", "-o", tmp_path / "m.json")
     with pytest.raises(ValueError) as e:
         lab.transfer.load_trials("g.bin", garbage)
     assert str(e.value).startswith("g.bin: not a JSON trials file")
@@ -405,6 +398,7 @@ def test_large_problem_solver_matches_scipy(monkeypatch):
 # The fault campaign (benchmarks/faults.py), its quick subset
 
 
+@pytest.mark.slow
 def test_fault_campaign_quick_subset_has_no_violations():
     import importlib.util
 
@@ -435,7 +429,9 @@ def test_progress_says_a_long_stage_is_still_working():
     p._thread = threading.Thread(target=p._heartbeat, daemon=True)
     p._thread.start()
     p("step 3: chain and markers free", 0.6)
-    time.sleep(0.4)
+    t0 = time.monotonic()  # a heartbeat every 0.05 s: wait for one, however loaded the machine
+    while stream.getvalue().count("\n") < 2 and time.monotonic() - t0 < 10:
+        time.sleep(0.01)
     p.close()
     p._thread.join(5)
     lines = stream.getvalue().splitlines()
