@@ -272,7 +272,9 @@ def stack_images(images: list[np.ndarray], ncols: int = 2) -> np.ndarray:
 
 def rounded(x):
     """JSON-ready copy of nested dicts/lists: floats to 5 significant digits, NaN/inf → None,
-    numpy scalars → Python (keeps benchmark reports small and valid JSON)."""
+    numpy scalars and arrays → Python (keeps benchmark reports small and valid JSON)."""
+    if isinstance(x, np.ndarray):
+        return rounded(x.tolist())
     if isinstance(x, dict):
         return {k: rounded(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
