@@ -28,11 +28,9 @@ bench_app_quick.md/json, for development and ``make bench``).
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import os
-import platform
 import resource
 import sys
 import threading
@@ -42,9 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
+from _common import RESULTS, ROOT, Run, machine, parser, stem, use_this_checkout, write_json, write_markdown
+
+use_this_checkout()  # --compare-before runs a copy of this script in an older tree: that tree's code
+sys.path.insert(0, str(ROOT / "tests"))  # the scripted browsers (tests/fake_browser.py)
 
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
 from app.server import LabServer  # noqa: E402
@@ -435,7 +434,8 @@ def compare_before(old_tree: Path, commit: str, robot: str, steps: int, repeats:
     import subprocess
     import tempfile
 
-    shutil.copy(__file__, old_tree / "benchmarks" / "bench_app.py")
+    for name in ("bench_app.py", "_common.py", "charts.py", "parallel.py"):  # this script and what it imports
+        shutil.copy(Path(__file__).parent / name, old_tree / "benchmarks" / name)
     runs = {"before": [], "after": []}
     for _ in range(repeats):
         for key, tree in (("after", ROOT), ("before", old_tree)):
@@ -513,11 +513,12 @@ def why_rate(r: dict) -> str:
                f"{100 * r['browsers_cpu_ms_per_update'] / cpu:.0f} % of the server's."))
 
 
-def write_report(data: dict, quick: bool) -> Path:
-    """bench_app.md (or _quick.md) from the results (``--report-only`` rebuilds it from the JSON)."""
+def write_report(data: dict, quick: bool, folder: Path = RESULTS) -> Path:
+    """bench_app.md (or _quick.md) in ``folder`` from the results (``--report-only`` rebuilds it
+    from the JSON), with ``bench_app_before.json`` there when ``--compare-before`` wrote one."""
     one, klass, failed = data["one_lab"], data["class"], data.get("failed", [])
     t1, t2 = table_one(one), table_class(klass) + "".join(f"\n\n{f}" for f in failed)
-    before_file = ROOT / "benchmarks" / "results" / "bench_app_before.json"
+    before_file = folder / "bench_app_before.json"
     before = json.loads(before_file.read_text()) if before_file.exists() else None
     before_txt = "" if before is None or "before" not in before else "\n\n" + before_after_table(before)
     ten = [r for r in klass if r["servoing"] == 10 and r["renderer"] == "flat"]
@@ -528,9 +529,8 @@ def write_report(data: dict, quick: bool) -> Path:
     ok_measured = all(_paced_in_window(r) for r in ten)
     ok_quiet = all(r["quiet_updates_per_s_per_client"] >= TARGET_CLIENT_HZ for r in ten)
     W, H = one[0]["image_size"]
-    out = ROOT / "benchmarks" / "results" / ("bench_app_quick.md" if quick else "bench_app.md")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
+    return write_markdown(
+        folder / f"{stem('bench_app', quick)}.md",
         "# The browser lab under load (`benchmarks/bench_app.py`)\n\n"
         "The scripted browsers run in a child process: every CPU figure is the lab server's alone "
         "unless labelled *scripted browsers* (their process's own CPU, given beside: they receive "
@@ -579,45 +579,42 @@ def write_report(data: dict, quick: bool) -> Path:
         "pacing: 79 or more; a lab paced at exactly 10 Hz sends 80 or 81, one fewer while it "
         "catches up a late period).\n\n"
         "" + "".join(f"{note}\n\n" for note in data.get("notes", []))
-        + f"Machine: {data['machine']}. Quick run: {quick}.\n")
-    return out
+        + f"Machine: {data['machine']}. Quick run: {quick}.\n", data.get("meta"))
 
 
 def main() -> None:
+    run = Run(__file__)
     limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robot", choices=["rx90", "ur5", "all"], default="all")
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--quick", action="store_true", help="short runs, 10 browsers only (development)")
-    parser.add_argument("--one-lab-only", type=Path, default=None, metavar="JSON",
-                        help="run part 1 (flat) only and write its results to JSON")
-    parser.add_argument("--with-class", action="store_true",
-                        help="with --one-lab-only: also 10 browsers servoing (flat, 6 s)")
-    parser.add_argument("--compare-before", nargs=2, default=None, metavar=("TREE", "COMMIT"),
-                        help="part 1 alternately in TREE (a checkout of COMMIT, the older code) and here; "
-                             "writes benchmarks/results/bench_app_before.json")
-    parser.add_argument("--repeats", type=int, default=3, help="runs per side of --compare-before")
-    parser.add_argument("--report-only", action="store_true", help="rebuild the markdown from the JSON")
-    args = parser.parse_args()
+    ap = parser(__doc__, quick="short runs, 10 browsers only (development)")
+    ap.add_argument("--robot", choices=["rx90", "ur5", "all"], default="all")
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--one-lab-only", type=Path, default=None, metavar="JSON",
+                    help="run part 1 (flat) only and write its results to JSON")
+    ap.add_argument("--with-class", action="store_true",
+                    help="with --one-lab-only: also 10 browsers servoing (flat, 6 s)")
+    ap.add_argument("--compare-before", nargs=2, default=None, metavar=("TREE", "COMMIT"),
+                    help="part 1 alternately in TREE (a checkout of COMMIT, the older code) and here; "
+                         "writes bench_app_before.json in --out")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per side of --compare-before")
+    ap.add_argument("--report-only", action="store_true", help="rebuild the markdown from the JSON in --out")
+    args = ap.parse_args()
     robots = ["rx90", "ur5"] if args.robot == "all" else [args.robot]
     steps = 40 if args.quick else args.steps
-    results = ROOT / "benchmarks" / "results"
     if args.compare_before is not None:
         tree, commit = Path(args.compare_before[0]).resolve(), args.compare_before[1]
         data = compare_before(tree, commit, robots[0], steps, args.repeats)
-        (results / "bench_app_before.json").write_text(json.dumps(data, indent=2, default=float) + "\n")
+        write_json(args.out / "bench_app_before.json", data, run.meta())
         print(before_after_table(data))
         return
     if args.report_only:
-        name = "bench_app_quick.json" if args.quick else "bench_app.json"
-        print(f"wrote {write_report(json.loads((results / name).read_text()), args.quick).relative_to(ROOT)}")
+        data = json.loads((args.out / f"{stem('bench_app', args.quick)}.json").read_text())
+        print(f"wrote {write_report(data, args.quick, args.out)}")
         return
     one = [bench_one(r, steps) for r in robots]
     if args.one_lab_only is not None:
         print(table_one(one))
         klass = [bench_class(10, 10, 6.0, 0, "flat")] if args.with_class else []
-        args.one_lab_only.write_text(json.dumps({"one_lab": one, "class": klass, "load_average": os.getloadavg()[0]},
-                                                indent=2, default=float) + "\n")
+        write_json(args.one_lab_only, {"one_lab": one, "class": klass, "load_average": os.getloadavg()[0]})
         return
     one.append(bench_one("rx90", steps // 2, renderer="realistic"))
     print(table_one(one), flush=True)
@@ -640,13 +637,13 @@ def main() -> None:
         print(table_class([r]).splitlines()[-1], flush=True)
     print(table_class(klass))
     load = os.getloadavg()
-    machine = (f"{platform.machine()}, {platform.python_implementation()} {platform.python_version()}, "
-               f"{os.cpu_count()} CPUs shared with other work: load average {load[0]:.1f} at the end "
-               "(a load above the CPU count means every measured rate here is lower than on a quiet machine)")
-    data = {"one_lab": one, "class": klass, "failed": failed, "machine": machine, "quick": args.quick}
-    out = write_report(data, args.quick)
-    (out.with_suffix(".json")).write_text(json.dumps(data, indent=2, default=float) + "\n")
-    print(f"wrote {out.relative_to(ROOT)} and {out.with_suffix('.json').name}")
+    shared = (f"{machine()}, shared with other work: load average {load[0]:.1f} at the end "
+              "(a load above the CPU count means every measured rate here is lower than on a quiet machine)")
+    data = {"meta": run.meta(), "one_lab": one, "class": klass, "failed": failed, "machine": shared,
+            "quick": args.quick}
+    out = write_report(data, args.quick, args.out)
+    write_json(out.with_suffix(".json"), data)
+    print(f"wrote {out} and {out.with_suffix('.json').name}")
     ten = [r for r in klass if r["servoing"] == 10 and r["renderer"] == "flat"]
     sys.exit(0 if all(r["quiet_updates_per_s_per_client"] >= TARGET_CLIENT_HZ for r in ten) else 1)
 

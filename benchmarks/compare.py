@@ -28,12 +28,9 @@ PNG error envelopes; a progress bar on stderr.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import platform
 import re
-import sys
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -41,8 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from charts import Progress, rounded  # noqa: E402  (benchmarks/ is the script's folder)
-from parallel import add_arguments, run_cases  # noqa: E402
+from _common import RESULTS, Run, dumps, parser, write_markdown
+from charts import rounded
+from parallel import run_all
 from projkin.baselines import (BroydenConfig, BroydenUVS, CalibratedIBVS, CalibratedIK, IBVSConfig, Miscalibration,
                                ScenePlant, run_loop)
 from projkin.estimation.calibration import calibrate
@@ -54,7 +52,6 @@ from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
 from projkin.threads import limit_process_blas
 
-RESULTS = Path(__file__).parent / "results"
 VISP_IBVS = "IBVS x=‖J⁺e‖∞"
 METHODS = ("projkin", "calibrated IK", "IBVS", VISP_IBVS, "Broyden")
 CALIBRATED = ("calibrated IK", "IBVS", VISP_IBVS)  # the methods a miscalibration changes
@@ -351,6 +348,7 @@ def _pool_run(task):
 
 def main(quick: bool = False, jobs: int = 1, steps: int | None = None, out: Path = RESULTS,
          dask: str | None = None) -> dict:
+    run = Run(__file__)
     limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     scenes = QUICK_SCENES if quick else SCENES
     n_targets = 2 if quick else 8
@@ -373,23 +371,11 @@ def main(quick: bool = False, jobs: int = 1, steps: int | None = None, out: Path
                 pairs.add((s if (name != "miscalibration" or m in CALIBRATED) else main_setting, m))
     pairs = sorted(pairs, key=lambda j: (j[0].sigma, j[0].offset, j[0].miscal, -1 if j[0].latency is None else j[0].latency, j[1]))
 
-    def imap(fn, items):
-        return run_cases(fn, items, jobs=jobs, dask=dask)
-
     t_start = time.perf_counter()
     load_start = os.getloadavg()[0]
-    prog = Progress(len(scenes), "calibrating")
-    fits = {}
-    for key, f in imap(_pool_fit, scenes):
-        fits[key] = f
-        prog.update()
-
+    fits = dict(run_all(_pool_fit, scenes, "calibrating", jobs=jobs, dask=dask))
     tasks = [(key, t, m, s, steps, fits[key]["model"]) for (s, m) in pairs for key in scenes for t in range(n_targets)]
-    prog = Progress(len(tasks), "servoing  ")
-    runs = []
-    for r in imap(_pool_run, tasks):
-        runs.append(r)
-        prog.update()
+    runs = run_all(_pool_run, tasks, "servoing  ", jobs=jobs, dask=dask)
     wall = time.perf_counter() - t_start
 
     def select(s: Setting):
@@ -397,9 +383,10 @@ def main(quick: bool = False, jobs: int = 1, steps: int | None = None, out: Path
         return [r for r in runs if r["sigma"] == s.sigma and r["offset"] == s.offset and r["latency"] == s.latency
                 and r["miscal"] == (s.miscal if r["method"] in CALIBRATED else "exact")]
 
+    meta = run.meta()
     results = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, Python "
-                   f"{platform.python_version()}, numpy {np.__version__}",
+        "meta": meta,
+        "machine": meta["machine"],
         "load_average": [load_start, os.getloadavg()[0]],
         "quick": quick, "steps": steps, "plant": PLANT, "tol_px": TOL_PX, "success_px": SUCCESS_PX,
         "scenes": [list(k) for k in scenes], "targets_per_scene": n_targets, "wall_s": wall,
@@ -434,7 +421,7 @@ def write_json(results: dict, path: Path) -> None:
     body = dict(results)
     runs = body.pop("runs")
     cols = list(runs[0]) if runs else []
-    text = json.dumps(rounded(body), indent=1, ensure_ascii=False)
+    text = dumps(body).rstrip("\n")
     # Lists of numbers (the envelopes) on one line each.
     text = re.sub(r"\[\s+([-0-9.eE,\s]+?)\s+\]", lambda m: "[" + re.sub(r"\s+", "", m.group(1)) + "]", text)
     rows = ",\n  ".join(json.dumps(rounded([r[c] for c in cols]), separators=(",", ":"), ensure_ascii=False)
@@ -442,8 +429,6 @@ def write_json(results: dict, path: Path) -> None:
     text = (text[:-2] + ',\n "runs": {"columns": ' + json.dumps(cols) + ', "rows": [\n  ' + rows + "\n ]}\n}\n")
     json.loads(text)  # well-formed
     path.write_text(text, encoding="utf-8")
-
-
 
 
 def plots(results: dict, out: Path, steps: int) -> None:
@@ -631,16 +616,13 @@ def write_report(res: dict, out: Path, quick: bool) -> None:
     if stops:
         lines += ["", "Safety stops seen (runs with at least one period stopped): "
                   + ", ".join(f"{m}: {s} ({c})" for (m, s), c in sorted(stops.items())) + "."]
-    (out / "compare.md").write_text("\n".join(lines) + "\n")
+    write_markdown(out / "compare.md", lines, res.get("meta"))
 
 
 def cli() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true",
-                   help="3 scenes × 2 targets, 60 periods, 3 miscalibration levels (< 2 min)")
-    add_arguments(p, default_jobs=min(2, os.cpu_count() or 1))
+    p = parser(__doc__, quick="3 scenes × 2 targets, 60 periods, 3 miscalibration levels (< 2 min)",
+               jobs=min(2, os.cpu_count() or 1))
     p.add_argument("--steps", type=int, default=None, help="control periods per run (100; 60 with --quick)")
-    p.add_argument("--out", type=Path, default=RESULTS, help="output directory")
     a = p.parse_args()
     res = main(a.quick, a.jobs, a.steps, a.out, a.dask)
     print((a.out / "compare.md").read_text())

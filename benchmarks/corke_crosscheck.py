@@ -20,19 +20,17 @@ Writes benchmarks/results/corke_crosscheck.md and corke_crosscheck.json.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from _common import RESULTS, Run, parser, write_json, write_markdown
 from projkin.baselines.ibvs import interaction_matrix
 from projkin.control.law import damped_pinv
 
-RESULTS = Path(__file__).parent / "results"
 GAINS = (0.08, 0.1)
 ETERM_PX = 0.5  # Corke's IBVS default termination threshold on ‖e‖ (px)
 
@@ -104,6 +102,7 @@ def run_ours(mvt, sm, lam: float, niter: int = 500) -> dict:
 
 
 def main(out: Path = RESULTS) -> dict | None:
+    run = Run(__file__)
     mods = toolbox()
     if mods is None:
         print("machinevision-toolbox-python is not installed (pip install -e '.[corke]'): cross-check skipped")
@@ -120,13 +119,13 @@ def main(out: Path = RESULTS) -> dict | None:
         res["classic"].append({"lam": lam, "corke_steps": his["steps"], "ours_steps": ours["steps"],
                                "corke_final_px": his["final_error_px"], "ours_final_px": ours["final_error_px"],
                                "max_pose_diff": dev})
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "corke_crosscheck.json").write_text(json.dumps(res, indent=1) + "\n")
-    write_report(res, out / "corke_crosscheck.md")
+    meta = run.meta()
+    write_json(out / "corke_crosscheck.json", res, meta)
+    write_report(res, out / "corke_crosscheck.md", meta)
     return res
 
 
-def write_report(res: dict, path: Path) -> None:
+def write_report(res: dict, path: Path, meta: dict | None = None) -> None:
     ic = res["interaction"]
     lines = ["# Cross-check against Peter Corke's Machine Vision Toolbox (`benchmarks/corke_crosscheck.py`)", "",
              f"{res['toolbox']}. **Interaction matrix**: `projkin.baselines.ibvs.interaction_matrix` taken to "
@@ -143,13 +142,11 @@ def write_report(res: dict, path: Path) -> None:
     for r in res["classic"]:
         lines.append(f"| {r['lam']:g} | {r['corke_steps']} | {r['ours_steps']} | "
                      f"{r['corke_final_px']:.3f} / {r['ours_final_px']:.3f} | {r['max_pose_diff']:.1e} |")
-    path.write_text("\n".join(lines) + "\n")
+    write_markdown(path, lines, meta)
 
 
 def cli() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=RESULTS, help="output directory")
-    a = ap.parse_args()
+    a = parser(__doc__).parse_args()
     if main(a.out) is not None:
         print((a.out / "corke_crosscheck.md").read_text())
 

@@ -27,16 +27,13 @@ Writes ``benchmarks/results/design.md`` and ``design.json``.
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
 import sys
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 
+from _common import Run, machine, parser, stem, write_json, write_markdown
 from projkin.estimation.calibration import calibrate
 from projkin.estimation.plan import PlanConfig, joint_travel, plan_trials, recording_order
 from projkin.sim.scene import make_scene
@@ -45,7 +42,6 @@ from projkin.trials import TrialData
 from projkin.estimation.uncertainty import predicted_error
 from projkin.sim.trials import random_configurations
 
-RESULTS = Path(__file__).parent / "results"
 SCENES = [("rx90", 0, False), ("ur5", 0, False), ("rx90", 1, True), ("ur5", 2, True),
           ("random6r", 3, True), ("random6r", 4, True), ("random6r", 5, True), ("random6r", 6, True)]
 QUICK_SCENES = [("rx90", 0, False), ("random6r", 3, True)]
@@ -142,7 +138,7 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 def markdown(table: list[dict], elapsed: float, quick: bool, label: str = "") -> str:
     lines = ["# Planned vs uniform trial motions (`benchmarks/design.py`)", "",
-             f"{label or ('Quick run' if quick else 'Full run')}, {elapsed / 60:.1f} min, {platform.processor() or platform.machine()}. "
+             f"{label or ('Quick run' if quick else 'Full run')}, {elapsed / 60:.1f} min, {machine()}. "
              "Held-out median (px) over 100 configurations within ±0.5 rad (noise-free truth), median over the "
              "draws; ratio = planned / uniform (per-draw range in brackets). Both designs have 9 positions per "
              "joint (54 samples). Planned: `projkin plan` defaults on a model from a 5-position ±0.3 rad first "
@@ -189,8 +185,8 @@ def markdown(table: list[dict], elapsed: float, quick: bool, label: str = "") ->
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="2 scenes, sigma 0.1, 1 draw")
+    run = Run(__file__)
+    ap = parser(__doc__, quick="2 scenes, sigma 0.1, 1 draw")
     ap.add_argument("--sigma", type=float, nargs="+", default=None, help="noise levels (default 0.1 0.5)")
     ap.add_argument("--draws", type=int, default=None, help="noise draws per scene and level (default 3)")
     ap.add_argument("--region", type=float, default=None,
@@ -216,13 +212,12 @@ def main() -> None:
                  + (f", plans for the region reference ± {args.region:g}" if args.region else "") + ")")
     text = markdown(table, time.time() - start, args.quick, label)
     print(text)
-    RESULTS.mkdir(exist_ok=True)
-    suffix = "_quick" if args.quick else ""
-    if args.sigma or args.draws or args.region:  # a partial run never overwrites the full one
-        suffix += f"_sigma{'-'.join(f'{v:g}' for v in sigmas)}_draws{draws}"
-        suffix += f"_region{args.region:g}" if args.region else ""
-    (RESULTS / f"design{suffix}.md").write_text(text)
-    (RESULTS / f"design{suffix}.json").write_text(json.dumps({"table": table, "runs": rows}, indent=1))
+    partial = args.sigma or args.draws or args.region  # a partial run never overwrites the full one
+    name = stem("design", args.quick, f"sigma{'-'.join(f'{v:g}' for v in sigmas)}_draws{draws}" if partial else None,
+                f"region{args.region:g}" if args.region else None)
+    meta = run.meta()
+    write_markdown(args.out / f"{name}.md", text, meta)
+    write_json(args.out / f"{name}.json", {"table": table, "runs": rows}, meta)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,6 @@ and exits 1 if there was any violation.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import io
@@ -47,7 +46,6 @@ import numpy as np
 from projkin.threads import limit_process_blas
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = Path(__file__).parent / "results"
 SENTINEL = "sentinel: must survive any failed run\n"
 
 
@@ -429,7 +427,14 @@ def signal_sweep(inp: Inputs, delays: list[float], doubles: list[float], startup
 # ------------------------------------------------------------------------------------------------
 
 
-def main(quick: bool = False, seed: int = 0, startup: int = 0, write: bool = True) -> dict:
+def main(quick: bool = False, seed: int = 0, startup: int = 0, write: bool = True, out: Path | None = None) -> dict:
+    """The campaign; with ``write``, its report in ``out`` (default benchmarks/results)."""
+    if write:
+        # Here, not at the top: tests/test_safety.py loads this file by path (benchmarks/ not on
+        # sys.path) and writes nothing.
+        from _common import RESULTS, Run, stem, write_json, write_markdown
+
+        run = Run(__file__)
     limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     rng = np.random.default_rng(seed)
     n_cases, n_lines = (40, 300) if quick else (360, 10_000)
@@ -465,19 +470,19 @@ def main(quick: bool = False, seed: int = 0, startup: int = 0, write: bool = Tru
     text = "\n".join(lines) + "\n"
     print(text)
     if write:
-        RESULTS.mkdir(exist_ok=True)
-        suffix = "_quick" if quick else ""
-        (RESULTS / f"faults{suffix}.md").write_text(text)
-        (RESULTS / f"faults{suffix}.json").write_text(json.dumps(result, indent=1) + "\n")
+        meta, folder = run.meta(), RESULTS if out is None else out
+        write_markdown(folder / f"{stem('faults', quick)}.md", text, meta)
+        write_json(folder / f"{stem('faults', quick)}.json", result, meta)
     result["total_violations"] = total
     return result
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="a small subset (40 inputs, 300 lines, 7 signals)")
+    from _common import parser
+
+    ap = parser(__doc__, quick="a small subset (40 inputs, 300 lines, 7 signals)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--startup", type=int, default=3,
                     help="signals per kind sent at once after exec, before the interpreter runs projkin")
     a = ap.parse_args()
-    sys.exit(1 if main(a.quick, a.seed, a.startup)["total_violations"] else 0)
+    sys.exit(1 if main(a.quick, a.seed, a.startup, out=a.out)["total_violations"] else 0)

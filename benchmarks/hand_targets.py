@@ -21,14 +21,13 @@ the names when the settle is changed).
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
+
+from _common import Run, parser, stem, write_json, write_markdown
 
 os.environ.setdefault("PROJKIN_RENDERER", "flat")
 
@@ -37,8 +36,6 @@ from app.headless import _run_until  # noqa: E402
 from app.lab import Lab  # noqa: E402
 from app.lab_state import CommandKind, LabSettings, Phase  # noqa: E402
 from app.target_tools import TargetAction, judge  # noqa: E402
-
-RESULTS = Path(__file__).parent / "results"
 
 
 def run(robot: str, seed: int, sigma: float) -> list[dict]:
@@ -95,8 +92,8 @@ def run(robot: str, seed: int, sigma: float) -> list[dict]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="one robot, one seed, σ = 0.1 px")
+    run = Run(__file__)
+    ap = parser(__doc__, quick="one robot, one seed, σ = 0.1 px")
     ap.add_argument("--settle-periods", type=int, default=None,
                     help="the servo's settle_periods (default: the lab's for hand-set targets; 0: no settle)")
     ap.add_argument("--settle-px", type=float, default=None, help="the servo's settle_px (default: the lab's)")
@@ -107,11 +104,10 @@ def main() -> int:
     seeds = (0,) if args.quick else (0, 1, 2)
     sigmas = (0.1,) if args.quick else (0.05, 0.1, 0.2)
     rows = [r for robot in robots for seed in seeds for sigma in sigmas for r in run(robot, seed, sigma)]
-    RESULTS.mkdir(exist_ok=True)
-    name = ("hand_targets_quick" if args.quick else "hand_targets") + (
-        "" if not settle else f"_settle{target_tools.HAND_SETTLE['settle_periods']}"
-        + ("" if args.settle_px is None else f"_{args.settle_px:g}px"))
-    (RESULTS / f"{name}.json").write_text(json.dumps(rows, indent=2) + "\n")
+    name = stem("hand_targets", args.quick, f"settle{target_tools.HAND_SETTLE['settle_periods']}" if settle else None,
+                f"{args.settle_px:g}px" if settle and args.settle_px is not None else None)
+    meta = run.meta()
+    write_json(args.out / f"{name}.json", rows)
     lines = ["# Workpiece alignment in the lab (flat images)", "",
              "Per robot and noise σ: alignment runs (3 marks × seeds), how many the check found reachable and "
              "the servo converged on, the markers' distance from the aligned pose after convergence (RMS over "
@@ -143,8 +139,7 @@ def main() -> int:
     lines += ["", f"Machine: {os.cpu_count()} cores, shared; `python benchmarks/hand_targets.py"
               f"{' --quick' if args.quick else ''}"
               + "".join(f" --{k.replace('_', '-')} {v:g}" for k, v in settle.items()) + "`."]
-    (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    print(write_markdown(args.out / f"{name}.md", lines, meta).read_text())
     return 0
 
 

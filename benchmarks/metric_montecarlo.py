@@ -15,22 +15,19 @@ Prints the tables and writes benchmarks/results/metric_montecarlo.md and .json.
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
-from parallel import add_arguments, run_cases  # noqa: E402  (benchmarks/ is the script's folder)
+from _common import RESULTS, Run, parser, write_json, write_markdown
+from parallel import run_cases
 from projkin.estimation.calibration import calibrate
 from projkin.metric import self_calibrate, truth_summary
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials
 from projkin.threads import limit_process_blas
 
-RESULTS = Path(__file__).parent / "results"
 SIGMAS = (0.05, 0.1, 0.2, 0.5)
 ARMS = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True), ("random6r", 4, True),
         ("random6r", 5, True), ("random6r", 6, True)]
@@ -135,7 +132,8 @@ def table(groups: dict, label: str) -> list[str]:
     return lines
 
 
-def main(draws: int = 3, quick: bool = False, jobs: int = 1, dask: str | None = None) -> dict:
+def main(draws: int = 3, quick: bool = False, jobs: int = 1, dask: str | None = None, out: Path = RESULTS) -> dict:
+    run = Run(__file__)
     limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     arms = ARMS[:3] if quick else ARMS
     sigmas = SIGMAS
@@ -169,7 +167,8 @@ def main(draws: int = 3, quick: bool = False, jobs: int = 1, dask: str | None = 
             if rs:
                 by_span[(span, fam)] = summarise(rs, "span")
 
-    machine = f"{platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}"
+    meta = run.meta()
+    machine = meta["machine"]
     md = ["# Metric self-calibration: Monte Carlo (`benchmarks/metric_montecarlo.py`)", "",
           "Simulated trial motions (9 positions per joint over ±span about the reference, 4 markers, "
           "two 1024×768 cameras ~2 m away), projective calibration, then `projkin.metric.self_calibrate` "
@@ -188,26 +187,21 @@ def main(draws: int = 3, quick: bool = False, jobs: int = 1, dask: str | None = 
            + (": " + "; ".join(f"{f['case']}: {f['error']}" for f in FAILURES) if FAILURES else "") + "."]
     md += ["", f"Slowest `self_calibrate`: {t_max:.2f} s. Machine: {machine}; total {time.perf_counter() - t_start:.0f} s.",
            ""]
-    text = "\n".join(md)
-    print(text)
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "metric_montecarlo.md").write_text(text)
-    out = {"machine": machine, "draws": draws, "arms": [list(a) for a in arms], "sigmas": list(sigmas),
+    print(write_markdown(out / "metric_montecarlo.md", md, meta).read_text())
+    res = {"machine": machine, "draws": draws, "arms": [list(a) for a in arms], "sigmas": list(sigmas),
            "spans": list(SPANS), "targets": TARGETS,
            "by_sigma": [{"sigma": k[0], "family": k[1], **v} for k, v in by_sigma.items()],
            "by_span": [{"span": k[0], "family": k[1], **v} for k, v in by_span.items()],
            "failures": FAILURES, "records": records, "span_records": [r for r in span_records if r["span"] != 0.6]}
-    (RESULTS / "metric_montecarlo.json").write_text(json.dumps(out, indent=1))
-    return out
+    write_json(out / "metric_montecarlo.json", res, meta)
+    return res
 
 
 def cli() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser(__doc__, quick="three arms only", jobs=1)
     ap.add_argument("--draws", type=int, default=3, help="noise draws per arm and σ")
-    ap.add_argument("--quick", action="store_true", help="three arms only")
-    add_arguments(ap)
     a = ap.parse_args()
-    main(a.draws, a.quick, a.jobs, a.dask)
+    main(a.draws, a.quick, a.jobs, a.dask, a.out)
 
 
 if __name__ == "__main__":

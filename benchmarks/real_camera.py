@@ -25,12 +25,8 @@ Writes benchmarks/results/real_camera.md and real_camera.json (``--quick``: real
 
 from __future__ import annotations
 
-import argparse
 import inspect
-import json
 import os
-import platform
-import subprocess
 import time
 from dataclasses import asdict, replace
 from functools import lru_cache
@@ -38,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from charts import rounded  # noqa: E402  (benchmarks/ is the script's folder)
-from parallel import add_arguments, run_all  # noqa: E402
+from _common import Run, commit_label, parser, stem, write_json, write_markdown
+from parallel import run_all
 from projkin.baselines.plant import rms_error
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict_images
@@ -49,7 +45,6 @@ from projkin.sim.scene import make_scene
 from projkin.sim.trials import random_configurations
 from projkin.threads import limit_process_blas
 
-RESULTS = Path(__file__).parent / "results"
 ARMS = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True), ("ur10", 4, True), ("panda", 5, True)]
 QUICK_ARMS = ARMS[:3]
 CAMERA = RealCamera()  # the camera
@@ -127,17 +122,8 @@ def run_one(task) -> dict:
             "final_px": float(e[-1]), "lost": lost, "blind_periods": blind, "errors": e.tolist()}
 
 
-def _commit() -> str:
-    def git(*a):
-        return subprocess.run(["git", *a], capture_output=True, text=True, cwd=RESULTS.parent, timeout=10).stdout.strip()
-    try:
-        dirty = git("status", "--porcelain", "--", "../projkin")
-        return (git("rev-parse", "--short", "HEAD") or "?") + (" + uncommitted changes" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "?"
-
-
 def main(quick: bool, jobs: int, dask: str | None, out: Path) -> dict:
+    run = Run(__file__)
     limit_process_blas()
     arms = QUICK_ARMS if quick else ARMS
     n_targets, steps = (2, 40) if quick else (4, 50)
@@ -156,17 +142,17 @@ def main(quick: bool, jobs: int, dask: str | None, out: Path) -> dict:
     for r in runs:
         s = sharp.get((r["arm"], r["target"]))
         r["ratio"] = r["periods"] / s if r["periods"] is not None and s else None
-    res = {"commit": _commit(), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+    meta = run.meta()
+    res = {"commit": commit_label(meta), "machine": meta["machine"],
            "quick": quick, "wall_s": time.perf_counter() - t0, "steps": steps, "servo_takes_times": times,
            "camera": asdict(CAMERA),
            "arms": [{"arm": f["key"][0], "seed": f["key"][1], "random_rig": f["key"][2], "trial_found": f["trial_found"],
                      "held_out_px": f["held_out_px"], "lens_model": f["lens"], "fit_s": f["fit_s"],
                      "targets": len(f["goals"])} for f in fits],
            "runs": runs}
-    stem = "real_camera_quick" if quick else "real_camera"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{stem}.json").write_text(json.dumps(rounded(res), indent=1, ensure_ascii=False))
-    write_report(res, out / f"{stem}.md")
+    name = stem("real_camera", quick)
+    write_json(out / f"{name}.json", res, meta)
+    write_report(res, out / f"{name}.md")
     return res
 
 
@@ -216,17 +202,14 @@ def write_report(res: dict, path: Path) -> None:
                      f"{_f(float(np.median(ratios)) if ratios else None)} / {_f(max(ratios) if ratios else None)} | "
                      f"{above} | {np.median([r['final_px'] for r in rs]):.3f} | {sum(r['lost'] for r in rs)} | "
                      f"{sum(r['blind_periods'] for r in rs)} |")
-    path.write_text("\n".join(lines) + "\n")
+    write_markdown(path, lines)  # its first paragraph names the command, commit and machine
 
 
 def cli() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="3 arms, 2 targets, 40 periods (about 2 minutes)")
-    add_arguments(ap, default_jobs=min(2, os.cpu_count() or 1))
-    ap.add_argument("--out", type=Path, default=RESULTS, help="output directory")
+    ap = parser(__doc__, quick="3 arms, 2 targets, 40 periods (about 2 minutes)", jobs=min(2, os.cpu_count() or 1))
     a = ap.parse_args()
     main(a.quick, a.jobs, a.dask, a.out)
-    print((a.out / ("real_camera_quick.md" if a.quick else "real_camera.md")).read_text())
+    print((a.out / f"{stem('real_camera', a.quick)}.md").read_text())
 
 
 if __name__ == "__main__":

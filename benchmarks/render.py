@@ -23,10 +23,8 @@ Prints tables and writes benchmarks/results/render.md and render.json (a partial
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -35,8 +33,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from _common import ROOT, Run, machine, parser, stem, use_this_checkout, write_json, write_markdown
+
+use_this_checkout()  # projkin from this checkout, whatever is installed
 
 from projkin.vision import images as pimages  # noqa: E402
 from projkin import io as pio  # noqa: E402
@@ -49,7 +48,6 @@ from projkin.sim.recording import ARUCO_TAGS, record_images  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402
 from projkin.sim.trials import held_out_errors, make_trials, random_configurations, trial_angles  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results"
 EFFECTS = CameraEffects(blur_px=0.7, noise=2.0)
 TAGS = ARUCO_TAGS
 
@@ -299,8 +297,8 @@ def _table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer configurations and cases (a smoke run)")
+    run = Run(__file__)
+    ap = parser(__doc__, quick="fewer configurations and cases (a smoke run)")
     ap.add_argument("--only", default="accuracy,model,servo,timing", help="comma-separated parts to run")
     args = ap.parse_args()
     backend = os.environ.get("MUJOCO_GL", "")  # before the renderer sets it
@@ -309,7 +307,7 @@ def main() -> int:
         print(f"no GL context ({why}): the realistic renderer is unavailable", file=sys.stderr)
         return 2
     parts = set(args.only.split(","))
-    res: dict = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
+    res: dict = {"machine": machine(),
                  "quick": args.quick, "effects": vars(EFFECTS)}
     t_all = time.perf_counter()
     if "accuracy" in parts:
@@ -385,13 +383,12 @@ def main() -> int:
                                       ("render_pair_ms", "render [ms]"), ("render_cpu_ms", "render CPU [ms]"),
                                       ("detect_pair_ms", "detect [ms]"),
                                       ("total_pair_ms", "total [ms]"), ("median_px", "disc error [px]")])]
-    RESULTS.mkdir(parents=True, exist_ok=True)
     # A partial or quick run, or another GL backend, never overwrites the full report.
-    name = "render" + ("" if parts >= {"accuracy", "model", "servo", "timing"} else "_" + "_".join(sorted(parts)))
-    name += ("_quick" if args.quick else "") + (f"_{backend}" if backend else "")
-    (RESULTS / f"{name}.md").write_text("".join(md))
-    (RESULTS / f"{name}.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
-    print("".join(md))
+    partial = not parts >= {"accuracy", "model", "servo", "timing"}
+    name = stem("render" + ("_" + "_".join(sorted(parts)) if partial else ""), args.quick, backend)
+    meta = run.meta()
+    write_json(args.out / f"{name}.json", res, meta)
+    print(write_markdown(args.out / f"{name}.md", "".join(md), meta).read_text())
     return 0
 
 

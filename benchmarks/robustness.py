@@ -27,10 +27,8 @@ the full mode (4 scenes, 3 draws, 8 targets: 144 calibrations) in about 10–20.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import platform
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -40,21 +38,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # charts.py beside this file
-
-from charts import Progress, line_chart, rounded, stack_images  # noqa: E402
-from parallel import add_arguments, run_cases  # noqa: E402
-
-from projkin.estimation.calibration import calibrate  # noqa: E402
+from _common import RESULTS, Run, parser, source_version, write_json, write_markdown
+from charts import line_chart, stack_images
+from parallel import run_all
+from projkin.estimation.calibration import calibrate
 from projkin.control.servo import Servo
-from projkin.control.config import ServoConfig  # noqa: E402
-from projkin.sim.faults import corrupt, corrupt_images  # noqa: E402
-from projkin.sim.scene import make_scene  # noqa: E402
-from projkin.sim.trials import held_out_errors as sim_held_out_errors  # noqa: E402
-from projkin.sim.trials import make_trials, random_configurations  # noqa: E402
-from projkin.threads import limit_process_blas  # noqa: E402
-
-RESULTS = Path(__file__).parent / "results"
+from projkin.control.config import ServoConfig
+from projkin.sim.faults import corrupt, corrupt_images
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import held_out_errors as sim_held_out_errors
+from projkin.sim.trials import make_trials, random_configurations
+from projkin.threads import limit_process_blas
 
 # (robot, seed, random rig). Seeds of every draw derive from the index in SCENES, so the quick
 # scenes see exactly the data of the full run's first draw.
@@ -356,32 +350,8 @@ def _pool_run(task):
     return run_task(task)
 
 
-def library_version() -> dict:
-    """The projkin sources the run used: git commit, files changed in the working tree, and a
-    digest of projkin/**/*.py (read-only git queries; None outside a git checkout)."""
-    import hashlib
-    import subprocess
-
-    root = Path(__file__).resolve().parents[1]
-    digest = hashlib.sha256()
-    for f in sorted((root / "projkin").rglob("*.py")):
-        digest.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
-
-    def git(*args):
-        try:
-            return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10,
-                                  check=True).stdout.rstrip()
-        except (OSError, subprocess.SubprocessError):
-            return None
-
-    status = git("status", "--porcelain", "--", "projkin")
-    return {"commit": git("rev-parse", "--short", "HEAD"),
-            # Porcelain lines are "XY path": a leading status blank must not be stripped.
-            "changed": [line[3:] for line in status.splitlines() if line.strip()] if status else [],
-            "sources_sha256": digest.hexdigest()[:16]}
-
-
 def main(quick: bool = False, jobs: int = 2, out: Path = RESULTS, dask: str | None = None) -> dict:
+    run = Run(__file__)
     limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     scenes = QUICK_SCENES if quick else SCENES
     draws = 1 if quick else 3
@@ -391,16 +361,10 @@ def main(quick: bool = False, jobs: int = 2, out: Path = RESULTS, dask: str | No
     tasks = [(k, d, s, n_targets) for s in settings for k in scenes for d in range(draws)]
     tasks.sort(key=lambda t: (-(t[2].outliers > 0), -t[2].sigma, -t[2].missing))
 
-    version = library_version()
+    version = source_version("projkin")  # the library's files only, in the report's library line
     t_start = time.perf_counter()
     load_start = os.getloadavg()[0]
-    it = run_cases(_pool_run, tasks, jobs=jobs, dask=dask)
-    prog = Progress(len(tasks), "robustness: fits + servo runs")
-    recs = []
-    for r in it:
-        recs.append(r)
-        prog.update()
-    prog.close()
+    recs = run_all(_pool_run, tasks, "robustness: fits + servo runs", jobs=jobs, dask=dask)
     wall = time.perf_counter() - t_start
 
     def select(s: Setting):
@@ -413,9 +377,10 @@ def main(quick: bool = False, jobs: int = 2, out: Path = RESULTS, dask: str | No
                                                                             and r["scene"] == scene_name(k)
                                                                             for x in r["servo"]]).get("success")}
                                  for s in settings} for k in scenes}
+    meta = run.meta()
     results = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, Python "
-                   f"{platform.python_version()}, numpy {np.__version__}",
+        "meta": meta,
+        "machine": meta["machine"],
         "load_average": [load_start, os.getloadavg()[0]], "workers": "dask" if dask else jobs, "library": version,
         "quick": quick, "wall_s": wall, "scenes": [list(k) for k in scenes], "draws": draws,
         "targets_per_fit": n_targets, "servo_steps": SERVO_STEPS, "target_offset_rad": TARGET_OFFSET,
@@ -432,25 +397,11 @@ def main(quick: bool = False, jobs: int = 2, out: Path = RESULTS, dask: str | No
     out.mkdir(parents=True, exist_ok=True)
     plots(results, out)
     write_report(results, out)
-    write_json(results, out / "robustness.json")
+    write_json(out / "robustness.json", results, one_line="fits")  # a compact line per fit (its servo runs)
     if quick and wall > 180:
         print(f"warning: the quick run took {wall:.0f} s (> 180 s; 1-min load average {os.getloadavg()[0]:.1f})",
               file=sys.stderr)
     return results
-
-
-def write_json(results: dict, path: Path) -> None:
-    """The results, indented, with one compact line per fit (its servo runs included)."""
-    head = rounded({k: v for k, v in results.items() if k != "fits"})
-    fits = [json.dumps(rounded(f), ensure_ascii=False, separators=(",", ":")) for f in results["fits"]]
-    text = json.dumps(head, indent=1, ensure_ascii=False)[:-2]
-    text += ',\n "fits": [\n  ' + ",\n  ".join(fits) + "\n ]\n}\n"
-    json.loads(text)  # well-formed
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
-
-
 
 
 # ----------------------------------------------------------------------------- plots
@@ -721,16 +672,11 @@ def write_report(res: dict, out: Path) -> None:
               "Thresholds: held-out median > 1.5× the fault-free base, a broken fit (held-out median > "
               f"{BROKEN_PX:g} px), a fit > 3× the pooled median, > 2 % false positives, < 90 % recall, servo "
               "success < 95 %.", ""] + ([f"- {n}" for n in notes] or ["- nothing degraded past the thresholds"]) + [""]
-    tmp = out / "robustness.md.tmp"
-    tmp.write_text("\n".join(lines), encoding="utf-8")
-    tmp.replace(out / "robustness.md")
+    write_markdown(out / "robustness.md", lines)  # its header names the machine, and the library line the commit
 
 
 def cli() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="rx90 only, 1 draw, 6 targets (< 3 min on 2 cores)")
-    add_arguments(ap, default_jobs=2)
-    ap.add_argument("--out", type=Path, default=RESULTS, help="output directory (default benchmarks/results)")
+    ap = parser(__doc__, quick="rx90 only, 1 draw, 6 targets (< 3 min on 2 cores)", jobs=2)
     ap.add_argument("--from-json", type=Path, default=None, metavar="FILE",
                     help="only rebuild the report and plots in --out from a robustness.json")
     a = ap.parse_args()

@@ -28,7 +28,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -37,10 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _common import RESULTS, ROOT, Run, machine, parser, write_json, write_markdown
 from projkin.threads import limit_process_blas
-
-RESULTS = Path(__file__).parent / "results"
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def trials_with_extra(n_extra: int, seed: int = 0):
@@ -87,7 +84,7 @@ def exponent(xs: list[float], ys: list[float]) -> float:
     return float(np.polyfit(a[:, 0], a[:, 1], 1)[0])
 
 
-def main(sizes: list[int], timeout: float) -> dict:
+def main(sizes: list[int], timeout: float, out_dir: Path = RESULTS, run: Run | None = None) -> dict:
     limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     rows = []
     for n in sizes:
@@ -107,9 +104,8 @@ def main(sizes: list[int], timeout: float) -> dict:
         rows.append(row)
         print(f"  {row['seconds']:.1f} s, peak {row['peak_rss_mib']:.0f} MiB, rms {row['residual_rms_px']:.4f} px",
               file=sys.stderr, flush=True)
-    out = {"machine": f"{platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}",
-           "load_average": list(os.getloadavg()), "rows": rows}
-    write(out)
+    out = {"machine": machine(), "load_average": list(os.getloadavg()), "rows": rows}
+    write(out, out_dir, None if run is None else run.meta())
     return out
 
 
@@ -120,8 +116,10 @@ def solver(n_samples: int, n_markers: int = 4) -> str:
     return "chunked LM" if n_samples * 2 * n_markers * 2 > LARGE_PROBLEM_RESIDUALS else "scipy trf"
 
 
-def write(out: dict) -> None:
-    """Exponents, then the table (stdout, results/scaling.md) and the JSON."""
+def write(out: dict, out_dir: Path = RESULTS, meta: dict | None = None) -> None:
+    """Exponents, then the table (stdout, scaling.md in ``out_dir``) and the JSON; ``meta``: the
+    run's (None: ``out``'s own, when the report is rewritten from the JSON)."""
+    meta = out.get("meta") if meta is None else meta
     rows = out["rows"]
     done = [r for r in rows if r.get("seconds")]
     for lo in (1000, 5000):
@@ -152,17 +150,15 @@ def write(out: dict) -> None:
                   f"**{out['time_exponent_from_1000']:.2f}** for N ≥ 1000, **{out['time_exponent_from_5000']:.2f}** "
                   f"for N ≥ 5000 (all on the chunked solver); the fit's memory (peak RSS above the data's) "
                   f"{out['memory_exponent_from_1000']:.2f} / {out['memory_exponent_from_5000']:.2f}.", ""]
-    text = "\n".join(lines)
-    print(text)
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "scaling.md").write_text(text)
-    (RESULTS / "scaling.json").write_text(json.dumps(out, indent=1) + "\n")
+    print(write_markdown(out_dir / "scaling.md", lines, meta).read_text())
+    write_json(out_dir / "scaling.json", {k: v for k, v in out.items() if k != "meta"}, meta)
 
 
 CPU_GRID = [("rx90", k, m) for k in (9, 18, 36) for m in (4, 8, 16)] + [("panda", 9, 4), ("panda", 36, 16)]
 
 
-def cpu_grid(label: str, repeats: int = 3, distortion: str = "auto") -> dict:
+def cpu_grid(label: str, repeats: int = 3, distortion: str = "auto", out_dir: Path = RESULTS,
+             run: Run | None = None) -> dict:
     """Calibration CPU seconds (best of ``repeats``) and held-out error over `CPU_GRID`, with
     ``calibrate``'s lens test (``distortion="auto"``, its default) or pinhole cameras ("none")."""
     limit_process_blas()
@@ -187,13 +183,13 @@ def cpu_grid(label: str, repeats: int = 3, distortion: str = "auto") -> dict:
                      "held_out_median_px": float(np.median(err)), "held_out_p95_px": float(np.percentile(err, 95))})
         print(f"[{label}, {distortion}] {robot} {k} × {m}: {min(times):.3f} s CPU, held-out median {np.median(err):.4f} px",
               file=sys.stderr, flush=True)
-    path = RESULTS / "calibration_cpu.json"
+    path = out_dir / "calibration_cpu.json"
     old = json.loads(path.read_text()) if path.exists() else {"rows": []}
-    out = {"machine": f"{platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}",
+    out = {"machine": machine(),
            "rows": [r for r in old["rows"] if _group(r) != (label, distortion)] + rows,
            "sources": {**old.get("sources", {}), label: str(Path(projkin.__file__).parent)},
            "load_average": {**old.get("load_average", {}), f"{label}, {distortion}": list(os.getloadavg())}}
-    write_cpu(out)
+    write_cpu(out, out_dir, None if run is None else run.meta())
     return out
 
 
@@ -221,7 +217,8 @@ def cpu_one(robot: str, k: int, m: int, repeats: int = 3, distortion: str = "aut
             "residual_rms_px": float(model.residual_rms_px)}
 
 
-def cpu_pair(old_tree: str, rounds: int = 3, distortion: str = "auto") -> dict:
+def cpu_pair(old_tree: str, rounds: int = 3, distortion: str = "auto", out_dir: Path = RESULTS,
+             run: Run | None = None) -> dict:
     """Before (projkin from ``old_tree``) and after (this checkout) alternately, a fresh process
     per fit size and round, so the machine's load at the time weighs on both alike."""
     sizes = [("rx90", 9, 4), ("rx90", 36, 16)]
@@ -253,11 +250,10 @@ def cpu_pair(old_tree: str, rounds: int = 3, distortion: str = "auto") -> dict:
         b, a = rows[("before", robot, k, m)], rows[("after", robot, k, m)]
         lines.append(f"| {robot} | {k} | {m} | {min(b):.3f} | {min(a):.3f} | {min(a) / min(b):.2f} | "
                      f"{', '.join(f'{v:.2f}' for v in b)} / {', '.join(f'{v:.2f}' for v in a)} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
+    meta = None if run is None else run.meta()
     stem = "calibration_cpu_pair" if distortion == "auto" else f"calibration_cpu_pair_{distortion}"
-    (RESULTS / f"{stem}.md").write_text(text)
-    (RESULTS / f"{stem}.json").write_text(json.dumps(res, indent=1) + "\n")
+    print(write_markdown(out_dir / f"{stem}.md", lines, meta).read_text())
+    write_json(out_dir / f"{stem}.json", res, meta)
     return res
 
 
@@ -272,7 +268,9 @@ def cpu_exponents(rows: list[dict]) -> dict:
     return {"positions": float(a[0]), "markers": float(a[1]), "joints": float(a[2])}
 
 
-def write_cpu(out: dict) -> None:
+def write_cpu(out: dict, out_dir: Path = RESULTS, meta: dict | None = None) -> None:
+    """calibration_cpu.md and .json in ``out_dir``; ``meta`` as in :func:`write`."""
+    meta = out.get("meta") if meta is None else meta
     labels = list(dict.fromkeys(_group(r) for r in out["rows"]))
     by = {(_group(r), r["robot"], r["positions"], r["markers"]): r for r in out["rows"]}
     keys = list(dict.fromkeys((r["robot"], r["joints"], r["positions"], r["markers"]) for r in out["rows"]))
@@ -303,21 +301,18 @@ def write_cpu(out: dict) -> None:
         if ex:
             lines.append(f"- {lab}, {mode}: positions **{ex['positions']:.2f}**, markers **{ex['markers']:.2f}**, "
                          f"joints **{ex['joints']:.2f}**")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "calibration_cpu.md").write_text(text)
-    (RESULTS / "calibration_cpu.json").write_text(json.dumps(out, indent=1) + "\n")
+    print(write_markdown(out_dir / "calibration_cpu.md", lines, meta).read_text())
+    write_json(out_dir / "calibration_cpu.json", {k: v for k, v in out.items() if k != "meta"}, meta)
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    run = Run(__file__)
+    p = parser(__doc__, quick="sizes 0, 1000 and 5000")
     p.add_argument("--sizes", type=int, nargs="+", default=[1000, 5000, 20000, 100000])
-    p.add_argument("--quick", action="store_true", help="sizes 0, 1000 and 5000")
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per size before giving up")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--render", action="store_true",
-                   help="only rewrite the table from results/scaling.json (with --cpu: calibration_cpu.json)")
+                   help="only rewrite the table from scaling.json in --out (with --cpu: calibration_cpu.json)")
     p.add_argument("--cpu", action="store_true", help="CPU time over positions × markers × joints instead")
     p.add_argument("--label", default="after", help="name of the code measured by --cpu (default 'after')")
     p.add_argument("--cpu-pair", metavar="OLD_TREE", default=None,
@@ -329,14 +324,14 @@ if __name__ == "__main__":
     if a.cpu_one:
         print(json.dumps(cpu_one(a.cpu_one[0], int(a.cpu_one[1]), int(a.cpu_one[2]), distortion=a.distortion)))
     elif a.cpu_pair:
-        cpu_pair(a.cpu_pair, distortion=a.distortion)
+        cpu_pair(a.cpu_pair, distortion=a.distortion, out_dir=a.out, run=run)
     elif a.cpu and a.render:
-        write_cpu(json.loads((RESULTS / "calibration_cpu.json").read_text()))
+        write_cpu(json.loads((a.out / "calibration_cpu.json").read_text()), a.out)
     elif a.cpu:
-        cpu_grid(a.label, distortion=a.distortion)
+        cpu_grid(a.label, distortion=a.distortion, out_dir=a.out, run=run)
     elif a.render:
-        write(json.loads((RESULTS / "scaling.json").read_text()))
+        write(json.loads((a.out / "scaling.json").read_text()), a.out)
     elif a.child is not None:
         print(json.dumps(one_run(a.child)))
     else:
-        main([0, 1000, 5000] if a.quick else a.sizes, a.timeout)
+        main([0, 1000, 5000] if a.quick else a.sizes, a.timeout, a.out, run)

@@ -17,18 +17,14 @@ Writes benchmarks/results/settle.md and settle.json (settle_quick.* with --quick
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
-from charts import rounded  # noqa: E402  (benchmarks/ is the script's folder)
-from parallel import add_arguments, run_all  # noqa: E402
-from speed_limit import DT, SCENES, SPEED, scene_and_model  # noqa: E402
+from _common import RESULTS, Run, parser, stem, write_json, write_markdown
+from parallel import run_all
+from speed_limit import DT, SCENES, SPEED, scene_and_model
 from projkin.baselines import ScenePlant
 from projkin.baselines.plant import rms_error
 from projkin.control.servo import Servo
@@ -37,7 +33,6 @@ from projkin.sim.dynamics import DynamicPlant
 from projkin.sim.trials import random_configurations
 from projkin.threads import limit_process_blas
 
-RESULTS = Path(__file__).parent / "results"
 PLANTS = ("kinematic", "dynamic, latency 1")
 SIGMAS = (0.1, 0.5, 1.0)
 SETTLES = (0, 20)
@@ -87,6 +82,7 @@ def summarise(rs: list[dict]) -> dict:
 
 
 def main(quick: bool = False, jobs: int = 1, dask: str | None = None, out: Path = RESULTS) -> dict:
+    run = Run(__file__)
     limit_process_blas()
     n_targets = 3 if quick else 10
     tasks = [(k, t, p, s, st) for k in SCENES for t in range(n_targets) for p in PLANTS for s in SIGMAS
@@ -96,18 +92,16 @@ def main(quick: bool = False, jobs: int = 1, dask: str | None = None, out: Path 
     groups = {}
     for r in runs:
         groups.setdefault((r["plant"], r["sigma"], r["settle_periods"]), []).append(r)
-    res = {"machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+    meta = run.meta()
+    res = {"machine": meta["machine"],
            "wall_s": time.perf_counter() - t0, "quick": quick, "targets_per_scene": n_targets,
            "scenes": [list(k) for k in SCENES],
            "groups": [{"plant": k[0], "sigma": k[1], "tol_px": tol_for(k[1]), "settle_periods": k[2], **summarise(v)}
                       for k, v in sorted(groups.items(), key=lambda kv: (PLANTS.index(kv[0][0]), kv[0][1:]))],
            "runs": runs}
-    out.mkdir(parents=True, exist_ok=True)
-    name = "settle_quick" if quick else "settle"
-    (out / f"{name}.json").write_text(json.dumps(rounded(res), indent=1, ensure_ascii=False))
-    text = report(res)
-    (out / f"{name}.md").write_text(text)
-    print(text)
+    name = stem("settle", quick)
+    write_json(out / f"{name}.json", res, meta)
+    print(write_markdown(out / f"{name}.md", report(res), meta).read_text())
     return res
 
 
@@ -138,11 +132,7 @@ def report(res: dict) -> str:
 
 
 def cli() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="3 targets per scene")
-    add_arguments(ap)
-    ap.add_argument("--out", type=Path, default=RESULTS, help="folder for settle.md and settle.json")
-    a = ap.parse_args()
+    a = parser(__doc__, quick="3 targets per scene", jobs=1).parse_args()
     main(a.quick, a.jobs, a.dask, a.out)
 
 

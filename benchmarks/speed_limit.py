@@ -19,18 +19,15 @@ Writes benchmarks/results/speed_limit.md and speed_limit.json.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import platform
 import time
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from charts import Progress, rounded  # noqa: E402  (benchmarks/ is the script's folder)
-from parallel import add_arguments, run_cases  # noqa: E402
+from _common import RESULTS, Run, parser, write_json, write_markdown
+from parallel import run_all
 from projkin.baselines import ScenePlant, run_loop
 from projkin.estimation.calibration import calibrate
 from projkin.control.servo import Servo
@@ -40,7 +37,6 @@ from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
 from projkin.threads import limit_process_blas
 
-RESULTS = Path(__file__).parent / "results"
 SCENES = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True)]
 GAINS = ("planned", "adaptive")
 PLANTS = ("kinematic", "dynamic, latency 1", "dynamic, latency 2")
@@ -108,6 +104,7 @@ def summarise(rs: list[dict]) -> dict:
 
 def main(quick: bool = False, jobs: int = 1, dask: str | None = None, out: Path = RESULTS,
          lam_0: float | None = None) -> dict:
+    run = Run(__file__)
     limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     n_targets = 3 if quick else 10
     offsets = (0.4, 0.8)
@@ -116,25 +113,20 @@ def main(quick: bool = False, jobs: int = 1, dask: str | None = None, out: Path 
     tasks += [(k, 0.4, t, g, "kinematic", s, lam_0) for k in SCENES for t in range(n_targets) for g in GAINS
               for s in (0.5, 1.0)]
     t0 = time.perf_counter()
-    prog = Progress(len(tasks), "speed limit")
-    runs = []
-    for r in run_cases(run_one, tasks, jobs=jobs, dask=dask):
-        runs.append(r)
-        prog.update()
-    prog.close()
+    runs = run_all(run_one, tasks, "speed limit", jobs=jobs, dask=dask)
     groups = {}
     for r in runs:
         groups.setdefault((r["plant"], r["sigma"], r["offset"], r["gain"]), []).append(r)
-    res = {"machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+    meta = run.meta()
+    res = {"machine": meta["machine"],
            "wall_s": time.perf_counter() - t0, "quick": quick, "targets_per_scene": n_targets,
            "lam_0": ServoConfig().lam_0 if lam_0 is None else lam_0,
            "scenes": [list(k) for k in SCENES],
            "groups": [{"plant": k[0], "sigma": k[1], "offset": k[2], "gain": k[3], **summarise(v)}
                       for k, v in sorted(groups.items(), key=lambda kv: (PLANTS.index(kv[0][0]), kv[0][1:]))],
            "runs": [{k: v for k, v in r.items() if k != "warm_ms"} for r in runs]}
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "speed_limit.json").write_text(json.dumps(rounded(res), indent=1, ensure_ascii=False))
-    write_report(res, out / "speed_limit.md")
+    write_json(out / "speed_limit.json", res, meta)
+    write_report(res, out / "speed_limit.md", meta)
     return res
 
 
@@ -142,7 +134,7 @@ def _f(v, fmt="{:.2f}"):
     return "–" if v is None else fmt.format(v)
 
 
-def write_report(res: dict, path: Path) -> None:
+def write_report(res: dict, path: Path, meta: dict | None = None) -> None:
     n = len(res["scenes"]) * res["targets_per_scene"]
     lines = ["# Servo at the robot's limit (`benchmarks/speed_limit.py`)", "",
              f"{len(res['scenes'])} scenes ({', '.join('/'.join(map(str, s[:2])) for s in res['scenes'])}) × "
@@ -168,14 +160,11 @@ def write_report(res: dict, path: Path) -> None:
                      f"{g['cold_ms_median']:.1f} / {g['cold_ms_p99']:.1f} | {g['warm_ms_median']:.2f} / {g['warm_ms_p99']:.2f} |")
     lines += ["", f"{n} runs per row unless fewer targets were drawn. The adaptive rows are the schedule of the paper's "
               f"Fig 6 (λ₀ = {res.get('lam_0', 8.0):g} near, λ∞ = 2.5 far from the target), kept as `--gain adaptive`."]
-    path.write_text("\n".join(lines) + "\n")
+    write_markdown(path, lines, meta)
 
 
 def cli() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="3 targets per scene and offset (about a minute)")
-    add_arguments(ap, default_jobs=min(2, os.cpu_count() or 1))
-    ap.add_argument("--out", type=Path, default=RESULTS, help="output directory")
+    ap = parser(__doc__, quick="3 targets per scene and offset (about a minute)", jobs=min(2, os.cpu_count() or 1))
     ap.add_argument("--lam-0", type=float, default=None, help="λ₀ of both gains (default: ServoConfig's)")
     a = ap.parse_args()
     main(a.quick, a.jobs, a.dask, a.out, a.lam_0)

@@ -20,14 +20,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 
-RESULTS = Path(__file__).parent / "results"
+from _common import RESULTS, ROOT, Run, machine, parser, write_json, write_markdown
+
 OFFSETS = (0.4, 0.8)
 
 
@@ -56,7 +56,8 @@ def stats(v) -> dict:
     return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
-def pair(old_tree: str, rounds: int = 2, n_targets: int = 10, repeats: int = 3) -> dict:
+def pair(old_tree: str, rounds: int = 2, n_targets: int = 10, repeats: int = 3, out: Path = RESULTS,
+         run: Run | None = None) -> dict:
     """Before (projkin from ``old_tree``) and after alternately, each a fresh process per round;
     per step the smallest time over all rounds and repeats of that code."""
     runs: dict[str, list] = {"before": [], "after": []}
@@ -66,11 +67,11 @@ def pair(old_tree: str, rounds: int = 2, n_targets: int = 10, repeats: int = 3) 
             if path:
                 env["PYTHONPATH"] = path
             out = subprocess.run([sys.executable, __file__, "--child", str(n_targets), str(repeats)], env=env,
-                                 capture_output=True, text=True, check=True, cwd=Path(__file__).parents[1])
+                                 capture_output=True, text=True, check=True, cwd=ROOT)
             runs[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
             w = np.median(runs[label][-1]["warm_ms"])
             print(f"round {r}: {label}: warm median {w:.3f} ms", file=sys.stderr, flush=True)
-    res = {"machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+    res = {"machine": machine(),
            "rounds": rounds, "repeats": repeats, "loops": runs["after"][0]["loops"], "old_tree": old_tree,
            "load_average_end": list(os.getloadavg()), "labels": {}}
     for label, rs in runs.items():
@@ -79,12 +80,13 @@ def pair(old_tree: str, rounds: int = 2, n_targets: int = 10, repeats: int = 3) 
         res["labels"][label] = {"cold": stats(cold), "warm": stats(warm),
                                 "cold_single": stats(rs[0]["cold_ms_single"]),
                                 "warm_single": stats(rs[0]["warm_ms_single"])}
-    write_report(res, RESULTS / "step_time.md")
-    (RESULTS / "step_time.json").write_text(json.dumps(res, indent=1) + "\n")
+    meta = None if run is None else run.meta()
+    write_report(res, out / "step_time.md", meta)
+    write_json(out / "step_time.json", res, meta)
     return res
 
 
-def write_report(res: dict, path: Path) -> None:
+def write_report(res: dict, path: Path, meta: dict | None = None) -> None:
     lines = ["# Servo step time inside real servo loops (`benchmarks/step_time.py --pair`)", "",
              f"{res['loops']} loops of `speed_limit.py`'s kinematic plant (3 scenes × ±0.4/±0.8 rad × 10 targets, "
              "σ = 0.1 px, default gain, 80 periods): the first step of each loop cold (IK with random restarts), "
@@ -99,11 +101,12 @@ def write_report(res: dict, path: Path) -> None:
         c, w, cs, ws = g["cold"], g["warm"], g["cold_single"], g["warm_single"]
         lines.append(f"| {label} | {c['median']:.1f} / {c['p99']:.1f} / {c['max']:.1f} | {w['median']:.2f} / "
                      f"{w['p99']:.2f} | {cs['median']:.1f} / {cs['p99']:.1f} | {ws['median']:.2f} / {ws['p99']:.2f} |")
-    path.write_text("\n".join(lines) + "\n")
+    write_markdown(path, lines, meta)
 
 
 def cli() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    run = Run(__file__)
+    ap = parser(__doc__)
     ap.add_argument("--pair", metavar="OLD_TREE", default=None, help="before (projkin from OLD_TREE) and after")
     ap.add_argument("--rounds", type=int, default=2, help="alternating rounds of --pair")
     ap.add_argument("--targets", type=int, default=10, help="targets per scene and offset")
@@ -113,8 +116,8 @@ def cli() -> None:
     if a.child:
         print(json.dumps(measure(*a.child)))
     elif a.pair:
-        pair(a.pair, a.rounds, a.targets, a.repeats)
-        print((RESULTS / "step_time.md").read_text())
+        pair(a.pair, a.rounds, a.targets, a.repeats, a.out, run)
+        print((a.out / "step_time.md").read_text())
     else:
         m = measure(a.targets, a.repeats)
         print({k: stats(m[k]) for k in ("cold_ms", "warm_ms", "cold_ms_single", "warm_ms_single")})
