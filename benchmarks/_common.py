@@ -195,14 +195,16 @@ def description(doc: str | None) -> str:
     return " ".join((doc or "").strip().split("\n\n")[0].split())
 
 
-def parser(doc: str | None, *, quick: str | None = None, out: bool = True,
-           jobs: int | None = None) -> argparse.ArgumentParser:
+def parser(doc: str | None, *, quick: str | None = None, out: bool = True, jobs: int | None = None,
+           robots: list[str] | None = None, sigma: float | None = None) -> argparse.ArgumentParser:
     """An argument parser described by ``doc``'s first paragraph, with the shared options:
 
     - ``quick``: the help of ``--quick`` / ``--no-quick`` (None: no such option);
     - ``out``: ``--out DIR``, the folder of the reports (default ``benchmarks/results``);
     - ``jobs``: the default of ``--jobs N`` (``--workers``), with ``--dask ADDRESS``
-      (``parallel.add_arguments``; None: the script runs its cases in this process).
+      (``parallel.add_arguments``; None: the script runs its cases in this process);
+    - ``robots``: the default of ``--robots ARM ...``, the arms a sweep runs;
+    - ``sigma``: the default of ``--sigma PX``, the image noise.
     """
     ap = argparse.ArgumentParser(description=description(doc))
     if quick is not None:
@@ -212,4 +214,10 @@ def parser(doc: str | None, *, quick: str | None = None, out: bool = True,
                         help="folder of the reports (default benchmarks/results)")
     if jobs is not None:
         add_arguments(ap, default_jobs=jobs)
+    if robots is not None:
+        ap.add_argument("--robots", nargs="*", default=list(robots), metavar="ARM",
+                        help=f"arms to run (default {' '.join(robots)})")
+    if sigma is not None:
+        ap.add_argument("--sigma", type=float, default=sigma, metavar="PX",
+                        help=f"image noise σ, px per coordinate (default {sigma:g})")
     return ap

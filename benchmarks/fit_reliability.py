@@ -14,42 +14,19 @@ time. Writes benchmarks/results/fit_reliability.{md,json}.
 
 from __future__ import annotations
 
-import json
-import subprocess
+import argparse
 import time
 import zlib
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import tyro
 
+from _common import RESULTS, Run, commit_label, parser, write_json, write_markdown
 from projkin.estimation.calibration import calibrate
 from projkin.sim.robot import EXAMPLE_ROBOTS
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials
 from projkin.threads import single_threaded
-
-RESULTS = Path(__file__).resolve().parent / "results"
-
-
-@dataclass
-class Args:
-    """Options of the fit-reliability benchmark."""
-
-    robots: list[str] = field(default_factory=lambda: ["rx90", "ur5", *EXAMPLE_ROBOTS])
-    """Arms to run."""
-    seeds: int = 4
-    """Data draws per arm and rig."""
-    sigma: float = 0.5
-    """Image noise, px per coordinate."""
-    quick: bool = False
-    """talos_arm and kinova, 2 seeds: a smoke run."""
-    out: str = "fit_reliability"
-    """Stem of the result files in benchmarks/results/."""
-    distortion: str = "none"
-    """`calibrate`'s lens mode: "none" (`calibrate_pinhole`, the basin the lens fit inherits) or
-    "auto" (what `projkin calibrate` runs: the lens tested, restarts after the lens stage)."""
 
 
 def run_case(name: str, seed: int, random_rig: bool, sigma: float, distortion: str = "none") -> dict:
@@ -71,21 +48,12 @@ def run_case(name: str, seed: int, random_rig: bool, sigma: float, distortion: s
             "lens_kept": model.distortion is not None}
 
 
-def _commit() -> str:
-    """HEAD's short hash, marked when projkin/ differs from it (the numbers are the tree's)."""
-    def git(*a):
-        return subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
-    try:
-        return git("rev-parse", "--short", "HEAD") + (" + uncommitted changes" if git("status", "--porcelain", "--", "../projkin") else "")
-    except OSError:
-        return "?"
-
-
-def write(rows: list[dict], args: Args) -> str:
+def write(rows: list[dict], args: argparse.Namespace, meta: dict) -> str:
     bad = [r for r in rows if r["bad"]]
     silent = [r for r in rows if r["silent"]]
     med = np.array([r["held_out_median_px"] for r in rows])
-    lines = [f"# Fit reliability at σ = {args.sigma} px (`benchmarks/fit_reliability.py`, commit {_commit()})", "",
+    lines = [f"# Fit reliability at σ = {args.sigma} px (`benchmarks/fit_reliability.py`, "
+             f"commit {commit_label(meta)})", "",
              f"{len(rows)} fits (`calibrate(distortion={args.distortion!r})`, pinhole cameras simulated): {len(args.robots)} arms × {args.seeds} seeds × "
              "default/random rig, 9 uniform positions per joint. Bad: held-out median > 2σ; silent: bad "
              "with no warning but the outlier count (and the lens's).", "",
@@ -109,15 +77,15 @@ def write(rows: list[dict], args: Args) -> str:
             lines.append(f"- {r['robot']} seed {r['seed']} {r['rig']}: held-out {r['held_out_median_px']:.2f} px, "
                          f"residual {r['residual_px']:.2f}, step 1 {np.round(r['step1_px'], 2).tolist()}, "
                          f"warnings {r['warnings']}")
-    text = "\n".join(lines) + "\n"
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"{args.out}.md").write_text(text)
-    (RESULTS / f"{args.out}.json").write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1))
-    return text
+    # --out: a stem in benchmarks/results/, or a path and stem (``/tmp/x/fit_reliability``).
+    out = Path(args.out) if Path(args.out).parent != Path(".") else RESULTS / args.out
+    write_json(out.with_name(out.name + ".json"), {"args": vars(args), "rows": rows}, meta)
+    return write_markdown(out.with_name(out.name + ".md"), lines, meta).read_text()
 
 
 @single_threaded
-def main(args: Args) -> None:
+def main(args: argparse.Namespace) -> None:
+    run = Run(__file__)
     if args.quick:
         args.robots, args.seeds = ["talos_arm", "kinova"], 2
     rows = []
@@ -128,8 +96,20 @@ def main(args: Args) -> None:
         print(f"[{k + 1}/{len(cases)}] {name} s{seed} {r['rig']}: held-out {r['held_out_median_px']:.3f} px, "
               f"{r['outliers']} outliers, {r['cpu_s']:.1f} s{'  BAD' if r['bad'] else ''}"
               f"{' (silent)' if r['silent'] else ''}", flush=True)
-    print(write(rows, args))
+    print(write(rows, args, run.meta()))
+
+
+def cli() -> argparse.Namespace:
+    ap = parser(__doc__, quick="talos_arm and kinova, 2 seeds: a smoke run", out=False,
+                robots=["rx90", "ur5", *EXAMPLE_ROBOTS], sigma=0.5)
+    ap.add_argument("--seeds", type=int, default=4, help="data draws per arm and rig")
+    ap.add_argument("--out", default="fit_reliability", metavar="STEM",
+                    help="stem of the result files in benchmarks/results/, or a path and stem")
+    ap.add_argument("--distortion", default="none",
+                    help='`calibrate`\'s lens mode: "none" (`calibrate_pinhole`, the basin the lens fit inherits) or '
+                         '"auto" (what `projkin calibrate` runs: the lens tested, restarts after the lens stage)')
+    return ap.parse_args()
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(cli())

@@ -14,16 +14,13 @@ their ratio is what the lens costs. Writes benchmarks/results/generality.{md,jso
 
 from __future__ import annotations
 
-import json
-import subprocess
+import argparse
 import time
 import zlib
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
-import tyro
 
+from _common import Run, commit_label, parser, stem, write_json, write_markdown
 import projkin.estimation.calibration as calibration
 import projkin.estimation.lens_test as lens_test
 from projkin.control.servo import Servo
@@ -32,24 +29,7 @@ from projkin.sim.robot import EXAMPLE_ROBOTS
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials, random_configurations
 
-RESULTS = Path(__file__).resolve().parent / "results"
 K1 = (-0.2, -0.16)
-
-
-@dataclass
-class Args:
-    """Options of the generality benchmark."""
-
-    robots: list[str] = field(default_factory=lambda: ["rx90", *EXAMPLE_ROBOTS])
-    """Arms to run."""
-    quick: bool = False
-    """One rig (default), both lenses, one target per arm: a smoke run."""
-    targets: int = 3
-    """Servo targets per arm, rig and lens."""
-    sigma: float = 0.1
-    """Image noise, px."""
-    seed: int = 0
-    """Seed of rigs, noise and targets."""
 
 
 def servo_run(scene, model, q0, q_goal, sigma, rng, steps=100):
@@ -114,24 +94,16 @@ def run_case(name, random_rig, k1, args, rng):
     }
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=RESULTS.parent, timeout=10).stdout.strip() or "?"
-    except (OSError, subprocess.SubprocessError):
-        return "?"
-
-
-def write(rows: list[dict], args: Args, stem: str) -> None:
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1))
+def write(rows: list[dict], args: argparse.Namespace, file_stem: str, meta: dict) -> None:
+    write_json(args.out / f"{file_stem}.json", rows)
     lines = ["# Generality: example-robot-data arms × rigs × lens distortion", "",
              f"σ = {args.sigma} px; lens: pinhole or OpenCV k1 = {K1[0]} (left) / {K1[1]} (right); calibrate "
              "with the lens model on auto; held-out: 100 random configurations within ±0.5 rad of the "
              "reference, noise-free truth vs `predict_images`; servo: targets within ±0.4 rad, σ-noisy "
              "images, 0.3 px tolerance, ≤ 100 periods; motion: joint path length / straight distance to "
              "the goal configuration (max over the runs). `python benchmarks/generality.py"
-             f"{' --quick' if args.quick else ''} --targets {args.targets}` on commit {_commit()}; the two lens rows of a rig share the rig, "
+             f"{' --quick' if args.quick else ''} --targets {args.targets}` on commit {commit_label(meta)}; "
+             "the two lens rows of a rig share the rig, "
              "the trial noise and the servo targets; fit s is wall time of scene, trials and calibration.", "",
              "| robot | joints | rig | k1 | fitted λ (L/R) | residual px | held-out median px | held-out p95 px | "
              "servo | periods (median) | motion (max) | fit s |",
@@ -172,15 +144,16 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
     lams = [r for r in rows if r["k1"][0] == 0.0]
     if lams:
         lines.append(f"pinhole rows with a lens kept: {sum(r['lambda'] is not None for r in lams)} of {len(lams)}")
-    (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    write_markdown(args.out / f"{file_stem}.md", lines, meta)
 
 
-def main(args: Args) -> None:
+def main(args: argparse.Namespace) -> None:
+    run = Run(__file__)
     rows = []
     rigs = (False,) if args.quick else (False, True)
     if args.quick:
         args.targets = 1
-    stem = "generality_quick" if args.quick else "generality"
+    file_stem = stem("generality", args.quick)
     for name in args.robots:
         for random_rig in rigs:
             for k1 in ((0.0, 0.0), K1):
@@ -195,9 +168,17 @@ def main(args: Args) -> None:
                       f"res {r['residual_px']:.3f}  held-out {r['held_out_median_px']:.3f}/{r['held_out_p95_px']:.3f}  "
                       f"servo {r['servo_success']} ({r['servo_periods_median']:.0f} periods, motion ≤ "
                       f"{r['motion_ratio_max']:.2f}×)  fit {r['fit_s']:.0f} s", flush=True)
-                write(rows, args, stem)  # after every case: a long run is never lost
-    print(f"wrote {RESULTS / (stem + '.md')}")
+                write(rows, args, file_stem, run.meta())  # after every case: a long run is never lost
+    print(f"wrote {args.out / (file_stem + '.md')}")
+
+
+def cli() -> argparse.Namespace:
+    ap = parser(__doc__, quick="one rig (default), both lenses, one target per arm: a smoke run",
+                robots=["rx90", *EXAMPLE_ROBOTS], sigma=0.1)
+    ap.add_argument("--targets", type=int, default=3, help="servo targets per arm, rig and lens")
+    ap.add_argument("--seed", type=int, default=0, help="seed of rigs, noise and targets")
+    return ap.parse_args()
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(cli())

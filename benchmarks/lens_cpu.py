@@ -15,33 +15,16 @@ current one.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
-import platform
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import tyro
 
+from _common import Run, parser, stem, write_json, write_markdown
 from projkin.threads import limit_process_blas
-
-RESULTS = Path(__file__).resolve().parent / "results"
-
-
-@dataclass
-class Args:
-    """Options of the lens-test CPU benchmark."""
-
-    sizes: list[str] = field(default_factory=lambda: ["9x4", "36x16"])
-    """Trial sizes as positions-per-joint x markers."""
-    repeats: int = 3
-    """Timed fits per mode and size (the best counts)."""
-    quick: bool = False
-    """The smallest size only, two repeats."""
-    label: str = "current"
-    """Names the code measured (rows of other labels in the JSON are kept)."""
 
 
 def cpu_seconds(fit) -> tuple[float, object]:
@@ -72,17 +55,15 @@ def run_size(positions: int, markers: int, k1: float, repeats: int) -> dict:
             "none_s": best["none"], "auto_s": best["auto"], "lens_kept": bool(kept)}
 
 
-def write(rows: list[dict], quick: bool, label: str) -> None:
-    RESULTS.mkdir(exist_ok=True)
-    stem = "lens_cpu_quick" if quick else "lens_cpu"
-    path = RESULTS / f"{stem}.json"
+def write(rows: list[dict], quick: bool, label: str, out: Path, meta: dict) -> None:
+    path = out / f"{stem('lens_cpu', quick)}.json"
     old = json.loads(path.read_text()) if path.exists() else []
     rows = [r for r in old if r.get("label") != label] + [dict(r, label=label) for r in rows]
-    path.write_text(json.dumps(rows, indent=1) + "\n")
+    write_json(path, rows)
     lines = ["# The lens test's CPU cost", "",
              f"`python benchmarks/lens_cpu.py{' --quick' if quick else ''}`: `calibrate` on the RX90's simulated "
              "trial motions (default rig, σ = 0.1 px), CPU seconds (`time.process_time`, one BLAS thread), best "
-             f"of the repeats, modes alternated. Machine: {platform.machine()}, {os.cpu_count()} cores shared with "
+             f"of the repeats, modes alternated. Machine: {meta['machine']}, shared with "
              f"other work (1-min load {os.getloadavg()[0]:.1f} at the end).", "",
              "| code | joints × positions × markers | data | none [s] | auto [s] | auto / none | lens kept |",
              "|---|---|---|---:|---:|---:|---|"]
@@ -90,10 +71,11 @@ def write(rows: list[dict], quick: bool, label: str) -> None:
         data = "pinhole" if r["k1"] == 0 else f"k1 = {r['k1']:g}"
         lines.append(f"| {r['label']} | {r['joints']} × {r['positions']} × {r['markers']} | {data} | {r['none_s']:.2f} | "
                      f"{r['auto_s']:.2f} | {r['auto_s'] / r['none_s']:.2f} | {'yes' if r['lens_kept'] else 'no'} |")
-    (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    write_markdown(path.with_suffix(".md"), lines, meta)
 
 
-def main(args: Args) -> None:
+def main(args: argparse.Namespace) -> None:
+    run = Run(__file__)
     limit_process_blas()
     sizes = args.sizes[:1] if args.quick else args.sizes
     repeats = 2 if args.quick else args.repeats
@@ -109,9 +91,19 @@ def main(args: Args) -> None:
             print(f"{r['joints']} × {positions:3d} × {markers:2d}  k1 {k1:5.2f}  none {r['none_s']:.2f} s  "
                   f"auto {r['auto_s']:.2f} s  ({r['auto_s'] / r['none_s']:.2f}×, lens {'kept' if r['lens_kept'] else 'not kept'})",
                   flush=True)
-            write(rows, args.quick, args.label)
-    print(f"wrote {RESULTS / ('lens_cpu_quick.md' if args.quick else 'lens_cpu.md')}")
+            write(rows, args.quick, args.label, args.out, run.meta())
+    print(f"wrote {args.out / (stem('lens_cpu', args.quick) + '.md')}")
+
+
+def cli() -> argparse.Namespace:
+    ap = parser(__doc__, quick="the smallest size only, two repeats")
+    ap.add_argument("--sizes", nargs="*", default=["9x4", "36x16"], metavar="KxM",
+                    help="trial sizes as positions-per-joint x markers")
+    ap.add_argument("--repeats", type=int, default=3, help="timed fits per mode and size (the best counts)")
+    ap.add_argument("--label", default="current",
+                    help="names the code measured (rows of other labels in the JSON are kept)")
+    return ap.parse_args()
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(cli())

@@ -16,39 +16,19 @@ benchmarks/results/lens_decision.{md,json}.
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, field
-from pathlib import Path
+import argparse
 
 import numpy as np
-import tyro
 
+from _common import Run, parser, stem, write_json, write_markdown
 import projkin.estimation.calibration as calibration
 import projkin.estimation.lens_test as lens_test
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import held_out_errors, make_trials
 
-RESULTS = Path(__file__).resolve().parent / "results"
 K1 = (-0.2, -0.16)
-
-
-@dataclass
-class Args:
-    """Options of the lens-decision benchmark."""
-
-    robots: list[str] = field(default_factory=lambda: ["z1", "bravo7", "ur3", "kinova", "rx90"])
-    """Arms to run (small plates in view are where the decision is hard)."""
-    seeds: list[int] = field(default_factory=lambda: [2, 3])
-    """Seeds of the rigs and trial noise."""
-    sigma: float = 0.1
-    """Image noise, px."""
-    quick: bool = False
-    """One arm, one seed, the default rig: a smoke run."""
-    centre_offset: float = 0.0
-    """Move both cameras' principal points (OpenCV's centre of distortion) by (d, −0.75 d) px off the
-    image centre: `calibrate` then estimates the lens centres where the data determine them."""
-    fixed_centre: bool = False
-    """Hold the lens centres at the image centre (what `--centre-offset` costs without their estimate)."""
+ROBOTS = ["z1", "bravo7", "ur3", "kinova", "rx90"]  # small plates in view are where the decision is hard
+SEEDS = [2, 3]
 
 
 def held_out(scene, model) -> tuple[float, float]:
@@ -113,9 +93,8 @@ def run_rig(name: str, seed: int, random_rig: bool, sigma: float, centre_offset:
     return rows
 
 
-def write(rows: list[dict], args: Args, stem: str) -> None:
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1))
+def write(rows: list[dict], args: argparse.Namespace, file_stem: str, meta: dict) -> None:
+    write_json(args.out / f"{file_stem}.json", rows)
     lines = ["# The lens decision: test statistic against the cost of each choice", "",
              f"σ = {args.sigma} px; held-out median / p95 as ratios to the pinhole fit of the same rig without "
              f"distortion (≤ 1.05 on pinhole data and ≤ 1.5 with k1 = {K1[0]} are the targets); `auto` keeps the "
@@ -163,15 +142,14 @@ def write(rows: list[dict], args: Args, stem: str) -> None:
                          + "".join(f"; {r['robot']} s{r['seed']} {r['rig']} (reach {max(r['reach']):.2f}, "
                                    f"statistic {r['statistic']:.1f})" for r in miss))
             lines.append(f"- {label}: `auto` warned on {sum(r['warned'] for r in sel)} of {len(sel)}")
-    (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    write_markdown(args.out / f"{file_stem}.md", lines, meta)
 
 
-def main(args: Args) -> None:
-    stem = "lens_decision_quick" if args.quick else "lens_decision"
-    if args.centre_offset:
-        stem += f"_offset{args.centre_offset:g}"
+def main(args: argparse.Namespace) -> None:
+    run = Run(__file__)
+    file_stem = stem("lens_decision", args.quick, f"offset{args.centre_offset:g}" if args.centre_offset else None,
+                     "fixed_centre" if args.fixed_centre else None)
     if args.fixed_centre:
-        stem += "_fixed_centre"
         lens_test.CENTRE_MAX_SE = 0.0  # no standard error is below it: the centres never move
     robots, seeds, rigs = (args.robots[:1], args.seeds[:1], (False,)) if args.quick else (args.robots, args.seeds, (False, True))
     rows: list[dict] = []
@@ -184,9 +162,21 @@ def main(args: Args) -> None:
                           f"{' kept' if r['kept'] else ' warn' if r['warned'] else '     '}  reach {max(r['reach']):.2f}  none {r['none'][0]:.2f}/{r['none'][1]:.2f}  "
                           f"division {r['division'][0]:.2f}/{r['division'][1]:.2f}  auto {r['auto'][0]:.2f}/"
                           f"{r['auto'][1]:.2f}  barrel statistic {r['barrel_statistic']:.1f}", flush=True)
-                write(rows, args, stem)  # after every rig: a long run is never lost
-    print(f"wrote {RESULTS / (stem + '.md')}")
+                write(rows, args, file_stem, run.meta())  # after every rig: a long run is never lost
+    print(f"wrote {args.out / (file_stem + '.md')}")
+
+
+def cli() -> argparse.Namespace:
+    ap = parser(__doc__, quick="one arm, one seed, the default rig: a smoke run", robots=ROBOTS, sigma=0.1)
+    ap.add_argument("--seeds", type=int, nargs="*", default=SEEDS, help="seeds of the rigs and trial noise")
+    ap.add_argument("--centre-offset", type=float, default=0.0, metavar="D",
+                    help="move both cameras' principal points (OpenCV's centre of distortion) by (D, −0.75 D) px off "
+                         "the image centre: `calibrate` then estimates the lens centres where the data determine them")
+    ap.add_argument("--fixed-centre", action=argparse.BooleanOptionalAction, default=False,
+                    help="hold the lens centres at the image centre (what `--centre-offset` costs without their "
+                         "estimate)")
+    return ap.parse_args()
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(cli())

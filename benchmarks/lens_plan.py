@@ -29,16 +29,15 @@ default rig).
 
 from __future__ import annotations
 
-import json
+import argparse
 import time
 import warnings
 import zlib
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
-import tyro
 
+import lens_decision  # the arms and seeds of its rigs
+from _common import Run, parser, stem, write_json, write_markdown
 from projkin.estimation.calibration import calibrate
 from projkin.estimation.plan import PlanConfig, plan_trials
 from projkin.sim.scene import make_scene
@@ -46,30 +45,10 @@ from projkin.sim.trials import held_out_errors, make_trials, observe_many, rando
 from projkin.trials import TrialData
 from projkin.estimation.uncertainty import predicted_error
 
-RESULTS = Path(__file__).resolve().parent / "results"
 K1 = (-0.2, -0.16)
 FLOOR = 1.5
 PINHOLE_FLOOR = 1.05
 VARIANTS = ("default", "planned", "planned_no_lambda")
-
-
-@dataclass
-class Args:
-    """Options of the lens-planning benchmark."""
-
-    robots: list[str] = field(default_factory=lambda: ["z1", "bravo7", "ur3", "kinova", "rx90"])
-    """Arms of the lens_decision set (seeds × default and random rigs each)."""
-    seeds: list[int] = field(default_factory=lambda: [2, 3])
-    """Seeds of the lens_decision rigs."""
-    ur10: bool = True
-    """Also the UR10 default rig of generality.py."""
-    sigma: float = 0.1
-    """Image noise, px."""
-    quick: bool = False
-    """Only the two rigs where the default trials miss the floor."""
-    draws: int = 1
-    """Noise draws of the first trial and the planned recordings per rig (the rig and the default
-    trials stay those of lens_decision.py / generality.py)."""
 
 
 def held_out(scene, model) -> tuple[float, float]:
@@ -145,7 +124,7 @@ def run_rig(name: str, seed_key: list[int], random_rig: bool, label: str, sigma:
     return row
 
 
-def rigs(args: Args) -> list[tuple]:
+def rigs(args: argparse.Namespace) -> list[tuple]:
     if args.quick:
         out = [("z1", [2, 0, 7], False, "s2 default")]
     else:
@@ -157,9 +136,8 @@ def rigs(args: Args) -> list[tuple]:
     return out
 
 
-def write(rows: list[dict], args: Args, stem: str, elapsed: float) -> None:
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1))
+def write(rows: list[dict], args: argparse.Namespace, file_stem: str, elapsed: float, meta: dict) -> None:
+    write_json(args.out / f"{file_stem}.json", rows)
 
     def pair(v):
         return f"{v[0]:.2f} / {v[1]:.2f}"
@@ -221,11 +199,12 @@ def write(rows: list[dict], args: Args, stem: str, elapsed: float) -> None:
     lines.append(f"- lens rigs with the lens kept: default trials {kept_default} of {len(rows)}, planned {kept} of {len(rows)}; "
                  f"pinhole twins with a lens kept: default {sum(r['pinhole']['default']['lambda'] is not None for r in rows)}, "
                  f"planned {sum(r['pinhole']['planned']['lambda'] is not None for r in rows)}")
-    (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    write_markdown(args.out / f"{file_stem}.md", lines, meta)
 
 
-def main(args: Args) -> None:
-    stem = ("lens_plan_quick" if args.quick else "lens_plan") + (f"_draws{args.draws}" if args.draws > 1 else "")
+def main(args: argparse.Namespace) -> None:
+    run = Run(__file__)
+    file_stem = stem("lens_plan", args.quick, f"draws{args.draws}" if args.draws > 1 else None)
     rows = []
     start = time.time()
     for (name, key, rr, label), draw in ((rig, d) for rig in rigs(args) for d in range(args.draws)):
@@ -238,9 +217,21 @@ def main(args: Args) -> None:
               f"{r['ratio_planned_no_lambda'][1]:.2f}  pinhole planned/no-λ {r['pinhole_planned_over_no_lambda'][0]:.2f}/"
               f"{r['pinhole_planned_over_no_lambda'][1]:.2f}  reach {r['lens']['default']['reach']:.2f}->"
               f"{r['lens']['planned']['reach']:.2f}  ({time.time() - start:.0f} s)", flush=True)
-        write(rows, args, stem, time.time() - start)  # after every rig: a long run is never lost
-    print(f"wrote {RESULTS / (stem + '.md')}")
+        write(rows, args, file_stem, time.time() - start, run.meta())  # after every rig: a long run is never lost
+    print(f"wrote {args.out / (file_stem + '.md')}")
+
+
+def cli() -> argparse.Namespace:
+    ap = parser(__doc__, quick="only the two rigs where the default trials miss the floor", robots=lens_decision.ROBOTS,
+                sigma=0.1)
+    ap.add_argument("--seeds", type=int, nargs="*", default=lens_decision.SEEDS, help="seeds of the lens_decision rigs")
+    ap.add_argument("--ur10", action=argparse.BooleanOptionalAction, default=True,
+                    help="also the UR10 default rig of generality.py")
+    ap.add_argument("--draws", type=int, default=1,
+                    help="noise draws of the first trial and the planned recordings per rig (the rig and the default "
+                         "trials stay those of lens_decision.py / generality.py)")
+    return ap.parse_args()
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(cli())

@@ -14,38 +14,19 @@ Writes benchmarks/results/redundant_motion.{md,json}.
 
 from __future__ import annotations
 
-import json
-import subprocess
-from dataclasses import dataclass, field
-from pathlib import Path
+import argparse
 
 import numpy as np
-import tyro
 
+from _common import Run, commit_label, parser, write_json, write_markdown
 from generality import servo_run  # the same servo run as the generality table's
-
 from projkin.estimation.calibration import calibrate
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
 
-RESULTS = Path(__file__).resolve().parent / "results"
 
-
-@dataclass
-class Args:
-    """Options of the redundant-motion benchmark."""
-
-    robots: list[str] = field(default_factory=lambda: ["panda", "xarm7"])
-    """7-joint arms to run."""
-    seeds: int = 12
-    """Seeds per arm (each: a default and a random rig)."""
-    targets: int = 4
-    """Servo targets per seed and rig."""
-    sigma: float = 0.1
-    """Image noise, px."""
-
-
-def main(args: Args) -> None:
+def main(args: argparse.Namespace) -> None:
+    run = Run(__file__)
     rows = []
     for name in args.robots:
         runs = []
@@ -65,22 +46,27 @@ def main(args: Args) -> None:
                      "periods_median": float(np.median([r["periods"] for r in ok])),
                      "motion_median": float(np.median(m)), "motion_p95": float(np.percentile(m, 95)),
                      "motion_max": float(m.max()), "above_1_15": int(np.sum(m > 1.15))})
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "redundant_motion.json").write_text(json.dumps(rows, indent=1))
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=RESULTS.parent).stdout.strip() or "?"
+    meta = run.meta()
+    write_json(args.out / "redundant_motion.json", rows)
     lines = ["# Redundant arms: joint motion against the straight line to the goal configuration", "",
              f"σ = {args.sigma} px; fitted models; {args.seeds} seeds × default/random rig × {args.targets} targets "
              f"within ±0.4 rad per arm; 0.3 px tolerance, ≤ 100 periods; motion = joint path length / straight "
-             f"distance to the goal configuration. `python benchmarks/redundant_motion.py` on commit {commit}.", "",
+             "distance to the goal configuration. `python benchmarks/redundant_motion.py` on commit "
+             f"{commit_label(meta)}.", "",
              "| robot | runs | converged | periods (median) | motion median | motion p95 | motion max | runs above 1.15× |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['robot']} | {r['n']} | {r['converged']} | {r['periods_median']:.0f} | "
                      f"{r['motion_median']:.2f} | {r['motion_p95']:.2f} | {r['motion_max']:.2f} | {r['above_1_15']} |")
-    (RESULTS / "redundant_motion.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    print(write_markdown(args.out / "redundant_motion.md", lines, meta).read_text())
+
+
+def cli() -> argparse.Namespace:
+    ap = parser(__doc__, robots=["panda", "xarm7"], sigma=0.1)
+    ap.add_argument("--seeds", type=int, default=12, help="seeds per arm (each: a default and a random rig)")
+    ap.add_argument("--targets", type=int, default=4, help="servo targets per seed and rig")
+    return ap.parse_args()
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(cli())
