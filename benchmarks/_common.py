@@ -9,8 +9,9 @@ written, and one argument style.
   wall and CPU seconds, the 1-min load average at the start and now.
 - :func:`write_json` (numbers through ``charts.rounded``, a ``"meta"`` block first) and
   :func:`write_markdown` (the run line under the title), both written whole or not at all.
-- :func:`parser` — argparse with the shared options: ``--quick``, ``--out DIR`` and, through
-  ``parallel.add_arguments``, ``--jobs N`` / ``--dask ADDRESS``.
+- :func:`parser` — argparse with the shared options: ``--quick``, ``--out DIR``, through
+  ``parallel.add_arguments`` ``--jobs N`` / ``--dask ADDRESS``, and the arm sweeps' ``--robots``
+  and ``--sigma``.
 
 The scripts import it by name (``from _common import ...``): ``benchmarks/`` is the running
 script's folder.
@@ -36,13 +37,13 @@ from charts import rounded
 from parallel import add_arguments
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCH = ROOT / "benchmarks"
-RESULTS = BENCH / "results"
+RESULTS = ROOT / "benchmarks" / "results"
 
 
 def use_this_checkout() -> None:
     """Import ``projkin`` and ``app`` from this checkout, ahead of an installed (or editable) copy
-    and of ``PYTHONPATH``: for scripts that are copied into an older tree and run there."""
+    and of ``PYTHONPATH`` (``bench_app.py --compare-before`` runs a copy of itself in an older
+    tree: there it measures that tree's code)."""
     if str(ROOT) not in sys.path[:1]:
         sys.path.insert(0, str(ROOT))
 
@@ -182,7 +183,7 @@ def write_markdown(path: Path, text: str | list[str], meta: dict | None = None) 
     text = ("\n".join(text) if isinstance(text, list) else text).rstrip("\n") + "\n"
     if meta is not None:
         line = run_line(meta)
-        title, sep, rest = text.partition("\n")
+        title, _, rest = text.partition("\n")
         if title.startswith("# "):
             text = f"{title}\n\n{line}\n\n{rest.lstrip(chr(10))}"
         else:
