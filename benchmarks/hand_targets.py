@@ -92,7 +92,7 @@ def run(robot: str, seed: int, sigma: float) -> list[dict]:
 
 
 def main() -> int:
-    run = Run(__file__)
+    this_run = Run(__file__)
     ap = parser(__doc__, quick="one robot, one seed, σ = 0.1 px")
     ap.add_argument("--settle-periods", type=int, default=None,
                     help="the servo's settle_periods (default: the lab's for hand-set targets; 0: no settle)")
@@ -106,7 +106,7 @@ def main() -> int:
     rows = [r for robot in robots for seed in seeds for sigma in sigmas for r in run(robot, seed, sigma)]
     name = stem("hand_targets", args.quick, f"settle{target_tools.HAND_SETTLE['settle_periods']}" if settle else None,
                 f"{args.settle_px:g}px" if settle and args.settle_px is not None else None)
-    meta = run.meta()
+    meta = this_run.meta()
     write_json(args.out / f"{name}.json", rows)
     lines = ["# Workpiece alignment in the lab (flat images)", "",
              "Per robot and noise σ: alignment runs (3 marks × seeds), how many the check found reachable and "
