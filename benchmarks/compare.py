@@ -624,7 +624,7 @@ def cli() -> None:
                jobs=min(2, os.cpu_count() or 1))
     p.add_argument("--steps", type=int, default=None, help="control periods per run (100; 60 with --quick)")
     a = p.parse_args()
-    res = main(a.quick, a.jobs, a.steps, a.out, a.dask)
+    main(a.quick, a.jobs, a.steps, a.out, a.dask)
     print((a.out / "compare.md").read_text())
 
 

@@ -94,7 +94,6 @@ def make_inputs(folder: Path) -> Inputs:
 
     trials = synthetic_trials()
     model = calibrate(pio.trials_from_json(trials, "trials"))
-    n = model.n_joints
     ref = np.asarray(model.reference_q)
     tl, tr = predict(model, ref[None])
     return Inputs(folder, trials, pio.model_to_json(model), {"q": [list(map(float, ref + 0.05 * k)) for k in range(3)]},

@@ -38,7 +38,6 @@ from _common import ROOT, Run, machine, parser, stem, use_this_checkout, write_j
 use_this_checkout()  # projkin from this checkout, whatever is installed
 
 from projkin.vision import images as pimages  # noqa: E402
-from projkin import io as pio  # noqa: E402
 from projkin.vision.blobs import DetectorConfig, local_threshold  # noqa: E402
 from projkin.vision.discs import detect_discs  # noqa: E402
 from projkin.vision.tags import detect_tags  # noqa: E402
