@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-# The public API (docs/api.md), each name resolved from its module on first use.
+# The public API (docs/api/index.md), each name resolved from its module on first use.
 _LAZY = {
     # the model and the trial data
     "FORMAT_MODEL": "projkin.model",

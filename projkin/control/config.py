@@ -104,7 +104,7 @@ class ServoConfig:
             measurements (noise σ/√k). Converged once the part of that mean that motion can
             remove and its predicted noise are both below ``settle_px`` (px RMS), or after
             ``settle_periods``. A noise-free image converges at once, as without the settle; at
-            σ = 0.1 px it takes about 8 periods and leaves about a third of the error (docs/api.md,
+            σ = 0.1 px it takes about 8 periods and leaves about a third of the error (docs/servo.md, "The settle";
             benchmarks/settle.py). ``settle_periods = 0``: converged at the first measurement
             below ``tol_px``. Once settled, the servo holds still and stays converged while the
             measured error stays below 2 × ``tol_px``.
