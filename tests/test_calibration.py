@@ -219,6 +219,38 @@ def test_a_fit_that_leaves_more_error_than_the_noise_is_tried_again():
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
 
 
+def test_a_fit_left_above_the_noise_is_tried_again_and_replaced(monkeypatch):
+    # A deterministic stand-in for a wrong basin (which real data reach or not on last-bit rounding,
+    # see the talos test above): the first pass's markers are moved 5 % after it, so it leaves a
+    # residual far above what the stereo pairs' noise explains. calibrate must see it, start fresh
+    # fits from other subsets and keep the one that explains the images.
+    import projkin.estimation.calibration as cal
+    from projkin.sim.trials import held_out_errors as held_out
+
+    real, calls = cal.fit_chain, []
+
+    def first_pass_off(*args, **kwargs):
+        fit = real(*args, **kwargs)
+        calls.append(fit)
+        if len(calls) == 1:
+            off = np.random.default_rng(5).normal(0.0, 0.05, fit.chain.markers.shape)
+            fit.chain.markers = fit.chain.markers * (1.0 + off)
+        return fit
+
+    rng = np.random.default_rng(3)
+    scene = make_scene("ur5", rng=rng)
+    trials = make_trials(scene, sigma=0.1, rng=rng)
+    monkeypatch.setattr(cal, "fit_chain", first_pass_off)
+    seen = []
+    model = calibrate(trials, distortion="none", progress=lambda stage, f: seen.append((stage, f)))
+    assert len(calls) >= 2 and any("fitting again" in stage for stage, _ in seen)
+    assert np.median(held_out(scene, model, 100, 0.5)) < 0.15
+    assert abs(model.residual_rms_px - 0.1 * np.sqrt(2)) < 0.2 * 0.1 * np.sqrt(2)
+    assert not any(w.startswith("residual ") for w in model.warnings)
+    fractions = [f for _, f in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+
+
 def test_a_residual_a_lens_explains_is_not_reported_as_a_poor_fit():
     # OpenCV k1 = -0.3 on both cameras: pinhole cameras cannot explain these images (residual
     # 1.3-1.4x the noise the stereo pairs show), the lens model can; the fresh fits a poor
