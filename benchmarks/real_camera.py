@@ -49,7 +49,10 @@ ARMS = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True), ("ur10", 4,
 QUICK_ARMS = ARMS[:3]
 CAMERA = RealCamera()  # the camera
 CONDITIONS = {"sharp": CAMERA.sharp(), "sharp + latency 1": replace(CAMERA.sharp(), latency_periods=1),
-              "blur 30 % + latency 1": CAMERA}
+              "blur 30 % + latency 1": CAMERA, "blur 30 % + latency 1, tags tracked through blur": CAMERA}
+# Conditions whose plant finds the blurred tags by their blurred templates (`CameraPlant(track_blur=True)`,
+# `projkin.vision.tags.TagTracker`) instead of decoding them only.
+TRACKED = {"blur 30 % + latency 1, tags tracked through blur"}
 REACH_PX, BOUND_PX, OFFSET = 0.5, 1.0, 0.5
 
 
@@ -101,7 +104,8 @@ def run_one(task) -> dict:
     limit_process_blas()
     scene = scene_of(key)
     camera = CONDITIONS[condition]
-    plant = CameraPlant(scene, scene.robot.q_reference, camera=camera, rng=np.random.default_rng([key[1], target]))
+    plant = CameraPlant(scene, scene.robot.q_reference, camera=camera, rng=np.random.default_rng([key[1], target]),
+                        track_blur=condition in TRACKED)
     tl, tr = plant.true_images_at(goal)
     servo = Servo(model, tl, tr)
     errors, lost, blind = [], 0, 0
