@@ -23,6 +23,8 @@ from app.render_policy import LEVELS, REDUCED_SCALE, RenderPolicy
 from projkin.geometry.kinematics import predict_images  # lens included: windows land on the markers
 from projkin.sim.real_camera import project as lens_project
 from projkin.sim.render import make_renderer
+from projkin.sim.render.marker_noise import MarkerNoise, calibrate_marker_noise
+from projkin.sim.trials import random_configurations
 from projkin.vision.blobs import detect_markers, local_threshold
 from projkin.vision.discs import detect_discs
 
@@ -73,6 +75,7 @@ class CameraPipeline:
         self._renderer_built: tuple | None = None
         self._render_policy: RenderPolicy | None = None
         self._small_views: tuple[CameraView, ...] | None = None
+        self._marker_noise: MarkerNoise | None = None
 
     def predict(self, q: np.ndarray) -> np.ndarray:
         """(2, M, 2) the model's predicted marker images at q (NaN without a model)."""
@@ -108,6 +111,40 @@ class CameraPipeline:
         self._renderer_built = self._renderer_key()
         self._render_policy = None
         self._small_views = None
+        self._marker_noise = None
+
+    def _detect_realistic(self, image: np.ndarray, windows: np.ndarray) -> np.ndarray:
+        """(M, 2) perspective-corrected disc centres in one realistic image, searched at
+        ``windows (M, 2)`` with a threshold from the image around them (docs/method.md §7)."""
+        detector = self.lab.detector
+        threshold = local_threshold(image, windows, detector.window_px) or detector.threshold
+        return detect_discs(image, windows, replace(detector, threshold=threshold))
+
+    @property
+    def marker_noise(self) -> MarkerNoise | None:
+        """The detector's own noise on the realistic images (measured once per renderer, at the
+        reference and two other configurations), None on flat images, whose disc centroids are
+        the drawn centres to ~0.01 px (σ is then the drawn displacement itself)."""
+        if self.renderer is None or self.renderer.name != "realistic":
+            return None
+        if self._marker_noise is None:
+            lab = self.lab
+            qs = np.vstack(
+                [
+                    lab.robot.q_reference,
+                    random_configurations(lab.scene, 2, max_offset=0.3, rng=np.random.default_rng(0)),
+                ]
+            )
+            lens = lab.camera is not None
+            self._marker_noise = on_gl_thread(
+                calibrate_marker_noise,
+                self.renderer,
+                lab.views,
+                qs,
+                lambda q: self.true_images(q, lens),
+                lambda image, _c, true: self._detect_realistic(image, true),
+            )
+        return self._marker_noise
 
     def _policy(self) -> RenderPolicy | None:
         """The rendering level's policy of a live lab on the realistic renderer, else None."""
@@ -120,9 +157,22 @@ class CameraPipeline:
 
     @property
     def render_notice(self) -> str:
-        """Why the lab's images are not full realistic ones now ("" when they are)."""
+        """Why the lab's images are not full realistic ones now, or why their markers' noise is
+        not σ ("" when neither)."""
         policy = self._render_policy if self.renderer.name == "realistic" else None
-        return "" if policy is None or self.lab.render_budget_s is None else policy.notice
+        notices = [] if policy is None or self.lab.render_budget_s is None else [policy.notice]
+        noise = self._marker_noise if self.renderer.name == "realistic" else None
+        if noise is not None:
+            notices.append(noise.notice(self.lab.state.settings.sigma_px))
+        return "; ".join(n for n in notices if n)
+
+    @property
+    def effective_sigma_px(self) -> float:
+        """The markers' image noise (per coordinate) the detector finds: σ, or the realistic
+        images' floor when σ is below it."""
+        sigma = float(self.lab.state.settings.sigma_px)
+        noise = self.marker_noise
+        return sigma if noise is None else noise.effective_px(sigma)
 
     @property
     def render_level(self) -> str:
@@ -214,6 +264,11 @@ class CameraPipeline:
         t0 = time.perf_counter()
         if realistic:
             views = lab.views if level == 0 else self._reduced_views()
+            noise = self.marker_noise
+            assert noise is not None  # realistic images
+            # σ in the cameras' pixels; the smaller level's pixels are REDUCED_SCALE of them
+            scale = 1.0 if level == 0 else REDUCED_SCALE
+            self.renderer.jitter_px = noise.jitter_px(lab.state.settings.sigma_px) * scale
             if blurred:
                 images = on_gl_thread(_render_exposure_pair, self.renderer, np.asarray(exposure, float), views)
             else:
@@ -285,20 +340,7 @@ class CameraPipeline:
             )
             return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions, markers_world=X)
         if realistic:  # shaded discs: perspective-corrected centres (one plate, docs/method.md §7)
-            detector = lab.detector
-            detections = np.stack(
-                [
-                    detect_discs(
-                        images[c],
-                        windows[c],
-                        replace(
-                            detector,
-                            threshold=local_threshold(images[c], windows[c], detector.window_px) or detector.threshold,
-                        ),
-                    )
-                    for c in range(2)
-                ]
-            )
+            detections = np.stack([self._detect_realistic(images[c], windows[c]) for c in range(2)])
         else:
             detections = np.stack([detect_markers(images[c], windows[c], lab.detector) for c in range(2)])
         return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions, markers_world=X)

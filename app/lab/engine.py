@@ -288,6 +288,12 @@ class Lab:
         return self.pipeline.render_notice
 
     @property
+    def effective_sigma_px(self) -> float:
+        """The markers' image noise the detector finds, px per coordinate: σ, or the realistic
+        images' own floor when σ is below it (`app.lab.camera.CameraPipeline.effective_sigma_px`)."""
+        return self.pipeline.effective_sigma_px
+
+    @property
     def render_level(self) -> str:
         """The images made now: one of :data:`app.render_policy.LEVELS`."""
         return self.pipeline.render_level

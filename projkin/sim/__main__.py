@@ -104,6 +104,7 @@ def write_demo(
             effects=effects,
             rng=rng,
             notice=lambda m: print(f"note: {m}", file=sys.stderr),
+            sigma_px=sigma,
         )
         paths["images/index.json"] = str(index)
         r = make_renderer(scene, plate=PlateLook(kind=images), effects=effects, rng=rng, notice=lambda m: None)

@@ -30,6 +30,7 @@ def record_images(
     notice=None,
     renderer: str = "realistic",
     jpeg_quality: int | None = None,
+    sigma_px: float = 0.0,
 ) -> tuple[Path, np.ndarray]:
     """Render ``qs`` into ``folder`` (``img/left_000.png`` …) and write ``folder/index.json``.
 
@@ -45,6 +46,10 @@ def record_images(
         notice: callable given a message when the renderer falls back to flat images.
         renderer: "realistic" or "flat".
         jpeg_quality: write JPEG files of this quality instead of PNG.
+        sigma_px: the markers' image noise, pixels per coordinate, as ``projkin trials-from-images``
+            detects them: each marker's image displaced by the part of σ the detector's own noise
+            on these images leaves (:mod:`projkin.sim.render.marker_noise`); a σ below that noise
+            gives that noise.
 
     Returns:
         ``(index path, true images (S, 2, M, 2))``.
@@ -76,6 +81,8 @@ def record_images(
         folder = Path(folder)
         (folder / "img").mkdir(parents=True, exist_ok=True)
         views = camera_views(scene.rig)
+        if sigma_px > 0:
+            r.jitter_px = marker_noise(scene, r, views, kind, qs).jitter_px(sigma_px)
         ext = "png" if jpeg_quality is None else "jpg"
         params = [] if jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
         samples: list[dict[str, Any]] = []
@@ -107,3 +114,23 @@ def record_images(
     path = folder / "index.json"
     path.write_text(json.dumps(index, indent=1))
     return path, truth
+
+
+def marker_noise(scene, renderer, views, kind: str, qs: np.ndarray):
+    """The detector's own noise on ``renderer``'s images of ``kind`` markers, measured at the
+    first, middle and last of ``qs (S, n)`` with the detector ``projkin trials-from-images`` runs
+    (`projkin.vision.images.MarkerFinder`, started at the true images)."""
+    from projkin.sim.render.marker_noise import calibrate_marker_noise
+    from projkin.vision.images import MarkerFinder, MarkerSpec
+
+    def detect(image: np.ndarray, c: int, true: np.ndarray) -> np.ndarray:
+        camera = ("left", "right")[c]
+        if kind == "aruco":
+            spec = MarkerSpec("aruco", ARUCO_TAGS[0], list(ARUCO_TAGS[1]))
+        else:
+            spec = MarkerSpec("blobs", seeds={camera: true})
+        return MarkerFinder(spec, scene.n_markers, camera).find(image, true)
+
+    qs = np.asarray(qs, float)
+    picks = qs[sorted({0, len(qs) // 2, len(qs) - 1})]
+    return calibrate_marker_noise(renderer, views, picks, lambda q: scene.rig.project(scene.markers_world(q)), detect)

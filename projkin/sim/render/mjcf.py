@@ -99,7 +99,8 @@ def plate_extent(points_plate: np.ndarray, look: PlateLook) -> tuple[np.ndarray,
 
 
 def plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
-    """Geoms of the plate in its own frame (z = normal, markers on the +z face at z = 0)."""
+    """Geoms of the plate in its own frame (z = normal, markers on the +z face at z = 0); marker i's
+    geoms are named ``marker{i}`` (a disc) or ``marker{i}_{row}_{col}`` (a tag's black modules)."""
     lo, hi = plate_extent(points_plate, look)
     c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     t = 0.004  # plate thickness
@@ -110,9 +111,9 @@ def plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
     ]
     lift = MARKER_LIFT_M
     if look.kind == "discs":
-        for p in points_plate:
+        for i, p in enumerate(points_plate):
             out.append(
-                f'<geom type="cylinder" pos="{p[0]:.9g} {p[1]:.9g} {p[2] + lift:.9g}" '
+                f'<geom name="marker{i}" type="cylinder" pos="{p[0]:.9g} {p[1]:.9g} {p[2] + lift:.9g}" '
                 f'size="{look.disc_radius_m:.9g} {lift:.9g}" rgba="{fmt(colors.disc_white)}" material="matte"/>'
             )
         return "\n".join(out)
@@ -123,7 +124,7 @@ def plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
     cell = look.tag_size_m / n
     if len(look.aruco_ids) < len(points_plate):
         raise ValueError(f"PlateLook.aruco_ids: {len(look.aruco_ids)} ids for {len(points_plate)} markers")
-    for p, tag in zip(points_plate, look.aruco_ids, strict=False):  # the ids may outnumber the markers
+    for i, (p, tag) in enumerate(zip(points_plate, look.aruco_ids, strict=False)):  # ids may outnumber markers
         bits = cv2.aruco.generateImageMarker(dictionary, int(tag), n) < 128  # (n, n) True = black
         for r in range(n):
             for k in range(n):
@@ -132,7 +133,7 @@ def plate_xml(points_plate: np.ndarray, look: PlateLook, colors: Look) -> str:
                     x = p[0] + (k + 0.5 - n / 2) * cell
                     y = p[1] - (r + 0.5 - n / 2) * cell
                     out.append(
-                        f'<geom type="box" pos="{x:.9g} {y:.9g} {p[2] + lift:.9g}" '
+                        f'<geom name="marker{i}_{r}_{k}" type="box" pos="{x:.9g} {y:.9g} {p[2] + lift:.9g}" '
                         f'size="{cell / 2:.9g} {cell / 2:.9g} {lift:.9g}" rgba="{fmt(colors.tag_black)}" '
                         'material="matte"/>'
                     )

@@ -151,6 +151,10 @@ class RealisticRenderer:
         background_scale: resolution of the image outside the plate relative to the camera's
             (1: full; 0.5, the live mode: a quarter of the pixels, upsampled; the plate is always
             rendered at full resolution).
+        jitter_px: σ (pixels, per image coordinate) of a random displacement of each marker's
+            image, drawn afresh for each image, as the flat renderer's ``jitter_px``: the marker is
+            moved in the plate's plane so that its image moves by that much. The detector's own
+            noise on these images adds to it (:mod:`projkin.sim.render.marker_noise` calibrates it).
 
     Raises:
         RuntimeError: when no GL context can be made (see :func:`gl_available`).
@@ -163,6 +167,7 @@ class RealisticRenderer:
     colors: Look = field(default_factory=Look)
     samples: int = 4
     background_scale: float = 1.0
+    jitter_px: float = 0.0
     name: str = "realistic"
 
     def __post_init__(self) -> None:
@@ -245,6 +250,13 @@ class RealisticRenderer:
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._cam.fixedcamid = 0
+        # each marker's geoms (named by mjcf.plate_xml) and their places on the plate
+        names = [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(self.model.ngeom)]
+        self._marker_geoms = [
+            np.array([g for g, nm in enumerate(names) if nm == f"marker{i}" or nm.startswith(f"marker{i}_")], int)
+            for i in range(len(self._points_plate))
+        ]
+        self._geom_pos0 = self.model.geom_pos.copy()
 
     def _free_gl(self) -> None:
         # GL names are per context and alike across contexts: freeing with another renderer's
@@ -322,6 +334,7 @@ class RealisticRenderer:
             ``(image (H, W) uint8 gray, depth (H, W) float32 metres along the optical axis)``.
         """
         lens, K0, (W0, H0) = self._setup(camera)
+        self._jitter(q, camera)
         self._pose(q, camera)
         # the whole frame, at background_scale of the camera's resolution
         if self.background_scale < 1.0:
@@ -366,6 +379,7 @@ class RealisticRenderer:
         if qs.ndim != 2 or not len(qs):
             raise ValueError(f"qs: expected (S, n) configurations, S >= 1, got shape {qs.shape}")
         lens, K0, (W0, H0) = self._setup(camera)
+        self._jitter(qs[len(qs) // 2], camera)  # one displacement over the exposure
         self._pose(qs[len(qs) // 2], camera)
         s = self.background_scale
         w, h = max(int(round(W0 * s)), 1), max(int(round(H0 * s)), 1)
@@ -394,6 +408,31 @@ class RealisticRenderer:
                 acc += fine if factor == 1 else cv2.resize(fine, box[2:], interpolation=cv2.INTER_AREA)
             gray[y0:y1, x0:x1] = acc / np.float32(len(qs))
         return apply_effects(gray, None, lens, self.effects, self.rng)[0]
+
+    def _jitter(self, q: np.ndarray, camera: CameraView) -> None:
+        """Move each marker's geoms in the plate's plane so that its image in ``camera`` at ``q``
+        moves by a fresh N(0, jitter_px²) per coordinate (none when jitter_px is 0)."""
+        pos = self.model.geom_pos
+        pos[:] = self._geom_pos0
+        if not self.jitter_px > 0:
+            return
+        T = self.scene.robot.T_world_flange(np.asarray(q, float)) @ self.scene.plate.T_flange_plate
+        h = 1e-3  # metres: the plate-to-image map is affine to well under a pixel over this
+        eps = self.rng.normal(0.0, self.jitter_px, (len(self._points_plate), 2))
+        reach = self.plate.disc_radius_m if self.plate.kind == "discs" else 0.25 * self.plate.tag_size_m
+        for m, p in enumerate(self._points_plate):
+            pts = np.array([p, p + [h, 0.0, 0.0], p + [0.0, h, 0.0]])
+            uv, z = camera.project(pts @ T[:3, :3].T + T[:3, 3])
+            if not (np.isfinite(uv).all() and (z > 0).all()):
+                continue
+            J = np.c_[uv[1] - uv[0], uv[2] - uv[0]] / h  # (2, 2) pixels per metre of plate x, y
+            if abs(np.linalg.det(J)) < 1e-9:
+                continue
+            d = np.linalg.solve(J, eps[m])
+            n = np.linalg.norm(d)
+            if n > reach:  # nearly edge-on: a marker moved off its place would be another plate
+                d *= reach / n
+            pos[self._marker_geoms[m], :2] += d
 
     def _draw(
         self, box: tuple[int, int, int, int], size: tuple[int, int], K0: np.ndarray, with_depth: bool
