@@ -26,8 +26,9 @@ class LessonLog:
     """What a lab produced while a class followed the lessons: fits and races, in order.
 
     Attributes:
-        fits: (σ px, positions per motion, per-joint (joint 1-based, RMS fixed, RMS free),
-            held-out median px) per fit seen.
+        fits: (σ px — the trials' markers' image noise as the detector finds it, the realistic
+            images' floor when σ was set below it —, positions per motion, per-joint (joint
+            1-based, RMS fixed, RMS free), held-out median px) per fit seen.
         races: (gain mode, λ, λ₀, race rows) per race seen.
         fit_cameras: per fit seen, {"real_camera", "lens" (a lens model kept), "residual_px",
             "held_out_px"}.
@@ -50,9 +51,11 @@ class LessonLog:
         st, new = lab.state, False
         if st.fit is not None and st.fit is not self._fit_seen:
             self._fit_seen = st.fit
+            sigma = st.trials.meta.get("sigma_px", st.settings.sigma_px) if st.trials else st.settings.sigma_px
+            noise = lab.pipeline.marker_noise  # None on flat images, which carry σ as drawn
             self.fits.append(
                 (
-                    st.settings.sigma_px,
+                    float(sigma) if noise is None else noise.effective_px(float(sigma)),
                     st.settings.n_steps,
                     [(j + 1, rf, rr) for j, _n, rf, rr in st.fit.per_joint],
                     st.fit.held_out_median_px,
@@ -168,14 +171,25 @@ def _noise_floor(lab: Lab, log: LessonLog) -> str:
     sigma, _n, joints, _h = log.fits[-1]
     free = np.mean([rr for _j, _rf, rr in joints])
     fixed = np.mean([rf for _j, rf, _rr in joints])
+    floor = sigma * np.sqrt(2)
     return (
-        f"σ = {sigma:g} px per coordinate, so the distance between a detection and a perfect "
-        f"prediction has RMS σ√2 = {sigma * np.sqrt(2):.3f} px: the floor no model can beat. "
-        f"Measured: free residual {free:.3f} px (markers re-estimated, step 3, eq 28) — at the "
-        f"floor; fixed {fixed:.3f} px (markers held at their first estimate, eq 26–27) — above it, "
-        "since fixed markers carry their own estimation error. The paper's Table 1: 0.09–0.16 px "
-        "free, 0.14–0.55 px fixed."
+        f"σ = {sigma:.3g} px per coordinate (the markers' image noise as the detector finds it), so "
+        f"the distance between a detection and a perfect prediction has RMS σ√2 = {floor:.3f} px: "
+        f"the floor no model can beat. Measured: free residual {free:.3f} px (markers re-estimated, "
+        f"step 3, eq 28) — {_versus(free, floor)}; fixed {fixed:.3f} px (markers held at their first "
+        f"estimate, eq 26–27) — {_versus(fixed, floor)}, fixed markers carrying their own estimation "
+        "error. The paper's Table 1: 0.09–0.16 px free, 0.14–0.55 px fixed."
     )
+
+
+def _versus(residual: float, floor: float) -> str:
+    """Where a residual sits against the floor σ√2, in words (within 25 %: at it)."""
+    if floor <= 0:
+        return "with no noise, no floor"
+    r = residual / floor
+    if r < 0.75:
+        return f"below the floor ({r:.2f}×: the fit's parameters absorb part of the noise)"
+    return f"at the floor ({r:.2f}×)" if r <= 1.25 else f"above the floor ({r:.2f}×)"
 
 
 def _noise_scaling(lab: Lab, log: LessonLog) -> str:
@@ -183,10 +197,16 @@ def _noise_scaling(lab: Lab, log: LessonLog) -> str:
         return "*Not measured yet: set Noise σ to 0.5, Run trial motions and Fit model again.*"
     (s0, _n0, j0, _h0), (s1, _n1, j1, _h1) = log.fits[-2], log.fits[-1]
     f0, f1 = (np.mean([rr for _j, _rf, rr in j]) for j in (j0, j1))
-    return (
-        f"Free residual {f0:.3f} px at σ = {s0:g}, {f1:.3f} px at σ = {s1:g}: ratio "
-        f"{f1 / max(f0, 1e-12):.1f} for a σ ratio of {s1 / max(s0, 1e-12):.1f}. The residual follows "
-        "the noise (σ√2 each time): it measures the images, not a flaw of the model."
+    ratio, sigma_ratio = f1 / max(f0, 1e-12), s1 / max(s0, 1e-12)
+    text = (
+        f"Free residual {f0:.3f} px at σ = {s0:.3g}, {f1:.3f} px at σ = {s1:.3g}: ratio {ratio:.1f} for a "
+        f"σ ratio of {sigma_ratio:.1f}. "
+    )
+    if abs(ratio / sigma_ratio - 1.0) <= 0.25:
+        return text + "The residual follows the noise (σ√2 each time): it measures the images, not a flaw of the model."
+    return text + (
+        "The residual does not follow σ here: the same σ twice, or something other than the noise "
+        "(too few positions, a lens the pinhole fit cannot absorb) dominates it."
     )
 
 

@@ -272,9 +272,15 @@ def test_lessons_reveal_answers_measured_in_the_lab():
         fit(0.1, 0.14, 0.30)
         text = step_markdown(b, 0, True, lab, log)
         assert "σ√2 = 0.141 px" in text and "free residual 0.140 px" in text and "fixed 0.300 px" in text
+        assert "0.140 px (markers re-estimated, step 3, eq 28) — at the floor" in text
+        assert "0.300 px (markers held at their first estimate, eq 26–27) — above the floor" in text
         fit(0.5, 0.70, 1.2)
         assert "ratio 5.0" in step_markdown(b, 1, True, lab, log)
+        assert "follows the noise" in step_markdown(b, 1, True, lab, log)
         assert "joint 1: 1.20 px" in step_markdown(LESSONS[0], 1, True, lab, log)  # joints from 1
+        fit(0.5, 0.14, 0.3)  # a residual that did not follow σ is not said to
+        assert "does not follow σ" in step_markdown(b, 1, True, lab, log)
+        assert "below the floor" in step_markdown(b, 0, True, lab, log)
 
         def race(gain, periods):
             lab.state.settings.gain = gain
