@@ -202,6 +202,43 @@ def test_uploaded_trials_lead_on_only_when_recorded_on_this_rig():
             lab.close()
 
 
+def test_a_refused_upload_after_a_good_one_leaves_the_good_data_in_charge():
+    """Good trials uploaded, then a malformed file (refused): the good data still lead on — Fit
+    model fits them and Random target is allowed (before: "… is still being read and checked"
+    blocked both until new trial motions were run)."""
+    from app.headless import run_until
+    from app.lab import Lab
+    from app.lab.preconditions import why_not
+    from app.lab_state import CommandKind, LabSettings, Phase
+
+    src = Lab(LabSettings(n_held_out=0), animate=0, renderer="flat")
+    lab = Lab(LabSettings(n_held_out=0), animate=0, renderer="flat")
+
+    def upload(name, content):
+        lab.push(CommandKind.LOAD_TRIALS, (name, content))
+        t0 = time.perf_counter()
+        lab.tick()
+        while lab.uploading and time.perf_counter() - t0 < 30:
+            time.sleep(0.02)
+            lab.tick()
+
+    try:
+        src.push(CommandKind.RUN_TRIALS)
+        run_until(src, {Phase.TRIALS}, 120, "trials")
+        upload("good.json", src.trials_json())
+        assert lab.on_this_rig and lab.state.data_source == "good.json", lab.state.status
+        upload("broken.json", b"{not json")
+        assert "broken.json" in lab.state.status and lab.state.data_source == "good.json"
+        assert lab.on_this_rig and lab.upload_mismatch == "", lab.upload_mismatch
+        lab.push(CommandKind.FIT)
+        run_until(lab, {Phase.FITTING}, 120, "fit")
+        assert lab.state.model is not None and "still being read" not in lab.state.status, lab.state.status
+        assert why_not(lab, CommandKind.RANDOM_TARGET) == ""
+    finally:
+        src.close()
+        lab.close()
+
+
 def test_fit_pool_queues_and_says_how_many_fits_are_ahead():
     import threading
 

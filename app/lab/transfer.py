@@ -48,6 +48,7 @@ class Transfers:
         self._load_future: concurrent.futures.Future | None = None
         self._load_name = ""
         self.mismatch = ""  # why uploaded trials are not of this rig ("" = they are)
+        self._mismatch_before = ""
         self._downloads: list[tuple[int | None, str, bytes]] = []
 
     # --- Uploads -------------------------------------------------------------------------------
@@ -58,6 +59,7 @@ class Transfers:
         check_upload_size(name, len(content))
         st.status = f"Reading {name} ({len(content) / 2**20:.1f} MB)…"
         self._load_name = name
+        self._mismatch_before = self.mismatch  # the lab's data stay these if the file is refused
         self.mismatch = f"{name} is still being read and checked"
         self._load_future = UPLOADS.submit(self.load_named, name, content)
         self.lab.changed()
@@ -90,6 +92,8 @@ class Transfers:
         try:
             fut.result()
         except Exception as e:
+            # refused: the trial data (and their rig check) are the ones from before the upload
+            self.mismatch = self._mismatch_before
             lab.state.status = f"Error: {e}"
             lab.notify(None, "Upload refused", str(e))
             lab.changed()
