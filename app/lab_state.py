@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 ROBOTS = ("rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm")
 # "planned": straight to the verified goal at the speed limit (the servo's default); "adaptive" and
 # "constant": the paper's Fig 6 gains, which the lessons compare.
-GAIN_MODES = ("adaptive", "constant", "planned")
+GAIN_MODES = ("planned", "adaptive", "constant")
 #: Servo playback: how fast simulated time runs against the wall clock ("1×" = the plant's own
 #: rate, one period of ``dt`` per ``dt`` seconds).
 PLAYBACK = ("0.1×", "0.25×", "0.5×", "1× (real time)", "2×", "5×", "10×", "as fast as possible")
@@ -81,7 +81,7 @@ class LabSettings:
         method: servo method: projkin's model law or eq 25 (both on the projective model), or
             the baselines: calibrated stereo IBVS (knows the true cameras and kinematics) and
             Broyden uncalibrated servoing (probes each joint, then rank-one updates).
-        gain: servo gain mode.
+        gain: servo gain mode, the library's default (`ServoConfig.gain`, "planned") first.
         lam: constant servo gain λ (1/s).
         lam_0: adaptive gain at zero error λ₀ (1/s), the library's default (`ServoConfig.lam_0`);
             λ∞ = min(2.5, λ₀) far from the target.
@@ -102,7 +102,7 @@ class LabSettings:
     span: float = 1.0
     n_steps: int = 9
     method: str = SERVO_METHODS[0]
-    gain: str = "adaptive"
+    gain: str = ServoConfig.gain  # the library's default: "planned"
     lam: float = 1.0
     lam_0: float = ServoConfig.lam_0
     dt: float = 0.1

@@ -216,7 +216,7 @@ def _race_answer(k: int) -> Callable[[Lab, LessonLog], str]:
             return f"*Not measured yet: press Race all methods{' again' if k > 1 else ''} and wait for Race done.*"
         gain, lam, lam_0, rows = log.races[k - 1]
         t = RACE_THRESHOLDS_PX[0]
-        g = f"constant λ = {lam:g}" if gain == "constant" else f"adaptive λ₀ = {lam_0:g}"
+        g = {"constant": f"constant λ = {lam:g}", "adaptive": f"adaptive λ₀ = {lam_0:g}"}.get(gain, f"the {gain} gain")
         parts = [f"{r['method']}: {r['periods_to_px'][f'{t:g}'] or '–'} periods" for r in rows]
         text = f"Periods to {t:g} px with {g}: " + "; ".join(parts) + "."
         if k == 2 and len(log.races) >= 2:

@@ -239,6 +239,44 @@ def test_a_refused_upload_after_a_good_one_leaves_the_good_data_in_charge():
         lab.close()
 
 
+def test_the_labs_gain_is_the_librarys_and_the_first_race_shows_the_readmes_claim():
+    """The lab's gain default is ServoConfig's (planned), and a race at the defaults shows what the
+    README and docs/benchmarks/index.md say: projkin ~4 periods to 0.5 px, calibrated IBVS ~16,
+    Broyden ~26 (before: the lab's adaptive gain, projkin 19, IBVS 17, Broyden 30). With the
+    adaptive gain the two projkin laws coincide, and the race's note says so."""
+    from app.headless import run_until
+    from app.lab import Lab
+    from app.lab.race import race_note, race_rows
+    from app.lab_state import GAIN_MODES, CommandKind, LabSettings, Phase
+    from projkin.control.config import ServoConfig
+
+    assert LabSettings().gain == ServoConfig().gain == "planned" == GAIN_MODES[0]
+
+    def race(gain):
+        lab = Lab(LabSettings(seed=0) if gain is None else LabSettings(seed=0, gain=gain), animate=0, renderer="flat")
+        try:
+            for kind, busy in ((CommandKind.RUN_TRIALS, {Phase.TRIALS}), (CommandKind.FIT, {Phase.FITTING})):
+                lab.push(kind)
+                run_until(lab, busy, 120, kind.value)
+            lab.push(CommandKind.RANDOM_TARGET)
+            lab.tick()
+            lab.push(CommandKind.RACE)
+            run_until(lab, {Phase.SERVOING}, 300, "race")
+            periods = {r["method"]: r["periods_to_px"]["0.5"] for r in race_rows(lab.state.race)}
+            return periods, race_note(lab.state.race, lab.state.settings.gain)
+        finally:
+            lab.close()
+
+    periods, note = race(None)
+    assert periods["projkin (model)"] <= 6, periods
+    assert periods["calibrated IBVS"] >= 2 * periods["projkin (model)"], periods
+    assert periods["Broyden UVS"] >= 2 * periods["projkin (model)"], periods
+    assert "planned" in note and "coincide" not in note and "lie on each other" not in note
+    assert "Gain mode (adaptive, constant)" in note
+    _periods, note = race("adaptive")
+    assert "lie on each other" in note and "dashed" in note, note
+
+
 def test_fit_pool_queues_and_says_how_many_fits_are_ahead():
     import threading
 

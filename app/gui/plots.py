@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from app.lab.race import RACE_THRESHOLDS_PX, race_rows
+from app.lab.race import RACE_THRESHOLDS_PX, race_note, race_rows
 from app.lab_state import SERVO_METHODS, Phase
 from projkin.control.config import ServoConfig
 
@@ -98,10 +98,7 @@ class Plots:
                 f"| {r['method']}{end} | {'–' if p1 is None else p1} | {'–' if p2 is None else p2} | "
                 f"{r['final_error_px']:.2f} | {r['joint_path']:.2f} |"
             )
-        self.g.race_md.content = (
-            "\n".join(rows) + "\n\nSame start, same target, same gains "
-            f"({self.g.lab.state.settings.gain}). – = never reached."
-        )
+        self.g.race_md.content = "\n".join(rows) + "\n\n" + race_note(race, self.g.lab.state.settings.gain)
 
     def update_plots(self) -> None:
         """The servo's plots: image error (with the model's 1σ), cond(J), joint angles."""

@@ -240,7 +240,8 @@ def build_widgets(g: LabGui) -> None:
             (np.zeros(1),) + tuple(np.ones(1) for _ in SERVO_METHODS) + (np.full(1, TOL_PX),),
             (viser.uplot.Series(label="period"),)
             + tuple(
-                viser.uplot.Series(label=m, stroke=c, width=2, spanGaps=False)
+                # eq 25 dashed: with the adaptive or constant gain it coincides with the model law
+                viser.uplot.Series(label=m, stroke=c, width=2, spanGaps=False, **_dash(m))
                 for m, c in zip(SERVO_METHODS, RACE_COLORS, strict=True)
             )
             + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1, dash=(6.0, 4.0)),),
@@ -252,6 +253,10 @@ def build_widgets(g: LabGui) -> None:
         )
     g.panel.dock_left()
     g.panel.set_width(440)
+
+
+def _dash(method: str) -> dict:
+    return {"dash": (7.0, 5.0)} if method == "projkin (eq 25)" else {}
 
 
 def joint_options(lab: Lab) -> tuple[str, ...]:

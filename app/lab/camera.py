@@ -125,8 +125,8 @@ class CameraPipeline:
         """The detector's own noise on the realistic images (measured once per renderer, at the
         reference and two other configurations), None on flat images, whose disc centroids are
         the drawn centres to ~0.01 px (σ is then the drawn displacement itself)."""
-        if self.renderer is None or self.renderer.name != "realistic":
-            return None
+        if self.renderer is None or self.renderer.name != "realistic" or not hasattr(self.renderer, "jitter_px"):
+            return None  # flat, or a stand-in renderer that cannot displace its markers
         if self._marker_noise is None:
             lab = self.lab
             qs = np.vstack(
@@ -265,10 +265,9 @@ class CameraPipeline:
         if realistic:
             views = lab.views if level == 0 else self._reduced_views()
             noise = self.marker_noise
-            assert noise is not None  # realistic images
-            # σ in the cameras' pixels; the smaller level's pixels are REDUCED_SCALE of them
-            scale = 1.0 if level == 0 else REDUCED_SCALE
-            self.renderer.jitter_px = noise.jitter_px(lab.state.settings.sigma_px) * scale
+            if noise is not None:  # σ in the cameras' pixels; the smaller level's are REDUCED_SCALE of them
+                scale = 1.0 if level == 0 else REDUCED_SCALE
+                self.renderer.jitter_px = noise.jitter_px(lab.state.settings.sigma_px) * scale
             if blurred:
                 images = on_gl_thread(_render_exposure_pair, self.renderer, np.asarray(exposure, float), views)
             else:

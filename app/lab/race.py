@@ -58,3 +58,36 @@ def race_summary(race: dict) -> str:
         p = r["periods_to_px"][f"{RACE_THRESHOLDS_PX[0]:g}"]
         parts.append(f"{r['method']} {'–' if p is None else p}")
     return f"Race from one start, periods to {RACE_THRESHOLDS_PX[0]:g} px: " + ", ".join(parts) + "."
+
+
+def curves_coincide(a: ServoLog, b: ServoLog, decades: float = 0.1) -> bool:
+    """Whether two runs' image-error curves lie on each other on the race plot's log axis: over
+    the periods both ran, their median gap under ``decades`` (0.1: ~25 %), their lengths within a
+    fifth of each other. Drawn alike, one would hide the other."""
+    ea, eb = (np.maximum(np.asarray(log.error_px, float), 1e-3) for log in (a, b))
+    n = min(len(ea), len(eb))
+    if n == 0 or abs(len(ea) - len(eb)) > max(2, 0.2 * n):
+        return False
+    return bool(np.median(np.abs(np.log10(ea[:n] / eb[:n]))) <= decades)
+
+
+def race_note(race: dict, gain: str) -> str:
+    """What the race table says under it: the gains raced, the curves that hide each other, and
+    how to race the other gains."""
+    if gain == "planned":
+        text = (
+            "Same start, same target. Gain: planned for projkin (the library's default); the "
+            "baselines, which have no model to plan a goal from, their own adaptive schedules."
+        )
+    else:
+        text = f"Same start, same target, the same {gain} gain for every method (the paper's Fig 6)."
+    a, b = (race.get(m) for m in ("projkin (model)", "projkin (eq 25)"))
+    if a is not None and b is not None and curves_coincide(a, b):
+        text += (
+            " projkin (model) and projkin (eq 25) take nearly the same steps with this gain: their "
+            "curves lie on each other (eq 25 is drawn dashed over the model's)."
+        )
+    others = [g for g in ("planned", "adaptive", "constant") if g != gain]
+    return (
+        text + f" Other gains: Servo ▸ Gain mode ({', '.join(others)}), then Race all methods again. – = never reached."
+    )

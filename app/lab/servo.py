@@ -315,12 +315,11 @@ class ServoRun:
         )
         if s.method == "calibrated IBVS":
             return CalibratedIBVS.from_scene(lab.scene, target_left, target_right, IBVSConfig(**common))
-        return BroydenUVS(
-            lab.robot.n_joints,
-            target_left,
-            target_right,
-            BroydenConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=cfg.lam_inf, **common),
-        )
+        if s.gain == "planned":  # no model to plan a goal from: Broyden's own default schedule
+            broyden = BroydenConfig(**common)
+        else:  # the paper's Fig 6 comparison: the same gains for every method
+            broyden = BroydenConfig(gain=s.gain, lam=s.lam, lam_0=s.lam_0, lam_inf=cfg.lam_inf, **common)
+        return BroydenUVS(lab.robot.n_joints, target_left, target_right, broyden)
 
     def image_times(self) -> tuple[float, float] | tuple[()]:
         """``(t, t_image)`` of this period for the servo: the joint reading's time and the images'
