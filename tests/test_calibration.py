@@ -66,7 +66,7 @@ def test_centred_perpendicular_plate_warns_about_joint_6():
     plate = MarkerPlate(points_flange=np.array([[s, 0, 0.08], [0, s, 0.08], [-s, 0, 0.08], [0, -s, 0.08]]))
     scene = make_scene("rx90", plate=plate)
     model = calibrate(make_trials(scene, sigma=0.0, rng=np.random.default_rng(0)))
-    assert any("joint 5" in w for w in model.warnings)
+    assert any("joint 6" in w for w in model.warnings)  # 1-based in words
     assert model.joints[5].rank_deficient
 
 
@@ -83,7 +83,7 @@ def _trials(n_samples=54, n_markers=4):
 def test_rejects_a_joint_without_trial_motion():
     t = _trials()
     t.q[t.joint == 2, 2] = 0.0
-    with pytest.raises(ValueError, match="joint 2 has 1 distinct positions"):
+    with pytest.raises(ValueError, match="joint 3 has 1 distinct positions"):
         calibrate(t)
 
 
@@ -255,3 +255,21 @@ def test_a_lens_no_real_camera_has_is_not_kept():
     assert any("which no real lens has" in w for w in model.warnings)
     loaded = pio.model_from_json(json.loads(json.dumps(pio.model_to_json(model))))
     assert np.isfinite(np.stack(predict_images(loaded, trials.q[:3]))).all()
+
+
+@pytest.mark.parametrize("distortion", ["auto", "none"])
+def test_progress_only_goes_forward_and_says_done_once_at_the_end(distortion):
+    """Before: "done 80 %" (the pinhole pass's own end, scaled) then the lens, then "done 100 %";
+    joints counted 0..n-1 in "step 1: joint 0 (1 of 6)"."""
+    scene = make_scene("rx90")
+    calls = []
+    calibrate(
+        make_trials(scene, sigma=0.1, rng=np.random.default_rng(0)),
+        distortion=distortion,
+        progress=lambda stage, fraction: calls.append((stage, fraction)),
+    )
+    fractions = [f for _s, f in calls if f is not None]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    assert [s for s, _f in calls].count("done") == 1 and calls[-1][0] == "done"
+    steps = [s for s, _f in calls if s.startswith("step 1: joint")]
+    assert steps[0] == "step 1: joint 1 of 6" and steps[-1] == "step 1: joint 6 of 6", steps

@@ -135,10 +135,10 @@ BAD_TRIALS = {
     "huge pixel": (_doc_with(lambda d: d["samples"][2]["left"][0].__setitem__(0, 3e9)), "implausible value"),
     "joint out of range": (_doc_with(lambda d: d["samples"][0].update(joint=6)), "samples[0].joint: 6 out of range"),
     "too few samples": (_doc_with(lambda d: d.update(samples=d["samples"][:12] + d["samples"][15:])),
-                        "joint 2 has 2 usable trial samples, need at least 3"),
+                        "joint 3 has 2 usable trial samples, need at least 3"),
     "all markers lost": (_doc_with(_lose_all), "all markers lost"),
     "joint never moved": (_doc_with(lambda d: [s.update(joint=None) for s in d["samples"] if s["joint"] == 5]),
-                          "joint 5 has no trial samples"),
+                          "joint 6 has no trial samples"),
     "duplicated key": ('{"format": "projkin-trials/1", "format": "projkin-trials/1"}', 'duplicated key "format"'),
 }
 
@@ -204,8 +204,10 @@ def test_calibrate_report_and_progress(tmp_path, sentinel, monkeypatch, capsys):
     assert "[calibrate] step 2/3 chain   0%" in err and "[calibrate] step 2/3 chain 100%" in err
     assert "error" not in err and "Traceback" not in err
     for fragment in ("overall RMS: 0.100 px", "outliers: 1", "joint 5: nearly unobservable",
-                     "numerical warnings during the fit: 1 (first: overflow in matmul)", "    5          5"):
+                     "numerical warnings during the fit: 1 (first: overflow in matmul)", "    6          5"):
         assert fragment in out, out
+    rows = [line.split()[0] for line in out.splitlines()[1:] if line[:5].strip().isdigit()]
+    assert rows == [str(j) for j in range(1, 7)], out  # joints 1..n in words, 0-based in JSON
     back = pio.load_model(sentinel)
     np.testing.assert_array_equal(back.operators, model.operators)
 

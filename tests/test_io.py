@@ -335,15 +335,15 @@ def test_reference_q_null_is_absent():
 
 def test_too_few_samples_per_joint():
     doc = trials_doc()
-    del doc["samples"][4]  # joint 1 now has 2 samples
-    with pytest.raises(ValueError, match=r"^t: samples: joint 1 has 2 usable trial samples, need at least 3$"):
+    del doc["samples"][4]  # joint index 1 (joint 2 in words) now has 2 samples
+    with pytest.raises(ValueError, match=r"^t: samples: joint 2 has 2 usable trial samples, need at least 3$"):
         pio.trials_from_json(doc, "t")
 
 
 def test_joint_samples_without_stereo_markers():
     doc = trials_doc()
     doc["samples"][0]["left"] = [None] * 3
-    with pytest.raises(ValueError, match=r"joint 0 has 2 usable trial samples \(1 of its 3 have no marker seen in both "
+    with pytest.raises(ValueError, match=r"joint 1 has 2 usable trial samples \(1 of its 3 have no marker seen in both "
                                          r"images\), need at least 3"):
         pio.trials_from_json(doc, "t")
 

@@ -238,10 +238,10 @@ def test_a_model_far_from_any_metric_arm_is_reported(strong):
     r = self_calibrate(m)
     if strong:  # not even the plane at infinity fits joint 5: left out of the linear upgrade,
         # which is then exact for the other joints (the bundle adjustment compromises, and says so)
-        assert any("joint 5's operator does not share" in w for w in r.warnings), r.warnings
+        assert any("joint 6's operator does not share" in w for w in r.warnings), r.warnings
         t = truth(scene_of("random6r", 4, True))
         assert np.abs(r.linear["axis_angles_deg"][:4] - t["axis_angles_deg"][:4]).max() < 1e-6
-    assert any("far from any metric arm" in w and "worst joint 5" in w for w in r.warnings), r.warnings
+    assert any("far from any metric arm" in w and "worst joint 6" in w for w in r.warnings), r.warnings
 
 
 def test_parallel_and_intersecting_axes_geometry():

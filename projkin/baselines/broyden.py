@@ -204,9 +204,8 @@ class BroydenUVS:
             qdot = self._probe_step(q, s)
             if qdot is not None:
                 qdot = safe_command(q, qdot, cfg.dt, cfg.max_qdot, cfg.q_lower, cfg.q_upper)
-                return ServoCommand(
-                    qdot, rms, False, reason=f"probing joint {k}", n_visible=(int(seen[0].sum()), int(seen[1].sum()))
-                )
+                seen_n = (int(seen[0].sum()), int(seen[1].sum()))
+                return ServoCommand(qdot, rms, False, reason=f"probing joint {k + 1}", n_visible=seen_n)
         else:
             self._update(q, s)
         self._last = (q.copy(), s)

@@ -163,12 +163,12 @@ def check_calibratable(t: TrialData, where: str) -> None:
         rows = t.joint == j
         if not rows.any():
             raise CommandError(
-                f"{where}: samples: joint {j} has no trial samples; calibrate needs a trial motion of every joint"
+                f"{where}: samples: joint {j + 1} has no trial samples; calibrate needs a trial motion of every joint"
             )
         angles = t.q[rows, j]
         if np.ptp(angles) < 1e-6:
             raise CommandError(
-                f"{where}: samples: joint {j} does not move in its trial motion "
+                f"{where}: samples: joint {j + 1} does not move in its trial motion "
                 f"(all {int(rows.sum())} samples at q[{j}] = {angles[0]:.6g})"
             )
 

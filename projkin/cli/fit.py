@@ -44,7 +44,7 @@ def calibration_report(m: ProjectiveModel, t: TrialData | None = None, numerical
         free = r.rms_free_px if r is not None else (m.per_joint_rms_px[j] if j < len(m.per_joint_rms_px) else None)
         flag = "  rank deficient" if r is not None and r.rank_deficient else ""
         lines.append(
-            f"{j:5d}  {(r.n_positions if r is not None else '-'):>9}  "
+            f"{j + 1:5d}  {(r.n_positions if r is not None else '-'):>9}  "
             f"{fmt_px(r.rms_fixed_px if r is not None else None):>14}  {fmt_px(free):>13}{flag}"
         )
     obs = f" over {m.n_observations} observations" if m.n_observations else ""
@@ -148,7 +148,7 @@ def plan_report(plan) -> str:
     for i in range(len(plan.reference_q)):
         v = plan.q[plan.joint == i, i]
         lo, hi = plan.intervals[i]
-        lines.append(f"{i:5d}  [{v.min():+.3f}, {v.max():+.3f}]  {v.size:>17}  ([{lo:+.3f}, {hi:+.3f}])")
+        lines.append(f"{i + 1:5d}  [{v.min():+.3f}, {v.max():+.3f}]  {v.size:>17}  ([{lo:+.3f}, {hi:+.3f}])")
     uniform = getattr(plan, "uniform_predicted_rms_px", float("nan"))
     gain = (plan.predicted_rms_px / uniform) ** 2 if uniform > 0 else float("nan")
     lines.append(

@@ -56,9 +56,37 @@ def cmd_detect(args: argparse.Namespace) -> int:
     out = {}
     for cam, file in (("left", args.left), ("right", args.right)):
         img = images.read_image(file)
-        out[cam] = images.MarkerFinder(spec, n, cam).find(img, predicted[cam])
+        tags = detection.find_tags(img) if spec.kind == "blobs" else None
+        if tags is not None:
+            out[cam] = _tags_by_prediction(img, tags, predicted[cam], file)
+        else:
+            out[cam] = images.MarkerFinder(spec, n, cam).find(img, predicted[cam])
+        lost = [str(m + 1) for m in np.flatnonzero(~np.isfinite(out[cam]).all(axis=1))]
+        if lost:
+            where = "with those ids" if spec.kind == "aruco" else "near the model's prediction"
+            print(f"warning: {file}: marker(s) {', '.join(lost)} of {n} not found {where} (null)", file=sys.stderr)
     write_line(sys.stdout, {"left": points_json(out["left"][None])[0], "right": points_json(out["right"][None])[0]})
     return EXIT_OK
+
+
+def _tags_by_prediction(img: np.ndarray, tags: tuple[str, list[int]], predicted: np.ndarray, file: str) -> np.ndarray:
+    """(M, 2) the centres of the ArUco tags an image shows, ordered by the model's prediction
+    ``predicted (M, 2)``: bright-blob detection on tags would find their white modules instead
+    (null and several-pixel errors), so the tags are measured as tags, with a note saying so."""
+    detection = module("projkin.vision")
+    dictionary, ids = tags
+    centres = detection.detect_tags(img, dictionary, ids)
+    ok = np.isfinite(predicted).all(axis=1)
+    g = predicted[ok]
+    spacing = min((float(np.hypot(*(a - b))) for i, a in enumerate(g) for b in g[i + 1 :]), default=50.0)
+    found = detection.assign_blobs(centres[np.isfinite(centres).all(axis=1)], predicted, max(0.45 * spacing, 4.0))
+    id_list = ",".join(str(i) for i in ids)
+    print(
+        f"note: {file} shows ArUco tags ({dictionary}, ids {id_list}), not bright discs: their centres "
+        f"are matched to the model's prediction (--aruco {dictionary} --ids ... orders them by id)",
+        file=sys.stderr,
+    )
+    return found
 
 
 def cmd_trials_from_images(args: argparse.Namespace) -> int:

@@ -65,7 +65,8 @@ def check_trials(trials: TrialData) -> None:
         n_pos = len(np.unique(np.round(trials.q[rows, i], 9)))
         if n_pos < MIN_POSITIONS:
             raise ValueError(
-                f"trials: joint {i} has {n_pos} distinct positions in its trial motion, need at least {MIN_POSITIONS}"
+                f"trials: joint {i + 1} has {n_pos} distinct positions in its trial motion, "
+                f"need at least {MIN_POSITIONS}"
             )
 
 
@@ -120,7 +121,7 @@ def calibrate(
     check_trials(trials)
     if distortion == "none":
         return calibrate_pinhole(trials, progress=progress, **kwargs)
-    report = progress or (lambda stage, fraction: None)
+    report = monotonic(progress)
     # Restarts for a residual above the noise wait until the lens had its say: a lens explains
     # such a residual more often (and more cheaply) than a wrong basin does.
     pinhole, epipolar, stop = _fit_pinhole(
@@ -214,7 +215,7 @@ def _fit_pinhole(
     for i in weak:
         fit.joints[i].rank_deficient = True
         notes.append(
-            f"joint {i}: the data do not determine its operator (normal matrix is rank-deficient, "
+            f"joint {i + 1}: the data do not determine its operator (normal matrix is rank-deficient, "
             f"cond {cond:.2g}){'; the rigidity prior pins it from the other joints' if rigidity > 0 else ''}"
             "; move it over a wider span or tilt the marker plate"
         )
@@ -225,7 +226,7 @@ def _fit_pinhole(
         notes.append(excess)
     for i in _failed_joints(trials, rejected):
         notes.append(
-            f"joint {i}: the model explains too few of its trial images (over "
+            f"joint {i + 1}: the model explains too few of its trial images (over "
             f"{MAX_REJECTED_FRACTION:.0%} rejected): its operator is not to be trusted; "
             "check its trial data"
         )
@@ -247,7 +248,7 @@ def _fit_pinhole(
     except Exception as exc:  # an optional extra: it must never cost the user the fit itself
         uncertainty = None
         notes.append(f"no uncertainty estimate: {type(exc).__name__}: {exc}")
-    report("done", 1.0)
+    report("pinhole cameras fitted", 1.0)  # a stage of calibrate(); calibrate_pinhole says "done"
     w, h = trials.image_size
     return (
         ProjectiveModel(
@@ -305,12 +306,30 @@ def calibrate_pinhole(
     Returns:
         The fitted model, operators and markers at q = 0, with per-joint report and warnings.
     """
-    return _fit_pinhole(
+    report = monotonic(progress)
+    model = _fit_pinhole(
         trials,
-        progress=progress,
+        progress=report,
         loss=loss,
         threshold_px=threshold_px,
         outlier_sigmas=outlier_sigmas,
         rigidity=rigidity,
         rng=rng,
     )[0]
+    report("done", 1.0)
+    return model
+
+
+def monotonic(progress: ProgressFn | None) -> ProgressFn:
+    """``progress`` that never goes back: a fraction below one already reported is reported as
+    that one (a refit after a check, or a pass re-entered, restarts its own count); a no-op for None."""
+    if progress is None:
+        return lambda stage, fraction: None
+    done = [0.0]
+
+    def report(stage: str, fraction: float) -> None:
+        if fraction is not None and np.isfinite(fraction):
+            fraction = done[0] = max(float(fraction), done[0])
+        progress(stage, fraction)
+
+    return report

@@ -83,7 +83,7 @@ def fit_chain(
                 **effort,
             )
         except (ValueError, np.linalg.LinAlgError) as exc:
-            raise ValueError(f"joint {i}: cannot initialise its operator: {exc}") from None
+            raise ValueError(f"joint {i + 1}: cannot initialise its operator: {exc}") from None
         used = np.isfinite(err)
         rms_fixed = rms(err, used & (err < max(10 * np.nanmedian(err), 1e-9)))
         return (
@@ -93,7 +93,7 @@ def fit_chain(
         )
 
     for i in range(n):
-        report(f"step 1: joint {i} ({i + 1} of {n})", at(0.05 + 0.35 * i / n))
+        report(f"step 1: joint {i + 1} of {n}", at(0.05 + 0.35 * i / n))
         ops_Q[i], M_ref, joint = init_joint(i, i in thorough)
         markers_per_joint.append(M_ref)
         joints.append(joint)

@@ -192,7 +192,7 @@ def feasible_intervals(model: ProjectiveModel, lower: np.ndarray, upper: np.ndar
     if np.any(Q < lower) or np.any(Q > upper):
         bad = int(np.flatnonzero((Q < lower) | (Q > upper))[0])
         raise ValueError(
-            f"joint limits: the model's reference configuration is outside them (joint {bad}: "
+            f"joint limits: the model's reference configuration is outside them (joint {bad + 1}: "
             f"{Q[bad]:.4g} not in [{lower[bad]:.4g}, {upper[bad]:.4g}])"
         )
     if not feasible(model, Q[None], config.margin_px, config.min_plate_area)[0]:
@@ -393,12 +393,12 @@ def plan_trials(
     width = intervals[:, 1] - intervals[:, 0]
     for i in np.flatnonzero(width < 0.2).tolist():
         notes.append(
-            f"joint {i}: only {width[i]:.3g} of travel keeps every marker in view; its operator "
+            f"joint {i + 1}: only {width[i]:.3g} of travel keeps every marker in view; its operator "
             "will be weakly determined"
         )
     if np.any(width <= 0):
         raise ValueError(
-            f"joint {int(np.flatnonzero(width <= 0)[0])}: cannot move at all without a marker "
+            f"joint {int(np.flatnonzero(width <= 0)[0]) + 1}: cannot move at all without a marker "
             "leaving an image (or the plate turning edge-on)"
         )
 

@@ -135,7 +135,7 @@ def _check_trials_usable(t: TrialData, w: Where) -> None:
         if n_use < MIN_SAMPLES_PER_JOINT:
             extra = "" if n_use == n_all else f" ({n_all - n_use} of its {n_all} have no marker seen in both images)"
             raise w.key("samples").error(
-                f"joint {int(j)} has {n_use} usable trial samples{extra}, need at least {MIN_SAMPLES_PER_JOINT}"
+                f"joint {int(j) + 1} has {n_use} usable trial samples{extra}, need at least {MIN_SAMPLES_PER_JOINT}"
             )
 
 

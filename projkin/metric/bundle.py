@@ -260,7 +260,7 @@ def axes_from_tracks(tracks: list, ref: np.ndarray, pris: np.ndarray | None = No
             rows.append(np.eye(3) - R)
             rhs.append(t)
         if not rows or not np.linalg.norm(w_sum) > 0:
-            raise ValueError(f"joint {j}: no rigid motion of the markers to fit an axis to")
+            raise ValueError(f"joint {j + 1}: no rigid motion of the markers to fit an axis to")
         L_inv = np.linalg.inv(L)
         if pris[j]:
             c0[j] = 0.0

@@ -223,7 +223,7 @@ def self_calibrate(
     bad = [i for i, H in enumerate(ops) if not KINDS[types[i]].is_operator(H, 1e-6)]
     if bad:
         warn.append(
-            f"operators of joints {bad} are not exact projective rotations / translations "
+            f"operators of joints {[i + 1 for i in bad]} are not exact projective rotations / translations "
             f"(Ĥ³ ≠ -Ĥ or Ĥ² ≠ 0); the upgrade uses them as they are"
         )
     spans = np.where(pris, SLIDE_SPAN, float(span)) if isinstance(span, (int, float)) else span
@@ -250,7 +250,7 @@ def self_calibrate(
             H_j, info_j, j = min(alt, key=lambda a: a[1]["pi_cond"])
             if info_j["pi_cond"] <= 0.3:
                 warn.append(
-                    f"joint {j}'s operator does not share the other joints' plane at infinity "
+                    f"joint {j + 1}'s operator does not share the other joints' plane at infinity "
                     f"(singular-value ratio {info['pi_cond']:.2f} with it, {info_j['pi_cond']:.2f} "
                     "without): left out of the linear upgrade"
                 )
@@ -294,7 +294,7 @@ def self_calibrate(
     if twist_err.max() > 1e-2:
         warn.append(
             f"the linear upgrade leaves operators up to {twist_err.max():.2g} (relative) away "
-            f"from metric twists (joint {int(np.argmax(twist_err))})"
+            f"from metric twists (joint {int(np.argmax(twist_err)) + 1})"
         )
     m_lin, H_left = metric_start(H, ops, markers, P)
     linear = _summary(_placed(m_lin), m_lin.w, m_lin.K, parallel_tol_deg)
@@ -392,7 +392,7 @@ def self_calibrate(
                 j = int(np.nanargmax(per))
                 warn.append(
                     f"the metric model is {rms:.3g} px RMS from the projective model's predictions "
-                    f"(the projective model fits its data at {floor:.3g} px; worst joint {j}: "
+                    f"(the projective model fits its data at {floor:.3g} px; worst joint {j + 1}: "
                     f"{per[j]:.3g} px): the projective model is far from any metric arm, so the "
                     "result is unreliable; refine on the trial data (--trials) or recalibrate"
                 )

@@ -28,7 +28,15 @@ from projkin.vision.discs import (
     vanishing_line_from_discs,
     vanishing_line_from_plane,
 )
-from projkin.vision.tags import TagTracker, aruco_dictionary, detect_tags, refine_tag_corners, tag_corners, tag_template
+from projkin.vision.tags import (
+    TagTracker,
+    aruco_dictionary,
+    detect_tags,
+    find_tags,
+    refine_tag_corners,
+    tag_corners,
+    tag_template,
+)
 
 __all__ = [
     "DetectorConfig",
@@ -46,6 +54,7 @@ __all__ = [
     "detect_discs",
     "aruco_dictionary",
     "detect_tags",
+    "find_tags",
     "tag_template",
     "refine_tag_corners",
     "tag_corners",

@@ -9,7 +9,29 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-__all__ = ["aruco_dictionary", "detect_tags", "tag_corners", "tag_template", "refine_tag_corners", "TagTracker"]
+__all__ = [
+    "aruco_dictionary",
+    "detect_tags",
+    "find_tags",
+    "tag_corners",
+    "tag_template",
+    "refine_tag_corners",
+    "TagTracker",
+]
+
+#: The dictionaries :func:`find_tags` tries, in order: each family's smallest first (its tags are
+#: the first ones of the family's larger dictionaries).
+COMMON_DICTIONARIES = (
+    "DICT_4X4_50",
+    "DICT_5X5_50",
+    "DICT_6X6_50",
+    "DICT_7X7_50",
+    "DICT_ARUCO_ORIGINAL",
+    "DICT_4X4_1000",
+    "DICT_5X5_1000",
+    "DICT_6X6_1000",
+    "DICT_7X7_1000",
+)
 
 
 def aruco_dictionary(name: str):
@@ -195,6 +217,17 @@ def detect_tags(image: np.ndarray, dictionary: str, ids, *, refine: str = "templ
     for m in np.flatnonzero(np.isfinite(corners).all(axis=(1, 2))):
         out[m] = _diagonal_intersection(corners[m])
     return out
+
+
+def find_tags(image: np.ndarray, dictionaries=COMMON_DICTIONARIES) -> tuple[str, list[int]] | None:
+    """The first of ``dictionaries`` whose tags ``image`` shows: ``(dictionary, sorted ids)``, or
+    None when it shows none (e.g. disc markers). For telling what kind of markers an image holds."""
+    gray = _gray_u8(image)
+    for name in dictionaries:
+        _, found, _ = _detector(name).detectMarkers(gray)
+        if found is not None and len(found):
+            return name, sorted({int(i) for i in np.ravel(found)})
+    return None
 
 
 # --------------------------------------------------------------------------------------------
