@@ -1,0 +1,96 @@
+"""The command lines of the README and the docs, pasted as written: each ``$ `` line of their
+``console`` blocks runs in a scratch folder, in the order the page gives them, on the data the
+simulator writes there (``python -m projkin.sim ...``, itself one of the lines), and exits 0.
+
+``.venv/bin/python`` and ``.venv/bin/projkin`` stand for this interpreter and its ``-m projkin``;
+a command without ``<`` gets empty input (the servo typed by hand ends at once). Not run: the real
+rig's example (cameras and a robot) and the headless lab, which tests/test_app_headless.py runs.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from helpers import REPO
+from helpers.cli import env
+from helpers.gl import needs_gl
+
+NOT_HERE = ("examples/real_rig.py", "-m app ")
+
+
+def commands(page: str) -> list[str]:
+    """The ``$ `` lines of ``page``'s console blocks, in order."""
+    text = (REPO / page).read_text(encoding="utf-8")
+    out = []
+    for block in re.findall(r"```console\n(.*?)```", text, flags=re.S):
+        out += [line[2:].strip() for line in block.splitlines() if line.startswith("$ ")]
+    return out
+
+
+def run(command: str, cwd: Path) -> subprocess.CompletedProcess:
+    python = shlex.quote(sys.executable)
+    line = re.sub(r"\.venv/bin/(projkin|python)\b", lambda m: python + (" -m projkin" if m[1] == "projkin" else ""), command)
+    stdin = None if "<" in command else subprocess.DEVNULL
+    return subprocess.run(
+        ["bash", "-c", line], cwd=cwd, env=env(), stdin=stdin, capture_output=True, text=True, timeout=240
+    )
+
+
+def run_page(page: str, cwd: Path, only=None, skip=()) -> list[str]:
+    """Run the commands of ``page`` in ``cwd`` (those holding ``only`` when given, none holding a
+    string of ``skip``); the commands run."""
+    ran = []
+    for command in commands(page):
+        if any(s in command for s in NOT_HERE + tuple(skip)) or (only is not None and only not in command):
+            continue
+        r = run(command, cwd)
+        assert r.returncode == 0, f"{page}: {command}\nexit {r.returncode}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
+        assert "Traceback" not in r.stderr and not re.search(r"^warning:", r.stderr, re.M), f"{command}\n{r.stderr}"
+        if " detect " in command:  # every marker found: the issue's `null`s and 8 px errors
+            assert "null" not in r.stdout, f"{page}: {command}\n{r.stdout}"
+        ran.append(command)
+    return ran
+
+
+def test_the_pages_hold_console_examples():
+    assert commands("README.md")[0].startswith(".venv/bin/python -m projkin.sim")
+    assert any("-m projkin.sim" in c for c in commands("docs/getting-started.md"))
+    for page in ("docs/cli.md", "docs/uncertainty.md"):
+        assert commands(page), page
+
+
+@pytest.mark.slow
+def test_readme_examples_run_as_written(tmp_path):
+    assert len(run_page("README.md", tmp_path)) >= 5
+
+
+SIM = "-m projkin.sim"
+
+
+@pytest.fixture(scope="module")
+def demo_folder(tmp_path_factory):
+    """A folder after docs/getting-started.md's simulator commands: its demo/ (with ArUco images)
+    and discs/, the data every page's other commands use (~30 s: the images are rendered)."""
+    folder = tmp_path_factory.mktemp("docs")
+    assert len(run_page("docs/getting-started.md", folder, only=SIM)) == 2
+    return folder
+
+
+@needs_gl
+@pytest.mark.slow
+def test_getting_started_examples_run_as_written(demo_folder):
+    ran = run_page("docs/getting-started.md", demo_folder, skip=(SIM,))
+    assert any(" detect " in c and "--model" in c for c in ran) and any("trials-from-images" in c for c in ran)
+
+
+@needs_gl
+@pytest.mark.slow
+@pytest.mark.parametrize("page", ["docs/cli.md", "docs/uncertainty.md"])
+def test_reference_pages_examples_run_as_written(demo_folder, page):
+    assert run_page(page, demo_folder)
