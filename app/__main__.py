@@ -29,7 +29,8 @@ class Args:
     seed: int = 0
     """Seed of the rig, marker plate, noise and targets."""
     sigma: float = 0.1
-    """Marker position noise in the images, pixels."""
+    """The markers' image noise as the detector finds it, pixels per coordinate (flat and realistic
+    images alike; realistic ones cannot go below their detector's own ~0.03 px)."""
     real_camera: bool = False
     """See the arm through a real camera (Setup ▸ Real camera): lens, off-centre principal points,
     sensor noise, vignetting; while servoing motion blur and commands one period late."""

@@ -94,3 +94,27 @@ def test_getting_started_examples_run_as_written(demo_folder):
 @pytest.mark.parametrize("page", ["docs/cli.md", "docs/uncertainty.md"])
 def test_reference_pages_examples_run_as_written(demo_folder, page):
     assert run_page(page, demo_folder)
+
+
+@needs_gl
+@pytest.mark.slow
+def test_detect_with_a_model_on_the_demos_aruco_images_measures_the_tags(demo_folder):
+    """The issue's paste: `detect --model … --q …` on the demo's ArUco images gave `null` and
+    ~8 px errors, exit 0, no warning (bright-blob detection on tags). Now: the tags' centres,
+    ordered by the model's prediction, as `--aruco` finds them, and a note saying so."""
+    import json
+
+    from helpers.cli import run_projkin
+
+    demo = demo_folder / "demo"
+    assert run_projkin("calibrate", demo / "trials.json", "-o", demo / "tags.model.json", "-q").returncode == 0
+    q = ",".join(str(v) for v in json.loads((demo / "start.jsonl").read_text())["q"])
+    images = (demo / "start_left.png", demo / "start_right.png")
+    by_model = run_projkin("detect", *images, "--n-markers", "4", "--model", demo / "tags.model.json", f"--q={q}")
+    by_id = run_projkin("detect", *images, "--n-markers", "4", "--aruco", "DICT_4X4_50", "--ids", "3,7,21,42")
+    assert by_model.returncode == 0 and by_id.returncode == 0, by_model.stderr
+    assert "shows ArUco tags (DICT_4X4_50, ids 3,7,21,42)" in by_model.stderr
+    a, b = json.loads(by_model.stdout), json.loads(by_id.stdout)
+    for cam in ("left", "right"):
+        assert None not in a[cam]
+        assert max(abs(u - v) for p, r in zip(a[cam], b[cam], strict=True) for u, v in zip(p, r)) < 1e-6

@@ -68,7 +68,9 @@ def build_widgets(g: LabGui) -> None:
             *LIMITS["sigma_px"],
             0.05,
             s.sigma_px,
-            hint="Marker position noise in the rendered images; applies to the next images",
+            hint="The markers' image noise as the detector finds it, px per coordinate, on flat and realistic "
+            "images alike; realistic images cannot go below their detector's own ~0.03 px (a notice above "
+            "the status says so). Applies to the next images",
         )
         g.real_camera = gui.add_checkbox(
             "Real camera",

@@ -56,9 +56,10 @@ def cmd_detect(args: argparse.Namespace) -> int:
     out = {}
     for cam, file in (("left", args.left), ("right", args.right)):
         img = images.read_image(file)
-        tags = detection.find_tags(img) if spec.kind == "blobs" else None
-        if tags is not None:
-            out[cam] = _tags_by_prediction(img, tags, predicted[cam], file)
+        guess = predicted[cam]  # None with --aruco
+        tags = detection.find_tags(img) if guess is not None else None
+        if tags is not None and guess is not None:
+            out[cam] = _tags_by_prediction(img, tags, guess, file)
         else:
             out[cam] = images.MarkerFinder(spec, n, cam).find(img, predicted[cam])
         lost = [str(m + 1) for m in np.flatnonzero(~np.isfinite(out[cam]).all(axis=1))]
