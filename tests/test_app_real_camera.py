@@ -175,7 +175,7 @@ def test_without_the_real_camera_the_lab_is_as_before(monkeypatch):
     servo moves them)."""
     calls: list = []
     monkeypatch.setattr(servo_module, "Servo", timed_servo(calls))
-    lab = Lab(LabSettings(robot="rx90", seed=1))
+    lab = Lab(LabSettings(robot="rx90", seed=1, gain="adaptive"))  # the lab's gain then (planned now)
     try:
         run_lab_script(lab)
         log = lab.state.log

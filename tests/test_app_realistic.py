@@ -16,7 +16,7 @@ pytestmark = pytest.mark.gl  # every test renders with the realistic renderer
 @needs_gl
 def test_lab_captures_realistic_images_and_switches_to_flat(monkeypatch):
     monkeypatch.setattr(Lab, "renderer_kind", "realistic")
-    lab = Lab(LabSettings(robot="rx90", seed=1))
+    lab = Lab(LabSettings(robot="rx90", seed=1, sigma_px=0.0))  # the render, no σ
     try:
         assert lab.renderer.name == "realistic"
         q = lab.robot.q_reference
@@ -38,7 +38,7 @@ def test_lab_falls_back_to_smaller_then_flat_when_the_realistic_pairs_are_too_sl
     """A crowded server: pairs slower than the budget step the lab down to half-size realistic
     images (the markers still found to a fraction of a pixel), then to flat, with notices."""
     monkeypatch.setattr(Lab, "renderer_kind", "realistic")
-    lab = Lab(LabSettings(robot="rx90", seed=1))
+    lab = Lab(LabSettings(robot="rx90", seed=1, sigma_px=0.0))  # the render, no σ
     try:
         if lab.renderer.name != "realistic":
             pytest.skip("no realistic renderer here")
@@ -66,7 +66,7 @@ def test_live_mode_keeps_the_detections_of_full_quality(monkeypatch):
     """The live GUI's renderer (the frame at half resolution, the plate at full): the same
     detections as full quality to within a few hundredths of a pixel."""
     monkeypatch.setattr(Lab, "renderer_kind", "realistic")
-    lab = Lab(LabSettings(robot="rx90", seed=1))
+    lab = Lab(LabSettings(robot="rx90", seed=1, sigma_px=0.0))  # the render, no σ
     try:
         q = lab.robot.q_reference
         full = lab.capture(q).detections

@@ -54,8 +54,9 @@ def cmd_detect(args: argparse.Namespace) -> int:
         predicted = {"left": np.asarray(pl, float)[0], "right": np.asarray(pr_, float)[0]}
         spec = images.MarkerSpec("blobs", seeds=predicted)
     out = {}
+    pair = {cam: images.read_image(file) for cam, file in (("left", args.left), ("right", args.right))}
     for cam, file in (("left", args.left), ("right", args.right)):
-        img = images.read_image(file)
+        img = pair[cam]  # both read first: a missing file is the one error line, before any warning
         guess = predicted[cam]  # None with --aruco
         tags = detection.find_tags(img) if guess is not None else None
         if tags is not None and guess is not None:
