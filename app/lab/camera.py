@@ -129,12 +129,11 @@ class CameraPipeline:
             return None  # flat, or a stand-in renderer that cannot displace its markers
         if self._marker_noise is None:
             lab = self.lab
-            qs = np.vstack(
-                [
-                    lab.robot.q_reference,
-                    random_configurations(lab.scene, 2, max_offset=0.3, rng=np.random.default_rng(0)),
-                ]
-            )
+            try:
+                others = random_configurations(lab.scene, 2, max_offset=0.3, rng=np.random.default_rng(0))
+            except RuntimeError:  # an arm whose markers leave the images around its reference
+                others = np.empty((0, lab.n_joints))
+            qs = np.vstack([lab.robot.q_reference, others])
             lens = lab.camera is not None
             self._marker_noise = on_gl_thread(
                 calibrate_marker_noise,
