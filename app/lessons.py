@@ -51,11 +51,11 @@ class LessonLog:
         st, new = lab.state, False
         if st.fit is not None and st.fit is not self._fit_seen:
             self._fit_seen = st.fit
-            sigma = st.trials.meta.get("sigma_px", st.settings.sigma_px) if st.trials else st.settings.sigma_px
+            sigma = _trials_sigma(st.trials.meta if st.trials is not None else {}, st.settings.sigma_px)
             noise = lab.pipeline.marker_noise  # None on flat images, which carry σ as drawn
             self.fits.append(
                 (
-                    float(sigma) if noise is None else noise.effective_px(float(sigma)),
+                    sigma if noise is None else noise.effective_px(sigma),
                     st.settings.n_steps,
                     [(j + 1, rf, rr) for j, _n, rf, rr in st.fit.per_joint],
                     st.fit.held_out_median_px,
@@ -180,6 +180,16 @@ def _noise_floor(lab: Lab, log: LessonLog) -> str:
         f"estimate, eq 26–27) — {_versus(fixed, floor)}, fixed markers carrying their own estimation "
         "error. The paper's Table 1: 0.09–0.16 px free, 0.14–0.55 px fixed."
     )
+
+
+def _trials_sigma(meta: dict, default: float) -> float:
+    """The σ the trials were recorded at (the lab writes it in their meta), else ``default``: an
+    uploaded file's meta may hold anything."""
+    try:
+        sigma = float((meta or {}).get("sigma_px", default))
+    except (TypeError, ValueError):
+        return float(default)
+    return sigma if np.isfinite(sigma) and sigma >= 0 else float(default)
 
 
 def _versus(residual: float, floor: float) -> str:
