@@ -202,6 +202,81 @@ def test_uploaded_trials_lead_on_only_when_recorded_on_this_rig():
             lab.close()
 
 
+def test_a_refused_upload_after_a_good_one_leaves_the_good_data_in_charge():
+    """Good trials uploaded, then a malformed file (refused): the good data still lead on — Fit
+    model fits them and Random target is allowed (before: "… is still being read and checked"
+    blocked both until new trial motions were run)."""
+    from app.headless import run_until
+    from app.lab import Lab
+    from app.lab.preconditions import why_not
+    from app.lab_state import CommandKind, LabSettings, Phase
+
+    src = Lab(LabSettings(n_held_out=0), animate=0, renderer="flat")
+    lab = Lab(LabSettings(n_held_out=0), animate=0, renderer="flat")
+
+    def upload(name, content):
+        lab.push(CommandKind.LOAD_TRIALS, (name, content))
+        t0 = time.perf_counter()
+        lab.tick()
+        while lab.uploading and time.perf_counter() - t0 < 30:
+            time.sleep(0.02)
+            lab.tick()
+
+    try:
+        src.push(CommandKind.RUN_TRIALS)
+        run_until(src, {Phase.TRIALS}, 120, "trials")
+        upload("good.json", src.trials_json())
+        assert lab.on_this_rig and lab.state.data_source == "good.json", lab.state.status
+        upload("broken.json", b"{not json")
+        assert "broken.json" in lab.state.status and lab.state.data_source == "good.json"
+        assert lab.on_this_rig and lab.upload_mismatch == "", lab.upload_mismatch
+        lab.push(CommandKind.FIT)
+        run_until(lab, {Phase.FITTING}, 120, "fit")
+        assert lab.state.model is not None and "still being read" not in lab.state.status, lab.state.status
+        assert why_not(lab, CommandKind.RANDOM_TARGET) == ""
+    finally:
+        src.close()
+        lab.close()
+
+
+def test_the_labs_gain_is_the_librarys_and_the_first_race_shows_the_readmes_claim():
+    """The lab's gain default is ServoConfig's (planned), and a race at the defaults shows what the
+    README and docs/benchmarks/index.md say: projkin ~4 periods to 0.5 px, calibrated IBVS ~16,
+    Broyden ~26 (before: the lab's adaptive gain, projkin 19, IBVS 17, Broyden 30). With the
+    adaptive gain the two projkin laws coincide, and the race's note says so."""
+    from app.headless import run_until
+    from app.lab import Lab
+    from app.lab.race import race_note, race_rows
+    from app.lab_state import GAIN_MODES, CommandKind, LabSettings, Phase
+    from projkin.control.config import ServoConfig
+
+    assert LabSettings().gain == ServoConfig().gain == "planned" == GAIN_MODES[0]
+
+    def race(gain):
+        lab = Lab(LabSettings(seed=0) if gain is None else LabSettings(seed=0, gain=gain), animate=0, renderer="flat")
+        try:
+            for kind, busy in ((CommandKind.RUN_TRIALS, {Phase.TRIALS}), (CommandKind.FIT, {Phase.FITTING})):
+                lab.push(kind)
+                run_until(lab, busy, 120, kind.value)
+            lab.push(CommandKind.RANDOM_TARGET)
+            lab.tick()
+            lab.push(CommandKind.RACE)
+            run_until(lab, {Phase.SERVOING}, 300, "race")
+            periods = {r["method"]: r["periods_to_px"]["0.5"] for r in race_rows(lab.state.race)}
+            return periods, race_note(lab.state.race, lab.state.settings.gain)
+        finally:
+            lab.close()
+
+    periods, note = race(None)
+    assert periods["projkin (model)"] <= 6, periods
+    assert periods["calibrated IBVS"] >= 2 * periods["projkin (model)"], periods
+    assert periods["Broyden UVS"] >= 2 * periods["projkin (model)"], periods
+    assert "planned" in note and "coincide" not in note and "lie on each other" not in note
+    assert "Gain mode (adaptive, constant)" in note
+    _periods, note = race("adaptive")
+    assert "lie on each other" in note and "dashed" in note, note
+
+
 def test_fit_pool_queues_and_says_how_many_fits_are_ahead():
     import threading
 
@@ -272,9 +347,15 @@ def test_lessons_reveal_answers_measured_in_the_lab():
         fit(0.1, 0.14, 0.30)
         text = step_markdown(b, 0, True, lab, log)
         assert "σ√2 = 0.141 px" in text and "free residual 0.140 px" in text and "fixed 0.300 px" in text
+        assert "0.140 px (markers re-estimated, step 3, eq 28) — at the floor" in text
+        assert "0.300 px (markers held at their first estimate, eq 26–27) — above the floor" in text
         fit(0.5, 0.70, 1.2)
         assert "ratio 5.0" in step_markdown(b, 1, True, lab, log)
+        assert "follows the noise" in step_markdown(b, 1, True, lab, log)
         assert "joint 1: 1.20 px" in step_markdown(LESSONS[0], 1, True, lab, log)  # joints from 1
+        fit(0.5, 0.14, 0.3)  # a residual that did not follow σ is not said to
+        assert "does not follow σ" in step_markdown(b, 1, True, lab, log)
+        assert "below the floor" in step_markdown(b, 0, True, lab, log)
 
         def race(gain, periods):
             lab.state.settings.gain = gain
