@@ -121,6 +121,9 @@ class GhostScene:
         self._pose_version = -1
         self._level: str | None = None
         self._wp = None
+        #: Called with the camera whose frustum takes the picks (None: picking ended): the GUI
+        #: points the browsers' views down that camera (``LabGui.look_down_camera``).
+        self.on_pick_camera = None
         self._build()
 
     def _push(self, event, kind: str, value=None) -> None:
@@ -171,7 +174,7 @@ class GhostScene:
         """Clicks on the two frustums' images pick target points (when picking)."""
         self._frustums = list(self.lab_scene.frustums)
         self.frustum_scale = [float(np.atleast_1d(f.scale)[0]) for f in self._frustums]
-        self._zoomed = False
+        self._zoomed: int | None = None
         for c, f in enumerate(self._frustums):
 
             def on_click(event, c=c, f=f) -> None:
@@ -193,6 +196,13 @@ class GhostScene:
                     self._push(event, "pick", (c, (float(uv[0]), float(uv[1]))))
 
             f.on_click(on_click)
+
+    def image_plane(self, c: int) -> tuple[np.ndarray, float, float, float]:
+        """Camera ``c``'s frustum image as drawn now: (T_world_camera (4, 4), half height and
+        depth of the image plane in the camera's frame (m), aspect)."""
+        f = self._frustums[c]
+        half_h, depth = _image_plane(float(f.fov), float(f.aspect), float(np.atleast_1d(f.scale)[0]))
+        return self.lab.views[c].T_world_camera, half_h, depth, float(f.aspect)
 
     def _build_workpiece(self, wp) -> None:
         s = self.api.scene
@@ -237,11 +247,15 @@ class GhostScene:
         if self._frustums != list(self.lab_scene.frustums):
             self._hook_frustums()  # the frustums were rebuilt (Reset)
         tools = lab.target_tools
-        zoom = tools.pick_camera is not None
+        zoom = tools.pick_camera
         if zoom != self._zoomed:
+            # Only the camera taking the picks is enlarged: the other one's image stays small and
+            # out of the way (both enlarged, the left one covered the right one).
             self._zoomed = zoom
-            for f, s0 in zip(self._frustums, self.frustum_scale, strict=True):
-                f.scale = s0 * (PICK_ZOOM if zoom else 1.0)
+            for c, (f, s0) in enumerate(zip(self._frustums, self.frustum_scale, strict=True)):
+                f.scale = s0 * (PICK_ZOOM if c == zoom else 1.0)
+            if self.on_pick_camera is not None:
+                self.on_pick_camera(zoom)
         show = tools.ghost_visible and tools.T_ghost is not None
         self.gizmo.visible = show
         if show and self._pose_version != tools.pose_version:

@@ -29,7 +29,9 @@ if TYPE_CHECKING:
 
 #: Joint motion (rad, any joint) after which the ellipses' covariance is computed anew.
 ELLIPSE_Q_STEP = 0.02
-ELLIPSE_MIN_PX = 30.0  # the largest magnified ellipse reaches this (full-res pixels): beyond the markers
+ELLIPSE_MIN_PX = 12.0  # the largest magnified ellipse reaches this (full-res pixels): about a marker
+#: Ellipses are never magnified more than this: ×1000 drew them over everything else.
+ELLIPSE_MAX_MAGNIFICATION = 100.0
 
 
 @dataclass
@@ -45,12 +47,15 @@ class ViewOptions:
     ellipse_sigmas: float = 3.0
 
 
-def magnification(axes: np.ndarray, min_px: float = ELLIPSE_MIN_PX) -> float:
-    """The smallest of 1, 2, 5, 10, 20, ... that makes the largest semi-axis reach min_px."""
+def magnification(
+    axes: np.ndarray, min_px: float = ELLIPSE_MIN_PX, max_k: float = ELLIPSE_MAX_MAGNIFICATION
+) -> float:
+    """The smallest of 1, 2, 5, 10, 20, ... that makes the largest semi-axis reach min_px, at
+    most ``max_k``."""
     axes = np.asarray(axes, dtype=float)
     biggest = float(axes[np.isfinite(axes)].max(initial=0.0))
     k = 1.0
-    while k * biggest < min_px and k < 1e6:
+    while k * biggest < min_px and k < max_k:
         k *= 2.5 if str(int(k)).startswith("2") else 2.0
     return k
 
@@ -214,12 +219,11 @@ class OverlayBuilder:
                 in_right, in_left = epipolar_lines(st.F, det[0, m], det[1, m])
                 epi = [in_left, in_right]
         out = []
+        head = self.caption_state()
         for c, name in enumerate(("left", "right")):
-            caption = f"{name}  |  {st.phase.value}"
-            if st.phase in (Phase.SERVOING, Phase.CONVERGED) and st.log.error_px:
-                caption += f"  |  error {st.log.error_px[-1]:.2f} px"
-            if ellipses[c]:
-                caption += f"  |  {options.ellipse_sigmas:g}-sigma ellipses x{k:g}"
+            caption = f"{name}  |  {head}"
+            if ellipses[c]:  # a second line: the first stays short enough for a 400 px image
+                caption += f"\n{options.ellipse_sigmas:g}-sigma ellipses x{k:g}"
             out.append(
                 Overlay(
                     detections=None if det is None else det[c],
@@ -234,6 +238,22 @@ class OverlayBuilder:
                 )
             )
         return out
+
+    def caption_state(self) -> str:
+        """The captions' state: the phase and the last error, or, while a run is replayed, the
+        period shown, its state and its error ("replay: period 10 of 21  |  servoing  |  0.35 px")."""
+        st = self.lab.state
+        log = st.log
+        k = st.view_index
+        if k is not None and log.iterations:
+            k = min(int(k), log.iterations - 1)
+            last = k == log.iterations - 1
+            state = st.phase.value if last else "servoing"
+            return f"replay: period {k + 1} of {log.iterations}  |  {state}  |  {log.error_px[k]:.2f} px"
+        head = st.phase.value
+        if st.phase in (Phase.SERVOING, Phase.CONVERGED) and log.error_px:
+            head += f"  |  error {log.error_px[-1]:.2f} px"
+        return head
 
     def roi(self, c: int) -> tuple[float, float, float]:
         """Zoom window of camera c: around everything the lab might draw there."""

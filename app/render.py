@@ -92,6 +92,7 @@ COLOR_DETECTION = (80, 255, 80)
 COLOR_PREDICTION = (60, 200, 255)
 COLOR_TARGET = (255, 70, 200)
 COLOR_TRAIL = (255, 210, 60)
+TRAIL_OPACITY = 0.5  # the trails are blended in: the markers drawn over them stay clear
 COLOR_CIRCLE = (150, 150, 255)
 COLOR_EPIPOLAR = (255, 140, 0)
 
@@ -235,12 +236,17 @@ def compose(
         if ok.sum() >= 2:
             cv2.polylines(out, [_pts(poly[ok], s)], False, COLOR_CIRCLE, 1, aa, 4)
 
-    for trail in overlay.trails or []:
-        trail = np.asarray(trail)  # (K, M, 2): one trial motion
-        for m in range(trail.shape[1]):
-            ok = np.isfinite(trail[:, m]).all(axis=1)
-            if ok.sum() >= 2:
-                cv2.polylines(out, [_pts(trail[ok, m], s)], False, COLOR_TRAIL, 1, aa, 4)
+    if overlay.trails:
+        # Half-transparent, under the markers: every marker sits on its own trail, which must
+        # not hide it.
+        layer = out.copy()
+        for trail in overlay.trails:
+            trail = np.asarray(trail)  # (K, M, 2): one trial motion
+            for m in range(trail.shape[1]):
+                ok = np.isfinite(trail[:, m]).all(axis=1)
+                if ok.sum() >= 2:
+                    cv2.polylines(layer, [_pts(trail[ok, m], s)], False, COLOR_TRAIL, 1, aa, 4)
+        cv2.addWeighted(layer, TRAIL_OPACITY, out, 1.0 - TRAIL_OPACITY, 0.0, dst=out)
 
     r = int(np.clip(round(6 * s), 5, 12))
     if overlay.targets is not None:
@@ -263,8 +269,8 @@ def compose(
                 cv2.putText(
                     out, label, (x // 16 + r + 2, y // 16 - r), cv2.FONT_HERSHEY_SIMPLEX, 0.4, COLOR_DETECTION, 1, aa
                 )
-    if overlay.caption:
-        cv2.putText(out, overlay.caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (230, 230, 230), 1, aa)
+    for i, line in enumerate((overlay.caption or "").splitlines()):  # "\n": one more line
+        cv2.putText(out, line, (6, 16 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (230, 230, 230), 1, aa)
     return out
 
 
@@ -290,11 +296,27 @@ def epipolar_lines(F: np.ndarray, x_left: np.ndarray | None, x_right: np.ndarray
     return line(F, x_left), line(F.T, x_right)
 
 
+def period_ticks(n: int, max_ticks: int = 7) -> list[int]:
+    """Servo periods 1…n to label on an axis: 1 and the multiples of the smallest of 1, 2, 5,
+    10, 20, … that gives at most ``max_ticks`` labels."""
+    if n < 1:
+        return []
+    step = 1
+    while n // step + 1 > max_ticks:
+        step = step * 5 // 2 if str(step).startswith("2") else step * 2
+    return sorted({1} | set(range(step, n + 1, step)))
+
+
+def _decade(dec: int) -> str:
+    """10**dec as a plain number: 0.01, 0.1, 1, 10, 100 (1e-4 beyond)."""
+    return f"{10.0**dec:g}"
+
+
 def plot_convergence(errors: np.ndarray, size: tuple[int, int] = (640, 400), title: str = "") -> np.ndarray:
-    """Log-scale error-vs-iteration plot drawn with OpenCV (no plotting dependency).
+    """Log-scale image error per servo period, drawn with OpenCV (no plotting dependency).
 
     Args:
-        errors: (K,) image error in pixels per servo iteration.
+        errors: (K,) image error in pixels per servo period (period 1 first).
         size: (width, height) of the plot.
         title: caption.
 
@@ -303,16 +325,25 @@ def plot_convergence(errors: np.ndarray, size: tuple[int, int] = (640, 400), tit
     """
     W, H = size
     img = np.full((H, W, 3), 255, np.uint8)
-    left, right, top, bottom = 64, 16, 28, 40
+    left, right, top, bottom = 78, 16, 28, 44  # the y label stands left of the tick labels
     pw, ph = W - left - right, H - top - bottom
     e = np.asarray(errors, float)
     e = e[np.isfinite(e) & (e > 0)]
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
     if title:
         cv2.putText(img, title, (left, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(
-        img, "iteration", (left + pw // 2 - 30, H - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA
-    )
+    label = "servo period (dt = 0.1 s)"
+    (tw, _), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+    cv2.putText(img, label, (left + (pw - tw) // 2, H - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    # The y label, turned upright, in the margin left of the tick labels: never over the curve.
+    ylabel = "image error (px, log scale)"
+    (tw, th), _ = cv2.getTextSize(ylabel, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+    strip = np.full((th + 8, tw + 4, 3), 255, np.uint8)
+    cv2.putText(strip, ylabel, (2, th + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    strip = np.rot90(strip).copy()  # reads bottom to top
+    y0 = top + max((ph - strip.shape[0]) // 2, 0)
+    hgt = min(strip.shape[0], H - y0)
+    img[y0 : y0 + hgt, 4 : 4 + strip.shape[1]] = strip[:hgt]
     if len(e) == 0:
         return img
     lo = np.floor(np.log10(e.min()))
@@ -321,28 +352,24 @@ def plot_convergence(errors: np.ndarray, size: tuple[int, int] = (640, 400), tit
         hi = lo + 1
     n = len(e)
 
-    def xy(i, val):
-        x = left + (i / max(n - 1, 1)) * pw
+    def xy(period, val):
+        x = left + ((period - 1) / max(n - 1, 1)) * pw
         y = top + (hi - np.log10(val)) / (hi - lo) * ph
         return int(round(x)), int(round(y))
 
     for dec in range(int(lo), int(hi) + 1):
-        _, y = xy(0, 10.0**dec)
+        _, y = xy(1, 10.0**dec)
         cv2.line(img, (left, y), (left + pw, y), (220, 220, 220), 1)
-        cv2.putText(img, f"1e{dec}", (8, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    for i in np.linspace(0, n - 1, min(n, 6)).astype(int):
-        x, _ = xy(i, 10.0**lo)
-        cv2.putText(img, str(i), (x - 6, top + ph + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    pts = np.array([xy(i, v) for i, v in enumerate(e)], np.int32)
+        text = _decade(dec)
+        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        cv2.putText(img, text, (left - 6 - tw, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for period in period_ticks(n):
+        x, _ = xy(period, 10.0**lo)
+        cv2.line(img, (x, top + ph), (x, top + ph + 4), (0, 0, 0), 1)
+        text = str(period)
+        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        cv2.putText(img, text, (x - tw // 2, top + ph + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    pts = np.array([xy(k + 1, v) for k, v in enumerate(e)], np.int32)
     cv2.polylines(img, [pts], False, (200, 40, 40), 2, cv2.LINE_AA)
-    cv2.putText(
-        img,
-        "image error [px] (log)",
-        (left + 6, top + 16),
-        cv2.FONT_HERSHEY_SIMPLEX,
-        0.45,
-        (200, 40, 40),
-        1,
-        cv2.LINE_AA,
-    )
+    cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)  # over the grid lines
     return img

@@ -35,7 +35,7 @@ from app.gui import LabGui
 from app.lab import Lab
 from app.lab_state import LabSettings, Phase
 from app.lab_worker import WorkerPool
-from app.scene import LabScene, default_camera_pose, framed_camera_pose
+from app.scene import LabScene
 
 #: Frustum textures are refreshed at most this often while a lab is busy (seconds).
 FRUSTUM_TEXTURE_PERIOD_S = 0.5
@@ -210,7 +210,9 @@ class LabServer:
         token = self._read_token(client)
         if self.presenter:
             self._connect_presenter(client, token)
-            _aim_camera(client, self._shared.lab)
+            shared = self._shared.gui
+            if shared is not None:
+                shared.watch_viewport(client)  # frames its view, now and on resize
             return
         full = False
         with self._lock:
@@ -245,7 +247,6 @@ class LabServer:
         try:
             client.gui.configure_theme(dark_mode=False, control_width="large", show_logo=False)
             lab = old.lab if old is not None else self._new_lab()
-            _aim_camera(client, lab)
             with lab.state.lock:  # the loop does not tick a lab without GUI; commands wait meanwhile
                 scene = LabScene(client, lab)
                 gui = LabGui(client, lab, scene)
@@ -527,24 +528,3 @@ class LabServer:
         if self.workers is not None:
             self.workers.shutdown()
         self.server.stop()
-
-
-#: The images' panel is docked on the left and takes its own room: the 3-D canvas starts beside
-#: it (the browser reports the window's width, not the canvas's). The controls float over the
-#: canvas's right side.
-DOCKED_PANEL_PX, CONTROLS_PX = 440.0, 400.0
-
-
-def _aim_camera(client: viser.ClientHandle, lab: Lab) -> None:
-    """Frame the arm, the cameras and the plate between the two panels of this browser."""
-    try:
-        cam = client.camera
-        canvas_w = max(int(cam.image_width) - DOCKED_PANEL_PX, 200)
-        position, look_at = framed_camera_pose(
-            lab, fov_rad=float(cam.fov), width_px=canvas_w, height_px=int(cam.image_height), right_px=CONTROLS_PX
-        )
-    except (AssertionError, ValueError):  # no viewport reported yet: the plain side view
-        position, look_at = default_camera_pose(lab)
-    client.camera.up_direction = (0.0, 0.0, 1.0)
-    client.camera.position = position
-    client.camera.look_at = look_at

@@ -22,6 +22,7 @@ from app.lab import preconditions
 from app.lab.hand_targets import TargetAction
 from app.lab.transfer import check_upload_size
 from app.lab_state import CommandKind
+from app.text_fields import after_typing, parse_number
 from projkin.control.targets import epipolar_lines_in_right
 from projkin.geometry.camera import lenses_of
 
@@ -40,6 +41,24 @@ COLOR_PICK = (255, 255, 0)
 COLOR_GUIDE = (255, 140, 0)
 COLOR_SNAP = (255, 70, 200)
 POSE_FIELDS = ("x (m)", "y (m)", "z (m)", "roll (°)", "pitch (°)", "yaw (°)")
+#: The ghost pose fields' bounds: positions within this many metres of the base (every arm of
+#: the lab reaches less than 1.5 m), angles within a turn either way.
+POSE_LIMITS = ((-3.0, 3.0),) * 3 + ((-360.0, 360.0),) * 3
+
+
+def parse_pose_fields(values) -> list[float]:
+    """The six typed pose fields as numbers within :data:`POSE_LIMITS`; ValueError naming the
+    field otherwise ("abc", "NaN", 1e9 m)."""
+    out = []
+    for label, v, (lo, hi) in zip(POSE_FIELDS, values, POSE_LIMITS, strict=True):
+        try:
+            x = parse_number(v)
+        except ValueError as e:
+            raise ValueError(f"{label}: {e}") from None
+        if not lo <= x <= hi:
+            raise ValueError(f"{label}: {x:g} is outside [{lo:g}, {hi:g}]")
+        out.append(x)
+    return out
 
 
 def pose_to_fields(T: np.ndarray) -> list[float]:
@@ -76,8 +95,10 @@ class TargetsGui:
                 "Ghost to the plate", icon=viser.Icon.ARROWS_MOVE, hint="Put the ghost where the plate is now"
             )
             with gui.add_folder("Ghost pose", expand_by_default=False):
+                # Text fields, checked here: a number field blanks "abc" without a word.
                 self.pose = [
-                    gui.add_number(f"Ghost {label}", 0.0, step=0.001 if "m" in label else 0.1) for label in POSE_FIELDS
+                    gui.add_text(f"Ghost {label}", "0", hint=f"Within [{lo:g}, {hi:g}]")
+                    for label, (lo, hi) in zip(POSE_FIELDS, POSE_LIMITS, strict=True)
                 ]
             self.pick = gui.add_button(
                 "Pick target points",
@@ -134,14 +155,18 @@ class TargetsGui:
             if event.client is None:
                 return  # set from the lab's pose
             try:
-                T = fields_to_pose([h.value for h in self.pose])
+                T = fields_to_pose(parse_pose_fields([h.value for h in self.pose]))
             except (TypeError, ValueError) as e:
-                self.owner.refuse(event, f"Ghost pose: refused ({e})")
+                self.owner.refuse(event, f"Ghost pose: refused ({e}); kept the ghost where it is")
+                self._last.pop("pose", None)  # the fields back to the ghost's pose
+                self.lab.state.version += 1
                 return
+            if self.owner.refused.startswith("Ghost pose"):
+                self.owner.refused = ""
             self._push(event, "ghost_pose", T)
 
         for h in self.pose:
-            h.on_update(on_pose)
+            h.on_update(after_typing(on_pose))
         self.to_plate.on_click(lambda e: self._push(e, "ghost_to_plate"))
         self.pick.on_click(lambda e: self._push(e, "pick_start"))
         self.snap.on_click(lambda e: self._push(e, "snap"))
@@ -222,7 +247,7 @@ class TargetsGui:
             if self._last.get("pose") != key:
                 self._last["pose"] = key
                 for h, x in zip(self.pose, pose_to_fields(tools.T_ghost), strict=True):
-                    h.value = round(x, 4)
+                    h.value = f"{x:.4f}".rstrip("0").rstrip(".") if abs(x) > 5e-5 else "0"
         self._set("pick_md", self.pick_md, "content", self._pick_md())
         self.scene.update()
 

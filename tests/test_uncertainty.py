@@ -137,7 +137,9 @@ def test_lab_ellipses_have_the_covariance_axes_and_a_round_magnification():
     assert len(polys) == 1  # none for a missing prediction
     d = polys[0] - centres[0]
     assert np.isclose(np.abs(d[:, 0]).max(), 3 * 2 * 10) and np.isclose(np.abs(d[:, 1]).max(), 3 * 1 * 10, rtol=1e-2)
-    assert [magnification(np.array([a]), 30.0) for a in (40.0, 20.0, 7.0, 0.04)] == [1.0, 2.0, 5.0, 1000.0]
+    assert [magnification(np.array([a]), 30.0, 1e6) for a in (40.0, 20.0, 7.0, 0.04)] == [1.0, 2.0, 5.0, 1000.0]
+    # Never more than the cap (×1000 drew the ellipses over everything): at most ×100 by default.
+    assert magnification(np.array([0.001])) == 100.0 and magnification(np.array([0.04]), 30.0, 100.0) == 100.0
 
 
 def test_metric_std_covers_the_true_errors_of_the_linear_upgrade():

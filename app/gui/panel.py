@@ -28,8 +28,16 @@ import numpy as np
 import viser
 
 from app import viser_compat
+from app.gui import view
 from app.gui.plots import Plots, fit_table_md
-from app.gui.widgets import build_goal_sliders, build_widgets, joint_options, make_joint_plot, marker_options
+from app.gui.widgets import (
+    build_goal_sliders,
+    build_widgets,
+    joint_options,
+    make_joint_plot,
+    marker_options,
+    reason_html,
+)
 from app.gui.wiring import client_id, wire
 from app.lab import Lab, preconditions
 from app.lab_state import LabSettings, Phase
@@ -55,10 +63,13 @@ class LabGui:
     # The widgets (``app.gui.widgets.build_widgets``); the labels are the lab's interface.
     status: viser.GuiMarkdownHandle
     progress: Any
-    why: viser.GuiMarkdownHandle  # why buttons are disabled, refused values
+    why: viser.GuiMarkdownHandle  # the next step's reason, refused values
+    main_why: viser.GuiMarkdownHandle  # "Disabled: …" of the four steps' buttons and Stop servo
+    reason_html: dict  # button label -> the overlay whose title says why it is disabled
+    frame_button: viser.GuiButtonHandle  # "Frame view"
     # Setup
     robot: viser.GuiDropdownHandle
-    seed: viser.GuiNumberHandle
+    seed: viser.GuiTextHandle
     sigma: viser.GuiSliderHandle
     real_camera: viser.GuiCheckboxHandle
     reset: viser.GuiButtonHandle
@@ -141,7 +152,11 @@ class LabGui:
         lab.render_background_scale = 0.5
         self.scene = scene
         self.may_drive = may_drive or (lambda _client_id: True)
-        self.options = ViewOptions()
+        self.layout = self._layout_of(api)
+        self.options = ViewOptions(scale=self.layout.image_scale)
+        self._framed: object = None  # the lab's scene (robot, rig) the browsers' views were framed for
+        self._viewports: dict[int, tuple[int, int]] = {}  # per browser: its last reported canvas
+        self._canvas: dict[int, tuple[int, int]] = {}  # per browser: its canvas beside the image panel
         self.overlays = OverlayBuilder(lab)
         self._last: dict[str, Any] = {}
         self._hints: dict = {}
@@ -149,6 +164,96 @@ class LabGui:
         build_widgets(self)
         self.plots = Plots(self)
         wire(self)
+        self.hand.scene.on_pick_camera = self.look_down_camera
+        if isinstance(api, viser.ClientHandle):
+            self.watch_viewport(api)
+
+    # --- The 3-D view and the panels' widths (``app.gui.view``) ---------------------------------
+
+    def _clients(self) -> list:
+        if isinstance(self.server, viser.ClientHandle):
+            return [self.server]
+        return list(self.server.get_clients().values())
+
+    @staticmethod
+    def _viewport(client) -> tuple[int, int] | None:
+        try:
+            return int(client.camera.image_width), int(client.camera.image_height)
+        except AssertionError:  # the browser has not reported its camera yet
+            return None
+
+    def _layout_of(self, api) -> view.Layout:
+        clients = [api] if isinstance(api, viser.ClientHandle) else list(api.get_clients().values())
+        size = next((v for v in map(self._viewport, clients) if v is not None), (1280, 800))
+        return view.layout_for(*size, self.lab.image_size)
+
+    def watch_viewport(self, client) -> None:
+        """Follow ``client``'s viewport: the first report of its size, and every resize, set
+        the panels' widths and frame the view again.
+
+        The browser reports the 3-D canvas's size: the whole window before the image panel is
+        docked (the first report, at connect), the part beside it afterwards."""
+        first = [True]
+
+        def on_camera(_camera) -> None:
+            size = self._viewport(client)
+            if size is None or self._viewports.get(client.client_id) == size:
+                return
+            self._viewports[client.client_id] = size
+            docked = not first[0]
+            first[0] = False
+            window_w = size[0] + (self.layout.panel_px + view.PANEL_BORDER_PX if docked else 0)
+            self._canvas[client.client_id] = (window_w - self.layout.panel_px - view.PANEL_BORDER_PX, size[1])
+            layout = view.layout_for(window_w, size[1], self.lab.image_size)
+            if layout != self.layout:
+                self.layout = layout
+                self.options.scale = layout.image_scale
+                self.server.gui.configure_theme(dark_mode=False, control_width=layout.control_width, show_logo=False)
+                self.panel.set_width(layout.panel_px)
+                self._canvas[client.client_id] = (window_w - layout.panel_px - view.PANEL_BORDER_PX, size[1])
+            if self.lab.target_tools.pick_camera is None:
+                self.frame_view(client)
+            else:
+                self.look_down_camera(self.lab.target_tools.pick_camera)
+            self.lab.state.version += 1  # images at the new width
+
+        client.camera.on_update(on_camera)
+        on_camera(client.camera)
+
+    def _canvas_of(self, client) -> tuple[int, int] | None:
+        """The 3-D canvas's size in ``client``'s browser (beside the image panel)."""
+        return self._canvas.get(client.client_id)
+
+    def frame_view(self, client=None) -> None:
+        """Frame the arm, the plate and the cameras in ``client``'s view (None: every browser
+        of this lab)."""
+        for c in [client] if client is not None else self._clients():
+            view.aim(c.camera, self.lab, self.layout, self._canvas_of(c))
+
+    def look_down_camera(self, c: int | None) -> None:
+        """While target points are picked on camera ``c``'s frustum: every browser looks down
+        that camera onto its (enlarged) image; ``None``: picking ended, the framed view again."""
+        if c is None:
+            self.frame_view()
+            return
+        for client in self._clients():
+            canvas = self._canvas_of(client)
+            if canvas is None:
+                continue
+            T, half_h, depth, aspect = self.hand.scene.image_plane(c)
+            pose = view.pick_view(
+                T,
+                half_h,
+                depth,
+                aspect,
+                fov_rad=float(client.camera.fov),
+                width_px=canvas[0],
+                height_px=canvas[1],
+                right_px=self.layout.controls_px,
+            )
+            client.camera.up_direction = tuple(pose[2])
+            client.camera.position = pose[0]
+            client.camera.look_at = pose[1]
 
     def refuse(self, event, message: str) -> None:
         """Report a refused value or action to the browser of ``event`` (and under the status)."""
@@ -199,9 +304,7 @@ class LabGui:
             k = len(log.detections) if st.view_index is None else st.view_index + 1
             trail = np.stack(log.detections[:k])  # (K, 2, M, 2)
             for c, ov in enumerate(overlays):
-                ov.trails = list(ov.trails) + [trail[:, c]]
-                if st.view_index is not None:
-                    ov.caption = f"{ov.caption}  |  replay: period {st.view_index + 1} of {log.iterations}"
+                ov.trails = list(ov.trails) + [trail[:, c]]  # the captions say the period shown
         rois = [self.overlays.roi(c) if self.options.zoom else None for c in range(2)]
         return overlays, rois
 
@@ -265,6 +368,10 @@ class LabGui:
         hint = self._hints.setdefault(key, handle.hint)  # its own hint while enabled
         self._set("d_" + key, handle, "disabled", bool(reason))
         self._set("h_" + key, handle, "hint", f"Disabled: {reason}" if reason else hint)
+        overlay = self.reason_html.get(key)
+        if overlay is not None:  # Viser's buttons show no hint: the overlay's title does
+            self._set("o_" + key, overlay, "content", reason_html(reason) if reason else "")
+            self._set("ov_" + key, overlay, "visible", bool(reason))
 
     def update_controls(self) -> None:
         """Enable or disable every control by the lab's precondition table, saying why."""
@@ -288,10 +395,10 @@ class LabGui:
                 lines.append(_reason_md(label, why[label]))
                 break  # the next step only: the others follow from it
         self._set("why", self.why, "content", "\n\n".join(lines))
-        servo_lines = [
-            _reason_md(label, why[label]) for label in ("Start servo", "Back to start", "Timeline") if why[label]
-        ]
-        self._set("servo_why", self.servo_why, "content", "Disabled: " + "; ".join(servo_lines) if servo_lines else "")
+        main = ("Run trial motions", "Fit model", "Random target", "Start servo", "Stop servo")
+        self._set("main_why", self.main_why, "content", disabled_md(why, main))
+        servo = ("Set target from goal", "Back to start", "Race all methods", "Timeline")
+        self._set("servo_why", self.servo_why, "content", disabled_md(why, servo))
         self.hand.update_controls()
 
     def update(self, images: list[np.ndarray] | None = None) -> None:
@@ -312,6 +419,9 @@ class LabGui:
         # Follows the run live; the value set here reaches the callback with no client (ignored).
         self._set("tl_value", self.timeline, "value", max(0, shown))
 
+        if self._framed is not lab.scene:  # at start and after a Reset (robot, rig)
+            self._framed = lab.scene
+            self.frame_view()
         if self.goal_folder_robot is not lab.robot:
             build_goal_sliders(self)
             self.circles.options = ("off",) + joint_options(lab)
@@ -327,7 +437,7 @@ class LabGui:
                 h.value = float(np.clip(v, h.min, h.max))
 
         self._set("table", self.table, "content", fit_table_md(lab))
-        self._set("metric_md", self.metric_md, "content", st.metric_md)
+        self._set("metric_md", self.metric_md, "content", narrow_headings(st.metric_md))
         self.hand.update()
         self.plots.update_plots()
         self.plots.update_race()
@@ -351,6 +461,33 @@ class LabGui:
                     viser_compat.set_gui_jpeg(handle, image.data)
                 else:
                     handle.image = image
+
+
+def narrow_headings(md: str) -> str:
+    """A report's Markdown for the narrow control panel: its headings (``#`` to ``###``) as bold
+    lines, the report's own title dropped (the folder names it)."""
+    out = []
+    for line in md.splitlines():
+        level = len(line) - len(line.lstrip("#"))
+        if 0 < level <= 6 and line[level : level + 1] == " ":
+            if level == 1:
+                continue
+            line = f"**{line[level + 1 :].strip()}**"
+        out.append(line)
+    return "\n".join(out)
+
+
+def disabled_md(why: dict[str, str], labels: tuple[str, ...]) -> str:
+    """The "Disabled:" line of a group of controls: every disabled one by name, those with the
+    same reason together ("" when all are enabled)."""
+    by_reason: dict[str, list[str]] = {}
+    for label in labels:
+        if why[label]:
+            by_reason.setdefault(why[label], []).append(label)
+    if not by_reason:
+        return ""
+    parts = [f"*{', '.join(names)}* — {reason}" for reason, names in by_reason.items()]
+    return "<small>**Disabled:** " + "; ".join(parts) + "</small>"
 
 
 def _reason_md(label: str, reason: str) -> str:

@@ -4,6 +4,7 @@ Lessons) and the panel of images and plots. They become attributes of the :class
 
 from __future__ import annotations
 
+import html
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -34,12 +35,21 @@ _LOG_Y = {"x": {"time": False, "auto": True}, "y": {"distr": 3, "log": 10}}
 _PADDING = (14, 10, 0, 4)  # top, right, bottom, left (px): room for the top tick label
 
 
-def _axes(y_label: str) -> tuple:
-    """An x axis titled "servo period" and a y axis with the given title, room for the ticks."""
-    return (
-        viser.uplot.Axis(label="servo period (dt = 0.1 s)", labelSize=18, size=36),
-        viser.uplot.Axis(label=y_label, labelSize=18, size=56),
-    )
+def _axes(y_label: str, log_y: bool = False) -> tuple:
+    """An x axis titled "servo period" and a y axis with the given title, room for the ticks.
+
+    A log axis draws no tick marks (uPlot puts one at every 2…9 × 10ᵏ: they pile up into black
+    bars), only light grid lines at the decades' splits."""
+    y = viser.uplot.Axis(label=y_label, labelSize=18, size=56)
+    if log_y:
+        y["ticks"] = {"show": False}
+        y["grid"] = {"stroke": "#e4e4e4", "width": 1}
+        y["space"] = 24
+    return (viser.uplot.Axis(label=f"{SERVO_PERIOD} (dt = 0.1 s)", labelSize=18, size=36), y)
+
+
+#: The one name of a step of the servo (dt = 0.1 s): status, legends and axes say it.
+SERVO_PERIOD = "servo period"
 
 
 def build_widgets(g: LabGui) -> None:
@@ -47,21 +57,42 @@ def build_widgets(g: LabGui) -> None:
     gui = g.server.gui
     lab = g.lab
     s = lab.state.settings
-    gui.configure_theme(dark_mode=False, control_width="large", show_logo=False)
+    gui.configure_theme(dark_mode=False, control_width=g.layout.control_width, show_logo=False)
 
     g.status = gui.add_markdown(g.status_md())
     g.progress = gui.add_progress_bar(0.0, animated=False)
-    g.why = gui.add_markdown("")  # why buttons are disabled, refused values
+    g.why = gui.add_markdown("")  # the next step's reason, refused values
+    g.reason_html = {}
+    # The four steps first, always in view: a newcomer reads the status, then presses these.
+    g.run_trials = button(g, "Run trial motions", icon=viser.Icon.PLAYER_PLAY)
+    g.fit = button(g, "Fit model", icon=viser.Icon.MATH_FUNCTION, disabled=True)
+    g.random_target = button(g, "Random target", icon=viser.Icon.TARGET, disabled=True)
+    g.start = button(g, "Start servo", color="green", icon=viser.Icon.PLAYER_PLAY, disabled=True)
+    g.stop = button(g, "Stop servo", color="red", icon=viser.Icon.PLAYER_STOP, disabled=True)
+    g.main_why = gui.add_markdown("")  # "Disabled: …" for these five
+
+    with gui.add_folder("Lessons", expand_by_default=False):
+        g.lesson_log = LessonLog()
+        g.lesson = [0, 0, False]  # lesson, step, answer revealed
+        g.lesson_pick = gui.add_dropdown(
+            "Lesson", tuple(l.title for l in ALL_LESSONS), initial_value=ALL_LESSONS[0].title
+        )
+        g.lesson_md = gui.add_markdown("")
+        g.lesson_reveal = gui.add_button(
+            "Reveal the answer", icon=viser.Icon.EYE, hint="The answer measured in this lab"
+        )
+        g.lesson_prev = gui.add_button("Previous step", icon=viser.Icon.ARROW_LEFT, color="gray")
+        g.lesson_next = gui.add_button("Next step", icon=viser.Icon.ARROW_RIGHT)
 
     with gui.add_folder("Setup"):
         g.robot = gui.add_dropdown("Robot", ROBOTS, initial_value=s.robot, hint="Applied by Reset")
-        g.seed = gui.add_number(
+        # A text field: Viser's number field blanks "abc" without telling the server, which
+        # could then neither say why nor put the value back.
+        g.seed = gui.add_text(
             "Seed",
-            s.seed,
-            min=LIMITS["seed"][0],
-            max=LIMITS["seed"][1],
-            step=1,
-            hint="Rig, marker plate, noise and targets; applied by Reset",
+            str(s.seed),
+            hint=f"A whole number in [{LIMITS['seed'][0]}, {LIMITS['seed'][1]}]: rig, marker plate, noise and "
+            "targets; applied by Reset",
         )
         g.sigma = gui.add_slider(
             "Noise σ (px)",
@@ -77,7 +108,13 @@ def build_widgets(g: LabGui) -> None:
             "while servoing motion blur over the last 30 % of each period and commands one "
             "period late. Applied by Reset (the trial images go through the same lens)",
         )
-        g.reset = gui.add_button("Reset", color="gray", icon=viser.Icon.REFRESH)
+        g.reset = button(g, "Reset", color="gray", icon=viser.Icon.REFRESH)
+        g.frame_button = gui.add_button(
+            "Frame view",
+            color="gray",
+            icon=viser.Icon.FOCUS_CENTERED,
+            hint="The arm, the plate and the cameras in view",
+        )
 
     with gui.add_folder("Trial motions"):
         g.auto_plan = gui.add_checkbox(
@@ -91,61 +128,58 @@ def build_widgets(g: LabGui) -> None:
         g.steps = gui.add_slider(
             "Positions per motion", *LIMITS["n_steps"], 1, s.n_steps, hint="Applies to the next Run trial motions"
         )
-        g.run_trials = gui.add_button("Run trial motions", icon=viser.Icon.PLAYER_PLAY)
-        g.plan_trials = gui.add_button(
+        g.plan_trials = button(
+            g,
             "Plan trial motions",
             icon=viser.Icon.ROUTE,
             hint="A short probe motion, fitted; then the positions that make the next fit predict "
             "best (projkin plan), recorded",
         )
-        gui.add_markdown(HELP_TRIALS)
+        help_folder(gui, HELP_TRIALS)
 
     with gui.add_folder("Model"):
-        g.fit = gui.add_button("Fit model", icon=viser.Icon.MATH_FUNCTION, disabled=True)
         g.upload = gui.add_upload_button(
             "Upload trials (projkin-trials/1)",
             icon=viser.Icon.UPLOAD,
             mime_type="application/json",
             hint=f"A projkin-trials/1 JSON file, at most {MAX_UPLOAD_BYTES // 2**20} MB (docs/interface.md)",
         )
+        g.reason_html["Upload trials (projkin-trials/1)"] = reason_overlay(gui)
         g.table = gui.add_markdown("")
-        gui.add_markdown(HELP_FIT)
+        help_folder(gui, HELP_FIT)
         with gui.add_folder("Metric upgrade", expand_by_default=False):
-            g.metric = gui.add_button("Metric upgrade", icon=viser.Icon.RULER_MEASURE, disabled=True)
-            gui.add_markdown(HELP_METRIC)
+            g.metric = button(g, "Metric upgrade", icon=viser.Icon.RULER_MEASURE, disabled=True)
+            help_folder(gui, HELP_METRIC)
             g.metric_md = gui.add_markdown("")
         with gui.add_folder("Download", expand_by_default=False):
-            g.dl_model = gui.add_button("Download model (JSON)", icon=viser.Icon.DOWNLOAD)
-            g.dl_trials = gui.add_button("Download trials (JSON)", icon=viser.Icon.DOWNLOAD)
-            g.dl_log = gui.add_button("Download servo log (CSV)", icon=viser.Icon.DOWNLOAD)
-            g.dl_report = gui.add_button("Download report (JSON)", icon=viser.Icon.DOWNLOAD)
+            g.dl_model = button(g, "Download model (JSON)", icon=viser.Icon.DOWNLOAD, disabled=True)
+            g.dl_trials = button(g, "Download trials (JSON)", icon=viser.Icon.DOWNLOAD, disabled=True)
+            g.dl_log = button(g, "Download servo log (CSV)", icon=viser.Icon.DOWNLOAD, disabled=True)
+            g.dl_report = button(g, "Download report (JSON)", icon=viser.Icon.DOWNLOAD)
 
     with gui.add_folder("Servo"):
-        g.random_target = gui.add_button("Random target", icon=viser.Icon.TARGET, disabled=True)
         with gui.add_folder("Goal configuration", expand_by_default=False):
             g.goal_sliders = []
             g.goal_folder_robot = None
             g.goal_container = gui.add_folder("Joints")
             build_goal_sliders(g)
-            g.set_goal = gui.add_button("Set target from goal", disabled=True)
-        gui.add_markdown(HELP_TARGET)
+            g.set_goal = button(g, "Set target from goal", disabled=True)
         g.method = gui.add_dropdown("Servo method", SERVO_METHODS, initial_value=s.method)
-        gui.add_markdown(HELP_METHOD)
         g.gain = gui.add_dropdown("Gain mode", GAIN_MODES, initial_value=s.gain)
         g.lam = gui.add_slider("λ (constant gain, 1/s)", *LIMITS["lam"], 0.1, s.lam)
         g.lam_0 = gui.add_slider("λ₀ (adaptive gain at zero error, 1/s)", *LIMITS["lam_0"], 0.1, s.lam_0)
         g.playback = gui.add_dropdown(
             "Playback speed", PLAYBACK, initial_value=s.playback, hint="Servo periods of dt = 0.1 s shown at this speed"
         )
-        g.start = gui.add_button("Start servo", color="green", icon=viser.Icon.PLAYER_PLAY, disabled=True)
-        g.stop = gui.add_button("Stop servo", color="red", icon=viser.Icon.PLAYER_STOP, disabled=True)
-        g.back = gui.add_button(
+        g.back = button(
+            g,
             "Back to start",
             icon=viser.Icon.ARROW_BACK_UP,
             disabled=True,
             hint="The arm back to where the last servo run started",
         )
-        g.race = gui.add_button(
+        g.race = button(
+            g,
             "Race all methods",
             icon=viser.Icon.FLAG,
             disabled=True,
@@ -156,8 +190,7 @@ def build_widgets(g: LabGui) -> None:
         )
         g.servo_why = gui.add_markdown("")
         g.camera_md = gui.add_markdown("")  # the real camera's readout (Setup ▸ Real camera)
-        gui.add_markdown(HELP_PLAYBACK)
-        gui.add_markdown(HELP_SERVO)
+        help_folder(gui, HELP_TARGET, HELP_METHOD, HELP_PLAYBACK, HELP_SERVO)
     g.hand = TargetsGui(g)  # ghost plate, picks, workpiece, target files
 
     with gui.add_folder("View", expand_by_default=False):
@@ -175,20 +208,7 @@ def build_widgets(g: LabGui) -> None:
         )
         g.circles = gui.add_dropdown("Predicted trial circles", ("off",) + joint_options(lab), initial_value="off")
         g.epipolar = gui.add_dropdown("Epipolar line of marker", marker_options(lab), initial_value="0")
-        gui.add_markdown(HELP_FRAME)
-
-    with gui.add_folder("Lessons", expand_by_default=False):
-        g.lesson_log = LessonLog()
-        g.lesson = [0, 0, False]  # lesson, step, answer revealed
-        g.lesson_pick = gui.add_dropdown(
-            "Lesson", tuple(l.title for l in ALL_LESSONS), initial_value=ALL_LESSONS[0].title
-        )
-        g.lesson_md = gui.add_markdown("")
-        g.lesson_reveal = gui.add_button(
-            "Reveal the answer", icon=viser.Icon.EYE, hint="The answer measured in this lab"
-        )
-        g.lesson_prev = gui.add_button("Previous step", icon=viser.Icon.ARROW_LEFT, color="gray")
-        g.lesson_next = gui.add_button("Next step", icon=viser.Icon.ARROW_RIGHT)
+        help_folder(gui, HELP_FRAME)
 
     # Images and plots in a panel of their own, so controls and pictures are seen together.
     g.panel = gui.add_panel()
@@ -210,7 +230,7 @@ def build_widgets(g: LabGui) -> None:
         g.plot_error = gui.add_uplot(
             (np.zeros(1), np.ones(1), np.full(1, TOL_PX), np.full(1, np.nan)),
             (
-                viser.uplot.Series(label="period"),
+                viser.uplot.Series(label=SERVO_PERIOD),
                 viser.uplot.Series(label="error (px)", stroke="#c83232", width=2),
                 viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1, dash=(6.0, 4.0)),
                 # How sure the model is along the path (docs/method.md §11).
@@ -218,7 +238,7 @@ def build_widgets(g: LabGui) -> None:
             ),
             title="Image error (log scale)",
             scales=_LOG_Y,
-            axes=_axes("image error (px)"),
+            axes=_axes("image error (px)", log_y=True),
             aspect=1.6,
             padding=_PADDING,
         )
@@ -227,10 +247,10 @@ def build_widgets(g: LabGui) -> None:
         g.plot_joints = make_joint_plot(g, n)
         g.plot_cond = gui.add_uplot(
             (np.zeros(1), np.ones(1)),
-            (viser.uplot.Series(label="period"), viser.uplot.Series(label="cond(J)", stroke="#3050c0", width=2)),
+            (viser.uplot.Series(label=SERVO_PERIOD), viser.uplot.Series(label="cond(J)", stroke="#3050c0", width=2)),
             title="Condition number of the image Jacobian",
             scales=_LOG_Y,
-            axes=_axes("cond(J)"),
+            axes=_axes("cond(J)", log_y=True),
             aspect=1.6,
             padding=_PADDING,
         )
@@ -238,7 +258,7 @@ def build_widgets(g: LabGui) -> None:
         g.race_md = gui.add_markdown("Press **Race all methods** (Servo folder) once a target is set.")
         g.plot_race = gui.add_uplot(
             (np.zeros(1),) + tuple(np.ones(1) for _ in SERVO_METHODS) + (np.full(1, TOL_PX),),
-            (viser.uplot.Series(label="period"),)
+            (viser.uplot.Series(label=SERVO_PERIOD),)
             + tuple(
                 viser.uplot.Series(label=m, stroke=c, width=2, spanGaps=False)
                 for m, c in zip(SERVO_METHODS, RACE_COLORS, strict=True)
@@ -246,12 +266,49 @@ def build_widgets(g: LabGui) -> None:
             + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1, dash=(6.0, 4.0)),),
             title="Race: image error per method, same start and target",
             scales=_LOG_Y,
-            axes=_axes("image error (px)"),
+            axes=_axes("image error (px)", log_y=True),
             aspect=1.3,
             padding=_PADDING,
         )
     g.panel.dock_left()
-    g.panel.set_width(440)
+    g.panel.set_width(g.layout.panel_px)
+
+
+def button(g: LabGui, label: str, **kwargs) -> viser.GuiButtonHandle:
+    """A button and, right after it, its reason overlay (:func:`reason_overlay`)."""
+    handle = g.server.gui.add_button(label, **kwargs)
+    g.reason_html[label] = reason_overlay(g.server.gui)
+    return handle
+
+
+def reason_overlay(gui) -> viser.GuiHtmlHandle:
+    """An empty element laid over the button before it while that button is disabled: its
+    ``title`` is the reason, so hovering the disabled button shows why (Viser's buttons show no
+    hint, and a disabled button gets no hover events). Hidden while the button is enabled."""
+    return gui.add_html("", visible=False)
+
+
+def reason_html(reason: str) -> str:
+    """The overlay's HTML for a disabled button (a transparent box of the button's size, taking
+    no room: its negative top margin puts it over the button before it)."""
+    text = html.escape(f"Disabled: {reason}", quote=True)
+    style = (
+        f"position:relative;z-index:3;height:{BUTTON_PX}px;"
+        f"margin:-{BUTTON_PX + BUTTON_GAP_PX}px 0.6rem {BUTTON_GAP_PX}px;cursor:not-allowed"
+    )
+    return f'<div class="projkin-disabled-reason" title="{text}" style="{style}"></div>'
+
+
+#: A button's height and the gap below it (px) in Viser's control panel (``app.gui.view``'s
+#: screenshots measure them): the overlay covers exactly the button.
+BUTTON_PX, BUTTON_GAP_PX = 26, 7
+
+
+def help_folder(gui, *texts: str) -> None:
+    """A group's explanations, folded behind a "Help" toggle: the controls come first."""
+    with gui.add_folder("Help", expand_by_default=False):
+        for t in texts:
+            gui.add_markdown(t)
 
 
 def joint_options(lab: Lab) -> tuple[str, ...]:
@@ -284,7 +341,7 @@ def make_joint_plot(g: LabGui, n: int):
     colors = ["#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f032e6", "#808000"]
     return g.server.gui.add_uplot(
         tuple(np.zeros(1) for _ in range(n + 1)),
-        (viser.uplot.Series(label="iteration"),)
+        (viser.uplot.Series(label=SERVO_PERIOD),)
         + tuple(viser.uplot.Series(label=f"q{i + 1}", stroke=colors[i % len(colors)], width=1.5) for i in range(n)),
         title="Joint angles",
         scales={"x": {"time": False, "auto": True}},

@@ -14,6 +14,7 @@ from app import viser_compat
 from app.lab.transfer import MAX_UPLOAD_BYTES, check_upload_size
 from app.lab_state import CommandKind
 from app.lessons import ALL_LESSONS
+from app.text_fields import after_typing, parse_number
 
 if TYPE_CHECKING:
     from app.gui.panel import LabGui
@@ -39,6 +40,10 @@ def wire(g: LabGui) -> None:
     g.stop.on_click(command(CommandKind.STOP_SERVO))
     g.back.on_click(command(CommandKind.BACK_TO_START))
     g.race.on_click(command(CommandKind.RACE))
+
+    @g.frame_button.on_click
+    def _(event) -> None:  # this browser's own view: no change to the lab, so no permission needed
+        g.frame_view(event.client if event is not None and event.client is not None else None)
 
     @g.reset.on_click
     def _(event) -> None:
@@ -138,21 +143,24 @@ def wire(g: LabGui) -> None:
     def on_setting(event, handle, name: str, conv) -> None:
         current = g.pending[name] if name in g.pending else getattr(lab.state.settings, name)
         value = handle.value
+        typed = isinstance(value, str)  # a text field (Seed): what was typed, checked here
         try:
             if not g.allowed(event):
                 raise PermissionError
             if conv is None:  # whole numbers: check the number as sent, then store an int
-                as_float: dict[str, Any] = {name: float(value)}
+                number = parse_number(value)
+                as_float: dict[str, Any] = {name: number}
                 replace(lab.state.settings, **as_float).check()
-                value = int(value)
+                value = int(number)
             else:
                 value = conv(value)
             replace(lab.state.settings, **{name: value}).check()
         except (ValueError, TypeError, OverflowError, PermissionError) as e:
             if not isinstance(e, PermissionError):
                 g.refuse(event, f"{handle.label}: refused ({e}); kept {current}")
-            if handle.value != current:
-                handle.value = current  # back to the value in use (its callback accepts it)
+            shown = str(current) if typed else current
+            if handle.value != shown:
+                handle.value = shown  # back to the value in use (its callback accepts it)
             return
         if value == current:
             return  # nothing changed (e.g. the widget set back after a refusal)
@@ -169,7 +177,8 @@ def wire(g: LabGui) -> None:
         return lambda event: on_setting(event, h, n, c)
 
     for handle, name, conv in fields:
-        handle.on_update(setting(handle, name, conv))
+        cb = setting(handle, name, conv)
+        handle.on_update(after_typing(cb) if handle is g.seed else cb)
 
     def view_options(event) -> None:
         if not g.allowed(event):

@@ -185,7 +185,7 @@ class ServoRun:
         st = self.lab.state
         self.race_queue = []  # Stop ends a race too
         st.phase = Phase.FITTED
-        st.status = f"Servo stopped by the user after {st.log.iterations} iterations"
+        st.status = f"Servo stopped by the user after {st.log.iterations} servo periods"
         self.lab.changed()
 
     def paced(self, now: float) -> None:
@@ -358,14 +358,14 @@ class ServoRun:
             st.log.converged = True
             st.phase = Phase.CONVERGED
             settled = str(cmd.reason)[len("converged") :] if str(cmd.reason).startswith("converged (") else ""
-            st.status = f"Servo: {cmd.error_px:.2f} px after {it} iterations{settled}. Converged"
+            st.status = f"Servo: {cmd.error_px:.2f} px after {it} servo periods{settled}. Converged"
             lab.changed()
             self.ended()
             return
         moving_on = any(w in str(cmd.reason) for w in ("probing", "settling"))  # a zero step that goes on
         if not np.any(qdot) and not moving_on:  # a safe stop: markers lost, jump, ...
             st.phase = Phase.FITTED
-            st.status = f"Servo stopped after {it} iterations: {cmd.reason}"
+            st.status = f"Servo stopped after {it} servo periods: {cmd.reason}"
             lab.changed()
             self.ended()
             return
@@ -380,7 +380,7 @@ class ServoRun:
             return
         # Integrate the velocity command over one servo period (the robot's joint controller).
         self.plant.integrate(qdot)
-        st.status = f"Servoing: iteration {it}, image error {cmd.error_px:.2f} px, cond(J) {cmd.cond:.0f}"
+        st.status = f"Servoing: servo period {it}, image error {cmd.error_px:.2f} px, cond(J) {cmd.cond:.0f}"
         if str(cmd.reason).startswith("settling"):
             st.status += f", {cmd.reason}"
         if lab.camera is not None:
