@@ -10,6 +10,8 @@ Callbacks only queue commands (``app.lab.hand_targets.TargetAction``); the loop 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import viser.transforms as vtf
 
@@ -18,6 +20,8 @@ from app.lab_state import CommandKind
 
 LEVEL_COLORS = {"green": (40, 200, 80), "amber": (255, 170, 0), "red": (230, 40, 40), "checking": (160, 160, 170)}
 GHOST_OPACITY = 0.45
+#: Heights of the ghost's label above its plate and of a mark's label (m, along their normals).
+GHOST_LABEL_Z_M, MARK_LABEL_Z_M = 0.08, 0.0
 #: While picking, the frustums' images are drawn this many times larger: a click on a few
 #: centimetres of image in the 3-D view would be too coarse.
 PICK_ZOOM = 2.5
@@ -99,6 +103,20 @@ def pixel_to_frustum_point(
     return T_world_camera[:3, :3] @ p + T_world_camera[:3, 3]
 
 
+def mark_anchor(k: int, wp) -> str:
+    """Where mark ``k``'s label stands: right of the marks left of the workpiece's centre line,
+    left of the others, below the mark (the ghost's label is above and to the left of the ghost):
+    the labels of neighbouring marks and of a ghost on a mark do not overlap."""
+    x = np.array([T[0, 3] for T in wp.T_workpiece_plate])
+    order = np.argsort(x)
+    rank = int(np.flatnonzero(order == k)[0])
+    if rank == 0:
+        return "top-right"  # the leftmost mark: its label to its left
+    if rank == len(x) - 1:
+        return "top-left"
+    return "bottom-left" if rank % 2 else "top-center"
+
+
 class GhostScene:
     """The ghost plate, the workpiece and the frustum clicks of one lab's scene.
 
@@ -123,7 +141,7 @@ class GhostScene:
         self._wp = None
         #: Called with the camera whose frustum takes the picks (None: picking ended): the GUI
         #: points the browsers' views down that camera (``LabGui.look_down_camera``).
-        self.on_pick_camera = None
+        self.on_pick_camera: Callable[[int | None], None] | None = None
         self._build()
 
     def _push(self, event, kind: str, value=None) -> None:
@@ -152,8 +170,10 @@ class GhostScene:
             s.add_icosphere(f"/ghost/marker_{m}", radius=r, color=(255, 70, 200), opacity=0.7, position=p)
             for m, p in enumerate(pts)
         ]
+        # Above the plate, reading leftwards from it; the workpiece's marks read rightwards from
+        # theirs and stand lower (``_build_workpiece``): the labels never meet.
         self.label = s.add_label(
-            "/ghost/label", "ghost plate: the target", position=(0.0, 0.0, 0.06), anchor="bottom-center"
+            "/ghost/label", "ghost plate: the target", position=(0.0, 0.0, GHOST_LABEL_Z_M), anchor="bottom-right"
         )
         self.ghost = [self.gizmo]  # children go with it
 
@@ -227,7 +247,10 @@ class GhostScene:
             )
             nodes.append(
                 s.add_label(
-                    f"/workpiece/mark_{name}/label", f"mark {name}", position=(0.0, 0.0, 0.03), anchor="bottom-left"
+                    f"/workpiece/mark_{name}/label",
+                    f"mark {name}",
+                    position=(0.0, 0.0, MARK_LABEL_Z_M),
+                    anchor=mark_anchor(k, wp),
                 )
             )
             # A post from the workpiece's top face up to the mark: the fixture it stands for.

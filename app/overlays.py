@@ -47,9 +47,7 @@ class ViewOptions:
     ellipse_sigmas: float = 3.0
 
 
-def magnification(
-    axes: np.ndarray, min_px: float = ELLIPSE_MIN_PX, max_k: float = ELLIPSE_MAX_MAGNIFICATION
-) -> float:
+def magnification(axes: np.ndarray, min_px: float = ELLIPSE_MIN_PX, max_k: float = ELLIPSE_MAX_MAGNIFICATION) -> float:
     """The smallest of 1, 2, 5, 10, 20, ... that makes the largest semi-axis reach min_px, at
     most ``max_k``."""
     axes = np.asarray(axes, dtype=float)

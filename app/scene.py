@@ -212,7 +212,9 @@ class LabScene:
             point_shape="circle",
             precision="float32",
         )
-        self.frame_label = s.add_label("/projective/label", "projective frame", anchor="bottom-center")
+        # Reads leftwards from above the plate: the arm stands on the canvas's right, next to
+        # the controls, which would cut a label centred on it.
+        self.frame_label = s.add_label("/projective/label", "projective frame", anchor="bottom-right")
         self.axes_nodes: viser.LineSegmentsHandle | None = None
         self.true_axes_nodes: viser.LineSegmentsHandle | None = None
         self.metric_axes_nodes: viser.LineSegmentsHandle | None = None
@@ -459,11 +461,7 @@ class LabScene:
         if len(self.pc_predicted.points):
             set_position(self.frame_label, self.pc_predicted.points.mean(axis=0) + np.array([0.0, 0.0, 0.15]))
         raw = self.raw_frame or st.T_world_proj is None
-        text = (
-            "projective frame, raw (as reconstructed)"
-            if raw
-            else "projective frame, aligned to the world by a fitted 4×4"
-        )
+        text = "projective frame (raw)" if raw else "projective frame (aligned by a fitted 4×4)"
         if self.frame_label.text != text:  # read back cheaply; the setter's casts are not
             self.frame_label.text = text
         if self.show_trial_points and self._trial_points_proj is not None:

@@ -213,8 +213,20 @@ def test_clicked_targets_snap_to_a_consistent_pair(served):
     browser.click(gui.hand.pick)
     wait_for(lambda: tools.pick_camera == 0, 5, "picking", srv, lab)
     scale0 = gui.hand.scene.frustum_scale  # as the lab's scene made them
-    wait_for(lambda: all(float(f.scale) > 2 * s0 for f, s0 in zip(s.scene.frustums, scale0)), 5,
-             "the frustums' images enlarged for picking", srv)
+
+    def enlarged() -> list[bool]:
+        return [float(f.scale) > 2 * s0 for f, s0 in zip(s.scene.frustums, scale0)]
+
+    # Only the image that takes the picks is enlarged (both enlarged, the left one covered the
+    # right one), and the browser's view looks down that camera onto it.
+    wait_for(lambda: enlarged() == [True, False], 5, "the left frustum's image enlarged for picking", srv)
+
+    def looks_down(c: int) -> bool:
+        cam, T = s.api.camera, lab.views[c].T_world_camera
+        d = np.asarray(cam.look_at) - np.asarray(cam.position)
+        return float(d @ T[:3, 2]) > 0.999 * np.linalg.norm(d)
+
+    wait_for(lambda: looks_down(0), 5, "the view down the left camera", srv)
 
     def click(c: int, uv) -> None:
         f = s.scene.frustums[c]
@@ -236,6 +248,7 @@ def test_clicked_targets_snap_to_a_consistent_pair(served):
     wait_for(lambda: "right image" in tools.refused, 5, "the refusal", srv, lab)
     # The guides: marker 0's epipolar line in the right image, drawn in the camera panel.
     wait_for(lambda: "right" in gui.hand.pick_md.content, 5, "the right step", srv)
+    wait_for(lambda: enlarged() == [False, True] and looks_down(1), 5, "the view down the right camera", srv)
     for m in range(M - 1):
         click(1, picks[1, m])
         wait_for(lambda: tools.pick_next == m + 1, 5, f"right pick {m}", srv, lab)

@@ -156,7 +156,7 @@ class LabGui:
         self.options = ViewOptions(scale=self.layout.image_scale)
         self._framed: object = None  # the lab's scene (robot, rig) the browsers' views were framed for
         self._viewports: dict[int, tuple[int, int]] = {}  # per browser: its last reported canvas
-        self._canvas: dict[int, tuple[int, int]] = {}  # per browser: its canvas beside the image panel
+        self._canvas: dict[int, tuple[float, float]] = {}  # per browser: its canvas beside the image panel
         self.overlays = OverlayBuilder(lab)
         self._last: dict[str, Any] = {}
         self._hints: dict = {}
@@ -220,7 +220,7 @@ class LabGui:
         client.camera.on_update(on_camera)
         on_camera(client.camera)
 
-    def _canvas_of(self, client) -> tuple[int, int] | None:
+    def _canvas_of(self, client) -> tuple[float, float] | None:
         """The 3-D canvas's size in ``client``'s browser (beside the image panel)."""
         return self._canvas.get(client.client_id)
 
@@ -397,7 +397,7 @@ class LabGui:
         self._set("why", self.why, "content", "\n\n".join(lines))
         main = ("Run trial motions", "Fit model", "Random target", "Start servo", "Stop servo")
         self._set("main_why", self.main_why, "content", disabled_md(why, main))
-        servo = ("Set target from goal", "Back to start", "Race all methods", "Timeline")
+        servo = ("Start servo", "Stop servo", "Set target from goal", "Back to start", "Race all methods", "Timeline")
         self._set("servo_why", self.servo_why, "content", disabled_md(why, servo))
         self.hand.update_controls()
 

@@ -65,7 +65,7 @@ def layout_for(width_px: float, height_px: float, image_size: tuple[int, int]) -
     return Layout(round(panel), control, (panel - 24.0) / W)
 
 
-def aim(camera, lab: Lab, layout: Layout, canvas: tuple[int, int] | None) -> None:
+def aim(camera, lab: Lab, layout: Layout, canvas: tuple[float, float] | None) -> None:
     """Frame the arm, the cameras and the plate in the part of a browser's 3-D ``canvas``
     (width, height px, beside the image panel) that the controls leave free; ``camera``: its
     ``viser.CameraHandle``. The plain side view when no canvas is known yet."""
