@@ -135,7 +135,10 @@ class LabSettings:
             if name in INTEGER_FIELDS and float(v) != int(v):
                 raise ValueError(f"{label}: must be a whole number, got {v}")
             if not (lo <= v <= hi):
-                raise ValueError(f"{label}: {v:g} is outside [{lo:g}, {hi:g}]")
+                # whole numbers as typed: "99999999999 is outside [0, 1000000]", not 1e+11
+                f = "{:d}" if name in INTEGER_FIELDS else "{:g}"
+                shown = [f.format(int(x) if name in INTEGER_FIELDS else x) for x in (v, lo, hi)]
+                raise ValueError(f"{label}: {shown[0]} is outside [{shown[1]}, {shown[2]}]")
         for name in ("auto_plan", "real_camera"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
