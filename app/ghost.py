@@ -277,6 +277,12 @@ class GhostScene:
             self._zoomed = zoom
             for c, (f, s0) in enumerate(zip(self._frustums, self.frustum_scale, strict=True)):
                 f.scale = s0 * (PICK_ZOOM if c == zoom else 1.0)
+                # The other camera stands in front of the view down this one: hidden meanwhile,
+                # it neither covers the image nor takes its clicks.
+                f.visible = zoom is None or c == zoom
+            # So do the labels floating over the image (HTML on top of the canvas).
+            self.label.visible = zoom is None
+            self.lab_scene.frame_label.visible = zoom is None
             if self.on_pick_camera is not None:
                 self.on_pick_camera(zoom)
         show = tools.ghost_visible and tools.T_ghost is not None

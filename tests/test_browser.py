@@ -221,9 +221,10 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 t["fitted"] = time.perf_counter()
                 z0 = float(tools.T_ghost[2, 3])
                 page.get_by_text("Ghost pose", exact=True).first.click()
-                field = page.get_by_label("Ghost z (m)")
+                # A text field (checked by the lab): its label is not tied to the input.
+                field = page.locator("label", has_text=re.compile(r"^Ghost z \(m\)$")).locator(
+                    "xpath=ancestor::div[.//input][1]//input")
                 field.fill(f"{z0 - 0.04:.3f}")
-                field.press("Enter")
                 # The typed height reaches the lab, then its verdict.
                 _poll(page, lambda: abs(tools.T_ghost[2, 3] - (z0 - 0.04)) < 2e-3 and tools.verdict.level != "checking",
                       30, "the typed pose")
@@ -238,18 +239,24 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 d = np.linalg.norm(srv.lab.scene.markers_world(st.q) - tools.ghost_markers_world(), axis=1)
                 assert d.max() < 3e-3, d
 
-                # Picking on the left frustum's image: the view looks down the left camera's
-                # axis, so the canvas centre is the image shown's centre, up-left is up-left.
+                # Picking on the left frustum's image: the lab turns the view down the left
+                # camera's axis (app.gui.view.pick_view), upright: the image's centre is where
+                # the browser's camera projects it, up-left is up-left.
                 page.get_by_role("button", name="Pick target points", exact=True).click(timeout=30_000)
                 _poll(page, lambda: tools.pick_camera == 0, 10, "picking to start")
-                T = srv.lab.views[0].T_world_camera
-                cam = srv._only().api.camera
-                cam.up_direction = tuple(-T[:3, 1])
-                cam.position = T[:3, 3] - 0.3 * T[:3, 2]
-                cam.look_at = T[:3, 3] + T[:3, 2]
                 page.wait_for_timeout(2000)
+                cam = srv._only().api.camera
+                T, half_h, depth, aspect = srv.gui.hand.scene.image_plane(0)
+                f = np.asarray(cam.look_at) - np.asarray(cam.position)
+                f /= np.linalg.norm(f)
+                assert f @ T[:3, 2] > 0.999  # looking down the left camera
                 box = page.locator("canvas").first.bounding_box()
-                cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+                r, u = T[:3, 0], -T[:3, 1]
+                D = T[:3, :3] @ [0.0, 0.0, depth] + T[:3, 3] - np.asarray(cam.position)
+                fpx = 0.5 * box["height"] / np.tan(float(cam.fov) / 2)
+                cx = box["x"] + box["width"] / 2 + fpx * (D @ r) / (D @ f)
+                cy = box["y"] + box["height"] / 2 - fpx * (D @ u) / (D @ f)
+                assert box["x"] < cx < box["x"] + box["width"] - 300  # in the free part, not under the controls
                 u0, v0, rw = srv.gui.hand.rois_shown[0]
                 W, H = srv.lab.image_size
                 for k, (dx, dy) in enumerate(((0, 0), (-60, -40))):
@@ -258,6 +265,50 @@ def test_ghost_plate_posed_in_the_gui_and_servoed_to():
                 centre = tools.picks[0, 0]
                 assert np.abs(centre - [u0 + rw / 2, v0 + rw * H / W / 2]).max() < 0.02 * rw, centre
                 assert (tools.picks[0, 1] < centre - 5).all(), tools.picks[0, :2]
+                assert srv.loop_error is None
+                assert not errors, f"JavaScript errors in the page: {errors[:3]}"
+            finally:
+                browser.close()
+    finally:
+        srv.stop()
+
+
+@pytest.mark.timeout(180)
+def test_newcomer_layout_at_1280x800_and_disabled_buttons_say_why_on_hover():
+    """At 1280×800 the status, the four steps and Stop servo are in view without scrolling, with
+    Lessons right under them; hovering a disabled button shows why (an overlay's title: Viser's
+    buttons show no hint), and the overlay leaves once the button is enabled."""
+    sync_playwright = _need_browser()
+
+    from app.server import LabServer
+
+    srv = LabServer(port=0, verbose=False, animate=0).start()
+    try:
+        with sync_playwright() as p:
+            browser = _launch(p)
+            try:
+                page, errors = _open(browser, srv, 1280, 800)
+                page.get_by_role("button", name="Run trial motions", exact=True).wait_for(timeout=90_000)
+                for label in ("Run trial motions", "Fit model", "Random target", "Start servo", "Stop servo"):
+                    box = page.get_by_role("button", name=label, exact=True).bounding_box()
+                    assert box is not None and 0 <= box["y"] and box["y"] + box["height"] <= 800, (label, box)
+                lessons = page.get_by_text("Lessons", exact=True).first.bounding_box()
+                assert lessons is not None and lessons["y"] + lessons["height"] <= 800, lessons
+
+                def hovered(label: str) -> str:
+                    box = page.get_by_role("button", name=label, exact=True).bounding_box()
+                    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+                    page.mouse.move(x, y)
+                    return page.evaluate(f"document.elementFromPoint({x}, {y}).title || ''")
+
+                _poll(page, lambda: "no trial data" in hovered("Fit model"), 20, "the Fit model overlay")
+                assert hovered("Fit model").startswith("Disabled: ")
+                assert "no model" in hovered("Start servo")
+                assert "not running" in hovered("Stop servo")
+                assert hovered("Run trial motions") == ""  # enabled: nothing over it
+                page.get_by_text("Stop servo — the servo is not running").first.wait_for(timeout=10_000)
+                page.get_by_role("button", name="Run trial motions", exact=True).click()
+                _poll(page, lambda: hovered("Fit model") == "", 90, "Fit model enabled, its overlay gone")
                 assert srv.loop_error is None
                 assert not errors, f"JavaScript errors in the page: {errors[:3]}"
             finally:
