@@ -234,6 +234,15 @@ class GhostScene:
             "/workpiece/box", dimensions=tuple(wp.size), color=(150, 110, 70), position=(0.0, 0.0, -wp.size[2] / 2)
         )
         nodes = [root, box]
+        # What the letters are, once, under the box's front edge.
+        nodes.append(
+            s.add_label(
+                "/workpiece/label",
+                f"workpiece: alignment marks {', '.join(wp.marks)}",
+                position=(0.0, -wp.size[1] / 2, -wp.size[2]),
+                anchor="top-center",
+            )
+        )
         w = max(float(self.lab.scene.plate.width), 0.05)
         for k, name in enumerate(wp.marks):
             wxyz, pos = _pose(wp.T_workpiece_plate[k])
@@ -248,7 +257,7 @@ class GhostScene:
             nodes.append(
                 s.add_label(
                     f"/workpiece/mark_{name}/label",
-                    f"mark {name}",
+                    name,  # one letter: neighbouring marks' labels stay apart; the box's label names them
                     position=(0.0, 0.0, MARK_LABEL_Z_M),
                     anchor=mark_anchor(k, wp),
                 )

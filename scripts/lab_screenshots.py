@@ -25,6 +25,7 @@ def close_software_webgl_notice(page) -> None:
     a user's browser normally does, so it does not belong in the README's pictures."""
     notice = page.get_by_text("Software WebGL rendering detected")
     try:
+        notice.wait_for(timeout=8000)  # it may come a while after the page
         notice.locator("xpath=ancestor::div[.//button][1]").locator("button").first.click(timeout=3000)
         notice.wait_for(state="hidden", timeout=3000)
     except Exception:  # not shown (a GPU), or a viser whose notice looks different: keep going
@@ -62,6 +63,7 @@ def main() -> int:
                     page.get_by_text("Race done").first.wait_for(timeout=180_000)
                     page.get_by_role("tab", name="Race").click()
                     page.wait_for_timeout(3000)
+                    close_software_webgl_notice(page)
                     path = args.out / f"lab_race_{w}x{h}.png"
                     page.screenshot(path=str(path))
                     print(path)

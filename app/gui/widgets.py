@@ -43,8 +43,8 @@ def _axes(y_label: str, log_y: bool = False) -> tuple:
     y = viser.uplot.Axis(label=y_label, labelSize=18, size=56)
     if log_y:
         y["ticks"] = {"show": False}
-        y["grid"] = {"stroke": "#e4e4e4", "width": 1}
-        y["space"] = 24
+        y["grid"] = {"stroke": "#ececec", "width": 1}
+        y["space"] = 36  # fewer splits: a grid line per 1, 2, 5 × 10ᵏ at most
     return (viser.uplot.Axis(label=f"{SERVO_PERIOD} (dt = 0.1 s)", labelSize=18, size=36), y)
 
 
