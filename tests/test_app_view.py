@@ -80,7 +80,7 @@ def test_view_is_framed_at_start_after_a_reset_to_another_robot_and_on_frame_vie
     srv = server
     a, s = open_lab(srv)
     gui = s.gui
-    canvas = gui._canvas_of(s.api)  # the fake browser reports 1280×800 before any panel
+    canvas = gui.canvas_of(s.api)  # the fake browser reports 1280×800 before any panel
     assert canvas is not None and canvas[0] == pytest.approx(1280 - gui.layout.panel_px - 4)
     wait_for(lambda: _framed_ok(s, canvas), 5, "the framed view", srv)
     a.set_value(gui.robot, "ur5")
@@ -173,6 +173,17 @@ def test_disabled_lines_name_every_disabled_control_and_overlays_say_why(server)
     assert "no trial data" in gui.reason_html["Fit model"].content
     assert srv.loop_error is None
     a.close()
+
+
+def test_metric_report_headings_are_bold_lines_in_the_narrow_panel():
+    from app.gui.panel import narrow_headings
+
+    md = "# projkin calibration report\n\n## Residuals per joint (Table 1)\n\n| a |\n\n### Intrinsics\nK = …\n#x"
+    out = narrow_headings(md)
+    assert "projkin calibration report" not in out  # the folder names it
+    assert "**Residuals per joint (Table 1)**" in out and "**Intrinsics**" in out and "K = …" in out
+    assert not any(line.startswith("# ") or line.startswith("## ") for line in out.splitlines())
+    assert out.endswith("#x")  # not a heading: kept
 
 
 def test_replay_captions_say_the_period_shown_and_fit_a_narrow_image():

@@ -154,7 +154,7 @@ class LabGui:
         self.may_drive = may_drive or (lambda _client_id: True)
         self.layout = self._layout_of(api)
         self.options = ViewOptions(scale=self.layout.image_scale)
-        self._framed: object = None  # the lab's scene (robot, rig) the browsers' views were framed for
+        self.framed_for: object = None  # the lab's scene (robot, rig) the browsers' views were framed for
         self._viewports: dict[int, tuple[int, int]] = {}  # per browser: its last reported canvas
         self._canvas: dict[int, tuple[float, float]] = {}  # per browser: its canvas beside the image panel
         self.overlays = OverlayBuilder(lab)
@@ -220,7 +220,7 @@ class LabGui:
         client.camera.on_update(on_camera)
         on_camera(client.camera)
 
-    def _canvas_of(self, client) -> tuple[float, float] | None:
+    def canvas_of(self, client) -> tuple[float, float] | None:
         """The 3-D canvas's size in ``client``'s browser (beside the image panel)."""
         return self._canvas.get(client.client_id)
 
@@ -228,7 +228,7 @@ class LabGui:
         """Frame the arm, the plate and the cameras in ``client``'s view (None: every browser
         of this lab)."""
         for c in [client] if client is not None else self._clients():
-            view.aim(c.camera, self.lab, self.layout, self._canvas_of(c))
+            view.aim(c.camera, self.lab, self.layout, self.canvas_of(c))
 
     def look_down_camera(self, c: int | None) -> None:
         """While target points are picked on camera ``c``'s frustum: every browser looks down
@@ -237,7 +237,7 @@ class LabGui:
             self.frame_view()
             return
         for client in self._clients():
-            canvas = self._canvas_of(client)
+            canvas = self.canvas_of(client)
             if canvas is None:
                 continue
             T, half_h, depth, aspect = self.hand.scene.image_plane(c)
@@ -419,8 +419,8 @@ class LabGui:
         # Follows the run live; the value set here reaches the callback with no client (ignored).
         self._set("tl_value", self.timeline, "value", max(0, shown))
 
-        if self._framed is not lab.scene:  # at start and after a Reset (robot, rig)
-            self._framed = lab.scene
+        if self.framed_for is not lab.scene:  # at start and after a Reset (robot, rig)
+            self.framed_for = lab.scene
             self.frame_view()
         if self.goal_folder_robot is not lab.robot:
             build_goal_sliders(self)

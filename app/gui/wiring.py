@@ -55,6 +55,7 @@ def wire(g: LabGui) -> None:
             g.refuse(event, f"Reset refused: {e}")
             return
         lab.push(CommandKind.RESET, settings, client_id=client_id(event))
+        g.framed_for = None  # the views framed again after every Reset (a new scene frames them once more)
 
     @g.set_goal.on_click
     def _(event) -> None:
