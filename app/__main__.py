@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{args.robot}: residual {cal.get('residual_rms_px', float('nan')):.3f} px, "
             f"held-out {cal.get('held_out_median_px', float('nan')):.3f} px, "
             f"servo {'converged' if servo['converged'] else 'NOT converged'} in "
-            f"{servo['iterations']} iterations ({'–' if reach is None else reach} to 0.5 px{camera}; "
+            f"{servo['iterations']} servo periods ({'–' if reach is None else reach} to 0.5 px{camera}; "
             f"{report['seconds']:.1f} s) -> {args.out}"
         )
         return 0 if servo["converged"] else 1
