@@ -390,10 +390,7 @@ class LabGui:
             waiting.append("real camera setting (" + ("on" if self.pending["real_camera"] else "off") + ")")
         if waiting:
             lines.append(f"*Reset* applies the new {' and '.join(waiting)}")
-        for label in ("Fit model", "Random target", "Start servo"):
-            if why[label] and not why["Run trial motions"]:
-                lines.append(_reason_md(label, why[label]))
-                break  # the next step only: the others follow from it
+        # The next step's reason is the first of the Disabled line under the buttons, right below.
         self._set("why", self.why, "content", "\n\n".join(lines))
         main = ("Run trial motions", "Fit model", "Random target", "Start servo", "Stop servo")
         self._set("main_why", self.main_why, "content", disabled_md(why, main))
@@ -486,13 +483,10 @@ def disabled_md(why: dict[str, str], labels: tuple[str, ...]) -> str:
             by_reason.setdefault(why[label], []).append(label)
     if not by_reason:
         return ""
-    parts = [f"*{', '.join(names)}* — {reason}" for reason, names in by_reason.items()]
+    parts = []
+    for reason, names in by_reason.items():
+        if len(names) == 1 and reason.startswith(names[0] + " "):  # "Start servo refused: …"
+            parts.append(f"*{names[0]}*{reason[len(names[0]) :]}")
+        else:
+            parts.append(f"*{', '.join(names)}* — {reason}")
     return "<small>**Disabled:** " + "; ".join(parts) + "</small>"
-
-
-def _reason_md(label: str, reason: str) -> str:
-    """A disabled control's reason as a line under the status: "*Start servo* — …" (a reason that
-    names the control already reads "*Start servo* refused: …")."""
-    if reason.startswith(f"{label} "):
-        return f"*{label}*{reason[len(label) :]}"
-    return f"*{label}* — {reason}"
