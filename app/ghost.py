@@ -10,6 +10,8 @@ Callbacks only queue commands (``app.lab.hand_targets.TargetAction``); the loop 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import viser.transforms as vtf
 
@@ -18,6 +20,8 @@ from app.lab_state import CommandKind
 
 LEVEL_COLORS = {"green": (40, 200, 80), "amber": (255, 170, 0), "red": (230, 40, 40), "checking": (160, 160, 170)}
 GHOST_OPACITY = 0.45
+#: Heights of the ghost's label above its plate and of a mark's label (m, along their normals).
+GHOST_LABEL_Z_M, MARK_LABEL_Z_M = 0.08, 0.0
 #: While picking, the frustums' images are drawn this many times larger: a click on a few
 #: centimetres of image in the 3-D view would be too coarse.
 PICK_ZOOM = 2.5
@@ -99,6 +103,20 @@ def pixel_to_frustum_point(
     return T_world_camera[:3, :3] @ p + T_world_camera[:3, 3]
 
 
+def mark_anchor(k: int, wp) -> str:
+    """Where mark ``k``'s label stands: right of the marks left of the workpiece's centre line,
+    left of the others, below the mark (the ghost's label is above and to the left of the ghost):
+    the labels of neighbouring marks and of a ghost on a mark do not overlap."""
+    x = np.array([T[0, 3] for T in wp.T_workpiece_plate])
+    order = np.argsort(x)
+    rank = int(np.flatnonzero(order == k)[0])
+    if rank == 0:
+        return "top-right"  # the leftmost mark: its label to its left
+    if rank == len(x) - 1:
+        return "top-left"
+    return "bottom-left" if rank % 2 else "top-center"
+
+
 class GhostScene:
     """The ghost plate, the workpiece and the frustum clicks of one lab's scene.
 
@@ -121,6 +139,9 @@ class GhostScene:
         self._pose_version = -1
         self._level: str | None = None
         self._wp = None
+        #: Called with the camera whose frustum takes the picks (None: picking ended): the GUI
+        #: points the browsers' views down that camera (``LabGui.look_down_camera``).
+        self.on_pick_camera: Callable[[int | None], None] | None = None
         self._build()
 
     def _push(self, event, kind: str, value=None) -> None:
@@ -149,8 +170,10 @@ class GhostScene:
             s.add_icosphere(f"/ghost/marker_{m}", radius=r, color=(255, 70, 200), opacity=0.7, position=p)
             for m, p in enumerate(pts)
         ]
+        # Above the plate, reading leftwards from it; the workpiece's marks read rightwards from
+        # theirs and stand lower (``_build_workpiece``): the labels never meet.
         self.label = s.add_label(
-            "/ghost/label", "ghost plate: the target", position=(0.0, 0.0, 0.06), anchor="bottom-center"
+            "/ghost/label", "ghost plate: the target", position=(0.0, 0.0, GHOST_LABEL_Z_M), anchor="bottom-right"
         )
         self.ghost = [self.gizmo]  # children go with it
 
@@ -171,7 +194,7 @@ class GhostScene:
         """Clicks on the two frustums' images pick target points (when picking)."""
         self._frustums = list(self.lab_scene.frustums)
         self.frustum_scale = [float(np.atleast_1d(f.scale)[0]) for f in self._frustums]
-        self._zoomed = False
+        self._zoomed: int | None = None
         for c, f in enumerate(self._frustums):
 
             def on_click(event, c=c, f=f) -> None:
@@ -194,6 +217,13 @@ class GhostScene:
 
             f.on_click(on_click)
 
+    def image_plane(self, c: int) -> tuple[np.ndarray, float, float, float]:
+        """Camera ``c``'s frustum image as drawn now: (T_world_camera (4, 4), half height and
+        depth of the image plane in the camera's frame (m), aspect)."""
+        f = self._frustums[c]
+        half_h, depth = _image_plane(float(f.fov), float(f.aspect), float(np.atleast_1d(f.scale)[0]))
+        return self.lab.views[c].T_world_camera, half_h, depth, float(f.aspect)
+
     def _build_workpiece(self, wp) -> None:
         s = self.api.scene
         for h in self.wp_nodes:
@@ -204,6 +234,15 @@ class GhostScene:
             "/workpiece/box", dimensions=tuple(wp.size), color=(150, 110, 70), position=(0.0, 0.0, -wp.size[2] / 2)
         )
         nodes = [root, box]
+        # What the letters are, once, under the box's front edge.
+        nodes.append(
+            s.add_label(
+                "/workpiece/label",
+                f"workpiece: alignment marks {', '.join(wp.marks)}",
+                position=(0.0, -wp.size[1] / 2, -wp.size[2]),
+                anchor="top-center",
+            )
+        )
         w = max(float(self.lab.scene.plate.width), 0.05)
         for k, name in enumerate(wp.marks):
             wxyz, pos = _pose(wp.T_workpiece_plate[k])
@@ -217,7 +256,10 @@ class GhostScene:
             )
             nodes.append(
                 s.add_label(
-                    f"/workpiece/mark_{name}/label", f"mark {name}", position=(0.0, 0.0, 0.03), anchor="bottom-left"
+                    f"/workpiece/mark_{name}/label",
+                    name,  # one letter: neighbouring marks' labels stay apart; the box's label names them
+                    position=(0.0, 0.0, MARK_LABEL_Z_M),
+                    anchor=mark_anchor(k, wp),
                 )
             )
             # A post from the workpiece's top face up to the mark: the fixture it stands for.
@@ -237,11 +279,21 @@ class GhostScene:
         if self._frustums != list(self.lab_scene.frustums):
             self._hook_frustums()  # the frustums were rebuilt (Reset)
         tools = lab.target_tools
-        zoom = tools.pick_camera is not None
+        zoom = tools.pick_camera
         if zoom != self._zoomed:
+            # Only the camera taking the picks is enlarged: the other one's image stays small and
+            # out of the way (both enlarged, the left one covered the right one).
             self._zoomed = zoom
-            for f, s0 in zip(self._frustums, self.frustum_scale, strict=True):
-                f.scale = s0 * (PICK_ZOOM if zoom else 1.0)
+            for c, (f, s0) in enumerate(zip(self._frustums, self.frustum_scale, strict=True)):
+                f.scale = s0 * (PICK_ZOOM if c == zoom else 1.0)
+                # The other camera stands in front of the view down this one: hidden meanwhile,
+                # it neither covers the image nor takes its clicks.
+                f.visible = zoom is None or c == zoom
+            # So do the labels floating over the image (HTML on top of the canvas).
+            self.label.visible = zoom is None
+            self.lab_scene.frame_label.visible = zoom is None
+            if self.on_pick_camera is not None:
+                self.on_pick_camera(zoom)
         show = tools.ghost_visible and tools.T_ghost is not None
         self.gizmo.visible = show
         if show and self._pose_version != tools.pose_version:
