@@ -17,7 +17,8 @@ class Args:
     """Command-line options of the lab."""
 
     host: str = "127.0.0.1"
-    """Address to listen on (0.0.0.0 shares the lab on the network)."""
+    """Address to listen on (0.0.0.0 shares the lab on the network: it warns, prints the addresses
+    that reach it, and asks for an access token)."""
     port: int = 8080
     """Port to listen on."""
     robot: Literal["rx90", "ur5", "panda", "xarm7", "ur3", "ur10", "z1", "kinova", "bravo7", "talos_arm"] = "rx90"
@@ -39,6 +40,12 @@ class Args:
     """Labs at most (one per browser, kept a while after it leaves); more browsers are told it is full."""
     presenter: bool = False
     """One lab for a lecture: the first browser drives it, every other browser watches read-only."""
+    token: str | None = None
+    """Access token every browser's websocket must carry (the printed join URL does). Default:
+    one is generated when --host is not this machine's loopback; "none": no token at all."""
+    allow_origin: tuple[str, ...] = ()
+    """Web page origins (http://host:port) allowed to open the lab's websocket besides the page it
+    serves itself (a reverse proxy's); "*" allows any."""
     worker_processes: int | None = None
     """Processes that run the labs' servo periods (flat images, detection, the controller's step,
     display JPEGs) beside the server; 0 runs them in the server process. Default: one per core."""
@@ -82,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0 if servo["converged"] else 1
 
+    from app.access import is_loopback, new_token, parse_origins, warn_shared
     from app.server import LabServer
 
     if args.max_labs < 1:
@@ -90,6 +98,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker_processes is not None and args.worker_processes < 0:
         print(f"--worker-processes must be >= 0, got {args.worker_processes}", file=sys.stderr)
         return 2
+    if args.token is None:
+        token = None if is_loopback(args.host) else new_token()
+    else:
+        token = None if args.token.lower() == "none" else args.token
     lab = LabServer(
         args.host,
         args.port,
@@ -98,9 +110,12 @@ def main(argv: list[str] | None = None) -> int:
         presenter=args.presenter,
         renderer=args.renderer,
         worker_processes=args.worker_processes,
+        token=token,
+        allowed_origins=parse_origins(args.allow_origin),
     )
     mode = "presenter mode: the first browser drives" if args.presenter else f"a lab per browser, up to {args.max_labs}"
-    print(f"projkin lab at {lab.url}  ({mode}; Ctrl-C to stop)")
+    warn_shared(args.host, lab.port, lab.access.join_url, token is not None)
+    print(f"projkin lab at {lab.join_url}  ({mode}; Ctrl-C to stop)")
     try:
         lab.run()
     finally:

@@ -8,7 +8,10 @@ after that the lab is freed. Fits of all labs share one worker pool, so a class 
 once queues ("Fit queued, 3 fits ahead") instead of thrashing the cores.
 
 In presenter mode (``--presenter``) there is one lab on the server's shared GUI: the first
-browser drives it, every other browser watches the same lab read-only (for a lecture).
+browser drives it, every other browser watches the same lab read-only (for a lecture). Read-only
+is enforced before Viser sees a message (:mod:`app.access`): a watcher's messages never reach
+the shared GUI, and every websocket's Origin (and, with ``--token``, its token) is checked when
+it opens.
 
 One loop owns the labs: for each with work (several at a time, on a few threads) it carries out
 the commands the GUI callbacks queued, advances the current phase (a trial position, a poll of
@@ -30,6 +33,8 @@ from dataclasses import dataclass, replace
 
 import viser
 
+from app import viser_compat
+from app.access import AccessPolicy, MessageGuard
 from app.fit_pool import FitPool
 from app.gui import LabGui
 from app.lab import Lab
@@ -41,6 +46,8 @@ from app.scene import LabScene, default_camera_pose, framed_camera_pose
 FRUSTUM_TEXTURE_PERIOD_S = 0.5
 #: localStorage key of the browser's lab token (which lab is this browser's on reconnect).
 TOKEN_KEY = "projkin-lab-token"
+#: A watcher told it is read-only at most this often (seconds): its every message is dropped.
+READ_ONLY_NOTICE_S = 3.0
 #: Phases in which a lab whose browser left keeps running (so a fit or a servo run finishes).
 _BUSY = {Phase.TRIALS, Phase.FITTING, Phase.SERVOING}
 
@@ -91,6 +98,9 @@ class LabServer:
         worker_processes: processes that draw the labs' flat images, detect their markers, step
             their servo controllers and encode their display images, off this process's
             interpreter lock (:mod:`app.lab_worker`; None: one per core; 0: all in this process).
+        token: access token a websocket must carry (:attr:`join_url`); None: none needed.
+        allowed_origins: websocket origins allowed besides the served host ("*": any).
+        handshake_timeout_s: a connection that has not registered as a browser by then is closed.
     """
 
     def __init__(
@@ -109,6 +119,9 @@ class LabServer:
         loop_workers: int = 8,
         renderer: str | None = None,
         worker_processes: int | None = None,
+        token: str | None = None,
+        allowed_origins: frozenset[str] = frozenset(),
+        handshake_timeout_s: float = 10.0,
     ) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")
@@ -128,6 +141,18 @@ class LabServer:
             max_workers=max(1, int(loop_workers)), thread_name_prefix="lab-step"
         )
         self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
+        self.access = AccessPolicy(host, token, frozenset(allowed_origins))
+        self.guard = MessageGuard(self._may_drive, self._tell_read_only)
+        self._told_read_only: dict[int, float] = {}
+        viser_compat.guard_connections(
+            self.server,
+            refusal=self._refusal,
+            admit=self.guard.admit,
+            failed=lambda cid, message, e: self.guard.bad(cid, type(message).__name__, f"{type(e).__name__}: {e}"),
+            handshake_timeout_s=handshake_timeout_s,
+            closed=self._closed,
+        )
+        self.refused_connections = 0  # websockets refused at opening (origin, host, token)
         self._lock = threading.RLock()
         self._sessions: dict[str, LabSession] = {}
         self._by_client: dict[int, LabSession] = {}
@@ -160,6 +185,39 @@ class LabServer:
         host = self.server.get_host()
         host = "127.0.0.1" if host in ("0.0.0.0", "") else host
         return f"http://{host}:{self.port}"
+
+    @property
+    def join_url(self) -> str:
+        """The URL to open (with the access token, when there is one)."""
+        return self.access.join_url(self.url)
+
+    # --- Access ------------------------------------------------------------------------------
+
+    def _refusal(self, path: str, headers) -> str | None:
+        reason = self.access.refusal(path, headers)
+        if reason is not None:
+            self.refused_connections += 1
+        return reason
+
+    def _may_drive(self, client_id: int) -> bool:
+        """Whether a connection may change the shared GUI and scene (presenter mode: the
+        presenter; else a browser that finished Viser's handshake: the shared GUI is empty)."""
+        if self.presenter:
+            return client_id == self.presenter_id
+        return client_id in self.server.get_clients()
+
+    def _tell_read_only(self, client_id: int) -> None:
+        if not self.presenter or client_id not in self.server.get_clients():
+            return
+        now = time.monotonic()
+        if now - self._told_read_only.get(client_id, -READ_ONLY_NOTICE_S) < READ_ONLY_NOTICE_S:
+            return
+        self._told_read_only[client_id] = now
+        self._shared.lab.notify(client_id, "Read-only", "Presenter mode: the presenter drives this lab; you watch.")
+
+    def _closed(self, client_id: int) -> None:
+        self.guard.forget(client_id)
+        self._told_read_only.pop(client_id, None)
 
     # --- Sessions ----------------------------------------------------------------------------
 

@@ -111,3 +111,90 @@ def clear_upload(upload_handle) -> None:
     """Drop the upload button's copy of the last file (the lab holds the bytes it needs)."""
     f = upload_handle.value
     upload_handle._impl.value = type(f)("", b"")
+
+
+def guard_connections(
+    server,
+    *,
+    refusal: Callable[[str, Any], str | None],
+    admit: Callable[[int, object, bool], bool],
+    failed: Callable[[int, object, BaseException], bool],
+    handshake_timeout_s: float | None = None,
+    closed: Callable[[int], None] | None = None,
+) -> bool:
+    """Put the lab's checks in front of Viser's handling of everything browsers send.
+
+    - ``refusal(path, headers)`` runs when a websocket opens, before any of its messages is
+      read: a reason closes it (code 1008, the reason as the close message).
+    - ``admit(client_id, message, shared)`` runs before Viser's handlers of the server's shared
+      GUI and scene (``shared``) and of the connection's own: False drops the message, so Viser
+      never assigns any of it (it would set any attribute a client names, and sync it to
+      everyone, before the lab's callbacks run).
+    - ``failed(client_id, message, exc)`` when one of Viser's handlers raises on a message
+      (a value no cast takes): True closes the connection.
+    - a connection that has not reported its camera (Viser's handshake) within
+      ``handshake_timeout_s`` is closed.
+
+    Written against viser 1.1.1's ``infra.WebsockServer`` (``_handle_incoming_message``, called
+    for the server and for each connection, and ``_live_connections``); False, and nothing
+    guarded, when this Viser's internals differ.
+    """
+    import asyncio
+
+    ws: Any = getattr(server, "_websock_server", None)
+    if ws is None or not hasattr(ws, "_handle_incoming_message") or not hasattr(ws, "_live_connections"):
+        return False
+
+    def guarded(inner, shared: bool):
+        async def handle(client_id, message) -> None:
+            if not admit(int(client_id), message, shared):
+                return
+            try:
+                await inner(client_id, message)
+            except Exception as e:  # a malformed message: one log line, then closed (failed's call)
+                if failed(int(client_id), message, e):
+                    close_connection(server, int(client_id), "too many messages the lab refuses")
+
+        return handle
+
+    ws._handle_incoming_message = guarded(ws._handle_incoming_message, True)
+
+    async def on_open(conn) -> None:
+        cid = int(conn.client_id)
+        websocket = ws._live_connections.get(conn.client_id)
+        request = getattr(websocket, "request", None)
+        path = getattr(request, "path", "/") or "/"
+        headers = getattr(request, "headers", None) or {}
+        reason = refusal(path, headers)
+        if reason is not None and websocket is not None:
+            await websocket.close(1008, reason[:120])  # before its first message is read
+            return
+        conn._handle_incoming_message = guarded(conn._handle_incoming_message, False)
+        if handshake_timeout_s is not None:
+            loop = asyncio.get_running_loop()
+            loop.call_later(handshake_timeout_s, _close_if_silent, server, cid)
+
+    async def on_close(conn) -> None:
+        if closed is not None:
+            closed(int(conn.client_id))
+
+    ws.on_client_connect(on_open)
+    ws.on_client_disconnect(on_close)
+    return True
+
+
+def _close_if_silent(server, client_id: int) -> None:
+    if client_id not in server.get_clients():
+        close_connection(server, client_id, "no handshake")
+
+
+def close_connection(server, client_id: int, reason: str) -> None:
+    """Close one browser's websocket (from any thread); nothing if it is gone."""
+    import asyncio
+
+    ws: Any = getattr(server, "_websock_server", None)
+    websocket = getattr(ws, "_live_connections", {}).get(client_id)
+    loop = getattr(ws, "_background_event_loop", None)
+    if websocket is None or loop is None or loop.is_closed():
+        return
+    asyncio.run_coroutine_threadsafe(websocket.close(1008, reason[:120]), loop)

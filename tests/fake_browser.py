@@ -6,6 +6,7 @@ browser (so a lab can be found again on reconnect), and can send GUI values as a
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 
@@ -21,20 +22,27 @@ class FakeBrowser:
         port: the lab server's port.
         storage: this browser's localStorage (shared between "tabs" of one browser); None
             answers no localStorage request (a client without storage).
+        path: the websocket's path and query ("/TOKEN", "/?token=TOKEN").
+        origin: the Origin header (a browser's page: "http://127.0.0.1:PORT"); None sends none.
+        host: the host name in the URL (and the Host header); the socket still goes to 127.0.0.1.
+        hello: register as a browser (report the camera); False stays silent (Viser's handshake
+            never finishes).
     """
 
-    def __init__(self, port: int, storage: dict | None = None) -> None:
+    def __init__(self, port: int, storage: dict | None = None, *, path: str = "", origin: str | None = None,
+                 host: str = "127.0.0.1", hello: bool = True) -> None:
         self.storage = storage
         self.bytes = 0
         self.frames = 0
         self._stop = threading.Event()
         self._zstd = zstandard.ZstdDecompressor()
-        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                          max_size=None, open_timeout=10)
-        hello = _messages.ViewerCameraMessage(
-            wxyz=(1.0, 0.0, 0.0, 0.0), position=(3.0, 0.0, 1.0), fov=1.0, near=0.01, far=100.0,
-            image_height=800, image_width=1280, look_at=(0.0, 0.0, 0.5), up_direction=(0.0, 0.0, 1.0))
-        self.send(hello)
+        sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+        self.ws = connect(f"ws://{host}:{port}{path}", sock=sock, origin=origin,  # type: ignore[arg-type]
+                          subprotocols=[f"viser-v{viser.__version__}"], max_size=None, open_timeout=10)
+        if hello:
+            self.send(_messages.ViewerCameraMessage(
+                wxyz=(1.0, 0.0, 0.0, 0.0), position=(3.0, 0.0, 1.0), fov=1.0, near=0.01, far=100.0,
+                image_height=800, image_width=1280, look_at=(0.0, 0.0, 0.5), up_direction=(0.0, 0.0, 1.0)))
         self._decode_until = time.monotonic() + 15.0  # localStorage requests come at connect
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -48,6 +56,22 @@ class FakeBrowser:
 
     def click(self, handle) -> None:
         self.set_value(handle, True)
+
+    def forge(self, handle, **updates) -> None:
+        """A GUI update no page sends: any attributes of the widget (``update_cb=[]``, ``props=1``)."""
+        self.send(_messages.GuiUpdateMessage(handle._impl.uuid, updates))
+
+    @property
+    def closed(self) -> bool:
+        """Whether the server closed this connection."""
+        from websockets.protocol import State
+
+        return self.ws.protocol.state is State.CLOSED or not self.thread.is_alive()
+
+    @property
+    def close_reason(self) -> str | None:
+        rcvd = self.ws.protocol.close_rcvd
+        return None if rcvd is None else rcvd.reason
 
     def _run(self) -> None:
         while not self._stop.is_set():

@@ -255,10 +255,11 @@ def test_max_labs_and_presenter_mode():
         s.lab.notify = counted
         watcher.click(s.gui.run_trials)
         watcher.set_value(s.gui.steps, 4)
-        # Both reached the lab and were refused (a fixed sleep passed whether they had arrived or not).
-        wait_for(lambda: refusals.count("Read-only") >= 2, 10, "the watcher's click and change to be refused", srv)
-        assert st.phase == Phase.IDLE and st.settings.n_steps == 9  # read-only
-        wait_for(lambda: s.gui.steps.value == 9, 5, "the watcher's change to be undone", srv)
+        # Both were dropped before Viser applied them (a fixed sleep passed whether they had arrived
+        # or not), and the watcher was told once (tests/test_app_access.py forges the rest).
+        wait_for(lambda: srv.guard.dropped >= 2, 10, "the watcher's click and change to be dropped", srv)
+        wait_for(lambda: refusals.count("Read-only") == 1, 10, "the watcher to be told", srv)
+        assert st.phase == Phase.IDLE and st.settings.n_steps == 9 and s.gui.steps.value == 9  # read-only
         presenter.click(s.gui.run_trials)
         wait_for(lambda: st.phase == Phase.TRIALS, 5, "the presenter's click", srv, s.lab)
         presenter.close(), watcher.close()

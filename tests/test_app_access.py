@@ -1,0 +1,156 @@
+"""The lab's trust boundary: a presenter's lab no watcher can touch (the messages are dropped
+before Viser applies them, whatever attribute they name), websockets from other pages or without
+the access token refused, a connection sending garbage closed after one log line, silent
+connections closed, and the warning and addresses of a lab shared on the network."""
+
+from __future__ import annotations
+
+import io
+
+import pytest
+
+pytest.importorskip("viser")
+pytest.importorskip("websockets.sync.client")
+
+from app.access import MAX_BAD_MESSAGES, AccessPolicy, reachable_urls, warn_shared  # noqa: E402
+from app.lab_state import Phase  # noqa: E402
+from app.server import LabServer  # noqa: E402
+from fake_browser import FakeBrowser  # noqa: E402
+from helpers.lab import open_lab, wait_for  # noqa: E402
+
+
+def _presenter_lab(**kw) -> LabServer:
+    return LabServer(port=0, verbose=False, animate=0, rate_hz=60.0, presenter=True, worker_processes=0, **kw).start()
+
+
+def test_a_watcher_cannot_touch_the_presenters_lab():
+    srv = _presenter_lab()
+    try:
+        presenter, s = open_lab(srv)
+        wait_for(lambda: srv.presenter_id is not None, 5, "a presenter", srv)
+        watcher, _ = open_lab(srv)
+        silent = FakeBrowser(srv.port, hello=False)  # never finishes Viser's handshake
+        gui, st = s.gui, s.lab.state
+        run_cbs, fit_props = list(gui.run_trials._impl.update_cb), gui.fit._impl.props
+        goal = gui.goal_sliders[0]
+        goal0, show0, lesson0 = goal.value, gui.show_frame.value, list(gui.lesson)
+        told: list[tuple] = []
+        notify = s.lab.notify
+        s.lab.notify = lambda cid, title, body: (told.append((cid, title)), notify(cid, title, body))
+        before = srv.guard.dropped
+        for b in (watcher, silent):
+            b.forge(gui.run_trials, update_cb=[])  # would wipe the presenter's button
+            b.forge(gui.fit, props=1)  # would leave the lab stuck on "'int' object has no attribute"
+            b.forge(gui.reset, removed=True)
+            b.set_value(gui.steps, 4)
+            b.set_value(goal, goal0 + 0.5)
+            b.set_value(gui.show_frame, not show0)
+            b.click(gui.lesson_next)
+            b.click(gui.lesson_reveal)
+            b.click(gui.run_trials)
+        wait_for(lambda: srv.guard.dropped - before >= 18, 10, "the forged messages to arrive", srv)
+        assert gui.run_trials._impl.update_cb == run_cbs and gui.fit._impl.props is fit_props
+        assert not gui.reset._impl.removed
+        assert gui.steps.value == 9 and st.settings.n_steps == 9
+        assert goal.value == goal0 and gui.show_frame.value == show0 and gui.lesson == lesson0
+        assert st.phase == Phase.IDLE
+        # The watcher is told it watches, once (not at every message); the silent one is not told.
+        assert told == [(max(srv.server.get_clients()), "Read-only")], told
+        presenter.click(gui.run_trials)  # the presenter's button still works
+        wait_for(lambda: st.phase == Phase.TRIALS, 5, "the presenter's click", srv, s.lab)
+        assert srv.loop_error is None
+        for b in (presenter, watcher, silent):
+            b.close()
+    finally:
+        srv.stop()
+
+
+def test_a_browser_only_sets_values_and_garbage_closes_its_connection(server: LabServer):
+    srv = server
+    logged: list[str] = []
+    srv.guard.log = logged.append
+    a, sa = open_lab(srv)
+    gui = sa.gui
+    cbs = list(gui.run_trials._impl.update_cb)
+    a.forge(gui.run_trials, update_cb=[])  # even in its own lab: only a value is ever set
+    wait_for(lambda: srv.guard.dropped >= 1, 5, "the forged update", srv)
+    assert gui.run_trials._impl.update_cb == cbs
+    a.click(gui.run_trials)
+    wait_for(lambda: sa.lab.state.phase == Phase.TRIALS, 5, "the click", srv, sa.lab)
+
+    b, sb = open_lab(srv)
+    for _ in range(3 * MAX_BAD_MESSAGES):  # values no cast takes: Viser's handler raises
+        b.set_value(sb.gui.steps, "not a number")
+    wait_for(lambda: b.closed, 10, "the garbage sender's connection to close", srv)
+    # One line per misbehaving connection, not one per message (nor a traceback).
+    assert len(logged) == 2 and "value only" in logged[0] and "ValueError" in logged[1], logged
+    assert srv.loop_error is None and not a.closed
+    a.close(), b.close()
+
+
+def test_websockets_from_other_pages_or_without_the_token_are_refused():
+    srv = LabServer(port=0, verbose=False, animate=0, rate_hz=60.0, token="s3cret", worker_processes=0).start()
+    try:
+        port = srv.port
+        assert srv.join_url == f"http://127.0.0.1:{port}/?websocket=ws://127.0.0.1:{port}/s3cret"
+        for why, kw in (
+            ("token", {}),
+            ("token", {"path": "/wrong"}),
+            ("origin", {"path": "/s3cret", "origin": "http://evil.example"}),  # another site's page
+            ("reached as", {"path": "/s3cret", "host": "rebound.example"}),  # DNS rebinding onto the loopback lab
+        ):
+            b = FakeBrowser(port, hello=False, **kw)  # closed at opening: nothing to say hello on
+            wait_for(lambda b=b: b.closed, 5, f"{kw} to be refused", srv)
+            assert why in (b.close_reason or ""), (kw, b.close_reason)
+            b.close()
+        assert srv.refused_connections == 4 and not srv.sessions()
+        ok, s = open_lab_at(srv, path="/s3cret", origin=f"http://127.0.0.1:{port}")
+        ok2, _ = open_lab_at(srv, path="/?token=s3cret")
+        assert len(srv.sessions()) == 2 and not ok.closed
+        ok.close(), ok2.close()
+    finally:
+        srv.stop()
+
+
+def open_lab_at(srv: LabServer, **kw):
+    before = set(srv.server.get_clients())
+    b = FakeBrowser(srv.port, **kw)
+    wait_for(lambda: set(srv.server.get_clients()) - before, 10, "the browser to register", srv)
+    (cid,) = set(srv.server.get_clients()) - before
+    wait_for(lambda: srv.session_of(cid) is not None and srv.session_of(cid).gui is not None, 20, "its lab", srv)
+    return b, srv.session_of(cid)
+
+
+def test_a_silent_connection_is_closed_after_the_handshake_timeout():
+    srv = LabServer(port=0, verbose=False, animate=0, rate_hz=60.0, handshake_timeout_s=0.5, worker_processes=0)
+    try:
+        silent = FakeBrowser(srv.port, hello=False)
+        talker = FakeBrowser(srv.port)
+        wait_for(lambda: silent.closed, 5, "the silent connection to close", srv)
+        assert not talker.closed
+        silent.close(), talker.close()
+    finally:
+        srv.stop()
+
+
+def test_access_policy_and_the_shared_lab_warning():
+    p = AccessPolicy("0.0.0.0", "tok")
+    ok = {"Host": "10.0.0.5:8080", "Origin": "http://10.0.0.5:8080"}
+    assert p.refusal("/tok", ok) is None and p.refusal("/?token=tok", ok) is None
+    assert "token" in (p.refusal("/", ok) or "") and "token" in (p.refusal("/tokx", ok) or "")
+    assert "origin" in (p.refusal("/tok", {**ok, "Origin": "http://evil.example"}) or "")
+    assert p.refusal("/tok", {"Host": "10.0.0.5:8080"}) is None  # a script: no Origin
+    proxied = AccessPolicy("0.0.0.0", None, frozenset({"https://lab.example.org"}))
+    assert proxied.refusal("/", {**ok, "Origin": "https://lab.example.org"}) is None
+    assert "reached as" in (AccessPolicy("127.0.0.1").refusal("/", {"Host": "evil.example:80"}) or "")
+    assert AccessPolicy("127.0.0.1").refusal("/", {"Host": "localhost:8080", "Origin": "http://localhost:8080"}) is None
+
+    urls = reachable_urls(8080)
+    assert urls[-1] == "http://127.0.0.1:8080" and all(u.startswith("http://") for u in urls)
+    out = io.StringIO()
+    warn_shared("0.0.0.0", 8080, p.join_url, True, out)
+    text = out.getvalue()
+    assert text.startswith("warning:") and "/?websocket=ws://127.0.0.1:8080/tok" in text
+    out = io.StringIO()
+    warn_shared("127.0.0.1", 8080, p.join_url, False, out)
+    assert out.getvalue() == ""
