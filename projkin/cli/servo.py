@@ -158,6 +158,7 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
         if stamps is None:
             stamps = module("projkin.control").TimeStamps()
         t, warning = stamps.check(t)
+        stamps.check_jump(q)
         if t_image is not None and t is None:
             t_image, warning = None, "t_image ignored: the line has no t to measure it against"
         elif t_image is not None and t_image > t:

@@ -1,6 +1,6 @@
 """What keeps a robot safe whatever the servo answers: joint limits and the speed cap on every
-command (`safe_command`), time stamps checked line after line (`TimeStamps`), and a command that
-goes stale after one period (`Watchdog`)."""
+command (`safe_command`), time stamps and joint readings checked line after line (`TimeStamps`),
+and a command that goes stale after one period (`Watchdog`)."""
 
 from __future__ import annotations
 
@@ -55,6 +55,9 @@ def safe_command(
 
 
 MAX_ABS_TIME = 1e12  # s (~31,700 years): beyond this t + dt == t in floats, or a ns clock sent as s
+#: A joint reading that moved farther than this from the previous line's (rad, or m for a
+#: prismatic joint) is a glitch, not motion: a revolute reading that wraps round moves 2π.
+MAX_JOINT_JUMP = 2 * np.pi + 1.0
 
 
 @dataclass
@@ -63,10 +66,30 @@ class TimeStamps:
 
     A stamp that is not a finite number of seconds of plausible size, or that goes back in time
     (a stale reading delivered late), is refused: that line must be answered with a stop. A
-    stamp equal to the previous one is accepted with a warning (a repeated reading).
+    stamp equal to the previous one is accepted with a warning (a repeated reading). A line whose
+    joint readings jumped more than ``max_jump`` from the previous line's (:meth:`check_jump`)
+    is refused the same way (docs/safety.md).
     """
 
     last: float | None = None
+    last_q: np.ndarray | None = None
+    max_jump: float = MAX_JOINT_JUMP
+
+    def check_jump(self, q) -> None:
+        """ValueError when the readings ``q`` (n,) jumped impossibly far since the previous
+        line's; the next line is compared with these readings (a robot really moved by hand
+        is served again from its second reading there)."""
+        q = np.asarray(q, dtype=float)
+        last, self.last_q = self.last_q, q.copy()
+        if last is None or last.shape != q.shape:
+            return
+        jump = np.abs(q - last)
+        j = int(np.argmax(jump)) if jump.size else 0
+        if jump.size and jump[j] > self.max_jump:
+            raise ValueError(
+                f"q: joint {j} jumped {jump[j]:.4g} since the previous line (more than {self.max_jump:.4g}: "
+                "a glitch in the readings, not motion); stopped"
+            )
 
     def check(self, t) -> tuple[float | None, str | None]:
         """(t as a float, or None when there is none, warning or None); ValueError if refused."""

@@ -166,6 +166,29 @@ def _uncertainty(x: Any, where: Where) -> Any:
     return u
 
 
+#: An operator entry beyond this overflows the products of n operators and a marker (|x| ≤ 1.8e308).
+MAX_OPERATOR_ENTRY = 1e100
+
+
+def _check_operators(operators: np.ndarray, where: Where) -> None:
+    """Refuse operators (n, 4, 4) no prediction can use: all zeros (it maps every point to
+    nothing), or entries so large that products of them overflow to inf (every image NaN)."""
+    for i, H in enumerate(operators):
+        if not np.abs(H).any():
+            raise where.index(i).error("an all-zero operator maps every point to nothing")
+        peak = float(np.abs(H).max())
+        if peak > MAX_OPERATOR_ENTRY:
+            raise where.index(i).error(
+                f"entry of size {peak:.3g} (more than {MAX_OPERATOR_ENTRY:g}: the model's predictions overflow)"
+            )
+    chain = np.eye(4)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for i, H in enumerate(operators):  # the kinematic chain at q = 0: every prediction multiplies it
+            chain = chain @ H
+            if not np.isfinite(chain).all():
+                raise where.index(i).error("the product of the operators up to this one overflows (entries too large)")
+
+
 def _camera(x: Any, where: Where) -> np.ndarray:
     P = matrix(x, where, 3, 4)
     if np.linalg.matrix_rank(P) < 3:
@@ -207,6 +230,7 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     if len(ops) != n:
         raise wo.error(f"expected {n} operators (n_joints), got {len(ops)}")
     operators = np.stack([matrix(H, wo.index(i), 4, 4) for i, H in enumerate(ops)])
+    _check_operators(operators, wo)
 
     wm = w.key("markers")
     mk = as_list(require(obj, "markers", w, f"{M} homogeneous 4-vectors"), wm, f"a list of {M} 4-vectors")

@@ -9,6 +9,7 @@ import io
 import os
 import stat as stat_mod
 import tempfile
+import time
 from pathlib import Path
 
 STDOUT = "-"  # ``-o -``: write to standard output
@@ -125,9 +126,11 @@ def write_output(path: str | os.PathLike, text: str | bytes) -> None:
             raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
         return
     parent = target.parent
+    remove_stale_temps(target)
     with _blocked_signals():
         try:
-            fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{target.name}.", suffix=".tmp")
+            # The writer's pid in the name: a later run knows a killed writer's file from a live one's.
+            fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp")
         except OSError as e:
             raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
         try:
@@ -151,6 +154,52 @@ def write_output(path: str | os.PathLike, text: str | bytes) -> None:
             if isinstance(e, OSError):
                 raise ValueError(f"{path}: cannot write: {e.strerror or e}") from None
             raise
+
+
+#: A temporary file without a writer's pid (older versions) is stale after this long (s).
+STALE_TEMP_S = 600.0
+
+
+def remove_stale_temps(target: Path) -> list[Path]:
+    """Remove the temporary files that killed writers of ``target`` left beside it
+    (``.NAME.PID.XXXX.tmp`` whose process is gone; ``.NAME.XXXX.tmp`` older than
+    ``STALE_TEMP_S``); a live writer's file stays. Returns the files removed."""
+    removed: list[Path] = []
+    prefix = f".{target.name}."
+    try:
+        entries = list(os.scandir(target.parent))
+    except OSError:
+        return removed
+    now = time.time()
+    for e in entries:
+        if not (e.name.startswith(prefix) and e.name.endswith(".tmp")):
+            continue
+        pid_part = e.name[len(prefix) :].split(".", 1)[0]
+        try:
+            if pid_part.isdigit() and "." in e.name[len(prefix) :].removesuffix(".tmp"):
+                if _alive(int(pid_part)):
+                    continue
+            elif now - e.stat(follow_symlinks=False).st_mtime < STALE_TEMP_S:
+                continue
+            if not e.is_file(follow_symlinks=False):
+                continue
+            os.unlink(e.path)
+            removed.append(Path(e.path))
+        except OSError:
+            pass  # gone meanwhile, or not ours to remove
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True  # someone else's process (or an absurd number): leave its file alone
+    return True
 
 
 write_atomic = write_output  # the historical name (same contract)

@@ -4,12 +4,20 @@ An image folder holds one index file and the image pairs it names (paths relativ
 The index says how each marker is found: an ArUco tag by id, or a bright disc on a dark plate
 seeded by its position in the first sample and followed from sample to sample. Every image is
 read, the markers are detected in it, and lost markers become NaN (``null`` in the trial file).
+
+Image paths must stay inside the index's folder. An image's size is read from its header before
+it is decoded: files over ``MAX_IMAGE_BYTES`` or images over ``MAX_IMAGE_PIXELS`` are refused
+naming the cap (docs/cli.md, "Caps"), and the decoder's own messages (libpng's) go into the
+error, never to stderr.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Callable
+import tempfile
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +33,10 @@ from projkin.vision.discs import detect_discs
 from projkin.vision.tags import aruco_dictionary, detect_tags
 
 FORMAT_IMAGES = "projkin-images/1"
+#: Pixels per image at most (width × height): 50 megapixels, beyond any machine-vision camera.
+MAX_IMAGE_PIXELS = 50_000_000
+#: Bytes per image file at most (an uncompressed 50-megapixel colour image is 150 MB).
+MAX_IMAGE_BYTES = 256 * 2**20
 
 __all__ = [
     "FORMAT_IMAGES",
@@ -33,6 +45,9 @@ __all__ = [
     "ImageSample",
     "load_index",
     "read_image",
+    "image_size",
+    "MAX_IMAGE_PIXELS",
+    "MAX_IMAGE_BYTES",
     "MarkerFinder",
     "check_images",
     "trials_from_images",
@@ -138,7 +153,7 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
             name = require(sample, cam, ws, "an image path")
             if not isinstance(name, str) or not name:
                 raise ws.key(cam).error(f"expected an image path relative to the index, got {show(name)}")
-            files.append(path.parent / name)
+            files.append(_inside(path.parent, name, ws.key(cam)))
         samples.append(ImageSample(q=q, joint=joint, left=files[0], right=files[1]))
     reference_q = None
     if obj.get("reference_q") is not None:
@@ -153,15 +168,90 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
     )
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """(H, W) uint8 grayscale image; ValueError naming the file when missing or unreadable."""
-    p = Path(path)
+def _inside(folder: Path, name: str, where) -> Path:
+    """``folder / name``, refused (ValueError at ``where``) when it leads outside ``folder``
+    (an absolute path, ``..``, or a symlink out of it)."""
+    p = folder / name
+    try:
+        inside = p.resolve().is_relative_to(folder.resolve())
+    except (OSError, RuntimeError):  # a symlink loop
+        inside = False
+    if Path(name).is_absolute() or not inside:
+        raise where.error(f"{name!r} is outside the index's folder (image paths are relative to it, inside it)")
+    return p
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(width, height) from the image file's header, without decoding it; None when the
+    header is not one Pillow knows (the decoder then has the last word)."""
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - Pillow comes with matplotlib and viser
+        return None
+    try:
+        Image.MAX_IMAGE_PIXELS = None  # our own cap below, with our own message
+        with Image.open(path) as im:
+            return int(im.size[0]), int(im.size[1])
+    except Exception:  # not an image Pillow identifies (or a truncated header)
+        return None
+
+
+_stderr_lock = threading.Lock()
+
+
+@contextlib.contextmanager
+def _decoder_messages() -> Iterator[list[str]]:
+    """What C libraries write to stderr meanwhile (libpng's "libpng error: ..."), caught into
+    the list yielded, never shown: the CLI's stderr carries one line per error."""
+    caught: list[str] = []
+    with _stderr_lock, tempfile.TemporaryFile() as sink:
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr at all
+            yield caught
+            return
+        try:
+            os.dup2(sink.fileno(), 2)
+            yield caught
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            caught += [line for line in sink.read(4096).decode("utf-8", "replace").splitlines() if line.strip()]
+
+
+def check_caps(p: Path) -> None:
+    """ValueError naming ``p`` when it is not a file, or over ``MAX_IMAGE_BYTES`` or (by its
+    header) ``MAX_IMAGE_PIXELS``; nothing is decoded."""
     if not p.is_file():
         raise ValueError(f"{p}: image file not found" if not p.exists() else f"{p}: not a file")
+    n_bytes = p.stat().st_size
+    if n_bytes > MAX_IMAGE_BYTES:
+        raise ValueError(f"{p}: {n_bytes} bytes, more than the cap of {MAX_IMAGE_BYTES} bytes per image file")
+    size = image_size(p)
+    if size is not None and size[0] * size[1] > MAX_IMAGE_PIXELS:
+        raise ValueError(f"{p}: {size[0]}x{size[1]} pixels, more than the cap of {MAX_IMAGE_PIXELS} pixels per image")
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """(H, W) uint8 grayscale image; ValueError naming the file when missing, unreadable, or
+    over the caps (``MAX_IMAGE_BYTES``, ``MAX_IMAGE_PIXELS``: checked before decoding)."""
+    p = Path(path)
+    check_caps(p)
     data = np.fromfile(str(p), dtype=np.uint8)  # imread gives no reason for a failure
-    img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
+    img: np.ndarray | None = None
+    with _decoder_messages() as said:
+        try:
+            img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
+        except cv2.error as e:  # OpenCV's own pixel limit, a corrupt header
+            said.append(str(e).strip().splitlines()[-1])
     if img is None:
-        raise ValueError(f"{p}: cannot read the image (not an image file OpenCV can decode, or truncated)")
+        why = f": {said[0]}" if said else ""
+        raise ValueError(f"{p}: cannot read the image (not an image file OpenCV can decode, or truncated){why}")
+    if img.shape[0] * img.shape[1] > MAX_IMAGE_PIXELS:  # a format Pillow could not size
+        raise ValueError(
+            f"{p}: {img.shape[1]}x{img.shape[0]} pixels, more than the cap of {MAX_IMAGE_PIXELS} pixels per image"
+        )
     return img
 
 
@@ -318,12 +408,12 @@ def _guess(memory: dict[int, np.ndarray], q: np.ndarray, s: int, last: np.ndarra
 
 
 def check_images(index: ImageIndex) -> None:
-    """Before any detection: every image file exists and starts like an image OpenCV reads
-    (ValueError naming the first one that does not), so a bad folder fails at once."""
+    """Before any detection: every image file exists, is within the caps (by its header) and
+    starts like an image OpenCV reads (ValueError naming the first one that does not), so a bad
+    folder fails at once."""
     for sample in index.samples:
         for p in (sample.left, sample.right):
-            if not p.is_file():
-                raise ValueError(f"{p}: image file not found" if not p.exists() else f"{p}: not a file")
+            check_caps(p)
             if not cv2.haveImageReader(str(p)):
                 raise ValueError(f"{p}: cannot read the image (not an image file OpenCV can decode)")
 
