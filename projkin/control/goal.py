@@ -12,7 +12,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from projkin.control.image_ik import RIGID_DOF, nearest_solution, solve_image_ik, solve_image_ik_multistart
+from projkin.control.image_ik import (
+    RIGID_DOF,
+    expected_ik_error_px,
+    nearest_solution,
+    solve_image_ik,
+    solve_image_ik_multistart,
+)
 from projkin.geometry.kinematics import chain_constants
 
 if TYPE_CHECKING:
@@ -84,6 +90,9 @@ class Goal:
                 rng=np.random.default_rng(self.servo.config.seed),
                 accept_px=self.servo.config.ik_accept_px,
                 explore=True,
+                # The goal carries the noise of the measured and of the target images (√2 σ):
+                # a best solution well above that may be a look-alike, the search goes wider.
+                expected_px=np.sqrt(2.0) * expected_ik_error_px(self.servo.model, used),
             )
             if self.servo.model.n_joints > RIGID_DOF and self.servo.config.posture is None:
                 # A redundant arm: the multistart's solution lies anywhere on the goal's solution

@@ -275,6 +275,7 @@ def solve_image_ik_multistart(
     max_iter: int = 120,
     explore: bool = False,
     batch: int = 8,
+    expected_px: float | None = None,
 ) -> ImageIKResult:
     """`solve_image_ik` from q_start, then from random starts around it if that ends in a local
     minimum (error above accept_px) — or always, with ``explore``, until three solutions below
@@ -293,9 +294,18 @@ def solve_image_ik_multistart(
     `FAR_SOLUTION` from q_start in some joint, one more round of starts twice as wide looks for
     a nearer one.
 
+    A look-alike can also win by being all the starts find: three solutions at 0.25 px in one
+    basin end the search while the goal's own configuration, at 0.01 px, lies beyond the
+    spread. With ``expected_px`` (what a reachable target's solution should leave: the target's
+    noise, `expected_ik_error_px`), a best error above it by `LOOK_ALIKE_MARGIN_PX` sends up to
+    two more rounds of starts, twice and four times as wide; the lowest-error solutions then
+    compete as above, so the one that reproduces the target best wins.
+
     Args:
         rng: generator of the random starts (uniform within ±spread rad of q_start).
         batch: starts solved at once.
+        expected_px: RMS error a solution of a reachable target should reach (None: no such
+            test).
     """
     q_start = np.asarray(q_start, dtype=float)
     rng = np.random.default_rng(0) if rng is None else rng
@@ -345,6 +355,18 @@ def solve_image_ik_multistart(
         found += more
     if best_round is not None and (best is None or best_round.error_px < best.error_px):
         best = best_round
+    for wider in (2.0, 4.0) if expected_px is not None else ():
+        assert expected_px is not None  # the loop runs only with it
+        low = min([r.error_px for r in found] + ([best.error_px] if best is not None else []))
+        if low <= expected_px + LOOK_ALIKE_MARGIN_PX:
+            break
+        more, other = search(
+            [q_start + rng.uniform(-wider * spread, wider * spread, size=q_start.shape) for _ in range(n_starts)],
+            first=False,
+        )
+        found += more
+        if other is not None and (best is None or other.error_px < best.error_px):
+            best = other
     if found:
         low = min(r.error_px for r in found)
         close = [r for r in found if r.error_px <= low + max(0.1, 0.25 * low)]
@@ -354,6 +376,24 @@ def solve_image_ik_multistart(
 
 
 FAR_SOLUTION = 1.0  # rad (m): a solution farther than this from the start in a joint is "far"
+#: A solution whose error exceeds a reachable target's expected error by more than this (px)
+#: may be a look-alike: the multistart searches wider (`solve_image_ik_multistart`).
+LOOK_ALIKE_MARGIN_PX = 0.1
+
+
+def expected_ik_error_px(model: ProjectiveModel, used: np.ndarray, noise_px: float | None = None) -> float:
+    """RMS error (px, per marker image) the exact configuration of a reachable target leaves
+    when the target's images carry noise of RMS ``noise_px`` (default: the model's residual,
+    the noise its trial images had): the share of the noise the n joints cannot absorb,
+    noise · √((2m − n) / 2m) for m marker images (2m coordinates)."""
+    used = np.asarray(used, bool)
+    m = int(used.sum())
+    if noise_px is None:
+        noise_px = float(model.residual_rms_px) if np.isfinite(model.residual_rms_px) else 0.0
+    if m == 0:
+        return 0.0
+    return float(noise_px) * float(np.sqrt(max(0.0, (2 * m - model.n_joints) / (2 * m))))
+
 
 RIGID_DOF = 6  # the markers ride on one rigid link: their images fix at most its 6-dof pose
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.control.image_ik import solve_image_ik_multistart
+from projkin.control.image_ik import expected_ik_error_px, solve_image_ik_multistart
 from projkin.geometry.camera import lenses_of
 from projkin.geometry.kinematics import predict_images
 from projkin.geometry.stereo import fundamental_from_cameras, sampson_distances
@@ -149,6 +149,7 @@ def check_target(
         accept_px=accept_px,
         explore=True,
         rng=np.random.default_rng(0) if rng is None else rng,
+        expected_px=expected_ik_error_px(model, used),  # a look-alike above it: a wider search
     )
     pred = np.stack(predict_images(model, ik.q[None]))[:, 0]
     marker_err = np.where(used, np.linalg.norm(pred - s_goal, axis=-1), np.nan)
