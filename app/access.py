@@ -153,28 +153,109 @@ class MessageGuard:
         may_drive: Callable[[int], bool],
         on_refused: Callable[[int], None] | None = None,
         log: Callable[[str], None] | None = None,
+        *,
+        max_upload_bytes: int | None = None,
+        on_upload_refused: Callable[[int, str, str], None] | None = None,
     ) -> None:
         self.may_drive = may_drive
         self.on_refused = on_refused or (lambda _cid: None)
         self.log = log or (lambda line: print(line, file=sys.stderr))
+        self.max_upload_bytes = max_upload_bytes
+        # (client id, transfer uuid, message): tell the browser; Viser's copy is to be dropped.
+        self.on_upload_refused = on_upload_refused or (lambda _cid, _tid, _msg: None)
         self._bad: dict[int, int] = {}
         self._lock = threading.Lock()
+        # Both scopes see every message (the shared one first): it is judged once, at the first.
+        self._verdicts: dict[int, tuple[object, bool]] = {}
+        # Uploads in flight per connection: transfer uuid -> [declared bytes, received bytes].
+        self._uploads: dict[int, dict[str, list[int]]] = {}
         self.dropped = 0  # messages dropped (not allowed to drive, or malformed)
 
     def admit(self, client_id: int, message: object, shared: bool) -> bool:
         """Whether ``message`` from ``client_id`` reaches Viser's handlers of the shared GUI and
         scene (``shared``) or of the connection's own (``not shared``)."""
-        kind = type(message).__name__
-        if kind == "GuiUpdateMessage" and not _sets_value_only(message):
-            if not shared:  # counted once: both scopes see every message
-                self.bad(client_id, kind, "a GUI update may set a widget's value only")
-            self.dropped += 1
+        with self._lock:
+            seen = self._verdicts.pop(id(message), None)
+        if seen is not None and seen[0] is message:
+            ok = seen[1]
+        else:
+            ok = self._judge(client_id, message)
+            with self._lock:
+                if len(self._verdicts) > 4096:  # a message only one scope saw (a closing connection)
+                    self._verdicts.clear()
+                self._verdicts[id(message)] = (message, ok)
+        if not ok:
             return False
-        if shared and kind not in CONNECTION_MESSAGES and not self.may_drive(client_id):
+        if shared and type(message).__name__ not in CONNECTION_MESSAGES and not self.may_drive(client_id):
             self.dropped += 1
             self.on_refused(client_id)
             return False
         return True
+
+    def _judge(self, client_id: int, message: object) -> bool:
+        """Whether the message is one a browser of the lab sends (once per message)."""
+        kind = type(message).__name__
+        why = None
+        if kind == "GuiUpdateMessage" and not _sets_value_only(message):
+            why = "a GUI update may set a widget's value only"
+        elif kind == "FileTransferStartUpload":
+            why = self._upload_started(client_id, message)
+        elif kind == "FileTransferPart":
+            why = self._upload_part(client_id, message)
+        if why is None:
+            return True
+        self.dropped += 1
+        if why:  # "" : refused, but no misbehaviour (an honest file over the limit)
+            self.bad(client_id, kind, why)
+        return False
+
+    def _upload_started(self, client_id: int, message: object) -> str | None:
+        size = getattr(message, "size_bytes", None)
+        tid = str(getattr(message, "transfer_uuid", ""))
+        name = str(getattr(message, "filename", "") or "upload")
+        if isinstance(size, bool) or not isinstance(size, int) or size < 0:
+            return f"an upload declared {size!r} bytes"
+        cap = self.max_upload_bytes
+        with self._lock:
+            mine = self._uploads.setdefault(client_id, {})
+            in_flight = sum(d for d, _r in mine.values() if d >= 0)  # completed ones: d < 0
+            over = cap is not None and (size > cap or in_flight + size > cap)
+            if not over:
+                mine[tid] = [size, 0]
+        if over:
+            assert cap is not None  # over only with a cap
+            more = "" if size > cap else f" with {in_flight} bytes of other uploads still arriving"
+            limit = f"the lab's upload limit of {cap / 2**20:.0f} MB"
+            self.on_upload_refused(client_id, tid, f"{name}: {size / 2**20:.1f} MB{more} is over {limit}")
+            return ""
+        return None
+
+    def _upload_part(self, client_id: int, message: object) -> str | None:
+        tid = str(getattr(message, "transfer_uuid", ""))
+        content = getattr(message, "content", b"")
+        n = len(content) if isinstance(content, (bytes, bytearray)) else 0
+        with self._lock:
+            state = self._uploads.get(client_id, {}).get(tid)
+            if state is None:
+                return None  # not one we admitted: Viser ignores it (no such transfer)
+            declared, received = state
+            if received + n <= declared:
+                state[1] += n
+                if state[1] == declared:  # complete: no longer in flight, later parts refused
+                    state[0] = -1 - declared
+                    self._closed_uploads(client_id)
+                return None
+            self._uploads[client_id].pop(tid)
+        if declared >= 0:  # not yet refused: Viser's buffered parts go
+            self.on_upload_refused(client_id, tid, "an upload sent more bytes than it declared")
+        return f"an upload sent more than the {max(declared, -1 - declared)} bytes it declared"
+
+    def _closed_uploads(self, client_id: int) -> None:
+        """Keep the last few completed uploads' ids (lock held): their late parts are refused."""
+        mine = self._uploads[client_id]
+        done = [t for t, (d, _r) in mine.items() if d < 0]
+        for t in done[:-64]:
+            del mine[t]
 
     def bad(self, client_id: int, kind: str, why: str) -> bool:
         """Count a refused or failing message of ``client_id``; True when the connection has
@@ -189,9 +270,10 @@ class MessageGuard:
         return n >= MAX_BAD_MESSAGES
 
     def forget(self, client_id: int) -> None:
-        """The connection closed: its count goes."""
+        """The connection closed: its count and its uploads' bookkeeping go."""
         with self._lock:
             self._bad.pop(client_id, None)
+            self._uploads.pop(client_id, None)
 
 
 def _sets_value_only(message: object) -> bool:

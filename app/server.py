@@ -37,7 +37,9 @@ from app import viser_compat
 from app.access import AccessPolicy, MessageGuard
 from app.fit_pool import FitPool
 from app.gui import LabGui
+from app.gui.wiring import ClientEvent
 from app.lab import Lab
+from app.lab.transfer import MAX_UPLOAD_BYTES
 from app.lab_state import LabSettings, Phase
 from app.lab_worker import WorkerPool
 from app.scene import LabScene, default_camera_pose, framed_camera_pose
@@ -142,7 +144,12 @@ class LabServer:
         )
         self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
         self.access = AccessPolicy(host, token, frozenset(allowed_origins))
-        self.guard = MessageGuard(self._may_drive, self._tell_read_only)
+        self.guard = MessageGuard(
+            self._may_drive,
+            self._tell_read_only,
+            max_upload_bytes=MAX_UPLOAD_BYTES,
+            on_upload_refused=self._upload_refused,
+        )
         self._told_read_only: dict[int, float] = {}
         viser_compat.guard_connections(
             self.server,
@@ -214,6 +221,17 @@ class LabServer:
             return
         self._told_read_only[client_id] = now
         self._shared.lab.notify(client_id, "Read-only", "Presenter mode: the presenter drives this lab; you watch.")
+
+    def _upload_refused(self, client_id: int, transfer_uuid: str, message: str) -> None:
+        """An upload over the limit, or sending more than it declared: Viser's parts so far are
+        dropped (counted as they arrived, never more than the limit), the browser is told."""
+        client = self.server.get_clients().get(client_id)
+        for api in (self.server, client):
+            if api is not None:
+                viser_compat.drop_upload(api.gui, transfer_uuid)
+        session = self.session_of(client_id)
+        if session is not None and session.gui is not None:
+            session.gui.refuse(ClientEvent(client_id), message)
 
     def _closed(self, client_id: int) -> None:
         self.guard.forget(client_id)

@@ -154,3 +154,50 @@ def test_access_policy_and_the_shared_lab_warning():
     out = io.StringIO()
     warn_shared("127.0.0.1", 8080, p.join_url, False, out)
     assert out.getvalue() == ""
+
+
+def _upload_states(srv: LabServer, session) -> int:
+    """Uploads Viser holds parts of (the shared GUI's and the browser's own)."""
+    return sum(len(api.gui._current_file_upload_states) for api in (srv.server, session.api))
+
+
+def test_uploads_are_counted_by_the_bytes_received_and_refused_as_they_pass_the_limit(server: LabServer):
+    import uuid
+
+    from viser import _messages
+
+    from app.lab.transfer import MAX_UPLOAD_BYTES
+
+    srv = server
+    a, sa = open_lab(srv)
+    gui = sa.gui
+
+    def start(handle, name, size, parts):
+        tid = uuid.uuid4().hex
+        a.send(_messages.FileTransferStartUpload(source_component_uuid=handle._impl.uuid, transfer_uuid=tid,
+                                                 filename=name, mime_type="application/json", part_count=parts,
+                                                 size_bytes=size))
+        return tid
+
+    def part(handle, tid, i, data):
+        a.send(_messages.FileTransferPart(source_component_uuid=handle._impl.uuid, transfer_uuid=tid,
+                                          part_index=i, content=data))
+
+    # Declares 1 KB, sends 1 MB parts: refused at the first part past 1 KB, nothing kept.
+    tid = start(gui.upload, "liar.json", 1024, 300)
+    for i in range(5):
+        part(gui.upload, tid, i, b"x" * 2**20)
+    wait_for(lambda: "more bytes than it declared" in gui.refused, 10, "the lying upload to be refused", srv)
+    wait_for(lambda: _upload_states(srv, sa) == 0, 5, "Viser's parts to be dropped", srv)
+    # The target file's upload button too: refused when announced over the limit.
+    tid = start(gui.hand.load, "target.json", 3 * MAX_UPLOAD_BYTES, 60)
+    part(gui.hand.load, tid, 0, b"x" * 2**20)
+    wait_for(lambda: "target.json" in gui.refused and "upload limit" in gui.refused, 10, "the big target file", srv)
+    assert _upload_states(srv, sa) == 0
+    # Uploads in flight together count together.
+    half = MAX_UPLOAD_BYTES // 2 + 1
+    start(gui.upload, "one.json", half, 10)
+    start(gui.upload, "two.json", half, 10)
+    wait_for(lambda: "two.json" in gui.refused and "other uploads" in gui.refused, 10, "the second upload", srv)
+    assert _upload_states(srv, sa) == 1 and not a.closed
+    a.close()
