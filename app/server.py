@@ -102,7 +102,8 @@ class LabServer:
             interpreter lock (:mod:`app.lab_worker`; None: one per core; 0: all in this process).
         token: access token a websocket must carry (:attr:`join_url`); None: none needed.
         allowed_origins: websocket origins allowed besides the served host ("*": any).
-        handshake_timeout_s: a connection that has not registered as a browser by then is closed.
+        handshake_timeout_s: a connection that has not registered as a browser (its camera) and
+            answered the lab's localStorage request by then is closed: it holds no lab.
     """
 
     def __init__(
@@ -139,6 +140,9 @@ class LabServer:
         self.pool = FitPool(fit_workers)
         # Started now: they import their modules while the first browser connects.
         self.workers = None if worker_processes == 0 else WorkerPool(worker_processes).start()
+        self.handshake_timeout_s = float(handshake_timeout_s)
+        # Labs are built here, a few at a time, not on Viser's pool (which runs the GUI callbacks).
+        self._connector = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="lab-connect")
         self._steppers = concurrent.futures.ThreadPoolExecutor(
             max_workers=max(1, int(loop_workers)), thread_name_prefix="lab-step"
         )
@@ -282,8 +286,18 @@ class LabServer:
         return lab
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        # Runs on Viser's thread pool: building a lab's scene and GUI never stalls the loop.
-        token = self._read_token(client)
+        # The browser's lab token first, without holding a thread while it answers (Viser's pool
+        # runs every lab's GUI callbacks); a connection that never answers gets no lab.
+        def answered(token: str | None, ok: bool) -> None:
+            if not ok:
+                viser_compat.close_connection(self.server, client.client_id, "no answer to the lab's handshake")
+                return
+            self._connector.submit(self._connect_with_token, client, token).add_done_callback(_print_error)
+
+        viser_compat.read_local_storage(client, TOKEN_KEY, self.handshake_timeout_s, answered)
+
+    def _connect_with_token(self, client: viser.ClientHandle, token: str | None) -> None:
+        # On the connect threads: building a lab's scene and GUI never stalls the loop.
         if self.presenter:
             self._connect_presenter(client, token)
             _aim_camera(client, self._shared.lab)
@@ -347,12 +361,6 @@ class LabServer:
             pass
         if old is not None:
             client.add_notification("Welcome back", "Your lab is as you left it.", auto_close_seconds=4.0)
-
-    def _read_token(self, client: viser.ClientHandle) -> str | None:
-        try:
-            return client.local_storage.get_item(TOKEN_KEY, timeout=1.0)
-        except Exception:  # no answer (a scripted client), storage blocked, or it left
-            return None
 
     def _connect_presenter(self, client: viser.ClientHandle, token: str | None) -> None:
         with self._lock:
@@ -600,9 +608,17 @@ class LabServer:
                 s.lab.close()
         self.pool.shutdown()
         self._steppers.shutdown(wait=False, cancel_futures=True)
+        self._connector.shutdown(wait=False, cancel_futures=True)
         if self.workers is not None:
             self.workers.shutdown()
         self.server.stop()
+
+
+def _print_error(fut: concurrent.futures.Future) -> None:
+    """A connect thread's failure goes to stderr (the executor would keep it silently)."""
+    e = None if fut.cancelled() else fut.exception()
+    if e is not None:
+        traceback.print_exception(e)
 
 
 #: The images' panel is docked on the left and takes its own room: the 3-D canvas starts beside

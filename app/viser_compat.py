@@ -198,3 +198,59 @@ def close_connection(server, client_id: int, reason: str) -> None:
     if websocket is None or loop is None or loop.is_closed():
         return
     asyncio.run_coroutine_threadsafe(websocket.close(1008, reason[:120]), loop)
+
+
+def read_local_storage(client, key: str, timeout_s: float, done: Callable[[str | None, bool], None]) -> None:
+    """Ask a browser for a localStorage value without holding a thread while it answers
+    (``client.local_storage.get_item`` blocks one of Viser's pool threads, which run every GUI
+    callback: 200 connections that never answer stalled every lab's buttons).
+
+    ``done(value, answered)`` is called once: with the value (None when absent or when the
+    browser's storage is blocked) and True, or with (None, False) after ``timeout_s`` without an
+    answer. Falls back to the blocking call on a thread of its own when this Viser differs.
+    """
+    import threading
+    import uuid
+
+    conn: Any = getattr(client, "_websock_connection", None)
+    if conn is None or not hasattr(conn, "register_handler"):
+
+        def blocking() -> None:
+            try:
+                value = client.local_storage.get_item(key, timeout=timeout_s)
+            except TimeoutError:
+                done(None, False)
+            except Exception:  # storage blocked, or the browser left
+                done(None, True)
+            else:
+                done(value, True)
+
+        threading.Thread(target=blocking, daemon=True).start()
+        return
+    request = uuid.uuid4().hex
+    lock = threading.Lock()
+    finished = False
+
+    def finish(value, answered: bool) -> None:
+        nonlocal finished
+        with lock:
+            if finished:
+                return
+            finished = True
+        try:
+            conn.unregister_handler(_messages.LocalStorageGetItemResponseMessage, got)
+        except (AssertionError, ValueError):  # already gone
+            pass
+        timer.cancel()
+        done(value, answered)
+
+    def got(_client_id, message) -> None:
+        if message.request_uuid == request:
+            finish(message.value if message.error is None else None, True)
+
+    timer = threading.Timer(timeout_s, finish, args=(None, False))
+    timer.daemon = True
+    conn.register_handler(_messages.LocalStorageGetItemResponseMessage, got)
+    conn.queue_message(_messages.LocalStorageGetItemRequestMessage(key=key, request_uuid=request))
+    client.flush()
+    timer.start()

@@ -21,7 +21,8 @@ class FakeBrowser:
     """Args:
         port: the lab server's port.
         storage: this browser's localStorage (shared between "tabs" of one browser); None
-            answers no localStorage request (a client without storage).
+            answers every localStorage request "blocked" (a browser whose storage is off).
+        answers: answer localStorage requests at all (False: a client that never does).
         path: the websocket's path and query ("/TOKEN", "/?token=TOKEN").
         origin: the Origin header (a browser's page: "http://127.0.0.1:PORT"); None sends none.
         host: the host name in the URL (and the Host header); the socket still goes to 127.0.0.1.
@@ -30,8 +31,9 @@ class FakeBrowser:
     """
 
     def __init__(self, port: int, storage: dict | None = None, *, path: str = "", origin: str | None = None,
-                 host: str = "127.0.0.1", hello: bool = True) -> None:
+                 host: str = "127.0.0.1", hello: bool = True, answers: bool = True) -> None:
         self.storage = storage
+        self.answers = answers
         self.bytes = 0
         self.frames = 0
         self._stop = threading.Event()
@@ -83,7 +85,7 @@ class FakeBrowser:
                 return
             self.bytes += len(raw)
             self.frames += 1
-            if self.storage is not None and time.monotonic() < self._decode_until:
+            if self.answers and time.monotonic() < self._decode_until:
                 self._answer_storage(raw)
 
     def _answer_storage(self, raw: bytes) -> None:
@@ -92,11 +94,13 @@ class FakeBrowser:
         inner = self._zstd.decompress(raw[16:16 + n_comp], max_output_size=n_inner)
         for m in msgspec.msgpack.decode(inner).get("messages", ()):
             kind = m.get("type")
-            if kind == "LocalStorageSetItemMessage":
+            if kind == "LocalStorageSetItemMessage" and self.storage is not None:
                 self.storage[m["key"]] = m["value"]
-            elif kind == "LocalStorageGetItemRequestMessage":
+            elif kind == "LocalStorageGetItemRequestMessage":  # without storage: "blocked", as a browser says
                 self.send(_messages.LocalStorageGetItemResponseMessage(
-                    value=self.storage.get(m["key"]), error=None, request_uuid=m["request_uuid"]))
+                    value=None if self.storage is None else self.storage.get(m["key"]),
+                    error="localStorage is blocked" if self.storage is None else None,
+                    request_uuid=m["request_uuid"]))
 
     def close(self) -> None:
         self._stop.set()

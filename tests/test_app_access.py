@@ -121,14 +121,16 @@ def open_lab_at(srv: LabServer, **kw):
     return b, srv.session_of(cid)
 
 
-def test_a_silent_connection_is_closed_after_the_handshake_timeout():
+def test_silent_connections_are_closed_after_the_handshake_timeout_and_hold_no_lab():
     srv = LabServer(port=0, verbose=False, animate=0, rate_hz=60.0, handshake_timeout_s=0.5, worker_processes=0)
     try:
         silent = FakeBrowser(srv.port, hello=False)
+        mute = FakeBrowser(srv.port, answers=False)  # registers, never answers localStorage
         talker = FakeBrowser(srv.port)
-        wait_for(lambda: silent.closed, 5, "the silent connection to close", srv)
+        wait_for(lambda: silent.closed and mute.closed, 5, "the silent connections to close", srv)
         assert not talker.closed
-        silent.close(), talker.close()
+        assert [s.client_id for s in srv.sessions()] == [max(srv.server.get_clients())]  # only the talker's lab
+        silent.close(), mute.close(), talker.close()
     finally:
         srv.stop()
 
