@@ -145,3 +145,48 @@ def test_an_impossible_joint_jump_stops_the_arm_with_a_reason():
     assert servo_answer(servo, line([100.0, 100.1, 100.2], 0.2), "line 3", n, M, stamps)["qdot"] == [1.0] * n
     wrapped = servo_answer(servo, line([100.0 - 2 * np.pi, 100.1, 100.2], 0.3), "line 4", n, M, stamps)
     assert "error" not in wrapped and MAX_JOINT_JUMP > 2 * np.pi
+
+
+def _trials_doc(n_joints: int, n_samples: int, n_markers: int = 3) -> dict:
+    pts = [[100.0 + 10 * i, 200.0] for i in range(n_markers)]
+    return {"format": "projkin-trials/1", "image_size": [1024, 768], "n_markers": n_markers,
+            "samples": [{"q": [0.01 * s] * n_joints, "joint": 0, "left": pts, "right": pts}
+                        for s in range(n_samples)]}
+
+
+def test_caps_on_joints_markers_and_samples_name_the_cap(tmp_path):
+    from projkin.io import CLI_CAPS, Caps
+
+    with pytest.raises(ValueError, match=rf"samples\[0\]\.q: 33 joints, more than the cap of {CLI_CAPS.joints}"):
+        pio.trials_from_json(_trials_doc(33, 1), "t.json")
+    with pytest.raises(ValueError, match=r"t.json: samples: 5 samples, more than the cap of 4"):
+        pio.trials_from_json(_trials_doc(6, 5), "t.json", Caps(samples=4))
+    with pytest.raises(ValueError, match=r"n_markers: 300 markers, more than the cap of 256"):
+        pio.trials_from_json({**_trials_doc(6, 1), "n_markers": 300}, "t.json")
+    obj = pio.model_to_json(projective_model())
+    (tmp_path / "m.json").write_text(json.dumps({**obj, "n_joints": 40}))
+    with pytest.raises(ValueError, match=r"m.json: n_joints: 40 joints, more than the cap of 32"):
+        pio.load_model(tmp_path / "m.json")
+    (tmp_path / "t.json").write_text(json.dumps(_trials_doc(40, 10)))
+    r = run_projkin("calibrate", tmp_path / "t.json", "-o", tmp_path / "out.json")
+    assert_error(r, "t.json", "40 joints", "cap")
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_the_lab_takes_uploads_within_its_own_caps():
+    pytest.importorskip("viser")
+    from app.lab import Lab
+    from app.lab.transfer import LAB_CAPS
+    from app.lab_state import LabSettings
+
+    lab = Lab(LabSettings(seed=0), animate=0)
+    try:
+        data = json.dumps(_trials_doc(LAB_CAPS.joints + 1, 10)).encode()
+        with pytest.raises(ValueError, match=rf"up.json: samples\[0\]\.q: 13 joints, more than the cap of {LAB_CAPS.joints}"):
+            lab.transfer.load_trials("up.json", data)
+        many = json.dumps(_trials_doc(6, LAB_CAPS.samples + 1)).encode()  # ~0.6 MB: well under the byte limit
+        with pytest.raises(ValueError, match="more than the cap of 2000 samples"):
+            lab.transfer.load_trials("up.json", many)
+        assert lab.state.trials is None
+    finally:
+        lab.close()

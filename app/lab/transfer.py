@@ -20,6 +20,9 @@ if TYPE_CHECKING:
 
 #: Largest trials file a lab accepts (a projkin-trials/1 file of thousands of samples is < 5 MB).
 MAX_UPLOAD_BYTES = 20 * 2**20
+#: What an uploaded trials file may hold (checked before anything is allocated): a 6,000-sample
+#: upload's fit held the lab's shared fit worker 62 s; the lab's arms have at most 7 joints.
+LAB_CAPS = pio.Caps(joints=12, markers=64, samples=2_000)
 #: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
 UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="upload")
 #: Uploaded trials are of this rig when its cameras see the markers within this of the file's
@@ -108,7 +111,8 @@ class Transfers:
         st = lab.state
         if st.phase in (Phase.TRIALS, Phase.FITTING, Phase.SERVOING):  # changed while it was queued
             raise ValueError(f"cannot load trial data while {st.phase.value}")
-        trials = pio.trials_from_bytes(content, name)  # the CLI's loader: same BOM handling and messages
+        # The CLI's loader (same BOM handling and messages), with the lab's caps.
+        trials = pio.trials_from_bytes(content, name, LAB_CAPS)
         st.trials = trials
         st.held_out = None
         st.model = None

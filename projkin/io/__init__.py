@@ -12,12 +12,14 @@ are followed, FIFOs and devices written in place, ``-`` is stdout.
   (``Where``), image points and joint vectors; shared by every reader.
 - ``jsonfile``: strict JSON in, plain JSON out.
 - ``output``: the ``-o`` contract (``write_output``).
+- ``caps``: the joints, markers and samples an input may declare (``Caps``, ``CLI_CAPS``).
 - ``trials_file``: trial data (``projkin-trials/1``).
 - ``model_file``: models (``projkin-model/1``).
 
 The names below (``__all__``) are re-exported here.
 """
 
+from projkin.io.caps import CLI_CAPS, Caps
 from projkin.io.checks import JOINT_TYPES, MAX_ABS_ANGLE, MAX_ABS_PIXEL, parse_joint_types, parse_joints, parse_points
 from projkin.io.jsonfile import dumps, load_json, loads, parse_json_bytes
 from projkin.io.model_file import load_model, model_from_json, model_to_json, save_model
@@ -35,6 +37,8 @@ from projkin.model import FORMAT_MODEL
 from projkin.trials import FORMAT_TRIALS
 
 __all__ = [
+    "CLI_CAPS",
+    "Caps",
     "FORMAT_MODEL",
     "FORMAT_TRIALS",
     "JOINT_TYPES",

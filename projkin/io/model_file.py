@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from projkin.io.caps import CLI_CAPS
 from projkin.io.checks import (
     Where,
     as_list,
@@ -224,6 +225,8 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     M = integer(
         require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None, "a positive integer"
     )
+    CLI_CAPS.check(w.key("n_joints"), "joints", n)
+    CLI_CAPS.check(w.key("n_markers"), "markers", M)
 
     wo = w.key("operators")
     ops = as_list(require(obj, "operators", w, f"{n} 4x4 operators"), wo, f"a list of {n} 4x4 operators")

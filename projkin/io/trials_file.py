@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from projkin.io.caps import CLI_CAPS, Caps
 from projkin.io.checks import (
     Where,
     as_list,
@@ -44,12 +45,13 @@ def parse_distortion(x: Any, where: Where, image_size=(1024, 768)) -> dict | Non
     return obj
 
 
-def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> TrialData:
+def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials", caps: Caps = CLI_CAPS) -> TrialData:
     """Validate a decoded ``projkin-trials/1`` document and build a ``TrialData``.
 
     Args:
         obj: the decoded JSON.
         where: the file name (prefix of every error message).
+        caps: joints, markers and samples at most (checked before any array is allocated).
 
     Returns:
         TrialData with ``q (S, n)``, ``joint (S,)`` (-1 for ``null``), ``left, right (S, M, 2)``
@@ -61,11 +63,13 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
     n_markers = integer(
         require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None, "a positive integer"
     )
+    caps.check(w.key("n_markers"), "markers", n_markers)
     samples = as_list(require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
     if not samples:
         raise w.key("samples").error("empty, expected at least one sample")
 
     S = len(samples)
+    caps.check(w.key("samples"), "samples", S)
     n_joints = 0  # and the arrays: from samples[0]
     q = left = right = np.empty(0)
     joint = np.full(S, -1, dtype=int)
@@ -77,6 +81,7 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
             n_joints = len(raw_q)
             if n_joints == 0:
                 raise ws.key("q").error("empty, expected at least one joint angle")
+            caps.check(ws.key("q"), "joints", n_joints)
             # Check the declared size against the data before allocating (S, n_markers, 2) arrays.
             for cam in ("left", "right"):
                 pts = sample.get(cam)
@@ -144,10 +149,11 @@ def load_trials(path: str | os.PathLike) -> TrialData:
     return trials_from_json(load_json(path, "trials"), str(path))
 
 
-def trials_from_bytes(data: bytes | bytearray | str, name: str) -> TrialData:
+def trials_from_bytes(data: bytes | bytearray | str, name: str, caps: Caps = CLI_CAPS) -> TrialData:
     """A ``projkin-trials/1`` file's content (e.g. uploaded in the lab), read as ``load_trials``
-    reads the file ``name``: the same decoding and checks, the same messages."""
-    return trials_from_json(parse_json_bytes(data, name, "trials"), name)
+    reads the file ``name``: the same decoding and checks, the same messages (``caps``: the
+    lab's own)."""
+    return trials_from_json(parse_json_bytes(data, name, "trials"), name, caps)
 
 
 def _point_list(points: np.ndarray) -> list:

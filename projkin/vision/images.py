@@ -132,9 +132,11 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
         require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None, "a positive integer"
     )
     markers = _marker_spec(require(obj, "markers", w, "how to find the markers"), w.key("markers"), n_markers)
+    pio.CLI_CAPS.check(w.key("n_markers"), "markers", n_markers)
     raw = as_list(require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
     if not raw:
         raise w.key("samples").error("empty, expected at least one sample")
+    pio.CLI_CAPS.check(w.key("samples"), "samples", len(raw))
     samples: list[ImageSample] = []
     n_joints = 0  # from samples[0]
     for s, sample in enumerate(raw):
@@ -145,6 +147,7 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
             n_joints = len(raw_q)
             if n_joints == 0:
                 raise ws.key("q").error("empty, expected at least one joint angle")
+            pio.CLI_CAPS.check(ws.key("q"), "joints", n_joints)
         q = pio.parse_joints(raw_q, ws.key("q"), n_joints)
         j = require(sample, "joint", ws, "a joint index or null")
         joint = -1 if j is None else integer(j, ws.key("joint"), 0, n_joints - 1, "a joint index or null")
