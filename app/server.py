@@ -94,7 +94,10 @@ class LabServer:
             that is told the lab is full.
         presenter: one lab for everyone: the first browser drives, the others watch.
         grace_s: how long a lab whose browser left is kept for a reconnect.
-        fit_workers: fits running at the same time (the shared pool; the rest queue).
+        fit_workers: fits running at the same time (the shared pool; the rest queue, the labs
+            taking turns).
+        fit_processes: fits in worker processes (time and memory limits, killed when cancelled;
+            :mod:`app.fit_pool`); False: on threads.
         loop_workers: labs stepped at the same time within one loop iteration (while one waits
             for its worker process, the others run).
         worker_processes: processes that draw the labs' flat images, detect their markers, step
@@ -125,6 +128,7 @@ class LabServer:
         token: str | None = None,
         allowed_origins: frozenset[str] = frozenset(),
         handshake_timeout_s: float = 10.0,
+        fit_processes: bool = True,
     ) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")
@@ -137,7 +141,8 @@ class LabServer:
         self.max_labs = int(max_labs)
         self.presenter = bool(presenter)
         self.grace_s = float(grace_s)
-        self.pool = FitPool(fit_workers)
+        # Fits in worker processes, with time and memory limits; the labs take turns in its queue.
+        self.pool = FitPool(fit_workers, processes=fit_processes)
         # Started now: they import their modules while the first browser connects.
         self.workers = None if worker_processes == 0 else WorkerPool(worker_processes).start()
         self.handshake_timeout_s = float(handshake_timeout_s)
@@ -280,7 +285,13 @@ class LabServer:
         return live[0]
 
     def _new_lab(self) -> Lab:
-        lab = Lab(replace(self.settings), animate=self.animate, pool=self.pool, paced=True, renderer=self.renderer)
+        lab = Lab(
+            replace(self.settings),
+            animate=self.animate,
+            pool=self.pool.for_owner(object()),  # its own turn in the fit queue
+            paced=True,
+            renderer=self.renderer,
+        )
         if self.workers is not None:
             lab.worker = self.workers.lab()
         return lab

@@ -584,3 +584,63 @@ def test_the_loop_steps_each_lab_when_it_is_due_not_after_the_slowest_lab(monkey
     # slow step when idle).
     inside = [start for _, start, _ in fast.steps if any(a + 0.05 < start < b for _, a, b in slow.steps)]
     assert len(slow.steps) >= 2 and len(inside) >= len(slow.steps), (len(inside), len(fast.steps), len(slow.steps))
+
+
+def test_fit_pool_is_fair_between_labs():
+    """Lab A queues three fits, lab B one: B's starts second, not fourth."""
+    import threading
+
+    from app.fit_pool import FitPool
+
+    pool = FitPool(1)
+    gate = threading.Event()
+    order: list[str] = []
+    try:
+        a, b = pool.for_owner("A"), pool.for_owner("B")
+        first = a.submit(gate.wait, 10)
+        a_jobs = [a.submit(order.append, f"A{i}") for i in range(2)]
+        b_job = b.submit(order.append, "B0")
+        t0 = time.perf_counter()
+        while pool.ahead(first) is not None and time.perf_counter() - t0 < 5:
+            time.sleep(0.01)
+        assert pool.ahead(b_job) == 2 and pool.ahead(a_jobs[1]) == 3  # A1, B0 take turns after A0
+        gate.set()
+        a_jobs[1].result(timeout=5)
+        assert order == ["A0", "B0", "A1"]
+    finally:
+        gate.set()
+        pool.shutdown()
+
+
+def test_fits_in_worker_processes_report_progress_and_stop_at_their_limits():
+    import concurrent.futures
+
+    from helpers import jobs
+
+    from app.fit_pool import FitPool
+
+    pool = FitPool(2, processes=True, timeout_s=2.0, memory_bytes=3 * 2**30)
+    try:
+        seen: list[tuple] = []
+        assert pool.submit(jobs.reporting, progress=lambda *a: seen.append(a)).result(timeout=60) == 42
+        assert seen == [("stage", 0.5), ("stage", 1.0)]  # reported in the process, called here
+        with pytest.raises(ValueError, match=r"samples\[3\]"):  # its own error, as raised
+            pool.submit(jobs.failing).result(timeout=60)
+        with pytest.raises(TimeoutError, match="time limit of 2 s"):
+            pool.submit(jobs.sleeping, 30).result(timeout=60)
+        with pytest.raises(MemoryError, match="memory limit"):
+            pool.submit(jobs.allocating, 4 * 2**30).result(timeout=60)
+        running = pool.submit(jobs.sleeping, 30)
+        t0 = time.perf_counter()
+        while pool.ahead(running) is not None or not running.running():
+            assert time.perf_counter() - t0 < 30
+            time.sleep(0.01)
+        assert pool.cancel(running)  # a running fit is killed, not left to finish
+        with pytest.raises(RuntimeError, match="cancelled"):
+            running.result(timeout=10)
+        queued_behind = [pool.submit(jobs.sleeping, 30) for _ in range(3)]
+        assert pool.cancel(queued_behind[2])
+        with pytest.raises(concurrent.futures.CancelledError):
+            queued_behind[2].result(timeout=1)
+    finally:
+        pool.shutdown()

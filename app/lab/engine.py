@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from app.fit_pool import FitPool
+from app.fit_pool import FitPool, OwnedPool
 from app.lab import preconditions, world
 from app.lab.camera import CameraPipeline
 from app.lab.fit import FitRun
@@ -83,7 +83,7 @@ class Lab:
         settings: LabSettings | None = None,
         *,
         animate: int = 0,
-        pool: FitPool | None = None,
+        pool: FitPool | OwnedPool | None = None,
         paced: bool = False,
         renderer: str | None = None,
     ) -> None:
@@ -98,7 +98,7 @@ class Lab:
         self.state = LabState(settings=(settings or LabSettings()).check())
         self._own_pool = pool is None
         #: The worker pool of fits, plans and metric upgrades (shared by a server's labs).
-        self.pool = pool if pool is not None else FitPool(1)
+        self.pool: FitPool | OwnedPool = pool if pool is not None else FitPool(1)
         self._notices: list[tuple[int | None, str, str]] = []
         self.pipeline = CameraPipeline(self)
         self.transfer = Transfers(self)

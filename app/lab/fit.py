@@ -60,7 +60,9 @@ class FitRun:
         dropped."""
         self.lab.motions.cancel()
         if self._future is not None:
-            self._future.cancel()  # a running fit finishes in the background; its result is dropped
+            # Queued: it never runs; running in a worker process: killed (on a thread it finishes
+            # in the background, its result dropped).
+            self.lab.pool.cancel(self._future)
             self._future = None
 
     def poll(self) -> None:
@@ -206,4 +208,4 @@ class FitRun:
     def close(self) -> None:
         self.cancel()
         if self._metric_future is not None:
-            self._metric_future.cancel()
+            self.lab.pool.cancel(self._metric_future)

@@ -215,7 +215,7 @@ class TrialMotions:
     def cancel(self) -> None:
         """Drop the planning's fit (as a fit: a running one finishes, its result dropped)."""
         if self.planning is not None and self.planning.future is not None:
-            self.planning.future.cancel()
+            self.lab.pool.cancel(self.planning.future)
 
     def record_held_out(self) -> tuple[np.ndarray, np.ndarray]:
         """Random configurations inside the planned box, to judge the model on data it never saw."""
