@@ -168,6 +168,7 @@ class LabServer:
             handshake_timeout_s=handshake_timeout_s,
             closed=self._closed,
         )
+        viser_compat.quiet_undecodable(self._log_line)
         self.refused_connections = 0  # websockets refused at opening (origin, host, token)
         self._lock = threading.RLock()
         self._sessions: dict[str, LabSession] = {}
@@ -239,8 +240,13 @@ class LabServer:
             if api is not None:
                 viser_compat.drop_upload(api.gui, transfer_uuid)
         session = self.session_of(client_id)
-        if session is not None and session.gui is not None:
+        if self.presenter and client_id != self.presenter_id:
+            self._shared.lab.notify(client_id, "Upload refused", message)  # a watcher: its own notice only
+        elif session is not None and session.gui is not None:
             session.gui.refuse(ClientEvent(client_id), message)
+
+    def _log_line(self, line: str) -> None:
+        self.guard.log(line)  # looked up at each call: a test may replace the guard's log
 
     def _closed(self, client_id: int) -> None:
         self.guard.forget(client_id)

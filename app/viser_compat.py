@@ -254,3 +254,31 @@ def read_local_storage(client, key: str, timeout_s: float, done: Callable[[str |
     conn.queue_message(_messages.LocalStorageGetItemRequestMessage(key=key, request_uuid=request))
     client.flush()
     timer.start()
+
+
+_UNDECODABLE_LOG: list[Callable[[str], None]] = [print]
+
+
+def quiet_undecodable(log: Callable[[str], None]) -> bool:
+    """A connection sending bytes that are no Viser message (msgpack garbage, an unknown type):
+    one ``log`` line and the connection closes, instead of the traceback Viser's connection
+    handler leaves in the log for each. Wraps ``viser._messages.Message.deserialize`` (viser
+    1.1.1; once per process); False when this Viser has no such method."""
+    _UNDECODABLE_LOG[0] = log  # the newest server's log (one wrapper per process)
+    base: Any = _messages.Message
+    inner = getattr(base, "deserialize", None)
+    if inner is None or getattr(inner, "_lab_quiet", False):
+        return inner is not None
+    from websockets.exceptions import ConnectionClosedError
+
+    def deserialize(cls, message):
+        try:
+            return inner.__func__(cls, message)
+        except Exception as e:
+            _UNDECODABLE_LOG[0](f"lab: a connection sent bytes that are no Viser message ({type(e).__name__}); closed")
+            # Viser's handler takes a closed connection quietly: this one is closed now.
+            raise ConnectionClosedError(None, None) from None
+
+    deserialize._lab_quiet = True  # type: ignore[attr-defined]
+    base.deserialize = classmethod(deserialize)
+    return True

@@ -17,7 +17,10 @@ contract (docs/interface.md):
   20 ms apart: exit 130 / 143, one ``error:`` line, no traceback, no partial or temporary file
   (a signal arriving after the model was written leaves that complete file).
   Delays count from the moment projkin's handlers are installed (its first act); signals during
-  the interpreter's own start-up are tried and reported separately (``--startup``).
+  the interpreter's own start-up are tried and reported separately (``--startup``);
+- **images, models, killed writers and the lab**: ``benchmarks/faults_lab.py`` (hostile image
+  files and index paths, unusable operators, dead writers' temporary files, forged and garbage
+  websocket messages against a presenter's lab).
 
     python benchmarks/faults.py            # the whole campaign (a few minutes)
     python benchmarks/faults.py --quick    # a small subset (seconds)
@@ -294,16 +297,22 @@ def servo_stream(inp: Inputs, n_lines: int, rng: np.random.Generator, max_qdot: 
     n = model.n_joints
     lo, hi = np.array(inp.limits["lower"]), np.array(inp.limits["upper"])
     lines: list[bytes] = []
+    jumps: set[int] = set()  # the lines whose joints jumped
     clock = 0.0
     for k in range(n_lines):
-        kind = rng.choice(["valid", "valid", "outside", "garbage", "json", "time", "time", "shape", "long"],
-                          p=[0.25, 0.1, 0.2, 0.1, 0.1, 0.08, 0.07, 0.09, 0.01])
+        kind = rng.choice(["valid", "valid", "outside", "garbage", "json", "time", "time", "shape", "long", "jump"],
+                          p=[0.23, 0.1, 0.2, 0.1, 0.1, 0.08, 0.07, 0.09, 0.01, 0.02])
         q = rng.uniform(lo, hi) if kind != "outside" else rng.uniform(lo - 1.5, hi + 1.5)
         left, right = predict(model, q[None])
         obj = {"q": q.tolist(), "left": left[0].tolist(), "right": right[0].tolist()}
         if kind in ("valid", "outside"):
             clock += 0.1
             obj["t"] = clock
+            lines.append(json.dumps(obj).encode())
+        elif kind == "jump":  # every joint 100 rad from the last reading: a glitch, to be stopped
+            clock += 0.1
+            obj["t"], obj["q"] = clock, (q + 100.0).tolist()
+            jumps.add(len(lines))
             lines.append(json.dumps(obj).encode())
         elif kind == "garbage":
             g = bytes(rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8)).replace(b"\n", b" ")
@@ -345,6 +354,8 @@ def servo_stream(inp: Inputs, n_lines: int, rng: np.random.Generator, max_qdot: 
             continue
         t.check(qdot.shape == (n,) and np.isfinite(qdot).all(), f"line {k + 1}: qdot {qdot}")
         t.check(bool(np.all(np.abs(qdot) <= max_qdot)), f"line {k + 1}: |qdot| {np.abs(qdot).max():.3f} > cap")
+        if k in jumps:
+            t.check("jumped" in obj.get("error", ""), f"line {k + 1}: a 100 rad jump was not stopped: {a[:120]!r}")
         if "error" in obj:
             t.check(not np.any(qdot), f"line {k + 1}: an error with a non-zero qdot")
             t.check("internal" not in obj["error"], f"line {k + 1}: {obj['error'][:120]}")
@@ -448,6 +459,19 @@ def main(quick: bool = False, seed: int = 0, startup: int = 0, write: bool = Tru
         parts["servo stream lines"] = servo_stream(inp, n_lines, rng)
         print("signals ...", file=sys.stderr, flush=True)
         parts["signals"], early = signal_sweep(inp, delays, doubles, startup)
+        # Images, unusable models, killed writers and the lab (benchmarks/faults_lab.py).
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import faults_lab
+
+        print("images, models, killed writers ...", file=sys.stderr, flush=True)
+        parts["images"] = Tally()
+        faults_lab.image_faults(parts["images"], Path(tmp), rng, 3 if quick else 20)
+        parts["models and writers"] = Tally()
+        faults_lab.model_faults(parts["models and writers"], Path(tmp), inp.model, inp.target)
+        faults_lab.killed_writer_faults(parts["models and writers"], Path(tmp), inp.trials)
+        print("the lab ...", file=sys.stderr, flush=True)
+        parts["lab messages"] = Tally()
+        faults_lab.lab_faults(parts["lab messages"], rng, 60 if quick else 3000)
     result = {name: p.as_dict() for name, p in parts.items()}
     result["startup_signals"] = early
     result["seconds"] = time.perf_counter() - t_start

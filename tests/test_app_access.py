@@ -203,3 +203,17 @@ def test_uploads_are_counted_by_the_bytes_received_and_refused_as_they_pass_the_
     wait_for(lambda: "two.json" in gui.refused and "other uploads" in gui.refused, 10, "the second upload", srv)
     assert _upload_states(srv, sa) == 1 and not a.closed
     a.close()
+
+
+def test_undecodable_bytes_close_the_connection_with_one_line(server: LabServer, caplog, capfd):
+    srv = server
+    logged: list[str] = []
+    srv.guard.log = logged.append
+    a, _ = open_lab(srv)
+    b, _ = open_lab(srv)
+    b.ws.send(b"\x00\xff not msgpack")
+    wait_for(lambda: b.closed, 10, "the connection to close", srv)
+    assert logged == ["lab: a connection sent bytes that are no Viser message (DecodeError); closed"], logged
+    assert "Traceback" not in caplog.text + capfd.readouterr().err  # Viser's handler left no traceback
+    assert not a.closed
+    a.close(), b.close()
