@@ -297,12 +297,14 @@ def servo_stream(inp: Inputs, n_lines: int, rng: np.random.Generator, max_qdot: 
     n = model.n_joints
     lo, hi = np.array(inp.limits["lower"]), np.array(inp.limits["upper"])
     lines: list[bytes] = []
-    jumps: set[int] = set()  # the lines whose joints jumped
+    jumps: set[int] = set()  # the lines whose joints jumped from the last reading's
+    reading = last_reading = "valid"  # the kind of the last line with a served reading
     clock = 0.0
     for k in range(n_lines):
         kind = rng.choice(["valid", "valid", "outside", "garbage", "json", "time", "time", "shape", "long", "jump"],
                           p=[0.23, 0.1, 0.2, 0.1, 0.1, 0.08, 0.07, 0.09, 0.01, 0.02])
         q = rng.uniform(lo, hi) if kind != "outside" else rng.uniform(lo - 1.5, hi + 1.5)
+        last_reading, reading = reading, (kind if kind in ("valid", "outside", "jump") else reading)
         left, right = predict(model, q[None])
         obj = {"q": q.tolist(), "left": left[0].tolist(), "right": right[0].tolist()}
         if kind in ("valid", "outside"):
@@ -312,7 +314,8 @@ def servo_stream(inp: Inputs, n_lines: int, rng: np.random.Generator, max_qdot: 
         elif kind == "jump":  # every joint 100 rad from the last reading: a glitch, to be stopped
             clock += 0.1
             obj["t"], obj["q"] = clock, (q + 100.0).tolist()
-            jumps.add(len(lines))
+            if last_reading != "jump":  # after another jump line it is no jump from that reading
+                jumps.add(len(lines))
             lines.append(json.dumps(obj).encode())
         elif kind == "garbage":
             g = bytes(rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8)).replace(b"\n", b" ")

@@ -190,3 +190,19 @@ def test_the_lab_takes_uploads_within_its_own_caps():
         assert lab.state.trials is None
     finally:
         lab.close()
+
+
+def test_an_integer_beyond_any_float_in_the_uncertainty_block_is_refused_naming_the_file(tmp_path):
+    from projkin.estimation.calibration import calibrate
+    from projkin.sim.scene import make_scene
+    from projkin.sim.trials import make_trials
+
+    t = make_trials(make_scene("rx90"), span=0.6, n_positions=5, sigma=0.1, rng=np.random.default_rng(0), truth=False)
+    obj = pio.model_to_json(calibrate(t))
+    assert "uncertainty" in obj
+    for key in ("markers", "camera_basis"):
+        bad = json.loads(json.dumps(obj))
+        bad["uncertainty"][key][0][0] = 10**400  # found by benchmarks/faults.py: "internal: OverflowError"
+        (tmp_path / "m.json").write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match=rf"m.json: uncertainty.{key}: expected a \(nested\) list of numbers"):
+            pio.load_model(tmp_path / "m.json")

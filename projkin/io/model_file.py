@@ -106,7 +106,7 @@ def _uncertainty_lens(x: Any, where: Where) -> dict:
     try:
         lam = np.asarray(require(x, "lambda", where, "[left, right]"), dtype=float)
         centre = np.asarray(require(x, "centre", where, "[[u, v], [u, v]]"), dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond any float
         raise where.error("lambda and centre: expected lists of numbers") from None
     return {
         "lens": lam,
@@ -142,12 +142,12 @@ def _uncertainty(x: Any, where: Where) -> Any:
                 raise where.key(name).error("expected a list of chart bases (one per joint)")
             try:
                 arrays[name] = [np.asarray(b, dtype=float) for b in v]
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond any float
                 raise where.key(name).error("expected a (nested) list of numbers") from None
             continue
         try:
             arrays[name] = np.asarray(require(x, name, where, "an array of numbers"), dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond any float
             raise where.key(name).error("expected a (nested) list of numbers") from None
     u = ModelUncertainty(
         **arrays,
