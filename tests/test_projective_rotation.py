@@ -95,6 +95,30 @@ def test_linear_initialiser_exact_on_noise_free_motion():
     assert np.allclose(est, H, atol=1e-7)
 
 
+def test_a_long_trial_motion_uses_a_bounded_spread_of_position_pairs():
+    """3,000 positions of one joint (K²/2 = 4.5 million pairs, 9 GB of normal matrices before):
+    at most MAX_PAIRS pairs, spread over every position and span, the same operator."""
+    import tracemalloc
+
+    rng = np.random.default_rng(5)
+    H = random_operator(rng)
+    X0 = np.c_[rng.normal(size=(5, 3)), np.ones(5)]
+    angles = np.linspace(-0.6, 0.6, 3000)
+    pts = np.einsum("kij,mj->kmi", pr.expm_operator(H, angles), X0)
+    pairs, G, _r = pr.pair_normal_equations(pts, lambda k, l: np.ones(len(k), bool))
+    assert len(pairs) == pr.MAX_PAIRS and len(np.unique(pairs)) > 2900  # (nearly) every position
+    spans = np.abs(angles[pairs[:, 1]] - angles[pairs[:, 0]])
+    assert spans.min() < 0.01 and spans.max() > 1.1
+    tracemalloc.start()
+    try:
+        est = pr.operator_from_motion(pts, angles)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert np.allclose(est, H, atol=1e-7)
+    assert peak < 300 * 2**20, f"{peak / 2**20:.0f} MB"
+
+
 @pytest.mark.parametrize(
     "points, angles, match",
     [

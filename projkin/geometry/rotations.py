@@ -140,6 +140,25 @@ def chart_derivatives(H_hat0: np.ndarray, basis: np.ndarray, delta: np.ndarray) 
     return S @ H_hat0 @ S_inv, basis @ S_inv
 
 
+#: Position pairs one trial motion's linear estimate uses at most: all K(K-1)/2 up to K ≈ 200
+#: positions, beyond that an even spread of them (memory and time linear in K, not quadratic:
+#: 1,667 positions of a joint took 3.5 GB).
+MAX_PAIRS = 20_000
+
+
+def _spread_pairs(K: int, at_most: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs k < l of K positions in ``np.triu_indices(K, 1)`` order: all of them, or
+    ``at_most`` evenly spread over that order, found without listing the K²/2 pairs."""
+    n = K * (K - 1) // 2
+    if n <= at_most:
+        return np.triu_indices(K, 1)
+    t = np.unique(np.linspace(0, n - 1, at_most).round().astype(np.int64))
+    # Row k of the triangle starts at index k K - k(k+1)/2: invert that for each t.
+    k = (K - 2 - np.floor(np.sqrt(-8.0 * t + 4.0 * K * (K - 1) - 7) / 2.0 - 0.5)).astype(np.int64)
+    start = k * K - k * (k + 1) // 2
+    return k, t - start + k + 1
+
+
 def pair_normal_equations(points: np.ndarray, use) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normal equations of the cross-product constraints of each position pair, batched.
 
@@ -152,7 +171,8 @@ def pair_normal_equations(points: np.ndarray, use) -> tuple[np.ndarray, np.ndarr
 
     Args:
         points: (K, M, 4) homogeneous points (NaN rows = missing), each normalised to unit norm.
-        use: (k_idx, l_idx) of ``np.triu_indices(K, 1)`` → bool mask of the pairs to use.
+        use: (k_idx, l_idx) of ``np.triu_indices(K, 1)`` → bool mask of the pairs to use (at
+            most `MAX_PAIRS` of them are, evenly spread).
 
     Returns:
         pairs (P, 2) positions (k, l) used; G (P, 16, 16) normal matrices; r (P, 16) right
@@ -161,8 +181,10 @@ def pair_normal_equations(points: np.ndarray, use) -> tuple[np.ndarray, np.ndarr
     X = points / np.linalg.norm(points, axis=2, keepdims=True)
     ok = np.isfinite(X).all(axis=2)
     X = np.where(ok[..., None], X, 0.0)
-    k_idx, l_idx = np.triu_indices(len(points), 1)
+    k_idx, l_idx = _spread_pairs(len(points), 4 * MAX_PAIRS)
     sel = np.flatnonzero(use(k_idx, l_idx))
+    if len(sel) > MAX_PAIRS:  # an even spread over the pairs (k-major order: every position, all spans)
+        sel = sel[np.linspace(0, len(sel) - 1, MAX_PAIRS).round().astype(int)]
     k_idx, l_idx = k_idx[sel], l_idx[sel]
     seen = ok[k_idx] & ok[l_idx]  # (P, M)
     keep = seen.any(axis=1)
