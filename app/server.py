@@ -34,22 +34,19 @@ from dataclasses import dataclass, replace
 import viser
 
 from app import viser_compat
-from app.access import AccessPolicy, MessageGuard
+from app.access import AccessPolicy
 from app.fit_pool import FitPool
 from app.gui import LabGui
-from app.gui.wiring import ClientEvent
 from app.lab import Lab
-from app.lab.transfer import MAX_UPLOAD_BYTES
 from app.lab_state import LabSettings, Phase
 from app.lab_worker import WorkerPool
 from app.scene import LabScene, default_camera_pose, framed_camera_pose
+from app.server_access import AccessMixin
 
 #: Frustum textures are refreshed at most this often while a lab is busy (seconds).
 FRUSTUM_TEXTURE_PERIOD_S = 0.5
 #: localStorage key of the browser's lab token (which lab is this browser's on reconnect).
 TOKEN_KEY = "projkin-lab-token"
-#: A watcher told it is read-only at most this often (seconds): its every message is dropped.
-READ_ONLY_NOTICE_S = 3.0
 #: Phases in which a lab whose browser left keeps running (so a fit or a servo run finishes).
 _BUSY = {Phase.TRIALS, Phase.FITTING, Phase.SERVOING}
 
@@ -81,7 +78,7 @@ class LabSession:
     texture_t: float = 0.0  # when the frustum textures were last sent
 
 
-class LabServer:
+class LabServer(AccessMixin):
     """The lab served at ``http://host:port``.
 
     Args:
@@ -152,24 +149,7 @@ class LabServer:
             max_workers=max(1, int(loop_workers)), thread_name_prefix="lab-step"
         )
         self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
-        self.access = AccessPolicy(host, token, frozenset(allowed_origins))
-        self.guard = MessageGuard(
-            self._may_drive,
-            self._tell_read_only,
-            max_upload_bytes=MAX_UPLOAD_BYTES,
-            on_upload_refused=self._upload_refused,
-        )
-        self._told_read_only: dict[int, float] = {}
-        viser_compat.guard_connections(
-            self.server,
-            refusal=self._refusal,
-            admit=self.guard.admit,
-            failed=lambda cid, message, e: self.guard.bad(cid, type(message).__name__, f"{type(e).__name__}: {e}"),
-            handshake_timeout_s=handshake_timeout_s,
-            closed=self._closed,
-        )
-        viser_compat.quiet_undecodable(self._log_line)
-        self.refused_connections = 0  # websockets refused at opening (origin, host, token)
+        self._guard_connections(AccessPolicy(host, token, frozenset(allowed_origins)), handshake_timeout_s)
         self._lock = threading.RLock()
         self._sessions: dict[str, LabSession] = {}
         self._by_client: dict[int, LabSession] = {}
@@ -202,55 +182,6 @@ class LabServer:
         host = self.server.get_host()
         host = "127.0.0.1" if host in ("0.0.0.0", "") else host
         return f"http://{host}:{self.port}"
-
-    @property
-    def join_url(self) -> str:
-        """The URL to open (with the access token, when there is one)."""
-        return self.access.join_url(self.url)
-
-    # --- Access ------------------------------------------------------------------------------
-
-    def _refusal(self, path: str, headers) -> str | None:
-        reason = self.access.refusal(path, headers)
-        if reason is not None:
-            self.refused_connections += 1
-        return reason
-
-    def _may_drive(self, client_id: int) -> bool:
-        """Whether a connection may change the shared GUI and scene (presenter mode: the
-        presenter; else a browser that finished Viser's handshake: the shared GUI is empty)."""
-        if self.presenter:
-            return client_id == self.presenter_id
-        return client_id in self.server.get_clients()
-
-    def _tell_read_only(self, client_id: int) -> None:
-        if not self.presenter or client_id not in self.server.get_clients():
-            return
-        now = time.monotonic()
-        if now - self._told_read_only.get(client_id, -READ_ONLY_NOTICE_S) < READ_ONLY_NOTICE_S:
-            return
-        self._told_read_only[client_id] = now
-        self._shared.lab.notify(client_id, "Read-only", "Presenter mode: the presenter drives this lab; you watch.")
-
-    def _upload_refused(self, client_id: int, transfer_uuid: str, message: str) -> None:
-        """An upload over the limit, or sending more than it declared: Viser's parts so far are
-        dropped (counted as they arrived, never more than the limit), the browser is told."""
-        client = self.server.get_clients().get(client_id)
-        for api in (self.server, client):
-            if api is not None:
-                viser_compat.drop_upload(api.gui, transfer_uuid)
-        session = self.session_of(client_id)
-        if self.presenter and client_id != self.presenter_id:
-            self._shared.lab.notify(client_id, "Upload refused", message)  # a watcher: its own notice only
-        elif session is not None and session.gui is not None:
-            session.gui.refuse(ClientEvent(client_id), message)
-
-    def _log_line(self, line: str) -> None:
-        self.guard.log(line)  # looked up at each call: a test may replace the guard's log
-
-    def _closed(self, client_id: int) -> None:
-        self.guard.forget(client_id)
-        self._told_read_only.pop(client_id, None)
 
     # --- Sessions ----------------------------------------------------------------------------
 
