@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0 if servo["converged"] else 1
 
-    from app.access import is_loopback, new_token, parse_origins, warn_shared
+    from app.access import access_token, parse_origins, warn_shared
     from app.server import LabServer
 
     if args.max_labs < 1:
@@ -98,10 +98,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker_processes is not None and args.worker_processes < 0:
         print(f"--worker-processes must be >= 0, got {args.worker_processes}", file=sys.stderr)
         return 2
-    if args.token is None:
-        token = None if is_loopback(args.host) else new_token()
-    else:
-        token = None if args.token.lower() == "none" else args.token
+    try:
+        token = access_token(args.host, args.token)
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return 2
     lab = LabServer(
         args.host,
         args.port,

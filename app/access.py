@@ -41,6 +41,16 @@ def new_token() -> str:
     return secrets.token_urlsafe(16)
 
 
+def access_token(host: str, given: str | None) -> str | None:
+    """The lab's access token: ``given`` (``--token``; "none": no token), else a fresh one when
+    ``host`` is beyond this machine's loopback (sharing on the network asks for one), else None."""
+    if given is None:
+        return None if is_loopback(host) else new_token()
+    if not given.strip():
+        raise ValueError("--token: empty (give a word, or none for no token)")
+    return None if given.strip().lower() == "none" else given.strip()
+
+
 def is_loopback(host: str) -> bool:
     """Whether ``host`` (a name or address) is this machine's loopback interface."""
     h = host.strip().lower()

@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("viser")
 pytest.importorskip("websockets.sync.client")
 
-from app.access import MAX_BAD_MESSAGES, AccessPolicy, reachable_urls, warn_shared  # noqa: E402
+from app.access import MAX_BAD_MESSAGES, AccessPolicy, access_token, reachable_urls, warn_shared  # noqa: E402
 from app.lab_state import Phase  # noqa: E402
 from app.server import LabServer  # noqa: E402
 from fake_browser import FakeBrowser  # noqa: E402
@@ -146,6 +146,13 @@ def test_access_policy_and_the_shared_lab_warning():
     assert proxied.refusal("/", {**ok, "Origin": "https://lab.example.org"}) is None
     assert "reached as" in (AccessPolicy("127.0.0.1").refusal("/", {"Host": "evil.example:80"}) or "")
     assert AccessPolicy("127.0.0.1").refusal("/", {"Host": "localhost:8080", "Origin": "http://localhost:8080"}) is None
+
+    assert access_token("127.0.0.1", None) is None and access_token("localhost", "w0rd") == "w0rd"
+    shared = access_token("0.0.0.0", None)
+    assert shared is not None and len(shared) >= 20 and access_token("0.0.0.0", None) != shared  # fresh
+    assert access_token("0.0.0.0", "none") is None
+    with pytest.raises(ValueError, match="--token"):
+        access_token("0.0.0.0", " ")
 
     urls = reachable_urls(8080)
     assert urls[-1] == "http://127.0.0.1:8080" and all(u.startswith("http://") for u in urls)
