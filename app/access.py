@@ -21,6 +21,7 @@ import secrets
 import socket
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from urllib.parse import parse_qs, urlsplit
@@ -29,6 +30,8 @@ from urllib.parse import parse_qs, urlsplit
 LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1", "[::1]"})
 #: Messages the lab refuses (or Viser fails on) from one connection before it is closed.
 MAX_BAD_MESSAGES = 5
+#: An upload with no part for this long (s) no longer counts as in flight (the browser gave up).
+STALLED_UPLOAD_S = 60.0
 #: Messages a browser sends for its own connection's bookkeeping (its camera, localStorage
 #: answers, render results): never a change to a lab, so a watcher may send them.
 CONNECTION_MESSAGES = frozenset(
@@ -177,8 +180,8 @@ class MessageGuard:
         self._lock = threading.Lock()
         # Both scopes see every message (the shared one first): it is judged once, at the first.
         self._verdicts: dict[int, tuple[object, bool]] = {}
-        # Uploads in flight per connection: transfer uuid -> [declared bytes, received bytes].
-        self._uploads: dict[int, dict[str, list[int]]] = {}
+        # Uploads per connection, by transfer uuid.
+        self._uploads: dict[int, dict[str, _Upload]] = {}
         self.dropped = 0  # messages dropped (not allowed to drive, or malformed)
 
     def admit(self, client_id: int, message: object, shared: bool) -> bool:
@@ -228,10 +231,12 @@ class MessageGuard:
         cap = self.max_upload_bytes
         with self._lock:
             mine = self._uploads.setdefault(client_id, {})
-            in_flight = sum(d for d, _r in mine.values() if d >= 0)  # completed ones: d < 0
+            now = time.monotonic()
+            # Completed ones (d < 0) and stalled ones (an upload the browser gave up) do not count.
+            in_flight = sum(u.declared for u in mine.values() if u.declared >= 0 and now - u.last < STALLED_UPLOAD_S)
             over = cap is not None and (size > cap or in_flight + size > cap)
             if not over:
-                mine[tid] = [size, 0]
+                mine[tid] = _Upload(size, 0, now)
         if over:
             assert cap is not None  # over only with a cap
             more = "" if size > cap else f" with {in_flight} bytes of other uploads still arriving"
@@ -248,11 +253,12 @@ class MessageGuard:
             state = self._uploads.get(client_id, {}).get(tid)
             if state is None:
                 return None  # not one we admitted: Viser ignores it (no such transfer)
-            declared, received = state
+            declared, received = state.declared, state.received
             if received + n <= declared:
-                state[1] += n
-                if state[1] == declared:  # complete: no longer in flight, later parts refused
-                    state[0] = -1 - declared
+                state.received += n
+                state.last = time.monotonic()
+                if state.received == declared:  # complete: no longer in flight, later parts refused
+                    state.declared = -1 - declared
                     self._closed_uploads(client_id)
                 return None
             self._uploads[client_id].pop(tid)
@@ -263,7 +269,7 @@ class MessageGuard:
     def _closed_uploads(self, client_id: int) -> None:
         """Keep the last few completed uploads' ids (lock held): their late parts are refused."""
         mine = self._uploads[client_id]
-        done = [t for t, (d, _r) in mine.items() if d < 0]
+        done = [t for t, u in mine.items() if u.declared < 0]
         for t in done[:-64]:
             del mine[t]
 
@@ -284,6 +290,16 @@ class MessageGuard:
         with self._lock:
             self._bad.pop(client_id, None)
             self._uploads.pop(client_id, None)
+
+
+@dataclass
+class _Upload:
+    """One upload of a connection: bytes declared (``-1 - declared`` once complete), bytes
+    received, when a part last arrived (``time.monotonic()``)."""
+
+    declared: int
+    received: int
+    last: float
 
 
 def _sets_value_only(message: object) -> bool:
