@@ -162,7 +162,7 @@ def test_caps_on_joints_markers_and_samples_name_the_cap(tmp_path):
     with pytest.raises(ValueError, match=r"t.json: samples: 5 samples, more than the cap of 4"):
         pio.trials_from_json(_trials_doc(6, 5), "t.json", Caps(samples=4))
     with pytest.raises(ValueError, match=r"n_markers: 300 markers, more than the cap of 256"):
-        pio.trials_from_json({**_trials_doc(6, 1), "n_markers": 300}, "t.json")
+        pio.trials_from_json(_trials_doc(6, 1, n_markers=300), "t.json")
     obj = pio.model_to_json(projective_model())
     (tmp_path / "m.json").write_text(json.dumps({**obj, "n_joints": 40}))
     with pytest.raises(ValueError, match=r"m.json: n_joints: 40 joints, more than the cap of 32"):

@@ -63,7 +63,6 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials", caps:
     n_markers = integer(
         require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None, "a positive integer"
     )
-    caps.check(w.key("n_markers"), "markers", n_markers)
     samples = as_list(require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
     if not samples:
         raise w.key("samples").error("empty, expected at least one sample")
@@ -87,6 +86,7 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials", caps:
                 pts = sample.get(cam)
                 if isinstance(pts, list) and len(pts) != n_markers:
                     raise ws.key(cam).error(f"expected {n_markers} markers (n_markers), got {len(pts)}")
+            caps.check(w.key("n_markers"), "markers", n_markers)  # consistent with the data, still too many
             q = np.empty((S, n_joints))
             left = np.empty((S, n_markers, 2))
             right = np.empty((S, n_markers, 2))
