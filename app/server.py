@@ -8,7 +8,10 @@ after that the lab is freed. Fits of all labs share one worker pool, so a class 
 once queues ("Fit queued, 3 fits ahead") instead of thrashing the cores.
 
 In presenter mode (``--presenter``) there is one lab on the server's shared GUI: the first
-browser drives it, every other browser watches the same lab read-only (for a lecture).
+browser drives it, every other browser watches the same lab read-only (for a lecture). Read-only
+is enforced before Viser sees a message (:mod:`app.access`): a watcher's messages never reach
+the shared GUI, and every websocket's Origin (and, with ``--token``, its token) is checked when
+it opens.
 
 One loop owns the labs: for each with work (several at a time, on a few threads) it carries out
 the commands the GUI callbacks queued, advances the current phase (a trial position, a poll of
@@ -30,12 +33,15 @@ from dataclasses import dataclass, replace
 
 import viser
 
+from app import viser_compat
+from app.access import AccessPolicy
 from app.fit_pool import FitPool
 from app.gui import LabGui
 from app.lab import Lab
 from app.lab_state import LabSettings, Phase
 from app.lab_worker import WorkerPool
 from app.scene import LabScene
+from app.server_access import AccessMixin
 
 #: Frustum textures are refreshed at most this often while a lab is busy (seconds).
 FRUSTUM_TEXTURE_PERIOD_S = 0.5
@@ -72,7 +78,7 @@ class LabSession:
     texture_t: float = 0.0  # when the frustum textures were last sent
 
 
-class LabServer:
+class LabServer(AccessMixin):
     """The lab served at ``http://host:port``.
 
     Args:
@@ -85,12 +91,19 @@ class LabServer:
             that is told the lab is full.
         presenter: one lab for everyone: the first browser drives, the others watch.
         grace_s: how long a lab whose browser left is kept for a reconnect.
-        fit_workers: fits running at the same time (the shared pool; the rest queue).
+        fit_workers: fits running at the same time (the shared pool; the rest queue, the labs
+            taking turns).
+        fit_processes: fits in worker processes (time and memory limits, killed when cancelled;
+            :mod:`app.fit_pool`); False: on threads.
         loop_workers: labs stepped at the same time within one loop iteration (while one waits
             for its worker process, the others run).
         worker_processes: processes that draw the labs' flat images, detect their markers, step
             their servo controllers and encode their display images, off this process's
             interpreter lock (:mod:`app.lab_worker`; None: one per core; 0: all in this process).
+        token: access token a websocket must carry (:attr:`join_url`); None: none needed.
+        allowed_origins: websocket origins allowed besides the served host ("*": any).
+        handshake_timeout_s: a connection that has not registered as a browser (its camera) and
+            answered the lab's localStorage request by then is closed: it holds no lab.
     """
 
     def __init__(
@@ -109,6 +122,10 @@ class LabServer:
         loop_workers: int = 8,
         renderer: str | None = None,
         worker_processes: int | None = None,
+        token: str | None = None,
+        allowed_origins: frozenset[str] = frozenset(),
+        handshake_timeout_s: float = 10.0,
+        fit_processes: bool = True,
     ) -> None:
         if int(max_labs) < 1:
             raise ValueError(f"max_labs must be >= 1, got {max_labs}")
@@ -121,13 +138,18 @@ class LabServer:
         self.max_labs = int(max_labs)
         self.presenter = bool(presenter)
         self.grace_s = float(grace_s)
-        self.pool = FitPool(fit_workers)
+        # Fits in worker processes, with time and memory limits; the labs take turns in its queue.
+        self.pool = FitPool(fit_workers, processes=fit_processes)
         # Started now: they import their modules while the first browser connects.
         self.workers = None if worker_processes == 0 else WorkerPool(worker_processes).start()
+        self.handshake_timeout_s = float(handshake_timeout_s)
+        # Labs are built here, a few at a time, not on Viser's pool (which runs the GUI callbacks).
+        self._connector = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="lab-connect")
         self._steppers = concurrent.futures.ThreadPoolExecutor(
             max_workers=max(1, int(loop_workers)), thread_name_prefix="lab-step"
         )
         self.server = viser.ViserServer(host=host, port=port, label="projkin lab", verbose=verbose)
+        self._guard_connections(AccessPolicy(host, token, frozenset(allowed_origins)), handshake_timeout_s)
         self._lock = threading.RLock()
         self._sessions: dict[str, LabSession] = {}
         self._by_client: dict[int, LabSession] = {}
@@ -200,14 +222,30 @@ class LabServer:
         return live[0]
 
     def _new_lab(self) -> Lab:
-        lab = Lab(replace(self.settings), animate=self.animate, pool=self.pool, paced=True, renderer=self.renderer)
+        lab = Lab(
+            replace(self.settings),
+            animate=self.animate,
+            pool=self.pool.for_owner(object()),  # its own turn in the fit queue
+            paced=True,
+            renderer=self.renderer,
+        )
         if self.workers is not None:
             lab.worker = self.workers.lab()
         return lab
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        # Runs on Viser's thread pool: building a lab's scene and GUI never stalls the loop.
-        token = self._read_token(client)
+        # The browser's lab token first, without holding a thread while it answers (Viser's pool
+        # runs every lab's GUI callbacks); a connection that never answers gets no lab.
+        def answered(token: str | None, ok: bool) -> None:
+            if not ok:
+                viser_compat.close_connection(self.server, client.client_id, "no answer to the lab's handshake")
+                return
+            self._connector.submit(self._connect_with_token, client, token).add_done_callback(_print_error)
+
+        viser_compat.read_local_storage(client, TOKEN_KEY, self.handshake_timeout_s, answered)
+
+    def _connect_with_token(self, client: viser.ClientHandle, token: str | None) -> None:
+        # On the connect threads: building a lab's scene and GUI never stalls the loop.
         if self.presenter:
             self._connect_presenter(client, token)
             shared = self._shared.gui
@@ -272,12 +310,6 @@ class LabServer:
             pass
         if old is not None:
             client.add_notification("Welcome back", "Your lab is as you left it.", auto_close_seconds=4.0)
-
-    def _read_token(self, client: viser.ClientHandle) -> str | None:
-        try:
-            return client.local_storage.get_item(TOKEN_KEY, timeout=1.0)
-        except Exception:  # no answer (a scripted client), storage blocked, or it left
-            return None
 
     def _connect_presenter(self, client: viser.ClientHandle, token: str | None) -> None:
         with self._lock:
@@ -525,6 +557,14 @@ class LabServer:
                 s.lab.close()
         self.pool.shutdown()
         self._steppers.shutdown(wait=False, cancel_futures=True)
+        self._connector.shutdown(wait=False, cancel_futures=True)
         if self.workers is not None:
             self.workers.shutdown()
         self.server.stop()
+
+
+def _print_error(fut: concurrent.futures.Future) -> None:
+    """A connect thread's failure goes to stderr (the executor would keep it silently)."""
+    e = None if fut.cancelled() else fut.exception()
+    if e is not None:
+        traceback.print_exception(e)

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from projkin.io.caps import CLI_CAPS
 from projkin.io.checks import (
     Where,
     as_list,
@@ -105,7 +106,7 @@ def _uncertainty_lens(x: Any, where: Where) -> dict:
     try:
         lam = np.asarray(require(x, "lambda", where, "[left, right]"), dtype=float)
         centre = np.asarray(require(x, "centre", where, "[[u, v], [u, v]]"), dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond any float
         raise where.error("lambda and centre: expected lists of numbers") from None
     return {
         "lens": lam,
@@ -141,12 +142,12 @@ def _uncertainty(x: Any, where: Where) -> Any:
                 raise where.key(name).error("expected a list of chart bases (one per joint)")
             try:
                 arrays[name] = [np.asarray(b, dtype=float) for b in v]
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond any float
                 raise where.key(name).error("expected a (nested) list of numbers") from None
             continue
         try:
             arrays[name] = np.asarray(require(x, name, where, "an array of numbers"), dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond any float
             raise where.key(name).error("expected a (nested) list of numbers") from None
     u = ModelUncertainty(
         **arrays,
@@ -164,6 +165,29 @@ def _uncertainty(x: Any, where: Where) -> Any:
     except (ValueError, IndexError) as e:
         raise where.error(str(e).removeprefix("uncertainty.")) from None
     return u
+
+
+#: An operator entry beyond this overflows the products of n operators and a marker (|x| ≤ 1.8e308).
+MAX_OPERATOR_ENTRY = 1e100
+
+
+def _check_operators(operators: np.ndarray, where: Where) -> None:
+    """Refuse operators (n, 4, 4) no prediction can use: all zeros (it maps every point to
+    nothing), or entries so large that products of them overflow to inf (every image NaN)."""
+    for i, H in enumerate(operators):
+        if not np.abs(H).any():
+            raise where.index(i).error("an all-zero operator maps every point to nothing")
+        peak = float(np.abs(H).max())
+        if peak > MAX_OPERATOR_ENTRY:
+            raise where.index(i).error(
+                f"entry of size {peak:.3g} (more than {MAX_OPERATOR_ENTRY:g}: the model's predictions overflow)"
+            )
+    chain = np.eye(4)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for i, H in enumerate(operators):  # the kinematic chain at q = 0: every prediction multiplies it
+            chain = chain @ H
+            if not np.isfinite(chain).all():
+                raise where.index(i).error("the product of the operators up to this one overflows (entries too large)")
 
 
 def _camera(x: Any, where: Where) -> np.ndarray:
@@ -201,12 +225,15 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     M = integer(
         require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None, "a positive integer"
     )
+    CLI_CAPS.check(w.key("n_joints"), "joints", n)
+    CLI_CAPS.check(w.key("n_markers"), "markers", M)
 
     wo = w.key("operators")
     ops = as_list(require(obj, "operators", w, f"{n} 4x4 operators"), wo, f"a list of {n} 4x4 operators")
     if len(ops) != n:
         raise wo.error(f"expected {n} operators (n_joints), got {len(ops)}")
     operators = np.stack([matrix(H, wo.index(i), 4, 4) for i, H in enumerate(ops)])
+    _check_operators(operators, wo)
 
     wm = w.key("markers")
     mk = as_list(require(obj, "markers", w, f"{M} homogeneous 4-vectors"), wm, f"a list of {M} 4-vectors")
