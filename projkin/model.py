@@ -41,6 +41,10 @@ class ProjectiveModel:
         joint_types: one of "revolute" / "prismatic" per joint (default all revolute); a
             prismatic joint's operator is a projective translation (docs/method.md §9).
         distortion: the lens model fitted per camera, or None for pinhole cameras.
+        camera_names: the cameras' names, the first two fixing the frame (``P_left``, ``P_right``
+            hold their matrices whatever their names); default ``["left", "right"]``.
+        more_cameras: (3, 4) matrices of the cameras after the first two, by name
+            (docs/interface.md, "More than two cameras").
     """
 
     operators: np.ndarray
@@ -59,8 +63,16 @@ class ProjectiveModel:
     uncertainty: Any = None
     joint_types: list[str] = None  # type: ignore[assignment]  # None: all revolute (__post_init__)
     distortion: dict | None = None
+    camera_names: list[str] = field(default_factory=lambda: ["left", "right"])
+    more_cameras: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.camera_names = list(self.camera_names)
+        if len(self.camera_names) != 2 + len(self.more_cameras) or set(self.camera_names[2:]) != set(self.more_cameras):
+            raise ValueError(
+                f"camera_names {self.camera_names}: expected the first two cameras and then those of "
+                f"more_cameras {sorted(self.more_cameras)}"
+            )
         if self.joint_types is None:
             self.joint_types = ["revolute"] * int(np.shape(self.operators)[0])
         else:
@@ -78,3 +90,14 @@ class ProjectiveModel:
     def cameras(self) -> np.ndarray:
         """(2, 3, 4) stacked projection matrices, left then right."""
         return np.stack([self.P_left, self.P_right])
+
+    def camera(self, name: str) -> np.ndarray:
+        """(3, 4) matrix of the camera ``name``."""
+        if name not in self.camera_names:
+            raise ValueError(f"no camera {name!r} in the model (it has {', '.join(self.camera_names)})")
+        i = self.camera_names.index(name)
+        return self.P_left if i == 0 else self.P_right if i == 1 else self.more_cameras[name]
+
+    def all_cameras(self) -> np.ndarray:
+        """(C, 3, 4) matrices of every camera, in ``camera_names`` order."""
+        return np.stack([self.camera(n) for n in self.camera_names])

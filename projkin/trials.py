@@ -24,6 +24,9 @@ class TrialData:
         left, right: (n_samples, n_markers, 2) pixel coordinates, NaN where a marker is missing.
         reference_q: (n_joints,) configuration shared by the trial motions, or None to infer it.
         joint_types: "revolute" (radians) or "prismatic" (metres) per joint; None: all revolute.
+        camera_names: the cameras' names (``left`` and ``right`` hold the first two's points,
+            whatever their names); default ``["left", "right"]``.
+        more: (n_samples, n_markers, 2) points of the cameras after the first two, by name.
     """
 
     image_size: tuple[int, int]
@@ -34,6 +37,15 @@ class TrialData:
     reference_q: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
     joint_types: list[str] | None = None
+    camera_names: list[str] = field(default_factory=lambda: ["left", "right"])
+    more: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def points(self, name: str) -> np.ndarray:
+        """(n_samples, n_markers, 2) points of the camera ``name``."""
+        if name not in self.camera_names:
+            raise ValueError(f"no camera {name!r} in the trial data (it has {', '.join(self.camera_names)})")
+        i = self.camera_names.index(name)
+        return self.left if i == 0 else self.right if i == 1 else self.more[name]
 
     def types(self) -> list[str]:
         """The joint types, all revolute unless given."""

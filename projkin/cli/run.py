@@ -14,7 +14,7 @@ import os
 import sys
 
 from projkin import __version__
-from projkin.cli import signals
+from projkin.cli import cameras, signals
 from projkin.cli.common import (
     DEFAULT_DT,
     EXIT_ERROR,
@@ -351,6 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     ti.add_argument("-o", "--output", metavar="TRIALS.json", required=True, help="trial data to write, - for stdout")
     ti.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     ti.set_defaults(func=cmd_trials_from_images)
+
+    cameras.add_parser(sub)
     return p
 
 
@@ -379,8 +381,8 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
         if args.command is None:
             raise CommandError(
-                "missing command (calibrate, predict, plan, servo, check-target, metric, report, detect "
-                "or trials-from-images); see projkin --help"
+                "missing command (calibrate, predict, plan, servo, check-target, metric, report, detect, "
+                "trials-from-images or reregister); see projkin --help"
             )
         return args.func(args)
     except SystemExit as e:  # --help / --version

@@ -16,6 +16,7 @@ predictions, distorted, meet the measurements).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
@@ -124,42 +125,68 @@ class LensPair:
         return {"model": MODEL_NAME, "left": self.left.to_json(), "right": self.right.to_json()}
 
 
-def lens_pair_from_json(obj: dict | None, image_size) -> LensPair | None:
-    """A `LensPair` from a model file's ``distortion`` (None: pinhole cameras); ValueError if bad."""
+def _lens_from_json(c: Any, cam: str, image_size) -> Lens:
+    if not isinstance(c, dict):
+        raise ValueError(f"distortion.{cam}: expected an object with lambda, centre, scale")
+    try:
+        lam = float(c["lambda"])
+        centre = np.asarray(c.get("centre", Lens.for_image(image_size).centre), dtype=float)
+        scale = float(c.get("scale", Lens.for_image(image_size).scale))
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"distortion.{cam}: lambda, centre [x, y] and scale must be numbers") from None
+    if not (
+        np.isfinite(lam)
+        and abs(lam) <= MAX_ABS_LAMBDA
+        and centre.shape == (2,)
+        and np.isfinite(centre).all()
+        and np.isfinite(scale)
+        and scale > 0
+    ):
+        raise ValueError(
+            f"distortion.{cam}: lambda in [-{MAX_ABS_LAMBDA}, {MAX_ABS_LAMBDA}], a finite "
+            "centre and a positive scale expected"
+        )
+    return Lens(lam, centre, scale)
+
+
+def lenses_from_json(obj: dict | None, image_size, names=("left", "right")) -> dict[str, Lens] | None:
+    """Every camera's `Lens` from a model file's ``distortion`` (None: pinhole cameras), by name;
+    ValueError if bad. The first two cameras need an entry; a camera after them without one
+    (added to the model later) is a pinhole camera."""
     if obj is None:
         return None
     if not isinstance(obj, dict) or obj.get("model") != MODEL_NAME:
-        raise ValueError(f'distortion: expected {{"model": "{MODEL_NAME}", "left": ..., "right": ...}} or null')
-    lenses = []
-    for cam in ("left", "right"):
-        c = obj.get(cam)
-        if not isinstance(c, dict):
-            raise ValueError(f"distortion.{cam}: expected an object with lambda, centre, scale")
-        try:
-            lam = float(c["lambda"])
-            centre = np.asarray(c.get("centre", Lens.for_image(image_size).centre), dtype=float)
-            scale = float(c.get("scale", Lens.for_image(image_size).scale))
-        except (KeyError, TypeError, ValueError):
-            raise ValueError(f"distortion.{cam}: lambda, centre [x, y] and scale must be numbers") from None
-        if not (
-            np.isfinite(lam)
-            and abs(lam) <= MAX_ABS_LAMBDA
-            and centre.shape == (2,)
-            and np.isfinite(centre).all()
-            and np.isfinite(scale)
-            and scale > 0
-        ):
-            raise ValueError(
-                f"distortion.{cam}: lambda in [-{MAX_ABS_LAMBDA}, {MAX_ABS_LAMBDA}], a finite "
-                "centre and a positive scale expected"
-            )
-        lenses.append(Lens(lam, centre, scale))
-    return LensPair(*lenses)
+        a, b = names[0], names[1]
+        raise ValueError(f'distortion: expected {{"model": "{MODEL_NAME}", "{a}": ..., "{b}": ...}} or null')
+    out = {}
+    for i, cam in enumerate(names):
+        if i >= 2 and cam not in obj:
+            out[cam] = Lens.for_image(image_size)
+            continue
+        out[cam] = _lens_from_json(obj.get(cam), cam, image_size)
+    return out
+
+
+def lens_pair_from_json(obj: dict | None, image_size, names=("left", "right")) -> LensPair | None:
+    """A `LensPair` (the first two cameras ``names``) from a model file's ``distortion`` (None:
+    pinhole cameras); ValueError if bad."""
+    lenses = lenses_from_json(obj, image_size, names)
+    return None if lenses is None else LensPair(lenses[names[0]], lenses[names[1]])
+
+
+def camera_lens(model, name: str) -> Lens | None:
+    """The lens of the model's camera ``name`` (None for pinhole cameras)."""
+    lenses = lenses_from_json(getattr(model, "distortion", None), model.image_size, _names(model))
+    return None if lenses is None else lenses[name]
+
+
+def _names(model) -> list[str]:
+    return list(getattr(model, "camera_names", ("left", "right")))
 
 
 def lenses_of(model) -> LensPair | None:
-    """The model's lens pair (None for pinhole cameras)."""
-    return lens_pair_from_json(getattr(model, "distortion", None), model.image_size)
+    """The model's lens pair (None for pinhole cameras): its first two cameras'."""
+    return lens_pair_from_json(getattr(model, "distortion", None), model.image_size, _names(model))
 
 
 # --------------------------------------------------------------------------------------------

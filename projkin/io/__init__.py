@@ -25,6 +25,7 @@ from projkin.io.output import is_stdout, output_target, write_atomic, write_outp
 from projkin.io.trials_file import (
     MIN_MARKERS,
     MIN_SAMPLES_PER_JOINT,
+    load_observations,
     load_trials,
     save_trials,
     trials_from_bytes,
@@ -45,6 +46,7 @@ __all__ = [
     "dumps",
     "load_json",
     "load_model",
+    "load_observations",
     "load_trials",
     "loads",
     "model_from_json",

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from projkin.io.camera_names import parse_camera_names
 from projkin.io.checks import (
     Where,
     as_list,
@@ -36,12 +37,10 @@ def model_to_json(m: ProjectiveModel) -> dict:
     n, M = m.n_joints, m.n_markers
     per_joint = list(m.per_joint_rms_px) if len(m.per_joint_rms_px) else [None] * n
     # The geometry keeps NaN (so saving names it as an error); statistics turn NaN into null.
-    geometry = {
-        name: np.asarray(getattr(m, name), dtype=float).tolist()
-        for name in ("operators", "markers", "P_left", "P_right")
-    }
+    geometry = {name: np.asarray(getattr(m, name), dtype=float).tolist() for name in ("operators", "markers")}
+    geometry |= {f"P_{name}": np.asarray(m.camera(name), dtype=float).tolist() for name in m.camera_names}
     return (
-        {"format": FORMAT_MODEL, "n_joints": n, "n_markers": M, **geometry}
+        {"format": FORMAT_MODEL, "n_joints": n, "n_markers": M, "cameras": list(m.camera_names), **geometry}
         | plain(
             {
                 "residual_rms_px": m.residual_rms_px,
@@ -217,8 +216,8 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     if zero.size:
         raise wm.index(int(zero[0])).error("the zero vector is not a homogeneous point")
 
-    P_left = _camera(require(obj, "P_left", w, "a 3x4 camera matrix"), w.key("P_left"))
-    P_right = _camera(require(obj, "P_right", w, "a 3x4 camera matrix"), w.key("P_right"))
+    names = parse_camera_names(obj.get("cameras"), w.key("cameras"))
+    P = {f"P_{c}": _camera(require(obj, f"P_{c}", w, "a 3x4 camera matrix"), w.key(f"P_{c}")) for c in names}
 
     rms = number_or_null(
         require(obj, "residual_rms_px", w, "the residual RMS in pixels"), w.key("residual_rms_px"), nonnegative=True
@@ -240,7 +239,7 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     # Optional on reading: model files written before these fields existed still load.
     kwargs["joint_types"] = parse_joint_types(obj.get("joint_types"), w.key("joint_types"), n)
     kwargs["distortion"] = parse_distortion(
-        obj.get("distortion"), w.key("distortion"), kwargs.get("image_size", (1024, 768))
+        obj.get("distortion"), w.key("distortion"), kwargs.get("image_size", (1024, 768)), names
     )
     if obj.get("n_observations") is not None:
         kwargs["n_observations"] = integer(obj["n_observations"], w.key("n_observations"), 0, None, "a count")
@@ -253,7 +252,13 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
             [
                 integer(o[0], wl.index(i).index(0), 0, None, "a sample index"),
                 integer(o[1], wl.index(i).index(1), 0, M - 1, "a marker index"),
-                integer(o[2], wl.index(i).index(2), 0, 1, "a camera index (0 left, 1 right)"),
+                integer(
+                    o[2],
+                    wl.index(i).index(2),
+                    0,
+                    len(names) - 1,
+                    "a camera index (0 left, 1 right)" if len(names) == 2 else "a camera index (in cameras)",
+                ),
             ]
         )
     wj = w.key("joints")
@@ -274,8 +279,10 @@ def model_from_json(obj: Any, where: str | os.PathLike | None = "model") -> Proj
     return ProjectiveModel(
         operators=operators,
         markers=markers,
-        P_left=P_left,
-        P_right=P_right,
+        P_left=P[f"P_{names[0]}"],
+        P_right=P[f"P_{names[1]}"],
+        camera_names=names,
+        more_cameras={c: P[f"P_{c}"] for c in names[2:]},
         residual_rms_px=rms,
         per_joint_rms_px=per_joint,
         n_outliers=n_outliers,

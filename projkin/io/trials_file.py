@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from projkin.io.camera_names import parse_camera_names
 from projkin.io.checks import (
     Where,
     as_list,
@@ -27,29 +28,33 @@ MIN_SAMPLES_PER_JOINT = 3  # a rotation operator needs at least three positions 
 MIN_MARKERS = 3  # fewer markers than this do not pin down a rigid motion
 
 
-_TRIALS_KEYS = ("format", "image_size", "n_markers", "reference_q", "samples", "joint_types")
+_TRIALS_KEYS = ("format", "image_size", "n_markers", "reference_q", "samples", "joint_types", "cameras")
 
 
-def parse_distortion(x: Any, where: Where, image_size=(1024, 768)) -> dict | None:
-    """``distortion``: the lens model per camera (`projkin.geometry.camera`), or ``null`` for pinhole cameras."""
+def parse_distortion(x: Any, where: Where, image_size=(1024, 768), names=("left", "right")) -> dict | None:
+    """``distortion``: the lens model per camera (`projkin.geometry.camera`; an entry under each
+    of the first two cameras' ``names``), or ``null`` for pinhole cameras."""
     if x is None:
         return None
-    from projkin.geometry.camera import lens_pair_from_json
+    from projkin.geometry.camera import lenses_from_json
 
     obj = as_object(x, where, "an object (the lens model per camera) or null")
     try:
-        lens_pair_from_json(obj, image_size)
+        lenses_from_json(obj, image_size, names)
     except ValueError as e:
         raise where.error(str(e).split(": ", 1)[-1]) from None
     return obj
 
 
-def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> TrialData:
+def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials", *, trials: bool = True) -> TrialData:
     """Validate a decoded ``projkin-trials/1`` document and build a ``TrialData``.
 
     Args:
         obj: the decoded JSON.
         where: the file name (prefix of every error message).
+        trials: check the data can be calibrated (markers seen in the first two cameras, enough
+            samples per joint); False for observations taken anywhere (`projkin reregister`),
+            where any camera may be the one that sees the markers.
 
     Returns:
         TrialData with ``q (S, n)``, ``joint (S,)`` (-1 for ``null``), ``left, right (S, M, 2)``
@@ -65,9 +70,11 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
     if not samples:
         raise w.key("samples").error("empty, expected at least one sample")
 
+    names = parse_camera_names(obj.get("cameras"), w.key("cameras"))
     S = len(samples)
     n_joints = 0  # and the arrays: from samples[0]
-    q = left = right = np.empty(0)
+    q = np.empty(0)
+    points: dict[str, np.ndarray] = {}
     joint = np.full(S, -1, dtype=int)
     for s, sample in enumerate(samples):
         ws = w.key("samples").index(s)
@@ -78,13 +85,12 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
             if n_joints == 0:
                 raise ws.key("q").error("empty, expected at least one joint angle")
             # Check the declared size against the data before allocating (S, n_markers, 2) arrays.
-            for cam in ("left", "right"):
+            for cam in names:
                 pts = sample.get(cam)
                 if isinstance(pts, list) and len(pts) != n_markers:
                     raise ws.key(cam).error(f"expected {n_markers} markers (n_markers), got {len(pts)}")
             q = np.empty((S, n_joints))
-            left = np.empty((S, n_markers, 2))
-            right = np.empty((S, n_markers, 2))
+            points = {cam: np.empty((S, n_markers, 2)) for cam in names}
         elif len(raw_q) != n_joints:
             raise ws.key("q").error(f"expected {n_joints} joint angles (as in samples[0].q), got {len(raw_q)}")
         q[s] = parse_joints(raw_q, ws.key("q"), n_joints)
@@ -92,7 +98,7 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
         j = require(sample, "joint", ws, "a joint index or null")
         if j is not None:
             joint[s] = integer(j, ws.key("joint"), 0, n_joints - 1, "a joint index or null")
-        for cam, arr in (("left", left), ("right", right)):
+        for cam, arr in points.items():
             arr[s] = parse_points(require(sample, cam, ws, "marker images"), ws.key(cam), n_markers)
 
     reference_q = None
@@ -106,13 +112,18 @@ def trials_from_json(obj: Any, where: str | os.PathLike | None = "trials") -> Tr
         image_size=image_size,
         q=q,
         joint=joint,
-        left=left,
-        right=right,
+        left=points[names[0]],
+        right=points[names[1]],
         reference_q=reference_q,
         meta={k: v for k, v in obj.items() if k not in _TRIALS_KEYS},
         joint_types=joint_types,
+        camera_names=names,
+        more={cam: points[cam] for cam in names[2:]},
     )
-    _check_trials_usable(t, w)
+    if trials:
+        _check_trials_usable(t, w)
+    elif not any(np.isfinite(points[c]).any() for c in names):
+        raise w.key("samples").error("all markers lost (every camera's entry is null)")
     return t
 
 
@@ -120,7 +131,9 @@ def _check_trials_usable(t: TrialData, w: Where) -> None:
     """Data-level checks: enough markers seen, enough samples for every moved joint."""
     vis = t.visible()
     if not (np.isfinite(t.left).any() or np.isfinite(t.right).any()):
-        raise w.key("samples").error("all markers lost (every left and right entry is null)")
+        raise w.key("samples").error(
+            f"all markers lost (every {t.camera_names[0]} and {t.camera_names[1]} entry is null)"
+        )
     seen = vis.any(axis=0)
     if seen.sum() < MIN_MARKERS:
         ids = [int(i) for i in np.flatnonzero(seen)]
@@ -142,6 +155,12 @@ def _check_trials_usable(t: TrialData, w: Where) -> None:
 def load_trials(path: str | os.PathLike) -> TrialData:
     """Load and validate a ``projkin-trials/1`` file."""
     return trials_from_json(load_json(path, "trials"), str(path))
+
+
+def load_observations(path: str | os.PathLike) -> TrialData:
+    """A ``projkin-trials/1`` file of samples taken anywhere (``joint`` may be null), checked as
+    trial data except for what calibrating needs (`trials_from_json`, ``trials=False``)."""
+    return trials_from_json(load_json(path, "observations"), str(path), trials=False)
 
 
 def trials_from_bytes(data: bytes | bytearray | str, name: str) -> TrialData:
@@ -184,12 +203,14 @@ def trials_to_json(t: TrialData) -> dict:
         out["reference_q"] = [float(v) for v in np.asarray(t.reference_q, dtype=float)]
     if t.joint_types is not None:
         out["joint_types"] = [str(v) for v in t.joint_types]
+    names = list(t.camera_names)
+    if names != ["left", "right"]:  # files of two cameras named so stay as they were
+        out["cameras"] = names
     out["samples"] = [
         {
             "q": [float(v) for v in t.q[s]],
             "joint": int(t.joint[s]) if t.joint[s] >= 0 else None,
-            "left": _point_list(t.left[s]),
-            "right": _point_list(t.right[s]),
+            **{cam: _point_list(t.points(cam)[s]) for cam in names},
         }
         for s in range(t.n_samples)
     ]
