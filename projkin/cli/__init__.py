@@ -9,6 +9,7 @@
 - ``servo``: ``servo`` (eq 25, §5) and ``check-target``.
 - ``metric``: ``metric`` (§6) and ``report``.
 - ``vision``: ``detect`` and ``trials-from-images`` (§7.1).
+- ``cameras``: ``reregister`` (a moved or added camera resected from the model's markers).
 - ``common``: what the commands share.
 
 Importing this package loads no numpy (the console script installs its handlers first);

@@ -96,6 +96,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             progress.close()
     if not isinstance(model, ProjectiveModel):
         raise CommandError(f"internal: calibrate returned a {type(model).__name__}, not a ProjectiveModel")
+    if list(trials.camera_names) != ["left", "right"]:  # named cameras, or more than two
+        try:
+            model = module("projkin.estimation.resection").with_more_cameras(model, trials)
+        except ValueError as e:
+            raise CommandError(f"calibrate: {args.trials}: {e}") from None
     pio.save_model(model, args.output)
     numerical = [str(w.message) for w in caught]
     info = info_stream(args.output)
@@ -108,22 +113,53 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_predict(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
     q = read_q_file(args.q_file, model.n_joints)
+    names = list(model.camera_names)
+    shape = (len(q), model.n_markers, 2)
     if len(q):
         kinematics = module("projkin.geometry.kinematics")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # NaN for markers behind a camera is a result, not news
-            left, right = kinematics.predict_images(model, q)  # as the cameras measure them
-        left, right = np.asarray(left, dtype=float), np.asarray(right, dtype=float)
-        shape = (len(q), model.n_markers, 2)
-        if left.shape != shape or right.shape != shape:
-            raise CommandError(f"internal: predict returned shapes {left.shape}, {right.shape}, expected {shape}")
+            if len(names) == 2:
+                pair = kinematics.predict_images(model, q)  # as the cameras measure them
+                images = {names[0]: pair[0], names[1]: pair[1]}
+            else:
+                images = kinematics.predict_all_images(model, q)
+        images = {name: np.asarray(images[name], dtype=float) for name in names}
+        if any(v.shape != shape for v in images.values()):
+            got = ", ".join(str(v.shape) for v in images.values())
+            raise CommandError(f"internal: predict returned shapes {got}, expected {shape}")
     else:
-        left = right = np.empty((0, model.n_markers, 2))
-    out = {"left": points_json(left), "right": points_json(right)}
+        images = {name: np.empty((0, model.n_markers, 2)) for name in names}
+    out = {name: points_json(images[name]) for name in names}
     if args.covariance:
-        out.update(prediction_covariance_json(model, q, left, right, args.model, args.trials))
+        left, right = images[names[0]], images[names[1]]
+        covs = prediction_covariance_json(model, q, left, right, args.model, args.trials)
+        out[f"{names[0]}_cov"], out[f"{names[1]}_cov"] = covs["left_cov"], covs["right_cov"]
+        if len(names) > 2:
+            out.update(more_cameras_covariance_json(model, q, images, args.model, args.trials))
     write_line(sys.stdout, out)
     return EXIT_OK
+
+
+def more_cameras_covariance_json(model: ProjectiveModel, q: np.ndarray, images: dict, where: str, trials_path) -> dict:
+    """``{"<name>_cov"}`` for the cameras after the first two: (K, M) 2×2 covariances (px²) from
+    the arm's part of the fit's uncertainty (those cameras taken as exact), null where no prediction."""
+    u = model_uncertainty(model, where, trials_path)
+    uncertainty = module("projkin.estimation.uncertainty")
+    camera = module("projkin.geometry.camera")
+    out = {}
+    for name in model.camera_names[2:]:
+        C = (
+            uncertainty.camera_prediction_covariance(u, model.camera(name), q, camera.camera_lens(model, name))
+            if len(q)
+            else np.empty((0, model.n_markers, 2, 2))
+        )
+        uv = images[name]
+        out[f"{name}_cov"] = [
+            [C[k, m].tolist() if np.isfinite(uv[k, m]).all() else None for m in range(model.n_markers)]
+            for k in range(len(q))
+        ]
+    return out
 
 
 def prediction_covariance_json(

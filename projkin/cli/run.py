@@ -244,6 +244,13 @@ def build_parser() -> argparse.ArgumentParser:
         help='{"q": [n]}: a redundant arm (more joints than the images fix) goes to the solution '
         "nearest this posture; default: the one nearest its current reading (least joint motion)",
     )
+    s.add_argument(
+        "--track-cameras",
+        action="store_true",
+        help="a camera may move during the run (a bumped tripod, a moving platform): re-estimate the cameras "
+        "from the readings (resection on a sliding window) and move their targets with them; without it, a "
+        'camera whose markers all stay off the prediction is named in the "reason" and the arm held still',
+    )
     s.set_defaults(func=cmd_servo)
 
     ct = sub.add_parser(

@@ -27,7 +27,7 @@ from projkin.io.checks import Where, show
 
 def cmd_check_target(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
-    target_left, target_right = read_target(args.target, model.n_markers)
+    target_left, target_right = read_target(args.target, model.n_markers, tuple(model.camera_names[:2]))
     lower = upper = None
     if args.joint_limits:
         lower, upper = read_joint_limits(args.joint_limits, model.n_joints)
@@ -41,9 +41,23 @@ def cmd_check_target(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def read_target(path: str, n_markers: int) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 2), (M, 2) target images from ``{"left": [[u, v] | null, ...], "right": [...]}``."""
-    return module("projkin.control.targets").parse_target(pio.load_json(path, "target"), path, n_markers)
+def read_target(path: str, n_markers: int, cameras=("left", "right")) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2), (M, 2) target images from ``{"left": [[u, v] | null, ...], "right": [...]}`` (the
+    first two ``cameras``' entries)."""
+    targets = module("projkin.control.targets")
+    if tuple(cameras) == ("left", "right"):
+        return targets.parse_target(pio.load_json(path, "target"), path, n_markers)
+    return targets.parse_target(pio.load_json(path, "target"), path, n_markers, tuple(cameras))
+
+
+def read_more_targets(path: str, n_markers: int, cameras) -> dict[str, np.ndarray]:
+    """The target file's (M, 2) entries of the cameras after the first two that it has (a camera
+    without one gets the first two's targets, transferred: `projkin.control.more_cameras`)."""
+    obj = pio.load_json(path, "target")
+    w = Where(path)
+    if not isinstance(obj, dict):
+        raise w.error(f"expected a JSON object with an entry per camera, got {show(obj)}")
+    return {c: pio.parse_points(obj[c], w.key(c), n_markers) for c in cameras if obj.get(c) is not None}
 
 
 def servo_config(servo_module, args: argparse.Namespace, n_joints: int):
@@ -96,25 +110,37 @@ def parse_servo_line(text: str, where: str, n_joints: int, n_markers: int):
     """(q (n,), left (M, 2), right (M, 2), t or None, t_image or None) from one JSON line
     ``{"q": [...], "left": [...], "right": [...], "t": seconds, "t_image": seconds}`` (both
     times optional; ``t_image``: when the images were exposed, mid-exposure)."""
+    q, points, t, t_image = parse_servo_cameras(text, where, n_joints, n_markers)
+    return q, points["left"], points["right"], t, t_image
+
+
+def parse_servo_cameras(text: str, where: str, n_joints: int, n_markers: int, cameras=("left", "right")):
+    """(q (n,), {camera: (M, 2)}, t or None, t_image or None) from one JSON line with an entry
+    per camera of ``cameras``; a camera left out or ``null`` has all its markers lost (NaN)
+    that period (docs/interface.md, "More than two cameras")."""
     if not text.strip():
         raise ValueError(f"{where}: empty line")
     obj = pio.loads(text, where)
     w = Where(where)
     if not isinstance(obj, dict):
-        raise w.error(f'expected a JSON object {{"q": [...], "left": [...], "right": [...]}}, got {show(obj)}')
-    out = []
-    for key in ("q", "left", "right"):
-        if key not in obj:
-            raise w.key(key).error("missing")
-        parse = pio.parse_joints if key == "q" else pio.parse_points
-        out.append(parse(obj[key], w.key(key), n_joints if key == "q" else n_markers))
+        a, b = cameras[0], cameras[1]
+        raise w.error(f'expected a JSON object {{"q": [...], "{a}": [...], "{b}": [...]}}, got {show(obj)}')
+    if "q" not in obj:
+        raise w.key("q").error("missing")
+    q = pio.parse_joints(obj["q"], w.key("q"), n_joints)
+    points = {
+        cam: np.full((n_markers, 2), np.nan)
+        if obj.get(cam) is None
+        else pio.parse_points(obj[cam], w.key(cam), n_markers)
+        for cam in cameras
+    }
     # "t" is returned as given: `projkin.control.safety.TimeStamps` checks it (size, order) line by line.
     t_image = obj.get("t_image")
     if t_image is not None and (
         isinstance(t_image, bool) or not isinstance(t_image, (int, float)) or not math.isfinite(t_image)
     ):
         raise w.key("t_image").error(f"expected a finite time in seconds, got {show(t_image)}")
-    return (*out, obj.get("t"), t_image)
+    return q, points, obj.get("t"), t_image
 
 
 def _finite_or_none(v: Any) -> float | None:
@@ -125,25 +151,30 @@ def _finite_or_none(v: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, stamps=None) -> dict:
+def servo_answer(
+    servo, text: str, where: str, n_joints: int, n_markers: int, stamps=None, watch=None, cameras=("left", "right")
+) -> dict:
     """The answer to one stdin line: a command, or zero ``qdot`` with an ``"error"`` field.
 
     A line with a time ``"t"`` gets ``"t"`` and ``"valid_until"`` = t + dt back: the robot's
     watchdog must not apply the command after that (see ``projkin.control.safety.Watchdog``). ``stamps``
     (a ``projkin.control.safety.TimeStamps``) refuses implausible or out-of-order stamps and warns
-    (``"warning"`` field) about repeated ones. Whatever the line, the answer is a dict: the
-    loop goes on.
+    (``"warning"`` field) about repeated ones. ``watch`` (a ``projkin.control.camera_watch.CameraWatch``)
+    sees every line first: a camera that moved holds the arm still (or, tracked, is re-estimated).
+    ``cameras``: the model's camera names, the first two the servo's. Whatever the line, the
+    answer is a dict: the loop goes on.
     """
-    answer = _servo_answer(servo, text, where, n_joints, n_markers, stamps)
+    answer = _servo_answer(servo, text, where, n_joints, n_markers, stamps, watch, tuple(cameras))
     if answer.get("error") and hasattr(servo, "hold"):
         servo.hold()  # the robot stops on this answer: the servo must know (motion in flight)
     return answer
 
 
-def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, stamps) -> dict:
+def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, stamps, watch, cameras) -> dict:
     zero = [0.0] * n_joints
     try:
-        q, left, right, t, t_image = parse_servo_line(text, where, n_joints, n_markers)
+        q, points, t, t_image = parse_servo_cameras(text, where, n_joints, n_markers, cameras)
+        left, right = points[cameras[0]], points[cameras[1]]
     except ValueError as e:
         return {"qdot": zero, "error_px": None, "converged": False, "error": one_line(e)}
     except Exception as e:  # e.g. RecursionError, MemoryError on a hostile line: still one answer
@@ -169,7 +200,15 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            cmd = servo.step(q, left, right, t=t, t_image=t_image)
+            multi = hasattr(servo, "pairs")  # more than two cameras: projkin.control.more_cameras
+            watched = {"left": left, "right": right} if multi else points
+            held = None if watch is None else watch.observe(q, watched)
+            if held is not None:
+                return _held(servo, q, points, cameras, held, t)
+            if multi:
+                cmd = servo.step(q, points, t=t, t_image=t_image)
+            else:
+                cmd = servo.step(q, left, right, t=t, t_image=t_image)
         qdot = np.asarray(cmd.qdot, dtype=float)
         if qdot.shape != (n_joints,) or not np.isfinite(qdot).all():
             # Never hand a robot NaN or a wrong-length command: stop instead.
@@ -206,19 +245,49 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
     return out
 
 
+def _held(servo, q: np.ndarray, points: dict, cameras, reason: str, t) -> dict:
+    """The answer holding the arm still (a camera moved): zero ``qdot``, the image error of the
+    servo's cameras against their targets, the reason."""
+    if hasattr(servo, "hold"):
+        servo.hold()  # the robot stops on this answer: the servo must know (motion in flight)
+    pair = getattr(servo, "primary", servo)  # the first two cameras' servo
+    lenses = getattr(pair, "lenses", None)
+    seen = [points[cameras[0]], points[cameras[1]]]
+    if lenses is not None:
+        seen = [lenses.left.undistort(seen[0]), lenses.right.undistort(seen[1])]
+    e = np.stack(seen) - np.stack([pair.target_left, pair.target_right])
+    used = np.isfinite(e).all(-1)
+    rms = float(np.sqrt(np.mean(np.sum(e[used] ** 2, axis=-1)))) if used.any() else None
+    out: dict[str, Any] = {"qdot": [0.0] * len(q), "error_px": rms, "converged": False, "reason": reason}
+    if t is not None:
+        out["t"] = float(t)
+        out["valid_until"] = float(t) + float(servo.config.dt)
+    return out
+
+
 def _ends_line(raw: bytes | str) -> bool:
     return raw.endswith(b"\n") if isinstance(raw, bytes) else raw.endswith("\n")
 
 
 def cmd_servo(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
-    target_left, target_right = read_target(args.target, model.n_markers)
+    cameras = tuple(model.camera_names)
+    target_left, target_right = read_target(args.target, model.n_markers, cameras[:2])
     servo_module = module("projkin.control")
     config = servo_config(servo_module, args, model.n_joints)
     try:
-        servo = servo_module.Servo(model, target_left, target_right, config)
+        if len(cameras) > 2:
+            targets = {cameras[0]: target_left, cameras[1]: target_right}
+            targets |= read_more_targets(args.target, model.n_markers, cameras[2:])
+            servo = module("projkin.control.more_cameras").MultiCameraServo(model, targets, config)
+        else:
+            servo = servo_module.Servo(model, target_left, target_right, config)
     except ValueError as e:
         raise CommandError(f"servo: {e}") from None
+    # With more than two cameras the first two are watched (and tracked): the primary pair's servo.
+    watch = module("projkin.control.camera_watch").CameraWatch(
+        getattr(servo, "primary", servo), track=bool(getattr(args, "track_cameras", False))
+    )
 
     stdin = sys.stdin.buffer if hasattr(sys.stdin, "buffer") else None
     stamps = servo_module.TimeStamps()
@@ -259,4 +328,6 @@ def cmd_servo(args: argparse.Namespace) -> int:
                 continue
         else:
             text = raw
-        write_line(sys.stdout, servo_answer(servo, text, where, model.n_joints, model.n_markers, stamps))
+        write_line(
+            sys.stdout, servo_answer(servo, text, where, model.n_joints, model.n_markers, stamps, watch, cameras)
+        )

@@ -239,9 +239,10 @@ def _pinhole(model: ProjectiveModel, left: np.ndarray, right: np.ndarray) -> tup
     return lenses.left.undistort(left), lenses.right.undistort(right)
 
 
-def parse_target(obj, name: str, n_markers: int) -> tuple[np.ndarray, np.ndarray]:
+def parse_target(obj, name: str, n_markers: int, cameras=("left", "right")) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2), (M, 2) target images, NaN for ``null``, from the decoded JSON of a target file
-    ``{"left": [[u, v] | null, ...], "right": [...]}`` (docs/interface.md).
+    ``{"left": [[u, v] | null, ...], "right": [...]}`` (docs/interface.md; the entries of the
+    first two ``cameras``, by name).
 
     Raises:
         ValueError: naming the file ``name`` and the field, for anything else, or fewer than
@@ -252,9 +253,10 @@ def parse_target(obj, name: str, n_markers: int) -> tuple[np.ndarray, np.ndarray
 
     w = Where(name)
     if not isinstance(obj, dict):
-        raise ValueError(f'{name}: expected a JSON object {{"left": [...], "right": [...]}}, got {show(obj)}')
+        a, b = cameras[0], cameras[1]
+        raise ValueError(f'{name}: expected a JSON object {{"{a}": [...], "{b}": [...]}}, got {show(obj)}')
     out = []
-    for cam in ("left", "right"):
+    for cam in cameras[:2]:
         if cam not in obj:
             raise w.key(cam).error(f"missing (expected {n_markers} target points [u, v] or null)")
         out.append(pio.parse_points(obj[cam], w.key(cam), n_markers))

@@ -147,9 +147,17 @@ def resect(
     fit_lambda: bool = False,
     sign: np.ndarray | None = None,
     weights: np.ndarray | None = None,
+    prior: np.ndarray | None = None,
+    prior_px: float = 2.0,
     what: str = "camera",
 ) -> Resection:
     """Fit a camera to known points of the model's frame and their measured images.
+
+    With a ``prior`` (the camera's last estimate) the fit starts from it and is pulled towards
+    it: a change that moves the points' images by ``prior_px`` costs as much as one pixel
+    coordinate off by its standard deviation. Directions the points do not determine (a plate
+    seen at one configuration fixes only its plane's homography) then stay where they were,
+    and the checks of `check_determined` are not needed (at least 4 points are).
 
     Args:
         X: (N, 4) homogeneous points (the model's markers H(q) M at the sample's joint reading).
@@ -161,6 +169,7 @@ def resect(
         sign: (N,) depth signs the frame gives these points (`_orient`), or None.
         weights: (N,) weight of each observation's pixel residual (1 / its standard deviation;
             default all 1).
+        prior, prior_px: (3, 4) the camera's last estimate and how far (px) it may have moved.
         what: the camera's name in error messages.
 
     Returns:
@@ -176,12 +185,15 @@ def resect(
         raise ValueError(f"{what}: expected X (N, 4), x (N, 2), config (N,), got {X.shape}, {x.shape}, {config.shape}")
     if not (np.isfinite(X).all() and np.isfinite(x).all()):
         raise ValueError(f"{what}: the points and their images must be finite (leave lost markers out)")
-    check_determined(X, x, config, what)
+    if prior is None:
+        check_determined(X, x, config, what)
+    elif len(X) < 4:
+        raise ValueError(f"{what}: {len(X)} marker observations, need at least 4 to update a camera")
     w = np.ones(len(X)) if weights is None else np.asarray(weights, dtype=float)
     if w.shape != (len(X),) or not (np.isfinite(w).all() and (w > 0).all()):
         raise ValueError(f"{what}: weights must be (N,) positive numbers")
     pinhole = lens.undistort(x) if lens is not None else x
-    P0 = _orient(dlt(X, pinhole), X, sign)
+    P0 = _orient(dlt(X, pinhole) if prior is None else np.asarray(prior, dtype=float), X, sign)
 
     # Refine in the normalised coordinates (well-conditioned); the residuals in pixels.
     T4, _ = _normalise_4d(X)
@@ -199,13 +211,22 @@ def resect(
             return uv
         return Lens(float(params[12]) if fit_lam else lens.lam, lens.centre, lens.scale).distort(uv)
 
+    start = np.r_[p0.ravel(), [lens.lam] if fit_lam and lens is not None else []]
+    pull = np.zeros(12)
+    if prior is not None:
+        # px per unit of each normalised parameter (finite differences at the prior), over prior_px
+        base = predict(start)
+        for i in range(12):
+            step = start.copy()
+            step[i] += 1e-6
+            pull[i] = np.sqrt(np.nanmean((predict(step) - base) ** 2)) / 1e-6 / max(float(prior_px), 1e-9)
+
     def residuals(params: np.ndarray) -> np.ndarray:
         d = (predict(params) - x) * w[:, None]
         d = np.where(np.isfinite(d), d, 1e3)  # a point folded away by the lens: a large residual
         gauge = np.linalg.norm(params[:12]) - 1.0  # P is defined up to scale: keep |P| = 1
-        return np.r_[d.ravel(), 10.0 * gauge]
+        return np.r_[d.ravel(), 10.0 * gauge, pull * (params[:12] - start[:12])]
 
-    start = np.r_[p0.ravel(), [lens.lam] if fit_lam and lens is not None else []]
     fit = least_squares(residuals, start, loss="soft_l1", f_scale=ROBUST_SCALE_PX, method="trf", x_scale="jac")
     P = T2i @ fit.x[:12].reshape(3, 4) @ T4
     P = _orient(P / np.linalg.norm(P), X, sign)
@@ -391,3 +412,30 @@ def _moved_uncertainty(u, P_first: np.ndarray, P_second: np.ndarray, second_move
         covariance=u.covariance[np.ix_(keep, keep)],
         prior_information=u.prior_information[np.ix_(keep, keep)],
     )
+
+
+def with_more_cameras(model: ProjectiveModel, trials: TrialData) -> ProjectiveModel:
+    """The model fitted to the first two cameras of ``trials`` with the trials' camera names and
+    every camera after the first two resected from the trial samples (the model's markers at
+    each sample's reading; its lens's division parameter fitted too when the model has a lens
+    model). Those cameras do not take part in the chain's bundle: the arm and the frame are the
+    first two cameras' fit, as with two cameras.
+
+    Raises:
+        ValueError: when the trials cannot determine a camera (`check_determined`).
+    """
+    names = list(trials.camera_names)
+    distortion = None
+    if model.distortion is not None:
+        d = dict(model.distortion)
+        distortion = {k: v for k, v in d.items() if k not in ("left", "right")}
+        distortion[names[0]], distortion[names[1]] = d["left"], d["right"]
+    more = {}
+    for name in names[2:]:
+        X, x, config = camera_observations(model, trials.q, trials.points(name))
+        lens = None if distortion is None else Lens.for_image(model.image_size)
+        fit, _ = _robust_resect(X, x, config, lens, lens is not None, f"camera {name}")
+        more[name] = fit.P
+        if distortion is not None and fit.lam is not None and lens is not None:
+            distortion[name] = Lens(fit.lam, lens.centre, lens.scale).to_json()
+    return dataclasses.replace(model, camera_names=names, more_cameras=more, distortion=distortion)

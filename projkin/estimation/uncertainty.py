@@ -27,6 +27,7 @@ operator, marker and camera block only).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -327,6 +328,31 @@ def prediction_covariance(u: ModelUncertainty, q: np.ndarray, covariance: np.nda
     _, J = prediction_jacobian(u, q)
     S = u.covariance if covariance is None else covariance
     C = np.einsum("kcmap,pr,kcmbr->kcmab", J, S, J)
+    return 0.5 * (C + np.swapaxes(C, -1, -2))
+
+
+def camera_prediction_covariance(u: ModelUncertainty, P: np.ndarray, q: np.ndarray, lens=None) -> np.ndarray:
+    """(K, M, 2, 2) covariance (px²) of the predicted images in a camera ``P (3, 4)`` of the
+    model's frame that the fit did not estimate (a camera after the first two, or one
+    re-registered): the arm's part of the fit's uncertainty (operators and markers), the camera
+    taken as exact, carried through its ``lens`` (a `camera.Lens`, None: pinhole)."""
+    n_arm = sum(u.dofs) + 3 * u.n_markers
+    # The camera in the first slot (fixed in the fit: no parameters of its own), the arm's block.
+    arm = dataclasses.replace(
+        u,
+        cameras=np.stack([np.asarray(P, dtype=float), u.cameras[1]]),
+        camera_basis=None,
+        lens=None,
+        lens_centre=None,
+        free_lens_centre=False,
+        covariance=u.covariance[:n_arm, :n_arm],
+        prior_information=u.prior_information[:n_arm, :n_arm],
+    )
+    uv, J = prediction_jacobian(arm, q)
+    uv, J = uv[:, 0], J[:, 0]  # (K, M, 2), (K, M, 2, P)
+    if lens is not None:
+        J = lens.distort_jacobian(uv) @ J
+    C = np.einsum("kmap,pr,kmbr->kmab", J, arm.covariance, J)
     return 0.5 * (C + np.swapaxes(C, -1, -2))
 
 

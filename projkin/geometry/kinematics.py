@@ -181,3 +181,28 @@ def predict_images(model: ProjectiveModel, q: np.ndarray) -> tuple[np.ndarray, n
     if lenses is None:
         return left, right
     return lenses.left.distort(left), lenses.right.distort(right)
+
+
+def predict_all_images(model: ProjectiveModel, q: np.ndarray) -> dict[str, np.ndarray]:
+    """Every camera's predicted marker images, as the cameras measure them, by camera name
+    (`predict_images` for the first two; the model's ``more_cameras`` likewise, through their
+    lenses): ``{name: (K, M, 2)}`` (or (M, 2) for a single q), NaN behind a camera."""
+    from projkin.geometry.camera import camera_lens
+
+    names = list(model.camera_names)
+    left, right = predict_images(model, q)
+    out = {names[0]: left, names[1]: right}
+    if len(names) == 2:
+        return out
+    c = chain_constants(model)
+    q = check_q(q, c.ops.shape[0])
+    X = chain(exponentials_of(c.kinds, c.ops, c.ops2, q)) @ c.markers_T  # (..., 4, M)
+    for name in names[2:]:
+        P = np.asarray(model.more_cameras[name], dtype=float)
+        m = P @ X  # (..., 3, M)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (m[..., :2, :] / m[..., 2:, :]).swapaxes(-1, -2)
+        uv[(m[..., 2, :] * np.sign(model.markers @ P[2])) <= 0] = np.nan
+        lens = camera_lens(model, name)
+        out[name] = uv if lens is None else lens.distort(uv)
+    return out

@@ -1,0 +1,191 @@
+"""Cameras that move while the servo runs (docs/interface.md, "Cameras that move").
+
+The model's markers at every joint reading are known points H(q) M of its frame, so the readings
+the servo is given are, period after period, the data of a resection (`projkin.estimation.resection`).
+`CameraWatch` looks at them before each step:
+
+- without tracking, a camera whose markers all stay off the model's prediction — by more than
+  ``moved_px`` and several times more than the other cameras' for ``periods`` periods running —
+  is named (``"camera right moved? ..."``) and the arm is held still: its images no longer say
+  where the arm is;
+- with tracking, each camera is resected on a sliding window of the last readings (each
+  observation weighted by the model's uncertainty of that prediction), and the new estimate
+  replaces the camera only when it explains the window clearly better (the test of
+  `projkin reregister`); the camera's targets move with it (the goal's points, triangulated once
+  from the targets, projected by the new camera), so the arm still goes where it was asked to.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from projkin.estimation.resection import (
+    MOVED_MIN_PX,
+    MOVED_RATIO,
+    MOVED_SIGMAS,
+    camera_observations,
+    project,
+    resect,
+)
+from projkin.geometry.camera import camera_lens
+from projkin.geometry.stereo import triangulate
+
+MOVED_PX = 5.0  # a camera whose markers are this far off the prediction (median) ...
+MOVED_FACTOR = 4.0  # ... and this many times more than the others' ...
+MOVED_PERIODS = 3  # ... for this many periods running is named
+WINDOW = 15  # periods of readings a tracked camera is resected from
+
+
+@dataclass
+class CameraWatch:
+    """Watches (and with ``track``, re-estimates) the cameras of a running `Servo`.
+
+    Args:
+        servo: the servo (its model's cameras and its targets are updated in place when tracking).
+        track: re-estimate the cameras from the readings (``--track-cameras``).
+        window: periods of readings for each resection.
+        moved_px: how far off a moved camera's markers are (default max(5 px, 10 σ̂)).
+        periods: periods running before a camera is named.
+    """
+
+    servo: object
+    track: bool = False
+    window: int = WINDOW
+    moved_px: float | None = None
+    periods: int = MOVED_PERIODS
+    prior_px: float = 2.0
+    updates: dict[str, int] = field(default_factory=dict)  # re-estimates taken, per camera
+
+    def __post_init__(self) -> None:
+        model = self.servo.model  # type: ignore[attr-defined]
+        self.model = model
+        self.names = list(model.camera_names)
+        u = model.uncertainty
+        sigma = float(u.sigma_px) if u is not None else float(model.residual_rms_px)
+        self.sigma = sigma if np.isfinite(sigma) else 0.0
+        self.off_px = max(MOVED_PX, 10.0 * self.sigma) if self.moved_px is None else float(self.moved_px)
+        self.threshold_px = max(MOVED_MIN_PX, MOVED_SIGMAS * self.sigma)
+        self._samples: deque = deque(maxlen=max(int(self.window), 2))
+        self._off = dict.fromkeys(self.names, 0)
+        self.updates = dict.fromkeys(self.names, 0)
+        self.lenses = {name: camera_lens(model, name) for name in self.names}
+        # The goal's points in the frame: triangulated once from the (pinhole) targets.
+        tl, tr = self.servo.target_left, self.servo.target_right  # type: ignore[attr-defined]
+        both = np.isfinite(tl).all(-1) & np.isfinite(tr).all(-1)
+        self.goal_points = np.full((model.n_markers, 4), np.nan)
+        if both.any():
+            self.goal_points[both] = triangulate(model.P_left, model.P_right, tl[both], tr[both])
+
+    def deviation(self, q: np.ndarray, points: dict[str, np.ndarray]) -> dict[str, float]:
+        """Per camera, the median pixel distance of the measured markers (M, 2) to the model's
+        prediction at the reading q (n,) (NaN for a camera that sees none)."""
+        out = {}
+        for name in self.names:
+            x = points.get(name)
+            if x is None:
+                out[name] = float("nan")
+                continue
+            X, seen, _ = camera_observations(self.model, q[None], x[None])
+            d = self._distances(self.model.camera(name), name, X, seen)
+            out[name] = float(np.median(d)) if len(d) else float("nan")
+        return out
+
+    def _distances(self, P: np.ndarray, name: str, X: np.ndarray, x: np.ndarray) -> np.ndarray:
+        uv = project(P, X)
+        lens = self.lenses[name]
+        return np.linalg.norm((uv if lens is None else lens.distort(uv)) - x, axis=1)
+
+    def observe(self, q: np.ndarray, points: dict[str, np.ndarray]) -> str | None:
+        """This period's reading q (n,) and measured points per camera (M, 2), before the step:
+        a reason to hold the arm still (a camera moved, not tracked), or None."""
+        q = np.asarray(q, dtype=float)
+        if self.track:
+            self._samples.append((q.copy(), {n: np.asarray(p, float).copy() for n, p in points.items()}))
+            self._track()
+            return None
+        dev = self.deviation(q, points)
+        for name in self.names:
+            others = [v for n, v in dev.items() if n != name and np.isfinite(v)]
+            floor = max(float(np.median(others)) if others else 0.0, 0.25)
+            off = np.isfinite(dev[name]) and dev[name] > self.off_px and dev[name] > MOVED_FACTOR * floor
+            self._off[name] = self._off[name] + 1 if off else 0
+        suspects = [n for n in self.names if self._off[n] >= self.periods]
+        if not suspects:
+            return None
+        name = suspects[0]
+        return (
+            f"camera {name} moved? its markers are {dev[name]:.1f} px (median) off the model's prediction "
+            f"for {self._off[name]} periods while the other cameras agree; holding still: re-register it "
+            "(projkin reregister) or servo with --track-cameras"
+        )
+
+    def _weights(self, q: np.ndarray, name: str, seen: np.ndarray) -> np.ndarray:
+        """(N,) 1 / the predicted error's standard deviation of each observation (the noise and,
+        for the first two cameras of a model with its uncertainty, the prediction's own)."""
+        c = self.names.index(name)
+        u = self.model.uncertainty
+        var = np.full(seen.shape, self.sigma**2 + 0.01)  # (S, M)
+        if u is not None and c < 2:
+            from projkin.estimation.uncertainty import prediction_covariance
+
+            try:
+                C = prediction_covariance(u, q)[:, c]  # (S, M, 2, 2)
+                var = var + 0.5 * np.trace(C, axis1=-2, axis2=-1)
+            except (ValueError, np.linalg.LinAlgError):
+                pass
+        return 1.0 / np.sqrt(var[seen])
+
+    def _track(self) -> None:
+        if len(self._samples) < 2:
+            return
+        q = np.stack([s[0] for s in self._samples])
+        for name in self.names:
+            if any(name not in s[1] for s in self._samples):
+                continue
+            x = np.stack([s[1][name] for s in self._samples])
+            X, xs, config = camera_observations(self.model, q, x)
+            if len(X) == 0:
+                continue
+            P = self.model.camera(name)
+            before = float(np.sqrt(np.mean(self._distances(P, name, X, xs) ** 2)))
+            if np.isfinite(before) and before < self.threshold_px:
+                continue  # the camera still explains the window: nothing to re-estimate
+            seen = np.isfinite(x).all(-1)
+            try:
+                fit = resect(
+                    X,
+                    xs,
+                    config,
+                    self.lenses[name],
+                    weights=self._weights(q, name, seen),
+                    prior=P,
+                    prior_px=self.prior_px,
+                    what=name,
+                )
+            except ValueError:
+                continue  # too few markers seen in the window: keep the camera
+            if np.isfinite(before) and not (
+                before > MOVED_RATIO * fit.rms_px and before - fit.rms_px > self.threshold_px
+            ):
+                continue
+            self._replace(name, fit.P)
+
+    def _replace(self, name: str, P: np.ndarray) -> None:
+        """The camera ``name`` becomes P: in the model and, for the servo's two cameras, in its
+        targets (the goal's points seen by the new camera)."""
+        model, servo = self.model, self.servo
+        c = self.names.index(name)
+        if c >= 2:
+            model.more_cameras[name] = P
+        else:
+            setattr(model, "P_left" if c == 0 else "P_right", P)
+            attr = "target_left" if c == 0 else "target_right"
+            target = getattr(servo, attr)
+            known = np.isfinite(self.goal_points).all(-1)
+            moved = target.copy()
+            moved[known] = project(P, self.goal_points[known])
+            setattr(servo, attr, moved)
+        self.updates[name] += 1
