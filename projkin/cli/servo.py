@@ -285,8 +285,17 @@ def cmd_servo(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CommandError(f"servo: {e}") from None
     # With more than two cameras the first two are watched (and tracked): the primary pair's servo.
+    track = bool(getattr(args, "track_cameras", False))
+    covariance = None
+    if track and model.uncertainty is not None:
+        u = model.uncertainty
+        prediction_covariance = module("projkin.estimation.uncertainty").prediction_covariance
+
+        def covariance(q):
+            return prediction_covariance(u, q)
+
     watch = module("projkin.control.camera_watch").CameraWatch(
-        getattr(servo, "primary", servo), track=bool(getattr(args, "track_cameras", False))
+        getattr(servo, "primary", servo), track=track, covariance=covariance
     )
 
     stdin = sys.stdin.buffer if hasattr(sys.stdin, "buffer") else None

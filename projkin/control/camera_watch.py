@@ -2,7 +2,7 @@
 
 The model's markers at every joint reading are known points H(q) M of its frame, so the readings
 the servo is given are, period after period, the data of a resection (`projkin.estimation.resection`).
-`CameraWatch` looks at them before each step:
+`CameraWatch` looks at them before each step (the resection is `projkin.geometry.resection`):
 
 - without tracking, a camera whose markers all stay off the model's prediction — by more than
   ``moved_px`` and several times more than the other cameras' for ``periods`` periods running —
@@ -18,19 +18,13 @@ the servo is given are, period after period, the data of a resection (`projkin.e
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.estimation.resection import (
-    MOVED_MIN_PX,
-    MOVED_RATIO,
-    MOVED_SIGMAS,
-    camera_observations,
-    project,
-    resect,
-)
 from projkin.geometry.camera import camera_lens
+from projkin.geometry.resection import MOVED_MIN_PX, MOVED_SIGMAS, camera_observations, clearly_better, project, resect
 from projkin.geometry.stereo import triangulate
 
 MOVED_PX = 5.0  # a camera whose markers are this far off the prediction (median) ...
@@ -49,6 +43,11 @@ class CameraWatch:
         window: periods of readings for each resection.
         moved_px: how far off a moved camera's markers are (default max(5 px, 10 σ̂)).
         periods: periods running before a camera is named.
+        prior_px: how far (px) a tracked camera may move in one update (`resect`'s prior).
+        covariance: ``covariance(q (S, n)) -> (S, 2, M, 2, 2)``, the model's prediction
+            covariance of its first two cameras (px², e.g. from its uncertainty block:
+            `projkin.estimation.uncertainty.prediction_covariance`), to weigh the observations;
+            None: each weighed by the noise alone.
     """
 
     servo: object
@@ -57,6 +56,7 @@ class CameraWatch:
     moved_px: float | None = None
     periods: int = MOVED_PERIODS
     prior_px: float = 2.0
+    covariance: Callable[[np.ndarray], np.ndarray] | None = None
     updates: dict[str, int] = field(default_factory=dict)  # re-estimates taken, per camera
 
     def __post_init__(self) -> None:
@@ -126,14 +126,11 @@ class CameraWatch:
         """(N,) 1 / the predicted error's standard deviation of each observation (the noise and,
         for the first two cameras of a model with its uncertainty, the prediction's own)."""
         c = self.names.index(name)
-        u = self.model.uncertainty
         var = np.full(seen.shape, self.sigma**2 + 0.01)  # (S, M)
-        if u is not None and c < 2:
-            from projkin.estimation.uncertainty import prediction_covariance
-
+        if self.covariance is not None and c < 2:
             try:
-                C = prediction_covariance(u, q)[:, c]  # (S, M, 2, 2)
-                var = var + 0.5 * np.trace(C, axis1=-2, axis2=-1)
+                C = self.covariance(q)[:, c]  # (S, M, 2, 2)
+                var = var + 0.5 * np.nan_to_num(np.trace(C, axis1=-2, axis2=-1))
             except (ValueError, np.linalg.LinAlgError):
                 pass
         return 1.0 / np.sqrt(var[seen])
@@ -167,9 +164,7 @@ class CameraWatch:
                 )
             except ValueError:
                 continue  # too few markers seen in the window: keep the camera
-            if np.isfinite(before) and not (
-                before > MOVED_RATIO * fit.rms_px and before - fit.rms_px > self.threshold_px
-            ):
+            if np.isfinite(before) and not clearly_better(before, fit.rms_px, self.sigma):
                 continue
             self._replace(name, fit.P)
 
