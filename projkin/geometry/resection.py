@@ -66,11 +66,11 @@ def _normalise_2d(x: np.ndarray) -> np.ndarray:
 def _normalise_4d(X: np.ndarray) -> tuple[np.ndarray, float]:
     """(4, 4) normalisation of homogeneous points X (N, 4) and their relative thickness.
 
-    The projective frame has no preferred plane at infinity, so the points are first turned
-    (orthogonally) to put their mean direction on the last axis, then dehomogenised, centred and
-    scaled to mean distance √3 (Hartley's normalisation, frame-independent up to that turn).
-    The thickness is the smallest over the largest singular value of the centred points: 0 for
-    points in one plane (or on a line).
+    The projective frame has no preferred plane at infinity: the points are dehomogenised by
+    the frame's last coordinate or by their mean direction (turned orthogonally onto the last
+    axis), whichever leaves them thicker, then centred and scaled to mean distance √3
+    (Hartley's normalisation). The thickness is the smallest over the largest singular value of
+    the centred points: 0 for points in one plane (or on a line) whatever the frame.
     """
     U = X / np.linalg.norm(X, axis=1, keepdims=True)
     U = U * np.where(U @ U[0] < 0, -1.0, 1.0)[:, None]  # one sign for all (a point is ±X)
@@ -78,17 +78,26 @@ def _normalise_4d(X: np.ndarray) -> tuple[np.ndarray, float]:
     c /= np.linalg.norm(c)
     # An orthonormal basis with c last: the mean direction becomes (0, 0, 0, 1).
     Q = np.linalg.svd(np.eye(4) - np.outer(c, c))[0][:, :3]
-    B = np.c_[Q, c].T  # (4, 4) rows: three directions ⟂ c, then c
-    Y = U @ B.T
-    z = Y[:, :3] / Y[:, 3:]
-    mu = z.mean(0)
-    d = z - mu
-    s = np.sqrt(3.0) / max(float(np.linalg.norm(d, axis=1).mean()), 1e-300)
-    S = np.eye(4)
-    S[:3, :3] *= s
-    S[:3, 3] = -s * mu
-    sv = np.linalg.svd(d * s, compute_uv=False)
-    return S @ B, float(sv[-1] / max(sv[0], 1e-300))
+    best: tuple[float, np.ndarray] | None = None
+    for B in (np.eye(4), np.c_[Q, c].T):  # rows: three directions, then the one to divide by
+        Y = U @ B.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = Y[:, :3] / Y[:, 3:]
+        if not np.isfinite(z).all():
+            continue
+        mu = z.mean(0)
+        d = z - mu
+        s = np.sqrt(3.0) / max(float(np.linalg.norm(d, axis=1).mean()), 1e-300)
+        S = np.eye(4)
+        S[:3, :3] *= s
+        S[:3, 3] = -s * mu
+        sv = np.linalg.svd(d * s, compute_uv=False)
+        thickness = float(sv[-1] / max(sv[0], 1e-300))
+        if best is None or thickness > best[0]:
+            best = (thickness, S @ B)
+    if best is None:
+        raise ValueError("the points cannot be normalised (a point at infinity of every chart)")
+    return best[1], best[0]
 
 
 def dlt(X: np.ndarray, x: np.ndarray) -> np.ndarray:
