@@ -132,6 +132,10 @@ nav:
           - No settle: benchmarks/hand-targets/hand-targets-settle0.md
           - Quick run: benchmarks/hand-targets/hand-targets-quick.md
       - Redundant arms: benchmarks/redundant-motion.md
+      - More cameras, cameras that move:
+          - benchmarks/cameras/index.md
+          - Full run: benchmarks/cameras/cameras.md
+          - Quick run: benchmarks/cameras/cameras-quick.md
       - Through a real camera:
           - benchmarks/real-camera/index.md
           - Full run: benchmarks/real-camera/real-camera.md
