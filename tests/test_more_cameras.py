@@ -155,3 +155,41 @@ def test_servo_command_with_three_cameras_goes_on_when_a_line_leaves_a_camera_ou
     a, b = (json.loads(s) for s in r.stdout.splitlines())
     assert "error" not in a and np.any(np.asarray(a["qdot"]) != 0) and "(cameras left and top)" in a["reason"]
     assert b["qdot"] == [0.0] * 6 and "markers lost" in b["reason"]
+
+
+def test_trials_from_images_with_a_third_camera(tmp_path):
+    from projkin.sim.recording import record_images
+    from projkin.vision.images import load_index, trials_from_images
+
+    scene, _, _, _, _ = three(3)
+    qs = random_configurations(scene, 3, max_offset=0.2, rng=np.random.default_rng(0))
+    index, _ = record_images(tmp_path / "rec", scene, qs, [None] * 3, renderer="flat", rng=np.random.default_rng(0))
+    doc = json.loads(index.read_text())
+    # A third camera that sees what the left one sees (its images are the left ones).
+    doc["cameras"] = ["left", "right", "top"]
+    for s in doc["samples"]:
+        s["top"] = s["left"]
+    doc["markers"]["blobs"]["top"] = doc["markers"]["blobs"]["left"]
+    index.write_text(json.dumps(doc))
+    t = trials_from_images(load_index(index))
+    assert t.camera_names == ["left", "right", "top"]
+    np.testing.assert_array_equal(t.points("top"), t.left)
+    assert np.isfinite(t.left).all()
+    del doc["samples"][1]["top"]
+    index.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"samples\[1\].top: missing"):
+        load_index(index)
+
+
+def test_metric_recovers_the_third_cameras_intrinsics():
+    from projkin.cli.metric import more_cameras_metric
+    from projkin.metric import self_calibrate
+
+    _, top, _, _, model3 = three(3)
+    out = more_cameras_metric(model3, self_calibrate(model3))
+    assert set(out) == {"K_top", "T_world_top"}
+    K = np.asarray(out["K_top"])
+    assert K[0, 0] == pytest.approx(top.K[0, 0], rel=0.02) and K[1, 1] == pytest.approx(top.K[1, 1], rel=0.02)
+    assert np.allclose(K[:2, 2], top.K[:2, 2], atol=15.0)
+    R = np.asarray(out["T_world_top"])[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)

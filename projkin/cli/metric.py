@@ -54,8 +54,20 @@ def cmd_metric(args: argparse.Namespace) -> int:
         sys.stdout.write(text + "\n")
         sys.stdout.flush()
     else:
-        write_line(sys.stdout, result.to_json() | ({} if std is None else {"std": std}))
+        more = more_cameras_metric(model, result)
+        write_line(sys.stdout, result.to_json() | more | ({} if std is None else {"std": std}))
     return EXIT_OK
+
+
+def more_cameras_metric(model: ProjectiveModel, result) -> dict:
+    """``K_<name>`` (3×3) and ``T_world_<name>`` (4×4, camera to the recovered base frame) of the
+    model's cameras after the first two, through the self-calibration's upgrade."""
+    out: dict = {}
+    geometry = module("projkin.metric.geometry")
+    for name in model.camera_names[2:]:
+        K, T = geometry.camera_in_frame(model.camera(name), result.H_upgrade)
+        out[f"K_{name}"], out[f"T_world_{name}"] = K.tolist(), T.tolist()
+    return out
 
 
 def _metric_std(model: ProjectiveModel, where: str, trials_path: str | None, n: int) -> dict:

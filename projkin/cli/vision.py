@@ -68,7 +68,7 @@ def cmd_trials_from_images(args: argparse.Namespace) -> int:
         if same_file(args.index, args.output):
             raise CommandError(f"{args.output}: is the input index file; refusing to overwrite it")
         for s in index.samples:
-            for file in (s.left, s.right):
+            for file in images.sample_files(s, index.camera_names).values():
                 if same_file(str(file), args.output):
                     raise CommandError(f"{args.output}: is an input image; refusing to overwrite it")
         out_dir = Path(args.output).parent
@@ -100,6 +100,8 @@ def cmd_trials_from_images(args: argparse.Namespace) -> int:
         f"{index.n_markers} markers in {trials.n_samples} stereo pairs: found {int(found_l.sum())}/{total} left, "
         f"{int(found_r.sum())}/{total} right"
     )
+    for name in trials.camera_names[2:]:  # more cameras: each one's count too
+        msg += f", {int(np.isfinite(trials.points(name)).all(-1).sum())}/{total} {name}"
     lost = [
         f"{m}: {int((~found_l[:, m]).sum())}+{int((~found_r[:, m]).sum())}"
         for m in range(index.n_markers)

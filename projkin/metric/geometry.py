@@ -165,6 +165,26 @@ def pose_in(G: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
     return T
 
 
+def camera_in_frame(P: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Intrinsics K (3, 3; K[2, 2] = 1, positive focal lengths) and camera-to-frame pose T (4, 4)
+    of a camera ``P (3, 4)`` of the projective frame, in the metric frame X' ≃ H X (``H``: a
+    `MetricResult`'s ``H_upgrade``) — for a camera the self-calibration did not fit (one after
+    the first two, re-registered): P H⁻¹ ≃ K [R | t] (RQ decomposition)."""
+    from scipy.linalg import rq
+
+    Pm = np.asarray(P, dtype=float) @ np.linalg.inv(np.asarray(H, dtype=float))
+    if np.linalg.det(Pm[:, :3]) < 0:
+        Pm = -Pm
+    K, R = rq(Pm[:, :3])
+    D = np.diag(np.sign(np.diag(K)))  # positive focal lengths (and K[2, 2]), R stays a rotation
+    K, R = K @ D, D @ R
+    t = np.linalg.solve(K, Pm[:, 3])
+    T = np.eye(4)
+    T[:3, :3] = R.T
+    T[:3, 3] = -R.T @ t
+    return K / K[2, 2], T
+
+
 def align_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Least-squares similarity (Umeyama) with dst ≈ s R src + t, for points (N, 3), N ≥ 3.
 

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from projkin import io as pio
+from projkin.io.camera_names import parse_camera_names
 from projkin.io.checks import Where, as_list, as_object, check_format, integer, require, show
 from projkin.trials import TrialData
 from projkin.vision.blobs import DetectorConfig, as_gray, assign_blobs, find_blobs, local_threshold
@@ -61,8 +62,14 @@ class MarkerSpec:
 class ImageSample:
     q: np.ndarray
     joint: int  # -1 for null
-    left: Path
-    right: Path
+    left: Path  # the first camera's image, whatever its name
+    right: Path  # the second's
+    more: dict[str, Path] = field(default_factory=dict)  # the images of the cameras after the first two
+
+
+def sample_files(sample: ImageSample, cameras) -> dict[str, Path]:
+    """The sample's image file of every camera, by name (``cameras``: the index's names)."""
+    return {cameras[0]: sample.left, cameras[1]: sample.right, **{c: sample.more[c] for c in cameras[2:]}}
 
 
 @dataclass
@@ -73,12 +80,13 @@ class ImageIndex:
     samples: list[ImageSample]
     reference_q: np.ndarray | None = None
     meta: dict = field(default_factory=dict)  # other top-level fields (e.g. joint_types), kept
+    camera_names: list[str] = field(default_factory=lambda: ["left", "right"])
 
 
-_INDEX_KEYS = ("format", "n_markers", "markers", "reference_q", "samples")
+_INDEX_KEYS = ("format", "n_markers", "markers", "reference_q", "samples", "cameras")
 
 
-def _marker_spec(x: Any, w, n_markers: int) -> MarkerSpec:
+def _marker_spec(x: Any, w, n_markers: int, cameras=("left", "right")) -> MarkerSpec:
     obj = as_object(x, w, 'an object {"aruco": DICT, "ids": [...]} or {"blobs": {"left": ..., "right": ...}}')
     if "aruco" in obj:
         name = obj["aruco"]
@@ -101,7 +109,7 @@ def _marker_spec(x: Any, w, n_markers: int) -> MarkerSpec:
                 w.key("blobs").key(cam),
                 n_markers,
             )
-            for cam in ("left", "right")
+            for cam in cameras
         }
         return MarkerSpec("blobs", seeds=seeds)
     raise w.error('expected "aruco" (with "ids") or "blobs"')
@@ -116,7 +124,8 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
     n_markers = integer(
         require(obj, "n_markers", w, "the number of markers"), w.key("n_markers"), 1, None, "a positive integer"
     )
-    markers = _marker_spec(require(obj, "markers", w, "how to find the markers"), w.key("markers"), n_markers)
+    cameras = parse_camera_names(obj.get("cameras"), w.key("cameras"))
+    markers = _marker_spec(require(obj, "markers", w, "how to find the markers"), w.key("markers"), n_markers, cameras)
     raw = as_list(require(obj, "samples", w, "a list of samples"), w.key("samples"), "a list of samples")
     if not raw:
         raise w.key("samples").error("empty, expected at least one sample")
@@ -134,12 +143,13 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
         j = require(sample, "joint", ws, "a joint index or null")
         joint = -1 if j is None else integer(j, ws.key("joint"), 0, n_joints - 1, "a joint index or null")
         files = []
-        for cam in ("left", "right"):
+        for cam in cameras:
             name = require(sample, cam, ws, "an image path")
             if not isinstance(name, str) or not name:
                 raise ws.key(cam).error(f"expected an image path relative to the index, got {show(name)}")
             files.append(path.parent / name)
-        samples.append(ImageSample(q=q, joint=joint, left=files[0], right=files[1]))
+        more = dict(zip(cameras[2:], files[2:], strict=True))
+        samples.append(ImageSample(q=q, joint=joint, left=files[0], right=files[1], more=more))
     reference_q = None
     if obj.get("reference_q") is not None:
         reference_q = pio.parse_joints(obj["reference_q"], w.key("reference_q"), n_joints)
@@ -150,6 +160,7 @@ def load_index(path: str | os.PathLike) -> ImageIndex:
         samples=samples,
         reference_q=reference_q,
         meta={k: v for k, v in obj.items() if k not in _INDEX_KEYS},
+        camera_names=cameras,
     )
 
 
@@ -321,7 +332,7 @@ def check_images(index: ImageIndex) -> None:
     """Before any detection: every image file exists and starts like an image OpenCV reads
     (ValueError naming the first one that does not), so a bad folder fails at once."""
     for sample in index.samples:
-        for p in (sample.left, sample.right):
+        for p in sample_files(sample, index.camera_names).values():
             if not p.is_file():
                 raise ValueError(f"{p}: image file not found" if not p.exists() else f"{p}: not a file")
             if not cv2.haveImageReader(str(p)):
@@ -341,17 +352,18 @@ def trials_from_images(index: ImageIndex, progress: Callable[[int, int], None] |
     check_images(index)
     S, M = len(index.samples), index.n_markers
     q = np.array([s.q for s in index.samples])
-    left = np.full((S, M, 2), np.nan)
-    right = np.full((S, M, 2), np.nan)
-    finders = {cam: MarkerFinder(index.markers, M, cam) for cam in ("left", "right")}
+    names = list(index.camera_names)
+    points = {cam: np.full((S, M, 2), np.nan) for cam in names}
+    finders = {cam: MarkerFinder(index.markers, M, cam) for cam in names}
     sizes: dict[str, tuple[int, int]] = {}
     order = _visit_order(q) if index.markers.kind == "blobs" else list(range(S))
     # Discs are followed from the nearest sample already seen, not from the last one read.
-    memory: dict[str, dict[int, np.ndarray]] = {"left": {}, "right": {}}
+    memory: dict[str, dict[int, np.ndarray]] = {cam: {} for cam in names}
     for done, s in enumerate(order):
         sample = index.samples[s]
-        for cam, out in (("left", left), ("right", right)):
-            file = getattr(sample, cam)
+        files = sample_files(sample, names)
+        for cam, out in points.items():
+            file = files[cam]
             img = read_image(file)
             size = (img.shape[1], img.shape[0])
             if sizes.setdefault(cam, size) != size:
@@ -369,11 +381,13 @@ def trials_from_images(index: ImageIndex, progress: Callable[[int, int], None] |
     meta = dict(index.meta)
     meta["source_images"] = str(index.path.name)
     return TrialData(
-        image_size=sizes["left"],
+        image_size=sizes[names[0]],
         q=q,
         joint=np.array([s.joint for s in index.samples]),
-        left=left,
-        right=right,
+        left=points[names[0]],
+        right=points[names[1]],
         reference_q=index.reference_q,
         meta=meta,
+        camera_names=names,
+        more={cam: points[cam] for cam in names[2:]},
     )
