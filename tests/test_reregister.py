@@ -120,17 +120,24 @@ def _plane_model() -> ProjectiveModel:
                            joint_types=["prismatic"])
 
 
-def _obs_of(model: ProjectiveModel, q: np.ndarray) -> TrialData:
+def _obs_of(model: ProjectiveModel, q: np.ndarray, shift: float = 0.05) -> TrialData:
+    """Images of the model's markers at q, the left camera moved ``shift`` along x."""
     X = markers_at(model.operators, model.markers, q, model.joint_types)
-    return TrialData((1024, 768), q, np.full(len(q), -1), project(model.P_left, X), project(model.P_right, X))
+    K = np.array([[800.0, 0, 512], [0, 800, 384], [0, 0, 1]])
+    moved = K @ np.c_[np.eye(3), [shift, 0.0, 2.0]]
+    return TrialData((1024, 768), q, np.full(len(q), -1), project(moved, X), project(model.P_right, X))
 
 
 def test_points_in_one_plane_too_few_or_one_configuration_are_refused():
     m = _plane_model()
-    with pytest.raises(ValueError, match="lie in one plane"):
+    with pytest.raises(ValueError, match=r"lie in one plane.*px RMS off the model's prediction: it moved"):
         reregister(m, _obs_of(m, np.array([[0.0], [0.1], [0.2]])))
     with pytest.raises(ValueError, match="need at least 2"):
         reregister(m, _obs_of(m, np.array([[0.1], [0.1], [0.1]])))
+    # A camera the samples cannot determine but still agree with did not move: kept.
+    r = reregister(m, _obs_of(m, np.array([[0.0], [0.1], [0.2]]), shift=0.0))
+    assert r.moved == [] and r.residual_px["left"][0] < 1e-6
+    np.testing.assert_array_equal(r.model.P_left, m.P_left)
     X = np.c_[np.random.default_rng(0).normal(size=(5, 3)), np.ones(5)]
     with pytest.raises(ValueError, match="5 marker observations, need at least 6"):
         check_determined(X, X[:, :2], np.arange(5))
@@ -181,3 +188,16 @@ def test_reregister_command_refuses_observations_that_cannot_determine_a_camera(
     (tmp_path / "bad.json").write_text(json.dumps(doc))
     assert_error(run_projkin("reregister", tmp_path / "model.json", tmp_path / "bad.json", "-o", out),
                  "bad.json: cameras[2]", "key of the files")
+
+
+def test_a_bumped_camera_with_a_lens_keeps_its_lens():
+    rng = np.random.default_rng(4)
+    scene = make_scene("random6r", rng=rng, random_rig=True)
+    scene.rig.k1 = (-0.15, -0.1)  # barrel lenses: the model fits one division parameter each
+    model = calibrate(make_trials(scene, sigma=SIGMA, rng=rng))
+    assert model.distortion is not None
+    moved = bumped(scene, "right", 6.0, 0.1, rng)
+    r = reregister(model, observations(moved, 8, rng))
+    assert r.moved == ["right"] and r.model.distortion == model.distortion
+    e_new, e_orig = median_error(moved, r.model), median_error(scene, model)
+    assert e_new[1] < max(2.0 * SIGMA, 3.0 * e_orig[1]), (e_new, e_orig)

@@ -114,16 +114,30 @@ def reregister(model: ProjectiveModel, observations: TrialData) -> Reregistratio
     counts: dict[str, int] = {}
     for name in obs.camera_names:
         X, x, config = camera_observations(model, obs.q, obs.points(name))
-        if len(X) == 0:
-            raise ValueError(f"camera {name}: no marker seen in any sample; cannot tell where it is")
         known = name in cameras
+        if len(X) == 0:
+            if known:
+                continue  # not observed: nothing says it moved, it is kept
+            raise ValueError(f"camera {name}: no marker seen in any sample; cannot tell where it is")
         if known:
             lens = camera_lens(model, name)
             fit_lambda = False
         else:  # a new camera: the lens of a model with a lens model is fitted too
             lens = None if distortion is None else Lens.for_image(model.image_size)
             fit_lambda = lens is not None
-        fit, keep = _robust_resect(X, x, config, lens, fit_lambda, f"camera {name}")
+        try:
+            fit, keep = _robust_resect(X, x, config, lens, fit_lambda, f"camera {name}")
+        except ValueError as e:
+            if not known:
+                raise
+            # Too few or too flat to fit anew: fine for a camera its observations still agree with.
+            before = float(np.sqrt(np.mean(_rms(cameras[name], lens, X, x) ** 2)))
+            if np.isfinite(before) and before <= max(1.0, 5.0 * noise):
+                residual[name], counts[name] = (before, before), len(X)
+                continue
+            raise ValueError(
+                f"{e} (its markers are {before:.1f} px RMS off the model's prediction: it moved)"
+            ) from None
         counts[name] = int(keep.sum())
         after = fit.rms_px
         if known:
