@@ -33,7 +33,8 @@ from projkin.control.config import ServoConfig  # noqa: E402
 from projkin.control.more_cameras import MultiCameraServo  # noqa: E402
 from projkin.control.servo import Servo  # noqa: E402
 from projkin.estimation.calibration import calibrate  # noqa: E402
-from projkin.estimation.resection import reregister, with_more_cameras  # noqa: E402
+from projkin.estimation.more_cameras import refine_with_more_cameras  # noqa: E402
+from projkin.estimation.resection import reregister  # noqa: E402
 from projkin.geometry.kinematics import predict_all_images  # noqa: E402
 from projkin.sim.cameras import bumped, extra_camera, rotation  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402
@@ -171,7 +172,7 @@ def main(argv=None) -> int:
                 m = model
             else:
                 t = with_cameras(trials, scene, extras[: n - 2], rng)
-                m = with_more_cameras(calibrate(t), t)
+                m = refine_with_more_cameras(calibrate(t), t)
             first_two = np.nanmedian(held_out_errors(scene, m, n=60), axis=(0, 2)).tolist()
             more = extra_held_out(scene, m, extras[: n - 2]) if n > 2 else []
             rows["cameras"].append({"seed": seed, "cameras": n, "first_two_px": first_two, "more_px": more,

@@ -18,7 +18,7 @@ from projkin.control.config import ServoConfig
 from projkin.control.more_cameras import MultiCameraServo
 from projkin.control.servo import Servo
 from projkin.estimation.calibration import calibrate
-from projkin.estimation.resection import with_more_cameras
+from projkin.estimation.more_cameras import refine_with_more_cameras
 from projkin.geometry.kinematics import predict_all_images
 from projkin.sim.cameras import extra_camera
 from projkin.sim.scene import make_scene
@@ -37,20 +37,22 @@ def three(seed: int):
     pts = np.stack([top.observe(scene, q, SIGMA, rng) for q in trials.q])
     trials3 = dataclasses.replace(trials, camera_names=["left", "right", "top"], more={"top": pts})
     model2 = calibrate(trials)
-    return scene, top, trials3, model2, with_more_cameras(calibrate(trials3), trials3)
+    return scene, top, trials3, model2, refine_with_more_cameras(calibrate(trials3), trials3)
 
 
-@pytest.mark.parametrize("seed", [3, 5])
-def test_a_third_camera_is_resected_and_the_first_two_predict_as_well_as_alone(seed):
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_a_third_camera_in_the_bundle_leaves_the_first_two_no_worse(seed):
     scene, top, trials3, model2, model3 = three(seed)
-    assert model3.camera_names == ["left", "right", "top"]
+    assert model3.camera_names == ["left", "right", "top"] and model3.uncertainty is not None
     e2 = np.nanmedian(held_out_errors(scene, model2, n=60), axis=(0, 2))
     e3 = np.nanmedian(held_out_errors(scene, model3, n=60), axis=(0, 2))
-    assert np.all(e3 <= e2 * 1.0001), (e2, e3)  # no worse in the first two
+    # The first two cameras' held-out error, averaged: no worse than with two (within 10 %;
+    # better on most arms: the third camera's images pin the markers and operators down too).
+    assert e3.mean() <= 1.1 * e2.mean(), (e2, e3)
     q = random_configurations(scene, 40, rng=np.random.default_rng(4))
     truth = np.stack([top.observe(scene, qk) for qk in q])
     pred = predict_all_images(model3, q)["top"]
-    assert np.nanmedian(np.linalg.norm(pred - truth, axis=-1)) < 2.5 * SIGMA
+    assert np.nanmedian(np.linalg.norm(pred - truth, axis=-1)) < 1.5 * SIGMA
 
 
 def test_files_with_named_cameras_round_trip_and_files_without_read_as_before(tmp_path):

@@ -98,7 +98,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise CommandError(f"internal: calibrate returned a {type(model).__name__}, not a ProjectiveModel")
     if list(trials.camera_names) != ["left", "right"]:  # named cameras, or more than two
         try:
-            model = module("projkin.estimation.resection").with_more_cameras(model, trials)
+            if len(trials.camera_names) > 2:  # the others resected, then in the same bundle
+                more = module("projkin.estimation.more_cameras")
+                model = more.refine_with_more_cameras(model, trials, rigidity=args.rigidity)
+            else:
+                model = module("projkin.estimation.resection").with_more_cameras(model, trials)
+        except np.linalg.LinAlgError as e:
+            raise CommandError(f"calibrate: {args.trials}: numerical failure: {e}") from None
         except ValueError as e:
             raise CommandError(f"calibrate: {args.trials}: {e}") from None
     pio.save_model(model, args.output)
