@@ -168,14 +168,17 @@ def main(argv=None) -> int:
         cal_s.append(cs)
         rng = np.random.default_rng(seed)
         for n in (2, 3, 4):
+            t0 = time.perf_counter()
             if n == 2:
-                m = model
+                m, fit_s = model, cs
             else:
                 t = with_cameras(trials, scene, extras[: n - 2], rng)
                 m = refine_with_more_cameras(calibrate(t), t)
+                fit_s = time.perf_counter() - t0
             first_two = np.nanmedian(held_out_errors(scene, m, n=60), axis=(0, 2)).tolist()
             more = extra_held_out(scene, m, extras[: n - 2]) if n > 2 else []
             rows["cameras"].append({"seed": seed, "cameras": n, "first_two_px": first_two, "more_px": more,
+                                    "calibrate_s": fit_s,
                                     **servo_blocked(scene, m, extras, seed, n)})
         for angle, shift in moves:
             for n_conf in confs:
@@ -200,16 +203,22 @@ def report(rows, cost, n_arms: int) -> list[str]:
           f"{cost['trial_samples']} samples of the arm moving, then `calibrate` "
           f"({cost['calibrate_s_median']:.2f} s median here).", ""]
     L += ["## Held-out error and the servo with a camera covered", "",
-          "Median held-out error (px) of the first two cameras and of the others; the servo with the right camera's "
-          "markers all lost from period 3 on: runs converged, median periods, worst true image error at the end (px).",
-          "", "| cameras | first two, px | others, px | converged | periods | true error, px |",
-          "|---:|---:|---:|---:|---:|---:|"]
+          "Median held-out error (px) of the first two cameras (median over arms) and its worst ratio to two cameras' "
+          "on any arm (mean of the two cameras), of the others; the fit's time (calibrate, then the extra cameras in "
+          "the bundle); the servo with the right camera's markers all lost from period 3 on: runs converged, median "
+          "periods, worst true image error at the end (px).",
+          "", "| cameras | first two, px | worst arm vs 2 | others, px | fit, s | converged | periods | true error, px |",
+          "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    base = {x["seed"]: np.mean(x["first_two_px"]) for x in rows["cameras"] if x["cameras"] == 2}
     for n in (2, 3, 4):
         r = [x for x in rows["cameras"] if x["cameras"] == n]
         ft = np.median([x["first_two_px"] for x in r], axis=0)
+        worst = max(np.mean(x["first_two_px"]) / base[x["seed"]] for x in r)
         more = [v for x in r for v in x["more_px"]]
         conv = [x for x in r if x["converged"]]
-        L.append(f"| {n} | {ft[0]:.3f} / {ft[1]:.3f} | {fmt(float(np.median(more)), 3) if more else '–'} | "
+        fit_s = float(np.median([x["calibrate_s"] for x in r]))
+        L.append(f"| {n} | {ft[0]:.3f} / {ft[1]:.3f} | {worst:.2f} | {fmt(float(np.median(more)), 3) if more else '–'} | "
+                 f"{fit_s:.1f} | "
                  f"{len(conv)}/{len(r)} | {fmt(float(np.median([x['periods'] for x in conv])), 0) if conv else '–'} | "
                  f"{fmt(max(x['true_px'] for x in conv), 2) if conv else '–'} |")
     L += ["", "## Re-registration of a bumped camera", "",
