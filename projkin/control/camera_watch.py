@@ -31,6 +31,7 @@ MOVED_PX = 5.0  # a camera whose markers are this far off the prediction (median
 MOVED_FACTOR = 4.0  # ... and this many times more than the others' ...
 MOVED_PERIODS = 3  # ... for this many periods running is named
 WINDOW = 15  # periods of readings a tracked camera is resected from
+COVARIANCE_REUSE_RAD = 0.1  # the prediction covariance is recomputed once the arm moved this far
 
 
 @dataclass
@@ -70,6 +71,7 @@ class CameraWatch:
         self.threshold_px = max(MOVED_MIN_PX, MOVED_SIGMAS * self.sigma)
         self._samples: deque = deque(maxlen=max(int(self.window), 2))
         self._off = dict.fromkeys(self.names, 0)
+        self._variance_at: tuple[np.ndarray, np.ndarray] | None = None
         self.updates = dict.fromkeys(self.names, 0)
         self.lenses = {name: camera_lens(model, name) for name in self.names}
         # The goal's points in the frame: triangulated once from the (pinhole) targets.
@@ -103,7 +105,8 @@ class CameraWatch:
         a reason to hold the arm still (a camera moved, not tracked), or None."""
         q = np.asarray(q, dtype=float)
         if self.track:
-            self._samples.append((q.copy(), {n: np.asarray(p, float).copy() for n, p in points.items()}))
+            # (reading, points per camera, the model's prediction variance there: filled when first needed)
+            self._samples.append([q.copy(), {n: np.asarray(p, float).copy() for n, p in points.items()}, None])
             self._track()
             return None
         dev = self.deviation(q, points)
@@ -122,18 +125,34 @@ class CameraWatch:
             "(projkin reregister) or servo with --track-cameras"
         )
 
-    def _weights(self, q: np.ndarray, name: str, seen: np.ndarray) -> np.ndarray:
-        """(N,) 1 / the predicted error's standard deviation of each observation (the noise and,
-        for the first two cameras of a model with its uncertainty, the prediction's own)."""
+    def _weights(self, name: str, seen: np.ndarray) -> np.ndarray:
+        """(N,) 1 / the predicted error's standard deviation of each observation of the window
+        (the noise and, for the first two cameras with ``covariance``, the prediction's own; each
+        reading's computed once)."""
         c = self.names.index(name)
         var = np.full(seen.shape, self.sigma**2 + 0.01)  # (S, M)
         if self.covariance is not None and c < 2:
-            try:
-                C = self.covariance(q)[:, c]  # (S, M, 2, 2)
-                var = var + 0.5 * np.nan_to_num(np.trace(C, axis1=-2, axis2=-1))
-            except (ValueError, np.linalg.LinAlgError):
-                pass
+            for k, sample in enumerate(self._samples):
+                if sample[2] is None:
+                    sample[2] = self._prediction_variance(sample[0], seen.shape[1])
+                var[k] += sample[2][c]
         return 1.0 / np.sqrt(var[seen])
+
+    def _prediction_variance(self, q: np.ndarray, n_markers: int) -> np.ndarray:
+        """(2, M) half the trace of the model's prediction covariance at q (px²): the last one
+        computed while the arm stays within ``COVARIANCE_REUSE_RAD`` of where it was (it varies
+        slowly with q, and costs as much as a resection)."""
+        last = self._variance_at
+        if last is not None and np.max(np.abs(q - last[0])) < COVARIANCE_REUSE_RAD:
+            return last[1]
+        assert self.covariance is not None
+        try:
+            C = self.covariance(q[None])[0]  # (2, M, 2, 2)
+            v = 0.5 * np.nan_to_num(np.trace(C, axis1=-2, axis2=-1))
+        except (ValueError, np.linalg.LinAlgError):
+            v = np.zeros((2, n_markers))
+        self._variance_at = (q.copy(), v)
+        return v
 
     def _track(self) -> None:
         if len(self._samples) < 2:
@@ -157,7 +176,7 @@ class CameraWatch:
                     xs,
                     config,
                     self.lenses[name],
-                    weights=self._weights(q, name, seen),
+                    weights=self._weights(name, seen),
                     prior=P,
                     prior_px=self.prior_px,
                     what=name,

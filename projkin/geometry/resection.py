@@ -245,7 +245,29 @@ def resect(
         gauge = np.linalg.norm(params[:12]) - 1.0  # P is defined up to scale: keep |P| = 1
         return np.r_[d.ravel(), 10.0 * gauge, pull * (params[:12] - start[:12])]
 
-    fit = least_squares(residuals, start, loss="soft_l1", f_scale=ROBUST_SCALE_PX, method="trf", x_scale="jac")
+    def jacobian(params: np.ndarray) -> np.ndarray:
+        """Analytic: d uv / d Pn through the projection (and the fixed lens), the gauge, the prior."""
+        m = Xn @ (T2i @ params[:12].reshape(3, 4)).T  # (N, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            Jp = np.zeros((len(m), 2, 3))
+            Jp[:, 0, 0] = Jp[:, 1, 1] = 1.0 / m[:, 2]
+            Jp[:, :, 2] = -m[:, :2] / m[:, 2:] ** 2
+            J = ((Jp @ T2i)[:, :, :, None] * Xn[:, None, None, :]).reshape(len(m), 2, 12)
+            if lens is not None:
+                J = lens.distort_jacobian(m[:, :2] / m[:, 2:]) @ J
+        J = np.nan_to_num(J * w[:, None, None], nan=0.0, posinf=0.0, neginf=0.0).reshape(-1, 12)
+        gauge = 10.0 * params[:12] / np.linalg.norm(params[:12])
+        return np.vstack([J, gauge[None], np.diag(pull)])
+
+    fit = least_squares(
+        residuals,
+        start,
+        jac="2-point" if fit_lam else jacobian,
+        loss="soft_l1",
+        f_scale=ROBUST_SCALE_PX,
+        method="trf",
+        x_scale="jac",
+    )
     P = T2i @ fit.x[:12].reshape(3, 4) @ T4
     P = _orient(P / np.linalg.norm(P), X, sign)
     lam = float(fit.x[12]) if fit_lam else (lens.lam if lens is not None else 0.0)
