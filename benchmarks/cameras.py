@@ -10,7 +10,8 @@ reference, median pixel error per camera. Servo: from one random configuration t
 (±0.3 rad), 10 Hz, at most 100 periods, the right camera covered (all its markers lost) from
 period 3 on. Re-registration: the right camera bumped (`bumped`: a random axis and direction),
 observations at N random configurations. Tracking: the right camera drifting at the given speed
-(° per second, and 1 cm per degree) for the first 5 s of a 14 s run.
+(° per second, and 1 cm per degree) for the first 5 s of a 14 s run, the observations weighed by
+the model's uncertainty as ``projkin servo --track-cameras`` does.
 
     python benchmarks/cameras.py [--quick]
 
@@ -35,6 +36,7 @@ from projkin.control.servo import Servo  # noqa: E402
 from projkin.estimation.calibration import calibrate  # noqa: E402
 from projkin.estimation.more_cameras import refine_with_more_cameras  # noqa: E402
 from projkin.estimation.resection import reregister  # noqa: E402
+from projkin.estimation.uncertainty import prediction_covariance  # noqa: E402
 from projkin.geometry.kinematics import predict_all_images  # noqa: E402
 from projkin.sim.cameras import bumped, extra_camera, rotation  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402
@@ -121,7 +123,8 @@ def tracking(scene, model, seed: int, speed: float, track: bool) -> dict:
     q0, qg = random_configurations(scene, 2, max_offset=0.3, rng=np.random.default_rng(seed))
     tl, tr = scene.observe(qg)
     servo = Servo(dataclasses.replace(model), tl, tr, ServoConfig(dt=DT))
-    watch = CameraWatch(servo, track=track)
+    u = model.uncertainty  # observations weighed by the model's uncertainty, as `projkin servo` does
+    watch = CameraWatch(servo, track=track, covariance=None if u is None else (lambda q: prediction_covariance(u, q)))
     q, held, t_step = q0.copy(), 0, 0.0
     converged_at = None
     for k in range(140):
