@@ -18,6 +18,8 @@ Where the paper's equations live:
 - ``image_speed``: images matched with the configuration at their exposure, and the commands'
   predicted image motion kept within what detection survives.
 - ``latency``: the plant's response to the commands (its latency).
+- ``camera_watch``: a camera that moved, named (the arm held) or tracked by resection (§12).
+- ``more_cameras``: the servo over three or more cameras, one pair steering at a time (§12).
 
 The names most code needs are re-exported here.
 """

@@ -9,7 +9,8 @@ Where the paper's equations live:
   (eq 26–29, §7.5–7.6).
 - ``uncertainty``: the model's covariance and the predicted image error (§11).
 - ``plan``: trial motions designed from a model's uncertainty (§11).
-- ``resection``: a moved or added camera fitted to the model's markers H(q) M (eq 10).
+- ``resection``: a moved or added camera fitted to the model's markers H(q) M (eq 10, §12).
+- ``more_cameras``: the cameras after the first two in the same bundle (§12).
 
 The names most code needs are re-exported here.
 """

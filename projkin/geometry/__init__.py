@@ -12,6 +12,7 @@ Where the paper's equations live:
   of the operators to zero (eq 16, §4).
 - ``jacobian``: the motor–image Jacobian (eq 19–24, §5).
 - ``camera``: lens distortion, the division model and its pairs (§10).
+- ``resection``: a camera fitted to known points of the frame (the model's markers H(q) M, §12).
 - ``quadric``: a frame from the dual absolute quadric (§6, §7 step 1).
 - ``checks``: argument checks shared by the geometry's users.
 
