@@ -195,3 +195,27 @@ def test_metric_recovers_the_third_cameras_intrinsics():
     assert np.allclose(K[:2, 2], top.K[:2, 2], atol=15.0)
     R = np.asarray(out["T_world_top"])[:3, :3]
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+
+
+def test_detect_command_with_a_third_camera(tmp_path):
+    from projkin.sim.recording import record_images
+
+    scene, _, _, model2, _ = three(3)
+    q = random_configurations(scene, 1, max_offset=0.2, rng=np.random.default_rng(0))
+    index, _ = record_images(tmp_path / "rec", scene, q, [None], renderer="flat", rng=np.random.default_rng(0))
+    doc = json.loads(index.read_text())
+    left, right = (index.parent / doc["samples"][0][c] for c in ("left", "right"))
+    # A third camera where the left one is (its images the left ones): found where the left finds them.
+    same = dataclasses.replace(model2, camera_names=["left", "right", "top"], more_cameras={"top": model2.P_left})
+    pio.save_model(same, tmp_path / "m.json")
+    qs = ",".join(f"{v:.9f}" for v in q[0])
+    r = run_projkin("detect", left, right, "--n-markers", 4, "--model", tmp_path / "m.json", f"--q={qs}",
+                    "--camera", f"top={left}")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out) == {"left", "right", "top"} and out["top"] == out["left"]
+    assert all(p is not None for p in out["left"])
+    assert_error(run_projkin("detect", left, right, "--n-markers", 4, "--model", tmp_path / "m.json", f"--q={qs}",
+                             "--camera", f"side={left}"), "has no camera 'side'")
+    assert_error(run_projkin("detect", left, right, "--n-markers", 4, "--aruco", "DICT_4X4_50", "--ids", "1,2,3,4",
+                             "--camera", "Top=x.png"), "--camera", "expected a camera name")

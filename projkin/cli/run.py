@@ -346,6 +346,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="q1,q2,...",
         help="joint readings (blobs); write --q=-0.1,... when the first one is negative",
     )
+    d.add_argument(
+        "--camera",
+        action="append",
+        metavar="NAME=IMAGE",
+        default=None,
+        help="the image of a camera after the first two (repeat for each); with blobs, --model must have it",
+    )
     d.set_defaults(func=cmd_detect)
 
     ti = sub.add_parser(

@@ -21,12 +21,33 @@ from projkin.cli.common import (
 )
 
 
+def extra_cameras(given: list[str] | None, first_two) -> dict[str, str]:
+    """``--camera NAME=IMAGE`` options: the image of each camera after the first two, by name."""
+    out: dict[str, str] = {}
+    for text in given or []:
+        name, sep, file = text.partition("=")
+        if not sep or not file:
+            raise CommandError(f"--camera: expected NAME=IMAGE, got {text!r}")
+        if name in out or name in first_two:
+            raise CommandError(f"--camera: camera {name!r} given twice")
+        out[name] = file
+    try:
+        pio.check_camera_names([*first_two, *out], "--camera")
+    except ValueError as e:
+        raise CommandError(str(e)) from None
+    return out
+
+
 def cmd_detect(args: argparse.Namespace) -> int:
     images = module("projkin.vision.images")
     detection = module("projkin.vision")
     n = args.n_markers
     if n < 1:
         raise CommandError(f"--n-markers: expected a positive integer, got {n}")
+    model = pio.load_model(args.model) if args.model is not None and args.aruco is None else None
+    first_two = ["left", "right"] if model is None else model.camera_names[:2]
+    files = {first_two[0]: args.left, first_two[1]: args.right}
+    files |= extra_cameras(getattr(args, "camera", None), first_two)
     if args.aruco is not None:
         if args.ids is None or len(args.ids) != n:
             raise CommandError(
@@ -35,14 +56,17 @@ def cmd_detect(args: argparse.Namespace) -> int:
             )
         detection.aruco_dictionary(args.aruco)  # unknown name: error before reading images
         spec = images.MarkerSpec("aruco", dictionary=args.aruco, ids=args.ids)
-        predicted = {"left": None, "right": None}
+        predicted = dict.fromkeys(files)
     else:
         if args.model is None or args.q is None:
             raise CommandError(
                 "blobs need --model MODEL.json and --q q1,q2,... (markers are ordered by the "
                 "model's prediction), or give --aruco DICT --ids ..."
             )
-        model = pio.load_model(args.model)
+        assert model is not None  # loaded above: blobs with --model
+        missing = [c for c in files if c not in model.camera_names]
+        if missing:
+            raise CommandError(f"--camera: {args.model} has no camera {missing[0]!r} to predict its blobs")
         if model.n_markers != n:
             raise CommandError(f"{args.model}: has {model.n_markers} markers, but --n-markers is {n}")
         if len(args.q) != model.n_joints:
@@ -50,14 +74,19 @@ def cmd_detect(args: argparse.Namespace) -> int:
         kinematics = module("projkin.geometry.kinematics")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            pl, pr_ = kinematics.predict_images(model, np.asarray(args.q, float)[None])  # windows: measured
-        predicted = {"left": np.asarray(pl, float)[0], "right": np.asarray(pr_, float)[0]}
+            q = np.asarray(args.q, float)[None]
+            if len(model.camera_names) == 2:
+                pl, pr_ = kinematics.predict_images(model, q)  # windows: measured
+                every = {first_two[0]: pl, first_two[1]: pr_}
+            else:
+                every = kinematics.predict_all_images(model, q)
+        predicted = {c: np.asarray(every[c], float)[0] for c in files}
         spec = images.MarkerSpec("blobs", seeds=predicted)
     out = {}
-    for cam, file in (("left", args.left), ("right", args.right)):
+    for cam, file in files.items():
         img = images.read_image(file)
         out[cam] = images.MarkerFinder(spec, n, cam).find(img, predicted[cam])
-    write_line(sys.stdout, {"left": points_json(out["left"][None])[0], "right": points_json(out["right"][None])[0]})
+    write_line(sys.stdout, {cam: points_json(out[cam][None])[0] for cam in files})
     return EXIT_OK
 
 

@@ -18,6 +18,7 @@ are followed, FIFOs and devices written in place, ``-`` is stdout.
 The names below (``__all__``) are re-exported here.
 """
 
+from projkin.io.camera_names import DEFAULT_CAMERAS, check_camera_names, parse_camera_names
 from projkin.io.checks import JOINT_TYPES, MAX_ABS_ANGLE, MAX_ABS_PIXEL, parse_joint_types, parse_joints, parse_points
 from projkin.io.jsonfile import dumps, load_json, loads, parse_json_bytes
 from projkin.io.model_file import load_model, model_from_json, model_to_json, save_model
@@ -36,6 +37,9 @@ from projkin.model import FORMAT_MODEL
 from projkin.trials import FORMAT_TRIALS
 
 __all__ = [
+    "DEFAULT_CAMERAS",
+    "check_camera_names",
+    "parse_camera_names",
     "FORMAT_MODEL",
     "FORMAT_TRIALS",
     "JOINT_TYPES",
