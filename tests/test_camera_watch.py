@@ -122,3 +122,21 @@ def test_servo_command_names_a_moved_camera_and_tracks_it(tmp_path):
                     stdin="\n".join([line] * 4) + "\n")
     assert r.returncode == 0, r.stderr
     assert not any("moved?" in json.loads(s).get("reason", "") for s in r.stdout.splitlines())
+
+
+def test_one_wrong_marker_is_no_moved_camera():
+    scene, model, q0, qg = case(3)
+    tl, tr = scene.observe(qg)
+    servo = Servo(dataclasses.replace(model), tl, tr, ServoConfig(dt=DT))
+    watch = CameraWatch(servo)
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        left, right = scene.observe(q0, SIGMA, rng)
+        right[0] += 40.0  # a mislabelled blob, every period
+        assert watch.observe(q0, {"left": left, "right": right}) is None
+    # All four off by as much: named after three periods.
+    reasons = []
+    for _ in range(4):
+        left, right = scene.observe(q0, SIGMA, rng)
+        reasons.append(watch.observe(q0, {"left": left, "right": right + 40.0}))
+    assert reasons[:2] == [None, None] and reasons[2] is not None and reasons[2].startswith("camera right moved?")

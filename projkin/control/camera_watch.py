@@ -4,8 +4,8 @@ The model's markers at every joint reading are known points H(q) M of its frame,
 the servo is given are, period after period, the data of a resection (`projkin.estimation.resection`).
 `CameraWatch` looks at them before each step (the resection is `projkin.geometry.resection`):
 
-- without tracking, a camera whose markers all stay off the model's prediction — by more than
-  ``moved_px`` and several times more than the other cameras' for ``periods`` periods running —
+- without tracking, a camera whose markers all stay off the model's prediction — each by more
+  than ``moved_px``, their median several times the other cameras', for ``periods`` periods running —
   is named (``"camera right moved? ..."``) and the arm is held still: its images no longer say
   where the arm is;
 - with tracking, each camera is resected on a sliding window of the last readings (each
@@ -30,6 +30,7 @@ from projkin.geometry.stereo import triangulate
 MOVED_PX = 5.0  # a camera whose markers are this far off the prediction (median) ...
 MOVED_FACTOR = 4.0  # ... and this many times more than the others' ...
 MOVED_PERIODS = 3  # ... for this many periods running is named
+MIN_SEEN = 2  # markers a camera must see for its images to say it moved
 WINDOW = 15  # periods of readings a tracked camera is resected from
 COVARIANCE_REUSE_RAD = 0.1  # the prediction covariance is recomputed once the arm moved this far
 
@@ -81,18 +82,17 @@ class CameraWatch:
         if both.any():
             self.goal_points[both] = triangulate(model.P_left, model.P_right, tl[both], tr[both])
 
-    def deviation(self, q: np.ndarray, points: dict[str, np.ndarray]) -> dict[str, float]:
-        """Per camera, the median pixel distance of the measured markers (M, 2) to the model's
-        prediction at the reading q (n,) (NaN for a camera that sees none)."""
+    def deviation(self, q: np.ndarray, points: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Per camera, the pixel distances (K,) of the K markers it measured (M, 2) to the model's
+        prediction at the reading q (n,) (empty for a camera that sees none)."""
         out = {}
         for name in self.names:
             x = points.get(name)
             if x is None:
-                out[name] = float("nan")
+                out[name] = np.zeros(0)
                 continue
             X, seen, _ = camera_observations(self.model, q[None], x[None])
-            d = self._distances(self.model.camera(name), name, X, seen)
-            out[name] = float(np.median(d)) if len(d) else float("nan")
+            out[name] = self._distances(self.model.camera(name), name, X, seen)
         return out
 
     def _distances(self, P: np.ndarray, name: str, X: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -109,11 +109,14 @@ class CameraWatch:
             self._samples.append([q.copy(), {n: np.asarray(p, float).copy() for n, p in points.items()}, None])
             self._track()
             return None
-        dev = self.deviation(q, points)
+        dist = self.deviation(q, points)
+        dev = {n: float(np.median(d)) if len(d) else float("nan") for n, d in dist.items()}
         for name in self.names:
             others = [v for n, v in dev.items() if n != name and np.isfinite(v)]
             floor = max(float(np.median(others)) if others else 0.0, 0.25)
-            off = np.isfinite(dev[name]) and dev[name] > self.off_px and dev[name] > MOVED_FACTOR * floor
+            d = dist[name]
+            # All its markers off (at least MIN_SEEN of them: one wrong detection is no moved camera).
+            off = len(d) >= MIN_SEEN and float(d.min()) > self.off_px and dev[name] > MOVED_FACTOR * floor
             self._off[name] = self._off[name] + 1 if off else 0
         suspects = [n for n in self.names if self._off[n] >= self.periods]
         if not suspects:
