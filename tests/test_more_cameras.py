@@ -219,3 +219,41 @@ def test_detect_command_with_a_third_camera(tmp_path):
                              "--camera", f"side={left}"), "has no camera 'side'")
     assert_error(run_projkin("detect", left, right, "--n-markers", 4, "--aruco", "DICT_4X4_50", "--ids", "1,2,3,4",
                              "--camera", "Top=x.png"), "--camera", "expected a camera name")
+
+
+@pytest.mark.parametrize("track", [True, False])
+def test_three_cameras_with_one_drifting(track):
+    from projkin.control.camera_watch import CameraWatch
+    from projkin.sim.cameras import rotation
+
+    scene, top, _, _, model3 = three(3)
+    scene = dataclasses.replace(scene, rig=dataclasses.replace(scene.rig))
+    q0, qg = random_configurations(scene, 2, max_offset=0.3, rng=np.random.default_rng(3))
+    tl, tr = scene.observe(qg)
+    servo = MultiCameraServo(dataclasses.replace(model3, more_cameras=dict(model3.more_cameras)),
+                             {"left": tl, "right": tr}, ServoConfig(dt=0.1))
+    watch = CameraWatch(servo, track=track)
+    rng = np.random.default_rng(5)
+    axis, q, reasons, cmd = rng.normal(size=3), q0.copy(), [], None
+    for k in range(140):
+        if k < 50:  # the right camera turns 0.5°/s and moves 5 mm/s
+            T = scene.rig.T_world_right.copy()
+            T[:3, :3] = rotation(axis, np.deg2rad(0.05)) @ T[:3, :3]
+            T[:3, 3] += np.array([0.0005, 0.0, 0.0])
+            scene.rig.T_world_right = T
+        left, right = scene.observe(q, SIGMA, rng)
+        pts = {"left": left, "right": right, "top": top.observe(scene, q, SIGMA, rng)}
+        reason = watch.observe(q, pts)
+        if reason is not None:
+            reasons.append(reason)
+            continue
+        cmd = servo.step(q, pts)
+        q = q + 0.1 * cmd.qdot
+    if track:
+        assert not reasons and cmd is not None and cmd.converged and watch.updates["right"] > 0
+        assert watch.updates["top"] == 0 and watch.updates["left"] == 0
+        assert np.nanmax(np.linalg.norm(np.stack(scene.observe(q)) - np.stack(scene.observe(qg)), axis=-1)) < 1.0
+        # Every pair with the right camera follows it.
+        np.testing.assert_array_equal(servo.pairs[("right", "top")].model.P_left, servo.model.P_right)
+    else:
+        assert reasons and reasons[-1].startswith("camera right moved?")

@@ -201,8 +201,7 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             multi = hasattr(servo, "pairs")  # more than two cameras: projkin.control.more_cameras
-            watched = {"left": left, "right": right} if multi else points
-            held = None if watch is None else watch.observe(q, watched)
+            held = None if watch is None else watch.observe(q, points)
             if held is not None:
                 return _held(servo, q, points, cameras, held, t)
             if multi:
@@ -284,7 +283,6 @@ def cmd_servo(args: argparse.Namespace) -> int:
             servo = servo_module.Servo(model, target_left, target_right, config)
     except ValueError as e:
         raise CommandError(f"servo: {e}") from None
-    # With more than two cameras the first two are watched (and tracked): the primary pair's servo.
     track = bool(getattr(args, "track_cameras", False))
     covariance = None
     if track and model.uncertainty is not None:
@@ -294,9 +292,7 @@ def cmd_servo(args: argparse.Namespace) -> int:
         def covariance(q):
             return prediction_covariance(u, q)
 
-    watch = module("projkin.control.camera_watch").CameraWatch(
-        getattr(servo, "primary", servo), track=track, covariance=covariance
-    )
+    watch = module("projkin.control.camera_watch").CameraWatch(servo, track=track, covariance=covariance)
 
     stdin = sys.stdin.buffer if hasattr(sys.stdin, "buffer") else None
     stamps = servo_module.TimeStamps()

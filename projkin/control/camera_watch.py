@@ -40,7 +40,8 @@ class CameraWatch:
     """Watches (and with ``track``, re-estimates) the cameras of a running `Servo`.
 
     Args:
-        servo: the servo (its model's cameras and its targets are updated in place when tracking).
+        servo: the servo (its model's cameras and its targets are updated in place when tracking);
+            a `projkin.control.more_cameras.MultiCameraServo` for more than two cameras.
         track: re-estimate the cameras from the readings (``--track-cameras``).
         window: periods of readings for each resection.
         moved_px: how far off a moved camera's markers are (default max(5 px, 10 σ̂)).
@@ -195,7 +196,9 @@ class CameraWatch:
         targets (the goal's points seen by the new camera)."""
         model, servo = self.model, self.servo
         c = self.names.index(name)
-        if c >= 2:
+        if hasattr(servo, "replace_camera"):  # more than two cameras: every pair with it
+            servo.replace_camera(name, P, self.goal_points)
+        elif c >= 2:
             model.more_cameras[name] = P
         else:
             setattr(model, "P_left" if c == 0 else "P_right", P)

@@ -135,3 +135,33 @@ class MultiCameraServo:
     def hold(self) -> None:
         for s in self.pairs.values():
             s.hold()
+
+    @property
+    def target_left(self) -> np.ndarray:
+        """(M, 2) the first camera's (pinhole) targets, as `Servo` holds them."""
+        return self.primary.target_left
+
+    @property
+    def target_right(self) -> np.ndarray:
+        """(M, 2) the second camera's (pinhole) targets."""
+        return self.primary.target_right
+
+    def replace_camera(self, name: str, P: np.ndarray, goal_points: np.ndarray) -> None:
+        """The camera ``name`` re-estimated as P (3, 4) (`camera_watch`): in the model and in every
+        pair's servo with it, its targets the goal's points (M, 4; NaN: unknown) seen by P."""
+        names = self.model.camera_names
+        c = names.index(name)
+        if c >= 2:
+            self.model.more_cameras[name] = P
+        else:
+            setattr(self.model, "P_left" if c == 0 else "P_right", P)
+        known = np.isfinite(goal_points).all(-1)
+        for (a, b), servo in self.pairs.items():
+            if name not in (a, b):
+                continue
+            slot = "left" if name == a else "right"
+            setattr(servo.model, f"P_{slot}", P)
+            target = getattr(servo, f"target_{slot}").copy()
+            m = goal_points[known] @ P.T
+            target[known] = m[:, :2] / m[:, 2:]
+            setattr(servo, f"target_{slot}", target)
