@@ -14,7 +14,7 @@ import os
 import sys
 
 from projkin import __version__
-from projkin.cli import signals
+from projkin.cli import cameras, signals
 from projkin.cli.common import (
     DEFAULT_DT,
     EXIT_ERROR,
@@ -244,6 +244,13 @@ def build_parser() -> argparse.ArgumentParser:
         help='{"q": [n]}: a redundant arm (more joints than the images fix) goes to the solution '
         "nearest this posture; default: the one nearest its current reading (least joint motion)",
     )
+    s.add_argument(
+        "--track-cameras",
+        action="store_true",
+        help="a camera may move during the run (a bumped tripod, a moving platform): re-estimate the cameras "
+        "from the readings (resection on a sliding window) and move their targets with them; without it, a "
+        'camera whose markers all stay off the prediction is named in the "reason" and the arm held still',
+    )
     s.set_defaults(func=cmd_servo)
 
     ct = sub.add_parser(
@@ -339,6 +346,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="q1,q2,...",
         help="joint readings (blobs); write --q=-0.1,... when the first one is negative",
     )
+    d.add_argument(
+        "--camera",
+        action="append",
+        metavar="NAME=IMAGE",
+        default=None,
+        help="the image of a camera after the first two (repeat for each); with blobs, --model must have it",
+    )
     d.set_defaults(func=cmd_detect)
 
     ti = sub.add_parser(
@@ -351,6 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     ti.add_argument("-o", "--output", metavar="TRIALS.json", required=True, help="trial data to write, - for stdout")
     ti.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     ti.set_defaults(func=cmd_trials_from_images)
+
+    cameras.add_parser(sub)
     return p
 
 
@@ -379,8 +395,8 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
         if args.command is None:
             raise CommandError(
-                "missing command (calibrate, predict, plan, servo, check-target, metric, report, detect "
-                "or trials-from-images); see projkin --help"
+                "missing command (calibrate, predict, plan, servo, check-target, metric, report, detect, "
+                "trials-from-images or reregister); see projkin --help"
             )
         return args.func(args)
     except SystemExit as e:  # --help / --version

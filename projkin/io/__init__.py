@@ -19,6 +19,7 @@ are followed, FIFOs and devices written in place, ``-`` is stdout.
 The names below (``__all__``) are re-exported here.
 """
 
+from projkin.io.camera_names import DEFAULT_CAMERAS, check_camera_names, parse_camera_names
 from projkin.io.caps import CLI_CAPS, Caps
 from projkin.io.checks import JOINT_TYPES, MAX_ABS_ANGLE, MAX_ABS_PIXEL, parse_joint_types, parse_joints, parse_points
 from projkin.io.jsonfile import dumps, load_json, loads, parse_json_bytes
@@ -27,6 +28,7 @@ from projkin.io.output import is_stdout, output_target, write_atomic, write_outp
 from projkin.io.trials_file import (
     MIN_MARKERS,
     MIN_SAMPLES_PER_JOINT,
+    load_observations,
     load_trials,
     save_trials,
     trials_from_bytes,
@@ -39,6 +41,9 @@ from projkin.trials import FORMAT_TRIALS
 __all__ = [
     "CLI_CAPS",
     "Caps",
+    "DEFAULT_CAMERAS",
+    "check_camera_names",
+    "parse_camera_names",
     "FORMAT_MODEL",
     "FORMAT_TRIALS",
     "JOINT_TYPES",
@@ -49,6 +54,7 @@ __all__ = [
     "dumps",
     "load_json",
     "load_model",
+    "load_observations",
     "load_trials",
     "loads",
     "model_from_json",
