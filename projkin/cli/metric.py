@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from projkin import io as pio
+from projkin.cli import robot_frame
 from projkin.cli.common import (
     EXIT_OK,
     CommandError,
@@ -46,15 +47,18 @@ def cmd_metric(args: argparse.Namespace) -> int:
     metric = module("projkin.metric")
     result = _self_calibrate(metric, model, args.model, trials, refine=not args.no_refine)
     std = _metric_std(model, args.model, args.trials, args.std) if args.std else None
+    urdf = robot_frame.metric_urdf(args, model, result, trials) if getattr(args, "urdf", None) else {}
     if args.table:
         truth = trials.meta.get("truth") if trials is not None else None
         text = metric.format_table(result, truth)
         if std is not None:
             text += "\n" + _metric_std_lines(std)
+        if urdf:
+            text += "\n" + robot_frame.robot_frame_lines(urdf)
         sys.stdout.write(text + "\n")
         sys.stdout.flush()
     else:
-        write_line(sys.stdout, result.to_json() | ({} if std is None else {"std": std}))
+        write_line(sys.stdout, result.to_json() | ({} if std is None else {"std": std}) | urdf)
     return EXIT_OK
 
 

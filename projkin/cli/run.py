@@ -29,6 +29,7 @@ from projkin.cli.common import (
 )
 from projkin.cli.fit import cmd_calibrate, cmd_plan, cmd_predict
 from projkin.cli.metric import cmd_metric, cmd_report
+from projkin.cli.robot_frame import add_export_parser, add_urdf_arguments
 from projkin.cli.servo import cmd_check_target, cmd_servo
 from projkin.cli.vision import cmd_detect, cmd_trials_from_images
 
@@ -293,7 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
         help='add "std": standard deviations of axis angles, link lengths and intrinsics from the '
         "fit's covariance (N sampled models through the linear upgrade; e.g. 30)",
     )
+    add_urdf_arguments(m)
     m.set_defaults(func=cmd_metric)
+
+    add_export_parser(sub)
 
     r = sub.add_parser(
         "report",

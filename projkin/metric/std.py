@@ -48,3 +48,15 @@ def safe_metric_std(model, n: int = 30, rng: np.random.Generator | None = None) 
             return metric_std(model, n=n, rng=rng), None
         except (ValueError, np.linalg.LinAlgError) as e:
             return None, str(e)
+
+
+def robot_frame_std(model, frame, n: int = 30, rng: np.random.Generator | None = None) -> dict:
+    """Standard deviations of the cameras' poses in the robot frame (`projkin.metric.robot_frame`)
+    from the fit's uncertainty: ``n`` models from `sample_models`, their predictions carried
+    through the refinement linearised at its solution (`pose_spread`)."""
+    from projkin.metric.robot_frame import model_pinhole, pose_spread
+
+    if frame.q is None:
+        raise ValueError("frame: not fitted to a model's predictions")
+    rng = np.random.default_rng(0) if rng is None else rng
+    return pose_spread(frame, [model_pinhole(m, frame.q) for m in sample_models(model, n, rng)])
