@@ -161,7 +161,11 @@ def _covered_points(model: ProjectiveModel, frame, trials: TrialData | None) -> 
 def cmd_export(args: argparse.Namespace) -> int:
     if args.urdf is None:
         raise CommandError("export: --urdf ROBOT.urdf is required (the robot's frame and scale)")
-    check_output(args.output, args.model, args.urdf, args.trials)
+    folder = Path(args.output)
+    if args.to in ("urdf", "tf"):
+        check_output(args.output, args.model, args.urdf, args.trials)
+    elif pio.is_stdout(args.output) or (folder.exists() and not folder.is_dir()):
+        raise CommandError(f"{args.output}: --to {args.to} writes a folder (one YAML per camera)")
     model = pio.load_model(args.model)
     trials = load_matching_trials(args.trials, model) if args.trials else None
     _chain(args, model)  # a bad URDF before the long part
@@ -190,9 +194,6 @@ def cmd_export(args: argparse.Namespace) -> int:
     plumb = module("projkin.geometry.plumb_bob")
     lenses = module("projkin.geometry.camera").lenses_of(model)
     covered = _covered_points(model, frame, trials)
-    folder = Path(args.output)
-    if pio.is_stdout(args.output) or (folder.exists() and not folder.is_dir()):
-        raise CommandError(f"{args.output}: --to {args.to} writes a folder (one YAML per camera)")
     texts = {}
     for c, name in enumerate(CAMERAS):
         lens = None if lenses is None else lenses.lenses[c]

@@ -38,6 +38,7 @@ from projkin.metric.linalg import unit
 TRIAL_SPAN = 0.6  # rad, half-range of the trial-like motions whose predictions are fitted
 SLIDE_SPAN = 0.15  # m, the same for a slide
 TRIAL_POSITIONS = 9
+MISMATCH_DEG, MISMATCH_M = 10.0, 0.1  # an alignment worse than this: another robot's URDF
 CAMERA_PARAMS = 10  # rotation vector 3, translation 3, fx, fy, cx, cy
 
 
@@ -246,7 +247,7 @@ def robot_bundle(
     T_base_cam: np.ndarray,
     K: np.ndarray,
     X_tip: np.ndarray,
-    max_nfev: int = 200,
+    max_iter: int = 25,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
     """Cameras and markers fitted to image points given the URDF's kinematics.
 
@@ -272,7 +273,9 @@ def robot_bundle(
         return np.where(np.isfinite(r), r, 1e3)
 
     x0 = _pack(T_base_cam, K, X_tip)
-    sol = least_squares(fun, x0, method="lm", x_scale="jac", max_nfev=max_nfev * len(x0))
+    sol = least_squares(
+        fun, x0, method="lm", x_scale="jac", max_nfev=max_iter * (len(x0) + 1)
+    )  # each Jacobian: len(x0) evaluations
     rms = float(np.sqrt(np.mean(np.sum(sol.fun.reshape(-1, 2) ** 2, axis=1))))
     T, Kf, X = _solution(sol.x, C)
     return T, Kf, X, rms, sol.jac, used
@@ -299,6 +302,11 @@ def robot_frame(
     q_ref = np.zeros(n) if ref is None or np.shape(ref) != (n,) else np.asarray(ref, dtype=float)
     al, T0, X0 = aligned_start(result, chain, q_ref)
     warn = []
+    if al.direction_rms_deg > MISMATCH_DEG or al.line_rms_m > MISMATCH_M:
+        raise ValueError(
+            f"the recovered joint axes are {al.direction_rms_deg:.3g}° and {1000 * al.line_rms_m:.3g} mm RMS from the "
+            f"URDF's ({chain.robot_name}) after the best alignment: not this arm, or joints in another order or sign"
+        )
     if al.direction_rms_deg > 3.0 or al.line_rms_m > 0.02:
         warn.append(
             f"the recovered axes are {al.direction_rms_deg:.2g}° and {1000 * al.line_rms_m:.3g} mm RMS from the "
