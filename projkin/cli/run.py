@@ -15,6 +15,7 @@ import sys
 
 from projkin import __version__
 from projkin.cli import signals
+from projkin.cli.bags import add_bag_parser
 from projkin.cli.common import (
     DEFAULT_DT,
     EXIT_ERROR,
@@ -355,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     ti.add_argument("-o", "--output", metavar="TRIALS.json", required=True, help="trial data to write, - for stdout")
     ti.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     ti.set_defaults(func=cmd_trials_from_images)
+    add_bag_parser(sub)
     return p
 
 

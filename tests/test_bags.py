@@ -1,0 +1,107 @@
+"""`projkin trials-from-bag` on bags written by rosbags' own writers (ROS 1, ROS 2 sqlite3 and MCAP)
+from the simulator's images: header stamps, one-to-one pairing, interpolated joint readings, the
+reference configuration, the markers found; and the pure sync rules (projkin.io.bags)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from helpers.bags import EXTRA_JOINT, image_events, joint_trajectory, recording, write_bag
+from helpers.cli import assert_error, run_projkin
+from projkin import io as pio
+from projkin.io.bags import decode_images, interpolate_joints, read_bag, reference_configuration, sync_frames
+
+
+def test_sync_frames_pairs_one_to_one_nearest_first():
+    left = np.array([0.0, 1.0, 1.005, 3.0])
+    right = np.array([0.004, 1.003, 2.0])
+    s = sync_frames([left, right], 0.01)
+    # Left 1.0 and 1.005 both want right 1.003: the nearer (2 ms) wins, each image is used once.
+    assert s.index.tolist() == [[0, 0], [2, 1]] and s.dropped == [2, 1] and np.allclose(s.t, [0.002, 1.004])
+    none = sync_frames([left, right + 0.5], 0.01)
+    assert len(none.t) == 0 and none.dropped == [4, 3] and abs(none.nearest_s - 0.496) < 1e-9  # left 1.0, right 0.504
+
+
+def test_interpolation_and_reference():
+    t = np.array([0.0, 1.0, 2.0])
+    q = np.array([[0.0, 1.0], [1.0, 1.0], [1.0, 3.0]])
+    qi, inside = interpolate_joints(t, q, np.array([-0.1, 0.5, 1.5, 2.5]))
+    assert inside.tolist() == [False, True, True, False] and np.allclose(qi[1:3], [[0.5, 1.0], [1.0, 2.0]])
+    samples = np.array([[0, 0], [0.0004, 0], [0.2, 0], [0, -0.2], [0.2, 0.2], [0, 0.0002]])
+    ref, joint = reference_configuration(samples, np.array([1e-3, 1e-3]))
+    assert np.allclose(ref, 0.0, atol=1e-3) and joint.tolist() == [-1, -1, 0, 1, -1, -1]
+
+
+@pytest.fixture(scope="module")
+def rec():
+    return recording()
+
+
+def _run(bag, topics, *extra):
+    names = ",".join(recording().scene.robot.joint_names)
+    seeds = recording().truth[0]
+    markers = json.dumps({"blobs": {"left": seeds[0].tolist(), "right": seeds[1].tolist()}})
+    return run_projkin("trials-from-bag", bag, "--joints", topics["joints"], "--camera", f"left={topics['left']}",
+                       "--camera", f"right={topics['right']}", "--markers", markers, "--joint-names", names, *extra)
+
+
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3", "mcap"])
+def test_each_storage_kind_reads_by_header_stamps(tmp_path, rec, storage):
+    """Each kind (mono8 Image, rgb8 Image, PNG CompressedImage): the joint readings and the images
+    as written, the stamps from the headers (the log times are 5–80 ms later)."""
+    bag = tmp_path / ("rec.bag" if storage == "ros1" else "rec")
+    topics = write_bag(bag, storage, rec)
+    cams = {c: topics[c] for c in ("left", "right")}
+    names = rec.scene.robot.joint_names
+    s = read_bag(bag, topics["joints"], cams, names)
+    assert s.joint_names == names and s.skipped_joint_messages == 0
+    events = image_events(rec)
+    for c in cams:
+        assert np.allclose(s.camera_t[c], [t for cam, t, _ in events if cam == c], atol=1e-9)
+    assert np.allclose(s.joint_q, joint_trajectory(rec, s.joint_t), atol=1e-12)
+    wanted = {"left": {0, 5}, "right": {3}}
+    got = {(cam, i): img for cam, i, img in decode_images(bag, cams, wanted)}
+    assert set(got) == {("left", 0), ("left", 5), ("right", 3)}
+    for (cam, i), img in got.items():
+        k = [e for e in events if e[0] == cam][i][2]
+        assert np.array_equal(img, rec.images[k, 0 if cam == "left" else 1])
+    with_finger = read_bag(bag, topics["joints"], cams)  # default: all the message's joints
+    assert with_finger.joint_names == names + [EXTRA_JOINT]
+
+
+@pytest.mark.slow  # about 10 s on a loaded machine: 50 images through the blob finder
+def test_trials_from_bag(tmp_path, rec):
+    bag = tmp_path / "rec"
+    topics = write_bag(bag, "mcap", rec)
+    r = _run(bag, topics, "-o", tmp_path / "trials.json")
+    assert r.returncode == 0, r.stderr
+    assert f"{len(rec.q_holds)} samples" in r.stdout and "frames dropped: left 1, right 2" in r.stdout, r.stdout
+    trials = pio.load_trials(tmp_path / "trials.json")
+    assert trials.n_samples == len(rec.q_holds) and trials.n_joints == 6
+    assert np.allclose(trials.q, rec.q_holds, atol=1e-9)  # at rest: the readings held
+    assert trials.joint.tolist() == rec.joints.tolist()
+    assert np.allclose(trials.reference_q, rec.scene.robot.q_reference, atol=1e-9)
+    found = np.stack([trials.left, trials.right], axis=1)  # (S, 2, M, 2)
+    assert np.isfinite(found).all() and np.abs(found - rec.truth).max() < 0.5
+    assert trials.meta["joint_names"] == rec.scene.robot.joint_names
+
+
+def test_trials_from_bag_errors(tmp_path, rec):
+    bag = tmp_path / "rec.bag"
+    topics = write_bag(bag, "ros1", rec)
+    assert_error(_run(bag, topics | {"joints": "/nope"}, "-o", tmp_path / "t.json"), "--joints /nope", "no such topic",
+                 "/joint_states")
+    assert_error(_run(bag, topics | {"joints": topics["left"]}, "-o", tmp_path / "t.json"), "sensor_msgs/msg/Image",
+                 "expected sensor_msgs/msg/JointState")
+    assert_error(_run(bag, topics | {"left": "/cam"}, "-o", tmp_path / "t.json"), "left=", "/cam", "no such topic")
+    assert_error(_run(bag, topics, "--sync-ms", "1", "-o", tmp_path / "t.json"), "no synced frames", "3 ms apart")
+    bad = _run(bag, topics, "--joint-names", "joint1,elbow", "-o", tmp_path / "t.json")
+    assert_error(bad, "--joint-names", "elbow", EXTRA_JOINT)
+    assert_error(run_projkin("trials-from-bag", tmp_path / "none.bag", "--joints", "/j", "--camera", "left=/l",
+                             "--camera", "right=/r", "--markers", '{"aruco": "DICT_4X4_50", "ids": [1, 2, 3]}', "-o",
+                             tmp_path / "t.json"), "no such bag")
+    assert_error(_run(bag, topics, "--camera", "top=/x", "-o", tmp_path / "t.json"), "left and right")
+    assert not (tmp_path / "t.json").exists()
