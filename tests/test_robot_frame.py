@@ -4,6 +4,7 @@ that owns its format (cv2.FileStorage, PyYAML in ROS's camera_calibration layout
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import warnings
 from functools import lru_cache
@@ -20,7 +21,7 @@ from projkin import io as pio
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.urdf import parse_urdf, rpy_matrix, matrix_rpy
 from projkin.metric import self_calibrate
-from projkin.metric.robot_frame import RobotFrame, pose_spread, robot_bundle, robot_frame
+from projkin.metric.robot_frame import RobotFrame, pose_spread, robot_bundle, robot_frame, urdf_start
 from projkin.metric.std import robot_frame_std
 from projkin.sim.robot import load_robot
 from projkin.sim.scene import make_scene
@@ -103,6 +104,7 @@ def test_urdf_base_link_and_errors():
 # The cameras in the robot's frame against the truth and the maximum-likelihood bundle
 
 
+@pytest.mark.slow  # a fit, a self-calibration and two bundles per arm: 5–15 s on a shared machine
 @pytest.mark.parametrize("robot, seed, random_rig", [("rx90", 0, False), ("ur5", 2, True)])
 def test_robot_frame_near_the_maximum_likelihood_bundle(robot, seed, random_rig):
     """Within 1.2× the error of the best fit to the same points given the URDF (σ = 0.1 px), and
@@ -131,6 +133,23 @@ def test_robot_frame_near_the_maximum_likelihood_bundle(robot, seed, random_rig)
         assert 0.5 < std["rotation_deg"][c] / ml_std["rotation_deg"][c] < 2.0
 
 
+def test_urdf_start_needs_no_self_calibration():
+    """The URDF's own upgrade of the model's frame (H Ĥ = T H) is a start near the truth, and the
+    fit from it alone lands where the fit from the aligned axes does."""
+    scene, trials, model, result = case("ur5", 2, True)
+    chain = parse_urdf(scene.robot.urdf_xml, n_joints=model.n_joints)
+    T0, K0, X0 = urdf_start(model, chain)
+    both = robot_frame(model, result, chain)
+    alone = robot_frame(model, None, chain)
+    assert alone.start == "URDF upgrade" and alone.alignment is None
+    for c, T_true in enumerate(true_poses(scene)):
+        mm, deg = pose_error(T0[c], T_true)
+        assert mm < 100 and deg < 2
+        assert np.allclose(alone.T_base_cam[c], both.T_base_cam[c], atol=1e-5)
+    with pytest.raises(ValueError, match="joint types"):
+        robot_frame(model, None, dataclasses.replace(chain, joint_types=["prismatic"] + chain.joint_types[1:]))
+
+
 def test_robot_frame_refuses_another_robots_urdf():
     scene, trials, model, result = case("rx90", 0, False)
     with pytest.raises(ValueError, match="the URDF.s chain 8"):
@@ -154,11 +173,17 @@ def files(tmp_path_factory):
     return d, scene, trials
 
 
-def test_metric_urdf_command(files):
-    d, scene, _ = files
+@pytest.fixture(scope="module")
+def metric_out(files):
+    d, _, _ = files
     r = run_projkin("metric", d / "model.json", "--urdf", d / "robot.urdf")
     assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
+    return json.loads(r.stdout)
+
+
+def test_metric_urdf_command(files, metric_out):
+    d, scene, _ = files
+    out = metric_out
     assert {"axis_angles_deg", "K_left", "T_base_left", "T_base_right", "robot_frame"} <= set(out)
     rf = out["robot_frame"]
     assert rf["base_link"] == "world" and rf["tip_link"] == "wrist_3_link"
@@ -170,8 +195,19 @@ def test_metric_urdf_command(files):
         cam = rf["cameras"][name]
         assert mm < 3 * cam["position_std_mm"] + 1.0 and deg < 3 * cam["rotation_std_deg"] + 0.02
         assert 0.3 < cam["position_std_mm"] < 20
+    assert rf["fitted_to"] == "model predictions"
     table = run_projkin("metric", d / "model.json", "--urdf", d / "robot.urdf", "--base-link", "base_link", "--table")
     assert table.returncode == 0 and "base link base_link" in table.stdout and "± " in table.stdout
+    # With the trials: the maximum-likelihood fit to their images (through the model's lens).
+    r = run_projkin("metric", d / "model.json", "--urdf", d / "robot.urdf", "--trials", d / "trials.json")
+    assert r.returncode == 0, r.stderr
+    ml = json.loads(r.stdout)
+    assert ml["robot_frame"]["fitted_to"] == "image points" and ml["robot_frame"]["rms_px"] < 1.6 * SIGMA
+    for c, T_true in enumerate(true_poses(scene)):
+        name = ("left", "right")[c]
+        mm, deg = pose_error(np.array(ml[f"T_base_{name}"]), T_true)
+        cam = ml["robot_frame"]["cameras"][name]
+        assert mm < 3 * cam["position_std_mm"] + 1.0 and deg < 3 * cam["rotation_std_deg"] + 0.02
 
 
 def test_metric_urdf_errors(files, tmp_path):
@@ -184,9 +220,9 @@ def test_metric_urdf_errors(files, tmp_path):
     assert_error(run_projkin("export", d / "model.json", "--to", "tf", "-o", tmp_path / "x.json"), "--urdf")
 
 
-def test_export_tf_and_urdf_read_back(files, tmp_path):
+def test_export_tf_and_urdf_read_back(files, metric_out, tmp_path):
     d, scene, _ = files
-    metric = json.loads(run_projkin("metric", d / "model.json", "--urdf", d / "robot.urdf").stdout)
+    metric = metric_out
     r = run_projkin("export", d / "model.json", "--urdf", d / "robot.urdf", "--to", "tf", "-o", tmp_path / "tf.json")
     assert r.returncode == 0, r.stderr
     frames = json.loads((tmp_path / "tf.json").read_text())
@@ -214,11 +250,11 @@ def test_export_tf_and_urdf_read_back(files, tmp_path):
 
 
 @pytest.mark.parametrize("kind", ["opencv", "ros"])
-def test_export_camera_files_reproduce_the_true_cameras(files, tmp_path, kind):
+def test_export_camera_files_reproduce_the_true_cameras(files, metric_out, tmp_path, kind):
     """Read back by their owners' readers, the intrinsics and plumb_bob distortion with the exported
     poses reproduce the simulator's distorted images over the trial motions (0.3 px)."""
     d, scene, trials = files
-    metric = json.loads(run_projkin("metric", d / "model.json", "--urdf", d / "robot.urdf").stdout)
+    metric = metric_out
     out = tmp_path / kind
     r = run_projkin("export", d / "model.json", "--urdf", d / "robot.urdf", "--to", kind, "-o", out)
     assert r.returncode == 0, r.stderr

@@ -44,6 +44,8 @@ def _self_calibrate(metric, model: ProjectiveModel, where: str, trials: TrialDat
 def cmd_metric(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
     trials = load_matching_trials(args.trials, model) if args.trials else None
+    if getattr(args, "urdf", None):
+        robot_frame.check_urdf(args, model)  # a bad URDF before the long part
     metric = module("projkin.metric")
     result = _self_calibrate(metric, model, args.model, trials, refine=not args.no_refine)
     std = _metric_std(model, args.model, args.trials, args.std) if args.std else None

@@ -71,29 +71,52 @@ def _chain(args: argparse.Namespace, model: ProjectiveModel):
         raise CommandError(f"{args.urdf}: {e}") from None
 
 
+def trial_points(model: ProjectiveModel, trials: TrialData) -> np.ndarray:
+    """(2, S, M, 2) the trials' image points through the model's lens (pinhole points), its
+    outliers NaN."""
+    obs = np.stack([np.asarray(trials.left, dtype=float), np.asarray(trials.right, dtype=float)])
+    for o in model.outliers or []:
+        s, m, c = (int(v) for v in o)
+        if 0 <= s < obs.shape[1] and 0 <= m < obs.shape[2] and c in (0, 1):
+            obs[c, s, m] = np.nan
+    lenses = module("projkin.geometry.camera").lenses_of(model)
+    if lenses is None:
+        return obs
+    return np.stack([lens.undistort(obs[c]) for c, lens in enumerate(lenses.lenses)])
+
+
+def check_urdf(args: argparse.Namespace, model: ProjectiveModel) -> None:
+    """Refuse an unreadable URDF, a moving base link or a joint count not the model's, at once."""
+    _chain(args, model)
+
+
 def robot_frame_of(args: argparse.Namespace, model: ProjectiveModel, result, trials: TrialData | None):
-    """``(chain, RobotFrame, std dict or None, note)``: the cameras in the URDF's base frame."""
+    """``(chain, RobotFrame, std dict or None, note)``: the cameras in the URDF's base frame, fitted
+    to the model's predictions (std from its covariance), or with the trials to their image points
+    (the maximum-likelihood fit given the URDF; std from its residual)."""
     chain = _chain(args, model)
     rf = module("projkin.metric.robot_frame")
-    q = None
+    q = obs = None
     if trials is not None:
-        q = np.asarray(trials.q, dtype=float)
+        q, obs = np.asarray(trials.q, dtype=float), trial_points(model, trials)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            frame = rf.robot_frame(model, result, chain, q=q)
+            frame = rf.robot_frame(model, result, chain, q=q, obs=obs)
         except np.linalg.LinAlgError as e:
             raise CommandError(f"metric --urdf: {args.urdf}: numerical failure: {e}") from None
         except ValueError as e:
             raise CommandError(f"metric --urdf: {args.model}, {args.urdf}: {e}") from None
         std, note = None, None
-        if model.uncertainty is None:
-            note = "the model has no uncertainty block (calibrate again): no standard deviations"
-        else:
-            try:
+        try:
+            if trials is not None:
+                std = rf.noise_spread(frame)
+            elif model.uncertainty is None:
+                note = "the model has no uncertainty block (calibrate again): no standard deviations"
+            else:
                 std = module("projkin.metric.std").robot_frame_std(model, frame, n=STD_SAMPLES)
-            except (ValueError, np.linalg.LinAlgError) as e:
-                note = f"no standard deviations: {e}"
+        except (ValueError, np.linalg.LinAlgError) as e:
+            note = f"no standard deviations: {e}"
     return chain, frame, std, note
 
 
@@ -120,7 +143,11 @@ def robot_frame_fields(chain, frame, std: dict | None, note: str | None) -> dict
         "markers_tip": frame.markers_tip,
         "rms_px": frame.rms_px,
         "n_points": frame.n_points,
-        "alignment": {
+        "start": frame.start,
+        "fitted_to": frame.data,
+        "alignment": None
+        if al is None
+        else {
             "metres_per_unit": al.scale,
             "direction_rms_deg": al.direction_rms_deg,
             "line_rms_mm": 1000.0 * al.line_rms_m,
@@ -139,9 +166,10 @@ def robot_frame_lines(fields: dict) -> str:
         T = np.asarray(fields[f"T_base_{name}"])
         std = f" ± {cam['position_std_mm']:.2g} mm, {cam['rotation_std_deg']:.2g}°" if "position_std_mm" in cam else ""
         lines.append(f"  {name:<6} centre [{', '.join(f'{v:.4f}' for v in T[:3, 3])}]{std}")
+    al = rf["alignment"]
     lines.append(
-        f"  fit {rf['rms_px']:.3g} px RMS over {rf['n_points']} points; "
-        f"alignment {rf['alignment']['direction_rms_deg']:.2g}° RMS"
+        f"  fit to the {rf['fitted_to']}: {rf['rms_px']:.3g} px RMS over {rf['n_points']} points "
+        f"(from the {rf['start']})" + ("" if al is None else f"; axes aligned to {al['direction_rms_deg']:.2g}° RMS")
     )
     lines += [f"  warning: {w}" for w in rf["warnings"]]
     return "\n".join(lines)
@@ -168,7 +196,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise CommandError(f"{args.output}: --to {args.to} writes a folder (one YAML per camera)")
     model = pio.load_model(args.model)
     trials = load_matching_trials(args.trials, model) if args.trials else None
-    _chain(args, model)  # a bad URDF before the long part
+    check_urdf(args, model)  # a bad URDF before the long part
     metric = module("projkin.metric")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

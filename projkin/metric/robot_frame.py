@@ -4,17 +4,20 @@
 (docs/method.md §6); the URDF (`projkin.geometry.urdf.UrdfChain`) knows the same axes in the base
 link's frame, in metres. Two steps:
 
-1. **Alignment** (`align_axes`): the similarity that carries the recovered axis lines onto the
-   URDF's at the model's reference configuration (where the trial motions were): the rotation
-   from the axis directions, then scale and translation from the lines (each line gives two
-   linear equations: the mapped point must lie on the URDF's line).
+1. **Starts.** The similarity that carries the recovered axis lines onto the URDF's at the
+   model's reference configuration, where the trial motions were (`align_axes`: the rotation
+   from the axis directions, then scale and translation from the lines, each line giving two
+   linear equations); and, needing no self-calibration, the URDF's own upgrade of the model's
+   frame (`urdf_start`: ``H Ĥ_i = T_i H``, linear in H), which holds where a short trial's metric
+   upgrade is poor.
 2. **Refinement** (`robot_bundle`): with the URDF's kinematics fixed, the only unknowns are each
    camera's intrinsics (fx, fy, cx, cy; zero skew) and pose, and the markers in the tip link's
    frame; they are fitted (Levenberg–Marquardt) to the projective model's own pinhole
-   predictions over trial motions about its reference (or at the given configurations). The
-   alignment alone stops near 0.2°: an error of the principal point looks like a rotation of
-   the camera, and only the images tell them apart. Fitted to measured image points instead,
-   the same bundle is the maximum-likelihood estimate given the URDF (the benchmarks' yardstick).
+   predictions over trial motions about its reference (or at the given configurations), from
+   each start, keeping the better fit. The alignment alone stops near 0.2°: an error of the
+   principal point looks like a rotation of the camera, and only the images tell them apart.
+   Fitted to measured image points instead, the same bundle is the maximum-likelihood estimate
+   given the URDF (the benchmarks' yardstick).
 
 The uncertainty (`pose_spread`) carries models drawn from the projective fit's covariance
 (docs/uncertainty.md) through the refinement, linearised at its solution: one least-squares step
@@ -33,12 +36,13 @@ from projkin.geometry.joints import PRISMATIC
 from projkin.geometry.kinematics import forward
 from projkin.geometry.urdf import UrdfChain, joint_motion
 from projkin.metric.geometry import MetricResult
-from projkin.metric.linalg import unit
+from projkin.metric.linalg import twist_matrices, unit
+from projkin.metric.upgrade import decompose_camera
 
 TRIAL_SPAN = 0.6  # rad, half-range of the trial-like motions whose predictions are fitted
 SLIDE_SPAN = 0.15  # m, the same for a slide
 TRIAL_POSITIONS = 9
-MISMATCH_DEG, MISMATCH_M = 10.0, 0.1  # an alignment worse than this: another robot's URDF
+MISMATCH_PX = 1.0  # the URDF's kinematics fit the model's predictions worse: another robot's URDF
 CAMERA_PARAMS = 10  # rotation vector 3, translation 3, fx, fy, cx, cy
 
 
@@ -73,8 +77,8 @@ class RobotFrame:
         K: (C, 3, 3) intrinsics (zero skew).
         markers_tip: (M, 3) markers in the tip link's frame, metres.
         rms_px: RMS pixel distance to the points fitted; n_points: their number.
-        aligned: (C, 4, 4) the poses from the alignment alone (before refinement).
-        alignment: the `Alignment`.
+        aligned: (C, 4, 4) the poses of the kept fit's start (before refinement).
+        alignment: the `Alignment` of the self-calibration's axes (None without one).
         warnings: problems found, human readable.
     """
 
@@ -84,12 +88,14 @@ class RobotFrame:
     rms_px: float
     n_points: int
     aligned: np.ndarray
-    alignment: Alignment
+    alignment: Alignment | None
     warnings: list[str] = field(default_factory=list)
     jacobian: np.ndarray | None = field(default=None, repr=False)  # (N, P) at the solution
     used: np.ndarray | None = field(default=None, repr=False)  # (C, S, M) points fitted
     q: np.ndarray | None = field(default=None, repr=False)  # (S, n) their configurations
     target: np.ndarray | None = field(default=None, repr=False)  # (C, S, M, 2) the points fitted
+    start: str = ""  # the start the kept fit came from
+    data: str = "model predictions"  # or "image points"
 
 
 def _metric_motions(result: MetricResult, q: np.ndarray) -> np.ndarray:
@@ -174,6 +180,36 @@ def aligned_start(
     return al, np.stack(T), X_tip
 
 
+def urdf_start(model, chain: UrdfChain) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(camera-to-base poses (2, 4, 4), intrinsics (2, 3, 3), markers in the tip frame (M, 3)) from the
+    URDF alone: the upgrade H from the model's frame to the base frame solves ``H Ĥ_i = T_i H`` for
+    every joint (Ĥ_i the model's operator, T_i the URDF's twist at q = 0: both unit-rate
+    generators of the same motion), linear in H. It needs no self-calibration, so it holds where
+    the metric upgrade of a short trial is poor."""
+    ops = np.asarray(model.operators, dtype=float)
+    p, u = chain.axis_lines(np.zeros(chain.n_joints))
+    pris = np.array([t == PRISMATIC for t in chain.joint_types])
+    T = twist_matrices(u, p, pris)
+    rows = []
+    for Hi, Ti in zip(ops, T, strict=True):
+        # vec(H Ĥ) − vec(T H) = (Ĥᵀ ⊗ I − I ⊗ T) vec(H) (column-major vec), per joint on one scale.
+        rows.append((np.kron(Hi.T, np.eye(4)) - np.kron(np.eye(4), Ti)) / max(np.linalg.norm(Ti), 1e-12))
+    H = np.linalg.svd(np.vstack(rows))[2][-1].reshape(4, 4, order="F")
+    Y = np.asarray(model.markers, dtype=float) @ H.T
+    if not np.all(np.abs(Y[:, 3]) > 1e-12 * np.abs(Y).max()):
+        raise ValueError("the URDF's twists give no finite upgrade of the model's frame")
+    X_base = Y[:, :3] / Y[:, 3:]
+    poses, Ks = [], []
+    for P in (np.asarray(model.P_left, dtype=float), np.asarray(model.P_right, dtype=float)):
+        K, R, t = decompose_camera(P @ np.linalg.inv(H))
+        if np.median((X_base @ R.T + t)[:, 2]) < 0:  # the sign of H: markers in front of the camera
+            K, R, t = decompose_camera(-P @ np.linalg.inv(H))
+        poses.append(_pose(R.T, -R.T @ t))
+        Ks.append(K)
+    tip = chain.tip_poses(np.zeros((1, chain.n_joints)))[0]
+    return np.stack(poses), np.stack(Ks), (X_base - tip[:3, 3]) @ tip[:3, :3]
+
+
 def trial_configurations(q_ref: np.ndarray, joint_types: list[str], span: float = TRIAL_SPAN, k: int = TRIAL_POSITIONS):
     """(n k, n) trial-like motions: each joint over reference ± span (a slide ± `SLIDE_SPAN`)."""
     q_ref = np.asarray(q_ref, dtype=float)
@@ -216,20 +252,23 @@ def _pack(T_base_cam: np.ndarray, K: np.ndarray, X_tip: np.ndarray) -> np.ndarra
 
 
 def _unpack(x: np.ndarray, C: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(R_cam_base (C, 3, 3), t_cam_base (C, 3), K (C, 3, 3), X_tip (M, 3)) of a parameter vector."""
-    cams = x[: CAMERA_PARAMS * C].reshape(C, CAMERA_PARAMS)
-    R = Rotation.from_rotvec(cams[:, :3]).as_matrix()
-    K = np.zeros((C, 3, 3))
-    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = cams[:, 6], cams[:, 7], cams[:, 8], cams[:, 9], 1.0
-    return R, cams[:, 3:6], K, x[CAMERA_PARAMS * C :].reshape(-1, 3)
+    """(R_cam_base (..., C, 3, 3), t_cam_base (..., C, 3), K (..., C, 3, 3), X_tip (..., M, 3)) of
+    parameter vectors x (..., P)."""
+    lead = x.shape[:-1]
+    cams = x[..., : CAMERA_PARAMS * C].reshape(lead + (C, CAMERA_PARAMS))
+    R = Rotation.from_rotvec(cams[..., :3].reshape(-1, 3)).as_matrix().reshape(lead + (C, 3, 3))
+    K = np.zeros(lead + (C, 3, 3))
+    K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2] = cams[..., 6], cams[..., 7], cams[..., 8], cams[..., 9]
+    K[..., 2, 2] = 1.0
+    return R, cams[..., 3:6], K, x[..., CAMERA_PARAMS * C :].reshape(lead + (-1, 3))
 
 
 def project_robot(x: np.ndarray, tips: np.ndarray, C: int) -> np.ndarray:
-    """(C, S, M, 2) pixels of the parameter vector x given the tip poses (S, 4, 4)."""
+    """(..., C, S, M, 2) pixels of parameter vectors x (..., P) given the tip poses (S, 4, 4)."""
     R, t, K, X = _unpack(x, C)
-    Xb = np.einsum("sij,mj->smi", tips[:, :3, :3], X) + tips[:, None, :3, 3]  # (S, M, 3)
-    Xc = np.einsum("cij,smj->csmi", R, Xb) + t[:, None, None]
-    uvw = np.einsum("cij,csmj->csmi", K, Xc)
+    Xb = np.einsum("sij,...mj->...smi", tips[:, :3, :3], X) + tips[:, None, :3, 3]  # (..., S, M, 3)
+    Xc = np.einsum("...cij,...smj->...csmi", R, Xb) + t[..., :, None, None, :]
+    uvw = np.einsum("...cij,...csmj->...csmi", K, Xc)
     with np.errstate(divide="ignore", invalid="ignore"):
         return uvw[..., :2] / uvw[..., 2:]
 
@@ -268,14 +307,20 @@ def robot_bundle(
     if 2 * used.sum() < 2 * n_params:
         raise ValueError(f"too few image points ({int(used.sum())}) to fit the cameras in the robot frame")
 
-    def fun(x):
-        r = (project_robot(x, tips, C)[used] - obs[used]).ravel()
+    def batch(xs):
+        r = (project_robot(xs, tips, C)[:, used] - obs[used]).reshape(len(xs), -1)
         return np.where(np.isfinite(r), r, 1e3)
 
+    def fun(x):
+        return batch(x[None])[0]
+
+    def jac(x):  # forward differences, all parameters in one batched evaluation
+        h = 1e-6 * np.maximum(1.0, np.abs(x))
+        F = batch(np.vstack([x, x + np.diag(h)]))
+        return ((F[1:] - F[0]) / h[:, None]).T
+
     x0 = _pack(T_base_cam, K, X_tip)
-    sol = least_squares(
-        fun, x0, method="lm", x_scale="jac", max_nfev=max_iter * (len(x0) + 1)
-    )  # each Jacobian: len(x0) evaluations
+    sol = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", max_nfev=max_iter)
     rms = float(np.sqrt(np.mean(np.sum(sol.fun.reshape(-1, 2) ** 2, axis=1))))
     T, Kf, X = _solution(sol.x, C)
     return T, Kf, X, rms, sol.jac, used
@@ -283,14 +328,18 @@ def robot_bundle(
 
 def robot_frame(
     model,
-    result: MetricResult,
+    result: MetricResult | None,
     chain: UrdfChain,
     q: np.ndarray | None = None,
     obs: np.ndarray | None = None,
 ) -> RobotFrame:
-    """The cameras in the URDF's base frame: `aligned_start`, then `robot_bundle` on the model's
-    pinhole predictions at ``q (S, n)`` (default: trial-like motions about the reference), or on
-    the pinhole image points ``obs (2, S, M, 2)`` when given."""
+    """The cameras in the URDF's base frame: `robot_bundle` on the model's pinhole predictions at
+    ``q (S, n)`` (default: trial-like motions about the reference), or on the pinhole image points
+    ``obs (2, S, M, 2)`` when given, from two starts — the self-calibration ``result`` aligned with
+    the URDF (`aligned_start`) and the URDF's own upgrade (`urdf_start`) — keeping the better fit.
+
+    Raises ValueError when the joints differ, or when neither start lets the URDF's kinematics
+    explain the model's predictions (another arm, joints in another order or sign)."""
     n = chain.n_joints
     if model.n_joints != n:
         raise ValueError(
@@ -300,31 +349,52 @@ def robot_frame(
         raise ValueError(f"joint types: the model's {list(model.joint_types)}, the URDF's {chain.joint_types}")
     ref = model.reference_q
     q_ref = np.zeros(n) if ref is None or np.shape(ref) != (n,) else np.asarray(ref, dtype=float)
-    al, T0, X0 = aligned_start(result, chain, q_ref)
-    warn = []
-    if al.direction_rms_deg > MISMATCH_DEG or al.line_rms_m > MISMATCH_M:
-        raise ValueError(
-            f"the recovered joint axes are {al.direction_rms_deg:.3g}° and {1000 * al.line_rms_m:.3g} mm RMS from the "
-            f"URDF's ({chain.robot_name}) after the best alignment: not this arm, or joints in another order or sign"
-        )
-    if al.direction_rms_deg > 3.0 or al.line_rms_m > 0.02:
-        warn.append(
-            f"the recovered axes are {al.direction_rms_deg:.2g}° and {1000 * al.line_rms_m:.3g} mm RMS from the "
-            "URDF's after alignment: is it this robot, with its joints in this order and sign?"
-        )
-    K0 = np.stack([result.K_left, result.K_right])
     if q is None:
         q = trial_configurations(q_ref, list(chain.joint_types))
     q = np.asarray(q, dtype=float)
     target = model_pinhole(model, q) if obs is None else np.asarray(obs, dtype=float)
-    T, K, X, rms, J, used = robot_bundle(chain, q, target, T0, K0, X0)
+    warn: list[str] = []
+    starts, al = [], None
+    if result is not None:
+        try:
+            al, T0, X0 = aligned_start(result, chain, q_ref)
+            starts.append(("aligned axes", T0, np.stack([result.K_left, result.K_right]), X0))
+        except ValueError as e:
+            warn.append(f"the self-calibration's axes cannot be aligned with the URDF's ({e}): its own upgrade used")
+    try:
+        starts.append(("URDF upgrade", *urdf_start(model, chain)))
+    except (ValueError, np.linalg.LinAlgError):
+        pass
+    if not starts:
+        raise ValueError("no start for the cameras in the robot frame (neither the axes nor the URDF's upgrade)")
+    fits = []
+    for name, T0, K0, X0 in starts:
+        try:
+            fits.append((robot_bundle(chain, q, target, T0, K0, X0), name, T0))
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+    if not fits:
+        raise ValueError("the cameras in the robot frame could not be fitted (too few image points?)")
+    (T, K, X, rms, J, used), name, T_start = min(fits, key=lambda f: f[0][3])
     floor = model.residual_rms_px if np.isfinite(model.residual_rms_px) else 0.0
+    if obs is None and rms > max(MISMATCH_PX, 10 * floor):
+        raise ValueError(
+            f"the URDF's ({chain.robot_name}) kinematics explain the model's predictions only to {rms:.3g} px RMS "
+            f"(the model fits its data at {floor:.3g} px): not this arm, or joints in another order, sign or zero "
+            "(or a model far from any rigid arm: fit the trial images instead, with --trials)"
+        )
+    if al is not None and (al.direction_rms_deg > 3.0 or al.line_rms_m > 0.02):
+        warn.append(
+            f"the self-calibration's axes are {al.direction_rms_deg:.2g}° and {1000 * al.line_rms_m:.3g} mm RMS from "
+            f"the URDF's after alignment (a poor metric upgrade: short trial motions?); kept the fit from the {name}"
+        )
     if obs is None and rms > max(0.3 * floor, 0.05):
         warn.append(
             f"the URDF's kinematics fit the model's predictions at {rms:.3g} px RMS (the model fits its data at "
             f"{floor:.3g} px): the URDF or its joint zeros may not be this robot's"
         )
-    return RobotFrame(T, K, X, rms, int(used.sum()), T0, al, warn, J, used, q, target)
+    data = "model predictions" if obs is None else "image points"
+    return RobotFrame(T, K, X, rms, int(used.sum()), T_start, al, warn, J, used, q, target, name, data)
 
 
 def pose_spread(frame: RobotFrame, sampled_predictions: list[np.ndarray]) -> dict:
@@ -368,3 +438,13 @@ def pose_spread(frame: RobotFrame, sampled_predictions: list[np.ndarray]) -> dic
         "rotation_deg": np.sqrt(np.mean(A**2, axis=0)),
         "n_samples": len(dpos),
     }
+
+
+def noise_spread(frame: RobotFrame, n: int = 40, rng: np.random.Generator | None = None) -> dict:
+    """`pose_spread` of a fit to measured points under fresh image noise of the fit's own residual
+    (σ per coordinate = RMS / √2): the maximum-likelihood fit's uncertainty."""
+    if frame.target is None:
+        raise ValueError("frame: no fitted points")
+    rng = np.random.default_rng(0) if rng is None else rng
+    sigma = frame.rms_px / np.sqrt(2.0)
+    return pose_spread(frame, [frame.target + rng.normal(0.0, sigma, frame.target.shape) for _ in range(n)])
