@@ -137,6 +137,7 @@ nav:
           - Full run: benchmarks/real-camera/real-camera.md
           - Quick run: benchmarks/real-camera/real-camera-quick.md
       - Self-calibration: benchmarks/metric.md
+      - Cameras in the robot frame: benchmarks/hand-eye.md
       - Real images:
           - benchmarks/render/index.md
           - Full run: benchmarks/render/render.md

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from app.align import align_projective_to_world
+from app.lab.transfer import robot_frame_in, robot_frame_markdown
 from app.lab_state import FitSummary, Phase
 from app.render import fundamental_from_cameras
 from projkin.estimation.calibration import calibrate
@@ -23,9 +24,11 @@ if TYPE_CHECKING:
     from app.lab.engine import Lab
 
 
-def metric_with_std(model, trials):
-    """Self-calibration and its standard deviations from the fit's covariance (in the pool)."""
-    return self_calibrate(model, trials), safe_metric_std(model)
+def metric_with_std(model, trials, urdf_xml: str = ""):
+    """Self-calibration and its standard deviations from the fit's covariance, and the cameras in
+    the robot's frame when the robot's URDF is given (in the pool)."""
+    result = self_calibrate(model, trials)
+    return result, safe_metric_std(model), robot_frame_in(model, result, urdf_xml) if urdf_xml else None
 
 
 class FitRun:
@@ -35,6 +38,8 @@ class FitRun:
         self.lab = lab
         self._future: concurrent.futures.Future | None = None
         self._metric_future: concurrent.futures.Future | None = None
+        #: ``(chain, RobotFrame, std)`` of the last metric upgrade (`app.lab.transfer.robot_frame_in`).
+        self.robot_frame: tuple | None = None
         self._progress: tuple[str, float] = ("", 0.0)
         self._started = 0.0
 
@@ -171,7 +176,7 @@ class FitRun:
         lab = self.lab
         model, trials = lab.state.model, lab.state.trials
         lab.state.metric_md = "*Metric upgrade running…*"
-        self._metric_future = lab.pool.submit(metric_with_std, model, trials)
+        self._metric_future = lab.pool.submit(metric_with_std, model, trials, lab.robot.urdf_xml)
         lab.changed()
 
     def poll_metric(self) -> None:
@@ -185,12 +190,14 @@ class FitRun:
         fut, self._metric_future = self._metric_future, None
         assert fut is not None  # finished once, when it is done
         try:
-            result, std = fut.result()
+            result, std, self.robot_frame = fut.result()
         except Exception as e:
             st.metric_md = f"Metric upgrade failed: {e}"
         else:
             truth = ground_truth(lab.scene) if lab.on_this_rig else None
             st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source, std=std)
+            poses = [lab.scene.rig.T_world_left, lab.scene.rig.T_world_right] if lab.on_this_rig else None
+            st.metric_md += robot_frame_markdown(self.robot_frame, poses)
             st.metric = result
             if lab.on_this_rig:
                 # Only to draw the recovered robot over the real one: markers at q = 0 and the two

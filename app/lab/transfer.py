@@ -1,10 +1,13 @@
 """Files in and out of a lab: uploaded trials (parsed off the loop, checked against this rig),
-and the downloads (model, trials, servo log, report; the target file is the hand targets')."""
+and the downloads (model, trials, servo log, report; the cameras in the robot's frame as tf,
+URDF, OpenCV and ROS files; the target file is the hand targets')."""
 
 from __future__ import annotations
 
 import concurrent.futures
+import io
 import json
+import zipfile
 from dataclasses import asdict
 from typing import TYPE_CHECKING
 
@@ -18,6 +21,8 @@ from projkin import io as pio
 if TYPE_CHECKING:
     from app.lab.engine import Lab
 
+CAMERAS = ("left", "right")
+
 #: Largest trials file a lab accepts (a projkin-trials/1 file of thousands of samples is < 5 MB).
 MAX_UPLOAD_BYTES = 20 * 2**20
 #: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
@@ -25,6 +30,49 @@ UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefi
 #: Uploaded trials are of this rig when its cameras see the markers within this of the file's
 #: image points (median, px) at the recorded joint readings.
 UPLOAD_MATCH_PX = 2.0
+
+
+def robot_frame_in(model, result, urdf_xml: str) -> tuple | None:
+    """``(chain, RobotFrame, std)``: the cameras in the URDF's base frame (`metric --urdf`'s
+    route, in the worker pool), or None when the URDF does not fit the model."""
+    from projkin.geometry.urdf import parse_urdf
+    from projkin.metric.robot_frame import robot_frame
+    from projkin.metric.std import robot_frame_std
+
+    try:
+        chain = parse_urdf(urdf_xml, n_joints=model.n_joints)
+        frame = robot_frame(model, result, chain)
+        std = robot_frame_std(model, frame) if model.uncertainty is not None else None
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    return chain, frame, std
+
+
+def robot_frame_markdown(rf: tuple | None, truth: list[np.ndarray] | None = None) -> str:
+    """The metric report's table of the cameras in the robot's frame (metres), with their standard
+    deviations and, on the simulator, their errors."""
+    if rf is None:
+        return ""
+    chain, frame, std = rf
+    head = "| camera | centre in the base frame (m) | ± mm | ± ° |" + (" error mm | error ° |" if truth else "")
+    lines = [
+        "",
+        f"### Cameras in the robot's frame (URDF {chain.robot_name}, base link `{chain.base_link}`)",
+        "",
+        head,
+        "|---|---|---|---|" + ("---|---|" if truth else ""),
+    ]
+    for c, name in enumerate(CAMERAS):
+        T = frame.T_base_cam[c]
+        sd = "– | –" if std is None else f"{std['position_mm'][c]:.2g} | {std['rotation_deg'][c]:.2g}"
+        row = f"| {name} | {', '.join(f'{v:.4f}' for v in T[:3, 3])} | {sd} |"
+        if truth:
+            R = T[:3, :3] @ truth[c][:3, :3].T
+            deg = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+            row += f" {1000 * np.linalg.norm(T[:3, 3] - truth[c][:3, 3]):.2f} | {deg:.3f} |"
+        lines.append(row)
+    lines += ["", f"Fitted to the model's predictions with the URDF's kinematics: {frame.rms_px:.3g} px RMS."]
+    return "\n".join(lines) + "\n"
 
 
 def check_upload_size(name: str, n_bytes: int) -> None:
@@ -179,13 +227,18 @@ class Transfers:
 
     def download(self, kind: str, client_id: int | None) -> None:
         """Queue a download (the command) for ``client_id``: "model", "trials", "log",
-        "report" or "target"."""
+        "report", "target", or the cameras in the robot's frame: "cameras_tf", "cameras_urdf",
+        "cameras_opencv", "cameras_ros" (a zip of one YAML per camera)."""
         name, content = {
             "model": ("projkin-model.json", self.model_json),
             "trials": ("projkin-trials.json", self.trials_json),
             "log": ("servo-log.csv", self.servo_log_csv),
             "report": ("report.json", self.report_json),
             "target": ("target.json", self.lab.target_tools.target_json),
+            "cameras_tf": ("cameras_tf.json", lambda: self.cameras_file("tf")),
+            "cameras_urdf": ("cameras.urdf", lambda: self.cameras_file("urdf")),
+            "cameras_opencv": ("cameras_opencv.zip", lambda: self.cameras_file("opencv")),
+            "cameras_ros": ("cameras_ros.zip", lambda: self.cameras_file("ros")),
         }[kind]
         self._downloads.append((client_id, name, content()))
 
@@ -197,6 +250,39 @@ class Transfers:
     def pending(self) -> bool:
         """Downloads wait to be delivered."""
         return bool(self._downloads)
+
+    def cameras_file(self, kind: str) -> bytes:
+        """The cameras in the robot's frame as ``projkin export --to kind`` writes them."""
+        from projkin.geometry.camera import lenses_of
+        from projkin.geometry.plumb_bob import fit_plumb_bob
+        from projkin.io import export
+        from projkin.metric.robot_frame import model_pinhole
+
+        rf = self.lab.fitter.robot_frame
+        if rf is None:
+            raise ValueError("no cameras in the robot frame yet: press Metric upgrade first")
+        chain, frame, _ = rf
+        poses = {name: frame.T_base_cam[c] for c, name in enumerate(CAMERAS)}
+        if kind == "tf":
+            return export.tf_json(chain.base_link, poses).encode()
+        if kind == "urdf":
+            return export.urdf_fragment(chain.base_link, poses).encode()
+        model = self.lab.state.model
+        lenses = lenses_of(model)
+        pin = model_pinhole(model, frame.q)
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as z:
+            for c, name in enumerate(CAMERAS):
+                lens = None if lenses is None else lenses.lenses[c]
+                covered = pin[c] if lens is None else lens.distort(pin[c])
+                k = fit_plumb_bob(lens, frame.K[c], covered, model.image_size).coefficients
+                text = (
+                    export.opencv_yaml(frame.K[c], k, model.image_size)
+                    if kind == "opencv"
+                    else export.ros_yaml(name, frame.K[c], k, model.image_size)
+                )
+                z.writestr(f"{name}.yaml", text)
+        return buf.getvalue()
 
     def model_json(self) -> bytes:
         if self.lab.state.model is None:

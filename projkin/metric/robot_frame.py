@@ -377,6 +377,12 @@ def robot_frame(
         raise ValueError("the cameras in the robot frame could not be fitted (too few image points?)")
     (T, K, X, rms, J, used), name, T_start = min(fits, key=lambda f: f[0][3])
     floor = model.residual_rms_px if np.isfinite(model.residual_rms_px) else 0.0
+    if obs is not None and rms > max(MISMATCH_PX, 3 * floor):
+        raise ValueError(
+            f"the URDF's ({chain.robot_name}) kinematics fit the image points only to {rms:.3g} px RMS (the model "
+            f"fits them at {floor:.3g} px): not this arm, or joints in another order, sign or zero, or no good start "
+            "(a model far from any rigid arm)"
+        )
     if obs is None and rms > max(MISMATCH_PX, 10 * floor):
         raise ValueError(
             f"the URDF's ({chain.robot_name}) kinematics explain the model's predictions only to {rms:.3g} px RMS "
