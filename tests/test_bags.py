@@ -105,3 +105,34 @@ def test_trials_from_bag_errors(tmp_path, rec):
                              tmp_path / "t.json"), "no such bag")
     assert_error(_run(bag, topics, "--camera", "top=/x", "-o", tmp_path / "t.json"), "left and right")
     assert not (tmp_path / "t.json").exists()
+
+
+def test_decode_image_encodings():
+    from types import SimpleNamespace
+
+    import cv2
+
+    from projkin.io.bags import COMPRESSED, IMAGE, decode_image
+
+    rng = np.random.default_rng(0)
+    gray = rng.integers(0, 256, (5, 7), dtype=np.uint8)
+    pad = 3  # bytes of padding at the end of each row (step > width × pixel size)
+
+    def msg(enc, rows, big=0):
+        data = np.concatenate([rows.reshape(rows.shape[0], -1), np.zeros((rows.shape[0], pad), np.uint8)], axis=1)
+        return SimpleNamespace(encoding=enc, height=rows.shape[0], width=7, step=data.shape[1], is_bigendian=big,
+                               data=data.ravel())
+
+    assert np.array_equal(decode_image(msg("mono8", gray), IMAGE, "t"), gray)
+    wide = gray.astype(np.uint16) * 257
+    for big in (0, 1):
+        raw = wide.astype(">u2" if big else "<u2").view(np.uint8).reshape(5, 14)
+        assert np.array_equal(decode_image(msg("mono16", raw, big), IMAGE, "t"), gray)
+    bgr = np.repeat(gray[..., None], 3, axis=2)
+    assert np.array_equal(decode_image(msg("bgr8", bgr.reshape(5, 21)), IMAGE, "t"), gray)
+    jpeg = SimpleNamespace(format="jpeg", data=np.frombuffer(cv2.imencode(".png", gray)[1], np.uint8))
+    assert np.array_equal(decode_image(jpeg, COMPRESSED, "t"), gray)
+    with pytest.raises(ValueError, match="encoding 'yuv422'"):
+        decode_image(msg("yuv422", gray), IMAGE, "/cam[3]")
+    with pytest.raises(ValueError, match="cannot decode"):
+        decode_image(SimpleNamespace(format="jpeg", data=np.zeros(10, np.uint8)), COMPRESSED, "t")

@@ -385,8 +385,8 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
         if args.command is None:
             raise CommandError(
-                "missing command (calibrate, predict, plan, servo, check-target, metric, report, detect "
-                "or trials-from-images); see projkin --help"
+                "missing command (calibrate, predict, plan, servo, check-target, metric, export, report, detect, "
+                "trials-from-images or trials-from-bag); see projkin --help"
             )
         return args.func(args)
     except SystemExit as e:  # --help / --version
