@@ -41,6 +41,7 @@ from projkin.estimation.calibration import calibrate  # noqa: E402
 from projkin.geometry.urdf import parse_urdf  # noqa: E402
 from projkin.metric import self_calibrate  # noqa: E402
 from projkin.metric.robot_frame import robot_frame  # noqa: E402
+from projkin.metric.std import robot_frame_std  # noqa: E402
 from projkin.sim.scene import make_scene  # noqa: E402
 from projkin.sim.trials import make_trials  # noqa: E402
 from projkin.threads import limit_process_blas  # noqa: E402
@@ -153,6 +154,12 @@ def run_case(robot: str, seed: int, random_rig: bool, sigma: float, positions: i
                 continue
             e = [pose_error(T, Tt) for T, Tt in zip(frame.T_base_cam, truth, strict=True)]
             row[f"{key}_mm"], row[f"{key}_deg"] = max(x[0] for x in e), max(x[1] for x in e)
+            if key == "projkin" and model.uncertainty is not None:
+                # The uncertainty one can trust: each camera's error in units of its own σ.
+                std = robot_frame_std(model, frame, n=30, rng=np.random.default_rng(draw))
+                row["z_mm"] = max(x[0] / s for x, s in zip(e, std["position_mm"], strict=True))
+                row["z_deg"] = max(x[1] / s for x, s in zip(e, std["rotation_deg"], strict=True))
+                row["std_mm"] = float(np.max(std["position_mm"]))
     return row
 
 
@@ -182,6 +189,18 @@ def table(rows: list[dict]) -> list[str]:
             f"{fmt(med('projkin_deg'))} | {fmt(med('ml_deg'))} | {ratio} |"
         )
     return lines
+
+
+def z_line(rows: list[dict]) -> str:
+    z = [(r["z_mm"], r["z_deg"]) for r in rows if "z_mm" in r]
+    if not z:
+        return "none."
+    a = np.array(z)
+    return (
+        f"position median {np.median(a[:, 0]):.2f} σ (largest {a[:, 0].max():.2f} σ), rotation median "
+        f"{np.median(a[:, 1]):.2f} σ (largest {a[:, 1].max():.2f} σ), {len(a)} cases. σ is the RMS of the 3-D "
+        "error (and of the rotation angle), so values near 1 say it is right; the worse of the two cameras is shown."
+    )
 
 
 def main() -> None:
@@ -221,6 +240,10 @@ def main() -> None:
         f"{sum(r['projkin_mm'] <= 1.2 * r['ml_mm'] for r in wins if 'ml_mm' in r)} and in rotation in "
         f"{sum(r['projkin_deg'] <= 1.2 * r['ml_deg'] for r in wins if 'ml_deg' in r)}; "
         f"{len(rows) - len(wins)} of {len(rows)} fits on the model's predictions failed.",
+        "",
+        "The uncertainty: the worse camera's true error in units of its standard deviation from the model's "
+        "covariance (`metric --urdf`'s `position_std_mm`, `rotation_std_deg`), over all cases where the fit held: "
+        + z_line(wins),
     ]
     for key, what in (("projkin", "metric --urdf"), ("ml", "metric --urdf --trials")):
         lines += [f"- {what} failed: {r['robot']} ({r['seed']}), σ {r['sigma']}, {r['poses']} poses: "
