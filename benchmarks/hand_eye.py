@@ -191,6 +191,27 @@ def table(rows: list[dict]) -> list[str]:
     return lines
 
 
+def uncertainty_check(draws: int, sigma: float = 0.1) -> dict:
+    """Over ``draws`` noise draws on the RX90 with its default rig (54 images): each camera's RMS
+    true error against the mean σ that `metric --urdf` states (the model's covariance)."""
+    scene = make_scene("rx90", rng=np.random.default_rng(0))
+    chain = parse_urdf(scene.robot.urdf_xml, n_joints=scene.robot.n_joints)
+    truth = [scene.rig.T_world_left, scene.rig.T_world_right]
+    err, std = [], []
+    for d in range(draws):
+        trials = make_trials(scene, sigma=sigma, rng=np.random.default_rng(100 + d))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = calibrate(trials)
+            frame = robot_frame(model, self_calibrate(model), chain)
+            s = robot_frame_std(model, frame, n=30, rng=np.random.default_rng(d))
+        err.append([pose_error(T, Tt) for T, Tt in zip(frame.T_base_cam, truth, strict=True)])
+        std.append(np.c_[s["position_mm"], s["rotation_deg"]])
+    e, sd = np.array(err), np.array(std)  # (draws, 2 cameras, mm/deg)
+    return {"draws": draws, "sigma": sigma, "rms_error": np.sqrt(np.mean(e**2, axis=0)).tolist(),
+            "mean_std": np.mean(sd, axis=0).tolist()}
+
+
 def z_line(rows: list[dict]) -> str:
     z = [(r["z_mm"], r["z_deg"]) for r in rows if "z_mm" in r]
     if not z:
@@ -218,6 +239,8 @@ def main() -> None:
                     row = run_case(robot, seed, rr, sigma, positions, draw)
                     rows.append(row)
                     print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+    check = uncertainty_check(4 if args.quick else 12)
+    print(check, flush=True)
     wins = [r for r in rows if "projkin_mm" in r]
     lines = [
         "# Cameras in the robot's frame: OpenCV hand-eye against projkin",
@@ -244,6 +267,14 @@ def main() -> None:
         "The uncertainty: the worse camera's true error in units of its standard deviation from the model's "
         "covariance (`metric --urdf`'s `position_std_mm`, `rotation_std_deg`), over all cases where the fit held: "
         + z_line(wins),
+        "",
+        f"Over {check['draws']} noise draws (σ = {check['sigma']:g} px) on the RX90 with its default rig and 54 images, "
+        "RMS true error against the mean stated σ: "
+        + "; ".join(
+            f"{cam} camera {e[0]:.2f} mm against {s[0]:.2f} mm, {e[1]:.3f}° against {s[1]:.3f}°"
+            for cam, e, s in zip(("left", "right"), check["rms_error"], check["mean_std"], strict=True)
+        )
+        + ".",
     ]
     for key, what in (("projkin", "metric --urdf"), ("ml", "metric --urdf --trials")):
         lines += [f"- {what} failed: {r['robot']} ({r['seed']}), σ {r['sigma']}, {r['poses']} poses: "
@@ -251,7 +282,7 @@ def main() -> None:
     out = args.out
     name = stem("hand_eye", args.quick)
     meta = run.meta()
-    write_json(out / f"{name}.json", {"rows": rows}, meta, one_line="rows")
+    write_json(out / f"{name}.json", {"uncertainty_check": check, "rows": rows}, meta, one_line="rows")
     write_markdown(out / f"{name}.md", lines, meta)
     print("\n".join(lines))
 
