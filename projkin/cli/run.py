@@ -15,6 +15,7 @@ import sys
 
 from projkin import __version__
 from projkin.cli import cameras, signals
+from projkin.cli.bags import add_bag_parser
 from projkin.cli.common import (
     DEFAULT_DT,
     EXIT_ERROR,
@@ -29,6 +30,7 @@ from projkin.cli.common import (
 )
 from projkin.cli.fit import cmd_calibrate, cmd_plan, cmd_predict
 from projkin.cli.metric import cmd_metric, cmd_report
+from projkin.cli.robot_frame import add_export_parser, add_urdf_arguments
 from projkin.cli.servo import cmd_check_target, cmd_servo
 from projkin.cli.vision import cmd_detect, cmd_trials_from_images
 
@@ -300,7 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
         help='add "std": standard deviations of axis angles, link lengths and intrinsics from the '
         "fit's covariance (N sampled models through the linear upgrade; e.g. 30)",
     )
+    add_urdf_arguments(m)
     m.set_defaults(func=cmd_metric)
+
+    add_export_parser(sub)
 
     r = sub.add_parser(
         "report",
@@ -367,6 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
     ti.set_defaults(func=cmd_trials_from_images)
 
     cameras.add_parser(sub)
+    add_bag_parser(sub)
     return p
 
 
@@ -395,8 +401,8 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
         if args.command is None:
             raise CommandError(
-                "missing command (calibrate, predict, plan, servo, check-target, metric, report, detect, "
-                "trials-from-images or reregister); see projkin --help"
+                "missing command (calibrate, predict, plan, servo, check-target, metric, export, report, detect, "
+                "trials-from-images, trials-from-bag or reregister); see projkin --help"
             )
         return args.func(args)
     except SystemExit as e:  # --help / --version
