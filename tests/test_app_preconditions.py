@@ -261,3 +261,60 @@ def test_the_table_is_the_handlers_words(lab: Lab):
     finally:
         st.phase = phase
     assert json.loads(lab.report_json())["servo"]["iterations"] == st.log.iterations
+
+
+def test_the_cameras_in_the_robots_frame_download_after_the_metric_upgrade():
+    """The four camera downloads (tf, URDF, OpenCV, ROS: what `projkin export` writes) are
+    disabled, with the table's reason, until the metric upgrade placed the cameras with the arm's
+    URDF; then each is a file its owner reads, with both cameras near the simulator's."""
+    import io
+    import time
+    import zipfile
+
+    import cv2
+
+    from app.lab.preconditions import disabled_reasons
+    from helpers.lab import fitted_lab
+
+    labels = {k: f"Download cameras ({w})" for k, w in
+              {"cameras_tf": "tf JSON", "cameras_urdf": "URDF", "cameras_opencv": "OpenCV YAML",
+               "cameras_ros": "ROS YAML"}.items()}
+    lab = fitted_lab()
+    try:
+        why = disabled_reasons(lab)
+        assert all("press Metric upgrade first" in why[label] for label in labels.values()), why
+        lab.push(CommandKind.DOWNLOAD, "cameras_tf")
+        lab.tick()
+        assert not lab.transfer.pop_downloads() and "press Metric upgrade first" in lab.state.status
+        lab.push(CommandKind.METRIC)
+        t0 = time.monotonic()
+        while lab.fitter.robot_frame is None and time.monotonic() - t0 < 120:
+            lab.tick()
+            time.sleep(0.05)
+        assert lab.fitter.robot_frame is not None, lab.state.status
+        md = lab.state.metric_md
+        assert "Cameras in the robot's frame" in md
+        # The report's rows: | camera | centre | ± mm | ± ° | error mm | error ° | (against the simulator)
+        section = md[md.index("Cameras in the robot's frame") :].splitlines()
+        rows = [line.split("|")[1:-1] for line in section if line.startswith(("| left ", "| right "))]
+        assert len(rows) == 2 and all(float(r[4]) < 20.0 and float(r[5]) < 1.0 for r in rows), rows
+        why = disabled_reasons(lab)
+        assert not any(why[label] for label in labels.values()), why
+        for kind in labels:
+            lab.push(CommandKind.DOWNLOAD, kind)
+            lab.tick()
+        files = {name: content for _, name, content in lab.transfer.pop_downloads()}
+        assert set(files) == {"cameras_tf.json", "cameras.urdf", "cameras_opencv.zip", "cameras_ros.zip"}
+        tf = json.loads(files["cameras_tf.json"])
+        assert [f["child"] for f in tf] == ["left_optical_frame", "right_optical_frame"]
+        assert "<robot" in files["cameras.urdf"].decode() and "left_optical_joint" in files["cameras.urdf"].decode()
+        with zipfile.ZipFile(io.BytesIO(files["cameras_opencv.zip"])) as z:
+            assert sorted(z.namelist()) == ["left.yaml", "right.yaml"]
+            text = z.read("left.yaml").decode()
+        fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        K = fs.getNode("camera_matrix").mat()
+        assert K.shape == (3, 3) and K[0, 0] > 100 and fs.getNode("distortion_coefficients").mat().size == 5
+        with zipfile.ZipFile(io.BytesIO(files["cameras_ros.zip"])) as z:
+            assert "plumb_bob" in z.read("right.yaml").decode()
+    finally:
+        lab.close()

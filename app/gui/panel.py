@@ -31,6 +31,7 @@ from app import viser_compat
 from app.gui import view
 from app.gui.plots import Plots, fit_table_md
 from app.gui.widgets import (
+    CAMERA_DOWNLOADS,
     build_goal_sliders,
     build_widgets,
     joint_options,
@@ -89,6 +90,7 @@ class LabGui:
     dl_trials: viser.GuiButtonHandle
     dl_log: viser.GuiButtonHandle
     dl_report: viser.GuiButtonHandle
+    dl_cameras: dict[str, viser.GuiButtonHandle]  # download kind -> button (widgets.CAMERA_DOWNLOADS)
     # Servo
     random_target: viser.GuiButtonHandle
     goal_sliders: list
@@ -360,7 +362,7 @@ class LabGui:
             "Download trials (JSON)": self.dl_trials,
             "Download servo log (CSV)": self.dl_log,
             "Download report (JSON)": self.dl_report,
-        }
+        } | {f"Download cameras ({CAMERA_DOWNLOADS[k]})": b for k, b in self.dl_cameras.items()}
 
     def set_enabled(self, key: str, handle, reason: str) -> None:
         """Disable ``handle`` with ``reason`` as its tooltip ("Disabled: …"), or enable it with its

@@ -35,6 +35,15 @@ _LOG_Y = {"x": {"time": False, "auto": True}, "y": {"distr": 3, "log": 10}}
 _PADDING = (14, 10, 0, 4)  # top, right, bottom, left (px): room for the top tick label
 
 
+#: The camera downloads: download kind -> what the button says it holds.
+CAMERA_DOWNLOADS = {
+    "cameras_tf": "tf JSON",
+    "cameras_urdf": "URDF",
+    "cameras_opencv": "OpenCV YAML",
+    "cameras_ros": "ROS YAML",
+}
+
+
 def _axes(y_label: str, log_y: bool = False) -> tuple:
     """An x axis titled "servo period" and a y axis with the given title, room for the ticks.
 
@@ -158,6 +167,12 @@ def build_widgets(g: LabGui) -> None:
             g.dl_trials = button(g, "Download trials (JSON)", icon=viser.Icon.DOWNLOAD, disabled=True)
             g.dl_log = button(g, "Download servo log (CSV)", icon=viser.Icon.DOWNLOAD, disabled=True)
             g.dl_report = button(g, "Download report (JSON)", icon=viser.Icon.DOWNLOAD)
+            # The cameras in the robot's frame (the metric upgrade with the arm's URDF), as
+            # `projkin export --to tf|urdf|opencv|ros` writes them (docs/cli.md, export).
+            g.dl_cameras = {
+                kind: button(g, f"Download cameras ({what})", icon=viser.Icon.DOWNLOAD, disabled=True)
+                for kind, what in CAMERA_DOWNLOADS.items()
+            }
 
     with gui.add_folder("Servo"):
         with gui.add_folder("Goal configuration", expand_by_default=False):

@@ -88,6 +88,8 @@ def wire(g: LabGui) -> None:
 
     for button, kind in ((g.dl_model, "model"), (g.dl_trials, "trials"), (g.dl_log, "log"), (g.dl_report, "report")):
         button.on_click(download(kind))
+    for kind, button in g.dl_cameras.items():
+        button.on_click(download(kind))
 
     def lesson_cb(action):
         def cb(event) -> None:

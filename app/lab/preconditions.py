@@ -22,6 +22,7 @@ target is judged, its check is waited for (the GUI never waits: it shows "being 
 | Timeline                           | NOT_SERVOING, HAS_RUN                                         |
 | Metric upgrade                     | MODEL_SETTLED, HAS_MODEL, METRIC_IDLE (quiet)                 |
 | Downloads: model, trials, log, target | HAS_MODEL, HAS_TRIALS, HAS_LOG, HAS_TARGET                 |
+| Downloads: the cameras (tf, URDF, OpenCV, ROS) | HAS_ROBOT_FRAME                                   |
 | Reset, Download report             | –                                                             |
 | Hand targets that set the target   | NOT_BUSY, MODEL_OF_RIG (the gizmo's drag: quiet); snap also HAS_PICK_PAIRS |
 | Ghost plate (checkbox)             | MODEL_OF_RIG, NEW_GHOST_NOT_BUSY                              |
@@ -164,6 +165,12 @@ def _has_log(lab: Lab, row: Row, wait: bool) -> str:
     return "" if lab.state.log.iterations else "no servo log yet: press Start servo first"
 
 
+def _has_robot_frame(lab: Lab, row: Row, wait: bool) -> str:
+    if lab.fitter.robot_frame is not None:
+        return ""
+    return "no cameras in the robot's frame yet: press Metric upgrade first (the arm's URDF places them)"
+
+
 def _metric_idle(lab: Lab, row: Row, wait: bool) -> str:
     return "the metric upgrade is running" if lab.fitter.metric_running else ""
 
@@ -193,6 +200,9 @@ HAND_TARGET_OK = Rule(
 HAS_START = Rule("HAS_START", "a servo run has a start", _has_start)
 HAS_RUN = Rule("HAS_RUN", "the servo log has two periods or more (a timeline to drag)", _has_run)
 HAS_LOG = Rule("HAS_LOG", "the servo log has a period", _has_log)
+HAS_ROBOT_FRAME = Rule(
+    "HAS_ROBOT_FRAME", "the metric upgrade placed the cameras in the robot's frame (metres)", _has_robot_frame
+)
 METRIC_IDLE = Rule("METRIC_IDLE", "no metric upgrade is running", _metric_idle)
 NEW_GHOST_NOT_BUSY = Rule(
     "NEW_GHOST_NOT_BUSY", "a ghost plate exists, or one can be made: NOT_BUSY", _new_ghost_not_busy
@@ -214,6 +224,7 @@ RULES = (
     HAS_START,
     HAS_RUN,
     HAS_LOG,
+    HAS_ROBOT_FRAME,
     METRIC_IDLE,
     NEW_GHOST_NOT_BUSY,
     HAS_PICK_PAIRS,
@@ -252,6 +263,10 @@ PRECONDITIONS: dict[Key, Row] = {
     (_DL, "trials"): Row("Download trials (JSON)", "download the trials", (HAS_TRIALS,)),
     (_DL, "log"): Row("Download servo log (CSV)", "download the servo log", (HAS_LOG,)),
     (_DL, "report"): Row("Download report (JSON)", "download the report"),
+    (_DL, "cameras_tf"): Row("Download cameras (tf JSON)", "download the cameras", (HAS_ROBOT_FRAME,)),
+    (_DL, "cameras_urdf"): Row("Download cameras (URDF)", "download the cameras", (HAS_ROBOT_FRAME,)),
+    (_DL, "cameras_opencv"): Row("Download cameras (OpenCV YAML)", "download the cameras", (HAS_ROBOT_FRAME,)),
+    (_DL, "cameras_ros"): Row("Download cameras (ROS YAML)", "download the cameras", (HAS_ROBOT_FRAME,)),
     (_DL, "target"): Row("Save target (JSON)", "save the target", (HAS_TARGET,)),
     _TT: Row("Set the target by hand", "use the target tools"),  # an unknown action: its handler says so
     (_TT, "ghost_show"): Row("Ghost plate", "show the ghost plate", (MODEL_OF_RIG, NEW_GHOST_NOT_BUSY)),
