@@ -22,7 +22,8 @@ test: $(VENV)/.installed
 	$(VENV)/bin/ruff check projkin app
 	$(VENV)/bin/ruff format --check projkin app
 	$(VENV)/bin/mypy
-	$(PY) -m pytest -q
+	# Two workers, a test file each at a time (module fixtures are built once per file).
+	$(PY) -m pytest -q -n 2 --dist loadfile
 	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict -q
 
 # Lint, format and type checks alone (make test runs them first).
