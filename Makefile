@@ -16,13 +16,13 @@ run: $(VENV)/.installed
 	bash scripts/install_gl.sh
 	$(PY) -m app
 
+# The suite on two workers, a test file each at a time (module fixtures are built once per file).
 test: $(VENV)/.installed
 	bash scripts/install_chromium.sh
 	bash scripts/install_gl.sh
 	$(VENV)/bin/ruff check projkin app
 	$(VENV)/bin/ruff format --check projkin app
 	$(VENV)/bin/mypy
-	# Two workers, a test file each at a time (module fixtures are built once per file).
 	$(PY) -m pytest -q -n 2 --dist loadfile
 	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict -q
 
