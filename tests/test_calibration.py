@@ -305,3 +305,13 @@ def test_progress_only_goes_forward_and_says_done_once_at_the_end(distortion):
     assert [s for s, _f in calls].count("done") == 1 and calls[-1][0] == "done"
     steps = [s for s, _f in calls if s.startswith("step 1: joint")]
     assert steps[0] == "step 1: joint 1 of 6" and steps[-1] == "step 1: joint 6 of 6", steps
+
+
+def test_three_positions_a_joint_warn_instead_of_crashing_the_lens_test():
+    # rx90, 3 positions a joint: the pinhole fit is degenerate (two joints rank-deficient), and
+    # the lens test's solve from it met a marker at infinity: "ValueError: Residuals are not finite
+    # in the initial point" out of calibrate. Now the lens cannot be fitted, and the model says why.
+    scene = make_scene("rx90", rng=np.random.default_rng(0))
+    model = calibrate(make_trials(scene, n_positions=3, rng=np.random.default_rng(0)))
+    assert model.distortion is None
+    assert any("the data do not determine its operator" in w for w in model.warnings), model.warnings

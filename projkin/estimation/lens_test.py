@@ -400,7 +400,10 @@ def _lens_on_inliers(
         # The test needs the statistic to ~0.1, not the optimum to 10⁻¹²: one round of 20
         # evaluations moved it by ≤ 0.12 on the 10 rigs measured, at half the CPU time (a kept
         # lens is solved to convergence again with every observation, `calibrate`).
-        solve(chain, loss="linear", max_nfev=20, rounds=1)
+        try:
+            solve(chain, loss="linear", max_nfev=20, rounds=1)
+        except ValueError:  # a degenerate pinhole fit (e.g. 3 positions a joint) puts a marker at infinity
+            return None
         return chain if np.isfinite(chain.observation_errors()[inliers]).all() else None
 
     chain = fitted(camera.LensPair.pinhole(trials.image_size))
