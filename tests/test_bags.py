@@ -103,7 +103,9 @@ def test_trials_from_bag_errors(tmp_path, rec):
     assert_error(run_projkin("trials-from-bag", tmp_path / "none.bag", "--joints", "/j", "--camera", "left=/l",
                              "--camera", "right=/r", "--markers", '{"aruco": "DICT_4X4_50", "ids": [1, 2, 3]}', "-o",
                              tmp_path / "t.json"), "no such bag")
-    assert_error(_run(bag, topics, "--camera", "top=/x", "-o", tmp_path / "t.json"), "left and right")
+    # A third camera is a camera like the others (its topic must exist); names as in the trial data.
+    assert_error(_run(bag, topics, "--camera", "top=/x", "-o", tmp_path / "t.json"), "top=", "/x", "no such topic")
+    assert_error(_run(bag, topics, "--camera", "Top=/x", "-o", tmp_path / "t.json"), "--camera", "Top")
     assert not (tmp_path / "t.json").exists()
 
 

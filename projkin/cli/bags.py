@@ -120,13 +120,13 @@ def cmd_trials_from_bag(args: argparse.Namespace) -> int:
     pio.trials_from_json(obj, f"{args.output} (not written: the samples found are not enough)")
     pio.write_output(args.output, pio.dumps(obj))
     out = sys.stderr if pio.is_stdout(args.output) else sys.stdout
-    found = {c: int(np.isfinite(getattr(trials, c)).all(-1).sum()) for c in ("left", "right")}
+    found = {c: int(np.isfinite(trials.points(c)).all(-1).sum()) for c in trials.camera_names}
     total = trials.n_samples * trials.n_markers
     dropped = ", ".join(f"{c} {k}" for c, k in report.dropped.items())
     n_joint = int((trials.joint >= 0).sum())
     print(
         f"{report.n_samples} samples ({n_joint} in single-joint motions) from {Path(args.bag).name}; frames dropped: "
-        f"{dropped}; markers found: left {found['left']}/{total}, right {found['right']}/{total}",
+        f"{dropped}; markers found: {', '.join(f'{c} {k}/{total}' for c, k in found.items())}",
         file=out,
     )
     if report.outside_joints:

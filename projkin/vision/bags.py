@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from projkin.io import bags
+from projkin.io.camera_names import check_camera_names
 from projkin.trials import TrialData
 from projkin.vision.images import load_index, trials_from_images
 
@@ -39,8 +40,9 @@ def marker_count(spec: Any) -> int:
     """The number of markers a ``markers`` object (``projkin-images/1``) names."""
     if isinstance(spec, dict) and isinstance(spec.get("aruco"), str) and isinstance(spec.get("ids"), list):
         return len(spec["ids"])
-    if isinstance(spec, dict) and isinstance(spec.get("blobs"), dict) and isinstance(spec["blobs"].get("left"), list):
-        return len(spec["blobs"]["left"])
+    blobs = spec.get("blobs") if isinstance(spec, dict) else None
+    if isinstance(blobs, dict) and blobs and isinstance(next(iter(blobs.values())), list):
+        return len(next(iter(blobs.values())))
     raise ValueError(
         '--markers: expected {"aruco": DICT, "ids": [...]} or {"blobs": {"left": [[u, v], ...], "right": ...}}'
     )
@@ -62,7 +64,8 @@ def trials_from_bag(
     Args:
         bag: a ROS 1 ``.bag`` file or a ROS 2 bag folder.
         joints_topic: the ``sensor_msgs/JointState`` topic; cameras: name → image topic (the
-            cameras ``left`` and ``right``; the first is the one the others are paired with).
+            two or more cameras, named as in ``projkin-trials/1``: the first two fix the
+            projective frame, and the first is the one the others are paired with).
         markers: a ``markers`` object as in ``projkin-images/1``.
         joint_names: the joints, in order (default: the first JointState message's).
         joint_types: "revolute" / "prismatic" per joint (default all revolute): the tolerance of
@@ -73,8 +76,9 @@ def trials_from_bag(
     Raises:
         ValueError: missing topics, unknown joint names, no synced frames, bad markers.
     """
-    if sorted(cameras) != sorted(CAMERAS):
-        raise ValueError(f"--camera: expected the cameras left and right (got {', '.join(cameras) or 'none'})")
+    if len(cameras) < 2:
+        raise ValueError(f"--camera: expected two cameras or more (got {', '.join(cameras) or 'none'})")
+    check_camera_names(cameras, "--camera")
     if not (np.isfinite(sync_ms) and sync_ms > 0):
         raise ValueError(f"--sync-ms: expected a positive number of milliseconds, got {sync_ms}")
     n_markers = marker_count(markers)
@@ -125,7 +129,7 @@ def trials_from_bag(
             "markers": markers,
             "reference_q": [float(v) for v in ref],
             "samples": samples,
-        }
+        } | ({} if names == list(CAMERAS) else {"cameras": names})
         (folder / "index.json").write_text(json.dumps(obj))
         try:
             image_index = load_index(folder / "index.json")
