@@ -25,11 +25,14 @@ NOT_HERE = ("examples/real_rig.py", "-m app ")
 
 
 def commands(page: str) -> list[str]:
-    """The ``$ `` lines of ``page``'s console blocks, in order."""
+    """The ``$ `` lines of ``page``'s console blocks, in order, each with the lines it continues
+    onto (a line ending in ``\\``)."""
     text = (REPO / page).read_text(encoding="utf-8")
     out = []
     for block in re.findall(r"```console\n(.*?)```", text, flags=re.S):
-        out += [line[2:].strip() for line in block.splitlines() if line.startswith("$ ")]
+        for line in re.sub(r"\\\n\s*", " ", block).splitlines():
+            if line.startswith("$ "):
+                out.append(line[2:].strip())
     return out
 
 

@@ -9,9 +9,13 @@ set-up would give the ``projkin`` commands:
 - ``goal_q.json``  that goal configuration (``{"q": [[n]]}``), to check where the servo ends,
 - ``start.jsonl``  one servo input line: the readings and marker images at the start,
 - ``limits.json``  the robot's joint limits (``{"lower": [n], "upper": [n]}``),
+- ``robot.urdf``   the URDF the simulated arm is built from, for ``projkin metric --urdf`` and ``export``,
 - with ``--images discs|aruco``: ``images/`` — the same trial motions recorded as image files
   (``projkin-images/1``, realistic renders when a GL context can be made) for
-  ``projkin trials-from-images``, and ``start_left.png``/``start_right.png`` for ``projkin detect``.
+  ``projkin trials-from-images``, and ``start_left.png``/``start_right.png`` for ``projkin detect``,
+- with ``--bag ros1|sqlite3|mcap``: ``trials.bag`` (ROS 1) or the folder ``trials_bag/`` (ROS 2) —
+  those images (``--images aruco`` unless given) and the joint readings as a robot's recorder logs
+  them, for ``projkin trials-from-bag`` (`projkin.sim.bag`).
 """
 
 from __future__ import annotations
@@ -19,7 +23,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
+import tempfile
+from pathlib import Path
 
 import numpy as np
 
@@ -38,6 +45,7 @@ def write_demo(
     positions: int = 9,
     goal_offset: float = 0.3,
     images: str | None = None,
+    bag: str | None = None,
 ) -> dict[str, str]:
     """Simulate trials, held-out configurations, a goal and a start, and write them into ``out``.
 
@@ -50,6 +58,8 @@ def write_demo(
         positions: positions per trial motion.
         goal_offset: the goal and the start are drawn within ±goal_offset of the reference (rad).
         images: None, or "discs" / "aruco": also record the trial motions as image files.
+        bag: None, or a storage of `projkin.sim.bag.STORAGES`: also write those images as a ROS
+            bag (with ``images`` None, ArUco images are recorded).
 
     Returns:
         ``{file name: path}`` of what was written.
@@ -61,6 +71,12 @@ def write_demo(
         raise ValueError(f"--sigma must be a non-negative number, got {sigma!r}")
     if not (np.isfinite(goal_offset) and goal_offset > 0):
         raise ValueError(f"--goal-offset must be a positive number, got {goal_offset!r}")
+    if bag is not None:
+        from projkin.sim.bag import STORAGES
+
+        if bag not in STORAGES:
+            raise ValueError(f"--bag: expected one of {', '.join(STORAGES)}, got {bag!r}")
+        images = images or "aruco"  # the bag holds the recorded images
     rng = np.random.default_rng(seed)
     scene = make_scene(robot, rng=rng)
     trials = make_trials(scene, span=span, n_positions=positions, sigma=sigma, rng=rng)
@@ -85,6 +101,10 @@ def write_demo(
         ),
         "limits.json": json.dumps({"lower": robot_.q_lower.tolist(), "upper": robot_.q_upper.tolist()}),
     }
+    urdf = robot_.urdf_xml or (Path(robot_.urdf_path).read_text() if robot_.urdf_path else "")
+    if urdf:
+        texts["robot.urdf"] = urdf.rstrip("\n")
+        paths["robot.urdf"] = os.path.join(out, "robot.urdf")
     for name, text in texts.items():
         pio.write_atomic(paths[name], text + "\n")
     if images is not None:
@@ -115,7 +135,34 @@ def write_demo(
                 cv2.imwrite(paths[f"start_{cam}.png"], img)
         finally:
             r.close()
+        if bag is not None:
+            name = "trials.bag" if bag == "ros1" else "trials_bag"
+            paths[name] = _write_bag(os.path.join(out, name), bag, robot_.joint_names, index)
     return paths
+
+
+def _write_bag(path: str, storage: str, joint_names: list[str], index) -> str:
+    """The image recording at ``index`` (projkin-images/1) as a bag at ``path``, replacing one there."""
+    import cv2
+
+    from projkin.sim.bag import write_bag
+
+    folder = Path(index).parent
+    samples = json.loads(Path(index).read_text())["samples"]
+    q = np.array([s["q"] for s in samples])
+    pairs = [[cv2.imread(str(folder / s[cam]), cv2.IMREAD_GRAYSCALE) for cam in ("left", "right")] for s in samples]
+    # The writers refuse an existing path (and name a bag's files after its folder): write into a
+    # scratch folder beside, then swap.
+    scratch = tempfile.mkdtemp(prefix=".bag-", dir=os.path.dirname(os.path.abspath(path)))
+    try:
+        tmp = os.path.join(scratch, os.path.basename(path))
+        write_bag(tmp, storage, joint_names, q, pairs, encoding="png")
+        if os.path.isdir(path):
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -132,9 +179,18 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="also record the trial motions as image files (images/, projkin-images/1)",
     )
+    p.add_argument(
+        "--bag",
+        choices=("ros1", "sqlite3", "mcap"),
+        default=None,
+        help="also write those images (--images aruco unless given) and the joint readings as a ROS bag: "
+        "trials.bag (ros1) or trials_bag/ (ROS 2)",
+    )
     args = p.parse_args(argv)
     try:
-        paths = write_demo(args.out, args.robot, args.sigma, args.seed, args.span, args.positions, images=args.images)
+        paths = write_demo(
+            args.out, args.robot, args.sigma, args.seed, args.span, args.positions, images=args.images, bag=args.bag
+        )
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
