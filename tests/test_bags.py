@@ -107,6 +107,36 @@ def test_trials_from_bag_errors(tmp_path, rec):
     assert not (tmp_path / "t.json").exists()
 
 
+def test_the_simulators_bag_holds_its_image_recording(tmp_path):
+    """`python -m projkin.sim --bag`: the bag's images are those of images/, the joint readings at
+    their stamps the index's configurations, robot.urdf the arm's chain; a second run replaces the bag."""
+    import cv2
+
+    from projkin.geometry.urdf import parse_urdf
+    from projkin.sim import load_robot
+    from projkin.sim.__main__ import write_demo
+    from projkin.sim.bag import TOPICS
+
+    for _ in range(2):
+        paths = write_demo(str(tmp_path), sigma=0.0, positions=3, images="discs", bag="sqlite3")
+    bag = tmp_path / "trials_bag"
+    assert paths["trials_bag"] == str(bag) and not list(tmp_path.glob(".bag-*"))
+    assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "trials_bag.db3"]
+    samples = json.loads((tmp_path / "images" / "index.json").read_text())["samples"]
+    cams = {c: TOPICS[c] for c in ("left", "right")}
+    s = read_bag(bag, TOPICS["joints"], cams)
+    names = load_robot("rx90").joint_names
+    assert s.joint_names == names and all(len(s.camera_t[c]) == len(samples) == 18 for c in cams)
+    for c in cams:
+        q, inside = interpolate_joints(s.joint_t, s.joint_q, s.camera_t[c])
+        assert inside.all() and np.allclose(q, [x["q"] for x in samples], atol=1e-12)
+    got = list(decode_images(bag, cams, {"left": {0, 7}, "right": {17}}))
+    assert len(got) == 3
+    for cam, i, img in got:
+        assert np.array_equal(img, cv2.imread(str(tmp_path / "images" / samples[i][cam]), cv2.IMREAD_GRAYSCALE))
+    assert parse_urdf((tmp_path / "robot.urdf").read_text()).joint_names == names
+
+
 def test_decode_image_encodings():
     from types import SimpleNamespace
 
