@@ -89,6 +89,28 @@ def test_trials_from_bag(tmp_path, rec):
     assert trials.meta["joint_names"] == rec.scene.robot.joint_names
 
 
+def test_trials_from_bag_with_a_third_camera(tmp_path, rec):
+    """A third camera is named like the others; its markers land under its name (here it sees what
+    the left one sees: its images are the left ones), the first two as before."""
+    from projkin.sim.bag import write_bag as write_any_bag
+
+    images = np.stack([rec.images[:, 0], rec.images[:, 1], rec.images[:, 0]], axis=1)  # (K, 3, H, W)
+    names = rec.scene.robot.joint_names
+    topics = write_any_bag(tmp_path / "rec", "mcap", names, rec.q_holds, images, cameras=("left", "right", "top"))
+    seeds = rec.truth[0]
+    markers = json.dumps({"blobs": {"left": seeds[0].tolist(), "right": seeds[1].tolist(), "top": seeds[0].tolist()}})
+    r = run_projkin("trials-from-bag", tmp_path / "rec", "--joints", topics["joints"], *(
+        a for c in ("left", "right", "top") for a in ("--camera", f"{c}={topics[c]}")),
+        "--markers", markers, "-o", tmp_path / "trials.json")
+    assert r.returncode == 0, r.stderr
+    total = len(rec.q_holds) * rec.truth.shape[2]
+    assert f"top {total}/{total}" in r.stdout, r.stdout
+    trials = pio.load_trials(tmp_path / "trials.json")
+    assert trials.camera_names == ["left", "right", "top"]
+    np.testing.assert_array_equal(trials.points("top"), trials.left)
+    assert np.abs(np.stack([trials.left, trials.right], axis=1) - rec.truth).max() < 0.5
+
+
 def test_trials_from_bag_errors(tmp_path, rec):
     bag = tmp_path / "rec.bag"
     topics = write_bag(bag, "ros1", rec)

@@ -36,14 +36,20 @@ def joint_trajectory(q_holds: np.ndarray, t: np.ndarray) -> np.ndarray:
     return q_holds[k] + frac[:, None] * (q_holds[nxt] - q_holds[k])
 
 
-def image_events(n_holds: int, drops: bool = False) -> list[tuple[str, float, int]]:
-    """(camera, header stamp, hold index of the image) of every image, in stamp order: one pair per
-    hold; with ``drops`` also a right image without a partner and a pair 30 ms apart during a move
-    (frames a recorder drops: 1 left, 2 right)."""
+def topics(cameras=("left", "right")) -> dict[str, str]:
+    """The bag's topics: ``joints`` and ``/<name>/image_raw`` per camera (``TOPICS`` for two)."""
+    return {"joints": TOPICS["joints"]} | {c: f"/{c}/image_raw" for c in cameras}
+
+
+def image_events(n_holds: int, drops: bool = False, cameras=("left", "right")) -> list[tuple[str, float, int]]:
+    """(camera, header stamp, hold index of the image) of every image, in stamp order: one image a
+    camera per hold, each camera after the first ``RIGHT_DELAY_S`` later than the one before; with
+    ``drops`` also a right image without a partner and a pair 30 ms apart during a move (frames a
+    recorder drops: 1 left, 2 right; two cameras only)."""
     ev = []
     for k in range(n_holds):
         t = START_S + k * HOLD_S + 0.25 * HOLD_S
-        ev += [("left", t, k), ("right", t + RIGHT_DELAY_S, k)]
+        ev += [(c, t + i * RIGHT_DELAY_S, k) for i, c in enumerate(cameras)]
     if drops:
         ev.append(("right", START_S + 0.4, 0))
         ev += [("left", START_S + 1.7, min(1, n_holds - 1)), ("right", START_S + 1.73, min(1, n_holds - 1))]
@@ -60,6 +66,7 @@ def write_bag(
     encoding: str | None = None,
     extra_joints: dict[str, float] | None = None,
     drops: bool = False,
+    cameras: tuple[str, ...] = ("left", "right"),
 ) -> dict[str, str]:
     """Write a recording of the holds ``q_holds`` as a bag (``TOPICS``).
 
@@ -68,14 +75,15 @@ def write_bag(
         storage: one of ``STORAGES``.
         joint_names: (n,) the JointState names.
         q_holds: (K, n) configurations held, in order.
-        images: (K, 2, H, W) uint8 grayscale: the left and right image at each hold.
+        images: (K, C, H, W) uint8 grayscale: each camera's image at each hold.
         encoding: "mono8" / "rgb8" (``sensor_msgs/Image``) or "png" (``CompressedImage``);
             default ``DEFAULT_ENCODING[storage]``.
         extra_joints: more joints in the same JointState messages (a gripper's), held at these values.
-        drops: add frames without a partner (`image_events`).
+        drops: add frames without a partner (`image_events`; two cameras only).
+        cameras: (C,) the cameras' names, in the order of ``images``' second axis.
 
     Returns:
-        ``TOPICS``: the topic of the joints and of each camera.
+        `topics`: the topic of the joints and of each camera.
     """
     from rosbags.rosbag1 import Writer as Writer1
     from rosbags.rosbag2 import StoragePlugin
@@ -92,7 +100,10 @@ def write_bag(
     if q_holds.ndim != 2 or q_holds.shape[1] != len(joint_names) or not n_holds:
         raise ValueError(f"q_holds must be (K ≥ 1, {len(joint_names)}), got {q_holds.shape}")
     if len(images) != n_holds:
-        raise ValueError(f"images: one pair per hold expected ({n_holds}), got {len(images)}")
+        raise ValueError(f"images: one image a camera per hold expected ({n_holds}), got {len(images)}")
+    if len(cameras) < 2 or (drops and tuple(cameras) != ("left", "right")):
+        raise ValueError(f"cameras: expected two or more (drops: left and right), got {cameras!r}")
+    names_topics = topics(cameras)
     extra = dict(extra_joints or {})
     ros1 = storage == "ros1"
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
@@ -124,8 +135,8 @@ def write_bag(
     image_type = "sensor_msgs/msg/CompressedImage" if encoding == "png" else "sensor_msgs/msg/Image"
     names = list(joint_names) + list(extra)
     with writer:
-        cj = writer.add_connection(TOPICS["joints"], "sensor_msgs/msg/JointState", typestore=ts)
-        cc = {c: writer.add_connection(TOPICS[c], image_type, typestore=ts) for c in ("left", "right")}
+        cj = writer.add_connection(names_topics["joints"], "sensor_msgs/msg/JointState", typestore=ts)
+        cc = {c: writer.add_connection(names_topics[c], image_type, typestore=ts) for c in cameras}
         t_end = START_S + n_holds * HOLD_S
         msgs = []
         ts_joints = np.arange(START_S - 0.1, t_end, 0.02)  # 50 Hz
@@ -138,12 +149,12 @@ def write_bag(
                 effort=np.zeros(0),
             )
             msgs.append((_ns(t + JOINT_LATENCY_S), cj, serialize(m, m.__msgtype__)))
-        for cam, t, k in image_events(n_holds, drops):
-            m = image_msg(np.asarray(images[k][0 if cam == "left" else 1], np.uint8), t, cam)
-            msgs.append((_ns(t + LATENCY_S[cam]), cc[cam], serialize(m, m.__msgtype__)))
+        for cam, t, k in image_events(n_holds, drops, tuple(cameras)):
+            m = image_msg(np.asarray(images[k][list(cameras).index(cam)], np.uint8), t, cam)
+            msgs.append((_ns(t + LATENCY_S.get(cam, LATENCY_S["right"])), cc[cam], serialize(m, m.__msgtype__)))
         for stamp, conn, raw in sorted(msgs, key=lambda x: x[0]):
             writer.write(conn, stamp, raw)
-    return dict(TOPICS)
+    return names_topics
 
 
 def _ns(t: float) -> int:
