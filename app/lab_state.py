@@ -57,6 +57,8 @@ class CommandKind(str, enum.Enum):
     BACK_TO_START = "back to start"  # the arm back to where the last servo run started
     RACE = "race"  # every servo method from the same start on the same target
     SCRUB = "scrub"  # payload: servo period to show (int), or None for the live state
+    BUMP_CAMERA = "bump camera"  # payload: "left", "right" or None (one at random)
+    REREGISTER = "reregister"  # the moved cameras resected from the views since the bump
     TARGET_TOOL = "target tool"  # payload: app.lab.hand_targets.TargetAction (ghost, picks, workpiece, files)
 
 

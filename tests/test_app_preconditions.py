@@ -113,6 +113,8 @@ def main_controls(gui, lab: Lab) -> dict[str, tuple]:
         "back": (gui.back, Command(K.BACK_TO_START)),
         "timeline": (gui.timeline, Command(K.SCRUB, 1)),
         "metric": (gui.metric, Command(K.METRIC)),
+        "bump": (gui.bump, Command(K.BUMP_CAMERA)),
+        "reregister": (gui.reregister, Command(K.REREGISTER)),
         "dl_model": (gui.dl_model, Command(K.DOWNLOAD, "model")),
         "dl_trials": (gui.dl_trials, Command(K.DOWNLOAD, "trials")),
         "dl_log": (gui.dl_log, Command(K.DOWNLOAD, "log")),

@@ -32,6 +32,13 @@ HELP_METRIC = (
     "metric up to scale: axis angles, link lengths (largest = 1), DH rows and both cameras' K, "
     "refined by a metric bundle adjustment — shown beside the simulator's truth."
 )
+HELP_BUMP = (
+    "A knocked tripod: Bump a camera turns one camera by a few degrees and moves it a few "
+    "centimetres; the model's predictions (cyan) drift off the detected markers (green). "
+    "Re-register cameras fits the moved camera anew by one resection from the views seen since "
+    "(a target's goal, the servo's periods): the markers H(q) M are known points of the model's "
+    "frame, so no trial motion is needed (docs/method.md §12)."
+)
 HELP_METHOD = (
     "Switch methods on the same target: projkin's laws use only the fitted projective model; "
     "calibrated IBVS is given the true intrinsics, camera poses and kinematics; Broyden probes "

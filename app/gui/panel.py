@@ -86,6 +86,8 @@ class LabGui:
     table: viser.GuiMarkdownHandle
     metric: viser.GuiButtonHandle
     metric_md: viser.GuiMarkdownHandle
+    bump: viser.GuiButtonHandle
+    reregister: viser.GuiButtonHandle
     dl_model: viser.GuiButtonHandle
     dl_trials: viser.GuiButtonHandle
     dl_log: viser.GuiButtonHandle
@@ -358,6 +360,8 @@ class LabGui:
             "Back to start": self.back,
             "Timeline": self.timeline,
             "Metric upgrade": self.metric,
+            "Bump a camera": self.bump,
+            "Re-register cameras": self.reregister,
             "Download model (JSON)": self.dl_model,
             "Download trials (JSON)": self.dl_trials,
             "Download servo log (CSV)": self.dl_log,

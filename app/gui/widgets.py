@@ -12,6 +12,7 @@ import viser
 import viser.uplot
 
 from app.gui.help import (
+    HELP_BUMP,
     HELP_FIT,
     HELP_FRAME,
     HELP_METHOD,
@@ -162,6 +163,22 @@ def build_widgets(g: LabGui) -> None:
             g.metric = button(g, "Metric upgrade", icon=viser.Icon.RULER_MEASURE, disabled=True)
             help_folder(gui, HELP_METRIC)
             g.metric_md = gui.add_markdown("")
+        with gui.add_folder("Cameras that move", expand_by_default=False):
+            g.bump = button(
+                g,
+                "Bump a camera",
+                icon=viser.Icon.HAND_STOP,
+                disabled=True,
+                hint="Turn one simulated camera by a few degrees and move it a few centimetres",
+            )
+            g.reregister = button(
+                g,
+                "Re-register cameras",
+                icon=viser.Icon.CAMERA,
+                disabled=True,
+                hint="Fit the moved camera anew from the views seen since (one resection, the arm's model kept)",
+            )
+            help_folder(gui, HELP_BUMP)
         with gui.add_folder("Download", expand_by_default=False):
             g.dl_model = button(g, "Download model (JSON)", icon=viser.Icon.DOWNLOAD, disabled=True)
             g.dl_trials = button(g, "Download trials (JSON)", icon=viser.Icon.DOWNLOAD, disabled=True)

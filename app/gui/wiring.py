@@ -35,6 +35,8 @@ def wire(g: LabGui) -> None:
     g.plan_trials.on_click(command(CommandKind.PLAN_TRIALS))
     g.fit.on_click(command(CommandKind.FIT))
     g.metric.on_click(command(CommandKind.METRIC))
+    g.bump.on_click(command(CommandKind.BUMP_CAMERA))
+    g.reregister.on_click(command(CommandKind.REREGISTER))
     g.random_target.on_click(command(CommandKind.RANDOM_TARGET))
     g.start.on_click(command(CommandKind.START_SERVO))
     g.stop.on_click(command(CommandKind.STOP_SERVO))

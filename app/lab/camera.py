@@ -113,6 +113,10 @@ class CameraPipeline:
         self._small_views = None
         self._marker_noise = None
 
+    def views_changed(self) -> None:
+        """A camera of the lab moved (``Lab.views`` replaced): the reduced views follow."""
+        self._small_views = None
+
     def _detect_realistic(self, image: np.ndarray, windows: np.ndarray) -> np.ndarray:
         """(M, 2) perspective-corrected disc centres in one realistic image, searched at
         ``windows (M, 2)`` with a threshold from the image around them (docs/method.md §7)."""
@@ -312,7 +316,9 @@ class CameraPipeline:
                 lab.changed()
         predictions = self.predict(q)
         if windows is None:
-            windows = predictions
+            # A bumped camera's markers are off the model's prediction: the tracker's stand-in
+            # finds them, as before a model (the predictions are drawn, not searched at).
+            windows = predictions if lab.bumps.moved is None else np.full_like(predictions, np.nan)
             if not np.isfinite(windows).all():
                 windows = np.where(np.isfinite(windows), windows, self.true_images(q, lens))
         if not realistic and lab.worker is not None:

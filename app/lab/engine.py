@@ -12,7 +12,8 @@ run and a browser session share every line of the pipeline.
 - ``fitter`` (:class:`app.lab.fit.FitRun`): the fit and the metric upgrade;
 - ``servo`` (:class:`app.lab.servo.ServoRun`): targets, the servo run on the plant, the race;
 - ``transfer`` (:class:`app.lab.transfer.Transfers`): uploads and downloads;
-- ``target_tools`` (:class:`app.lab.hand_targets.TargetTools`): the hand-set targets.
+- ``target_tools`` (:class:`app.lab.hand_targets.TargetTools`): the hand-set targets;
+- ``bumps`` (:class:`app.lab.camera_bump.CameraBumps`): a bumped camera and its re-registration.
 
 Every command passes :mod:`app.lab.preconditions` first, the table the GUI's disabled controls
 read too.
@@ -30,6 +31,7 @@ import numpy as np
 from app.fit_pool import FitPool, OwnedPool
 from app.lab import preconditions, world
 from app.lab.camera import CameraPipeline
+from app.lab.camera_bump import CameraBumps
 from app.lab.fit import FitRun
 from app.lab.hand_targets import TargetTools
 from app.lab.readout import camera_readout
@@ -105,6 +107,7 @@ class Lab:
         self.motions = TrialMotions(self)
         self.fitter = FitRun(self)
         self.servo = ServoRun(self)
+        self.bumps = CameraBumps(self)
         self._build()
 
     # --- World -------------------------------------------------------------------------------
@@ -135,6 +138,7 @@ class Lab:
         st.status = f"Ready ({s.robot}, seed {s.seed}): press Run trial motions"
         self.servo.reset()
         self.motions.reset()
+        self.bumps.reset()
         self.pipeline.make_renderer()
         st.frame = self.capture(st.q)
         self.target_tools = TargetTools(self)  # hand-set targets: ghost, picks, workpiece, files
@@ -242,6 +246,10 @@ class Lab:
             self.fitter.start_metric()
         elif k == CommandKind.DOWNLOAD:
             self.transfer.download(cmd.payload, cmd.client_id)
+        elif k == CommandKind.BUMP_CAMERA:
+            self.bumps.bump(cmd.payload)
+        elif k == CommandKind.REREGISTER:
+            self.bumps.reregister()
         else:
             raise ValueError(f"unknown command {k!r}")
 
@@ -262,7 +270,9 @@ class Lab:
         times: tuple = (),
     ) -> Frame:
         """Render both cameras at q and detect the markers (:meth:`app.lab.camera.CameraPipeline.capture`)."""
-        return self.pipeline.capture(q, windows=windows, step=step, exposure=exposure, times=times)
+        frame = self.pipeline.capture(q, windows=windows, step=step, exposure=exposure, times=times)
+        self.bumps.note(frame)  # the views a re-registration is fitted from
+        return frame
 
     def predict(self, q: np.ndarray) -> np.ndarray:
         """(2, M, 2) the model's predicted marker images at q (NaN without a model)."""

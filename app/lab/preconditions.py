@@ -21,6 +21,8 @@ target is judged, its check is waited for (the GUI never waits: it shows "being 
 | Back to start                      | NOT_BUSY, HAS_START                                           |
 | Timeline                           | NOT_SERVOING, HAS_RUN                                         |
 | Metric upgrade                     | MODEL_SETTLED, HAS_MODEL, METRIC_IDLE (quiet)                 |
+| Bump a camera                      | NOT_BUSY, MODEL_OF_RIG                                        |
+| Re-register cameras                | NOT_BUSY, MODEL_OF_RIG, TWO_VIEWS                             |
 | Downloads: model, trials, log, target | HAS_MODEL, HAS_TRIALS, HAS_LOG, HAS_TARGET                 |
 | Downloads: the cameras (tf, URDF, OpenCV, ROS) | HAS_ROBOT_FRAME                                   |
 | Reset, Download report             | –                                                             |
@@ -171,6 +173,17 @@ def _has_robot_frame(lab: Lab, row: Row, wait: bool) -> str:
     return "no cameras in the robot's frame yet: press Metric upgrade first (the arm's URDF places them)"
 
 
+def _two_views(lab: Lab, row: Row, wait: bool) -> str:
+    n = lab.bumps.n_configurations
+    if n >= 2:
+        return ""
+    since = f"since camera {lab.bumps.moved} was bumped" if lab.bumps.moved else "yet"
+    return (
+        f"the cameras have seen the arm at {n} configuration{'s' if n != 1 else ''} {since}: a resection "
+        "needs two or more (set a target: the cameras see the arm at the goal)"
+    )
+
+
 def _metric_idle(lab: Lab, row: Row, wait: bool) -> str:
     return "the metric upgrade is running" if lab.fitter.metric_running else ""
 
@@ -203,6 +216,7 @@ HAS_LOG = Rule("HAS_LOG", "the servo log has a period", _has_log)
 HAS_ROBOT_FRAME = Rule(
     "HAS_ROBOT_FRAME", "the metric upgrade placed the cameras in the robot's frame (metres)", _has_robot_frame
 )
+TWO_VIEWS = Rule("TWO_VIEWS", "the cameras saw the arm at two configurations or more since the last bump", _two_views)
 METRIC_IDLE = Rule("METRIC_IDLE", "no metric upgrade is running", _metric_idle)
 NEW_GHOST_NOT_BUSY = Rule(
     "NEW_GHOST_NOT_BUSY", "a ghost plate exists, or one can be made: NOT_BUSY", _new_ghost_not_busy
@@ -225,6 +239,7 @@ RULES = (
     HAS_RUN,
     HAS_LOG,
     HAS_ROBOT_FRAME,
+    TWO_VIEWS,
     METRIC_IDLE,
     NEW_GHOST_NOT_BUSY,
     HAS_PICK_PAIRS,
@@ -258,6 +273,8 @@ PRECONDITIONS: dict[Key, Row] = {
     _K.METRIC: Row(
         "Metric upgrade", "run the metric upgrade", (MODEL_SETTLED, HAS_MODEL, METRIC_IDLE), quiet=(METRIC_IDLE,)
     ),
+    _K.BUMP_CAMERA: Row("Bump a camera", "bump a camera", (NOT_BUSY, MODEL_OF_RIG)),
+    _K.REREGISTER: Row("Re-register cameras", "re-register the cameras", (NOT_BUSY, MODEL_OF_RIG, TWO_VIEWS)),
     _DL: Row("Download", "download"),  # an unknown download: its handler says so
     (_DL, "model"): Row("Download model (JSON)", "download the model", (HAS_MODEL,)),
     (_DL, "trials"): Row("Download trials (JSON)", "download the trials", (HAS_TRIALS,)),

@@ -1,0 +1,145 @@
+"""A camera knocked out of place, and its re-registration (docs/method.md §12).
+
+*Bump a camera* turns one of the lab's simulated cameras by a few degrees about its centre and
+shifts it by a few centimetres (`projkin.sim.cameras.bumped`): the images and the simulator's
+ground truth follow it, the model does not, so its predictions (cyan) drift off the detected
+markers (green). *Re-register cameras* fits the cameras anew from the views the lab has taken
+since the bump — the detections and joint readings of every capture: the goal's view of a
+target, the servo's periods — by one resection each (`projkin.estimation.resection.reregister`):
+the arm's operators and markers are kept, no trial motion is needed.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from app.lab_state import Frame
+from app.render import CameraView, fundamental_from_cameras
+from projkin.estimation.resection import reregister
+from projkin.sim.cameras import bumped
+from projkin.trials import TrialData
+
+if TYPE_CHECKING:
+    from app.lab.engine import Lab
+
+BUMP_DEG = 3.0  # a knocked tripod: the camera turned by this much ...
+BUMP_M = 0.03  # ... and moved by this much (metres)
+MAX_VIEWS = 300  # captures kept for a re-registration (the latest)
+CAMERAS = ("left", "right")
+
+
+def prediction_error_px(frame: Frame) -> float:
+    """Median pixel distance between a frame's predictions and detections (NaN when none)."""
+    d = np.linalg.norm(frame.predictions - frame.detections, axis=-1)
+    d = d[np.isfinite(d)]
+    return float(np.median(d)) if d.size else float("nan")
+
+
+class CameraBumps:
+    """The lab's bumped camera and the views it has seen since (:meth:`note`, every capture).
+
+    Attributes:
+        moved: the camera bumped and not re-registered since (None: the model's cameras are where
+            the cameras are, as far as the lab moved them).
+        n_bumps: bumps since the last Reset (seeds each bump's direction).
+    """
+
+    def __init__(self, lab: Lab) -> None:
+        self.lab = lab
+        self.moved: str | None = None
+        self.n_bumps = 0
+        self._views: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=MAX_VIEWS)
+
+    def reset(self) -> None:
+        """A new world: nothing bumped, nothing seen."""
+        self.moved = None
+        self.n_bumps = 0
+        self._views.clear()
+
+    def note(self, frame: Frame) -> None:
+        """Keep a capture's joint reading and detections (views before a bump are dropped by it)."""
+        if np.isfinite(frame.detections).any():
+            self._views.append((np.array(frame.q, float), np.array(frame.detections, float)))
+
+    @property
+    def n_configurations(self) -> int:
+        """Distinct joint readings among the views kept."""
+        if not self._views:
+            return 0
+        return len(np.unique(np.round(np.stack([q for q, _ in self._views]), 6), axis=0))
+
+    def observations(self) -> TrialData:
+        """The views kept as `projkin.trials.TrialData` (samples taken anywhere: joint -1)."""
+        lab = self.lab
+        q = np.stack([q for q, _ in self._views])
+        det = np.stack([d for _, d in self._views])
+        return TrialData(
+            image_size=lab.image_size,
+            q=q,
+            joint=np.full(len(q), -1),
+            left=det[:, 0],
+            right=det[:, 1],
+            camera_names=list(lab.state.model.camera_names[:2]) if lab.state.model is not None else list(CAMERAS),
+        )
+
+    def bump(self, camera: str | None = None) -> None:
+        """Bump ``camera`` ("left", "right"; None: one of them at random) by `BUMP_DEG` and
+        `BUMP_M` in a random direction; the renderer's views follow, the model stays."""
+        lab = self.lab
+        st = lab.state
+        rng = np.random.default_rng([st.settings.seed, 25, self.n_bumps])  # not lab.rng: targets stay
+        if camera is None:
+            camera = CAMERAS[int(rng.integers(2))]
+        if camera not in CAMERAS:
+            raise ValueError(f"camera: expected 'left' or 'right', got {camera!r}")
+        self.n_bumps += 1
+        lab.scene = bumped(lab.scene, camera, BUMP_DEG, BUMP_M, rng)
+        rig = lab.scene.rig
+        lab.views = (
+            CameraView(rig.K_left, rig.T_world_left, rig.image_size),
+            CameraView(rig.K_right, rig.T_world_right, rig.image_size),
+        )
+        lab.pipeline.views_changed()
+        self.moved = camera
+        self._views.clear()  # what the cameras saw before no longer holds for the bumped one
+        # The target's images were taken by the camera before it moved: set a new one.
+        st.targets = None
+        st.frame = lab.capture(st.q)
+        st.status = (
+            f"Camera {camera} bumped ({BUMP_DEG:g}° and {100 * BUMP_M:g} cm): the model's predictions are "
+            f"{prediction_error_px(st.frame):.1f} px off the detected markers. Set a target (the cameras "
+            "see the arm at the goal), then press Re-register cameras"
+        )
+        lab.changed()
+
+    def reregister(self) -> None:
+        """Fit the moved cameras anew from the views kept (`projkin.estimation.resection.reregister`)."""
+        lab = self.lab
+        st = lab.state
+        assert st.model is not None  # refused without a model (preconditions)
+        before = prediction_error_px(st.frame) if st.frame is not None else float("nan")
+        result = reregister(st.model, self.observations())
+        st.model = result.model
+        st.F = fundamental_from_cameras(result.model.P_left, result.model.P_right)
+        self.moved = None
+        st.frame = lab.capture(st.q)
+        after = prediction_error_px(st.frame)
+        if result.moved:
+            fits = ", ".join(
+                f"camera {n}: RMS {result.residual_px[n][0]:.2f} → {result.residual_px[n][1]:.2f} px "
+                f"over {result.n_points[n]} marker images"
+                for n in result.moved
+            )
+            st.status = (
+                f"Re-registered {fits} (one resection, the arm's model kept). The predictions are "
+                f"{after:.2f} px off the detected markers (were {before:.1f} px)"
+            )
+        else:
+            st.status = (
+                f"No camera moved: every camera's markers are where the model predicts ({after:.2f} px off the "
+                "detected markers); the model is kept"
+            )
+        lab.changed()
