@@ -7,6 +7,8 @@ the answer is the student's own data, not a number from the book).
 (c) Constant vs adaptive gain, and a fair race of the servo methods (Fig 6, eq 25).
 (d) Why a real camera slows the servo down: motion blur, images stamped mid-exposure, command
 latency and the image-speed limit learned from markers lost at speed (Setup ▸ Real camera).
+(e) Why one resection is enough for a camera that moved (docs/method.md §12; Model ▸ Cameras
+that move).
 A teacher can follow them from docs/lessons.md without reading the code.
 """
 
@@ -432,8 +434,81 @@ REAL_CAMERA_LESSON = Lesson(
         ),
     ),
 )
-#: Every lesson the lab offers (its Lessons folder): the paper's three (`LESSONS`), then the real camera's.
-ALL_LESSONS: tuple[Lesson, ...] = LESSONS + (REAL_CAMERA_LESSON,)
+
+
+def _bump_answer(lab: Lab, log: LessonLog) -> str:
+    b = lab.bumps.last_bump
+    if b is None:
+        return "No camera bumped yet: press **Bump a camera** (Model ▸ Cameras that move) after a fit."
+    c = ("left", "right").index(b.camera)
+    other = ("left", "right")[1 - c]
+    return (
+        f"Camera {b.camera} moved: its markers are {b.off_px[c]:.1f} px (median) off the model's predictions, "
+        f"camera {other}'s {b.off_px[1 - c]:.2f} px. The arm and the other camera did not move, so the model's "
+        f"operators, markers and camera {other} still hold; only camera {b.camera}'s matrix P is no longer "
+        "the one the fit found."
+    )
+
+
+def _reregister_answer(lab: Lab, log: LessonLog) -> str:
+    f = lab.bumps.last_fit
+    if f is None:
+        return "Not re-registered yet: press **Random target**, then **Re-register cameras**."
+    if not f.moved:
+        return f"No camera moved: every camera's markers were within {f.after:.2f} px of the predictions."
+    fits = "; ".join(
+        f"camera {n}: {f.n_points[n]} marker images, RMS {f.residual_px[n][0]:.2f} → {f.residual_px[n][1]:.3f} px"
+        for n in f.moved
+    )
+    return (
+        f"{fits}, from views at {f.n_configurations} joint readings; the predictions are now {f.after:.2f} px off "
+        f"(were {f.before:.1f} px). At every reading q the model's markers H(q) M are known points of its "
+        "projective frame, and a camera is a 3×4 matrix up to scale: 11 unknowns, two equations per marker "
+        "image, so six points or more not all in one plane fix it (the plate turned between the two readings: "
+        "not one plane). The operators and markers were not touched and no trial motion was needed; the frame "
+        "stays the one the first two cameras fixed."
+    )
+
+
+def _servo_after_answer(lab: Lab, log: LessonLog) -> str:
+    f, st = lab.bumps.last_fit, lab.state
+    if f is None or st.log is f.log or not st.log.iterations or st.phase == Phase.SERVOING:
+        return "No servo run since the re-registration yet: press **Start servo** and wait for it to end."
+    p = periods_to(st.log, RACE_THRESHOLDS_PX[0])
+    return (
+        f"The servo ended at {st.log.error_px[-1]:.2f} px after {st.log.iterations} periods "
+        f"({'to 0.5 px in ' + str(p) + ' periods' if p is not None else 'never below 0.5 px'}): its image "
+        "Jacobian (eq 19–24) is the model's, with the new camera matrix in place of the old one — nothing "
+        "else changed."
+    )
+
+
+#: Beyond the paper (GitHub issue 25): a knocked camera, re-registered by one resection.
+MOVED_CAMERA_LESSON = Lesson(
+    "(e) Why one resection is enough for a camera that moved",
+    (
+        Step(
+            "After a fit, open Model ▸ Cameras that move and press **Bump a camera**; compare the cyan "
+            "predictions with the green detections in both camera panels.",
+            "Which camera moved, and what of the model still holds?",
+            _bump_answer,
+        ),
+        Step(
+            "Press **Random target** (the cameras see the arm at the goal: a second configuration), then "
+            "**Re-register cameras**.",
+            "The moved camera is fitted again from two views and no trial motion: why is that enough?",
+            _reregister_answer,
+        ),
+        Step(
+            "Press **Start servo**.",
+            "Does the servo need anything else after the re-registration?",
+            _servo_after_answer,
+        ),
+    ),
+)
+#: Every lesson the lab offers (its Lessons folder): the paper's three (`LESSONS`), then the real
+#: camera's and the moved camera's.
+ALL_LESSONS: tuple[Lesson, ...] = LESSONS + (REAL_CAMERA_LESSON, MOVED_CAMERA_LESSON)
 
 
 def step_markdown(lesson: Lesson, k: int, revealed: bool, lab: Lab, log: LessonLog) -> str:
@@ -445,4 +520,13 @@ def step_markdown(lesson: Lesson, k: int, revealed: bool, lab: Lab, log: LessonL
     return text
 
 
-__all__ = ["ALL_LESSONS", "LESSONS", "REAL_CAMERA_LESSON", "Lesson", "LessonLog", "Step", "step_markdown"]
+__all__ = [
+    "ALL_LESSONS",
+    "LESSONS",
+    "MOVED_CAMERA_LESSON",
+    "REAL_CAMERA_LESSON",
+    "Lesson",
+    "LessonLog",
+    "Step",
+    "step_markdown",
+]

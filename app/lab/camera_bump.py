@@ -12,7 +12,8 @@ the arm's operators and markers are kept, no trial motion is needed.
 from __future__ import annotations
 
 from collections import deque
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,6 +39,29 @@ def prediction_error_px(frame: Frame) -> float:
     return float(np.median(d)) if d.size else float("nan")
 
 
+@dataclass
+class BumpReport:
+    """A bump: the camera, and the median px off the predictions after it, per camera (2,)."""
+
+    camera: str
+    off_px: list[float]
+
+
+@dataclass
+class ReregisterReport:
+    """A re-registration: what `projkin.estimation.resection.Reregistration` found (``moved``,
+    ``residual_px``, ``n_points``), from views at ``n_configurations`` readings; the median px off
+    the predictions ``before`` and ``after``; the servo ``log`` of that moment (a later run is new)."""
+
+    moved: list[str]
+    residual_px: dict[str, tuple[float | None, float]]
+    n_points: dict[str, int]
+    n_configurations: int
+    before: float
+    after: float
+    log: Any
+
+
 class CameraBumps:
     """The lab's bumped camera and the views it has seen since (:meth:`note`, every capture).
 
@@ -45,18 +69,23 @@ class CameraBumps:
         moved: the camera bumped and not re-registered since (None: the model's cameras are where
             the cameras are, as far as the lab moved them).
         n_bumps: bumps since the last Reset (seeds each bump's direction).
+        last_bump: the last bump (for the lesson's answers), None before one.
+        last_fit: the last re-registration, None before one.
     """
 
     def __init__(self, lab: Lab) -> None:
         self.lab = lab
         self.moved: str | None = None
         self.n_bumps = 0
+        self.last_bump: BumpReport | None = None
+        self.last_fit: ReregisterReport | None = None
         self._views: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=MAX_VIEWS)
 
     def reset(self) -> None:
         """A new world: nothing bumped, nothing seen."""
         self.moved = None
         self.n_bumps = 0
+        self.last_bump = self.last_fit = None
         self._views.clear()
 
     def note(self, frame: Frame) -> None:
@@ -108,6 +137,9 @@ class CameraBumps:
         # The target's images were taken by the camera before it moved: set a new one.
         st.targets = None
         st.frame = lab.capture(st.q)
+        d = np.linalg.norm(st.frame.predictions - st.frame.detections, axis=-1)
+        off = [float(np.nanmedian(d[c])) if np.isfinite(d[c]).any() else float("nan") for c in range(2)]
+        self.last_bump = BumpReport(camera, off)
         st.status = (
             f"Camera {camera} bumped ({BUMP_DEG:g}° and {100 * BUMP_M:g} cm): the model's predictions are "
             f"{prediction_error_px(st.frame):.1f} px off the detected markers. Set a target (the cameras "
@@ -121,12 +153,16 @@ class CameraBumps:
         st = lab.state
         assert st.model is not None  # refused without a model (preconditions)
         before = prediction_error_px(st.frame) if st.frame is not None else float("nan")
+        n_configurations = self.n_configurations
         result = reregister(st.model, self.observations())
         st.model = result.model
         st.F = fundamental_from_cameras(result.model.P_left, result.model.P_right)
         self.moved = None
         st.frame = lab.capture(st.q)
         after = prediction_error_px(st.frame)
+        self.last_fit = ReregisterReport(
+            list(result.moved), dict(result.residual_px), dict(result.n_points), n_configurations, before, after, st.log
+        )
         if result.moved:
             fits = ", ".join(
                 f"camera {n}: RMS {result.residual_px[n][0]:.2f} → {result.residual_px[n][1]:.2f} px "

@@ -1,0 +1,112 @@
+"""The lab's cameras that move (GitHub issue 25): Bump a camera drifts the model's predictions off
+the detected markers; Re-register cameras resects the moved camera from the views seen since the
+bump (`projkin.estimation.resection.reregister`) and puts them back; the servo converges after."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from helpers.lab import fitted_lab
+
+from app.headless import run_until
+from app.lab import Lab
+from app.lab.camera_bump import prediction_error_px
+from app.lab.preconditions import why_not
+from app.lab_state import CommandKind, LabSettings, Phase
+from app.lessons import MOVED_CAMERA_LESSON, LessonLog, step_markdown
+
+K = CommandKind
+
+
+def camera_errors(lab: Lab) -> np.ndarray:
+    """(2,) median px distance between the current frame's predictions and detections, per camera."""
+    f = lab.state.frame
+    d = np.linalg.norm(f.predictions - f.detections, axis=-1)
+    return np.array([np.nanmedian(d[c]) for c in range(2)])
+
+
+def command(lab: Lab, kind: CommandKind, payload=None) -> None:
+    """Push one command and carry it out; fail with the lab's status on an error."""
+    lab.pop_notices()
+    lab.push(kind, payload)
+    lab.tick()
+    errors = [body for _, title, body in lab.pop_notices() if title == "Error"]
+    assert not errors, errors
+
+
+@pytest.fixture(scope="module")
+def lab():
+    lab = fitted_lab()
+    yield lab
+    lab.close()
+
+
+@pytest.mark.parametrize("camera", ["right", "left"])
+def test_a_bumped_camera_drifts_and_re_registration_puts_the_predictions_back(lab: Lab, camera: str):
+    st = lab.state
+    before = camera_errors(lab)
+    assert before.max() < 1.0, before  # the fitted model on the cameras it was fitted with
+    true_before = lab.scene.rig.P_left.copy() if camera == "left" else lab.scene.rig.P_right.copy()
+    command(lab, K.BUMP_CAMERA, camera)
+    c = ("left", "right").index(camera)
+    moved = lab.scene.rig.P_left if camera == "left" else lab.scene.rig.P_right
+    assert not np.allclose(moved, true_before)  # the simulated camera moved ...
+    assert lab.views[c].T_world_camera is getattr(lab.scene.rig, f"T_world_{camera}")  # ... and its images
+    bumped = camera_errors(lab)
+    assert bumped[c] > 5.0, bumped  # the predictions drift off the moved camera's markers
+    assert bumped[1 - c] < 1.0, bumped  # the other camera still agrees with the model
+    assert f"Camera {camera} bumped" in st.status and st.targets is None, st.status
+    # One configuration seen since the bump: refused, saying why.
+    assert "1 configuration since camera" in why_not(lab, K.REREGISTER)
+    command(lab, K.RANDOM_TARGET)  # the cameras see the arm at the goal: a second configuration
+    assert why_not(lab, K.REREGISTER) == ""
+    command(lab, K.REREGISTER)
+    after = camera_errors(lab)
+    assert after.max() < 1.0, (after, st.status)
+    assert f"Re-registered camera {camera}:" in st.status, st.status
+    other = "right" if camera == "left" else "left"
+    assert f"camera {other}" not in st.status, st.status  # the other camera is kept
+    assert prediction_error_px(lab.capture(st.goal_q)) < 1.0  # at the goal too, not only where it was fitted
+    command(lab, K.START_SERVO)
+    run_until(lab, {Phase.SERVOING}, 120, "the servo after the re-registration")
+    assert st.phase == Phase.CONVERGED, st.status
+    assert st.log.error_px[-1] < 1.0, st.status
+    # The lesson's answers are this run's numbers.
+    answers = [step_markdown(MOVED_CAMERA_LESSON, k, True, lab, LessonLog()) for k in range(3)]
+    assert f"Camera {camera} moved: its markers are {bumped[c]:.1f} px" in answers[0], answers[0]
+    assert f"camera {camera}: " in answers[1] and "at 2 joint readings" in answers[1], answers[1]
+    assert f"the predictions are now {lab.bumps.last_fit.after:.2f} px off" in answers[1], answers[1]
+    assert lab.bumps.last_fit.after < 1.0
+    assert f"ended at {st.log.error_px[-1]:.2f} px" in answers[2], answers[2]
+
+
+def test_re_registering_cameras_that_did_not_move_keeps_the_model(lab: Lab):
+    st = lab.state
+    P = st.model.P_left.copy(), st.model.P_right.copy()
+    command(lab, K.REREGISTER)
+    assert st.status.startswith("No camera moved"), st.status
+    assert np.array_equal(st.model.P_left, P[0]) and np.array_equal(st.model.P_right, P[1])
+
+
+def test_bump_and_re_register_need_a_model_of_this_rig_and_an_idle_lab():
+    lab = Lab(LabSettings(n_steps=3, n_held_out=0), animate=0)
+    try:
+        for kind in (K.BUMP_CAMERA, K.REREGISTER):
+            assert why_not(lab, kind) == "no model: press Fit model first"
+            lab.push(kind)
+            lab.tick()
+            assert lab.state.status == "Error: no model: press Fit model first"
+        assert lab.bumps.moved is None
+        lab.push(K.RUN_TRIALS)
+        lab.tick()
+        assert lab.state.phase == Phase.TRIALS
+        assert why_not(lab, K.BUMP_CAMERA) == "cannot bump a camera while trial motions are running"
+        assert why_not(lab, K.REREGISTER) == "cannot re-register the cameras while trial motions are running"
+    finally:
+        lab.close()
+
+
+def test_a_bump_of_no_such_camera_is_refused(lab: Lab):
+    with pytest.raises(ValueError, match="expected 'left' or 'right'"):
+        lab.bumps.bump("middle")
+    assert lab.bumps.moved is None
