@@ -1,4 +1,4 @@
-"""Four guided exercises for a class, run in the lab itself: each is a few short steps, each
+"""Five guided exercises for a class, run in the lab itself: each is a few short steps, each
 step a thing to do, a question, and the answer *measured in this lab* revealed on request (so
 the answer is the student's own data, not a number from the book).
 
