@@ -55,7 +55,7 @@ def test_a_bumped_camera_drifts_and_re_registration_puts_the_predictions_back(la
     bumped = camera_errors(lab)
     assert bumped[c] > 5.0, bumped  # the predictions drift off the moved camera's markers
     assert bumped[1 - c] < 1.0, bumped  # the other camera still agrees with the model
-    assert f"Camera {camera} bumped" in st.status and st.targets is None, st.status
+    assert f"Camera {camera} bumped" in st.status, st.status
     # One configuration seen since the bump: refused, saying why.
     assert "1 configuration since camera" in why_not(lab, K.REREGISTER)
     command(lab, K.RANDOM_TARGET)  # the cameras see the arm at the goal: a second configuration
@@ -78,6 +78,26 @@ def test_a_bumped_camera_drifts_and_re_registration_puts_the_predictions_back(la
     assert f"the predictions are now {lab.bumps.last_fit.after:.2f} px off" in answers[1], answers[1]
     assert lab.bumps.last_fit.after < 1.0
     assert f"ended at {st.log.error_px[-1]:.2f} px" in answers[2], answers[2]
+
+
+def test_a_target_set_before_the_bump_moves_with_the_re_registered_camera(lab: Lab):
+    st = lab.state
+    command(lab, K.RANDOM_TARGET)
+    goal = st.goal_q.copy()
+    command(lab, K.BUMP_CAMERA, "left")
+    true_targets = lab.true_images(goal)  # the goal's markers in the bumped cameras (simulator)
+    stale = np.linalg.norm(st.targets - true_targets, axis=-1)
+    assert np.median(stale[0]) > 5.0 and np.median(stale[1]) < 1.0, stale  # the left camera's is stale
+    lab.capture(goal)  # the cameras see the arm at the goal (a second configuration)
+    command(lab, K.REREGISTER)
+    moved = np.linalg.norm(st.targets - true_targets, axis=-1)
+    assert moved.max() < 1.5 and np.median(moved) < 0.5, moved
+    command(lab, K.START_SERVO)
+    run_until(lab, {Phase.SERVOING}, 120, "the servo to the moved target")
+    assert st.phase == Phase.CONVERGED, st.status
+    # The markers where they were at the goal the target was set at (the simulator's images).
+    there = np.linalg.norm(lab.true_images(st.q) - true_targets, axis=-1)
+    assert np.median(there) < 0.5 and there.max() < 1.5, there
 
 
 def test_re_registering_cameras_that_did_not_move_keeps_the_model(lab: Lab):
@@ -110,3 +130,13 @@ def test_a_bump_of_no_such_camera_is_refused(lab: Lab):
     with pytest.raises(ValueError, match="expected 'left' or 'right'"):
         lab.bumps.bump("middle")
     assert lab.bumps.moved is None
+
+
+def test_moved_targets_keeps_an_unmoved_cameras_targets_and_checks_shapes(lab: Lab):
+    from projkin.estimation.resection import moved_targets
+
+    model, T = lab.state.model, lab.state.frame.detections
+    left, right = moved_targets(model, model, T[0], T[1])
+    assert np.array_equal(left, T[0]) and np.array_equal(right, T[1])
+    with pytest.raises(ValueError, match="targets: expected two"):
+        moved_targets(model, model, T[0][:-1], T[1])

@@ -3,10 +3,12 @@
 *Bump a camera* turns one of the lab's simulated cameras by a few degrees about its centre and
 shifts it by a few centimetres (`projkin.sim.cameras.bumped`): the images and the simulator's
 ground truth follow it, the model does not, so its predictions (cyan) drift off the detected
-markers (green). *Re-register cameras* fits the cameras anew from the views the lab has taken
-since the bump — the detections and joint readings of every capture: the goal's view of a
-target, the servo's periods — by one resection each (`projkin.estimation.resection.reregister`):
-the arm's operators and markers are kept, no trial motion is needed.
+markers (green), and a target set before the bump is the old camera's. *Re-register cameras*
+fits the cameras anew from the views the lab has taken since the bump — the detections and
+joint readings of every capture: the goal's view of a target, the servo's periods — by one
+resection each (`projkin.estimation.resection.reregister`): the arm's operators and markers are
+kept, no trial motion is needed; a target set before the bump moves with the camera
+(`projkin.estimation.resection.moved_targets`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 
 from app.lab_state import Frame
 from app.render import CameraView, fundamental_from_cameras
-from projkin.estimation.resection import reregister
+from projkin.estimation.resection import moved_targets, reregister
 from projkin.sim.cameras import bumped
 from projkin.trials import TrialData
 
@@ -79,6 +81,7 @@ class CameraBumps:
         self.n_bumps = 0
         self.last_bump: BumpReport | None = None
         self.last_fit: ReregisterReport | None = None
+        self._old_targets: np.ndarray | None = None  # the target of the cameras as the model has them
         self._views: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=MAX_VIEWS)
 
     def reset(self) -> None:
@@ -86,6 +89,7 @@ class CameraBumps:
         self.moved = None
         self.n_bumps = 0
         self.last_bump = self.last_fit = None
+        self._old_targets = None
         self._views.clear()
 
     def note(self, frame: Frame) -> None:
@@ -132,18 +136,18 @@ class CameraBumps:
             CameraView(rig.K_right, rig.T_world_right, rig.image_size),
         )
         lab.pipeline.views_changed()
+        if self.moved is None:  # a target set now was seen by the cameras the model has
+            self._old_targets = st.targets
         self.moved = camera
         self._views.clear()  # what the cameras saw before no longer holds for the bumped one
-        # The target's images were taken by the camera before it moved: set a new one.
-        st.targets = None
         st.frame = lab.capture(st.q)
         d = np.linalg.norm(st.frame.predictions - st.frame.detections, axis=-1)
         off = [float(np.nanmedian(d[c])) if np.isfinite(d[c]).any() else float("nan") for c in range(2)]
         self.last_bump = BumpReport(camera, off)
         st.status = (
             f"Camera {camera} bumped ({BUMP_DEG:g}° and {100 * BUMP_M:g} cm): the model's predictions are "
-            f"{prediction_error_px(st.frame):.1f} px off the detected markers. Set a target (the cameras "
-            "see the arm at the goal), then press Re-register cameras"
+            f"{prediction_error_px(st.frame):.1f} px off the detected markers. Once the cameras have seen the "
+            "arm at another configuration (press Random target), press Re-register cameras"
         )
         lab.changed()
 
@@ -155,6 +159,10 @@ class CameraBumps:
         before = prediction_error_px(st.frame) if st.frame is not None else float("nan")
         n_configurations = self.n_configurations
         result = reregister(st.model, self.observations())
+        if st.targets is not None and st.targets is self._old_targets:
+            # Recorded by the cameras before the bump: the goal as the re-registered cameras see it.
+            st.targets = np.stack(moved_targets(st.model, result.model, st.targets[0], st.targets[1]))
+        self._old_targets = None
         st.model = result.model
         st.F = fundamental_from_cameras(result.model.P_left, result.model.P_right)
         self.moved = None

@@ -20,6 +20,7 @@ from projkin.geometry.resection import (
     project,
     resect,
 )
+from projkin.geometry.stereo import triangulate
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
 
@@ -29,6 +30,7 @@ __all__ = [
     "camera_observations",
     "check_determined",
     "dlt",
+    "moved_targets",
     "project",
     "reregister",
     "resect",
@@ -172,6 +174,46 @@ def reregister(model: ProjectiveModel, observations: TrialData) -> Reregistratio
     )
     order = [n for n in names if n in moved]
     return Reregistration(model=new, moved=order, residual_px=residual, n_points=counts)
+
+
+def moved_targets(
+    old: ProjectiveModel, new: ProjectiveModel, left: np.ndarray, right: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Image targets recorded by ``old``'s first two cameras, as ``new``'s (re-registered) see the goal.
+
+    The goal's marker points are triangulated once from the targets with the old cameras (each
+    target undistorted through its camera's lens first), then projected by the new cameras (and
+    distorted back): what `projkin.control.camera_watch` does for a tracked camera. A camera the
+    re-registration kept keeps its targets as they are; a marker missing in either target stays NaN.
+
+    Args:
+        old, new: the model before and after `reregister` (the same frame: the arm's model kept).
+        left, right: (M, 2) the targets in the old first and second camera, pixels.
+
+    Returns:
+        (left, right): (M, 2) each.
+    """
+    left, right = np.asarray(left, float), np.asarray(right, float)
+    if left.shape != (old.n_markers, 2) or right.shape != left.shape:
+        raise ValueError(f"targets: expected two ({old.n_markers}, 2) arrays, got {left.shape} and {right.shape}")
+    names = list(old.camera_names[:2])
+    lenses = [camera_lens(old, n) for n in names]
+    pinhole = [x if lens is None else lens.undistort(x) for x, lens in zip((left, right), lenses, strict=True)]
+    both = np.isfinite(pinhole[0]).all(-1) & np.isfinite(pinhole[1]).all(-1)
+    goal = np.full((old.n_markers, 4), np.nan)
+    if both.any():
+        goal[both] = triangulate(old.P_left, old.P_right, pinhole[0][both], pinhole[1][both])
+    out = []
+    for c, (target, name) in enumerate(zip((left, right), names, strict=True)):
+        P_old, P_new = (old.P_left, new.P_left) if c == 0 else (old.P_right, new.P_right)
+        if np.array_equal(P_old, P_new):
+            out.append(target.copy())
+            continue
+        uv = np.full_like(target, np.nan)
+        uv[both] = project(P_new, goal[both])
+        lens = camera_lens(new, name)
+        out.append(uv if lens is None else lens.distort(uv))
+    return out[0], out[1]
 
 
 def _show(v: float | None) -> str:
