@@ -95,6 +95,9 @@ class LabSettings:
             image, and while servoing motion blur over the end of each period and commands
             acting one period late. Applied by Reset (the trial images must be taken through
             the same lens).
+        track_cameras: servo with the cameras tracked (`projkin.control.camera_watch.WatchedServo`,
+            ``projkin servo --track-cameras``): a camera that moved is re-estimated from the
+            servo's readings as it runs (projkin's methods; the next Start servo).
     """
 
     robot: str = "rx90"
@@ -112,6 +115,7 @@ class LabSettings:
     n_held_out: int = 8
     playback: str = PLAYBACK[3]
     real_camera: bool = False
+    track_cameras: bool = False
 
     def check(self) -> LabSettings:
         """Raise ValueError naming the field unless every value is within :data:`LIMITS`.
@@ -141,7 +145,7 @@ class LabSettings:
                 f = "{:d}" if name in INTEGER_FIELDS else "{:g}"
                 shown = [f.format(int(x) if name in INTEGER_FIELDS else x) for x in (v, lo, hi)]
                 raise ValueError(f"{label}: {shown[0]} is outside [{shown[1]}, {shown[2]}]")
-        for name in ("auto_plan", "real_camera"):
+        for name in ("auto_plan", "real_camera", "track_cameras"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         return self

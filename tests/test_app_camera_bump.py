@@ -100,6 +100,36 @@ def test_a_target_set_before_the_bump_moves_with_the_re_registered_camera(lab: L
     assert np.median(there) < 0.5 and there.max() < 1.5, there
 
 
+@pytest.mark.parametrize(("camera", "target"), [("left", "before"), ("right", "before"), ("left", "after")])
+def test_a_tracked_servo_re_estimates_the_bumped_camera_as_it_runs(lab: Lab, camera: str, target: str):
+    """Setup ▸ Track cameras while servoing: no Re-register; the servo's readings are the data.
+    A target set before the bump moves with the camera; one set after it already shows the goal
+    where the moved camera sees it (it is kept)."""
+    st = lab.state
+    if target == "before":
+        command(lab, K.RANDOM_TARGET)
+    command(lab, K.BUMP_CAMERA, camera)
+    if target == "after":
+        command(lab, K.RANDOM_TARGET)
+    assert lab.bumps.target_after_bump == (target == "after")
+    goal = st.goal_q.copy()
+    true_targets = lab.true_images(goal)
+    st.settings.track_cameras = True
+    try:
+        command(lab, K.START_SERVO)
+        run_until(lab, {Phase.SERVOING}, 120, "the tracked servo")
+    finally:
+        st.settings.track_cameras = False
+    assert st.phase == Phase.CONVERGED, st.status
+    assert any(f"camera {camera} re-estimated" in r for r in st.log.reason), st.log.reason[:5]
+    there = np.linalg.norm(lab.true_images(st.q) - true_targets, axis=-1)
+    assert np.median(there) < 0.5 and there.max() < 1.5, there  # at the goal the target was set at
+    # The lab's model, targets and drawing followed the tracker.
+    assert lab.bumps.moved is None
+    assert np.nanmedian(np.linalg.norm(st.targets - true_targets, axis=-1)) < 0.5
+    assert camera_errors(lab).max() < 1.0
+
+
 def test_re_registering_cameras_that_did_not_move_keeps_the_model(lab: Lab):
     st = lab.state
     P = st.model.P_left.copy(), st.model.P_right.copy()

@@ -140,3 +140,36 @@ def test_one_wrong_marker_is_no_moved_camera():
         left, right = scene.observe(q0, SIGMA, rng)
         reasons.append(watch.observe(q0, {"left": left, "right": right + 40.0}))
     assert reasons[:2] == [None, None] and reasons[2] is not None and reasons[2].startswith("camera right moved?")
+
+
+def test_watched_servo_holds_with_the_watch_reason_or_tracks_keeping_targets_when_told():
+    """`WatchedServo` (the lab's tracked servo): untracked, a bumped camera holds the arm with the
+    watch's reason; tracked with ``move_targets=False`` (targets recorded after the bump) the
+    camera is re-estimated, the targets kept, and the servo reaches them."""
+    from projkin.control.camera_watch import WatchedServo
+    from projkin.sim.cameras import bumped
+
+    scene, model, q0, qg = case(3)
+    moved = bumped(scene, "right", 3.0, 0.03, np.random.default_rng(1))
+    rng = np.random.default_rng(2)
+    tl, tr = scene.observe(qg)  # before the bump
+    held = WatchedServo(Servo(dataclasses.replace(model), tl, tr, ServoConfig(dt=DT)))
+    reasons = []
+    for _ in range(4):
+        cmd = held.step(q0, *moved.observe(q0, SIGMA, rng))
+        reasons.append(cmd.reason)
+        assert not np.any(cmd.qdot), cmd.reason
+    assert reasons[-1].startswith("camera right moved?"), reasons
+    tl, tr = moved.observe(qg)  # after the bump: the moved camera's image of the goal
+    watched = WatchedServo(Servo(dataclasses.replace(model), tl, tr, ServoConfig(dt=DT)), track=True,
+                           move_targets=False)
+    q = q0.copy()
+    for _ in range(150):
+        cmd = watched.step(q, *moved.observe(q, SIGMA, rng))
+        if cmd.converged:
+            break
+        q = q + DT * cmd.qdot
+    assert watched.watch.updates["right"] >= 1
+    np.testing.assert_array_equal(watched.servo.target_right, tr)  # kept
+    assert cmd.converged, cmd.reason
+    assert np.nanmax(np.linalg.norm(np.stack(moved.observe(q)) - np.stack(moved.observe(qg)), axis=-1)) < 1.0

@@ -73,6 +73,7 @@ class LabGui:
     seed: viser.GuiTextHandle
     sigma: viser.GuiSliderHandle
     real_camera: viser.GuiCheckboxHandle
+    track: viser.GuiCheckboxHandle
     reset: viser.GuiButtonHandle
     # Trial motions
     auto_plan: viser.GuiCheckboxHandle

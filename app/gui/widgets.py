@@ -120,6 +120,13 @@ def build_widgets(g: LabGui) -> None:
             "while servoing motion blur over the last 30 % of each period and commands one "
             "period late. Applied by Reset (the trial images go through the same lens)",
         )
+        g.track = gui.add_checkbox(
+            "Track cameras while servoing",
+            s.track_cameras,
+            hint="projkin servo --track-cameras: a camera that moved (Model ▸ Cameras that move) is "
+            "re-estimated from the servo's readings as it runs, its target moved with it (projkin's "
+            "methods). Applies to the next Start servo",
+        )
         g.reset = button(g, "Reset", color="gray", icon=viser.Icon.REFRESH)
         g.frame_button = gui.add_button(
             "Frame view",

@@ -129,6 +129,7 @@ def wire(g: LabGui) -> None:
         (g.seed, "seed", None),
         (g.sigma, "sigma_px", float),
         (g.real_camera, "real_camera", bool),
+        (g.track, "track_cameras", bool),
         (g.auto_plan, "auto_plan", bool),
         (g.span, "span", float),
         (g.steps, "n_steps", None),

@@ -151,6 +151,23 @@ class CameraBumps:
         )
         lab.changed()
 
+    @property
+    def target_after_bump(self) -> bool:
+        """The target was set since a bump not yet re-registered: the moved camera's image of the
+        goal as it is now (a tracker must not move it)."""
+        st = self.lab.state
+        return self.moved is not None and st.targets is not None and st.targets is not self._old_targets
+
+    def tracked(self, targets: np.ndarray) -> None:
+        """A tracked servo re-estimated a camera of the lab's model (in place) and moved the
+        targets (2, M, 2) with it: the lab's targets and epipolar geometry follow."""
+        st = self.lab.state
+        st.targets = np.array(targets, float)
+        if st.model is not None:
+            st.F = fundamental_from_cameras(st.model.P_left, st.model.P_right)
+        self.moved = None
+        self._old_targets = None
+
     def reregister(self) -> None:
         """Fit the moved cameras anew from the views kept (`projkin.estimation.resection.reregister`)."""
         lab = self.lab

@@ -5,6 +5,7 @@ replay of a finished run."""
 
 from __future__ import annotations
 
+import functools
 import inspect
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
@@ -16,8 +17,10 @@ from app.lab.race import converged, race_summary
 from app.lab.readout import camera_period
 from app.lab_state import PLAYBACK, SERVO_METHODS, LabSettings, Phase, ServoLog
 from projkin.baselines import BroydenConfig, BroydenUVS, CalibratedIBVS, IBVSConfig
+from projkin.control.camera_watch import WINDOW, WatchedServo
 from projkin.control.config import ServoConfig
 from projkin.control.servo import Servo
+from projkin.estimation.uncertainty import prediction_covariance
 
 if TYPE_CHECKING:
     from app.lab.engine import Lab
@@ -35,6 +38,9 @@ REFUSAL_KINDS = (
 MAX_SERVO_STEPS_PER_TICK = 10
 #: Wall-clock time whose servo periods one display frame shows at most (s): at 1× one period.
 MAX_FRAME_S = 0.1
+#: Periods running a tracked servo holds the arm on image jumps while its tracker re-estimates
+#: the camera that moved (the tracker's window) before the run stops.
+TRACK_HOLD_PERIODS = WINDOW
 #: How far (s) a paced servo may fall behind its clock and still catch up, one period per tick.
 MAX_LAG_S = 0.5
 
@@ -56,6 +62,15 @@ def takes_times(controller) -> bool:
     except (TypeError, ValueError):
         return False
     return "t" in params and "t_image" in params
+
+
+def tracked(servo: Servo, move_targets: bool) -> WatchedServo:
+    """``servo`` with its cameras tracked (``projkin servo --track-cameras``): each observation
+    weighed by the model's prediction covariance when the model has one; ``move_targets``: the
+    targets were recorded before a camera moved (they move with the re-estimated camera)."""
+    u = servo.model.uncertainty
+    covariance = None if u is None else functools.partial(prediction_covariance, u)
+    return WatchedServo(servo, track=True, covariance=covariance, move_targets=move_targets)
 
 
 def servo_config(s: LabSettings, q_lower: np.ndarray, q_upper: np.ndarray) -> ServoConfig:
@@ -85,6 +100,7 @@ class ServoRun:
         self.plant = Plant(lab)
         self.controller: Any = None  # a Servo, CalibratedIBVS, BroydenUVS or the worker's stand-in
         self.takes_times = False
+        self.held = 0  # periods running a tracked servo held the arm on image jumps
 
     def reset(self) -> None:
         """No controller, the plant at rest (a new world)."""
@@ -168,11 +184,14 @@ class ServoRun:
         assert st.targets is not None  # refused without a target (preconditions)
         self.controller = self.make_controller(s, st.targets[0], st.targets[1])
         self.takes_times = lab.camera is not None and takes_times(self.controller)
-        if lab.worker is not None:  # it steps in the lab's worker process (app.lab_worker)
+        # It steps in the lab's worker process (app.lab_worker); a tracked servo here, since the
+        # cameras it re-estimates are the lab's model's.
+        if lab.worker is not None and not isinstance(self.controller, WatchedServo):
             self.controller = lab.worker.controller(self.controller)
         if st.start_q is None or method is None or method == SERVO_METHODS[0]:
             st.start_q = st.q.copy()
         self.plant.reset()  # the arm at rest where the run starts, no command in flight
+        self.held = 0
         st.log = ServoLog(method=s.method, real_camera=lab.camera is not None)
         st.view_index = None
         st.phase = Phase.SERVOING
@@ -306,10 +325,10 @@ class ServoRun:
         """The chosen servo method; every one answers step(q, left, right) -> ServoCommand."""
         lab = self.lab
         cfg = lab.target_tools.servo_config(servo_config(s, lab.robot.q_lower, lab.robot.q_upper))
-        if s.method == "projkin (model)":
-            return Servo(lab.state.model, target_left, target_right, cfg)
-        if s.method == "projkin (eq 25)":
-            return Servo(lab.state.model, target_left, target_right, replace(cfg, law="jacobian"))
+        if s.method in ("projkin (model)", "projkin (eq 25)"):
+            law = cfg if s.method == "projkin (model)" else replace(cfg, law="jacobian")
+            servo = Servo(lab.state.model, target_left, target_right, law)
+            return tracked(servo, not lab.bumps.target_after_bump) if s.track_cameras else servo
         common: dict[str, Any] = dict(
             dt=s.dt, max_qdot=cfg.max_qdot, tol_px=cfg.tol_px, q_lower=cfg.q_lower, q_upper=cfg.q_upper
         )
@@ -341,6 +360,10 @@ class ServoRun:
                 st.q, frame.detections[0], frame.detections[1], **dict(zip(("t", "t_image"), times, strict=False))
             )  # times: () or (t, t_image)
         qdot = np.asarray(cmd.qdot, float)
+        if isinstance(self.controller, WatchedServo) and "re-estimated" in str(cmd.reason):
+            # The tracker replaced a camera of the model (in place) and moved its targets: the lab's follow.
+            watched = self.controller.servo
+            lab.bumps.tracked(np.stack([watched.target_left, watched.target_right]))
         truth = lab.true_images(st.q, lens=True)
         lost = int((np.isfinite(truth).all(-1) & ~np.isfinite(frame.detections).all(-1)).sum())
         st.log.error_px.append(float(cmd.error_px))
@@ -362,6 +385,12 @@ class ServoRun:
             self.ended()
             return
         moving_on = any(w in str(cmd.reason) for w in ("probing", "settling"))  # a zero step that goes on
+        if s.track_cameras and str(cmd.reason).startswith("image jump"):
+            # A camera that moved: the tracker re-estimates it from these readings (the arm held).
+            self.held += 1
+            moving_on = self.held <= TRACK_HOLD_PERIODS
+        else:
+            self.held = 0
         if not np.any(qdot) and not moving_on:  # a safe stop: markers lost, jump, ...
             st.phase = Phase.FITTED
             st.status = f"Servo stopped after {it} servo periods: {cmd.reason}"

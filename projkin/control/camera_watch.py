@@ -17,12 +17,14 @@ the servo is given are, period after period, the data of a resection (`projkin.e
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from projkin.control.config import ServoCommand
 from projkin.geometry.camera import camera_lens
 from projkin.geometry.resection import MOVED_MIN_PX, MOVED_SIGMAS, camera_observations, clearly_better, project, resect
 from projkin.geometry.stereo import triangulate
@@ -51,6 +53,9 @@ class CameraWatch:
             covariance of its first two cameras (px², e.g. from its uncertainty block:
             `projkin.estimation.uncertainty.prediction_covariance`), to weigh the observations;
             None: each weighed by the noise alone.
+        move_targets: a re-estimated camera's targets move with it (the targets were recorded
+            before the camera moved); False keeps them (recorded by the cameras as they are now,
+            after the move: they already show the goal where the moved camera sees it).
     """
 
     servo: object
@@ -60,6 +65,7 @@ class CameraWatch:
     periods: int = MOVED_PERIODS
     prior_px: float = 2.0
     covariance: Callable[[np.ndarray], np.ndarray] | None = None
+    move_targets: bool = True
     updates: dict[str, int] = field(default_factory=dict)  # re-estimates taken, per camera
 
     def __post_init__(self) -> None:
@@ -202,6 +208,9 @@ class CameraWatch:
             model.more_cameras[name] = P
         else:
             setattr(model, "P_left" if c == 0 else "P_right", P)
+            if not self.move_targets:
+                self.updates[name] += 1
+                return
             attr = "target_left" if c == 0 else "target_right"
             target = getattr(servo, attr)
             known = np.isfinite(self.goal_points).all(-1)
@@ -209,3 +218,56 @@ class CameraWatch:
             moved[known] = project(P, self.goal_points[known])
             setattr(servo, attr, moved)
         self.updates[name] += 1
+
+
+class WatchedServo:
+    """A two-camera `Servo` stepped as `projkin servo` steps it: its `CameraWatch` sees each
+    period's reading first.
+
+    ``step(q, left, right, t=None, t_image=None)`` holds the arm still (a zero command, the
+    watch's reason) when a camera moved and is not tracked; with ``track`` the moved camera is
+    re-estimated from the readings (its targets moved with it, the servo's model changed in place)
+    and the servo steps on, its reason saying so in the period a camera was re-estimated.
+
+    Args:
+        servo: the servo (`projkin.control.servo.Servo`).
+        track: re-estimate the cameras (``--track-cameras``).
+        covariance, move_targets: as `CameraWatch`'s.
+    """
+
+    def __init__(
+        self,
+        servo,
+        *,
+        track: bool = False,
+        covariance: Callable[[np.ndarray], np.ndarray] | None = None,
+        move_targets: bool = True,
+    ):
+        self.servo = servo
+        self.watch = CameraWatch(servo, track=track, covariance=covariance, move_targets=move_targets)
+
+    @property
+    def config(self):
+        return self.servo.config
+
+    def step(self, q, left, right, t: float | None = None, t_image: float | None = None):
+        """The servo's `ServoCommand` for this period (or the watch's hold)."""
+        names = self.watch.names
+        before = dict(self.watch.updates)
+        held = self.watch.observe(np.asarray(q, float), {names[0]: left, names[1]: right})
+        if held is not None:
+            self.servo.hold()
+            return _held_command(self.servo, q, left, right, held)
+        cmd = self.servo.step(q, left, right, t=t, t_image=t_image)
+        moved = [n for n in names if self.watch.updates[n] > before.get(n, 0)]
+        if moved:
+            cmd = dataclasses.replace(cmd, reason=f"{cmd.reason}; camera {', '.join(moved)} re-estimated")
+        return cmd
+
+
+def _held_command(servo, q, left, right, reason: str):
+    """A zero command holding the arm, with the image error of the (pinhole) points to the targets."""
+    e = np.stack([left, right]) - np.stack([servo.target_left, servo.target_right])
+    used = np.isfinite(e).all(-1)
+    rms = float(np.sqrt(np.mean(np.sum(e[used] ** 2, axis=-1)))) if used.any() else float("nan")
+    return ServoCommand(np.zeros(len(q)), rms, False, reason=reason)
