@@ -3,10 +3,10 @@ machine that runs trial motions, fits the projective model and servos.
 
 :class:`Lab` (``app.lab.engine``) is the facade over its parts: ``camera`` (the pipeline),
 ``trials`` (trial motions and their planning), ``fit`` (fit and metric upgrade), ``servo`` (targets,
-servo, race; ``plant``, ``race``, ``readout``), ``transfer`` (uploads, downloads) and
-``hand_targets``; ``preconditions`` is the one table of what each command needs, read by the
-command handler and the GUI alike. ``app.server`` draws a lab with Viser, ``app.headless``
-scripts it.
+servo, race; ``plant``, ``race``, ``readout``), ``transfer`` (uploads, downloads),
+``hand_targets`` and ``camera_bump`` (a bumped camera, its re-registration); ``preconditions``
+is the one table of what each command needs, read by the command handler and the GUI alike.
+``app.server`` draws a lab with Viser, ``app.headless`` scripts it.
 """
 
 from app.lab.engine import Lab
