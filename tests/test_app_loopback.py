@@ -96,6 +96,8 @@ def test_out_of_range_values_are_refused_and_memory_stays_bounded(server: LabSer
     a, sa = open_lab(srv)
     gui, st = sa.gui, sa.lab.state
     before = (st.settings.n_steps, st.settings.sigma_px, st.settings.span)
+    # The process's growth, not its size: on a pytest worker the earlier test files' memory stays.
+    rss_start = rss_mb()
     for handle, value in ((gui.steps, 1e6), (gui.sigma, float("nan")), (gui.sigma, -5.0), (gui.sigma, 1e9),
                           (gui.span, 100.0), (gui.seed, -1), (gui.lam, 0.0), (gui.method, "magic")):
         gui.refused = ""
@@ -120,7 +122,8 @@ def test_out_of_range_values_are_refused_and_memory_stays_bounded(server: LabSer
     a.click(gui.run_trials)
     wait_for(lambda: st.phase == Phase.TRIALS_DONE, 60, "trials", srv, sa.lab)
     assert st.trials.n_samples == 6 * before[0]
-    assert rss_mb() < 1024, f"server RSS {rss_mb():.0f} MB"
+    grown = rss_mb() - rss_start
+    assert grown < 300, f"server RSS grew {grown:.0f} MB over a refused 50 MB upload and a trial run"
     assert srv.loop_error is None
     a.close()
 
