@@ -322,6 +322,8 @@ class ChainProblem:
 
     def observation_errors(self) -> np.ndarray:
         """(S, 2, M) Euclidean pixel error of every observation (rejected ones too), NaN if missing."""
+        if len(self.t) > CHUNK_SAMPLES:  # memory: a chunk of samples at a time
+            return np.concatenate([sub.observation_errors() for sub in sample_chunks(self)])
         saved = self.weights
         self.weights = np.isfinite(self.obs).all(-1).astype(float)
         try:
@@ -493,7 +495,7 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
         # Many samples: the same singular values and vectors from the normal matrix,
         # accumulated in chunks, instead of an SVD of the whole (rows, p) Jacobian.
         A = np.zeros((keep.size, keep.size))
-        for sub in _sample_chunks(problem):
+        for sub in sample_chunks(problem):
             _, Jc = sub.evaluate(sub.x0())
             Jc = Jc[: sub.obs.size][:, keep]
             A += Jc.T @ Jc
@@ -528,7 +530,7 @@ def _transport(R: np.ndarray, markers: np.ndarray) -> np.ndarray:
 # Large problems: Levenberg–Marquardt on normal equations, accumulated over chunks of samples
 
 
-def _sample_chunks(problem: ChainProblem, size: int | None = None):
+def sample_chunks(problem: ChainProblem, size: int | None = None):
     """The problem restricted to consecutive chunks of its samples (shared chart and state)."""
     import copy
 
@@ -561,7 +563,7 @@ def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: f
     g = np.zeros(p) if with_jac else None
     cost = 0.0
     prior = None
-    for sub in _sample_chunks(problem):
+    for sub in sample_chunks(problem):
         r, J = sub.evaluate(x, with_jac=with_jac)
         nd = sub.obs.size
         rd = r[:nd]
@@ -617,7 +619,9 @@ def _levenberg_marquardt(
         h = x_new - x
         if np.linalg.norm(h) <= xtol * (np.linalg.norm(x) + xtol):
             break
-        new_cost, _, _ = normal_equations(problem, x_new, loss, f_scale, False)
+        # The Jacobian at the trial point too: most steps are taken, and its second pass over
+        # the samples would cost more than the Jacobian of a step that is not.
+        new_cost, A_new, g_new = normal_equations(problem, x_new, loss, f_scale, True)
         nfev += 1
         if on_eval is not None:
             on_eval()
@@ -625,11 +629,7 @@ def _levenberg_marquardt(
         ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
         if np.isfinite(new_cost) and new_cost < cost and ratio > 0:
             decrease = cost - new_cost
-            x = x_new
-            cost, A, g = normal_equations(problem, x, loss, f_scale, True)
-            nfev += 1
-            if on_eval is not None:
-                on_eval()
+            x, cost, A, g = x_new, new_cost, A_new, g_new
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
             nu = 2.0
             if decrease <= ftol * max(cost, 1e-300):

@@ -20,7 +20,7 @@ import copy
 import numpy as np
 
 from projkin.estimation.bundle import ChainProblem, rank_report
-from projkin.estimation.common import observations, on_observations, rms, spread_samples
+from projkin.estimation.common import FIT_SAMPLES, observations, on_observations, rms, spread_samples
 from projkin.estimation.lens_test import model_cost, with_lens
 from projkin.estimation.passes import (
     EXCESS_PREFIX,
@@ -43,8 +43,6 @@ from projkin.threads import single_threaded
 from projkin.trials import TrialData
 
 MIN_POSITIONS = 3
-#: The passes of the fit use at most about this many samples (`spread_samples`); the final polish all.
-FIT_SAMPLES = 2000
 MIN_MARKERS = 3
 
 

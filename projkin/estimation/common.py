@@ -12,6 +12,10 @@ import numpy as np
 from projkin.estimation.bundle import ChainProblem
 from projkin.trials import TrialData
 
+#: The passes of the fit and the lens test use at most about this many samples (`spread_samples`):
+#: 2,000 samples already fix every parameter far below the noise; every sample joins the final polish.
+FIT_SAMPLES = 2000
+
 
 def dehomogenise(X: np.ndarray) -> np.ndarray:
     return X / X[..., 3:]
