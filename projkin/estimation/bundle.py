@@ -43,6 +43,11 @@ CHUNK_SAMPLES = 1024
 # choice can change the basin the whole fit ends in.
 NOISE_FLOOR_CHI2 = 1e-3
 CHART_STEP_DONE = 1e-4
+# Levenberg–Marquardt's initial damping (relative to the normal matrix's diagonal); a solve
+# started at another sample set's optimum (the final polish on every sample, `calibrate`) starts
+# nearly undamped: from 1e-3 it took 7 steps where 1e-6 takes 2 (10,000 samples, same cost to 1e-8).
+DAMPING = 1e-3
+POLISH_DAMPING = 1e-6
 
 
 @dataclass
@@ -421,6 +426,7 @@ def solve(
     on_eval: Callable[[], None] | None = None,
     chart_bound: float = 0.5,
     noise_floor: float | None = None,
+    damping: float = DAMPING,
 ) -> ChainProblem:
     """Minimise the pixel residuals of a chain problem in place (LM / TRF with robust loss).
 
@@ -432,6 +438,7 @@ def solve(
 
     ``noise_floor`` (χ² units, e.g. `NOISE_FLOOR_CHI2`): stop once an iteration lowers the cost
     by less than that many noise variances in all; None: converge fully (relative 1e-12).
+    ``damping``: Levenberg–Marquardt's initial damping (the many-sample solver only).
     """
     n_op = problem.n_op
     lower = np.full(problem.n_params, -np.inf)
@@ -449,7 +456,9 @@ def solve(
         x0 = problem.x0()
         if problem.obs.size > LARGE_PROBLEM_RESIDUALS:
             # Many samples: time and memory linear in them (normal equations in chunks).
-            sol = _levenberg_marquardt(problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval, ftol=ftol)
+            sol = _levenberg_marquardt(
+                problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval, ftol=ftol, damping=damping
+            )
         else:
             sol = least_squares(
                 fun,
@@ -595,6 +604,7 @@ def _levenberg_marquardt(
     on_eval: Callable[[], None] | None = None,
     ftol: float = 1e-12,
     xtol: float = 1e-12,
+    damping: float = DAMPING,
 ) -> _LMResult:
     """Minimise the (robust) cost of a chain problem within bounds by Levenberg–Marquardt.
 
@@ -608,7 +618,7 @@ def _levenberg_marquardt(
     if on_eval is not None:
         on_eval()
     D = np.maximum(np.diag(A), 1e-12 * max(float(np.max(np.diag(A), initial=0.0)), 1e-300))
-    mu, nu = 1e-3, 2.0
+    mu, nu = damping, 2.0
     while nfev < max_nfev:
         D = np.maximum(D, np.diag(A))
         try:

@@ -19,7 +19,7 @@ import copy
 
 import numpy as np
 
-from projkin.estimation.bundle import ChainProblem, rank_report
+from projkin.estimation.bundle import POLISH_DAMPING, ChainProblem, rank_report
 from projkin.estimation.common import FIT_SAMPLES, observations, on_observations, rms, spread_samples
 from projkin.estimation.lens_test import model_cost, with_lens
 from projkin.estimation.passes import (
@@ -217,7 +217,7 @@ def _fit_pinhole(
     if rows is not None:
         report("outliers: every sample, the final polish", 0.9)
         chain = on_observations(fit.chain, obs, t=trials.q - Q)
-        rejected, threshold = reject_and_polish(chain, outlier_sigmas)
+        rejected, threshold = reject_and_polish(chain, outlier_sigmas, POLISH_DAMPING)
         fit = Fit(chain, fit.joints, rejected, threshold, fit.epipolar)
     chain = fit.chain
     rejected = fit.rejected

@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from projkin.estimation.bundle import NOISE_FLOOR_CHI2, ChainProblem, solve
+from projkin.estimation.bundle import NOISE_FLOOR_CHI2, POLISH_DAMPING, ChainProblem, solve
 from projkin.estimation.common import FIT_SAMPLES, observations, on_observations, rms, spread_samples
 from projkin.estimation.passes import (
     EXCESS_PREFIX,
@@ -82,13 +82,16 @@ def with_lens(
         return pinhole
     # Every observation is judged again with the lens model (and once more if λ moved).
     report("lens: every observation judged again with the lens model", span[1])
-    chain = on_observations(lens_fit, obs, t=None if rows is None else trials.q - trials.infer_reference_q())
+    chain = on_observations(lens_fit, part_obs)
     assert chain.lens is not None  # a lens chain
     lam0 = chain.lens.copy()
     reject_and_polish(chain, outlier_sigmas)
     if np.max(np.abs(chain.lens - lam0)) > 1e-3:
         reject_and_polish(chain, outlier_sigmas)
     chain = _with_lens_centres(chain)
+    if rows is not None:  # the lens model chosen on the subset: every sample judged and polished once
+        chain = on_observations(chain, obs, t=trials.q - trials.infer_reference_q())
+        reject_and_polish(chain, outlier_sigmas, POLISH_DAMPING)
     assert chain.lens is not None and chain.lens_centre is not None  # a lens chain
     implausible = _implausible_lens(chain.lens)
     if implausible:
