@@ -43,11 +43,9 @@ CHUNK_SAMPLES = 1024
 # choice can change the basin the whole fit ends in.
 NOISE_FLOOR_CHI2 = 1e-3
 CHART_STEP_DONE = 1e-4
-# Levenberg–Marquardt's initial damping (relative to the normal matrix's diagonal); a solve
-# started at another sample set's optimum (the final polish on every sample, `calibrate`) starts
-# nearly undamped: from 1e-3 it took 7 steps where 1e-6 takes 2 (10,000 samples, same cost to 1e-8).
-DAMPING = 1e-3
-POLISH_DAMPING = 1e-6
+# Levenberg–Marquardt's initial damping (times the normal matrix's diagonal); one started at a
+# subset's optimum (the final polish on every sample) nearly none: 2 steps, not 7 (same cost to 1e-8).
+DAMPING, POLISH_DAMPING = 1e-3, 1e-6
 
 
 @dataclass
@@ -236,7 +234,6 @@ class ChainProblem:
         S, n = self.t.shape
         E = exponentials(ops, self.t, self.joint_types)  # (S, n, 4, 4)
         L, R = prefix_suffix(E)
-        # Batched matmuls, not einsum: the same sums, ~5x faster on the per-sample 4x4 products.
         X = _transport(R[:, 0], markers)  # (S, M, 4)
         m = X[:, None] @ cameras.swapaxes(1, 2)[None]  # (S, 2, M, 3)
         uv = m[..., :2] / m[..., 2:]
@@ -531,7 +528,8 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
 
 
 def _transport(R: np.ndarray, markers: np.ndarray) -> np.ndarray:
-    """(S, M, 4) R_s M_m for (S, 4, 4) transforms and (M, 4) markers."""
+    """(S, M, 4) R_s M_m for (S, 4, 4) transforms and (M, 4) markers (evaluate's products are batched
+    matmuls, not einsum: the same sums, ~5x faster on these small per-sample matrices)."""
     return (R @ markers.T).swapaxes(1, 2)
 
 

@@ -206,9 +206,7 @@ def _fit_pinhole(
         if not _failed_joints(part, fit.rejected) and not (excess_restarts and fit_excess(fit)):
             break
         report("the fit explains its images poorly: fitting again from other subsets", 0.9)
-        other = fit_chain(
-            part, part_obs, Q, rng, report, (0.9, 0.9), *args, thorough=frozenset(range(trials.n_joints))
-        )
+        other = fit_chain(part, part_obs, Q, rng, report, (0.9, 0.9), *args, thorough=frozenset(range(trials.n_joints)))
         if _truncated_cost(other.chain, part_obs, fit.threshold_px) < _truncated_cost(
             fit.chain, part_obs, fit.threshold_px
         ):

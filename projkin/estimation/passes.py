@@ -214,9 +214,7 @@ def fit_excess(fit: Fit) -> bool:
     return residual_excess_warning(rms(err, (fit.chain.weights > 0) & ~fit.rejected), *fit.epipolar) is not None
 
 
-def reject_and_polish(
-    chain: ChainProblem, outlier_sigmas: float, damping: float = DAMPING
-) -> tuple[np.ndarray, float]:
+def reject_and_polish(chain: ChainProblem, outlier_sigmas: float, damping: float = DAMPING) -> tuple[np.ndarray, float]:
     """Reject observations beyond outlier_sigmas σ̂ (σ̂ from the median error, Rayleigh), then a
     least-squares pass on the rest (``damping``: as `bundle.solve`'s). Returns (rejected (S, 2, M),
     threshold px)."""
