@@ -8,6 +8,9 @@
    robust loss, outlier rejection, and a final least-squares pass on the inliers.
 4. Operators at the reference configuration are transferred to operators at zero (eq 16).
 
+Above `common.FIT_SAMPLES` samples, 1–3 (and the lens test) run on an evenly spread subset of them,
+then one least-squares polish on every sample: time and memory linear in the samples.
+
 This module holds the entry points (`calibrate`, `calibrate_pinhole`) and the passes' control
 flow; the parts live beside it: `joint_init` (step 1), `passes` (one pass of the three steps),
 `lens_test` (the lens stage, docs/method.md §10) and `common`.
