@@ -149,6 +149,8 @@ nav:
       - Calibration time and memory:
           - benchmarks/calibration-cost/index.md
           - Extra samples: benchmarks/calibration-cost/scaling.md
+          - Long trial motions: benchmarks/calibration-cost/scale.md
+          - Long trial motions, a lens: benchmarks/calibration-cost/scale-k1.md
           - CPU over problem size: benchmarks/calibration-cost/calibration-cpu.md
           - Before and after, lens test: benchmarks/calibration-cost/calibration-cpu-pair.md
           - Before and after, pinhole: benchmarks/calibration-cost/calibration-cpu-pair-none.md

@@ -43,6 +43,9 @@ CHUNK_SAMPLES = 1024
 # choice can change the basin the whole fit ends in.
 NOISE_FLOOR_CHI2 = 1e-3
 CHART_STEP_DONE = 1e-4
+# Levenberg–Marquardt's initial damping (times the normal matrix's diagonal); one started at a
+# subset's optimum (the final polish on every sample) nearly none: 2 steps, not 7 (same cost to 1e-8).
+DAMPING, POLISH_DAMPING = 1e-3, 1e-6
 
 
 @dataclass
@@ -231,8 +234,8 @@ class ChainProblem:
         S, n = self.t.shape
         E = exponentials(ops, self.t, self.joint_types)  # (S, n, 4, 4)
         L, R = prefix_suffix(E)
-        X = np.einsum("sij,mj->smi", R[:, 0], markers)  # (S, M, 4)
-        m = np.einsum("cij,smj->scmi", cameras, X)  # (S, 2, M, 3)
+        X = _transport(R[:, 0], markers)  # (S, M, 4)
+        m = X[:, None] @ cameras.swapaxes(1, 2)[None]  # (S, 2, M, 3)
         uv = m[..., :2] / m[..., 2:]
         w = self.weights[..., None]
         if self.lens is None:
@@ -250,22 +253,22 @@ class ChainProblem:
         if not with_jac:
             return (np.r_[r.ravel(), r_p] if self.rigidity > 0 else r.ravel()), None
         PJ = projection_jacobian(m)  # (S, 2, M, 2, 3)
-        JGP = np.einsum("scmab,cbd->scmad", PJ, cameras)  # (S,2,M,2,4)
+        JGP = PJ @ cameras[None, :, None]  # (S,2,M,2,4)
         cols = []
         # (S, M, 2·2, 4): per sample and marker, both cameras' rows, for batched matmuls.
         JGPm = JGP.transpose(0, 2, 1, 3, 4).reshape(S, len(markers), 4, 4)
         for i in self.free_joints:
-            a = np.einsum("sij,mj->smi", R[:, i], markers)  # E_i R_{i+1} M
-            b = np.einsum("sij,mj->smi", R[:, i + 1], markers)  # R_{i+1} M
+            a = _transport(R[:, i], markers)  # E_i R_{i+1} M
+            b = _transport(R[:, i + 1], markers)  # R_{i+1} M
             # d uv / d δ_k = JGP (L_i G_k a - L_{i+1} G_k b): (G_k a) first, as (S, M, 4, dof), so
             # no (S, 2, M, 2, 4, 4) outer products are formed (time and memory per sample).
             dof = gens[i].shape[0]
-            Ga = np.einsum("kpq,smq->smpk", gens[i], a)
-            Gb = np.einsum("kpq,smq->smpk", gens[i], b)
+            Ga = np.tensordot(a, gens[i], axes=([2], [2])).transpose(0, 1, 3, 2)  # G_k a: (S, M, 4, dof)
+            Gb = np.tensordot(b, gens[i], axes=([2], [2])).transpose(0, 1, 3, 2)
             col = JGPm @ (L[:, i, None] @ Ga) - JGPm @ (L[:, i + 1, None] @ Gb)  # (S, M, 4, dof)
             cols.append(col.reshape(S, len(markers), 2, 2, dof).transpose(0, 2, 1, 3, 4))  # (S,2,M,2,dof)
         if self.free_markers:
-            D = np.einsum("scmad,sde->scmae", JGP, R[:, 0])[..., :3]  # (S,2,M,2,3)
+            D = (JGP.reshape(S, -1, 4) @ R[:, 0]).reshape(JGP.shape)[..., :3]  # (S,2,M,2,3)
             Mn = len(markers)
             Dm = np.zeros(D.shape[:-1] + (Mn, 3))
             idx = np.arange(Mn)
@@ -273,7 +276,7 @@ class ChainProblem:
             cols.append(Dm.reshape(D.shape[:-1] + (3 * Mn,)))
         if self.free_camera:
             C = np.zeros(JGP.shape[:-1] + (7,))
-            C[:, 1] = np.einsum("smab,lbd,smd->smal", PJ[:, 1], self.camera_basis, X)
+            C[:, 1] = PJ[:, 1] @ np.tensordot(X, self.camera_basis, axes=([2], [2])).transpose(0, 1, 3, 2)
             cols.append(C)
         if self.rigidity > 0:
             cols.append(np.zeros(JGP.shape[:-1] + (9,)))
@@ -321,6 +324,8 @@ class ChainProblem:
 
     def observation_errors(self) -> np.ndarray:
         """(S, 2, M) Euclidean pixel error of every observation (rejected ones too), NaN if missing."""
+        if len(self.t) > CHUNK_SAMPLES:  # memory: a chunk of samples at a time
+            return np.concatenate([sub.observation_errors() for sub in sample_chunks(self)])
         saved = self.weights
         self.weights = np.isfinite(self.obs).all(-1).astype(float)
         try:
@@ -418,6 +423,7 @@ def solve(
     on_eval: Callable[[], None] | None = None,
     chart_bound: float = 0.5,
     noise_floor: float | None = None,
+    damping: float = DAMPING,
 ) -> ChainProblem:
     """Minimise the pixel residuals of a chain problem in place (LM / TRF with robust loss).
 
@@ -429,6 +435,7 @@ def solve(
 
     ``noise_floor`` (χ² units, e.g. `NOISE_FLOOR_CHI2`): stop once an iteration lowers the cost
     by less than that many noise variances in all; None: converge fully (relative 1e-12).
+    ``damping``: Levenberg–Marquardt's initial damping (the many-sample solver only).
     """
     n_op = problem.n_op
     lower = np.full(problem.n_params, -np.inf)
@@ -446,7 +453,9 @@ def solve(
         x0 = problem.x0()
         if problem.obs.size > LARGE_PROBLEM_RESIDUALS:
             # Many samples: time and memory linear in them (normal equations in chunks).
-            sol = _levenberg_marquardt(problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval, ftol=ftol)
+            sol = _levenberg_marquardt(
+                problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval, ftol=ftol, damping=damping
+            )
         else:
             sol = least_squares(
                 fun,
@@ -492,7 +501,7 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
         # Many samples: the same singular values and vectors from the normal matrix,
         # accumulated in chunks, instead of an SVD of the whole (rows, p) Jacobian.
         A = np.zeros((keep.size, keep.size))
-        for sub in _sample_chunks(problem):
+        for sub in sample_chunks(problem):
             _, Jc = sub.evaluate(sub.x0())
             Jc = Jc[: sub.obs.size][:, keep]
             A += Jc.T @ Jc
@@ -518,11 +527,17 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
     return cond, weak
 
 
+def _transport(R: np.ndarray, markers: np.ndarray) -> np.ndarray:
+    """(S, M, 4) R_s M_m for (S, 4, 4) transforms and (M, 4) markers (evaluate's products are batched
+    matmuls, not einsum: the same sums, ~5x faster on these small per-sample matrices)."""
+    return (R @ markers.T).swapaxes(1, 2)
+
+
 # --------------------------------------------------------------------------------------------
 # Large problems: Levenberg–Marquardt on normal equations, accumulated over chunks of samples
 
 
-def _sample_chunks(problem: ChainProblem, size: int | None = None):
+def sample_chunks(problem: ChainProblem, size: int | None = None):
     """The problem restricted to consecutive chunks of its samples (shared chart and state)."""
     import copy
 
@@ -555,7 +570,7 @@ def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: f
     g = np.zeros(p) if with_jac else None
     cost = 0.0
     prior = None
-    for sub in _sample_chunks(problem):
+    for sub in sample_chunks(problem):
         r, J = sub.evaluate(x, with_jac=with_jac)
         nd = sub.obs.size
         rd = r[:nd]
@@ -587,6 +602,7 @@ def _levenberg_marquardt(
     on_eval: Callable[[], None] | None = None,
     ftol: float = 1e-12,
     xtol: float = 1e-12,
+    damping: float = DAMPING,
 ) -> _LMResult:
     """Minimise the (robust) cost of a chain problem within bounds by Levenberg–Marquardt.
 
@@ -600,7 +616,7 @@ def _levenberg_marquardt(
     if on_eval is not None:
         on_eval()
     D = np.maximum(np.diag(A), 1e-12 * max(float(np.max(np.diag(A), initial=0.0)), 1e-300))
-    mu, nu = 1e-3, 2.0
+    mu, nu = damping, 2.0
     while nfev < max_nfev:
         D = np.maximum(D, np.diag(A))
         try:
@@ -611,7 +627,9 @@ def _levenberg_marquardt(
         h = x_new - x
         if np.linalg.norm(h) <= xtol * (np.linalg.norm(x) + xtol):
             break
-        new_cost, _, _ = normal_equations(problem, x_new, loss, f_scale, False)
+        # The Jacobian at the trial point too: most steps are taken, and its second pass over
+        # the samples would cost more than the Jacobian of a step that is not.
+        new_cost, A_new, g_new = normal_equations(problem, x_new, loss, f_scale, True)
         nfev += 1
         if on_eval is not None:
             on_eval()
@@ -619,11 +637,7 @@ def _levenberg_marquardt(
         ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
         if np.isfinite(new_cost) and new_cost < cost and ratio > 0:
             decrease = cost - new_cost
-            x = x_new
-            cost, A, g = normal_equations(problem, x, loss, f_scale, True)
-            nfev += 1
-            if on_eval is not None:
-                on_eval()
+            x, cost, A, g = x_new, new_cost, A_new, g_new
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
             nu = 2.0
             if decrease <= ftol * max(cost, 1e-300):

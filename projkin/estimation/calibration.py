@@ -8,6 +8,9 @@
    robust loss, outlier rejection, and a final least-squares pass on the inliers.
 4. Operators at the reference configuration are transferred to operators at zero (eq 16).
 
+Above `common.FIT_SAMPLES` samples, 1–3 (and the lens test) run on an evenly spread subset of them,
+then one least-squares polish on every sample: time and memory linear in the samples.
+
 This module holds the entry points (`calibrate`, `calibrate_pinhole`) and the passes' control
 flow; the parts live beside it: `joint_init` (step 1), `passes` (one pass of the three steps),
 `lens_test` (the lens stage, docs/method.md §10) and `common`.
@@ -19,8 +22,8 @@ import copy
 
 import numpy as np
 
-from projkin.estimation.bundle import ChainProblem, rank_report
-from projkin.estimation.common import observations, on_observations, rms
+from projkin.estimation.bundle import POLISH_DAMPING, ChainProblem, rank_report
+from projkin.estimation.common import FIT_SAMPLES, observations, on_observations, rms, spread_samples
 from projkin.estimation.lens_test import model_cost, with_lens
 from projkin.estimation.passes import (
     EXCESS_PREFIX,
@@ -166,18 +169,22 @@ def _fit_pinhole(
     report = progress or (lambda stage, fraction: None)
     Q = trials.infer_reference_q()
     obs = observations(trials)
+    # Many samples: the passes (and their restarts) run on an evenly spread subset, every sample
+    # joins the final polish only: time and memory linear in the samples (docs/safety.md).
+    part, rows = spread_samples(trials, FIT_SAMPLES)
+    part_obs = obs if rows is None else obs[rows]
     args = (loss, threshold_px, outlier_sigmas, rigidity)
-    fit, rng = resume if resume is not None else (fit_chain(trials, obs, Q, rng, report, (0.0, 0.5), *args), rng)
+    fit, rng = resume if resume is not None else (fit_chain(part, part_obs, Q, rng, report, (0.0, 0.5), *args), rng)
     # Gross errors are sparse: a joint whose trial images are rejected wholesale was fitted in
     # a wrong basin. Its images are kept, and the second pass initialises it more thoroughly.
-    failed = _failed_joints(trials, fit.rejected)
+    failed = _failed_joints(part, fit.rejected)
     if fit.rejected.any() and resume is None:
         # A fresh fit without the rejected observations, kept if it explains the remaining
         # ones better (MSAC score): gross errors can spoil the first pass's initialisation.
-        clean_obs = obs.copy()
-        suspect = fit.rejected & ~np.isin(trials.joint, failed)[:, None, None]
+        clean_obs = part_obs.copy()
+        suspect = fit.rejected & ~np.isin(part.joint, failed)[:, None, None]
         clean_obs[suspect] = np.nan
-        clean = copy.copy(trials)
+        clean = copy.copy(part)
         clean.left, clean.right = clean_obs[:, 0], clean_obs[:, 1]
         try:
             check_trials(clean)
@@ -191,7 +198,7 @@ def _fit_pinhole(
         # Every observation is judged again by the chosen chain: a good observation that a poor
         # intermediate model rejected comes back.
         report("outliers: final check of every observation", 0.9)
-        chain = on_observations(fit.chain, obs)
+        chain = on_observations(fit.chain, part_obs)
         rejected, threshold = reject_and_polish(chain, outlier_sigmas)
         fit = Fit(chain, fit.joints, rejected, threshold, fit.epipolar)
     for _ in range(FAILED_RESTARTS):
@@ -199,12 +206,20 @@ def _fit_pinhole(
         # noise explains: the fit may sit in a wrong basin that the random position subsets led
         # it to. Fresh fits on other draws compete on the MSAC score over every observation (a
         # rejected one costs the threshold).
-        if not _failed_joints(trials, fit.rejected) and not (excess_restarts and fit_excess(fit)):
+        if not _failed_joints(part, fit.rejected) and not (excess_restarts and fit_excess(fit)):
             break
         report("the fit explains its images poorly: fitting again from other subsets", 0.9)
-        other = fit_chain(trials, obs, Q, rng, report, (0.9, 0.9), *args, thorough=frozenset(range(trials.n_joints)))
-        if _truncated_cost(other.chain, obs, fit.threshold_px) < _truncated_cost(fit.chain, obs, fit.threshold_px):
+        other = fit_chain(part, part_obs, Q, rng, report, (0.9, 0.9), *args, thorough=frozenset(range(trials.n_joints)))
+        if _truncated_cost(other.chain, part_obs, fit.threshold_px) < _truncated_cost(
+            fit.chain, part_obs, fit.threshold_px
+        ):
             fit = other
+    stop = (fit, rng)  # on the subset: where `calibrate` may go on from
+    if rows is not None:
+        report("outliers: every sample, the final polish", 0.9)
+        chain = on_observations(fit.chain, obs, t=trials.q - Q)
+        rejected, threshold = reject_and_polish(chain, outlier_sigmas, POLISH_DAMPING)
+        fit = Fit(chain, fit.joints, rejected, threshold, fit.epipolar)
     chain = fit.chain
     rejected = fit.rejected
     err = chain.observation_errors()
@@ -269,7 +284,7 @@ def _fit_pinhole(
             joint_types=types,
         ),
         fit.epipolar,
-        (fit, rng),
+        stop,
     )
 
 

@@ -11,8 +11,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from projkin.estimation.bundle import NOISE_FLOOR_CHI2, ChainProblem, solve
-from projkin.estimation.common import observations, on_observations, rms
+from projkin.estimation.bundle import NOISE_FLOOR_CHI2, POLISH_DAMPING, ChainProblem, solve
+from projkin.estimation.common import FIT_SAMPLES, observations, on_observations, rms, spread_samples
 from projkin.estimation.passes import (
     EXCESS_PREFIX,
     FREE_CAMERA,
@@ -60,12 +60,21 @@ def with_lens(
         inliers[s_, c_, m_] = False
     rigidity = kwargs.get("rigidity", RIGIDITY)
     outlier_sigmas = kwargs.get("outlier_sigmas", 5.0)
-    fixed = _chain_of(pinhole, trials, obs, inliers, rigidity)  # the pinhole fit, on the same inliers
-    lens_fit = _lens_on_inliers(pinhole, trials, obs, inliers, rigidity)
+    # Many samples: the lens is fitted and tested on an evenly spread subset (as the passes are),
+    # then polished with every sample when kept.
+    part, rows = spread_samples(trials, FIT_SAMPLES)
+    part_obs, part_in = (obs, inliers) if rows is None else (obs[rows], inliers[rows])
+    fixed = _chain_of(pinhole, part, part_obs, part_in, rigidity)  # the pinhole fit, on the same inliers
+    if rows is not None:
+        # The likelihood ratio compares two optima on the same data: the pinhole fit, polished
+        # on every sample, is not the subset's (the lens chain would gain its ~p degrees of
+        # freedom of refitting, and keep a lens where there is none).
+        solve(fixed, loss="linear", max_nfev=20, rounds=1)
+    lens_fit = _lens_on_inliers(pinhole, part, part_obs, part_in, rigidity)
     if lens_fit is None:
         pinhole.warnings.append("lens: the distortion could not be fitted (the lens chain diverged): pinhole cameras")
         return pinhole
-    evidence = lens_evidence(fixed, lens_fit, inliers, trials.image_size)
+    evidence = lens_evidence(fixed, lens_fit, part_in, trials.image_size)
     if distortion == "auto" and not evidence.supported():
         weak = evidence.supported(WEAK_LENS_SIGNIFICANCE)
         if weak or evidence.undetermined():
@@ -73,13 +82,16 @@ def with_lens(
         return pinhole
     # Every observation is judged again with the lens model (and once more if λ moved).
     report("lens: every observation judged again with the lens model", span[1])
-    chain = on_observations(lens_fit, obs)
+    chain = on_observations(lens_fit, part_obs)
     assert chain.lens is not None  # a lens chain
     lam0 = chain.lens.copy()
     reject_and_polish(chain, outlier_sigmas)
     if np.max(np.abs(chain.lens - lam0)) > 1e-3:
         reject_and_polish(chain, outlier_sigmas)
     chain = _with_lens_centres(chain)
+    if rows is not None:  # the lens model chosen on the subset: every sample judged and polished once
+        chain = on_observations(chain, obs, t=trials.q - trials.infer_reference_q())
+        reject_and_polish(chain, outlier_sigmas, POLISH_DAMPING)
     assert chain.lens is not None and chain.lens_centre is not None  # a lens chain
     implausible = _implausible_lens(chain.lens)
     if implausible:

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from projkin.estimation.bundle import NOISE_FLOOR_CHI2, ChainProblem, solve
+from projkin.estimation.bundle import DAMPING, NOISE_FLOOR_CHI2, ChainProblem, solve
 from projkin.estimation.common import on_observations, rms
 from projkin.estimation.joint_init import THOROUGH_INIT, frame, joint_init, metric_seed, robust_quadric
 from projkin.geometry.joints import KINDS
@@ -214,9 +214,10 @@ def fit_excess(fit: Fit) -> bool:
     return residual_excess_warning(rms(err, (fit.chain.weights > 0) & ~fit.rejected), *fit.epipolar) is not None
 
 
-def reject_and_polish(chain: ChainProblem, outlier_sigmas: float) -> tuple[np.ndarray, float]:
+def reject_and_polish(chain: ChainProblem, outlier_sigmas: float, damping: float = DAMPING) -> tuple[np.ndarray, float]:
     """Reject observations beyond outlier_sigmas σ̂ (σ̂ from the median error, Rayleigh), then a
-    least-squares pass on the rest. Returns (rejected (S, 2, M), threshold px)."""
+    least-squares pass on the rest (``damping``: as `bundle.solve`'s). Returns (rejected (S, 2, M),
+    threshold px)."""
     err = chain.observation_errors()
     seen = np.isfinite(err)
     sigma = float(np.median(err[seen]) / np.sqrt(2 * np.log(2)))  # Rayleigh median → σ
@@ -224,7 +225,7 @@ def reject_and_polish(chain: ChainProblem, outlier_sigmas: float) -> tuple[np.nd
     rejected = seen & (err > threshold)
     chain.weights = (seen & ~rejected).astype(float)
     # To the noise floor: what it leaves moves the lens test's likelihood ratio by ~1e-4.
-    solve(chain, loss="linear", max_nfev=100, noise_floor=NOISE_FLOOR_CHI2)
+    solve(chain, loss="linear", max_nfev=100, noise_floor=NOISE_FLOOR_CHI2, damping=damping)
     return rejected, threshold
 
 

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from projkin.estimation.bundle import ChainProblem
+from projkin.estimation.bundle import ChainProblem, sample_chunks
 from projkin.geometry.checks import check_q
 from projkin.geometry.joints import KINDS, check_joint_types, infer_joint_types
 from projkin.geometry.kinematics import predict_images
@@ -198,25 +198,32 @@ def fit_uncertainty(chain: ChainProblem, reference_q: np.ndarray) -> ModelUncert
     """
     if not chain.free_markers or sorted(chain.free_joints) != list(range(len(chain.operators))):
         raise ValueError("fit_uncertainty: needs the final problem (every joint and marker free)")
-    r, J = chain.evaluate(chain.x0())
-    nd = chain.obs.size
+    # The data's normal matrix and squared residual accumulated over chunks of samples (memory
+    # linear in a chunk, not in the samples); the prior's rows are the same in every chunk.
+    x = chain.x0()
+    Ad = np.zeros((chain.n_params, chain.n_params))
+    rr = 0.0
+    for sub in sample_chunks(chain):
+        r, J = sub.evaluate(x)
+        nd = sub.obs.size
+        Ad += J[:nd].T @ J[:nd]
+        rr += float(r[:nd] @ r[:nd])
+        Jp = J[nd:]
     nq = chain.n_quadric
-    Jd = J[:nd]
-    A = J.T @ J
+    A = Ad + Jp.T @ Jp
     A_inv, gauge = pinv_psd(A)
     n_res = 2 * int((chain.weights > 0).sum())
-    p_eff = float(np.einsum("ij,ji->", A_inv, Jd.T @ Jd))
+    p_eff = float(np.einsum("ij,ji->", A_inv, Ad))
     dof = n_res - p_eff
     if dof <= 0:
         raise ValueError(
             f"fit_uncertainty: {n_res} residuals cannot estimate the noise of {p_eff:.1f} effective parameters"
         )
-    sigma2 = float(r[:nd] @ r[:nd]) / dof
+    sigma2 = rr / dof
     # The quadric's 9 coordinates sit between the camera's and the lens's: marginalised out.
     quad = np.arange(chain.quadric_offset, chain.quadric_offset + nq)
     keep = np.setdiff1d(np.arange(chain.n_params), quad)
     cov = sigma2 * A_inv[np.ix_(keep, keep)]
-    Jp = J[nd:]
     Ap = Jp.T @ Jp
     prior = Ap[np.ix_(keep, keep)]
     if nq:  # Schur complement: the prior's information on the other parameters, Q* unknown
