@@ -135,6 +135,34 @@ def test_silent_connections_are_closed_after_the_handshake_timeout_and_hold_no_l
         srv.stop()
 
 
+def test_a_flood_of_mute_connections_neither_delays_a_lab_nor_takes_its_slots():
+    """200 connections that register and never answer the localStorage request (the one that finds
+    a returning browser's lab): a lab already open still answers its buttons while all of them wait,
+    they hold no lab, and a browser arriving after them still gets one (--max-labs 3)."""
+    srv = LabServer(port=0, verbose=False, animate=0, rate_hz=60.0, handshake_timeout_s=30.0, max_labs=3,
+                    worker_processes=0).start()
+    mutes: list[FakeBrowser] = []
+    try:
+        talker, s = open_lab(srv)
+        for _ in range(200):
+            mutes.append(FakeBrowser(srv.port, answers=False))
+        wait_for(lambda: len(srv.server.get_clients()) >= 201, 30, "the mute connections to register", srv)
+        talker.click(s.gui.run_trials)
+        wait_for(lambda: s.lab.state.phase == Phase.TRIALS, 20, "the open lab's click", srv, s.lab)
+        # Its press was handled while every mute connection still waited for its answer (30 s): no
+        # thread is held by a read that is not answered (a blocking read held Viser's pool for all).
+        assert not any(m.closed for m in mutes)
+        assert len(srv.sessions()) == 1
+        late, _ = open_lab(srv)  # a lab slot is still free for a real browser
+        assert len(srv.sessions()) == 2
+        assert srv.loop_error is None
+        late.close(), talker.close()
+    finally:
+        for m in mutes:
+            m.close()
+        srv.stop()
+
+
 def test_access_policy_and_the_shared_lab_warning():
     p = AccessPolicy("0.0.0.0", "tok")
     ok = {"Host": "10.0.0.5:8080", "Origin": "http://10.0.0.5:8080"}
