@@ -218,13 +218,19 @@ def lab_faults(t, rng: np.random.Generator, n_messages: int) -> None:
         # one line per misbehaving connection, and one for the undecodable bytes (no traceback)
         t.check(len(logged) <= 4, f"lab: {len(logged)} log lines for 3 misbehaving connections: {logged}")
         t.check(not presenter.closed and not watcher.closed, "lab: the presenter or the watcher was closed")
+        # 100 connections that register and never answer the lab's localStorage read: they hold no
+        # lab and do not delay the presenter's click
+        mutes = [FakeBrowser(srv.port, answers=False) for _ in range(100)]
+        t.tried += len(mutes)
+        labs = len(srv.sessions())
         presenter.click(gui.run_trials)
         try:
             wait_for(lambda: s.lab.state.phase != Phase.IDLE, 10, "the presenter's click", srv, s.lab)
         except AssertionError as e:
             t.check(False, f"lab: {e}")
+        t.check(len(srv.sessions()) == labs, f"lab: mute connections took {len(srv.sessions()) - labs} labs")
         t.tried += 1
-        for b in (presenter, watcher, half_open, garbage):
+        for b in (presenter, watcher, half_open, garbage, *mutes):
             b.close()
     finally:
         srv.stop()
