@@ -2,8 +2,9 @@
 once queue instead of thrashing the machine's cores; each lab can ask how many fits are ahead of
 its own.
 
-The queue is fair: each lab (``owner``) has its own, and the next job to start is taken from the
-labs in turn, so one lab's queued jobs never hold another's. On a server the jobs run in worker
+The queue is fair: each lab (``owner``) has its own, the next job to start is taken from the
+labs in turn, and a lab runs one job at a time, so one lab's queued jobs never hold another's and,
+with two workers (the server's default), neither does its running one. On a server the jobs run in worker
 processes (``processes=True``): each in a fresh process with a memory limit and a time limit,
 killed when it passes either or when its lab cancels it; a lab's progress callback is called
 here, from what the process reports. Without processes (a lab on its own, the tests) they run on
@@ -170,12 +171,17 @@ class FitPool:
         self._dispatch()
 
     def _next(self) -> _Job | None:
-        """The next job to start (lock held): the first of the next owner in turn that has one."""
+        """The next job to start (lock held): the first of the next owner in turn that has one
+        and none running — a lab runs one job at a time, so with two workers one lab's long fit
+        never holds another lab's (jobs without an owner are not limited)."""
+        busy = {j.owner for j in self._running if j.owner is not None}
         for _ in range(len(self._turn)):
             if not self._turn:
                 return None
             owner = self._turn[0]
             self._turn.rotate(-1)
+            if owner in busy:
+                continue
             q = self._queues[owner]
             while q:
                 job = q.popleft()

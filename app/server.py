@@ -92,7 +92,8 @@ class LabServer(AccessMixin):
         presenter: one lab for everyone: the first browser drives, the others watch.
         grace_s: how long a lab whose browser left is kept for a reconnect.
         fit_workers: fits running at the same time (the shared pool; the rest queue, the labs
-            taking turns).
+            taking turns, each lab running one at a time: with two, one lab's long fit never
+            holds another lab's).
         fit_processes: fits in worker processes (time and memory limits, killed when cancelled;
             :mod:`app.fit_pool`); False: on threads.
         loop_workers: labs stepped at the same time within one loop iteration (while one waits
@@ -118,7 +119,7 @@ class LabServer(AccessMixin):
         max_labs: int = 32,
         presenter: bool = False,
         grace_s: float = 120.0,
-        fit_workers: int = 1,
+        fit_workers: int = 2,
         loop_workers: int = 8,
         renderer: str | None = None,
         worker_processes: int | None = None,

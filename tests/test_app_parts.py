@@ -693,6 +693,31 @@ def test_fit_pool_is_fair_between_labs():
         pool.shutdown()
 
 
+def test_one_labs_running_fit_never_holds_another_labs():
+    """Two workers; lab A submits two long fits, then lab B one: B's runs beside A's first, and A's
+    second waits for A's first although a worker would be free once B's ends."""
+    import threading
+
+    from app.fit_pool import FitPool
+
+    pool = FitPool(2)
+    gate_a, gate_b = threading.Event(), threading.Event()
+    try:
+        a, b = pool.for_owner("A"), pool.for_owner("B")
+        a0 = a.submit(gate_a.wait, 10)
+        a1 = a.submit(lambda: "A1")
+        b0 = b.submit(lambda: (gate_b.set(), "B0")[1])
+        assert b0.result(timeout=5) == "B0" and gate_b.is_set()  # ran while A's first still runs
+        assert a0.running() and not a1.done() and not a1.running()  # one job of a lab at a time
+        gate_a.set()
+        assert a1.result(timeout=5) == "A1"
+        jobs = [pool.submit(gate_a.wait, 1) for _ in range(2)]  # jobs without an owner: not limited
+        assert [j.result(timeout=5) for j in jobs] == [True, True]
+    finally:
+        gate_a.set()
+        pool.shutdown()
+
+
 def test_fits_in_worker_processes_report_progress_and_stop_at_their_limits():
     import concurrent.futures
 
