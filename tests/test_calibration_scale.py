@@ -70,3 +70,23 @@ def test_passes_run_on_a_subset_and_every_sample_joins_the_polish(monkeypatch):
     # The same fit to the noise floor (sqrt(2) x 0.1 px): the subset only chose the start.
     assert abs(model.residual_rms_px - whole.residual_rms_px) < 1e-3
     assert model.residual_rms_px < 0.15
+
+
+def test_the_subset_counts_marker_images_not_samples(monkeypatch):
+    """Samples of 16 markers weigh four of 4 markers: the passes see a quarter as many of them
+    (at least MIN_FIT_SAMPLES), and still fit to the noise floor."""
+    from projkin.estimation.common import MIN_FIT_SAMPLES, fit_sample_limit
+
+    assert fit_sample_limit(2000, 4) == 2000 and fit_sample_limit(2000, 2) == 2000
+    assert fit_sample_limit(2000, 16) == 500 and fit_sample_limit(2000, 256) == MIN_FIT_SAMPLES
+    assert fit_sample_limit(60, 64) == 60  # a limit below the floor stands
+    with pytest.raises(ValueError, match="n_markers"):
+        fit_sample_limit(2000, 0)
+    t = make_trials(make_scene("rx90", n_markers=16, non_coplanar=True), n_positions=50, sigma=0.1,
+                    rng=np.random.default_rng(0), truth=False)  # 300 samples of 16 markers
+    from projkin.estimation import common
+
+    monkeypatch.setattr(common, "MIN_FIT_SAMPLES", 0)  # so a small data set shows the rule
+    model, passes, _ = _counted_calibrate(monkeypatch, t, 240)
+    assert passes and max(passes) <= 66  # 240 samples' worth of 4 markers: 60 samples of 16
+    assert model.residual_rms_px < 0.16

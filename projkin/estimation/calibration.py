@@ -8,7 +8,8 @@
    robust loss, outlier rejection, and a final least-squares pass on the inliers.
 4. Operators at the reference configuration are transferred to operators at zero (eq 16).
 
-Above `common.FIT_SAMPLES` samples, 1–3 (and the lens test) run on an evenly spread subset of them,
+Above `common.FIT_SAMPLES` samples (fewer with more than four markers: `common.fit_sample_limit`),
+1–3 (and the lens test) run on an evenly spread subset of them,
 then one least-squares polish on every sample: time and memory linear in the samples.
 
 This module holds the entry points (`calibrate`, `calibrate_pinhole`) and the passes' control
@@ -23,7 +24,7 @@ import copy
 import numpy as np
 
 from projkin.estimation.bundle import POLISH_DAMPING, ChainProblem, rank_report
-from projkin.estimation.common import FIT_SAMPLES, observations, on_observations, rms, spread_samples
+from projkin.estimation.common import FIT_SAMPLES, fit_sample_limit, observations, on_observations, rms, spread_samples
 from projkin.estimation.lens_test import model_cost, with_lens
 from projkin.estimation.passes import (
     EXCESS_PREFIX,
@@ -171,7 +172,7 @@ def _fit_pinhole(
     obs = observations(trials)
     # Many samples: the passes (and their restarts) run on an evenly spread subset, every sample
     # joins the final polish only: time and memory linear in the samples (docs/safety.md).
-    part, rows = spread_samples(trials, FIT_SAMPLES)
+    part, rows = spread_samples(trials, fit_sample_limit(FIT_SAMPLES, trials.n_markers))
     part_obs = obs if rows is None else obs[rows]
     args = (loss, threshold_px, outlier_sigmas, rigidity)
     fit, rng = resume if resume is not None else (fit_chain(part, part_obs, Q, rng, report, (0.0, 0.5), *args), rng)

@@ -12,9 +12,23 @@ import numpy as np
 from projkin.estimation.bundle import ChainProblem
 from projkin.trials import TrialData
 
-#: The passes of the fit and the lens test use at most about this many samples (`spread_samples`):
-#: 2,000 samples already fix every parameter far below the noise; every sample joins the final polish.
+#: The passes of the fit and the lens test use at most about this many samples of four markers
+#: (`spread_samples`, `fit_sample_limit`): 2,000 samples already fix every parameter far below the
+#: noise; every sample joins the final polish.
 FIT_SAMPLES = 2000
+#: Markers a sample of `FIT_SAMPLES` counts on: a sample with more weighs more (`fit_sample_limit`).
+FIT_MARKERS = 4
+#: The passes keep at least this many samples, however many markers each has.
+MIN_FIT_SAMPLES = 200
+
+
+def fit_sample_limit(limit: int, n_markers: int) -> int:
+    """Samples the passes use at most (`spread_samples`'s ``limit``) when each has ``n_markers``
+    markers: ``limit`` samples of `FIT_MARKERS` markers' worth of marker images (a fit's cost
+    grows with the marker images, not the samples), never fewer than `MIN_FIT_SAMPLES`."""
+    if n_markers < 1:
+        raise ValueError(f"n_markers: must be a positive count, got {n_markers!r}")
+    return max(min(limit, MIN_FIT_SAMPLES), limit * FIT_MARKERS // max(n_markers, FIT_MARKERS))
 
 
 def dehomogenise(X: np.ndarray) -> np.ndarray:

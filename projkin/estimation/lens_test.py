@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from projkin.estimation.bundle import NOISE_FLOOR_CHI2, POLISH_DAMPING, ChainProblem, solve
-from projkin.estimation.common import FIT_SAMPLES, observations, on_observations, rms, spread_samples
+from projkin.estimation.common import FIT_SAMPLES, fit_sample_limit, observations, on_observations, rms, spread_samples
 from projkin.estimation.passes import (
     EXCESS_PREFIX,
     FREE_CAMERA,
@@ -62,7 +62,7 @@ def with_lens(
     outlier_sigmas = kwargs.get("outlier_sigmas", 5.0)
     # Many samples: the lens is fitted and tested on an evenly spread subset (as the passes are),
     # then polished with every sample when kept.
-    part, rows = spread_samples(trials, FIT_SAMPLES)
+    part, rows = spread_samples(trials, fit_sample_limit(FIT_SAMPLES, trials.n_markers))
     part_obs, part_in = (obs, inliers) if rows is None else (obs[rows], inliers[rows])
     fixed = _chain_of(pinhole, part, part_obs, part_in, rigidity)  # the pinhole fit, on the same inliers
     if rows is not None:
