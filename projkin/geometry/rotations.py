@@ -11,6 +11,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from projkin.geometry.checks import check_motion
+
 J_HAT = np.array([[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
 
 
@@ -216,15 +218,7 @@ def motion_system(points: np.ndarray, angles: np.ndarray, min_delta: float):
 
 
 def _check_motion(points: np.ndarray, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    points = np.asarray(points, dtype=float)
-    angles = np.asarray(angles, dtype=float)
-    if points.ndim != 3 or points.shape[2] != 4:
-        raise ValueError(f"points: expected shape (K, M, 4), got {points.shape}")
-    if angles.shape != (points.shape[0],):
-        raise ValueError(f"angles: expected shape ({points.shape[0]},), got {angles.shape}")
-    if len(np.unique(np.round(angles, 9))) < 3:
-        raise ValueError("a trial motion needs at least 3 distinct joint positions")
-    return points, angles
+    return check_motion(points, angles, "angles", 3, "trial motion", 9)
 
 
 def operator_candidates(points: np.ndarray, angles: np.ndarray) -> list[np.ndarray]:

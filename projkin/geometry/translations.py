@@ -18,6 +18,7 @@ import itertools
 
 import numpy as np
 
+from projkin.geometry.checks import check_motion
 from projkin.geometry.rotations import (
     check_operator,
     image_rows,
@@ -118,15 +119,7 @@ def chart_basis(H_hat0: np.ndarray) -> np.ndarray:
 
 
 def _check_motion(points: np.ndarray, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    points = np.asarray(points, dtype=float)
-    readings = np.asarray(readings, dtype=float)
-    if points.ndim != 3 or points.shape[2] != 4:
-        raise ValueError(f"points: expected shape (K, M, 4), got {points.shape}")
-    if readings.shape != (points.shape[0],):
-        raise ValueError(f"readings: expected shape ({points.shape[0]},), got {readings.shape}")
-    if len(np.unique(np.round(readings, 12))) < 2:
-        raise ValueError("a slide's trial motion needs at least 2 distinct joint positions")
-    return points, readings
+    return check_motion(points, readings, "readings", 2, "slide's trial motion", 12)
 
 
 def operator_candidates(points: np.ndarray, readings: np.ndarray) -> list[np.ndarray]:
