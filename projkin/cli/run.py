@@ -259,11 +259,15 @@ def build_parser() -> argparse.ArgumentParser:
         "check-target",
         help="whether an image target can be reached (the model's best configuration)",
         description='Print {"reachable": bool, "error_px": e, "q": [n], "inside_images": bool, ...}: '
-        "the best configuration the model finds for the target, its image error, whether "
-        "every target point lies inside both images; exit 0 either way.",
+        "the best configuration the model finds for the target (on every camera the target has an "
+        "entry for), its image error, whether every target point lies inside its image; exit 0 either way.",
     )
     ct.add_argument("model", metavar="MODEL.json")
-    ct.add_argument("target", metavar="TARGET.json", help='{"left": [[u, v], ...], "right": [...]}')
+    ct.add_argument(
+        "target",
+        metavar="TARGET.json",
+        help='{"left": [[u, v], ...], "right": [...]} (and "<name>": [...] for a camera after the first two)',
+    )
     ct.add_argument(
         "--joint-limits",
         metavar="LIMITS.json",

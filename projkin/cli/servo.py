@@ -27,7 +27,9 @@ from projkin.io.checks import Where, show
 
 def cmd_check_target(args: argparse.Namespace) -> int:
     model = pio.load_model(args.model)
-    target_left, target_right = read_target(args.target, model.n_markers, tuple(model.camera_names[:2]))
+    cameras = tuple(model.camera_names)
+    target_left, target_right = read_target(args.target, model.n_markers, cameras[:2])
+    more = read_more_targets(args.target, model.n_markers, cameras[2:]) if len(cameras) > 2 else {}
     lower = upper = None
     if args.joint_limits:
         lower, upper = read_joint_limits(args.joint_limits, model.n_joints)
@@ -35,7 +37,7 @@ def cmd_check_target(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         check = targets.check_target(
-            model, target_left, target_right, q_lower=lower, q_upper=upper, accept_px=args.accept_px
+            model, target_left, target_right, q_lower=lower, q_upper=upper, accept_px=args.accept_px, more=more
         )
     write_line(sys.stdout, check.to_json())
     return EXIT_OK
@@ -230,10 +232,14 @@ def _servo_answer(servo, text: str, where: str, n_joints: int, n_markers: int, s
         "error_px": _finite_or_none(getattr(cmd, "error_px", None)),
         "converged": bool(getattr(cmd, "converged", False)),
     }
+    jumped = watch is not None and module("projkin.control.camera_watch").is_image_jump(cmd)
+    named = watch.moved_now() if jumped else None
+    if named is not None:
+        out["reason"] = named  # the image jump is one camera's: say which (docs/interface.md, "Cameras that move")
     cond = _finite_or_none(getattr(cmd, "cond", None))
     if cond is not None:  # NaN: the step did not evaluate the Jacobian
         out["cond"] = cond
-    if getattr(cmd, "reason", None):
+    if getattr(cmd, "reason", None) and "reason" not in out:
         out["reason"] = str(cmd.reason)
     if getattr(cmd, "bridged", 0):
         out["bridged"] = int(cmd.bridged)  # marker images the model predicted over a short loss

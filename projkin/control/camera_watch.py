@@ -7,7 +7,8 @@ the servo is given are, period after period, the data of a resection (`projkin.e
 - without tracking, a camera whose markers all stay off the model's prediction — each by more
   than ``moved_px``, their median several times the other cameras', for ``periods`` periods running —
   is named (``"camera right moved? ..."``) and the arm is held still: its images no longer say
-  where the arm is;
+  where the arm is. A bump far enough to be an image jump stops the servo at once; the period's
+  answer names the camera then too (`CameraWatch.moved_now`), not the jump;
 - with tracking, each camera is resected on a sliding window of the last readings (each
   observation weighted by the model's uncertainty of that prediction), and the new estimate
   replaces the camera only when it explains the window clearly better (the test of
@@ -79,6 +80,7 @@ class CameraWatch:
         self.threshold_px = max(MOVED_MIN_PX, MOVED_SIGMAS * self.sigma)
         self._samples: deque = deque(maxlen=max(int(self.window), 2))
         self._off = dict.fromkeys(self.names, 0)
+        self._dev: dict[str, float] = {}  # the last period's median deviation per camera (px)
         self._variance_at: tuple[np.ndarray, np.ndarray] | None = None
         self.updates = dict.fromkeys(self.names, 0)
         self.lenses = {name: camera_lens(model, name) for name in self.names}
@@ -125,14 +127,26 @@ class CameraWatch:
             # All its markers off (at least MIN_SEEN of them: one wrong detection is no moved camera).
             off = len(d) >= MIN_SEEN and float(d.min()) > self.off_px and dev[name] > MOVED_FACTOR * floor
             self._off[name] = self._off[name] + 1 if off else 0
-        suspects = [n for n in self.names if self._off[n] >= self.periods]
+        self._dev = dev
+        return self._named(self.periods)
+
+    def moved_now(self) -> str | None:
+        """The reason naming a camera whose markers were all off the model's prediction in the
+        period last observed (while the other cameras agree), however few periods running; None
+        when there is none. For a servo that stopped on an image jump that period: the jump is
+        that camera's, and the answer says so (docs/interface.md, "Cameras that move")."""
+        return None if self.track else self._named(1)
+
+    def _named(self, periods: int) -> str | None:
+        suspects = [n for n in self.names if self._off[n] >= periods]
         if not suspects:
             return None
         name = suspects[0]
+        runs = self._off[name]
         return (
-            f"camera {name} moved? its markers are {dev[name]:.1f} px (median) off the model's prediction "
-            f"for {self._off[name]} periods while the other cameras agree; holding still: re-register it "
-            "(projkin reregister) or servo with --track-cameras"
+            f"camera {name} moved? its markers are {self._dev[name]:.1f} px (median) off the model's prediction "
+            f"for {runs} period{'' if runs == 1 else 's'} while the other cameras agree; holding still: "
+            "re-register it (projkin reregister) or servo with --track-cameras"
         )
 
     def _weights(self, name: str, seen: np.ndarray) -> np.ndarray:
@@ -259,10 +273,18 @@ class WatchedServo:
             self.servo.hold()
             return _held_command(self.servo, q, left, right, held)
         cmd = self.servo.step(q, left, right, t=t, t_image=t_image)
+        named = self.watch.moved_now() if is_image_jump(cmd) else None
+        if named is not None:
+            return dataclasses.replace(cmd, reason=named)  # the jump is one camera's: name it
         moved = [n for n in names if self.watch.updates[n] > before.get(n, 0)]
         if moved:
             cmd = dataclasses.replace(cmd, reason=f"{cmd.reason}; camera {', '.join(moved)} re-estimated")
         return cmd
+
+
+def is_image_jump(cmd) -> bool:
+    """Whether the servo's command ``cmd`` stopped the arm on an image jump (zero ``qdot``)."""
+    return str(getattr(cmd, "reason", "")).startswith("image jump") and not np.any(getattr(cmd, "qdot", 0.0))
 
 
 def _held_command(servo, q, left, right, reason: str):

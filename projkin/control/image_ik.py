@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from projkin.geometry.jacobian import image_jacobian, image_jacobian_of
-from projkin.geometry.kinematics import chain_constants
+from projkin.geometry.kinematics import ChainConstants, chain_constants
 from projkin.model import ProjectiveModel
 
 
@@ -56,11 +56,12 @@ class BatchIKResult:
         )
 
 
-def _check_goal(model, s_goal, used):
+def _check_goal(model, s_goal, used, constants=None):
     s_goal = np.asarray(s_goal, dtype=float)
     M = model.n_markers
-    if s_goal.shape != (2, M, 2):
-        raise ValueError(f"s_goal: expected shape (2, {M}, 2), got {s_goal.shape}")
+    C = 2 if constants is None else len(constants.cameras)
+    if s_goal.shape != (C, M, 2):
+        raise ValueError(f"s_goal: expected shape ({C}, {M}, 2), got {s_goal.shape}")
     used = np.isfinite(s_goal).all(-1) if used is None else np.asarray(used, bool) & np.isfinite(s_goal).all(-1)
     if not used.any():
         raise ValueError("s_goal: no marker image to match")
@@ -79,6 +80,7 @@ def solve_image_ik_batch(
     mu0: float = 1e-3,
     rtol: float = 1e-9,
     until=None,
+    constants: ChainConstants | None = None,
 ) -> BatchIKResult:
     """`solve_image_ik` from K starts at once: every evaluation of the model is one batched call
     over the starts still running (K starts cost little more than one: the work per start is
@@ -97,14 +99,14 @@ def solve_image_ik_batch(
             they are, not finished).
         others: as `solve_image_ik`.
     """
-    s_goal, used = _check_goal(model, s_goal, used)
+    s_goal, used = _check_goal(model, s_goal, used, constants)
     n = model.n_joints
     Q = np.array(q_starts, dtype=float)
     if Q.ndim != 2 or Q.shape[1] != n or not np.isfinite(Q).all():
         raise ValueError(f"q_starts: expected (K, {n}) finite numbers, got shape {Q.shape}")
     K = len(Q)
     n_used = int(used.sum())
-    c = chain_constants(model)  # once: the model does not change during the solve
+    c = chain_constants(model) if constants is None else constants  # once: the model does not change
     r, J = residual(model, Q, s_goal, used, c)
     cost = np.einsum("km,km->k", r, r)
     mu = np.full(K, float(mu0))
@@ -176,6 +178,7 @@ def solve_image_ik(
     start_images: tuple[np.ndarray, np.ndarray] | None = None,
     rtol: float = 1e-9,
     max_rank: int | None = None,
+    constants: ChainConstants | None = None,
 ) -> ImageIKResult:
     """Configuration nearest q_start whose model images are s_goal.
 
@@ -198,15 +201,17 @@ def solve_image_ik(
             Gauss–Newton steps), e.g. `RIGID_DOF` on a redundant arm: a fitted model's
             self-motion is only nearly invisible, and a solve free to slide along it drifts by
             tenths of a radian to gain hundredths of a pixel of noise. None: every direction.
+        constants: the chain with other cameras (`projkin.geometry.kinematics.camera_constants`:
+            C cameras, ``s_goal`` and ``used`` then (C, M, ...)); None: the model's two.
     """
-    s_goal, used = _check_goal(model, s_goal, used)
+    s_goal, used = _check_goal(model, s_goal, used, constants)
     q = np.asarray(q_start, dtype=float).copy()
     if q.shape != (model.n_joints,) or not np.isfinite(q).all():
         raise ValueError(f"q_start: expected {model.n_joints} finite numbers, got shape {q.shape}")
     if max_rank is not None and max_rank < 1:
         raise ValueError(f"max_rank: expected at least 1, got {max_rank}")
     n_used = int(used.sum())
-    c = chain_constants(model)  # once: the model does not change during the solve
+    c = chain_constants(model) if constants is None else constants  # once: the model does not change
     if start_images is None:
         r, J, Jf, sf = residual(model, q, s_goal, used, c, True)
     else:
@@ -276,6 +281,7 @@ def solve_image_ik_multistart(
     explore: bool = False,
     batch: int = 8,
     expected_px: float | None = None,
+    constants: ChainConstants | None = None,
 ) -> ImageIKResult:
     """`solve_image_ik` from q_start, then from random starts around it if that ends in a local
     minimum (error above accept_px) — or always, with ``explore``, until three solutions below
@@ -306,11 +312,12 @@ def solve_image_ik_multistart(
         batch: starts solved at once.
         expected_px: RMS error a solution of a reachable target should reach (None: no such
             test).
+        constants: as `solve_image_ik` (C cameras).
     """
     q_start = np.asarray(q_start, dtype=float)
     rng = np.random.default_rng(0) if rng is None else rng
     if not explore:
-        best = solve_image_ik(model, s_goal, q_start, used, max_iter=max_iter)
+        best = solve_image_ik(model, s_goal, q_start, used, max_iter=max_iter, constants=constants)
         if best.error_px <= accept_px:
             return best
         pending = [q_start + rng.uniform(-spread, spread, size=q_start.shape) for _ in range(n_starts)]
@@ -334,7 +341,9 @@ def solve_image_ik_multistart(
                     np.sum(done & (err <= accept_px))
                 ) >= need
 
-            res = solve_image_ik_batch(model, s_goal, starts, used, max_iter=max_iter, until=enough)
+            res = solve_image_ik_batch(
+                model, s_goal, starts, used, max_iter=max_iter, until=enough, constants=constants
+            )
             for k in range(len(starts)):
                 r = res.result(k)
                 if res.finished[k] and r.error_px <= accept_px:

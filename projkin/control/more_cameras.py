@@ -19,6 +19,7 @@ import numpy as np
 
 from projkin.control.config import ServoCommand, ServoConfig
 from projkin.control.servo import Servo
+from projkin.control.targets import outside_images
 from projkin.geometry.camera import camera_lens
 from projkin.geometry.stereo import triangulate
 from projkin.model import ProjectiveModel
@@ -68,6 +69,23 @@ def transferred_targets(model: ProjectiveModel, targets: dict[str, np.ndarray]) 
     return out
 
 
+def _outside(model: ProjectiveModel, name: str, target: np.ndarray) -> str | None:
+    """Why the camera ``name`` cannot see its given target (M, 2) — a point outside its image —
+    in words; None when it can (`projkin.control.targets.target_refusal`'s test)."""
+    t = np.asarray(target, dtype=float)
+    if t.shape != (model.n_markers, 2):
+        return f"target_{name}: expected shape ({model.n_markers}, 2), got {t.shape}"
+    out = outside_images(t[None], model.image_size)[0]
+    if not out.any():
+        return None
+    m = int(np.flatnonzero(out)[0])
+    w, h = model.image_size
+    return (
+        f"target_{name}: marker {m} at ({t[m, 0]:.1f}, {t[m, 1]:.1f}) is outside the {w}x{h} image: "
+        f"that camera cannot see it ({int(out.sum())} target point(s) outside)"
+    )
+
+
 @dataclass
 class MultiCameraServo:
     """A servo over every camera of the model, one `Servo` per pair (see the module's note).
@@ -75,7 +93,8 @@ class MultiCameraServo:
     Args:
         model: the model (two or more cameras).
         targets: (M, 2) target pixels per camera name; a camera after the first two without
-            one gets the first two's, transferred (`transferred_targets`).
+            one gets the first two's, transferred (`transferred_targets`); one given with a
+            point outside its image is refused (ValueError), as for the first two.
         config: the servo's settings (every pair's).
     """
 
@@ -86,6 +105,10 @@ class MultiCameraServo:
 
     def __post_init__(self) -> None:
         names = list(self.model.camera_names)
+        for name in names[2:]:
+            refusal = None if name not in self.targets else _outside(self.model, name, self.targets[name])
+            if refusal is not None:
+                raise ValueError(refusal)  # a target the camera cannot see, as for the first two
         self.targets = transferred_targets(self.model, self.targets)
         self.pairs: dict[tuple[str, str], Servo] = {}
         for a, b in itertools.combinations(names, 2):

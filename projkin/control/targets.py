@@ -1,12 +1,12 @@
 """Whether a pair of image targets can be reached: the model's best configuration for them.
 
-A target is a pair of images (left, right) of the markers. It can be reached when some joint
-configuration of the model puts every marker there (image-space inverse kinematics on
-``P H(q) M₀``, docs/method.md §4–5), within the joint limits, with every target point inside both
-images. Before any robot moves, that says whether a hand-set or CAD-computed target is
-consistent, and how far off it is. A stereo-inconsistent pair (a point in the right image far
-from the epipolar line of its left partner) can never be reached; its epipolar distance tells
-which marker is wrong.
+A target is a pair of images (left, right) of the markers — and, with more cameras, an image in
+any camera after the first two. It can be reached when some joint configuration of the model puts
+every marker there (image-space inverse kinematics on ``P H(q) M₀``, docs/method.md §4–5, on
+every camera given), within the joint limits, with every target point inside its image. Before
+any robot moves, that says whether a hand-set or CAD-computed target is consistent, and how far
+off it is. A stereo-inconsistent pair (a point in the right image far from the epipolar line of
+its left partner) can never be reached; its epipolar distance tells which marker is wrong.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from projkin.control.image_ik import expected_ik_error_px, solve_image_ik_multistart
-from projkin.geometry.camera import lenses_of
-from projkin.geometry.kinematics import predict_images
+from projkin.geometry.camera import camera_lens, lenses_of
+from projkin.geometry.kinematics import camera_constants, predict_all_images, predict_images
 from projkin.geometry.stereo import fundamental_from_cameras, sampson_distances
 from projkin.model import ProjectiveModel
 
@@ -42,14 +42,17 @@ class TargetCheck:
 
     Attributes:
         reachable: the best configuration reproduces the target within ``accept_px``, within the
-            joint limits, and every target point lies inside both images.
-        error_px: RMS image error (px) of the best configuration found.
+            joint limits, and every target point lies inside its image.
+        error_px: RMS image error (px) of the best configuration found, over every camera given.
         q: (n,) that configuration.
         inside_images: every given target point lies inside its image.
         within_limits: q lies within the joint limits (True when none are given).
-        epipolar_px: (M,) distance of each marker's pair to the model's epipolar geometry.
-        marker_error_px: (2, M) image error of each marker at q (NaN where no target).
+        epipolar_px: (M,) distance of each marker's pair to the model's epipolar geometry (the
+            first two cameras).
+        marker_error_px: (C, M) image error of each marker at q in each camera of ``cameras``
+            (NaN where no target).
         reasons: why not reachable, in words (empty when reachable).
+        cameras: the cameras checked (names): the first two, then those with a target entry.
     """
 
     reachable: bool
@@ -61,6 +64,7 @@ class TargetCheck:
     marker_error_px: np.ndarray
     accept_px: float
     reasons: list[str] = field(default_factory=list)
+    cameras: list[str] = field(default_factory=lambda: ["left", "right"])
 
     def to_json(self) -> dict:
         """The ``projkin check-target`` answer (interface keys first, then the details)."""
@@ -76,7 +80,7 @@ class TargetCheck:
             "within_limits": self.within_limits,
             "accept_px": self.accept_px,
             "epipolar_px": nums(self.epipolar_px),
-            "marker_error_px": {"left": nums(self.marker_error_px[0]), "right": nums(self.marker_error_px[1])},
+            "marker_error_px": {name: nums(self.marker_error_px[c]) for c, name in enumerate(self.cameras)},
             "reasons": self.reasons,
         }
 
@@ -100,12 +104,17 @@ def check_target(
     q_upper: np.ndarray | None = None,
     accept_px: float | None = None,
     rng: np.random.Generator | None = None,
+    more: dict[str, np.ndarray] | None = None,
 ) -> TargetCheck:
     """The model's best configuration for an image target, and whether it reaches it.
 
     Args:
         model: the fitted projective model.
-        target_left, target_right: (M, 2) target pixels, NaN for markers without a target.
+        target_left, target_right: (M, 2) target pixels of the model's first two cameras, NaN
+            for markers without a target.
+        more: (M, 2) targets of cameras after the first two, by name (docs/interface.md, "More
+            than two cameras"): each adds its images to the IK, the error and the inside test;
+            a camera without one is not checked (the first two alone give the answer of two).
         q_start: (n,) where the search starts (default the model's reference configuration,
             else zeros); random restarts explore around it.
         q_lower, q_upper: optional (n,) joint limits.
@@ -114,12 +123,22 @@ def check_target(
         rng: generator of the random restarts (default seeded: the answer is repeatable).
 
     Raises:
-        ValueError: on shapes that do not match the model, or fewer than 3 markers with a
-            target in both images.
+        ValueError: on shapes that do not match the model, a camera the model has not (or one
+            of the first two) in ``more``, or fewer than 3 markers with a target in both of the
+            first two images.
     """
     n, M = model.n_joints, model.n_markers
     tl, tr = np.asarray(target_left, float), np.asarray(target_right, float)
-    for name, t in (("target_left", tl), ("target_right", tr)):
+    names = list(model.camera_names)
+    more = {} if more is None else dict(more)
+    for name in more:
+        if name not in names[2:]:
+            raise ValueError(f"target {name}: not a camera after the first two of the model ({', '.join(names)})")
+    extra = [c for c in names[2:] if c in more]  # in the model's order
+    checked = names[:2] + extra
+    tm = [np.asarray(more[c], float) for c in extra]
+    given = [("target_left", tl), ("target_right", tr)] + [(f"target {c}", t) for c, t in zip(extra, tm, strict=True)]
+    for name, t in given:
         if t.shape != (M, 2):
             raise ValueError(f"{name}: expected shape ({M}, 2), got {t.shape}")
         if np.isinf(t).any():
@@ -137,23 +156,33 @@ def check_target(
         accept_px = max(1.0, 3.0 * float(res))
     if not (np.isfinite(accept_px) and accept_px > 0):
         raise ValueError(f"accept_px: must be a positive number, got {accept_px!r}")
-    s_goal = np.stack([tl, tr])
+    s_goal = np.stack([tl, tr] + tm)
     used = np.isfinite(s_goal).all(-1)
     # The image IK works on pinhole points (the model's chain); errors are reported in the
     # measured images, as the targets were given.
+    pinhole = list(_pinhole(model, tl, tr))
+    for c, t in zip(extra, tm, strict=True):
+        lens = camera_lens(model, c)
+        pinhole.append(t if lens is None else lens.undistort(t))
     ik = solve_image_ik_multistart(
         model,
-        np.stack(_pinhole(model, tl, tr)),
+        np.stack(pinhole),
         q_start,
         used,
         accept_px=accept_px,
         explore=True,
         rng=np.random.default_rng(0) if rng is None else rng,
         expected_px=expected_ik_error_px(model, used),  # a look-alike above it: a wider search
+        constants=None if not extra else camera_constants(model, np.stack([model.camera(c) for c in checked])),
     )
-    pred = np.stack(predict_images(model, ik.q[None]))[:, 0]
+    if extra:
+        images = predict_all_images(model, ik.q[None])
+        pred = np.stack([images[c][0] for c in checked])
+    else:
+        pred = np.stack(predict_images(model, ik.q[None]))[:, 0]
     marker_err = np.where(used, np.linalg.norm(pred - s_goal, axis=-1), np.nan)
-    inside = bool(inside_image(tl, model.image_size).all() and inside_image(tr, model.image_size).all())
+    outside = [c for c, t in zip(checked, s_goal, strict=True) if not inside_image(t, model.image_size).all()]
+    inside = not outside
     within = True
     if q_lower is not None or q_upper is not None:
         lo = np.full(n, -np.inf) if q_lower is None else np.asarray(q_lower, float)
@@ -162,7 +191,8 @@ def check_target(
     epi = epipolar_distances(model, tl, tr)
     reasons = []
     if not inside:
-        reasons.append("a target point lies outside an image")
+        beyond = [c for c in outside if c in extra]  # named when a camera after the first two
+        reasons.append("a target point lies outside an image" + (f" (camera {', '.join(beyond)})" if beyond else ""))
     if not within:
         reasons.append("the configuration found is outside the joint limits")
     if not (np.isfinite(ik.error_px) and ik.error_px <= accept_px):
@@ -176,7 +206,16 @@ def check_target(
             why += f"; marker {bad}'s pair is {epi[bad]:.1f} px off the epipolar geometry"
         reasons.append(why)
     return TargetCheck(
-        not reasons, float(ik.error_px), ik.q, inside, within, epi, marker_err, float(accept_px), reasons
+        not reasons,
+        float(ik.error_px),
+        ik.q,
+        inside,
+        within,
+        epi,
+        marker_err,
+        float(accept_px),
+        reasons,
+        checked,
     )
 
 

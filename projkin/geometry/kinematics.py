@@ -26,8 +26,8 @@ def _check_operators(operators: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class ChainConstants:
     """What FK and the image Jacobian need of a model, once: operators (n, 4, 4), their squares,
-    kinds, markers (4, M) as columns, cameras (2, 3, 4) and each camera's orientation sign
-    (2, M) of the markers (for `predict`'s behind-the-camera test)."""
+    kinds, markers (4, M) as columns, cameras (2, 3, 4) — or (C, 3, 4): `camera_constants` — and
+    each camera's orientation sign (2, M) of the markers (for `predict`'s behind-the-camera test)."""
 
     key: tuple
     kinds: tuple[JointKind, ...]
@@ -73,6 +73,26 @@ def chain_constants(model: ProjectiveModel) -> ChainConstants:
     )
     model.__dict__["_chain_constants"] = c
     return c
+
+
+def camera_constants(model: ProjectiveModel, cameras: np.ndarray) -> ChainConstants:
+    """The model's `ChainConstants` with other cameras: ``cameras (C, 3, 4)`` of the model's frame
+    (e.g. every camera of the model, `ProjectiveModel.all_cameras`), so that the image Jacobian
+    (`projkin.geometry.jacobian.image_jacobian_of`) and the image IK work on C cameras at once."""
+    c = chain_constants(model)
+    P = np.asarray(cameras, dtype=float)
+    if P.ndim != 3 or P.shape[1:] != (3, 4):
+        raise ValueError(f"cameras: expected shape (C, 3, 4), got {P.shape}")
+    markers = c.markers_T.T
+    return ChainConstants(
+        key=c.key + (P.tobytes(),),
+        kinds=c.kinds,
+        ops=c.ops,
+        ops2=c.ops2,
+        markers_T=c.markers_T,
+        cameras=P,
+        sign=np.sign(markers @ P[:, 2].T).T,
+    )
 
 
 def joint_exponentials(operators: np.ndarray, q: np.ndarray, joint_types=None) -> np.ndarray:
