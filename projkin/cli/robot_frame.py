@@ -1,6 +1,6 @@
 """``projkin metric --urdf`` and ``projkin export`` (docs/interface.md, "From a robot's recordings
-to the robot's frame"): the cameras in the URDF's base link frame, in metres, with their
-uncertainty (`projkin.metric.robot_frame`), and written for tf, URDF, OpenCV and ROS."""
+to the robot's frame"): every camera of the model in the URDF's base link frame, in metres, with
+their uncertainty (`projkin.metric.robot_frame`), and written for tf, URDF, OpenCV and ROS."""
 
 from __future__ import annotations
 
@@ -16,7 +16,6 @@ from projkin.cli.common import EXIT_OK, CommandError, check_output, load_matchin
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
 
-CAMERAS = ("left", "right")
 STD_SAMPLES = 30
 EXPORT_KINDS = ("urdf", "tf", "opencv", "ros")
 
@@ -72,17 +71,20 @@ def _chain(args: argparse.Namespace, model: ProjectiveModel):
 
 
 def trial_points(model: ProjectiveModel, trials: TrialData) -> np.ndarray:
-    """(2, S, M, 2) the trials' image points through the model's lens (pinhole points), its
-    outliers NaN."""
-    obs = np.stack([np.asarray(trials.left, dtype=float), np.asarray(trials.right, dtype=float)])
+    """(C, S, M, 2) the trials' image points of each of the model's C cameras through its lens
+    (pinhole points), the model's outliers NaN."""
+    names = model.camera_names
+    for name in names:
+        if name not in trials.camera_names:
+            raise CommandError(f"the trial data have no camera {name!r} (they have {', '.join(trials.camera_names)})")
+    obs = np.stack([np.asarray(trials.points(name), dtype=float) for name in names])
     for o in model.outliers or []:
         s, m, c = (int(v) for v in o)
-        if 0 <= s < obs.shape[1] and 0 <= m < obs.shape[2] and c in (0, 1):
+        if 0 <= s < obs.shape[1] and 0 <= m < obs.shape[2] and 0 <= c < len(names):
             obs[c, s, m] = np.nan
-    lenses = module("projkin.geometry.camera").lenses_of(model)
-    if lenses is None:
-        return obs
-    return np.stack([lens.undistort(obs[c]) for c, lens in enumerate(lenses.lenses)])
+    camera_lens = module("projkin.geometry.camera").camera_lens
+    lenses = [camera_lens(model, name) for name in names]
+    return np.stack([obs[c] if lens is None else lens.undistort(obs[c]) for c, lens in enumerate(lenses)])
 
 
 def check_urdf(args: argparse.Namespace, model: ProjectiveModel) -> None:
@@ -121,10 +123,10 @@ def robot_frame_of(args: argparse.Namespace, model: ProjectiveModel, result, tri
 
 
 def robot_frame_fields(chain, frame, std: dict | None, note: str | None) -> dict:
-    """The JSON fields ``metric --urdf`` adds: ``T_base_<name>`` and ``robot_frame``."""
-    out: dict = {f"T_base_{name}": frame.T_base_cam[c] for c, name in enumerate(CAMERAS)}
+    """The JSON fields ``metric --urdf`` adds: ``T_base_<name>`` (every camera) and ``robot_frame``."""
+    out: dict = {f"T_base_{name}": frame.T_base_cam[c] for c, name in enumerate(frame.cameras)}
     cams = {}
-    for c, name in enumerate(CAMERAS):
+    for c, name in enumerate(frame.cameras):
         cam = {"K": frame.K[c], "T_base_aligned": frame.aligned[c]}
         if std is not None:
             cam |= {
@@ -176,14 +178,17 @@ def robot_frame_lines(fields: dict) -> str:
 
 
 def _covered_points(model: ProjectiveModel, frame, trials: TrialData | None) -> np.ndarray:
-    """(2, N, 2) measured image points of the trials (or the model's predictions over its trial
-    motions, through its lens): the region a lens was observed over."""
+    """(C, N, 2) measured image points of the trials in each of the model's C cameras (or the
+    model's predictions over its trial motions, through its lens): the region a lens was
+    observed over."""
+    names = model.camera_names
     if trials is not None:
-        return np.stack([np.asarray(trials.left).reshape(-1, 2), np.asarray(trials.right).reshape(-1, 2)])
+        return np.stack([np.asarray(trials.points(name), dtype=float).reshape(-1, 2) for name in names])
     pin = module("projkin.metric.robot_frame").model_pinhole(model, frame.q)
-    lenses = module("projkin.geometry.camera").lenses_of(model)
-    pts = pin if lenses is None else np.stack([lens.distort(pin[c]) for c, lens in enumerate(lenses.lenses)])
-    return pts.reshape(2, -1, 2)
+    camera_lens = module("projkin.geometry.camera").camera_lens
+    lenses = [camera_lens(model, name) for name in names]
+    pts = np.stack([pin[c] if lens is None else lens.distort(pin[c]) for c, lens in enumerate(lenses)])
+    return pts.reshape(len(names), -1, 2)
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -207,7 +212,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     chain, frame, _, _ = robot_frame_of(args, model, result, trials)
     for w in frame.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    poses = {name: frame.T_base_cam[c] for c, name in enumerate(CAMERAS)}
+    names = list(frame.cameras)
+    poses = {name: frame.T_base_cam[c] for c, name in enumerate(names)}
     export = module("projkin.io.export")
     if args.to in ("urdf", "tf"):
         text = (
@@ -217,14 +223,14 @@ def cmd_export(args: argparse.Namespace) -> int:
         )
         pio.write_output(args.output, text)
         if not pio.is_stdout(args.output):
-            print(f"{args.to}: {', '.join(f'{n}_optical_frame' for n in CAMERAS)} in {chain.base_link} → {args.output}")
+            print(f"{args.to}: {', '.join(f'{n}_optical_frame' for n in names)} in {chain.base_link} → {args.output}")
         return EXIT_OK
     plumb = module("projkin.geometry.plumb_bob")
-    lenses = module("projkin.geometry.camera").lenses_of(model)
+    camera_lens = module("projkin.geometry.camera").camera_lens
     covered = _covered_points(model, frame, trials)
     texts = {}
-    for c, name in enumerate(CAMERAS):
-        lens = None if lenses is None else lenses.lenses[c]
+    for c, name in enumerate(names):
+        lens = camera_lens(model, name)
         try:
             pb = plumb.fit_plumb_bob(lens, frame.K[c], covered[c], model.image_size)
         except ValueError as e:

@@ -105,9 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="trial motions that make the next fit predict best",
         description="From a model (e.g. fitted to a short first trial), choose for each joint the "
         "positions of its trial motion, within the limits, every marker predicted inside "
-        "both images, that minimise the next fit's predicted held-out error "
-        "(A- or D-optimal design, docs/method.md §11). Writes projkin-plan/1 in recording "
-        "order.",
+        "every camera's image, that minimise the next fit's predicted held-out error over every "
+        "camera's images (A- or D-optimal design, docs/method.md §11). Writes projkin-plan/1 in "
+        "recording order.",
     )
     pl.add_argument("model", metavar="MODEL.json")
     pl.add_argument("--joint-limits", metavar="LIMITS.json", required=True, help='{"lower": [n], "upper": [n]}')
@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--margin-px",
         type=non_negative("--margin-px"),
         default=20.0,
-        help="every marker predicted at least this far inside both images (default 20)",
+        help="every marker predicted at least this far inside every camera's image (default 20)",
     )
     pl.add_argument(
         "--region",

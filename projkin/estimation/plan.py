@@ -12,8 +12,9 @@ prediction covariance (its mean trace, in units of σ²). The D-optimal alternat
 mean log-determinant of the predicted 2×2 covariances instead (per region configuration, marker
 and camera: the mean log-area of the error ellipses), which weighs every predicted point's
 relative improvement alike rather than its absolute variance. Positions come from a grid over each
-joint's feasible interval (within the limits, every marker predicted inside both images with a
-margin, the marker plate not turned edge-on or away from a camera, connected to the reference),
+joint's feasible interval (within the limits, every marker predicted inside every camera's image
+with a margin, the marker plate not turned edge-on or away from a camera, connected to the
+reference),
 keep a minimum spacing (clustered positions make the per-joint initialisation fragile), and are
 chosen by coordinate exchange from the uniform design. They are written in recording order: per
 joint, from the end nearer the reference to the other end.
@@ -23,6 +24,11 @@ the data determine it, and λ's estimation variance is part of the next fit's pr
 λ is a parameter of the design too (``PlanConfig.distortion = "auto"``): at the model's λ when the
 first model kept a lens, else at λ = 0 — a first trial too short to see a lens is exactly the case
 where the planned positions must determine it, which takes markers toward the image corners.
+
+More than two cameras (docs/interface.md): the next `calibrate` refines the chain on every
+camera's images, so a camera after the first two adds its images' information on the arm (its
+own matrix and lens held at the model's, as `predict --covariance` takes them) and its predicted
+images to the criterion; and every marker must stay inside its image too.
 """
 
 from __future__ import annotations
@@ -31,9 +37,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from projkin.estimation.uncertainty import ModelUncertainty, prediction_jacobian
+from projkin.estimation.uncertainty import ModelUncertainty, camera_prediction_jacobian, prediction_jacobian
+from projkin.geometry.camera import camera_lens
 from projkin.geometry.checks import check_q
-from projkin.geometry.kinematics import predict_images
+from projkin.geometry.kinematics import predict_all_images
 from projkin.model import ProjectiveModel
 
 FORMAT_PLAN = "projkin-plan/1"
@@ -47,9 +54,9 @@ class PlanConfig:
 
     Attributes:
         positions: positions per joint (K ≥ 3).
-        margin_px: every marker predicted at least this far inside both images.
+        margin_px: every marker predicted at least this far inside every camera's image.
         min_plate_area: the markers' image polygon keeps at least this fraction of its signed
-            area at the reference in both images (smaller: the plate turns edge-on; negative: it
+            area at the reference in every image (smaller: the plate turns edge-on; negative: it
             shows its back).
         min_spacing: positions of one joint keep at least this fraction of the uniform spacing
             (feasible interval / (K − 1)) apart.
@@ -107,7 +114,7 @@ class TrialPlan:
             covariance in units of σ²; D, mean log det of its 2×2 blocks in units of σ⁴.
         uniform_objective: the same for K uniformly spaced positions on the feasible intervals.
         predicted_rms_px: √(σ̂² objective / (2 M · 2)) with the model's σ̂: the predicted RMS
-            held-out error per marker image (2 cameras × M markers), if the new recording has
+            held-out error per marker image (C cameras × M markers), if the new recording has
             the first one's noise (whatever the criterion).
         uniform_predicted_rms_px: the same for the uniform design.
         model_predicted_rms_px: the same for the given model itself (its own covariance), over
@@ -150,7 +157,8 @@ def feasible(
     min_plate_area: float = 0.3,
     reference_q: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(K,) bool: every marker predicted inside both images with a margin, plate not edge-on.
+    """(K,) bool: every marker predicted inside every camera's image with a margin, plate not
+    edge-on to any camera (`feasible_in`, all cameras).
 
     Args:
         model: the projective model predicting the images.
@@ -159,13 +167,26 @@ def feasible(
         min_plate_area: minimum ratio of the markers' signed image area to that at reference_q.
         reference_q: (n,) configuration the plate's area is compared with (model.reference_q).
     """
+    return np.all(list(feasible_in(model, q, margin_px, min_plate_area, reference_q).values()), axis=0)
+
+
+def feasible_in(
+    model: ProjectiveModel,
+    q: np.ndarray,
+    margin_px: float = 20.0,
+    min_plate_area: float = 0.3,
+    reference_q: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """Per camera of the model, by name, (K,) bool: `feasible` in that camera alone."""
     q = np.atleast_2d(check_q(q, model.n_joints))
     ref = model.reference_q if reference_q is None else reference_q
     w, h = model.image_size
-    left, right = predict_images(model, q)  # as the cameras measure them (a lens bends)
-    ok = np.ones(len(q), dtype=bool)
-    refs = predict_images(model, np.asarray(ref, dtype=float)[None])
-    for uv, uv_ref in zip((left, right), refs, strict=True):
+    images = predict_all_images(model, q)  # as the cameras measure them (a lens bends)
+    refs = predict_all_images(model, np.asarray(ref, dtype=float)[None])
+    out = {}
+    for name in model.camera_names:
+        uv, uv_ref = images[name], refs[name]
+        ok = np.ones(len(q), dtype=bool)
         inside = (
             np.isfinite(uv).all(-1)
             & (uv[..., 0] >= margin_px)
@@ -179,7 +200,8 @@ def feasible(
             with np.errstate(invalid="ignore"):
                 ratio = _polygon_area(np.where(np.isfinite(uv), uv, 0.0)) / a_ref
             ok &= np.isfinite(ratio) & (ratio >= min_plate_area)
-    return ok
+        out[name] = ok
+    return out
 
 
 def feasible_intervals(model: ProjectiveModel, lower: np.ndarray, upper: np.ndarray, config: PlanConfig) -> np.ndarray:
@@ -195,10 +217,12 @@ def feasible_intervals(model: ProjectiveModel, lower: np.ndarray, upper: np.ndar
             f"joint limits: the model's reference configuration is outside them (joint {bad + 1}: "
             f"{Q[bad]:.4g} not in [{lower[bad]:.4g}, {upper[bad]:.4g}])"
         )
-    if not feasible(model, Q[None], config.margin_px, config.min_plate_area)[0]:
+    at_ref = feasible_in(model, Q[None], config.margin_px, config.min_plate_area)
+    if not all(ok[0] for ok in at_ref.values()):
+        where = "" if len(at_ref) == 2 else f" (camera {', '.join(n for n, ok in at_ref.items() if not ok[0])})"
         raise ValueError(
             f"the model predicts a marker within {config.margin_px:g} px of an image border (or "
-            "outside) at its reference configuration: no trial motion can start there"
+            f"outside){where} at its reference configuration: no trial motion can start there"
         )
     out = np.zeros((len(Q), 2))
     for i in range(len(Q)):
@@ -222,7 +246,7 @@ def _region(
     model: ProjectiveModel, intervals: np.ndarray, size: int, config: PlanConfig, rng: np.random.Generator
 ) -> np.ndarray:
     """(≤ size, n) configurations of the working region: uniform in the box of the feasible
-    intervals, every marker inside both images (the box shrinks about the reference if few are)."""
+    intervals, every marker inside every image (the box shrinks about the reference if few are)."""
     Q = np.asarray(model.reference_q, dtype=float)
     lo, hi = intervals[:, 0], intervals[:, 1]
     if config.region_offset is not None:
@@ -280,10 +304,18 @@ def design_uncertainty(model: ProjectiveModel, distortion: str = "auto") -> Mode
     return u
 
 
-def _sample_rows(u: ModelUncertainty, q: np.ndarray) -> np.ndarray:
-    """(K, R, P) Jacobian rows of the predicted images (2 cameras × M markers × uv) at q."""
+def _sample_rows(u: ModelUncertainty, q: np.ndarray, more: tuple = ()) -> np.ndarray:
+    """(K, R, P) Jacobian rows of the predicted images (C cameras × M markers × uv) at q: the
+    first two cameras', then those of each camera ``(P (3, 4), lens or None)`` of ``more`` (the
+    cameras after the first two: on the arm's parameters only, the camera held as it is)."""
     _, J = prediction_jacobian(u, q)
-    return J.reshape(len(q), -1, J.shape[-1])
+    rows = [J.reshape(len(q), -1, J.shape[-1])]
+    for P, lens in more:
+        _, Jc = camera_prediction_jacobian(u, P, q, lens)  # (K, M, 2, n_arm)
+        R = np.zeros((len(q), Jc.shape[1] * 2, J.shape[-1]))
+        R[..., : Jc.shape[-1]] = Jc.reshape(len(q), -1, Jc.shape[-1])
+        rows.append(R)
+    return np.concatenate(rows, axis=1)
 
 
 def _objective(Lam: np.ndarray, W: np.ndarray) -> float:
@@ -402,16 +434,17 @@ def plan_trials(
             "leaving an image (or the plate turning edge-on)"
         )
 
-    # Candidates per joint and their Jacobian rows.
+    # Candidates per joint and their Jacobian rows (every camera's images).
+    more = tuple((model.camera(c), camera_lens(model, c)) for c in model.camera_names[2:])
     cand_q, cand_rows = [], []
     for i in range(n):
         values = np.linspace(intervals[i, 0], intervals[i, 1], G)
         qs = np.tile(Q, (G, 1))
         qs[:, i] = values
         cand_q.append(values)
-        cand_rows.append(_sample_rows(u, qs))
+        cand_rows.append(_sample_rows(u, qs, more))
     region = _region(model, intervals, config.region_size, config, rng)
-    Jr = _sample_rows(u, region)
+    Jr = _sample_rows(u, region, more)
     W = np.einsum("krp,krs->ps", Jr, Jr) / len(region)
     Jb = Jr.reshape(-1, 2, Jr.shape[-1])  # (region × camera × marker, uv, P)
     prior = u.prior_information

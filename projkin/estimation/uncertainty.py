@@ -344,6 +344,18 @@ def camera_prediction_covariance(u: ModelUncertainty, P: np.ndarray, q: np.ndarr
     re-registered): the arm's part of the fit's uncertainty (operators and markers), the camera
     taken as exact, carried through its ``lens`` (a `camera.Lens`, None: pinhole)."""
     n_arm = sum(u.dofs) + 3 * u.n_markers
+    _, J = camera_prediction_jacobian(u, P, q, lens)
+    C = np.einsum("kmap,pr,kmbr->kmab", J, u.covariance[:n_arm, :n_arm], J)
+    return 0.5 * (C + np.swapaxes(C, -1, -2))
+
+
+def camera_prediction_jacobian(u: ModelUncertainty, P: np.ndarray, q: np.ndarray, lens=None):
+    """Predicted images in a camera ``P (3, 4)`` the fit did not estimate (as
+    `camera_prediction_covariance`) and their derivatives with respect to the arm's parameters
+    (the first ``sum(u.dofs) + 3 M`` of u's: operators, markers), the camera and its ``lens``
+    taken as exact: ``uv (K, M, 2)`` (pinhole points), ``J (K, M, 2, n_arm)`` (of the measured
+    image, through the lens)."""
+    n_arm = sum(u.dofs) + 3 * u.n_markers
     # The camera in the first slot (fixed in the fit: no parameters of its own), the arm's block.
     arm = dataclasses.replace(
         u,
@@ -359,8 +371,7 @@ def camera_prediction_covariance(u: ModelUncertainty, P: np.ndarray, q: np.ndarr
     uv, J = uv[:, 0], J[:, 0]  # (K, M, 2), (K, M, 2, P)
     if lens is not None:
         J = lens.distort_jacobian(uv) @ J
-    C = np.einsum("kmap,pr,kmbr->kmab", J, arm.covariance, J)
-    return 0.5 * (C + np.swapaxes(C, -1, -2))
+    return uv, J
 
 
 def prediction_rms(u: ModelUncertainty, q: np.ndarray) -> np.ndarray:

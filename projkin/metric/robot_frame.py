@@ -22,6 +22,10 @@ link's frame, in metres. Two steps:
 The uncertainty (`pose_spread`) carries models drawn from the projective fit's covariance
 (docs/uncertainty.md) through the refinement, linearised at its solution: one least-squares step
 per drawn model. Pure numpy/scipy; shapes in the docstrings; bad input raises ``ValueError``.
+
+Every camera of the model is fitted (docs/interface.md, "More than two cameras"): a camera after
+the first two starts from its matrix in the self-calibration's metric frame (`camera_in_frame`,
+through the upgrade) or the URDF's upgrade, like the first two.
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from scipy.spatial.transform import Rotation
 from projkin.geometry.joints import PRISMATIC
 from projkin.geometry.kinematics import forward
 from projkin.geometry.urdf import UrdfChain, joint_motion
-from projkin.metric.geometry import MetricResult
+from projkin.metric.geometry import MetricResult, camera_in_frame
 from projkin.metric.linalg import twist_matrices, unit
 from projkin.metric.upgrade import decompose_camera
 
@@ -80,6 +84,7 @@ class RobotFrame:
         aligned: (C, 4, 4) the poses of the kept fit's start (before refinement).
         alignment: the `Alignment` of the self-calibration's axes (None without one).
         warnings: problems found, human readable.
+        cameras: the cameras' names (the model's), in the order of the arrays.
     """
 
     T_base_cam: np.ndarray
@@ -96,6 +101,7 @@ class RobotFrame:
     target: np.ndarray | None = field(default=None, repr=False)  # (C, S, M, 2) the points fitted
     start: str = ""  # the start the kept fit came from
     data: str = "model predictions"  # or "image points"
+    cameras: list[str] = field(default_factory=lambda: ["left", "right"])
 
 
 def _metric_motions(result: MetricResult, q: np.ndarray) -> np.ndarray:
@@ -164,13 +170,14 @@ def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def aligned_start(
-    result: MetricResult, chain: UrdfChain, q_ref: np.ndarray
+    result: MetricResult, chain: UrdfChain, q_ref: np.ndarray, more: tuple = ()
 ) -> tuple[Alignment, np.ndarray, np.ndarray]:
-    """(`Alignment`, camera-to-base poses (2, 4, 4), markers in the tip frame (M, 3)) from the
-    metric result mapped by the alignment."""
+    """(`Alignment`, camera-to-base poses (C, 4, 4), markers in the tip frame (M, 3)) from the
+    metric result mapped by the alignment: its two cameras, then the camera-to-metric-frame poses
+    (4, 4) of ``more`` (the cameras after the first two)."""
     al = align_axes(result, chain, q_ref)
     T = []
-    for Tw in (result.T_world_left, result.T_world_right):
+    for Tw in (result.T_world_left, result.T_world_right, *more):
         T.append(_pose(al.R @ Tw[:3, :3], al.scale * al.R @ Tw[:3, 3] + al.t))
     X_ref = _metric_motions(result, np.asarray(q_ref, dtype=float))[-1]
     Xw = result.markers @ X_ref[:3, :3].T + X_ref[:3, 3]
@@ -181,11 +188,11 @@ def aligned_start(
 
 
 def urdf_start(model, chain: UrdfChain) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(camera-to-base poses (2, 4, 4), intrinsics (2, 3, 3), markers in the tip frame (M, 3)) from the
-    URDF alone: the upgrade H from the model's frame to the base frame solves ``H Ĥ_i = T_i H`` for
-    every joint (Ĥ_i the model's operator, T_i the URDF's twist at q = 0: both unit-rate
-    generators of the same motion), linear in H. It needs no self-calibration, so it holds where
-    the metric upgrade of a short trial is poor."""
+    """(camera-to-base poses (C, 4, 4), intrinsics (C, 3, 3), markers in the tip frame (M, 3)) of
+    every camera of the model from the URDF alone: the upgrade H from the model's frame to the
+    base frame solves ``H Ĥ_i = T_i H`` for every joint (Ĥ_i the model's operator, T_i the URDF's
+    twist at q = 0: both unit-rate generators of the same motion), linear in H. It needs no
+    self-calibration, so it holds where the metric upgrade of a short trial is poor."""
     ops = np.asarray(model.operators, dtype=float)
     p, u = chain.axis_lines(np.zeros(chain.n_joints))
     pris = np.array([t == PRISMATIC for t in chain.joint_types])
@@ -200,7 +207,7 @@ def urdf_start(model, chain: UrdfChain) -> tuple[np.ndarray, np.ndarray, np.ndar
         raise ValueError("the URDF's twists give no finite upgrade of the model's frame")
     X_base = Y[:, :3] / Y[:, 3:]
     poses, Ks = [], []
-    for P in (np.asarray(model.P_left, dtype=float), np.asarray(model.P_right, dtype=float)):
+    for P in _all_cameras(model):
         K, R, t = decompose_camera(P @ np.linalg.inv(H))
         if np.median((X_base @ R.T + t)[:, 2]) < 0:  # the sign of H: markers in front of the camera
             K, R, t = decompose_camera(-P @ np.linalg.inv(H))
@@ -223,16 +230,25 @@ def trial_configurations(q_ref: np.ndarray, joint_types: list[str], span: float 
     return np.concatenate(qs)
 
 
+def _all_cameras(model) -> list[np.ndarray]:
+    """(3, 4) matrices of every camera of the model, in its order (the first two for a model
+    without ``camera_names``)."""
+    if hasattr(model, "all_cameras"):
+        return [np.asarray(P, dtype=float) for P in model.all_cameras()]
+    return [np.asarray(model.P_left, dtype=float), np.asarray(model.P_right, dtype=float)]
+
+
 def model_pinhole(model, q: np.ndarray) -> np.ndarray:
-    """(2, S, M, 2) pinhole images the projective model predicts at ``q (S, n)``: NaN behind a
-    camera or outside the image (the lens is not applied: the cameras fitted are pinhole)."""
+    """(C, S, M, 2) pinhole images the projective model predicts at ``q (S, n)`` in each of its C
+    cameras: NaN behind a camera or outside the image (the lens is not applied: the cameras
+    fitted are pinhole)."""
     ops, markers = np.asarray(model.operators, dtype=float), np.asarray(model.markers, dtype=float)
     X = np.einsum("sij,mj->smi", forward(ops, np.asarray(q, dtype=float)), markers)
     ref = np.zeros(ops.shape[0]) if model.reference_q is None else np.asarray(model.reference_q, dtype=float)
     X_ref = markers @ forward(ops, ref).T
     w, h = model.image_size
     out = []
-    for P in (np.asarray(model.P_left, dtype=float), np.asarray(model.P_right, dtype=float)):
+    for P in _all_cameras(model):
         m = X @ P.T
         sign = np.sign(X_ref @ P[2])[None]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -335,8 +351,9 @@ def robot_frame(
 ) -> RobotFrame:
     """The cameras in the URDF's base frame: `robot_bundle` on the model's pinhole predictions at
     ``q (S, n)`` (default: trial-like motions about the reference), or on the pinhole image points
-    ``obs (2, S, M, 2)`` when given, from two starts — the self-calibration ``result`` aligned with
-    the URDF (`aligned_start`) and the URDF's own upgrade (`urdf_start`) — keeping the better fit.
+    ``obs (C, S, M, 2)`` of the model's C cameras when given, from two starts — the
+    self-calibration ``result`` aligned with the URDF (`aligned_start`) and the URDF's own upgrade
+    (`urdf_start`) — keeping the better fit.
 
     Raises ValueError when the joints differ, or when neither start lets the URDF's kinematics
     explain the model's predictions (another arm, joints in another order or sign)."""
@@ -357,8 +374,10 @@ def robot_frame(
     starts, al = [], None
     if result is not None:
         try:
-            al, T0, X0 = aligned_start(result, chain, q_ref)
-            starts.append(("aligned axes", T0, np.stack([result.K_left, result.K_right]), X0))
+            # The cameras after the first two through the self-calibration's upgrade.
+            more = [camera_in_frame(P, result.H_upgrade) for P in _all_cameras(model)[2:]]
+            al, T0, X0 = aligned_start(result, chain, q_ref, tuple(T for _, T in more))
+            starts.append(("aligned axes", T0, np.stack([result.K_left, result.K_right] + [K for K, _ in more]), X0))
         except ValueError as e:
             warn.append(f"the self-calibration's axes cannot be aligned with the URDF's ({e}): its own upgrade used")
     try:
@@ -400,7 +419,8 @@ def robot_frame(
             f"{floor:.3g} px): the URDF or its joint zeros may not be this robot's"
         )
     data = "model predictions" if obs is None else "image points"
-    return RobotFrame(T, K, X, rms, int(used.sum()), T_start, al, warn, J, used, q, target, name, data)
+    names = list(getattr(model, "camera_names", ["left", "right"]))
+    return RobotFrame(T, K, X, rms, int(used.sum()), T_start, al, warn, J, used, q, target, name, data, names)
 
 
 def pose_spread(frame: RobotFrame, sampled_predictions: list[np.ndarray]) -> dict:
