@@ -15,7 +15,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from helpers.cli import run_projkin
+from helpers.cli import assert_error, run_projkin
 from helpers.three_cameras import ThreeCameras, three_cameras
 from projkin import io as pio
 from projkin.control.targets import check_target
@@ -203,3 +203,18 @@ def test_servo_names_a_bumped_camera_at_the_first_line_after_the_bump(rig, camer
     jump = {name: p + 40.0 for name, p in c.observe(q0, SIGMA, rng).items()}
     answers = servo_answers(d, [{"q": q0} | c.observe(q0, SIGMA, rng), {"q": q0} | jump])
     assert answers[1]["qdot"] == [0.0] * 6 and answers[1]["reason"].startswith("image jump"), answers[1]
+
+
+def test_servo_refuses_a_target_outside_the_third_image(rig):
+    """As a target point outside the first two images, one outside a camera's image that the
+    target gives an entry for is refused at start; left out, that camera's target is transferred."""
+    c, d = rig
+    goal = c.observe(random_configurations(c.scene, 1, max_offset=0.3, rng=np.random.default_rng(4))[0])
+    w, _ = c.model.image_size
+    goal["top"][2] = [w + 30.0, 100.0]
+    (d / "target.json").write_text(json.dumps({k: v.tolist() for k, v in goal.items()}))
+    assert_error(run_projkin("servo", d / "model.json", "--target", d / "target.json", stdin=""),
+                 "target_top: marker 2", "outside the 1024x768 image")
+    del goal["top"]
+    (d / "target.json").write_text(json.dumps({k: v.tolist() for k, v in goal.items()}))
+    assert run_projkin("servo", d / "model.json", "--target", d / "target.json", stdin="").returncode == 0
