@@ -187,6 +187,11 @@ def test_the_lab_takes_uploads_within_its_own_caps():
         many = json.dumps(_trials_doc(6, LAB_CAPS.samples + 1)).encode()  # ~0.6 MB: well under the byte limit
         with pytest.raises(ValueError, match="more than the cap of 2000 samples"):
             lab.transfer.load_trials("up.json", many)
+        # markers weigh on a fit as their square: a 64-marker upload at the samples' cap would
+        # run past the fit's time limit
+        wide = json.dumps(_trials_doc(6, 10, n_markers=LAB_CAPS.markers + 1)).encode()
+        with pytest.raises(ValueError, match=f"{LAB_CAPS.markers + 1} markers, more than the cap of 16 markers"):
+            lab.transfer.load_trials("up.json", wide)
         assert lab.state.trials is None
     finally:
         lab.close()

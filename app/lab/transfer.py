@@ -26,8 +26,10 @@ CAMERAS = ("left", "right")
 #: Largest trials file a lab accepts (a projkin-trials/1 file of thousands of samples is < 5 MB).
 MAX_UPLOAD_BYTES = 20 * 2**20
 #: What an uploaded trials file may hold (checked before anything is allocated): a 6,000-sample
-#: upload's fit held the lab's shared fit worker 62 s; the lab's arms have at most 7 joints.
-LAB_CAPS = pio.Caps(joints=12, markers=64, samples=2_000)
+#: upload's fit held the lab's shared fit worker 62 s; the lab's arms have at most 7 joints. A fit's
+#: Jacobian is dense in the markers, so its cost grows with markers²: 2,000 samples of 16 markers fit
+#: in 36 s and 0.5 GB, of 64 markers in 152 s and 2.9 GB (past the fit's 120 s limit).
+LAB_CAPS = pio.Caps(joints=12, markers=16, samples=2_000)
 #: Uploads are parsed here, off the loop thread, so a big file never stalls any lab's loop.
 UPLOADS = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="upload")
 #: Uploaded trials are of this rig when its cameras see the markers within this of the file's
