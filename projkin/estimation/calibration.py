@@ -86,6 +86,29 @@ def _failed_joints(trials: TrialData, rejected: np.ndarray) -> list[int]:
     return out
 
 
+def _few_positions_notes(trials: TrialData, markers: np.ndarray) -> list[str]:
+    """A note naming the revolute joints moved to only MIN_POSITIONS positions while the markers
+    (M, 4) lie in one plane (or are only four): such a motion does not determine a projective
+    rotation (on random arms and rigs every such fit came out far above the noise; with 8 markers
+    off one plane most fit)."""
+    X = markers / np.linalg.norm(markers, axis=1, keepdims=True)
+    s = np.linalg.svd(X, compute_uv=False)
+    if len(s) > 4 and s[3] > 1e-2 * s[0]:  # four markers: any fit may tilt them off their plane
+        return []
+    few = [
+        i + 1
+        for i, kind in enumerate(trials.types())
+        if kind == "revolute" and len(np.unique(np.round(trials.q[trials.joint == i, i], 9))) <= MIN_POSITIONS
+    ]
+    if not few:
+        return []
+    which = f"joint {few[0]}" if len(few) == 1 else "joints " + ", ".join(map(str, few))
+    return [
+        f"{which}: {MIN_POSITIONS} positions of a trial motion do not determine a rotation's operator when the "
+        "markers lie in one plane (or are only four): record 4 or more positions (9 by default)"
+    ]
+
+
 def _truncated_cost(chain: ChainProblem, obs: np.ndarray, threshold: float) -> float:
     """Σ min(e², threshold²) over the observations obs (NaN: not counted): an MSAC score."""
     err = on_observations(chain, obs).observation_errors()
@@ -226,7 +249,7 @@ def _fit_pinhole(
     err = chain.observation_errors()
     used = (chain.weights > 0) & ~rejected
 
-    notes: list[str] = []
+    notes: list[str] = _few_positions_notes(trials, chain.markers)
     cond, weak = rank_report(chain)
     for i in weak:
         fit.joints[i].rank_deficient = True
