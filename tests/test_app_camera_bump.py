@@ -130,12 +130,24 @@ def test_a_tracked_servo_re_estimates_the_bumped_camera_as_it_runs(lab: Lab, cam
     assert camera_errors(lab).max() < 1.0
 
 
-def test_re_registering_cameras_that_did_not_move_keeps_the_model(lab: Lab):
-    st = lab.state
-    P = st.model.P_left.copy(), st.model.P_right.copy()
-    command(lab, K.REREGISTER)
-    assert st.status.startswith("No camera moved"), st.status
-    assert np.array_equal(st.model.P_left, P[0]) and np.array_equal(st.model.P_right, P[1])
+def test_re_registering_cameras_that_did_not_move_keeps_the_model():
+    # Its own lab, with the cameras as calibrated: the module's lab carries cameras re-estimated
+    # by the tracked servos above from a window of periods near their goals, which can be several
+    # px off at the configurations further away (a camera the views then rightly re-register,
+    # 3 px -> 0.14 px RMS; how far off depends on the path each servo took).
+    lab = fitted_lab()
+    try:
+        st = lab.state
+        for _ in range(2):
+            command(lab, K.RANDOM_TARGET)  # the cameras see the arm at two more configurations
+        P = st.model.P_left.copy(), st.model.P_right.copy()
+        command(lab, K.REREGISTER)
+        assert st.status.startswith("No camera moved"), st.status
+        assert np.array_equal(st.model.P_left, P[0]) and np.array_equal(st.model.P_right, P[1])
+        rms = lab.bumps.last_fit.residual_px
+        assert max(before for before, _ in rms.values()) < 0.5, rms  # where the model predicts: the noise
+    finally:
+        lab.close()
 
 
 def test_bump_and_re_register_need_a_model_of_this_rig_and_an_idle_lab():

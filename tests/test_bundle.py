@@ -2,6 +2,9 @@
 
 import numpy as np
 import pytest
+from scipy.linalg import expm
+
+from helpers.poe_arms import twist
 
 from projkin.geometry import rotations as pr
 from projkin.estimation.bundle import ChainProblem, common_quadric, solve
@@ -131,3 +134,68 @@ def test_given_charts_are_used_as_they_are(rigidity):
     r1, J1 = given.evaluate(x)
     r2, J2 = by_hand.evaluate(x)
     assert np.allclose(r1, r2) and np.allclose(J1, J2)
+
+
+def _reference_residuals(prob: ChainProblem, x: np.ndarray) -> np.ndarray:
+    """`ChainProblem.evaluate`'s pixel residuals written out plainly: per sample, camera and
+    marker, H(t) = ∏ expm(t_i Ĥ_i), one projection, the division lens's residual (docs/method.md §10)."""
+    ops, markers, _ = prob.unpack(x)
+    cameras, lam, centre = prob.cameras_at(x), prob.lens_at(x), prob.lens_centre_at(x)
+    S, M = prob.t.shape[0], len(markers)
+    r = np.zeros((S, 2, M, 2))
+    for s in range(S):
+        H = np.eye(4)
+        for i in range(len(ops)):
+            H = H @ expm(prob.t[s, i] * ops[i])
+        for c in range(2):
+            for m in range(M):
+                p = cameras[c] @ H @ markers[m]
+                uv = p[:2] / p[2]
+                x_obs = prob.obs_filled[s, c, m]
+                if lam is None:
+                    res = uv - x_obs
+                else:
+                    rho2 = np.sum((x_obs - centre[c]) ** 2) / prob.lens_scale**2
+                    res = (1.0 + lam[c] * rho2) * (uv - centre[c]) - (x_obs - centre[c])
+                r[s, c, m] = res * prob.weights[s, c, m]
+    return r.ravel()
+
+
+@pytest.mark.parametrize(
+    "types, S, M, lens, free_camera, free_joints",
+    [
+        (["revolute"], 1, 1, False, False, [0]),
+        (["revolute", "prismatic", "revolute"], 7, 3, False, True, [0, 1, 2]),
+        (["prismatic", "revolute", "revolute", "prismatic"], 5, 6, True, False, [1, 3]),
+        (["revolute", "revolute", "prismatic"], 9, 4, True, True, [0, 1, 2]),
+    ],
+)
+def test_evaluate_matches_a_plain_reference_on_several_shapes(types, S, M, lens, free_camera, free_joints):
+    # evaluate's products are batched over samples, cameras and markers: against a loop over them
+    # (residuals) and central differences of that loop (Jacobian), with missing observations.
+    rng = np.random.default_rng([len(types), S, M])
+    H_PE = np.eye(4) + 0.2 * rng.normal(size=(4, 4))
+    twists = [twist(k, rng.normal(size=3), 0.3 * rng.normal(size=3)) for k in types]  # a slide ignores the point
+    ops = np.stack([H_PE @ T @ np.linalg.inv(H_PE) for T in twists])
+    markers = np.c_[rng.normal(scale=0.3, size=(M, 3)), np.ones(M)]
+    cameras = np.stack([np.c_[np.eye(3), [0.0, 0.0, 4.0]], np.c_[np.eye(3), [0.5, 0.0, 4.0]]])
+    cameras = cameras + 0.02 * rng.normal(size=cameras.shape)
+    obs = rng.normal(scale=0.2, size=(S, 2, M, 2))
+    obs[rng.random((S, 2, M)) < 0.2] = np.nan  # some markers unseen
+    prob = ChainProblem(
+        t=rng.uniform(-0.5, 0.5, size=(S, len(types))), obs=obs, cameras=cameras, operators=ops, markers=markers,
+        free_joints=free_joints, free_markers=True, free_camera=free_camera, joint_types=types,
+        lens=np.array([0.05, -0.03]) if lens else None, lens_centre=np.array([[0.01, -0.02], [0.02, 0.0]]),
+        lens_scale=0.5, free_lens_centre=lens,
+    )
+    x = prob.x0() + 1e-3 * rng.normal(size=prob.n_params)
+    r, J = prob.evaluate(x)
+    ref = _reference_residuals(prob, x)
+    assert r.shape == ref.shape == (S * 2 * M * 2,)
+    assert np.abs(r - ref).max() < 1e-12 * max(1.0, np.abs(ref).max())
+    h = 1e-6
+    Jn = np.stack([(_reference_residuals(prob, x + h * e) - _reference_residuals(prob, x - h * e)) / (2 * h)
+                   for e in np.eye(len(x))], axis=1)
+    assert J.shape == Jn.shape
+    assert np.abs(J - Jn).max() < 1e-6 * max(1.0, np.abs(J).max())
+    assert np.array_equal(prob.evaluate(x, with_jac=False)[0], r)

@@ -174,12 +174,16 @@ def test_servo_checks_the_first_image_and_single_outliers():
     servo.accept_images()  # the operator overrides: the next image is taken as it is
     assert np.any(servo.step(q, swapped, right).qdot != 0)
     # A single gross outlier mid-run is left out of that period, and said so; the servo goes on.
-    servo = Servo(case.model, *scene.observe(q + 0.1), ServoConfig())
+    # The arm is held at q: told it follows at once (no latency), the servo does not count its
+    # first command (0.1 rad per joint, the whole way to the goal) as still in flight, so every
+    # period it accepts moves. (With the latency prior the goal is "already reached" after one
+    # period and the commands are rounding noise, 1e-16 rad/s, that `qdot != 0` cannot judge.)
+    servo = Servo(case.model, *scene.observe(q + 0.1), ServoConfig(latency_periods=0))
     assert np.any(servo.step(q, left, right).qdot != 0)
     bad = left.copy()
     bad[2] += 30.0
     cmd = servo.step(q, bad, right)
-    assert np.any(cmd.qdot != 0) and "without marker 2 left" in cmd.reason and cmd.n_visible == (3, 4)
+    assert np.abs(cmd.qdot).max() > 0.1 and "without marker 2 left" in cmd.reason and cmd.n_visible == (3, 4)
     # Two in one camera: stop. With max_ignored=0, any jump stops.
     bad[0] -= 25.0
     assert np.all(servo.step(q, bad, right).qdot == 0)
@@ -187,7 +191,8 @@ def test_servo_checks_the_first_image_and_single_outliers():
     strict.step(q, left, right)
     assert np.all(strict.step(q, left + np.r_[0, 0, 30.0, 0][:, None] * [1, 0], right).qdot == 0)
     # The clean image after a corrupted one is accepted again (a bad reference cannot latch).
-    assert np.any(servo.step(q, left, right).qdot != 0) and servo.step(q, left, right).reason == "servoing"
+    cmd = servo.step(q, left, right)
+    assert np.abs(cmd.qdot).max() > 0.1 and cmd.reason == "servoing", cmd
 
 
 def test_servo_does_not_latch_on_an_outlier_below_the_jump_threshold():

@@ -234,8 +234,8 @@ class ChainProblem:
         S, n = self.t.shape
         E = exponentials(ops, self.t, self.joint_types)  # (S, n, 4, 4)
         L, R = prefix_suffix(E)
-        X = np.einsum("sij,mj->smi", R[:, 0], markers)  # (S, M, 4)
-        m = np.einsum("cij,smj->scmi", cameras, X)  # (S, 2, M, 3)
+        X = _transport(R[:, 0], markers)  # (S, M, 4)
+        m = X[:, None] @ cameras.swapaxes(1, 2)[None]  # (S, 2, M, 3)
         uv = m[..., :2] / m[..., 2:]
         w = self.weights[..., None]
         if self.lens is None:
@@ -253,22 +253,22 @@ class ChainProblem:
         if not with_jac:
             return (np.r_[r.ravel(), r_p] if self.rigidity > 0 else r.ravel()), None
         PJ = projection_jacobian(m)  # (S, 2, M, 2, 3)
-        JGP = np.einsum("scmab,cbd->scmad", PJ, cameras)  # (S,2,M,2,4)
+        JGP = PJ @ cameras[None, :, None]  # (S,2,M,2,4)
         cols = []
         # (S, M, 2·2, 4): per sample and marker, both cameras' rows, for batched matmuls.
         JGPm = JGP.transpose(0, 2, 1, 3, 4).reshape(S, len(markers), 4, 4)
         for i in self.free_joints:
-            a = np.einsum("sij,mj->smi", R[:, i], markers)  # E_i R_{i+1} M
-            b = np.einsum("sij,mj->smi", R[:, i + 1], markers)  # R_{i+1} M
+            a = _transport(R[:, i], markers)  # E_i R_{i+1} M
+            b = _transport(R[:, i + 1], markers)  # R_{i+1} M
             # d uv / d δ_k = JGP (L_i G_k a - L_{i+1} G_k b): (G_k a) first, as (S, M, 4, dof), so
             # no (S, 2, M, 2, 4, 4) outer products are formed (time and memory per sample).
             dof = gens[i].shape[0]
-            Ga = np.einsum("kpq,smq->smpk", gens[i], a)
-            Gb = np.einsum("kpq,smq->smpk", gens[i], b)
+            Ga = np.tensordot(a, gens[i], axes=([2], [2])).transpose(0, 1, 3, 2)  # G_k a: (S, M, 4, dof)
+            Gb = np.tensordot(b, gens[i], axes=([2], [2])).transpose(0, 1, 3, 2)
             col = JGPm @ (L[:, i, None] @ Ga) - JGPm @ (L[:, i + 1, None] @ Gb)  # (S, M, 4, dof)
             cols.append(col.reshape(S, len(markers), 2, 2, dof).transpose(0, 2, 1, 3, 4))  # (S,2,M,2,dof)
         if self.free_markers:
-            D = np.einsum("scmad,sde->scmae", JGP, R[:, 0])[..., :3]  # (S,2,M,2,3)
+            D = (JGP.reshape(S, -1, 4) @ R[:, 0]).reshape(JGP.shape)[..., :3]  # (S,2,M,2,3)
             Mn = len(markers)
             Dm = np.zeros(D.shape[:-1] + (Mn, 3))
             idx = np.arange(Mn)
@@ -276,7 +276,7 @@ class ChainProblem:
             cols.append(Dm.reshape(D.shape[:-1] + (3 * Mn,)))
         if self.free_camera:
             C = np.zeros(JGP.shape[:-1] + (7,))
-            C[:, 1] = np.einsum("smab,lbd,smd->smal", PJ[:, 1], self.camera_basis, X)
+            C[:, 1] = PJ[:, 1] @ np.tensordot(X, self.camera_basis, axes=([2], [2])).transpose(0, 1, 3, 2)
             cols.append(C)
         if self.rigidity > 0:
             cols.append(np.zeros(JGP.shape[:-1] + (9,)))
@@ -525,6 +525,12 @@ def rank_report(problem: ChainProblem, tol: float = 1e-7) -> tuple[float, list[i
             if np.sum(v[problem.op_slices[i]] ** 2) > 0.2 and i not in weak:
                 weak.append(i)
     return cond, weak
+
+
+def _transport(R: np.ndarray, markers: np.ndarray) -> np.ndarray:
+    """(S, M, 4) R_s M_m for (S, 4, 4) transforms and (M, 4) markers (evaluate's products are batched
+    matmuls, not einsum: the same sums, ~5x faster on these small per-sample matrices)."""
+    return (R @ markers.T).swapaxes(1, 2)
 
 
 # --------------------------------------------------------------------------------------------
