@@ -5,7 +5,6 @@ import pytest
 from scipy.linalg import expm
 
 from helpers.poe_arms import twist
-
 from projkin.geometry import rotations as pr
 from projkin.estimation.bundle import ChainProblem, common_quadric, solve
 
