@@ -253,54 +253,59 @@ class ChainProblem:
         if not with_jac:
             return (np.r_[r.ravel(), r_p] if self.rigidity > 0 else r.ravel()), None
         PJ = projection_jacobian(m)  # (S, 2, M, 2, 3)
-        JGP = PJ @ cameras[None, :, None]  # (S,2,M,2,4)
-        cols = []
+        # Every column of a pixel row is linear in that row of PJ, so the lens's factor f (d/dp of
+        # f (p - e) is f) and the weights scale the rows once here, not each block of columns.
+        Mn, p = len(markers), self.n_params
+        row = w if self.lens is None else f * w  # (S, 2, M, 1)
+        PJw = PJ * row[..., None]
+        JGP = PJw @ cameras[None, :, None]  # (S,2,M,2,4)
+        # One (rows, n_params) array filled block by block (no concatenation, no second copy
+        # for the prior's rows).
+        n_prior = len(r_p) if self.rigidity > 0 else 0
+        J_all = np.zeros((r.size + n_prior, p))
+        J = J_all[: r.size].reshape(S, 2, Mn, 2, p)
         # (S, M, 2·2, 4): per sample and marker, both cameras' rows, for batched matmuls.
-        JGPm = JGP.transpose(0, 2, 1, 3, 4).reshape(S, len(markers), 4, 4)
+        JGPm = JGP.transpose(0, 2, 1, 3, 4).reshape(S, Mn, 4, 4)
         for i in self.free_joints:
-            a = _transport(R[:, i], markers)  # E_i R_{i+1} M
-            b = _transport(R[:, i + 1], markers)  # R_{i+1} M
-            # d uv / d δ_k = JGP (L_i G_k a - L_{i+1} G_k b): (G_k a) first, as (S, M, 4, dof), so
-            # no (S, 2, M, 2, 4, 4) outer products are formed (time and memory per sample).
+            # d uv / d δ_k = JGP (L_i G_k a - L_{i+1} G_k b), a = E_i R_{i+1} M, b = R_{i+1} M:
+            # (G_k a) first, so no (S, 2, M, 2, 4, 4) outer products are formed; L_i acts on all
+            # markers and generators of a sample at once (S products of 4×4 by 4×(M·dof)).
             dof = gens[i].shape[0]
-            Ga = np.tensordot(a, gens[i], axes=([2], [2])).transpose(0, 1, 3, 2)  # G_k a: (S, M, 4, dof)
-            Gb = np.tensordot(b, gens[i], axes=([2], [2])).transpose(0, 1, 3, 2)
-            col = JGPm @ (L[:, i, None] @ Ga) - JGPm @ (L[:, i + 1, None] @ Gb)  # (S, M, 4, dof)
-            cols.append(col.reshape(S, len(markers), 2, 2, dof).transpose(0, 2, 1, 3, 4))  # (S,2,M,2,dof)
+            Ga = np.tensordot(_transport(R[:, i], markers), gens[i], axes=([2], [2]))  # (S, M, dof, 4)
+            Gb = np.tensordot(_transport(R[:, i + 1], markers), gens[i], axes=([2], [2]))
+            La = (L[:, i] @ Ga.transpose(0, 3, 1, 2).reshape(S, 4, Mn * dof)).reshape(S, 4, Mn, dof)
+            Lb = (L[:, i + 1] @ Gb.transpose(0, 3, 1, 2).reshape(S, 4, Mn * dof)).reshape(S, 4, Mn, dof)
+            col = JGPm @ La.transpose(0, 2, 1, 3) - JGPm @ Lb.transpose(0, 2, 1, 3)  # (S, M, 4, dof)
+            J[..., self.op_slices[i]] = col.reshape(S, Mn, 2, 2, dof).transpose(0, 2, 1, 3, 4)
+        off = self.n_op
         if self.free_markers:
             D = (JGP.reshape(S, -1, 4) @ R[:, 0]).reshape(JGP.shape)[..., :3]  # (S,2,M,2,3)
-            Mn = len(markers)
-            Dm = np.zeros(D.shape[:-1] + (Mn, 3))
+            Jm = J[..., off : off + 3 * Mn].reshape(S, 2, Mn, 2, Mn, 3)  # a view: marker m's block
             idx = np.arange(Mn)
-            Dm[:, :, idx, :, idx, :] = D.transpose(2, 0, 1, 3, 4)
-            cols.append(Dm.reshape(D.shape[:-1] + (3 * Mn,)))
+            Jm[:, :, idx, :, idx, :] = D.transpose(2, 0, 1, 3, 4)
+            off += 3 * Mn
         if self.free_camera:
-            C = np.zeros(JGP.shape[:-1] + (7,))
-            C[:, 1] = PJ[:, 1] @ np.tensordot(X, self.camera_basis, axes=([2], [2])).transpose(0, 1, 3, 2)
-            cols.append(C)
-        if self.rigidity > 0:
-            cols.append(np.zeros(JGP.shape[:-1] + (9,)))
+            J[:, 1, ..., off : off + 7] = PJw[:, 1] @ np.tensordot(X, self.camera_basis, axes=([2], [2])).transpose(
+                0, 1, 3, 2
+            )
+            off += 7
+        off += self.n_quadric  # the quadric's columns: zero on the pixel rows
         if self.lens is not None:
             assert lam is not None  # with f, e, xe and rho2 from the residual's lens branch above
-            cols = [c * f[..., None] for c in cols]  # d/dp of f (p - e) is f
             if self.free_lens_centre:
                 pe = uv - e
-                Ec = np.zeros(JGP.shape[:-1] + (4,))  # (S, 2, M, 2, 4)
                 for c in range(2):
                     Jc = (1.0 - f[:, c, :, :, None]) * np.eye(2) - (2.0 * lam[c] / self.lens_scale**2) * pe[
                         :, c, :, :, None
                     ] * xe[:, c, :, None, :]
-                    Ec[:, c, :, :, 2 * c : 2 * c + 2] = Jc
-                cols.append(Ec)
-            Lc = np.zeros(JGP.shape[:-1] + (2,))
+                    J[:, c, ..., off + 2 * c : off + 2 * c + 2] = Jc * w[:, c, :, :, None]
+                off += 4
             for c in range(2):
-                Lc[:, c, :, :, c] = rho2[:, c, :, None] * (uv[:, c] - e[0, c])
-            cols.append(Lc)
-        J = np.concatenate(cols, axis=-1) * w[..., None]
-        J = J.reshape(-1, J.shape[-1])
+                J[:, c, ..., off + c] = rho2[:, c, :, None] * (uv[:, c] - e[0, c]) * w[:, c]
         if self.rigidity > 0:
-            return np.r_[r.ravel(), r_p], np.vstack([J, J_p])
-        return r.ravel(), J
+            J_all[r.size :] = J_p
+            return np.r_[r.ravel(), r_p], J_all
+        return r.ravel(), J_all
 
     def commit(self, x: np.ndarray) -> None:
         """Move the chart origins to x (so the next solve starts at δ = 0)."""
@@ -484,6 +489,10 @@ def solve(
         # solve's setup and two evaluations).
         if np.max(step[:n_op], initial=0.0) < CHART_STEP_DONE:
             break
+        if isinstance(sol, _LMResult) and sol.converged and np.max(step[:n_op], initial=0.0) < 0.5 * chart_bound:
+            # Converged inside the chart's bounds: a stationary point in every chart, so the next
+            # round would stop after two passes over all the samples, moving nothing it can see.
+            break
     return problem
 
 
@@ -560,6 +569,7 @@ class _LMResult:
     x: np.ndarray
     cost: float
     nfev: int
+    converged: bool = False  # stopped by ftol or xtol (not by max_nfev or a damping blow-up)
 
 
 def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: float, with_jac: bool):
@@ -578,7 +588,7 @@ def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: f
         cost += 0.5 * f_scale**2 * float(np.sum(rho[0]))
         if with_jac:
             Jd = J[:nd]
-            Jw = Jd * rho[1][:, None]
+            Jw = Jd if loss == "linear" else Jd * rho[1][:, None]  # ρ' = 1: no weighted copy of J
             A += Jw.T @ Jd
             g += Jw.T @ rd
         prior = (r[nd:], None if J is None else J[nd:])
@@ -617,6 +627,7 @@ def _levenberg_marquardt(
         on_eval()
     D = np.maximum(np.diag(A), 1e-12 * max(float(np.max(np.diag(A), initial=0.0)), 1e-300))
     mu, nu = damping, 2.0
+    converged = False
     while nfev < max_nfev:
         D = np.maximum(D, np.diag(A))
         try:
@@ -626,6 +637,7 @@ def _levenberg_marquardt(
         x_new = np.clip(x + h, lower, upper)
         h = x_new - x
         if np.linalg.norm(h) <= xtol * (np.linalg.norm(x) + xtol):
+            converged = True
             break
         # The Jacobian at the trial point too: most steps are taken, and its second pass over
         # the samples would cost more than the Jacobian of a step that is not.
@@ -641,10 +653,11 @@ def _levenberg_marquardt(
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
             nu = 2.0
             if decrease <= ftol * max(cost, 1e-300):
+                converged = True
                 break
         else:
             mu *= nu
             nu *= 2.0
             if mu > 1e16:
                 break
-    return _LMResult(x=x, cost=cost, nfev=nfev)
+    return _LMResult(x=x, cost=cost, nfev=nfev, converged=converged)
