@@ -46,12 +46,16 @@ def one_run(n_samples: int, k1: float) -> dict:
     scene.rig.k1 = (k1, k1)
     trials = make_trials(scene, span=0.6, n_positions=max(n_samples // 6, 3), sigma=0.1,
                          rng=np.random.default_rng(0), truth=False)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    base = before.ru_maxrss
     t0 = time.perf_counter()
     model = calibrate(trials)
     seconds = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
-    return {"n_samples": trials.n_samples, "seconds": seconds, "peak_rss_mib": peak / 1024.0,
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    peak = after.ru_maxrss  # KiB on Linux
+    # CPU time (one BLAS thread): what the fit costs whatever else the shared machine runs.
+    cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+    return {"n_samples": trials.n_samples, "seconds": seconds, "cpu_seconds": cpu, "peak_rss_mib": peak / 1024.0,
             "rss_before_fit_mib": base / 1024.0, "residual_rms_px": float(model.residual_rms_px),
             "n_outliers": int(model.n_outliers), "lens_kept": model.distortion is not None}
 
@@ -98,17 +102,19 @@ def write(out: dict, name: str, out_dir: Path = RESULTS, meta: dict | None = Non
         "",
         f"`python benchmarks/scale.py`: simulated RX90 trial motions, N / 6 positions per joint, σ = 0.1 px, "
         f"{cameras}; one fresh process per "
-        "size, one BLAS thread. The 2-core machine is shared with other work, so times are upper bounds "
-        f"(load average at the end: {', '.join(f'{v:.1f}' for v in out['load_average'])}).",
+        "size, one BLAS thread. The 2-core machine is shared with other work, so wall times are upper bounds "
+        f"(load average at the end: {', '.join(f'{v:.1f}' for v in out['load_average'])}); the CPU time is "
+        "the fit's own (what the wall time is on an idle core).",
         "",
-        "| samples | time [s] | peak RSS [MiB] | RSS of the fit [MiB] | residual RMS [px] | lens kept | note |",
-        "|---:|---:|---:|---:|---:|---|---|",
+        "| samples | time [s] | CPU [s] | peak RSS [MiB] | RSS of the fit [MiB] | residual RMS [px] | lens kept | note |",
+        "|---:|---:|---:|---:|---:|---:|---|---|",
     ]
     for r in out["rows"]:
         if not r.get("seconds"):
-            lines.append(f"| {r['n_samples']} | | | | | | {r.get('note', '')} |")
+            lines.append(f"| {r['n_samples']} | | | | | | | {r.get('note', '')} |")
             continue
-        lines.append(f"| {r['n_samples']} | {r['seconds']:.1f} | {r['peak_rss_mib']:.0f} | "
+        cpu = f"{r['cpu_seconds']:.1f}" if "cpu_seconds" in r else ""
+        lines.append(f"| {r['n_samples']} | {r['seconds']:.1f} | {cpu} | {r['peak_rss_mib']:.0f} | "
                      f"{r['peak_rss_mib'] - r['rss_before_fit_mib']:.0f} | {r['residual_rms_px']:.4f} | "
                      f"{'yes' if r['lens_kept'] else 'no'} | {r.get('note', '')} |")
     goal = [r for r in done if r["n_samples"] >= GOAL_SAMPLES]
@@ -117,8 +123,9 @@ def write(out: dict, name: str, out_dir: Path = RESULTS, meta: dict | None = Non
               f"data's) **{exponent(ns, fit_mib):.2f}**."]
     if goal:
         ok = all(r["seconds"] <= GOAL_SECONDS and r["peak_rss_mib"] <= GOAL_MIB for r in goal)
+        ok_cpu = all(r.get("cpu_seconds", r["seconds"]) <= GOAL_SECONDS and r["peak_rss_mib"] <= GOAL_MIB for r in goal)
         lines.append(f"Goal at {GOAL_SAMPLES:,} samples (≤ {GOAL_SECONDS:.0f} s, ≤ {GOAL_MIB / 1024:.0f} GB): "
-                     f"**{'met' if ok else 'not met'}**.")
+                     f"**{'met' if ok else 'not met'}** in wall time, **{'met' if ok_cpu else 'not met'}** in CPU time.")
     text = "\n".join(lines)
     print(text)
     write_markdown(out_dir / f"{name}.md", text, meta)

@@ -18,23 +18,28 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, overload
+from typing import TYPE_CHECKING, Any, Literal, overload
 
 import numpy as np
 from scipy.optimize import least_squares
 
-from projkin.estimation.losses import data_only_loss, loss_terms
+from projkin.estimation.chunked import CHUNK_SAMPLES, DAMPING, LMResult, levenberg_marquardt, sample_chunks
+from projkin.estimation.losses import data_only_loss
 from projkin.geometry.jacobian import prefix_suffix, projection_jacobian
 from projkin.geometry.joints import exponentials, kinds_of
+from projkin.geometry.kinematics import forward, operators_at
 from projkin.geometry.rotations import chart_derivatives
+
+if TYPE_CHECKING:
+    from projkin.geometry.camera import LensPair
+    from projkin.model import ProjectiveModel
 
 # Above this many pixel residuals (500 samples of 4 markers) the solves switch from scipy's trf
 # (an SVD of the whole Jacobian per iteration: 13 s and 225 MB at 20,000 extra samples) to
-# Levenberg–Marquardt on normal equations accumulated over chunks of samples: time and memory
-# linear in the samples, a few (p, p) matrices whatever their number (3x faster already at 2,000
-# samples, the same minimum).
+# Levenberg–Marquardt on normal equations accumulated over chunks of samples (`chunked`): time
+# and memory linear in the samples, a few (p, p) matrices whatever their number (3x faster
+# already at 2,000 samples, the same minimum).
 LARGE_PROBLEM_RESIDUALS = 8_000
-CHUNK_SAMPLES = 1024
 # The calibration's chain steps stop once an iteration lowers the cost by less than this many
 # noise variances in all (χ²/2 units: the cost of N residuals at noise level σ is about N σ²/2,
 # one standard error on one parameter costs σ²/2): a decrease the data cannot tell from zero.
@@ -43,9 +48,6 @@ CHUNK_SAMPLES = 1024
 # choice can change the basin the whole fit ends in.
 NOISE_FLOOR_CHI2 = 1e-3
 CHART_STEP_DONE = 1e-4
-# Levenberg–Marquardt's initial damping (times the normal matrix's diagonal); one started at a
-# subset's optimum (the final polish on every sample) nearly none: 2 steps, not 7 (same cost to 1e-8).
-DAMPING, POLISH_DAMPING = 1e-3, 1e-6
 
 
 @dataclass
@@ -127,6 +129,59 @@ class ChainProblem:
             self.cameras, self.bases = cameras, dict(self.charts[0])
             if self.free_camera:
                 self.camera_basis = self.charts[1]
+
+    @classmethod
+    def from_model(
+        cls,
+        model: ProjectiveModel,
+        q: np.ndarray,
+        obs: np.ndarray,
+        Q: np.ndarray,
+        *,
+        joint_types: list[str] | None = None,
+        weights: np.ndarray | None = None,
+        rigidity: float = 0.0,
+        free_camera: bool = True,
+        lenses: LensPair | None = None,
+        free_lens_centre: bool = False,
+    ) -> ChainProblem:
+        """A fitted model's chain problem about the reference Q (step 3's, eq 16): its operators
+        and markers carried to Q, t = q - Q, every joint and the markers free, its two cameras.
+
+        Args:
+            model: the fitted model (operators at zero, markers, cameras).
+            q: (S, n) joint readings; obs: (S, 2, M, 2) their pixels (NaN where missing).
+            Q: (n,) the reference configuration.
+            joint_types: the joints' kinds (None: the model's).
+            weights: (S, 2, M) (None: 1 where obs is finite).
+            rigidity, free_camera, free_lens_centre: as the attributes.
+            lenses: a `projkin.geometry.camera.LensPair` whose division parameters (at its λ,
+                centres and scale) are fitted with the chain; None: pinhole cameras.
+        """
+        types = model.joint_types if joint_types is None else joint_types
+        M_Q = model.markers @ forward(model.operators, Q, types).T
+        lens: dict[str, Any] = {}
+        if lenses is not None:
+            lens = dict(
+                lens=np.array([ln.lam for ln in lenses.lenses]),
+                lens_centre=np.stack([ln.centre for ln in lenses.lenses]),
+                lens_scale=lenses.left.scale,
+                free_lens_centre=free_lens_centre,
+            )
+        return cls(
+            t=q - Q,
+            obs=obs,
+            cameras=model.cameras,
+            operators=operators_at(model.operators, Q, types),
+            markers=M_Q / M_Q[:, 3:],
+            free_joints=list(range(model.n_joints)),
+            free_markers=True,
+            weights=weights,  # type: ignore[arg-type]  # None: from obs, in __post_init__
+            rigidity=rigidity,
+            free_camera=free_camera,
+            joint_types=types,
+            **lens,
+        )
 
     def _recentre(self) -> None:
         self.bases = {i: self.kinds[i].chart_basis(self.operators[i]) for i in self.free_joints}
@@ -458,7 +513,7 @@ def solve(
         x0 = problem.x0()
         if problem.obs.size > LARGE_PROBLEM_RESIDUALS:
             # Many samples: time and memory linear in them (normal equations in chunks).
-            sol = _levenberg_marquardt(
+            sol = levenberg_marquardt(
                 problem, x0, loss, f_scale, lower, upper, max_nfev, on_eval, ftol=ftol, damping=damping
             )
         else:
@@ -489,7 +544,7 @@ def solve(
         # solve's setup and two evaluations).
         if np.max(step[:n_op], initial=0.0) < CHART_STEP_DONE:
             break
-        if isinstance(sol, _LMResult) and sol.converged and np.max(step[:n_op], initial=0.0) < 0.5 * chart_bound:
+        if isinstance(sol, LMResult) and sol.converged and np.max(step[:n_op], initial=0.0) < 0.5 * chart_bound:
             # Converged inside the chart's bounds: a stationary point in every chart, so the next
             # round would stop after two passes over all the samples, moving nothing it can see.
             break
@@ -540,124 +595,3 @@ def _transport(R: np.ndarray, markers: np.ndarray) -> np.ndarray:
     """(S, M, 4) R_s M_m for (S, 4, 4) transforms and (M, 4) markers (evaluate's products are batched
     matmuls, not einsum: the same sums, ~5x faster on these small per-sample matrices)."""
     return (R @ markers.T).swapaxes(1, 2)
-
-
-# --------------------------------------------------------------------------------------------
-# Large problems: Levenberg–Marquardt on normal equations, accumulated over chunks of samples
-
-
-def sample_chunks(problem: ChainProblem, size: int | None = None):
-    """The problem restricted to consecutive chunks of its samples (shared chart and state)."""
-    import copy
-
-    size = CHUNK_SAMPLES if size is None else size
-    S = len(problem.t)
-    for s0 in range(0, S, size):
-        sub = copy.copy(problem)
-        sl = slice(s0, min(s0 + size, S))
-        sub.t, sub.obs, sub.obs_filled, sub.weights = (
-            problem.t[sl],
-            problem.obs[sl],
-            problem.obs_filled[sl],
-            problem.weights[sl],
-        )
-        yield sub
-
-
-@dataclass
-class _LMResult:
-    x: np.ndarray
-    cost: float
-    nfev: int
-    converged: bool = False  # stopped by ftol or xtol (not by max_nfev or a damping blow-up)
-
-
-def normal_equations(problem: ChainProblem, x: np.ndarray, loss: str, f_scale: float, with_jac: bool):
-    """(cost, JᵀWJ, JᵀWr) at x, the robust loss on the pixel residuals (IRLS weights ρ'),
-    plain squares on the rigidity prior; cost = ½ Σ f_scale² ρ((r/f_scale)²) as scipy's."""
-    p = problem.n_params
-    A = np.zeros((p, p)) if with_jac else None
-    g = np.zeros(p) if with_jac else None
-    cost = 0.0
-    prior = None
-    for sub in sample_chunks(problem):
-        r, J = sub.evaluate(x, with_jac=with_jac)
-        nd = sub.obs.size
-        rd = r[:nd]
-        rho = loss_terms(loss, (rd / f_scale) ** 2)
-        cost += 0.5 * f_scale**2 * float(np.sum(rho[0]))
-        if with_jac:
-            Jd = J[:nd]
-            Jw = Jd if loss == "linear" else Jd * rho[1][:, None]  # ρ' = 1: no weighted copy of J
-            A += Jw.T @ Jd
-            g += Jw.T @ rd
-        prior = (r[nd:], None if J is None else J[nd:])
-    if prior is not None and prior[0].size:  # the prior's rows are the same in every chunk
-        rp, Jp = prior
-        cost += 0.5 * float(rp @ rp)
-        if A is not None and g is not None and Jp is not None:  # with_jac
-            A += Jp.T @ Jp
-            g += Jp.T @ rp
-    return cost, A, g
-
-
-def _levenberg_marquardt(
-    problem: ChainProblem,
-    x0: np.ndarray,
-    loss: str,
-    f_scale: float,
-    lower: np.ndarray,
-    upper: np.ndarray,
-    max_nfev: int,
-    on_eval: Callable[[], None] | None = None,
-    ftol: float = 1e-12,
-    xtol: float = 1e-12,
-    damping: float = DAMPING,
-) -> _LMResult:
-    """Minimise the (robust) cost of a chain problem within bounds by Levenberg–Marquardt.
-
-    Steps solve (JᵀWJ + μ D) h = -JᵀWr, D the diagonal of JᵀWJ (scale invariance, as scipy's
-    ``x_scale="jac"``), and are clipped to the bounds; μ follows Nielsen's update. Each
-    evaluation streams the samples in chunks, so memory stays O(chunk · params + params²).
-    """
-    x = np.clip(x0.astype(float), lower, upper)
-    cost, A, g = normal_equations(problem, x, loss, f_scale, True)
-    nfev = 1
-    if on_eval is not None:
-        on_eval()
-    D = np.maximum(np.diag(A), 1e-12 * max(float(np.max(np.diag(A), initial=0.0)), 1e-300))
-    mu, nu = damping, 2.0
-    converged = False
-    while nfev < max_nfev:
-        D = np.maximum(D, np.diag(A))
-        try:
-            h = np.linalg.solve(A + mu * np.diag(D), -g)
-        except np.linalg.LinAlgError:
-            h = np.linalg.lstsq(A + mu * np.diag(D), -g, rcond=None)[0]
-        x_new = np.clip(x + h, lower, upper)
-        h = x_new - x
-        if np.linalg.norm(h) <= xtol * (np.linalg.norm(x) + xtol):
-            converged = True
-            break
-        # The Jacobian at the trial point too: most steps are taken, and its second pass over
-        # the samples would cost more than the Jacobian of a step that is not.
-        new_cost, A_new, g_new = normal_equations(problem, x_new, loss, f_scale, True)
-        nfev += 1
-        if on_eval is not None:
-            on_eval()
-        predicted = -(h @ g + 0.5 * h @ (A @ h))
-        ratio = (cost - new_cost) / predicted if predicted > 0 else -1.0
-        if np.isfinite(new_cost) and new_cost < cost and ratio > 0:
-            decrease = cost - new_cost
-            x, cost, A, g = x_new, new_cost, A_new, g_new
-            mu *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
-            nu = 2.0
-            if decrease <= ftol * max(cost, 1e-300):
-                converged = True
-                break
-        else:
-            mu *= nu
-            nu *= 2.0
-            if mu > 1e16:
-                break
-    return _LMResult(x=x, cost=cost, nfev=nfev, converged=converged)

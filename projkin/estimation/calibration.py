@@ -22,7 +22,8 @@ import copy
 
 import numpy as np
 
-from projkin.estimation.bundle import POLISH_DAMPING, ChainProblem, rank_report
+from projkin.estimation.bundle import ChainProblem, rank_report
+from projkin.estimation.chunked import POLISH_DAMPING
 from projkin.estimation.common import FIT_SAMPLES, observations, on_observations, rms, spread_samples
 from projkin.estimation.lens_test import model_cost, with_lens
 from projkin.estimation.passes import (

@@ -11,7 +11,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from projkin.estimation.bundle import NOISE_FLOOR_CHI2, POLISH_DAMPING, ChainProblem, solve
+from projkin.estimation.bundle import NOISE_FLOOR_CHI2, ChainProblem, solve
+from projkin.estimation.chunked import POLISH_DAMPING
 from projkin.estimation.common import FIT_SAMPLES, observations, on_observations, rms, spread_samples
 from projkin.estimation.passes import (
     EXCESS_PREFIX,
@@ -278,7 +279,7 @@ def _tail_covariance(chain: ChainProblem, k: int, sigma2: float) -> np.ndarray |
     """(k, k) covariance of the chain's last k parameters, the others free: σ̂² times the inverse
     of the Schur complement of the Gauss–Newton normal matrix (pinv: the chain's charts may
     leave a near-gauge direction). None when singular."""
-    from projkin.estimation.bundle import normal_equations
+    from projkin.estimation.chunked import normal_equations
 
     _, A, _ = normal_equations(chain, chain.x0(), "linear", 1.0, True)
     p = chain.n_params - k
@@ -434,29 +435,16 @@ def _chain_of(
 ) -> ChainProblem:
     """Step 3's chain problem of a fitted model (about the reference), on measured images obs
     with the lens parameters free when ``lenses`` (a `camera.LensPair`) is given."""
-    from projkin.geometry.kinematics import operators_at
-
-    Q = trials.infer_reference_q()
-    types = trials.types()
-    ops_Q = operators_at(model.operators, Q, types)
-    M_Q = model.markers @ forward(model.operators, Q, types).T
-    M_Q = M_Q / M_Q[:, 3:]
-    lens = None if lenses is None else np.array([lenses.left.lam, lenses.right.lam])
-    return ChainProblem(
-        t=trials.q - Q,
-        obs=obs,
-        cameras=model.cameras,
-        operators=ops_Q,
-        markers=M_Q,
-        free_joints=list(range(trials.n_joints)),
-        free_markers=True,
+    return ChainProblem.from_model(
+        model,
+        trials.q,
+        obs,
+        trials.infer_reference_q(),
+        joint_types=trials.types(),
+        weights=(used & np.isfinite(obs).all(-1)).astype(float),
         rigidity=rigidity,
         free_camera=FREE_CAMERA,
-        joint_types=types,
-        weights=(used & np.isfinite(obs).all(-1)).astype(float),
-        lens=lens,
-        lens_centre=None if lenses is None else np.stack([l.centre for l in lenses.lenses]),
-        lens_scale=1.0 if lenses is None else lenses.left.scale,
+        lenses=lenses,
     )
 
 

@@ -11,7 +11,6 @@ The extra cameras' observations enter as pinhole points (undistorted by their ow
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -21,7 +20,7 @@ from projkin.estimation.calibration import RIGIDITY
 from projkin.estimation.resection import with_more_cameras
 from projkin.estimation.uncertainty import fit_uncertainty
 from projkin.geometry.camera import camera_lens, lenses_of
-from projkin.geometry.kinematics import forward, operators_at, operators_at_zero
+from projkin.geometry.kinematics import forward, operators_at_zero
 from projkin.geometry.resection import project
 from projkin.model import ProjectiveModel
 from projkin.trials import TrialData
@@ -32,36 +31,13 @@ OUTLIER_PX = 3.0  # an extra camera's observation this far off its resection (an
 def _first_two_problem(model: ProjectiveModel, trials: TrialData, rigidity: float) -> tuple[ChainProblem, np.ndarray]:
     """The final chain problem of the first two cameras at the model (no refit), and Q."""
     Q = trials.infer_reference_q() if model.reference_q is None else np.asarray(model.reference_q, float)
-    types = model.joint_types
-    ops_Q = operators_at(model.operators, Q, types)
-    M_Q = model.markers @ forward(model.operators, Q, types).T
-    M_Q = M_Q / M_Q[:, 3:]
     obs = np.stack([trials.left, trials.right], axis=1)
     weights = np.isfinite(obs).all(-1).astype(float)
     for s, m, c in model.outliers:
         if s < len(weights) and c < 2:
             weights[s, c, m] = 0.0
-    pair = lenses_of(model)
-    lens: dict[str, Any] = {}
-    if pair is not None:
-        lens = dict(
-            lens=np.array([ln.lam for ln in pair.lenses]),
-            lens_centre=np.stack([ln.centre for ln in pair.lenses]),
-            lens_scale=pair.left.scale,
-        )
-    chain = ChainProblem(
-        t=trials.q - Q,
-        obs=obs,
-        cameras=model.cameras,
-        operators=ops_Q,
-        markers=M_Q,
-        free_joints=list(range(model.n_joints)),
-        free_markers=True,
-        free_camera=True,
-        weights=weights,
-        rigidity=rigidity,
-        joint_types=types,
-        **lens,
+    chain = ChainProblem.from_model(
+        model, trials.q, obs, Q, weights=weights, rigidity=rigidity, free_camera=True, lenses=lenses_of(model)
     )
     return chain, Q
 

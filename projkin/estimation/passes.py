@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from projkin.estimation.bundle import DAMPING, NOISE_FLOOR_CHI2, ChainProblem, solve
+from projkin.estimation.bundle import NOISE_FLOOR_CHI2, ChainProblem, solve
+from projkin.estimation.chunked import DAMPING
 from projkin.estimation.common import on_observations, rms
 from projkin.estimation.joint_init import THOROUGH_INIT, frame, joint_init, metric_seed, robust_quadric
 from projkin.geometry.joints import KINDS

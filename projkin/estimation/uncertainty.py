@@ -33,7 +33,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from projkin.estimation.bundle import ChainProblem, sample_chunks
+from projkin.estimation.bundle import ChainProblem
+from projkin.estimation.chunked import sample_chunks
 from projkin.geometry.checks import check_q
 from projkin.geometry.joints import KINDS, check_joint_types, infer_joint_types
 from projkin.geometry.kinematics import predict_images
@@ -442,9 +443,6 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
         trials: the TrialData the model was fitted to.
         rigidity: weight of the rigidity prior the model was fitted with (calibrate's default).
     """
-    from projkin.estimation.bundle import common_quadric
-    from projkin.geometry.kinematics import forward, operators_at
-
     if trials.n_joints != model.n_joints or trials.n_markers != model.n_markers:
         raise ValueError(
             f"trials: {trials.n_joints} joints and {trials.n_markers} markers, but the "
@@ -452,9 +450,6 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
         )
     Q = trials.infer_reference_q() if model.reference_q is None else np.asarray(model.reference_q, float)
     types = getattr(model, "joint_types", None) or None
-    ops_Q = operators_at(model.operators, Q, types)
-    M_Q = model.markers @ forward(model.operators, Q, types).T
-    M_Q = M_Q / M_Q[:, 3:]
     obs = np.stack([trials.left, trials.right], axis=1)
     weights = np.isfinite(obs).all(-1).astype(float)
     for s, m, c in model.outliers:
@@ -463,29 +458,20 @@ def uncertainty_from_trials(model, trials, rigidity: float = 1000.0) -> ModelUnc
     from projkin.geometry.camera import Lens, lenses_of
 
     pair = lenses_of(model)
-    lens: dict[str, Any] = {}
-    if pair is not None:  # the lens parameters at the model's values, the centres free if estimated
-        image = Lens.for_image(model.image_size)
-        lens = dict(
-            lens=np.array([l.lam for l in pair.lenses]),
-            lens_centre=np.stack([l.centre for l in pair.lenses]),
-            lens_scale=pair.left.scale,
-            free_lens_centre=any(np.max(np.abs(l.centre - image.centre)) > 1e-9 for l in pair.lenses),
-        )
-    chain = ChainProblem(
-        t=trials.q - Q,
-        obs=obs,
-        cameras=model.cameras,
-        operators=ops_Q,
-        markers=M_Q,
-        free_joints=list(range(model.n_joints)),
-        free_markers=True,
+    # The lens parameters at the model's values, the centres free if estimated.
+    image = Lens.for_image(model.image_size)
+    free_centre = pair is not None and any(np.max(np.abs(l.centre - image.centre)) > 1e-9 for l in pair.lenses)
+    chain = ChainProblem.from_model(
+        model,
+        trials.q,
+        obs,
+        Q,
+        joint_types=types,
         weights=weights,
         rigidity=rigidity,
-        quadric=common_quadric(ops_Q, joint_types=types)[0] if rigidity > 0 else None,
         free_camera=True,
-        joint_types=types,
-        **lens,
+        lenses=pair,
+        free_lens_centre=free_centre,
     )
     return fit_uncertainty(chain, Q)
 
