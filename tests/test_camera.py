@@ -216,10 +216,11 @@ def test_exact_data_do_not_buy_a_lens():
 
 def test_lens_fit_is_the_same_with_the_chunked_large_problem_solver(monkeypatch):
     import projkin.estimation.bundle as bundle
+    import projkin.estimation.chunked as chunked
 
     arm, trials, reference = _case(-0.2, "auto")
     monkeypatch.setattr(bundle, "LARGE_PROBLEM_RESIDUALS", 0)
-    monkeypatch.setattr(bundle, "CHUNK_SAMPLES", 16)  # several chunks, the lens's radii sliced too
+    monkeypatch.setattr(chunked, "CHUNK_SAMPLES", 16)  # several chunks, the lens's radii sliced too
     large = calibrate(trials, distortion="auto")
     for cam in ("left", "right"):
         assert abs(large.distortion[cam]["lambda"] - reference.distortion[cam]["lambda"]) < 1e-3

@@ -370,6 +370,7 @@ def test_lab_upload_reads_as_the_cli(tmp_path):
 
 def test_large_problem_solver_matches_scipy(monkeypatch):
     import projkin.estimation.bundle as bundle
+    import projkin.estimation.chunked as chunked
     from projkin.estimation.calibration import calibrate
     from projkin.sim.scene import make_scene
     from projkin.sim.trials import make_trials, observe_many, random_configurations
@@ -385,7 +386,7 @@ def test_large_problem_solver_matches_scipy(monkeypatch):
     assert t.n_samples * 16 < bundle.LARGE_PROBLEM_RESIDUALS  # scipy's trf by default
     reference = calibrate(t)
     monkeypatch.setattr(bundle, "LARGE_PROBLEM_RESIDUALS", 0)
-    monkeypatch.setattr(bundle, "CHUNK_SAMPLES", 40)  # several chunks
+    monkeypatch.setattr(chunked, "CHUNK_SAMPLES", 40)  # several chunks
     large = calibrate(t)
     assert large.residual_rms_px < 0.16  # the noise floor (σ = 0.1 px → ~0.14 px RMS)
     assert abs(large.residual_rms_px - reference.residual_rms_px) < 1e-3 * reference.residual_rms_px

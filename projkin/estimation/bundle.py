@@ -23,7 +23,8 @@ from typing import TYPE_CHECKING, Any, Literal, overload
 import numpy as np
 from scipy.optimize import least_squares
 
-from projkin.estimation.chunked import CHUNK_SAMPLES, DAMPING, LMResult, levenberg_marquardt, sample_chunks
+from projkin.estimation import chunked
+from projkin.estimation.chunked import DAMPING, LMResult, levenberg_marquardt, sample_chunks
 from projkin.estimation.losses import data_only_loss
 from projkin.geometry.jacobian import prefix_suffix, projection_jacobian
 from projkin.geometry.joints import exponentials, kinds_of
@@ -384,7 +385,7 @@ class ChainProblem:
 
     def observation_errors(self) -> np.ndarray:
         """(S, 2, M) Euclidean pixel error of every observation (rejected ones too), NaN if missing."""
-        if len(self.t) > CHUNK_SAMPLES:  # memory: a chunk of samples at a time
+        if len(self.t) > chunked.CHUNK_SAMPLES:  # memory: a chunk of samples at a time
             return np.concatenate([sub.observation_errors() for sub in sample_chunks(self)])
         saved = self.weights
         self.weights = np.isfinite(self.obs).all(-1).astype(float)
