@@ -83,6 +83,7 @@ def main(sizes: list[int], k1: float, timeout: float, name: str, out_dir: Path, 
             rows.append({"n_samples": n, "seconds": None, "note": f"failed: {r.stderr.strip().splitlines()[-1:]}"})
             continue
         row = json.loads(r.stdout.strip().splitlines()[-1])
+        row["requested"] = n  # N / 6 positions per joint: the trials hold a multiple of 6
         rows.append(row)
         print(f"  {row['seconds']:.1f} s, peak {row['peak_rss_mib']:.0f} MiB, rms {row['residual_rms_px']:.4f} px",
               file=sys.stderr, flush=True)
@@ -106,7 +107,8 @@ def write(out: dict, name: str, out_dir: Path = RESULTS, meta: dict | None = Non
         f"(load average at the end: {', '.join(f'{v:.1f}' for v in out['load_average'])}); the CPU time is "
         "the fit's own (what the wall time is on an idle core).",
         "",
-        "| samples | time [s] | CPU [s] | peak RSS [MiB] | RSS of the fit [MiB] | residual RMS [px] | lens kept | note |",
+        "| samples | time [s] | CPU [s] | peak RSS [MiB] | RSS of the fit [MiB] | residual RMS [px] | lens kept "
+        "| note |",
         "|---:|---:|---:|---:|---:|---:|---|---|",
     ]
     for r in out["rows"]:
@@ -117,7 +119,7 @@ def write(out: dict, name: str, out_dir: Path = RESULTS, meta: dict | None = Non
         lines.append(f"| {r['n_samples']} | {r['seconds']:.1f} | {cpu} | {r['peak_rss_mib']:.0f} | "
                      f"{r['peak_rss_mib'] - r['rss_before_fit_mib']:.0f} | {r['residual_rms_px']:.4f} | "
                      f"{'yes' if r['lens_kept'] else 'no'} | {r.get('note', '')} |")
-    goal = [r for r in done if r["n_samples"] >= GOAL_SAMPLES]
+    goal = [r for r in done if r.get("requested", r["n_samples"]) >= GOAL_SAMPLES]
     lines += ["", f"Growth exponents (slope of log against log N; 1 = linear): time "
               f"**{exponent(ns, [r['seconds'] for r in done]):.2f}**, the fit's memory (peak RSS above the "
               f"data's) **{exponent(ns, fit_mib):.2f}**."]
@@ -125,7 +127,8 @@ def write(out: dict, name: str, out_dir: Path = RESULTS, meta: dict | None = Non
         ok = all(r["seconds"] <= GOAL_SECONDS and r["peak_rss_mib"] <= GOAL_MIB for r in goal)
         ok_cpu = all(r.get("cpu_seconds", r["seconds"]) <= GOAL_SECONDS and r["peak_rss_mib"] <= GOAL_MIB for r in goal)
         lines.append(f"Goal at {GOAL_SAMPLES:,} samples (≤ {GOAL_SECONDS:.0f} s, ≤ {GOAL_MIB / 1024:.0f} GB): "
-                     f"**{'met' if ok else 'not met'}** in wall time, **{'met' if ok_cpu else 'not met'}** in CPU time.")
+                     f"**{'met' if ok else 'not met'}** in wall time, "
+                     f"**{'met' if ok_cpu else 'not met'}** in CPU time.")
     text = "\n".join(lines)
     print(text)
     write_markdown(out_dir / f"{name}.md", text, meta)

@@ -301,6 +301,12 @@ def solve_image_ik_multistart(
     two more rounds of starts, twice and four times as wide; the lowest-error solutions then
     compete as above, so the one that reproduces the target best wins.
 
+    Its work is bounded whatever the target and the joint count: at most 1 + 4 ``n_starts``
+    solves (q_start, a round of starts, the far round, the two wider rounds), each of at most
+    ``max_iter`` iterations of at most 8 evaluations; a target no start reaches returns the best
+    solution found (its error says how far it is). benchmarks/scale_joints.py measures it up to
+    the CLI's 32 joints.
+
     Args:
         rng: generator of the random starts (uniform within ±spread rad of q_start).
         batch: starts solved at once.

@@ -62,13 +62,32 @@ def _rotvec_batch(r: np.ndarray) -> np.ndarray:
     return np.where(small, np.eye(3) + skew(r), R)
 
 
+# Memory of the batched projections: at most this many 4×4 joint transforms at once (B models ×
+# S samples × n joints; 32 MB an array, a few of them live at once). One batch of every
+# finite-difference model of a 32-joint arm over its 288 synthetic samples was 156 × 288 × 32 of
+# them (370 MB peak); over a 200,000-sample trial file one model alone would be 6.4 million.
+PROJECT_BATCH_TRANSFORMS = 250_000
+# The metric bundle adjustment fits at most this many samples, evenly spread over the data (the
+# trial motions joint after joint): its Jacobian is dense, (samples · 4M, 4n + 3M + 15), and a
+# few thousand samples already determine its parameters far below the pixel noise.
+BUNDLE_SAMPLES = 2000
+
+
 def _project_batch(K, R, t, c, w, X, q, pris=None) -> np.ndarray:
     """(B, 2, S, M, 2) pixels of B metric models at configurations q (S, n).
 
     K (B, 2, 3, 3), R (B, 3, 3), t (B, 3): intrinsics and the right camera's pose (the left
     camera is [I | 0]); c, w (B, n, 3) axis lines at q = 0 (slides, ``pris (n,)``: w their
-    velocity, c unused); X (B, M, 3) markers at q = 0.
+    velocity, c unused); X (B, M, 3) markers at q = 0. In chunks of samples of at most
+    `PROJECT_BATCH_TRANSFORMS` transforms (memory bounded whatever B, S and n).
     """
+    B, S, n = len(K), len(q), q.shape[-1]
+    step = max(1, PROJECT_BATCH_TRANSFORMS // max(B * n, 1))
+    if S > step:
+        return np.concatenate(
+            [_project_batch(K, R, t, c, w, X, q[s0 : s0 + step], pris) for s0 in range(0, S, step)], axis=2
+        )
+
     T = twist_matrices(w, c, pris)  # (B, n, 4, 4)
     f, g = exp_coefficients(q, pris)
     sq = f[None, :, :, None, None]
@@ -146,10 +165,15 @@ class _Chart:
 def bundle(m0: Metric, q: np.ndarray, obs: np.ndarray, max_iter: int = 50):
     """Fit the metric model to image points obs (2, S, M, 2) (NaN = unused) at q (S, n).
 
-    Levenberg–Marquardt with a forward-difference Jacobian computed for all parameters in one
-    batched evaluation. Returns ``(model, rms, rms_start, n_points, scipy result)``.
+    Levenberg–Marquardt with a forward-difference Jacobian, its shifted models evaluated in
+    batches (`PROJECT_BATCH_TRANSFORMS`); on at most `BUNDLE_SAMPLES` samples, evenly spread
+    (the RMS and the point count are those of the samples fitted). Returns ``(model, rms,
+    rms_start, n_points, scipy result)``.
     """
     chart = _Chart(m0)
+    if len(q) > BUNDLE_SAMPLES:  # time and memory: an even spread of the samples
+        keep = np.unique(np.linspace(0, len(q) - 1, BUNDLE_SAMPLES).round().astype(int))
+        q, obs = q[keep], obs[:, keep]
     used = np.isfinite(obs).all(-1)
     target = obs[used]
 
@@ -163,9 +187,16 @@ def bundle(m0: Metric, q: np.ndarray, obs: np.ndarray, max_iter: int = 50):
 
     def jac(x):
         h = 1e-6 * np.maximum(1.0, np.abs(x))
-        xs = np.vstack([x, x + np.diag(h)])
-        F = batch_residuals(xs)
-        return ((F[1:] - F[0]) / h[:, None]).T
+        f0 = batch_residuals(x[None])[0]
+        # The shifted models in batches: every one at once holds (p + 1) S n transforms.
+        size = max(1, PROJECT_BATCH_TRANSFORMS // max(len(q) * q.shape[-1], 1))
+        J = np.empty((len(f0), len(x)))
+        for k0 in range(0, len(x), size):
+            k = np.arange(k0, min(k0 + size, len(x)))
+            xs = np.repeat(x[None], len(k), axis=0)
+            xs[np.arange(len(k)), k] += h[k]
+            J[:, k] = ((batch_residuals(xs) - f0) / h[k, None]).T
+        return J
 
     x0 = chart.x0()
     r0 = fun(x0)
