@@ -151,6 +151,7 @@ nav:
           - Extra samples: benchmarks/calibration-cost/scaling.md
           - Long trial motions: benchmarks/calibration-cost/scale.md
           - Long trial motions, a lens: benchmarks/calibration-cost/scale-k1.md
+          - IK and metric at 8–32 joints: benchmarks/calibration-cost/scale-joints.md
           - CPU over problem size: benchmarks/calibration-cost/calibration-cpu.md
           - Before and after, lens test: benchmarks/calibration-cost/calibration-cpu-pair.md
           - Before and after, pinhole: benchmarks/calibration-cost/calibration-cpu-pair-none.md
