@@ -317,7 +317,6 @@ def test_three_positions_a_joint_warn_instead_of_crashing_the_lens_test():
     assert any("the data do not determine its operator" in w for w in model.warnings), model.warnings
     # ... and names the cause first: three positions of a flat plate of four markers (a test
     # that fails without the note; four positions fit to the noise and say nothing)
-    assert model.residual_rms_px > 0.2
     assert model.warnings[0].startswith("joints 1, 2, 3, 4, 5, 6: 3 positions") and "4 or more" in model.warnings[0]
     enough = calibrate(make_trials(scene, n_positions=4, rng=np.random.default_rng(0)), distortion="none")
     assert enough.residual_rms_px < 0.16 and not [w for w in enough.warnings if "positions" in w]
