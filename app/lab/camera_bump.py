@@ -158,15 +158,17 @@ class CameraBumps:
         st = self.lab.state
         return self.moved is not None and st.targets is not None and st.targets is not self._old_targets
 
-    def tracked(self, targets: np.ndarray) -> None:
-        """A tracked servo re-estimated a camera of the lab's model (in place) and moved the
-        targets (2, M, 2) with it: the lab's targets and epipolar geometry follow."""
+    def tracked(self, targets: np.ndarray, names: list[str]) -> None:
+        """A tracked servo re-estimated cameras ``names`` of the lab's model (in place) and moved
+        the targets (2, M, 2) with them: the lab's targets, epipolar geometry and metric report
+        follow."""
         st = self.lab.state
         st.targets = np.array(targets, float)
         if st.model is not None:
             st.F = fundamental_from_cameras(st.model.P_left, st.model.P_right)
         self.moved = None
         self._old_targets = None
+        self.lab.fitter.cameras_moved(names)
 
     def reregister(self) -> None:
         """Fit the moved cameras anew from the views kept (`projkin.estimation.resection.reregister`)."""
@@ -189,6 +191,7 @@ class CameraBumps:
             list(result.moved), dict(result.residual_px), dict(result.n_points), n_configurations, before, after, st.log
         )
         if result.moved:
+            lab.fitter.cameras_moved(list(result.moved))
             fits = ", ".join(
                 f"camera {n}: RMS {result.residual_px[n][0]:.2f} → {result.residual_px[n][1]:.2f} px "
                 f"over {result.n_points[n]} marker images"

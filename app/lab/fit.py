@@ -5,6 +5,7 @@ and the metric upgrade (self-calibration, docs/method.md §6) with its standard 
 from __future__ import annotations
 
 import concurrent.futures
+import copy
 import time
 from typing import TYPE_CHECKING
 
@@ -42,6 +43,9 @@ class FitRun:
         self.robot_frame: tuple | None = None
         self._progress: tuple[str, float] = ("", 0.0)
         self._started = 0.0
+        #: The trial images are of the model's cameras (False once a camera was re-estimated since
+        #: the fit: the metric upgrade then fits the model's own predictions).
+        self.trials_match = True
 
     def start(self) -> None:
         lab = self.lab
@@ -112,6 +116,7 @@ class FitRun:
         lab = self.lab
         st = lab.state
         st.model = model
+        self.trials_match = True
         held = self.held_out_errors()
         st.T_world_proj = self.alignment() if lab.on_this_rig else None
         st.fit = FitSummary(
@@ -173,13 +178,32 @@ class FitRun:
         """A metric upgrade runs (or its result waits for the loop)."""
         return self._metric_future is not None
 
-    def start_metric(self) -> None:
-        """Self-calibration (docs/method.md §6) in the worker pool: the loop keeps running."""
+    def start_metric(self, why: str = "") -> None:
+        """Self-calibration (docs/method.md §6) in the worker pool: the loop keeps running.
+        ``why``: a note shown while it runs (a recomputation's cause)."""
         lab = self.lab
-        model, trials = lab.state.model, lab.state.trials
-        lab.state.metric_md = "*Metric upgrade running…*"
-        self._metric_future = lab.pool.submit(metric_with_std, model, trials, lab.robot.urdf_xml)
+        model = lab.state.model
+        # After a re-registration the trial images are the old cameras': the model's predictions.
+        trials = lab.state.trials if self.trials_match else None
+        lab.state.metric_md = f"*Metric upgrade running{f' ({why})' if why else ''}…*"
+        self._metric_future = lab.pool.submit(metric_with_std, copy.deepcopy(model), trials, lab.robot.urdf_xml)
         lab.changed()
+
+    def cameras_moved(self, names: list[str]) -> None:
+        """Cameras ``names`` of the model were re-estimated (Re-register cameras, a tracked servo):
+        a metric report of the old cameras is stale: dropped with what it placed (the cameras in
+        the robot's frame, the metric arm drawn) and recomputed at once."""
+        lab = self.lab
+        st = lab.state
+        self.trials_match = False
+        if not st.metric_md:
+            return  # no report yet: nothing went stale
+        if self._metric_future is not None:
+            lab.pool.cancel(self._metric_future)
+            self._metric_future = None
+        self.robot_frame = None
+        st.metric = st.T_world_metric = None
+        self.start_metric(f"camera {', '.join(names)} re-registered since the last report: recomputing")
 
     def poll_metric(self) -> None:
         """Take a finished metric upgrade (every tick, whatever the phase)."""

@@ -363,7 +363,8 @@ class ServoRun:
         if isinstance(self.controller, WatchedServo) and "re-estimated" in str(cmd.reason):
             # The tracker replaced a camera of the model (in place) and moved its targets: the lab's follow.
             watched = self.controller.servo
-            lab.bumps.tracked(np.stack([watched.target_left, watched.target_right]))
+            names = str(cmd.reason).rsplit("camera ", 1)[-1].removesuffix(" re-estimated").split(", ")
+            lab.bumps.tracked(np.stack([watched.target_left, watched.target_right]), names)
         truth = lab.true_images(st.q, lens=True)
         lost = int((np.isfinite(truth).all(-1) & ~np.isfinite(frame.detections).all(-1)).sum())
         st.log.error_px.append(float(cmd.error_px))
