@@ -59,6 +59,7 @@ class CommandKind(str, enum.Enum):
     SCRUB = "scrub"  # payload: servo period to show (int), or None for the live state
     BUMP_CAMERA = "bump camera"  # payload: "left", "right" or None (one at random)
     REREGISTER = "reregister"  # the moved cameras resected from the views since the bump
+    COMPARE_TRACKING = "compare tracking"  # payload: "left", "right" or None: that camera drifts, two runs
     TARGET_TOOL = "target tool"  # payload: app.lab.hand_targets.TargetAction (ghost, picks, workpiece, files)
 
 
@@ -316,6 +317,7 @@ class LabState:
     data_source: str = "simulated"  # or the name of an uploaded trials file
     start_q: np.ndarray | None = None  # (n,) where the last servo run started (Back to start)
     race: dict = field(default_factory=dict)  # method -> ServoLog, in the order they ran
+    tracking: dict = field(default_factory=dict)  # "tracking off"/"on" -> ServoLog, a drifting camera
     view_index: int | None = None  # timeline: the servo period shown, None = live
     version: int = 0  # bumped whenever something the GUI shows changed
     commands: collections.deque = field(default_factory=collections.deque)
@@ -341,6 +343,7 @@ class LabState:
         self.data_source = "simulated"
         self.start_q = None
         self.race = {}
+        self.tracking = {}
         self.view_index = None
 
     def push(self, kind: CommandKind, payload: Any = None, client_id: int | None = None) -> None:

@@ -115,6 +115,7 @@ def main_controls(gui, lab: Lab) -> dict[str, tuple]:
         "metric": (gui.metric, Command(K.METRIC)),
         "bump": (gui.bump, Command(K.BUMP_CAMERA)),
         "reregister": (gui.reregister, Command(K.REREGISTER)),
+        "compare": (gui.compare, Command(K.COMPARE_TRACKING)),
         "dl_model": (gui.dl_model, Command(K.DOWNLOAD, "model")),
         "dl_trials": (gui.dl_trials, Command(K.DOWNLOAD, "trials")),
         "dl_log": (gui.dl_log, Command(K.DOWNLOAD, "log")),

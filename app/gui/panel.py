@@ -89,6 +89,7 @@ class LabGui:
     metric_md: viser.GuiMarkdownHandle
     bump: viser.GuiButtonHandle
     reregister: viser.GuiButtonHandle
+    compare: viser.GuiButtonHandle
     dl_model: viser.GuiButtonHandle
     dl_trials: viser.GuiButtonHandle
     dl_log: viser.GuiButtonHandle
@@ -143,6 +144,8 @@ class LabGui:
     plot_cond: viser.GuiUplotHandle
     race_md: viser.GuiMarkdownHandle
     plot_race: viser.GuiUplotHandle
+    tracking_md: viser.GuiMarkdownHandle
+    plot_tracking: viser.GuiUplotHandle
     # Robot, seed and the real camera wait for Reset here, checked (``app.gui.wiring``).
     pending: dict
 
@@ -363,6 +366,7 @@ class LabGui:
             "Metric upgrade": self.metric,
             "Bump a camera": self.bump,
             "Re-register cameras": self.reregister,
+            "Compare tracking (drifting camera)": self.compare,
             "Download model (JSON)": self.dl_model,
             "Download trials (JSON)": self.dl_trials,
             "Download servo log (CSV)": self.dl_log,
@@ -445,6 +449,7 @@ class LabGui:
         self.hand.update()
         self.plots.update_plots()
         self.plots.update_race()
+        self.plots.update_tracking()
         self.lesson_log.observe(lab)
         k, step, revealed = self.lesson
         self._set(

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from app.lab.drift import DRIFT_DEG, DRIFT_M, DRIFT_PERIODS, TRACKING_RUNS, TRACKING_SERVO, outcome
 from app.lab.race import RACE_THRESHOLDS_PX, race_note, race_rows
 from app.lab_state import SERVO_METHODS, Phase
 from projkin.control.config import ServoConfig
@@ -17,6 +18,11 @@ if TYPE_CHECKING:
     from app.lab import Lab
 
 RACE_COLORS = ("#c83232", "#e08a00", "#3050c0", "#2a9d4b")
+TRACKING_COLORS = ("#c83232", "#2a9d4b")  # tracking off, on
+TRACKING_PROMPT = (
+    "Press **Compare tracking (drifting camera)** (Model ▸ Cameras that move) once a target is set: "
+    "one camera drifts while projkin's servo runs, without and with camera tracking."
+)
 #: While the servo runs, the plots are redrawn at most this often (s): 2 Hz (each redraw resends
 #: whole curves and the model's predicted 1σ along the path, which costs more than the rest of
 #: an update).
@@ -99,6 +105,36 @@ class Plots:
                 f"{r['final_error_px']:.2f} | {r['joint_path']:.2f} |"
             )
         self.g.race_md.content = "\n".join(rows) + "\n\n" + race_note(race, self.g.lab.state.settings.gain)
+
+    def update_tracking(self) -> None:
+        """The tracking comparison's plot (both runs' image error) and each run's outcome."""
+        lab = self.g.lab
+        runs = lab.state.tracking
+        key = tuple((m, log.iterations) for m, log in runs.items())
+        if self._seen.get("tracking") == key:
+            return
+        self._seen["tracking"] = key
+        if not runs:
+            self.g.tracking_md.content = TRACKING_PROMPT
+            self.g.plot_tracking.data = (np.zeros(1), np.ones(1), np.ones(1), np.full(1, TOL_PX))
+            return
+        n = max(log.iterations for log in runs.values())
+        ys = []
+        for r in TRACKING_RUNS:
+            y = np.full(max(n, 1), np.nan)
+            log = runs.get(r.label)
+            if log is not None and log.iterations:
+                y[: log.iterations] = np.maximum(np.asarray(log.error_px, float), 1e-3)
+            ys.append(y)
+        self.g.plot_tracking.data = (np.arange(1, max(n, 1) + 1, dtype=float), *ys, np.full(max(n, 1), TOL_PX))
+        rows = ["| run | outcome |", "|:---|:---|"]
+        rows += [f"| {r['method']} | {outcome(r)} |" for r in race_rows(runs)]
+        camera = lab.drift.camera or "?"
+        self.g.tracking_md.content = "\n".join(rows) + (
+            f"\n\nCamera {camera} drifts {DRIFT_DEG:g}° and {100 * DRIFT_M:g} cm over {DRIFT_PERIODS} servo "
+            f"periods of each run; same start, same target, projkin (model) with the {TRACKING_SERVO['gain']} gain "
+            f"λ = {TRACKING_SERVO['lam']:g}."
+        )
 
     def update_plots(self) -> None:
         """The servo's plots: image error (with the model's 1σ), cond(J), joint angles."""

@@ -22,7 +22,8 @@ from app.gui.help import (
     HELP_TARGET,
     HELP_TRIALS,
 )
-from app.gui.plots import RACE_COLORS, TOL_PX
+from app.gui.plots import RACE_COLORS, TOL_PX, TRACKING_COLORS, TRACKING_PROMPT
+from app.lab.drift import TRACKING_RUNS
 from app.lab.transfer import MAX_UPLOAD_BYTES
 from app.lab_state import GAIN_MODES, LIMITS, PLAYBACK, ROBOTS, SERVO_METHODS
 from app.lessons import ALL_LESSONS, LessonLog
@@ -185,6 +186,14 @@ def build_widgets(g: LabGui) -> None:
                 disabled=True,
                 hint="Fit the moved camera anew from the views seen since (one resection, the arm's model kept)",
             )
+            g.compare = button(
+                g,
+                "Compare tracking (drifting camera)",
+                icon=viser.Icon.ARROWS_SPLIT,
+                disabled=True,
+                hint="One camera drifts a few degrees and centimetres while projkin's servo runs to the target, "
+                "twice from the same start: without camera tracking, then with it (Race tab)",
+            )
             help_folder(gui, HELP_BUMP)
         with gui.add_folder("Download", expand_by_default=False):
             g.dl_model = button(g, "Download model (JSON)", icon=viser.Icon.DOWNLOAD, disabled=True)
@@ -307,6 +316,21 @@ def build_widgets(g: LabGui) -> None:
             )
             + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1, dash=(6.0, 4.0)),),
             title="Race: image error per method, same start and target",
+            scales=_LOG_Y,
+            axes=_axes("image error (px)", log_y=True),
+            aspect=1.3,
+            padding=_PADDING,
+        )
+        g.tracking_md = gui.add_markdown(TRACKING_PROMPT)
+        g.plot_tracking = gui.add_uplot(
+            (np.zeros(1), np.ones(1), np.ones(1), np.full(1, TOL_PX)),
+            (viser.uplot.Series(label=SERVO_PERIOD),)
+            + tuple(
+                viser.uplot.Series(label=r.label, stroke=c, width=2, spanGaps=False)
+                for r, c in zip(TRACKING_RUNS, TRACKING_COLORS, strict=True)
+            )
+            + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1, dash=(6.0, 4.0)),),
+            title="A drifting camera: image error without and with camera tracking",
             scales=_LOG_Y,
             axes=_axes("image error (px)", log_y=True),
             aspect=1.3,

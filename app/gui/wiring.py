@@ -37,6 +37,7 @@ def wire(g: LabGui) -> None:
     g.metric.on_click(command(CommandKind.METRIC))
     g.bump.on_click(command(CommandKind.BUMP_CAMERA))
     g.reregister.on_click(command(CommandKind.REREGISTER))
+    g.compare.on_click(command(CommandKind.COMPARE_TRACKING))
     g.random_target.on_click(command(CommandKind.RANDOM_TARGET))
     g.start.on_click(command(CommandKind.START_SERVO))
     g.stop.on_click(command(CommandKind.STOP_SERVO))

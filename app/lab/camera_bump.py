@@ -34,6 +34,17 @@ MAX_VIEWS = 300  # captures kept for a re-registration (the latest)
 CAMERAS = ("left", "right")
 
 
+def set_scene(lab: Lab, scene) -> None:
+    """The lab's world becomes ``scene`` (a camera moved): the renderer's views follow."""
+    lab.scene = scene
+    rig = scene.rig
+    lab.views = (
+        CameraView(rig.K_left, rig.T_world_left, rig.image_size),
+        CameraView(rig.K_right, rig.T_world_right, rig.image_size),
+    )
+    lab.pipeline.views_changed()
+
+
 def prediction_error_px(frame: Frame) -> float:
     """Median pixel distance between a frame's predictions and detections (NaN when none)."""
     d = np.linalg.norm(frame.predictions - frame.detections, axis=-1)
@@ -129,17 +140,8 @@ class CameraBumps:
         if camera not in CAMERAS:
             raise ValueError(f"camera: expected 'left' or 'right', got {camera!r}")
         self.n_bumps += 1
-        lab.scene = bumped(lab.scene, camera, BUMP_DEG, BUMP_M, rng)
-        rig = lab.scene.rig
-        lab.views = (
-            CameraView(rig.K_left, rig.T_world_left, rig.image_size),
-            CameraView(rig.K_right, rig.T_world_right, rig.image_size),
-        )
-        lab.pipeline.views_changed()
-        if self.moved is None:  # a target set now was seen by the cameras the model has
-            self._old_targets = st.targets
-        self.moved = camera
-        self._views.clear()  # what the cameras saw before no longer holds for the bumped one
+        set_scene(lab, bumped(lab.scene, camera, BUMP_DEG, BUMP_M, rng))
+        self.moving(camera)
         st.frame = lab.capture(st.q)
         d = np.linalg.norm(st.frame.predictions - st.frame.detections, axis=-1)
         off = [float(np.nanmedian(d[c])) if np.isfinite(d[c]).any() else float("nan") for c in range(2)]
@@ -150,6 +152,14 @@ class CameraBumps:
             "arm at another configuration (press Random target), press Re-register cameras"
         )
         lab.changed()
+
+    def moving(self, camera: str) -> None:
+        """Camera ``camera`` moved (bumped, or drifting) and the model does not know: the views
+        seen before are dropped, a target set now is the cameras' the model has."""
+        if self.moved is None:  # a target set now was seen by the cameras the model has
+            self._old_targets = self.lab.state.targets
+        self.moved = camera
+        self._views.clear()  # what the cameras saw before no longer holds for the moved one
 
     @property
     def target_after_bump(self) -> bool:

@@ -13,7 +13,8 @@ run and a browser session share every line of the pipeline.
 - ``servo`` (:class:`app.lab.servo.ServoRun`): targets, the servo run on the plant, the race;
 - ``transfer`` (:class:`app.lab.transfer.Transfers`): uploads and downloads;
 - ``target_tools`` (:class:`app.lab.hand_targets.TargetTools`): the hand-set targets;
-- ``bumps`` (:class:`app.lab.camera_bump.CameraBumps`): a bumped camera and its re-registration.
+- ``bumps`` (:class:`app.lab.camera_bump.CameraBumps`): a bumped camera and its re-registration;
+- ``drift`` (:class:`app.lab.drift.CameraDrift`): a camera drifting during the tracking comparison.
 
 Every command passes :mod:`app.lab.preconditions` first, the table the GUI's disabled controls
 read too.
@@ -32,6 +33,7 @@ from app.fit_pool import FitPool, OwnedPool
 from app.lab import preconditions, world
 from app.lab.camera import CameraPipeline
 from app.lab.camera_bump import CameraBumps
+from app.lab.drift import CameraDrift
 from app.lab.fit import FitRun
 from app.lab.hand_targets import TargetTools
 from app.lab.readout import camera_readout
@@ -108,6 +110,7 @@ class Lab:
         self.fitter = FitRun(self)
         self.servo = ServoRun(self)
         self.bumps = CameraBumps(self)
+        self.drift = CameraDrift(self)
         self._build()
 
     # --- World -------------------------------------------------------------------------------
@@ -139,6 +142,7 @@ class Lab:
         self.servo.reset()
         self.motions.reset()
         self.bumps.reset()
+        self.drift.reset()
         self.pipeline.make_renderer()
         st.frame = self.capture(st.q)
         self.target_tools = TargetTools(self)  # hand-set targets: ghost, picks, workpiece, files
@@ -250,6 +254,8 @@ class Lab:
             self.bumps.bump(cmd.payload)
         elif k == CommandKind.REREGISTER:
             self.bumps.reregister()
+        elif k == CommandKind.COMPARE_TRACKING:
+            self.drift.start(cmd.payload)
         else:
             raise ValueError(f"unknown command {k!r}")
 

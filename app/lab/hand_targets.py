@@ -267,6 +267,7 @@ class TargetTools:
         st.goal_q = None
         st.log = ServoLog()
         st.race = {}
+        st.tracking = {}
         st.view_index = None
         st.phase = Phase.FITTED
         self.source = source

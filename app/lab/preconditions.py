@@ -23,6 +23,7 @@ target is judged, its check is waited for (the GUI never waits: it shows "being 
 | Metric upgrade                     | MODEL_SETTLED, HAS_MODEL, METRIC_IDLE (quiet)                 |
 | Bump a camera                      | NOT_BUSY, MODEL_OF_RIG                                        |
 | Re-register cameras                | NOT_BUSY, MODEL_OF_RIG, TWO_VIEWS                             |
+| Compare tracking (drifting camera) | NOT_BUSY, MODEL_OF_RIG, HAS_TARGET, HAND_TARGET_OK            |
 | Downloads: model, trials, log, target | HAS_MODEL, HAS_TRIALS, HAS_LOG, HAS_TARGET                 |
 | Downloads: the cameras (tf, URDF, OpenCV, ROS) | HAS_ROBOT_FRAME                                   |
 | Reset, Download report             | –                                                             |
@@ -275,6 +276,7 @@ PRECONDITIONS: dict[Key, Row] = {
     ),
     _K.BUMP_CAMERA: Row("Bump a camera", "bump a camera", (NOT_BUSY, MODEL_OF_RIG)),
     _K.REREGISTER: Row("Re-register cameras", "re-register the cameras", (NOT_BUSY, MODEL_OF_RIG, TWO_VIEWS)),
+    _K.COMPARE_TRACKING: Row("Compare tracking (drifting camera)", "compare tracking", _TO_TARGET),
     _DL: Row("Download", "download"),  # an unknown download: its handler says so
     (_DL, "model"): Row("Download model (JSON)", "download the model", (HAS_MODEL,)),
     (_DL, "trials"): Row("Download trials (JSON)", "download the trials", (HAS_TRIALS,)),

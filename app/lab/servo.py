@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import functools
 import inspect
-from dataclasses import replace
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -43,6 +44,28 @@ MAX_FRAME_S = 0.1
 TRACK_HOLD_PERIODS = WINDOW
 #: How far (s) a paced servo may fall behind its clock and still catch up, one period per tick.
 MAX_LAG_S = 0.5
+
+
+@dataclass(frozen=True)
+class RaceRun:
+    """One run of a race: its label (the race's key), the settings it changes, and whether a
+    projkin servo's cameras are watched without tracking (held still when one moved)."""
+
+    label: str
+    changes: dict = field(default_factory=dict)
+    watch: bool = False
+
+
+@dataclass
+class Race:
+    """Runs from one start on one target, one after the other, their logs in ``results`` (the
+    lab's ``race`` or ``tracking``); ``before_run`` puts the world back before each run after the
+    first; ``summary(results)`` is the status line at the end."""
+
+    runs: list[RaceRun]
+    results: dict
+    summary: Callable[[dict], str]
+    before_run: Callable[[], None] | None = None
 
 
 def playback_factor(playback: str) -> float | None:
@@ -89,18 +112,21 @@ class ServoRun:
         takes_times: the controller's step takes ``t`` and ``t_image`` (projkin's Servo with
             the real camera).
         next_t: when the next period of a paced servo is due (``time.perf_counter()``; 0: at once).
-        race_queue: the race's methods still to run, the running one first ([] outside a race).
+        race_queue: the race's runs still to run, the running one first ([] outside a race).
         plant: the arm's joint controller (:class:`app.lab.plant.Plant`).
     """
 
     def __init__(self, lab: Lab) -> None:
         self.lab = lab
         self.next_t = 0.0
-        self.race_queue: list[str] = []
+        self.race_queue: list[RaceRun] = []
+        self.race: Race | None = None
         self.plant = Plant(lab)
         self.controller: Any = None  # a Servo, CalibratedIBVS, BroydenUVS or the worker's stand-in
         self.takes_times = False
         self.held = 0  # periods running a tracked servo held the arm on image jumps
+        self.since_update: int | None = None  # periods since a tracker replaced a camera (None: never)
+        self.tracking = False  # the running servo tracks its cameras (the settings', or a race run's)
 
     def reset(self) -> None:
         """No controller, the plant at rest (a new world)."""
@@ -164,6 +190,7 @@ class ServoRun:
         lab.target_tools.forget()
         st.log = ServoLog()
         st.race = {}
+        st.tracking = {}
         st.view_index = None
         st.phase = Phase.FITTED
         assert st.frame is not None  # the arm's images, captured since the reset
@@ -173,22 +200,26 @@ class ServoRun:
 
     # --- The run -------------------------------------------------------------------------------
 
-    def start(self, method: str | None = None) -> None:
+    def start(self, method: str | None = None, run: RaceRun | None = None) -> None:
         """Start servoing to the target with ``method`` (default: the settings' method, which
-        ends any race)."""
+        ends any race), or as a race's ``run``."""
         lab = self.lab
         st = lab.state
         s = st.settings if method is None else replace(st.settings, method=method)
-        if method is None:
+        if run is not None:
+            s = replace(st.settings, **run.changes)
+        elif method is None:
             self.race_queue = []  # a single run ends any race
         assert st.targets is not None  # refused without a target (preconditions)
-        self.controller = self.make_controller(s, st.targets[0], st.targets[1])
+        self.controller = self.make_controller(s, st.targets[0], st.targets[1], watch=run is not None and run.watch)
         self.takes_times = lab.camera is not None and takes_times(self.controller)
+        self.tracking = isinstance(self.controller, WatchedServo) and self.controller.watch.track
+        self.since_update = None
         # It steps in the lab's worker process (app.lab_worker); a tracked servo here, since the
         # cameras it re-estimates are the lab's model's.
         if lab.worker is not None and not isinstance(self.controller, WatchedServo):
             self.controller = lab.worker.controller(self.controller)
-        if st.start_q is None or method is None or method == SERVO_METHODS[0]:
+        if st.start_q is None or (method is None and run is None) or method == SERVO_METHODS[0]:
             st.start_q = st.q.copy()
         self.plant.reset()  # the arm at rest where the run starts, no command in flight
         self.held = 0
@@ -253,35 +284,51 @@ class ServoRun:
         """After a run stopped (converged, gave up, safe stop): the race's next method, if any."""
         lab = self.lab
         st = lab.state
-        if not self.race_queue:
+        if not self.race_queue or self.race is None:
             return
-        st.race[st.log.method] = st.log
+        race = self.race
+        race.results[self.race_queue[0].label] = st.log
         if len(self.race_queue) == 1:
             self.race_queue = []
-            st.status = race_summary(st.race) + " Race done"
-            st.phase = Phase.CONVERGED if all(converged(l) for l in st.race.values()) else Phase.FITTED
+            st.status = race.summary(race.results) + " Race done"
+            st.phase = Phase.CONVERGED if all(converged(l) for l in race.results.values()) else Phase.FITTED
             lab.changed()
             return
         self.race_queue.pop(0)
         assert st.start_q is not None  # where the race's runs start
         st.q = st.start_q.copy()
+        if race.before_run is not None:
+            race.before_run()
         st.frame = lab.capture(st.q)
-        self.start(self.race_queue[0])
-        n_done = len(st.race)
-        st.status = (
-            f"Race: method {n_done + 1} of {n_done + len(self.race_queue)} ({self.race_queue[0]}) from the same start…"
+        self.start(run=self.race_queue[0])
+        self._race_status()
+
+    def _race_status(self) -> None:
+        n_done = len(self.race.results) if self.race is not None else 0
+        what = "method" if self.race is not None and self.race.results is self.lab.state.race else "run"
+        self.lab.state.status = (
+            f"Race: {what} {n_done + 1} of {n_done + len(self.race_queue)} ({self.race_queue[0].label}) "
+            "from the same start…"
         )
 
-    def start_race(self) -> None:
-        """Race all methods: every servo method from the same start on the same target."""
+    def run_race(self, race: Race) -> None:
+        """Run ``race``'s runs one after the other from the same start (where the last run
+        started, if there was one) on the same target."""
         st = self.lab.state
         if st.start_q is not None and st.log.iterations:
             st.q = st.start_q.copy()  # the race starts where the last run started
         st.start_q = st.q.copy()
+        race.results.clear()
+        self.race = race
+        self.race_queue = list(race.runs)
+        self.start(run=self.race_queue[0])
+        self._race_status()
+
+    def start_race(self) -> None:
+        """Race all methods: every servo method from the same start on the same target."""
+        st = self.lab.state
         st.race = {}
-        self.race_queue = list(SERVO_METHODS)
-        self.start(self.race_queue[0])
-        st.status = f"Race: method 1 of {len(SERVO_METHODS)} ({SERVO_METHODS[0]}) from the same start…"
+        self.run_race(Race([RaceRun(m, {"method": m}) for m in SERVO_METHODS], st.race, race_summary))
 
     def back_to_start(self) -> None:
         """The arm back to where the last servo run started."""
@@ -321,14 +368,18 @@ class ServoRun:
             return st.log.q[st.view_index]
         return st.q
 
-    def make_controller(self, s: LabSettings, target_left: np.ndarray, target_right: np.ndarray):
-        """The chosen servo method; every one answers step(q, left, right) -> ServoCommand."""
+    def make_controller(self, s: LabSettings, target_left: np.ndarray, target_right: np.ndarray, watch: bool = False):
+        """The chosen servo method; every one answers step(q, left, right) -> ServoCommand.
+        ``watch``: projkin's servo watches its cameras without tracking (it holds the arm still,
+        naming a camera that moved, as ``projkin servo`` does)."""
         lab = self.lab
         cfg = lab.target_tools.servo_config(servo_config(s, lab.robot.q_lower, lab.robot.q_upper))
         if s.method in ("projkin (model)", "projkin (eq 25)"):
             law = cfg if s.method == "projkin (model)" else replace(cfg, law="jacobian")
             servo = Servo(lab.state.model, target_left, target_right, law)
-            return tracked(servo, not lab.bumps.target_after_bump) if s.track_cameras else servo
+            if s.track_cameras:
+                return tracked(servo, not lab.bumps.target_after_bump)
+            return WatchedServo(servo, track=False) if watch else servo
         common: dict[str, Any] = dict(
             dt=s.dt, max_qdot=cfg.max_qdot, tol_px=cfg.tol_px, q_lower=cfg.q_lower, q_upper=cfg.q_upper
         )
@@ -351,6 +402,7 @@ class ServoRun:
         st = lab.state
         s = st.settings
         lab.pipeline.captured_cmd = None
+        lab.drift.advance(st.log.iterations)  # the tracking comparison's drifting camera
         times = self.image_times()
         frame = lab.capture(st.q, step=True, exposure=self.plant.exposure(), times=times)
         st.frame = frame
@@ -386,12 +438,20 @@ class ServoRun:
             self.ended()
             return
         moving_on = any(w in str(cmd.reason) for w in ("probing", "settling"))  # a zero step that goes on
-        if s.track_cameras and str(cmd.reason).startswith("image jump"):
+        if self.tracking and "re-estimated" in str(cmd.reason):
+            self.since_update = 0
+        elif self.since_update is not None:
+            self.since_update += 1
+        if self.tracking and str(cmd.reason).startswith("image jump"):
             # A camera that moved: the tracker re-estimates it from these readings (the arm held).
             self.held += 1
             moving_on = self.held <= TRACK_HOLD_PERIODS
         else:
             self.held = 0
+        if self.since_update is not None and self.since_update <= TRACK_HOLD_PERIODS:
+            # Just after the tracker replaced a camera (its targets moved) the servo may hold the
+            # arm while its readings catch up: not yet a stop.
+            moving_on = True
         if not np.any(qdot) and not moving_on:  # a safe stop: markers lost, jump, ...
             st.phase = Phase.FITTED
             st.status = f"Servo stopped after {it} servo periods: {cmd.reason}"
