@@ -35,6 +35,9 @@ class Args:
     real_camera: bool = False
     """See the arm through a real camera (Setup ▸ Real camera): lens, off-centre principal points,
     sensor noise, vignetting; while servoing motion blur and commands one period late."""
+    third_camera: bool = False
+    """A third camera beside the stereo pair (Setup ▸ Third camera): in the trial motions, the fit
+    and the servo; headless writes third.png too. Not with --real-camera."""
     renderer: Literal["realistic", "flat"] = "realistic"
     """Camera images: realistic (MuJoCo: shaded arm, occlusion, blur, noise) or flat (discs on black)."""
     max_labs: int = 32
@@ -63,7 +66,18 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from app.lab_state import LabSettings
 
-    settings = LabSettings(robot=args.robot, seed=args.seed, sigma_px=args.sigma, real_camera=args.real_camera)
+    settings = LabSettings(
+        robot=args.robot,
+        seed=args.seed,
+        sigma_px=args.sigma,
+        real_camera=args.real_camera,
+        third_camera=args.third_camera,
+    )
+    try:
+        settings.check()
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return 2
 
     if args.headless:
         if args.out is None:

@@ -2,7 +2,8 @@
 
 It presses the same buttons as a user (commands into the lab's queue) and runs the same loop
 step (:meth:`app.lab.Lab.tick`) as the server, then writes ``DIR/report.json``,
-``DIR/left.png`` and ``DIR/right.png`` (final images with targets) and ``DIR/convergence.png``.
+``DIR/left.png`` and ``DIR/right.png`` (final images with targets; ``DIR/third.png`` with a
+third camera) and ``DIR/convergence.png``.
 """
 
 from __future__ import annotations
@@ -75,7 +76,8 @@ def run_headless(settings: LabSettings, out: Path | str, renderer: str | None = 
         images = OverlayBuilder(lab).display_images(
             ViewOptions(zoom=True, scale=0.75, trails=False, epipolar_marker=None)
         )
-        for name, img in zip(("left", "right"), images, strict=True):
+        extra = OverlayBuilder(lab).extra_display_images(ViewOptions(scale=0.75))  # Setup ▸ Third camera
+        for name, img in zip(("left", "right", *lab.extra_names), images + extra, strict=True):
             cv2.imwrite(str(out / f"{name}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         conv = plot_convergence(
             np.asarray(lab.state.log.error_px), title=f"{settings.robot}: servo image error, {settings.gain} gain"

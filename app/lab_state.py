@@ -99,6 +99,9 @@ class LabSettings:
         track_cameras: servo with the cameras tracked (`projkin.control.camera_watch.WatchedServo`,
             ``projkin servo --track-cameras``): a camera that moved is re-estimated from the
             servo's readings as it runs (projkin's methods; the next Start servo).
+        third_camera: a third camera beside the stereo pair (`projkin.sim.cameras.extra_camera`),
+            in the trial motions, the fit, the servo and the scene. Applied by Reset; not with
+            the real camera (its lens and timing are the stereo pair's).
     """
 
     robot: str = "rx90"
@@ -117,6 +120,7 @@ class LabSettings:
     playback: str = PLAYBACK[3]
     real_camera: bool = False
     track_cameras: bool = False
+    third_camera: bool = False
 
     def check(self) -> LabSettings:
         """Raise ValueError naming the field unless every value is within :data:`LIMITS`.
@@ -146,9 +150,13 @@ class LabSettings:
                 f = "{:d}" if name in INTEGER_FIELDS else "{:g}"
                 shown = [f.format(int(x) if name in INTEGER_FIELDS else x) for x in (v, lo, hi)]
                 raise ValueError(f"{label}: {shown[0]} is outside [{shown[1]}, {shown[2]}]")
-        for name in ("auto_plan", "real_camera", "track_cameras"):
+        for name in ("auto_plan", "real_camera", "track_cameras", "third_camera"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+        if self.third_camera and self.real_camera:
+            raise ValueError(
+                "Third camera: not with Real camera (its lens and timing are modelled for the stereo pair)"
+            )
         return self
 
 
@@ -190,6 +198,8 @@ class Frame:
         detections: (2, M, 2) detected marker centroids, NaN where lost.
         predictions: (2, M, 2) the model's predictions at q (NaN before a model exists).
         markers_world: (M, 3) true marker positions (simulator ground truth, for drawing only).
+        extra_images, extra_detections, extra_predictions: the same of the cameras after the
+            first two (Setup ▸ Third camera), (E, H, W) and (E, M, 2); E = 0 without.
     """
 
     q: np.ndarray
@@ -197,6 +207,9 @@ class Frame:
     detections: np.ndarray
     predictions: np.ndarray
     markers_world: np.ndarray
+    extra_images: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 1), np.uint8))
+    extra_detections: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
+    extra_predictions: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
 
 
 @dataclass

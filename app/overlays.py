@@ -288,3 +288,19 @@ class OverlayBuilder:
             roi = self.roi(c) if options.zoom else None
             out.append(compose(st.frame.images[c], ov, scale=options.scale, roi=roi))
         return out
+
+    def extra_display_images(self, options: ViewOptions) -> list[np.ndarray]:
+        """(h, w, 3) RGB display images of the cameras after the first two (Setup ▸ Third camera):
+        detections and the model's predictions, the whole image."""
+        f = self.lab.state.frame
+        if f is None:
+            return []
+        names = self.lab.extra_names
+        return [
+            compose(
+                f.extra_images[e],
+                Overlay(detections=f.extra_detections[e], predictions=f.extra_predictions[e], caption=names[e]),
+                scale=options.scale,
+            )
+            for e in range(len(f.extra_images))
+        ]

@@ -349,6 +349,45 @@ class CameraPipeline:
             detections = np.stack([detect_markers(images[c], windows[c], lab.detector) for c in range(2)])
         return Frame(q=q.copy(), images=images, detections=detections, predictions=predictions, markers_world=X)
 
+    def capture_extra(self, frame: Frame) -> None:
+        """The cameras after the first two (``Lab.extra_views``) at ``frame.q``: their images,
+        detections and the model's predictions into the frame. Drawn here on the renderer's full
+        level (one more view), their noise from their own generator (the pair's stays the same)."""
+        lab = self.lab
+        views = lab.extra_views
+        if not views:
+            return
+        q = frame.q
+        predictions = lab.predict_extra(q)
+        truth = lab.extra_true_images(q)
+        # Search at the prediction, else (before a model, or a camera that moved) at the truth:
+        # the tracker's stand-in, as for the pair.
+        windows = np.where(np.isfinite(predictions), predictions, truth) if lab.bumps.moved is None else truth
+        sigma = lab.state.settings.sigma_px
+        if self.renderer.name == "realistic":
+            noise = self.marker_noise
+            if noise is not None:
+                self.renderer.jitter_px = noise.jitter_px(sigma)
+            images = np.stack(on_gl_thread(_render_pair, self.renderer, q, views))
+            detections = np.stack([self._detect_realistic(images[e], windows[e]) for e in range(len(views))])
+        else:
+            arm = lab.arm_polyline(q)
+            images = np.stack(
+                [
+                    render_view(
+                        v,
+                        frame.markers_world,
+                        arm_points_world=arm,
+                        config=lab.render_config,
+                        jitter_px=sigma,
+                        rng=lab.extra_rng,
+                    )
+                    for v in views
+                ]
+            )
+            detections = np.stack([detect_markers(images[e], windows[e], lab.detector) for e in range(len(views))])
+        frame.extra_images, frame.extra_detections, frame.extra_predictions = images, detections, predictions
+
     def close(self) -> None:
         if self.renderer is not None:
             on_gl_thread(self.renderer.close)

@@ -36,6 +36,7 @@ from app.lab.camera_bump import CameraBumps
 from app.lab.drift import CameraDrift
 from app.lab.fit import FitRun
 from app.lab.hand_targets import TargetTools
+from app.lab.more_cameras import EXTRA_NAMES, extra_images, make_extra, predicted
 from app.lab.readout import camera_readout
 from app.lab.servo import ServoRun
 from app.lab.transfer import Transfers
@@ -132,6 +133,11 @@ class Lab:
             CameraView(rig.K_left, rig.T_world_left, rig.image_size),
             CameraView(rig.K_right, rig.T_world_right, rig.image_size),
         )
+        # Setup ▸ Third camera: the cameras after the first two (app.lab.more_cameras).
+        self.extra = make_extra(self.scene, s.seed, int(s.third_camera))
+        self.extra_names = list(EXTRA_NAMES[: len(self.extra)])
+        self.extra_views = tuple(CameraView(c.K, c.T_world_cam, rig.image_size) for c in self.extra)
+        self.extra_rng = np.random.default_rng([s.seed, 34])  # their noise: the pair's stays the same
         st = self.state
         st.phase = Phase.IDLE
         st.q = self.robot.q_reference.copy()
@@ -277,12 +283,22 @@ class Lab:
     ) -> Frame:
         """Render both cameras at q and detect the markers (:meth:`app.lab.camera.CameraPipeline.capture`)."""
         frame = self.pipeline.capture(q, windows=windows, step=step, exposure=exposure, times=times)
+        self.pipeline.capture_extra(frame)
         self.bumps.note(frame)  # the views a re-registration is fitted from
         return frame
 
     def predict(self, q: np.ndarray) -> np.ndarray:
         """(2, M, 2) the model's predicted marker images at q (NaN without a model)."""
         return self.pipeline.predict(q)
+
+    def predict_extra(self, q: np.ndarray) -> np.ndarray:
+        """(E, M, 2) the model's predictions in the cameras after the first two (NaN without)."""
+        model = self.state.model if self.on_this_rig else None
+        return predicted(model, self.extra_names, q, self.scene.n_markers)
+
+    def extra_true_images(self, q: np.ndarray) -> np.ndarray:
+        """(E, M, 2) the simulator's noise-free marker images in the cameras after the first two."""
+        return extra_images(self.extra, self.scene.markers_world(np.asarray(q, float)), self.image_size)
 
     def true_images(self, q: np.ndarray, lens: bool = False) -> np.ndarray:
         """(2, M, 2) the simulator's noise-free marker images at q, NaN outside an image; with

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from app.align import align_projective_to_world
+from app.lab.more_cameras import fit_all_cameras
 from app.lab.transfer import robot_frame_in, robot_frame_markdown
 from app.lab_state import FitSummary, Phase
 from app.render import fundamental_from_cameras
@@ -61,7 +62,8 @@ class FitRun:
             # Called from the worker thread: a tuple assignment is atomic, the loop reads it.
             self._progress = (str(stage), float(fraction))
 
-        self._future = lab.pool.submit(calibrate, trials, progress=progress)
+        fit = fit_all_cameras if len(trials.camera_names) > 2 else calibrate  # Setup ▸ Third camera
+        self._future = lab.pool.submit(fit, trials, progress=progress)
         lab.changed()
 
     def cancel(self) -> None:

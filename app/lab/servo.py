@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from app.lab.more_cameras import MoreCamerasServo
 from app.lab.plant import Plant
 from app.lab.race import converged, race_summary
 from app.lab.readout import camera_period
@@ -376,6 +377,16 @@ class ServoRun:
         cfg = lab.target_tools.servo_config(servo_config(s, lab.robot.q_lower, lab.robot.q_upper))
         if s.method in ("projkin (model)", "projkin (eq 25)"):
             law = cfg if s.method == "projkin (model)" else replace(cfg, law="jacobian")
+            if len(lab.state.model.camera_names) > 2:  # Setup ▸ Third camera: every pair
+                return MoreCamerasServo(
+                    lab,
+                    lab.state.model,
+                    target_left,
+                    target_right,
+                    law,
+                    track=s.track_cameras,
+                    move_targets=not lab.bumps.target_after_bump,
+                )
             servo = Servo(lab.state.model, target_left, target_right, law)
             if s.track_cameras:
                 return tracked(servo, not lab.bumps.target_after_bump)

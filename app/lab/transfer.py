@@ -318,6 +318,7 @@ class Transfers:
             "seed": st.settings.seed,
             "sigma_px": st.settings.sigma_px,
             "real_camera": lab.camera is not None,
+            "cameras": ["left", "right", *lab.extra_names],
             "camera": None if lab.camera is None else asdict(lab.camera),
             "calibration": None
             if fit is None

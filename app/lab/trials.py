@@ -33,7 +33,7 @@ class TrialMotions:
 
     def reset(self) -> None:
         """No motions recorded, no planning (a new world)."""
-        self._rows: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._rows: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
         self.planning: PlanningRun | None = None  # "Plan trial motions" under way
         self.label = "Trial motions"
 
@@ -96,7 +96,7 @@ class TrialMotions:
         st.q = q.copy()
         st.frame = frame
         if record:
-            self._rows.append((j, q.copy(), frame.detections.copy()))
+            self._rows.append((j, q.copy(), frame.detections.copy(), frame.extra_detections.copy()))
         if j >= 0:  # every frame of a motion, in-between ones too: the trail is the arc
             st.trail.append(frame.detections.copy())
         done = len(self._rows)
@@ -116,12 +116,16 @@ class TrialMotions:
         rows = self._rows
         q = np.stack([r[1] for r in rows])
         det = np.stack([r[2] for r in rows])  # (S, 2, M, 2)
+        extra = np.stack([r[3] for r in rows])  # (S, E, M, 2): the cameras after the first two
+        names = lab.extra_names
         st.trials = TrialData(
             image_size=lab.image_size,
             q=q,
             joint=np.array([r[0] for r in rows], dtype=int),
             left=det[:, 0],
             right=det[:, 1],
+            camera_names=["left", "right", *names],
+            more={name: extra[:, e] for e, name in enumerate(names)},
             reference_q=st.plan.reference_q.copy(),
             meta={
                 "source": "projkin lab",
