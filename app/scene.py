@@ -287,7 +287,8 @@ class LabScene:
             f.remove()
         W, H = lab.image_size
         self.frustums = []
-        for c, (view, name) in enumerate(zip(lab.views, ("left", "right"), strict=True)):
+        cameras = [*zip(lab.views, ("left", "right"), strict=True), *zip(lab.extra_views, lab.extra_names, strict=True)]
+        for c, (view, name) in enumerate(cameras):
             fy = view.K[1, 1]
             wxyz, pos = _pose(view.T_world_camera)
             self.frustums.append(
@@ -296,7 +297,7 @@ class LabScene:
                     fov=float(2 * np.arctan2(H / 2, fy)),
                     aspect=W / H,
                     scale=0.18,
-                    color=(40, 120, 255) if c == 0 else (255, 80, 80),
+                    color=((40, 120, 255), (255, 80, 80), (60, 170, 90))[min(c, 2)],
                     wxyz=wxyz,
                     position=pos,
                     thickness=0.004,
@@ -351,6 +352,10 @@ class LabScene:
     def update(self, frame_images: list[np.ndarray] | None = None) -> None:
         """Pose everything for the lab's current state; ``frame_images`` go on the frustums."""
         lab = self.lab
+        if self._world is not None and self._world is not lab.scene and self._world.robot is lab.scene.robot:
+            for f, view in zip(self.frustums, (*lab.views, *lab.extra_views), strict=True):
+                f.wxyz, f.position = _pose(view.T_world_camera)  # a camera moved (bumped, drifting)
+            self._world = lab.scene
         if self._world is not lab.scene:
             self._model = None
             self._build_world()

@@ -467,6 +467,10 @@ class LabServer(AccessMixin):
         else:
             images = gui.render_images()
             small = [img[::2, ::2] for img in images] if texture else None
+        extra = gui.extra_images()  # Setup ▸ Third camera: drawn here
+        images = [*images, *extra]
+        if small is not None:
+            small = [*small, *(img[::2, ::2] for img in extra)]
         with api.atomic():
             scene.update(small)
             gui.update(images)

@@ -74,6 +74,7 @@ class LabGui:
     sigma: viser.GuiSliderHandle
     real_camera: viser.GuiCheckboxHandle
     track: viser.GuiCheckboxHandle
+    third: viser.GuiCheckboxHandle
     reset: viser.GuiButtonHandle
     # Trial motions
     auto_plan: viser.GuiCheckboxHandle
@@ -138,6 +139,7 @@ class LabGui:
     camera_md_cameras: viser.GuiMarkdownHandle
     img_left: viser.GuiImageHandle
     img_right: viser.GuiImageHandle
+    img_third: viser.GuiImageHandle
     plot_error: viser.GuiUplotHandle
     plot_joints: viser.GuiUplotHandle
     plot_joints_n: int
@@ -284,6 +286,7 @@ class LabGui:
             robot=self.pending["robot"],
             seed=self.pending["seed"],
             real_camera=self.pending["real_camera"],
+            third_camera=self.pending["third_camera"],
         )
 
     # --- Update from state -------------------------------------------------------------------
@@ -325,6 +328,10 @@ class LabGui:
         return self.hand.decorate(
             [compose(st.frame.images[c], ov, scale=self.options.scale, roi=rois[c]) for c, ov in enumerate(overlays)]
         )
+
+    def extra_images(self) -> list[np.ndarray]:
+        """Display images of the cameras after the first two (Setup ▸ Third camera), [] without."""
+        return self.overlays.extra_display_images(replace(self.options, zoom=False))
 
     def render_encoded(self, texture: bool) -> tuple[list[Encoded], list[Encoded] | None] | None:
         """The display images composed and JPEG-encoded in the lab's worker process, which holds the
@@ -399,6 +406,8 @@ class LabGui:
         ]
         if self.pending["real_camera"] != st.settings.real_camera:
             waiting.append("real camera setting (" + ("on" if self.pending["real_camera"] else "off") + ")")
+        if self.pending["third_camera"] != st.settings.third_camera:
+            waiting.append("third camera (" + ("on" if self.pending["third_camera"] else "off") + ")")
         if waiting:
             lines.append(f"*Reset* applies the new {' and '.join(waiting)}")
         # The next step's reason is the first of the Disabled line under the buttons, right below.
@@ -464,8 +473,11 @@ class LabGui:
             "hint",
             "Disabled: this is the last step" if step == len(ALL_LESSONS[k].steps) - 1 else None,
         )
+        n_extra = len(lab.extra_views)
+        self._set("v_third", self.img_third, "visible", n_extra > 0)
         if images is not None:
-            for handle, image in zip((self.img_left, self.img_right), images, strict=True):
+            handles = (self.img_left, self.img_right, self.img_third)[: 2 + n_extra]
+            for handle, image in zip(handles, images, strict=True):
                 if isinstance(image, Encoded):  # encoded in the lab's worker process: sent as they are
                     viser_compat.set_gui_jpeg(handle, image.data)
                 else:

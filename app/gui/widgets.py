@@ -121,6 +121,13 @@ def build_widgets(g: LabGui) -> None:
             "while servoing motion blur over the last 30 % of each period and commands one "
             "period late. Applied by Reset (the trial images go through the same lens)",
         )
+        g.third = gui.add_checkbox(
+            "Third camera",
+            s.third_camera,
+            hint="A third camera beside the stereo pair, higher up and to the side: its images in the Cameras "
+            "tab, recorded by the trial motions, in the fit and the servo (projkin's methods, on every pair "
+            "of cameras). Applied by Reset; not with Real camera",
+        )
         g.track = gui.add_checkbox(
             "Track cameras while servoing",
             s.track_cameras,
@@ -271,6 +278,8 @@ def build_widgets(g: LabGui) -> None:
         g.camera_md_cameras = gui.add_markdown("")
         g.img_left = gui.add_image(blank, label="Left camera", format="jpeg", jpeg_quality=80)
         g.img_right = gui.add_image(blank, label="Right camera", format="jpeg", jpeg_quality=80)
+        # Setup ▸ Third camera: shown while the lab has one.
+        g.img_third = gui.add_image(blank, label="Third camera", format="jpeg", jpeg_quality=80, visible=False)
         gui.add_markdown(
             "Green +: detected centroid · cyan ○: model prediction P H(q) M₀ · "
             "magenta □: target · yellow: trial-motion arcs · orange: epipolar line "

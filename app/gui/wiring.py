@@ -131,6 +131,7 @@ def wire(g: LabGui) -> None:
         (g.sigma, "sigma_px", float),
         (g.real_camera, "real_camera", bool),
         (g.track, "track_cameras", bool),
+        (g.third, "third_camera", bool),
         (g.auto_plan, "auto_plan", bool),
         (g.span, "span", float),
         (g.steps, "n_steps", None),
@@ -140,11 +141,12 @@ def wire(g: LabGui) -> None:
         (g.lam_0, "lam_0", float),
         (g.playback, "playback", str),
     ]
-    # Robot, seed and the real camera only apply on Reset: their checked values wait here till then.
+    # Robot, seed, the real and the third camera only apply on Reset: their checked values wait here till then.
     g.pending = {
         "robot": lab.state.settings.robot,
         "seed": lab.state.settings.seed,
         "real_camera": lab.state.settings.real_camera,
+        "third_camera": lab.state.settings.third_camera,
     }
 
     def on_setting(event, handle, name: str, conv) -> None:
