@@ -483,6 +483,21 @@ def _servo_after_answer(lab: Lab, log: LessonLog) -> str:
     )
 
 
+def _tracking_answer(lab: Lab, log: LessonLog) -> str:
+    runs = lab.state.tracking
+    if len(runs) < 2 or lab.state.phase == Phase.SERVOING:
+        return "No comparison yet: press **Compare tracking (drifting camera)** and wait for `Race done` (Race tab)."
+    off, on = runs["tracking off"], runs["tracking on"]
+    end = "converged" if on.converged else f"stopped at {on.error_px[-1]:.2f} px ({on.reason[-1]})"
+    return (
+        f"Without tracking the servo held the arm still after {off.iterations} periods: {off.reason[-1]}. "
+        f"With tracking it {end} after {on.iterations} periods, camera {lab.drift.camera} re-estimated "
+        f"{sum('re-estimated' in r for r in on.reason)} times: each period's joint reading and marker images are "
+        "one more view for the resection, so the camera is fitted again over a sliding window of readings as it "
+        "drifts, and its target moves with it."
+    )
+
+
 #: Beyond the paper (GitHub issue 25): a knocked camera, re-registered by one resection.
 MOVED_CAMERA_LESSON = Lesson(
     "(e) Why one resection is enough for a camera that moved",
@@ -503,6 +518,12 @@ MOVED_CAMERA_LESSON = Lesson(
             "Press **Start servo**.",
             "Does the servo need anything else after the re-registration?",
             _servo_after_answer,
+        ),
+        Step(
+            "Press **Compare tracking (drifting camera)** (Model ▸ Cameras that move): one camera drifts "
+            "while the servo runs, twice from the same start; see both runs in the Race tab.",
+            "Why does one run hold still and the other reach the goal?",
+            _tracking_answer,
         ),
     ),
 )

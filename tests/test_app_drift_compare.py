@@ -61,6 +61,12 @@ def test_the_drifting_camera_holds_the_untracked_servo_and_the_tracked_one_conve
         assert "tracking on: converged" in st.status and st.status.endswith("Race done"), st.status
         # The race of all methods keeps its own results.
         assert st.race == {}
+        # Lesson (e)'s last answer is this comparison's.
+        from app.lessons import MOVED_CAMERA_LESSON, LessonLog, step_markdown
+
+        answer = step_markdown(MOVED_CAMERA_LESSON, 3, True, lab, LessonLog())
+        assert f"held the arm still after {off.iterations} periods" in answer, answer
+        assert f"converged after {on.iterations} periods, camera {camera} re-estimated" in answer, answer
     finally:
         lab.close()
 

@@ -4,7 +4,8 @@ machine that runs trial motions, fits the projective model and servos.
 :class:`Lab` (``app.lab.engine``) is the facade over its parts: ``camera`` (the pipeline),
 ``trials`` (trial motions and their planning), ``fit`` (fit and metric upgrade), ``servo`` (targets,
 servo, race; ``plant``, ``race``, ``readout``), ``transfer`` (uploads, downloads),
-``hand_targets`` and ``camera_bump`` (a bumped camera, its re-registration); ``preconditions``
+``hand_targets``, ``camera_bump`` (a bumped camera, its re-registration), ``drift`` (a camera
+drifting during the tracking comparison) and ``more_cameras`` (Setup ▸ Third camera); ``preconditions``
 is the one table of what each command needs, read by the command handler and the GUI alike.
 ``app.server`` draws a lab with Viser, ``app.headless`` scripts it.
 """
