@@ -78,6 +78,17 @@ def test_the_servo_runs_on_every_pair_and_the_scene_has_three_cameras(lab3: Lab)
     # The third camera's markers at its (transferred) target too.
     third = np.linalg.norm(lab3.extra_true_images(st.q) - lab3.extra_true_images(st.goal_q), axis=-1)
     assert np.nanmedian(third) < 0.5, third
+    # The scene draws the third camera's frustum where the simulated camera is.
+    viser = pytest.importorskip("viser")
+    from app.scene import LabScene
+
+    server = viser.ViserServer(port=0, verbose=False)
+    try:
+        scene = LabScene(server, lab3)
+        assert len(scene.frustums) == 3
+        assert np.allclose(scene.frustums[2].position, lab3.extra[0].T_world_cam[:3, 3])
+    finally:
+        server.stop()
 
 
 def test_a_bumped_camera_is_re_registered_with_three_cameras(lab3: Lab):
