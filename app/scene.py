@@ -545,9 +545,10 @@ def default_camera_pose(lab: Lab) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scene_points(lab: Lab) -> np.ndarray:
-    """(K, 3) what the 3-D view must show: the arm over its trial region, the plate, both cameras."""
+    """(K, 3) what the 3-D view must show: the arm over its trial region, the plate, the cameras."""
     q = lab.robot.q_reference
     pts = [lab.arm_polyline(q), lab.scene.markers_world(q), lab.scene.rig.centers, np.zeros((1, 3))]
+    pts += [v.T_world_camera[None, :3, 3] for v in lab.extra_views]  # Setup ▸ Third camera
     # Room for the camera labels, which stand outside their frustums (left of the left camera,
     # right of the right one, about a label's width).
     for c, view in enumerate(lab.views):
