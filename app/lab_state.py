@@ -59,6 +59,7 @@ class CommandKind(str, enum.Enum):
     SCRUB = "scrub"  # payload: servo period to show (int), or None for the live state
     BUMP_CAMERA = "bump camera"  # payload: "left", "right" or None (one at random)
     REREGISTER = "reregister"  # the moved cameras resected from the views since the bump
+    COMPARE_TRACKING = "compare tracking"  # payload: "left", "right" or None: that camera drifts, two runs
     TARGET_TOOL = "target tool"  # payload: app.lab.hand_targets.TargetAction (ghost, picks, workpiece, files)
 
 
@@ -98,6 +99,9 @@ class LabSettings:
         track_cameras: servo with the cameras tracked (`projkin.control.camera_watch.WatchedServo`,
             ``projkin servo --track-cameras``): a camera that moved is re-estimated from the
             servo's readings as it runs (projkin's methods; the next Start servo).
+        third_camera: a third camera beside the stereo pair (`projkin.sim.cameras.extra_camera`),
+            in the trial motions, the fit, the servo and the scene. Applied by Reset; not with
+            the real camera (its lens and timing are the stereo pair's).
     """
 
     robot: str = "rx90"
@@ -116,6 +120,7 @@ class LabSettings:
     playback: str = PLAYBACK[3]
     real_camera: bool = False
     track_cameras: bool = False
+    third_camera: bool = False
 
     def check(self) -> LabSettings:
         """Raise ValueError naming the field unless every value is within :data:`LIMITS`.
@@ -145,9 +150,13 @@ class LabSettings:
                 f = "{:d}" if name in INTEGER_FIELDS else "{:g}"
                 shown = [f.format(int(x) if name in INTEGER_FIELDS else x) for x in (v, lo, hi)]
                 raise ValueError(f"{label}: {shown[0]} is outside [{shown[1]}, {shown[2]}]")
-        for name in ("auto_plan", "real_camera", "track_cameras"):
+        for name in ("auto_plan", "real_camera", "track_cameras", "third_camera"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+        if self.third_camera and self.real_camera:
+            raise ValueError(
+                "Third camera: not with Real camera (its lens and timing are modelled for the stereo pair)"
+            )
         return self
 
 
@@ -189,6 +198,8 @@ class Frame:
         detections: (2, M, 2) detected marker centroids, NaN where lost.
         predictions: (2, M, 2) the model's predictions at q (NaN before a model exists).
         markers_world: (M, 3) true marker positions (simulator ground truth, for drawing only).
+        extra_images, extra_detections, extra_predictions: the same of the cameras after the
+            first two (Setup ▸ Third camera), (E, H, W) and (E, M, 2); E = 0 without.
     """
 
     q: np.ndarray
@@ -196,6 +207,9 @@ class Frame:
     detections: np.ndarray
     predictions: np.ndarray
     markers_world: np.ndarray
+    extra_images: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 1), np.uint8))
+    extra_detections: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
+    extra_predictions: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
 
 
 @dataclass
@@ -316,6 +330,7 @@ class LabState:
     data_source: str = "simulated"  # or the name of an uploaded trials file
     start_q: np.ndarray | None = None  # (n,) where the last servo run started (Back to start)
     race: dict = field(default_factory=dict)  # method -> ServoLog, in the order they ran
+    tracking: dict = field(default_factory=dict)  # "tracking off"/"on" -> ServoLog, a drifting camera
     view_index: int | None = None  # timeline: the servo period shown, None = live
     version: int = 0  # bumped whenever something the GUI shows changed
     commands: collections.deque = field(default_factory=collections.deque)
@@ -341,6 +356,7 @@ class LabState:
         self.data_source = "simulated"
         self.start_q = None
         self.race = {}
+        self.tracking = {}
         self.view_index = None
 
     def push(self, kind: CommandKind, payload: Any = None, client_id: int | None = None) -> None:

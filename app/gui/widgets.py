@@ -22,7 +22,8 @@ from app.gui.help import (
     HELP_TARGET,
     HELP_TRIALS,
 )
-from app.gui.plots import RACE_COLORS, TOL_PX
+from app.gui.plots import RACE_COLORS, TOL_PX, TRACKING_COLORS, TRACKING_PROMPT
+from app.lab.drift import TRACKING_RUNS
 from app.lab.transfer import MAX_UPLOAD_BYTES
 from app.lab_state import GAIN_MODES, LIMITS, PLAYBACK, ROBOTS, SERVO_METHODS
 from app.lessons import ALL_LESSONS, LessonLog
@@ -120,6 +121,13 @@ def build_widgets(g: LabGui) -> None:
             "while servoing motion blur over the last 30 % of each period and commands one "
             "period late. Applied by Reset (the trial images go through the same lens)",
         )
+        g.third = gui.add_checkbox(
+            "Third camera",
+            s.third_camera,
+            hint="A third camera beside the stereo pair, higher up and to the side: its images in the Cameras "
+            "tab, recorded by the trial motions, in the fit and the servo (projkin's methods, on every pair "
+            "of cameras). Applied by Reset; not with Real camera",
+        )
         g.track = gui.add_checkbox(
             "Track cameras while servoing",
             s.track_cameras,
@@ -184,6 +192,14 @@ def build_widgets(g: LabGui) -> None:
                 icon=viser.Icon.CAMERA,
                 disabled=True,
                 hint="Fit the moved camera anew from the views seen since (one resection, the arm's model kept)",
+            )
+            g.compare = button(
+                g,
+                "Compare tracking (drifting camera)",
+                icon=viser.Icon.ARROWS_SPLIT,
+                disabled=True,
+                hint="One camera drifts a few degrees and centimetres while projkin's servo runs to the target, "
+                "twice from the same start: without camera tracking, then with it (Race tab)",
             )
             help_folder(gui, HELP_BUMP)
         with gui.add_folder("Download", expand_by_default=False):
@@ -262,6 +278,8 @@ def build_widgets(g: LabGui) -> None:
         g.camera_md_cameras = gui.add_markdown("")
         g.img_left = gui.add_image(blank, label="Left camera", format="jpeg", jpeg_quality=80)
         g.img_right = gui.add_image(blank, label="Right camera", format="jpeg", jpeg_quality=80)
+        # Setup ▸ Third camera: shown while the lab has one.
+        g.img_third = gui.add_image(blank, label="Third camera", format="jpeg", jpeg_quality=80, visible=False)
         gui.add_markdown(
             "Green +: detected centroid · cyan ○: model prediction P H(q) M₀ · "
             "magenta □: target · yellow: trial-motion arcs · orange: epipolar line "
@@ -307,6 +325,21 @@ def build_widgets(g: LabGui) -> None:
             )
             + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1, dash=(6.0, 4.0)),),
             title="Race: image error per method, same start and target",
+            scales=_LOG_Y,
+            axes=_axes("image error (px)", log_y=True),
+            aspect=1.3,
+            padding=_PADDING,
+        )
+        g.tracking_md = gui.add_markdown(TRACKING_PROMPT)
+        g.plot_tracking = gui.add_uplot(
+            (np.zeros(1), np.ones(1), np.ones(1), np.full(1, TOL_PX)),
+            (viser.uplot.Series(label=SERVO_PERIOD),)
+            + tuple(
+                viser.uplot.Series(label=r.label, stroke=c, width=2, spanGaps=False)
+                for r, c in zip(TRACKING_RUNS, TRACKING_COLORS, strict=True)
+            )
+            + (viser.uplot.Series(label=f"tolerance {TOL_PX:g} px", stroke="#555555", width=1, dash=(6.0, 4.0)),),
+            title="A drifting camera: image error without and with camera tracking",
             scales=_LOG_Y,
             axes=_axes("image error (px)", log_y=True),
             aspect=1.3,

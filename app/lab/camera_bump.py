@@ -34,6 +34,17 @@ MAX_VIEWS = 300  # captures kept for a re-registration (the latest)
 CAMERAS = ("left", "right")
 
 
+def set_scene(lab: Lab, scene) -> None:
+    """The lab's world becomes ``scene`` (a camera moved): the renderer's views follow."""
+    lab.scene = scene
+    rig = scene.rig
+    lab.views = (
+        CameraView(rig.K_left, rig.T_world_left, rig.image_size),
+        CameraView(rig.K_right, rig.T_world_right, rig.image_size),
+    )
+    lab.pipeline.views_changed()
+
+
 def prediction_error_px(frame: Frame) -> float:
     """Median pixel distance between a frame's predictions and detections (NaN when none)."""
     d = np.linalg.norm(frame.predictions - frame.detections, axis=-1)
@@ -129,17 +140,8 @@ class CameraBumps:
         if camera not in CAMERAS:
             raise ValueError(f"camera: expected 'left' or 'right', got {camera!r}")
         self.n_bumps += 1
-        lab.scene = bumped(lab.scene, camera, BUMP_DEG, BUMP_M, rng)
-        rig = lab.scene.rig
-        lab.views = (
-            CameraView(rig.K_left, rig.T_world_left, rig.image_size),
-            CameraView(rig.K_right, rig.T_world_right, rig.image_size),
-        )
-        lab.pipeline.views_changed()
-        if self.moved is None:  # a target set now was seen by the cameras the model has
-            self._old_targets = st.targets
-        self.moved = camera
-        self._views.clear()  # what the cameras saw before no longer holds for the bumped one
+        set_scene(lab, bumped(lab.scene, camera, BUMP_DEG, BUMP_M, rng))
+        self.moving(camera)
         st.frame = lab.capture(st.q)
         d = np.linalg.norm(st.frame.predictions - st.frame.detections, axis=-1)
         off = [float(np.nanmedian(d[c])) if np.isfinite(d[c]).any() else float("nan") for c in range(2)]
@@ -151,6 +153,14 @@ class CameraBumps:
         )
         lab.changed()
 
+    def moving(self, camera: str) -> None:
+        """Camera ``camera`` moved (bumped, or drifting) and the model does not know: the views
+        seen before are dropped, a target set now is the cameras' the model has."""
+        if self.moved is None:  # a target set now was seen by the cameras the model has
+            self._old_targets = self.lab.state.targets
+        self.moved = camera
+        self._views.clear()  # what the cameras saw before no longer holds for the moved one
+
     @property
     def target_after_bump(self) -> bool:
         """The target was set since a bump not yet re-registered: the moved camera's image of the
@@ -158,15 +168,17 @@ class CameraBumps:
         st = self.lab.state
         return self.moved is not None and st.targets is not None and st.targets is not self._old_targets
 
-    def tracked(self, targets: np.ndarray) -> None:
-        """A tracked servo re-estimated a camera of the lab's model (in place) and moved the
-        targets (2, M, 2) with it: the lab's targets and epipolar geometry follow."""
+    def tracked(self, targets: np.ndarray, names: list[str]) -> None:
+        """A tracked servo re-estimated cameras ``names`` of the lab's model (in place) and moved
+        the targets (2, M, 2) with them: the lab's targets, epipolar geometry and metric report
+        follow."""
         st = self.lab.state
         st.targets = np.array(targets, float)
         if st.model is not None:
             st.F = fundamental_from_cameras(st.model.P_left, st.model.P_right)
         self.moved = None
         self._old_targets = None
+        self.lab.fitter.cameras_moved(names)
 
     def reregister(self) -> None:
         """Fit the moved cameras anew from the views kept (`projkin.estimation.resection.reregister`)."""
@@ -189,6 +201,7 @@ class CameraBumps:
             list(result.moved), dict(result.residual_px), dict(result.n_points), n_configurations, before, after, st.log
         )
         if result.moved:
+            lab.fitter.cameras_moved(list(result.moved))
             fits = ", ".join(
                 f"camera {n}: RMS {result.residual_px[n][0]:.2f} → {result.residual_px[n][1]:.2f} px "
                 f"over {result.n_points[n]} marker images"
