@@ -34,6 +34,15 @@ MAX_VIEWS = 300  # captures kept for a re-registration (the latest)
 CAMERAS = ("left", "right")
 
 
+def choose_camera(camera: str | None, rng: np.random.Generator) -> str:
+    """``camera`` ("left" or "right") checked, or one of them drawn from ``rng`` when None."""
+    if camera is None:
+        return CAMERAS[int(rng.integers(2))]
+    if camera not in CAMERAS:
+        raise ValueError(f"camera: expected 'left' or 'right', got {camera!r}")
+    return camera
+
+
 def set_scene(lab: Lab, scene) -> None:
     """The lab's world becomes ``scene`` (a camera moved): the renderer's views follow."""
     lab.scene = scene
@@ -135,10 +144,7 @@ class CameraBumps:
         lab = self.lab
         st = lab.state
         rng = np.random.default_rng([st.settings.seed, 25, self.n_bumps])  # not lab.rng: targets stay
-        if camera is None:
-            camera = CAMERAS[int(rng.integers(2))]
-        if camera not in CAMERAS:
-            raise ValueError(f"camera: expected 'left' or 'right', got {camera!r}")
+        camera = choose_camera(camera, rng)
         self.n_bumps += 1
         set_scene(lab, bumped(lab.scene, camera, BUMP_DEG, BUMP_M, rng))
         self.moving(camera)

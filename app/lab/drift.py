@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from app.lab.camera_bump import CAMERAS, set_scene
+from app.lab.camera_bump import choose_camera, set_scene
 from app.lab.race import race_rows
 from app.lab.servo import Race, RaceRun
 from app.lab_state import SERVO_METHODS
@@ -110,10 +110,7 @@ class CameraDrift:
         lab = self.lab
         st = lab.state
         rng = np.random.default_rng([st.settings.seed, 26, self.n_runs])  # not lab.rng: targets stay
-        if camera is None:
-            camera = CAMERAS[int(rng.integers(2))]
-        if camera not in CAMERAS:
-            raise ValueError(f"camera: expected 'left' or 'right', got {camera!r}")
+        camera = choose_camera(camera, rng)
         assert st.model is not None and st.targets is not None  # refused without (preconditions)
         self.n_runs += 1
         self.camera = camera
