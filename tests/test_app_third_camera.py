@@ -142,3 +142,32 @@ def test_headless_has_a_third_camera_option(tmp_path):
     assert report["servo"]["converged"], report
     assert (out / "third.png").exists()
     assert report["cameras"] == ["left", "right", "third"]
+
+
+@pytest.mark.slow  # a metric upgrade in the lab: 10–20 s on a shared machine
+def test_the_metric_report_and_camera_downloads_place_the_third_camera(lab3: Lab):
+    import io
+    import time
+    import zipfile
+
+    lab3.push(K.METRIC)
+    lab3.tick()
+    t0 = time.perf_counter()
+    while lab3.fitter.metric_running:
+        assert time.perf_counter() - t0 < 120, "the metric upgrade did not finish"
+        time.sleep(0.05)
+        lab3.tick()
+    assert lab3.fitter.robot_frame is not None, lab3.state.metric_md[-400:]
+    _, frame, _ = lab3.fitter.robot_frame
+    assert len(frame.T_base_cam) == 3
+    truth = lab3.extra[0].T_world_cam
+    assert np.linalg.norm(frame.T_base_cam[2][:3, 3] - truth[:3, 3]) < 0.05  # metres
+    table = lab3.state.metric_md.split("Cameras in the robot's frame")[1]
+    assert "| third |" in table, table
+    for kind in ("cameras_tf", "cameras_opencv"):
+        lab3.transfer.download(kind, None)
+    files = {name: content for _, name, content in lab3.transfer.pop_downloads()}
+    tf = json.loads(files["cameras_tf.json"])
+    assert [f["child"] for f in tf] == ["left_optical_frame", "right_optical_frame", "third_optical_frame"]
+    with zipfile.ZipFile(io.BytesIO(files["cameras_opencv.zip"])) as z:
+        assert sorted(z.namelist()) == ["left.yaml", "right.yaml", "third.yaml"]

@@ -224,8 +224,11 @@ class FitRun:
         else:
             truth = ground_truth(lab.scene) if lab.on_this_rig else None
             st.metric_md = report_markdown(st.model, result, truth=truth, source=st.data_source, std=std)
-            poses = [lab.scene.rig.T_world_left, lab.scene.rig.T_world_right] if lab.on_this_rig else None
-            st.metric_md += robot_frame_markdown(self.robot_frame, poses)
+            poses = None
+            if lab.on_this_rig:
+                poses = [lab.scene.rig.T_world_left, lab.scene.rig.T_world_right]
+                poses += [cam.T_world_cam for cam in lab.extra]
+            st.metric_md += robot_frame_markdown(self.robot_frame, poses, list(st.model.camera_names))
             st.metric = result
             if lab.on_this_rig:
                 # Only to draw the recovered robot over the real one: markers at q = 0 and the two

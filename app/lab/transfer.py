@@ -53,9 +53,11 @@ def robot_frame_in(model, result, urdf_xml: str) -> tuple | None:
     return chain, frame, std
 
 
-def robot_frame_markdown(rf: tuple | None, truth: list[np.ndarray] | None = None) -> str:
-    """The metric report's table of the cameras in the robot's frame (metres), with their standard
-    deviations and, on the simulator, their errors."""
+def robot_frame_markdown(
+    rf: tuple | None, truth: list[np.ndarray] | None = None, names: list[str] | tuple[str, ...] = CAMERAS
+) -> str:
+    """The metric report's table of the cameras ``names`` in the robot's frame (metres), with their
+    standard deviations and, on the simulator, their errors (``truth``: each camera's pose)."""
     if rf is None:
         return ""
     chain, frame, std = rf
@@ -67,11 +69,12 @@ def robot_frame_markdown(rf: tuple | None, truth: list[np.ndarray] | None = None
         head,
         "|---|---|---|---|" + ("---|---|" if truth else ""),
     ]
-    for c, name in enumerate(CAMERAS):
+    for c, name in enumerate(list(names)[: len(frame.T_base_cam)]):
         T = frame.T_base_cam[c]
-        sd = "– | –" if std is None else f"{std['position_mm'][c]:.2g} | {std['rotation_deg'][c]:.2g}"
+        has_sd = std is not None and c < len(std["position_mm"])
+        sd = f"{std['position_mm'][c]:.2g} | {std['rotation_deg'][c]:.2g}" if has_sd else "– | –"
         row = f"| {name} | {', '.join(f'{v:.4f}' for v in T[:3, 3])} | {sd} |"
-        if truth:
+        if truth and c < len(truth):
             R = T[:3, :3] @ truth[c][:3, :3].T
             deg = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
             row += f" {1000 * np.linalg.norm(T[:3, 3] - truth[c][:3, 3]):.2f} | {deg:.3f} |"
@@ -263,7 +266,7 @@ class Transfers:
 
     def cameras_file(self, kind: str) -> bytes:
         """The cameras in the robot's frame as ``projkin export --to kind`` writes them."""
-        from projkin.geometry.camera import lenses_of
+        from projkin.geometry.camera import camera_lens
         from projkin.geometry.plumb_bob import fit_plumb_bob
         from projkin.io import export
         from projkin.metric.robot_frame import model_pinhole
@@ -272,18 +275,18 @@ class Transfers:
         if rf is None:
             raise ValueError("no cameras in the robot frame yet: press Metric upgrade first")
         chain, frame, _ = rf
-        poses = {name: frame.T_base_cam[c] for c, name in enumerate(CAMERAS)}
+        model = self.lab.state.model
+        names = list(model.camera_names)[: len(frame.T_base_cam)]  # every camera the frame placed
+        poses = {name: frame.T_base_cam[c] for c, name in enumerate(names)}
         if kind == "tf":
             return export.tf_json(chain.base_link, poses).encode()
         if kind == "urdf":
             return export.urdf_fragment(chain.base_link, poses).encode()
-        model = self.lab.state.model
-        lenses = lenses_of(model)
         pin = model_pinhole(model, frame.q)
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w") as z:
-            for c, name in enumerate(CAMERAS):
-                lens = None if lenses is None else lenses.lenses[c]
+            for c, name in enumerate(names):
+                lens = camera_lens(model, name)
                 covered = pin[c] if lens is None else lens.distort(pin[c])
                 k = fit_plumb_bob(lens, frame.K[c], covered, model.image_size).coefficients
                 text = (
