@@ -91,7 +91,7 @@ def _few_positions_notes(trials: TrialData, markers: np.ndarray) -> list[str]:
     """A note naming the revolute joints moved to only MIN_POSITIONS positions while the markers
     (M, 4) lie in one plane (or are only four): such a motion does not determine a projective
     rotation (on random arms and rigs every such fit came out far above the noise; with 8 markers
-    off one plane most fit)."""
+    off one plane all fitted)."""
     X = markers / np.linalg.norm(markers, axis=1, keepdims=True)
     s = np.linalg.svd(X, compute_uv=False)
     if len(s) > 4 and s[3] > 1e-2 * s[0]:  # four markers: any fit may tilt them off their plane
