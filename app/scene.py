@@ -179,39 +179,21 @@ class LabScene:
         self._build_world()
         # The projective frame: all under one node so the toggle hides it at once.
         self.proj_root = s.add_frame("/projective", show_axes=False)
-        empty = np.zeros((0, 3), np.float32)
-        self.pc_triangulated = s.add_point_cloud(
-            "/projective/triangulated",
-            empty,
-            colors=COLOR_TRIANGULATED,
-            point_size=0.018,
-            point_shape="circle",
-            precision="float32",
-        )
-        self.pc_predicted = s.add_point_cloud(
-            "/projective/predicted",
-            empty,
-            colors=COLOR_PREDICTED,
-            point_size=0.03,
-            point_shape="diamond",
-            precision="float32",
-        )
-        self.pc_targets = s.add_point_cloud(
-            "/projective/targets",
-            empty,
-            colors=COLOR_TARGET,
-            point_size=0.03,
-            point_shape="square",
-            precision="float32",
-        )
-        self.pc_trials = s.add_point_cloud(
-            "/projective/trial_points",
-            empty,
-            colors=COLOR_TRIAL,
-            point_size=0.008,
-            point_shape="circle",
-            precision="float32",
-        )
+
+        def cloud(name: str, colors, size: float, shape: str):
+            return s.add_point_cloud(
+                f"/projective/{name}",
+                np.zeros((0, 3), np.float32),
+                colors=colors,
+                point_size=size,
+                point_shape=shape,  # type: ignore[arg-type]
+                precision="float32",
+            )
+
+        self.pc_triangulated = cloud("triangulated", COLOR_TRIANGULATED, 0.018, "circle")
+        self.pc_predicted = cloud("predicted", COLOR_PREDICTED, 0.03, "diamond")
+        self.pc_targets = cloud("targets", COLOR_TARGET, 0.03, "square")
+        self.pc_trials = cloud("trial_points", COLOR_TRIAL, 0.008, "circle")
         # Reads leftwards from above the plate: the arm stands on the canvas's right, next to
         # the controls, which would cut a label centred on it.
         self.frame_label = s.add_label("/projective/label", "projective frame", anchor="bottom-right")
