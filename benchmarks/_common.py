@@ -9,6 +9,8 @@ written, and one argument style.
   wall and CPU seconds, the 1-min load average at the start and now.
 - :func:`write_json` (numbers through ``charts.rounded``, a ``"meta"`` block first) and
   :func:`write_markdown` (the run line under the title), both written whole or not at all.
+- :func:`run_child` — one measurement in a fresh process of the script (``--child ...``), its last
+  stdout line read as the JSON row; :func:`exponent` — the growth exponent of a measured series.
 - :func:`parser` — argparse with the shared options: ``--quick``, ``--out DIR``, through
   ``parallel.add_arguments`` ``--jobs N`` / ``--dask ADDRESS``, and the arm sweeps' ``--robots``
   and ``--sigma``.
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import platform
 import shlex
@@ -32,7 +35,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
-
 from charts import rounded
 from parallel import add_arguments
 
@@ -222,3 +224,26 @@ def parser(doc: str | None, *, quick: str | None = None, out: bool = True, jobs:
         ap.add_argument("--sigma", type=float, default=sigma, metavar="PX",
                         help=f"image noise σ, px per coordinate (default {sigma:g})")
     return ap
+
+
+def exponent(xs: list[float], ys: list[float]) -> float:
+    """Slope of log y against log x (least squares); NaN with fewer than two points."""
+    pts = [(math.log(x), math.log(y)) for x, y in zip(xs, ys, strict=True) if x > 0 and y > 0]
+    if len(pts) < 2:
+        return float("nan")
+    a = np.array(pts)
+    return float(np.polyfit(a[:, 0], a[:, 1], 1)[0])
+
+
+def run_child(script: str | Path, args: list[str], timeout: float) -> dict:
+    """Run ``python script --child *args`` (a fresh process: its peak RSS is the measurement's own)
+    and return the JSON row its last stdout line holds, or ``{"seconds": None, "note": why}`` when
+    it ran past ``timeout`` s or failed."""
+    try:
+        r = subprocess.run([sys.executable, str(script), "--child", *args], check=False,
+                           capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return {"seconds": None, "note": f"stopped after {timeout:.0f} s"}
+    if r.returncode != 0:
+        return {"seconds": None, "note": f"failed: {r.stderr.strip().splitlines()[-1:]}"}
+    return json.loads(r.stdout.strip().splitlines()[-1])

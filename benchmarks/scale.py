@@ -19,16 +19,25 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from _common import RESULTS, ROOT, Run, machine, parser, stem, use_this_checkout, write_json, write_markdown
+from _common import (
+    RESULTS,
+    Run,
+    exponent,
+    machine,
+    parser,
+    run_child,
+    stem,
+    use_this_checkout,
+    write_json,
+    write_markdown,
+)
 
 GOAL_SAMPLES, GOAL_SECONDS, GOAL_MIB = 50_000, 60.0, 1024.0
 
@@ -60,29 +69,14 @@ def one_run(n_samples: int, k1: float) -> dict:
             "n_outliers": int(model.n_outliers), "lens_kept": model.distortion is not None}
 
 
-def exponent(xs: list[float], ys: list[float]) -> float:
-    """Slope of log y against log x (least squares); NaN with fewer than two points."""
-    pts = [(math.log(x), math.log(y)) for x, y in zip(xs, ys, strict=True) if x > 0 and y > 0]
-    if len(pts) < 2:
-        return float("nan")
-    a = np.array(pts)
-    return float(np.polyfit(a[:, 0], a[:, 1], 1)[0])
-
-
 def main(sizes: list[int], k1: float, timeout: float, name: str, out_dir: Path, run: Run) -> dict:
     rows = []
     for n in sizes:
         print(f"calibrating {n} samples ...", file=sys.stderr, flush=True)
-        try:
-            r = subprocess.run([sys.executable, __file__, "--child", str(n), "--k1", str(k1)], check=False,
-                               capture_output=True, text=True, timeout=timeout, cwd=ROOT)
-        except subprocess.TimeoutExpired:
-            rows.append({"n_samples": n, "seconds": None, "note": f"stopped after {timeout:.0f} s"})
+        row = run_child(__file__, [str(n), "--k1", str(k1)], timeout)
+        if row["seconds"] is None:
+            rows.append({"n_samples": n, **row})
             continue
-        if r.returncode != 0:
-            rows.append({"n_samples": n, "seconds": None, "note": f"failed: {r.stderr.strip().splitlines()[-1:]}"})
-            continue
-        row = json.loads(r.stdout.strip().splitlines()[-1])
         row["requested"] = n  # N / 6 positions per joint: the trials hold a multiple of 6
         rows.append(row)
         print(f"  {row['seconds']:.1f} s, peak {row['peak_rss_mib']:.0f} MiB, rms {row['residual_rms_px']:.4f} px",

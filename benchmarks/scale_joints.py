@@ -31,14 +31,23 @@ import argparse
 import json
 import os
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from _common import RESULTS, ROOT, Run, machine, parser, stem, use_this_checkout, write_json, write_markdown
-from scale import exponent
+from _common import (
+    RESULTS,
+    Run,
+    exponent,
+    machine,
+    parser,
+    run_child,
+    stem,
+    use_this_checkout,
+    write_json,
+    write_markdown,
+)
 
 TRIAL_POSITIONS = 200  # per joint, for `metric --trials`: 200 n samples, past BUNDLE_SAMPLES from 16 joints
 
@@ -152,17 +161,10 @@ def main(sizes: list[int], timeout: float, name: str, out_dir: Path, run: Run) -
     for what in ("ik", "metric", "metric_trials"):
         for n in sizes:
             print(f"{what}, {n} joints ...", file=sys.stderr, flush=True)
-            try:
-                r = subprocess.run([sys.executable, __file__, "--child", str(n), what], check=False,
-                                   capture_output=True, text=True, timeout=timeout, cwd=ROOT)
-            except subprocess.TimeoutExpired:
-                rows.append({"n_joints": n, "what": what, "seconds": None, "note": f"stopped after {timeout:.0f} s"})
+            row = run_child(__file__, [str(n), what], timeout)
+            if row["seconds"] is None:
+                rows.append({"n_joints": n, "what": what, **row})
                 continue
-            if r.returncode != 0:
-                rows.append({"n_joints": n, "what": what, "seconds": None,
-                             "note": f"failed: {r.stderr.strip().splitlines()[-1:]}"})
-                continue
-            row = json.loads(r.stdout.strip().splitlines()[-1])
             rows.append(row)
             print(f"  {row['seconds']:.2f} s, peak {row['peak_rss_mib']:.0f} MiB", file=sys.stderr, flush=True)
     out = {"machine": machine(), "load_average": list(os.getloadavg()), "rows": rows}

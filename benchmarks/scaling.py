@@ -35,8 +35,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import RESULTS, ROOT, Run, exponent, machine, parser, run_child, write_json, write_markdown
 
-from _common import RESULTS, ROOT, Run, machine, parser, write_json, write_markdown
 from projkin.threads import limit_process_blas
 
 
@@ -75,31 +75,16 @@ def one_run(n_extra: int) -> dict:
             "residual_rms_px": float(model.residual_rms_px), "n_outliers": int(model.n_outliers)}
 
 
-def exponent(xs: list[float], ys: list[float]) -> float:
-    """Slope of log y against log x (least squares); NaN with fewer than two points."""
-    pts = [(math.log(x), math.log(y)) for x, y in zip(xs, ys) if x > 0 and y > 0]
-    if len(pts) < 2:
-        return float("nan")
-    a = np.array(pts)
-    return float(np.polyfit(a[:, 0], a[:, 1], 1)[0])
-
-
 def main(sizes: list[int], timeout: float, out_dir: Path = RESULTS, run: Run | None = None) -> dict:
     limit_process_blas()  # one BLAS thread, whatever the import order (projkin.threads)
     rows = []
     for n in sizes:
         print(f"calibrating with {n} extra samples ...", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
-        try:
-            r = subprocess.run([sys.executable, __file__, "--child", str(n)], capture_output=True, text=True,
-                               timeout=timeout, cwd=ROOT)
-        except subprocess.TimeoutExpired:
-            rows.append({"n_extra": n, "seconds": None, "note": f"stopped after {timeout:.0f} s"})
+        row = run_child(__file__, [str(n)], timeout)
+        if row["seconds"] is None:
+            rows.append({"n_extra": n, **row})
             continue
-        if r.returncode != 0:
-            rows.append({"n_extra": n, "seconds": None, "note": f"failed: {r.stderr.strip().splitlines()[-1:]}"})
-            continue
-        row = json.loads(r.stdout.strip().splitlines()[-1])
         row["process_seconds"] = time.perf_counter() - t0
         rows.append(row)
         print(f"  {row['seconds']:.1f} s, peak {row['peak_rss_mib']:.0f} MiB, rms {row['residual_rms_px']:.4f} px",
