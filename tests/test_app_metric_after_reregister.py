@@ -4,25 +4,13 @@ in the robot's frame and recomputed, and the new one places the moved camera whe
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
-from helpers.lab import fitted_lab
+from helpers.lab import fitted_lab, wait_metric
 
-from app.lab import Lab
 from app.lab.preconditions import why_not
 from app.lab_state import CommandKind
 
 K = CommandKind
-
-
-def wait_metric(lab: Lab, timeout: float = 120.0) -> None:
-    t0 = time.monotonic()
-    lab.tick()
-    while lab.fitter.metric_running:
-        assert time.monotonic() - t0 < timeout, lab.state.metric_md
-        time.sleep(0.05)
-        lab.tick()
 
 
 def camera_rows(md: str) -> dict[str, tuple[float, float]]:

@@ -9,6 +9,7 @@ import json
 
 import numpy as np
 import pytest
+from helpers.lab import fitted_lab, run_metric
 
 from app.headless import run_until
 from app.lab import Lab
@@ -18,13 +19,7 @@ K = CommandKind
 
 
 def fitted(third: bool, seed: int = 0) -> Lab:
-    lab = Lab(LabSettings(seed=seed, third_camera=third), animate=0)
-    lab.push(K.RUN_TRIALS)
-    run_until(lab, {Phase.TRIALS}, 60, "trial motions")
-    lab.push(K.FIT)
-    run_until(lab, {Phase.FITTING}, 120, "fit")
-    assert lab.state.model is not None, lab.state.status
-    return lab
+    return fitted_lab(seed, fit_timeout_s=120.0, third_camera=third)
 
 
 @pytest.fixture(scope="module")
@@ -147,16 +142,9 @@ def test_headless_has_a_third_camera_option(tmp_path):
 @pytest.mark.slow  # a metric upgrade in the lab: 10–20 s on a shared machine
 def test_the_metric_report_and_camera_downloads_place_the_third_camera(lab3: Lab):
     import io
-    import time
     import zipfile
 
-    lab3.push(K.METRIC)
-    lab3.tick()
-    t0 = time.perf_counter()
-    while lab3.fitter.metric_running:
-        assert time.perf_counter() - t0 < 120, "the metric upgrade did not finish"
-        time.sleep(0.05)
-        lab3.tick()
+    run_metric(lab3)
     assert lab3.fitter.robot_frame is not None, lab3.state.metric_md[-400:]
     _, frame, _ = lab3.fitter.robot_frame
     assert len(frame.T_base_cam) == 3

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import io
 import json
-import time
 import zipfile
 
 import numpy as np
@@ -13,21 +12,14 @@ import pytest
 
 pytest.importorskip("viser")
 
-from helpers.lab import fitted_lab  # noqa: E402
+from helpers.lab import fitted_lab, run_metric  # noqa: E402
 
 
 @pytest.mark.slow  # a fit and a metric upgrade in the lab: 10–20 s on a shared machine
 def test_metric_report_and_camera_downloads():
-    from app.lab_state import CommandKind
 
     lab = fitted_lab(seed=0)
-    lab.push(CommandKind.METRIC)
-    lab.tick()
-    t0 = time.perf_counter()
-    while lab.fitter.metric_running:
-        assert time.perf_counter() - t0 < 120, "the metric upgrade did not finish"
-        time.sleep(0.05)
-        lab.tick()
+    run_metric(lab)
     md = lab.state.metric_md
     assert "Cameras in the robot's frame" in md and "base link" in md, md[-600:]
     chain, frame, std = lab.fitter.robot_frame

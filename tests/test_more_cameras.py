@@ -11,33 +11,25 @@ from functools import cache
 
 import numpy as np
 import pytest
-
 from helpers.cli import assert_error, run_projkin
+from helpers.three_cameras import SIGMA, three_cameras
+
 from projkin import io as pio
 from projkin.control.config import ServoConfig
 from projkin.control.more_cameras import MultiCameraServo
 from projkin.control.servo import Servo
 from projkin.estimation.calibration import calibrate
-from projkin.estimation.more_cameras import refine_with_more_cameras
 from projkin.geometry.kinematics import predict_all_images
-from projkin.sim.cameras import extra_camera
-from projkin.sim.scene import make_scene
-from projkin.sim.trials import held_out_errors, make_trials, random_configurations
-
-SIGMA = 0.1
+from projkin.sim.trials import held_out_errors, random_configurations
 
 
 @cache
 def three(seed: int):
-    """A scene, its third camera, trials seen by all three, and the model fitted to them."""
-    rng = np.random.default_rng(seed)
-    scene = make_scene("random6r", rng=rng, random_rig=True)
-    trials = make_trials(scene, sigma=SIGMA, rng=rng)
-    top = extra_camera(scene, rng)
-    pts = np.stack([top.observe(scene, q, SIGMA, rng) for q in trials.q])
-    trials3 = dataclasses.replace(trials, camera_names=["left", "right", "top"], more={"top": pts})
-    model2 = calibrate(trials)
-    return scene, top, trials3, model2, refine_with_more_cameras(calibrate(trials3), trials3)
+    """A scene, its third camera, trials seen by all three, the model fitted to the first two's
+    images and the model fitted to all three (`helpers.three_cameras`)."""
+    rig = three_cameras(seed)
+    trials2 = dataclasses.replace(rig.trials, camera_names=["left", "right"], more={})
+    return rig.scene, rig.top, rig.trials, calibrate(trials2), rig.model
 
 
 @pytest.mark.parametrize("seed", [3, 4, 5])

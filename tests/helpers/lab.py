@@ -7,9 +7,10 @@ import time
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from fake_browser import FakeBrowser
+
     from app.lab import Lab
     from app.server import LabServer, LabSession
-    from fake_browser import FakeBrowser
 
 
 def wait_for(predicate, timeout: float, what: str, srv: LabServer, lab=None) -> float:
@@ -48,16 +49,35 @@ def rss_mb() -> float:
     return float("nan")
 
 
-def fitted_lab(seed: int = 0) -> Lab:
-    """A lab (no server) after Run trial motions and Fit model at its default settings."""
+def fitted_lab(seed: int = 0, fit_timeout_s: float = 60.0, **settings) -> Lab:
+    """A lab (no server) after Run trial motions and Fit model at its default settings (or the
+    ``LabSettings`` fields given)."""
     from app.headless import run_until
     from app.lab import Lab
     from app.lab_state import CommandKind, LabSettings, Phase
 
-    lab = Lab(LabSettings(seed=seed), animate=0)
+    lab = Lab(LabSettings(seed=seed, **settings), animate=0)
     lab.push(CommandKind.RUN_TRIALS)
     run_until(lab, {Phase.TRIALS}, 60, "trial motions")
     lab.push(CommandKind.FIT)
-    run_until(lab, {Phase.FITTING}, 60, "fit")
+    run_until(lab, {Phase.FITTING}, fit_timeout_s, "fit")
     assert lab.state.model is not None, lab.state.status
     return lab
+
+
+def wait_metric(lab: Lab, timeout_s: float = 120.0) -> None:
+    """Tick the lab until a running metric upgrade's result is in."""
+    t0 = time.perf_counter()
+    lab.tick()
+    while lab.fitter.metric_running:
+        assert time.perf_counter() - t0 < timeout_s, f"the metric upgrade did not finish: {lab.state.metric_md}"
+        time.sleep(0.05)
+        lab.tick()
+
+
+def run_metric(lab: Lab, timeout_s: float = 120.0) -> None:
+    """Press Metric upgrade and wait for its result."""
+    from app.lab_state import CommandKind
+
+    lab.push(CommandKind.METRIC)
+    wait_metric(lab, timeout_s)
