@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from projkin.control.config import ServoCommand
+from projkin.control.servo import IMAGE_JUMP
 from projkin.geometry.camera import camera_lens
 from projkin.geometry.resection import MOVED_MIN_PX, MOVED_SIGMAS, camera_observations, clearly_better, project, resect
 from projkin.geometry.stereo import triangulate
@@ -284,7 +285,7 @@ class WatchedServo:
 
 def is_image_jump(cmd) -> bool:
     """Whether the servo's command ``cmd`` stopped the arm on an image jump (zero ``qdot``)."""
-    return str(getattr(cmd, "reason", "")).startswith("image jump") and not np.any(getattr(cmd, "qdot", 0.0))
+    return str(getattr(cmd, "reason", "")).startswith(IMAGE_JUMP) and not np.any(getattr(cmd, "qdot", 0.0))
 
 
 def _held_command(servo, q, left, right, reason: str):

@@ -34,6 +34,9 @@ from projkin.geometry.kinematics import chain_constants
 from projkin.model import ProjectiveModel
 from projkin.threads import single_threaded
 
+#: How the reason of a stop on an image jump begins (`projkin.control.camera_watch.is_image_jump`).
+IMAGE_JUMP = "image jump"
+
 
 @dataclass
 class Servo:
@@ -224,7 +227,7 @@ class Servo:
                     rms,
                     False,
                     n_visible=n_vis,
-                    reason=f"image jump: {int(n_jump.sum())} marker image(s) up to "
+                    reason=f"{IMAGE_JUMP}: {int(n_jump.sum())} marker image(s) up to "
                     f"{worst:.1f} px off the model's prediction",
                 )
             s_now = np.where(jumped[..., None], np.nan, s_now)  # this period without them
