@@ -139,5 +139,7 @@ def refine_with_more_cameras(
         uncertainty = fit_uncertainty(chain, Q)  # the first two cameras' share (the others as exact)
     except Exception:  # an optional extra, as in calibrate
         uncertainty = None
-    notes = list(out.warnings) + [f"the chain refined on the images of cameras {', '.join(names[2:])} too"]
+    extra = names[2:]
+    which = f"camera{'s' if len(extra) > 1 else ''} {', '.join(extra)}"
+    notes = list(out.warnings) + [f"the chain refined on the images of {which} too"]
     return dataclasses.replace(out, uncertainty=uncertainty, warnings=notes)
