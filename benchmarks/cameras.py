@@ -24,24 +24,23 @@ import dataclasses
 import time
 
 import numpy as np
-
-from _common import RESULTS, Run, parser, stem, use_this_checkout, write_json, write_markdown
+from _common import Run, parser, stem, use_this_checkout, write_json, write_markdown
 
 use_this_checkout()
 
-from projkin.control.camera_watch import CameraWatch  # noqa: E402
-from projkin.control.config import ServoConfig  # noqa: E402
-from projkin.control.more_cameras import MultiCameraServo  # noqa: E402
-from projkin.control.servo import Servo  # noqa: E402
-from projkin.estimation.calibration import calibrate  # noqa: E402
-from projkin.estimation.more_cameras import refine_with_more_cameras  # noqa: E402
-from projkin.estimation.resection import reregister  # noqa: E402
-from projkin.estimation.uncertainty import prediction_covariance  # noqa: E402
-from projkin.geometry.kinematics import predict_all_images  # noqa: E402
-from projkin.sim.cameras import bumped, extra_camera, rotation  # noqa: E402
-from projkin.sim.scene import make_scene  # noqa: E402
-from projkin.sim.trials import held_out_errors, make_trials, observe_many, random_configurations  # noqa: E402
-from projkin.trials import TrialData  # noqa: E402
+from projkin.control.camera_watch import CameraWatch
+from projkin.control.config import ServoConfig
+from projkin.control.more_cameras import MultiCameraServo
+from projkin.control.servo import Servo
+from projkin.estimation.calibration import calibrate
+from projkin.estimation.more_cameras import refine_with_more_cameras
+from projkin.estimation.resection import reregister
+from projkin.estimation.uncertainty import prediction_covariance
+from projkin.geometry.kinematics import predict_all_images
+from projkin.sim.cameras import bumped, extra_camera, rotation
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import held_out_errors, make_trials, observe_many, random_configurations
+from projkin.trials import TrialData
 
 SIGMA = 0.1
 DT = 0.1

@@ -31,20 +31,19 @@ import warnings
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from _common import Run, parser, stem, use_this_checkout, write_json, write_markdown
+from scipy.spatial.transform import Rotation
 
 use_this_checkout()
 
-from projkin.estimation.calibration import calibrate  # noqa: E402
-from projkin.geometry.urdf import parse_urdf  # noqa: E402
-from projkin.metric import self_calibrate  # noqa: E402
-from projkin.metric.robot_frame import robot_frame  # noqa: E402
-from projkin.metric.std import robot_frame_std  # noqa: E402
-from projkin.sim.scene import make_scene  # noqa: E402
-from projkin.sim.trials import make_trials  # noqa: E402
-from projkin.threads import limit_process_blas  # noqa: E402
+from projkin.estimation.calibration import calibrate
+from projkin.geometry.urdf import parse_urdf
+from projkin.metric import self_calibrate
+from projkin.metric.robot_frame import robot_frame
+from projkin.metric.std import robot_frame_std
+from projkin.sim.scene import make_scene
+from projkin.sim.trials import make_trials
+from projkin.threads import limit_process_blas
 
 RIGS = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True), ("random6r", 4, True)]
 QUICK_RIGS = RIGS[:2]

@@ -29,17 +29,17 @@ import inspect
 import os
 import time
 from dataclasses import asdict, replace
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
-
 from _common import Run, commit_label, parser, stem, write_json, write_markdown
 from parallel import run_all
+
 from projkin.baselines.plant import rms_error
+from projkin.control.servo import Servo
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.kinematics import predict_images
-from projkin.control.servo import Servo
 from projkin.sim.real_camera import CameraPlant, RealCamera, camera_trials
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import random_configurations
@@ -62,7 +62,7 @@ def servo_takes_times() -> bool:
     return "t" in params and "t_image" in params
 
 
-@lru_cache(maxsize=None)
+@cache
 def scene_of(key):
     name, seed, random_rig = key
     return make_scene(name, rng=np.random.default_rng(seed), random_rig=random_rig)

@@ -14,8 +14,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from app.server import LabServer  # noqa: E402
-from helpers.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+from helpers.browser import CHROMIUM, CHROMIUM_ARGS
+
+from app.server import LabServer
 
 SIZES = ((1280, 800), (1920, 1080))
 

@@ -12,11 +12,12 @@ import pytest
 pytest.importorskip("viser")
 pytest.importorskip("websockets.sync.client")
 
-from app.access import MAX_BAD_MESSAGES, AccessPolicy, access_token, reachable_urls, warn_shared  # noqa: E402
-from app.lab_state import Phase  # noqa: E402
-from app.server import LabServer  # noqa: E402
-from fake_browser import FakeBrowser  # noqa: E402
-from helpers.lab import open_lab, wait_for  # noqa: E402
+from fake_browser import FakeBrowser
+from helpers.lab import open_lab, wait_for
+
+from app.access import MAX_BAD_MESSAGES, AccessPolicy, access_token, reachable_urls, warn_shared
+from app.lab_state import Phase
+from app.server import LabServer
 
 
 def _presenter_lab(**kw) -> LabServer:

@@ -14,10 +14,11 @@ import pytest
 pytest.importorskip("viser")
 pytest.importorskip("websockets.sync.client")
 
-from app.lab_state import Phase  # noqa: E402
-from app.server import LabServer  # noqa: E402
-from fake_browser import FakeBrowser, upload  # noqa: E402
-from helpers.lab import open_lab, rss_mb, wait_for  # noqa: E402
+from fake_browser import FakeBrowser, upload
+from helpers.lab import open_lab, rss_mb, wait_for
+
+from app.lab_state import Phase
+from app.server import LabServer
 
 
 def test_each_browser_has_its_own_lab_to_converged(server: LabServer):

@@ -66,7 +66,7 @@ def test_arm_silhouette_stays_below_the_detector_threshold():
 def test_planner_widens_within_limits_and_visibility():
     ref = np.zeros(3)
     lo, hi = np.array([-1.0, -0.2, -3.0]), np.array([1.0, 3.0, 3.0])
-    feasible = lambda q: abs(q[2]) < 0.3  # joint 3 loses a marker beyond ±0.3 rad  # noqa: E731
+    feasible = lambda q: abs(q[2]) < 0.3  # joint 3 loses a marker beyond ±0.3 rad
     plan = plan_trials(ref, lo, hi, feasible, max_span=1.0, n_steps=5, limit_margin=0.05)
     assert plan.intervals[0] == pytest.approx([-0.5, 0.5], abs=0.021)
     assert plan.intervals[1, 0] >= -0.15 - 1e-9 and plan.spans[1] == pytest.approx(1.0, abs=0.021)
@@ -384,9 +384,10 @@ def test_lab_targets_pass_the_servos_visibility_check_and_refusals_say_why():
     would; random goals keep every marker the lab's margin inside both images."""
     from types import SimpleNamespace
 
+    from helpers.models import true_model
+
     from app.lab import VISIBILITY_MARGIN_PX, Lab
     from projkin.control.servo import Servo
-    from helpers.models import true_model
 
     lab = Lab(LabSettings())
     try:
@@ -548,11 +549,12 @@ def test_scene_draws_the_models_markers_and_joint_axes_at_q_from_one_chain_produ
     import types
     from dataclasses import replace
 
+    from helpers.models import true_model
+
     from app.scene import LabScene
     from projkin.geometry.kinematics import markers_at, operators_at
     from projkin.geometry.rotations import axis_line
     from projkin.sim.scene import make_scene
-    from helpers.models import true_model
 
     scene = make_scene("rx90")
     model = true_model(scene)

@@ -18,8 +18,8 @@ import pytest
 
 from app.headless import run_until
 from app.lab import Lab
-from app.lab_state import Command, CommandKind, LabSettings, Phase, ServoLog
 from app.lab.hand_targets import ACTIONS, TargetAction, Verdict
+from app.lab_state import Command, CommandKind, LabSettings, Phase, ServoLog
 
 K = CommandKind
 
@@ -275,9 +275,9 @@ def test_the_cameras_in_the_robots_frame_download_after_the_metric_upgrade():
     import zipfile
 
     import cv2
+    from helpers.lab import fitted_lab
 
     from app.lab.preconditions import disabled_reasons
-    from helpers.lab import fitted_lab
 
     labels = {k: f"Download cameras ({w})" for k, w in
               {"cameras_tf": "tf JSON", "cameras_urdf": "URDF", "cameras_opencv": "OpenCV YAML",

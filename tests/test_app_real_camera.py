@@ -16,15 +16,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import REPO
+from helpers.gl import needs_gl
+from helpers.lab import open_lab, wait_for
 
 import app.lab.servo as servo_module
 from app.headless import run_lab_script
 from app.lab import Lab, blur_lag, camera_period, camera_summary, first_motion, periods_to
 from app.lab_state import CommandKind, LabSettings, Phase, ServoLog
 from app.lessons import REAL_CAMERA_LESSON, LessonLog, step_markdown
-from helpers import REPO
-from helpers.gl import needs_gl
-from helpers.lab import open_lab, wait_for
 from projkin.control.servo import Servo
 from projkin.sim.real_camera import RealCamera
 

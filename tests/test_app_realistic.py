@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers.gl import needs_gl
 
 from app.lab import Lab
 from app.lab_state import LabSettings
-from helpers.gl import needs_gl
 
 pytestmark = pytest.mark.gl  # every test renders with the realistic renderer
 

@@ -10,12 +10,12 @@ import json
 
 import numpy as np
 import pytest
+from helpers.lab import fitted_lab
 
 from app.headless import run_until
 from app.lab import Lab
-from app.lab_state import CommandKind, Phase
 from app.lab.hand_targets import TargetAction, judge
-from helpers.lab import fitted_lab
+from app.lab_state import CommandKind, Phase
 from projkin.control.targets import epipolar_distances, parse_target, target_to_json
 
 
@@ -119,11 +119,11 @@ def test_judge_colours(lab: Lab):
 viser = pytest.importorskip("viser")
 pytest.importorskip("websockets.sync.client")
 
-from viser import _messages  # noqa: E402
+from helpers.lab import open_lab, wait_for
+from viser import _messages
 
-from app.ghost import pixel_to_frustum_point  # noqa: E402
-from app.server import LabServer  # noqa: E402
-from helpers.lab import open_lab, wait_for  # noqa: E402
+from app.ghost import pixel_to_frustum_point
+from app.server import LabServer
 
 
 @pytest.fixture(scope="module")

@@ -8,10 +8,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from helpers.lab import fitted_lab, open_lab, wait_for
 
 from app.gui.view import PANEL_MAX_PX, PANEL_MIN_PX, layout_for, pick_view
 from app.lab_state import CommandKind, Phase
-from helpers.lab import fitted_lab, open_lab, wait_for
 
 
 def _project(position, look_at, up, fov, w, h, X):

@@ -182,7 +182,8 @@ def test_the_lab_takes_uploads_within_its_own_caps():
     lab = Lab(LabSettings(seed=0), animate=0)
     try:
         data = json.dumps(_trials_doc(LAB_CAPS.joints + 1, 10)).encode()
-        with pytest.raises(ValueError, match=rf"up.json: samples\[0\]\.q: 13 joints, more than the cap of {LAB_CAPS.joints}"):
+        cap = rf"up.json: samples\[0\]\.q: 13 joints, more than the cap of {LAB_CAPS.joints}"
+        with pytest.raises(ValueError, match=cap):
             lab.transfer.load_trials("up.json", data)
         many = json.dumps(_trials_doc(6, LAB_CAPS.samples + 1)).encode()  # ~0.6 MB: well under the byte limit
         with pytest.raises(ValueError, match="more than the cap of 2000 samples"):

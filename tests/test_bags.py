@@ -8,9 +8,9 @@ import json
 
 import numpy as np
 import pytest
-
 from helpers.bags import EXTRA_JOINT, image_events, joint_trajectory, recording, write_bag
 from helpers.cli import assert_error, run_projkin
+
 from projkin import io as pio
 from projkin.io.bags import decode_images, interpolate_joints, read_bag, reference_configuration, sync_frames
 

@@ -15,7 +15,6 @@ import shutil
 import time
 
 import pytest
-
 from helpers.browser import CHROMIUM, CHROMIUM_ARGS
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]

@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from helpers.poe_arms import twist
 from scipy.linalg import expm
 
-from helpers.poe_arms import twist
-from projkin.geometry import rotations as pr
 from projkin.estimation.bundle import ChainProblem, common_quadric, solve
+from projkin.geometry import rotations as pr
 
 
 def chain(rng, n=3, S=12, M=4, rigidity=0.0, still=(), free_camera=False):

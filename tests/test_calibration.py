@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
 from helpers.sim_cases import CASES, fitted, held_out_errors
+
 from projkin.estimation.calibration import calibrate
 from projkin.geometry.rotations import is_projective_rotation
 from projkin.sim.markers import MarkerPlate

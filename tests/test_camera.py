@@ -4,18 +4,18 @@ polynomial model (k1), which the fitted division model only approximates."""
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
 from helpers.models import small_model
 from helpers.poe_arms import held_out, make_arm, trial_data
 
-from projkin.geometry import camera
 from projkin import io
-from projkin.estimation.calibration import calibrate
-from projkin.geometry.kinematics import predict, predict_images
 from projkin.control.servo import Servo
+from projkin.estimation.calibration import calibrate
+from projkin.geometry import camera
+from projkin.geometry.kinematics import predict, predict_images
 
 
 def test_distort_inverts_undistort_and_barrel_pulls_points_inwards():
@@ -67,7 +67,7 @@ def test_lens_json_round_trip_and_bad_values_name_the_field():
         io.model_from_json(obj, "m.json")
 
 
-@lru_cache(maxsize=None)
+@cache
 def _case(k1: float, mode: str):
     rng = np.random.default_rng(1)
     arm = make_arm(["revolute"] * 4, rng, random_cameras=True)
@@ -215,8 +215,7 @@ def test_exact_data_do_not_buy_a_lens():
 
 
 def test_lens_fit_is_the_same_with_the_chunked_large_problem_solver(monkeypatch):
-    import projkin.estimation.bundle as bundle
-    import projkin.estimation.chunked as chunked
+    from projkin.estimation import bundle, chunked
 
     arm, trials, reference = _case(-0.2, "auto")
     monkeypatch.setattr(bundle, "LARGE_PROBLEM_RESIDUALS", 0)
@@ -304,7 +303,7 @@ def test_trial_planning_judges_visibility_in_the_measured_images():
 def test_a_lens_centred_off_the_image_centre_has_its_centre_estimated(monkeypatch):
     # OpenCV's distortion centre is the principal point: put both 120 px left and 90 px down of
     # the image centre (a cheap webcam's sensor can sit that far off).
-    import projkin.estimation.lens_test as lens_test
+    from projkin.estimation import lens_test
 
     def fitted(offset):
         rng = np.random.default_rng(1)

@@ -11,8 +11,8 @@ from functools import cache
 
 import numpy as np
 import pytest
-
 from helpers.cli import run_projkin
+
 from projkin import io as pio
 from projkin.control.camera_watch import CameraWatch
 from projkin.control.config import ServoConfig

@@ -17,13 +17,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers.cli import assert_error, env, run_projkin
 from helpers.data import RECORDED, needs_recorded
 from helpers.models import projective_model
+
 from projkin import cli
-from projkin.cli import common as cli_common
 from projkin import io as pio
+from projkin.cli import common as cli_common
 from projkin.io import jsonfile
 
 SENTINEL = "sentinel: must survive any failed run\n"

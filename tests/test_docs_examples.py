@@ -16,7 +16,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from helpers import REPO
 from helpers.cli import env
 from helpers.gl import needs_gl

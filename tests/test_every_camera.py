@@ -13,10 +13,10 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from scipy.spatial.transform import Rotation
-
 from helpers.cli import assert_error, run_projkin
 from helpers.three_cameras import ThreeCameras, three_cameras
+from scipy.spatial.transform import Rotation
+
 from projkin import io as pio
 from projkin.control.targets import check_target
 from projkin.estimation.plan import PlanConfig, plan_trials

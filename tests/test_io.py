@@ -9,12 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers.data import RECORDED, needs_recorded
+
 from projkin import io as pio
 from projkin.model import JointReport, ProjectiveModel
 from projkin.trials import TrialData
-
 
 # ------------------------------------------------------------------------------------------------
 # Small valid documents to break one field at a time

@@ -7,8 +7,8 @@ import tracemalloc
 
 import numpy as np
 import pytest
-
 from helpers.models import small_model
+
 from projkin.control import image_ik
 from projkin.geometry.kinematics import predict
 from projkin.io.caps import CLI_CAPS

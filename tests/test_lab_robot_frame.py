@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("viser")
 
-from helpers.lab import fitted_lab, run_metric  # noqa: E402
+from helpers.lab import fitted_lab, run_metric
 
 
 @pytest.mark.slow  # a fit and a metric upgrade in the lab: 10–20 s on a shared machine

@@ -9,20 +9,25 @@ milliseconds. End-to-end cases go through `calibrate` (shared with test_calibrat
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
-
 from helpers.sim_cases import fitted
+
 from projkin import cli
 from projkin import io as pio
 from projkin.geometry.kinematics import predict
+from projkin.geometry.rotations import from_twist
 from projkin.metric import (
-    MetricResult, align_similarity, chain_geometry, decompose_camera, self_calibrate, truth_summary,
+    MetricResult,
+    align_similarity,
+    chain_geometry,
+    decompose_camera,
+    self_calibrate,
+    truth_summary,
 )
 from projkin.model import JointReport, ProjectiveModel
-from projkin.geometry.rotations import from_twist
 from projkin.sim.robot import RX90_DH
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
@@ -32,7 +37,7 @@ from projkin.trials import TrialData
 # Helpers
 
 
-@lru_cache(maxsize=None)
+@cache
 def scene_of(robot: str, seed: int, random_rig: bool):
     return make_scene(robot, rng=np.random.default_rng(seed), random_rig=random_rig)
 
@@ -294,7 +299,7 @@ def test_runs_fast(monkeypatch):
     family of starts at most, each Jacobian one batched evaluation of all the parameters' steps.
     Measured: 2 bundle adjustments, 38 batched projections of 446 parameter sets in all (0.6 s)."""
     import projkin.metric.bundle as metric_bundle
-    import projkin.metric.self_calibration as self_calibration
+    from projkin.metric import self_calibration
 
     case = fitted("random6r", 3, True, 0.1)  # noisy: the bundle adjustment has work to do
     work = {"projections": 0, "parameter sets": 0}

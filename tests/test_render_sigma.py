@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from helpers.gl import needs_gl
+
 from projkin.sim.render.marker_noise import MarkerNoise
 
 

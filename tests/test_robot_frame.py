@@ -7,19 +7,19 @@ from __future__ import annotations
 import dataclasses
 import json
 import warnings
-from functools import lru_cache
+from functools import cache
 
 import cv2
 import numpy as np
 import pinocchio as pin
 import pytest
 import yaml
+from helpers.cli import assert_error, run_projkin
 from scipy.spatial.transform import Rotation
 
-from helpers.cli import assert_error, run_projkin
 from projkin import io as pio
 from projkin.estimation.calibration import calibrate
-from projkin.geometry.urdf import parse_urdf, rpy_matrix, matrix_rpy
+from projkin.geometry.urdf import matrix_rpy, parse_urdf, rpy_matrix
 from projkin.metric import self_calibrate
 from projkin.metric.robot_frame import RobotFrame, pose_spread, robot_bundle, robot_frame, urdf_start
 from projkin.metric.std import robot_frame_std
@@ -30,7 +30,7 @@ from projkin.sim.trials import make_trials
 SIGMA = 0.1
 
 
-@lru_cache(maxsize=None)
+@cache
 def case(robot: str, seed: int, random_rig: bool, k1: tuple[float, float] = (0.0, 0.0)):
     rng = np.random.default_rng(seed)
     scene = make_scene(robot, rng=rng, random_rig=random_rig)

@@ -2,16 +2,15 @@
 
 import numpy as np
 import pytest
-
 from helpers.sim_cases import Case, fitted, held_out_errors
-from projkin.estimation.calibration import calibrate
-from projkin.control.servo import Servo
+
 from projkin.control.config import ServoConfig
 from projkin.control.safety import Watchdog
+from projkin.control.servo import Servo
+from projkin.estimation.calibration import calibrate
 from projkin.sim.faults import corrupt
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, random_configurations
-
 
 # Scenes and seeds as benchmarks/robustness.py (scene index i, draw d: trial noise from seed
 # [i, d, 1], faults from [i, d, 2]). Before the rigidity prior, the LMedS-started F and the

@@ -19,16 +19,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import REPO
 from helpers.cli import env, run_projkin
 from helpers.data import RECORDED, needs_recorded
 from helpers.models import projective_model  # a model with genuine projective rotations
+
 from projkin import io as pio
-from projkin.geometry.kinematics import predict
-from projkin.control.servo import Servo
 from projkin.control.config import ServoConfig
 from projkin.control.safety import TimeStamps, safe_command
+from projkin.control.servo import Servo
+from projkin.geometry.kinematics import predict
 
 
 @pytest.fixture
@@ -369,8 +369,7 @@ def test_lab_upload_reads_as_the_cli(tmp_path):
 
 
 def test_large_problem_solver_matches_scipy(monkeypatch):
-    import projkin.estimation.bundle as bundle
-    import projkin.estimation.chunked as chunked
+    from projkin.estimation import bundle, chunked
     from projkin.estimation.calibration import calibrate
     from projkin.sim.scene import make_scene
     from projkin.sim.trials import make_trials, observe_many, random_configurations

@@ -3,26 +3,31 @@
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
-
 from helpers.cli import run_projkin
+
 from projkin import io as pio
 from projkin.estimation.calibration import calibrate
+from projkin.estimation.uncertainty import (
+    nees,
+    predicted_error,
+    prediction_covariance,
+    typical_configurations,
+    typical_error,
+    uncertainty_from_trials,
+)
 from projkin.geometry.kinematics import predict, predict_images
 from projkin.sim.scene import make_scene
 from projkin.sim.trials import make_trials, observe_many, random_configurations
-from projkin.estimation.uncertainty import (
-    nees, predicted_error, prediction_covariance, typical_configurations, typical_error, uncertainty_from_trials,
-)
 
 # (robot, seed, random rig): default rigs and random arms and rigs.
 SCENES = [("rx90", 0, False), ("ur5", 2, True), ("random6r", 3, True), ("random6r", 5, True)]
 
 
-@lru_cache(maxsize=None)
+@cache
 def fitted(robot: str, seed: int, random_rig: bool, sigma: float):
     scene = make_scene(robot, rng=np.random.default_rng(seed), random_rig=random_rig)
     # An independent noise draw per level (not the same draw scaled).
@@ -181,7 +186,7 @@ POE_ARMS = [(("prismatic", "revolute", "revolute", "prismatic"), 1, 0.1),
             (("revolute", "revolute", "prismatic", "revolute"), 4, 0.5)]
 
 
-@lru_cache(maxsize=None)
+@cache
 def poe_fitted(types: tuple, seed: int, sigma: float):
     from helpers.poe_arms import make_arm, trial_data
 
@@ -279,7 +284,7 @@ LENS_SCENES = [("rx90", 0, False), ("ur5", 2, True)]
 LENS_DRAWS = 8
 
 
-@lru_cache(maxsize=None)
+@cache
 def lens_fits(robot: str, seed: int, random_rig: bool):
     """The scene with k1 = −0.2 and LENS_DRAWS fits of independent noise draws (σ = 0.1 px)."""
     scene = make_scene(robot, rng=np.random.default_rng(seed), random_rig=random_rig)
@@ -391,7 +396,8 @@ def test_lens_uncertainty_file_and_from_trials_and_pinhole_unchanged(tmp_path):
     (tmp_path / "qs.json").write_text(json.dumps({"q": q.tolist()}))
     r = run_projkin("predict", tmp_path / "m.json", "--q-file", tmp_path / "qs.json", "--covariance")
     assert r.returncode == 0, r.stderr
-    assert np.allclose(np.asarray(json.loads(r.stdout)["left_cov"], float), prediction_covariance(model.uncertainty, q)[:, 0])
+    left_cov = np.asarray(json.loads(r.stdout)["left_cov"], float)
+    assert np.allclose(left_cov, prediction_covariance(model.uncertainty, q)[:, 0])
     # A pinhole model: no lens block, and the covariance is σ̂² (JᵀJ)⁺ of the final chain with the
     # quadric marginalised (its coordinates last), as before the lens joined.
     _, trials_p, pin = fitted("rx90", 0, False, 0.1)

@@ -4,7 +4,7 @@ images; the bags themselves are written by the simulator's `projkin.sim.bag.writ
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,7 @@ class Recording:
     delta: float
 
 
-@lru_cache(maxsize=None)
+@cache
 def recording(delta: float = 0.1, positions: int = 0) -> Recording:
     """The rx90 with its default rig: the reference, then each joint to +delta, +2 delta, −delta and
     back; or (``positions`` > 0) the simulator's trial motions, ``positions`` over ±0.6 rad each."""
